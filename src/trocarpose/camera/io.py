@@ -1,0 +1,173 @@
+"""Read and write camera calibrations.
+
+Formats (detected from the content, not only the extension):
+
+* OpenCV FileStorage YAML/XML: ``camera_matrix``, ``distortion_coefficients``, ``image_width``,
+  ``image_height`` (what ``trocarpose calibrate`` writes).
+* ROS ``camera_info`` YAML: ``image_width``, ``image_height``, ``camera_matrix: {rows, cols, data}``,
+  ``distortion_coefficients: {data}``.
+* Plain JSON: ``{"K": [[...],[...],[...]], "dist": [...], "width": W, "height": H}``.
+* The public Colibri5 dataset's ``camera_calibration.json``: ``"Camera Matrix"``, ``"Disortion"``
+  (sic); it names no image size, so 1280x960 (the released resolution) is assumed unless the file
+  or the caller gives one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import TrocarposeError
+from .model import Camera
+
+PUBLIC_DATASET_SIZE = (1280, 960)
+
+
+def _matrix(value, name: str, path: Path, shape=None) -> np.ndarray:
+    if isinstance(value, dict) and "data" in value:  # ROS / OpenCV-YAML-as-plain-YAML layout
+        rows, cols = value.get("rows"), value.get("cols")
+        value = np.asarray(value["data"], dtype=float)
+        if rows and cols:
+            value = value.reshape(int(rows), int(cols))
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise TrocarposeError(f"{path}: '{name}' is not a numeric array") from None
+    if shape is not None:
+        if arr.size != int(np.prod(shape)):
+            raise TrocarposeError(f"{path}: '{name}' must have shape {shape}, got {arr.shape}")
+        arr = arr.reshape(shape)
+    if not np.all(np.isfinite(arr)):
+        raise TrocarposeError(f"{path}: '{name}' contains NaN or inf")
+    return arr
+
+
+def _from_mapping(d: dict, path: Path, width: int | None, height: int | None) -> Camera:
+    if "K" in d:
+        K, dist = d["K"], d.get("dist", d.get("D", []))
+        kw, kh = "width", "height"
+    elif "camera_matrix" in d:
+        K, dist = d["camera_matrix"], d.get("distortion_coefficients", [])
+        kw, kh = "image_width", "image_height"
+    elif "Camera Matrix" in d:
+        K, dist = d["Camera Matrix"], d.get("Disortion", d.get("Distortion", []))
+        kw, kh = "width", "height"
+        if kw not in d and width is None:
+            width, height = PUBLIC_DATASET_SIZE
+    else:
+        raise TrocarposeError(
+            f"{path}: no camera matrix found (expected 'K', 'camera_matrix' or 'Camera Matrix')"
+        )
+    K = _matrix(K, "camera matrix", path, (3, 3))
+    dist = _matrix(dist if dist is not None else [], "distortion", path).ravel()
+    w = width if width is not None else d.get(kw, d.get("image_width", d.get("width")))
+    h = height if height is not None else d.get(kh, d.get("image_height", d.get("height")))
+    if w is None or h is None:
+        raise TrocarposeError(f"{path}: the image size is missing ('{kw}' and '{kh}')")
+    try:
+        return Camera(K=K, dist=dist, width=int(w), height=int(h))
+    except TrocarposeError as exc:
+        raise TrocarposeError(f"{path}: {exc}") from None
+
+
+def _read_filestorage(path: Path) -> dict:
+    import cv2
+
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    try:
+        if not fs.isOpened():
+            raise TrocarposeError(f"{path}: not a readable OpenCV FileStorage file")
+        out = {}
+        for key in ("camera_matrix", "distortion_coefficients"):
+            node = fs.getNode(key)
+            if not node.empty():
+                out[key] = node.mat() if node.isMap() or node.isSeq() is False else node.mat()
+        for key in ("image_width", "image_height"):
+            node = fs.getNode(key)
+            if not node.empty():
+                out[key] = int(node.real())
+        return out
+    finally:
+        fs.release()
+
+
+def load_camera(path: str | os.PathLike, width: int | None = None, height: int | None = None) -> Camera:
+    """Load a camera from any supported file; a malformed file raises a one-line TrocarposeError."""
+    path = Path(path)
+    if not path.exists():
+        raise TrocarposeError(f"{path}: camera file not found")
+    if path.is_dir():
+        raise TrocarposeError(f"{path}: is a folder, expected a camera file")
+    text = path.read_text(errors="replace")
+    if not text.strip():
+        raise TrocarposeError(f"{path}: camera file is empty")
+    if text.lstrip().startswith("{"):
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise TrocarposeError(f"{path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+        return _from_mapping(d, path, width, height)
+    if text.lstrip().startswith("%YAML") or text.lstrip().startswith("<?xml"):
+        try:
+            d = _read_filestorage(path)
+        except TrocarposeError:
+            raise
+        except Exception as exc:  # cv2.error on malformed content
+            raise TrocarposeError(f"{path}: not a valid OpenCV FileStorage file ({str(exc).strip().splitlines()[-1]})") from None
+        return _from_mapping(d, path, width, height)
+    import yaml
+
+    try:
+        d = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise TrocarposeError(f"{path}: invalid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(d, dict):
+        raise TrocarposeError(f"{path}: expected a mapping of calibration fields")
+    return _from_mapping(d, path, width, height)
+
+
+def camera_to_dict(camera: Camera) -> dict:
+    """The plain JSON form: {"K": 3x3, "dist": [...], "width": W, "height": H}."""
+    return {"K": camera.K.tolist(), "dist": camera.dist.tolist(), "width": camera.width, "height": camera.height}
+
+
+def save_camera(camera: Camera, path: str | os.PathLike, fmt: str | None = None) -> None:
+    """Write a camera as ``json`` (plain form), ``opencv`` (FileStorage YAML) or ``ros`` (camera_info YAML).
+
+    The format defaults to json for ``.json`` paths and OpenCV YAML otherwise.
+    """
+    path = Path(path)
+    fmt = fmt or ("json" if path.suffix.lower() == ".json" else "opencv")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if fmt == "json":
+        path.write_text(json.dumps(camera_to_dict(camera), indent=2) + "\n")
+    elif fmt == "opencv":
+        import cv2
+
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+        fs.write("image_width", camera.width)
+        fs.write("image_height", camera.height)
+        fs.write("camera_matrix", camera.K)
+        fs.write("distortion_coefficients", camera.dist.reshape(1, -1))
+        fs.release()
+    elif fmt == "ros":
+        import yaml
+
+        d = {
+            "image_width": camera.width,
+            "image_height": camera.height,
+            "camera_name": "camera",
+            "camera_matrix": {"rows": 3, "cols": 3, "data": camera.K.ravel().tolist()},
+            "distortion_model": "plumb_bob",
+            "distortion_coefficients": {"rows": 1, "cols": len(camera.dist), "data": camera.dist.tolist()},
+            "rectification_matrix": {"rows": 3, "cols": 3, "data": np.eye(3).ravel().tolist()},
+            "projection_matrix": {
+                "rows": 3, "cols": 4, "data": np.hstack([camera.K, np.zeros((3, 1))]).ravel().tolist()
+            },
+        }
+        path.write_text(yaml.safe_dump(d, sort_keys=False))
+    else:
+        raise TrocarposeError(f"unknown camera format '{fmt}' (expected json, opencv or ros)")

@@ -1,0 +1,134 @@
+"""Pinhole camera with OpenCV distortion: intrinsics K, distortion coefficients, image size."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..errors import TrocarposeError
+
+
+@dataclass
+class Camera:
+    """A calibrated camera.
+
+    K: (3,3) intrinsics [px]; dist: OpenCV distortion coefficients (k1, k2, p1, p2[, k3, ...]);
+    width, height: the image size [px] these intrinsics belong to.
+    """
+
+    K: np.ndarray
+    width: int
+    height: int
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
+
+    def __post_init__(self):
+        self.K = np.asarray(self.K, dtype=float).reshape(3, 3)
+        self.dist = np.asarray(self.dist if self.dist is not None else np.zeros(5), dtype=float).ravel()
+        self.width, self.height = int(self.width), int(self.height)
+        if not np.all(np.isfinite(self.K)) or not np.all(np.isfinite(self.dist)):
+            raise TrocarposeError("camera intrinsics contain NaN or inf")
+        if self.K[0, 0] <= 0 or self.K[1, 1] <= 0:
+            raise TrocarposeError(f"camera focal lengths must be positive, got fx={self.K[0, 0]}, fy={self.K[1, 1]}")
+        if self.width <= 0 or self.height <= 0:
+            raise TrocarposeError(f"camera image size must be positive, got {self.width}x{self.height}")
+
+    # -- convenience -----------------------------------------------------------------------
+    @property
+    def fx(self) -> float:
+        return float(self.K[0, 0])
+
+    @property
+    def fy(self) -> float:
+        return float(self.K[1, 1])
+
+    @property
+    def cx(self) -> float:
+        return float(self.K[0, 2])
+
+    @property
+    def cy(self) -> float:
+        return float(self.K[1, 2])
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) in pixels."""
+        return self.width, self.height
+
+    @property
+    def has_distortion(self) -> bool:
+        return bool(np.any(np.abs(self.dist) > 0))
+
+    @classmethod
+    def default(cls, width: int = 1280, height: int = 960, f: float = 1075.0) -> "Camera":
+        """A camera like the public Colibri5 dataset's: 1280x960, f ≈ 1075 px, centred principal point."""
+        s = width / 1280.0
+        K = np.array([[f * s, 0.0, (width - 1) / 2.0], [0.0, f * s, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+        return cls(K=K, width=width, height=height)
+
+    def check_image(self, image: np.ndarray, name: str = "image") -> None:
+        """Raise a clear error when an image's size differs from the calibrated size."""
+        h, w = image.shape[:2]
+        if (w, h) != (self.width, self.height):
+            raise TrocarposeError(
+                f"{name}: image is {w}x{h} but the camera was calibrated for {self.width}x{self.height}"
+            )
+
+    # -- geometry --------------------------------------------------------------------------
+    def project(self, points_cam: np.ndarray, distort: bool = True) -> np.ndarray:
+        """Project camera-frame points (N,3) [mm] to pixels (N,2). Points must have z > 0."""
+        p = np.asarray(points_cam, dtype=float).reshape(-1, 3)
+        if distort and self.has_distortion:
+            uv, _ = cv2.projectPoints(p, np.zeros(3), np.zeros(3), self.K, self.dist)
+            return uv.reshape(-1, 2)
+        x = p[:, :2] / p[:, 2:3]
+        return x @ self.K[:2, :2].T + self.K[:2, 2]
+
+    def unproject(self, uv: np.ndarray, depth: np.ndarray | float = 1.0, undistort: bool = True) -> np.ndarray:
+        """Back-project pixels (N,2) at depth z [mm] (scalar or (N,)) to camera-frame points (N,3)."""
+        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+        if undistort and self.has_distortion:
+            xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist).reshape(-1, 2)
+        else:
+            xy = (uv - self.K[:2, 2]) / np.array([self.fx, self.fy])
+            xy[:, 0] -= self.K[0, 1] * xy[:, 1] / self.fx
+        z = np.broadcast_to(np.asarray(depth, dtype=float), (len(uv),))
+        return np.column_stack([xy * z[:, None], z])
+
+    def undistort_image(self, image: np.ndarray) -> np.ndarray:
+        """Remove lens distortion; the result uses the same K with zero distortion."""
+        if not self.has_distortion:
+            return image
+        return cv2.undistort(image, self.K, self.dist)
+
+    def undistorted(self) -> "Camera":
+        """This camera without distortion (the model that :meth:`undistort_image` produces)."""
+        return Camera(K=self.K.copy(), width=self.width, height=self.height, dist=np.zeros(5))
+
+    def scaled(self, width: int, height: int) -> "Camera":
+        """Intrinsics for the same camera with images resized to width x height.
+
+        Uses the pixel-centre convention: u' + 0.5 = s (u + 0.5).
+        """
+        sx, sy = width / self.width, height / self.height
+        K = self.K.copy()
+        K[0, 0] *= sx
+        K[0, 1] *= sx
+        K[1, 1] *= sy
+        K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+        K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+        return Camera(K=K, width=width, height=height, dist=self.dist.copy())
+
+    def cropped(self, x0: float, y0: float, scale: float, size: int) -> "Camera":
+        """The pinhole camera of a square crop: pixels (x0, y0) .. resized by ``scale`` to size x size.
+
+        A crop pixel u_c relates to the full image by u = x0 + (u_c + 0.5) / scale - 0.5.
+        """
+        K = self.K.copy()
+        K[0, 0] *= scale
+        K[1, 1] *= scale
+        K[0, 1] *= scale
+        K[0, 2] = (K[0, 2] - x0 + 0.5) * scale - 0.5
+        K[1, 2] = (K[1, 2] - y0 + 0.5) * scale - 0.5
+        return Camera(K=K, width=size, height=size, dist=np.zeros(5))

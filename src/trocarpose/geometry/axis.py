@@ -1,0 +1,68 @@
+"""5-DoF poses of rotationally symmetric objects: a position and a unit axis.
+
+The trocar is symmetric about its model z-axis, so only the z column of R_m2c is observable.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .transforms import Rt_to_T, skew
+
+
+def normalize(v: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Unit vectors along ``axis``; raises ValueError on zero-length or non-finite input."""
+    v = np.asarray(v, dtype=float)
+    n = np.linalg.norm(v, axis=axis, keepdims=True)
+    if not np.all(np.isfinite(n)) or np.any(n < 1e-12):
+        raise ValueError("cannot normalise a zero-length or non-finite vector")
+    return v / n
+
+
+def axis_from_R(R: np.ndarray) -> np.ndarray:
+    """Symmetry axis in the camera frame (...,3): the z column of R_m2c (...,3,3)."""
+    return np.asarray(R, dtype=float)[..., :, 2].copy()
+
+
+def R_from_axis(axis: np.ndarray) -> np.ndarray:
+    """Canonical rotation (...,3,3) whose z column is ``axis`` (...,3).
+
+    The minimal rotation taking e_z to the axis (rotation about e_z x axis by the angle between
+    them), so the unobservable in-plane angle is fixed deterministically.  For axis = -e_z the
+    rotation is π about the x-axis.
+    """
+    a = normalize(axis)
+    z = np.array([0.0, 0.0, 1.0])
+    c = a[..., 2]  # cos(angle) = a . e_z
+    v = np.cross(np.broadcast_to(z, a.shape), a)  # sin(angle) * k
+    K = skew(v)
+    anti = c < -1.0 + 1e-12
+    denom = np.where(anti, 1.0, 1.0 + c)[..., None, None]
+    R = np.eye(3) + K + (K @ K) / denom  # Rodrigues with (1-cos)/sin² = 1/(1+cos)
+    R = np.where(anti[..., None, None], np.diag([1.0, -1.0, -1.0]), R)
+    return R
+
+
+@dataclass
+class Pose5D:
+    """A trocar's observable pose: entry point and axis, both in the camera frame.
+
+    position_mm: (3,) model origin in the camera frame [mm].
+    axis: (3,) unit symmetry axis (model +z) in the camera frame.
+    """
+
+    position_mm: np.ndarray
+    axis: np.ndarray
+
+    @classmethod
+    def from_Rt(cls, R: np.ndarray, t: np.ndarray) -> "Pose5D":
+        return cls(np.asarray(t, dtype=float).reshape(3).copy(), axis_from_R(R))
+
+    def to_Rt(self) -> tuple[np.ndarray, np.ndarray]:
+        """A full pose (canonical rotation about the axis) for rendering or BOP output."""
+        return R_from_axis(self.axis), np.asarray(self.position_mm, dtype=float).copy()
+
+    def to_T(self) -> np.ndarray:
+        return Rt_to_T(*self.to_Rt())

@@ -1,0 +1,1 @@
+"""trocarpose.synth"""

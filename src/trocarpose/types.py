@@ -1,0 +1,61 @@
+"""Result types shared by the detector, the pose estimator and the tracker.
+
+Each stage is swappable: anything that returns these dataclasses can replace the shipped
+detector, pose estimator or tracker.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Detection:
+    """One trocar found in a full image.
+
+    bbox: (x, y, w, h) [px, full image]; score in [0, 1]; center_px: (u, v) estimated projection
+    of the trocar's visible centre [px].
+    """
+
+    bbox: np.ndarray
+    score: float
+    center_px: np.ndarray | None = None
+
+    def __post_init__(self):
+        self.bbox = np.asarray(self.bbox, dtype=float).reshape(4)
+        if self.center_px is None:
+            self.center_px = self.bbox[:2] + self.bbox[2:] / 2.0
+        self.center_px = np.asarray(self.center_px, dtype=float).reshape(2)
+
+
+@dataclass
+class TrocarPose:
+    """A 5-DoF trocar pose in the camera frame with its quality figures.
+
+    position_mm: (3,) trocar origin (entry point) [mm]; axis: (3,) unit symmetry axis;
+    score: detection x pose confidence in [0, 1]; axis_uncertainty_deg: 1-sigma axis uncertainty;
+    detection: the detection it came from; track_id / status are set by a tracker
+    ("new" | "tracked" | "predicted"); extras: stage-specific diagnostics (JSON-serialisable).
+    """
+
+    position_mm: np.ndarray
+    axis: np.ndarray
+    score: float
+    axis_uncertainty_deg: float = float("nan")
+    detection: Detection | None = None
+    track_id: int | None = None
+    status: str = "measured"
+    extras: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.position_mm = np.asarray(self.position_mm, dtype=float).reshape(3)
+        a = np.asarray(self.axis, dtype=float).reshape(3)
+        self.axis = a / np.linalg.norm(a)
+
+    def to_T(self) -> np.ndarray:
+        """4x4 T_cam_trocar with a canonical rotation about the (unobservable) symmetry axis."""
+        from .geometry import Pose5D
+
+        return Pose5D(self.position_mm, self.axis).to_T()
