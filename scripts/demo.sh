@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# The main command: sets up .venv (runtime dependencies only) and runs the trocarpose demo.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+source "$ROOT/scripts/bootstrap.sh" runtime
+cd "$ROOT"
+exec trocarpose demo "$@"

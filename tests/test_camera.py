@@ -1,0 +1,84 @@
+"""Camera model and calibration file formats."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from trocarpose.camera import Camera, load_camera, save_camera
+from trocarpose.errors import TrocarposeError
+
+
+def cam_with_dist():
+    K = np.array([[1070.0, 0.0, 641.3], [0.0, 1068.0, 478.9], [0.0, 0.0, 1.0]])
+    return Camera(K=K, width=1280, height=960, dist=np.array([-0.12, 0.05, 0.001, -0.0005, 0.01]))
+
+
+def test_project_matches_opencv_and_unprojects():
+    cam = cam_with_dist()
+    rng = np.random.default_rng(0)
+    p = np.column_stack([rng.uniform(-30, 30, 100), rng.uniform(-20, 20, 100), rng.uniform(80, 200, 100)])
+    uv = cam.project(p)
+    uv_cv, _ = cv2.projectPoints(p, np.zeros(3), np.zeros(3), cam.K, cam.dist)
+    np.testing.assert_allclose(uv, uv_cv.reshape(-1, 2), atol=1e-9)
+    back = cam.unproject(uv, p[:, 2])
+    np.testing.assert_allclose(back, p, atol=1e-3)
+    pin = Camera.default()
+    np.testing.assert_allclose(pin.unproject(pin.project(p), p[:, 2]), p, atol=1e-9)
+
+
+def test_scaled_and_cropped_cameras_are_consistent():
+    cam = Camera.default()
+    p = np.array([[5.0, -3.0, 150.0]])
+    uv = cam.project(p)[0]
+    half = cam.scaled(640, 480)
+    np.testing.assert_allclose(half.project(p)[0], (uv + 0.5) / 2 - 0.5, atol=1e-9)
+    crop = cam.cropped(x0=600, y0=400, scale=2.0, size=128)
+    np.testing.assert_allclose(crop.project(p)[0], (uv - [600, 400] + 0.5) * 2 - 0.5, atol=1e-9)
+
+
+@pytest.mark.parametrize("fmt,suffix", [("json", ".json"), ("opencv", ".yaml"), ("ros", ".yaml")])
+def test_roundtrip_formats(tmp_path, fmt, suffix):
+    cam = cam_with_dist()
+    path = tmp_path / f"cam{suffix}"
+    save_camera(cam, path, fmt)
+    back = load_camera(path)
+    np.testing.assert_allclose(back.K, cam.K)
+    np.testing.assert_allclose(back.dist, cam.dist)
+    assert back.size == (1280, 960)
+
+
+def test_public_dataset_format(tmp_path):
+    path = tmp_path / "camera_calibration.json"
+    path.write_text(json.dumps({"Camera Matrix": [[1075, 0, 640], [0, 1075, 480], [0, 0, 1]], "Disortion": [[0.1, 0, 0, 0, 0]]}))
+    cam = load_camera(path)
+    assert cam.size == (1280, 960) and cam.fx == 1075 and cam.dist[0] == 0.1
+
+
+@pytest.mark.parametrize(
+    "content,needle",
+    [
+        ("", "empty"),
+        ("{not json", "invalid JSON"),
+        ('{"K": [[1,0,0],[0,1,0]], "width": 10, "height": 10}', "shape"),
+        ('{"K": [[1,0,0],[0,1,0],[0,0,1]]}', "image size"),
+        ('{"foo": 1}', "no camera matrix"),
+        ('{"K": [[NaN,0,0],[0,1,0],[0,0,1]], "width": 10, "height": 10}', "NaN"),
+        ("image_width: [unclosed", "invalid YAML"),
+    ],
+)
+def test_malformed_files_give_one_line_errors(tmp_path, content, needle):
+    path = tmp_path / "bad.json"
+    path.write_text(content)
+    with pytest.raises(TrocarposeError) as err:
+        load_camera(path)
+    msg = str(err.value)
+    assert needle in msg and str(path) in msg and "\n" not in msg
+
+
+def test_missing_file_and_wrong_image_size(tmp_path):
+    with pytest.raises(TrocarposeError, match="not found"):
+        load_camera(tmp_path / "nope.yaml")
+    with pytest.raises(TrocarposeError, match="640x480 but the camera was calibrated for 1280x960"):
+        Camera.default().check_image(np.zeros((480, 640, 3), np.uint8), "frame.png")

@@ -1,0 +1,135 @@
+"""Geometry core against independent implementations (scipy, OpenCV)."""
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from trocarpose import geometry as g
+
+RNG = np.random.default_rng(0)
+
+
+def random_R(n):
+    return Rotation.random(n, random_state=1).as_matrix()
+
+
+def test_rvec_roundtrip_matches_opencv():
+    rv = RNG.normal(size=(50, 3)) * RNG.uniform(0, 3, size=(50, 1))
+    rv[0] = 0.0
+    rv[1] = [np.pi, 0, 0]  # exactly pi: the hard case for the inverse
+    R = g.rvec_to_R(rv)
+    for i in range(len(rv)):
+        R_cv, _ = cv2.Rodrigues(rv[i])
+        np.testing.assert_allclose(R[i], R_cv, atol=1e-12)
+        back = g.R_to_rvec(R[i])
+        np.testing.assert_allclose(g.rvec_to_R(back), R[i], atol=1e-12)
+        rv_cv, _ = cv2.Rodrigues(R[i])
+        np.testing.assert_allclose(g.rvec_to_R(rv_cv.ravel()), R[i], atol=1e-9)
+
+
+def test_quaternion_matches_scipy():
+    R = random_R(100)
+    q = g.R_to_quat(R)
+    q_sp = Rotation.from_matrix(R).as_quat()
+    q_sp[q_sp[:, 3] < 0] *= -1
+    np.testing.assert_allclose(q, q_sp, atol=1e-12)
+    np.testing.assert_allclose(g.quat_to_R(q), R, atol=1e-12)
+
+
+def test_transform_compose_invert_batch():
+    R = random_R(10)
+    t = RNG.normal(size=(10, 3)) * 100
+    T = g.Rt_to_T(R, t)
+    I = g.compose(T, g.invert(T))
+    np.testing.assert_allclose(I, np.broadcast_to(np.eye(4), I.shape), atol=1e-12)
+    R2, t2 = g.T_to_Rt(T)
+    np.testing.assert_allclose(R2, R)
+    np.testing.assert_allclose(t2, t)
+    p = RNG.normal(size=(7, 3))
+    np.testing.assert_allclose(g.transform_points(T[0], p), Rotation.from_matrix(R[0]).apply(p) + t[0], atol=1e-12)
+
+
+def test_project_to_so3():
+    R = random_R(5)
+    noisy = R + RNG.normal(scale=1e-3, size=R.shape)
+    P = g.project_to_SO3(noisy)
+    np.testing.assert_allclose(P @ np.swapaxes(P, -1, -2), np.broadcast_to(np.eye(3), P.shape), atol=1e-12)
+    assert np.all(np.linalg.det(P) > 0)
+    assert np.abs(P - R).max() < 5e-3
+
+
+def test_axis_roundtrip_and_canonical_rotation():
+    axes = g.fibonacci_sphere(500)
+    axes = np.vstack([axes, [[0, 0, 1.0], [0, 0, -1.0], [1e-9, 0, -1.0]]])
+    axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+    R = g.R_from_axis(axes)
+    np.testing.assert_allclose(g.axis_from_R(R), axes, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
+    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
+    # Minimal rotation: angle equals the angle between e_z and the axis (scipy as oracle).
+    ang = np.degrees(Rotation.from_matrix(R[:-3]).magnitude())
+    np.testing.assert_allclose(ang, g.angle_between_deg(axes[:-3], [0, 0, 1]), atol=1e-6)
+    pose = g.Pose5D.from_Rt(random_R(1)[0], [1, 2, 3])
+    R5, t5 = pose.to_Rt()
+    np.testing.assert_allclose(R5[:, 2], pose.axis, atol=1e-12)
+    np.testing.assert_allclose(t5, [1, 2, 3])
+
+
+def test_errors_symmetry_aware_and_stable():
+    R = random_R(50)
+    spin = Rotation.from_rotvec(np.outer(RNG.uniform(-np.pi, np.pi, 50), [0, 0, 1])).as_matrix()
+    # Rotating about the model z-axis is unobservable: zero axis error.
+    np.testing.assert_allclose(g.axis_error_deg(R, R @ spin), 0.0, atol=1e-6)
+    # Against scipy's rotation magnitude for a small tilt about x.
+    for deg in [1e-6, 1e-3, 0.5, 3.0, 90.0, 179.0]:
+        tilt = Rotation.from_euler("x", deg, degrees=True).as_matrix()
+        np.testing.assert_allclose(g.axis_error_deg(R, R @ tilt), deg, rtol=1e-6, atol=1e-9)
+    D = Rotation.from_rotvec(RNG.normal(size=(50, 3))).as_matrix()
+    np.testing.assert_allclose(
+        g.rotation_error_deg(R, R @ D), np.degrees(Rotation.from_matrix(D).magnitude()), atol=1e-6
+    )
+    t1, t2 = RNG.normal(size=(20, 3)), RNG.normal(size=(20, 3))
+    np.testing.assert_allclose(g.translation_abs_error(t1, t2), np.abs(t2 - t1))
+    np.testing.assert_allclose(g.translation_error_euclid(t1, t2), np.linalg.norm(t2 - t1, axis=1))
+
+
+def test_fibonacci_sphere_uniform_and_spacing():
+    p = g.fibonacci_sphere(4000)
+    np.testing.assert_allclose(np.linalg.norm(p, axis=1), 1.0, atol=1e-12)
+    mean, mx = g.spacing_stats_deg(p)
+    assert 3.0 < mean < 3.2 and mx < 3.3  # documented figures: 3.11° mean, 3.20° max
+    assert np.abs(p.mean(axis=0)).max() < 1e-3  # no bias towards any direction
+    cap = g.fibonacci_sphere(1000, min_z=0.0)
+    assert cap[:, 2].min() >= 0.0
+    with pytest.raises(ValueError):
+        g.fibonacci_sphere(0)
+
+
+def test_super_fibonacci_so3_is_uniform():
+    R = g.super_fibonacci_so3(4096)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
+    # Haar-uniform rotations have E[R] = 0 and the trace's distribution centred at 0.
+    assert np.abs(R.mean(axis=0)).max() < 0.02
+    # Compare the rotation angle histogram with uniform random rotations (scipy).
+    ang = Rotation.from_matrix(R).magnitude()
+    ref = Rotation.random(200000, random_state=0).magnitude()
+    h1, e = np.histogram(ang, bins=10, range=(0, np.pi), density=True)
+    h2, _ = np.histogram(ref, bins=e, density=True)
+    assert np.abs(h1 - h2).max() < 0.05
+
+
+def test_knn_matches_brute_force():
+    grid = g.fibonacci_sphere(2000)
+    knn = g.SphereKNN(grid)
+    q = g.normalize(RNG.normal(size=(30, 3)))
+    ang, idx = knn.query(q, k=5)
+    brute = np.degrees(np.arccos(np.clip(q @ grid.T, -1, 1)))
+    order = np.argsort(brute, axis=1)[:, :5]
+    np.testing.assert_array_equal(idx, order)
+    np.testing.assert_allclose(ang, np.take_along_axis(brute, order, axis=1), atol=1e-5)
+    inside = knn.within(q[0], 10.0)
+    np.testing.assert_array_equal(np.sort(inside), np.flatnonzero(brute[0] <= 10.0))
+    Rg = g.super_fibonacci_so3(500)
+    a, i = g.so3_knn(Rg, Rg[17], k=3)
+    assert i[0] == 17 and a[0] < 1e-5
