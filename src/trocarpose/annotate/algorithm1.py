@@ -1,0 +1,471 @@
+"""Real-data annotation: the published Algorithm 1, for one or several capture sessions.
+
+For each session (a folder of images of a static scene: board + eye phantom + trocar, taken from
+many camera poses, with one reference image whose trocar keypoints were clicked):
+
+1. T_cam<-trocar(ref) by PnP from the clicked 2-D <-> 3-D model keypoints (:mod:`.pnp`);
+2. T_board<-trocar = T_cam<-board(ref)^-1 · T_cam<-trocar(ref)   (the trocar is fixed on the board);
+3. for every image: T_cam<-board by robust board PnP (:mod:`.board_pose`), then
+   T_cam<-trocar = T_cam<-board · T_board<-trocar; render the model -> mask, mask_visib, boxes ->
+   BOP files and COCO labels, and a QA overlay.
+
+Images whose board is not found, whose board reprojection error exceeds ``max_reproj_px``, whose
+board pose is ambiguous or whose trocar falls outside the picture are left out and listed in the
+report with the reason: never given a wrong pose silently.  Images are undistorted first when the
+camera has distortion, and the dataset records the undistorted camera (same K, zero distortion).
+Each session becomes one BOP scene.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..camera import Camera, camera_to_dict
+from ..errors import TrocarposeError
+from ..geometry import Rt_to_T, axis_from_R, compose, invert
+from .board import BoardSpec
+from .board_pose import BoardPose, estimate_board_pose
+from .calibrate import read_image
+from .pnp import Correspondences, ObjectPose, load_points, pnp_from_points
+from .qa import draw_overlay
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+DEFAULT_MAX_REPROJ_PX = 1.0
+# Written by annotate; with --overwrite these (and only these) are replaced.
+OUTPUTS = ("models", "qa", "camera.json", "annotation_report.json")
+
+
+@dataclass
+class Session:
+    """One capture session: images_dir, the reference image (a name in images_dir or a path),
+    the POINTS.json clicked on it, and an optional per-session camera file."""
+
+    images_dir: Path
+    reference: str
+    points: Path
+    camera: Path | None = None
+
+    @classmethod
+    def parse(cls, text: str) -> "Session":
+        """IMAGES_DIR:REFERENCE:POINTS.json"""
+        parts = text.split(":")
+        if len(parts) != 3 or not all(p.strip() for p in parts):
+            raise TrocarposeError(f"--session '{text}': expected IMAGES_DIR:REFERENCE:POINTS.json")
+        return cls(Path(parts[0]), parts[1], Path(parts[2]))
+
+
+def load_sessions_json(path: str | os.PathLike) -> list[Session]:
+    """A sessions file: [{"images": DIR, "reference": IMAGE, "points": POINTS.json, "camera": CAM?}, ...]
+    (relative paths are relative to the file's folder)."""
+    path = Path(path)
+    if not path.is_file():
+        raise TrocarposeError(f"{path}: sessions file not found")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise TrocarposeError(f"{path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+    if isinstance(data, dict):
+        data = data.get("sessions")
+    if not isinstance(data, list) or not data:
+        raise TrocarposeError(f'{path}: expected a list of {{"images", "reference", "points"}} sessions')
+    out = []
+    for i, s in enumerate(data):
+        if not isinstance(s, dict) or not all(k in s for k in ("images", "reference", "points")):
+            raise TrocarposeError(f'{path}: session {i} needs "images", "reference" and "points"')
+        base = path.parent
+        cam = s.get("camera")
+        out.append(Session(base / s["images"], str(s["reference"]), base / s["points"],
+                           None if cam is None else base / cam))
+    return out
+
+
+def list_images(folder: Path) -> list[Path]:
+    """The images of a folder, sorted by name."""
+    if not folder.exists():
+        raise TrocarposeError(f"{folder}: images folder not found")
+    if not folder.is_dir():
+        raise TrocarposeError(f"{folder}: not a folder")
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
+    if not files:
+        raise TrocarposeError(f"{folder}: no images ({', '.join(IMAGE_EXTS)})")
+    return files
+
+
+@dataclass
+class FrameResult:
+    """One image of a session: annotated (ok) or left out (reason)."""
+
+    image: str
+    ok: bool
+    reason: str | None = None
+    im_id: int | None = None
+    n_markers: int = 0
+    board_reproj_px: float | None = None
+    T_cam_board: np.ndarray | None = None
+    T_cam_obj: np.ndarray | None = None
+    visib_fract: float | None = None
+    qa: str | None = None
+
+    def to_json(self) -> dict:
+        d = {"image": self.image, "ok": self.ok}
+        if self.reason:
+            d["reason"] = self.reason
+        d.update(im_id=self.im_id, n_markers=self.n_markers, board_reproj_px=self.board_reproj_px)
+        if self.T_cam_obj is not None:
+            d["cam_R_m2c"] = self.T_cam_obj[:3, :3].tolist()
+            d["cam_t_m2c"] = self.T_cam_obj[:3, 3].tolist()
+            d["visib_fract"] = self.visib_fract
+        d["qa"] = self.qa
+        return d
+
+
+@dataclass
+class SessionResult:
+    """Outcome of one session (one BOP scene)."""
+
+    scene_id: int
+    session: Session
+    reference: str
+    pnp: ObjectPose
+    points: Correspondences
+    T_board_obj: np.ndarray
+    reference_board: BoardPose
+    frames: list[FrameResult] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    reference_path: Path | None = None
+    uv: np.ndarray | None = None  # the clicked points in the undistorted reference image
+
+    @property
+    def annotated(self) -> list[FrameResult]:
+        return [f for f in self.frames if f.ok]
+
+    @property
+    def left_out(self) -> list[FrameResult]:
+        return [f for f in self.frames if not f.ok]
+
+    def to_json(self) -> dict:
+        return {
+            "scene_id": self.scene_id,
+            "images_dir": str(self.session.images_dir),
+            "reference": self.reference,
+            "points": str(self.session.points),
+            "pnp": {
+                "method": self.pnp.method,
+                "rms_px": self.pnp.rms_px,
+                "residuals_px": {n: float(r) for n, r in zip(self.points.names, self.pnp.residuals_px)},
+                "ambiguous": self.pnp.ambiguous,
+                "alternatives": self.pnp.alternatives,
+            },
+            "reference_board_reproj_px": self.reference_board.reproj_rms_px,
+            "T_cam_obj_reference": Rt_to_T(self.pnp.R, self.pnp.t).tolist(),
+            "T_board_obj": self.T_board_obj.tolist(),
+            "axis_in_board": axis_from_R(self.T_board_obj[:3, :3]).tolist(),
+            "n_images": len(self.frames),
+            "n_annotated": len(self.annotated),
+            "left_out": [{"image": f.image, "reason": f.reason} for f in self.left_out],
+            "warnings": self.warnings,
+            "images": [f.to_json() for f in self.frames],
+        }
+
+
+@dataclass
+class AnnotationReport:
+    out_dir: Path
+    camera: Camera
+    undistorted: bool
+    board: str
+    max_reproj_px: float
+    sessions: list[SessionResult]
+
+    def to_json(self) -> dict:
+        return {
+            "out_dir": str(self.out_dir),
+            "camera": camera_to_dict(self.camera),
+            "undistorted": self.undistorted,
+            "board": self.board,
+            "max_reproj_px": self.max_reproj_px,
+            "n_images": sum(len(s.frames) for s in self.sessions),
+            "n_annotated": sum(len(s.annotated) for s in self.sessions),
+            "left_out": [
+                {"scene_id": s.scene_id, "image": str(s.session.images_dir / f.image), "reason": f.reason}
+                for s in self.sessions for f in s.left_out
+            ],
+            "sessions": [s.to_json() for s in self.sessions],
+        }
+
+    def summary(self) -> str:
+        lines = []
+        for s in self.sessions:
+            lines.append(
+                f"scene {s.scene_id:06d} ({s.session.images_dir}): {len(s.annotated)}/{len(s.frames)} images annotated, "
+                f"reference {s.reference}: PnP RMS {s.pnp.rms_px:.2f} px over {len(s.points)} points "
+                f"({s.pnp.method}), board RMS {s.reference_board.reproj_rms_px:.2f} px"
+            )
+            for f in s.left_out:
+                lines.append(f"  left out {f.image}: {f.reason}")
+            lines += [f"  warning: {w}" for w in s.warnings]
+        n = sum(len(s.frames) for s in self.sessions)
+        k = sum(len(s.annotated) for s in self.sessions)
+        lines.append(f"{k} of {n} images annotated in {len(self.sessions)} scene(s) -> {self.out_dir} "
+                     f"(QA overlays in {self.out_dir / 'qa'}, report {self.out_dir / 'annotation_report.json'})")
+        return "\n".join(lines)
+
+
+def _resolve_reference(session: Session, images: list[Path]) -> Path:
+    """The reference image: a name in the session's folder, or a path."""
+    for cand in (session.images_dir / session.reference, Path(session.reference)):
+        if cand.is_file():
+            return cand
+    raise TrocarposeError(f"{session.reference}: reference image not found (in {session.images_dir} or as a path)")
+
+
+def _prepare_out(out_dir: Path, split: str, overwrite: bool) -> None:
+    ours = [out_dir / n for n in OUTPUTS] + [out_dir / split]
+    existing = [p for p in ours if p.exists()]
+    if existing and not overwrite:
+        raise TrocarposeError(f"{out_dir}: already holds an annotation ({existing[0].name}); pass --overwrite to replace it")
+    for p in existing:
+        if p.is_dir():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+
+def _load_undistorted(p: Path, cam: Camera) -> np.ndarray:
+    img = read_image(p)
+    cam.check_image(img, str(p))
+    return cam.undistort_image(img) if cam.has_distortion else img
+
+
+def _anchor_session(scene_id, s: Session, ref_path: Path, pts, cam: Camera, wcam: Camera, board: BoardSpec, mesh,
+                    keypoints, max_reproj_px: float, min_markers: int, gui: bool, axis_len: float) -> "SessionResult":
+    """Steps 1-2: T_cam<-obj in the reference by PnP, then T_board<-obj."""
+    ref_img = _load_undistorted(ref_path, cam)
+    ref_board = estimate_board_pose(ref_img, wcam, board, ref_path.name, min_markers=min_markers)
+    if not ref_board.ok:
+        raise TrocarposeError(f"{ref_path}: reference image: {ref_board.reason}; choose another reference")
+    if ref_board.reproj_rms_px > max_reproj_px:
+        raise TrocarposeError(
+            f"{ref_path}: reference image: board reprojection error {ref_board.reproj_rms_px:.2f} px exceeds "
+            f"--max-reproj-px {max_reproj_px}; choose another reference"
+        )
+    if ref_board.ambiguous:
+        raise TrocarposeError(f"{ref_path}: reference image: the board pose is ambiguous; choose another reference")
+    uv = None if pts is None else pts.uv
+    if pts is not None and cam.has_distortion and not pts.undistorted:
+        # Clicked on the image as captured: move them to the undistorted image the dataset holds.
+        uv = cv2.undistortPoints(uv.reshape(-1, 1, 2), cam.K, cam.dist, None, None, wcam.K).reshape(-1, 2)
+    warnings = []
+    if gui:
+        from .gui import annotate_reference
+        from .pnp import save_points
+
+        all_kp = dict(keypoints or {})
+        if pts is not None:
+            all_kp.update(zip(pts.names, pts.xyz))
+        if len(all_kp) < 4:
+            raise TrocarposeError("--gui: the model has no keypoints to click; give POINTS.json entries with \"xyz\"")
+        initial = {} if pts is None else dict(zip(pts.names, uv))
+        names, uv, T_ref = annotate_reference(ref_img, wcam, mesh, all_kp, initial, axis_len, title=ref_path.name)
+        save_points(s.points, names, uv, undistorted=True, image=ref_path.name)
+        pts = Correspondences(names, np.asarray(uv, float), np.array([all_kp[n] for n in names]), True,
+                              ref_path.name, str(s.points))
+        pose = pnp_from_points(pts.xyz, pts.uv, wcam.K)
+        pose.R, pose.t = T_ref[:3, :3].copy(), T_ref[:3, 3].copy()
+        proj = cv2.projectPoints(pts.xyz, cv2.Rodrigues(pose.R)[0], pose.t, wcam.K, None)[0].reshape(-1, 2)
+        pose.residuals_px = np.linalg.norm(proj - pts.uv, axis=1)
+        pose.rms_px = float(np.sqrt(np.mean(pose.residuals_px**2)))
+        pose.method += "+manual"
+    else:
+        try:
+            pose = pnp_from_points(pts.xyz, uv, wcam.K)
+        except TrocarposeError as exc:
+            raise TrocarposeError(f"{s.points}: {exc}") from None
+    if pose.ambiguous:
+        warnings.append(
+            "the clicked points also fit a clearly different axis almost as well "
+            f"({pose.alternatives[0]['axis_diff_deg']:.1f}° away); click points at different heights "
+            "(top and base) or check the QA overlay of the reference"
+        )
+    if pose.rms_px > 3.0:
+        warnings.append(f"the clicked points fit with {pose.rms_px:.1f} px RMS: a point may be mislabelled")
+    T_board_obj = compose(invert(ref_board.T), Rt_to_T(pose.R, pose.t))
+    sres = SessionResult(scene_id, s, ref_path.name, pose, pts, T_board_obj, ref_board, warnings=warnings)
+    sres.reference_path = ref_path
+    sres.uv = np.asarray(uv, float)
+    return sres
+
+
+def annotate(
+    sessions: list[Session],
+    camera: Camera,
+    board: BoardSpec,
+    out_dir: str | os.PathLike,
+    mesh=None,
+    keypoints: dict[str, np.ndarray] | None = None,
+    max_reproj_px: float = DEFAULT_MAX_REPROJ_PX,
+    min_markers: int = 4,
+    split: str = "train",
+    rgb_ext: str = ".png",
+    obj_id: int = 1,
+    gui: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+    camera_loader=None,
+) -> AnnotationReport:
+    """Run Algorithm 1 on every session and write one BOP dataset (a scene per session).
+
+    camera: the calibrated camera (with distortion); mesh: the model (trimesh, mm, model frame);
+    keypoints: {name: (3,) mm} for POINTS.json names; max_reproj_px: board RMS above which an
+    image is left out; min_markers: fewest board markers for a usable pose.
+    Returns the report (also written to out_dir/annotation_report.json).
+    """
+    from tqdm import tqdm
+
+    from ..datasets.bop import BopWriter, ImageRecord, gt_info_from_masks, write_image_files
+    from ..datasets.coco import coco_annotation_from_mask
+    from ..render import Renderer, RenderObject, project_vertices_bbox
+    from ..trocar import write_bop_models
+
+    if not sessions:
+        raise TrocarposeError("annotate: no session given (IMAGES_DIR with --reference/--correspondences, or --session)")
+    if not board.orientation_unique:
+        raise TrocarposeError(
+            f"board '{board.text}': a checkerboard's frame can flip by 180° between views, which would give "
+            "wrong trocar poses; use an aruco-grid or charuco board for annotation"
+        )
+    if not np.isfinite(max_reproj_px) or max_reproj_px <= 0:
+        raise TrocarposeError(f"--max-reproj-px: must be a positive number, got {max_reproj_px}")
+    if mesh is None:
+        from ..trocar import TROCAR_23G, make_trocar_mesh, trocar_keypoints
+
+        mesh = make_trocar_mesh(TROCAR_23G)
+        keypoints = trocar_keypoints(TROCAR_23G) if keypoints is None else keypoints
+    out_dir = Path(out_dir)
+    verts = np.asarray(mesh.vertices, float)
+    axis_len = float(max(np.ptp(verts, axis=0)) * 1.5)
+    # Steps 1 and 2 for every session before anything is written: a bad reference or points file
+    # fails the run without leaving a half-written dataset.
+    anchored = []
+    for scene_id, s in enumerate(sessions):
+        images = list_images(s.images_dir)
+        ref = _resolve_reference(s, images)
+        pts = None if (gui and not s.points.exists()) else load_points(s.points, keypoints)
+        if s.camera is None:
+            cam = camera
+        else:
+            from ..camera import load_camera
+
+            cam = (camera_loader or load_camera)(s.camera)
+        wcam = cam.undistorted() if cam.has_distortion else cam
+        sres = _anchor_session(scene_id, s, ref, pts, cam, wcam, board, mesh, keypoints, max_reproj_px,
+                               min_markers, gui, axis_len)
+        anchored.append((sres, images, cam, wcam))
+    size0 = anchored[0][3].size
+    for *_, c in anchored[1:]:
+        if c.size != size0:
+            raise TrocarposeError(f"sessions use different image sizes ({size0} vs {c.size}); annotate them into separate datasets")
+    _prepare_out(out_dir, split, overwrite)
+    write_bop_models(out_dir / "models", mesh, obj_id=obj_id, symmetric=True)
+    writer = BopWriter(out_dir, split=split, camera=anchored[0][3], rgb_ext=rgb_ext)
+    qa_dir = out_dir / "qa"
+    qa_dir.mkdir(parents=True, exist_ok=True)
+    W, H = size0
+    renderer = Renderer(W, H)
+    renderer.add_mesh("obj", mesh)
+    results: list[SessionResult] = []
+    try:
+        for sres, images, cam, wcam in anchored:
+            s, scene_id, pose, pts, T_board_obj = sres.session, sres.scene_id, sres.pnp, sres.points, sres.T_board_obj
+            ref_path = sres.reference_path
+            uv = sres.uv
+
+            # -- step 3 ---------------------------------------------------------------------------
+            im_id = 0
+            qa_names: set[str] = set()
+            bar = tqdm(images, desc=f"annotate scene {scene_id}", unit="img", file=sys.stderr, disable=not progress)
+            for p in bar:
+                fr = FrameResult(p.name, False)
+                sres.frames.append(fr)
+                qa_name = f"{scene_id:06d}_{p.stem}.jpg"
+                if qa_name in qa_names:  # a.png next to a.jpg
+                    qa_name = f"{scene_id:06d}_{p.stem}_{p.suffix.lstrip('.')}.jpg"
+                qa_names.add(qa_name)
+                try:
+                    img = _load_undistorted(p, cam)
+                except TrocarposeError as exc:
+                    fr.reason = str(exc)
+                    continue
+                bp = estimate_board_pose(img, wcam, board, p.name, min_markers=min_markers)
+                fr.n_markers = bp.n_markers
+                fr.board_reproj_px = bp.reproj_rms_px
+                lines = [f"{s.images_dir.name}/{p.name}"]
+                if not bp.ok:
+                    fr.reason = f"board: {bp.reason}"
+                elif bp.reproj_rms_px > max_reproj_px:
+                    fr.reason = f"board reprojection error {bp.reproj_rms_px:.2f} px > {max_reproj_px} px"
+                elif bp.ambiguous:
+                    fr.reason = "board pose ambiguous (IPPE's two solutions fit alike)"
+                if fr.reason is None:
+                    T = compose(bp.T, T_board_obj)
+                    fr.T_cam_board = bp.T
+                    Xc = verts @ T[:3, :3].T + T[:3, 3]
+                    if np.any(Xc[:, 2] <= renderer.near):
+                        fr.reason = "trocar behind or too close to the camera"
+                    else:
+                        inst, full = renderer.render_masks(wcam.K, [RenderObject("obj", T[:3, :3], T[:3, 3], inst_id=1)], W, H)
+                        mask_visib = inst == 1
+                        mask = full[0]
+                        if not mask_visib.any():
+                            fr.reason = "trocar outside the image"
+                        else:
+                            bbox_obj = project_vertices_bbox(verts, wcam.K, T[:3, :3], T[:3, 3])
+                            rel = write_image_files(writer.split_dir, scene_id, im_id, img, [mask], [mask_visib],
+                                                    rgb_ext, bgr=True)
+                            rec = ImageRecord(scene_id, im_id, rel, W, H, wcam.K.ravel().tolist())
+                            rec.gt.append({"cam_R_m2c": T[:3, :3].ravel().tolist(), "cam_t_m2c": T[:3, 3].tolist(),
+                                           "obj_id": int(obj_id)})
+                            info = gt_info_from_masks(mask, mask_visib, bbox_obj)
+                            rec.gt_info.append(info)
+                            ann = coco_annotation_from_mask(mask_visib)
+                            ann.update(gt_id=0, obj_id=int(obj_id), visib_fract=info["visib_fract"])
+                            rec.coco_anns.append(ann)
+                            writer.add_record(rec)
+                            fr.ok, fr.im_id, fr.T_cam_obj, fr.visib_fract = True, im_id, T, info["visib_fract"]
+                            im_id += 1
+                            lines.append(f"scene {scene_id} im {fr.im_id}  board {bp.n_markers} markers "
+                                         f"{bp.reproj_rms_px:.2f} px")
+                            clicked = reproj = None
+                            if p.resolve() == ref_path.resolve():
+                                lines.append(f"reference: PnP {pose.rms_px:.2f} px")
+                                clicked = uv
+                                reproj = cv2.projectPoints(pts.xyz, cv2.Rodrigues(pose.R)[0], pose.t, wcam.K, None)[0]
+                            cv2.imwrite(str(qa_dir / qa_name), draw_overlay(
+                                img, wcam.K, mask, T, bp.T, axis_len, max(board.marker_mm, board.square_mm) * 2,
+                                lines, clicked, reproj))
+                            fr.qa = f"qa/{qa_name}"
+                            continue
+                # Left out: still draw what was found, so the reason can be seen.
+                lines.append(f"LEFT OUT: {fr.reason}")
+                cv2.imwrite(str(qa_dir / qa_name), draw_overlay(img, wcam.K, None, None, bp.T if bp.ok else None,
+                                                                lines=lines, ok=False))
+                fr.qa = f"qa/{qa_name}"
+            results.append(sres)
+    finally:
+        renderer.release()
+    writer.close(coco=True)
+    report = AnnotationReport(out_dir, anchored[0][3], any(c.has_distortion for _, _, c, _ in anchored), board.text,
+                              max_reproj_px, results)
+    from ..datasets.jsonio import save_json
+
+    save_json(out_dir / "annotation_report.json", report.to_json())
+    return report

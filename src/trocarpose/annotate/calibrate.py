@@ -1,0 +1,262 @@
+"""Camera calibration from board views (Zhang's method through ``cv2.calibrateCameraExtended``).
+
+Zhang, "A flexible new technique for camera calibration", IEEE TPAMI 22(11), 2000: a planar board
+seen in several orientations fixes the intrinsics; views whose board normals all point the same way
+leave the focal length confounded with the distance, which the diversity check below reports.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..camera import Camera
+from ..errors import TrocarposeError
+from ..geometry import angle_between_deg
+from .board import BoardObservation
+from .board_pose import OUTLIER_ABS_PX, OUTLIER_REL
+
+MIN_VIEWS = 3
+RECOMMENDED_VIEWS = 10
+MIN_POINTS_PER_VIEW = 8
+# Below these the focal length is poorly pinned down (Zhang 2000, §5: accuracy falls off sharply
+# when the board planes are nearly parallel).
+MIN_NORMAL_SPREAD_DEG = 15.0
+MAX_REL_FOCAL_STD = 0.01
+
+_STD_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+
+
+@dataclass
+class CalibrationResult:
+    """Outcome of :func:`calibrate_camera`.
+
+    camera: the calibrated Camera; rms_px: overall RMS reprojection error [px];
+    per_view_px: {image name: RMS [px]} for the views used; std: {parameter: 1-sigma} for
+    fx, fy, cx, cy [px] and k1, k2, p1, p2, k3; skipped: {image name: reason};
+    normal_spread_deg: largest angle between two views' board normals; tilts_deg: per-view angle
+    between the board normal and the optical axis; warnings: human-readable diagnostics.
+    """
+
+    camera: Camera
+    rms_px: float
+    per_view_px: dict[str, float]
+    std: dict[str, float]
+    skipped: dict[str, str]
+    normal_spread_deg: float
+    tilts_deg: dict[str, float]
+    flags: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    rvecs: dict[str, list[float]] = field(default_factory=dict)
+    tvecs: dict[str, list[float]] = field(default_factory=dict)
+    dropped_points: int = 0
+
+    def to_dict(self) -> dict:
+        c = self.camera
+        return {
+            "camera": {"K": c.K.tolist(), "dist": c.dist.tolist(), "width": c.width, "height": c.height},
+            "rms_px": self.rms_px,
+            "per_view_px": self.per_view_px,
+            "std": self.std,
+            "skipped": self.skipped,
+            "normal_spread_deg": self.normal_spread_deg,
+            "tilts_deg": self.tilts_deg,
+            "flags": self.flags,
+            "dropped_points": self.dropped_points,
+            "warnings": self.warnings,
+            "board_poses": {k: {"rvec": self.rvecs[k], "t_mm": self.tvecs[k]} for k in self.rvecs},
+        }
+
+
+def read_image(path: str | os.PathLike, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
+    """Read an image; a missing or unreadable file raises a one-line TrocarposeError."""
+    path = Path(path)
+    if not path.exists():
+        raise TrocarposeError(f"{path}: image not found")
+    if path.is_dir():
+        raise TrocarposeError(f"{path}: is a folder, expected an image")
+    img = cv2.imread(str(path), flags)
+    if img is None:
+        raise TrocarposeError(f"{path}: not a readable image")
+    return img
+
+
+def view_normal_spread_deg(rvecs: list[np.ndarray]) -> tuple[float, np.ndarray]:
+    """Largest pairwise angle between board normals (deg) and each normal's tilt from the optical axis.
+
+    rvecs: board-to-camera rotation vectors (M,3). The board normal in the camera frame is the
+    third column of R (board z).
+    """
+    normals = np.array([cv2.Rodrigues(np.asarray(r, float).reshape(3, 1))[0][:, 2] for r in rvecs])
+    tilts = angle_between_deg(normals, np.array([0.0, 0.0, 1.0]))
+    if len(normals) < 2:
+        return 0.0, tilts
+    ang = angle_between_deg(normals[:, None, :], normals[None, :, :])
+    return float(ang.max()), tilts
+
+
+def calibrate_camera(
+    observations: dict[str, BoardObservation | None],
+    image_size: tuple[int, int],
+    fix_aspect: bool = False,
+    zero_distortion: bool = False,
+    fix_principal_point: bool = False,
+    skipped: dict[str, str] | None = None,
+) -> CalibrationResult:
+    """Calibrate from board observations.
+
+    observations: {image name: BoardObservation or None (board not found)}; image_size: (W, H)
+    [px]. fix_aspect keeps fx/fy = 1; zero_distortion fixes k1, k2, k3, p1, p2 = 0.
+    Raises TrocarposeError when fewer than MIN_VIEWS views have the board.
+    """
+    skipped = dict(skipped or {})
+    names, objs, imgs = [], [], []
+    for name, obs in observations.items():
+        if obs is None:
+            skipped[name] = "board not found"
+            continue
+        if obs.n_points < MIN_POINTS_PER_VIEW:
+            skipped[name] = f"only {obs.n_points} board points (need {MIN_POINTS_PER_VIEW})"
+            continue
+        names.append(name)
+        objs.append(np.ascontiguousarray(obs.obj_points, dtype=np.float32).reshape(-1, 1, 3))
+        imgs.append(np.ascontiguousarray(obs.img_points, dtype=np.float32).reshape(-1, 1, 2))
+    if len(names) < MIN_VIEWS:
+        listed = "; ".join(f"{k}: {v}" for k, v in list(skipped.items())[:5])
+        raise TrocarposeError(
+            f"calibration needs at least {MIN_VIEWS} views with the board, got {len(names)}"
+            + (f" ({len(skipped)} skipped: {listed}{' ...' if len(skipped) > 5 else ''})" if skipped else "")
+        )
+    flags, flag_names = 0, []
+    K0 = np.eye(3)
+    if fix_aspect:
+        flags |= cv2.CALIB_FIX_ASPECT_RATIO
+        flag_names.append("fix_aspect")
+    if zero_distortion:
+        flags |= cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST
+        flag_names.append("zero_distortion")
+    if fix_principal_point:
+        flags |= cv2.CALIB_FIX_PRINCIPAL_POINT | cv2.CALIB_USE_INTRINSIC_GUESS
+        W, H = image_size
+        # A rough focal length to start from: the intrinsic guess replaces Zhang's closed form.
+        K0 = np.array([[max(W, H), 0, (W - 1) / 2.0], [0, max(W, H), (H - 1) / 2.0], [0, 0, 1.0]])
+        flag_names.append("fix_principal_point")
+    criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    groups = [np.asarray(observations[n].groups) for n in names]
+
+    def run(objs, imgs):
+        cv2.setNumThreads(1)  # deterministic sums in the Schur-complement engine (OpenCV docs)
+        try:
+            return cv2.calibrateCameraExtended(
+                objs, imgs, tuple(int(v) for v in image_size), K0.copy(), np.zeros(5), flags=flags, criteria=criteria
+            )
+        except cv2.error as exc:
+            raise TrocarposeError(
+                f"calibration failed ({str(exc).strip().splitlines()[-1]}); the views may be too few or too alike"
+            ) from None
+        finally:
+            cv2.setNumThreads(-1)
+
+    out = run(objs, imgs)
+    # Second pass without the markers that misfit (partly occluded or misdetected corners): one
+    # bad marker would otherwise bend the distortion model for every view.
+    dropped = 0
+    _, K1, dist1, rvecs1, tvecs1 = out[:5]
+    new_objs, new_imgs = [], []
+    for o, im, g, rv, tv in zip(objs, imgs, groups, rvecs1, tvecs1):
+        proj, _ = cv2.projectPoints(o, rv, tv, K1, dist1)
+        res = np.linalg.norm(proj.reshape(-1, 2) - im.reshape(-1, 2), axis=1)
+        gids = np.unique(g)
+        g_rms = {k: float(np.sqrt(np.mean(res[g == k] ** 2))) for k in gids}
+        med = float(np.median(list(g_rms.values())))
+        bad = {k for k, e in g_rms.items() if e > max(OUTLIER_ABS_PX, OUTLIER_REL * med)}
+        keep = ~np.isin(g, list(bad)) if bad else np.ones(len(g), bool)
+        if keep.sum() < MIN_POINTS_PER_VIEW:
+            keep = np.ones(len(g), bool)
+        dropped += int((~keep).sum())
+        new_objs.append(np.ascontiguousarray(o[keep]))
+        new_imgs.append(np.ascontiguousarray(im[keep]))
+    if dropped:
+        out = run(new_objs, new_imgs)
+    rms, K, dist, rvecs, tvecs, std_in, _std_ex, per_view = out
+    dist = np.asarray(dist, float).ravel()[:5]
+    camera = Camera(K=np.asarray(K, float), dist=dist, width=image_size[0], height=image_size[1])
+    std_in = np.asarray(std_in, float).ravel()
+    std = {n: float(std_in[i]) for i, n in enumerate(_STD_NAMES) if i < len(std_in)}
+    spread, tilts = view_normal_spread_deg(rvecs)
+    per_view = np.asarray(per_view, float).ravel()
+    result = CalibrationResult(
+        camera=camera,
+        rms_px=float(rms),
+        per_view_px={n: float(e) for n, e in zip(names, per_view)},
+        std=std,
+        skipped=skipped,
+        normal_spread_deg=spread,
+        tilts_deg={n: float(t) for n, t in zip(names, tilts)},
+        flags=flag_names,
+        rvecs={n: np.asarray(r, float).ravel().tolist() for n, r in zip(names, rvecs)},
+        tvecs={n: np.asarray(t, float).ravel().tolist() for n, t in zip(names, tvecs)},
+    )
+    result.dropped_points = dropped
+    result.warnings = diagnose(result, len(names))
+    return result
+
+
+def diagnose(result: CalibrationResult, n_views: int) -> list[str]:
+    """Warnings about a calibration a user should not trust blindly."""
+    w = []
+    cam = result.camera
+    rel_f = max(result.std.get("fx", 0.0) / cam.fx, result.std.get("fy", 0.0) / cam.fy)
+    alike = result.normal_spread_deg < MIN_NORMAL_SPREAD_DEG
+    if alike or rel_f > MAX_REL_FOCAL_STD:
+        why = []
+        if alike:
+            why.append(f"the board normals span only {result.normal_spread_deg:.1f}° (want >= {MIN_NORMAL_SPREAD_DEG:.0f}°)")
+        if rel_f > MAX_REL_FOCAL_STD:
+            why.append(f"the focal length is uncertain to {100 * rel_f:.1f}% (1 sigma)")
+        hint = "" if "fix_aspect" in result.flags else " or pass --fix-aspect"
+        w.append(
+            "views too alike to pin down the focal length: " + " and ".join(why)
+            + f"; add views with the board tilted 20-45° in different directions{hint}"
+        )
+    if n_views < RECOMMENDED_VIEWS:
+        w.append(f"only {n_views} views used; {RECOMMENDED_VIEWS} or more give a more reliable calibration")
+    if result.rms_px > 1.0:
+        w.append(f"RMS reprojection error {result.rms_px:.2f} px is high (expect < 0.5 px): check the board SPEC "
+                 "(sizes in mm, COLSxROWS) and the image sharpness")
+    if result.per_view_px:
+        med = float(np.median(list(result.per_view_px.values())))
+        bad = [n for n, e in result.per_view_px.items() if e > max(3.0 * med, 1.0)]
+        if bad:
+            w.append(f"views with a much larger error than the others (blurred or misdetected?): {', '.join(bad)}")
+    return w
+
+
+def format_report(result: CalibrationResult) -> str:
+    """The printed summary of a calibration."""
+    c = result.camera
+    s = result.std
+    lines = [
+        f"calibrated {len(result.per_view_px)} views ({len(result.skipped)} skipped), "
+        f"image {c.width}x{c.height}, RMS reprojection error {result.rms_px:.3f} px",
+        f"  fx = {c.fx:.2f} ± {s.get('fx', 0):.2f} px   fy = {c.fy:.2f} ± {s.get('fy', 0):.2f} px",
+        f"  cx = {c.cx:.2f} ± {s.get('cx', 0):.2f} px   cy = {c.cy:.2f} ± {s.get('cy', 0):.2f} px",
+        "  dist (k1 k2 p1 p2 k3) = " + " ".join(f"{v:+.5f}" for v in c.dist[:5])
+        + "  ± " + " ".join(f"{s.get(n, 0):.5f}" for n in ("k1", "k2", "p1", "p2", "k3")),
+        f"  {result.dropped_points} outlying board points left out (partly hidden or misdetected markers)\n"
+        if result.dropped_points else "",
+        f"  board normals span {result.normal_spread_deg:.1f}°; tilts "
+        f"{min(result.tilts_deg.values()):.0f}-{max(result.tilts_deg.values()):.0f}°",
+        "  per-view RMS [px]:",
+    ]
+    for name, e in result.per_view_px.items():
+        lines.append(f"    {e:7.3f}  tilt {result.tilts_deg[name]:5.1f}°  {name}")
+    if result.skipped:
+        lines.append("  skipped:")
+        lines += [f"    {name}: {why}" for name, why in result.skipped.items()]
+    lines += [f"warning: {w}" for w in result.warnings]
+    return "\n".join(x.rstrip("\n") for x in lines if x)

@@ -1,0 +1,251 @@
+"""Subcommands ``calibrate``, ``board-pose`` and ``annotate`` (real-data annotation, Algorithm 1)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from ..errors import TrocarposeError
+
+BOARD_HELP = (
+    "board SPEC: checkerboard:COLSxROWS:SQUARE_MM (inner corners) | "
+    "charuco:COLSxROWS:SQUARE_MM:MARKER_MM:DICT | aruco-grid:COLSxROWS:DICT:MARKER_MM:GAP_MM[:skip=IDS|center] | "
+    "colibri5 (= aruco-grid:8x8:DICT_7X7_1000:9.62:2.03:skip=center, the public dataset's board)"
+)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "calibrate",
+        help="calibrate a camera from board images (writes OpenCV YAML)",
+        description="Calibrate a camera from images of a board (Zhang's method, cv2.calibrateCamera). "
+        "Prints the RMS and per-view reprojection errors and the intrinsics' standard deviations, "
+        "and warns when the views are too alike to pin down the focal length.",
+    )
+    p.add_argument("images", nargs="+", type=Path, help="board images or folders of them")
+    p.add_argument("--board", required=True, help=BOARD_HELP)
+    p.add_argument("--out", required=True, type=Path, help="camera file to write (OpenCV YAML; .json for plain JSON)")
+    p.add_argument("--fix-aspect", action="store_true", help="keep fx = fy (square pixels)")
+    p.add_argument("--zero-distortion", action="store_true", help="fix k1, k2, k3, p1, p2 = 0")
+    p.add_argument("--fix-principal-point", action="store_true", help="keep the principal point at the image centre")
+    p.add_argument("--report", type=Path, help="also write the full calibration report (JSON)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_calibrate)
+
+    p = subparsers.add_parser(
+        "board-pose",
+        help="board pose T_camera<-board in each image (JSON)",
+        description="Detect the board in each image and estimate its pose (IPPE, then Levenberg-Marquardt, "
+        "with sub-pixel corners and outlier rejection). Writes a JSON list, one entry per image: "
+        '{"image", "ok", "reason" (when not ok), "n_markers", "R", "t_mm", "rvec", "reproj_rms_px"}; '
+        "the board frame is OpenCV's (origin at the outer corner of marker 0, z into the board).",
+    )
+    p.add_argument("images", nargs="+", type=Path, help="images or folders of them")
+    p.add_argument("--camera", required=True, type=Path, help="camera file (trocarpose calibrate output, ROS or JSON)")
+    p.add_argument("--board", required=True, help=BOARD_HELP)
+    p.add_argument("--out", required=True, type=Path, help="POSES.json to write")
+    p.add_argument("--min-markers", type=int, default=1, help="fewest markers for a pose (default 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_board_pose)
+
+    p = subparsers.add_parser(
+        "annotate",
+        help="annotate real images with trocar poses (Algorithm 1) -> BOP + COCO",
+        description="Algorithm 1: the trocar pose in a reference image by PnP from clicked keypoints, "
+        "carried to every image through the board: T_cam<-trocar = T_cam<-board . T_board<-trocar. "
+        "Writes a BOP dataset (one scene per session), COCO labels, QA overlays (BOPDIR/qa/) and "
+        "BOPDIR/annotation_report.json listing the images left out and why.",
+    )
+    p.add_argument("images_dir", nargs="?", type=Path, help="folder of one session's images")
+    p.add_argument("--camera", required=True, type=Path, help="calibrated camera file")
+    p.add_argument("--board", required=True, help=BOARD_HELP)
+    p.add_argument("--reference", help="the reference image (a name in IMAGES_DIR or a path)")
+    p.add_argument("--correspondences", type=Path, help='POINTS.json: {"points": [{"name": ..., "uv": [u, v]}, ...]}')
+    p.add_argument("--session", action="append", default=[], metavar="IMAGES_DIR:REFERENCE:POINTS.json",
+                   help="another capture session (repeatable); each becomes its own scene")
+    p.add_argument("--sessions", type=Path, help='JSON list of sessions: [{"images", "reference", "points", "camera"?}]')
+    p.add_argument("--out", required=True, type=Path, help="BOP dataset folder to write")
+    p.add_argument("--model", type=Path, help="CAD model (.stl/.obj/.ply, model frame: z = axis; default: the 23G trocar)")
+    p.add_argument("--model-scale", type=float, default=1.0, help="multiply the CAD's vertices (1000 for metres)")
+    p.add_argument("--keypoints", type=Path, help='model keypoints JSON {"name": [x, y, z], ...} [mm] (with --model)')
+    p.add_argument("--gui", action="store_true", help="click the keypoints and nudge the pose in a window (needs opencv-python)")
+    p.add_argument("--max-reproj-px", type=float, default=1.0,
+                   help="leave out images whose board RMS reprojection error exceeds this (default 1.0 px)")
+    p.add_argument("--min-markers", type=int, default=4, help="fewest board markers for a usable pose (default 4)")
+    p.add_argument("--split", default="train", help="BOP split name (default train)")
+    p.add_argument("--image-format", choices=("png", "jpg"), default="png", help="format of the written images")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier annotation in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_annotate)
+
+
+def _expand_images(paths: list[Path]) -> list[Path]:
+    from .algorithm1 import IMAGE_EXTS
+
+    out = []
+    for p in paths:
+        if p.is_dir():
+            found = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_EXTS)
+            if not found:
+                raise TrocarposeError(f"{p}: no images in this folder")
+            out += found
+        elif p.exists():
+            out.append(p)
+        else:
+            raise TrocarposeError(f"{p}: image not found")
+    return out
+
+
+def _calibrate(args) -> int:
+    import json
+
+    from tqdm import tqdm
+
+    from ..camera import save_camera
+    from .board import parse_board
+    from .calibrate import calibrate_camera, format_report, read_image
+
+    board = parse_board(args.board)
+    images = _expand_images(args.images)
+    observations, skipped, size = {}, {}, None
+    for p in tqdm(images, desc="detect board", unit="img", file=sys.stderr, disable=args.no_progress):
+        name = str(p)
+        try:
+            img = read_image(p)
+        except TrocarposeError as exc:
+            skipped[name] = str(exc)
+            continue
+        hw = (img.shape[1], img.shape[0])
+        if size is None:
+            size = hw
+        elif hw != size:
+            skipped[name] = f"image is {hw[0]}x{hw[1]}, the first image is {size[0]}x{size[1]}"
+            continue
+        observations[name] = board.detect(img)
+    if size is None:
+        raise TrocarposeError("calibrate: none of the images could be read")
+    result = calibrate_camera(observations, size, fix_aspect=args.fix_aspect, zero_distortion=args.zero_distortion,
+                              fix_principal_point=args.fix_principal_point, skipped=skipped)
+    save_camera(result.camera, args.out)
+    print(format_report(result))
+    print(f"wrote {args.out}")
+    if args.report:
+        from ..datasets.jsonio import save_json
+
+        d = result.to_dict()
+        d["board"] = board.text
+        save_json(args.report, json.loads(json.dumps(d)))
+        print(f"wrote {args.report}")
+    return 0
+
+
+def _board_pose(args) -> int:
+    import numpy as np
+    from tqdm import tqdm
+
+    from ..camera import load_camera
+    from ..datasets.jsonio import save_json
+    from .board import parse_board
+    from .board_pose import BoardPose, estimate_board_pose
+    from .calibrate import read_image
+
+    if args.min_markers < 1:
+        raise TrocarposeError(f"--min-markers: must be >= 1, got {args.min_markers}")
+    board = parse_board(args.board)
+    camera = load_camera(args.camera)
+    if not board.orientation_unique:
+        print(f"warning: board '{board.text}': a checkerboard's frame may flip by 180° between views", file=sys.stderr)
+    poses = []
+    for p in tqdm(_expand_images(args.images), desc="board pose", unit="img", file=sys.stderr, disable=args.no_progress):
+        try:
+            img = read_image(p)
+            camera.check_image(img, str(p))
+        except TrocarposeError as exc:
+            poses.append(BoardPose(p.name, False, 0, reason=str(exc)))
+            continue
+        poses.append(estimate_board_pose(img, camera, board, p.name, min_markers=args.min_markers))
+    entries = [bp.to_json() for bp in poses]
+    save_json(args.out, entries)
+    ok = [bp for bp in poses if bp.ok]
+    msg = f"board found in {len(ok)} of {len(poses)} images"
+    if ok:
+        e = np.array([bp.reproj_rms_px for bp in ok])
+        msg += f"; reprojection RMS median {np.median(e):.3f} px, max {e.max():.3f} px"
+    print(msg)
+    for bp in poses:
+        if not bp.ok:
+            print(f"  {bp.image}: {bp.reason}")
+        elif bp.reason:
+            print(f"  {bp.image}: note: {bp.reason}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _load_keypoints(path: Path) -> dict:
+    import json
+
+    import numpy as np
+
+    if not path.is_file():
+        raise TrocarposeError(f"{path}: keypoints file not found")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise TrocarposeError(f"{path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(data, dict) or not data:
+        raise TrocarposeError(f'{path}: expected {{"name": [x, y, z], ...}} in mm')
+    out = {}
+    for k, v in data.items():
+        try:
+            a = np.asarray(v, dtype=float).ravel()
+        except (TypeError, ValueError):
+            a = np.zeros(0)
+        if a.size != 3 or not np.all(np.isfinite(a)):
+            raise TrocarposeError(f"{path}: keypoint '{k}' must be [x, y, z] in mm")
+        out[str(k)] = a
+    return out
+
+
+def _annotate(args) -> int:
+    from ..camera import load_camera
+    from .algorithm1 import Session, annotate, load_sessions_json
+    from .board import parse_board
+
+    sessions = []
+    if args.images_dir is not None:
+        if not args.reference or not args.correspondences:
+            raise TrocarposeError("annotate IMAGES_DIR needs --reference IMAGE and --correspondences POINTS.json")
+        sessions.append(Session(args.images_dir, args.reference, args.correspondences))
+    elif args.reference or args.correspondences:
+        raise TrocarposeError("--reference/--correspondences belong to IMAGES_DIR (or use --session DIR:REF:POINTS)")
+    sessions += [Session.parse(s) for s in args.session]
+    if args.sessions:
+        sessions += load_sessions_json(args.sessions)
+    if not sessions:
+        raise TrocarposeError("annotate: give IMAGES_DIR --reference IMAGE --correspondences POINTS.json, or --session")
+    if args.gui:
+        from .gui import require_gui
+
+        require_gui()
+    if args.min_markers < 1:
+        raise TrocarposeError(f"--min-markers: must be >= 1, got {args.min_markers}")
+    board = parse_board(args.board)
+    camera = load_camera(args.camera)
+    mesh, keypoints = None, None
+    if args.model is not None:
+        from ..trocar import load_cad
+
+        mesh = load_cad(args.model, args.model_scale)
+        keypoints = _load_keypoints(args.keypoints) if args.keypoints else {}
+    elif args.keypoints:
+        from ..trocar import TROCAR_23G, make_trocar_mesh
+
+        mesh = make_trocar_mesh(TROCAR_23G)
+        keypoints = _load_keypoints(args.keypoints)
+    report = annotate(
+        sessions, camera, board, args.out, mesh=mesh, keypoints=keypoints, max_reproj_px=args.max_reproj_px,
+        min_markers=args.min_markers, split=args.split, rgb_ext="." + args.image_format, gui=args.gui,
+        overwrite=args.overwrite, progress=not args.no_progress, camera_loader=load_camera,
+    )
+    print(report.summary())
+    return 0 if any(s.annotated for s in report.sessions) else 1

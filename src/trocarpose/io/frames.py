@@ -1,0 +1,333 @@
+"""Frame sources: image folders, video files, live cameras and ROS 1/2 bag topics.
+
+Every source is an iterable of :class:`Frame`.  A frame that cannot be decoded does not stop
+the stream: it arrives with ``image=None`` and ``error`` set, so trackers can mark that row and
+go on.  Problems with the source as a whole (missing path, empty folder, unknown topic) raise
+:class:`~trocarpose.errors.TrocarposeError` when the source is opened.
+"""
+
+from __future__ import annotations
+
+import csv
+import re
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from ..errors import TrocarposeError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg", ".wmv")
+DEFAULT_FPS = 30.0
+
+
+@dataclass
+class Frame:
+    """One image of a stream.
+
+    index: 0-based position in the stream; timestamp_s: capture time [s] on the source's clock;
+    image: (H, W, 3) BGR uint8, or None when it could not be read; name: file name, or
+    ``"frame_000017"``-style for streams; error: why ``image`` is None (one line), else None.
+    """
+
+    index: int
+    timestamp_s: float
+    image: np.ndarray | None
+    name: str
+    error: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.image is not None
+
+
+class FrameSource(ABC):
+    """An iterable of :class:`Frame` with an optional known length.
+
+    ``len(source)`` works when the number of frames is known beforehand (folders, most videos,
+    bags) and raises TypeError otherwise (live cameras); ``source.length`` is the same as
+    ``int | None``.  Sources are context managers; iterate a source once.
+    """
+
+    spec: str = ""
+
+    @property
+    def length(self) -> int | None:
+        return None
+
+    def __len__(self) -> int:
+        n = self.length
+        if n is None:
+            raise TypeError(f"{type(self).__name__} has no known length")
+        return n
+
+    @abstractmethod
+    def __iter__(self) -> Iterator[Frame]: ...
+
+    def close(self) -> None:
+        """Release the underlying file or device (idempotent)."""
+
+    def __enter__(self) -> "FrameSource":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.spec!r})"
+
+
+def to_bgr8(image: np.ndarray) -> np.ndarray:
+    """Any OpenCV-decoded image (gray, BGRA, 16-bit) -> (H, W, 3) BGR uint8."""
+    import cv2
+
+    img = np.asarray(image)
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        f = img.astype(np.float64)
+        if f.size and np.nanmax(f) <= 1.0:
+            f = f * 255.0
+        img = np.clip(np.nan_to_num(f), 0, 255).astype(np.uint8)
+    if img.ndim == 2:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    if img.ndim == 3 and img.shape[2] == 1:
+        return cv2.cvtColor(img[:, :, 0], cv2.COLOR_GRAY2BGR)
+    if img.ndim == 3 and img.shape[2] == 4:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+    if img.ndim == 3 and img.shape[2] == 3:
+        return np.ascontiguousarray(img)
+    raise ValueError(f"unsupported image shape {img.shape}")
+
+
+def _natural_key(name: str):
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+# ---------------------------------------------------------------------------------------------
+class ImageFolderSource(FrameSource):
+    """Images of one folder in natural name order (``2.png`` before ``10.png``).
+
+    Timestamps: a ``timestamps.csv`` in the folder (a ``timestamp_s`` column, optionally a
+    ``name``/``filename``/``file`` column to match files; or one number per line in file order),
+    else ``index / fps``.
+    """
+
+    def __init__(self, folder: str | Path, fps: float | None = None):
+        self.folder = Path(folder)
+        self.spec = str(folder)
+        if not self.folder.is_dir():
+            raise TrocarposeError(f"{self.folder}: not a folder")
+        self.files = sorted(
+            (p for p in self.folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES),
+            key=lambda p: _natural_key(p.name),
+        )
+        if not self.files:
+            raise TrocarposeError(
+                f"{self.folder}: no images found (expected .png, .jpg, .jpeg, .bmp or .tif files)"
+            )
+        self.fps = float(fps) if fps else DEFAULT_FPS
+        if self.fps <= 0:
+            raise TrocarposeError(f"fps must be positive, got {fps}")
+        self.timestamps = self._read_timestamps()
+
+    @property
+    def length(self) -> int:
+        return len(self.files)
+
+    def _read_timestamps(self) -> np.ndarray:
+        path = self.folder / "timestamps.csv"
+        n = len(self.files)
+        if not path.exists():
+            return np.arange(n) / self.fps
+        rows = [r for r in csv.reader(path.read_text().splitlines()) if r and any(c.strip() for c in r)]
+        if not rows:
+            raise TrocarposeError(f"{path}: empty")
+        head = [c.strip().lower() for c in rows[0]]
+        try:
+            if "timestamp_s" in head:
+                ti = head.index("timestamp_s")
+                ni = next((head.index(k) for k in ("name", "filename", "file") if k in head), None)
+                body = rows[1:]
+                if ni is not None:
+                    by_name = {r[ni].strip(): float(r[ti]) for r in body}
+                    missing = [p.name for p in self.files if p.name not in by_name]
+                    if missing:
+                        raise TrocarposeError(f"{path}: no timestamp for {missing[0]} ({len(missing)} files missing)")
+                    return np.array([by_name[p.name] for p in self.files])
+                values = [float(r[ti]) for r in body]
+            else:
+                values = [float(r[0]) for r in rows]
+        except (ValueError, IndexError):
+            raise TrocarposeError(f"{path}: timestamps must be numbers (column 'timestamp_s')") from None
+        if len(values) != n:
+            raise TrocarposeError(f"{path}: {len(values)} timestamps for {n} images")
+        return np.asarray(values, dtype=float)
+
+    def __iter__(self) -> Iterator[Frame]:
+        import cv2
+
+        for i, p in enumerate(self.files):
+            img = None
+            try:
+                data = np.fromfile(str(p), dtype=np.uint8)
+                if data.size:
+                    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+            except (OSError, cv2.error):
+                img = None
+            if img is None:
+                yield Frame(i, float(self.timestamps[i]), None, p.name, f"cannot read {p.name}")
+                continue
+            try:
+                img = to_bgr8(img)
+            except ValueError as exc:
+                yield Frame(i, float(self.timestamps[i]), None, p.name, f"cannot read {p.name}: {exc}")
+                continue
+            yield Frame(i, float(self.timestamps[i]), img, p.name, None)
+
+
+# ---------------------------------------------------------------------------------------------
+class VideoSource(FrameSource):
+    """A video file through cv2.VideoCapture; timestamps from CAP_PROP_POS_MSEC.
+
+    Backends that report no position fall back to ``index / fps`` (fps from the container, or
+    the ``fps`` argument, or 30).
+    """
+
+    def __init__(self, path: str | Path, fps: float | None = None):
+        import cv2
+
+        self.path = Path(path)
+        self.spec = str(path)
+        if not self.path.is_file():
+            raise TrocarposeError(f"{self.path}: video file not found")
+        self.cap = cv2.VideoCapture(str(self.path))
+        if not self.cap.isOpened():
+            raise TrocarposeError(f"{self.path}: cannot open as a video")
+        ok, first = self.cap.read()
+        if not ok or first is None:
+            self.cap.release()
+            raise TrocarposeError(f"{self.path}: video has no readable frames")
+        self._first = (first, self.cap.get(cv2.CAP_PROP_POS_MSEC))
+        container_fps = self.cap.get(cv2.CAP_PROP_FPS)
+        self.fps = float(fps or (container_fps if container_fps and container_fps > 0 else DEFAULT_FPS))
+        n = int(self.cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+        self._length = n if n > 0 else None
+
+    @property
+    def length(self) -> int | None:
+        return self._length
+
+    def __iter__(self) -> Iterator[Frame]:
+        import cv2
+
+        if self._first is None:
+            raise TrocarposeError(f"{self.path}: a video source can be iterated only once")
+        img, msec = self._first
+        self._first = None
+        i, last_t = 0, -np.inf
+        while img is not None:
+            t = msec / 1000.0 if msec and msec > 0 else i / self.fps
+            if i > 0 and t <= last_t:  # some backends report 0 or repeat positions
+                t = i / self.fps
+            last_t = t
+            yield Frame(i, float(t), to_bgr8(img), f"frame_{i:06d}", None)
+            ok, img = self.cap.read()
+            if not ok:
+                img = None
+            msec = self.cap.get(cv2.CAP_PROP_POS_MSEC)
+            i += 1
+
+    def close(self) -> None:
+        self.cap.release()
+
+
+class CameraSource(FrameSource):
+    """A live camera by index; timestamps are seconds since the first frame (monotonic clock).
+
+    ``max_failures`` consecutive failed grabs end the stream (the camera went away).
+    """
+
+    def __init__(self, index: int, max_failures: int = 30):
+        import cv2
+
+        self.spec = str(index)
+        self.cap = cv2.VideoCapture(int(index))
+        if not self.cap.isOpened():
+            raise TrocarposeError(f"camera {index}: cannot open")
+        self.max_failures = max_failures
+
+    def __iter__(self) -> Iterator[Frame]:
+        t0 = None
+        i, failures = 0, 0
+        while failures < self.max_failures:
+            ok, img = self.cap.read()
+            now = time.monotonic()
+            t0 = now if t0 is None else t0
+            if not ok or img is None:
+                failures += 1
+                yield Frame(i, now - t0, None, f"frame_{i:06d}", f"camera {self.spec}: grab failed")
+            else:
+                failures = 0
+                yield Frame(i, now - t0, to_bgr8(img), f"frame_{i:06d}", None)
+            i += 1
+
+    def close(self) -> None:
+        self.cap.release()
+
+
+# ---------------------------------------------------------------------------------------------
+def split_bag_spec(spec: str) -> tuple[str, str | None]:
+    """``"path/to/x.bag:/camera/image_raw"`` -> (path, topic); a spec without a topic -> (spec, None).
+
+    The split is at the first ``":/"`` whose left part exists, so paths with colons still work.
+    """
+    for m in re.finditer(r":(?=/)", spec):
+        left = spec[: m.start()]
+        if left and Path(left).exists():
+            return left, spec[m.start() + 1 :]
+    return spec, None
+
+
+def is_ros_bag(path: str | Path) -> bool:
+    """A ROS 1 ``.bag`` file, a ROS 2 bag folder (with metadata.yaml) or a ROS 2 storage file."""
+    p = Path(path)
+    if p.is_file():
+        return p.suffix.lower() in (".bag", ".db3", ".mcap")
+    return p.is_dir() and (p / "metadata.yaml").is_file()
+
+
+def open_source(spec: str, fps: float | None = None) -> FrameSource:
+    """Open a frame source from a command-line spec.
+
+    spec: an image folder; a video file; a camera index (``"0"``); ``BAG:TOPIC`` for a ROS 1
+    ``.bag`` file or a ROS 2 bag folder and an image topic (``BAG`` alone works when the bag has
+    exactly one image topic).  fps: frame rate for folders without timestamps.csv (default 30)
+    and videos without position information.
+    Raises TrocarposeError naming the spec when it cannot be opened.
+    """
+    spec = str(spec)
+    if not spec.strip():
+        raise TrocarposeError("empty source: give an image folder, a video file, a camera index or BAG:TOPIC")
+    path_str, topic = split_bag_spec(spec)
+    path = Path(path_str)
+    if topic is not None or is_ros_bag(path):
+        from .bags import BagImageSource
+
+        return BagImageSource(path, topic)
+    if path.is_dir():
+        return ImageFolderSource(path, fps=fps)
+    if path.is_file():
+        if path.suffix.lower() in IMAGE_SUFFIXES:
+            raise TrocarposeError(f"{path}: is a single image; give the folder that holds the frames")
+        return VideoSource(path, fps=fps)
+    if re.fullmatch(r"\d+", spec):
+        return CameraSource(int(spec))
+    if ":" in spec and not path.exists():
+        bag = spec.split(":/", 1)[0]
+        raise TrocarposeError(f"{bag}: bag not found")
+    raise TrocarposeError(f"{spec}: no such file or folder")

@@ -1,0 +1,91 @@
+"""Write frame sequences as a video file or a folder of PNGs, chosen from the path."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import TrocarposeError
+
+VIDEO_FOURCC = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG"}
+
+
+class ImageWriter:
+    """Frames as ``folder/000000.png, 000001.png, ...`` (lossless)."""
+
+    def __init__(self, folder: str | Path, pattern: str = "{:06d}.png"):
+        self.folder = Path(folder)
+        if self.folder.exists() and not self.folder.is_dir():
+            raise TrocarposeError(f"{self.folder}: exists and is not a folder")
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.pattern = pattern
+        self.count = 0
+
+    def write(self, image: np.ndarray) -> Path:
+        import cv2
+
+        path = self.folder / self.pattern.format(self.count)
+        if not cv2.imwrite(str(path), np.asarray(image)):
+            raise TrocarposeError(f"{path}: cannot write image")
+        self.count += 1
+        return path
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class VideoWriter:
+    """Frames into a video (``mp4v`` for .mp4/.mov, MJPG for .avi); size taken from the first frame."""
+
+    def __init__(self, path: str | Path, fps: float = 30.0):
+        self.path = Path(path)
+        self.fps = float(fps)
+        if self.fps <= 0:
+            raise TrocarposeError(f"fps must be positive, got {fps}")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._writer = None
+        self._size: tuple[int, int] | None = None
+        self.count = 0
+
+    def write(self, image: np.ndarray) -> None:
+        import cv2
+
+        img = np.asarray(image)
+        if img.ndim == 2:
+            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        h, w = img.shape[:2]
+        if self._writer is None:
+            fourcc = cv2.VideoWriter_fourcc(*VIDEO_FOURCC.get(self.path.suffix.lower(), "mp4v"))
+            self._writer = cv2.VideoWriter(str(self.path), fourcc, self.fps, (w, h))
+            if not self._writer.isOpened():
+                raise TrocarposeError(f"{self.path}: cannot open a video writer")
+            self._size = (w, h)
+        elif (w, h) != self._size:
+            raise TrocarposeError(f"{self.path}: frame {self.count} is {w}x{h}, the video is {self._size[0]}x{self._size[1]}")
+        self._writer.write(np.ascontiguousarray(img.astype(np.uint8)))
+        self.count += 1
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_writer(path: str | Path, fps: float = 30.0) -> ImageWriter | VideoWriter:
+    """A VideoWriter for paths ending in .mp4/.avi/.mov/.m4v, else an ImageWriter folder."""
+    if Path(path).suffix.lower() in VIDEO_FOURCC:
+        return VideoWriter(path, fps)
+    return ImageWriter(path)

@@ -1,0 +1,228 @@
+"""``trocarpose markers ...``: simulate, track, evaluate, register, board."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from ..errors import TrocarposeError
+
+
+def _eprint(*a):
+    print(*a, file=sys.stderr)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("markers", help="marker-based trocar localisation (ArUco, Horn registration, error tables)",
+                              description="Marker-based trocar localisation: a camera on the instrument sees small ArUco "
+                                          "markers beside the trocar.")
+    sub = p.add_subparsers(dest="markers_command", metavar="SUBCOMMAND")
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+    s = sub.add_parser("simulate", help="render a synthetic marker sequence with ground truth, EM stream and fiducials")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--frames", type=int, default=300)
+    s.add_argument("--motion", choices=["static", "pivot"], default="pivot")
+    s.add_argument("--fps", type=float, default=30.0)
+    s.add_argument("--width", type=int, default=640)
+    s.add_argument("--height", type=int, default=480)
+    s.add_argument("--focal", type=float, default=400.0, help="focal length [px] at 640 px width (default 400: 77° HFOV)")
+    s.add_argument("--layout", help="marker layout JSON (default: ids 2, 3, 3 mm, at x = ∓4 mm)")
+    s.add_argument("--no-progress", action="store_true")
+    s.set_defaults(func=cmd_simulate)
+
+    t = sub.add_parser("track", help="localise the trocar in every frame")
+    t.add_argument("source", help="image folder, video file, camera index or BAG:TOPIC")
+    t.add_argument("--camera", required=True, help="camera calibration (JSON/YAML)")
+    t.add_argument("--layout", required=True, help="marker layout JSON")
+    t.add_argument("--out", required=True, help="output CSV: frame,timestamp_s,x_mm,y_mm,z_mm,markers_used,status")
+    t.add_argument("--method", choices=["joint", "midpoint"], default="joint",
+                   help="joint PnP over all visible markers (default) or the published marker midpoint")
+    t.add_argument("--dictionary", help="override the layout's ArUco dictionary")
+    t.add_argument("--fps", type=float, help="frame rate for folders without timestamps.csv (default 30)")
+    t.add_argument("--no-filter", action="store_true", help="raw per-frame measurements, no Kalman filter")
+    t.add_argument("--max-predict", type=int, default=15, help="frames predicted without markers before 'lost' (default 15)")
+    t.add_argument("--max-predict-sigma", type=float, default=2.0,
+                   help="stop predicting ('lost') once the predicted 1-σ radius exceeds this [mm] (default 2)")
+    t.add_argument("--accel-sigma", type=float, default=50.0, help="Kalman white-acceleration noise density [mm/s^1.5] (default 50)")
+    t.add_argument("--diagnostics", action="store_true", help="append axis, reprojection error, σ, raw position, note columns")
+    t.add_argument("--overlay", help="also write annotated frames (.mp4/.avi video or a folder of PNGs)")
+    t.add_argument("--no-progress", action="store_true")
+    t.set_defaults(func=cmd_track)
+
+    e = sub.add_parser("evaluate", help="error table (MBE, MAD, RMSE) against ground truth or an EM tracker stream")
+    e.add_argument("--estimate", required=True, help="CSV from `markers track`")
+    e.add_argument("--truth", help="ground_truth.csv (camera frame)")
+    e.add_argument("--em", help="EM tracker CSV (tracker frame, own clock); needs --transform")
+    e.add_argument("--transform", help="T.json mapping camera to tracker (from `markers register`)")
+    e.add_argument("--offset", type=float, help="EM clock − camera clock [s] (default: estimated)")
+    e.add_argument("--max-offset", type=float, help="largest clock offset searched [s]")
+    e.add_argument("--sync-signal", choices=["position", "speed", "magnitude"], default="position")
+    e.add_argument("--dt", type=float, default=0.01, help="resampling step [s] for --em (default 0.01)")
+    e.add_argument("--savgol", type=int, help="Savitzky–Golay window [samples] (default 11 with --em, off with --truth)")
+    e.add_argument("--out", help="report JSON (a PNG plot is written next to it)")
+    e.add_argument("--plot", help="plot PNG path (default: next to --out)")
+    e.add_argument("--no-plot", action="store_true")
+    e.set_defaults(func=cmd_evaluate)
+
+    r = sub.add_parser("register", help="camera ⇄ tracker registration from repeated fiducial measurements (Horn)")
+    r.add_argument("--source", required=True, help="CSV id,x_mm,y_mm,z_mm in the source frame (e.g. camera)")
+    r.add_argument("--target", required=True, help="CSV id,x_mm,y_mm,z_mm in the target frame (e.g. tracker)")
+    r.add_argument("--out", required=True, help="T.json")
+    r.add_argument("--scale", action="store_true", help="also estimate a scale factor")
+    r.add_argument("--source-mad", type=float, default=2.5, help="scaled-MAD threshold for source rows (default 2.5, camera)")
+    r.add_argument("--target-mad", type=float, default=3.5, help="scaled-MAD threshold for target rows (default 3.5, pointer)")
+    r.add_argument("--flip-source-z", action="store_true", help="negate source z first (left-handed source frame)")
+    r.add_argument("--truth", help="true transform JSON, to report how far the mapped fiducials are from the truth")
+    r.set_defaults(func=cmd_register)
+
+    b = sub.add_parser("board", help="printable PDF/PNG of a marker layout at true scale")
+    b.add_argument("--layout", required=True)
+    b.add_argument("--out", required=True, help="board.pdf | board.png | board.svg")
+    b.add_argument("--dpi", type=int, default=600)
+    b.set_defaults(func=cmd_board)
+
+
+# ---------------------------------------------------------------------------------------------
+def cmd_simulate(args) -> int:
+    from .layout import MarkerLayout, load_layout
+    from .simulate import SimConfig, simulate
+
+    layout = load_layout(args.layout) if args.layout else MarkerLayout.default()
+    if args.width < 64 or args.height < 48:
+        raise TrocarposeError(f"image size {args.width}x{args.height} is too small")
+    cfg = SimConfig(frames=args.frames, fps=args.fps, motion=args.motion, width=args.width, height=args.height,
+                    focal_px=args.focal, seed=args.seed, layout=layout)
+    info = simulate(args.out, cfg, progress=not args.no_progress)
+    print(f"wrote {info['frames']} frames to {Path(args.out) / 'frames'}: both markers in view {info['both_visible']}, "
+          f"one {info['one_visible']}, none {info['none_visible']}, instrument passing {info['occluded_frames']}")
+    return 0
+
+
+def cmd_track(args) -> int:
+    from ..camera import load_camera
+    from ..io import open_source, open_writer
+    from .layout import load_layout
+    from .track import MarkerTrocarTracker, summarize, track_source, write_track_csv
+
+    camera = load_camera(args.camera)
+    layout = load_layout(args.layout)
+    if args.max_predict < 0:
+        raise TrocarposeError(f"--max-predict must be >= 0, got {args.max_predict}")
+    tracker = MarkerTrocarTracker(layout, camera, method=args.method, dictionary=args.dictionary,
+                                  filter=not args.no_filter, max_predict=args.max_predict, accel_sigma=args.accel_sigma,
+                                  max_predict_sigma_mm=args.max_predict_sigma)
+    overlay = open_writer(args.overlay, fps=args.fps or 30.0) if args.overlay else None
+    with open_source(args.source, fps=args.fps) as source:
+        try:
+            rows = track_source(source, tracker, progress=not args.no_progress, overlay=overlay)
+        finally:
+            if overlay is not None:
+                overlay.close()
+    write_track_csv(rows, args.out, diagnostics=args.diagnostics)
+    s = summarize(rows)
+    print(f"{args.out}: {s['frames']} frames, measured {s['measured']} ({s['single_marker']} from one marker), "
+          f"predicted {s['predicted']}, lost {s['lost']}")
+    for r in rows:
+        if r.note.startswith("cannot"):
+            _eprint(f"warning: frame {r.frame}: {r.note}")
+    never = [i for i in layout.ids if i not in tracker.seen_ids]
+    if never:
+        seen = ", ".join(str(i) for i in sorted(tracker.seen_ids)) or "none"
+        _eprint(f"warning: layout marker(s) {', '.join(map(str, never))} never seen (detected ids: {seen})")
+    return 0
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(type(o))
+
+
+def cmd_evaluate(args) -> int:
+    from .evaluate import evaluate_em, evaluate_truth, plot_report
+    from .horn import load_transform
+    from .metrics import format_table
+    from .signals import read_timeseries
+
+    if bool(args.truth) == bool(args.em):
+        raise TrocarposeError("give exactly one of --truth (camera-frame ground truth) or --em (EM stream, with --transform)")
+    est = read_timeseries(args.estimate)
+    if len(est) == 0:
+        raise TrocarposeError(f"{args.estimate}: no rows")
+    if args.truth:
+        truth = read_timeseries(args.truth)
+        est_s = est
+        if args.savgol and args.savgol > 2:
+            from .signals import savgol
+
+            est_s = type(est)(est.t, savgol(est.xyz, args.savgol, 2), est.extra, est.columns, est.name)
+        report, series = evaluate_truth(est_s, truth)
+        title = f"{Path(args.estimate).name} vs {Path(args.truth).name}"
+    else:
+        if not args.transform:
+            raise TrocarposeError("--em needs --transform T.json (camera -> tracker, from `markers register`)")
+        em = read_timeseries(args.em)
+        T = load_transform(args.transform)
+        report, series = evaluate_em(est, em, T, offset_s=args.offset, dt=args.dt,
+                                     savgol_window=11 if args.savgol is None else args.savgol,
+                                     max_offset_s=args.max_offset, sync_signal=args.sync_signal)
+        title = f"{Path(args.estimate).name} vs {Path(args.em).name} (clock offset {report['clock_offset_s']:.4f} s)"
+    print(format_table(report, title))
+    extra = [f"lost {report['n_lost']}"]
+    for k in ("n_predicted", "n_nan", "n_unmatched", "n_truth_missing", "n_em_nan", "n_estimate_nan"):
+        if report.get(k):
+            extra.append(f"{k[2:].replace('_', ' ')} {report[k]}")
+    print("rows: " + ", ".join(extra))
+    if "by_markers_used" in report:
+        for key, v in report["by_markers_used"].items():
+            print(f"  markers {key or '-'}: n = {v['n']}, Euclidean RMSE {v['rmse']:.3f} mm")
+    if report["n"] == 0:
+        _eprint("warning: no estimate row could be paired with the reference")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
+    plot = args.plot or (str(Path(args.out).with_suffix(".png")) if args.out else None)
+    if plot and not args.no_plot and report["n"] > 0:
+        plot_report(series, report, plot, title)
+        print(f"plot: {plot}")
+    return 0
+
+
+def cmd_register(args) -> int:
+    import numpy as np
+
+    from .horn import load_transform, read_fiducials_counted, register_fiducials, robust_centroids
+
+    src, nan_s = read_fiducials_counted(args.source)
+    tgt, nan_t = read_fiducials_counted(args.target)
+    reg = register_fiducials(src, tgt, with_scale=args.scale, source_threshold=args.source_mad,
+                             target_threshold=args.target_mad, flip_source_z=args.flip_source_z)
+    d = reg.to_dict()
+    d["nan_rows"] = nan_s + nan_t
+    print(f"registered {len(reg.ids)} fiducials: FRE {reg.fre_mm:.3f} mm, scale {reg.scale:.6f}, "
+          f"{reg.inliers} rows kept, {reg.outliers} rejected (MAD {args.source_mad}/{args.target_mad})"
+          + (f", {nan_s + nan_t} NaN rows skipped" if nan_s + nan_t else ""))
+    if args.truth:
+        T_true = load_transform(args.truth)
+        cs, _, _ = robust_centroids(src, args.source_mad)
+        P = np.stack([cs[i] for i in reg.ids])
+        e = np.linalg.norm(reg.apply(P) - (P @ T_true[:3, :3].T + T_true[:3, 3]), axis=1)
+        d["vs_truth_mm"] = {"max": float(e.max()), "mean": float(e.mean())}
+        print(f"fiducials mapped with the estimate vs the true transform: max {e.max():.3f} mm, mean {e.mean():.3f} mm")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(d, indent=2) + "\n")
+    return 0
+
+
+def cmd_board(args) -> int:
+    from .board import write_board
+    from .layout import load_layout
+
+    info = write_board(load_layout(args.layout), args.out, dpi=args.dpi)
+    print(f"{args.out}: {info['width_mm']:.1f} x {info['height_mm']:.1f} mm, print at 100 % (check the 5 mm scale bar)")
+    return 0

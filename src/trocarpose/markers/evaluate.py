@@ -1,0 +1,163 @@
+"""Evaluate a marker track against camera-frame ground truth or against an EM tracker stream."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import TrocarposeError
+from .metrics import error_table
+from .signals import TimeSeries, drop_nan, estimate_clock_offset, resample, savgol, synchronise
+
+
+def _status(est: TimeSeries) -> np.ndarray:
+    if "status" in est.extra:
+        return np.array([str(s).strip().lower() or "measured" for s in est.extra["status"]], dtype=object)
+    return np.array(["measured"] * len(est), dtype=object)
+
+
+def _frames(ts: TimeSeries) -> np.ndarray | None:
+    if "frame" not in ts.extra:
+        return None
+    try:
+        return np.array([int(float(v)) for v in ts.extra["frame"]])
+    except ValueError:
+        raise TrocarposeError(f"{ts.name}: 'frame' column must hold integers") from None
+
+
+def evaluate_truth(est: TimeSeries, truth: TimeSeries, max_gap_s: float = 0.1) -> tuple[dict, dict]:
+    """Pair estimate rows with the truth (by ``frame`` when both have it, else by interpolating the
+    truth at the estimate's timestamps) and build the error report.
+
+    Returns (report, series) where series holds the paired arrays for plotting.  Lost rows are
+    counted (``n_lost``), not used; predicted rows are used and also reported on their own.
+    """
+    status = _status(est)
+    fe, ft = _frames(est), _frames(truth)
+    if fe is not None and ft is not None:
+        index = {f: i for i, f in enumerate(ft)}
+        j = np.array([index.get(f, -1) for f in fe])
+        gt = np.full((len(est), 3), np.nan)
+        gt[j >= 0] = truth.xyz[j[j >= 0]]
+        unmatched = int((j < 0).sum())
+        truth_missing = int(len(set(ft) - set(fe)))
+        paired_by = "frame"
+    else:
+        gt = resample(truth, est.t, max_gap_s=max_gap_s)
+        unmatched = int((~np.all(np.isfinite(gt), axis=1)).sum())
+        truth_missing = 0
+        paired_by = "timestamp"
+    lost = status == "lost"
+    has_gt = np.all(np.isfinite(gt), axis=1)
+    has_est = np.all(np.isfinite(est.xyz), axis=1)
+    use = ~lost & has_gt & has_est
+    n_nan = int((~lost & has_gt & ~has_est).sum())
+    rep = error_table(est.xyz[use], gt[use])
+    rep.pop("n_nan", None)
+    rep.update({
+        "n_lost": int(lost.sum()),
+        "n_predicted": int((use & (status == "predicted")).sum()),
+        "n_measured": int((use & (status == "measured")).sum()),
+        "n_nan": n_nan,
+        "n_unmatched": unmatched,
+        "n_truth_missing": truth_missing,
+        "paired_by": paired_by,
+    })
+    for st in ("measured", "predicted"):
+        m = use & (status == st)
+        if m.any():
+            r = error_table(est.xyz[m], gt[m])
+            r.pop("n_nan", None)
+            rep[st] = r
+    if "markers_used" in est.extra:
+        used = np.array([str(u) for u in est.extra["markers_used"]], dtype=object)
+        by = {}
+        for key in sorted(set(used[use & (status == "measured")])):
+            m = use & (status == "measured") & (used == key)
+            r = error_table(est.xyz[m], gt[m])
+            by[key] = {"n": r["n"], "rmse": r["euclidean"]["rmse"], "within_1p4mm": r["within_1p4mm"]}
+        rep["by_markers_used"] = by
+    series = {"t": est.t, "est": est.xyz, "truth": gt, "status": status, "use": use, "label": "ground truth (camera frame)"}
+    return rep, series
+
+
+def evaluate_em(
+    est: TimeSeries,
+    em: TimeSeries,
+    T_tracker_from_camera: np.ndarray,
+    offset_s: float | None = None,
+    dt: float = 0.01,
+    savgol_window: int = 11,
+    max_offset_s: float | None = None,
+    sync_signal: str = "position",
+) -> tuple[dict, dict]:
+    """The paper's experiment: camera estimates mapped into the tracker frame, NaNs removed,
+    clock offset found (unless given), both resampled on a common ``dt`` grid and optionally
+    Savitzky–Golay smoothed, then the error table.  EM clock = camera clock + offset."""
+    status = _status(est)
+    lost = status == "lost"
+    cam = est.subset(~lost)
+    cam, n_est_nan = drop_nan(cam)
+    n_em = len(em)
+    em, n_em_nan = drop_nan(em)
+    if len(cam) < 10 or len(em) < 10:
+        raise TrocarposeError(f"too few valid samples to compare ({len(cam)} estimate, {len(em)} EM)")
+    T = np.asarray(T_tracker_from_camera, float)
+    mapped = TimeSeries(cam.t, cam.xyz @ T[:3, :3].T + T[:3, 3], name="estimate (tracker frame)")
+    corr = None
+    if offset_s is None:
+        offset_s, corr = estimate_clock_offset(mapped, em, signal=sync_signal, dt=dt, max_offset_s=max_offset_s)
+    grid, a, b = synchronise(mapped, em, offset_s, dt=dt)
+    if savgol_window and savgol_window > 2:
+        a, b = savgol(a, savgol_window, 2), savgol(b, savgol_window, 2)
+    rep = error_table(a, b)
+    rep.update({
+        "n_lost": int(lost.sum()),
+        "n_estimate_nan": int(n_est_nan),
+        "n_em": int(n_em),
+        "n_em_nan": int(n_em_nan),
+        "clock_offset_s": float(offset_s),
+        "sync_correlation": None if corr is None else float(corr),
+        "grid_dt_s": float(dt),
+        "savgol_window": int(savgol_window or 0),
+    })
+    series = {"t": grid, "est": a, "truth": b, "status": np.array(["measured"] * len(grid), dtype=object),
+              "use": np.all(np.isfinite(a), axis=1) & np.all(np.isfinite(b), axis=1), "label": "EM tracker (tracker frame)"}
+    return rep, series
+
+
+def plot_report(series: dict, report: dict, path: str | Path, title: str = "") -> None:
+    """Estimate vs reference per axis and the Euclidean error over time, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t, est, ref, status, use = series["t"], series["est"], series["truth"], series["status"], series["use"]
+    fig, axes = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
+    for k, ax in enumerate(axes[:3]):
+        ax.plot(t, ref[:, k], color="0.3", lw=1.2, label=series["label"])
+        for st, c in (("measured", "tab:green"), ("predicted", "tab:orange")):
+            m = status == st
+            if m.any():
+                ax.plot(t[m], est[m, k], ".", ms=2.5, color=c, label=f"estimate ({st})")
+        lost = status == "lost"
+        for tl in t[lost]:
+            ax.axvline(tl, color="tab:red", alpha=0.15, lw=0.8)
+        ax.set_ylabel(f"{'xyz'[k]} [mm]")
+    axes[0].legend(loc="upper right", fontsize=8, ncol=3)
+    err = np.linalg.norm(est - ref, axis=1)
+    axes[3].plot(t[use], err[use], ".", ms=2.5, color="tab:blue")
+    axes[3].axhline(1.4, color="tab:red", ls="--", lw=1, label="1.4 mm clinical margin")
+    axes[3].set_ylabel("error [mm]")
+    axes[3].set_xlabel("time [s]")
+    axes[3].legend(loc="upper right", fontsize=8)
+    e = report["euclidean"]
+    fig.suptitle((title + "\n" if title else "") + (
+        f"n={report['n']}  Euclidean RMSE {e['rmse']:.3f} mm, MAD {e['mad']:.3f} mm, "
+        f"within 1.4 mm {100 * report['within_1p4mm']:.1f} %" if e["rmse"] is not None else "no paired samples"))
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

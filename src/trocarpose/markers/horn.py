@@ -1,0 +1,206 @@
+"""Camera ⇄ EM tracker registration: Horn's closed-form quaternion absolute orientation, robust
+per-fiducial centroids (scaled-MAD outlier rejection, medians), fiducial registration error.
+
+Horn, "Closed-form solution of absolute orientation using unit quaternions", JOSA A 4(4), 1987:
+with centred point sets r_s, r_t and M = Σ r_s r_tᵀ, the rotation is the unit quaternion
+eigenvector of the largest eigenvalue of the symmetric 4x4 matrix N built from M (eq. 31 ff.);
+the scale is Horn's symmetric one, s = sqrt(Σ|r_t|² / Σ|r_s|²) (§2.D), which does not depend on
+which set is called source; t = c_t − s R c_s.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import TrocarposeError
+from ..geometry import quat_to_R
+
+MAD_SCALE = 1.4826  # makes the MAD a consistent estimator of σ for Gaussian data
+
+
+@dataclass
+class Registration:
+    """T: (4,4) maps source points to target (includes scale and any handedness flip);
+    R (3,3), t (3,) [mm], scale; fre_mm: RMS fiducial registration error [mm];
+    residuals_mm: (K,) per fiducial; ids: fiducial ids used; inliers/outliers: rows kept/rejected
+    over both files."""
+
+    T: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    scale: float
+    fre_mm: float
+    residuals_mm: np.ndarray
+    ids: list[int]
+    inliers: int = 0
+    outliers: int = 0
+    flip_source_z: bool = False
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        p = np.asarray(points, dtype=float).reshape(-1, 3)
+        return p @ self.T[:3, :3].T + self.T[:3, 3]
+
+    def to_dict(self) -> dict:
+        return {
+            "T": self.T.tolist(),
+            "scale": float(self.scale),
+            "fre_mm": float(self.fre_mm),
+            "inliers": int(self.inliers),
+            "outliers": int(self.outliers),
+            "fiducials": [int(i) for i in self.ids],
+            "residuals_mm": [float(r) for r in self.residuals_mm],
+            "flip_source_z": bool(self.flip_source_z),
+        }
+
+
+def horn_absolute_orientation(source: np.ndarray, target: np.ndarray, with_scale: bool = False):
+    """Least-squares similarity target ≈ s R source + t for paired points (N,3), N ≥ 3.
+
+    Returns (R (3,3), t (3,), s).  Raises TrocarposeError for fewer than 3 points or collinear ones.
+    """
+    A = np.asarray(source, dtype=float).reshape(-1, 3)
+    B = np.asarray(target, dtype=float).reshape(-1, 3)
+    if len(A) != len(B):
+        raise TrocarposeError(f"registration needs paired points, got {len(A)} and {len(B)}")
+    if len(A) < 3:
+        raise TrocarposeError(f"registration needs at least 3 fiducials, got {len(A)}")
+    ca, cb = A.mean(axis=0), B.mean(axis=0)
+    ra, rb = A - ca, B - cb
+    if np.linalg.matrix_rank(ra, tol=1e-9 * max(1.0, np.abs(ra).max())) < 2:
+        raise TrocarposeError("registration fiducials are collinear: the rotation is undetermined")
+    M = ra.T @ rb  # S_ab = Σ a_a b_b
+    Sxx, Sxy, Sxz = M[0]
+    Syx, Syy, Syz = M[1]
+    Szx, Szy, Szz = M[2]
+    N = np.array([
+        [Sxx + Syy + Szz, Syz - Szy, Szx - Sxz, Sxy - Syx],
+        [Syz - Szy, Sxx - Syy - Szz, Sxy + Syx, Szx + Sxz],
+        [Szx - Sxz, Sxy + Syx, -Sxx + Syy - Szz, Syz + Szy],
+        [Sxy - Syx, Szx + Sxz, Syz + Szy, -Sxx - Syy + Szz],
+    ])
+    w, V = np.linalg.eigh(N)
+    q = V[:, np.argmax(w)]  # (w, x, y, z)
+    R = quat_to_R(np.array([q[1], q[2], q[3], q[0]]))
+    s = float(np.sqrt((rb**2).sum() / (ra**2).sum())) if with_scale else 1.0
+    t = cb - s * R @ ca
+    return R, t, s
+
+
+def mad_inliers(points: np.ndarray, threshold: float = 3.5, min_scale_mm: float = 1e-3) -> np.ndarray:
+    """Rows of repeated measurements (N,3) [mm] of one fiducial that are not outliers.
+
+    Robust z-score per axis |x − median| / (1.4826 · MAD) (Iglewicz & Hoaglin, "How to detect and
+    handle outliers", 1993; Leys et al., JESP 49, 2013); a row is an outlier when any axis
+    exceeds ``threshold``.  ``min_scale_mm`` keeps identical repeats from making the MAD zero.
+    Returns a (N,) bool mask.
+    """
+    P = np.asarray(points, dtype=float).reshape(-1, 3)
+    if len(P) < 3:
+        return np.ones(len(P), bool)
+    med = np.median(P, axis=0)
+    mad = MAD_SCALE * np.median(np.abs(P - med), axis=0)
+    z = np.abs(P - med) / np.maximum(mad, min_scale_mm)
+    return np.all(z <= threshold, axis=1)
+
+
+def read_fiducials(path: str | Path) -> dict[int, np.ndarray]:
+    """``id,x_mm,y_mm,z_mm`` CSV, repeated rows per id allowed -> {id: (n,3)} [mm].  Rows with
+    NaNs are skipped (:func:`read_fiducials_counted` also returns how many)."""
+    return read_fiducials_counted(path)[0]
+
+
+def read_fiducials_counted(path: str | Path) -> tuple[dict[int, np.ndarray], int]:
+    """As :func:`read_fiducials`, also returning the number of rows skipped for NaNs."""
+    path = Path(path)
+    if not path.exists():
+        raise TrocarposeError(f"{path}: file not found")
+    if path.is_dir():
+        raise TrocarposeError(f"{path}: is a folder, expected a CSV file")
+    rows = [r for r in csv.reader(path.read_text().splitlines()) if any(c.strip() for c in r)]
+    if not rows:
+        raise TrocarposeError(f"{path}: empty file")
+    head = [c.strip() for c in rows[0]]
+    need = ["id", "x_mm", "y_mm", "z_mm"]
+    if any(c not in head for c in need):
+        raise TrocarposeError(f"{path}: expected columns id,x_mm,y_mm,z_mm (header: {','.join(head)})")
+    ix = [head.index(c) for c in need]
+    out: dict[int, list] = {}
+    nan_rows = 0
+    for ln, r in enumerate(rows[1:], start=2):
+        r = r + [""] * (len(head) - len(r))
+        try:
+            fid = int(float(r[ix[0]]))
+            p = [float(r[i]) if r[i].strip() else np.nan for i in ix[1:]]
+        except ValueError:
+            raise TrocarposeError(f"{path}: line {ln}: expected an integer id and 3 numbers") from None
+        if not np.all(np.isfinite(p)):
+            nan_rows += 1
+            continue
+        out.setdefault(fid, []).append(p)
+    if not out:
+        raise TrocarposeError(f"{path}: no valid fiducial rows")
+    return {k: np.asarray(v) for k, v in sorted(out.items())}, nan_rows
+
+
+def robust_centroids(fids: dict[int, np.ndarray], threshold: float) -> tuple[dict[int, np.ndarray], int, int]:
+    """Median centroid of each fiducial's MAD inliers: ({id: (3,)}, inlier rows, outlier rows)."""
+    cents, n_in, n_out = {}, 0, 0
+    for k, P in fids.items():
+        m = mad_inliers(P, threshold)
+        n_in += int(m.sum())
+        n_out += int((~m).sum())
+        cents[k] = np.median(P[m], axis=0)
+    return cents, n_in, n_out
+
+
+def register_fiducials(
+    source: dict[int, np.ndarray],
+    target: dict[int, np.ndarray],
+    with_scale: bool = False,
+    source_threshold: float = 2.5,
+    target_threshold: float = 3.5,
+    flip_source_z: bool = False,
+) -> Registration:
+    """Register repeated fiducial measurements: MAD rejection, median centroids, Horn.
+
+    Defaults follow the paper: 2.5 for camera (source) data, 3.5 for pointer (target) data.
+    flip_source_z: negate source z first (a left-handed source frame); T then includes the flip.
+    """
+    cs, in_s, out_s = robust_centroids(source, source_threshold)
+    ct, in_t, out_t = robust_centroids(target, target_threshold)
+    ids = sorted(set(cs) & set(ct))
+    if len(ids) < 3:
+        raise TrocarposeError(
+            f"registration needs at least 3 fiducial ids present in both files, got {len(ids)} "
+            f"(source ids {sorted(cs)}, target ids {sorted(ct)})"
+        )
+    F = np.diag([1.0, 1.0, -1.0 if flip_source_z else 1.0])
+    A = np.stack([cs[i] for i in ids]) @ F.T
+    B = np.stack([ct[i] for i in ids])
+    R, t, s = horn_absolute_orientation(A, B, with_scale)
+    T = np.eye(4)
+    T[:3, :3] = s * R @ F
+    T[:3, 3] = t
+    res = np.linalg.norm(A @ (s * R).T + t - B, axis=1)
+    return Registration(T, R, t, s, float(np.sqrt(np.mean(res**2))), res, ids, in_s + in_t, out_s + out_t, flip_source_z)
+
+
+def load_transform(path: str | Path) -> np.ndarray:
+    """A 4x4 transform from a JSON file with a "T" key (what `markers register` writes)."""
+    import json
+
+    path = Path(path)
+    if not path.exists():
+        raise TrocarposeError(f"{path}: transform file not found")
+    try:
+        d = json.loads(path.read_text())
+        T = np.asarray(d["T"] if isinstance(d, dict) else d, dtype=float).reshape(4, 4)
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+        raise TrocarposeError(f"{path}: expected JSON with a 4x4 matrix under \"T\"") from None
+    if not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise TrocarposeError(f"{path}: \"T\" is not a finite homogeneous 4x4 transform")
+    return T

@@ -1,0 +1,302 @@
+"""Position time series: CSV I/O, NaN removal, Savitzky–Golay smoothing, clock synchronisation,
+resampling to a common grid.
+
+CSV form: a header with ``timestamp_s,x_mm,y_mm,z_mm`` and any extra columns, which are kept
+(as strings) through reading, cleaning and writing.  Empty cells and ``nan`` read as NaN.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import TrocarposeError
+
+XYZ = ("x_mm", "y_mm", "z_mm")
+
+
+@dataclass
+class TimeSeries:
+    """t: (N,) [s]; xyz: (N,3) [mm] (NaN where unknown); extra: {column: (N,) str array}."""
+
+    t: np.ndarray
+    xyz: np.ndarray
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+    columns: list[str] = field(default_factory=list)  # original column order, for writing back
+    name: str = ""
+
+    def __post_init__(self):
+        self.t = np.asarray(self.t, dtype=float).reshape(-1)
+        self.xyz = np.asarray(self.xyz, dtype=float).reshape(-1, 3)
+        if len(self.t) != len(self.xyz):
+            raise ValueError("t and xyz lengths differ")
+        self.extra = {k: np.asarray(v, dtype=object) for k, v in self.extra.items()}
+        if not self.columns:
+            self.columns = ["timestamp_s", *XYZ, *self.extra]
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def subset(self, mask: np.ndarray) -> "TimeSeries":
+        mask = np.asarray(mask)
+        return TimeSeries(self.t[mask], self.xyz[mask], {k: v[mask] for k, v in self.extra.items()}, list(self.columns), self.name)
+
+    def column(self, name: str) -> np.ndarray:
+        if name not in self.extra:
+            raise TrocarposeError(f"{self.name or 'series'}: no column '{name}'")
+        return self.extra[name]
+
+    @property
+    def valid(self) -> np.ndarray:
+        return np.isfinite(self.t) & np.all(np.isfinite(self.xyz), axis=1)
+
+
+def _num(cell: str) -> float:
+    s = cell.strip()
+    if s == "" or s.lower() in ("nan", "na", "null", "none"):
+        return np.nan
+    return float(s)
+
+
+def read_timeseries(path: str | Path) -> TimeSeries:
+    """Read a ``timestamp_s,x_mm,y_mm,z_mm[,...]`` CSV; missing columns or text in number cells
+    raise TrocarposeError naming the file, line and column."""
+    path = Path(path)
+    if not path.exists():
+        raise TrocarposeError(f"{path}: file not found")
+    if path.is_dir():
+        raise TrocarposeError(f"{path}: is a folder, expected a CSV file")
+    try:
+        lines = path.read_text().splitlines()
+    except UnicodeDecodeError:
+        raise TrocarposeError(f"{path}: not a text CSV file") from None
+    rows = list(csv.reader(lines))
+    while rows and not any(c.strip() for c in rows[0]):
+        rows.pop(0)
+    if not rows:
+        raise TrocarposeError(f"{path}: empty file")
+    header = [c.strip() for c in rows[0]]
+    missing = [c for c in ("timestamp_s", *XYZ) if c not in header]
+    if missing:
+        raise TrocarposeError(f"{path}: missing column(s) {', '.join(missing)} (header: {','.join(header)})")
+    idx = {c: i for i, c in enumerate(header)}
+    t, xyz, extra = [], [], {c: [] for c in header if c not in ("timestamp_s", *XYZ)}
+    for ln, r in enumerate(rows[1:], start=2):
+        if not any(c.strip() for c in r):
+            continue
+        r = r + [""] * (len(header) - len(r))
+        try:
+            t.append(_num(r[idx["timestamp_s"]]))
+            col = None
+            vals = []
+            for col in XYZ:
+                vals.append(_num(r[idx[col]]))
+            xyz.append(vals)
+        except ValueError:
+            bad = col or "timestamp_s"
+            raise TrocarposeError(f"{path}: line {ln}: '{r[idx[bad]]}' in column {bad} is not a number") from None
+        for c in extra:
+            extra[c].append(r[idx[c]].strip())
+    return TimeSeries(np.array(t), np.array(xyz).reshape(-1, 3), {c: np.array(v, dtype=object) for c, v in extra.items()}, header, str(path))
+
+
+def _fmt(v: float) -> str:
+    return "" if not np.isfinite(v) else f"{v:.6f}"
+
+
+def write_timeseries(ts: TimeSeries, path: str | Path) -> None:
+    """Write with the series' column order; NaN positions become empty cells."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cols = list(ts.columns) if ts.columns else ["timestamp_s", *XYZ, *ts.extra]
+    for c in ts.extra:
+        if c not in cols:
+            cols.append(c)
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(cols)
+        for i in range(len(ts)):
+            row = []
+            for c in cols:
+                if c == "timestamp_s":
+                    row.append(_fmt(ts.t[i]))
+                elif c in XYZ:
+                    row.append(_fmt(ts.xyz[i, XYZ.index(c)]))
+                else:
+                    row.append(ts.extra[c][i] if c in ts.extra else "")
+            w.writerow(row)
+
+
+def drop_nan(ts: TimeSeries) -> tuple[TimeSeries, int]:
+    """Rows with a NaN timestamp or coordinate removed, and how many were dropped."""
+    ok = ts.valid
+    return ts.subset(ok), int((~ok).sum())
+
+
+def sort_unique(ts: TimeSeries) -> TimeSeries:
+    """Sorted by time with duplicate timestamps removed (first kept), as interpolation needs."""
+    order = np.argsort(ts.t, kind="stable")
+    s = ts.subset(order)
+    keep = np.concatenate([[True], np.diff(s.t) > 0]) if len(s) else np.zeros(0, bool)
+    return s.subset(keep)
+
+
+def savgol(xyz: np.ndarray, window: int = 11, polyorder: int = 2) -> np.ndarray:
+    """Savitzky–Golay smoothing (Savitzky & Golay, Anal. Chem. 36(8), 1964) along axis 0 of a
+    uniformly sampled (N,3) array, via scipy.signal.savgol_filter.  The window shrinks (odd,
+    > polyorder) for short series; NaN runs split the series into segments smoothed separately."""
+    from scipy.signal import savgol_filter
+
+    xyz = np.asarray(xyz, dtype=float)
+    out = xyz.copy()
+    ok = np.all(np.isfinite(xyz), axis=1)
+    # contiguous finite segments
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(int), [0]])))
+    for a, b in zip(edges[::2], edges[1::2]):
+        n = b - a
+        w = min(int(window), n if n % 2 else n - 1)
+        if w <= polyorder:
+            continue
+        out[a:b] = savgol_filter(xyz[a:b], w, polyorder, axis=0, mode="interp")
+    return out
+
+
+def resample(ts: TimeSeries, grid: np.ndarray, max_gap_s: float = 0.1) -> np.ndarray:
+    """Linear interpolation of a series' finite samples at ``grid`` (M,) [s] -> (M,3) [mm];
+    NaN outside the series' span and inside gaps longer than ``max_gap_s``."""
+    s, _ = drop_nan(ts)
+    s = sort_unique(s)
+    out = np.full((len(grid), 3), np.nan)
+    if len(s) < 2:
+        return out
+    for k in range(3):
+        out[:, k] = np.interp(grid, s.t, s.xyz[:, k], left=np.nan, right=np.nan)
+    j = np.searchsorted(s.t, grid)
+    inside = (j > 0) & (j < len(s))
+    gap = np.full(len(grid), np.inf)
+    gap[inside] = s.t[j[inside]] - s.t[j[inside] - 1]
+    exact = np.isin(grid, s.t)
+    out[(gap > max_gap_s) & ~exact] = np.nan
+    return out
+
+
+def common_grid(t0: float, t1: float, dt: float = 0.01) -> np.ndarray:
+    """Grid k·dt covering [t0, t1] (aligned to multiples of dt so that grids are reproducible)."""
+    a, b = np.ceil(t0 / dt - 1e-9), np.floor(t1 / dt + 1e-9)
+    return np.arange(a, b + 1) * dt
+
+
+def _signal(xyz: np.ndarray, kind: str, dt: float) -> np.ndarray:
+    """(M,3) resampled positions -> (M,C) signal used for correlation."""
+    if kind == "speed":
+        v = np.gradient(savgol(xyz, 21, 2), dt, axis=0)
+        return np.linalg.norm(v, axis=1)[:, None]
+    if kind == "magnitude":
+        return np.linalg.norm(xyz, axis=1)[:, None]
+    if kind == "position":
+        return xyz
+    raise ValueError(f"unknown sync signal '{kind}' (speed, magnitude or position)")
+
+
+def estimate_clock_offset(
+    a: TimeSeries,
+    b: TimeSeries,
+    signal: str = "speed",
+    dt: float = 0.01,
+    max_offset_s: float | None = None,
+    min_overlap: float = 0.5,
+    refine: bool | None = None,
+) -> tuple[float, float]:
+    """Clock offset between two streams of the same motion: (offset_s, peak correlation).
+
+    ``offset_s`` is such that an event at time t on a's clock happens at t + offset_s on b's
+    clock (b.t ≈ a.t + offset).  Both streams are resampled to ``dt`` and the lag maximising the
+    mean Pearson correlation of ``signal`` over the overlap is taken ("speed": |v| is
+    frame-independent, so a and b may be in different frames; "position"/"magnitude": only
+    for streams in the same frame), refined to sub-sample precision by a parabola through the
+    peak.  ``refine`` (default: signal == "position") then minimises the mean squared position
+    difference over the offset (scipy bounded scalar minimisation), for same-frame streams.
+    Lags whose overlap is below ``min_overlap`` of the shorter stream are not considered.
+    """
+    from scipy.optimize import minimize_scalar
+
+    a, na = drop_nan(a)
+    b, nb = drop_nan(b)
+    a, b = sort_unique(a), sort_unique(b)
+    if len(a) < 10 or len(b) < 10:
+        raise TrocarposeError(f"too few valid samples to synchronise ({len(a)} and {len(b)})")
+    ga = common_grid(a.t[0], a.t[-1], dt)
+    gb = common_grid(b.t[0], b.t[-1], dt)
+    xa, xb = resample(a, ga, max_gap_s=np.inf), resample(b, gb, max_gap_s=np.inf)
+    sa, sb = _signal(xa, signal, dt), _signal(xb, signal, dt)
+    na_, nb_ = len(ga), len(gb)
+    need = max(int(min_overlap * min(na_, nb_)), 10)
+    best = (-np.inf, 0)
+    scores = {}
+    # Shift s pairs sample i of a with sample j = i - s of b; since ga[i] = ga0 + i dt and
+    # gb[j] = gb0 + j dt, the offset gb[j] - ga[i] is (gb0 - ga0) - s dt.
+    for s in range(-(nb_ - need), na_ - need + 1):
+        i0, i1 = max(0, s), min(na_, nb_ + s)
+        if i1 - i0 < need:
+            continue
+        off = (gb[0] - ga[0]) - s * dt
+        if max_offset_s is not None and abs(off) > max_offset_s:
+            continue
+        A, B = sa[i0:i1], sb[i0 - s : i1 - s]
+        A = A - A.mean(axis=0)
+        B = B - B.mean(axis=0)
+        den = np.sqrt((A**2).sum(axis=0) * (B**2).sum(axis=0))
+        r = float(np.mean(np.where(den > 0, (A * B).sum(axis=0) / np.where(den > 0, den, 1), 0.0)))
+        scores[s] = r
+        if r > best[0]:
+            best = (r, s)
+    if not np.isfinite(best[0]):
+        raise TrocarposeError("streams do not overlap enough to synchronise (try a larger --max-offset or longer recordings)")
+    r0, s0 = best
+    frac = 0.0
+    if s0 - 1 in scores and s0 + 1 in scores:
+        ym, y0, yp = scores[s0 - 1], r0, scores[s0 + 1]
+        d = ym - 2 * y0 + yp
+        if d < 0:
+            frac = float(np.clip(0.5 * (ym - yp) / d, -0.5, 0.5))
+    offset = (gb[0] - ga[0]) - (s0 + frac) * dt
+    if refine is None:
+        refine = signal == "position"
+    if refine:
+        def cost(off):
+            pb = resample(b, a.t + off, max_gap_s=np.inf)
+            ok = np.all(np.isfinite(pb), axis=1)
+            if ok.sum() < need:
+                return np.inf
+            return float(np.mean(np.sum((pb[ok] - a.xyz[ok]) ** 2, axis=1)))
+
+        res = minimize_scalar(cost, bounds=(offset - 2 * dt, offset + 2 * dt), method="bounded", options={"xatol": 1e-5})
+        if np.isfinite(res.fun) and res.fun <= cost(offset):
+            offset = float(res.x)
+    return float(offset), float(r0)
+
+
+def synchronise(
+    a: TimeSeries,
+    b: TimeSeries,
+    offset_s: float,
+    dt: float = 0.01,
+    max_gap_s: float = 0.1,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Both streams on one grid of a's clock: (grid (M,) [s], a_xyz (M,3), b_xyz (M,3)).
+
+    b is shifted by -offset_s onto a's clock; the grid spans the overlap at step ``dt``.
+    """
+    a, _ = drop_nan(a)
+    b, _ = drop_nan(b)
+    if len(a) < 2 or len(b) < 2:
+        raise TrocarposeError("too few valid samples to resample")
+    bt = TimeSeries(b.t - offset_s, b.xyz)
+    t0, t1 = max(a.t.min(), bt.t.min()), min(a.t.max(), bt.t.max())
+    if t1 <= t0:
+        raise TrocarposeError(f"streams do not overlap after a clock offset of {offset_s:.3f} s")
+    grid = common_grid(t0, t1, dt)
+    return grid, resample(a, grid, max_gap_s), resample(bt, grid, max_gap_s)

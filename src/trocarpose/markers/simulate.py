@@ -1,0 +1,461 @@
+"""Synthetic marker-based trocar localisation sequences, rendered with OpenCV only.
+
+The sclera is a plane (the trocar frame's z = 0) carrying a procedurally generated texture
+(pinkish white, low-frequency shading, branching veins) and the printed ArUco markers of the
+layout.  Each frame warps the texture into the image with the plane's exact homography
+H = K [r₁ r₂ t] A (A: texel -> plane mm), rendered at ``supersample``× and area-averaged down
+(anti-aliasing), from a texture pyramid level that is never minified by more than 2× (no
+aliasing at grazing angles).  The 23G trocar hub is drawn in 3-D (cylinder silhouette, flange,
+lumen), then an instrument may pass over the markers, then lighting, defocus/motion blur and
+sensor noise are applied.
+
+Motion ("pivot"): the camera on the instrument moves on a sphere about the trocar, tilting
+±45° from the trocar axis while its azimuth, distance (23–37 mm) and roll drift, with glances
+that take one marker, now and then both, out of view.  "static": a fixed viewpoint with
+physiological hand tremor (8–12 Hz, ~30 µm) and slow drift.
+
+Also writes what the paper's experiment needs: a simulated EM tracker stream of the trocar in
+the tracker frame (own clock offset, 40 Hz, 0.48 mm RMS noise, a few dropouts) and repeated,
+outlier-contaminated measurements of 9 fiducials in both frames for the registration.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Camera, save_camera
+from ..errors import TrocarposeError
+from .layout import MarkerLayout, aruco_dictionary, save_layout
+
+HUB_RADIUS_MM = 1.215
+LUMEN_RADIUS_MM = 0.68
+HUB_HEIGHT_MM = 1.2725
+
+
+@dataclass
+class SimConfig:
+    frames: int = 300
+    fps: float = 30.0
+    motion: str = "pivot"  # pivot | static
+    width: int = 640
+    height: int = 480
+    focal_px: float = 400.0
+    seed: int = 0
+    layout: MarkerLayout = field(default_factory=MarkerLayout.default)
+    supersample: int = 2
+    texture_ppm: float = 32.0  # texels per mm at pyramid level 0
+    plane_half_mm: float = 40.0
+    noise_dn: float = 2.0
+    em_rate_hz: float = 40.0
+    em_noise_rms_mm: float = 0.48
+    n_fiducials: int = 9
+    fiducial_rows: int = 7
+    outlier_fraction: float = 0.10
+
+    def camera(self) -> Camera:
+        s = self.width / 640.0
+        f = self.focal_px * s
+        K = np.array([[f, 0, (self.width - 1) / 2.0], [0, f, (self.height - 1) / 2.0], [0, 0, 1.0]])
+        return Camera(K=K, width=self.width, height=self.height)
+
+
+# ---------------------------------------------------------------------------------------------
+# Texture
+def _smooth_noise(rng, shape, cells):
+    import cv2
+
+    small = rng.standard_normal((cells, cells)).astype(np.float32)
+    return cv2.resize(small, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
+
+
+def make_texture(cfg: SimConfig, rng: np.random.Generator) -> np.ndarray:
+    """(N, N, 3) uint8 BGR sclera texture with the layout's markers, plane row 0 = max y."""
+    import cv2
+
+    ppm = cfg.texture_ppm
+    n = int(round(2 * cfg.plane_half_mm * ppm))
+    base = np.array([200.0, 208.0, 236.0], np.float32)  # BGR pinkish white
+    shade = 1.0 + 0.06 * _smooth_noise(rng, (n, n), 6) + 0.03 * _smooth_noise(rng, (n, n), 24)
+    tex = base[None, None, :] * shade[..., None]
+    tint = 0.5 + 0.5 * np.clip(_smooth_noise(rng, (n, n), 8), -1, 1)  # pinker patches
+    tex[..., 0] -= 18 * tint
+    tex[..., 1] -= 14 * tint
+    # Veins: branching random walks, darker red, thickness 0.05–0.2 mm.
+    veins = np.zeros((n, n), np.float32)
+    for _ in range(40):
+        p = rng.uniform(0, n, 2)
+        ang = rng.uniform(0, 2 * np.pi)
+        width = rng.uniform(0.05, 0.2) * ppm
+        pts = [p.copy()]
+        for _ in range(int(rng.integers(20, 60))):
+            ang += rng.normal(0, 0.35)
+            p = p + 0.4 * ppm * np.array([np.cos(ang), np.sin(ang)])
+            pts.append(p.copy())
+        pts = np.asarray(pts)
+        cv2.polylines(veins, [np.round(pts * 16).astype(np.int32)], False, float(rng.uniform(0.4, 1.0)),
+                      thickness=max(1, int(round(width))), lineType=cv2.LINE_AA, shift=4)
+    veins = cv2.GaussianBlur(veins, (0, 0), 0.03 * ppm + 0.5)
+    vein_col = np.array([70.0, 70.0, 165.0], np.float32)
+    a = np.clip(veins, 0, 1)[..., None] * 0.7
+    tex = tex * (1 - a) + vein_col * a
+    tex += rng.normal(0, 2.0, tex.shape).astype(np.float32)
+    tex = cv2.GaussianBlur(tex, (0, 0), 0.6)
+    # Printed markers (black 30, white 235 DN) on a white sticker with a 0.3 mm margin.
+    dictionary = aruco_dictionary(cfg.layout.dictionary)
+    bits = dictionary.markerSize + 2
+    for m in cfg.layout.markers:
+        if abs(m.rotation[2, 2] - 1) > 1e-9 or abs(m.center_mm[2]) > 1e-9:
+            raise TrocarposeError(f"simulate: marker {m.id} is not in the trocar's z = 0 plane")
+        side = int(round(m.size_mm * ppm))
+        side = max(side - side % bits, bits)
+        img = cv2.aruco.generateImageMarker(dictionary, m.id, bits).astype(np.float32)
+        img = cv2.resize(img, (side, side), interpolation=cv2.INTER_NEAREST)
+        img = 30 + (235 - 30) * (img / 255.0)
+        margin = 0.3 * ppm
+        sticker = np.full((side + 2 * int(margin), side + 2 * int(margin)), 238.0, np.float32)
+        o = int(margin)
+        sticker[o:o + side, o:o + side] = img
+        sh = sticker.shape[0]
+        # sticker pixel (u, v) -> plane: corner order TL, TR, BR, BL as the detector sees it
+        h = m.size_mm / 2 + o / ppm
+        local = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]])
+        plane = local @ m.rotation.T + m.center_mm
+        tx = (plane[:, 0] + cfg.plane_half_mm) * ppm - 0.5
+        ty = (cfg.plane_half_mm - plane[:, 1]) * ppm - 0.5
+        src = np.array([[-0.5, -0.5], [sh - 0.5, -0.5], [sh - 0.5, sh - 0.5], [-0.5, sh - 0.5]], np.float32)
+        M = cv2.getPerspectiveTransform(src, np.stack([tx, ty], 1).astype(np.float32))
+        warped = cv2.warpPerspective(sticker, M, (n, n), flags=cv2.INTER_AREA)
+        mask = cv2.warpPerspective(np.ones_like(sticker), M, (n, n), flags=cv2.INTER_LINEAR)
+        tex = tex * (1 - mask[..., None]) + warped[..., None] * mask[..., None]
+    return np.clip(tex, 0, 255).astype(np.uint8)
+
+
+# ---------------------------------------------------------------------------------------------
+# Motion
+def _bump(t, t0, dur):
+    """Raised-cosine bump: 0 outside [t0, t0+dur], 1 in the middle."""
+    x = np.clip((t - t0) / dur, 0, 1)
+    return 0.5 - 0.5 * np.cos(2 * np.pi * x)
+
+
+class Motion:
+    """Camera pose as a smooth function of time: ``pose(t) -> (R_c_p, t_c_p)`` (plane/trocar ->
+    camera, mm), so any sensor (camera at 30 fps, EM at 40 Hz) can sample the same truth."""
+
+    def __init__(self, kind: str, duration_s: float, rng: np.random.Generator):
+        if kind not in ("pivot", "static"):
+            raise TrocarposeError(f"unknown motion '{kind}' (static or pivot)")
+        self.kind, self.T = kind, float(duration_s)
+        self.phase = rng.uniform(0, 2 * np.pi, 16)
+        self.az0 = rng.uniform(0, 2 * np.pi)
+        self.trem_f = rng.uniform(8, 12, 6)
+        self.trem_dir = rng.normal(size=(6, 3))
+        self.events = []  # (t0, duration, offset_x_mm, offset_y_mm) look-target excursions
+        self.occluders = []  # (t0, duration, angle)
+        if kind == "pivot":
+            t = rng.uniform(0.8, 2.0)
+            while t < self.T - 1.0:
+                dur = rng.uniform(1.3, 2.0)
+                ang = rng.uniform(0, 2 * np.pi)
+                amp = rng.uniform(0.75, 1.0)  # in units of the half field of view, see look_target
+                self.events.append((t, dur, amp * np.cos(ang), amp * np.sin(ang)))
+                t += dur + rng.uniform(1.5, 3.0)
+        t = rng.uniform(2.0, 4.0)
+        while t < self.T - 0.5:
+            self.occluders.append((t, rng.uniform(0.35, 0.5), rng.uniform(-0.4, 0.4)))
+            t += rng.uniform(3.5, 6.0)
+
+    def center_and_target(self, t: float):
+        ph = self.phase
+        if self.kind == "pivot":
+            tilt = np.radians(45.0) * np.sin(2 * np.pi * t / 5.0 + ph[0])
+            az = self.az0 + 2 * np.pi * t / 17.0
+            rho = 30.0 + 7.0 * np.sin(2 * np.pi * t / 7.0 + ph[1])
+            target = np.array([1.2 * np.sin(2 * np.pi * t / 3.1 + ph[2]), 1.0 * np.sin(2 * np.pi * t / 4.3 + ph[3]), 0.0])
+            roll = np.radians(25.0) * np.sin(2 * np.pi * t / 9.0 + ph[4])
+            d = np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)])
+            C = rho * d
+            for t0, dur, ox, oy in self.events:
+                b = _bump(t, t0, dur)
+                if b > 0:
+                    # Shift the look target by ~ the half field of view at this distance so that
+                    # the markers on the far side leave the image.
+                    target = target + b * (0.62 * rho + 4.0) * np.array([ox, oy, 0.0])
+        else:
+            tilt, az = np.radians(22.0), self.az0
+            C = 28.0 * np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)])
+            drift = 0.15 * np.array([np.sin(2 * np.pi * t / 11 + ph[5]), np.sin(2 * np.pi * t / 13 + ph[6]), np.sin(2 * np.pi * t / 7 + ph[7])])
+            trem = sum(0.012 * self.trem_dir[k] * np.sin(2 * np.pi * self.trem_f[k] * t + ph[8 + k % 8]) for k in range(6))
+            C = C + drift + trem
+            target = np.array([0.3, -0.2, 0.0]) + 0.5 * trem
+            roll = np.radians(10.0) + np.radians(0.1) * np.sin(2 * np.pi * 9.3 * t + ph[9])
+        return C, target, roll
+
+    def pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        C, target, roll = self.center_and_target(t)
+        z = target - C
+        z /= np.linalg.norm(z)
+        ref = np.array([0.0, 1.0, 0.0])
+        if abs(ref @ z) > 0.95:
+            ref = np.array([1.0, 0.0, 0.0])
+        y = -(ref - (ref @ z) * z)
+        y /= np.linalg.norm(y)
+        x = np.cross(y, z)
+        c, s = np.cos(roll), np.sin(roll)
+        x, y = c * x + s * y, -s * x + c * y
+        R_p_c = np.column_stack([x, y, z])
+        R_c_p = R_p_c.T
+        return R_c_p, -R_c_p @ C
+
+    def occluder(self, t: float):
+        """(progress in [0,1], angle) of an instrument passing over the markers, or None."""
+        for t0, dur, ang in self.occluders:
+            if t0 <= t <= t0 + dur:
+                return (t - t0) / dur, ang
+        return None
+
+
+# ---------------------------------------------------------------------------------------------
+# Rendering
+class Renderer:
+    def __init__(self, cfg: SimConfig, texture: np.ndarray):
+        import cv2
+
+        self.cfg = cfg
+        self.cam = cfg.camera()
+        self.levels = [texture]
+        while len(self.levels) < 4:
+            self.levels.append(cv2.pyrDown(self.levels[-1]))
+        self.background = (55, 62, 95)
+
+    def _homography(self, R, t, level: int) -> np.ndarray:
+        cfg = self.cfg
+        s = cfg.supersample
+        n = self.levels[level].shape[0]
+        scale = 2 * cfg.plane_half_mm / n  # mm per texel of this level
+        # texel centre (c, r) -> plane (X, Y): X = -half + (c + 0.5) scale, Y = half - (r + 0.5) scale
+        A = np.array([[scale, 0, -cfg.plane_half_mm + 0.5 * scale], [0, -scale, cfg.plane_half_mm - 0.5 * scale], [0, 0, 1]])
+        S = np.array([[s, 0, (s - 1) / 2.0], [0, s, (s - 1) / 2.0], [0, 0, 1]])
+        P = np.column_stack([R[:, 0], R[:, 1], t])
+        return S @ self.cam.K @ P @ A
+
+    def _project_ss(self, pts, R, t):
+        s = self.cfg.supersample
+        pc = pts @ R.T + t
+        uv = pc[:, :2] / pc[:, 2:3] * [self.cam.fx, self.cam.fy] + [self.cam.cx, self.cam.cy]
+        return uv * s + (s - 1) / 2.0, pc[:, 2]
+
+    def render(self, R, t, time_s: float, motion: Motion, rng, image_velocity_px=0.0, blur_dir=(1.0, 0.0)) -> np.ndarray:
+        import cv2
+
+        cfg, s = self.cfg, self.cfg.supersample
+        W, H = cfg.width * s, cfg.height * s
+        depth = float(t[2]) / max(abs(R[2, 2]), 0.3)
+        px_per_mm = s * self.cam.fx / max(depth, 1e-3)  # rough texel footprint near the trocar
+        level = 0  # finest pyramid level that is minified by at most 2x
+        while level < len(self.levels) - 1 and cfg.texture_ppm / 2**level > 2 * px_per_mm:
+            level += 1
+        Hm = self._homography(R, t, level)
+        img = cv2.warpPerspective(self.levels[level], Hm, (W, H), flags=cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=self.background)
+        # Horizon guard: pixels whose ray meets the plane behind the camera (homogeneous w < 0
+        # of the inverse homography) would show a mirrored texture; they see the background.
+        Hi = np.linalg.inv(Hm)
+        uvc, _ = self._project_ss(np.zeros((1, 3)), R, t)
+        sgn = np.sign(Hi[2] @ [uvc[0, 0], uvc[0, 1], 1.0])
+        corners = np.array([[0, 0, 1], [W - 1, 0, 1], [0, H - 1, 1], [W - 1, H - 1, 1]], float)
+        if np.any(sgn * (corners @ Hi[2]) <= 0):  # w is linear in (x, y): corners decide
+            yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+            img[sgn * (Hi[2, 0] * xx + Hi[2, 1] * yy + Hi[2, 2]) <= 0] = self.background
+        self._draw_trocar(img, R, t)
+        occ = motion.occluder(time_s)
+        if occ is not None:
+            self._draw_occluder(img, R, t, *occ)
+        img = cv2.resize(img, (cfg.width, cfg.height), interpolation=cv2.INTER_AREA).astype(np.float32)
+        # Lighting: slow global changes, a moving gradient and vignetting.
+        ph = motion.phase
+        gain = 1.0 + 0.12 * np.sin(2 * np.pi * time_s / 3.7 + ph[10]) + 0.05 * np.sin(2 * np.pi * time_s / 1.3 + ph[11])
+        yy, xx = np.mgrid[0:cfg.height, 0:cfg.width].astype(np.float32)
+        xn, yn = (xx - cfg.width / 2) / cfg.width, (yy - cfg.height / 2) / cfg.height
+        ga = 2 * np.pi * time_s / 6.0 + ph[12]
+        field_ = gain * (1 + 0.18 * (np.cos(ga) * xn + np.sin(ga) * yn)) * (1 - 0.35 * (xn**2 + yn**2))
+        img *= field_[..., None]
+        # Defocus grows away from the 30 mm focus; motion blur along the image motion.
+        sigma = 0.35 + 0.035 * abs(depth - 30.0)
+        img = cv2.GaussianBlur(img, (0, 0), sigma)
+        L = 0.25 * float(image_velocity_px)  # exposure: a quarter of the frame interval
+        if L > 0.8:
+            k = int(np.ceil(L)) | 1
+            ker = np.zeros((k, k), np.float32)
+            c = k // 2
+            d = np.asarray(blur_dir, float)
+            d = d / (np.linalg.norm(d) + 1e-12)
+            p0 = (c - d * L / 2, c + d * L / 2)
+            cv2.line(ker, (int(round(p0[0][0] * 16)), int(round(p0[0][1] * 16))),
+                     (int(round(p0[1][0] * 16)), int(round(p0[1][1] * 16))), 1.0, 1, cv2.LINE_AA, shift=4)
+            if ker.sum() > 0:
+                img = cv2.filter2D(img, -1, ker / ker.sum())
+        # Sensor noise: read noise plus shot noise.
+        noise = rng.standard_normal(img.shape).astype(np.float32)
+        img += noise * np.sqrt(cfg.noise_dn**2 + 0.02 * np.maximum(img, 0))
+        return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+
+    def _draw_trocar(self, img, R, t):
+        import cv2
+
+        a = np.linspace(0, 2 * np.pi, 72, endpoint=False)
+        ring = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], 1)
+        bottom = ring * HUB_RADIUS_MM
+        top = bottom + [0, 0, HUB_HEIGHT_MM]
+        ub, zb = self._project_ss(bottom, R, t)
+        ut, zt = self._project_ss(top, R, t)
+        if np.any(zb <= 0.5) or np.any(zt <= 0.5):
+            return
+        pts = np.concatenate([ub, ut])
+        hull = cv2.convexHull(np.round(pts * 16).astype(np.int32))
+        cv2.fillPoly(img, [hull], (38, 62, 92), cv2.LINE_AA, shift=4)
+        flange = np.round(ut * 16).astype(np.int32)
+        cv2.fillPoly(img, [flange], (70, 110, 150), cv2.LINE_AA, shift=4)
+        inner = (ring * (HUB_RADIUS_MM * 0.85)) + [0, 0, HUB_HEIGHT_MM]
+        ui, _ = self._project_ss(inner, R, t)
+        cv2.fillPoly(img, [np.round(ui * 16).astype(np.int32)], (52, 86, 120), cv2.LINE_AA, shift=4)
+        lumen = ring * LUMEN_RADIUS_MM + [0, 0, HUB_HEIGHT_MM]
+        ul, _ = self._project_ss(lumen, R, t)
+        cv2.fillPoly(img, [np.round(ul * 16).astype(np.int32)], (14, 18, 24), cv2.LINE_AA, shift=4)
+
+    def _draw_occluder(self, img, R, t, progress, angle):
+        """A 4 mm wide instrument shaft 3 mm above the sclera sweeping across the markers."""
+        import cv2
+
+        c, s_ = np.cos(angle), np.sin(angle)
+        along = np.array([c, s_, 0.0])
+        across = np.array([-s_, c, 0.0])
+        y = -12.0 + 24.0 * progress
+        centre = across * y + [0, 0, 3.0]
+        half_w, half_l = 2.0, 14.0
+        corners = np.array([centre - along * half_l - across * half_w, centre + along * half_l - across * half_w,
+                            centre + along * half_l + across * half_w, centre - along * half_l + across * half_w])
+        uv, z = self._project_ss(corners, R, t)
+        if np.any(z <= 0.5):
+            return
+        cv2.fillPoly(img, [np.round(uv * 16).astype(np.int32)], (120, 124, 128), cv2.LINE_AA, shift=4)
+        mid = np.array([centre - along * half_l, centre + along * half_l])
+        um, _ = self._project_ss(mid, R, t)
+        cv2.line(img, tuple(np.round(um[0] * 16).astype(int)), tuple(np.round(um[1] * 16).astype(int)), (190, 195, 200),
+                 max(1, int(0.15 * np.linalg.norm(uv[0] - uv[3]))), cv2.LINE_AA, shift=4)
+
+
+# ---------------------------------------------------------------------------------------------
+def random_rotation(rng) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.random(random_state=np.random.RandomState(int(rng.integers(2**31)))).as_matrix()
+
+
+def _write_csv(path: Path, header, rows):
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+
+
+def _f(v):
+    return "nan" if not np.isfinite(v) else f"{v:.6f}"
+
+
+def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
+    """Render a sequence into ``out`` and write all the side files; returns a summary dict."""
+    from tqdm import tqdm
+
+    from ..io.writers import ImageWriter
+
+    out = Path(out)
+    if cfg.frames < 1:
+        raise TrocarposeError(f"--frames must be at least 1, got {cfg.frames}")
+    if cfg.fps <= 0:
+        raise TrocarposeError(f"--fps must be positive, got {cfg.fps}")
+    frames_dir = out / "frames"
+    if frames_dir.exists() and any(frames_dir.iterdir()):
+        for p in frames_dir.glob("*.png"):
+            p.unlink()
+    rng = np.random.default_rng(cfg.seed)
+    cam = cfg.camera()
+    texture = make_texture(cfg, rng)
+    duration = cfg.frames / cfg.fps
+    motion = Motion(cfg.motion, duration, rng)
+    renderer = Renderer(cfg, texture)
+    save_camera(cam, out / "camera.json")
+    save_layout(cfg.layout, out / "layout.json")
+
+    writer = ImageWriter(frames_dir)
+    gt_rows, visible = [], []
+    render_rng = np.random.default_rng(cfg.seed + 1)
+    for i in tqdm(range(cfg.frames), desc="simulate", unit="frame", disable=not progress):
+        ts = i / cfg.fps
+        R, t = motion.pose(ts)
+        # Image motion of the trocar over one frame (for motion blur): project at t ± half a frame.
+        _, t2 = motion.pose(ts + 0.5 / cfg.fps)
+        _, t1 = motion.pose(ts - 0.5 / cfg.fps)
+        d = cam.project(t2[None])[0] - cam.project(t1[None])[0]
+        img = renderer.render(R, t, ts, motion, render_rng, float(np.linalg.norm(d)), d)
+        writer.write(img)
+        gt_rows.append([i, f"{ts:.6f}", _f(t[0]), _f(t[1]), _f(t[2])])
+        vis = []
+        for m in cfg.layout.markers:
+            c = m.corners_trocar() @ R.T + t
+            uv = cam.project(c)
+            if np.all(c[:, 2] > 0) and np.all((uv >= 0) & (uv <= [cfg.width - 1, cfg.height - 1])):
+                vis.append(m.id)
+        visible.append(vis)
+    _write_csv(out / "ground_truth.csv", ["frame", "timestamp_s", "x_mm", "y_mm", "z_mm"], gt_rows)
+
+    # EM tracker: the trocar sensor seen from the instrument's EM sensor, i.e. a frame rigidly
+    # attached to the camera, so T_tracker_from_camera is constant.
+    T = np.eye(4)
+    T[:3, :3] = random_rotation(rng)
+    T[:3, 3] = rng.uniform(-150, 150, 3)
+    offset = float(rng.uniform(2.0, 6.0))  # EM clock = camera clock + offset
+    sigma = cfg.em_noise_rms_mm / np.sqrt(3.0)
+    t_cam = np.arange(-0.25, duration + 0.25, 1.0 / cfg.em_rate_hz)
+    em_rows = []
+    for tc in t_cam:
+        R, t = motion.pose(float(tc))
+        p = T[:3, :3] @ t + T[:3, 3] + rng.normal(0, sigma, 3)
+        if rng.random() < 0.01:
+            p = np.full(3, np.nan)  # sensor dropout
+        em_rows.append([f"{tc + offset:.6f}", _f(p[0]), _f(p[1]), _f(p[2])])
+    _write_csv(out / "em_tracker.csv", ["timestamp_s", "x_mm", "y_mm", "z_mm"], em_rows)
+
+    # Fiducials: 9 points in the camera's working volume, repeated noisy measurements in both
+    # frames, ~10 % gross outliers (a slipped pointer, a misdetected marker).
+    F = np.column_stack([rng.uniform(-12, 12, cfg.n_fiducials), rng.uniform(-9, 9, cfg.n_fiducials), rng.uniform(22, 45, cfg.n_fiducials)])
+    cam_rows, trk_rows = [], []
+    for k, p in enumerate(F):
+        for rows, q, noise in ((cam_rows, p, np.array([0.08, 0.08, 0.2])), (trk_rows, T[:3, :3] @ p + T[:3, 3], np.full(3, 0.15))):
+            n_out = rng.binomial(cfg.fiducial_rows, cfg.outlier_fraction)
+            n_out = min(n_out, (cfg.fiducial_rows - 1) // 2)
+            for j in range(cfg.fiducial_rows):
+                x = q + rng.normal(0, 1, 3) * noise
+                if j < n_out:
+                    v = rng.normal(size=3)
+                    x = x + v / np.linalg.norm(v) * rng.uniform(3, 15)
+                rows.append([k, _f(x[0]), _f(x[1]), _f(x[2])])
+    order_c = rng.permutation(len(cam_rows))
+    order_t = rng.permutation(len(trk_rows))
+    _write_csv(out / "fiducials_camera.csv", ["id", "x_mm", "y_mm", "z_mm"], [cam_rows[i] for i in order_c])
+    _write_csv(out / "fiducials_tracker.csv", ["id", "x_mm", "y_mm", "z_mm"], [trk_rows[i] for i in order_t])
+    (out / "T_tracker_from_camera.json").write_text(json.dumps({"T": T.tolist(), "clock_offset_s": offset}, indent=2) + "\n")
+    ids = cfg.layout.ids
+    return {
+        "frames": cfg.frames,
+        "both_visible": int(sum(all(i in v for i in ids) for v in visible)),
+        "one_visible": int(sum(0 < len(v) < len(ids) for v in visible)),
+        "none_visible": int(sum(len(v) == 0 for v in visible)),
+        "occluded_frames": int(sum(motion.occluder(i / cfg.fps) is not None for i in range(cfg.frames))),
+        "em_clock_offset_s": offset,
+    }

@@ -1,0 +1,175 @@
+"""Marker-based trocar tracking over a frame stream: detect -> joint PnP -> Kalman filter."""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Camera
+from ..errors import TrocarposeError
+from ..io.frames import Frame, FrameSource
+from .detect import ArucoMarkerDetector, MarkerDetection
+from .kalman import STATUS_LOST, STATUS_MEASURED, STATUS_PREDICTED, ConstantVelocityKalman
+from .layout import MarkerLayout
+from .pose import MarkerPoseEstimator, TrocarMeasurement
+
+TRACK_COLUMNS = ["frame", "timestamp_s", "x_mm", "y_mm", "z_mm", "markers_used", "status"]
+DIAGNOSTIC_COLUMNS = ["axis_x", "axis_y", "axis_z", "reproj_px", "sigma_mm", "raw_x_mm", "raw_y_mm", "raw_z_mm", "note"]
+
+
+@dataclass
+class TrackRow:
+    """One output row.  position_mm: filtered (or raw with filtering off) position, None when
+    lost; measurement: this frame's PnP result, if any; note: why there was no measurement."""
+
+    frame: int
+    timestamp_s: float
+    position_mm: np.ndarray | None
+    status: str
+    markers_used: list[int] = field(default_factory=list)
+    measurement: TrocarMeasurement | None = None
+    detections: list[MarkerDetection] = field(default_factory=list)
+    note: str = ""
+
+
+class MarkerTrocarTracker:
+    """Per-frame trocar localisation from ArUco markers with temporal filtering.
+
+    filter: run the constant-velocity Kalman filter (positions are then filtered, frames
+    without markers are predicted for up to ``max_predict`` frames); without it each row is the
+    raw measurement and frames without one are ``lost``.  Predictions stop (``lost``) after
+    ``max_predict`` frames or once their 1-σ radius exceeds ``max_predict_sigma_mm``.
+    """
+
+    def __init__(
+        self,
+        layout: MarkerLayout,
+        camera: Camera,
+        method: str = "joint",
+        dictionary: str | None = None,
+        filter: bool = True,
+        max_predict: int = 15,
+        accel_sigma: float = 50.0,
+        max_predict_sigma_mm: float = 2.0,
+    ):
+        self.layout, self.camera = layout, camera
+        self.detector = ArucoMarkerDetector(dictionary or layout.dictionary)
+        self.estimator = MarkerPoseEstimator(layout, camera, method=method)
+        self.kf = ConstantVelocityKalman(accel_sigma=accel_sigma, max_predict=max_predict, max_predict_sigma_mm=max_predict_sigma_mm) if filter else None
+        self.prior_R: np.ndarray | None = None
+        self.misses = 0
+        self.max_predict = max_predict
+        self.seen_ids: dict[int, int] = {}
+        self.unreadable = 0
+
+    def process(self, frame: Frame) -> TrackRow:
+        meas, dets, note = None, [], ""
+        if frame.image is None:
+            note = frame.error or "no image"
+            self.unreadable += 1
+        else:
+            self.camera.check_image(frame.image, frame.name)
+            dets = self.detector.detect(frame.image)
+            for d in dets:
+                self.seen_ids[d.id] = self.seen_ids.get(d.id, 0) + 1
+            if not any(self.layout.get(d.id) for d in dets):
+                note = "no layout marker visible"
+            else:
+                prior_p = self.kf.predicted_position(frame.timestamp_s) if self.kf is not None else None
+                meas = self.estimator.estimate(dets, self.prior_R, prior_p)
+                if meas is None:
+                    note = "marker fit rejected"
+        if self.kf is None:
+            if meas is None:
+                return TrackRow(frame.index, frame.timestamp_s, None, STATUS_LOST, [], None, dets, note)
+            self.prior_R = meas.R
+            return TrackRow(frame.index, frame.timestamp_s, meas.position_mm.copy(), STATUS_MEASURED, meas.markers_used, meas, dets, note)
+        out = self.kf.step(frame.timestamp_s, None if meas is None else meas.position_mm, None if meas is None else meas.cov_mm)
+        if out.status == STATUS_MEASURED:
+            self.prior_R = meas.R
+            used = meas.markers_used
+        else:
+            used = []
+            if out.rejected:
+                note = "measurement gated out"
+        if out.status == STATUS_LOST:
+            self.prior_R = None
+        return TrackRow(frame.index, frame.timestamp_s, out.position_mm, out.status, used, meas, dets, note)
+
+
+def track_source(source: FrameSource, tracker: MarkerTrocarTracker, progress: bool = True, overlay=None) -> list[TrackRow]:
+    """Run the tracker over a source; ``overlay``: an ImageWriter/VideoWriter for annotated frames."""
+    from tqdm import tqdm
+
+    rows = []
+    for frame in tqdm(source, total=source.length, desc="markers track", unit="frame", disable=not progress):
+        row = tracker.process(frame)
+        rows.append(row)
+        if overlay is not None:
+            overlay.write(draw_overlay(frame, row, tracker))
+    if not rows:
+        raise TrocarposeError(f"{source.spec}: no frames")
+    return rows
+
+
+def draw_overlay(frame: Frame, row: TrackRow, tracker: MarkerTrocarTracker) -> np.ndarray:
+    """The frame with detected markers, the trocar position/axis and the status drawn on it."""
+    import cv2
+
+    cam = tracker.camera
+    if frame.image is None:
+        img = np.zeros((cam.height, cam.width, 3), np.uint8)
+    else:
+        img = frame.image.copy()
+    if row.detections:
+        cv2.aruco.drawDetectedMarkers(img, [d.corners.reshape(1, 4, 2).astype(np.float32) for d in row.detections],
+                                      np.array([[d.id] for d in row.detections], dtype=np.int32))
+    colour = {STATUS_MEASURED: (0, 200, 0), STATUS_PREDICTED: (0, 200, 255), STATUS_LOST: (0, 0, 255)}[row.status]
+    if row.position_mm is not None and row.position_mm[2] > 0:
+        uv = cam.project(row.position_mm[None])[0]
+        cv2.circle(img, (int(round(uv[0])), int(round(uv[1]))), 6, colour, 2, cv2.LINE_AA)
+        if row.measurement is not None:
+            tip = row.measurement.position_mm + 3.0 * row.measurement.axis
+            if tip[2] > 0:
+                uv2 = cam.project(tip[None])[0]
+                cv2.line(img, (int(round(uv[0])), int(round(uv[1]))), (int(round(uv2[0])), int(round(uv2[1]))), (255, 120, 0), 2, cv2.LINE_AA)
+    label = f"{row.frame} {row.status}"
+    if row.position_mm is not None:
+        label += " ({:.2f}, {:.2f}, {:.2f}) mm".format(*row.position_mm)
+    cv2.putText(img, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1, cv2.LINE_AA)
+    return img
+
+
+def _f(v) -> str:
+    return f"{v:.6f}" if v is not None and np.isfinite(v) else ""
+
+
+def write_track_csv(rows: list[TrackRow], path: str | Path, diagnostics: bool = False) -> None:
+    """``frame,timestamp_s,x_mm,y_mm,z_mm,markers_used,status`` (lost rows: empty x/y/z);
+    ``diagnostics`` appends axis, reprojection error, σ, the raw measurement and a note."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(TRACK_COLUMNS + (DIAGNOSTIC_COLUMNS if diagnostics else []))
+        for r in rows:
+            p = r.position_mm if r.position_mm is not None else [None] * 3
+            line = [r.frame, _f(r.timestamp_s), _f(p[0]), _f(p[1]), _f(p[2]), ";".join(str(i) for i in r.markers_used), r.status]
+            if diagnostics:
+                m = r.measurement
+                if m is not None:
+                    line += [_f(m.axis[0]), _f(m.axis[1]), _f(m.axis[2]), _f(m.reproj_px), _f(m.sigma_mm),
+                             _f(m.position_mm[0]), _f(m.position_mm[1]), _f(m.position_mm[2])]
+                else:
+                    line += [""] * 8
+                line.append(r.note)
+            w.writerow(line)
+
+
+def summarize(rows: list[TrackRow]) -> dict:
+    counts = {s: sum(r.status == s for r in rows) for s in (STATUS_MEASURED, STATUS_PREDICTED, STATUS_LOST)}
+    single = sum(r.status == STATUS_MEASURED and len(r.markers_used) == 1 for r in rows)
+    return {"frames": len(rows), **counts, "single_marker": single}

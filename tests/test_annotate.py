@@ -1,0 +1,238 @@
+"""Real-data annotation (Algorithm 1) end to end on synthetic captures with known trocar poses.
+
+Two capture sessions (board + standing trocar, distorted camera): the first is calibrated with
+``trocarpose calibrate``, both are annotated with ``trocarpose annotate`` from 6 keypoints
+"clicked" with ±1 px noise in each session's reference image, merged into one BOP dataset.
+"""
+
+import json
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from trocarpose.annotate.algorithm1 import Session, annotate, load_sessions_json
+from trocarpose.annotate.board import parse_board
+from trocarpose.annotate.pnp import parse_points, pnp_from_points
+from trocarpose.annotate.synthetic import make_capture
+from trocarpose.camera import load_camera
+from trocarpose.cli import main
+from trocarpose.datasets import load_bop, load_coco
+from trocarpose.errors import TrocarposeError
+from trocarpose.geometry import axis_error_deg, rvec_to_R
+from trocarpose.render import Renderer, RenderObject
+from trocarpose.trocar import make_trocar_mesh, trocar_keypoints
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.getbasetemp() / "annotate_capture"
+    if not (root / "truth.json").exists():
+        make_capture(root)
+    truth_a = json.loads((root / "truth.json").read_text())
+    work = tmp_path_factory.mktemp("annotate")
+    # Session A: the shared capture plus a photo without the board (must be left out).
+    sess_a = work / "session_a"
+    sess_a.mkdir()
+    for name in truth_a["images"]:
+        os.symlink(root / "images" / name, sess_a / name)
+    cv2.imwrite(str(sess_a / "zz_no_board.png"), np.full((480, 640, 3), (90, 110, 100), np.uint8))
+    # Session B: the trocar placed elsewhere, another reference.
+    cap_b = work / "capture_b"
+    truth_b = make_capture(cap_b, n_views=6, seed=2, reference_index=2, trocar_xy_mm=(6.0, 11.0),
+                           trocar_tilt_deg=25.0, trocar_azimuth_deg=200.0)
+    cam = work / "cam.yaml"
+    assert main(["calibrate", str(root / "images"), "--board", truth_a["board"], "--out", str(cam), "--no-progress"]) == 0
+    out = work / "bop"
+    argv = ["annotate", str(sess_a), "--camera", str(cam), "--board", truth_a["board"],
+            "--reference", truth_a["reference"], "--correspondences", str(root / "points.json"),
+            "--session", f"{cap_b / 'images'}:{truth_b['reference']}:{cap_b / 'points.json'}",
+            "--out", str(out), "--no-progress"]
+    rc = main(argv)
+    return {"rc": rc, "out": out, "cam": cam, "truth": [truth_a, truth_b], "argv": argv, "root": root,
+            "sess_a": sess_a, "cap_b": cap_b, "work": work}
+
+
+def test_every_frame_within_half_a_millimetre_and_a_degree(run):
+    assert run["rc"] == 0
+    ds = load_bop(run["out"])
+    report = json.loads((run["out"] / "annotation_report.json").read_text())
+    assert ds.scene_ids == [0, 1] and len(ds) == 20 + 6
+    dt, da = [], []
+    for sample in ds:
+        sess = report["sessions"][sample.scene_id]
+        name = next(f["image"] for f in sess["images"] if f["im_id"] == sample.im_id)
+        T = np.array(run["truth"][sample.scene_id]["images"][name]["T_cam_trocar"])
+        (inst,) = sample.instances
+        dt.append(np.linalg.norm(inst.t - T[:3, 3]))
+        da.append(float(axis_error_deg(T[:3, :3], inst.R)))
+    print(f"annotation: translation error max {max(dt):.3f} mm mean {np.mean(dt):.3f}; "
+          f"axis error max {max(da):.3f} deg mean {np.mean(da):.3f}")
+    assert max(dt) < 0.5 and max(da) < 1.0
+
+
+def test_report_lists_images_left_out(run, capsys):
+    report = json.loads((run["out"] / "annotation_report.json").read_text())
+    assert report["n_images"] == 21 + 6 and report["n_annotated"] == 26
+    (left,) = report["left_out"]
+    assert left["image"].endswith("zz_no_board.png") and "board not found" in left["reason"]
+    a = report["sessions"][0]
+    assert a["reference"] == "view_07.png" and len(a["pnp"]["residuals_px"]) == 6 and a["pnp"]["rms_px"] < 1.5
+    assert report["undistorted"] is True
+    assert (run["out"] / "qa" / "000000_zz_no_board.jpg").is_file()
+    assert len(list((run["out"] / "qa").glob("*.jpg"))) == 27
+
+
+def test_dataset_is_undistorted_and_masks_cover_the_trocar(run):
+    ds = load_bop(run["out"])
+    cam = load_camera(run["cam"])
+    assert np.allclose(ds.camera.K, cam.K) and np.all(ds.camera.dist == 0)
+    sample = next(s for s in ds if s.scene_id == 0 and s.im_id == 3)
+    original = cv2.imread(str(run["sess_a"] / "view_03.png"))
+    assert np.array_equal(sample.load_rgb(bgr=True), cam.undistort_image(original))
+    # The mask agrees with the true trocar silhouette (rendered at the true pose).
+    T = np.array(run["truth"][0]["images"]["view_03.png"]["T_cam_trocar"])
+    r = Renderer(640, 480)
+    try:
+        r.add_mesh("t", make_trocar_mesh())
+        inst, _ = r.render_masks(cam.K, [RenderObject("t", T[:3, :3], T[:3, 3])], 640, 480)
+    finally:
+        r.release()
+    m = sample.load_mask(0, visible=True)
+    iou = (m & (inst == 1)).sum() / (m | (inst == 1)).sum()
+    assert iou > 0.8
+    # and the bronze pixels of the image lie inside it
+    rgb = sample.load_rgb().astype(int)
+    bronze = (rgb[..., 0] - rgb[..., 2]) > 30
+    assert bronze[m].mean() > 0.9
+    assert bronze[~cv2.dilate(m.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)].sum() < 20
+
+
+def test_coco_labels_and_models(run):
+    coco = load_coco(run["out"] / "train" / "coco.json")
+    assert len(coco) == 26
+    info = json.loads((run["out"] / "models" / "models_info.json").read_text())
+    assert "symmetries_continuous" in info["1"]
+    assert (run["out"] / "models" / "obj_000001.ply").is_file()
+
+
+def test_board_reprojection_threshold_leaves_frames_out(run, tmp_path):
+    truth = run["truth"][0]
+    sub = tmp_path / "sub"
+    sub.mkdir()
+    for name in ("view_00.png", "view_05.png", "view_07.png", "view_09.png", "view_11.png"):
+        os.symlink(run["root"] / "images" / name, sub / name)
+    report = json.loads((run["out"] / "annotation_report.json").read_text())
+    errs = {f["image"]: f["board_reproj_px"] for f in report["sessions"][0]["images"] if f["image"] in os.listdir(sub)}
+    thr = float(np.median(list(errs.values())))
+    thr = max(thr, errs["view_07.png"] + 1e-3)  # the reference itself must pass
+    rep = annotate([Session(sub, "view_07.png", run["root"] / "points.json")], load_camera(run["cam"]),
+                   parse_board(truth["board"]), tmp_path / "bop", max_reproj_px=thr, progress=False)
+    left = {f.image: f.reason for f in rep.sessions[0].left_out}
+    assert left == {n: left[n] for n, e in errs.items() if e > thr} and left
+    assert all("reprojection error" in r for r in left.values())
+    assert len(load_bop(tmp_path / "bop")) == 5 - len(left)
+
+
+def test_pnp_recovers_an_exact_pose():
+    kp = trocar_keypoints()
+    names = ["top_outer_0deg", "top_outer_90deg", "top_outer_180deg", "top_outer_270deg",
+             "base_outer_0deg", "base_outer_90deg"]
+    xyz = np.array([kp[n] for n in names])
+    R = rvec_to_R(np.array([2.6, 0.3, -0.2]))
+    t = np.array([1.0, -2.0, 25.0])
+    K = np.array([[1000.0, 0, 320], [0, 1000, 240], [0, 0, 1]])
+    uvw = (xyz @ R.T + t) @ K.T
+    pose = pnp_from_points(xyz, uvw[:, :2] / uvw[:, 2:], K)
+    assert np.abs(pose.R - R).max() < 1e-6 and np.abs(pose.t - t).max() < 1e-6 and pose.rms_px < 1e-6
+
+
+@pytest.mark.parametrize("data, match", [
+    ({"points": [{"name": "nope", "uv": [1, 2]}] * 1}, "unknown keypoint 'nope'"),
+    ({"points": [{"name": n, "uv": [1, 2]} for n in ("top_outer_0deg", "top_outer_90deg", "top_center")]}, "at least 4"),
+    ({"points": [{"name": "top_outer_0deg", "uv": [1, "x"]}]}, "uv must be 2 finite numbers"),
+    ({"points": [{"name": "top_outer_0deg", "uv": [1, 2]}, {"name": "top_outer_0deg", "uv": [1, 2]}]}, "twice"),
+    ({"pts": []}, '"points"'),
+])
+def test_bad_points_files(data, match):
+    with pytest.raises(TrocarposeError, match=match):
+        parse_points(data, trocar_keypoints(), "P.json")
+
+
+def _err(capsys):
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    return err
+
+
+def test_cli_errors_are_one_line(run, tmp_path, capsys):
+    argv = run["argv"]
+    # An existing annotation is not overwritten silently.
+    assert main(argv) == 2 and "--overwrite" in _err(capsys)
+    base = ["annotate", str(run["sess_a"]), "--camera", str(run["cam"]), "--out", str(tmp_path / "o"), "--no-progress"]
+    pts = str(run["root"] / "points.json")
+    assert main(base + ["--board", "checkerboard:7x5:2", "--reference", "view_07.png", "--correspondences", pts]) == 2
+    assert "checkerboard" in _err(capsys)
+    board = ["--board", run["truth"][0]["board"]]
+    assert main(base + board + ["--reference", "missing.png", "--correspondences", pts]) == 2
+    assert "reference image not found" in _err(capsys)
+    assert main(base + board + ["--reference", "view_07.png"]) == 2
+    assert "--correspondences" in _err(capsys)
+    assert main(["annotate", "--camera", str(run["cam"]), "--out", str(tmp_path / "o"), *board,
+                 "--session", "only:two"]) == 2
+    assert "IMAGES_DIR:REFERENCE:POINTS.json" in _err(capsys)
+    # A reference whose board is not found cannot anchor the session.
+    assert main(base + board + ["--reference", "zz_no_board.png", "--correspondences", pts]) == 2
+    assert "board not found" in _err(capsys)
+    assert not (tmp_path / "o" / "train").exists()
+
+
+def test_gui_without_highgui_explains_what_to_install(run, tmp_path, capsys):
+    try:
+        cv2.namedWindow("probe")
+        cv2.destroyWindow("probe")
+        pytest.skip("this OpenCV has window support")
+    except cv2.error:
+        pass
+    argv = ["annotate", str(run["sess_a"]), "--camera", str(run["cam"]), "--board", run["truth"][0]["board"],
+            "--reference", "view_07.png", "--correspondences", str(tmp_path / "new.json"), "--gui",
+            "--out", str(tmp_path / "o")]
+    assert main(argv) == 2
+    err = _err(capsys)
+    assert "opencv-python" in err and "headless" in err
+
+
+def test_sessions_json(tmp_path):
+    (tmp_path / "s.json").write_text(json.dumps({"sessions": [
+        {"images": "a", "reference": "r.png", "points": "p.json"},
+        {"images": "/abs/b", "reference": "x.png", "points": "q.json", "camera": "cam.yaml"}]}))
+    a, b = load_sessions_json(tmp_path / "s.json")
+    assert a.images_dir == tmp_path / "a" and a.points == tmp_path / "p.json" and a.camera is None
+    assert str(b.images_dir) == "/abs/b" and b.camera == tmp_path / "cam.yaml"
+    (tmp_path / "bad.json").write_text("[{}]")
+    with pytest.raises(TrocarposeError, match="session 0 needs"):
+        load_sessions_json(tmp_path / "bad.json")
+
+
+def test_custom_cad_model_with_keypoints_file(run, tmp_path, capsys):
+    sub = tmp_path / "sub"
+    sub.mkdir()
+    for name in ("view_06.png", "view_07.png", "view_08.png"):
+        os.symlink(run["root"] / "images" / name, sub / name)
+    cad = tmp_path / "my_trocar.stl"
+    make_trocar_mesh().export(cad)
+    kp = tmp_path / "kp.json"
+    kp.write_text(json.dumps({k: v.tolist() for k, v in trocar_keypoints().items()}))
+    argv = ["annotate", str(sub), "--camera", str(run["cam"]), "--board", run["truth"][0]["board"],
+            "--reference", "view_07.png", "--correspondences", str(run["root"] / "points.json"),
+            "--model", str(cad), "--out", str(tmp_path / "bop"), "--no-progress"]
+    # Without --keypoints a custom model has no named keypoints: the names are refused, clearly.
+    assert main(argv) == 2 and "unknown keypoint" in _err(capsys)
+    assert main(argv + ["--keypoints", str(kp)]) == 0
+    ds = load_bop(tmp_path / "bop")
+    assert len(ds) == 3
+    for s, name in zip(ds, ("view_06.png", "view_07.png", "view_08.png")):
+        T = np.array(run["truth"][0]["images"][name]["T_cam_trocar"])
+        assert np.linalg.norm(s.instances[0].t - T[:3, 3]) < 0.5
+        assert axis_error_deg(T[:3, :3], s.instances[0].R) < 1.0

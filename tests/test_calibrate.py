@@ -1,0 +1,140 @@
+"""Camera calibration (trocarpose calibrate) on synthetic board captures with a known camera.
+
+The capture (shared with test_board / test_annotate through the session's base temp folder) is a
+board warped into each image with its exact homography, a rendered trocar on it and lens
+distortion applied with the OpenCV model (trocarpose.annotate.synthetic).
+"""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from trocarpose.annotate.board import parse_board
+from trocarpose.annotate.calibrate import MIN_VIEWS, calibrate_camera
+from trocarpose.annotate.synthetic import SyntheticScene, make_capture, view_around
+from trocarpose.camera import Camera, load_camera
+from trocarpose.cli import main
+from trocarpose.errors import TrocarposeError
+
+
+def shared_capture(tmp_path_factory):
+    root = tmp_path_factory.getbasetemp() / "annotate_capture"
+    if not (root / "truth.json").exists():
+        make_capture(root)
+    return root, json.loads((root / "truth.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    return shared_capture(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def observations(capture):
+    root, truth = capture
+    board = parse_board(truth["board"])
+    obs = {}
+    for name in sorted(truth["images"]):
+        obs[name] = board.detect(cv2.imread(str(root / "images" / name)))
+    return obs
+
+
+def test_cli_calibration_recovers_intrinsics(capture, tmp_path, capsys):
+    root, truth = capture
+    K = np.array(truth["camera"]["K"])
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((480, 640, 3), 128, np.uint8))
+    out, report = tmp_path / "cam.yaml", tmp_path / "calib.json"
+    rc = main(["calibrate", str(root / "images"), str(blank), "--board", truth["board"], "--out", str(out),
+               "--report", str(report), "--no-progress"])
+    printed = capsys.readouterr().out
+    assert rc == 0
+    cam = load_camera(out)  # the OpenCV YAML form trocarpose.camera reads
+    assert out.read_text().startswith("%YAML")
+    assert (cam.width, cam.height) == (640, 480)
+    fx_err, fy_err = abs(cam.fx / K[0, 0] - 1), abs(cam.fy / K[1, 1] - 1)
+    print(f"fx error {100 * fx_err:.3f} %, fy error {100 * fy_err:.3f} %")
+    assert fx_err < 0.01 and fy_err < 0.01
+    assert abs(cam.cx - K[0, 2]) < 3 and abs(cam.cy - K[1, 2]) < 3
+    # k1..k3 trade off against each other; what matters is the pixel mapping where boards were seen.
+    grid = np.stack(np.meshgrid(np.linspace(170, 470, 7), np.linspace(120, 360, 5)), -1).reshape(-1, 1, 2)
+    und_true = cv2.undistortPoints(grid, K, np.array(truth["camera"]["dist"]), P=K)
+    und_est = cv2.undistortPoints(grid, cam.K, cam.dist, P=cam.K)
+    assert np.abs(und_true - und_est).max() < 1.0
+    # The printed summary: RMS, standard deviations, per-view errors, skipped images.
+    assert "RMS reprojection error" in printed and "±" in printed
+    assert printed.count("view_") >= 20
+    assert "blank.png: board not found" in printed
+    rep = json.loads(report.read_text())
+    assert len(rep["per_view_px"]) == 20 and rep["rms_px"] < 1.0
+    assert set(rep["std"]) >= {"fx", "fy", "cx", "cy", "k1"}
+    assert list(rep["skipped"].values()) == ["board not found"]
+
+
+def test_flags_fix_aspect_and_zero_distortion(observations):
+    size = (640, 480)
+    res = calibrate_camera(observations, size, fix_aspect=True)
+    assert res.camera.fx == pytest.approx(res.camera.fy, rel=1e-12)
+    res = calibrate_camera(observations, size, zero_distortion=True)
+    assert np.all(res.camera.dist == 0)
+    assert res.rms_px > 0
+
+
+def test_views_too_alike_warns_and_suggests_fix_aspect(capture):
+    root, truth = capture
+    cam = Camera(**{k: truth["camera"][k] for k in ("K", "dist", "width", "height")})
+    board = parse_board(truth["board"])
+    scene = SyntheticScene(cam, board, board_px_per_mm=40)
+    obs = {}
+    for i, d in enumerate((45.0, 50.0, 55.0, 60.0, 65.0)):  # every board tilted the same way
+        img, _ = scene.render(view_around(np.array([8.5, 8.5, 0.0]), d, 4.0, 90.0, 0.0), i)
+        obs[f"v{i}"] = board.detect(img)
+    res = calibrate_camera(obs, (640, 480))
+    text = " ".join(res.warnings)
+    assert "too alike" in text and "--fix-aspect" in text
+    assert res.normal_spread_deg < 15
+
+
+def test_too_few_views_is_a_clear_error(observations, tmp_path, capsys, capture):
+    two = dict(list(observations.items())[:2])
+    two["blank"] = None
+    with pytest.raises(TrocarposeError, match=f"at least {MIN_VIEWS} views"):
+        calibrate_camera(two, (640, 480))
+    root, truth = capture
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.zeros((480, 640), np.uint8))
+    rc = main(["calibrate", str(blank), str(root / "images" / "view_00.png"), "--board", truth["board"],
+               "--out", str(tmp_path / "c.yaml"), "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "at least" in err and "board not found" in err
+    assert not (tmp_path / "c.yaml").exists()
+
+
+def test_malformed_board_spec_is_one_line(tmp_path, capsys, capture):
+    root, _ = capture
+    rc = main(["calibrate", str(root / "images"), "--board", "aruco-grid:8x8", "--out", str(tmp_path / "c.yaml")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "aruco-grid:8x8" in err
+
+
+@pytest.mark.parametrize("spec", ["charuco:6x5:3:2.2:DICT_4X4_50", "checkerboard:7x5:2.5"])
+def test_charuco_and_checkerboard_calibrate(spec):
+    cam = Camera(K=np.array([[1000.0, 0, 322.0], [0, 1002.0, 237.5], [0, 0, 1]]), width=640, height=480,
+                 dist=np.array([-0.08, 0.05, 0, 0, 0]))
+    board = parse_board(spec)
+    x0, y0, x1, y1 = board.extent_mm()
+    centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0])
+    scene = SyntheticScene(cam, board, board_px_per_mm=40, seed=5)
+    rng = np.random.default_rng(5)
+    obs = {}
+    for i in range(10):
+        T = view_around(centre + np.r_[rng.uniform(-2, 2, 2), 0], rng.uniform(40, 55), rng.uniform(15, 45),
+                        rng.uniform(0, 360), rng.uniform(-20, 20))
+        img, _ = scene.render(T, i)
+        obs[f"v{i}"] = board.detect(img)
+    assert sum(o is not None for o in obs.values()) >= 8
+    res = calibrate_camera(obs, (640, 480))
+    print(spec, f"fx error {100 * (res.camera.fx / 1000 - 1):.3f} %, fy error {100 * (res.camera.fy / 1002 - 1):.3f} %")
+    assert abs(res.camera.fx / 1000 - 1) < 0.01 and abs(res.camera.fy / 1002 - 1) < 0.01

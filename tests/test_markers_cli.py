@@ -1,0 +1,168 @@
+"""`trocarpose markers ...` end to end on a tiny simulated sequence, and its error paths."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from trocarpose.cli import main
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sim")
+    rc = main(["markers", "simulate", "--out", str(d), "--seed", "3", "--frames", "24", "--width", "320",
+               "--height", "240", "--no-progress"])
+    assert rc == 0
+    return d
+
+
+def _one_line_error(capsys, rc, *needles):
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert err.startswith("trocarpose markers: error:"), err
+    for n in needles:
+        assert n in err, err
+
+
+def test_simulate_writes_the_listed_files(sim):
+    for name in ("camera.json", "layout.json", "ground_truth.csv", "em_tracker.csv", "fiducials_camera.csv",
+                 "fiducials_tracker.csv", "T_tracker_from_camera.json"):
+        assert (sim / name).is_file(), name
+    assert len(list((sim / "frames").glob("*.png"))) == 24 and (sim / "frames" / "000000.png").exists()
+    with open(sim / "ground_truth.csv") as f:
+        assert next(csv.reader(f)) == ["frame", "timestamp_s", "x_mm", "y_mm", "z_mm"]
+    with open(sim / "em_tracker.csv") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == ["timestamp_s", "x_mm", "y_mm", "z_mm"]
+    t = np.array([float(r[0]) for r in rows[1:]])
+    np.testing.assert_allclose(np.diff(t), 1 / 40, atol=1e-5)
+    with open(sim / "fiducials_camera.csv") as f:
+        ids = [r[0] for r in list(csv.reader(f))[1:]]
+    assert len(set(ids)) == 9 and len(ids) > 9
+    cam = json.loads((sim / "camera.json").read_text())
+    assert set(cam) == {"K", "dist", "width", "height"} and cam["width"] == 320
+    assert np.asarray(json.loads((sim / "T_tracker_from_camera.json").read_text())["T"]).shape == (4, 4)
+
+
+def test_track_evaluate_register_board(sim, tmp_path, capsys):
+    est = tmp_path / "est.csv"
+    assert main(["markers", "track", str(sim / "frames"), "--camera", str(sim / "camera.json"), "--layout",
+                 str(sim / "layout.json"), "--out", str(est), "--no-progress"]) == 0
+    with open(est) as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == ["frame", "timestamp_s", "x_mm", "y_mm", "z_mm", "markers_used", "status"]
+    assert len(rows) == 25 and {r[6] for r in rows[1:]} <= {"measured", "predicted", "lost"}
+    assert any(r[5] == "2;3" for r in rows[1:])
+    rep = tmp_path / "report.json"
+    assert main(["markers", "evaluate", "--estimate", str(est), "--truth", str(sim / "ground_truth.csv"), "--out", str(rep)]) == 0
+    out = capsys.readouterr().out
+    assert "RMSE" in out and "euclidean" in out
+    r = json.loads(rep.read_text())
+    for k in ("n", "x", "y", "z", "euclidean", "within_1p4mm", "n_lost", "n_predicted"):
+        assert k in r
+    assert set(r["x"]) == {"mbe", "mad", "rmse"}
+    assert r["n"] + r["n_lost"] == 24 and r["euclidean"]["rmse"] < 0.5
+    assert (tmp_path / "report.png").exists()
+    T = tmp_path / "T.json"
+    assert main(["markers", "register", "--source", str(sim / "fiducials_camera.csv"), "--target",
+                 str(sim / "fiducials_tracker.csv"), "--out", str(T), "--truth", str(sim / "T_tracker_from_camera.json")]) == 0
+    d = json.loads(T.read_text())
+    assert {"T", "scale", "fre_mm", "inliers", "outliers"} <= set(d) and d["outliers"] > 0
+    assert d["vs_truth_mm"]["max"] < 0.5
+    # 0.8 s is too short to find the clock offset by correlation (tested on long series in
+    # test_markers_signals); give it, and check the paper's EM evaluation path end to end.
+    true_offset = json.loads((sim / "T_tracker_from_camera.json").read_text())["clock_offset_s"]
+    assert main(["markers", "evaluate", "--estimate", str(est), "--em", str(sim / "em_tracker.csv"), "--transform", str(T),
+                 "--offset", str(true_offset), "--out", str(tmp_path / "em.json"), "--no-plot"]) == 0
+    em = json.loads((tmp_path / "em.json").read_text())
+    assert em["clock_offset_s"] == true_offset and em["euclidean"]["rmse"] < 0.6 and em["n"] > 70
+    for out_name in ("board.pdf", "board.png"):
+        assert main(["markers", "board", "--layout", str(sim / "layout.json"), "--out", str(tmp_path / out_name), "--dpi", "300"]) == 0
+    from PIL import Image
+
+    with Image.open(tmp_path / "board.png") as im:
+        dpi = im.info["dpi"]
+        assert abs(dpi[0] - 300) < 1
+        width_mm = im.size[0] / dpi[0] * 25.4
+    # ±4 mm markers of 3 mm + 8 mm margins: 11 + 16 = 27 mm wide, printed at true scale
+    assert abs(width_mm - 27.0) < 0.2
+    assert (tmp_path / "board.pdf").read_bytes().startswith(b"%PDF")
+
+
+def test_single_marker_layout_and_unseen_ids(sim, tmp_path, capsys):
+    lay = json.loads((sim / "layout.json").read_text())
+    only2 = dict(lay, markers=[m for m in lay["markers"] if m["id"] == 2])
+    (tmp_path / "l2.json").write_text(json.dumps(only2))
+    assert main(["markers", "track", str(sim / "frames"), "--camera", str(sim / "camera.json"), "--layout",
+                 str(tmp_path / "l2.json"), "--out", str(tmp_path / "e2.csv"), "--no-progress"]) == 0
+    with open(tmp_path / "e2.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["markers_used"] for r in rows if r["status"] == "measured"} == {"2"}
+    never = dict(lay, markers=[{"id": 40, "size_mm": 3.0, "center_mm": [0, 0, 0]}])
+    (tmp_path / "l40.json").write_text(json.dumps(never))
+    capsys.readouterr()
+    assert main(["markers", "track", str(sim / "frames"), "--camera", str(sim / "camera.json"), "--layout",
+                 str(tmp_path / "l40.json"), "--out", str(tmp_path / "e40.csv"), "--no-progress"]) == 0
+    assert "marker(s) 40 never seen (detected ids: 2, 3)" in capsys.readouterr().err
+    with open(tmp_path / "e40.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert all(r["status"] == "lost" and r["x_mm"] == "" for r in rows)
+    assert main(["markers", "evaluate", "--estimate", str(tmp_path / "e40.csv"), "--truth", str(sim / "ground_truth.csv"),
+                 "--out", str(tmp_path / "r40.json")]) == 0
+    r = json.loads((tmp_path / "r40.json").read_text())
+    assert r["n"] == 0 and r["n_lost"] == 24 and r["euclidean"]["rmse"] is None
+
+
+def test_corrupt_frame_gets_a_row_and_a_warning(sim, tmp_path, capsys):
+    import shutil
+
+    frames = tmp_path / "frames"
+    shutil.copytree(sim / "frames", frames)
+    (frames / "000005.png").write_bytes(b"\x89PNG broken")
+    assert main(["markers", "track", str(frames), "--camera", str(sim / "camera.json"), "--layout",
+                 str(sim / "layout.json"), "--out", str(tmp_path / "e.csv"), "--no-progress", "--diagnostics"]) == 0
+    assert "frame 5: cannot read 000005.png" in capsys.readouterr().err
+    with open(tmp_path / "e.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 24 and rows[5]["status"] == "predicted" and rows[5]["note"] == "cannot read 000005.png"
+
+
+def test_error_paths_are_one_line(sim, tmp_path, capsys):
+    cam, lay, frames = str(sim / "camera.json"), str(sim / "layout.json"), str(sim / "frames")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    _one_line_error(capsys, main(["markers", "track", str(empty), "--camera", cam, "--layout", lay, "--out", str(tmp_path / "o.csv")]),
+                    "no images found")
+    _one_line_error(capsys, main(["markers", "track", frames, "--camera", cam, "--layout", str(tmp_path / "nope.json"),
+                                  "--out", str(tmp_path / "o.csv")]), "layout file not found")
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"markers": [{"id": 2, "size_mm": 3.0}]')
+    _one_line_error(capsys, main(["markers", "track", frames, "--camera", cam, "--layout", str(bad), "--out", "o.csv"]), "invalid JSON")
+    bad.write_text('{"markers": [{"id": 2, "size_mm": 3.0}]}')
+    _one_line_error(capsys, main(["markers", "track", frames, "--camera", cam, "--layout", str(bad), "--out", "o.csv"]),
+                    "marker 2", "center_mm")
+    small = tmp_path / "cam.json"
+    small.write_text(json.dumps({"K": [[200, 0, 100], [0, 200, 80], [0, 0, 1]], "dist": [], "width": 200, "height": 160}))
+    _one_line_error(capsys, main(["markers", "track", frames, "--camera", str(small), "--layout", lay, "--out",
+                                  str(tmp_path / "o.csv"), "--no-progress"]), "320x240", "200x160")
+    nan = tmp_path / "nan.csv"
+    nan.write_text("frame,timestamp_s,x_mm,y_mm,z_mm,markers_used,status\n0,0,nan,1,2,2;3,measured\n1,0.033,1,2,x,2,measured\n")
+    _one_line_error(capsys, main(["markers", "evaluate", "--estimate", str(nan), "--truth", str(sim / "ground_truth.csv")]),
+                    "line 3", "z_mm")
+    nan.write_text("frame,timestamp_s,x_mm,y_mm,z_mm,markers_used,status\n0,0,nan,1,2,2;3,measured\n1,0.033,,,,,lost\n")
+    assert main(["markers", "evaluate", "--estimate", str(nan), "--truth", str(sim / "ground_truth.csv"), "--out", str(tmp_path / "n.json")]) == 0
+    r = json.loads((tmp_path / "n.json").read_text())
+    assert r["n_nan"] == 1 and r["n_lost"] == 1 and r["n"] == 0
+    assert "no estimate row could be paired" in capsys.readouterr().err
+    _one_line_error(capsys, main(["markers", "evaluate", "--estimate", str(nan)]), "exactly one of --truth")
+    _one_line_error(capsys, main(["markers", "evaluate", "--estimate", str(nan), "--em", str(sim / "em_tracker.csv")]), "--transform")
+    f3 = tmp_path / "f.csv"
+    f3.write_text("id,x_mm,y_mm,z_mm\n0,0,0,0\n1,1,0,0\n")
+    _one_line_error(capsys, main(["markers", "register", "--source", str(f3), "--target", str(f3), "--out", str(tmp_path / "T.json")]),
+                    "at least 3 fiducial ids")
+    _one_line_error(capsys, main(["markers", "board", "--layout", lay, "--out", str(tmp_path / "b.jpg")]), ".pdf, .png or .svg")

@@ -1,0 +1,106 @@
+"""Time-series CSV I/O, NaN removal, Savitzky–Golay, clock synchronisation, error tables."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from trocarpose.errors import TrocarposeError
+from trocarpose.markers.metrics import error_table, format_table
+from trocarpose.markers.signals import (
+    TimeSeries,
+    common_grid,
+    drop_nan,
+    estimate_clock_offset,
+    read_timeseries,
+    resample,
+    savgol,
+    synchronise,
+    write_timeseries,
+)
+
+
+def test_csv_roundtrip_keeps_extra_columns_and_nans(tmp_path):
+    p = tmp_path / "a.csv"
+    p.write_text("frame,timestamp_s,x_mm,y_mm,z_mm,status\n0,0.0,1,2,3,measured\n1,0.1,,,,lost\n2,0.2,nan,5,6,predicted\n")
+    ts = read_timeseries(p)
+    assert len(ts) == 3 and list(ts.extra) == ["frame", "status"]
+    assert np.isnan(ts.xyz[1]).all() and np.isnan(ts.xyz[2, 0])
+    clean, dropped = drop_nan(ts)
+    assert dropped == 2 and len(clean) == 1 and clean.extra["status"][0] == "measured"
+    write_timeseries(ts, tmp_path / "b.csv")
+    back = read_timeseries(tmp_path / "b.csv")
+    assert back.columns == ts.columns
+    np.testing.assert_array_equal(np.isnan(back.xyz), np.isnan(ts.xyz))
+    assert list(back.extra["status"]) == ["measured", "lost", "predicted"]
+
+
+def test_csv_errors_name_file_line_and_column(tmp_path):
+    p = tmp_path / "bad.csv"
+    p.write_text("timestamp_s,x_mm,y_mm\n0,1,2\n")
+    with pytest.raises(TrocarposeError, match="missing column.*z_mm"):
+        read_timeseries(p)
+    p.write_text("timestamp_s,x_mm,y_mm,z_mm\n0,1,2,3\n0.1,1,abc,3\n")
+    with pytest.raises(TrocarposeError, match="line 3.*y_mm"):
+        read_timeseries(p)
+    with pytest.raises(TrocarposeError, match="not found"):
+        read_timeseries(tmp_path / "missing.csv")
+
+
+def test_savgol_matches_scipy_and_keeps_quadratics():
+    from scipy.signal import savgol_filter
+
+    t = np.linspace(0, 1, 101)
+    quad = np.column_stack([t**2, 1 - 3 * t, 2 * t**2 - t])
+    np.testing.assert_allclose(savgol(quad, 11, 2), quad, atol=1e-10)
+    rng = np.random.default_rng(0)
+    noisy = quad + rng.normal(0, 0.1, quad.shape)
+    np.testing.assert_allclose(savgol(noisy, 11, 2), savgol_filter(noisy, 11, 2, axis=0, mode="interp"))
+    # NaN runs split the series; finite parts are smoothed, NaNs stay.
+    noisy[50:53] = np.nan
+    out = savgol(noisy, 11, 2)
+    assert np.isnan(out[50:53]).all() and np.isfinite(out[:50]).all()
+
+
+def _motion(t):
+    return np.column_stack([10 * np.sin(1.3 * t) + 3 * np.sin(4.1 * t + 1), 5 * np.cos(0.7 * t), 30 + 4 * np.sin(2.3 * t)])
+
+
+@pytest.mark.parametrize("signal", ["position", "speed"])
+def test_synchronisation_recovers_known_clock_offset(signal):
+    rng = np.random.default_rng(4)
+    offset = 2.3456
+    ta = np.arange(0, 12, 1 / 30)  # camera, 30 Hz
+    tb = np.arange(-1, 13, 1 / 40)  # EM, 40 Hz, own clock
+    a = TimeSeries(ta, _motion(ta) + rng.normal(0, 0.05, (len(ta), 3)))
+    b = TimeSeries(tb + offset, _motion(tb) + rng.normal(0, 0.28, (len(tb), 3)))
+    b.xyz[::37] = np.nan  # dropouts
+    est, corr = estimate_clock_offset(a, b, signal=signal)
+    assert corr > 0.5
+    assert abs(est - offset) < (0.003 if signal == "position" else 0.02)
+    grid, pa, pb = synchronise(a, b, est, dt=0.01)
+    np.testing.assert_allclose(np.diff(grid), 0.01, atol=1e-12)
+    ok = np.all(np.isfinite(pa), 1) & np.all(np.isfinite(pb), 1)
+    assert ok.mean() > 0.95
+    assert np.sqrt(np.mean(np.sum((pa[ok] - pb[ok]) ** 2, 1))) < 0.6
+
+
+def test_resample_marks_gaps_and_span():
+    ts = TimeSeries([0.0, 0.1, 0.2, 1.0, 1.1], np.arange(15.0).reshape(5, 3))
+    g = common_grid(0.0, 1.2, 0.05)
+    out = resample(ts, g, max_gap_s=0.15)
+    assert np.isfinite(out[g <= 0.2 + 1e-9]).all()
+    assert np.isnan(out[(g > 0.25) & (g < 0.95)]).all()
+    assert np.isnan(out[g > 1.1 + 1e-9]).all()
+    np.testing.assert_allclose(out[1], [1.5, 2.5, 3.5])
+
+
+def test_error_table_values():
+    truth = np.zeros((4, 3))
+    est = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 2.0, 0], [0, 0, np.nan]])
+    r = error_table(est, truth)
+    assert r["n"] == 3 and r["n_nan"] == 1
+    assert r["x"]["mbe"] == 0.0 and np.isclose(r["x"]["mad"], 2 / 3) and np.isclose(r["x"]["rmse"], np.sqrt(2 / 3))
+    assert np.isclose(r["euclidean"]["rmse"], np.sqrt(6 / 3)) and np.isclose(r["euclidean"]["mbe"], 4 / 3)
+    assert np.isclose(r["within_1p4mm"], 2 / 3)
+    assert "RMSE" in format_table(r)
