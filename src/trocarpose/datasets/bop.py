@@ -1,0 +1,604 @@
+"""BOP datasets: write them (synthetic data, annotated real images) and read any of them.
+
+Layout (Hodaň et al., "BOP: Benchmark for 6D Object Pose Estimation", ECCV 2018, and the BOP
+toolkit's ``docs/bop_datasets_format.md``)::
+
+    DIR/camera.json                    intrinsics (BOP keys fx, fy, cx, cy, width, height,
+                                       depth_scale, plus trocarpose's plain K/dist/width/height)
+    DIR/models/models_info.json, obj_000001.ply
+    DIR/<split>/<scene_id:06d>/scene_camera.json   {im_id: {cam_K: 9-list, depth_scale}}
+                               scene_gt.json       {im_id: [{cam_R_m2c: 9-list row-major,
+                                                             cam_t_m2c: [mm], obj_id}]}
+                               scene_gt_info.json  {im_id: [{bbox_obj, bbox_visib, px_count_all,
+                                                             px_count_valid, px_count_visib,
+                                                             visib_fract}]}
+                               rgb/{im_id:06d}.jpg|.png   (or gray/)
+                               mask/{im_id:06d}_{gt_id:06d}.png        full silhouette
+                               mask_visib/{im_id:06d}_{gt_id:06d}.png  visible part
+
+Poses map model points to the camera: x_cam = R_m2c @ x_model + t_m2c, in millimetres.
+Boxes are (x, y, w, h) in the BOP toolkit's ``calc_2d_bbox`` convention: (x, y) = the smallest
+pixel coordinates, w = x_max - x_min, h = y_max - y_min; [-1, -1, -1, -1] when nothing is visible.
+A scene holds at most 1000 images, as in the BOP releases.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import cv2
+import numpy as np
+
+from ..camera import Camera, camera_to_dict, load_camera
+from ..errors import TrocarposeError
+from .jsonio import load_json, save_json
+
+IMAGES_PER_SCENE = 1000
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+PNG_MASK_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]  # masks are mostly zeros: fast and still small
+if hasattr(cv2, "IMWRITE_PNG_FILTER"):  # skipping the per-row filter choice makes mask PNGs 4x faster
+    PNG_MASK_PARAMS += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+
+
+# --------------------------------------------------------------------------------------------
+# Boxes and visibility
+# --------------------------------------------------------------------------------------------
+def calc_2d_bbox(xs: np.ndarray, ys: np.ndarray) -> list[int]:
+    """Box (x, y, w, h) [px] of 2-D points, BOP toolkit ``misc.calc_2d_bbox`` (w = x_max - x_min)."""
+    xs, ys = np.asarray(xs), np.asarray(ys)
+    if xs.size == 0:
+        return [-1, -1, -1, -1]
+    x0, y0 = int(np.floor(xs.min())), int(np.floor(ys.min()))
+    x1, y1 = int(np.floor(xs.max())), int(np.floor(ys.max()))
+    return [x0, y0, x1 - x0, y1 - y0]
+
+
+def mask_bbox(mask: np.ndarray) -> list[int]:
+    """BOP box (x, y, w, h) of a boolean mask (H,W); [-1]*4 when empty."""
+    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    if not m.any():
+        return [-1, -1, -1, -1]
+    x, y, w, h = cv2.boundingRect(m)  # cv2 counts pixels (w = x_max - x_min + 1)
+    return [int(x), int(y), int(w) - 1, int(h) - 1]
+
+
+def gt_info_from_masks(mask: np.ndarray, mask_visib: np.ndarray, bbox_obj: Sequence[int],
+                       px_count_all: int | None = None) -> dict:
+    """The scene_gt_info.json record of one instance.
+
+    mask: (H,W) bool full silhouette inside the image (ignoring occlusion); mask_visib: (H,W) bool
+    visible part; bbox_obj: BOP box of the model's projected vertices (not clipped to the image);
+    px_count_all: pixels of the full silhouette, defaults to mask's count. Without depth images
+    every silhouette pixel is valid (px_count_valid = px_count_all), as in BOP's PBR data.
+    visib_fract = px_count_visib / px_count_all (0 when the object is entirely outside the image).
+    """
+    n_all = int(cv2.countNonZero(np.ascontiguousarray(mask, dtype=np.uint8))) if px_count_all is None else int(px_count_all)
+    n_vis = int(cv2.countNonZero(np.ascontiguousarray(mask_visib, dtype=np.uint8)))
+    return {
+        "bbox_obj": [int(v) for v in bbox_obj],
+        "bbox_visib": mask_bbox(mask_visib),
+        "px_count_all": n_all,
+        "px_count_valid": n_all,
+        "px_count_visib": n_vis,
+        "visib_fract": float(n_vis / n_all) if n_all > 0 else 0.0,
+    }
+
+
+def scene_and_image_id(index: int, images_per_scene: int = IMAGES_PER_SCENE) -> tuple[int, int]:
+    """(scene_id, im_id) of the index-th image of a split: 1000 images per scene, as BOP."""
+    return index // images_per_scene, index % images_per_scene
+
+
+def rgb_name(im_id: int, ext: str = ".jpg") -> str:
+    return f"{im_id:06d}{ext}"
+
+
+def mask_name(im_id: int, gt_id: int) -> str:
+    return f"{im_id:06d}_{gt_id:06d}.png"
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+# --------------------------------------------------------------------------------------------
+@dataclass
+class ImageRecord:
+    """Everything the scene JSON files and coco.json need about one written image.
+
+    Produced where the image is written (possibly in a worker process) and gathered by
+    :class:`BopWriter`; plain python types only, so it pickles cheaply.
+    gt: scene_gt.json entries; gt_info: scene_gt_info.json entries (same order);
+    coco_anns: per-instance COCO fields (bbox, area, segmentation, gt_id) of the visible ones.
+    """
+
+    scene_id: int
+    im_id: int
+    rgb_file: str  # relative to the split folder, e.g. "000000/rgb/000000.jpg"
+    width: int
+    height: int
+    cam_K: list
+    gt: list = field(default_factory=list)
+    gt_info: list = field(default_factory=list)
+    coco_anns: list = field(default_factory=list)
+    depth_scale: float = 1.0
+
+
+def bop_gt_entry(R: np.ndarray, t: np.ndarray, obj_id: int = 1) -> dict:
+    """A scene_gt.json entry: cam_R_m2c (9, row-major), cam_t_m2c (3, mm), obj_id."""
+    R = np.asarray(R, dtype=float).reshape(3, 3)
+    t = np.asarray(t, dtype=float).reshape(3)
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        raise TrocarposeError(f"pose of object {obj_id} contains NaN or inf")
+    return {"cam_R_m2c": R.ravel().tolist(), "cam_t_m2c": t.tolist(), "obj_id": int(obj_id)}
+
+
+def write_image_files(split_dir: str | os.PathLike, scene_id: int, im_id: int, rgb: np.ndarray,
+                      masks: Sequence[np.ndarray], masks_visib: Sequence[np.ndarray],
+                      rgb_ext: str = ".jpg", jpeg_quality: int = 90, bgr: bool = False) -> str:
+    """Write rgb/{im_id}.jpg|png, mask/ and mask_visib/ PNGs (0/255) of one image; return the
+    rgb path relative to ``split_dir``.
+
+    rgb: (H,W,3) uint8 in RGB order (BGR if ``bgr``); masks, masks_visib: per instance (H,W) bool.
+    """
+    scene_dir = Path(split_dir) / f"{scene_id:06d}"
+    for sub in ("rgb", "mask", "mask_visib"):
+        (scene_dir / sub).mkdir(parents=True, exist_ok=True)
+    img = rgb if bgr else cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    name = rgb_name(im_id, rgb_ext)
+    if rgb_ext.lower() in (".jpg", ".jpeg"):
+        params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
+    else:
+        params = [cv2.IMWRITE_PNG_COMPRESSION, 3]
+    _imwrite(scene_dir / "rgb" / name, img, params)
+    for gt_id, (m, mv) in enumerate(zip(masks, masks_visib)):
+        _imwrite(scene_dir / "mask" / mask_name(im_id, gt_id), _mask_u8(m), PNG_MASK_PARAMS)
+        _imwrite(scene_dir / "mask_visib" / mask_name(im_id, gt_id), _mask_u8(mv), PNG_MASK_PARAMS)
+    return f"{scene_id:06d}/rgb/{name}"
+
+
+def _mask_u8(m: np.ndarray) -> np.ndarray:
+    m = np.ascontiguousarray(m)
+    if m.dtype == bool:
+        return m.view(np.uint8) * np.uint8(255)
+    return cv2.compare(m.astype(np.float32) if m.dtype not in (np.uint8, np.int32, np.float32) else m, 0, cv2.CMP_GT)
+
+
+def _imwrite(path: Path, img: np.ndarray, params: list) -> None:
+    if not cv2.imwrite(str(path), img, params):
+        raise TrocarposeError(f"{path}: could not write image")
+
+
+def bop_camera_dict(camera: Camera) -> dict:
+    """camera.json content readable by both the BOP toolkit (fx, fy, cx, cy, width, height,
+    depth_scale) and :func:`trocarpose.camera.load_camera` (K, dist, width, height)."""
+    d = camera_to_dict(camera)
+    d.update(fx=camera.fx, fy=camera.fy, cx=camera.cx, cy=camera.cy, depth_scale=1.0)
+    return d
+
+
+def write_camera_json(root: str | os.PathLike, camera: Camera) -> Path:
+    path = Path(root) / "camera.json"
+    save_json(path, bop_camera_dict(camera))
+    return path
+
+
+class BopWriter:
+    """Gathers :class:`ImageRecord` s and writes each scene's JSON files.
+
+    Images may be written anywhere and in any order (e.g. by worker processes with
+    :func:`write_image_files`); the JSON output only depends on the records, so it is identical
+    whatever the order they arrive in.  Use :meth:`add_image` for simple sequential writing.
+    """
+
+    def __init__(self, root: str | os.PathLike, split: str = "train", camera: Camera | None = None,
+                 images_per_scene: int = IMAGES_PER_SCENE, rgb_ext: str = ".jpg", jpeg_quality: int = 90):
+        self.root = Path(root)
+        self.split = split
+        self.split_dir = self.root / split
+        self.images_per_scene = int(images_per_scene)
+        self.rgb_ext = rgb_ext
+        self.jpeg_quality = jpeg_quality
+        self.records: dict[int, dict[int, ImageRecord]] = {}
+        self._next_index = 0
+        self.split_dir.mkdir(parents=True, exist_ok=True)
+        if camera is not None:
+            write_camera_json(self.root, camera)
+
+    def add_record(self, rec: ImageRecord) -> None:
+        self.records.setdefault(rec.scene_id, {})[rec.im_id] = rec
+
+    def add_image(self, rgb: np.ndarray, K: np.ndarray, instances: Sequence[dict], bgr: bool = False) -> ImageRecord:
+        """Write one image with its instances and remember its record.
+
+        instances: dicts with obj_id, R (3,3), t (3,) [mm], mask (H,W) bool, mask_visib (H,W)
+        bool and optionally bbox_obj (BOP box of the projected model; defaults to the mask's box,
+        which is only right for an untruncated object).
+        """
+        from .coco import coco_annotation_from_mask
+
+        scene_id, im_id = scene_and_image_id(self._next_index, self.images_per_scene)
+        self._next_index += 1
+        h, w = rgb.shape[:2]
+        masks = [np.asarray(i["mask"], bool) for i in instances]
+        masks_visib = [np.asarray(i["mask_visib"], bool) for i in instances]
+        rel = write_image_files(self.split_dir, scene_id, im_id, rgb, masks, masks_visib,
+                                self.rgb_ext, self.jpeg_quality, bgr=bgr)
+        rec = ImageRecord(scene_id, im_id, rel, w, h, np.asarray(K, float).ravel().tolist())
+        for gt_id, inst in enumerate(instances):
+            rec.gt.append(bop_gt_entry(inst["R"], inst["t"], inst.get("obj_id", 1)))
+            box = inst.get("bbox_obj")
+            info = gt_info_from_masks(masks[gt_id], masks_visib[gt_id], box if box is not None else mask_bbox(masks[gt_id]))
+            rec.gt_info.append(info)
+            if info["px_count_visib"] > 0:
+                ann = coco_annotation_from_mask(masks_visib[gt_id])
+                ann.update(gt_id=gt_id, obj_id=int(inst.get("obj_id", 1)), visib_fract=info["visib_fract"])
+                rec.coco_anns.append(ann)
+        self.add_record(rec)
+        return rec
+
+    def write_scene(self, scene_id: int) -> None:
+        recs = self.records.get(scene_id, {})
+        scene_dir = self.split_dir / f"{scene_id:06d}"
+        cam = {r.im_id: {"cam_K": r.cam_K, "depth_scale": r.depth_scale} for r in recs.values()}
+        save_json(scene_dir / "scene_camera.json", cam)
+        save_json(scene_dir / "scene_gt.json", {r.im_id: r.gt for r in recs.values()})
+        save_json(scene_dir / "scene_gt_info.json", {r.im_id: r.gt_info for r in recs.values()})
+
+    def all_records(self) -> list[ImageRecord]:
+        return [self.records[s][i] for s in sorted(self.records) for i in sorted(self.records[s])]
+
+    def close(self, coco: bool = True) -> None:
+        """Write every scene's JSON files and (by default) ``<split>/coco.json``."""
+        for scene_id in sorted(self.records):
+            self.write_scene(scene_id)
+        if coco:
+            from .coco import coco_from_records
+
+            save_json(self.split_dir / "coco.json", coco_from_records(self.all_records()))
+
+    def __enter__(self) -> "BopWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+
+
+# --------------------------------------------------------------------------------------------
+# Reading
+# --------------------------------------------------------------------------------------------
+@dataclass
+class BopInstance:
+    """One annotated object in an image.
+
+    R: (3,3) R_m2c; t: (3,) t_m2c [mm]; bbox_obj, bbox_visib: (4,) BOP boxes or None when the
+    dataset has no scene_gt_info.json; visib_fract in [0,1] or None; mask paths None when absent.
+    """
+
+    obj_id: int
+    R: np.ndarray
+    t: np.ndarray
+    bbox_obj: np.ndarray | None = None
+    bbox_visib: np.ndarray | None = None
+    visib_fract: float | None = None
+    mask_path: Path | None = None
+    mask_visib_path: Path | None = None
+    px_count_visib: int | None = None
+    gt_id: int = 0  # index in scene_gt.json (mask file numbering), kept when instances are filtered
+
+    @property
+    def axis(self) -> np.ndarray:
+        """Symmetry axis (model z) in the camera frame, (3,)."""
+        return self.R[:, 2].copy()
+
+
+@dataclass
+class BopSample:
+    """One image of a BOP dataset with its camera and instances; pixels are loaded on demand.
+
+    K: (3,3) intrinsics [px] for this image; dist: distortion of the images (zeros for BOP data,
+    which is undistorted); width, height: image size [px].
+    """
+
+    scene_id: int
+    im_id: int
+    rgb_path: Path
+    K: np.ndarray
+    width: int
+    height: int
+    instances: list[BopInstance]
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
+    depth_path: Path | None = None
+    depth_scale: float = 1.0
+
+    @property
+    def camera(self) -> Camera:
+        return Camera(K=self.K, width=self.width, height=self.height, dist=self.dist)
+
+    def load_rgb(self, bgr: bool = False) -> np.ndarray:
+        """The image as (H,W,3) uint8, RGB order (BGR with ``bgr=True``); grey images are expanded."""
+        img = cv2.imread(str(self.rgb_path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise TrocarposeError(f"{self.rgb_path}: cannot read image (missing or corrupt)")
+        if (img.shape[1], img.shape[0]) != (self.width, self.height):
+            raise TrocarposeError(
+                f"{self.rgb_path}: image is {img.shape[1]}x{img.shape[0]} but the camera is {self.width}x{self.height}"
+            )
+        return img if bgr else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+    def load_mask(self, i: int, visible: bool = True) -> np.ndarray:
+        """Instance i's visible (default) or full mask as (H,W) bool."""
+        if not 0 <= i < len(self.instances):
+            raise TrocarposeError(f"{self.rgb_path}: no instance {i} (the image has {len(self.instances)})")
+        inst = self.instances[i]
+        path = inst.mask_visib_path if visible else inst.mask_path
+        if path is None:
+            kind = "mask_visib" if visible else "mask"
+            raise TrocarposeError(
+                f"{self.rgb_path.parent.parent / kind / mask_name(self.im_id, inst.gt_id)}: mask not in the dataset"
+            )
+        m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if m is None:
+            raise TrocarposeError(f"{path}: cannot read mask (corrupt)")
+        if (m.shape[1], m.shape[0]) != (self.width, self.height):
+            raise TrocarposeError(f"{path}: mask is {m.shape[1]}x{m.shape[0]}, image is {self.width}x{self.height}")
+        return m > 0
+
+    def load_masks(self, visible: bool = True) -> list[np.ndarray]:
+        return [self.load_mask(i, visible) for i in range(len(self.instances))]
+
+    def load_depth(self) -> np.ndarray:
+        """Depth (H,W) float32 [mm] (0 = no measurement)."""
+        if self.depth_path is None:
+            raise TrocarposeError(f"{self.rgb_path}: no depth image in the dataset")
+        d = cv2.imread(str(self.depth_path), cv2.IMREAD_UNCHANGED)
+        if d is None:
+            raise TrocarposeError(f"{self.depth_path}: cannot read depth image (corrupt)")
+        return d.astype(np.float32) * np.float32(self.depth_scale)
+
+
+class BopDataset(Sequence[BopSample]):
+    """The samples of one split (a list: ``len``, indexing, slicing, iteration) plus the
+    dataset's camera, model files and models_info."""
+
+    def __init__(self, root: Path, split_dir: Path, samples: list[BopSample], camera: Camera | None,
+                 models_info: dict[int, dict]):
+        self.root = root
+        self.split_dir = split_dir
+        self.split = split_dir.name
+        self.samples = samples
+        self.camera = camera
+        self.models_info = models_info
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return self.samples[i]
+        return self.samples[i]
+
+    def __iter__(self) -> Iterator[BopSample]:
+        return iter(self.samples)
+
+    def __repr__(self) -> str:
+        n = sum(len(s.instances) for s in self.samples)
+        return f"BopDataset({self.split_dir}, {len(self)} images, {n} instances)"
+
+    @property
+    def scene_ids(self) -> list[int]:
+        return sorted({s.scene_id for s in self.samples})
+
+    def model_path(self, obj_id: int = 1) -> Path:
+        for folder in ("models", "models_eval", "models_cad"):
+            p = self.root / folder / f"obj_{obj_id:06d}.ply"
+            if p.is_file():
+                return p
+        raise TrocarposeError(f"{self.root / 'models' / f'obj_{obj_id:06d}.ply'}: model file not found")
+
+
+def _is_scene_dir(p: Path) -> bool:
+    return p.is_dir() and ((p / "scene_gt.json").is_file() or (p / "scene_camera.json").is_file())
+
+
+def _scene_dirs(split_dir: Path) -> list[Path]:
+    return sorted(p for p in split_dir.iterdir() if p.name.isdigit() and _is_scene_dir(p))
+
+
+def _find_split(root: Path, split: str | None) -> tuple[Path, Path, list[Path]]:
+    """(dataset root, split dir, scene dirs) for a dataset root, a split dir or a scene dir."""
+    if not root.exists():
+        raise TrocarposeError(f"{root}: dataset folder not found")
+    if not root.is_dir():
+        raise TrocarposeError(f"{root}: not a folder")
+    if _is_scene_dir(root):
+        return root.parent.parent, root.parent, [root]
+    if split is not None:
+        split_dir = root / split
+        if not split_dir.is_dir():
+            found = [p.name for p in sorted(root.iterdir()) if p.is_dir() and _scene_dirs(p)]
+            raise TrocarposeError(f"{split_dir}: split not found (splits here: {', '.join(found) or 'none'})")
+        scenes = _scene_dirs(split_dir)
+        if not scenes:
+            raise TrocarposeError(f"{split_dir}: no BOP scenes (000000/scene_gt.json ...) in this split")
+        return root, split_dir, scenes
+    scenes = _scene_dirs(root)
+    if scenes:  # root is a split folder
+        return root.parent, root, scenes
+    splits = [p for p in sorted(root.iterdir()) if p.is_dir() and _scene_dirs(p)]
+    if not splits:
+        raise TrocarposeError(f"{root}: not a BOP dataset (no <split>/000000/scene_gt.json found)")
+    if len(splits) > 1:
+        raise TrocarposeError(f"{root}: several splits ({', '.join(p.name for p in splits)}); choose one with split=")
+    return root, splits[0], _scene_dirs(splits[0])
+
+
+def _load_root_camera(root: Path) -> Camera | None:
+    for name in ("camera.json", "camera_calibration.json"):
+        p = root / name
+        if not p.is_file():
+            continue
+        d = load_json(p, "camera file")
+        if isinstance(d, dict) and "fx" in d and "K" not in d:  # BOP toolkit form
+            try:
+                K = [[d["fx"], 0.0, d["cx"]], [0.0, d["fy"], d["cy"]], [0.0, 0.0, 1.0]]
+                return Camera(K=K, width=int(d["width"]), height=int(d["height"]))
+            except (KeyError, TypeError, ValueError) as exc:
+                raise TrocarposeError(f"{p}: malformed BOP camera file ({exc})") from None
+            except TrocarposeError as exc:
+                raise TrocarposeError(f"{p}: {exc}") from None
+        return load_camera(p)
+    return None
+
+
+def _load_models_info(root: Path) -> dict[int, dict]:
+    for folder in ("models", "models_eval"):
+        p = root / folder / "models_info.json"
+        if p.is_file():
+            d = load_json(p, "models_info.json")
+            try:
+                return {int(k): v for k, v in d.items()}
+            except (AttributeError, ValueError):
+                raise TrocarposeError(f"{p}: expected {{obj_id: {{diameter, ...}}}}") from None
+    return {}
+
+
+def _floats(value, n: int, what: str, path: Path, im_id) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float).ravel()
+    except (TypeError, ValueError):
+        arr = np.zeros(0)
+    if arr.size != n or not np.all(np.isfinite(arr)):
+        raise TrocarposeError(f"{path}: image {im_id}: '{what}' must be {n} finite numbers")
+    return arr
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    try:
+        from PIL import Image
+
+        with Image.open(path) as im:
+            return im.size
+    except Exception:
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise TrocarposeError(f"{path}: cannot read image (missing or corrupt)") from None
+        return img.shape[1], img.shape[0]
+
+
+def load_bop(root: str | os.PathLike, split: str | None = None, scene_ids: Sequence[int] | None = None,
+             obj_ids: Sequence[int] | None = None, require_gt: bool = True) -> BopDataset:
+    """Load the samples of one split of any BOP dataset (trocarpose's own, the BOP releases,
+    the public Colibri5 release).
+
+    root: the dataset folder (with ``<split>/``), a split folder or a single scene folder.
+    split: which split (e.g. "train", "test", "train_pbr"); may be omitted when there is one.
+    scene_ids: only these scenes; obj_ids: keep only instances of these objects (the ``gt_id``
+    numbering of the masks is preserved through ``mask_path``).
+    require_gt: a scene without scene_gt.json is an error (else its images get no instances).
+
+    Intrinsics come from each image's ``cam_K`` (scene_camera.json), else from the root
+    ``camera.json`` (BOP or trocarpose form) or ``camera_calibration.json``; the image size from
+    the root camera file, else from the first image's header.  Images may be .png or .jpg, in
+    ``rgb/`` or ``gray/``; masks are optional.  Missing or malformed files raise a
+    TrocarposeError naming the file.
+    """
+    root = Path(root)
+    root, split_dir, scenes = _find_split(root, split)
+    camera = _load_root_camera(root)
+    models_info = _load_models_info(root)
+    keep_obj = None if obj_ids is None else {int(o) for o in obj_ids}
+    samples: list[BopSample] = []
+    for scene_dir in scenes:
+        scene_id = int(scene_dir.name)
+        if scene_ids is not None and scene_id not in scene_ids:
+            continue
+        samples.extend(_load_scene(scene_dir, scene_id, camera, keep_obj, require_gt))
+    return BopDataset(root, split_dir, samples, camera, models_info)
+
+
+def _listing(folder: Path) -> dict[str, Path]:
+    """stem -> path of the images in a folder (one directory listing instead of many stats)."""
+    if not folder.is_dir():
+        return {}
+    out = {}
+    for entry in os.scandir(folder):
+        stem, ext = os.path.splitext(entry.name)
+        if ext.lower() in IMAGE_EXTS and stem not in out:
+            out[stem] = Path(entry.path)
+    return out
+
+
+def _load_scene(scene_dir: Path, scene_id: int, camera: Camera | None, keep_obj, require_gt: bool) -> list[BopSample]:
+    cam_path, gt_path, info_path = (scene_dir / n for n in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json"))
+    scene_cam = load_json(cam_path, "scene_camera.json") if cam_path.is_file() else {}
+    if gt_path.is_file():
+        scene_gt = load_json(gt_path, "scene_gt.json")
+    elif require_gt:
+        raise TrocarposeError(f"{gt_path}: scene_gt.json not found")
+    else:
+        scene_gt = {}
+    scene_info = load_json(info_path, "scene_gt_info.json") if info_path.is_file() else {}
+    for p, d in ((cam_path, scene_cam), (gt_path, scene_gt), (info_path, scene_info)):
+        if not isinstance(d, dict):
+            raise TrocarposeError(f"{p}: expected a mapping of image ids")
+    rgb_dir = scene_dir / "rgb" if (scene_dir / "rgb").is_dir() else scene_dir / "gray"
+    images = _listing(rgb_dir)
+    masks, masks_visib = _listing(scene_dir / "mask"), _listing(scene_dir / "mask_visib")
+    depths = _listing(scene_dir / "depth")
+    try:
+        im_ids = sorted({int(k) for k in scene_cam} | {int(k) for k in scene_gt})
+    except ValueError:
+        raise TrocarposeError(f"{scene_dir}: image ids in the scene files must be integers") from None
+    if not im_ids and images:
+        im_ids = sorted(int(s) for s in images if s.isdigit())
+    size = (camera.width, camera.height) if camera is not None else None  # else: this scene's first image
+    out = []
+    for im_id in im_ids:
+        key, stem = str(im_id), f"{im_id:06d}"
+        rgb_path = images.get(stem)
+        if rgb_path is None:
+            raise TrocarposeError(f"{rgb_dir / (stem + '.png')}: image not found (nor .jpg)")
+        cam = scene_cam.get(key)
+        dist = np.zeros(5)
+        depth_scale = 1.0
+        if cam is not None and "cam_K" in cam:
+            K = _floats(cam["cam_K"], 9, "cam_K", cam_path, im_id).reshape(3, 3)
+            depth_scale = float(cam.get("depth_scale", 1.0))
+            if camera is not None and np.allclose(camera.K, K):
+                dist = camera.dist
+        elif camera is not None:
+            K, dist = camera.K, camera.dist
+        else:
+            raise TrocarposeError(f"{cam_path}: no cam_K for image {im_id} and no camera.json at the dataset root")
+        if size is None:
+            size = _image_size(rgb_path)
+        insts = []
+        gts = scene_gt.get(key, [])
+        infos = scene_info.get(key, [])
+        if not isinstance(gts, list) or not isinstance(infos, list):
+            raise TrocarposeError(f"{gt_path}: image {im_id}: expected a list of instances")
+        for gt_id, g in enumerate(gts):
+            try:
+                obj_id = int(g["obj_id"])
+                R = _floats(g["cam_R_m2c"], 9, "cam_R_m2c", gt_path, im_id).reshape(3, 3)
+                t = _floats(g["cam_t_m2c"], 3, "cam_t_m2c", gt_path, im_id)
+            except (KeyError, TypeError, ValueError):
+                raise TrocarposeError(f"{gt_path}: image {im_id}: instance {gt_id} needs obj_id, cam_R_m2c and cam_t_m2c") from None
+            if keep_obj is not None and obj_id not in keep_obj:
+                continue
+            info = infos[gt_id] if gt_id < len(infos) else {}
+            mname = f"{stem}_{gt_id:06d}"
+            insts.append(BopInstance(
+                obj_id=obj_id, R=R, t=t,
+                bbox_obj=np.asarray(info["bbox_obj"], dtype=int) if "bbox_obj" in info else None,
+                bbox_visib=np.asarray(info["bbox_visib"], dtype=int) if "bbox_visib" in info else None,
+                visib_fract=float(info["visib_fract"]) if "visib_fract" in info else None,
+                px_count_visib=int(info["px_count_visib"]) if "px_count_visib" in info else None,
+                mask_path=masks.get(mname), mask_visib_path=masks_visib.get(mname), gt_id=gt_id,
+            ))
+        out.append(BopSample(scene_id, im_id, rgb_path, np.asarray(K, float), size[0], size[1], insts,
+                             dist=np.asarray(dist, float), depth_path=depths.get(stem), depth_scale=depth_scale))
+    return out

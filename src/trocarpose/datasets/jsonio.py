@@ -1,0 +1,86 @@
+"""Deterministic JSON for dataset files: the same content always gives the same bytes.
+
+BOP files key images by integer ids written as strings; they are written in numeric order
+(``"2"`` before ``"10"``, as the BOP toolkit does), every other mapping with sorted keys, floats
+with Python's shortest round-trip repr.  One top-level entry per line keeps diffs readable.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import TrocarposeError
+
+
+def to_jsonable(value: Any) -> Any:
+    """numpy arrays/scalars -> lists/python numbers, recursively; dict keys -> str."""
+    if isinstance(value, dict):
+        return {str(k): to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return to_jsonable(value.tolist())
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (np.floating,)):
+        return float(value)
+    if isinstance(value, (np.bool_,)):
+        return bool(value)
+    if isinstance(value, float) and not np.isfinite(value):
+        raise ValueError(f"cannot write a non-finite number ({value}) to JSON")
+    return value
+
+
+def _key_order(k: str):
+    return (0, int(k), "") if k.lstrip("-").isdigit() else (1, 0, k)
+
+
+def dumps(content: Any) -> str:
+    """Deterministic text of ``content``: top-level entries one per line, compact inside."""
+    content = to_jsonable(content)
+
+    def enc(v):
+        return json.dumps(_sorted(v), separators=(", ", ": "), allow_nan=False)
+
+    if isinstance(content, dict):
+        items = [f"  {json.dumps(k)}: {enc(content[k])}" for k in sorted(content, key=_key_order)]
+        return "{\n" + ",\n".join(items) + "\n}\n" if items else "{}\n"
+    if isinstance(content, list):
+        items = [f"  {enc(v)}" for v in content]
+        return "[\n" + ",\n".join(items) + "\n]\n" if items else "[]\n"
+    return enc(content) + "\n"
+
+
+def _sorted(v):
+    if isinstance(v, dict):
+        return {k: _sorted(v[k]) for k in sorted(v, key=_key_order)}
+    if isinstance(v, list):
+        return [_sorted(x) for x in v]
+    return v
+
+
+def save_json(path: str | os.PathLike, content: Any) -> None:
+    """Write ``content`` deterministically, atomically (temp file + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(dumps(content))
+    os.replace(tmp, path)
+
+
+def load_json(path: str | os.PathLike, what: str = "JSON file") -> Any:
+    """Read a JSON file; a missing or malformed file raises a one-line TrocarposeError naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise TrocarposeError(f"{path}: {what} not found")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise TrocarposeError(f"{path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+    except UnicodeDecodeError:
+        raise TrocarposeError(f"{path}: not a text file") from None

@@ -1,0 +1,86 @@
+"""``trocarpose synth``: write a synthetic BOP dataset (with COCO labels) of rendered trocars."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(subparsers) -> None:
+    from .generator import default_workers
+
+    p = subparsers.add_parser(
+        "synth",
+        help="render a synthetic BOP + COCO dataset of trocars",
+        description="Render a synthetic trocar dataset in BOP layout (DIR/models, DIR/camera.json, "
+        "DIR/<split>/000000/{rgb,mask,mask_visib}, scene_*.json) with COCO detection labels "
+        "(DIR/<split>/coco.json). Deterministic: the same arguments give the same bytes, whatever --workers.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="dataset folder")
+    p.add_argument("--count", required=True, type=int, metavar="N", help="number of images")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed")
+    p.add_argument("--max-trocars", type=int, default=3, metavar="K", help="at most K trocars per image (0..K, a few images with none)")
+    p.add_argument("--tool-fraction", type=float, default=0.5, metavar="F",
+                   help="fraction of images with an instrument through a trocar")
+    p.add_argument("--width", type=int, default=None, help="image width [px] (default 1280, or the --camera's)")
+    p.add_argument("--height", type=int, default=None, help="image height [px] (default 960, or the --camera's)")
+    p.add_argument("--camera", type=Path, default=None, metavar="CAM",
+                   help="camera file (OpenCV/ROS YAML, JSON, camera_calibration.json); with --width/--height "
+                   "its intrinsics are scaled to that size (same aspect ratio). Images are rendered "
+                   "without lens distortion (camera.json then has zero distortion). Default: 1280x960, f=1075 px")
+    p.add_argument("--backgrounds", type=Path, default=None, metavar="IMGDIR",
+                   help="folder of background photos mixed with the procedural ones")
+    p.add_argument("--split", default="train", help="split folder name")
+    p.add_argument("--workers", type=int, default=default_workers(), metavar="W", help="parallel processes")
+    p.add_argument("--cad", type=Path, default=None, help="trocar CAD model (STL/OBJ/PLY, mm) instead of the 23G hub")
+    p.add_argument("--cad-scale", type=float, default=1.0, help="scale of --cad (1000 for a model in metres)")
+    p.add_argument("--contact-sheet", type=Path, default=None, metavar="PNG",
+                   help="also write a contact sheet of the result (grid with boxes, axes and zoomed insets)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing split folder not made by synth (a synth one is always replaced)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def resolve_camera(camera_path: Path | None, width: int | None, height: int | None):
+    """The rendering camera: the file's (scaled to --width/--height if given) or the default."""
+    from ..camera import Camera, load_camera
+    from ..errors import TrocarposeError
+
+    for name, v in (("--width", width), ("--height", height)):
+        if v is not None and v < 32:
+            raise TrocarposeError(f"{name}: must be >= 32 px, got {v}")
+    if camera_path is None:
+        w = width or (round(height * 4 / 3) if height else 1280)
+        h = height or (round(w * 3 / 4))
+        return Camera.default(w, h)
+    cam = load_camera(camera_path).undistorted()
+    if width is None and height is None:
+        return cam
+    w = width or round(height * cam.width / cam.height)
+    h = height or round(width * cam.height / cam.width)
+    if (w, h) == (cam.width, cam.height):
+        return cam
+    if abs(w / h - cam.width / cam.height) > 0.01 * cam.width / cam.height:
+        raise TrocarposeError(
+            f"{camera_path}: calibrated for {cam.width}x{cam.height}; --width/--height {w}x{h} has another "
+            "aspect ratio, scaling would distort the intrinsics (omit them or keep the ratio)")
+    return cam.scaled(w, h)
+
+
+def run(args) -> int:
+    from .generator import SynthConfig, generate
+
+    cam = resolve_camera(args.camera, args.width, args.height)
+    cfg = SynthConfig(out=args.out, count=args.count, seed=args.seed, camera=cam, split=args.split,
+                      max_trocars=args.max_trocars, tool_fraction=args.tool_fraction,
+                      backgrounds=args.backgrounds, workers=args.workers, cad=args.cad, cad_scale=args.cad_scale)
+    report = generate(cfg, progress=not args.no_progress, overwrite=args.overwrite)
+    print(f"wrote {args.out} ({args.split}): {report.summary()} with {min(args.workers, max(1, args.count))} worker(s)")
+    if args.contact_sheet is not None:
+        from .contact_sheet import make_contact_sheet
+
+        path = make_contact_sheet(args.out, args.contact_sheet, n=12, split=args.split)
+        print(f"contact sheet: {path}")
+    return 0

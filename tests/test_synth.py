@@ -1,0 +1,171 @@
+"""`trocarpose synth`: acceptance (boxes vs projected model, masks), determinism across workers,
+scene statistics, CLI behaviour.  Real renderer, small images."""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from trocarpose.camera import Camera, save_camera
+from trocarpose.cli import main
+from trocarpose.datasets import load_bop, load_coco
+from trocarpose.synth import SynthConfig, generate
+from trocarpose.synth.cli import resolve_camera
+from trocarpose.synth.scene import SceneParams, SceneSampler
+
+_spec = importlib.util.spec_from_file_location("check_synth_acceptance", Path(__file__).with_name("check_synth_acceptance.py"))
+acceptance = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(acceptance)
+
+
+def _hashes(root: Path) -> dict[str, str]:
+    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth") / "s"
+    cfg = SynthConfig(out=out, count=6, seed=3, camera=Camera.default(320, 240), max_trocars=2, workers=1)
+    report = generate(cfg, progress=False)
+    return out, report
+
+
+def test_small_dataset_passes_acceptance(small):
+    out, report = small
+    assert report.count == 6
+    problems = acceptance.check(out, "train", tol=2.0, verbose=False)
+    assert problems == []
+    ds = load_bop(out, "train")
+    assert len(ds) == 6 and ds.camera.width == 320
+    for s in ds:
+        assert s.load_rgb().shape == (240, 320, 3)
+        for i, inst in enumerate(s.instances):
+            vis, full = s.load_mask(i), s.load_mask(i, visible=False)
+            assert not np.any(vis & ~full)
+            assert inst.px_count_visib == vis.sum()
+            assert 40.0 <= inst.t[2] <= 200.0
+    coco = load_coco(out / "train")
+    assert len(coco) == 6
+    n_visible = sum(1 for s in ds for i in s.instances if i.px_count_visib > 0)
+    assert sum(len(im.annotations) for im in coco) == n_visible
+
+
+def test_full_size_image_passes_acceptance(tmp_path):
+    cfg = SynthConfig(out=tmp_path / "big", count=1, seed=11, max_trocars=3, workers=1)
+    generate(cfg, progress=False)
+    assert acceptance.check(tmp_path / "big", "train", verbose=False) == []
+    s = load_bop(tmp_path / "big")[0]
+    assert (s.width, s.height) == (1280, 960) and s.K[0, 0] == pytest.approx(1075.0)
+
+
+def test_same_bytes_whatever_the_workers(small, tmp_path):
+    out, _ = small
+    cfg = SynthConfig(out=tmp_path / "w2", count=6, seed=3, camera=Camera.default(320, 240), max_trocars=2, workers=2)
+    generate(cfg, progress=False)
+    assert _hashes(out) == _hashes(tmp_path / "w2")
+
+
+def test_another_seed_differs(small, tmp_path):
+    out, _ = small
+    cfg = SynthConfig(out=tmp_path / "other", count=6, seed=4, camera=Camera.default(320, 240), max_trocars=2)
+    generate(cfg, progress=False)
+    a, b = _hashes(out), _hashes(tmp_path / "other")
+    assert a["train/000000/rgb/000000.jpg"] != b["train/000000/rgb/000000.jpg"]
+
+
+def test_scene_statistics():
+    cam = Camera.default()
+    sampler = SceneSampler(cam, SceneParams(max_trocars=3, tool_fraction=0.5))
+    rng = np.random.default_rng(0)
+    n_img, n_empty, n_tool, depths, tilts = 400, 0, 0, [], []
+    for _ in range(n_img):
+        sc = sampler.sample(rng)
+        n_empty += not sc.trocars
+        n_tool += bool(sc.tools)
+        assert len(sc.trocars) <= 3
+        for i, q in enumerate(sc.trocars):
+            depths.append(q.t[2])
+            tilts.append(np.degrees(np.arccos(-q.R[2, 2])))
+            np.testing.assert_allclose(q.R.T @ q.R, np.eye(3), atol=1e-9)
+            u, v = cam.project(q.t[None])[0]
+            assert 0 <= u <= cam.width - 1 and 0 <= v <= cam.height - 1
+            for p in sc.trocars[i + 1:]:  # bounding spheres (radius 1.5 mm) apart
+                c1, c2 = q.t + q.R[:, 2] * 0.884, p.t + p.R[:, 2] * 0.884
+                assert np.linalg.norm(c1 - c2) > 3.0
+        for k, tool in sc.tools:
+            axis_t, axis_tool = sc.trocars[k].R[:, 2], tool.R[:, 2]
+            assert np.degrees(np.arccos(np.clip(axis_t @ axis_tool, -1, 1))) <= 5.0 + 1e-6
+    depths, tilts = np.array(depths), np.array(tilts)
+    assert depths.min() >= 40 and depths.max() <= 200
+    assert 0.6 < np.mean(depths >= 100) < 0.9  # biased towards the 100-200 mm of real use
+    assert tilts.max() <= 80 + 1e-6 and tilts.max() > 60
+    assert 0.01 <= n_empty / n_img <= 0.12
+    assert 0.35 <= n_tool / (n_img - n_empty) <= 0.6
+
+
+def test_cli_with_contact_sheet_and_rerun(tmp_path, capsys):
+    out, sheet = tmp_path / "d", tmp_path / "sheet.png"
+    args = ["synth", "--out", str(out), "--count", "3", "--seed", "1", "--width", "320", "--height", "240",
+            "--workers", "1", "--no-progress", "--contact-sheet", str(sheet)]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "3 images in" in text and "images/s" in text
+    assert sheet.is_file() and sheet.stat().st_size > 1000
+    first = _hashes(out)
+    assert main(args[:-2]) == 0  # the same command again replaces its own output identically
+    assert _hashes(out) == first
+    info = json.loads((out / "train" / "synth.json").read_text())
+    assert info["seed"] == 1 and info["count"] == 3 and "workers" not in info
+
+
+def test_cli_errors(tmp_path, capsys):
+    base = ["synth", "--count", "2", "--workers", "1", "--no-progress", "--width", "320", "--height", "240"]
+    assert main(base + ["--out", str(tmp_path / "a"), "--tool-fraction", "1.5"]) == 2
+    assert "--tool-fraction" in capsys.readouterr().err
+    foreign = tmp_path / "b" / "train"
+    foreign.mkdir(parents=True)
+    (foreign / "precious.txt").write_text("x")
+    assert main(base + ["--out", str(tmp_path / "b")]) == 2
+    assert "not made by trocarpose synth" in capsys.readouterr().err
+    assert (foreign / "precious.txt").is_file()
+    assert main(base + ["--out", str(tmp_path / "c"), "--backgrounds", str(tmp_path / "none")]) == 2
+    assert "backgrounds folder not found" in capsys.readouterr().err
+
+
+def test_camera_resolution(tmp_path):
+    cam = Camera(K=[[1000.0, 0, 639.5], [0, 1000.0, 479.5], [0, 0, 1]], width=1280, height=960, dist=[0.1, 0, 0, 0, 0])
+    save_camera(cam, tmp_path / "cam.json")
+    c = resolve_camera(tmp_path / "cam.json", None, None)
+    assert (c.width, c.height) == (1280, 960) and not c.has_distortion  # rendered undistorted
+    half = resolve_camera(tmp_path / "cam.json", 640, None)
+    assert (half.width, half.height) == (640, 480) and half.fx == pytest.approx(500.0)
+    assert half.cx == pytest.approx(319.5)
+    from trocarpose.errors import TrocarposeError
+
+    with pytest.raises(TrocarposeError, match="aspect ratio"):
+        resolve_camera(tmp_path / "cam.json", 640, 640)
+    d = resolve_camera(None, None, None)
+    assert (d.width, d.height, d.fx) == (1280, 960, 1075.0)
+
+
+def test_user_backgrounds(tmp_path):
+    import cv2
+
+    bgdir = tmp_path / "bg"
+    bgdir.mkdir()
+    cv2.imwrite(str(bgdir / "x.png"), np.full((100, 150, 3), (255, 0, 0), np.uint8))  # BGR: blue
+    cfg = SynthConfig(out=tmp_path / "u", count=5, seed=0, camera=Camera.default(160, 120), backgrounds=bgdir,
+                      max_trocars=1, images_per_scene=2)
+    generate(cfg, progress=False)
+    assert acceptance.check(tmp_path / "u", verbose=False) == []
+    ds = load_bop(tmp_path / "u")
+    assert ds.scene_ids == [0, 1, 2] and [s.im_id for s in ds] == [0, 1, 0, 1, 0]
+    # about half the backgrounds are the (pure blue) user photo, before colour jitter
+    blueish = [float(np.mean(s.load_rgb()[..., 2])) > 2 * float(np.mean(s.load_rgb()[..., 0])) for s in ds]
+    assert any(blueish)
