@@ -1,0 +1,162 @@
+"""CAD model I/O: load STL/OBJ/PLY meshes and write/read models in the BOP format.
+
+BOP model format (https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md):
+``models/obj_{obj_id:06d}.ply`` with vertices in mm and per-vertex normals (x, y, z, nx, ny, nz,
+triangle faces as ``vertex_indices``), and ``models/models_info.json`` with, per object id, the
+``diameter`` (largest distance between two vertices, mm), the axis-aligned extents
+``min_x/min_y/min_z/size_x/size_y/size_z`` (mm) and the symmetries; a trocar has a continuous
+symmetry about its model z axis: ``{"axis": [0, 0, 1], "offset": [0, 0, 0]}``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy.spatial.distance import pdist
+
+from ..errors import TrocarposeError
+
+CAD_SUFFIXES = (".stl", ".obj", ".ply")
+
+
+def load_cad(path: str | os.PathLike, scale: float = 1.0) -> trimesh.Trimesh:
+    """Load a triangle mesh from an STL, OBJ or PLY file; vertices are multiplied by ``scale``.
+
+    The result is in millimetres when the file is in mm and scale = 1 (use scale = 1000 for a
+    file in metres). Multi-part files (OBJ groups, scenes) are merged into one mesh. Raises
+    TrocarposeError for a missing, unsupported, unreadable or empty file.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise TrocarposeError(f"{p}: CAD file not found")
+    if not p.is_file():
+        raise TrocarposeError(f"{p}: not a file")
+    if p.suffix.lower() not in CAD_SUFFIXES:
+        raise TrocarposeError(f"{p}: unsupported CAD format {p.suffix!r} (use .stl, .obj or .ply)")
+    if not np.isfinite(scale) or scale <= 0:
+        raise TrocarposeError(f"scale: must be a positive number, got {scale}")
+    try:
+        loaded = trimesh.load(str(p), force="mesh", process=True)
+    except Exception as exc:  # trimesh raises many types for corrupt files
+        raise TrocarposeError(f"{p}: cannot read mesh ({type(exc).__name__}: {exc})") from None
+    if not isinstance(loaded, trimesh.Trimesh):
+        raise TrocarposeError(f"{p}: file holds no triangle mesh")
+    mesh = loaded
+    if len(mesh.faces) == 0 or len(mesh.vertices) == 0:
+        raise TrocarposeError(f"{p}: mesh is empty (no triangles)")
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise TrocarposeError(f"{p}: mesh has NaN or infinite vertices")
+    if scale != 1.0:
+        mesh.apply_scale(float(scale))
+    return mesh
+
+
+def mesh_diameter(vertices: np.ndarray) -> float:
+    """Largest distance between two of the vertices (N,3) [mm] (BOP's model ``diameter``).
+
+    The farthest pair always lies on the convex hull, so only hull vertices are compared.
+    """
+    v = np.asarray(vertices, dtype=float).reshape(-1, 3)
+    if len(v) < 2:
+        return 0.0
+    try:
+        hv = trimesh.convex.convex_hull(v).vertices if len(v) > 2000 else v
+    except Exception:  # degenerate (flat) point sets: fall back to all points
+        hv = v
+    return float(pdist(hv).max())
+
+
+def models_info_entry(mesh: trimesh.Trimesh, symmetric: bool = True) -> dict:
+    """The models_info.json entry of one model: diameter, extents and (optional) z symmetry."""
+    v = np.asarray(mesh.vertices, dtype=float)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    info = {
+        "diameter": mesh_diameter(v),
+        "min_x": float(lo[0]),
+        "min_y": float(lo[1]),
+        "min_z": float(lo[2]),
+        "size_x": float(hi[0] - lo[0]),
+        "size_y": float(hi[1] - lo[1]),
+        "size_z": float(hi[2] - lo[2]),
+    }
+    if symmetric:
+        info["symmetries_continuous"] = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]
+    return info
+
+
+def ply_bytes(mesh: trimesh.Trimesh) -> bytes:
+    """ASCII PLY of the mesh with x, y, z, nx, ny, nz per vertex, as the BOP toolkit writes it.
+
+    Deterministic: the same mesh gives the same bytes.
+    """
+    v = np.asarray(mesh.vertices, dtype=float)
+    n = np.asarray(mesh.vertex_normals, dtype=float)
+    f = np.asarray(mesh.faces, dtype=np.int64)
+    buf = io.StringIO()
+    buf.write(
+        "ply\nformat ascii 1.0\ncomment trocarpose model, units: mm\n"
+        f"element vertex {len(v)}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property float nx\nproperty float ny\nproperty float nz\n"
+        f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    np.savetxt(buf, np.hstack([v, n]), fmt="%.6f")
+    np.savetxt(buf, np.hstack([np.full((len(f), 1), 3), f]), fmt="%d")
+    return buf.getvalue().encode("ascii")
+
+
+def write_bop_models(
+    models_dir: str | os.PathLike, mesh: trimesh.Trimesh, obj_id: int = 1, symmetric: bool = True
+) -> Path:
+    """Write ``models_dir/obj_{obj_id:06d}.ply`` and add/replace its entry in models_info.json.
+
+    Existing entries of other objects in models_info.json are kept. Returns the PLY's path.
+    """
+    if len(mesh.faces) == 0:
+        raise TrocarposeError("write_bop_models: mesh is empty")
+    d = Path(models_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    ply_path = d / f"obj_{int(obj_id):06d}.ply"
+    ply_path.write_bytes(ply_bytes(mesh))
+    info_path = d / "models_info.json"
+    info = {}
+    if info_path.exists():
+        try:
+            info = json.loads(info_path.read_text())
+        except json.JSONDecodeError as exc:
+            raise TrocarposeError(f"{info_path}: not valid JSON ({exc})") from None
+    info[str(int(obj_id))] = models_info_entry(mesh, symmetric=symmetric)
+    info = {k: info[k] for k in sorted(info, key=int)}
+    info_path.write_text(json.dumps(info, indent=2) + "\n")
+    return ply_path
+
+
+def read_bop_model(path: str | os.PathLike) -> trimesh.Trimesh:
+    """Read a BOP model PLY (vertices in mm, vertex order kept) as a trimesh.Trimesh."""
+    p = Path(path)
+    if not p.is_file():
+        raise TrocarposeError(f"{p}: BOP model file not found")
+    try:
+        mesh = trimesh.load(str(p), file_type="ply", force="mesh", process=False)
+    except Exception as exc:
+        raise TrocarposeError(f"{p}: cannot read PLY ({type(exc).__name__}: {exc})") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise TrocarposeError(f"{p}: PLY holds no triangles")
+    return mesh
+
+
+def read_models_info(path: str | os.PathLike) -> dict[int, dict]:
+    """models_info.json as {obj_id: entry}."""
+    p = Path(path)
+    try:
+        raw = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise TrocarposeError(f"{p}: models_info.json not found") from None
+    except json.JSONDecodeError as exc:
+        raise TrocarposeError(f"{p}: not valid JSON ({exc})") from None
+    return {int(k): v for k, v in raw.items()}
