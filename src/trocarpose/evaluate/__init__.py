@@ -1,1 +1,1 @@
-"""trocarpose.evaluate"""
+"""Evaluation of detection and 5-DoF pose against BOP ground truth (``trocarpose eval``)."""

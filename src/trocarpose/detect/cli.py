@@ -1,0 +1,127 @@
+"""Subcommands ``train detector``, ``train pose``, ``export`` and ``predict``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _common_train_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", action="append", required=True, metavar="DIR",
+                   help="BOP training dataset; repeat to mix several (e.g. synthetic + real)")
+    p.add_argument("--out", required=True, metavar="RUNDIR", help="run folder (checkpoints, config, CSV, plots)")
+    p.add_argument("--epochs", type=int, default=30, help="total epochs (default 30)")
+    p.add_argument("--batch", type=int, default=16, help="batch size (default 16)")
+    p.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="training device (default cpu)")
+    p.add_argument("--resume", action="store_true", help="continue the run in RUNDIR from its last checkpoint")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--workers", type=int, default=0, help="data-loading worker processes (default 0)")
+
+
+def _detector_train_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--val", action="append", default=None, metavar="DIR",
+                   help="validation BOP dataset(s) (default: 5%% of the training images are held out)")
+    p.add_argument("--val-split", default="val", help="split of the --val datasets (default: val; falls back "
+                   "to test, then train)")
+    p.add_argument("--split", default="train", help="split of the --data datasets (default: train)")
+    p.add_argument("--lr", type=float, default=2e-3, help="peak AdamW learning rate (default: 2e-3)")
+    p.add_argument("--crop", type=int, default=256, help="square training crop at input scale [px] (default 256)")
+    p.add_argument("--input-scale", type=float, default=0.5,
+                   help="image downscale factor before the network (default 0.5: 1280x960 -> 640x480)")
+    p.add_argument("--threads", type=int, default=2, help="CPU threads for torch (default 2)")
+    p.add_argument("--steps-per-epoch", type=int, default=0,
+                   help="batches per epoch (default: one pass over the training images)")
+
+
+def _train_detector(args) -> int:
+    from .train import train_detector
+
+    return train_detector(args)
+
+
+def _train_pose(args) -> int:
+    from ..errors import TrocarposeError
+
+    try:
+        from ..pose.train import train_pose
+    except ImportError as exc:
+        raise TrocarposeError(f"pose training is not available ({exc})") from None
+    return train_pose(args)
+
+
+def _export(args) -> int:
+    from ..errors import TrocarposeError
+    from .export import export
+
+    opts = {}
+    if args.threshold is not None:
+        opts["threshold"] = args.threshold
+    if args.pyramid:
+        try:
+            opts["pyramid"] = [tuple(float(v) for v in p.split(":")) for p in args.pyramid]
+        except ValueError:
+            raise TrocarposeError(f"--pyramid {args.pyramid}: expected SCALE:MIN_SIZE_PX, e.g. 0.25:36") from None
+        if any(len(p) != 2 or not 0 < p[0] <= 2 for p in opts["pyramid"]):
+            raise TrocarposeError(f"--pyramid {args.pyramid}: expected SCALE:MIN_SIZE_PX with 0 < SCALE <= 2")
+    export(args.rundir, args.out, args.checkpoint, **opts)
+    return 0
+
+
+def _predict(args) -> int:
+    from .predict import run_predict
+
+    return run_predict(args)
+
+
+def register(subparsers) -> None:
+    tr = subparsers.add_parser("train", help="train the detector or the pose network",
+                               description="Train a model from BOP datasets (needs the 'train' extra: torch).")
+    tsub = tr.add_subparsers(dest="model", metavar="MODEL", required=True)
+
+    pd = tsub.add_parser("detector", help="train the trocar detector (CenterNet-style)",
+                         description="Train the trocar detector; resumable with --resume.")
+    _common_train_args(pd)
+    _detector_train_args(pd)
+    pd.set_defaults(func=_train_detector)
+
+    pp = tsub.add_parser("pose", help="train the pose network (SC6D-style)", conflict_handler="resolve",
+                         description="Train the pose network; resumable with --resume.")
+    _common_train_args(pp)
+    # The pose trainer's own options come from trocarpose.pose.train.add_train_args; that module
+    # imports torch, so it is loaded only when `train pose` is actually being parsed.
+    argv = [a for a in sys.argv[1:] if not a.startswith("-")]
+    if argv[:2] == ["train", "pose"]:
+        try:
+            from ..pose import train as pose_train
+
+            if hasattr(pose_train, "add_train_args"):
+                pose_train.add_train_args(pp)
+        except ImportError:  # pose package not built or torch missing: the handler reports it
+            pass
+    pp.set_defaults(func=_train_pose)
+
+    pe = subparsers.add_parser("export", help="export a training run to ONNX (+ JSON config)",
+                               description="Export RUNDIR's best checkpoint to ONNX; the parity with PyTorch "
+                               "is checked to 1e-4 and a .json config is written beside the .onnx.")
+    pe.add_argument("rundir", metavar="RUNDIR")
+    pe.add_argument("--out", required=True, metavar="MODEL.onnx")
+    pe.add_argument("--checkpoint", default=None, help="checkpoint file (default: RUNDIR/best.pt, else last.pt)")
+    pe.add_argument("--threshold", type=float, default=None,
+                    help="detector score threshold (default: the best-F1 threshold of the run's validation)")
+    pe.add_argument("--pyramid", action="append", default=None, metavar="SCALE:MIN_PX",
+                    help="detector: also search the image at SCALE for trocars at least MIN_PX wide "
+                    "(repeatable; e.g. 0.25:36 for close-ups)")
+    pe.set_defaults(func=_export)
+
+    pr = subparsers.add_parser("predict", help="5-DoF trocar poses for images",
+                               description="Detect every trocar and estimate its 5-DoF pose in each image; "
+                               "writes a JSON list with one entry per image.")
+    pr.add_argument("images", nargs="+", metavar="IMAGES", help="image files or folders of images")
+    pr.add_argument("--camera", required=True, metavar="CAM", help="camera calibration file (its image size must "
+                    "match the images)")
+    pr.add_argument("--out", required=True, metavar="PRED.json")
+    pr.add_argument("--models", default=None, metavar="MODELDIR", help="folder with detector.onnx/pose.onnx "
+                    "(default: the shipped models)")
+    pr.add_argument("--no-refine", action="store_true", help="skip the geometric refinement of the pose")
+    pr.add_argument("--detect-only", action="store_true", help="detections only (pose fields null)")
+    pr.set_defaults(func=_predict)

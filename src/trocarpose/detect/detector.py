@@ -1,0 +1,175 @@
+"""Trocar detector inference with ONNX Runtime (no torch).
+
+The model folder holds ``detector.onnx`` and ``detector.json`` (written by ``trocarpose
+export``): input scale, stride, normalisation, score threshold and training provenance.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import TrocarposeError
+from ..types import Detection
+from .heatmap import decode
+
+DEFAULT_CONFIG = {
+    "kind": "detector",
+    "input_scale": 0.5,
+    "stride": 4,
+    "input_multiple": 16,
+    "mean": [0.5, 0.5, 0.5],
+    "std": [0.25, 0.25, 0.25],
+    "channel_order": "BGR",
+    "score_threshold": 0.3,
+    "max_detections": 20,
+}
+
+
+def preprocess(image_bgr: np.ndarray, input_scale: float, multiple: int, mean, std) -> tuple[np.ndarray, float, float]:
+    """Image (H,W,3) uint8 BGR -> network input (1,3,h,w) float32 and the (sx, sy) scale used.
+
+    The image is resized by ``input_scale`` with area averaging (what the training crops see)
+    and zero-padded (in normalised units: mid-grey) at the right/bottom to a multiple of
+    ``multiple``.
+    """
+    h, w = image_bgr.shape[:2]
+    nw, nh = max(int(round(w * input_scale)), 1), max(int(round(h * input_scale)), 1)
+    img = image_bgr if (nw, nh) == (w, h) else cv2.resize(
+        image_bgr, (nw, nh), interpolation=cv2.INTER_AREA if input_scale < 1 else cv2.INTER_LINEAR)
+    ph, pw = -(-nh // multiple) * multiple, -(-nw // multiple) * multiple
+    std = np.asarray(std, np.float64).ravel()
+    if np.all(std == std[0]):  # one C++ pass (subtract, scale, HWC->CHW): ~3x faster than numpy
+        blob = cv2.dnn.blobFromImage(img, 1.0 / (255.0 * std[0]), mean=tuple(255.0 * np.asarray(mean, float)),
+                                     swapRB=False, crop=False)
+        if (ph, pw) == (nh, nw):
+            return blob, nw / w, nh / h
+        x = np.zeros((1, 3, ph, pw), np.float32)
+        x[:, :, :nh, :nw] = blob
+        return x, nw / w, nh / h
+    x = np.zeros((1, 3, ph, pw), np.float32)
+    m = np.asarray(mean, np.float32).reshape(3, 1, 1)
+    s = std.astype(np.float32).reshape(3, 1, 1)
+    x[0, :, :nh, :nw] = (img.transpose(2, 0, 1).astype(np.float32) / 255.0 - m) / s
+    return x, nw / w, nh / h
+
+
+def check_image(image: np.ndarray, name: str = "image") -> np.ndarray:
+    """A BGR uint8 (H,W,3) view of an image (grey accepted); clear error for anything else."""
+    if image is None:
+        raise TrocarposeError(f"{name}: no image")
+    image = np.asarray(image)
+    if image.ndim == 2:
+        image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    if image.ndim != 3 or image.shape[2] not in (3, 4) or image.shape[0] < 8 or image.shape[1] < 8:
+        raise TrocarposeError(f"{name}: expected an HxWx3 colour image, got shape {image.shape}")
+    if image.shape[2] == 4:
+        image = image[..., :3]
+    if image.dtype != np.uint8:
+        if image.dtype == np.uint16:
+            image = (image >> 8).astype(np.uint8)
+        elif np.issubdtype(image.dtype, np.floating) and np.all(np.isfinite(image)) and image.max() <= 1.0:
+            image = (image * 255.0 + 0.5).astype(np.uint8)
+        else:
+            raise TrocarposeError(f"{name}: unsupported pixel type {image.dtype} (expected uint8)")
+    return image
+
+
+class Detector:
+    """Finds every trocar (0..N) in a full image.
+
+    ``detect`` returns :class:`~trocarpose.types.Detection` objects in full-image pixels,
+    best first: ``bbox`` is the amodal box (x, y, w, h) of the whole trocar, which may extend
+    past the image border for a trocar cut by it; ``center_px`` is the estimated centre of the
+    trocar (the box centre, kept inside the image).
+    """
+
+    def __init__(self, onnx_path: str | Path, config: dict | None = None, threads: int | None = None):
+        import onnxruntime as ort
+
+        self.onnx_path = Path(onnx_path)
+        self.config = {**DEFAULT_CONFIG, **(config or {})}
+        if self.config.get("kind", "detector") != "detector":
+            raise TrocarposeError(f"{self.onnx_path}: not a detector model (kind={self.config.get('kind')})")
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads or min(os.cpu_count() or 1, 4)
+        so.inter_op_num_threads = 1
+        so.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(self.onnx_path), so, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
+            raise TrocarposeError(f"{self.onnx_path}: cannot load ONNX model ({str(exc).splitlines()[0]})") from None
+        self.input_name = self.session.get_inputs()[0].name
+        self.score_threshold = float(self.config["score_threshold"])
+
+    @classmethod
+    def from_dir(cls, model_dir: str | Path | None = None, threads: int | None = None) -> "Detector":
+        """Load ``detector.onnx`` + ``detector.json`` from ``model_dir`` (default: the shipped models)."""
+        from ..models import model_path
+
+        onnx_path = model_path("detector.onnx", model_dir)
+        cfg_path = onnx_path.with_suffix(".json")
+        if not cfg_path.exists():
+            raise TrocarposeError(f"{cfg_path}: detector config not found (written by `trocarpose export`)")
+        try:
+            config = json.loads(cfg_path.read_text())
+        except json.JSONDecodeError as exc:
+            raise TrocarposeError(f"{cfg_path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+        return cls(onnx_path, config, threads)
+
+    def raw(self, image_bgr: np.ndarray, scale: float | None = None) -> tuple[np.ndarray, float, float]:
+        """Network output (7,h,w) for an image at ``scale`` (default input_scale) and the (sx, sy) used."""
+        c = self.config
+        x, sx, sy = preprocess(image_bgr, c["input_scale"] if scale is None else scale, c["input_multiple"],
+                               c["mean"], c["std"])
+        out = self.session.run(None, {self.input_name: x})[0][0]
+        return out, sx, sy
+
+    @property
+    def pyramid(self) -> list[dict]:
+        """Scales the image is searched at: [{"scale": s, "min_size_px": m}] (m: smallest long box side
+        [full px] accepted from that scale).  Default: input_scale alone."""
+        return self.config.get("pyramid") or [{"scale": self.config["input_scale"], "min_size_px": 0.0}]
+
+    def detect(self, image_bgr: np.ndarray, threshold: float | None = None) -> list[Detection]:
+        """All trocars in a BGR image, best first (full-image pixels)."""
+        image_bgr = check_image(image_bgr)
+        h, w = image_bgr.shape[:2]
+        thr = self.score_threshold if threshold is None else float(threshold)
+        dets: list[Detection] = []
+        for level in self.pyramid:
+            out, sx, sy = self.raw(image_bgr, float(level["scale"]))
+            boxes, centers, scores = decode(out, int(self.config["stride"]), thr, int(self.config["max_detections"]))
+            d = to_detections(boxes, centers, scores, sx, sy, w, h)
+            dets += [q for q in d if max(q.bbox[2], q.bbox[3]) >= float(level.get("min_size_px", 0.0))]
+        if len(self.pyramid) > 1:
+            dets = merge_detections(dets)
+        return dets[: int(self.config["max_detections"])]
+
+
+def merge_detections(dets: list[Detection], frac: float = 0.5) -> list[Detection]:
+    """Greedy NMS across pyramid levels: a detection whose centre lies within ``frac`` x the long
+    box side of a better one is the same trocar (trocars never sit that close: their hubs would
+    overlap).  Returns the survivors, best first."""
+    kept: list[Detection] = []
+    for d in sorted(dets, key=lambda q: -q.score):
+        if all(np.linalg.norm(d.center_px - k.center_px) >= frac * max(k.bbox[2], k.bbox[3], d.bbox[2], d.bbox[3])
+               for k in kept):
+            kept.append(d)
+    return kept
+
+
+def to_detections(boxes: np.ndarray, centers: np.ndarray, scores: np.ndarray, sx: float, sy: float,
+                  width: int, height: int) -> list[Detection]:
+    """Input-pixel boxes/centres -> full-image Detections (centres clipped into the image)."""
+    dets = []
+    for b, c, s in zip(boxes, centers, scores):
+        bb = np.array([b[0] / sx, b[1] / sy, b[2] / sx, b[3] / sy])
+        cc = np.array([(c[0] + 0.5) / sx - 0.5, (c[1] + 0.5) / sy - 0.5])
+        cc = np.clip(cc, [0.0, 0.0], [width - 1.0, height - 1.0])
+        dets.append(Detection(bbox=bb, score=float(s), center_px=cc))
+    return dets

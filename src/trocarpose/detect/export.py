@@ -1,0 +1,146 @@
+"""``trocarpose export RUNDIR --out model.onnx``: checkpoint -> ONNX + JSON config, parity-checked.
+
+The run's kind (``"detector"`` or ``"pose"``) is read from RUNDIR/config.json (or the
+checkpoint); pose runs go to :func:`trocarpose.pose.export.export_pose`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import TrocarposeError
+
+PARITY_TOL = 1e-4
+
+
+def run_kind(rundir: str | Path) -> str:
+    """``"detector"`` or ``"pose"``, from RUNDIR/config.json (or, failing that, a checkpoint)."""
+    rundir = Path(rundir)
+    if not rundir.is_dir():
+        raise TrocarposeError(f"{rundir}: training run folder not found")
+    cfg = rundir / "config.json"
+    if cfg.exists():
+        try:
+            kind = json.loads(cfg.read_text()).get("kind")
+        except json.JSONDecodeError as exc:
+            raise TrocarposeError(f"{cfg}: invalid JSON ({exc.msg})") from None
+        if kind:
+            return str(kind)
+    for name in ("best.pt", "last.pt"):
+        if (rundir / name).exists():
+            import torch
+
+            ck = torch.load(rundir / name, map_location="cpu", weights_only=True)
+            if isinstance(ck, dict) and ck.get("kind"):
+                return str(ck["kind"])
+    raise TrocarposeError(f"{rundir}: cannot tell what kind of model this run trained (no 'kind' in config.json)")
+
+
+def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, **detector_options) -> Path:
+    """Export any run; returns the ONNX path.  ``detector_options``: see :func:`export_detector`."""
+    kind = run_kind(rundir)
+    if kind == "detector":
+        return export_detector(rundir, out, checkpoint, **detector_options)
+    if kind == "pose":
+        try:
+            from ..pose.export import export_pose
+        except ImportError as exc:
+            raise TrocarposeError(f"{rundir}: pose export is not available ({exc})") from None
+        res = export_pose(rundir, out, checkpoint) if checkpoint else export_pose(rundir, out)
+        return Path(res) if res else Path(out)
+    raise TrocarposeError(f"{rundir}: unknown model kind '{kind}' (expected detector or pose)")
+
+
+def export_detector(rundir: str | Path, out: str | Path, checkpoint: str | None = None,
+                    threshold: float | None = None, pyramid: list[tuple[float, float]] | None = None) -> Path:
+    """Write the detector's ONNX graph (sigmoids included) and its JSON config beside it.
+
+    threshold: score threshold (default: the best-F1 one of the checkpoint's validation);
+    pyramid: extra (scale, min_size_px) levels searched besides input_scale, for trocars too
+    large for the network's receptive field at input_scale (e.g. (0.25, 36): close-up trocars
+    >= 36 px wide are also looked for at a quarter of the resolution).
+    """
+    import torch
+
+    from .detector import DEFAULT_CONFIG
+    from .network import CenterNetTiny, ExportWrapper, count_parameters
+
+    rundir, out = Path(rundir), Path(out)
+    if out.suffix.lower() != ".onnx":
+        raise TrocarposeError(f"{out}: the output must be a .onnx file")
+    if checkpoint:
+        ck_path = Path(checkpoint)
+    else:
+        ck_path = rundir / "best.pt" if (rundir / "best.pt").exists() else rundir / "last.pt"
+    if not ck_path.exists():
+        raise TrocarposeError(f"{ck_path}: checkpoint not found (has the run finished an epoch?)")
+    ck = torch.load(ck_path, map_location="cpu", weights_only=True)
+    if ck.get("kind") != "detector":
+        raise TrocarposeError(f"{ck_path}: not a detector checkpoint (kind={ck.get('kind')})")
+    config = json.loads(ck["config"])
+    net_cfg = config["network"]
+    net = CenterNetTiny(tuple(net_cfg["widths"]), net_cfg["head"])
+    net.load_state_dict(ck["model"])
+    net.eval()
+    model = ExportWrapper(net).eval()
+    x = torch.from_numpy(np.random.default_rng(0).normal(0, 1, (1, 3, 480, 640)).astype(np.float32))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(model, x, str(out), dynamo=False, opset_version=17, input_names=["image"],
+                          output_names=["out"], do_constant_folding=True,
+                          dynamic_axes={"image": {0: "batch", 2: "height", 3: "width"},
+                                        "out": {0: "batch", 2: "height_4", 3: "width_4"}})
+    err = parity_error(model, out, [x, x[:, :, :240, :320] * 0.5])
+    if err > PARITY_TOL:
+        raise TrocarposeError(f"{out}: ONNX output differs from PyTorch by {err:.2e} (> {PARITY_TOL})")
+    hist = ck.get("history", [])
+    last = hist[-1] if hist else {}
+    det_cfg = {**DEFAULT_CONFIG, **config.get("detector", {})}
+    det_cfg.update({
+        "kind": "detector",
+        "onnx": out.name,
+        "onnx_sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
+        "score_threshold": float(threshold if threshold is not None
+                                 else ck.get("score_threshold", det_cfg["score_threshold"])),
+        "input": "BGR uint8 image resized by input_scale (INTER_AREA), (x/255 - mean)/std, "
+                 "padded right/bottom with 0 to a multiple of input_multiple; NCHW float32",
+        "output": "(1,7,H/stride,W/stride): sigmoid centre heatmap, log(l,t,r,b) [input px], "
+                  "sigmoid sub-pixel offset (dx, dy) [cells]",
+        "network": {**net_cfg, "parameters": count_parameters(net)},
+        "parity_max_abs_err": err,
+        "checkpoint": {"path": str(ck_path), "epoch": int(ck.get("epoch", 0))},
+        "validation": {k: last.get(k) for k in ("val_recall", "val_precision", "val_f1", "val_threshold")},
+        "training": config.get("train", {}),
+    })
+    if pyramid:
+        det_cfg["pyramid"] = [{"scale": float(det_cfg["input_scale"]), "min_size_px": 0.0}] + [
+            {"scale": float(sc), "min_size_px": float(mn)} for sc, mn in pyramid]
+    out.with_suffix(".json").write_text(json.dumps(det_cfg, indent=2) + "\n")
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB, parity {err:.1e}) and {out.with_suffix('.json')}",
+          file=sys.stderr)
+    return out
+
+
+def parity_error(model, onnx_path: Path, inputs) -> float:
+    """Max |ONNX Runtime - PyTorch| over the given inputs."""
+    import onnxruntime as ort
+    import torch
+
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    err = 0.0
+    with torch.no_grad():
+        for x in inputs:
+            ref = model(x).numpy()
+            got = sess.run(None, {sess.get_inputs()[0].name: x.numpy()})[0]
+            if got.shape != ref.shape:
+                raise TrocarposeError(f"{onnx_path}: ONNX output shape {got.shape} != PyTorch {ref.shape}")
+            err = max(err, float(np.max(np.abs(got - ref))))
+    return err

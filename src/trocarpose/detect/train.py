@@ -1,0 +1,288 @@
+"""Training the trocar detector (``trocarpose train detector``): resumable, seeded, CPU or CUDA.
+
+RUNDIR gets ``config.json`` (``"kind": "detector"`` plus everything needed to rebuild the run),
+``last.pt`` (checkpoint after every epoch; ``--resume`` continues from it), ``best.pt`` (best
+validation F1), ``metrics.csv`` (one row per epoch) and ``training.png`` (curves, redrawn each epoch).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import TrocarposeError
+from .data import DetSample, load_detection_samples, read_image, training_example
+from .detector import DEFAULT_CONFIG
+from .heatmap import target_centers
+
+VAL_COUNT_VISIB = 0.1  # ground truth counted by recall (BOP practice); see trocarpose.evaluate
+THRESHOLDS = (0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6)
+
+
+def _torch():
+    try:
+        import torch
+    except ImportError:
+        raise TrocarposeError("training needs PyTorch: pip install 'trocarpose[train]'") from None
+    return torch
+
+
+class _TorchSet:
+    """Map-style dataset: sample i of epoch e is always the same augmented crop (seed, e, i)."""
+
+    def __init__(self, samples: list[DetSample], seed: int, crop: int, input_scale: float, stride: int, mean, std):
+        self.samples, self.seed, self.crop, self.input_scale, self.stride = samples, seed, crop, input_scale, stride
+        self.mean = np.asarray(mean, np.float32).reshape(3, 1, 1)
+        self.std = np.asarray(std, np.float32).reshape(3, 1, 1)
+        self.epoch = 0
+
+    def __len__(self):
+        return len(self.samples)
+
+    def __getitem__(self, i):
+        torch = _torch()
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        img, t = training_example(self.samples[i], rng, self.crop, self.input_scale, stride=self.stride)
+        x = (img.transpose(2, 0, 1).astype(np.float32) / 255.0 - self.mean) / self.std
+        return (torch.from_numpy(x), torch.from_numpy(t["heat"]), torch.from_numpy(t["ignore"]),
+                torch.from_numpy(t["reg"]), torch.from_numpy(t["reg_mask"]))
+
+
+def _load_all(dirs: list[str], split: str, fallback: tuple[str, ...] = ()) -> list[DetSample]:
+    out = []
+    for d in dirs:
+        for sp in (split, *fallback):
+            try:
+                out += load_detection_samples(d, sp)
+                break
+            except TrocarposeError:
+                if sp == (split, *fallback)[-1]:
+                    raise
+    return out
+
+
+def _onnx_for_validation(net, path: Path) -> Path:
+    """The current weights as ONNX: validation runs the inference engine itself (and is ~20x
+    faster than a PyTorch CPU forward of a full 640x480 frame)."""
+    import copy
+    import warnings
+
+    torch = _torch()
+    from .network import ExportWrapper
+
+    model = ExportWrapper(copy.deepcopy(net).cpu().eval()).eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(model, torch.zeros(1, 3, 64, 64), str(path), dynamo=False, opset_version=17,
+                          input_names=["image"], output_names=["out"],
+                          dynamic_axes={"image": {0: "b", 2: "h", 3: "w"}, "out": {0: "b", 2: "h", 3: "w"}})
+    return path
+
+
+def validate(net, samples: list[DetSample], cfg: dict, rundir: Path, desc: str = "val") -> dict:
+    """Detection recall/precision on full validation images at several score thresholds."""
+    from tqdm import tqdm
+
+    from ..evaluate.matching import match_detections
+    from .detector import Detector
+
+    onnx = _onnx_for_validation(net, rundir / "val_tmp.onnx")
+    det = Detector(onnx, {**cfg, "max_detections": cfg["max_detections"]}, threads=2)
+    counts = {t: [0, 0, 0] for t in THRESHOLDS}  # tp, n_gt, n_pred
+    for s in tqdm(samples, desc=desc, leave=False, file=sys.stderr, dynamic_ncols=True):
+        img = read_image(s.image_path)
+        h, w = img.shape[:2]
+        dets = det.detect(img, threshold=min(THRESHOLDS))
+        gt_c = target_centers(s.boxes, w, h)
+        counted = s.visib >= VAL_COUNT_VISIB
+        for t in THRESHOLDS:
+            d = [q for q in dets if q.score >= t]
+            pairs, ignored = match_detections(np.array([q.center_px for q in d]).reshape(-1, 2), gt_c,
+                                              s.boxes, counted)
+            counts[t][0] += len(pairs)
+            counts[t][1] += int(counted.sum())
+            counts[t][2] += len(d) - len(ignored)
+    onnx.unlink(missing_ok=True)
+    res = {}
+    for t, (tp, ng, npred) in counts.items():
+        r = tp / ng if ng else float("nan")
+        p = tp / npred if npred else float("nan")
+        res[t] = (r, p, 2 * r * p / max(r + p, 1e-9) if ng and npred else 0.0)
+    best = max(THRESHOLDS, key=lambda t: (round(res[t][2], 6), -abs(t - 0.3)))
+    return {"threshold": best, "recall": res[best][0], "precision": res[best][1], "f1": res[best][2],
+            "recall@0.3": res[0.3][0], "precision@0.3": res[0.3][1]}
+
+
+def _plot(rundir: Path, history: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    for k in ("loss", "loss_heat", "loss_box", "loss_off"):
+        ax[0].plot(ep, [h[k] for h in history], label=k, marker=".")
+    ax[0].set_yscale("log")
+    ax[0].set_xlabel("epoch")
+    ax[0].set_title("training loss")
+    ax[0].legend()
+    for k in ("val_recall", "val_precision", "val_f1"):
+        ax[1].plot(ep, [h[k] for h in history], label=k, marker=".")
+    ax[1].set_xlabel("epoch")
+    ax[1].set_title("validation (best threshold)")
+    ax[1].set_ylim(max(0.0, min(min(h["val_recall"], h["val_precision"]) for h in history) - 0.05), 1.005)
+    ax[1].legend()
+    fig.tight_layout()
+    fig.savefig(rundir / "training.png", dpi=90)
+    plt.close(fig)
+
+
+def train_detector(args) -> int:
+    """The ``trocarpose train detector`` handler."""
+    torch = _torch()
+    from tqdm import tqdm
+
+    from .network import CenterNetTiny, count_parameters, focal_loss, regression_loss
+
+    torch.set_num_threads(max(1, int(getattr(args, "threads", 2))))
+    rundir = Path(args.out)
+    last = rundir / "last.pt"
+    if last.exists() and not args.resume:
+        raise TrocarposeError(f"{rundir}: already holds a training run (pass --resume to continue it, or "
+                              "choose another --out)")
+    if args.epochs < 1 or args.batch < 1:
+        raise TrocarposeError(f"--epochs and --batch must be >= 1, got {args.epochs} and {args.batch}")
+    device = args.device
+    if device == "cuda" and not torch.cuda.is_available():
+        raise TrocarposeError("--device cuda: no CUDA device available to PyTorch")
+
+    train = _load_all(args.data, args.split)
+    if args.val:
+        val = _load_all(args.val, args.val_split, ("test", "train"))
+    else:  # deterministic 5 % hold-out
+        rng = np.random.default_rng(args.seed)
+        idx = rng.permutation(len(train))
+        nv = max(1, len(train) // 20) if len(train) > 1 else 0
+        val = [train[i] for i in idx[:nv]]
+        train = [train[i] for i in sorted(idx[nv:])]
+    if not train:
+        raise TrocarposeError(f"{args.data}: no training images")
+
+    cfg = {**DEFAULT_CONFIG, "input_scale": float(args.input_scale)}
+    config = {
+        "kind": "detector",
+        "detector": cfg,
+        "network": {"class": "CenterNetTiny", "widths": [16, 32, 48, 64], "head": 32},
+        "train": {
+            "data": [str(Path(d).resolve()) for d in args.data], "split": args.split,
+            "val": [str(Path(d).resolve()) for d in args.val] if args.val else "5% hold-out of --data",
+            "n_train_images": len(train), "n_val_images": len(val),
+            "n_train_instances": int(sum(len(s.boxes) for s in train)),
+            "epochs": args.epochs, "batch": args.batch, "lr": args.lr, "crop": args.crop, "seed": args.seed,
+            "device": device, "threads": args.threads, "command": " ".join(["trocarpose"] + sys.argv[1:]),
+        },
+    }
+    rundir.mkdir(parents=True, exist_ok=True)
+
+    torch.manual_seed(args.seed)
+    net = CenterNetTiny(tuple(config["network"]["widths"]), config["network"]["head"]).to(device)
+    opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
+    data = _TorchSet(train, args.seed, args.crop, cfg["input_scale"], cfg["stride"], cfg["mean"], cfg["std"])
+    steps = args.steps_per_epoch or max(1, len(train) // args.batch)
+    total = steps * args.epochs
+    warm = min(steps, 200)
+
+    def lr_at(step):  # linear warm-up then cosine to 2 % of the peak
+        if step < warm:
+            return (step + 1) / warm
+        return 0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm))))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
+    history, start, best_f1 = [], 0, -1.0
+    if args.resume and last.exists():
+        ck = torch.load(last, map_location=device, weights_only=True)
+        if ck.get("kind") != "detector":
+            raise TrocarposeError(f"{last}: not a detector checkpoint (kind={ck.get('kind')})")
+        net.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+        sched.lr_lambdas[0] = lr_at  # new --epochs reshapes the rest of the schedule
+        history, start, best_f1 = list(ck["history"]), int(ck["epoch"]), float(ck["best_f1"])
+        torch.set_rng_state(ck["torch_rng"])
+        print(f"resuming {rundir} after epoch {start}", file=sys.stderr)
+    (rundir / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+    print(f"detector: {count_parameters(net)} parameters; {len(train)} training / {len(val)} validation images; "
+          f"{steps} steps of {args.batch} per epoch on {device}", file=sys.stderr)
+    if start >= args.epochs:
+        print(f"{rundir}: already trained for {start} epochs (raise --epochs to continue)", file=sys.stderr)
+        return 0
+
+    for epoch in range(start, args.epochs):
+        t0 = time.time()
+        data.epoch = epoch
+        g = torch.Generator()
+        g.manual_seed(args.seed * 1000 + epoch)
+        idx = torch.randperm(len(data), generator=g).tolist()
+        while len(idx) < steps * args.batch:
+            idx += idx
+        sampler = idx[: steps * args.batch]
+        loader = torch.utils.data.DataLoader(data, batch_size=args.batch, sampler=sampler,
+                                             num_workers=args.workers, drop_last=True,
+                                             pin_memory=device == "cuda")
+        net.train()
+        sums = np.zeros(4)
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{args.epochs}", file=sys.stderr, dynamic_ncols=True)
+        for i, (x, heat, ign, reg, mask) in enumerate(bar):
+            x, heat, ign, reg, mask = (v.to(device, non_blocking=True) for v in (x, heat, ign, reg, mask))
+            raw = net(x)
+            l_heat = focal_loss(raw[:, :1], heat, ign)
+            l_box, l_off = regression_loss(raw, reg, mask)
+            loss = l_heat + 1.0 * l_box + 1.0 * l_off
+            if not torch.isfinite(loss):
+                raise TrocarposeError(f"epoch {epoch + 1} step {i}: loss became {loss.item()} (lower --lr)")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+            opt.step()
+            sched.step()
+            sums += [loss.item(), l_heat.item(), l_box.item(), l_off.item()]
+            bar.set_postfix(loss=f"{sums[0] / (i + 1):.3f}", lr=f"{sched.get_last_lr()[0]:.2e}")
+        bar.close()
+        n = max(1, steps)
+        v = validate(net, val, cfg, rundir) if val else {"threshold": 0.3, "recall": float("nan"),
+                                                          "precision": float("nan"), "f1": float("nan"),
+                                                          "recall@0.3": float("nan"), "precision@0.3": float("nan")}
+        row = {"epoch": epoch + 1, "lr": sched.get_last_lr()[0], "loss": sums[0] / n, "loss_heat": sums[1] / n,
+               "loss_box": sums[2] / n, "loss_off": sums[3] / n, "val_recall": v["recall"],
+               "val_precision": v["precision"], "val_f1": v["f1"], "val_threshold": v["threshold"],
+               "val_recall@0.3": v["recall@0.3"], "val_precision@0.3": v["precision@0.3"],
+               "time_s": time.time() - t0}
+        history.append({k: float(x) for k, x in row.items()})
+        ck = {"kind": "detector", "model": net.state_dict(), "optimizer": opt.state_dict(),
+              "scheduler": sched.state_dict(), "epoch": epoch + 1, "history": history,
+              "best_f1": max(best_f1, v["f1"] if v["f1"] == v["f1"] else -1.0),
+              "score_threshold": float(v["threshold"]), "torch_rng": torch.get_rng_state(),
+              "config": json.dumps(config)}
+        tmp = rundir / "last.pt.tmp"
+        torch.save(ck, tmp)
+        os.replace(tmp, last)
+        if not (v["f1"] == v["f1"]) or v["f1"] >= best_f1:
+            best_f1 = max(best_f1, v["f1"]) if v["f1"] == v["f1"] else best_f1
+            torch.save(ck, rundir / "best.pt.tmp")
+            os.replace(rundir / "best.pt.tmp", rundir / "best.pt")
+        with open(rundir / "metrics.csv", "w", newline="") as f:
+            wr = csv.DictWriter(f, fieldnames=list(history[0].keys()))
+            wr.writeheader()
+            wr.writerows(history)
+        _plot(rundir, history)
+        print(f"epoch {epoch + 1}: loss {row['loss']:.4f}  val recall {v['recall']:.4f} precision "
+              f"{v['precision']:.4f} @ {v['threshold']}  ({row['time_s']:.0f} s)", file=sys.stderr)
+    return 0

@@ -1,0 +1,27 @@
+"""Subcommand ``eval``."""
+
+from __future__ import annotations
+
+
+def _eval(args) -> int:
+    from .run import run_eval
+
+    return run_eval(args)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "eval", help="evaluate detection + 5-DoF pose on a BOP dataset",
+        description="Run the detector and the pose estimator on a BOP dataset, match predictions to the ground "
+        "truth (per image, by centre distance) and write DIR/metrics.json, details.json, per_sample.csv and plots.")
+    p.add_argument("dataset", metavar="DATASET", help="BOP dataset folder")
+    p.add_argument("--split", default="test", help="split to evaluate (default: test)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--models", default=None, metavar="MODELDIR", help="model folder (default: the shipped models)")
+    p.add_argument("--no-refine", action="store_true", help="pose without the geometric refinement")
+    p.add_argument("--gt-boxes", action="store_true", help="evaluate the pose alone, on ground-truth boxes")
+    p.add_argument("--detect-only", action="store_true", help="evaluate the detector only (pose figures null)")
+    p.add_argument("--min-visib", type=float, default=0.1,
+                   help="ground truth with at least this visible fraction is counted (default 0.1, BOP practice)")
+    p.add_argument("--max-images", type=int, default=None, help="evaluate only the first N images")
+    p.set_defaults(func=_eval)

@@ -1,0 +1,96 @@
+"""The figures of ``metrics.json``: detection recall/precision and the paper's pose errors.
+
+Pose errors follow the Colibri5 paper (Table 2 and Figs. 7-9): the symmetry-aware axis error
+(angle between true and estimated z-axes, :func:`trocarpose.geometry.angle_between_deg`), the
+accuracy below 5/10/15°, per-axis absolute translation errors (mean, std) and the Euclidean
+error (mean, RMSE).  They are computed over detected (matched) ground truth only; missed
+trocars count against recall instead.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry import angle_between_deg, translation_abs_error, translation_error_euclid
+
+METRIC_KEYS = ("n_gt", "n_pred", "detection_recall", "detection_precision", "rot_err_deg", "acc_lt_5deg",
+               "acc_lt_10deg", "acc_lt_15deg", "trans_abs_err_mm", "trans_err_mm_euclid", "ms_per_image")
+
+
+def _f(x) -> float | None:
+    """A JSON number, or None (null) where the statistic is undefined (no samples)."""
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def _stats(x: np.ndarray, *names: str) -> dict:
+    x = np.asarray(x, float)
+    if x.size == 0:
+        return {n: None for n in names}
+    fn = {"mean": np.mean, "std": np.std, "median": np.median, "rmse": lambda v: np.sqrt(np.mean(v**2))}
+    return {n: _f(fn[n](x)) for n in names}
+
+
+def pose_errors(axis_true: np.ndarray, axis_est: np.ndarray, t_true: np.ndarray, t_est: np.ndarray) -> dict:
+    """Per-sample errors of M matched trocars.
+
+    axis_true, axis_est: (M,3) unit axes; t_true, t_est: (M,3) [mm].  Returns ``axis_deg`` (M,),
+    ``t_signed`` (M,3) = t_est - t_true [mm], ``t_abs`` (M,3), ``t_euclid`` (M,) [mm].
+    """
+    axis_true, axis_est = np.asarray(axis_true, float).reshape(-1, 3), np.asarray(axis_est, float).reshape(-1, 3)
+    t_true, t_est = np.asarray(t_true, float).reshape(-1, 3), np.asarray(t_est, float).reshape(-1, 3)
+    return {
+        "axis_deg": angle_between_deg(axis_true, axis_est),
+        "t_signed": t_est - t_true,
+        "t_abs": translation_abs_error(t_true, t_est),
+        "t_euclid": translation_error_euclid(t_true, t_est),
+    }
+
+
+def compute_metrics(n_gt: int, n_pred: int, n_tp: int, axis_deg: np.ndarray, t_signed: np.ndarray,
+                    ms_detect: np.ndarray, ms_pose: np.ndarray) -> dict:
+    """metrics.json content, exactly the keys of issue 3 (null where undefined).
+
+    n_gt: counted ground truth; n_pred: predictions (less those matched to uncounted ground
+    truth); n_tp: matched pairs; axis_deg (M,), t_signed (M,3) over matched pairs with a pose
+    (M <= n_tp); ms_detect, ms_pose (N,) per-image times [ms].
+    """
+    axis_deg = np.asarray(axis_deg, float).reshape(-1)
+    t_signed = np.asarray(t_signed, float).reshape(-1, 3)
+    ok = np.isfinite(axis_deg)
+    ms_detect, ms_pose = np.asarray(ms_detect, float), np.asarray(ms_pose, float)
+    m = {
+        "n_gt": int(n_gt),
+        "n_pred": int(n_pred),
+        "detection_recall": _f(n_tp / n_gt) if n_gt else None,
+        "detection_precision": _f(n_tp / n_pred) if n_pred else None,
+        "rot_err_deg": _stats(axis_deg[ok], "mean", "std", "median"),
+        "acc_lt_5deg": _f(np.mean(axis_deg[ok] < 5.0)) if ok.any() else None,
+        "acc_lt_10deg": _f(np.mean(axis_deg[ok] < 10.0)) if ok.any() else None,
+        "acc_lt_15deg": _f(np.mean(axis_deg[ok] < 15.0)) if ok.any() else None,
+        "trans_abs_err_mm": {k: _stats(np.abs(t_signed[ok, i]), "mean", "std") for i, k in enumerate("xyz")},
+        "trans_err_mm_euclid": _stats(np.linalg.norm(t_signed[ok], axis=1), "mean", "rmse"),
+        "ms_per_image": {
+            "detect": _f(np.mean(ms_detect)) if ms_detect.size else None,
+            "pose": _f(np.mean(ms_pose)) if ms_pose.size else None,
+            "total": _f(np.mean(ms_detect + ms_pose)) if ms_detect.size else None,
+        },
+    }
+    assert tuple(m) == METRIC_KEYS
+    return m
+
+
+VISIB_BINS = ((0.0, 0.1), (0.1, 0.5), (0.5, 0.9), (0.9, 1.0001))
+
+
+def counts_by_visibility(visib: np.ndarray, detected: np.ndarray) -> list[dict]:
+    """Ground-truth and detected counts per visible-fraction bin (for details.json)."""
+    visib, detected = np.asarray(visib, float), np.asarray(detected, bool)
+    out = []
+    for lo, hi in VISIB_BINS:
+        sel = (visib >= lo) & (visib < hi)
+        n = int(sel.sum())
+        k = int(detected[sel].sum())
+        out.append({"visib_fract": [lo, min(hi, 1.0)], "n_gt": n, "n_detected": k,
+                    "recall": (k / n) if n else None})
+    return out

@@ -1,0 +1,83 @@
+"""Evaluation plots in the style of the Colibri5 paper's Figs. 7-9 (matplotlib, Agg backend)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_axis_error(axis_deg: np.ndarray, path: Path, title: str = "") -> None:
+    """Fig. 7: axis error per sample and its histogram, with the 5° / 10° lines."""
+    plt = _plt()
+    e = np.asarray(axis_deg, float)
+    e = e[np.isfinite(e)]
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+    ax[0].plot(np.arange(len(e)), e, ".", ms=3)
+    for v, c in ((5, "tab:orange"), (10, "tab:red")):
+        ax[0].axhline(v, color=c, lw=0.8, ls="--", label=f"{v}°")
+        ax[1].axvline(v, color=c, lw=0.8, ls="--")
+    ax[0].set_xlabel("sample")
+    ax[0].set_ylabel("axis error [deg]")
+    ax[0].legend(loc="upper right")
+    if len(e):
+        ax[0].set_title(f"mean {e.mean():.2f}° ± {e.std():.2f}°, median {np.median(e):.2f}°")
+        ax[1].hist(e, bins=np.linspace(0, max(15.0, float(np.percentile(e, 99.5))), 50), color="tab:blue")
+    ax[1].set_xlabel("axis error [deg]")
+    ax[1].set_ylabel("count")
+    fig.suptitle(title or "axis error")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_translation_error(t_signed: np.ndarray, path: Path, title: str = "") -> None:
+    """Fig. 8: signed translation error per camera axis (per sample, and histograms)."""
+    plt = _plt()
+    t = np.asarray(t_signed, float).reshape(-1, 3)
+    t = t[np.all(np.isfinite(t), axis=1)]
+    fig, ax = plt.subplots(2, 3, figsize=(12, 6))
+    for i, k in enumerate("xyz"):
+        ax[0, i].plot(np.arange(len(t)), t[:, i], ".", ms=3, color=f"C{i}")
+        ax[0, i].axhline(0, color="k", lw=0.6)
+        ax[0, i].set_xlabel("sample")
+        ax[0, i].set_ylabel(f"{k} error [mm]")
+        if len(t):
+            ax[0, i].set_title(f"{k}: mean |e| {np.abs(t[:, i]).mean():.2f} mm, bias {t[:, i].mean():+.2f} mm")
+            lim = max(float(np.percentile(np.abs(t[:, i]), 99)), 0.5)
+            ax[1, i].hist(np.clip(t[:, i], -lim, lim), bins=50, color=f"C{i}")
+        ax[1, i].set_xlabel(f"{k} error (estimate - truth) [mm]")
+    fig.suptitle(title or "translation error (camera frame)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_timing(ms: dict[str, np.ndarray], path: Path, title: str = "") -> None:
+    """Fig. 9: time per stage and per image."""
+    plt = _plt()
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+    names = list(ms)
+    means = [float(np.mean(ms[n])) if len(ms[n]) else 0.0 for n in names]
+    ax[0].bar(names, means, color=[f"C{i}" for i in range(len(names))])
+    for i, m in enumerate(means):
+        ax[0].text(i, m, f"{m:.1f} ms", ha="center", va="bottom")
+    ax[0].set_ylabel("mean time per image [ms]")
+    for i, n in enumerate(names):
+        ax[1].plot(np.asarray(ms[n]), ".", ms=3, label=n, color=f"C{i}")
+    ax[1].set_xlabel("image")
+    ax[1].set_ylabel("time [ms]")
+    ax[1].legend()
+    fig.suptitle(title or "time per stage")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -1,0 +1,177 @@
+"""``trocarpose eval``: detection + 5-DoF pose on a BOP dataset against its ground truth.
+
+Matching: per image, predictions are assigned one-to-one to ground truth by the distance
+between the predicted trocar centre (the detection's ``center_px``) and the ground-truth centre
+(the centre of ``bbox_obj``, clipped into the image: what the detector is trained to find),
+Hungarian algorithm with a gate of half the trocar's box size (:mod:`.matching`).
+
+Which ground truth counts (BOP practice, Hodaň et al. 2018/2020): instances with
+``visib_fract >= 0.1``.  Predictions that land on an uncounted (less than 10 % visible)
+instance are ignored rather than called false positives.  ``details.json`` reports recall per
+visibility bin, including the uncounted one.
+
+Outputs in DIR: metrics.json (the issue's keys only), details.json (settings, counts by
+visibility, provenance), per_sample.csv (one row per ground-truth instance), axis_error.png,
+translation_error.png, timing.png (the paper's Figs. 7-9).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import TrocarposeError
+from ..types import Detection
+from .matching import match_detections
+from .metrics import compute_metrics, counts_by_visibility, pose_errors
+
+MIN_VISIB = 0.1
+
+
+def _gt_centers(boxes: np.ndarray, width: int, height: int) -> np.ndarray:
+    from ..detect.heatmap import target_centers
+
+    return target_centers(boxes, width, height)
+
+
+def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = None, model_dir=None,
+                     refine: bool = True, gt_boxes: bool = False, detect_only: bool = False,
+                     min_visib: float = MIN_VISIB, max_images: int | None = None,
+                     progress: bool = True) -> dict:
+    """Run the pipeline over a BOP split; returns metrics.json's content (and writes DIR if ``out``)."""
+    from tqdm import tqdm
+
+    from ..datasets.bop import load_bop
+
+    ds = load_bop(root, split)
+    samples = list(ds)[: max_images] if max_images else list(ds)
+    if not samples:
+        raise TrocarposeError(f"{root}: split '{split}' holds no images")
+    detector = None
+    if not gt_boxes:
+        from ..detect import Detector
+
+        detector = Detector.from_dir(model_dir)
+    estimator = None
+    if not detect_only:
+        from ..detect.predict import load_pose_estimator
+
+        estimator = load_pose_estimator(model_dir, refine)
+
+    n_gt = n_pred = n_tp = 0
+    ms_det, ms_pose, rows = [], [], []
+    axis_t, axis_e, t_t, t_e = [], [], [], []
+    vis_all, det_all = [], []
+    for s in tqdm(samples, desc="eval", unit="img", file=sys.stderr, disable=not progress, dynamic_ncols=True):
+        img = s.load_rgb(bgr=True)
+        cam = s.camera
+        insts = s.instances
+        boxes = np.array([i.bbox_obj for i in insts], float).reshape(-1, 4) if insts else np.zeros((0, 4))
+        vis = np.array([1.0 if i.visib_fract is None else i.visib_fract for i in insts], float)
+        counted = vis >= min_visib
+        gt_c = _gt_centers(boxes, s.width, s.height)
+        t0 = time.perf_counter()
+        if gt_boxes:
+            dets = [Detection(bbox=boxes[k], score=1.0, center_px=gt_c[k]) for k in np.nonzero(counted)[0]]
+        else:
+            dets = detector.detect(img)
+        t1 = time.perf_counter()
+        poses = estimator.estimate(img, cam, dets) if (estimator is not None and dets) else []
+        t2 = time.perf_counter()
+        ms_det.append(0.0 if gt_boxes else 1000 * (t1 - t0))
+        ms_pose.append(1000 * (t2 - t1) if estimator is not None else 0.0)
+        if estimator is not None:
+            pred_c = np.array([p.detection.center_px if p.detection is not None else cam.project(p.position_mm[None])[0]
+                               for p in poses]).reshape(-1, 2)
+            scores = [p.score for p in poses]
+        else:
+            pred_c = np.array([d.center_px for d in dets]).reshape(-1, 2)
+            scores = [d.score for d in dets]
+        pairs, ignored = match_detections(pred_c, gt_c, boxes, counted)
+        n_gt += int(counted.sum())
+        n_pred += len(pred_c) - len(ignored)
+        n_tp += len(pairs)
+        matched = {g: p for p, g in pairs + ignored}
+        for g, inst in enumerate(insts):
+            row = {"scene_id": s.scene_id, "im_id": s.im_id, "gt_id": inst.gt_id, "visib_fract": vis[g],
+                   "counted": bool(counted[g]), "detected": g in matched, "score": "", "center_err_px": "",
+                   "axis_err_deg": "", "dx_mm": "", "dy_mm": "", "dz_mm": "", "euclid_mm": ""}
+            if g in matched:  # pose errors are also reported for uncounted ones in the CSV, not in metrics
+                p = matched[g]
+                row["score"] = float(scores[p])
+                row["center_err_px"] = float(np.linalg.norm(pred_c[p] - gt_c[g]))
+                if estimator is not None:
+                    q = poses[p]
+                    e = pose_errors(inst.axis[None], q.axis[None], inst.t[None], q.position_mm[None])
+                    if counted[g]:
+                        axis_t.append(inst.axis)
+                        axis_e.append(q.axis)
+                        t_t.append(inst.t)
+                        t_e.append(q.position_mm)
+                    row.update(axis_err_deg=float(e["axis_deg"][0]), dx_mm=float(e["t_signed"][0, 0]),
+                               dy_mm=float(e["t_signed"][0, 1]), dz_mm=float(e["t_signed"][0, 2]),
+                               euclid_mm=float(e["t_euclid"][0]))
+            rows.append(row)
+            vis_all.append(vis[g])
+            det_all.append(g in matched)
+    err = pose_errors(np.array(axis_t).reshape(-1, 3), np.array(axis_e).reshape(-1, 3),
+                      np.array(t_t).reshape(-1, 3), np.array(t_e).reshape(-1, 3))
+    metrics = compute_metrics(n_gt, n_pred, n_tp, err["axis_deg"], err["t_signed"], np.array(ms_det),
+                              np.array(ms_pose))
+    if out is not None:
+        write_outputs(Path(out), metrics, err, rows, ms_det, ms_pose, {
+            "dataset": str(Path(root).resolve()), "split": ds.split, "n_images": len(samples),
+            "models": str(model_dir) if model_dir else "shipped (trocarpose.models)",
+            "refine": bool(refine) and not detect_only, "gt_boxes": bool(gt_boxes), "detect_only": bool(detect_only),
+            "min_visib_fract_counted": min_visib,
+            "matching": "Hungarian on centre distance; gate max(0.5 * long side of bbox_obj, 4 px)",
+            "counts_by_visibility": counts_by_visibility(np.array(vis_all), np.array(det_all)),
+            "detector_score_threshold": getattr(detector, "score_threshold", None),
+        })
+    return metrics
+
+
+def write_outputs(out: Path, metrics: dict, err: dict, rows: list[dict], ms_det, ms_pose, details: dict) -> None:
+    from .plots import plot_axis_error, plot_timing, plot_translation_error
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    (out / "details.json").write_text(json.dumps(details, indent=2) + "\n")
+    with open(out / "per_sample.csv", "w", newline="") as f:
+        if rows:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    tag = " (refined)" if details.get("refine") else (" (no refinement)" if not details.get("detect_only") else "")
+    plot_axis_error(err["axis_deg"], out / "axis_error.png", "axis error" + tag)
+    plot_translation_error(err["t_signed"], out / "translation_error.png", "translation error" + tag)
+    plot_timing({"detect": np.asarray(ms_det), "pose": np.asarray(ms_pose),
+                 "total": np.asarray(ms_det) + np.asarray(ms_pose)}, out / "timing.png")
+
+
+def run_eval(args) -> int:
+    """The ``trocarpose eval`` handler."""
+    m = evaluate_dataset(args.dataset, args.split, args.out, args.models, refine=not args.no_refine,
+                         gt_boxes=args.gt_boxes, detect_only=args.detect_only, min_visib=args.min_visib,
+                         max_images=args.max_images)
+
+    def fmt(v, spec=".4f"):
+        return "n/a" if v is None else format(v, spec)
+
+    print(f"detection: recall {fmt(m['detection_recall'])}  precision {fmt(m['detection_precision'])}  "
+          f"({m['n_gt']} ground truth, {m['n_pred']} predictions)", file=sys.stderr)
+    if not args.detect_only:
+        r, ta = m["rot_err_deg"], m["trans_abs_err_mm"]
+        print(f"axis error {fmt(r['mean'], '.2f')} ± {fmt(r['std'], '.2f')}° (median {fmt(r['median'], '.2f')}°), "
+              f"<5° {fmt(m['acc_lt_5deg'], '.3f')}, <10° {fmt(m['acc_lt_10deg'], '.3f')}; translation |x| "
+              f"{fmt(ta['x']['mean'], '.2f')} |y| {fmt(ta['y']['mean'], '.2f')} |z| {fmt(ta['z']['mean'], '.2f')} mm",
+              file=sys.stderr)
+    t = m["ms_per_image"]
+    print(f"time per image: detect {fmt(t['detect'], '.1f')} ms, pose {fmt(t['pose'], '.1f')} ms, "
+          f"total {fmt(t['total'], '.1f')} ms; wrote {Path(args.out) / 'metrics.json'}", file=sys.stderr)
+    return 0

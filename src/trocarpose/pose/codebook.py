@@ -1,0 +1,176 @@
+"""The orientation codebook: sampled orientations, their learnt embeddings, and matching.
+
+SC6D (Cai et al., 3DV 2022, §3.3) embeds every sampled rotation with an MLP and matches the
+image's rotation embedding against them by cosine similarity.  A trocar is symmetric about its
+z-axis, so its observable orientation is a point of S² (mode ``"s2"``): a Fibonacci cap of
+directions around the camera-facing pole in the allocentric frame.  Mode ``"so3"`` keeps
+SC6D's full-rotation codebook (Super-Fibonacci samples) for objects without that symmetry.
+
+This module is numpy-only so that inference does not need torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry import R_from_axis, SphereKNN, fibonacci_sphere, project_to_SO3, spacing_stats_deg, super_fibonacci_so3
+
+
+def cap_directions(n: int, cap_deg: float, pole: np.ndarray) -> np.ndarray:
+    """n unit vectors (n,3) spread uniformly over the cap of half-angle ``cap_deg`` around ``pole`` (3,)."""
+    d = fibonacci_sphere(n, min_z=float(np.cos(np.radians(min(cap_deg, 180.0)))))
+    return d @ R_from_axis(np.asarray(pole, dtype=float)).T
+
+
+def n_for_spacing(spacing_deg: float, cap_deg: float) -> int:
+    """Number of Fibonacci points giving about ``spacing_deg`` nearest-neighbour spacing on a cap.
+
+    A cap of solid angle Ω = 2π(1 - cos θ) holds ≈ Ω / s² points at spacing s [rad] (the lattice's
+    cells are nearly equal-area; González, Math. Geosci. 2010).
+    """
+    omega = 2.0 * np.pi * (1.0 - np.cos(np.radians(min(cap_deg, 180.0))))
+    return int(np.ceil(omega / np.radians(spacing_deg) ** 2))
+
+
+def build_codebook(mode: str, n: int, cap_deg: float = 120.0, pole=(0.0, 0.0, -1.0)) -> np.ndarray:
+    """Codebook entries: (n,3) unit axes for ``"s2"``, (n,3,3) rotations for ``"so3"``."""
+    if mode == "s2":
+        return cap_directions(n, cap_deg, np.asarray(pole, dtype=float))
+    if mode == "so3":
+        return super_fibonacci_so3(n)
+    raise ValueError(f"unknown codebook mode '{mode}' (expected s2 or so3)")
+
+
+def codebook_inputs(mode: str, entries: np.ndarray) -> np.ndarray:
+    """The MLP's input per entry: the axis (n,3) for s2; the first two columns of R (n,6) for so3
+    (the continuous 6-D rotation representation of Zhou et al., CVPR 2019)."""
+    entries = np.asarray(entries, dtype=float)
+    if mode == "s2":
+        return entries.reshape(-1, 3)
+    return np.concatenate([entries[:, :, 0], entries[:, :, 1]], axis=1)
+
+
+def entry_axes(mode: str, entries: np.ndarray) -> np.ndarray:
+    """Symmetry axis (n,3) of each entry (the z column of a rotation)."""
+    entries = np.asarray(entries, dtype=float)
+    return entries if mode == "s2" else entries[:, :, 2]
+
+
+def neighbor_table(mode: str, entries: np.ndarray, k: int) -> np.ndarray:
+    """Indices (n,k) of each entry's k nearest entries (itself first), by axis angle for s2 and by
+    geodesic angle (|q1·q2| = cos(θ/2)) for so3."""
+    if mode == "s2":
+        _, idx = SphereKNN(entries).query(entries, k=k)
+        return idx.astype(np.int32)
+    from ..geometry import R_to_quat
+
+    q = R_to_quat(entries)
+    out = np.empty((len(q), k), dtype=np.int32)
+    for s in range(0, len(q), 1024):
+        dots = np.abs(q[s:s + 1024] @ q.T)
+        out[s:s + 1024] = np.argsort(-dots, axis=1)[:, :k]
+    return out
+
+
+def spacing_deg(mode: str, entries: np.ndarray) -> float:
+    """Mean nearest-neighbour angle [deg] of the codebook (axis angle for s2, geodesic for so3)."""
+    if mode == "s2":
+        return spacing_stats_deg(entries)[0]
+    from ..geometry import R_to_quat
+
+    q = R_to_quat(entries)
+    rng = np.random.default_rng(0)
+    sub = q[rng.choice(len(q), size=min(len(q), 512), replace=False)]
+    dots = np.abs(sub @ q.T)
+    dots[dots > 1 - 1e-12] = -1.0
+    return float(np.degrees(2.0 * np.arccos(np.clip(dots.max(axis=1), 0, 1))).mean())
+
+
+@dataclass
+class Match:
+    """Result of matching one embedding.  ``orientation`` is an axis (3,) for s2 or R (3,3) for so3,
+    in the allocentric frame; similarities are cosine similarities in [-1, 1]."""
+
+    index: int
+    orientation: np.ndarray
+    similarity: float
+    margin: float
+    spread_deg: float
+
+
+class CodebookMatcher:
+    """Cosine-similarity matching of rotation embeddings against an embedded codebook.
+
+    entries: (n,3) axes or (n,3,3) rotations; embeddings: (n,D), normalised here; neighbors: (n,k)
+    table from :func:`neighbor_table`.  ``refine_temperature`` weights the best entry's neighbours
+    by exp((s_i - s_best) / T) for the sub-spacing mean; ``margin_exclusion_deg``: entries closer
+    than this to the best count as the same mode when computing the margin.
+    """
+
+    def __init__(self, mode: str, entries: np.ndarray, embeddings: np.ndarray, neighbors: np.ndarray,
+                 refine_temperature: float = 0.02, spread_temperature: float = 0.05, spread_k: int = 32,
+                 margin_exclusion_deg: float = 10.0):
+        self.mode = mode
+        self.entries = np.asarray(entries, dtype=float)
+        e = np.asarray(embeddings, dtype=np.float32)
+        self.embeddings = e / np.linalg.norm(e, axis=1, keepdims=True)
+        self.neighbors = np.asarray(neighbors, dtype=np.int64)
+        self.axes = entry_axes(mode, self.entries)
+        self.knn = SphereKNN(self.axes)
+        self.refine_temperature = float(refine_temperature)
+        self.spread_temperature = float(spread_temperature)
+        self.spread_k = int(spread_k)
+        self.cos_excl = float(np.cos(np.radians(margin_exclusion_deg)))
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def candidates_near(self, axis_allo: np.ndarray, k: int) -> np.ndarray:
+        """Indices of the k entries whose axes are nearest to an allocentric axis (3,)."""
+        k = int(min(max(k, 1), len(self)))
+        _, idx = self.knn.query(np.asarray(axis_allo, dtype=float), k=k)
+        return np.atleast_1d(idx)
+
+    def similarities(self, embedding: np.ndarray) -> np.ndarray:
+        """Cosine similarity (n,) of one embedding (D,) with every entry."""
+        v = np.asarray(embedding, dtype=np.float32).ravel()
+        v = v / max(float(np.linalg.norm(v)), 1e-12)
+        return self.embeddings @ v
+
+    def match(self, embedding: np.ndarray, candidates: np.ndarray | None = None) -> Match:
+        """Best entry (restricted to ``candidates`` indices if given), refined by its neighbours."""
+        sims = self.similarities(embedding).astype(float)
+        if candidates is not None:
+            cand = np.asarray(candidates, dtype=np.int64)
+            s_c = sims[cand]
+        else:
+            cand = np.arange(len(sims))
+            s_c = sims
+        j = int(np.argmax(s_c))
+        best = int(cand[j])
+        s_best = float(s_c[j])
+        # Sub-spacing refinement: similarity-weighted mean of the best entry's neighbours.
+        nb = self.neighbors[best]
+        w = np.exp((sims[nb] - s_best) / self.refine_temperature)
+        orient = self._weighted_mean(nb, w)
+        # Margin: best similarity minus the best of a *different* mode (entries far from the best).
+        far = self.axes[cand] @ self.axes[best] < self.cos_excl
+        margin = float(s_best - s_c[far].max()) if np.any(far) else float(1.0 - s_best + 1.0)
+        # Spread: softmax-weighted RMS axis angle of the top-k matches around the estimate.
+        k = min(self.spread_k, len(cand))
+        top = cand[np.argpartition(-s_c, k - 1)[:k]]
+        wt = np.exp((sims[top] - s_best) / self.spread_temperature)
+        axis = orient if self.mode == "s2" else orient[:, 2]
+        ang = np.arctan2(np.linalg.norm(np.cross(self.axes[top], axis), axis=1), self.axes[top] @ axis)
+        spread = float(np.degrees(np.sqrt(np.sum(wt * ang**2) / np.sum(wt))))
+        return Match(best, orient, s_best, margin, spread)
+
+    def _weighted_mean(self, idx: np.ndarray, w: np.ndarray) -> np.ndarray:
+        if self.mode == "s2":
+            m = (w[:, None] * self.entries[idx]).sum(axis=0)
+            return m / np.linalg.norm(m)
+        # Chordal L2 mean of rotations, projected back onto SO(3) (Hartley et al., IJCV 2013, §5.3).
+        Rm = np.einsum("i,ijk->jk", w / w.sum(), self.entries[idx])
+        return project_to_SO3(Rm)

@@ -1,0 +1,219 @@
+"""5-DoF trocar pose from detections: ONNX Runtime network + numpy codebook + silhouette refinement.
+
+No torch: the model folder holds ``pose.onnx``, ``pose.json`` and ``pose_codebook.npz`` written by
+:func:`trocarpose.pose.export.export_pose`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..camera import Camera
+from ..errors import TrocarposeError
+from ..types import Detection, TrocarPose
+from .allocentric import allo_to_ego_axis, allo_to_ego_R, ego_to_allo_axis
+from .codebook import CodebookMatcher
+from .crop import CropBox, crop_box_from_bbox, positional_encoding, ray_direction, warp_crop
+from .refine import refine_silhouette, ring_points, silhouette, soft_iou
+from .translation import decode_translation
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-np.clip(x, -30, 30)))
+
+
+class PoseEstimator:
+    """Estimate each detected trocar's position [mm] and axis in the camera frame.
+
+    ``refine``: default for :meth:`estimate` (silhouette alignment on/off); ``threads``: ORT threads.
+    """
+
+    def __init__(self, onnx_path: str | os.PathLike, config: dict, codebook: dict, refine: bool = True,
+                 threads: int | None = None):
+        import onnxruntime as ort
+
+        self.config = config
+        self.crop_size = int(config["crop_size"])
+        self.context = float(config["context"])
+        self.min_side = float(config.get("min_side", 24.0))
+        self.mean = float(np.mean(config.get("mean", 0.5)))
+        self.std = float(np.mean(config.get("std", 0.25)))
+        self.dz0 = float(config["dz0"])
+        self.mode = config.get("codebook", "s2")
+        self.uncertainty_scale = float(config.get("uncertainty_scale", 1.0))
+        self.spacing = float(config.get("codebook_spacing_deg", 2.0))
+        self.knn_default = int(config.get("knn_default", 256))
+        # How the axis is read out when no temporal prior is given (chosen on validation data at
+        # export): "codebook", "restricted" (codebook near the regressed axis) or "regression".
+        self.axis_mode = str(config.get("axis_mode", "codebook"))
+        self.axis_knn = int(config.get("axis_knn", 0))
+        rc = config.get("refine", {})
+        self.refine_dof = int(rc.get("dof", 5))
+        self.refine_iters = int(rc.get("max_iter", 8))
+        self.refine_shift = float(rc.get("max_shift_px", 4.0))
+        try:
+            self.matcher = CodebookMatcher(self.mode, codebook["entries"], codebook["embeddings"], codebook["neighbors"],
+                                           refine_temperature=float(config.get("refine_temperature", 0.02)),
+                                           spread_temperature=float(config.get("spread_temperature", 0.05)))
+        except KeyError as exc:
+            raise TrocarposeError(f"pose codebook lacks array {exc}") from None
+        profile = np.asarray(codebook.get("profile", np.zeros((0, 2))), dtype=float).reshape(-1, 2)
+        self.ring = ring_points(profile) if len(profile) and self.mode == "s2" else None
+        self.refine = bool(refine) and self.ring is not None and bool(rc.get("enabled", True))
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = int(threads or min(2, os.cpu_count() or 1))
+        so.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
+            raise TrocarposeError(f"{onnx_path}: cannot load ONNX model ({str(exc).splitlines()[0]})") from None
+
+    @classmethod
+    def from_dir(cls, model_dir: str | os.PathLike | None = None, refine: bool = True,
+                 threads: int | None = None) -> "PoseEstimator":
+        """Load pose.onnx, pose.json and pose_codebook.npz from ``model_dir`` (default: shipped models)."""
+        from ..models import model_path
+
+        onnx_path = model_path("pose.onnx", model_dir)
+        cfg_path = model_path("pose.json", model_dir)
+        try:
+            config = json.loads(Path(cfg_path).read_text())
+        except json.JSONDecodeError as exc:
+            raise TrocarposeError(f"{cfg_path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+        if config.get("kind") != "pose":
+            raise TrocarposeError(f"{cfg_path}: not a pose model config (kind={config.get('kind')!r})")
+        cb_path = model_path(config.get("codebook_file", "pose_codebook.npz"), model_dir)
+        try:
+            with np.load(cb_path) as z:
+                codebook = {k: z[k] for k in z.files}
+        except Exception as exc:
+            raise TrocarposeError(f"{cb_path}: cannot read codebook ({exc})") from None
+        return cls(onnx_path, config, codebook, refine=refine, threads=threads)
+
+    # ------------------------------------------------------------------------------------------
+    def _check(self, image: np.ndarray, camera: Camera, detections: Sequence[Detection]) -> np.ndarray:
+        if not isinstance(image, np.ndarray) or image.ndim not in (2, 3) or image.size == 0:
+            raise TrocarposeError("image: expected an (H,W,3) BGR or (H,W) grey array")
+        camera.check_image(image)
+        if image.ndim == 2:
+            image = np.repeat(image[:, :, None], 3, axis=2)
+        if image.shape[2] == 4:
+            image = image[:, :, :3]
+        if image.shape[2] != 3:
+            raise TrocarposeError(f"image: expected 3 colour channels, got {image.shape[2]}")
+        if image.dtype != np.uint8:
+            if not np.all(np.isfinite(image)):
+                raise TrocarposeError("image: contains NaN or inf")
+            image = np.clip(image, 0, 255).astype(np.uint8)
+        for i, d in enumerate(detections):
+            if not np.all(np.isfinite(d.bbox)) or d.bbox[2] < 0 or d.bbox[3] < 0:
+                raise TrocarposeError(f"detection {i}: invalid box {d.bbox.tolist()}")
+        return image
+
+    def crops(self, image_bgr: np.ndarray, camera: Camera, detections: Sequence[Detection]) -> tuple[np.ndarray, list[CropBox]]:
+        """The network input (B,5,N,N) float32 and crop boxes for the detections."""
+        boxes = [crop_box_from_bbox(d.bbox, self.crop_size, self.context, self.min_side) for d in detections]
+        x = np.empty((len(boxes), 5, self.crop_size, self.crop_size), np.float32)
+        for i, b in enumerate(boxes):
+            c = warp_crop(image_bgr, b)
+            x[i, :3] = ((c.astype(np.float32) * (1.0 / 255.0) - self.mean) / self.std).transpose(2, 0, 1)
+            x[i, 3:] = positional_encoding(camera, b)
+        return x, boxes
+
+    def estimate(self, image_bgr: np.ndarray, camera: Camera, detections: Sequence[Detection],
+                 prior_axes: Sequence[np.ndarray | None] | None = None, knn: int | None = None,
+                 refine: bool | None = None) -> list[TrocarPose]:
+        """One TrocarPose per detection (same order), all crops in one ONNX Runtime run.
+
+        prior_axes: per detection a previous axis (3,) in the camera frame or None; with it the
+        codebook search is restricted to the ``knn`` entries nearest that axis (temporal kNN
+        search of the Colibri5 tracker).  refine: silhouette refinement (default: the estimator's).
+        ``extras``: codebook_index, similarity, margin, spread_deg, mask_iou (silhouette vs predicted
+        mask), mask_confidence, center_px (projected visible centre), refined, delta.
+        """
+        detections = list(detections)
+        if not detections:
+            return []
+        image_bgr = self._check(image_bgr, camera, detections)
+        if prior_axes is not None and len(prior_axes) != len(detections):
+            raise TrocarposeError(f"prior_axes: {len(prior_axes)} entries for {len(detections)} detections")
+        do_refine = self.refine if refine is None else (bool(refine) and self.ring is not None)
+        x, boxes = self.crops(image_bgr, camera, detections)
+        outs = self.session.run(None, {"input": x})
+        mask_logits, emb, delta = outs[:3]
+        axis_reg = outs[3] if len(outs) > 3 else None
+        probs = _sigmoid(mask_logits.astype(np.float64)).astype(np.float32)
+        out = []
+        for i, (det, box) in enumerate(zip(detections, boxes)):
+            ray = ray_direction(camera, np.array([box.cu, box.cv]))
+            cand = None
+            prior = None if prior_axes is None else prior_axes[i]
+            if prior is not None:
+                prior = np.asarray(prior, dtype=float).reshape(-1)
+                if prior.size == 9:  # a full rotation: its z column is the axis
+                    prior = prior.reshape(3, 3)[:, 2]
+                if prior.size != 3 or not np.all(np.isfinite(prior)) or np.linalg.norm(prior) < 1e-9:
+                    raise TrocarposeError(f"prior_axes[{i}]: expected a finite (3,) axis")
+                cand = self.matcher.candidates_near(ego_to_allo_axis(prior / np.linalg.norm(prior), ray),
+                                                    knn or self.knn_default)
+            reg_allo = None
+            if axis_reg is not None:
+                reg_allo = axis_reg[i].astype(float)
+                reg_allo = reg_allo / max(float(np.linalg.norm(reg_allo)), 1e-12)
+            if cand is None and reg_allo is not None and self.axis_mode == "restricted" and self.axis_knn > 0:
+                cand = self.matcher.candidates_near(reg_allo, self.axis_knn)
+            m = self.matcher.match(emb[i], cand)
+            extras_R = None
+            if self.mode == "s2" and prior is None and reg_allo is not None and self.axis_mode == "regression":
+                axis = allo_to_ego_axis(reg_allo, ray)
+            elif self.mode == "s2":
+                axis = allo_to_ego_axis(m.orientation, ray)
+            else:
+                extras_R = allo_to_ego_R(m.orientation, ray)
+                axis = extras_R[:, 2]
+            t = decode_translation(delta[i].astype(float), camera, box, self.dz0)
+            Kc = box.camera(camera).K
+            full = probs[i, 1]
+            refined = False
+            if self.ring is not None:
+                if do_refine:
+                    r = refine_silhouette(full, Kc, self.ring, t, axis, self.refine_dof, self.refine_iters,
+                                          self.refine_shift)
+                    refined = bool(r.iou > r.iou_before)
+                    t, axis, iou = r.t, r.axis, r.iou
+                else:
+                    iou = soft_iou(silhouette(self.ring, t, axis, Kc, self.crop_size), full)
+            else:
+                iou = float("nan")
+            vis = probs[i, 0]
+            conf_px = vis[vis > 0.5]
+            mask_conf = float(np.mean(2.0 * conf_px - 1.0)) if conf_px.size else 0.0
+            s = float(vis.sum())
+            if s > 1e-6:
+                g = np.arange(self.crop_size, dtype=float)
+                center = box.to_full(np.array([(vis.sum(axis=0) * g).sum() / s, (vis.sum(axis=1) * g).sum() / s]))
+            else:
+                center = camera.project(t[None])[0] if t[2] > 0 else np.asarray(det.center_px, float)
+            # Pose quality: a clear codebook winner (margin) and a mask the silhouette explains.
+            q_margin = 1.0 / (1.0 + np.exp(-m.margin / 0.05))
+            q_mask = float(np.clip(iou, 0.0, 1.0)) if np.isfinite(iou) else max(mask_conf, 0.0)
+            quality = float(np.sqrt(q_margin * q_mask))
+            unc = max(m.spread_deg * self.uncertainty_scale, 0.25 * self.spacing)
+            extras = {"codebook_index": m.index, "similarity": m.similarity, "margin": m.margin,
+                      "spread_deg": m.spread_deg, "mask_iou": float(iou), "mask_confidence": mask_conf,
+                      "center_px": [float(center[0]), float(center[1])], "refined": refined,
+                      "delta": [float(v) for v in delta[i]], "crop": [box.cu, box.cv, box.side]}
+            if extras_R is not None:
+                extras["R"] = extras_R.tolist()
+            if reg_allo is not None:  # the auxiliary direct regression, for diagnostics
+                extras["axis_regressed"] = allo_to_ego_axis(reg_allo, ray).tolist()
+            if not (np.all(np.isfinite(t)) and np.all(np.isfinite(axis)) and t[2] > 0):
+                raise TrocarposeError(f"detection {i}: pose network returned a non-finite pose")
+            out.append(TrocarPose(position_mm=t, axis=axis, score=float(np.clip(det.score, 0, 1)) * quality,
+                                  axis_uncertainty_deg=float(unc), detection=det, extras=extras))
+        return out

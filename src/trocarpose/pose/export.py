@@ -1,0 +1,196 @@
+"""Export a pose run to ONNX + JSON config + embedded codebook (so inference needs no torch).
+
+Files written for ``OUT.onnx`` (e.g. ``pose.onnx``): ``OUT.json`` (crop size, context,
+normalisation, codebook settings, calibration) and ``OUT_codebook.npz`` (codebook entries, their
+MLP embeddings computed here, the neighbour table and the model's silhouette profile for the
+geometric refinement).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import TrocarposeError
+
+PARITY_TOL = 1e-4
+
+
+def codebook_path_for(onnx_path: str | Path) -> Path:
+    p = Path(onnx_path)
+    return p.with_name(p.stem + "_codebook.npz")
+
+
+def _model_profile(cfg: dict) -> np.ndarray:
+    """Silhouette profile (k,2) of the trained object from the first dataset's models/ folder."""
+    from .refine import revolution_profile
+
+    # The dataset root may be a parent of the folder given (a split or scene folder).
+    roots = [r for d in cfg.get("data", []) for r in [Path(d), *list(Path(d).resolve().parents)[:2]]]
+    for d in roots:
+        for folder in ("models", "models_eval", "models_cad"):
+            p = Path(d) / folder / "obj_000001.ply"
+            if p.is_file():
+                import trimesh
+
+                mesh = trimesh.load(p, force="mesh", process=False)
+                return revolution_profile(np.asarray(mesh.vertices))
+    print("export: no models/obj_000001.ply found in the training data; geometric refinement disabled",
+          file=sys.stderr)
+    return np.zeros((0, 2))
+
+
+def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path) -> dict | None:
+    """Choose, on the run's validation data, how the axis is read out and the uncertainty scale.
+
+    Read-outs compared by mean axis error: the codebook alone; the codebook restricted to the k
+    entries nearest the auxiliary regressed axis (coarse-to-fine, k in 32/128/512); the regressed
+    axis alone; each codebook read-out at refinement temperatures 0.005-0.04.  Uncertainty: the
+    factor c for which c x (top-k similarity-weighted angular spread) covers 68 % of the true
+    axis errors (≈ 1 sigma).  Without validation data the training defaults are kept (None).
+    """
+    import torch
+
+    from .allocentric import allo_to_ego_axis
+    from .codebook import CodebookMatcher
+    from .data import CropCache, PoseCropDataset, build_cache
+
+    if not cfg.get("val"):
+        return None
+    cache = CropCache([build_cache(v, None, rundir / "cache", cfg.get("min_visib", 0.3), progress=False)
+                       for v in cfg["val"]])
+    ds = PoseCropDataset(cache, cfg["crop_size"], cfg["context"], cfg["min_side"], train=False, dz0=cfg["dz0"])
+    embs, regs, rays, axes = [], [], [], []
+    loader = torch.utils.data.DataLoader(ds, batch_size=128, shuffle=False)
+    with torch.no_grad():
+        for b in loader:
+            o = net(b["x"])
+            embs.append(o[1].numpy())
+            regs.append(o[3].numpy().astype(float))
+            rays.append(b["ray"].numpy())
+            axes.append(b["axis_ego"].numpy())
+    embs, regs, rays, axes = (np.concatenate(v) for v in (embs, regs, rays, axes))
+
+    def ang(u, v):
+        return np.degrees(np.arctan2(np.linalg.norm(np.cross(u, v)), u @ v))
+
+    results = {}
+    reg_err = np.array([ang(allo_to_ego_axis(r / np.linalg.norm(r), ry), a) for r, ry, a in zip(regs, rays, axes)])
+    for T in (0.005, 0.01, 0.02, 0.04):
+        m = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, refine_temperature=T)
+        for k in (0, 32, 128, 512):
+            err, spread = [], []
+            for e, r, ry, a in zip(embs, regs, rays, axes):
+                cand = m.candidates_near(r, k) if k else None
+                mt = m.match(e, cand)
+                o = mt.orientation if cfg["codebook"] == "s2" else mt.orientation[:, 2]
+                err.append(ang(allo_to_ego_axis(o, ry), a))
+                spread.append(mt.spread_deg)
+            err, spread = np.asarray(err), np.asarray(spread)
+            results[("codebook" if k == 0 else "restricted", k, T)] = (err, spread)
+        if cfg["codebook"] == "s2":  # a regressed axis alone gives no full rotation for so3
+            results[("regression", 0, T)] = (reg_err, spread)
+    best = min(results, key=lambda key: results[key][0].mean())
+    err, spread = results[best]
+    return {"axis_mode": best[0], "axis_knn": best[1], "refine_temperature": best[2],
+            "uncertainty_scale": float(np.quantile(err / np.maximum(spread, 1e-3), 0.68)), "n_val": int(len(embs)),
+            "val_axis_mean_deg": {f"{k[0]}/k={k[1]}/T={k[2]}": float(v[0].mean()) for k, v in results.items()}}
+
+
+def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path | None = None) -> Path:
+    """Write OUT.onnx (+ .json, _codebook.npz) from RUNDIR/best.pt (else last.pt); check ORT parity."""
+    import onnxruntime as ort
+    import torch
+
+    from .network import CodebookMLP, PoseNet
+    from .train import _codebook
+
+    rundir = Path(rundir)
+    if checkpoint is None:
+        checkpoint = rundir / "best.pt" if (rundir / "best.pt").exists() else rundir / "last.pt"
+    checkpoint = Path(checkpoint)
+    if not checkpoint.exists():
+        raise TrocarposeError(f"{checkpoint}: checkpoint not found")
+    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    if ckpt.get("kind") != "pose":
+        raise TrocarposeError(f"{checkpoint}: not a pose checkpoint (kind={ckpt.get('kind')!r})")
+    cfg = ckpt["config"]
+    n = cfg["crop_size"]
+    net = PoseNet(tuple(cfg["widths"]), cfg["emb_dim"], crop_size=n)
+    net.load_state_dict(ckpt["model"])
+    net.eval()
+    mlp = CodebookMLP(3 if cfg["codebook"] == "s2" else 6, cfg["emb_dim"])
+    mlp.load_state_dict(ckpt["codebook_mlp"])
+    mlp.eval()
+
+    out = Path(out_onnx)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    g = torch.Generator().manual_seed(0)
+    dummy = torch.randn(2, 5, n, n, generator=g)
+    torch.onnx.export(net, (dummy,), str(out), dynamo=False, opset_version=17, input_names=["input"],
+                      output_names=["mask_logits", "embedding", "delta", "axis"],
+                      dynamic_axes={"input": {0: "batch"}, "mask_logits": {0: "batch"}, "embedding": {0: "batch"},
+                                    "delta": {0: "batch"}, "axis": {0: "batch"}})
+    # Parity: PyTorch vs ONNX Runtime on random inputs of two batch sizes.
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    worst = 0.0
+    for bsz in (1, 3):
+        x = torch.randn(bsz, 5, n, n, generator=g)
+        with torch.no_grad():
+            ref = [t.numpy() for t in net(x)]
+        got = sess.run(None, {"input": x.numpy()})
+        worst = max(worst, max(float(np.abs(a - b).max()) for a, b in zip(ref, got)))
+    if worst > PARITY_TOL:
+        raise TrocarposeError(f"{out}: ONNX Runtime differs from PyTorch by {worst:.2e} (> {PARITY_TOL:g})")
+
+    entries, code_inputs, neighbors = _codebook(cfg)
+    with torch.no_grad():
+        emb = mlp(torch.as_tensor(code_inputs, dtype=torch.float32)).numpy()
+    profile = _model_profile(cfg)
+    calib = _calibrate(net, cfg, entries, emb, neighbors, rundir)
+    cb_path = codebook_path_for(out)
+    np.savez_compressed(cb_path, entries=entries.astype(np.float32), embeddings=emb.astype(np.float32),
+                        neighbors=neighbors.astype(np.int32), profile=profile.astype(np.float64))
+    hist = ckpt.get("history", [])
+    last = hist[-1] if hist else {}
+    config = {
+        "kind": "pose",
+        "onnx": out.name,
+        "codebook_file": cb_path.name,
+        "onnx_sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
+        "inputs": {"input": ["batch", 5, n, n]},
+        "outputs": {"mask_logits": ["batch", 2, n, n], "embedding": ["batch", cfg["emb_dim"]], "delta": ["batch", 3],
+                    "axis": ["batch", 3]},
+        "crop_size": n,
+        "context": cfg["context"],
+        "min_side": cfg["min_side"],
+        "channel_order": cfg.get("channel_order", "BGR"),
+        "mean": cfg.get("mean", 0.5),
+        "std": cfg.get("std", 0.25),
+        "positional_encoding": "normalised camera coordinates ((u-cx)/fx, (v-cy)/fy) of each crop pixel",
+        "mask_channels": ["visible", "full"],
+        "dz0": cfg["dz0"],
+        "codebook": cfg["codebook"],
+        "codebook_size": int(len(entries)),
+        "codebook_cap_deg": cfg["codebook_cap_deg"],
+        "codebook_pole": cfg["pole"],
+        "codebook_spacing_deg": cfg["codebook_spacing_measured"],
+        "refine_temperature": calib["refine_temperature"] if calib else cfg.get("refine_temperature", 0.02),
+        "spread_temperature": 0.05,
+        "uncertainty_scale": calib["uncertainty_scale"] if calib else float(ckpt.get("uncertainty_scale", 1.0)),
+        "axis_mode": calib["axis_mode"] if calib else "codebook",
+        "axis_knn": calib["axis_knn"] if calib else 0,
+        "calibration": calib,
+        "knn_default": 256,
+        "refine": {"enabled": bool(len(profile)), "dof": 5, "max_iter": 8, "max_shift_px": 4.0},
+        "trained_epochs": int(ckpt["epoch"]) + 1,
+        "checkpoint": checkpoint.name,
+        "val_at_checkpoint": {k: v for k, v in last.items() if k.startswith("val_")},
+        "parity_max_abs_diff": worst,
+    }
+    out.with_suffix(".json").write_text(json.dumps(config, indent=2) + "\n")
+    return out

@@ -1,0 +1,365 @@
+"""``trocarpose train pose``: train the SC6D-style pose network (PyTorch, CPU or CUDA), resumable.
+
+RUNDIR holds config.json ("kind": "pose"), last.pt / best.pt checkpoints (every epoch; loaded with
+``torch.load(weights_only=True)``), metrics.csv (one row per epoch) and metrics.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import TrocarposeError
+
+DEFAULTS = dict(crop_size=64, context=2.0, min_side=24.0, emb_dim=64, widths=[16, 32, 64, 96],
+                codebook="s2", codebook_spacing=2.25, codebook_cap="auto", temperature=0.07, pos_radius=1.5)
+
+
+def add_train_args(p: argparse.ArgumentParser) -> None:
+    """The pose trainer's options (the shared --data/--out/--epochs/... come from the CLI)."""
+    p.add_argument("--batch", type=int, default=96, help="batch size (default 96: InfoNCE wants many samples)")
+    p.add_argument("--val", action="append", default=None, metavar="DIR",
+                   help="validation BOP dataset(s) (default: --val-fraction of the training crops)")
+    p.add_argument("--val-split", default=None, help="split of the --val datasets (default: the only/first one)")
+    p.add_argument("--val-fraction", type=float, default=0.05, help="held-out fraction without --val (default 0.05)")
+    p.add_argument("--split", default="train", help="split of the --data datasets (default: train)")
+    p.add_argument("--lr", type=float, default=2e-3, help="peak AdamW learning rate (default 2e-3)")
+    p.add_argument("--crop-size", type=int, default=DEFAULTS["crop_size"], help="network crop size [px] (default 64)")
+    p.add_argument("--context", type=float, default=DEFAULTS["context"],
+                   help="crop side / detection box long side (default 2.0)")
+    p.add_argument("--codebook", choices=["s2", "so3"], default="s2",
+                   help="s2: axis directions (symmetric trocar, default); so3: full rotations (any CAD model)")
+    p.add_argument("--codebook-spacing", type=float, default=DEFAULTS["codebook_spacing"],
+                   help="target codebook spacing [deg] (default 2.25)")
+    p.add_argument("--codebook-size", type=int, default=0, help="codebook entries (default: from the spacing)")
+    p.add_argument("--codebook-cap", default="auto",
+                   help="s2 cap half-angle around the camera-facing pole [deg], or 'auto' from the data")
+    p.add_argument("--emb-dim", type=int, default=DEFAULTS["emb_dim"], help="rotation embedding size (default 64)")
+    p.add_argument("--temperature", type=float, default=DEFAULTS["temperature"], help="InfoNCE temperature")
+    p.add_argument("--pos-radius", type=float, default=DEFAULTS["pos_radius"],
+                   help="InfoNCE positives: entries within this many codebook spacings (default 1.5)")
+    p.add_argument("--min-visib", type=float, default=0.3, help="skip instances less visible than this")
+    p.add_argument("--cache-dir", default=None, help="crop-cache folder (default RUNDIR/cache)")
+    p.add_argument("--threads", type=int, default=2, help="CPU threads for torch (default 2)")
+    p.add_argument("--steps-per-epoch", type=int, default=0, help="batches per epoch (default: one pass)")
+    p.add_argument("--max-minutes", type=float, default=0.0,
+                   help="stop after the epoch that crosses this wall time (0: no limit); resume later")
+
+
+def _arg(args, name, default=None):
+    v = getattr(args, name, None)
+    return default if v is None else v
+
+
+# --------------------------------------------------------------------------------------------
+def _codebook(cfg: dict):
+    from .codebook import build_codebook, codebook_inputs, neighbor_table
+
+    entries = build_codebook(cfg["codebook"], cfg["codebook_size"], float(cfg["codebook_cap_deg"]), cfg["pole"])
+    return entries, codebook_inputs(cfg["codebook"], entries), neighbor_table(cfg["codebook"], entries, 16)
+
+
+def _auto_cap(cache, ray_fn) -> tuple[list[float], float]:
+    """Pole (±z) and cap half-angle covering every training axis in the allocentric frame (+8°)."""
+    from ..camera import Camera
+    from .allocentric import ego_to_allo_axis
+
+    a = cache.arrays
+    allo = []
+    for i in range(len(cache)):
+        bx, by, bw, bh = a["bbox"][i]
+        cam = Camera(K=a["K"][i], width=int(a["size"][i][0]), height=int(a["size"][i][1]))
+        allo.append(ego_to_allo_axis(a["R"][i][:, 2], ray_fn(cam, np.array([bx + bw / 2, by + bh / 2]))))
+    allo = np.asarray(allo)
+    pole = np.array([0.0, 0.0, -1.0 if allo[:, 2].mean() < 0 else 1.0])
+    ang = np.degrees(np.arccos(np.clip(allo @ pole, -1, 1)))
+    return pole.tolist(), float(min(180.0, np.ceil(ang.max() + 8.0)))
+
+
+def _lr_at(step: int, total: int, peak: float, warmup: int = 200, time_frac: float = 0.0) -> float:
+    """Linear warm-up, then cosine decay to 3 % of ``peak``.  Progress is the larger of the step
+    fraction and ``time_frac`` (elapsed / --max-minutes), so a time-limited run still anneals."""
+    if step < warmup:
+        return peak * (step + 1) / warmup
+    p = min(1.0, max((step - warmup) / max(1, total - warmup), time_frac))
+    return peak * (0.03 + 0.97 * 0.5 * (1.0 + math.cos(math.pi * p)))
+
+
+def _plot(history: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(1, 3, figsize=(14, 4))
+    for k in ("loss", "loss_rot", "loss_mask", "loss_trans", "loss_axis"):
+        ax[0].plot(ep, [h[k] for h in history], label=k)
+    ax[0].set_yscale("log"), ax[0].set_xlabel("epoch"), ax[0].legend(), ax[0].set_title("training loss")
+    ax[1].plot(ep, [h["val_axis_mean"] for h in history], label="mean axis error [deg]")
+    ax[1].plot(ep, [h["val_axis_median"] for h in history], label="median [deg]")
+    ax[1].plot(ep, [h["val_axis_reg_mean"] for h in history], ":", label="aux. regression mean [deg]")
+    ax2 = ax[1].twinx()
+    ax2.plot(ep, [h["val_lt5"] for h in history], "g--", label="<5°")
+    ax2.plot(ep, [h["val_lt10"] for h in history], "r--", label="<10°")
+    ax2.set_ylim(0, 1)
+    ax[1].set_xlabel("epoch"), ax[1].legend(loc="upper left"), ax2.legend(loc="upper right"), ax[1].set_title("val axis")
+    for k in ("x", "y", "z"):
+        ax[2].plot(ep, [h[f"val_t{k}"] for h in history], label=f"|{k}| [mm]")
+    ax[2].set_xlabel("epoch"), ax[2].legend(), ax[2].set_title("val translation (mean abs)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _write_csv(history: list[dict], path: Path) -> None:
+    keys = list(history[0].keys())
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        for h in history:
+            w.writerow(h)
+
+
+def evaluate_batches(net, mlp, loader, cfg: dict, code_inputs, neighbors, entries, device) -> dict:
+    """Validation: axis error [deg] through the codebook, translation error [mm] (no refinement)."""
+    import torch
+
+    from ..camera import Camera
+    from .allocentric import allo_to_ego_axis
+    from .codebook import CodebookMatcher
+    from .crop import CropBox
+    from .translation import decode_translation
+
+    net.eval()
+    with torch.no_grad():
+        code = mlp(torch.as_tensor(code_inputs, dtype=torch.float32, device=device)).cpu().numpy()
+        matcher = CodebookMatcher(cfg["codebook"], entries, code, neighbors,
+                                  refine_temperature=cfg["refine_temperature"])
+        errs, spreads, terr, ious, errs_reg = [], [], [], [], []
+        for b in loader:
+            mask, emb, delta, axis_reg = net(b["x"].to(device))
+            emb, delta = emb.cpu().numpy(), delta.cpu().numpy().astype(float)
+            axis_reg = axis_reg.cpu().numpy().astype(float)
+            pm = torch.sigmoid(mask).cpu().numpy()
+            gt = b["mask"].numpy()
+            inter = (pm * gt).sum(axis=(2, 3))
+            ious.append(inter / np.maximum(pm.sum(axis=(2, 3)) + gt.sum(axis=(2, 3)) - inter, 1e-6))
+            for j in range(len(emb)):
+                m = matcher.match(emb[j])
+                axis_allo = m.orientation if cfg["codebook"] == "s2" else m.orientation[:, 2]
+                axis = allo_to_ego_axis(axis_allo, b["ray"][j].numpy())
+                ae = b["axis_ego"][j].numpy()
+                errs.append(np.degrees(np.arctan2(np.linalg.norm(np.cross(axis, ae)), axis @ ae)))
+                ar = allo_to_ego_axis(axis_reg[j], b["ray"][j].numpy())
+                errs_reg.append(np.degrees(np.arctan2(np.linalg.norm(np.cross(ar, ae)), ar @ ae)))
+                spreads.append(m.spread_deg)
+                cu, cv, side = b["box"][j].numpy()
+                w, h = b["size"][j].numpy()
+                cam = Camera(K=b["K"][j].numpy().reshape(3, 3), width=int(w), height=int(h))
+                t = decode_translation(delta[j], cam, CropBox(cu, cv, side, cfg["crop_size"]), cfg["dz0"])
+                terr.append(np.abs(t - b["t"][j].numpy()))
+    net.train()
+    errs, spreads, terr = np.asarray(errs), np.asarray(spreads), np.asarray(terr)
+    ious = np.concatenate(ious)
+    ratio = errs / np.maximum(spreads, 1e-3)
+    return {
+        "val_axis_mean": float(errs.mean()), "val_axis_median": float(np.median(errs)),
+        "val_axis_reg_mean": float(np.mean(errs_reg)),
+        "val_lt5": float((errs < 5).mean()), "val_lt10": float((errs < 10).mean()),
+        "val_tx": float(terr[:, 0].mean()), "val_ty": float(terr[:, 1].mean()), "val_tz": float(terr[:, 2].mean()),
+        "val_mask_iou_visib": float(ious[:, 0].mean()), "val_mask_iou_full": float(ious[:, 1].mean()),
+        # Calibration: the factor that makes spread·c cover 68 % of the true errors (≈ 1 sigma).
+        "uncertainty_scale": float(np.quantile(ratio, 0.68)),
+    }
+
+
+def train_pose(args) -> int:
+    """Train (or resume) a pose run; returns 0.  See :func:`add_train_args` for the options."""
+    try:
+        import torch
+    except ImportError as exc:  # pragma: no cover - torch is the 'train' extra
+        raise TrocarposeError(f"training needs PyTorch ({exc})") from None
+    from tqdm import tqdm
+
+    from .codebook import n_for_spacing, spacing_deg
+    from .crop import ray_direction
+    from .data import CropCache, PoseCropDataset, build_cache
+    from .losses import mask_loss, multi_positive_infonce, positives_mask, translation_loss
+    from .network import CodebookMLP, PoseNet, count_parameters
+    from .translation import DZ0
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(int(_arg(args, "threads", 2)))
+    device = torch.device(_arg(args, "device", "cpu"))
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise TrocarposeError("--device cuda: no CUDA device available")
+    seed = int(_arg(args, "seed", 0))
+    ckpt_path = out / "last.pt"
+    resume = bool(_arg(args, "resume", False))
+    if resume and not ckpt_path.exists():
+        raise TrocarposeError(f"{ckpt_path}: no checkpoint to resume from")
+    if not resume and ckpt_path.exists():
+        raise TrocarposeError(f"{out}: already holds a run (use --resume to continue it, or another --out)")
+    data = [str(Path(d)) for d in (_arg(args, "data", []) or [])]
+    if not data:
+        raise TrocarposeError("train pose: give at least one --data DIR")
+    for d in data:
+        if not Path(d).is_dir():
+            raise TrocarposeError(f"{d}: dataset folder not found")
+    cache_dir = Path(_arg(args, "cache_dir", out / "cache"))
+    split = _arg(args, "split", "train")
+    min_visib = float(_arg(args, "min_visib", 0.3))
+
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    train_cache = CropCache([build_cache(d, split, cache_dir, min_visib) for d in data])
+    if _arg(args, "val"):
+        val_cache = CropCache([build_cache(d, _arg(args, "val_split"), cache_dir, min_visib) for d in args.val])
+    else:
+        perm = np.random.default_rng(seed).permutation(len(train_cache))
+        n_val = max(1, int(round(len(perm) * float(_arg(args, "val_fraction", 0.05)))))
+        val_cache, train_cache = train_cache.subset(np.sort(perm[:n_val])), train_cache.subset(np.sort(perm[n_val:]))
+
+    if resume:
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        if ckpt.get("kind") != "pose":
+            raise TrocarposeError(f"{ckpt_path}: not a pose checkpoint (kind={ckpt.get('kind')!r})")
+        cfg = ckpt["config"]
+    else:
+        cfg = dict(DEFAULTS)
+        cfg.update(kind="pose", crop_size=int(_arg(args, "crop_size", 64)), context=float(_arg(args, "context", 2.0)),
+                   emb_dim=int(_arg(args, "emb_dim", 64)), codebook=_arg(args, "codebook", "s2"),
+                   codebook_spacing=float(_arg(args, "codebook_spacing", 2.25)),
+                   temperature=float(_arg(args, "temperature", 0.07)), pos_radius=float(_arg(args, "pos_radius", 1.5)),
+                   dz0=DZ0 * 64.0 / int(_arg(args, "crop_size", 64)), refine_temperature=0.02, seed=seed, data=data, split=split, min_visib=min_visib,
+                   val=[str(v) for v in (_arg(args, "val") or [])], mean=0.5, std=0.25, channel_order="BGR")
+        cap = str(_arg(args, "codebook_cap", "auto"))
+        if cfg["codebook"] == "s2":
+            if cap == "auto":
+                pole, cap_deg = _auto_cap(train_cache, ray_direction)
+            else:
+                pole, cap_deg = [0.0, 0.0, -1.0], float(cap)
+        else:
+            pole, cap_deg = [0.0, 0.0, -1.0], 180.0
+        cfg.update(pole=pole, codebook_cap_deg=cap_deg)
+        n = int(_arg(args, "codebook_size", 0))
+        if n <= 0:
+            if cfg["codebook"] == "s2":
+                n = n_for_spacing(cfg["codebook_spacing"], cap_deg)
+            else:  # SO(3) has volume 8π²... Super-Fibonacci spacing ~ (8π²/n)^(1/3) rad (rough)
+                n = int(8 * math.pi**2 / np.radians(cfg["codebook_spacing"] * 2.0) ** 3)
+        cfg["codebook_size"] = n
+    entries, code_inputs, neighbors = _codebook(cfg)
+    cfg["codebook_spacing_measured"] = spacing_deg(cfg["codebook"], entries)
+    radius = cfg["pos_radius"] * cfg["codebook_spacing_measured"]
+
+    net = PoseNet(tuple(cfg["widths"]), cfg["emb_dim"], crop_size=cfg["crop_size"]).to(device)
+    mlp = CodebookMLP(3 if cfg["codebook"] == "s2" else 6, cfg["emb_dim"]).to(device)
+    params = list(net.parameters()) + list(mlp.parameters())
+    lr = float(_arg(args, "lr", 2e-3))
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
+    history: list[dict] = []
+    start_epoch, best, global_step, unc_scale = 0, float("inf"), 0, 1.0
+    if resume:
+        net.load_state_dict(ckpt["model"])
+        mlp.load_state_dict(ckpt["codebook_mlp"])
+        opt.load_state_dict(ckpt["optimizer"])
+        history = list(ckpt.get("history", []))
+        start_epoch, best = int(ckpt["epoch"]) + 1, float(ckpt.get("best", float("inf")))
+        global_step = int(ckpt.get("global_step", 0))
+        unc_scale = float(ckpt.get("uncertainty_scale", 1.0))
+    run_cfg = dict(cfg, epochs=int(_arg(args, "epochs", 30)), batch=int(_arg(args, "batch", 96)), lr=lr,
+                   parameters=count_parameters(net), n_train=len(train_cache), n_val=len(val_cache),
+                   command=" ".join(sys.argv))
+    (out / "config.json").write_text(json.dumps(run_cfg, indent=2) + "\n")
+
+    ds_train = PoseCropDataset(train_cache, cfg["crop_size"], cfg["context"], cfg["min_side"], True, seed, dz0=cfg["dz0"])
+    ds_val = PoseCropDataset(val_cache, cfg["crop_size"], cfg["context"], cfg["min_side"], False, seed, dz0=cfg["dz0"])
+    batch = run_cfg["batch"]
+    workers = int(_arg(args, "workers", 0))
+    epochs = run_cfg["epochs"]
+    steps = int(_arg(args, "steps_per_epoch", 0)) or max(1, len(ds_train) // batch)
+    total_steps = epochs * steps
+    val_loader = torch.utils.data.DataLoader(ds_val, batch_size=128, shuffle=False, num_workers=workers)
+    code_t = torch.as_tensor(code_inputs, dtype=torch.float32, device=device)
+    entries_t = torch.as_tensor(entries if cfg["codebook"] == "s2" else entries, dtype=torch.float32, device=device)
+    t0 = time.time()
+    max_min = float(_arg(args, "max_minutes", 0.0))
+    print(f"pose training: {len(ds_train)} train / {len(ds_val)} val crops, codebook {cfg['codebook']} "
+          f"{len(entries)} entries ({cfg['codebook_spacing_measured']:.2f}° spacing, cap {cfg['codebook_cap_deg']}°), "
+          f"{run_cfg['parameters'] / 1e6:.2f} M parameters, epochs {start_epoch}..{epochs - 1}", file=sys.stderr)
+    for epoch in range(start_epoch, epochs):
+        ds_train.set_epoch(epoch)
+        g = torch.Generator().manual_seed(seed * 1000 + epoch)
+        sampler = torch.utils.data.RandomSampler(ds_train, replacement=steps * batch > len(ds_train),
+                                                 num_samples=steps * batch, generator=g)
+        loader = torch.utils.data.DataLoader(ds_train, batch_size=batch, sampler=sampler, num_workers=workers,
+                                             drop_last=True)
+        sums = {"loss": 0.0, "loss_rot": 0.0, "loss_mask": 0.0, "loss_trans": 0.0, "loss_axis": 0.0}
+        n_b = 0
+        bar = tqdm(loader, desc=f"pose epoch {epoch + 1}/{epochs}", total=steps, file=sys.stderr)
+        for b in bar:
+            tf = (time.time() - t0) / 60.0 / max_min if max_min > 0 else 0.0
+            for gparam in opt.param_groups:
+                gparam["lr"] = _lr_at(global_step, total_steps, lr, time_frac=tf)
+            x = b["x"].to(device)
+            mask, emb, delta, axis_reg = net(x)
+            code = mlp(code_t)
+            # Curriculum on the positives: coarse (25°) first, the final radius from 25 % of the run.
+            prog = max(global_step / max(total_steps, 1), tf)
+            rad = max(radius, 25.0 * (1.0 - 4.0 * prog))
+            if cfg["codebook"] == "s2":
+                pos = positives_mask(b["axis"].to(device), entries_t, rad, "s2")
+            else:
+                pos = positives_mask(b["R"].to(device).view(-1, 3, 3), entries_t, rad, "so3")
+            l_rot = multi_positive_infonce(emb, code, pos, cfg["temperature"])
+            l_mask = mask_loss(mask, b["mask"].to(device))
+            l_t = translation_loss(delta, b["delta"].to(device), 0.02, 0.02)
+            target_axis = b["axis"].to(device) if cfg["codebook"] == "s2" else b["R"].to(device).view(-1, 3, 3)[:, :, 2]
+            l_ax = (axis_reg - target_axis).norm(dim=1).mean() * 10.0  # chord ≈ angle [rad]
+            loss = l_rot + l_mask + 0.5 * l_t + l_ax
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, 5.0)
+            opt.step()
+            global_step += 1
+            n_b += 1
+            for k, v in (("loss", loss), ("loss_rot", l_rot), ("loss_mask", l_mask), ("loss_trans", l_t),
+                         ("loss_axis", l_ax)):
+                sums[k] += float(v)
+            bar.set_postfix(loss=f"{sums['loss'] / n_b:.3f}", rot=f"{sums['loss_rot'] / n_b:.3f}",
+                            ax=f"{sums['loss_axis'] / n_b:.3f}")
+        bar.close()
+        val = evaluate_batches(net, mlp, val_loader, cfg, code_inputs, neighbors, entries, device)
+        row = {"epoch": epoch + 1, **{k: v / max(n_b, 1) for k, v in sums.items()}, **val,
+               "lr": opt.param_groups[0]["lr"], "minutes": (time.time() - t0) / 60.0}
+        history.append(row)
+        _write_csv(history, out / "metrics.csv")
+        _plot(history, out / "metrics.png")
+        state = {"kind": "pose", "epoch": epoch, "model": net.state_dict(), "codebook_mlp": mlp.state_dict(),
+                 "optimizer": opt.state_dict(), "config": cfg, "history": history, "global_step": global_step,
+                 "uncertainty_scale": val["uncertainty_scale"], "best": best}
+        score = val["val_axis_mean"] + 2.0 * (val["val_tx"] + val["val_ty"] + val["val_tz"])
+        if score < best:
+            best = score
+            state["best"] = best
+            torch.save(state, out / "best.pt")
+        torch.save(state, out / "last.tmp")
+        Path(out / "last.tmp").replace(ckpt_path)
+        print(f"epoch {epoch + 1}: loss {row['loss']:.3f} | val axis {val['val_axis_mean']:.2f}° "
+              f"(<5° {val['val_lt5']:.1%}, <10° {val['val_lt10']:.1%}) | t |x| {val['val_tx']:.2f} "
+              f"|y| {val['val_ty']:.2f} |z| {val['val_tz']:.2f} mm | mask IoU {val['val_mask_iou_full']:.3f}",
+              file=sys.stderr, flush=True)
+        if max_min > 0 and (time.time() - t0) / 60.0 > max_min:
+            print(f"stopping after {max_min:g} minutes; continue with --resume", file=sys.stderr)
+            break
+    return 0

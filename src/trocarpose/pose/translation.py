@@ -1,0 +1,41 @@
+"""Translation as (δx, δy, δz) relative to a crop (CDPN/SC6D "scale-invariant translation").
+
+δx, δy: offset of the projected model origin from the crop centre, in units of the crop side
+(so they do not depend on the crop's resolution); δz: zoom-invariant depth,
+log(t_z / (f_crop · DZ0)), where f_crop = sqrt(fx fy) · N / S is the focal length of the resized
+crop camera.  t_z / f_crop is the depth divided by the crop zoom (Li et al., "CDPN", ICCV 2019,
+eq. 3: δz = t_z / r with r the zoom ratio), made independent of the camera's focal length too, so
+one network serves cameras with different f.  The log makes an error in δz a relative depth error,
+and DZ0 [mm per crop px] centres it near 0 for the default crop.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..camera import Camera
+from .crop import CropBox
+
+DZ0 = 0.076  # ≈ 2.43 mm hub diameter over 32 crop px: a trocar filling half a 64-px crop
+
+
+def crop_focal(camera: Camera, box: CropBox) -> float:
+    """Focal length [crop px] of the resized crop camera."""
+    return float(np.sqrt(camera.fx * camera.fy) * box.scale)
+
+
+def encode_translation(t_mm: np.ndarray, camera: Camera, box: CropBox, dz0: float = DZ0) -> np.ndarray:
+    """Model origin t (3,) [mm, camera frame] -> (δx, δy, δz) (3,) for this crop."""
+    t = np.asarray(t_mm, dtype=float).reshape(3)
+    uv = camera.project(t[None])[0]
+    dxy = (uv - np.array([box.cu, box.cv])) / box.side
+    dz = np.log(t[2] / (crop_focal(camera, box) * dz0))
+    return np.array([dxy[0], dxy[1], dz])
+
+
+def decode_translation(delta: np.ndarray, camera: Camera, box: CropBox, dz0: float = DZ0) -> np.ndarray:
+    """(δx, δy, δz) (3,) -> model origin t (3,) [mm, camera frame]; exact inverse of encode."""
+    d = np.asarray(delta, dtype=float).reshape(3)
+    uv = np.array([box.cu, box.cv]) + box.side * d[:2]
+    z = np.exp(d[2]) * crop_focal(camera, box) * dz0
+    return camera.unproject(uv[None], z)[0]

@@ -1,0 +1,182 @@
+"""``trocarpose track`` / ``demo`` / ``bench``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from ..errors import TrocarposeError
+
+TRACK_HELP = """\
+Track every trocar in a video stream and write one JSON line per frame:
+  {"frame": i, "timestamp_s": t, "trocars": [{"track_id", "status": new|tracked|predicted, "score",
+   "bbox": [x,y,w,h], "position_mm": [x,y,z], "axis": [ax,ay,az], "axis_uncertainty_deg"}],
+   "ms": {"detect", "pose", "track", "total"}}
+A frame that cannot be read (or has the wrong size) gets an "error" line and the stream goes on.
+--publish sends the same lines over ZeroMQ PUB, bound to 127.0.0.1 unless you name another
+address (every-interface binds such as tcp://0.0.0.0:5555 also need --publish-any)."""
+
+
+def add_tracker_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("tracker")
+    g.add_argument("--models", metavar="DIR", help="model folder (default: the shipped models)")
+    g.add_argument("--knn", type=int, default=50, metavar="K",
+                   help="temporal codebook search: match only the K codebook entries nearest the previous axis (default 50)")
+    g.add_argument("--no-knn", action="store_true", help="always search the full codebook")
+    g.add_argument("--full-search-interval", type=int, default=30, metavar="N",
+                   help="full codebook search at least every N frames per track (default 30)")
+    g.add_argument("--detect-interval", type=int, default=10, metavar="N",
+                   help="search the whole frame once every N frames (default 10; 1 = the full frame on every frame); "
+                        "in between, search around the tracks")
+    g.add_argument("--full-frame", choices=("scan", "interval"), default="scan",
+                   help="how the rest of the frame is searched between tracks: one band per frame covering it every "
+                        "--detect-interval frames (scan, default), or the full frame every --detect-interval frames (interval)")
+    g.add_argument("--expected", type=int, default=None, metavar="N",
+                   help="number of trocars expected: run the full-frame detector while fewer are tracked")
+    g.add_argument("--max-age", type=int, default=10, metavar="F", help="frames a lost track is predicted before it dies (default 10)")
+    g.add_argument("--min-hits", type=int, default=3, metavar="F", help="consecutive detections before a track is reported (default 3)")
+    g.add_argument("--smoothing", type=float, default=0.0, metavar="A",
+                   help="smooth position and axis (EMA weight of the previous state, 0..1; default 0 = off); jumps are flagged, never smoothed")
+    g.add_argument("--no-refine", action="store_true", help="skip the pose estimator's geometric refinement")
+    g.add_argument("--refine-interval", type=int, default=1, metavar="N",
+                   help="geometric refinement on every N-th frame only (default 1 = every frame)")
+    g.add_argument("--threads", type=int, default=1,
+                   help="ONNX Runtime intra-op threads per model (default 1: fastest for this small per-frame work)")
+
+
+def tracker_options(args) -> dict:
+    return dict(
+        knn=None if args.no_knn else args.knn,
+        full_search_interval=args.full_search_interval,
+        detect_interval=args.detect_interval,
+        full_frame=args.full_frame,
+        expected_trocars=args.expected,
+        max_age=args.max_age,
+        min_hits=args.min_hits,
+        smoothing=args.smoothing,
+        refine=not args.no_refine,
+        refine_interval=args.refine_interval,
+        threads=args.threads,
+    )
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("track", help="track trocars in a video stream (JSON lines, overlay, ZeroMQ)",
+                              description=TRACK_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("source", metavar="SOURCE", help="video file, image folder, camera index, or BAG:TOPIC")
+    p.add_argument("--camera", required=True, metavar="CAM", help="camera file (OpenCV YAML, ROS camera_info, JSON)")
+    p.add_argument("--out", required=True, metavar="POSES.jsonl", help="JSON-lines output ('-' = stdout)")
+    p.add_argument("--overlay", metavar="OUT.mp4|DIR", help="write the overlay video (.mp4/.avi) or PNG folder")
+    p.add_argument("--publish", nargs="?", const="tcp://127.0.0.1:5555", default=None, metavar="ADDR",
+                   help="publish each line over ZeroMQ PUB (default address tcp://127.0.0.1:5555)")
+    p.add_argument("--publish-any", action="store_true", help="allow binding --publish to every interface (0.0.0.0 / *)")
+    p.add_argument("--preview", action="store_true", help="show the overlay in a window (needs an OpenCV with GUI)")
+    p.add_argument("--fps", type=float, default=None, help="frame rate for folders without timestamps.csv (default 30)")
+    p.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop after N frames")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    add_tracker_options(p)
+    p.set_defaults(func=cmd_track)
+
+    from .demo import register_demo
+    from .bench import register_bench
+
+    register_demo(subparsers)
+    register_bench(subparsers)
+
+
+def require_models(model_dir=None) -> None:
+    """Clear error when the models are not there (before anything slow starts)."""
+    from ..models import default_model_dir
+
+    d = Path(model_dir) if model_dir else default_model_dir()
+    missing = [n for n in ("detector.onnx", "pose.onnx") if not (d / n).exists()]
+    if missing:
+        where = "the shipped models are missing" if not model_dir else "model files are missing"
+        raise TrocarposeError(f"{d}: {where} ({', '.join(missing)} not found; train them with "
+                              "`trocarpose train` + `trocarpose export`, or pass --models DIR)")
+
+
+def track_video(source_spec: str, camera, out_path: str, *, tracker=None, models=None, options: dict | None = None,
+                overlay: str | None = None, publish: str | None = None, publish_any: bool = False,
+                preview: bool = False, fps: float | None = None, max_frames: int | None = None,
+                quiet: bool = False, on_record=None):
+    """What ``trocarpose track`` does (the demo runs it too); returns :class:`StreamStats`."""
+    from ..io import open_source
+    from .stream import Preview, run_stream
+
+    if publish is not None:
+        from .publish import check_address
+
+        check_address(publish, publish_any)  # fail before anything slow starts
+    if max_frames is not None and max_frames < 1:
+        raise TrocarposeError(f"--max-frames: must be >= 1, got {max_frames}")
+    source = open_source(source_spec, fps=fps)
+    resources = [source]
+    try:
+        if tracker is None:
+            from .tracker import Tracker
+
+            if models is None or isinstance(models, (str, Path)):
+                require_models(models)
+            tracker = Tracker(camera, models, **(options or {}))
+        ov = pub = pv = None
+        if overlay:
+            from .overlay import OverlayWriter
+
+            ov = OverlayWriter(camera, overlay, fps=getattr(source, "fps", 30.0) or 30.0)
+            resources.append(ov)
+            if ov.overlay.render_error and not quiet:
+                print(f"trocarpose track: overlay without rendered models ({ov.overlay.render_error})", file=sys.stderr)
+        if publish is not None:
+            from .publish import ZmqPublisher
+
+            pub = ZmqPublisher(publish, publish_any)
+            resources.append(pub)
+            if not quiet:
+                print(f"trocarpose track: publishing on {pub.endpoint}", file=sys.stderr)
+        if preview:
+            pv = Preview()
+            resources.append(pv)
+        progress = None
+        if not quiet:
+            from tqdm import tqdm
+
+            progress = tqdm(total=source.length if max_frames is None else min(max_frames, source.length or max_frames),
+                            unit="frame", file=sys.stderr, desc="track", leave=False)
+            resources.append(progress)
+        if out_path == "-":
+            out = sys.stdout
+        else:
+            Path(out_path).parent.mkdir(parents=True, exist_ok=True)
+            out = open(out_path, "w")
+            resources.append(out)
+        stats = run_stream(source, tracker, out, overlay=ov, publisher=pub, preview=pv, max_frames=max_frames,
+                           progress=progress, on_record=on_record)
+    finally:
+        for r in reversed(resources):
+            try:
+                r.close()
+            except Exception:
+                pass
+    if stats.frames == 0:
+        raise TrocarposeError(f"{source_spec}: the source gave no frames")
+    return stats
+
+
+def cmd_track(args) -> int:
+    from ..camera import load_camera
+
+    camera = load_camera(args.camera)
+    stats = track_video(args.source, camera, args.out, models=args.models, options=tracker_options(args),
+                        overlay=args.overlay, publish=args.publish, publish_any=args.publish_any,
+                        preview=args.preview, fps=args.fps, max_frames=args.max_frames, quiet=args.quiet)
+    if not args.quiet:
+        print(f"trocarpose track: {stats.summary()}", file=sys.stderr)
+        where = "stdout" if args.out == "-" else args.out
+        print(f"trocarpose track: poses -> {where}" + (f", overlay -> {args.overlay}" if args.overlay else ""),
+              file=sys.stderr)
+    if stats.errors == stats.frames:
+        print(f"trocarpose track: error: no frame could be processed ({stats.first_error})", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,186 @@
+"""Overlay of tracked trocars on the frame (the Colibri5 paper's Fig. 6).
+
+Each trocar's model is rendered at its estimated pose (in a per-id colour, so it stands out
+from the real bronze hub), alpha-blended onto the frame; its axis (an arrow of ``axis_mm`` from
+the entry point), box, id, status and score are drawn, and a zoomed inset per trocar (frames >= 640 px wide) is put along
+the right edge so that 20 px trocars can be judged by eye.  Falls back to drawing the model's rim
+circles when no EGL context is available.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..camera import Camera
+
+# BGR colours per id (cycled), chosen to differ from bronze and sclera
+ID_COLORS = [(60, 220, 60), (255, 200, 0), (255, 80, 255), (0, 140, 255), (255, 255, 80), (80, 80, 255)]
+STATUS_MARK = {"new": "+", "tracked": "", "predicted": "?"}
+
+
+def id_color(track_id: int) -> tuple[int, int, int]:
+    return ID_COLORS[(int(track_id) - 1) % len(ID_COLORS)]
+
+
+class Overlay:
+    """Draws tracks on frames of one camera; ``draw(image, tracks, record=None) -> image``."""
+
+    def __init__(self, camera: Camera, axis_mm: float = 6.0, blend: float = 0.6, insets: bool = True,
+                 inset_px: int = 40, inset_zoom: int = 4, use_renderer: bool = True):
+        import cv2
+
+        self.cv2 = cv2
+        self.camera = camera
+        self.axis_mm, self.blend, self.insets = float(axis_mm), float(blend), insets
+        self.inset_px, self.inset_zoom = int(inset_px), int(inset_zoom)
+        self.renderer = None
+        self.render_error = None
+        if use_renderer:
+            try:
+                from ..render import Renderer
+                from ..trocar import make_trocar_mesh
+
+                self.renderer = Renderer(camera.width, camera.height)
+                self.renderer.add_mesh("trocar", make_trocar_mesh())
+            except Exception as exc:  # no EGL: draw outlines instead, and say why once
+                self.renderer, self.render_error = None, str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        from ..trocar import TROCAR_23G
+
+        self._radius = float(TROCAR_23G.outer_radius)
+        self._height = float(TROCAR_23G.height)
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.release()
+            self.renderer = None
+
+    # -- drawing ---------------------------------------------------------------------------
+    def draw(self, image: np.ndarray | None, tracks: list, record: dict | None = None) -> np.ndarray:
+        cv2 = self.cv2
+        W, H = self.camera.width, self.camera.height
+        if image is None:
+            out = np.zeros((H, W, 3), np.uint8)
+        elif image.shape[:2] != (H, W):
+            out = cv2.resize(image, (W, H), interpolation=cv2.INTER_AREA)
+        else:
+            out = image.copy()
+        drawable = [t for t in tracks if np.all(np.isfinite(t.position_mm)) and t.position_mm[2] > 1.0]
+        if drawable:
+            if self.renderer is not None:
+                self._blend_models(out, drawable)
+            else:
+                self._draw_rims(out, drawable)
+        blended = out.copy() if self.insets and drawable and W >= 640 else None
+        for t in drawable:
+            self._annotate(out, t)
+        if blended is not None:
+            self._draw_insets(out, blended, drawable)
+        self._header(out, tracks, record)
+        return out
+
+    def _blend_models(self, out: np.ndarray, tracks: list) -> None:
+        from ..geometry import R_from_axis
+        from ..render import Material, RenderObject
+
+        objs = []
+        for i, t in enumerate(tracks):
+            b, g, r = id_color(t.track_id)
+            mat = Material(color=(r / 255.0, g / 255.0, b / 255.0), metallic=0.3, roughness=0.5)
+            objs.append(RenderObject("trocar", R_from_axis(t.axis), t.position_mm, mat, inst_id=i + 1))
+        res = self.renderer.render(self.camera.K, objs)
+        a = (self.blend * res.alpha)[..., None]
+        ys, xs = np.nonzero(res.alpha > 0)
+        if len(ys) == 0:
+            return
+        y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1  # blend only where drawn
+        sl = (slice(y0, y1), slice(x0, x1))
+        rend = res.rgb[sl][..., ::-1].astype(np.float32)
+        out[sl] = (out[sl].astype(np.float32) * (1.0 - a[sl]) + rend * a[sl]).astype(np.uint8)
+
+    def _draw_rims(self, out: np.ndarray, tracks: list) -> None:
+        from ..geometry import R_from_axis
+
+        ang = np.linspace(0, 2 * np.pi, 33)
+        circle = np.column_stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)]) * self._radius
+        for t in tracks:
+            R = R_from_axis(t.axis)
+            for z in (0.0, self._height):
+                P = (circle + [0, 0, z]) @ R.T + t.position_mm
+                if np.all(P[:, 2] > 1.0):
+                    uv = self.camera.project(P)
+                    self.cv2.polylines(out, [np.round(uv).astype(np.int32)], True, id_color(t.track_id), 1, self.cv2.LINE_AA)
+
+    def _annotate(self, out: np.ndarray, t) -> None:
+        cv2 = self.cv2
+        col = id_color(t.track_id)
+        p0 = t.position_mm
+        p1 = p0 + self.axis_mm * t.axis
+        if p1[2] > 1.0:
+            uv = self.camera.project(np.array([p0, p1]))
+            a, b = (tuple(int(round(v)) for v in q) for q in uv)
+            cv2.arrowedLine(out, a, b, (0, 0, 255), 2, cv2.LINE_AA, tipLength=0.25)
+        x, y, w, h = (int(round(v)) for v in np.nan_to_num(t.bbox))
+        cv2.rectangle(out, (x - 2, y - 2), (x + w + 2, y + h + 2), col, 1, cv2.LINE_AA)
+        label = f"#{t.track_id}{STATUS_MARK.get(t.status, '')} {t.score:.2f}"
+        if t.status == "predicted":
+            label += " pred"
+        cv2.putText(out, label, (x, max(y - 6, 12)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(out, label, (x, max(y - 6, 12)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, col, 1, cv2.LINE_AA)
+
+    def _draw_insets(self, out: np.ndarray, src: np.ndarray, tracks: list) -> None:
+        """Zoomed views of the blended model (without labels) along the right edge."""
+        cv2 = self.cv2
+        H, W = out.shape[:2]
+        s, z = self.inset_px, self.inset_zoom
+        side = s * z
+        x_at = W - 8 - side
+        for k, t in enumerate(sorted(tracks, key=lambda t: t.track_id)[: max(1, (H - 40) // (side + 8))]):
+            c = t.bbox[:2] + t.bbox[2:] / 2.0
+            x0 = int(np.clip(round(c[0] - s / 2), 0, W - s))
+            y0 = int(np.clip(round(c[1] - s / 2), 0, H - s))
+            crop = src[y0:y0 + s, x0:x0 + s]
+            big = cv2.resize(crop, (side, side), interpolation=cv2.INTER_NEAREST)
+            y_at = 8 + (side + 8) * k
+            if x_at < 0 or y_at + side > H:
+                break
+            out[y_at:y_at + side, x_at:x_at + side] = big
+            col = id_color(t.track_id)
+            cv2.rectangle(out, (x_at - 1, y_at - 1), (x_at + side, y_at + side), col, 2)
+            txt = f"#{t.track_id} z={t.position_mm[2]:.1f}mm"
+            cv2.putText(out, txt, (x_at + 4, y_at + side - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
+            cv2.putText(out, txt, (x_at + 4, y_at + side - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.45, col, 1, cv2.LINE_AA)
+
+    def _header(self, out: np.ndarray, tracks: list, record: dict | None) -> None:
+        cv2 = self.cv2
+        if record is None:
+            return
+        if "error" in record:
+            txt = f"frame {record['frame']}: {record['error']}"[:120]
+            col = (0, 0, 255)
+        else:
+            ms = record.get("ms", {})
+            txt = (f"frame {record['frame']}  trocars {len(tracks)}  "
+                   f"{ms.get('total', 0):.1f} ms (det {ms.get('detect', 0):.1f}, pose {ms.get('pose', 0):.1f})")
+            col = (255, 255, 255)
+        cv2.putText(out, txt, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(out, txt, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, col, 1, cv2.LINE_AA)
+
+
+class OverlayWriter:
+    """Overlay + a video file or image folder writer (``trocarpose.io.open_writer``)."""
+
+    def __init__(self, camera: Camera, path, fps: float = 30.0, **overlay_kw):
+        from ..io import open_writer
+
+        self.overlay = Overlay(camera, **overlay_kw)
+        self.writer = open_writer(path, fps)
+        self.path = path
+
+    def write(self, image, tracks, record=None) -> np.ndarray:
+        vis = self.overlay.draw(image, tracks, record)
+        self.writer.write(vis)
+        return vis
+
+    def close(self) -> None:
+        self.writer.close()
+        self.overlay.close()

@@ -1,0 +1,93 @@
+"""Detection around predicted tracks: square regions of interest, run through the same detector.
+
+The shipped detector is fully convolutional (CenterNet at a fixed input scale), so a crop at
+full resolution is seen at exactly the scale it was trained for; only the crop side must be a
+multiple of the network's input multiple divided by its input scale (16 / 0.5 = 32 px).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..types import Detection
+
+
+def roi_square(center: np.ndarray, box_size: float, scale: float, min_side: int, multiple: int,
+               width: int, height: int) -> tuple[int, int, int, int]:
+    """(x0, y0, w, h) [px] of a square of side ~ ``scale`` x ``box_size`` (>= ``min_side``,
+    rounded up to ``multiple``) centred on ``center`` (u, v) and shifted to lie inside the image."""
+    side = max(float(min_side), float(scale) * float(box_size))
+    side = int(np.ceil(side / multiple) * multiple)
+    w, h = min(side, width), min(side, height)
+    x0 = int(np.clip(round(center[0] - w / 2.0), 0, width - w))
+    y0 = int(np.clip(round(center[1] - h / 2.0), 0, height - h))
+    return x0, y0, w, h
+
+
+def detect_in_rois(detector, image: np.ndarray, boxes: list[np.ndarray], scale: float = 3.0,
+                   min_side: int = 64, multiple: int = 32, threshold: float | None = None) -> list[Detection]:
+    """Run ``detector.detect`` on one square crop per predicted box (x, y, w, h) [px].
+
+    Returns full-image detections, duplicates from overlapping regions merged (centres closer
+    than half a box: the higher score wins).  ``threshold`` is passed to the detector when set.
+    """
+    H, W = image.shape[:2]
+    found: list[Detection] = []
+    for b in boxes:
+        b = np.asarray(b, dtype=float)
+        c = b[:2] + b[2:] / 2.0
+        if not np.all(np.isfinite(c)) or not (-b[2] <= c[0] <= W + b[2] and -b[3] <= c[1] <= H + b[3]):
+            continue  # predicted out of view
+        x0, y0, w, h = roi_square(c, max(b[2], b[3]), scale, min_side, multiple, W, H)
+        crop = image[y0:y0 + h, x0:x0 + w]
+        dets = detector.detect(crop) if threshold is None else detector.detect(crop, threshold=threshold)
+        off = np.array([x0, y0], dtype=float)
+        for d in dets:
+            bb = np.asarray(d.bbox, dtype=float).copy()
+            bb[:2] += off
+            found.append(Detection(bbox=bb, score=float(d.score), center_px=np.asarray(d.center_px) + off))
+    return merge_duplicates(found)
+
+
+def merge_duplicates(dets: list[Detection], radius: float = 0.5) -> list[Detection]:
+    """Greedy merge by score: drop a detection whose centre is within ``radius`` x box size of a
+    better one (a trocar seen by two overlapping regions)."""
+    out: list[Detection] = []
+    for d in sorted(dets, key=lambda d: -d.score):
+        s = max(d.bbox[2], d.bbox[3], 1.0)
+        if all(np.linalg.norm(d.center_px - o.center_px) > radius * max(s, o.bbox[2], o.bbox[3]) for o in out):
+            out.append(d)
+    return out
+
+
+def scan_band(step: int, n: int, width: int, height: int, overlap: int = 64, multiple: int = 32) -> tuple[int, int, int, int]:
+    """(x0, y0, w, h) of the ``step``-th of ``n`` horizontal bands that together cover the image.
+
+    Consecutive bands overlap by ``overlap`` px (>= twice the largest trocar box), so every trocar
+    lies entirely inside at least one band; heights are rounded up to ``multiple``.
+    """
+    n = max(int(n), 1)
+    pitch = int(np.ceil(height / n))
+    h = min(int(np.ceil((pitch + overlap) / multiple) * multiple), height)
+    y0 = int(np.clip((step % n) * pitch - overlap // 2, 0, height - h))
+    return 0, y0, width, h
+
+
+def detect_in_band(detector, image: np.ndarray, band: tuple[int, int, int, int], threshold: float | None = None,
+                   edge_px: float = 2.0) -> list[Detection]:
+    """Detections inside one band (full-image pixels).  Boxes cut by an inner band edge are dropped:
+    the overlapping neighbour band sees that trocar whole."""
+    x0, y0, w, h = band
+    H = image.shape[0]
+    crop = image[y0:y0 + h, x0:x0 + w]
+    dets = detector.detect(crop) if threshold is None else detector.detect(crop, threshold=threshold)
+    out = []
+    for d in dets:
+        bb = np.asarray(d.bbox, dtype=float).copy()
+        top_cut = y0 > 0 and bb[1] < edge_px
+        bottom_cut = y0 + h < H and bb[1] + bb[3] > h - edge_px
+        if top_cut or bottom_cut:
+            continue
+        bb[:2] += (x0, y0)
+        out.append(Detection(bbox=bb, score=float(d.score), center_px=np.asarray(d.center_px) + (x0, y0)))
+    return out

@@ -1,0 +1,301 @@
+"""SORT: Simple Online and Realtime Tracking of trocar boxes with stable ids.
+
+Bewley, Ge, Ott, Ramos & Upcroft, "Simple Online and Realtime Tracking", ICIP 2016 (reference
+implementation ``sort.py``): one constant-velocity Kalman filter per object (:mod:`.kalman_box`),
+Hungarian assignment of detections to predicted boxes (``scipy.optimize.linear_sum_assignment``),
+birth after ``min_hits`` consecutive hits, death after ``max_age`` frames without one.
+
+Deviations from the reference, and why:
+
+* **Association cost.** SORT's 1 - IoU fails for trocars: a box is 15-30 px and a moving camera
+  shifts it by more than its size between frames, so predicted and detected boxes often do not
+  overlap at all.  The default ``metric="center"`` uses the centre distance normalised by the box
+  size, d = |c_det - c_pred| / max(w, h), plus 0.5 |log(size_det / size_pred)|, gated at
+  ``gate`` (default 2.5 box sizes); the gate widens by ``gate_growth`` per frame a track has gone
+  unmatched, because its prediction gets less certain.  ``metric="iou"`` restores the reference
+  behaviour (gate: IoU >= ``iou_threshold``).  Trocars in one eye are several box sizes apart,
+  so the normalised distance does not confuse neighbours.
+* **Ids are handed out on confirmation**, not on creation, so false positives that never reach
+  ``min_hits`` do not burn ids (ids are 1, 2, 3, ... in order of confirmation).
+* **Re-identification.** A confirmed track that dies is remembered for ``memory_frames`` frames
+  with its last measured box.  When a new track is confirmed within ``reid_gate`` box sizes of a
+  remembered one, it takes the old id back (nearest first).  This keeps ids stable when a trocar
+  is occluded for longer than ``max_age`` (an instrument passing over it) or leaves and re-enters
+  the view.
+* **Second association stage.** Detections left over by the Hungarian step are matched to the
+  confirmed tracks that have missed at least one frame, by their last *measured* box (gate
+  ``reid_gate``), and such a track's
+  filter restarts at the measurement: when the camera stops or turns, the constant-velocity
+  prediction overshoots while the trocar is still next to where it was last seen.  A new track
+  confirmed next to a coasting one takes over its id as well.
+* As in the reference, tracks born during the first ``min_hits`` frames of a stream are reported
+  at once, so a stream's first frame already has output.
+* A tentative track that misses a frame is dropped (its hit streak is broken anyway).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from .kalman_box import KalmanBox, KalmanBoxParams
+
+_INVALID = 1e6
+
+
+@dataclass
+class SortParams:
+    """Association and life-cycle settings (frames, box sizes)."""
+
+    max_age: int = 10
+    min_hits: int = 3
+    metric: str = "center"  # "center" | "iou"
+    gate: float = 2.5  # max normalised centre distance (metric="center")
+    gate_growth: float = 0.25  # gate x (1 + gate_growth x frames unmatched)
+    iou_threshold: float = 0.1  # min IoU (metric="iou")
+    memory_frames: int = 150  # how long a dead track's id can be reclaimed
+    reid_gate: float = 5.0  # max normalised distance to reclaim a dead id
+    min_size_px: float = 6.0  # box-size floor of the normalisation
+    confirm_at_start: bool = True  # report tracks born in the first min_hits frames at once
+    kalman: KalmanBoxParams = field(default_factory=KalmanBoxParams)
+
+    def __post_init__(self):
+        if self.metric not in ("center", "iou"):
+            raise ValueError(f"metric must be 'center' or 'iou', got {self.metric!r}")
+        if self.max_age < 0 or self.min_hits < 1:
+            raise ValueError("max_age must be >= 0 and min_hits >= 1")
+
+
+@dataclass
+class SortTrack:
+    """One tracked object.  ``track_id`` is None until the track is confirmed."""
+
+    uid: int
+    kf: KalmanBox
+    track_id: int | None = None
+    hits: int = 1
+    hit_streak: int = 1
+    age: int = 0
+    time_since_update: int = 0
+    confirmed: bool = False
+    score: float = 0.0
+    last_box: np.ndarray | None = None  # last measured (x, y, w, h)
+    det_index: int | None = None  # index of the detection matched this frame
+    first_output: bool = False  # True on the frame it is reported for the first time
+    reidentified: bool = False  # True on the frame it reclaimed a dead track's id
+    payload: dict = field(default_factory=dict)  # the pose tracker's per-track state
+
+    @property
+    def box(self) -> np.ndarray:
+        return self.kf.box
+
+    @property
+    def status(self) -> str:
+        """'new' (first report of this id), 'tracked' (measured this frame), 'predicted' (coasting)."""
+        if self.time_since_update > 0:
+            return "predicted"
+        return "new" if self.first_output else "tracked"
+
+
+@dataclass
+class DeadTrack:
+    """A confirmed track that died; its id may be reclaimed until ``frame + memory_frames``."""
+
+    track_id: int
+    last_box: np.ndarray
+    frame: int
+    payload: dict
+
+
+def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of boxes a (n,4) and b (m,4), both (x, y, w, h) -> (n, m)."""
+    a = np.asarray(a, dtype=float).reshape(-1, 4)
+    b = np.asarray(b, dtype=float).reshape(-1, 4)
+    ax2, ay2 = a[:, 0] + a[:, 2], a[:, 1] + a[:, 3]
+    bx2, by2 = b[:, 0] + b[:, 2], b[:, 1] + b[:, 3]
+    iw = np.clip(np.minimum(ax2[:, None], bx2[None]) - np.maximum(a[:, 0:1], b[None, :, 0]), 0, None)
+    ih = np.clip(np.minimum(ay2[:, None], by2[None]) - np.maximum(a[:, 1:2], b[None, :, 1]), 0, None)
+    inter = iw * ih
+    union = (a[:, 2] * a[:, 3])[:, None] + (b[:, 2] * b[:, 3])[None] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+
+
+def center_distance_matrix(a: np.ndarray, b: np.ndarray, min_size: float = 6.0) -> np.ndarray:
+    """Centre distance of boxes a (n,4) to b (m,4) in units of max(w, h) of b (the tracks) -> (n, m)."""
+    a = np.asarray(a, dtype=float).reshape(-1, 4)
+    b = np.asarray(b, dtype=float).reshape(-1, 4)
+    ca = a[:, :2] + a[:, 2:] / 2.0
+    cb = b[:, :2] + b[:, 2:] / 2.0
+    d = np.linalg.norm(ca[:, None] - cb[None], axis=-1)
+    size = np.maximum(np.max(b[:, 2:], axis=1), min_size)
+    return d / size[None]
+
+
+class Sort:
+    """Multi-object tracker over boxes.  Call :meth:`predict` then :meth:`update` once per frame
+    (or :meth:`step`, which does both); both return the tracks to report this frame."""
+
+    def __init__(self, params: SortParams | None = None, **overrides):
+        self.params = params or SortParams(**overrides)
+        if params is not None and overrides:
+            raise ValueError("give either params or keyword overrides, not both")
+        self.tracks: list[SortTrack] = []
+        self.memory: list[DeadTrack] = []
+        self.frame_count = 0
+        self._next_uid = 0
+        self._next_id = 1
+        self._predicted = False
+
+    # -- per frame -------------------------------------------------------------------------
+    def predict(self, dt: float = 1.0) -> list[SortTrack]:
+        """Advance every live track by ``dt`` frames; returns the live tracks (with predicted boxes)."""
+        self.frame_count += 1
+        for t in self.tracks:
+            t.kf.predict(dt)
+            t.age += 1
+            if t.time_since_update > 0:
+                t.hit_streak = 0
+            t.time_since_update += 1
+            t.det_index = None
+            t.first_output = False
+            t.reidentified = False
+        self._predicted = True
+        return list(self.tracks)
+
+    def update(self, boxes: np.ndarray, scores: np.ndarray | None = None) -> list[SortTrack]:
+        """Associate this frame's detections (n,4) (x, y, w, h) [px]; returns the tracks to report
+        (confirmed ones measured this frame, and coasting ones up to ``max_age``)."""
+        if not self._predicted:
+            self.predict()
+        self._predicted = False
+        p = self.params
+        boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
+        scores = np.ones(len(boxes)) if scores is None else np.asarray(scores, dtype=float).reshape(-1)
+        keep = np.all(np.isfinite(boxes), axis=1) & (boxes[:, 2] > 0) & (boxes[:, 3] > 0)
+        det_idx = np.flatnonzero(keep)
+
+        matches, unmatched = self.associate(boxes[det_idx])
+        rematched = self._rematch_coasting(boxes[det_idx], matches, unmatched)
+        unmatched = [u for u in unmatched if u not in {di for di, _ in rematched}]
+        for di, ti in matches + rematched:
+            t = self.tracks[ti]
+            d = int(det_idx[di])
+            if (di, ti) in rematched:  # its motion model was wrong: restart it at the measurement
+                t.kf = KalmanBox(boxes[d], p.kalman)
+            else:
+                t.kf.update(boxes[d])
+            t.last_box = boxes[d].copy()
+            t.score = float(scores[d])
+            t.det_index = d
+            t.time_since_update = 0
+            t.hits += 1
+            t.hit_streak += 1
+        for di in unmatched:
+            d = int(det_idx[di])
+            t = SortTrack(uid=self._next_uid, kf=KalmanBox(boxes[d], p.kalman), score=float(scores[d]))
+            t.last_box = boxes[d].copy()
+            t.det_index = d
+            self._next_uid += 1
+            self.tracks.append(t)
+
+        # Life cycle: confirm, then retire.
+        early = p.confirm_at_start and self.frame_count <= p.min_hits
+        for t in self.tracks:
+            if not t.confirmed and t.time_since_update == 0 and (t.hit_streak >= p.min_hits or early):
+                self._confirm(t)
+        alive = []
+        for t in self.tracks:
+            if t.time_since_update == 0 or (t.confirmed and t.time_since_update <= p.max_age):
+                alive.append(t)
+            elif t.confirmed:
+                self.memory.append(DeadTrack(t.track_id, t.last_box.copy(), self.frame_count, t.payload))
+        self.tracks = alive
+        self.memory = [m for m in self.memory if self.frame_count - m.frame <= p.memory_frames]
+        return self.reported()
+
+    def step(self, boxes: np.ndarray, scores: np.ndarray | None = None, dt: float = 1.0) -> list[SortTrack]:
+        """predict + update for one frame."""
+        self.predict(dt)
+        return self.update(boxes, scores)
+
+    def reported(self) -> list[SortTrack]:
+        """Confirmed live tracks, sorted by id."""
+        return sorted((t for t in self.tracks if t.confirmed), key=lambda t: t.track_id)
+
+    # -- association -----------------------------------------------------------------------
+    def cost_matrix(self, boxes: np.ndarray) -> np.ndarray:
+        """(n_det, n_track) cost; entries beyond the gate are >= 1e6."""
+        p = self.params
+        if not self.tracks or len(boxes) == 0:
+            return np.zeros((len(boxes), len(self.tracks)))
+        tb = np.array([t.box for t in self.tracks])
+        if p.metric == "iou":
+            iou = iou_matrix(boxes, tb)
+            return np.where(iou >= p.iou_threshold, 1.0 - iou, _INVALID)
+        d = center_distance_matrix(boxes, tb, p.min_size_px)
+        sd = np.maximum(boxes[:, 2:].max(axis=1), p.min_size_px)
+        st = np.maximum(tb[:, 2:].max(axis=1), p.min_size_px)
+        cost = d + 0.5 * np.abs(np.log(sd[:, None] / st[None]))
+        # time_since_update is already 1 for a track measured last frame
+        lag = np.array([max(t.time_since_update - 1, 0) for t in self.tracks], dtype=float)
+        gate = p.gate * (1.0 + p.gate_growth * lag)
+        return np.where(d <= gate[None], cost, _INVALID)
+
+    def associate(self, boxes: np.ndarray) -> tuple[list[tuple[int, int]], list[int]]:
+        """Hungarian assignment -> (matches [(det, track)], unmatched detection indices)."""
+        n = len(boxes)
+        if n == 0 or not self.tracks:
+            return [], list(range(n))
+        cost = self.cost_matrix(boxes)
+        rows, cols = linear_sum_assignment(cost)
+        matches = [(int(r), int(c)) for r, c in zip(rows, cols) if cost[r, c] < _INVALID]
+        matched = {r for r, _ in matches}
+        return matches, [i for i in range(n) if i not in matched]
+
+    def _rematch_coasting(self, boxes, matches, unmatched) -> list[tuple[int, int]]:
+        """Second stage: unmatched detections vs coasting confirmed tracks by their last *measured*
+        box, gated at ``reid_gate``.  The constant-velocity prediction of a coasting track drifts
+        away when the camera stops or turns, while the trocar itself stays where it was last seen."""
+        p = self.params
+        matched_t = {ti for _, ti in matches}
+        # only tracks that already missed a frame: a fresh miss is more often a false positive nearby
+        cand = [i for i, t in enumerate(self.tracks)
+                if t.confirmed and t.time_since_update >= 2 and i not in matched_t]
+        if not cand or not unmatched:
+            return []
+        lb = np.array([self.tracks[i].last_box for i in cand])
+        d = center_distance_matrix(boxes[unmatched], lb, p.min_size_px)
+        cost = np.where(d <= p.reid_gate, d, _INVALID)
+        rows, cols = linear_sum_assignment(cost)
+        return [(unmatched[r], cand[c]) for r, c in zip(rows, cols) if cost[r, c] < _INVALID]
+
+    # -- ids -------------------------------------------------------------------------------
+    def _confirm(self, t: SortTrack) -> None:
+        t.confirmed = True
+        t.first_output = True
+        m = self._reclaim(t)
+        if m is not None:
+            t.track_id = m.track_id
+            t.reidentified = True
+            t.first_output = False  # the id is known to the consumer already
+            t.payload.setdefault("memory", m.payload)
+            if isinstance(m, SortTrack):  # a coasting track lost its object to this one
+                self.tracks.remove(m)
+            else:
+                self.memory.remove(m)
+        else:
+            t.track_id = self._next_id
+            self._next_id += 1
+
+    def _reclaim(self, t: SortTrack) -> "DeadTrack | SortTrack | None":
+        """The dead or coasting confirmed track nearest to ``t``'s box within ``reid_gate``."""
+        cand: list = [c for c in self.tracks if c.confirmed and c.time_since_update > 0 and c is not t]
+        cand += self.memory
+        if not cand:
+            return None
+        mb = np.array([c.last_box for c in cand])
+        d = center_distance_matrix(t.box[None], mb, self.params.min_size_px)[0]
+        i = int(np.argmin(d))
+        return cand[i] if d[i] <= self.params.reid_gate else None

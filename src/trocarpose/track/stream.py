@@ -1,0 +1,168 @@
+"""The streaming loop behind ``trocarpose track``: frames in, one JSON line per frame out.
+
+Line format (one JSON object per frame, in frame order)::
+
+    {"frame": i, "timestamp_s": t,
+     "trocars": [{"track_id": k, "status": "new|tracked|predicted", "score": s,
+                  "bbox": [x, y, w, h], "position_mm": [x, y, z], "axis": [ax, ay, az],
+                  "axis_uncertainty_deg": u}],            # + "jump": true when flagged
+     "ms": {"detect": …, "pose": …, "track": …, "total": …}}
+
+A frame that cannot be used (unreadable, wrong size) gets ``"error": "<why>"`` and an empty
+``"trocars"`` list, and the stream goes on.  Non-finite numbers are written as ``null``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, TextIO
+
+import numpy as np
+
+from ..errors import TrocarposeError
+
+MS_KEYS = ("detect", "pose", "track", "total")
+
+
+def frame_record(index: int, timestamp_s: float, tracks: list, ms: dict) -> dict:
+    """The JSON object of one processed frame (tracks: TrocarTrack list; ms: stage times)."""
+    return {
+        "frame": int(index),
+        "timestamp_s": _ts(timestamp_s),
+        "trocars": [t.to_json() for t in tracks],
+        "ms": {k: round(float(ms.get(k, 0.0)), 3) for k in MS_KEYS},
+    }
+
+
+def error_record(index: int, timestamp_s: float, error: str, ms: dict | None = None) -> dict:
+    """The JSON object of a frame that could not be processed."""
+    return {
+        "frame": int(index),
+        "timestamp_s": _ts(timestamp_s),
+        "error": str(error),
+        "trocars": [],
+        "ms": {k: round(float((ms or {}).get(k, 0.0)), 3) for k in MS_KEYS},
+    }
+
+
+def _ts(t) -> float | None:
+    try:
+        t = float(t)
+    except (TypeError, ValueError):
+        return None
+    return round(t, 6) if np.isfinite(t) else None
+
+
+def dumps(record: dict) -> str:
+    """One line of strict JSON (no NaN)."""
+    return json.dumps(record, allow_nan=False, separators=(", ", ": "))
+
+
+@dataclass
+class StreamStats:
+    """What a run did: frame counts, ids seen, per-frame total times [ms], wall time [s]."""
+
+    frames: int = 0
+    errors: int = 0
+    ids: set = field(default_factory=set)
+    total_ms: list = field(default_factory=list)
+    wall_s: float = 0.0
+    first_error: str | None = None
+
+    def summary(self) -> str:
+        ms = np.asarray(self.total_ms) if self.total_ms else np.zeros(1)
+        fps = self.frames / self.wall_s if self.wall_s > 0 else float("nan")
+        ids = ", ".join(str(i) for i in sorted(self.ids)) or "none"
+        s = (f"{self.frames} frames ({self.errors} with errors), track ids: {ids}; "
+             f"pipeline median {np.median(ms):.1f} ms/frame, {fps:.1f} frames/s overall")
+        if self.first_error:
+            s += f"; first error: {self.first_error}"
+        return s
+
+
+def run_stream(frames: Iterable, tracker, out: TextIO | None = None, *, overlay=None, publisher=None,
+               preview=None, max_frames: int | None = None, progress=None,
+               on_record: Callable[[dict, list], None] | None = None) -> StreamStats:
+    """Track every frame of ``frames`` (objects with index, timestamp_s, image, name, error).
+
+    out: text stream for the JSON lines (flushed per line, so a consumer can follow the file);
+    overlay: object with ``write(image, tracks, record)``; publisher: object with ``send(line)``;
+    preview: object with ``show(image) -> bool`` (False = the user closed it: stop);
+    progress: a tqdm-like object with ``update(n)``; on_record: callback(record, tracks).
+    """
+    stats = StreamStats()
+    t_start = time.perf_counter()
+    for fr in frames:
+        if max_frames is not None and stats.frames >= max_frames:
+            break
+        tracks: list = []
+        if fr.image is None:
+            rec = error_record(fr.index, fr.timestamp_s, fr.error or f"{fr.name}: cannot read frame")
+        else:
+            try:
+                tracks = tracker.update(fr.image, fr.timestamp_s, name=fr.name)
+            except TrocarposeError as exc:
+                rec = error_record(fr.index, fr.timestamp_s, str(exc))
+            else:
+                rec = frame_record(fr.index, fr.timestamp_s, tracks, tracker.last_timing)
+                stats.total_ms.append(tracker.last_timing["total"])
+                stats.ids.update(t.track_id for t in tracks)
+        stats.frames += 1
+        if "error" in rec:
+            stats.errors += 1
+            stats.first_error = stats.first_error or rec["error"]
+        line = dumps(rec)
+        if out is not None:
+            out.write(line + "\n")
+            out.flush()
+        if publisher is not None:
+            publisher.send(line)
+        if on_record is not None:
+            on_record(rec, tracks)
+        if overlay is not None or preview is not None:
+            vis = None
+            if overlay is not None:
+                vis = overlay.write(fr.image, tracks, rec)
+            if preview is not None:
+                if vis is None:
+                    vis = fr.image if fr.image is not None else np.zeros((tracker.camera.height, tracker.camera.width, 3), np.uint8)
+                if not preview.show(vis):
+                    break
+        if progress is not None:
+            progress.update(1)
+    stats.wall_s = time.perf_counter() - t_start
+    return stats
+
+
+class Preview:
+    """A cv2.imshow window; with a GUI-less OpenCV (opencv-python-headless) it says so once and
+    turns itself off.  ``show`` returns False when the user pressed q or Esc."""
+
+    def __init__(self, title: str = "trocarpose track", max_width: int = 1280):
+        import cv2
+
+        self.cv2, self.title, self.max_width = cv2, title, max_width
+        self.enabled = True
+        try:
+            cv2.namedWindow(title, cv2.WINDOW_NORMAL)
+        except cv2.error:
+            self.enabled = False
+            print("trocarpose track: --preview: this OpenCV build has no GUI support "
+                  "(opencv-python-headless); write an overlay with --overlay OUT.mp4 instead", file=sys.stderr)
+
+    def show(self, image: np.ndarray) -> bool:
+        if not self.enabled:
+            return True
+        self.cv2.imshow(self.title, image)
+        key = self.cv2.waitKey(1) & 0xFF
+        return key not in (ord("q"), 27)
+
+    def close(self) -> None:
+        if self.enabled:
+            try:
+                self.cv2.destroyWindow(self.title)
+            except self.cv2.error:
+                pass

@@ -1,0 +1,371 @@
+"""Real-time multi-trocar tracking: detector + pose estimator + SORT ids + temporal codebook search.
+
+``Tracker(camera, models).update(image, timestamp) -> list[TrocarTrack]``, one call per frame.
+
+Per frame
+---------
+1. **Predict** every track's box with its Kalman filter (:mod:`.kalman_box`, :mod:`.sort`).
+2. **Detect** (the detection policy):
+
+   * *Around the tracks* (the usual frame): one square region of ``roi_scale`` x the predicted
+     box (at least ``roi_min_px``, default 3 x and 64 px) per live track is cut from the
+     full-resolution frame and run through the same detector; the CenterNet detector is fully
+     convolutional at a fixed input scale, so a crop is seen at the scale it was trained on, and
+     the 2 crops of a 2-trocar scene cost far less than the whole 1280x960 frame.  Inside a
+     region the score threshold is ``roi_threshold_factor`` (0.6) x the detector's, because a
+     weak peak next to a known track (a trocar half hidden by the instrument) is still that
+     trocar; new trocars are found by the bands / the full frame at the detector's own threshold.
+   * *The rest of the frame*, ``full_frame="scan"`` (default): one horizontal band of the frame
+     per frame, the bands overlapping by 64 px and covering the whole frame every
+     ``detect_interval`` frames (default 10: a trocar entering the view is found within a third
+     of a second at 30 fps).  The cost of a full-frame pass is spread evenly over the frames
+     instead of every 10th frame paying for all of it, which is what keeps the p99 latency down.
+     A track that missed frames is searched in a region that grows by half its size per missed
+     frame (up to 4x), besides the bands.
+   * *The full frame* when nothing is tracked (no track, not even a tentative one), and on every
+     frame while fewer tracks are confirmed than ``expected_trocars`` (when given).
+     ``full_frame="interval"`` is the simpler policy: the full frame every ``detect_interval``
+     frames and whenever a confirmed track missed the previous frame or a track is tentative.
+     ``detect_interval=1`` runs the full-frame detector on every frame.
+3. **Associate** detections to tracks (Hungarian on size-normalised centre distance; births after
+   ``min_hits``, deaths after ``max_age``, ids reclaimed from a short memory: see :mod:`.sort`).
+4. **Pose** for each confirmed track measured this frame, with the **temporal codebook search**
+   (the kNN step of the Colibri5 paper): the rotation embedding is matched only against the
+   ``knn`` codebook entries nearest to the track's previous axis.  A full codebook search is done
+   on birth (and re-identification), on the frame after a low-confidence estimate
+   (score < ``min_confidence``), and every ``full_search_interval`` frames (default 30), so a
+   track cannot stay locked onto a wrong axis.  ``knn=None`` (CLI ``--no-knn``) always searches
+   the full codebook.
+5. **Report** confirmed tracks: ``new`` on the first frame an id is reported, ``tracked`` when
+   measured, ``predicted`` while coasting (up to ``max_age`` frames): its box is the Kalman
+   prediction, its position the last one moved onto the predicted box's viewing ray at the last
+   depth, its axis the last one, its score decays by ``predicted_score_decay`` per frame and its
+   axis uncertainty grows by ``uncertainty_growth_deg`` per frame.
+
+The pose estimator's geometric (silhouette) refinement runs on every frame by default;
+``refine_interval`` n > 1 runs it on every n-th frame only, to trade accuracy for speed.
+
+Optional smoothing (``smoothing`` > 0, off by default) and jump flags: :mod:`.pose_filter`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Camera
+from ..errors import TrocarposeError
+from ..types import Detection, TrocarPose
+from .pose_filter import PoseSmoother, is_jump
+from .roi import detect_in_rois
+from .sort import Sort, SortParams, SortTrack
+
+STATUSES = ("new", "tracked", "predicted")
+
+
+@dataclass
+class TrocarTrack(TrocarPose):
+    """A tracked trocar in one frame: a :class:`~trocarpose.types.TrocarPose` with its id, status
+    ("new" | "tracked" | "predicted") and image box ``bbox`` (x, y, w, h) [px]; ``jump`` flags a
+    raw measurement that moved more than the tracker's jump thresholds since the last one."""
+
+    bbox: np.ndarray | None = None
+    jump: bool = False
+
+    def __post_init__(self):
+        super().__post_init__()
+        self.bbox = np.asarray(self.bbox if self.bbox is not None else np.full(4, np.nan), dtype=float).reshape(4)
+
+    def to_json(self) -> dict:
+        """The JSON object of one trocar in a ``trocarpose track`` line."""
+        d = {
+            "track_id": int(self.track_id),
+            "status": self.status,
+            "score": _num(self.score, 4),
+            "bbox": [_num(v, 2) for v in self.bbox],
+            "position_mm": [_num(v, 4) for v in self.position_mm],
+            "axis": [_num(v, 6) for v in self.axis],
+            "axis_uncertainty_deg": _num(self.axis_uncertainty_deg, 3),
+        }
+        if self.jump:
+            d["jump"] = True
+        return d
+
+
+def _num(v, nd: int):
+    v = float(v)
+    return round(v, nd) if np.isfinite(v) else None
+
+
+@dataclass
+class TrackerOptions:
+    """Tracker settings (frames, box sizes, mm, degrees); see the module docstring."""
+
+    max_age: int = 10
+    min_hits: int = 3
+    metric: str = "center"
+    gate: float = 2.5
+    reid_gate: float = 5.0
+    memory_frames: int = 150
+    detect_interval: int = 10
+    full_frame: str = "scan"  # "scan" | "interval"
+    roi_scale: float = 3.0
+    roi_min_px: int = 64
+    roi_threshold_factor: float = 0.6  # around a known track a weaker peak is still that trocar
+    expected_trocars: int | None = None
+    knn: int | None = 50
+    full_search_interval: int = 30
+    min_confidence: float = 0.3
+    refine: bool = True
+    refine_interval: int = 1  # geometric refinement on every n-th frame only (it costs ms per trocar)
+    smoothing: float = 0.0
+    jump_mm: float = 3.0
+    jump_deg: float = 15.0
+    predicted_score_decay: float = 0.8
+    uncertainty_growth_deg: float = 1.0
+    # ONNX Runtime intra-op threads of both models.  1 by default: per frame the networks see two
+    # 64 px crops and a few small regions, too little work for a thread pool, whose wake-ups and
+    # spin-waiting cost more than they save and steal the core that decodes the next frame
+    # (measured with `trocarpose bench` on 2 busy cores: 23 ms/frame with 1 thread, 110 with 2).
+    threads: int | None = 1
+
+    def __post_init__(self):
+        if self.full_frame not in ("scan", "interval"):
+            raise TrocarposeError(f"full_frame: must be 'scan' or 'interval', got {self.full_frame!r}")
+        if self.detect_interval < 1:
+            raise TrocarposeError(f"detect_interval: must be >= 1, got {self.detect_interval}")
+        if self.knn is not None and self.knn < 1:
+            self.knn = None
+        if self.full_search_interval < 1:
+            raise TrocarposeError(f"full_search_interval: must be >= 1, got {self.full_search_interval}")
+        if self.refine_interval < 1:
+            raise TrocarposeError(f"refine_interval: must be >= 1, got {self.refine_interval}")
+        if not 0.0 <= self.smoothing < 1.0:
+            raise TrocarposeError(f"smoothing: must be in [0, 1), got {self.smoothing}")
+
+
+def load_models(models=None, threads: int | None = None):
+    """(detector, pose_estimator) from None (shipped models), a model folder, or a ready pair."""
+    if isinstance(models, (tuple, list)):
+        if len(models) != 2:
+            raise TrocarposeError("models: expected a model folder or a (detector, pose_estimator) pair")
+        return models[0], models[1]
+    if models is not None and not isinstance(models, (str, Path)):
+        raise TrocarposeError(f"models: expected a folder or a (detector, pose_estimator) pair, got {type(models).__name__}")
+    if models is not None and not Path(models).is_dir():
+        raise TrocarposeError(f"{models}: model folder not found")
+    from ..detect import Detector
+    from ..pose import PoseEstimator
+
+    kw = {} if threads is None else {"threads": threads}
+    return Detector.from_dir(models, **kw), PoseEstimator.from_dir(models, **kw)
+
+
+class Tracker:
+    """Tracks 0..N trocars in a video stream (see the module docstring for the per-frame steps).
+
+    camera: the calibrated camera; frames of another size are refused.
+    models: None (the shipped models), a model folder, or a (detector, pose_estimator) pair with
+      ``detector.detect(image) -> list[Detection]`` and ``pose_estimator.estimate(image, camera,
+      detections, prior_axes=None, knn=None, refine=True) -> list[TrocarPose]``.
+    options: :class:`TrackerOptions` fields as keywords.
+    """
+
+    def __init__(self, camera: Camera, models=None, **options):
+        known = {f.name for f in fields(TrackerOptions)}
+        bad = sorted(set(options) - known)
+        if bad:
+            raise TrocarposeError(f"Tracker: unknown option(s) {', '.join(bad)}")
+        self.options = TrackerOptions(**options)
+        self.camera = camera
+        self.detector, self.pose_estimator = load_models(models, self.options.threads)
+        cfg = getattr(self.detector, "config", {}) or {}
+        self._roi_multiple = int(round(cfg.get("input_multiple", 16) / cfg.get("input_scale", 0.5)))
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all tracks (a new video)."""
+        o = self.options
+        self.sort = Sort(SortParams(max_age=o.max_age, min_hits=o.min_hits, metric=o.metric, gate=o.gate,
+                                    reid_gate=o.reid_gate, memory_frames=o.memory_frames))
+        self.frame_index = -1
+        self._last_full = -10**9
+        self._last_t: float | None = None
+        self._periods: deque = deque(maxlen=30)
+        self.last_timing = {"detect": 0.0, "pose": 0.0, "track": 0.0, "total": 0.0}
+        self.last_full_frame = False
+        self.last_band: tuple[int, int, int, int] | None = None
+        self._scan_step = 0
+        self.last_detections: list[Detection] = []
+        self.last_pose_error: str | None = None
+
+    # -- per frame -------------------------------------------------------------------------
+    def update(self, image: np.ndarray, timestamp: float | None = None, name: str = "frame") -> list[TrocarTrack]:
+        """Process one BGR frame; returns the confirmed tracks (sorted by id) with their poses.
+
+        Raises TrocarposeError for a frame of the wrong size or type (the stream goes on)."""
+        t0 = time.perf_counter()
+        if image is None or not hasattr(image, "shape") or np.ndim(image) != 3 or image.shape[2] != 3:
+            raise TrocarposeError(f"{name}: expected an HxWx3 BGR image, got {getattr(image, 'shape', type(image).__name__)}")
+        self.camera.check_image(image, name)
+        if image.dtype != np.uint8:
+            raise TrocarposeError(f"{name}: expected uint8 pixels, got {image.dtype}")
+        self.frame_index += 1
+        o = self.options
+        dt = self._dt(timestamp)
+
+        live = self.sort.predict(dt)
+        confirmed = [t for t in live if t.confirmed]
+        t1 = time.perf_counter()
+        dets = self._detect(image, live, confirmed)
+        t2 = time.perf_counter()
+
+        boxes = np.array([d.bbox for d in dets], dtype=float).reshape(-1, 4)
+        scores = np.array([d.score for d in dets], dtype=float)
+        reported = self.sort.update(boxes, scores)
+        measured = [t for t in reported if t.det_index is not None]
+        t3 = time.perf_counter()
+
+        poses = self._estimate(image, dets, measured) if measured else []
+        t4 = time.perf_counter()
+
+        out = []
+        for t in reported:
+            tr = self._report(t, poses.get(t.uid) if poses else None)
+            if tr is not None:
+                out.append(tr)
+        t5 = time.perf_counter()
+        self.last_timing = {
+            "detect": (t2 - t1) * 1e3,
+            "pose": (t4 - t3) * 1e3,
+            "track": ((t1 - t0) + (t3 - t2) + (t5 - t4)) * 1e3,
+            "total": (t5 - t0) * 1e3,
+        }
+        return out
+
+    def _detect(self, image: np.ndarray, live: list[SortTrack], confirmed: list[SortTrack]) -> list[Detection]:
+        """The detection policy (module docstring): full frame, or regions around the tracks plus,
+        with ``full_frame="scan"``, one band of the frame."""
+        o = self.options
+        expected_missing = o.expected_trocars is not None and len(confirmed) < o.expected_trocars
+        if o.full_frame == "scan":
+            full = not live or expected_missing or o.detect_interval == 1
+        else:
+            full = (self.frame_index - self._last_full >= o.detect_interval or not confirmed or expected_missing
+                    or any(t.time_since_update >= 2 for t in confirmed) or any(not t.confirmed for t in live))
+        self.last_band = None
+        if full:
+            dets = list(self.detector.detect(image))
+            self._last_full = self.frame_index
+            self._scan_step = 0
+        else:
+            thr = None
+            base = getattr(self.detector, "score_threshold", None)
+            if base is not None and o.roi_threshold_factor != 1.0:
+                thr = float(base) * o.roi_threshold_factor
+            tracks = live if o.full_frame == "scan" else confirmed
+            boxes = []
+            for t in tracks:
+                b = t.box.copy()
+                lag = max(t.time_since_update - 1, 0)  # a lost track is searched in a growing region
+                if lag:
+                    grow = min(1.0 + 0.5 * lag, 4.0)
+                    b = np.concatenate([b[:2] + b[2:] / 2 - b[2:] * grow / 2, b[2:] * grow])
+                boxes.append(b)
+            dets = detect_in_rois(self.detector, image, boxes, o.roi_scale, o.roi_min_px, self._roi_multiple,
+                                  threshold=thr)
+            if o.full_frame == "scan":
+                from .roi import detect_in_band, merge_duplicates, scan_band
+
+                H, W = image.shape[:2]
+                self.last_band = scan_band(self._scan_step, o.detect_interval, W, H, multiple=self._roi_multiple)
+                self._scan_step += 1
+                dets = merge_duplicates(dets + detect_in_band(self.detector, image, self.last_band))
+        self.last_full_frame, self.last_detections = full, dets
+        return dets
+
+    def _dt(self, timestamp: float | None) -> float:
+        """Step in frames: the time since the last frame over the typical frame period (dropped
+        or unreadable frames make a longer step)."""
+        if timestamp is None or not np.isfinite(timestamp):
+            return 1.0
+        dt = 1.0
+        if self._last_t is not None:
+            d = float(timestamp) - self._last_t
+            if d > 0:
+                self._periods.append(d)
+                period = float(np.min(self._periods)) if len(self._periods) < 5 else float(np.median(self._periods))
+                dt = float(np.clip(d / period, 0.25, max(self.options.max_age, 1)))
+        self._last_t = float(timestamp)
+        return dt
+
+    # -- pose ------------------------------------------------------------------------------
+    def _prior(self, t: SortTrack):
+        o, p = self.options, t.payload
+        if (o.knn is None or "axis" not in p or p.get("need_full", True)
+                or p.get("since_full", 0) + 1 >= o.full_search_interval):
+            return None
+        return np.asarray(p["axis"], dtype=float)
+
+    def _estimate(self, image: np.ndarray, dets: list[Detection], tracks: list[SortTrack]) -> dict:
+        priors = [self._prior(t) for t in tracks]
+        det_list = [dets[t.det_index] for t in tracks]
+        o = self.options
+        kw = {"refine": bool(o.refine and self.frame_index % max(o.refine_interval, 1) == 0)}
+        if any(p is not None for p in priors):
+            kw.update(prior_axes=priors, knn=self.options.knn)
+        try:
+            poses = self.pose_estimator.estimate(image, self.camera, det_list, **kw)
+        except TrocarposeError as exc:  # e.g. a non-finite network output: those tracks coast this frame
+            self.last_pose_error = str(exc)
+            return {}
+        if len(poses) != len(det_list):
+            raise TrocarposeError(f"pose estimator returned {len(poses)} poses for {len(det_list)} detections")
+        result = {}
+        for t, prior, pose in zip(tracks, priors, poses):
+            if pose is None or not np.all(np.isfinite(pose.position_mm)) or not np.all(np.isfinite(pose.axis)):
+                continue
+            p = t.payload
+            p["since_full"] = 0 if prior is None else p.get("since_full", 0) + 1
+            p["need_full"] = bool(pose.score < self.options.min_confidence)
+            p["knn_used"] = prior is not None
+            result[t.uid] = pose
+        return result
+
+    def _report(self, t: SortTrack, pose: TrocarPose | None) -> TrocarTrack | None:
+        o, p = self.options, t.payload
+        if pose is not None:
+            jump = is_jump(p.get("raw_pos"), p.get("raw_axis"), pose.position_mm, pose.axis, o.jump_mm, o.jump_deg)
+            p["raw_pos"], p["raw_axis"] = pose.position_mm.copy(), pose.axis.copy()
+            pos, axis = pose.position_mm, pose.axis
+            if o.smoothing > 0:
+                sm = p.setdefault("smoother", PoseSmoother(o.smoothing))
+                pos, axis = sm.update(pos, axis, reset=jump)
+            p.update(axis=axis.copy(), position=pos.copy(), score=float(pose.score),
+                     unc=float(pose.axis_uncertainty_deg), box=t.box.copy(), since_measured=0)
+            extras = dict(pose.extras)
+            extras["knn"] = bool(p.get("knn_used", False))
+            return TrocarTrack(position_mm=pos, axis=axis, score=float(pose.score),
+                               axis_uncertainty_deg=float(pose.axis_uncertainty_deg), detection=pose.detection,
+                               track_id=t.track_id, status=t.status if t.status != "predicted" else "tracked",
+                               extras=extras, bbox=t.box, jump=jump)
+        if "axis" not in p:
+            return None  # confirmed but never got a pose (the estimator rejected it): nothing to report
+        k = int(p.get("since_measured", 0)) + 1
+        p["since_measured"] = k
+        pos = self._shift_to_box(p["position"], p["box"], t.box)
+        return TrocarTrack(position_mm=pos, axis=p["axis"], score=p["score"] * o.predicted_score_decay**k,
+                           axis_uncertainty_deg=p["unc"] + o.uncertainty_growth_deg * k, track_id=t.track_id,
+                           status="predicted", bbox=t.box, extras={"frames_predicted": k})
+
+    def _shift_to_box(self, position: np.ndarray, old_box: np.ndarray, new_box: np.ndarray) -> np.ndarray:
+        """Move a 3-D point along with its box: keep its depth and its pixel offset from the box centre."""
+        if position[2] <= 0:
+            return position.copy()
+        uv = self.camera.project(position[None], distort=False)[0]
+        uv = uv + (new_box[:2] + new_box[2:] / 2.0) - (old_box[:2] + old_box[2:] / 2.0)
+        return self.camera.unproject(uv[None], position[2], undistort=False)[0]

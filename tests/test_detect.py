@@ -1,0 +1,244 @@
+"""Detector: heatmap encoding/decoding, network shapes, a tiny training run, ONNX export parity,
+and inference that never imports torch."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from trocarpose.detect.heatmap import decode, encode_targets, extract_peaks, gaussian_radius, target_centers
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_detect_data import make_toy_bop  # noqa: E402
+
+
+def test_gaussian_radius_reference_values_and_scaling():
+    """Values of CenterNet's reference implementation (computed by hand from its three roots)."""
+    import math
+
+    w, h, o = 4.0, 4.0, 0.7
+    r1 = (8 + math.sqrt(64 - 4 * 16 * 0.3 / 1.7)) / 2
+    r2 = (16 + math.sqrt(256 - 16 * 0.3 * 16)) / 2
+    r3 = (-2 * o * 8 + math.sqrt((2 * o * 8) ** 2 + 4 * 4 * o * 0.3 * 16)) / 2
+    assert gaussian_radius(w, h, o) == pytest.approx(min(r1, r2, r3))
+    for w, h in [(4.0, 4.0), (10.0, 5.0), (3.0, 7.0)]:
+        assert gaussian_radius(2 * w, 2 * h) == pytest.approx(2 * gaussian_radius(w, h))
+        assert gaussian_radius(w + 1, h) > gaussian_radius(w, h) > 0
+
+
+def test_encode_targets_peaks_and_regression():
+    boxes = np.array([[10.0, 20.0, 12.0, 8.0], [40.0, 5.0, 6.0, 6.0]])
+    t = encode_targets(boxes, 64, 48, stride=4)
+    assert t["heat"].shape == (1, 12, 16) and t["reg"].shape == (6, 12, 16)
+    c = target_centers(boxes, 64, 48)
+    for (cx, cy), (x, y, w, h) in zip(c, boxes):
+        i, j = int(cx // 4), int(cy // 4)
+        assert t["heat"][0, j, i] == 1.0 and t["reg_mask"][0, j, i] == 1.0
+        off = t["reg"][4:, j, i]
+        np.testing.assert_allclose((np.array([i, j]) + off) * 4, [cx, cy], atol=1e-5)
+        l, tp, r, b = np.exp(t["reg"][:4, j, i])
+        np.testing.assert_allclose([cx - l + 0.5, cy - tp + 0.5, cx + r + 0.5, cy + b + 0.5],
+                                   [x, y, x + w, y + h], atol=1e-4)
+    assert t["heat"].sum() > 2  # Gaussian spread, not only the two peaks
+    assert t["ignore"].sum() == 0
+
+
+def test_truncated_box_keeps_peak_in_image_and_amodal_box():
+    box = np.array([[-8.0, 10.0, 14.0, 12.0]])  # more than half outside the left border
+    t = encode_targets(box, 64, 48, stride=4)
+    j, i = np.unravel_index(np.argmax(t["heat"][0]), t["heat"][0].shape)
+    assert i == 0
+    out = np.zeros((7, 12, 16), np.float32)
+    out[0], out[1:5], out[5:7] = t["heat"][0], t["reg"][:4], t["reg"][4:]
+    boxes, centers, scores = decode(out, 4, 0.5)
+    assert len(boxes) == 1
+    np.testing.assert_allclose(boxes[0], box[0], atol=1e-4)  # the full, amodal box
+
+
+def test_ignore_boxes_switch_off_the_loss_there():
+    t = encode_targets(np.zeros((0, 4)), 64, 48, ignore_boxes=np.array([[20.0, 20.0, 8.0, 8.0]]))
+    assert t["ignore"].sum() > 0 and t["heat"].sum() == 0
+
+
+def test_extract_peaks_recovers_known_centres():
+    rng = np.random.default_rng(0)
+    h, w = 60, 80
+    yy, xx = np.mgrid[0:h, 0:w]
+    truth = [(10, 12, 0.9), (50, 30, 0.7), (52, 33, 0.5), (79, 59, 0.8), (0, 0, 0.6)]  # adjacent pair, corners
+    heat = np.zeros((h, w), np.float32)
+    for x, y, s in truth:
+        heat = np.maximum(heat, s * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * 0.8**2)))
+    heat += rng.uniform(0, 0.05, heat.shape).astype(np.float32)
+    cells, scores = extract_peaks(heat, threshold=0.3)
+    got = {tuple(c) for c in cells}
+    assert got == {(x, y) for x, y, _ in truth}
+    assert np.all(np.diff(scores) <= 0)
+    cells, _ = extract_peaks(heat, threshold=0.75)
+    assert {tuple(c) for c in cells} == {(10, 12), (79, 59)}
+    assert len(extract_peaks(heat, threshold=0.3, max_peaks=2)[0]) == 2
+    assert len(extract_peaks(np.zeros((10, 10), np.float32), 0.3)[0]) == 0
+
+
+def test_plateau_gives_one_peak():
+    heat = np.zeros((10, 10), np.float32)
+    heat[4:6, 4:6] = 0.8
+    cells, _ = extract_peaks(heat, 0.3)
+    assert len(cells) == 1
+
+
+torch = pytest.importorskip("torch")
+
+
+def test_network_shapes_and_size():
+    from trocarpose.detect.network import CenterNetTiny, count_parameters
+
+    net = CenterNetTiny().eval()
+    with torch.no_grad():
+        y = net(torch.zeros(2, 3, 480, 640))
+    assert y.shape == (2, 7, 120, 160)
+    assert 0.08e6 < count_parameters(net) < 0.3e6
+    p = CenterNetTiny.postprocess(y)
+    assert float(p[:, 0].max()) < 0.05  # CenterNet's prior: almost no object anywhere before training
+
+
+def test_losses_are_zero_for_perfect_predictions():
+    from trocarpose.detect.network import focal_loss, regression_loss
+
+    t = encode_targets(np.array([[10.0, 10.0, 8.0, 8.0]]), 32, 32)
+    heat = torch.from_numpy(t["heat"])[None]
+    logits = torch.where(heat >= 1, torch.tensor(20.0), torch.tensor(-20.0))
+    assert float(focal_loss(logits, heat, torch.zeros_like(heat))) < 1e-3
+    raw = torch.zeros(1, 7, 8, 8)
+    reg = torch.from_numpy(t["reg"])[None]
+    raw[:, 1:5] = reg[:, :4]
+    raw[:, 5:7] = torch.logit(reg[:, 4:].clamp(1e-4, 1 - 1e-4))
+    lb, lo = regression_loss(raw, reg, torch.from_numpy(t["reg_mask"])[None])
+    assert float(lb) < 1e-6 and float(lo) < 1e-3
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A few training epochs on a tiny dataset of 160x120 images."""
+    from trocarpose.cli import main
+
+    root = tmp_path_factory.mktemp("det")
+    data = make_toy_bop(root / "ds", n_images=24, seed=4)
+    run = root / "run"
+    rc = main(["train", "detector", "--data", str(data), "--out", str(run), "--epochs", "3", "--batch", "8",
+               "--crop", "64", "--lr", "3e-3", "--seed", "1", "--steps-per-epoch", "6"])
+    assert rc == 0
+    return root, data, run
+
+
+def test_tiny_training_run_decreases_loss_and_writes_run(tiny_run):
+    _, _, run = tiny_run
+    rows = (run / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) == 4
+    losses = [float(r.split(",")[2]) for r in rows[1:]]
+    assert losses[-1] < losses[0]
+    assert (run / "training.png").stat().st_size > 1000
+    assert json.loads((run / "config.json").read_text())["kind"] == "detector"
+    ck = torch.load(run / "last.pt", weights_only=True)
+    assert ck["kind"] == "detector" and ck["epoch"] == 3
+
+
+def test_rerun_without_resume_refuses_and_resume_continues(tiny_run, capsys):
+    from trocarpose.cli import main
+
+    _, data, run = tiny_run
+    assert main(["train", "detector", "--data", str(data), "--out", str(run), "--epochs", "3"]) == 2
+    assert "--resume" in capsys.readouterr().err
+    rc = main(["train", "detector", "--data", str(data), "--out", str(run), "--epochs", "4", "--batch", "8",
+               "--crop", "64", "--seed", "1", "--steps-per-epoch", "2", "--resume"])
+    assert rc == 0
+    assert len((run / "metrics.csv").read_text().strip().splitlines()) == 5
+
+
+def test_export_parity_and_detector_inference(tiny_run):
+    from trocarpose.detect import Detector
+    from trocarpose.detect.export import export_detector, parity_error
+    from trocarpose.detect.network import CenterNetTiny, ExportWrapper
+
+    root, data, run = tiny_run
+    out = root / "models" / "detector.onnx"
+    export_detector(run, out)
+    cfg = json.loads(out.with_suffix(".json").read_text())
+    assert cfg["kind"] == "detector" and cfg["stride"] == 4 and cfg["parity_max_abs_err"] <= 1e-4
+    assert cfg["input_scale"] == 0.5 and "training" in cfg
+    ck = torch.load(run / "best.pt", weights_only=True)
+    net = CenterNetTiny()
+    net.load_state_dict(ck["model"])
+    x = torch.randn(1, 3, 96, 128)
+    assert parity_error(ExportWrapper(net).eval(), out, [x]) <= 1e-4  # another input size: dynamic axes
+
+    det = Detector.from_dir(out.parent)
+    import cv2
+
+    img = cv2.imread(str(next((data / "train" / "000000" / "rgb").iterdir())))
+    dets = det.detect(img, threshold=0.0)  # threshold 0: every local maximum, to exercise the decoding
+    assert len(dets) > 0
+    for d in dets:
+        assert d.bbox.shape == (4,) and 0 <= d.center_px[0] <= 159 and 0 <= d.center_px[1] <= 119
+        assert 0.0 <= d.score <= 1.0
+    assert det.detect(np.zeros((120, 160, 3), np.uint8), threshold=0.99) == []
+
+    # a second pyramid level (close-ups searched at half the input scale) merges into one list
+    export_detector(run, root / "models2" / "detector.onnx", threshold=0.0, pyramid=[(0.25, 8.0)])
+    det2 = Detector.from_dir(root / "models2")
+    assert [lv["scale"] for lv in det2.pyramid] == [0.5, 0.25] and det2.score_threshold == 0.0
+    d2 = det2.detect(img)
+    assert d2 and all(d2[i].score >= d2[i + 1].score for i in range(len(d2) - 1))
+
+
+def test_export_cli_errors(tmp_path, capsys):
+    from trocarpose.cli import main
+
+    assert main(["export", str(tmp_path / "none"), "--out", str(tmp_path / "m.onnx")]) == 2
+    assert "not found" in capsys.readouterr().err
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "config.json").write_text('{"kind": "detector"}')
+    assert main(["export", str(tmp_path / "run"), "--out", str(tmp_path / "m.onnx")]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
+
+
+def test_inference_does_not_import_torch():
+    code = ("import sys, numpy as np; from trocarpose.detect import Detector; "
+            "from trocarpose.detect.detector import preprocess; from trocarpose.detect import predict; "
+            "from trocarpose.evaluate import run, metrics, matching; "
+            "preprocess(np.zeros((48, 64, 3), np.uint8), 0.5, 16, [0.5]*3, [0.25]*3); "
+            "assert 'torch' not in sys.modules, 'torch imported'")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_missing_model_dir_is_clear(tmp_path):
+    from trocarpose.detect import Detector
+    from trocarpose.errors import TrocarposeError
+
+    with pytest.raises(TrocarposeError, match="model file not found"):
+        Detector.from_dir(tmp_path)
+
+
+def test_preprocess_fast_path_equals_reference():
+    from trocarpose.detect.detector import preprocess
+
+    img = np.random.default_rng(0).integers(0, 256, (100, 130, 3), dtype=np.uint8)
+    x, sx, sy = preprocess(img, 0.5, 16, [0.5, 0.4, 0.3], [0.25, 0.25, 0.25])
+    y, _, _ = preprocess(img, 0.5, 16, [0.5, 0.4, 0.3], [0.25, 0.25, 0.2500001])  # numpy path
+    assert x.shape == (1, 3, 64, 80) and (sx, sy) == (65 / 130, 50 / 100)
+    np.testing.assert_allclose(x, y, atol=1e-4)
+    assert np.all(x[:, :, 50:, :] == 0) and np.all(x[:, :, :, 65:] == 0)
+
+
+def test_merge_detections_keeps_best_of_each_trocar():
+    from trocarpose.detect.detector import merge_detections
+    from trocarpose.types import Detection
+
+    d = [Detection([90, 90, 20, 20], 0.6), Detection([92, 91, 18, 18], 0.9), Detection([10, 10, 16, 16], 0.5),
+         Detection([40, 10, 16, 16], 0.4)]
+    m = merge_detections(d)
+    assert [q.score for q in m] == [0.9, 0.5, 0.4]

@@ -1,0 +1,130 @@
+"""Evaluation: Hungarian matching with a gate, ignore semantics, metric values on known inputs,
+and the ``trocarpose eval`` command end to end."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from trocarpose.evaluate.matching import detection_gate_px, match_by_distance, match_detections
+from trocarpose.evaluate.metrics import METRIC_KEYS, compute_metrics, counts_by_visibility, pose_errors
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+
+def test_hungarian_beats_greedy_and_respects_gate():
+    # greedy (nearest first) would pair p0-g0 (d=1) and leave p1 with g1 at d=9 > the gate of 8
+    pred = np.array([[1.0, 0.0], [-2.0, 0.0]])
+    gt = np.array([[0.0, 0.0], [7.0, 0.0]])
+    assert match_by_distance(pred, gt, 8.0) == [(1, 0), (0, 1)]  # total 8, both within the gate
+    assert match_by_distance(pred, gt, 2.5) == [(0, 0)]  # only one pair can pass the gate: the closer
+    assert match_by_distance(np.zeros((0, 2)), gt, 5) == [] and match_by_distance(pred, np.zeros((0, 2)), 5) == []
+    # a pair beyond the gate never displaces a valid one
+    assert match_by_distance(np.array([[0.0, 0.0]]), np.array([[0.5, 0.0], [100.0, 0.0]]), [1.0, 1000.0]) == [(0, 0)]
+
+
+def test_gate_from_box_size():
+    np.testing.assert_allclose(detection_gate_px(np.array([[0, 0, 20, 10], [0, 0, 3, 2]])), [10.0, 4.0])
+
+
+def test_predictions_on_barely_visible_trocars_are_ignored():
+    gt = np.array([[10.0, 10.0], [50.0, 50.0]])
+    boxes = np.array([[5, 5, 10, 10], [45, 45, 10, 10]], float)
+    counted = np.array([True, False])
+    pred = np.array([[11.0, 10.0], [50.0, 51.0], [90.0, 90.0]])
+    pairs, ignored = match_detections(pred, gt, boxes, counted)
+    assert pairs == [(0, 0)] and ignored == [(1, 1)]  # pred 2 is a false positive
+
+
+def test_pose_errors_against_scipy():
+    rng = np.random.default_rng(3)
+    R1 = Rotation.random(20, random_state=1)
+    R2 = Rotation.from_rotvec(rng.normal(0, 0.05, (20, 3))) * R1
+    a1, a2 = R1.as_matrix()[:, :, 2], R2.as_matrix()[:, :, 2]
+    t1 = rng.normal(0, 10, (20, 3)) + [0, 0, 150]
+    t2 = t1 + rng.normal(0, 1, (20, 3))
+    e = pose_errors(a1, a2, t1, t2)
+    ref = np.degrees(np.arccos(np.clip(np.sum(a1 * a2, 1), -1, 1)))
+    np.testing.assert_allclose(e["axis_deg"], ref, atol=1e-6)
+    np.testing.assert_allclose(e["t_signed"], t2 - t1)
+    np.testing.assert_allclose(e["t_euclid"], np.linalg.norm(t2 - t1, axis=1))
+
+
+def test_compute_metrics_known_values():
+    axis = np.array([1.0, 3.0, 6.0, 12.0])
+    t = np.array([[1.0, -2.0, 0.5], [-1.0, 2.0, -0.5], [3.0, 0.0, 0.0], [0.0, 0.0, 4.0]])
+    m = compute_metrics(n_gt=5, n_pred=6, n_tp=4, axis_deg=axis, t_signed=t, ms_detect=np.array([8.0, 10.0]),
+                        ms_pose=np.array([2.0, 4.0]))
+    assert tuple(m) == METRIC_KEYS
+    assert m["n_gt"] == 5 and m["n_pred"] == 6
+    assert m["detection_recall"] == pytest.approx(0.8) and m["detection_precision"] == pytest.approx(4 / 6)
+    assert m["rot_err_deg"] == pytest.approx({"mean": 5.5, "std": np.std(axis), "median": 4.5})
+    assert (m["acc_lt_5deg"], m["acc_lt_10deg"], m["acc_lt_15deg"]) == (0.5, 0.75, 1.0)
+    assert m["trans_abs_err_mm"]["x"] == pytest.approx({"mean": 1.25, "std": np.std([1, 1, 3, 0])})
+    assert m["trans_abs_err_mm"]["z"]["mean"] == pytest.approx(1.25)
+    eu = np.linalg.norm(t, axis=1)
+    assert m["trans_err_mm_euclid"] == pytest.approx({"mean": eu.mean(), "rmse": np.sqrt(np.mean(eu**2))})
+    assert m["ms_per_image"] == pytest.approx({"detect": 9.0, "pose": 3.0, "total": 12.0})
+    json.dumps(m, allow_nan=False)
+
+
+def test_compute_metrics_empty_is_valid_json():
+    m = compute_metrics(0, 0, 0, np.zeros(0), np.zeros((0, 3)), np.zeros(0), np.zeros(0))
+    assert m["detection_recall"] is None and m["rot_err_deg"]["mean"] is None
+    json.dumps(m, allow_nan=False)
+
+
+def test_counts_by_visibility():
+    c = counts_by_visibility(np.array([0.05, 0.2, 0.6, 1.0, 0.95]), np.array([False, True, False, True, True]))
+    assert [b["n_gt"] for b in c] == [1, 1, 1, 2] and c[3]["recall"] == 1.0 and c[2]["recall"] == 0.0
+
+
+@pytest.fixture(scope="module")
+def toy_eval(tmp_path_factory):
+    from test_detect_data import make_toy_bop
+    from test_predict import untrained_models
+
+    root = tmp_path_factory.mktemp("ev")
+    return make_toy_bop(root / "ds", n_images=6, seed=9, split="test"), untrained_models(root / "models")
+
+
+def test_eval_cli_with_ground_truth_boxes_is_perfect_detection(toy_eval, tmp_path):
+    from trocarpose.cli import main
+
+    data, models = toy_eval
+    out = tmp_path / "e"
+    assert main(["eval", str(data), "--split", "test", "--out", str(out), "--models", str(models),
+                 "--gt-boxes", "--detect-only"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert tuple(m) == METRIC_KEYS
+    assert m["detection_recall"] == 1.0 and m["detection_precision"] == 1.0 and m["n_gt"] > 0
+    for f in ("axis_error.png", "translation_error.png", "timing.png", "per_sample.csv", "details.json"):
+        assert (out / f).stat().st_size > 0
+    d = json.loads((out / "details.json").read_text())
+    assert sum(b["n_gt"] for b in d["counts_by_visibility"]) >= m["n_gt"]
+
+
+def test_eval_cli_detector(toy_eval, tmp_path):
+    from trocarpose.cli import main
+
+    data, models = toy_eval
+    out = tmp_path / "e"
+    assert main(["eval", str(data), "--out", str(out), "--models", str(models), "--detect-only"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["n_pred"] > 0 and m["ms_per_image"]["detect"] > 0 and m["rot_err_deg"]["mean"] is None
+
+
+def test_eval_cli_errors(toy_eval, tmp_path, capsys):
+    from trocarpose.cli import main
+
+    data, models = toy_eval
+    assert main(["eval", str(tmp_path / "none"), "--out", str(tmp_path / "e"), "--detect-only"]) == 2
+    assert "dataset folder not found" in capsys.readouterr().err
+    assert main(["eval", str(data), "--split", "val", "--out", str(tmp_path / "e"), "--models", str(models),
+                 "--detect-only"]) == 2
+    assert "split not found" in capsys.readouterr().err

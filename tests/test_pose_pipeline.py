@@ -1,0 +1,206 @@
+"""Pose network end to end: shapes, a few training steps, train -> export (ORT parity) -> inference
+without torch, and the SO(3) codebook mode.  Uses a tiny BOP dataset of projected trocar
+silhouettes written with the real BOP writer (no renderer needed)."""
+
+import json
+import subprocess
+import sys
+from argparse import Namespace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from trocarpose.camera import Camera  # noqa: E402
+from trocarpose.datasets.bop import BopWriter, calc_2d_bbox  # noqa: E402
+from trocarpose.geometry import R_from_axis  # noqa: E402
+from trocarpose.pose.refine import revolution_profile, ring_points, silhouette  # noqa: E402
+from trocarpose.trocar.model import make_trocar_mesh  # noqa: E402
+from trocarpose.trocar.cad import write_bop_models  # noqa: E402
+from trocarpose.types import Detection  # noqa: E402
+
+CAM = Camera(K=np.array([[420.0, 0, 159.5], [0, 420.0, 119.5], [0, 0, 1]]), width=320, height=240)
+
+
+def random_pose(rng):
+    z = rng.uniform(40.0, 70.0)
+    uv = rng.uniform([60, 50], [260, 190])
+    t = CAM.unproject(uv[None], z)[0]
+    tilt, az = np.radians(rng.uniform(0, 60)), rng.uniform(0, 2 * np.pi)
+    axis = np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), -np.cos(tilt)])
+    return R_from_axis(axis), t
+
+
+def draw(rng, mesh, ring, n_obj):
+    img = rng.integers(150, 230, (CAM.height, CAM.width, 3)).astype(np.uint8)
+    img = cv2.GaussianBlur(img, (0, 0), 3)
+    insts = []
+    for _ in range(n_obj):
+        R, t = random_pose(rng)
+        sil = silhouette(ring, t, R[:, 2], CAM.K, max(CAM.width, CAM.height))[: CAM.height, : CAM.width]
+        top = t + R[:, 2] * 1.7672
+        uv_top = CAM.project(top[None])[0]
+        m = sil > 0.5
+        img[m] = (40, 70, 110)  # bronze-ish, BGR
+        cv2.circle(img, (int(uv_top[0]), int(uv_top[1])), 2, (10, 10, 10), -1)
+        uv = CAM.project(mesh.vertices @ R.T + t)
+        insts.append({"R": R, "t": t, "mask": m, "mask_visib": m, "bbox_obj": calc_2d_bbox(uv[:, 0], uv[:, 1])})
+    return img, insts
+
+
+def make_dataset(root: Path, n_images: int, seed: int) -> Path:
+    rng = np.random.default_rng(seed)
+    mesh = make_trocar_mesh(sections=32)
+    ring = ring_points(revolution_profile(mesh.vertices))
+    write_bop_models(root / "models", mesh)
+    with BopWriter(root, "train", CAM, rgb_ext=".png") as w:
+        for _ in range(n_images):
+            img, insts = draw(rng, mesh, ring, 2)
+            w.add_image(img, CAM.K, insts, bgr=True)
+    return root
+
+
+@pytest.fixture(scope="module")
+def tiny_bop(tmp_path_factory):
+    return make_dataset(tmp_path_factory.mktemp("bop"), 16, seed=5)
+
+
+def test_network_shapes_and_unit_embeddings():
+    from trocarpose.pose.network import CodebookMLP, PoseNet
+
+    net = PoseNet(emb_dim=32).eval()
+    mask, emb, delta, axis = net(torch.randn(3, 5, 64, 64))
+    assert mask.shape == (3, 2, 64, 64) and emb.shape == (3, 32) and delta.shape == (3, 3) and axis.shape == (3, 3)
+    torch.testing.assert_close(emb.norm(dim=1), torch.ones(3))
+    code = CodebookMLP(3, 32)(torch.nn.functional.normalize(torch.randn(10, 3), dim=1))
+    assert code.shape == (10, 32)
+    torch.testing.assert_close(code.norm(dim=1), torch.ones(10))
+    assert CodebookMLP(6, 32)(torch.randn(4, 6)).shape == (4, 32)
+
+
+def test_few_training_steps_decrease_the_loss(tiny_bop):
+    from trocarpose.pose.codebook import build_codebook
+    from trocarpose.pose.data import CropCache, PoseCropDataset, build_cache
+    from trocarpose.pose.losses import mask_loss, multi_positive_infonce, positives_mask, translation_loss
+    from trocarpose.pose.network import CodebookMLP, PoseNet
+
+    torch.manual_seed(0)
+    cache = CropCache([build_cache(tiny_bop, "train", tiny_bop / "cache", progress=False)])
+    ds = PoseCropDataset(cache, train=True, seed=1)
+    batch = torch.utils.data.default_collate([ds[i] for i in range(16)])
+    entries = torch.as_tensor(build_codebook("s2", 500, 120.0), dtype=torch.float32)
+    net, mlp = PoseNet(emb_dim=32), CodebookMLP(3, 32)
+    opt = torch.optim.Adam(list(net.parameters()) + list(mlp.parameters()), 2e-3)
+    pos = positives_mask(batch["axis"], entries, 9.0)
+
+    def loss_fn():
+        mask, emb, delta, _ = net(batch["x"])
+        return (multi_positive_infonce(emb, mlp(entries), pos, 0.1) + mask_loss(mask, batch["mask"])
+                + 0.5 * translation_loss(delta, batch["delta"]))
+
+    first = float(loss_fn())
+    for _ in range(12):
+        opt.zero_grad()
+        loss = loss_fn()
+        loss.backward()
+        opt.step()
+    net.eval()  # BN running stats after only 12 steps are poor: compare in train mode
+    net.train()
+    assert float(loss_fn()) < 0.8 * first
+
+
+def _train(tiny_bop, out, codebook="s2", epochs=1, val=None, codebook_size=0):
+    from trocarpose.pose.train import train_pose
+
+    args = Namespace(data=[str(tiny_bop)], out=str(out), epochs=epochs, batch=8, device="cpu", resume=False,
+                     seed=0, workers=0, val=val, val_split=None, val_fraction=0.2, split="train", lr=2e-3,
+                     crop_size=64, context=2.0, codebook=codebook, codebook_spacing=6.0, codebook_size=codebook_size,
+                     codebook_cap="auto", emb_dim=32, temperature=0.07, pos_radius=1.5, min_visib=0.3,
+                     cache_dir=str(tiny_bop / "cache"), threads=2, steps_per_epoch=3, max_minutes=0.0)
+    assert train_pose(args) == 0
+    return args
+
+
+def test_train_export_and_infer_without_torch(tiny_bop, tmp_path):
+    from trocarpose.pose.export import export_pose
+
+    run = tmp_path / "run"
+    args = _train(tiny_bop, run, val=[str(tiny_bop)])
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["kind"] == "pose"
+    assert (run / "metrics.csv").exists() and (run / "metrics.png").exists()
+    ck = torch.load(run / "last.pt", weights_only=True)
+    assert ck["kind"] == "pose" and ck["epoch"] == 0
+    # resumable: one more epoch continues from the checkpoint
+    args.resume, args.epochs = True, 2
+    from trocarpose.pose.train import train_pose
+
+    assert train_pose(args) == 0
+    assert torch.load(run / "last.pt", weights_only=True)["epoch"] == 1
+
+    models = tmp_path / "models"
+    export_pose(run, models / "pose.onnx")
+    pj = json.loads((models / "pose.json").read_text())
+    assert pj["parity_max_abs_diff"] <= 1e-4 and pj["refine"]["enabled"]
+    assert pj["axis_mode"] in ("codebook", "restricted", "regression") and pj["calibration"]["n_val"] > 0
+    assert (models / "pose_codebook.npz").exists()
+
+    code = f"""
+import sys, json, numpy as np, cv2
+from trocarpose.pose import PoseEstimator
+from trocarpose.camera import Camera
+from trocarpose.types import Detection
+from trocarpose.datasets.bop import load_bop
+est = PoseEstimator.from_dir({str(models)!r})
+s = load_bop({str(tiny_bop)!r}, 'train')[0]
+img = s.load_rgb(bgr=True)
+dets = [Detection(i.bbox_obj, 0.9) for i in s.instances]
+out = est.estimate(img, s.camera, dets)
+out2 = est.estimate(img, s.camera, dets, prior_axes=[s.instances[0].axis, None], knn=20, refine=False)
+assert len(out) == 2 and len(out2) == 2
+for p in out + out2:
+    assert np.all(np.isfinite(p.position_mm)) and abs(np.linalg.norm(p.axis) - 1) < 1e-9
+    assert 0 <= p.score <= 1 and np.isfinite(p.axis_uncertainty_deg)
+    json.dumps(p.extras)
+assert est.estimate(img, s.camera, []) == []
+assert 'torch' not in sys.modules, 'inference imported torch'
+print('OK')
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "OK" in r.stdout
+
+
+def test_import_pose_estimator_does_not_import_torch():
+    code = "import sys\nfrom trocarpose.pose import PoseEstimator\nassert 'torch' not in sys.modules\n"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+
+
+def test_so3_codebook_mode_runs(tiny_bop, tmp_path):
+    from trocarpose.pose.export import export_pose
+    from trocarpose.pose.estimator import PoseEstimator
+    from trocarpose.datasets.bop import load_bop
+
+    run = tmp_path / "run_so3"
+    _train(tiny_bop, run, codebook="so3", codebook_size=1500)
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["codebook"] == "so3"
+    export_pose(run, tmp_path / "m" / "pose.onnx")
+    est = PoseEstimator.from_dir(tmp_path / "m")
+    s = load_bop(tiny_bop, "train")[1]
+    out = est.estimate(s.load_rgb(bgr=True), s.camera, [Detection(i.bbox_obj, 1.0) for i in s.instances])
+    R = np.asarray(out[0].extras["R"])
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-9)
+    np.testing.assert_allclose(R[:, 2], out[0].axis, atol=1e-9)
+
+
+def test_bad_input_is_a_clear_error(tiny_bop, tmp_path):
+    from trocarpose.errors import TrocarposeError
+    from trocarpose.pose.estimator import PoseEstimator
+
+    with pytest.raises(TrocarposeError, match="pose.onnx"):
+        PoseEstimator.from_dir(tmp_path / "nothing_here")

@@ -1,0 +1,116 @@
+"""``trocarpose predict``: JSON layout, per-image errors, and one-line errors for bad input."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_detect_data import make_toy_bop  # noqa: E402
+
+from trocarpose.camera import Camera, save_camera  # noqa: E402
+from trocarpose.cli import main  # noqa: E402
+
+
+def untrained_models(folder: Path, seed: int = 0) -> Path:
+    """detector.onnx + detector.json from a randomly initialised network (decoding is what is tested)."""
+    torch = pytest.importorskip("torch")
+    from trocarpose.detect.detector import DEFAULT_CONFIG
+    from trocarpose.detect.network import CenterNetTiny, ExportWrapper
+
+    torch.manual_seed(seed)
+    net = CenterNetTiny().eval()
+    folder.mkdir(parents=True, exist_ok=True)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(ExportWrapper(net), torch.zeros(1, 3, 64, 64), str(folder / "detector.onnx"),
+                          dynamo=False, input_names=["image"], output_names=["out"], opset_version=17,
+                          dynamic_axes={"image": {0: "b", 2: "h", 3: "w"}, "out": {0: "b", 2: "h", 3: "w"}})
+    (folder / "detector.json").write_text(json.dumps({**DEFAULT_CONFIG, "score_threshold": 0.0}))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pred")
+    data = make_toy_bop(root / "ds", n_images=4, seed=7, split="test")
+    models = untrained_models(root / "models")
+    cam = root / "cam.json"
+    save_camera(Camera.default(160, 120), cam)
+    images = sorted((data / "test" / "000000" / "rgb").iterdir())
+    return root, models, cam, images
+
+
+def test_predict_writes_one_entry_per_image(setup):
+    root, models, cam, images = setup
+    out = root / "pred.json"
+    rc = main(["predict", *map(str, images), "--camera", str(cam), "--out", str(out), "--models", str(models),
+               "--detect-only"])
+    assert rc == 0
+    pred = json.loads(out.read_text())
+    assert [p["image"] for p in pred] == [str(p) for p in images]
+    trocars = [t for p in pred for t in p["trocars"]]
+    assert trocars  # threshold 0: the untrained net yields local maxima
+    for t in trocars:
+        assert set(t) == {"bbox", "center_px", "score", "position_mm", "axis", "axis_uncertainty_deg"}
+        assert len(t["bbox"]) == 4 and len(t["center_px"]) == 2 and t["position_mm"] is None
+
+
+def test_predict_folder_argument(setup):
+    root, models, cam, images = setup
+    out = root / "pred_dir.json"
+    assert main(["predict", str(images[0].parent), "--camera", str(cam), "--out", str(out), "--models", str(models),
+                 "--detect-only"]) == 0
+    assert len(json.loads(out.read_text())) == len(images)
+
+
+def test_wrong_image_size_is_one_line_error_naming_both_sizes(setup, tmp_path, capsys):
+    _, models, cam, _ = setup
+    big = tmp_path / "big.png"
+    cv2.imwrite(str(big), np.zeros((480, 640, 3), np.uint8))
+    out = tmp_path / "p.json"
+    rc = main(["predict", str(big), "--camera", str(cam), "--out", str(out), "--models", str(models), "--detect-only"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and not out.exists()
+    assert len([e for e in err if "error" in e]) == 1
+    assert "640x480" in err[-1] and "160x120" in err[-1] and "Traceback" not in "\n".join(err)
+
+
+def test_unreadable_image_gets_an_error_entry_and_others_survive(setup, tmp_path, capsys):
+    _, models, cam, images = setup
+    bad = tmp_path / "bad.jpg"
+    bad.write_bytes(b"not a jpeg")
+    out = tmp_path / "p.json"
+    rc = main(["predict", str(images[0]), str(bad), str(tmp_path / "missing.png"), "--camera", str(cam),
+               "--out", str(out), "--models", str(models), "--detect-only"])
+    assert rc == 1
+    pred = json.loads(out.read_text())
+    assert "error" not in pred[0] and "cannot read image" in pred[1]["error"] and "not found" in pred[2]["error"]
+    assert "bad.jpg" in capsys.readouterr().err
+
+
+def test_missing_camera_or_models_are_one_line_errors(setup, tmp_path, capsys):
+    _, models, cam, images = setup
+    assert main(["predict", str(images[0]), "--camera", str(tmp_path / "nocam.json"), "--out", str(tmp_path / "p.json"),
+                 "--models", str(models)]) == 2
+    assert "camera file not found" in capsys.readouterr().err
+    assert main(["predict", str(images[0]), "--camera", str(cam), "--out", str(tmp_path / "p.json"),
+                 "--models", str(tmp_path)]) == 2
+    assert "model file not found" in capsys.readouterr().err
+
+
+def test_detector_rejects_non_images(setup):
+    from trocarpose.detect import Detector
+    from trocarpose.errors import TrocarposeError
+
+    det = Detector.from_dir(setup[1])
+    with pytest.raises(TrocarposeError, match="expected an HxWx3"):
+        det.detect(np.zeros((10,), np.uint8))
+    assert isinstance(det.detect(np.zeros((120, 160), np.uint8)), list)  # grey is accepted

@@ -1,0 +1,130 @@
+"""SORT on synthetic box tracks: crossing, occlusion gap, re-entry after death, birth after min_hits."""
+
+import numpy as np
+import pytest
+
+from trocarpose.track.sort import Sort, center_distance_matrix, iou_matrix
+
+
+def box(cx, cy, s=20.0):
+    return [cx - s / 2, cy - s / 2, s, s]
+
+
+def run(sort, frames):
+    """frames: list of lists of boxes -> list of {track_id: (status, det_index)} per frame."""
+    out = []
+    for boxes in frames:
+        rep = sort.step(np.array(boxes, dtype=float).reshape(-1, 4))
+        out.append({t.track_id: (t.status, t.det_index) for t in rep})
+    return out
+
+
+def test_iou_and_center_distance_against_hand_values():
+    a = np.array([[0, 0, 10, 10]], float)
+    b = np.array([[5, 0, 10, 10], [20, 20, 10, 10]], float)
+    np.testing.assert_allclose(iou_matrix(a, b), [[50 / 150, 0.0]])
+    np.testing.assert_allclose(center_distance_matrix(a, b), [[0.5, np.hypot(20, 20) / 10]])
+
+
+def test_two_objects_crossing_keep_their_ids():
+    rng = np.random.default_rng(0)
+    frames = []
+    for k in range(40):
+        a = box(100 + 8 * k, 200 + 0.5 * k)  # left -> right
+        b = box(420 - 8 * k, 206 - 0.5 * k)  # right -> left, crosses A at k = 20
+        boxes = [np.add(a, rng.normal(0, 0.5, 4) * [1, 1, 0, 0]), np.add(b, rng.normal(0, 0.5, 4) * [1, 1, 0, 0])]
+        frames.append(boxes[:: 1 if k % 2 else -1])  # detector order is arbitrary
+    out = run(Sort(), frames)
+
+    def obj_of(k, tid):  # which object (0 = A, 1 = B) the track got at frame k
+        return out[k][tid][1] if k % 2 else 1 - out[k][tid][1]
+
+    first = obj_of(0, 1)
+    for k, rep in enumerate(out):
+        assert set(rep) == {1, 2}
+        assert obj_of(k, 1) == first and obj_of(k, 2) == 1 - first, f"id switch at frame {k}"
+
+
+def test_occlusion_shorter_than_max_age_keeps_id_and_reports_predicted():
+    sort = Sort(max_age=8)
+    frames = [[box(100 + 5 * k, 100)] if not (10 <= k < 16) else [] for k in range(30)]
+    out = run(sort, frames)
+    assert all(set(r) == {1} for r in out)
+    assert [out[k][1][0] for k in range(10, 16)] == ["predicted"] * 6
+    assert out[16][1][0] == "tracked" and out[16][1][1] == 0
+
+
+def test_reentry_after_death_reclaims_id_and_far_newcomer_gets_a_new_one():
+    sort = Sort(max_age=5, min_hits=3, memory_frames=100)
+    frames = [[box(300, 300)] for _ in range(10)] + [[] for _ in range(30)] + [[box(306, 296)] for _ in range(10)]
+    out = run(sort, frames)
+    assert out[9] == {1: ("tracked", 0)}
+    assert out[20] == {}  # dead (beyond max_age), not reported
+    assert 1 not in out[41]  # the returning one is tentative again for min_hits frames
+    assert out[42] == {1: ("tracked", 0)}  # ... then reclaims id 1 (not 'new': the consumer knows it)
+    # an object elsewhere is a new trocar
+    out2 = run(sort, [[box(306, 296), box(900, 500)] for _ in range(4)])
+    assert out2[-1][1][0] == "tracked" and out2[-1][2][0] == "tracked" and out2[2][2][0] == "new"
+
+
+def test_memory_expires():
+    sort = Sort(max_age=2, min_hits=2, memory_frames=10)
+    run(sort, [[box(50, 50)]] * 4 + [[]] * 20)
+    out = run(sort, [[box(50, 50)]] * 3)
+    assert out[-1] == {2: ("tracked", 0)}
+
+
+def test_birth_after_min_hits_and_false_positives_burn_no_ids():
+    sort = Sort(min_hits=3)
+    frames = [[] for _ in range(5)]
+    frames += [[box(500, 400)]]  # a one-frame false positive
+    frames += [[] for _ in range(3)]
+    frames += [[box(200, 200)] for _ in range(5)]
+    out = run(sort, frames)
+    assert all(r == {} for r in out[:11])
+    assert out[11] == {1: ("new", 0)}  # third consecutive hit, and the id is 1, not 2
+    assert out[12] == {1: ("tracked", 0)}
+
+
+def test_first_frames_report_at_once_like_reference_sort():
+    out = run(Sort(min_hits=3), [[box(100, 100), box(300, 100)]] * 2)
+    assert out[0] == {1: ("new", 0), 2: ("new", 1)}
+    assert out[1] == {1: ("tracked", 0), 2: ("tracked", 1)}
+
+
+def test_three_trocars_under_fast_camera_motion_center_metric_beats_iou():
+    """Boxes of 20 px moving 30 px/frame never overlap between frames: IoU loses them, centres do not."""
+    rng = np.random.default_rng(1)
+    base = np.array([[300.0, 300.0], [380.0, 320.0], [340.0, 400.0]])
+    frames = []
+    for k in range(60):
+        shift = np.array([191.0 * np.sin(2 * np.pi * k / 40), 10 * np.sin(k / 5)])  # peak 30 px/frame
+        frames.append([box(*(c + shift + rng.normal(0, 0.7, 2))) for c in base])
+    out = run(Sort(metric="center"), frames)
+    assert all(set(r) == {1, 2, 3} for r in out)
+    assert all(all(r[i][1] == i - 1 for i in (1, 2, 3)) for r in out)
+    # the reference IoU cost cannot even pair a 20 px box with itself 30 px further on
+    for metric, ok in (("iou", False), ("center", True)):
+        sort = Sort(metric=metric)
+        sort.step(np.array([box(100, 100)]))
+        sort.predict()
+        assert (sort.cost_matrix(np.array([box(130, 100)]))[0, 0] < 1e6) == ok
+
+
+def test_abrupt_camera_reversal_keeps_ids():
+    """The camera stops dead and goes back: the prediction overshoots, the second stage recovers."""
+    base = np.array([[300.0, 300.0], [400.0, 320.0]])
+    frames = [[box(*(c + [25.0 * (k if k < 20 else 40 - k), 0])) for c in base] for k in range(40)]
+    out = run(Sort(), frames)
+    assert all(set(r) == {1, 2} for r in out)  # no new ids, both reported throughout
+    assert all(r[1][1] in (0, None) and r[2][1] in (1, None) for r in out)  # never swapped
+    coasting = [k for k, r in enumerate(out) if r[1][0] == "predicted"]
+    assert len(coasting) <= 2 and all(20 <= k <= 23 for k in coasting)
+
+
+def test_invalid_params_and_detections():
+    with pytest.raises(ValueError):
+        Sort(metric="mahalanobis")
+    sort = Sort()
+    rep = sort.step(np.array([[np.nan, 0, 10, 10], [0, 0, 0, 10], [10, 10, 20, 20]]))
+    assert [t.det_index for t in rep] == [2]

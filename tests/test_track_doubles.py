@@ -1,0 +1,85 @@
+"""Test doubles for the *models* (not for the tracker under test): a blob detector that really
+looks at the image, and a pose estimator that back-projects the blob centre at a fixed depth.
+
+The tracker, SORT, Kalman filter, ROI search, JSON stream and CLI code stay the real thing.
+"""
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from trocarpose.camera import Camera
+from trocarpose.types import Detection, TrocarPose
+
+W, H = 320, 240
+
+
+def small_camera() -> Camera:
+    return Camera(K=np.array([[300.0, 0, (W - 1) / 2], [0, 300.0, (H - 1) / 2], [0, 0, 1]]), width=W, height=H)
+
+
+def draw_frame(centers, radius=8, rng=None) -> np.ndarray:
+    """A bright textured frame with a dark disc ("trocar") at each centre (u, v)."""
+    img = np.full((H, W, 3), 200, np.uint8)
+    if rng is not None:
+        img = np.clip(img.astype(int) + rng.integers(-10, 11, img.shape), 0, 255).astype(np.uint8)
+    for c in centers:
+        cv2.circle(img, (int(round(c[0])), int(round(c[1]))), radius, (40, 50, 60), -1, cv2.LINE_AA)
+    return img
+
+
+class BlobDetector:
+    """Dark blobs -> detections; records the size of every image it was given."""
+
+    config = {"input_scale": 0.5, "input_multiple": 16}
+
+    def __init__(self):
+        self.calls = []
+
+    def detect(self, image, threshold=None):
+        self.calls.append(image.shape[:2])
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        n, _, stats, cents = cv2.connectedComponentsWithStats((gray < 120).astype(np.uint8))
+        dets = []
+        for i in range(1, n):
+            x, y, w, h, area = stats[i]
+            if area >= 20:
+                dets.append(Detection(bbox=[x, y, w, h], score=0.9, center_px=cents[i]))
+        return dets
+
+
+@dataclass
+class Call:
+    n: int
+    prior_axes: list | None
+    knn: int | None
+
+
+class DepthPose:
+    """Position = blob centre back-projected at ``depth`` mm; axis = ``axis`` (+ optional noise).
+    ``override`` maps a call number to (score, position offset) to fake low confidence or jumps."""
+
+    def __init__(self, depth=100.0, axis=(0.0, -0.5, -1.0), noise_deg=0.0, seed=0):
+        self.depth, self.axis, self.noise = depth, np.asarray(axis, float) / np.linalg.norm(axis), noise_deg
+        self.rng = np.random.default_rng(seed)
+        self.calls: list[Call] = []
+        self.override: dict = {}
+
+    def estimate(self, image, camera, detections, prior_axes=None, knn=None, refine=True):
+        self.calls.append(Call(len(detections), None if prior_axes is None else list(prior_axes), knn))
+        score, offset = self.override.get(len(self.calls) - 1, (0.9, np.zeros(3)))
+        out = []
+        for d in detections:
+            p = camera.unproject(d.center_px[None], self.depth)[0] + offset
+            a = self.axis + self.rng.normal(0, np.radians(self.noise), 3)
+            out.append(TrocarPose(position_mm=p, axis=a, score=score, axis_uncertainty_deg=2.0, detection=d))
+        return out
+
+
+def test_doubles_see_the_discs():
+    img = draw_frame([(100, 100), (200, 150)])
+    dets = BlobDetector().detect(img)
+    assert len(dets) == 2
+    poses = DepthPose().estimate(img, small_camera(), dets)
+    assert all(abs(p.position_mm[2] - 100.0) < 1e-9 for p in poses)

@@ -1,0 +1,185 @@
+"""Tracker (detection policy, temporal codebook search, statuses, jumps) and the JSON stream,
+with the real tracker code and test doubles for the two models (tests/test_track_doubles.py)."""
+
+import io
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from test_track_doubles import BlobDetector, DepthPose, draw_frame, small_camera
+from trocarpose.errors import TrocarposeError
+from trocarpose.track import Tracker
+from trocarpose.track.stream import dumps, error_record, run_stream
+
+TROCAR_KEYS = {"track_id", "status", "score", "bbox", "position_mm", "axis", "axis_uncertainty_deg"}
+
+
+def make(**opts):
+    det, pose = BlobDetector(), DepthPose()
+    return Tracker(small_camera(), (det, pose), **opts), det, pose
+
+
+def centers(k):
+    return [(60 + 2 * k, 80 + k), (220 - 2 * k, 150)]
+
+
+def test_ids_statuses_and_json_contract():
+    tr, det, pose = make()
+    for k in range(25):
+        tracks = tr.update(draw_frame(centers(k)), k / 30)
+        assert [t.track_id for t in tracks] == [1, 2]
+        assert {t.status for t in tracks} == ({"new"} if k == 0 else {"tracked"})
+        for t in tracks:
+            d = t.to_json()
+            assert set(d) == TROCAR_KEYS
+            assert len(d["bbox"]) == 4 and len(d["position_mm"]) == 3 and len(d["axis"]) == 3
+            assert d["position_mm"][2] == pytest.approx(100.0)
+    assert set(tr.last_timing) == {"detect", "pose", "track", "total"}
+    # trocar 1 is the upper-left one all along
+    assert tracks[0].bbox[0] < 120
+
+
+def test_detection_policy_scan_bands_find_a_newcomer_without_full_frames():
+    tr, det, _ = make(detect_interval=4)
+    third = (160, 40)  # a third trocar enters at frame 6, at the top
+    bands, full, seen = [], [], {}
+    for k in range(20):
+        c = centers(k) + ([third] if k >= 6 else [])
+        tracks = tr.update(draw_frame(c), k / 30)
+        full.append(tr.last_full_frame)
+        bands.append(tr.last_band)
+        seen.setdefault(3, k) if any(t.track_id == 3 for t in tracks) else None
+    assert full == [True] + [False] * 19  # the full frame only when nothing was known
+    rows = np.zeros(240, bool)
+    for b in bands[1:5]:  # 4 consecutive bands cover every row
+        assert b[0] == 0 and b[2] == 320 and b[3] % 32 == 0
+        rows[b[1]:b[1] + b[3]] = True
+    assert rows.all()
+    assert 6 < seen[3] <= 6 + 4 + 3  # found by a band within detect_interval, born after min_hits
+    assert all(s[1] == 320 or s[0] == s[1] for s in det.calls[1:])  # bands and square regions only
+
+
+def test_detection_policy_full_frame_at_interval_and_rois_in_between():
+    tr, det, _ = make(detect_interval=5, full_frame="interval")
+    full = []
+    for k in range(12):
+        tr.update(draw_frame(centers(k)), k / 30)
+        full.append(tr.last_full_frame)
+    # tracks born in the first frames are confirmed at once (like reference SORT); then every 5th frame
+    assert full == [True, False, False, False, False, True, False, False, False, False, True, False]
+    roi_calls = [s for s in det.calls if s != (240, 320)]
+    assert roi_calls and all(s[0] == s[1] and s[0] % 32 == 0 and s[0] >= 64 for s in roi_calls)
+
+
+@pytest.mark.parametrize("policy", ["scan", "interval"])
+def test_occlusion_gives_predicted_then_wider_search_and_same_id(policy):
+    tr, det, _ = make(detect_interval=10, max_age=5, full_frame=policy)
+    seq = []
+    for k in range(20):
+        c = centers(k)
+        if 8 <= k < 11:
+            c = c[:1]  # trocar 2 hidden for 3 frames
+        n_calls = len(det.calls)
+        tracks = tr.update(draw_frame(c), k / 30)
+        seq.append(({t.track_id: t.status for t in tracks}, tr.last_full_frame, det.calls[n_calls:]))
+    assert seq[8][0] == {1: "tracked", 2: "predicted"}
+    if policy == "interval":
+        assert seq[9][1] is True  # a lost track triggers the full-frame detector
+    else:
+        assert seq[9][1] is False and max(s[0] for s in seq[9][2] if s[0] == s[1]) > 64  # a grown region
+    assert seq[11][0] == {1: "tracked", 2: "tracked"}
+    pred = [t for t in tr.update(draw_frame(centers(20)[:1]), 20 / 30) if t.track_id == 2][0]
+    assert pred.status == "predicted" and pred.score < 0.9 and pred.axis_uncertainty_deg > 2.0
+
+
+def test_temporal_codebook_search_policy():
+    tr, _, pose = make(knn=40, full_search_interval=10, min_confidence=0.5)
+    pose.override[15] = (0.2, np.zeros(3))  # a low-confidence estimate at call 15
+    for k in range(30):
+        tr.update(draw_frame(centers(k)), k / 30)
+    priors = [c.prior_axes for c in pose.calls]
+    full = [p is None or all(a is None for a in p) for p in priors]
+    assert full[0]  # birth: full search
+    assert not full[1] and pose.calls[1].knn == 40
+    np.testing.assert_allclose(priors[1][0], pose.axis, atol=1e-9)  # the previous axis
+    # every 10 frames, and on the frame after the low-confidence estimate (which restarts the count)
+    assert [i for i, f in enumerate(full) if f] == [0, 10, 16, 26]
+    tr2, _, pose2 = make(knn=None)
+    for k in range(5):
+        tr2.update(draw_frame(centers(k)), k / 30)
+    assert all(c.prior_axes is None for c in pose2.calls)
+
+
+def test_jump_is_flagged_and_not_smoothed_away():
+    for smoothing in (0.0, 0.8):
+        tr, _, pose = make(smoothing=smoothing, jump_mm=2.0)
+        pose.override[12] = (0.9, np.array([5.0, 0.0, 0.0]))
+        out = []
+        for k in range(14):
+            out.append(tr.update(draw_frame(centers(0)), k / 30))
+        jumped = out[12][0]
+        assert jumped.jump and jumped.to_json()["jump"] is True
+        raw = small_camera().unproject(np.array([[60.0, 80.0]]), 100.0)[0] + [5, 0, 0]
+        np.testing.assert_allclose(jumped.position_mm, raw, atol=0.2)
+        assert not out[11][0].jump and "jump" not in out[11][0].to_json()
+
+
+def test_smoothing_reduces_axis_noise():
+    def spread(smoothing):
+        det, pose = BlobDetector(), DepthPose(noise_deg=2.0, seed=3)
+        tr = Tracker(small_camera(), (det, pose), smoothing=smoothing, jump_deg=30)
+        ax = [tr.update(draw_frame(centers(0)), k / 30)[0].axis for k in range(40)]
+        return np.std(np.array(ax)[10:], axis=0).sum()
+
+    assert spread(0.8) < 0.6 * spread(0.0)
+
+
+def test_wrong_frames_raise_clear_errors():
+    tr, _, _ = make()
+    with pytest.raises(TrocarposeError, match="640x480 but the camera was calibrated for 320x240"):
+        tr.update(np.zeros((480, 640, 3), np.uint8))
+    with pytest.raises(TrocarposeError, match="HxWx3"):
+        tr.update(np.zeros((240, 320), np.uint8))
+    with pytest.raises(TrocarposeError, match="unknown option"):
+        Tracker(small_camera(), (BlobDetector(), DepthPose()), knnn=3)
+
+
+def test_stream_error_lines_and_contract():
+    tr, _, _ = make()
+    frames = [SimpleNamespace(index=i, timestamp_s=i / 30, image=draw_frame(centers(i)), name=f"f{i}", error=None)
+              for i in range(6)]
+    frames[2] = SimpleNamespace(index=2, timestamp_s=2 / 30, image=None, name="f2", error="cannot read f2.png")
+    frames[4] = SimpleNamespace(index=4, timestamp_s=4 / 30, image=np.zeros((100, 100, 3), np.uint8), name="f4", error=None)
+    buf = io.StringIO()
+    stats = run_stream(frames, tr, buf)
+    lines = [json.loads(s) for s in buf.getvalue().splitlines()]
+    assert [d["frame"] for d in lines] == list(range(6))
+    assert stats.frames == 6 and stats.errors == 2
+    assert lines[2]["error"] == "cannot read f2.png" and lines[2]["trocars"] == []
+    assert "100x100" in lines[4]["error"] and "320x240" in lines[4]["error"]
+    for d in (lines[0], lines[5]):
+        assert set(d) == {"frame", "timestamp_s", "trocars", "ms"}
+        assert set(d["ms"]) == {"detect", "pose", "track", "total"}
+        assert [t["track_id"] for t in d["trocars"]] == [1, 2]
+        assert all(set(t) == TROCAR_KEYS and t["status"] in ("new", "tracked", "predicted") for t in d["trocars"])
+    assert lines[5]["trocars"][0]["status"] == "tracked"
+
+
+def test_json_has_no_nan():
+    rec = error_record(0, float("nan"), "x")
+    assert json.loads(dumps(rec))["timestamp_s"] is None
+
+
+def test_scan_bands_and_roi_squares_geometry():
+    from trocarpose.track.roi import roi_square, scan_band
+
+    for H, n in ((960, 10), (480, 7), (240, 1)):
+        bands = [scan_band(k, n, 1280, H) for k in range(n)]
+        assert all(b[3] % 32 == 0 or b[3] == H for b in bands)
+        for y in range(0, H - 40):  # every 40 px tall object lies wholly inside some band
+            assert any(b[1] <= y and y + 40 <= b[1] + b[3] for b in bands), (H, n, y)
+        assert scan_band(n, n, 1280, H) == bands[0]  # cyclic
+    assert roi_square(np.array([5.0, 5.0]), 20, 3.0, 64, 32, 320, 240) == (0, 0, 64, 64)  # kept inside
+    assert roi_square(np.array([160.0, 120.0]), 30, 3.0, 64, 32, 320, 240) == (112, 72, 96, 96)
