@@ -65,15 +65,20 @@ class DepthPose:
         self.rng = np.random.default_rng(seed)
         self.calls: list[Call] = []
         self.override: dict = {}
+        # a full search (no prior) may find another mode: axis_full with codebook similarity sim_full
+        self.axis_full, self.sim_full, self.sim_knn = None, 0.9, 0.9
 
     def estimate(self, image, camera, detections, prior_axes=None, knn=None, refine=True):
         self.calls.append(Call(len(detections), None if prior_axes is None else list(prior_axes), knn))
         score, offset = self.override.get(len(self.calls) - 1, (0.9, np.zeros(3)))
         out = []
-        for d in detections:
+        for i, d in enumerate(detections):
             p = camera.unproject(d.center_px[None], self.depth)[0] + offset
-            a = self.axis + self.rng.normal(0, np.radians(self.noise), 3)
-            out.append(TrocarPose(position_mm=p, axis=a, score=score, axis_uncertainty_deg=2.0, detection=d))
+            full = prior_axes is None or prior_axes[i] is None
+            a = self.axis_full if full and self.axis_full is not None else self.axis
+            a = a + self.rng.normal(0, np.radians(self.noise), 3)
+            out.append(TrocarPose(position_mm=p, axis=a, score=score, axis_uncertainty_deg=2.0, detection=d,
+                                  extras={"similarity": self.sim_full if full else self.sim_knn}))
         return out
 
 

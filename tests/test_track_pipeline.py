@@ -100,16 +100,30 @@ def test_temporal_codebook_search_policy():
     for k in range(30):
         tr.update(draw_frame(centers(k)), k / 30)
     priors = [c.prior_axes for c in pose.calls]
-    full = [p is None or all(a is None for a in p) for p in priors]
-    assert full[0]  # birth: full search
-    assert not full[1] and pose.calls[1].knn == 40
+    full = [p is None or any(a is None for a in p) for p in priors]
+    assert priors[0] is None and pose.calls[0].n == 2  # birth: full search only
+    assert not full[1] and pose.calls[1].knn == 40 and pose.calls[1].n == 2
     np.testing.assert_allclose(priors[1][0], pose.axis, atol=1e-9)  # the previous axis
     # every 10 frames, and on the frame after the low-confidence estimate (which restarts the count)
     assert [i for i, f in enumerate(full) if f] == [0, 10, 16, 26]
+    # a re-check matches each crop twice in one call: full search and around the previous axis
+    assert pose.calls[10].n == 4 and priors[10][:2] == [None, None] and all(a is not None for a in priors[10][2:])
     tr2, _, pose2 = make(knn=None)
     for k in range(5):
         tr2.update(draw_frame(centers(k)), k / 30)
     assert all(c.prior_axes is None for c in pose2.calls)
+
+
+@pytest.mark.parametrize("sim_full, switched", [(0.93, False), (0.99, True)])
+def test_full_search_recheck_switches_only_to_a_clearly_better_mode(sim_full, switched):
+    tr, _, pose = make(knn=25, full_search_interval=5, switch_margin=0.05)
+    for k in range(5):
+        tr.update(draw_frame(centers(k)), k / 30)
+    pose.axis_full, pose.sim_full = np.array([0.0, 0.7, -0.7]) / np.sqrt(0.98), sim_full  # another mode
+    out = tr.update(draw_frame(centers(5)), 5 / 30)  # frame 5: the re-check is due
+    assert all(t.extras["full_search"] == ("switched" if switched else "kept") for t in out)
+    want = pose.axis_full if switched else pose.axis
+    assert all(np.allclose(t.axis, want) for t in out)
 
 
 def test_jump_is_flagged_and_not_smoothed_away():

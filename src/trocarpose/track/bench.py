@@ -162,13 +162,13 @@ def _on_trocar(track, gt_boxes: np.ndarray) -> bool:
 
 def measure_jitter(camera, pool, frames: int, models, options: dict, warmup: int, quiet: bool,
                    gt_boxes: list | None = None) -> dict:
-    """Track the same static frames with kNN (k = options['knn'] or 50) and with full search;
+    """Track the same static frames with kNN (k = options['knn'] or 25) and with full search;
     only tracks on a true trocar count (false positives would measure the detector, not the search)."""
     from .tracker import Tracker
 
     out = {}
     models = _load_once(models, options)
-    for name, knn in (("knn", options.get("knn") or 50), ("full", None)):
+    for name, knn in (("knn", options.get("knn") or 25), ("full", None)):
         tr = Tracker(camera, models, **{**options, "knn": knn})
         rec: dict = {}
 

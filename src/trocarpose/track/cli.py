@@ -21,8 +21,8 @@ address (every-interface binds such as tcp://0.0.0.0:5555 also need --publish-an
 def add_tracker_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("tracker")
     g.add_argument("--models", metavar="DIR", help="model folder (default: the shipped models)")
-    g.add_argument("--knn", type=int, default=50, metavar="K",
-                   help="temporal codebook search: match only the K codebook entries nearest the previous axis (default 50)")
+    g.add_argument("--knn", type=int, default=25, metavar="K",
+                   help="temporal codebook search: match only the K codebook entries nearest the previous axis (default 25)")
     g.add_argument("--no-knn", action="store_true", help="always search the full codebook")
     g.add_argument("--full-search-interval", type=int, default=30, metavar="N",
                    help="full codebook search at least every N frames per track (default 30)")
@@ -38,7 +38,10 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--min-hits", type=int, default=3, metavar="F", help="consecutive detections before a track is reported (default 3)")
     g.add_argument("--smoothing", type=float, default=0.0, metavar="A",
                    help="smooth position and axis (EMA weight of the previous state, 0..1; default 0 = off); jumps are flagged, never smoothed")
-    g.add_argument("--no-refine", action="store_true", help="skip the pose estimator's geometric refinement")
+    r = g.add_mutually_exclusive_group()
+    r.add_argument("--refine", dest="refine", action="store_true", default=None,
+                   help="force the pose estimator's geometric refinement on (default: the pose model's setting)")
+    r.add_argument("--no-refine", dest="refine", action="store_false", help="force it off")
     g.add_argument("--refine-interval", type=int, default=1, metavar="N",
                    help="geometric refinement on every N-th frame only (default 1 = every frame)")
     g.add_argument("--threads", type=int, default=1,
@@ -55,7 +58,7 @@ def tracker_options(args) -> dict:
         max_age=args.max_age,
         min_hits=args.min_hits,
         smoothing=args.smoothing,
-        refine=not args.no_refine,
+        refine=args.refine,
         refine_interval=args.refine_interval,
         threads=args.threads,
     )

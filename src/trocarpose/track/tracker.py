@@ -34,16 +34,23 @@ Per frame
    ``knn`` codebook entries nearest to the track's previous axis.  A full codebook search is done
    on birth (and re-identification), on the frame after a low-confidence estimate
    (score < ``min_confidence``), and every ``full_search_interval`` frames (default 30), so a
-   track cannot stay locked onto a wrong axis.  ``knn=None`` (CLI ``--no-knn``) always searches
-   the full codebook.
+   track cannot stay locked onto a wrong axis.  Such a re-check is a test of two hypotheses: the
+   crop is matched both around the previous axis and over the full codebook in one batched run,
+   and the track moves to the full search's axis only when its codebook similarity is higher by
+   ``switch_margin`` (0.05): a single noisy full search (a near-symmetric view's flipped tilt)
+   cannot throw a good track onto a wrong mode, while a clearly better mode still wins.
+   ``knn=None`` (CLI ``--no-knn``) always searches the full codebook (the pose model's default
+   read-out).  k = 25 by default: measured on the demo scene, it halves the static jitter of
+   the full search while following a moving camera as well as k = 50.
 5. **Report** confirmed tracks: ``new`` on the first frame an id is reported, ``tracked`` when
    measured, ``predicted`` while coasting (up to ``max_age`` frames): its box is the Kalman
    prediction, its position the last one moved onto the predicted box's viewing ray at the last
    depth, its axis the last one, its score decays by ``predicted_score_decay`` per frame and its
    axis uncertainty grows by ``uncertainty_growth_deg`` per frame.
 
-The pose estimator's geometric (silhouette) refinement runs on every frame by default;
-``refine_interval`` n > 1 runs it on every n-th frame only, to trade accuracy for speed.
+The pose estimator's geometric (silhouette) refinement follows the pose model's own default
+(``refine=None``; True/False force it); ``refine_interval`` n > 1 allows it on every n-th frame
+only, to trade accuracy for speed.
 
 Optional smoothing (``smoothing`` > 0, off by default) and jump flags: :mod:`.pose_filter`.
 """
@@ -117,10 +124,11 @@ class TrackerOptions:
     roi_min_px: int = 64
     roi_threshold_factor: float = 0.6  # around a known track a weaker peak is still that trocar
     expected_trocars: int | None = None
-    knn: int | None = 50
+    knn: int | None = 25
     full_search_interval: int = 30
     min_confidence: float = 0.3
-    refine: bool = True
+    switch_margin: float = 0.05  # a full search replaces the tracked axis only if its codebook similarity is this much higher
+    refine: bool | None = None  # None: the pose model's own default (its pose.json)
     refine_interval: int = 1  # geometric refinement on every n-th frame only (it costs ms per trocar)
     smoothing: float = 0.0
     jump_mm: float = 3.0
@@ -312,12 +320,20 @@ class Tracker:
         return np.asarray(p["axis"], dtype=float)
 
     def _estimate(self, image: np.ndarray, dets: list[Detection], tracks: list[SortTrack]) -> dict:
+        o = self.options
         priors = [self._prior(t) for t in tracks]
         det_list = [dets[t.det_index] for t in tracks]
-        o = self.options
-        kw = {"refine": bool(o.refine and self.frame_index % max(o.refine_interval, 1) == 0)}
+        # A due full search of a track that has an axis is a test of two hypotheses: the same crop
+        # is matched once around the previous axis and once over the full codebook (one batched
+        # network run), and the track switches only if the full search matches clearly better.
+        dual = [i for i, (t, pr) in enumerate(zip(tracks, priors))
+                if pr is None and o.knn is not None and "axis" in t.payload]
+        det_list += [det_list[i] for i in dual]
+        priors += [np.asarray(tracks[i].payload["axis"], dtype=float) for i in dual]
+        # refine=None leaves the choice to the pose model (its config may disable refinement)
+        kw = {"refine": o.refine if self.frame_index % o.refine_interval == 0 else False}
         if any(p is not None for p in priors):
-            kw.update(prior_axes=priors, knn=self.options.knn)
+            kw.update(prior_axes=priors, knn=o.knn)
         try:
             poses = self.pose_estimator.estimate(image, self.camera, det_list, **kw)
         except TrocarposeError as exc:  # e.g. a non-finite network output: those tracks coast this frame
@@ -325,14 +341,24 @@ class Tracker:
             return {}
         if len(poses) != len(det_list):
             raise TrocarposeError(f"pose estimator returned {len(poses)} poses for {len(det_list)} detections")
+        kept = {}
+        for j, i in enumerate(dual):
+            full, local = poses[i], poses[len(tracks) + j]
+            sf = (full.extras or {}).get("similarity") if full is not None else None
+            sk = (local.extras or {}).get("similarity") if local is not None else None
+            if sf is not None and sk is not None and local is not None and sf <= sk + o.switch_margin:
+                poses[i] = local
+                kept[i] = True
         result = {}
-        for t, prior, pose in zip(tracks, priors, poses):
+        for i, (t, prior, pose) in enumerate(zip(tracks, priors, poses)):
             if pose is None or not np.all(np.isfinite(pose.position_mm)) or not np.all(np.isfinite(pose.axis)):
                 continue
             p = t.payload
             p["since_full"] = 0 if prior is None else p.get("since_full", 0) + 1
-            p["need_full"] = bool(pose.score < self.options.min_confidence)
-            p["knn_used"] = prior is not None
+            p["need_full"] = bool(pose.score < o.min_confidence)
+            p["knn_used"] = prior is not None or i in kept
+            if i in dual:
+                pose.extras["full_search"] = "kept" if i in kept else "switched"
             result[t.uid] = pose
         return result
 
