@@ -144,7 +144,8 @@ def test_train_export_and_infer_without_torch(tiny_bop, tmp_path):
     models = tmp_path / "models"
     export_pose(run, models / "pose.onnx")
     pj = json.loads((models / "pose.json").read_text())
-    assert pj["parity_max_abs_diff"] <= 1e-4 and pj["refine"]["enabled"]
+    assert pj["parity_max_abs_diff"] <= 1e-4 and pj["refine"]["dof"] in (3, 5)
+    assert set(pj["calibration"]["refine"]["val_trans_err_mm"]) == {"none", "3", "5"}
     assert pj["axis_mode"] in ("codebook", "restricted", "regression") and pj["calibration"]["n_val"] > 0
     assert (models / "pose_codebook.npz").exists()
 

@@ -44,7 +44,7 @@ def _model_profile(cfg: dict) -> np.ndarray:
     return np.zeros((0, 2))
 
 
-def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path) -> dict | None:
+def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: np.ndarray | None = None) -> dict | None:
     """Choose, on the run's validation data, how the axis is read out and the uncertainty scale.
 
     Read-outs compared by mean axis error: the codebook alone; the codebook restricted to the k
@@ -64,16 +64,19 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path) -> dict | 
     cache = CropCache([build_cache(v, None, rundir / "cache", cfg.get("min_visib", 0.3), progress=False)
                        for v in cfg["val"]])
     ds = PoseCropDataset(cache, cfg["crop_size"], cfg["context"], cfg["min_side"], train=False, dz0=cfg["dz0"])
-    embs, regs, rays, axes = [], [], [], []
+    embs, regs, rays, axes, masks, deltas, boxes, Ks, sizes, ts = [], [], [], [], [], [], [], [], [], []
     loader = torch.utils.data.DataLoader(ds, batch_size=128, shuffle=False)
     with torch.no_grad():
         for b in loader:
             o = net(b["x"])
             embs.append(o[1].numpy())
             regs.append(o[3].numpy().astype(float))
-            rays.append(b["ray"].numpy())
-            axes.append(b["axis_ego"].numpy())
-    embs, regs, rays, axes = (np.concatenate(v) for v in (embs, regs, rays, axes))
+            masks.append(torch.sigmoid(o[0][:, 1]).numpy())
+            deltas.append(o[2].numpy().astype(float))
+            for k, lst in (("ray", rays), ("axis_ego", axes), ("box", boxes), ("K", Ks), ("size", sizes), ("t", ts)):
+                lst.append(b[k].numpy())
+    embs, regs, rays, axes, masks, deltas, boxes, Ks, sizes, ts = (
+        np.concatenate(v) for v in (embs, regs, rays, axes, masks, deltas, boxes, Ks, sizes, ts))
 
     def ang(u, v):
         return np.degrees(np.arctan2(np.linalg.norm(np.cross(u, v)), u @ v))
@@ -96,7 +99,32 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path) -> dict | 
             results[("regression", 0, T)] = (reg_err, spread)
     best = min(results, key=lambda key: results[key][0].mean())
     err, spread = results[best]
-    return {"axis_mode": best[0], "axis_knn": best[1], "refine_temperature": best[2],
+    # Is the silhouette refinement worth it with this network's masks?  Compare the mean
+    # Euclidean translation error without it and with 3 / 5 DoF.
+    refine_choice = {"enabled": False, "dof": 5, "val_trans_err_mm": {}}
+    if profile is not None and len(profile) and cfg["codebook"] == "s2":
+        from ..camera import Camera
+        from .crop import CropBox
+        from .refine import refine_silhouette, ring_points
+        from .translation import decode_translation
+
+        ring = ring_points(profile)
+        m = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, refine_temperature=best[2])
+        errs = {"none": [], 3: [], 5: []}
+        for i in range(len(embs)):
+            cam = Camera(K=Ks[i].reshape(3, 3), width=int(sizes[i][0]), height=int(sizes[i][1]))
+            box = CropBox(*(float(v) for v in boxes[i]), cfg["crop_size"])
+            t = decode_translation(deltas[i], cam, box, cfg["dz0"])
+            cand = m.candidates_near(regs[i], best[1]) if best[1] else None
+            a = allo_to_ego_axis(m.match(embs[i], cand).orientation, rays[i])
+            errs["none"].append(np.linalg.norm(t - ts[i]))
+            for dof in (3, 5):
+                r = refine_silhouette(masks[i], box.camera(cam).K, ring, t, a, dof)
+                errs[dof].append(np.linalg.norm(r.t - ts[i]))
+        means = {str(k): float(np.mean(v)) for k, v in errs.items()}
+        dof = 3 if means["3"] <= means["5"] else 5
+        refine_choice = {"enabled": bool(means[str(dof)] < means["none"]), "dof": dof, "val_trans_err_mm": means}
+    return {"axis_mode": best[0], "axis_knn": best[1], "refine_temperature": best[2], "refine": refine_choice,
             "uncertainty_scale": float(np.quantile(err / np.maximum(spread, 1e-3), 0.68)), "n_val": int(len(embs)),
             "val_axis_mean_deg": {f"{k[0]}/k={k[1]}/T={k[2]}": float(v[0].mean()) for k, v in results.items()}}
 
@@ -151,7 +179,7 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
     with torch.no_grad():
         emb = mlp(torch.as_tensor(code_inputs, dtype=torch.float32)).numpy()
     profile = _model_profile(cfg)
-    calib = _calibrate(net, cfg, entries, emb, neighbors, rundir)
+    calib = _calibrate(net, cfg, entries, emb, neighbors, rundir, profile)
     cb_path = codebook_path_for(out)
     np.savez_compressed(cb_path, entries=entries.astype(np.float32), embeddings=emb.astype(np.float32),
                         neighbors=neighbors.astype(np.int32), profile=profile.astype(np.float64))
@@ -186,7 +214,10 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
         "axis_knn": calib["axis_knn"] if calib else 0,
         "calibration": calib,
         "knn_default": 256,
-        "refine": {"enabled": bool(len(profile)), "dof": 5, "max_iter": 8, "max_shift_px": 4.0},
+        # Refinement on by default unless validation showed it does not lower the translation error.
+        "refine": {"enabled": bool(len(profile)) and (calib is None or calib["refine"]["enabled"] or
+                                                       not calib["refine"]["val_trans_err_mm"]),
+                   "dof": calib["refine"]["dof"] if calib else 5, "max_iter": 8, "max_shift_px": 4.0},
         "trained_epochs": int(ckpt["epoch"]) + 1,
         "checkpoint": checkpoint.name,
         "val_at_checkpoint": {k: v for k, v in last.items() if k.startswith("val_")},

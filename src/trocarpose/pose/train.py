@@ -335,7 +335,7 @@ def train_pose(args) -> int:
             n_b += 1
             for k, v in (("loss", loss), ("loss_rot", l_rot), ("loss_mask", l_mask), ("loss_trans", l_t),
                          ("loss_axis", l_ax)):
-                sums[k] += float(v)
+                sums[k] += float(v.detach())
             bar.set_postfix(loss=f"{sums['loss'] / n_b:.3f}", rot=f"{sums['loss_rot'] / n_b:.3f}",
                             ax=f"{sums['loss_axis'] / n_b:.3f}")
         bar.close()
