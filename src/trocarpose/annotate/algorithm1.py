@@ -18,7 +18,6 @@ Each session becomes one BOP scene.
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import sys
@@ -29,6 +28,7 @@ import cv2
 import numpy as np
 
 from ..camera import Camera, camera_to_dict
+from ..datasets.jsonio import load_json
 from ..errors import TrocarposeError
 from ..geometry import Rt_to_T, axis_from_R, compose, invert
 from .board import BoardSpec
@@ -66,12 +66,7 @@ def load_sessions_json(path: str | os.PathLike) -> list[Session]:
     """A sessions file: [{"images": DIR, "reference": IMAGE, "points": POINTS.json, "camera": CAM?}, ...]
     (relative paths are relative to the file's folder)."""
     path = Path(path)
-    if not path.is_file():
-        raise TrocarposeError(f"{path}: sessions file not found")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise TrocarposeError(f"{path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+    data = load_json(path, "sessions file")
     if isinstance(data, dict):
         data = data.get("sessions")
     if not isinstance(data, list) or not data:

@@ -26,6 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..datasets.jsonio import load_json
 from ..errors import TrocarposeError
 from ..geometry import angle_between_deg
 
@@ -106,12 +107,7 @@ def parse_points(data: dict, keypoints: dict[str, np.ndarray] | None, src: str =
 def load_points(path: str | os.PathLike, keypoints: dict[str, np.ndarray] | None) -> Correspondences:
     """Read POINTS.json (see the module docstring)."""
     path = Path(path)
-    if not path.is_file():
-        raise TrocarposeError(f"{path}: correspondences file not found")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise TrocarposeError(f"{path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+    data = load_json(path, "correspondences file")
     return parse_points(data, keypoints, str(path))
 
 
