@@ -781,6 +781,11 @@ class Renderer:
         self, K: np.ndarray, objects: Sequence[RenderObject], width: int | None = None, height: int | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """No shading: (inst (H,W) int32 of the visible object per pixel, depth (H,W) float32 z [mm])."""
+        _, _, inst, depth = self._visible(K, objects, width, height)
+        return inst, depth
+
+    def _visible(self, K, objects, width, height):
+        """The id/depth pass shared by render_depth and render_masks: (K, items, inst, depth)."""
         W = int(width or self.width)
         H = int(height or self.height)
         K, items = self._prepare(K, objects, W, H)
@@ -789,7 +794,7 @@ class Renderer:
         regions = self._regions(items, W, H)
         if regions:
             self._id_pass(K, items, regions, W, H, inst, depth)
-        return inst, depth
+        return K, items, inst, depth
 
     def render_masks(
         self, K: np.ndarray, objects: Sequence[RenderObject], width: int | None = None, height: int | None = None
@@ -798,14 +803,8 @@ class Renderer:
 
         ``inst == obj.inst_id`` is BOP's mask_visib, the list entry its mask (ignoring occlusion).
         """
-        W = int(width or self.width)
-        H = int(height or self.height)
-        K, items = self._prepare(K, objects, W, H)
-        inst = np.zeros((H, W), dtype=np.int32)
-        depth = np.zeros((H, W), dtype=np.float32)
-        regions = self._regions(items, W, H)
-        if regions:
-            self._id_pass(K, items, regions, W, H, inst, depth)
+        K, items, inst, _ = self._visible(K, objects, width, height)
+        H, W = inst.shape
         return inst, self._silhouettes(K, items, W, H, inst)
 
 
