@@ -49,6 +49,12 @@ def _train_pose(args) -> int:
     return train_pose(args)
 
 
+def _train_verifier(args) -> int:
+    from .verify_train import train_verifier
+
+    return train_verifier(args)
+
+
 def _export(args) -> int:
     from ..errors import TrocarposeError
     from .export import export
@@ -74,7 +80,7 @@ def _predict(args) -> int:
 
 
 def register(subparsers) -> None:
-    tr = subparsers.add_parser("train", help="train the detector or the pose network",
+    tr = subparsers.add_parser("train", help="train the detector, its verifier or the pose network",
                                description="Train a model from BOP datasets (needs the 'train' extra: torch).")
     tsub = tr.add_subparsers(dest="model", metavar="MODEL", required=True)
 
@@ -83,6 +89,23 @@ def register(subparsers) -> None:
     _common_train_args(pd)
     _detector_train_args(pd)
     pd.set_defaults(func=_train_detector)
+
+    pv = tsub.add_parser("verifier", help="train the detector's second-stage verifier",
+                         description="Mine a detector's candidates on BOP images it was not trained on and "
+                         "train the full-resolution verifier that rejects its look-alikes; resumable with --resume.")
+    _common_train_args(pv)
+    pv.set_defaults(epochs=12, batch=256)
+    pv.add_argument("--detector", default=None, metavar="MODELDIR",
+                    help="folder with the detector.onnx whose candidates are verified (default: shipped models)")
+    pv.add_argument("--val", action="append", default=None, metavar="DIR",
+                    help="validation BOP dataset(s) (default: 10%% of the training images are held out)")
+    pv.add_argument("--val-split", default="val", help="split of the --val datasets (default: val)")
+    pv.add_argument("--split", default="train", help="split of the --data datasets (default: train)")
+    pv.add_argument("--lr", type=float, default=3e-3, help="peak AdamW learning rate (default: 3e-3)")
+    pv.add_argument("--candidate-threshold", type=float, default=0.08,
+                    help="detector score from which candidates are verified (default 0.08)")
+    pv.add_argument("--threads", type=int, default=2, help="CPU threads for torch (default 2)")
+    pv.set_defaults(func=_train_verifier)
 
     pp = tsub.add_parser("pose", help="train the pose network (SC6D-style)", conflict_handler="resolve",
                          description="Train the pose network; resumable with --resume.")

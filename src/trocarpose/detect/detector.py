@@ -88,27 +88,26 @@ class Detector:
     trocar (the box centre, kept inside the image).
     """
 
-    def __init__(self, onnx_path: str | Path, config: dict | None = None, threads: int | None = None):
-        import onnxruntime as ort
-
+    def __init__(self, onnx_path: str | Path, config: dict | None = None, threads: int | None = None,
+                 verifier=None):
         self.onnx_path = Path(onnx_path)
         self.config = {**DEFAULT_CONFIG, **(config or {})}
         if self.config.get("kind", "detector") != "detector":
             raise TrocarposeError(f"{self.onnx_path}: not a detector model (kind={self.config.get('kind')})")
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = threads or min(os.cpu_count() or 1, 4)
-        so.inter_op_num_threads = 1
-        so.log_severity_level = 3
-        try:
-            self.session = ort.InferenceSession(str(self.onnx_path), so, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
-            raise TrocarposeError(f"{self.onnx_path}: cannot load ONNX model ({str(exc).splitlines()[0]})") from None
+        from ..models import open_session
+
+        self.session = open_session(self.onnx_path, threads or min(os.cpu_count() or 1, 4))
         self.input_name = self.session.get_inputs()[0].name
-        self.score_threshold = float(self.config["score_threshold"])
+        # With a verifier the detector proposes candidates at the verifier's low threshold and the
+        # verifier's probability becomes the score; ``score_threshold`` is then the verifier's.
+        self.verifier = verifier
+        self.score_threshold = float(verifier.threshold if verifier is not None else self.config["score_threshold"])
 
     @classmethod
-    def from_dir(cls, model_dir: str | Path | None = None, threads: int | None = None) -> "Detector":
-        """Load ``detector.onnx`` + ``detector.json`` from ``model_dir`` (default: the shipped models)."""
+    def from_dir(cls, model_dir: str | Path | None = None, threads: int | None = None,
+                 verify: bool = True) -> "Detector":
+        """Load ``detector.onnx`` + ``detector.json`` from ``model_dir`` (default: the shipped models),
+        and the second-stage ``verifier.onnx`` beside them when present (``verify=False``: skip it)."""
         from ..models import model_path
 
         onnx_path = model_path("detector.onnx", model_dir)
@@ -119,7 +118,12 @@ class Detector:
             config = json.loads(cfg_path.read_text())
         except json.JSONDecodeError as exc:
             raise TrocarposeError(f"{cfg_path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
-        return cls(onnx_path, config, threads)
+        verifier = None
+        if verify and (onnx_path.parent / "verifier.onnx").exists():
+            from .verify import Verifier
+
+            verifier = Verifier.from_file(onnx_path.parent / "verifier.onnx", threads)
+        return cls(onnx_path, config, threads, verifier)
 
     def raw(self, image_bgr: np.ndarray, scale: float | None = None) -> tuple[np.ndarray, float, float]:
         """Network output (7,h,w) for an image at ``scale`` (default input_scale) and the (sx, sy) used."""
@@ -140,14 +144,22 @@ class Detector:
         image_bgr = check_image(image_bgr)
         h, w = image_bgr.shape[:2]
         thr = self.score_threshold if threshold is None else float(threshold)
+        if self.verifier is not None:
+            final_thr, thr = thr, min(thr, self.verifier.candidate_threshold)
         dets: list[Detection] = []
         for level in self.pyramid:
             out, sx, sy = self.raw(image_bgr, float(level["scale"]))
-            boxes, centers, scores = decode(out, int(self.config["stride"]), thr, int(self.config["max_detections"]))
+            # Low-threshold candidates for the verifier: keep more, so look-alikes cannot crowd out trocars.
+            cap = int(self.config["max_detections"]) * (3 if self.verifier is not None else 1)
+            boxes, centers, scores = decode(out, int(self.config["stride"]), thr, cap)
             d = to_detections(boxes, centers, scores, sx, sy, w, h)
             dets += [q for q in d if max(q.bbox[2], q.bbox[3]) >= float(level.get("min_size_px", 0.0))]
         if len(self.pyramid) > 1:
             dets = merge_detections(dets)
+        if self.verifier is not None and dets:
+            p = self.verifier.probabilities(image_bgr, dets)
+            dets = sorted((Detection(bbox=d.bbox, score=float(q), center_px=d.center_px)
+                           for d, q in zip(dets, p) if q >= final_thr), key=lambda d: -d.score)
         return dets[: int(self.config["max_detections"])]
 
 

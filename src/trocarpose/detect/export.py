@@ -19,7 +19,7 @@ PARITY_TOL = 1e-4
 
 
 def run_kind(rundir: str | Path) -> str:
-    """``"detector"`` or ``"pose"``, from RUNDIR/config.json (or, failing that, a checkpoint)."""
+    """``"detector"``, ``"verifier"`` or ``"pose"``, from RUNDIR/config.json (or, failing that, a checkpoint)."""
     rundir = Path(rundir)
     if not rundir.is_dir():
         raise TrocarposeError(f"{rundir}: training run folder not found")
@@ -53,7 +53,14 @@ def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, *
             raise TrocarposeError(f"{rundir}: pose export is not available ({exc})") from None
         res = export_pose(rundir, out, checkpoint) if checkpoint else export_pose(rundir, out)
         return Path(res) if res else Path(out)
-    raise TrocarposeError(f"{rundir}: unknown model kind '{kind}' (expected detector or pose)")
+    if kind == "verifier":
+        from .verify_train import export_verifier
+
+        if Path(out).name != "verifier.onnx":
+            print("export: note that detectors load their verifier only as verifier.onnx beside detector.onnx",
+                  file=sys.stderr)
+        return export_verifier(rundir, out, checkpoint, detector_options.get("threshold"))
+    raise TrocarposeError(f"{rundir}: unknown model kind '{kind}' (expected detector, verifier or pose)")
 
 
 def export_detector(rundir: str | Path, out: str | Path, checkpoint: str | None = None,

@@ -71,21 +71,14 @@ def trocar_record(pose=None, detection=None) -> dict:
     return rec
 
 
-def load_pose_estimator(model_dir, refine: bool = True):
-    """The pose estimator of ``model_dir`` with the geometric refinement on or off."""
-    import inspect
-
+def load_pose_estimator(model_dir, refine: bool = True, tta: str | None = None):
+    """The pose estimator of ``model_dir`` with the geometric refinement on or off and the given
+    test-time augmentation (None: the model's own choice)."""
     try:
         from ..pose import PoseEstimator
     except ImportError as exc:
         raise TrocarposeError(f"the pose estimator is not available ({exc}); use --detect-only") from None
-    kwargs = {}
-    if "refine" in inspect.signature(PoseEstimator.from_dir).parameters:
-        kwargs["refine"] = refine
-    est = PoseEstimator.from_dir(model_dir, **kwargs)
-    if not kwargs and hasattr(est, "refine"):
-        est.refine = refine
-    return est
+    return PoseEstimator.from_dir(model_dir, refine=refine, tta=tta)
 
 
 def predict_images(paths: list[Path], camera, model_dir=None, detect_only: bool = False,

@@ -19,6 +19,10 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--models", default=None, metavar="MODELDIR", help="model folder (default: the shipped models)")
     p.add_argument("--no-refine", action="store_true", help="pose without the geometric refinement")
+    p.add_argument("--no-verify", action="store_true",
+                   help="detector candidates without the second-stage verifier (when the models have one)")
+    p.add_argument("--tta", choices=["none", "flip4", "d4"], default=None,
+                   help="pose test-time augmentation (default: the model's own choice, see pose.json)")
     p.add_argument("--gt-boxes", action="store_true", help="evaluate the pose alone, on ground-truth boxes")
     p.add_argument("--detect-only", action="store_true", help="evaluate the detector only (pose figures null)")
     p.add_argument("--min-visib", type=float, default=0.1,

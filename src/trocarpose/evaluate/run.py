@@ -42,7 +42,7 @@ def _gt_centers(boxes: np.ndarray, width: int, height: int) -> np.ndarray:
 def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = None, model_dir=None,
                      refine: bool = True, gt_boxes: bool = False, detect_only: bool = False,
                      min_visib: float = MIN_VISIB, max_images: int | None = None,
-                     progress: bool = True) -> dict:
+                     progress: bool = True, verify: bool = True, tta: str | None = None) -> dict:
     """Run the pipeline over a BOP split; returns metrics.json's content (and writes DIR if ``out``)."""
     from tqdm import tqdm
 
@@ -56,12 +56,12 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     if not gt_boxes:
         from ..detect import Detector
 
-        detector = Detector.from_dir(model_dir)
+        detector = Detector.from_dir(model_dir, verify=verify)
     estimator = None
     if not detect_only:
         from ..detect.predict import load_pose_estimator
 
-        estimator = load_pose_estimator(model_dir, refine)
+        estimator = load_pose_estimator(model_dir, refine, tta=tta)
 
     n_gt = n_pred = n_tp = 0
     ms_det, ms_pose, rows = [], [], []
@@ -134,6 +134,10 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             "matching": "Hungarian on centre distance; gate max(0.5 * long side of bbox_obj, 4 px)",
             "counts_by_visibility": counts_by_visibility(np.array(vis_all), np.array(det_all)),
             "detector_score_threshold": getattr(detector, "score_threshold", None),
+            "verifier": (None if getattr(detector, "verifier", None) is None else
+                         {"onnx": str(detector.verifier.onnx_path), "threshold": detector.verifier.threshold,
+                          "candidate_threshold": detector.verifier.candidate_threshold}),
+            "pose_tta": getattr(estimator, "tta", None),
         })
     return metrics
 
@@ -160,7 +164,7 @@ def run_eval(args) -> int:
     """The ``trocarpose eval`` handler."""
     m = evaluate_dataset(args.dataset, args.split, args.out, args.models, refine=not args.no_refine,
                          gt_boxes=args.gt_boxes, detect_only=args.detect_only, min_visib=args.min_visib,
-                         max_images=args.max_images)
+                         max_images=args.max_images, verify=not args.no_verify, tta=args.tta)
 
     def fmt(v, spec=".4f"):
         return "n/a" if v is None else format(v, spec)

@@ -26,3 +26,20 @@ def model_path(name: str, model_dir: str | Path | None = None) -> Path:
             "or pass --models DIR)"
         )
     return p
+
+
+def open_session(onnx_path: str | Path, threads: int | None = None):
+    """An ONNX Runtime CPU session for a shipped or trained model (``threads``: intra-op threads,
+    default min(2, cores)); a missing or corrupt file is a one-line TrocarposeError."""
+    import os
+
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = int(threads or min(2, os.cpu_count() or 1))
+    so.inter_op_num_threads = 1
+    so.log_severity_level = 3
+    try:
+        return ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
+        raise TrocarposeError(f"{onnx_path}: cannot load ONNX model ({str(exc).splitlines()[0]})") from None

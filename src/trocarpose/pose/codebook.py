@@ -141,7 +141,13 @@ class CodebookMatcher:
 
     def match(self, embedding: np.ndarray, candidates: np.ndarray | None = None) -> Match:
         """Best entry (restricted to ``candidates`` indices if given), refined by its neighbours."""
-        sims = self.similarities(embedding).astype(float)
+        return self.match_similarities(self.similarities(embedding), candidates)
+
+    def match_similarities(self, sims: np.ndarray, candidates: np.ndarray | None = None) -> Match:
+        """:meth:`match` from precomputed similarities (n,), e.g. averaged over test-time views."""
+        sims = np.asarray(sims, dtype=float).reshape(-1)
+        if sims.shape[0] != len(self):
+            raise ValueError(f"similarities: {sims.shape[0]} values for a codebook of {len(self)}")
         if candidates is not None:
             cand = np.asarray(candidates, dtype=np.int64)
             s_c = sims[cand]

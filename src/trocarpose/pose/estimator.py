@@ -20,6 +20,7 @@ from .allocentric import allo_to_ego_axis, allo_to_ego_R, ego_to_allo_axis
 from .codebook import CodebookMatcher
 from .crop import CropBox, crop_box_from_bbox, positional_encoding, ray_direction, warp_crop
 from .refine import refine_silhouette, ring_points, silhouette, soft_iou
+from .tta import augment_batch, combine_similarities, entry_maps, unmap_axes, unmap_deltas, unmap_masks, variants
 from .translation import decode_translation
 
 
@@ -30,13 +31,13 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
 class PoseEstimator:
     """Estimate each detected trocar's position [mm] and axis in the camera frame.
 
-    ``refine``: default for :meth:`estimate` (silhouette alignment on/off); ``threads``: ORT threads.
+    ``refine``: default for :meth:`estimate` (silhouette alignment on/off); ``threads``: ORT threads;
+    ``tta``: test-time augmentation ("none", "flip4", "d4"; see :mod:`trocarpose.pose.tta`),
+    default the model's own choice (``pose.json`` "tta", chosen on validation data at export).
     """
 
     def __init__(self, onnx_path: str | os.PathLike, config: dict, codebook: dict, refine: bool = True,
-                 threads: int | None = None):
-        import onnxruntime as ort
-
+                 threads: int | None = None, tta: str | None = None):
         self.config = config
         self.crop_size = int(config["crop_size"])
         self.context = float(config["context"])
@@ -62,20 +63,22 @@ class PoseEstimator:
                                            spread_temperature=float(config.get("spread_temperature", 0.05)))
         except KeyError as exc:
             raise TrocarposeError(f"pose codebook lacks array {exc}") from None
+        try:
+            self.tta = str(tta or config.get("tta", "none"))
+            self._variants = variants(self.tta)
+        except ValueError as exc:
+            raise TrocarposeError(f"pose model: {exc}") from None
+        self._maps = entry_maps(self.matcher.axes, self.matcher.knn, self._variants) if len(self._variants) > 1 else None
         profile = np.asarray(codebook.get("profile", np.zeros((0, 2))), dtype=float).reshape(-1, 2)
         self.ring = ring_points(profile) if len(profile) and self.mode == "s2" else None
         self.refine = bool(refine) and self.ring is not None and bool(rc.get("enabled", True))
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = int(threads or min(2, os.cpu_count() or 1))
-        so.inter_op_num_threads = 1
-        try:
-            self.session = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
-            raise TrocarposeError(f"{onnx_path}: cannot load ONNX model ({str(exc).splitlines()[0]})") from None
+        from ..models import open_session
+
+        self.session = open_session(onnx_path, threads)
 
     @classmethod
     def from_dir(cls, model_dir: str | os.PathLike | None = None, refine: bool = True,
-                 threads: int | None = None) -> "PoseEstimator":
+                 threads: int | None = None, tta: str | None = None) -> "PoseEstimator":
         """Load pose.onnx, pose.json and pose_codebook.npz from ``model_dir`` (default: shipped models)."""
         from ..models import model_path
 
@@ -93,7 +96,7 @@ class PoseEstimator:
                 codebook = {k: z[k] for k in z.files}
         except Exception as exc:
             raise TrocarposeError(f"{cb_path}: cannot read codebook ({exc})") from None
-        return cls(onnx_path, config, codebook, refine=refine, threads=threads)
+        return cls(onnx_path, config, codebook, refine=refine, threads=threads, tta=tta)
 
     # ------------------------------------------------------------------------------------------
     def _check(self, image: np.ndarray, camera: Camera, detections: Sequence[Detection]) -> np.ndarray:
@@ -144,10 +147,21 @@ class PoseEstimator:
             raise TrocarposeError(f"prior_axes: {len(prior_axes)} entries for {len(detections)} detections")
         do_refine = self.refine if refine is None else (bool(refine) and self.ring is not None)
         x, boxes = self.crops(image_bgr, camera, detections)
-        outs = self.session.run(None, {"input": x})
+        vs, nb = self._variants, len(detections)
+        outs = self.session.run(None, {"input": augment_batch(x, vs) if len(vs) > 1 else x})
         mask_logits, emb, delta = outs[:3]
         axis_reg = outs[3] if len(outs) > 3 else None
         probs = _sigmoid(mask_logits.astype(np.float64)).astype(np.float32)
+        if len(vs) > 1:  # variant-major batch (V*B, ...) -> one averaged output per detection
+            nv = len(vs)
+            probs = np.stack([unmap_masks(probs[i::nb][:nv], vs) for i in range(nb)]).astype(np.float32)
+            delta = np.stack([unmap_deltas(delta[i::nb][:nv], vs) for i in range(nb)])
+            if axis_reg is not None:
+                axis_reg = np.stack([unmap_axes(axis_reg[i::nb][:nv].astype(float), vs) for i in range(nb)])
+            sims = [combine_similarities([self.matcher.similarities(e) for e in emb[i::nb][:nv]], self._maps)
+                    for i in range(nb)]
+        else:
+            sims = [self.matcher.similarities(emb[i]) for i in range(nb)]
         out = []
         for i, (det, box) in enumerate(zip(detections, boxes)):
             ray = ray_direction(camera, np.array([box.cu, box.cv]))
@@ -167,7 +181,7 @@ class PoseEstimator:
                 reg_allo = reg_allo / max(float(np.linalg.norm(reg_allo)), 1e-12)
             if cand is None and reg_allo is not None and self.axis_mode == "restricted" and self.axis_knn > 0:
                 cand = self.matcher.candidates_near(reg_allo, self.axis_knn)
-            m = self.matcher.match(emb[i], cand)
+            m = self.matcher.match_similarities(sims[i], cand)
             extras_R = None
             if self.mode == "s2" and prior is None and reg_allo is not None and self.axis_mode == "regression":
                 axis = allo_to_ego_axis(reg_allo, ray)

@@ -49,56 +49,80 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
 
     Read-outs compared by mean axis error: the codebook alone; the codebook restricted to the k
     entries nearest the auxiliary regressed axis (coarse-to-fine, k in 32/128/512); the regressed
-    axis alone; each codebook read-out at refinement temperatures 0.005-0.04.  Uncertainty: the
-    factor c for which c x (top-k similarity-weighted angular spread) covers 68 % of the true
-    axis errors (≈ 1 sigma).  Without validation data the training defaults are kept (None).
+    axis alone; each at refinement temperatures 0.005-0.04 and with each test-time augmentation
+    (:mod:`trocarpose.pose.tta`: none, flip4, d4).  Uncertainty: the factor c for which c x
+    (top-k similarity-weighted angular spread) covers 68 % of the true axis errors (≈ 1 sigma).
+    Without validation data the training defaults are kept (None).
     """
     import torch
 
     from .allocentric import allo_to_ego_axis
     from .codebook import CodebookMatcher
     from .data import CropCache, PoseCropDataset, build_cache
+    from .tta import MODES, augment_batch, combine_similarities, entry_maps, unmap_axes, unmap_deltas, unmap_masks
 
     if not cfg.get("val"):
         return None
     cache = CropCache([build_cache(v, None, rundir / "cache", cfg.get("min_visib", 0.3), progress=False)
                        for v in cfg["val"]])
     ds = PoseCropDataset(cache, cfg["crop_size"], cfg["context"], cfg["min_side"], train=False, dz0=cfg["dz0"])
-    embs, regs, rays, axes, masks, deltas, boxes, Ks, sizes, ts = [], [], [], [], [], [], [], [], [], []
+    xs, rays, axes, boxes, Ks, sizes, ts = [], [], [], [], [], [], []
     loader = torch.utils.data.DataLoader(ds, batch_size=128, shuffle=False)
-    with torch.no_grad():
-        for b in loader:
-            o = net(b["x"])
-            embs.append(o[1].numpy())
-            regs.append(o[3].numpy().astype(float))
-            masks.append(torch.sigmoid(o[0][:, 1]).numpy())
-            deltas.append(o[2].numpy().astype(float))
-            for k, lst in (("ray", rays), ("axis_ego", axes), ("box", boxes), ("K", Ks), ("size", sizes), ("t", ts)):
-                lst.append(b[k].numpy())
-    embs, regs, rays, axes, masks, deltas, boxes, Ks, sizes, ts = (
-        np.concatenate(v) for v in (embs, regs, rays, axes, masks, deltas, boxes, Ks, sizes, ts))
+    for b in loader:
+        xs.append(b["x"].numpy())
+        for k, lst in (("ray", rays), ("axis_ego", axes), ("box", boxes), ("K", Ks), ("size", sizes), ("t", ts)):
+            lst.append(b[k].numpy())
+    xs, rays, axes, boxes, Ks, sizes, ts = (np.concatenate(v) for v in (xs, rays, axes, boxes, Ks, sizes, ts))
+    base = CodebookMatcher(cfg["codebook"], entries, emb, neighbors)
+
+    def outputs(mode: str):
+        """Per-sample codebook similarities, regressed axis, full mask and delta under a TTA mode."""
+        vs = MODES[mode]
+        maps = entry_maps(base.axes, base.knn, vs) if len(vs) > 1 else None
+        sims, regs, masks, deltas = [], [], [], []
+        for i0 in range(0, len(xs), 128):
+            x = xs[i0:i0 + 128]
+            nb = len(x)
+            with torch.no_grad():
+                o = [t.numpy() for t in net(torch.from_numpy(augment_batch(x, vs)))]
+            pm = 1.0 / (1.0 + np.exp(-o[0].astype(float)))
+            for i in range(nb):
+                e = [base.similarities(v) for v in o[1][i::nb]]
+                sims.append(combine_similarities(e, maps) if maps is not None else e[0])
+                regs.append(unmap_axes(o[3][i::nb].astype(float), vs))
+                masks.append(unmap_masks(pm[i::nb], vs)[1])
+                deltas.append(unmap_deltas(o[2][i::nb], vs))
+        return sims, np.asarray(regs), masks, np.asarray(deltas)
 
     def ang(u, v):
         return np.degrees(np.arctan2(np.linalg.norm(np.cross(u, v)), u @ v))
 
-    results = {}
-    reg_err = np.array([ang(allo_to_ego_axis(r / np.linalg.norm(r), ry), a) for r, ry, a in zip(regs, rays, axes)])
-    for T in (0.005, 0.01, 0.02, 0.04):
-        m = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, refine_temperature=T)
-        for k in (0, 32, 128, 512):
-            err, spread = [], []
-            for e, r, ry, a in zip(embs, regs, rays, axes):
-                cand = m.candidates_near(r, k) if k else None
-                mt = m.match(e, cand)
-                o = mt.orientation if cfg["codebook"] == "s2" else mt.orientation[:, 2]
-                err.append(ang(allo_to_ego_axis(o, ry), a))
-                spread.append(mt.spread_deg)
-            err, spread = np.asarray(err), np.asarray(spread)
-            results[("codebook" if k == 0 else "restricted", k, T)] = (err, spread)
-        if cfg["codebook"] == "s2":  # a regressed axis alone gives no full rotation for so3
-            results[("regression", 0, T)] = (reg_err, spread)
-    best = min(results, key=lambda key: results[key][0].mean())
+    results, per_mode = {}, {}
+    for mode in MODES:
+        sims, regs, masks, deltas = per_mode[mode] = outputs(mode)
+        reg_err = np.array([ang(allo_to_ego_axis(r, ry), a) for r, ry, a in zip(regs, rays, axes)])
+        for T in (0.005, 0.01, 0.02, 0.04):
+            m = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, refine_temperature=T)
+            for k in (0, 32, 128, 512):
+                err, spread = [], []
+                for sv, r, ry, a in zip(sims, regs, rays, axes):
+                    cand = m.candidates_near(r, k) if k else None
+                    mt = m.match_similarities(sv, cand)
+                    o = mt.orientation if cfg["codebook"] == "s2" else mt.orientation[:, 2]
+                    err.append(ang(allo_to_ego_axis(o, ry), a))
+                    spread.append(mt.spread_deg)
+                err, spread = np.asarray(err), np.asarray(spread)
+                results[("codebook" if k == 0 else "restricted", k, T, mode)] = (err, spread)
+            if cfg["codebook"] == "s2":  # a regressed axis alone gives no full rotation for so3
+                results[("regression", 0, T, mode)] = (reg_err, spread)
+    # Prefer the cheaper augmentation unless the richer one lowers the mean error by >= 2 %.
+    cost = {m: len(v) for m, v in MODES.items()}
+    best_of = {mode: min((k for k in results if k[3] == mode), key=lambda k: results[k][0].mean()) for mode in MODES}
+    overall = min(results[k][0].mean() for k in best_of.values())
+    mode = min((m for m in MODES if results[best_of[m]][0].mean() <= 1.02 * overall), key=cost.get)
+    best = best_of[mode]
     err, spread = results[best]
+    sims, regs, masks, deltas = per_mode[best[3]]
     # Is the silhouette refinement worth it with this network's masks?  Compare the mean
     # Euclidean translation error without it and with 3 / 5 DoF.
     refine_choice = {"enabled": False, "dof": 5, "val_trans_err_mm": {}}
@@ -111,12 +135,12 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
         ring = ring_points(profile)
         m = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, refine_temperature=best[2])
         errs = {"none": [], 3: [], 5: []}
-        for i in range(len(embs)):
+        for i in range(len(sims)):
             cam = Camera(K=Ks[i].reshape(3, 3), width=int(sizes[i][0]), height=int(sizes[i][1]))
             box = CropBox(*(float(v) for v in boxes[i]), cfg["crop_size"])
             t = decode_translation(deltas[i], cam, box, cfg["dz0"])
             cand = m.candidates_near(regs[i], best[1]) if best[1] else None
-            a = allo_to_ego_axis(m.match(embs[i], cand).orientation, rays[i])
+            a = allo_to_ego_axis(m.match_similarities(sims[i], cand).orientation, rays[i])
             errs["none"].append(np.linalg.norm(t - ts[i]))
             for dof in (3, 5):
                 r = refine_silhouette(masks[i], box.camera(cam).K, ring, t, a, dof)
@@ -124,9 +148,11 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
         means = {str(k): float(np.mean(v)) for k, v in errs.items()}
         dof = 3 if means["3"] <= means["5"] else 5
         refine_choice = {"enabled": bool(means[str(dof)] < means["none"]), "dof": dof, "val_trans_err_mm": means}
-    return {"axis_mode": best[0], "axis_knn": best[1], "refine_temperature": best[2], "refine": refine_choice,
-            "uncertainty_scale": float(np.quantile(err / np.maximum(spread, 1e-3), 0.68)), "n_val": int(len(embs)),
-            "val_axis_mean_deg": {f"{k[0]}/k={k[1]}/T={k[2]}": float(v[0].mean()) for k, v in results.items()}}
+    return {"axis_mode": best[0], "axis_knn": best[1], "refine_temperature": best[2], "tta": best[3],
+            "refine": refine_choice,
+            "uncertainty_scale": float(np.quantile(err / np.maximum(spread, 1e-3), 0.68)), "n_val": int(len(sims)),
+            "val_axis_mean_deg": {f"{k[0]}/k={k[1]}/T={k[2]}/tta={k[3]}": float(v[0].mean())
+                                  for k, v in results.items()}}
 
 
 def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path | None = None) -> Path:
@@ -212,6 +238,7 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
         "uncertainty_scale": calib["uncertainty_scale"] if calib else float(ckpt.get("uncertainty_scale", 1.0)),
         "axis_mode": calib["axis_mode"] if calib else "codebook",
         "axis_knn": calib["axis_knn"] if calib else 0,
+        "tta": calib["tta"] if calib else "none",
         "calibration": calib,
         "knn_default": 256,
         # Refinement on by default unless validation showed it does not lower the translation error.

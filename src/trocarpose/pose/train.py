@@ -269,6 +269,7 @@ def train_pose(args) -> int:
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     history: list[dict] = []
     start_epoch, best, global_step, unc_scale = 0, float("inf"), 0, 1.0
+    curriculum_done = False
     if resume:
         net.load_state_dict(ckpt["model"])
         mlp.load_state_dict(ckpt["codebook_mlp"])
@@ -277,6 +278,9 @@ def train_pose(args) -> int:
         start_epoch, best = int(ckpt["epoch"]) + 1, float(ckpt.get("best", float("inf")))
         global_step = int(ckpt.get("global_step", 0))
         unc_scale = float(ckpt.get("uncertainty_scale", 1.0))
+        # A resumed run (possibly with a new --epochs) must not restart the coarse-positive curriculum
+        # once it has finished: older checkpoints without the flag had finished it after a few epochs.
+        curriculum_done = bool(ckpt.get("curriculum_done", len(history) >= 10))
     run_cfg = dict(cfg, epochs=int(_arg(args, "epochs", 30)), batch=int(_arg(args, "batch", 96)), lr=lr,
                    parameters=count_parameters(net), n_train=len(train_cache), n_val=len(val_cache),
                    command=" ".join(sys.argv))
@@ -316,7 +320,8 @@ def train_pose(args) -> int:
             code = mlp(code_t)
             # Curriculum on the positives: coarse (25°) first, the final radius from 25 % of the run.
             prog = max(global_step / max(total_steps, 1), tf)
-            rad = max(radius, 25.0 * (1.0 - 4.0 * prog))
+            rad = radius if curriculum_done else max(radius, 25.0 * (1.0 - 4.0 * prog))
+            curriculum_done = curriculum_done or rad <= radius
             if cfg["codebook"] == "s2":
                 pos = positives_mask(b["axis"].to(device), entries_t, rad, "s2")
             else:
@@ -347,7 +352,7 @@ def train_pose(args) -> int:
         _plot(history, out / "metrics.png")
         state = {"kind": "pose", "epoch": epoch, "model": net.state_dict(), "codebook_mlp": mlp.state_dict(),
                  "optimizer": opt.state_dict(), "config": cfg, "history": history, "global_step": global_step,
-                 "uncertainty_scale": val["uncertainty_scale"], "best": best}
+                 "uncertainty_scale": val["uncertainty_scale"], "best": best, "curriculum_done": curriculum_done}
         score = val["val_axis_mean"] + 2.0 * (val["val_tx"] + val["val_ty"] + val["val_tz"])
         if score < best:
             best = score

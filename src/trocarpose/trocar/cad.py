@@ -152,11 +152,7 @@ def read_bop_model(path: str | os.PathLike) -> trimesh.Trimesh:
 
 def read_models_info(path: str | os.PathLike) -> dict[int, dict]:
     """models_info.json as {obj_id: entry}."""
-    p = Path(path)
-    try:
-        raw = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise TrocarposeError(f"{p}: models_info.json not found") from None
-    except json.JSONDecodeError as exc:
-        raise TrocarposeError(f"{p}: not valid JSON ({exc})") from None
+    from ..datasets.jsonio import load_json
+
+    raw = load_json(path, "models_info.json")
     return {int(k): v for k, v in raw.items()}

@@ -1,0 +1,398 @@
+"""``trocarpose train verifier`` and its export: mine a detector's candidates, train the verifier.
+
+Mining: the detector (without a verifier) runs at the verifier's candidate threshold on every
+image of the training datasets; each candidate matched to a trocar (the evaluation's matching:
+centre within half a box, one-to-one, ground truth >= 10 % visible) is a positive, every other
+one a negative, and candidates on barely visible trocars are left out.  Use images the detector
+was *not* trained on: on its own training images its scores are over-confident.  Crops are stored
+with 25 % more context than the network uses, so scale and shift jitter can be applied on the fly.
+
+RUNDIR holds config.json ("kind": "verifier"), cache/ (the mined crops), last.pt / best.pt
+(every epoch; loaded with ``weights_only=True``), metrics.csv and training.png.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import TrocarposeError
+from .verify import DEFAULTS, aux_features
+
+STORE_FACTOR = 1.25  # stored crops: 1.25 x the network's crop (side and context)
+THRESHOLDS = np.round(np.arange(0.05, 0.96, 0.05), 2)
+
+
+# -------------------------------------------------------------------------------- mining
+def mine(roots: list[str], split: str | None, detector, cfg: dict, progress: bool = True) -> dict:
+    """Candidates of ``detector`` on BOP datasets: crops (M,S,S,3) uint8, aux (M,2), label (M,)
+    in {0,1}, image (M,) index, and n_gt (I,) counted ground truth per image."""
+    from tqdm import tqdm
+
+    from ..datasets.bop import load_bop
+    from ..evaluate.matching import match_detections
+    from ..pose.crop import crop_box_from_bbox, warp_crop
+    from .train import VAL_COUNT_VISIB, target_centers
+
+    n_store = int(round(cfg["crop_size"] * STORE_FACTOR))
+    crops, aux, labels, image, n_gt = [], [], [], [], []
+    samples = [s for r in roots for s in load_bop(r, split)]
+    for k, s in enumerate(tqdm(samples, desc="mining candidates", unit="img", file=sys.stderr,
+                               disable=not progress, dynamic_ncols=True)):
+        img = s.load_rgb(bgr=True)
+        h, w = img.shape[:2]
+        boxes = np.array([i.bbox_obj for i in s.instances], float).reshape(-1, 4)
+        vis = np.array([1.0 if i.visib_fract is None else i.visib_fract for i in s.instances], float)
+        counted = vis >= VAL_COUNT_VISIB
+        n_gt.append(int(counted.sum()))
+        dets = detector.detect(img, threshold=cfg["candidate_threshold"])
+        if not dets:
+            continue
+        pairs, ignored = match_detections(np.array([d.center_px for d in dets]), target_centers(boxes, w, h),
+                                          boxes, counted)
+        lab = np.zeros(len(dets), int)
+        lab[[p for p, _ in pairs]] = 1
+        lab[[p for p, _ in ignored]] = -1
+        keep = [i for i in range(len(dets)) if lab[i] >= 0]
+        for i in keep:
+            box = crop_box_from_bbox(dets[i].bbox, n_store, cfg["context"] * STORE_FACTOR,
+                                     cfg["min_side"] * STORE_FACTOR)
+            crops.append(warp_crop(img, box))
+        aux.append(aux_features([dets[i] for i in keep], cfg["size_ref_px"]))
+        labels += [int(lab[i]) for i in keep]
+        image += [k] * len(keep)
+    return {"crops": np.asarray(crops, np.uint8).reshape(-1, n_store, n_store, 3),
+            "aux": np.concatenate(aux) if aux else np.zeros((0, 2), np.float32),
+            "label": np.asarray(labels, np.int64), "image": np.asarray(image, np.int64),
+            "n_gt": np.asarray(n_gt, np.int64)}
+
+
+def mined(roots: list[str], split: str | None, detector, cfg: dict, cache_dir: Path) -> dict:
+    """:func:`mine`, cached in ``cache_dir`` under a key of the datasets, detector and crop settings."""
+    key = json.dumps({"roots": [str(Path(r).resolve()) for r in roots], "split": split,
+                      "detector": hashlib.sha256(Path(detector.onnx_path).read_bytes()).hexdigest(),
+                      **{k: cfg[k] for k in ("crop_size", "context", "min_side", "candidate_threshold",
+                                             "size_ref_px")}}, sort_keys=True)
+    path = Path(cache_dir) / f"mined_{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
+    if path.exists():
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    data = mine(roots, split, detector, cfg)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path.with_suffix(".tmp.npz"), **data)
+    path.with_suffix(".tmp.npz").replace(path)
+    return data
+
+
+# -------------------------------------------------------------------------------- network
+def _net(width: int = 16):
+    import torch
+    from torch import nn
+
+    def block(i, o, s):
+        return nn.Sequential(nn.Conv2d(i, o, 3, s, 1, bias=False), nn.BatchNorm2d(o), nn.ReLU(inplace=True))
+
+    class VerifierNet(nn.Module):
+        """32x32 crop -> 4x4 features -> pooled, joined with (score logit, log size) -> logit."""
+
+        def __init__(self):
+            super().__init__()
+            w = width
+            self.features = nn.Sequential(block(3, w, 1), block(w, 2 * w, 2), block(2 * w, 2 * w, 1),
+                                          block(2 * w, 4 * w, 2), block(4 * w, 4 * w, 1), block(4 * w, 6 * w, 2))
+            self.head = nn.Sequential(nn.Linear(6 * w + 2, 32), nn.ReLU(inplace=True), nn.Linear(32, 1))
+
+        def forward(self, crops, aux):
+            f = self.features(crops).mean(dim=(2, 3))
+            return self.head(torch.cat([f, aux], dim=1))
+
+    return VerifierNet()
+
+
+def _augment(crop: np.ndarray, n: int, rng: np.random.Generator, train: bool) -> np.ndarray:
+    """Stored crop (S,S,3) -> network crop (n,n,3): centre region, with scale/shift/D4/photometric
+    jitter when training."""
+    from .data import photometric
+
+    s = crop.shape[0]
+    scale = n / (s / STORE_FACTOR)  # network px per stored px
+    shift = np.zeros(2)
+    if train:
+        scale *= float(np.exp(rng.uniform(-0.12, 0.12)))
+        shift = rng.uniform(-0.08, 0.08, 2) * n
+    c = (s - 1) / 2.0
+    A = np.array([[scale, 0.0, (n - 1) / 2.0 + shift[0] - scale * c],
+                  [0.0, scale, (n - 1) / 2.0 + shift[1] - scale * c]])
+    out = cv2.warpAffine(crop, A, (n, n), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    if train:
+        if rng.random() < 0.5:
+            out = out[:, ::-1]
+        if rng.random() < 0.5:
+            out = out[::-1]
+        if rng.random() < 0.5:
+            out = out.transpose(1, 0, 2)
+        out = photometric(np.ascontiguousarray(out), rng)
+    return np.ascontiguousarray(out)
+
+
+class _Crops:
+    def __init__(self, data: dict, cfg: dict, train: bool, seed: int):
+        self.data, self.cfg, self.train, self.seed, self.epoch = data, cfg, train, seed, 0
+
+    def __len__(self):
+        return len(self.data["label"])
+
+    def __getitem__(self, i):
+        import torch
+
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        c = _augment(self.data["crops"][i], self.cfg["crop_size"], rng, self.train)
+        x = ((c.astype(np.float32) / 255.0 - self.cfg["mean"]) / self.cfg["std"]).transpose(2, 0, 1)
+        aux = self.data["aux"][i].astype(np.float32).copy()
+        if self.train:
+            aux[0] += np.float32(rng.normal(0.0, 0.2))  # do not lean on the exact detector score
+        return torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(aux), torch.tensor(
+            float(self.data["label"][i]))
+
+
+def operating_points(p: np.ndarray, label: np.ndarray, n_gt: int) -> dict:
+    """End-to-end recall (over all counted ground truth, also what the detector never proposed),
+    precision and F1 per threshold; the best-F1 threshold; average precision of the ranking."""
+    res = {}
+    for t in THRESHOLDS:
+        sel = p >= t
+        tp = int((label[sel] == 1).sum())
+        r, q = tp / max(n_gt, 1), tp / max(int(sel.sum()), 1)
+        res[float(t)] = (r, q, 2 * r * q / max(r + q, 1e-9))
+    best = max(res, key=lambda t: (round(res[t][2], 6), -t))
+    order = np.argsort(-p)
+    hits = label[order] == 1
+    prec = np.cumsum(hits) / np.arange(1, len(hits) + 1)
+    ap = float((prec * hits).sum() / max(n_gt, 1))
+    return {"threshold": best, "recall": res[best][0], "precision": res[best][1], "f1": res[best][2], "ap": ap,
+            "max_recall": float((label == 1).sum() / max(n_gt, 1))}
+
+
+def _predict(net, ds: _Crops, device, batch: int = 512) -> np.ndarray:
+    import torch
+
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch, shuffle=False)
+    net.eval()
+    out = []
+    with torch.no_grad():
+        for x, a, _ in loader:
+            out.append(torch.sigmoid(net(x.to(device), a.to(device))).cpu().numpy().reshape(-1))
+    net.train()
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def _plot(history: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    ax[0].plot(ep, [h["loss"] for h in history], marker=".", label="training BCE")
+    ax[0].plot(ep, [h["val_loss"] for h in history], marker=".", label="validation BCE")
+    ax[0].set_xlabel("epoch"), ax[0].set_yscale("log"), ax[0].legend(), ax[0].set_title("loss")
+    for k in ("val_recall", "val_precision", "val_ap"):
+        ax[1].plot(ep, [h[k] for h in history], marker=".", label=k)
+    ax[1].axhline(0.98, color="grey", ls=":", lw=1)
+    ax[1].set_xlabel("epoch"), ax[1].legend(), ax[1].set_title("detector + verifier on validation (best F1)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def train_verifier(args) -> int:
+    """Mine (cached) and train (or resume) a verifier run; returns 0."""
+    try:
+        import torch
+    except ImportError as exc:  # pragma: no cover - torch is the 'train' extra
+        raise TrocarposeError(f"training needs PyTorch ({exc})") from None
+    from tqdm import tqdm
+
+    from .detector import Detector
+
+    out = Path(args.out)
+    last = out / "last.pt"
+    if last.exists() and not args.resume:
+        raise TrocarposeError(f"{out}: already holds a run (use --resume to continue it, or another --out)")
+    if args.resume and not last.exists():
+        raise TrocarposeError(f"{last}: no checkpoint to resume from")
+    if args.epochs < 1 or args.batch < 1:
+        raise TrocarposeError(f"--epochs and --batch must be >= 1, got {args.epochs} and {args.batch}")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise TrocarposeError("--device cuda: no CUDA device available to PyTorch")
+    for d in list(args.data) + list(args.val or []):
+        if not Path(d).is_dir():
+            raise TrocarposeError(f"{d}: dataset folder not found")
+    torch.set_num_threads(max(1, int(args.threads)))
+    device = torch.device(args.device)
+    detector = Detector.from_dir(args.detector, threads=int(args.threads), verify=False)
+    ck = torch.load(last, map_location="cpu", weights_only=True) if args.resume else None
+    if ck is not None and ck.get("kind") != "verifier":
+        raise TrocarposeError(f"{last}: not a verifier checkpoint (kind={ck.get('kind')!r})")
+    cfg = dict(ck["config"]) if ck is not None else {**DEFAULTS, "candidate_threshold": float(args.candidate_threshold),
+                                                     "width": 16}
+    out.mkdir(parents=True, exist_ok=True)
+    train = mined(args.data, args.split, detector, cfg, out / "cache")
+    if args.val:
+        val = mined(args.val, args.val_split, detector, cfg, out / "cache")
+    else:  # hold out 10 % of the images (all their candidates)
+        img_ids = np.unique(train["image"])
+        held = set(np.random.default_rng(args.seed).permutation(img_ids)[: max(1, len(img_ids) // 10)].tolist())
+        sel = np.array([i in held for i in train["image"]])
+        n_gt_val = int(sum(train["n_gt"][i] for i in held))
+        val = {k: v[sel] for k, v in train.items() if k != "n_gt"} | {"n_gt": np.array([n_gt_val])}
+        train = {k: v[~sel] for k, v in train.items() if k != "n_gt"} | {"n_gt": train["n_gt"]}
+    n_pos, n_neg = int((train["label"] == 1).sum()), int((train["label"] == 0).sum())
+    if n_pos == 0 or n_neg == 0:
+        raise TrocarposeError(f"{args.data}: mining gave {n_pos} positive and {n_neg} negative candidates; "
+                              "both are needed (more images, or a lower --candidate-threshold)")
+    det_sha = hashlib.sha256(Path(detector.onnx_path).read_bytes()).hexdigest()
+    run_cfg = {"kind": "verifier", **cfg, "detector_onnx": str(detector.onnx_path), "detector_sha256": det_sha,
+               "data": [str(Path(d).resolve()) for d in args.data], "split": args.split,
+               "val": [str(Path(d).resolve()) for d in args.val] if args.val else "10% of the images held out",
+               "n_train": {"positive": n_pos, "negative": n_neg},
+               "n_val": {"positive": int((val["label"] == 1).sum()), "negative": int((val["label"] == 0).sum()),
+                         "ground_truth": int(val["n_gt"].sum())},
+               "epochs": args.epochs, "batch": args.batch, "lr": args.lr, "seed": args.seed, "device": args.device,
+               "threads": args.threads, "command": " ".join(["trocarpose"] + sys.argv[1:])}
+    (out / "config.json").write_text(json.dumps(run_cfg, indent=2) + "\n")
+
+    torch.manual_seed(args.seed)
+    net = _net(int(cfg.get("width", 16))).to(device)
+    opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
+    history, start, best_f1, step = [], 0, -1.0, 0
+    if ck is not None:
+        net.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        history, start, best_f1, step = list(ck["history"]), int(ck["epoch"]), float(ck["best_f1"]), int(ck["step"])
+        print(f"resuming {out} after epoch {start}", file=sys.stderr)
+    ds_train, ds_val = _Crops(train, cfg, True, args.seed), _Crops(val, cfg, False, args.seed)
+    steps = max(1, len(ds_train) // args.batch)
+    total = steps * args.epochs
+    # Negatives outnumber positives ~10:1; weight positives so that both classes count alike.
+    pos_weight = torch.tensor([min(n_neg / n_pos, 10.0)], device=device)
+    print(f"verifier: {sum(p.numel() for p in net.parameters())} parameters; {n_pos} positive / {n_neg} negative "
+          f"training candidates; {steps} steps of {args.batch} per epoch on {device}", file=sys.stderr)
+    for epoch in range(start, args.epochs):
+        t0 = time.time()
+        ds_train.epoch = epoch
+        g = torch.Generator().manual_seed(args.seed * 1000 + epoch)
+        loader = torch.utils.data.DataLoader(ds_train, batch_size=args.batch, drop_last=True, num_workers=args.workers,
+                                             sampler=torch.utils.data.RandomSampler(ds_train, generator=g))
+        tot, n = 0.0, 0
+        bar = tqdm(loader, desc=f"verifier epoch {epoch + 1}/{args.epochs}", total=steps, file=sys.stderr,
+                   dynamic_ncols=True)
+        for x, a, y in bar:
+            warm = min(200, steps)
+            lr = args.lr * ((step + 1) / warm if step < warm else
+                            0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm)))))
+            for gp in opt.param_groups:
+                gp["lr"] = lr
+            logit = net(x.to(device), a.to(device)).reshape(-1)
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(logit, y.to(device), pos_weight=pos_weight)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            tot, n = tot + float(loss.detach()), n + 1
+            bar.set_postfix(loss=f"{tot / n:.4f}", lr=f"{lr:.1e}")
+        bar.close()
+        p = _predict(net, ds_val, device)
+        yv = val["label"].astype(float)
+        pv = np.clip(p, 1e-6, 1 - 1e-6)
+        val_loss = float(-np.mean(yv * np.log(pv) + (1 - yv) * np.log(1 - pv)))
+        op = operating_points(p, val["label"], int(val["n_gt"].sum()))
+        row = {"epoch": epoch + 1, "loss": tot / max(n, 1), "val_loss": val_loss, "val_ap": op["ap"],
+               "val_recall": op["recall"], "val_precision": op["precision"], "val_f1": op["f1"],
+               "val_threshold": op["threshold"], "val_max_recall": op["max_recall"], "lr": lr,
+               "time_s": time.time() - t0}
+        history.append(row)
+        with open(out / "metrics.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            w.writeheader()
+            w.writerows(history)
+        _plot(history, out / "training.png")
+        state = {"kind": "verifier", "epoch": epoch + 1, "model": net.state_dict(), "optimizer": opt.state_dict(),
+                 "config": cfg, "history": history, "best_f1": max(best_f1, op["f1"]), "step": step,
+                 "threshold": op["threshold"], "detector_sha256": det_sha}
+        if op["f1"] > best_f1:
+            best_f1 = op["f1"]
+            torch.save(state, out / "best.pt")
+        torch.save(state, out / "last.tmp")
+        (out / "last.tmp").replace(last)
+        print(f"epoch {epoch + 1}: loss {row['loss']:.4f} | val recall {op['recall']:.4f} precision "
+              f"{op['precision']:.4f} @ {op['threshold']:.2f} (AP {op['ap']:.4f}, candidates reach "
+              f"{op['max_recall']:.4f}) ({row['time_s']:.0f} s)", file=sys.stderr, flush=True)
+    return 0
+
+
+# -------------------------------------------------------------------------------- export
+def export_verifier(rundir: str | Path, out: str | Path, checkpoint: str | Path | None = None,
+                    threshold: float | None = None) -> Path:
+    """RUNDIR/best.pt (else last.pt) -> OUT.onnx (inputs "crops", "aux"; output "logit") + OUT.json."""
+    import onnxruntime as ort
+    import torch
+
+    rundir, out = Path(rundir), Path(out)
+    ck_path = Path(checkpoint) if checkpoint else (rundir / "best.pt" if (rundir / "best.pt").exists()
+                                                    else rundir / "last.pt")
+    if not ck_path.exists():
+        raise TrocarposeError(f"{ck_path}: checkpoint not found (has the run finished an epoch?)")
+    ck = torch.load(ck_path, map_location="cpu", weights_only=True)
+    if ck.get("kind") != "verifier":
+        raise TrocarposeError(f"{ck_path}: not a verifier checkpoint (kind={ck.get('kind')!r})")
+    cfg = ck["config"]
+    net = _net(int(cfg.get("width", 16)))
+    net.load_state_dict(ck["model"])
+    net.eval()
+    n = int(cfg["crop_size"])
+    g = torch.Generator().manual_seed(0)
+    x, a = torch.randn(3, 3, n, n, generator=g), torch.randn(3, 2, generator=g)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(net, (x, a), str(out), dynamo=False, opset_version=17, input_names=["crops", "aux"],
+                          output_names=["logit"], dynamic_axes={"crops": {0: "batch"}, "aux": {0: "batch"},
+                                                                "logit": {0: "batch"}})
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    with torch.no_grad():
+        ref = net(x, a).numpy()
+    err = float(np.abs(sess.run(None, {"crops": x.numpy(), "aux": a.numpy()})[0] - ref).max())
+    if err > 1e-4:
+        raise TrocarposeError(f"{out}: ONNX Runtime differs from PyTorch by {err:.2e} (> 1e-4)")
+    last = ck.get("history", [{}])[-1]
+    run_cfg = json.loads((rundir / "config.json").read_text()) if (rundir / "config.json").exists() else {}
+    config = {"kind": "verifier", "onnx": out.name, "onnx_sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
+              **{k: cfg[k] for k in ("crop_size", "context", "min_side", "mean", "std", "candidate_threshold",
+                                     "size_ref_px")},
+              "threshold": float(threshold if threshold is not None else ck.get("threshold", 0.5)),
+              "channel_order": "BGR",
+              "input": {"crops": "BGR crop around the box centre, side context x long box side (>= min_side), "
+                                 "resized to crop_size, (x/255 - mean)/std, NCHW float32",
+                        "aux": "(logit of the detector score, log(long box side / size_ref_px))"},
+              "detector_sha256": ck.get("detector_sha256"), "parity_max_abs_err": err,
+              "checkpoint": {"path": str(ck_path), "epoch": int(ck.get("epoch", 0))},
+              "validation": {k: last.get(k) for k in ("val_recall", "val_precision", "val_f1", "val_threshold",
+                                                      "val_ap", "val_max_recall")},
+              "training": {k: run_cfg.get(k) for k in ("data", "split", "val", "n_train", "n_val", "epochs", "batch",
+                                                       "lr", "seed", "device", "threads", "command")}}
+    out.with_suffix(".json").write_text(json.dumps(config, indent=2) + "\n")
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB, parity {err:.1e}) and {out.with_suffix('.json')}",
+          file=sys.stderr)
+    return out
