@@ -147,6 +147,8 @@ def test_train_export_and_infer_without_torch(tiny_bop, tmp_path):
     assert pj["parity_max_abs_diff"] <= 1e-4 and pj["refine"]["dof"] in (3, 5)
     assert set(pj["calibration"]["refine"]["val_trans_err_mm"]) == {"none", "3", "5"}
     assert pj["axis_mode"] in ("codebook", "restricted", "regression") and pj["calibration"]["n_val"] > 0
+    assert pj["tta"] in ("none", "flip4", "d4") and len(pj["delta_bias"]) == 3
+    assert any("tta=d4" in k for k in pj["calibration"]["val_axis_mean_deg"])
     assert (models / "pose_codebook.npz").exists()
 
     code = f"""
@@ -161,8 +163,9 @@ img = s.load_rgb(bgr=True)
 dets = [Detection(i.bbox_obj, 0.9) for i in s.instances]
 out = est.estimate(img, s.camera, dets)
 out2 = est.estimate(img, s.camera, dets, prior_axes=[s.instances[0].axis, None], knn=20, refine=False)
-assert len(out) == 2 and len(out2) == 2
-for p in out + out2:
+out3 = PoseEstimator.from_dir({str(models)!r}, tta='d4').estimate(img, s.camera, dets)
+assert len(out) == 2 and len(out2) == 2 and len(out3) == 2
+for p in out + out2 + out3:
     assert np.all(np.isfinite(p.position_mm)) and abs(np.linalg.norm(p.axis) - 1) < 1e-9
     assert 0 <= p.score <= 1 and np.isfinite(p.axis_uncertainty_deg)
     json.dumps(p.extras)

@@ -105,3 +105,11 @@ def test_combined_similarities_peak_at_the_true_axis():
     assert angle_between_deg(combined.orientation, a0) < 1.5
     with pytest.raises(ValueError, match="similarities"):
         m.match_similarities(np.zeros(10))
+
+
+def test_unknown_tta_is_a_clear_error():
+    from trocarpose.errors import TrocarposeError
+    from trocarpose.pose import PoseEstimator
+
+    with pytest.raises(TrocarposeError, match="unknown test-time augmentation 'rot90'"):
+        PoseEstimator.from_dir(None, tta="rot90")

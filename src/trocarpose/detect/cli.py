@@ -105,6 +105,8 @@ def register(subparsers) -> None:
     pv.add_argument("--candidate-threshold", type=float, default=0.08,
                     help="detector score from which candidates are verified (default 0.08)")
     pv.add_argument("--threads", type=int, default=2, help="CPU threads for torch (default 2)")
+    pv.add_argument("--neg-per-pos", type=float, default=4.0,
+                    help="negatives drawn per positive each epoch (default 4; all positives are used)")
     pv.set_defaults(func=_train_verifier)
 
     pp = tsub.add_parser("pose", help="train the pose network (SC6D-style)", conflict_handler="resolve",

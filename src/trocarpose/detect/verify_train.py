@@ -281,18 +281,24 @@ def train_verifier(args) -> int:
         history, start, best_f1, step = list(ck["history"]), int(ck["epoch"]), float(ck["best_f1"]), int(ck["step"])
         print(f"resuming {out} after epoch {start}", file=sys.stderr)
     ds_train, ds_val = _Crops(train, cfg, True, args.seed), _Crops(val, cfg, False, args.seed)
-    steps = max(1, len(ds_train) // args.batch)
+    pos_idx, neg_idx = np.flatnonzero(train["label"] == 1), np.flatnonzero(train["label"] == 0)
+    # Each epoch: every positive and a fresh random draw of at most --neg-per-pos negatives per
+    # positive (candidates are ~10:1 negative); positives are weighted so both classes count alike.
+    n_neg_epoch = int(min(n_neg, max(1.0, float(args.neg_per_pos)) * n_pos))
+    steps = max(1, (n_pos + n_neg_epoch) // args.batch)
     total = steps * args.epochs
-    # Negatives outnumber positives ~10:1; weight positives so that both classes count alike.
-    pos_weight = torch.tensor([min(n_neg / n_pos, 10.0)], device=device)
+    pos_weight = torch.tensor([n_neg_epoch / n_pos], device=device)
     print(f"verifier: {sum(p.numel() for p in net.parameters())} parameters; {n_pos} positive / {n_neg} negative "
-          f"training candidates; {steps} steps of {args.batch} per epoch on {device}", file=sys.stderr)
+          f"training candidates ({n_neg_epoch} negatives drawn per epoch); {steps} steps of {args.batch} per epoch "
+          f"on {device}", file=sys.stderr)
     for epoch in range(start, args.epochs):
         t0 = time.time()
         ds_train.epoch = epoch
-        g = torch.Generator().manual_seed(args.seed * 1000 + epoch)
+        rng = np.random.default_rng([args.seed, epoch])
+        order = np.concatenate([pos_idx, rng.choice(neg_idx, n_neg_epoch, replace=False)])
+        order = rng.permutation(order)[: steps * args.batch].tolist()
         loader = torch.utils.data.DataLoader(ds_train, batch_size=args.batch, drop_last=True, num_workers=args.workers,
-                                             sampler=torch.utils.data.RandomSampler(ds_train, generator=g))
+                                             sampler=order)
         tot, n = 0.0, 0
         bar = tqdm(loader, desc=f"verifier epoch {epoch + 1}/{args.epochs}", total=steps, file=sys.stderr,
                    dynamic_ncols=True)

@@ -45,6 +45,8 @@ class PoseEstimator:
         self.mean = float(np.mean(config.get("mean", 0.5)))
         self.std = float(np.mean(config.get("std", 0.25)))
         self.dz0 = float(config["dz0"])
+        # Median (δx, δy, δz) offset measured on validation data at export (0 for older models).
+        self.delta_bias = np.asarray(config.get("delta_bias", [0.0, 0.0, 0.0]), dtype=float).reshape(3)
         self.mode = config.get("codebook", "s2")
         self.uncertainty_scale = float(config.get("uncertainty_scale", 1.0))
         self.spacing = float(config.get("codebook_spacing_deg", 2.0))
@@ -190,7 +192,7 @@ class PoseEstimator:
             else:
                 extras_R = allo_to_ego_R(m.orientation, ray)
                 axis = extras_R[:, 2]
-            t = decode_translation(delta[i].astype(float), camera, box, self.dz0)
+            t = decode_translation(delta[i].astype(float) - self.delta_bias, camera, box, self.dz0)
             Kc = box.camera(camera).K
             full = probs[i, 1]
             refined = False

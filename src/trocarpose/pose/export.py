@@ -66,13 +66,15 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     cache = CropCache([build_cache(v, None, rundir / "cache", cfg.get("min_visib", 0.3), progress=False)
                        for v in cfg["val"]])
     ds = PoseCropDataset(cache, cfg["crop_size"], cfg["context"], cfg["min_side"], train=False, dz0=cfg["dz0"])
-    xs, rays, axes, boxes, Ks, sizes, ts = [], [], [], [], [], [], []
+    xs, rays, axes, boxes, Ks, sizes, ts, dts = [], [], [], [], [], [], [], []
     loader = torch.utils.data.DataLoader(ds, batch_size=128, shuffle=False)
     for b in loader:
         xs.append(b["x"].numpy())
-        for k, lst in (("ray", rays), ("axis_ego", axes), ("box", boxes), ("K", Ks), ("size", sizes), ("t", ts)):
+        for k, lst in (("ray", rays), ("axis_ego", axes), ("box", boxes), ("K", Ks), ("size", sizes), ("t", ts),
+                       ("delta", dts)):
             lst.append(b[k].numpy())
-    xs, rays, axes, boxes, Ks, sizes, ts = (np.concatenate(v) for v in (xs, rays, axes, boxes, Ks, sizes, ts))
+    xs, rays, axes, boxes, Ks, sizes, ts, dts = (np.concatenate(v) for v in (xs, rays, axes, boxes, Ks, sizes, ts,
+                                                                             dts))
     base = CodebookMatcher(cfg["codebook"], entries, emb, neighbors)
 
     def outputs(mode: str):
@@ -123,6 +125,10 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     best = best_of[mode]
     err, spread = results[best]
     sims, regs, masks, deltas = per_mode[best[3]]
+    # Systematic offsets of (δx, δy, δz) on validation (median residual; δz is a log depth, so its
+    # bias is a relative depth error): removed at inference like a calibration offset.
+    delta_bias = np.median(deltas - dts.astype(float), axis=0)
+    deltas = deltas - delta_bias
     # Is the silhouette refinement worth it with this network's masks?  Compare the mean
     # Euclidean translation error without it and with 3 / 5 DoF.
     refine_choice = {"enabled": False, "dof": 5, "val_trans_err_mm": {}}
@@ -149,6 +155,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
         dof = 3 if means["3"] <= means["5"] else 5
         refine_choice = {"enabled": bool(means[str(dof)] < means["none"]), "dof": dof, "val_trans_err_mm": means}
     return {"axis_mode": best[0], "axis_knn": best[1], "refine_temperature": best[2], "tta": best[3],
+            "delta_bias": [float(v) for v in delta_bias],
             "refine": refine_choice,
             "uncertainty_scale": float(np.quantile(err / np.maximum(spread, 1e-3), 0.68)), "n_val": int(len(sims)),
             "val_axis_mean_deg": {f"{k[0]}/k={k[1]}/T={k[2]}/tta={k[3]}": float(v[0].mean())
@@ -239,6 +246,7 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
         "axis_mode": calib["axis_mode"] if calib else "codebook",
         "axis_knn": calib["axis_knn"] if calib else 0,
         "tta": calib["tta"] if calib else "none",
+        "delta_bias": calib["delta_bias"] if calib else [0.0, 0.0, 0.0],
         "calibration": calib,
         "knn_default": 256,
         # Refinement on by default unless validation showed it does not lower the translation error.
