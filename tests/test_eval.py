@@ -128,3 +128,26 @@ def test_eval_cli_errors(toy_eval, tmp_path, capsys):
     assert main(["eval", str(data), "--split", "val", "--out", str(tmp_path / "e"), "--models", str(models),
                  "--detect-only"]) == 2
     assert "split not found" in capsys.readouterr().err
+
+
+def test_eval_cli_pose_options(toy_eval, tmp_path, capsys):
+    """--refine forces the refinement the model's config may switch off; --tta is recorded."""
+    from trocarpose.cli import main
+
+    import shutil
+
+    from trocarpose.models import default_model_dir
+
+    data, toy = toy_eval
+    models = tmp_path / "models"
+    shutil.copytree(toy, models)
+    for f in ("pose.onnx", "pose.json", "pose_codebook.npz"):
+        shutil.copy(default_model_dir() / f, models / f)
+    out = tmp_path / "e"
+    assert main(["eval", str(data), "--out", str(out), "--models", str(models), "--gt-boxes", "--refine",
+                 "--tta", "flip4"]) == 0
+    d = json.loads((out / "details.json").read_text())
+    assert d["refine"] is True and d["refine_requested"] == "force" and d["pose_tta"] == "flip4"
+    assert json.loads((out / "metrics.json").read_text())["rot_err_deg"]["mean"] is not None
+    assert main(["eval", str(data), "--out", str(out), "--models", str(models), "--refine", "--no-refine"]) == 2
+    assert "exclude each other" in capsys.readouterr().err

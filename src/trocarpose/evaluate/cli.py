@@ -19,6 +19,8 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--models", default=None, metavar="MODELDIR", help="model folder (default: the shipped models)")
     p.add_argument("--no-refine", action="store_true", help="pose without the geometric refinement")
+    p.add_argument("--refine", action="store_true",
+                   help="run the geometric refinement even where the model's config switches it off")
     p.add_argument("--no-verify", action="store_true",
                    help="detector candidates without the second-stage verifier (when the models have one)")
     p.add_argument("--tta", choices=["none", "flip4", "d4"], default=None,

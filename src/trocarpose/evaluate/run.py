@@ -40,7 +40,7 @@ def _gt_centers(boxes: np.ndarray, width: int, height: int) -> np.ndarray:
 
 
 def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = None, model_dir=None,
-                     refine: bool = True, gt_boxes: bool = False, detect_only: bool = False,
+                     refine: bool | str = True, gt_boxes: bool = False, detect_only: bool = False,
                      min_visib: float = MIN_VISIB, max_images: int | None = None,
                      progress: bool = True, verify: bool = True, tta: str | None = None) -> dict:
     """Run the pipeline over a BOP split; returns metrics.json's content (and writes DIR if ``out``)."""
@@ -62,6 +62,8 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
         from ..detect.predict import load_pose_estimator
 
         estimator = load_pose_estimator(model_dir, refine, tta=tta)
+        if refine == "force":  # run it even where the model's config switches it off
+            estimator.refine = estimator.ring is not None
 
     n_gt = n_pred = n_tp = 0
     ms_det, ms_pose, rows = [], [], []
@@ -129,7 +131,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             "models": str(model_dir) if model_dir else "shipped (trocarpose.models)",
             # what the estimator actually does: a model config may switch its refinement off
             "refine": bool(getattr(estimator, "refine", refine)) if estimator is not None else False,
-            "refine_requested": bool(refine), "gt_boxes": bool(gt_boxes), "detect_only": bool(detect_only),
+            "refine_requested": refine if refine == "force" else bool(refine), "gt_boxes": bool(gt_boxes), "detect_only": bool(detect_only),
             "min_visib_fract_counted": min_visib,
             "matching": "Hungarian on centre distance; gate max(0.5 * long side of bbox_obj, 4 px)",
             "counts_by_visibility": counts_by_visibility(np.array(vis_all), np.array(det_all)),
@@ -162,7 +164,10 @@ def write_outputs(out: Path, metrics: dict, err: dict, rows: list[dict], ms_det,
 
 def run_eval(args) -> int:
     """The ``trocarpose eval`` handler."""
-    m = evaluate_dataset(args.dataset, args.split, args.out, args.models, refine=not args.no_refine,
+    if args.no_refine and args.refine:
+        raise TrocarposeError("--refine and --no-refine exclude each other")
+    m = evaluate_dataset(args.dataset, args.split, args.out, args.models,
+                         refine="force" if args.refine else not args.no_refine,
                          gt_boxes=args.gt_boxes, detect_only=args.detect_only, min_visib=args.min_visib,
                          max_images=args.max_images, verify=not args.no_verify, tta=args.tta)
 
