@@ -45,6 +45,7 @@ class PoseEstimator:
         self.mean = float(np.mean(config.get("mean", 0.5)))
         self.std = float(np.mean(config.get("std", 0.25)))
         self.dz0 = float(config["dz0"])
+        self.temperature = float(config.get("temperature", 0.07))  # the InfoNCE temperature of training
         # Median (δx, δy, δz) offset measured on validation data at export (0 for older models).
         self.delta_bias = np.asarray(config.get("delta_bias", [0.0, 0.0, 0.0]), dtype=float).reshape(3)
         self.mode = config.get("codebook", "s2")
@@ -132,12 +133,16 @@ class PoseEstimator:
 
     def estimate(self, image_bgr: np.ndarray, camera: Camera, detections: Sequence[Detection],
                  prior_axes: Sequence[np.ndarray | None] | None = None, knn: int | None = None,
-                 refine: bool | None = None) -> list[TrocarPose]:
+                 refine: bool | None = None, prior_sigma_deg: float | None = None) -> list[TrocarPose]:
         """One TrocarPose per detection (same order), all crops in one ONNX Runtime run.
 
         prior_axes: per detection a previous axis (3,) in the camera frame or None; with it the
         codebook search is restricted to the ``knn`` entries nearest that axis (temporal kNN
-        search of the Colibri5 tracker).  refine: silhouette refinement (default: the estimator's).
+        search of the Colibri5 tracker); with ``prior_sigma_deg`` as well, the previous axis is also a
+        Gaussian prior on the frame-to-frame rotation: entry similarities s (the network's
+        log-likelihood times its InfoNCE temperature τ) are read as s - τ θ²/(2σ²), θ the angle to
+        the previous axis, i.e. the MAP axis under that motion model instead of the likelihood
+        maximum.  refine: silhouette refinement (default: the estimator's).
         ``extras``: codebook_index, similarity, margin, spread_deg, mask_iou (silhouette vs predicted
         mask), mask_confidence, center_px (projected visible centre), refined, delta.
         """
@@ -164,6 +169,7 @@ class PoseEstimator:
                     for i in range(nb)]
         else:
             sims = [self.matcher.similarities(emb[i]) for i in range(nb)]
+        raw_sims = list(sims)
         out = []
         for i, (det, box) in enumerate(zip(detections, boxes)):
             ray = ray_direction(camera, np.array([box.cu, box.cv]))
@@ -175,8 +181,11 @@ class PoseEstimator:
                     prior = prior.reshape(3, 3)[:, 2]
                 if prior.size != 3 or not np.all(np.isfinite(prior)) or np.linalg.norm(prior) < 1e-9:
                     raise TrocarposeError(f"prior_axes[{i}]: expected a finite (3,) axis")
-                cand = self.matcher.candidates_near(ego_to_allo_axis(prior / np.linalg.norm(prior), ray),
-                                                    knn or self.knn_default)
+                prior_allo = ego_to_allo_axis(prior / np.linalg.norm(prior), ray)
+                cand = self.matcher.candidates_near(prior_allo, knn or self.knn_default)
+                if prior_sigma_deg and self.mode == "s2":
+                    theta = np.arccos(np.clip(self.matcher.axes @ prior_allo, -1.0, 1.0))
+                    sims[i] = sims[i] - self.temperature * theta**2 / (2.0 * np.radians(prior_sigma_deg) ** 2)
             reg_allo = None
             if axis_reg is not None:
                 reg_allo = axis_reg[i].astype(float)
@@ -184,6 +193,8 @@ class PoseEstimator:
             if cand is None and reg_allo is not None and self.axis_mode == "restricted" and self.axis_knn > 0:
                 cand = self.matcher.candidates_near(reg_allo, self.axis_knn)
             m = self.matcher.match_similarities(sims[i], cand)
+            if prior is not None and prior_sigma_deg:  # report the likelihood's similarity, not the posterior's
+                m.similarity = float(raw_sims[i][m.index])
             extras_R = None
             if self.mode == "s2" and prior is None and reg_allo is not None and self.axis_mode == "regression":
                 axis = allo_to_ego_axis(reg_allo, ray)

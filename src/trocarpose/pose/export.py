@@ -235,6 +235,7 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
         "positional_encoding": "normalised camera coordinates ((u-cx)/fx, (v-cy)/fy) of each crop pixel",
         "mask_channels": ["visible", "full"],
         "dz0": cfg["dz0"],
+        "temperature": cfg.get("temperature", 0.07),
         "codebook": cfg["codebook"],
         "codebook_size": int(len(entries)),
         "codebook_cap_deg": cfg["codebook_cap_deg"],

@@ -190,7 +190,7 @@ def measure_jitter(camera, pool, frames: int, models, options: dict, warmup: int
 def _load_once(models, options):
     from .tracker import load_models
 
-    return load_models(models, options.get("threads"))
+    return load_models(models, options.get("threads"), options.get("tta", "flip4"))
 
 
 def cmd_bench(args) -> int:

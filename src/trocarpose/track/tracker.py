@@ -40,8 +40,12 @@ Per frame
    ``switch_margin`` (0.05): a single noisy full search (a near-symmetric view's flipped tilt)
    cannot throw a good track onto a wrong mode, while a clearly better mode still wins.
    ``knn=None`` (CLI ``--no-knn``) always searches the full codebook (the pose model's default
-   read-out).  k = 25 by default: measured on the demo scene, it halves the static jitter of
-   the full search while following a moving camera as well as k = 50.
+   read-out).  k = 25 by default.  Within the k entries the previous axis is also a Gaussian
+   prior on the frame-to-frame rotation (``prior_sigma_deg``, 4° by default): the MAP axis
+   instead of the best match.  With a well-trained model the restriction alone no longer changes
+   a static scene's answer (no mode jumps to suppress: 0.46° jitter with and without it); the prior
+   takes the jitter to 0.13° (`trocarpose bench --static --jitter`), and on the moving demo scene
+   it costs at most 0.3° of mean axis error (σ = 2° cost 1.2°: lag; σ = 6° gave 0.18° jitter).
 5. **Report** confirmed tracks: ``new`` on the first frame an id is reported, ``tracked`` when
    measured, ``predicted`` while coasting (up to ``max_age`` frames): its box is the Kalman
    prediction, its position the last one moved onto the predicted box's viewing ray at the last
@@ -140,6 +144,13 @@ class TrackerOptions:
     # spin-waiting cost more than they save and steal the core that decodes the next frame
     # (measured with `trocarpose bench` on 2 busy cores: 23 ms/frame with 1 thread, 110 with 2).
     threads: int | None = 1
+    # Pose test-time augmentation in a stream: "flip4" (4 views) by default, cheaper than the
+    # model's offline choice (d4, 8 views) while the temporal kNN prior and the Kalman filter take
+    # out much of the per-frame noise; None: the pose model's own setting.
+    tta: str | None = "flip4"
+    # Temporal prior of the kNN search: the MAP axis under a Gaussian frame-to-frame rotation of
+    # this std [deg] (see PoseEstimator.estimate); None/0: the plain restricted search.
+    prior_sigma_deg: float | None = 4.0
 
     def __post_init__(self):
         if self.full_frame not in ("scan", "interval"):
@@ -156,7 +167,7 @@ class TrackerOptions:
             raise TrocarposeError(f"smoothing: must be in [0, 1), got {self.smoothing}")
 
 
-def load_models(models=None, threads: int | None = None):
+def load_models(models=None, threads: int | None = None, tta: str | None = None):
     """(detector, pose_estimator) from None (shipped models), a model folder, or a ready pair."""
     if isinstance(models, (tuple, list)):
         if len(models) != 2:
@@ -170,7 +181,7 @@ def load_models(models=None, threads: int | None = None):
     from ..pose import PoseEstimator
 
     kw = {} if threads is None else {"threads": threads}
-    return Detector.from_dir(models, **kw), PoseEstimator.from_dir(models, **kw)
+    return Detector.from_dir(models, **kw), PoseEstimator.from_dir(models, tta=tta, **kw)
 
 
 class Tracker:
@@ -179,7 +190,8 @@ class Tracker:
     camera: the calibrated camera; frames of another size are refused.
     models: None (the shipped models), a model folder, or a (detector, pose_estimator) pair with
       ``detector.detect(image) -> list[Detection]`` and ``pose_estimator.estimate(image, camera,
-      detections, prior_axes=None, knn=None, refine=True) -> list[TrocarPose]``.
+      detections, prior_axes=None, knn=None, refine=True) -> list[TrocarPose]``; an estimator whose
+      ``estimate`` also takes ``prior_sigma_deg`` gets the temporal prior's width too.
     options: :class:`TrackerOptions` fields as keywords.
     """
 
@@ -190,7 +202,13 @@ class Tracker:
             raise TrocarposeError(f"Tracker: unknown option(s) {', '.join(bad)}")
         self.options = TrackerOptions(**options)
         self.camera = camera
-        self.detector, self.pose_estimator = load_models(models, self.options.threads)
+        self.detector, self.pose_estimator = load_models(models, self.options.threads, self.options.tta)
+        import inspect
+
+        try:
+            self._takes_sigma = "prior_sigma_deg" in inspect.signature(self.pose_estimator.estimate).parameters
+        except (TypeError, ValueError):  # not introspectable (e.g. a C extension): the basic interface
+            self._takes_sigma = False
         cfg = getattr(self.detector, "config", {}) or {}
         self._roi_multiple = int(round(cfg.get("input_multiple", 16) / cfg.get("input_scale", 0.5)))
         self.reset()
@@ -334,6 +352,8 @@ class Tracker:
         kw = {"refine": o.refine if self.frame_index % o.refine_interval == 0 else False}
         if any(p is not None for p in priors):
             kw.update(prior_axes=priors, knn=o.knn)
+            if self._takes_sigma:
+                kw["prior_sigma_deg"] = o.prior_sigma_deg
         try:
             poses = self.pose_estimator.estimate(image, self.camera, det_list, **kw)
         except TrocarposeError as exc:  # e.g. a non-finite network output: those tracks coast this frame
