@@ -126,7 +126,7 @@ class OraclePose:
     def __init__(self, gt_frames, det):
         self.gt, self.det = gt_frames, det
 
-    def estimate(self, image, camera, detections, prior_axes=None, knn=None, refine=True):
+    def estimate(self, image, camera, detections, prior_axes=None, knn=None, refine=True, prior_sigma_deg=None):
         from trocarpose.geometry import R_from_axis
         from trocarpose.types import TrocarPose
 

@@ -147,7 +147,7 @@ def test_eval_cli_pose_options(toy_eval, tmp_path, capsys):
     assert main(["eval", str(data), "--out", str(out), "--models", str(models), "--gt-boxes", "--refine",
                  "--tta", "flip4"]) == 0
     d = json.loads((out / "details.json").read_text())
-    assert d["refine"] is True and d["refine_requested"] == "force" and d["pose_tta"] == "flip4"
+    assert d["refine"] is True and d["refine_requested"] is True and d["pose_tta"] == "flip4"
     assert json.loads((out / "metrics.json").read_text())["rot_err_deg"]["mean"] is not None
     assert main(["eval", str(data), "--out", str(out), "--models", str(models), "--refine", "--no-refine"]) == 2
     assert "exclude each other" in capsys.readouterr().err

@@ -68,7 +68,7 @@ class DepthPose:
         # a full search (no prior) may find another mode: axis_full with codebook similarity sim_full
         self.axis_full, self.sim_full, self.sim_knn = None, 0.9, 0.9
 
-    def estimate(self, image, camera, detections, prior_axes=None, knn=None, refine=True):
+    def estimate(self, image, camera, detections, prior_axes=None, knn=None, refine=True, prior_sigma_deg=None):
         self.calls.append(Call(len(detections), None if prior_axes is None else list(prior_axes), knn))
         score, offset = self.override.get(len(self.calls) - 1, (0.9, np.zeros(3)))
         out = []

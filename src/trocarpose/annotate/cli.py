@@ -182,16 +182,11 @@ def _board_pose(args) -> int:
 
 
 def _load_keypoints(path: Path) -> dict:
-    import json
-
     import numpy as np
 
-    if not path.is_file():
-        raise TrocarposeError(f"{path}: keypoints file not found")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise TrocarposeError(f"{path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+    from ..datasets.jsonio import load_json
+
+    data = load_json(path, "keypoints file")
     if not isinstance(data, dict) or not data:
         raise TrocarposeError(f'{path}: expected {{"name": [x, y, z], ...}} in mm')
     out = {}

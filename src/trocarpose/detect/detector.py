@@ -6,7 +6,6 @@ export``): input scale, stride, normalisation, score threshold and training prov
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -111,13 +110,9 @@ class Detector:
         from ..models import model_path
 
         onnx_path = model_path("detector.onnx", model_dir)
-        cfg_path = onnx_path.with_suffix(".json")
-        if not cfg_path.exists():
-            raise TrocarposeError(f"{cfg_path}: detector config not found (written by `trocarpose export`)")
-        try:
-            config = json.loads(cfg_path.read_text())
-        except json.JSONDecodeError as exc:
-            raise TrocarposeError(f"{cfg_path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+        from ..datasets.jsonio import load_json
+
+        config = load_json(onnx_path.with_suffix(".json"), "detector config (written by `trocarpose export`)")
         verifier = None
         if verify and (onnx_path.parent / "verifier.onnx").exists():
             from .verify import Verifier

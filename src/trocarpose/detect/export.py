@@ -51,8 +51,7 @@ def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, *
             from ..pose.export import export_pose
         except ImportError as exc:
             raise TrocarposeError(f"{rundir}: pose export is not available ({exc})") from None
-        res = export_pose(rundir, out, checkpoint) if checkpoint else export_pose(rundir, out)
-        return Path(res) if res else Path(out)
+        return Path(export_pose(rundir, out, checkpoint))
     if kind == "verifier":
         from .verify_train import export_verifier
 
@@ -61,6 +60,25 @@ def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, *
                   file=sys.stderr)
         return export_verifier(rundir, out, checkpoint, detector_options.get("threshold"))
     raise TrocarposeError(f"{rundir}: unknown model kind '{kind}' (expected detector, verifier or pose)")
+
+
+def load_checkpoint(rundir: str | Path, checkpoint: str | Path | None, kind: str) -> tuple[Path, dict]:
+    """(path, state) of ``checkpoint``, default RUNDIR/best.pt else last.pt, checked to be a ``kind`` run
+    (loaded on the CPU with ``weights_only=True``)."""
+    import torch
+
+    rundir = Path(rundir)
+    if checkpoint:
+        ck_path = Path(checkpoint)
+    else:
+        ck_path = rundir / "best.pt" if (rundir / "best.pt").exists() else rundir / "last.pt"
+    if not ck_path.exists():
+        raise TrocarposeError(f"{ck_path}: checkpoint not found (has the run finished an epoch?)")
+    ck = torch.load(ck_path, map_location="cpu", weights_only=True)
+    if not isinstance(ck, dict) or ck.get("kind") != kind:
+        found = ck.get("kind") if isinstance(ck, dict) else type(ck).__name__
+        raise TrocarposeError(f"{ck_path}: not a {kind} checkpoint (kind={found!r})")
+    return ck_path, ck
 
 
 def export_detector(rundir: str | Path, out: str | Path, checkpoint: str | None = None,
@@ -80,15 +98,7 @@ def export_detector(rundir: str | Path, out: str | Path, checkpoint: str | None 
     rundir, out = Path(rundir), Path(out)
     if out.suffix.lower() != ".onnx":
         raise TrocarposeError(f"{out}: the output must be a .onnx file")
-    if checkpoint:
-        ck_path = Path(checkpoint)
-    else:
-        ck_path = rundir / "best.pt" if (rundir / "best.pt").exists() else rundir / "last.pt"
-    if not ck_path.exists():
-        raise TrocarposeError(f"{ck_path}: checkpoint not found (has the run finished an epoch?)")
-    ck = torch.load(ck_path, map_location="cpu", weights_only=True)
-    if ck.get("kind") != "detector":
-        raise TrocarposeError(f"{ck_path}: not a detector checkpoint (kind={ck.get('kind')})")
+    ck_path, ck = load_checkpoint(rundir, checkpoint, "detector")
     config = json.loads(ck["config"])
     net_cfg = config["network"]
     net = CenterNetTiny(tuple(net_cfg["widths"]), net_cfg["head"])

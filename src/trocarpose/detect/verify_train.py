@@ -353,14 +353,10 @@ def export_verifier(rundir: str | Path, out: str | Path, checkpoint: str | Path 
     import onnxruntime as ort
     import torch
 
+    from .export import load_checkpoint
+
     rundir, out = Path(rundir), Path(out)
-    ck_path = Path(checkpoint) if checkpoint else (rundir / "best.pt" if (rundir / "best.pt").exists()
-                                                    else rundir / "last.pt")
-    if not ck_path.exists():
-        raise TrocarposeError(f"{ck_path}: checkpoint not found (has the run finished an epoch?)")
-    ck = torch.load(ck_path, map_location="cpu", weights_only=True)
-    if ck.get("kind") != "verifier":
-        raise TrocarposeError(f"{ck_path}: not a verifier checkpoint (kind={ck.get('kind')!r})")
+    ck_path, ck = load_checkpoint(rundir, checkpoint, "verifier")
     cfg = ck["config"]
     net = _net(int(cfg.get("width", 16)))
     net.load_state_dict(ck["model"])

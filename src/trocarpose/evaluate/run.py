@@ -40,10 +40,13 @@ def _gt_centers(boxes: np.ndarray, width: int, height: int) -> np.ndarray:
 
 
 def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = None, model_dir=None,
-                     refine: bool | str = True, gt_boxes: bool = False, detect_only: bool = False,
+                     refine: bool | None = None, gt_boxes: bool = False, detect_only: bool = False,
                      min_visib: float = MIN_VISIB, max_images: int | None = None,
                      progress: bool = True, verify: bool = True, tta: str | None = None) -> dict:
-    """Run the pipeline over a BOP split; returns metrics.json's content (and writes DIR if ``out``)."""
+    """Run the pipeline over a BOP split; returns metrics.json's content (and writes DIR if ``out``).
+
+    ``refine``: None runs the geometric refinement as the pose model's config says, True forces it
+    on, False off."""
     from tqdm import tqdm
 
     from ..datasets.bop import load_bop
@@ -61,9 +64,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     if not detect_only:
         from ..detect.predict import load_pose_estimator
 
-        estimator = load_pose_estimator(model_dir, refine, tta=tta)
-        if refine == "force":  # run it even where the model's config switches it off
-            estimator.refine = estimator.ring is not None
+        estimator = load_pose_estimator(model_dir, tta=tta)
 
     n_gt = n_pred = n_tp = 0
     ms_det, ms_pose, rows = [], [], []
@@ -83,7 +84,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
         else:
             dets = detector.detect(img)
         t1 = time.perf_counter()
-        poses = estimator.estimate(img, cam, dets) if (estimator is not None and dets) else []
+        poses = estimator.estimate(img, cam, dets, refine=refine) if (estimator is not None and dets) else []
         t2 = time.perf_counter()
         ms_det.append(0.0 if gt_boxes else 1000 * (t1 - t0))
         ms_pose.append(1000 * (t2 - t1) if estimator is not None else 0.0)
@@ -130,8 +131,9 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             "dataset": str(Path(root).resolve()), "split": ds.split, "n_images": len(samples),
             "models": str(model_dir) if model_dir else "shipped (trocarpose.models)",
             # what the estimator actually does: a model config may switch its refinement off
-            "refine": bool(getattr(estimator, "refine", refine)) if estimator is not None else False,
-            "refine_requested": refine if refine == "force" else bool(refine), "gt_boxes": bool(gt_boxes), "detect_only": bool(detect_only),
+            "refine": (bool(estimator.refine if refine is None else refine and estimator.ring is not None)
+                       if estimator is not None else False),
+            "refine_requested": "model default" if refine is None else bool(refine), "gt_boxes": bool(gt_boxes), "detect_only": bool(detect_only),
             "min_visib_fract_counted": min_visib,
             "matching": "Hungarian on centre distance; gate max(0.5 * long side of bbox_obj, 4 px)",
             "counts_by_visibility": counts_by_visibility(np.array(vis_all), np.array(det_all)),
@@ -167,7 +169,7 @@ def run_eval(args) -> int:
     if args.no_refine and args.refine:
         raise TrocarposeError("--refine and --no-refine exclude each other")
     m = evaluate_dataset(args.dataset, args.split, args.out, args.models,
-                         refine="force" if args.refine else not args.no_refine,
+                         refine=True if args.refine else (False if args.no_refine else None),
                          gt_boxes=args.gt_boxes, detect_only=args.detect_only, min_visib=args.min_visib,
                          max_images=args.max_images, verify=not args.no_verify, tta=args.tta)
 

@@ -134,10 +134,15 @@ class CodebookMatcher:
         return np.atleast_1d(idx)
 
     def similarities(self, embedding: np.ndarray) -> np.ndarray:
-        """Cosine similarity (n,) of one embedding (D,) with every entry."""
-        v = np.asarray(embedding, dtype=np.float32).ravel()
-        v = v / max(float(np.linalg.norm(v)), 1e-12)
-        return self.embeddings @ v
+        """Cosine similarity (n,) of one embedding (D,) with every entry, or (m,n) for (m,D)."""
+        v = np.asarray(embedding, dtype=np.float32)
+        v = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+        if v.ndim == 1:
+            return self.embeddings @ v
+        # One matrix-vector product per row, not one matrix product: a BLAS gemm wakes OpenBLAS's
+        # thread pool, whose spinning threads then slow the next ONNX Runtime calls ~1.7x (measured
+        # with `trocarpose eval`); gemv stays on the calling thread.
+        return np.stack([self.embeddings @ r for r in v])
 
     def match(self, embedding: np.ndarray, candidates: np.ndarray | None = None) -> Match:
         """Best entry (restricted to ``candidates`` indices if given), refined by its neighbours."""

@@ -6,9 +6,7 @@ No torch: the model folder holds ``pose.onnx``, ``pose.json`` and ``pose_codeboo
 
 from __future__ import annotations
 
-import json
 import os
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -87,10 +85,9 @@ class PoseEstimator:
 
         onnx_path = model_path("pose.onnx", model_dir)
         cfg_path = model_path("pose.json", model_dir)
-        try:
-            config = json.loads(Path(cfg_path).read_text())
-        except json.JSONDecodeError as exc:
-            raise TrocarposeError(f"{cfg_path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+        from ..datasets.jsonio import load_json
+
+        config = load_json(cfg_path, "pose model config")
         if config.get("kind") != "pose":
             raise TrocarposeError(f"{cfg_path}: not a pose model config (kind={config.get('kind')!r})")
         cb_path = model_path(config.get("codebook_file", "pose_codebook.npz"), model_dir)
@@ -160,15 +157,15 @@ class PoseEstimator:
         axis_reg = outs[3] if len(outs) > 3 else None
         probs = _sigmoid(mask_logits.astype(np.float64)).astype(np.float32)
         if len(vs) > 1:  # variant-major batch (V*B, ...) -> one averaged output per detection
-            nv = len(vs)
-            probs = np.stack([unmap_masks(probs[i::nb][:nv], vs) for i in range(nb)]).astype(np.float32)
-            delta = np.stack([unmap_deltas(delta[i::nb][:nv], vs) for i in range(nb)])
+            probs = np.stack([unmap_masks(probs[i::nb], vs) for i in range(nb)]).astype(np.float32)
+            delta = np.stack([unmap_deltas(delta[i::nb], vs) for i in range(nb)])
             if axis_reg is not None:
-                axis_reg = np.stack([unmap_axes(axis_reg[i::nb][:nv].astype(float), vs) for i in range(nb)])
-            sims = [combine_similarities([self.matcher.similarities(e) for e in emb[i::nb][:nv]], self._maps)
-                    for i in range(nb)]
+                axis_reg = np.stack([unmap_axes(axis_reg[i::nb].astype(float), vs) for i in range(nb)])
+        all_sims = self.matcher.similarities(emb)  # (V*B, n) in one product
+        if len(vs) > 1:
+            sims = [combine_similarities(all_sims[i::nb], self._maps) for i in range(nb)]
         else:
-            sims = [self.matcher.similarities(emb[i]) for i in range(nb)]
+            sims = list(all_sims)
         raw_sims = list(sims)
         out = []
         for i, (det, box) in enumerate(zip(detections, boxes)):

@@ -89,7 +89,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
                 o = [t.numpy() for t in net(torch.from_numpy(augment_batch(x, vs)))]
             pm = 1.0 / (1.0 + np.exp(-o[0].astype(float)))
             for i in range(nb):
-                e = [base.similarities(v) for v in o[1][i::nb]]
+                e = base.similarities(o[1][i::nb])
                 sims.append(combine_similarities(e, maps) if maps is not None else e[0])
                 regs.append(unmap_axes(o[3][i::nb].astype(float), vs))
                 masks.append(unmap_masks(pm[i::nb], vs)[1])
@@ -170,15 +170,10 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
     from .network import CodebookMLP, PoseNet
     from .train import _codebook
 
+    from ..detect.export import load_checkpoint
+
     rundir = Path(rundir)
-    if checkpoint is None:
-        checkpoint = rundir / "best.pt" if (rundir / "best.pt").exists() else rundir / "last.pt"
-    checkpoint = Path(checkpoint)
-    if not checkpoint.exists():
-        raise TrocarposeError(f"{checkpoint}: checkpoint not found")
-    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    if ckpt.get("kind") != "pose":
-        raise TrocarposeError(f"{checkpoint}: not a pose checkpoint (kind={ckpt.get('kind')!r})")
+    checkpoint, ckpt = load_checkpoint(rundir, checkpoint, "pose")
     cfg = ckpt["config"]
     n = cfg["crop_size"]
     net = PoseNet(tuple(cfg["widths"]), cfg["emb_dim"], crop_size=n)

@@ -268,7 +268,7 @@ def train_pose(args) -> int:
     lr = float(_arg(args, "lr", 2e-3))
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     history: list[dict] = []
-    start_epoch, best, global_step, unc_scale = 0, float("inf"), 0, 1.0
+    start_epoch, best, global_step = 0, float("inf"), 0
     curriculum_done = False
     if resume:
         net.load_state_dict(ckpt["model"])
@@ -277,7 +277,6 @@ def train_pose(args) -> int:
         history = list(ckpt.get("history", []))
         start_epoch, best = int(ckpt["epoch"]) + 1, float(ckpt.get("best", float("inf")))
         global_step = int(ckpt.get("global_step", 0))
-        unc_scale = float(ckpt.get("uncertainty_scale", 1.0))
         # A resumed run (possibly with a new --epochs) must not restart the coarse-positive curriculum
         # once it has finished: older checkpoints without the flag had finished it after a few epochs.
         curriculum_done = bool(ckpt.get("curriculum_done", len(history) >= 10))

@@ -190,8 +190,8 @@ class Tracker:
     camera: the calibrated camera; frames of another size are refused.
     models: None (the shipped models), a model folder, or a (detector, pose_estimator) pair with
       ``detector.detect(image) -> list[Detection]`` and ``pose_estimator.estimate(image, camera,
-      detections, prior_axes=None, knn=None, refine=True) -> list[TrocarPose]``; an estimator whose
-      ``estimate`` also takes ``prior_sigma_deg`` gets the temporal prior's width too.
+      detections, prior_axes=None, knn=None, refine=True, prior_sigma_deg=None) -> list[TrocarPose]``
+      (``prior_sigma_deg``: width of the temporal prior around ``prior_axes``; None = none).
     options: :class:`TrackerOptions` fields as keywords.
     """
 
@@ -203,12 +203,7 @@ class Tracker:
         self.options = TrackerOptions(**options)
         self.camera = camera
         self.detector, self.pose_estimator = load_models(models, self.options.threads, self.options.tta)
-        import inspect
 
-        try:
-            self._takes_sigma = "prior_sigma_deg" in inspect.signature(self.pose_estimator.estimate).parameters
-        except (TypeError, ValueError):  # not introspectable (e.g. a C extension): the basic interface
-            self._takes_sigma = False
         cfg = getattr(self.detector, "config", {}) or {}
         self._roi_multiple = int(round(cfg.get("input_multiple", 16) / cfg.get("input_scale", 0.5)))
         self.reset()
@@ -241,7 +236,6 @@ class Tracker:
         if image.dtype != np.uint8:
             raise TrocarposeError(f"{name}: expected uint8 pixels, got {image.dtype}")
         self.frame_index += 1
-        o = self.options
         dt = self._dt(timestamp)
 
         live = self.sort.predict(dt)
@@ -351,9 +345,7 @@ class Tracker:
         # refine=None leaves the choice to the pose model (its config may disable refinement)
         kw = {"refine": o.refine if self.frame_index % o.refine_interval == 0 else False}
         if any(p is not None for p in priors):
-            kw.update(prior_axes=priors, knn=o.knn)
-            if self._takes_sigma:
-                kw["prior_sigma_deg"] = o.prior_sigma_deg
+            kw.update(prior_axes=priors, knn=o.knn, prior_sigma_deg=o.prior_sigma_deg)
         try:
             poses = self.pose_estimator.estimate(image, self.camera, det_list, **kw)
         except TrocarposeError as exc:  # e.g. a non-finite network output: those tracks coast this frame
