@@ -197,3 +197,14 @@ def test_scan_bands_and_roi_squares_geometry():
         assert scan_band(n, n, 1280, H) == bands[0]  # cyclic
     assert roi_square(np.array([5.0, 5.0]), 20, 3.0, 64, 32, 320, 240) == (0, 0, 64, 64)  # kept inside
     assert roi_square(np.array([160.0, 120.0]), 30, 3.0, 64, 32, 320, 240) == (112, 72, 96, 96)
+
+
+def test_roi_sides_need_no_padding_at_a_non_dyadic_input_scale():
+    from trocarpose.track.roi import roi_square, scan_band
+
+    step = 16 / 0.75  # the tracker's step for a detector run at 0.75 x resolution
+    for box in (8.0, 20.0, 25.0, 31.0, 47.0):
+        side = roi_square(np.array([640.0, 480.0]), box, 3.0, 64, step, 1280, 960)[2]
+        assert side >= max(64, 3 * box)
+        assert round(side * 0.75) % 16 == 0, side
+    assert round(scan_band(0, 10, 1280, 960, multiple=step)[3] * 0.75) % 16 == 0

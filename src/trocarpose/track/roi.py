@@ -12,7 +12,7 @@ import numpy as np
 from ..types import Detection
 
 
-def roi_square(center: np.ndarray, box_size: float, scale: float, min_side: int, multiple: int,
+def roi_square(center: np.ndarray, box_size: float, scale: float, min_side: int, multiple: float,
                width: int, height: int) -> tuple[int, int, int, int]:
     """(x0, y0, w, h) [px] of a square of side ~ ``scale`` x ``box_size`` (>= ``min_side``,
     rounded up to ``multiple``) centred on ``center`` (u, v) and shifted to lie inside the image."""
@@ -25,7 +25,7 @@ def roi_square(center: np.ndarray, box_size: float, scale: float, min_side: int,
 
 
 def detect_in_rois(detector, image: np.ndarray, boxes: list[np.ndarray], scale: float = 3.0,
-                   min_side: int = 64, multiple: int = 32, threshold: float | None = None) -> list[Detection]:
+                   min_side: int = 64, multiple: float = 32, threshold: float | None = None) -> list[Detection]:
     """Run ``detector.detect`` on one square crop per predicted box (x, y, w, h) [px].
 
     Returns full-image detections, duplicates from overlapping regions merged (centres closer
@@ -60,7 +60,7 @@ def merge_duplicates(dets: list[Detection], radius: float = 0.5) -> list[Detecti
     return out
 
 
-def scan_band(step: int, n: int, width: int, height: int, overlap: int = 64, multiple: int = 32) -> tuple[int, int, int, int]:
+def scan_band(step: int, n: int, width: int, height: int, overlap: int = 64, multiple: float = 32) -> tuple[int, int, int, int]:
     """(x0, y0, w, h) of the ``step``-th of ``n`` horizontal bands that together cover the image.
 
     Consecutive bands overlap by ``overlap`` px (>= twice the largest trocar box), so every trocar

@@ -205,7 +205,9 @@ class Tracker:
         self.detector, self.pose_estimator = load_models(models, self.options.threads, self.options.tta)
 
         cfg = getattr(self.detector, "config", {}) or {}
-        self._roi_multiple = int(round(cfg.get("input_multiple", 16) / cfg.get("input_scale", 0.5)))
+        # Crop sides step by input_multiple / input_scale full px (32 at 0.5, 21.3 at 0.75), so a
+        # resized crop needs no padding (rounded to 21 px, a 0.75-scale crop would be padded).
+        self._roi_multiple = float(cfg.get("input_multiple", 16)) / float(cfg.get("input_scale", 0.5))
         self.reset()
 
     def reset(self) -> None:
