@@ -131,9 +131,9 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             "dataset": str(Path(root).resolve()), "split": ds.split, "n_images": len(samples),
             "models": str(model_dir) if model_dir else "shipped (trocarpose.models)",
             # what the estimator actually does: a model config may switch its refinement off
-            "refine": (bool(estimator.refine if refine is None else refine and estimator.ring is not None)
-                       if estimator is not None else False),
-            "refine_requested": "model default" if refine is None else bool(refine), "gt_boxes": bool(gt_boxes), "detect_only": bool(detect_only),
+            "refine": estimator.will_refine(refine) if estimator is not None else False,
+            "refine_requested": "model default" if refine is None else bool(refine),
+            "gt_boxes": bool(gt_boxes), "detect_only": bool(detect_only),
             "min_visib_fract_counted": min_visib,
             "matching": "Hungarian on centre distance; gate max(0.5 * long side of bbox_obj, 4 px)",
             "counts_by_visibility": counts_by_visibility(np.array(vis_all), np.array(det_all)),

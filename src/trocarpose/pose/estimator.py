@@ -128,6 +128,11 @@ class PoseEstimator:
             x[i, 3:] = positional_encoding(camera, b)
         return x, boxes
 
+    def will_refine(self, refine: bool | None = None) -> bool:
+        """Whether :meth:`estimate` runs the silhouette refinement for this ``refine`` argument
+        (None: the estimator's default; True needs a solid-of-revolution profile)."""
+        return self.refine if refine is None else (bool(refine) and self.ring is not None)
+
     def estimate(self, image_bgr: np.ndarray, camera: Camera, detections: Sequence[Detection],
                  prior_axes: Sequence[np.ndarray | None] | None = None, knn: int | None = None,
                  refine: bool | None = None, prior_sigma_deg: float | None = None) -> list[TrocarPose]:
@@ -149,7 +154,7 @@ class PoseEstimator:
         image_bgr = self._check(image_bgr, camera, detections)
         if prior_axes is not None and len(prior_axes) != len(detections):
             raise TrocarposeError(f"prior_axes: {len(prior_axes)} entries for {len(detections)} detections")
-        do_refine = self.refine if refine is None else (bool(refine) and self.ring is not None)
+        do_refine = self.will_refine(refine)
         x, boxes = self.crops(image_bgr, camera, detections)
         vs, nb = self._variants, len(detections)
         outs = self.session.run(None, {"input": augment_batch(x, vs) if len(vs) > 1 else x})

@@ -188,9 +188,9 @@ def measure_jitter(camera, pool, frames: int, models, options: dict, warmup: int
 
 
 def _load_once(models, options):
-    from .tracker import load_models
+    from .tracker import TrackerOptions, load_models
 
-    return load_models(models, options.get("threads"), options.get("tta", "flip4"))
+    return load_models(models, options.get("threads"), options.get("tta", TrackerOptions.tta))
 
 
 def cmd_bench(args) -> int:

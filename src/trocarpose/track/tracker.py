@@ -203,7 +203,6 @@ class Tracker:
         self.options = TrackerOptions(**options)
         self.camera = camera
         self.detector, self.pose_estimator = load_models(models, self.options.threads, self.options.tta)
-
         cfg = getattr(self.detector, "config", {}) or {}
         # Crop sides step by input_multiple / input_scale full px (32 at 0.5, 21.3 at 0.75), so a
         # resized crop needs no padding (rounded to 21 px, a 0.75-scale crop would be padded).
