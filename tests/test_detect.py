@@ -159,6 +159,44 @@ def test_rerun_without_resume_refuses_and_resume_continues(tiny_run, capsys):
     assert len((run / "metrics.csv").read_text().strip().splitlines()) == 5
 
 
+def test_hard_negative_mining_and_resume(tiny_run, tmp_path):
+    """Mined false positives are saved, pulled into the epoch's crops, and re-used by a resumed run."""
+    import shutil
+
+    from trocarpose.cli import main
+    from trocarpose.detect.data import load_detection_samples
+    from trocarpose.detect.network import CenterNetTiny
+    from trocarpose.detect.train import mine_hard_negatives
+
+    _, data, run = tiny_run
+    samples = load_detection_samples(data, "train")
+    net = CenterNetTiny()  # untrained: peaks everywhere, so there is something to mine
+    cfg = {**json.loads((run / "config.json").read_text())["detector"]}
+    hard = mine_hard_negatives(net, samples, cfg, tmp_path, 6, 0.01, seed=3, threads=1)
+    assert hard and all(v.ndim == 2 and v.shape[1] == 2 for v in hard.values())
+    assert set(hard) <= set(range(len(samples)))
+    assert not (tmp_path / "mine_tmp.onnx").exists()
+
+    run2 = tmp_path / "run2"
+    shutil.copytree(run, run2)
+    args = ["train", "detector", "--data", str(data), "--out", str(run2), "--batch", "8", "--crop", "64",
+            "--seed", "1", "--steps-per-epoch", "2", "--hard-negatives", "12", "--mine-threshold", "0.02",
+            "--hard-fraction", "0.5", "--resume"]
+    e0 = int(torch.load(run2 / "last.pt", weights_only=True)["epoch"])  # 3 or 4: other tests resume tiny_run
+    assert main(args + ["--epochs", str(e0 + 1), "--keep-every", "1"]) == 0
+    kept = torch.load(run2 / f"epoch_{e0 + 1:03d}.pt", weights_only=True)
+    assert kept["epoch"] == e0 + 1
+    saved = json.loads((run2 / "hard_negatives.json").read_text())
+    assert saved["epoch"] == e0 and saved["n_fp"] == sum(len(p) for _, p in saved["items"])
+    header = (run2 / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert "hard_negatives" in header
+    # resuming at the epoch it was mined re-uses the file instead of mining again
+    (run2 / "hard_negatives.json").write_text(json.dumps({**saved, "epoch": e0 + 1, "items": saved["items"][:1]}))
+    assert main(args + ["--epochs", str(e0 + 2)]) == 0
+    assert json.loads((run2 / "hard_negatives.json").read_text())["items"] == saved["items"][:1]
+    assert main(args + ["--epochs", str(e0 + 3), "--hard-fraction", "1.5"]) == 2
+
+
 def test_export_parity_and_detector_inference(tiny_run):
     from trocarpose.detect import Detector
     from trocarpose.detect.export import export_detector, parity_error

@@ -119,6 +119,35 @@ def test_eval_cli_detector(toy_eval, tmp_path):
     assert m["n_pred"] > 0 and m["ms_per_image"]["detect"] > 0 and m["rot_err_deg"]["mean"] is None
 
 
+def test_eval_threshold_scan_counts_like_separate_runs(toy_eval, tmp_path, capsys):
+    """The scan at the detector's own threshold equals the main figures; the main metrics do not change."""
+    from trocarpose.cli import main
+
+    import shutil
+
+    data, shared = toy_eval
+    models = tmp_path / "models"
+    shutil.copytree(shared, models)
+    cfg = json.loads((models / "detector.json").read_text())
+    own = 0.3
+    (models / "detector.json").write_text(json.dumps({**cfg, "score_threshold": own}))
+    plain, scanned = tmp_path / "a", tmp_path / "b"
+    assert main(["eval", str(data), "--out", str(plain), "--models", str(models), "--detect-only"]) == 0
+    assert main(["eval", str(data), "--out", str(scanned), "--models", str(models), "--detect-only",
+                 "--threshold-scan", f"0.05,{own},0.9"]) == 0
+    m0, m1 = (json.loads((d / "metrics.json").read_text()) for d in (plain, scanned))
+    assert (m0["n_gt"], m0["n_pred"], m0["detection_recall"]) == (m1["n_gt"], m1["n_pred"], m1["detection_recall"])
+    rows = json.loads((scanned / "details.json").read_text())["detection_by_threshold"]
+    assert [r["threshold"] for r in rows] == sorted([0.05, own, 0.9])
+    at_own = next(r for r in rows if r["threshold"] == own)
+    assert at_own["n_pred"] == m0["n_pred"] and at_own["recall"] == m0["detection_recall"]
+    assert rows[0]["n_pred"] >= at_own["n_pred"] >= rows[-1]["n_pred"]
+    assert "score >=" in capsys.readouterr().err
+    assert main(["eval", str(data), "--out", str(tmp_path / "c"), "--models", str(models), "--detect-only",
+                 "--threshold-scan", "0.3,x"]) == 2
+    assert "--threshold-scan" in capsys.readouterr().err
+
+
 def test_eval_cli_errors(toy_eval, tmp_path, capsys):
     from trocarpose.cli import main
 

@@ -101,7 +101,7 @@ def test_few_training_steps_decrease_the_loss(tiny_bop):
         return (multi_positive_infonce(emb, mlp(entries), pos, 0.1) + mask_loss(mask, batch["mask"])
                 + 0.5 * translation_loss(delta, batch["delta"]))
 
-    first = float(loss_fn())
+    first = float(loss_fn().detach())
     for _ in range(12):
         opt.zero_grad()
         loss = loss_fn()
@@ -109,7 +109,7 @@ def test_few_training_steps_decrease_the_loss(tiny_bop):
         opt.step()
     net.eval()  # BN running stats after only 12 steps are poor: compare in train mode
     net.train()
-    assert float(loss_fn()) < 0.8 * first
+    assert float(loss_fn().detach()) < 0.8 * first
 
 
 def _train(tiny_bop, out, codebook="s2", epochs=1, val=None, codebook_size=0):

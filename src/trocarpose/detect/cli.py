@@ -31,6 +31,17 @@ def _detector_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=2, help="CPU threads for torch (default 2)")
     p.add_argument("--steps-per-epoch", type=int, default=0,
                    help="batches per epoch (default: one pass over the training images)")
+    p.add_argument("--keep-every", type=int, default=0, metavar="K",
+                   help="also keep the checkpoint of every K-th epoch as RUNDIR/epoch_NNN.pt (default 0: only "
+                   "last.pt and best.pt), for choosing an epoch on a separate selection set")
+    p.add_argument("--hard-negatives", type=int, default=0, metavar="N",
+                   help="mine the current model's false positives on N random training images every "
+                   "--mine-every epochs and centre --hard-fraction of the crops on them (default 0: off)")
+    p.add_argument("--mine-every", type=int, default=4, metavar="K", help="epochs between minings (default 4)")
+    p.add_argument("--hard-fraction", type=float, default=0.2,
+                   help="fraction of each epoch's crops centred on mined false positives (default 0.2)")
+    p.add_argument("--mine-threshold", type=float, default=0.15,
+                   help="detector score from which an unmatched peak is a hard negative (default 0.15)")
 
 
 def _train_detector(args) -> int:

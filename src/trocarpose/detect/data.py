@@ -183,8 +183,12 @@ def training_example(
     scale_jitter: tuple[float, float] = (0.7, 1.35),
     stride: int = 4,
     augment: bool = True,
+    focus: np.ndarray | None = None,
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """A square training crop (crop x crop BGR uint8) at the detector's input scale (x jitter) and its targets."""
+    """A square training crop (crop x crop BGR uint8) at the detector's input scale (x jitter) and its targets.
+
+    ``focus`` (2,) [full-image px]: put the crop around this point instead (a mined hard negative).
+    """
     reduce2 = input_scale <= 0.5 and sample.image_path.suffix.lower() in (".jpg", ".jpeg")
     img = read_image(sample.image_path, reduce2)
     full_w = img.shape[1] * (2 if reduce2 else 1)
@@ -193,7 +197,11 @@ def training_example(
     sw, sh = full_w * s, full_h * s
     # where the crop sits in the scaled image: often around a random visible trocar
     vis_idx = np.nonzero(sample.visib >= POS_VISIB)[0]
-    if augment and len(vis_idx) and rng.random() < 0.7:
+    if focus is not None:
+        c = (np.asarray(focus, float) + 0.5) * s - 0.5
+        ox = c[0] - rng.uniform(0.15, 0.85) * crop
+        oy = c[1] - rng.uniform(0.15, 0.85) * crop
+    elif augment and len(vis_idx) and rng.random() < 0.7:
         b = sample.boxes[rng.choice(vis_idx)]
         c = (b[:2] + b[2:] / 2.0 - 0.5) * s
         ox = c[0] - rng.uniform(0.1, 0.9) * crop

@@ -11,6 +11,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -42,6 +43,7 @@ class _TorchSet:
         self.mean = np.asarray(mean, np.float32).reshape(3, 1, 1)
         self.std = np.asarray(std, np.float32).reshape(3, 1, 1)
         self.epoch = 0
+        self.hard: dict[int, np.ndarray] = {}  # sample index -> mined false-positive centres (K,2) [full px]
 
     def __len__(self):
         return len(self.samples)
@@ -49,7 +51,13 @@ class _TorchSet:
     def __getitem__(self, i):
         torch = _torch()
         rng = np.random.default_rng([self.seed, self.epoch, i])
-        img, t = training_example(self.samples[i], rng, self.crop, self.input_scale, stride=self.stride)
+        focus = None
+        if i >= len(self.samples):  # index past the end: a crop centred on one of the sample's hard negatives
+            i -= len(self.samples)
+            pts = self.hard[i]
+            focus = pts[rng.integers(len(pts))]
+        img, t = training_example(self.samples[i], rng, self.crop, self.input_scale, stride=self.stride,
+                                  focus=focus)
         x = (img.transpose(2, 0, 1).astype(np.float32) / 255.0 - self.mean) / self.std
         return (torch.from_numpy(x), torch.from_numpy(t["heat"]), torch.from_numpy(t["ignore"]),
                 torch.from_numpy(t["reg"]), torch.from_numpy(t["reg_mask"]))
@@ -120,6 +128,65 @@ def validate(net, samples: list[DetSample], cfg: dict, rundir: Path, desc: str =
             "recall@0.3": res[0.3][0], "precision@0.3": res[0.3][1]}
 
 
+def mine_hard_negatives(net, samples: list[DetSample], cfg: dict, rundir: Path, n_images: int, threshold: float,
+                        seed: int, threads: int = 2) -> dict[int, np.ndarray]:
+    """False positives of the current weights: {sample index: (K,2) peak centres [full-image px]}.
+
+    The detector runs (as in :func:`validate`, through ONNX Runtime) on ``n_images`` training images
+    drawn with ``seed``; a peak at or above ``threshold`` that matches no trocar (counted or barely
+    visible, as the evaluation matches them) is a hard negative.  What a synthetic scene renders
+    rarely (an ArUco marker the size of a trocar in a dark shot, a round highlight on a drape) is
+    then seen as often as the training needs, the classic bootstrapping of Sung & Poggio (1998).
+    """
+    from tqdm import tqdm
+
+    from ..evaluate.matching import match_detections
+    from .detector import Detector
+
+    onnx = _onnx_for_validation(net, rundir / "mine_tmp.onnx")
+    det = Detector(onnx, cfg, threads=threads)
+    idx = np.random.default_rng(seed).choice(len(samples), min(n_images, len(samples)), replace=False)
+    out = {}
+    for i in tqdm(sorted(int(v) for v in idx), desc="mining hard negatives", leave=False, file=sys.stderr,
+                  dynamic_ncols=True):
+        s = samples[i]
+        img = read_image(s.image_path)
+        dets = det.detect(img, threshold=threshold)
+        if not dets:
+            continue
+        c = np.array([q.center_px for q in dets], float).reshape(-1, 2)
+        pairs, ignored = match_detections(c, target_centers(s.boxes, img.shape[1], img.shape[0]), s.boxes,
+                                          s.visib >= VAL_COUNT_VISIB)
+        used = {p for p, _ in pairs} | {p for p, _ in ignored}
+        fp = [c[k] for k in range(len(c)) if k not in used]
+        if fp:
+            out[i] = np.array(fp)
+    onnx.unlink(missing_ok=True)
+    return out
+
+
+def _save_hard(path: Path, hard: dict[int, np.ndarray], samples: list[DetSample], epoch: int, meta: dict) -> None:
+    items = [[str(samples[i].image_path), np.round(v, 2).tolist()] for i, v in sorted(hard.items())]
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"epoch": epoch, **meta, "n_images_with_fp": len(items),
+                               "n_fp": int(sum(len(v) for v in hard.values())), "items": items}) + "\n")
+    os.replace(tmp, path)
+
+
+def _load_hard(path: Path, samples: list[DetSample], epoch: int, meta: dict) -> dict[int, np.ndarray] | None:
+    """The mined set saved at ``epoch`` with the same settings (a resumed run re-uses it), else None."""
+    if not path.exists():
+        return None
+    try:
+        d = json.loads(path.read_text())
+    except ValueError:
+        return None
+    if d.get("epoch") != epoch or any(d.get(k) != v for k, v in meta.items()):
+        return None
+    where = {str(s.image_path): i for i, s in enumerate(samples)}
+    return {where[p]: np.array(v, float).reshape(-1, 2) for p, v in d["items"] if p in where}
+
+
 def _plot(rundir: Path, history: list[dict]) -> None:
     import matplotlib
 
@@ -188,6 +255,10 @@ def train_detector(args) -> int:
             "n_train_instances": int(sum(len(s.boxes) for s in train)),
             "epochs": args.epochs, "batch": args.batch, "lr": args.lr, "crop": args.crop, "seed": args.seed,
             "device": device, "threads": args.threads, "command": " ".join(["trocarpose"] + sys.argv[1:]),
+            "hard_negatives": {"images": int(getattr(args, "hard_negatives", 0) or 0),
+                               "every": int(getattr(args, "mine_every", 4)),
+                               "fraction": float(getattr(args, "hard_fraction", 0.2)),
+                               "threshold": float(getattr(args, "mine_threshold", 0.15))},
         },
     }
     rundir.mkdir(parents=True, exist_ok=True)
@@ -225,15 +296,38 @@ def train_detector(args) -> int:
         print(f"{rundir}: already trained for {start} epochs (raise --epochs to continue)", file=sys.stderr)
         return 0
 
+    hn = config["train"]["hard_negatives"]
+    if hn["images"] < 0 or hn["every"] < 1 or not 0.0 <= hn["fraction"] < 1.0 or not 0.0 < hn["threshold"] < 1.0:
+        raise TrocarposeError(f"--hard-negatives {hn['images']}, --mine-every {hn['every']}, --hard-fraction "
+                              f"{hn['fraction']}, --mine-threshold {hn['threshold']}: need N >= 0, K >= 1, "
+                              "0 <= fraction < 1 and 0 < threshold < 1")
+    hard_file = rundir / "hard_negatives.json"
+    hard_meta = {"images": hn["images"], "threshold": hn["threshold"], "seed": args.seed}
     for epoch in range(start, args.epochs):
         t0 = time.time()
         data.epoch = epoch
+        if hn["images"] and (epoch == start or (epoch - start) % hn["every"] == 0):
+            # mined at this epoch before (a resumed run): the same set, else mine with the current weights
+            mined = _load_hard(hard_file, train, epoch, hard_meta)
+            if mined is None:
+                mined = mine_hard_negatives(net, train, cfg, rundir, hn["images"], hn["threshold"],
+                                            args.seed * 1000 + epoch, threads=max(1, int(args.threads)))
+                _save_hard(hard_file, mined, train, epoch, hard_meta)
+            data.hard = mined
+            print(f"epoch {epoch + 1}: {sum(len(v) for v in mined.values())} hard negatives in {len(mined)} of "
+                  f"{min(hn['images'], len(train))} mined images", file=sys.stderr)
         g = torch.Generator()
         g.manual_seed(args.seed * 1000 + epoch)
         idx = torch.randperm(len(data), generator=g).tolist()
         while len(idx) < steps * args.batch:
             idx += idx
         sampler = idx[: steps * args.batch]
+        if data.hard and hn["fraction"] > 0:
+            hr = np.random.default_rng([args.seed, epoch, 1])
+            keys = np.array(sorted(data.hard))
+            at = hr.choice(len(sampler), int(round(hn["fraction"] * len(sampler))), replace=False)
+            for p, k in zip(at, hr.choice(keys, len(at))):
+                sampler[int(p)] = len(data) + int(k)
         loader = torch.utils.data.DataLoader(data, batch_size=args.batch, sampler=sampler,
                                              num_workers=args.workers, drop_last=True,
                                              pin_memory=device == "cuda")
@@ -264,7 +358,7 @@ def train_detector(args) -> int:
                "loss_box": sums[2] / n, "loss_off": sums[3] / n, "val_recall": v["recall"],
                "val_precision": v["precision"], "val_f1": v["f1"], "val_threshold": v["threshold"],
                "val_recall@0.3": v["recall@0.3"], "val_precision@0.3": v["precision@0.3"],
-               "time_s": time.time() - t0}
+               "hard_negatives": float(sum(len(q) for q in data.hard.values())), "time_s": time.time() - t0}
         history.append({k: float(x) for k, x in row.items()})
         ck = {"kind": "detector", "model": net.state_dict(), "optimizer": opt.state_dict(),
               "scheduler": sched.state_dict(), "epoch": epoch + 1, "history": history,
@@ -274,12 +368,16 @@ def train_detector(args) -> int:
         tmp = rundir / "last.pt.tmp"
         torch.save(ck, tmp)
         os.replace(tmp, last)
+        keep = int(getattr(args, "keep_every", 0) or 0)
+        if keep > 0 and (epoch + 1) % keep == 0:
+            shutil.copyfile(last, rundir / f"epoch_{epoch + 1:03d}.pt")
         if not (v["f1"] == v["f1"]) or v["f1"] >= best_f1:
             best_f1 = max(best_f1, v["f1"]) if v["f1"] == v["f1"] else best_f1
             torch.save(ck, rundir / "best.pt.tmp")
             os.replace(rundir / "best.pt.tmp", rundir / "best.pt")
         with open(rundir / "metrics.csv", "w", newline="") as f:
-            wr = csv.DictWriter(f, fieldnames=list(history[0].keys()))
+            keys = list(dict.fromkeys(k for h in history for k in h))  # a resumed run may have added columns
+            wr = csv.DictWriter(f, fieldnames=keys, restval="")
             wr.writeheader()
             wr.writerows(history)
         _plot(rundir, history)

@@ -30,4 +30,7 @@ def register(subparsers) -> None:
     p.add_argument("--min-visib", type=float, default=0.1,
                    help="ground truth with at least this visible fraction is counted (default 0.1, BOP practice)")
     p.add_argument("--max-images", type=int, default=None, help="evaluate only the first N images")
+    p.add_argument("--threshold-scan", default=None, metavar="T1,T2,...",
+                   help="also report detection recall/precision/F1 at these score thresholds (details.json "
+                   "'detection_by_threshold'), e.g. to choose a detector's threshold on a selection set")
     p.set_defaults(func=_eval)

@@ -42,11 +42,14 @@ def _gt_centers(boxes: np.ndarray, width: int, height: int) -> np.ndarray:
 def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = None, model_dir=None,
                      refine: bool | None = None, gt_boxes: bool = False, detect_only: bool = False,
                      min_visib: float = MIN_VISIB, max_images: int | None = None,
-                     progress: bool = True, verify: bool = True, tta: str | None = None) -> dict:
+                     progress: bool = True, verify: bool = True, tta: str | None = None,
+                     threshold_scan: list[float] | None = None) -> dict:
     """Run the pipeline over a BOP split; returns metrics.json's content (and writes DIR if ``out``).
 
     ``refine``: None runs the geometric refinement as the pose model's config says, True forces it
-    on, False off."""
+    on, False off.  ``threshold_scan``: detector score thresholds at which detection recall and
+    precision are also counted (details.json ``detection_by_threshold``); the pipeline itself runs
+    at the detector's own threshold, so the main metrics do not change."""
     from tqdm import tqdm
 
     from ..datasets.bop import load_bop
@@ -60,6 +63,11 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
         from ..detect import Detector
 
         detector = Detector.from_dir(model_dir, verify=verify)
+    scan = sorted(float(t) for t in threshold_scan) if threshold_scan else []
+    if scan and (gt_boxes or any(not 0.0 < t < 1.0 for t in scan)):
+        raise TrocarposeError("--threshold-scan: needs the detector (not --gt-boxes) and thresholds in (0, 1), "
+                              f"got {scan}")
+    scan_counts = {t: [0, 0] for t in scan}  # threshold -> [true positives, predictions]
     estimator = None
     if not detect_only:
         from ..detect.predict import load_pose_estimator
@@ -81,9 +89,18 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
         t0 = time.perf_counter()
         if gt_boxes:
             dets = [Detection(bbox=boxes[k], score=1.0, center_px=gt_c[k]) for k in np.nonzero(counted)[0]]
+        elif scan:
+            own = detector.score_threshold
+            cand = detector.detect(img, threshold=min(scan[0], own))
+            dets = [d for d in cand if d.score >= own]
         else:
             dets = detector.detect(img)
         t1 = time.perf_counter()
+        for t in scan:
+            q = np.array([d.center_px for d in cand if d.score >= t]).reshape(-1, 2)
+            sp, si = match_detections(q, gt_c, boxes, counted)
+            scan_counts[t][0] += len(sp)
+            scan_counts[t][1] += len(q) - len(si)
         poses = estimator.estimate(img, cam, dets, refine=refine) if (estimator is not None and dets) else []
         t2 = time.perf_counter()
         ms_det.append(0.0 if gt_boxes else 1000 * (t1 - t0))
@@ -126,6 +143,13 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                       np.array(t_t).reshape(-1, 3), np.array(t_e).reshape(-1, 3))
     metrics = compute_metrics(n_gt, n_pred, n_tp, err["axis_deg"], err["t_signed"], np.array(ms_det),
                               np.array(ms_pose))
+    by_threshold = []
+    for t, (tp, npred) in scan_counts.items():
+        r = tp / n_gt if n_gt else None
+        p = tp / npred if npred else None
+        by_threshold.append({"threshold": t, "recall": r, "precision": p, "n_tp": tp, "n_pred": npred,
+                             "f1": (2 * r * p / (r + p) if r is not None and p is not None and r + p > 0 else None)})
+    metrics_details = {"detection_by_threshold": by_threshold} if scan else {}
     if out is not None:
         write_outputs(Path(out), metrics, err, rows, ms_det, ms_pose, {
             "dataset": str(Path(root).resolve()), "split": ds.split, "n_images": len(samples),
@@ -142,6 +166,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                          {"onnx": str(detector.verifier.onnx_path), "threshold": detector.verifier.threshold,
                           "candidate_threshold": detector.verifier.candidate_threshold}),
             "pose_tta": getattr(estimator, "tta", None),
+            **metrics_details,
         })
     return metrics
 
@@ -164,6 +189,15 @@ def write_outputs(out: Path, metrics: dict, err: dict, rows: list[dict], ms_det,
                  "total": np.asarray(ms_det) + np.asarray(ms_pose)}, out / "timing.png")
 
 
+def _parse_thresholds(text: str | None) -> list[float] | None:
+    if not text:
+        return None
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise TrocarposeError(f"--threshold-scan {text}: expected comma-separated numbers, e.g. 0.3,0.4,0.5") from None
+
+
 def run_eval(args) -> int:
     """The ``trocarpose eval`` handler."""
     if args.no_refine and args.refine:
@@ -171,7 +205,8 @@ def run_eval(args) -> int:
     m = evaluate_dataset(args.dataset, args.split, args.out, args.models,
                          refine=True if args.refine else (False if args.no_refine else None),
                          gt_boxes=args.gt_boxes, detect_only=args.detect_only, min_visib=args.min_visib,
-                         max_images=args.max_images, verify=not args.no_verify, tta=args.tta)
+                         max_images=args.max_images, verify=not args.no_verify, tta=args.tta,
+                         threshold_scan=_parse_thresholds(args.threshold_scan))
 
     def fmt(v, spec=".4f"):
         return "n/a" if v is None else format(v, spec)
@@ -184,6 +219,10 @@ def run_eval(args) -> int:
               f"<5° {fmt(m['acc_lt_5deg'], '.3f')}, <10° {fmt(m['acc_lt_10deg'], '.3f')}; translation |x| "
               f"{fmt(ta['x']['mean'], '.2f')} |y| {fmt(ta['y']['mean'], '.2f')} |z| {fmt(ta['z']['mean'], '.2f')} mm",
               file=sys.stderr)
+    scan = json.loads((Path(args.out) / "details.json").read_text()).get("detection_by_threshold", [])
+    for row in scan:
+        print(f"  score >= {row['threshold']:.2f}: recall {fmt(row['recall'])}  precision {fmt(row['precision'])}  "
+              f"F1 {fmt(row['f1'])}  ({row['n_tp']} / {row['n_pred']} predictions)", file=sys.stderr)
     t = m["ms_per_image"]
     print(f"time per image: detect {fmt(t['detect'], '.1f')} ms, pose {fmt(t['pose'], '.1f')} ms, "
           f"total {fmt(t['total'], '.1f')} ms; wrote {Path(args.out) / 'metrics.json'}", file=sys.stderr)
