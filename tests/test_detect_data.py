@@ -109,7 +109,7 @@ def test_augmentation_is_deterministic(toy):
     assert np.array_equal(a[0], b[0]) and np.array_equal(a[1]["heat"], b[1]["heat"])
 
 
-def test_focus_puts_the_crop_around_a_hard_negative(toy):
+def test_focus_puts_the_crop_around_a_hard_negative(toy, tmp_path):
     """A mined point lands inside the crop, wherever the trocars are (hard-negative mining)."""
     from trocarpose.detect.data import load_detection_samples, training_example
 
@@ -118,19 +118,19 @@ def test_focus_puts_the_crop_around_a_hard_negative(toy):
         rng = np.random.default_rng(k)
         img, _ = training_example(s, rng, crop=32, input_scale=0.5, augment=False, focus=np.array(focus))
         # the same crop drawn again with the focus painted white: the mark must show in it
-        marked = _copy_with_white_dot(s, focus)
+        marked = _copy_with_white_dot(s, focus, tmp_path)
         img2, _ = training_example(marked, np.random.default_rng(k), crop=32, input_scale=0.5, augment=False,
                                    focus=np.array(focus))
         assert np.abs(img2.astype(int) - img.astype(int)).max() > 60
 
 
-def _copy_with_white_dot(sample, uv):
+def _copy_with_white_dot(sample, uv, folder):
     import cv2
     from dataclasses import replace
 
     img = cv2.imread(str(sample.image_path))
     cv2.circle(img, (int(round(uv[0])), int(round(uv[1]))), 4, (255, 255, 255), -1)
-    out = sample.image_path.parent / f"dot_{int(uv[0])}_{int(uv[1])}.png"
+    out = folder / f"dot_{int(uv[0])}_{int(uv[1])}{sample.image_path.suffix}"
     cv2.imwrite(str(out), img)
     return replace(sample, image_path=out)
 

@@ -79,6 +79,20 @@ def test_compute_metrics_empty_is_valid_json():
     json.dumps(m, allow_nan=False)
 
 
+def test_labels_and_threshold_counts_follow_the_matching():
+    from trocarpose.evaluate.matching import counts_at_thresholds, label_detections
+
+    gt = np.array([[10.0, 10.0], [50.0, 50.0], [90.0, 90.0]])
+    boxes = np.array([[0, 0, 20, 20], [40, 40, 20, 20], [80, 80, 20, 20]], float)
+    counted = np.array([True, True, False])
+    pred = np.array([[11.0, 10.0], [12.0, 9.0], [50.0, 51.0], [91.0, 90.0], [200.0, 200.0]])
+    scores = np.array([0.9, 0.8, 0.3, 0.7, 0.6])
+    # the duplicate on trocar 0 and the far peak are false positives, the one on trocar 2 is ignored
+    assert label_detections(pred, gt, boxes, counted).tolist() == [1, 0, 1, -1, 0]
+    c = counts_at_thresholds(pred, scores, gt, boxes, counted, [0.2, 0.65, 0.95])
+    assert c == {0.2: (2, 4), 0.65: (1, 2), 0.95: (0, 0)}
+
+
 def test_counts_by_visibility():
     c = counts_by_visibility(np.array([0.05, 0.2, 0.6, 1.0, 0.95]), np.array([False, True, False, True, True]))
     assert [b["n_gt"] for b in c] == [1, 1, 1, 2] and c[3]["recall"] == 1.0 and c[2]["recall"] == 0.0
@@ -121,9 +135,9 @@ def test_eval_cli_detector(toy_eval, tmp_path):
 
 def test_eval_threshold_scan_counts_like_separate_runs(toy_eval, tmp_path, capsys):
     """The scan at the detector's own threshold equals the main figures; the main metrics do not change."""
-    from trocarpose.cli import main
-
     import shutil
+
+    from trocarpose.cli import main
 
     data, shared = toy_eval
     models = tmp_path / "models"

@@ -98,7 +98,7 @@ def validate(net, samples: list[DetSample], cfg: dict, rundir: Path, desc: str =
     """Detection recall/precision on full validation images at several score thresholds."""
     from tqdm import tqdm
 
-    from ..evaluate.matching import match_detections
+    from ..evaluate.matching import counts_at_thresholds
     from .detector import Detector
 
     onnx = _onnx_for_validation(net, rundir / "val_tmp.onnx")
@@ -108,15 +108,13 @@ def validate(net, samples: list[DetSample], cfg: dict, rundir: Path, desc: str =
         img = read_image(s.image_path)
         h, w = img.shape[:2]
         dets = det.detect(img, threshold=min(THRESHOLDS))
-        gt_c = target_centers(s.boxes, w, h)
         counted = s.visib >= VAL_COUNT_VISIB
-        for t in THRESHOLDS:
-            d = [q for q in dets if q.score >= t]
-            pairs, ignored = match_detections(np.array([q.center_px for q in d]).reshape(-1, 2), gt_c,
-                                              s.boxes, counted)
-            counts[t][0] += len(pairs)
+        per_t = counts_at_thresholds([q.center_px for q in dets], [q.score for q in dets],
+                                     target_centers(s.boxes, w, h), s.boxes, counted, THRESHOLDS)
+        for t, (tp, npred) in per_t.items():
+            counts[t][0] += tp
             counts[t][1] += int(counted.sum())
-            counts[t][2] += len(d) - len(ignored)
+            counts[t][2] += npred
     onnx.unlink(missing_ok=True)
     res = {}
     for t, (tp, ng, npred) in counts.items():
@@ -140,7 +138,7 @@ def mine_hard_negatives(net, samples: list[DetSample], cfg: dict, rundir: Path, 
     """
     from tqdm import tqdm
 
-    from ..evaluate.matching import match_detections
+    from ..evaluate.matching import label_detections
     from .detector import Detector
 
     onnx = _onnx_for_validation(net, rundir / "mine_tmp.onnx")
@@ -155,12 +153,10 @@ def mine_hard_negatives(net, samples: list[DetSample], cfg: dict, rundir: Path, 
         if not dets:
             continue
         c = np.array([q.center_px for q in dets], float).reshape(-1, 2)
-        pairs, ignored = match_detections(c, target_centers(s.boxes, img.shape[1], img.shape[0]), s.boxes,
-                                          s.visib >= VAL_COUNT_VISIB)
-        used = {p for p, _ in pairs} | {p for p, _ in ignored}
-        fp = [c[k] for k in range(len(c)) if k not in used]
-        if fp:
-            out[i] = np.array(fp)
+        lab = label_detections(c, target_centers(s.boxes, img.shape[1], img.shape[0]), s.boxes,
+                               s.visib >= VAL_COUNT_VISIB)
+        if (lab == 0).any():
+            out[i] = c[lab == 0]
     onnx.unlink(missing_ok=True)
     return out
 
@@ -227,6 +223,13 @@ def train_detector(args) -> int:
                               "choose another --out)")
     if args.epochs < 1 or args.batch < 1:
         raise TrocarposeError(f"--epochs and --batch must be >= 1, got {args.epochs} and {args.batch}")
+    hn = {"images": int(getattr(args, "hard_negatives", 0) or 0), "every": int(getattr(args, "mine_every", 4)),
+          "fraction": float(getattr(args, "hard_fraction", 0.2)),
+          "threshold": float(getattr(args, "mine_threshold", 0.15))}
+    if hn["images"] < 0 or hn["every"] < 1 or not 0.0 <= hn["fraction"] < 1.0 or not 0.0 < hn["threshold"] < 1.0:
+        raise TrocarposeError(f"--hard-negatives {hn['images']}, --mine-every {hn['every']}, --hard-fraction "
+                              f"{hn['fraction']}, --mine-threshold {hn['threshold']}: need N >= 0, K >= 1, "
+                              "0 <= fraction < 1 and 0 < threshold < 1")
     device = args.device
     if device == "cuda" and not torch.cuda.is_available():
         raise TrocarposeError("--device cuda: no CUDA device available to PyTorch")
@@ -255,10 +258,7 @@ def train_detector(args) -> int:
             "n_train_instances": int(sum(len(s.boxes) for s in train)),
             "epochs": args.epochs, "batch": args.batch, "lr": args.lr, "crop": args.crop, "seed": args.seed,
             "device": device, "threads": args.threads, "command": " ".join(["trocarpose"] + sys.argv[1:]),
-            "hard_negatives": {"images": int(getattr(args, "hard_negatives", 0) or 0),
-                               "every": int(getattr(args, "mine_every", 4)),
-                               "fraction": float(getattr(args, "hard_fraction", 0.2)),
-                               "threshold": float(getattr(args, "mine_threshold", 0.15))},
+            "hard_negatives": hn,
         },
     }
     rundir.mkdir(parents=True, exist_ok=True)
@@ -296,11 +296,6 @@ def train_detector(args) -> int:
         print(f"{rundir}: already trained for {start} epochs (raise --epochs to continue)", file=sys.stderr)
         return 0
 
-    hn = config["train"]["hard_negatives"]
-    if hn["images"] < 0 or hn["every"] < 1 or not 0.0 <= hn["fraction"] < 1.0 or not 0.0 < hn["threshold"] < 1.0:
-        raise TrocarposeError(f"--hard-negatives {hn['images']}, --mine-every {hn['every']}, --hard-fraction "
-                              f"{hn['fraction']}, --mine-threshold {hn['threshold']}: need N >= 0, K >= 1, "
-                              "0 <= fraction < 1 and 0 < threshold < 1")
     hard_file = rundir / "hard_negatives.json"
     hard_meta = {"images": hn["images"], "threshold": hn["threshold"], "seed": args.seed}
     for epoch in range(start, args.epochs):

@@ -38,7 +38,7 @@ def mine(roots: list[str], split: str | None, detector, cfg: dict, progress: boo
     from tqdm import tqdm
 
     from ..datasets.bop import load_bop
-    from ..evaluate.matching import match_detections
+    from ..evaluate.matching import label_detections
     from ..pose.crop import crop_box_from_bbox, warp_crop
     from .train import VAL_COUNT_VISIB, target_centers
 
@@ -56,11 +56,7 @@ def mine(roots: list[str], split: str | None, detector, cfg: dict, progress: boo
         dets = detector.detect(img, threshold=cfg["candidate_threshold"])
         if not dets:
             continue
-        pairs, ignored = match_detections(np.array([d.center_px for d in dets]), target_centers(boxes, w, h),
-                                          boxes, counted)
-        lab = np.zeros(len(dets), int)
-        lab[[p for p, _ in pairs]] = 1
-        lab[[p for p, _ in ignored]] = -1
+        lab = label_detections(np.array([d.center_px for d in dets]), target_centers(boxes, w, h), boxes, counted)
         keep = [i for i in range(len(dets)) if lab[i] >= 0]
         for i in keep:
             box = crop_box_from_bbox(dets[i].bbox, n_store, cfg["context"] * STORE_FACTOR,

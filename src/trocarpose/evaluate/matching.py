@@ -60,3 +60,27 @@ def match_detections(
     if len(ui) and len(left):
         ignored = [(int(left[p]), int(ui[g])) for p, g in match_by_distance(pred_xy[left], gt_xy[ui], gate[ui])]
     return pairs, ignored
+
+
+def label_detections(pred_xy: np.ndarray, gt_xy: np.ndarray, gt_boxes: np.ndarray, counted: np.ndarray) -> np.ndarray:
+    """(P,) int label per prediction, from :func:`match_detections`: 1 true positive, 0 false
+    positive, -1 ignored (it matched a barely visible, uncounted trocar)."""
+    pairs, ignored = match_detections(pred_xy, gt_xy, gt_boxes, counted)
+    lab = np.zeros(len(np.asarray(pred_xy).reshape(-1, 2)), int)
+    lab[[p for p, _ in pairs]] = 1
+    lab[[p for p, _ in ignored]] = -1
+    return lab
+
+
+def counts_at_thresholds(pred_xy: np.ndarray, scores: np.ndarray, gt_xy: np.ndarray, gt_boxes: np.ndarray,
+                         counted: np.ndarray, thresholds) -> dict[float, tuple[int, int]]:
+    """{threshold: (true positives, counted predictions)} for one image, the predictions with
+    score >= threshold matched afresh at each threshold (a one-to-one assignment depends on which
+    predictions take part); ignored predictions are not counted (see :func:`match_detections`)."""
+    pred_xy = np.asarray(pred_xy, float).reshape(-1, 2)
+    scores = np.asarray(scores, float).reshape(-1)
+    out = {}
+    for t in thresholds:
+        pairs, ignored = match_detections(pred_xy[scores >= t], gt_xy, gt_boxes, counted)
+        out[t] = (len(pairs), int((scores >= t).sum()) - len(ignored))
+    return out

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..errors import TrocarposeError
 from ..types import Detection
-from .matching import match_detections
+from .matching import counts_at_thresholds, match_detections
 from .metrics import compute_metrics, counts_by_visibility, pose_errors
 
 MIN_VISIB = 0.1
@@ -96,11 +96,12 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
         else:
             dets = detector.detect(img)
         t1 = time.perf_counter()
-        for t in scan:
-            q = np.array([d.center_px for d in cand if d.score >= t]).reshape(-1, 2)
-            sp, si = match_detections(q, gt_c, boxes, counted)
-            scan_counts[t][0] += len(sp)
-            scan_counts[t][1] += len(q) - len(si)
+        if scan:
+            per_t = counts_at_thresholds([d.center_px for d in cand], [d.score for d in cand], gt_c, boxes,
+                                         counted, scan)
+            for t, (tp, npred) in per_t.items():
+                scan_counts[t][0] += tp
+                scan_counts[t][1] += npred
         poses = estimator.estimate(img, cam, dets, refine=refine) if (estimator is not None and dets) else []
         t2 = time.perf_counter()
         ms_det.append(0.0 if gt_boxes else 1000 * (t1 - t0))
