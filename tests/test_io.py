@@ -28,7 +28,7 @@ def test_image_folder_order_timestamps_and_corrupt_frame(tmp_path):
     assert [f.index for f in frames] == [0, 1, 2, 3]
     assert [f.name for f in frames] == ["000000.png", "000001.png", "000002.png", "000003.png"]
     np.testing.assert_allclose([f.timestamp_s for f in frames], np.arange(4) / 20)
-    assert frames[2].image is None and frames[2].error == "cannot read 000002.png"
+    assert frames[2].image is None and frames[2].error.startswith("cannot read 000002.png: ")
     np.testing.assert_array_equal(frames[3].image, imgs[3])  # the stream went on
     assert frames[0].image.dtype == np.uint8 and frames[0].image.shape == (24, 32, 3)
 

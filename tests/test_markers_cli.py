@@ -124,12 +124,17 @@ def test_corrupt_frame_gets_a_row_and_a_warning(sim, tmp_path, capsys):
     frames = tmp_path / "frames"
     shutil.copytree(sim / "frames", frames)
     (frames / "000005.png").write_bytes(b"\x89PNG broken")
+    import cv2
+
+    cv2.imwrite(str(frames / "000009.png"), np.zeros((120, 160, 3), np.uint8))  # not the camera's size
     assert main(["markers", "track", str(frames), "--camera", str(sim / "camera.json"), "--layout",
                  str(sim / "layout.json"), "--out", str(tmp_path / "e.csv"), "--no-progress", "--diagnostics"]) == 0
-    assert "frame 5: cannot read 000005.png" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "frame 5: cannot read 000005.png" in err and "frame 9: cannot process 000009.png: image is 160x120" in err
     with open(tmp_path / "e.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 24 and rows[5]["status"] == "predicted" and rows[5]["note"] == "cannot read 000005.png"
+    assert len(rows) == 24 and rows[5]["status"] == "predicted" and rows[5]["note"].startswith("cannot read 000005.png: ")
+    assert rows[9]["status"] == "predicted" and rows[10]["status"] == "measured"  # the stream went on
 
 
 def test_error_paths_are_one_line(sim, tmp_path, capsys):

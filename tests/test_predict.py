@@ -114,3 +114,19 @@ def test_detector_rejects_non_images(setup):
     with pytest.raises(TrocarposeError, match="expected an HxWx3"):
         det.detect(np.zeros((10,), np.uint8))
     assert isinstance(det.detect(np.zeros((120, 160), np.uint8)), list)  # grey is accepted
+
+
+def test_predict_out_under_a_file_and_a_truncated_image(setup, tmp_path, capsys):
+    root, models, cam, images = setup
+    (tmp_path / "x.png").write_bytes(b"a file")
+    rc = main(["predict", str(images[0]), "--camera", str(cam), "--out", str(tmp_path / "x.png" / "p.json"),
+               "--models", str(models), "--detect-only"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "x.png is a file" in err[0], err
+    cut = tmp_path / "cut.jpg"
+    data = cv2.imencode(".jpg", cv2.imread(str(images[0])))[1].tobytes()
+    cut.write_bytes(data[: len(data) // 2])
+    rc = main(["predict", str(images[0]), str(cut), "--camera", str(cam), "--out", str(tmp_path / "p.json"),
+               "--models", str(models), "--detect-only"])
+    pred = json.loads((tmp_path / "p.json").read_text())
+    assert rc == 1 and "truncated JPEG" in pred[1]["error"] and pred[1]["trocars"] == [] and "error" not in pred[0]

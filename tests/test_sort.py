@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from trocarpose.errors import TrocarposeError
 from trocarpose.track.sort import Sort, center_distance_matrix, iou_matrix
 
 
@@ -123,8 +124,10 @@ def test_abrupt_camera_reversal_keeps_ids():
 
 
 def test_invalid_params_and_detections():
-    with pytest.raises(ValueError):
+    with pytest.raises(TrocarposeError, match="metric"):
         Sort(metric="mahalanobis")
+    with pytest.raises(TrocarposeError, match="max_age"):
+        Sort(max_age=-1)
     sort = Sort()
     rep = sort.step(np.array([[np.nan, 0, 10, 10], [0, 0, 0, 10], [10, 10, 20, 20]]))
     assert [t.det_index for t in rep] == [2]

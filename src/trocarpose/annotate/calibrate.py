@@ -74,14 +74,11 @@ class CalibrationResult:
 
 def read_image(path: str | os.PathLike, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
     """Read an image; a missing or unreadable file raises a one-line TrocarposeError."""
-    path = Path(path)
-    if not path.exists():
-        raise TrocarposeError(f"{path}: image not found")
-    if path.is_dir():
-        raise TrocarposeError(f"{path}: is a folder, expected an image")
-    img = cv2.imread(str(path), flags)
+    from ..io.images import read_image_file
+
+    img, why = read_image_file(path, flags)
     if img is None:
-        raise TrocarposeError(f"{path}: not a readable image")
+        raise TrocarposeError(f"{path}: {why if why == 'image not found' else f'not a readable image ({why})'}")
     return img
 
 

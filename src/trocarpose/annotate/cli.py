@@ -113,7 +113,7 @@ def _calibrate(args) -> int:
         try:
             img = read_image(p)
         except TrocarposeError as exc:
-            skipped[name] = str(exc)
+            skipped[name] = str(exc).removeprefix(f"{p}: ")  # the report names the image already
             continue
         hw = (img.shape[1], img.shape[0])
         if size is None:
@@ -161,7 +161,7 @@ def _board_pose(args) -> int:
             img = read_image(p)
             camera.check_image(img, str(p))
         except TrocarposeError as exc:
-            poses.append(BoardPose(p.name, False, 0, reason=str(exc)))
+            poses.append(BoardPose(p.name, False, 0, reason=str(exc).removeprefix(f"{p}: ")))
             continue
         poses.append(estimate_board_pose(img, camera, board, p.name, min_markers=args.min_markers))
     entries = [bp.to_json() for bp in poses]

@@ -125,7 +125,8 @@ def load_camera(path: str | os.PathLike, width: int | None = None, height: int |
     except yaml.YAMLError as exc:
         raise TrocarposeError(f"{path}: invalid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(d, dict):
-        raise TrocarposeError(f"{path}: expected a mapping of calibration fields")
+        raise TrocarposeError(f"{path}: not a camera file (expected JSON, YAML or OpenCV FileStorage fields such as "
+                              f"K or camera_matrix, width and height; the file parses as a {type(d).__name__})")
     return _from_mapping(d, path, width, height)
 
 

@@ -60,8 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     except TrocarposeError as exc:
         print(f"trocarpose {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as exc:
-        print(f"trocarpose {args.command}: error: {exc.strerror or exc}: {exc.filename}", file=sys.stderr)
+    except OSError as exc:  # a missing or unwritable path (e.g. --out inside a file): name it, no traceback
+        where = f": {exc.filename}" if exc.filename else ""
+        print(f"trocarpose {args.command}: error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"trocarpose {args.command}: interrupted", file=sys.stderr)

@@ -419,7 +419,10 @@ def _find_split(root: Path, split: str | None) -> tuple[Path, Path, list[Path]]:
         split_dir = root / split
         if not split_dir.is_dir():
             found = [p.name for p in sorted(root.iterdir()) if p.is_dir() and _scene_dirs(p)]
-            raise TrocarposeError(f"{split_dir}: split not found (splits here: {', '.join(found) or 'none'})")
+            hint = ""
+            if not found and _scene_dirs(root):  # given DATASET/test instead of DATASET
+                hint = f"; {root} is itself a split: give its parent folder {root.parent} and --split {root.name}"
+            raise TrocarposeError(f"{split_dir}: split not found (splits here: {', '.join(found) or 'none'}){hint}")
         scenes = _scene_dirs(split_dir)
         if not scenes:
             raise TrocarposeError(f"{split_dir}: no BOP scenes (000000/scene_gt.json ...) in this split")

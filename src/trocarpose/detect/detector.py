@@ -78,6 +78,35 @@ def check_image(image: np.ndarray, name: str = "image") -> np.ndarray:
     return image
 
 
+def check_config(config, where: str) -> dict:
+    """A detector config (detector.json) with every key `trocarpose export` writes, of the right
+    type: a missing or garbled file must not silently fall back to other thresholds or scales."""
+    if not isinstance(config, dict):
+        raise TrocarposeError(f"{where}: expected a JSON object, got {type(config).__name__}")
+    missing = [k for k in DEFAULT_CONFIG if k not in config]
+    if missing:
+        raise TrocarposeError(f"{where}: missing {', '.join(missing)} (re-export the model with `trocarpose export`)")
+
+    def number(k, lo=0.0, integer=False):
+        v = config[k]
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > lo
+        if not ok or (integer and int(v) != v):
+            raise TrocarposeError(f"{where}: {k} must be a {'whole ' if integer else ''}number > {lo:g}, got {v!r}")
+
+    number("input_scale"); number("stride", integer=True); number("input_multiple", integer=True)
+    number("max_detections", integer=True); number("score_threshold", lo=-1e-12)
+    for k in ("mean", "std"):
+        v = config[k]
+        if not (isinstance(v, list) and len(v) == 3 and all(isinstance(q, (int, float)) and np.isfinite(q) for q in v)):
+            raise TrocarposeError(f"{where}: {k} must be a list of 3 numbers, got {v!r}")
+    if min(config["std"]) <= 0:
+        raise TrocarposeError(f"{where}: std must be positive, got {config['std']}")
+    for level in config.get("pyramid") or []:
+        if not (isinstance(level, dict) and isinstance(level.get("scale"), (int, float)) and level["scale"] > 0):
+            raise TrocarposeError(f"{where}: pyramid levels must be objects with a positive scale, got {level!r}")
+    return config
+
+
 class Detector:
     """Finds every trocar (0..N) in a full image.
 
@@ -96,7 +125,14 @@ class Detector:
         from ..models import open_session
 
         self.session = open_session(self.onnx_path, threads or min(os.cpu_count() or 1, 4))
-        self.input_name = self.session.get_inputs()[0].name
+        inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
+        # A pose or verifier network copied over detector.onnx would fail later with an ONNX Runtime
+        # message about input feeds; say what is wrong while loading.
+        if (len(inputs) != 1 or len(inputs[0].shape) != 4 or inputs[0].shape[1] != 3 or len(outputs) != 1
+                or len(outputs[0].shape) != 4 or outputs[0].shape[1] != 7):
+            raise TrocarposeError(f"{self.onnx_path}: not a detector network (expected one image input "
+                                  f"and a heat-map output; is it another model's file?)")
+        self.input_name = inputs[0].name
         # With a verifier the detector proposes candidates at the verifier's low threshold and the
         # verifier's probability becomes the score; ``score_threshold`` is then the verifier's.
         self.verifier = verifier
@@ -112,7 +148,8 @@ class Detector:
         onnx_path = model_path("detector.onnx", model_dir)
         from ..datasets.jsonio import load_json
 
-        config = load_json(onnx_path.with_suffix(".json"), "detector config (written by `trocarpose export`)")
+        cfg_path = onnx_path.with_suffix(".json")
+        config = check_config(load_json(cfg_path, "detector config (written by `trocarpose export`)"), str(cfg_path))
         verifier = None
         if verify and (onnx_path.parent / "verifier.onnx").exists():
             from .verify import Verifier

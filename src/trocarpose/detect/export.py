@@ -33,9 +33,7 @@ def run_kind(rundir: str | Path) -> str:
             return str(kind)
     for name in ("best.pt", "last.pt"):
         if (rundir / name).exists():
-            import torch
-
-            ck = torch.load(rundir / name, map_location="cpu", weights_only=True)
+            ck = read_checkpoint(rundir / name)
             if isinstance(ck, dict) and ck.get("kind"):
                 return str(ck["kind"])
     raise TrocarposeError(f"{rundir}: cannot tell what kind of model this run trained (no 'kind' in config.json)")
@@ -62,11 +60,23 @@ def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, *
     raise TrocarposeError(f"{rundir}: unknown model kind '{kind}' (expected detector, verifier or pose)")
 
 
+def read_checkpoint(path: str | Path, map_location="cpu"):
+    """``torch.load(path, weights_only=True)``; a truncated or foreign file is a one-line error
+    naming it, not torch's page-long unpickling traceback."""
+    import torch
+
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except IsADirectoryError:
+        raise TrocarposeError(f"{path}: is a folder, not a checkpoint (.pt) file") from None
+    except Exception as exc:
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise TrocarposeError(f"{path}: not a readable PyTorch checkpoint ({msg[:120]})") from None
+
+
 def load_checkpoint(rundir: str | Path, checkpoint: str | Path | None, kind: str) -> tuple[Path, dict]:
     """(path, state) of ``checkpoint``, default RUNDIR/best.pt else last.pt, checked to be a ``kind`` run
     (loaded on the CPU with ``weights_only=True``)."""
-    import torch
-
     rundir = Path(rundir)
     if checkpoint:
         ck_path = Path(checkpoint)
@@ -74,7 +84,7 @@ def load_checkpoint(rundir: str | Path, checkpoint: str | Path | None, kind: str
         ck_path = rundir / "best.pt" if (rundir / "best.pt").exists() else rundir / "last.pt"
     if not ck_path.exists():
         raise TrocarposeError(f"{ck_path}: checkpoint not found (has the run finished an epoch?)")
-    ck = torch.load(ck_path, map_location="cpu", weights_only=True)
+    ck = read_checkpoint(ck_path)
     if not isinstance(ck, dict) or ck.get("kind") != kind:
         found = ck.get("kind") if isinstance(ck, dict) else type(ck).__name__
         raise TrocarposeError(f"{ck_path}: not a {kind} checkpoint (kind={found!r})")

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from ..errors import TrocarposeError
+from ..io.images import read_image_file
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -94,9 +95,9 @@ def predict_images(paths: list[Path], camera, model_dir=None, detect_only: bool 
     t_total = 0.0
     for p in tqdm(paths, desc="predict", unit="img", file=sys.stderr, disable=not progress, dynamic_ncols=True):
         name = str(p)
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR) if p.is_file() else None
+        img, why = read_image_file(p)
         if img is None:
-            msg = f"{p}: {'cannot read image (corrupt or not an image)' if p.is_file() else 'image not found'}"
+            msg = f"{p}: {why if why == 'image not found' else f'cannot read image: {why}'}"
             entries.append({"image": name, "error": msg, "trocars": []})
             errors.append(msg)
             continue
@@ -130,6 +131,9 @@ def run_predict(args) -> int:
     out = Path(args.out)
     if out.exists() and out.is_dir():
         raise TrocarposeError(f"{out}: is a folder, expected a .json file path")
+    blocker = next((q for q in out.parents if q.exists()), None)
+    if blocker is not None and not blocker.is_dir():  # say so before minutes of work, not after
+        raise TrocarposeError(f"{out}: cannot write there, {blocker} is a file")
     entries, errors = predict_images(paths, camera, args.models, args.detect_only, not args.no_refine)
     if errors and len(errors) == len(paths):
         more = f" (and {len(errors) - 1} more images failed)" if len(errors) > 1 else ""

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TrocarposeError
+from .export import read_checkpoint
 from .data import DetSample, load_detection_samples, read_image, training_example
 from .detector import DEFAULT_CONFIG
 from .heatmap import target_centers
@@ -279,7 +280,7 @@ def train_detector(args) -> int:
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
     history, start, best_f1 = [], 0, -1.0
     if args.resume and last.exists():
-        ck = torch.load(last, map_location=device, weights_only=True)
+        ck = read_checkpoint(last, map_location=device)
         if ck.get("kind") != "detector":
             raise TrocarposeError(f"{last}: not a detector checkpoint (kind={ck.get('kind')})")
         net.load_state_dict(ck["model"])

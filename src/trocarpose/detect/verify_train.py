@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from ..errors import TrocarposeError
+from .export import read_checkpoint
 from .verify import DEFAULTS, aux_features
 
 STORE_FACTOR = 1.25  # stored crops: 1.25 x the network's crop (side and context)
@@ -236,7 +237,7 @@ def train_verifier(args) -> int:
     torch.set_num_threads(max(1, int(args.threads)))
     device = torch.device(args.device)
     detector = Detector.from_dir(args.detector, threads=int(args.threads), verify=False)
-    ck = torch.load(last, map_location="cpu", weights_only=True) if args.resume else None
+    ck = read_checkpoint(last) if args.resume else None
     if ck is not None and ck.get("kind") != "verifier":
         raise TrocarposeError(f"{last}: not a verifier checkpoint (kind={ck.get('kind')!r})")
     cfg = dict(ck["config"]) if ck is not None else {**DEFAULTS, "candidate_threshold": float(args.candidate_threshold),

@@ -54,8 +54,12 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
 
     from ..datasets.bop import load_bop
 
+    if max_images is not None and max_images < 1:
+        raise TrocarposeError(f"--max-images: must be >= 1 (or left out for all images), got {max_images}")
+    if not (np.isfinite(min_visib) and 0.0 <= min_visib <= 1.0):
+        raise TrocarposeError(f"--min-visib: must be a visible fraction in [0, 1], got {min_visib}")
     ds = load_bop(root, split)
-    samples = list(ds)[: max_images] if max_images else list(ds)
+    samples = list(ds)[: max_images] if max_images is not None else list(ds)
     if not samples:
         raise TrocarposeError(f"{root}: split '{split}' holds no images")
     detector = None

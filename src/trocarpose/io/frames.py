@@ -19,6 +19,7 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import TrocarposeError
+from .images import read_image_file
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg", ".wmv")
@@ -130,8 +131,8 @@ class ImageFolderSource(FrameSource):
             raise TrocarposeError(
                 f"{self.folder}: no images found (expected .png, .jpg, .jpeg, .bmp or .tif files)"
             )
-        self.fps = float(fps) if fps else DEFAULT_FPS
-        if self.fps <= 0:
+        self.fps = DEFAULT_FPS if fps is None else float(fps)
+        if not (np.isfinite(self.fps) and self.fps > 0):
             raise TrocarposeError(f"fps must be positive, got {fps}")
         self.timestamps = self._read_timestamps()
 
@@ -158,7 +159,7 @@ class ImageFolderSource(FrameSource):
                     missing = [p.name for p in self.files if p.name not in by_name]
                     if missing:
                         raise TrocarposeError(f"{path}: no timestamp for {missing[0]} ({len(missing)} files missing)")
-                    return np.array([by_name[p.name] for p in self.files])
+                    return self._checked(path, [by_name[p.name] for p in self.files])
                 values = [float(r[ti]) for r in body]
             else:
                 values = [float(r[0]) for r in rows]
@@ -166,21 +167,28 @@ class ImageFolderSource(FrameSource):
             raise TrocarposeError(f"{path}: timestamps must be numbers (column 'timestamp_s')") from None
         if len(values) != n:
             raise TrocarposeError(f"{path}: {len(values)} timestamps for {n} images")
-        return np.asarray(values, dtype=float)
+        return self._checked(path, values)
+
+    def _checked(self, path: Path, values) -> np.ndarray:
+        # The Kalman filter steps by the time between frames: a NaN or a step back would corrupt it.
+        t = np.asarray(values, dtype=float)
+        bad = np.flatnonzero(~np.isfinite(t))
+        if bad.size:
+            raise TrocarposeError(f"{path}: timestamp of {self.files[bad[0]].name} is not a number ({t[bad[0]]})")
+        back = np.flatnonzero(np.diff(t) < 0)
+        if back.size:
+            k = back[0] + 1
+            raise TrocarposeError(f"{path}: timestamps go backwards at {self.files[k].name} "
+                                  f"({t[k]:g} s after {t[k - 1]:g} s)")
+        return t
 
     def __iter__(self) -> Iterator[Frame]:
         import cv2
 
         for i, p in enumerate(self.files):
-            img = None
-            try:
-                data = np.fromfile(str(p), dtype=np.uint8)
-                if data.size:
-                    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
-            except (OSError, cv2.error):
-                img = None
+            img, why = read_image_file(p, cv2.IMREAD_UNCHANGED)
             if img is None:
-                yield Frame(i, float(self.timestamps[i]), None, p.name, f"cannot read {p.name}")
+                yield Frame(i, float(self.timestamps[i]), None, p.name, f"cannot read {p.name}: {why}")
                 continue
             try:
                 img = to_bgr8(img)
@@ -311,6 +319,8 @@ def open_source(spec: str, fps: float | None = None) -> FrameSource:
     Raises TrocarposeError naming the spec when it cannot be opened.
     """
     spec = str(spec)
+    if fps is not None and not (np.isfinite(fps) and fps > 0):
+        raise TrocarposeError(f"fps must be a positive number of frames per second, got {fps}")
     if not spec.strip():
         raise TrocarposeError("empty source: give an image folder, a video file, a camera index or BAG:TOPIC")
     path_str, topic = split_bag_spec(spec)

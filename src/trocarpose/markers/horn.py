@@ -148,6 +148,8 @@ def read_fiducials_counted(path: str | Path) -> tuple[dict[int, np.ndarray], int
 
 def robust_centroids(fids: dict[int, np.ndarray], threshold: float) -> tuple[dict[int, np.ndarray], int, int]:
     """Median centroid of each fiducial's MAD inliers: ({id: (3,)}, inlier rows, outlier rows)."""
+    if not (np.isfinite(threshold) and threshold > 0):
+        raise TrocarposeError(f"MAD threshold must be a positive number (scaled MADs, e.g. 2.5), got {threshold}")
     cents, n_in, n_out = {}, 0, 0
     for k, P in fids.items():
         m = mad_inliers(P, threshold)

@@ -185,6 +185,8 @@ def resample(ts: TimeSeries, grid: np.ndarray, max_gap_s: float = 0.1) -> np.nda
 
 def common_grid(t0: float, t1: float, dt: float = 0.01) -> np.ndarray:
     """Grid k·dt covering [t0, t1] (aligned to multiples of dt so that grids are reproducible)."""
+    if not (np.isfinite(dt) and dt > 0):
+        raise TrocarposeError(f"resampling step dt must be a positive number of seconds (e.g. 0.01), got {dt}")
     a, b = np.ceil(t0 / dt - 1e-9), np.floor(t1 / dt + 1e-9)
     return np.arange(a, b + 1) * dt
 

@@ -71,7 +71,11 @@ class MarkerTrocarTracker:
             note = frame.error or "no image"
             self.unreadable += 1
         else:
-            self.camera.check_image(frame.image, frame.name)
+            try:
+                self.camera.check_image(frame.image, frame.name)
+            except TrocarposeError as exc:  # one odd frame in a stream is a per-frame status, not the end
+                frame = Frame(frame.index, frame.timestamp_s, None, frame.name, f"cannot process {exc}")
+                return self.process(frame)
             dets = self.detector.detect(frame.image)
             for d in dets:
                 self.seen_ids[d.id] = self.seen_ids.get(d.id, 0) + 1

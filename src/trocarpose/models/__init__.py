@@ -19,6 +19,8 @@ def default_model_dir() -> Path:
 def model_path(name: str, model_dir: str | Path | None = None) -> Path:
     """Path of ``name`` (e.g. 'detector.onnx') in ``model_dir`` (default: shipped models); clear error if absent."""
     d = Path(model_dir) if model_dir is not None else default_model_dir()
+    if d.is_file():
+        raise TrocarposeError(f"{d}: is a file; --models takes the folder that holds {name}")
     p = d / name
     if not p.exists():
         raise TrocarposeError(

@@ -76,6 +76,16 @@ class PoseEstimator:
         from ..models import open_session
 
         self.session = open_session(onnx_path, threads)
+        inputs = self.session.get_inputs()
+        names = [o.name for o in self.session.get_outputs()]
+        # Another model's file copied over pose.onnx would fail later with an ONNX Runtime message
+        # about input feeds; say what is wrong while loading.
+        if ([i.name for i in inputs] != ["input"] or len(inputs[0].shape) != 4 or inputs[0].shape[1] != 5
+                or inputs[0].shape[2:] != [self.crop_size, self.crop_size]
+                or not {"mask_logits", "embedding", "delta"} <= set(names)):
+            raise TrocarposeError(f"{onnx_path}: not the pose network of {self.config.get('codebook_file', 'pose_codebook.npz')} "
+                                  f"and pose.json (expected input (N,5,{self.crop_size},{self.crop_size}) and outputs "
+                                  f"mask_logits, embedding, delta; is it another model's file?)")
 
     @classmethod
     def from_dir(cls, model_dir: str | os.PathLike | None = None, refine: bool = True,
@@ -88,14 +98,17 @@ class PoseEstimator:
         from ..datasets.jsonio import load_json
 
         config = load_json(cfg_path, "pose model config")
+        if not isinstance(config, dict):
+            raise TrocarposeError(f"{cfg_path}: expected a JSON object, got {type(config).__name__}")
         if config.get("kind") != "pose":
             raise TrocarposeError(f"{cfg_path}: not a pose model config (kind={config.get('kind')!r})")
         cb_path = model_path(config.get("codebook_file", "pose_codebook.npz"), model_dir)
         try:
-            with np.load(cb_path) as z:
+            with np.load(cb_path, allow_pickle=False) as z:
                 codebook = {k: z[k] for k in z.files}
-        except Exception as exc:
-            raise TrocarposeError(f"{cb_path}: cannot read codebook ({exc})") from None
+        except Exception as exc:  # a junk file: numpy's own advice (allow_pickle) would mislead
+            raise TrocarposeError(f"{cb_path}: not a readable codebook (.npz) file "
+                                  f"({type(exc).__name__}; re-export the pose model)") from None
         return cls(onnx_path, config, codebook, refine=refine, threads=threads, tta=tta)
 
     # ------------------------------------------------------------------------------------------

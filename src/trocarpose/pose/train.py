@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TrocarposeError
+from ..detect.export import read_checkpoint
 
 DEFAULTS = dict(crop_size=64, context=2.0, min_side=24.0, emb_dim=64, widths=[16, 32, 64, 96],
                 codebook="s2", codebook_spacing=2.25, codebook_cap="auto", temperature=0.07, pos_radius=1.5)
@@ -230,7 +231,7 @@ def train_pose(args) -> int:
         val_cache, train_cache = train_cache.subset(np.sort(perm[:n_val])), train_cache.subset(np.sort(perm[n_val:]))
 
     if resume:
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        ckpt = read_checkpoint(ckpt_path)
         if ckpt.get("kind") != "pose":
             raise TrocarposeError(f"{ckpt_path}: not a pose checkpoint (kind={ckpt.get('kind')!r})")
         cfg = ckpt["config"]

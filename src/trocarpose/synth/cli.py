@@ -72,6 +72,12 @@ def resolve_camera(camera_path: Path | None, width: int | None, height: int | No
 def run(args) -> int:
     from .generator import SynthConfig, generate
 
+    import math
+
+    from ..errors import TrocarposeError
+
+    if not (math.isfinite(args.cad_scale) and args.cad_scale > 0):
+        raise TrocarposeError(f"--cad-scale: must be a positive number (1000 for a model in metres), got {args.cad_scale}")
     cam = resolve_camera(args.camera, args.width, args.height)
     cfg = SynthConfig(out=args.out, count=args.count, seed=args.seed, camera=cam, split=args.split,
                       max_trocars=args.max_trocars, tool_fraction=args.tool_fraction,

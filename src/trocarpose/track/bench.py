@@ -195,11 +195,14 @@ def _load_once(models, options):
 
 def cmd_bench(args) -> int:
     from .cli import require_models, tracker_options
-    from .scene import SceneConfig
+    from .scene import SceneConfig, check_frame_size
     from .tracker import Tracker
 
     if args.frames < 1 or args.pool < 2:
         raise TrocarposeError("--frames must be >= 1 and --pool >= 2")
+    check_frame_size(args.width, args.height)
+    if not 1 <= args.quality <= 100:
+        raise TrocarposeError(f"--quality: JPEG quality must be 1..100, got {args.quality}")
     require_models(args.models)
     quiet = False
     log = sys.stderr

@@ -54,7 +54,11 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
 
 
 def tracker_options(args) -> dict:
-    return dict(
+    """The TrackerOptions keywords of the shared CLI options, checked now so a bad value fails
+    before any model, frame or scene is loaded."""
+    from .tracker import TrackerOptions
+
+    opts = dict(
         knn=None if args.no_knn else args.knn,
         full_search_interval=args.full_search_interval,
         detect_interval=args.detect_interval,
@@ -69,6 +73,8 @@ def tracker_options(args) -> dict:
         tta=None if args.tta == "model" else args.tta,
         prior_sigma_deg=args.prior_sigma,
     )
+    TrackerOptions(**opts)
+    return opts
 
 
 def register(subparsers) -> None:

@@ -102,11 +102,13 @@ def _gt_json(g: dict) -> dict:
 def cmd_demo(args) -> int:
     from .cli import require_models, track_video, tracker_options
     from .evaluation import evaluate_tracks, format_table, load_jsonl, plot_report
-    from .scene import SceneConfig
+    from .scene import SceneConfig, check_frame_size
 
     require_models(args.models)  # before minutes of rendering
     if args.frames < 10:
         raise TrocarposeError(f"--frames: need at least 10, got {args.frames}")
+    check_frame_size(args.width, args.height)
+    options = tracker_options(args)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise TrocarposeError(f"{out}: exists and is not a folder")
@@ -119,7 +121,7 @@ def cmd_demo(args) -> int:
     t1 = time.perf_counter()
     if not args.quiet:
         print(f"trocarpose demo: rendered in {t1 - t0:.1f} s; tracking ...", file=sys.stderr)
-    stats = track_video(spec, camera, str(out / "poses.jsonl"), models=args.models, options=tracker_options(args),
+    stats = track_video(spec, camera, str(out / "poses.jsonl"), models=args.models, options=options,
                         overlay=str(out / "overlay.mp4"), quiet=args.quiet)
     t2 = time.perf_counter()
     report = evaluate_tracks(load_jsonl(out / "poses.jsonl"), load_jsonl(out / "ground_truth.jsonl"))

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from ..camera import Camera
+from ..errors import TrocarposeError
 from ..geometry import R_from_axis, normalize
 
 MM_PER_TEX_PX = 0.1
@@ -50,6 +51,15 @@ class SceneConfig:
             raise ValueError(f"motion must be 'orbit' or 'static', got {self.motion!r}")
         if not 0 <= self.trocars <= 3:
             raise ValueError(f"trocars must be 0..3, got {self.trocars}")
+
+
+def check_frame_size(width: int, height: int) -> None:
+    """The --width/--height of a rendered sequence: at least 64 px, and even, because the video
+    encoder rounds odd sizes down and every frame would then differ from the camera's size."""
+    if width < 64 or height < 64:
+        raise TrocarposeError(f"--width/--height: need at least 64 x 64 px, got {width} x {height}")
+    if width % 2 or height % 2:
+        raise TrocarposeError(f"--width/--height: must be even (the video encoder needs it), got {width} x {height}")
 
 
 def _rot(axis: str, deg: float) -> np.ndarray:

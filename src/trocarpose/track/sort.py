@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from ..errors import TrocarposeError
 from .kalman_box import KalmanBox, KalmanBoxParams
 
 _INVALID = 1e6
@@ -63,9 +64,9 @@ class SortParams:
 
     def __post_init__(self):
         if self.metric not in ("center", "iou"):
-            raise ValueError(f"metric must be 'center' or 'iou', got {self.metric!r}")
+            raise TrocarposeError(f"metric: must be 'center' or 'iou', got {self.metric!r}")
         if self.max_age < 0 or self.min_hits < 1:
-            raise ValueError("max_age must be >= 0 and min_hits >= 1")
+            raise TrocarposeError(f"max_age must be >= 0 and min_hits >= 1, got {self.max_age} and {self.min_hits}")
 
 
 @dataclass

@@ -157,8 +157,18 @@ class TrackerOptions:
             raise TrocarposeError(f"full_frame: must be 'scan' or 'interval', got {self.full_frame!r}")
         if self.detect_interval < 1:
             raise TrocarposeError(f"detect_interval: must be >= 1, got {self.detect_interval}")
+        if self.max_age < 0:
+            raise TrocarposeError(f"max_age: must be >= 0 frames, got {self.max_age}")
+        if self.min_hits < 1:
+            raise TrocarposeError(f"min_hits: must be >= 1 frame, got {self.min_hits}")
         if self.knn is not None and self.knn < 1:
-            self.knn = None
+            raise TrocarposeError(f"knn: must be >= 1 codebook neighbours, got {self.knn} (to search the whole codebook, turn the kNN search off)")
+        if self.expected_trocars is not None and self.expected_trocars < 1:
+            raise TrocarposeError(f"expected_trocars: must be >= 1, got {self.expected_trocars}")
+        if self.threads is not None and self.threads < 1:
+            raise TrocarposeError(f"threads: must be >= 1, got {self.threads}")
+        if self.prior_sigma_deg is not None and not (np.isfinite(self.prior_sigma_deg) and self.prior_sigma_deg >= 0):
+            raise TrocarposeError(f"prior_sigma_deg: must be a finite angle >= 0 (0: no prior), got {self.prior_sigma_deg}")
         if self.full_search_interval < 1:
             raise TrocarposeError(f"full_search_interval: must be >= 1, got {self.full_search_interval}")
         if self.refine_interval < 1:

@@ -1,0 +1,59 @@
+"""Reading one image file with a reason when it cannot be used.
+
+``cv2.imread`` returns a half-grey picture for a JPEG cut short (it only prints libjpeg's
+"Premature end of JPEG file"), so a truncated upload or a half-copied frame would silently give
+fewer trocars.  The end markers are checked first: JPEG must end with EOI (FF D9, ITU-T T.81
+B.2.1), PNG with its IEND chunk (PNG spec 5.6).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+_JPEG_SOI = b"\xff\xd8"
+_PNG_SIG = b"\x89PNG\r\n\x1a\n"
+
+
+def encoding_problem(data: bytes) -> str | None:
+    """Why the encoded bytes of an image file are unusable, or None if nothing is wrong with them.
+
+    Checks emptiness and a missing JPEG/PNG end marker (trailing zero padding is allowed);
+    other formats are left to the decoder."""
+    if not data:
+        return "empty file"
+    tail = data[-64:].rstrip(b"\x00")
+    if data[:2] == _JPEG_SOI and not tail.endswith(b"\xff\xd9"):
+        return "truncated JPEG (no end-of-image marker)"
+    if data[:8] == _PNG_SIG and b"IEND" not in tail[-12:]:
+        return "truncated PNG (no IEND chunk)"
+    return None
+
+
+def read_image_file(path: str | Path, flags: int | None = None) -> tuple[np.ndarray | None, str | None]:
+    """(image, None) or (None, reason) for an image file; flags: cv2.IMREAD_* (default COLOR, i.e. BGR).
+
+    reason is one line: "image not found", "is a folder", "empty file", "truncated JPEG ...",
+    "corrupt or not an image"."""
+    import cv2
+
+    path = Path(path)
+    if not path.exists():
+        return None, "image not found"
+    if path.is_dir():
+        return None, "is a folder, expected an image"
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        return None, f"cannot read ({exc.strerror or exc})"
+    problem = encoding_problem(data)
+    if problem:
+        return None, problem
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR if flags is None else flags)
+    except cv2.error:
+        img = None
+    if img is None:
+        return None, "corrupt or not an image"
+    return img, None
