@@ -232,6 +232,19 @@ def test_export_parity_and_detector_inference(tiny_run):
     d2 = det2.detect(img)
     assert d2 and all(d2[i].score >= d2[i + 1].score for i in range(len(d2) - 1))
 
+    # the test-time flip: the heat map of a mirrored image is the mirror of the image's (160 px at
+    # scale 0.5 is a multiple of the input padding, so the cells line up exactly)
+    export_detector(run, root / "models3" / "detector.onnx", flip=True)
+    det3 = Detector.from_dir(root / "models3")
+    assert det3.flip and json.loads((root / "models3" / "detector.json").read_text())["flip_tta"] is True
+    assert not Detector.from_dir(root / "models3", flip=False).flip and not det.flip
+    h, _, _ = det3.raw(img)
+    hm, _, _ = det3.raw(np.ascontiguousarray(img[:, ::-1]))
+    np.testing.assert_allclose(hm[0], h[0][:, ::-1], atol=1e-6)
+    h0, _, _ = det.raw(img)
+    h0m, _, _ = det.raw(np.ascontiguousarray(img[:, ::-1]))
+    np.testing.assert_allclose(h[0], 0.5 * (h0[0] + h0m[0][:, ::-1]), atol=2e-3)  # the padding side differs
+
 
 def test_export_cli_errors(tmp_path, capsys):
     from trocarpose.cli import main

@@ -194,3 +194,6 @@ def test_eval_cli_pose_options(toy_eval, tmp_path, capsys):
     assert json.loads((out / "metrics.json").read_text())["rot_err_deg"]["mean"] is not None
     assert main(["eval", str(data), "--out", str(out), "--models", str(models), "--refine", "--no-refine"]) == 2
     assert "exclude each other" in capsys.readouterr().err
+    assert main(["eval", str(data), "--out", str(out), "--models", str(models), "--detect-only",
+                 "--detector-tta", "flip"]) == 0
+    assert json.loads((out / "details.json").read_text())["detector_flip_tta"] is True

@@ -80,6 +80,8 @@ def _export(args) -> int:
             raise TrocarposeError(f"--pyramid {args.pyramid}: expected SCALE:MIN_SIZE_PX, e.g. 0.25:36") from None
         if any(len(p) != 2 or not 0 < p[0] <= 2 for p in opts["pyramid"]):
             raise TrocarposeError(f"--pyramid {args.pyramid}: expected SCALE:MIN_SIZE_PX with 0 < SCALE <= 2")
+    if args.flip_tta:
+        opts["flip"] = True
     export(args.rundir, args.out, args.checkpoint, **opts)
     return 0
 
@@ -147,6 +149,9 @@ def register(subparsers) -> None:
     pe.add_argument("--pyramid", action="append", default=None, metavar="SCALE:MIN_PX",
                     help="detector: also search the image at SCALE for trocars at least MIN_PX wide "
                     "(repeatable; e.g. 0.25:36 for close-ups)")
+    pe.add_argument("--flip-tta", action="store_true",
+                    help="detector: average the centre heat map with the mirrored image's at inference "
+                    "(higher precision at the same recall, twice the detector's time)")
     pe.set_defaults(func=_export)
 
     pr = subparsers.add_parser("predict", help="5-DoF trocar poses for images",

@@ -101,6 +101,8 @@ def check_config(config, where: str) -> dict:
             raise TrocarposeError(f"{where}: {k} must be a list of 3 numbers, got {v!r}")
     if min(config["std"]) <= 0:
         raise TrocarposeError(f"{where}: std must be positive, got {config['std']}")
+    if not isinstance(config.get("flip_tta", False), bool):
+        raise TrocarposeError(f"{where}: flip_tta must be true or false, got {config['flip_tta']!r}")
     for level in config.get("pyramid") or []:
         if not (isinstance(level, dict) and isinstance(level.get("scale"), (int, float)) and level["scale"] > 0):
             raise TrocarposeError(f"{where}: pyramid levels must be objects with a positive scale, got {level!r}")
@@ -117,9 +119,13 @@ class Detector:
     """
 
     def __init__(self, onnx_path: str | Path, config: dict | None = None, threads: int | None = None,
-                 verifier=None):
+                 verifier=None, flip: bool | None = None):
         self.onnx_path = Path(onnx_path)
         self.config = {**DEFAULT_CONFIG, **(config or {})}
+        # Test-time flip (CenterNet, Zhou et al. 2019, sec. 5): the centre heat map is averaged with
+        # that of the mirrored image.  A look-alike rarely scores high in both views, a trocar does,
+        # so the same recall comes at a higher precision.  None: the config's "flip_tta".
+        self.flip = bool(self.config.get("flip_tta", False)) if flip is None else bool(flip)
         if self.config.get("kind", "detector") != "detector":
             raise TrocarposeError(f"{self.onnx_path}: not a detector model (kind={self.config.get('kind')})")
         from ..models import open_session
@@ -140,9 +146,10 @@ class Detector:
 
     @classmethod
     def from_dir(cls, model_dir: str | Path | None = None, threads: int | None = None,
-                 verify: bool = True) -> "Detector":
+                 verify: bool = True, flip: bool | None = None) -> "Detector":
         """Load ``detector.onnx`` + ``detector.json`` from ``model_dir`` (default: the shipped models),
-        and the second-stage ``verifier.onnx`` beside them when present (``verify=False``: skip it)."""
+        and the second-stage ``verifier.onnx`` beside them when present (``verify=False``: skip it).
+        ``flip``: force the test-time flip on or off (default: the config's ``flip_tta``)."""
         from ..models import model_path
 
         onnx_path = model_path("detector.onnx", model_dir)
@@ -155,14 +162,20 @@ class Detector:
             from .verify import Verifier
 
             verifier = Verifier.from_file(onnx_path.parent / "verifier.onnx", threads)
-        return cls(onnx_path, config, threads, verifier)
+        return cls(onnx_path, config, threads, verifier, flip)
 
     def raw(self, image_bgr: np.ndarray, scale: float | None = None) -> tuple[np.ndarray, float, float]:
         """Network output (7,h,w) for an image at ``scale`` (default input_scale) and the (sx, sy) used."""
         c = self.config
         x, sx, sy = preprocess(image_bgr, c["input_scale"] if scale is None else scale, c["input_multiple"],
                                c["mean"], c["std"])
-        out = self.session.run(None, {self.input_name: x})[0][0]
+        if not self.flip:
+            return self.session.run(None, {self.input_name: x})[0][0], sx, sy
+        # Mirror the padded input, so that cell i of one view is cell W-1-i of the other exactly;
+        # boxes and offsets come from the unmirrored view (only the heat map is symmetric).
+        both = self.session.run(None, {self.input_name: np.concatenate([x, x[..., ::-1]])})[0]
+        out = both[0].copy()
+        out[0] = 0.5 * (both[0, 0] + both[1, 0, :, ::-1])
         return out, sx, sy
 
     @property

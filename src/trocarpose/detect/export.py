@@ -92,13 +92,15 @@ def load_checkpoint(rundir: str | Path, checkpoint: str | Path | None, kind: str
 
 
 def export_detector(rundir: str | Path, out: str | Path, checkpoint: str | None = None,
-                    threshold: float | None = None, pyramid: list[tuple[float, float]] | None = None) -> Path:
+                    threshold: float | None = None, pyramid: list[tuple[float, float]] | None = None,
+                    flip: bool = False) -> Path:
     """Write the detector's ONNX graph (sigmoids included) and its JSON config beside it.
 
     threshold: score threshold (default: the best-F1 one of the checkpoint's validation);
     pyramid: extra (scale, min_size_px) levels searched besides input_scale, for trocars too
     large for the network's receptive field at input_scale (e.g. (0.25, 36): close-up trocars
-    >= 36 px wide are also looked for at a quarter of the resolution).
+    >= 36 px wide are also looked for at a quarter of the resolution); flip: average the centre
+    heat map with the mirrored image's at inference (config ``flip_tta``; twice the detector's cost).
     """
     import torch
 
@@ -147,6 +149,7 @@ def export_detector(rundir: str | Path, out: str | Path, checkpoint: str | None 
         "validation": {k: last.get(k) for k in ("val_recall", "val_precision", "val_f1", "val_threshold")},
         "training": config.get("train", {}),
     })
+    det_cfg["flip_tta"] = bool(flip)
     if pyramid:
         det_cfg["pyramid"] = [{"scale": float(det_cfg["input_scale"]), "min_size_px": 0.0}] + [
             {"scale": float(sc), "min_size_px": float(mn)} for sc, mn in pyramid]

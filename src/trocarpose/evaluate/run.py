@@ -43,13 +43,14 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                      refine: bool | None = None, gt_boxes: bool = False, detect_only: bool = False,
                      min_visib: float = MIN_VISIB, max_images: int | None = None,
                      progress: bool = True, verify: bool = True, tta: str | None = None,
-                     threshold_scan: list[float] | None = None) -> dict:
+                     threshold_scan: list[float] | None = None, detector_flip: bool | None = None) -> dict:
     """Run the pipeline over a BOP split; returns metrics.json's content (and writes DIR if ``out``).
 
     ``refine``: None runs the geometric refinement as the pose model's config says, True forces it
     on, False off.  ``threshold_scan``: detector score thresholds at which detection recall and
     precision are also counted (details.json ``detection_by_threshold``); the pipeline itself runs
-    at the detector's own threshold, so the main metrics do not change."""
+    at the detector's own threshold, so the main metrics do not change.  ``detector_flip``: force
+    the detector's test-time flip on or off (None: its config's ``flip_tta``)."""
     from tqdm import tqdm
 
     from ..datasets.bop import load_bop
@@ -66,7 +67,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     if not gt_boxes:
         from ..detect import Detector
 
-        detector = Detector.from_dir(model_dir, verify=verify)
+        detector = Detector.from_dir(model_dir, verify=verify, flip=detector_flip)
     scan = sorted(float(t) for t in threshold_scan) if threshold_scan else []
     if scan and (gt_boxes or any(not 0.0 < t < 1.0 for t in scan)):
         raise TrocarposeError("--threshold-scan: needs the detector (not --gt-boxes) and thresholds in (0, 1), "
@@ -167,6 +168,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             "matching": "Hungarian on centre distance; gate max(0.5 * long side of bbox_obj, 4 px)",
             "counts_by_visibility": counts_by_visibility(np.array(vis_all), np.array(det_all)),
             "detector_score_threshold": getattr(detector, "score_threshold", None),
+            "detector_flip_tta": getattr(detector, "flip", None),
             "verifier": (None if getattr(detector, "verifier", None) is None else
                          {"onnx": str(detector.verifier.onnx_path), "threshold": detector.verifier.threshold,
                           "candidate_threshold": detector.verifier.candidate_threshold}),
@@ -211,7 +213,8 @@ def run_eval(args) -> int:
                          refine=True if args.refine else (False if args.no_refine else None),
                          gt_boxes=args.gt_boxes, detect_only=args.detect_only, min_visib=args.min_visib,
                          max_images=args.max_images, verify=not args.no_verify, tta=args.tta,
-                         threshold_scan=_parse_thresholds(args.threshold_scan))
+                         threshold_scan=_parse_thresholds(args.threshold_scan),
+                         detector_flip={"model": None, "none": False, "flip": True}[args.detector_tta])
 
     def fmt(v, spec=".4f"):
         return "n/a" if v is None else format(v, spec)
