@@ -130,3 +130,12 @@ def test_predict_out_under_a_file_and_a_truncated_image(setup, tmp_path, capsys)
                "--models", str(models), "--detect-only"])
     pred = json.loads((tmp_path / "p.json").read_text())
     assert rc == 1 and "truncated JPEG" in pred[1]["error"] and pred[1]["trocars"] == [] and "error" not in pred[0]
+
+
+def test_predict_to_stdout(setup, capsys):
+    root, models, cam, images = setup
+    rc = main(["predict", str(images[0]), "--camera", str(cam), "--out", "-", "--models", str(models), "--detect-only"])
+    captured = capsys.readouterr()
+    pred = json.loads(captured.out)  # stdout holds the JSON alone; progress and the summary go to stderr
+    assert rc == 0 and [p["image"] for p in pred] == [str(images[0])] and "wrote stdout" in captured.err
+    assert not Path("-").exists()

@@ -160,7 +160,7 @@ def register(subparsers) -> None:
     pr.add_argument("images", nargs="+", metavar="IMAGES", help="image files or folders of images")
     pr.add_argument("--camera", required=True, metavar="CAM", help="camera calibration file (its image size must "
                     "match the images)")
-    pr.add_argument("--out", required=True, metavar="PRED.json")
+    pr.add_argument("--out", required=True, metavar="PRED.json", help="output JSON file ('-' = stdout)")
     pr.add_argument("--models", default=None, metavar="MODELDIR", help="folder with detector.onnx/pose.onnx "
                     "(default: the shipped models)")
     pr.add_argument("--no-refine", action="store_true", help="skip the geometric refinement of the pose")

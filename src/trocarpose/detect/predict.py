@@ -128,23 +128,28 @@ def run_predict(args) -> int:
 
     camera = load_camera(args.camera)
     paths = expand_images(args.images)
+    to_stdout = args.out == "-"  # for piping into a robot controller or jq
     out = Path(args.out)
-    if out.exists() and out.is_dir():
+    if not to_stdout and out.exists() and out.is_dir():
         raise TrocarposeError(f"{out}: is a folder, expected a .json file path")
-    blocker = next((q for q in out.parents if q.exists()), None)
+    blocker = None if to_stdout else next((q for q in out.parents if q.exists()), None)
     if blocker is not None and not blocker.is_dir():  # say so before minutes of work, not after
         raise TrocarposeError(f"{out}: cannot write there, {blocker} is a file")
     entries, errors = predict_images(paths, camera, args.models, args.detect_only, not args.no_refine)
     if errors and len(errors) == len(paths):
         more = f" (and {len(errors) - 1} more images failed)" if len(errors) > 1 else ""
         raise TrocarposeError(errors[0] + more)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(entries, indent=1) + "\n")
-    tmp.replace(out)
+    if to_stdout:
+        sys.stdout.write(json.dumps(entries, indent=1) + "\n")
+        sys.stdout.flush()
+    else:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_name(out.name + ".tmp")
+        tmp.write_text(json.dumps(entries, indent=1) + "\n")
+        tmp.replace(out)
     for e in errors:
         print(f"trocarpose predict: error: {e}", file=sys.stderr)
     n = sum(len(e["trocars"]) for e in entries)
-    print(f"wrote {out}: {len(entries)} images, {n} trocars" + (f", {len(errors)} images failed" if errors else ""),
+    print(f"wrote {'stdout' if to_stdout else out}: {len(entries)} images, {n} trocars" + (f", {len(errors)} images failed" if errors else ""),
           file=sys.stderr)
     return 1 if errors else 0
