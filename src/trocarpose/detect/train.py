@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TrocarposeError
-from .export import read_checkpoint
 from .data import DetSample, load_detection_samples, read_image, training_example
 from .detector import DEFAULT_CONFIG
+from .export import read_checkpoint
 from .heatmap import target_centers
 
 VAL_COUNT_VISIB = 0.1  # ground truth counted by recall (BOP practice); see trocarpose.evaluate

@@ -26,6 +26,15 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpe
 DEFAULT_FPS = 30.0
 
 
+def checked_fps(fps: float | None) -> float | None:
+    """A user's frame rate (None: not given); 0, negative or NaN is an error, not a silent default."""
+    if fps is None:
+        return None
+    if not (np.isfinite(fps) and fps > 0):
+        raise TrocarposeError(f"fps must be a positive number of frames per second, got {fps}")
+    return float(fps)
+
+
 @dataclass
 class Frame:
     """One image of a stream.
@@ -131,9 +140,7 @@ class ImageFolderSource(FrameSource):
             raise TrocarposeError(
                 f"{self.folder}: no images found (expected .png, .jpg, .jpeg, .bmp or .tif files)"
             )
-        self.fps = DEFAULT_FPS if fps is None else float(fps)
-        if not (np.isfinite(self.fps) and self.fps > 0):
-            raise TrocarposeError(f"fps must be positive, got {fps}")
+        self.fps = checked_fps(fps) or DEFAULT_FPS
         self.timestamps = self._read_timestamps()
 
     @property
@@ -209,6 +216,7 @@ class VideoSource(FrameSource):
     def __init__(self, path: str | Path, fps: float | None = None):
         import cv2
 
+        user_fps = checked_fps(fps)  # before opening: a bad option is the first thing to hear about
         self.path = Path(path)
         self.spec = str(path)
         if not self.path.is_file():
@@ -222,7 +230,7 @@ class VideoSource(FrameSource):
             raise TrocarposeError(f"{self.path}: video has no readable frames")
         self._first = (first, self.cap.get(cv2.CAP_PROP_POS_MSEC))
         container_fps = self.cap.get(cv2.CAP_PROP_FPS)
-        self.fps = float(fps or (container_fps if container_fps and container_fps > 0 else DEFAULT_FPS))
+        self.fps = user_fps or (container_fps if container_fps and container_fps > 0 else DEFAULT_FPS)
         n = int(self.cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
         self._length = n if n > 0 else None
 
@@ -319,8 +327,6 @@ def open_source(spec: str, fps: float | None = None) -> FrameSource:
     Raises TrocarposeError naming the spec when it cannot be opened.
     """
     spec = str(spec)
-    if fps is not None and not (np.isfinite(fps) and fps > 0):
-        raise TrocarposeError(f"fps must be a positive number of frames per second, got {fps}")
     if not spec.strip():
         raise TrocarposeError("empty source: give an image folder, a video file, a camera index or BAG:TOPIC")
     path_str, topic = split_bag_spec(spec)

@@ -169,9 +169,8 @@ def cmd_evaluate(args) -> int:
     else:
         if not args.transform:
             raise TrocarposeError("--em needs --transform T.json (camera -> tracker, from `markers register`)")
-        for name, v in (("--dt", args.dt), ("--max-offset", args.max_offset)):
-            if v is not None and not (math.isfinite(v) and v > 0):
-                raise TrocarposeError(f"{name} must be a positive number of seconds, got {v}")
+        if args.max_offset is not None and not (math.isfinite(args.max_offset) and args.max_offset > 0):
+            raise TrocarposeError(f"--max-offset must be a positive number of seconds, got {args.max_offset}")
         em = read_timeseries(args.em)
         T = load_transform(args.transform)
         report, series = evaluate_em(est, em, T, offset_s=args.offset, dt=args.dt,
@@ -204,9 +203,6 @@ def cmd_register(args) -> int:
 
     from .horn import load_transform, read_fiducials_counted, register_fiducials, robust_centroids
 
-    for name, v in (("--source-mad", args.source_mad), ("--target-mad", args.target_mad)):
-        if not (math.isfinite(v) and v > 0):
-            raise TrocarposeError(f"{name} must be a positive number of scaled MADs (e.g. 2.5), got {v}")
     src, nan_s = read_fiducials_counted(args.source)
     tgt, nan_t = read_fiducials_counted(args.target)
     reg = register_fiducials(src, tgt, with_scale=args.scale, source_threshold=args.source_mad,

@@ -157,10 +157,7 @@ class TrackerOptions:
             raise TrocarposeError(f"full_frame: must be 'scan' or 'interval', got {self.full_frame!r}")
         if self.detect_interval < 1:
             raise TrocarposeError(f"detect_interval: must be >= 1, got {self.detect_interval}")
-        if self.max_age < 0:
-            raise TrocarposeError(f"max_age: must be >= 0 frames, got {self.max_age}")
-        if self.min_hits < 1:
-            raise TrocarposeError(f"min_hits: must be >= 1 frame, got {self.min_hits}")
+        SortParams(max_age=self.max_age, min_hits=self.min_hits, metric=self.metric)  # SORT checks its own
         if self.knn is not None and self.knn < 1:
             raise TrocarposeError(f"knn: must be >= 1 codebook neighbours, got {self.knn} (to search the whole codebook, turn the kNN search off)")
         if self.expected_trocars is not None and self.expected_trocars < 1:
