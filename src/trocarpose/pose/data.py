@@ -101,7 +101,8 @@ def build_cache(root: str | os.PathLike, split: str | None, cache_dir: str | os.
     if not acc["img"]:
         raise TrocarposeError(f"{root}: no instance with visib_fract >= {min_visib} and masks in split '{ds.split}'")
     arrays = {k: np.asarray(v) for k, v in acc.items()}
-    tmp = out.with_suffix(".tmp.npz")
+    # A per-process name: two runs (e.g. two exports) building the same cache must not share it.
+    tmp = out.with_name(f"{out.stem}.{os.getpid()}.tmp.npz")
     np.savez(tmp, **arrays)
     os.replace(tmp, out)
     return out

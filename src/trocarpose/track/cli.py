@@ -46,9 +46,9 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
                    help="geometric refinement on every N-th frame only (default 1 = every frame)")
     g.add_argument("--threads", type=int, default=1,
                    help="ONNX Runtime intra-op threads per model (default 1: fastest for this small per-frame work)")
-    g.add_argument("--prior-sigma", type=float, default=4.0, metavar="DEG",
+    g.add_argument("--prior-sigma", type=float, default=3.5, metavar="DEG",
                    help="temporal prior of the kNN search: expected frame-to-frame axis change [deg] "
-                   "(default 4; 0: restriction only)")
+                   "(default 3.5; 0: restriction only)")
     g.add_argument("--tta", choices=["none", "flip4", "d4", "model"], default="flip4",
                    help="pose test-time augmentation per frame (default flip4; 'model': the pose model's setting)")
 

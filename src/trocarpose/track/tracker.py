@@ -41,11 +41,14 @@ Per frame
    cannot throw a good track onto a wrong mode, while a clearly better mode still wins.
    ``knn=None`` (CLI ``--no-knn``) always searches the full codebook (the pose model's default
    read-out).  k = 25 by default.  Within the k entries the previous axis is also a Gaussian
-   prior on the frame-to-frame rotation (``prior_sigma_deg``, 4° by default): the MAP axis
+   prior on the frame-to-frame rotation (``prior_sigma_deg``, 3.5° by default): the MAP axis
    instead of the best match.  With a well-trained model the restriction alone no longer changes
    a static scene's answer (no mode jumps to suppress: 0.46° jitter with and without it); the prior
    takes the jitter to 0.13° (`trocarpose bench --static --jitter`), and on the moving demo scene
    it costs at most 0.3° of mean axis error (σ = 2° cost 1.2°: lag; σ = 6° gave 0.18° jitter).
+   σ went from 4° to 3.5° with the session-7 detector, whose boxes left the kNN search at 0.215°
+   against 0.423° for the full search (ratio 0.51, over the 0.5 target): 3.5° gives 0.187°
+   (0.44) for +0.05° of mean axis error on three moving demo scenes (3°: 0.38, +0.17°).
 5. **Report** confirmed tracks: ``new`` on the first frame an id is reported, ``tracked`` when
    measured, ``predicted`` while coasting (up to ``max_age`` frames): its box is the Kalman
    prediction, its position the last one moved onto the predicted box's viewing ray at the last
@@ -150,7 +153,7 @@ class TrackerOptions:
     tta: str | None = "flip4"
     # Temporal prior of the kNN search: the MAP axis under a Gaussian frame-to-frame rotation of
     # this std [deg] (see PoseEstimator.estimate); None/0: the plain restricted search.
-    prior_sigma_deg: float | None = 4.0
+    prior_sigma_deg: float | None = 3.5
 
     def __post_init__(self):
         if self.full_frame not in ("scan", "interval"):
