@@ -112,14 +112,14 @@ def test_few_training_steps_decrease_the_loss(tiny_bop):
     assert float(loss_fn().detach()) < 0.8 * first
 
 
-def _train(tiny_bop, out, codebook="s2", epochs=1, val=None, codebook_size=0):
+def _train(tiny_bop, out, codebook="s2", epochs=1, val=None, codebook_size=0, **extra):
     from trocarpose.pose.train import train_pose
 
     args = Namespace(data=[str(tiny_bop)], out=str(out), epochs=epochs, batch=8, device="cpu", resume=False,
                      seed=0, workers=0, val=val, val_split=None, val_fraction=0.2, split="train", lr=2e-3,
                      crop_size=64, context=2.0, codebook=codebook, codebook_spacing=6.0, codebook_size=codebook_size,
                      codebook_cap="auto", emb_dim=32, temperature=0.07, pos_radius=1.5, min_visib=0.3,
-                     cache_dir=str(tiny_bop / "cache"), threads=2, steps_per_epoch=3, max_minutes=0.0)
+                     cache_dir=str(tiny_bop / "cache"), threads=2, steps_per_epoch=3, max_minutes=0.0, **extra)
     assert train_pose(args) == 0
     return args
 
@@ -208,3 +208,23 @@ def test_bad_input_is_a_clear_error(tiny_bop, tmp_path):
 
     with pytest.raises(TrocarposeError, match="pose.onnx"):
         PoseEstimator.from_dir(tmp_path / "nothing_here")
+
+
+def test_partial_sampling_weights():
+    from trocarpose.errors import TrocarposeError
+    from trocarpose.pose.train import partial_sampling_weights
+
+    w = partial_sampling_weights(np.array([0.3, 0.69, 0.7, 1.0]), 3.0, 0.7)
+    np.testing.assert_array_equal(w, [3.0, 3.0, 1.0, 1.0])
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(TrocarposeError, match="--partial-weight"):
+            partial_sampling_weights(w, bad, 0.7)
+    with pytest.raises(TrocarposeError, match="--partial-below"):
+        partial_sampling_weights(w, 2.0, 1.5)
+
+
+def test_training_with_partial_oversampling_runs(tiny_bop, tmp_path):
+    run = tmp_path / "run_partial"
+    _train(tiny_bop, run, partial_weight=3.0, partial_below=0.99)
+    assert (run / "last.pt").exists()
+    assert len((run / "metrics.csv").read_text().splitlines()) == 2  # header + the one epoch

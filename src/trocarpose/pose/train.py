@@ -47,11 +47,31 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pos-radius", type=float, default=DEFAULTS["pos_radius"],
                    help="InfoNCE positives: entries within this many codebook spacings (default 1.5)")
     p.add_argument("--min-visib", type=float, default=0.3, help="skip instances less visible than this")
+    p.add_argument("--partial-weight", type=float, default=1.0,
+                   help="draw partly visible instances (visib_fract < --partial-below) this many times as often "
+                        "(default 1: uniform; 3 was tried in pose stage 8 without gain, pose_card.md)")
+    p.add_argument("--partial-below", type=float, default=0.7,
+                   help="visible fraction under which --partial-weight applies (default 0.7)")
     p.add_argument("--cache-dir", default=None, help="crop-cache folder (default RUNDIR/cache)")
     p.add_argument("--threads", type=int, default=2, help="CPU threads for torch (default 2)")
     p.add_argument("--steps-per-epoch", type=int, default=0, help="batches per epoch (default: one pass)")
     p.add_argument("--max-minutes", type=float, default=0.0,
                    help="stop after the epoch that crosses this wall time (0: no limit); resume later")
+
+
+def partial_sampling_weights(visib: np.ndarray, weight: float, below: float) -> np.ndarray:
+    """(n,) float64 sampling weights: ``weight`` for instances with visib_fract < ``below``, else 1.
+
+    Partly visible trocars (< 0.7) are 7 % of the training crops but a quarter of the acceptance
+    set's axis-error sum, so drawing them more often spends more of a CPU-bound epoch where the
+    errors are.
+    """
+    if not (np.isfinite(weight) and weight > 0.0):
+        raise TrocarposeError(f"--partial-weight must be a positive number (got {weight:g})")
+    if not 0.0 < below <= 1.0:
+        raise TrocarposeError(f"--partial-below must be in (0, 1] (got {below:g})")
+    visib = np.asarray(visib, float)
+    return np.where(visib < below, float(weight), 1.0)
 
 
 def _arg(args, name, default=None):
@@ -219,6 +239,8 @@ def train_pose(args) -> int:
     cache_dir = Path(_arg(args, "cache_dir", out / "cache"))
     split = _arg(args, "split", "train")
     min_visib = float(_arg(args, "min_visib", 0.3))
+    partial_sampling_weights(np.zeros(0), float(_arg(args, "partial_weight", 1.0)),
+                             float(_arg(args, "partial_below", 0.7)))  # bad options fail before the cache build
 
     torch.manual_seed(seed)
     np.random.seed(seed)
@@ -298,14 +320,21 @@ def train_pose(args) -> int:
     entries_t = torch.as_tensor(entries if cfg["codebook"] == "s2" else entries, dtype=torch.float32, device=device)
     t0 = time.time()
     max_min = float(_arg(args, "max_minutes", 0.0))
+    partial_weight = float(_arg(args, "partial_weight", 1.0))
+    sample_weights = torch.as_tensor(partial_sampling_weights(train_cache.arrays["visib"], partial_weight,
+                                                              float(_arg(args, "partial_below", 0.7))))
     print(f"pose training: {len(ds_train)} train / {len(ds_val)} val crops, codebook {cfg['codebook']} "
           f"{len(entries)} entries ({cfg['codebook_spacing_measured']:.2f}° spacing, cap {cfg['codebook_cap_deg']}°), "
           f"{run_cfg['parameters'] / 1e6:.2f} M parameters, epochs {start_epoch}..{epochs - 1}", file=sys.stderr)
     for epoch in range(start_epoch, epochs):
         ds_train.set_epoch(epoch)
         g = torch.Generator().manual_seed(seed * 1000 + epoch)
-        sampler = torch.utils.data.RandomSampler(ds_train, replacement=steps * batch > len(ds_train),
-                                                 num_samples=steps * batch, generator=g)
+        if partial_weight != 1.0:
+            sampler = torch.utils.data.WeightedRandomSampler(sample_weights, num_samples=steps * batch,
+                                                             replacement=True, generator=g)
+        else:
+            sampler = torch.utils.data.RandomSampler(ds_train, replacement=steps * batch > len(ds_train),
+                                                     num_samples=steps * batch, generator=g)
         loader = torch.utils.data.DataLoader(ds_train, batch_size=batch, sampler=sampler, num_workers=workers,
                                              drop_last=True)
         sums = {"loss": 0.0, "loss_rot": 0.0, "loss_mask": 0.0, "loss_trans": 0.0, "loss_axis": 0.0}
