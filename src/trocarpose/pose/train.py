@@ -239,8 +239,9 @@ def train_pose(args) -> int:
     cache_dir = Path(_arg(args, "cache_dir", out / "cache"))
     split = _arg(args, "split", "train")
     min_visib = float(_arg(args, "min_visib", 0.3))
-    partial_sampling_weights(np.zeros(0), float(_arg(args, "partial_weight", 1.0)),
-                             float(_arg(args, "partial_below", 0.7)))  # bad options fail before the cache build
+    partial_weight = float(_arg(args, "partial_weight", 1.0))
+    partial_below = float(_arg(args, "partial_below", 0.7))
+    partial_sampling_weights(np.zeros(0), partial_weight, partial_below)  # bad options fail before the cache build
 
     torch.manual_seed(seed)
     np.random.seed(seed)
@@ -320,16 +321,15 @@ def train_pose(args) -> int:
     entries_t = torch.as_tensor(entries if cfg["codebook"] == "s2" else entries, dtype=torch.float32, device=device)
     t0 = time.time()
     max_min = float(_arg(args, "max_minutes", 0.0))
-    partial_weight = float(_arg(args, "partial_weight", 1.0))
-    sample_weights = torch.as_tensor(partial_sampling_weights(train_cache.arrays["visib"], partial_weight,
-                                                              float(_arg(args, "partial_below", 0.7))))
+    sample_weights = (torch.as_tensor(partial_sampling_weights(train_cache.arrays["visib"], partial_weight,
+                                                               partial_below)) if partial_weight != 1.0 else None)
     print(f"pose training: {len(ds_train)} train / {len(ds_val)} val crops, codebook {cfg['codebook']} "
           f"{len(entries)} entries ({cfg['codebook_spacing_measured']:.2f}° spacing, cap {cfg['codebook_cap_deg']}°), "
           f"{run_cfg['parameters'] / 1e6:.2f} M parameters, epochs {start_epoch}..{epochs - 1}", file=sys.stderr)
     for epoch in range(start_epoch, epochs):
         ds_train.set_epoch(epoch)
         g = torch.Generator().manual_seed(seed * 1000 + epoch)
-        if partial_weight != 1.0:
+        if sample_weights is not None:
             sampler = torch.utils.data.WeightedRandomSampler(sample_weights, num_samples=steps * batch,
                                                              replacement=True, generator=g)
         else:
