@@ -246,6 +246,27 @@ def test_export_parity_and_detector_inference(tiny_run):
     np.testing.assert_allclose(h[0], 0.5 * (h0[0] + h0m[0][:, ::-1]), atol=2e-3)  # the padding side differs
 
 
+def test_export_with_calibration(tiny_run, capsys):
+    from trocarpose.cli import main
+    from trocarpose.detect import Detector
+    from trocarpose.detect.export import export_detector
+
+    root, data, run = tiny_run
+    out = root / "models4" / "detector.onnx"
+    export_detector(run, out, threshold=0.0, calibrate=data, calibrate_split="train", calibrate_min_pairs=3)
+    cal = json.loads(out.with_suffix(".json").read_text())["calibration"]
+    assert cal["n_pairs"] >= 3 and cal["split"] == "train" and len(cal["center_offset"]) == 2
+    assert Detector.from_dir(out.parent).calibration == cal
+    # the CLI: a missing calibration set is a one-line error, and so is --calibrate for a non-detector run
+    assert main(["export", str(run), "--out", str(root / "m5" / "detector.onnx"), "--calibrate",
+                 str(root / "missing")]) == 2
+    assert "missing" in capsys.readouterr().err
+    (root / "pose_run").mkdir(exist_ok=True)
+    (root / "pose_run" / "config.json").write_text('{"kind": "pose"}')
+    assert main(["export", str(root / "pose_run"), "--out", str(root / "m6" / "pose.onnx"), "--calibrate", str(data)]) == 2
+    assert "--calibrate apply to detector runs only" in capsys.readouterr().err
+
+
 def test_export_cli_errors(tmp_path, capsys):
     from trocarpose.cli import main
 

@@ -82,6 +82,9 @@ def _export(args) -> int:
             raise TrocarposeError(f"--pyramid {args.pyramid}: expected SCALE:MIN_SIZE_PX with 0 < SCALE <= 2")
     if args.flip_tta:
         opts["flip"] = True
+    if args.calibrate is not None:
+        opts["calibrate"] = args.calibrate
+        opts["calibrate_split"] = args.calibrate_split or None
     export(args.rundir, args.out, args.checkpoint, **opts)
     return 0
 
@@ -152,6 +155,11 @@ def register(subparsers) -> None:
     pe.add_argument("--flip-tta", action="store_true",
                     help="detector: average the centre heat map with the mirrored image's at inference "
                     "(higher precision at the same recall, twice the detector's time)")
+    pe.add_argument("--calibrate", default=None, metavar="DATASET",
+                    help="detector: measure the exported detector's constant box offset and size bias on this "
+                    "BOP dataset (one it was not trained on) and remove them at inference")
+    pe.add_argument("--calibrate-split", default="val", metavar="SPLIT",
+                    help="split of the --calibrate dataset (default: val; '' for every split)")
     pe.set_defaults(func=_export)
 
     pr = subparsers.add_parser("predict", help="5-DoF trocar poses for images",

@@ -15,6 +15,7 @@ import numpy as np
 from ..errors import TrocarposeError
 from ..types import Detection
 from .heatmap import decode
+from .calibrate import apply_calibration, check_calibration
 
 DEFAULT_CONFIG = {
     "kind": "detector",
@@ -103,6 +104,8 @@ def check_config(config, where: str) -> dict:
         raise TrocarposeError(f"{where}: std must be positive, got {config['std']}")
     if not isinstance(config.get("flip_tta", False), bool):
         raise TrocarposeError(f"{where}: flip_tta must be true or false, got {config['flip_tta']!r}")
+    if config.get("calibration") is not None:
+        check_calibration(config["calibration"], where)
     for level in config.get("pyramid") or []:
         if not (isinstance(level, dict) and isinstance(level.get("scale"), (int, float)) and level["scale"] > 0):
             raise TrocarposeError(f"{where}: pyramid levels must be objects with a positive scale, got {level!r}")
@@ -143,6 +146,8 @@ class Detector:
         # verifier's probability becomes the score; ``score_threshold`` is then the verifier's.
         self.verifier = verifier
         self.score_threshold = float(verifier.threshold if verifier is not None else self.config["score_threshold"])
+        # Constant box offset and size bias measured on held-out images at export (detect/calibrate.py).
+        self.calibration = self.config.get("calibration") or None
 
     @classmethod
     def from_dir(cls, model_dir: str | Path | None = None, threads: int | None = None,
@@ -197,6 +202,7 @@ class Detector:
             # Low-threshold candidates for the verifier: keep more, so look-alikes cannot crowd out trocars.
             cap = int(self.config["max_detections"]) * (3 if self.verifier is not None else 1)
             boxes, centers, scores = decode(out, int(self.config["stride"]), thr, cap)
+            boxes, centers = apply_calibration(boxes, centers, self.calibration)
             d = to_detections(boxes, centers, scores, sx, sy, w, h)
             dets += [q for q in d if max(q.bbox[2], q.bbox[3]) >= float(level.get("min_size_px", 0.0))]
         if len(self.pyramid) > 1:

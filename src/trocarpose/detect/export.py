@@ -44,6 +44,12 @@ def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, *
     kind = run_kind(rundir)
     if kind == "detector":
         return export_detector(rundir, out, checkpoint, **detector_options)
+    given = sorted(k for k, v in detector_options.items() if v not in (None, False, "val")
+                   and not (kind == "verifier" and k == "threshold"))
+    if kind in ("pose", "verifier") and given:
+        flags = {"threshold": "--threshold", "pyramid": "--pyramid", "flip": "--flip-tta", "calibrate": "--calibrate",
+                 "calibrate_split": "--calibrate-split", "calibrate_min_pairs": "calibrate_min_pairs"}
+        raise TrocarposeError(f"{rundir}: {', '.join(flags.get(k, k) for k in given)} apply to detector runs only")
     if kind == "pose":
         try:
             from ..pose.export import export_pose
@@ -93,14 +99,18 @@ def load_checkpoint(rundir: str | Path, checkpoint: str | Path | None, kind: str
 
 def export_detector(rundir: str | Path, out: str | Path, checkpoint: str | None = None,
                     threshold: float | None = None, pyramid: list[tuple[float, float]] | None = None,
-                    flip: bool = False) -> Path:
+                    flip: bool = False, calibrate: str | Path | None = None,
+                    calibrate_split: str | None = "val", calibrate_min_pairs: int | None = None) -> Path:
     """Write the detector's ONNX graph (sigmoids included) and its JSON config beside it.
 
     threshold: score threshold (default: the best-F1 one of the checkpoint's validation);
     pyramid: extra (scale, min_size_px) levels searched besides input_scale, for trocars too
     large for the network's receptive field at input_scale (e.g. (0.25, 36): close-up trocars
     >= 36 px wide are also looked for at a quarter of the resolution); flip: average the centre
-    heat map with the mirrored image's at inference (config ``flip_tta``; twice the detector's cost).
+    heat map with the mirrored image's at inference (config ``flip_tta``; twice the detector's cost);
+    calibrate: a BOP dataset the detector was not trained on (split ``calibrate_split``) on which
+    the exported detector's constant box offset and size bias are measured and written to the
+    config's ``calibration`` (removed at inference; see :mod:`trocarpose.detect.calibrate`).
     """
     import torch
 
@@ -153,6 +163,18 @@ def export_detector(rundir: str | Path, out: str | Path, checkpoint: str | None 
     if pyramid:
         det_cfg["pyramid"] = [{"scale": float(det_cfg["input_scale"]), "min_size_px": 0.0}] + [
             {"scale": float(sc), "min_size_px": float(mn)} for sc, mn in pyramid]
+    if calibrate is not None:
+        from .calibrate import MIN_PAIRS, calibrate_detector
+        from .detector import Detector
+
+        cal = calibrate_detector(Detector(out, det_cfg), calibrate, calibrate_split,
+                                 min_pairs=calibrate_min_pairs or MIN_PAIRS)
+        det_cfg["calibration"] = cal
+        e = cal["median_center_error_px"]
+        print(f"calibration on {cal['n_pairs']} trocars of {calibrate}: centre offset "
+              f"({cal['center_offset'][0]:+.3f}, {cal['center_offset'][1]:+.3f}) input px, box scale "
+              f"({cal['box_scale'][0]:.3f}, {cal['box_scale'][1]:.3f}); median centre error "
+              f"{e['before']:.2f} -> {e['after']:.2f} px", file=sys.stderr)
     out.with_suffix(".json").write_text(json.dumps(det_cfg, indent=2) + "\n")
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB, parity {err:.1e}) and {out.with_suffix('.json')}",
           file=sys.stderr)

@@ -49,7 +49,8 @@ Per frame
    σ went from 4° to 3.5° with the stage-5 detector (detector_card.md), whose boxes left the kNN
    search at 0.215° against 0.423° for the full search (ratio 0.51, over the 0.5 target): 3.5°
    gives 0.187° (0.44) for +0.05° of mean axis error on three moving demo scenes (3°: 0.38, +0.17°);
-   with the stage-6 detector it gives 0.196° against 0.417° (0.47).
+   with the stage-6 detector it gives 0.196° against 0.417° (0.47), and 0.181° against 0.509° (0.36)
+   once its boxes are calibrated (detector_card.md, "Box calibration").
 5. **Report** confirmed tracks: ``new`` on the first frame an id is reported, ``tracked`` when
    measured, ``predicted`` while coasting (up to ``max_age`` frames): its box is the Kalman
    prediction, its position the last one moved onto the predicted box's viewing ray at the last
