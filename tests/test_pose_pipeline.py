@@ -223,8 +223,31 @@ def test_partial_sampling_weights():
         partial_sampling_weights(w, 2.0, 1.5)
 
 
-def test_training_with_partial_oversampling_runs(tiny_bop, tmp_path):
+def test_training_with_partial_oversampling_and_narrow_jitter_runs(tiny_bop, tmp_path):
     run = tmp_path / "run_partial"
-    _train(tiny_bop, run, partial_weight=3.0, partial_below=0.99)
+    _train(tiny_bop, run, partial_weight=3.0, partial_below=0.99, shift_jitter=0.05, scale_jitter=0.1)
     assert (run / "last.pt").exists()
     assert len((run / "metrics.csv").read_text().splitlines()) == 2  # header + the one epoch
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["shift_jitter"] == 0.05 and cfg["scale_jitter"] == 0.1
+
+
+def test_crop_jitter_options_bound_the_training_crops(tiny_bop):
+    from trocarpose.errors import TrocarposeError
+    from trocarpose.pose.data import CropCache, PoseCropDataset, build_cache
+    from trocarpose.pose.train import train_pose
+
+    cache = CropCache([build_cache(tiny_bop, "train", tiny_bop / "cache", 0.3, progress=False)])
+    ds = PoseCropDataset(cache, 64, 2.0, 24.0, True, 0, shift_jitter=0.05, scale_jitter=0.1)
+    rng = np.random.default_rng(0)
+    for i in range(len(cache)):
+        bx, by, bw, bh = cache.arrays["bbox"][i]
+        L = max(bw, bh, 4.0)
+        b = ds.crop_box(i, rng)
+        assert abs(b.cu - (bx + bw / 2)) <= 0.05 * L + 1e-9 and abs(b.cv - (by + bh / 2)) <= 0.05 * L + 1e-9
+        if 2.0 * L * np.exp(-0.1) > 24.0:
+            assert np.exp(-0.1) - 1e-9 <= b.side / (2.0 * L) <= np.exp(0.1) + 1e-9
+    for bad in ({"shift_jitter": 0.6}, {"scale_jitter": -0.1}):
+        args = Namespace(data=[str(tiny_bop)], out=str(tiny_bop.parent / "never"), resume=False, device="cpu", **bad)
+        with pytest.raises(TrocarposeError, match="jitter"):
+            train_pose(args)

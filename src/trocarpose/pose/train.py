@@ -52,6 +52,10 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
                         "(default 1: uniform; 3 was tried in pose stage 8 without gain, pose_card.md)")
     p.add_argument("--partial-below", type=float, default=0.7,
                    help="visible fraction under which --partial-weight applies (default 0.7)")
+    p.add_argument("--shift-jitter", type=float, default=0.12,
+                   help="crop-centre jitter: uniform within +-this fraction of the box's long side (default 0.12)")
+    p.add_argument("--scale-jitter", type=float, default=0.25,
+                   help="crop-side jitter: uniform in log within +-this (default 0.25, i.e. x0.78-1.28)")
     p.add_argument("--cache-dir", default=None, help="crop-cache folder (default RUNDIR/cache)")
     p.add_argument("--threads", type=int, default=2, help="CPU threads for torch (default 2)")
     p.add_argument("--steps-per-epoch", type=int, default=0, help="batches per epoch (default: one pass)")
@@ -242,6 +246,14 @@ def train_pose(args) -> int:
     partial_weight = float(_arg(args, "partial_weight", 1.0))
     partial_below = float(_arg(args, "partial_below", 0.7))
     partial_sampling_weights(np.zeros(0), partial_weight, partial_below)  # bad options fail before the cache build
+    # Crop jitter stands in for the detector's box errors; a stage may narrow it towards the shipped
+    # detector's measured errors (like the --partial options, it is this stage's, not the run's).
+    shift_jitter = float(_arg(args, "shift_jitter", 0.12))
+    scale_jitter = float(_arg(args, "scale_jitter", 0.25))
+    if not 0.0 <= shift_jitter <= 0.5:
+        raise TrocarposeError(f"--shift-jitter must be in [0, 0.5] (got {shift_jitter:g})")
+    if not 0.0 <= scale_jitter <= 1.0:
+        raise TrocarposeError(f"--scale-jitter must be in [0, 1] (got {scale_jitter:g})")
 
     torch.manual_seed(seed)
     np.random.seed(seed)
@@ -306,10 +318,12 @@ def train_pose(args) -> int:
         curriculum_done = bool(ckpt.get("curriculum_done", len(history) >= 10))
     run_cfg = dict(cfg, epochs=int(_arg(args, "epochs", 30)), batch=int(_arg(args, "batch", 96)), lr=lr,
                    parameters=count_parameters(net), n_train=len(train_cache), n_val=len(val_cache),
+                   shift_jitter=shift_jitter, scale_jitter=scale_jitter,
                    command=" ".join(sys.argv))
     (out / "config.json").write_text(json.dumps(run_cfg, indent=2) + "\n")
 
-    ds_train = PoseCropDataset(train_cache, cfg["crop_size"], cfg["context"], cfg["min_side"], True, seed, dz0=cfg["dz0"])
+    ds_train = PoseCropDataset(train_cache, cfg["crop_size"], cfg["context"], cfg["min_side"], True, seed,
+                               shift_jitter=shift_jitter, scale_jitter=scale_jitter, dz0=cfg["dz0"])
     ds_val = PoseCropDataset(val_cache, cfg["crop_size"], cfg["context"], cfg["min_side"], False, seed, dz0=cfg["dz0"])
     batch = run_cfg["batch"]
     workers = int(_arg(args, "workers", 0))
