@@ -265,6 +265,8 @@ def test_export_with_calibration(tiny_run, capsys):
     (root / "pose_run" / "config.json").write_text('{"kind": "pose"}')
     assert main(["export", str(root / "pose_run"), "--out", str(root / "m6" / "pose.onnx"), "--calibrate", str(data)]) == 2
     assert "--calibrate apply to detector runs only" in capsys.readouterr().err
+    assert main(["export", str(run), "--out", str(root / "m7" / "detector.onnx"), "--tta", "d4"]) == 2
+    assert "--tta applies to pose runs only" in capsys.readouterr().err
 
 
 def test_export_cli_errors(tmp_path, capsys):

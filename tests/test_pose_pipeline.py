@@ -125,6 +125,7 @@ def _train(tiny_bop, out, codebook="s2", epochs=1, val=None, codebook_size=0, **
 
 
 def test_train_export_and_infer_without_torch(tiny_bop, tmp_path):
+    from trocarpose.errors import TrocarposeError
     from trocarpose.pose.export import export_pose
 
     run = tmp_path / "run"
@@ -150,6 +151,14 @@ def test_train_export_and_infer_without_torch(tiny_bop, tmp_path):
     assert pj["tta"] in ("none", "flip4", "d4") and len(pj["delta_bias"]) == 3
     assert any("tta=d4" in k for k in pj["calibration"]["val_axis_mean_deg"])
     assert (models / "pose_codebook.npz").exists()
+    # the shipped augmentation can be forced at export (CLI: export RUNDIR --tta d4); the read-out is
+    # still chosen on validation under it
+    from trocarpose.cli import main
+
+    assert main(["export", str(run), "--out", str(tmp_path / "m_d4" / "pose.onnx"), "--tta", "d4"]) == 0
+    assert json.loads((tmp_path / "m_d4" / "pose.json").read_text())["tta"] == "d4"
+    with pytest.raises(TrocarposeError, match="choose from"):
+        export_pose(run, tmp_path / "m_bad" / "pose.onnx", tta="d8")
 
     code = f"""
 import sys, json, numpy as np, cv2

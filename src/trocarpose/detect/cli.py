@@ -82,6 +82,8 @@ def _export(args) -> int:
             raise TrocarposeError(f"--pyramid {args.pyramid}: expected SCALE:MIN_SIZE_PX with 0 < SCALE <= 2")
     if args.flip_tta:
         opts["flip"] = True
+    if args.tta is not None:
+        opts["tta"] = args.tta
     if args.calibrate is not None:
         opts["calibrate"] = args.calibrate
         opts["calibrate_split"] = args.calibrate_split or None
@@ -155,6 +157,9 @@ def register(subparsers) -> None:
     pe.add_argument("--flip-tta", action="store_true",
                     help="detector: average the centre heat map with the mirrored image's at inference "
                     "(higher precision at the same recall, twice the detector's time)")
+    pe.add_argument("--tta", choices=["none", "flip4", "d4"], default=None,
+                    help="pose: the test-time augmentation to ship (default: chosen on the run's validation data, "
+                    "the cheapest within 2%% of the best mean axis error)")
     pe.add_argument("--calibrate", default=None, metavar="DATASET",
                     help="detector: measure the exported detector's constant box offset and size bias on this "
                     "BOP dataset (one it was not trained on) and remove them at inference")

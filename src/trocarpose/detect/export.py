@@ -40,8 +40,12 @@ def run_kind(rundir: str | Path) -> str:
 
 
 def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, **detector_options) -> Path:
-    """Export any run; returns the ONNX path.  ``detector_options``: see :func:`export_detector`."""
+    """Export any run; returns the ONNX path.  ``detector_options``: see :func:`export_detector`;
+    ``tta`` (pose runs): see :func:`trocarpose.pose.export.export_pose`."""
     kind = run_kind(rundir)
+    tta = detector_options.pop("tta", None)
+    if tta is not None and kind != "pose":
+        raise TrocarposeError(f"{rundir}: --tta applies to pose runs only (detectors: --flip-tta)")
     if kind == "detector":
         return export_detector(rundir, out, checkpoint, **detector_options)
     given = sorted(k for k, v in detector_options.items() if v not in (None, False, "val")
@@ -55,7 +59,7 @@ def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, *
             from ..pose.export import export_pose
         except ImportError as exc:
             raise TrocarposeError(f"{rundir}: pose export is not available ({exc})") from None
-        return Path(export_pose(rundir, out, checkpoint))
+        return Path(export_pose(rundir, out, checkpoint, tta=tta))
     if kind == "verifier":
         from .verify_train import export_verifier
 

@@ -44,7 +44,8 @@ def _model_profile(cfg: dict) -> np.ndarray:
     return np.zeros((0, 2))
 
 
-def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: np.ndarray | None = None) -> dict | None:
+def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: np.ndarray | None = None,
+               tta: str | None = None) -> dict | None:
     """Choose, on the run's validation data, how the axis is read out and the uncertainty scale.
 
     Read-outs compared by mean axis error: the codebook alone; the codebook restricted to the k
@@ -52,7 +53,8 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     axis alone; each at refinement temperatures 0.005-0.04 and with each test-time augmentation
     (:mod:`trocarpose.pose.tta`: none, flip4, d4).  Uncertainty: the factor c for which c x
     (top-k similarity-weighted angular spread) covers 68 % of the true axis errors (≈ 1 sigma).
-    Without validation data the training defaults are kept (None).
+    Without validation data the training defaults are kept (None).  ``tta``: ship this test-time
+    augmentation (the best read-out under it) instead of the cheapest one within 2 % of the best.
     """
     import torch
 
@@ -121,7 +123,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     cost = {m: len(v) for m, v in MODES.items()}
     best_of = {mode: min((k for k in results if k[3] == mode), key=lambda k: results[k][0].mean()) for mode in MODES}
     overall = min(results[k][0].mean() for k in best_of.values())
-    mode = min((m for m in MODES if results[best_of[m]][0].mean() <= 1.02 * overall), key=cost.get)
+    mode = tta or min((m for m in MODES if results[best_of[m]][0].mean() <= 1.02 * overall), key=cost.get)
     best = best_of[mode]
     err, spread = results[best]
     sims, regs, masks, deltas = per_mode[best[3]]
@@ -162,8 +164,17 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
                                   for k, v in results.items()}}
 
 
-def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path | None = None) -> Path:
-    """Write OUT.onnx (+ .json, _codebook.npz) from RUNDIR/best.pt (else last.pt); check ORT parity."""
+def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path | None = None,
+                tta: str | None = None) -> Path:
+    """Write OUT.onnx (+ .json, _codebook.npz) from RUNDIR/best.pt (else last.pt); check ORT parity.
+
+    ``tta``: the test-time augmentation to ship ("none", "flip4", "d4"; default: chosen on the
+    run's validation data, the cheapest within 2 % of the best mean axis error).
+    """
+    from .tta import MODES
+
+    if tta is not None and tta not in MODES:
+        raise TrocarposeError(f"--tta {tta!r}: choose from {', '.join(MODES)}")
     import onnxruntime as ort
     import torch
 
@@ -207,7 +218,7 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
     with torch.no_grad():
         emb = mlp(torch.as_tensor(code_inputs, dtype=torch.float32)).numpy()
     profile = _model_profile(cfg)
-    calib = _calibrate(net, cfg, entries, emb, neighbors, rundir, profile)
+    calib = _calibrate(net, cfg, entries, emb, neighbors, rundir, profile, tta)
     cb_path = codebook_path_for(out)
     np.savez_compressed(cb_path, entries=entries.astype(np.float32), embeddings=emb.astype(np.float32),
                         neighbors=neighbors.astype(np.int32), profile=profile.astype(np.float64))

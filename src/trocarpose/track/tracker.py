@@ -50,7 +50,8 @@ Per frame
    search at 0.215° against 0.423° for the full search (ratio 0.51, over the 0.5 target): 3.5°
    gives 0.187° (0.44) for +0.05° of mean axis error on three moving demo scenes (3°: 0.38, +0.17°);
    with the stage-6 detector it gives 0.196° against 0.417° (0.47), and 0.181° against 0.509° (0.36)
-   once its boxes are calibrated (detector_card.md, "Box calibration").
+   once its boxes are calibrated (detector_card.md, "Box calibration"); 0.166° against 0.653° (0.25) with the
+   stage-9 pose model (pose_card.md).
 5. **Report** confirmed tracks: ``new`` on the first frame an id is reported, ``tracked`` when
    measured, ``predicted`` while coasting (up to ``max_age`` frames): its box is the Kalman
    prediction, its position the last one moved onto the predicted box's viewing ray at the last
