@@ -252,7 +252,7 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
         "uncertainty_scale": calib["uncertainty_scale"] if calib else float(ckpt.get("uncertainty_scale", 1.0)),
         "axis_mode": calib["axis_mode"] if calib else "codebook",
         "axis_knn": calib["axis_knn"] if calib else 0,
-        "tta": calib["tta"] if calib else "none",
+        "tta": calib["tta"] if calib else (tta or "none"),
         "delta_bias": calib["delta_bias"] if calib else [0.0, 0.0, 0.0],
         "calibration": calib,
         "knn_default": 256,
