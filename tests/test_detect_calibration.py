@@ -41,7 +41,8 @@ def test_fit_recovers_a_known_bias_and_apply_removes_it():
     np.testing.assert_allclose(np.median(b2[good, 2:] / (gt[good, 2:] * s), axis=0), [1.0, 1.0], atol=0.01)
     # no calibration: unchanged
     b3, c3 = apply_calibration(b_in, c_in, None)
-    np.testing.assert_array_equal(b3, b_in) and np.testing.assert_array_equal(c3, c_in)
+    np.testing.assert_array_equal(b3, b_in)
+    np.testing.assert_array_equal(c3, c_in)
 
 
 def test_fit_refuses_too_few_pairs_and_bad_boxes():
@@ -95,9 +96,9 @@ def test_shipped_detector_calibration_lowers_its_centre_error(synth_full_res):
     check_calibration({k: cal[k] for k in ("center_offset", "box_offset", "box_scale")}, "fit")
 
 
-def test_export_writes_the_calibration_and_detector_applies_it(tmp_path):
-    """The export path with a real (shipped-architecture) checkpoint is too slow for a test; the
-    tiny run of test_detect covers export.  Here: a calibration in detector.json moves the boxes."""
+def test_detector_applies_the_calibration_in_its_config(tmp_path):
+    """A calibration in detector.json moves the shipped network's boxes by exactly its offsets and
+    scales (test_detect.test_export_with_calibration covers writing it at export)."""
     import shutil
 
     import cv2

@@ -126,12 +126,11 @@ def calibrate_detector(detector, dataset: str | Path, split: str | None = None, 
                     pb.append(dets[p].bbox); pc.append(dets[p].center_px); gb.append(boxes[g])
     finally:
         detector.calibration = saved
-    fit = fit_calibration(np.array(pb), np.array(pc), np.array(gb), float(detector.config["input_scale"]), min_pairs)
-    pb, pc, gb = np.array(pb), np.array(pc), np.array(gb)
-    g_c = gb[:, :2] + gb[:, 2:] / 2.0 - 0.5
+    pb, pc, gb = np.array(pb).reshape(-1, 4), np.array(pc).reshape(-1, 2), np.array(gb).reshape(-1, 4)
     s = float(detector.config["input_scale"])
-    _, pc2 = apply_calibration(pb * s, (pc + 0.5) * s - 0.5, fit)
-    after = (pc2 + 0.5) / s - 0.5
+    fit = fit_calibration(pb, pc, gb, s, min_pairs)
+    g_c = gb[:, :2] + gb[:, 2:] / 2.0 - 0.5
+    after = pc - np.asarray(fit["center_offset"]) / s  # an input-px offset is offset / s full px
     return {**fit, "dataset": str(dataset), "split": split, "n_pairs": int(len(gb)), "min_visib": float(min_visib),
             "median_center_error_px": {"before": float(np.median(np.linalg.norm(pc - g_c, axis=1))),
                                        "after": float(np.median(np.linalg.norm(after - g_c, axis=1)))}}

@@ -14,8 +14,8 @@ import numpy as np
 
 from ..errors import TrocarposeError
 from ..types import Detection
-from .heatmap import decode
 from .calibrate import apply_calibration, check_calibration
+from .heatmap import decode
 
 DEFAULT_CONFIG = {
     "kind": "detector",

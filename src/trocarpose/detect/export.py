@@ -48,11 +48,11 @@ def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, *
         raise TrocarposeError(f"{rundir}: --tta applies to pose runs only (detectors: --flip-tta)")
     if kind == "detector":
         return export_detector(rundir, out, checkpoint, **detector_options)
-    given = sorted(k for k, v in detector_options.items() if v not in (None, False, "val")
+    # (--calibrate-split means nothing without --calibrate, so it is not reported on its own)
+    given = sorted(k for k, v in detector_options.items() if v not in (None, False) and k != "calibrate_split"
                    and not (kind == "verifier" and k == "threshold"))
     if kind in ("pose", "verifier") and given:
-        flags = {"threshold": "--threshold", "pyramid": "--pyramid", "flip": "--flip-tta", "calibrate": "--calibrate",
-                 "calibrate_split": "--calibrate-split", "calibrate_min_pairs": "calibrate_min_pairs"}
+        flags = {"threshold": "--threshold", "pyramid": "--pyramid", "flip": "--flip-tta", "calibrate": "--calibrate"}
         raise TrocarposeError(f"{rundir}: {', '.join(flags.get(k, k) for k in given)} apply to detector runs only")
     if kind == "pose":
         try:

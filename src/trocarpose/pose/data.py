@@ -26,6 +26,9 @@ from .translation import DZ0, encode_translation
 CACHE_CONTEXT = 3.2
 CACHE_SIZE = 96
 CACHE_VERSION = 1
+# Default training-crop jitter [fractions of the box's long side; log crop side]: `train pose --shift-jitter/--scale-jitter`.
+SHIFT_JITTER = 0.12
+SCALE_JITTER = 0.25
 MEAN, STD = 0.5, 0.25  # input normalisation of BGR in [0,1]
 
 
@@ -193,7 +196,7 @@ class PoseCropDataset:
     """
 
     def __init__(self, cache: CropCache, crop_size: int = 64, context: float = 2.0, min_side: float = 24.0,
-                 train: bool = True, seed: int = 0, shift_jitter: float = 0.12, scale_jitter: float = 0.25,
+                 train: bool = True, seed: int = 0, shift_jitter: float = SHIFT_JITTER, scale_jitter: float = SCALE_JITTER,
                  dz0: float = DZ0):
         self.c = cache
         self.n = crop_size

@@ -18,6 +18,7 @@ import numpy as np
 
 from ..errors import TrocarposeError
 from ..detect.export import read_checkpoint
+from .data import SCALE_JITTER, SHIFT_JITTER
 
 DEFAULTS = dict(crop_size=64, context=2.0, min_side=24.0, emb_dim=64, widths=[16, 32, 64, 96],
                 codebook="s2", codebook_spacing=2.25, codebook_cap="auto", temperature=0.07, pos_radius=1.5)
@@ -52,10 +53,10 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
                         "(default 1: uniform; 3 was tried in pose stage 8 without gain, pose_card.md)")
     p.add_argument("--partial-below", type=float, default=0.7,
                    help="visible fraction under which --partial-weight applies (default 0.7)")
-    p.add_argument("--shift-jitter", type=float, default=0.12,
-                   help="crop-centre jitter: uniform within +-this fraction of the box's long side (default 0.12)")
-    p.add_argument("--scale-jitter", type=float, default=0.25,
-                   help="crop-side jitter: uniform in log within +-this (default 0.25, i.e. x0.78-1.28)")
+    p.add_argument("--shift-jitter", type=float, default=None,
+                   help=f"crop-centre jitter: uniform within +-this fraction of the box's long side (default {SHIFT_JITTER})")
+    p.add_argument("--scale-jitter", type=float, default=None,
+                   help=f"crop-side jitter: uniform in log within +-this (default {SCALE_JITTER}, i.e. x0.78-1.28)")
     p.add_argument("--cache-dir", default=None, help="crop-cache folder (default RUNDIR/cache)")
     p.add_argument("--threads", type=int, default=2, help="CPU threads for torch (default 2)")
     p.add_argument("--steps-per-epoch", type=int, default=0, help="batches per epoch (default: one pass)")
@@ -248,8 +249,8 @@ def train_pose(args) -> int:
     partial_sampling_weights(np.zeros(0), partial_weight, partial_below)  # bad options fail before the cache build
     # Crop jitter stands in for the detector's box errors; a stage may narrow it towards the shipped
     # detector's measured errors (like the --partial options, it is this stage's, not the run's).
-    shift_jitter = float(_arg(args, "shift_jitter", 0.12))
-    scale_jitter = float(_arg(args, "scale_jitter", 0.25))
+    shift_jitter = float(_arg(args, "shift_jitter", SHIFT_JITTER))
+    scale_jitter = float(_arg(args, "scale_jitter", SCALE_JITTER))
     if not 0.0 <= shift_jitter <= 0.5:
         raise TrocarposeError(f"--shift-jitter must be in [0, 0.5] (got {shift_jitter:g})")
     if not 0.0 <= scale_jitter <= 1.0:
