@@ -139,3 +139,71 @@ def test_predict_to_stdout(setup, capsys):
     pred = json.loads(captured.out)  # stdout holds the JSON alone; progress and the summary go to stderr
     assert rc == 0 and [p["image"] for p in pred] == [str(images[0])] and "wrote stdout" in captured.err
     assert not Path("-").exists()
+
+
+def test_predict_overlay_detect_only_writes_one_png_per_image(setup, tmp_path):
+    root, models, cam, images = setup
+    twin = tmp_path / "other"  # same file name from another folder: its overlay must not overwrite the first
+    twin.mkdir()
+    (twin / images[0].name).write_bytes(images[0].read_bytes())
+    ov = tmp_path / "ov"
+    rc = main(["predict", str(images[0]), str(twin / images[0].name), str(images[1]), "--camera", str(cam),
+               "--out", str(tmp_path / "p.json"), "--models", str(models), "--detect-only", "--overlay", str(ov)])
+    assert rc == 0
+    stem0, stem1 = images[0].stem, images[1].stem
+    assert sorted(p.name for p in ov.iterdir()) == sorted([f"{stem0}.png", f"{stem0}_2.png", f"{stem1}.png"])
+    drawn = cv2.imread(str(ov / f"{stem0}.png"))
+    src = cv2.imread(str(images[0]))
+    assert drawn.shape == src.shape and np.any(drawn != src)  # boxes and labels were drawn
+
+
+def test_predict_option_conflicts_are_one_line_errors(setup, tmp_path, capsys):
+    _, models, cam, images = setup
+    base = ["predict", str(images[0]), "--camera", str(cam), "--models", str(models)]
+    for extra, words in ((["--out", "-", "--refine", "--no-refine"], "exclude each other"),
+                         (["--out", "-", "--detect-only", "--tta", "d4"], "--detect-only runs no pose"),
+                         (["--out", str(tmp_path / "p.json"), "--overlay", str(tmp_path / "p.json")], "is the --out file")):
+        rc = main(base + extra)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(err) == 1 and words in err[0], (extra, err)
+    (tmp_path / "f").write_text("x")
+    rc = main(base + ["--out", str(tmp_path / "q.json"), "--detect-only", "--overlay", str(tmp_path / "f")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "not a folder" in err[0], err
+
+
+def test_predict_overlay_with_the_shipped_models_draws_the_pose(tmp_path):
+    """The shipped pair on one rendered frame: the overlay shows each trocar's model in its colour."""
+    from trocarpose.track.demo import render_sequence
+    from trocarpose.track.overlay import id_color
+    from trocarpose.track.scene import SceneConfig
+
+    _, camera = render_sequence(SceneConfig(frames=1, trocars=2, seed=3), tmp_path / "seq", "jpg", quiet=True)
+    frame = next((tmp_path / "seq" / "frames").glob("*.jpg"))
+    out, ov = tmp_path / "p.json", tmp_path / "ov"
+    assert main(["predict", str(frame), "--camera", str(tmp_path / "seq" / "camera.json"), "--out", str(out),
+                 "--overlay", str(ov), "--tta", "none"]) == 0
+    trocars = json.loads(out.read_text())[0]["trocars"]
+    assert trocars and all(t["position_mm"] is not None for t in trocars)
+    img = cv2.imread(str(ov / f"{frame.stem}.png")).astype(int)
+    src = cv2.imread(str(frame)).astype(int)
+    for k, t in enumerate(trocars):
+        x, y, w, h = (int(round(v)) for v in t["bbox"])
+        patch, before = img[y:y + h, x:x + w], src[y:y + h, x:x + w]
+        # The blended model pulls the box's pixels towards the id colour.
+        col = np.array(id_color(k + 1))
+        assert np.abs(patch - col).sum(axis=2).mean() < np.abs(before - col).sum(axis=2).mean(), k
+
+
+def test_outlined_text_outline_hugs_the_text():
+    """The outline must sit within 1 px of the glyphs along the whole line (a thicker stroke drifts)."""
+    from trocarpose.track.overlay import outlined_text
+
+    text = "frame 000123.jpg  trocars 3  41.2 ms (det 30.1, pose 11.0)"
+    thin = np.zeros((40, 700, 3), np.uint8)
+    cv2.putText(thin, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+    both = np.full((40, 700, 3), 128, np.uint8)
+    outlined_text(both, text, (10, 24), 0.6, (255, 255, 255))
+    cols_thin = np.nonzero(thin.any(axis=(0, 2)))[0]
+    cols_both = np.nonzero((both != 128).any(axis=(0, 2)))[0]
+    assert cols_both.min() >= cols_thin.min() - 1 and cols_both.max() <= cols_thin.max() + 1

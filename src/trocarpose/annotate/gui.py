@@ -63,8 +63,9 @@ def _crop(image, centre, half, zoom):
 
 
 def _label(img, text, y=22):
-    cv2.putText(img, text, (8, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(img, text, (8, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+    from ..track.overlay import outlined_text
+
+    outlined_text(img, text, (8, y), 0.55, (255, 255, 255))
 
 
 def _wait(clicks: _Clicks) -> tuple[int, tuple[int, int] | None]:

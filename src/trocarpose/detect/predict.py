@@ -8,6 +8,9 @@ Output: a JSON list, one entry per image in the order given::
 An image that cannot be read, or whose size differs from the camera's, gets
 ``{"image": NAME, "error": "...", "trocars": []}`` and a one-line message on stderr, so one bad
 file does not lose the others; when *every* image fails the command fails without writing.
+``--overlay DIR`` also writes ``DIR/NAME.png`` per image: the model rendered at each estimated pose,
+its axis, box, index (the entry's position in ``trocars``) and score, and zoomed insets, because a
+20 px trocar's pose is easier to judge by eye than from numbers.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -82,44 +86,122 @@ def load_pose_estimator(model_dir, refine: bool = True, tta: str | None = None):
     return PoseEstimator.from_dir(model_dir, refine=refine, tta=tta)
 
 
+def overlay_names(paths: list[Path]) -> list[str]:
+    """One distinct ``.png`` file name per input image (stem, then stem_2, ... where stems repeat)."""
+    seen: dict[str, int] = {}
+    names = []
+    for p in paths:
+        stem = p.stem or "image"
+        k = seen.get(stem, 0) + 1
+        seen[stem] = k
+        names.append(f"{stem}.png" if k == 1 else f"{stem}_{k}.png")
+    return names
+
+
+def _overlay_items(poses: list, detections: list) -> list[SimpleNamespace]:
+    """What :class:`~trocarpose.track.overlay.Overlay` draws, for the poses of one image (ids are
+    1-based positions in the image's ``trocars`` list; detections without a pose get no model)."""
+    nan3 = np.full(3, np.nan)
+    if poses:
+        return [SimpleNamespace(track_id=k + 1, status="measured", score=float(q.score), bbox=np.asarray(q.detection.bbox, float),
+                                position_mm=np.asarray(q.position_mm, float), axis=np.asarray(q.axis, float))
+                for k, q in enumerate(poses)]
+    return [SimpleNamespace(track_id=k + 1, status="measured", score=float(d.score), bbox=np.asarray(d.bbox, float),
+                            position_mm=nan3, axis=nan3) for k, d in enumerate(detections)]
+
+
+def _draw_boxes(img: np.ndarray, items: list) -> None:
+    """Box and label for items the overlay cannot place in 3-D (detections only)."""
+    from ..track.overlay import id_color, outlined_text
+
+    for t in items:
+        if np.all(np.isfinite(t.position_mm)):
+            continue
+        x, y, w, h = (int(round(v)) for v in t.bbox)
+        col = id_color(t.track_id)
+        cv2.rectangle(img, (x - 2, y - 2), (x + w + 2, y + h + 2), col, 1, cv2.LINE_AA)
+        label = f"#{t.track_id} {t.score:.2f}"
+        outlined_text(img, label, (x, max(y - 6, 12)), 0.5, col)
+
+
 def predict_images(paths: list[Path], camera, model_dir=None, detect_only: bool = False,
-                   refine: bool = True, progress: bool = True) -> tuple[list[dict], list[str]]:
-    """Run the pipeline on each image; returns (JSON entries, error messages)."""
+                   refine: bool | None = None, progress: bool = True, tta: str | None = None,
+                   overlay_dir: str | Path | None = None) -> tuple[list[dict], list[str]]:
+    """Run the pipeline on each image; returns (JSON entries, error messages).
+
+    refine: None runs the geometric refinement as the pose model's config says, True forces it on,
+    False off; tta: the pose test-time augmentation (None: the model's); overlay_dir: also write
+    an annotated PNG per image there (see the module docstring)."""
     from tqdm import tqdm
 
     from .detector import Detector
 
     detector = Detector.from_dir(model_dir)
-    estimator = None if detect_only else load_pose_estimator(model_dir, refine)
+    estimator = None if detect_only else load_pose_estimator(model_dir, tta=tta)
+    overlay, names = None, overlay_names(paths)
+    if overlay_dir is not None:
+        from ..io.writers import ImageWriter
+        from ..track.overlay import Overlay
+
+        overlay_dir = ImageWriter(overlay_dir).folder  # creates it; a file in the way is an error now
+        overlay = Overlay(camera)
+        if overlay.render_error and progress:
+            print(f"trocarpose predict: overlay without rendered models ({overlay.render_error})", file=sys.stderr)
     entries, errors = [], []
     t_total = 0.0
-    for p in tqdm(paths, desc="predict", unit="img", file=sys.stderr, disable=not progress, dynamic_ncols=True):
-        name = str(p)
-        img, why = read_image_file(p)
-        if img is None:
-            msg = f"{p}: {why if why == 'image not found' else f'cannot read image: {why}'}"
-            entries.append({"image": name, "error": msg, "trocars": []})
-            errors.append(msg)
-            continue
-        try:
-            camera.check_image(img, name)
-        except TrocarposeError as exc:
-            entries.append({"image": name, "error": str(exc), "trocars": []})
-            errors.append(str(exc))
-            continue
-        t0 = time.perf_counter()
-        dets = detector.detect(img)
-        if estimator is None:
-            trocars = [trocar_record(detection=d) for d in dets]
-        else:
-            poses = estimator.estimate(img, camera, dets) if dets else []
-            trocars = [trocar_record(pose=q) for q in poses]
-        t_total += time.perf_counter() - t0
-        entries.append({"image": name, "trocars": trocars})
+    try:
+        for p, ov_name in tqdm(list(zip(paths, names)), desc="predict", unit="img", file=sys.stderr,
+                               disable=not progress, dynamic_ncols=True):
+            t_total += _predict_one(p, ov_name, camera, detector, estimator, refine, overlay, overlay_dir,
+                                    entries, errors)
+    finally:
+        if overlay is not None:
+            overlay.close()
     n_ok = len(paths) - len(errors)
     if progress and n_ok:
         print(f"predict: {n_ok} images, {1000 * t_total / n_ok:.1f} ms per image", file=sys.stderr)
     return entries, errors
+
+
+def _predict_one(p: Path, ov_name: str, camera, detector, estimator, refine, overlay, overlay_dir,
+                 entries: list, errors: list) -> float:
+    """One image: appends its JSON entry (and error) and returns the seconds the models took."""
+    name = str(p)
+    img, why = read_image_file(p)
+    if img is None:
+        msg = f"{p}: {why if why == 'image not found' else f'cannot read image: {why}'}"
+        entries.append({"image": name, "error": msg, "trocars": []})
+        errors.append(msg)
+        return 0.0
+    try:
+        camera.check_image(img, name)
+    except TrocarposeError as exc:
+        entries.append({"image": name, "error": str(exc), "trocars": []})
+        errors.append(str(exc))
+        return 0.0
+    t0 = time.perf_counter()
+    dets = detector.detect(img)
+    t_det = time.perf_counter() - t0
+    poses = []
+    if estimator is None:
+        trocars = [trocar_record(detection=d) for d in dets]
+    else:
+        poses = estimator.estimate(img, camera, dets, refine=refine) if dets else []
+        trocars = [trocar_record(pose=q) for q in poses]
+    dt = time.perf_counter() - t0
+    entries.append({"image": name, "trocars": trocars})
+    if overlay is not None:
+        items = _overlay_items(poses, dets)
+        from .detector import check_image
+
+        # A 16-bit or grey input is drawn on as 8-bit BGR, as the detector saw it.
+        out = overlay.draw(check_image(img, name), items, {"frame": p.name, "ms": {"total": 1000 * dt, "detect": 1000 * t_det,
+                                                                          "pose": 1000 * (dt - t_det)}})
+        _draw_boxes(out, items)
+        target = Path(overlay_dir) / ov_name
+        if not cv2.imwrite(str(target), out):
+            raise TrocarposeError(f"{target}: cannot write the overlay image")
+    return dt
 
 
 def run_predict(args) -> int:
@@ -135,7 +217,15 @@ def run_predict(args) -> int:
     blocker = None if to_stdout else next((q for q in out.parents if q.exists()), None)
     if blocker is not None and not blocker.is_dir():  # say so before minutes of work, not after
         raise TrocarposeError(f"{out}: cannot write there, {blocker} is a file")
-    entries, errors = predict_images(paths, camera, args.models, args.detect_only, not args.no_refine)
+    if args.refine and args.no_refine:
+        raise TrocarposeError("--refine and --no-refine exclude each other")
+    if args.detect_only and (args.refine or args.tta):
+        raise TrocarposeError("--detect-only runs no pose: --refine / --tta do not apply")
+    if args.overlay and not to_stdout and Path(args.overlay).resolve() == out.resolve():
+        raise TrocarposeError(f"--overlay {args.overlay}: is the --out file; give a folder")
+    refine = True if args.refine else (False if args.no_refine else None)
+    entries, errors = predict_images(paths, camera, args.models, args.detect_only, refine, tta=args.tta,
+                                     overlay_dir=args.overlay)
     if errors and len(errors) == len(paths):
         more = f" (and {len(errors) - 1} more images failed)" if len(errors) > 1 else ""
         raise TrocarposeError(errors[0] + more)

@@ -22,6 +22,20 @@ def id_color(track_id: int) -> tuple[int, int, int]:
     return ID_COLORS[(int(track_id) - 1) % len(ID_COLORS)]
 
 
+def outlined_text(img: np.ndarray, text: str, org: tuple[int, int], scale: float, color, outline=(0, 0, 0)) -> None:
+    """Text with a 1-px outline, legible on any background.  The outline is the thin text stamped at
+    the 8 neighbouring offsets: a thicker stroke would not do, because OpenCV's Hershey glyph advance
+    grows with the thickness and the two strings drift apart along the line."""
+    import cv2
+
+    x, y = int(org[0]), int(org[1])
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            if dx or dy:
+                cv2.putText(img, text, (x + dx, y + dy), cv2.FONT_HERSHEY_SIMPLEX, scale, outline, 1, cv2.LINE_AA)
+    cv2.putText(img, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, color, 1, cv2.LINE_AA)
+
+
 class Overlay:
     """Draws tracks on frames of one camera; ``draw(image, tracks, record=None) -> image``."""
 
@@ -124,8 +138,7 @@ class Overlay:
         label = f"#{t.track_id}{STATUS_MARK.get(t.status, '')} {t.score:.2f}"
         if t.status == "predicted":
             label += " pred"
-        cv2.putText(out, label, (x, max(y - 6, 12)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(out, label, (x, max(y - 6, 12)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, col, 1, cv2.LINE_AA)
+        outlined_text(out, label, (x, max(y - 6, 12)), 0.5, col)
 
     def _draw_insets(self, out: np.ndarray, src: np.ndarray, tracks: list) -> None:
         """Zoomed views of the blended model (without labels) along the right edge."""
@@ -147,8 +160,7 @@ class Overlay:
             col = id_color(t.track_id)
             cv2.rectangle(out, (x_at - 1, y_at - 1), (x_at + side, y_at + side), col, 2)
             txt = f"#{t.track_id} z={t.position_mm[2]:.1f}mm"
-            cv2.putText(out, txt, (x_at + 4, y_at + side - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
-            cv2.putText(out, txt, (x_at + 4, y_at + side - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.45, col, 1, cv2.LINE_AA)
+            outlined_text(out, txt, (x_at + 4, y_at + side - 6), 0.45, col)
 
     def _header(self, out: np.ndarray, tracks: list, record: dict | None) -> None:
         cv2 = self.cv2
@@ -162,8 +174,7 @@ class Overlay:
             txt = (f"frame {record['frame']}  trocars {len(tracks)}  "
                    f"{ms.get('total', 0):.1f} ms (det {ms.get('detect', 0):.1f}, pose {ms.get('pose', 0):.1f})")
             col = (255, 255, 255)
-        cv2.putText(out, txt, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(out, txt, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, col, 1, cv2.LINE_AA)
+        outlined_text(out, txt, (10, 24), 0.6, col)
 
 
 class OverlayWriter:
