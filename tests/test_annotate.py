@@ -182,9 +182,32 @@ def test_cli_errors_are_one_line(run, tmp_path, capsys):
     assert main(["annotate", "--camera", str(run["cam"]), "--out", str(tmp_path / "o"), *board,
                  "--session", "only:two"]) == 2
     assert "IMAGES_DIR:REFERENCE:POINTS.json" in _err(capsys)
+    # The same capture twice would put the same images in two scenes.
+    assert main(base + board + ["--reference", "view_07.png", "--correspondences", pts,
+                                "--session", f"{run['sess_a']}:view_07.png:{pts}"]) == 2
+    assert "given as session 1 and again as session 2" in _err(capsys)
+    # Points clicked on another image than the reference are refused, not propagated.
+    assert main(base + board + ["--reference", "view_05.png", "--correspondences", pts]) == 2
+    assert "clicked on 'view_07.png', but the reference is 'view_05.png'" in _err(capsys)
+    # A click outside the reference image (another image's size) is named, not left to PnP.
+    d = json.loads((run["root"] / "points.json").read_text())
+    far = tmp_path / "far.json"
+    far.write_text(json.dumps({**d, "points": [{**q, "uv": [5000.0, 3000.0]} if i == 1 else q
+                                              for i, q in enumerate(d["points"])]}))
+    assert main(base + board + ["--reference", "view_07.png", "--correspondences", str(far)]) == 2
+    assert f"{d['points'][1]['name']!r} at (5000, 3000) lies outside the 640x480" in _err(capsys)
     # A reference whose board is not found cannot anchor the session.
-    assert main(base + board + ["--reference", "zz_no_board.png", "--correspondences", pts]) == 2
+    unnamed = tmp_path / "unnamed.json"
+    unnamed.write_text(json.dumps({"points": d["points"]}))
+    assert main(base + board + ["--reference", "zz_no_board.png", "--correspondences", str(unnamed)]) == 2
     assert "board not found" in _err(capsys)
+    # One mislabelled click (40 px off) would spoil every image: refused, naming the point.
+    d["points"][2]["uv"][0] += 40.0
+    slipped = tmp_path / "slipped.json"
+    slipped.write_text(json.dumps(d))
+    assert main(base + board + ["--reference", "view_07.png", "--correspondences", str(slipped)]) == 2
+    err = _err(capsys)
+    assert "--max-click-rms-px 6" in err and repr(d["points"][2]["name"]) in err, err
     assert not (tmp_path / "o" / "train").exists()
 
 

@@ -58,10 +58,11 @@ def test_frame_rate_and_timestamps_are_checked(tmp_path):
         open_source(str(d))
 
 
-@pytest.mark.parametrize("opt,needle", [(["--max-age", "-1"], "max_age"), (["--min-hits", "0"], "min_hits"),
-                                        (["--knn", "0"], "knn"), (["--threads", "0"], "threads"),
-                                        (["--expected", "0"], "expected_trocars"),
-                                        (["--prior-sigma", "-1"], "prior_sigma_deg"),
+# The messages name the flag the user typed, not the option's field name.
+@pytest.mark.parametrize("opt,needle", [(["--max-age", "-1"], "--max-age must"), (["--min-hits", "0"], "--min-hits >= 1"),
+                                        (["--knn", "0"], "--knn: must"), (["--threads", "0"], "--threads: must"),
+                                        (["--expected", "0"], "--expected: must"),
+                                        (["--prior-sigma", "-1"], "--prior-sigma: must"),
                                         (["--fps", "nan"], "fps must be a positive number")])
 def test_bad_tracker_options_fail_before_any_work(tmp_path, capsys, opt, needle):
     from trocarpose.camera import Camera, save_camera

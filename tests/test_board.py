@@ -119,6 +119,11 @@ def test_board_pose_cli_json(capture, tmp_path, capsys):
     assert poses[3]["reason"] == "board not found"
     assert "320x240" in poses[4]["reason"]
     assert "board found in 3 of 5 images" in capsys.readouterr().out
+    # No usable image at all (here: the wrong camera size): an error, not an empty result.
+    rc = main(["board-pose", str(small), str(blank), "--camera", str(root / "camera_true.yaml"),
+               "--board", truth["board"], "--out", str(tmp_path / "none.json"), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "no usable board pose in any of the 2 images" in err[0] and "320x240" in err[0]
 
 
 def test_public_board_with_missing_centre_markers():

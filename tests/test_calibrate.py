@@ -138,3 +138,22 @@ def test_charuco_and_checkerboard_calibrate(spec):
     res = calibrate_camera(obs, (640, 480))
     print(spec, f"fx error {100 * (res.camera.fx / 1000 - 1):.3f} %, fy error {100 * (res.camera.fy / 1002 - 1):.3f} %")
     assert abs(res.camera.fx / 1000 - 1) < 0.01 and abs(res.camera.fy / 1002 - 1) < 0.01
+
+
+def test_loose_k3_is_flagged_and_fix_k3_mends_the_corners(observations, capture):
+    """On the shared capture (boards never reach the corners) k2 and k3 over-fit: the calibration
+    says so, and --fix-k3 maps the image corners closer to the true camera than the free fit."""
+    _, truth = capture
+    K, D = np.array(truth["camera"]["K"]), np.array(truth["camera"]["dist"])
+    corners = np.array([[5, 5], [635, 5], [5, 475], [635, 475]], float).reshape(-1, 1, 2)
+
+    def corner_error(cam):
+        d = cv2.undistortPoints(corners, K, D, P=K) - cv2.undistortPoints(corners, cam.K, cam.dist, P=cam.K)
+        return float(np.linalg.norm(d.reshape(-1, 2), axis=1).max())
+
+    free = calibrate_camera(observations, (640, 480))
+    assert any("distortion poorly determined" in w and "k3" in w and "--fix-k3" in w for w in free.warnings)
+    fixed = calibrate_camera(observations, (640, 480), fix_k3=True)
+    assert fixed.camera.dist[4] == 0 and "fix_k3" in fixed.flags
+    assert not any("poorly determined" in w for w in fixed.warnings)
+    assert corner_error(fixed.camera) < 0.5 * corner_error(free.camera)

@@ -66,6 +66,14 @@ def test_public_dataset_format(tmp_path):
         ('{"foo": 1}', "no camera matrix"),
         ('{"K": [[NaN,0,0],[0,1,0],[0,0,1]], "width": 10, "height": 10}', "NaN"),
         ("image_width: [unclosed", "invalid YAML"),
+        ('{"K": [[1000,0,640],[0,1000,480],[0,0,1]], "dist": [0.1,0,0], "width": 1280, "height": 960}',
+         "3 coefficients"),
+        ('{"K": [[1000,0,5000],[0,1000,480],[0,0,1]], "width": 1280, "height": 960}', "principal point"),
+        ("image_width: 1280\nimage_height: 960\ncamera_matrix: {rows: 3, cols: 3, data: [1000, 0, 640, 0, 1000, "
+         "480, 0, 0, 1]}\ndistortion_model: equidistant\ndistortion_coefficients: {rows: 1, cols: 4, data: [0.1, 0, 0, 0]}",
+         "'equidistant' is not supported"),
+        ("%YAML:1.0\n---\ncamera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ 1., 0.\n",
+         "not a valid OpenCV FileStorage file (OpenCV's parser"),
     ],
 )
 def test_malformed_files_give_one_line_errors(tmp_path, content, needle):

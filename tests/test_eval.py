@@ -107,13 +107,20 @@ def toy_eval(tmp_path_factory):
     return make_toy_bop(root / "ds", n_images=6, seed=9, split="test"), untrained_models(root / "models")
 
 
-def test_eval_cli_with_ground_truth_boxes_is_perfect_detection(toy_eval, tmp_path):
+def test_eval_with_ground_truth_boxes_is_perfect_detection(toy_eval, tmp_path, capsys):
+    """The plumbing (matching, metrics.json, plots) with boxes that must match exactly.  The CLI
+    refuses --gt-boxes with --detect-only, a perfect detector by construction that a user could
+    mistake for a result; the Python API keeps it for this check."""
     from trocarpose.cli import main
+    from trocarpose.evaluate.run import evaluate_dataset
 
     data, models = toy_eval
     out = tmp_path / "e"
-    assert main(["eval", str(data), "--split", "test", "--out", str(out), "--models", str(models),
-                 "--gt-boxes", "--detect-only"]) == 0
+    rc = main(["eval", str(data), "--split", "test", "--out", str(out), "--models", str(models),
+               "--gt-boxes", "--detect-only"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "exclude each other" in err[0] and not out.exists()
+    evaluate_dataset(data, "test", out, models, gt_boxes=True, detect_only=True, progress=False)
     m = json.loads((out / "metrics.json").read_text())
     assert tuple(m) == METRIC_KEYS
     assert m["detection_recall"] == 1.0 and m["detection_precision"] == 1.0 and m["n_gt"] > 0

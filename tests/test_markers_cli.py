@@ -166,6 +166,9 @@ def test_error_paths_are_one_line(sim, tmp_path, capsys):
     assert "no estimate row could be paired" in capsys.readouterr().err
     _one_line_error(capsys, main(["markers", "evaluate", "--estimate", str(nan)]), "exactly one of --truth")
     _one_line_error(capsys, main(["markers", "evaluate", "--estimate", str(nan), "--em", str(sim / "em_tracker.csv")]), "--transform")
+    for w in ("2", "4"):  # an even or too short window would silently mean "no filtering"
+        _one_line_error(capsys, main(["markers", "evaluate", "--estimate", str(nan), "--truth", str(sim / "ground_truth.csv"),
+                                      "--savgol", w]), "--savgol: the window must be 0 (off) or an odd number")
     f3 = tmp_path / "f.csv"
     f3.write_text("id,x_mm,y_mm,z_mm\n0,0,0,0\n1,1,0,0\n")
     _one_line_error(capsys, main(["markers", "register", "--source", str(f3), "--target", str(f3), "--out", str(tmp_path / "T.json")]),

@@ -98,7 +98,8 @@ def test_stream_of_an_image_folder_with_bad_frames(tmp_path):
     assert "0003.png" in lines[3]["error"]
     assert "160x120" in lines[5]["error"] and "320x240" in lines[5]["error"]
     ok = [x for x in lines if "error" not in x]
-    assert all(set(x) == {"frame", "timestamp_s", "trocars", "ms"} for x in ok)
+    assert all(set(x) == {"frame", "timestamp_s", "trocars", "ms", "image"} for x in ok)
+    assert [x["image"] for x in lines] == sorted(p.name for p in d.iterdir() if p.suffix == ".png")  # the file of each line
     assert all([t["track_id"] for t in x["trocars"]] == [1, 2] for x in ok)
     assert lines[1]["timestamp_s"] == pytest.approx(1 / 30, abs=1e-6)
     # overlay: one PNG per frame, with the tracks drawn where the trocars are
@@ -139,3 +140,19 @@ def test_preview_without_gui_says_so_and_goes_on(tmp_path, capsys):
         cv2.destroyWindow("probe")
     except cv2.error:  # opencv-python-headless: the user is told once, the stream is not stopped
         assert "no GUI support" in capsys.readouterr().err
+
+
+def test_video_of_the_wrong_size_and_unknown_overlay_type_fail_at_once(tmp_path, cam_file, capsys):
+    video = tmp_path / "small.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (160, 120))
+    for _ in range(3):
+        w.write(np.zeros((120, 160, 3), np.uint8))
+    w.release()
+    out = tmp_path / "o.jsonl"
+    rc = main(["track", str(video), "--camera", str(cam_file), "--out", str(out)])
+    one_line_error(capsys, rc, "160x120", "320x240")
+    assert not out.exists()  # refused before the first frame
+    d = frames_dir(tmp_path)
+    rc = main(["track", str(d), "--camera", str(cam_file), "--out", str(out), "--overlay", str(tmp_path / "ov.gif")])
+    one_line_error(capsys, rc, "ov.gif", ".mp4")
+    assert not (tmp_path / "ov.gif").exists()

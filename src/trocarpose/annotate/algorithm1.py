@@ -39,6 +39,10 @@ from .qa import draw_overlay
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 DEFAULT_MAX_REPROJ_PX = 1.0
+# Clicked reference keypoints: careful clicks on a 15-30 px hub fit to about 1 px; a mislabelled or
+# slipped point shows as several px.  Warn from the first, refuse from the second (--max-click-rms-px).
+CLICK_RMS_WARN_PX = 3.0
+DEFAULT_MAX_CLICK_RMS_PX = 6.0
 # Written by annotate; with --overwrite these (and only these) are replaced.
 OUTPUTS = ("models", "qa", "camera.json", "annotation_report.json")
 
@@ -242,8 +246,13 @@ def _load_undistorted(p: Path, cam: Camera) -> np.ndarray:
 
 
 def _anchor_session(scene_id, s: Session, ref_path: Path, pts, cam: Camera, wcam: Camera, board: BoardSpec, mesh,
-                    keypoints, max_reproj_px: float, min_markers: int, gui: bool, axis_len: float) -> "SessionResult":
+                    keypoints, max_reproj_px: float, min_markers: int, gui: bool, axis_len: float,
+                    max_click_rms_px: float = DEFAULT_MAX_CLICK_RMS_PX) -> "SessionResult":
     """Steps 1-2: T_cam<-obj in the reference by PnP, then T_board<-obj."""
+    if pts is not None and not gui and pts.image and Path(pts.image).name != ref_path.name:
+        # Points clicked on another image would anchor every frame to a wrong pose without a sign.
+        raise TrocarposeError(f"{s.points}: the points were clicked on {pts.image!r}, but the reference is "
+                              f"{ref_path.name!r}; pass --reference {Path(pts.image).name} (or re-click with --gui)")
     ref_img = _load_undistorted(ref_path, cam)
     ref_board = estimate_board_pose(ref_img, wcam, board, ref_path.name, min_markers=min_markers)
     if not ref_board.ok:
@@ -255,6 +264,13 @@ def _anchor_session(scene_id, s: Session, ref_path: Path, pts, cam: Camera, wcam
         )
     if ref_board.ambiguous:
         raise TrocarposeError(f"{ref_path}: reference image: the board pose is ambiguous; choose another reference")
+    if pts is not None and not gui:
+        H, W = ref_img.shape[:2]
+        off = [(n, u, v) for n, (u, v) in zip(pts.names, pts.uv) if not (-0.5 <= u <= W - 0.5 and -0.5 <= v <= H - 0.5)]
+        if off:
+            n, u, v = off[0]
+            raise TrocarposeError(f"{s.points}: point {n!r} at ({u:g}, {v:g}) lies outside the {W}x{H} reference image "
+                                  f"{ref_path.name} (clicked on an image of another size?)")
     uv = None if pts is None else pts.uv
     if pts is not None and cam.has_distortion and not pts.undistorted:
         # Clicked on the image as captured: move them to the undistorted image the dataset holds.
@@ -291,8 +307,14 @@ def _anchor_session(scene_id, s: Session, ref_path: Path, pts, cam: Camera, wcam
             f"({pose.alternatives[0]['axis_diff_deg']:.1f}° away); click points at different heights "
             "(top and base) or check the QA overlay of the reference"
         )
-    if pose.rms_px > 3.0:
-        warnings.append(f"the clicked points fit with {pose.rms_px:.1f} px RMS: a point may be mislabelled")
+    worst = int(np.argmax(pose.residuals_px)) if len(pose.residuals_px) else None
+    worst_txt = (f"; worst: {pts.names[worst]!r} at {pose.residuals_px[worst]:.1f} px" if worst is not None else "")
+    if pose.rms_px > max_click_rms_px:
+        # The reference pose is propagated to every image: one mislabelled click spoils them all.
+        raise TrocarposeError(f"{s.points}: the clicked points fit with {pose.rms_px:.1f} px RMS (more than "
+                              f"--max-click-rms-px {max_click_rms_px:g}){worst_txt}; fix that point or re-click with --gui")
+    if pose.rms_px > CLICK_RMS_WARN_PX:
+        warnings.append(f"the clicked points fit with {pose.rms_px:.1f} px RMS{worst_txt}: a point may be mislabelled")
     T_board_obj = compose(invert(ref_board.T), Rt_to_T(pose.R, pose.t))
     sres = SessionResult(scene_id, s, ref_path.name, pose, pts, T_board_obj, ref_board, warnings=warnings)
     sres.reference_path = ref_path
@@ -309,6 +331,7 @@ def annotate(
     keypoints: dict[str, np.ndarray] | None = None,
     max_reproj_px: float = DEFAULT_MAX_REPROJ_PX,
     min_markers: int = 4,
+    max_click_rms_px: float | None = None,
     split: str = "train",
     rgb_ext: str = ".png",
     obj_id: int = 1,
@@ -321,7 +344,9 @@ def annotate(
 
     camera: the calibrated camera (with distortion); mesh: the model (trimesh, mm, model frame);
     keypoints: {name: (3,) mm} for POINTS.json names; max_reproj_px: board RMS above which an
-    image is left out; min_markers: fewest board markers for a usable pose.
+    image is left out; min_markers: fewest board markers for a usable pose; max_click_rms_px: PnP RMS
+    of the clicked reference points above which the session is refused (default
+    ``DEFAULT_MAX_CLICK_RMS_PX``).
     Returns the report (also written to out_dir/annotation_report.json).
     """
     from tqdm import tqdm
@@ -333,6 +358,12 @@ def annotate(
 
     if not sessions:
         raise TrocarposeError("annotate: no session given (IMAGES_DIR with --reference/--correspondences, or --session)")
+    seen: dict[Path, int] = {}
+    for i, s in enumerate(sessions):
+        key = Path(s.images_dir).resolve()
+        if key in seen:  # the same images in two scenes would leak between a train and a test split
+            raise TrocarposeError(f"{s.images_dir}: given as session {seen[key] + 1} and again as session {i + 1}")
+        seen[key] = i
     if not board.orientation_unique:
         raise TrocarposeError(
             f"board '{board.text}': a checkerboard's frame can flip by 180° between views, which would give "
@@ -340,6 +371,9 @@ def annotate(
         )
     if not np.isfinite(max_reproj_px) or max_reproj_px <= 0:
         raise TrocarposeError(f"--max-reproj-px: must be a positive number, got {max_reproj_px}")
+    max_click_rms_px = DEFAULT_MAX_CLICK_RMS_PX if max_click_rms_px is None else float(max_click_rms_px)
+    if not np.isfinite(max_click_rms_px) or max_click_rms_px <= 0:
+        raise TrocarposeError(f"--max-click-rms-px: must be a positive number, got {max_click_rms_px}")
     if mesh is None:
         from ..trocar import TROCAR_23G, make_trocar_mesh, trocar_keypoints
 
@@ -363,7 +397,7 @@ def annotate(
             cam = (camera_loader or load_camera)(s.camera)
         wcam = cam.undistorted() if cam.has_distortion else cam
         sres = _anchor_session(scene_id, s, ref, pts, cam, wcam, board, mesh, keypoints, max_reproj_px,
-                               min_markers, gui, axis_len)
+                               min_markers, gui, axis_len, max_click_rms_px)
         anchored.append((sres, images, cam, wcam))
     size0 = anchored[0][3].size
     for *_, c in anchored[1:]:

@@ -21,7 +21,8 @@ from .board import BoardObservation
 from .board_pose import OUTLIER_ABS_PX, OUTLIER_REL
 
 MIN_VIEWS = 3
-RECOMMENDED_VIEWS = 10
+RECOMMENDED_VIEWS = 15  # the README's advice: 15-30 views
+LOOSE_DIST_MIN = 0.05  # radial coefficients smaller than this do not matter whatever their spread
 MIN_POINTS_PER_VIEW = 8
 # Below these the focal length is poorly pinned down (Zhang 2000, §5: accuracy falls off sharply
 # when the board planes are nearly parallel).
@@ -103,11 +104,13 @@ def calibrate_camera(
     zero_distortion: bool = False,
     fix_principal_point: bool = False,
     skipped: dict[str, str] | None = None,
+    fix_k3: bool = False,
 ) -> CalibrationResult:
     """Calibrate from board observations.
 
     observations: {image name: BoardObservation or None (board not found)}; image_size: (W, H)
-    [px]. fix_aspect keeps fx/fy = 1; zero_distortion fixes k1, k2, k3, p1, p2 = 0.
+    [px]. fix_aspect keeps fx/fy = 1; zero_distortion fixes k1, k2, k3, p1, p2 = 0; fix_k3 fixes
+    k3 = 0 only (the usual cure for a k2/k3 pair that over-fits views not reaching the corners).
     Raises TrocarposeError when fewer than MIN_VIEWS views have the board.
     """
     skipped = dict(skipped or {})
@@ -136,6 +139,9 @@ def calibrate_camera(
     if zero_distortion:
         flags |= cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST
         flag_names.append("zero_distortion")
+    if fix_k3 and not zero_distortion:
+        flags |= cv2.CALIB_FIX_K3
+        flag_names.append("fix_k3")
     if fix_principal_point:
         flags |= cv2.CALIB_FIX_PRINCIPAL_POINT | cv2.CALIB_USE_INTRINSIC_GUESS
         W, H = image_size
@@ -220,6 +226,14 @@ def diagnose(result: CalibrationResult, n_views: int) -> list[str]:
             "views too alike to pin down the focal length: " + " and ".join(why)
             + f"; add views with the board tilted 20-45° in different directions{hint}"
         )
+    # Radial terms that the views do not pin down (1-sigma above half their size) bend the rays far
+    # from the board's footprint, typically in the image corners, without raising the RMS.
+    loose = [f"{n} = {v:+.3g} ± {result.std[n]:.2g}" for n, v in zip(("k1", "k2", "k3"), cam.dist[[0, 1, 4]])
+             if n in result.std and abs(v) > LOOSE_DIST_MIN and result.std[n] > 0.5 * abs(v)]
+    if loose:
+        hint = "" if "fix_k3" in result.flags else "pass --fix-k3, or "
+        w.append("distortion poorly determined (" + ", ".join(loose) + f"): {hint}add views with the board in the "
+                 "image corners")
     if n_views < RECOMMENDED_VIEWS:
         w.append(f"only {n_views} views used; {RECOMMENDED_VIEWS} or more give a more reliable calibration")
     if result.rms_px > 1.0:

@@ -27,6 +27,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, type=Path, help="camera file to write (OpenCV YAML; .json for plain JSON)")
     p.add_argument("--fix-aspect", action="store_true", help="keep fx = fy (square pixels)")
     p.add_argument("--zero-distortion", action="store_true", help="fix k1, k2, k3, p1, p2 = 0")
+    p.add_argument("--fix-k3", action="store_true", help="fix k3 = 0 (when k2 and k3 over-fit; see the warnings)")
     p.add_argument("--fix-principal-point", action="store_true", help="keep the principal point at the image centre")
     p.add_argument("--report", type=Path, help="also write the full calibration report (JSON)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -71,6 +72,9 @@ def register(subparsers) -> None:
     p.add_argument("--gui", action="store_true", help="click the keypoints and nudge the pose in a window (needs opencv-python)")
     p.add_argument("--max-reproj-px", type=float, default=1.0,
                    help="leave out images whose board RMS reprojection error exceeds this (default 1.0 px)")
+    p.add_argument("--max-click-rms-px", type=float, default=None,
+                   help="refuse a session whose clicked reference points fit with more than this PnP RMS "
+                   "(default 6 px; the error names the worst point)")
     p.add_argument("--min-markers", type=int, default=4, help="fewest board markers for a usable pose (default 4)")
     p.add_argument("--split", default="train", help="BOP split name (default train)")
     p.add_argument("--image-format", choices=("png", "jpg"), default="png", help="format of the written images")
@@ -125,7 +129,8 @@ def _calibrate(args) -> int:
     if size is None:
         raise TrocarposeError("calibrate: none of the images could be read")
     result = calibrate_camera(observations, size, fix_aspect=args.fix_aspect, zero_distortion=args.zero_distortion,
-                              fix_principal_point=args.fix_principal_point, skipped=skipped)
+                              fix_principal_point=args.fix_principal_point, skipped=skipped,
+                              fix_k3=args.fix_k3)
     save_camera(result.camera, args.out)
     print(format_report(result))
     print(f"wrote {args.out}")
@@ -178,6 +183,11 @@ def _board_pose(args) -> int:
         elif bp.reason:
             print(f"  {bp.image}: note: {bp.reason}")
     print(f"wrote {args.out}")
+    # Views without the board are normal in a capture, but none at all means a wrong camera
+    # file or board spec: an error, so that a script does not go on with an empty result.
+    if not ok:
+        raise TrocarposeError(f"no usable board pose in any of the {len(poses)} images (first: {poses[0].image}: "
+                              f"{poses[0].reason})")
     return 0
 
 
@@ -239,7 +249,7 @@ def _annotate(args) -> int:
         keypoints = _load_keypoints(args.keypoints)
     report = annotate(
         sessions, camera, board, args.out, mesh=mesh, keypoints=keypoints, max_reproj_px=args.max_reproj_px,
-        min_markers=args.min_markers, split=args.split, rgb_ext="." + args.image_format, gui=args.gui,
+        min_markers=args.min_markers, max_click_rms_px=args.max_click_rms_px, split=args.split, rgb_ext="." + args.image_format, gui=args.gui,
         overwrite=args.overwrite, progress=not args.no_progress, camera_loader=load_camera,
     )
     print(report.summary())

@@ -24,6 +24,8 @@ from ..errors import TrocarposeError
 from .model import Camera
 
 PUBLIC_DATASET_SIZE = (1280, 960)
+# ROS camera_info names of the models cv2 (not cv2.fisheye) implements.
+SUPPORTED_DISTORTION_MODELS = ("plumb_bob", "rational_polynomial", "radtan", "opencv", "none")
 
 
 def _matrix(value, name: str, path: Path, shape=None) -> np.ndarray:
@@ -61,6 +63,12 @@ def _from_mapping(d: dict, path: Path, width: int | None, height: int | None) ->
         raise TrocarposeError(
             f"{path}: no camera matrix found (expected 'K', 'camera_matrix' or 'Camera Matrix')"
         )
+    model = d.get("distortion_model")
+    if model is not None and str(model).strip().lower() not in SUPPORTED_DISTORTION_MODELS:
+        # Fisheye (equidistant) coefficients read as plumb_bob ones would give silently wrong rays.
+        raise TrocarposeError(f"{path}: distortion_model {str(model)!r} is not supported (only the OpenCV "
+                              f"pinhole model: {', '.join(SUPPORTED_DISTORTION_MODELS)}); undistort the images "
+                              "first, or recalibrate with `trocarpose calibrate`")
     K = _matrix(K, "camera matrix", path, (3, 3))
     dist = _matrix(dist if dist is not None else [], "distortion", path).ravel()
     w = width if width is not None else d.get(kw, d.get("image_width", d.get("width")))
@@ -68,9 +76,16 @@ def _from_mapping(d: dict, path: Path, width: int | None, height: int | None) ->
     if w is None or h is None:
         raise TrocarposeError(f"{path}: the image size is missing ('{kw}' and '{kh}')")
     try:
-        return Camera(K=K, dist=dist, width=int(w), height=int(h))
+        cam = Camera(K=K, dist=dist, width=int(w), height=int(h))
     except TrocarposeError as exc:
         raise TrocarposeError(f"{path}: {exc}") from None
+    # A calibrated principal point off the image means intrinsics of another resolution (or a
+    # typo): poses would come out silently skewed, so the file is refused.  (Crop cameras made in
+    # code may have one outside; this is a check on files.)
+    if not (0.0 <= cam.cx <= cam.width and 0.0 <= cam.cy <= cam.height):
+        raise TrocarposeError(f"{path}: principal point ({cam.cx:g}, {cam.cy:g}) lies outside the "
+                              f"{cam.width}x{cam.height} image (intrinsics of another resolution?)")
+    return cam
 
 
 def _read_filestorage(path: Path) -> dict:
@@ -89,6 +104,9 @@ def _read_filestorage(path: Path) -> dict:
             node = fs.getNode(key)
             if not node.empty():
                 out[key] = int(node.real())
+        node = fs.getNode("distortion_model")
+        if not node.empty() and node.isString():
+            out["distortion_model"] = node.string()
         return out
     finally:
         fs.release()
@@ -115,8 +133,10 @@ def load_camera(path: str | os.PathLike, width: int | None = None, height: int |
             d = _read_filestorage(path)
         except TrocarposeError:
             raise
-        except Exception as exc:  # cv2.error on malformed content
-            raise TrocarposeError(f"{path}: not a valid OpenCV FileStorage file ({str(exc).strip().splitlines()[-1]})") from None
+        except Exception as exc:  # cv2.error on malformed content; its last line may be Python's wrapper text
+            lines = [ln for ln in str(exc).strip().splitlines() if ln.strip() and "returned a result with an exception set" not in ln]
+            why = lines[-1].strip() if lines else "OpenCV's parser rejected it: check brackets, quotes and indentation"
+            raise TrocarposeError(f"{path}: not a valid OpenCV FileStorage file ({why})") from None
         return _from_mapping(d, path, width, height)
     import yaml
 

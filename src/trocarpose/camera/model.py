@@ -9,6 +9,9 @@ import numpy as np
 
 from ..errors import TrocarposeError
 
+# Lengths of an OpenCV distortion vector (none; k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4 [tx ty]]]]).
+DIST_SIZES = (0, 4, 5, 8, 12, 14)
+
 
 @dataclass
 class Camera:
@@ -33,6 +36,9 @@ class Camera:
             raise TrocarposeError(f"camera focal lengths must be positive, got fx={self.K[0, 0]}, fy={self.K[1, 1]}")
         if self.width <= 0 or self.height <= 0:
             raise TrocarposeError(f"camera image size must be positive, got {self.width}x{self.height}")
+        if self.dist.size not in DIST_SIZES:
+            raise TrocarposeError(f"'distortion' has {self.dist.size} coefficients (OpenCV's model takes "
+                                  f"{', '.join(map(str, DIST_SIZES[1:-1]))} or {DIST_SIZES[-1]})")
 
     # -- convenience -----------------------------------------------------------------------
     @property

@@ -422,6 +422,9 @@ def _find_split(root: Path, split: str | None) -> tuple[Path, Path, list[Path]]:
             hint = ""
             if not found and _scene_dirs(root):  # given DATASET/test instead of DATASET
                 hint = f"; {root} is itself a split: give its parent folder {root.parent} and --split {root.name}"
+            elif not found and any(q.suffix.lower() in (".png", ".jpg", ".jpeg") for q in root.iterdir()):
+                hint = (f"; {root} holds plain images, not a BOP dataset (SPLIT/000000/scene_gt.json ...): "
+                        "use `trocarpose predict` for images without ground truth")
             raise TrocarposeError(f"{split_dir}: split not found (splits here: {', '.join(found) or 'none'}){hint}")
         scenes = _scene_dirs(split_dir)
         if not scenes:

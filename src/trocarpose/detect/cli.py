@@ -179,8 +179,12 @@ def register(subparsers) -> None:
     pr.add_argument("--no-refine", action="store_true", help="skip the geometric refinement of the pose")
     pr.add_argument("--refine", action="store_true",
                     help="run the geometric refinement even where the model's config switches it off")
-    pr.add_argument("--tta", choices=["none", "flip4", "d4"], default=None,
-                    help="pose test-time augmentation (default: the model's own choice, see pose.json)")
+    pr.add_argument("--tta", choices=["model", "none", "flip4", "d4"], default=None,
+                    help="pose test-time augmentation (default 'model': the model's own choice, see pose.json)")
+    pr.add_argument("--detector-tta", choices=["model", "none", "flip"], default="model",
+                    help="detector test-time flip (default: the model's own choice, see detector.json)")
+    pr.add_argument("--no-verify", action="store_true",
+                    help="detector candidates without the second-stage verifier (when the models have one)")
     pr.add_argument("--detect-only", action="store_true", help="detections only (pose fields null)")
     pr.add_argument("--overlay", default=None, metavar="DIR",
                     help="also write DIR/NAME.png per image: the model drawn at each pose, axis, box, index, score")

@@ -126,17 +126,19 @@ def _draw_boxes(img: np.ndarray, items: list) -> None:
 
 def predict_images(paths: list[Path], camera, model_dir=None, detect_only: bool = False,
                    refine: bool | None = None, progress: bool = True, tta: str | None = None,
-                   overlay_dir: str | Path | None = None) -> tuple[list[dict], list[str]]:
+                   overlay_dir: str | Path | None = None, verify: bool = True,
+                   detector_flip: bool | None = None) -> tuple[list[dict], list[str]]:
     """Run the pipeline on each image; returns (JSON entries, error messages).
 
     refine: None runs the geometric refinement as the pose model's config says, True forces it on,
     False off; tta: the pose test-time augmentation (None: the model's); overlay_dir: also write
-    an annotated PNG per image there (see the module docstring)."""
+    an annotated PNG per image there (see the module docstring); verify / detector_flip: the
+    detector's second stage and test-time flip (see :meth:`Detector.from_dir`)."""
     from tqdm import tqdm
 
     from .detector import Detector
 
-    detector = Detector.from_dir(model_dir)
+    detector = Detector.from_dir(model_dir, verify=verify, flip=detector_flip)
     estimator = None if detect_only else load_pose_estimator(model_dir, tta=tta)
     overlay, names = None, overlay_names(paths)
     if overlay_dir is not None:
@@ -219,13 +221,15 @@ def run_predict(args) -> int:
         raise TrocarposeError(f"{out}: cannot write there, {blocker} is a file")
     if args.refine and args.no_refine:
         raise TrocarposeError("--refine and --no-refine exclude each other")
-    if args.detect_only and (args.refine or args.tta):
-        raise TrocarposeError("--detect-only runs no pose: --refine / --tta do not apply")
+    if args.detect_only and (args.refine or args.no_refine or (args.tta or "model") != "model"):
+        raise TrocarposeError("--detect-only runs no pose: --refine / --no-refine / --tta do not apply")
     if args.overlay and not to_stdout and Path(args.overlay).resolve() == out.resolve():
         raise TrocarposeError(f"--overlay {args.overlay}: is the --out file; give a folder")
     refine = True if args.refine else (False if args.no_refine else None)
-    entries, errors = predict_images(paths, camera, args.models, args.detect_only, refine, tta=args.tta,
-                                     overlay_dir=args.overlay)
+    entries, errors = predict_images(paths, camera, args.models, args.detect_only, refine,
+                                     tta=None if args.tta == "model" else args.tta, overlay_dir=args.overlay,
+                                     verify=not args.no_verify,
+                                     detector_flip={"model": None, "none": False, "flip": True}[args.detector_tta])
     if errors and len(errors) == len(paths):
         more = f" (and {len(errors) - 1} more images failed)" if len(errors) > 1 else ""
         raise TrocarposeError(errors[0] + more)

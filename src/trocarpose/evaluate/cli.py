@@ -23,8 +23,8 @@ def register(subparsers) -> None:
                    help="run the geometric refinement even where the model's config switches it off")
     p.add_argument("--no-verify", action="store_true",
                    help="detector candidates without the second-stage verifier (when the models have one)")
-    p.add_argument("--tta", choices=["none", "flip4", "d4"], default=None,
-                   help="pose test-time augmentation (default: the model's own choice, see pose.json)")
+    p.add_argument("--tta", choices=["model", "none", "flip4", "d4"], default=None,
+                   help="pose test-time augmentation (default 'model': the model's own choice, see pose.json)")
     p.add_argument("--detector-tta", choices=["model", "none", "flip"], default="model",
                    help="detector test-time flip (default: the model's own choice, see detector.json)")
     p.add_argument("--gt-boxes", action="store_true", help="evaluate the pose alone, on ground-truth boxes")

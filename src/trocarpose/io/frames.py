@@ -127,6 +127,8 @@ class ImageFolderSource(FrameSource):
     else ``index / fps``.
     """
 
+    file_names = True  # Frame.name is the image's file name: worth reporting per frame
+
     def __init__(self, folder: str | Path, fps: float | None = None):
         self.folder = Path(folder)
         self.spec = str(folder)
@@ -237,6 +239,11 @@ class VideoSource(FrameSource):
     @property
     def length(self) -> int | None:
         return self._length
+
+    @property
+    def frame_size(self) -> tuple[int, int] | None:
+        """(width, height) of the video's frames (every frame of a file has the first one's size)."""
+        return None if self._first is None else (int(self._first[0].shape[1]), int(self._first[0].shape[0]))
 
     def __iter__(self) -> Iterator[Frame]:
         import cv2

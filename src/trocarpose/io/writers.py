@@ -84,8 +84,20 @@ class VideoWriter:
         self.close()
 
 
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".gif", ".bmp", ".tif", ".tiff", ".webp", ".mkv", ".webm", ".json",
+                  ".jsonl", ".csv", ".txt")
+
+
 def open_writer(path: str | Path, fps: float = 30.0) -> ImageWriter | VideoWriter:
-    """A VideoWriter for paths ending in .mp4/.avi/.mov/.m4v, else an ImageWriter folder."""
-    if Path(path).suffix.lower() in VIDEO_FOURCC:
+    """A VideoWriter for paths ending in .mp4/.avi/.mov/.m4v, else an ImageWriter folder.
+
+    A path that names a file type we cannot write as a video (out.gif, out.mkv, out.png...) is an
+    error rather than a folder of that name, which is never what was meant."""
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix in VIDEO_FOURCC:
         return VideoWriter(path, fps)
+    if suffix in IMAGE_SUFFIXES and not p.is_dir():
+        raise TrocarposeError(f"{p}: cannot write a {suffix} video; use {', '.join(VIDEO_FOURCC)} "
+                              "or a folder (one PNG per frame)")
     return ImageWriter(path)

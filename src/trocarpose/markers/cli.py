@@ -62,7 +62,7 @@ def register(subparsers) -> None:
     e.add_argument("--max-offset", type=float, help="largest clock offset searched [s]")
     e.add_argument("--sync-signal", choices=["position", "speed", "magnitude"], default="position")
     e.add_argument("--dt", type=float, default=0.01, help="resampling step [s] for --em (default 0.01)")
-    e.add_argument("--savgol", type=int, help="Savitzky–Golay window [samples] (default 11 with --em, off with --truth)")
+    e.add_argument("--savgol", type=int, help="Savitzky–Golay window [samples], odd, or 0 for off (default 11 with --em, off with --truth)")
     e.add_argument("--out", help="report JSON (a PNG plot is written next to it)")
     e.add_argument("--plot", help="plot PNG path (default: next to --out)")
     e.add_argument("--no-plot", action="store_true")
@@ -154,6 +154,10 @@ def cmd_evaluate(args) -> int:
 
     if bool(args.truth) == bool(args.em):
         raise TrocarposeError("give exactly one of --truth (camera-frame ground truth) or --em (EM stream, with --transform)")
+    if args.savgol is not None and args.savgol != 0 and (args.savgol < 3 or args.savgol % 2 == 0):
+        # A quadratic Savitzky-Golay fit needs an odd window of at least 3 samples; anything else
+        # would silently mean "no filtering".
+        raise TrocarposeError(f"--savgol: the window must be 0 (off) or an odd number of samples >= 3, got {args.savgol}")
     est = read_timeseries(args.estimate)
     if len(est) == 0:
         raise TrocarposeError(f"{args.estimate}: no rows")

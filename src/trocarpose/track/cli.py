@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 
@@ -13,7 +14,8 @@ Track every trocar in a video stream and write one JSON line per frame:
   {"frame": i, "timestamp_s": t, "trocars": [{"track_id", "status": new|tracked|predicted, "score",
    "bbox": [x,y,w,h], "position_mm": [x,y,z], "axis": [ax,ay,az], "axis_uncertainty_deg"}],
    "ms": {"detect", "pose", "track", "total"}}
-A frame that cannot be read (or has the wrong size) gets an "error" line and the stream goes on.
+An image folder's lines also name their file ("image").  A frame that cannot be read (or has the
+wrong size) gets an "error" line and the stream goes on; a video of the wrong size is refused at once.
 --publish sends the same lines over ZeroMQ PUB, bound to 127.0.0.1 unless you name another
 address (every-interface binds such as tcp://0.0.0.0:5555 also need --publish-any)."""
 
@@ -35,7 +37,8 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--expected", type=int, default=None, metavar="N",
                    help="number of trocars expected: run the full-frame detector while fewer are tracked")
     g.add_argument("--max-age", type=int, default=10, metavar="F", help="frames a lost track is predicted before it dies (default 10)")
-    g.add_argument("--min-hits", type=int, default=3, metavar="F", help="consecutive detections before a track is reported (default 3)")
+    g.add_argument("--min-hits", type=int, default=3, metavar="F", help="consecutive detections before a new track is reported (default 3; as in SORT, "
+                   "trocars seen in the stream's first F frames are reported at once)")
     g.add_argument("--smoothing", type=float, default=0.0, metavar="A",
                    help="smooth position and axis (EMA weight of the previous state, 0..1; default 0 = off); jumps are flagged, never smoothed")
     r = g.add_mutually_exclusive_group()
@@ -51,6 +54,17 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
                    "(default 3.5; 0: restriction only)")
     g.add_argument("--tta", choices=["none", "flip4", "d4", "model"], default="flip4",
                    help="pose test-time augmentation per frame (default flip4; 'model': the pose model's setting)")
+    g.add_argument("--detector-tta", choices=["model", "none", "flip"], default="model",
+                   help="detector test-time flip (default: the model's own choice, see detector.json)")
+    g.add_argument("--no-verify", action="store_true",
+                   help="detector candidates without the second-stage verifier (when the models have one)")
+
+
+# TrackerOptions field -> the flag that sets it, so that a bad value is reported in the user's terms
+OPTION_FLAGS = {"knn": "--knn", "full_search_interval": "--full-search-interval", "detect_interval": "--detect-interval",
+                "full_frame": "--full-frame", "expected_trocars": "--expected", "max_age": "--max-age",
+                "min_hits": "--min-hits", "smoothing": "--smoothing", "refine_interval": "--refine-interval",
+                "threads": "--threads", "prior_sigma_deg": "--prior-sigma"}
 
 
 def tracker_options(args) -> dict:
@@ -72,8 +86,15 @@ def tracker_options(args) -> dict:
         threads=args.threads,
         tta=None if args.tta == "model" else args.tta,
         prior_sigma_deg=args.prior_sigma,
+        verify=not args.no_verify,
+        detector_flip={"model": None, "none": False, "flip": True}[args.detector_tta],
     )
-    TrackerOptions(**opts)
+    try:
+        TrackerOptions(**opts)
+    except TrocarposeError as exc:
+        msg = re.sub(r"(?<![-\w])(" + "|".join(OPTION_FLAGS) + r")\b", lambda m: OPTION_FLAGS[m.group(1)], str(exc))
+        msg = msg.replace("turn the kNN search off", "pass --no-knn")
+        raise TrocarposeError(msg) from None
     return opts
 
 
@@ -90,7 +111,7 @@ def register(subparsers) -> None:
     p.add_argument("--preview", action="store_true", help="show the overlay in a window (needs an OpenCV with GUI)")
     p.add_argument("--fps", type=float, default=None, help="frame rate for folders without timestamps.csv (default 30)")
     p.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop after N frames")
-    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    p.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bar or summary")
     add_tracker_options(p)
     p.set_defaults(func=cmd_track)
 
@@ -129,6 +150,12 @@ def track_video(source_spec: str, camera, out_path: str, *, tracker=None, models
         raise TrocarposeError(f"--max-frames: must be >= 1, got {max_frames}")
     source = open_source(source_spec, fps=fps)
     resources = [source]
+    size = getattr(source, "frame_size", None)
+    if size is not None and tuple(size) != (camera.width, camera.height):
+        # A video's frames all share one size: say so now, not after reading the whole file.
+        source.close()
+        raise TrocarposeError(f"{source_spec}: video frames are {size[0]}x{size[1]} but the camera was calibrated "
+                              f"for {camera.width}x{camera.height}")
     try:
         if tracker is None:
             from .tracker import Tracker

@@ -110,6 +110,8 @@ def run_stream(frames: Iterable, tracker, out: TextIO | None = None, *, overlay=
                 rec = frame_record(fr.index, fr.timestamp_s, tracks, tracker.last_timing)
                 stats.total_ms.append(tracker.last_timing["total"])
                 stats.ids.update(t.track_id for t in tracks)
+        if getattr(frames, "file_names", False):  # which file each line is about (folders)
+            rec["image"] = fr.name
         stats.frames += 1
         if "error" in rec:
             stats.errors += 1

@@ -157,6 +157,8 @@ class TrackerOptions:
     # Temporal prior of the kNN search: the MAP axis under a Gaussian frame-to-frame rotation of
     # this std [deg] (see PoseEstimator.estimate); None/0: the plain restricted search.
     prior_sigma_deg: float | None = 3.5
+    verify: bool = True  # the detector's second stage, when the model folder has one
+    detector_flip: bool | None = None  # the detector's test-time flip (None: its detector.json)
 
     def __post_init__(self):
         if self.full_frame not in ("scan", "interval"):
@@ -180,7 +182,8 @@ class TrackerOptions:
             raise TrocarposeError(f"smoothing: must be in [0, 1), got {self.smoothing}")
 
 
-def load_models(models=None, threads: int | None = None, tta: str | None = None):
+def load_models(models=None, threads: int | None = None, tta: str | None = None, verify: bool = True,
+                detector_flip: bool | None = None):
     """(detector, pose_estimator) from None (shipped models), a model folder, or a ready pair."""
     if isinstance(models, (tuple, list)):
         if len(models) != 2:
@@ -194,7 +197,8 @@ def load_models(models=None, threads: int | None = None, tta: str | None = None)
     from ..pose import PoseEstimator
 
     kw = {} if threads is None else {"threads": threads}
-    return Detector.from_dir(models, **kw), PoseEstimator.from_dir(models, tta=tta, **kw)
+    return (Detector.from_dir(models, verify=verify, flip=detector_flip, **kw),
+            PoseEstimator.from_dir(models, tta=tta, **kw))
 
 
 class Tracker:
@@ -215,7 +219,8 @@ class Tracker:
             raise TrocarposeError(f"Tracker: unknown option(s) {', '.join(bad)}")
         self.options = TrackerOptions(**options)
         self.camera = camera
-        self.detector, self.pose_estimator = load_models(models, self.options.threads, self.options.tta)
+        self.detector, self.pose_estimator = load_models(models, self.options.threads, self.options.tta,
+                                                                self.options.verify, self.options.detector_flip)
         cfg = getattr(self.detector, "config", {}) or {}
         # Crop sides step by input_multiple / input_scale full px (32 at 0.5, 21.3 at 0.75), so a
         # resized crop needs no padding (rounded to 21 px, a 0.75-scale crop would be padded).
