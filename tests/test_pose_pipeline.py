@@ -256,7 +256,24 @@ def test_crop_jitter_options_bound_the_training_crops(tiny_bop):
         assert abs(b.cu - (bx + bw / 2)) <= 0.05 * L + 1e-9 and abs(b.cv - (by + bh / 2)) <= 0.05 * L + 1e-9
         if 2.0 * L * np.exp(-0.1) > 24.0:
             assert np.exp(-0.1) - 1e-9 <= b.side / (2.0 * L) <= np.exp(0.1) + 1e-9
-    for bad in ({"shift_jitter": 0.6}, {"scale_jitter": -0.1}):
+    # --wide-jitter: that fraction of the crops from the wide range, the others untouched.
+    from trocarpose.pose.data import WIDE_SCALE_JITTER, WIDE_SHIFT_JITTER
+
+    wide = PoseCropDataset(cache, 64, 2.0, 24.0, True, 0, shift_jitter=0.05, scale_jitter=0.1, wide_jitter=0.5)
+    rng = np.random.default_rng(1)
+    far = 0
+    for _ in range(20):
+        for i in range(len(cache)):
+            bx, by, bw, bh = cache.arrays["bbox"][i]
+            L = max(bw, bh, 4.0)
+            b = wide.crop_box(i, rng)
+            d = max(abs(b.cu - (bx + bw / 2)), abs(b.cv - (by + bh / 2))) / L
+            assert d <= WIDE_SHIFT_JITTER + 1e-9
+            if 2.0 * L * np.exp(-WIDE_SCALE_JITTER) > 24.0:
+                assert abs(np.log(b.side / (2.0 * L))) <= WIDE_SCALE_JITTER + 1e-9
+            far += d > 0.05 + 1e-9
+    assert 0.2 < far / (20 * len(cache)) < 0.5  # about half the crops are wide, most of those beyond 0.05
+    for bad in ({"shift_jitter": 0.6}, {"scale_jitter": -0.1}, {"wide_jitter": 1.5}):
         args = Namespace(data=[str(tiny_bop)], out=str(tiny_bop.parent / "never"), resume=False, device="cpu", **bad)
         with pytest.raises(TrocarposeError, match="jitter"):
             train_pose(args)

@@ -29,6 +29,12 @@ CACHE_VERSION = 1
 # Default training-crop jitter [fractions of the box's long side; log crop side]: `train pose --shift-jitter/--scale-jitter`.
 SHIFT_JITTER = 0.12
 SCALE_JITTER = 0.25
+# The detector's box errors are heavy-tailed: most boxes are within a few per cent, but a merged
+# pair of touching hubs or the visible part of an occluded one gives a box 1.4-1.8x off and a centre
+# a third of the box away, and a network that never saw such crops reports a depth that follows the
+# box (tens of mm off).  ``--wide-jitter F`` draws that fraction of the crops from this wider range.
+WIDE_SHIFT_JITTER = 0.3
+WIDE_SCALE_JITTER = 0.5  # log: x0.61-1.65
 MEAN, STD = 0.5, 0.25  # input normalisation of BGR in [0,1]
 
 
@@ -197,7 +203,7 @@ class PoseCropDataset:
 
     def __init__(self, cache: CropCache, crop_size: int = 64, context: float = 2.0, min_side: float = 24.0,
                  train: bool = True, seed: int = 0, shift_jitter: float = SHIFT_JITTER, scale_jitter: float = SCALE_JITTER,
-                 dz0: float = DZ0):
+                 dz0: float = DZ0, wide_jitter: float = 0.0):
         self.c = cache
         self.n = crop_size
         self.context = context
@@ -207,6 +213,7 @@ class PoseCropDataset:
         self.epoch = 0
         self.shift_jitter = shift_jitter
         self.scale_jitter = scale_jitter
+        self.wide_jitter = float(wide_jitter)
         self.dz0 = dz0
 
     def __len__(self) -> int:
@@ -221,8 +228,12 @@ class PoseCropDataset:
         cu, cv = bx + bw / 2.0, by + bh / 2.0
         side = self.context * L
         if rng is not None:
-            cu, cv = np.array([cu, cv]) + rng.uniform(-self.shift_jitter, self.shift_jitter, 2) * L
-            side *= float(np.exp(rng.uniform(-self.scale_jitter, self.scale_jitter)))
+            sj, cj = self.shift_jitter, self.scale_jitter
+            # (no extra draw when off: runs without --wide-jitter see the crops they always saw)
+            if self.wide_jitter > 0.0 and rng.random() < self.wide_jitter:
+                sj, cj = max(sj, WIDE_SHIFT_JITTER), max(cj, WIDE_SCALE_JITTER)
+            cu, cv = np.array([cu, cv]) + rng.uniform(-sj, sj, 2) * L
+            side *= float(np.exp(rng.uniform(-cj, cj)))
         return CropBox(float(cu), float(cv), max(side, self.min_side), self.n)
 
     def __getitem__(self, i: int) -> dict:

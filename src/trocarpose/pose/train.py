@@ -57,6 +57,9 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
                    help=f"crop-centre jitter: uniform within +-this fraction of the box's long side (default {SHIFT_JITTER})")
     p.add_argument("--scale-jitter", type=float, default=None,
                    help=f"crop-side jitter: uniform in log within +-this (default {SCALE_JITTER}, i.e. x0.78-1.28)")
+    p.add_argument("--wide-jitter", type=float, default=0.0,
+                   help="fraction of crops jittered like the detector's worst boxes (+-0.3 of the box, x0.61-1.65) "
+                        "instead of --shift/--scale-jitter (default 0)")
     p.add_argument("--cache-dir", default=None, help="crop-cache folder (default RUNDIR/cache)")
     p.add_argument("--threads", type=int, default=2, help="CPU threads for torch (default 2)")
     p.add_argument("--steps-per-epoch", type=int, default=0, help="batches per epoch (default: one pass)")
@@ -255,6 +258,9 @@ def train_pose(args) -> int:
         raise TrocarposeError(f"--shift-jitter must be in [0, 0.5] (got {shift_jitter:g})")
     if not 0.0 <= scale_jitter <= 1.0:
         raise TrocarposeError(f"--scale-jitter must be in [0, 1] (got {scale_jitter:g})")
+    wide_jitter = float(_arg(args, "wide_jitter", 0.0))
+    if not 0.0 <= wide_jitter <= 1.0:
+        raise TrocarposeError(f"--wide-jitter must be a fraction in [0, 1] (got {wide_jitter:g})")
 
     torch.manual_seed(seed)
     np.random.seed(seed)
@@ -319,12 +325,13 @@ def train_pose(args) -> int:
         curriculum_done = bool(ckpt.get("curriculum_done", len(history) >= 10))
     run_cfg = dict(cfg, epochs=int(_arg(args, "epochs", 30)), batch=int(_arg(args, "batch", 96)), lr=lr,
                    parameters=count_parameters(net), n_train=len(train_cache), n_val=len(val_cache),
-                   shift_jitter=shift_jitter, scale_jitter=scale_jitter,
+                   shift_jitter=shift_jitter, scale_jitter=scale_jitter, wide_jitter=wide_jitter,
                    command=" ".join(sys.argv))
     (out / "config.json").write_text(json.dumps(run_cfg, indent=2) + "\n")
 
     ds_train = PoseCropDataset(train_cache, cfg["crop_size"], cfg["context"], cfg["min_side"], True, seed,
-                               shift_jitter=shift_jitter, scale_jitter=scale_jitter, dz0=cfg["dz0"])
+                               shift_jitter=shift_jitter, scale_jitter=scale_jitter, dz0=cfg["dz0"],
+                               wide_jitter=wide_jitter)
     ds_val = PoseCropDataset(val_cache, cfg["crop_size"], cfg["context"], cfg["min_side"], False, seed, dz0=cfg["dz0"])
     batch = run_cfg["batch"]
     workers = int(_arg(args, "workers", 0))
