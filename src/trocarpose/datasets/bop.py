@@ -420,9 +420,11 @@ def _find_split(root: Path, split: str | None) -> tuple[Path, Path, list[Path]]:
         if not split_dir.is_dir():
             found = [p.name for p in sorted(root.iterdir()) if p.is_dir() and _scene_dirs(p)]
             hint = ""
+            from ..io.frames import IMAGE_SUFFIXES
+
             if not found and _scene_dirs(root):  # given DATASET/test instead of DATASET
                 hint = f"; {root} is itself a split: give its parent folder {root.parent} and --split {root.name}"
-            elif not found and any(q.suffix.lower() in (".png", ".jpg", ".jpeg") for q in root.iterdir()):
+            elif not found and any(q.suffix.lower() in IMAGE_SUFFIXES for q in root.iterdir()):
                 hint = (f"; {root} holds plain images, not a BOP dataset (SPLIT/000000/scene_gt.json ...): "
                         "use `trocarpose predict` for images without ground truth")
             raise TrocarposeError(f"{split_dir}: split not found (splits here: {', '.join(found) or 'none'}){hint}")

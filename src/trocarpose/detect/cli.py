@@ -98,6 +98,8 @@ def _predict(args) -> int:
 
 
 def register(subparsers) -> None:
+    from ..cli.options import add_detector_options, add_pose_options
+
     tr = subparsers.add_parser("train", help="train the detector, its verifier or the pose network",
                                description="Train a model from BOP datasets (needs the 'train' extra: torch).")
     tsub = tr.add_subparsers(dest="model", metavar="MODEL", required=True)
@@ -176,15 +178,8 @@ def register(subparsers) -> None:
     pr.add_argument("--out", required=True, metavar="PRED.json", help="output JSON file ('-' = stdout)")
     pr.add_argument("--models", default=None, metavar="MODELDIR", help="folder with detector.onnx/pose.onnx "
                     "(default: the shipped models)")
-    pr.add_argument("--no-refine", action="store_true", help="skip the geometric refinement of the pose")
-    pr.add_argument("--refine", action="store_true",
-                    help="run the geometric refinement even where the model's config switches it off")
-    pr.add_argument("--tta", choices=["model", "none", "flip4", "d4"], default=None,
-                    help="pose test-time augmentation (default 'model': the model's own choice, see pose.json)")
-    pr.add_argument("--detector-tta", choices=["model", "none", "flip"], default="model",
-                    help="detector test-time flip (default: the model's own choice, see detector.json)")
-    pr.add_argument("--no-verify", action="store_true",
-                    help="detector candidates without the second-stage verifier (when the models have one)")
+    add_pose_options(pr)
+    add_detector_options(pr)
     pr.add_argument("--detect-only", action="store_true", help="detections only (pose fields null)")
     pr.add_argument("--overlay", default=None, metavar="DIR",
                     help="also write DIR/NAME.png per image: the model drawn at each pose, axis, box, index, score")

@@ -26,6 +26,7 @@ import numpy as np
 
 from ..errors import TrocarposeError
 from ..io.images import read_image_file
+from .detector import check_image
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -194,8 +195,6 @@ def _predict_one(p: Path, ov_name: str, camera, detector, estimator, refine, ove
     entries.append({"image": name, "trocars": trocars})
     if overlay is not None:
         items = _overlay_items(poses, dets)
-        from .detector import check_image
-
         # A 16-bit or grey input is drawn on as 8-bit BGR, as the detector saw it.
         out = overlay.draw(check_image(img, name), items, {"frame": p.name, "ms": {"total": 1000 * dt, "detect": 1000 * t_det,
                                                                           "pose": 1000 * (dt - t_det)}})
@@ -209,6 +208,7 @@ def _predict_one(p: Path, ov_name: str, camera, detector, estimator, refine, ove
 def run_predict(args) -> int:
     """The ``trocarpose predict`` handler."""
     from ..camera import load_camera
+    from ..cli.options import detector_kwargs, pose_kwargs
 
     camera = load_camera(args.camera)
     paths = expand_images(args.images)
@@ -219,17 +219,11 @@ def run_predict(args) -> int:
     blocker = None if to_stdout else next((q for q in out.parents if q.exists()), None)
     if blocker is not None and not blocker.is_dir():  # say so before minutes of work, not after
         raise TrocarposeError(f"{out}: cannot write there, {blocker} is a file")
-    if args.refine and args.no_refine:
-        raise TrocarposeError("--refine and --no-refine exclude each other")
-    if args.detect_only and (args.refine or args.no_refine or (args.tta or "model") != "model"):
-        raise TrocarposeError("--detect-only runs no pose: --refine / --no-refine / --tta do not apply")
+    pose_opts = pose_kwargs(args, args.detect_only)
     if args.overlay and not to_stdout and Path(args.overlay).resolve() == out.resolve():
         raise TrocarposeError(f"--overlay {args.overlay}: is the --out file; give a folder")
-    refine = True if args.refine else (False if args.no_refine else None)
-    entries, errors = predict_images(paths, camera, args.models, args.detect_only, refine,
-                                     tta=None if args.tta == "model" else args.tta, overlay_dir=args.overlay,
-                                     verify=not args.no_verify,
-                                     detector_flip={"model": None, "none": False, "flip": True}[args.detector_tta])
+    entries, errors = predict_images(paths, camera, args.models, args.detect_only, overlay_dir=args.overlay,
+                                     **pose_opts, **detector_kwargs(args))
     if errors and len(errors) == len(paths):
         more = f" (and {len(errors) - 1} more images failed)" if len(errors) > 1 else ""
         raise TrocarposeError(errors[0] + more)

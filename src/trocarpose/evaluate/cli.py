@@ -10,6 +10,8 @@ def _eval(args) -> int:
 
 
 def register(subparsers) -> None:
+    from ..cli.options import add_detector_options, add_pose_options
+
     p = subparsers.add_parser(
         "eval", help="evaluate detection + 5-DoF pose on a BOP dataset",
         description="Run the detector and the pose estimator on a BOP dataset, match predictions to the ground "
@@ -18,15 +20,8 @@ def register(subparsers) -> None:
     p.add_argument("--split", default="test", help="split to evaluate (default: test)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--models", default=None, metavar="MODELDIR", help="model folder (default: the shipped models)")
-    p.add_argument("--no-refine", action="store_true", help="pose without the geometric refinement")
-    p.add_argument("--refine", action="store_true",
-                   help="run the geometric refinement even where the model's config switches it off")
-    p.add_argument("--no-verify", action="store_true",
-                   help="detector candidates without the second-stage verifier (when the models have one)")
-    p.add_argument("--tta", choices=["model", "none", "flip4", "d4"], default=None,
-                   help="pose test-time augmentation (default 'model': the model's own choice, see pose.json)")
-    p.add_argument("--detector-tta", choices=["model", "none", "flip"], default="model",
-                   help="detector test-time flip (default: the model's own choice, see detector.json)")
+    add_pose_options(p)
+    add_detector_options(p)
     p.add_argument("--gt-boxes", action="store_true", help="evaluate the pose alone, on ground-truth boxes")
     p.add_argument("--detect-only", action="store_true", help="evaluate the detector only (pose figures null)")
     p.add_argument("--min-visib", type=float, default=0.1,

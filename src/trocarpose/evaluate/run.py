@@ -207,19 +207,14 @@ def _parse_thresholds(text: str | None) -> list[float] | None:
 
 def run_eval(args) -> int:
     """The ``trocarpose eval`` handler."""
-    if args.no_refine and args.refine:
-        raise TrocarposeError("--refine and --no-refine exclude each other")
+    from ..cli.options import detector_kwargs, pose_kwargs
+
     if args.detect_only and args.gt_boxes:  # ground-truth boxes would score as a perfect detector
         raise TrocarposeError("--gt-boxes and --detect-only exclude each other (--gt-boxes evaluates the pose alone)")
-    if args.detect_only and (args.refine or args.no_refine or (args.tta or "model") != "model"):
-        raise TrocarposeError("--detect-only runs no pose: --refine / --no-refine / --tta do not apply")
-    m = evaluate_dataset(args.dataset, args.split, args.out, args.models,
-                         refine=True if args.refine else (False if args.no_refine else None),
-                         gt_boxes=args.gt_boxes, detect_only=args.detect_only, min_visib=args.min_visib,
-                         max_images=args.max_images, verify=not args.no_verify,
-                         tta=None if args.tta == "model" else args.tta,
+    m = evaluate_dataset(args.dataset, args.split, args.out, args.models, gt_boxes=args.gt_boxes,
+                         detect_only=args.detect_only, min_visib=args.min_visib, max_images=args.max_images,
                          threshold_scan=_parse_thresholds(args.threshold_scan),
-                         detector_flip={"model": None, "none": False, "flip": True}[args.detector_tta])
+                         **pose_kwargs(args, args.detect_only), **detector_kwargs(args))
 
     def fmt(v, spec=".4f"):
         return "n/a" if v is None else format(v, spec)

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TrocarposeError
+from .frames import IMAGE_SUFFIXES
 
 VIDEO_FOURCC = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG"}
 
@@ -84,8 +85,8 @@ class VideoWriter:
         self.close()
 
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".gif", ".bmp", ".tif", ".tiff", ".webp", ".mkv", ".webm", ".json",
-                  ".jsonl", ".csv", ".txt")
+# Suffixes that name a file, not a folder: a path ending in one of them is a mistake, not a PNG folder.
+FILE_SUFFIXES = IMAGE_SUFFIXES + (".gif", ".webp", ".mkv", ".webm", ".json", ".jsonl", ".csv", ".txt")
 
 
 def open_writer(path: str | Path, fps: float = 30.0) -> ImageWriter | VideoWriter:
@@ -97,7 +98,7 @@ def open_writer(path: str | Path, fps: float = 30.0) -> ImageWriter | VideoWrite
     suffix = p.suffix.lower()
     if suffix in VIDEO_FOURCC:
         return VideoWriter(path, fps)
-    if suffix in IMAGE_SUFFIXES and not p.is_dir():
+    if suffix in FILE_SUFFIXES and not p.is_dir():
         raise TrocarposeError(f"{p}: cannot write a {suffix} video; use {', '.join(VIDEO_FOURCC)} "
                               "or a folder (one PNG per frame)")
     return ImageWriter(path)

@@ -21,6 +21,8 @@ address (every-interface binds such as tcp://0.0.0.0:5555 also need --publish-an
 
 
 def add_tracker_options(p: argparse.ArgumentParser) -> None:
+    from ..cli.options import add_detector_options
+
     g = p.add_argument_group("tracker")
     g.add_argument("--models", metavar="DIR", help="model folder (default: the shipped models)")
     g.add_argument("--knn", type=int, default=25, metavar="K",
@@ -54,10 +56,7 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
                    "(default 3.5; 0: restriction only)")
     g.add_argument("--tta", choices=["none", "flip4", "d4", "model"], default="flip4",
                    help="pose test-time augmentation per frame (default flip4; 'model': the pose model's setting)")
-    g.add_argument("--detector-tta", choices=["model", "none", "flip"], default="model",
-                   help="detector test-time flip (default: the model's own choice, see detector.json)")
-    g.add_argument("--no-verify", action="store_true",
-                   help="detector candidates without the second-stage verifier (when the models have one)")
+    add_detector_options(g)
 
 
 # TrackerOptions field -> the flag that sets it, so that a bad value is reported in the user's terms
@@ -70,6 +69,7 @@ OPTION_FLAGS = {"knn": "--knn", "full_search_interval": "--full-search-interval"
 def tracker_options(args) -> dict:
     """The TrackerOptions keywords of the shared CLI options, checked now so a bad value fails
     before any model, frame or scene is loaded."""
+    from ..cli.options import detector_kwargs, pose_tta
     from .tracker import TrackerOptions
 
     opts = dict(
@@ -84,10 +84,9 @@ def tracker_options(args) -> dict:
         refine=args.refine,
         refine_interval=args.refine_interval,
         threads=args.threads,
-        tta=None if args.tta == "model" else args.tta,
+        tta=pose_tta(args),
         prior_sigma_deg=args.prior_sigma,
-        verify=not args.no_verify,
-        detector_flip={"model": None, "none": False, "flip": True}[args.detector_tta],
+        **detector_kwargs(args),
     )
     try:
         TrackerOptions(**opts)
