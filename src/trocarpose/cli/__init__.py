@@ -21,7 +21,7 @@ from ..errors import TrocarposeError
 SUBCOMMAND_MODULES = [
     "trocarpose.synth.cli",  # synth
     "trocarpose.detect.cli",  # train detector / train pose / export / predict
-    "trocarpose.evaluate.cli",  # eval
+    "trocarpose.evaluate.cli",  # eval / compare
     "trocarpose.track.cli",  # track / demo / bench
     "trocarpose.markers.cli",  # markers ...
     "trocarpose.annotate.cli",  # calibrate / board-pose / annotate

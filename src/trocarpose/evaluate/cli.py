@@ -9,6 +9,12 @@ def _eval(args) -> int:
     return run_eval(args)
 
 
+def _compare(args) -> int:
+    from .compare import run_compare
+
+    return run_compare(args)
+
+
 def register(subparsers) -> None:
     from ..cli.options import add_detector_options, add_pose_options
 
@@ -31,3 +37,15 @@ def register(subparsers) -> None:
                    help="also report detection recall/precision/F1 at these score thresholds (details.json "
                    "'detection_by_threshold'), e.g. to choose a detector's threshold on a selection set")
     p.set_defaults(func=_eval)
+
+    c = subparsers.add_parser(
+        "compare", help="compare two eval folders of the same dataset (paired bootstrap intervals)",
+        description="Compare two 'trocarpose eval' output folders of the same dataset and split, trocar by trocar: "
+        "each figure of A and B and a 95 %% interval of B - A from a paired bootstrap over images, so a model "
+        "change can be told from noise. Pose figures are over the trocars both found.")
+    c.add_argument("a", metavar="EVAL_A", help="eval output folder (the baseline)")
+    c.add_argument("b", metavar="EVAL_B", help="eval output folder (the candidate)")
+    c.add_argument("--out", default=None, metavar="DIR", help="also write DIR/compare.json and compare.png")
+    c.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    c.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
+    c.set_defaults(func=_compare)

@@ -28,6 +28,7 @@ import numpy as np
 from ..errors import TrocarposeError
 from ..types import Detection
 from .matching import counts_at_thresholds, match_detections
+from .bootstrap import evaluation_cis
 from .metrics import compute_metrics, counts_by_visibility, pose_errors
 
 MIN_VISIB = 0.1
@@ -83,6 +84,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     ms_det, ms_pose, rows = [], [], []
     axis_t, axis_e, t_t, t_e = [], [], [], []
     vis_all, det_all = [], []
+    img_counts, img_of_match = [], []  # per image (counted gt, predictions, true positives); image of each pose error
     for s in tqdm(samples, desc="eval", unit="img", file=sys.stderr, disable=not progress, dynamic_ncols=True):
         img = s.load_rgb(bgr=True)
         cam = s.camera
@@ -122,6 +124,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
         n_gt += int(counted.sum())
         n_pred += len(pred_c) - len(ignored)
         n_tp += len(pairs)
+        img_counts.append((int(counted.sum()), len(pred_c) - len(ignored), len(pairs)))
         matched = {g: p for p, g in pairs + ignored}
         for g, inst in enumerate(insts):
             row = {"scene_id": s.scene_id, "im_id": s.im_id, "gt_id": inst.gt_id, "visib_fract": vis[g],
@@ -135,6 +138,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                     q = poses[p]
                     e = pose_errors(inst.axis[None], q.axis[None], inst.t[None], q.position_mm[None])
                     if counted[g]:
+                        img_of_match.append(len(img_counts) - 1)
                         axis_t.append(inst.axis)
                         axis_e.append(q.axis)
                         t_t.append(inst.t)
@@ -156,6 +160,9 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
         by_threshold.append({"threshold": t, "recall": r, "precision": p, "n_tp": tp, "n_pred": npred,
                              "f1": (2 * r * p / (r + p) if r is not None and p is not None and r + p > 0 else None)})
     metrics_details = {"detection_by_threshold": by_threshold} if scan else {}
+    counts = np.array(img_counts, float).reshape(-1, 3)
+    ci = evaluation_cis(len(counts), counts[:, 0], counts[:, 1], counts[:, 2], np.array(img_of_match, int),
+                        None if estimator is None else err["axis_deg"], None if estimator is None else err["t_signed"])
     if out is not None:
         write_outputs(Path(out), metrics, err, rows, ms_det, ms_pose, {
             "dataset": str(Path(root).resolve()), "split": ds.split, "n_images": len(samples),
@@ -173,6 +180,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                          {"onnx": str(detector.verifier.onnx_path), "threshold": detector.verifier.threshold,
                           "candidate_threshold": detector.verifier.candidate_threshold}),
             "pose_tta": getattr(estimator, "tta", None),
+            "ci95": ci,
             **metrics_details,
         })
     return metrics
@@ -227,7 +235,19 @@ def run_eval(args) -> int:
               f"<5° {fmt(m['acc_lt_5deg'], '.3f')}, <10° {fmt(m['acc_lt_10deg'], '.3f')}; translation |x| "
               f"{fmt(ta['x']['mean'], '.2f')} |y| {fmt(ta['y']['mean'], '.2f')} |z| {fmt(ta['z']['mean'], '.2f')} mm",
               file=sys.stderr)
-    scan = json.loads((Path(args.out) / "details.json").read_text()).get("detection_by_threshold", [])
+    details = json.loads((Path(args.out) / "details.json").read_text())
+    scan = details.get("detection_by_threshold", [])
+    ci = details.get("ci95") or {}
+
+    def iv(key, spec=".2f", unit=""):
+        v = ci.get(key)
+        return "n/a" if v is None else f"[{v[0]:{spec}}, {v[1]:{spec}}]{unit}"
+
+    line = f"95 % intervals (bootstrap over images): recall {iv('detection_recall', '.3f')}"
+    if not args.detect_only:
+        line += (f", axis mean {iv('axis_mean_deg', unit='°')}, <5° {iv('acc_lt_5deg', '.3f')}, "
+                 f"<10° {iv('acc_lt_10deg', '.3f')}, |z| {iv('z_abs_mean_mm', unit=' mm')}")
+    print(line, file=sys.stderr)
     for row in scan:
         print(f"  score >= {row['threshold']:.2f}: recall {fmt(row['recall'])}  precision {fmt(row['precision'])}  "
               f"F1 {fmt(row['f1'])}  ({row['n_tp']} / {row['n_pred']} predictions)", file=sys.stderr)

@@ -1,0 +1,207 @@
+"""``trocarpose compare``: is B better than A on the same data?  A paired bootstrap over images.
+
+Two ``trocarpose eval`` folders of the same dataset and split are compared trocar by trocar: the
+pose figures over the trocars both found (so a detector that finds more hard trocars is not
+penalised for it), the recall over all counted ground truth.  Each difference B - A gets a 95 %
+interval from the image bootstrap of :mod:`trocarpose.evaluate.bootstrap`, resampling the same
+images for both (the pairing removes most of the between-trocar spread).  A difference whose
+interval excludes 0 is called better or worse; otherwise "no clear difference".
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import TrocarposeError
+from .bootstrap import LEVEL, N_RESAMPLES, per_image_sums, pose_figure_values, ratio_ci, resample_weights
+
+# (key, label, format, True when higher is better)
+FIGURES = [
+    ("detection_recall", "detection recall", ".4f", True),
+    ("axis_mean_deg", "axis error mean [deg]", ".3f", False),
+    ("acc_lt_5deg", "axis < 5 deg", ".4f", True),
+    ("acc_lt_10deg", "axis < 10 deg", ".4f", True),
+    ("x_abs_mean_mm", "|x| mean [mm]", ".3f", False),
+    ("y_abs_mean_mm", "|y| mean [mm]", ".3f", False),
+    ("z_abs_mean_mm", "|z| mean [mm]", ".3f", False),
+    ("euclid_mean_mm", "Euclidean mean [mm]", ".3f", False),
+]
+
+
+def read_eval(folder: str | Path) -> tuple[dict, list[dict]]:
+    """details.json and per_sample.csv rows of a ``trocarpose eval`` output folder."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise TrocarposeError(f"{folder}: eval folder not found")
+    for name in ("details.json", "per_sample.csv"):
+        if not (folder / name).is_file():
+            raise TrocarposeError(f"{folder}: no {name} (not a 'trocarpose eval' output folder?)")
+    try:
+        details = json.loads((folder / "details.json").read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise TrocarposeError(f"{folder / 'details.json'}: not valid JSON ({exc})") from None
+    with open(folder / "per_sample.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    need = {"scene_id", "im_id", "gt_id", "counted", "detected", "axis_err_deg", "dx_mm", "dy_mm", "dz_mm"}
+    if rows and not need <= set(rows[0]):
+        raise TrocarposeError(f"{folder / 'per_sample.csv'}: lacks columns {sorted(need - set(rows[0]))}")
+    return details, rows
+
+
+def _key(r: dict) -> tuple[int, int, int]:
+    return int(r["scene_id"]), int(r["im_id"]), int(r["gt_id"])
+
+
+def _pose(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    a = np.array([float(r["axis_err_deg"]) for r in rows]).reshape(-1)
+    t = np.array([[float(r["dx_mm"]), float(r["dy_mm"]), float(r["dz_mm"])] for r in rows]).reshape(-1, 3)
+    return a, t
+
+
+def paired_comparison(rows_a: list[dict], rows_b: list[dict], n_resamples: int = N_RESAMPLES,
+                      level: float = LEVEL, seed: int = 0) -> dict:
+    """Figures of A and B and the interval of B - A per figure (see the module docstring).
+
+    rows_*: per_sample.csv rows of two evaluations of the same ground truth.  Returns
+    {"n_images", "n_counted", "n_common_matched", "figures": {key: {"a", "b", "diff", "ci",
+    "verdict"}}}; pose figures are over the trocars matched in both.
+    """
+    ka = {_key(r): r for r in rows_a if r["counted"] == "True"}
+    kb = {_key(r): r for r in rows_b if r["counted"] == "True"}
+    if set(ka) != set(kb):
+        raise TrocarposeError(f"the two evaluations count different ground truth ({len(ka)} vs {len(kb)} trocars, "
+                              f"{len(set(ka) ^ set(kb))} not in both): not the same dataset, split or --min-visib")
+    if not ka:
+        raise TrocarposeError("no counted ground truth to compare")
+    keys = sorted(ka)
+    images = sorted({k[:2] for k in keys})
+    img = {k: i for i, k in enumerate(images)}
+    n = len(images)
+    w = resample_weights(n, n_resamples, seed)
+    idx = np.array([img[k[:2]] for k in keys])
+    det_a = np.array([ka[k]["detected"] == "True" for k in keys])
+    det_b = np.array([kb[k]["detected"] == "True" for k in keys])
+    gt = per_image_sums(idx, np.ones(len(keys)), n)
+    figs: dict[str, dict] = {}
+
+    def put(key, a, b, num_diff, den):
+        ci = ratio_ci(num_diff, den, w, level)
+        higher = next(f[3] for f in FIGURES if f[0] == key)
+        verdict = "no clear difference"
+        if ci is not None and (ci[0] > 0 or ci[1] < 0):
+            verdict = "B better" if (ci[0] > 0) == higher else "B worse"
+        figs[key] = {"a": a, "b": b, "diff": None if a is None or b is None else b - a, "ci": ci, "verdict": verdict}
+
+    put("detection_recall", float(det_a.mean()), float(det_b.mean()),
+        per_image_sums(idx, det_b.astype(float) - det_a.astype(float), n), gt)
+    both = det_a & det_b
+    common = [k for k, m in zip(keys, both) if m]
+    if common:
+        va = pose_figure_values(*_pose([ka[k] for k in common]))
+        vb = pose_figure_values(*_pose([kb[k] for k in common]))
+        ci_idx = idx[both]
+        den = per_image_sums(ci_idx, np.ones(len(common)), n)
+        for key in va:
+            put(key, float(va[key].mean()), float(vb[key].mean()), per_image_sums(ci_idx, vb[key] - va[key], n), den)
+    return {"n_images": n, "n_counted": len(keys), "n_common_matched": len(common), "level": level,
+            "n_resamples": n_resamples, "unit": "image", "figures": figs,
+            "axis_err_deg": {"a": [float(ka[k]["axis_err_deg"]) for k in common],
+                             "b": [float(kb[k]["axis_err_deg"]) for k in common]}}
+
+
+def plot_comparison(result: dict, path: Path, names: tuple[str, str] = ("A", "B")) -> None:
+    """Per-trocar axis errors of A against B (log-log), and every figure's relative change with its interval."""
+    from .plots import _plt
+
+    plt = _plt()
+    fig, ax = plt.subplots(1, 2, figsize=(12, 4.6))
+    a = np.maximum(np.asarray(result["axis_err_deg"]["a"], float), 0.05)
+    b = np.maximum(np.asarray(result["axis_err_deg"]["b"], float), 0.05)
+    if len(a):
+        hi = max(float(a.max()), float(b.max()), 10.0) * 1.3
+        ax[0].loglog(a, b, ".", ms=3, alpha=0.6)
+        ax[0].plot([0.05, hi], [0.05, hi], "k-", lw=0.7)
+        ax[0].set_xlim(0.05, hi)
+        ax[0].set_ylim(0.05, hi)
+        ax[0].set_title(f"axis error per trocar ({len(a)} matched in both)\nbelow the line: {names[1]} better")
+    ax[0].set_xlabel(f"{names[0]} axis error [deg]")
+    ax[0].set_ylabel(f"{names[1]} axis error [deg]")
+    labels, rel, lo, hi_ = [], [], [], []
+    for key, label, _, higher in FIGURES:
+        f = result["figures"].get(key)
+        if f is None or f["ci"] is None or not f["a"]:
+            continue
+        s = 100.0 / abs(f["a"])
+        labels.append(label)
+        rel.append(f["diff"] * s)
+        lo.append(f["diff"] * s - f["ci"][0] * s)
+        hi_.append(f["ci"][1] * s - f["diff"] * s)
+    y = np.arange(len(labels))
+    colours = []
+    for key, _, _, _ in FIGURES:
+        f = result["figures"].get(key)
+        if f is None or f["ci"] is None or not f["a"]:
+            continue
+        colours.append({"B better": "tab:green", "B worse": "tab:red"}.get(f["verdict"], "tab:grey"))
+    for i in range(len(labels)):
+        ax[1].errorbar(rel[i], y[i], xerr=[[lo[i]], [hi_[i]]], fmt="o", color=colours[i], capsize=3)
+    ax[1].axvline(0, color="k", lw=0.7)
+    ax[1].set_yticks(y, labels)
+    ax[1].invert_yaxis()
+    ax[1].set_xlabel(f"{names[1]} - {names[0]}, % of {names[0]} ({int(100 * result['level'])} % interval)")
+    ax[1].set_title(f"green: {names[1]} better, red: {names[1]} worse, grey: no clear difference")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def compare_evals(a: str | Path, b: str | Path, out: str | Path | None = None, n_resamples: int = N_RESAMPLES,
+                  seed: int = 0) -> dict:
+    """Compare two ``trocarpose eval`` folders; writes OUT/compare.json and compare.png if ``out``."""
+    if n_resamples < 100:
+        raise TrocarposeError(f"--resamples: at least 100 for a 95 % interval, got {n_resamples}")
+    da, ra = read_eval(a)
+    db, rb = read_eval(b)
+    for k in ("dataset", "split"):
+        if da.get(k) != db.get(k):
+            raise TrocarposeError(f"{a} and {b} evaluated different data ({k}: {da.get(k)!r} vs {db.get(k)!r})")
+    res = paired_comparison(ra, rb, n_resamples, seed=seed)
+    res = {"a": str(a), "b": str(b), "dataset": da.get("dataset"), "split": da.get("split"),
+           "models": {"a": da.get("models"), "b": db.get("models")}, **res}
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "compare.json").write_text(json.dumps({k: v for k, v in res.items() if k != "axis_err_deg"}, indent=2) + "\n")
+        plot_comparison(res, out / "compare.png", (Path(a).name or "A", Path(b).name or "B"))
+    return res
+
+
+def format_comparison(res: dict) -> list[str]:
+    """The table ``trocarpose compare`` prints."""
+    lines = [f"A = {res['a']}", f"B = {res['b']}",
+             f"{res['n_images']} images, {res['n_counted']} counted trocars, {res['n_common_matched']} matched by both "
+             f"(pose figures over those); {int(100 * res['level'])} % intervals of B - A, bootstrap over images",
+             f"{'figure':24s} {'A':>9s} {'B':>9s} {'B - A':>9s}  {'interval':>22s}  verdict"]
+    for key, label, spec, _ in FIGURES:
+        f = res["figures"].get(key)
+        if f is None:
+            continue
+        ci = "n/a" if f["ci"] is None else f"[{f['ci'][0]:+{spec}}, {f['ci'][1]:+{spec}}]"
+        lines.append(f"{label:24s} {f['a']:9{spec}} {f['b']:9{spec}} {f['diff']:+9{spec}}  {ci:>22s}  {f['verdict']}")
+    return lines
+
+
+def run_compare(args) -> int:
+    """The ``trocarpose compare`` handler."""
+    import sys
+
+    res = compare_evals(args.a, args.b, args.out, args.resamples, args.seed)
+    for line in format_comparison(res):
+        print(line)
+    if args.out:
+        print(f"wrote {Path(args.out) / 'compare.json'} and compare.png", file=sys.stderr)
+    return 0
