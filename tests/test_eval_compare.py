@@ -124,6 +124,12 @@ def test_eval_writes_intervals_around_its_figures(two_evals):
     assert ci["axis_mean_deg"][0] <= m["rot_err_deg"]["mean"] <= ci["axis_mean_deg"][1]
     assert ci["z_abs_mean_mm"][0] <= m["trans_abs_err_mm"]["z"]["mean"] <= ci["z_abs_mean_mm"][1]
     assert ci["detection_recall"] == [1.0, 1.0]  # ground-truth boxes
+    import csv
+
+    with open(out["none"] / "per_sample.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert rows and all(float(r["gt_z_mm"]) > 0 and 0 <= float(r["gt_tilt_deg"]) <= 180 and float(r["gt_box_px"]) > 0
+                        for r in rows)
 
 
 def test_compare_cli(two_evals, tmp_path, capsys):
