@@ -92,6 +92,10 @@ def test_paired_comparison_pose_over_common_trocars_recall_over_all():
     assert res["figures"]["axis_mean_deg"]["a"] == pytest.approx(2.0)  # the 50° ones are not in both
     assert res["figures"]["detection_recall"]["diff"] == pytest.approx(-0.25)
     assert res["figures"]["detection_recall"]["verdict"] == "B worse"
+    detect_only = [{**r, "axis_err_deg": "", "dx_mm": "", "dy_mm": "", "dz_mm": ""} for r in _rows(a)]
+    res = paired_comparison(_rows(a), detect_only, n_resamples=300)
+    assert set(res["figures"]) == {"detection_recall"} and res["pose_figures"] is False
+    assert any("--detect-only" in line for line in format_comparison({"a": "A", "b": "B", **res}))
     with pytest.raises(TrocarposeError, match="different ground truth"):
         paired_comparison(_rows(a), _rows(a[:18]))
 

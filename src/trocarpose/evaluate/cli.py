@@ -41,7 +41,7 @@ def register(subparsers) -> None:
     c = subparsers.add_parser(
         "compare", help="compare two eval folders of the same dataset (paired bootstrap intervals)",
         description="Compare two 'trocarpose eval' output folders of the same dataset and split, trocar by trocar: "
-        "each figure of A and B and a 95 %% interval of B - A from a paired bootstrap over images, so a model "
+        "each figure of A and B and a 95 % interval of B - A from a paired bootstrap over images, so a model "
         "change can be told from noise. Pose figures are over the trocars both found.")
     c.add_argument("a", metavar="EVAL_A", help="eval output folder (the baseline)")
     c.add_argument("b", metavar="EVAL_B", help="eval output folder (the candidate)")

@@ -100,6 +100,10 @@ def paired_comparison(rows_a: list[dict], rows_b: list[dict], n_resamples: int =
         per_image_sums(idx, det_b.astype(float) - det_a.astype(float), n), gt)
     both = det_a & det_b
     common = [k for k, m in zip(keys, both) if m]
+    # a --detect-only evaluation has no pose errors: compare its detections only
+    has_pose = all(ka[k]["axis_err_deg"] != "" and kb[k]["axis_err_deg"] != "" for k in common)
+    if not has_pose:
+        common = []
     if common:
         va = pose_figure_values(*_pose([ka[k] for k in common]))
         vb = pose_figure_values(*_pose([kb[k] for k in common]))
@@ -107,7 +111,8 @@ def paired_comparison(rows_a: list[dict], rows_b: list[dict], n_resamples: int =
         den = per_image_sums(ci_idx, np.ones(len(common)), n)
         for key in va:
             put(key, float(va[key].mean()), float(vb[key].mean()), per_image_sums(ci_idx, vb[key] - va[key], n), den)
-    return {"n_images": n, "n_counted": len(keys), "n_common_matched": len(common), "level": level,
+    return {"n_images": n, "n_counted": len(keys), "n_common_matched": len(common), "pose_figures": has_pose,
+            "level": level,
             "n_resamples": n_resamples, "unit": "image", "figures": figs,
             "axis_err_deg": {"a": [float(ka[k]["axis_err_deg"]) for k in common],
                              "b": [float(kb[k]["axis_err_deg"]) for k in common]}}
@@ -186,6 +191,8 @@ def format_comparison(res: dict) -> list[str]:
              f"{res['n_images']} images, {res['n_counted']} counted trocars, {res['n_common_matched']} matched by both "
              f"(pose figures over those); {int(100 * res['level'])} % intervals of B - A, bootstrap over images",
              f"{'figure':24s} {'A':>9s} {'B':>9s} {'B - A':>9s}  {'interval':>22s}  verdict"]
+    if not res.get("pose_figures", True):
+        lines.insert(3, "pose figures: n/a (an evaluation ran --detect-only)")
     for key, label, spec, _ in FIGURES:
         f = res["figures"].get(key)
         if f is None:

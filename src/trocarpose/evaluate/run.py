@@ -27,8 +27,8 @@ import numpy as np
 
 from ..errors import TrocarposeError
 from ..types import Detection
-from .matching import counts_at_thresholds, match_detections
 from .bootstrap import evaluation_cis
+from .matching import counts_at_thresholds, match_detections
 from .metrics import compute_metrics, counts_by_visibility, pose_errors
 
 MIN_VISIB = 0.1
