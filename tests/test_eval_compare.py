@@ -93,9 +93,16 @@ def test_paired_comparison_pose_over_common_trocars_recall_over_all():
     assert res["figures"]["detection_recall"]["diff"] == pytest.approx(-0.25)
     assert res["figures"]["detection_recall"]["verdict"] == "B worse"
     detect_only = [{**r, "axis_err_deg": "", "dx_mm": "", "dy_mm": "", "dz_mm": ""} for r in _rows(a)]
-    res = paired_comparison(_rows(a), detect_only, n_resamples=300)
+    res = paired_comparison(_rows(a), detect_only, n_resamples=300, pose=False)
     assert set(res["figures"]) == {"detection_recall"} and res["pose_figures"] is False
     assert any("--detect-only" in line for line in format_comparison({"a": "A", "b": "B", **res}))
+    res = paired_comparison(_rows(a), detect_only, n_resamples=300)  # no pose cells: pose figures n/a
+    assert set(res["figures"]) == {"detection_recall"} and res["n_common_matched"] == 0
+    assert any("no trocar has a pose" in line for line in format_comparison({"a": "A", "b": "B", **res}))
+    with_nan = _rows(a)
+    with_nan[0]["axis_err_deg"] = "nan"  # a non-finite error is no pose, as in metrics.json
+    res = paired_comparison(with_nan, _rows(a), n_resamples=300)
+    assert res["n_common_matched"] == 19 and np.isfinite(res["figures"]["axis_mean_deg"]["a"])
     with pytest.raises(TrocarposeError, match="different ground truth"):
         paired_comparison(_rows(a), _rows(a[:18]))
 
@@ -160,3 +167,18 @@ def test_compare_cli(two_evals, tmp_path, capsys):
     assert "evaluated different data" in capsys.readouterr().err
     assert main(["compare", str(out["none"]), str(out["flip4"]), "--resamples", "10"]) == 2
     assert "--resamples" in capsys.readouterr().err
+    assert main(["compare", str(out["none"]), str(out["flip4"]), "--seed", "-1"]) == 2
+    assert "--seed" in capsys.readouterr().err
+    bad = tmp_path / "bad"
+    shutil.copytree(out["flip4"], bad)
+    lines = (bad / "per_sample.csv").read_text().splitlines()
+    head = lines[0].split(",")
+    cells = lines[1].split(",")
+    cells[head.index("im_id")] = "x"
+    (bad / "per_sample.csv").write_text("\n".join([lines[0], ",".join(cells)] + lines[2:]) + "\n")
+    assert main(["compare", str(out["none"]), str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "line 2" in err[0] and "not a number" in err[0]
+    (bad / "details.json").write_text("[1, 2]")
+    assert main(["compare", str(out["none"]), str(bad)]) == 2
+    assert "expected a JSON object" in capsys.readouterr().err

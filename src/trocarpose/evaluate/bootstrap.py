@@ -81,7 +81,11 @@ def evaluation_cis(n_images: int, gt_per_image: np.ndarray, pred_per_image: np.n
                  "detection_recall": ratio_ci(tp_per_image, gt_per_image, w, level),
                  "detection_precision": ratio_ci(tp_per_image, pred_per_image, w, level)}
     if axis_deg is not None and t_signed is not None:
-        den = per_image_sums(image_of_match, np.ones(len(image_of_match)), n_images)
-        for k, v in pose_figure_values(axis_deg, t_signed).items():
-            out[k] = ratio_ci(per_image_sums(image_of_match, v, n_images), den, w, level)
+        a = np.asarray(axis_deg, float).reshape(-1)
+        t = np.asarray(t_signed, float).reshape(-1, 3)
+        ok = np.isfinite(a) & np.all(np.isfinite(t), axis=1)  # as compute_metrics: non-finite errors are left out
+        img = np.asarray(image_of_match, int).reshape(-1)[ok]
+        den = per_image_sums(img, np.ones(len(img)), n_images)
+        for k, v in pose_figure_values(a[ok], t[ok]).items():
+            out[k] = ratio_ci(per_image_sums(img, v, n_images), den, w, level)
     return out

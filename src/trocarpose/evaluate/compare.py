@@ -44,29 +44,57 @@ def read_eval(folder: str | Path) -> tuple[dict, list[dict]]:
         details = json.loads((folder / "details.json").read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise TrocarposeError(f"{folder / 'details.json'}: not valid JSON ({exc})") from None
-    with open(folder / "per_sample.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
+    if not isinstance(details, dict):
+        raise TrocarposeError(f"{folder / 'details.json'}: expected a JSON object, got {type(details).__name__}")
+    path = folder / "per_sample.csv"
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise TrocarposeError(f"{path}: not a readable CSV file ({exc})") from None
     need = {"scene_id", "im_id", "gt_id", "counted", "detected", "axis_err_deg", "dx_mm", "dy_mm", "dz_mm"}
     if rows and not need <= set(rows[0]):
-        raise TrocarposeError(f"{folder / 'per_sample.csv'}: lacks columns {sorted(need - set(rows[0]))}")
+        raise TrocarposeError(f"{path}: lacks columns {sorted(need - set(rows[0]))}")
+    for i, r in enumerate(rows, start=2):  # line 1 is the header
+        try:
+            r["_key"] = (int(r["scene_id"]), int(r["im_id"]), int(r["gt_id"]))
+            pose = [r[k] for k in ("axis_err_deg", "dx_mm", "dy_mm", "dz_mm")]
+            r["_pose"] = [float(v) for v in pose] if all(v not in ("", None) for v in pose) else None
+        except (TypeError, ValueError):
+            raise TrocarposeError(f"{path}, line {i}: not a number in scene_id/im_id/gt_id or the error columns") from None
+        if r["_pose"] is not None and not np.all(np.isfinite(r["_pose"])):
+            r["_pose"] = None  # a non-finite error counts as no pose, as in metrics.json
     return details, rows
 
 
 def _key(r: dict) -> tuple[int, int, int]:
-    return int(r["scene_id"]), int(r["im_id"]), int(r["gt_id"])
+    k = r.get("_key")
+    return k if k is not None else (int(r["scene_id"]), int(r["im_id"]), int(r["gt_id"]))
+
+
+def _pose_of(r: dict) -> list[float] | None:
+    """(axis error [deg], dx, dy, dz [mm]) of a row, None without a (finite) pose."""
+    if "_pose" in r:
+        return r["_pose"]
+    v = [r[k] for k in ("axis_err_deg", "dx_mm", "dy_mm", "dz_mm")]
+    if any(x in ("", None) for x in v):
+        return None
+    f = [float(x) for x in v]
+    return f if np.all(np.isfinite(f)) else None
 
 
 def _pose(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
-    a = np.array([float(r["axis_err_deg"]) for r in rows]).reshape(-1)
-    t = np.array([[float(r["dx_mm"]), float(r["dy_mm"]), float(r["dz_mm"])] for r in rows]).reshape(-1, 3)
-    return a, t
+    p = np.array([_pose_of(r) for r in rows], float).reshape(-1, 4)
+    return p[:, 0], p[:, 1:]
 
 
 def paired_comparison(rows_a: list[dict], rows_b: list[dict], n_resamples: int = N_RESAMPLES,
-                      level: float = LEVEL, seed: int = 0) -> dict:
+                      level: float = LEVEL, seed: int = 0, pose: bool = True) -> dict:
     """Figures of A and B and the interval of B - A per figure (see the module docstring).
 
-    rows_*: per_sample.csv rows of two evaluations of the same ground truth.  Returns
+    rows_*: per_sample.csv rows of two evaluations of the same ground truth; ``pose``: False when
+    either evaluation ran --detect-only (recall only).  Each verdict is for its figure alone (no
+    correction for testing several figures at once).  Returns
     {"n_images", "n_counted", "n_common_matched", "figures": {key: {"a", "b", "diff", "ci",
     "verdict"}}}; pose figures are over the trocars matched in both.
     """
@@ -74,7 +102,8 @@ def paired_comparison(rows_a: list[dict], rows_b: list[dict], n_resamples: int =
     kb = {_key(r): r for r in rows_b if r["counted"] == "True"}
     if set(ka) != set(kb):
         raise TrocarposeError(f"the two evaluations count different ground truth ({len(ka)} vs {len(kb)} trocars, "
-                              f"{len(set(ka) ^ set(kb))} not in both): not the same dataset, split or --min-visib")
+                              f"{len(set(ka) ^ set(kb))} not in both): not the same dataset, split, --min-visib "
+                              "or --max-images")
     if not ka:
         raise TrocarposeError("no counted ground truth to compare")
     keys = sorted(ka)
@@ -98,12 +127,11 @@ def paired_comparison(rows_a: list[dict], rows_b: list[dict], n_resamples: int =
 
     put("detection_recall", float(det_a.mean()), float(det_b.mean()),
         per_image_sums(idx, det_b.astype(float) - det_a.astype(float), n), gt)
-    both = det_a & det_b
+    # pose figures over the trocars both found with a (finite) pose; none for a --detect-only evaluation
+    both = det_a & det_b & np.array([pose and _pose_of(ka[k]) is not None and _pose_of(kb[k]) is not None
+                                     for k in keys])
     common = [k for k, m in zip(keys, both) if m]
-    # a --detect-only evaluation has no pose errors: compare its detections only
-    has_pose = all(ka[k]["axis_err_deg"] != "" and kb[k]["axis_err_deg"] != "" for k in common)
-    if not has_pose:
-        common = []
+    has_pose = bool(pose)
     if common:
         va = pose_figure_values(*_pose([ka[k] for k in common]))
         vb = pose_figure_values(*_pose([kb[k] for k in common]))
@@ -169,12 +197,15 @@ def compare_evals(a: str | Path, b: str | Path, out: str | Path | None = None, n
     """Compare two ``trocarpose eval`` folders; writes OUT/compare.json and compare.png if ``out``."""
     if n_resamples < 100:
         raise TrocarposeError(f"--resamples: at least 100 for a 95 % interval, got {n_resamples}")
+    if seed < 0:
+        raise TrocarposeError(f"--seed: must be >= 0, got {seed}")
     da, ra = read_eval(a)
     db, rb = read_eval(b)
     for k in ("dataset", "split"):
         if da.get(k) != db.get(k):
             raise TrocarposeError(f"{a} and {b} evaluated different data ({k}: {da.get(k)!r} vs {db.get(k)!r})")
-    res = paired_comparison(ra, rb, n_resamples, seed=seed)
+    pose = not (da.get("detect_only") or db.get("detect_only"))
+    res = paired_comparison(ra, rb, n_resamples, seed=seed, pose=pose)
     res = {"a": str(a), "b": str(b), "dataset": da.get("dataset"), "split": da.get("split"),
            "models": {"a": da.get("models"), "b": db.get("models")}, **res}
     if out is not None:
@@ -193,6 +224,8 @@ def format_comparison(res: dict) -> list[str]:
              f"{'figure':24s} {'A':>9s} {'B':>9s} {'B - A':>9s}  {'interval':>22s}  verdict"]
     if not res.get("pose_figures", True):
         lines.insert(3, "pose figures: n/a (an evaluation ran --detect-only)")
+    elif res["n_common_matched"] == 0:
+        lines.insert(3, "pose figures: n/a (no trocar has a pose in both evaluations)")
     for key, label, spec, _ in FIGURES:
         f = res["figures"].get(key)
         if f is None:
