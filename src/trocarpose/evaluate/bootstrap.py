@@ -21,12 +21,13 @@ LEVEL = 0.95
 
 
 def resample_weights(n_images: int, n_resamples: int = N_RESAMPLES, seed: int = 0) -> np.ndarray:
-    """Bootstrap multiplicities (n_resamples, n_images) int: how often each image is drawn when
-    n_images images are drawn with replacement (each row sums to n_images).  Deterministic in ``seed``."""
+    """Bootstrap multiplicities (n_resamples, n_images), float: how often each image is drawn when
+    n_images images are drawn with replacement (each row sums to n_images).  Deterministic in ``seed``;
+    float so that every figure's matrix product uses them as they are."""
     if n_images < 1:
-        return np.zeros((n_resamples, 0), np.int64)
+        return np.zeros((n_resamples, 0))
     rng = np.random.default_rng(seed)
-    return rng.multinomial(n_images, np.full(n_images, 1.0 / n_images), size=n_resamples)
+    return rng.multinomial(n_images, np.full(n_images, 1.0 / n_images), size=n_resamples).astype(float)
 
 
 def ratio_ci(num: np.ndarray, den: np.ndarray, weights: np.ndarray, level: float = LEVEL) -> list[float] | None:
@@ -40,7 +41,7 @@ def ratio_ci(num: np.ndarray, den: np.ndarray, weights: np.ndarray, level: float
     den = np.asarray(den, float).reshape(-1)
     if num.size == 0 or den.sum() <= 0:
         return None
-    w = np.asarray(weights, float)
+    w = np.asarray(weights)
     d = w @ den
     ok = d > 0
     if ok.sum() < 0.5 * len(d):

@@ -32,18 +32,33 @@ FIGURES = [
 ]
 
 
+HIGHER_IS_BETTER = {key: higher for key, _, _, higher in FIGURES}
+POSE_COLUMNS = ("axis_err_deg", "dx_mm", "dy_mm", "dz_mm")
+
+
+def parse_row(r: dict) -> tuple[tuple[int, int, int], list[float] | None]:
+    """(scene_id, im_id, gt_id) and (axis error [deg], dx, dy, dz [mm]) of a per_sample.csv row; the
+    pose is None where the row has none (not found, --detect-only) or a non-finite one (as metrics.json
+    leaves those out).  Raises ValueError on a cell that is not a number."""
+    key = (int(r["scene_id"]), int(r["im_id"]), int(r["gt_id"]))
+    cells = [r[k] for k in POSE_COLUMNS]
+    if any(c in ("", None) for c in cells):
+        return key, None
+    pose = [float(c) for c in cells]
+    return key, pose if np.all(np.isfinite(pose)) else None
+
+
 def read_eval(folder: str | Path) -> tuple[dict, list[dict]]:
-    """details.json and per_sample.csv rows of a ``trocarpose eval`` output folder."""
+    """details.json and per_sample.csv rows of a ``trocarpose eval`` output folder (every row checked)."""
+    from ..datasets.jsonio import load_json
+
     folder = Path(folder)
     if not folder.is_dir():
         raise TrocarposeError(f"{folder}: eval folder not found")
     for name in ("details.json", "per_sample.csv"):
         if not (folder / name).is_file():
             raise TrocarposeError(f"{folder}: no {name} (not a 'trocarpose eval' output folder?)")
-    try:
-        details = json.loads((folder / "details.json").read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise TrocarposeError(f"{folder / 'details.json'}: not valid JSON ({exc})") from None
+    details = load_json(folder / "details.json", "eval details")
     if not isinstance(details, dict):
         raise TrocarposeError(f"{folder / 'details.json'}: expected a JSON object, got {type(details).__name__}")
     path = folder / "per_sample.csv"
@@ -52,40 +67,15 @@ def read_eval(folder: str | Path) -> tuple[dict, list[dict]]:
             rows = list(csv.DictReader(f))
     except (UnicodeDecodeError, csv.Error) as exc:
         raise TrocarposeError(f"{path}: not a readable CSV file ({exc})") from None
-    need = {"scene_id", "im_id", "gt_id", "counted", "detected", "axis_err_deg", "dx_mm", "dy_mm", "dz_mm"}
+    need = {"scene_id", "im_id", "gt_id", "counted", "detected", *POSE_COLUMNS}
     if rows and not need <= set(rows[0]):
         raise TrocarposeError(f"{path}: lacks columns {sorted(need - set(rows[0]))}")
-    for i, r in enumerate(rows, start=2):  # line 1 is the header
+    for line, r in enumerate(rows, start=2):  # line 1 is the header
         try:
-            r["_key"] = (int(r["scene_id"]), int(r["im_id"]), int(r["gt_id"]))
-            pose = [r[k] for k in ("axis_err_deg", "dx_mm", "dy_mm", "dz_mm")]
-            r["_pose"] = [float(v) for v in pose] if all(v not in ("", None) for v in pose) else None
+            parse_row(r)
         except (TypeError, ValueError):
-            raise TrocarposeError(f"{path}, line {i}: not a number in scene_id/im_id/gt_id or the error columns") from None
-        if r["_pose"] is not None and not np.all(np.isfinite(r["_pose"])):
-            r["_pose"] = None  # a non-finite error counts as no pose, as in metrics.json
+            raise TrocarposeError(f"{path}, line {line}: not a number in scene_id/im_id/gt_id or the error columns") from None
     return details, rows
-
-
-def _key(r: dict) -> tuple[int, int, int]:
-    k = r.get("_key")
-    return k if k is not None else (int(r["scene_id"]), int(r["im_id"]), int(r["gt_id"]))
-
-
-def _pose_of(r: dict) -> list[float] | None:
-    """(axis error [deg], dx, dy, dz [mm]) of a row, None without a (finite) pose."""
-    if "_pose" in r:
-        return r["_pose"]
-    v = [r[k] for k in ("axis_err_deg", "dx_mm", "dy_mm", "dz_mm")]
-    if any(x in ("", None) for x in v):
-        return None
-    f = [float(x) for x in v]
-    return f if np.all(np.isfinite(f)) else None
-
-
-def _pose(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
-    p = np.array([_pose_of(r) for r in rows], float).reshape(-1, 4)
-    return p[:, 0], p[:, 1:]
 
 
 def paired_comparison(rows_a: list[dict], rows_b: list[dict], n_resamples: int = N_RESAMPLES,
@@ -98,8 +88,9 @@ def paired_comparison(rows_a: list[dict], rows_b: list[dict], n_resamples: int =
     {"n_images", "n_counted", "n_common_matched", "figures": {key: {"a", "b", "diff", "ci",
     "verdict"}}}; pose figures are over the trocars matched in both.
     """
-    ka = {_key(r): r for r in rows_a if r["counted"] == "True"}
-    kb = {_key(r): r for r in rows_b if r["counted"] == "True"}
+    # key -> (found, pose or None), counted ground truth only
+    ka = {k: (r["detected"] == "True", p) for r in rows_a if r["counted"] == "True" for k, p in [parse_row(r)]}
+    kb = {k: (r["detected"] == "True", p) for r in rows_b if r["counted"] == "True" for k, p in [parse_row(r)]}
     if set(ka) != set(kb):
         raise TrocarposeError(f"the two evaluations count different ground truth ({len(ka)} vs {len(kb)} trocars, "
                               f"{len(set(ka) ^ set(kb))} not in both): not the same dataset, split, --min-visib "
@@ -112,38 +103,36 @@ def paired_comparison(rows_a: list[dict], rows_b: list[dict], n_resamples: int =
     n = len(images)
     w = resample_weights(n, n_resamples, seed)
     idx = np.array([img[k[:2]] for k in keys])
-    det_a = np.array([ka[k]["detected"] == "True" for k in keys])
-    det_b = np.array([kb[k]["detected"] == "True" for k in keys])
+    det_a = np.array([ka[k][0] for k in keys])
+    det_b = np.array([kb[k][0] for k in keys])
     gt = per_image_sums(idx, np.ones(len(keys)), n)
     figs: dict[str, dict] = {}
 
     def put(key, a, b, num_diff, den):
         ci = ratio_ci(num_diff, den, w, level)
-        higher = next(f[3] for f in FIGURES if f[0] == key)
         verdict = "no clear difference"
         if ci is not None and (ci[0] > 0 or ci[1] < 0):
-            verdict = "B better" if (ci[0] > 0) == higher else "B worse"
+            verdict = "B better" if (ci[0] > 0) == HIGHER_IS_BETTER[key] else "B worse"
         figs[key] = {"a": a, "b": b, "diff": None if a is None or b is None else b - a, "ci": ci, "verdict": verdict}
 
     put("detection_recall", float(det_a.mean()), float(det_b.mean()),
         per_image_sums(idx, det_b.astype(float) - det_a.astype(float), n), gt)
     # pose figures over the trocars both found with a (finite) pose; none for a --detect-only evaluation
-    both = det_a & det_b & np.array([pose and _pose_of(ka[k]) is not None and _pose_of(kb[k]) is not None
-                                     for k in keys])
+    both = det_a & det_b & np.array([pose and ka[k][1] is not None and kb[k][1] is not None for k in keys])
     common = [k for k, m in zip(keys, both) if m]
-    has_pose = bool(pose)
+    axis_a = axis_b = np.zeros(0)
     if common:
-        va = pose_figure_values(*_pose([ka[k] for k in common]))
-        vb = pose_figure_values(*_pose([kb[k] for k in common]))
+        pa = np.array([ka[k][1] for k in common])
+        pb = np.array([kb[k][1] for k in common])
+        va, vb = pose_figure_values(pa[:, 0], pa[:, 1:]), pose_figure_values(pb[:, 0], pb[:, 1:])
+        axis_a, axis_b = pa[:, 0], pb[:, 0]
         ci_idx = idx[both]
         den = per_image_sums(ci_idx, np.ones(len(common)), n)
         for key in va:
             put(key, float(va[key].mean()), float(vb[key].mean()), per_image_sums(ci_idx, vb[key] - va[key], n), den)
-    return {"n_images": n, "n_counted": len(keys), "n_common_matched": len(common), "pose_figures": has_pose,
-            "level": level,
-            "n_resamples": n_resamples, "unit": "image", "figures": figs,
-            "axis_err_deg": {"a": [float(ka[k]["axis_err_deg"]) for k in common],
-                             "b": [float(kb[k]["axis_err_deg"]) for k in common]}}
+    return {"n_images": n, "n_counted": len(keys), "n_common_matched": len(common), "pose_figures": bool(pose),
+            "level": level, "n_resamples": n_resamples, "unit": "image", "figures": figs,
+            "axis_err_deg": {"a": axis_a.tolist(), "b": axis_b.tolist()}}
 
 
 def plot_comparison(result: dict, path: Path, names: tuple[str, str] = ("A", "B")) -> None:
@@ -163,30 +152,21 @@ def plot_comparison(result: dict, path: Path, names: tuple[str, str] = ("A", "B"
         ax[0].set_title(f"axis error per trocar ({len(a)} matched in both)\nbelow the line: {names[1]} better")
     ax[0].set_xlabel(f"{names[0]} axis error [deg]")
     ax[0].set_ylabel(f"{names[1]} axis error [deg]")
-    labels, rel, lo, hi_ = [], [], [], []
-    for key, label, _, higher in FIGURES:
+    labels = []
+    for key, label, _, _ in FIGURES:  # each change in % of A's value (a figure at 0 has no such scale)
         f = result["figures"].get(key)
         if f is None or f["ci"] is None or not f["a"]:
             continue
         s = 100.0 / abs(f["a"])
+        colour = {"B better": "tab:green", "B worse": "tab:red"}.get(f["verdict"], "tab:grey")
+        ax[1].errorbar(f["diff"] * s, len(labels), xerr=[[(f["diff"] - f["ci"][0]) * s], [(f["ci"][1] - f["diff"]) * s]],
+                       fmt="o", color=colour, capsize=3)
         labels.append(label)
-        rel.append(f["diff"] * s)
-        lo.append(f["diff"] * s - f["ci"][0] * s)
-        hi_.append(f["ci"][1] * s - f["diff"] * s)
-    y = np.arange(len(labels))
-    colours = []
-    for key, _, _, _ in FIGURES:
-        f = result["figures"].get(key)
-        if f is None or f["ci"] is None or not f["a"]:
-            continue
-        colours.append({"B better": "tab:green", "B worse": "tab:red"}.get(f["verdict"], "tab:grey"))
-    for i in range(len(labels)):
-        ax[1].errorbar(rel[i], y[i], xerr=[[lo[i]], [hi_[i]]], fmt="o", color=colours[i], capsize=3)
     ax[1].axvline(0, color="k", lw=0.7)
-    ax[1].set_yticks(y, labels)
+    ax[1].set_yticks(np.arange(len(labels)), labels)
     ax[1].invert_yaxis()
     ax[1].set_xlabel(f"{names[1]} - {names[0]}, % of {names[0]} ({int(100 * result['level'])} % interval)")
-    ax[1].set_title(f"green: {names[1]} better, red: {names[1]} worse, grey: no clear difference")
+    ax[1].set_title(f"green: {names[1]} better, red: {names[1]} worse\ngrey: no clear difference")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TrocarposeError
+from ..geometry import angle_between_deg
 from ..types import Detection
 from .bootstrap import evaluation_cis
 from .matching import counts_at_thresholds, match_detections
@@ -38,14 +39,6 @@ def _gt_centers(boxes: np.ndarray, width: int, height: int) -> np.ndarray:
     from ..detect.heatmap import target_centers
 
     return target_centers(boxes, width, height)
-
-
-def _tilt_deg(axis: np.ndarray, t: np.ndarray) -> float:
-    """Angle [deg] between a trocar's axis and the direction from it to the camera (0: seen end-on)."""
-    a = np.asarray(axis, float)
-    v = -np.asarray(t, float)
-    c = float(a @ v) / max(float(np.linalg.norm(a) * np.linalg.norm(v)), 1e-12)
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
 def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = None, model_dir=None,
@@ -139,7 +132,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                    "counted": bool(counted[g]), "detected": g in matched, "score": "", "center_err_px": "",
                    "axis_err_deg": "", "dx_mm": "", "dy_mm": "", "dz_mm": "", "euclid_mm": "",
                    # the ground truth's conditions, to slice the errors by (e.g. the 110-190 mm of real use)
-                   "gt_z_mm": float(inst.t[2]), "gt_tilt_deg": _tilt_deg(inst.axis, inst.t),
+                   "gt_z_mm": float(inst.t[2]), "gt_tilt_deg": float(angle_between_deg(inst.axis, -inst.t)),  # 0: seen end-on
                    "gt_box_px": float(max(boxes[g][2], boxes[g][3]))}
             if g in matched:  # pose errors are also reported for uncounted ones in the CSV, not in metrics
                 p = matched[g]
