@@ -198,9 +198,32 @@ def test_eval_cli_pose_options(toy_eval, tmp_path, capsys):
                  "--tta", "flip4"]) == 0
     d = json.loads((out / "details.json").read_text())
     assert d["refine"] is True and d["refine_requested"] is True and d["pose_tta"] == "flip4"
+    assert d["pose_recrop"] is True  # the shipped pose.json asks for the re-crop pass
+    assert main(["eval", str(data), "--out", str(out), "--models", str(models), "--gt-boxes", "--no-recrop"]) == 0
+    assert json.loads((out / "details.json").read_text())["pose_recrop"] is False
     assert json.loads((out / "metrics.json").read_text())["rot_err_deg"]["mean"] is not None
     assert main(["eval", str(data), "--out", str(out), "--models", str(models), "--refine", "--no-refine"]) == 2
     assert "exclude each other" in capsys.readouterr().err
     assert main(["eval", str(data), "--out", str(out), "--models", str(models), "--detect-only",
                  "--detector-tta", "flip"]) == 0
     assert json.loads((out / "details.json").read_text())["detector_flip_tta"] is True
+
+
+def test_uncertainty_calibration_of_gaussian_errors():
+    from trocarpose.evaluate.metrics import uncertainty_calibration
+
+    rng = np.random.default_rng(3)
+    sigma = rng.uniform(0.5, 5.0, (20000, 3))
+    err = sigma * rng.standard_normal((20000, 3))
+    cal = uncertainty_calibration(err, sigma)
+    assert cal["n"] == 20000
+    for a in "xyz":
+        assert abs(cal["within_1sigma"][a] - 0.6827) < 0.01 and abs(cal["within_2sigma"][a] - 0.9545) < 0.005
+        assert cal["spearman_abs_err_vs_sigma"][a] > 0.3  # larger sigma, larger errors
+    # sigma twice too small: the 1-sigma band holds only P(|N| < 0.5) = 38 % of the errors
+    assert abs(uncertainty_calibration(err, sigma / 2)["within_1sigma"]["z"] - 0.383) < 0.01
+    # rows without an uncertainty are left out, and none at all gives None
+    sig_nan = sigma.copy()
+    sig_nan[:100] = np.nan
+    assert uncertainty_calibration(err, sig_nan)["n"] == 19900
+    assert uncertainty_calibration(err[:3], np.full((3, 3), np.nan)) is None

@@ -11,8 +11,8 @@ from trocarpose.geometry import R_from_axis, angle_between_deg, spacing_stats_de
 from trocarpose.pose.allocentric import allo_to_ego_axis, allo_to_ego_R, ego_to_allo_axis, ego_to_allo_R, ray_rotation
 from trocarpose.pose.codebook import CodebookMatcher, build_codebook, n_for_spacing, neighbor_table
 from trocarpose.pose.crop import CropBox, crop_box_from_bbox, positional_encoding, ray_direction, warp_crop
-from trocarpose.pose.refine import refine_silhouette, revolution_profile, ring_points, silhouette, soft_iou
-from trocarpose.pose.translation import decode_translation, encode_translation
+from trocarpose.pose.refine import refine_silhouette, revolution_profile, ring_points, silhouette, silhouette_box, soft_iou
+from trocarpose.pose.translation import decode_translation, encode_translation, translation_sigma
 from trocarpose.trocar.model import make_trocar_mesh
 
 RNG = np.random.default_rng(7)
@@ -85,6 +85,19 @@ def test_translation_decoding_inverts_encoding(dist):
     d1 = encode_translation(t, CAM, box)
     d2 = encode_translation(t * 2.0, CAM, CropBox(640.0, 480.0, 20.0, 64))
     assert abs(d1[2] - d2[2]) < 1e-12
+
+
+def test_translation_sigma_matches_monte_carlo_through_decoding():
+    # The delta-method propagation against sampling (δx, δy, δz) and decoding each sample.
+    cam = Camera.default()
+    box = CropBox(900.0, 250.0, 44.0, 48)
+    delta = np.array([0.03, -0.05, 0.2])
+    sig = np.array([0.01, 0.02, 0.03])
+    t = decode_translation(delta, cam, box)
+    rng = np.random.default_rng(0)
+    samples = np.array([decode_translation(delta + sig * rng.standard_normal(3), cam, box) for _ in range(20000)])
+    np.testing.assert_allclose(translation_sigma(sig, t, cam, box), samples.std(axis=0), rtol=0.03)
+    assert np.all(translation_sigma(np.zeros(3), t, cam, box) == 0.0)
 
 
 def test_codebook_cap_spacing_and_knn_restriction():
@@ -177,3 +190,25 @@ def test_infonce_positives_and_loss():
     good = emb[ang.argmin(dim=1)]
     bad = emb[ang.argmax(dim=1)]
     assert multi_positive_infonce(good, emb, pos, 0.07) < multi_positive_infonce(bad, emb, pos, 0.07)
+
+
+def test_silhouette_box_matches_the_projected_mesh_extent():
+    # Independent path: every vertex of the hub mesh projected with cv2.projectPoints (with lens
+    # distortion); the box spans the vertex extent less one pixel (BOP's pixel-index convention).
+    mesh = make_trocar_mesh(sections=96)
+    ring = ring_points(revolution_profile(mesh.vertices))
+    cam = Camera(K=CAM.K, width=1280, height=960, dist=np.array([-0.1, 0.02, 0.0005, -0.0003, 0.0]))
+    for _ in range(10):
+        a = RNG.normal(size=3)
+        a[2] = -abs(a[2]) - 0.3
+        a /= np.linalg.norm(a)
+        t = cam.unproject(RNG.uniform([200, 150], [1080, 810])[None], RNG.uniform(60, 190))[0]
+        R = R_from_axis(a)
+        uv, _ = cv2.projectPoints(mesh.vertices @ R.T, np.zeros(3), t, cam.K, cam.dist)
+        uv = uv.reshape(-1, 2)
+        lo, hi = uv.min(0), uv.max(0)
+        box = silhouette_box(ring, t, a, cam)
+        np.testing.assert_allclose(box[:2] + box[2:] / 2, (lo + hi) / 2, atol=0.15)
+        np.testing.assert_allclose(box[2:], hi - lo - 1.0, atol=0.3)
+        big = silhouette_box(ring, t, a, cam, log_scale=np.log(1.5))
+        np.testing.assert_allclose(big[2:], 1.5 * box[2:])

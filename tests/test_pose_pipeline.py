@@ -155,8 +155,16 @@ def test_train_export_and_infer_without_torch(tiny_bop, tmp_path):
     # still chosen on validation under it
     from trocarpose.cli import main
 
-    assert main(["export", str(run), "--out", str(tmp_path / "m_d4" / "pose.onnx"), "--tta", "d4"]) == 0
-    assert json.loads((tmp_path / "m_d4" / "pose.json").read_text())["tta"] == "d4"
+    assert main(["export", str(run), "--out", str(tmp_path / "m_d4" / "pose.onnx"), "--tta", "d4", "--recrop"]) == 0
+    pj_d4 = json.loads((tmp_path / "m_d4" / "pose.json").read_text())
+    assert pj_d4["tta"] == "d4"
+    # position-uncertainty factors are calibrated for each multi-view augmentation, none for "none"
+    assert set(pj_d4["position_uncertainty"]) == {"flip4", "d4"}
+    assert all(v["k_dxy"] > 0 and v["k_dz"] > 0 for v in pj_d4["position_uncertainty"].values())
+    assert pj_d4["recrop"]["enabled"] and abs(pj_d4["recrop"]["box_log_scale"]) < 0.5
+    assert not json.loads((models / "pose.json").read_text())["recrop"]["enabled"]  # off unless asked for
+    with pytest.raises(TrocarposeError, match="--recrop needs"):  # no position uncertainty without TTA
+        export_pose(run, tmp_path / "m_none" / "pose.onnx", tta="none", recrop=True)
     with pytest.raises(TrocarposeError, match="choose from"):
         export_pose(run, tmp_path / "m_bad" / "pose.onnx", tta="d8")
 
@@ -174,6 +182,20 @@ out = est.estimate(img, s.camera, dets)
 out2 = est.estimate(img, s.camera, dets, prior_axes=[s.instances[0].axis, None], knn=20, refine=False)
 out3 = PoseEstimator.from_dir({str(models)!r}, tta='d4').estimate(img, s.camera, dets)
 assert len(out) == 2 and len(out2) == 2 and len(out3) == 2
+for p in out3:  # d4: a finite, positive 1-sigma position uncertainty; without TTA none
+    assert p.position_uncertainty_mm.shape == (3,) and np.all(p.position_uncertainty_mm > 0)
+out4 = PoseEstimator.from_dir({str(models)!r}, tta='none').estimate(img, s.camera, dets)
+assert all(p.position_uncertainty_mm is None for p in out4)
+# the second, re-centred pass (exported on in m_d4): the axis and score stay the first pass's, the
+# position is one of the two passes'
+rc = PoseEstimator.from_dir({str(tmp_path / "m_d4")!r})
+assert rc.will_recrop() and not rc.will_recrop(False)
+r1, r0 = rc.estimate(img, s.camera, dets), rc.estimate(img, s.camera, dets, recrop=False)
+for p, q in zip(r1, r0):
+    assert np.array_equal(p.axis, q.axis) and p.score == q.score
+    assert p.extras["recrop"]["position_from"] in ("recrop", "detector box") and len(p.extras["recrop"]["box"]) == 4
+    assert (p.extras["recrop"]["position_from"] == "detector box") == np.array_equal(p.position_mm, q.position_mm)
+assert "recrop" not in r0[0].extras
 for p in out + out2 + out3:
     assert np.all(np.isfinite(p.position_mm)) and abs(np.linalg.norm(p.axis) - 1) < 1e-9
     assert 0 <= p.score <= 1 and np.isfinite(p.axis_uncertainty_deg)

@@ -59,8 +59,10 @@ def test_predict_writes_one_entry_per_image(setup):
     trocars = [t for p in pred for t in p["trocars"]]
     assert trocars  # threshold 0: the untrained net yields local maxima
     for t in trocars:
-        assert set(t) == {"bbox", "center_px", "score", "position_mm", "axis", "axis_uncertainty_deg"}
+        assert set(t) == {"bbox", "center_px", "score", "position_mm", "axis", "axis_uncertainty_deg",
+                          "position_uncertainty_mm"}
         assert len(t["bbox"]) == 4 and len(t["center_px"]) == 2 and t["position_mm"] is None
+        assert t["position_uncertainty_mm"] is None
 
 
 def test_predict_folder_argument(setup):
@@ -162,6 +164,8 @@ def test_predict_option_conflicts_are_one_line_errors(setup, tmp_path, capsys):
     base = ["predict", str(images[0]), "--camera", str(cam), "--models", str(models)]
     for extra, words in ((["--out", "-", "--refine", "--no-refine"], "exclude each other"),
                          (["--out", "-", "--detect-only", "--tta", "d4"], "--detect-only runs no pose"),
+                         (["--out", "-", "--recrop", "--no-recrop"], "exclude each other"),
+                         (["--out", "-", "--detect-only", "--no-recrop"], "--detect-only runs no pose"),
                          (["--out", str(tmp_path / "p.json"), "--overlay", str(tmp_path / "p.json")], "is the --out file")):
         rc = main(base + extra)
         err = capsys.readouterr().err.strip().splitlines()

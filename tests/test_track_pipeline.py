@@ -13,7 +13,8 @@ from trocarpose.errors import TrocarposeError
 from trocarpose.track import Tracker
 from trocarpose.track.stream import dumps, error_record, run_stream
 
-TROCAR_KEYS = {"track_id", "status", "score", "bbox", "position_mm", "axis", "axis_uncertainty_deg"}
+TROCAR_KEYS = {"track_id", "status", "score", "bbox", "position_mm", "axis", "axis_uncertainty_deg",
+               "position_uncertainty_mm"}
 
 
 def make(**opts):

@@ -37,7 +37,8 @@ class TrocarPose:
     position_mm: (3,) trocar origin (entry point) [mm]; axis: (3,) unit symmetry axis;
     score: detection x pose confidence in [0, 1]; axis_uncertainty_deg: 1-sigma axis uncertainty;
     detection: the detection it came from; track_id / status are set by a tracker
-    ("new" | "tracked" | "predicted"); extras: stage-specific diagnostics (JSON-serialisable).
+    ("new" | "tracked" | "predicted"); extras: stage-specific diagnostics (JSON-serialisable);
+    position_uncertainty_mm: (3,) 1-sigma per camera axis [mm], or None where not estimated.
     """
 
     position_mm: np.ndarray
@@ -48,9 +49,12 @@ class TrocarPose:
     track_id: int | None = None
     status: str = "measured"
     extras: dict = field(default_factory=dict)
+    position_uncertainty_mm: np.ndarray | None = None
 
     def __post_init__(self):
         self.position_mm = np.asarray(self.position_mm, dtype=float).reshape(3)
+        if self.position_uncertainty_mm is not None:
+            self.position_uncertainty_mm = np.asarray(self.position_uncertainty_mm, dtype=float).reshape(3)
         a = np.asarray(self.axis, dtype=float).reshape(3)
         self.axis = a / np.linalg.norm(a)
 

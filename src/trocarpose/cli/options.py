@@ -23,6 +23,9 @@ def add_pose_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-refine", action="store_true", help="pose without the geometric refinement")
     p.add_argument("--refine", action="store_true",
                    help="run the geometric refinement even where the model's config switches it off")
+    p.add_argument("--recrop", action="store_true",
+                   help="second pose pass on a crop re-centred on the first pose (default: the model's choice)")
+    p.add_argument("--no-recrop", action="store_true", help="pose from the detector's crop only")
     p.add_argument("--tta", choices=["model", "none", "flip4", "d4"], default=None,
                    help="pose test-time augmentation (default 'model': the model's own choice, see pose.json)")
 
@@ -42,6 +45,9 @@ def pose_kwargs(args, detect_only: bool = False) -> dict:
     contradictory flags are one-line errors."""
     if args.refine and args.no_refine:
         raise TrocarposeError("--refine and --no-refine exclude each other")
-    if detect_only and (args.refine or args.no_refine or pose_tta(args) is not None):
-        raise TrocarposeError("--detect-only runs no pose: --refine / --no-refine / --tta do not apply")
-    return {"refine": True if args.refine else (False if args.no_refine else None), "tta": pose_tta(args)}
+    if args.recrop and args.no_recrop:
+        raise TrocarposeError("--recrop and --no-recrop exclude each other")
+    if detect_only and (args.refine or args.no_refine or args.recrop or args.no_recrop or pose_tta(args) is not None):
+        raise TrocarposeError("--detect-only runs no pose: --refine / --no-refine / --recrop / --no-recrop / --tta do not apply")
+    return {"refine": True if args.refine else (False if args.no_refine else None), "tta": pose_tta(args),
+            "recrop": True if args.recrop else (False if args.no_recrop else None)}

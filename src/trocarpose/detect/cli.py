@@ -84,6 +84,8 @@ def _export(args) -> int:
         opts["flip"] = True
     if args.tta is not None:
         opts["tta"] = args.tta
+    if args.recrop:
+        opts["recrop"] = True
     if args.calibrate is not None:
         opts["calibrate"] = args.calibrate
         opts["calibrate_split"] = args.calibrate_split or None
@@ -162,6 +164,9 @@ def register(subparsers) -> None:
     pe.add_argument("--tta", choices=["none", "flip4", "d4"], default=None,
                     help="pose: the test-time augmentation to ship (default: chosen on the run's validation data, "
                     "the cheapest within 2%% of the best mean axis error)")
+    pe.add_argument("--recrop", action="store_true",
+                    help="pose: ship the second, re-centred pass on (position from the more self-consistent "
+                    "crop; `predict`/`eval --no-recrop` still turn it off)")
     pe.add_argument("--calibrate", default=None, metavar="DATASET",
                     help="detector: measure the exported detector's constant box offset and size bias on this "
                     "BOP dataset (one it was not trained on) and remove them at inference")

@@ -41,11 +41,14 @@ def run_kind(rundir: str | Path) -> str:
 
 def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, **detector_options) -> Path:
     """Export any run; returns the ONNX path.  ``detector_options``: see :func:`export_detector`;
-    ``tta`` (pose runs): see :func:`trocarpose.pose.export.export_pose`."""
+    ``tta``, ``recrop`` (pose runs): see :func:`trocarpose.pose.export.export_pose`."""
     kind = run_kind(rundir)
     tta = detector_options.pop("tta", None)
+    recrop = bool(detector_options.pop("recrop", False))
     if tta is not None and kind != "pose":
         raise TrocarposeError(f"{rundir}: --tta applies to pose runs only (detectors: --flip-tta)")
+    if recrop and kind != "pose":
+        raise TrocarposeError(f"{rundir}: --recrop applies to pose runs only")
     if kind == "detector":
         return export_detector(rundir, out, checkpoint, **detector_options)
     # (--calibrate-split means nothing without --calibrate, so it is not reported on its own)
@@ -59,7 +62,7 @@ def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, *
             from ..pose.export import export_pose
         except ImportError as exc:
             raise TrocarposeError(f"{rundir}: pose export is not available ({exc})") from None
-        return Path(export_pose(rundir, out, checkpoint, tta=tta))
+        return Path(export_pose(rundir, out, checkpoint, tta=tta, recrop=recrop))
     if kind == "verifier":
         from .verify_train import export_verifier
 

@@ -3,7 +3,12 @@
 Output: a JSON list, one entry per image in the order given::
 
     {"image": NAME, "trocars": [{"bbox": [x, y, w, h], "center_px": [u, v], "score": s,
-      "position_mm": [x, y, z], "axis": [ax, ay, az], "axis_uncertainty_deg": u}, ...]}
+      "position_mm": [x, y, z], "axis": [ax, ay, az], "axis_uncertainty_deg": u,
+      "position_uncertainty_mm": [sx, sy, sz]}, ...]}
+
+``position_uncertainty_mm`` (an addition to the issue's keys): the 1-sigma uncertainty of
+``position_mm`` along each camera axis, from the spread of the translation over the pose network's
+test-time views (null with ``--tta none``); it flags the rare poses whose depth is tens of mm off.
 
 An image that cannot be read, or whose size differs from the camera's, gets
 ``{"image": NAME, "error": "...", "trocars": []}`` and a one-line message on stderr, so one bad
@@ -63,6 +68,7 @@ def trocar_record(pose=None, detection=None) -> dict:
         "position_mm": None,
         "axis": None,
         "axis_uncertainty_deg": None,
+        "position_uncertainty_mm": None,
     }
     if det is not None:
         rec["center_px"] = _finite(det.center_px)
@@ -74,17 +80,20 @@ def trocar_record(pose=None, detection=None) -> dict:
         rec["axis"] = _finite(pose.axis)
         u = float(pose.axis_uncertainty_deg)
         rec["axis_uncertainty_deg"] = u if np.isfinite(u) else None
+        pu = getattr(pose, "position_uncertainty_mm", None)
+        if pu is not None and np.all(np.isfinite(pu)):
+            rec["position_uncertainty_mm"] = _finite(pu)
     return rec
 
 
-def load_pose_estimator(model_dir, refine: bool = True, tta: str | None = None):
+def load_pose_estimator(model_dir, refine: bool = True, tta: str | None = None, recrop: bool | None = None):
     """The pose estimator of ``model_dir`` with the geometric refinement on or off and the given
-    test-time augmentation (None: the model's own choice)."""
+    test-time augmentation and re-cropping pass (None: the model's own choice)."""
     try:
         from ..pose import PoseEstimator
     except ImportError as exc:
         raise TrocarposeError(f"the pose estimator is not available ({exc}); use --detect-only") from None
-    return PoseEstimator.from_dir(model_dir, refine=refine, tta=tta)
+    return PoseEstimator.from_dir(model_dir, refine=refine, tta=tta, recrop=recrop)
 
 
 def overlay_names(paths: list[Path]) -> list[str]:
@@ -128,19 +137,20 @@ def _draw_boxes(img: np.ndarray, items: list) -> None:
 def predict_images(paths: list[Path], camera, model_dir=None, detect_only: bool = False,
                    refine: bool | None = None, progress: bool = True, tta: str | None = None,
                    overlay_dir: str | Path | None = None, verify: bool = True,
-                   detector_flip: bool | None = None) -> tuple[list[dict], list[str]]:
+                   detector_flip: bool | None = None, recrop: bool | None = None) -> tuple[list[dict], list[str]]:
     """Run the pipeline on each image; returns (JSON entries, error messages).
 
     refine: None runs the geometric refinement as the pose model's config says, True forces it on,
     False off; tta: the pose test-time augmentation (None: the model's); overlay_dir: also write
     an annotated PNG per image there (see the module docstring); verify / detector_flip: the
-    detector's second stage and test-time flip (see :meth:`Detector.from_dir`)."""
+    detector's second stage and test-time flip (see :meth:`Detector.from_dir`); recrop: the pose's
+    second, re-centred pass (None: the model's choice)."""
     from tqdm import tqdm
 
     from .detector import Detector
 
     detector = Detector.from_dir(model_dir, verify=verify, flip=detector_flip)
-    estimator = None if detect_only else load_pose_estimator(model_dir, tta=tta)
+    estimator = None if detect_only else load_pose_estimator(model_dir, tta=tta, recrop=recrop)
     overlay, names = None, overlay_names(paths)
     if overlay_dir is not None:
         from ..io.writers import ImageWriter

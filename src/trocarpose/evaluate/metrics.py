@@ -94,3 +94,27 @@ def counts_by_visibility(visib: np.ndarray, detected: np.ndarray) -> list[dict]:
         out.append({"visib_fract": [lo, min(hi, 1.0)], "n_gt": n, "n_detected": k,
                     "recall": (k / n) if n else None})
     return out
+
+
+def uncertainty_calibration(t_signed: np.ndarray, sigma: np.ndarray) -> dict | None:
+    """How well reported 1-sigma position uncertainties (n,3) [mm] describe signed errors (n,3) [mm].
+
+    Per camera axis: the fraction of errors within 1 and 2 sigma (0.683 and 0.954 for a calibrated
+    Gaussian) and Spearman's rank correlation of |error| with sigma (does a larger uncertainty
+    mark a larger error?).  Rows with a non-finite sigma or error are left out; None when none remain.
+    """
+    from scipy.stats import spearmanr
+
+    e = np.asarray(t_signed, dtype=float).reshape(-1, 3)
+    s = np.asarray(sigma, dtype=float).reshape(-1, 3)
+    ok = np.all(np.isfinite(e), axis=1) & np.all(np.isfinite(s), axis=1) & np.all(s > 0, axis=1)
+    if not ok.any():
+        return None
+    e, s = np.abs(e[ok]), s[ok]
+    axes = ("x", "y", "z")
+    rho = {a: (_f(spearmanr(s[:, i], e[:, i])[0]) if len(e) > 2 else None) for i, a in enumerate(axes)}
+    return {"n": int(len(e)),
+            "within_1sigma": {a: float(np.mean(e[:, i] <= s[:, i])) for i, a in enumerate(axes)},
+            "within_2sigma": {a: float(np.mean(e[:, i] <= 2 * s[:, i])) for i, a in enumerate(axes)},
+            "spearman_abs_err_vs_sigma": rho,
+            "sigma_mean_mm": {a: float(s[:, i].mean()) for i, a in enumerate(axes)}}

@@ -30,7 +30,7 @@ from ..geometry import angle_between_deg
 from ..types import Detection
 from .bootstrap import evaluation_cis
 from .matching import counts_at_thresholds, match_detections
-from .metrics import compute_metrics, counts_by_visibility, pose_errors
+from .metrics import compute_metrics, counts_by_visibility, pose_errors, uncertainty_calibration
 
 MIN_VISIB = 0.1
 
@@ -45,14 +45,16 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                      refine: bool | None = None, gt_boxes: bool = False, detect_only: bool = False,
                      min_visib: float = MIN_VISIB, max_images: int | None = None,
                      progress: bool = True, verify: bool = True, tta: str | None = None,
-                     threshold_scan: list[float] | None = None, detector_flip: bool | None = None) -> dict:
+                     threshold_scan: list[float] | None = None, detector_flip: bool | None = None,
+                     recrop: bool | None = None) -> dict:
     """Run the pipeline over a BOP split; returns metrics.json's content (and writes DIR if ``out``).
 
     ``refine``: None runs the geometric refinement as the pose model's config says, True forces it
     on, False off.  ``threshold_scan``: detector score thresholds at which detection recall and
     precision are also counted (details.json ``detection_by_threshold``); the pipeline itself runs
     at the detector's own threshold, so the main metrics do not change.  ``detector_flip``: force
-    the detector's test-time flip on or off (None: its config's ``flip_tta``)."""
+    the detector's test-time flip on or off (None: its config's ``flip_tta``).  ``recrop``: the
+    pose's second, re-centred pass on or off (None: the pose model's ``recrop``)."""
     from tqdm import tqdm
 
     from ..datasets.bop import load_bop
@@ -79,11 +81,11 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     if not detect_only:
         from ..detect.predict import load_pose_estimator
 
-        estimator = load_pose_estimator(model_dir, tta=tta)
+        estimator = load_pose_estimator(model_dir, tta=tta, recrop=recrop)
 
     n_gt = n_pred = n_tp = 0
     ms_det, ms_pose, rows = [], [], []
-    axis_t, axis_e, t_t, t_e = [], [], [], []
+    axis_t, axis_e, t_t, t_e, pos_sigma = [], [], [], [], []
     vis_all, det_all = [], []
     img_counts, img_of_match = [], []  # per image (counted gt, predictions, true positives); image of each pose error
     for s in tqdm(samples, desc="eval", unit="img", file=sys.stderr, disable=not progress, dynamic_ncols=True):
@@ -133,7 +135,9 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                    "axis_err_deg": "", "dx_mm": "", "dy_mm": "", "dz_mm": "", "euclid_mm": "",
                    # the ground truth's conditions, to slice the errors by (e.g. the 110-190 mm of real use)
                    "gt_z_mm": float(inst.t[2]), "gt_tilt_deg": float(angle_between_deg(inst.axis, -inst.t)),  # 0: seen end-on
-                   "gt_box_px": float(max(boxes[g][2], boxes[g][3]))}
+                   "gt_box_px": float(max(boxes[g][2], boxes[g][3])),
+                   # the estimator's 1-sigma position uncertainty (empty without one)
+                   "sigma_x_mm": "", "sigma_y_mm": "", "sigma_z_mm": ""}
             if g in matched:  # pose errors are also reported for uncounted ones in the CSV, not in metrics
                 p = matched[g]
                 row["score"] = float(scores[p])
@@ -147,6 +151,10 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                         axis_e.append(q.axis)
                         t_t.append(inst.t)
                         t_e.append(q.position_mm)
+                        pos_sigma.append(q.position_uncertainty_mm if q.position_uncertainty_mm is not None
+                                         else np.full(3, np.nan))
+                    if q.position_uncertainty_mm is not None:
+                        row.update(zip(("sigma_x_mm", "sigma_y_mm", "sigma_z_mm"), map(float, q.position_uncertainty_mm)))
                     row.update(axis_err_deg=float(e["axis_deg"][0]), dx_mm=float(e["t_signed"][0, 0]),
                                dy_mm=float(e["t_signed"][0, 1]), dz_mm=float(e["t_signed"][0, 2]),
                                euclid_mm=float(e["t_euclid"][0]))
@@ -167,6 +175,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     counts = np.array(img_counts, float).reshape(-1, 3)
     ci = evaluation_cis(len(counts), counts[:, 0], counts[:, 1], counts[:, 2], np.array(img_of_match, int),
                         None if estimator is None else err["axis_deg"], None if estimator is None else err["t_signed"])
+    pos_cal = uncertainty_calibration(err["t_signed"], np.array(pos_sigma).reshape(-1, 3)) if estimator is not None else None
     if out is not None:
         write_outputs(Path(out), metrics, err, rows, ms_det, ms_pose, {
             "dataset": str(Path(root).resolve()), "split": ds.split, "n_images": len(samples),
@@ -184,7 +193,9 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                          {"onnx": str(detector.verifier.onnx_path), "threshold": detector.verifier.threshold,
                           "candidate_threshold": detector.verifier.candidate_threshold}),
             "pose_tta": getattr(estimator, "tta", None),
+            "pose_recrop": estimator.will_recrop() if estimator is not None else False,
             "ci95": ci,
+            "position_uncertainty": pos_cal,
             **metrics_details,
         })
     return metrics
@@ -252,6 +263,12 @@ def run_eval(args) -> int:
         line += (f", axis mean {iv('axis_mean_deg', unit='°')}, <5° {iv('acc_lt_5deg', '.3f')}, "
                  f"<10° {iv('acc_lt_10deg', '.3f')}, |z| {iv('z_abs_mean_mm', unit=' mm')}")
     print(line, file=sys.stderr)
+    pu = details.get("position_uncertainty")
+    if pu:
+        w1, w2 = pu["within_1sigma"], pu["within_2sigma"]
+        print("position uncertainty (the reported 1-sigma): errors within 1 sigma x {:.0%} y {:.0%} z {:.0%}, "
+              "within 2 sigma x {:.0%} y {:.0%} z {:.0%} (a calibrated Gaussian: 68 %, 95 %)".format(
+                  w1["x"], w1["y"], w1["z"], w2["x"], w2["y"], w2["z"]), file=sys.stderr)
     for row in scan:
         print(f"  score >= {row['threshold']:.2f}: recall {fmt(row['recall'])}  precision {fmt(row['precision'])}  "
               f"F1 {fmt(row['f1'])}  ({row['n_tp']} / {row['n_pred']} predictions)", file=sys.stderr)

@@ -17,9 +17,9 @@ from ..types import Detection, TrocarPose
 from .allocentric import allo_to_ego_axis, allo_to_ego_R, ego_to_allo_axis
 from .codebook import CodebookMatcher
 from .crop import CropBox, crop_box_from_bbox, positional_encoding, ray_direction, warp_crop
-from .refine import refine_silhouette, ring_points, silhouette, soft_iou
-from .tta import augment_batch, combine_similarities, entry_maps, unmap_axes, unmap_deltas, unmap_masks, variants
-from .translation import decode_translation
+from .refine import refine_silhouette, ring_points, silhouette, silhouette_box, soft_iou
+from .tta import augment_batch, combine_similarities, entry_maps, unmap_axes, unmap_deltas_each, unmap_masks, variants
+from .translation import decode_translation, translation_sigma
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
@@ -31,11 +31,12 @@ class PoseEstimator:
 
     ``refine``: default for :meth:`estimate` (silhouette alignment on/off); ``threads``: ORT threads;
     ``tta``: test-time augmentation ("none", "flip4", "d4"; see :mod:`trocarpose.pose.tta`),
-    default the model's own choice (``pose.json`` "tta", chosen on validation data at export).
+    default the model's own choice (``pose.json`` "tta", chosen on validation data at export);
+    ``recrop``: default for :meth:`estimate`'s second, re-centred pass (None: ``pose.json`` "recrop").
     """
 
     def __init__(self, onnx_path: str | os.PathLike, config: dict, codebook: dict, refine: bool = True,
-                 threads: int | None = None, tta: str | None = None):
+                 threads: int | None = None, tta: str | None = None, recrop: bool | None = None):
         self.config = config
         self.crop_size = int(config["crop_size"])
         self.context = float(config["context"])
@@ -69,10 +70,26 @@ class PoseEstimator:
             self._variants = variants(self.tta)
         except ValueError as exc:
             raise TrocarposeError(f"pose model: {exc}") from None
+        # Position uncertainty: the spread of (δx, δy, δz) over the TTA views, scaled by factors
+        # calibrated on validation data at export for this TTA mode (none without a spread).
+        pu = config.get("position_uncertainty") or {}
+        pu = pu.get(self.tta) if isinstance(pu, dict) and len(self._variants) > 1 else None
+        try:
+            self.position_k = None if not pu else (float(pu["k_dxy"]), float(pu["k_dz"]))
+        except (KeyError, TypeError, ValueError):
+            self.position_k = None
+        if self.position_k is not None and not all(np.isfinite(k) and k > 0 for k in self.position_k):
+            raise TrocarposeError(f"pose model config: position_uncertainty[{self.tta!r}] must hold positive "
+                                  f"k_dxy and k_dz, got {pu}")
         self._maps = entry_maps(self.matcher.axes, self.matcher.knn, self._variants) if len(self._variants) > 1 else None
         profile = np.asarray(codebook.get("profile", np.zeros((0, 2))), dtype=float).reshape(-1, 2)
         self.ring = ring_points(profile) if len(profile) and self.mode == "s2" else None
         self.refine = bool(refine) and self.ring is not None and bool(rc.get("enabled", True))
+        rr = config.get("recrop") or {}
+        self.recrop = (bool(rr.get("enabled", False)) if isinstance(rr, dict) else False) if recrop is None else bool(recrop)
+        self.recrop_log_scale = float(rr.get("box_log_scale", 0.0)) if isinstance(rr, dict) else 0.0
+        if not np.isfinite(self.recrop_log_scale):
+            raise TrocarposeError(f"pose model config: recrop.box_log_scale must be finite, got {rr}")
         from ..models import open_session
 
         self.session = open_session(onnx_path, threads)
@@ -89,7 +106,7 @@ class PoseEstimator:
 
     @classmethod
     def from_dir(cls, model_dir: str | os.PathLike | None = None, refine: bool = True,
-                 threads: int | None = None, tta: str | None = None) -> "PoseEstimator":
+                 threads: int | None = None, tta: str | None = None, recrop: bool | None = None) -> "PoseEstimator":
         """Load pose.onnx, pose.json and pose_codebook.npz from ``model_dir`` (default: shipped models)."""
         from ..models import model_path
 
@@ -109,7 +126,7 @@ class PoseEstimator:
         except Exception as exc:  # a junk file: numpy's own advice (allow_pickle) would mislead
             raise TrocarposeError(f"{cb_path}: not a readable codebook (.npz) file "
                                   f"({type(exc).__name__}; re-export the pose model)") from None
-        return cls(onnx_path, config, codebook, refine=refine, threads=threads, tta=tta)
+        return cls(onnx_path, config, codebook, refine=refine, threads=threads, tta=tta, recrop=recrop)
 
     # ------------------------------------------------------------------------------------------
     def _check(self, image: np.ndarray, camera: Camera, detections: Sequence[Detection]) -> np.ndarray:
@@ -146,9 +163,47 @@ class PoseEstimator:
         (None: the estimator's default; True needs a solid-of-revolution profile)."""
         return self.refine if refine is None else (bool(refine) and self.ring is not None)
 
+    def will_recrop(self, recrop: bool | None = None) -> bool:
+        """Whether :meth:`estimate` runs the second, re-centred pass for this ``recrop`` argument
+        (None: the model's default; it needs a position uncertainty and a solid-of-revolution profile)."""
+        able = self.ring is not None and self.position_k is not None
+        return able and (self.recrop if recrop is None else bool(recrop))
+
     def estimate(self, image_bgr: np.ndarray, camera: Camera, detections: Sequence[Detection],
                  prior_axes: Sequence[np.ndarray | None] | None = None, knn: int | None = None,
-                 refine: bool | None = None, prior_sigma_deg: float | None = None) -> list[TrocarPose]:
+                 refine: bool | None = None, prior_sigma_deg: float | None = None,
+                 recrop: bool | None = None) -> list[TrocarPose]:
+        """One TrocarPose per detection (same order); see :meth:`_estimate_once` for the arguments.
+
+        recrop (None: the model's ``pose.json: recrop.enabled``): a second pass on crops cut around
+        the box of the first pose's projected silhouette instead of the detector's box, and each
+        trocar's position taken from whichever pass the network is more self-consistent on (the
+        smaller spread of its depth over the test-time views, i.e. the smaller relative depth
+        sigma).  The axis, score and visible centre stay the first pass's: on validation the
+        re-cropped axis was no better and, for partly visible trocars, worse.  Costs a second
+        network run; streams (``trocarpose track``) leave it off.
+        """
+        first = self._estimate_once(image_bgr, camera, detections, prior_axes, knn, refine, prior_sigma_deg)
+        if not first or not self.will_recrop(recrop):
+            return first
+        boxes = [silhouette_box(self.ring, p.position_mm, p.axis, camera, self.recrop_log_scale) for p in first]
+        again = [Detection(bbox=b, score=p.detection.score, center_px=p.detection.center_px)
+                 for b, p in zip(boxes, first)]
+        try:
+            second = self._estimate_once(image_bgr, camera, again, prior_axes, knn, refine, prior_sigma_deg)
+        except TrocarposeError:  # e.g. a silhouette box far outside the image: keep the first pass
+            return first
+        for p, q, b in zip(first, second, boxes):
+            s1, s2 = p.position_uncertainty_mm, q.position_uncertainty_mm
+            use = s1 is not None and s2 is not None and s2[2] / q.position_mm[2] < s1[2] / p.position_mm[2]
+            if use:
+                p.position_mm, p.position_uncertainty_mm = q.position_mm, q.position_uncertainty_mm
+            p.extras["recrop"] = {"box": [float(v) for v in b], "position_from": "recrop" if use else "detector box"}
+        return first
+
+    def _estimate_once(self, image_bgr: np.ndarray, camera: Camera, detections: Sequence[Detection],
+                       prior_axes: Sequence[np.ndarray | None] | None = None, knn: int | None = None,
+                       refine: bool | None = None, prior_sigma_deg: float | None = None) -> list[TrocarPose]:
         """One TrocarPose per detection (same order), all crops in one ONNX Runtime run.
 
         prior_axes: per detection a previous axis (3,) in the camera frame or None; with it the
@@ -158,6 +213,9 @@ class PoseEstimator:
         log-likelihood times its InfoNCE temperature τ) are read as s - τ θ²/(2σ²), θ the angle to
         the previous axis, i.e. the MAP axis under that motion model instead of the likelihood
         maximum.  refine: silhouette refinement (default: the estimator's).
+        ``position_uncertainty_mm``: 1-sigma (3,) [mm] from the spread of the translation over the
+        TTA views (None without TTA or a calibration in pose.json); it describes the network's own
+        translation, before any silhouette refinement.
         ``extras``: codebook_index, similarity, margin, spread_deg, mask_iou (silhouette vs predicted
         mask), mask_confidence, center_px (projected visible centre), refined, delta.
         """
@@ -172,11 +230,13 @@ class PoseEstimator:
         vs, nb = self._variants, len(detections)
         outs = self.session.run(None, {"input": augment_batch(x, vs) if len(vs) > 1 else x})
         mask_logits, emb, delta = outs[:3]
+        delta_sd = None
         axis_reg = outs[3] if len(outs) > 3 else None
         probs = _sigmoid(mask_logits.astype(np.float64)).astype(np.float32)
         if len(vs) > 1:  # variant-major batch (V*B, ...) -> one averaged output per detection
             probs = np.stack([unmap_masks(probs[i::nb], vs) for i in range(nb)]).astype(np.float32)
-            delta = np.stack([unmap_deltas(delta[i::nb], vs) for i in range(nb)])
+            delta_each = np.stack([unmap_deltas_each(delta[i::nb], vs) for i in range(nb)])  # (B,V,3)
+            delta, delta_sd = delta_each.mean(axis=1), delta_each.std(axis=1)
             if axis_reg is not None:
                 axis_reg = np.stack([unmap_axes(axis_reg[i::nb].astype(float), vs) for i in range(nb)])
         all_sims = self.matcher.similarities(emb)  # (V*B, n) in one product
@@ -219,6 +279,11 @@ class PoseEstimator:
                 extras_R = allo_to_ego_R(m.orientation, ray)
                 axis = extras_R[:, 2]
             t = decode_translation(delta[i].astype(float) - self.delta_bias, camera, box, self.dz0)
+            pos_unc = None
+            if self.position_k is not None and delta_sd is not None:
+                k_xy, k_z = self.position_k
+                # (the spread floored as in the export's calibration)
+                pos_unc = translation_sigma(np.maximum(delta_sd[i], 1e-6) * np.array([k_xy, k_xy, k_z]), t, camera, box)
             Kc = box.camera(camera).K
             full = probs[i, 1]
             refined = False
@@ -257,5 +322,6 @@ class PoseEstimator:
             if not (np.all(np.isfinite(t)) and np.all(np.isfinite(axis)) and t[2] > 0):
                 raise TrocarposeError(f"detection {i}: pose network returned a non-finite pose")
             out.append(TrocarPose(position_mm=t, axis=axis, score=float(np.clip(det.score, 0, 1)) * quality,
-                                  axis_uncertainty_deg=float(unc), detection=det, extras=extras))
+                                  axis_uncertainty_deg=float(unc), detection=det, extras=extras,
+                                  position_uncertainty_mm=pos_unc))
         return out

@@ -61,7 +61,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     from .allocentric import allo_to_ego_axis
     from .codebook import CodebookMatcher
     from .data import CropCache, PoseCropDataset, build_cache
-    from .tta import MODES, augment_batch, combine_similarities, entry_maps, unmap_axes, unmap_deltas, unmap_masks
+    from .tta import MODES, augment_batch, combine_similarities, entry_maps, unmap_axes, unmap_deltas_each, unmap_masks
 
     if not cfg.get("val"):
         return None
@@ -80,10 +80,11 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     base = CodebookMatcher(cfg["codebook"], entries, emb, neighbors)
 
     def outputs(mode: str):
-        """Per-sample codebook similarities, regressed axis, full mask and delta under a TTA mode."""
+        """Per-sample codebook similarities, regressed axis, full mask, delta and its spread over
+        the TTA views under a TTA mode."""
         vs = MODES[mode]
         maps = entry_maps(base.axes, base.knn, vs) if len(vs) > 1 else None
-        sims, regs, masks, deltas = [], [], [], []
+        sims, regs, masks, deltas, spreads = [], [], [], [], []
         for i0 in range(0, len(xs), 128):
             x = xs[i0:i0 + 128]
             nb = len(x)
@@ -95,15 +96,17 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
                 sims.append(combine_similarities(e, maps) if maps is not None else e[0])
                 regs.append(unmap_axes(o[3][i::nb].astype(float), vs))
                 masks.append(unmap_masks(pm[i::nb], vs)[1])
-                deltas.append(unmap_deltas(o[2][i::nb], vs))
-        return sims, np.asarray(regs), masks, np.asarray(deltas)
+                each = unmap_deltas_each(o[2][i::nb], vs)
+                deltas.append(each.mean(axis=0))
+                spreads.append(each.std(axis=0))
+        return sims, np.asarray(regs), masks, np.asarray(deltas), np.asarray(spreads)
 
     def ang(u, v):
         return np.degrees(np.arctan2(np.linalg.norm(np.cross(u, v)), u @ v))
 
     results, per_mode = {}, {}
     for mode in MODES:
-        sims, regs, masks, deltas = per_mode[mode] = outputs(mode)
+        sims, regs, masks, deltas, _ = per_mode[mode] = outputs(mode)
         reg_err = np.array([ang(allo_to_ego_axis(r, ry), a) for r, ry, a in zip(regs, rays, axes)])
         for T in (0.005, 0.01, 0.02, 0.04):
             m = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, refine_temperature=T)
@@ -126,11 +129,22 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     mode = tta or min((m for m in MODES if results[best_of[m]][0].mean() <= 1.02 * overall), key=cost.get)
     best = best_of[mode]
     err, spread = results[best]
-    sims, regs, masks, deltas = per_mode[best[3]]
+    sims, regs, masks, deltas, _ = per_mode[best[3]]
     # Systematic offsets of (δx, δy, δz) on validation (median residual; δz is a log depth, so its
     # bias is a relative depth error): removed at inference like a calibration offset.
     delta_bias = np.median(deltas - dts.astype(float), axis=0)
     deltas = deltas - delta_bias
+    # Position uncertainty per multi-view TTA mode: the factor k for which k x (spread of δ over
+    # the views) covers 68 % of the δ errors, pooled over δx and δy and separate for δz (the same
+    # rule as the axis uncertainty; translation_sigma then carries it into millimetres).
+    position_unc = {}
+    for m_name, (_, _, _, d_m, sd_m) in per_mode.items():
+        if len(MODES[m_name]) < 2:
+            continue
+        d_err = np.abs(d_m - delta_bias - dts)  # the shipped mode's offset, as at inference
+        sd_m = np.maximum(sd_m, 1e-6)
+        position_unc[m_name] = {"k_dxy": float(np.quantile((d_err[:, :2] / sd_m[:, :2]).ravel(), 0.68)),
+                                "k_dz": float(np.quantile(d_err[:, 2] / sd_m[:, 2], 0.68))}
     # Is the silhouette refinement worth it with this network's masks?  Compare the mean
     # Euclidean translation error without it and with 3 / 5 DoF.
     refine_choice = {"enabled": False, "dof": 5, "val_trans_err_mm": {}}
@@ -156,8 +170,26 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
         means = {str(k): float(np.mean(v)) for k, v in errs.items()}
         dof = 3 if means["3"] <= means["5"] else 5
         refine_choice = {"enabled": bool(means[str(dof)] < means["none"]), "dof": dof, "val_trans_err_mm": means}
+    # The re-crop's box: the extent of the projected silhouette at the true pose against the data's
+    # amodal boxes (median log ratio of the long sides), so that the second pass's crop is cut as
+    # the network was trained to expect.
+    box_log_scale = 0.0
+    if profile is not None and len(profile) and cfg["codebook"] == "s2":
+        from ..camera import Camera
+        from .refine import ring_points, silhouette_box
+
+        ring = ring_points(profile)
+        bb = ds.c.arrays["bbox"]
+        ratios = []
+        for i in range(len(ts)):
+            cam = Camera(K=Ks[i].reshape(3, 3), width=int(sizes[i][0]), height=int(sizes[i][1]))
+            sb = silhouette_box(ring, ts[i].astype(float), axes[i].astype(float), cam)
+            ratios.append(np.log(max(float(bb[i][2]), float(bb[i][3]), 1.0) / max(sb[2], sb[3])))
+        box_log_scale = float(np.median(ratios))
     return {"axis_mode": best[0], "axis_knn": best[1], "refine_temperature": best[2], "tta": best[3],
+            "box_log_scale": box_log_scale,
             "delta_bias": [float(v) for v in delta_bias],
+            "position_uncertainty": position_unc,
             "refine": refine_choice,
             "uncertainty_scale": float(np.quantile(err / np.maximum(spread, 1e-3), 0.68)), "n_val": int(len(sims)),
             "val_axis_mean_deg": {f"{k[0]}/k={k[1]}/T={k[2]}/tta={k[3]}": float(v[0].mean())
@@ -165,11 +197,13 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
 
 
 def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path | None = None,
-                tta: str | None = None) -> Path:
+                tta: str | None = None, recrop: bool = False) -> Path:
     """Write OUT.onnx (+ .json, _codebook.npz) from RUNDIR/best.pt (else last.pt); check ORT parity.
 
     ``tta``: the test-time augmentation to ship ("none", "flip4", "d4"; default: chosen on the
-    run's validation data, the cheapest within 2 % of the best mean axis error).
+    run's validation data, the cheapest within 2 % of the best mean axis error).  ``recrop``: ship
+    the estimator's second, re-centred pass switched on (it needs a position-uncertainty
+    calibration, i.e. validation data, a multi-view TTA and the model's profile).
     """
     from .tta import MODES
 
@@ -219,6 +253,10 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
         emb = mlp(torch.as_tensor(code_inputs, dtype=torch.float32)).numpy()
     profile = _model_profile(cfg)
     calib = _calibrate(net, cfg, entries, emb, neighbors, rundir, profile, tta)
+    if recrop and not (calib and calib["position_uncertainty"].get(calib["tta"]) and len(profile)
+                       and cfg["codebook"] == "s2"):
+        raise TrocarposeError(f"{rundir}: --recrop needs validation data, a multi-view --tta (flip4 or d4), "
+                              "an S2 codebook and the model's profile (models/obj_000001.ply)")
     cb_path = codebook_path_for(out)
     np.savez_compressed(cb_path, entries=entries.astype(np.float32), embeddings=emb.astype(np.float32),
                         neighbors=neighbors.astype(np.int32), profile=profile.astype(np.float64))
@@ -254,6 +292,8 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
         "axis_knn": calib["axis_knn"] if calib else 0,
         "tta": calib["tta"] if calib else (tta or "none"),
         "delta_bias": calib["delta_bias"] if calib else [0.0, 0.0, 0.0],
+        "recrop": {"enabled": bool(recrop), "box_log_scale": calib["box_log_scale"] if calib else 0.0},
+        "position_uncertainty": calib["position_uncertainty"] if calib else {},
         "calibration": calib,
         "knn_default": 256,
         # Refinement on by default unless validation showed it does not lower the translation error.

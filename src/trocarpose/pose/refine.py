@@ -69,10 +69,28 @@ def _perp_basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def project_rings(points_zrr: np.ndarray, t: np.ndarray, axis: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Pixels (m,2) of the ring points of a solid of revolution at (t [mm], unit axis) under K."""
-    e1, e2 = _perp_basis(axis)
-    X = points_zrr @ np.array([axis, e1, e2]) + t
-    h = X @ np.asarray(K).T
+    h = ring_points_3d(points_zrr, t, axis) @ np.asarray(K).T
     return h[:, :2] / np.maximum(h[:, 2:3], 1e-9)
+
+
+def ring_points_3d(points_zrr: np.ndarray, t: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """The ring points (m,3) of a solid of revolution at (t [mm], unit axis), in the camera frame [mm]."""
+    e1, e2 = _perp_basis(axis)
+    return points_zrr @ np.array([axis, e1, e2]) + t
+
+
+def silhouette_box(points_zrr: np.ndarray, t: np.ndarray, axis: np.ndarray, camera, log_scale: float = 0.0) -> np.ndarray:
+    """The amodal box (x, y, w, h) [px] a detector would give the model at (t [mm], unit axis).
+
+    The extent of the projected ring points (``camera.project``, lens distortion included) less
+    one pixel (BOP boxes span pixel indices: a 20-px-wide mask has w = 19), times exp(log_scale),
+    the median ratio of the dataset's boxes to this extent measured at export; same centre.
+    """
+    uv = camera.project(ring_points_3d(points_zrr, t, axis))
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    c = (lo + hi) / 2.0
+    wh = np.maximum(hi - lo - 1.0, 1.0) * np.exp(log_scale)
+    return np.array([c[0] - wh[0] / 2.0, c[1] - wh[1] / 2.0, wh[0], wh[1]])
 
 
 def silhouette(points_zrr: np.ndarray, t: np.ndarray, axis: np.ndarray, K: np.ndarray, size: int,

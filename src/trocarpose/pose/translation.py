@@ -39,3 +39,19 @@ def decode_translation(delta: np.ndarray, camera: Camera, box: CropBox, dz0: flo
     uv = np.array([box.cu, box.cv]) + box.side * d[:2]
     z = np.exp(d[2]) * crop_focal(camera, box) * dz0
     return camera.unproject(uv[None], z)[0]
+
+
+def translation_sigma(delta_sigma: np.ndarray, t_mm: np.ndarray, camera: Camera, box: CropBox) -> np.ndarray:
+    """1-sigma position uncertainty (3,) [mm, camera frame] from (δx, δy, δz) uncertainties (3,).
+
+    First-order propagation (the delta method) through :func:`decode_translation` for independent
+    δ errors: with X = (u - cx) z / fx, u = cu + S δx and z ∝ exp(δz), ∂X/∂δx = S z / fx,
+    ∂X/∂δz = X, ∂Z/∂δz = Z (and likewise for Y); lens distortion and skew are ignored (a crop is
+    small; OpenCV calibrations have zero skew).
+    ``t_mm``: the decoded position (3,); δx, δy in crop-side units, δz in log depth.
+    """
+    sx, sy, sz = (float(v) for v in np.asarray(delta_sigma, dtype=float).reshape(3))
+    X, Y, Z = (float(v) for v in np.asarray(t_mm, dtype=float).reshape(3))
+    return np.array([np.hypot(box.side * Z / camera.fx * sx, X * sz),
+                     np.hypot(box.side * Z / camera.fy * sy, Y * sz),
+                     abs(Z) * sz])

@@ -111,19 +111,22 @@ def unmap_masks(m: np.ndarray, vs: list[Variant]) -> np.ndarray:
     return np.mean(out, axis=0)
 
 
-def unmap_deltas(d: np.ndarray, vs: list[Variant]) -> np.ndarray:
-    """Per-variant (δx, δy, δz) (V,3) back in the original crop, averaged (3,)."""
-    out = []
-    for dv, (fx, fy, tr) in zip(np.asarray(d, float), vs):
-        dv = dv.copy()
+def unmap_deltas_each(d: np.ndarray, vs: list[Variant]) -> np.ndarray:
+    """Per-variant (δx, δy, δz) (V,3) mapped back into the original crop (V,3), not averaged."""
+    out = np.array(d, dtype=float, copy=True).reshape(len(vs), 3)
+    for dv, (fx, fy, tr) in zip(out, vs):
         if tr:
             dv[[0, 1]] = dv[[1, 0]]
         if fx:
             dv[0] = -dv[0]
         if fy:
             dv[1] = -dv[1]
-        out.append(dv)
-    return np.mean(out, axis=0)
+    return out
+
+
+def unmap_deltas(d: np.ndarray, vs: list[Variant]) -> np.ndarray:
+    """Per-variant (δx, δy, δz) (V,3) back in the original crop, averaged (3,)."""
+    return unmap_deltas_each(d, vs).mean(axis=0)
 
 
 def unmap_axes(r: np.ndarray, vs: list[Variant]) -> np.ndarray:

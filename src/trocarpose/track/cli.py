@@ -12,7 +12,8 @@ from ..errors import TrocarposeError
 TRACK_HELP = """\
 Track every trocar in a video stream and write one JSON line per frame:
   {"frame": i, "timestamp_s": t, "trocars": [{"track_id", "status": new|tracked|predicted, "score",
-   "bbox": [x,y,w,h], "position_mm": [x,y,z], "axis": [ax,ay,az], "axis_uncertainty_deg"}],
+   "bbox": [x,y,w,h], "position_mm": [x,y,z], "axis": [ax,ay,az], "axis_uncertainty_deg",
+   "position_uncertainty_mm": [sx,sy,sz] (1-sigma; null without pose TTA)}],
    "ms": {"detect", "pose", "track", "total"}}
 An image folder's lines also name their file ("image").  A frame that cannot be read (or has the
 wrong size) gets an "error" line and the stream goes on; a video of the wrong size is refused at once.

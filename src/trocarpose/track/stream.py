@@ -5,8 +5,12 @@ Line format (one JSON object per frame, in frame order)::
     {"frame": i, "timestamp_s": t,
      "trocars": [{"track_id": k, "status": "new|tracked|predicted", "score": s,
                   "bbox": [x, y, w, h], "position_mm": [x, y, z], "axis": [ax, ay, az],
-                  "axis_uncertainty_deg": u}],            # + "jump": true when flagged
+                  "axis_uncertainty_deg": u,
+                  "position_uncertainty_mm": [sx, sy, sz]}],  # + "jump": true when flagged
      "ms": {"detect": …, "pose": …, "track": …, "total": …}}
+
+``position_uncertainty_mm``: the pose's 1-sigma position uncertainty (null without one); a
+"predicted" trocar carries its last measurement's, while its axis uncertainty grows per frame.
 
 A frame that cannot be used (unreadable, wrong size) gets ``"error": "<why>"`` and an empty
 ``"trocars"`` list, and the stream goes on.  Non-finite numbers are written as ``null``.

@@ -107,6 +107,8 @@ class TrocarTrack(TrocarPose):
             "position_mm": [_num(v, 4) for v in self.position_mm],
             "axis": [_num(v, 6) for v in self.axis],
             "axis_uncertainty_deg": _num(self.axis_uncertainty_deg, 3),
+            "position_uncertainty_mm": (None if self.position_uncertainty_mm is None
+                                        else [_num(v, 3) for v in self.position_uncertainty_mm]),
         }
         if self.jump:
             d["jump"] = True
@@ -198,7 +200,9 @@ def load_models(models=None, threads: int | None = None, tta: str | None = None,
 
     kw = {} if threads is None else {"threads": threads}
     return (Detector.from_dir(models, verify=verify, flip=detector_flip, **kw),
-            PoseEstimator.from_dir(models, tta=tta, **kw))
+            # no second, re-centred pose pass in a stream: it doubles the pose time, and the tracker's
+            # temporal prior already steadies the pose
+            PoseEstimator.from_dir(models, tta=tta, recrop=False, **kw))
 
 
 class Tracker:
@@ -403,13 +407,15 @@ class Tracker:
                 sm = p.setdefault("smoother", PoseSmoother(o.smoothing))
                 pos, axis = sm.update(pos, axis, reset=jump)
             p.update(axis=axis.copy(), position=pos.copy(), score=float(pose.score),
-                     unc=float(pose.axis_uncertainty_deg), box=t.box.copy(), since_measured=0)
+                     unc=float(pose.axis_uncertainty_deg), box=t.box.copy(), since_measured=0,
+                     pos_unc=pose.position_uncertainty_mm)
             extras = dict(pose.extras)
             extras["knn"] = bool(p.get("knn_used", False))
             return TrocarTrack(position_mm=pos, axis=axis, score=float(pose.score),
                                axis_uncertainty_deg=float(pose.axis_uncertainty_deg), detection=pose.detection,
                                track_id=t.track_id, status=t.status if t.status != "predicted" else "tracked",
-                               extras=extras, bbox=t.box, jump=jump)
+                               extras=extras, bbox=t.box, jump=jump,
+                               position_uncertainty_mm=pose.position_uncertainty_mm)
         if "axis" not in p:
             return None  # confirmed but never got a pose (the estimator rejected it): nothing to report
         k = int(p.get("since_measured", 0)) + 1
@@ -417,7 +423,9 @@ class Tracker:
         pos = self._shift_to_box(p["position"], p["box"], t.box)
         return TrocarTrack(position_mm=pos, axis=p["axis"], score=p["score"] * o.predicted_score_decay**k,
                            axis_uncertainty_deg=p["unc"] + o.uncertainty_growth_deg * k, track_id=t.track_id,
-                           status="predicted", bbox=t.box, extras={"frames_predicted": k})
+                           status="predicted", bbox=t.box, extras={"frames_predicted": k},
+                           # the last measurement's (the depth is held, the image position follows the box)
+                           position_uncertainty_mm=p.get("pos_unc"))
 
     def _shift_to_box(self, position: np.ndarray, old_box: np.ndarray, new_box: np.ndarray) -> np.ndarray:
         """Move a 3-D point along with its box: keep its depth and its pixel offset from the box centre."""
