@@ -196,6 +196,21 @@ for p, q in zip(r1, r0):
     assert p.extras["recrop"]["position_from"] in ("recrop", "detector box") and len(p.extras["recrop"]["box"]) == 4
     assert (p.extras["recrop"]["position_from"] == "detector box") == np.array_equal(p.position_mm, q.position_mm)
 assert "recrop" not in r0[0].extras
+# an implausible first pose (the model reaching behind the camera) keeps its first pass
+from trocarpose.types import TrocarPose
+bad = TrocarPose(position_mm=np.array([0.0, 0.0, 0.5]), axis=np.array([0.0, 0.0, -1.0]), score=0.5, detection=dets[0])
+assert rc._recrop_box(bad, s.camera) is None
+from trocarpose.errors import TrocarposeError
+import json as _json, pathlib
+cfg = _json.loads(pathlib.Path({str(tmp_path / "m_d4" / "pose.json")!r}).read_text())
+for junk in ({{"enabled": "false", "box_log_scale": 0.1}}, {{"enabled": True, "box_log_scale": None}}, {{"enabled": True, "box_log_scale": "x"}}):
+    try:
+        PoseEstimator({str(tmp_path / "m_d4" / "pose.onnx")!r}, {{**cfg, "recrop": junk}},
+                      dict(np.load({str(tmp_path / "m_d4" / "pose_codebook.npz")!r})))
+    except TrocarposeError as exc:
+        assert '"recrop" must be' in str(exc)
+    else:
+        raise AssertionError(junk)
 for p in out + out2 + out3:
     assert np.all(np.isfinite(p.position_mm)) and abs(np.linalg.norm(p.axis) - 1) < 1e-9
     assert 0 <= p.score <= 1 and np.isfinite(p.axis_uncertainty_deg)

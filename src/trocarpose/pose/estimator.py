@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 from typing import Sequence
 
+import cv2
 import numpy as np
 
 from ..camera import Camera
@@ -17,7 +18,7 @@ from ..types import Detection, TrocarPose
 from .allocentric import allo_to_ego_axis, allo_to_ego_R, ego_to_allo_axis
 from .codebook import CodebookMatcher
 from .crop import CropBox, crop_box_from_bbox, positional_encoding, ray_direction, warp_crop
-from .refine import refine_silhouette, ring_points, silhouette, silhouette_box, soft_iou
+from .refine import refine_silhouette, ring_points, ring_points_3d, silhouette, silhouette_box, soft_iou
 from .tta import augment_batch, combine_similarities, entry_maps, unmap_axes, unmap_deltas_each, unmap_masks, variants
 from .translation import decode_translation, translation_sigma
 
@@ -86,10 +87,16 @@ class PoseEstimator:
         self.ring = ring_points(profile) if len(profile) and self.mode == "s2" else None
         self.refine = bool(refine) and self.ring is not None and bool(rc.get("enabled", True))
         rr = config.get("recrop") or {}
-        self.recrop = (bool(rr.get("enabled", False)) if isinstance(rr, dict) else False) if recrop is None else bool(recrop)
-        self.recrop_log_scale = float(rr.get("box_log_scale", 0.0)) if isinstance(rr, dict) else 0.0
-        if not np.isfinite(self.recrop_log_scale):
-            raise TrocarposeError(f"pose model config: recrop.box_log_scale must be finite, got {rr}")
+        enabled, scale = rr.get("enabled", False) if isinstance(rr, dict) else rr, None
+        try:
+            scale = float(rr.get("box_log_scale", 0.0)) if isinstance(rr, dict) else 0.0
+        except (TypeError, ValueError):
+            pass
+        if not isinstance(enabled, bool) or scale is None or not np.isfinite(scale) or abs(scale) > 1.0:
+            raise TrocarposeError(f"pose model config: \"recrop\" must be {{\"enabled\": true|false, "
+                                  f"\"box_log_scale\": a number in [-1, 1]}}, got {rr!r}")
+        self.recrop = enabled if recrop is None else bool(recrop)
+        self.recrop_log_scale = scale
         from ..models import open_session
 
         self.session = open_session(onnx_path, threads)
@@ -175,31 +182,60 @@ class PoseEstimator:
                  recrop: bool | None = None) -> list[TrocarPose]:
         """One TrocarPose per detection (same order); see :meth:`_estimate_once` for the arguments.
 
-        recrop (None: the model's ``pose.json: recrop.enabled``): a second pass on crops cut around
+        recrop (None: the estimator's default, from ``pose.json: recrop.enabled`` unless the
+        constructor was given one): a second pass on crops cut around
         the box of the first pose's projected silhouette instead of the detector's box, and each
         trocar's position taken from whichever pass the network is more self-consistent on (the
         smaller spread of its depth over the test-time views, i.e. the smaller relative depth
-        sigma).  The axis, score and visible centre stay the first pass's: on validation the
+        sigma, ``extras["depth_rel_sigma"]``).  A trocar whose silhouette box is implausible (not
+        finite, off the image, over 4x or under 1/4 of the detector's box, or a first pose whose
+        model would reach behind the camera) keeps its first pass.  The axis, score and visible centre stay the first pass's: on validation the
         re-cropped axis was no better and, for partly visible trocars, worse.  Costs a second
         network run; streams (``trocarpose track``) leave it off.
         """
         first = self._estimate_once(image_bgr, camera, detections, prior_axes, knn, refine, prior_sigma_deg)
         if not first or not self.will_recrop(recrop):
             return first
-        boxes = [silhouette_box(self.ring, p.position_mm, p.axis, camera, self.recrop_log_scale) for p in first]
-        again = [Detection(bbox=b, score=p.detection.score, center_px=p.detection.center_px)
-                 for b, p in zip(boxes, first)]
-        try:
-            second = self._estimate_once(image_bgr, camera, again, prior_axes, knn, refine, prior_sigma_deg)
-        except TrocarposeError:  # e.g. a silhouette box far outside the image: keep the first pass
+        idx, again = [], []
+        for i, p in enumerate(first):
+            b = self._recrop_box(p, camera)
+            if b is None:
+                p.extras["recrop"] = {"box": None, "position_from": "detector box"}
+                continue
+            idx.append(i)
+            again.append(Detection(bbox=b, score=p.detection.score, center_px=p.detection.center_px))
+        if not again:
             return first
-        for p, q, b in zip(first, second, boxes):
-            s1, s2 = p.position_uncertainty_mm, q.position_uncertainty_mm
-            use = s1 is not None and s2 is not None and s2[2] / q.position_mm[2] < s1[2] / p.position_mm[2]
+        priors = None if prior_axes is None else [prior_axes[i] for i in idx]
+        try:
+            second = self._estimate_once(image_bgr, camera, again, priors, knn, refine, prior_sigma_deg)
+        except (TrocarposeError, cv2.error):  # keep the first pass rather than lose the frame
+            return first
+        for i, q, d in zip(idx, second, again):
+            p = first[i]
+            r1, r2 = p.extras.get("depth_rel_sigma"), q.extras.get("depth_rel_sigma")
+            use = r1 is not None and r2 is not None and r2 < r1
+            info = {"box": [float(v) for v in d.bbox], "position_from": "recrop" if use else "detector box"}
             if use:
                 p.position_mm, p.position_uncertainty_mm = q.position_mm, q.position_uncertainty_mm
-            p.extras["recrop"] = {"box": [float(v) for v in b], "position_from": "recrop" if use else "detector box"}
+                info.update({k: q.extras[k] for k in ("delta", "crop", "mask_iou", "depth_rel_sigma", "refined")})
+            p.extras["recrop"] = info
         return first
+
+    def _recrop_box(self, pose: TrocarPose, camera: Camera) -> np.ndarray | None:
+        """The second pass's box for a first-pass pose, or None where it would not be a sane crop."""
+        det = pose.detection
+        pts = ring_points_3d(self.ring, pose.position_mm, pose.axis)
+        if det is None or not np.all(pts[:, 2] > 0.5 * pose.position_mm[2]):
+            return None  # a model reaching (nearly) behind the camera: its projection is no box
+        b = silhouette_box(self.ring, pose.position_mm, pose.axis, camera, self.recrop_log_scale)
+        side, side0 = max(b[2], b[3]), max(det.bbox[2], det.bbox[3], 1.0)
+        cu, cv = b[0] + b[2] / 2.0, b[1] + b[3] / 2.0
+        w, h = camera.size
+        if (not np.all(np.isfinite(b)) or not 0.25 <= side / side0 <= 4.0
+                or not (-side <= cu <= w + side and -side <= cv <= h + side)):
+            return None
+        return b
 
     def _estimate_once(self, image_bgr: np.ndarray, camera: Camera, detections: Sequence[Detection],
                        prior_axes: Sequence[np.ndarray | None] | None = None, knn: int | None = None,
@@ -279,9 +315,10 @@ class PoseEstimator:
                 extras_R = allo_to_ego_R(m.orientation, ray)
                 axis = extras_R[:, 2]
             t = decode_translation(delta[i].astype(float) - self.delta_bias, camera, box, self.dz0)
-            pos_unc = None
+            pos_unc, depth_rel_sigma = None, None
             if self.position_k is not None and delta_sd is not None:
                 k_xy, k_z = self.position_k
+                depth_rel_sigma = float(k_z * max(delta_sd[i][2], 1e-6))  # σ(log z): a relative depth sigma
                 # (the spread floored as in the export's calibration)
                 pos_unc = translation_sigma(np.maximum(delta_sd[i], 1e-6) * np.array([k_xy, k_xy, k_z]), t, camera, box)
             Kc = box.camera(camera).K
@@ -314,7 +351,8 @@ class PoseEstimator:
             extras = {"codebook_index": m.index, "similarity": m.similarity, "margin": m.margin,
                       "spread_deg": m.spread_deg, "mask_iou": float(iou), "mask_confidence": mask_conf,
                       "center_px": [float(center[0]), float(center[1])], "refined": refined,
-                      "delta": [float(v) for v in delta[i]], "crop": [box.cu, box.cv, box.side]}
+                      "delta": [float(v) for v in delta[i]], "crop": [box.cu, box.cv, box.side],
+                      "depth_rel_sigma": depth_rel_sigma}
             if extras_R is not None:
                 extras["R"] = extras_R.tolist()
             if reg_allo is not None:  # the auxiliary direct regression, for diagnostics

@@ -367,6 +367,8 @@ class Tracker:
         priors += [np.asarray(tracks[i].payload["axis"], dtype=float) for i in dual]
         # refine=None leaves the choice to the pose model (its config may disable refinement)
         kw = {"refine": o.refine if self.frame_index % o.refine_interval == 0 else False}
+        if hasattr(self.pose_estimator, "will_recrop"):  # ours: no second pose pass in a stream (time)
+            kw["recrop"] = False
         if any(p is not None for p in priors):
             kw.update(prior_axes=priors, knn=o.knn, prior_sigma_deg=o.prior_sigma_deg)
         try:
