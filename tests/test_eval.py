@@ -199,6 +199,7 @@ def test_eval_cli_pose_options(toy_eval, tmp_path, capsys):
     d = json.loads((out / "details.json").read_text())
     assert d["refine"] is True and d["refine_requested"] is True and d["pose_tta"] == "flip4"
     assert d["pose_recrop"] is True  # the shipped pose.json asks for the re-crop pass
+    assert d["position_uncertainty"]["n"] > 0 and (out / "position_uncertainty.png").stat().st_size > 0
     assert main(["eval", str(data), "--out", str(out), "--models", str(models), "--gt-boxes", "--no-recrop"]) == 0
     assert json.loads((out / "details.json").read_text())["pose_recrop"] is False
     assert json.loads((out / "metrics.json").read_text())["rot_err_deg"]["mean"] is not None
@@ -227,3 +228,14 @@ def test_uncertainty_calibration_of_gaussian_errors():
     sig_nan[:100] = np.nan
     assert uncertainty_calibration(err, sig_nan)["n"] == 19900
     assert uncertainty_calibration(err[:3], np.full((3, 3), np.nan)) is None
+
+
+def test_position_uncertainty_plot_needs_a_finite_sigma(tmp_path):
+    from trocarpose.evaluate.plots import plot_position_uncertainty
+
+    rng = np.random.default_rng(0)
+    sigma = rng.uniform(0.2, 3.0, (50, 3))
+    assert plot_position_uncertainty(sigma * rng.standard_normal((50, 3)), sigma, tmp_path / "p.png")
+    assert (tmp_path / "p.png").stat().st_size > 0
+    assert not plot_position_uncertainty(np.ones((4, 3)), np.full((4, 3), np.nan), tmp_path / "q.png")
+    assert not (tmp_path / "q.png").exists()

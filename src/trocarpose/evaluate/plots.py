@@ -81,3 +81,32 @@ def plot_timing(ms: dict[str, np.ndarray], path: Path, title: str = "") -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def plot_position_uncertainty(t_signed: np.ndarray, sigma: np.ndarray, path: Path, title: str = "") -> bool:
+    """|error| against the reported 1-sigma per camera axis (log-log), with the 1- and 2-sigma lines:
+    a calibrated uncertainty puts 68 % / 95 % of the points below them.  False (nothing written)
+    when no sample has a finite sigma."""
+    e = np.abs(np.asarray(t_signed, float).reshape(-1, 3))
+    s = np.asarray(sigma, float).reshape(-1, 3)
+    ok = np.all(np.isfinite(e), axis=1) & np.all(np.isfinite(s), axis=1) & np.all(s > 0, axis=1)
+    if not ok.any():
+        return False
+    e, s = np.maximum(e[ok], 1e-3), s[ok]
+    plt = _plt()
+    fig, ax = plt.subplots(1, 3, figsize=(12, 4))
+    for i, k in enumerate("xyz"):
+        ax[i].loglog(s[:, i], e[:, i], ".", ms=3, color=f"C{i}", alpha=0.6)
+        lo, hi = float(min(s[:, i].min(), e[:, i].min())), float(max(s[:, i].max(), e[:, i].max()))
+        g = np.array([lo, hi])
+        ax[i].plot(g, g, "k-", lw=0.8, label="1 sigma")
+        ax[i].plot(g, 2 * g, "k--", lw=0.8, label="2 sigma")
+        ax[i].set_xlabel(f"reported sigma {k} [mm]")
+        ax[i].set_ylabel(f"|{k} error| [mm]")
+        ax[i].set_title(f"{k}: {np.mean(e[:, i] <= s[:, i]):.0%} within 1 sigma, {np.mean(e[:, i] <= 2 * s[:, i]):.0%} within 2")
+        ax[i].legend(loc="upper left", fontsize=8)
+    fig.suptitle(title or "position uncertainty: error against reported sigma (calibrated: 68 % / 95 % below the lines)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True

@@ -197,12 +197,13 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             "ci95": ci,
             "position_uncertainty": pos_cal,
             **metrics_details,
-        })
+        }, pos_sigma=np.array(pos_sigma).reshape(-1, 3) if estimator is not None else None)
     return metrics
 
 
-def write_outputs(out: Path, metrics: dict, err: dict, rows: list[dict], ms_det, ms_pose, details: dict) -> None:
-    from .plots import plot_axis_error, plot_timing, plot_translation_error
+def write_outputs(out: Path, metrics: dict, err: dict, rows: list[dict], ms_det, ms_pose, details: dict,
+                  pos_sigma: np.ndarray | None = None) -> None:
+    from .plots import plot_axis_error, plot_position_uncertainty, plot_timing, plot_translation_error
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
@@ -217,6 +218,9 @@ def write_outputs(out: Path, metrics: dict, err: dict, rows: list[dict], ms_det,
     plot_translation_error(err["t_signed"], out / "translation_error.png", "translation error" + tag)
     plot_timing({"detect": np.asarray(ms_det), "pose": np.asarray(ms_pose),
                  "total": np.asarray(ms_det) + np.asarray(ms_pose)}, out / "timing.png")
+    # only where the pose model reports a position uncertainty (and no stale plot of an earlier run)
+    if pos_sigma is None or not plot_position_uncertainty(err["t_signed"], pos_sigma, out / "position_uncertainty.png"):
+        (out / "position_uncertainty.png").unlink(missing_ok=True)
 
 
 def _parse_thresholds(text: str | None) -> list[float] | None:
