@@ -80,9 +80,8 @@ def trocar_record(pose=None, detection=None) -> dict:
         rec["axis"] = _finite(pose.axis)
         u = float(pose.axis_uncertainty_deg)
         rec["axis_uncertainty_deg"] = u if np.isfinite(u) else None
-        pu = getattr(pose, "position_uncertainty_mm", None)
-        if pu is not None and np.all(np.isfinite(pu)):
-            rec["position_uncertainty_mm"] = _finite(pu)
+        if pose.position_uncertainty_mm is not None:
+            rec["position_uncertainty_mm"] = _finite(pose.position_uncertainty_mm)
     return rec
 
 

@@ -96,6 +96,14 @@ def counts_by_visibility(visib: np.ndarray, detected: np.ndarray) -> list[dict]:
     return out
 
 
+def finite_error_sigma(t_signed: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(|error| (m,3), sigma (m,3)) [mm] of the rows whose error and sigma are finite, sigma > 0."""
+    e = np.asarray(t_signed, dtype=float).reshape(-1, 3)
+    s = np.asarray(sigma, dtype=float).reshape(-1, 3)
+    ok = np.all(np.isfinite(e), axis=1) & np.all(np.isfinite(s), axis=1) & np.all(s > 0, axis=1)
+    return np.abs(e[ok]), s[ok]
+
+
 def uncertainty_calibration(t_signed: np.ndarray, sigma: np.ndarray) -> dict | None:
     """How well reported 1-sigma position uncertainties (n,3) [mm] describe signed errors (n,3) [mm].
 
@@ -105,12 +113,9 @@ def uncertainty_calibration(t_signed: np.ndarray, sigma: np.ndarray) -> dict | N
     """
     from scipy.stats import spearmanr
 
-    e = np.asarray(t_signed, dtype=float).reshape(-1, 3)
-    s = np.asarray(sigma, dtype=float).reshape(-1, 3)
-    ok = np.all(np.isfinite(e), axis=1) & np.all(np.isfinite(s), axis=1) & np.all(s > 0, axis=1)
-    if not ok.any():
+    e, s = finite_error_sigma(t_signed, sigma)
+    if not len(e):
         return None
-    e, s = np.abs(e[ok]), s[ok]
     axes = ("x", "y", "z")
     rho = {a: (_f(spearmanr(s[:, i], e[:, i])[0]) if len(e) > 2 else None) for i, a in enumerate(axes)}
     return {"n": int(len(e)),

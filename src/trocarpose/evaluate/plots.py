@@ -87,12 +87,12 @@ def plot_position_uncertainty(t_signed: np.ndarray, sigma: np.ndarray, path: Pat
     """|error| against the reported 1-sigma per camera axis (log-log), with the 1- and 2-sigma lines:
     a calibrated uncertainty puts 68 % / 95 % of the points below them.  False (nothing written)
     when no sample has a finite sigma."""
-    e = np.abs(np.asarray(t_signed, float).reshape(-1, 3))
-    s = np.asarray(sigma, float).reshape(-1, 3)
-    ok = np.all(np.isfinite(e), axis=1) & np.all(np.isfinite(s), axis=1) & np.all(s > 0, axis=1)
-    if not ok.any():
+    from .metrics import finite_error_sigma
+
+    e, s = finite_error_sigma(t_signed, sigma)
+    if not len(e):
         return False
-    e, s = np.maximum(e[ok], 1e-3), s[ok]
+    e = np.maximum(e, 1e-3)  # exact hits still show on the log axis
     plt = _plt()
     fig, ax = plt.subplots(1, 3, figsize=(12, 4))
     for i, k in enumerate("xyz"):

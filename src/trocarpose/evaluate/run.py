@@ -175,7 +175,8 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     counts = np.array(img_counts, float).reshape(-1, 3)
     ci = evaluation_cis(len(counts), counts[:, 0], counts[:, 1], counts[:, 2], np.array(img_of_match, int),
                         None if estimator is None else err["axis_deg"], None if estimator is None else err["t_signed"])
-    pos_cal = uncertainty_calibration(err["t_signed"], np.array(pos_sigma).reshape(-1, 3)) if estimator is not None else None
+    pos_sigma = np.array(pos_sigma, float).reshape(-1, 3) if estimator is not None else None
+    pos_cal = uncertainty_calibration(err["t_signed"], pos_sigma) if estimator is not None else None
     if out is not None:
         write_outputs(Path(out), metrics, err, rows, ms_det, ms_pose, {
             "dataset": str(Path(root).resolve()), "split": ds.split, "n_images": len(samples),
@@ -197,7 +198,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             "ci95": ci,
             "position_uncertainty": pos_cal,
             **metrics_details,
-        }, pos_sigma=np.array(pos_sigma).reshape(-1, 3) if estimator is not None else None)
+        }, pos_sigma=pos_sigma)
     return metrics
 
 

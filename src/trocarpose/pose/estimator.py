@@ -23,6 +23,11 @@ from .tta import augment_batch, combine_similarities, entry_maps, unmap_axes, un
 from .translation import decode_translation, translation_sigma
 
 
+def _is_number(v) -> bool:
+    """A finite JSON number (not a bool, a string or null)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
+
+
 def _sigmoid(x: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-np.clip(x, -30, 30)))
 
@@ -75,28 +80,24 @@ class PoseEstimator:
         # calibrated on validation data at export for this TTA mode (none without a spread).
         pu = config.get("position_uncertainty") or {}
         pu = pu.get(self.tta) if isinstance(pu, dict) and len(self._variants) > 1 else None
-        try:
-            self.position_k = None if not pu else (float(pu["k_dxy"]), float(pu["k_dz"]))
-        except (KeyError, TypeError, ValueError):
-            self.position_k = None
-        if self.position_k is not None and not all(np.isfinite(k) and k > 0 for k in self.position_k):
-            raise TrocarposeError(f"pose model config: position_uncertainty[{self.tta!r}] must hold positive "
-                                  f"k_dxy and k_dz, got {pu}")
+        self.position_k = None
+        if pu is not None:
+            k = (pu.get("k_dxy"), pu.get("k_dz")) if isinstance(pu, dict) else (None, None)
+            if not all(_is_number(v) and v > 0 for v in k):
+                raise TrocarposeError(f"pose model config: position_uncertainty[{self.tta!r}] must hold positive "
+                                      f"k_dxy and k_dz, got {pu!r}")
+            self.position_k = (float(k[0]), float(k[1]))
         self._maps = entry_maps(self.matcher.axes, self.matcher.knn, self._variants) if len(self._variants) > 1 else None
         profile = np.asarray(codebook.get("profile", np.zeros((0, 2))), dtype=float).reshape(-1, 2)
         self.ring = ring_points(profile) if len(profile) and self.mode == "s2" else None
         self.refine = bool(refine) and self.ring is not None and bool(rc.get("enabled", True))
         rr = config.get("recrop") or {}
-        enabled, scale = rr.get("enabled", False) if isinstance(rr, dict) else rr, None
-        try:
-            scale = float(rr.get("box_log_scale", 0.0)) if isinstance(rr, dict) else 0.0
-        except (TypeError, ValueError):
-            pass
-        if not isinstance(enabled, bool) or scale is None or not np.isfinite(scale) or abs(scale) > 1.0:
+        enabled, scale = (rr.get("enabled", False), rr.get("box_log_scale", 0.0)) if isinstance(rr, dict) else (None, None)
+        if not isinstance(enabled, bool) or not _is_number(scale) or abs(scale) > 1.0:
             raise TrocarposeError(f"pose model config: \"recrop\" must be {{\"enabled\": true|false, "
                                   f"\"box_log_scale\": a number in [-1, 1]}}, got {rr!r}")
         self.recrop = enabled if recrop is None else bool(recrop)
-        self.recrop_log_scale = scale
+        self.recrop_log_scale = float(scale)
         from ..models import open_session
 
         self.session = open_session(onnx_path, threads)
@@ -189,8 +190,9 @@ class PoseEstimator:
         smaller spread of its depth over the test-time views, i.e. the smaller relative depth
         sigma, ``extras["depth_rel_sigma"]``).  A trocar whose silhouette box is implausible (not
         finite, off the image, over 4x or under 1/4 of the detector's box, or a first pose whose
-        model would reach behind the camera) keeps its first pass.  The axis, score and visible centre stay the first pass's: on validation the
-        re-cropped axis was no better and, for partly visible trocars, worse.  Costs a second
+        model would reach behind the camera) keeps its first pass.  The axis, score and visible
+        centre stay the first pass's: on fresh data the re-cropped axis was no better and, for
+        partly visible trocars, worse.  Costs a second
         network run; streams (``trocarpose track``) leave it off.
         """
         first = self._estimate_once(image_bgr, camera, detections, prior_axes, knn, refine, prior_sigma_deg)
@@ -318,9 +320,10 @@ class PoseEstimator:
             pos_unc, depth_rel_sigma = None, None
             if self.position_k is not None and delta_sd is not None:
                 k_xy, k_z = self.position_k
-                depth_rel_sigma = float(k_z * max(delta_sd[i][2], 1e-6))  # σ(log z): a relative depth sigma
-                # (the spread floored as in the export's calibration)
-                pos_unc = translation_sigma(np.maximum(delta_sd[i], 1e-6) * np.array([k_xy, k_xy, k_z]), t, camera, box)
+                # the view spread floored as in the export's calibration, times its factors
+                sigma_delta = np.maximum(delta_sd[i], 1e-6) * np.array([k_xy, k_xy, k_z])
+                depth_rel_sigma = float(sigma_delta[2])  # σ(log z): a relative depth sigma
+                pos_unc = translation_sigma(sigma_delta, t, camera, box)
             Kc = box.camera(camera).K
             full = probs[i, 1]
             refined = False

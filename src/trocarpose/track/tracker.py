@@ -200,9 +200,7 @@ def load_models(models=None, threads: int | None = None, tta: str | None = None,
 
     kw = {} if threads is None else {"threads": threads}
     return (Detector.from_dir(models, verify=verify, flip=detector_flip, **kw),
-            # no second, re-centred pose pass in a stream: it doubles the pose time, and the tracker's
-            # temporal prior already steadies the pose
-            PoseEstimator.from_dir(models, tta=tta, recrop=False, **kw))
+            PoseEstimator.from_dir(models, tta=tta, **kw))
 
 
 class Tracker:
@@ -367,7 +365,9 @@ class Tracker:
         priors += [np.asarray(tracks[i].payload["axis"], dtype=float) for i in dual]
         # refine=None leaves the choice to the pose model (its config may disable refinement)
         kw = {"refine": o.refine if self.frame_index % o.refine_interval == 0 else False}
-        if hasattr(self.pose_estimator, "will_recrop"):  # ours: no second pose pass in a stream (time)
+        # No second, re-centred pose pass in a stream (ours has one): it doubles the pose time, and
+        # the temporal prior already steadies the pose.
+        if hasattr(self.pose_estimator, "will_recrop"):
             kw["recrop"] = False
         if any(p is not None for p in priors):
             kw.update(prior_axes=priors, knn=o.knn, prior_sigma_deg=o.prior_sigma_deg)
