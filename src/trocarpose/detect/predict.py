@@ -95,6 +95,10 @@ def load_pose_estimator(model_dir, refine: bool = True, tta: str | None = None, 
     return PoseEstimator.from_dir(model_dir, refine=refine, tta=tta, recrop=recrop)
 
 
+def _images(k: int) -> str:
+    return f"{k} image" if k == 1 else f"{k} images"
+
+
 def overlay_names(paths: list[Path]) -> list[str]:
     """One distinct ``.png`` file name per input image (stem, then stem_2, ... where stems repeat)."""
     seen: dict[str, int] = {}
@@ -171,7 +175,7 @@ def predict_images(paths: list[Path], camera, model_dir=None, detect_only: bool 
             overlay.close()
     n_ok = len(paths) - len(errors)
     if progress and n_ok:
-        print(f"predict: {n_ok} images, {1000 * t_total / n_ok:.1f} ms per image", file=sys.stderr)
+        print(f"predict: {_images(n_ok)}, {1000 * t_total / n_ok:.1f} ms per image", file=sys.stderr)
     return entries, errors
 
 
@@ -234,7 +238,7 @@ def run_predict(args) -> int:
     entries, errors = predict_images(paths, camera, args.models, args.detect_only, overlay_dir=args.overlay,
                                      **pose_opts, **detector_kwargs(args))
     if errors and len(errors) == len(paths):
-        more = f" (and {len(errors) - 1} more images failed)" if len(errors) > 1 else ""
+        more = f" (and {len(errors) - 1} more failed)" if len(errors) > 1 else ""
         raise TrocarposeError(errors[0] + more)
     if to_stdout:
         sys.stdout.write(json.dumps(entries, indent=1) + "\n")
@@ -247,6 +251,7 @@ def run_predict(args) -> int:
     for e in errors:
         print(f"trocarpose predict: error: {e}", file=sys.stderr)
     n = sum(len(e["trocars"]) for e in entries)
-    print(f"wrote {'stdout' if to_stdout else out}: {len(entries)} images, {n} trocars" + (f", {len(errors)} images failed" if errors else ""),
+    print(f"wrote {'stdout' if to_stdout else out}: {_images(len(entries))}, {n} trocar{'' if n == 1 else 's'}"
+          + (f", {_images(len(errors))} failed" if errors else ""),
           file=sys.stderr)
     return 1 if errors else 0
