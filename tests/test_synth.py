@@ -169,3 +169,46 @@ def test_user_backgrounds(tmp_path):
     # about half the backgrounds are the (pure blue) user photo, before colour jitter
     blueish = [float(np.mean(s.load_rgb()[..., 2])) > 2 * float(np.mean(s.load_rgb()[..., 0])) for s in ds]
     assert any(blueish)
+
+
+def test_distort_renders_the_same_scenes_through_the_lens(tmp_path, capsys):
+    """--distort: the pinhole scene of the same seed, resampled through the lens (masks exactly,
+    by nearest-neighbour lookup), boxes from the vertices projected with the distortion."""
+    import cv2
+
+    from trocarpose.trocar.model import make_trocar_mesh
+
+    K = [[300.0, 0, 161.2], [0, 302.0, 118.7], [0, 0, 1]]
+    lens = Camera(K=K, width=320, height=240, dist=[-0.25, 0.08, 0.001, -0.0005, 0.0])
+    save_camera(lens, tmp_path / "lens.json")
+    save_camera(lens.undistorted(), tmp_path / "pin.json")
+    base = ["synth", "--count", "3", "--seed", "5", "--workers", "1", "--no-progress", "--max-trocars", "2"]
+    assert main(base + ["--out", str(tmp_path / "d"), "--camera", str(tmp_path / "lens.json"), "--distort"]) == 0
+    assert main(base + ["--out", str(tmp_path / "p"), "--camera", str(tmp_path / "pin.json")]) == 0
+    d, p = load_bop(tmp_path / "d", "train"), load_bop(tmp_path / "p", "train")
+    assert d.camera.has_distortion and not p.camera.has_distortion
+    np.testing.assert_allclose(d.camera.dist, lens.dist)
+    uu, vv = np.meshgrid(np.arange(320.0), np.arange(240.0))
+    src = lens.ideal_pixels(np.stack([uu, vv], axis=-1)).astype(np.float32)
+    verts = np.asarray(make_trocar_mesh().vertices)
+    n = 0
+    for sd, sp in zip(d, p):
+        assert np.allclose(sd.camera.dist, lens.dist)  # what eval and predict get
+        assert len(sd.instances) == len(sp.instances)
+        for i, (a, b) in enumerate(zip(sd.instances, sp.instances)):
+            np.testing.assert_allclose(a.R, b.R)
+            np.testing.assert_allclose(a.t, b.t)
+            warped = cv2.remap(sp.load_mask(i, visible=False).astype(np.uint8), src[..., 0], src[..., 1],
+                               cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) > 0
+            np.testing.assert_array_equal(sd.load_mask(i, visible=False), warped)
+            uv = lens.project(verts @ a.R.T + a.t)
+            x, y, w, h = a.bbox_obj
+            assert x == np.floor(uv[:, 0].min()) and y == np.floor(uv[:, 1].min())
+            assert x + w == np.ceil(uv[:, 0].max()) and y + h == np.ceil(uv[:, 1].max())
+            n += 1
+    assert n > 0
+    capsys.readouterr()
+    assert main(base + ["--out", str(tmp_path / "x"), "--distort"]) == 2
+    assert "needs a --camera file with lens distortion" in capsys.readouterr().err
+    assert main(base + ["--out", str(tmp_path / "x"), "--distort", "--camera", str(tmp_path / "pin.json")]) == 2
+    assert "has no lens distortion" in capsys.readouterr().err

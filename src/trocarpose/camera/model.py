@@ -112,6 +112,25 @@ class Camera:
         """This camera without distortion (the model that :meth:`undistort_image` produces)."""
         return Camera(K=self.K.copy(), width=self.width, height=self.height, dist=np.zeros(5))
 
+    def ideal_pixels(self, uv: np.ndarray) -> np.ndarray:
+        """Pixels (...,2) of the image as captured -> pixels (...,2) of :meth:`undistorted`:
+        K [x, y, 1]^T, (x, y) the undistorted normalised coordinates (``cv2.undistortPoints``
+        with P = K).  The identity without distortion."""
+        uv = np.asarray(uv, dtype=float)
+        if not self.has_distortion:
+            return uv
+        xy = self.unproject(uv.reshape(-1, 2), 1.0)[:, :2]
+        out = np.column_stack([self.fx * xy[:, 0] + self.K[0, 1] * xy[:, 1] + self.cx, self.fy * xy[:, 1] + self.cy])
+        return out.reshape(uv.shape)
+
+    def raw_pixels(self, uv_ideal: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`ideal_pixels`: pixels (...,2) of :meth:`undistorted` -> pixels (...,2)
+        of the image as captured (OpenCV's distortion model, ``cv2.projectPoints``)."""
+        uv = np.asarray(uv_ideal, dtype=float)
+        if not self.has_distortion:
+            return uv
+        return self.project(self.undistorted().unproject(uv.reshape(-1, 2), 1.0)).reshape(uv.shape)
+
     def scaled(self, width: int, height: int) -> "Camera":
         """Intrinsics for the same camera with images resized to width x height.
 

@@ -9,6 +9,16 @@ The positional encoding (Cai et al., "SC6D: Symmetry-agnostic and Correspondence
 Pose Estimation", 3DV 2022, §3.1) gives every crop pixel its normalised camera coordinates
 ((u - cx)/fx, (v - cy)/fy) in the *full* image, so the network knows where in the field of view,
 and at what zoom, the crop was taken.
+
+Lens distortion: the network was trained on pinhole images, and a trocar's apparent size is its
+depth cue (1 % of size is 1 % of depth, 1.5 mm at 150 mm).  Radial distortion of k1 = -0.2
+shrinks the image 5-10 % half-way to the corner, so a crop cut straight from a distorted image
+reads 5-10 % too far.  With a distorted camera the crops are therefore *rectified*
+(:func:`rectified_crop`): each crop pixel samples the raw image where the lens puts the ray of
+that pixel of the ideal (undistorted) camera, so the crop is an exact pinhole view and the
+decoded translation, positional encoding and silhouettes all use ``camera.undistorted()``.
+Boxes and centres move between the two with :func:`ideal_bbox` and
+:meth:`Camera.ideal_pixels` / :meth:`Camera.raw_pixels`.
 """
 
 from __future__ import annotations
@@ -93,6 +103,46 @@ def warp_crop(image: np.ndarray, box: CropBox, interpolation: int = cv2.INTER_LI
                                   borderMode=cv2.BORDER_REPLICATE)
     return cv2.warpAffine(src, box.affine(), (box.size, box.size), flags=interpolation,
                           borderMode=cv2.BORDER_REPLICATE)
+
+
+def ideal_bbox(camera: Camera, bbox: np.ndarray, n_per_side: int = 5) -> np.ndarray:
+    """A raw-image box (x, y, w, h) [px] -> the box (x, y, w, h) of its outline in
+    ``camera.undistorted()``'s pixels: the extent of ``n_per_side`` points along each edge
+    (distortion bends straight edges, so corners alone can miss the extent)."""
+    x, y, w, h = (float(v) for v in np.asarray(bbox, dtype=float).reshape(4))
+    if not camera.has_distortion:
+        return np.array([x, y, w, h])
+    s = np.linspace(0.0, 1.0, int(n_per_side))
+    edge = np.concatenate([np.stack([x + w * s, np.full_like(s, y)], 1), np.stack([x + w * s, np.full_like(s, y + h)], 1),
+                           np.stack([np.full_like(s, x), y + h * s], 1), np.stack([np.full_like(s, x + w), y + h * s], 1)])
+    q = camera.ideal_pixels(edge)
+    lo, hi = q.min(axis=0), q.max(axis=0)
+    return np.array([lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]])
+
+
+def rectified_crop(image: np.ndarray, camera: Camera, box: CropBox, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
+    """The crop (size x size) of ``box`` — given in ``camera.undistorted()``'s pixels — as the
+    ideal pinhole camera would see it, sampled from the raw (distorted) image with ``cv2.remap``.
+
+    Equal to :func:`warp_crop` for a camera without distortion.  Downsampling pre-blurs as there.
+    """
+    if not camera.has_distortion:
+        return warp_crop(image, box, interpolation)
+    g = np.arange(box.size, dtype=float)
+    uu, vv = np.meshgrid(g, g)
+    raw = camera.raw_pixels(box.to_full(np.stack([uu, vv], axis=-1))).astype(np.float32)
+    src, off = image, np.zeros(2, np.float32)
+    if box.scale < 0.7 and interpolation != cv2.INTER_NEAREST:
+        # the lens changes the scale by a few % only, so the pinhole crop's blur is the right one
+        sigma = 0.45 / box.scale
+        lo = np.floor(raw.reshape(-1, 2).min(axis=0) - 4 * sigma - 2).astype(int)
+        hi = np.ceil(raw.reshape(-1, 2).max(axis=0) + 4 * sigma + 2).astype(int)
+        x0, y0 = max(lo[0], 0), max(lo[1], 0)
+        x1, y1 = min(hi[0] + 1, image.shape[1]), min(hi[1] + 1, image.shape[0])
+        if x1 > x0 and y1 > y0:
+            src = cv2.GaussianBlur(image[y0:y1, x0:x1], (0, 0), sigma)
+            off = np.array([x0, y0], np.float32)
+    return cv2.remap(src, raw[..., 0] - off[0], raw[..., 1] - off[1], interpolation, borderMode=cv2.BORDER_REPLICATE)
 
 
 def normalized_coords(camera: Camera, uv: np.ndarray) -> np.ndarray:

@@ -90,6 +90,9 @@ def build_cache(root: str | os.PathLike, split: str | None, cache_dir: str | os.
                 and inst.mask_path is not None and inst.mask_visib_path is not None]
         if not todo:
             continue
+        if np.any(np.asarray(s.dist) != 0):  # the cache keeps K only: crops and labels are pinhole
+            raise TrocarposeError(f"{s.rgb_path}: its camera has lens distortion; pose training needs undistorted "
+                                  "images (the BOP convention; `trocarpose annotate` writes them so)")
         img = s.load_rgb(bgr=True)
         for i in todo:
             inst = s.instances[i]

@@ -17,7 +17,7 @@ from ..errors import TrocarposeError
 from ..types import Detection, TrocarPose
 from .allocentric import allo_to_ego_axis, allo_to_ego_R, ego_to_allo_axis
 from .codebook import CodebookMatcher
-from .crop import CropBox, crop_box_from_bbox, positional_encoding, ray_direction, warp_crop
+from .crop import CropBox, crop_box_from_bbox, ideal_bbox, positional_encoding, ray_direction, rectified_crop
 from .refine import refine_silhouette, ring_points, ring_points_3d, silhouette, silhouette_box, soft_iou
 from .tta import augment_batch, combine_similarities, entry_maps, unmap_axes, unmap_deltas_each, unmap_masks, variants
 from .translation import decode_translation, translation_sigma
@@ -157,13 +157,20 @@ class PoseEstimator:
         return image
 
     def crops(self, image_bgr: np.ndarray, camera: Camera, detections: Sequence[Detection]) -> tuple[np.ndarray, list[CropBox]]:
-        """The network input (B,5,N,N) float32 and crop boxes for the detections."""
-        boxes = [crop_box_from_bbox(d.bbox, self.crop_size, self.context, self.min_side) for d in detections]
+        """The network input (B,5,N,N) float32 and crop boxes for the detections (whose boxes are in the
+        captured image's pixels).
+
+        With lens distortion the crops are rectified (:func:`~trocarpose.pose.crop.rectified_crop`)
+        and the returned boxes are in the pixels of ``camera.undistorted()``, the camera that
+        decodes them."""
+        pin = camera.undistorted() if camera.has_distortion else camera
+        boxes = [crop_box_from_bbox(ideal_bbox(camera, d.bbox), self.crop_size, self.context, self.min_side)
+                 for d in detections]
         x = np.empty((len(boxes), 5, self.crop_size, self.crop_size), np.float32)
         for i, b in enumerate(boxes):
-            c = warp_crop(image_bgr, b)
+            c = rectified_crop(image_bgr, camera, b)
             x[i, :3] = ((c.astype(np.float32) * (1.0 / 255.0) - self.mean) / self.std).transpose(2, 0, 1)
-            x[i, 3:] = positional_encoding(camera, b)
+            x[i, 3:] = positional_encoding(pin, b)
         return x, boxes
 
     def will_refine(self, refine: bool | None = None) -> bool:
@@ -265,6 +272,8 @@ class PoseEstimator:
             raise TrocarposeError(f"prior_axes: {len(prior_axes)} entries for {len(detections)} detections")
         do_refine = self.will_refine(refine)
         x, boxes = self.crops(image_bgr, camera, detections)
+        # the crops are pinhole views of this camera (rectified where the lens distorts)
+        pin = camera.undistorted() if camera.has_distortion else camera
         vs, nb = self._variants, len(detections)
         outs = self.session.run(None, {"input": augment_batch(x, vs) if len(vs) > 1 else x})
         mask_logits, emb, delta = outs[:3]
@@ -285,7 +294,7 @@ class PoseEstimator:
         raw_sims = list(sims)
         out = []
         for i, (det, box) in enumerate(zip(detections, boxes)):
-            ray = ray_direction(camera, np.array([box.cu, box.cv]))
+            ray = ray_direction(pin, np.array([box.cu, box.cv]))
             cand = None
             prior = None if prior_axes is None else prior_axes[i]
             if prior is not None:
@@ -316,15 +325,15 @@ class PoseEstimator:
             else:
                 extras_R = allo_to_ego_R(m.orientation, ray)
                 axis = extras_R[:, 2]
-            t = decode_translation(delta[i].astype(float) - self.delta_bias, camera, box, self.dz0)
+            t = decode_translation(delta[i].astype(float) - self.delta_bias, pin, box, self.dz0)
             pos_unc, depth_rel_sigma = None, None
             if self.position_k is not None and delta_sd is not None:
                 k_xy, k_z = self.position_k
                 # the view spread floored as in the export's calibration, times its factors
                 sigma_delta = np.maximum(delta_sd[i], 1e-6) * np.array([k_xy, k_xy, k_z])
                 depth_rel_sigma = float(sigma_delta[2])  # σ(log z): a relative depth sigma
-                pos_unc = translation_sigma(sigma_delta, t, camera, box)
-            Kc = box.camera(camera).K
+                pos_unc = translation_sigma(sigma_delta, t, pin, box)
+            Kc = box.camera(pin).K
             full = probs[i, 1]
             refined = False
             if self.ring is not None:
@@ -343,7 +352,7 @@ class PoseEstimator:
             s = float(vis.sum())
             if s > 1e-6:
                 g = np.arange(self.crop_size, dtype=float)
-                center = box.to_full(np.array([(vis.sum(axis=0) * g).sum() / s, (vis.sum(axis=1) * g).sum() / s]))
+                center = camera.raw_pixels(box.to_full(np.array([(vis.sum(axis=0) * g).sum() / s, (vis.sum(axis=1) * g).sum() / s])))
             else:
                 center = camera.project(t[None])[0] if t[2] > 0 else np.asarray(det.center_px, float)
             # Pose quality: a clear codebook winner (margin) and a mask the silhouette explains.

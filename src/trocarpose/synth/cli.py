@@ -28,7 +28,12 @@ def register(subparsers) -> None:
     p.add_argument("--camera", type=Path, default=None, metavar="CAM",
                    help="camera file (OpenCV/ROS YAML, JSON, camera_calibration.json); with --width/--height "
                    "its intrinsics are scaled to that size (same aspect ratio). Images are rendered "
-                   "without lens distortion (camera.json then has zero distortion). Default: 1280x960, f=1075 px")
+                   "without lens distortion (camera.json then has zero distortion) unless --distort. "
+                   "Default: 1280x960, f=1075 px")
+    p.add_argument("--distort", action="store_true",
+                   help="render through the --camera's lens distortion: the images look as that camera "
+                   "captures them and camera.json keeps the distortion (to test how inference copes with "
+                   "a real lens; training wants the undistorted default)")
     p.add_argument("--backgrounds", type=Path, default=None, metavar="IMGDIR",
                    help="folder of background photos mixed with the procedural ones")
     p.add_argument("--split", default="train", help="split folder name")
@@ -43,19 +48,26 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def resolve_camera(camera_path: Path | None, width: int | None, height: int | None):
-    """The rendering camera: the file's (scaled to --width/--height if given) or the default."""
+def resolve_camera(camera_path: Path | None, width: int | None, height: int | None, distort: bool = False):
+    """The rendering camera: the file's (scaled to --width/--height if given) or the default;
+    without its lens distortion unless ``distort``."""
     from ..camera import Camera, load_camera
     from ..errors import TrocarposeError
 
     for name, v in (("--width", width), ("--height", height)):
         if v is not None and v < 32:
             raise TrocarposeError(f"{name}: must be >= 32 px, got {v}")
+    if distort and camera_path is None:
+        raise TrocarposeError("--distort: needs a --camera file with lens distortion (the default camera has none)")
     if camera_path is None:
         w = width or (round(height * 4 / 3) if height else 1280)
         h = height or (round(w * 3 / 4))
         return Camera.default(w, h)
-    cam = load_camera(camera_path).undistorted()
+    cam = load_camera(camera_path)
+    if distort and not cam.has_distortion:
+        raise TrocarposeError(f"--distort: {camera_path} has no lens distortion (all coefficients are 0)")
+    if not distort:
+        cam = cam.undistorted()
     if width is None and height is None:
         return cam
     w = width or round(height * cam.width / cam.height)
@@ -78,7 +90,7 @@ def run(args) -> int:
 
     if not (math.isfinite(args.cad_scale) and args.cad_scale > 0):
         raise TrocarposeError(f"--cad-scale: must be a positive number (1000 for a model in metres), got {args.cad_scale}")
-    cam = resolve_camera(args.camera, args.width, args.height)
+    cam = resolve_camera(args.camera, args.width, args.height, args.distort)
     cfg = SynthConfig(out=args.out, count=args.count, seed=args.seed, camera=cam, split=args.split,
                       max_trocars=args.max_trocars, tool_fraction=args.tool_fraction,
                       backgrounds=args.backgrounds, workers=args.workers, cad=args.cad, cad_scale=args.cad_scale)

@@ -62,8 +62,10 @@ MARKER_FILE = "synth.json"  # written into the split folder: what made it (lets 
 
 @dataclass
 class SynthConfig:
-    """What ``trocarpose synth`` makes. camera: the (undistorted) camera the images are rendered
-    with; its size is the image size."""
+    """What ``trocarpose synth`` makes. camera: the camera the images are made for; its size is
+    the image size.  Scenes are rendered with its pinhole model; where it has lens distortion the
+    finished image and its masks are then resampled through the lens (``trocarpose synth
+    --distort``), as that camera would capture them."""
 
     out: Path
     count: int
@@ -103,6 +105,7 @@ class SynthConfig:
             "generator": f"trocarpose {__version__} synth", "count": self.count, "seed": self.seed,
             "split": self.split, "max_trocars": self.max_trocars, "tool_fraction": self.tool_fraction,
             "width": self.camera.width, "height": self.camera.height, "K": self.camera.K.tolist(),
+            **({"dist": self.camera.dist.tolist()} if self.camera.has_distortion else {}),
             "backgrounds": str(self.backgrounds) if self.backgrounds else None,
             "cad": str(self.cad) if self.cad else None, "cad_scale": self.cad_scale,
             "images_per_scene": self.images_per_scene, "pool_size": self.pool_size,
@@ -140,6 +143,12 @@ class ImageSynthesizer:
         self.cfg = cfg
         cam = cfg.camera
         self.W, self.H, self.K = cam.width, cam.height, cam.K.copy()
+        self.lens_map = None
+        if cam.has_distortion:
+            # captured pixel (u, v) shows the pinhole render at K undistort(u, v)
+            uu, vv = np.meshgrid(np.arange(self.W, dtype=float), np.arange(self.H, dtype=float))
+            src = cam.ideal_pixels(np.stack([uu, vv], axis=-1)).astype(np.float32)
+            self.lens_map = (np.ascontiguousarray(src[..., 0]), np.ascontiguousarray(src[..., 1]))
         self.mesh = trocar_mesh(cfg)
         self.vertices = np.asarray(self.mesh.vertices, dtype=float)
         self.renderer = Renderer(self.W, self.H)
@@ -306,10 +315,31 @@ class ImageSynthesizer:
             self._blob_occluders(img, masks_visib, rng)
         else:
             img = bg
+        if self.lens_map is not None:
+            img, masks, masks_visib, boxes, focus = self._through_lens(img, masks, masks_visib, scene, focus)
         tint = SceneSampler.warm_color(rng)
         p = sample_photometric(rng, self.W, self.H, focus, tint)
         img = apply_photometric(img, p, self.noise, rng)
         return Composed(img, scene, masks, masks_visib, boxes, p.jpeg_quality)
+
+    def _through_lens(self, img, masks, masks_visib, scene: Scene, focus):
+        """The pinhole composite as the distorting camera captures it: image and masks resampled
+        through the lens, amodal boxes from the vertices projected with the distortion."""
+        mx, my = self.lens_map
+        cam = self.cfg.camera
+        img = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+        def warp(m):
+            return cv2.remap(m.view(np.uint8), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) > 0
+
+        boxes = []
+        for q in scene.trocars:
+            uv = cam.project(self.vertices @ q.R.T + q.t)
+            lo, hi = np.floor(uv.min(axis=0)), np.ceil(uv.max(axis=0))  # as project_vertices_bbox rounds
+            boxes.append((int(lo[0]), int(lo[1]), int(hi[0] - lo[0]), int(hi[1] - lo[1])))
+        if focus is not None:
+            focus = tuple(cam.raw_pixels(np.asarray(focus, float)))
+        return img, [warp(m) for m in masks], [warp(m) for m in masks_visib], boxes, focus
 
     # -- writing -----------------------------------------------------------------------------
     def write(self, index: int) -> ImageRecord:
