@@ -3,6 +3,7 @@ and the ``trocarpose eval`` command end to end."""
 
 from __future__ import annotations
 
+import csv
 import json
 import sys
 from pathlib import Path
@@ -91,6 +92,30 @@ def test_labels_and_threshold_counts_follow_the_matching():
     assert label_detections(pred, gt, boxes, counted).tolist() == [1, 0, 1, -1, 0]
     c = counts_at_thresholds(pred, scores, gt, boxes, counted, [0.2, 0.65, 0.95])
     assert c == {0.2: (2, 4), 0.65: (1, 2), 0.95: (0, 0)}
+
+
+def test_pose_figures_by_bin_against_a_direct_count():
+    from trocarpose.evaluate.metrics import bin_masks, pose_figures_by_bin, visibility_bins
+
+    rng = np.random.default_rng(4)
+    v = np.concatenate([rng.uniform(0.1, 1.0, 200), [1.0, 0.5, 0.9]])
+    e = rng.gamma(2.0, 2.0, len(v))
+    t = rng.normal(0, 2.0, (len(v), 3))
+    bins = visibility_bins(0.1)
+    assert bins == [(0.1, 0.5), (0.5, 0.9), (0.9, 1.0)]
+    masks = bin_masks(v, bins)
+    assert np.all(np.sum(masks, axis=0) == 1)  # every value in exactly one bin, 1.0 in the last
+    rows = pose_figures_by_bin(v, bins, e, t)
+    for (lo, hi), r in zip(bins, rows):
+        sel = [i for i in range(len(v)) if lo <= v[i] < hi or (hi == 1.0 and v[i] == 1.0)]
+        assert r["n"] == len(sel) and r["range"] == [lo, hi]
+        assert r["axis_mean_deg"] == pytest.approx(np.mean(e[sel]))
+        assert r["axis_median_deg"] == pytest.approx(np.median(e[sel]))
+        assert r["acc_lt_5deg"] == pytest.approx(np.mean(e[sel] < 5))
+        assert r["abs_z_mm"] == pytest.approx(np.mean(np.abs(t[sel, 2])))
+    empty = pose_figures_by_bin(v, [(2.0, 3.0)], e, t)[0]
+    assert empty["n"] == 0 and empty["axis_mean_deg"] is None and empty["abs_x_mm"] is None
+    assert visibility_bins(0.6) == [(0.6, 0.9), (0.9, 1.0)] and visibility_bins(1.0) == [(1.0, 1.0)]
 
 
 def test_counts_by_visibility():
@@ -198,6 +223,11 @@ def test_eval_cli_pose_options(toy_eval, tmp_path, capsys):
                  "--tta", "flip4"]) == 0
     d = json.loads((out / "details.json").read_text())
     assert d["refine"] is True and d["refine_requested"] is True and d["pose_tta"] == "flip4"
+    # the breakdowns cover every matched trocar once, and their plot is written
+    n_matched = sum(1 for r in csv.DictReader(open(out / "per_sample.csv")) if r["counted"] == "True" and r["axis_err_deg"])
+    assert sum(b["n"] for b in d["pose_by_visibility"]) == n_matched == sum(b["n"] for b in d["pose_by_depth_mm"])
+    assert (out / "errors_by_condition.png").stat().st_size > 0
+    assert "by depth: " in capsys.readouterr().err
     assert d["pose_recrop"] is True  # the shipped pose.json asks for the re-crop pass
     assert d["position_uncertainty"]["n"] > 0 and (out / "position_uncertainty.png").stat().st_size > 0
     assert main(["eval", str(data), "--out", str(out), "--models", str(models), "--gt-boxes", "--no-recrop"]) == 0

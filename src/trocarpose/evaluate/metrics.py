@@ -96,6 +96,48 @@ def counts_by_visibility(visib: np.ndarray, detected: np.ndarray) -> list[dict]:
     return out
 
 
+# Depth bins [mm]: the judged photographs lie at 110-190 mm; synthetic sets span 40-200 mm.
+DEPTH_BINS_MM = ((0.0, 100.0), (100.0, 150.0), (150.0, 200.0), (200.0, float("inf")))
+
+
+def bin_masks(values: np.ndarray, bins) -> list[np.ndarray]:
+    """Boolean masks (M,) per bin [(lo, hi), ...]: half-open [lo, hi), the last one closed [lo, hi]
+    (so that a visible fraction of exactly 1 falls in the last bin)."""
+    v = np.asarray(values, float).reshape(-1)
+    last = len(bins) - 1
+    return [(v >= lo) & ((v < hi) | ((k == last) & (v == hi))) for k, (lo, hi) in enumerate(bins)]
+
+
+def visibility_bins(min_visib: float) -> list[tuple[float, float]]:
+    """Visible-fraction bins of the counted trocars (visib_fract >= min_visib): from min_visib
+    to 0.5, 0.5-0.9 and 0.9-1 (those above min_visib)."""
+    edges = [float(min_visib)] + [e for e in (0.5, 0.9) if e > min_visib] + [1.0]
+    return list(zip(edges[:-1], edges[1:])) if len(edges) > 1 else [(1.0, 1.0)]
+
+
+def pose_figures_by_bin(values: np.ndarray, bins, axis_deg: np.ndarray, t_signed: np.ndarray) -> list[dict]:
+    """The main pose figures of matched trocars grouped by a ground-truth condition.
+
+    values: (M,) the condition per matched trocar (e.g. its visible fraction, or its depth [mm]);
+    bins: [(lo, hi), ...] as in :func:`bin_masks`; axis_deg: (M,) [deg]; t_signed: (M,3) [mm].  Per bin:
+    ``range``, ``n``, axis error mean / median and the share below 5° and 10°, mean |x|, |y|, |z|
+    [mm] (None where the bin is empty), so that e.g. fully visible trocars at the working distance
+    can be read apart from the hard cases that dominate a mean.
+    """
+    e = np.asarray(axis_deg, float).reshape(-1)
+    t = np.abs(np.asarray(t_signed, float).reshape(-1, 3))
+    out = []
+    for (lo, hi), sel in zip(bins, bin_masks(values, bins)):
+        es, ts = e[sel], t[sel]
+        row = {"range": [lo, hi if np.isfinite(hi) else None], "n": int(sel.sum())}
+        row.update({"axis_mean_deg": _stats(es, "mean")["mean"], "axis_median_deg": _stats(es, "median")["median"],
+                    "acc_lt_5deg": _f(np.mean(es < 5.0)) if es.size else None,
+                    "acc_lt_10deg": _f(np.mean(es < 10.0)) if es.size else None})
+        row.update({f"abs_{k}_mm": (_f(ts[:, i].mean()) if len(ts) else None) for i, k in enumerate("xyz")})
+        out.append(row)
+    return out
+
+
 def finite_error_sigma(t_signed: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(|error| (m,3), sigma (m,3)) [mm] of the rows whose error and sigma are finite, sigma > 0."""
     e = np.asarray(t_signed, dtype=float).reshape(-1, 3)

@@ -110,3 +110,39 @@ def plot_position_uncertainty(t_signed: np.ndarray, sigma: np.ndarray, path: Pat
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return True
+
+
+def plot_errors_by_condition(groups: dict[str, tuple[np.ndarray, list[tuple[float, float]], str]],
+                             axis_deg: np.ndarray, t_signed: np.ndarray, path: Path, title: str = "") -> None:
+    """Axis error and |z| error of matched trocars as box plots per bin of a ground-truth condition.
+
+    groups: name -> (values (M,), bins [(lo, hi), ...], bin-label format), one column each (e.g. the
+    visible fraction and the depth); axis_deg (M,) [deg]; t_signed (M,3) [mm].  Boxes: quartiles,
+    whiskers 5-95 %, dots the mean; n under each box.
+    """
+    from .metrics import bin_masks
+
+    plt = _plt()
+    e = np.asarray(axis_deg, float).reshape(-1)
+    z = np.abs(np.asarray(t_signed, float).reshape(-1, 3)[:, 2])
+    fig, ax = plt.subplots(2, len(groups), figsize=(5.5 * len(groups), 6.5), squeeze=False)
+    for j, (name, (vals, bins, fmt)) in enumerate(groups.items()):
+        sel = bin_masks(vals, bins)
+        labels = [(fmt.format(lo, hi) if np.isfinite(hi) else f">= {lo:g}") + f"\nn={int(m.sum())}"
+                  for (lo, hi), m in zip(bins, sel)]
+        for i, (y, ylab) in enumerate(((e, "axis error [deg]"), (z, "|z| error [mm]"))):
+            data = [y[m] if m.any() else np.array([np.nan]) for m in sel]
+            ax[i, j].boxplot(data, whis=(5, 95), showfliers=False, showmeans=True,
+                             meanprops={"marker": "o", "markerfacecolor": "tab:red", "markeredgecolor": "tab:red", "markersize": 4})
+            ax[i, j].set_xticks(range(1, len(bins) + 1), labels)
+            ax[i, j].set_ylabel(ylab)
+            ax[i, j].set_ylim(bottom=0)
+            if i == 0:
+                ax[i, j].axhline(5, color="tab:orange", lw=0.8, ls="--")
+                ax[i, j].set_title(f"by {name}")
+            else:
+                ax[i, j].set_xlabel(name)
+    fig.suptitle(title or "pose errors by condition (box: quartiles, whiskers 5-95 %, dot: mean)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

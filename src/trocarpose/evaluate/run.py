@@ -30,7 +30,8 @@ from ..geometry import angle_between_deg
 from ..types import Detection
 from .bootstrap import evaluation_cis
 from .matching import counts_at_thresholds, match_detections
-from .metrics import compute_metrics, counts_by_visibility, pose_errors, uncertainty_calibration
+from .metrics import (DEPTH_BINS_MM, compute_metrics, counts_by_visibility, pose_errors, pose_figures_by_bin,
+                      uncertainty_calibration, visibility_bins)
 
 MIN_VISIB = 0.1
 
@@ -86,6 +87,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     n_gt = n_pred = n_tp = 0
     ms_det, ms_pose, rows = [], [], []
     axis_t, axis_e, t_t, t_e, pos_sigma = [], [], [], [], []
+    vis_m, depth_m = [], []  # the ground truth's visible fraction and depth per matched trocar
     vis_all, det_all = [], []
     img_counts, img_of_match = [], []  # per image (counted gt, predictions, true positives); image of each pose error
     for s in tqdm(samples, desc="eval", unit="img", file=sys.stderr, disable=not progress, dynamic_ncols=True):
@@ -151,6 +153,8 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                         axis_e.append(q.axis)
                         t_t.append(inst.t)
                         t_e.append(q.position_mm)
+                        vis_m.append(vis[g])
+                        depth_m.append(float(inst.t[2]))
                         pos_sigma.append(q.position_uncertainty_mm if q.position_uncertainty_mm is not None
                                          else np.full(3, np.nan))
                     if q.position_uncertainty_mm is not None:
@@ -177,6 +181,10 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                         None if estimator is None else err["axis_deg"], None if estimator is None else err["t_signed"])
     pos_sigma = np.array(pos_sigma, float).reshape(-1, 3) if estimator is not None else None
     pos_cal = uncertainty_calibration(err["t_signed"], pos_sigma) if estimator is not None else None
+    by = {}
+    if estimator is not None:
+        by = {"pose_by_visibility": pose_figures_by_bin(vis_m, visibility_bins(min_visib), err["axis_deg"], err["t_signed"]),
+              "pose_by_depth_mm": pose_figures_by_bin(depth_m, DEPTH_BINS_MM, err["axis_deg"], err["t_signed"])}
     if out is not None:
         write_outputs(Path(out), metrics, err, rows, ms_det, ms_pose, {
             "dataset": str(Path(root).resolve()), "split": ds.split, "n_images": len(samples),
@@ -197,14 +205,18 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             "pose_recrop": estimator.will_recrop() if estimator is not None else False,
             "ci95": ci,
             "position_uncertainty": pos_cal,
+            **by,
             **metrics_details,
-        }, pos_sigma=pos_sigma)
+        }, pos_sigma=pos_sigma,
+            conditions=None if estimator is None else {"visible fraction": (vis_m, visibility_bins(min_visib), "{:g}-{:g}"),
+                                                       "depth [mm]": (depth_m, DEPTH_BINS_MM, "{:g}-{:g}")})
     return metrics
 
 
 def write_outputs(out: Path, metrics: dict, err: dict, rows: list[dict], ms_det, ms_pose, details: dict,
-                  pos_sigma: np.ndarray | None = None) -> None:
-    from .plots import plot_axis_error, plot_position_uncertainty, plot_timing, plot_translation_error
+                  pos_sigma: np.ndarray | None = None, conditions: dict | None = None) -> None:
+    from .plots import (plot_axis_error, plot_errors_by_condition, plot_position_uncertainty, plot_timing,
+                        plot_translation_error)
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
@@ -219,6 +231,11 @@ def write_outputs(out: Path, metrics: dict, err: dict, rows: list[dict], ms_det,
     plot_translation_error(err["t_signed"], out / "translation_error.png", "translation error" + tag)
     plot_timing({"detect": np.asarray(ms_det), "pose": np.asarray(ms_pose),
                  "total": np.asarray(ms_det) + np.asarray(ms_pose)}, out / "timing.png")
+    if conditions:
+        plot_errors_by_condition(conditions, err["axis_deg"], err["t_signed"], out / "errors_by_condition.png",
+                                 "pose errors by visible fraction and depth" + tag)
+    else:
+        (out / "errors_by_condition.png").unlink(missing_ok=True)
     # only where the pose model reports a position uncertainty (and no stale plot of an earlier run)
     if pos_sigma is None or not plot_position_uncertainty(err["t_signed"], pos_sigma, out / "position_uncertainty.png"):
         (out / "position_uncertainty.png").unlink(missing_ok=True)
@@ -274,6 +291,15 @@ def run_eval(args) -> int:
         print("position uncertainty (the reported 1-sigma): errors within 1 sigma x {:.0%} y {:.0%} z {:.0%}, "
               "within 2 sigma x {:.0%} y {:.0%} z {:.0%} (a calibrated Gaussian: 68 %, 95 %)".format(
                   w1["x"], w1["y"], w1["z"], w2["x"], w2["y"], w2["z"]), file=sys.stderr)
+    for key, name, unit in (("pose_by_visibility", "visible fraction", ""), ("pose_by_depth_mm", "depth", " mm")):
+        parts = []
+        for b in details.get(key) or []:
+            if b["n"]:
+                lo, hi = b["range"]
+                rng = f"{lo:g}-{hi:g}{unit}" if hi is not None else f">= {lo:g}{unit}"
+                parts.append(f"{rng}: {b['n']}, {b['axis_mean_deg']:.2f}° (<5° {b['acc_lt_5deg']:.0%}), |z| {b['abs_z_mm']:.2f} mm")
+        if parts:
+            print(f"by {name}: " + "; ".join(parts), file=sys.stderr)
     for row in scan:
         print(f"  score >= {row['threshold']:.2f}: recall {fmt(row['recall'])}  precision {fmt(row['precision'])}  "
               f"F1 {fmt(row['f1'])}  ({row['n_tp']} / {row['n_pred']} predictions)", file=sys.stderr)
