@@ -19,9 +19,13 @@ PIN = CAM.undistorted()
 
 def test_ideal_and_raw_pixels_match_opencv_and_invert():
     uv = np.array([[5.0, 7.0], [640.0, 480.0], [1270.0, 950.0], [300.5, 820.25]])
-    ref = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, DIST, P=K).reshape(-1, 2)
-    np.testing.assert_allclose(CAM.ideal_pixels(uv), ref, atol=1e-9)
-    np.testing.assert_allclose(CAM.raw_pixels(CAM.ideal_pixels(uv)), uv, atol=0.01)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-14)
+    ref = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, DIST, None, None, K, crit).reshape(-1, 2)
+    np.testing.assert_allclose(CAM.ideal_pixels(uv), ref, atol=1e-6)
+    np.testing.assert_allclose(CAM.raw_pixels(CAM.ideal_pixels(uv)), uv, atol=1e-6)
+    # a lens on which OpenCV's default 5 iterations are pixels off in the corners
+    hard = Camera(K=K, width=1280, height=960, dist=np.array([-0.2, 0.0, 0.0, 0.0, 0.0]))
+    np.testing.assert_allclose(hard.raw_pixels(hard.ideal_pixels(uv)), uv, atol=1e-6)
     np.testing.assert_array_equal(PIN.ideal_pixels(uv), uv)
     # the box of an outline: every mapped edge point lies inside it, and it is tight
     b = ideal_bbox(CAM, np.array([100.0, 60.0, 30.0, 24.0]))
@@ -101,3 +105,29 @@ def test_a_distorted_view_gets_the_pinhole_pose():
     # the reported visible centre is in the raw image, next to where the lens images the trocar
     centre_raw = np.asarray(p_raw.extras["center_px"])
     assert np.linalg.norm(centre_raw - CAM.project(t[None] + 0.6 * axis[None])[0]) < 3.0
+
+
+def test_overlay_draws_the_model_where_the_lens_images_it():
+    """The overlay renders pinhole and passes the model through the lens, so it lands on the
+    trocar in the captured image (here ~40 px from where a pinhole drawing would put it)."""
+    from types import SimpleNamespace
+
+    from trocarpose.track.overlay import Overlay
+
+    axis = np.array([0.2, -0.1, -0.97])
+    axis /= np.linalg.norm(axis)
+    t = np.array([-80.0, 55.0, 130.0])
+    ov = Overlay(CAM, insets=False)
+    if ov.renderer is None:
+        pytest.skip(f"no renderer: {ov.render_error}")
+    try:
+        out = np.zeros((960, 1280, 3), np.uint8)
+        ov._blend_models(out, [SimpleNamespace(position_mm=t, axis=axis, track_id=1)])
+    finally:
+        ov.close()
+    ys, xs = np.nonzero(out.max(axis=2) > 0)
+    drawn = np.array([xs.mean(), ys.mean()])
+    centre = t + 0.88 * axis  # half the hub's height up the axis
+    lens = CAM.project(centre[None])[0]
+    assert np.linalg.norm(lens - PIN.project(centre[None])[0]) > 20.0
+    assert np.linalg.norm(drawn - lens) < 2.0

@@ -173,7 +173,8 @@ def test_user_backgrounds(tmp_path):
 
 def test_distort_renders_the_same_scenes_through_the_lens(tmp_path, capsys):
     """--distort: the pinhole scene of the same seed, resampled through the lens (masks exactly,
-    by nearest-neighbour lookup), boxes from the vertices projected with the distortion."""
+    by nearest-neighbour lookup, where the lens looks inside the pinhole frame; a barrel lens also
+    sees past it, which is rendered too), boxes from the vertices projected with the distortion."""
     import cv2
 
     from trocarpose.trocar.model import make_trocar_mesh
@@ -190,6 +191,8 @@ def test_distort_renders_the_same_scenes_through_the_lens(tmp_path, capsys):
     np.testing.assert_allclose(d.camera.dist, lens.dist)
     uu, vv = np.meshgrid(np.arange(320.0), np.arange(240.0))
     src = lens.ideal_pixels(np.stack([uu, vv], axis=-1)).astype(np.float32)
+    inside = (src[..., 0] >= 0) & (src[..., 0] <= 319) & (src[..., 1] >= 0) & (src[..., 1] <= 239)
+    assert not inside.all()  # this lens sees past the pinhole frame
     verts = np.asarray(make_trocar_mesh().vertices)
     n = 0
     for sd, sp in zip(d, p):
@@ -200,7 +203,15 @@ def test_distort_renders_the_same_scenes_through_the_lens(tmp_path, capsys):
             np.testing.assert_allclose(a.t, b.t)
             warped = cv2.remap(sp.load_mask(i, visible=False).astype(np.uint8), src[..., 0], src[..., 1],
                                cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) > 0
-            np.testing.assert_array_equal(sd.load_mask(i, visible=False), warped)
+            full = sd.load_mask(i, visible=False)
+            np.testing.assert_array_equal(full[inside], warped[inside])
+            if a.visib_fract > 0:  # the mask reaches as far as the box (nothing cut at the pinhole edge)
+                ys, xs = np.nonzero(full)
+                x, y, w, h = a.bbox_obj
+                assert xs.min() >= x - 1 and xs.max() <= x + w + 1 and ys.min() >= y - 1 and ys.max() <= y + h + 1
+                inb = (x >= 0 and y >= 0 and x + w <= 319 and y + h <= 239)
+                if inb:
+                    assert xs.min() <= x + 2 and xs.max() >= x + w - 3 and ys.min() <= y + 2 and ys.max() >= y + h - 3
             uv = lens.project(verts @ a.R.T + a.t)
             x, y, w, h = a.bbox_obj
             assert x == np.floor(uv[:, 0].min()) and y == np.floor(uv[:, 1].min())

@@ -9,6 +9,9 @@ import numpy as np
 
 from ..errors import TrocarposeError
 
+# cv2.undistortPoints: iterate until converged (its default stops after 5 fixed-point steps)
+UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+
 # Lengths of an OpenCV distortion vector (none; k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4 [tx ty]]]]).
 DIST_SIZES = (0, 4, 5, 8, 12, 14)
 
@@ -95,7 +98,10 @@ class Camera:
         """Back-project pixels (N,2) at depth z [mm] (scalar or (N,)) to camera-frame points (N,3)."""
         uv = np.asarray(uv, dtype=float).reshape(-1, 2)
         if undistort and self.has_distortion:
-            xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist).reshape(-1, 2)
+            # OpenCV's default 5 fixed-point iterations leave pixels of error on strong lenses
+            # (k1 = -0.2, k2 = 0: up to 5 px in the corners); iterate to convergence instead
+            xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist, None, None, None,
+                                     UNDISTORT_CRITERIA).reshape(-1, 2)
         else:
             xy = (uv - self.K[:2, 2]) / np.array([self.fx, self.fy])
             xy[:, 0] -= self.K[0, 1] * xy[:, 1] / self.fx

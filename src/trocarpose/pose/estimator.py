@@ -262,7 +262,9 @@ class PoseEstimator:
         TTA views (None without TTA or a calibration in pose.json); it describes the network's own
         translation, before any silhouette refinement.
         ``extras``: codebook_index, similarity, margin, spread_deg, mask_iou (silhouette vs predicted
-        mask), mask_confidence, center_px (projected visible centre), refined, delta.
+        mask), mask_confidence, center_px (projected visible centre, captured-image pixels), refined,
+        delta, crop ((cu, cv, side) of the network's crop, in the pixels of ``camera.undistorted()``:
+        the same as captured pixels without lens distortion).
         """
         detections = list(detections)
         if not detections:

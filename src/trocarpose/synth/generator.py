@@ -143,11 +143,23 @@ class ImageSynthesizer:
         self.cfg = cfg
         cam = cfg.camera
         self.W, self.H, self.K = cam.width, cam.height, cam.K.copy()
-        self.lens_map = None
+        self.lens_map, self.pad = None, (0, 0, 0, 0)
+        self.K_render, self.render_size = self.K, (self.W, self.H)
         if cam.has_distortion:
-            # captured pixel (u, v) shows the pinhole render at K undistort(u, v)
+            # Captured pixel (u, v) shows the pinhole render at K undistort(u, v).  A barrel lens
+            # sees past the pinhole frame's edges (tens of px at the corners), so the scene is
+            # rendered on a canvas padded to cover all of it (K shifted by the pad).
             uu, vv = np.meshgrid(np.arange(self.W, dtype=float), np.arange(self.H, dtype=float))
-            src = cam.ideal_pixels(np.stack([uu, vv], axis=-1)).astype(np.float32)
+            src = cam.ideal_pixels(np.stack([uu, vv], axis=-1))
+            lo, hi = src.reshape(-1, 2).min(axis=0), src.reshape(-1, 2).max(axis=0)
+            left, top = (max(0, int(np.ceil(-v)) + 2) for v in lo)
+            right, bottom = max(0, int(np.ceil(hi[0] - (self.W - 1))) + 2), max(0, int(np.ceil(hi[1] - (self.H - 1))) + 2)
+            self.pad = (left, top, right, bottom)
+            self.K_render = self.K.copy()
+            self.K_render[0, 2] += left
+            self.K_render[1, 2] += top
+            self.render_size = (self.W + left + right, self.H + top + bottom)
+            src = (src + np.array([left, top])).astype(np.float32)
             self.lens_map = (np.ascontiguousarray(src[..., 0]), np.ascontiguousarray(src[..., 1]))
         self.mesh = trocar_mesh(cfg)
         self.vertices = np.asarray(self.mesh.vertices, dtype=float)
@@ -235,7 +247,7 @@ class ImageSynthesizer:
         sigma = 0.25 * h_px + rng.uniform(0.5, 2.0)
         pad = int(np.ceil(np.abs(off).max() + 3 * sigma)) + 2
         x0, y0 = max(0, x - pad), max(0, y - pad)
-        x1, y1 = min(self.W, x + w + pad), min(self.H, y + h + pad)
+        x1, y1 = min(bg.shape[1], x + w + pad), min(bg.shape[0], y + h + pad)
         out = bg.copy()
         roi = out[y0:y1, x0:x1]
         if n:
@@ -269,14 +281,14 @@ class ImageSynthesizer:
             ay = ax * rng.uniform(0.3, 1.0)
             pad = int(ax + 8)
             x0, y0 = max(0, int(cx) - pad), max(0, int(cy) - pad)
-            x1, y1 = min(self.W, int(cx) + pad + 1), min(self.H, int(cy) + pad + 1)
+            x1, y1 = min(img.shape[1], int(cx) + pad + 1), min(img.shape[0], int(cy) + pad + 1)
             if x1 <= x0 or y1 <= y0:
                 continue
             a = np.zeros((y1 - y0, x1 - x0), np.float32)
             cv2.ellipse(a, ((cx - x0, cy - y0), (2 * ax, 2 * ay), rng.uniform(0, 180)), 1.0, -1, cv2.LINE_AA)
             a = cv2.GaussianBlur(a, (0, 0), rng.uniform(0.5, 2.0))
             if rng.random() < 0.5:
-                col = img[int(rng.integers(self.H)), int(rng.integers(self.W))].astype(np.float32)
+                col = img[int(rng.integers(img.shape[0])), int(rng.integers(img.shape[1]))].astype(np.float32)
             else:  # glove / skin / swab colours
                 col = np.array([[230, 200, 170], [90, 140, 200], [245, 245, 240], [200, 150, 130]][int(rng.integers(4))], np.float32)
             col = col * rng.uniform(0.7, 1.1)
@@ -293,13 +305,16 @@ class ImageSynthesizer:
         scene = self.sampler.sample(rng)
         bg = self.pool.sample(rng)
         focus = self._paint_eye(bg, scene, rng)
+        if self.lens_map is not None:  # the background seen past the pinhole frame: its reflection
+            left, top, right, bottom = self.pad
+            bg = cv2.copyMakeBorder(bg, top, bottom, left, right, cv2.BORDER_REFLECT_101)
         n = len(scene.trocars)
         if n and focus is None:
             focus = tuple(self.cfg.camera.project(scene.trocars[0].t[None], distort=False)[0])
         objects = self._objects(scene, rng)
         masks, masks_visib, boxes = [], [], []
         if objects:
-            res = self.renderer.render(self.K, objects, light=scene.lights, background=None,
+            res = self.renderer.render(self.K_render, objects, *self.render_size, light=scene.lights, background=None,
                                        full_masks=len(objects) > 1)
             img = self._shadow_and_composite(bg, res, scene, rng)
             for i in range(n):
@@ -323,8 +338,8 @@ class ImageSynthesizer:
         return Composed(img, scene, masks, masks_visib, boxes, p.jpeg_quality)
 
     def _through_lens(self, img, masks, masks_visib, scene: Scene, focus):
-        """The pinhole composite as the distorting camera captures it: image and masks resampled
-        through the lens, amodal boxes from the vertices projected with the distortion."""
+        """The (padded) pinhole composite as the distorting camera captures it: image and masks
+        resampled through the lens, amodal boxes from the vertices projected with the distortion."""
         mx, my = self.lens_map
         cam = self.cfg.camera
         img = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
@@ -421,11 +436,35 @@ def _cpu_seconds() -> float:
     return total
 
 
+def _check_shared_camera(cfg: SynthConfig) -> None:
+    """The root camera.json serves every split of a dataset, and a reader takes its distortion for
+    the images whose K matches: a split with another lens (or none) would silently turn the
+    existing splits' images into that camera's, so it must go to another --out."""
+    from ..camera import load_camera
+
+    out = Path(cfg.out)
+    path = out / "camera.json"
+    others = [p.name for p in out.iterdir() if p.is_dir() and p.name not in ("models", cfg.split)] if out.is_dir() else []
+    if not others or not path.is_file():
+        return
+    old = load_camera(path)
+    new = cfg.camera
+    if (old.size == new.size and np.allclose(old.K, new.K) and old.dist.shape == new.dist.shape
+            and np.allclose(old.dist, new.dist)):
+        return
+    raise TrocarposeError(
+        f"{path}: the split(s) {', '.join(sorted(others))} were made for another camera "
+        f"({'distorted' if old.has_distortion else 'pinhole'}, {old.width}x{old.height}, fx {old.fx:g}) than this one "
+        f"({'distorted' if new.has_distortion else 'pinhole'}, {new.width}x{new.height}, fx {new.fx:g}) and share "
+        "camera.json with it; write this split to another --out")
+
+
 def _prepare_output(cfg: SynthConfig, overwrite: bool) -> None:
     out = Path(cfg.out)
     if out.exists() and not out.is_dir():
         raise TrocarposeError(f"{out}: exists and is not a folder")
     split_dir = out / cfg.split
+    _check_shared_camera(cfg)
     if split_dir.exists() and any(split_dir.iterdir()):
         marker = split_dir / MARKER_FILE
         if not (overwrite or marker.is_file()):

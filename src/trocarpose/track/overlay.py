@@ -101,7 +101,11 @@ class Overlay:
             b, g, r = id_color(t.track_id)
             mat = Material(color=(r / 255.0, g / 255.0, b / 255.0), metallic=0.3, roughness=0.5)
             objs.append(RenderObject("trocar", R_from_axis(t.axis), t.position_mm, mat, inst_id=i + 1))
-        res = self.renderer.render(self.camera.K, objs)
+        res = self.renderer.render(self.camera.K, objs)  # the pinhole view
+        if self.camera.has_distortion:
+            for i in range(len(objs)):  # each model through the lens, where it lies in the captured image
+                self._blend_through_lens(out, res.rgb, res.alpha * (res.inst == i + 1))
+            return
         a = (self.blend * res.alpha)[..., None]
         ys, xs = np.nonzero(res.alpha > 0)
         if len(ys) == 0:
@@ -110,6 +114,32 @@ class Overlay:
         sl = (slice(y0, y1), slice(x0, x1))
         rend = res.rgb[sl][..., ::-1].astype(np.float32)
         out[sl] = (out[sl].astype(np.float32) * (1.0 - a[sl]) + rend * a[sl]).astype(np.uint8)
+
+    def _blend_through_lens(self, out: np.ndarray, rgb: np.ndarray, alpha: np.ndarray) -> None:
+        """Blend a pinhole render (rgb, alpha: full frame) into the captured image ``out`` through
+        the camera's lens: each captured pixel of the model's region samples the render at its
+        undistorted position (as ``trocarpose synth --distort`` makes images)."""
+        cv2 = self.cv2
+        ys, xs = np.nonzero(alpha > 0)
+        if len(ys) == 0:
+            return
+        x0, x1, y0, y1 = float(xs.min()), float(xs.max() + 1), float(ys.min()), float(ys.max() + 1)
+        s = np.linspace(0.0, 1.0, 9)
+        edge = np.concatenate([np.stack([x0 + (x1 - x0) * s, np.full_like(s, y)], 1) for y in (y0, y1)]
+                              + [np.stack([np.full_like(s, x), y0 + (y1 - y0) * s], 1) for x in (x0, x1)])
+        raw = self.camera.raw_pixels(edge)
+        H, W = out.shape[:2]
+        rx0, ry0 = (max(int(np.floor(v)) - 2, 0) for v in raw.min(axis=0))
+        rx1, ry1 = int(min(np.ceil(raw[:, 0].max()) + 3, W)), int(min(np.ceil(raw[:, 1].max()) + 3, H))
+        if rx1 <= rx0 or ry1 <= ry0:
+            return
+        uu, vv = np.meshgrid(np.arange(rx0, rx1, dtype=float), np.arange(ry0, ry1, dtype=float))
+        src = self.camera.ideal_pixels(np.stack([uu, vv], axis=-1)).astype(np.float32)
+        mx, my = src[..., 0], src[..., 1]
+        rend = cv2.remap(rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)[..., ::-1].astype(np.float32)
+        a = self.blend * cv2.remap(alpha.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        sl = (slice(ry0, ry1), slice(rx0, rx1))
+        out[sl] = (out[sl].astype(np.float32) * (1.0 - a[..., None]) + rend * a[..., None]).astype(np.uint8)
 
     def _draw_rims(self, out: np.ndarray, tracks: list) -> None:
         from ..geometry import R_from_axis

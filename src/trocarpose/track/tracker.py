@@ -433,6 +433,7 @@ class Tracker:
         """Move a 3-D point along with its box: keep its depth and its pixel offset from the box centre."""
         if position[2] <= 0:
             return position.copy()
-        uv = self.camera.project(position[None], distort=False)[0]
+        # boxes are in captured pixels, so shift there (through the lens, if the camera has one)
+        uv = self.camera.project(position[None])[0]
         uv = uv + (new_box[:2] + new_box[2:] / 2.0) - (old_box[:2] + old_box[2:] / 2.0)
-        return self.camera.unproject(uv[None], position[2], undistort=False)[0]
+        return self.camera.unproject(uv[None], position[2])[0]
