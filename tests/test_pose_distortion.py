@@ -107,27 +107,50 @@ def test_a_distorted_view_gets_the_pinhole_pose():
     assert np.linalg.norm(centre_raw - CAM.project(t[None] + 0.6 * axis[None])[0]) < 3.0
 
 
-def test_overlay_draws_the_model_where_the_lens_images_it():
-    """The overlay renders pinhole and passes the model through the lens, so it lands on the
-    trocar in the captured image (here ~40 px from where a pinhole drawing would put it)."""
+def _drawn_model(position, axis):
+    """Pixels (N,2) (x, y) where the overlay draws a model at (position, axis) on a black frame."""
     from types import SimpleNamespace
 
     from trocarpose.track.overlay import Overlay
 
-    axis = np.array([0.2, -0.1, -0.97])
-    axis /= np.linalg.norm(axis)
-    t = np.array([-80.0, 55.0, 130.0])
     ov = Overlay(CAM, insets=False)
     if ov.renderer is None:
         pytest.skip(f"no renderer: {ov.render_error}")
     try:
         out = np.zeros((960, 1280, 3), np.uint8)
-        ov._blend_models(out, [SimpleNamespace(position_mm=t, axis=axis, track_id=1)])
+        ov._blend_models(out, [SimpleNamespace(position_mm=position, axis=axis, track_id=1)])
     finally:
         ov.close()
     ys, xs = np.nonzero(out.max(axis=2) > 0)
-    drawn = np.array([xs.mean(), ys.mean()])
+    return np.column_stack([xs, ys])
+
+
+def test_overlay_draws_the_model_where_the_lens_images_it():
+    """The overlay renders pinhole and passes the model through the lens, so it lands on the
+    trocar in the captured image (here ~40 px from where a pinhole drawing would put it)."""
+    axis = np.array([0.2, -0.1, -0.97])
+    axis /= np.linalg.norm(axis)
+    t = np.array([-80.0, 55.0, 130.0])
+    drawn = _drawn_model(t, axis).mean(axis=0)
     centre = t + 0.88 * axis  # half the hub's height up the axis
     lens = CAM.project(centre[None])[0]
     assert np.linalg.norm(lens - PIN.project(centre[None])[0]) > 20.0
     assert np.linalg.norm(drawn - lens) < 2.0
+    # a trocar the lens sees in the corner, outside the undistorted camera's frame, is drawn too
+    corner = CAM.unproject(np.array([[12.0, 10.0]]), 120.0)[0]
+    assert CAM.undistorted().project(corner[None])[0][0] < 0
+    px = _drawn_model(corner, axis)
+    assert len(px) > 20 and np.linalg.norm(px.mean(axis=0) - [12.0, 10.0]) < 12.0
+
+
+def test_a_coasting_track_moves_with_its_box_in_captured_pixels():
+    """While a track is predicted, its 3-D point keeps its depth and follows the box: the shift is
+    applied where the box lives, in the captured image (through the lens)."""
+    from trocarpose.track.tracker import Tracker
+
+    trk = Tracker(CAM)
+    p = np.array([-60.0, 45.0, 130.0])
+    old, new = np.array([200.0, 700.0, 24.0, 24.0]), np.array([231.0, 688.0, 24.0, 24.0])
+    q = trk._shift_to_box(p, old, new)
+    assert q[2] == pytest.approx(p[2])
+    np.testing.assert_allclose(CAM.project(q[None])[0] - CAM.project(p[None])[0], [31.0, -12.0], atol=1e-6)

@@ -223,3 +223,25 @@ def test_distort_renders_the_same_scenes_through_the_lens(tmp_path, capsys):
     assert "needs a --camera file with lens distortion" in capsys.readouterr().err
     assert main(base + ["--out", str(tmp_path / "x"), "--distort", "--camera", str(tmp_path / "pin.json")]) == 2
     assert "has no lens distortion" in capsys.readouterr().err
+
+
+def test_a_split_for_another_lens_needs_its_own_dataset(tmp_path, capsys):
+    """camera.json is shared by a dataset's splits: a split with another lens or image size is
+    refused (it would silently change the others), one with another pinhole K is not."""
+    pin = Camera(K=[[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]], width=320, height=240)
+    other_k = Camera(K=[[280.0, 0, 160.0], [0, 282.0, 120.0], [0, 0, 1]], width=320, height=240)
+    lens = Camera(K=pin.K, width=320, height=240, dist=[-0.2, 0.05, 0, 0, 0])
+    for name, cam in (("pin", pin), ("other_k", other_k), ("lens", lens)):
+        save_camera(cam, tmp_path / f"{name}.json")
+    out = tmp_path / "ds"
+    base = ["synth", "--out", str(out), "--count", "1", "--seed", "2", "--workers", "1", "--no-progress"]
+    assert main(base + ["--split", "train", "--camera", str(tmp_path / "pin.json")]) == 0
+    (out / "contact_sheets").mkdir()  # not a split: ignored
+    assert main(base + ["--split", "train", "--camera", str(tmp_path / "lens.json"), "--distort"]) == 0  # its own split
+    assert main(base + ["--split", "val", "--camera", str(tmp_path / "pin.json")]) == 2
+    assert "another camera" in capsys.readouterr().err  # train now has the lens; val would remove it
+    assert main(base + ["--split", "train", "--camera", str(tmp_path / "pin.json")]) == 0
+    assert main(base + ["--split", "val", "--camera", str(tmp_path / "other_k.json")]) == 0
+    assert main(base + ["--split", "test", "--camera", str(tmp_path / "lens.json"), "--distort"]) == 2
+    assert main(base + ["--split", "test", "--camera", str(tmp_path / "pin.json"), "--width", "160"]) == 2
+    assert "another camera" in capsys.readouterr().err

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from ..camera import Camera, camera_to_dict
-from ..camera.model import UNDISTORT_CRITERIA
+from ..camera.model import undistort_points
 from ..datasets.jsonio import load_json
 from ..errors import TrocarposeError
 from ..geometry import Rt_to_T, axis_from_R, compose, invert
@@ -275,7 +275,7 @@ def _anchor_session(scene_id, s: Session, ref_path: Path, pts, cam: Camera, wcam
     uv = None if pts is None else pts.uv
     if pts is not None and cam.has_distortion and not pts.undistorted:
         # Clicked on the image as captured: move them to the undistorted image the dataset holds.
-        uv = cv2.undistortPoints(uv.reshape(-1, 1, 2), cam.K, cam.dist, None, None, wcam.K, UNDISTORT_CRITERIA).reshape(-1, 2)
+        uv = undistort_points(uv, cam.K, cam.dist, wcam.K)
     warnings = []
     if gui:
         from .gui import annotate_reference

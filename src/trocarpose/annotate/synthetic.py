@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from ..camera import Camera
-from ..camera.model import UNDISTORT_CRITERIA
+from ..camera.model import undistort_points
 from ..geometry import Rt_to_T, invert, normalize
 from .board import BoardSpec, board_image
 
@@ -96,7 +96,7 @@ class SyntheticScene:
             K = self.K_ss
             u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
             pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
-            und = cv2.undistortPoints(pts, K, self.camera.dist, None, None, K, UNDISTORT_CRITERIA)
+            und = undistort_points(pts, K, self.camera.dist, K)
             und = und.reshape(H, W, 2).astype(np.float32)
             self._maps = (und[..., 0].copy(), und[..., 1].copy())
         return self._maps

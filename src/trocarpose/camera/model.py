@@ -12,6 +12,22 @@ from ..errors import TrocarposeError
 # cv2.undistortPoints: iterate until converged (its default stops after 5 fixed-point steps)
 UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
 
+
+def undistort_points(uv: np.ndarray, K: np.ndarray, dist: np.ndarray, P: np.ndarray | None = None) -> np.ndarray:
+    """Undistorted points (N,2) of pixels uv (N,2), iterated to convergence (UNDISTORT_CRITERIA):
+    normalised coordinates, or pixels of the camera P (3,3) when given.
+
+    OpenCV 4 names the variant with a stopping criterion ``undistortPointsIter``; OpenCV 5 folds it
+    into ``undistortPoints`` (Bradski, "The OpenCV Library", the calib3d reference).
+    """
+    pts = np.asarray(uv, dtype=np.float64).reshape(-1, 1, 2)
+    it = getattr(cv2, "undistortPointsIter", None)
+    if it is not None:
+        out = it(pts, K, dist, None, P, UNDISTORT_CRITERIA)
+    else:
+        out = cv2.undistortPoints(pts, K, dist, None, None, P, UNDISTORT_CRITERIA)
+    return out.reshape(-1, 2)
+
 # Lengths of an OpenCV distortion vector (none; k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4 [tx ty]]]]).
 DIST_SIZES = (0, 4, 5, 8, 12, 14)
 
@@ -99,9 +115,8 @@ class Camera:
         uv = np.asarray(uv, dtype=float).reshape(-1, 2)
         if undistort and self.has_distortion:
             # OpenCV's default 5 fixed-point iterations leave pixels of error on strong lenses
-            # (k1 = -0.2, k2 = 0: up to 5 px in the corners); iterate to convergence instead
-            xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist, None, None, None,
-                                     UNDISTORT_CRITERIA).reshape(-1, 2)
+            # (k1 = -0.2, k2 = 0: up to 5 px in the corners), so iterate to convergence
+            xy = undistort_points(uv, self.K, self.dist)
         else:
             xy = (uv - self.K[:2, 2]) / np.array([self.fx, self.fy])
             xy[:, 0] -= self.K[0, 1] * xy[:, 1] / self.fx
@@ -136,6 +151,30 @@ class Camera:
         if not self.has_distortion:
             return uv
         return self.project(self.undistorted().unproject(uv.reshape(-1, 2), 1.0)).reshape(uv.shape)
+
+    def lens_canvas(self, margin: int = 2) -> tuple[np.ndarray, tuple[int, int], np.ndarray]:
+        """A pinhole canvas that covers everything this camera's lens sees, and the lens map onto it.
+
+        A barrel lens sees past the frame of the undistorted camera (tens of pixels at the
+        corners), so a pinhole render of only that frame leaves the captured image's border empty.
+        Returns (K_canvas (3,3): K shifted by the canvas's left/top pad, (width, height) of the
+        canvas, map (H,W,2) float32: for each captured pixel, the canvas pixel it shows), for
+        ``cv2.remap(canvas, map[..., 0], map[..., 1], ...)``.  Without distortion: (K, own size,
+        the identity map).
+        """
+        uu, vv = np.meshgrid(np.arange(self.width, dtype=float), np.arange(self.height, dtype=float))
+        src = self.ideal_pixels(np.stack([uu, vv], axis=-1))
+        if not self.has_distortion:
+            return self.K.copy(), (self.width, self.height), src.astype(np.float32)
+        lo, hi = src.reshape(-1, 2).min(axis=0), src.reshape(-1, 2).max(axis=0)
+        left, top = (max(0, int(np.ceil(-v)) + margin) for v in lo)
+        right = max(0, int(np.ceil(hi[0] - (self.width - 1))) + margin)
+        bottom = max(0, int(np.ceil(hi[1] - (self.height - 1))) + margin)
+        K = self.K.copy()
+        K[0, 2] += left
+        K[1, 2] += top
+        size = (self.width + left + right, self.height + top + bottom)
+        return K, size, (src + np.array([left, top])).astype(np.float32)
 
     def scaled(self, width: int, height: int) -> "Camera":
         """Intrinsics for the same camera with images resized to width x height.

@@ -149,17 +149,9 @@ class ImageSynthesizer:
             # Captured pixel (u, v) shows the pinhole render at K undistort(u, v).  A barrel lens
             # sees past the pinhole frame's edges (tens of px at the corners), so the scene is
             # rendered on a canvas padded to cover all of it (K shifted by the pad).
-            uu, vv = np.meshgrid(np.arange(self.W, dtype=float), np.arange(self.H, dtype=float))
-            src = cam.ideal_pixels(np.stack([uu, vv], axis=-1))
-            lo, hi = src.reshape(-1, 2).min(axis=0), src.reshape(-1, 2).max(axis=0)
-            left, top = (max(0, int(np.ceil(-v)) + 2) for v in lo)
-            right, bottom = max(0, int(np.ceil(hi[0] - (self.W - 1))) + 2), max(0, int(np.ceil(hi[1] - (self.H - 1))) + 2)
-            self.pad = (left, top, right, bottom)
-            self.K_render = self.K.copy()
-            self.K_render[0, 2] += left
-            self.K_render[1, 2] += top
-            self.render_size = (self.W + left + right, self.H + top + bottom)
-            src = (src + np.array([left, top])).astype(np.float32)
+            self.K_render, self.render_size, src = cam.lens_canvas()
+            left, top = int(round(self.K_render[0, 2] - self.K[0, 2])), int(round(self.K_render[1, 2] - self.K[1, 2]))
+            self.pad = (left, top, self.render_size[0] - self.W - left, self.render_size[1] - self.H - top)
             self.lens_map = (np.ascontiguousarray(src[..., 0]), np.ascontiguousarray(src[..., 1]))
         self.mesh = trocar_mesh(cfg)
         self.vertices = np.asarray(self.mesh.vertices, dtype=float)
@@ -437,26 +429,35 @@ def _cpu_seconds() -> float:
 
 
 def _check_shared_camera(cfg: SynthConfig) -> None:
-    """The root camera.json serves every split of a dataset, and a reader takes its distortion for
-    the images whose K matches: a split with another lens (or none) would silently turn the
-    existing splits' images into that camera's, so it must go to another --out."""
-    from ..camera import load_camera
+    """The root camera.json serves every split of a dataset: readers take the image size from it,
+    and its distortion for the images whose K matches.  A split made for another image size, or
+    with another lens (or none where the others have one), would silently change the existing
+    splits' images, so it must go to another --out.  Pinhole cameras that differ only in K are
+    fine: every image's scene_camera.json keeps its own K."""
+    from ..datasets.bop import _load_root_camera, _scene_dirs
 
     out = Path(cfg.out)
-    path = out / "camera.json"
-    others = [p.name for p in out.iterdir() if p.is_dir() and p.name not in ("models", cfg.split)] if out.is_dir() else []
-    if not others or not path.is_file():
+    if not out.is_dir():
         return
-    old = load_camera(path)
+    others = sorted(p.name for p in out.iterdir()
+                    if p.is_dir() and p.name not in ("models", cfg.split) and _scene_dirs(p))
+    old = _load_root_camera(out) if others else None
+    if old is None:
+        return
     new = cfg.camera
-    if (old.size == new.size and np.allclose(old.K, new.K) and old.dist.shape == new.dist.shape
-            and np.allclose(old.dist, new.dist)):
+    n = max(old.dist.size, new.dist.size)
+    d_old, d_new = (np.pad(np.ravel(c.dist), (0, n - c.dist.size)) for c in (old, new))
+    lens_differs = not np.allclose(d_old, d_new) or (
+        (old.has_distortion or new.has_distortion) and not np.allclose(old.K, new.K))
+    if old.size == new.size and not lens_differs:
         return
+
+    def name(c):
+        return f"{c.width}x{c.height}, fx {c.fx:g}, " + (f"dist {np.round(c.dist, 4).tolist()}" if c.has_distortion else "no distortion")
+
     raise TrocarposeError(
-        f"{path}: the split(s) {', '.join(sorted(others))} were made for another camera "
-        f"({'distorted' if old.has_distortion else 'pinhole'}, {old.width}x{old.height}, fx {old.fx:g}) than this one "
-        f"({'distorted' if new.has_distortion else 'pinhole'}, {new.width}x{new.height}, fx {new.fx:g}) and share "
-        "camera.json with it; write this split to another --out")
+        f"{out / 'camera.json'}: the split(s) {', '.join(others)} were made for another camera ({name(old)}) than "
+        f"this one ({name(new)}) and share camera.json with it; write this split to another --out")
 
 
 def _prepare_output(cfg: SynthConfig, overwrite: bool) -> None:

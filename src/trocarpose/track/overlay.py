@@ -49,6 +49,7 @@ class Overlay:
         self.inset_px, self.inset_zoom = int(inset_px), int(inset_zoom)
         self.renderer = None
         self.render_error = None
+        self._lens = None  # (K, size, map) of the camera's lens canvas, made on first use
         if use_renderer:
             try:
                 from ..render import Renderer
@@ -101,11 +102,14 @@ class Overlay:
             b, g, r = id_color(t.track_id)
             mat = Material(color=(r / 255.0, g / 255.0, b / 255.0), metallic=0.3, roughness=0.5)
             objs.append(RenderObject("trocar", R_from_axis(t.axis), t.position_mm, mat, inst_id=i + 1))
-        res = self.renderer.render(self.camera.K, objs)  # the pinhole view
-        if self.camera.has_distortion:
-            for i in range(len(objs)):  # each model through the lens, where it lies in the captured image
-                self._blend_through_lens(out, res.rgb, res.alpha * (res.inst == i + 1))
+        if self.camera.has_distortion:  # a pinhole render of all the lens sees, passed through the lens
+            if self._lens is None:
+                self._lens = self.camera.lens_canvas()
+            K, size, lens_map = self._lens
+            res = self.renderer.render(K, objs, *size)
+            self._blend_through_lens(out, res.rgb, res.alpha, lens_map)
             return
+        res = self.renderer.render(self.camera.K, objs)
         a = (self.blend * res.alpha)[..., None]
         ys, xs = np.nonzero(res.alpha > 0)
         if len(ys) == 0:
@@ -115,31 +119,22 @@ class Overlay:
         rend = res.rgb[sl][..., ::-1].astype(np.float32)
         out[sl] = (out[sl].astype(np.float32) * (1.0 - a[sl]) + rend * a[sl]).astype(np.uint8)
 
-    def _blend_through_lens(self, out: np.ndarray, rgb: np.ndarray, alpha: np.ndarray) -> None:
-        """Blend a pinhole render (rgb, alpha: full frame) into the captured image ``out`` through
-        the camera's lens: each captured pixel of the model's region samples the render at its
-        undistorted position (as ``trocarpose synth --distort`` makes images)."""
+    def _blend_through_lens(self, out: np.ndarray, rgb: np.ndarray, alpha: np.ndarray, lens_map: np.ndarray) -> None:
+        """Blend a pinhole canvas render (rgb, alpha) into the captured image ``out``: each
+        captured pixel near the models samples the canvas where ``lens_map`` (H,W,2) says
+        (as ``trocarpose synth --distort`` makes images)."""
         cv2 = self.cv2
-        ys, xs = np.nonzero(alpha > 0)
+        a_map = cv2.remap(alpha.astype(np.float32), lens_map[..., 0], lens_map[..., 1], cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT)
+        ys, xs = np.nonzero(a_map > 0)
         if len(ys) == 0:
             return
-        x0, x1, y0, y1 = float(xs.min()), float(xs.max() + 1), float(ys.min()), float(ys.max() + 1)
-        s = np.linspace(0.0, 1.0, 9)
-        edge = np.concatenate([np.stack([x0 + (x1 - x0) * s, np.full_like(s, y)], 1) for y in (y0, y1)]
-                              + [np.stack([np.full_like(s, x), y0 + (y1 - y0) * s], 1) for x in (x0, x1)])
-        raw = self.camera.raw_pixels(edge)
-        H, W = out.shape[:2]
-        rx0, ry0 = (max(int(np.floor(v)) - 2, 0) for v in raw.min(axis=0))
-        rx1, ry1 = int(min(np.ceil(raw[:, 0].max()) + 3, W)), int(min(np.ceil(raw[:, 1].max()) + 3, H))
-        if rx1 <= rx0 or ry1 <= ry0:
-            return
-        uu, vv = np.meshgrid(np.arange(rx0, rx1, dtype=float), np.arange(ry0, ry1, dtype=float))
-        src = self.camera.ideal_pixels(np.stack([uu, vv], axis=-1)).astype(np.float32)
-        mx, my = src[..., 0], src[..., 1]
-        rend = cv2.remap(rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)[..., ::-1].astype(np.float32)
-        a = self.blend * cv2.remap(alpha.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        sl = (slice(ry0, ry1), slice(rx0, rx1))
-        out[sl] = (out[sl].astype(np.float32) * (1.0 - a[..., None]) + rend * a[..., None]).astype(np.uint8)
+        y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1  # blend only where drawn
+        m = lens_map[y0:y1, x0:x1]
+        rend = cv2.remap(rgb, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        a = (self.blend * a_map[y0:y1, x0:x1])[..., None]
+        sl = (slice(y0, y1), slice(x0, x1))
+        out[sl] = (out[sl].astype(np.float32) * (1.0 - a) + rend[..., ::-1].astype(np.float32) * a).astype(np.uint8)
 
     def _draw_rims(self, out: np.ndarray, tracks: list) -> None:
         from ..geometry import R_from_axis
