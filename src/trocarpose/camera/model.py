@@ -140,9 +140,7 @@ class Camera:
         uv = np.asarray(uv, dtype=float)
         if not self.has_distortion:
             return uv
-        xy = self.unproject(uv.reshape(-1, 2), 1.0)[:, :2]
-        out = np.column_stack([self.fx * xy[:, 0] + self.K[0, 1] * xy[:, 1] + self.cx, self.fy * xy[:, 1] + self.cy])
-        return out.reshape(uv.shape)
+        return undistort_points(uv, self.K, self.dist, self.K).reshape(uv.shape)
 
     def raw_pixels(self, uv_ideal: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`ideal_pixels`: pixels (...,2) of :meth:`undistorted` -> pixels (...,2)
@@ -152,20 +150,20 @@ class Camera:
             return uv
         return self.project(self.undistorted().unproject(uv.reshape(-1, 2), 1.0)).reshape(uv.shape)
 
-    def lens_canvas(self, margin: int = 2) -> tuple[np.ndarray, tuple[int, int], np.ndarray]:
+    def lens_canvas(self, margin: int = 2) -> tuple[np.ndarray, tuple[int, int, int, int], np.ndarray]:
         """A pinhole canvas that covers everything this camera's lens sees, and the lens map onto it.
 
         A barrel lens sees past the frame of the undistorted camera (tens of pixels at the
         corners), so a pinhole render of only that frame leaves the captured image's border empty.
-        Returns (K_canvas (3,3): K shifted by the canvas's left/top pad, (width, height) of the
-        canvas, map (H,W,2) float32: for each captured pixel, the canvas pixel it shows), for
-        ``cv2.remap(canvas, map[..., 0], map[..., 1], ...)``.  Without distortion: (K, own size,
-        the identity map).
+        Returns (K_canvas (3,3): K shifted by the left/top pad, pad (left, top, right, bottom) [px]
+        around this camera's frame, map (H,W,2) float32: for each captured pixel, the canvas pixel
+        it shows, for ``cv2.remap(canvas, map[..., 0], map[..., 1], ...)``).  Without distortion:
+        (K, no pad, the identity map).
         """
         uu, vv = np.meshgrid(np.arange(self.width, dtype=float), np.arange(self.height, dtype=float))
         src = self.ideal_pixels(np.stack([uu, vv], axis=-1))
         if not self.has_distortion:
-            return self.K.copy(), (self.width, self.height), src.astype(np.float32)
+            return self.K.copy(), (0, 0, 0, 0), src.astype(np.float32)
         lo, hi = src.reshape(-1, 2).min(axis=0), src.reshape(-1, 2).max(axis=0)
         left, top = (max(0, int(np.ceil(-v)) + margin) for v in lo)
         right = max(0, int(np.ceil(hi[0] - (self.width - 1))) + margin)
@@ -173,8 +171,7 @@ class Camera:
         K = self.K.copy()
         K[0, 2] += left
         K[1, 2] += top
-        size = (self.width + left + right, self.height + top + bottom)
-        return K, size, (src + np.array([left, top])).astype(np.float32)
+        return K, (left, top, right, bottom), (src + np.array([left, top])).astype(np.float32)
 
     def scaled(self, width: int, height: int) -> "Camera":
         """Intrinsics for the same camera with images resized to width x height.

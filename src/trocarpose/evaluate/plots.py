@@ -112,11 +112,11 @@ def plot_position_uncertainty(t_signed: np.ndarray, sigma: np.ndarray, path: Pat
     return True
 
 
-def plot_errors_by_condition(groups: dict[str, tuple[np.ndarray, list[tuple[float, float]], str]],
+def plot_errors_by_condition(groups: dict[str, tuple[np.ndarray, list[tuple[float, float]]]],
                              axis_deg: np.ndarray, t_signed: np.ndarray, path: Path, title: str = "") -> None:
     """Axis error and |z| error of matched trocars as box plots per bin of a ground-truth condition.
 
-    groups: name -> (values (M,), bins [(lo, hi), ...], bin-label format), one column each (e.g. the
+    groups: name -> (values (M,), bins [(lo, hi), ...]), one column each (e.g. the
     visible fraction and the depth); axis_deg (M,) [deg]; t_signed (M,3) [mm].  Boxes: quartiles,
     whiskers 5-95 %, dots the mean; n under each box.
     """
@@ -126,9 +126,9 @@ def plot_errors_by_condition(groups: dict[str, tuple[np.ndarray, list[tuple[floa
     e = np.asarray(axis_deg, float).reshape(-1)
     z = np.abs(np.asarray(t_signed, float).reshape(-1, 3)[:, 2])
     fig, ax = plt.subplots(2, len(groups), figsize=(5.5 * len(groups), 6.5), squeeze=False)
-    for j, (name, (vals, bins, fmt)) in enumerate(groups.items()):
+    for j, (name, (vals, bins)) in enumerate(groups.items()):
         sel = bin_masks(vals, bins)
-        labels = [(fmt.format(lo, hi) if np.isfinite(hi) else f">= {lo:g}") + f"\nn={int(m.sum())}"
+        labels = [(f"{lo:g}-{hi:g}" if np.isfinite(hi) else f">= {lo:g}") + f"\nn={int(m.sum())}"
                   for (lo, hi), m in zip(bins, sel)]
         for i, (y, ylab) in enumerate(((e, "axis error [deg]"), (z, "|z| error [mm]"))):
             data = [y[m] if m.any() else np.array([np.nan]) for m in sel]

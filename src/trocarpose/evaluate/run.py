@@ -181,10 +181,11 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                         None if estimator is None else err["axis_deg"], None if estimator is None else err["t_signed"])
     pos_sigma = np.array(pos_sigma, float).reshape(-1, 3) if estimator is not None else None
     pos_cal = uncertainty_calibration(err["t_signed"], pos_sigma) if estimator is not None else None
-    by = {}
-    if estimator is not None:
-        by = {"pose_by_visibility": pose_figures_by_bin(vis_m, visibility_bins(min_visib), err["axis_deg"], err["t_signed"]),
-              "pose_by_depth_mm": pose_figures_by_bin(depth_m, DEPTH_BINS_MM, err["axis_deg"], err["t_signed"])}
+    # the ground-truth conditions the pose figures are broken down by: (values, bins)
+    conditions = {} if estimator is None else {"visible fraction": (vis_m, visibility_bins(min_visib)),
+                                               "depth [mm]": (depth_m, DEPTH_BINS_MM)}
+    by = {key: pose_figures_by_bin(v, bins, err["axis_deg"], err["t_signed"])
+          for key, (v, bins) in zip(("pose_by_visibility", "pose_by_depth_mm"), conditions.values())}
     if out is not None:
         write_outputs(Path(out), metrics, err, rows, ms_det, ms_pose, {
             "dataset": str(Path(root).resolve()), "split": ds.split, "n_images": len(samples),
@@ -207,9 +208,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             "position_uncertainty": pos_cal,
             **by,
             **metrics_details,
-        }, pos_sigma=pos_sigma,
-            conditions=None if estimator is None else {"visible fraction": (vis_m, visibility_bins(min_visib), "{:g}-{:g}"),
-                                                       "depth [mm]": (depth_m, DEPTH_BINS_MM, "{:g}-{:g}")})
+        }, pos_sigma=pos_sigma, conditions=conditions)
     return metrics
 
 

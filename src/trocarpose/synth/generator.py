@@ -149,9 +149,9 @@ class ImageSynthesizer:
             # Captured pixel (u, v) shows the pinhole render at K undistort(u, v).  A barrel lens
             # sees past the pinhole frame's edges (tens of px at the corners), so the scene is
             # rendered on a canvas padded to cover all of it (K shifted by the pad).
-            self.K_render, self.render_size, src = cam.lens_canvas()
-            left, top = int(round(self.K_render[0, 2] - self.K[0, 2])), int(round(self.K_render[1, 2] - self.K[1, 2]))
-            self.pad = (left, top, self.render_size[0] - self.W - left, self.render_size[1] - self.H - top)
+            self.K_render, self.pad, src = cam.lens_canvas()
+            left, top, right, bottom = self.pad
+            self.render_size = (self.W + left + right, self.H + top + bottom)
             self.lens_map = (np.ascontiguousarray(src[..., 0]), np.ascontiguousarray(src[..., 1]))
         self.mesh = trocar_mesh(cfg)
         self.vertices = np.asarray(self.mesh.vertices, dtype=float)

@@ -49,7 +49,7 @@ class Overlay:
         self.inset_px, self.inset_zoom = int(inset_px), int(inset_zoom)
         self.renderer = None
         self.render_error = None
-        self._lens = None  # (K, size, map) of the camera's lens canvas, made on first use
+        self._lens = None  # (K, pad, map) of the camera's lens canvas, made on first use
         if use_renderer:
             try:
                 from ..render import Renderer
@@ -105,8 +105,8 @@ class Overlay:
         if self.camera.has_distortion:  # a pinhole render of all the lens sees, passed through the lens
             if self._lens is None:
                 self._lens = self.camera.lens_canvas()
-            K, size, lens_map = self._lens
-            res = self.renderer.render(K, objs, *size)
+            K, (left, top, right, bottom), lens_map = self._lens
+            res = self.renderer.render(K, objs, self.camera.width + left + right, self.camera.height + top + bottom)
             self._blend_through_lens(out, res.rgb, res.alpha, lens_map)
             return
         res = self.renderer.render(self.camera.K, objs)
