@@ -3,6 +3,7 @@ and inference that never imports torch."""
 
 from __future__ import annotations
 
+import csv
 import json
 import subprocess
 import sys
@@ -166,16 +167,26 @@ def test_hard_negative_mining_and_resume(tiny_run, tmp_path):
     from trocarpose.cli import main
     from trocarpose.detect.data import load_detection_samples
     from trocarpose.detect.network import CenterNetTiny
-    from trocarpose.detect.train import mine_hard_negatives
+    from trocarpose.detect.data import POS_VISIB, read_image
+    from trocarpose.detect.heatmap import target_centers
+    from trocarpose.detect.train import mine_hard_examples
 
     _, data, run = tiny_run
     samples = load_detection_samples(data, "train")
-    net = CenterNetTiny()  # untrained: peaks everywhere, so there is something to mine
+    net = CenterNetTiny()  # untrained: low peaks everywhere, so there is something to mine of both kinds
     cfg = {**json.loads((run / "config.json").read_text())["detector"]}
-    hard = mine_hard_negatives(net, samples, cfg, tmp_path, 6, 0.01, seed=3, threads=1)
+    hard, missed = mine_hard_examples(net, samples, cfg, tmp_path, 6, 0.01, seed=3, threads=1,
+                                      positive_threshold=0.9)
     assert hard and all(v.ndim == 2 and v.shape[1] == 2 for v in hard.values())
     assert set(hard) <= set(range(len(samples)))
     assert not (tmp_path / "mine_tmp.onnx").exists()
+    # no peak reaches 0.9 yet: every trocar visible enough to be a training positive is a hard positive
+    mined_images = set(hard) | set(missed)
+    for i in mined_images:
+        s = samples[i]
+        h, w = read_image(s.image_path).shape[:2]
+        want = target_centers(s.boxes, w, h)[s.visib >= POS_VISIB]
+        np.testing.assert_allclose(missed.get(i, np.zeros((0, 2))), want)
 
     run2 = tmp_path / "run2"
     shutil.copytree(run, run2)
@@ -188,6 +199,7 @@ def test_hard_negative_mining_and_resume(tiny_run, tmp_path):
     assert kept["epoch"] == e0 + 1
     saved = json.loads((run2 / "hard_negatives.json").read_text())
     assert saved["epoch"] == e0 and saved["n_fp"] == sum(len(p) for _, p in saved["items"])
+    assert saved["n_missed"] == sum(len(p) for _, p in saved["positives"])
     header = (run2 / "metrics.csv").read_text().splitlines()[0].split(",")
     assert "hard_negatives" in header
     # resuming at the epoch it was mined re-uses the file instead of mining again
@@ -195,6 +207,16 @@ def test_hard_negative_mining_and_resume(tiny_run, tmp_path):
     assert main(args + ["--epochs", str(e0 + 2)]) == 0
     assert json.loads((run2 / "hard_negatives.json").read_text())["items"] == saved["items"][:1]
     assert main(args + ["--epochs", str(e0 + 3), "--hard-fraction", "1.5"]) == 2
+    assert main(args + ["--epochs", str(e0 + 3), "--hard-positive-fraction", "0.5"]) == 2  # 0.5 + 0.5 >= 1
+    no_mining = [a for a in args if a not in ("--hard-negatives", "12")]
+    assert main(no_mining + ["--epochs", str(e0 + 3), "--hard-positive-fraction", "0.1"]) == 2
+    # hard positives: mined with a threshold the tiny model cannot reach, saved, and crops centred on them
+    assert main(args + ["--epochs", str(e0 + 3), "--hard-fraction", "0.3", "--hard-positive-fraction", "0.3",
+                        "--positive-threshold", "0.99"]) == 0
+    saved = json.loads((run2 / "hard_negatives.json").read_text())
+    assert saved["epoch"] == e0 + 2 and saved["positive_threshold"] == 0.99 and saved["n_missed"] > 0
+    rows = list(csv.DictReader((run2 / "metrics.csv").open()))
+    assert float(rows[-1]["hard_positives"]) == saved["n_missed"]
 
 
 def test_export_parity_and_detector_inference(tiny_run):

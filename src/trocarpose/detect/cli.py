@@ -42,6 +42,11 @@ def _detector_train_args(p: argparse.ArgumentParser) -> None:
                    help="fraction of each epoch's crops centred on mined false positives (default 0.2)")
     p.add_argument("--mine-threshold", type=float, default=0.15,
                    help="detector score from which an unmatched peak is a hard negative (default 0.15)")
+    p.add_argument("--hard-positive-fraction", type=float, default=0.0, metavar="F",
+                   help="with --hard-negatives: also centre this fraction of the crops on trocars the mined "
+                   "images show with no peak >= --positive-threshold (default 0: off)")
+    p.add_argument("--positive-threshold", type=float, default=0.5,
+                   help="score a trocar's peak must reach not to count as a hard positive (default 0.5)")
 
 
 def _train_detector(args) -> int:

@@ -45,6 +45,7 @@ class _TorchSet:
         self.std = np.asarray(std, np.float32).reshape(3, 1, 1)
         self.epoch = 0
         self.hard: dict[int, np.ndarray] = {}  # sample index -> mined false-positive centres (K,2) [full px]
+        self.hard_pos: dict[int, np.ndarray] = {}  # sample index -> centres of trocars found late or not at all
 
     def __len__(self):
         return len(self.samples)
@@ -53,9 +54,11 @@ class _TorchSet:
         torch = _torch()
         rng = np.random.default_rng([self.seed, self.epoch, i])
         focus = None
-        if i >= len(self.samples):  # index past the end: a crop centred on one of the sample's hard negatives
-            i -= len(self.samples)
-            pts = self.hard[i]
+        n = len(self.samples)
+        if i >= n:  # index past the end: a crop centred on one of the sample's mined points
+            mined = self.hard if i < 2 * n else self.hard_pos
+            i = i % n
+            pts = mined[i]
             focus = pts[rng.integers(len(pts))]
         img, t = training_example(self.samples[i], rng, self.crop, self.input_scale, stride=self.stride,
                                   focus=focus)
@@ -127,51 +130,68 @@ def validate(net, samples: list[DetSample], cfg: dict, rundir: Path, desc: str =
             "recall@0.3": res[0.3][0], "precision@0.3": res[0.3][1]}
 
 
-def mine_hard_negatives(net, samples: list[DetSample], cfg: dict, rundir: Path, n_images: int, threshold: float,
-                        seed: int, threads: int = 2) -> dict[int, np.ndarray]:
-    """False positives of the current weights: {sample index: (K,2) peak centres [full-image px]}.
+def mine_hard_examples(net, samples: list[DetSample], cfg: dict, rundir: Path, n_images: int, threshold: float,
+                       seed: int, threads: int = 2, positive_threshold: float = 0.5,
+                       ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """The current weights' mistakes on ``n_images`` training images drawn with ``seed``:
+    (hard negatives, hard positives), each {sample index: (K,2) centres [full-image px]}.
 
-    The detector runs (as in :func:`validate`, through ONNX Runtime) on ``n_images`` training images
-    drawn with ``seed``; a peak at or above ``threshold`` that matches no trocar (counted or barely
-    visible, as the evaluation matches them) is a hard negative.  What a synthetic scene renders
-    rarely (an ArUco marker the size of a trocar in a dark shot, a round highlight on a drape) is
-    then seen as often as the training needs, the classic bootstrapping of Sung & Poggio (1998).
+    The detector runs (as in :func:`validate`, through ONNX Runtime). A peak at or above
+    ``threshold`` that matches no trocar (counted or barely visible, as the evaluation matches them)
+    is a hard negative. What a synthetic scene renders rarely (an ArUco marker the size of a trocar
+    in a dark shot, a round highlight on a drape) is then seen as often as the training needs, the
+    classic bootstrapping of Sung & Poggio (1998). A trocar that is a training positive (visible
+    fraction >= ``POS_VISIB``) but has no peak at or above ``positive_threshold`` is a hard
+    positive: the same bootstrapping for the misses, which are rare kinds too (pale or translucent
+    hubs, close-ups, hubs on a printed board) that uniform crops show too seldom to learn.
     """
     from tqdm import tqdm
 
-    from ..evaluate.matching import label_detections
+    from ..evaluate.matching import label_detections, match_detections
+    from .data import POS_VISIB
     from .detector import Detector
 
     onnx = _onnx_for_validation(net, rundir / "mine_tmp.onnx")
     det = Detector(onnx, cfg, threads=threads)
     idx = np.random.default_rng(seed).choice(len(samples), min(n_images, len(samples)), replace=False)
-    out = {}
-    for i in tqdm(sorted(int(v) for v in idx), desc="mining hard negatives", leave=False, file=sys.stderr,
+    neg, pos = {}, {}
+    for i in tqdm(sorted(int(v) for v in idx), desc="mining hard examples", leave=False, file=sys.stderr,
                   dynamic_ncols=True):
         s = samples[i]
         img = read_image(s.image_path)
-        dets = det.detect(img, threshold=threshold)
-        if not dets:
-            continue
+        gt = target_centers(s.boxes, img.shape[1], img.shape[0])
+        dets = det.detect(img, threshold=min(threshold, positive_threshold))
         c = np.array([q.center_px for q in dets], float).reshape(-1, 2)
-        lab = label_detections(c, target_centers(s.boxes, img.shape[1], img.shape[0]), s.boxes,
-                               s.visib >= VAL_COUNT_VISIB)
-        if (lab == 0).any():
-            out[i] = c[lab == 0]
+        sc = np.array([q.score for q in dets], float)
+        counted = s.visib >= VAL_COUNT_VISIB
+        if len(c):
+            lab = label_detections(c[sc >= threshold], gt, s.boxes, counted)
+            if (lab == 0).any():
+                neg[i] = c[sc >= threshold][lab == 0]
+        found = {g for _, g in match_detections(c[sc >= positive_threshold], gt, s.boxes, counted)[0]}
+        missed = [g for g in np.nonzero(s.visib >= POS_VISIB)[0] if int(g) not in found]
+        if missed:
+            pos[i] = gt[missed]
     onnx.unlink(missing_ok=True)
-    return out
+    return neg, pos
 
 
-def _save_hard(path: Path, hard: dict[int, np.ndarray], samples: list[DetSample], epoch: int, meta: dict) -> None:
-    items = [[str(samples[i].image_path), np.round(v, 2).tolist()] for i, v in sorted(hard.items())]
+def _save_hard(path: Path, mined: tuple[dict[int, np.ndarray], dict[int, np.ndarray]], samples: list[DetSample],
+               epoch: int, meta: dict) -> None:
+    def items(hard):
+        return [[str(samples[i].image_path), np.round(v, 2).tolist()] for i, v in sorted(hard.items())]
+
+    neg, pos = mined
     tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"epoch": epoch, **meta, "n_images_with_fp": len(items),
-                               "n_fp": int(sum(len(v) for v in hard.values())), "items": items}) + "\n")
+    tmp.write_text(json.dumps({"epoch": epoch, **meta, "n_images_with_fp": len(neg),
+                               "n_fp": int(sum(len(v) for v in neg.values())), "items": items(neg),
+                               "n_missed": int(sum(len(v) for v in pos.values())), "positives": items(pos)}) + "\n")
     os.replace(tmp, path)
 
 
-def _load_hard(path: Path, samples: list[DetSample], epoch: int, meta: dict) -> dict[int, np.ndarray] | None:
-    """The mined set saved at ``epoch`` with the same settings (a resumed run re-uses it), else None."""
+def _load_hard(path: Path, samples: list[DetSample], epoch: int, meta: dict,
+               ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]] | None:
+    """The mined sets saved at ``epoch`` with the same settings (a resumed run re-uses them), else None."""
     if not path.exists():
         return None
     try:
@@ -181,7 +201,11 @@ def _load_hard(path: Path, samples: list[DetSample], epoch: int, meta: dict) -> 
     if d.get("epoch") != epoch or any(d.get(k) != v for k, v in meta.items()):
         return None
     where = {str(s.image_path): i for i, s in enumerate(samples)}
-    return {where[p]: np.array(v, float).reshape(-1, 2) for p, v in d["items"] if p in where}
+
+    def back(items):
+        return {where[p]: np.array(v, float).reshape(-1, 2) for p, v in items if p in where}
+
+    return back(d["items"]), back(d.get("positives", []))
 
 
 def _plot(rundir: Path, history: list[dict]) -> None:
@@ -226,11 +250,18 @@ def train_detector(args) -> int:
         raise TrocarposeError(f"--epochs and --batch must be >= 1, got {args.epochs} and {args.batch}")
     hn = {"images": int(getattr(args, "hard_negatives", 0) or 0), "every": int(getattr(args, "mine_every", 4)),
           "fraction": float(getattr(args, "hard_fraction", 0.2)),
-          "threshold": float(getattr(args, "mine_threshold", 0.15))}
-    if hn["images"] < 0 or hn["every"] < 1 or not 0.0 <= hn["fraction"] < 1.0 or not 0.0 < hn["threshold"] < 1.0:
+          "threshold": float(getattr(args, "mine_threshold", 0.15)),
+          "positive_fraction": float(getattr(args, "hard_positive_fraction", 0.0) or 0.0),
+          "positive_threshold": float(getattr(args, "positive_threshold", 0.5))}
+    if (hn["images"] < 0 or hn["every"] < 1 or not 0.0 <= hn["fraction"] < 1.0 or not 0.0 < hn["threshold"] < 1.0
+            or not 0.0 <= hn["positive_fraction"] < 1.0 - hn["fraction"] or not 0.0 < hn["positive_threshold"] < 1.0):
         raise TrocarposeError(f"--hard-negatives {hn['images']}, --mine-every {hn['every']}, --hard-fraction "
-                              f"{hn['fraction']}, --mine-threshold {hn['threshold']}: need N >= 0, K >= 1, "
-                              "0 <= fraction < 1 and 0 < threshold < 1")
+                              f"{hn['fraction']}, --mine-threshold {hn['threshold']}, --hard-positive-fraction "
+                              f"{hn['positive_fraction']}, --positive-threshold {hn['positive_threshold']}: need "
+                              "N >= 0, K >= 1, 0 <= both fractions, their sum < 1, and 0 < thresholds < 1")
+    if hn["positive_fraction"] > 0 and not hn["images"]:
+        raise TrocarposeError("--hard-positive-fraction needs --hard-negatives N: the positives are found by the "
+                              "same mining pass over N training images")
     device = args.device
     if device == "cuda" and not torch.cuda.is_available():
         raise TrocarposeError("--device cuda: no CUDA device available to PyTorch")
@@ -299,6 +330,8 @@ def train_detector(args) -> int:
 
     hard_file = rundir / "hard_negatives.json"
     hard_meta = {"images": hn["images"], "threshold": hn["threshold"], "seed": args.seed}
+    if hn["positive_fraction"] > 0:  # (a run mined without them keeps re-using its file)
+        hard_meta["positive_threshold"] = hn["positive_threshold"]
     for epoch in range(start, args.epochs):
         t0 = time.time()
         data.epoch = epoch
@@ -306,24 +339,31 @@ def train_detector(args) -> int:
             # mined at this epoch before (a resumed run): the same set, else mine with the current weights
             mined = _load_hard(hard_file, train, epoch, hard_meta)
             if mined is None:
-                mined = mine_hard_negatives(net, train, cfg, rundir, hn["images"], hn["threshold"],
-                                            args.seed * 1000 + epoch, threads=max(1, int(args.threads)))
+                mined = mine_hard_examples(net, train, cfg, rundir, hn["images"], hn["threshold"],
+                                           args.seed * 1000 + epoch, threads=max(1, int(args.threads)),
+                                           positive_threshold=hn["positive_threshold"])
                 _save_hard(hard_file, mined, train, epoch, hard_meta)
-            data.hard = mined
-            print(f"epoch {epoch + 1}: {sum(len(v) for v in mined.values())} hard negatives in {len(mined)} of "
-                  f"{min(hn['images'], len(train))} mined images", file=sys.stderr)
+            data.hard, data.hard_pos = mined
+            print(f"epoch {epoch + 1}: {sum(len(v) for v in data.hard.values())} hard negatives in "
+                  f"{len(data.hard)} of {min(hn['images'], len(train))} mined images; "
+                  f"{sum(len(v) for v in data.hard_pos.values())} trocars under {hn['positive_threshold']:g}",
+                  file=sys.stderr)
         g = torch.Generator()
         g.manual_seed(args.seed * 1000 + epoch)
         idx = torch.randperm(len(data), generator=g).tolist()
         while len(idx) < steps * args.batch:
             idx += idx
         sampler = idx[: steps * args.batch]
-        if data.hard and hn["fraction"] > 0:
-            hr = np.random.default_rng([args.seed, epoch, 1])
-            keys = np.array(sorted(data.hard))
-            at = hr.choice(len(sampler), int(round(hn["fraction"] * len(sampler))), replace=False)
+        hr = np.random.default_rng([args.seed, epoch, 1])
+        free = np.arange(len(sampler))
+        for block, mined, frac in ((1, data.hard, hn["fraction"]), (2, data.hard_pos, hn["positive_fraction"])):
+            if not mined or frac <= 0:
+                continue
+            keys = np.array(sorted(mined))
+            at = hr.choice(free, int(round(frac * len(sampler))), replace=False)
+            free = np.setdiff1d(free, at)
             for p, k in zip(at, hr.choice(keys, len(at))):
-                sampler[int(p)] = len(data) + int(k)
+                sampler[int(p)] = block * len(data) + int(k)
         loader = torch.utils.data.DataLoader(data, batch_size=args.batch, sampler=sampler,
                                              num_workers=args.workers, drop_last=True,
                                              pin_memory=device == "cuda")
@@ -354,7 +394,8 @@ def train_detector(args) -> int:
                "loss_box": sums[2] / n, "loss_off": sums[3] / n, "val_recall": v["recall"],
                "val_precision": v["precision"], "val_f1": v["f1"], "val_threshold": v["threshold"],
                "val_recall@0.3": v["recall@0.3"], "val_precision@0.3": v["precision@0.3"],
-               "hard_negatives": float(sum(len(q) for q in data.hard.values())), "time_s": time.time() - t0}
+               "hard_negatives": float(sum(len(q) for q in data.hard.values())),
+               "hard_positives": float(sum(len(q) for q in data.hard_pos.values())), "time_s": time.time() - t0}
         history.append({k: float(x) for k, x in row.items()})
         ck = {"kind": "detector", "model": net.state_dict(), "optimizer": opt.state_dict(),
               "scheduler": sched.state_dict(), "epoch": epoch + 1, "history": history,
