@@ -164,10 +164,10 @@ def mine_hard_examples(net, samples: list[DetSample], cfg: dict, rundir: Path, n
         c = np.array([q.center_px for q in dets], float).reshape(-1, 2)
         sc = np.array([q.score for q in dets], float)
         counted = s.visib >= VAL_COUNT_VISIB
-        if len(c):
-            lab = label_detections(c[sc >= threshold], gt, s.boxes, counted)
-            if (lab == 0).any():
-                neg[i] = c[sc >= threshold][lab == 0]
+        peaks = c[sc >= threshold]
+        lab = label_detections(peaks, gt, s.boxes, counted)
+        if (lab == 0).any():
+            neg[i] = peaks[lab == 0]
         found = {g for _, g in match_detections(c[sc >= positive_threshold], gt, s.boxes, counted)[0]}
         missed = [g for g in np.nonzero(s.visib >= POS_VISIB)[0] if int(g) not in found]
         if missed:
