@@ -165,9 +165,8 @@ def test_hard_negative_mining_and_resume(tiny_run, tmp_path):
     import shutil
 
     from trocarpose.cli import main
-    from trocarpose.detect.data import load_detection_samples
+    from trocarpose.detect.data import POS_VISIB, load_detection_samples, read_image
     from trocarpose.detect.network import CenterNetTiny
-    from trocarpose.detect.data import POS_VISIB, read_image
     from trocarpose.detect.heatmap import target_centers
     from trocarpose.detect.train import mine_hard_examples
 
