@@ -164,3 +164,195 @@ def test_a_split_folder_given_as_the_dataset_gets_a_hint(tmp_path, capsys):
     data = make_toy_bop(tmp_path / "ds", n_images=1, seed=1, split="test")
     rc = main(["eval", str(data / "test"), "--out", str(tmp_path / "e")])
     one_line_error(capsys, rc, "is itself a split", "--split test")
+
+
+def _toy_dataset(tmp_path):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_detect_data import make_toy_bop
+
+    data = make_toy_bop(tmp_path / "ds", n_images=4, seed=3, split="test")
+    scene = data / "test" / "000000"
+    gt = json.loads((scene / "scene_gt.json").read_text())
+    im = next(k for k, v in gt.items() if v)  # an image with a trocar
+    return data, scene, im
+
+
+@pytest.mark.parametrize("case, needle", [
+    ("truncated_image", "truncated JPEG"),
+    ("zero_rotation", "cam_R_m2c is not a rotation matrix"),
+    ("behind_camera", "behind the camera"),
+    ("unknown_obj_id", "unknown obj_id 99 (models_info.json lists 1)"),
+    ("nan_visib_fract", "'visib_fract' must be a finite number"),
+    ("fewer_info_entries", "entries for the"),
+    ("no_gt_info", "needs bbox_obj"),
+    ("camera_entry_not_an_object", "expected an object with cam_K"),
+    ("camera_matrix_layout", "camera matrix must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]"),
+])
+def test_impossible_ground_truth_and_cut_images_are_named(tmp_path, capsys, case, needle):
+    """`eval` scored these before (an all-zero R as 0.8° off, a cut JPEG as an image without
+    trocars); each is now a one-line error naming the file, before any work."""
+    data, scene, im = _toy_dataset(tmp_path)
+
+    def edit(name, fn):
+        p = scene / name
+        d = json.loads(p.read_text())
+        fn(d)
+        p.write_text(json.dumps(d))
+
+    if case == "truncated_image":
+        p = scene / "rgb" / f"{int(im):06d}.jpg"
+        p.write_bytes(p.read_bytes()[:-200])
+    elif case == "zero_rotation":
+        edit("scene_gt.json", lambda d: d[im][0].update(cam_R_m2c=[0.0] * 9))
+    elif case == "behind_camera":
+        edit("scene_gt.json", lambda d: d[im][0].update(cam_t_m2c=[0.0, 0.0, -100.0]))
+    elif case == "unknown_obj_id":
+        (data / "models").mkdir(exist_ok=True)
+        (data / "models" / "models_info.json").write_text(json.dumps({"1": {"diameter": 2.8}}))
+        edit("scene_gt.json", lambda d: d[im][0].update(obj_id=99))
+    elif case == "nan_visib_fract":
+        p = scene / "scene_gt_info.json"
+        p.write_text(p.read_text().replace('"visib_fract": ', '"visib_fract": NaN, "x": ', 1))
+    elif case == "fewer_info_entries":
+        edit("scene_gt_info.json", lambda d: d[im].append(dict(d[im][0])))
+    elif case == "no_gt_info":
+        (scene / "scene_gt_info.json").unlink()
+    elif case == "camera_entry_not_an_object":
+        edit("scene_camera.json", lambda d: d.update({im: 5}))
+    elif case == "camera_matrix_layout":
+        edit("scene_camera.json", lambda d: d[im].update(cam_K=d[im]["cam_K"][:8] + [5.0]))
+    rc = main(["eval", str(data), "--split", "test", "--out", str(tmp_path / "e"), "--detect-only"])
+    lines = capsys.readouterr().err.strip().splitlines()
+    # the images are read as the evaluation goes, so a cut one ends the progress bar's lines
+    err = [ln for ln in lines if not ln.startswith("eval:")]
+    assert rc == 2 and len(err) == 1 and needle in err[0] and "Traceback" not in "".join(lines), lines
+    assert "scene" in err[0] or "rgb" in err[0]  # names the file
+    assert not (tmp_path / "e" / "metrics.json").exists()
+
+
+@pytest.mark.parametrize("content, needle", [
+    ({"width": "abc"}, "'width' must be a positive whole number of pixels, got 'abc'"),
+    ({"width": [320]}, "'width' must be a positive whole number"),
+    ({"K": [[300, 0, 160], [0, 300, 120], [0, 0, 0]]}, "camera matrix must be"),
+    ({"K": [[300, 0, 160], [2, 300, 120], [0, 0, 1]]}, "camera matrix must be"),
+    ({"dist": [1e6, 0, 0, 0, 0]}, "are not a lens of this camera"),
+    ({"K": {"rows": 2, "cols": 2, "data": [300, 0, 160, 0, 300, 120, 0, 0, 1]}}, "says rows=2 and cols=2 but holds 9"),
+])
+def test_camera_files_with_impossible_values_are_refused(tmp_path, content, needle):
+    from trocarpose.camera import load_camera
+
+    base = {"K": [[300, 0, 160], [0, 300, 120], [0, 0, 1]], "dist": [-0.2, 0.08, 5e-4, -3e-4, 0], "width": 320,
+            "height": 240}
+    (tmp_path / "ok.json").write_text(json.dumps(base))
+    assert load_camera(tmp_path / "ok.json").width == 320  # a strong but real barrel lens passes
+    (tmp_path / "bad.json").write_text(json.dumps({**base, **content}))
+    with pytest.raises(TrocarposeError, match="bad.json: ") as e:
+        load_camera(tmp_path / "bad.json")
+    assert needle in str(e.value) and "\n" not in str(e.value)
+    (tmp_path / "cv.yaml").write_text("%YAML:1.0\n---\nimage_width: abc\nimage_height: 240\ncamera_matrix: !!opencv-matrix\n"
+                                      "   rows: 3\n   cols: 3\n   dt: d\n   data: [300., 0., 160., 0., 300., 120., 0., 0., 1.]\n")
+    with pytest.raises(TrocarposeError, match="'image_width' must be a positive whole number of pixels, got 'abc'"):
+        load_camera(tmp_path / "cv.yaml")
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["train", "detector", "--data", "D", "--out", "R", "--lr", "nan"], "argument --lr: must be a number > 0"),
+    (["train", "pose", "--data", "D", "--out", "R", "--temperature", "0"], "argument --temperature: must be a number > 0"),
+    (["train", "pose", "--data", "D", "--out", "R", "--codebook-cap", "abc"], "'auto' or a half-angle"),
+    (["train", "verifier", "--data", "D", "--out", "R", "--candidate-threshold", "2"], "must be a number in [0, 1)"),
+    (["synth", "--out", "S", "--count", "1", "--seed", "-1"], "argument --seed: must be a whole number in [0, 4294967295]"),
+    (["export", "R", "--out", "m/detector.onnx", "--threshold", "2"], "argument --threshold: must be a number in [0, 1)"),
+    (["markers", "track", "F", "--camera", "C", "--layout", "L", "--out", "o.csv", "--accel-sigma", "nan"],
+     "argument --accel-sigma"),
+    (["markers", "board", "--layout", "L", "--out", "b.png", "--dpi", "100000"], "argument --dpi"),
+])
+def test_nonsense_numbers_are_refused_before_any_work(capsys, monkeypatch, argv, needle):
+    import sys
+
+    monkeypatch.setattr(sys, "argv", ["trocarpose", *argv])  # `train pose` adds its options for that command line
+    rc = main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and needle in err[-1] and "Traceback" not in "\n".join(err)
+
+
+def test_training_errors_are_the_real_ones(tmp_path, capsys):
+    data, scene, im = _toy_dataset(tmp_path)
+    rc = main(["train", "detector", "--data", str(data), "--split", "test", "--out", str(tmp_path / "r"), "--resume"])
+    one_line_error(capsys, rc, "no checkpoint to resume from")
+    # a broken --val set is reported as what it is, not as a missing fallback split
+    edit = scene / "scene_gt.json"
+    bad = json.loads(edit.read_text())
+    bad[im][0]["cam_t_m2c"] = [0.0, float("nan"), 100.0]
+    shutil.copytree(data, tmp_path / "val")
+    (tmp_path / "val" / "test" / "000000" / "scene_gt.json").write_text(json.dumps(bad))
+    rc = main(["train", "detector", "--data", str(data), "--split", "test", "--out", str(tmp_path / "r2"),
+               "--val", str(tmp_path / "val"), "--val-split", "test", "--epochs", "1"])
+    one_line_error(capsys, rc, "'cam_t_m2c' must be 3 finite numbers")
+
+
+def test_outputs_below_a_file_fail_before_the_work(tmp_path, capsys):
+    data, _, _ = _toy_dataset(tmp_path)
+    (tmp_path / "f.png").write_bytes(b"a file")
+    rc = main(["eval", str(data), "--split", "test", "--out", str(tmp_path / "f.png" / "e"), "--detect-only"])
+    one_line_error(capsys, rc, "--out", "cannot write there", "f.png is a file")
+    rc = main(["synth", "--out", str(tmp_path / "s"), "--count", "1", "--width", "64", "--height", "48",
+               "--contact-sheet", str(tmp_path / "sheet.xyz")])
+    one_line_error(capsys, rc, "give a .png or .jpg")
+    assert not (tmp_path / "s").exists()
+
+
+def test_marker_files_cut_or_garbled_are_named(tmp_path):
+    from trocarpose.markers.evaluate import _status
+    from trocarpose.markers.horn import load_transform
+    from trocarpose.markers.signals import read_timeseries
+
+    head = "frame,timestamp_s,x_mm,y_mm,z_mm,markers_used,status\n"
+    p = tmp_path / "est.csv"
+    p.write_text(head + "0,0.0,1,2,3,2;3,measured\n1,0.033,1,2,3,2;")  # a recording stopped mid-row
+    with pytest.raises(TrocarposeError, match="line 3: the file ends in the middle of a row"):
+        read_timeseries(p)
+    p.write_text(head + "0,0.0,1,2,3,2;3,measured\n1,0.033,,,,,lost\n")  # a lost row is short, and fine
+    assert len(read_timeseries(p)) == 2
+    p.write_text(head + "0,0.0,1,2,3,2;0,0.0,1,2,3,2;3,measured\n")  # two rows run together
+    with pytest.raises(TrocarposeError, match="line 2: 12 fields, the header has 7"):
+        read_timeseries(p)
+    p.write_text(head + "0,0.0,1,2,3,2;3,banana\n")
+    with pytest.raises(TrocarposeError, match="unknown status 'banana'"):
+        _status(read_timeseries(p))
+    T = np.eye(4)
+    T[:3, :3] = 0.0
+    (tmp_path / "T.json").write_text(json.dumps({"T": T.tolist()}))
+    with pytest.raises(TrocarposeError, match="not a \\(scaled\\) rotation"):
+        load_transform(tmp_path / "T.json")
+    T[:3, :3] = 2.0 * np.diag([1.0, 1.0, -1.0])  # a scaled reflection (left-handed source) is a valid Horn result
+    (tmp_path / "T.json").write_text(json.dumps({"T": T.tolist()}))
+    assert np.allclose(load_transform(tmp_path / "T.json"), T)
+    from trocarpose.markers.layout import layout_from_dict
+
+    m = [{"id": 2, "size_mm": 3.0, "center_mm": [-4.0, 0, 0]}, {"id": 3, "size_mm": 3.0, "center_mm": [-4.0, 0, 0]}]
+    with pytest.raises(TrocarposeError, match="marker 3: 'center_mm' lies 0 mm from marker 2's"):
+        layout_from_dict({"dictionary": "DICT_4X4_50", "markers": m})
+    m[1]["center_mm"] = [-4.0 + 1.5, 0, 1.5]  # adjacent faces of a 3-mm block: closer than the size, and fine
+    assert len(layout_from_dict({"dictionary": "DICT_4X4_50", "markers": m}).markers) == 2
+
+
+def test_contradictory_or_unsafe_stream_options(tmp_path):
+    import argparse
+
+    from trocarpose.cli.options import pose_kwargs
+    from trocarpose.datasets.bop import check_split_name
+    from trocarpose.track.publish import check_address
+
+    with pytest.raises(TrocarposeError, match="port 99999 is not in 1-65535"):
+        check_address("tcp://127.0.0.1:99999")
+    assert check_address("tcp://127.0.0.1:5555") == "tcp://127.0.0.1:5555"
+    args = argparse.Namespace(refine=False, no_refine=False, recrop=True, no_recrop=False, tta="none")
+    with pytest.raises(TrocarposeError, match="--recrop needs a multi-view --tta"):
+        pose_kwargs(args)
+    for bad in ("../x", "a/b", "..", "models", ""):
+        with pytest.raises(TrocarposeError, match="not a valid split name"):
+            check_split_name(bad)
+    assert check_split_name("train_real") == "train_real"

@@ -179,6 +179,9 @@ def test_compare_cli(two_evals, tmp_path, capsys):
     assert main(["compare", str(out["none"]), str(bad)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "line 2" in err[0] and "not a number" in err[0]
+    (bad / "per_sample.csv").write_text("\n".join(lines[:-1]) + "\n")  # a copy cut short
+    assert main(["compare", str(out["none"]), str(bad)]) == 2
+    assert "but metrics.json says" in capsys.readouterr().err
     (bad / "details.json").write_text("[1, 2]")
     assert main(["compare", str(out["none"]), str(bad)]) == 2
     assert "expected a JSON object" in capsys.readouterr().err

@@ -247,6 +247,9 @@ def _annotate(args) -> int:
 
         mesh = make_trocar_mesh(TROCAR_23G)
         keypoints = _load_keypoints(args.keypoints)
+    from ..datasets.bop import check_split_name
+
+    check_split_name(args.split)
     report = annotate(
         sessions, camera, board, args.out, mesh=mesh, keypoints=keypoints, max_reproj_px=args.max_reproj_px,
         min_markers=args.min_markers, max_click_rms_px=args.max_click_rms_px, split=args.split, rgb_ext="." + args.image_format, gui=args.gui,

@@ -29,15 +29,17 @@ SUPPORTED_DISTORTION_MODELS = ("plumb_bob", "rational_polynomial", "radtan", "op
 
 
 def _matrix(value, name: str, path: Path, shape=None) -> np.ndarray:
+    rows = cols = None
     if isinstance(value, dict) and "data" in value:  # ROS / OpenCV-YAML-as-plain-YAML layout
-        rows, cols = value.get("rows"), value.get("cols")
-        value = np.asarray(value["data"], dtype=float)
-        if rows and cols:
-            value = value.reshape(int(rows), int(cols))
+        rows, cols, value = value.get("rows"), value.get("cols"), value["data"]
     try:
-        arr = np.asarray(value, dtype=float)
+        arr = np.asarray(value if value is not None else [], dtype=float)
     except (TypeError, ValueError):
         raise TrocarposeError(f"{path}: '{name}' is not a numeric array") from None
+    if rows and cols:
+        if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (rows, cols)) or arr.size != rows * cols:
+            raise TrocarposeError(f"{path}: '{name}' says rows={rows!r} and cols={cols!r} but holds {arr.size} numbers")
+        arr = arr.reshape(rows, cols)
     if shape is not None:
         if arr.size != int(np.prod(shape)):
             raise TrocarposeError(f"{path}: '{name}' must have shape {shape}, got {arr.shape}")
@@ -75,6 +77,9 @@ def _from_mapping(d: dict, path: Path, width: int | None, height: int | None) ->
     h = height if height is not None else d.get(kh, d.get("image_height", d.get("height")))
     if w is None or h is None:
         raise TrocarposeError(f"{path}: the image size is missing ('{kw}' and '{kh}')")
+    for key, v in ((kw, w), (kh, h)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v != int(v) or v <= 0:
+            raise TrocarposeError(f"{path}: '{key}' must be a positive whole number of pixels, got {v!r}")
     try:
         cam = Camera(K=K, dist=dist, width=int(w), height=int(h))
     except TrocarposeError as exc:
@@ -85,6 +90,10 @@ def _from_mapping(d: dict, path: Path, width: int | None, height: int | None) ->
     if not (0.0 <= cam.cx <= cam.width and 0.0 <= cam.cy <= cam.height):
         raise TrocarposeError(f"{path}: principal point ({cam.cx:g}, {cam.cy:g}) lies outside the "
                               f"{cam.width}x{cam.height} image (intrinsics of another resolution?)")
+    problem = cam.distortion_problem()
+    if problem:
+        raise TrocarposeError(f"{path}: the distortion coefficients {np.round(cam.dist, 6).tolist()} are not a "
+                              f"lens of this camera ({problem}); check their order (k1, k2, p1, p2, k3) and units")
     return cam
 
 
@@ -103,7 +112,8 @@ def _read_filestorage(path: Path) -> dict:
         for key in ("image_width", "image_height"):
             node = fs.getNode(key)
             if not node.empty():
-                out[key] = int(node.real())
+                # a string node reads as real() = DBL_MAX: keep it as text, for the size check's message
+                out[key] = node.real() if (node.isInt() or node.isReal()) else (node.string() or "not a number")
         node = fs.getNode("distortion_model")
         if not node.empty() and node.isString():
             out["distortion_model"] = node.string()

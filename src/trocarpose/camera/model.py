@@ -53,6 +53,11 @@ class Camera:
             raise TrocarposeError("camera intrinsics contain NaN or inf")
         if self.K[0, 0] <= 0 or self.K[1, 1] <= 0:
             raise TrocarposeError(f"camera focal lengths must be positive, got fx={self.K[0, 0]}, fy={self.K[1, 1]}")
+        # Any other layout (a transposed K, a homogeneous scale, a stray K[1][0]) would be used as if
+        # it were this one and give silently wrong rays.
+        if abs(self.K[1, 0]) > 1e-6 * self.K[1, 1] or np.abs(self.K[2] - [0.0, 0.0, 1.0]).max() > 1e-6:
+            raise TrocarposeError("camera matrix must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got "
+                                  f"{np.round(self.K, 6).tolist()}")
         if self.width <= 0 or self.height <= 0:
             raise TrocarposeError(f"camera image size must be positive, got {self.width}x{self.height}")
         if self.dist.size not in DIST_SIZES:
@@ -122,6 +127,31 @@ class Camera:
             xy[:, 0] -= self.K[0, 1] * xy[:, 1] / self.fx
         z = np.broadcast_to(np.asarray(depth, dtype=float), (len(uv),))
         return np.column_stack([xy * z[:, None], z])
+
+    def distortion_problem(self) -> str | None:
+        """Why the distortion coefficients cannot be a lens of this image, or None.
+
+        Checked on the border pixels: undistorting them must converge (project them back to within
+        0.5 px), and their undistorted distance from the principal point must lie within 1/3-3x of
+        the distorted one.  Real lenses of the OpenCV model (not fisheye) stay well inside; a
+        coefficient typed in the wrong unit or slot does not."""
+        if not self.has_distortion:
+            return None
+        t = np.linspace(0.0, 1.0, 9)
+        w, h = self.width - 1.0, self.height - 1.0
+        uv = np.concatenate([np.c_[t * w, 0 * t], np.c_[t * w, 0 * t + h], np.c_[0 * t, t * h], np.c_[0 * t + w, t * h]])
+        xy = undistort_points(uv, self.K, self.dist)
+        back, _ = cv2.projectPoints(np.c_[xy, np.ones(len(xy))], np.zeros(3), np.zeros(3), self.K, self.dist)
+        if not np.all(np.isfinite(back)) or np.abs(back.reshape(-1, 2) - uv).max() > 0.5:
+            return "undistorting the image border does not converge"
+        r_d = np.hypot((uv[:, 0] - self.cx) / self.fx, (uv[:, 1] - self.cy) / self.fy)
+        r_u = np.hypot(*xy.T)
+        ok = r_d > 0.05
+        ratio = r_u[ok] / r_d[ok]
+        if ratio.size and (ratio.min() < 1.0 / 3.0 or ratio.max() > 3.0):
+            return (f"it would move the image border by a factor {ratio.min():.3g}-{ratio.max():.3g} "
+                    "from the principal point")
+        return None
 
     def undistort_image(self, image: np.ndarray) -> np.ndarray:
         """Remove lens distortion; the result uses the same K with zero distortion."""

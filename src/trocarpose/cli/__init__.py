@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+from pathlib import Path
 
 from ..errors import TrocarposeError
 
@@ -49,20 +51,56 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Options that name a file or folder a command writes.  They are checked before any work, so a
+# typo does not cost an evaluation's or a rendering's minutes before it is reported.
+OUTPUT_OPTIONS = ("out", "report", "contact_sheet", "plot", "overlay")
+
+
+def _file_blocking(path) -> Path | None:
+    """The nearest existing ancestor of ``path`` if it is a file (nothing can be written below it)."""
+    p = Path(path)
+    a = next((q for q in p.parents if q.exists()), None)
+    return a if a is not None and not a.is_dir() else None
+
+
+def check_output_paths(args) -> None:
+    """One-line errors for output paths that cannot be written: below a file, or in a folder
+    without write permission."""
+    for name in OUTPUT_OPTIONS:
+        v = getattr(args, name, None)
+        if not isinstance(v, (str, os.PathLike)) or str(v) in ("", "-"):
+            continue
+        p, flag = Path(v), "--" + name.replace("_", "-")
+        if p.exists():
+            continue  # the command decides about an existing output (overwrite, refuse, resume)
+        blocker = _file_blocking(p)
+        if blocker is not None:
+            raise TrocarposeError(f"{flag} {p}: cannot write there, {blocker} is a file")
+        a = next((q for q in p.parents if q.exists()), None)
+        if a is not None and not os.access(a, os.W_OK):
+            raise TrocarposeError(f"{flag} {p}: cannot write in {a} (permission denied)")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse's own errors (exit 2) and --help (0): returned, as every other outcome
+        return int(exc.code or 0) if not isinstance(exc.code, str) else 2
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
     try:
+        check_output_paths(args)
         return int(args.func(args) or 0)
     except TrocarposeError as exc:
         print(f"trocarpose {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # a missing or unwritable path (e.g. --out inside a file): name it, no traceback
         where = f": {exc.filename}" if exc.filename else ""
-        print(f"trocarpose {args.command}: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        blocker = _file_blocking(exc.filename) if exc.filename else None
+        why = f"cannot write there, {blocker} is a file" if blocker else (exc.strerror or str(exc))
+        print(f"trocarpose {args.command}: error: {why}{where if not blocker else ''}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"trocarpose {args.command}: interrupted", file=sys.stderr)

@@ -4,10 +4,53 @@ of how it maps onto :meth:`Detector.from_dir` / :class:`PoseEstimator` arguments
 from __future__ import annotations
 
 import argparse
+import math
 
 from ..errors import TrocarposeError
 
 DETECTOR_FLIP = {"model": None, "none": False, "flip": True}  # --detector-tta -> Detector.from_dir(flip=)
+
+
+def bounded(kind=float, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
+            hi_open: bool = False):
+    """An argparse ``type=`` for a finite int or float within [lo, hi] (``lo_open``/``hi_open``:
+    excluding that end), so that a nonsense value is refused at parse time with one line naming
+    the option, before any work, rather than as a traceback deep inside (or not at all)."""
+    def fmt(v):
+        return str(int(v)) if kind is int else f"{v:g}"
+
+    if lo is not None and hi is not None:
+        need = f"in {'(' if lo_open else '['}{fmt(lo)}, {fmt(hi)}{')' if hi_open else ']'}"
+    elif lo is not None:
+        need = f"{'>' if lo_open else '>='} {fmt(lo)}"
+    elif hi is not None:
+        need = f"{'<' if hi_open else '<='} {fmt(hi)}"
+    else:
+        need = "(finite)"
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"invalid {kind.__name__} value: {text!r}") from None
+        if (not math.isfinite(v) or (lo is not None and (v <= lo if lo_open else v < lo))
+                or (hi is not None and (v >= hi if hi_open else v > hi))):
+            raise argparse.ArgumentTypeError(f"must be {'a whole number' if kind is int else 'a number'} {need}, "
+                                             f"got {text!r}")
+        return v
+
+    parse.__name__ = kind.__name__  # argparse names the type in its own messages
+    return parse
+
+
+POSITIVE_INT = bounded(int, 1)
+NONNEGATIVE_INT = bounded(int, 0)
+POSITIVE = bounded(float, 0.0, lo_open=True)
+NONNEGATIVE = bounded(float, 0.0)
+FINITE = bounded(float)
+FRACTION = bounded(float, 0.0, 1.0)
+SCORE = bounded(float, 0.0, 1.0, hi_open=True)  # a probability threshold: 1 or more keeps nothing
+SEED = bounded(int, 0, 2**32 - 1)  # numpy's seeds are unsigned 32-bit
 
 
 def add_detector_options(p) -> None:
@@ -48,6 +91,8 @@ def pose_kwargs(args, detect_only: bool = False) -> dict:
         raise TrocarposeError("--refine and --no-refine exclude each other")
     if args.recrop and args.no_recrop:
         raise TrocarposeError("--recrop and --no-recrop exclude each other")
+    if args.recrop and pose_tta(args) == "none":
+        raise TrocarposeError("--recrop needs a multi-view --tta (flip4 or d4): its choice uses the views' depth spread")
     if detect_only and (args.refine or args.no_refine or args.recrop or args.no_recrop or pose_tta(args) is not None):
         raise TrocarposeError("--detect-only runs no pose: --refine / --no-refine / --recrop / --no-recrop / --tta do not apply")
     return {"refine": True if args.refine else (False if args.no_refine else None), "tta": pose_tta(args),

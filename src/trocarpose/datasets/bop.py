@@ -34,6 +34,7 @@ import numpy as np
 
 from ..camera import Camera, camera_to_dict, load_camera
 from ..errors import TrocarposeError
+from ..io.images import read_image_or_raise
 from .jsonio import load_json, save_json
 
 IMAGES_PER_SCENE = 1000
@@ -85,6 +86,14 @@ def gt_info_from_masks(mask: np.ndarray, mask_visib: np.ndarray, bbox_obj: Seque
         "px_count_visib": n_vis,
         "visib_fract": float(n_vis / n_all) if n_all > 0 else 0.0,
     }
+
+
+def check_split_name(split: str) -> str:
+    """A BOP split name is one folder below the dataset root: refuse anything that would write
+    elsewhere (``../x``, ``a/b``) or over the models folder."""
+    if not split or "/" in split or "\\" in split or split in (".", "..", "models"):
+        raise TrocarposeError(f"--split: '{split}' is not a valid split name (one folder name, e.g. train)")
+    return split
 
 
 def scene_and_image_id(index: int, images_per_scene: int = IMAGES_PER_SCENE) -> tuple[int, int]:
@@ -319,9 +328,7 @@ class BopSample:
 
     def load_rgb(self, bgr: bool = False) -> np.ndarray:
         """The image as (H,W,3) uint8, RGB order (BGR with ``bgr=True``); grey images are expanded."""
-        img = cv2.imread(str(self.rgb_path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise TrocarposeError(f"{self.rgb_path}: cannot read image (missing or corrupt)")
+        img = read_image_or_raise(self.rgb_path)
         if (img.shape[1], img.shape[0]) != (self.width, self.height):
             raise TrocarposeError(
                 f"{self.rgb_path}: image is {img.shape[1]}x{img.shape[0]} but the camera is {self.width}x{self.height}"
@@ -339,9 +346,7 @@ class BopSample:
             raise TrocarposeError(
                 f"{self.rgb_path.parent.parent / kind / mask_name(self.im_id, inst.gt_id)}: mask not in the dataset"
             )
-        m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-        if m is None:
-            raise TrocarposeError(f"{path}: cannot read mask (corrupt)")
+        m = read_image_or_raise(path, "mask", cv2.IMREAD_GRAYSCALE)
         if (m.shape[1], m.shape[0]) != (self.width, self.height):
             raise TrocarposeError(f"{path}: mask is {m.shape[1]}x{m.shape[0]}, image is {self.width}x{self.height}")
         return m > 0
@@ -353,9 +358,7 @@ class BopSample:
         """Depth (H,W) float32 [mm] (0 = no measurement)."""
         if self.depth_path is None:
             raise TrocarposeError(f"{self.rgb_path}: no depth image in the dataset")
-        d = cv2.imread(str(self.depth_path), cv2.IMREAD_UNCHANGED)
-        if d is None:
-            raise TrocarposeError(f"{self.depth_path}: cannot read depth image (corrupt)")
+        d = read_image_or_raise(self.depth_path, "depth image", cv2.IMREAD_UNCHANGED)
         return d.astype(np.float32) * np.float32(self.depth_scale)
 
 
@@ -479,7 +482,8 @@ def _floats(value, n: int, what: str, path: Path, im_id) -> np.ndarray:
     except (TypeError, ValueError):
         arr = np.zeros(0)
     if arr.size != n or not np.all(np.isfinite(arr)):
-        raise TrocarposeError(f"{path}: image {im_id}: '{what}' must be {n} finite numbers")
+        need = "a finite number" if n == 1 else f"{n} finite numbers"
+        raise TrocarposeError(f"{path}: image {im_id}: '{what}' must be {need}")
     return arr
 
 
@@ -523,7 +527,7 @@ def load_bop(root: str | os.PathLike, split: str | None = None, scene_ids: Seque
         scene_id = int(scene_dir.name)
         if scene_ids is not None and scene_id not in scene_ids:
             continue
-        samples.extend(_load_scene(scene_dir, scene_id, camera, keep_obj, require_gt))
+        samples.extend(_load_scene(scene_dir, scene_id, camera, keep_obj, require_gt, models_info))
     return BopDataset(root, split_dir, samples, camera, models_info)
 
 
@@ -539,7 +543,8 @@ def _listing(folder: Path) -> dict[str, Path]:
     return out
 
 
-def _load_scene(scene_dir: Path, scene_id: int, camera: Camera | None, keep_obj, require_gt: bool) -> list[BopSample]:
+def _load_scene(scene_dir: Path, scene_id: int, camera: Camera | None, keep_obj, require_gt: bool,
+                models_info: dict[int, dict] | None = None) -> list[BopSample]:
     cam_path, gt_path, info_path = (scene_dir / n for n in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json"))
     scene_cam = load_json(cam_path, "scene_camera.json") if cam_path.is_file() else {}
     if gt_path.is_file():
@@ -572,9 +577,11 @@ def _load_scene(scene_dir: Path, scene_id: int, camera: Camera | None, keep_obj,
         cam = scene_cam.get(key)
         dist = np.zeros(5)
         depth_scale = 1.0
+        if cam is not None and not isinstance(cam, dict):
+            raise TrocarposeError(f"{cam_path}: image {im_id}: expected an object with cam_K, got {type(cam).__name__}")
         if cam is not None and "cam_K" in cam:
             K = _floats(cam["cam_K"], 9, "cam_K", cam_path, im_id).reshape(3, 3)
-            depth_scale = float(cam.get("depth_scale", 1.0))
+            depth_scale = float(_floats(cam.get("depth_scale", 1.0), 1, "depth_scale", cam_path, im_id)[0])
             if camera is not None and np.allclose(camera.K, K):
                 dist = camera.dist
         elif camera is not None:
@@ -583,11 +590,18 @@ def _load_scene(scene_dir: Path, scene_id: int, camera: Camera | None, keep_obj,
             raise TrocarposeError(f"{cam_path}: no cam_K for image {im_id} and no camera.json at the dataset root")
         if size is None:
             size = _image_size(rgb_path)
+        try:
+            Camera(K=K, width=size[0], height=size[1], dist=dist)
+        except TrocarposeError as exc:
+            raise TrocarposeError(f"{cam_path}: image {im_id}: {exc}") from None
         insts = []
         gts = scene_gt.get(key, [])
         infos = scene_info.get(key, [])
         if not isinstance(gts, list) or not isinstance(infos, list):
             raise TrocarposeError(f"{gt_path}: image {im_id}: expected a list of instances")
+        if infos and len(infos) != len(gts):
+            raise TrocarposeError(f"{info_path}: image {im_id}: {len(infos)} entries for the {len(gts)} instances "
+                                  "of scene_gt.json (one per instance, in the same order)")
         for gt_id, g in enumerate(gts):
             try:
                 obj_id = int(g["obj_id"])
@@ -595,16 +609,33 @@ def _load_scene(scene_dir: Path, scene_id: int, camera: Camera | None, keep_obj,
                 t = _floats(g["cam_t_m2c"], 3, "cam_t_m2c", gt_path, im_id)
             except (KeyError, TypeError, ValueError):
                 raise TrocarposeError(f"{gt_path}: image {im_id}: instance {gt_id} needs obj_id, cam_R_m2c and cam_t_m2c") from None
+            # A pose that cannot be one would be scored as if it were (e.g. an all-zero R has no axis
+            # error to speak of), so it is refused here, naming the file.
+            if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) <= 0:
+                raise TrocarposeError(f"{gt_path}: image {im_id}: instance {gt_id}: cam_R_m2c is not a rotation matrix")
+            if t[2] <= 0:
+                raise TrocarposeError(f"{gt_path}: image {im_id}: instance {gt_id}: cam_t_m2c puts the object behind "
+                                      f"the camera (z = {t[2]:g} mm)")
+            if models_info and obj_id not in models_info:
+                raise TrocarposeError(f"{gt_path}: image {im_id}: instance {gt_id}: unknown obj_id {obj_id} "
+                                      f"(models_info.json lists {', '.join(map(str, sorted(models_info)))})")
             if keep_obj is not None and obj_id not in keep_obj:
                 continue
             info = infos[gt_id] if gt_id < len(infos) else {}
+            if not isinstance(info, dict):
+                raise TrocarposeError(f"{info_path}: image {im_id}: instance {gt_id}: expected an object, got {type(info).__name__}")
+            where = f"{info_path}: image {im_id}: instance {gt_id}"
+            vf = _floats(info["visib_fract"], 1, "visib_fract", info_path, im_id)[0] if "visib_fract" in info else None
+            if vf is not None and not 0.0 <= vf <= 1.0:
+                raise TrocarposeError(f"{where}: visib_fract must lie in [0, 1], got {vf:g}")
             mname = f"{stem}_{gt_id:06d}"
             insts.append(BopInstance(
                 obj_id=obj_id, R=R, t=t,
-                bbox_obj=np.asarray(info["bbox_obj"], dtype=int) if "bbox_obj" in info else None,
-                bbox_visib=np.asarray(info["bbox_visib"], dtype=int) if "bbox_visib" in info else None,
-                visib_fract=float(info["visib_fract"]) if "visib_fract" in info else None,
-                px_count_visib=int(info["px_count_visib"]) if "px_count_visib" in info else None,
+                bbox_obj=_floats(info["bbox_obj"], 4, "bbox_obj", info_path, im_id).astype(int) if "bbox_obj" in info else None,
+                bbox_visib=_floats(info["bbox_visib"], 4, "bbox_visib", info_path, im_id).astype(int) if "bbox_visib" in info else None,
+                visib_fract=None if vf is None else float(vf),
+                px_count_visib=int(_floats(info["px_count_visib"], 1, "px_count_visib", info_path, im_id)[0])
+                if "px_count_visib" in info else None,
                 mask_path=masks.get(mname), mask_visib_path=masks_visib.get(mname), gt_id=gt_id,
             ))
         out.append(BopSample(scene_id, im_id, rgb_path, np.asarray(K, float), size[0], size[1], insts,

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from ..errors import TrocarposeError
+from ..io.images import read_image_or_raise
 from .jsonio import load_json, save_json
 
 TROCAR_CATEGORY = {"id": 1, "name": "trocar", "supercategory": "instrument"}
@@ -239,9 +240,7 @@ class CocoImage:
     extra: dict = field(default_factory=dict)
 
     def load_rgb(self, bgr: bool = False) -> np.ndarray:
-        img = cv2.imread(str(self.path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise TrocarposeError(f"{self.path}: cannot read image (missing or corrupt)")
+        img = read_image_or_raise(self.path)
         if (img.shape[1], img.shape[0]) != (self.width, self.height):
             raise TrocarposeError(f"{self.path}: image is {img.shape[1]}x{img.shape[0]}, coco.json says {self.width}x{self.height}")
         return img if bgr else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

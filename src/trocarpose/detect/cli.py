@@ -5,17 +5,19 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ..cli.options import FRACTION, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, SCORE, SEED
+
 
 def _common_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", action="append", required=True, metavar="DIR",
                    help="BOP training dataset; repeat to mix several (e.g. synthetic + real)")
     p.add_argument("--out", required=True, metavar="RUNDIR", help="run folder (checkpoints, config, CSV, plots)")
-    p.add_argument("--epochs", type=int, default=30, help="total epochs (default 30)")
-    p.add_argument("--batch", type=int, default=16, help="batch size (default 16)")
+    p.add_argument("--epochs", type=POSITIVE_INT, default=30, help="total epochs (default 30)")
+    p.add_argument("--batch", type=POSITIVE_INT, default=16, help="batch size (default 16)")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="training device (default cpu)")
     p.add_argument("--resume", action="store_true", help="continue the run in RUNDIR from its last checkpoint")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--workers", type=int, default=0, help="data-loading worker processes (default 0)")
+    p.add_argument("--seed", type=SEED, default=0, help="random seed (default 0)")
+    p.add_argument("--workers", type=NONNEGATIVE_INT, default=0, help="data-loading worker processes (default 0)")
 
 
 def _detector_train_args(p: argparse.ArgumentParser) -> None:
@@ -24,28 +26,28 @@ def _detector_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-split", default="val", help="split of the --val datasets (default: val; falls back "
                    "to test, then train)")
     p.add_argument("--split", default="train", help="split of the --data datasets (default: train)")
-    p.add_argument("--lr", type=float, default=2e-3, help="peak AdamW learning rate (default: 2e-3)")
-    p.add_argument("--crop", type=int, default=256, help="square training crop at input scale [px] (default 256)")
-    p.add_argument("--input-scale", type=float, default=0.5,
+    p.add_argument("--lr", type=POSITIVE, default=2e-3, help="peak AdamW learning rate (default: 2e-3)")
+    p.add_argument("--crop", type=POSITIVE_INT, default=256, help="square training crop at input scale [px] (default 256)")
+    p.add_argument("--input-scale", type=POSITIVE, default=0.5,
                    help="image downscale factor before the network (default 0.5: 1280x960 -> 640x480)")
-    p.add_argument("--threads", type=int, default=2, help="CPU threads for torch (default 2)")
-    p.add_argument("--steps-per-epoch", type=int, default=0,
+    p.add_argument("--threads", type=POSITIVE_INT, default=2, help="CPU threads for torch (default 2)")
+    p.add_argument("--steps-per-epoch", type=NONNEGATIVE_INT, default=0,
                    help="batches per epoch (default: one pass over the training images)")
-    p.add_argument("--keep-every", type=int, default=0, metavar="K",
+    p.add_argument("--keep-every", type=NONNEGATIVE_INT, default=0, metavar="K",
                    help="also keep the checkpoint of every K-th epoch as RUNDIR/epoch_NNN.pt (default 0: only "
                    "last.pt and best.pt), for choosing an epoch on a separate selection set")
-    p.add_argument("--hard-negatives", type=int, default=0, metavar="N",
+    p.add_argument("--hard-negatives", type=NONNEGATIVE_INT, default=0, metavar="N",
                    help="mine the current model's false positives on N random training images every "
                    "--mine-every epochs and centre --hard-fraction of the crops on them (default 0: off)")
-    p.add_argument("--mine-every", type=int, default=4, metavar="K", help="epochs between minings (default 4)")
-    p.add_argument("--hard-fraction", type=float, default=0.2,
+    p.add_argument("--mine-every", type=POSITIVE_INT, default=4, metavar="K", help="epochs between minings (default 4)")
+    p.add_argument("--hard-fraction", type=FRACTION, default=0.2,
                    help="fraction of each epoch's crops centred on mined false positives (default 0.2)")
-    p.add_argument("--mine-threshold", type=float, default=0.15,
+    p.add_argument("--mine-threshold", type=SCORE, default=0.15,
                    help="detector score from which an unmatched peak is a hard negative (default 0.15)")
-    p.add_argument("--hard-positive-fraction", type=float, default=0.0, metavar="F",
+    p.add_argument("--hard-positive-fraction", type=FRACTION, default=0.0, metavar="F",
                    help="with --hard-negatives: also centre this fraction of the crops on trocars the mined "
                    "images show with no peak >= --positive-threshold (default 0: off)")
-    p.add_argument("--positive-threshold", type=float, default=0.5,
+    p.add_argument("--positive-threshold", type=SCORE, default=0.5,
                    help="score a trocar's peak must reach not to count as a hard positive (default 0.5)")
 
 
@@ -128,11 +130,11 @@ def register(subparsers) -> None:
                     help="validation BOP dataset(s) (default: 10%% of the training images are held out)")
     pv.add_argument("--val-split", default="val", help="split of the --val datasets (default: val)")
     pv.add_argument("--split", default="train", help="split of the --data datasets (default: train)")
-    pv.add_argument("--lr", type=float, default=3e-3, help="peak AdamW learning rate (default: 3e-3)")
-    pv.add_argument("--candidate-threshold", type=float, default=0.08,
+    pv.add_argument("--lr", type=POSITIVE, default=3e-3, help="peak AdamW learning rate (default: 3e-3)")
+    pv.add_argument("--candidate-threshold", type=SCORE, default=0.08,
                     help="detector score from which candidates are verified (default 0.08)")
-    pv.add_argument("--threads", type=int, default=2, help="CPU threads for torch (default 2)")
-    pv.add_argument("--neg-per-pos", type=float, default=4.0,
+    pv.add_argument("--threads", type=POSITIVE_INT, default=2, help="CPU threads for torch (default 2)")
+    pv.add_argument("--neg-per-pos", type=POSITIVE, default=4.0,
                     help="negatives drawn per positive each epoch (default 4; all positives are used)")
     pv.set_defaults(func=_train_verifier)
 
@@ -158,7 +160,7 @@ def register(subparsers) -> None:
     pe.add_argument("rundir", metavar="RUNDIR")
     pe.add_argument("--out", required=True, metavar="MODEL.onnx")
     pe.add_argument("--checkpoint", default=None, help="checkpoint file (default: RUNDIR/best.pt, else last.pt)")
-    pe.add_argument("--threshold", type=float, default=None,
+    pe.add_argument("--threshold", type=SCORE, default=None,
                     help="detector score threshold (default: the best-F1 threshold of the run's validation)")
     pe.add_argument("--pyramid", action="append", default=None, metavar="SCALE:MIN_PX",
                     help="detector: also search the image at SCALE for trocars at least MIN_PX wide "

@@ -96,6 +96,9 @@ def check_config(config, where: str) -> dict:
 
     number("input_scale"); number("stride", integer=True); number("input_multiple", integer=True)
     number("max_detections", integer=True); number("score_threshold", lo=-1e-12)
+    if config["score_threshold"] >= 1.0:
+        raise TrocarposeError(f"{where}: score_threshold must be below 1 (scores are probabilities), "
+                              f"got {config['score_threshold']!r}")
     for k in ("mean", "std"):
         v = config[k]
         if not (isinstance(v, list) and len(v) == 3 and all(isinstance(q, (int, float)) and np.isfinite(q) for q in v)):

@@ -42,6 +42,10 @@ def run_kind(rundir: str | Path) -> str:
 def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, **detector_options) -> Path:
     """Export any run; returns the ONNX path.  ``detector_options``: see :func:`export_detector`;
     ``tta``, ``recrop`` (pose runs): see :func:`trocarpose.pose.export.export_pose`."""
+    thr = detector_options.get("threshold")
+    if thr is not None and not (np.isfinite(thr) and 0.0 <= thr < 1.0):
+        # scores are sigmoid probabilities: a threshold of 1 or more ships a model that finds nothing
+        raise TrocarposeError(f"--threshold must be a score in [0, 1), got {thr:g}")
     kind = run_kind(rundir)
     tta = detector_options.pop("tta", None)
     recrop = bool(detector_options.pop("recrop", False))

@@ -70,13 +70,19 @@ class _TorchSet:
 def _load_all(dirs: list[str], split: str, fallback: tuple[str, ...] = ()) -> list[DetSample]:
     out = []
     for d in dirs:
+        first = None
         for sp in (split, *fallback):
             try:
                 out += load_detection_samples(d, sp)
                 break
-            except TrocarposeError:
-                if sp == (split, *fallback)[-1]:
+            except TrocarposeError as exc:
+                # Only a split that is not there falls back; an error inside one that is (a bad
+                # scene_gt.json, a corrupt image) is the one to report.
+                if (Path(d) / sp).is_dir():
                     raise
+                first = first or exc
+        else:
+            raise first
     return out
 
 
@@ -246,6 +252,8 @@ def train_detector(args) -> int:
     if last.exists() and not args.resume:
         raise TrocarposeError(f"{rundir}: already holds a training run (pass --resume to continue it, or "
                               "choose another --out)")
+    if args.resume and not last.exists():
+        raise TrocarposeError(f"{last}: no checkpoint to resume from")
     if args.epochs < 1 or args.batch < 1:
         raise TrocarposeError(f"--epochs and --batch must be >= 1, got {args.epochs} and {args.batch}")
     hn = {"images": int(getattr(args, "hard_negatives", 0) or 0), "every": int(getattr(args, "mine_every", 4)),

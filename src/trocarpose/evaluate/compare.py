@@ -75,6 +75,11 @@ def read_eval(folder: str | Path) -> tuple[dict, list[dict]]:
             parse_row(r)
         except (TypeError, ValueError):
             raise TrocarposeError(f"{path}, line {line}: not a number in scene_id/im_id/gt_id or the error columns") from None
+    metrics = load_json(folder / "metrics.json", "eval metrics") if (folder / "metrics.json").is_file() else {}
+    n_gt = metrics.get("n_gt") if isinstance(metrics, dict) else None
+    n_counted = sum(r.get("counted") == "True" for r in rows)
+    if isinstance(n_gt, int) and n_counted != n_gt:  # else a cut file reads as "another dataset" later
+        raise TrocarposeError(f"{path}: {n_counted} counted trocars, but metrics.json says {n_gt} (cut short or edited?)")
     return details, rows
 
 

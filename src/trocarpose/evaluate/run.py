@@ -68,6 +68,10 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     samples = list(ds)[: max_images] if max_images is not None else list(ds)
     if not samples:
         raise TrocarposeError(f"{root}: split '{split}' holds no images")
+    for s in samples:  # before any work: the matching gate is defined on the amodal box
+        if any(i.bbox_obj is None for i in s.instances):
+            raise TrocarposeError(f"{s.rgb_path.parent.parent / 'scene_gt_info.json'}: image {s.im_id}: needs "
+                                  "bbox_obj for every instance (BOP scene_gt_info.json; missing or incomplete)")
     detector = None
     if not gt_boxes:
         from ..detect import Detector

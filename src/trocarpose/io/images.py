@@ -57,3 +57,14 @@ def read_image_file(path: str | Path, flags: int | None = None) -> tuple[np.ndar
     if img is None:
         return None, "corrupt or not an image"
     return img, None
+
+
+def read_image_or_raise(path: str | Path, what: str = "image", flags: int | None = None) -> np.ndarray:
+    """:func:`read_image_file`, with a one-line :class:`TrocarposeError` naming the file and the reason
+    ("<path>: cannot read <what> (truncated JPEG ...)") instead of (None, reason)."""
+    from ..errors import TrocarposeError
+
+    img, reason = read_image_file(path, flags)
+    if img is None:
+        raise TrocarposeError(f"{path}: cannot read {what} ({reason})")
+    return img

@@ -7,7 +7,10 @@ import math
 import sys
 from pathlib import Path
 
+from ..cli.options import FINITE, POSITIVE, SEED, bounded
 from ..errors import TrocarposeError
+
+DPI = bounded(int, 1, 2400)  # a board printed at more dots per inch than this is a typo (and gigabytes)
 
 
 def _eprint(*a):
@@ -23,10 +26,10 @@ def register(subparsers) -> None:
 
     s = sub.add_parser("simulate", help="render a synthetic marker sequence with ground truth, EM stream and fiducials")
     s.add_argument("--out", required=True, help="output folder")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=SEED, default=0)
     s.add_argument("--frames", type=int, default=300)
     s.add_argument("--motion", choices=["static", "pivot"], default="pivot")
-    s.add_argument("--fps", type=float, default=30.0)
+    s.add_argument("--fps", type=POSITIVE, default=30.0)
     s.add_argument("--width", type=int, default=640)
     s.add_argument("--height", type=int, default=480)
     s.add_argument("--focal", type=float, default=400.0, help="focal length [px] at 640 px width (default 400: 77° HFOV)")
@@ -42,12 +45,12 @@ def register(subparsers) -> None:
     t.add_argument("--method", choices=["joint", "midpoint"], default="joint",
                    help="joint PnP over all visible markers (default) or the published marker midpoint")
     t.add_argument("--dictionary", help="override the layout's ArUco dictionary")
-    t.add_argument("--fps", type=float, help="frame rate for folders without timestamps.csv (default 30)")
+    t.add_argument("--fps", type=POSITIVE, help="frame rate for folders without timestamps.csv (default 30)")
     t.add_argument("--no-filter", action="store_true", help="raw per-frame measurements, no Kalman filter")
     t.add_argument("--max-predict", type=int, default=15, help="frames predicted without markers before 'lost' (default 15)")
-    t.add_argument("--max-predict-sigma", type=float, default=2.0,
+    t.add_argument("--max-predict-sigma", type=POSITIVE, default=2.0,
                    help="stop predicting ('lost') once the predicted 1-σ radius exceeds this [mm] (default 2)")
-    t.add_argument("--accel-sigma", type=float, default=50.0, help="Kalman white-acceleration noise density [mm/s^1.5] (default 50)")
+    t.add_argument("--accel-sigma", type=POSITIVE, default=50.0, help="Kalman white-acceleration noise density [mm/s^1.5] (default 50)")
     t.add_argument("--diagnostics", action="store_true", help="append axis, reprojection error, σ, raw position, note columns")
     t.add_argument("--overlay", help="also write annotated frames (.mp4/.avi video or a folder of PNGs)")
     t.add_argument("--no-progress", action="store_true")
@@ -58,8 +61,8 @@ def register(subparsers) -> None:
     e.add_argument("--truth", help="ground_truth.csv (camera frame)")
     e.add_argument("--em", help="EM tracker CSV (tracker frame, own clock); needs --transform")
     e.add_argument("--transform", help="T.json mapping camera to tracker (from `markers register`)")
-    e.add_argument("--offset", type=float, help="EM clock − camera clock [s] (default: estimated)")
-    e.add_argument("--max-offset", type=float, help="largest clock offset searched [s]")
+    e.add_argument("--offset", type=FINITE, help="EM clock − camera clock [s] (default: estimated)")
+    e.add_argument("--max-offset", type=POSITIVE, help="largest clock offset searched [s]")
     e.add_argument("--sync-signal", choices=["position", "speed", "magnitude"], default="position")
     e.add_argument("--dt", type=float, default=0.01, help="resampling step [s] for --em (default 0.01)")
     e.add_argument("--savgol", type=int, help="Savitzky–Golay window [samples], odd, or 0 for off (default 11 with --em, off with --truth)")
@@ -82,7 +85,7 @@ def register(subparsers) -> None:
     b = sub.add_parser("board", help="printable PDF/PNG of a marker layout at true scale")
     b.add_argument("--layout", required=True)
     b.add_argument("--out", required=True, help="board.pdf | board.png | board.svg")
-    b.add_argument("--dpi", type=int, default=600)
+    b.add_argument("--dpi", type=DPI, default=600)
     b.set_defaults(func=cmd_board)
 
 

@@ -11,9 +11,17 @@ from .metrics import error_table
 from .signals import TimeSeries, drop_nan, estimate_clock_offset, resample, savgol, synchronise
 
 
+STATUSES = ("measured", "predicted", "lost")  # what `markers track` writes
+
+
 def _status(est: TimeSeries) -> np.ndarray:
     if "status" in est.extra:
-        return np.array([str(s).strip().lower() or "measured" for s in est.extra["status"]], dtype=object)
+        s = np.array([str(s).strip().lower() or "measured" for s in est.extra["status"]], dtype=object)
+        bad = sorted(set(s) - set(STATUSES))
+        if bad:
+            raise TrocarposeError(f"{est.name or 'estimate'}: unknown status {', '.join(map(repr, bad))} (expected "
+                                  f"{', '.join(STATUSES)})")
+        return s
     return np.array(["measured"] * len(est), dtype=object)
 
 

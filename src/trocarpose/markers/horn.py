@@ -205,4 +205,10 @@ def load_transform(path: str | Path) -> np.ndarray:
         raise TrocarposeError(f"{path}: expected JSON with a 4x4 matrix under \"T\"") from None
     if not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1]):
         raise TrocarposeError(f"{path}: \"T\" is not a finite homogeneous 4x4 transform")
+    # Horn's transform is a rotation (a reflection for a left-handed source), maybe scaled: its
+    # block must be s Q with Q orthogonal; anything else (an all-zero block) maps every point to one.
+    A = T[:3, :3]
+    s2 = np.trace(A.T @ A) / 3.0
+    if s2 <= 1e-12 or np.abs(A.T @ A / s2 - np.eye(3)).max() > 1e-3:
+        raise TrocarposeError(f"{path}: the 3x3 block of \"T\" is not a (scaled) rotation")
     return T

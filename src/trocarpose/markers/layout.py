@@ -152,6 +152,13 @@ def layout_from_dict(d, path: str = "layout") -> MarkerLayout:
                 raise _err(path, f"{where}: 'rotation' must be a 3x3 matrix") from None
             if not np.all(np.isfinite(R)) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
                 raise _err(path, f"{where}: 'rotation' is not a proper rotation matrix")
+        # Two markers in one place (a copied entry): every frame would see them disagree and go
+        # 'lost' with no hint why.  Only near-coincident centres are refused, since markers on the
+        # faces of a small block may lie closer together than their size.
+        for other in markers:
+            gap = float(np.linalg.norm(other.center_mm - c))
+            if gap < 0.25 * min(other.size_mm, float(size)):
+                raise _err(path, f"{where}: 'center_mm' lies {gap:.3g} mm from marker {other.id}'s (the same place?)")
         markers.append(MarkerSpec(mid, float(size), c, R))
     return MarkerLayout(markers, str(dict_name).strip().upper())
 

@@ -70,10 +70,16 @@ def read_timeseries(path: str | Path) -> TimeSeries:
     if path.is_dir():
         raise TrocarposeError(f"{path}: is a folder, expected a CSV file")
     try:
-        lines = path.read_text().splitlines()
+        text = path.read_text()
     except UnicodeDecodeError:
         raise TrocarposeError(f"{path}: not a text CSV file") from None
+    lines = text.splitlines()
     rows = list(csv.reader(lines))
+    # Our writers end every row with a newline; a last row without one and with fewer fields than
+    # the header is a file cut short (a copy or a recording stopped mid-write), not a short row.
+    cut = bool(text) and not text.endswith(("\n", "\r")) and len(rows) > 1 and len(rows[-1]) < len(rows[0])
+    if cut:
+        raise TrocarposeError(f"{path}: line {len(lines)}: the file ends in the middle of a row (cut short?)")
     while rows and not any(c.strip() for c in rows[0]):
         rows.pop(0)
     if not rows:
@@ -87,6 +93,8 @@ def read_timeseries(path: str | Path) -> TimeSeries:
     for ln, r in enumerate(rows[1:], start=2):
         if not any(c.strip() for c in r):
             continue
+        if len(r) > len(header):  # two rows run together (a file cut and appended to), not a short row
+            raise TrocarposeError(f"{path}: line {ln}: {len(r)} fields, the header has {len(header)}")
         r = r + [""] * (len(header) - len(r))
         try:
             t.append(_num(r[idx["timestamp_s"]]))

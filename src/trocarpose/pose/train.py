@@ -16,54 +16,82 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import TrocarposeError
+from ..cli.options import FRACTION, NONNEGATIVE, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, bounded
 from ..detect.export import read_checkpoint
+from ..errors import TrocarposeError
 from .data import SCALE_JITTER, SHIFT_JITTER
 
 DEFAULTS = dict(crop_size=64, context=2.0, min_side=24.0, emb_dim=64, widths=[16, 32, 64, 96],
                 codebook="s2", codebook_spacing=2.25, codebook_cap="auto", temperature=0.07, pos_radius=1.5)
 
 
+VAL_FRACTION = bounded(float, 0.0, 1.0, lo_open=True, hi_open=True)
+CONTEXT = bounded(float, 1.0)  # crop side / box side: below 1 the crop cuts the trocar
+SPACING = bounded(float, 0.5, 30.0)  # codebook spacing [deg]: finer would be hundreds of thousands of entries
+
+
+def _crop_size(text: str) -> int:
+    """--crop-size: a multiple of 16 px (the pose head flattens a crop_size / 16 grid)."""
+    v = bounded(int, 16)(text)
+    if v % 16:
+        raise argparse.ArgumentTypeError(f"must be a multiple of 16 px, got {text!r}")
+    return v
+
+
+def _cap(text: str):
+    """--codebook-cap: 'auto' or a half-angle in (0, 180] degrees."""
+    if text == "auto":
+        return text
+    try:
+        return bounded(float, 0.0, 180.0, lo_open=True)(text)
+    except argparse.ArgumentTypeError as exc:
+        raise argparse.ArgumentTypeError(f"'auto' or a half-angle in degrees: {exc}") from None
+
+
+_crop_size.__name__ = "crop size"
+_cap.__name__ = "cap"
+
+
 def add_train_args(p: argparse.ArgumentParser) -> None:
     """The pose trainer's options (the shared --data/--out/--epochs/... come from the CLI)."""
-    p.add_argument("--batch", type=int, default=96, help="batch size (default 96: InfoNCE wants many samples)")
+    p.add_argument("--batch", type=POSITIVE_INT, default=96, help="batch size (default 96: InfoNCE wants many samples)")
     p.add_argument("--val", action="append", default=None, metavar="DIR",
                    help="validation BOP dataset(s) (default: --val-fraction of the training crops)")
     p.add_argument("--val-split", default=None, help="split of the --val datasets (default: the only/first one)")
-    p.add_argument("--val-fraction", type=float, default=0.05, help="held-out fraction without --val (default 0.05)")
+    p.add_argument("--val-fraction", type=VAL_FRACTION, default=0.05, help="held-out fraction without --val (default 0.05)")
     p.add_argument("--split", default="train", help="split of the --data datasets (default: train)")
-    p.add_argument("--lr", type=float, default=2e-3, help="peak AdamW learning rate (default 2e-3)")
-    p.add_argument("--crop-size", type=int, default=DEFAULTS["crop_size"], help="network crop size [px] (default 64)")
-    p.add_argument("--context", type=float, default=DEFAULTS["context"],
+    p.add_argument("--lr", type=POSITIVE, default=2e-3, help="peak AdamW learning rate (default 2e-3)")
+    p.add_argument("--crop-size", type=_crop_size, default=DEFAULTS["crop_size"], help="network crop size [px] (default 64)")
+    p.add_argument("--context", type=CONTEXT, default=DEFAULTS["context"],
                    help="crop side / detection box long side (default 2.0)")
     p.add_argument("--codebook", choices=["s2", "so3"], default="s2",
                    help="s2: axis directions (symmetric trocar, default); so3: full rotations (any CAD model)")
-    p.add_argument("--codebook-spacing", type=float, default=DEFAULTS["codebook_spacing"],
+    p.add_argument("--codebook-spacing", type=SPACING, default=DEFAULTS["codebook_spacing"],
                    help="target codebook spacing [deg] (default 2.25)")
-    p.add_argument("--codebook-size", type=int, default=0, help="codebook entries (default: from the spacing)")
-    p.add_argument("--codebook-cap", default="auto",
+    p.add_argument("--codebook-size", type=NONNEGATIVE_INT, default=0, help="codebook entries (default: from the spacing)")
+    p.add_argument("--codebook-cap", default="auto", type=_cap,
                    help="s2 cap half-angle around the camera-facing pole [deg], or 'auto' from the data")
-    p.add_argument("--emb-dim", type=int, default=DEFAULTS["emb_dim"], help="rotation embedding size (default 64)")
-    p.add_argument("--temperature", type=float, default=DEFAULTS["temperature"], help="InfoNCE temperature")
-    p.add_argument("--pos-radius", type=float, default=DEFAULTS["pos_radius"],
+    p.add_argument("--emb-dim", type=POSITIVE_INT, default=DEFAULTS["emb_dim"], help="rotation embedding size (default 64)")
+    p.add_argument("--temperature", type=POSITIVE, default=DEFAULTS["temperature"], help="InfoNCE temperature")
+    p.add_argument("--pos-radius", type=POSITIVE, default=DEFAULTS["pos_radius"],
                    help="InfoNCE positives: entries within this many codebook spacings (default 1.5)")
-    p.add_argument("--min-visib", type=float, default=0.3, help="skip instances less visible than this")
-    p.add_argument("--partial-weight", type=float, default=1.0,
+    p.add_argument("--min-visib", type=FRACTION, default=0.3, help="skip instances less visible than this")
+    p.add_argument("--partial-weight", type=POSITIVE, default=1.0,
                    help="draw partly visible instances (visib_fract < --partial-below) this many times as often "
                         "(default 1: uniform; 3 was tried in pose stage 8 without gain, pose_card.md)")
-    p.add_argument("--partial-below", type=float, default=0.7,
+    p.add_argument("--partial-below", type=FRACTION, default=0.7,
                    help="visible fraction under which --partial-weight applies (default 0.7)")
-    p.add_argument("--shift-jitter", type=float, default=None,
+    p.add_argument("--shift-jitter", type=NONNEGATIVE, default=None,
                    help=f"crop-centre jitter: uniform within +-this fraction of the box's long side (default {SHIFT_JITTER})")
-    p.add_argument("--scale-jitter", type=float, default=None,
+    p.add_argument("--scale-jitter", type=NONNEGATIVE, default=None,
                    help=f"crop-side jitter: uniform in log within +-this (default {SCALE_JITTER}, i.e. x0.78-1.28)")
-    p.add_argument("--wide-jitter", type=float, default=0.0,
+    p.add_argument("--wide-jitter", type=FRACTION, default=0.0,
                    help="fraction of crops jittered like the detector's worst boxes (+-0.3 of the box, x0.61-1.65) "
                         "instead of --shift/--scale-jitter (default 0)")
     p.add_argument("--cache-dir", default=None, help="crop-cache folder (default RUNDIR/cache)")
-    p.add_argument("--threads", type=int, default=2, help="CPU threads for torch (default 2)")
-    p.add_argument("--steps-per-epoch", type=int, default=0, help="batches per epoch (default: one pass)")
-    p.add_argument("--max-minutes", type=float, default=0.0,
+    p.add_argument("--threads", type=POSITIVE_INT, default=2, help="CPU threads for torch (default 2)")
+    p.add_argument("--steps-per-epoch", type=NONNEGATIVE_INT, default=0, help="batches per epoch (default: one pass)")
+    p.add_argument("--max-minutes", type=NONNEGATIVE, default=0.0,
                    help="stop after the epoch that crosses this wall time (0: no limit); resume later")
 
 

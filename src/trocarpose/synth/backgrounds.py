@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from ..errors import TrocarposeError
+from ..io.images import read_image_or_raise
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
@@ -207,9 +208,7 @@ def load_user_backgrounds(folder: str | os.PathLike) -> list[Path]:
 
 
 def user_background(path: Path, rng: np.random.Generator, h: int, w: int) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise TrocarposeError(f"{path}: cannot read background image")
+    img = read_image_or_raise(path, "background image")
     img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     ih, iw = img.shape[:2]
     s = max(w / iw, h / ih) * rng.uniform(1.0, 1.3)  # cover the frame, random crop

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..cli.options import SEED
+
 
 def register(subparsers) -> None:
     from .generator import default_workers
@@ -19,7 +21,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="dataset folder")
     p.add_argument("--count", required=True, type=int, metavar="N", help="number of images")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed")
+    p.add_argument("--seed", type=SEED, default=0, metavar="S", help="random seed")
     p.add_argument("--max-trocars", type=int, default=3, metavar="K", help="at most K trocars per image (0..K, a few images with none)")
     p.add_argument("--tool-fraction", type=float, default=0.5, metavar="F",
                    help="fraction of images with an instrument through a trocar")
@@ -90,6 +92,8 @@ def run(args) -> int:
 
     if not (math.isfinite(args.cad_scale) and args.cad_scale > 0):
         raise TrocarposeError(f"--cad-scale: must be a positive number (1000 for a model in metres), got {args.cad_scale}")
+    if args.contact_sheet is not None and Path(args.contact_sheet).suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise TrocarposeError(f"--contact-sheet {args.contact_sheet}: give a .png or .jpg file name")
     cam = resolve_camera(args.camera, args.width, args.height, args.distort)
     cfg = SynthConfig(out=args.out, count=args.count, seed=args.seed, camera=cam, split=args.split,
                       max_trocars=args.max_trocars, tool_fraction=args.tool_fraction,

@@ -36,6 +36,7 @@ from ..datasets.bop import (
     BopWriter,
     ImageRecord,
     bop_gt_entry,
+    check_split_name,
     gt_info_from_masks,
     scene_and_image_id,
     write_camera_json,
@@ -94,8 +95,7 @@ class SynthConfig:
             raise TrocarposeError(f"images per scene must be >= 1, got {self.images_per_scene}")
         if self.camera.width < 32 or self.camera.height < 32:
             raise TrocarposeError(f"image size {self.camera.width}x{self.camera.height}: too small (min 32x32)")
-        if not self.split or "/" in self.split or self.split in (".", "..", "models"):
-            raise TrocarposeError(f"--split: '{self.split}' is not a valid split name")
+        check_split_name(self.split)
 
     def provenance(self) -> dict:
         """The settings that determine the output (not --workers, which must not change it)."""

@@ -23,8 +23,8 @@ import time
 
 import numpy as np
 
+from ..cli.options import NONNEGATIVE_INT, SEED
 from ..errors import TrocarposeError
-
 
 BENCH_HELP = """\
 Time the full tracking pipeline (JPEG decode -> detect -> pose -> track) on a rendered sequence.
@@ -48,11 +48,12 @@ def register_bench(subparsers) -> None:
     p.add_argument("--height", type=int, default=960)
     p.add_argument("--pool", type=int, default=150, help="distinct rendered frames, cycled (default 150)")
     p.add_argument("--quality", type=int, default=90, help="JPEG quality of the pool (default 90)")
-    p.add_argument("--warmup", type=int, default=10, help="untimed first frames (default 10)")
+    p.add_argument("--warmup", type=NONNEGATIVE_INT, default=None,
+                   help="untimed first frames (default 10, fewer when --frames is small)")
     p.add_argument("--static", action="store_true", help="static camera (default: orbiting)")
     p.add_argument("--jitter", action="store_true", help="also measure axis jitter with and without kNN on a static camera")
     p.add_argument("--memory", action="store_true", help="report RSS every 1000 frames")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--json", action="store_true", help="print only a JSON object on stdout (progress on stderr)")
     from .cli import add_tracker_options
 
@@ -201,6 +202,10 @@ def cmd_bench(args) -> int:
     if args.frames < 1 or args.pool < 2:
         raise TrocarposeError("--frames must be >= 1 and --pool >= 2")
     check_frame_size(args.width, args.height)
+    if args.warmup is None:
+        args.warmup = min(10, args.frames - 1)
+    elif args.warmup >= args.frames:
+        raise TrocarposeError(f"--warmup {args.warmup} leaves none of the {args.frames} --frames to time")
     if not 1 <= args.quality <= 100:
         raise TrocarposeError(f"--quality: JPEG quality must be 1..100, got {args.quality}")
     require_models(args.models)

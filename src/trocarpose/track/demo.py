@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..cli.options import SEED
 from ..errors import TrocarposeError
 
 
@@ -42,7 +43,7 @@ def register_demo(subparsers) -> None:
     p.add_argument("--trocars", type=int, default=2, choices=(1, 2, 3), help="trocars in the eye (default 2)")
     p.add_argument("--width", type=int, default=1280)
     p.add_argument("--height", type=int, default=960)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--no-instrument", action="store_true", help="no instrument entering a trocar")
     p.add_argument("--input-format", choices=("mp4", "avi", "jpg"), default="mp4",
                    help="how the rendered input is stored: mp4 (default), MJPEG avi, or a folder of JPEGs")

@@ -33,6 +33,8 @@ def check_address(address: str, allow_any: bool = False) -> str:
         if not hp:
             raise TrocarposeError(f"--publish {address}: expected tcp://HOST:PORT")
         host = hp.group(1)
+        if hp.group(2) != "*" and not 1 <= int(hp.group(2)) <= 65535:  # ZeroMQ wraps larger numbers silently
+            raise TrocarposeError(f"--publish {address}: port {hp.group(2)} is not in 1-65535")
         if host in _WILDCARDS and not allow_any:
             raise TrocarposeError(
                 f"--publish {address}: binds to every network interface; use tcp://127.0.0.1:PORT, "
