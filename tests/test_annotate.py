@@ -154,6 +154,10 @@ def test_pnp_recovers_an_exact_pose():
     ({"points": [{"name": "top_outer_0deg", "uv": [1, "x"]}]}, "uv must be 2 finite numbers"),
     ({"points": [{"name": "top_outer_0deg", "uv": [1, 2]}, {"name": "top_outer_0deg", "uv": [1, 2]}]}, "twice"),
     ({"pts": []}, '"points"'),
+    ({"points": [{"name": n, "uv": [300, 250]} for n in ("top_outer_0deg", "top_outer_90deg", "top_outer_180deg",
+                                                          "base_outer_0deg")]}, "within a pixel of each other"),
+    ({"points": [{"name": n, "uv": [300 + 10 * i, 250 + 5 * i]} for i, n in enumerate(
+        ("top_outer_0deg", "top_outer_90deg", "top_outer_180deg", "base_outer_0deg"))]}, "on one line"),
 ])
 def test_bad_points_files(data, match):
     with pytest.raises(TrocarposeError, match=match):

@@ -356,3 +356,14 @@ def test_contradictory_or_unsafe_stream_options(tmp_path):
         with pytest.raises(TrocarposeError, match="not a valid split name"):
             check_split_name(bad)
     assert check_split_name("train_real") == "train_real"
+
+
+def test_a_cut_background_photo_is_named_before_rendering(tmp_path):
+    from trocarpose.synth.backgrounds import load_user_backgrounds
+
+    data = cv2.imencode(".jpg", np.full((40, 60, 3), 120, np.uint8))[1].tobytes()
+    (tmp_path / "a.jpg").write_bytes(data)
+    assert load_user_backgrounds(tmp_path) == [tmp_path / "a.jpg"]
+    (tmp_path / "b.jpg").write_bytes(data[:-50])
+    with pytest.raises(TrocarposeError, match="b.jpg: cannot use this background \\(truncated JPEG"):
+        load_user_backgrounds(tmp_path)

@@ -97,6 +97,14 @@ def parse_points(data: dict, keypoints: dict[str, np.ndarray] | None, src: str =
         xyzs.append(xyz)
     if len(names) < MIN_POINTS:
         raise TrocarposeError(f"{src}: {len(names)} points given, PnP needs at least {MIN_POINTS} (6 or more recommended)")
+    # Clicks that (nearly) coincide or lie on one line pin no pose; PnP would return a wild one
+    # that later reads as "trocar outside the image".
+    uv_arr = np.array(uvs)
+    sv = np.linalg.svd(uv_arr - uv_arr.mean(0), compute_uv=False)
+    if sv[0] < 1.0:
+        raise TrocarposeError(f"{src}: all {len(names)} clicks lie within a pixel of each other; click each keypoint where it is")
+    if sv[1] < 0.5:
+        raise TrocarposeError(f"{src}: the {len(names)} clicks lie on one line in the image; they cannot fix a pose")
     und = data.get("undistorted", False)
     if not isinstance(und, bool):
         raise TrocarposeError(f'{src}: "undistorted" must be true or false')
