@@ -278,8 +278,16 @@ def test_nonsense_numbers_are_refused_before_any_work(capsys, monkeypatch, argv,
     assert rc == 2 and needle in err[-1] and "Traceback" not in "\n".join(err)
 
 
-def test_training_errors_are_the_real_ones(tmp_path, capsys):
+def test_training_errors_are_the_real_ones(tmp_path, capsys, monkeypatch):
+    import sys
+
     data, scene, im = _toy_dataset(tmp_path)
+    argv = ["train", "pose", "--data", str(data), "--split", "test", "--out", str(tmp_path / "p"), "--epochs", "1",
+            "--codebook", "so3", "--codebook-spacing", "0.5", "--min-visib", "0.0"]
+    monkeypatch.setattr(sys, "argv", ["trocarpose", *argv])
+    assert main(argv) == 2  # the codebook is sized after the crop cache is built (an S² cap comes from the data)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "entries (at most 200000)" in err[-1] and "Traceback" not in "\n".join(err)  # not a 100-GiB allocation
     rc = main(["train", "detector", "--data", str(data), "--split", "test", "--out", str(tmp_path / "r"), "--resume"])
     one_line_error(capsys, rc, "no checkpoint to resume from")
     # a broken --val set is reported as what it is, not as a missing fallback split
@@ -367,3 +375,77 @@ def test_a_cut_background_photo_is_named_before_rendering(tmp_path):
     (tmp_path / "b.jpg").write_bytes(data[:-50])
     with pytest.raises(TrocarposeError, match="b.jpg: cannot use this background \\(truncated JPEG"):
         load_user_backgrounds(tmp_path)
+
+
+@pytest.mark.parametrize("content, needle", [
+    ({"K": [[1e-6, 0, 160], [0, 300, 120], [0, 0, 1]]}, "are implausible for a 320x240 image"),
+    ({"K": [[300, 0, 160], [0, 15000, 120], [0, 0, 1]]}, "pixels are not that far from square"),
+    ({"K": [[300, 150, 160], [0, 300, 120], [0, 0, 1]]}, "skew K[0][1] = 150 px is implausible"),
+    ({"fx": 500}, "'fx' (500) disagrees with K (300)"),
+])
+def test_implausible_intrinsics_are_refused(tmp_path, content, needle):
+    from trocarpose.camera import load_camera
+
+    base = {"K": [[300, 0, 160], [0, 300, 120], [0, 0, 1]], "dist": [], "width": 320, "height": 240,
+            "fx": 300, "fy": 300, "cx": 160, "cy": 120}
+    (tmp_path / "ok.json").write_text(json.dumps(base))
+    assert load_camera(tmp_path / "ok.json").fx == 300
+    (tmp_path / "bad.json").write_text(json.dumps({**base, **content}))
+    with pytest.raises(TrocarposeError) as e:
+        load_camera(tmp_path / "bad.json")
+    assert needle in str(e.value)
+
+
+def test_frames_with_no_8_bit_meaning_are_refused_alike(tmp_path):
+    """`predict` and `track` share one conversion: NaN, negative or HDR floats and signed pixels are
+    refused (a per-frame error in a stream), 0-1 and 0-255 floats and 16-bit are converted."""
+    from trocarpose.io.frames import to_bgr8
+
+    assert to_bgr8(np.full((4, 4), 1.0, np.float32)).max() == 255
+    assert to_bgr8(np.full((4, 4, 3), 200.0, np.float32)).max() == 200
+    assert to_bgr8(np.full((4, 4), 65535, np.uint16)).max() == 255
+    for bad, why in ((np.full((4, 4), np.nan, np.float32), "NaN or inf"), (np.full((4, 4), 900.0), "expected 0-1 or 0-255"),
+                     (np.zeros((4, 4), np.int8), "unsupported pixel type int8")):
+        with pytest.raises(ValueError, match=why):
+            to_bgr8(bad)
+    d = tmp_path / "frames"
+    d.mkdir()
+    cv2.imwrite(str(d / "0.png"), np.zeros((8, 8, 3), np.uint8))
+    cv2.imwrite(str(d / "1.tiff"), np.full((8, 8), np.nan, np.float32))
+    frames = list(open_source(str(d)))
+    assert frames[0].error is None and "NaN or inf" in frames[1].error
+
+
+def test_a_cut_video_ends_with_a_status_line(tmp_path):
+    path = tmp_path / "v.avi"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (64, 48))
+    if not w.isOpened():
+        pytest.skip("this OpenCV build writes no MJPG AVI")
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        w.write(rng.integers(0, 255, (48, 64, 3), np.uint8))
+    w.release()
+    full = list(open_source(str(path)))
+    assert len(full) == 12 and all(f.error is None for f in full)
+    data = path.read_bytes()
+    (tmp_path / "cut.avi").write_bytes(data[: len(data) // 2])
+    cut = list(open_source(str(tmp_path / "cut.avi")))
+    assert cut[-1].image is None and "the video ended after" in cut[-1].error and "of the 12 frames" in cut[-1].error
+    assert all(f.error is None for f in cut[:-1]) and cut[-1].timestamp_s > cut[-2].timestamp_s
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["markers", "evaluate", "--estimate", "e.csv", "--truth", "t.csv", "--dt", "1e-12"], "argument --dt"),
+    (["train", "detector", "--data", "D", "--out", "R", "--crop", "100000"], "argument --crop: must be a whole number in [32, 2048]"),
+    (["train", "detector", "--data", "D", "--out", "R", "--input-scale", "100"], "argument --input-scale"),
+    (["train", "pose", "--data", "D", "--out", "R", "--context", "1e9"], "argument --context: must be a number in [1, 8]"),
+    (["board-pose", "x.png", "--camera", "c.json", "--board", "aruco-grid:7x7:DICT_4X4_50:1e300:1e300", "--out", "b.json"],
+     "not a printed board's"),
+])
+def test_extreme_values_are_refused_before_any_work(capsys, monkeypatch, argv, needle):
+    import sys
+
+    monkeypatch.setattr(sys, "argv", ["trocarpose", *argv])
+    rc = main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and needle in err[-1] and "Traceback" not in "\n".join(err), err

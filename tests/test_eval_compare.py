@@ -182,6 +182,9 @@ def test_compare_cli(two_evals, tmp_path, capsys):
     (bad / "per_sample.csv").write_text("\n".join(lines[:-1]) + "\n")  # a copy cut short
     assert main(["compare", str(out["none"]), str(bad)]) == 2
     assert "but metrics.json says" in capsys.readouterr().err
+    (bad / "per_sample.csv").write_text("\n".join(lines)[:-3])  # cut inside the last row
+    assert main(["compare", str(out["none"]), str(bad)]) == 2
+    assert "ends in the middle of a row" in capsys.readouterr().err
     (bad / "details.json").write_text("[1, 2]")
     assert main(["compare", str(out["none"]), str(bad)]) == 2
     assert "expected a JSON object" in capsys.readouterr().err

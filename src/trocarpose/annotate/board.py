@@ -68,6 +68,8 @@ def _mm(text: str, spec: str, what: str) -> float:
         raise TrocarposeError(f"board '{spec}': {what} must be a number of millimetres, got '{text}'") from None
     if not np.isfinite(v) or v <= 0:
         raise TrocarposeError(f"board '{spec}': {what} must be a positive number of millimetres, got '{text}'")
+    if v > 10_000.0:  # a printed board; metres or a typo would overflow OpenCV's pose maths
+        raise TrocarposeError(f"board '{spec}': {what} of {text} mm is not a printed board's (at most 10 m)")
     return v
 
 
@@ -176,8 +178,12 @@ class BoardSpec:
             if mk >= sq:
                 raise TrocarposeError(f"board '{spec}': the marker ({mk} mm) must be smaller than the square ({sq} mm)")
             _dictionary_id(parts[4], spec)
-            return cls("charuco", cols, rows, text, square_mm=sq, marker_mm=mk, dictionary=parts[4].upper(),
-                       legacy=len(parts) == 6)
+            board = cls("charuco", cols, rows, text, square_mm=sq, marker_mm=mk, dictionary=parts[4].upper(),
+                        legacy=len(parts) == 6)
+            n_markers, n_dict = cols * rows // 2, board.dictionary_obj().bytesList.shape[0]
+            if n_markers > n_dict:  # half the squares hold a marker
+                raise TrocarposeError(f"board '{spec}': {n_markers} markers do not fit {board.dictionary} ({n_dict} ids)")
+            return board
         # aruco-grid
         if len(parts) < 5:
             raise TrocarposeError(f"board '{spec}': expected aruco-grid:COLSxROWS:DICT:MARKER_MM:GAP_MM[:skip=IDS]")

@@ -73,7 +73,7 @@ class CalibrationResult:
         }
 
 
-def read_image(path: str | os.PathLike, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
+def read_image(path: str | os.PathLike, flags: int = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION) -> np.ndarray:
     """Read an image; a missing or unreadable file raises a one-line TrocarposeError."""
     from ..io.images import read_image_file
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..cli.options import FRACTION, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, SCORE, SEED
+from ..cli.options import FRACTION, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, SCORE, SEED, bounded
 
 
 def _common_train_args(p: argparse.ArgumentParser) -> None:
@@ -27,8 +27,8 @@ def _detector_train_args(p: argparse.ArgumentParser) -> None:
                    "to test, then train)")
     p.add_argument("--split", default="train", help="split of the --data datasets (default: train)")
     p.add_argument("--lr", type=POSITIVE, default=2e-3, help="peak AdamW learning rate (default: 2e-3)")
-    p.add_argument("--crop", type=POSITIVE_INT, default=256, help="square training crop at input scale [px] (default 256)")
-    p.add_argument("--input-scale", type=POSITIVE, default=0.5,
+    p.add_argument("--crop", type=bounded(int, 32, 2048), default=256, help="square training crop at input scale [px] (default 256)")
+    p.add_argument("--input-scale", type=bounded(float, 0.0, 2.0, lo_open=True), default=0.5,
                    help="image downscale factor before the network (default 0.5: 1280x960 -> 640x480)")
     p.add_argument("--threads", type=POSITIVE_INT, default=2, help="CPU threads for torch (default 2)")
     p.add_argument("--steps-per-epoch", type=NONNEGATIVE_INT, default=0,

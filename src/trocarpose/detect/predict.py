@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from ..errors import TrocarposeError
+from ..io.frames import to_bgr8
 from ..io.images import read_image_file
 from .detector import check_image
 
@@ -183,7 +184,12 @@ def _predict_one(p: Path, ov_name: str, camera, detector, estimator, refine, ove
                  entries: list, errors: list) -> float:
     """One image: appends its JSON entry (and error) and returns the seconds the models took."""
     name = str(p)
-    img, why = read_image_file(p)
+    img, why = read_image_file(p, cv2.IMREAD_UNCHANGED)
+    if img is not None:
+        try:  # the same conversion as `track`'s frames, so both accept and refuse the same files
+            img = to_bgr8(img)
+        except ValueError as exc:
+            img, why = None, str(exc)
     if img is None:
         msg = f"{p}: {why if why == 'image not found' else f'cannot read image: {why}'}"
         entries.append({"image": name, "error": msg, "trocars": []})

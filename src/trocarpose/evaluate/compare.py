@@ -64,9 +64,12 @@ def read_eval(folder: str | Path) -> tuple[dict, list[dict]]:
     path = folder / "per_sample.csv"
     try:
         with open(path, newline="") as f:
-            rows = list(csv.DictReader(f))
+            text = f.read()
+        rows = list(csv.DictReader(text.splitlines()))
     except (UnicodeDecodeError, csv.Error) as exc:
         raise TrocarposeError(f"{path}: not a readable CSV file ({exc})") from None
+    if text and not text.endswith(("\n", "\r")):  # eval ends every row with a newline: a cut copy
+        raise TrocarposeError(f"{path}: the file ends in the middle of a row (cut short?)")
     need = {"scene_id", "im_id", "gt_id", "counted", "detected", *POSE_COLUMNS}
     if rows and not need <= set(rows[0]):
         raise TrocarposeError(f"{path}: lacks columns {sorted(need - set(rows[0]))}")

@@ -98,11 +98,16 @@ def to_bgr8(image: np.ndarray) -> np.ndarray:
     img = np.asarray(image)
     if img.dtype == np.uint16:
         img = (img >> 8).astype(np.uint8)
+    elif np.issubdtype(img.dtype, np.floating):
+        # 0-1 or 0-255 floats; anything else (NaN, HDR radiance, negative) has no 8-bit meaning
+        if not np.all(np.isfinite(img)):
+            raise ValueError("pixels are NaN or inf")
+        lo, hi = (float(img.min()), float(img.max())) if img.size else (0.0, 0.0)
+        if lo < 0.0 or hi > 255.0:
+            raise ValueError(f"float pixels in [{lo:g}, {hi:g}], expected 0-1 or 0-255")
+        img = np.clip(img * (255.0 if hi <= 1.0 else 1.0) + 0.5, 0, 255).astype(np.uint8)
     elif img.dtype != np.uint8:
-        f = img.astype(np.float64)
-        if f.size and np.nanmax(f) <= 1.0:
-            f = f * 255.0
-        img = np.clip(np.nan_to_num(f), 0, 255).astype(np.uint8)
+        raise ValueError(f"unsupported pixel type {img.dtype} (expected 8- or 16-bit unsigned, or float)")
     if img.ndim == 2:
         return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
     if img.ndim == 3 and img.shape[2] == 1:
@@ -264,6 +269,14 @@ class VideoSource(FrameSource):
                 img = None
             msec = self.cap.get(cv2.CAP_PROP_POS_MSEC)
             i += 1
+        # A file that ends well before the frame count its container announces was cut short (a
+        # copy or a recording stopped early): said once, as the stream's last status line.  A
+        # frame or two of slack, because some containers only estimate the count.
+        n = self._length
+        if n and n - i > max(1, 0.02 * n):
+            yield Frame(i, float(last_t + 1.0 / self.fps), None, f"frame_{i:06d}",
+                        f"{self.path.name}: the video ended after {i} of the {n} frames its container announces "
+                        "(cut short?)")
 
     def close(self) -> None:
         self.cap.release()

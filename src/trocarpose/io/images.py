@@ -32,7 +32,7 @@ def encoding_problem(data: bytes) -> str | None:
 
 
 def read_image_file(path: str | Path, flags: int | None = None) -> tuple[np.ndarray | None, str | None]:
-    """(image, None) or (None, reason) for an image file; flags: cv2.IMREAD_* (default COLOR, i.e. BGR).
+    """(image, None) or (None, reason) for an image file; flags: cv2.IMREAD_* (default: BGR, EXIF orientation ignored).
 
     reason is one line: "image not found", "is a folder", "empty file", "truncated JPEG ...",
     "corrupt or not an image"."""
@@ -50,8 +50,11 @@ def read_image_file(path: str | Path, flags: int | None = None) -> tuple[np.ndar
     problem = encoding_problem(data)
     if problem:
         return None, problem
+    # EXIF orientation is ignored: the intrinsics describe the sensor's pixel grid, and video
+    # frames and IMREAD_UNCHANGED reads (track's frames) never rotate.
+    default = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
     try:
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR if flags is None else flags)
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), default if flags is None else flags)
     except cv2.error:
         img = None
     if img is None:

@@ -64,7 +64,7 @@ def register(subparsers) -> None:
     e.add_argument("--offset", type=FINITE, help="EM clock − camera clock [s] (default: estimated)")
     e.add_argument("--max-offset", type=POSITIVE, help="largest clock offset searched [s]")
     e.add_argument("--sync-signal", choices=["position", "speed", "magnitude"], default="position")
-    e.add_argument("--dt", type=float, default=0.01, help="resampling step [s] for --em (default 0.01)")
+    e.add_argument("--dt", type=bounded(float, 1e-4, 10.0), default=0.01, help="resampling step [s] for --em (default 0.01)")
     e.add_argument("--savgol", type=int, help="Savitzky–Golay window [samples], odd, or 0 for off (default 11 with --em, off with --truth)")
     e.add_argument("--out", help="report JSON (a PNG plot is written next to it)")
     e.add_argument("--plot", help="plot PNG path (default: next to --out)")

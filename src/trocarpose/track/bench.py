@@ -246,7 +246,9 @@ def cmd_bench(args) -> int:
     if args.memory:
         for m in res["memory"]:
             print(f"  frame {m['frame']:>6}: RSS {m['rss_mb']:.1f} MiB (peak {m['peak_rss_mb']:.1f} MiB)")
-    if args.jitter:
+    if args.jitter and None in (extra["jitter"]["knn"]["std_deg"], extra["jitter"]["full"]["std_deg"]):  # e.g. --trocars 0
+        print("  axis jitter: no trocar was tracked in both passes, nothing to measure")
+    elif args.jitter:
         j = extra["jitter"]
         print(f"  axis jitter, static camera (std of consecutive-axis angles): with kNN (k={j['knn']['k']}) "
               f"{j['knn']['std_deg']}°, full search {j['full']['std_deg']}°  (ratio {j['ratio_knn_over_full']})")
