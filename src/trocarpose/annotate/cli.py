@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from ..cli.options import POSITIVE
 from ..errors import TrocarposeError
 
 BOARD_HELP = (
@@ -67,7 +68,7 @@ def register(subparsers) -> None:
     p.add_argument("--sessions", type=Path, help='JSON list of sessions: [{"images", "reference", "points", "camera"?}]')
     p.add_argument("--out", required=True, type=Path, help="BOP dataset folder to write")
     p.add_argument("--model", type=Path, help="CAD model (.stl/.obj/.ply, model frame: z = axis; default: the 23G trocar)")
-    p.add_argument("--model-scale", type=float, default=1.0, help="multiply the CAD's vertices (1000 for metres)")
+    p.add_argument("--model-scale", type=POSITIVE, default=1.0, help="multiply the CAD's vertices (1000 for metres)")
     p.add_argument("--keypoints", type=Path, help='model keypoints JSON {"name": [x, y, z], ...} [mm] (with --model)')
     p.add_argument("--gui", action="store_true", help="click the keypoints and nudge the pose in a window (needs opencv-python)")
     p.add_argument("--max-reproj-px", type=float, default=1.0,

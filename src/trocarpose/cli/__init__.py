@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # Options that name a file or folder a command writes.  They are checked before any work, so a
 # typo does not cost an evaluation's or a rendering's minutes before it is reported.
-OUTPUT_OPTIONS = ("out", "report", "contact_sheet", "plot", "overlay")
+OUTPUT_OPTIONS = ("out", "report", "contact_sheet", "plot", "overlay", "cache_dir")
 
 
 def _file_blocking(path) -> Path | None:

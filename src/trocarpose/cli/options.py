@@ -47,7 +47,6 @@ POSITIVE_INT = bounded(int, 1)
 NONNEGATIVE_INT = bounded(int, 0)
 POSITIVE = bounded(float, 0.0, lo_open=True)
 NONNEGATIVE = bounded(float, 0.0)
-FINITE = bounded(float)
 FRACTION = bounded(float, 0.0, 1.0)
 SCORE = bounded(float, 0.0, 1.0, hi_open=True)  # a probability threshold: 1 or more keeps nothing
 SEED = bounded(int, 0, 2**32 - 1)  # numpy's seeds are unsigned 32-bit

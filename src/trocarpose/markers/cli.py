@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from ..cli.options import FINITE, POSITIVE, SEED, bounded
+from ..cli.options import POSITIVE, SEED, bounded
 from ..errors import TrocarposeError
 
 DPI = bounded(int, 1, 2400)  # a board printed at more dots per inch than this is a typo (and gigabytes)
@@ -61,7 +61,7 @@ def register(subparsers) -> None:
     e.add_argument("--truth", help="ground_truth.csv (camera frame)")
     e.add_argument("--em", help="EM tracker CSV (tracker frame, own clock); needs --transform")
     e.add_argument("--transform", help="T.json mapping camera to tracker (from `markers register`)")
-    e.add_argument("--offset", type=FINITE, help="EM clock − camera clock [s] (default: estimated)")
+    e.add_argument("--offset", type=bounded(float, -3600.0, 3600.0), help="EM clock − camera clock [s] (default: estimated)")
     e.add_argument("--max-offset", type=POSITIVE, help="largest clock offset searched [s]")
     e.add_argument("--sync-signal", choices=["position", "speed", "magnitude"], default="position")
     e.add_argument("--dt", type=bounded(float, 1e-4, 10.0), default=0.01, help="resampling step [s] for --em (default 0.01)")
