@@ -26,6 +26,7 @@ import numpy as np
 from ..cli.options import NONNEGATIVE_INT, SEED
 from ..errors import TrocarposeError
 
+
 BENCH_HELP = """\
 Time the full tracking pipeline (JPEG decode -> detect -> pose -> track) on a rendered sequence.
 Rendering and JPEG encoding of a pool of frames come first and are not timed; long runs cycle
