@@ -404,6 +404,9 @@ def test_frames_with_no_8_bit_meaning_are_refused_alike(tmp_path):
     assert to_bgr8(np.full((4, 4), 1.0, np.float32)).max() == 255
     assert to_bgr8(np.full((4, 4, 3), 200.0, np.float32)).max() == 200
     assert to_bgr8(np.full((4, 4), 65535, np.uint16)).max() == 255
+    twelve = np.array([[0, 1000, 4095]], np.uint16)  # a 12-bit camera's frame in a 16-bit file
+    assert to_bgr8(twelve)[0, :, 0].tolist() == [0, 62, 255]
+    assert to_bgr8(np.array([[0, 200, 255]], np.uint16))[0, :, 0].tolist() == [0, 200, 255]  # 8 bits: as is
     for bad, why in ((np.full((4, 4), np.nan, np.float32), "NaN or inf"), (np.full((4, 4), 900.0), "expected 0-1 or 0-255"),
                      (np.zeros((4, 4), np.int8), "unsupported pixel type int8")):
         with pytest.raises(ValueError, match=why):

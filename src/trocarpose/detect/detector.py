@@ -71,7 +71,9 @@ def check_image(image: np.ndarray, name: str = "image") -> np.ndarray:
         image = image[..., :3]
     if image.dtype != np.uint8:
         if image.dtype == np.uint16:
-            image = (image >> 8).astype(np.uint8)
+            from ..io.frames import uint16_to_uint8
+
+            image = uint16_to_uint8(image)
         elif np.issubdtype(image.dtype, np.floating) and np.all(np.isfinite(image)) and image.max() <= 1.0:
             image = (image * 255.0 + 0.5).astype(np.uint8)
         else:

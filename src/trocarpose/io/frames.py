@@ -91,13 +91,24 @@ class FrameSource(ABC):
         return f"{type(self).__name__}({self.spec!r})"
 
 
+def uint16_to_uint8(img: np.ndarray) -> np.ndarray:
+    """16-bit pixels -> 8 bits, from the image's own bit depth.
+
+    Machine-vision cameras store 10-, 12- or 14-bit pixels right-aligned in 16-bit files; a fixed
+    >> 8 would make a 12-bit frame nearly black.  The depth is the pixel maximum's, rounded up to
+    an even number of bits, so a full-range 16-bit image keeps >> 8."""
+    bits = int(img.max()).bit_length() if img.size else 16
+    shift = max(0, min(16, bits + (bits % 2)) - 8)
+    return (img >> shift).astype(np.uint8)
+
+
 def to_bgr8(image: np.ndarray) -> np.ndarray:
     """Any OpenCV-decoded image (gray, BGRA, 16-bit) -> (H, W, 3) BGR uint8."""
     import cv2
 
     img = np.asarray(image)
     if img.dtype == np.uint16:
-        img = (img >> 8).astype(np.uint8)
+        img = uint16_to_uint8(img)
     elif np.issubdtype(img.dtype, np.floating):
         # 0-1 or 0-255 floats; anything else (NaN, HDR radiance, negative) has no 8-bit meaning
         if not np.all(np.isfinite(img)):
