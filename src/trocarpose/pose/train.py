@@ -28,7 +28,7 @@ DEFAULTS = dict(crop_size=64, context=2.0, min_side=24.0, emb_dim=64, widths=[16
 MAX_CODEBOOK = 200_000  # entries; the shipped S² codebook has 4359
 VAL_FRACTION = bounded(float, 0.0, 1.0, lo_open=True, hi_open=True)
 CONTEXT = bounded(float, 1.0, 8.0)  # crop side / box side: below 1 the crop cuts the trocar, above 8 it is mostly background
-SPACING = bounded(float, 0.5, 30.0)  # codebook spacing [deg]: finer would be hundreds of thousands of entries
+SPACING = bounded(float, 0.5, 30.0)  # codebook spacing [deg]: at 0.5° an S² cap already holds ~90k entries
 
 
 def _crop_size(text: str) -> int:
@@ -330,8 +330,10 @@ def train_pose(args) -> int:
             else:  # SO(3) has volume 8π²... Super-Fibonacci spacing ~ (8π²/n)^(1/3) rad (rough)
                 n = int(8 * math.pi**2 / np.radians(cfg["codebook_spacing"] * 2.0) ** 3)
         if n > MAX_CODEBOOK:  # the neighbour table and the similarity matrix grow with n: fail now, not at 100 GiB
-            raise TrocarposeError(f"--codebook {cfg['codebook']} with spacing {cfg['codebook_spacing']:g}° means {n} "
-                                  f"entries (at most {MAX_CODEBOOK}); use a coarser --codebook-spacing or --codebook-size")
+            why = (f"--codebook-size {n}" if int(_arg(args, "codebook_size", 0)) > 0 else
+                   f"--codebook {cfg['codebook']} with spacing {cfg['codebook_spacing']:g}° means {n} entries")
+            raise TrocarposeError(f"{why} (at most {MAX_CODEBOOK}); use a coarser --codebook-spacing or a smaller "
+                                  "--codebook-size")
         cfg["codebook_size"] = n
     entries, code_inputs, neighbors = _codebook(cfg)
     cfg["codebook_spacing_measured"] = spacing_deg(cfg["codebook"], entries)
