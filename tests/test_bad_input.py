@@ -452,3 +452,61 @@ def test_extreme_values_are_refused_before_any_work(capsys, monkeypatch, argv, n
     rc = main(argv)
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and needle in err[-1] and "Traceback" not in "\n".join(err), err
+
+
+def test_pose_api_converts_like_the_detector_and_refuses_impossible_boxes():
+    from trocarpose.detect import Detector
+    from trocarpose.detect.predict import load_pose_estimator
+    from trocarpose.track.scene import EyeScene, SceneConfig
+    from trocarpose.types import Detection
+
+    with EyeScene(SceneConfig(width=640, height=480, frames=2, trocars=1, seed=2)) as sc:
+        img, _ = sc.render(0)
+        cam = sc.camera
+    det = Detector.from_dir()
+    pe = load_pose_estimator(None, refine=False, tta="none")
+    dets = det.detect(img)
+    assert dets
+    p8 = pe.estimate(img, cam, dets)[0]
+    pf = pe.estimate(img.astype(np.float32) / 255.0, cam, det.detect(img.astype(np.float32) / 255.0))[0]
+    assert np.abs(pf.position_mm - p8.position_mm).max() < 0.5  # a 0-1 float image is the same picture
+    for box in ([0, 0, 1e7, 1e7], [5000, 5000, 20, 20], [10, 10, 0, 0], [np.nan, 0, 10, 10]):
+        with pytest.raises(TrocarposeError, match="detection 0: "):
+            pe.estimate(img, cam, [Detection(bbox=np.array(box, float), score=0.9, center_px=np.zeros(2))])
+    with pytest.raises(TrocarposeError, match="pixels are NaN or inf"):
+        pe.estimate(np.full(img.shape, np.nan, np.float32), cam, dets)
+    with pytest.raises(TrocarposeError, match="camera: expected a trocarpose Camera"):
+        pe.estimate(img, None, dets)
+
+
+def test_registration_and_marker_filter_refuse_what_they_cannot_use():
+    from trocarpose.geometry import rvec_to_R
+    from trocarpose.markers.horn import horn_absolute_orientation, mad_inliers
+    from trocarpose.markers.kalman import ConstantVelocityKalman
+
+    rng = np.random.default_rng(0)
+    R0 = rvec_to_R(np.array([0.3, -0.2, 0.5]))
+    line = np.c_[np.linspace(0, 100, 5), np.zeros(5), np.zeros(5)] + rng.normal(size=(5, 3)) * 0.05
+    with pytest.raises(TrocarposeError, match="nearly\\) collinear"):  # 43° off with an FRE of 0.08 mm before
+        horn_absolute_orientation(line, line @ R0.T)
+    P = rng.normal(size=(6, 3)) * 20
+    with pytest.raises(TrocarposeError, match="target fiducials"):
+        horn_absolute_orientation(P, np.ones((6, 3)), with_scale=True)
+    with pytest.raises(TrocarposeError, match="must be an \\(N,3\\) array"):
+        horn_absolute_orientation(P[:, :2], P[:, :2])
+    Q = P.copy()
+    Q[2, 1] = np.nan
+    with pytest.raises(TrocarposeError, match="source point 2 is not finite"):
+        horn_absolute_orientation(Q, P)
+    R, t, _ = horn_absolute_orientation(P, P @ R0.T + 3.0)
+    assert np.abs(R - R0).max() < 1e-9
+    repeats = rng.normal(size=(6, 3)) * 0.1  # one fiducial measured 6 times, then a NaN repeat
+    with_nan = mad_inliers(np.vstack([repeats, [[np.nan, 0.0, 0.0]]]))
+    assert not with_nan[-1] and with_nan[:-1].tolist() == mad_inliers(repeats).tolist()  # the others are judged alike
+    kf = ConstantVelocityKalman()
+    kf.step(0.0, np.zeros(3))
+    kf.step(0.1, np.array([1.0, 0, 0]))
+    x = kf.x.copy()
+    with pytest.raises(TrocarposeError, match="finite number of seconds"):
+        kf.step(float("nan"), np.zeros(3))
+    assert np.array_equal(kf.x, x) and kf.step(0.2, np.array([2.0, 0, 0])).status == "measured"

@@ -176,3 +176,24 @@ def test_tracker_on_rendered_sequence(tmp_path):
         G = gt[[r.frame for r in rows if r.position_mm is not None]]
         assert len(P) >= 18
         assert np.sqrt(np.mean(np.sum((P - G) ** 2, 1))) < limit
+
+
+def test_tracker_frames_without_a_time_or_8_bit_pixels_are_per_frame_statuses(tmp_path):
+    from trocarpose.camera import load_camera
+    from trocarpose.io import open_source
+    from trocarpose.io.frames import Frame
+    from trocarpose.markers.layout import load_layout
+    from trocarpose.markers.simulate import SimConfig, simulate
+    from trocarpose.markers.track import MarkerTrocarTracker
+
+    simulate(tmp_path, SimConfig(frames=6, width=320, height=240, seed=1, texture_ppm=16, plane_half_mm=20), progress=False)
+    tr = MarkerTrocarTracker(load_layout(tmp_path / "layout.json"), load_camera(tmp_path / "camera.json"))
+    frames = list(open_source(str(tmp_path / "frames")))
+    rows = [tr.process(frames[0]), tr.process(frames[1])]
+    nan_t = tr.process(Frame(2, float("nan"), frames[2].image, "x", None))
+    assert nan_t.status == "lost" and "not a finite number" in nan_t.note
+    as16 = frames[3].image.astype(np.uint16) * 257  # a 16-bit frame is converted, not a cv2 assertion
+    rows.append(tr.process(Frame(3, frames[3].timestamp_s, as16, "z", None)))
+    nan_px = tr.process(Frame(4, frames[4].timestamp_s, np.full(frames[4].image.shape, np.nan, np.float32), "y", None))
+    assert "NaN or inf" in nan_px.note
+    assert [r.status for r in rows] == ["measured"] * 3 and tr.process(frames[5]).status == "measured"

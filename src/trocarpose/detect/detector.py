@@ -74,8 +74,12 @@ def check_image(image: np.ndarray, name: str = "image") -> np.ndarray:
             from ..io.frames import uint16_to_uint8
 
             image = uint16_to_uint8(image)
-        elif np.issubdtype(image.dtype, np.floating) and np.all(np.isfinite(image)) and image.max() <= 1.0:
+        elif np.issubdtype(image.dtype, np.floating) and not np.all(np.isfinite(image)):
+            raise TrocarposeError(f"{name}: pixels are NaN or inf")
+        elif np.issubdtype(image.dtype, np.floating) and image.min() >= 0.0 and image.max() <= 1.0:
             image = (image * 255.0 + 0.5).astype(np.uint8)
+        elif np.issubdtype(image.dtype, np.floating):
+            raise TrocarposeError(f"{name}: float pixels must lie in [0, 1], got {image.min():g}..{image.max():g}")
         else:
             raise TrocarposeError(f"{name}: unsupported pixel type {image.dtype} (expected uint8)")
     return image

@@ -62,16 +62,26 @@ def horn_absolute_orientation(source: np.ndarray, target: np.ndarray, with_scale
 
     Returns (R (3,3), t (3,), s).  Raises TrocarposeError for fewer than 3 points or collinear ones.
     """
-    A = np.asarray(source, dtype=float).reshape(-1, 3)
-    B = np.asarray(target, dtype=float).reshape(-1, 3)
+    A, B = np.asarray(source, dtype=float), np.asarray(target, dtype=float)
+    for name, X in (("source", A), ("target", B)):
+        if X.ndim != 2 or X.shape[1] != 3:
+            raise TrocarposeError(f"registration: {name} points must be an (N,3) array, got shape {X.shape}")
+        bad = np.flatnonzero(~np.all(np.isfinite(X), axis=1))
+        if bad.size:
+            raise TrocarposeError(f"registration: {name} point {bad[0]} is not finite ({X[bad[0]].tolist()})")
     if len(A) != len(B):
         raise TrocarposeError(f"registration needs paired points, got {len(A)} and {len(B)}")
     if len(A) < 3:
         raise TrocarposeError(f"registration needs at least 3 fiducials, got {len(A)}")
     ca, cb = A.mean(axis=0), B.mean(axis=0)
     ra, rb = A - ca, B - cb
-    if np.linalg.matrix_rank(ra, tol=1e-9 * max(1.0, np.abs(ra).max())) < 2:
-        raise TrocarposeError("registration fiducials are collinear: the rotation is undetermined")
+    # The rotation about a line through (nearly) collinear points is fixed only by their spread
+    # across it: 0.05 mm of noise on a 100-mm line turns it by tens of degrees with a tiny FRE.
+    for name, r in (("source", ra), ("target", rb)):
+        sv = np.linalg.svd(r, compute_uv=False)
+        if sv[0] <= 1e-9 or sv[1] < 0.01 * sv[0]:
+            raise TrocarposeError(f"registration {name} fiducials are (nearly) collinear or coincide: the rotation "
+                                  "is undetermined; use fiducials spread in two directions")
     M = ra.T @ rb  # S_ab = Σ a_a b_b
     Sxx, Sxy, Sxz = M[0]
     Syx, Syy, Syz = M[1]
@@ -99,12 +109,13 @@ def mad_inliers(points: np.ndarray, threshold: float = 3.5, min_scale_mm: float 
     Returns a (N,) bool mask.
     """
     P = np.asarray(points, dtype=float).reshape(-1, 3)
-    if len(P) < 3:
-        return np.ones(len(P), bool)
-    med = np.median(P, axis=0)
-    mad = MAD_SCALE * np.median(np.abs(P - med), axis=0)
+    ok = np.all(np.isfinite(P), axis=1)  # a NaN repeat is an outlier, and must not poison the others
+    if ok.sum() < 3:
+        return ok
+    med = np.median(P[ok], axis=0)
+    mad = MAD_SCALE * np.median(np.abs(P[ok] - med), axis=0)
     z = np.abs(P - med) / np.maximum(mad, min_scale_mm)
-    return np.all(z <= threshold, axis=1)
+    return ok & np.all(np.nan_to_num(z, nan=np.inf) <= threshold, axis=1)
 
 
 def read_fiducials(path: str | Path) -> dict[int, np.ndarray]:

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import TrocarposeError
+
 STATUS_MEASURED, STATUS_PREDICTED, STATUS_LOST = "measured", "predicted", "lost"
 
 
@@ -95,6 +97,8 @@ class ConstantVelocityKalman:
 
     def step(self, t: float, z: np.ndarray | None = None, R: np.ndarray | None = None) -> FilterOutput:
         """Advance to time t [s] and fuse measurement z (3,) [mm] with covariance R (3,3) if given."""
+        if isinstance(t, bool) or not isinstance(t, (int, float, np.floating, np.integer)) or not np.isfinite(t):
+            raise TrocarposeError(f"Kalman step: time must be a finite number of seconds, got {t!r}")  # state untouched
         if z is not None and not np.all(np.isfinite(z)):
             z = None
         if not self.initialized:

@@ -10,7 +10,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import TrocarposeError
-from ..io.frames import Frame, FrameSource
+from ..io.frames import Frame, FrameSource, to_bgr8
 from .detect import ArucoMarkerDetector, MarkerDetection
 from .kalman import STATUS_LOST, STATUS_MEASURED, STATUS_PREDICTED, ConstantVelocityKalman
 from .layout import MarkerLayout
@@ -67,6 +67,16 @@ class MarkerTrocarTracker:
 
     def process(self, frame: Frame) -> TrackRow:
         meas, dets, note = None, [], ""
+        t = frame.timestamp_s
+        if isinstance(t, bool) or not isinstance(t, (int, float, np.floating, np.integer)) or not np.isfinite(t):
+            # no time, no place in the filter: a per-frame status, and the filter is left as it was
+            return TrackRow(frame.index, frame.timestamp_s, None, STATUS_LOST, [], None, [],
+                            f"timestamp {frame.timestamp_s!r} is not a finite number of seconds")
+        if frame.image is not None:
+            try:  # the ArUco detector takes 8-bit images: convert as every other frame reader does
+                frame = Frame(frame.index, frame.timestamp_s, to_bgr8(frame.image), frame.name, frame.error)
+            except ValueError as exc:
+                frame = Frame(frame.index, frame.timestamp_s, None, frame.name, f"cannot process {frame.name}: {exc}")
         if frame.image is None:
             note = frame.error or "no image"
             self.unreadable += 1

@@ -138,22 +138,26 @@ class PoseEstimator:
 
     # ------------------------------------------------------------------------------------------
     def _check(self, image: np.ndarray, camera: Camera, detections: Sequence[Detection]) -> np.ndarray:
+        from ..detect.detector import check_image
+
         if not isinstance(image, np.ndarray) or image.ndim not in (2, 3) or image.size == 0:
             raise TrocarposeError("image: expected an (H,W,3) BGR or (H,W) grey array")
+        if not isinstance(camera, Camera):
+            raise TrocarposeError(f"camera: expected a trocarpose Camera, got {type(camera).__name__}")
         camera.check_image(image)
-        if image.ndim == 2:
-            image = np.repeat(image[:, :, None], 3, axis=2)
-        if image.shape[2] == 4:
-            image = image[:, :, :3]
-        if image.shape[2] != 3:
-            raise TrocarposeError(f"image: expected 3 colour channels, got {image.shape[2]}")
-        if image.dtype != np.uint8:
-            if not np.all(np.isfinite(image)):
-                raise TrocarposeError("image: contains NaN or inf")
-            image = np.clip(image, 0, 255).astype(np.uint8)
+        # The detector's own conversion (16-bit by bit depth, 0-1 floats x 255, others refused):
+        # a 0-1 float image clipped to 0-255 here would be black and give a confident wrong pose.
+        image = check_image(image)
+        h, w = image.shape[:2]
         for i, d in enumerate(detections):
-            if not np.all(np.isfinite(d.bbox)) or d.bbox[2] < 0 or d.bbox[3] < 0:
-                raise TrocarposeError(f"detection {i}: invalid box {d.bbox.tolist()}")
+            b = np.asarray(getattr(d, "bbox", None), dtype=float).reshape(-1) if getattr(d, "bbox", None) is not None else np.zeros(0)
+            if b.size != 4 or not np.all(np.isfinite(b)) or b[2] <= 0 or b[3] <= 0:
+                raise TrocarposeError(f"detection {i}: invalid box {b.tolist()} (expected x, y, w, h with w, h > 0)")
+            # A box the trocar could not have (off the image, or far larger than it) gives a
+            # pose from background pixels, or a crop of terabytes.
+            if b[0] >= w or b[1] >= h or b[0] + b[2] <= 0 or b[1] + b[3] <= 0 or max(b[2], b[3]) > 2.0 * max(w, h):
+                raise TrocarposeError(f"detection {i}: box {np.round(b, 1).tolist()} lies off the {w}x{h} image "
+                                      "or is larger than it")
         return image
 
     def crops(self, image_bgr: np.ndarray, camera: Camera, detections: Sequence[Detection]) -> tuple[np.ndarray, list[CropBox]]:
