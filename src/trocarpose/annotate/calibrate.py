@@ -75,12 +75,9 @@ class CalibrationResult:
 
 def read_image(path: str | os.PathLike, flags: int = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION) -> np.ndarray:
     """Read an image; a missing or unreadable file raises a one-line TrocarposeError."""
-    from ..io.images import read_image_file
+    from ..io.images import read_image_or_raise
 
-    img, why = read_image_file(path, flags)
-    if img is None:
-        raise TrocarposeError(f"{path}: {why if why == 'image not found' else f'not a readable image ({why})'}")
-    return img
+    return read_image_or_raise(path, "image", flags)
 
 
 def view_normal_spread_deg(rvecs: list[np.ndarray]) -> tuple[float, np.ndarray]:

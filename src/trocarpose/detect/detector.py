@@ -62,27 +62,15 @@ def check_image(image: np.ndarray, name: str = "image") -> np.ndarray:
     """A BGR uint8 (H,W,3) view of an image (grey accepted); clear error for anything else."""
     if image is None:
         raise TrocarposeError(f"{name}: no image")
-    image = np.asarray(image)
-    if image.ndim == 2:
-        image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-    if image.ndim != 3 or image.shape[2] not in (3, 4) or image.shape[0] < 8 or image.shape[1] < 8:
-        raise TrocarposeError(f"{name}: expected an HxWx3 colour image, got shape {image.shape}")
-    if image.shape[2] == 4:
-        image = image[..., :3]
-    if image.dtype != np.uint8:
-        if image.dtype == np.uint16:
-            from ..io.frames import uint16_to_uint8
+    from ..io.frames import to_bgr8
 
-            image = uint16_to_uint8(image)
-        elif np.issubdtype(image.dtype, np.floating) and not np.all(np.isfinite(image)):
-            raise TrocarposeError(f"{name}: pixels are NaN or inf")
-        elif np.issubdtype(image.dtype, np.floating) and image.min() >= 0.0 and image.max() <= 1.0:
-            image = (image * 255.0 + 0.5).astype(np.uint8)
-        elif np.issubdtype(image.dtype, np.floating):
-            raise TrocarposeError(f"{name}: float pixels must lie in [0, 1], got {image.min():g}..{image.max():g}")
-        else:
-            raise TrocarposeError(f"{name}: unsupported pixel type {image.dtype} (expected uint8)")
-    return image
+    image = np.asarray(image)
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3, 4)) or min(image.shape[:2]) < 8:
+        raise TrocarposeError(f"{name}: expected an HxWx3 colour image, got shape {image.shape}")
+    try:  # the conversion every file and frame reader uses, so arrays and files are read alike
+        return to_bgr8(image)
+    except ValueError as exc:
+        raise TrocarposeError(f"{name}: {exc}") from None
 
 
 def check_config(config, where: str) -> dict:

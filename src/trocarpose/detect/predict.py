@@ -235,9 +235,7 @@ def run_predict(args) -> int:
     out = Path(args.out)
     if not to_stdout and out.exists() and out.is_dir():
         raise TrocarposeError(f"{out}: is a folder, expected a .json file path")
-    blocker = None if to_stdout else next((q for q in out.parents if q.exists()), None)
-    if blocker is not None and not blocker.is_dir():  # say so before minutes of work, not after
-        raise TrocarposeError(f"{out}: cannot write there, {blocker} is a file")
+    # (an --out below a file is refused before any work by cli.check_output_paths)
     pose_opts = pose_kwargs(args, args.detect_only)
     if args.overlay and not to_stdout and Path(args.overlay).resolve() == out.resolve():
         raise TrocarposeError(f"--overlay {args.overlay}: is the --out file; give a folder")

@@ -69,5 +69,18 @@ def read_image_or_raise(path: str | Path, what: str = "image", flags: int | None
 
     img, reason = read_image_file(path, flags)
     if img is None:
-        raise TrocarposeError(f"{path}: cannot read {what} ({reason})")
+        raise TrocarposeError(f"{path}: {what} not found" if reason == "image not found" else
+                              f"{path}: cannot read {what} ({reason})")
     return img
+
+
+def file_encoding_problem(path: str | Path) -> str | None:
+    """:func:`encoding_problem` of a file from its first and last bytes only (the markers it checks
+    sit there), so that a folder of large photos can be checked without reading them whole."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        head = f.read(8)
+        size = f.seek(0, 2)
+        f.seek(max(size - 64, len(head)))
+        tail = f.read()
+    return encoding_problem(head + tail) if size > len(head) else encoding_problem(head)

@@ -20,6 +20,11 @@ from ..errors import TrocarposeError
 STATUS_MEASURED, STATUS_PREDICTED, STATUS_LOST = "measured", "predicted", "lost"
 
 
+def is_time(t) -> bool:
+    """A timestamp the filter can step to: a finite real number of seconds (not a bool or None)."""
+    return isinstance(t, (int, float, np.floating, np.integer)) and not isinstance(t, bool) and bool(np.isfinite(t))
+
+
 @dataclass
 class FilterOutput:
     """position_mm: (3,) or None when lost; cov_mm: (3,3) or None; status: measured|predicted|lost;
@@ -97,7 +102,7 @@ class ConstantVelocityKalman:
 
     def step(self, t: float, z: np.ndarray | None = None, R: np.ndarray | None = None) -> FilterOutput:
         """Advance to time t [s] and fuse measurement z (3,) [mm] with covariance R (3,3) if given."""
-        if isinstance(t, bool) or not isinstance(t, (int, float, np.floating, np.integer)) or not np.isfinite(t):
+        if not is_time(t):
             raise TrocarposeError(f"Kalman step: time must be a finite number of seconds, got {t!r}")  # state untouched
         if z is not None and not np.all(np.isfinite(z)):
             z = None

@@ -12,7 +12,7 @@ from ..camera import Camera
 from ..errors import TrocarposeError
 from ..io.frames import Frame, FrameSource, to_bgr8
 from .detect import ArucoMarkerDetector, MarkerDetection
-from .kalman import STATUS_LOST, STATUS_MEASURED, STATUS_PREDICTED, ConstantVelocityKalman
+from .kalman import STATUS_LOST, STATUS_MEASURED, STATUS_PREDICTED, ConstantVelocityKalman, is_time
 from .layout import MarkerLayout
 from .pose import MarkerPoseEstimator, TrocarMeasurement
 
@@ -67,8 +67,7 @@ class MarkerTrocarTracker:
 
     def process(self, frame: Frame) -> TrackRow:
         meas, dets, note = None, [], ""
-        t = frame.timestamp_s
-        if isinstance(t, bool) or not isinstance(t, (int, float, np.floating, np.integer)) or not np.isfinite(t):
+        if not is_time(frame.timestamp_s):
             # no time, no place in the filter: a per-frame status, and the filter is left as it was
             return TrackRow(frame.index, frame.timestamp_s, None, STATUS_LOST, [], None, [],
                             f"timestamp {frame.timestamp_s!r} is not a finite number of seconds")

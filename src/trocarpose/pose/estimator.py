@@ -150,7 +150,7 @@ class PoseEstimator:
         image = check_image(image)
         h, w = image.shape[:2]
         for i, d in enumerate(detections):
-            b = np.asarray(getattr(d, "bbox", None), dtype=float).reshape(-1) if getattr(d, "bbox", None) is not None else np.zeros(0)
+            b = np.asarray(d.bbox, dtype=float).reshape(-1)
             if b.size != 4 or not np.all(np.isfinite(b)) or b[2] <= 0 or b[3] <= 0:
                 raise TrocarposeError(f"detection {i}: invalid box {b.tolist()} (expected x, y, w, h with w, h > 0)")
             # A box the trocar could not have (off the image, or far larger than it) gives a

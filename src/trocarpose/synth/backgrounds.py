@@ -204,10 +204,10 @@ def load_user_backgrounds(folder: str | os.PathLike) -> list[Path]:
     files = sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
     if not files:
         raise TrocarposeError(f"{folder}: no images (.png/.jpg/...) in the backgrounds folder")
-    from ..io.images import encoding_problem
+    from ..io.images import file_encoding_problem
 
     for p in files:  # up front: a cut photo would otherwise stop a worker halfway through the set
-        problem = encoding_problem(p.read_bytes())
+        problem = file_encoding_problem(p)
         if problem:
             raise TrocarposeError(f"{p}: cannot use this background ({problem}); remove or replace it")
     return files
