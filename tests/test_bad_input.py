@@ -42,6 +42,17 @@ def test_truncated_jpeg_and_png_are_named(tmp_path):
     assert frames[1].image is None and "truncated JPEG" in frames[1].error and frames[2].image is not None
 
 
+def test_multi_frame_files_are_refused_not_cut_to_their_first_frame(tmp_path):
+    imgs = [np.full((20, 30, 3), 80 * i, np.uint8) for i in range(3)]
+    for ext in (".gif", ".tiff", ".png", ".webp"):
+        assert cv2.imwritemulti(str(tmp_path / f"anim{ext}"), imgs)
+        img, reason = read_image_file(tmp_path / f"anim{ext}")
+        assert img is None and reason.startswith("3 frames in one file"), ext
+        assert cv2.imwritemulti(str(tmp_path / f"one{ext}"), imgs[:1])
+        img, reason = read_image_file(tmp_path / f"one{ext}")
+        assert reason is None and img.shape == (20, 30, 3), ext
+
+
 def test_frame_rate_and_timestamps_are_checked(tmp_path):
     d = tmp_path / "frames"
     d.mkdir()
@@ -190,6 +201,7 @@ def _toy_dataset(tmp_path):
     ("no_gt_info", "needs bbox_obj"),
     ("camera_entry_not_an_object", "expected an object with cam_K"),
     ("camera_matrix_layout", "camera matrix must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]"),
+    ("focal_in_mm", "cam_K: focal lengths fx=4.2, fy=4.2 px are implausible"),
 ])
 def test_impossible_ground_truth_and_cut_images_are_named(tmp_path, capsys, case, needle):
     """`eval` scored these before (an all-zero R as 0.8° off, a cut JPEG as an image without
@@ -224,6 +236,8 @@ def test_impossible_ground_truth_and_cut_images_are_named(tmp_path, capsys, case
         edit("scene_camera.json", lambda d: d.update({im: 5}))
     elif case == "camera_matrix_layout":
         edit("scene_camera.json", lambda d: d[im].update(cam_K=d[im]["cam_K"][:8] + [5.0]))
+    elif case == "focal_in_mm":
+        edit("scene_camera.json", lambda d: d[im].update(cam_K=[4.2, 0, d[im]["cam_K"][2], 0, 4.2, d[im]["cam_K"][5], 0, 0, 1]))
     rc = main(["eval", str(data), "--split", "test", "--out", str(tmp_path / "e"), "--detect-only"])
     lines = capsys.readouterr().err.strip().splitlines()
     # the images are read as the evaluation goes, so a cut one ends the progress bar's lines
@@ -285,9 +299,10 @@ def test_training_errors_are_the_real_ones(tmp_path, capsys, monkeypatch):
     argv = ["train", "pose", "--data", str(data), "--split", "test", "--out", str(tmp_path / "p"), "--epochs", "1",
             "--codebook", "so3", "--codebook-spacing", "0.5", "--min-visib", "0.0"]
     monkeypatch.setattr(sys, "argv", ["trocarpose", *argv])
-    assert main(argv) == 2  # the codebook is sized after the crop cache is built (an S² cap comes from the data)
+    assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert "entries (at most 200000)" in err[-1] and "Traceback" not in "\n".join(err)  # not a 100-GiB allocation
+    assert not (tmp_path / "p" / "cache").exists()  # an SO(3) size does not depend on the data: refused before the cache
     rc = main(["train", "detector", "--data", str(data), "--split", "test", "--out", str(tmp_path / "r"), "--resume"])
     one_line_error(capsys, rc, "no checkpoint to resume from")
     # a broken --val set is reported as what it is, not as a missing fallback split
@@ -435,6 +450,18 @@ def test_a_cut_video_ends_with_a_status_line(tmp_path):
     cut = list(open_source(str(tmp_path / "cut.avi")))
     assert cut[-1].image is None and "the video ended after" in cut[-1].error and "of the 12 frames" in cut[-1].error
     assert all(f.error is None for f in cut[:-1]) and cut[-1].timestamp_s > cut[-2].timestamp_s
+    # A frame whose JPEG header is destroyed: a per-frame status in its place, the rest still come.
+    starts = [k for k in range(len(data) - 1) if data[k:k + 2] == b"\xff\xd8"]
+    bad = bytearray(data)
+    half = (starts[6] - starts[5]) // 2
+    bad[starts[5]:starts[5] + half] = bytes(half)
+    (tmp_path / "damaged.avi").write_bytes(bytes(bad))
+    dam = list(open_source(str(tmp_path / "damaged.avi")))
+    assert [f.index for f in dam] == list(range(12))
+    assert [f.error is not None for f in dam] == [k == 5 for k in range(12)]
+    assert "frame 5 could not be decoded" in dam[5].error and dam[5].image is None
+    ts = [f.timestamp_s for f in dam]
+    assert all(b > a for a, b in zip(ts, ts[1:])) and ts[6] == pytest.approx(6 / 30.0, abs=1e-6)
 
 
 @pytest.mark.parametrize("argv, needle", [
@@ -510,3 +537,19 @@ def test_registration_and_marker_filter_refuse_what_they_cannot_use():
     with pytest.raises(TrocarposeError, match="finite number of seconds"):
         kf.step(float("nan"), np.zeros(3))
     assert np.array_equal(kf.x, x) and kf.step(0.2, np.array([2.0, 0, 0])).status == "measured"
+
+
+@pytest.mark.parametrize("kw,needle", [({"gate": float("nan")}, "gate: must be a finite distance"),
+                                       ({"reid_gate": 0}, "reid_gate: must"),
+                                       ({"roi_scale": 0.5}, "roi_scale: must"),
+                                       ({"min_confidence": 1.5}, "min_confidence: must"),
+                                       ({"jump_deg": 0}, "jump_deg: must"),
+                                       ({"predicted_score_decay": True}, "predicted_score_decay: must"),
+                                       ({"memory_frames": "150"}, "memory_frames: must"),
+                                       ({"tta": "d8"}, "tta: must")])
+def test_tracker_api_options_out_of_range_are_named(kw, needle):
+    from trocarpose.track.tracker import TrackerOptions
+
+    with pytest.raises(TrocarposeError, match=needle):
+        TrackerOptions(**kw)
+    TrackerOptions(gate=3, roi_scale=1.0, min_confidence=0.0, jump_deg=180, tta=None)

@@ -26,6 +26,10 @@ def test_project_matches_opencv_and_unprojects():
     np.testing.assert_allclose(back, p, atol=1e-3)
     pin = Camera.default()
     np.testing.assert_allclose(pin.unproject(pin.project(p), p[:, 2]), p, atol=1e-9)
+    # Points on or behind the camera plane have no pixel, with or without distortion.
+    for c in (cam, pin):
+        uv2 = c.project(np.array([[1.0, 2.0, -50.0], [1.0, 2.0, 0.0], [1.0, 2.0, 100.0]]))
+        assert np.isnan(uv2[:2]).all() and np.isfinite(uv2[2]).all()
 
 
 def test_scaled_and_cropped_cameras_are_consistent():

@@ -133,3 +133,15 @@ def test_knn_matches_brute_force():
     Rg = g.super_fibonacci_so3(500)
     a, i = g.so3_knn(Rg, Rg[17], k=3)
     assert i[0] == 17 and a[0] < 1e-5
+
+
+def test_degenerate_vectors_and_quaternions_are_not_silently_scored():
+    # A zero axis has no direction: NaN, not the perfect 0° that atan2(0, 0) gives.
+    ang = g.angle_between_deg([[0.0, 0, 0], [0, 0, 1.0]], [[0, 0, 1.0], [0, 0, 0]])
+    assert np.all(np.isnan(ang))
+    assert g.angle_between_deg([0, 0, 2.0], [0, 1.0, 0]) == pytest.approx(90.0)
+    with pytest.raises(ValueError, match="zero-length"):
+        g.quat_to_R([0.0, 0, 0, 0])
+    with pytest.raises(ValueError, match="4 components"):
+        g.quat_to_R([0.0, 0, 1])
+    np.testing.assert_allclose(g.quat_to_R([0, 0, 0, 2.0]), np.eye(3))  # normalised, as scipy does

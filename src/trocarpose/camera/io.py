@@ -84,23 +84,9 @@ def _from_mapping(d: dict, path: Path, width: int | None, height: int | None) ->
         cam = Camera(K=K, dist=dist, width=int(w), height=int(h))
     except TrocarposeError as exc:
         raise TrocarposeError(f"{path}: {exc}") from None
-    # A calibrated principal point off the image means intrinsics of another resolution (or a
-    # typo): poses would come out silently skewed, so the file is refused.  (Crop cameras made in
-    # code may have one outside; this is a check on files.)
-    if not (0.0 <= cam.cx <= cam.width and 0.0 <= cam.cy <= cam.height):
-        raise TrocarposeError(f"{path}: principal point ({cam.cx:g}, {cam.cy:g}) lies outside the "
-                              f"{cam.width}x{cam.height} image (intrinsics of another resolution?)")
-    # Focal lengths far outside any lens on this sensor (a value in mm or m, a digit lost) or
-    # pixels 50x taller than wide would give poses that look fine and are not.
-    side = max(cam.width, cam.height)
-    if not (0.05 * side <= min(cam.fx, cam.fy) and max(cam.fx, cam.fy) <= 1000.0 * side):
-        raise TrocarposeError(f"{path}: focal lengths fx={cam.fx:g}, fy={cam.fy:g} px are implausible for a "
-                              f"{cam.width}x{cam.height} image (expected {0.05 * side:g}-{1000 * side:g} px; in mm?)")
-    if not 1.0 / 3.0 <= cam.fx / cam.fy <= 3.0:
-        raise TrocarposeError(f"{path}: fx={cam.fx:g} and fy={cam.fy:g} px differ {cam.fx / cam.fy:.3g}x; pixels "
-                              "are not that far from square (a swapped or mistyped entry?)")
-    if abs(cam.K[0, 1]) > 0.05 * cam.fx:  # calibrations give 0 or a fraction of a pixel
-        raise TrocarposeError(f"{path}: skew K[0][1] = {cam.K[0, 1]:g} px is implausible (fx = {cam.fx:g}); expected about 0")
+    problem = cam.intrinsics_problem()
+    if problem:
+        raise TrocarposeError(f"{path}: {problem}")
     # A file that states the intrinsics twice (BOP's fx, fy, cx, cy beside K) must agree with itself.
     for key, v in (("fx", cam.fx), ("fy", cam.fy), ("cx", cam.cx), ("cy", cam.cy)):
         other = d.get(key)

@@ -107,13 +107,21 @@ class Camera:
 
     # -- geometry --------------------------------------------------------------------------
     def project(self, points_cam: np.ndarray, distort: bool = True) -> np.ndarray:
-        """Project camera-frame points (N,3) [mm] to pixels (N,2). Points must have z > 0."""
+        """Project camera-frame points (N,3) [mm] to pixels (N,2).
+
+        A point with z <= 0 (on or behind the camera's plane) has no pixel: its row is NaN.  The
+        pinhole formula would put it at the mirrored pixel, a plausible and wrong answer."""
         p = np.asarray(points_cam, dtype=float).reshape(-1, 3)
+        behind = ~(p[:, 2] > 0)
         if distort and self.has_distortion:
-            uv, _ = cv2.projectPoints(p, np.zeros(3), np.zeros(3), self.K, self.dist)
-            return uv.reshape(-1, 2)
-        x = p[:, :2] / p[:, 2:3]
-        return x @ self.K[:2, :2].T + self.K[:2, 2]
+            uv, _ = cv2.projectPoints(np.where(behind[:, None], [0.0, 0.0, 1.0], p), np.zeros(3), np.zeros(3),
+                                      self.K, self.dist)
+            uv = uv.reshape(-1, 2)
+        else:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                uv = (p[:, :2] / p[:, 2:3]) @ self.K[:2, :2].T + self.K[:2, 2]
+        uv[behind] = np.nan
+        return uv
 
     def unproject(self, uv: np.ndarray, depth: np.ndarray | float = 1.0, undistort: bool = True) -> np.ndarray:
         """Back-project pixels (N,2) at depth z [mm] (scalar or (N,)) to camera-frame points (N,3)."""
@@ -127,6 +135,27 @@ class Camera:
             xy[:, 0] -= self.K[0, 1] * xy[:, 1] / self.fx
         z = np.broadcast_to(np.asarray(depth, dtype=float), (len(uv),))
         return np.column_stack([xy * z[:, None], z])
+
+    def intrinsics_problem(self) -> str | None:
+        """Why K cannot be a calibration of this image size, or None (a check on files: crop cameras
+        made in code may have a principal point outside)."""
+        # A calibrated principal point off the image means intrinsics of another resolution (or a
+        # typo): poses would come out silently skewed.
+        if not (0.0 <= self.cx <= self.width and 0.0 <= self.cy <= self.height):
+            return (f"principal point ({self.cx:g}, {self.cy:g}) lies outside the "
+                    f"{self.width}x{self.height} image (intrinsics of another resolution?)")
+        # Focal lengths far outside any lens on this sensor (a value in mm or m, a digit lost) or
+        # pixels 50x taller than wide would give poses that look fine and are not.
+        side = max(self.width, self.height)
+        if not (0.05 * side <= min(self.fx, self.fy) and max(self.fx, self.fy) <= 1000.0 * side):
+            return (f"focal lengths fx={self.fx:g}, fy={self.fy:g} px are implausible for a "
+                    f"{self.width}x{self.height} image (expected {0.05 * side:g}-{1000 * side:g} px; in mm?)")
+        if not 1.0 / 3.0 <= self.fx / self.fy <= 3.0:
+            return (f"fx={self.fx:g} and fy={self.fy:g} px differ {self.fx / self.fy:.3g}x; pixels "
+                    "are not that far from square (a swapped or mistyped entry?)")
+        if abs(self.K[0, 1]) > 0.05 * self.fx:  # calibrations give 0 or a fraction of a pixel
+            return f"skew K[0][1] = {self.K[0, 1]:g} px is implausible (fx = {self.fx:g}); expected about 0"
+        return None
 
     def distortion_problem(self) -> str | None:
         """Why the distortion coefficients cannot be a lens of this image, or None.

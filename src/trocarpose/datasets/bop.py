@@ -455,11 +455,15 @@ def _load_root_camera(root: Path) -> Camera | None:
         if isinstance(d, dict) and "fx" in d and "K" not in d:  # BOP toolkit form
             try:
                 K = [[d["fx"], 0.0, d["cx"]], [0.0, d["fy"], d["cy"]], [0.0, 0.0, 1.0]]
-                return Camera(K=K, width=int(d["width"]), height=int(d["height"]))
+                cam = Camera(K=K, width=int(d["width"]), height=int(d["height"]))
             except (KeyError, TypeError, ValueError) as exc:
                 raise TrocarposeError(f"{p}: malformed BOP camera file ({exc})") from None
             except TrocarposeError as exc:
                 raise TrocarposeError(f"{p}: {exc}") from None
+            problem = cam.intrinsics_problem()
+            if problem:
+                raise TrocarposeError(f"{p}: {problem}")
+            return cam
         return load_camera(p)
     return None
 
@@ -591,9 +595,11 @@ def _load_scene(scene_dir: Path, scene_id: int, camera: Camera | None, keep_obj,
         if size is None:
             size = _image_size(rgb_path)
         try:
-            Camera(K=K, width=size[0], height=size[1], dist=dist)
+            problem = Camera(K=K, width=size[0], height=size[1], dist=dist).intrinsics_problem()
         except TrocarposeError as exc:
             raise TrocarposeError(f"{cam_path}: image {im_id}: {exc}") from None
+        if problem:
+            raise TrocarposeError(f"{cam_path}: image {im_id}: cam_K: {problem}")
         insts = []
         gts = scene_gt.get(key, [])
         infos = scene_info.get(key, [])

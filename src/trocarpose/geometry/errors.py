@@ -14,10 +14,15 @@ def angle_between_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     The paper's R_error = arccos(a·b / |a||b|) loses precision near 0° and 180°; the equivalent
     atan2(|a×b|, a·b) is stable everywhere (Kahan, "How futile are mindless assessments of
     roundoff in floating-point computation?", 2006, §12).
+
+    A zero-length vector has no direction, so its angle is NaN (atan2(0, 0) would say 0°, a
+    perfect score for a missing axis).
     """
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
-    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
+    ang = np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
+    zero = (np.linalg.norm(a, axis=-1) < 1e-12) | (np.linalg.norm(b, axis=-1) < 1e-12)
+    return np.where(zero, np.nan, ang)
 
 
 def axis_error_deg(R_true: np.ndarray, R_est: np.ndarray) -> np.ndarray:

@@ -114,9 +114,17 @@ def R_to_quat(R: np.ndarray) -> np.ndarray:
 
 
 def quat_to_R(q: np.ndarray) -> np.ndarray:
-    """Unit quaternion (...,4), scalar-last (x, y, z, w) -> rotation matrix (...,3,3)."""
+    """Unit quaternion (...,4), scalar-last (x, y, z, w) -> rotation matrix (...,3,3).
+
+    A non-unit quaternion is normalised first; a zero-length or non-finite one is a ValueError.
+    """
     q = np.asarray(q, dtype=float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    if q.shape[-1:] != (4,):
+        raise ValueError(f"a quaternion has 4 components (x, y, z, w); got shape {q.shape}")
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if not np.all(np.isfinite(n)) or np.any(n < 1e-12):
+        raise ValueError("cannot make a rotation from a zero-length or non-finite quaternion")
+    q = q / n
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     R = np.stack(
         [

@@ -228,8 +228,11 @@ class VideoSource(FrameSource):
     """A video file through cv2.VideoCapture; timestamps from CAP_PROP_POS_MSEC.
 
     Backends that report no position fall back to ``index / fps`` (fps from the container, or
-    the ``fps`` argument, or 30).
+    the ``fps`` argument, or 30).  A frame that cannot be decoded is a per-frame error status
+    (the frames after it still come); a file cut short ends with a status line.
     """
+
+    MAX_DAMAGED_RUN = 25  # consecutive undecodable frames after which the file is taken as ended
 
     def __init__(self, path: str | Path, fps: float | None = None):
         import cv2
@@ -275,11 +278,29 @@ class VideoSource(FrameSource):
                 t = i / self.fps
             last_t = t
             yield Frame(i, float(t), to_bgr8(img), f"frame_{i:06d}", None)
-            ok, img = self.cap.read()
-            if not ok:
-                img = None
-            msec = self.cap.get(cv2.CAP_PROP_POS_MSEC)
             i += 1
+            # FFmpeg fails one read for a frame it cannot decode (a damaged packet) and goes on with
+            # the next, so a failure is the end only if the reads after it fail too; the frames
+            # that failed before a good one get a per-frame status instead of vanishing.
+            failed = 0
+            while True:
+                ok, img = self.cap.read()
+                if ok and img is not None:
+                    break
+                img = None
+                failed += 1
+                if failed > self.MAX_DAMAGED_RUN:
+                    break
+            if img is None:
+                break
+            msec = self.cap.get(cv2.CAP_PROP_POS_MSEC)
+            t_next = msec / 1000.0 if msec and msec > 0 else (i + failed) / self.fps
+            step = (t_next - last_t) / (failed + 1) if t_next > last_t else 1.0 / self.fps
+            for _ in range(failed):  # between the good frames on either side
+                last_t += step
+                yield Frame(i, float(last_t), None, f"frame_{i:06d}",
+                            f"{self.path.name}: frame {i} could not be decoded (damaged?); skipped")
+                i += 1
         # A file that ends well before the frame count its container announces was cut short (a
         # copy or a recording stopped early): said once, as the stream's last status line.  A
         # frame or two of slack, because some containers only estimate the count.

@@ -3,7 +3,8 @@
 ``cv2.imread`` returns a half-grey picture for a JPEG cut short (it only prints libjpeg's
 "Premature end of JPEG file"), so a truncated upload or a half-copied frame would silently give
 fewer trocars.  The end markers are checked first: JPEG must end with EOI (FF D9, ITU-T T.81
-B.2.1), PNG with its IEND chunk (PNG spec 5.6).
+B.2.1), PNG with its IEND chunk (PNG spec 5.6).  ``cv2.imread`` also returns only the first frame
+of an animated GIF, PNG or WebP or a multi-page TIFF, so such a file is refused, not cut to one frame.
 """
 
 from __future__ import annotations
@@ -31,11 +32,18 @@ def encoding_problem(data: bytes) -> str | None:
     return None
 
 
+def _may_hold_frames(data: bytes) -> bool:
+    """Whether the encoded bytes are of a format that can hold several frames (GIF, TIFF, APNG, WebP)."""
+    return (data[:4] in (b"GIF8", b"II*\x00", b"MM\x00*")
+            or (data[:8] == _PNG_SIG and b"acTL" in data[:4096])
+            or (data[:4] == b"RIFF" and data[8:12] == b"WEBP" and b"ANIM" in data[:64]))
+
+
 def read_image_file(path: str | Path, flags: int | None = None) -> tuple[np.ndarray | None, str | None]:
     """(image, None) or (None, reason) for an image file; flags: cv2.IMREAD_* (default: BGR, EXIF orientation ignored).
 
     reason is one line: "image not found", "is a folder", "empty file", "truncated JPEG ...",
-    "corrupt or not an image"."""
+    "N frames in one file ...", "corrupt or not an image"."""
     import cv2
 
     path = Path(path)
@@ -59,6 +67,14 @@ def read_image_file(path: str | Path, flags: int | None = None) -> tuple[np.ndar
         img = None
     if img is None:
         return None, "corrupt or not an image"
+    if _may_hold_frames(data):
+        try:
+            n = cv2.imcount(str(path))
+        except cv2.error:
+            n = 1
+        if n > 1:
+            return None, (f"{n} frames in one file (animated or multi-page); give one image per file, "
+                          "or `trocarpose track` a video")
     return img, None
 
 

@@ -124,6 +124,24 @@ def _codebook(cfg: dict):
     return entries, codebook_inputs(cfg["codebook"], entries), neighbor_table(cfg["codebook"], entries, 16)
 
 
+def _codebook_entries(kind: str, spacing_deg_: float, cap_deg: float, size: int = 0) -> int:
+    """Codebook entries for --codebook KIND at this spacing [deg] and S² cap [deg] (or --codebook-size
+    when > 0); a TrocarposeError naming the option when over MAX_CODEBOOK."""
+    from .codebook import n_for_spacing
+
+    if size > 0:
+        n = size
+    elif kind == "s2":
+        n = n_for_spacing(spacing_deg_, cap_deg)
+    else:  # SO(3) has volume 8π²... Super-Fibonacci spacing ~ (8π²/n)^(1/3) rad (rough)
+        n = int(8 * math.pi**2 / np.radians(spacing_deg_ * 2.0) ** 3)
+    if n > MAX_CODEBOOK:  # the neighbour table and the similarity matrix grow with n: fail now, not at 100 GiB
+        why = f"--codebook-size {n}" if size > 0 else f"--codebook {kind} with spacing {spacing_deg_:g}° means {n} entries"
+        raise TrocarposeError(f"{why} (at most {MAX_CODEBOOK}); use a coarser --codebook-spacing or a smaller "
+                              "--codebook-size")
+    return n
+
+
 def _auto_cap(cache, ray_fn) -> tuple[list[float], float]:
     """Pole (±z) and cap half-angle covering every training axis in the allocentric frame (+8°)."""
     from ..camera import Camera
@@ -247,7 +265,7 @@ def train_pose(args) -> int:
         raise TrocarposeError(f"training needs PyTorch ({exc})") from None
     from tqdm import tqdm
 
-    from .codebook import n_for_spacing, spacing_deg
+    from .codebook import spacing_deg
     from .crop import ray_direction
     from .data import CropCache, PoseCropDataset, build_cache
     from .losses import mask_loss, multi_positive_infonce, positives_mask, translation_loss
@@ -291,6 +309,12 @@ def train_pose(args) -> int:
     if not 0.0 <= wide_jitter <= 1.0:
         raise TrocarposeError(f"--wide-jitter must be a fraction in [0, 1] (got {wide_jitter:g})")
 
+    if not resume:  # a codebook too large fails before the crop cache is built, where the data do not set its size
+        kind, cap = _arg(args, "codebook", "s2"), str(_arg(args, "codebook_cap", "auto"))
+        if int(_arg(args, "codebook_size", 0)) > 0 or kind == "so3" or cap != "auto":
+            _codebook_entries(kind, float(_arg(args, "codebook_spacing", 2.25)), 180.0 if cap == "auto" else float(cap),
+                              int(_arg(args, "codebook_size", 0)))
+
     torch.manual_seed(seed)
     np.random.seed(seed)
     train_cache = CropCache([build_cache(d, split, cache_dir, min_visib) for d in data])
@@ -323,17 +347,7 @@ def train_pose(args) -> int:
         else:
             pole, cap_deg = [0.0, 0.0, -1.0], 180.0
         cfg.update(pole=pole, codebook_cap_deg=cap_deg)
-        n = int(_arg(args, "codebook_size", 0))
-        if n <= 0:
-            if cfg["codebook"] == "s2":
-                n = n_for_spacing(cfg["codebook_spacing"], cap_deg)
-            else:  # SO(3) has volume 8π²... Super-Fibonacci spacing ~ (8π²/n)^(1/3) rad (rough)
-                n = int(8 * math.pi**2 / np.radians(cfg["codebook_spacing"] * 2.0) ** 3)
-        if n > MAX_CODEBOOK:  # the neighbour table and the similarity matrix grow with n: fail now, not at 100 GiB
-            why = (f"--codebook-size {n}" if int(_arg(args, "codebook_size", 0)) > 0 else
-                   f"--codebook {cfg['codebook']} with spacing {cfg['codebook_spacing']:g}° means {n} entries")
-            raise TrocarposeError(f"{why} (at most {MAX_CODEBOOK}); use a coarser --codebook-spacing or a smaller "
-                                  "--codebook-size")
+        n = _codebook_entries(cfg["codebook"], cfg["codebook_spacing"], cap_deg, int(_arg(args, "codebook_size", 0)))
         cfg["codebook_size"] = n
     entries, code_inputs, neighbors = _codebook(cfg)
     cfg["codebook_spacing_measured"] = spacing_deg(cfg["codebook"], entries)

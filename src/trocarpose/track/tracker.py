@@ -182,6 +182,26 @@ class TrackerOptions:
             raise TrocarposeError(f"refine_interval: must be >= 1, got {self.refine_interval}")
         if not 0.0 <= self.smoothing < 1.0:
             raise TrocarposeError(f"smoothing: must be in [0, 1), got {self.smoothing}")
+        # (name, allowed, what the allowed range is): NaN fails every comparison, so it is refused too
+        for name, ok, what in (
+            ("gate", lambda v: 0 < v < np.inf, "a finite distance > 0 (in box sizes)"),
+            ("reid_gate", lambda v: 0 < v < np.inf, "a finite distance > 0 (in box sizes)"),
+            ("memory_frames", lambda v: v >= 0, "a frame count >= 0"),
+            ("roi_scale", lambda v: 1 <= v < np.inf, "a finite box multiple >= 1"),
+            ("roi_min_px", lambda v: v >= 1, "a size >= 1 px"),
+            ("roi_threshold_factor", lambda v: 0 < v <= 1, "a factor in (0, 1]"),
+            ("min_confidence", lambda v: 0 <= v <= 1, "a score in [0, 1]"),
+            ("switch_margin", lambda v: 0 <= v < np.inf, "a finite similarity margin >= 0"),
+            ("jump_mm", lambda v: 0 < v < np.inf, "a finite distance > 0 mm"),
+            ("jump_deg", lambda v: 0 < v <= 180, "an angle in (0, 180] deg"),
+            ("predicted_score_decay", lambda v: 0 < v <= 1, "a factor in (0, 1]"),
+            ("uncertainty_growth_deg", lambda v: 0 <= v < np.inf, "a finite angle >= 0 deg per frame"),
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not ok(v):
+                raise TrocarposeError(f"{name}: must be {what}, got {v!r}")
+        if self.tta not in (None, "none", "flip4", "d4"):
+            raise TrocarposeError(f"tta: must be 'none', 'flip4', 'd4' or None (the model's own), got {self.tta!r}")
 
 
 def load_models(models=None, threads: int | None = None, tta: str | None = None, verify: bool = True,
