@@ -30,7 +30,7 @@ extras=""
 stamp="$ROOT/.venv/.trocarpose-$PROFILE.stamp"
 want="$(sha256sum "$ROOT/pyproject.toml" | cut -d' ' -f1)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
-  echo "[setup] installing trocarpose$extras into .venv (torch is pinned to the 2.13.0 CPU build)" >&2
+  echo "[setup] installing trocarpose$extras into .venv (torch==2.13.0 from pip's sources; see README for the CPU build elsewhere)" >&2
   "$ROOT/.venv/bin/python" -m pip install -q -e "$ROOT$extras" >&2
   echo "$want" >"$stamp"
 fi

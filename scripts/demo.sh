@@ -3,5 +3,5 @@
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 source "$ROOT/scripts/bootstrap.sh" runtime
-cd "$ROOT"
+# no cd: relative paths (--out, the default ./trocarpose_demo) are the caller's, as for any command
 exec trocarpose demo "$@"

@@ -228,6 +228,12 @@ def test_gui_without_highgui_explains_what_to_install(run, tmp_path, capsys):
     assert main(argv) == 2
     err = _err(capsys)
     assert "opencv-python" in err and "headless" in err
+    from importlib.metadata import version
+
+    assert f"opencv-python=={version('opencv-python-headless')}'" in err  # a release pip can install
+    # --gui alone (no --correspondences) is the same refusal, not a demand for a points file
+    assert main(argv[:argv.index("--correspondences")] + argv[argv.index("--gui"):]) == 2
+    assert "headless" in _err(capsys)
 
 
 def test_sessions_json(tmp_path):

@@ -122,6 +122,13 @@ def test_swapped_or_garbled_models_are_named(tmp_path):
         Detector.from_dir(_model_copy(tmp_path / "a", "pose_as_detector"))
     with pytest.raises(TrocarposeError, match="not the pose network"):
         PoseEstimator.from_dir(_model_copy(tmp_path / "b", "detector_as_pose"))
+    # the same kind of network from another export, beside this export's config
+    d = _model_copy(tmp_path / "c")
+    data = bytearray((d / "detector.onnx").read_bytes())
+    data[-1] ^= 1  # still a loadable detector graph, but not the bytes detector.json was written for
+    (d / "detector.onnx").write_bytes(bytes(data))
+    with pytest.raises(TrocarposeError, match="not the network detector.json was exported with"):
+        Detector.from_dir(d)
     good = json.loads((default_model_dir() / "detector.json").read_text())
     for cfg, needle in (({}, "missing kind, input_scale"), ([1], "expected a JSON object, got list"),
                         ({**good, "input_scale": "abc"}, "input_scale must be a number > 0, got 'abc'"),

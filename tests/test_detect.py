@@ -282,6 +282,11 @@ def test_export_with_calibration(tiny_run, capsys):
     assert main(["export", str(run), "--out", str(root / "m5" / "detector.onnx"), "--calibrate",
                  str(root / "missing")]) == 2
     assert "missing" in capsys.readouterr().err
+    # a calibration that fails after the network is written leaves the folder's models as they were
+    before = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.parent.iterdir()}
+    assert main(["export", str(run), "--out", str(out), "--calibrate", str(data), "--calibrate-split", "nosuch"]) == 2
+    capsys.readouterr()
+    assert {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.parent.iterdir()} == before  # not even rewritten
     (root / "pose_run").mkdir(exist_ok=True)
     (root / "pose_run" / "config.json").write_text('{"kind": "pose"}')
     assert main(["export", str(root / "pose_run"), "--out", str(root / "m6" / "pose.onnx"), "--calibrate", str(data)]) == 2

@@ -211,3 +211,23 @@ def test_outlined_text_outline_hugs_the_text():
     cols_thin = np.nonzero(thin.any(axis=(0, 2)))[0]
     cols_both = np.nonzero((both != 128).any(axis=(0, 2)))[0]
     assert cols_both.min() >= cols_thin.min() - 1 and cols_both.max() <= cols_thin.max() + 1
+
+
+def test_insets_move_left_when_a_trocar_lies_under_the_right_column():
+    from types import SimpleNamespace
+
+    from trocarpose.camera import Camera
+    from trocarpose.track.overlay import Overlay
+
+    cam = Camera.default()
+    ov = Overlay(cam, use_renderer=False)
+    pos = cam.unproject(np.array([[1200.0, 100.0]]), 150.0)[0]
+    t = SimpleNamespace(track_id=1, position_mm=pos, axis=np.array([0.0, 0.0, -1.0]), bbox=np.array([1190.0, 90, 20, 20]),
+                        status="tracked", score=0.9)
+    img = np.full((cam.height, cam.width, 3), 90, np.uint8)
+    out = ov.draw(img, [t])
+    side = ov.inset_px * ov.inset_zoom
+    right = out[8:8 + side, cam.width - 8 - side:cam.width - 8]
+    left = out[8 + 30:8 + side, 8:8 + side]  # below the header line
+    assert (left != 90).any() and (out[90:110, 1190:1210] != 90).any()  # inset on the left, box still drawn
+    assert (right[130 - 8:] == 90).all()  # below the trocar and its label the right column is the frame

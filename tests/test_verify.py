@@ -70,6 +70,10 @@ def test_training_writes_a_resumable_run(tiny_verifier, capsys):
     assert main(["train", "verifier", "--data", str(root / "data"), "--out", str(run), "--epochs", "3", "--batch",
                  "16", "--threads", "1", "--resume"]) == 0  # the mined crops come from the cache
     assert len((run / "metrics.csv").read_text().strip().splitlines()) == 4
+    # the default batch (256) is more than these 10 images' candidates: said, not an empty epoch
+    assert main(["train", "verifier", "--data", str(root / "data"), "--out", str(root / "run_big_batch"),
+                 "--epochs", "1", "--threads", "1"]) == 2
+    assert "fewer than --batch 256" in capsys.readouterr().err.strip().splitlines()[-1]
 
 
 def test_export_and_two_stage_detection(tiny_verifier):

@@ -217,10 +217,20 @@ def _annotate(args) -> int:
     from .algorithm1 import Session, annotate, load_sessions_json
     from .board import parse_board
 
+    if args.gui:
+        from .gui import require_gui
+
+        require_gui()
     sessions = []
     if args.images_dir is not None:
+        if args.gui and args.reference and not args.correspondences:
+            # the clicks have to be kept somewhere: beside the dataset they make, and said where
+            args.correspondences = Path(args.out) / "points.json"
+            print(f"annotate --gui: the clicked points are saved to {args.correspondences} "
+                  "(--correspondences to choose)", file=sys.stderr)
         if not args.reference or not args.correspondences:
-            raise TrocarposeError("annotate IMAGES_DIR needs --reference IMAGE and --correspondences POINTS.json")
+            raise TrocarposeError("annotate IMAGES_DIR needs --reference IMAGE and --correspondences POINTS.json "
+                                  "(with --gui: where the clicks are saved; default OUT/points.json)")
         sessions.append(Session(args.images_dir, args.reference, args.correspondences))
     elif args.reference or args.correspondences:
         raise TrocarposeError("--reference/--correspondences belong to IMAGES_DIR (or use --session DIR:REF:POINTS)")
@@ -229,10 +239,6 @@ def _annotate(args) -> int:
         sessions += load_sessions_json(args.sessions)
     if not sessions:
         raise TrocarposeError("annotate: give IMAGES_DIR --reference IMAGE --correspondences POINTS.json, or --session")
-    if args.gui:
-        from .gui import require_gui
-
-        require_gui()
     if args.min_markers < 1:
         raise TrocarposeError(f"--min-markers: must be >= 1, got {args.min_markers}")
     board = parse_board(args.board)

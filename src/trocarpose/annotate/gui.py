@@ -24,6 +24,17 @@ from ..geometry import Rt_to_T, rvec_to_R
 WINDOW = "trocarpose annotate"
 
 
+def _headless_version() -> str:
+    """The installed opencv-python-headless release (e.g. 5.1.0.95): pip knows no 'opencv-python==5.1.0',
+    the version cv2.__version__ gives."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("opencv-python-headless")
+    except PackageNotFoundError:
+        return cv2.__version__
+
+
 def require_gui() -> None:
     """Raise a clear TrocarposeError when OpenCV was built without window support."""
     try:
@@ -32,7 +43,7 @@ def require_gui() -> None:
     except cv2.error:
         raise TrocarposeError(
             "--gui needs OpenCV's window support, which opencv-python-headless does not include: "
-            f"pip uninstall -y opencv-python-headless && pip install 'opencv-python=={cv2.__version__}' "
+            f"pip uninstall -y opencv-python-headless && pip install 'opencv-python=={_headless_version()}' "
             "(or click the points elsewhere and pass them with --correspondences POINTS.json)"
         ) from None
 

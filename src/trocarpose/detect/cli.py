@@ -8,12 +8,12 @@ import sys
 from ..cli.options import FRACTION, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, SCORE, SEED, bounded
 
 
-def _common_train_args(p: argparse.ArgumentParser) -> None:
+def _common_train_args(p: argparse.ArgumentParser, epochs: int = 30, batch: int = 16) -> None:
     p.add_argument("--data", action="append", required=True, metavar="DIR",
                    help="BOP training dataset; repeat to mix several (e.g. synthetic + real)")
     p.add_argument("--out", required=True, metavar="RUNDIR", help="run folder (checkpoints, config, CSV, plots)")
-    p.add_argument("--epochs", type=POSITIVE_INT, default=30, help="total epochs (default 30)")
-    p.add_argument("--batch", type=POSITIVE_INT, default=16, help="batch size (default 16)")
+    p.add_argument("--epochs", type=POSITIVE_INT, default=epochs, help=f"total epochs (default {epochs})")
+    p.add_argument("--batch", type=POSITIVE_INT, default=batch, help=f"batch size (default {batch})")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="training device (default cpu)")
     p.add_argument("--resume", action="store_true", help="continue the run in RUNDIR from its last checkpoint")
     p.add_argument("--seed", type=SEED, default=0, help="random seed (default 0)")
@@ -122,8 +122,7 @@ def register(subparsers) -> None:
     pv = tsub.add_parser("verifier", help="train the detector's second-stage verifier",
                          description="Mine a detector's candidates on BOP images it was not trained on and "
                          "train the full-resolution verifier that rejects its look-alikes; resumable with --resume.")
-    _common_train_args(pv)
-    pv.set_defaults(epochs=12, batch=256)
+    _common_train_args(pv, epochs=12, batch=256)
     pv.add_argument("--detector", default=None, metavar="MODELDIR",
                     help="folder with the detector.onnx whose candidates are verified (default: shipped models)")
     pv.add_argument("--val", action="append", default=None, metavar="DIR",

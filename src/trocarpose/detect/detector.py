@@ -152,7 +152,7 @@ class Detector:
         """Load ``detector.onnx`` + ``detector.json`` from ``model_dir`` (default: the shipped models),
         and the second-stage ``verifier.onnx`` beside them when present (``verify=False``: skip it).
         ``flip``: force the test-time flip on or off (default: the config's ``flip_tta``)."""
-        from ..models import model_path
+        from ..models import check_onnx_hash, model_path
 
         onnx_path = model_path("detector.onnx", model_dir)
         from ..datasets.jsonio import load_json
@@ -164,7 +164,9 @@ class Detector:
             from .verify import Verifier
 
             verifier = Verifier.from_file(onnx_path.parent / "verifier.onnx", threads)
-        return cls(onnx_path, config, threads, verifier, flip)
+        det = cls(onnx_path, config, threads, verifier, flip)
+        check_onnx_hash(onnx_path, config, cfg_path)  # after the network check, whose message is more specific
+        return det
 
     def raw(self, image_bgr: np.ndarray, scale: float | None = None) -> tuple[np.ndarray, float, float]:
         """Network output (7,h,w) for an image at ``scale`` (default input_scale) and the (sx, sy) used."""

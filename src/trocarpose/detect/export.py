@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -54,7 +57,7 @@ def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, *
     if recrop and kind != "pose":
         raise TrocarposeError(f"{rundir}: --recrop applies to pose runs only")
     if kind == "detector":
-        return export_detector(rundir, out, checkpoint, **detector_options)
+        return _staged(out, lambda o: export_detector(rundir, o, checkpoint, **detector_options))
     # (--calibrate-split means nothing without --calibrate, so it is not reported on its own)
     given = sorted(k for k, v in detector_options.items() if v not in (None, False) and k != "calibrate_split"
                    and not (kind == "verifier" and k == "threshold"))
@@ -66,15 +69,34 @@ def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, *
             from ..pose.export import export_pose
         except ImportError as exc:
             raise TrocarposeError(f"{rundir}: pose export is not available ({exc})") from None
-        return Path(export_pose(rundir, out, checkpoint, tta=tta, recrop=recrop))
+        return _staged(out, lambda o: export_pose(rundir, o, checkpoint, tta=tta, recrop=recrop))
     if kind == "verifier":
         from .verify_train import export_verifier
 
         if Path(out).name != "verifier.onnx":
             print("export: note that detectors load their verifier only as verifier.onnx beside detector.onnx",
                   file=sys.stderr)
-        return export_verifier(rundir, out, checkpoint, detector_options.get("threshold"))
+        return _staged(out, lambda o: export_verifier(rundir, o, checkpoint, detector_options.get("threshold")))
     raise TrocarposeError(f"{rundir}: unknown model kind '{kind}' (expected detector, verifier or pose)")
+
+
+def _staged(out: str | Path, write) -> Path:
+    """Run ``write(path)`` on a path in a fresh folder beside ``out`` (same name), then move every
+    file it wrote next to ``out``.  An export that fails a check after the ONNX file is written
+    (parity, --calibrate, --recrop) thus leaves the models already there untouched, instead of a
+    new network beside the old network's config."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.stem}-export-", dir=out.parent))
+    try:
+        write(stage / out.name)
+        written = sorted(p for p in stage.iterdir() if p.is_file())
+        for p in written:
+            os.replace(p, out.parent / p.name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    print("wrote " + ", ".join(str(out.parent / p.name) for p in written), file=sys.stderr)
+    return out
 
 
 def read_checkpoint(path: str | Path, map_location="cpu"):
@@ -187,7 +209,7 @@ def export_detector(rundir: str | Path, out: str | Path, checkpoint: str | None 
               f"({cal['box_scale'][0]:.3f}, {cal['box_scale'][1]:.3f}); median centre error "
               f"{e['before']:.2f} -> {e['after']:.2f} px", file=sys.stderr)
     out.with_suffix(".json").write_text(json.dumps(det_cfg, indent=2) + "\n")
-    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB, parity {err:.1e}) and {out.with_suffix('.json')}",
+    print(f"exported {out.name} ({out.stat().st_size / 1e6:.2f} MB, parity {err:.1e}) and {out.with_suffix('.json').name}",
           file=sys.stderr)
     return out
 

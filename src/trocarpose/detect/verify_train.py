@@ -282,6 +282,10 @@ def train_verifier(args) -> int:
     # Each epoch: every positive and a fresh random draw of at most --neg-per-pos negatives per
     # positive (candidates are ~10:1 negative); positives are weighted so both classes count alike.
     n_neg_epoch = int(min(n_neg, max(1.0, float(args.neg_per_pos)) * n_pos))
+    if n_pos + n_neg_epoch < args.batch:  # full batches only (batch norm), so an epoch would have no step
+        raise TrocarposeError(f"{args.data}: mining gave {n_pos} positive and {n_neg} negative candidates, "
+                              f"{n_pos + n_neg_epoch} per epoch, fewer than --batch {args.batch}; use more images "
+                              "or a smaller --batch")
     steps = max(1, (n_pos + n_neg_epoch) // args.batch)
     total = steps * args.epochs
     pos_weight = torch.tensor([n_neg_epoch / n_pos], device=device)
@@ -296,7 +300,7 @@ def train_verifier(args) -> int:
         order = rng.permutation(order)[: steps * args.batch].tolist()
         loader = torch.utils.data.DataLoader(ds_train, batch_size=args.batch, drop_last=True, num_workers=args.workers,
                                              sampler=order)
-        tot, n = 0.0, 0
+        tot, n, lr = 0.0, 0, args.lr
         bar = tqdm(loader, desc=f"verifier epoch {epoch + 1}/{args.epochs}", total=steps, file=sys.stderr,
                    dynamic_ncols=True)
         for x, a, y in bar:
@@ -392,6 +396,6 @@ def export_verifier(rundir: str | Path, out: str | Path, checkpoint: str | Path 
               "training": {k: run_cfg.get(k) for k in ("data", "split", "val", "n_train", "n_val", "epochs", "batch",
                                                        "lr", "seed", "device", "threads", "command")}}
     out.with_suffix(".json").write_text(json.dumps(config, indent=2) + "\n")
-    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB, parity {err:.1e}) and {out.with_suffix('.json')}",
+    print(f"exported {out.name} ({out.stat().st_size / 1e6:.2f} MB, parity {err:.1e}) and {out.with_suffix('.json').name}",
           file=sys.stderr)
     return out

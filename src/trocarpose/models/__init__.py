@@ -30,6 +30,21 @@ def model_path(name: str, model_dir: str | Path | None = None) -> Path:
     return p
 
 
+def check_onnx_hash(onnx_path: str | Path, config: dict, config_path: str | Path) -> None:
+    """Refuse an ONNX file that is not the one its config was exported with (config key
+    ``onnx_sha256``, written by `trocarpose export`): a network copied over another's, beside the
+    old config, would otherwise run with the old threshold and calibration and find nothing, silently."""
+    import hashlib
+
+    want = config.get("onnx_sha256") if isinstance(config, dict) else None
+    if not isinstance(want, str):
+        return
+    got = hashlib.sha256(Path(onnx_path).read_bytes()).hexdigest()
+    if got != want:
+        raise TrocarposeError(f"{onnx_path}: not the network {Path(config_path).name} was exported with (its "
+                              "onnx_sha256 differs); copy the .onnx and .json of one `trocarpose export` together")
+
+
 def open_session(onnx_path: str | Path, threads: int | None = None):
     """An ONNX Runtime CPU session for a shipped or trained model (``threads``: intra-op threads,
     default min(2, cores)); a missing or corrupt file is a one-line TrocarposeError."""

@@ -116,7 +116,7 @@ class PoseEstimator:
     def from_dir(cls, model_dir: str | os.PathLike | None = None, refine: bool = True,
                  threads: int | None = None, tta: str | None = None, recrop: bool | None = None) -> "PoseEstimator":
         """Load pose.onnx, pose.json and pose_codebook.npz from ``model_dir`` (default: shipped models)."""
-        from ..models import model_path
+        from ..models import check_onnx_hash, model_path
 
         onnx_path = model_path("pose.onnx", model_dir)
         cfg_path = model_path("pose.json", model_dir)
@@ -134,7 +134,9 @@ class PoseEstimator:
         except Exception as exc:  # a junk file: numpy's own advice (allow_pickle) would mislead
             raise TrocarposeError(f"{cb_path}: not a readable codebook (.npz) file "
                                   f"({type(exc).__name__}; re-export the pose model)") from None
-        return cls(onnx_path, config, codebook, refine=refine, threads=threads, tta=tta, recrop=recrop)
+        est = cls(onnx_path, config, codebook, refine=refine, threads=threads, tta=tta, recrop=recrop)
+        check_onnx_hash(onnx_path, config, cfg_path)  # after the network check, whose message is more specific
+        return est
 
     # ------------------------------------------------------------------------------------------
     def _check(self, image: np.ndarray, camera: Camera, detections: Sequence[Detection]) -> np.ndarray:

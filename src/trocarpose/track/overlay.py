@@ -3,7 +3,7 @@
 Each trocar's model is rendered at its estimated pose (in a per-id colour, so it stands out
 from the real bronze hub), alpha-blended onto the frame; its axis (an arrow of ``axis_mm`` from
 the entry point), box, id, status and score are drawn, and a zoomed inset per trocar (frames >= 640 px wide) is put along
-the right edge so that 20 px trocars can be judged by eye.  Falls back to drawing the model's rim
+the right edge (the left one when fewer trocars lie under it) so that 20 px trocars can be judged by eye.  Falls back to drawing the model's rim
 circles when no EGL context is available.
 """
 
@@ -85,11 +85,10 @@ class Overlay:
                 self._blend_models(out, drawable)
             else:
                 self._draw_rims(out, drawable)
-        blended = out.copy() if self.insets and drawable and W >= 640 else None
-        for t in drawable:
+        if self.insets and drawable and W >= 640:  # zoomed from the blended frame, before any label
+            self._draw_insets(out, out.copy(), drawable)
+        for t in drawable:  # after the insets, so a trocar under the inset column keeps its box and label
             self._annotate(out, t)
-        if blended is not None:
-            self._draw_insets(out, blended, drawable)
         self._header(out, tracks, record)
         return out
 
@@ -166,13 +165,23 @@ class Overlay:
         outlined_text(out, label, (x, max(y - 6, 12)), 0.5, col)
 
     def _draw_insets(self, out: np.ndarray, src: np.ndarray, tracks: list) -> None:
-        """Zoomed views of the blended model (without labels) along the right edge."""
+        """Zoomed views of the blended model (without labels) along the right edge, or the left one
+        when fewer trocars lie under it."""
         cv2 = self.cv2
         H, W = out.shape[:2]
         s, z = self.inset_px, self.inset_zoom
         side = s * z
+        shown = sorted(tracks, key=lambda t: t.track_id)[: max(1, (H - 40) // (side + 8))]
+        bottom = 8 + (side + 8) * len(shown)
+
+        def covered(x_lo: float) -> int:
+            return sum(1 for t in tracks if np.all(np.isfinite(t.bbox)) and t.bbox[0] < x_lo + side + 8
+                       and t.bbox[0] + t.bbox[2] > x_lo - 8 and t.bbox[1] < bottom)
+
         x_at = W - 8 - side
-        for k, t in enumerate(sorted(tracks, key=lambda t: t.track_id)[: max(1, (H - 40) // (side + 8))]):
+        if covered(8) < covered(x_at):
+            x_at = 8
+        for k, t in enumerate(shown):
             c = t.bbox[:2] + t.bbox[2:] / 2.0
             x0 = int(np.clip(round(c[0] - s / 2), 0, W - s))
             y0 = int(np.clip(round(c[1] - s / 2), 0, H - s))
