@@ -65,6 +65,27 @@ def test_predict_writes_one_entry_per_image(setup):
         assert t["position_uncertainty_mm"] is None
 
 
+def test_an_interrupted_predict_keeps_the_images_done(setup, monkeypatch, capsys):
+    """Ctrl-C during the third image: the JSON holds the first two, and the exit code is 130."""
+    from trocarpose.detect import predict as pr
+
+    root, models, cam, images = setup
+    real, calls = pr._predict_one, []
+
+    def ctrl_c_on_third(*a, **k):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(pr, "_predict_one", ctrl_c_on_third)
+    out = root / "pred_int.json"
+    rc = main(["predict", *map(str, images), "--camera", str(cam), "--out", str(out), "--models", str(models),
+               "--detect-only"])
+    assert rc == 130 and [p["image"] for p in json.loads(out.read_text())] == [str(p) for p in images[:2]]
+    assert f"interrupted after 2 of {len(images)} images; the output holds those" in capsys.readouterr().err
+
+
 def test_predict_folder_argument(setup):
     root, models, cam, images = setup
     out = root / "pred_dir.json"

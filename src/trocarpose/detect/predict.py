@@ -138,6 +138,15 @@ def _draw_boxes(img: np.ndarray, items: list) -> None:
         outlined_text(img, label, (x, max(y - 6, 12)), 0.5, col)
 
 
+class PredictInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`predict_images`; carries what was done (``entries``, ``errors``, of
+    ``n_images``), so that an interrupted run over many images still writes those."""
+
+    def __init__(self, entries: list[dict], errors: list[str], n_images: int):
+        super().__init__(f"interrupted after {len(entries)} of {n_images} images")
+        self.entries, self.errors, self.n_images = entries, errors, n_images
+
+
 def predict_images(paths: list[Path], camera, model_dir=None, detect_only: bool = False,
                    refine: bool | None = None, progress: bool = True, tta: str | None = None,
                    overlay_dir: str | Path | None = None, verify: bool = True,
@@ -171,6 +180,8 @@ def predict_images(paths: list[Path], camera, model_dir=None, detect_only: bool 
                                disable=not progress, dynamic_ncols=True):
             t_total += _predict_one(p, ov_name, camera, detector, estimator, refine, overlay, overlay_dir,
                                     entries, errors)
+    except KeyboardInterrupt:
+        raise PredictInterrupted(entries, errors, len(paths)) from None
     finally:
         if overlay is not None:
             overlay.close()
@@ -239,8 +250,14 @@ def run_predict(args) -> int:
     pose_opts = pose_kwargs(args, args.detect_only)
     if args.overlay and not to_stdout and Path(args.overlay).resolve() == out.resolve():
         raise TrocarposeError(f"--overlay {args.overlay}: is the --out file; give a folder")
-    entries, errors = predict_images(paths, camera, args.models, args.detect_only, overlay_dir=args.overlay,
-                                     **pose_opts, **detector_kwargs(args))
+    interrupted = None
+    try:
+        entries, errors = predict_images(paths, camera, args.models, args.detect_only, overlay_dir=args.overlay,
+                                         **pose_opts, **detector_kwargs(args))
+    except PredictInterrupted as exc:  # keep the images already done
+        interrupted, entries, errors = exc, exc.entries, exc.errors
+        if not entries:
+            raise KeyboardInterrupt from None
     if errors and len(errors) == len(paths):
         more = f" (and {len(errors) - 1} more failed)" if len(errors) > 1 else ""
         raise TrocarposeError(errors[0] + more)
@@ -258,4 +275,7 @@ def run_predict(args) -> int:
     print(f"wrote {'stdout' if to_stdout else out}: {_images(len(entries))}, {n} trocar{'' if n == 1 else 's'}"
           + (f", {_images(len(errors))} failed" if errors else ""),
           file=sys.stderr)
+    if interrupted is not None:
+        print(f"trocarpose predict: {interrupted}; the output holds those", file=sys.stderr)
+        return 130
     return 1 if errors else 0
