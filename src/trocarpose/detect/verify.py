@@ -71,7 +71,6 @@ class Verifier:
         """Load ``verifier.onnx`` and the ``verifier.json`` beside it."""
         onnx_path = Path(onnx_path)
         from ..datasets.jsonio import load_json
-
         from ..models import check_onnx_hash
 
         config = load_json(onnx_path.with_suffix(".json"), "verifier config (written by `trocarpose export`)")

@@ -255,7 +255,7 @@ def train_verifier(args) -> int:
         train = {k: v[~sel] for k, v in train.items() if k != "n_gt"} | {"n_gt": train["n_gt"]}
     n_pos, n_neg = int((train["label"] == 1).sum()), int((train["label"] == 0).sum())
     if n_pos == 0 or n_neg == 0:
-        raise TrocarposeError(f"{args.data}: mining gave {n_pos} positive and {n_neg} negative candidates; "
+        raise TrocarposeError(f"{', '.join(map(str, args.data))}: mining gave {n_pos} positive and {n_neg} negative candidates; "
                               "both are needed (more images, or a lower --candidate-threshold)")
     det_sha = hashlib.sha256(Path(detector.onnx_path).read_bytes()).hexdigest()
     run_cfg = {"kind": "verifier", **cfg, "detector_onnx": str(detector.onnx_path), "detector_sha256": det_sha,
@@ -283,7 +283,7 @@ def train_verifier(args) -> int:
     # positive (candidates are ~10:1 negative); positives are weighted so both classes count alike.
     n_neg_epoch = int(min(n_neg, max(1.0, float(args.neg_per_pos)) * n_pos))
     if n_pos + n_neg_epoch < args.batch:  # full batches only (batch norm), so an epoch would have no step
-        raise TrocarposeError(f"{args.data}: mining gave {n_pos} positive and {n_neg} negative candidates, "
+        raise TrocarposeError(f"{', '.join(map(str, args.data))}: mining gave {n_pos} positive and {n_neg} negative candidates, "
                               f"{n_pos + n_neg_epoch} per epoch, fewer than --batch {args.batch}; use more images "
                               "or a smaller --batch")
     steps = max(1, (n_pos + n_neg_epoch) // args.batch)
