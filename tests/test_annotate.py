@@ -269,3 +269,25 @@ def test_custom_cad_model_with_keypoints_file(run, tmp_path, capsys):
         T = np.array(run["truth"][0]["images"][name]["T_cam_trocar"])
         assert np.linalg.norm(s.instances[0].t - T[:3, 3]) < 0.5
         assert axis_error_deg(T[:3, :3], s.instances[0].R) < 1.0
+
+
+def test_ctrl_c_leaves_a_usable_dataset_of_the_images_done(run, tmp_path, monkeypatch, capsys):
+    from trocarpose.annotate import algorithm1
+
+    real, calls = algorithm1.estimate_board_pose, []
+
+    def ctrl_c_on_fifth(*a, **k):
+        calls.append(1)
+        if len(calls) == 5:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(algorithm1, "estimate_board_pose", ctrl_c_on_fifth)
+    argv = list(run["argv"])
+    argv[argv.index("--out") + 1] = str(tmp_path / "bop")
+    assert main(argv) == 130
+    assert "interrupted" in capsys.readouterr().err
+    ds = load_bop(tmp_path / "bop")
+    report = json.loads((tmp_path / "bop" / "annotation_report.json").read_text())
+    # calls 1-2 are the two sessions' reference boards, 3-4 the first two images; the fifth is stopped
+    assert len(ds) == 2 and report["interrupted"] is True and report["n_images"] == 2 and report["n_annotated"] == 2

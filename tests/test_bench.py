@@ -24,6 +24,23 @@ def test_time_pipeline_and_summary_contract():
     assert parts <= s["stages"]["total"] * 1.5
 
 
+def test_ctrl_c_ends_the_timing_with_the_frames_done():
+    import pytest
+
+    pool = [cv2.imencode(".jpg", draw_frame([(60 + 3 * i, 80)]))[1] for i in range(4)]
+    tr = Tracker(small_camera(), (BlobDetector(), DepthPose()))
+
+    def ctrl_c_at_20(i, tracks):
+        if i == 19:
+            raise KeyboardInterrupt
+
+    res = time_pipeline(tr, pool, 100, warmup=5, memory=True, quiet=True, on_tracks=ctrl_c_at_20, keep_on_interrupt=True)
+    assert res["interrupted_after"] == 19 and all(len(v) == 14 for v in res["stages"].values())
+    assert res["memory"][-1]["frame"] == 19 and summarize(res)["fps"] > 0
+    with pytest.raises(KeyboardInterrupt):  # by default (the jitter passes) Ctrl-C still stops
+        time_pipeline(tr, pool, 100, warmup=5, quiet=True, on_tracks=ctrl_c_at_20)
+
+
 def test_axis_jitter():
     a = np.array([0.0, 0.0, -1.0])
     b = np.array([0.0, np.sin(np.radians(1.0)), -np.cos(np.radians(1.0))])

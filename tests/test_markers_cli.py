@@ -174,3 +174,51 @@ def test_error_paths_are_one_line(sim, tmp_path, capsys):
     _one_line_error(capsys, main(["markers", "register", "--source", str(f3), "--target", str(f3), "--out", str(tmp_path / "T.json")]),
                     "at least 3 fiducial ids")
     _one_line_error(capsys, main(["markers", "board", "--layout", lay, "--out", str(tmp_path / "b.jpg")]), ".pdf, .png or .svg")
+
+
+def test_ctrl_c_keeps_what_was_done_and_no_stale_side_files(sim, tmp_path, capsys, monkeypatch):
+    """Ctrl-C in `simulate` keeps the frames rendered, with side files for just them (an earlier
+    run's are removed first); in `markers track` it writes the CSV of the frames processed."""
+    import shutil
+
+    from trocarpose.markers import simulate as simmod
+    from trocarpose.markers import track as trackmod
+
+    d = tmp_path / "again"
+    shutil.copytree(sim, d)  # a finished 24-frame run, to be overwritten by a stopped one
+    real_render, calls = simmod.Renderer.render, []
+
+    def ctrl_c_on_sixth(self, *a, **k):
+        calls.append(1)
+        if len(calls) == 6:
+            raise KeyboardInterrupt
+        return real_render(self, *a, **k)
+
+    monkeypatch.setattr(simmod.Renderer, "render", ctrl_c_on_sixth)
+    rc = main(["markers", "simulate", "--out", str(d), "--seed", "4", "--frames", "24", "--width", "320",
+               "--height", "240", "--no-progress"])
+    assert rc == 130 and "interrupted after 5 of 24 frames" in capsys.readouterr().err
+    assert len(list((d / "frames").glob("*.png"))) == 5
+    with open(d / "ground_truth.csv") as f:
+        assert len(list(csv.reader(f))) == 6
+    with open(d / "em_tracker.csv") as f:
+        t = [float(r[0]) for r in list(csv.reader(f))[1:]]
+    assert t[-1] - t[0] < 5 / 30 + 0.6  # the EM stream spans the 5 frames (+-0.25 s), not 24
+    assert (d / "fiducials_camera.csv").is_file() and (d / "T_tracker_from_camera.json").is_file()
+    monkeypatch.undo()
+
+    real_process, n = trackmod.MarkerTrocarTracker.process, []
+
+    def ctrl_c_on_tenth(self, frame):
+        n.append(1)
+        if len(n) == 10:
+            raise KeyboardInterrupt
+        return real_process(self, frame)
+
+    monkeypatch.setattr(trackmod.MarkerTrocarTracker, "process", ctrl_c_on_tenth)
+    est = tmp_path / "est.csv"
+    rc = main(["markers", "track", str(sim / "frames"), "--camera", str(sim / "camera.json"), "--layout",
+               str(sim / "layout.json"), "--out", str(est), "--no-progress"])
+    assert rc == 130 and "interrupted after 9 frames" in capsys.readouterr().err
+    with open(est) as f:
+        assert len(list(csv.reader(f))) == 10

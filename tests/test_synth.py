@@ -245,3 +245,29 @@ def test_a_split_for_another_lens_needs_its_own_dataset(tmp_path, capsys):
     assert main(base + ["--split", "test", "--camera", str(tmp_path / "lens.json"), "--distort"]) == 2
     assert main(base + ["--split", "test", "--camera", str(tmp_path / "pin.json"), "--width", "160"]) == 2
     assert "another camera" in capsys.readouterr().err
+
+
+def test_ctrl_c_keeps_only_labelled_images(tmp_path, monkeypatch):
+    """The third image is written but Ctrl-C comes before its record: the dataset keeps the two
+    labelled ones, and no file without labels."""
+    from trocarpose.synth.generator import ImageSynthesizer
+
+    real, calls = ImageSynthesizer.write, []
+
+    def ctrl_c_after_third_write(self, i):
+        calls.append(i)
+        rec = real(self, i)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return rec
+
+    monkeypatch.setattr(ImageSynthesizer, "write", ctrl_c_after_third_write)
+    out = tmp_path / "d"
+    with pytest.raises(KeyboardInterrupt):
+        generate(SynthConfig(out=out, count=6, seed=3, camera=Camera.default(320, 240), max_trocars=2, workers=1),
+                 progress=False)
+    ds = load_bop(out, split="train")
+    assert len(ds) == 2 and json.loads((out / "train" / "synth.json").read_text())["count"] == 2
+    scene = out / "train" / "000000"
+    assert sorted(p.name[:6] for p in (scene / "rgb").iterdir()) == ["000000", "000001"]
+    assert {p.name[:6] for d in ("mask", "mask_visib") for p in (scene / d).iterdir()} <= {"000000", "000001"}

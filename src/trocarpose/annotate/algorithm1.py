@@ -184,10 +184,12 @@ class AnnotationReport:
     board: str
     max_reproj_px: float
     sessions: list[SessionResult]
+    interrupted: bool = False  # Ctrl-C: the dataset and this report hold the images done before it
 
     def to_json(self) -> dict:
         return {
             "out_dir": str(self.out_dir),
+            "interrupted": self.interrupted,
             "camera": camera_to_dict(self.camera),
             "undistorted": self.undistorted,
             "board": self.board,
@@ -413,8 +415,10 @@ def annotate(
     renderer = Renderer(W, H)
     renderer.add_mesh("obj", mesh)
     results: list[SessionResult] = []
+    interrupted = False
     try:
         for sres, images, cam, wcam in anchored:
+            results.append(sres)  # its frames so far count even if Ctrl-C stops this session
             s, scene_id, pose, pts, T_board_obj = sres.session, sres.scene_id, sres.pnp, sres.points, sres.T_board_obj
             ref_path = sres.reference_path
             uv = sres.uv
@@ -489,12 +493,18 @@ def annotate(
                 cv2.imwrite(str(qa_dir / qa_name), draw_overlay(img, wcam.K, None, None, bp.T if bp.ok else None,
                                                                 lines=lines, ok=False))
                 fr.qa = f"qa/{qa_name}"
-            results.append(sres)
+    except KeyboardInterrupt:  # as in `synth`: what was annotated stays a usable dataset
+        interrupted = True
+        results = [r for r in results if r.frames]
+        if results and not results[-1].frames[-1].ok and results[-1].frames[-1].qa is None:
+            results[-1].frames.pop()  # the image being worked on when it came: neither annotated nor left out
     finally:
         renderer.release()
+    if interrupted:
+        writer.remove_unrecorded()
     writer.close(coco=True)
     report = AnnotationReport(out_dir, anchored[0][3], any(c.has_distortion for _, _, c, _ in anchored), board.text,
-                              max_reproj_px, results)
+                              max_reproj_px, results, interrupted)
     from ..datasets.jsonio import save_json
 
     save_json(out_dir / "annotation_report.json", report.to_json())

@@ -263,4 +263,8 @@ def _annotate(args) -> int:
         overwrite=args.overwrite, progress=not args.no_progress, camera_loader=load_camera,
     )
     print(report.summary())
+    if report.interrupted:
+        print(f"trocarpose annotate: interrupted; {args.out} holds the images annotated before it "
+              "(run again with --overwrite to redo them all)", file=sys.stderr)
+        return 130
     return 0 if any(s.annotated for s in report.sessions) else 1

@@ -82,11 +82,14 @@ def check_output_paths(args) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    try:
+    try:  # Ctrl-C while the subcommands' modules are imported: the same one line as during the work
+        parser = build_parser()
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse's own errors (exit 2) and --help (0): returned, as every other outcome
         return int(exc.code or 0) if not isinstance(exc.code, str) else 2
+    except KeyboardInterrupt:
+        print("trocarpose: interrupted", file=sys.stderr)
+        return 130
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

@@ -258,6 +258,21 @@ class BopWriter:
     def all_records(self) -> list[ImageRecord]:
         return [self.records[s][i] for s in sorted(self.records) for i in sorted(self.records[s])]
 
+    def remove_unrecorded(self) -> int:
+        """Delete image and mask files in the split that no record lists (an image written when
+        Ctrl-C stopped the run before its record came, or a half-written one); returns how many.
+        Keeps the rule that every image in rgb/ has its labels."""
+        n = 0
+        for scene_dir in sorted(p for p in self.split_dir.glob("[0-9]" * 6) if p.is_dir()):
+            ids = self.records.get(int(scene_dir.name), {})
+            for sub in ("rgb", "mask", "mask_visib"):
+                for f in (scene_dir / sub).glob("*"):
+                    stem = f.name[:6]
+                    if f.is_file() and not (stem.isdigit() and int(stem) in ids):
+                        f.unlink()
+                        n += 1
+        return n
+
     def close(self, coco: bool = True) -> None:
         """Write every scene's JSON files and (by default) ``<split>/coco.json``."""
         for scene_id in sorted(self.records):

@@ -338,7 +338,8 @@ def train_verifier(args) -> int:
                  "threshold": op["threshold"], "detector_sha256": det_sha}
         if op["f1"] > best_f1:
             best_f1 = op["f1"]
-            torch.save(state, out / "best.pt")
+            torch.save(state, out / "best.tmp")
+            (out / "best.tmp").replace(out / "best.pt")  # never a half-written best.pt
         torch.save(state, out / "last.tmp")
         (out / "last.tmp").replace(last)
         print(f"epoch {epoch + 1}: loss {row['loss']:.4f} | val recall {op['recall']:.4f} precision "

@@ -102,6 +102,10 @@ def cmd_simulate(args) -> int:
     info = simulate(args.out, cfg, progress=not args.no_progress)
     print(f"wrote {info['frames']} frames to {Path(args.out) / 'frames'}: both markers in view {info['both_visible']}, "
           f"one {info['one_visible']}, none {info['none_visible']}, instrument passing {info['occluded_frames']}")
+    if info["interrupted"]:
+        _eprint(f"trocarpose markers simulate: interrupted after {info['frames']} of {args.frames} frames; "
+                "the ground truth, EM stream and fiducials cover those")
+        return 130
     return 0
 
 
@@ -119,9 +123,14 @@ def cmd_track(args) -> int:
                                   filter=not args.no_filter, max_predict=args.max_predict, accel_sigma=args.accel_sigma,
                                   max_predict_sigma_mm=args.max_predict_sigma)
     overlay = open_writer(args.overlay, fps=args.fps or 30.0) if args.overlay else None
+    rows, interrupted = [], False
     with open_source(args.source, fps=args.fps) as source:
         try:
-            rows = track_source(source, tracker, progress=not args.no_progress, overlay=overlay)
+            track_source(source, tracker, progress=not args.no_progress, overlay=overlay, rows=rows)
+        except KeyboardInterrupt:  # Ctrl-C is how a live camera is stopped: keep the frames done
+            if not rows:
+                raise
+            interrupted = True
         finally:
             if overlay is not None:
                 overlay.close()
@@ -138,6 +147,9 @@ def cmd_track(args) -> int:
     if never:
         seen = ", ".join(str(i) for i in sorted(tracker.seen_ids)) or "none"
         _eprint(f"warning: layout marker(s) {', '.join(map(str, never))} never seen (detected ids: {seen})")
+    if interrupted:
+        _eprint(f"trocarpose markers track: interrupted after {len(rows)} frames; {args.out} holds those")
+        return 130
     return 0
 
 

@@ -368,34 +368,13 @@ def _f(v):
     return "nan" if not np.isfinite(v) else f"{v:.6f}"
 
 
-def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
-    """Render a sequence into ``out`` and write all the side files; returns a summary dict."""
+def _render_frames(cfg: SimConfig, cam, motion, renderer, render_rng, writer, gt_rows: list, visible: list,
+                   progress: bool) -> None:
+    """Render and write every frame, appending its ground-truth row and visible marker ids."""
     from tqdm import tqdm
 
-    from ..io.writers import ImageWriter
-
-    out = Path(out)
-    if cfg.frames < 1:
-        raise TrocarposeError(f"--frames must be at least 1, got {cfg.frames}")
-    if cfg.fps <= 0:
-        raise TrocarposeError(f"--fps must be positive, got {cfg.fps}")
-    frames_dir = out / "frames"
-    if frames_dir.exists() and any(frames_dir.iterdir()):
-        for p in frames_dir.glob("*.png"):
-            p.unlink()
-    rng = np.random.default_rng(cfg.seed)
-    cam = cfg.camera()
-    texture = make_texture(cfg, rng)
-    duration = cfg.frames / cfg.fps
-    motion = Motion(cfg.motion, duration, rng)
-    renderer = Renderer(cfg, texture)
-    save_camera(cam, out / "camera.json")
-    save_layout(cfg.layout, out / "layout.json")
-
-    writer = ImageWriter(frames_dir)
-    gt_rows, visible = [], []
-    render_rng = np.random.default_rng(cfg.seed + 1)
     for i in tqdm(range(cfg.frames), desc="simulate", unit="frame", disable=not progress):
+
         ts = i / cfg.fps
         R, t = motion.pose(ts)
         # Image motion of the trocar over one frame (for motion blur): project at t ± half a frame.
@@ -412,6 +391,52 @@ def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
             if np.all(c[:, 2] > 0) and np.all((uv >= 0) & (uv <= [cfg.width - 1, cfg.height - 1])):
                 vis.append(m.id)
         visible.append(vis)
+
+
+SIDE_FILES = ("ground_truth.csv", "em_tracker.csv", "fiducials_camera.csv", "fiducials_tracker.csv",
+              "T_tracker_from_camera.json")
+
+
+def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
+    """Render a sequence into ``out`` and write all the side files; returns a summary dict.
+
+    Ctrl-C keeps the frames rendered: the side files then cover those (summary ``"interrupted":
+    True``, ``"frames"``: how many)."""
+    from ..io.writers import ImageWriter
+
+    out = Path(out)
+    if cfg.frames < 1:
+        raise TrocarposeError(f"--frames must be at least 1, got {cfg.frames}")
+    if cfg.fps <= 0:
+        raise TrocarposeError(f"--fps must be positive, got {cfg.fps}")
+    frames_dir = out / "frames"
+    if frames_dir.exists() and any(frames_dir.iterdir()):
+        for p in frames_dir.glob("*.png"):
+            p.unlink()
+    # An earlier run's side files must not outlive its frames: a run stopped before writing its own
+    # would leave new frames beside old ground truth, which `markers evaluate` would score silently.
+    for name in SIDE_FILES:
+        (out / name).unlink(missing_ok=True)
+    rng = np.random.default_rng(cfg.seed)
+    cam = cfg.camera()
+    texture = make_texture(cfg, rng)
+    duration = cfg.frames / cfg.fps
+    motion = Motion(cfg.motion, duration, rng)
+    renderer = Renderer(cfg, texture)
+    save_camera(cam, out / "camera.json")
+    save_layout(cfg.layout, out / "layout.json")
+
+    writer = ImageWriter(frames_dir)
+    gt_rows, visible = [], []
+    render_rng = np.random.default_rng(cfg.seed + 1)
+    try:
+        _render_frames(cfg, cam, motion, renderer, render_rng, writer, gt_rows, visible, progress)
+    except KeyboardInterrupt:  # keep the frames rendered, with side files that cover just them
+        if not gt_rows:
+            raise
+        (frames_dir / writer.pattern.format(len(gt_rows))).unlink(missing_ok=True)  # written, not yet recorded
+    n_done = len(gt_rows)
+    duration = n_done / cfg.fps
     _write_csv(out / "ground_truth.csv", ["frame", "timestamp_s", "x_mm", "y_mm", "z_mm"], gt_rows)
 
     # EM tracker: the trocar sensor seen from the instrument's EM sensor, i.e. a frame rigidly
@@ -452,10 +477,11 @@ def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
     (out / "T_tracker_from_camera.json").write_text(json.dumps({"T": T.tolist(), "clock_offset_s": offset}, indent=2) + "\n")
     ids = cfg.layout.ids
     return {
-        "frames": cfg.frames,
+        "frames": n_done,
+        "interrupted": n_done < cfg.frames,
         "both_visible": int(sum(all(i in v for i in ids) for v in visible)),
         "one_visible": int(sum(0 < len(v) < len(ids) for v in visible)),
         "none_visible": int(sum(len(v) == 0 for v in visible)),
-        "occluded_frames": int(sum(motion.occluder(i / cfg.fps) is not None for i in range(cfg.frames))),
+        "occluded_frames": int(sum(motion.occluder(i / cfg.fps) is not None for i in range(n_done))),
         "em_clock_offset_s": offset,
     }

@@ -113,11 +113,13 @@ class MarkerTrocarTracker:
         return TrackRow(frame.index, frame.timestamp_s, out.position_mm, out.status, used, meas, dets, note)
 
 
-def track_source(source: FrameSource, tracker: MarkerTrocarTracker, progress: bool = True, overlay=None) -> list[TrackRow]:
-    """Run the tracker over a source; ``overlay``: an ImageWriter/VideoWriter for annotated frames."""
+def track_source(source: FrameSource, tracker: MarkerTrocarTracker, progress: bool = True, overlay=None,
+                 rows: list[TrackRow] | None = None) -> list[TrackRow]:
+    """Run the tracker over a source; ``overlay``: an ImageWriter/VideoWriter for annotated frames;
+    ``rows``: a list to append each frame's row to (so a caller keeps them when Ctrl-C stops the run)."""
     from tqdm import tqdm
 
-    rows = []
+    rows = [] if rows is None else rows
     for frame in tqdm(source, total=source.length, desc="markers track", unit="frame", disable=not progress):
         row = tracker.process(frame)
         rows.append(row)

@@ -456,7 +456,8 @@ def train_pose(args) -> int:
         if score < best:
             best = score
             state["best"] = best
-            torch.save(state, out / "best.pt")
+            torch.save(state, out / "best.tmp")
+            (out / "best.tmp").replace(out / "best.pt")  # never a half-written best.pt
         torch.save(state, out / "last.tmp")
         Path(out / "last.tmp").replace(ckpt_path)
         print(f"epoch {epoch + 1}: loss {row['loss']:.3f} | val axis {val['val_axis_mean']:.2f}° "

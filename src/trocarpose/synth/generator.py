@@ -505,7 +505,18 @@ def generate(cfg: SynthConfig, progress: bool = True, overwrite: bool = False) -
             synth = ImageSynthesizer(cfg, user_files)
             it = (synth.write(i) for i in range(cfg.count))
         else:
-            pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(cfg, user_files, workers))
+            import signal
+            import threading
+
+            # Spawned workers inherit an ignored SIGINT from the start (a Ctrl-C while they import
+            # would otherwise print a traceback from each); the main process restores its own.
+            main_thread = threading.current_thread() is threading.main_thread()
+            previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main_thread else None
+            try:
+                pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(cfg, user_files, workers))
+            finally:
+                if main_thread:
+                    signal.signal(signal.SIGINT, previous)
             it = pool.imap(_work, range(cfg.count), chunksize=1)
         bar = tqdm(it, total=cfg.count, file=sys.stderr, unit="img", desc="synth", disable=not progress,
                    dynamic_ncols=True)
@@ -521,6 +532,7 @@ def generate(cfg: SynthConfig, progress: bool = True, overwrite: bool = False) -
         if pool is not None:
             pool.terminate()
             pool.join()
+        writer.remove_unrecorded()  # an image in flight when Ctrl-C came has no labels: not kept
         writer.close(coco=True)  # what was made stays usable, even after an interruption
         save_json(out / cfg.split / MARKER_FILE, dict(cfg.provenance(), count=done))
     seconds = time.perf_counter() - t0

@@ -96,36 +96,54 @@ def render_pool(cfg, n: int, quality: int, quiet: bool) -> tuple[list, object, l
 
 
 def time_pipeline(tracker, pool: list, frames: int, fps: float = 30.0, warmup: int = 10, memory: bool = False,
-                  quiet: bool = False, on_tracks=None) -> dict:
-    """Decode + track ``frames`` frames cycling ``pool``; returns per-frame stage times and RSS samples."""
-    import cv2
+                  quiet: bool = False, on_tracks=None, keep_on_interrupt: bool = False) -> dict:
+    """Decode + track ``frames`` frames cycling ``pool``; returns per-frame stage times and RSS samples.
+    keep_on_interrupt: Ctrl-C ends the timing with the frames done (``interrupted_after``; else None)
+    instead of raising."""
     from tqdm import tqdm
 
     stages = {k: np.zeros(frames) for k in ("decode", "detect", "pose", "track", "total")}
     mem = []
     n_tracks = np.zeros(frames, int)
-    for i in tqdm(range(frames), desc="bench", unit="frame", file=sys.stderr, disable=quiet, leave=False,
-                  mininterval=0.5):
-        buf = pool[i % len(pool)]
-        t0 = time.perf_counter()
-        img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
-        t1 = time.perf_counter()
-        tracks = tracker.update(img, i / fps)
-        t2 = time.perf_counter()
-        tm = tracker.last_timing
-        stages["decode"][i] = (t1 - t0) * 1e3
-        stages["detect"][i] = tm["detect"]
-        stages["pose"][i] = tm["pose"]
-        stages["track"][i] = tm["track"] + max(0.0, (t2 - t1) * 1e3 - tm["total"])
-        stages["total"][i] = (t2 - t0) * 1e3
-        n_tracks[i] = len(tracks)
-        if on_tracks is not None:
-            on_tracks(i, tracks)
-        if memory and ((i + 1) % 1000 == 0 or i + 1 == frames):
+    done = 0
+    try:
+        for i in tqdm(range(frames), desc="bench", unit="frame", file=sys.stderr, disable=quiet, leave=False,
+                      mininterval=0.5):
+            _time_frame(tracker, pool, i, fps, stages, n_tracks, on_tracks)
+            done = i + 1
+            if memory and ((i + 1) % 1000 == 0 or i + 1 == frames):
+                cur, peak = rss_mb()
+                mem.append({"frame": i + 1, "rss_mb": round(cur, 1), "peak_rss_mb": round(peak, 1)})
+    except KeyboardInterrupt:  # a long --memory run stopped by hand still reports what it timed
+        if not keep_on_interrupt or done <= warmup:
+            raise
+        if memory:
             cur, peak = rss_mb()
-            mem.append({"frame": i + 1, "rss_mb": round(cur, 1), "peak_rss_mb": round(peak, 1)})
-    keep = slice(min(warmup, frames - 1), frames)
-    return {"stages": {k: v[keep] for k, v in stages.items()}, "memory": mem, "n_tracks": n_tracks}
+            mem.append({"frame": done, "rss_mb": round(cur, 1), "peak_rss_mb": round(peak, 1)})
+    keep = slice(min(warmup, done - 1), done)
+    return {"stages": {k: v[keep] for k, v in stages.items()}, "memory": mem, "n_tracks": n_tracks[:done],
+            "interrupted_after": done if done < frames else None}
+
+
+def _time_frame(tracker, pool: list, i: int, fps: float, stages: dict, n_tracks: np.ndarray, on_tracks) -> None:
+    """Decode and track frame i of the cycled pool, storing its stage times [ms] in ``stages``."""
+    import cv2
+
+    buf = pool[i % len(pool)]
+    t0 = time.perf_counter()
+    img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    t1 = time.perf_counter()
+    tracks = tracker.update(img, i / fps)
+    t2 = time.perf_counter()
+    tm = tracker.last_timing
+    stages["decode"][i] = (t1 - t0) * 1e3
+    stages["detect"][i] = tm["detect"]
+    stages["pose"][i] = tm["pose"]
+    stages["track"][i] = tm["track"] + max(0.0, (t2 - t1) * 1e3 - tm["total"])
+    stages["total"][i] = (t2 - t0) * 1e3
+    n_tracks[i] = len(tracks)
+    if on_tracks is not None:
+        on_tracks(i, tracks)
 
 
 def summarize(result: dict) -> dict:
@@ -224,12 +242,18 @@ def cmd_bench(args) -> int:
     import onnxruntime as ort
 
     print(f"bench: timing {args.frames} frames (decode -> detect -> pose -> track; first {args.warmup} untimed) ...", file=log)
-    res = time_pipeline(tracker, pool, args.frames, warmup=args.warmup, memory=args.memory, quiet=quiet)
+    res = time_pipeline(tracker, pool, args.frames, warmup=args.warmup, memory=args.memory, quiet=quiet,
+                        keep_on_interrupt=True)
     summary = summarize(res)
     extra = {}
+    stopped = res["interrupted_after"]
+    if stopped is not None:
+        extra["interrupted_after_frames"] = stopped
+        print(f"bench: interrupted after {stopped} of {args.frames} frames; the figures below are of those"
+              + ("; jitter not measured" if args.jitter else ""), file=log)
     if args.memory:
         extra["memory"] = res["memory"]
-    if args.jitter:
+    if args.jitter and stopped is None:
         print("bench: jitter on a static camera, with and without the temporal codebook search ...", file=log)
         jcfg = SceneConfig(**{**cfg.__dict__, "motion": "static"})
         jpool, jcam, jgt = (pool, camera, gt_boxes) if args.static else render_pool(jcfg, n_pool, args.quality, quiet)
@@ -237,7 +261,7 @@ def cmd_bench(args) -> int:
                                          models, options, args.warmup, quiet, jgt)
     if args.json:
         print(json.dumps({**summary, **extra}))
-        return 0
+        return 0 if stopped is None else 130
     st = summary["stages"]
     n_med = int(np.median(res["n_tracks"]))
     print(f"pipeline at {args.width}x{args.height}, {args.trocars} trocars ({n_med} tracked, median), "
@@ -247,10 +271,12 @@ def cmd_bench(args) -> int:
     if args.memory:
         for m in res["memory"]:
             print(f"  frame {m['frame']:>6}: RSS {m['rss_mb']:.1f} MiB (peak {m['peak_rss_mb']:.1f} MiB)")
-    if args.jitter and None in (extra["jitter"]["knn"]["std_deg"], extra["jitter"]["full"]["std_deg"]):  # e.g. --trocars 0
+    if "jitter" not in extra:
+        pass
+    elif None in (extra["jitter"]["knn"]["std_deg"], extra["jitter"]["full"]["std_deg"]):  # e.g. --trocars 0
         print("  axis jitter: no trocar was tracked in both passes, nothing to measure")
-    elif args.jitter:
+    else:
         j = extra["jitter"]
         print(f"  axis jitter, static camera (std of consecutive-axis angles): with kNN (k={j['knn']['k']}) "
               f"{j['knn']['std_deg']}°, full search {j['full']['std_deg']}°  (ratio {j['ratio_knn_over_full']})")
-    return 0
+    return 0 if stopped is None else 130

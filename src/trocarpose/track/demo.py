@@ -113,6 +113,10 @@ def cmd_demo(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise TrocarposeError(f"{out}: exists and is not a folder")
+    # An earlier run's outputs go first: a run stopped half-way must not leave its video beside the
+    # previous run's poses or report, which would then describe another scene.
+    for name in ("poses.jsonl", "overlay.mp4", "report.json", "report.png"):
+        (out / name).unlink(missing_ok=True)
     cfg = SceneConfig(width=args.width, height=args.height, frames=args.frames, trocars=args.trocars,
                       seed=args.seed, instrument=not args.no_instrument)
     t0 = time.perf_counter()
