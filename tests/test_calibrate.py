@@ -71,6 +71,22 @@ def test_cli_calibration_recovers_intrinsics(capture, tmp_path, capsys):
     assert len(rep["per_view_px"]) == 20 and rep["rms_px"] < 1.0
     assert set(rep["std"]) >= {"fx", "fy", "cx", "cy", "k1"}
     assert list(rep["skipped"].values()) == ["board not found"]
+    # the plot beside the camera file, and the residuals it shows agree with the reported RMS
+    plot = tmp_path / "cam_calibration.png"
+    assert f"wrote {plot}" in printed and cv2.imread(str(plot)).shape[1] > 1000
+
+
+def test_reprojection_residuals_match_opencv_rms(observations):
+    from trocarpose.annotate.calibrate import calibrate_camera, reprojection_residuals
+
+    obs = observations
+    res = calibrate_camera(obs, (640, 480))
+    uv, r = reprojection_residuals(res, obs)
+    assert len(uv) == sum(o.n_points for n, o in obs.items() if n in res.per_view_px)
+    # OpenCV's RMS is over the points it was given (misfit markers dropped), ours over all of them
+    rms = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))
+    print(f"residual RMS {rms:.4f} px, OpenCV {res.rms_px:.4f} px, dropped {res.dropped_points}")
+    assert res.rms_px <= rms < 1.2 * res.rms_px
 
 
 def test_flags_fix_aspect_and_zero_distortion(observations):

@@ -268,3 +268,76 @@ def format_report(result: CalibrationResult) -> str:
         lines += [f"    {name}: {why}" for name, why in result.skipped.items()]
     lines += [f"warning: {w}" for w in result.warnings]
     return "\n".join(x.rstrip("\n") for x in lines if x)
+
+
+def reprojection_residuals(result: CalibrationResult, observations: dict[str, BoardObservation | None]
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """(pixels (N,2), residuals (N,2) [px]) of every board point of the views used, reprojected
+    with the calibrated camera and each view's board pose (residual = reprojected - detected)."""
+    cam = result.camera
+    uv, res = [], []
+    for name, rv in result.rvecs.items():
+        obs = observations.get(name)
+        if obs is None:
+            continue
+        proj, _ = cv2.projectPoints(np.asarray(obs.obj_points, np.float64).reshape(-1, 3), np.asarray(rv),
+                                    np.asarray(result.tvecs[name]), cam.K, cam.dist)
+        p = np.asarray(obs.img_points, float).reshape(-1, 2)
+        uv.append(p)
+        res.append(proj.reshape(-1, 2) - p)
+    if not uv:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    return np.vstack(uv), np.vstack(res)
+
+
+def plot_calibration(result: CalibrationResult, observations: dict[str, BoardObservation | None], path) -> None:
+    """Three panels a user checks a calibration by: the per-view RMS (a bad view stands out), where
+    on the sensor the board's points fell, coloured by their reprojection error (distortion is
+    only pinned down where points are: empty corners mean an extrapolated lens), and the lens
+    model's displacement over the image (how far each pixel moves when undistorted)."""
+    from ..evaluate.plots import _plt
+
+    plt = _plt()
+    cam = result.camera
+    W, H = cam.width, cam.height
+    fig, ax = plt.subplots(1, 3, figsize=(16, 4.6), gridspec_kw={"width_ratios": [1.1, 1, 1]})
+    names = list(result.per_view_px)
+    errs = np.array([result.per_view_px[n] for n in names])
+    ax[0].bar(np.arange(len(names)), errs, color=np.where(errs > 2 * np.median(errs), "tab:red", "tab:blue"))
+    ax[0].axhline(result.rms_px, color="k", lw=0.8, ls="--", label=f"overall RMS {result.rms_px:.3f} px")
+    ax[0].set_xticks(np.arange(len(names)))
+    ax[0].set_xticklabels([Path(n).name for n in names], rotation=90, fontsize=6)
+    ax[0].set_ylabel("RMS reprojection error [px]")
+    ax[0].set_title(f"{len(names)} views used, {len(result.skipped)} skipped (red: over 2x the median)", fontsize=10)
+    ax[0].legend(fontsize=8)
+    uv, res = reprojection_residuals(result, observations)
+    e = np.linalg.norm(res, axis=1)
+    sc = ax[1].scatter(uv[:, 0], uv[:, 1], c=e, s=3, cmap="viridis", vmin=0, vmax=max(float(np.percentile(e, 99)) if len(e) else 1, 1e-3))
+    fig.colorbar(sc, ax=ax[1], label="reprojection error [px]")
+    ax[1].set_title(f"board points on the sensor ({len(uv)})")
+    gx, gy = np.meshgrid(np.linspace(0, W - 1, 41), np.linspace(0, H - 1, 31))
+    grid = np.column_stack([gx.ravel(), gy.ravel()])
+    if cam.has_distortion:
+        ideal = cam.ideal_pixels(grid)
+        d = np.linalg.norm(ideal - grid, axis=1).reshape(gx.shape)
+    else:
+        d = np.zeros(gx.shape)
+    cs = ax[2].contourf(gx, gy, d, levels=12, cmap="magma")
+    fig.colorbar(cs, ax=ax[2], label="lens displacement [px]")
+    step = (slice(None, None, 5), slice(None, None, 5))
+    if cam.has_distortion:
+        v = (ideal - grid).reshape(gx.shape + (2,))
+        ax[2].quiver(gx[step], gy[step], v[step][..., 0], v[step][..., 1], color="w", width=0.003, angles="xy")
+    k = ", ".join(f"{n} {v:.3g}" for n, v in zip(("k1", "k2", "p1", "p2", "k3"), cam.dist))
+    ax[2].set_title(f"lens model: {k}", fontsize=8)
+    for a in ax[1:]:
+        a.set_xlim(0, W)
+        a.set_ylim(H, 0)
+        a.set_aspect("equal")
+        a.set_xlabel("u [px]")
+        a.set_ylabel("v [px]")
+    fig.suptitle(f"calibration: fx {cam.fx:.1f}, fy {cam.fy:.1f}, cx {cam.cx:.1f}, cy {cam.cy:.1f} px "
+                 f"({W}x{H})", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

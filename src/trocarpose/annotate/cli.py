@@ -31,6 +31,9 @@ def register(subparsers) -> None:
     p.add_argument("--fix-k3", action="store_true", help="fix k3 = 0 (when k2 and k3 over-fit; see the warnings)")
     p.add_argument("--fix-principal-point", action="store_true", help="keep the principal point at the image centre")
     p.add_argument("--report", type=Path, help="also write the full calibration report (JSON)")
+    p.add_argument("--plot", type=Path, default=None, metavar="PNG",
+                   help="per-view errors, board coverage of the sensor and the lens model "
+                        "(default: OUT's name + _calibration.png; 'none' for no plot)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_calibrate)
 
@@ -135,6 +138,12 @@ def _calibrate(args) -> int:
     save_camera(result.camera, args.out)
     print(format_report(result))
     print(f"wrote {args.out}")
+    plot = args.plot if args.plot is not None else args.out.with_name(args.out.stem + "_calibration.png")
+    if str(plot) != "none":
+        from .calibrate import plot_calibration
+
+        plot_calibration(result, observations, plot)
+        print(f"wrote {plot}")
     if args.report:
         from ..datasets.jsonio import save_json
 
