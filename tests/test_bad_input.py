@@ -560,3 +560,28 @@ def test_tracker_api_options_out_of_range_are_named(kw, needle):
     with pytest.raises(TrocarposeError, match=needle):
         TrackerOptions(**kw)
     TrackerOptions(gate=3, roi_scale=1.0, min_confidence=0.0, jump_deg=180, tta=None)
+
+
+@pytest.mark.parametrize("extra, needle", [
+    (["--out", "{src}"], "--out {src}: is also the input SOURCE"),
+    (["--out", "{cam}"], "--out {cam}: is also the input --camera"),
+    (["--out", "{d}/p.jsonl", "--overlay", "{src}"], "--overlay {src}: is also the input SOURCE"),
+    (["--out", "{d}/same.mp4", "--overlay", "{d}/same.mp4"], "is also --out's path"),
+])
+def test_an_output_cannot_be_an_input_or_another_output(tmp_path, capsys, extra, needle):
+    """`track in.mp4 --out in.mp4` replaced the video with two lines of JSON and exited 0."""
+    from trocarpose.camera import Camera, save_camera
+
+    src, cam = tmp_path / "in.avi", tmp_path / "cam.json"
+    w = cv2.VideoWriter(str(src), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (64, 48))
+    if not w.isOpened():
+        pytest.skip("this OpenCV build writes no MJPG AVI")
+    for _ in range(3):
+        w.write(np.zeros((48, 64, 3), np.uint8))
+    w.release()
+    save_camera(Camera.default(64, 48, 60.0), cam)
+    before = (src.read_bytes(), cam.read_bytes())
+    fill = dict(src=src, cam=cam, d=tmp_path)
+    rc = main(["track", str(src), "--camera", str(cam), *[e.format(**fill) for e in extra]])
+    one_line_error(capsys, rc, needle.format(**fill))
+    assert (src.read_bytes(), cam.read_bytes()) == before

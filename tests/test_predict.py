@@ -187,7 +187,8 @@ def test_predict_option_conflicts_are_one_line_errors(setup, tmp_path, capsys):
                          (["--out", "-", "--detect-only", "--tta", "d4"], "--detect-only runs no pose"),
                          (["--out", "-", "--recrop", "--no-recrop"], "exclude each other"),
                          (["--out", "-", "--detect-only", "--no-recrop"], "--detect-only runs no pose"),
-                         (["--out", str(tmp_path / "p.json"), "--overlay", str(tmp_path / "p.json")], "is the --out file")):
+                         (["--out", str(tmp_path / "p.json"), "--overlay", str(tmp_path / "p.json")], "is also --out's path"),
+                         (["--out", str(images[0])], "is also the input IMAGES")):
         rc = main(base + extra)
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 2 and len(err) == 1 and words in err[0], (extra, err)

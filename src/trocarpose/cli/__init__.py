@@ -56,6 +56,38 @@ def build_parser() -> argparse.ArgumentParser:
 OUTPUT_OPTIONS = ("out", "report", "contact_sheet", "plot", "overlay", "cache_dir")
 
 
+# Options and positionals that name a file or folder a command reads.  No output may be one of
+# them: `track in.mp4 --out in.mp4` used to replace the video with two lines of JSON and exit 0.
+INPUT_OPTIONS = ("source", "images", "images_dir", "dataset", "rundir", "a", "b", "camera", "layout", "models",
+                 "data", "val", "checkpoint", "detector", "backgrounds", "cad", "keypoints", "model", "sessions",
+                 "reference", "calibrate", "estimate", "truth", "em", "transform", "target", "source_mad",
+                 "target_mad")
+
+
+def _paths(v) -> list[Path]:
+    items = v if isinstance(v, (list, tuple)) else [v]
+    return [Path(x) for x in items if isinstance(x, (str, os.PathLike)) and str(x) not in ("", "-")]
+
+
+def check_outputs_are_not_inputs(args) -> None:
+    """One-line error when an output path is an input's, or two outputs are the same path."""
+    inputs = {}
+    for name in INPUT_OPTIONS:
+        for p in _paths(getattr(args, name, None)):
+            if p.exists():
+                inputs.setdefault(p.resolve(), "--" + name.replace("_", "-") if name not in
+                                  ("source", "images", "images_dir", "dataset", "rundir", "a", "b") else name.upper())
+    seen: dict[Path, str] = {}
+    for name in OUTPUT_OPTIONS:
+        for p in _paths(getattr(args, name, None)):
+            r, flag = p.resolve(), "--" + name.replace("_", "-")
+            if r in inputs:
+                raise TrocarposeError(f"{flag} {p}: is also the input {inputs[r]}; writing there would destroy it")
+            if r in seen:
+                raise TrocarposeError(f"{flag} {p}: is also {seen[r]}'s path; give each output its own")
+            seen[r] = flag
+
+
 def _file_blocking(path) -> Path | None:
     """The nearest existing ancestor of ``path`` if it is a file (nothing can be written below it)."""
     p = Path(path)
@@ -95,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         check_output_paths(args)
+        check_outputs_are_not_inputs(args)
         return int(args.func(args) or 0)
     except TrocarposeError as exc:
         print(f"trocarpose {args.command}: error: {exc}", file=sys.stderr)

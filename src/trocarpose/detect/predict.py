@@ -248,8 +248,6 @@ def run_predict(args) -> int:
         raise TrocarposeError(f"{out}: is a folder, expected a .json file path")
     # (an --out below a file is refused before any work by cli.check_output_paths)
     pose_opts = pose_kwargs(args, args.detect_only)
-    if args.overlay and not to_stdout and Path(args.overlay).resolve() == out.resolve():
-        raise TrocarposeError(f"--overlay {args.overlay}: is the --out file; give a folder")
     interrupted = None
     try:
         entries, errors = predict_images(paths, camera, args.models, args.detect_only, overlay_dir=args.overlay,
