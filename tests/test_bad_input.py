@@ -585,3 +585,24 @@ def test_an_output_cannot_be_an_input_or_another_output(tmp_path, capsys, extra,
     rc = main(["track", str(src), "--camera", str(cam), *[e.format(**fill) for e in extra]])
     one_line_error(capsys, rc, needle.format(**fill))
     assert (src.read_bytes(), cam.read_bytes()) == before
+
+
+def test_tracker_refuses_timestamps_that_do_not_advance_and_ends_tracks_after_a_long_gap():
+    from test_track_doubles import BlobDetector, DepthPose, draw_frame, small_camera
+    from trocarpose.track import Tracker
+
+    tr = Tracker(small_camera(), (BlobDetector(), DepthPose()), min_hits=1)
+    img = draw_frame([(60, 80), (220, 150)])
+    for i in range(5):
+        tracks = tr.update(img, i / 30)
+    ids = sorted(t.track_id for t in tracks)
+    for bad, why in ((4 / 30, "is not after the previous frame's"), (0.0, "is not after"),
+                     (float("nan"), "finite number"), ("0.3", "finite number")):
+        with pytest.raises(TrocarposeError, match=why):
+            tr.update(img, bad)
+    assert tr.frame_index == 4  # a refused frame changes nothing
+    assert all(t.status == "tracked" for t in tr.update(img, 5 / 30))
+    # an hour without frames: the tracks have ended (nothing coasts on an hour-old motion model)...
+    assert tr.update(draw_frame([]), 3600.0) == []
+    # ...and the trocars found where they were get their ids back
+    assert sorted(t.track_id for t in tr.update(img, 3600.0 + 1 / 30)) == ids

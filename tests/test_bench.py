@@ -37,6 +37,7 @@ def test_ctrl_c_ends_the_timing_with_the_frames_done():
     res = time_pipeline(tr, pool, 100, warmup=5, memory=True, quiet=True, on_tracks=ctrl_c_at_20, keep_on_interrupt=True)
     assert res["interrupted_after"] == 19 and all(len(v) == 14 for v in res["stages"].values())
     assert res["memory"][-1]["frame"] == 19 and summarize(res)["fps"] > 0
+    tr.reset()  # a new stream: its timestamps start again at 0
     with pytest.raises(KeyboardInterrupt):  # by default (the jitter passes) Ctrl-C still stops
         time_pipeline(tr, pool, 100, warmup=5, quiet=True, on_tracks=ctrl_c_at_20)
 

@@ -216,6 +216,14 @@ class Sort:
         self.memory = [m for m in self.memory if self.frame_count - m.frame <= p.memory_frames]
         return self.reported()
 
+    def retire_all(self) -> None:
+        """End every live track (a gap in the stream longer than ``max_age`` frames): confirmed ones
+        go to the re-identification memory, so a trocar found where it was gets its id back."""
+        for t in self.tracks:
+            if t.confirmed:
+                self.memory.append(DeadTrack(t.track_id, t.last_box.copy(), self.frame_count, t.payload))
+        self.tracks = []
+
     def step(self, boxes: np.ndarray, scores: np.ndarray | None = None, dt: float = 1.0) -> list[SortTrack]:
         """predict + update for one frame."""
         self.predict(dt)

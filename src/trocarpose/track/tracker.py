@@ -258,6 +258,7 @@ class Tracker:
         self._last_full = -10**9
         self._last_t: float | None = None
         self._periods: deque = deque(maxlen=30)
+        self._gap_frames = 1.0  # the last step in frame periods, uncapped
         self.last_timing = {"detect": 0.0, "pose": 0.0, "track": 0.0, "total": 0.0}
         self.last_full_frame = False
         self.last_band: tuple[int, int, int, int] | None = None
@@ -276,8 +277,19 @@ class Tracker:
         self.camera.check_image(image, name)
         if image.dtype != np.uint8:
             raise TrocarposeError(f"{name}: expected uint8 pixels, got {image.dtype}")
+        if timestamp is not None:
+            # A stamp that does not advance would make the filters step backwards (and the next
+            # good frame look like a jump of several frames): the frame is refused, the state kept.
+            if (isinstance(timestamp, bool) or not isinstance(timestamp, (int, float, np.integer, np.floating))
+                    or not np.isfinite(timestamp)):
+                raise TrocarposeError(f"{name}: timestamp must be a finite number of seconds (or None), got {timestamp!r}")
+            if self._last_t is not None and float(timestamp) <= self._last_t:
+                raise TrocarposeError(f"{name}: timestamp {float(timestamp):.6f} s is not after the previous frame's "
+                                      f"{self._last_t:.6f} s; frame skipped")
         self.frame_index += 1
         dt = self._dt(timestamp)
+        if self._gap_frames > max(self.options.max_age, 1):  # e.g. the camera was off: the tracks have ended
+            self.sort.retire_all()
 
         live = self.sort.predict(dt)
         confirmed = [t for t in live if t.confirmed]
@@ -352,6 +364,7 @@ class Tracker:
     def _dt(self, timestamp: float | None) -> float:
         """Step in frames: the time since the last frame over the typical frame period (dropped
         or unreadable frames make a longer step)."""
+        self._gap_frames = 1.0
         if timestamp is None or not np.isfinite(timestamp):
             return 1.0
         dt = 1.0
@@ -360,6 +373,7 @@ class Tracker:
             if d > 0:
                 self._periods.append(d)
                 period = float(np.min(self._periods)) if len(self._periods) < 5 else float(np.median(self._periods))
+                self._gap_frames = d / period
                 dt = float(np.clip(d / period, 0.25, max(self.options.max_age, 1)))
         self._last_t = float(timestamp)
         return dt
