@@ -606,3 +606,65 @@ def test_tracker_refuses_timestamps_that_do_not_advance_and_ends_tracks_after_a_
     assert tr.update(draw_frame([]), 3600.0) == []
     # ...and the trocars found where they were get their ids back
     assert sorted(t.track_id for t in tr.update(img, 3600.0 + 1 / 30)) == ids
+
+
+def test_image_folders_take_every_readable_format_and_no_hidden_files(tmp_path):
+    d = tmp_path / "f"
+    d.mkdir()
+    img = np.full((8, 8, 3), 100, np.uint8)
+    for name in ("000.png", "001.webp", "002.ppm", "003.pgm", "004.jpg"):
+        assert cv2.imwrite(str(d / name), img[..., 0] if name.endswith(".pgm") else img)
+    (d / "._000.png").write_bytes(b"\0\5\26\7 macOS resource fork")
+    cv2.imwrite(str(d / ".hidden.png"), img)
+    frames = list(open_source(str(d)))
+    assert [f.name for f in frames] == ["000.png", "001.webp", "002.ppm", "003.pgm", "004.jpg"]
+    assert all(f.error is None for f in frames) and frames[4].timestamp_s == pytest.approx(4 / 30)
+    e = tmp_path / "e"
+    e.mkdir()
+    (e / "notes.txt").write_text("x")
+    with pytest.raises(TrocarposeError, match="no images found .*it holds notes.txt"):
+        open_source(str(e))
+
+
+@pytest.mark.parametrize("content, needle", [
+    (b"name,timestamp_s\n0.png,0.0\n1.png,\xe9\n", "not UTF-8 text"),
+    (b"name,timestamp_s\n0.png,0.0\n0.png,0.1\n1.png,0.2\n", "line 3: a second timestamp for 0.png"),
+    (b"name,timestamp_s\n0.png,0.0\n1.png,0.1\nzz.png,0.2\n", "a timestamp for zz.png, which is not an image"),
+    (b"name,timestamp_s\n0.png,0.0\n1.png,\n", "line 3: timestamp '' is not a number"),
+    (b"timestamp_s\n0.5\n0.5\n", "timestamps repeat at 1.png"),
+])
+def test_timestamps_csv_problems_are_named(tmp_path, content, needle):
+    d = tmp_path / "f"
+    d.mkdir()
+    for i in range(2):
+        cv2.imwrite(str(d / f"{i}.png"), np.zeros((8, 8, 3), np.uint8))
+    (d / "timestamps.csv").write_bytes(content)
+    with pytest.raises(TrocarposeError, match=needle):
+        open_source(str(d))
+
+
+def test_timestamps_csv_with_a_byte_order_mark_and_fps_note(tmp_path, capsys):
+    d = tmp_path / "f"
+    d.mkdir()
+    for i in range(2):
+        cv2.imwrite(str(d / f"{i}.png"), np.zeros((8, 8, 3), np.uint8))
+    (d / "timestamps.csv").write_bytes(b"\xef\xbb\xbftimestamp_s\n0.0\n0.25\n")
+    assert [f.timestamp_s for f in open_source(str(d), fps=60)] == [0.0, 0.25]
+    assert "--fps 60 is not used" in capsys.readouterr().err
+
+
+def test_overlay_paths_that_name_no_writable_video_or_are_empty(tmp_path, capsys):
+    from trocarpose.io.writers import open_writer
+
+    with pytest.raises(TrocarposeError, match="cannot write a .wmv video"):
+        open_writer(tmp_path / "x.wmv")
+    d = tmp_path / "ov"
+    d.mkdir()
+    for i in range(5):
+        cv2.imwrite(str(d / f"{i:06d}.png"), np.zeros((4, 4, 3), np.uint8))
+    (d / "mine.txt").write_text("kept")
+    w = open_writer(d)
+    w.write(np.zeros((4, 4, 3), np.uint8))
+    assert sorted(p.name for p in d.iterdir()) == ["000000.png", "mine.txt"]  # the longer run's frames are gone
+    rc = main(["predict", "x.png", "--camera", "c.json", "--out", ""])
+    one_line_error(capsys, rc, "--out: empty path")

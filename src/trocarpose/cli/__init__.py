@@ -100,9 +100,12 @@ def check_output_paths(args) -> None:
     without write permission."""
     for name in OUTPUT_OPTIONS:
         v = getattr(args, name, None)
-        if not isinstance(v, (str, os.PathLike)) or str(v) in ("", "-"):
+        flag = "--" + name.replace("_", "-")
+        if isinstance(v, str) and not v.strip():  # `--overlay ""` from a script's empty variable
+            raise TrocarposeError(f"{flag}: empty path")
+        if not isinstance(v, (str, os.PathLike)) or str(v) == "-":
             continue
-        p, flag = Path(v), "--" + name.replace("_", "-")
+        p = Path(v)
         if p.exists():
             continue  # the command decides about an existing output (overwrite, refuse, resume)
         blocker = _file_blocking(p)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import re
+import sys
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -21,7 +22,9 @@ import numpy as np
 from ..errors import TrocarposeError
 from .images import read_image_file
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+# Every still format this OpenCV build reads (OpenEXR/HDR aside: float radiance, off by default).
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm", ".pbm", ".pnm",
+                  ".jp2", ".sr", ".ras")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg", ".wmv")
 DEFAULT_FPS = 30.0
 
@@ -130,6 +133,13 @@ def to_bgr8(image: np.ndarray) -> np.ndarray:
     raise ValueError(f"unsupported image shape {img.shape}")
 
 
+def _number(cell: str, path: Path, line: int) -> float:
+    try:
+        return float(cell)
+    except ValueError:
+        raise TrocarposeError(f"{path}: line {line}: timestamp {cell.strip()!r} is not a number") from None
+
+
 def _natural_key(name: str):
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
@@ -150,15 +160,20 @@ class ImageFolderSource(FrameSource):
         self.spec = str(folder)
         if not self.folder.is_dir():
             raise TrocarposeError(f"{self.folder}: not a folder")
+        # Hidden files (".x.png", macOS's "._x.png" resource forks) are not frames.
         self.files = sorted(
-            (p for p in self.folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES),
+            (p for p in self.folder.iterdir()
+             if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")),
             key=lambda p: _natural_key(p.name),
         )
         if not self.files:
+            others = sorted(p.name for p in self.folder.iterdir() if p.is_file() and p.name != "timestamps.csv")
             raise TrocarposeError(
-                f"{self.folder}: no images found (expected .png, .jpg, .jpeg, .bmp or .tif files)"
+                f"{self.folder}: no images found (expected {', '.join(IMAGE_SUFFIXES)} files"
+                + (f"; it holds {', '.join(others[:3])}{' ...' if len(others) > 3 else ''})" if others else ")")
             )
-        self.fps = checked_fps(fps) or DEFAULT_FPS
+        self.user_fps = checked_fps(fps)
+        self.fps = self.user_fps or DEFAULT_FPS
         self.timestamps = self._read_timestamps()
 
     @property
@@ -170,7 +185,13 @@ class ImageFolderSource(FrameSource):
         n = len(self.files)
         if not path.exists():
             return np.arange(n) / self.fps
-        rows = [r for r in csv.reader(path.read_text().splitlines()) if r and any(c.strip() for c in r)]
+        if self.user_fps is not None:
+            print(f"{path.name}: the frames' times come from it; --fps {self.user_fps:g} is not used", file=sys.stderr)
+        try:  # utf-8-sig: a spreadsheet's byte-order mark is not part of the first header
+            text = path.read_text(encoding="utf-8-sig")
+        except UnicodeDecodeError as exc:
+            raise TrocarposeError(f"{path}: not UTF-8 text (byte {exc.start}); save it as UTF-8 CSV") from None
+        rows = [r for r in csv.reader(text.splitlines()) if r and any(c.strip() for c in r)]
         if not rows:
             raise TrocarposeError(f"{path}: empty")
         head = [c.strip().lower() for c in rows[0]]
@@ -180,16 +201,26 @@ class ImageFolderSource(FrameSource):
                 ni = next((head.index(k) for k in ("name", "filename", "file") if k in head), None)
                 body = rows[1:]
                 if ni is not None:
-                    by_name = {r[ni].strip(): float(r[ti]) for r in body}
+                    by_name: dict[str, float] = {}
+                    for k, r in enumerate(body, start=2):
+                        name = r[ni].strip()
+                        if name in by_name:
+                            raise TrocarposeError(f"{path}: line {k}: a second timestamp for {name}")
+                        by_name[name] = _number(r[ti], path, k)
+                    names = {p.name for p in self.files}
                     missing = [p.name for p in self.files if p.name not in by_name]
                     if missing:
                         raise TrocarposeError(f"{path}: no timestamp for {missing[0]} ({len(missing)} files missing)")
+                    unknown = [k for k in by_name if k not in names]
+                    if unknown:
+                        raise TrocarposeError(f"{path}: a timestamp for {unknown[0]}, which is not an image of "
+                                              f"{self.folder} ({len(unknown)} such rows)")
                     return self._checked(path, [by_name[p.name] for p in self.files])
-                values = [float(r[ti]) for r in body]
+                values = [_number(r[ti], path, k) for k, r in enumerate(body, start=2)]
             else:
-                values = [float(r[0]) for r in rows]
-        except (ValueError, IndexError):
-            raise TrocarposeError(f"{path}: timestamps must be numbers (column 'timestamp_s')") from None
+                values = [_number(r[0], path, k) for k, r in enumerate(rows, start=1)]
+        except IndexError:
+            raise TrocarposeError(f"{path}: a row has fewer cells than the header ('timestamp_s' column)") from None
         if len(values) != n:
             raise TrocarposeError(f"{path}: {len(values)} timestamps for {n} images")
         return self._checked(path, values)
@@ -200,10 +231,11 @@ class ImageFolderSource(FrameSource):
         bad = np.flatnonzero(~np.isfinite(t))
         if bad.size:
             raise TrocarposeError(f"{path}: timestamp of {self.files[bad[0]].name} is not a number ({t[bad[0]]})")
-        back = np.flatnonzero(np.diff(t) < 0)
+        back = np.flatnonzero(np.diff(t) <= 0)
         if back.size:
             k = back[0] + 1
-            raise TrocarposeError(f"{path}: timestamps go backwards at {self.files[k].name} "
+            how = "repeat" if t[k] == t[k - 1] else "go backwards"
+            raise TrocarposeError(f"{path}: timestamps {how} at {self.files[k].name} "
                                   f"({t[k]:g} s after {t[k - 1]:g} s)")
         return t
 

@@ -86,7 +86,7 @@ class VideoWriter:
 
 
 # Suffixes that name a file, not a folder: a path ending in one of them is a mistake, not a PNG folder.
-FILE_SUFFIXES = IMAGE_SUFFIXES + (".gif", ".webp", ".mkv", ".webm", ".json", ".jsonl", ".csv", ".txt")
+FILE_SUFFIXES = IMAGE_SUFFIXES + (".gif", ".mkv", ".webm", ".mpg", ".mpeg", ".wmv", ".flv", ".json", ".jsonl", ".csv", ".txt")
 
 
 def open_writer(path: str | Path, fps: float = 30.0) -> ImageWriter | VideoWriter:
@@ -101,4 +101,9 @@ def open_writer(path: str | Path, fps: float = 30.0) -> ImageWriter | VideoWrite
     if suffix in FILE_SUFFIXES and not p.is_dir():
         raise TrocarposeError(f"{p}: cannot write a {suffix} video; use {', '.join(VIDEO_FOURCC)} "
                               "or a folder (one PNG per frame)")
-    return ImageWriter(path)
+    w = ImageWriter(path)
+    # A longer earlier run's frames would outlive this run's and look like part of it; only files
+    # of this writer's own naming go (anything else in the folder stays).
+    for f in w.folder.glob("[0-9]" * 6 + ".png"):
+        f.unlink()
+    return w
