@@ -38,7 +38,6 @@ from .calibrate import read_image
 from .pnp import Correspondences, ObjectPose, load_points, pnp_from_points
 from .qa import draw_overlay
 
-IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 DEFAULT_MAX_REPROJ_PX = 1.0
 # Clicked reference keypoints: careful clicks on a 15-30 px hub fit to about 1 px; a mislabelled or
 # slipped point shows as several px.  Warn from the first, refuse from the second (--max-click-rms-px).
@@ -88,14 +87,16 @@ def load_sessions_json(path: str | os.PathLike) -> list[Session]:
 
 
 def list_images(folder: Path) -> list[Path]:
-    """The images of a folder, sorted by name."""
+    """The images of a folder, in natural name order."""
     if not folder.exists():
         raise TrocarposeError(f"{folder}: images folder not found")
     if not folder.is_dir():
         raise TrocarposeError(f"{folder}: not a folder")
-    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
+    from ..io.frames import IMAGE_SUFFIXES, image_files
+
+    files = image_files(folder)
     if not files:
-        raise TrocarposeError(f"{folder}: no images ({', '.join(IMAGE_EXTS)})")
+        raise TrocarposeError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)})")
     return files
 
 

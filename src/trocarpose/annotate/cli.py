@@ -88,12 +88,12 @@ def register(subparsers) -> None:
 
 
 def _expand_images(paths: list[Path]) -> list[Path]:
-    from .algorithm1 import IMAGE_EXTS
+    from ..io.frames import image_files
 
     out = []
     for p in paths:
         if p.is_dir():
-            found = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_EXTS)
+            found = image_files(p)
             if not found:
                 raise TrocarposeError(f"{p}: no images in this folder")
             out += found

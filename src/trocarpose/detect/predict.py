@@ -34,18 +34,17 @@ from ..io.frames import to_bgr8
 from ..io.images import read_image_file
 from .detector import check_image
 
-IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-
-
 def expand_images(items: list[str]) -> list[Path]:
-    """Image paths from files and folders (a folder contributes its images, sorted)."""
+    """Image paths from files and folders (a folder contributes its images, in natural name order)."""
+    from ..io.frames import IMAGE_SUFFIXES, image_files
+
     out: list[Path] = []
     for it in items:
         p = Path(it)
         if p.is_dir():
-            found = sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_EXTS)
+            found = image_files(p)
             if not found:
-                raise TrocarposeError(f"{p}: folder holds no images ({', '.join(IMAGE_EXTS)})")
+                raise TrocarposeError(f"{p}: folder holds no images ({', '.join(IMAGE_SUFFIXES)})")
             out += found
         else:
             out.append(p)

@@ -144,6 +144,15 @@ def _natural_key(name: str):
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
 
+def image_files(folder: str | Path, recursive: bool = False) -> list[Path]:
+    """The image files of a folder (``IMAGE_SUFFIXES``; hidden files such as macOS's ``._x.png``
+    are not images) in natural name order (``2.png`` before ``10.png``)."""
+    folder = Path(folder)
+    found = folder.rglob("*") if recursive else folder.iterdir()
+    return sorted((p for p in found if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")
+                   and p.is_file()), key=lambda p: _natural_key(p.relative_to(folder).as_posix()))
+
+
 # ---------------------------------------------------------------------------------------------
 class ImageFolderSource(FrameSource):
     """Images of one folder in natural name order (``2.png`` before ``10.png``).
@@ -160,12 +169,7 @@ class ImageFolderSource(FrameSource):
         self.spec = str(folder)
         if not self.folder.is_dir():
             raise TrocarposeError(f"{self.folder}: not a folder")
-        # Hidden files (".x.png", macOS's "._x.png" resource forks) are not frames.
-        self.files = sorted(
-            (p for p in self.folder.iterdir()
-             if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")),
-            key=lambda p: _natural_key(p.name),
-        )
+        self.files = image_files(self.folder)
         if not self.files:
             others = sorted(p.name for p in self.folder.iterdir() if p.is_file() and p.name != "timestamps.csv")
             raise TrocarposeError(

@@ -21,7 +21,6 @@ import numpy as np
 from ..errors import TrocarposeError
 from ..io.images import read_image_or_raise
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
 
 # --------------------------------------------------------------------------------------------
@@ -201,7 +200,9 @@ def load_user_backgrounds(folder: str | os.PathLike) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         raise TrocarposeError(f"{folder}: backgrounds folder not found")
-    files = sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+    from ..io.frames import image_files
+
+    files = image_files(folder, recursive=True)
     if not files:
         raise TrocarposeError(f"{folder}: no images (.png/.jpg/...) in the backgrounds folder")
     from ..io.images import file_encoding_problem
