@@ -91,6 +91,7 @@ def test_split_bag_spec(tmp_path):
     bag = tmp_path / "x.bag"
     bag.write_bytes(b"")
     assert split_bag_spec(f"{bag}:/camera/image_raw") == (str(bag), "/camera/image_raw")
+    assert split_bag_spec(f"{bag}:camera/image_raw") == (str(bag), "/camera/image_raw")  # the slash forgotten
     assert split_bag_spec("folder") == ("folder", None)
 
 

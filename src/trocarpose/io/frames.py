@@ -394,6 +394,11 @@ def split_bag_spec(spec: str) -> tuple[str, str | None]:
         left = spec[: m.start()]
         if left and Path(left).exists():
             return left, spec[m.start() + 1 :]
+    # A topic typed without its leading slash ("x.bag:camera/image_raw"): ROS names are absolute.
+    for m in re.finditer(":", spec):
+        left, right = spec[: m.start()], spec[m.start() + 1 :]
+        if left and right and Path(left).exists() and is_ros_bag(left):
+            return left, "/" + right
     return spec, None
 
 
@@ -432,6 +437,6 @@ def open_source(spec: str, fps: float | None = None) -> FrameSource:
     if re.fullmatch(r"\d+", spec):
         return CameraSource(int(spec))
     if ":" in spec and not path.exists():
-        bag = spec.split(":/", 1)[0]
+        bag = spec.split(":/", 1)[0] if ":/" in spec else spec.rsplit(":", 1)[0]
         raise TrocarposeError(f"{bag}: bag not found")
     raise TrocarposeError(f"{spec}: no such file or folder")
