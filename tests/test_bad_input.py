@@ -511,6 +511,18 @@ def test_pose_api_converts_like_the_detector_and_refuses_impossible_boxes():
         pe.estimate(np.full(img.shape, np.nan, np.float32), cam, dets)
     with pytest.raises(TrocarposeError, match="camera: expected a trocarpose Camera"):
         pe.estimate(img, None, dets)
+    # arguments out of range are named, not silently replaced (knn=0 used to mean the default)
+    for kw, why in (({"knn": 0}, "knn: must be"), ({"knn": 2.5}, "knn: must be"),
+                    ({"prior_sigma_deg": float("nan")}, "prior_sigma_deg: must be")):
+        with pytest.raises(TrocarposeError, match=why):
+            pe.estimate(img, cam, dets, **kw)
+    with pytest.raises(TrocarposeError, match="expected a trocarpose Detection"):
+        pe.estimate(img, cam, [list(dets[0].bbox)])
+    with pytest.raises(TrocarposeError, match="score nan is not a number"):
+        pe.estimate(img, cam, [Detection(bbox=dets[0].bbox, score=float("nan"), center_px=dets[0].center_px)])
+    for thr in (float("nan"), -1.0, 2.0):
+        with pytest.raises(TrocarposeError, match="threshold: must be a score"):
+            det.detect(img, threshold=thr)
 
 
 def test_registration_and_marker_filter_refuse_what_they_cannot_use():

@@ -192,6 +192,9 @@ class Detector:
         """All trocars in a BGR image, best first (full-image pixels)."""
         image_bgr = check_image(image_bgr)
         h, w = image_bgr.shape[:2]
+        if threshold is not None and not (isinstance(threshold, (int, float, np.integer, np.floating))
+                                          and 0.0 <= threshold < 1.0):  # NaN fails too
+            raise TrocarposeError(f"threshold: must be a score in [0, 1) (or None: the model's), got {threshold!r}")
         thr = self.score_threshold if threshold is None else float(threshold)
         if self.verifier is not None:
             final_thr, thr = thr, min(thr, self.verifier.candidate_threshold)

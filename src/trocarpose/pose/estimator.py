@@ -152,6 +152,11 @@ class PoseEstimator:
         image = check_image(image)
         h, w = image.shape[:2]
         for i, d in enumerate(detections):
+            if not hasattr(d, "bbox"):
+                raise TrocarposeError(f"detection {i}: expected a trocarpose Detection (with .bbox, .score), "
+                                      f"got {type(d).__name__}; wrap boxes as Detection(bbox=[x, y, w, h], score=s)")
+            if not np.isfinite(float(getattr(d, "score", 1.0))):
+                raise TrocarposeError(f"detection {i}: score {d.score} is not a number")
             b = np.asarray(d.bbox, dtype=float).reshape(-1)
             if b.size != 4 or not np.all(np.isfinite(b)) or b[2] <= 0 or b[3] <= 0:
                 raise TrocarposeError(f"detection {i}: invalid box {b.tolist()} (expected x, y, w, h with w, h > 0)")
@@ -208,6 +213,12 @@ class PoseEstimator:
         partly visible trocars, worse.  Costs a second
         network run; streams (``trocarpose track``) leave it off.
         """
+        if knn is not None and (isinstance(knn, bool) or not isinstance(knn, (int, np.integer)) or knn < 1):
+            raise TrocarposeError(f"knn: must be a whole number >= 1 of codebook neighbours (None: the whole "
+                                  f"codebook), got {knn!r}")
+        if prior_sigma_deg is not None and not (isinstance(prior_sigma_deg, (int, float, np.integer, np.floating))
+                                                and np.isfinite(prior_sigma_deg) and prior_sigma_deg >= 0):
+            raise TrocarposeError(f"prior_sigma_deg: must be a finite angle >= 0 (or None), got {prior_sigma_deg!r}")
         first = self._estimate_once(image_bgr, camera, detections, prior_axes, knn, refine, prior_sigma_deg)
         if not first or not self.will_recrop(recrop):
             return first
