@@ -130,6 +130,31 @@ def test_zmq_publisher_roundtrip():
     assert pub.endpoint.startswith("tcp://127.0.0.1:")
 
 
+def test_zmq_publisher_delivers_what_it_queued_before_closing():
+    """The last frames of a short (or quickly failing) stream were dropped with the socket."""
+    import zmq
+
+    pub = ZmqPublisher("tcp://127.0.0.1:*")
+    sub = zmq.Context.instance().socket(zmq.SUB)
+    sub.setsockopt(zmq.LINGER, 0)
+    sub.setsockopt_string(zmq.SUBSCRIBE, "")
+    sub.connect(pub.endpoint)
+    for _ in range(100):  # until the subscription has reached the publisher
+        pub.send("probe")
+        if sub.poll(20):
+            break
+    for k in range(50):
+        pub.send(json.dumps({"frame": k}))
+    pub.close()
+    got = []
+    while sub.poll(500):
+        m = sub.recv_string()
+        if m != "probe":
+            got.append(json.loads(m)["frame"])
+    sub.close()
+    assert got == list(range(50))
+
+
 def test_preview_without_gui_says_so_and_goes_on(tmp_path, capsys):
     d = frames_dir(tmp_path, n=3, corrupt=(), wrong=())
     tracker = Tracker(small_camera(), (BlobDetector(), DepthPose()))

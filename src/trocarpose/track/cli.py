@@ -157,13 +157,22 @@ def track_video(source_spec: str, camera, out_path: str, *, tracker=None, models
         raise TrocarposeError(f"{source_spec}: video frames are {size[0]}x{size[1]} but the camera was calibrated "
                               f"for {camera.width}x{camera.height}")
     try:
+        ov = pub = pv = None
+        if publish is not None:
+            from .publish import ZmqPublisher
+
+            # Bound before the models load: subscribers waiting for the stream connect meanwhile
+            # (ZeroMQ's slow joiner), so they also get the first frames.
+            pub = ZmqPublisher(publish, publish_any)
+            resources.append(pub)
+            if not quiet:
+                print(f"trocarpose track: publishing on {pub.endpoint}", file=sys.stderr)
         if tracker is None:
             from .tracker import Tracker
 
             if models is None or isinstance(models, (str, Path)):
                 require_models(models)
             tracker = Tracker(camera, models, **(options or {}))
-        ov = pub = pv = None
         if overlay:
             from .overlay import OverlayWriter
 
@@ -171,13 +180,6 @@ def track_video(source_spec: str, camera, out_path: str, *, tracker=None, models
             resources.append(ov)
             if ov.overlay.render_error and not quiet:
                 print(f"trocarpose track: overlay without rendered models ({ov.overlay.render_error})", file=sys.stderr)
-        if publish is not None:
-            from .publish import ZmqPublisher
-
-            pub = ZmqPublisher(publish, publish_any)
-            resources.append(pub)
-            if not quiet:
-                print(f"trocarpose track: publishing on {pub.endpoint}", file=sys.stderr)
         if preview:
             pv = Preview()
             resources.append(pv)

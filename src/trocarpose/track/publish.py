@@ -68,7 +68,10 @@ class ZmqPublisher:
         except self._zmq.Again:
             pass  # no room: drop this frame rather than stall the tracker
 
-    def close(self) -> None:
+    def close(self, linger_ms: int = 1000) -> None:
+        """Close, giving queued messages up to ``linger_ms`` to leave (the last frames of a short
+        or fast-failing stream would otherwise be dropped with the socket)."""
+        self._sock.setsockopt(self._zmq.LINGER, int(linger_ms))
         self._sock.close()
 
     def __enter__(self):
