@@ -680,3 +680,12 @@ def test_overlay_paths_that_name_no_writable_video_or_are_empty(tmp_path, capsys
     assert sorted(p.name for p in d.iterdir()) == ["000000.png", "mine.txt"]  # the longer run's frames are gone
     rc = main(["predict", "x.png", "--camera", "c.json", "--out", ""])
     one_line_error(capsys, rc, "--out: empty path")
+
+
+def test_an_overlay_video_that_cannot_be_written_fails_before_the_first_frame(tmp_path):
+    from trocarpose.io.writers import open_writer
+
+    bad = tmp_path / "ov.mp4"
+    bad.mkdir()  # a folder where the video file should go: no writer can open it
+    with pytest.raises(TrocarposeError, match="cannot open a video writer"):
+        open_writer(bad, 30.0, size=(64, 48))

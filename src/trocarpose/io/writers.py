@@ -45,7 +45,7 @@ class ImageWriter:
 class VideoWriter:
     """Frames into a video (``mp4v`` for .mp4/.mov, MJPG for .avi); size taken from the first frame."""
 
-    def __init__(self, path: str | Path, fps: float = 30.0):
+    def __init__(self, path: str | Path, fps: float = 30.0, size: tuple[int, int] | None = None):
         self.path = Path(path)
         self.fps = float(fps)
         if self.fps <= 0:
@@ -54,6 +54,17 @@ class VideoWriter:
         self._writer = None
         self._size: tuple[int, int] | None = None
         self.count = 0
+        if size is not None:  # known frame size (W, H): open now, so a path that cannot take a video fails before any work
+            self._open(*size)
+
+    def _open(self, w: int, h: int) -> None:
+        import cv2
+
+        fourcc = cv2.VideoWriter_fourcc(*VIDEO_FOURCC.get(self.path.suffix.lower(), "mp4v"))
+        self._writer = cv2.VideoWriter(str(self.path), fourcc, self.fps, (int(w), int(h)))
+        if not self._writer.isOpened():
+            raise TrocarposeError(f"{self.path}: cannot open a video writer")
+        self._size = (int(w), int(h))
 
     def write(self, image: np.ndarray) -> None:
         import cv2
@@ -63,11 +74,7 @@ class VideoWriter:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
         h, w = img.shape[:2]
         if self._writer is None:
-            fourcc = cv2.VideoWriter_fourcc(*VIDEO_FOURCC.get(self.path.suffix.lower(), "mp4v"))
-            self._writer = cv2.VideoWriter(str(self.path), fourcc, self.fps, (w, h))
-            if not self._writer.isOpened():
-                raise TrocarposeError(f"{self.path}: cannot open a video writer")
-            self._size = (w, h)
+            self._open(w, h)
         elif (w, h) != self._size:
             raise TrocarposeError(f"{self.path}: frame {self.count} is {w}x{h}, the video is {self._size[0]}x{self._size[1]}")
         self._writer.write(np.ascontiguousarray(img.astype(np.uint8)))
@@ -89,15 +96,16 @@ class VideoWriter:
 FILE_SUFFIXES = IMAGE_SUFFIXES + (".gif", ".mkv", ".webm", ".mpg", ".mpeg", ".wmv", ".flv", ".json", ".jsonl", ".csv", ".txt")
 
 
-def open_writer(path: str | Path, fps: float = 30.0) -> ImageWriter | VideoWriter:
-    """A VideoWriter for paths ending in .mp4/.avi/.mov/.m4v, else an ImageWriter folder.
+def open_writer(path: str | Path, fps: float = 30.0, size: tuple[int, int] | None = None) -> ImageWriter | VideoWriter:
+    """A VideoWriter for paths ending in .mp4/.avi/.mov/.m4v (opened at once when the frame
+    ``size`` (W, H) is given), else an ImageWriter folder.
 
     A path that names a file type we cannot write as a video (out.gif, out.mkv, out.png...) is an
     error rather than a folder of that name, which is never what was meant."""
     p = Path(path)
     suffix = p.suffix.lower()
     if suffix in VIDEO_FOURCC:
-        return VideoWriter(path, fps)
+        return VideoWriter(path, fps, size)
     if suffix in FILE_SUFFIXES and not p.is_dir():
         raise TrocarposeError(f"{p}: cannot write a {suffix} video; use {', '.join(VIDEO_FOURCC)} "
                               "or a folder (one PNG per frame)")

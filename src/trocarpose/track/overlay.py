@@ -217,8 +217,8 @@ class OverlayWriter:
     def __init__(self, camera: Camera, path, fps: float = 30.0, **overlay_kw):
         from ..io import open_writer
 
+        self.writer = open_writer(path, fps, size=(camera.width, camera.height))  # the overlay's frames are the camera's size
         self.overlay = Overlay(camera, **overlay_kw)
-        self.writer = open_writer(path, fps)
         self.path = path
 
     def write(self, image, tracks, record=None) -> np.ndarray:
