@@ -113,7 +113,7 @@ def test_single_marker_layout_and_unseen_ids(sim, tmp_path, capsys):
         rows = list(csv.DictReader(f))
     assert all(r["status"] == "lost" and r["x_mm"] == "" for r in rows)
     assert main(["markers", "evaluate", "--estimate", str(tmp_path / "e40.csv"), "--truth", str(sim / "ground_truth.csv"),
-                 "--out", str(tmp_path / "r40.json")]) == 0
+                 "--out", str(tmp_path / "r40.json")]) == 1  # written, but nothing to measure
     r = json.loads((tmp_path / "r40.json").read_text())
     assert r["n"] == 0 and r["n_lost"] == 24 and r["euclidean"]["rmse"] is None
 
@@ -160,7 +160,7 @@ def test_error_paths_are_one_line(sim, tmp_path, capsys):
     _one_line_error(capsys, main(["markers", "evaluate", "--estimate", str(nan), "--truth", str(sim / "ground_truth.csv")]),
                     "line 3", "z_mm")
     nan.write_text("frame,timestamp_s,x_mm,y_mm,z_mm,markers_used,status\n0,0,nan,1,2,2;3,measured\n1,0.033,,,,,lost\n")
-    assert main(["markers", "evaluate", "--estimate", str(nan), "--truth", str(sim / "ground_truth.csv"), "--out", str(tmp_path / "n.json")]) == 0
+    assert main(["markers", "evaluate", "--estimate", str(nan), "--truth", str(sim / "ground_truth.csv"), "--out", str(tmp_path / "n.json")]) == 1
     r = json.loads((tmp_path / "n.json").read_text())
     assert r["n_nan"] == 1 and r["n_lost"] == 1 and r["n"] == 0
     assert "no estimate row could be paired" in capsys.readouterr().err
@@ -222,3 +222,28 @@ def test_ctrl_c_keeps_what_was_done_and_no_stale_side_files(sim, tmp_path, capsy
     assert rc == 130 and "interrupted after 9 frames" in capsys.readouterr().err
     with open(est) as f:
         assert len(list(csv.reader(f))) == 10
+
+
+def test_evaluate_smooths_in_time_order_and_refuses_what_it_cannot_pair(sim, tmp_path, capsys):
+    est = tmp_path / "est.csv"
+    assert main(["markers", "track", str(sim / "frames"), "--camera", str(sim / "camera.json"), "--layout",
+                 str(sim / "layout.json"), "--out", str(est), "--no-progress"]) == 0
+    lines = est.read_text().splitlines()
+    shuffled = tmp_path / "shuffled.csv"
+    body = lines[1:]
+    np.random.default_rng(0).shuffle(body)
+    shuffled.write_text("\n".join([lines[0], *body]) + "\n")
+    reports = []
+    for f in (est, shuffled):
+        assert main(["markers", "evaluate", "--estimate", str(f), "--truth", str(sim / "ground_truth.csv"),
+                     "--savgol", "5", "--out", str(tmp_path / f"{f.stem}.json"), "--no-plot"]) == 0
+        reports.append(json.loads((tmp_path / f"{f.stem}.json").read_text())["euclidean"]["rmse"])
+    assert reports[0] == pytest.approx(reports[1])  # shuffled rows were smoothed across unrelated samples
+    capsys.readouterr()
+    _one_line_error(capsys, main(["markers", "evaluate", "--estimate", str(est), "--truth", str(sim / "ground_truth.csv"),
+                                  "--savgol", "61"]), "--savgol 61: longer than the 24 rows")
+    gt = (sim / "ground_truth.csv").read_text().splitlines()
+    dup = tmp_path / "gt_dup.csv"
+    dup.write_text("\n".join(gt + [gt[3]]) + "\n")
+    _one_line_error(capsys, main(["markers", "evaluate", "--estimate", str(est), "--truth", str(dup)]),
+                    "frame 2 appears 2 times")

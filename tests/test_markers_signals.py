@@ -85,6 +85,33 @@ def test_synchronisation_recovers_known_clock_offset(signal):
     assert np.sqrt(np.mean(np.sum((pa[ok] - pb[ok]) ** 2, 1))) < 0.6
 
 
+def test_clock_offset_of_a_short_recording_is_refined_on_the_positions():
+    """2 s of a 30-Hz camera: the correlation peak sat 0.11 s off, and the position refinement
+    never ran (it asked for more samples than a 30-Hz stream has on the 0.01-s grid)."""
+    rng = np.random.default_rng(5)
+    offset = 3.1244
+    ta = np.arange(0, 2, 1 / 30)
+    tb = np.arange(-0.25, 2.25, 1 / 40)
+    a = TimeSeries(ta, _motion(ta) + rng.normal(0, 0.05, (len(ta), 3)))
+    b = TimeSeries(tb + offset, _motion(tb) + rng.normal(0, 0.28, (len(tb), 3)))
+    est, _ = estimate_clock_offset(a, b, signal="position")
+    assert abs(est - offset) < 0.01
+
+
+def test_conflicting_repeated_timestamps_are_refused(tmp_path):
+    from trocarpose.markers.signals import sort_unique
+
+    t = np.array([0.0, 0.1, 0.1, 0.2])
+    same = TimeSeries(t, np.array([[0, 0, 0], [1, 1, 1], [1, 1, 1], [2, 2, 2]], float))
+    assert len(sort_unique(same)) == 3  # an exact repeat is dropped
+    with pytest.raises(TrocarposeError, match="1 timestamp.*given twice with different positions, first at 0.100000"):
+        sort_unique(TimeSeries(t, np.array([[0, 0, 0], [1, 1, 1], [51, 1, 1], [2, 2, 2]], float), name="em.csv"))
+    p = tmp_path / "t.csv"
+    p.write_text("timestamp_s,x_mm,y_mm,z_mm\n0.0x,1,2,3\n")
+    with pytest.raises(TrocarposeError, match="line 2: '0.0x' in column timestamp_s"):
+        read_timeseries(p)
+
+
 def test_resample_marks_gaps_and_span():
     ts = TimeSeries([0.0, 0.1, 0.2, 1.0, 1.1], np.arange(15.0).reshape(5, 3))
     g = common_grid(0.0, 1.2, 0.05)

@@ -177,11 +177,17 @@ def cmd_evaluate(args) -> int:
     if len(est) == 0:
         raise TrocarposeError(f"{args.estimate}: no rows")
     if args.truth:
+        from .evaluate import in_time_order
+
         truth = read_timeseries(args.truth)
         est_s = est
         if args.savgol and args.savgol > 2:
             from .signals import savgol
 
+            est = in_time_order(est)  # the filter runs along the rows
+            if args.savgol > len(est):
+                raise TrocarposeError(f"--savgol {args.savgol}: longer than the {len(est)} rows of {args.estimate}; "
+                                      "use a shorter window (or 0)")
             est_s = type(est)(est.t, savgol(est.xyz, args.savgol, 2), est.extra, est.columns, est.name)
         report, series = evaluate_truth(est_s, truth)
         title = f"{Path(args.estimate).name} vs {Path(args.truth).name}"
@@ -205,8 +211,10 @@ def cmd_evaluate(args) -> int:
     if "by_markers_used" in report:
         for key, v in report["by_markers_used"].items():
             print(f"  markers {key or '-'}: n = {v['n']}, Euclidean RMSE {v['rmse']:.3f} mm")
+    for w in report.get("warnings", []):
+        _eprint(f"warning: {w}")
     if report["n"] == 0:
-        _eprint("warning: no estimate row could be paired with the reference")
+        _eprint("error: no estimate row could be paired with the reference (no common time or frame)")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
@@ -214,7 +222,7 @@ def cmd_evaluate(args) -> int:
     if plot and not args.no_plot and report["n"] > 0:
         plot_report(series, report, plot, title)
         print(f"plot: {plot}")
-    return 0
+    return 0 if report["n"] > 0 else 1
 
 
 def cmd_register(args) -> int:

@@ -8,10 +8,11 @@ import numpy as np
 
 from ..errors import TrocarposeError
 from .metrics import error_table
-from .signals import TimeSeries, drop_nan, estimate_clock_offset, resample, savgol, synchronise
+from .signals import TimeSeries, drop_nan, estimate_clock_offset, median_spacing, resample, savgol, synchronise
 
 
 STATUSES = ("measured", "predicted", "lost")  # what `markers track` writes
+MIN_SYNC_CORRELATION = 0.8  # below it the found clock offset is more likely noise than the true lag
 
 
 def _status(est: TimeSeries) -> np.ndarray:
@@ -29,9 +30,25 @@ def _frames(ts: TimeSeries) -> np.ndarray | None:
     if "frame" not in ts.extra:
         return None
     try:
-        return np.array([int(float(v)) for v in ts.extra["frame"]])
+        f = np.array([float(v) for v in ts.extra["frame"]])
     except ValueError:
         raise TrocarposeError(f"{ts.name}: 'frame' column must hold integers") from None
+    if not np.all(np.isfinite(f) & (f == np.round(f))):
+        raise TrocarposeError(f"{ts.name}: 'frame' column must hold integers")
+    f = f.astype(int)
+    u, c = np.unique(f, return_counts=True)
+    if np.any(c > 1):  # pairing by frame would take one of them at random
+        raise TrocarposeError(f"{ts.name}: frame {u[c > 1][0]} appears {c[c > 1][0]} times "
+                              f"({int((c > 1).sum())} repeated frame number(s))")
+    return f
+
+
+def in_time_order(ts: TimeSeries) -> TimeSeries:
+    """The rows by frame number (or timestamp without one): smoothing runs along the rows, so a
+    shuffled file would be smoothed across unrelated samples."""
+    f = _frames(ts)
+    order = np.argsort(f if f is not None else ts.t, kind="stable")
+    return ts.subset(order)
 
 
 def evaluate_truth(est: TimeSeries, truth: TimeSeries, max_gap_s: float = 0.1) -> tuple[dict, dict]:
@@ -113,11 +130,24 @@ def evaluate_em(
         raise TrocarposeError(f"too few valid samples to compare ({len(cam)} estimate, {len(em)} EM)")
     T = np.asarray(T_tracker_from_camera, float)
     mapped = TimeSeries(cam.t, cam.xyz @ T[:3, :3].T + T[:3, 3], name="estimate (tracker frame)")
+    warnings = []
     corr = None
     if offset_s is None:
         offset_s, corr = estimate_clock_offset(mapped, em, signal=sync_signal, dt=dt, max_offset_s=max_offset_s)
-    grid, a, b = synchronise(mapped, em, offset_s, dt=dt)
+        if corr < MIN_SYNC_CORRELATION:
+            warnings.append(f"the clock offset {offset_s:.3f} s fits poorly (correlation {corr:.2f} < "
+                            f"{MIN_SYNC_CORRELATION}): the streams may not overlap within --max-offset, or not "
+                            "show the same motion; check it, or give --offset")
+        if max_offset_s is not None and abs(abs(offset_s) - max_offset_s) < 2 * dt:
+            warnings.append(f"the clock offset {offset_s:.3f} s lies at the --max-offset bound; widen it")
+    # Interpolation bridges gaps of up to 3 sample spacings of the sparser stream (at least 0.1 s),
+    # so an 8-Hz tracker is resampled, not dropped as all gaps.
+    max_gap = max(0.1, 3.0 * max(median_spacing(mapped), median_spacing(em)))
+    grid, a, b = synchronise(mapped, em, offset_s, dt=dt, max_gap_s=max_gap)
     if savgol_window and savgol_window > 2:
+        if savgol_window > len(grid):
+            raise TrocarposeError(f"--savgol {savgol_window}: longer than the {len(grid)} samples of the common "
+                                  f"{dt:g}-s grid; use a shorter window (or 0)")
         a, b = savgol(a, savgol_window, 2), savgol(b, savgol_window, 2)
     rep = error_table(a, b)
     rep.update({
@@ -129,6 +159,8 @@ def evaluate_em(
         "sync_correlation": None if corr is None else float(corr),
         "grid_dt_s": float(dt),
         "savgol_window": int(savgol_window or 0),
+        "max_gap_s": float(max_gap),
+        "warnings": warnings,
     })
     series = {"t": grid, "est": a, "truth": b, "status": np.array(["measured"] * len(grid), dtype=object),
               "use": np.all(np.isfinite(a), axis=1) & np.all(np.isfinite(b), axis=1), "label": "EM tracker (tracker frame)"}

@@ -96,16 +96,15 @@ def read_timeseries(path: str | Path) -> TimeSeries:
         if len(r) > len(header):  # two rows run together (a file cut and appended to), not a short row
             raise TrocarposeError(f"{path}: line {ln}: {len(r)} fields, the header has {len(header)}")
         r = r + [""] * (len(header) - len(r))
+        col = "timestamp_s"
         try:
-            t.append(_num(r[idx["timestamp_s"]]))
-            col = None
+            t.append(_num(r[idx[col]]))
             vals = []
             for col in XYZ:
                 vals.append(_num(r[idx[col]]))
             xyz.append(vals)
         except ValueError:
-            bad = col or "timestamp_s"
-            raise TrocarposeError(f"{path}: line {ln}: '{r[idx[bad]]}' in column {bad} is not a number") from None
+            raise TrocarposeError(f"{path}: line {ln}: '{r[idx[col]]}' in column {col} is not a number") from None
         for c in extra:
             extra[c].append(r[idx[c]].strip())
     return TimeSeries(np.array(t), np.array(xyz).reshape(-1, 3), {c: np.array(v, dtype=object) for c, v in extra.items()}, header, str(path))
@@ -145,11 +144,25 @@ def drop_nan(ts: TimeSeries) -> tuple[TimeSeries, int]:
 
 
 def sort_unique(ts: TimeSeries) -> TimeSeries:
-    """Sorted by time with duplicate timestamps removed (first kept), as interpolation needs."""
+    """Sorted by time with repeated rows removed, as interpolation needs.  Two rows at one time
+    with different positions are a TrocarposeError: which one is right cannot be known."""
     order = np.argsort(ts.t, kind="stable")
     s = ts.subset(order)
     keep = np.concatenate([[True], np.diff(s.t) > 0]) if len(s) else np.zeros(0, bool)
+    rep = np.flatnonzero(~keep)
+    differ = rep[np.any(np.abs(s.xyz[rep] - s.xyz[rep - 1]) > 1e-6, axis=1)] if rep.size else rep
+    if differ.size:
+        k = differ[0]
+        raise TrocarposeError(f"{ts.name or 'stream'}: {differ.size} timestamp(s) given twice with different "
+                              f"positions, first at {s.t[k]:.6f} s ({np.round(s.xyz[k - 1], 3).tolist()} and "
+                              f"{np.round(s.xyz[k], 3).tolist()} mm)")
     return s.subset(keep)
+
+
+def median_spacing(ts: TimeSeries) -> float:
+    """Median time between consecutive finite samples [s] (inf for fewer than 2)."""
+    s = sort_unique(drop_nan(ts)[0])
+    return float(np.median(np.diff(s.t))) if len(s) > 1 else np.inf
 
 
 def savgol(xyz: np.ndarray, window: int = 11, polyorder: int = 2) -> np.ndarray:
@@ -276,16 +289,27 @@ def estimate_clock_offset(
     if refine is None:
         refine = signal == "position"
     if refine:
+        need_a = max(int(min_overlap * len(a)), 10)  # in a's own samples, not grid steps: a 30-Hz camera has
+        # a third as many samples as the 0.01-s grid, and the refinement used to find none enough
+
         def cost(off):
             pb = resample(b, a.t + off, max_gap_s=np.inf)
             ok = np.all(np.isfinite(pb), axis=1)
-            if ok.sum() < need:
+            if ok.sum() < need_a:
                 return np.inf
             return float(np.mean(np.sum((pb[ok] - a.xyz[ok]) ** 2, axis=1)))
 
-        res = minimize_scalar(cost, bounds=(offset - 2 * dt, offset + 2 * dt), method="bounded", options={"xatol": 1e-5})
-        if np.isfinite(res.fun) and res.fun <= cost(offset):
-            offset = float(res.x)
+        # The correlation's peak can sit 0.1 s from the true lag on a short recording (its mean
+        # is taken over a different overlap at each lag), so the position error is searched on
+        # the dt grid within 0.5 s of it, then refined between the neighbours of its minimum.
+        lags = offset + dt * np.arange(-50, 51)
+        if max_offset_s is not None:
+            lags = lags[np.abs(lags) <= max_offset_s] if np.any(np.abs(lags) <= max_offset_s) else lags
+        costs = np.array([cost(x) for x in lags])
+        if np.isfinite(costs).any():
+            best_lag = float(lags[int(np.argmin(costs))])
+            res = minimize_scalar(cost, bounds=(best_lag - dt, best_lag + dt), method="bounded", options={"xatol": 1e-5})
+            offset = float(res.x) if np.isfinite(res.fun) and res.fun <= np.nanmin(costs) else best_lag
     return float(offset), float(r0)
 
 
