@@ -182,6 +182,20 @@ def test_a_split_folder_given_as_the_dataset_gets_a_hint(tmp_path, capsys):
     data = make_toy_bop(tmp_path / "ds", n_images=1, seed=1, split="test")
     rc = main(["eval", str(data / "test"), "--out", str(tmp_path / "e")])
     one_line_error(capsys, rc, "is itself a split", "--split test")
+    # a path as the split would evaluate another dataset while the reports name this one
+    rc = main(["eval", str(data), "--split", "../ds/test", "--out", str(tmp_path / "e")])
+    one_line_error(capsys, rc, "a split is a folder name inside")
+
+
+def test_eval_says_why_nothing_was_counted(tmp_path, capsys):
+    data, scene, im = _toy_dataset(tmp_path)
+    info = json.loads((scene / "scene_gt_info.json").read_text())
+    for entries in info.values():
+        for e in entries:
+            e["visib_fract"] = 0.05
+    (scene / "scene_gt_info.json").write_text(json.dumps(info))
+    assert main(["eval", str(data), "--split", "test", "--out", str(tmp_path / "e"), "--detect-only"]) == 0
+    assert "ground-truth trocars are less visible than --min-visib 0.1" in capsys.readouterr().err
 
 
 def _toy_dataset(tmp_path):

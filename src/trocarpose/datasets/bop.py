@@ -434,6 +434,9 @@ def _find_split(root: Path, split: str | None) -> tuple[Path, Path, list[Path]]:
     if _is_scene_dir(root):
         return root.parent.parent, root.parent, [root]
     if split is not None:
+        if not split or "/" in split or "\\" in split or split in (".", ".."):
+            # a path here would evaluate another dataset while every report names this one
+            raise TrocarposeError(f"split {split!r}: a split is a folder name inside {root} (e.g. test), not a path")
         split_dir = root / split
         if not split_dir.is_dir():
             found = [p.name for p in sorted(root.iterdir()) if p.is_dir() and _scene_dirs(p)]

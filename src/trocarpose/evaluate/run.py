@@ -201,6 +201,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             "min_visib_fract_counted": min_visib,
             "matching": "Hungarian on centre distance; gate max(0.5 * long side of bbox_obj, 4 px)",
             "counts_by_visibility": counts_by_visibility(np.array(vis_all), np.array(det_all)),
+            "n_instances": len(vis_all),  # every ground-truth trocar, counted (visib_fract >= min_visib) or not
             "detector_score_threshold": getattr(detector, "score_threshold", None),
             "detector_flip_tta": getattr(detector, "flip", None),
             "verifier": (None if getattr(detector, "verifier", None) is None else
@@ -276,6 +277,9 @@ def run_eval(args) -> int:
               f"{fmt(ta['x']['mean'], '.2f')} |y| {fmt(ta['y']['mean'], '.2f')} |z| {fmt(ta['z']['mean'], '.2f')} mm",
               file=sys.stderr)
     details = json.loads((Path(args.out) / "details.json").read_text())
+    if m["n_gt"] == 0 and details.get("n_instances"):
+        print(f"warning: all {details['n_instances']} ground-truth trocars are less visible than --min-visib "
+              f"{args.min_visib:g}, so none is counted and every figure is n/a", file=sys.stderr)
     scan = details.get("detection_by_threshold", [])
     ci = details.get("ci95") or {}
 
