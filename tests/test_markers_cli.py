@@ -247,3 +247,22 @@ def test_evaluate_smooths_in_time_order_and_refuses_what_it_cannot_pair(sim, tmp
     dup.write_text("\n".join(gt + [gt[3]]) + "\n")
     _one_line_error(capsys, main(["markers", "evaluate", "--estimate", str(est), "--truth", str(dup)]),
                     "frame 2 appears 2 times")
+
+
+def test_register_names_unpaired_ids_and_misread_rows(sim, tmp_path, capsys):
+    src = (sim / "fiducials_camera.csv").read_text()
+    extra = tmp_path / "src_extra.csv"
+    extra.write_text(src + "42,1.0,2.0,30.0\n")
+    assert main(["markers", "register", "--source", str(extra), "--target", str(sim / "fiducials_tracker.csv"),
+                 "--out", str(tmp_path / "T.json")]) == 0
+    assert "ids in one file only, not used: source [42]" in capsys.readouterr().err
+    assert json.loads((tmp_path / "T.json").read_text())["unpaired_ids"]["source_only"] == [42]
+    for line, needle in (("2.7,1.0,2.0,30.0", "fiducial id '2.7' is not a whole number"),
+                         ("2,0,52,1.0,30.0", "5 fields, the header has 4 (decimal commas?")):
+        bad = tmp_path / "bad.csv"
+        bad.write_text(src + line + "\n")
+        _one_line_error(capsys, main(["markers", "register", "--source", str(bad), "--target",
+                                      str(sim / "fiducials_tracker.csv"), "--out", str(tmp_path / "T2.json")]), needle)
+    _one_line_error(capsys, main(["markers", "register", "--source", str(sim / "fiducials_camera.csv"), "--target",
+                                  str(sim / "fiducials_tracker.csv"), "--source-mad", "0.01", "--out",
+                                  str(tmp_path / "T3.json")]), "rejects all")

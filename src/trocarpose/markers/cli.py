@@ -236,9 +236,16 @@ def cmd_register(args) -> int:
                              target_threshold=args.target_mad, flip_source_z=args.flip_source_z)
     d = reg.to_dict()
     d["nan_rows"] = nan_s + nan_t
+    only_s, only_t = sorted(set(src) - set(tgt)), sorted(set(tgt) - set(src))
+    d["unpaired_ids"] = {"source_only": only_s, "target_only": only_t}
     print(f"registered {len(reg.ids)} fiducials: FRE {reg.fre_mm:.3f} mm, scale {reg.scale:.6f}, "
           f"{reg.inliers} rows kept, {reg.outliers} rejected (MAD {args.source_mad}/{args.target_mad})"
           + (f", {nan_s + nan_t} NaN rows skipped" if nan_s + nan_t else ""))
+    if only_s or only_t:
+        _eprint("warning: fiducial ids in one file only, not used: "
+                + "; ".join(x for x in (f"source {only_s}" if only_s else "", f"target {only_t}" if only_t else "") if x))
+    if args.scale and not 0.5 < reg.scale < 2.0:
+        _eprint(f"warning: scale {reg.scale:.4g}: are the two files in different units (mm vs m)?")
     if args.truth:
         T_true = load_transform(args.truth)
         cs, _, _ = robust_centroids(src, args.source_mad)

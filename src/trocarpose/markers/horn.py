@@ -142,12 +142,18 @@ def read_fiducials_counted(path: str | Path) -> tuple[dict[int, np.ndarray], int
     out: dict[int, list] = {}
     nan_rows = 0
     for ln, r in enumerate(rows[1:], start=2):
+        if len(r) > len(head):  # e.g. decimal commas ("0,52"): the numbers would be read shifted
+            raise TrocarposeError(f"{path}: line {ln}: {len(r)} fields, the header has {len(head)} "
+                                  "(decimal commas? use '.' for decimals)")
         r = r + [""] * (len(head) - len(r))
         try:
-            fid = int(float(r[ix[0]]))
+            fid_f = float(r[ix[0]])
             p = [float(r[i]) if r[i].strip() else np.nan for i in ix[1:]]
         except ValueError:
             raise TrocarposeError(f"{path}: line {ln}: expected an integer id and 3 numbers") from None
+        if not (np.isfinite(fid_f) and fid_f == int(fid_f)):  # 2.7 would be merged into fiducial 2
+            raise TrocarposeError(f"{path}: line {ln}: fiducial id {r[ix[0]].strip()!r} is not a whole number")
+        fid = int(fid_f)
         if not np.all(np.isfinite(p)):
             nan_rows += 1
             continue
@@ -164,6 +170,9 @@ def robust_centroids(fids: dict[int, np.ndarray], threshold: float) -> tuple[dic
     cents, n_in, n_out = {}, 0, 0
     for k, P in fids.items():
         m = mad_inliers(P, threshold)
+        if not m.any():
+            raise TrocarposeError(f"fiducial {k}: the MAD threshold {threshold:g} rejects all {len(P)} of its "
+                                  "rows; use a larger threshold")
         n_in += int(m.sum())
         n_out += int((~m).sum())
         cents[k] = np.median(P[m], axis=0)
