@@ -381,6 +381,9 @@ def test_marker_files_cut_or_garbled_are_named(tmp_path):
         layout_from_dict({"dictionary": "DICT_4X4_50", "markers": m})
     m[1]["center_mm"] = [-4.0 + 1.5, 0, 1.5]  # adjacent faces of a 3-mm block: closer than the size, and fine
     assert len(layout_from_dict({"dictionary": "DICT_4X4_50", "markers": m}).markers) == 2
+    m[1]["center_mm"] = [-3.0, 0, 0]  # in one plane, 1 mm apart: one 3-mm square would cover the other
+    with pytest.raises(TrocarposeError, match="marker 3: overlaps marker 2"):
+        layout_from_dict({"dictionary": "DICT_4X4_50", "markers": m})
 
 
 def test_contradictory_or_unsafe_stream_options(tmp_path):

@@ -159,6 +159,13 @@ def layout_from_dict(d, path: str = "layout") -> MarkerLayout:
             gap = float(np.linalg.norm(other.center_mm - c))
             if gap < 0.25 * min(other.size_mm, float(size)):
                 raise _err(path, f"{where}: 'center_mm' lies {gap:.3g} mm from marker {other.id}'s (the same place?)")
+            # Two markers in one plane whose centres are closer than half their sizes' sum overlap
+            # (a printed board would cover one with the other).
+            n, d = R[:, 2], c - other.center_mm
+            if abs(float(n @ other.rotation[:, 2])) > 0.999 and abs(float(d @ n)) < 0.05:
+                if float(np.linalg.norm(d - (d @ n) * n)) < 0.5 * (float(size) + other.size_mm):
+                    raise _err(path, f"{where}: overlaps marker {other.id} (centres {gap:.3g} mm apart in one plane, "
+                                     f"sizes {float(size):g} and {other.size_mm:g} mm)")
         markers.append(MarkerSpec(mid, float(size), c, R))
     return MarkerLayout(markers, str(dict_name).strip().upper())
 
