@@ -266,3 +266,12 @@ def test_register_names_unpaired_ids_and_misread_rows(sim, tmp_path, capsys):
     _one_line_error(capsys, main(["markers", "register", "--source", str(sim / "fiducials_camera.csv"), "--target",
                                   str(sim / "fiducials_tracker.csv"), "--source-mad", "0.01", "--out",
                                   str(tmp_path / "T3.json")]), "rejects all")
+
+
+def test_an_estimate_in_metres_is_warned(sim, tmp_path, capsys):
+    gt = (sim / "ground_truth.csv").read_text().splitlines()
+    metres = [gt[0]] + [",".join(r.split(",")[:2] + [str(float(v) / 1000) for v in r.split(",")[2:5]]) for r in gt[1:]]
+    est = tmp_path / "est_m.csv"
+    est.write_text("\n".join(metres) + "\n")
+    assert main(["markers", "evaluate", "--estimate", str(est), "--truth", str(sim / "ground_truth.csv"), "--no-plot"]) == 0
+    assert "different units (mm vs m)" in capsys.readouterr().err

@@ -43,6 +43,20 @@ def _frames(ts: TimeSeries) -> np.ndarray | None:
     return f
 
 
+def unit_warnings(est_xyz: np.ndarray, ref_xyz: np.ndarray, ref_name: str) -> list[str]:
+    """A warning when the two position sets differ in size by about 1000x (one in metres)."""
+    a = np.linalg.norm(np.asarray(est_xyz, float).reshape(-1, 3), axis=1)
+    b = np.linalg.norm(np.asarray(ref_xyz, float).reshape(-1, 3), axis=1)
+    a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+    if not len(a) or not len(b) or min(np.median(a), np.median(b)) <= 0:
+        return []
+    r = float(np.median(a) / np.median(b))
+    if 0.01 <= r <= 100.0:
+        return []
+    return [f"the estimate's positions are {r:.3g}x the {ref_name}'s in size: are they in different units "
+            "(mm vs m)? Every file here is in millimetres"]
+
+
 def in_time_order(ts: TimeSeries) -> TimeSeries:
     """The rows by frame number (or timestamp without one): smoothing runs along the rows, so a
     shuffled file would be smoothed across unrelated samples."""
@@ -88,6 +102,7 @@ def evaluate_truth(est: TimeSeries, truth: TimeSeries, max_gap_s: float = 0.1) -
         "n_unmatched": unmatched,
         "n_truth_missing": truth_missing,
         "paired_by": paired_by,
+        "warnings": unit_warnings(est.xyz, truth.xyz, "ground truth"),
     })
     for st in ("measured", "predicted"):
         m = use & (status == st)
@@ -130,7 +145,7 @@ def evaluate_em(
         raise TrocarposeError(f"too few valid samples to compare ({len(cam)} estimate, {len(em)} EM)")
     T = np.asarray(T_tracker_from_camera, float)
     mapped = TimeSeries(cam.t, cam.xyz @ T[:3, :3].T + T[:3, 3], name="estimate (tracker frame)")
-    warnings = []
+    warnings = unit_warnings(mapped.xyz, em.xyz, "EM stream")
     corr = None
     if offset_s is None:
         offset_s, corr = estimate_clock_offset(mapped, em, signal=sync_signal, dt=dt, max_offset_s=max_offset_s)
