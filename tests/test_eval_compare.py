@@ -165,6 +165,8 @@ def test_compare_cli(two_evals, tmp_path, capsys):
     (other / "details.json").write_text(json.dumps({**d, "split": "val"}))
     assert main(["compare", str(out["none"]), str(other)]) == 2
     assert "evaluated different data" in capsys.readouterr().err
+    assert main(["compare", str(out["none"]), str(out["none"])]) == 2
+    assert "given as both A and B" in capsys.readouterr().err
     assert main(["compare", str(out["none"]), str(out["flip4"]), "--resamples", "10"]) == 2
     assert "--resamples" in capsys.readouterr().err
     assert main(["compare", str(out["none"]), str(out["flip4"]), "--seed", "-1"]) == 2

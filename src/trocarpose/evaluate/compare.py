@@ -187,6 +187,8 @@ def compare_evals(a: str | Path, b: str | Path, out: str | Path | None = None, n
         raise TrocarposeError(f"--resamples: at least 100 for a 95 % interval, got {n_resamples}")
     if seed < 0:
         raise TrocarposeError(f"--seed: must be >= 0, got {seed}")
+    if Path(a).resolve() == Path(b).resolve():
+        raise TrocarposeError(f"{a}: given as both A and B; compare two evaluations (e.g. before and after a change)")
     da, ra = read_eval(a)
     db, rb = read_eval(b)
     for k in ("dataset", "split"):
