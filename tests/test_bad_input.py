@@ -187,6 +187,13 @@ def test_a_split_folder_given_as_the_dataset_gets_a_hint(tmp_path, capsys):
     one_line_error(capsys, rc, "a split is a folder name inside")
 
 
+def test_eval_notes_images_that_no_scene_file_lists(tmp_path, capsys):
+    data, scene, im = _toy_dataset(tmp_path)
+    shutil.copy(next((scene / "rgb").iterdir()), scene / "rgb" / "000099.jpg")
+    assert main(["eval", str(data), "--split", "test", "--out", str(tmp_path / "e"), "--detect-only"]) == 0
+    assert "1 image(s) are in no scene file and are not evaluated" in capsys.readouterr().err
+
+
 def test_eval_says_why_nothing_was_counted(tmp_path, capsys):
     data, scene, im = _toy_dataset(tmp_path)
     info = json.loads((scene / "scene_gt_info.json").read_text())

@@ -389,6 +389,7 @@ class BopDataset(Sequence[BopSample]):
         self.samples = samples
         self.camera = camera
         self.models_info = models_info
+        self.unlisted_images: list[Path] = []
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -545,12 +546,19 @@ def load_bop(root: str | os.PathLike, split: str | None = None, scene_ids: Seque
     models_info = _load_models_info(root)
     keep_obj = None if obj_ids is None else {int(o) for o in obj_ids}
     samples: list[BopSample] = []
+    unlisted: list[Path] = []
     for scene_dir in scenes:
         scene_id = int(scene_dir.name)
         if scene_ids is not None and scene_id not in scene_ids:
             continue
-        samples.extend(_load_scene(scene_dir, scene_id, camera, keep_obj, require_gt, models_info))
-    return BopDataset(root, split_dir, samples, camera, models_info)
+        scene = _load_scene(scene_dir, scene_id, camera, keep_obj, require_gt, models_info)
+        samples.extend(scene)
+        listed = {f"{q.im_id:06d}" for q in scene}
+        rgb_dir = scene_dir / "rgb" if (scene_dir / "rgb").is_dir() else scene_dir / "gray"
+        unlisted += [p for stem, p in sorted(_listing(rgb_dir).items()) if stem not in listed]
+    ds = BopDataset(root, split_dir, samples, camera, models_info)
+    ds.unlisted_images = unlisted  # in rgb/ but in no scene file: not samples, and said so by eval
+    return ds
 
 
 def _listing(folder: Path) -> dict[str, Path]:

@@ -65,6 +65,10 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     if not (np.isfinite(min_visib) and 0.0 <= min_visib <= 1.0):
         raise TrocarposeError(f"--min-visib: must be a visible fraction in [0, 1], got {min_visib}")
     ds = load_bop(root, split)
+    if ds.unlisted_images:
+        u = ds.unlisted_images
+        print(f"eval: note: {len(u)} image(s) are in no scene file and are not evaluated ({u[0]}"
+              + (" ..." if len(u) > 1 else "") + ")", file=sys.stderr)
     samples = list(ds)[: max_images] if max_images is not None else list(ds)
     if not samples:
         raise TrocarposeError(f"{root}: split '{split}' holds no images")
