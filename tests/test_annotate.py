@@ -272,17 +272,10 @@ def test_custom_cad_model_with_keypoints_file(run, tmp_path, capsys):
 
 
 def test_ctrl_c_leaves_a_usable_dataset_of_the_images_done(run, tmp_path, monkeypatch, capsys):
+    from ctrl_c import ctrl_c_on_call
     from trocarpose.annotate import algorithm1
 
-    real, calls = algorithm1.estimate_board_pose, []
-
-    def ctrl_c_on_fifth(*a, **k):
-        calls.append(1)
-        if len(calls) == 5:
-            raise KeyboardInterrupt
-        return real(*a, **k)
-
-    monkeypatch.setattr(algorithm1, "estimate_board_pose", ctrl_c_on_fifth)
+    monkeypatch.setattr(algorithm1, "estimate_board_pose", ctrl_c_on_call(algorithm1.estimate_board_pose, 5))
     argv = list(run["argv"])
     argv[argv.index("--out") + 1] = str(tmp_path / "bop")
     assert main(argv) == 130

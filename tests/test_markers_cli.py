@@ -181,20 +181,13 @@ def test_ctrl_c_keeps_what_was_done_and_no_stale_side_files(sim, tmp_path, capsy
     run's are removed first); in `markers track` it writes the CSV of the frames processed."""
     import shutil
 
+    from ctrl_c import ctrl_c_on_call
     from trocarpose.markers import simulate as simmod
     from trocarpose.markers import track as trackmod
 
     d = tmp_path / "again"
     shutil.copytree(sim, d)  # a finished 24-frame run, to be overwritten by a stopped one
-    real_render, calls = simmod.Renderer.render, []
-
-    def ctrl_c_on_sixth(self, *a, **k):
-        calls.append(1)
-        if len(calls) == 6:
-            raise KeyboardInterrupt
-        return real_render(self, *a, **k)
-
-    monkeypatch.setattr(simmod.Renderer, "render", ctrl_c_on_sixth)
+    monkeypatch.setattr(simmod.Renderer, "render", ctrl_c_on_call(simmod.Renderer.render, 6))
     rc = main(["markers", "simulate", "--out", str(d), "--seed", "4", "--frames", "24", "--width", "320",
                "--height", "240", "--no-progress"])
     assert rc == 130 and "interrupted after 5 of 24 frames" in capsys.readouterr().err
@@ -207,15 +200,7 @@ def test_ctrl_c_keeps_what_was_done_and_no_stale_side_files(sim, tmp_path, capsy
     assert (d / "fiducials_camera.csv").is_file() and (d / "T_tracker_from_camera.json").is_file()
     monkeypatch.undo()
 
-    real_process, n = trackmod.MarkerTrocarTracker.process, []
-
-    def ctrl_c_on_tenth(self, frame):
-        n.append(1)
-        if len(n) == 10:
-            raise KeyboardInterrupt
-        return real_process(self, frame)
-
-    monkeypatch.setattr(trackmod.MarkerTrocarTracker, "process", ctrl_c_on_tenth)
+    monkeypatch.setattr(trackmod.MarkerTrocarTracker, "process", ctrl_c_on_call(trackmod.MarkerTrocarTracker.process, 10))
     est = tmp_path / "est.csv"
     rc = main(["markers", "track", str(sim / "frames"), "--camera", str(sim / "camera.json"), "--layout",
                str(sim / "layout.json"), "--out", str(est), "--no-progress"])

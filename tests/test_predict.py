@@ -67,18 +67,11 @@ def test_predict_writes_one_entry_per_image(setup):
 
 def test_an_interrupted_predict_keeps_the_images_done(setup, monkeypatch, capsys):
     """Ctrl-C during the third image: the JSON holds the first two, and the exit code is 130."""
+    from ctrl_c import ctrl_c_on_call
     from trocarpose.detect import predict as pr
 
     root, models, cam, images = setup
-    real, calls = pr._predict_one, []
-
-    def ctrl_c_on_third(*a, **k):
-        calls.append(1)
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        return real(*a, **k)
-
-    monkeypatch.setattr(pr, "_predict_one", ctrl_c_on_third)
+    monkeypatch.setattr(pr, "_predict_one", ctrl_c_on_call(pr._predict_one, 3))
     out = root / "pred_int.json"
     rc = main(["predict", *map(str, images), "--camera", str(cam), "--out", str(out), "--models", str(models),
                "--detect-only"])

@@ -252,16 +252,9 @@ def test_ctrl_c_keeps_only_labelled_images(tmp_path, monkeypatch):
     labelled ones, and no file without labels."""
     from trocarpose.synth.generator import ImageSynthesizer
 
-    real, calls = ImageSynthesizer.write, []
+    from ctrl_c import ctrl_c_on_call
 
-    def ctrl_c_after_third_write(self, i):
-        calls.append(i)
-        rec = real(self, i)
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        return rec
-
-    monkeypatch.setattr(ImageSynthesizer, "write", ctrl_c_after_third_write)
+    monkeypatch.setattr(ImageSynthesizer, "write", ctrl_c_on_call(ImageSynthesizer.write, 3, after=True))
     out = tmp_path / "d"
     with pytest.raises(KeyboardInterrupt):
         generate(SynthConfig(out=out, count=6, seed=3, camera=Camera.default(320, 240), max_trocars=2, workers=1),

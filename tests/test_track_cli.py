@@ -110,49 +110,33 @@ def test_stream_of_an_image_folder_with_bad_frames(tmp_path):
     assert np.abs(ov.astype(int) - draw_frame([(60, 80), (220, 150)]).astype(int)).sum() > 1000
 
 
-def test_zmq_publisher_roundtrip():
+def test_zmq_publisher_roundtrip_and_what_it_queued_before_closing():
     import zmq
 
     pub = ZmqPublisher("tcp://127.0.0.1:*")
+    assert pub.endpoint.startswith("tcp://127.0.0.1:")
     sub = zmq.Context.instance().socket(zmq.SUB)
     sub.setsockopt(zmq.LINGER, 0)
     sub.setsockopt_string(zmq.SUBSCRIBE, "")
     sub.connect(pub.endpoint)
     got = None
     for k in range(100):  # PUB drops until the subscription has propagated
-        pub.send(json.dumps({"frame": k}))
+        pub.send(json.dumps({"probe": k}))
         if sub.poll(20):
             got = json.loads(sub.recv_string())
             break
-    sub.close()
-    pub.close()
-    assert got is not None and "frame" in got
-    assert pub.endpoint.startswith("tcp://127.0.0.1:")
-
-
-def test_zmq_publisher_delivers_what_it_queued_before_closing():
-    """The last frames of a short (or quickly failing) stream were dropped with the socket."""
-    import zmq
-
-    pub = ZmqPublisher("tcp://127.0.0.1:*")
-    sub = zmq.Context.instance().socket(zmq.SUB)
-    sub.setsockopt(zmq.LINGER, 0)
-    sub.setsockopt_string(zmq.SUBSCRIBE, "")
-    sub.connect(pub.endpoint)
-    for _ in range(100):  # until the subscription has reached the publisher
-        pub.send("probe")
-        if sub.poll(20):
-            break
+    assert got is not None and "probe" in got
+    # the frames queued just before close still arrive (the socket lingers)
     for k in range(50):
         pub.send(json.dumps({"frame": k}))
     pub.close()
-    got = []
+    frames = []
     while sub.poll(500):
-        m = sub.recv_string()
-        if m != "probe":
-            got.append(json.loads(m)["frame"])
+        m = json.loads(sub.recv_string())
+        if "frame" in m:
+            frames.append(m["frame"])
     sub.close()
-    assert got == list(range(50))
+    assert frames == list(range(50))
 
 
 def test_preview_without_gui_says_so_and_goes_on(tmp_path, capsys):

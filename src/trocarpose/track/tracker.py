@@ -258,7 +258,6 @@ class Tracker:
         self._last_full = -10**9
         self._last_t: float | None = None
         self._periods: deque = deque(maxlen=30)
-        self._gap_frames = 1.0  # the last step in frame periods, uncapped
         self.last_timing = {"detect": 0.0, "pose": 0.0, "track": 0.0, "total": 0.0}
         self.last_full_frame = False
         self.last_band: tuple[int, int, int, int] | None = None
@@ -287,9 +286,11 @@ class Tracker:
                 raise TrocarposeError(f"{name}: timestamp {float(timestamp):.6f} s is not after the previous frame's "
                                       f"{self._last_t:.6f} s; frame skipped")
         self.frame_index += 1
-        dt = self._dt(timestamp)
-        if self._gap_frames > max(self.options.max_age, 1):  # e.g. the camera was off: the tracks have ended
+        steps = self._steps(timestamp)
+        max_step = max(self.options.max_age, 1)
+        if steps > max_step:  # e.g. the camera was off for longer than a lost track lives: they have ended
             self.sort.retire_all()
+        dt = float(np.clip(steps, 0.25, max_step))
 
         live = self.sort.predict(dt)
         confirmed = [t for t in live if t.confirmed]
@@ -361,22 +362,19 @@ class Tracker:
         self.last_full_frame, self.last_detections = full, dets
         return dets
 
-    def _dt(self, timestamp: float | None) -> float:
-        """Step in frames: the time since the last frame over the typical frame period (dropped
-        or unreadable frames make a longer step)."""
-        self._gap_frames = 1.0
-        if timestamp is None or not np.isfinite(timestamp):
+    def _steps(self, timestamp: float | None) -> float:
+        """Step in frames, uncapped: the time since the last frame over the typical frame period
+        (dropped or unreadable frames make a longer step; 1 without timestamps).  ``update`` has
+        already refused a timestamp that is not finite or does not advance."""
+        if timestamp is None:
             return 1.0
-        dt = 1.0
+        steps = 1.0
         if self._last_t is not None:
-            d = float(timestamp) - self._last_t
-            if d > 0:
-                self._periods.append(d)
-                period = float(np.min(self._periods)) if len(self._periods) < 5 else float(np.median(self._periods))
-                self._gap_frames = d / period
-                dt = float(np.clip(d / period, 0.25, max(self.options.max_age, 1)))
+            self._periods.append(float(timestamp) - self._last_t)
+            period = float(np.min(self._periods)) if len(self._periods) < 5 else float(np.median(self._periods))
+            steps = (float(timestamp) - self._last_t) / period
         self._last_t = float(timestamp)
-        return dt
+        return steps
 
     # -- pose ------------------------------------------------------------------------------
     def _prior(self, t: SortTrack):
