@@ -350,38 +350,220 @@ class VideoSource(FrameSource):
         self.cap.release()
 
 
-class CameraSource(FrameSource):
-    """A live camera by index; timestamps are seconds since the first frame (monotonic clock).
+class FrameClock:
+    """Seconds since a live stream's first frame.
 
-    ``max_failures`` consecutive failed grabs end the stream (the camera went away).
+    The device's own frame times (OpenCV's CAP_PROP_POS_MSEC: the V4L2 buffer time, a stream's
+    presentation time) while they are plausible, because a frame that waited in a buffer was
+    taken before it was read and the tracker's motion model needs when it was taken; else the
+    host's monotonic clock, continuing the same timeline.  Plausible: advancing, and never ahead
+    of the host's elapsed time by more than ``slack_s`` (a backend that reports 0 and then an
+    absolute time, or a file served faster than real time, is not a camera's clock).
     """
 
-    def __init__(self, index: int, max_failures: int = 30):
+    def __init__(self, slack_s: float = 1.0):
+        self.slack_s = slack_s
+        self.first_dev = self.first_host = self.last = self.last_host = None
+        self.device = True
+
+    def __call__(self, msec: float | None, now: float) -> float:
+        """msec: the device's time of this frame [ms] (None: a failed grab); now: host monotonic time [s]."""
+        dev = float(msec) / 1000.0 if msec is not None and np.isfinite(msec) else None
+        if self.last is None:  # the first grab, good or not, is t = 0
+            self.first_dev, self.first_host, self.last, self.last_host = dev, now, 0.0, now
+            return 0.0
+        if dev is None:  # a failed grab: a host-clock time, not kept (device times resume after it)
+            return self.last + max(now - self.last_host, 1e-6)
+        if self.device:
+            if self.first_dev is None:  # the first grab failed: place the device's origin there
+                self.first_dev = dev - (self.last + now - self.last_host)
+            t = dev - self.first_dev
+            if self.last < t <= now - self.first_host + self.slack_s:
+                self.last, self.last_host = t, now
+                return t
+            self.device = False
+        t = self.last + max(now - self.last_host, 1e-6)
+        self.last, self.last_host = t, now
+        return t
+
+
+class CameraSource(FrameSource):
+    """A live stream: a camera index, a ``/dev/video*`` device or a network stream URL (rtsp://...).
+
+    A live camera delivers frames at its own rate whether or not the pipeline keeps up.  With
+    ``latest`` (the default) a grabber thread reads continuously and the stream hands out only
+    the newest frame, so the pose a robot receives is at most one frame old: the frames the
+    pipeline had no time for are dropped, their indices skipped and counted in ``dropped``.
+    Without it every frame is delivered in order, and a pipeline slower than the camera works on
+    frames that waited in the driver's buffers (for recordings, where nothing may be lost).
+
+    index: the frame's number in the device's stream (so gaps show what was dropped);
+    timestamp_s: seconds since the first frame on the host's monotonic clock, taken when the
+    frame left the driver (closer to the exposure than the time the pipeline picks it up).
+    size: (width, height) to ask the device for (the camera file's resolution); ``frame_size``
+    is what it agreed to.  ``max_failures`` consecutive failed grabs, or ``stall_s`` seconds
+    without a frame, end the stream with a status line (the camera went away).
+    capture: an opened ``cv2.VideoCapture``-like object (read/get/set/release) instead of
+    opening ``device``.
+    """
+
+    def __init__(self, device: int | str, size: tuple[int, int] | None = None, latest: bool = True,
+                 max_failures: int = 30, stall_s: float = 10.0, capture=None):
         import cv2
 
-        self.spec = str(index)
-        self.cap = cv2.VideoCapture(int(index))
+        if max_failures < 1 or not stall_s > 0:
+            raise TrocarposeError(f"camera {device}: max_failures must be >= 1 and stall_s > 0")
+        self.spec = str(device)
+        self.latest = bool(latest)
+        self.max_failures = int(max_failures)
+        self.stall_s = float(stall_s)
+        self.dropped = 0
+        if capture is None:
+            capture = _open_capture(device)
+        self.cap = capture
         if not self.cap.isOpened():
-            raise TrocarposeError(f"camera {index}: cannot open")
-        self.max_failures = max_failures
+            raise TrocarposeError(f"{_live_name(device)}: cannot open")
+        if size is not None:
+            self.cap.set(cv2.CAP_PROP_FRAME_WIDTH, float(size[0]))
+            self.cap.set(cv2.CAP_PROP_FRAME_HEIGHT, float(size[1]))
+        w, h = (int(self.cap.get(cv2.CAP_PROP_FRAME_WIDTH) or 0), int(self.cap.get(cv2.CAP_PROP_FRAME_HEIGHT) or 0))
+        self._size = (w, h) if w > 0 and h > 0 else None
+        fps = self.cap.get(cv2.CAP_PROP_FPS)
+        self.fps = float(fps) if fps and np.isfinite(fps) and 0 < fps < 1000 else DEFAULT_FPS
+        self._thread = None
+        self._stop = None
+        self._released = False
+        self._clock = FrameClock()
+
+    @property
+    def frame_size(self) -> tuple[int, int] | None:
+        """(width, height) the device reports it delivers, or None when it does not say."""
+        return self._size
+
+    def _grab(self, seq: int) -> Frame:
+        import cv2
+
+        ok, img = self.cap.read()
+        now = time.monotonic()
+        msec = self.cap.get(cv2.CAP_PROP_POS_MSEC) if ok and img is not None else None
+        t = self._clock(msec, now)
+        if not ok or img is None:
+            time.sleep(0.05)  # a camera unplugged fails at once: do not spin through max_failures
+            return Frame(seq, t, None, f"frame_{seq:06d}", f"camera {self.spec}: grab failed")
+        try:
+            return Frame(seq, t, to_bgr8(img), f"frame_{seq:06d}", None)
+        except ValueError as exc:
+            return Frame(seq, t, None, f"frame_{seq:06d}", f"camera {self.spec}: {exc}")
 
     def __iter__(self) -> Iterator[Frame]:
-        t0 = None
-        i, failures = 0, 0
+        return self._newest() if self.latest else self._every()
+
+    def _every(self) -> Iterator[Frame]:
+        seq, failures = 0, 0
         while failures < self.max_failures:
-            ok, img = self.cap.read()
-            now = time.monotonic()
-            t0 = now if t0 is None else t0
-            if not ok or img is None:
-                failures += 1
-                yield Frame(i, now - t0, None, f"frame_{i:06d}", f"camera {self.spec}: grab failed")
-            else:
-                failures = 0
-                yield Frame(i, now - t0, to_bgr8(img), f"frame_{i:06d}", None)
-            i += 1
+            fr = self._grab(seq)
+            failures = failures + 1 if fr.image is None else 0
+            if failures <= 1:  # a run of failed grabs is said once, and once more if it ends the stream
+                yield fr
+            seq += 1
+        yield self._gone(seq, fr.timestamp_s)
+
+    def _gone(self, seq: int, t: float) -> Frame:
+        return Frame(seq, t, None, f"frame_{seq:06d}",
+                     f"camera {self.spec}: {self.max_failures} grabs failed in a row; stream ended")
+
+    def _newest(self) -> Iterator[Frame]:
+        import threading
+
+        slot: dict = {"frame": None, "ended": False}
+        cond = threading.Condition()
+        self._stop = stop = threading.Event()
+
+        def grabber() -> None:
+            seq, failures = 0, 0
+            try:
+                while not stop.is_set() and failures < self.max_failures:
+                    fr = self._grab(seq)
+                    failures = failures + 1 if fr.image is None else 0
+                    seq += 1
+                    if failures > 1:  # a run of failed grabs is said once (and at the end)
+                        continue
+                    with cond:
+                        if slot["frame"] is not None and slot["frame"].image is not None:
+                            self.dropped += 1  # overwritten before the pipeline took it
+                        slot["frame"] = fr
+                        cond.notify()
+                if failures >= self.max_failures:
+                    with cond:
+                        slot["gone"] = self._gone(seq, fr.timestamp_s)
+            finally:
+                with cond:
+                    slot["ended"] = True
+                    cond.notify()
+
+        self._thread = threading.Thread(target=grabber, name=f"grab {self.spec}", daemon=True)
+        self._thread.start()
+        last = None
+        try:
+            while True:
+                with cond:
+                    if not cond.wait_for(lambda: slot["frame"] is not None or slot["ended"], timeout=self.stall_s):
+                        i = 0 if last is None else last.index + 1
+                        yield Frame(i, 0.0 if last is None else last.timestamp_s, None, f"frame_{i:06d}",
+                                    f"camera {self.spec}: no frame for {self.stall_s:g} s; stream ended")
+                        return
+                    fr, slot["frame"] = slot["frame"], None
+                    ended = slot["ended"]
+                if fr is not None:
+                    last = fr
+                    yield fr
+                elif ended:
+                    if "gone" in slot:
+                        yield slot["gone"]
+                    return
+        finally:
+            stop.set()
 
     def close(self) -> None:
+        if self._released:
+            return
+        if self._stop is not None:
+            self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            if self._thread.is_alive():
+                return  # a read still blocks in the driver: releasing under it can crash; exit frees it
+        self._released = True
         self.cap.release()
+
+
+LIVE_URL = re.compile(r"(rtsps?|rtmp|rtp|srt|udp|tcp|https?)://", re.IGNORECASE)
+
+
+def is_live_spec(spec: str) -> bool:
+    """A camera index (``"0"``), a ``/dev/video*`` device or a network stream URL."""
+    return bool(re.fullmatch(r"\d+", spec) or spec.startswith("/dev/video") or LIVE_URL.match(spec))
+
+
+def _live_name(device: int | str) -> str:
+    return f"camera {device}" if isinstance(device, int) or str(device).isdigit() else str(device)
+
+
+def _open_capture(device: int | str):
+    """cv2.VideoCapture on a device, without OpenCV's multi-line backend warnings on failure."""
+    import os
+
+    import cv2
+
+    # FFmpeg (stream URLs) prints its own lines on a refused connection or a lost packet; the
+    # stream's statuses say it once.  Read at FFmpeg's first use; a user's own setting wins.
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+    try:
+        return cv2.VideoCapture(int(device) if str(device).isdigit() else str(device))
+    finally:
+        cv2.utils.logging.setLogLevel(level)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -410,18 +592,23 @@ def is_ros_bag(path: str | Path) -> bool:
     return p.is_dir() and (p / "metadata.yaml").is_file()
 
 
-def open_source(spec: str, fps: float | None = None) -> FrameSource:
+def open_source(spec: str, fps: float | None = None, size: tuple[int, int] | None = None,
+                latest: bool = True) -> FrameSource:
     """Open a frame source from a command-line spec.
 
-    spec: an image folder; a video file; a camera index (``"0"``); ``BAG:TOPIC`` for a ROS 1
+    spec: an image folder; a video file; a live camera (an index such as ``"0"``, a
+    ``/dev/video*`` device or a stream URL such as ``rtsp://...``); ``BAG:TOPIC`` for a ROS 1
     ``.bag`` file or a ROS 2 bag folder and an image topic (``BAG`` alone works when the bag has
     exactly one image topic).  fps: frame rate for folders without timestamps.csv (default 30)
-    and videos without position information.
+    and videos without position information.  size, latest: for live cameras, the (width,
+    height) to ask for and whether to hand out only the newest frame (see :class:`CameraSource`).
     Raises TrocarposeError naming the spec when it cannot be opened.
     """
     spec = str(spec)
     if not spec.strip():
         raise TrocarposeError("empty source: give an image folder, a video file, a camera index or BAG:TOPIC")
+    if is_live_spec(spec) and not (spec.isdigit() and Path(spec).exists()):  # a folder named "0" stays one
+        return CameraSource(int(spec) if spec.isdigit() else spec, size=size, latest=latest)
     path_str, topic = split_bag_spec(spec)
     path = Path(path_str)
     if topic is not None or is_ros_bag(path):
@@ -434,8 +621,6 @@ def open_source(spec: str, fps: float | None = None) -> FrameSource:
         if path.suffix.lower() in IMAGE_SUFFIXES:
             raise TrocarposeError(f"{path}: is a single image; give the folder that holds the frames")
         return VideoSource(path, fps=fps)
-    if re.fullmatch(r"\d+", spec):
-        return CameraSource(int(spec))
     if ":" in spec and not path.exists():
         bag = spec.split(":/", 1)[0] if ":/" in spec else spec.rsplit(":", 1)[0]
         raise TrocarposeError(f"{bag}: bag not found")

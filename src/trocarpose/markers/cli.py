@@ -38,7 +38,7 @@ def register(subparsers) -> None:
     s.set_defaults(func=cmd_simulate)
 
     t = sub.add_parser("track", help="localise the trocar in every frame")
-    t.add_argument("source", help="image folder, video file, camera index or BAG:TOPIC")
+    t.add_argument("source", help="image folder, video file, live camera (index, /dev/videoN or rtsp:// URL) or BAG:TOPIC")
     t.add_argument("--camera", required=True, help="camera calibration (JSON/YAML)")
     t.add_argument("--layout", required=True, help="marker layout JSON")
     t.add_argument("--out", required=True, help="output CSV: frame,timestamp_s,x_mm,y_mm,z_mm,markers_used,status")
@@ -46,6 +46,8 @@ def register(subparsers) -> None:
                    help="joint PnP over all visible markers (default) or the published marker midpoint")
     t.add_argument("--dictionary", help="override the layout's ArUco dictionary")
     t.add_argument("--fps", type=POSITIVE, help="frame rate for folders without timestamps.csv (default 30)")
+    t.add_argument("--every-frame", action="store_true",
+                   help="live cameras: process every frame even when falling behind (default: the newest frame)")
     t.add_argument("--no-filter", action="store_true", help="raw per-frame measurements, no Kalman filter")
     t.add_argument("--max-predict", type=int, default=15, help="frames predicted without markers before 'lost' (default 15)")
     t.add_argument("--max-predict-sigma", type=POSITIVE, default=2.0,
@@ -124,7 +126,8 @@ def cmd_track(args) -> int:
                                   max_predict_sigma_mm=args.max_predict_sigma)
     overlay = open_writer(args.overlay, fps=args.fps or 30.0) if args.overlay else None
     rows, interrupted = [], False
-    with open_source(args.source, fps=args.fps) as source:
+    with open_source(args.source, fps=args.fps, size=(camera.width, camera.height),
+                     latest=not args.every_frame) as source:
         try:
             track_source(source, tracker, progress=not args.no_progress, overlay=overlay, rows=rows)
         except KeyboardInterrupt:  # Ctrl-C is how a live camera is stopped: keep the frames done

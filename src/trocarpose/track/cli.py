@@ -101,7 +101,8 @@ def tracker_options(args) -> dict:
 def register(subparsers) -> None:
     p = subparsers.add_parser("track", help="track trocars in a video stream (JSON lines, overlay, ZeroMQ)",
                               description=TRACK_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("source", metavar="SOURCE", help="video file, image folder, camera index, or BAG:TOPIC")
+    p.add_argument("source", metavar="SOURCE",
+                   help="video file, image folder, live camera (index, /dev/videoN or rtsp:// URL), or BAG:TOPIC")
     p.add_argument("--camera", required=True, metavar="CAM", help="camera file (OpenCV YAML, ROS camera_info, JSON)")
     p.add_argument("--out", required=True, metavar="POSES.jsonl", help="JSON-lines output ('-' = stdout)")
     p.add_argument("--overlay", metavar="OUT.mp4|DIR", help="write the overlay video (.mp4/.avi) or PNG folder")
@@ -111,6 +112,9 @@ def register(subparsers) -> None:
     p.add_argument("--preview", action="store_true", help="show the overlay in a window (needs an OpenCV with GUI)")
     p.add_argument("--fps", type=float, default=None, help="frame rate for folders without timestamps.csv (default 30)")
     p.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop after N frames")
+    p.add_argument("--every-frame", action="store_true",
+                   help="live cameras: process every frame even when the pipeline falls behind (default: always "
+                        "the newest frame, skipping those it had no time for, so poses stay current)")
     p.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bar or summary")
     add_tracker_options(p)
     p.set_defaults(func=cmd_track)
@@ -137,9 +141,9 @@ def require_models(model_dir=None) -> None:
 def track_video(source_spec: str, camera, out_path: str, *, tracker=None, models=None, options: dict | None = None,
                 overlay: str | None = None, publish: str | None = None, publish_any: bool = False,
                 preview: bool = False, fps: float | None = None, max_frames: int | None = None,
-                quiet: bool = False, on_record=None):
+                quiet: bool = False, on_record=None, every_frame: bool = False):
     """What ``trocarpose track`` does (the demo runs it too); returns :class:`StreamStats`."""
-    from ..io import open_source
+    from ..io import CameraSource, VideoSource, open_source
     from .stream import Preview, run_stream
 
     if publish is not None:
@@ -148,14 +152,16 @@ def track_video(source_spec: str, camera, out_path: str, *, tracker=None, models
         check_address(publish, publish_any)  # fail before anything slow starts
     if max_frames is not None and max_frames < 1:
         raise TrocarposeError(f"--max-frames: must be >= 1, got {max_frames}")
-    source = open_source(source_spec, fps=fps)
+    source = open_source(source_spec, fps=fps, size=(camera.width, camera.height), latest=not every_frame)
     resources = [source]
     size = getattr(source, "frame_size", None)
     if size is not None and tuple(size) != (camera.width, camera.height):
-        # A video's frames all share one size: say so now, not after reading the whole file.
+        # A video's (or a camera's) frames all share one size: say so now, not on every frame.
         source.close()
-        raise TrocarposeError(f"{source_spec}: video frames are {size[0]}x{size[1]} but the camera was calibrated "
-                              f"for {camera.width}x{camera.height}")
+        what = "video frames are" if isinstance(source, VideoSource) else "the camera delivers"
+        hint = " (it did not accept that size)" if isinstance(source, CameraSource) else ""
+        raise TrocarposeError(f"{source_spec}: {what} {size[0]}x{size[1]} but the camera file was calibrated "
+                              f"for {camera.width}x{camera.height}{hint}")
     try:
         ov = pub = pv = None
         if publish is not None:
@@ -215,7 +221,8 @@ def cmd_track(args) -> int:
     camera = load_camera(args.camera)
     stats = track_video(args.source, camera, args.out, models=args.models, options=tracker_options(args),
                         overlay=args.overlay, publish=args.publish, publish_any=args.publish_any,
-                        preview=args.preview, fps=args.fps, max_frames=args.max_frames, quiet=args.quiet)
+                        preview=args.preview, fps=args.fps, max_frames=args.max_frames, quiet=args.quiet,
+                        every_frame=args.every_frame)
     if not args.quiet:
         print(f"trocarpose track: {stats.summary()}", file=sys.stderr)
         where = "stdout" if args.out == "-" else args.out

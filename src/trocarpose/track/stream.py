@@ -75,6 +75,7 @@ class StreamStats:
     total_ms: list = field(default_factory=list)
     wall_s: float = 0.0
     first_error: str | None = None
+    dropped: int = 0  # live frames skipped to stay current
 
     def summary(self) -> str:
         ms = np.asarray(self.total_ms) if self.total_ms else np.zeros(1)
@@ -82,6 +83,8 @@ class StreamStats:
         ids = ", ".join(str(i) for i in sorted(self.ids)) or "none"
         s = (f"{self.frames} frames ({self.errors} with errors), track ids: {ids}; "
              f"pipeline median {np.median(ms):.1f} ms/frame, {fps:.1f} frames/s overall")
+        if self.dropped:
+            s += f"; {self.dropped} live frames skipped to keep up (--every-frame keeps them)"
         if self.first_error:
             s += f"; first error: {self.first_error}"
         return s
@@ -140,6 +143,7 @@ def run_stream(frames: Iterable, tracker, out: TextIO | None = None, *, overlay=
         if progress is not None:
             progress.update(1)
     stats.wall_s = time.perf_counter() - t_start
+    stats.dropped = int(getattr(frames, "dropped", 0) or 0)
     return stats
 
 
