@@ -94,3 +94,23 @@ def test_missing_file_and_wrong_image_size(tmp_path):
         load_camera(tmp_path / "nope.yaml")
     with pytest.raises(TrocarposeError, match="640x480 but the camera was calibrated for 1280x960"):
         Camera.default().check_image(np.zeros((480, 640, 3), np.uint8), "frame.png")
+
+
+def test_skew_is_kept_with_distortion():
+    # cv2.projectPoints / undistortPoints read fx, fy, cx, cy only; the skew must not vanish the
+    # moment a distortion coefficient is non-zero.
+    K = np.array([[1000.0, 2.0, 640.0], [0.0, 1010.0, 480.0], [0.0, 0.0, 1.0]])
+    P = np.array([[40.0, 30.0, 100.0], [-55.0, 20.0, 150.0]])
+    pin = Camera(K, 1280, 960, np.zeros(5))
+    tiny = Camera(K, 1280, 960, np.array([1e-12, 0, 0, 0, 0]))
+    ref = (P / P[:, 2:]) @ K.T
+    assert np.allclose(pin.project(P), ref[:, :2]) and np.allclose(tiny.project(P), ref[:, :2], atol=1e-6)
+    assert np.allclose(tiny.unproject(ref[:, :2], P[:, 2]), P, atol=1e-6)
+    # A real lens: the skew applies to the distorted normalised coordinates (x_d, y_d).
+    cam = Camera(K, 1280, 960, np.array([-0.2, 0.05, 0.001, -0.001, 0.0]))
+    xd, _ = cv2.projectPoints(P, np.zeros(3), np.zeros(3), np.eye(3), cam.dist)
+    xd = xd.reshape(-1, 2)
+    expect = np.c_[1000 * xd[:, 0] + 2.0 * xd[:, 1] + 640, 1010 * xd[:, 1] + 480]
+    assert np.allclose(cam.project(P), expect, atol=1e-9)
+    assert np.allclose(cam.unproject(cam.project(P), P[:, 2]), P, atol=1e-6)
+    assert np.allclose(cam.raw_pixels(cam.ideal_pixels(expect)), expect, atol=1e-6)

@@ -269,3 +269,22 @@ def test_position_uncertainty_plot_needs_a_finite_sigma(tmp_path):
     assert (tmp_path / "p.png").stat().st_size > 0
     assert not plot_position_uncertainty(np.ones((4, 3)), np.full((4, 3), np.nan), tmp_path / "q.png")
     assert not (tmp_path / "q.png").exists()
+
+
+def test_a_prediction_without_a_pixel_does_not_break_matching():
+    # A pose behind the camera projects to NaN; the other prediction still matches.
+    assert match_by_distance(np.array([[np.nan, 1.0], [3.0, 3.0]]), np.array([[3.0, 3.0]]), 5.0) == [(1, 0)]
+    assert match_by_distance(np.array([[np.nan, np.nan]]), np.array([[3.0, 3.0]]), 5.0) == []
+
+
+def test_metrics_and_intervals_use_the_same_rows():
+    from trocarpose.evaluate.bootstrap import evaluation_cis
+
+    ax = np.array([1.0, 2.0, 3.0])
+    ts = np.array([[1.0, 1.0, 1.0], [2.0, 2.0, 2.0], [np.nan, 0.0, 0.0]])
+    m = compute_metrics(3, 3, 3, ax, ts, np.ones(3), np.ones(3))
+    assert m["rot_err_deg"]["mean"] == pytest.approx(1.5) and m["trans_abs_err_mm"]["x"]["mean"] == pytest.approx(1.5)
+    assert m["trans_err_mm_euclid"]["mean"] == pytest.approx(np.sqrt(3) * 1.5)
+    ci = evaluation_cis(3, np.ones(3), np.ones(3), np.ones(3), np.arange(3), ax, ts, n_resamples=200)
+    lo, hi = ci["axis_mean_deg"]
+    assert 1.0 <= lo <= 1.5 <= hi <= 2.0

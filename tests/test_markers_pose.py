@@ -197,3 +197,12 @@ def test_tracker_frames_without_a_time_or_8_bit_pixels_are_per_frame_statuses(tm
     nan_px = tr.process(Frame(4, frames[4].timestamp_s, np.full(frames[4].image.shape, np.nan, np.float32), "y", None))
     assert "NaN or inf" in nan_px.note
     assert [r.status for r in rows] == ["measured"] * 3 and tr.process(frames[5]).status == "measured"
+
+
+def test_kalman_clock_never_runs_back():
+    kf = ConstantVelocityKalman(max_predict_sigma_mm=1e9)
+    for k in range(30):
+        kf.step(k * 0.1, np.array([1.0 * k, 0.0, 0.0]), np.eye(3) * 1e-6)  # 10 mm/s
+    kf.step(2.85, None)  # a sample stamped before the last one: fused at the filter's time
+    assert kf.t == pytest.approx(2.9)
+    assert kf.step(3.0, None).position_mm[0] == pytest.approx(30.0, abs=1e-6)

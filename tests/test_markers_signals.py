@@ -131,3 +131,24 @@ def test_error_table_values():
     assert np.isclose(r["euclidean"]["rmse"], np.sqrt(6 / 3)) and np.isclose(r["euclidean"]["mbe"], 4 / 3)
     assert np.isclose(r["within_1p4mm"], 2 / 3)
     assert "RMSE" in format_table(r)
+
+
+def test_savgol_even_window_is_taken_down_to_odd():
+    # scipy would centre an even window between two samples: a ramp shifted by half a sample.
+    from trocarpose.markers.signals import savgol
+    from scipy.signal import savgol_filter
+
+    t = np.arange(50.0)
+    ramp = np.c_[t, 2 * t, -t]
+    assert np.allclose(savgol(ramp, 10, 2), ramp, atol=1e-9)
+    assert np.allclose(savgol(ramp, 10, 2), savgol_filter(ramp, 9, 2, axis=0, mode="interp"))
+
+
+def test_resample_keeps_a_gap_of_exactly_max_gap():
+    tt = np.round(np.arange(0, 1.0001, 0.1), 10)  # a 10-Hz stream
+    r = resample(TimeSeries(tt, np.c_[tt, tt, tt]), common_grid(0, 1, 0.01), max_gap_s=0.1)
+    assert not np.isnan(r).any()
+    assert np.allclose(r[:, 0], np.interp(common_grid(0, 1, 0.01), tt, tt))
+    gapped = np.delete(tt, 5)  # a 0.2-s gap is longer and still opens a hole
+    r = resample(TimeSeries(gapped, np.c_[gapped, gapped, gapped]), common_grid(0, 1, 0.01), max_gap_s=0.1)
+    assert np.isnan(r[41:60, 0]).all() and not np.isnan(r[:40]).any()

@@ -212,3 +212,27 @@ def test_silhouette_box_matches_the_projected_mesh_extent():
         np.testing.assert_allclose(box[2:], hi - lo - 1.0, atol=0.3)
         big = silhouette_box(ring, t, a, cam, log_scale=np.log(1.5))
         np.testing.assert_allclose(big[2:], 1.5 * box[2:])
+
+
+@pytest.mark.parametrize("theta", [1e-7, 1.76e-6, 1e-5, 1e-4, 1e-3])
+def test_R_from_axis_stays_a_rotation_next_to_minus_z(theta):
+    a = np.array([np.sin(theta) * np.cos(0.3), np.sin(theta) * np.sin(0.3), -np.cos(theta)])
+    R = R_from_axis(a)
+    assert np.abs(R @ R.T - np.eye(3)).max() < 1e-12 and np.linalg.det(R) == pytest.approx(1.0)
+    assert np.allclose(R[:, 2], a, atol=1e-12)
+
+
+def test_codebook_margin_of_a_knn_search_sees_the_other_modes():
+    # The k nearest entries of the previous axis are one mode: the margin is then taken against
+    # the whole codebook, so a better mode elsewhere gives a negative margin (low confidence).
+    axes = build_codebook("s2", 2000)
+    m = CodebookMatcher("s2", axes, axes.copy(), neighbor_table("s2", axes, 8))
+    here = m.candidates_near(np.array([0.0, 0.6, -0.8]), 5)
+    q = axes[m.candidates_near(np.array([0.9, 0.3, -0.3]), 1)[0]]  # the image says: over there
+    sims = m.similarities(q[None])[0]
+    match = m.match_similarities(sims, here)
+    assert match.index in here and match.margin < -0.3
+    far = axes @ axes[match.index] < np.cos(np.radians(10.0))
+    assert match.margin == pytest.approx(sims[match.index] - sims[far].max())
+    good = m.match_similarities(m.similarities(axes[here[0]][None])[0], here)
+    assert good.margin > 0

@@ -114,9 +114,12 @@ class Camera:
         p = np.asarray(points_cam, dtype=float).reshape(-1, 3)
         behind = ~(p[:, 2] > 0)
         if distort and self.has_distortion:
+            # cv2.projectPoints reads fx, fy, cx, cy only: the skew is added by hand, as the pinhole
+            # branch does (u = fx x_d + s y_d + cx).
             uv, _ = cv2.projectPoints(np.where(behind[:, None], [0.0, 0.0, 1.0], p), np.zeros(3), np.zeros(3),
-                                      self.K, self.dist)
+                                      self._K_no_skew(), self.dist)
             uv = uv.reshape(-1, 2)
+            uv[:, 0] += self.K[0, 1] * (uv[:, 1] - self.cy) / self.fy
         else:
             with np.errstate(divide="ignore", invalid="ignore"):
                 uv = (p[:, :2] / p[:, 2:3]) @ self.K[:2, :2].T + self.K[:2, 2]
@@ -129,12 +132,19 @@ class Camera:
         if undistort and self.has_distortion:
             # OpenCV's default 5 fixed-point iterations leave pixels of error on strong lenses
             # (k1 = -0.2, k2 = 0: up to 5 px in the corners), so iterate to convergence
-            xy = undistort_points(uv, self.K, self.dist)
+            # cv2.undistortPoints ignores the skew too: taken out of the pixels first
+            u0 = uv[:, 0] - self.K[0, 1] * (uv[:, 1] - self.cy) / self.fy
+            xy = undistort_points(np.column_stack([u0, uv[:, 1]]), self._K_no_skew(), self.dist)
         else:
             xy = (uv - self.K[:2, 2]) / np.array([self.fx, self.fy])
             xy[:, 0] -= self.K[0, 1] * xy[:, 1] / self.fx
         z = np.broadcast_to(np.asarray(depth, dtype=float), (len(uv),))
         return np.column_stack([xy * z[:, None], z])
+
+    def _K_no_skew(self) -> np.ndarray:
+        K = self.K.copy()
+        K[0, 1] = 0.0
+        return K
 
     def intrinsics_problem(self) -> str | None:
         """Why K cannot be a calibration of this image size, or None (a check on files: crop cameras
@@ -199,7 +209,8 @@ class Camera:
         uv = np.asarray(uv, dtype=float)
         if not self.has_distortion:
             return uv
-        return undistort_points(uv, self.K, self.dist, self.K).reshape(uv.shape)
+        xy = self.unproject(uv.reshape(-1, 2), 1.0)[:, :2]
+        return (xy @ self.K[:2, :2].T + self.K[:2, 2]).reshape(uv.shape)
 
     def raw_pixels(self, uv_ideal: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`ideal_pixels`: pixels (...,2) of :meth:`undistorted` -> pixels (...,2)

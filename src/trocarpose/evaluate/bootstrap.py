@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .metrics import finite_pose_rows
+
 N_RESAMPLES = 2000
 LEVEL = 0.95
 
@@ -84,7 +86,7 @@ def evaluation_cis(n_images: int, gt_per_image: np.ndarray, pred_per_image: np.n
     if axis_deg is not None and t_signed is not None:
         a = np.asarray(axis_deg, float).reshape(-1)
         t = np.asarray(t_signed, float).reshape(-1, 3)
-        ok = np.isfinite(a) & np.all(np.isfinite(t), axis=1)  # as compute_metrics: non-finite errors are left out
+        ok = finite_pose_rows(a, t)  # the rows compute_metrics uses
         img = np.asarray(image_of_match, int).reshape(-1)[ok]
         den = per_image_sums(img, np.ones(len(img)), n_images)
         for k, v in pose_figure_values(a[ok], t[ok]).items():

@@ -21,8 +21,8 @@ def match_by_distance(pred_xy: np.ndarray, gt_xy: np.ndarray, max_dist: np.ndarr
         return []
     gate = np.broadcast_to(np.asarray(max_dist, float), (len(gt_xy),))
     d = np.linalg.norm(pred_xy[:, None, :] - gt_xy[None, :, :], axis=-1)
-    valid = d <= gate[None, :]
-    big = 1e6 + d.max()
+    valid = d <= gate[None, :]  # False for a NaN centre (a pose behind the camera has no pixel)
+    big = 1e6 + (float(d[valid].max()) if valid.any() else 0.0)
     rows, cols = linear_sum_assignment(np.where(valid, d, big))
     pairs = [(int(r), int(c)) for r, c in zip(rows, cols) if valid[r, c]]
     return sorted(pairs, key=lambda rc: rc[1])

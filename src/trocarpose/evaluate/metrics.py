@@ -47,6 +47,15 @@ def pose_errors(axis_true: np.ndarray, axis_est: np.ndarray, t_true: np.ndarray,
     }
 
 
+def finite_pose_rows(axis_deg: np.ndarray, t_signed: np.ndarray) -> np.ndarray:
+    """(M,) True where a matched trocar's axis error and all three translation errors are finite:
+    the rows every pose figure (metrics.json, the intervals, the binned tables) is computed on,
+    so that one NaN coordinate neither nulls a figure nor makes the figures disagree on n."""
+    a = np.asarray(axis_deg, float).reshape(-1)
+    t = np.asarray(t_signed, float).reshape(-1, 3)
+    return np.isfinite(a) & np.all(np.isfinite(t), axis=1)
+
+
 def compute_metrics(n_gt: int, n_pred: int, n_tp: int, axis_deg: np.ndarray, t_signed: np.ndarray,
                     ms_detect: np.ndarray, ms_pose: np.ndarray) -> dict:
     """metrics.json content, exactly the keys of issue 3 (null where undefined).
@@ -57,7 +66,7 @@ def compute_metrics(n_gt: int, n_pred: int, n_tp: int, axis_deg: np.ndarray, t_s
     """
     axis_deg = np.asarray(axis_deg, float).reshape(-1)
     t_signed = np.asarray(t_signed, float).reshape(-1, 3)
-    ok = np.isfinite(axis_deg)
+    ok = finite_pose_rows(axis_deg, t_signed)
     ms_detect, ms_pose = np.asarray(ms_detect, float), np.asarray(ms_pose, float)
     m = {
         "n_gt": int(n_gt),
@@ -126,8 +135,10 @@ def pose_figures_by_bin(values: np.ndarray, bins, axis_deg: np.ndarray, t_signed
     """
     e = np.asarray(axis_deg, float).reshape(-1)
     t = np.abs(np.asarray(t_signed, float).reshape(-1, 3))
+    ok = finite_pose_rows(e, t)
     out = []
     for (lo, hi), sel in zip(bins, bin_masks(values, bins)):
+        sel = sel & ok
         es, ts = e[sel], t[sel]
         row = {"range": [lo, hi if np.isfinite(hi) else None], "n": int(sel.sum())}
         row.update({"axis_mean_deg": _stats(es, "mean")["mean"], "axis_median_deg": _stats(es, "median")["median"],

@@ -38,8 +38,12 @@ def R_from_axis(axis: np.ndarray) -> np.ndarray:
     c = a[..., 2]  # cos(angle) = a . e_z
     v = np.cross(np.broadcast_to(z, a.shape), a)  # sin(angle) * k
     K = skew(v)
-    anti = c < -1.0 + 1e-12
-    denom = np.where(anti, 1.0, 1.0 + c)[..., None, None]
+    # 1 + c cancels near -e_z; sin² / (1 - c) is the same number without the cancellation, so
+    # only the pole itself (sin = 0) needs the special case.
+    sin2 = a[..., 0] ** 2 + a[..., 1] ** 2
+    anti = (c < 0) & (sin2 < 1e-300)
+    one_plus_c = np.where(c < 0, sin2 / (1.0 - np.minimum(c, 0.0)), 1.0 + c)
+    denom = np.where(anti, 1.0, one_plus_c)[..., None, None]
     R = np.eye(3) + K + (K @ K) / denom  # Rodrigues with (1-cos)/sin² = 1/(1+cos)
     R = np.where(anti[..., None, None], np.diag([1.0, -1.0, -1.0]), R)
     return R

@@ -1,6 +1,7 @@
 """Rigid transforms: 4x4 matrices, (R, t) pairs and OpenCV rotation vectors.
 
-All functions accept batches: leading dimensions ``...`` are broadcast.  Translations are in
+Functions whose shapes say ``...`` accept batches (leading dimensions broadcast);
+:func:`transform_points` takes one (4,4) transform and (N,3) points.  Translations are in
 millimetres.  A transform ``T_a_b`` maps points expressed in frame b into frame a
 (``p_a = T_a_b @ p_b``), so ``T_cam_model`` is the BOP pose (R_m2c, t_m2c).
 """

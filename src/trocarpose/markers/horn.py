@@ -58,7 +58,9 @@ class Registration:
 
 
 def horn_absolute_orientation(source: np.ndarray, target: np.ndarray, with_scale: bool = False):
-    """Least-squares similarity target ≈ s R source + t for paired points (N,3), N ≥ 3.
+    """Similarity target ≈ s R source + t for paired points (N,3), N ≥ 3: the least-squares
+    rotation, Horn's symmetric scale (not the least-squares one, which depends on which set is
+    the source; see the module docstring) and t = c_t − s R c_s.
 
     Returns (R (3,3), t (3,), s).  Raises TrocarposeError for fewer than 3 points or collinear ones.
     """

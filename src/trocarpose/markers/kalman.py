@@ -82,10 +82,10 @@ class ConstantVelocityKalman:
         return self.x[:3] + max(float(t - self.t), 0.0) * self.x[3:]
 
     def _predict_to(self, t: float) -> None:
-        dt = max(float(t - self.t), 0.0)
-        self.t = float(t)
-        if dt == 0.0:
+        dt = float(t - self.t)
+        if not dt > 0.0:  # a late sample is fused at the filter's time; the clock never runs back
             return
+        self.t = float(t)
         F = np.eye(6)
         F[:3, 3:] = dt * np.eye(3)
         I3 = np.eye(3)

@@ -19,9 +19,10 @@ def _stats(e: np.ndarray) -> dict:
     return {"mbe": float(np.mean(e)), "mad": float(np.mean(np.abs(e))), "rmse": float(np.sqrt(np.mean(e**2)))}
 
 
-def error_table(estimate: np.ndarray, truth: np.ndarray, margin_mm: float = CLINICAL_MARGIN_MM) -> dict:
+def error_table(estimate: np.ndarray, truth: np.ndarray) -> dict:
     """estimate, truth: (N,3) [mm], rows paired.  Rows with a NaN on either side are excluded
-    and counted in ``n_nan``.  Returns {"n", "x", "y", "z", "euclidean", "within_1p4mm", "n_nan"}."""
+    and counted in ``n_nan``.  Returns {"n", "x", "y", "z", "euclidean", "within_1p4mm", "n_nan"}
+    (the share within the clinical margin, CLINICAL_MARGIN_MM)."""
     est = np.asarray(estimate, dtype=float).reshape(-1, 3)
     gt = np.asarray(truth, dtype=float).reshape(-1, 3)
     ok = np.all(np.isfinite(est), axis=1) & np.all(np.isfinite(gt), axis=1)
@@ -31,7 +32,7 @@ def error_table(estimate: np.ndarray, truth: np.ndarray, margin_mm: float = CLIN
     for k, ax in enumerate("xyz"):
         out[ax] = _stats(d[:, k])
     out["euclidean"] = _stats(eu)
-    out["within_1p4mm"] = float(np.mean(eu <= margin_mm)) if eu.size else None
+    out["within_1p4mm"] = float(np.mean(eu <= CLINICAL_MARGIN_MM)) if eu.size else None
     out["n_nan"] = int((~ok).sum())
     return out
 

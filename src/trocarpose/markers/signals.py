@@ -178,7 +178,8 @@ def savgol(xyz: np.ndarray, window: int = 11, polyorder: int = 2) -> np.ndarray:
     edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(int), [0]])))
     for a, b in zip(edges[::2], edges[1::2]):
         n = b - a
-        w = min(int(window), n if n % 2 else n - 1)
+        w = min(int(window), n)
+        w -= 1 - w % 2  # an even window centres the fit between two samples: half a sample's shift
         if w <= polyorder:
             continue
         out[a:b] = savgol_filter(xyz[a:b], w, polyorder, axis=0, mode="interp")
@@ -200,7 +201,9 @@ def resample(ts: TimeSeries, grid: np.ndarray, max_gap_s: float = 0.1) -> np.nda
     gap = np.full(len(grid), np.inf)
     gap[inside] = s.t[j[inside]] - s.t[j[inside] - 1]
     exact = np.isin(grid, s.t)
-    out[(gap > max_gap_s) & ~exact] = np.nan
+    # A gap of exactly max_gap_s (a 10-Hz stream at 0.1 s) is not longer; the float differences
+    # of sample times must not say it is.
+    out[(gap > max_gap_s * (1.0 + 1e-9) + 1e-12) & ~exact] = np.nan
     return out
 
 

@@ -166,9 +166,7 @@ class CodebookMatcher:
         nb = self.neighbors[best]
         w = np.exp((sims[nb] - s_best) / self.refine_temperature)
         orient = self._weighted_mean(nb, w)
-        # Margin: best similarity minus the best of a *different* mode (entries far from the best).
-        far = self.axes[cand] @ self.axes[best] < self.cos_excl
-        margin = float(s_best - s_c[far].max()) if np.any(far) else float(1.0 - s_best + 1.0)
+        margin = self.mode_margin(sims, best, cand)
         # Spread: softmax-weighted RMS axis angle of the top-k matches around the estimate.
         k = min(self.spread_k, len(cand))
         top = cand[np.argpartition(-s_c, k - 1)[:k]]
@@ -177,6 +175,21 @@ class CodebookMatcher:
         ang = np.arctan2(np.linalg.norm(np.cross(self.axes[top], axis), axis=1), self.axes[top] @ axis)
         spread = float(np.degrees(np.sqrt(np.sum(wt * ang**2) / np.sum(wt))))
         return Match(best, orient, s_best, margin, spread)
+
+    def mode_margin(self, sims: np.ndarray, best: int, candidates: np.ndarray | None = None) -> float:
+        """Similarity of entry ``best`` minus the best similarity of a *different* mode (entries
+        farther than ``margin_exclusion_deg`` from it), among ``candidates`` or, when they are all
+        one mode (a temporal k-NN search), in the whole codebook: a better mode elsewhere must
+        still lower the confidence.  sims: (n,) over the whole codebook."""
+        sims = np.asarray(sims, dtype=float).reshape(-1)
+        far = self.axes @ self.axes[best] < self.cos_excl
+        if candidates is not None:
+            cand = np.asarray(candidates, dtype=np.int64)
+            if np.any(far[cand]):
+                return float(sims[best] - sims[cand][far[cand]].max())
+        if not np.any(far):  # a codebook of one mode (tiny test books)
+            return float(sims[best] + 1.0)
+        return float(sims[best] - sims[far].max())
 
     def _weighted_mean(self, idx: np.ndarray, w: np.ndarray) -> np.ndarray:
         if self.mode == "s2":

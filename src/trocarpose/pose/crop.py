@@ -2,8 +2,8 @@
 
 A crop is (centre (cu, cv) [full-image px], side S [full-image px], size N [crop px]).  Pixel
 centres follow OpenCV: a crop pixel u_c covers the full-image interval whose centre is
-u = cu - S/2 + (u_c + 0.5) S / N - 0.5, the convention of :meth:`trocarpose.camera.Camera.cropped`
-with x0 = cu - S/2 + 0.5 and scale = N / S.
+u = cu - S/2 + (u_c + 0.5) S / N (so the crop's centre lies at cu), the convention of
+:meth:`trocarpose.camera.Camera.cropped` with x0 = cu - S/2 + 0.5 and scale = N / S.
 
 The positional encoding (Cai et al., "SC6D: Symmetry-agnostic and Correspondence-free 6D Object
 Pose Estimation", 3DV 2022, §3.1) gives every crop pixel its normalised camera coordinates

@@ -336,6 +336,8 @@ class PoseEstimator:
             m = self.matcher.match_similarities(sims[i], cand)
             if prior is not None and prior_sigma_deg:  # report the likelihood's similarity, not the posterior's
                 m.similarity = float(raw_sims[i][m.index])
+                # and its margin: the prior would hide a mode that the image supports better
+                m.margin = self.matcher.mode_margin(raw_sims[i], m.index)
             extras_R = None
             if self.mode == "s2" and prior is None and reg_allo is not None and self.axis_mode == "regression":
                 axis = allo_to_ego_axis(reg_allo, ray)
