@@ -288,3 +288,40 @@ def test_metrics_and_intervals_use_the_same_rows():
     ci = evaluation_cis(3, np.ones(3), np.ones(3), np.ones(3), np.arange(3), ax, ts, n_resamples=200)
     lo, hi = ci["axis_mean_deg"]
     assert 1.0 <= lo <= 1.5 <= hi <= 2.0
+
+
+def test_an_interrupted_eval_keeps_the_images_done(toy_eval, tmp_path, monkeypatch, capsys):
+    """Ctrl-C in the 4th pose call (its work done, that image's rows not yet kept): the figures
+    are those of the images before it, exactly as --max-images gives them, and say so."""
+    import shutil
+
+    from ctrl_c import ctrl_c_on_call
+    from trocarpose.cli import main
+    from trocarpose.models import default_model_dir
+    from trocarpose.pose import estimator as est
+
+    data, toy = toy_eval
+    models = tmp_path / "models"
+    shutil.copytree(toy, models)
+    for f in ("pose.onnx", "pose.json", "pose_codebook.npz"):
+        shutil.copy(default_model_dir() / f, models / f)
+    real = est.PoseEstimator.estimate
+    monkeypatch.setattr(est.PoseEstimator, "estimate", ctrl_c_on_call(real, 4, after=True))
+    out = tmp_path / "cut"
+    assert main(["eval", str(data), "--out", str(out), "--models", str(models), "--gt-boxes", "--tta", "none"]) == 130
+    d = json.loads((out / "details.json").read_text())
+    n = d["n_images"]
+    assert d["interrupted"] and 3 <= n < 6 and d["n_images_in_split"] == 6
+    err = capsys.readouterr().err
+    assert f"interrupted after {n} of 6 images" in err and f"holds the figures of the first {n} of 6 images" in err
+    monkeypatch.setattr(est.PoseEstimator, "estimate", real)
+    first = tmp_path / "first"
+    assert main(["eval", str(data), "--out", str(first), "--models", str(models), "--gt-boxes", "--tta", "none",
+                 "--max-images", str(n)]) == 0
+    a, b = (json.loads((f / "metrics.json").read_text()) for f in (first, out))
+    a.pop("ms_per_image"), b.pop("ms_per_image")
+    assert a == b and a["n_gt"] > 0
+    assert (out / "per_sample.csv").read_text() == (first / "per_sample.csv").read_text()
+    capsys.readouterr()
+    assert main(["compare", str(first), str(out)]) == 2
+    assert f"was interrupted after {n} of 6 images; run it to the end to compare" in capsys.readouterr().err

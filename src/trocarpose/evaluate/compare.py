@@ -191,6 +191,10 @@ def compare_evals(a: str | Path, b: str | Path, out: str | Path | None = None, n
         raise TrocarposeError(f"{a}: given as both A and B; compare two evaluations (e.g. before and after a change)")
     da, ra = read_eval(a)
     db, rb = read_eval(b)
+    for name, d in ((a, da), (b, db)):
+        if d.get("interrupted"):  # it counts a part of the ground truth only
+            raise TrocarposeError(f"{name}: that evaluation was interrupted after {d.get('n_images')} of "
+                                  f"{d.get('n_images_in_split')} images; run it to the end to compare")
     for k in ("dataset", "split"):
         if da.get(k) != db.get(k):
             raise TrocarposeError(f"{a} and {b} evaluated different data ({k}: {da.get(k)!r} vs {db.get(k)!r})")

@@ -98,81 +98,99 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     vis_m, depth_m = [], []  # the ground truth's visible fraction and depth per matched trocar
     vis_all, det_all = [], []
     img_counts, img_of_match = [], []  # per image (counted gt, predictions, true positives); image of each pose error
-    for s in tqdm(samples, desc="eval", unit="img", file=sys.stderr, disable=not progress, dynamic_ncols=True):
-        img = s.load_rgb(bgr=True)
-        cam = s.camera
-        insts = s.instances
-        boxes = np.array([i.bbox_obj for i in insts], float).reshape(-1, 4) if insts else np.zeros((0, 4))
-        vis = np.array([1.0 if i.visib_fract is None else i.visib_fract for i in insts], float)
-        counted = vis >= min_visib
-        gt_c = _gt_centers(boxes, s.width, s.height)
-        t0 = time.perf_counter()
-        if gt_boxes:
-            dets = [Detection(bbox=boxes[k], score=1.0, center_px=gt_c[k]) for k in np.nonzero(counted)[0]]
-        elif scan:
-            own = detector.score_threshold
-            cand = detector.detect(img, threshold=min(scan[0], own))
-            dets = [d for d in cand if d.score >= own]
-        else:
-            dets = detector.detect(img)
-        t1 = time.perf_counter()
-        if scan:
-            per_t = counts_at_thresholds([d.center_px for d in cand], [d.score for d in cand], gt_c, boxes,
-                                         counted, scan)
-            for t, (tp, npred) in per_t.items():
-                scan_counts[t][0] += tp
-                scan_counts[t][1] += npred
-        poses = estimator.estimate(img, cam, dets, refine=refine) if (estimator is not None and dets) else []
-        t2 = time.perf_counter()
-        ms_det.append(0.0 if gt_boxes else 1000 * (t1 - t0))
-        ms_pose.append(1000 * (t2 - t1) if estimator is not None else 0.0)
-        if estimator is not None:
-            pred_c = np.array([p.detection.center_px if p.detection is not None else cam.project(p.position_mm[None])[0]
-                               for p in poses]).reshape(-1, 2)
-            scores = [p.score for p in poses]
-        else:
-            pred_c = np.array([d.center_px for d in dets]).reshape(-1, 2)
-            scores = [d.score for d in dets]
-        pairs, ignored = match_detections(pred_c, gt_c, boxes, counted)
-        n_gt += int(counted.sum())
-        n_pred += len(pred_c) - len(ignored)
-        n_tp += len(pairs)
-        img_counts.append((int(counted.sum()), len(pred_c) - len(ignored), len(pairs)))
-        matched = {g: p for p, g in pairs + ignored}
-        for g, inst in enumerate(insts):
-            row = {"scene_id": s.scene_id, "im_id": s.im_id, "gt_id": inst.gt_id, "visib_fract": vis[g],
-                   "counted": bool(counted[g]), "detected": g in matched, "score": "", "center_err_px": "",
-                   "axis_err_deg": "", "dx_mm": "", "dy_mm": "", "dz_mm": "", "euclid_mm": "",
-                   # the ground truth's conditions, to slice the errors by (e.g. the 110-190 mm of real use)
-                   "gt_z_mm": float(inst.t[2]), "gt_tilt_deg": float(angle_between_deg(inst.axis, -inst.t)),  # 0: seen end-on
-                   "gt_box_px": float(max(boxes[g][2], boxes[g][3])),
-                   # the estimator's 1-sigma position uncertainty (empty without one)
-                   "sigma_x_mm": "", "sigma_y_mm": "", "sigma_z_mm": ""}
-            if g in matched:  # pose errors are also reported for uncounted ones in the CSV, not in metrics
-                p = matched[g]
-                row["score"] = float(scores[p])
-                row["center_err_px"] = float(np.linalg.norm(pred_c[p] - gt_c[g]))
-                if estimator is not None:
-                    q = poses[p]
-                    e = pose_errors(inst.axis[None], q.axis[None], inst.t[None], q.position_mm[None])
-                    if counted[g]:
-                        img_of_match.append(len(img_counts) - 1)
-                        axis_t.append(inst.axis)
-                        axis_e.append(q.axis)
-                        t_t.append(inst.t)
-                        t_e.append(q.position_mm)
-                        vis_m.append(vis[g])
-                        depth_m.append(float(inst.t[2]))
-                        pos_sigma.append(q.position_uncertainty_mm if q.position_uncertainty_mm is not None
-                                         else np.full(3, np.nan))
-                    if q.position_uncertainty_mm is not None:
-                        row.update(zip(("sigma_x_mm", "sigma_y_mm", "sigma_z_mm"), map(float, q.position_uncertainty_mm)))
-                    row.update(axis_err_deg=float(e["axis_deg"][0]), dx_mm=float(e["t_signed"][0, 0]),
-                               dy_mm=float(e["t_signed"][0, 1]), dz_mm=float(e["t_signed"][0, 2]),
-                               euclid_mm=float(e["t_euclid"][0]))
-            rows.append(row)
-            vis_all.append(vis[g])
-            det_all.append(g in matched)
+    per_image = (ms_det, ms_pose, rows, axis_t, axis_e, t_t, t_e, pos_sigma, vis_m, depth_m, vis_all, det_all,
+                 img_counts, img_of_match)
+    interrupted = False
+    bar = tqdm(samples, desc="eval", unit="img", file=sys.stderr, disable=not progress, dynamic_ncols=True)
+    for s in bar:
+        # Ctrl-C keeps the images already evaluated: the one in progress is undone to this mark
+        mark = ([len(v) for v in per_image], (n_gt, n_pred, n_tp), {t: list(c) for t, c in scan_counts.items()})
+        try:
+            img = s.load_rgb(bgr=True)
+            cam = s.camera
+            insts = s.instances
+            boxes = np.array([i.bbox_obj for i in insts], float).reshape(-1, 4) if insts else np.zeros((0, 4))
+            vis = np.array([1.0 if i.visib_fract is None else i.visib_fract for i in insts], float)
+            counted = vis >= min_visib
+            gt_c = _gt_centers(boxes, s.width, s.height)
+            t0 = time.perf_counter()
+            if gt_boxes:
+                dets = [Detection(bbox=boxes[k], score=1.0, center_px=gt_c[k]) for k in np.nonzero(counted)[0]]
+            elif scan:
+                own = detector.score_threshold
+                cand = detector.detect(img, threshold=min(scan[0], own))
+                dets = [d for d in cand if d.score >= own]
+            else:
+                dets = detector.detect(img)
+            t1 = time.perf_counter()
+            if scan:
+                per_t = counts_at_thresholds([d.center_px for d in cand], [d.score for d in cand], gt_c, boxes,
+                                             counted, scan)
+                for t, (tp, npred) in per_t.items():
+                    scan_counts[t][0] += tp
+                    scan_counts[t][1] += npred
+            poses = estimator.estimate(img, cam, dets, refine=refine) if (estimator is not None and dets) else []
+            t2 = time.perf_counter()
+            ms_det.append(0.0 if gt_boxes else 1000 * (t1 - t0))
+            ms_pose.append(1000 * (t2 - t1) if estimator is not None else 0.0)
+            if estimator is not None:
+                pred_c = np.array([p.detection.center_px if p.detection is not None else cam.project(p.position_mm[None])[0]
+                                   for p in poses]).reshape(-1, 2)
+                scores = [p.score for p in poses]
+            else:
+                pred_c = np.array([d.center_px for d in dets]).reshape(-1, 2)
+                scores = [d.score for d in dets]
+            pairs, ignored = match_detections(pred_c, gt_c, boxes, counted)
+            n_gt += int(counted.sum())
+            n_pred += len(pred_c) - len(ignored)
+            n_tp += len(pairs)
+            img_counts.append((int(counted.sum()), len(pred_c) - len(ignored), len(pairs)))
+            matched = {g: p for p, g in pairs + ignored}
+            for g, inst in enumerate(insts):
+                row = {"scene_id": s.scene_id, "im_id": s.im_id, "gt_id": inst.gt_id, "visib_fract": vis[g],
+                       "counted": bool(counted[g]), "detected": g in matched, "score": "", "center_err_px": "",
+                       "axis_err_deg": "", "dx_mm": "", "dy_mm": "", "dz_mm": "", "euclid_mm": "",
+                       # the ground truth's conditions, to slice the errors by (e.g. the 110-190 mm of real use)
+                       "gt_z_mm": float(inst.t[2]), "gt_tilt_deg": float(angle_between_deg(inst.axis, -inst.t)),  # 0: seen end-on
+                       "gt_box_px": float(max(boxes[g][2], boxes[g][3])),
+                       # the estimator's 1-sigma position uncertainty (empty without one)
+                       "sigma_x_mm": "", "sigma_y_mm": "", "sigma_z_mm": ""}
+                if g in matched:  # pose errors are also reported for uncounted ones in the CSV, not in metrics
+                    p = matched[g]
+                    row["score"] = float(scores[p])
+                    row["center_err_px"] = float(np.linalg.norm(pred_c[p] - gt_c[g]))
+                    if estimator is not None:
+                        q = poses[p]
+                        e = pose_errors(inst.axis[None], q.axis[None], inst.t[None], q.position_mm[None])
+                        if counted[g]:
+                            img_of_match.append(len(img_counts) - 1)
+                            axis_t.append(inst.axis)
+                            axis_e.append(q.axis)
+                            t_t.append(inst.t)
+                            t_e.append(q.position_mm)
+                            vis_m.append(vis[g])
+                            depth_m.append(float(inst.t[2]))
+                            pos_sigma.append(q.position_uncertainty_mm if q.position_uncertainty_mm is not None
+                                             else np.full(3, np.nan))
+                        if q.position_uncertainty_mm is not None:
+                            row.update(zip(("sigma_x_mm", "sigma_y_mm", "sigma_z_mm"), map(float, q.position_uncertainty_mm)))
+                        row.update(axis_err_deg=float(e["axis_deg"][0]), dx_mm=float(e["t_signed"][0, 0]),
+                                   dy_mm=float(e["t_signed"][0, 1]), dz_mm=float(e["t_signed"][0, 2]),
+                                   euclid_mm=float(e["t_euclid"][0]))
+                rows.append(row)
+                vis_all.append(vis[g])
+                det_all.append(g in matched)
+        except KeyboardInterrupt:
+            bar.close()
+            for v, n in zip(per_image, mark[0]):
+                del v[n:]
+            (n_gt, n_pred, n_tp), scan_counts = mark[1], mark[2]
+            if not img_counts or out is None:  # nothing kept, or nowhere to keep it: the caller stops
+                raise
+            interrupted = True
+            print(f"eval: interrupted after {len(img_counts)} of {len(samples)} images; the figures are of those",
+                  file=sys.stderr)
+            break
     err = pose_errors(np.array(axis_t).reshape(-1, 3), np.array(axis_e).reshape(-1, 3),
                       np.array(t_t).reshape(-1, 3), np.array(t_e).reshape(-1, 3))
     metrics = compute_metrics(n_gt, n_pred, n_tp, err["axis_deg"], err["t_signed"], np.array(ms_det),
@@ -196,7 +214,9 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
           for key, (v, bins) in zip(("pose_by_visibility", "pose_by_depth_mm"), conditions.values())}
     if out is not None:
         write_outputs(Path(out), metrics, err, rows, ms_det, ms_pose, {
-            "dataset": str(Path(root).resolve()), "split": ds.split, "n_images": len(samples),
+            "dataset": str(Path(root).resolve()), "split": ds.split, "n_images": len(img_counts),
+            # stopped by Ctrl-C: the figures are of the first n_images of the split's n_images_in_split
+            "interrupted": interrupted, "n_images_in_split": len(samples),
             "models": str(model_dir) if model_dir else "shipped (trocarpose.models)",
             # what the estimator actually does: a model config may switch its refinement off
             "refine": estimator.will_refine(refine) if estimator is not None else False,
@@ -281,6 +301,9 @@ def run_eval(args) -> int:
               f"{fmt(ta['x']['mean'], '.2f')} |y| {fmt(ta['y']['mean'], '.2f')} |z| {fmt(ta['z']['mean'], '.2f')} mm",
               file=sys.stderr)
     details = json.loads((Path(args.out) / "details.json").read_text())
+    if details.get("interrupted"):
+        print(f"warning: interrupted: {args.out} holds the figures of the first {details['n_images']} of "
+              f"{details['n_images_in_split']} images", file=sys.stderr)
     if m["n_gt"] == 0 and details.get("n_instances"):
         print(f"warning: all {details['n_instances']} ground-truth trocars are less visible than --min-visib "
               f"{args.min_visib:g}, so none is counted and every figure is n/a", file=sys.stderr)
@@ -317,4 +340,4 @@ def run_eval(args) -> int:
     t = m["ms_per_image"]
     print(f"time per image: detect {fmt(t['detect'], '.1f')} ms, pose {fmt(t['pose'], '.1f')} ms, "
           f"total {fmt(t['total'], '.1f')} ms; wrote {Path(args.out) / 'metrics.json'}", file=sys.stderr)
-    return 0
+    return 130 if details.get("interrupted") else 0
