@@ -237,11 +237,15 @@ def test_evaluate_smooths_in_time_order_and_refuses_what_it_cannot_pair(sim, tmp
 def test_register_names_unpaired_ids_and_misread_rows(sim, tmp_path, capsys):
     src = (sim / "fiducials_camera.csv").read_text()
     extra = tmp_path / "src_extra.csv"
-    extra.write_text(src + "42,1.0,2.0,30.0\n")
+    extra.write_text(src + "42,1.0,2.0,30.0\n" * 4)
+    assert main(["markers", "register", "--source", str(sim / "fiducials_camera.csv"), "--target",
+                 str(sim / "fiducials_tracker.csv"), "--out", str(tmp_path / "T0.json")]) == 0
     assert main(["markers", "register", "--source", str(extra), "--target", str(sim / "fiducials_tracker.csv"),
                  "--out", str(tmp_path / "T.json")]) == 0
     assert "ids in one file only, not used: source [42]" in capsys.readouterr().err
-    assert json.loads((tmp_path / "T.json").read_text())["unpaired_ids"]["source_only"] == [42]
+    d, d0 = (json.loads((tmp_path / f).read_text()) for f in ("T.json", "T0.json"))
+    assert d["unpaired_ids"]["source_only"] == [42]
+    assert (d["inliers"], d["outliers"]) == (d0["inliers"], d0["outliers"])  # the unused rows are not counted
     for line, needle in (("2.7,1.0,2.0,30.0", "fiducial id '2.7' is not a whole number"),
                          ("2,0,52,1.0,30.0", "5 fields, the header has 4 (decimal commas?")):
         bad = tmp_path / "bad.csv"

@@ -152,3 +152,22 @@ def test_resample_keeps_a_gap_of_exactly_max_gap():
     gapped = np.delete(tt, 5)  # a 0.2-s gap is longer and still opens a hole
     r = resample(TimeSeries(gapped, np.c_[gapped, gapped, gapped]), common_grid(0, 1, 0.01), max_gap_s=0.1)
     assert np.isnan(r[41:60, 0]).all() and not np.isnan(r[:40]).any()
+
+
+def test_frame_pairing_is_checked_against_the_timestamps():
+    from trocarpose.markers.evaluate import evaluate_truth, frame_time_warnings
+
+    t = np.arange(100) / 30.0
+    assert frame_time_warnings(t, t) == [] and frame_time_warnings(t, t + 7.25) == []  # another clock
+    w = frame_time_warnings(t, t + 1 / 30.0)
+    assert len(w) == 1 and "1 frame(s) apart in time (+0.0333 s)" in w[0]
+    drift = t * 1.25  # truth at 24 fps numbered like a 30-fps estimate
+    assert "are the frames numbered alike in both files?" in frame_time_warnings(t, drift)[0]
+    xyz = np.c_[t, t, t]
+    frames = {"frame": np.arange(100).astype(str)}
+    est = TimeSeries(t, xyz, {**frames, "status": np.array(["measured"] * 100)}, name="est")
+    truth = TimeSeries(t + 1 / 30.0, xyz, {"frame": (np.arange(100) - 1).astype(str)}, name="truth")  # numbered from -1
+    rep, _ = evaluate_truth(est, truth)
+    assert rep["paired_by"] == "frame" and any("apart in time" in w for w in rep["warnings"])
+    rep, _ = evaluate_truth(est, TimeSeries(t, xyz, frames, name="truth"))
+    assert rep["warnings"] == []

@@ -65,6 +65,33 @@ def in_time_order(ts: TimeSeries) -> TimeSeries:
     return ts.subset(order)
 
 
+def frame_time_warnings(t_est: np.ndarray, t_ref: np.ndarray) -> list[str]:
+    """Warnings when rows paired by frame number have timestamps that tell another story.
+
+    t_est (N,), t_ref (N,) [s]: the two files' times of each paired row.  Times that drift apart
+    by more than half a frame mean the frames are not numbered alike (another start, a dropped
+    frame renumbered); a constant offset of a whole number of frames means the same, if both
+    files share one clock (as `markers simulate` and a recording session write them)."""
+    t_est, t_ref = np.asarray(t_est, float).reshape(-1), np.asarray(t_ref, float).reshape(-1)
+    ok = np.isfinite(t_est) & np.isfinite(t_ref)
+    if ok.sum() < 2:
+        return []
+    d = t_ref[ok] - t_est[ok]
+    steps = np.diff(np.sort(t_est[ok]))
+    step = float(np.median(steps[steps > 0])) if np.any(steps > 0) else 0.0
+    if step <= 0:
+        return []
+    spread = float(d.max() - d.min())
+    if spread > 0.5 * step:
+        return [f"rows paired by frame number have timestamps whose difference varies by {spread:.3g} s "
+                f"(more than half a frame, {step:.3g} s): are the frames numbered alike in both files?"]
+    k = float(np.median(d)) / step
+    if 0.5 < abs(k) < 5.5 and abs(k - round(k)) < 0.05:
+        return [f"rows paired by frame number are {abs(round(k))} frame(s) apart in time "
+                f"({float(np.median(d)):+.3g} s): if both files use one clock, their frame numbers are offset"]
+    return []
+
+
 def evaluate_truth(est: TimeSeries, truth: TimeSeries, max_gap_s: float = 0.1) -> tuple[dict, dict]:
     """Pair estimate rows with the truth (by ``frame`` when both have it, else by interpolating the
     truth at the estimate's timestamps) and build the error report.
@@ -82,11 +109,15 @@ def evaluate_truth(est: TimeSeries, truth: TimeSeries, max_gap_s: float = 0.1) -
         unmatched = int((j < 0).sum())
         truth_missing = int(len(set(ft) - set(fe)))
         paired_by = "frame"
+        t_ref = np.full(len(est), np.nan)
+        t_ref[j >= 0] = truth.t[j[j >= 0]]
+        time_warnings = frame_time_warnings(est.t, t_ref)
     else:
         gt = resample(truth, est.t, max_gap_s=max_gap_s)
         unmatched = int((~np.all(np.isfinite(gt), axis=1)).sum())
         truth_missing = 0
         paired_by = "timestamp"
+        time_warnings = []
     lost = status == "lost"
     has_gt = np.all(np.isfinite(gt), axis=1)
     has_est = np.all(np.isfinite(est.xyz), axis=1)
@@ -102,7 +133,7 @@ def evaluate_truth(est: TimeSeries, truth: TimeSeries, max_gap_s: float = 0.1) -
         "n_unmatched": unmatched,
         "n_truth_missing": truth_missing,
         "paired_by": paired_by,
-        "warnings": unit_warnings(est.xyz, truth.xyz, "ground truth"),
+        "warnings": unit_warnings(est.xyz, truth.xyz, "ground truth") + time_warnings,
     })
     for st in ("measured", "predicted"):
         m = use & (status == st)

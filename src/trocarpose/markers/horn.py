@@ -27,7 +27,7 @@ class Registration:
     """T: (4,4) maps source points to target (includes scale and any handedness flip);
     R (3,3), t (3,) [mm], scale; fre_mm: RMS fiducial registration error [mm];
     residuals_mm: (K,) per fiducial; ids: fiducial ids used; inliers/outliers: rows kept/rejected
-    over both files."""
+    over both files, of the ids used."""
 
     T: np.ndarray
     R: np.ndarray
@@ -194,14 +194,15 @@ def register_fiducials(
     Defaults follow the paper: 2.5 for camera (source) data, 3.5 for pointer (target) data.
     flip_source_z: negate source z first (a left-handed source frame); T then includes the flip.
     """
-    cs, in_s, out_s = robust_centroids(source, source_threshold)
-    ct, in_t, out_t = robust_centroids(target, target_threshold)
-    ids = sorted(set(cs) & set(ct))
+    ids = sorted(set(source) & set(target))
     if len(ids) < 3:
         raise TrocarposeError(
             f"registration needs at least 3 fiducial ids present in both files, got {len(ids)} "
-            f"(source ids {sorted(cs)}, target ids {sorted(ct)})"
+            f"(source ids {sorted(source)}, target ids {sorted(target)})"
         )
+    # Only the paired fiducials: the rows kept / rejected then count what the registration used.
+    cs, in_s, out_s = robust_centroids({i: source[i] for i in ids}, source_threshold)
+    ct, in_t, out_t = robust_centroids({i: target[i] for i in ids}, target_threshold)
     F = np.diag([1.0, 1.0, -1.0 if flip_source_z else 1.0])
     A = np.stack([cs[i] for i in ids]) @ F.T
     B = np.stack([ct[i] for i in ids])
