@@ -81,6 +81,9 @@ def test_video_roundtrip_and_writer_choice(tmp_path):
     np.testing.assert_allclose(np.diff(t), 1 / 25, atol=2e-3)
     # mp4v is lossy: flat grey levels survive within a few DN
     assert abs(float(frames[3].image.mean()) - 120) < 6
+    # --fps overrides the container's timing (a 120-fps recording stored as 25 fps)
+    fast = [f.timestamp_s for f in open_source(str(tmp_path / "v.mp4"), fps=120.0)]
+    np.testing.assert_allclose(fast, np.arange(5) / 120.0, atol=1e-12)
     folder = open_writer(tmp_path / "pngs")
     assert isinstance(folder, ImageWriter)
     folder.write(imgs[1])

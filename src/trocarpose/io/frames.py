@@ -263,8 +263,9 @@ class ImageFolderSource(FrameSource):
 class VideoSource(FrameSource):
     """A video file through cv2.VideoCapture; timestamps from CAP_PROP_POS_MSEC.
 
-    Backends that report no position fall back to ``index / fps`` (fps from the container, or
-    the ``fps`` argument, or 30).  A frame that cannot be decoded is a per-frame error status
+    A given ``fps`` times every frame as ``index / fps`` (a high-speed or time-lapse recording whose
+    container states another rate); otherwise backends that report no position fall back to
+    ``index / fps`` with the container's rate, or 30.  A frame that cannot be decoded is a per-frame error status
     (the frames after it still come); a file cut short ends with a status line.
     """
 
@@ -285,7 +286,8 @@ class VideoSource(FrameSource):
         if not ok or first is None:
             self.cap.release()
             raise TrocarposeError(f"{self.path}: video has no readable frames")
-        self._first = (first, self.cap.get(cv2.CAP_PROP_POS_MSEC))
+        self.user_fps = user_fps
+        self._first = (first, self._msec())
         container_fps = self.cap.get(cv2.CAP_PROP_FPS)
         self.fps = user_fps or (container_fps if container_fps and container_fps > 0 else DEFAULT_FPS)
         n = int(self.cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
@@ -329,7 +331,7 @@ class VideoSource(FrameSource):
                     break
             if img is None:
                 break
-            msec = self.cap.get(cv2.CAP_PROP_POS_MSEC)
+            msec = self._msec()
             t_next = msec / 1000.0 if msec and msec > 0 else (i + failed) / self.fps
             step = (t_next - last_t) / (failed + 1) if t_next > last_t else 1.0 / self.fps
             for _ in range(failed):  # between the good frames on either side
@@ -345,6 +347,12 @@ class VideoSource(FrameSource):
             yield Frame(i, float(last_t + 1.0 / self.fps), None, f"frame_{i:06d}",
                         f"{self.path.name}: the video ended after {i} of the {n} frames its container announces "
                         "(cut short?)")
+
+    def _msec(self) -> float:
+        """The container's time of the frame just read [ms]; 0 (no position) when --fps rules."""
+        import cv2
+
+        return 0.0 if self.user_fps else self.cap.get(cv2.CAP_PROP_POS_MSEC)
 
     def close(self) -> None:
         self.cap.release()
@@ -600,7 +608,7 @@ def open_source(spec: str, fps: float | None = None, size: tuple[int, int] | Non
     ``/dev/video*`` device or a stream URL such as ``rtsp://...``); ``BAG:TOPIC`` for a ROS 1
     ``.bag`` file or a ROS 2 bag folder and an image topic (``BAG`` alone works when the bag has
     exactly one image topic).  fps: frame rate for folders without timestamps.csv (default 30)
-    and videos without position information.  size, latest: for live cameras, the (width,
+    and for videos (it overrides the container's timing).  size, latest: for live cameras, the (width,
     height) to ask for and whether to hand out only the newest frame (see :class:`CameraSource`).
     Raises TrocarposeError naming the spec when it cannot be opened.
     """
@@ -608,6 +616,8 @@ def open_source(spec: str, fps: float | None = None, size: tuple[int, int] | Non
     if not spec.strip():
         raise TrocarposeError("empty source: give an image folder, a video file, a camera index or BAG:TOPIC")
     if is_live_spec(spec) and not (spec.isdigit() and Path(spec).exists()):  # a folder named "0" stays one
+        if fps is not None:
+            print(f"{spec}: a live camera is timed by its own clock; --fps {fps:g} is not used", file=sys.stderr)
         return CameraSource(int(spec) if spec.isdigit() else spec, size=size, latest=latest)
     path_str, topic = split_bag_spec(spec)
     path = Path(path_str)

@@ -45,7 +45,8 @@ def register(subparsers) -> None:
     t.add_argument("--method", choices=["joint", "midpoint"], default="joint",
                    help="joint PnP over all visible markers (default) or the published marker midpoint")
     t.add_argument("--dictionary", help="override the layout's ArUco dictionary")
-    t.add_argument("--fps", type=POSITIVE, help="frame rate for folders without timestamps.csv (default 30)")
+    t.add_argument("--fps", type=POSITIVE, help="frame rate of a folder without timestamps.csv (default 30) or of a video "
+                        "(instead of its container's timing)")
     t.add_argument("--every-frame", action="store_true",
                    help="live cameras: process every frame even when falling behind (default: the newest frame)")
     t.add_argument("--no-filter", action="store_true", help="raw per-frame measurements, no Kalman filter")

@@ -110,7 +110,8 @@ def register(subparsers) -> None:
                    help="publish each line over ZeroMQ PUB (default address tcp://127.0.0.1:5555)")
     p.add_argument("--publish-any", action="store_true", help="allow binding --publish to every interface (0.0.0.0 / *)")
     p.add_argument("--preview", action="store_true", help="show the overlay in a window (needs an OpenCV with GUI)")
-    p.add_argument("--fps", type=float, default=None, help="frame rate for folders without timestamps.csv (default 30)")
+    p.add_argument("--fps", type=float, default=None, help="frame rate of a folder without timestamps.csv (default 30) or of a video (instead of its "
+                        "container's timing, e.g. for a high-speed recording)")
     p.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop after N frames")
     p.add_argument("--every-frame", action="store_true",
                    help="live cameras: process every frame even when the pipeline falls behind (default: always "
