@@ -131,3 +131,44 @@ def test_invalid_params_and_detections():
     sort = Sort()
     rep = sort.step(np.array([[np.nan, 0, 10, 10], [0, 0, 0, 10], [10, 10, 20, 20]]))
     assert [t.det_index for t in rep] == [2]
+
+
+def test_a_moved_view_after_a_gap_gives_new_ids_not_a_neighbours():
+    """Three trocars 130 px apart die in a gap while the view moves 80 px: the nearest old box
+    of the first one to come back is its neighbour's (50 px) rather than its own (80 px).  That
+    is ambiguous, so it gets a new id; a trocar back next to its own old box gets its id back."""
+    sort = Sort(max_age=3, min_hits=3, memory_frames=100)
+    xs = [300.0, 430.0, 560.0]
+    run(sort, [[box(x, 300, 25) for x in xs] for _ in range(6)])
+    run(sort, [[] for _ in range(6)])  # all three died (gap longer than max_age)
+    out = run(sort, [[box(x + 80, 300, 25) for x in xs] for _ in range(4)])
+    # the two with a neighbour's old box nearby get new ids; the last one has no such neighbour
+    assert {k: v[1] for k, v in out[-1].items()} == {3: 2, 4: 0, 5: 1}
+    sort = Sort(max_age=3, min_hits=3, memory_frames=100)
+    run(sort, [[box(x, 300, 25) for x in xs] for _ in range(6)])
+    run(sort, [[] for _ in range(6)])
+    out = run(sort, [[box(x + 6, 300, 25) for x in xs] for _ in range(4)])
+    assert set(out[-1]) == {1, 2, 3} and all(out[-1][i][1] == i - 1 for i in (1, 2, 3))
+
+
+def test_a_coasting_track_does_not_take_a_box_of_another_size_or_a_neighbours_ghost():
+    sort = Sort(max_age=20, min_hits=2)
+    run(sort, [[box(200, 200, 25), box(330, 200, 25)] for _ in range(5)])
+    run(sort, [[box(330, 200, 25)] for _ in range(3)])  # trocar 1 hidden: coasting
+    # a 55-px blob where trocar 1 was, and a ghost right beside trocar 2
+    out = run(sort, [[box(330, 200, 25), box(205, 205, 55), box(300, 200, 24)]])
+    assert out[0][1][0] == "predicted" and out[0][2] == ("tracked", 0)
+    out = run(sort, [[box(330, 200, 25), box(204, 201, 25)]])  # the trocar itself is back
+    assert out[0][1] == ("tracked", 1)
+
+
+def test_weak_detections_continue_a_trocar_but_start_none():
+    sort = Sort(max_age=5, min_hits=3)
+    run(sort, [[box(200, 200, 25)] for _ in range(4)])
+    frames = [[box(201, 200, 25), box(232, 170, 20)] for _ in range(6)]  # a faint blob beside it
+    scores = np.array([0.3, 0.25])  # both under 0.4: admitted by the search next to the trocar
+    for f in frames:
+        sort.predict()
+        rep = sort.update(np.array(f, float), scores, min_new_score=0.4)
+        assert [(t.track_id, t.status, t.det_index) for t in rep] == [(1, "tracked", 0)]
+    assert len(sort.tracks) == 1  # no tentative track for the blob either

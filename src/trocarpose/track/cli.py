@@ -44,6 +44,11 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
                    "trocars seen in the stream's first F frames are reported at once)")
     g.add_argument("--smoothing", type=float, default=0.0, metavar="A",
                    help="smooth position and axis (EMA weight of the previous state, 0..1; default 0 = off); jumps are flagged, never smoothed")
+    g.add_argument("--jump-mm", type=float, default=3.0, metavar="MM",
+                   help='a raw position that moves more than this between measurements is flagged "jump" (and resets '
+                        "the smoothing; default 3)")
+    g.add_argument("--jump-deg", type=float, default=15.0, metavar="DEG",
+                   help="the same for the axis (default 15)")
     r = g.add_mutually_exclusive_group()
     r.add_argument("--refine", dest="refine", action="store_true", default=None,
                    help="force the pose estimator's geometric refinement on (default: the pose model's setting)")
@@ -64,7 +69,8 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
 OPTION_FLAGS = {"knn": "--knn", "full_search_interval": "--full-search-interval", "detect_interval": "--detect-interval",
                 "full_frame": "--full-frame", "expected_trocars": "--expected", "max_age": "--max-age",
                 "min_hits": "--min-hits", "smoothing": "--smoothing", "refine_interval": "--refine-interval",
-                "threads": "--threads", "prior_sigma_deg": "--prior-sigma"}
+                "threads": "--threads", "prior_sigma_deg": "--prior-sigma", "jump_mm": "--jump-mm",
+                "jump_deg": "--jump-deg"}
 
 
 def tracker_options(args) -> dict:
@@ -82,6 +88,8 @@ def tracker_options(args) -> dict:
         max_age=args.max_age,
         min_hits=args.min_hits,
         smoothing=args.smoothing,
+        jump_mm=args.jump_mm,
+        jump_deg=args.jump_deg,
         refine=args.refine,
         refine_interval=args.refine_interval,
         threads=args.threads,

@@ -25,11 +25,14 @@ def roi_square(center: np.ndarray, box_size: float, scale: float, min_side: int,
 
 
 def detect_in_rois(detector, image: np.ndarray, boxes: list[np.ndarray], scale: float = 3.0,
-                   min_side: int = 64, multiple: float = 32, threshold: float | None = None) -> list[Detection]:
+                   min_side: int = 64, multiple: float = 32, threshold: float | None = None,
+                   edge_px: float = 2.0) -> list[Detection]:
     """Run ``detector.detect`` on one square crop per predicted box (x, y, w, h) [px].
 
     Returns full-image detections, duplicates from overlapping regions merged (centres closer
     than half a box: the higher score wins).  ``threshold`` is passed to the detector when set.
+    A box cut by a crop edge inside the image is dropped: it is part of a trocar (or of
+    something else) the region does not hold, and its centre and size are wrong.
     """
     H, W = image.shape[:2]
     found: list[Detection] = []
@@ -44,6 +47,9 @@ def detect_in_rois(detector, image: np.ndarray, boxes: list[np.ndarray], scale: 
         off = np.array([x0, y0], dtype=float)
         for d in dets:
             bb = np.asarray(d.bbox, dtype=float).copy()
+            if ((x0 > 0 and bb[0] < edge_px) or (y0 > 0 and bb[1] < edge_px)
+                    or (x0 + w < W and bb[0] + bb[2] > w - edge_px) or (y0 + h < H and bb[1] + bb[3] > h - edge_px)):
+                continue
             bb[:2] += off
             found.append(Detection(bbox=bb, score=float(d.score), center_px=np.asarray(d.center_px) + off))
     return merge_duplicates(found)

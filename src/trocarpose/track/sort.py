@@ -11,7 +11,7 @@ Deviations from the reference, and why:
   shifts it by more than its size between frames, so predicted and detected boxes often do not
   overlap at all.  The default ``metric="center"`` uses the centre distance normalised by the box
   size, d = |c_det - c_pred| / max(w, h), plus 0.5 |log(size_det / size_pred)|, gated at
-  ``gate`` (default 2.5 box sizes); the gate widens by ``gate_growth`` per frame a track has gone
+  ``gate`` (default 2.5 box sizes) and at a size ratio of ``size_gate`` (2); the gate widens by ``gate_growth`` per frame a track has gone
   unmatched, because its prediction gets less certain.  ``metric="iou"`` restores the reference
   behaviour (gate: IoU >= ``iou_threshold``).  Trocars in one eye are several box sizes apart,
   so the normalised distance does not confuse neighbours.
@@ -19,12 +19,13 @@ Deviations from the reference, and why:
   ``min_hits`` do not burn ids (ids are 1, 2, 3, ... in order of confirmation).
 * **Re-identification.** A confirmed track that dies is remembered for ``memory_frames`` frames
   with its last measured box.  When a new track is confirmed within ``reid_gate`` box sizes of a
-  remembered one, it takes the old id back (nearest first).  This keeps ids stable when a trocar
+  remembered one of about its size, it takes the old id back, unless another remembered box is
+  nearly as close (``reid_ambiguity``): then it gets a new id rather than perhaps a neighbour's.  This keeps ids stable when a trocar
   is occluded for longer than ``max_age`` (an instrument passing over it) or leaves and re-enters
   the view.
 * **Second association stage.** Detections left over by the Hungarian step are matched to the
   confirmed tracks that have missed at least one frame, by their last *measured* box (gate
-  ``reid_gate``), and such a track's
+  ``reid_gate``; a box of about its size, not nearer to a trocar tracked this frame), and such a track's
   filter restarts at the measurement: when the camera stops or turns, the constant-velocity
   prediction overshoots while the trocar is still next to where it was last seen.  A new track
   confirmed next to a coasting one takes over its id as well.
@@ -55,9 +56,12 @@ class SortParams:
     metric: str = "center"  # "center" | "iou"
     gate: float = 2.5  # max normalised centre distance (metric="center")
     gate_growth: float = 0.25  # gate x (1 + gate_growth x frames unmatched)
+    size_gate: float = 2.0  # max ratio of detected to predicted box size (metric="center")
     iou_threshold: float = 0.1  # min IoU (metric="iou")
     memory_frames: int = 150  # how long a dead track's id can be reclaimed
     reid_gate: float = 5.0  # max normalised distance to reclaim a dead id
+    reid_ambiguity: float = 0.5  # ... and at most this fraction of the distance to the next candidate
+    reid_size_ratio: float = 1.6  # ... of a box within this size ratio (also for the second stage)
     min_size_px: float = 6.0  # box-size floor of the normalisation
     confirm_at_start: bool = True  # report tracks born in the first min_hits frames at once
     kalman: KalmanBoxParams = field(default_factory=KalmanBoxParams)
@@ -165,9 +169,14 @@ class Sort:
         self._predicted = True
         return list(self.tracks)
 
-    def update(self, boxes: np.ndarray, scores: np.ndarray | None = None) -> list[SortTrack]:
+    def update(self, boxes: np.ndarray, scores: np.ndarray | None = None,
+               min_new_score: float | None = None) -> list[SortTrack]:
         """Associate this frame's detections (n,4) (x, y, w, h) [px]; returns the tracks to report
-        (confirmed ones measured this frame, and coasting ones up to ``max_age``)."""
+        (confirmed ones measured this frame, and coasting ones up to ``max_age``).
+
+        min_new_score: detections scoring below it may continue a confirmed track measured last
+        frame but neither start, confirm nor revive one (the weak peaks that a search next to a
+        known trocar admits: a faint blob beside it would otherwise become a trocar of its own)."""
         if not self._predicted:
             self.predict()
         self._predicted = False
@@ -178,6 +187,11 @@ class Sort:
         det_idx = np.flatnonzero(keep)
 
         matches, unmatched = self.associate(boxes[det_idx])
+        if min_new_score is not None:
+            weak = set(np.flatnonzero(scores[det_idx] < min_new_score).tolist())
+            matches = [(di, ti) for di, ti in matches
+                       if di not in weak or (self.tracks[ti].confirmed and self.tracks[ti].time_since_update <= 1)]
+            unmatched = [u for u in unmatched if u not in weak]
         rematched = self._rematch_coasting(boxes[det_idx], matches, unmatched)
         unmatched = [u for u in unmatched if u not in {di for di, _ in rematched}]
         for di, ti in matches + rematched:
@@ -246,11 +260,17 @@ class Sort:
         d = center_distance_matrix(boxes, tb, p.min_size_px)
         sd = np.maximum(boxes[:, 2:].max(axis=1), p.min_size_px)
         st = np.maximum(tb[:, 2:].max(axis=1), p.min_size_px)
-        cost = d + 0.5 * np.abs(np.log(sd[:, None] / st[None]))
+        log_size = np.abs(np.log(sd[:, None] / st[None]))
+        cost = d + 0.5 * log_size
         # time_since_update is already 1 for a track measured last frame
         lag = np.array([max(t.time_since_update - 1, 0) for t in self.tracks], dtype=float)
         gate = p.gate * (1.0 + p.gate_growth * lag)
-        return np.where(d <= gate[None], cost, _INVALID)
+        # a box twice the trocar's size (a blob on the pupil) is not that trocar, however near
+        ok = (d <= gate[None]) & (log_size <= np.log(p.size_gate))
+        # the widened gate of a track that missed frames must not reach past a nearer track: a
+        # ghost beside a neighbour is the neighbour's, not the hidden trocar's
+        ok &= (lag[None] == 0) | (d <= d.min(axis=1, keepdims=True))
+        return np.where(ok, cost, _INVALID)
 
     def associate(self, boxes: np.ndarray) -> tuple[list[tuple[int, int]], list[int]]:
         """Hungarian assignment -> (matches [(det, track)], unmatched detection indices)."""
@@ -266,7 +286,11 @@ class Sort:
     def _rematch_coasting(self, boxes, matches, unmatched) -> list[tuple[int, int]]:
         """Second stage: unmatched detections vs coasting confirmed tracks by their last *measured*
         box, gated at ``reid_gate``.  The constant-velocity prediction of a coasting track drifts
-        away when the camera stops or turns, while the trocar itself stays where it was last seen."""
+        away when the camera stops or turns, while the trocar itself stays where it was last seen.
+
+        A wide gate needs two guards, or an occluded trocar's id latches onto whatever turns up:
+        the box must have about the trocar's size (within ``reid_size_ratio``), and it must not lie
+        nearer to a trocar tracked this frame than to the coasting one (a ghost beside a neighbour)."""
         p = self.params
         matched_t = {ti for _, ti in matches}
         # only tracks that already missed a frame: a fresh miss is more often a false positive nearby
@@ -275,8 +299,13 @@ class Sort:
         if not cand or not unmatched:
             return []
         lb = np.array([self.tracks[i].last_box for i in cand])
-        d = center_distance_matrix(boxes[unmatched], lb, p.min_size_px)
-        cost = np.where(d <= p.reid_gate, d, _INVALID)
+        ub = boxes[unmatched]
+        d = center_distance_matrix(ub, lb, p.min_size_px)
+        ok = (d <= p.reid_gate) & _similar_size(ub, lb, p.reid_size_ratio, p.min_size_px)
+        if matches:
+            mb = np.array([self.tracks[ti].kf.box for _, ti in matches])
+            ok &= center_distance_matrix(ub, mb, p.min_size_px).min(axis=1)[:, None] > d
+        cost = np.where(ok, d, _INVALID)
         rows, cols = linear_sum_assignment(cost)
         return [(unmatched[r], cand[c]) for r, c in zip(rows, cols) if cost[r, c] < _INVALID]
 
@@ -299,12 +328,28 @@ class Sort:
             self._next_id += 1
 
     def _reclaim(self, t: SortTrack) -> "DeadTrack | SortTrack | None":
-        """The dead or coasting confirmed track nearest to ``t``'s box within ``reid_gate``."""
+        """The dead or coasting confirmed track nearest to ``t``'s box within ``reid_gate``, when
+        that choice is clear: of about its size, and less than ``reid_ambiguity`` x as far as the
+        next candidate.  Trocars sit a few box sizes apart, so after a gap in which the view moved,
+        the nearest old box may be a neighbour's; a new id is then safer than a wrong one."""
+        p = self.params
         cand: list = [c for c in self.tracks if c.confirmed and c.time_since_update > 0 and c is not t]
         cand += self.memory
         if not cand:
             return None
         mb = np.array([c.last_box for c in cand])
-        d = center_distance_matrix(t.box[None], mb, self.params.min_size_px)[0]
-        i = int(np.argmin(d))
-        return cand[i] if d[i] <= self.params.reid_gate else None
+        d = center_distance_matrix(t.box[None], mb, p.min_size_px)[0]
+        order = np.argsort(d)
+        i = int(order[0])
+        if d[i] > p.reid_gate or not _similar_size(t.box[None], mb[i:i + 1], p.reid_size_ratio, p.min_size_px)[0, 0]:
+            return None
+        if len(d) > 1 and d[i] >= p.reid_ambiguity * d[order[1]]:
+            return None
+        return cand[i]
+
+
+def _similar_size(a: np.ndarray, b: np.ndarray, ratio: float, min_size: float) -> np.ndarray:
+    """(n, m) True where the long sides of boxes a (n,4) and b (m,4) differ by at most ``ratio`` x."""
+    sa = np.maximum(np.asarray(a, float).reshape(-1, 4)[:, 2:].max(axis=1), min_size)
+    sb = np.maximum(np.asarray(b, float).reshape(-1, 4)[:, 2:].max(axis=1), min_size)
+    return np.abs(np.log(sa[:, None] / sb[None])) <= np.log(ratio)

@@ -288,7 +288,9 @@ class Tracker:
         self.frame_index += 1
         steps = self._steps(timestamp)
         max_step = max(self.options.max_age, 1)
-        if steps > max_step:  # e.g. the camera was off for longer than a lost track lives: they have ended
+        # e.g. the camera was off for longer than a lost track lives: they have ended.  Half a frame
+        # of slack: float timestamps make a regular period 1.00003 frames.
+        if steps > max_step + 0.5:
             self.sort.retire_all()
         dt = float(np.clip(steps, 0.25, max_step))
 
@@ -300,7 +302,8 @@ class Tracker:
 
         boxes = np.array([d.bbox for d in dets], dtype=float).reshape(-1, 4)
         scores = np.array([d.score for d in dets], dtype=float)
-        reported = self.sort.update(boxes, scores)
+        base = getattr(self.detector, "score_threshold", None)
+        reported = self.sort.update(boxes, scores, min_new_score=None if base is None else float(base))
         measured = [t for t in reported if t.det_index is not None]
         t3 = time.perf_counter()
 
@@ -337,44 +340,57 @@ class Tracker:
             self._last_full = self.frame_index
             self._scan_step = 0
         else:
-            thr = None
             base = getattr(self.detector, "score_threshold", None)
-            if base is not None and o.roi_threshold_factor != 1.0:
-                thr = float(base) * o.roi_threshold_factor
             tracks = live if o.full_frame == "scan" else confirmed
-            boxes = []
+            # The weaker threshold only next to a confirmed trocar seen in the last frame (half hidden
+            # by the instrument, it is still that trocar); a tentative track's region, or a lost
+            # track's growing one, is searched at the detector's own threshold, or a faint blob would
+            # keep itself alive until confirmed (a phantom trocar), or stand in for an occluded one.
+            near, far = [], []
             for t in tracks:
                 b = t.box.copy()
                 lag = max(t.time_since_update - 1, 0)  # a lost track is searched in a growing region
                 if lag:
                     grow = min(1.0 + 0.5 * lag, 4.0)
                     b = np.concatenate([b[:2] + b[2:] / 2 - b[2:] * grow / 2, b[2:] * grow])
-                boxes.append(b)
-            dets = detect_in_rois(self.detector, image, boxes, o.roi_scale, o.roi_min_px, self._roi_multiple,
-                                  threshold=thr)
+                (near if t.confirmed and not lag else far).append(b)
+            args = (o.roi_scale, o.roi_min_px, self._roi_multiple)
+            dets = detect_in_rois(self.detector, image, far, *args)
+            if near:
+                weak = float(base) * o.roi_threshold_factor if base is not None and o.roi_threshold_factor != 1.0 else None
+                dets += detect_in_rois(self.detector, image, near, *args, threshold=weak)
             if o.full_frame == "scan":
-                from .roi import detect_in_band, merge_duplicates, scan_band
+                from .roi import detect_in_band, scan_band
 
                 H, W = image.shape[:2]
                 self.last_band = scan_band(self._scan_step, o.detect_interval, W, H, multiple=self._roi_multiple)
                 self._scan_step += 1
-                dets = merge_duplicates(dets + detect_in_band(self.detector, image, self.last_band))
+                dets = dets + detect_in_band(self.detector, image, self.last_band)
+            from .roi import merge_duplicates
+
+            dets = merge_duplicates(dets)
         self.last_full_frame, self.last_detections = full, dets
         return dets
 
     def _steps(self, timestamp: float | None) -> float:
         """Step in frames, uncapped: the time since the last frame over the typical frame period
-        (dropped or unreadable frames make a longer step; 1 without timestamps).  ``update`` has
-        already refused a timestamp that is not finite or does not advance."""
+        of the frames before it (dropped or unreadable frames make a longer step; 1 without
+        timestamps).  Typical: the larger of the median and the 10 %-trimmed mean, so that neither
+        an earlier gap nor frames that arrive in bursts or pairs (whose median interval is far
+        below the real rate) make a regular frame look like a gap.  ``update`` has already refused
+        a timestamp that is not finite or does not advance."""
         if timestamp is None:
             return 1.0
-        steps = 1.0
-        if self._last_t is not None:
-            self._periods.append(float(timestamp) - self._last_t)
-            period = float(np.min(self._periods)) if len(self._periods) < 5 else float(np.median(self._periods))
-            steps = (float(timestamp) - self._last_t) / period
+        if self._last_t is None:
+            self._last_t = float(timestamp)
+            return 1.0
+        dt = float(timestamp) - self._last_t
+        before = np.sort(np.asarray(self._periods if self._periods else [dt], dtype=float))
+        cut = len(before) // 10
+        period = max(float(np.median(before)), float(np.mean(before[cut:len(before) - cut])))
+        self._periods.append(dt)
         self._last_t = float(timestamp)
-        return steps
+        return dt / period
 
     # -- pose ------------------------------------------------------------------------------
     def _prior(self, t: SortTrack):
@@ -434,7 +450,9 @@ class Tracker:
     def _report(self, t: SortTrack, pose: TrocarPose | None) -> TrocarTrack | None:
         o, p = self.options, t.payload
         if pose is not None:
-            jump = is_jump(p.get("raw_pos"), p.get("raw_axis"), pose.position_mm, pose.axis, o.jump_mm, o.jump_deg)
+            # a re-identified trocar is compared with where its id was last measured
+            prev = p if "raw_pos" in p else p.get("memory", {})
+            jump = is_jump(prev.get("raw_pos"), prev.get("raw_axis"), pose.position_mm, pose.axis, o.jump_mm, o.jump_deg)
             p["raw_pos"], p["raw_axis"] = pose.position_mm.copy(), pose.axis.copy()
             pos, axis = pose.position_mm, pose.axis
             if o.smoothing > 0:
