@@ -79,7 +79,11 @@ def check(root: Path, split: str = "train", tol: float = 2.0, verbose: bool = Tr
                         m = np.zeros((H, W), np.uint8)
                     masks[kind] = m > 0
                 n_vis, n_all = int(masks["mask_visib"].sum()), int(masks["mask"].sum())
-                if n_vis != gi["px_count_visib"] or n_all != gi["px_count_all"]:
+                bx, by, bw, bh = gi["bbox_obj"]
+                inside = bx >= 0 and by >= 0 and bx + bw <= W and by + bh <= H
+                # px_count_all also counts the silhouette beyond the image border (BOP), the masks do not
+                if (n_vis != gi["px_count_visib"] or n_all != gi["px_count_valid"]
+                        or (n_all != gi["px_count_all"] if inside else n_all > gi["px_count_all"])):
                     problems.append(f"{scene}: image {im_id} gt {gt_id}: pixel counts differ from the masks")
                 if np.any(masks["mask_visib"] & ~masks["mask"]):
                     problems.append(f"{scene}: image {im_id} gt {gt_id}: visible mask outside the full mask")

@@ -173,3 +173,29 @@ def test_loose_k3_is_flagged_and_fix_k3_mends_the_corners(observations, capture)
     assert fixed.camera.dist[4] == 0 and "fix_k3" in fixed.flags
     assert not any("poorly determined" in w for w in fixed.warnings)
     assert corner_error(fixed.camera) < 0.5 * corner_error(free.camera)
+
+
+def test_a_runaway_k3_is_fitted_again_and_the_file_loads(observations, capture, tmp_path, capsys):
+    """A few views of the shared capture that never reach the corners let k3 run to about -20, a
+    model that cannot undistort the image border (every --camera option would refuse the file):
+    calibrate says so and fits again with k3 = 0."""
+    import itertools
+
+    root, truth = capture
+    runaway = next(sub for sub in itertools.combinations(sorted(observations)[:10], 4)
+                   if calibrate_camera({n: observations[n] for n in sub}, (640, 480)).camera.distortion_problem())
+    views = tmp_path / "views"
+    views.mkdir()
+    for n in runaway:
+        (views / n).write_bytes((root / "images" / n).read_bytes())
+    # a stray image of another size that sorts first is left out, not all the others
+    cv2.imwrite(str(views / "a_small.png"), cv2.resize(cv2.imread(str(root / "images" / "view_01.png")), (320, 240)))
+    out = tmp_path / "cam.yaml"
+    assert main(["calibrate", str(views), "--board", truth["board"], "--out", str(out), "--no-progress",
+                 "--plot", "none"]) == 0
+    cap = capsys.readouterr()
+    assert "the fitted distortion is not a lens of this camera (undistorting the image border does not converge" in cap.err
+    assert "fitted again with k3 = 0, as --fix-k3 does" in cap.err
+    assert "a_small.png: image is 320x240, most images are 640x480" in cap.out
+    cam = load_camera(out)
+    assert cam.dist[4] == 0 and cam.distortion_problem() is None

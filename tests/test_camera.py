@@ -114,3 +114,21 @@ def test_skew_is_kept_with_distortion():
     assert np.allclose(cam.project(P), expect, atol=1e-9)
     assert np.allclose(cam.unproject(cam.project(P), P[:, 2]), P, atol=1e-6)
     assert np.allclose(cam.raw_pixels(cam.ideal_pixels(expect)), expect, atol=1e-6)
+
+
+def test_filestorage_yaml_with_plain_lists(tmp_path):
+    # cv2.FileStorage reads matrices written as plain lists too (hand-written files do this)
+    p = tmp_path / "cam.yaml"
+    p.write_text("%YAML:1.0\n---\nimage_width: 1280\nimage_height: 960\n"
+                 "camera_matrix: [[1075., 0., 645.3], [0., 1078., 476.8], [0., 0., 1.]]\n"
+                 "distortion_coefficients: [ -0.12, 0.09, 0.0005, -0.0007, 0.0 ]\n")
+    fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+    d = fs.getNode("distortion_coefficients")
+    ref = [d.at(i).real() for i in range(d.size())]
+    fs.release()
+    cam = load_camera(p)
+    np.testing.assert_allclose(cam.dist[:5], ref)
+    np.testing.assert_allclose(cam.K, [[1075.0, 0, 645.3], [0, 1078.0, 476.8], [0, 0, 1]])
+    p.write_text("%YAML:1.0\n---\nimage_width: 1280\nimage_height: 960\ncamera_matrix: 7\n")
+    with pytest.raises(TrocarposeError, match="camera_matrix must be an !!opencv-matrix or a list of numbers"):
+        load_camera(p)

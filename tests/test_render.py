@@ -332,3 +332,28 @@ def test_clear_error_when_no_egl_context():
     assert "could not create an OpenGL context" in msg and EGL_PACKAGES in msg
     assert "\n" not in msg
     assert "apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri" in egl_error_message("libEGL.so.1: not found")
+
+
+def test_silhouette_count_all_counts_beyond_the_border(renderer, meshes):
+    """BOP's px_count_all of a trocar cut by the image edge: the whole silhouette (ray-cast on a
+    canvas that covers it all), not the sliver inside the image."""
+    from trocarpose.render import silhouette_count_all
+
+    m = meshes["trocar"]
+    R = R_from_axis(np.array([0.3, -0.2, -1.0]))
+    for u_centre in (-2.0, 8.0):  # most of it, then a third of it, left of the image
+        z = 60.0
+        t = np.array([(u_centre - K[0, 2]) * z / K[0, 0], 0.0, z])
+        box = project_vertices_bbox(m.vertices, K, R, t)
+        inst, full = renderer.render_masks(K, [RenderObject("trocar", R, t, inst_id=1)])
+        n_in = int(full[0].sum())
+        n_all = silhouette_count_all(renderer, K, RenderObject("trocar", R, t), box, W, H, n_in)
+        # the oracle: the same camera shifted so that the whole trocar is in view
+        Ks = K.copy()
+        Ks[0, 2] += 100.0
+        ref, _ = ray_cast([(1, m, R, t)], Ks, W, H, cast_box(m, Ks, R, t))
+        assert 0 < n_in < 0.6 * n_all
+        assert abs(n_all - int((ref == 1).sum())) <= 0.03 * n_all
+    inside_t = np.array([0.0, 0.0, 60.0])
+    box = project_vertices_bbox(m.vertices, K, R, inside_t)
+    assert silhouette_count_all(renderer, K, RenderObject("trocar", R, inside_t), box, W, H, 1234) == 1234

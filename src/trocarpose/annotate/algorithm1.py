@@ -357,7 +357,7 @@ def annotate(
 
     from ..datasets.bop import BopWriter, ImageRecord, gt_info_from_masks, write_image_files
     from ..datasets.coco import coco_annotation_from_mask
-    from ..render import Renderer, RenderObject, project_vertices_bbox
+    from ..render import Renderer, RenderObject, project_vertices_bbox, silhouette_count_all
     from ..trocar import write_bop_models
 
     if not sessions:
@@ -469,7 +469,9 @@ def annotate(
                             rec = ImageRecord(scene_id, im_id, rel, W, H, wcam.K.ravel().tolist())
                             rec.gt.append({"cam_R_m2c": T[:3, :3].ravel().tolist(), "cam_t_m2c": T[:3, 3].tolist(),
                                            "obj_id": int(obj_id)})
-                            info = gt_info_from_masks(mask, mask_visib, bbox_obj)
+                            n_all = silhouette_count_all(renderer, wcam.K, RenderObject("obj", T[:3, :3], T[:3, 3]),
+                                                         bbox_obj, W, H, int(np.count_nonzero(mask)))
+                            info = gt_info_from_masks(mask, mask_visib, bbox_obj, px_count_all=n_all)
                             rec.gt_info.append(info)
                             ann = coco_annotation_from_mask(mask_visib)
                             ann.update(gt_id=0, obj_id=int(obj_id), visib_fract=info["visib_fract"])

@@ -275,10 +275,11 @@ class BoardSpec:
     # -- detection ---------------------------------------------------------------------------
     def _detector_params(self):
         p = cv2.aruco.DetectorParameters()
-        # Sub-pixel corners: the board pose and calibration depend on them.
+        # Sub-pixel corners: the board pose and calibration depend on them.  OpenCV's stopping
+        # accuracy (0.1 px) is kept: a tighter 0.01 let the iterations wander on 40-50 px markers
+        # of rendered board views (corner error 0.56 -> 0.72 px RMS against the rendered truth).
         p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
         p.cornerRefinementMaxIterations = 50
-        p.cornerRefinementMinAccuracy = 0.01
         return p
 
     def detect(self, image: np.ndarray, K: np.ndarray | None = None, dist: np.ndarray | None = None) -> BoardObservation | None:

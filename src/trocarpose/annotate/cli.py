@@ -115,7 +115,9 @@ def _calibrate(args) -> int:
 
     board = parse_board(args.board)
     images = _expand_images(args.images)
-    observations, skipped, size = {}, {}, None
+    from collections import Counter
+
+    seen, skipped = {}, {}  # name -> (image size, board observation)
     for p in tqdm(images, desc="detect board", unit="img", file=sys.stderr, disable=args.no_progress):
         name = str(p)
         try:
@@ -123,18 +125,32 @@ def _calibrate(args) -> int:
         except TrocarposeError as exc:
             skipped[name] = str(exc).removeprefix(f"{p}: ")  # the report names the image already
             continue
-        hw = (img.shape[1], img.shape[0])
-        if size is None:
-            size = hw
-        elif hw != size:
-            skipped[name] = f"image is {hw[0]}x{hw[1]}, the first image is {size[0]}x{size[1]}"
-            continue
-        observations[name] = board.detect(img)
-    if size is None:
+        seen[name] = ((img.shape[1], img.shape[0]), board.detect(img))
+    if not seen:
         raise TrocarposeError("calibrate: none of the images could be read")
-    result = calibrate_camera(observations, size, fix_aspect=args.fix_aspect, zero_distortion=args.zero_distortion,
-                              fix_principal_point=args.fix_principal_point, skipped=skipped,
-                              fix_k3=args.fix_k3)
+    # The size most images have is the camera's; a stray image of another size (one that sorts
+    # first, say) is left out, rather than all the others.
+    size = Counter(hw for hw, _ in seen.values()).most_common(1)[0][0]
+    observations = {}
+    for name, (hw, obs) in seen.items():
+        if hw != size:
+            skipped[name] = f"image is {hw[0]}x{hw[1]}, most images are {size[0]}x{size[1]}"
+        else:
+            observations[name] = obs
+    kw = dict(fix_aspect=args.fix_aspect, zero_distortion=args.zero_distortion,
+              fix_principal_point=args.fix_principal_point, skipped=skipped)
+    result = calibrate_camera(observations, size, fix_k3=args.fix_k3, **kw)
+    problem = result.camera.distortion_problem()
+    if problem and not (args.fix_k3 or args.zero_distortion):
+        # k3 is the first coefficient to run away when the views do not reach the image corners
+        k3 = float(result.camera.dist[4]) if len(result.camera.dist) > 4 else float("nan")
+        print(f"warning: the fitted distortion is not a lens of this camera ({problem}; k3 = {k3:.3g}); "
+              "fitted again with k3 = 0, as --fix-k3 does", file=sys.stderr)
+        result = calibrate_camera(observations, size, fix_k3=True, **kw)
+        problem = result.camera.distortion_problem()
+    if problem:
+        raise TrocarposeError(f"calibrate: the fitted distortion is not a lens of this camera ({problem}); "
+                              "take more views that reach the image corners, or pass --zero-distortion")
     save_camera(result.camera, args.out)
     print(format_report(result))
     print(f"wrote {args.out}")

@@ -109,8 +109,18 @@ def _read_filestorage(path: Path) -> dict:
         out = {}
         for key in ("camera_matrix", "distortion_coefficients"):
             node = fs.getNode(key)
-            if not node.empty():
-                out[key] = node.mat() if node.isMap() or node.isSeq() is False else node.mat()
+            if node.empty():
+                continue
+            if node.isSeq():  # a plain list ([k1, k2, ...] or nested rows) instead of an !!opencv-matrix
+                vals = []
+                for i in range(node.size()):
+                    item = node.at(i)
+                    vals += ([item.at(j).real() for j in range(item.size())] if item.isSeq() else [item.real()])
+                out[key] = np.array(vals, dtype=float)
+            elif node.isMap():
+                out[key] = node.mat()
+            else:
+                raise TrocarposeError(f"{path}: {key} must be an !!opencv-matrix or a list of numbers")
         for key in ("image_width", "image_height"):
             node = fs.getNode(key)
             if not node.empty():

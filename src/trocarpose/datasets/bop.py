@@ -72,17 +72,20 @@ def gt_info_from_masks(mask: np.ndarray, mask_visib: np.ndarray, bbox_obj: Seque
 
     mask: (H,W) bool full silhouette inside the image (ignoring occlusion); mask_visib: (H,W) bool
     visible part; bbox_obj: BOP box of the model's projected vertices (not clipped to the image);
-    px_count_all: pixels of the full silhouette, defaults to mask's count. Without depth images
-    every silhouette pixel is valid (px_count_valid = px_count_all), as in BOP's PBR data.
-    visib_fract = px_count_visib / px_count_all (0 when the object is entirely outside the image).
+    px_count_all: pixels of the whole silhouette, the part beyond the image border included (as
+    BOP's calc_gt_info.py counts it on an enlarged canvas; see
+    trocarpose.render.silhouette_count_all), defaults to mask's count.  Without depth images every
+    silhouette pixel inside the image is valid (px_count_valid = mask's count), as in BOP's PBR
+    data.  visib_fract = px_count_visib / px_count_all (0 when the object is entirely outside).
     """
-    n_all = int(cv2.countNonZero(np.ascontiguousarray(mask, dtype=np.uint8))) if px_count_all is None else int(px_count_all)
+    n_in = int(cv2.countNonZero(np.ascontiguousarray(mask, dtype=np.uint8)))
+    n_all = n_in if px_count_all is None else max(int(px_count_all), n_in)
     n_vis = int(cv2.countNonZero(np.ascontiguousarray(mask_visib, dtype=np.uint8)))
     return {
         "bbox_obj": [int(v) for v in bbox_obj],
         "bbox_visib": mask_bbox(mask_visib),
         "px_count_all": n_all,
-        "px_count_valid": n_all,
+        "px_count_valid": n_in,
         "px_count_visib": n_vis,
         "visib_fract": float(n_vis / n_all) if n_all > 0 else 0.0,
     }
@@ -223,7 +226,9 @@ class BopWriter:
 
         instances: dicts with obj_id, R (3,3), t (3,) [mm], mask (H,W) bool, mask_visib (H,W)
         bool and optionally bbox_obj (BOP box of the projected model; defaults to the mask's box,
-        which is only right for an untruncated object).
+        which is only right for an untruncated object) and px_count_all (the whole silhouette's
+        pixels, the part beyond the image border included; defaults to the mask's count, again
+        only right for an untruncated object: see trocarpose.render.silhouette_count_all).
         """
         from .coco import coco_annotation_from_mask
 
@@ -238,7 +243,8 @@ class BopWriter:
         for gt_id, inst in enumerate(instances):
             rec.gt.append(bop_gt_entry(inst["R"], inst["t"], inst.get("obj_id", 1)))
             box = inst.get("bbox_obj")
-            info = gt_info_from_masks(masks[gt_id], masks_visib[gt_id], box if box is not None else mask_bbox(masks[gt_id]))
+            info = gt_info_from_masks(masks[gt_id], masks_visib[gt_id], box if box is not None else mask_bbox(masks[gt_id]),
+                                      px_count_all=inst.get("px_count_all"))
             rec.gt_info.append(info)
             if info["px_count_visib"] > 0:
                 ann = coco_annotation_from_mask(masks_visib[gt_id])

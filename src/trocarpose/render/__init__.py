@@ -15,11 +15,12 @@ from .renderer import (
     create_context,
     crease_normals,
     egl_error_message,
+    silhouette_count_all,
 )
 
 __all__ = [
     "DEFAULT_LIGHT", "DEFAULT_LIGHTS", "Light", "Material",
     "gl_projection_from_K", "project_points", "project_vertices_bbox",
     "EGL_PACKAGES", "Renderer", "RenderObject", "RenderResult", "create_context", "crease_normals",
-    "egl_error_message",
+    "egl_error_message", "silhouette_count_all",
 ]

@@ -355,9 +355,14 @@ class ImageSynthesizer:
         rel = write_image_files(self.split_dir, scene_id, im_id, c.rgb, c.masks, c.masks_visib,
                                 ".jpg", c.jpeg_quality)
         rec = ImageRecord(scene_id, im_id, rel, self.W, self.H, self.K.ravel().tolist())
+        from ..render import RenderObject, silhouette_count_all
+
         for gt_id, q in enumerate(c.scene.trocars):
             rec.gt.append(bop_gt_entry(q.R, q.t, 1))
-            info = gt_info_from_masks(c.masks[gt_id], c.masks_visib[gt_id], c.bboxes_obj[gt_id])
+            n_in = int(np.count_nonzero(c.masks[gt_id]))
+            n_all = silhouette_count_all(self.renderer, self.K, RenderObject("trocar", q.R, q.t), c.bboxes_obj[gt_id],
+                                         self.W, self.H, n_in)
+            info = gt_info_from_masks(c.masks[gt_id], c.masks_visib[gt_id], c.bboxes_obj[gt_id], px_count_all=n_all)
             rec.gt_info.append(info)
             if info["px_count_visib"] > 0:
                 bx, by, bw, bh = cv2.boundingRect(c.masks_visib[gt_id].view(np.uint8))
