@@ -190,3 +190,17 @@ def test_charuco_board_pose_accuracy():
         p = estimate_board_pose(img, cam, board)
         assert p.ok and p.n_markers == 15
         assert np.linalg.norm(p.t_mm - T[:3, 3]) < 0.5 and rotation_error_deg(T[:3, :3], p.R) < 0.3
+
+
+def test_board_pose_names_entries_by_path_when_folders_share_names(capture, tmp_path):
+    root, truth = capture
+    names = sorted(truth["images"])[:2]
+    for d in ("a", "b"):
+        (tmp_path / d).mkdir()
+        for n in names:
+            (tmp_path / d / n).write_bytes((root / "images" / n).read_bytes())
+    out = tmp_path / "poses.json"
+    assert main(["board-pose", str(tmp_path / "a"), str(tmp_path / "b"), "--camera", str(root / "camera_true.yaml"),
+                 "--board", truth["board"], "--out", str(out), "--no-progress"]) == 0
+    got = [p["image"] for p in json.loads(out.read_text())]
+    assert got == [str(tmp_path / d / n) for d in ("a", "b") for n in names]

@@ -260,7 +260,8 @@ def _anchor_session(scene_id, s: Session, ref_path: Path, pts, cam: Camera, wcam
     ref_img = _load_undistorted(ref_path, cam)
     ref_board = estimate_board_pose(ref_img, wcam, board, ref_path.name, min_markers=min_markers)
     if not ref_board.ok:
-        raise TrocarposeError(f"{ref_path}: reference image: {ref_board.reason}; choose another reference")
+        hint = "" if "board SPEC" in (ref_board.reason or "") else "; choose another reference"
+        raise TrocarposeError(f"{ref_path}: reference image: {ref_board.reason}{hint}")
     if ref_board.reproj_rms_px > max_reproj_px:
         raise TrocarposeError(
             f"{ref_path}: reference image: board reprojection error {ref_board.reproj_rms_px:.2f} px exceeds "

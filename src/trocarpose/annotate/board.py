@@ -287,6 +287,7 @@ class BoardSpec:
 
         K, dist (optional): lets ``refineDetectedMarkers`` / ChArUco interpolation use the camera.
         """
+        self.last_miss = None  # why the last image gave no observation, when more is known than "not found"
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         if gray.dtype != np.uint8:
             raise TrocarposeError(f"board detection needs 8-bit images, got {gray.dtype}")
@@ -311,6 +312,10 @@ class BoardSpec:
         board_ids = set(int(i) for i in np.asarray(board.getIds()).ravel())
         keep = [k for k, i in enumerate(np.asarray(ids).ravel()) if int(i) in board_ids]
         if not keep:
+            seen = sorted(set(int(i) for i in np.asarray(ids).ravel()))
+            self.last_miss = (f"{len(seen)} {self.dictionary} marker(s) seen (ids {', '.join(map(str, seen[:8]))}"
+                              f"{' ...' if len(seen) > 8 else ''}), none of the board's ids "
+                              f"{min(board_ids)}-{max(board_ids)}: is the board SPEC right?")
             return None
         corners = [corners[k] for k in keep]
         ids = np.asarray(ids).reshape(-1)[keep].reshape(-1, 1).astype(np.int32)

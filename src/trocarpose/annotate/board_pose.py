@@ -168,4 +168,7 @@ def estimate_board_pose(image: np.ndarray, camera: Camera, board: BoardSpec, nam
     """Detect the board in ``image`` (BGR/gray, the camera's size) and estimate T_camera<-board."""
     camera.check_image(image, name or "image")
     obs = board.detect(image, camera.K, camera.dist)
-    return pose_from_observation(obs, camera, name, min_markers=min_markers)
+    bp = pose_from_observation(obs, camera, name, min_markers=min_markers)
+    if obs is None and getattr(board, "last_miss", None):
+        bp.reason = f"board not found: {board.last_miss}"
+    return bp

@@ -187,14 +187,19 @@ def _board_pose(args) -> int:
     if not board.orientation_unique:
         print(f"warning: board '{board.text}': a checkerboard's frame may flip by 180° between views", file=sys.stderr)
     poses = []
-    for p in tqdm(_expand_images(args.images), desc="board pose", unit="img", file=sys.stderr, disable=args.no_progress):
+    images = _expand_images(args.images)
+    # entries are named by file name, or by the path as given when two folders share names
+    names = [p.name for p in images]
+    if len(set(names)) < len(names):
+        names = [str(p) for p in images]
+    for p, name in zip(tqdm(images, desc="board pose", unit="img", file=sys.stderr, disable=args.no_progress), names):
         try:
             img = read_image(p)
             camera.check_image(img, str(p))
         except TrocarposeError as exc:
-            poses.append(BoardPose(p.name, False, 0, reason=str(exc).removeprefix(f"{p}: ")))
+            poses.append(BoardPose(name, False, 0, reason=str(exc).removeprefix(f"{p}: ")))
             continue
-        poses.append(estimate_board_pose(img, camera, board, p.name, min_markers=args.min_markers))
+        poses.append(estimate_board_pose(img, camera, board, name, min_markers=args.min_markers))
     entries = [bp.to_json() for bp in poses]
     save_json(args.out, entries)
     ok = [bp for bp in poses if bp.ok]
