@@ -209,3 +209,22 @@ def test_roi_sides_need_no_padding_at_a_non_dyadic_input_scale():
         assert side >= max(64, 3 * box)
         assert round(side * 0.75) % 16 == 0, side
     assert round(scan_band(0, 10, 1280, 960, multiple=step)[3] * 0.75) % 16 == 0
+
+
+def test_a_trocar_cut_by_the_image_border_is_held_not_measured():
+    """A disc sliding out of the left edge: while its box touches the border the pose is not a
+    measurement (status predicted, the last depth held), and it is measured again once whole."""
+    tr, _, pose = make()
+    xs = [60 - 5 * k for k in range(12)] + [2 * k for k in range(0, 40, 5)]
+    statuses, depths = [], []
+    for k, x in enumerate(xs):
+        pose.depth = 140.0 if x - 8 < 1.5 else 100.0  # what a partial trocar's depth would look like
+        tracks = tr.update(draw_frame([(x, 120), (250, 120)]), k / 30)
+        t = [t for t in tracks if t.track_id == 1]
+        statuses.append(t[0].status if t else None)
+        depths.append(t[0].position_mm[2] if t else None)
+    cut = [k for k, x in enumerate(xs) if x - 8 < 1.5]  # the disc's box reaches the border
+    assert cut and all(statuses[k] in ("predicted", None) for k in cut)
+    assert all(d is None or d == pytest.approx(100.0) for k, d in enumerate(depths) if k in cut)
+    whole = [k for k, x in enumerate(xs) if x - 8 > 3 and k > max(cut)]
+    assert whole and statuses[whole[-1]] == "tracked"

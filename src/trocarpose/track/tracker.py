@@ -53,7 +53,9 @@ Per frame
    once its boxes are calibrated (detector_card.md, "Box calibration"); 0.166° against 0.653° (0.25) with the
    stage-9 pose model (pose_card.md).
 5. **Report** confirmed tracks: ``new`` on the first frame an id is reported, ``tracked`` when
-   measured, ``predicted`` while coasting (up to ``max_age`` frames): its box is the Kalman
+   measured, ``predicted`` while coasting (up to ``max_age`` frames) or while its box is cut by
+   the image border (a partial trocar's depth is not measurable, so its last pose is held; one
+   that enters the view cut is reported once it is whole): its box is the Kalman
    prediction, its position the last one moved onto the predicted box's viewing ray at the last
    depth, its axis the last one, its score decays by ``predicted_score_decay`` per frame and its
    axis uncertainty grows by ``uncertainty_growth_deg`` per frame.
@@ -113,6 +115,12 @@ class TrocarTrack(TrocarPose):
         if self.jump:
             d["jump"] = True
         return d
+
+
+def _cut_by_border(box: np.ndarray, width: int, height: int, edge_px: float = 1.0) -> bool:
+    """True when a box (x, y, w, h) [px] reaches within ``edge_px`` of the image border."""
+    x, y, w, h = (float(v) for v in box)
+    return x < edge_px or y < edge_px or x + w > width - edge_px or y + h > height - edge_px
 
 
 def _num(v, nd: int):
@@ -304,7 +312,10 @@ class Tracker:
         scores = np.array([d.score for d in dets], dtype=float)
         base = getattr(self.detector, "score_threshold", None)
         reported = self.sort.update(boxes, scores, min_new_score=None if base is None else float(base))
-        measured = [t for t in reported if t.det_index is not None]
+        # A box cut by the image border holds part of a trocar: the network reads depth from its
+        # apparent size (37 % in view gave z 22 mm off), so such a frame is not a measurement.
+        H, W = image.shape[:2]
+        measured = [t for t in reported if t.det_index is not None and not _cut_by_border(boxes[t.det_index], W, H)]
         t3 = time.perf_counter()
 
         poses = self._estimate(image, dets, measured) if measured else []
