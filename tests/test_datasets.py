@@ -232,8 +232,19 @@ def test_polygons_round_trip_a_disk():
     yy, xx = np.mgrid[:60, :80]
     m = (xx - 40) ** 2 + (yy - 30) ** 2 <= 15**2
     back = polygons_to_mask(mask_to_polygons(m), 60, 80)
-    iou = (m & back).sum() / (m | back).sum()
-    assert iou > 0.95
+    assert np.array_equal(back, m)
+    # COCO's decoders fill the pixels whose centres (x + 0.5, y + 0.5) lie inside: a point-in-
+    # polygon test on the centres must give the same mask back, also for trocar-sized masks
+    for r in (0, 1, 3, 6):
+        small = (xx - 40) ** 2 + (yy - 30) ** 2 <= r**2
+        polys = mask_to_polygons(small)
+        inside = np.zeros_like(small)
+        for p in polys:
+            c = np.asarray(p, np.float32).reshape(-1, 1, 2)
+            inside |= np.array([[cv2.pointPolygonTest(c, (x + 0.5, y + 0.5), False) > 0 for x in range(80)]
+                                for y in range(60)])
+        assert np.array_equal(inside, small), r
+        assert np.array_equal(polygons_to_mask(polys, 60, 80), small)
     ann = coco_annotation_from_mask(m, "polygon")
     assert ann["bbox"] == [25, 15, 31, 31] and ann["area"] == m.sum()
     with pytest.raises(TrocarposeError, match="unknown segmentation"):

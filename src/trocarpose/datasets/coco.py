@@ -94,27 +94,27 @@ def rle_to_mask(rle: dict) -> np.ndarray:
 
 
 def mask_to_polygons(mask: np.ndarray) -> list[list[float]]:
-    """COCO polygons [[x1, y1, x2, y2, ...], ...] of a mask's outer contours (pixel centres)."""
-    m = np.ascontiguousarray(mask, dtype=np.uint8)
-    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    polys = []
-    for c in contours:
-        c = c.reshape(-1, 2).astype(float)
-        if len(c) < 3:  # COCO needs >= 3 points: widen 1-2 pixel specks into a tiny square
-            x, y = c.min(0)
-            x1, y1 = c.max(0)
-            c = np.array([[x - 0.5, y - 0.5], [x1 + 0.5, y - 0.5], [x1 + 0.5, y1 + 0.5], [x - 0.5, y1 + 0.5]])
-        polys.append([float(v) for v in c.ravel()])
-    return polys
+    """COCO polygons [[x1, y1, x2, y2, ...], ...] of a mask's outer contours (holes are not kept).
+
+    COCO's coordinates put pixel i on [i, i + 1), and its decoders fill the pixels whose centres
+    lie inside a polygon.  A contour through the boundary pixels' centres would lose half of every
+    boundary pixel (a 29-px mask decoded to 20 px by pycocotools), so the contour is traced on the
+    mask at twice the resolution, whose boundary centres lie a quarter pixel inside the mask's
+    edge: every pixel centre then falls on its own side, and pycocotools decodes the mask exactly.
+    """
+    m2 = np.kron(np.ascontiguousarray(mask, dtype=np.uint8), np.ones((2, 2), np.uint8))
+    contours, _ = cv2.findContours(m2, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    return [[float(v) for v in ((c.reshape(-1, 2).astype(float) + 0.5) / 2.0).ravel()] for c in contours]
 
 
 def polygons_to_mask(polygons: Sequence[Sequence[float]], height: int, width: int) -> np.ndarray:
-    """(H,W) bool mask filled from COCO polygons (the inverse of :func:`mask_to_polygons`)."""
+    """(H,W) bool mask filled from COCO polygons: the pixels whose centres lie inside (the
+    inverse of :func:`mask_to_polygons`).  cv2.fillPoly puts pixel centres on integers, hence the
+    -0.5; 2 fractional bits (``shift=2``) keep the quarter-pixel vertices exact."""
     m = np.zeros((height, width), np.uint8)
-    pts = [np.round(np.asarray(p, float).reshape(-1, 2)).astype(np.int32) for p in polygons if len(p) >= 6]
+    pts = [np.round((np.asarray(p, float).reshape(-1, 2) - 0.5) * 4.0).astype(np.int32) for p in polygons if len(p) >= 6]
     if pts:
-        cv2.fillPoly(m, pts, 1)
-        cv2.polylines(m, pts, True, 1)
+        cv2.fillPoly(m, pts, 1, lineType=cv2.LINE_8, shift=2)
     return m > 0
 
 
