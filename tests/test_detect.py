@@ -158,6 +158,15 @@ def test_rerun_without_resume_refuses_and_resume_continues(tiny_run, capsys):
                "--crop", "64", "--seed", "1", "--steps-per-epoch", "2", "--resume"])
     assert rc == 0
     assert len((run / "metrics.csv").read_text().strip().splitlines()) == 5
+    # the run started at --lr 3e-3; this command left it at the default: said, and used as the new peak
+    err = capsys.readouterr().err
+    assert "warning: resuming with --lr 0.002 (the run so far: 0.003)" in err
+    ck = torch.load(run / "last.pt", weights_only=True)
+    assert ck["scheduler"]["base_lrs"] == [0.002]
+    # validating on the training images is refused, not done
+    assert main(["train", "detector", "--data", str(data), "--val", str(data), "--out", str(run.parent / "r2"),
+                 "--epochs", "1"]) == 2
+    assert "--val: 24 of its 24 images are training images too" in capsys.readouterr().err
 
 
 def test_hard_negative_mining_and_resume(tiny_run, tmp_path):
@@ -287,6 +296,9 @@ def test_export_with_calibration(tiny_run, capsys):
     assert main(["export", str(run), "--out", str(out), "--calibrate", str(data), "--calibrate-split", "nosuch"]) == 2
     capsys.readouterr()
     assert {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.parent.iterdir()} == before  # not even rewritten
+    # an output that is not .onnx would be overwritten by its own JSON config
+    assert main(["export", str(run), "--out", str(root / "m8" / "detector.json")]) == 2
+    assert "the output must be a .onnx file (e.g. MODELDIR/detector.onnx)" in capsys.readouterr().err
     (root / "pose_run").mkdir(exist_ok=True)
     (root / "pose_run" / "config.json").write_text('{"kind": "pose"}')
     assert main(["export", str(root / "pose_run"), "--out", str(root / "m6" / "pose.onnx"), "--calibrate", str(data)]) == 2

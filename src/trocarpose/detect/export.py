@@ -50,6 +50,11 @@ def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, *
         # scores are sigmoid probabilities: a threshold of 1 or more ships a model that finds nothing
         raise TrocarposeError(f"--threshold must be a score in [0, 1), got {thr:g}")
     kind = run_kind(rundir)
+    if Path(out).suffix.lower() != ".onnx":  # its .json and codebook are named after it
+        raise TrocarposeError(f"{out}: the output must be a .onnx file (e.g. MODELDIR/{kind}.onnx)")
+    if kind in ("detector", "pose") and Path(out).name != f"{kind}.onnx":
+        print(f"export: note that --models DIR loads a {kind} only as {kind}.onnx (this one is {Path(out).name})",
+              file=sys.stderr)
     tta = detector_options.pop("tta", None)
     recrop = bool(detector_options.pop("recrop", False))
     if tta is not None and kind != "pose":
@@ -89,7 +94,10 @@ def _staged(out: str | Path, write) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=f".{out.stem}-export-", dir=out.parent))
     try:
-        write(stage / out.name)
+        try:
+            write(stage / out.name)
+        except TrocarposeError as exc:  # name the user's --out, not the hidden stage
+            raise TrocarposeError(str(exc).replace(str(stage / out.name), str(out)).replace(str(stage), str(out.parent))) from None
         written = sorted(p for p in stage.iterdir() if p.is_file())
         for p in written:
             os.replace(p, out.parent / p.name)
@@ -189,7 +197,9 @@ def export_detector(rundir: str | Path, out: str | Path, checkpoint: str | None 
         "network": {**net_cfg, "parameters": count_parameters(net)},
         "parity_max_abs_err": err,
         "checkpoint": {"path": str(ck_path), "epoch": int(ck.get("epoch", 0))},
-        "validation": {k: last.get(k) for k in ("val_recall", "val_precision", "val_f1", "val_threshold")},
+        # strict JSON: an epoch without validation figures (NaN) says null
+        "validation": {k: (None if not isinstance(last.get(k), (int, float)) or not np.isfinite(last.get(k))
+                           else last.get(k)) for k in ("val_recall", "val_precision", "val_f1", "val_threshold")},
         "training": config.get("train", {}),
     })
     det_cfg["flip_tta"] = bool(flip)
@@ -208,7 +218,7 @@ def export_detector(rundir: str | Path, out: str | Path, checkpoint: str | None 
               f"({cal['center_offset'][0]:+.3f}, {cal['center_offset'][1]:+.3f}) input px, box scale "
               f"({cal['box_scale'][0]:.3f}, {cal['box_scale'][1]:.3f}); median centre error "
               f"{e['before']:.2f} -> {e['after']:.2f} px", file=sys.stderr)
-    out.with_suffix(".json").write_text(json.dumps(det_cfg, indent=2) + "\n")
+    out.with_suffix(".json").write_text(json.dumps(det_cfg, indent=2, allow_nan=False) + "\n")
     print(f"exported {out.name} ({out.stat().st_size / 1e6:.2f} MB, parity {err:.1e}) and {out.with_suffix('.json').name}",
           file=sys.stderr)
     return out

@@ -74,6 +74,8 @@ def _load_all(dirs: list[str], split: str, fallback: tuple[str, ...] = ()) -> li
         for sp in (split, *fallback):
             try:
                 out += load_detection_samples(d, sp)
+                if sp != split:
+                    print(f"note: {d} has no '{split}' split; validating on its '{sp}' split", file=sys.stderr)
                 break
             except TrocarposeError as exc:
                 # Only a split that is not there falls back; an error inside one that is (a bad
@@ -239,6 +241,31 @@ def _plot(rundir: Path, history: list[dict]) -> None:
     plt.close(fig)
 
 
+def _changed_settings(old_json: str | None, new: dict) -> list[str]:
+    """What a resumed run changes against its checkpoint's config, one line each: a resumed run
+    follows the new command (stages add data, mining, epochs), but nothing may change unsaid."""
+    try:
+        old = json.loads(old_json) if old_json else None
+    except (TypeError, ValueError):
+        old = None
+    if not isinstance(old, dict):
+        return []
+    out = []
+    a, b = old.get("detector", {}), new["detector"]
+    if a.get("input_scale") != b.get("input_scale"):
+        out.append(f"--input-scale {b.get('input_scale')} (the run so far: {a.get('input_scale')}; the network "
+                   "will see trocars at another size from now on)")
+    a, b = old.get("train", {}), new["train"]
+    for key, flag in (("lr", "--lr"), ("crop", "--crop"), ("seed", "--seed"), ("split", "--split"),
+                      ("data", "--data"), ("val", "--val"), ("hard_negatives", "the mining options")):
+        if a.get(key) != b.get(key):
+            out.append(f"{flag} {b.get(key)} (the run so far: {a.get(key)})")
+    if not isinstance(b.get("val"), list) and (a.get("seed") != b.get("seed") or a.get("data") != b.get("data")):
+        out.append("a new 5 % hold-out (--data or --seed changed): some validation images were trained on; "
+                   "pass --val for a fixed validation set")
+    return out
+
+
 def train_detector(args) -> int:
     """The ``trocarpose train detector`` handler."""
     torch = _torch()
@@ -285,6 +312,10 @@ def train_detector(args) -> int:
         train = [train[i] for i in sorted(idx[nv:])]
     if not train:
         raise TrocarposeError(f"{args.data}: no training images")
+    same = {Path(x.image_path).resolve() for x in train} & {Path(x.image_path).resolve() for x in val}
+    if same:  # the best epoch, best.pt and the exported threshold would be chosen on training images
+        raise TrocarposeError(f"--val: {len(same)} of its {len(val)} images are training images too (e.g. "
+                              f"{next(iter(same))}); give a split that is not trained on (--val-split)")
 
     cfg = {**DEFAULT_CONFIG, "input_scale": float(args.input_scale)}
     config = {
@@ -326,9 +357,15 @@ def train_detector(args) -> int:
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
         sched.lr_lambdas[0] = lr_at  # new --epochs reshapes the rest of the schedule
+        # a new --lr is the new peak of the rest of the schedule (as the config records it)
+        sched.base_lrs = [float(args.lr)] * len(opt.param_groups)
+        for g in opt.param_groups:
+            g["initial_lr"] = float(args.lr)
         history, start, best_f1 = list(ck["history"]), int(ck["epoch"]), float(ck["best_f1"])
         torch.set_rng_state(ck["torch_rng"])
         print(f"resuming {rundir} after epoch {start}", file=sys.stderr)
+        for line in _changed_settings(ck.get("config"), config):
+            print(f"warning: resuming with {line}", file=sys.stderr)
     (rundir / "config.json").write_text(json.dumps(config, indent=2) + "\n")
     print(f"detector: {count_parameters(net)} parameters; {len(train)} training / {len(val)} validation images; "
           f"{steps} steps of {args.batch} per epoch on {device}", file=sys.stderr)
@@ -410,16 +447,18 @@ def train_detector(args) -> int:
               "best_f1": max(best_f1, v["f1"] if v["f1"] == v["f1"] else -1.0),
               "score_threshold": float(v["threshold"]), "torch_rng": torch.get_rng_state(),
               "config": json.dumps(config)}
+        # best.pt before last.pt: a Ctrl-C between the two then leaves last.pt one epoch behind
+        # (resumed, that epoch runs again), never a best.pt older than the best epoch
+        if not (v["f1"] == v["f1"]) or v["f1"] >= best_f1:
+            best_f1 = max(best_f1, v["f1"]) if v["f1"] == v["f1"] else best_f1
+            torch.save(ck, rundir / "best.pt.tmp")
+            os.replace(rundir / "best.pt.tmp", rundir / "best.pt")
         tmp = rundir / "last.pt.tmp"
         torch.save(ck, tmp)
         os.replace(tmp, last)
         keep = int(getattr(args, "keep_every", 0) or 0)
         if keep > 0 and (epoch + 1) % keep == 0:
             shutil.copyfile(last, rundir / f"epoch_{epoch + 1:03d}.pt")
-        if not (v["f1"] == v["f1"]) or v["f1"] >= best_f1:
-            best_f1 = max(best_f1, v["f1"]) if v["f1"] == v["f1"] else best_f1
-            torch.save(ck, rundir / "best.pt.tmp")
-            os.replace(rundir / "best.pt.tmp", rundir / "best.pt")
         with open(rundir / "metrics.csv", "w", newline="") as f:
             keys = list(dict.fromkeys(k for h in history for k in h))  # a resumed run may have added columns
             wr = csv.DictWriter(f, fieldnames=keys, restval="")

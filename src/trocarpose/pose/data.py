@@ -48,8 +48,21 @@ def network_input(crop_bgr_u8: np.ndarray, camera: Camera, box: CropBox) -> np.n
     return np.concatenate([normalize_image(crop_bgr_u8), positional_encoding(camera, box)], axis=0)
 
 
+def _labels_fingerprint(root: Path, split: str) -> str:
+    """A digest of the split's label files and image count: a dataset regenerated or extended in
+    place (same path) must not reuse the crops of the old one."""
+    h = hashlib.sha1()
+    split_dir = Path(root) / split
+    for f in sorted(split_dir.glob("*/scene_gt*.json")):
+        h.update(f.relative_to(split_dir).as_posix().encode())
+        h.update(f.read_bytes())
+    h.update(str(sum(1 for _ in split_dir.glob("*/rgb/*"))).encode())
+    return h.hexdigest()[:12]
+
+
 def _cache_path(root: Path, split: str, cache_dir: Path, min_visib: float) -> Path:
-    key = f"{root.resolve()}|{split}|{min_visib}|{CACHE_CONTEXT}|{CACHE_SIZE}|{CACHE_VERSION}"
+    key = (f"{root.resolve()}|{split}|{min_visib}|{CACHE_CONTEXT}|{CACHE_SIZE}|{CACHE_VERSION}|"
+           f"{_labels_fingerprint(root, split)}")
     h = hashlib.sha1(key.encode()).hexdigest()[:10]
     return cache_dir / f"posecache_{root.name}_{split}_{h}.npz"
 

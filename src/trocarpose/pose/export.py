@@ -65,7 +65,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
 
     if not cfg.get("val"):
         return None
-    cache = CropCache([build_cache(v, None, rundir / "cache", cfg.get("min_visib", 0.3), progress=False)
+    cache = CropCache([build_cache(v, cfg.get("val_split"), rundir / "cache", cfg.get("min_visib", 0.3), progress=False)
                        for v in cfg["val"]])
     ds = PoseCropDataset(cache, cfg["crop_size"], cfg["context"], cfg["min_side"], train=False, dz0=cfg["dz0"])
     xs, rays, axes, boxes, Ks, sizes, ts, dts = [], [], [], [], [], [], [], []
@@ -253,6 +253,10 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
         emb = mlp(torch.as_tensor(code_inputs, dtype=torch.float32)).numpy()
     profile = _model_profile(cfg)
     calib = _calibrate(net, cfg, entries, emb, neighbors, rundir, profile, tta)
+    if calib is None:
+        print(f"export: note: {rundir} has no validation data to calibrate on (trained without --val), so the model "
+              f"ships uncalibrated: tta {tta or 'none'}, no position uncertainty, no --recrop; train with --val DIR "
+              "for those", file=sys.stderr)
     if recrop and not (calib and calib["position_uncertainty"].get(calib["tta"]) and len(profile)
                        and cfg["codebook"] == "s2"):
         raise TrocarposeError(f"{rundir}: --recrop needs validation data, a multi-view --tta (flip4 or d4), "

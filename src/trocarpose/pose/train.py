@@ -329,7 +329,11 @@ def train_pose(args) -> int:
         ckpt = read_checkpoint(ckpt_path)
         if ckpt.get("kind") != "pose":
             raise TrocarposeError(f"{ckpt_path}: not a pose checkpoint (kind={ckpt.get('kind')!r})")
-        cfg = ckpt["config"]
+        cfg = dict(ckpt["config"])
+        # the data this session trains and validates on (a stage adds sets; export calibrates on the val)
+        cfg.update(data=data, split=split)
+        if _arg(args, "val"):
+            cfg.update(val=[str(v) for v in args.val], val_split=_arg(args, "val_split"))
     else:
         cfg = dict(DEFAULTS)
         cfg.update(kind="pose", crop_size=int(_arg(args, "crop_size", 64)), context=float(_arg(args, "context", 2.0)),
@@ -337,7 +341,8 @@ def train_pose(args) -> int:
                    codebook_spacing=float(_arg(args, "codebook_spacing", 2.25)),
                    temperature=float(_arg(args, "temperature", 0.07)), pos_radius=float(_arg(args, "pos_radius", 1.5)),
                    dz0=DZ0 * 64.0 / int(_arg(args, "crop_size", 64)), refine_temperature=0.02, seed=seed, data=data, split=split, min_visib=min_visib,
-                   val=[str(v) for v in (_arg(args, "val") or [])], mean=0.5, std=0.25, channel_order="BGR")
+                   val=[str(v) for v in (_arg(args, "val") or [])], val_split=_arg(args, "val_split"),
+                   mean=0.5, std=0.25, channel_order="BGR")
         cap = str(_arg(args, "codebook_cap", "auto"))
         if cfg["codebook"] == "s2":
             if cap == "auto":
@@ -413,7 +418,9 @@ def train_pose(args) -> int:
         for b in bar:
             tf = (time.time() - t0) / 60.0 / max_min if max_min > 0 else 0.0
             for gparam in opt.param_groups:
-                gparam["lr"] = _lr_at(global_step, total_steps, lr, time_frac=tf)
+                # a short run reaches its peak too (200 warm-up steps, at most a tenth of the run)
+                gparam["lr"] = _lr_at(global_step, total_steps, lr, warmup=min(200, max(1, total_steps // 10)),
+                                      time_frac=tf)
             x = b["x"].to(device)
             mask, emb, delta, axis_reg = net(x)
             code = mlp(code_t)
