@@ -52,9 +52,14 @@ def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, *
     kind = run_kind(rundir)
     if Path(out).suffix.lower() != ".onnx":  # its .json and codebook are named after it
         raise TrocarposeError(f"{out}: the output must be a .onnx file (e.g. MODELDIR/{kind}.onnx)")
-    if kind in ("detector", "pose") and Path(out).name != f"{kind}.onnx":
+    written = _export_kind(kind, rundir, out, checkpoint, detector_options)
+    if kind in ("detector", "pose") and Path(out).name != f"{kind}.onnx":  # said once it worked
         print(f"export: note that --models DIR loads a {kind} only as {kind}.onnx (this one is {Path(out).name})",
               file=sys.stderr)
+    return written
+
+
+def _export_kind(kind: str, rundir, out, checkpoint, detector_options: dict) -> Path:
     tta = detector_options.pop("tta", None)
     recrop = bool(detector_options.pop("recrop", False))
     if tta is not None and kind != "pose":
@@ -118,7 +123,10 @@ def read_checkpoint(path: str | Path, map_location="cpu"):
         raise TrocarposeError(f"{path}: is a folder, not a checkpoint (.pt) file") from None
     except Exception as exc:
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise TrocarposeError(f"{path}: not a readable PyTorch checkpoint ({msg[:120]})") from None
+        if len(msg) > 120:
+            msg = msg[:120].rsplit(" ", 1)[0] + " ..."
+        raise TrocarposeError(f"{path}: not a readable PyTorch checkpoint ({msg}); a run folder keeps best.pt and "
+                              "last.pt (export --checkpoint picks one)") from None
 
 
 def load_checkpoint(rundir: str | Path, checkpoint: str | Path | None, kind: str) -> tuple[Path, dict]:

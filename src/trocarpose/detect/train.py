@@ -366,13 +366,12 @@ def train_detector(args) -> int:
         print(f"resuming {rundir} after epoch {start}", file=sys.stderr)
         for line in _changed_settings(ck.get("config"), config):
             print(f"warning: resuming with {line}", file=sys.stderr)
+    if start >= args.epochs:  # nothing to do: said, and the run's files left as they are
+        print(f"{rundir}: already trained for {start} epochs (raise --epochs to continue)", file=sys.stderr)
+        return 0
     (rundir / "config.json").write_text(json.dumps(config, indent=2) + "\n")
     print(f"detector: {count_parameters(net)} parameters; {len(train)} training / {len(val)} validation images; "
           f"{steps} steps of {args.batch} per epoch on {device}", file=sys.stderr)
-    if start >= args.epochs:
-        print(f"{rundir}: already trained for {start} epochs (raise --epochs to continue)", file=sys.stderr)
-        return 0
-
     hard_file = rundir / "hard_negatives.json"
     hard_meta = {"images": hn["images"], "threshold": hn["threshold"], "seed": args.seed}
     if hn["positive_fraction"] > 0:  # (a run mined without them keeps re-using its file)
@@ -463,7 +462,7 @@ def train_detector(args) -> int:
             keys = list(dict.fromkeys(k for h in history for k in h))  # a resumed run may have added columns
             wr = csv.DictWriter(f, fieldnames=keys, restval="")
             wr.writeheader()
-            wr.writerows(history)
+            wr.writerows({k: (int(v) if k == "epoch" else v) for k, v in h.items()} for h in history)
         _plot(rundir, history)
         print(f"epoch {epoch + 1}: loss {row['loss']:.4f}  val recall {v['recall']:.4f} precision "
               f"{v['precision']:.4f} @ {v['threshold']}  ({row['time_s']:.0f} s)", file=sys.stderr)

@@ -380,6 +380,9 @@ def train_pose(args) -> int:
                    parameters=count_parameters(net), n_train=len(train_cache), n_val=len(val_cache),
                    shift_jitter=shift_jitter, scale_jitter=scale_jitter, wide_jitter=wide_jitter,
                    command=" ".join(sys.argv))
+    if resume and start_epoch >= run_cfg["epochs"]:  # nothing to do: said, and the run's files left as they are
+        print(f"{out}: already trained for {start_epoch} epochs (raise --epochs to continue)", file=sys.stderr)
+        return 0
     (out / "config.json").write_text(json.dumps(run_cfg, indent=2) + "\n")
 
     ds_train = PoseCropDataset(train_cache, cfg["crop_size"], cfg["context"], cfg["min_side"], True, seed,
