@@ -11,8 +11,9 @@ Deviations from the reference, and why:
   shifts it by more than its size between frames, so predicted and detected boxes often do not
   overlap at all.  The default ``metric="center"`` uses the centre distance normalised by the box
   size, d = |c_det - c_pred| / max(w, h), plus 0.5 |log(size_det / size_pred)|, gated at
-  ``gate`` (default 2.5 box sizes) and at a size ratio of ``size_gate`` (2); the gate widens by ``gate_growth`` per frame a track has gone
-  unmatched, because its prediction gets less certain.  ``metric="iou"`` restores the reference
+  ``gate`` (default 2.5 box sizes) and at a size ratio of ``size_gate`` (2); the gate widens by
+  ``gate_growth`` per frame a track has gone unmatched, because its prediction gets less certain,
+  but never past a nearer track.  ``metric="iou"`` restores the reference
   behaviour (gate: IoU >= ``iou_threshold``).  Trocars in one eye are several box sizes apart,
   so the normalised distance does not confuse neighbours.
 * **Ids are handed out on confirmation**, not on creation, so false positives that never reach
@@ -20,18 +21,21 @@ Deviations from the reference, and why:
 * **Re-identification.** A confirmed track that dies is remembered for ``memory_frames`` frames
   with its last measured box.  When a new track is confirmed within ``reid_gate`` box sizes of a
   remembered one of about its size, it takes the old id back, unless another remembered box is
-  nearly as close (``reid_ambiguity``): then it gets a new id rather than perhaps a neighbour's.  This keeps ids stable when a trocar
-  is occluded for longer than ``max_age`` (an instrument passing over it) or leaves and re-enters
-  the view.
+  nearly as close (``reid_ambiguity``): then it gets a new id rather than perhaps a neighbour's.
+  This keeps ids stable when a trocar is occluded for longer than ``max_age`` (an instrument
+  passing over it) or leaves and re-enters the view.
 * **Second association stage.** Detections left over by the Hungarian step are matched to the
   confirmed tracks that have missed at least one frame, by their last *measured* box (gate
-  ``reid_gate``; a box of about its size, not nearer to a trocar tracked this frame), and such a track's
-  filter restarts at the measurement: when the camera stops or turns, the constant-velocity
+  ``reid_gate``; a box of about its size, not nearer to a trocar tracked this frame), and such a
+  track's filter restarts at the measurement: when the camera stops or turns, the constant-velocity
   prediction overshoots while the trocar is still next to where it was last seen.  A new track
   confirmed next to a coasting one takes over its id as well.
 * As in the reference, tracks born during the first ``min_hits`` frames of a stream are reported
   at once, so a stream's first frame already has output.
 * A tentative track that misses a frame is dropped (its hit streak is broken anyway).
+* **Weak detections** (``update(min_new_score=...)``: the lower threshold searched next to a
+  tracked trocar) may continue a confirmed track measured in the last frame, but never start,
+  confirm or revive one, so a faint blob beside a trocar cannot become a trocar of its own.
 """
 
 from __future__ import annotations
