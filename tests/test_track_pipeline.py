@@ -228,3 +228,41 @@ def test_a_trocar_cut_by_the_image_border_is_held_not_measured():
     assert all(d is None or d == pytest.approx(100.0) for k, d in enumerate(depths) if k in cut)
     whole = [k for k, x in enumerate(xs) if x - 8 > 3 and k > max(cut)]
     assert whole and statuses[whole[-1]] == "tracked"
+
+
+def test_a_box_cut_by_its_search_region_is_found_again_whole():
+    """A trocar that moved about a box since the last frame (a sudden pan) lies across the edge of
+    the region searched around its prediction: the region is run again centred on it."""
+    from trocarpose.track.roi import detect_in_rois
+
+    det = BlobDetector()
+    img = draw_frame([(136, 120)])
+    predicted = np.array([100.0, 104.0, 16.0, 16.0])  # region x 76-140: the disc (128-144) sticks out
+    got = detect_in_rois(det, img, [predicted], scale=3.0, min_side=64, multiple=32)
+    assert len(got) == 1
+    np.testing.assert_allclose(got[0].center_px, [136, 120], atol=0.6)
+    assert got[0].bbox[2] >= 16 and got[0].bbox[3] >= 16  # the whole disc, not the part in the first region
+
+
+def test_max_age_counts_missed_frames_and_cut_trocars_are_new_when_first_whole():
+    # --max-age 1: one dropped frame (a step of 2 periods) is one missed frame, which a track survives
+    tr, _, _ = make(max_age=1)
+    ts = [0, 1, 2, 3, 5, 6, 7]
+    ids = [[t.track_id for t in tr.update(draw_frame(centers(0)), k / 30)] for k in ts]
+    assert all(i == [1, 2] for i in ids)
+    # a disc entering from the left edge: not reported while cut, then "new" (its first line)
+    tr, _, _ = make(max_age=3)
+    rows = []
+    for k, x in enumerate([0, 2, 4, 6, 8, 10, 14, 18, 22]):
+        rows.append([(t.track_id, t.status) for t in tr.update(draw_frame([(x, 120), (250, 120)]), k / 30)
+                     if t.bbox[0] < 150])
+    first = next(r for r in rows if r)
+    assert first[0][1] == "new" and all(not r for r in rows[:3])
+    # one that stays cut is held as predicted for max_age frames at most
+    tr, _, _ = make(max_age=3)
+    xs = list(range(40, 8, -4)) + [6] * 8  # slides to the edge, then sits cut by it
+    seen = [[t.status for t in tr.update(draw_frame([(x, 120), (250, 120)]), k / 30) if t.bbox[0] < 150]
+            for k, x in enumerate(xs)]
+    cut = seen[xs.index(6):]
+    assert cut[:3] == [["predicted"]] * 3 and all(s == [] for s in cut[3:])
+    assert all(s == ["tracked"] for s in seen[3:xs.index(6)])

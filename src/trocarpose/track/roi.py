@@ -31,27 +31,40 @@ def detect_in_rois(detector, image: np.ndarray, boxes: list[np.ndarray], scale: 
 
     Returns full-image detections, duplicates from overlapping regions merged (centres closer
     than half a box: the higher score wins).  ``threshold`` is passed to the detector when set.
-    A box cut by a crop edge inside the image is dropped: it is part of a trocar (or of
-    something else) the region does not hold, and its centre and size are wrong.
+    A box cut by a crop edge inside the image is part of a trocar the region does not hold whole
+    (one that moved by a box or more, a sudden pan): its centre and size are wrong, so the
+    detector runs once more on a region centred on it, and the whole box found there is kept.
     """
     H, W = image.shape[:2]
     found: list[Detection] = []
+
+    def run(c, size):  # -> (whole detections, centres of cut ones), full-image pixels
+        x0, y0, w, h = roi_square(c, size, scale, min_side, multiple, W, H)
+        crop = image[y0:y0 + h, x0:x0 + w]
+        dets = detector.detect(crop) if threshold is None else detector.detect(crop, threshold=threshold)
+        whole, cut = [], []
+        for d in dets:
+            bb = np.asarray(d.bbox, dtype=float).copy()
+            bb[:2] += (x0, y0)
+            det = Detection(bbox=bb, score=float(d.score), center_px=np.asarray(d.center_px) + (x0, y0))
+            lx, ly = bb[0] - x0, bb[1] - y0
+            if ((x0 > 0 and lx < edge_px) or (y0 > 0 and ly < edge_px)
+                    or (x0 + w < W and lx + bb[2] > w - edge_px) or (y0 + h < H and ly + bb[3] > h - edge_px)):
+                cut.append(det)
+            else:
+                whole.append(det)
+        return whole, cut
+
     for b in boxes:
         b = np.asarray(b, dtype=float)
         c = b[:2] + b[2:] / 2.0
         if not np.all(np.isfinite(c)) or not (-b[2] <= c[0] <= W + b[2] and -b[3] <= c[1] <= H + b[3]):
             continue  # predicted out of view
-        x0, y0, w, h = roi_square(c, max(b[2], b[3]), scale, min_side, multiple, W, H)
-        crop = image[y0:y0 + h, x0:x0 + w]
-        dets = detector.detect(crop) if threshold is None else detector.detect(crop, threshold=threshold)
-        off = np.array([x0, y0], dtype=float)
-        for d in dets:
-            bb = np.asarray(d.bbox, dtype=float).copy()
-            if ((x0 > 0 and bb[0] < edge_px) or (y0 > 0 and bb[1] < edge_px)
-                    or (x0 + w < W and bb[0] + bb[2] > w - edge_px) or (y0 + h < H and bb[1] + bb[3] > h - edge_px)):
-                continue
-            bb[:2] += off
-            found.append(Detection(bbox=bb, score=float(d.score), center_px=np.asarray(d.center_px) + off))
+        size = max(b[2], b[3])
+        whole, cut = run(c, size)
+        found += whole
+        for d in cut:
+            found += run(np.asarray(d.center_px, float), size)[0]
     return merge_duplicates(found)
 
 

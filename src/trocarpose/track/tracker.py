@@ -296,9 +296,10 @@ class Tracker:
         self.frame_index += 1
         steps = self._steps(timestamp)
         max_step = max(self.options.max_age, 1)
-        # e.g. the camera was off for longer than a lost track lives: they have ended.  Half a frame
-        # of slack: float timestamps make a regular period 1.00003 frames.
-        if steps > max_step + 0.5:
+        # e.g. the camera was off for longer than a lost track lives: they have ended.  A step of
+        # n periods misses n - 1 frames, and a track lives max_age missed frames; half a frame of
+        # slack, since float timestamps make a regular period 1.00003 frames.
+        if steps - 1.0 > self.options.max_age + 0.5:
             self.sort.retire_all()
         dt = float(np.clip(steps, 0.25, max_step))
 
@@ -474,15 +475,21 @@ class Tracker:
                      pos_unc=pose.position_uncertainty_mm)
             extras = dict(pose.extras)
             extras["knn"] = bool(p.get("knn_used", False))
+            # "new" on an id's first line, also when its first frames gave no pose (entering cut by
+            # the border); a re-identified id is known to the consumer already
+            status = "new" if not p.get("reported") and "memory" not in p else "tracked"
+            p["reported"] = True
             return TrocarTrack(position_mm=pos, axis=axis, score=float(pose.score),
                                axis_uncertainty_deg=float(pose.axis_uncertainty_deg), detection=pose.detection,
-                               track_id=t.track_id, status=t.status if t.status != "predicted" else "tracked",
+                               track_id=t.track_id, status=status,
                                extras=extras, bbox=t.box, jump=jump,
                                position_uncertainty_mm=pose.position_uncertainty_mm)
         if "axis" not in p:
             return None  # confirmed but never got a pose (the estimator rejected it): nothing to report
         k = int(p.get("since_measured", 0)) + 1
         p["since_measured"] = k
+        if k > o.max_age:  # held no longer than a lost track is predicted (one cut by the border stays tracked)
+            return None
         pos = self._shift_to_box(p["position"], p["box"], t.box)
         return TrocarTrack(position_mm=pos, axis=p["axis"], score=p["score"] * o.predicted_score_decay**k,
                            axis_uncertainty_deg=p["unc"] + o.uncertainty_growth_deg * k, track_id=t.track_id,
