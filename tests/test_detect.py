@@ -163,6 +163,14 @@ def test_rerun_without_resume_refuses_and_resume_continues(tiny_run, capsys):
     assert "warning: resuming with --lr 0.002 (the run so far: 0.003)" in err
     ck = torch.load(run / "last.pt", weights_only=True)
     assert ck["scheduler"]["base_lrs"] == [0.002]
+    # a resumed run keeps its hold-out, whatever --seed now draws
+    held = json.loads((run / "config.json").read_text())["train"]["holdout"]
+    assert len(held) == 1
+    assert main(["train", "detector", "--data", str(data), "--out", str(run), "--epochs", "5", "--batch", "8",
+                 "--crop", "64", "--lr", "2e-3", "--seed", "7", "--steps-per-epoch", "2", "--resume"]) == 0
+    err = capsys.readouterr().err
+    assert "--seed 7 (the run so far: 1)" in err and "new 5 % hold-out" not in err
+    assert json.loads((run / "config.json").read_text())["train"]["holdout"] == held
     # validating on the training images is refused, not done
     assert main(["train", "detector", "--data", str(data), "--val", str(data), "--out", str(run.parent / "r2"),
                  "--epochs", "1"]) == 2

@@ -462,7 +462,9 @@ def annotate(
                         mask_visib = inst == 1
                         mask = full[0]
                         if not mask_visib.any():
-                            fr.reason = "trocar outside the image"
+                            # annotate works in the undistorted frame, whose border is not the photo's
+                            fr.reason = ("trocar outside the undistorted image (the frame labels are written in)"
+                                         if cam.has_distortion else "trocar outside the image")
                         else:
                             bbox_obj = project_vertices_bbox(verts, wcam.K, T[:3, :3], T[:3, 3])
                             rel = write_image_files(writer.split_dir, scene_id, im_id, img, [mask], [mask_visib],

@@ -258,9 +258,11 @@ def _changed_settings(old_json: str | None, new: dict) -> list[str]:
     a, b = old.get("train", {}), new["train"]
     for key, flag in (("lr", "--lr"), ("crop", "--crop"), ("seed", "--seed"), ("split", "--split"),
                       ("data", "--data"), ("val", "--val"), ("hard_negatives", "the mining options")):
+        # (the hold-out list itself is not a setting: a resumed run keeps it)
         if a.get(key) != b.get(key):
             out.append(f"{flag} {b.get(key)} (the run so far: {a.get(key)})")
-    if not isinstance(b.get("val"), list) and (a.get("seed") != b.get("seed") or a.get("data") != b.get("data")):
+    if (not isinstance(b.get("val"), list) and not a.get("holdout")
+            and (a.get("seed") != b.get("seed") or a.get("data") != b.get("data"))):
         out.append("a new 5 % hold-out (--data or --seed changed): some validation images were trained on; "
                    "pass --val for a fixed validation set")
     return out
@@ -304,12 +306,23 @@ def train_detector(args) -> int:
     train = _load_all(args.data, args.split)
     if args.val:
         val = _load_all(args.val, args.val_split, ("test", "train"))
-    else:  # deterministic 5 % hold-out
-        rng = np.random.default_rng(args.seed)
-        idx = rng.permutation(len(train))
-        nv = max(1, len(train) // 20) if len(train) > 1 else 0
-        val = [train[i] for i in idx[:nv]]
-        train = [train[i] for i in sorted(idx[nv:])]
+    else:  # deterministic 5 % hold-out, kept by a resumed run (images added later all train)
+        kept = None
+        if args.resume and (rundir / "config.json").is_file():
+            try:
+                kept = json.loads((rundir / "config.json").read_text()).get("train", {}).get("holdout")
+            except (OSError, ValueError):
+                kept = None
+        if isinstance(kept, list) and kept:
+            kept = set(kept)
+            val = [x for x in train if str(Path(x.image_path).resolve()) in kept]
+            train = [x for x in train if str(Path(x.image_path).resolve()) not in kept]
+        else:
+            rng = np.random.default_rng(args.seed)
+            idx = rng.permutation(len(train))
+            nv = max(1, len(train) // 20) if len(train) > 1 else 0
+            val = [train[i] for i in idx[:nv]]
+            train = [train[i] for i in sorted(idx[nv:])]
     if not train:
         raise TrocarposeError(f"{args.data}: no training images")
     same = {Path(x.image_path).resolve() for x in train} & {Path(x.image_path).resolve() for x in val}
@@ -332,6 +345,8 @@ def train_detector(args) -> int:
             "hard_negatives": hn,
         },
     }
+    if not args.val:  # which images the hold-out is, so that a resumed run validates on the same ones
+        config["train"]["holdout"] = sorted(str(Path(x.image_path).resolve()) for x in val)
     rundir.mkdir(parents=True, exist_ok=True)
 
     torch.manual_seed(args.seed)

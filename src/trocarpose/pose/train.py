@@ -273,7 +273,6 @@ def train_pose(args) -> int:
     from .translation import DZ0
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(int(_arg(args, "threads", 2)))
     device = torch.device(_arg(args, "device", "cpu"))
     if device.type == "cuda" and not torch.cuda.is_available():
@@ -315,6 +314,11 @@ def train_pose(args) -> int:
             _codebook_entries(kind, float(_arg(args, "codebook_spacing", 2.25)), 180.0 if cap == "auto" else float(cap),
                               int(_arg(args, "codebook_size", 0)))
 
+    if resume:  # a run of another kind is refused before any crop is cut
+        ckpt = read_checkpoint(ckpt_path)
+        if ckpt.get("kind") != "pose":
+            raise TrocarposeError(f"{ckpt_path}: not a pose checkpoint (kind={ckpt.get('kind')!r})")
+    out.mkdir(parents=True, exist_ok=True)  # only now: a refused command leaves no empty run folder
     torch.manual_seed(seed)
     np.random.seed(seed)
     train_cache = CropCache([build_cache(d, split, cache_dir, min_visib) for d in data])
@@ -326,9 +330,6 @@ def train_pose(args) -> int:
         val_cache, train_cache = train_cache.subset(np.sort(perm[:n_val])), train_cache.subset(np.sort(perm[n_val:]))
 
     if resume:
-        ckpt = read_checkpoint(ckpt_path)
-        if ckpt.get("kind") != "pose":
-            raise TrocarposeError(f"{ckpt_path}: not a pose checkpoint (kind={ckpt.get('kind')!r})")
         cfg = dict(ckpt["config"])
         # the data this session trains and validates on (a stage adds sets; export calibrates on the val)
         cfg.update(data=data, split=split)
