@@ -172,3 +172,14 @@ def test_weak_detections_continue_a_trocar_but_start_none():
         rep = sort.update(np.array(f, float), scores, min_new_score=0.4)
         assert [(t.track_id, t.status, t.det_index) for t in rep] == [(1, "tracked", 0)]
     assert len(sort.tracks) == 1  # no tentative track for the blob either
+
+
+def test_a_weak_box_does_not_take_a_track_from_a_strong_one():
+    # the weak-detection rule acts inside the assignment: a weak box on a tentative track must not
+    # win it from the strong box half a box away (which would then start a second track)
+    sort = Sort(min_hits=3, confirm_at_start=False)
+    sort.predict()
+    sort.update(np.array([box(100, 100)], float), np.array([0.9]), min_new_score=0.4)
+    sort.predict()
+    sort.update(np.array([box(100, 100), box(110, 100)], float), np.array([0.3, 0.9]), min_new_score=0.4)
+    assert len(sort.tracks) == 1 and sort.tracks[0].hits == 2 and sort.tracks[0].det_index == 1

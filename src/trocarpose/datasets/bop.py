@@ -557,11 +557,9 @@ def load_bop(root: str | os.PathLike, split: str | None = None, scene_ids: Seque
         scene_id = int(scene_dir.name)
         if scene_ids is not None and scene_id not in scene_ids:
             continue
-        scene = _load_scene(scene_dir, scene_id, camera, keep_obj, require_gt, models_info)
+        scene, extra = _load_scene(scene_dir, scene_id, camera, keep_obj, require_gt, models_info)
         samples.extend(scene)
-        listed = {f"{q.im_id:06d}" for q in scene}
-        rgb_dir = scene_dir / "rgb" if (scene_dir / "rgb").is_dir() else scene_dir / "gray"
-        unlisted += [p for stem, p in sorted(_listing(rgb_dir).items()) if stem not in listed]
+        unlisted += extra
     ds = BopDataset(root, split_dir, samples, camera, models_info)
     ds.unlisted_images = unlisted  # in rgb/ but in no scene file: not samples, and said so by eval
     return ds
@@ -580,7 +578,8 @@ def _listing(folder: Path) -> dict[str, Path]:
 
 
 def _load_scene(scene_dir: Path, scene_id: int, camera: Camera | None, keep_obj, require_gt: bool,
-                models_info: dict[int, dict] | None = None) -> list[BopSample]:
+                models_info: dict[int, dict] | None = None) -> tuple[list[BopSample], list[Path]]:
+    """(the scene's samples, its images that no scene file lists)."""
     cam_path, gt_path, info_path = (scene_dir / n for n in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json"))
     scene_cam = load_json(cam_path, "scene_camera.json") if cam_path.is_file() else {}
     if gt_path.is_file():
@@ -678,4 +677,5 @@ def _load_scene(scene_dir: Path, scene_id: int, camera: Camera | None, keep_obj,
             ))
         out.append(BopSample(scene_id, im_id, rgb_path, np.asarray(K, float), size[0], size[1], insts,
                              dist=np.asarray(dist, float), depth_path=depths.get(stem), depth_scale=depth_scale))
-    return out
+    listed = {f"{q.im_id:06d}" for q in out}
+    return out, [p for stem, p in sorted(images.items()) if stem not in listed]

@@ -283,6 +283,14 @@ def train_detector(args) -> int:
                               "choose another --out)")
     if args.resume and not last.exists():
         raise TrocarposeError(f"{last}: no checkpoint to resume from")
+    ck = None
+    if args.resume:
+        ck = read_checkpoint(last, map_location="cpu")
+        if ck.get("kind") != "detector":
+            raise TrocarposeError(f"{last}: not a detector checkpoint (kind={ck.get('kind')})")
+        if int(ck["epoch"]) >= args.epochs:  # nothing to do: said before any data is read
+            print(f"{rundir}: already trained for {int(ck['epoch'])} epochs (raise --epochs to continue)", file=sys.stderr)
+            return 0
     if args.epochs < 1 or args.batch < 1:
         raise TrocarposeError(f"--epochs and --batch must be >= 1, got {args.epochs} and {args.batch}")
     hn = {"images": int(getattr(args, "hard_negatives", 0) or 0), "every": int(getattr(args, "mine_every", 4)),
@@ -364,10 +372,7 @@ def train_detector(args) -> int:
 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_at)
     history, start, best_f1 = [], 0, -1.0
-    if args.resume and last.exists():
-        ck = read_checkpoint(last, map_location=device)
-        if ck.get("kind") != "detector":
-            raise TrocarposeError(f"{last}: not a detector checkpoint (kind={ck.get('kind')})")
+    if ck is not None:
         net.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
@@ -381,9 +386,6 @@ def train_detector(args) -> int:
         print(f"resuming {rundir} after epoch {start}", file=sys.stderr)
         for line in _changed_settings(ck.get("config"), config):
             print(f"warning: resuming with {line}", file=sys.stderr)
-    if start >= args.epochs:  # nothing to do: said, and the run's files left as they are
-        print(f"{rundir}: already trained for {start} epochs (raise --epochs to continue)", file=sys.stderr)
-        return 0
     (rundir / "config.json").write_text(json.dumps(config, indent=2) + "\n")
     print(f"detector: {count_parameters(net)} parameters; {len(train)} training / {len(val)} validation images; "
           f"{steps} steps of {args.batch} per epoch on {device}", file=sys.stderr)

@@ -406,11 +406,12 @@ class CameraSource(FrameSource):
     frames that waited in the driver's buffers (for recordings, where nothing may be lost).
 
     index: the frame's number in the device's stream (so gaps show what was dropped);
-    timestamp_s: seconds since the first frame on the host's monotonic clock, taken when the
-    frame left the driver (closer to the exposure than the time the pipeline picks it up).
+    timestamp_s: seconds since the first frame, by :class:`FrameClock` (the driver's frame times
+    when plausible, else the host's monotonic clock when the frame left the driver).
     size: (width, height) to ask the device for (the camera file's resolution); ``frame_size``
-    is what it agreed to.  ``max_failures`` consecutive failed grabs, or ``stall_s`` seconds
-    without a frame, end the stream with a status line (the camera went away).
+    is what it agreed to.  A failed grab is a status line, once per run of them;
+    ``max_failures`` consecutive ones, or ``stall_s`` seconds without a frame, end the stream
+    with another (the camera went away).
     capture: an opened ``cv2.VideoCapture``-like object (read/get/set/release) instead of
     opening ``device``.
     """
@@ -487,23 +488,16 @@ class CameraSource(FrameSource):
         cond = threading.Condition()
         self._stop = stop = threading.Event()
 
-        def grabber() -> None:
-            seq, failures = 0, 0
+        def grabber() -> None:  # the every-frame stream, of which the pipeline takes the newest
             try:
-                while not stop.is_set() and failures < self.max_failures:
-                    fr = self._grab(seq)
-                    failures = failures + 1 if fr.image is None else 0
-                    seq += 1
-                    if failures > 1:  # a run of failed grabs is said once (and at the end)
-                        continue
+                for fr in self._every():
+                    if stop.is_set():
+                        break
                     with cond:
                         if slot["frame"] is not None and slot["frame"].image is not None:
                             self.dropped += 1  # overwritten before the pipeline took it
                         slot["frame"] = fr
                         cond.notify()
-                if failures >= self.max_failures:
-                    with cond:
-                        slot["gone"] = self._gone(seq, fr.timestamp_s)
             finally:
                 with cond:
                     slot["ended"] = True
@@ -526,8 +520,6 @@ class CameraSource(FrameSource):
                     last = fr
                     yield fr
                 elif ended:
-                    if "gone" in slot:
-                        yield slot["gone"]
                     return
         finally:
             stop.set()

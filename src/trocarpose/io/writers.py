@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TrocarposeError
-from .frames import IMAGE_SUFFIXES
+from .frames import IMAGE_SUFFIXES, VIDEO_SUFFIXES
 
 VIDEO_FOURCC = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG"}
 
@@ -93,7 +93,7 @@ class VideoWriter:
 
 
 # Suffixes that name a file, not a folder: a path ending in one of them is a mistake, not a PNG folder.
-FILE_SUFFIXES = IMAGE_SUFFIXES + (".gif", ".mkv", ".webm", ".mpg", ".mpeg", ".wmv", ".flv", ".json", ".jsonl", ".csv", ".txt")
+FILE_SUFFIXES = IMAGE_SUFFIXES + VIDEO_SUFFIXES + (".gif", ".flv", ".json", ".jsonl", ".csv", ".txt")
 
 
 def open_writer(path: str | Path, fps: float = 30.0, size: tuple[int, int] | None = None) -> ImageWriter | VideoWriter:

@@ -318,6 +318,10 @@ def train_pose(args) -> int:
         ckpt = read_checkpoint(ckpt_path)
         if ckpt.get("kind") != "pose":
             raise TrocarposeError(f"{ckpt_path}: not a pose checkpoint (kind={ckpt.get('kind')!r})")
+        done = int(ckpt["epoch"]) + 1
+        if done >= int(_arg(args, "epochs", 30)):  # nothing to do: said, and the run's files left as they are
+            print(f"{out}: already trained for {done} epochs (raise --epochs to continue)", file=sys.stderr)
+            return 0
     out.mkdir(parents=True, exist_ok=True)  # only now: a refused command leaves no empty run folder
     torch.manual_seed(seed)
     np.random.seed(seed)
@@ -381,9 +385,6 @@ def train_pose(args) -> int:
                    parameters=count_parameters(net), n_train=len(train_cache), n_val=len(val_cache),
                    shift_jitter=shift_jitter, scale_jitter=scale_jitter, wide_jitter=wide_jitter,
                    command=" ".join(sys.argv))
-    if resume and start_epoch >= run_cfg["epochs"]:  # nothing to do: said, and the run's files left as they are
-        print(f"{out}: already trained for {start_epoch} epochs (raise --epochs to continue)", file=sys.stderr)
-        return 0
     (out / "config.json").write_text(json.dumps(run_cfg, indent=2) + "\n")
 
     ds_train = PoseCropDataset(train_cache, cfg["crop_size"], cfg["context"], cfg["min_side"], True, seed,

@@ -38,21 +38,18 @@ def detect_in_rois(detector, image: np.ndarray, boxes: list[np.ndarray], scale: 
     H, W = image.shape[:2]
     found: list[Detection] = []
 
-    def run(c, size):  # -> (whole detections, centres of cut ones), full-image pixels
+    def run(c, size):  # -> (whole detections, cut ones), in full-image pixels
         x0, y0, w, h = roi_square(c, size, scale, min_side, multiple, W, H)
         crop = image[y0:y0 + h, x0:x0 + w]
         dets = detector.detect(crop) if threshold is None else detector.detect(crop, threshold=threshold)
         whole, cut = [], []
         for d in dets:
-            bb = np.asarray(d.bbox, dtype=float).copy()
-            bb[:2] += (x0, y0)
-            det = Detection(bbox=bb, score=float(d.score), center_px=np.asarray(d.center_px) + (x0, y0))
-            lx, ly = bb[0] - x0, bb[1] - y0
-            if ((x0 > 0 and lx < edge_px) or (y0 > 0 and ly < edge_px)
-                    or (x0 + w < W and lx + bb[2] > w - edge_px) or (y0 + h < H and ly + bb[3] > h - edge_px)):
-                cut.append(det)
-            else:
-                whole.append(det)
+            lx, ly, bw, bh = (float(v) for v in d.bbox)  # crop pixels
+            is_cut = ((x0 > 0 and lx < edge_px) or (y0 > 0 and ly < edge_px)
+                      or (x0 + w < W and lx + bw > w - edge_px) or (y0 + h < H and ly + bh > h - edge_px))
+            det = Detection(bbox=np.array([lx + x0, ly + y0, bw, bh]), score=float(d.score),
+                            center_px=np.asarray(d.center_px) + (x0, y0))
+            (cut if is_cut else whole).append(det)
         return whole, cut
 
     for b in boxes:

@@ -138,8 +138,7 @@ def center_distance_matrix(a: np.ndarray, b: np.ndarray, min_size: float = 6.0) 
     ca = a[:, :2] + a[:, 2:] / 2.0
     cb = b[:, :2] + b[:, 2:] / 2.0
     d = np.linalg.norm(ca[:, None] - cb[None], axis=-1)
-    size = np.maximum(np.max(b[:, 2:], axis=1), min_size)
-    return d / size[None]
+    return d / _long_side(b, min_size)[None]
 
 
 class Sort:
@@ -190,12 +189,9 @@ class Sort:
         keep = np.all(np.isfinite(boxes), axis=1) & (boxes[:, 2] > 0) & (boxes[:, 3] > 0)
         det_idx = np.flatnonzero(keep)
 
-        matches, unmatched = self.associate(boxes[det_idx])
-        if min_new_score is not None:
-            weak = set(np.flatnonzero(scores[det_idx] < min_new_score).tolist())
-            matches = [(di, ti) for di, ti in matches
-                       if di not in weak or (self.tracks[ti].confirmed and self.tracks[ti].time_since_update <= 1)]
-            unmatched = [u for u in unmatched if u not in weak]
+        weak = np.zeros(len(det_idx), bool) if min_new_score is None else scores[det_idx] < min_new_score
+        matches, unmatched = self.associate(boxes[det_idx], weak)
+        unmatched = [u for u in unmatched if not weak[u]]
         rematched = self._rematch_coasting(boxes[det_idx], matches, unmatched)
         unmatched = [u for u in unmatched if u not in {di for di, _ in rematched}]
         for di, ti in matches + rematched:
@@ -229,7 +225,7 @@ class Sort:
             if t.time_since_update == 0 or (t.confirmed and t.time_since_update <= p.max_age):
                 alive.append(t)
             elif t.confirmed:
-                self.memory.append(DeadTrack(t.track_id, t.last_box.copy(), self.frame_count, t.payload))
+                self._remember(t)
         self.tracks = alive
         self.memory = [m for m in self.memory if self.frame_count - m.frame <= p.memory_frames]
         return self.reported()
@@ -239,8 +235,11 @@ class Sort:
         go to the re-identification memory, so a trocar found where it was gets its id back."""
         for t in self.tracks:
             if t.confirmed:
-                self.memory.append(DeadTrack(t.track_id, t.last_box.copy(), self.frame_count, t.payload))
+                self._remember(t)
         self.tracks = []
+
+    def _remember(self, t: SortTrack) -> None:
+        self.memory.append(DeadTrack(t.track_id, t.last_box.copy(), self.frame_count, t.payload))
 
     def step(self, boxes: np.ndarray, scores: np.ndarray | None = None, dt: float = 1.0) -> list[SortTrack]:
         """predict + update for one frame."""
@@ -252,19 +251,23 @@ class Sort:
         return sorted((t for t in self.tracks if t.confirmed), key=lambda t: t.track_id)
 
     # -- association -----------------------------------------------------------------------
-    def cost_matrix(self, boxes: np.ndarray) -> np.ndarray:
-        """(n_det, n_track) cost; entries beyond the gate are >= 1e6."""
+    def cost_matrix(self, boxes: np.ndarray, weak: np.ndarray | None = None) -> np.ndarray:
+        """(n_det, n_track) cost; entries beyond the gate are >= 1e6.  weak: (n_det,) detections
+        that may only continue a confirmed track measured last frame (see :meth:`update`)."""
         p = self.params
         if not self.tracks or len(boxes) == 0:
             return np.zeros((len(boxes), len(self.tracks)))
         tb = np.array([t.box for t in self.tracks])
+        if weak is not None and np.any(weak):
+            fresh = np.array([t.confirmed and t.time_since_update <= 1 for t in self.tracks])
+            allowed = ~np.asarray(weak, bool)[:, None] | fresh[None]
+        else:
+            allowed = np.ones((len(boxes), len(tb)), bool)
         if p.metric == "iou":
             iou = iou_matrix(boxes, tb)
-            return np.where(iou >= p.iou_threshold, 1.0 - iou, _INVALID)
+            return np.where((iou >= p.iou_threshold) & allowed, 1.0 - iou, _INVALID)
         d = center_distance_matrix(boxes, tb, p.min_size_px)
-        sd = np.maximum(boxes[:, 2:].max(axis=1), p.min_size_px)
-        st = np.maximum(tb[:, 2:].max(axis=1), p.min_size_px)
-        log_size = np.abs(np.log(sd[:, None] / st[None]))
+        log_size = np.abs(np.log(_long_side(boxes, p.min_size_px)[:, None] / _long_side(tb, p.min_size_px)[None]))
         cost = d + 0.5 * log_size
         # time_since_update is already 1 for a track measured last frame
         lag = np.array([max(t.time_since_update - 1, 0) for t in self.tracks], dtype=float)
@@ -274,14 +277,14 @@ class Sort:
         # the widened gate of a track that missed frames must not reach past a nearer track: a
         # ghost beside a neighbour is the neighbour's, not the hidden trocar's
         ok &= (lag[None] == 0) | (d <= d.min(axis=1, keepdims=True))
-        return np.where(ok, cost, _INVALID)
+        return np.where(ok & allowed, cost, _INVALID)
 
-    def associate(self, boxes: np.ndarray) -> tuple[list[tuple[int, int]], list[int]]:
+    def associate(self, boxes: np.ndarray, weak: np.ndarray | None = None) -> tuple[list[tuple[int, int]], list[int]]:
         """Hungarian assignment -> (matches [(det, track)], unmatched detection indices)."""
         n = len(boxes)
         if n == 0 or not self.tracks:
             return [], list(range(n))
-        cost = self.cost_matrix(boxes)
+        cost = self.cost_matrix(boxes, weak)
         rows, cols = linear_sum_assignment(cost)
         matches = [(int(r), int(c)) for r, c in zip(rows, cols) if cost[r, c] < _INVALID]
         matched = {r for r, _ in matches}
@@ -352,8 +355,11 @@ class Sort:
         return cand[i]
 
 
+def _long_side(boxes: np.ndarray, min_size: float) -> np.ndarray:
+    """(n,) max(w, h) of boxes (n,4) [px], at least ``min_size``."""
+    return np.maximum(np.asarray(boxes, float).reshape(-1, 4)[:, 2:].max(axis=1), min_size)
+
+
 def _similar_size(a: np.ndarray, b: np.ndarray, ratio: float, min_size: float) -> np.ndarray:
     """(n, m) True where the long sides of boxes a (n,4) and b (m,4) differ by at most ``ratio`` x."""
-    sa = np.maximum(np.asarray(a, float).reshape(-1, 4)[:, 2:].max(axis=1), min_size)
-    sb = np.maximum(np.asarray(b, float).reshape(-1, 4)[:, 2:].max(axis=1), min_size)
-    return np.abs(np.log(sa[:, None] / sb[None])) <= np.log(ratio)
+    return np.abs(np.log(_long_side(a, min_size)[:, None] / _long_side(b, min_size)[None])) <= np.log(ratio)

@@ -80,7 +80,7 @@ from ..camera import Camera
 from ..errors import TrocarposeError
 from ..types import Detection, TrocarPose
 from .pose_filter import PoseSmoother, is_jump
-from .roi import detect_in_rois
+from .roi import detect_in_band, detect_in_rois, merge_duplicates, scan_band
 from .sort import Sort, SortParams, SortTrack
 
 STATUSES = ("new", "tracked", "predicted")
@@ -372,14 +372,10 @@ class Tracker:
                 weak = float(base) * o.roi_threshold_factor if base is not None and o.roi_threshold_factor != 1.0 else None
                 dets += detect_in_rois(self.detector, image, near, *args, threshold=weak)
             if o.full_frame == "scan":
-                from .roi import detect_in_band, scan_band
-
                 H, W = image.shape[:2]
                 self.last_band = scan_band(self._scan_step, o.detect_interval, W, H, multiple=self._roi_multiple)
                 self._scan_step += 1
                 dets = dets + detect_in_band(self.detector, image, self.last_band)
-            from .roi import merge_duplicates
-
             dets = merge_duplicates(dets)
         self.last_full_frame, self.last_detections = full, dets
         return dets
