@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -22,6 +23,9 @@ from ..errors import TrocarposeError
 from .allocentric import ego_to_allo_R, ego_to_allo_axis
 from .crop import CropBox, positional_encoding, ray_direction, warp_crop
 from .translation import DZ0, encode_translation
+
+if TYPE_CHECKING:
+    from ..datasets.bop import BopSample
 
 CACHE_CONTEXT = 3.2
 CACHE_SIZE = 96
@@ -76,6 +80,28 @@ def _box(inst) -> np.ndarray | None:
     return None
 
 
+def _cached_instances(s: BopSample, min_visib: float) -> list[int]:
+    """Indices of the instances of a BOP sample that the crop cache holds (in cache order)."""
+    return [i for i, inst in enumerate(s.instances)
+            if _box(inst) is not None and (inst.visib_fract or 0) >= min_visib
+            and inst.mask_path is not None and inst.mask_visib_path is not None]
+
+
+def crop_ids(root: str | os.PathLike, split: str | None, min_visib: float = 0.3) -> list[str]:
+    """A stable name for each crop of :func:`build_cache` (same order), from the labels alone:
+    ``<resolved split folder>/<scene_id:06d>/<im_id:06d>_<gt_id:06d>`` (the BOP mask naming).
+
+    A name survives another --data list, another order of the datasets and images added to a
+    dataset later, so a run can keep the crops it held out for validation.
+    """
+    from ..datasets.bop import load_bop
+
+    ds = load_bop(Path(root), split)
+    split_dir = ds.split_dir.resolve()
+    return [f"{split_dir}/{s.scene_id:06d}/{s.im_id:06d}_{s.instances[i].gt_id:06d}"
+            for s in ds for i in _cached_instances(s, min_visib)]
+
+
 def build_cache(root: str | os.PathLike, split: str | None, cache_dir: str | os.PathLike,
                 min_visib: float = 0.3, progress: bool = True) -> Path:
     """Cut every instance with visib_fract >= ``min_visib`` of a BOP split into the crop cache.
@@ -98,9 +124,7 @@ def build_cache(root: str | os.PathLike, split: str | None, cache_dir: str | os.
     keys = ("img", "mask", "box0", "K", "size", "R", "t", "bbox", "visib")
     acc: dict[str, list] = {k: [] for k in keys}
     for s in tqdm(ds, desc=f"pose cache {root.name}/{ds.split}", disable=not progress, file=None):
-        todo = [i for i, inst in enumerate(s.instances)
-                if _box(inst) is not None and (inst.visib_fract or 0) >= min_visib
-                and inst.mask_path is not None and inst.mask_visib_path is not None]
+        todo = _cached_instances(s, min_visib)  # (crop_ids names the same instances)
         if not todo:
             continue
         if np.any(np.asarray(s.dist) != 0):  # the cache keeps K only: crops and labels are pinhole

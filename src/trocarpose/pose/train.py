@@ -1,7 +1,9 @@
 """``trocarpose train pose``: train the SC6D-style pose network (PyTorch, CPU or CUDA), resumable.
 
-RUNDIR holds config.json ("kind": "pose"), last.pt / best.pt checkpoints (every epoch; loaded with
-``torch.load(weights_only=True)``), metrics.csv (one row per epoch) and metrics.png.
+RUNDIR holds config.json ("kind": "pose"; without --val its "holdout": the crops held out for
+validation, which a resumed run keeps), last.pt / best.pt checkpoints (every epoch; loaded with
+``torch.load(weights_only=True)``), metrics.csv (one row per epoch; "minutes": training time
+summed over all sessions) and metrics.png.
 """
 
 from __future__ import annotations
@@ -59,7 +61,8 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val", action="append", default=None, metavar="DIR",
                    help="validation BOP dataset(s) (default: --val-fraction of the training crops)")
     p.add_argument("--val-split", default=None, help="split of the --val datasets (default: the only/first one)")
-    p.add_argument("--val-fraction", type=VAL_FRACTION, default=0.05, help="held-out fraction without --val (default 0.05)")
+    p.add_argument("--val-fraction", type=VAL_FRACTION, default=0.05,
+                   help="held-out fraction without --val (default 0.05; a resumed run keeps the crops it held out)")
     p.add_argument("--split", default="train", help="split of the --data datasets (default: train)")
     p.add_argument("--lr", type=POSITIVE, default=2e-3, help="peak AdamW learning rate (default 2e-3)")
     p.add_argument("--crop-size", type=_crop_size, default=DEFAULTS["crop_size"], help="network crop size [px] (default 64)")
@@ -93,7 +96,7 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=POSITIVE_INT, default=2, help="CPU threads for torch (default 2)")
     p.add_argument("--steps-per-epoch", type=NONNEGATIVE_INT, default=0, help="batches per epoch (default: one pass)")
     p.add_argument("--max-minutes", type=NONNEGATIVE, default=0.0,
-                   help="stop after the epoch that crosses this wall time (0: no limit); resume later")
+                   help="stop after the epoch that crosses this wall time of this session (0: no limit); resume later")
 
 
 def partial_sampling_weights(visib: np.ndarray, weight: float, below: float) -> np.ndarray:
@@ -114,6 +117,49 @@ def partial_sampling_weights(visib: np.ndarray, weight: float, below: float) -> 
 def _arg(args, name, default=None):
     v = getattr(args, name, None)
     return default if v is None else v
+
+
+def split_holdout(ids: list[str], fraction: float, seed: int,
+                  kept: list[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(validation, training) crop indices of a run without --val; ``ids``: the crops' names
+    (:func:`trocarpose.pose.data.crop_ids`).
+
+    ``kept``: the names a resumed run held out: those crops validate again and every other one
+    trains (a dataset or images added later entirely).  Without it, ``fraction`` of the crops is
+    drawn from ``seed`` (as runs always drew it).  Every copy of a held-out name validates, so a
+    dataset given twice in --data does not train on its own validation crops.
+    """
+    if kept is None:
+        perm = np.random.default_rng(seed).permutation(len(ids))
+        kept = [ids[i] for i in perm[: max(1, int(round(len(perm) * fraction)))]]
+    names = set(kept)
+    is_val = np.fromiter((k in names for k in ids), bool, len(ids))
+    return np.flatnonzero(is_val), np.flatnonzero(~is_val)
+
+
+def _stored_holdout(config_path: Path) -> list[str] | None:
+    """The crop names a run held out (config.json "holdout"); None when it stored none (a run from
+    before the hold-out was kept, or one validated on --val) or config.json cannot be read."""
+    try:
+        kept = json.loads(config_path.read_text()).get("holdout")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return kept if isinstance(kept, list) and kept and all(isinstance(k, str) for k in kept) else None
+
+
+def _earlier_minutes(ckpt: dict) -> float:
+    """Training minutes of a run's earlier sessions.  A checkpoint from before they were stored
+    continues from its last metrics row's "minutes" (its history is the CSV; that row counted
+    only its own session, all that is known), else from 0."""
+    v = ckpt.get("minutes")
+    if v is None:
+        rows = ckpt.get("history") or []
+        v = rows[-1].get("minutes") if rows and isinstance(rows[-1], dict) else None
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return 0.0
+    return v if math.isfinite(v) and v > 0.0 else 0.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -161,7 +207,8 @@ def _auto_cap(cache, ray_fn) -> tuple[list[float], float]:
 
 def _lr_at(step: int, total: int, peak: float, warmup: int = 200, time_frac: float = 0.0) -> float:
     """Linear warm-up, then cosine decay to 3 % of ``peak``.  Progress is the larger of the step
-    fraction and ``time_frac`` (elapsed / --max-minutes), so a time-limited run still anneals."""
+    fraction and ``time_frac`` (this session's elapsed time / --max-minutes, the session's budget:
+    not the run's cumulative minutes), so a time-limited session still anneals."""
     if step < warmup:
         return peak * (step + 1) / warmup
     p = min(1.0, max((step - warmup) / max(1, total - warmup), time_frac))
@@ -267,7 +314,7 @@ def train_pose(args) -> int:
 
     from .codebook import spacing_deg
     from .crop import ray_direction
-    from .data import CropCache, PoseCropDataset, build_cache
+    from .data import CropCache, PoseCropDataset, build_cache, crop_ids
     from .losses import mask_loss, multi_positive_infonce, positives_mask, translation_loss
     from .network import CodebookMLP, PoseNet, count_parameters
     from .translation import DZ0
@@ -322,6 +369,28 @@ def train_pose(args) -> int:
         if done >= int(_arg(args, "epochs", 30)):  # nothing to do: said, and the run's files left as they are
             print(f"{out}: already trained for {done} epochs (raise --epochs to continue)", file=sys.stderr)
             return 0
+    holdout = None  # without --val: the names of the held-out crops (config.json "holdout")
+    if not _arg(args, "val"):  # from the labels alone: a hold-out that is refused refuses before the crops are cut
+        ids = [k for d in data for k in crop_ids(d, split, min_visib)]
+        frac = float(_arg(args, "val_fraction", 0.05))
+        kept = _stored_holdout(out / "config.json") if resume else None
+        if resume and kept is None:
+            print(f"{out / 'config.json'}: no stored hold-out (a run from before it was kept, or one validated on "
+                  f"--val): drew {frac:g} of the --data crops again from --seed {seed} and stored them "
+                  "(crops trained on before may validate now)", file=sys.stderr)
+        val_idx, train_idx = split_holdout(ids, frac, seed, kept)
+        if kept is not None:
+            gone = len(set(kept) - set(ids))
+            if gone == len(set(kept)):
+                raise TrocarposeError(f"{out}: none of the run's {gone} held-out crops is in --data any more; give "
+                                      "their datasets again (config.json \"holdout\" names them) or --val DIR")
+            if gone:
+                print(f"{out}: {gone} of the run's {len(set(kept))} held-out crops are not in --data any more; "
+                      f"validating on the other {len(val_idx)}", file=sys.stderr)
+        if not len(train_idx):
+            raise TrocarposeError(f"{', '.join(data)}: {len(ids)} crops, all held out for validation; add data "
+                                  "or give --val DIR")
+        holdout = sorted({ids[i] for i in val_idx})
     out.mkdir(parents=True, exist_ok=True)  # only now: a refused command leaves no empty run folder
     torch.manual_seed(seed)
     np.random.seed(seed)
@@ -329,9 +398,9 @@ def train_pose(args) -> int:
     if _arg(args, "val"):
         val_cache = CropCache([build_cache(d, _arg(args, "val_split"), cache_dir, min_visib) for d in args.val])
     else:
-        perm = np.random.default_rng(seed).permutation(len(train_cache))
-        n_val = max(1, int(round(len(perm) * float(_arg(args, "val_fraction", 0.05)))))
-        val_cache, train_cache = train_cache.subset(np.sort(perm[:n_val])), train_cache.subset(np.sort(perm[n_val:]))
+        if len(ids) != len(train_cache):  # the cache is keyed by the labels: only a dataset changed just now
+            raise TrocarposeError(f"{', '.join(data)}: the labels changed while the crops were cut; run again")
+        val_cache, train_cache = train_cache.subset(val_idx), train_cache.subset(train_idx)
 
     if resume:
         cfg = dict(ckpt["config"])
@@ -370,6 +439,7 @@ def train_pose(args) -> int:
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     history: list[dict] = []
     start_epoch, best, global_step = 0, float("inf"), 0
+    minutes0 = 0.0  # training minutes of the earlier sessions: metrics.csv "minutes" is the run's, not a session's
     curriculum_done = False
     if resume:
         net.load_state_dict(ckpt["model"])
@@ -378,6 +448,7 @@ def train_pose(args) -> int:
         history = list(ckpt.get("history", []))
         start_epoch, best = int(ckpt["epoch"]) + 1, float(ckpt.get("best", float("inf")))
         global_step = int(ckpt.get("global_step", 0))
+        minutes0 = _earlier_minutes(ckpt)
         # A resumed run (possibly with a new --epochs) must not restart the coarse-positive curriculum
         # once it has finished: older checkpoints without the flag had finished it after a few epochs.
         curriculum_done = bool(ckpt.get("curriculum_done", len(history) >= 10))
@@ -385,6 +456,8 @@ def train_pose(args) -> int:
                    parameters=count_parameters(net), n_train=len(train_cache), n_val=len(val_cache),
                    shift_jitter=shift_jitter, scale_jitter=scale_jitter, wide_jitter=wide_jitter,
                    command=" ".join(sys.argv))
+    if holdout is not None:  # so that a resumed run validates on the same crops (data added later all trains)
+        run_cfg["holdout"] = holdout
     (out / "config.json").write_text(json.dumps(run_cfg, indent=2) + "\n")
 
     ds_train = PoseCropDataset(train_cache, cfg["crop_size"], cfg["context"], cfg["min_side"], True, seed,
@@ -399,7 +472,7 @@ def train_pose(args) -> int:
     val_loader = torch.utils.data.DataLoader(ds_val, batch_size=128, shuffle=False, num_workers=workers)
     code_t = torch.as_tensor(code_inputs, dtype=torch.float32, device=device)
     entries_t = torch.as_tensor(entries if cfg["codebook"] == "s2" else entries, dtype=torch.float32, device=device)
-    t0 = time.time()
+    t0 = time.time()  # this session's start: --max-minutes and the time-based progress count from it
     max_min = float(_arg(args, "max_minutes", 0.0))
     sample_weights = (torch.as_tensor(partial_sampling_weights(train_cache.arrays["visib"], partial_weight,
                                                                partial_below)) if partial_weight != 1.0 else None)
@@ -457,13 +530,14 @@ def train_pose(args) -> int:
         bar.close()
         val = evaluate_batches(net, mlp, val_loader, cfg, code_inputs, neighbors, entries, device)
         row = {"epoch": epoch + 1, **{k: v / max(n_b, 1) for k, v in sums.items()}, **val,
-               "lr": opt.param_groups[0]["lr"], "minutes": (time.time() - t0) / 60.0}
+               "lr": opt.param_groups[0]["lr"], "minutes": minutes0 + (time.time() - t0) / 60.0}
         history.append(row)
         _write_csv(history, out / "metrics.csv")
         _plot(history, out / "metrics.png")
         state = {"kind": "pose", "epoch": epoch, "model": net.state_dict(), "codebook_mlp": mlp.state_dict(),
                  "optimizer": opt.state_dict(), "config": cfg, "history": history, "global_step": global_step,
-                 "uncertainty_scale": val["uncertainty_scale"], "best": best, "curriculum_done": curriculum_done}
+                 "uncertainty_scale": val["uncertainty_scale"], "best": best, "curriculum_done": curriculum_done,
+                 "minutes": row["minutes"]}
         score = val["val_axis_mean"] + 2.0 * (val["val_tx"] + val["val_ty"] + val["val_tz"])
         if score < best:
             best = score
