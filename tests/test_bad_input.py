@@ -74,6 +74,7 @@ def test_frame_rate_and_timestamps_are_checked(tmp_path):
                                         (["--knn", "0"], "--knn: must"), (["--threads", "0"], "--threads: must"),
                                         (["--expected", "0"], "--expected: must"),
                                         (["--prior-sigma", "-1"], "--prior-sigma: must"),
+                                        (["--jump-depth-mm", "0"], "--jump-depth-mm: must"),
                                         (["--fps", "nan"], "fps must be a positive number")])
 def test_bad_tracker_options_fail_before_any_work(tmp_path, capsys, opt, needle):
     from trocarpose.camera import Camera, save_camera
@@ -713,3 +714,30 @@ def test_an_overlay_video_that_cannot_be_written_fails_before_the_first_frame(tm
     bad.mkdir()  # a folder where the video file should go: no writer can open it
     with pytest.raises(TrocarposeError, match="cannot open a video writer"):
         open_writer(bad, 30.0, size=(64, 48))
+
+
+def test_is_finite_number_takes_numbers_only():
+    from trocarpose.errors import is_finite_number
+
+    for ok in (0, 3, -2.5, np.float32(1.5), np.int64(7), 1e300):
+        assert is_finite_number(ok), ok
+    for bad in (True, np.bool_(True), None, "3", float("nan"), float("inf"), np.float64("-inf"), [1.0], np.array([1.0])):
+        assert not is_finite_number(bad), bad
+
+
+def test_image_lists_from_files_and_folders(tmp_path):
+    from trocarpose.io.frames import expand_image_paths
+
+    d = tmp_path / "imgs"
+    d.mkdir()
+    for name in ("10.png", "2.png"):
+        cv2.imwrite(str(d / name), np.zeros((4, 4, 3), np.uint8))
+    gone = tmp_path / "gone.png"
+    assert expand_image_paths([d, gone]) == [d / "2.png", d / "10.png", gone]  # kept: reported per image
+    with pytest.raises(TrocarposeError, match="gone.png: image not found"):
+        expand_image_paths([d, gone], must_exist=True)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(TrocarposeError, match="empty: folder holds no images"):
+        expand_image_paths([tmp_path / "empty"])
+    with pytest.raises(TrocarposeError, match="no images given"):
+        expand_image_paths([])

@@ -224,7 +224,9 @@ def test_eval_cli_pose_options(toy_eval, tmp_path, capsys):
     d = json.loads((out / "details.json").read_text())
     assert d["refine"] is True and d["refine_requested"] is True and d["pose_tta"] == "flip4"
     # the breakdowns cover every matched trocar once, and their plot is written
-    n_matched = sum(1 for r in csv.DictReader(open(out / "per_sample.csv")) if r["counted"] == "True" and r["axis_err_deg"])
+    rows = [r for r in csv.DictReader(open(out / "per_sample.csv")) if r["counted"] == "True" and r["axis_err_deg"]]
+    n_matched = len(rows)
+    assert rows and all(0.0 <= float(r["pred_visible_fraction"]) <= 1.0 and float(r["sigma_z_mm"]) > 0 for r in rows)
     assert sum(b["n"] for b in d["pose_by_visibility"]) == n_matched == sum(b["n"] for b in d["pose_by_depth_mm"])
     assert (out / "errors_by_condition.png").stat().st_size > 0
     assert "by depth: " in capsys.readouterr().err

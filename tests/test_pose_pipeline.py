@@ -160,7 +160,8 @@ def test_train_export_and_infer_without_torch(tiny_bop, tmp_path):
     assert pj_d4["tta"] == "d4"
     # position-uncertainty factors are calibrated for each multi-view augmentation, none for "none"
     assert set(pj_d4["position_uncertainty"]) == {"flip4", "d4"}
-    assert all(v["k_dxy"] > 0 and v["k_dz"] > 0 for v in pj_d4["position_uncertainty"].values())
+    assert all(v["k_dxy"] > 0 and v["k_dz"] > 0 and v["visibility_power"] >= 0
+               for v in pj_d4["position_uncertainty"].values())
     assert pj_d4["recrop"]["enabled"] and abs(pj_d4["recrop"]["box_log_scale"]) < 0.5
     assert not json.loads((models / "pose.json").read_text())["recrop"]["enabled"]  # off unless asked for
     with pytest.raises(TrocarposeError, match="--recrop needs"):  # no position uncertainty without TTA
@@ -211,6 +212,14 @@ for junk in ({{"enabled": "false", "box_log_scale": 0.1}}, {{"enabled": True, "b
         assert '"recrop" must be' in str(exc)
     else:
         raise AssertionError(junk)
+pu = cfg["position_uncertainty"]
+try:  # a visibility power that is not a number in [0, 10]
+    PoseEstimator({str(tmp_path / "m_d4" / "pose.onnx")!r}, {{**cfg, "position_uncertainty": {{**pu, "d4": {{**pu["d4"], "visibility_power": -1}}}}}},
+                  dict(np.load({str(tmp_path / "m_d4" / "pose_codebook.npz")!r})))
+except TrocarposeError as exc:
+    assert "visibility_power" in str(exc)
+else:
+    raise AssertionError("visibility_power -1 accepted")
 for p in out + out2 + out3:
     assert np.all(np.isfinite(p.position_mm)) and abs(np.linalg.norm(p.axis) - 1) < 1e-9
     assert 0 <= p.score <= 1 and np.isfinite(p.axis_uncertainty_deg)

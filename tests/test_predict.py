@@ -60,9 +60,9 @@ def test_predict_writes_one_entry_per_image(setup):
     assert trocars  # threshold 0: the untrained net yields local maxima
     for t in trocars:
         assert set(t) == {"bbox", "center_px", "score", "position_mm", "axis", "axis_uncertainty_deg",
-                          "position_uncertainty_mm"}
+                          "position_uncertainty_mm", "visible_fraction"}
         assert len(t["bbox"]) == 4 and len(t["center_px"]) == 2 and t["position_mm"] is None
-        assert t["position_uncertainty_mm"] is None
+        assert t["position_uncertainty_mm"] is None and t["visible_fraction"] is None
 
 
 def test_an_interrupted_predict_keeps_the_images_done(setup, monkeypatch, capsys):

@@ -14,7 +14,7 @@ from trocarpose.track import Tracker
 from trocarpose.track.stream import dumps, error_record, run_stream
 
 TROCAR_KEYS = {"track_id", "status", "score", "bbox", "position_mm", "axis", "axis_uncertainty_deg",
-               "position_uncertainty_mm"}
+               "position_uncertainty_mm", "visible_fraction"}
 
 
 def make(**opts):
@@ -266,3 +266,59 @@ def test_max_age_counts_missed_frames_and_cut_trocars_are_new_when_first_whole()
     cut = seen[xs.index(6):]
     assert cut[:3] == [["predicted"]] * 3 and all(s == [] for s in cut[3:])
     assert all(s == ["tracked"] for s in seen[3:xs.index(6)])
+
+
+def test_a_crop_too_dark_to_measure_is_not_a_measurement():
+    class DarkFrames(DepthPose):
+        """The estimator's verdict on crops with nothing in them (a covered camera) for some calls."""
+
+        dark_calls = range(10, 13)
+
+        def estimate(self, image, camera, detections, **kw):
+            out = super().estimate(image, camera, detections, **kw)
+            for p in out:
+                p.extras["low_contrast"] = len(self.calls) - 1 in self.dark_calls
+                if p.extras["low_contrast"]:
+                    p.score, p.position_mm = 0.0, p.position_mm + np.array([0.0, 0.0, 40.0])  # a guess
+            return out
+
+    tr = Tracker(small_camera(), (BlobDetector(), DarkFrames()), max_age=5)
+    seq = [tr.update(draw_frame(centers(k)), k / 30) for k in range(16)]
+    for k in range(10, 13):  # the ids stay, the tracks coast on their last measurement
+        assert [t.track_id for t in seq[k]] == [1, 2]
+        assert all(t.status == "predicted" and abs(t.position_mm[2] - 100.0) < 1e-6 for t in seq[k])
+    assert all(t.status == "tracked" for t in seq[13])
+
+
+def test_jump_thresholds_split_across_and_along_the_viewing_ray():
+    from trocarpose.track.pose_filter import is_jump, split_along_ray
+
+    pos = np.array([30.0, -20.0, 120.0])
+    ray = pos / np.linalg.norm(pos)
+    side = np.cross(ray, [0.0, 1.0, 0.0])
+    side /= np.linalg.norm(side)
+    lat, dep = split_along_ray(2.0 * side - 4.0 * ray, pos)
+    assert lat == pytest.approx(2.0) and dep == pytest.approx(-4.0)
+    up = np.array([0.0, 0.0, -1.0])
+    # 6 mm deeper (depth noise) is no jump at 10 mm along the ray; 4 mm sideways is
+    assert not is_jump(pos, up, pos + 6.0 * ray, up, 3.0, 15.0, 10.0)
+    assert is_jump(pos, up, pos + 4.0 * side, up, 3.0, 15.0, 10.0)
+    assert is_jump(pos, up, pos + 11.0 * ray, up, 3.0, 15.0, 10.0)
+    assert is_jump(pos, up, pos, np.array([0.0, 0.3, -1.0]), 3.0, 15.0, 10.0)  # 16.7° turn
+    assert not is_jump(None, None, pos, up, 3.0, 15.0, 10.0)
+    # the tracker's default: a depth step within jump_depth_mm is not flagged
+    tr, _, pose = make()
+    pose.override[12] = (0.9, np.array([0.0, 0.0, 6.0]))
+    out = [tr.update(draw_frame(centers(0)), k / 30) for k in range(14)]
+    assert not any(t.jump for f in out for t in f)
+    with pytest.raises(TrocarposeError, match="jump_depth_mm"):
+        make(jump_depth_mm=0.0)
+
+
+def test_a_burst_of_first_frames_does_not_end_the_tracks():
+    # a live camera hands over its queued first buffers within 3 ms, then runs at 30 frames/s
+    tr = Tracker(small_camera(), (BlobDetector(), DepthPose()))  # min_hits 3: an ended track blanks frames
+    stamps = [0.0, 0.001, 0.002, 0.003] + [0.003 + k / 30 for k in range(1, 8)]
+    out = [tr.update(draw_frame(centers(0)), t) for t in stamps]
+    assert all([t.track_id for t in f] == [1, 2] for f in out)  # no frame blank, no new ids
+    assert all(t.status == "tracked" for f in out[1:] for t in f)

@@ -87,23 +87,6 @@ def register(subparsers) -> None:
     p.set_defaults(func=_annotate)
 
 
-def _expand_images(paths: list[Path]) -> list[Path]:
-    from ..io.frames import image_files
-
-    out = []
-    for p in paths:
-        if p.is_dir():
-            found = image_files(p)
-            if not found:
-                raise TrocarposeError(f"{p}: no images in this folder")
-            out += found
-        elif p.exists():
-            out.append(p)
-        else:
-            raise TrocarposeError(f"{p}: image not found")
-    return out
-
-
 def _calibrate(args) -> int:
     import json
 
@@ -114,7 +97,9 @@ def _calibrate(args) -> int:
     from .calibrate import calibrate_camera, format_report, read_image
 
     board = parse_board(args.board)
-    images = _expand_images(args.images)
+    from ..io.frames import expand_image_paths
+
+    images = expand_image_paths(args.images, must_exist=True)
     from collections import Counter
 
     seen, skipped = {}, {}  # name -> (image size, board observation)
@@ -187,7 +172,9 @@ def _board_pose(args) -> int:
     if not board.orientation_unique:
         print(f"warning: board '{board.text}': a checkerboard's frame may flip by 180° between views", file=sys.stderr)
     poses = []
-    images = _expand_images(args.images)
+    from ..io.frames import expand_image_paths
+
+    images = expand_image_paths(args.images, must_exist=True)
     # entries are named by file name, or by the path as given when two folders share names
     names = [p.name for p in images]
     if len(set(names)) < len(names):

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, is_finite_number
 from .model import Camera
 
 PUBLIC_DATASET_SIZE = (1280, 960)
@@ -78,7 +78,7 @@ def _from_mapping(d: dict, path: Path, width: int | None, height: int | None) ->
     if w is None or h is None:
         raise TrocarposeError(f"{path}: the image size is missing ('{kw}' and '{kh}')")
     for key, v in ((kw, w), (kh, h)):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v != int(v) or v <= 0:
+        if not is_finite_number(v) or v != int(v) or v <= 0:
             raise TrocarposeError(f"{path}: '{key}' must be a positive whole number of pixels, got {v!r}")
     try:
         cam = Camera(K=K, dist=dist, width=int(w), height=int(h))

@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, is_finite_number
 from ..types import Detection
 from .calibrate import apply_calibration, check_calibration
 from .heatmap import decode
@@ -84,7 +84,7 @@ def check_config(config, where: str) -> dict:
 
     def number(k, lo=0.0, integer=False):
         v = config[k]
-        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v > lo
+        ok = is_finite_number(v) and v > lo
         if not ok or (integer and int(v) != v):
             raise TrocarposeError(f"{where}: {k} must be a {'whole ' if integer else ''}number > {lo:g}, got {v!r}")
 

@@ -4,11 +4,15 @@ Output: a JSON list, one entry per image in the order given::
 
     {"image": NAME, "trocars": [{"bbox": [x, y, w, h], "center_px": [u, v], "score": s,
       "position_mm": [x, y, z], "axis": [ax, ay, az], "axis_uncertainty_deg": u,
-      "position_uncertainty_mm": [sx, sy, sz]}, ...]}
+      "position_uncertainty_mm": [sx, sy, sz], "visible_fraction": f}, ...]}
 
 ``position_uncertainty_mm`` (an addition to the issue's keys): the 1-sigma uncertainty of
 ``position_mm`` along each camera axis, from the spread of the translation over the pose network's
-test-time views (null with ``--tta none``); it flags the rare poses whose depth is tens of mm off.
+test-time views, widened for partly hidden hubs (null with ``--tta none``); it flags the rare
+poses whose depth is tens of mm off.  ``visible_fraction`` (an addition too): the pose network's
+estimate of how much of the hub is in view (0-1; its visible mask over its full mask): an
+instrument or a neighbour over part of a hub is where the depth is least reliable.  A crop with
+nothing in it (too dark to see the hub) gets score 0.
 
 An image that cannot be read, or whose size differs from the camera's, gets
 ``{"image": NAME, "error": "...", "trocars": []}`` and a one-line message on stderr, so one bad
@@ -30,28 +34,9 @@ import cv2
 import numpy as np
 
 from ..errors import TrocarposeError
-from ..io.frames import to_bgr8
+from ..io.frames import expand_image_paths, to_bgr8
 from ..io.images import read_image_file
 from .detector import check_image
-
-def expand_images(items: list[str]) -> list[Path]:
-    """Image paths from files and folders (a folder contributes its images, in natural name order)."""
-    from ..io.frames import IMAGE_SUFFIXES, image_files
-
-    out: list[Path] = []
-    for it in items:
-        p = Path(it)
-        if p.is_dir():
-            found = image_files(p)
-            if not found:
-                raise TrocarposeError(f"{p}: folder holds no images ({', '.join(IMAGE_SUFFIXES)})")
-            out += found
-        else:
-            out.append(p)
-    if not out:
-        raise TrocarposeError("no images given")
-    return out
-
 
 def _finite(v) -> list | None:
     a = np.asarray(v, dtype=float).ravel()
@@ -69,6 +54,7 @@ def trocar_record(pose=None, detection=None) -> dict:
         "axis": None,
         "axis_uncertainty_deg": None,
         "position_uncertainty_mm": None,
+        "visible_fraction": None,
     }
     if det is not None:
         rec["center_px"] = _finite(det.center_px)
@@ -82,7 +68,17 @@ def trocar_record(pose=None, detection=None) -> dict:
         rec["axis_uncertainty_deg"] = u if np.isfinite(u) else None
         if pose.position_uncertainty_mm is not None:
             rec["position_uncertainty_mm"] = _finite(pose.position_uncertainty_mm)
+        rec["visible_fraction"] = _fraction(pose.extras.get("visible_fraction") if isinstance(pose.extras, dict) else None)
     return rec
+
+
+def _fraction(v) -> float | None:
+    """A finite number rounded for JSON, else None (an estimator that does not report one)."""
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return None
+    return round(v, 4) if np.isfinite(v) else None
 
 
 def load_pose_estimator(model_dir, refine: bool = True, tta: str | None = None, recrop: bool | None = None):
@@ -240,7 +236,7 @@ def run_predict(args) -> int:
     from ..cli.options import detector_kwargs, pose_kwargs
 
     camera = load_camera(args.camera)
-    paths = expand_images(args.images)
+    paths = expand_image_paths(args.images)  # a missing file is kept: it gets its own error entry
     to_stdout = args.out == "-"  # for piping into a robot controller or jq
     out = Path(args.out)
     if not to_stdout and out.exists() and out.is_dir():

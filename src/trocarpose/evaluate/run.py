@@ -154,7 +154,9 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                        "gt_z_mm": float(inst.t[2]), "gt_tilt_deg": float(angle_between_deg(inst.axis, -inst.t)),  # 0: seen end-on
                        "gt_box_px": float(max(boxes[g][2], boxes[g][3])),
                        # the estimator's 1-sigma position uncertainty (empty without one)
-                       "sigma_x_mm": "", "sigma_y_mm": "", "sigma_z_mm": ""}
+                       "sigma_x_mm": "", "sigma_y_mm": "", "sigma_z_mm": "",
+                       # the network's estimate of visib_fract (visible / amodal mask)
+                       "pred_visible_fraction": ""}
                 if g in matched:  # pose errors are also reported for uncounted ones in the CSV, not in metrics
                     p = matched[g]
                     row["score"] = float(scores[p])
@@ -172,6 +174,8 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                             depth_m.append(float(inst.t[2]))
                             pos_sigma.append(q.position_uncertainty_mm if q.position_uncertainty_mm is not None
                                              else np.full(3, np.nan))
+                        if q.extras.get("visible_fraction") is not None:
+                            row["pred_visible_fraction"] = float(q.extras["visible_fraction"])
                         if q.position_uncertainty_mm is not None:
                             row.update(zip(("sigma_x_mm", "sigma_y_mm", "sigma_z_mm"), map(float, q.position_uncertainty_mm)))
                         row.update(axis_err_deg=float(e["axis_deg"][0]), dx_mm=float(e["t_signed"][0, 0]),

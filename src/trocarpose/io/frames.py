@@ -153,6 +153,27 @@ def image_files(folder: str | Path, recursive: bool = False) -> list[Path]:
                    and p.is_file()), key=lambda p: _natural_key(p.relative_to(folder).as_posix()))
 
 
+def expand_image_paths(items, must_exist: bool = False) -> list[Path]:
+    """Image paths from files and folders given on a command line: a folder contributes its images
+    (:func:`image_files`), a file itself.  ``must_exist``: a path that does not exist is an error
+    (otherwise it is kept, for a caller that reports unreadable images one by one)."""
+    out: list[Path] = []
+    for it in items:
+        p = Path(it)
+        if p.is_dir():
+            found = image_files(p)
+            if not found:
+                raise TrocarposeError(f"{p}: folder holds no images ({', '.join(IMAGE_SUFFIXES)})")
+            out += found
+        elif must_exist and not p.exists():
+            raise TrocarposeError(f"{p}: image not found")
+        else:
+            out.append(p)
+    if not out:
+        raise TrocarposeError("no images given")
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 class ImageFolderSource(FrameSource):
     """Images of one folder in natural name order (``2.png`` before ``10.png``).

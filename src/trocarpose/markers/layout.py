@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, is_finite_number
 
 
 def aruco_dictionary(name: str):
@@ -134,7 +134,7 @@ def layout_from_dict(d, path: str = "layout") -> MarkerLayout:
             raise _err(path, f"{where}: id listed twice")
         seen.add(mid)
         size = m.get("size_mm")
-        if isinstance(size, bool) or not isinstance(size, (int, float)) or not np.isfinite(size) or size <= 0:
+        if not is_finite_number(size) or size <= 0:
             raise _err(path, f"{where}: 'size_mm' must be a positive number, got {size!r}")
         try:
             c = np.asarray(m.get("center_mm"), dtype=float).reshape(-1)

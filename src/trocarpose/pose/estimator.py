@@ -13,19 +13,36 @@ import cv2
 import numpy as np
 
 from ..camera import Camera
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, is_finite_number
 from ..types import Detection, TrocarPose
 from .allocentric import allo_to_ego_axis, allo_to_ego_R, ego_to_allo_axis
 from .codebook import CodebookMatcher
 from .crop import CropBox, crop_box_from_bbox, ideal_bbox, positional_encoding, ray_direction, rectified_crop
 from .refine import refine_silhouette, ring_points, ring_points_3d, silhouette, silhouette_box, soft_iou
 from .tta import augment_batch, combine_similarities, entry_maps, unmap_axes, unmap_deltas_each, unmap_masks, variants
-from .translation import decode_translation, translation_sigma
+from .translation import decode_translation, translation_sigma, visibility_factor, visible_fraction
 
 
-def _is_number(v) -> bool:
-    """A finite JSON number (not a bool, a string or null)."""
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and bool(np.isfinite(v))
+# Grey-level contrast (95th - 5th percentile, 8-bit levels) of the hub's part of a crop at or
+# below which the image holds no trocar to measure (a dark or covered camera: the network still
+# returns a pose from nothing, at a normal score), and at which the score is no longer reduced.
+# The acceptance set's crops all have at least 10 (0.5 % under 15.3).
+CONTRAST_NONE = 2.0
+CONTRAST_FULL = 10.0
+
+
+def crop_contrast(x: np.ndarray, mean: float, std: float) -> np.ndarray:
+    """(B,) grey-level contrast [8-bit levels] of the central half of each network input crop.
+
+    x: (B, 5, N, N) network input (BGR normalised as (v/255 - mean)/std, then the positional
+    encoding); the central half is where the detector's box puts the hub (crops are 2x its box)."""
+    n = x.shape[-1]
+    a, b = n // 4, n - n // 4
+    grey = ((x[:, :3, a:b, a:b].astype(np.float64) * std + mean) * 255.0).mean(axis=1).reshape(len(x), -1)
+    if grey.shape[1] == 0:
+        return np.zeros(len(x))
+    lo, hi = np.percentile(grey, [5, 95], axis=1)
+    return hi - lo
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
@@ -81,19 +98,26 @@ class PoseEstimator:
         pu = config.get("position_uncertainty") or {}
         pu = pu.get(self.tta) if isinstance(pu, dict) and len(self._variants) > 1 else None
         self.position_k = None
+        self.visibility_power = 0.0
         if pu is not None:
             k = (pu.get("k_dxy"), pu.get("k_dz")) if isinstance(pu, dict) else (None, None)
-            if not all(_is_number(v) and v > 0 for v in k):
+            if not all(is_finite_number(v) and v > 0 for v in k):
                 raise TrocarposeError(f"pose model config: position_uncertainty[{self.tta!r}] must hold positive "
                                       f"k_dxy and k_dz, got {pu!r}")
             self.position_k = (float(k[0]), float(k[1]))
+            # models exported before the visibility power have none (0: the spread alone)
+            vp = pu.get("visibility_power", 0.0)
+            if not (is_finite_number(vp) and 0.0 <= vp <= 10.0):
+                raise TrocarposeError(f"pose model config: position_uncertainty[{self.tta!r}].visibility_power must "
+                                      f"be a number in [0, 10], got {vp!r}")
+            self.visibility_power = float(vp)
         self._maps = entry_maps(self.matcher.axes, self.matcher.knn, self._variants) if len(self._variants) > 1 else None
         profile = np.asarray(codebook.get("profile", np.zeros((0, 2))), dtype=float).reshape(-1, 2)
         self.ring = ring_points(profile) if len(profile) and self.mode == "s2" else None
         self.refine = bool(refine) and self.ring is not None and bool(rc.get("enabled", True))
         rr = config.get("recrop") or {}
         enabled, scale = (rr.get("enabled", False), rr.get("box_log_scale", 0.0)) if isinstance(rr, dict) else (None, None)
-        if not isinstance(enabled, bool) or not _is_number(scale) or abs(scale) > 1.0:
+        if not isinstance(enabled, bool) or not is_finite_number(scale) or abs(scale) > 1.0:
             raise TrocarposeError(f"pose model config: \"recrop\" must be {{\"enabled\": true|false, "
                                   f"\"box_log_scale\": a number in [-1, 1]}}, got {rr!r}")
         self.recrop = enabled if recrop is None else bool(recrop)
@@ -276,10 +300,15 @@ class PoseEstimator:
         the previous axis, i.e. the MAP axis under that motion model instead of the likelihood
         maximum.  refine: silhouette refinement (default: the estimator's).
         ``position_uncertainty_mm``: 1-sigma (3,) [mm] from the spread of the translation over the
-        TTA views (None without TTA or a calibration in pose.json); it describes the network's own
-        translation, before any silhouette refinement.
+        TTA views, widened by max(visible fraction, 0.25)^-p for partly hidden hubs (k factors and p
+        calibrated on validation data at export; None without TTA or a calibration in pose.json);
+        it describes the network's own translation, before any silhouette refinement.
         ``extras``: codebook_index, similarity, margin, spread_deg, mask_iou (silhouette vs predicted
-        mask), mask_confidence, center_px (projected visible centre, captured-image pixels), refined,
+        mask), mask_confidence, visible_fraction (the network's visible / amodal mask: its estimate of
+        visib_fract, which also widens ``position_uncertainty_mm``), contrast (grey levels of the
+        hub's part of the crop; the score falls to 0 from CONTRAST_FULL down to CONTRAST_NONE) and
+        low_contrast (at or under CONTRAST_NONE: the crop shows nothing, the pose is a guess; a
+        tracker does not take it as a measurement), center_px (projected visible centre, captured-image pixels), refined,
         delta, crop ((cu, cv, side) of the network's crop, in the pixels of ``camera.undistorted()``:
         the same as captured pixels without lens distortion).
         """
@@ -291,6 +320,7 @@ class PoseEstimator:
             raise TrocarposeError(f"prior_axes: {len(prior_axes)} entries for {len(detections)} detections")
         do_refine = self.will_refine(refine)
         x, boxes = self.crops(image_bgr, camera, detections)
+        contrast = crop_contrast(x, self.mean, self.std)
         # the crops are pinhole views of this camera (rectified where the lens distorts)
         pin = camera.undistorted() if camera.has_distortion else camera
         vs, nb = self._variants, len(detections)
@@ -347,15 +377,21 @@ class PoseEstimator:
                 extras_R = allo_to_ego_R(m.orientation, ray)
                 axis = extras_R[:, 2]
             t = decode_translation(delta[i].astype(float) - self.delta_bias, pin, box, self.dz0)
+            vis, full = probs[i, 0], probs[i, 1]
+            # The network's own estimate of how much of the hub is in view: partly hidden hubs
+            # (an instrument shaft, a neighbour) are where its depth fails.
+            vis_fract = visible_fraction(vis, full)
             pos_unc, depth_rel_sigma = None, None
             if self.position_k is not None and delta_sd is not None:
                 k_xy, k_z = self.position_k
                 # the view spread floored as in the export's calibration, times its factors
                 sigma_delta = np.maximum(delta_sd[i], 1e-6) * np.array([k_xy, k_xy, k_z])
-                depth_rel_sigma = float(sigma_delta[2])  # σ(log z): a relative depth sigma
+                # σ(log z) of the views alone, a relative depth sigma: the re-crop's choice of pass
+                # was validated on it (the visibility factor below would favour a pass by its mask)
+                depth_rel_sigma = float(sigma_delta[2])
+                sigma_delta = sigma_delta * visibility_factor(vis_fract, self.visibility_power)
                 pos_unc = translation_sigma(sigma_delta, t, pin, box)
             Kc = box.camera(pin).K
-            full = probs[i, 1]
             refined = False
             if self.ring is not None:
                 if do_refine:
@@ -367,7 +403,6 @@ class PoseEstimator:
                     iou = soft_iou(silhouette(self.ring, t, axis, Kc, self.crop_size), full)
             else:
                 iou = float("nan")
-            vis = probs[i, 0]
             conf_px = vis[vis > 0.5]
             mask_conf = float(np.mean(2.0 * conf_px - 1.0)) if conf_px.size else 0.0
             s = float(vis.sum())
@@ -380,12 +415,16 @@ class PoseEstimator:
             q_margin = 1.0 / (1.0 + np.exp(-m.margin / 0.05))
             q_mask = float(np.clip(iou, 0.0, 1.0)) if np.isfinite(iou) else max(mask_conf, 0.0)
             quality = float(np.sqrt(q_margin * q_mask))
+            # ... and an image that shows something: a near-black crop scored 0.6 from nothing
+            q_light = float(np.clip((contrast[i] - CONTRAST_NONE) / (CONTRAST_FULL - CONTRAST_NONE), 0.0, 1.0))
+            quality *= q_light
             unc = max(m.spread_deg * self.uncertainty_scale, 0.25 * self.spacing)
             extras = {"codebook_index": m.index, "similarity": m.similarity, "margin": m.margin,
                       "spread_deg": m.spread_deg, "mask_iou": float(iou), "mask_confidence": mask_conf,
                       "center_px": [float(center[0]), float(center[1])], "refined": refined,
                       "delta": [float(v) for v in delta[i]], "crop": [box.cu, box.cv, box.side],
-                      "depth_rel_sigma": depth_rel_sigma}
+                      "depth_rel_sigma": depth_rel_sigma, "visible_fraction": vis_fract,
+                      "contrast": float(contrast[i]), "low_contrast": bool(q_light == 0.0)}
             if extras_R is not None:
                 extras["R"] = extras_R.tolist()
             if reg_allo is not None:  # the auxiliary direct regression, for diagnostics

@@ -16,8 +16,13 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TrocarposeError
+from .translation import PARTLY_VISIBLE, VISIBLE_FLOOR, visible_fraction
 
 PARITY_TOL = 1e-4
+# The visibility power of the position sigma: searched on this grid, fitted only when validation
+# holds this many partly visible crops.
+VISIBILITY_POWERS = tuple(np.arange(0.0, 4.01, 0.25))
+MIN_PARTLY = 20
 
 
 def codebook_path_for(onnx_path: str | Path) -> Path:
@@ -26,11 +31,13 @@ def codebook_path_for(onnx_path: str | Path) -> Path:
 
 
 def _model_profile(cfg: dict) -> np.ndarray:
-    """Silhouette profile (k,2) of the trained object from the first dataset's models/ folder."""
+    """Silhouette profile (k,2) of the trained object from the first training (else validation)
+    dataset that still has its models/ folder (training sets may be deleted after a run)."""
     from .refine import revolution_profile
 
     # The dataset root may be a parent of the folder given (a split or scene folder).
-    roots = [r for d in cfg.get("data", []) for r in [Path(d), *list(Path(d).resolve().parents)[:2]]]
+    roots = [r for d in [*cfg.get("data", []), *(cfg.get("val") or [])]
+             for r in [Path(d), *list(Path(d).resolve().parents)[:2]]]
     for d in roots:
         for folder in ("models", "models_eval", "models_cad"):
             p = Path(d) / folder / "obj_000001.ply"
@@ -39,9 +46,43 @@ def _model_profile(cfg: dict) -> np.ndarray:
 
                 mesh = trimesh.load(p, force="mesh", process=False)
                 return revolution_profile(np.asarray(mesh.vertices))
-    print("export: no models/obj_000001.ply found in the training data; geometric refinement disabled",
+    print("export: no models/obj_000001.ply found in the training or validation data; geometric refinement "
+          "and --recrop disabled",
           file=sys.stderr)
     return np.zeros((0, 2))
+
+
+def calibrate_position_sigma(d_err: np.ndarray, spread: np.ndarray, visible: np.ndarray) -> dict:
+    """Factors that turn the spread of (δx, δy, δz) over the test-time views into 1-sigma errors.
+
+    d_err, spread: (N, 3) |error| and view spread of the network's (δx, δy, δz) on validation
+    crops; visible: (N,) the network's visible fraction of each hub (:func:`visible_fraction`).
+    sigma = k x spread x max(visible, VISIBLE_FLOOR)^-p: k (``k_dxy`` pooled over δx and δy,
+    ``k_dz`` for δz) makes sigma cover 68 % of the errors, and the power p (``visibility_power``)
+    is the one at which the partly visible hubs (visible < PARTLY_VISIBLE) are covered as often
+    as the others.  Why p: the views of a hub half hidden by an instrument agree with each other
+    while all being wrong (the hidden part is not in any of them), so the spread alone covered
+    12-43 % of their depth errors.  Fewer than MIN_PARTLY crops under PARTLY_VISIBLE leave p = 0.
+    """
+    d_err, spread, visible = (np.asarray(a, dtype=float) for a in (d_err, spread, visible))
+
+    def fit(p):
+        s = spread * np.maximum(visible, VISIBLE_FLOOR)[:, None] ** -p
+        k_xy = float(np.quantile((d_err[:, :2] / s[:, :2]).ravel(), 0.68))
+        k_z = float(np.quantile(d_err[:, 2] / s[:, 2], 0.68))
+        covered = d_err <= s * np.array([k_xy, k_xy, k_z])
+        return k_xy, k_z, covered
+
+    low = visible < PARTLY_VISIBLE
+    best_p = 0.0
+    if int(low.sum()) >= MIN_PARTLY:
+        gaps = {p: abs(float(fit(p)[2][low].mean()) - float(fit(p)[2][~low].mean())) for p in VISIBILITY_POWERS}
+        best_p = min(gaps, key=lambda p: (round(gaps[p], 3), p))  # ties: the smaller correction
+    k_xy, k_z, covered = fit(best_p)
+    return {"k_dxy": k_xy, "k_dz": k_z, "visibility_power": float(best_p),
+            "coverage_partly_visible": float(covered[low].mean()) if low.any() else None,
+            "coverage_visible": float(covered[~low].mean()) if (~low).any() else None,
+            "n_partly_visible": int(low.sum())}
 
 
 def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: np.ndarray | None = None,
@@ -84,7 +125,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
         the TTA views under a TTA mode."""
         vs = MODES[mode]
         maps = entry_maps(base.axes, base.knn, vs) if len(vs) > 1 else None
-        sims, regs, masks, deltas, spreads = [], [], [], [], []
+        sims, regs, masks, deltas, spreads, visible = [], [], [], [], [], []
         for i0 in range(0, len(xs), 128):
             x = xs[i0:i0 + 128]
             nb = len(x)
@@ -95,18 +136,20 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
                 e = base.similarities(o[1][i::nb])
                 sims.append(combine_similarities(e, maps) if maps is not None else e[0])
                 regs.append(unmap_axes(o[3][i::nb].astype(float), vs))
-                masks.append(unmap_masks(pm[i::nb], vs)[1])
+                both = unmap_masks(pm[i::nb], vs)
+                masks.append(both[1])
+                visible.append(visible_fraction(both[0], both[1]))
                 each = unmap_deltas_each(o[2][i::nb], vs)
                 deltas.append(each.mean(axis=0))
                 spreads.append(each.std(axis=0))
-        return sims, np.asarray(regs), masks, np.asarray(deltas), np.asarray(spreads)
+        return sims, np.asarray(regs), masks, np.asarray(deltas), np.asarray(spreads), np.asarray(visible)
 
     def ang(u, v):
         return np.degrees(np.arctan2(np.linalg.norm(np.cross(u, v)), u @ v))
 
     results, per_mode = {}, {}
     for mode in MODES:
-        sims, regs, masks, deltas, _ = per_mode[mode] = outputs(mode)
+        sims, regs, masks, deltas, _, _ = per_mode[mode] = outputs(mode)
         reg_err = np.array([ang(allo_to_ego_axis(r, ry), a) for r, ry, a in zip(regs, rays, axes)])
         for T in (0.005, 0.01, 0.02, 0.04):
             m = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, refine_temperature=T)
@@ -129,7 +172,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     mode = tta or min((m for m in MODES if results[best_of[m]][0].mean() <= 1.02 * overall), key=cost.get)
     best = best_of[mode]
     err, spread = results[best]
-    sims, regs, masks, deltas, _ = per_mode[best[3]]
+    sims, regs, masks, deltas, _, _ = per_mode[best[3]]
     # Systematic offsets of (δx, δy, δz) on validation (median residual; δz is a log depth, so its
     # bias is a relative depth error): removed at inference like a calibration offset.
     delta_bias = np.median(deltas - dts.astype(float), axis=0)
@@ -138,13 +181,11 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     # the views) covers 68 % of the δ errors, pooled over δx and δy and separate for δz (the same
     # rule as the axis uncertainty; translation_sigma then carries it into millimetres).
     position_unc = {}
-    for m_name, (_, _, _, d_m, sd_m) in per_mode.items():
+    for m_name, (_, _, _, d_m, sd_m, vis_m) in per_mode.items():
         if len(MODES[m_name]) < 2:
             continue
         d_err = np.abs(d_m - delta_bias - dts)  # the shipped mode's offset, as at inference
-        sd_m = np.maximum(sd_m, 1e-6)
-        position_unc[m_name] = {"k_dxy": float(np.quantile((d_err[:, :2] / sd_m[:, :2]).ravel(), 0.68)),
-                                "k_dz": float(np.quantile(d_err[:, 2] / sd_m[:, 2], 0.68))}
+        position_unc[m_name] = calibrate_position_sigma(d_err, np.maximum(sd_m, 1e-6), vis_m)
     # Is the silhouette refinement worth it with this network's masks?  Compare the mean
     # Euclidean translation error without it and with 3 / 5 DoF.
     refine_choice = {"enabled": False, "dof": 5, "val_trans_err_mm": {}}

@@ -18,7 +18,12 @@ Track every trocar in a video stream and write one JSON line per frame:
 An image folder's lines also name their file ("image").  A frame that cannot be read (or has the
 wrong size) gets an "error" line and the stream goes on; a video of the wrong size is refused at once.
 --publish sends the same lines over ZeroMQ PUB, bound to 127.0.0.1 unless you name another
-address (every-interface binds such as tcp://0.0.0.0:5555 also need --publish-any)."""
+address (every-interface binds such as tcp://0.0.0.0:5555 also need --publish-any), and then,
+however the run ends, one end message (not written to --out; no "frame" or "trocars" key):
+  {"end": true, "reason": "end of input" | "max frames" | "preview closed" | "source failed: <why>"
+   | "interrupted" | "error: <why>", "frames": n, "errors": m, "last_frame": i, "timestamp_s": t}
+Stop acting on the last pose when it comes.  A subscriber gets only what is sent after it has
+connected (ZeroMQ's slow joiner): start it before the tracker, or compare "frames" to what it got."""
 
 
 def add_tracker_options(p: argparse.ArgumentParser) -> None:
@@ -45,8 +50,10 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--smoothing", type=float, default=0.0, metavar="A",
                    help="smooth position and axis (EMA weight of the previous state, 0..1; default 0 = off); jumps are flagged, never smoothed")
     g.add_argument("--jump-mm", type=float, default=3.0, metavar="MM",
-                   help='a raw position that moves more than this between measurements is flagged "jump" (and resets '
-                        "the smoothing; default 3)")
+                   help='a raw position that moves more than this across the viewing ray between measurements is '
+                        'flagged "jump" (and resets the smoothing; default 3)')
+    g.add_argument("--jump-depth-mm", type=float, default=10.0, metavar="MM",
+                   help="the same along the viewing ray, where a monocular depth is ~10x noisier (default 10)")
     g.add_argument("--jump-deg", type=float, default=15.0, metavar="DEG",
                    help="the same for the axis (default 15)")
     r = g.add_mutually_exclusive_group()
@@ -70,7 +77,7 @@ OPTION_FLAGS = {"knn": "--knn", "full_search_interval": "--full-search-interval"
                 "full_frame": "--full-frame", "expected_trocars": "--expected", "max_age": "--max-age",
                 "min_hits": "--min-hits", "smoothing": "--smoothing", "refine_interval": "--refine-interval",
                 "threads": "--threads", "prior_sigma_deg": "--prior-sigma", "jump_mm": "--jump-mm",
-                "jump_deg": "--jump-deg"}
+                "jump_deg": "--jump-deg", "jump_depth_mm": "--jump-depth-mm"}
 
 
 def tracker_options(args) -> dict:
@@ -89,6 +96,7 @@ def tracker_options(args) -> dict:
         min_hits=args.min_hits,
         smoothing=args.smoothing,
         jump_mm=args.jump_mm,
+        jump_depth_mm=args.jump_depth_mm,
         jump_deg=args.jump_deg,
         refine=args.refine,
         refine_interval=args.refine_interval,
@@ -171,8 +179,10 @@ def track_video(source_spec: str, camera, out_path: str, *, tracker=None, models
         hint = " (it did not accept that size)" if isinstance(source, CameraSource) else ""
         raise TrocarposeError(f"{source_spec}: {what} {size[0]}x{size[1]} but the camera file was calibrated "
                               f"for {camera.width}x{camera.height}{hint}")
+    pub = None
+    streaming = False
     try:
-        ov = pub = pv = None
+        ov = pv = None
         if publish is not None:
             from .publish import ZmqPublisher
 
@@ -211,8 +221,15 @@ def track_video(source_spec: str, camera, out_path: str, *, tracker=None, models
             Path(out_path).parent.mkdir(parents=True, exist_ok=True)
             out = open(out_path, "w")
             resources.append(out)
+        streaming = True  # from here on run_stream sends the end message, however it ends
         stats = run_stream(source, tracker, out, overlay=ov, publisher=pub, preview=pv, max_frames=max_frames,
                            progress=progress, on_record=on_record)
+    except BaseException as exc:
+        if pub is not None and not streaming:  # stopped before the first frame (e.g. the models): say so too
+            from .stream import StreamStats, end_reason, end_record, send_end
+
+            send_end(pub, end_record(end_reason(exc), StreamStats()))
+        raise
     finally:
         for r in reversed(resources):
             try:

@@ -5,9 +5,13 @@ random-walk state (Brown, *Smoothing, Forecasting and Prediction*, 1963) — on 
 on the axis (normalised linear blend, i.e. a small-step slerp).  It is off by default: with a
 moving camera the trocar moves in the camera frame, and any smoothing lags.
 
-A jump is never hidden: when the raw measurement moves more than ``jump_mm`` or turns more than
-``jump_deg`` from the previous raw measurement, the frame is flagged (``"jump": true`` in the
-JSON) and the filter restarts at the measurement instead of averaging it away.
+A jump is never hidden: when the raw measurement moves more than ``jump_mm`` across the viewing
+ray, more than ``jump_depth_mm`` along it, or turns more than ``jump_deg`` from the previous raw
+measurement, the frame is flagged (``"jump": true`` in the JSON) and the filter restarts at the
+measurement instead of averaging it away.  Two distances because a monocular pose is an order of
+magnitude less certain in depth than across the image (demo scene: 0.06 mm median lateral and
+0.63 mm median depth change between frames): one 3-D threshold either fires on depth noise or
+lets a lateral jump of many times the lateral noise through.
 """
 
 from __future__ import annotations
@@ -19,12 +23,25 @@ import numpy as np
 from ..geometry import angle_between_deg
 
 
+def split_along_ray(step: np.ndarray, position: np.ndarray) -> tuple[float, float]:
+    """(lateral, depth) [mm]: the length of a 3-D step (3,) [mm] across and along the camera's
+    viewing ray through ``position`` (3,) [mm, camera frame]; depth is signed (+: away)."""
+    step, position = np.asarray(step, dtype=float), np.asarray(position, dtype=float)
+    n = float(np.linalg.norm(position))
+    ray = position / n if n > 1e-9 else np.array([0.0, 0.0, 1.0])
+    along = float(step @ ray)
+    return float(np.linalg.norm(step - along * ray)), along
+
+
 def is_jump(prev_pos: np.ndarray | None, prev_axis: np.ndarray | None, pos: np.ndarray, axis: np.ndarray,
-            jump_mm: float, jump_deg: float) -> bool:
-    """True when (pos, axis) differs from the previous raw measurement by > jump_mm [mm] or > jump_deg [deg]."""
+            jump_mm: float, jump_deg: float, jump_depth_mm: float | None = None) -> bool:
+    """True when (pos, axis) differs from the previous raw measurement by > jump_mm [mm] across the
+    viewing ray, > jump_depth_mm [mm] along it (None: jump_mm, i.e. the old 3-D rule's scale), or
+    > jump_deg [deg] in axis."""
     if prev_pos is None or prev_axis is None:
         return False
-    return bool(np.linalg.norm(np.asarray(pos) - prev_pos) > jump_mm
+    lateral, depth = split_along_ray(np.asarray(pos, dtype=float) - prev_pos, pos)
+    return bool(lateral > jump_mm or abs(depth) > (jump_mm if jump_depth_mm is None else jump_depth_mm)
                 or float(angle_between_deg(prev_axis, axis)) > jump_deg)
 
 

@@ -6,10 +6,27 @@ the robot's pose stream to the whole network, so it is refused unless ``allow_an
 (``--publish-any``).  A slow subscriber never stalls tracking: PUB drops messages beyond the
 high-water mark (``hwm``, 100 frames).
 
+The stream's last message is its end (see :mod:`trocarpose.track.stream`): ``{"end": true,
+"reason": ..., "frames": N, ...}``, with no ``"frame"`` or ``"trocars"`` key.  :meth:`ZmqPublisher.close`
+waits (up to a second) until what is queued, the end included, has left the socket, so that a
+``track`` run that ends and exits at once still delivers it to a subscriber that lags behind.
+
+PUB/SUB is fire-and-forget, and ZeroMQ's *slow joiner* applies: a subscriber gets only what is
+sent after its connection (and subscription) has reached the publisher, a few milliseconds after
+``connect``.  One that connects late misses the frames before; one that connects after the end
+gets nothing at all.  ``track`` binds the socket before its models load, so a subscriber started
+first (or during the load) gets the first frames.  Likewise a subscriber more than ``hwm``
+messages behind loses what finds its queue full, the end message included.  So treat a silence
+longer than a few frame periods as "the tracker stopped" too, and compare the end message's
+``"frames"`` with the frame lines received to see how many were missed.
+
 Subscriber example::
 
-    import zmq; s = zmq.Context().socket(zmq.SUB); s.connect("tcp://127.0.0.1:5555")
-    s.setsockopt_string(zmq.SUBSCRIBE, ""); print(s.recv_string())
+    import json, zmq; s = zmq.Context().socket(zmq.SUB); s.connect("tcp://127.0.0.1:5555")
+    s.setsockopt_string(zmq.SUBSCRIBE, "")
+    while "end" not in (msg := json.loads(s.recv_string())):
+        print(msg["frame"], msg["trocars"])
+    print("tracker stopped:", msg["reason"])
 """
 
 from __future__ import annotations
@@ -44,13 +61,20 @@ def check_address(address: str, allow_any: bool = False) -> str:
 
 
 class ZmqPublisher:
-    """A bound PUB socket sending one string per frame."""
+    """A bound PUB socket sending one string per frame (and, from ``run_stream``, the end)."""
 
     def __init__(self, address: str = DEFAULT_ADDRESS, allow_any: bool = False, hwm: int = 100):
         import zmq
 
         self.address = check_address(address, allow_any)
-        self._ctx = zmq.Context.instance()
+        # A context of its own, terminated by close(): ZeroMQ sends from a background thread, and
+        # only terminating the context waits for it (LINGER alone does not keep a process that
+        # exits right after close from dropping what is still queued, the end message included).
+        # inproc:// subscribers must share the publisher's context: the process-wide one, not
+        # terminated (an in-process subscriber has no exit to outlive).
+        self._own_ctx = not self.address.startswith("inproc://")
+        self._ctx = zmq.Context() if self._own_ctx else zmq.Context.instance()
+        self._closed = False
         self._sock = self._ctx.socket(zmq.PUB)
         self._sock.setsockopt(zmq.SNDHWM, int(hwm))
         self._sock.setsockopt(zmq.LINGER, 0)
@@ -58,6 +82,8 @@ class ZmqPublisher:
             self._sock.bind(self.address)
         except zmq.ZMQError as exc:
             self._sock.close()
+            if self._own_ctx:
+                self._ctx.term()
             raise TrocarposeError(f"--publish {self.address}: cannot bind ({exc})") from None
         self._zmq = zmq
         self.endpoint = self._sock.getsockopt_string(zmq.LAST_ENDPOINT)
@@ -69,10 +95,16 @@ class ZmqPublisher:
             pass  # no room: drop this frame rather than stall the tracker
 
     def close(self, linger_ms: int = 1000) -> None:
-        """Close, giving queued messages up to ``linger_ms`` to leave (the last frames of a short
-        or fast-failing stream would otherwise be dropped with the socket)."""
+        """Close, giving queued messages up to ``linger_ms`` to leave (the last frames and the end
+        message of a short or fast-failing stream would otherwise be dropped with the socket).
+        Returns as soon as they have left (at once, normally), at the latest after ``linger_ms``."""
+        if self._closed:
+            return
+        self._closed = True
         self._sock.setsockopt(self._zmq.LINGER, int(linger_ms))
         self._sock.close()
+        if self._own_ctx:
+            self._ctx.term()  # waits (up to the linger) until the I/O thread has sent the queue
 
     def __enter__(self):
         return self

@@ -14,6 +14,22 @@ Line format (one JSON object per frame, in frame order)::
 
 A frame that cannot be used (unreadable, wrong size) gets ``"error": "<why>"`` and an empty
 ``"trocars"`` list, and the stream goes on.  Non-finite numbers are written as ``null``.
+
+End of stream (``--publish`` only; the JSON-lines file has no such line): however the stream ends,
+its last message on the socket is::
+
+    {"end": true, "reason": r, "frames": n, "errors": m, "last_frame": i, "timestamp_s": t}
+
+reason: ``"end of input"`` (the video, folder or bag is done), ``"max frames"`` (``--max-frames``),
+``"preview closed"`` (q or Esc in ``--preview``), ``"source failed: <why>"`` (a live camera that
+stalled or stopped delivering: the status of the stream's last frame), ``"interrupted"``
+(Ctrl-C), or ``"error: <one line>"`` (an error that stopped the run, also one before the first
+frame, e.g. while the models load); frames, errors: the frame lines the stream produced and
+how many of them were error lines (a subscriber that got fewer frame lines missed some);
+last_frame, timestamp_s: the last frame line's ``"frame"`` and ``"timestamp_s"`` (null before
+the first).  A subscriber should stop acting on the last pose when it gets this message.  It has
+neither ``"frame"`` nor ``"trocars"``: a consumer that reads ``msg["trocars"]`` from every message
+fails on it rather than taking it for a frame in which no trocar was seen.
 """
 
 from __future__ import annotations
@@ -52,6 +68,46 @@ def error_record(index: int, timestamp_s: float, error: str, ms: dict | None = N
     }
 
 
+def end_record(reason: str, stats: "StreamStats", last: dict | None = None) -> dict:
+    """The stream's last message (``--publish``): why it ended, what it had sent.
+
+    Deliberately without ``"frame"`` and ``"trocars"`` (rather than ``"trocars": []``): an empty
+    list means "no trocar seen in this frame", and a controller that reads the poses from every
+    message would take the end for one more (empty) frame and might keep acting on the pose it
+    holds, exactly what this message is there to stop.  Without the key, such a consumer fails
+    loudly (KeyError) at the end instead; one that checks for ``"end"`` stops cleanly."""
+    return {
+        "end": True,
+        "reason": str(reason),
+        "frames": int(stats.frames),
+        "errors": int(stats.errors),
+        "last_frame": None if last is None else last.get("frame"),
+        "timestamp_s": None if last is None else last.get("timestamp_s"),
+    }
+
+
+def end_reason(exc: BaseException) -> str:
+    """The end message's ``reason`` for a run stopped by ``exc``: "interrupted" or "error: <one line>"."""
+    if isinstance(exc, KeyboardInterrupt):
+        return "interrupted"
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    msg = lines[0] if lines else ""
+    if not isinstance(exc, TrocarposeError):  # a bug or an OS error: say what kind
+        msg = f"{type(exc).__name__}: {msg}" if msg else type(exc).__name__
+    if len(msg) > 300:
+        msg = msg[:297] + "..."
+    return f"error: {msg}"
+
+
+def send_end(publisher, record: dict) -> None:
+    """Send the end message on ``publisher``; never raises, so that it cannot hide the error
+    that ended the stream."""
+    try:
+        publisher.send(dumps(record))
+    except Exception as exc:
+        print(f"trocarpose track: --publish: could not send the end of stream ({exc})", file=sys.stderr)
+
+
 def _ts(t) -> float | None:
     try:
         t = float(t)
@@ -76,6 +132,7 @@ class StreamStats:
     wall_s: float = 0.0
     first_error: str | None = None
     dropped: int = 0  # live frames skipped to stay current
+    last: dict | None = field(default=None, repr=False)  # the last frame line's record
 
     def summary(self) -> str:
         ms = np.asarray(self.total_ms) if self.total_ms else np.zeros(1)
@@ -96,15 +153,35 @@ def run_stream(frames: Iterable, tracker, out: TextIO | None = None, *, overlay=
     """Track every frame of ``frames`` (objects with index, timestamp_s, image, name, error).
 
     out: text stream for the JSON lines (flushed per line, so a consumer can follow the file);
-    overlay: object with ``write(image, tracks, record)``; publisher: object with ``send(line)``;
+    overlay: object with ``write(image, tracks, record)``; publisher: object with ``send(line)``,
+    which gets every line and then, however the stream ends (an exception included), the end
+    message (:func:`end_record`);
     preview: object with ``show(image) -> bool`` (False = the user closed it: stop);
     progress: a tqdm-like object with ``update(n)``; on_record: callback(record, tracks).
     """
     stats = StreamStats()
     t_start = time.perf_counter()
+    reason = "end of input"
+    try:
+        reason = _stream(frames, tracker, out, overlay, publisher, preview, max_frames, progress, on_record, stats)
+    except BaseException as exc:  # Ctrl-C included: subscribers are told, then it goes on up
+        reason = end_reason(exc)
+        raise
+    finally:
+        stats.wall_s = time.perf_counter() - t_start
+        stats.dropped = int(getattr(frames, "dropped", 0) or 0)
+        if publisher is not None:
+            send_end(publisher, end_record(reason, stats, stats.last))
+    return stats
+
+
+def _stream(frames, tracker, out, overlay, publisher, preview, max_frames, progress, on_record,
+            stats: StreamStats) -> str:
+    """run_stream's loop; returns why it ended (the end message's reason)."""
+    reason = "end of input"
     for fr in frames:
         if max_frames is not None and stats.frames >= max_frames:
-            break
+            return "max frames"
         tracks: list = []
         if fr.image is None:
             rec = error_record(fr.index, fr.timestamp_s, fr.error or f"{fr.name}: cannot read frame")
@@ -120,6 +197,7 @@ def run_stream(frames: Iterable, tracker, out: TextIO | None = None, *, overlay=
         if getattr(frames, "file_names", False):  # which file each line is about (folders)
             rec["image"] = fr.name
         stats.frames += 1
+        stats.last = rec
         if "error" in rec:
             stats.errors += 1
             stats.first_error = stats.first_error or rec["error"]
@@ -139,12 +217,12 @@ def run_stream(frames: Iterable, tracker, out: TextIO | None = None, *, overlay=
                 if vis is None:
                     vis = fr.image if fr.image is not None else np.zeros((tracker.camera.height, tracker.camera.width, 3), np.uint8)
                 if not preview.show(vis):
-                    break
+                    return "preview closed"
         if progress is not None:
             progress.update(1)
-    stats.wall_s = time.perf_counter() - t_start
-    stats.dropped = int(getattr(frames, "dropped", 0) or 0)
-    return stats
+    if stats.last is not None and fr.image is None and str(stats.last.get("error", "")).endswith("stream ended"):
+        reason = f"source failed: {stats.last['error']}"  # a live camera's last status (stall, lost)
+    return reason
 
 
 class Preview:

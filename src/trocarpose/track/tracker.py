@@ -53,7 +53,8 @@ Per frame
    once its boxes are calibrated (detector_card.md, "Box calibration"); 0.166° against 0.653° (0.25) with the
    stage-9 pose model (pose_card.md).
 5. **Report** confirmed tracks: ``new`` on the first frame an id is reported, ``tracked`` when
-   measured, ``predicted`` while coasting (up to ``max_age`` frames) or while its box is cut by
+   measured, ``predicted`` while coasting (up to ``max_age`` frames: missed, or found in a crop too
+   dark to measure, the pose's ``low_contrast``) or while its box is cut by
    the image border (a partial trocar's depth is not measurable, so its last pose is held; one
    that enters the view cut is reported once it is whole): its box is the Kalman
    prediction, its position the last one moved onto the predicted box's viewing ray at the last
@@ -77,13 +78,17 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import Camera
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, is_finite_number
 from ..types import Detection, TrocarPose
 from .pose_filter import PoseSmoother, is_jump
 from .roi import detect_in_band, detect_in_rois, merge_duplicates, scan_band
 from .sort import Sort, SortParams, SortTrack
 
 STATUSES = ("new", "tracked", "predicted")
+# The shortest frame period the gap rule believes [s] (240 frames/s): a live camera's first frames
+# often arrive as a burst of queued buffers within a few ms, and a period learnt from them would
+# make the next regular frame look like a gap of dozens of frames, ending every track.
+MIN_FRAME_PERIOD_S = 1.0 / 240.0
 
 
 @dataclass
@@ -111,6 +116,8 @@ class TrocarTrack(TrocarPose):
             "axis_uncertainty_deg": _num(self.axis_uncertainty_deg, 3),
             "position_uncertainty_mm": (None if self.position_uncertainty_mm is None
                                         else [_num(v, 3) for v in self.position_uncertainty_mm]),
+            # the pose network's estimate of how much of the hub is in view (null where none)
+            "visible_fraction": _num(self.extras.get("visible_fraction", float("nan")), 4),
         }
         if self.jump:
             d["jump"] = True
@@ -151,7 +158,8 @@ class TrackerOptions:
     refine: bool | None = None  # None: the pose model's own default (its pose.json)
     refine_interval: int = 1  # geometric refinement on every n-th frame only (it costs ms per trocar)
     smoothing: float = 0.0
-    jump_mm: float = 3.0
+    jump_mm: float = 3.0  # across the viewing ray
+    jump_depth_mm: float = 10.0  # along it (depth is ~10x noisier: pose_filter)
     jump_deg: float = 15.0
     predicted_score_decay: float = 0.8
     uncertainty_growth_deg: float = 1.0
@@ -201,12 +209,13 @@ class TrackerOptions:
             ("min_confidence", lambda v: 0 <= v <= 1, "a score in [0, 1]"),
             ("switch_margin", lambda v: 0 <= v < np.inf, "a finite similarity margin >= 0"),
             ("jump_mm", lambda v: 0 < v < np.inf, "a finite distance > 0 mm"),
+            ("jump_depth_mm", lambda v: 0 < v < np.inf, "a finite distance > 0 mm"),
             ("jump_deg", lambda v: 0 < v <= 180, "an angle in (0, 180] deg"),
             ("predicted_score_decay", lambda v: 0 < v <= 1, "a factor in (0, 1]"),
             ("uncertainty_growth_deg", lambda v: 0 <= v < np.inf, "a finite angle >= 0 deg per frame"),
         ):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not ok(v):
+            if not is_finite_number(v) or not ok(v):
                 raise TrocarposeError(f"{name}: must be {what}, got {v!r}")
         if self.tta not in (None, "none", "flip4", "d4"):
             raise TrocarposeError(f"tta: must be 'none', 'flip4', 'd4' or None (the model's own), got {self.tta!r}")
@@ -287,8 +296,7 @@ class Tracker:
         if timestamp is not None:
             # A stamp that does not advance would make the filters step backwards (and the next
             # good frame look like a jump of several frames): the frame is refused, the state kept.
-            if (isinstance(timestamp, bool) or not isinstance(timestamp, (int, float, np.integer, np.floating))
-                    or not np.isfinite(timestamp)):
+            if not is_finite_number(timestamp):
                 raise TrocarposeError(f"{name}: timestamp must be a finite number of seconds (or None), got {timestamp!r}")
             if self._last_t is not None and float(timestamp) <= self._last_t:
                 raise TrocarposeError(f"{name}: timestamp {float(timestamp):.6f} s is not after the previous frame's "
@@ -385,7 +393,8 @@ class Tracker:
         of the frames before it (dropped or unreadable frames make a longer step; 1 without
         timestamps).  Typical: the larger of the median and the 10 %-trimmed mean, so that neither
         an earlier gap nor frames that arrive in bursts or pairs (whose median interval is far
-        below the real rate) make a regular frame look like a gap.  ``update`` has already refused
+        below the real rate) make a regular frame look like a gap; and at least MIN_FRAME_PERIOD_S,
+        for a stream that starts with such a burst.  ``update`` has already refused
         a timestamp that is not finite or does not advance."""
         if timestamp is None:
             return 1.0
@@ -395,7 +404,7 @@ class Tracker:
         dt = float(timestamp) - self._last_t
         before = np.sort(np.asarray(self._periods if self._periods else [dt], dtype=float))
         cut = len(before) // 10
-        period = max(float(np.median(before)), float(np.mean(before[cut:len(before) - cut])))
+        period = max(float(np.median(before)), float(np.mean(before[cut:len(before) - cut])), MIN_FRAME_PERIOD_S)
         self._periods.append(dt)
         self._last_t = float(timestamp)
         return dt / period
@@ -446,6 +455,8 @@ class Tracker:
         for i, (t, prior, pose) in enumerate(zip(tracks, priors, poses)):
             if pose is None or not np.all(np.isfinite(pose.position_mm)) or not np.all(np.isfinite(pose.axis)):
                 continue
+            if (pose.extras or {}).get("low_contrast"):
+                continue  # a crop with nothing in it (dark or covered camera): the track coasts
             p = t.payload
             p["since_full"] = 0 if prior is None else p.get("since_full", 0) + 1
             p["need_full"] = bool(pose.score < o.min_confidence)
@@ -460,7 +471,8 @@ class Tracker:
         if pose is not None:
             # a re-identified trocar is compared with where its id was last measured
             prev = p if "raw_pos" in p else p.get("memory", {})
-            jump = is_jump(prev.get("raw_pos"), prev.get("raw_axis"), pose.position_mm, pose.axis, o.jump_mm, o.jump_deg)
+            jump = is_jump(prev.get("raw_pos"), prev.get("raw_axis"), pose.position_mm, pose.axis, o.jump_mm, o.jump_deg,
+                           o.jump_depth_mm)
             p["raw_pos"], p["raw_axis"] = pose.position_mm.copy(), pose.axis.copy()
             pos, axis = pose.position_mm, pose.axis
             if o.smoothing > 0:
@@ -468,7 +480,7 @@ class Tracker:
                 pos, axis = sm.update(pos, axis, reset=jump)
             p.update(axis=axis.copy(), position=pos.copy(), score=float(pose.score),
                      unc=float(pose.axis_uncertainty_deg), box=t.box.copy(), since_measured=0,
-                     pos_unc=pose.position_uncertainty_mm)
+                     pos_unc=pose.position_uncertainty_mm, vis=(pose.extras or {}).get("visible_fraction"))
             extras = dict(pose.extras)
             extras["knn"] = bool(p.get("knn_used", False))
             # "new" on an id's first line, also when its first frames gave no pose (entering cut by
@@ -489,7 +501,8 @@ class Tracker:
         pos = self._shift_to_box(p["position"], p["box"], t.box)
         return TrocarTrack(position_mm=pos, axis=p["axis"], score=p["score"] * o.predicted_score_decay**k,
                            axis_uncertainty_deg=p["unc"] + o.uncertainty_growth_deg * k, track_id=t.track_id,
-                           status="predicted", bbox=t.box, extras={"frames_predicted": k},
+                           status="predicted", bbox=t.box,
+                           extras={"frames_predicted": k, **({} if p.get("vis") is None else {"visible_fraction": p["vis"]})},
                            # the last measurement's (the depth is held, the image position follows the box)
                            position_uncertainty_mm=p.get("pos_unc"))
 
