@@ -75,6 +75,7 @@ def test_frame_rate_and_timestamps_are_checked(tmp_path):
                                         (["--expected", "0"], "--expected: must"),
                                         (["--prior-sigma", "-1"], "--prior-sigma: must"),
                                         (["--jump-depth-mm", "0"], "--jump-depth-mm: must"),
+                                        (["--hold-depth-below", "1.5"], "--hold-depth-below: must"),
                                         (["--fps", "nan"], "fps must be a positive number")])
 def test_bad_tracker_options_fail_before_any_work(tmp_path, capsys, opt, needle):
     from trocarpose.camera import Camera, save_camera
@@ -277,7 +278,7 @@ def test_impossible_ground_truth_and_cut_images_are_named(tmp_path, capsys, case
 
 
 @pytest.mark.parametrize("content, needle", [
-    ({"width": "abc"}, "'width' must be a positive whole number of pixels, got 'abc'"),
+    ({"width": "abc"}, "'width' must be a positive whole number of pixels (at most 100000), got 'abc'"),
     ({"width": [320]}, "'width' must be a positive whole number"),
     ({"K": [[300, 0, 160], [0, 300, 120], [0, 0, 0]]}, "camera matrix must be"),
     ({"K": [[300, 0, 160], [2, 300, 120], [0, 0, 1]]}, "camera matrix must be"),
@@ -297,7 +298,7 @@ def test_camera_files_with_impossible_values_are_refused(tmp_path, content, need
     assert needle in str(e.value) and "\n" not in str(e.value)
     (tmp_path / "cv.yaml").write_text("%YAML:1.0\n---\nimage_width: abc\nimage_height: 240\ncamera_matrix: !!opencv-matrix\n"
                                       "   rows: 3\n   cols: 3\n   dt: d\n   data: [300., 0., 160., 0., 300., 120., 0., 0., 1.]\n")
-    with pytest.raises(TrocarposeError, match="'image_width' must be a positive whole number of pixels, got 'abc'"):
+    with pytest.raises(TrocarposeError, match=r"'image_width' must be a positive whole number of pixels \(at most 100000\), got 'abc'"):
         load_camera(tmp_path / "cv.yaml")
 
 
@@ -723,6 +724,8 @@ def test_is_finite_number_takes_numbers_only():
         assert is_finite_number(ok), ok
     for bad in (True, np.bool_(True), None, "3", float("nan"), float("inf"), np.float64("-inf"), [1.0], np.array([1.0])):
         assert not is_finite_number(bad), bad
+    # JSON allows any integer: one beyond 2**64 is a number, one no float can hold is refused (no TypeError)
+    assert is_finite_number(2**64) and not is_finite_number(10**400)
 
 
 def test_image_lists_from_files_and_folders(tmp_path):

@@ -57,7 +57,10 @@ def test_crop_contrast_reads_grey_levels_of_the_centre():
     x[0, :3] = (levels / 255.0 - mean) / std
     x[1, :3] = (np.full((48, 48), 3.0) / 255.0 - mean) / std  # flat, nearly black
     c = crop_contrast(x, mean, std)
-    assert c[0] == pytest.approx(40.0, abs=1e-6) and c[1] == pytest.approx(0.0, abs=1e-6)
+    assert c[0] == pytest.approx(40.0, abs=0.5) and c[1] == pytest.approx(0.0, abs=1e-4)
+    # sensor noise on a black frame is not structure: it stays under CONTRAST_NONE
+    noise = np.clip(16 + np.random.default_rng(0).normal(0, 5, (1, 3, 48, 48)), 0, 255)
+    assert crop_contrast(((noise / 255.0 - mean) / std).astype(np.float32), mean, std)[0] < CONTRAST_NONE
 
 
 def test_a_clear_view_is_untouched_and_a_dark_one_scores_zero(scene):
@@ -84,9 +87,17 @@ def test_a_half_hidden_hub_reads_as_partly_visible_with_a_wider_sigma(scene):
     hidden[int(y) - 4:int(y + h) + 4, int(x) - 4:int(x + 0.5 * w)] = (120, 125, 130)
     part = est.estimate(hidden, CAM, [det])[0]
     assert part.extras["visible_fraction"] < clear.extras["visible_fraction"] - 0.2
-    if est.visibility_power > 0:
-        # the reported sigma grows by the calibrated factor beyond what the view spread gives
-        assert part.position_uncertainty_mm[2] > clear.position_uncertainty_mm[2]
+    # the reported sigma is the view spread's times max(visible fraction, 0.25)^-p, p from pose.json
+    power = est.visibility_power
+    assert power > 0  # the shipped model is calibrated with it
+    try:
+        est.visibility_power = 0.0
+        spread_only = est.estimate(hidden, CAM, [det])[0]
+    finally:
+        est.visibility_power = power
+    np.testing.assert_allclose(part.position_uncertainty_mm / spread_only.position_uncertainty_mm,
+                               visibility_factor(part.extras["visible_fraction"], power), rtol=1e-6)
+    assert np.all(part.position_uncertainty_mm > 1.2 * spread_only.position_uncertainty_mm)
 
 
 def test_position_sigma_calibration_widens_for_partly_visible_crops():

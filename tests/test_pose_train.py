@@ -117,3 +117,37 @@ def test_run_from_before_the_stored_holdout_resumes(two_sets, tmp_path, capsys):
     assert "hold-out" not in capsys.readouterr().err
     assert json.loads((run / "config.json").read_text())["holdout"] == held
     assert _minutes(run)[1:] == sorted(_minutes(run)[1:])
+
+
+def test_a_session_without_part_of_the_holdout_keeps_its_names(two_sets, tmp_path, capsys):
+    a, b = two_sets
+    run, cache = tmp_path / "run", tmp_path / "cache"
+    assert train_pose(_args([a, b], run, cache, epochs=1, val_fraction=0.5)) == 0
+    held = json.loads((run / "config.json").read_text())["holdout"]
+    in_b = [h for h in held if h in set(crop_ids(b, "train"))]
+    assert in_b and len(in_b) < len(held)
+    # a session without set b validates on a's part and keeps b's names...
+    assert train_pose(_args([a], run, cache, epochs=2, resume=True)) == 0
+    assert "not in --data any more" in capsys.readouterr().err
+    assert json.loads((run / "config.json").read_text())["holdout"] == held
+    # ...so that with b back, its held-out crops validate again instead of training
+    assert train_pose(_args([a, b], run, cache, epochs=3, resume=True)) == 0
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["holdout"] == held and cfg["n_val"] == len(held)
+
+
+def test_masks_removed_in_place_rebuild_the_crops_and_no_crops_is_named(two_sets, tmp_path):
+    import shutil
+
+    a, _ = two_sets
+    d = tmp_path / "a"
+    shutil.copytree(a, d)
+    cache = tmp_path / "cache"
+    n0 = len(CropCache([build_cache(d, "train", cache, progress=False)]))
+    next((d / "train").glob("*/mask_visib/*.png")).unlink()  # an instance loses its visible mask
+    assert len(CropCache([build_cache(d, "train", cache, progress=False)])) == n0 - 1 == len(crop_ids(d, "train"))
+    assert train_pose(_args([d], tmp_path / "run", cache, epochs=1)) == 0  # no "labels changed" refusal
+    for m in (d / "train").glob("*/mask_visib/*.png"):
+        m.unlink()
+    with pytest.raises(TrocarposeError, match="no instance with visib_fract >= 0.3 and masks"):
+        train_pose(_args([d], tmp_path / "run2", cache, epochs=1))

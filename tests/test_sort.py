@@ -183,3 +183,41 @@ def test_a_weak_box_does_not_take_a_track_from_a_strong_one():
     sort.predict()
     sort.update(np.array([box(100, 100), box(110, 100)], float), np.array([0.3, 0.9]), min_new_score=0.4)
     assert len(sort.tracks) == 1 and sort.tracks[0].hits == 2 and sort.tracks[0].det_index == 1
+
+
+def test_reclaiming_allows_for_how_far_an_old_trocar_may_have_drifted():
+    # Two trocars 130 px apart during a slow pan (3 px/frame), both hidden for 35 frames while it
+    # goes on: each comes back about 110 px on, the first right next to where its neighbour was
+    # last seen.  By the old boxes alone the first took the second's id (and the second a new
+    # one); the drift along the last motion tells them apart.
+    sort = Sort(max_age=5, min_hits=3, memory_frames=100)
+    run(sort, [[box(300 + 3 * k, 300, 25), box(430 + 3 * k, 300, 25)] for k in range(15)])
+    run(sort, [[] for _ in range(35)])
+    out = run(sort, [[box(300 + 3 * k, 300, 25), box(430 + 3 * k, 300, 25)] for k in range(50, 54)])
+    assert {k: v[1] for k, v in out[-1].items()} == {1: 0, 2: 1}
+    # Leaving the image during a fast pan (25 px/frame): a segment that long would sweep past
+    # the neighbours, so it is looked for at its last box, where a pan back brings it.
+    sort = Sort(max_age=3, min_hits=3, memory_frames=100)
+    run(sort, [[box(900 + 25 * k, 300, 25), box(1030 + 25 * k, 300, 25)] for k in range(8)])
+    run(sort, [[] for _ in range(30)])
+    out = run(sort, [[box(1080, 300, 25), box(1220, 300, 25)] for _ in range(4)])  # the pan came back
+    assert {k: v[1] for k, v in out[-1].items()} == {1: 0, 2: 1}
+    # ... and a newcomer one trocar spacing ahead of a hidden one's last box is not it
+    sort = Sort(max_age=3, min_hits=3, memory_frames=100)
+    run(sort, [[box(300 + 25 * k, 300, 25)] for k in range(8)])
+    run(sort, [[] for _ in range(30)])
+    assert set(run(sort, [[box(605, 300, 25)] for _ in range(4)])[-1]) == {2}
+
+
+def test_tracks_lost_together_in_a_camera_jerk_get_their_own_trocars_back():
+    # A 2-frame jerk of 50 px throws both filters' velocities to the right; after two missed frames
+    # the trocars are back where they were.  The left track's prediction is then nearest to the
+    # right trocar's box: the assignment, not "nearest track first", must give each its own (by
+    # nearest first, the left id took the right trocar and the left one got a new id).
+    sort = Sort(max_age=5, min_hits=3)
+    xs = [535.0, 680.0]
+    still = [[box(x, 450, 25) for x in xs]]
+    moved = [[box(x + 50, 450, 25) for x in xs]]
+    run(sort, still * 10 + moved * 2 + [[]] * 2)
+    out = run(sort, still * 3)
+    assert all({k: v[1] for k, v in o.items()} == {1: 0, 2: 1} for o in out)

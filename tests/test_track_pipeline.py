@@ -182,6 +182,15 @@ def test_stream_error_lines_and_contract():
     assert lines[5]["trocars"][0]["status"] == "tracked"
 
 
+def test_json_of_an_estimator_without_a_visible_fraction():
+    from trocarpose.track.tracker import TrocarTrack
+
+    for extras in ({}, {"visible_fraction": None}, {"visible_fraction": float("nan")}):
+        t = TrocarTrack(position_mm=[0, 0, 100], axis=[0, 0, -1], score=0.5, track_id=1, status="tracked",
+                        extras=extras, bbox=[1, 2, 3, 4])
+        assert t.to_json()["visible_fraction"] is None
+
+
 def test_json_has_no_nan():
     rec = error_record(0, float("nan"), "x")
     assert json.loads(dumps(rec))["timestamp_s"] is None
@@ -315,10 +324,69 @@ def test_jump_thresholds_split_across_and_along_the_viewing_ray():
         make(jump_depth_mm=0.0)
 
 
-def test_a_burst_of_first_frames_does_not_end_the_tracks():
-    # a live camera hands over its queued first buffers within 3 ms, then runs at 30 frames/s
-    tr = Tracker(small_camera(), (BlobDetector(), DepthPose()))  # min_hits 3: an ended track blanks frames
-    stamps = [0.0, 0.001, 0.002, 0.003] + [0.003 + k / 30 for k in range(1, 8)]
+@pytest.mark.parametrize("fps, max_age", [(30, 10), (30, 3), (15, 10), (20, 10)])
+def test_a_burst_of_first_frames_does_not_end_the_tracks(fps, max_age):
+    # a live camera hands over its queued first buffers within 3 ms, then runs at its rate
+    tr = Tracker(small_camera(), (BlobDetector(), DepthPose()), max_age=max_age)  # min_hits 3: an ended track blanks frames
+    stamps = [0.0, 0.001, 0.002, 0.003] + [0.003 + k / fps for k in range(1, 12)]
     out = [tr.update(draw_frame(centers(0)), t) for t in stamps]
     assert all([t.track_id for t in f] == [1, 2] for f in out)  # no frame blank, no new ids
     assert all(t.status == "tracked" for f in out[1:] for t in f)
+    # a real gap is still one: two seconds without frames end the tracks
+    assert tr.update(draw_frame([]), stamps[-1] + 2.0) == []
+
+
+def test_a_coasting_trocar_grows_less_certain_as_fast_as_it_moved():
+    class WithSigma(DepthPose):
+        def estimate(self, image, camera, detections, **kw):
+            out = super().estimate(image, camera, detections, **kw)
+            for p in out:
+                p.position_uncertainty_mm = np.array([0.1, 0.1, 1.0])
+            return out
+
+    tr = Tracker(small_camera(), (BlobDetector(), WithSigma()), max_age=5)
+    seq = []
+    for k in range(20):
+        c = centers(k)
+        seq.append({t.track_id: t for t in tr.update(draw_frame(c[:1] if k >= 15 else c), k / 30)})
+    # trocar 2 moves 2 px/frame sideways (0.67 mm at 100 mm and f = 300 px); hidden from frame 15
+    measured = seq[14][2].position_uncertainty_mm
+    held = [seq[k][2] for k in range(15, 19)]
+    assert all(t.status == "predicted" for t in held)
+    sx = [t.position_uncertainty_mm[0] for t in held]
+    assert measured[0] == pytest.approx(0.1) and all(b > a for a, b in zip([0.1] + sx, sx))
+    assert sx[-1] == pytest.approx(np.hypot(0.1, 4 * 2 * 100 / 300), rel=0.05)  # 4 frames x 0.67 mm
+    # the other one, measured all along, keeps its own
+    assert seq[18][1].status == "tracked" and seq[18][1].position_uncertainty_mm[0] == pytest.approx(0.1)
+
+
+def test_a_partly_hidden_hub_is_measured_at_its_last_clear_depth():
+    class Hidden(DepthPose):
+        """Frames 10-14 of trocar 2: half hidden, so the network reads it 30 mm too far."""
+
+        def estimate(self, image, camera, detections, **kw):
+            out = super().estimate(image, camera, detections, **kw)
+            call = len(self.calls) - 1
+            hidden = 10 <= call < 15
+            for p in out:
+                p.position_uncertainty_mm = np.array([0.1, 0.1, 1.0])
+                right = p.detection.center_px[0] > 160
+                p.extras["visible_fraction"] = 0.55 if hidden and right and call != 12 else 0.97
+                if hidden and right:  # frame 12 reads clear but just as deep: one view is no proof
+                    p.position_mm = p.position_mm * 130.0 / p.position_mm[2]  # the same ray, deeper
+            return out
+
+    tr = Tracker(small_camera(), (BlobDetector(), Hidden()))
+    seq = [{t.track_id: t for t in tr.update(draw_frame(centers(k)), k / 30)} for k in range(18)]
+    for k in (10, 11, 13, 14):
+        t = seq[k][2]
+        assert t.status == "tracked" and t.to_json()["depth_held"] is True
+        assert t.position_mm[2] == pytest.approx(100.0)  # its last clear depth, on the measured ray
+        assert "depth_held" not in seq[k][1].to_json()
+    assert not seq[10][2].jump and not seq[11][2].jump
+    assert seq[12][2].position_mm[2] == pytest.approx(130.0) and seq[12][2].jump  # reported as measured
+    assert "depth_held" not in seq[15][2].to_json() and seq[15][2].position_mm[2] == pytest.approx(100.0)
+    # switched off, the measurement is taken as it is (and flagged as the jump it is)
+    tr = Tracker(small_camera(), (BlobDetector(), Hidden()), hold_depth_below=0.0)
+    seq = [{t.track_id: t for t in tr.update(draw_frame(centers(k)), k / 30)} for k in range(12)]
+    assert seq[10][2].position_mm[2] == pytest.approx(130.0) and seq[10][2].jump

@@ -18,6 +18,7 @@ import pytest
 zmq = pytest.importorskip("zmq")
 
 from test_track_doubles import BlobDetector, DepthPose, draw_frame, small_camera  # noqa: E402
+from trocarpose.errors import Terminated  # noqa: E402
 from trocarpose.track import Tracker  # noqa: E402
 from trocarpose.track.publish import ZmqPublisher  # noqa: E402
 from trocarpose.track.stream import end_reason, run_stream  # noqa: E402
@@ -97,7 +98,7 @@ class Boom(RuntimeError):
 
 
 @pytest.mark.parametrize("exc, reason", [(Boom("tracker crashed\nsecond line"), "error: Boom: tracker crashed"),
-                                         (KeyboardInterrupt(), "interrupted")])
+                                         (KeyboardInterrupt(), "interrupted"), (Terminated(), "terminated")])
 def test_an_exception_inside_the_loop_still_ends_the_stream(exc, reason):
     tr = tracker()
     real = tr.update
@@ -174,8 +175,8 @@ def test_end_reasons_of_the_other_ways_to_stop():
     assert [m.get("frame") for m in pub.lines] == [0, 1, None]
 
     pub = Recorder()
-    run_stream([], tracker(), None, publisher=pub)
-    check_end(pub.lines[-1], "end of input", 0, None)
+    run_stream([], tracker(), None, publisher=pub)  # `track` then fails: so does the end message
+    check_end(pub.lines[-1], "error: the source gave no frames", 0, None)
     # one line, whatever the exception says
     assert end_reason(ValueError("a\nb")) == "error: ValueError: a" and end_reason(OSError()) == "error: OSError"
     assert len(end_reason(ValueError("x" * 1000))) < 320
@@ -239,3 +240,39 @@ def test_the_end_leaves_before_the_process_exits_behind_a_lagging_subscriber():
     assert [m.get("frame") for m in got] == list(range(91)) + [None]
     assert got[-1]["end"] is True and got[-1]["reason"] == "end of input"
     assert got[-1]["frames"] == 1 and got[-1]["last_frame"] == 90  # the one line run_stream sent
+
+
+def test_sigterm_stops_track_like_ctrl_c_and_ends_the_stream(tmp_path):
+    """systemd, ROS launch files and `kill` stop a process with SIGTERM: the lines done are kept,
+    subscribers get the end message, and the exit status is 143 with one line on stderr."""
+    import signal
+
+    import cv2
+    import numpy as np
+
+    from trocarpose.camera import Camera, save_camera
+
+    save_camera(Camera.default(320, 240, 300.0), tmp_path / "cam.json")
+    d = tmp_path / "frames"
+    d.mkdir()
+    for i in range(300):
+        cv2.imwrite(str(d / f"{i:04d}.png"), np.full((240, 320, 3), 90 + i % 7, np.uint8))
+    address, out = f"ipc://{tmp_path}/pub.ipc", tmp_path / "poses.jsonl"
+    sub = subscriber(address)  # before the bind: it joins as soon as the socket is up
+    proc = subprocess.Popen([sys.executable, "-c", "import sys; from trocarpose.cli import main; sys.exit(main())",
+                             "track", str(d), "--camera", str(tmp_path / "cam.json"), "--out", str(out), "--quiet",
+                             "--publish", address], stderr=subprocess.PIPE, text=True)
+    try:
+        for _ in range(600):  # until a few frames are done
+            if out.exists() and len(out.read_text().splitlines()) >= 3:
+                break
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        err = proc.communicate(timeout=60)[1]
+    finally:
+        proc.kill()
+    assert proc.returncode == 143 and err.strip().splitlines()[-1] == "trocarpose track: terminated"
+    n = len(out.read_text().splitlines())
+    assert 3 <= n < 300
+    got = received(sub)
+    assert got and got[-1]["end"] is True and got[-1]["reason"] == "terminated" and got[-1]["frames"] == n

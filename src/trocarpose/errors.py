@@ -12,7 +12,19 @@ class TrocarposeError(Exception):
 def is_finite_number(v) -> bool:
     """A finite real number (int, float or a numpy scalar), not a bool, a string or None: what a
     value read from JSON or given as an option must be before it is used as a number."""
+    import math
+
     import numpy as np
 
-    return (isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
-            and bool(np.isfinite(v)))
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+        return False
+    try:  # math, not numpy: a JSON integer beyond 2**64 makes numpy's isfinite raise
+        return math.isfinite(float(v))
+    except OverflowError:  # an integer no float can hold: no usable number
+        return False
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (systemd, a ROS launch file, ``docker stop``, ``kill``), raised in the main thread by
+    the ``trocarpose`` command.  A KeyboardInterrupt, so that everything that keeps its work on
+    Ctrl-C (eval, predict, training checkpoints, the stream's end message) keeps it here too."""

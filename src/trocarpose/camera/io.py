@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TrocarposeError, is_finite_number
+
+MAX_IMAGE_SIDE = 100_000  # px: far beyond any sensor; larger is a typo, and overflows float maths
 from .model import Camera
 
 PUBLIC_DATASET_SIZE = (1280, 960)
@@ -78,8 +80,9 @@ def _from_mapping(d: dict, path: Path, width: int | None, height: int | None) ->
     if w is None or h is None:
         raise TrocarposeError(f"{path}: the image size is missing ('{kw}' and '{kh}')")
     for key, v in ((kw, w), (kh, h)):
-        if not is_finite_number(v) or v != int(v) or v <= 0:
-            raise TrocarposeError(f"{path}: '{key}' must be a positive whole number of pixels, got {v!r}")
+        if not is_finite_number(v) or v != int(v) or not 0 < v <= MAX_IMAGE_SIDE:
+            raise TrocarposeError(f"{path}: '{key}' must be a positive whole number of pixels (at most "
+                                  f"{MAX_IMAGE_SIDE}), got {v!r}")
     try:
         cam = Camera(K=K, dist=dist, width=int(w), height=int(h))
     except TrocarposeError as exc:

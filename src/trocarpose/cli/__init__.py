@@ -17,7 +17,7 @@ import os
 import sys
 from pathlib import Path
 
-from ..errors import TrocarposeError
+from ..errors import Terminated, TrocarposeError
 
 # Order is the order of `trocarpose --help`.
 SUBCOMMAND_MODULES = [
@@ -115,15 +115,41 @@ def check_output_paths(args) -> None:
             raise TrocarposeError(f"{flag} {p}: cannot write in {a} (permission denied)")
 
 
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one ``trocarpose`` command line; returns its exit status (2: an error; 130: Ctrl-C;
+    143: SIGTERM, which stops the work as Ctrl-C does, keeping what was done)."""
+    import signal
+    import threading
+
+    previous = None
+    if threading.current_thread() is threading.main_thread():  # only there can Python take signals
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return _main(argv)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _stopped(command: str | None, exc: KeyboardInterrupt) -> int:
+    """The one line and exit status of a command stopped by Ctrl-C or SIGTERM."""
+    term = isinstance(exc, Terminated)
+    print(f"trocarpose{' ' + command if command else ''}: {'terminated' if term else 'interrupted'}", file=sys.stderr)
+    return 143 if term else 130
+
+
+def _main(argv: list[str] | None) -> int:
     try:  # Ctrl-C while the subcommands' modules are imported: the same one line as during the work
         parser = build_parser()
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse's own errors (exit 2) and --help (0): returned, as every other outcome
         return int(exc.code or 0) if not isinstance(exc.code, str) else 2
-    except KeyboardInterrupt:
-        print("trocarpose: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        return _stopped(None, exc)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
@@ -140,6 +166,5 @@ def main(argv: list[str] | None = None) -> int:
         why = f"cannot write there, {blocker} is a file" if blocker else (exc.strerror or str(exc))
         print(f"trocarpose {args.command}: error: {why}{where if not blocker else ''}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"trocarpose {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        return _stopped(args.command, exc)

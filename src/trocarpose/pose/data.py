@@ -53,14 +53,17 @@ def network_input(crop_bgr_u8: np.ndarray, camera: Camera, box: CropBox) -> np.n
 
 
 def _labels_fingerprint(root: Path, split: str) -> str:
-    """A digest of the split's label files and image count: a dataset regenerated or extended in
-    place (same path) must not reuse the crops of the old one."""
+    """A digest of the split's label files and image and mask counts: a dataset regenerated or
+    extended in place (same path), or one whose masks were added or removed (which decides which
+    instances get a crop), must not reuse the crops of the old one."""
     h = hashlib.sha1()
     split_dir = Path(root) / split
     for f in sorted(split_dir.glob("*/scene_gt*.json")):
         h.update(f.relative_to(split_dir).as_posix().encode())
         h.update(f.read_bytes())
     h.update(str(sum(1 for _ in split_dir.glob("*/rgb/*"))).encode())
+    for masks in ("mask", "mask_visib"):
+        h.update(f"|{masks}:{sum(1 for _ in split_dir.glob(f'*/{masks}/*'))}".encode())
     return h.hexdigest()[:12]
 
 

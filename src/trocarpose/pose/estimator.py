@@ -23,26 +23,31 @@ from .tta import augment_batch, combine_similarities, entry_maps, unmap_axes, un
 from .translation import decode_translation, translation_sigma, visibility_factor, visible_fraction
 
 
-# Grey-level contrast (95th - 5th percentile, 8-bit levels) of the hub's part of a crop at or
-# below which the image holds no trocar to measure (a dark or covered camera: the network still
-# returns a pose from nothing, at a normal score), and at which the score is no longer reduced.
-# The acceptance set's crops all have at least 10 (0.5 % under 15.3).
-CONTRAST_NONE = 2.0
+# Grey-level contrast (95th - 5th percentile, 8-bit levels, after a Gaussian blur of CONTRAST_BLUR
+# px so that sensor noise does not count as structure) of the hub's part of a crop at or below
+# which the image holds no trocar to measure (a dark or covered camera: the network still returns
+# a pose from nothing, at a normal score), and at which the score is no longer reduced.  4 of the
+# acceptance set's 544 crops fall under 10 (the lowest: 5.9); a black frame with sensor noise
+# of 5 levels per channel gives 1.3-1.6, of 8 levels 2.1-3.1.
+CONTRAST_NONE = 2.5
 CONTRAST_FULL = 10.0
+CONTRAST_BLUR = 1.5
 
 
 def crop_contrast(x: np.ndarray, mean: float, std: float) -> np.ndarray:
-    """(B,) grey-level contrast [8-bit levels] of the central half of each network input crop.
+    """(B,) grey-level contrast [8-bit levels] of the central half of each network input crop
+    (blurred by CONTRAST_BLUR px first: noise is not structure).
 
     x: (B, 5, N, N) network input (BGR normalised as (v/255 - mean)/std, then the positional
     encoding); the central half is where the detector's box puts the hub (crops are 2x its box)."""
     n = x.shape[-1]
     a, b = n // 4, n - n // 4
-    grey = ((x[:, :3, a:b, a:b].astype(np.float64) * std + mean) * 255.0).mean(axis=1).reshape(len(x), -1)
-    if grey.shape[1] == 0:
+    if b <= a:
         return np.zeros(len(x))
+    grey = ((x[:, :3].astype(np.float32) * std + mean) * 255.0).mean(axis=1)
+    grey = np.stack([cv2.GaussianBlur(g, (0, 0), CONTRAST_BLUR)[a:b, a:b].ravel() for g in grey])
     lo, hi = np.percentile(grey, [5, 95], axis=1)
-    return hi - lo
+    return (hi - lo).astype(float)
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
@@ -268,7 +273,8 @@ class PoseEstimator:
             info = {"box": [float(v) for v in d.bbox], "position_from": "recrop" if use else "detector box"}
             if use:
                 p.position_mm, p.position_uncertainty_mm = q.position_mm, q.position_uncertainty_mm
-                info.update({k: q.extras[k] for k in ("delta", "crop", "mask_iou", "depth_rel_sigma", "refined")})
+                info.update({k: q.extras[k] for k in ("delta", "crop", "mask_iou", "depth_rel_sigma", "refined",
+                                                      "visible_fraction")})
             p.extras["recrop"] = info
         return first
 
@@ -305,7 +311,8 @@ class PoseEstimator:
         it describes the network's own translation, before any silhouette refinement.
         ``extras``: codebook_index, similarity, margin, spread_deg, mask_iou (silhouette vs predicted
         mask), mask_confidence, visible_fraction (the network's visible / amodal mask: its estimate of
-        visib_fract, which also widens ``position_uncertainty_mm``), contrast (grey levels of the
+        visib_fract, which also widens ``position_uncertainty_mm``; after a re-crop that took the
+        second pass's position, the sigma is that pass's, whose fraction is in extras["recrop"]), contrast (grey levels of the
         hub's part of the crop; the score falls to 0 from CONTRAST_FULL down to CONTRAST_NONE) and
         low_contrast (at or under CONTRAST_NONE: the crop shows nothing, the pose is a guess; a
         tracker does not take it as a measurement), center_px (projected visible centre, captured-image pixels), refined,

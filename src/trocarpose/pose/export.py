@@ -46,8 +46,8 @@ def _model_profile(cfg: dict) -> np.ndarray:
 
                 mesh = trimesh.load(p, force="mesh", process=False)
                 return revolution_profile(np.asarray(mesh.vertices))
-    print("export: no models/obj_000001.ply found in the training or validation data; geometric refinement "
-          "and --recrop disabled",
+    print("export: no models/obj_000001.ply found in the training or validation data: no geometric refinement "
+          "(and no --recrop)",
           file=sys.stderr)
     return np.zeros((0, 2))
 
@@ -75,7 +75,7 @@ def calibrate_position_sigma(d_err: np.ndarray, spread: np.ndarray, visible: np.
 
     low = visible < PARTLY_VISIBLE
     best_p = 0.0
-    if int(low.sum()) >= MIN_PARTLY:
+    if int(low.sum()) >= MIN_PARTLY and int((~low).sum()) >= MIN_PARTLY:
         gaps = {p: abs(float(fit(p)[2][low].mean()) - float(fit(p)[2][~low].mean())) for p in VISIBILITY_POWERS}
         best_p = min(gaps, key=lambda p: (round(gaps[p], 3), p))  # ties: the smaller correction
     k_xy, k_z, covered = fit(best_p)

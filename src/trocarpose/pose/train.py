@@ -372,6 +372,9 @@ def train_pose(args) -> int:
     holdout = None  # without --val: the names of the held-out crops (config.json "holdout")
     if not _arg(args, "val"):  # from the labels alone: a hold-out that is refused refuses before the crops are cut
         ids = [k for d in data for k in crop_ids(d, split, min_visib)]
+        if not ids:  # the cache's own reason, not "all held out"
+            raise TrocarposeError(f"{', '.join(data)}: no instance with visib_fract >= {min_visib:g} and masks in "
+                                  f"split '{split}'")
         frac = float(_arg(args, "val_fraction", 0.05))
         kept = _stored_holdout(out / "config.json") if resume else None
         if resume and kept is None:
@@ -390,7 +393,8 @@ def train_pose(args) -> int:
         if not len(train_idx):
             raise TrocarposeError(f"{', '.join(data)}: {len(ids)} crops, all held out for validation; add data "
                                   "or give --val DIR")
-        holdout = sorted({ids[i] for i in val_idx})
+        # names of a dataset left out this session stay stored: back later, they validate again
+        holdout = sorted({ids[i] for i in val_idx} | set(kept or ()))
     out.mkdir(parents=True, exist_ok=True)  # only now: a refused command leaves no empty run folder
     torch.manual_seed(seed)
     np.random.seed(seed)

@@ -13,15 +13,21 @@ TRACK_HELP = """\
 Track every trocar in a video stream and write one JSON line per frame:
   {"frame": i, "timestamp_s": t, "trocars": [{"track_id", "status": new|tracked|predicted, "score",
    "bbox": [x,y,w,h], "position_mm": [x,y,z], "axis": [ax,ay,az], "axis_uncertainty_deg",
-   "position_uncertainty_mm": [sx,sy,sz] (1-sigma; null without pose TTA)}],
+   "position_uncertainty_mm": [sx,sy,sz] (1-sigma; null without pose TTA),
+   "visible_fraction" (how much of the hub the pose network sees, 0-1)}],
    "ms": {"detect", "pose", "track", "total"}}
+A "predicted" trocar coasts (missed, cut by the border, or too dark to measure) on its last pose,
+its uncertainties growing each frame.  "jump": true flags a measurement that moved more than
+--jump-mm / --jump-depth-mm / --jump-deg; "depth_held": true one whose depth is its last clear
+view's (a partly hidden hub, see --hold-depth-below).
 An image folder's lines also name their file ("image").  A frame that cannot be read (or has the
 wrong size) gets an "error" line and the stream goes on; a video of the wrong size is refused at once.
 --publish sends the same lines over ZeroMQ PUB, bound to 127.0.0.1 unless you name another
 address (every-interface binds such as tcp://0.0.0.0:5555 also need --publish-any), and then,
 however the run ends, one end message (not written to --out; no "frame" or "trocars" key):
   {"end": true, "reason": "end of input" | "max frames" | "preview closed" | "source failed: <why>"
-   | "interrupted" | "error: <why>", "frames": n, "errors": m, "last_frame": i, "timestamp_s": t}
+   | "interrupted" | "terminated" | "error: <why>", "frames": n, "errors": m, "last_frame": i,
+   "timestamp_s": t}
 Stop acting on the last pose when it comes.  A subscriber gets only what is sent after it has
 connected (ZeroMQ's slow joiner): start it before the tracker, or compare "frames" to what it got."""
 
@@ -56,6 +62,10 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
                    help="the same along the viewing ray, where a monocular depth is ~10x noisier (default 10)")
     g.add_argument("--jump-deg", type=float, default=15.0, metavar="DEG",
                    help="the same for the axis (default 15)")
+    g.add_argument("--hold-depth-below", type=float, default=0.9, metavar="F",
+                   help="a hub the pose network sees less than this fraction of (an instrument over it) is "
+                        'measured along its viewing ray at its last clear depth, flagged "depth_held" '
+                        "(default 0.9; 0: off)")
     r = g.add_mutually_exclusive_group()
     r.add_argument("--refine", dest="refine", action="store_true", default=None,
                    help="force the pose estimator's geometric refinement on (default: the pose model's setting)")
@@ -77,7 +87,8 @@ OPTION_FLAGS = {"knn": "--knn", "full_search_interval": "--full-search-interval"
                 "full_frame": "--full-frame", "expected_trocars": "--expected", "max_age": "--max-age",
                 "min_hits": "--min-hits", "smoothing": "--smoothing", "refine_interval": "--refine-interval",
                 "threads": "--threads", "prior_sigma_deg": "--prior-sigma", "jump_mm": "--jump-mm",
-                "jump_deg": "--jump-deg", "jump_depth_mm": "--jump-depth-mm"}
+                "jump_deg": "--jump-deg", "jump_depth_mm": "--jump-depth-mm",
+                "hold_depth_below": "--hold-depth-below"}
 
 
 def tracker_options(args) -> dict:
@@ -97,6 +108,7 @@ def tracker_options(args) -> dict:
         smoothing=args.smoothing,
         jump_mm=args.jump_mm,
         jump_depth_mm=args.jump_depth_mm,
+        hold_depth_below=args.hold_depth_below,
         jump_deg=args.jump_deg,
         refine=args.refine,
         refine_interval=args.refine_interval,

@@ -36,7 +36,7 @@ def split_along_ray(step: np.ndarray, position: np.ndarray) -> tuple[float, floa
 def is_jump(prev_pos: np.ndarray | None, prev_axis: np.ndarray | None, pos: np.ndarray, axis: np.ndarray,
             jump_mm: float, jump_deg: float, jump_depth_mm: float | None = None) -> bool:
     """True when (pos, axis) differs from the previous raw measurement by > jump_mm [mm] across the
-    viewing ray, > jump_depth_mm [mm] along it (None: jump_mm, i.e. the old 3-D rule's scale), or
+    viewing ray, > jump_depth_mm [mm] along it (None: jump_mm as well), or
     > jump_deg [deg] in axis."""
     if prev_pos is None or prev_axis is None:
         return False

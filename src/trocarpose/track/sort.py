@@ -13,7 +13,7 @@ Deviations from the reference, and why:
   size, d = |c_det - c_pred| / max(w, h), plus 0.5 |log(size_det / size_pred)|, gated at
   ``gate`` (default 2.5 box sizes) and at a size ratio of ``size_gate`` (2); the gate widens by
   ``gate_growth`` per frame a track has gone unmatched, because its prediction gets less certain,
-  but never past a nearer track.  ``metric="iou"`` restores the reference
+  but never past a nearer track seen in the last frame.  ``metric="iou"`` restores the reference
   behaviour (gate: IoU >= ``iou_threshold``).  Trocars in one eye are several box sizes apart,
   so the normalised distance does not confuse neighbours.
 * **Ids are handed out on confirmation**, not on creation, so false positives that never reach
@@ -22,6 +22,8 @@ Deviations from the reference, and why:
   with its last measured box.  When a new track is confirmed within ``reid_gate`` box sizes of a
   remembered one of about its size, it takes the old id back, unless another remembered box is
   nearly as close (``reid_ambiguity``): then it gets a new id rather than perhaps a neighbour's.
+  The distance allows for drift: it is to the stretch from the last box along the track's last
+  image velocity (up to ``reid_gate`` box sizes; see :meth:`Sort._reclaim`).
   This keeps ids stable when a trocar is occluded for longer than ``max_age`` (an instrument
   passing over it) or leaves and re-enters the view.
 * **Second association stage.** Detections left over by the Hungarian step are matched to the
@@ -110,12 +112,15 @@ class SortTrack:
 
 @dataclass
 class DeadTrack:
-    """A confirmed track that died; its id may be reclaimed until ``frame + memory_frames``."""
+    """A confirmed track that died; its id may be reclaimed until ``frame + memory_frames``.
+    ``velocity``: its centre velocity when last measured [px/frame], ``last_seen``: that frame."""
 
     track_id: int
     last_box: np.ndarray
     frame: int
     payload: dict
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    last_seen: int = 0
 
 
 def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -239,7 +244,8 @@ class Sort:
         self.tracks = []
 
     def _remember(self, t: SortTrack) -> None:
-        self.memory.append(DeadTrack(t.track_id, t.last_box.copy(), self.frame_count, t.payload))
+        self.memory.append(DeadTrack(t.track_id, t.last_box.copy(), self.frame_count, t.payload,
+                                     t.kf.velocity, self.frame_count - t.time_since_update))
 
     def step(self, boxes: np.ndarray, scores: np.ndarray | None = None, dt: float = 1.0) -> list[SortTrack]:
         """predict + update for one frame."""
@@ -274,9 +280,14 @@ class Sort:
         gate = p.gate * (1.0 + p.gate_growth * lag)
         # a box twice the trocar's size (a blob on the pupil) is not that trocar, however near
         ok = (d <= gate[None]) & (log_size <= np.log(p.size_gate))
-        # the widened gate of a track that missed frames must not reach past a nearer track: a
-        # ghost beside a neighbour is the neighbour's, not the hidden trocar's
-        ok &= (lag[None] == 0) | (d <= d.min(axis=1, keepdims=True))
+        # the widened gate of a track that missed frames must not reach past a nearer track seen
+        # last frame: a ghost beside a neighbour is the neighbour's, not the hidden trocar's.
+        # Among tracks that all missed frames (a camera jerk lost them together) the assignment
+        # decides: the nearest of them may be the wrong one (it took a neighbour's trocar and
+        # left its own to a new id).
+        fresh = lag == 0
+        if np.any(fresh):
+            ok &= fresh[None] | (d <= d[:, fresh].min(axis=1, keepdims=True))
         return np.where(ok & allowed, cost, _INVALID)
 
     def associate(self, boxes: np.ndarray, weak: np.ndarray | None = None) -> tuple[list[tuple[int, int]], list[int]]:
@@ -338,14 +349,27 @@ class Sort:
         """The dead or coasting confirmed track nearest to ``t``'s box within ``reid_gate``, when
         that choice is clear: of about its size, and less than ``reid_ambiguity`` x as far as the
         next candidate.  Trocars sit a few box sizes apart, so after a gap in which the view moved,
-        the nearest old box may be a neighbour's; a new id is then safer than a wrong one."""
+        the nearest old box may be a neighbour's; a new id is then safer than a wrong one.
+
+        Where an old trocar is now: somewhere between where it was last measured and where its
+        last image velocity would have carried it since (the camera may have stopped, or kept
+        going), so the distance is to that segment: after a slow pan its old box alone can lie
+        nearer a neighbour's new one.  A segment longer than ``reid_gate`` box sizes (the view was
+        moving fast when it was lost, e.g. a trocar leaving the image during a pan that may come
+        back) would sweep past its neighbours, so such a trocar is looked for at its last box
+        only, as a returning pan brings it back there."""
         p = self.params
-        cand: list = [c for c in self.tracks if c.confirmed and c.time_since_update > 0 and c is not t]
-        cand += self.memory
+        live = [c for c in self.tracks if c.confirmed and c.time_since_update > 0 and c is not t]
+        cand: list = live + self.memory
         if not cand:
             return None
         mb = np.array([c.last_box for c in cand])
-        d = center_distance_matrix(t.box[None], mb, p.min_size_px)[0]
+        size = _long_side(mb, p.min_size_px)
+        # how far each could have drifted since last measured [px]
+        seg = np.array([c.kf.velocity * c.time_since_update if isinstance(c, SortTrack)
+                        else c.velocity * (self.frame_count - c.last_seen) for c in cand]).reshape(-1, 2)
+        seg[np.linalg.norm(seg, axis=1) > p.reid_gate * size] = 0.0
+        d = _segment_distance(t.box[:2] + t.box[2:] / 2.0, mb[:, :2] + mb[:, 2:] / 2.0, seg) / size
         order = np.argsort(d)
         i = int(order[0])
         if d[i] > p.reid_gate or not _similar_size(t.box[None], mb[i:i + 1], p.reid_size_ratio, p.min_size_px)[0, 0]:
@@ -353,6 +377,14 @@ class Sort:
         if len(d) > 1 and d[i] >= p.reid_ambiguity * d[order[1]]:
             return None
         return cand[i]
+
+
+def _segment_distance(point: np.ndarray, start: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """(n,) distance [px] of a point (2,) to the segments start (n,2) -> start + step (n,2)."""
+    rel = np.asarray(point, float)[None] - start
+    L2 = np.maximum(np.einsum("ij,ij->i", step, step), 1e-12)
+    s = np.clip(np.einsum("ij,ij->i", rel, step) / L2, 0.0, 1.0)
+    return np.linalg.norm(rel - s[:, None] * step, axis=1)
 
 
 def _long_side(boxes: np.ndarray, min_size: float) -> np.ndarray:

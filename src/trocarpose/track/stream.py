@@ -6,11 +6,15 @@ Line format (one JSON object per frame, in frame order)::
      "trocars": [{"track_id": k, "status": "new|tracked|predicted", "score": s,
                   "bbox": [x, y, w, h], "position_mm": [x, y, z], "axis": [ax, ay, az],
                   "axis_uncertainty_deg": u,
-                  "position_uncertainty_mm": [sx, sy, sz]}],  # + "jump": true when flagged
+                  "position_uncertainty_mm": [sx, sy, sz],
+                  "visible_fraction": f}],  # + "jump": true when flagged
      "ms": {"detect": …, "pose": …, "track": …, "total": …}}
 
-``position_uncertainty_mm``: the pose's 1-sigma position uncertainty (null without one); a
-"predicted" trocar carries its last measurement's, while its axis uncertainty grows per frame.
+``position_uncertainty_mm``: the pose's 1-sigma position uncertainty (null without one), widened
+for partly hidden hubs; ``visible_fraction``: the pose network's estimate of how much of the hub is
+in view (null where the estimator gives none).  A "predicted" trocar carries its last
+measurement's, its position sigma grown each frame by the trocar's recent per-frame motion and its
+axis uncertainty by a fixed step.
 
 A frame that cannot be used (unreadable, wrong size) gets ``"error": "<why>"`` and an empty
 ``"trocars"`` list, and the stream goes on.  Non-finite numbers are written as ``null``.
@@ -23,7 +27,7 @@ its last message on the socket is::
 reason: ``"end of input"`` (the video, folder or bag is done), ``"max frames"`` (``--max-frames``),
 ``"preview closed"`` (q or Esc in ``--preview``), ``"source failed: <why>"`` (a live camera that
 stalled or stopped delivering: the status of the stream's last frame), ``"interrupted"``
-(Ctrl-C), or ``"error: <one line>"`` (an error that stopped the run, also one before the first
+(Ctrl-C), ``"terminated"`` (SIGTERM: systemd, a ROS launch file, ``kill``), or ``"error: <one line>"`` (an error that stopped the run, also one before the first
 frame, e.g. while the models load); frames, errors: the frame lines the stream produced and
 how many of them were error lines (a subscriber that got fewer frame lines missed some);
 last_frame, timestamp_s: the last frame line's ``"frame"`` and ``"timestamp_s"`` (null before
@@ -42,7 +46,7 @@ from typing import Callable, Iterable, TextIO
 
 import numpy as np
 
-from ..errors import TrocarposeError
+from ..errors import Terminated, TrocarposeError
 
 MS_KEYS = ("detect", "pose", "track", "total")
 
@@ -88,6 +92,8 @@ def end_record(reason: str, stats: "StreamStats", last: dict | None = None) -> d
 
 def end_reason(exc: BaseException) -> str:
     """The end message's ``reason`` for a run stopped by ``exc``: "interrupted" or "error: <one line>"."""
+    if isinstance(exc, Terminated):
+        return "terminated"
     if isinstance(exc, KeyboardInterrupt):
         return "interrupted"
     lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
@@ -222,6 +228,8 @@ def _stream(frames, tracker, out, overlay, publisher, preview, max_frames, progr
             progress.update(1)
     if stats.last is not None and fr.image is None and str(stats.last.get("error", "")).endswith("stream ended"):
         reason = f"source failed: {stats.last['error']}"  # a live camera's last status (stall, lost)
+    if stats.frames == 0:  # what `track` then fails with, not a normal end
+        reason = "error: the source gave no frames"
     return reason
 
 

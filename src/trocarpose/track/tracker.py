@@ -58,8 +58,9 @@ Per frame
    the image border (a partial trocar's depth is not measurable, so its last pose is held; one
    that enters the view cut is reported once it is whole): its box is the Kalman
    prediction, its position the last one moved onto the predicted box's viewing ray at the last
-   depth, its axis the last one, its score decays by ``predicted_score_decay`` per frame and its
-   axis uncertainty grows by ``uncertainty_growth_deg`` per frame.
+   depth, its axis the last one, its score decays by ``predicted_score_decay`` per frame, its
+   axis uncertainty grows by ``uncertainty_growth_deg`` per frame and its position sigma by its
+   recent per-frame motion (:meth:`Tracker._coasting_sigma`).
 
 The pose estimator's geometric (silhouette) refinement follows the pose model's own default
 (``refine=None``; True/False force it); ``refine_interval`` n > 1 allows it on every n-th frame
@@ -85,10 +86,14 @@ from .roi import detect_in_band, detect_in_rois, merge_duplicates, scan_band
 from .sort import Sort, SortParams, SortTrack
 
 STATUSES = ("new", "tracked", "predicted")
-# The shortest frame period the gap rule believes [s] (240 frames/s): a live camera's first frames
-# often arrive as a burst of queued buffers within a few ms, and a period learnt from them would
-# make the next regular frame look like a gap of dozens of frames, ending every track.
+# The gap rule (a step of more than max_age missed frames ends the tracks) needs a frame period it
+# can believe.  A live camera's first frames often arrive as a burst of queued buffers within a
+# few ms, and a period learnt from them makes the next regular frame look like a gap of dozens of
+# frames.  So: at least MIN_FRAME_PERIOD_S (240 frames/s), and no gap judged by a period of fewer
+# than GAP_RULE_MIN_PERIODS intervals, unless it lasts GAP_RULE_MIN_S of wall time anyway.
 MIN_FRAME_PERIOD_S = 1.0 / 240.0
+GAP_RULE_MIN_PERIODS = 5
+GAP_RULE_MIN_S = 1.0
 
 
 @dataclass
@@ -121,6 +126,8 @@ class TrocarTrack(TrocarPose):
         }
         if self.jump:
             d["jump"] = True
+        if self.extras.get("depth_held"):
+            d["depth_held"] = True
         return d
 
 
@@ -131,6 +138,8 @@ def _cut_by_border(box: np.ndarray, width: int, height: int, edge_px: float = 1.
 
 
 def _num(v, nd: int):
+    if v is None:  # an estimator that does not report this number
+        return None
     v = float(v)
     return round(v, nd) if np.isfinite(v) else None
 
@@ -162,6 +171,13 @@ class TrackerOptions:
     jump_depth_mm: float = 10.0  # along it (depth is ~10x noisier: pose_filter)
     jump_deg: float = 15.0
     predicted_score_decay: float = 0.8
+    # A partly hidden hub (the pose network's visible fraction under this) is measured along its
+    # viewing ray at the depth of its last clear view, at most hold_depth_frames old (0: off).
+    # 0.9: on a fresh synthetic set 3.7 % of fully visible hubs read under it (held at a recent
+    # depth of their own: harmless) and 10 % of those under 0.8 visible read above it (0.85: 0.9 %
+    # and 20 %); those read under it had 9.4 mm mean depth error, the others 2.2 mm.
+    hold_depth_below: float = 0.9
+    hold_depth_frames: int = 90
     uncertainty_growth_deg: float = 1.0
     # ONNX Runtime intra-op threads of both models.  1 by default: per frame the networks see two
     # 64 px crops and a few small regions, too little work for a thread pool, whose wake-ups and
@@ -212,6 +228,8 @@ class TrackerOptions:
             ("jump_depth_mm", lambda v: 0 < v < np.inf, "a finite distance > 0 mm"),
             ("jump_deg", lambda v: 0 < v <= 180, "an angle in (0, 180] deg"),
             ("predicted_score_decay", lambda v: 0 < v <= 1, "a factor in (0, 1]"),
+            ("hold_depth_below", lambda v: 0 <= v <= 1, "a visible fraction in [0, 1] (0: off)"),
+            ("hold_depth_frames", lambda v: v >= 0, "a frame count >= 0"),
             ("uncertainty_growth_deg", lambda v: 0 <= v < np.inf, "a finite angle >= 0 deg per frame"),
         ):
             v = getattr(self, name)
@@ -302,12 +320,14 @@ class Tracker:
                 raise TrocarposeError(f"{name}: timestamp {float(timestamp):.6f} s is not after the previous frame's "
                                       f"{self._last_t:.6f} s; frame skipped")
         self.frame_index += 1
+        known = len(self._periods)  # frame intervals the period is learnt from
+        gap_s = 0.0 if timestamp is None or self._last_t is None else float(timestamp) - self._last_t
         steps = self._steps(timestamp)
         max_step = max(self.options.max_age, 1)
         # e.g. the camera was off for longer than a lost track lives: they have ended.  A step of
         # n periods misses n - 1 frames, and a track lives max_age missed frames; half a frame of
         # slack, since float timestamps make a regular period 1.00003 frames.
-        if steps - 1.0 > self.options.max_age + 0.5:
+        if steps - 1.0 > self.options.max_age + 0.5 and (known >= GAP_RULE_MIN_PERIODS or gap_s >= GAP_RULE_MIN_S):
             self.sort.retire_all()
         dt = float(np.clip(steps, 0.25, max_step))
 
@@ -469,20 +489,29 @@ class Tracker:
     def _report(self, t: SortTrack, pose: TrocarPose | None) -> TrocarTrack | None:
         o, p = self.options, t.payload
         if pose is not None:
+            measured, pos_unc = pose.position_mm, pose.position_uncertainty_mm
+            held = self._held_depth(p, pose)
+            if held is not None:
+                measured, pos_unc = held
             # a re-identified trocar is compared with where its id was last measured
             prev = p if "raw_pos" in p else p.get("memory", {})
-            jump = is_jump(prev.get("raw_pos"), prev.get("raw_axis"), pose.position_mm, pose.axis, o.jump_mm, o.jump_deg,
+            jump = is_jump(prev.get("raw_pos"), prev.get("raw_axis"), measured, pose.axis, o.jump_mm, o.jump_deg,
                            o.jump_depth_mm)
-            p["raw_pos"], p["raw_axis"] = pose.position_mm.copy(), pose.axis.copy()
-            pos, axis = pose.position_mm, pose.axis
+            if "raw_pos" in p and not jump and held is None:  # how fast it moves per frame [mm], per camera axis
+                step = np.abs(measured - p["raw_pos"]) / (int(p.get("since_measured", 0)) + 1)
+                p["rate"] = step if "rate" not in p else 0.7 * p["rate"] + 0.3 * step
+            p["raw_pos"], p["raw_axis"] = measured.copy(), pose.axis.copy()
+            pos, axis = measured, pose.axis
             if o.smoothing > 0:
                 sm = p.setdefault("smoother", PoseSmoother(o.smoothing))
                 pos, axis = sm.update(pos, axis, reset=jump)
             p.update(axis=axis.copy(), position=pos.copy(), score=float(pose.score),
                      unc=float(pose.axis_uncertainty_deg), box=t.box.copy(), since_measured=0,
-                     pos_unc=pose.position_uncertainty_mm, vis=(pose.extras or {}).get("visible_fraction"))
+                     pos_unc=pos_unc, vis=(pose.extras or {}).get("visible_fraction"))
             extras = dict(pose.extras)
             extras["knn"] = bool(p.get("knn_used", False))
+            if held is not None:
+                extras["depth_held"] = True
             # "new" on an id's first line, also when its first frames gave no pose (entering cut by
             # the border); a re-identified id is known to the consumer already
             status = "new" if not p.get("reported") and "memory" not in p else "tracked"
@@ -490,8 +519,7 @@ class Tracker:
             return TrocarTrack(position_mm=pos, axis=axis, score=float(pose.score),
                                axis_uncertainty_deg=float(pose.axis_uncertainty_deg), detection=pose.detection,
                                track_id=t.track_id, status=status,
-                               extras=extras, bbox=t.box, jump=jump,
-                               position_uncertainty_mm=pose.position_uncertainty_mm)
+                               extras=extras, bbox=t.box, jump=jump, position_uncertainty_mm=pos_unc)
         if "axis" not in p:
             return None  # confirmed but never got a pose (the estimator rejected it): nothing to report
         k = int(p.get("since_measured", 0)) + 1
@@ -503,8 +531,59 @@ class Tracker:
                            axis_uncertainty_deg=p["unc"] + o.uncertainty_growth_deg * k, track_id=t.track_id,
                            status="predicted", bbox=t.box,
                            extras={"frames_predicted": k, **({} if p.get("vis") is None else {"visible_fraction": p["vis"]})},
-                           # the last measurement's (the depth is held, the image position follows the box)
-                           position_uncertainty_mm=p.get("pos_unc"))
+                           # the last measurement's, grown by how fast the trocar was moving (the depth
+                           # is held, the image position follows the box)
+                           position_uncertainty_mm=self._coasting_sigma(p, k))
+
+    def _held_depth(self, p: dict, pose: TrocarPose) -> tuple[np.ndarray, np.ndarray | None] | None:
+        """(position [mm], sigma [mm] or None) of a partly hidden trocar measured at the depth of its
+        last clear view, or None to take the pose as it is.
+
+        The pose network reads depth from the hub's apparent size, which an instrument over part
+        of it shrinks: half-hidden hubs came out 15-60 mm off in depth (and, along the viewing
+        ray, mm sideways), while their direction from the camera stays right.  So below
+        ``hold_depth_below`` visible fraction (the network's own estimate) the measured viewing
+        ray is kept and the depth is that of the last clear view (at or above it), if it is at most
+        ``hold_depth_frames`` old; its sigma grows by the trocar's per-frame motion since (as a
+        coasting one's).  A trocar never seen clearly keeps its measurement."""
+        o = self.options
+        vf = (pose.extras or {}).get("visible_fraction")
+        if not (o.hold_depth_below > 0 and is_finite_number(vf) and vf < o.hold_depth_below):
+            view = (self.frame_index, float(pose.position_mm[2]), pose.position_uncertainty_mm)
+            # A clear view's depth replaces the held one unless it jumps from it: then only once a
+            # second clear view agrees (beside a thin shaft a view read 0.92 visible came out 24 mm
+            # deep, and held its error over the frames after it).
+            near = [c for c in (p.get("clear"), p.get("pending")) if c is not None
+                    and abs(view[1] - c[1]) <= o.jump_depth_mm]
+            if p.get("clear") is None or near:
+                p["clear"], p["pending"] = view, None
+            else:
+                p["pending"] = view
+            return None
+        clear = p.get("clear")
+        if clear is None or self.frame_index - clear[0] > o.hold_depth_frames or pose.position_mm[2] <= 0:
+            return None
+        frame, z, sigma = clear
+        position = pose.position_mm * (z / float(pose.position_mm[2]))
+        if sigma is None:
+            return position, None
+        grow = (self.frame_index - frame) * np.asarray(p.get("rate", np.zeros(3)), dtype=float)
+        return position, np.sqrt(np.asarray(sigma, dtype=float) ** 2 + grow**2)
+
+    def _coasting_sigma(self, p: dict, frames: int) -> np.ndarray | None:
+        """The position sigma [mm] (3,) of a trocar coasting for ``frames`` frames: its last
+        measurement's, plus ``frames`` x its recent per-frame motion per camera axis (an average of
+        |step| over its measurements), so that a held pose grows less certain as fast as the trocar
+        was moving.  Without a measured sigma (no pose test-time views), None.
+
+        Why the track's own motion rather than its box filter's covariance: that filter is tuned
+        wide, for association under a moving camera, and its covariance put the sigma 10x above
+        the errors (demo scene, 10 dark frames: 12 mm sideways against 1.4 mm)."""
+        base = p.get("pos_unc")
+        if base is None:
+            return None
+        grow = frames * np.asarray(p.get("rate", np.zeros(3)), dtype=float)
+        return np.sqrt(np.asarray(base, dtype=float) ** 2 + grow**2)
 
     def _shift_to_box(self, position: np.ndarray, old_box: np.ndarray, new_box: np.ndarray) -> np.ndarray:
         """Move a 3-D point along with its box: keep its depth and its pixel offset from the box centre."""
