@@ -188,14 +188,23 @@ def test_a_weak_box_does_not_take_a_track_from_a_strong_one():
 def test_reclaiming_allows_for_how_far_an_old_trocar_may_have_drifted():
     # Two trocars 130 px apart during a slow pan (3 px/frame), both hidden for 35 frames while it
     # goes on: each comes back about 110 px on, the first right next to where its neighbour was
-    # last seen.  By the old boxes alone the first took the second's id (and the second a new
-    # one); the drift along the last motion tells them apart.
+    # last seen.  By the old boxes alone the first took the second's id; by the drift along the
+    # last motion it is its own.  The two disagree, so it gets a new id (the view may as well have
+    # stopped); the second is the clear choice both ways and gets its id back.
     sort = Sort(max_age=5, min_hits=3, memory_frames=100)
     run(sort, [[box(300 + 3 * k, 300, 25), box(430 + 3 * k, 300, 25)] for k in range(15)])
     run(sort, [[] for _ in range(35)])
     out = run(sort, [[box(300 + 3 * k, 300, 25), box(430 + 3 * k, 300, 25)] for k in range(50, 54)])
-    assert {k: v[1] for k, v in out[-1].items()} == {1: 0, 2: 1}
-    # Leaving the image during a fast pan (25 px/frame): a segment that long would sweep past
+    assert {k: v[1] for k, v in out[-1].items()} == {3: 0, 2: 1}
+    # The pan went back instead (60 px) and the second trocar returns first, onto the first one's
+    # stretch of drift: it is not given the first one's id; the first then gets its own back.
+    sort = Sort(max_age=5, min_hits=3, memory_frames=100)
+    run(sort, [[box(300 + 3 * k, 300, 25), box(400 + 3 * k, 300, 25)] for k in range(15)])
+    run(sort, [[] for _ in range(30)])
+    a, b = box(282, 300, 25), box(382, 300, 25)
+    assert set(run(sort, [[b]] * 4)[-1]) == {3}
+    assert {k: v[1] for k, v in run(sort, [[b, a]] * 4)[-1].items()} == {3: 0, 1: 1}
+    # Leaving the image during a fast pan (25 px/frame): a stretch that long would sweep past
     # the neighbours, so it is looked for at its last box, where a pan back brings it.
     sort = Sort(max_age=3, min_hits=3, memory_frames=100)
     run(sort, [[box(900 + 25 * k, 300, 25), box(1030 + 25 * k, 300, 25)] for k in range(8)])
@@ -221,3 +230,12 @@ def test_tracks_lost_together_in_a_camera_jerk_get_their_own_trocars_back():
     run(sort, still * 10 + moved * 2 + [[]] * 2)
     out = run(sort, still * 3)
     assert all({k: v[1] for k, v in o.items()} == {1: 0, 2: 1} for o in out)
+
+
+def test_a_ghost_beside_a_trocar_that_flickered_out_is_not_a_hidden_ones():
+    # A hidden for 6 frames, B missed the last frame only: a ghost next to B (an instrument tip)
+    # is nearer to B, lost more recently, so A's widened gate may not reach it
+    sort = Sort(max_age=10, min_hits=3)
+    run(sort, [[box(300, 300, 25), box(400, 300, 25)]] * 10 + [[box(400, 300, 25)]] * 5 + [[]])
+    out = run(sort, [[box(400, 300, 25), box(370, 300, 25)]])
+    assert out[-1] == {1: ("predicted", None), 2: ("tracked", 0)}

@@ -317,18 +317,19 @@ def test_jump_thresholds_split_across_and_along_the_viewing_ray():
     assert not is_jump(None, None, pos, up, 3.0, 15.0, 10.0)
     # the tracker's default: a depth step within jump_depth_mm is not flagged
     tr, _, pose = make()
-    pose.override[12] = (0.9, np.array([0.0, 0.0, 6.0]))
+    pose.override[12] = (0.9, np.array([0.0, 0.0, 4.0]))
     out = [tr.update(draw_frame(centers(0)), k / 30) for k in range(14)]
     assert not any(t.jump for f in out for t in f)
     with pytest.raises(TrocarposeError, match="jump_depth_mm"):
         make(jump_depth_mm=0.0)
 
 
-@pytest.mark.parametrize("fps, max_age", [(30, 10), (30, 3), (15, 10), (20, 10)])
-def test_a_burst_of_first_frames_does_not_end_the_tracks(fps, max_age):
-    # a live camera hands over its queued first buffers within 3 ms, then runs at its rate
+@pytest.mark.parametrize("fps, max_age, burst", [(30, 10, 4), (30, 3, 4), (15, 10, 4), (20, 10, 4), (20, 10, 8),
+                                                 (30, 5, 8)])
+def test_a_burst_of_first_frames_does_not_end_the_tracks(fps, max_age, burst):
+    # a live camera hands over its queued first buffers within a few ms, then runs at its rate
     tr = Tracker(small_camera(), (BlobDetector(), DepthPose()), max_age=max_age)  # min_hits 3: an ended track blanks frames
-    stamps = [0.0, 0.001, 0.002, 0.003] + [0.003 + k / fps for k in range(1, 12)]
+    stamps = [0.001 * i for i in range(burst)] + [0.001 * (burst - 1) + k / fps for k in range(1, 12)]
     out = [tr.update(draw_frame(centers(0)), t) for t in stamps]
     assert all([t.track_id for t in f] == [1, 2] for f in out)  # no frame blank, no new ids
     assert all(t.status == "tracked" for f in out[1:] for t in f)
@@ -390,3 +391,41 @@ def test_a_partly_hidden_hub_is_measured_at_its_last_clear_depth():
     tr = Tracker(small_camera(), (BlobDetector(), Hidden()), hold_depth_below=0.0)
     seq = [{t.track_id: t for t in tr.update(draw_frame(centers(k)), k / 30)} for k in range(12)]
     assert seq[10][2].position_mm[2] == pytest.approx(130.0) and seq[10][2].jump
+
+
+def test_a_gap_of_more_than_max_age_frames_ends_the_tracks_under_a_second_too():
+    tr = Tracker(small_camera(), (BlobDetector(), DepthPose()), max_age=10)
+    for k in range(20):
+        tr.update(draw_frame(centers(0)), k / 30)
+    assert tr.update(draw_frame([]), 19 / 30 + 0.6) == []  # 18 frames missing at 30 fps
+    tr = Tracker(small_camera(), (BlobDetector(), DepthPose()), max_age=10)
+    for k in range(20):
+        tr.update(draw_frame(centers(0)), k / 30)
+    assert {t.status for t in tr.update(draw_frame([]), 19 / 30 + 0.3)} == {"predicted"}  # 8 missing: coasting
+
+
+def test_a_re_identified_id_holds_the_depth_of_its_last_clear_view():
+    frame = [0]
+
+    class HiddenLater(DepthPose):
+        """Trocar 2 half hidden from frame 13 on (visible 0.55, read 30 mm too deep)."""
+
+        def estimate(self, image, camera, detections, **kw):
+            out = super().estimate(image, camera, detections, **kw)
+            for p in out:
+                p.position_uncertainty_mm = np.array([0.1, 0.1, 1.0])
+                hidden = p.detection.center_px[0] > 160 and frame[0] >= 13
+                p.extras["visible_fraction"] = 0.55 if hidden else 0.97
+                if hidden:
+                    p.position_mm = p.position_mm * 130.0 / p.position_mm[2]
+            return out
+
+    tr = Tracker(small_camera(), (BlobDetector(), HiddenLater()), max_age=2)
+    held = []
+    for k in range(22):
+        frame[0] = k
+        c = centers(k)
+        out = {t.track_id: t for t in tr.update(draw_frame(c[:1] if k in (10, 11, 12) else c), k / 30)}
+        if 2 in out and k >= 13:  # id 2 died in the dropout and was re-identified; half hidden since
+            held.append((out[2].position_mm[2], out[2].to_json().get("depth_held")))
+    assert len(held) >= 3 and all(z == pytest.approx(100.0) and h for z, h in held)

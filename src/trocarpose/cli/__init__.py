@@ -115,7 +115,11 @@ def check_output_paths(args) -> None:
             raise TrocarposeError(f"{flag} {p}: cannot write in {a} (permission denied)")
 
 
+_SIGTERM = {"seen": False}
+
+
 def _on_sigterm(signum, frame):
+    _SIGTERM["seen"] = True
     raise Terminated()
 
 
@@ -128,8 +132,11 @@ def main(argv: list[str] | None = None) -> int:
     previous = None
     if threading.current_thread() is threading.main_thread():  # only there can Python take signals
         previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    _SIGTERM["seen"] = False
     try:
-        return _main(argv)
+        rc = _main(argv)
+        # commands that keep their work on Ctrl-C return 130 themselves; a SIGTERM stopped them
+        return 143 if rc == 130 and _SIGTERM["seen"] else rc
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

@@ -29,7 +29,7 @@ if TYPE_CHECKING:
 
 CACHE_CONTEXT = 3.2
 CACHE_SIZE = 96
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: the key counts mask files (session 20): caches of version 1 are cut again
 # Default training-crop jitter [fractions of the box's long side; log crop side]: `train pose --shift-jitter/--scale-jitter`.
 SHIFT_JITTER = 0.12
 SCALE_JITTER = 0.25

@@ -58,8 +58,8 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--jump-mm", type=float, default=3.0, metavar="MM",
                    help='a raw position that moves more than this across the viewing ray between measurements is '
                         'flagged "jump" (and resets the smoothing; default 3)')
-    g.add_argument("--jump-depth-mm", type=float, default=10.0, metavar="MM",
-                   help="the same along the viewing ray, where a monocular depth is ~10x noisier (default 10)")
+    g.add_argument("--jump-depth-mm", type=float, default=5.0, metavar="MM",
+                   help="the same along the viewing ray, where a monocular depth is ~10x noisier (default 5)")
     g.add_argument("--jump-deg", type=float, default=15.0, metavar="DEG",
                    help="the same for the axis (default 15)")
     g.add_argument("--hold-depth-below", type=float, default=0.9, metavar="F",

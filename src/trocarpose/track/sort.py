@@ -22,8 +22,8 @@ Deviations from the reference, and why:
   with its last measured box.  When a new track is confirmed within ``reid_gate`` box sizes of a
   remembered one of about its size, it takes the old id back, unless another remembered box is
   nearly as close (``reid_ambiguity``): then it gets a new id rather than perhaps a neighbour's.
-  The distance allows for drift: it is to the stretch from the last box along the track's last
-  image velocity (up to ``reid_gate`` box sizes; see :meth:`Sort._reclaim`).
+  The choice must be the same, and clear, by the distance to the stretch from the last box along
+  the track's last image velocity (up to ``reid_gate`` box sizes; see :meth:`Sort._reclaim`).
   This keeps ids stable when a trocar is occluded for longer than ``max_age`` (an instrument
   passing over it) or leaves and re-enters the view.
 * **Second association stage.** Detections left over by the Hungarian step are matched to the
@@ -281,13 +281,14 @@ class Sort:
         # a box twice the trocar's size (a blob on the pupil) is not that trocar, however near
         ok = (d <= gate[None]) & (log_size <= np.log(p.size_gate))
         # the widened gate of a track that missed frames must not reach past a nearer track seen
-        # last frame: a ghost beside a neighbour is the neighbour's, not the hidden trocar's.
-        # Among tracks that all missed frames (a camera jerk lost them together) the assignment
+        # more recently: a ghost beside a neighbour is the neighbour's, not the hidden trocar's.
+        # Among tracks lost equally long (a camera jerk lost them together) the assignment
         # decides: the nearest of them may be the wrong one (it took a neighbour's trocar and
         # left its own to a new id).
-        fresh = lag == 0
-        if np.any(fresh):
-            ok &= fresh[None] | (d <= d[:, fresh].min(axis=1, keepdims=True))
+        for j in np.flatnonzero(lag > 0):
+            sooner = lag < lag[j]
+            if np.any(sooner):
+                ok[:, j] &= d[:, j] <= d[:, sooner].min(axis=1)
         return np.where(ok & allowed, cost, _INVALID)
 
     def associate(self, boxes: np.ndarray, weak: np.ndarray | None = None) -> tuple[list[tuple[int, int]], list[int]]:
@@ -351,13 +352,12 @@ class Sort:
         next candidate.  Trocars sit a few box sizes apart, so after a gap in which the view moved,
         the nearest old box may be a neighbour's; a new id is then safer than a wrong one.
 
-        Where an old trocar is now: somewhere between where it was last measured and where its
-        last image velocity would have carried it since (the camera may have stopped, or kept
-        going), so the distance is to that segment: after a slow pan its old box alone can lie
-        nearer a neighbour's new one.  A segment longer than ``reid_gate`` box sizes (the view was
-        moving fast when it was lost, e.g. a trocar leaving the image during a pan that may come
-        back) would sweep past its neighbours, so such a trocar is looked for at its last box
-        only, as a returning pan brings it back there."""
+        Where an old trocar is now: at its last box if the view stopped (or came back), or along
+        its last image velocity if the view kept going.  So the choice must be clear both by the
+        distance to the last boxes and by the distance to those stretches (last box -> last box +
+        velocity x frames since, up to ``reid_gate`` box sizes), and the same trocar: after a slow
+        pan a returning trocar can sit on a neighbour's old box (by boxes alone it took that id),
+        and after a pan back a neighbour's stretch can sweep over it."""
         p = self.params
         live = [c for c in self.tracks if c.confirmed and c.time_since_update > 0 and c is not t]
         cand: list = live + self.memory
@@ -369,14 +369,23 @@ class Sort:
         seg = np.array([c.kf.velocity * c.time_since_update if isinstance(c, SortTrack)
                         else c.velocity * (self.frame_count - c.last_seen) for c in cand]).reshape(-1, 2)
         seg[np.linalg.norm(seg, axis=1) > p.reid_gate * size] = 0.0
-        d = _segment_distance(t.box[:2] + t.box[2:] / 2.0, mb[:, :2] + mb[:, 2:] / 2.0, seg) / size
+        centre = t.box[:2] + t.box[2:] / 2.0
+        chosen = {self._clear_choice(d, t.box, mb)
+                  for d in (np.linalg.norm(mb[:, :2] + mb[:, 2:] / 2.0 - centre, axis=1) / size,
+                            _segment_distance(centre, mb[:, :2] + mb[:, 2:] / 2.0, seg) / size)}
+        return cand[chosen.pop()] if len(chosen) == 1 and None not in chosen else None
+
+    def _clear_choice(self, d: np.ndarray, box: np.ndarray, boxes: np.ndarray) -> int | None:
+        """Index of the clearly nearest of ``boxes`` by normalised distances ``d`` (n,): within
+        ``reid_gate``, of about ``box``'s size, and under ``reid_ambiguity`` x the next one."""
+        p = self.params
         order = np.argsort(d)
         i = int(order[0])
-        if d[i] > p.reid_gate or not _similar_size(t.box[None], mb[i:i + 1], p.reid_size_ratio, p.min_size_px)[0, 0]:
+        if d[i] > p.reid_gate or not _similar_size(box[None], boxes[i:i + 1], p.reid_size_ratio, p.min_size_px)[0, 0]:
             return None
         if len(d) > 1 and d[i] >= p.reid_ambiguity * d[order[1]]:
             return None
-        return cand[i]
+        return i
 
 
 def _segment_distance(point: np.ndarray, start: np.ndarray, step: np.ndarray) -> np.ndarray:

@@ -93,6 +93,9 @@ STATUSES = ("new", "tracked", "predicted")
 # than GAP_RULE_MIN_PERIODS intervals, unless it lasts GAP_RULE_MIN_S of wall time anyway.
 MIN_FRAME_PERIOD_S = 1.0 / 240.0
 GAP_RULE_MIN_PERIODS = 5
+# Two hubs closer than this many box sizes overlap in the image; the pose network then reads one
+# spool from both (the front one came out 10-35 mm off in depth below 0.85 box sizes apart).
+OVERLAP_BOXES = 1.0
 GAP_RULE_MIN_S = 1.0
 
 
@@ -129,6 +132,19 @@ class TrocarTrack(TrocarPose):
         if self.extras.get("depth_held"):
             d["depth_held"] = True
         return d
+
+
+def _overlapping(tracks: list, within: float) -> set:
+    """uids of the tracks whose box centre lies within ``within`` long sides (of the larger box)
+    of another track's: two hubs that overlap in the image."""
+    if len(tracks) < 2:
+        return set()
+    b = np.array([t.box for t in tracks], dtype=float)
+    c = b[:, :2] + b[:, 2:] / 2.0
+    side = b[:, 2:].max(axis=1)
+    d = np.linalg.norm(c[:, None] - c[None], axis=-1) / np.maximum(side[:, None], side[None])
+    np.fill_diagonal(d, np.inf)
+    return {t.uid for t, near in zip(tracks, (d < within).any(axis=1)) if near}
 
 
 def _cut_by_border(box: np.ndarray, width: int, height: int, edge_px: float = 1.0) -> bool:
@@ -168,7 +184,9 @@ class TrackerOptions:
     refine_interval: int = 1  # geometric refinement on every n-th frame only (it costs ms per trocar)
     smoothing: float = 0.0
     jump_mm: float = 3.0  # across the viewing ray
-    jump_depth_mm: float = 10.0  # along it (depth is ~10x noisier: pose_filter)
+    # along it: a monocular depth is ~10x noisier (pose_filter); frame-to-frame depth steps in
+    # seven synthetic scenes stayed under 4 mm (median 0.5-0.9 mm)
+    jump_depth_mm: float = 5.0
     jump_deg: float = 15.0
     predicted_score_decay: float = 0.8
     # A partly hidden hub (the pose network's visible fraction under this) is measured along its
@@ -320,7 +338,8 @@ class Tracker:
                 raise TrocarposeError(f"{name}: timestamp {float(timestamp):.6f} s is not after the previous frame's "
                                       f"{self._last_t:.6f} s; frame skipped")
         self.frame_index += 1
-        known = len(self._periods)  # frame intervals the period is learnt from
+        # plausible frame intervals the period is learnt from (a burst's are not)
+        known = sum(1 for d in self._periods if d >= MIN_FRAME_PERIOD_S)
         gap_s = 0.0 if timestamp is None or self._last_t is None else float(timestamp) - self._last_t
         steps = self._steps(timestamp)
         max_step = max(self.options.max_age, 1)
@@ -350,6 +369,9 @@ class Tracker:
         poses = self._estimate(image, dets, measured) if measured else []
         t4 = time.perf_counter()
 
+        crowded = _overlapping(reported, OVERLAP_BOXES)
+        for t in reported:
+            t.payload["crowded"] = t.uid in crowded
         out = []
         for t in reported:
             tr = self._report(t, poses.get(t.uid) if poses else None)
@@ -497,10 +519,12 @@ class Tracker:
             prev = p if "raw_pos" in p else p.get("memory", {})
             jump = is_jump(prev.get("raw_pos"), prev.get("raw_axis"), measured, pose.axis, o.jump_mm, o.jump_deg,
                            o.jump_depth_mm)
-            if "raw_pos" in p and not jump and held is None:  # how fast it moves per frame [mm], per camera axis
+            # how fast it moves per frame [mm], per camera axis: between two measurements as they
+            # were (a held depth is not one, and the step after it would count the hold's drift)
+            if "raw_pos" in p and not jump and held is None and not p.get("was_held"):
                 step = np.abs(measured - p["raw_pos"]) / (int(p.get("since_measured", 0)) + 1)
                 p["rate"] = step if "rate" not in p else 0.7 * p["rate"] + 0.3 * step
-            p["raw_pos"], p["raw_axis"] = measured.copy(), pose.axis.copy()
+            p["raw_pos"], p["raw_axis"], p["was_held"] = measured.copy(), pose.axis.copy(), held is not None
             pos, axis = measured, pose.axis
             if o.smoothing > 0:
                 sm = p.setdefault("smoother", PoseSmoother(o.smoothing))
@@ -547,8 +571,14 @@ class Tracker:
         ``hold_depth_frames`` old; its sigma grows by the trocar's per-frame motion since (as a
         coasting one's).  A trocar never seen clearly keeps its measurement."""
         o = self.options
+        old = p.get("memory", {})  # a re-identified id goes on from its last track's views
+        for key in ("clear", "pending", "rate"):
+            if key not in p and key in old:
+                p[key] = old[key]
         vf = (pose.extras or {}).get("visible_fraction")
-        if not (o.hold_depth_below > 0 and is_finite_number(vf) and vf < o.hold_depth_below):
+        # a hub overlapping another in the image: the network sees two spools as one
+        partly = p.get("crowded", False) or (is_finite_number(vf) and vf < o.hold_depth_below)
+        if not (o.hold_depth_below > 0 and partly):
             view = (self.frame_index, float(pose.position_mm[2]), pose.position_uncertainty_mm)
             # A clear view's depth replaces the held one unless it jumps from it: then only once a
             # second clear view agrees (beside a thin shaft a view read 0.92 visible came out 24 mm
