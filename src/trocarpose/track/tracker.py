@@ -93,10 +93,11 @@ STATUSES = ("new", "tracked", "predicted")
 # than GAP_RULE_MIN_PERIODS intervals, unless it lasts GAP_RULE_MIN_S of wall time anyway.
 MIN_FRAME_PERIOD_S = 1.0 / 240.0
 GAP_RULE_MIN_PERIODS = 5
-# Two hubs closer than this many box sizes overlap in the image; the pose network then reads one
-# spool from both (the front one came out 10-35 mm off in depth below 0.85 box sizes apart).
-OVERLAP_BOXES = 1.0
 GAP_RULE_MIN_S = 1.0
+# Two hubs closer than this many box sizes overlap in the image; the pose network then reads one
+# spool from both (the front one came out 10-35 mm off in depth below 0.85 box sizes apart), so
+# their depths are held as a partly hidden hub's (Tracker._held_depth).
+OVERLAP_BOXES = 1.0
 
 
 @dataclass
@@ -566,7 +567,8 @@ class Tracker:
         The pose network reads depth from the hub's apparent size, which an instrument over part
         of it shrinks: half-hidden hubs came out 15-60 mm off in depth (and, along the viewing
         ray, mm sideways), while their direction from the camera stays right.  So below
-        ``hold_depth_below`` visible fraction (the network's own estimate) the measured viewing
+        ``hold_depth_below`` visible fraction (the network's own estimate), or while the hub
+        overlaps another in the image (within OVERLAP_BOXES box sizes), the measured viewing
         ray is kept and the depth is that of the last clear view (at or above it), if it is at most
         ``hold_depth_frames`` old; its sigma grows by the trocar's per-frame motion since (as a
         coasting one's).  A trocar never seen clearly keeps its measurement."""
