@@ -134,16 +134,26 @@ def test_invalid_params_and_detections():
 
 
 def test_a_moved_view_after_a_gap_gives_new_ids_not_a_neighbours():
-    """Three trocars 130 px apart die in a gap while the view moves 80 px: the nearest old box
-    of the first one to come back is its neighbour's (50 px) rather than its own (80 px).  That
-    is ambiguous, so it gets a new id; a trocar back next to its own old box gets its id back."""
-    sort = Sort(max_age=3, min_hits=3, memory_frames=100)
+    """Three trocars 130 px apart die in a gap while the view moves 80 px (or exactly one
+    spacing): back together, the layout tells the move, and each gets its own id.  One that
+    comes back alone next to a neighbour's old box (50 px, its own 80 px) is ambiguous: a new id."""
     xs = [300.0, 430.0, 560.0]
+    for move in (80.0, 130.0):
+        sort = Sort(max_age=3, min_hits=3, memory_frames=100)
+        run(sort, [[box(x, 300, 25) for x in xs] for _ in range(6)])
+        run(sort, [[] for _ in range(6)])  # all three died (gap longer than max_age)
+        out = run(sort, [[box(x + move, 300, 25) for x in xs] for _ in range(4)])
+        assert {k: v[1] for k, v in out[-1].items()} == {1: 0, 2: 1, 3: 2}, move
+    sort = Sort(max_age=3, min_hits=3, memory_frames=100)
     run(sort, [[box(x, 300, 25) for x in xs] for _ in range(6)])
-    run(sort, [[] for _ in range(6)])  # all three died (gap longer than max_age)
-    out = run(sort, [[box(x + 80, 300, 25) for x in xs] for _ in range(4)])
-    # the two with a neighbour's old box nearby get new ids; the last one has no such neighbour
-    assert {k: v[1] for k, v in out[-1].items()} == {3: 2, 4: 0, 5: 1}
+    run(sort, [[] for _ in range(6)])
+    assert set(run(sort, [[box(xs[0] + 80, 300, 25)] for _ in range(4)])[-1]) == {4}
+    # two of three back where they were: "no move" and "one spacing" fit the layout equally, so
+    # the nearest old boxes decide, as for a single one (a feed gap with a static camera)
+    sort = Sort(max_age=3, min_hits=3, memory_frames=100)
+    run(sort, [[box(x, 300, 25) for x in xs] for _ in range(6)])
+    run(sort, [[] for _ in range(6)])
+    assert {k: v[1] for k, v in run(sort, [[box(x, 300, 25) for x in xs[1:]] for _ in range(4)])[-1].items()} == {2: 0, 3: 1}
     sort = Sort(max_age=3, min_hits=3, memory_frames=100)
     run(sort, [[box(x, 300, 25) for x in xs] for _ in range(6)])
     run(sort, [[] for _ in range(6)])
@@ -189,13 +199,18 @@ def test_reclaiming_allows_for_how_far_an_old_trocar_may_have_drifted():
     # Two trocars 130 px apart during a slow pan (3 px/frame), both hidden for 35 frames while it
     # goes on: each comes back about 110 px on, the first right next to where its neighbour was
     # last seen.  By the old boxes alone the first took the second's id; by the drift along the
-    # last motion it is its own.  The two disagree, so it gets a new id (the view may as well have
-    # stopped); the second is the clear choice both ways and gets its id back.
+    # last motion it is its own.  Coming back together, their layout tells the move: own ids.
     sort = Sort(max_age=5, min_hits=3, memory_frames=100)
     run(sort, [[box(300 + 3 * k, 300, 25), box(430 + 3 * k, 300, 25)] for k in range(15)])
     run(sort, [[] for _ in range(35)])
     out = run(sort, [[box(300 + 3 * k, 300, 25), box(430 + 3 * k, 300, 25)] for k in range(50, 54)])
-    assert {k: v[1] for k, v in out[-1].items()} == {3: 0, 2: 1}
+    assert {k: v[1] for k, v in out[-1].items()} == {1: 0, 2: 1}
+    # the first back alone: by its old box it is the second, by the drift the first; the two
+    # disagree, so it gets a new id (the view may as well have stopped)
+    sort = Sort(max_age=5, min_hits=3, memory_frames=100)
+    run(sort, [[box(300 + 3 * k, 300, 25), box(430 + 3 * k, 300, 25)] for k in range(15)])
+    run(sort, [[] for _ in range(35)])
+    assert set(run(sort, [[box(300 + 3 * k, 300, 25)] for k in range(50, 54)])[-1]) == {3}
     # The pan went back instead (60 px) and the second trocar returns first, onto the first one's
     # stretch of drift: it is not given the first one's id; the first then gets its own back.
     sort = Sort(max_age=5, min_hits=3, memory_frames=100)

@@ -24,6 +24,9 @@ Deviations from the reference, and why:
   nearly as close (``reid_ambiguity``): then it gets a new id rather than perhaps a neighbour's.
   The choice must be the same, and clear, by the distance to the stretch from the last box along
   the track's last image velocity (up to ``reid_gate`` box sizes; see :meth:`Sort._reclaim`).
+  Several trocars confirmed together (back after a gap in the feed) are matched as a layout: the
+  one common shift that fits most of them onto old boxes, if no other fits as many
+  (:meth:`Sort._common_shift`), so a view that moved by one trocar spacing gives no neighbour ids.
   This keeps ids stable when a trocar is occluded for longer than ``max_age`` (an instrument
   passing over it) or leaves and re-enters the view.
 * **Second association stage.** Detections left over by the Hungarian step are matched to the
@@ -51,6 +54,7 @@ from ..errors import TrocarposeError
 from .kalman_box import KalmanBox, KalmanBoxParams
 
 _INVALID = 1e6
+SHIFT_TOL = 0.5  # box sizes within which a shifted old trocar fits a new one (Sort._common_shift)
 
 
 @dataclass
@@ -222,9 +226,11 @@ class Sort:
 
         # Life cycle: confirm, then retire.
         early = p.confirm_at_start and self.frame_count <= p.min_hits
-        for t in self.tracks:
-            if not t.confirmed and t.time_since_update == 0 and (t.hit_streak >= p.min_hits or early):
-                self._confirm(t)
+        confirming = [t for t in self.tracks
+                      if not t.confirmed and t.time_since_update == 0 and (t.hit_streak >= p.min_hits or early)]
+        shift = self._common_shift(confirming)
+        for t in confirming:
+            self._confirm(t, shift)
         alive = []
         for t in self.tracks:
             if t.time_since_update == 0 or (t.confirmed and t.time_since_update <= p.max_age):
@@ -329,10 +335,10 @@ class Sort:
         return [(unmatched[r], cand[c]) for r, c in zip(rows, cols) if cost[r, c] < _INVALID]
 
     # -- ids -------------------------------------------------------------------------------
-    def _confirm(self, t: SortTrack) -> None:
+    def _confirm(self, t: SortTrack, shift: np.ndarray | None = None) -> None:
         t.confirmed = True
         t.first_output = True
-        m = self._reclaim(t)
+        m = self._reclaim(t, shift)
         if m is not None:
             t.track_id = m.track_id
             t.reidentified = True
@@ -346,7 +352,36 @@ class Sort:
             t.track_id = self._next_id
             self._next_id += 1
 
-    def _reclaim(self, t: SortTrack) -> "DeadTrack | SortTrack | None":
+    def _common_shift(self, tracks: list[SortTrack]) -> np.ndarray | None:
+        """The one image shift [px] (2,) that carries the remembered trocars onto several trocars
+        confirmed together (a view that moved during a gap in the feed), or None.
+
+        Trocars keep their layout on the eye, so the shift is voted for by every pair (new box,
+        old box): the one under which most new trocars land within ``SHIFT_TOL`` box sizes of a
+        distinct old one, at least two, with no other shift as good.  A move of one trocar spacing
+        makes each returning trocar sit on its neighbour's old box, which the nearest-box rule
+        cannot tell from no move at all; the whole layout can (one trocar fewer fits)."""
+        if len(tracks) < 2 or len(self.memory) < 2:
+            return None
+        p = self.params
+        new = np.array([t.box[:2] + t.box[2:] / 2.0 for t in tracks])
+        mb = np.array([m.last_box for m in self.memory])
+        old, size = mb[:, :2] + mb[:, 2:] / 2.0, _long_side(mb, p.min_size_px)
+        hyps = (new[:, None] - old[None]).reshape(-1, 2)
+        fits = []
+        for h in hyps:
+            d = np.linalg.norm(new[:, None] - (old[None] + h), axis=-1) / size[None]
+            r, c = linear_sum_assignment(np.where(d < SHIFT_TOL, d, _INVALID))
+            fits.append(int(np.sum(d[r, c] < SHIFT_TOL)))
+        fits = np.array(fits)
+        if fits.max() < 2:
+            return None
+        best = hyps[fits == fits.max()]
+        if np.linalg.norm(best - best.mean(axis=0), axis=1).max() > SHIFT_TOL * float(np.median(size)):
+            return None  # two different shifts fit as well: the layout does not decide
+        return best.mean(axis=0)
+
+    def _reclaim(self, t: SortTrack, shift: np.ndarray | None = None) -> "DeadTrack | SortTrack | None":
         """The dead or coasting confirmed track nearest to ``t``'s box within ``reid_gate``, when
         that choice is clear: of about its size, and less than ``reid_ambiguity`` x as far as the
         next candidate.  Trocars sit a few box sizes apart, so after a gap in which the view moved,
@@ -357,8 +392,17 @@ class Sort:
         distance to the last boxes and by the distance to those stretches (last box -> last box +
         velocity x frames since, up to ``reid_gate`` box sizes), and the same trocar: after a slow
         pan a returning trocar can sit on a neighbour's old box (by boxes alone it took that id),
-        and after a pan back a neighbour's stretch can sweep over it."""
+        and after a pan back a neighbour's stretch can sweep over it.
+
+        ``shift``: the common shift of the remembered trocars (:meth:`_common_shift`) when several
+        come back together; the choice is then made among the remembered boxes moved by it."""
         p = self.params
+        if shift is not None:
+            mb = np.array([m.last_box for m in self.memory])
+            d = (np.linalg.norm(mb[:, :2] + mb[:, 2:] / 2.0 + shift - (t.box[:2] + t.box[2:] / 2.0), axis=1)
+                 / _long_side(mb, p.min_size_px))
+            i = self._clear_choice(d, t.box, mb)
+            return None if i is None else self.memory[i]
         live = [c for c in self.tracks if c.confirmed and c.time_since_update > 0 and c is not t]
         cand: list = live + self.memory
         if not cand:
