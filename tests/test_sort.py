@@ -254,3 +254,21 @@ def test_a_ghost_beside_a_trocar_that_flickered_out_is_not_a_hidden_ones():
     run(sort, [[box(300, 300, 25), box(400, 300, 25)]] * 10 + [[box(400, 300, 25)]] * 5 + [[]])
     out = run(sort, [[box(400, 300, 25), box(370, 300, 25)]])
     assert out[-1] == {1: ("predicted", None), 2: ("tracked", 0)}
+
+
+def test_a_view_that_jumps_and_snaps_back_keeps_each_id_on_its_trocar():
+    # One frame of a bumped view (50 px left), then back: the constant-velocity predictions
+    # overshoot by as much again, so each trocar's nearest prediction was its neighbour's.  The
+    # layout shows the jump, and the tracks follow it.
+    for jump in (-50.0, 60.0, -80.0):
+        sort = Sort(max_age=5, min_hits=3)
+        xs = [535.0, 670.0]
+        still = [[box(x, 450, 25) for x in xs]]
+        out = run(sort, still * 10 + [[box(x + jump, 450, 25) for x in xs]] + still * 6)
+        assert all({k: v[1] for k, v in o.items()} == {1: 0, 2: 1} for o in out[10:]), jump
+        assert sort.last_shift is None  # nothing to follow once the view is still again
+    # a small common move is the gate's to follow, not a jump
+    sort = Sort(max_age=5, min_hits=3)
+    run(sort, [[box(x, 450, 25) for x in (535.0, 670.0)]] * 10)
+    run(sort, [[box(x + 20, 450, 25) for x in (535.0, 670.0)]])
+    assert sort.last_shift is None

@@ -35,6 +35,11 @@ Deviations from the reference, and why:
   track's filter restarts at the measurement: when the camera stops or turns, the constant-velocity
   prediction overshoots while the trocar is still next to where it was last seen.  A new track
   confirmed next to a coasting one takes over its id as well.
+* **View jumps.** When one image shift puts the confirmed tracks' predictions onto more of this
+  frame's detections than no shift does, by more than ``VIEW_JUMP_MIN`` box sizes (a bumped
+  microscope, a view that snaps back), every prediction follows it and its velocity restarts
+  (:meth:`Sort._follow_view_jump`): a constant-velocity filter overshoots after a jerk, onto the
+  neighbour's trocar.
 * As in the reference, tracks born during the first ``min_hits`` frames of a stream are reported
   at once, so a stream's first frame already has output.
 * A tentative track that misses a frame is dropped (its hit streak is broken anyway).
@@ -55,6 +60,9 @@ from .kalman_box import KalmanBox, KalmanBoxParams
 
 _INVALID = 1e6
 SHIFT_TOL = 0.5  # box sizes within which a shifted old trocar fits a new one (Sort._common_shift)
+# A view jump (Sort._follow_view_jump) moves the layout by more than this many box sizes: smaller
+# moves are the gate's to follow, and a box cut by the image border shifts its centre that much
+VIEW_JUMP_MIN = 1.0
 
 
 @dataclass
@@ -164,6 +172,7 @@ class Sort:
         self._next_uid = 0
         self._next_id = 1
         self._predicted = False
+        self.last_shift: np.ndarray | None = None  # the view jump followed in the last update
 
     # -- per frame -------------------------------------------------------------------------
     def predict(self, dt: float = 1.0) -> list[SortTrack]:
@@ -199,6 +208,7 @@ class Sort:
         det_idx = np.flatnonzero(keep)
 
         weak = np.zeros(len(det_idx), bool) if min_new_score is None else scores[det_idx] < min_new_score
+        self.last_shift = self._follow_view_jump(boxes[det_idx][~weak])
         matches, unmatched = self.associate(boxes[det_idx], weak)
         unmatched = [u for u in unmatched if not weak[u]]
         rematched = self._rematch_coasting(boxes[det_idx], matches, unmatched)
@@ -240,6 +250,33 @@ class Sort:
         self.tracks = alive
         self.memory = [m for m in self.memory if self.frame_count - m.frame <= p.memory_frames]
         return self.reported()
+
+    def _follow_view_jump(self, boxes: np.ndarray) -> np.ndarray | None:
+        """Move every live track's prediction by the image shift [px] (2,) that puts the confirmed
+        ones back onto this frame's detections, when the view jumped: that shift fits more of
+        them than none does, and by more than VIEW_JUMP_MIN box sizes (a bumped microscope or a
+        snapped-back view).  Their velocities restart at 0, since a jump's motion does not go on.  Returns
+        the shift, or None.
+
+        Why: after a jerk of 50 px the constant-velocity predictions overshoot by as much again,
+        and the nearest prediction to each trocar is its neighbour's: ids moved onto the other
+        trocar for the rest of the video (in 9 of 30 audit jerks).  The layout of the trocars
+        tells the jump apart from their own motion, as in re-identification."""
+        p = self.params
+        conf = [t for t in self.tracks if t.confirmed]
+        if len(conf) < 2 or len(boxes) < 2:
+            return None
+        tb = np.array([t.box for t in conf])
+        old, size = tb[:, :2] + tb[:, 2:] / 2.0, _long_side(tb, p.min_size_px)
+        new = boxes[:, :2] + boxes[:, 2:] / 2.0
+        shift, n = best_shift(new, old, size)
+        if (shift is None or n <= _fits(new, old, size, np.zeros(2))
+                or np.linalg.norm(shift) <= VIEW_JUMP_MIN * float(np.median(size))):
+            return None
+        for t in self.tracks:
+            t.kf.x[:2] += shift
+            t.kf.x[4:6] = 0.0
+        return shift
 
     def retire_all(self) -> None:
         """End every live track (a gap in the stream longer than ``max_age`` frames): confirmed ones
@@ -363,23 +400,9 @@ class Sort:
         cannot tell from no move at all; the whole layout can (one trocar fewer fits)."""
         if len(tracks) < 2 or len(self.memory) < 2:
             return None
-        p = self.params
         new = np.array([t.box[:2] + t.box[2:] / 2.0 for t in tracks])
         mb = np.array([m.last_box for m in self.memory])
-        old, size = mb[:, :2] + mb[:, 2:] / 2.0, _long_side(mb, p.min_size_px)
-        hyps = (new[:, None] - old[None]).reshape(-1, 2)
-        fits = []
-        for h in hyps:
-            d = np.linalg.norm(new[:, None] - (old[None] + h), axis=-1) / size[None]
-            r, c = linear_sum_assignment(np.where(d < SHIFT_TOL, d, _INVALID))
-            fits.append(int(np.sum(d[r, c] < SHIFT_TOL)))
-        fits = np.array(fits)
-        if fits.max() < 2:
-            return None
-        best = hyps[fits == fits.max()]
-        if np.linalg.norm(best - best.mean(axis=0), axis=1).max() > SHIFT_TOL * float(np.median(size)):
-            return None  # two different shifts fit as well: the layout does not decide
-        return best.mean(axis=0)
+        return best_shift(new, mb[:, :2] + mb[:, 2:] / 2.0, _long_side(mb, self.params.min_size_px))[0]
 
     def _reclaim(self, t: SortTrack, shift: np.ndarray | None = None) -> "DeadTrack | SortTrack | None":
         """The dead or coasting confirmed track nearest to ``t``'s box within ``reid_gate``, when
@@ -430,6 +453,30 @@ class Sort:
         if len(d) > 1 and d[i] >= p.reid_ambiguity * d[order[1]]:
             return None
         return i
+
+
+def _fits(new: np.ndarray, old: np.ndarray, size: np.ndarray, shift: np.ndarray) -> int:
+    """How many of the points ``new`` (k,2) lie within SHIFT_TOL x ``size`` (m,) of a distinct
+    one of ``old`` (m,2) moved by ``shift`` (2,) [px]."""
+    d = np.linalg.norm(new[:, None] - (old[None] + shift), axis=-1) / size[None]
+    r, c = linear_sum_assignment(np.where(d < SHIFT_TOL, d, _INVALID))
+    return int(np.sum(d[r, c] < SHIFT_TOL))
+
+
+def best_shift(new: np.ndarray, old: np.ndarray, size: np.ndarray) -> tuple[np.ndarray | None, int]:
+    """The image shift [px] (2,) that carries most of the points ``old`` (m,2) (boxes of long
+    side ``size`` (m,)) onto distinct points of ``new`` (k,2), and how many it fits; None when no
+    shift fits two, or two different shifts fit as many (the layout does not decide).  Voted for
+    by every pair (new, old): trocars keep their layout on the eye when the view moves."""
+    if len(new) < 2 or len(old) < 2:
+        return None, 0
+    hyps = (new[:, None] - old[None]).reshape(-1, 2)
+    fits = np.array([_fits(new, old, size, h) for h in hyps])
+    n = int(fits.max())
+    best = hyps[fits == n]
+    if n < 2 or np.linalg.norm(best - best.mean(axis=0), axis=1).max() > SHIFT_TOL * float(np.median(size)):
+        return None, n
+    return best.mean(axis=0), n
 
 
 def _segment_distance(point: np.ndarray, start: np.ndarray, step: np.ndarray) -> np.ndarray:

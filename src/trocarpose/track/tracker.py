@@ -558,7 +558,7 @@ class Tracker:
                            extras={"frames_predicted": k, **({} if p.get("vis") is None else {"visible_fraction": p["vis"]})},
                            # the last measurement's, grown by how fast the trocar was moving (the depth
                            # is held, the image position follows the box)
-                           position_uncertainty_mm=self._coasting_sigma(p, k))
+                           position_uncertainty_mm=self._coasting_sigma(p, k, pos - p["position"]))
 
     def _held_depth(self, p: dict, pose: TrocarPose) -> tuple[np.ndarray, np.ndarray | None] | None:
         """(position [mm], sigma [mm] or None) of a partly hidden trocar measured at the depth of its
@@ -602,11 +602,14 @@ class Tracker:
         grow = (self.frame_index - frame) * np.asarray(p.get("rate", np.zeros(3)), dtype=float)
         return position, np.sqrt(np.asarray(sigma, dtype=float) ** 2 + grow**2)
 
-    def _coasting_sigma(self, p: dict, frames: int) -> np.ndarray | None:
+    def _coasting_sigma(self, p: dict, frames: int, moved: np.ndarray | None = None) -> np.ndarray | None:
         """The position sigma [mm] (3,) of a trocar coasting for ``frames`` frames: its last
         measurement's, plus ``frames`` x its recent per-frame motion per camera axis (an average of
         |step| over its measurements), so that a held pose grows less certain as fast as the trocar
-        was moving.  Without a measured sigma (no pose test-time views), None.
+        was moving; and at least as much as the reported position was moved with the predicted box
+        since (``moved`` (3,) [mm]: after a camera jerk the box filter's velocity carried coasting
+        poses 10-50 mm away at a sigma of under 1 mm).  Without a measured sigma (no pose
+        test-time views), None.
 
         Why the track's own motion rather than its box filter's covariance: that filter is tuned
         wide, for association under a moving camera, and its covariance put the sigma 10x above
@@ -615,6 +618,8 @@ class Tracker:
         if base is None:
             return None
         grow = frames * np.asarray(p.get("rate", np.zeros(3)), dtype=float)
+        if moved is not None:
+            grow = np.maximum(grow, np.abs(np.asarray(moved, dtype=float)))
         return np.sqrt(np.asarray(base, dtype=float) ** 2 + grow**2)
 
     def _shift_to_box(self, position: np.ndarray, old_box: np.ndarray, new_box: np.ndarray) -> np.ndarray:
