@@ -744,3 +744,35 @@ def test_image_lists_from_files_and_folders(tmp_path):
         expand_image_paths([tmp_path / "empty"])
     with pytest.raises(TrocarposeError, match="no images given"):
         expand_image_paths([])
+
+
+def test_sigterm_inside_an_import_that_swallows_it_still_stops(tmp_path):
+    """Libraries guard optional imports with `except BaseException` (trimesh does): a stop raised
+    there would be lost and the command would run to the end.  It is raised again just after."""
+    import subprocess
+    import sys
+    import textwrap
+
+    (tmp_path / "swallow.py").write_text(textwrap.dedent("""
+        import os, signal, time
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.01)
+        except BaseException:
+            pass
+    """))
+    code = textwrap.dedent(f"""
+        import signal, sys, time
+        from trocarpose.cli import _on_sigterm
+        from trocarpose.errors import Terminated
+        signal.signal(signal.SIGTERM, _on_sigterm)
+        sys.path.insert(0, {str(tmp_path)!r})
+        try:
+            import swallow
+            time.sleep(2.0)
+            print("ran on")
+        except Terminated:
+            print("terminated")
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.stdout.strip() == "terminated", (r.stdout, r.stderr)

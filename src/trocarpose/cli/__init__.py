@@ -118,8 +118,26 @@ def check_output_paths(args) -> None:
 _SIGTERM = {"seen": False}
 
 
+def _importing(frame) -> bool:
+    """Whether the interrupted code is inside an ``import`` (a frame of importlib's bootstrap)."""
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
+
+
 def _on_sigterm(signum, frame):
+    import signal
+
     _SIGTERM["seen"] = True
+    # Libraries guard their optional imports with `except BaseException` (trimesh does): a stop
+    # raised inside an import is swallowed and the command runs on.  So inside one, try again
+    # in 50 ms rather than now.
+    if _importing(frame) and hasattr(signal, "setitimer"):
+        signal.signal(signal.SIGALRM, _on_sigterm)
+        signal.setitimer(signal.ITIMER_REAL, 0.05)
+        return
     raise Terminated()
 
 
@@ -140,6 +158,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+            if hasattr(signal, "setitimer"):
+                signal.setitimer(signal.ITIMER_REAL, 0)  # no deferred stop left to fire later
 
 
 def _stopped(command: str | None, exc: KeyboardInterrupt) -> int:
