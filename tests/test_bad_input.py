@@ -776,3 +776,25 @@ def test_sigterm_inside_an_import_that_swallows_it_still_stops(tmp_path):
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.stdout.strip() == "terminated", (r.stdout, r.stderr)
+
+
+def test_a_second_sigterm_does_not_break_off_saving_the_work():
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent("""
+        import os, signal, time
+        from trocarpose.cli import _on_sigterm
+        from trocarpose.errors import Terminated
+        signal.signal(signal.SIGTERM, _on_sigterm)
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1.0)
+        except Terminated:
+            os.kill(os.getpid(), signal.SIGTERM)  # systemd or an impatient user, while saving
+            time.sleep(0.2)
+            print("saved")
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.stdout.strip() == "saved", (r.stdout, r.stderr)

@@ -138,7 +138,14 @@ def _on_sigterm(signum, frame):
         signal.signal(signal.SIGALRM, _on_sigterm)
         signal.setitimer(signal.ITIMER_REAL, 0.05)
         return
+    # One stop is enough: a second SIGTERM while the command saves what it did (eval's outputs,
+    # a checkpoint) would break that off and lose it.  SIGKILL still ends a stuck process.
+    signal.signal(signal.SIGTERM, _seen_again)
     raise Terminated()
+
+
+def _seen_again(signum, frame):
+    _SIGTERM["seen"] = True
 
 
 def main(argv: list[str] | None = None) -> int:
