@@ -272,3 +272,13 @@ def test_a_view_that_jumps_and_snaps_back_keeps_each_id_on_its_trocar():
     run(sort, [[box(x, 450, 25) for x in (535.0, 670.0)]] * 10)
     run(sort, [[box(x + 20, 450, 25) for x in (535.0, 670.0)]])
     assert sort.last_shift is None
+
+
+def test_a_ghost_one_spacing_away_is_no_view_jump():
+    # R hidden; a ghost one trocar spacing left of L: shifting everything by a spacing would fit
+    # two boxes (L onto the ghost, R onto L) where no shift fits one, but L is where it was
+    # predicted, so the view did not jump and nothing swaps
+    sort = Sort(max_age=5, min_hits=3)
+    run(sort, [[box(535, 450, 25), box(670, 450, 25)]] * 10)
+    out = run(sort, [[box(535, 450, 25), box(400, 450, 25)]])
+    assert sort.last_shift is None and out[-1][1] == ("tracked", 0) and out[-1][2][0] == "predicted"

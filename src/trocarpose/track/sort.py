@@ -253,9 +253,10 @@ class Sort:
 
     def _follow_view_jump(self, boxes: np.ndarray) -> np.ndarray | None:
         """Move every live track's prediction by the image shift [px] (2,) that puts the confirmed
-        ones back onto this frame's detections, when the view jumped: that shift fits more of
-        them than none does, and by more than VIEW_JUMP_MIN box sizes (a bumped microscope or a
-        snapped-back view).  Their velocities restart at 0, since a jump's motion does not go on.  Returns
+        ones back onto this frame's detections, when the view jumped: the shift fits more of them
+        than none does (and, unless the predictions race on a jerk's velocity, fewer than half
+        fit unshifted), and it moves them by more than VIEW_JUMP_MIN box sizes (a bumped
+        microscope or a snapped-back view).  Their velocities restart at 0, since a jump's motion does not go on.  Returns
         the shift, or None.
 
         Why: after a jerk of 50 px the constant-velocity predictions overshoot by as much again,
@@ -270,8 +271,14 @@ class Sort:
         old, size = tb[:, :2] + tb[:, 2:] / 2.0, _long_side(tb, p.min_size_px)
         new = boxes[:, :2] + boxes[:, 2:] / 2.0
         shift, n = best_shift(new, old, size)
-        if (shift is None or n <= _fits(new, old, size, np.zeros(2))
-                or np.linalg.norm(shift) <= VIEW_JUMP_MIN * float(np.median(size))):
+        if shift is None or np.linalg.norm(shift) <= VIEW_JUMP_MIN * float(np.median(size)):
+            return None
+        still = _fits(new, old, size, np.zeros(2))
+        # Where the predictions are still (slow tracks), most of them must have missed: a trocar
+        # found where it was predicted says the view did not jump, whatever a ghost one spacing
+        # away suggests.  Predictions racing on a jerk's velocity may land one on a neighbour.
+        racing = float(np.median([np.linalg.norm(t.kf.velocity) for t in conf])) > VIEW_JUMP_MIN * float(np.median(size))
+        if n <= still or (not racing and 2 * still >= n):
             return None
         for t in self.tracks:
             t.kf.x[:2] += shift
