@@ -36,6 +36,16 @@ def to_jsonable(value: Any) -> Any:
     return value
 
 
+def json_number(v: Any, nd: int) -> float | None:
+    """A number rounded to ``nd`` decimals for a JSON record, or None (JSON null) where there is
+    no finite one (None, NaN, inf, or not a number at all): strict JSON has no NaN."""
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return None
+    return round(v, nd) if np.isfinite(v) else None
+
+
 def _key_order(k: str):
     return (0, int(k), "") if k.lstrip("-").isdigit() else (1, 0, k)
 

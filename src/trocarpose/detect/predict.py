@@ -33,6 +33,7 @@ from types import SimpleNamespace
 import cv2
 import numpy as np
 
+from ..datasets.jsonio import json_number
 from ..errors import TrocarposeError
 from ..io.frames import expand_image_paths, to_bgr8
 from ..io.images import read_image_file
@@ -68,17 +69,9 @@ def trocar_record(pose=None, detection=None) -> dict:
         rec["axis_uncertainty_deg"] = u if np.isfinite(u) else None
         if pose.position_uncertainty_mm is not None:
             rec["position_uncertainty_mm"] = _finite(pose.position_uncertainty_mm)
-        rec["visible_fraction"] = _fraction(pose.extras.get("visible_fraction") if isinstance(pose.extras, dict) else None)
+        rec["visible_fraction"] = json_number(pose.extras.get("visible_fraction") if isinstance(pose.extras, dict) else None, 4)
     return rec
 
-
-def _fraction(v) -> float | None:
-    """A finite number rounded for JSON, else None (an estimator that does not report one)."""
-    try:
-        v = float(v)
-    except (TypeError, ValueError):
-        return None
-    return round(v, 4) if np.isfinite(v) else None
 
 
 def load_pose_estimator(model_dir, refine: bool = True, tta: str | None = None, recrop: bool | None = None):

@@ -76,7 +76,8 @@ def calibrate_position_sigma(d_err: np.ndarray, spread: np.ndarray, visible: np.
     low = visible < PARTLY_VISIBLE
     best_p = 0.0
     if int(low.sum()) >= MIN_PARTLY and int((~low).sum()) >= MIN_PARTLY:
-        gaps = {p: abs(float(fit(p)[2][low].mean()) - float(fit(p)[2][~low].mean())) for p in VISIBILITY_POWERS}
+        covered = {p: fit(p)[2] for p in VISIBILITY_POWERS}
+        gaps = {p: abs(float(c[low].mean()) - float(c[~low].mean())) for p, c in covered.items()}
         best_p = min(gaps, key=lambda p: (round(gaps[p], 3), p))  # ties: the smaller correction
     k_xy, k_z, covered = fit(best_p)
     return {"k_dxy": k_xy, "k_dz": k_z, "visibility_power": float(best_p),

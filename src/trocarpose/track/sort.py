@@ -270,10 +270,12 @@ class Sort:
         tb = np.array([t.box for t in conf])
         old, size = tb[:, :2] + tb[:, 2:] / 2.0, _long_side(tb, p.min_size_px)
         new = boxes[:, :2] + boxes[:, 2:] / 2.0
+        still = _fits(new, old, size, np.zeros(2))
+        if still == len(conf):  # the usual frame: every prediction fits, no shift can fit more
+            return None
         shift, n = best_shift(new, old, size)
         if shift is None or np.linalg.norm(shift) <= VIEW_JUMP_MIN * float(np.median(size)):
             return None
-        still = _fits(new, old, size, np.zeros(2))
         # Where the predictions are still (slow tracks), most of them must have missed: a trocar
         # found where it was predicted says the view did not jump, whatever a ghost one spacing
         # away suggests.  Predictions racing on a jerk's velocity may land one on a neighbour.

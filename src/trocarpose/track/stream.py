@@ -47,6 +47,7 @@ from typing import Callable, Iterable, TextIO
 
 import numpy as np
 
+from ..datasets.jsonio import json_number
 from ..errors import Terminated, TrocarposeError
 
 MS_KEYS = ("detect", "pose", "track", "total")
@@ -56,7 +57,7 @@ def frame_record(index: int, timestamp_s: float, tracks: list, ms: dict) -> dict
     """The JSON object of one processed frame (tracks: TrocarTrack list; ms: stage times)."""
     return {
         "frame": int(index),
-        "timestamp_s": _ts(timestamp_s),
+        "timestamp_s": json_number(timestamp_s, 6),
         "trocars": [t.to_json() for t in tracks],
         "ms": {k: round(float(ms.get(k, 0.0)), 3) for k in MS_KEYS},
     }
@@ -66,7 +67,7 @@ def error_record(index: int, timestamp_s: float, error: str, ms: dict | None = N
     """The JSON object of a frame that could not be processed."""
     return {
         "frame": int(index),
-        "timestamp_s": _ts(timestamp_s),
+        "timestamp_s": json_number(timestamp_s, 6),
         "error": str(error),
         "trocars": [],
         "ms": {k: round(float((ms or {}).get(k, 0.0)), 3) for k in MS_KEYS},
@@ -113,14 +114,6 @@ def send_end(publisher, record: dict) -> None:
         publisher.send(dumps(record))
     except Exception as exc:
         print(f"trocarpose track: --publish: could not send the end of stream ({exc})", file=sys.stderr)
-
-
-def _ts(t) -> float | None:
-    try:
-        t = float(t)
-    except (TypeError, ValueError):
-        return None
-    return round(t, 6) if np.isfinite(t) else None
 
 
 def dumps(record: dict) -> str:

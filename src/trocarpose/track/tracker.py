@@ -79,6 +79,7 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import Camera
+from ..datasets.jsonio import json_number
 from ..errors import TrocarposeError, is_finite_number
 from ..types import Detection, TrocarPose
 from .pose_filter import PoseSmoother, is_jump
@@ -118,15 +119,15 @@ class TrocarTrack(TrocarPose):
         d = {
             "track_id": int(self.track_id),
             "status": self.status,
-            "score": _num(self.score, 4),
-            "bbox": [_num(v, 2) for v in self.bbox],
-            "position_mm": [_num(v, 4) for v in self.position_mm],
-            "axis": [_num(v, 6) for v in self.axis],
-            "axis_uncertainty_deg": _num(self.axis_uncertainty_deg, 3),
+            "score": json_number(self.score, 4),
+            "bbox": [json_number(v, 2) for v in self.bbox],
+            "position_mm": [json_number(v, 4) for v in self.position_mm],
+            "axis": [json_number(v, 6) for v in self.axis],
+            "axis_uncertainty_deg": json_number(self.axis_uncertainty_deg, 3),
             "position_uncertainty_mm": (None if self.position_uncertainty_mm is None
-                                        else [_num(v, 3) for v in self.position_uncertainty_mm]),
+                                        else [json_number(v, 3) for v in self.position_uncertainty_mm]),
             # the pose network's estimate of how much of the hub is in view (null where none)
-            "visible_fraction": _num(self.extras.get("visible_fraction", float("nan")), 4),
+            "visible_fraction": json_number(self.extras.get("visible_fraction", float("nan")), 4),
         }
         if self.jump:
             d["jump"] = True
@@ -152,13 +153,6 @@ def _cut_by_border(box: np.ndarray, width: int, height: int, edge_px: float = 1.
     """True when a box (x, y, w, h) [px] reaches within ``edge_px`` of the image border."""
     x, y, w, h = (float(v) for v in box)
     return x < edge_px or y < edge_px or x + w > width - edge_px or y + h > height - edge_px
-
-
-def _num(v, nd: int):
-    if v is None:  # an estimator that does not report this number
-        return None
-    v = float(v)
-    return round(v, nd) if np.isfinite(v) else None
 
 
 @dataclass
@@ -371,11 +365,9 @@ class Tracker:
         t4 = time.perf_counter()
 
         crowded = _overlapping(reported, OVERLAP_BOXES)
-        for t in reported:
-            t.payload["crowded"] = t.uid in crowded
         out = []
         for t in reported:
-            tr = self._report(t, poses.get(t.uid) if poses else None)
+            tr = self._report(t, poses.get(t.uid) if poses else None, t.uid in crowded)
             if tr is not None:
                 out.append(tr)
         t5 = time.perf_counter()
@@ -509,11 +501,11 @@ class Tracker:
             result[t.uid] = pose
         return result
 
-    def _report(self, t: SortTrack, pose: TrocarPose | None) -> TrocarTrack | None:
+    def _report(self, t: SortTrack, pose: TrocarPose | None, crowded: bool = False) -> TrocarTrack | None:
         o, p = self.options, t.payload
         if pose is not None:
             measured, pos_unc = pose.position_mm, pose.position_uncertainty_mm
-            held = self._held_depth(p, pose)
+            held = self._held_depth(p, pose, crowded)
             if held is not None:
                 measured, pos_unc = held
             # a re-identified trocar is compared with where its id was last measured
@@ -560,7 +552,7 @@ class Tracker:
                            # is held, the image position follows the box)
                            position_uncertainty_mm=self._coasting_sigma(p, k, pos - p["position"]))
 
-    def _held_depth(self, p: dict, pose: TrocarPose) -> tuple[np.ndarray, np.ndarray | None] | None:
+    def _held_depth(self, p: dict, pose: TrocarPose, crowded: bool = False) -> tuple[np.ndarray, np.ndarray | None] | None:
         """(position [mm], sigma [mm] or None) of a partly hidden trocar measured at the depth of its
         last clear view, or None to take the pose as it is.
 
@@ -579,7 +571,7 @@ class Tracker:
                 p[key] = old[key]
         vf = (pose.extras or {}).get("visible_fraction")
         # a hub overlapping another in the image: the network sees two spools as one
-        partly = p.get("crowded", False) or (is_finite_number(vf) and vf < o.hold_depth_below)
+        partly = crowded or (is_finite_number(vf) and vf < o.hold_depth_below)
         if not (o.hold_depth_below > 0 and partly):
             view = (self.frame_index, float(pose.position_mm[2]), pose.position_uncertainty_mm)
             # A clear view's depth replaces the held one unless it jumps from it: then only once a
