@@ -327,3 +327,28 @@ def test_an_interrupted_eval_keeps_the_images_done(toy_eval, tmp_path, monkeypat
     capsys.readouterr()
     assert main(["compare", str(first), str(out)]) == 2
     assert f"was interrupted after {n} of 6 images; run it to the end to compare" in capsys.readouterr().err
+
+
+def test_a_terminated_eval_keeps_the_images_done_and_says_so(toy_eval, tmp_path, monkeypatch, capsys):
+    """A real SIGTERM in the 3rd pose call: the outputs are written as for Ctrl-C, named as a
+    SIGTERM (message and details.json), and the exit status is 143."""
+    import shutil
+
+    from ctrl_c import sigterm_on_call
+    from trocarpose.cli import main
+    from trocarpose.models import default_model_dir
+    from trocarpose.pose import estimator as est
+
+    data, toy = toy_eval
+    models = tmp_path / "models"
+    shutil.copytree(toy, models)
+    for f in ("pose.onnx", "pose.json", "pose_codebook.npz"):
+        shutil.copy(default_model_dir() / f, models / f)
+    monkeypatch.setattr(est.PoseEstimator, "estimate", sigterm_on_call(est.PoseEstimator.estimate, 3, after=True))
+    out = tmp_path / "term"
+    assert main(["eval", str(data), "--out", str(out), "--models", str(models), "--gt-boxes", "--tta", "none"]) == 143
+    d = json.loads((out / "details.json").read_text())
+    assert d["interrupted"] and d["stopped_by"] == "terminated" and d["n_images"] < 6
+    err = capsys.readouterr().err
+    assert f"terminated after {d['n_images']} of 6 images" in err and "warning: terminated:" in err
+    assert "interrupted" not in err

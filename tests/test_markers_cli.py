@@ -181,7 +181,7 @@ def test_ctrl_c_keeps_what_was_done_and_no_stale_side_files(sim, tmp_path, capsy
     run's are removed first); in `markers track` it writes the CSV of the frames processed."""
     import shutil
 
-    from ctrl_c import ctrl_c_on_call
+    from ctrl_c import ctrl_c_on_call, sigterm_on_call
     from trocarpose.markers import simulate as simmod
     from trocarpose.markers import track as trackmod
 
@@ -200,13 +200,21 @@ def test_ctrl_c_keeps_what_was_done_and_no_stale_side_files(sim, tmp_path, capsy
     assert (d / "fiducials_camera.csv").is_file() and (d / "T_tracker_from_camera.json").is_file()
     monkeypatch.undo()
 
-    monkeypatch.setattr(trackmod.MarkerTrocarTracker, "process", ctrl_c_on_call(trackmod.MarkerTrocarTracker.process, 10))
+    real_process = trackmod.MarkerTrocarTracker.process
+    monkeypatch.setattr(trackmod.MarkerTrocarTracker, "process", ctrl_c_on_call(real_process, 10))
     est = tmp_path / "est.csv"
     rc = main(["markers", "track", str(sim / "frames"), "--camera", str(sim / "camera.json"), "--layout",
                str(sim / "layout.json"), "--out", str(est), "--no-progress"])
     assert rc == 130 and "interrupted after 9 frames" in capsys.readouterr().err
     with open(est) as f:
         assert len(list(csv.reader(f))) == 10
+    monkeypatch.setattr(trackmod.MarkerTrocarTracker, "process", sigterm_on_call(real_process, 7))
+    rc = main(["markers", "track", str(sim / "frames"), "--camera", str(sim / "camera.json"), "--layout",
+               str(sim / "layout.json"), "--out", str(est), "--no-progress"])  # systemd stopping a live run
+    err = capsys.readouterr().err
+    assert rc == 143 and "terminated after 6 frames" in err and "interrupted" not in err
+    with open(est) as f:
+        assert len(list(csv.reader(f))) == 7
 
 
 def test_evaluate_smooths_in_time_order_and_refuses_what_it_cannot_pair(sim, tmp_path, capsys):

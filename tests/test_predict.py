@@ -79,6 +79,26 @@ def test_an_interrupted_predict_keeps_the_images_done(setup, monkeypatch, capsys
     assert f"interrupted after 2 of {len(images)} images; the output holds those" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("n_done", [2, 0])
+def test_a_terminated_predict_says_so_and_exits_143(setup, monkeypatch, capsys, n_done):
+    """SIGTERM (systemd, `kill`) keeps the images done as Ctrl-C does, but is named as what it was."""
+    from ctrl_c import sigterm_on_call
+    from trocarpose.detect import predict as pr
+
+    root, models, cam, images = setup
+    monkeypatch.setattr(pr, "_predict_one", sigterm_on_call(pr._predict_one, n_done + 1))
+    out = root / f"pred_term{n_done}.json"
+    rc = main(["predict", *map(str, images), "--camera", str(cam), "--out", str(out), "--models", str(models),
+               "--detect-only"])
+    err = capsys.readouterr().err
+    assert rc == 143 and "interrupted" not in err
+    if n_done:
+        assert len(json.loads(out.read_text())) == n_done
+        assert f"terminated after {n_done} of {len(images)} images; the output holds those" in err
+    else:  # nothing done: nothing written, and the one line every command gives
+        assert not out.exists() and err.strip().splitlines()[-1] == "trocarpose predict: terminated"
+
+
 def test_predict_folder_argument(setup):
     root, models, cam, images = setup
     out = root / "pred_dir.json"

@@ -28,3 +28,14 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM (systemd, a ROS launch file, ``docker stop``, ``kill``), raised in the main thread by
     the ``trocarpose`` command.  A KeyboardInterrupt, so that everything that keeps its work on
     Ctrl-C (eval, predict, training checkpoints, the stream's end message) keeps it here too."""
+
+
+# Set by the ``trocarpose`` command's SIGTERM handler (and cleared when a command starts), so that
+# a command that keeps its work when stopped can say how it was stopped.
+SIGTERM_SEEN = {"seen": False}
+
+
+def stop_word(exc: BaseException | None = None) -> str:
+    """How the running command was stopped (``exc``: the KeyboardInterrupt caught, if at hand),
+    for its messages: "terminated" (SIGTERM) or "interrupted" (Ctrl-C)."""
+    return "terminated" if isinstance(exc, Terminated) or SIGTERM_SEEN["seen"] else "interrupted"

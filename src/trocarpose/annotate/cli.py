@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from ..cli.options import POSITIVE
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, stop_word
 
 BOARD_HELP = (
     "board SPEC: checkerboard:COLSxROWS:SQUARE_MM (inner corners) | "
@@ -281,7 +281,7 @@ def _annotate(args) -> int:
     )
     print(report.summary())
     if report.interrupted:
-        print(f"trocarpose annotate: interrupted; {args.out} holds the images annotated before it "
+        print(f"trocarpose annotate: {stop_word()}; {args.out} holds the images annotated before it "
               "(run again with --overwrite to redo them all)", file=sys.stderr)
         return 130
     return 0 if any(s.annotated for s in report.sessions) else 1

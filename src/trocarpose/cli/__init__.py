@@ -17,7 +17,7 @@ import os
 import sys
 from pathlib import Path
 
-from ..errors import Terminated, TrocarposeError
+from ..errors import SIGTERM_SEEN, Terminated, TrocarposeError
 
 # Order is the order of `trocarpose --help`.
 SUBCOMMAND_MODULES = [
@@ -115,8 +115,6 @@ def check_output_paths(args) -> None:
             raise TrocarposeError(f"{flag} {p}: cannot write in {a} (permission denied)")
 
 
-_SIGTERM = {"seen": False}
-
 
 def _importing(frame) -> bool:
     """Whether the interrupted code is inside an ``import`` (a frame of importlib's bootstrap)."""
@@ -130,7 +128,7 @@ def _importing(frame) -> bool:
 def _on_sigterm(signum, frame):
     import signal
 
-    _SIGTERM["seen"] = True
+    SIGTERM_SEEN["seen"] = True
     # Libraries guard their optional imports with `except BaseException` (trimesh does): a stop
     # raised inside an import is swallowed and the command runs on.  So inside one, try again
     # in 50 ms rather than now.
@@ -145,7 +143,7 @@ def _on_sigterm(signum, frame):
 
 
 def _seen_again(signum, frame):
-    _SIGTERM["seen"] = True
+    SIGTERM_SEEN["seen"] = True
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -157,11 +155,11 @@ def main(argv: list[str] | None = None) -> int:
     previous = None
     if threading.current_thread() is threading.main_thread():  # only there can Python take signals
         previous = signal.signal(signal.SIGTERM, _on_sigterm)
-    _SIGTERM["seen"] = False
+    SIGTERM_SEEN["seen"] = False
     try:
         rc = _main(argv)
         # commands that keep their work on Ctrl-C return 130 themselves; a SIGTERM stopped them
-        return 143 if rc == 130 and _SIGTERM["seen"] else rc
+        return 143 if rc == 130 and SIGTERM_SEEN["seen"] else rc
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

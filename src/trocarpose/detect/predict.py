@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from ..datasets.jsonio import json_number
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, stop_word
 from ..io.frames import expand_image_paths, to_bgr8
 from ..io.images import read_image_file
 from .detector import check_image
@@ -130,9 +130,10 @@ class PredictInterrupted(KeyboardInterrupt):
     """Ctrl-C during :func:`predict_images`; carries what was done (``entries``, ``errors``, of
     ``n_images``), so that an interrupted run over many images still writes those."""
 
-    def __init__(self, entries: list[dict], errors: list[str], n_images: int):
-        super().__init__(f"interrupted after {len(entries)} of {n_images} images")
-        self.entries, self.errors, self.n_images = entries, errors, n_images
+    def __init__(self, entries: list[dict], errors: list[str], n_images: int, cause: KeyboardInterrupt):
+        self.terminated = stop_word(cause) == "terminated"  # SIGTERM: said so, and exit 143 as any command
+        super().__init__(f"{stop_word(cause)} after {len(entries)} of {n_images} images")
+        self.entries, self.errors, self.n_images, self.cause = entries, errors, n_images, cause
 
 
 def predict_images(paths: list[Path], camera, model_dir=None, detect_only: bool = False,
@@ -168,8 +169,8 @@ def predict_images(paths: list[Path], camera, model_dir=None, detect_only: bool 
                                disable=not progress, dynamic_ncols=True):
             t_total += _predict_one(p, ov_name, camera, detector, estimator, refine, overlay, overlay_dir,
                                     entries, errors)
-    except KeyboardInterrupt:
-        raise PredictInterrupted(entries, errors, len(paths)) from None
+    except KeyboardInterrupt as exc:
+        raise PredictInterrupted(entries, errors, len(paths), exc) from None
     finally:
         if overlay is not None:
             overlay.close()
@@ -243,7 +244,7 @@ def run_predict(args) -> int:
     except PredictInterrupted as exc:  # keep the images already done
         interrupted, entries, errors = exc, exc.entries, exc.errors
         if not entries:
-            raise KeyboardInterrupt from None
+            raise exc.cause from None
     if errors and len(errors) == len(paths):
         more = f" (and {len(errors) - 1} more failed)" if len(errors) > 1 else ""
         raise TrocarposeError(errors[0] + more)
@@ -263,5 +264,5 @@ def run_predict(args) -> int:
           file=sys.stderr)
     if interrupted is not None:
         print(f"trocarpose predict: {interrupted}; the output holds those", file=sys.stderr)
-        return 130
+        return 143 if interrupted.terminated else 130
     return 1 if errors else 0

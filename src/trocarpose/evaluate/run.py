@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, stop_word
 from ..geometry import angle_between_deg
 from ..types import Detection
 from .bootstrap import evaluation_cis
@@ -100,7 +100,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     img_counts, img_of_match = [], []  # per image (counted gt, predictions, true positives); image of each pose error
     per_image = (ms_det, ms_pose, rows, axis_t, axis_e, t_t, t_e, pos_sigma, vis_m, depth_m, vis_all, det_all,
                  img_counts, img_of_match)
-    interrupted = False
+    stopped = None  # "interrupted" (Ctrl-C) or "terminated" (SIGTERM): the figures are of the images done
     bar = tqdm(samples, desc="eval", unit="img", file=sys.stderr, disable=not progress, dynamic_ncols=True)
     for s in bar:
         # Ctrl-C keeps the images already evaluated: the one in progress is undone to this mark
@@ -184,15 +184,15 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                 rows.append(row)
                 vis_all.append(vis[g])
                 det_all.append(g in matched)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as exc:
             bar.close()
             for v, n in zip(per_image, mark[0]):
                 del v[n:]
             (n_gt, n_pred, n_tp), scan_counts = mark[1], mark[2]
             if not img_counts or out is None:  # nothing kept, or nowhere to keep it: the caller stops
                 raise
-            interrupted = True
-            print(f"eval: interrupted after {len(img_counts)} of {len(samples)} images; the figures are of those",
+            stopped = stop_word(exc)
+            print(f"eval: {stopped} after {len(img_counts)} of {len(samples)} images; the figures are of those",
                   file=sys.stderr)
             break
     err = pose_errors(np.array(axis_t).reshape(-1, 3), np.array(axis_e).reshape(-1, 3),
@@ -220,7 +220,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
         write_outputs(Path(out), metrics, err, rows, ms_det, ms_pose, {
             "dataset": str(Path(root).resolve()), "split": ds.split, "n_images": len(img_counts),
             # stopped by Ctrl-C: the figures are of the first n_images of the split's n_images_in_split
-            "interrupted": interrupted, "n_images_in_split": len(samples),
+            "interrupted": stopped is not None, "stopped_by": stopped, "n_images_in_split": len(samples),
             "models": str(model_dir) if model_dir else "shipped (trocarpose.models)",
             # what the estimator actually does: a model config may switch its refinement off
             "refine": estimator.will_refine(refine) if estimator is not None else False,
@@ -306,8 +306,8 @@ def run_eval(args) -> int:
               file=sys.stderr)
     details = json.loads((Path(args.out) / "details.json").read_text())
     if details.get("interrupted"):
-        print(f"warning: interrupted: {args.out} holds the figures of the first {details['n_images']} of "
-              f"{details['n_images_in_split']} images", file=sys.stderr)
+        print(f"warning: {details.get('stopped_by') or 'interrupted'}: {args.out} holds the figures of the first "
+              f"{details['n_images']} of {details['n_images_in_split']} images", file=sys.stderr)
     if m["n_gt"] == 0 and details.get("n_instances"):
         print(f"warning: all {details['n_instances']} ground-truth trocars are less visible than --min-visib "
               f"{args.min_visib:g}, so none is counted and every figure is n/a", file=sys.stderr)

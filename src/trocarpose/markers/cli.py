@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from ..cli.options import POSITIVE, SEED, bounded
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, stop_word
 
 DPI = bounded(int, 1, 2400)  # a board printed at more dots per inch than this is a typo (and gigabytes)
 
@@ -106,7 +106,7 @@ def cmd_simulate(args) -> int:
     print(f"wrote {info['frames']} frames to {Path(args.out) / 'frames'}: both markers in view {info['both_visible']}, "
           f"one {info['one_visible']}, none {info['none_visible']}, instrument passing {info['occluded_frames']}")
     if info["interrupted"]:
-        _eprint(f"trocarpose markers simulate: interrupted after {info['frames']} of {args.frames} frames; "
+        _eprint(f"trocarpose markers simulate: {stop_word()} after {info['frames']} of {args.frames} frames; "
                 "the ground truth, EM stream and fiducials cover those")
         return 130
     return 0
@@ -152,7 +152,7 @@ def cmd_track(args) -> int:
         seen = ", ".join(str(i) for i in sorted(tracker.seen_ids)) or "none"
         _eprint(f"warning: layout marker(s) {', '.join(map(str, never))} never seen (detected ids: {seen})")
     if interrupted:
-        _eprint(f"trocarpose markers track: interrupted after {len(rows)} frames; {args.out} holds those")
+        _eprint(f"trocarpose markers track: {stop_word()} after {len(rows)} frames; {args.out} holds those")
         return 130
     return 0
 

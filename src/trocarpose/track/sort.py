@@ -287,6 +287,12 @@ class Sort:
             t.kf.x[4:6] = 0.0
         return shift
 
+    @property
+    def next_uid(self) -> int:
+        """The uid the next new track will get: uids only grow, so a track born after this was
+        read has one at least as large."""
+        return self._next_uid
+
     def retire_all(self) -> None:
         """End every live track (a gap in the stream longer than ``max_age`` frames): confirmed ones
         go to the re-identification memory, so a trocar found where it was gets its id back."""

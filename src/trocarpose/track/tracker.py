@@ -99,6 +99,9 @@ GAP_RULE_MIN_S = 1.0
 # spool from both (the front one came out 10-35 mm off in depth below 0.85 box sizes apart), so
 # their depths are held as a partly hidden hub's (Tracker._held_depth).
 OVERLAP_BOXES = 1.0
+# A trocar that died behind another (Tracker._hiding) is back when a track born since is this
+# near the front one (in its box sizes).
+HIDDEN_BACK_BOXES = 3.0
 
 
 @dataclass
@@ -136,15 +139,22 @@ class TrocarTrack(TrocarPose):
         return d
 
 
+def _box_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, M) distances between the centres of boxes ``a`` (N, 4) and ``b`` (M, 4), (x, y, w, h)
+    [px], in long sides of the larger box of each pair."""
+    a, b = np.asarray(a, dtype=float).reshape(-1, 4), np.asarray(b, dtype=float).reshape(-1, 4)
+    ca, cb = a[:, :2] + a[:, 2:] / 2.0, b[:, :2] + b[:, 2:] / 2.0
+    side = np.maximum(a[:, 2:].max(axis=1)[:, None], b[:, 2:].max(axis=1)[None])
+    return np.linalg.norm(ca[:, None] - cb[None], axis=-1) / side
+
+
 def _overlapping(tracks: list, within: float) -> set:
     """uids of the tracks whose box centre lies within ``within`` long sides (of the larger box)
     of another track's: two hubs that overlap in the image."""
     if len(tracks) < 2:
         return set()
     b = np.array([t.box for t in tracks], dtype=float)
-    c = b[:, :2] + b[:, 2:] / 2.0
-    side = b[:, 2:].max(axis=1)
-    d = np.linalg.norm(c[:, None] - c[None], axis=-1) / np.maximum(side[:, None], side[None])
+    d = _box_distances(b, b)
     np.fill_diagonal(d, np.inf)
     return {t.uid for t, near in zip(tracks, (d < within).any(axis=1)) if near}
 
@@ -312,6 +322,7 @@ class Tracker:
         self._scan_step = 0
         self.last_detections: list[Detection] = []
         self.last_pose_error: str | None = None
+        self._last_boxes: dict[int, np.ndarray] = {}  # track id -> its box last frame, for _hiding
 
     # -- per frame -------------------------------------------------------------------------
     def update(self, image: np.ndarray, timestamp: float | None = None, name: str = "frame") -> list[TrocarTrack]:
@@ -364,7 +375,7 @@ class Tracker:
         poses = self._estimate(image, dets, measured) if measured else []
         t4 = time.perf_counter()
 
-        crowded = _overlapping(reported, OVERLAP_BOXES)
+        crowded = _overlapping(reported, OVERLAP_BOXES) | self._hiding(reported, measured)
         out = []
         for t in reported:
             tr = self._report(t, poses.get(t.uid) if poses else None, t.uid in crowded)
@@ -377,6 +388,41 @@ class Tracker:
             "track": ((t1 - t0) + (t3 - t2) + (t5 - t4)) * 1e3,
             "total": (t5 - t0) * 1e3,
         }
+        return out
+
+    def _hiding(self, reported: list[SortTrack], measured: list[SortTrack]) -> set:
+        """uids of the tracks that hide a trocar: one whose track died this frame (or up to
+        ``hold_depth_frames`` ago, and has not come back) while it overlapped theirs in the image.
+
+        Why: a trocar passing behind another coasts, then dies, and from then on nothing overlaps
+        the front one, whose depth was taken as measured again.  But the one behind keeps showing
+        its rim around the front one's, and the network reads the two as one larger spool: in a
+        crossing the front trocar came out 10-35 mm too near while the one behind came back
+        into view, with no flag."""
+        o, sort = self.options, self.sort
+        live_ids = {t.track_id for t in sort.tracks}
+        died = [m.track_id for m in sort.memory if m.frame == sort.frame_count and m.track_id not in live_ids]
+        if died and measured:
+            for tid in died:
+                box = self._last_boxes.get(tid)
+                if box is None:
+                    continue
+                near = _box_distances(box, [t.box for t in measured])[0] < OVERLAP_BOXES
+                for t in (t for t, n in zip(measured, near) if n):
+                    t.payload["hides"] = (self.frame_index, tid, sort.next_uid)
+        self._last_boxes = {t.track_id: t.box.copy() for t in sort.tracks}
+        out = set()
+        for t in reported:
+            h = t.payload.get("hides")
+            if h is None:
+                continue
+            # over; or it came back, with its id or as a new track beside this one
+            back = h[1] in live_ids or any(
+                u.uid >= h[2] and _box_distances(u.box, t.box)[0, 0] < HIDDEN_BACK_BOXES for u in sort.tracks)
+            if self.frame_index - h[0] > o.hold_depth_frames or back:
+                del t.payload["hides"]
+            else:
+                out.add(t.uid)
         return out
 
     def _detect(self, image: np.ndarray, live: list[SortTrack], confirmed: list[SortTrack]) -> list[Detection]:
@@ -560,7 +606,8 @@ class Tracker:
         of it shrinks: half-hidden hubs came out 15-60 mm off in depth (and, along the viewing
         ray, mm sideways), while their direction from the camera stays right.  So below
         ``hold_depth_below`` visible fraction (the network's own estimate), or while the hub
-        overlaps another in the image (within OVERLAP_BOXES box sizes), the measured viewing
+        overlaps another in the image (within OVERLAP_BOXES box sizes) or hides one
+        (:meth:`_hiding`), the measured viewing
         ray is kept and the depth is that of the last clear view (at or above it), if it is at most
         ``hold_depth_frames`` old; its sigma grows by the trocar's per-frame motion since (as a
         coasting one's).  A trocar never seen clearly keeps its measurement."""
