@@ -163,7 +163,7 @@ def test_error_paths_are_one_line(sim, tmp_path, capsys):
     assert main(["markers", "evaluate", "--estimate", str(nan), "--truth", str(sim / "ground_truth.csv"), "--out", str(tmp_path / "n.json")]) == 1
     r = json.loads((tmp_path / "n.json").read_text())
     assert r["n_nan"] == 1 and r["n_lost"] == 1 and r["n"] == 0
-    assert "no estimate row could be paired" in capsys.readouterr().err
+    assert "every estimate row paired with the reference is lost or has no position" in capsys.readouterr().err
     _one_line_error(capsys, main(["markers", "evaluate", "--estimate", str(nan)]), "exactly one of --truth")
     _one_line_error(capsys, main(["markers", "evaluate", "--estimate", str(nan), "--em", str(sim / "em_tracker.csv")]), "--transform")
     for w in ("2", "4"):  # an even or too short window would silently mean "no filtering"
@@ -242,6 +242,49 @@ def test_evaluate_smooths_in_time_order_and_refuses_what_it_cannot_pair(sim, tmp
                     "frame 2 appears 2 times")
 
 
+def test_evaluate_counts_every_row_it_does_not_score(sim, tmp_path, capsys):
+    """Rows paired by frame whose truth is NaN are counted (n_truth_nan), an all-NaN truth is named
+    as the cause, and a truth without frame numbers sampled under 10 Hz is interpolated, not
+    dropped as all gaps."""
+    gt = (sim / "ground_truth.csv").read_text().splitlines()
+    head, rows = gt[0], gt[1:]
+    est = tmp_path / "est.csv"
+    est.write_text("\n".join(gt) + "\n")  # the truth as the estimate: every row can be scored
+    part = tmp_path / "gt_part.csv"
+    part.write_text("\n".join([head] + [",".join(r.split(",")[:2] + ["nan"] * 3) if 5 <= i < 9 else r
+                                        for i, r in enumerate(rows)]) + "\n")
+    out = tmp_path / "r.json"
+    assert main(["markers", "evaluate", "--estimate", str(est), "--truth", str(part), "--out", str(out), "--no-plot"]) == 0
+    r = json.loads(out.read_text())
+    assert r["n_truth_nan"] == 4 and r["n"] == len(rows) - 4 and "truth nan 4" in capsys.readouterr().out
+    every = tmp_path / "gt_nan.csv"
+    every.write_text("\n".join([head] + [",".join(r.split(",")[:2] + ["nan"] * 3) for r in rows]) + "\n")
+    assert main(["markers", "evaluate", "--estimate", str(est), "--truth", str(every), "--no-plot"]) == 1
+    assert f"{every}: no finite x_mm/y_mm/z_mm in any row paired with the estimate" in capsys.readouterr().err
+    slow = tmp_path / "gt_slow.csv"  # every 4th frame (7.5 Hz at 30 fps), no frame column
+    slow.write_text("\n".join([",".join(head.split(",")[1:])] + [",".join(r.split(",")[1:]) for r in rows[::4]]) + "\n")
+    assert main(["markers", "evaluate", "--estimate", str(est), "--truth", str(slow), "--out", str(out), "--no-plot"]) == 0
+    r = json.loads(out.read_text())
+    assert r["paired_by"] == "timestamp" and r["n"] >= len(rows) - 3 and r["max_gap_s"] == pytest.approx(0.4, rel=0.01)
+
+
+def test_csv_files_from_spreadsheets_are_read_or_refused_in_one_line(sim, tmp_path, capsys):
+    """Excel's "CSV UTF-8" starts with a byte-order mark; a Latin-1 or binary file is no UTF-8 CSV."""
+    for name in ("fiducials_camera.csv", "em_tracker.csv"):
+        (tmp_path / name).write_bytes(b"\xef\xbb\xbf" + (sim / name).read_bytes())
+    assert main(["markers", "register", "--source", str(tmp_path / "fiducials_camera.csv"), "--target",
+                 str(sim / "fiducials_tracker.csv"), "--out", str(tmp_path / "T.json")]) == 0
+    from trocarpose.markers.signals import read_timeseries
+
+    assert read_timeseries(tmp_path / "em_tracker.csv").columns[0] == "timestamp_s"
+    latin = tmp_path / "latin1.csv"
+    latin.write_bytes("id,x_mm,y_mm,z_mm\n0,1,2,3 # caméra\n".encode("latin-1"))
+    capsys.readouterr()
+    _one_line_error(capsys, main(["markers", "register", "--source", str(latin), "--target",
+                                  str(sim / "fiducials_tracker.csv"), "--out", str(tmp_path / "T2.json")]),
+                    "latin1.csv: not UTF-8 text")
+
+
 def test_register_names_unpaired_ids_and_misread_rows(sim, tmp_path, capsys):
     src = (sim / "fiducials_camera.csv").read_text()
     extra = tmp_path / "src_extra.csv"
@@ -263,6 +306,38 @@ def test_register_names_unpaired_ids_and_misread_rows(sim, tmp_path, capsys):
     _one_line_error(capsys, main(["markers", "register", "--source", str(sim / "fiducials_camera.csv"), "--target",
                                   str(sim / "fiducials_tracker.csv"), "--source-mad", "0.01", "--out",
                                   str(tmp_path / "T3.json")]), "rejects all")
+
+
+def test_register_warns_of_what_it_could_not_check(sim, tmp_path, capsys):
+    """Fiducials measured once each get no MAD check (said so), one bad one stands out by its
+    leave-one-out error, and files in m and mm are warned about without --scale too."""
+    src = (sim / "fiducials_camera.csv").read_text().splitlines()
+    tgt = (sim / "fiducials_tracker.csv").read_text().splitlines()
+    from trocarpose.markers.horn import read_fiducials, robust_centroids
+
+    cent, _, _ = robust_centroids(read_fiducials(sim / "fiducials_camera.csv"), 2.5)
+    ids = sorted(cent)
+    once = tmp_path / "once.csv"
+    rows = [f"{i},{x:.4f},{y:.4f},{z + (8.0 if i == ids[2] else 0.0):.4f}" for i, (x, y, z) in
+            ((i, cent[i]) for i in ids)]  # the third fiducial's only reading is 8 mm off
+    once.write_text("\n".join([src[0], *rows]) + "\n")
+    out = tmp_path / "T.json"
+    assert main(["markers", "register", "--source", str(once), "--target", str(sim / "fiducials_tracker.csv"),
+                 "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "source fiducial(s) " + ", ".join(map(str, ids)) + ": fewer than 3 rows each" in err
+    assert f"fiducial(s) {ids[2]} (" in err and "lie far from where the others put them" in err
+    d = json.loads(out.read_text())
+    assert d["fewer_than_3_rows"] == {"source": ids} and len(d["leave_one_out_mm"]) == len(ids)
+    metres = tmp_path / "m.csv"
+    metres.write_text("\n".join([tgt[0]] + [",".join([r.split(",")[0]] + [str(float(v) / 1000) for v in r.split(",")[1:]])
+                                            for r in tgt[1:]]) + "\n")
+    assert main(["markers", "register", "--source", str(sim / "fiducials_camera.csv"), "--target", str(metres),
+                 "--out", str(out)]) == 0
+    assert "are the two files in different units (mm vs m)?" in capsys.readouterr().err
+    assert main(["markers", "register", "--source", str(sim / "fiducials_camera.csv"), "--target",
+                 str(sim / "fiducials_tracker.csv"), "--out", str(out)]) == 0
+    assert "warning" not in capsys.readouterr().err  # a good registration: nothing to say
 
 
 def test_an_estimate_in_metres_is_warned(sim, tmp_path, capsys):

@@ -21,6 +21,7 @@ import numpy as np
 
 from ..errors import TrocarposeError
 from .images import read_image_file
+from .text import read_csv_text
 
 # Every still format this OpenCV build reads (OpenEXR/HDR aside: float radiance, off by default).
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm", ".pbm", ".pnm",
@@ -212,10 +213,7 @@ class ImageFolderSource(FrameSource):
             return np.arange(n) / self.fps
         if self.user_fps is not None:
             print(f"{path.name}: the frames' times come from it; --fps {self.user_fps:g} is not used", file=sys.stderr)
-        try:  # utf-8-sig: a spreadsheet's byte-order mark is not part of the first header
-            text = path.read_text(encoding="utf-8-sig")
-        except UnicodeDecodeError as exc:
-            raise TrocarposeError(f"{path}: not UTF-8 text (byte {exc.start}); save it as UTF-8 CSV") from None
+        text = read_csv_text(path)
         rows = [r for r in csv.reader(text.splitlines()) if r and any(c.strip() for c in r)]
         if not rows:
             raise TrocarposeError(f"{path}: empty")

@@ -208,7 +208,7 @@ def cmd_evaluate(args) -> int:
         title = f"{Path(args.estimate).name} vs {Path(args.em).name} (clock offset {report['clock_offset_s']:.4f} s)"
     print(format_table(report, title))
     extra = [f"lost {report['n_lost']}"]
-    for k in ("n_predicted", "n_nan", "n_unmatched", "n_truth_missing", "n_em_nan", "n_estimate_nan"):
+    for k in ("n_predicted", "n_nan", "n_unmatched", "n_truth_missing", "n_truth_nan", "n_em_nan", "n_estimate_nan"):
         if report.get(k):
             extra.append(f"{k[2:].replace('_', ' ')} {report[k]}")
     print("rows: " + ", ".join(extra))
@@ -218,7 +218,7 @@ def cmd_evaluate(args) -> int:
     for w in report.get("warnings", []):
         _eprint(f"warning: {w}")
     if report["n"] == 0:
-        _eprint("error: no estimate row could be paired with the reference (no common time or frame)")
+        _eprint(f"error: {_why_nothing_paired(report, args.truth or args.em)}")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
@@ -227,6 +227,15 @@ def cmd_evaluate(args) -> int:
         plot_report(series, report, plot, title)
         print(f"plot: {plot}")
     return 0 if report["n"] > 0 else 1
+
+
+def _why_nothing_paired(report: dict, reference: str) -> str:
+    """The one line saying why no row of the estimate could be scored."""
+    if report.get("n_truth_nan"):
+        return f"{reference}: no finite x_mm/y_mm/z_mm in any row paired with the estimate"
+    if (report.get("n_lost") or report.get("n_nan")) and not report.get("n_unmatched"):
+        return "every estimate row paired with the reference is lost or has no position"
+    return "no estimate row could be paired with the reference (no common time or frame)"
 
 
 def cmd_register(args) -> int:
@@ -248,8 +257,18 @@ def cmd_register(args) -> int:
     if only_s or only_t:
         _eprint("warning: fiducial ids in one file only, not used: "
                 + "; ".join(x for x in (f"source {only_s}" if only_s else "", f"target {only_t}" if only_t else "") if x))
-    if args.scale and not 0.5 < reg.scale < 2.0:
-        _eprint(f"warning: scale {reg.scale:.4g}: are the two files in different units (mm vs m)?")
+    if not 0.5 < reg.spread_ratio < 2.0:  # whether or not the scale is fitted
+        _eprint(f"warning: the target fiducials spread {reg.spread_ratio:.4g}x as wide as the source's: are the two "
+                "files in different units (mm vs m)?")
+    for name, ids in reg.few_rows.items():
+        _eprint(f"warning: {name} fiducial(s) {', '.join(map(str, ids))}: fewer than 3 rows each, so not checked "
+                "for outliers (repeat each measurement 3 or more times)")
+    bad = reg.suspect_fiducials()
+    if bad:
+        loo = dict(zip(reg.ids, reg.loo_mm))
+        _eprint(f"warning: fiducial(s) {', '.join(f'{i} ({loo[i]:.2f} mm)' for i in bad)} lie far from where the "
+                f"others put them (median {float(np.median(reg.loo_mm)):.2f} mm): a bad measurement? "
+                "Re-measure or leave it out")
     if args.truth:
         T_true = load_transform(args.truth)
         cs, _, _ = robust_centroids(src, args.source_mad)

@@ -92,12 +92,15 @@ def frame_time_warnings(t_est: np.ndarray, t_ref: np.ndarray) -> list[str]:
     return []
 
 
-def evaluate_truth(est: TimeSeries, truth: TimeSeries, max_gap_s: float = 0.1) -> tuple[dict, dict]:
+def evaluate_truth(est: TimeSeries, truth: TimeSeries, max_gap_s: float | None = None) -> tuple[dict, dict]:
     """Pair estimate rows with the truth (by ``frame`` when both have it, else by interpolating the
-    truth at the estimate's timestamps) and build the error report.
+    truth at the estimate's timestamps, across gaps up to ``max_gap_s``; None: 3 of the truth's
+    sample spacings, at least 0.1 s) and build the error report.
 
-    Returns (report, series) where series holds the paired arrays for plotting.  Lost rows are
-    counted (``n_lost``), not used; predicted rows are used and also reported on their own.
+    Returns (report, series) where series holds the paired arrays for plotting.  Every row not
+    used is counted: lost (``n_lost``), no estimate (``n_nan``), no truth row (``n_unmatched``)
+    or a truth row without a finite position (``n_truth_nan``); predicted rows are used and also
+    reported on their own.
     """
     status = _status(est)
     fe, ft = _frames(est), _frames(truth)
@@ -113,8 +116,11 @@ def evaluate_truth(est: TimeSeries, truth: TimeSeries, max_gap_s: float = 0.1) -
         t_ref[j >= 0] = truth.t[j[j >= 0]]
         time_warnings = frame_time_warnings(est.t, t_ref)
     else:
+        # a 7.5-Hz truth is interpolated between its samples, not dropped as all gaps
+        max_gap_s = max(0.1, 3.0 * median_spacing(truth)) if max_gap_s is None else max_gap_s
         gt = resample(truth, est.t, max_gap_s=max_gap_s)
         unmatched = int((~np.all(np.isfinite(gt), axis=1)).sum())
+        j = None
         truth_missing = 0
         paired_by = "timestamp"
         time_warnings = []
@@ -123,6 +129,8 @@ def evaluate_truth(est: TimeSeries, truth: TimeSeries, max_gap_s: float = 0.1) -
     has_est = np.all(np.isfinite(est.xyz), axis=1)
     use = ~lost & has_gt & has_est
     n_nan = int((~lost & has_gt & ~has_est).sum())
+    # paired by frame, but that truth row holds NaN (a dropped-out reference): not used, counted
+    truth_nan = 0 if j is None else int((~lost & (j >= 0) & ~has_gt).sum())
     rep = error_table(est.xyz[use], gt[use])
     rep.pop("n_nan", None)
     rep.update({
@@ -132,7 +140,9 @@ def evaluate_truth(est: TimeSeries, truth: TimeSeries, max_gap_s: float = 0.1) -
         "n_nan": n_nan,
         "n_unmatched": unmatched,
         "n_truth_missing": truth_missing,
+        "n_truth_nan": truth_nan,
         "paired_by": paired_by,
+        **({} if paired_by == "frame" else {"max_gap_s": float(max_gap_s)}),
         "warnings": unit_warnings(est.xyz, truth.xyz, "ground truth") + time_warnings,
     })
     for st in ("measured", "predicted"):

@@ -11,13 +11,14 @@ which set is called source; t = c_t − s R c_s.
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import TrocarposeError
 from ..geometry import quat_to_R
+from ..io.text import read_csv_text
 
 MAD_SCALE = 1.4826  # makes the MAD a consistent estimator of σ for Gaussian data
 
@@ -39,6 +40,13 @@ class Registration:
     inliers: int = 0
     outliers: int = 0
     flip_source_z: bool = False
+    # Checks a user needs to trust the transform: the two point sets' size ratio (Horn's symmetric
+    # scale, whether or not the scale was fitted: ~1000 for files in m and mm), each fiducial's
+    # leave-one-out error [mm] (its distance from where the others' registration puts it; None
+    # with fewer than 4), and the ids with fewer than 3 rows in a file (no MAD check was possible).
+    spread_ratio: float = 1.0
+    loo_mm: np.ndarray | None = None
+    few_rows: dict = field(default_factory=dict)
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         p = np.asarray(points, dtype=float).reshape(-1, 3)
@@ -54,7 +62,19 @@ class Registration:
             "fiducials": [int(i) for i in self.ids],
             "residuals_mm": [float(r) for r in self.residuals_mm],
             "flip_source_z": bool(self.flip_source_z),
+            "spread_ratio": float(self.spread_ratio),
+            "leave_one_out_mm": None if self.loo_mm is None else [float(r) for r in self.loo_mm],
+            "fewer_than_3_rows": {k: [int(i) for i in v] for k, v in self.few_rows.items()},
         }
+
+    def suspect_fiducials(self, factor: float = 4.0, floor_mm: float = 1.0) -> list[int]:
+        """Ids whose leave-one-out error exceeds ``factor`` x the median one and ``floor_mm``: one
+        bad centroid (a mis-touched pointer, a marker read once and wrong) moves the whole
+        transform, so it shows in every residual; left out, it stands apart."""
+        if self.loo_mm is None:
+            return []
+        lim = max(factor * float(np.median(self.loo_mm)), floor_mm)
+        return [int(i) for i, e in zip(self.ids, self.loo_mm) if e > lim]
 
 
 def horn_absolute_orientation(source: np.ndarray, target: np.ndarray, with_scale: bool = False):
@@ -129,11 +149,7 @@ def read_fiducials(path: str | Path) -> dict[int, np.ndarray]:
 def read_fiducials_counted(path: str | Path) -> tuple[dict[int, np.ndarray], int]:
     """As :func:`read_fiducials`, also returning the number of rows skipped for NaNs."""
     path = Path(path)
-    if not path.exists():
-        raise TrocarposeError(f"{path}: file not found")
-    if path.is_dir():
-        raise TrocarposeError(f"{path}: is a folder, expected a CSV file")
-    rows = [r for r in csv.reader(path.read_text().splitlines()) if any(c.strip() for c in r)]
+    rows = [r for r in csv.reader(read_csv_text(path).splitlines()) if any(c.strip() for c in r)]
     if not rows:
         raise TrocarposeError(f"{path}: empty file")
     head = [c.strip() for c in rows[0]]
@@ -211,7 +227,23 @@ def register_fiducials(
     T[:3, :3] = s * R @ F
     T[:3, 3] = t
     res = np.linalg.norm(A @ (s * R).T + t - B, axis=1)
-    return Registration(T, R, t, s, float(np.sqrt(np.mean(res**2))), res, ids, in_s + in_t, out_s + out_t, flip_source_z)
+    ra, rb = A - A.mean(axis=0), B - B.mean(axis=0)
+    spread = float(np.sqrt((rb**2).sum() / max((ra**2).sum(), 1e-300)))
+    loo = None
+    if len(ids) >= 4:
+        loo = np.empty(len(ids))
+        for k in range(len(ids)):
+            keep = np.arange(len(ids)) != k
+            try:
+                Rk, tk, sk = horn_absolute_orientation(A[keep], B[keep], with_scale)
+            except TrocarposeError:  # the others alone are collinear: no test for this one
+                loo[k] = 0.0
+                continue
+            loo[k] = float(np.linalg.norm(sk * Rk @ A[k] + tk - B[k]))
+    few = {name: [i for i in ids if int(np.all(np.isfinite(f[i]), axis=1).sum()) < 3]
+           for name, f in (("source", source), ("target", target))}
+    return Registration(T, R, t, s, float(np.sqrt(np.mean(res**2))), res, ids, in_s + in_t, out_s + out_t, flip_source_z,
+                        spread, loo, {k: v for k, v in few.items() if v})
 
 
 def load_transform(path: str | Path) -> np.ndarray:

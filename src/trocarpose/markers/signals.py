@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TrocarposeError
+from ..io.text import read_csv_text
 
 XYZ = ("x_mm", "y_mm", "z_mm")
 
@@ -65,14 +66,7 @@ def read_timeseries(path: str | Path) -> TimeSeries:
     """Read a ``timestamp_s,x_mm,y_mm,z_mm[,...]`` CSV; missing columns or text in number cells
     raise TrocarposeError naming the file, line and column."""
     path = Path(path)
-    if not path.exists():
-        raise TrocarposeError(f"{path}: file not found")
-    if path.is_dir():
-        raise TrocarposeError(f"{path}: is a folder, expected a CSV file")
-    try:
-        text = path.read_text()
-    except UnicodeDecodeError:
-        raise TrocarposeError(f"{path}: not a text CSV file") from None
+    text = read_csv_text(path)
     lines = text.splitlines()
     rows = list(csv.reader(lines))
     # Our writers end every row with a newline; a last row without one and with fewer fields than
