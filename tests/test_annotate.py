@@ -215,6 +215,38 @@ def test_cli_errors_are_one_line(run, tmp_path, capsys):
     assert not (tmp_path / "o" / "train").exists()
 
 
+def test_overwrite_never_deletes_an_input(run, tmp_path, capsys):
+    """Photos kept in OUT/train, a camera file kept as OUT/camera.json, or a folder there that is
+    not an earlier annotation: refused, with or without --overwrite, before anything is deleted."""
+    import shutil
+
+    board, pts = ["--board", run["truth"][0]["board"]], str(run["root"] / "points.json")
+    data = tmp_path / "data"
+    shutil.copytree(run["root"] / "images", data / "train")
+    photos = sorted(p.name for p in (data / "train").iterdir())
+    for extra in ([], ["--overwrite"]):
+        argv = ["annotate", str(data / "train"), "--camera", str(run["cam"]), *board, "--reference", "view_07.png",
+                "--correspondences", pts, "--out", str(data), "--no-progress", *extra]
+        assert main(argv) == 2
+        assert f"{data / 'train'}: is an input of this run" in _err(capsys)
+        assert sorted(p.name for p in (data / "train").iterdir()) == photos
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    shutil.copy(run["cam"], kept / "camera.json")  # the user's calibration (OpenCV YAML) under that name
+    before = (kept / "camera.json").read_bytes()
+    argv = ["annotate", str(run["sess_a"]), "--camera", str(kept / "camera.json"), *board, "--reference", "view_07.png",
+            "--correspondences", pts, "--out", str(kept), "--no-progress", "--overwrite"]
+    assert main(argv) == 2 and "is an input of this run" in _err(capsys)
+    assert (kept / "camera.json").read_bytes() == before
+    other = tmp_path / "other"
+    (other / "train").mkdir(parents=True)
+    (other / "train" / "notes.txt").write_text("mine")
+    argv = ["annotate", str(run["sess_a"]), "--camera", str(run["cam"]), *board, "--reference", "view_07.png",
+            "--correspondences", pts, "--out", str(other), "--no-progress", "--overwrite"]
+    assert main(argv) == 2 and "not an earlier annotation (it holds 1 item that is not a BOP scene" in _err(capsys)
+    assert (other / "train" / "notes.txt").read_text() == "mine"
+
+
 def test_gui_without_highgui_explains_what_to_install(run, tmp_path, capsys):
     try:
         cv2.namedWindow("probe")

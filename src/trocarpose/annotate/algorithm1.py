@@ -230,9 +230,47 @@ def _resolve_reference(session: Session, images: list[Path]) -> Path:
     raise TrocarposeError(f"{session.reference}: reference image not found (in {session.images_dir} or as a path)")
 
 
-def _prepare_out(out_dir: Path, split: str, overwrite: bool) -> None:
+def _not_ours(p: Path, split: str) -> str | None:
+    """Why ``p`` (one of the paths annotate writes) is not what an earlier annotate run left
+    there, or None: a split folder must hold BOP scenes only, and camera.json be a BOP camera."""
+    if p.name == split and p.is_dir():
+        from ..datasets.bop import _is_scene_dir
+
+        other = [q for q in p.iterdir() if not (q.is_dir() and q.name.isdigit() and _is_scene_dir(q))
+                 and q.name != "coco.json"]
+        if other:
+            n = len(other)
+            return (f"it holds {n} {'item that is not a BOP scene' if n == 1 else 'items that are not BOP scenes'}, "
+                    f"such as {sorted(other)[0].name}")
+    elif p.name == "camera.json" and p.is_file():
+        import json
+
+        try:
+            d = json.loads(p.read_text())
+        except (OSError, ValueError):
+            return "it is not a JSON camera file written by annotate"
+        if not (isinstance(d, dict) and "depth_scale" in d and "fx" in d):
+            return "it is a camera file, not the BOP camera.json annotate writes"
+    return None
+
+
+def _prepare_out(out_dir: Path, split: str, overwrite: bool, inputs: list[Path] = ()) -> None:
+    """Clear what an earlier run wrote to out_dir (with ``overwrite``), never an input: ``inputs``
+    (images, reference, points, cameras, models) inside a path about to be removed, or a path
+    that does not look like annotate's own output, are refused before anything is deleted."""
     ours = [out_dir / n for n in OUTPUTS] + [out_dir / split]
     existing = [p for p in ours if p.exists()]
+    resolved = [(Path(i), Path(i).resolve()) for i in inputs if i is not None and Path(i).exists()]
+    for p in existing:
+        r = p.resolve()
+        hit = next(((i, ri == r) for i, ri in resolved if ri == r or r in ri.parents), None)
+        if hit is not None:
+            what = "is an input of this run" if hit[1] else f"holds the input {hit[0]}"
+            raise TrocarposeError(f"{p}: {what}, and annotating into {out_dir} would replace it; write the "
+                                  "dataset to another --out")
+        why = _not_ours(p, split)
+        if why is not None:
+            raise TrocarposeError(f"{p}: not an earlier annotation ({why}); choose another --out")
     if existing and not overwrite:
         raise TrocarposeError(f"{out_dir}: already holds an annotation ({existing[0].name}); pass --overwrite to replace it")
     for p in existing:
@@ -344,6 +382,7 @@ def annotate(
     overwrite: bool = False,
     progress: bool = True,
     camera_loader=None,
+    input_paths: tuple = (),
 ) -> AnnotationReport:
     """Run Algorithm 1 on every session and write one BOP dataset (a scene per session).
 
@@ -352,6 +391,8 @@ def annotate(
     image is left out; min_markers: fewest board markers for a usable pose; max_click_rms_px: PnP RMS
     of the clicked reference points above which the session is refused (default
     ``DEFAULT_MAX_CLICK_RMS_PX``).
+    input_paths: other files the run reads (the camera, model, keypoints and sessions files), which
+    ``overwrite`` must not delete.
     Returns the report (also written to out_dir/annotation_report.json).
     """
     from tqdm import tqdm
@@ -408,7 +449,9 @@ def annotate(
     for *_, c in anchored[1:]:
         if c.size != size0:
             raise TrocarposeError(f"sessions use different image sizes ({size0} vs {c.size}); annotate them into separate datasets")
-    _prepare_out(out_dir, split, overwrite)
+    inputs = [p for sres, images, _, _ in anchored for p in (sres.session.images_dir, sres.reference_path,
+                                                             sres.session.points, sres.session.camera)]
+    _prepare_out(out_dir, split, overwrite, inputs + list(input_paths))
     write_bop_models(out_dir / "models", mesh, obj_id=obj_id, symmetric=True)
     writer = BopWriter(out_dir, split=split, camera=anchored[0][3], rgb_ext=rgb_ext)
     qa_dir = out_dir / "qa"

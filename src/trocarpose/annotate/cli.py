@@ -278,6 +278,7 @@ def _annotate(args) -> int:
         sessions, camera, board, args.out, mesh=mesh, keypoints=keypoints, max_reproj_px=args.max_reproj_px,
         min_markers=args.min_markers, max_click_rms_px=args.max_click_rms_px, split=args.split, rgb_ext="." + args.image_format, gui=args.gui,
         overwrite=args.overwrite, progress=not args.no_progress, camera_loader=load_camera,
+        input_paths=tuple(p for p in (args.camera, args.model, args.keypoints, args.sessions) if p),
     )
     print(report.summary())
     if report.interrupted:
