@@ -6,6 +6,7 @@ Two capture sessions (board + standing trocar, distorted camera): the first is c
 """
 
 import json
+from pathlib import Path
 import os
 
 import cv2
@@ -245,6 +246,48 @@ def test_overwrite_never_deletes_an_input(run, tmp_path, capsys):
             "--correspondences", pts, "--out", str(other), "--no-progress", "--overwrite"]
     assert main(argv) == 2 and "not an earlier annotation (it holds 1 item that is not a BOP scene" in _err(capsys)
     assert (other / "train" / "notes.txt").read_text() == "mine"
+
+
+def test_clicks_on_an_exif_turned_phone_photo(run, tmp_path, capsys):
+    """A reference stored landscape with EXIF orientation 6 (a phone held upright): clicks taken in
+    a viewer, which shows it turned, are refused until POINTS.json says so, then mapped back."""
+    import shutil
+
+    from PIL import Image
+
+    root, truth = run["root"], run["truth"][0]
+    sess = tmp_path / "phone"
+    shutil.copytree(root / "images", sess)
+    ref = sess / truth["reference"]
+    im = Image.open(ref).convert("RGB")
+    exif = im.getexif()
+    exif[0x0112] = 6
+    jpg = ref.with_suffix(".jpg")
+    im.save(jpg, quality=97, exif=exif.tobytes())
+    ref.unlink()
+    W, H = im.size
+    d = json.loads((root / "points.json").read_text())
+    # as a viewer shows it: turned 90° clockwise, so stored (u, v) is seen at (H - 1 - v, u)
+    shown = [{**q, "uv": [H - 1 - q["uv"][1], q["uv"][0]]} for q in d["points"]]
+    base = ["annotate", str(sess), "--camera", str(run["cam"]), "--board", truth["board"], "--reference", jpg.name,
+            "--no-progress"]
+    pts = tmp_path / "shown.json"
+    pts.write_text(json.dumps({"points": shown, "image": jpg.name}))
+    assert main(base + ["--correspondences", str(pts), "--out", str(tmp_path / "a")]) == 2
+    err = _err(capsys)
+    assert f"{jpg.name} has EXIF orientation 6, so viewers show it turned ({H}x{W})" in err and "exif_oriented" in err
+    pts.write_text(json.dumps({"points": shown, "image": jpg.name, "exif_oriented": True}))
+    out = tmp_path / "b"
+    assert main(base + ["--correspondences", str(pts), "--out", str(out)]) == 0
+    capsys.readouterr()
+    report = json.loads((out / "annotation_report.json").read_text())
+    ds = load_bop(out)
+    worst = 0.0
+    for sample in ds:
+        name = next(f["image"] for f in report["sessions"][0]["images"] if f["im_id"] == sample.im_id)
+        T = np.array(truth["images"][Path(name).with_suffix(".png").name]["T_cam_trocar"])
+        worst = max(worst, float(np.linalg.norm(sample.instances[0].t - T[:3, 3])))
+    assert len(ds) == len(truth["images"]) and worst < 0.5
 
 
 def test_gui_without_highgui_explains_what_to_install(run, tmp_path, capsys):

@@ -205,3 +205,33 @@ def test_bag_images_and_poses(tmp_path, ros1):
         open_source(f"{bag}:/em/pose")
     with pytest.raises(TrocarposeError, match="give the image topic"):
         open_source(str(bag))  # two image topics: ambiguous
+
+
+def _jpeg_with_orientation(path, img, orientation):
+    from PIL import Image
+
+    im = Image.fromarray(img[:, :, ::-1].copy())
+    exif = im.getexif()
+    exif[0x0112] = orientation
+    im.save(path, quality=95, exif=exif.tobytes())
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_exif_display_to_stored_agrees_with_opencv(tmp_path, orientation):
+    """A point found in the image as OpenCV turns it by its EXIF tag maps back to where it is stored."""
+    import cv2
+
+    from trocarpose.io.images import exif_display_to_stored, exif_orientation
+
+    W, H = 96, 64
+    img = np.zeros((H, W, 3), np.uint8)
+    cv2.circle(img, (70, 15), 4, (255, 255, 255), -1)  # off every axis of symmetry
+    path = tmp_path / f"o{orientation}.jpg"
+    _jpeg_with_orientation(path, img, orientation)
+    assert exif_orientation(path) == orientation
+    shown = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)  # turned as a viewer turns it
+    assert shown.shape == ((W, H) if orientation >= 5 else (H, W))
+    m = cv2.moments((shown > 128).astype(np.uint8))
+    uv_shown = np.array([[m["m10"] / m["m00"], m["m01"] / m["m00"]]])
+    assert exif_display_to_stored(uv_shown, orientation, W, H) == pytest.approx(np.array([[70.0, 15.0]]), abs=0.2)
+    assert exif_orientation(tmp_path / "missing.jpg") == 1

@@ -287,6 +287,28 @@ def _load_undistorted(p: Path, cam: Camera) -> np.ndarray:
     return cam.undistort_image(img) if cam.has_distortion else img
 
 
+def _clicks_in_stored_grid(pts: Correspondences, ref_path: Path, W: int, H: int) -> Correspondences:
+    """The clicks in the reference's stored pixel grid (what the camera's intrinsics describe).
+
+    A phone photo carries an EXIF orientation that every viewer applies: clicks taken in one
+    are turned against the stored pixels, yet fit a pose just as well (in an audit, 0.1 px RMS
+    and every frame 44 mm / 42° off).  So for such a reference POINTS.json must say which grid
+    its clicks are in; "exif_oriented": true maps them back."""
+    from ..io.images import exif_display_to_stored, exif_orientation
+
+    o = exif_orientation(ref_path)
+    if o == 1 or pts.exif_oriented is False:
+        return pts
+    if pts.exif_oriented is None:
+        shown = f"{H}x{W}" if o >= 5 else f"{W}x{H}"
+        raise TrocarposeError(
+            f"{pts.source}: the reference {ref_path.name} has EXIF orientation {o}, so viewers show it turned "
+            f"({shown}) while its pixels are stored {W}x{H}; say which the clicks are in: \"exif_oriented\": true "
+            "(clicked in a viewer) or false (in the stored grid), or click with --gui")
+    uv = exif_display_to_stored(pts.uv, o, W, H)
+    return Correspondences(pts.names, uv, pts.xyz, pts.undistorted, pts.image, pts.source, False)
+
+
 def _anchor_session(scene_id, s: Session, ref_path: Path, pts, cam: Camera, wcam: Camera, board: BoardSpec, mesh,
                     keypoints, max_reproj_px: float, min_markers: int, gui: bool, axis_len: float,
                     max_click_rms_px: float = DEFAULT_MAX_CLICK_RMS_PX) -> "SessionResult":
@@ -309,6 +331,7 @@ def _anchor_session(scene_id, s: Session, ref_path: Path, pts, cam: Camera, wcam
         raise TrocarposeError(f"{ref_path}: reference image: the board pose is ambiguous; choose another reference")
     if pts is not None and not gui:
         H, W = ref_img.shape[:2]
+        pts = _clicks_in_stored_grid(pts, ref_path, W, H)
         off = [(n, u, v) for n, (u, v) in zip(pts.names, pts.uv) if not (-0.5 <= u <= W - 0.5 and -0.5 <= v <= H - 0.5)]
         if off:
             n, u, v = off[0]

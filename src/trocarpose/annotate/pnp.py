@@ -4,8 +4,11 @@ POINTS.json::
 
     {"points": [{"name": "top_outer_0deg", "uv": [u, v]}, ...],
      "image": "ref.png",          (optional: the reference image these were clicked on)
-     "undistorted": false}        (optional: true when clicked on the undistorted image,
+     "undistorted": false,        (optional: true when clicked on the undistorted image,
                                    as ``--gui`` does; default: on the image as captured)
+     "exif_oriented": false}      (optional: true when clicked on a photo turned as viewers
+                                   show it by its EXIF orientation, false when in its stored
+                                   pixel grid; required for a reference that has one)
 
 A point may give its own model coordinates ``"xyz": [x, y, z]`` (mm, model frame), which lets any
 CAD model be annotated without a keypoint list; otherwise ``name`` is looked up in the model's
@@ -44,6 +47,7 @@ class Correspondences:
     undistorted: bool = False
     image: str | None = None
     source: str = ""
+    exif_oriented: bool | None = None  # None: not said (a problem only for an EXIF-turned reference)
 
     def __len__(self) -> int:
         return len(self.names)
@@ -108,8 +112,11 @@ def parse_points(data: dict, keypoints: dict[str, np.ndarray] | None, src: str =
     und = data.get("undistorted", False)
     if not isinstance(und, bool):
         raise TrocarposeError(f'{src}: "undistorted" must be true or false')
+    exif = data.get("exif_oriented")
+    if exif is not None and not isinstance(exif, bool):
+        raise TrocarposeError(f'{src}: "exif_oriented" must be true or false')
     img = data.get("image")
-    return Correspondences(names, np.array(uvs), np.array(xyzs), und, None if img is None else str(img), src)
+    return Correspondences(names, np.array(uvs), np.array(xyzs), und, None if img is None else str(img), src, exif)
 
 
 def load_points(path: str | os.PathLike, keypoints: dict[str, np.ndarray] | None) -> Correspondences:
@@ -122,8 +129,9 @@ def load_points(path: str | os.PathLike, keypoints: dict[str, np.ndarray] | None
 def save_points(path: str | os.PathLike, names: list[str], uv: np.ndarray, undistorted: bool,
                 image: str | None = None) -> None:
     """Write POINTS.json."""
+    # our own viewer shows the stored pixel grid, whatever the file's EXIF orientation
     d = {"points": [{"name": n, "uv": [float(u), float(v)]} for n, (u, v) in zip(names, np.asarray(uv, float))],
-         "undistorted": bool(undistorted)}
+         "undistorted": bool(undistorted), "exif_oriented": False}
     if image is not None:
         d["image"] = image
     Path(path).parent.mkdir(parents=True, exist_ok=True)

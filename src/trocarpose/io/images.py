@@ -100,3 +100,37 @@ def file_encoding_problem(path: str | Path) -> str | None:
         f.seek(max(size - 64, len(head)))
         tail = f.read()
     return encoding_problem(head + tail) if size > len(head) else encoding_problem(head)
+
+
+def exif_orientation(path: str | Path) -> int:
+    """The EXIF Orientation tag (1-8) of an image file; 1 (as stored) when it has none or it
+    cannot be read.  Phones store a portrait photo in the sensor's landscape grid with tag 6,
+    and every viewer shows it turned."""
+    try:
+        from PIL import Image
+    except ImportError:  # Pillow comes with matplotlib; without it nothing can be said
+        return 1
+    try:
+        with Image.open(path) as im:
+            o = int(im.getexif().get(0x0112, 1))
+    except Exception:  # any unreadable header: the pixel reader reports the file's problems
+        return 1
+    return o if 1 <= o <= 8 else 1
+
+
+def exif_display_to_stored(uv: np.ndarray, orientation: int, width: int, height: int) -> np.ndarray:
+    """Pixel coordinates (N, 2) taken on an image as a viewer shows it (turned by its EXIF
+    ``orientation``) -> the same points in the stored ``width`` x ``height`` grid.
+
+    The eight orientations (EXIF 2.32, tag 0x0112; as applied by ``cv2.imread`` without
+    IMREAD_IGNORE_ORIENTATION): 1 as stored, 2 mirrored left-right, 3 turned 180°, 4 mirrored
+    top-bottom, 5 transposed, 6 turned 90° clockwise, 7 transversed, 8 turned 90° anticlockwise.
+    Pixel centres are integers, so a mirror maps u to (width - 1) - u."""
+    uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+    x, y = uv[:, 0], uv[:, 1]
+    W, H = float(width - 1), float(height - 1)
+    stored = {
+        1: (x, y), 2: (W - x, y), 3: (W - x, H - y), 4: (x, H - y),
+        5: (y, x), 6: (y, H - x), 7: (W - y, H - x), 8: (W - y, x),
+    }[int(orientation)]
+    return np.stack(stored, axis=1)
