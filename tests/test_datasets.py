@@ -141,6 +141,26 @@ def test_image_size_from_image_without_camera_json(tmp_path):
     assert (ds[0].width, ds[0].height) == (W, H) and ds.camera is None
 
 
+def test_zero_padded_image_ids_are_the_same_images(tmp_path):
+    """Some converters write scene files keyed "000001": the same images, with their instances."""
+    _write_dataset(tmp_path, n_images=2)
+    ref = load_bop(tmp_path, "train")
+    for f in (tmp_path / "train").glob("*/scene_*.json"):
+        d = json.loads(f.read_text())
+        f.write_text(json.dumps({f"{int(k):06d}": v for k, v in d.items()}))
+    ds = load_bop(tmp_path, "train")
+    assert [(s.scene_id, s.im_id, len(s.instances)) for s in ds] == [(s.scene_id, s.im_id, len(s.instances)) for s in ref]
+    assert sum(len(s.instances) for s in ds) > 0
+    f = tmp_path / "train/000000/scene_gt.json"
+    d = json.loads(f.read_text())
+    f.write_text(json.dumps({**d, "1": d["000001"]}))
+    with pytest.raises(TrocarposeError, match="scene_gt.json: image 1 appears under two keys"):
+        load_bop(tmp_path, "train")
+    f.write_text(json.dumps({**d, "one": []}))
+    with pytest.raises(TrocarposeError, match="scene_gt.json: image id 'one' is not an integer"):
+        load_bop(tmp_path, "train")
+
+
 @pytest.mark.parametrize("damage,match", [
     (lambda r: (r / "train/000000/scene_gt.json").unlink(), "scene_gt.json: scene_gt.json not found"),
     (lambda r: (r / "train/000000/scene_gt.json").write_text("{oops"), "scene_gt.json: invalid JSON"),

@@ -428,6 +428,21 @@ def _is_scene_dir(p: Path) -> bool:
     return p.is_dir() and ((p / "scene_gt.json").is_file() or (p / "scene_camera.json").is_file())
 
 
+def _by_image_id(d: dict, path: Path) -> dict[int, object]:
+    """A scene file's mapping re-keyed by integer image id; a key that is not an integer, or two
+    keys for one id ("3" and "003"), raise TrocarposeError naming the file."""
+    out: dict[int, object] = {}
+    for k, v in d.items():
+        try:
+            i = int(str(k).strip())
+        except ValueError:
+            raise TrocarposeError(f"{path}: image id {k!r} is not an integer") from None
+        if i in out:
+            raise TrocarposeError(f"{path}: image {i} appears under two keys")
+        out[i] = v
+    return out
+
+
 def _scene_dirs(split_dir: Path) -> list[Path]:
     return sorted(p for p in split_dir.iterdir() if p.name.isdigit() and _is_scene_dir(p))
 
@@ -596,16 +611,16 @@ def _load_scene(scene_dir: Path, scene_id: int, camera: Camera | None, keep_obj,
     images = _listing(rgb_dir)
     masks, masks_visib = _listing(scene_dir / "mask"), _listing(scene_dir / "mask_visib")
     depths = _listing(scene_dir / "depth")
-    try:
-        im_ids = sorted({int(k) for k in scene_cam} | {int(k) for k in scene_gt})
-    except ValueError:
-        raise TrocarposeError(f"{scene_dir}: image ids in the scene files must be integers") from None
+    # Keys are image ids as text: "3" in BOP's files, "000003" in some converters' (both mean 3)
+    scene_cam, scene_gt, scene_info = (_by_image_id(d, p) for p, d in
+                                       ((cam_path, scene_cam), (gt_path, scene_gt), (info_path, scene_info)))
+    im_ids = sorted(set(scene_cam) | set(scene_gt))
     if not im_ids and images:
         im_ids = sorted(int(s) for s in images if s.isdigit())
     size = (camera.width, camera.height) if camera is not None else None  # else: this scene's first image
     out = []
     for im_id in im_ids:
-        key, stem = str(im_id), f"{im_id:06d}"
+        key, stem = im_id, f"{im_id:06d}"
         rgb_path = images.get(stem)
         if rgb_path is None:
             raise TrocarposeError(f"{rgb_dir / (stem + '.png')}: image not found (nor .jpg)")
