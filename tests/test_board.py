@@ -108,7 +108,7 @@ def test_board_pose_cli_json(capture, tmp_path, capsys):
     poses = json.loads(out.read_text())
     assert [p["image"] for p in poses] == [n for n in sorted(truth["images"])[:3]] + ["blank.png", "small.png"]
     for p, name in zip(poses[:3], sorted(truth["images"])):
-        assert set(p) == POSES_KEYS_OK and p["ok"] is True
+        assert set(p) - {"note"} == POSES_KEYS_OK and p["ok"] is True  # note: e.g. an outlying marker dropped
         T = np.array(truth["images"][name]["T_cam_board"])
         R = np.array(p["R"])
         assert np.allclose(cv2.Rodrigues(np.array(p["rvec"]))[0], R, atol=1e-9)
@@ -124,6 +124,35 @@ def test_board_pose_cli_json(capture, tmp_path, capsys):
                "--board", truth["board"], "--out", str(tmp_path / "none.json"), "--no-progress"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "no usable board pose in any of the 2 images" in err[0] and "320x240" in err[0]
+
+
+def test_board_pose_leaves_out_marker_ids_seen_twice(capture, tmp_path, capsys):
+    """A second print of the board beside the first: its ids cannot be told apart, so they are
+    left out (one PnP over both put the pose 100 mm off), and a pose whose corners do not fit is
+    not ok."""
+    root, truth = capture
+    name = sorted(truth["images"])[0]
+    img = cv2.imread(str(root / "images" / name))
+    H, W = img.shape[:2]
+    two, strip = img.copy(), img.copy()
+    two[:, : W // 2] = img[:, W // 2 : 2 * (W // 2)]  # the right half again on the left: all seen twice
+    strip[:, : W // 8] = img[:, W // 2 : W // 2 + W // 8]  # a strip of it: some seen twice
+    for n, im in (("two.png", two), ("strip.png", strip)):
+        cv2.imwrite(str(tmp_path / n), im)
+    out = tmp_path / "p.json"
+    rc = main(["board-pose", str(tmp_path / "two.png"), str(tmp_path / "strip.png"), str(root / "images" / name),
+               "--camera", str(root / "camera_true.yaml"), "--board", truth["board"], "--out", str(out), "--no-progress"])
+    assert rc == 0
+    p2, ps, good = json.loads(out.read_text())
+    assert p2["ok"] is False and "every board marker found is seen more than once" in p2["reason"]
+    assert ps["ok"] is True and "seen more than once, left out" in ps["note"]
+    T = np.array(truth["images"][name]["T_cam_board"])
+    assert np.linalg.norm(np.array(ps["t_mm"]) - T[:3, 3]) < 0.5 and good["ok"] is True
+    capsys.readouterr()
+    rc = main(["board-pose", str(root / "images" / name), "--camera", str(root / "camera_true.yaml"), "--board",
+               truth["board"], "--out", str(out), "--no-progress", "--max-reproj-px", "0.0001"])
+    (q,) = json.loads(out.read_text())
+    assert rc == 2 and q["ok"] is False and "exceeds --max-reproj-px 0.0001" in q["reason"]
 
 
 def test_public_board_with_missing_centre_markers():

@@ -121,6 +121,7 @@ class BoardObservation:
     n_markers: int
     marker_corners: list = field(default_factory=list)
     marker_ids: np.ndarray | None = None
+    duplicate_ids: list = field(default_factory=list)  # board ids seen more than once: left out
 
     @property
     def n_points(self) -> int:
@@ -317,8 +318,19 @@ class BoardSpec:
                               f"{' ...' if len(seen) > 8 else ''}), none of the board's ids "
                               f"{min(board_ids)}-{max(board_ids)}: is the board SPEC right?")
             return None
+        # An id seen twice (a second print of the board, or another target with the same
+        # dictionary in view) cannot say which copy is this board's: one PnP over both gave a
+        # pose 100 mm off at 292 px RMS.  Every copy of such an id is left out.
+        flat = np.asarray(ids).ravel()
+        uniq, count = np.unique(flat[keep], return_counts=True)
+        dup = sorted(int(i) for i in uniq[count > 1])
+        keep = [k for k in keep if int(flat[k]) not in dup]
+        if not keep:
+            self.last_miss = (f"every board marker found is seen more than once (ids {', '.join(map(str, dup[:8]))}"
+                              f"{' ...' if len(dup) > 8 else ''}): two boards, or a second print, in view?")
+            return None
         corners = [corners[k] for k in keep]
-        ids = np.asarray(ids).reshape(-1)[keep].reshape(-1, 1).astype(np.int32)
+        ids = flat[keep].reshape(-1, 1).astype(np.int32)
         obj, img = board.matchImagePoints(corners, ids)
         obj = np.asarray(obj, dtype=float).reshape(-1, 3)
         img = np.asarray(img, dtype=float).reshape(-1, 2)
@@ -326,7 +338,7 @@ class BoardSpec:
         groups = np.repeat(ids.ravel(), 4)
         if len(groups) != len(obj):
             raise RuntimeError("matchImagePoints returned an unexpected number of points")
-        return BoardObservation(obj, img, groups, len(ids), list(corners), ids)
+        return BoardObservation(obj, img, groups, len(ids), list(corners), ids, dup)
 
     def _detect_charuco(self, gray, K, dist):
         cp = cv2.aruco.CharucoParameters()

@@ -54,10 +54,13 @@ class BoardPose:
         return Rt_to_T(self.R, self.t_mm)
 
     def to_json(self) -> dict:
-        """The POSES.json entry: image, ok, reason (when not ok), n_markers, R, t_mm, rvec, reproj_rms_px."""
+        """The POSES.json entry: image, ok, reason (when not ok), note (when ok, with something to
+        say: markers dropped or left out, an ambiguous pose), n_markers, R, t_mm, rvec, reproj_rms_px."""
         d = {"image": self.image, "ok": bool(self.ok)}
         if not self.ok:
             d["reason"] = self.reason or "no pose"
+        elif self.reason:
+            d["note"] = self.reason
         d["n_markers"] = int(self.n_markers)
         d["R"] = None if self.R is None else np.asarray(self.R).tolist()
         d["t_mm"] = None if self.t_mm is None else np.asarray(self.t_mm).ravel().tolist()
@@ -160,15 +163,25 @@ def pose_from_observation(
         pose.reason = f"{dropped} outlying {unit}(s) dropped"
     if ambiguous:
         pose.reason = ((pose.reason + "; ") if pose.reason else "") + "pose ambiguous (IPPE's two solutions fit alike)"
+    if obs.duplicate_ids:
+        d = obs.duplicate_ids
+        pose.reason = (((pose.reason + "; ") if pose.reason else "") + f"marker id(s) {', '.join(map(str, d[:8]))}"
+                       f"{' ...' if len(d) > 8 else ''} seen more than once, left out")
     return pose
 
 
 def estimate_board_pose(image: np.ndarray, camera: Camera, board: BoardSpec, name: str = "",
-                        min_markers: int = 1) -> BoardPose:
-    """Detect the board in ``image`` (BGR/gray, the camera's size) and estimate T_camera<-board."""
+                        min_markers: int = 1, max_reproj_px: float | None = None) -> BoardPose:
+    """Detect the board in ``image`` (BGR/gray, the camera's size) and estimate T_camera<-board;
+    a pose whose corner reprojection RMS exceeds ``max_reproj_px`` (None: any) is not ok."""
     camera.check_image(image, name or "image")
     obs = board.detect(image, camera.K, camera.dist)
     bp = pose_from_observation(obs, camera, name, min_markers=min_markers)
     if obs is None and getattr(board, "last_miss", None):
         bp.reason = f"board not found: {board.last_miss}"
+    if bp.ok and max_reproj_px is not None and bp.reproj_rms_px > max_reproj_px:
+        # the board was found but the pose does not fit its own corners: not a pose to use
+        bp.ok = False
+        bp.reason = (f"reprojection error {bp.reproj_rms_px:.2f} px exceeds --max-reproj-px {max_reproj_px:g}"
+                     + (f" ({bp.reason})" if bp.reason else ""))
     return bp

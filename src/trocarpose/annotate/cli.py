@@ -50,6 +50,9 @@ def register(subparsers) -> None:
     p.add_argument("--board", required=True, help=BOARD_HELP)
     p.add_argument("--out", required=True, type=Path, help="POSES.json to write")
     p.add_argument("--min-markers", type=int, default=1, help="fewest markers for a pose (default 1)")
+    p.add_argument("--max-reproj-px", type=float, default=1.0,
+                   help="a pose whose board corners reproject with a larger RMS [px] is reported with ok false "
+                        "(default 1.0, as annotate)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_board_pose)
 
@@ -167,6 +170,8 @@ def _board_pose(args) -> int:
 
     if args.min_markers < 1:
         raise TrocarposeError(f"--min-markers: must be >= 1, got {args.min_markers}")
+    if not (np.isfinite(args.max_reproj_px) and args.max_reproj_px > 0):
+        raise TrocarposeError(f"--max-reproj-px: must be a positive number of pixels, got {args.max_reproj_px}")
     board = parse_board(args.board)
     camera = load_camera(args.camera)
     if not board.orientation_unique:
@@ -186,7 +191,8 @@ def _board_pose(args) -> int:
         except TrocarposeError as exc:
             poses.append(BoardPose(name, False, 0, reason=str(exc).removeprefix(f"{p}: ")))
             continue
-        poses.append(estimate_board_pose(img, camera, board, name, min_markers=args.min_markers))
+        poses.append(estimate_board_pose(img, camera, board, name, min_markers=args.min_markers,
+                                         max_reproj_px=args.max_reproj_px))
     entries = [bp.to_json() for bp in poses]
     save_json(args.out, entries)
     ok = [bp for bp in poses if bp.ok]
