@@ -98,6 +98,27 @@ def test_clock_offset_of_a_short_recording_is_refined_on_the_positions():
     assert abs(est - offset) < 0.01
 
 
+def test_clock_offset_of_30_and_40_hz_streams_is_not_pulled_to_sample_coincidences():
+    """A 30-Hz camera against a noisy 40-Hz EM tracker: at the true offset every third frame
+    lands on an EM sample, where linear interpolation averages no noise; unsmoothed, the position
+    cost had its minima 3-12 ms to either side (sd 5 ms over noise seeds)."""
+    from trocarpose.markers.signals import TimeSeries, estimate_clock_offset
+
+    def traj(t):
+        return np.column_stack([8 * np.sin(2 * np.pi * t / 5.0), 6 * np.sin(2 * np.pi * t / 4.3 + 1),
+                                25 + 5 * np.sin(2 * np.pi * t / 7.0)])
+
+    ta = np.arange(300) / 30.0
+    tb = np.arange(-0.25, 10.25, 1 / 40.0)
+    errs = []
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        b = TimeSeries(tb + 5.8045, traj(tb) + rng.normal(0, 0.28, (len(tb), 3)))
+        errs.append(estimate_clock_offset(TimeSeries(ta, traj(ta)), b, signal="position")[0] - 5.8045)
+    errs = 1000 * np.array(errs)
+    assert abs(errs.mean()) < 1.5 and np.abs(errs).max() < 5.0, errs
+
+
 def test_conflicting_repeated_timestamps_are_refused(tmp_path):
     from trocarpose.markers.signals import sort_unique
 

@@ -288,9 +288,16 @@ def estimate_clock_offset(
     if refine:
         need_a = max(int(min_overlap * len(a)), 10)  # in a's own samples, not grid steps: a 30-Hz camera has
         # a third as many samples as the 0.01-s grid, and the refinement used to find none enough
+        # b is interpolated at a's times, and the noise left after linear interpolation depends
+        # on where each time falls between b's samples (least where it lands on one): at the true
+        # offset of a 30-Hz and a 40-Hz stream every third frame lands on a sample, which pulled
+        # the minimum 3-12 ms off.  Smoothing b over 0.25 s first removes that noise floor.
+        step = float(np.median(np.diff(b.t)))
+        window = int(round(0.25 / step)) | 1 if step > 0 else 0
+        bs = TimeSeries(b.t, savgol(b.xyz, window, 2), b.extra, b.columns, b.name) if window >= 5 else b
 
         def cost(off):
-            pb = resample(b, a.t + off, max_gap_s=np.inf)
+            pb = resample(bs, a.t + off, max_gap_s=np.inf)
             ok = np.all(np.isfinite(pb), axis=1)
             if ok.sum() < need_a:
                 return np.inf
