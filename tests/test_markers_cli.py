@@ -118,6 +118,26 @@ def test_single_marker_layout_and_unseen_ids(sim, tmp_path, capsys):
     assert r["n"] == 0 and r["n_lost"] == 24 and r["euclidean"]["rmse"] is None
 
 
+def test_a_layout_whose_spacing_is_wrong_is_warned(sim, tmp_path, capsys):
+    """The markers sit 8 mm apart; a layout that says 5 mm makes each two-marker frame a one-marker
+    fit (or none): said, with both distances."""
+    lay = json.loads((sim / "layout.json").read_text())
+    xs = sorted(abs(m["center_mm"][0]) for m in lay["markers"])
+    wrong = dict(lay, markers=[dict(m, center_mm=[2.5 * np.sign(m["center_mm"][0]), *m["center_mm"][1:]])
+                               for m in lay["markers"]])
+    (tmp_path / "l.json").write_text(json.dumps(wrong))
+    capsys.readouterr()
+    assert main(["markers", "track", str(sim / "frames"), "--camera", str(sim / "camera.json"), "--layout",
+                 str(tmp_path / "l.json"), "--out", str(tmp_path / "e.csv"), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "did not fit the layout together (markers 2 and 3: centres " in err and "the layout says 5.00 mm" in err
+    measured = float(err.split("centres ")[1].split(" mm")[0])
+    assert measured == pytest.approx(2 * xs[0], abs=0.3)
+    assert main(["markers", "track", str(sim / "frames"), "--camera", str(sim / "camera.json"), "--layout",
+                 str(sim / "layout.json"), "--out", str(tmp_path / "ok.csv"), "--no-progress"]) == 0
+    assert "did not fit the layout" not in capsys.readouterr().err
+
+
 def test_corrupt_frame_gets_a_row_and_a_warning(sim, tmp_path, capsys):
     import shutil
 

@@ -147,6 +147,9 @@ def cmd_track(args) -> int:
     for r in rows:
         if r.note.startswith("cannot"):
             _eprint(f"warning: frame {r.frame}: {r.note}")
+    layout_warning = tracker.layout_warning()
+    if layout_warning:
+        _eprint(f"warning: {layout_warning}")
     never = [i for i in layout.ids if i not in tracker.seen_ids]
     if never:
         seen = ", ".join(str(i) for i in sorted(tracker.seen_ids)) or "none"

@@ -64,6 +64,12 @@ class MarkerTrocarTracker:
         self.max_predict = max_predict
         self.seen_ids: dict[int, int] = {}
         self.unreadable = 0
+        # Frames that showed two or more layout markers, and those in which they did not fit the
+        # layout together (fewer used, or none), with the centre distance of the first pair
+        # measured from each marker alone against the layout's: a mis-measured spacing or a board
+        # not printed at 100 % silently turns every two-marker frame into a one-marker fit.
+        self.multi_marker_frames = 0
+        self.disagreements: list[tuple[tuple[int, int], float, float]] = []
 
     def process(self, frame: Frame) -> TrackRow:
         meas, dets, note = None, [], ""
@@ -95,6 +101,7 @@ class MarkerTrocarTracker:
                 meas = self.estimator.estimate(dets, self.prior_R, prior_p)
                 if meas is None:
                     note = "marker fit rejected"
+                self._check_layout(dets, meas)
         if self.kf is None:
             if meas is None:
                 return TrackRow(frame.index, frame.timestamp_s, None, STATUS_LOST, [], None, dets, note)
@@ -111,6 +118,40 @@ class MarkerTrocarTracker:
         if out.status == STATUS_LOST:
             self.prior_R = None
         return TrackRow(frame.index, frame.timestamp_s, out.position_mm, out.status, used, meas, dets, note)
+
+
+    def _check_layout(self, dets, meas) -> None:
+        from .pose import marker_candidates
+
+        seen = {}
+        for d in dets:
+            if self.layout.get(d.id) is not None and d.id not in seen:
+                seen[d.id] = d
+        if len(seen) < 2:
+            return
+        self.multi_marker_frames += 1
+        if meas is not None and len(meas.markers_used) >= len(seen):
+            return
+        (ia, da), (ib, db) = sorted(seen.items())[:2]
+        sa, sb = self.layout.get(ia), self.layout.get(ib)
+        ca, cb = marker_candidates(da, sa.size_mm, self.camera), marker_candidates(db, sb.size_mm, self.camera)
+        if ca and cb:
+            self.disagreements.append(((ia, ib), float(np.linalg.norm(ca[0].tvec - cb[0].tvec)),
+                                       float(np.linalg.norm(sa.center_mm - sb.center_mm))))
+
+    def layout_warning(self, min_fraction: float = 0.05) -> str | None:
+        """A warning when the layout's markers, seen together, often failed to fit it together."""
+        n = len(self.disagreements)
+        if n < 3 or n < min_fraction * self.multi_marker_frames:
+            return None
+        pairs = {p for p, _, _ in self.disagreements}
+        pair = max(pairs, key=lambda p: sum(q == p for q, _, _ in self.disagreements))
+        measured = float(np.median([m for q, m, _ in self.disagreements if q == pair]))
+        layout = next(l for q, _, l in self.disagreements if q == pair)
+        return (f"in {n} of the {self.multi_marker_frames} frames showing two or more layout markers they did not fit "
+                f"the layout together (markers {pair[0]} and {pair[1]}: centres {measured:.2f} mm apart, the layout "
+                f"says {layout:.2f} mm), so fewer markers or none were used: is the layout right, and the markers "
+                "printed at 100 %?")
 
 
 def track_source(source: FrameSource, tracker: MarkerTrocarTracker, progress: bool = True, overlay=None,
