@@ -205,6 +205,18 @@ def test_bag_images_and_poses(tmp_path, ros1):
         open_source(f"{bag}:/em/pose")
     with pytest.raises(TrocarposeError, match="give the image topic"):
         open_source(str(bag))  # two image topics: ambiguous
+    # a pose topic is a reference stream for `markers evaluate` (here as the truth)
+    import json
+
+    from trocarpose.cli import main
+
+    est = tmp_path / "est.csv"
+    est.write_text("timestamp_s,x_mm,y_mm,z_mm\n10.0,0,2,-500\n10.05,0.5,2,-500\n10.1,1,2,-500\n10.2,2,2,-500\n")
+    out = tmp_path / "r.json"
+    assert main(["markers", "evaluate", "--estimate", str(est), "--truth", f"{bag}:/em/pose", "--out", str(out),
+                 "--no-plot"]) == 0
+    r = json.loads(out.read_text())
+    assert r["n"] == 4 and r["paired_by"] == "timestamp" and r["euclidean"]["rmse"] == pytest.approx(0.0, abs=1e-9)
 
 
 def _jpeg_with_orientation(path, img, orientation):

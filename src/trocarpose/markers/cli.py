@@ -61,10 +61,12 @@ def register(subparsers) -> None:
 
     e = sub.add_parser("evaluate", help="error table (MBE, MAD, RMSE) against ground truth or an EM tracker stream")
     e.add_argument("--estimate", required=True, help="CSV from `markers track`")
-    e.add_argument("--truth", help="ground_truth.csv (camera frame)")
-    e.add_argument("--em", help="EM tracker CSV (tracker frame, own clock); needs --transform")
+    e.add_argument("--truth", help="ground_truth.csv (camera frame), or a ROS bag's pose topic BAG:TOPIC")
+    e.add_argument("--em", help="EM tracker CSV (tracker frame, own clock), or a ROS bag's pose topic BAG:TOPIC "
+                               "(PoseStamped, TransformStamped, ...; m -> mm); needs --transform")
     e.add_argument("--transform", help="T.json mapping camera to tracker (from `markers register`)")
-    e.add_argument("--offset", type=bounded(float, -3600.0, 3600.0), help="EM clock − camera clock [s] (default: estimated)")
+    # any finite value: a camera stamped in ROS epoch time against a tracker's own clock is 1.7e9 s
+    e.add_argument("--offset", type=bounded(float), help="EM clock − camera clock [s] (default: estimated)")
     e.add_argument("--max-offset", type=POSITIVE, help="largest clock offset searched [s]")
     e.add_argument("--sync-signal", choices=["position", "speed", "magnitude"], default="position")
     e.add_argument("--dt", type=bounded(float, 1e-4, 10.0), default=0.01, help="resampling step [s] for --em (default 0.01)")
@@ -186,7 +188,7 @@ def cmd_evaluate(args) -> int:
     if args.truth:
         from .evaluate import in_time_order
 
-        truth = read_timeseries(args.truth)
+        truth = _read_reference(args.truth)
         est_s = est
         if args.savgol and args.savgol > 2:
             from .signals import savgol
@@ -203,7 +205,7 @@ def cmd_evaluate(args) -> int:
             raise TrocarposeError("--em needs --transform T.json (camera -> tracker, from `markers register`)")
         if args.max_offset is not None and not (math.isfinite(args.max_offset) and args.max_offset > 0):
             raise TrocarposeError(f"--max-offset must be a positive number of seconds, got {args.max_offset}")
-        em = read_timeseries(args.em)
+        em = _read_reference(args.em)
         T = load_transform(args.transform)
         report, series = evaluate_em(est, em, T, offset_s=args.offset, dt=args.dt,
                                      savgol_window=11 if args.savgol is None else args.savgol,
@@ -230,6 +232,21 @@ def cmd_evaluate(args) -> int:
         plot_report(series, report, plot, title)
         print(f"plot: {plot}")
     return 0 if report["n"] > 0 else 1
+
+
+def _read_reference(spec: str):
+    """A reference stream: a CSV (timestamp_s, x_mm, y_mm, z_mm[, frame]) or a ROS bag's pose
+    topic (``BAG:TOPIC``, or a bag with one pose topic)."""
+    from ..io.frames import is_ros_bag, split_bag_spec
+    from .signals import TimeSeries, read_timeseries
+
+    path, topic = split_bag_spec(spec)
+    if topic is None and not is_ros_bag(path):
+        return read_timeseries(spec)
+    from ..io import read_pose_topic
+
+    t, xyz, _ = read_pose_topic(path, topic)
+    return TimeSeries(t, xyz, name=spec)
 
 
 def _why_nothing_paired(report: dict, reference: str) -> str:
