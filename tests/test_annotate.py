@@ -340,6 +340,8 @@ def test_custom_cad_model_with_keypoints_file(run, tmp_path, capsys):
     assert main(argv + ["--keypoints", str(kp)]) == 0
     ds = load_bop(tmp_path / "bop")
     assert len(ds) == 3
+    info = json.loads((tmp_path / "bop" / "models" / "models_info.json").read_text())["1"]
+    assert info["symmetries_continuous"][0]["axis"] == [0, 0, 1]  # the exported trocar is round
     for s, name in zip(ds, ("view_06.png", "view_07.png", "view_08.png")):
         T = np.array(run["truth"][0]["images"][name]["T_cam_trocar"])
         assert np.linalg.norm(s.instances[0].t - T[:3, 3]) < 0.5

@@ -223,3 +223,17 @@ def test_read_bop_model_errors(tmp_path):
     bad.write_text("ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
     with pytest.raises(TrocarposeError, match="obj_000001.ply"):
         read_bop_model(bad)
+
+
+def test_symmetry_about_z_is_measured_not_assumed():
+    """models_info's continuous symmetry is written only for a model that has it."""
+
+    from trocarpose.trocar.cad import is_symmetric_about_z
+
+    assert is_symmetric_about_z(make_trocar_mesh())
+    assert is_symmetric_about_z(trimesh.creation.cylinder(1.2, 2.0, sections=32))
+    assert not is_symmetric_about_z(trimesh.creation.box((6.0, 3.0, 2.0)))
+    assert not is_symmetric_about_z(trimesh.creation.box((3.0, 3.0, 2.0)))  # 90° symmetric only
+    off = trimesh.creation.cylinder(1.2, 2.0, sections=32)
+    off.apply_translation([0.5, 0.0, 0.0])  # round, but about another axis
+    assert not is_symmetric_about_z(off)

@@ -424,6 +424,7 @@ def annotate(
     from ..datasets.coco import coco_annotation_from_mask
     from ..render import Renderer, RenderObject, project_vertices_bbox, silhouette_count_all
     from ..trocar import write_bop_models
+    from ..trocar.cad import is_symmetric_about_z
 
     if not sessions:
         raise TrocarposeError("annotate: no session given (IMAGES_DIR with --reference/--correspondences, or --session)")
@@ -475,7 +476,11 @@ def annotate(
     inputs = [p for sres, images, _, _ in anchored for p in (sres.session.images_dir, sres.reference_path,
                                                              sres.session.points, sres.session.camera)]
     _prepare_out(out_dir, split, overwrite, inputs + list(input_paths))
-    write_bop_models(out_dir / "models", mesh, obj_id=obj_id, symmetric=True)
+    symmetric = is_symmetric_about_z(mesh)  # a user's CAD model need not be (a box is not)
+    if not symmetric:
+        print("annotate: the model is not rotationally symmetric about z: models_info.json lists no continuous "
+              "symmetry, so its rotation about z counts in evaluation", file=sys.stderr)
+    write_bop_models(out_dir / "models", mesh, obj_id=obj_id, symmetric=symmetric)
     writer = BopWriter(out_dir, split=split, camera=anchored[0][3], rgb_ext=rgb_ext)
     qa_dir = out_dir / "qa"
     qa_dir.mkdir(parents=True, exist_ok=True)

@@ -488,13 +488,18 @@ def generate(cfg: SynthConfig, progress: bool = True, overwrite: bool = False) -
     from tqdm import tqdm
 
     from ..trocar import write_bop_models
+    from ..trocar.cad import is_symmetric_about_z
 
     cfg.validate()
     user_files = load_user_backgrounds(cfg.backgrounds) if cfg.backgrounds is not None else None
     mesh = trocar_mesh(cfg)
     _prepare_output(cfg, overwrite)
     out = Path(cfg.out)
-    write_bop_models(out / "models", mesh, obj_id=1, symmetric=True)
+    symmetric = is_symmetric_about_z(mesh)  # a --cad model need not be
+    if not symmetric:
+        print("synth: the CAD model is not rotationally symmetric about z: models_info.json lists no continuous "
+              "symmetry (train its pose network with --codebook so3)", file=sys.stderr)
+    write_bop_models(out / "models", mesh, obj_id=1, symmetric=symmetric)
     write_camera_json(out, cfg.camera)
     writer = BopWriter(out, cfg.split, camera=None, images_per_scene=cfg.images_per_scene)
     t0 = time.perf_counter()

@@ -71,6 +71,29 @@ def mesh_diameter(vertices: np.ndarray) -> float:
     return float(pdist(hv).max())
 
 
+def is_symmetric_about_z(mesh: trimesh.Trimesh, tol: float = 0.02, n: int = 20000, seed: int = 0) -> bool:
+    """Whether the model is (continuously) rotationally symmetric about its z axis: points sampled
+    on its surface, turned by 7°, 45°, 90° and 133° about z, stay on it to within ``tol`` x its
+    diameter (95th percentile of the distance to the nearest sample of the unturned surface).
+
+    What BOP's models_info "symmetries_continuous" says, and what the S² codebook and the
+    symmetric axis error assume: a box or a non-round CAD model is not, and evaluating it as if
+    it were would count every rotation about z as right."""
+    from scipy.spatial import cKDTree
+
+    if len(mesh.faces) == 0:
+        return False
+    pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    tree = cKDTree(pts)
+    limit = tol * mesh_diameter(np.asarray(mesh.vertices, dtype=float))
+    for deg in (7.0, 45.0, 90.0, 133.0):
+        c, s_ = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+        turned = pts @ np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]).T
+        if float(np.percentile(tree.query(turned)[0], 95)) > limit:
+            return False
+    return True
+
+
 def models_info_entry(mesh: trimesh.Trimesh, symmetric: bool = True) -> dict:
     """The models_info.json entry of one model: diameter, extents and (optional) z symmetry."""
     v = np.asarray(mesh.vertices, dtype=float)
