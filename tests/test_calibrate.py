@@ -93,6 +93,7 @@ def test_flags_fix_aspect_and_zero_distortion(observations):
     size = (640, 480)
     res = calibrate_camera(observations, size, fix_aspect=True)
     assert res.camera.fx == pytest.approx(res.camera.fy, rel=1e-12)
+    assert res.std["fx"] == pytest.approx(res.std["fy"] * res.camera.fx / res.camera.fy) and res.std["fx"] > 0
     res = calibrate_camera(observations, size, zero_distortion=True)
     assert np.all(res.camera.dist == 0)
     assert res.rms_px > 0

@@ -116,6 +116,19 @@ def test_skew_is_kept_with_distortion():
     assert np.allclose(cam.raw_pixels(cam.ideal_pixels(expect)), expect, atol=1e-6)
 
 
+def test_filestorage_yaml_without_its_directive_line(tmp_path):
+    """An OpenCV YAML whose "%YAML:1.0" line was dropped is still OpenCV's (cv2.FileStorage reads it)."""
+    p = tmp_path / "cam.yaml"
+    p.write_text("image_width: 1280\nimage_height: 960\ncamera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n"
+                 "   dt: d\n   data: [ 1075., 0., 639.5, 0., 1078., 479.5, 0., 0., 1. ]\n")
+    fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+    ref = fs.getNode("camera_matrix").mat()
+    fs.release()
+    cam = load_camera(p)
+    np.testing.assert_allclose(cam.K, ref)
+    assert (cam.width, cam.height) == (1280, 960)
+
+
 def test_filestorage_yaml_with_plain_lists(tmp_path):
     # cv2.FileStorage reads matrices written as plain lists too (hand-written files do this)
     p = tmp_path / "cam.yaml"

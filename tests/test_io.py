@@ -247,3 +247,18 @@ def test_exif_display_to_stored_agrees_with_opencv(tmp_path, orientation):
     uv_shown = np.array([[m["m10"] / m["m00"], m["m01"] / m["m00"]]])
     assert exif_display_to_stored(uv_shown, orientation, W, H) == pytest.approx(np.array([[70.0, 15.0]]), abs=0.2)
     assert exif_orientation(tmp_path / "missing.jpg") == 1
+
+
+def test_photos_in_formats_opencv_cannot_read_are_named_once(tmp_path, capsys):
+    import cv2
+
+    from trocarpose.io.frames import image_files
+
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((8, 8, 3), np.uint8))
+    (tmp_path / "IMG_0001.HEIC").write_bytes(b"\x00\x00\x00\x18ftypheic")
+    (tmp_path / "notes.txt").write_text("not a photo")
+    assert image_files(tmp_path) == [tmp_path / "a.png"]
+    assert image_files(tmp_path) == [tmp_path / "a.png"]
+    err = capsys.readouterr().err
+    assert err.count("1 photo(s) in a format that cannot be read here, left out (HEIC; e.g. IMG_0001.HEIC)") == 1
+    assert "notes.txt" not in err

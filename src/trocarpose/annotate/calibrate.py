@@ -187,6 +187,9 @@ def calibrate_camera(
     camera = Camera(K=np.asarray(K, float), dist=dist, width=image_size[0], height=image_size[1])
     std_in = np.asarray(std_in, float).ravel()
     std = {n: float(std_in[i]) for i, n in enumerate(_STD_NAMES) if i < len(std_in)}
+    if fix_aspect and "fy" in std and camera.fy > 0:
+        # fx is fy times the fixed ratio, so OpenCV reports no deviation of its own for it
+        std["fx"] = std["fy"] * camera.fx / camera.fy
     spread, tilts = view_normal_spread_deg(rvecs)
     per_view = np.asarray(per_view, float).ravel()
     result = CalibrationResult(

@@ -153,7 +153,9 @@ def load_camera(path: str | os.PathLike, width: int | None = None, height: int |
         except json.JSONDecodeError as exc:
             raise TrocarposeError(f"{path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
         return _from_mapping(d, path, width, height)
-    if text.lstrip().startswith("%YAML") or text.lstrip().startswith("<?xml"):
+    # OpenCV's own YAML may have lost its "%YAML:1.0" line (hand-edited, concatenated): its
+    # !!opencv-matrix tags still say whose it is, and PyYAML cannot read them
+    if text.lstrip().startswith(("%YAML", "<?xml")) or "!!opencv-matrix" in text:
         try:
             d = _read_filestorage(path)
         except TrocarposeError:

@@ -26,6 +26,10 @@ from .text import read_csv_text
 # Every still format this OpenCV build reads (OpenEXR/HDR aside: float radiance, off by default).
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm", ".pbm", ".pnm",
                   ".jp2", ".sr", ".ras")
+# Photo formats this OpenCV build cannot read (phones' HEIF/AVIF, cameras' raw files): a folder's
+# files of these kinds are named once rather than skipped without a word.
+UNREADABLE_PHOTO_SUFFIXES = (".heic", ".heif", ".avif", ".dng", ".cr2", ".cr3", ".nef", ".arw", ".orf", ".rw2",
+                             ".raf", ".gif")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg", ".wmv")
 DEFAULT_FPS = 30.0
 
@@ -149,9 +153,20 @@ def image_files(folder: str | Path, recursive: bool = False) -> list[Path]:
     """The image files of a folder (``IMAGE_SUFFIXES``; hidden files such as macOS's ``._x.png``
     are not images) in natural name order (``2.png`` before ``10.png``)."""
     folder = Path(folder)
-    found = folder.rglob("*") if recursive else folder.iterdir()
-    return sorted((p for p in found if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")
-                   and p.is_file()), key=lambda p: _natural_key(p.relative_to(folder).as_posix()))
+    found = [p for p in (folder.rglob("*") if recursive else folder.iterdir())
+             if not p.name.startswith(".") and p.is_file()]
+    photos = [p for p in found if p.suffix.lower() in UNREADABLE_PHOTO_SUFFIXES]
+    key = (str(folder.resolve()), recursive)
+    if photos and key not in _NAMED_UNREADABLE:
+        _NAMED_UNREADABLE.add(key)
+        kinds = sorted({p.suffix.upper().lstrip(".") for p in photos})
+        print(f"note: {folder}: {len(photos)} photo(s) in a format that cannot be read here, left out "
+              f"({', '.join(kinds)}; e.g. {photos[0].name}): convert them to JPEG or PNG", file=sys.stderr)
+    return sorted((p for p in found if p.suffix.lower() in IMAGE_SUFFIXES),
+                  key=lambda p: _natural_key(p.relative_to(folder).as_posix()))
+
+
+_NAMED_UNREADABLE: set = set()  # folders whose unreadable photos were already named (once per run)
 
 
 def expand_image_paths(items, must_exist: bool = False) -> list[Path]:
