@@ -19,6 +19,11 @@ toolkit's ``docs/bop_datasets_format.md``)::
 Poses map model points to the camera: x_cam = R_m2c @ x_model + t_m2c, in millimetres.
 Boxes are (x, y, w, h) in the BOP toolkit's ``calc_2d_bbox`` convention: (x, y) = the smallest
 pixel coordinates, w = x_max - x_min, h = y_max - y_min; [-1, -1, -1, -1] when nothing is visible.
+What is measured differs for ``bbox_obj``: the datasets trocarpose writes take the projected model
+vertices, rounded outwards to whole pixels (``render.project_vertices_bbox``), where the BOP
+toolkit's ``calc_gt_info.py`` takes the pixels of the rendered full silhouette.  Ours is 1-3 px
+wider and taller (about 15 % on a 17-20 px trocar); the detector was trained on ours.  ``bbox_visib``
+comes from the visible mask's pixels, as in BOP.
 A scene holds at most 1000 images, as in the BOP releases.
 """
 
