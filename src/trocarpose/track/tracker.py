@@ -99,6 +99,10 @@ GAP_RULE_MIN_S = 1.0
 # spool from both (the front one came out 10-35 mm off in depth below 0.85 box sizes apart), so
 # their depths are held as a partly hidden hub's (Tracker._held_depth).
 OVERLAP_BOXES = 1.0
+# A held depth's sigma grows by the drift of the last DRIFT_VIEWS clear positions, once there are
+# DRIFT_MIN_VIEWS of them (Tracker._drift_growth).
+DRIFT_VIEWS = 20
+DRIFT_MIN_VIEWS = 6
 # A trocar that died behind another (Tracker._hiding) is back when a track born since is this
 # near the front one (in its box sizes).
 HIDDEN_BACK_BOXES = 3.0
@@ -609,11 +613,11 @@ class Tracker:
         overlaps another in the image (within OVERLAP_BOXES box sizes) or hides one
         (:meth:`_hiding`), the measured viewing
         ray is kept and the depth is that of the last clear view (at or above it), if it is at most
-        ``hold_depth_frames`` old; its sigma grows by the trocar's per-frame motion since (as a
-        coasting one's).  A trocar never seen clearly keeps its measurement."""
+        ``hold_depth_frames`` old; its sigma grows by the trocar's drift since
+        (:meth:`_drift_growth`).  A trocar never seen clearly keeps its measurement."""
         o = self.options
         old = p.get("memory", {})  # a re-identified id goes on from its last track's views
-        for key in ("clear", "pending", "rate"):
+        for key in ("clear", "pending", "rate", "clear_hist"):
             if key not in p and key in old:
                 p[key] = old[key]
         vf = (pose.extras or {}).get("visible_fraction")
@@ -628,6 +632,9 @@ class Tracker:
                     and abs(view[1] - c[1]) <= o.jump_depth_mm]
             if p.get("clear") is None or near:
                 p["clear"], p["pending"] = view, None
+                hist = p.setdefault("clear_hist", [])
+                hist.append((self.frame_index, pose.position_mm.copy()))
+                del hist[:-DRIFT_VIEWS]
             else:
                 p["pending"] = view
             return None
@@ -638,8 +645,31 @@ class Tracker:
         position = pose.position_mm * (z / float(pose.position_mm[2]))
         if sigma is None:
             return position, None
-        grow = (self.frame_index - frame) * np.asarray(p.get("rate", np.zeros(3)), dtype=float)
+        grow = self._drift_growth(p, self.frame_index - frame)
         return position, np.sqrt(np.asarray(sigma, dtype=float) ** 2 + grow**2)
+
+    def _drift_growth(self, p: dict, frames: int) -> np.ndarray:
+        """How far [mm] (3,) a trocar may have moved in ``frames`` frames since its last clear view:
+        ``frames`` x (|drift| + 2 standard errors), the drift being the least-squares slope of its
+        last DRIFT_VIEWS clear positions over time (per camera axis), or its recent per-frame
+        motion while it has fewer than DRIFT_MIN_VIEWS of them.
+
+        Why a slope: a hold lasts up to ``hold_depth_frames``, and the per-frame |step| between
+        raw measurements is mostly their noise (1-2 mm in depth), so over a 90-frame hold it grew
+        a still trocar's sigma to 50-65 mm while its held depth was 2 mm off."""
+        hist = p.get("clear_hist") or []
+        if len(hist) < DRIFT_MIN_VIEWS:
+            return frames * np.asarray(p.get("rate", np.zeros(3)), dtype=float)
+        f = np.array([h[0] for h in hist], dtype=float)
+        x = np.array([h[1] for h in hist], dtype=float)
+        fc = f - f.mean()
+        sxx = float((fc**2).sum())
+        if sxx <= 0:
+            return frames * np.asarray(p.get("rate", np.zeros(3)), dtype=float)
+        slope = (fc[:, None] * (x - x.mean(axis=0))).sum(axis=0) / sxx
+        resid = x - x.mean(axis=0) - fc[:, None] * slope
+        se = np.sqrt((resid**2).sum(axis=0) / max(len(hist) - 2, 1) / sxx)
+        return frames * (np.abs(slope) + 2.0 * se)
 
     def _coasting_sigma(self, p: dict, frames: int, moved: np.ndarray | None = None) -> np.ndarray | None:
         """The position sigma [mm] (3,) of a trocar coasting for ``frames`` frames: its last
