@@ -246,6 +246,13 @@ def test_overwrite_never_deletes_an_input(run, tmp_path, capsys):
             "--correspondences", pts, "--out", str(other), "--no-progress", "--overwrite"]
     assert main(argv) == 2 and "not an earlier annotation (it holds 1 item that is not a BOP scene" in _err(capsys)
     assert (other / "train" / "notes.txt").read_text() == "mine"
+    # what a killed run leaves (images, no scene files yet), with a file browser's litter: redone
+    killed = tmp_path / "killed"
+    (killed / "train" / "000000" / "rgb").mkdir(parents=True)
+    shutil.copy(run["root"] / "images" / "view_07.png", killed / "train" / "000000" / "rgb" / "000000.png")
+    (killed / "train" / ".DS_Store").write_bytes(b"\0")
+    argv[argv.index(str(other))] = str(killed)
+    assert main(argv) == 0 and len(load_bop(killed)) > 0
 
 
 def test_clicks_on_an_exif_turned_phone_photo(run, tmp_path, capsys):

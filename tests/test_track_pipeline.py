@@ -393,8 +393,8 @@ def test_a_partly_hidden_hub_is_measured_at_its_last_clear_depth():
     assert seq[10][2].position_mm[2] == pytest.approx(130.0) and seq[10][2].jump
 
 
-@pytest.mark.parametrize("back_at", [(150, 120), (130, 120)])
-def test_a_trocar_that_died_behind_another_holds_the_front_ones_depth(back_at):
+@pytest.mark.parametrize("back_at, max_age", [((150, 120), 5), ((130, 120), 5), ((150, 120), 10)])
+def test_a_trocar_that_died_behind_another_holds_the_front_ones_depth(back_at, max_age):
     """Trocar 2 passes behind trocar 1 (drawn no more from frame 8), coasts on, and dies over it.
     While it is hidden, the network reads the front hub 30 mm too near (the rim of the one behind
     makes one larger spool of both): its depth is held at its last clear view until trocar 2 is
@@ -411,14 +411,15 @@ def test_a_trocar_that_died_behind_another_holds_the_front_ones_depth(back_at):
                     p.position_mm = p.position_mm * 70.0 / p.position_mm[2]
             return out
 
-    tr = Tracker(small_camera(), (BlobDetector(), Merged()), max_age=5)
+    tr = Tracker(small_camera(), (BlobDetector(), Merged()), max_age=max_age)
     seq = []
     for k in range(40):
         frame[0] = k
         c = [(100, 120)] + ([(150 - 4 * k, 120)] if k < 8 else [back_at] if k >= 30 else [])
         seq.append({t.track_id: t for t in tr.update(draw_frame(c), k / 30)})
-    assert all(2 in seq[k] and seq[k][2].status == "predicted" for k in range(8, 13))
-    died = next(k for k in range(8, 20) if 2 not in seq[k])
+    assert all(2 in seq[k] and seq[k][2].status == "predicted" for k in range(8, 8 + max_age))
+    # (with max_age 10 its prediction has coasted past trocar 1 by the time it dies)
+    died = next(k for k in range(8, 30) if 2 not in seq[k])
     for k in range(died, 30):  # hidden: the front one's depth is its last clear one
         assert seq[k][1].position_mm[2] == pytest.approx(100.0) and seq[k][1].to_json()["depth_held"]
         assert not seq[k][1].jump

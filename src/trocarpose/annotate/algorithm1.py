@@ -230,14 +230,33 @@ def _resolve_reference(session: Session, images: list[Path]) -> Path:
     raise TrocarposeError(f"{session.reference}: reference image not found (in {session.images_dir} or as a path)")
 
 
+_SCENE_PARTS = ("rgb", "gray", "mask", "mask_visib", "depth")
+
+
+def _os_litter(q: Path) -> bool:
+    """Files a file browser leaves in any folder (.DS_Store, Thumbs.db, desktop.ini, ._x)."""
+    return q.name.startswith(".") or q.name.lower() in ("thumbs.db", "desktop.ini")
+
+
+def _ours_scene(q: Path) -> bool:
+    """A BOP scene folder as annotate writes it, also one a killed run left before writing its
+    scene_*.json: digit-named, holding only those files and rgb/mask/... folders of numbered files."""
+    if not (q.is_dir() and q.name.isdigit()):
+        return False
+    for e in q.iterdir():
+        if _os_litter(e) or (e.is_file() and e.name.startswith("scene_") and e.suffix == ".json"):
+            continue
+        if not (e.is_dir() and e.name in _SCENE_PARTS
+                and all(_os_litter(f) or f.stem.replace("_", "").isdigit() for f in e.iterdir())):
+            return False
+    return True
+
+
 def _not_ours(p: Path, split: str) -> str | None:
     """Why ``p`` (one of the paths annotate writes) is not what an earlier annotate run left
     there, or None: a split folder must hold BOP scenes only, and camera.json be a BOP camera."""
     if p.name == split and p.is_dir():
-        from ..datasets.bop import _is_scene_dir
-
-        other = [q for q in p.iterdir() if not (q.is_dir() and q.name.isdigit() and _is_scene_dir(q))
-                 and q.name != "coco.json"]
+        other = [q for q in p.iterdir() if not (_ours_scene(q) or q.name == "coco.json" or _os_litter(q))]
         if other:
             n = len(other)
             return (f"it holds {n} {'item that is not a BOP scene' if n == 1 else 'items that are not BOP scenes'}, "

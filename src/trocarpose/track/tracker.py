@@ -326,7 +326,7 @@ class Tracker:
         self._scan_step = 0
         self.last_detections: list[Detection] = []
         self.last_pose_error: str | None = None
-        self._last_boxes: dict[int, np.ndarray] = {}  # track id -> its box last frame, for _hiding
+        self._behind: dict[int, int] = {}  # coasting track id -> uid of the measured one it overlapped (_hiding)
 
     # -- per frame -------------------------------------------------------------------------
     def update(self, image: np.ndarray, timestamp: float | None = None, name: str = "frame") -> list[TrocarTrack]:
@@ -395,8 +395,9 @@ class Tracker:
         return out
 
     def _hiding(self, reported: list[SortTrack], measured: list[SortTrack]) -> set:
-        """uids of the tracks that hide a trocar: one whose track died this frame (or up to
-        ``hold_depth_frames`` ago, and has not come back) while it overlapped theirs in the image.
+        """uids of the tracks that hide a trocar: one that coasts, or whose track died (up to
+        ``hold_depth_frames`` ago, and has not come back), after it last overlapped theirs in
+        the image.
 
         Why: a trocar passing behind another coasts, then dies, and from then on nothing overlaps
         the front one, whose depth was taken as measured again.  But the one behind keeps showing
@@ -405,16 +406,23 @@ class Tracker:
         into view, with no flag."""
         o, sort = self.options, self.sort
         live_ids = {t.track_id for t in sort.tracks}
+        # Which measured trocar each coasting one was last seen overlapping: by the time it dies
+        # (max_age frames on), its predicted box may have coasted past the front one.
+        coasting = [t for t in sort.tracks if t.confirmed and t.time_since_update > 0]
+        for t in sort.tracks:
+            if t.time_since_update == 0:
+                self._behind.pop(t.track_id, None)
+        if coasting and measured:
+            d = _box_distances(np.array([t.box for t in coasting]), np.array([t.box for t in measured]))
+            for t, row in zip(coasting, d):
+                if row.min() < OVERLAP_BOXES:
+                    self._behind[t.track_id] = measured[int(np.argmin(row))].uid
         died = [m.track_id for m in sort.memory if m.frame == sort.frame_count and m.track_id not in live_ids]
-        if died and measured:
-            for tid in died:
-                box = self._last_boxes.get(tid)
-                if box is None:
-                    continue
-                near = _box_distances(box, [t.box for t in measured])[0] < OVERLAP_BOXES
-                for t in (t for t, n in zip(measured, near) if n):
-                    t.payload["hides"] = (self.frame_index, tid, sort.next_uid)
-        self._last_boxes = {t.track_id: t.box.copy() for t in sort.tracks}
+        by_uid = {t.uid: t for t in sort.tracks}
+        for tid in died:
+            front = by_uid.get(self._behind.pop(tid, None))
+            if front is not None:
+                front.payload["hides"] = (self.frame_index, tid, sort.next_uid)
         out = set()
         for t in reported:
             h = t.payload.get("hides")
@@ -427,7 +435,8 @@ class Tracker:
                 del t.payload["hides"]
             else:
                 out.add(t.uid)
-        return out
+        # and while the one behind still coasts, once its prediction has moved past
+        return out | set(self._behind.values())
 
     def _detect(self, image: np.ndarray, live: list[SortTrack], confirmed: list[SortTrack]) -> list[Detection]:
         """The detection policy (module docstring): full frame, or regions around the tracks plus,
