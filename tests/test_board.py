@@ -118,7 +118,7 @@ def test_board_pose_cli_json(capture, tmp_path, capsys):
         assert set(p) == POSES_KEYS_OK | {"reason"} and p["ok"] is False and p["R"] is None
     assert poses[3]["reason"] == "board not found"
     assert "320x240" in poses[4]["reason"]
-    assert "board found in 3 of 5 images" in capsys.readouterr().out
+    assert "usable board pose in 3 of 5 images" in capsys.readouterr().out
     # No usable image at all (here: the wrong camera size): an error, not an empty result.
     rc = main(["board-pose", str(small), str(blank), "--camera", str(root / "camera_true.yaml"),
                "--board", truth["board"], "--out", str(tmp_path / "none.json"), "--no-progress"])

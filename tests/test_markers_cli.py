@@ -286,6 +286,12 @@ def test_evaluate_counts_every_row_it_does_not_score(sim, tmp_path, capsys):
     assert main(["markers", "evaluate", "--estimate", str(est), "--truth", str(slow), "--out", str(out), "--no-plot"]) == 0
     r = json.loads(out.read_text())
     assert r["paired_by"] == "timestamp" and r["n"] >= len(rows) - 3 and r["max_gap_s"] == pytest.approx(0.4, rel=0.01)
+    blank = tmp_path / "gt_blank.csv"  # timestamps, no positions: strict JSON, and the cause named
+    blank.write_text("\n".join(["timestamp_s,x_mm,y_mm,z_mm"] + [f"{r.split(',')[1]},nan,nan,nan" for r in rows]) + "\n")
+    assert main(["markers", "evaluate", "--estimate", str(est), "--truth", str(blank), "--out", str(out), "--no-plot"]) == 1
+    assert f"{blank}: no finite x_mm/y_mm/z_mm" in capsys.readouterr().err
+    r = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"not JSON: {c}"))
+    assert r["n_truth_nan"] == len(rows) and r["n_unmatched"] == 0
 
 
 def test_csv_files_from_spreadsheets_are_read_or_refused_in_one_line(sim, tmp_path, capsys):

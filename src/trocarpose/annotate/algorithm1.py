@@ -498,7 +498,8 @@ def annotate(
     symmetric = is_symmetric_about_z(mesh)  # a user's CAD model need not be (a box is not)
     if not symmetric:
         print("annotate: the model is not rotationally symmetric about z: models_info.json lists no continuous "
-              "symmetry, so its rotation about z counts in evaluation", file=sys.stderr)
+              "symmetry (BOP's tools and symmetry-aware training then treat its rotation about z as observable)",
+              file=sys.stderr)
     write_bop_models(out_dir / "models", mesh, obj_id=obj_id, symmetric=symmetric)
     writer = BopWriter(out_dir, split=split, camera=anchored[0][3], rgb_ext=rgb_ext)
     qa_dir = out_dir / "qa"

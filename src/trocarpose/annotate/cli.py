@@ -196,7 +196,7 @@ def _board_pose(args) -> int:
     entries = [bp.to_json() for bp in poses]
     save_json(args.out, entries)
     ok = [bp for bp in poses if bp.ok]
-    msg = f"board found in {len(ok)} of {len(poses)} images"
+    msg = f"usable board pose in {len(ok)} of {len(poses)} images"
     if ok:
         e = np.array([bp.reproj_rms_px for bp in ok])
         msg += f"; reprojection RMS median {np.median(e):.3f} px, max {e.max():.3f} px"

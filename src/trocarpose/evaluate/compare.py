@@ -193,7 +193,8 @@ def compare_evals(a: str | Path, b: str | Path, out: str | Path | None = None, n
     db, rb = read_eval(b)
     for name, d in ((a, da), (b, db)):
         if d.get("interrupted"):  # it counts a part of the ground truth only
-            raise TrocarposeError(f"{name}: that evaluation was interrupted after {d.get('n_images')} of "
+            how = d.get("stopped_by") or "interrupted"
+            raise TrocarposeError(f"{name}: that evaluation was {how} after {d.get('n_images')} of "
                                   f"{d.get('n_images_in_split')} images; run it to the end to compare")
     for k in ("dataset", "split"):
         if da.get(k) != db.get(k):

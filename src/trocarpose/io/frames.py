@@ -24,12 +24,11 @@ from .images import read_image_file
 from .text import read_csv_text
 
 # Every still format this OpenCV build reads (OpenEXR/HDR aside: float radiance, off by default).
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm", ".pbm", ".pnm",
-                  ".jp2", ".sr", ".ras")
-# Photo formats this OpenCV build cannot read (phones' HEIF/AVIF, cameras' raw files): a folder's
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".jfif", ".bmp", ".tif", ".tiff", ".webp", ".avif", ".gif", ".ppm",
+                  ".pgm", ".pbm", ".pnm", ".jp2", ".sr", ".ras")
+# Photo formats this OpenCV build cannot read (phones' HEIF, cameras' raw files): a folder's
 # files of these kinds are named once rather than skipped without a word.
-UNREADABLE_PHOTO_SUFFIXES = (".heic", ".heif", ".avif", ".dng", ".cr2", ".cr3", ".nef", ".arw", ".orf", ".rw2",
-                             ".raf", ".gif")
+UNREADABLE_PHOTO_SUFFIXES = (".heic", ".heif", ".dng", ".cr2", ".cr3", ".nef", ".arw", ".orf", ".rw2", ".raf")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg", ".wmv")
 DEFAULT_FPS = 30.0
 

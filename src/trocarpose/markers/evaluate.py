@@ -104,6 +104,7 @@ def evaluate_truth(est: TimeSeries, truth: TimeSeries, max_gap_s: float | None =
     """
     status = _status(est)
     fe, ft = _frames(est), _frames(truth)
+    no_truth = False
     if fe is not None and ft is not None:
         index = {f: i for i, f in enumerate(ft)}
         j = np.array([index.get(f, -1) for f in fe])
@@ -117,10 +118,13 @@ def evaluate_truth(est: TimeSeries, truth: TimeSeries, max_gap_s: float | None =
         time_warnings = frame_time_warnings(est.t, t_ref)
     else:
         # a 7.5-Hz truth is interpolated between its samples, not dropped as all gaps
-        max_gap_s = max(0.1, 3.0 * median_spacing(truth)) if max_gap_s is None else max_gap_s
+        spacing = median_spacing(truth)
+        if max_gap_s is None:
+            max_gap_s = max(0.1, 3.0 * spacing) if np.isfinite(spacing) else 0.1
         gt = resample(truth, est.t, max_gap_s=max_gap_s)
-        unmatched = int((~np.all(np.isfinite(gt), axis=1)).sum())
         j = None
+        no_truth = not np.isfinite(spacing)  # under 2 truth rows with a position: nothing to pair with
+        unmatched = 0 if no_truth else int((~np.all(np.isfinite(gt), axis=1)).sum())
         truth_missing = 0
         paired_by = "timestamp"
         time_warnings = []
@@ -130,7 +134,10 @@ def evaluate_truth(est: TimeSeries, truth: TimeSeries, max_gap_s: float | None =
     use = ~lost & has_gt & has_est
     n_nan = int((~lost & has_gt & ~has_est).sum())
     # paired by frame, but that truth row holds NaN (a dropped-out reference): not used, counted
-    truth_nan = 0 if j is None else int((~lost & (j >= 0) & ~has_gt).sum())
+    if no_truth:
+        truth_nan = int((~lost).sum())
+    else:
+        truth_nan = 0 if j is None else int((~lost & (j >= 0) & ~has_gt).sum())
     rep = error_table(est.xyz[use], gt[use])
     rep.pop("n_nan", None)
     rep.update({

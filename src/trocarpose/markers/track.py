@@ -132,12 +132,19 @@ class MarkerTrocarTracker:
         self.multi_marker_frames += 1
         if meas is not None and len(meas.markers_used) >= len(seen):
             return
-        (ia, da), (ib, db) = sorted(seen.items())[:2]
-        sa, sb = self.layout.get(ia), self.layout.get(ib)
-        ca, cb = marker_candidates(da, sa.size_mm, self.camera), marker_candidates(db, sb.size_mm, self.camera)
-        if ca and cb:
-            self.disagreements.append(((ia, ib), float(np.linalg.norm(ca[0].tvec - cb[0].tvec)),
-                                       float(np.linalg.norm(sa.center_mm - sb.center_mm))))
+        # each marker's centre from itself alone; the pair whose distance is furthest from the
+        # layout's names the problem (with 3 markers, the two lowest ids may agree)
+        centres = {}
+        for i, d in seen.items():
+            c = marker_candidates(d, self.layout.get(i).size_mm, self.camera)
+            if c:
+                centres[i] = c[0].tvec
+        ids = sorted(centres)
+        pairs = [((a, b), float(np.linalg.norm(centres[a] - centres[b])),
+                  float(np.linalg.norm(self.layout.get(a).center_mm - self.layout.get(b).center_mm)))
+                 for k, a in enumerate(ids) for b in ids[k + 1:]]
+        if pairs:
+            self.disagreements.append(max(pairs, key=lambda q: abs(q[1] - q[2])))
 
     def layout_warning(self, min_fraction: float = 0.05) -> str | None:
         """A warning when the layout's markers, seen together, often failed to fit it together."""
