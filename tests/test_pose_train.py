@@ -57,6 +57,26 @@ def test_crop_ids_name_the_cached_crops_in_order(two_sets, tmp_path):
         np.testing.assert_allclose(by_id[(int(scene), int(im), int(gt))].bbox_obj, bbox)
 
 
+def test_the_crop_cache_is_cut_again_when_only_the_images_change(two_sets, tmp_path):
+    """synth with the same seed and other --backgrounds writes the same labels and new images:
+    the crops must be of the new images."""
+    import shutil
+
+    import cv2
+
+    a, _ = two_sets
+    copy = tmp_path / "data"
+    shutil.copytree(a, copy)
+    first = build_cache(copy, "train", tmp_path / "c", progress=False)
+    rgb = sorted((copy / "train").glob("*/rgb/*"))[0]
+    img = cv2.imread(str(rgb))
+    cv2.imwrite(str(rgb), 255 - img)  # same name, same labels, other pixels
+    second = build_cache(copy, "train", tmp_path / "c", progress=False)
+    assert second != first
+    with np.load(first) as f, np.load(second) as g:
+        assert not np.array_equal(f["img"], g["img"])
+
+
 def test_resumed_run_keeps_its_holdout_and_added_data_all_trains(two_sets, tmp_path):
     a, b = two_sets
     run, cache = tmp_path / "run", tmp_path / "cache"

@@ -429,6 +429,27 @@ class BopDataset(Sequence[BopSample]):
         raise TrocarposeError(f"{self.root / 'models' / f'obj_{obj_id:06d}.ply'}: model file not found")
 
 
+def dataset_fingerprint(root: str | os.PathLike, split: str | None = None) -> str:
+    """A short digest of a BOP dataset (or of one split): its label files' bytes, and the name,
+    size and modification time of each image and mask.  What a cache of crops cut from it is
+    keyed on: a dataset regenerated or extended in place (same path), one whose masks were
+    added or removed (which decides which instances get a crop), or one whose images alone were
+    replaced (synth with the same seed and other --backgrounds writes the same labels) must not
+    reuse the crops of the old one."""
+    import hashlib
+
+    base = Path(root) / split if split else Path(root)
+    h = hashlib.sha1()
+    for f in sorted(base.rglob("scene_gt*.json")):
+        h.update(f.relative_to(base).as_posix().encode())
+        h.update(f.read_bytes())
+    for folder in ("rgb", "gray", "mask", "mask_visib"):
+        for f in sorted(base.rglob(f"{folder}/*")):
+            st = f.stat()
+            h.update(f"|{f.relative_to(base).as_posix()}:{st.st_size}:{st.st_mtime_ns}".encode())
+    return h.hexdigest()[:12]
+
+
 def _is_scene_dir(p: Path) -> bool:
     return p.is_dir() and ((p / "scene_gt.json").is_file() or (p / "scene_camera.json").is_file())
 

@@ -74,7 +74,11 @@ def mine(roots: list[str], split: str | None, detector, cfg: dict, progress: boo
 
 def mined(roots: list[str], split: str | None, detector, cfg: dict, cache_dir: Path) -> dict:
     """:func:`mine`, cached in ``cache_dir`` under a key of the datasets, detector and crop settings."""
+    from ..datasets.bop import dataset_fingerprint
+
+    # the datasets' contents too: one regenerated in place must be mined again
     key = json.dumps({"roots": [str(Path(r).resolve()) for r in roots], "split": split,
+                      "data": [dataset_fingerprint(r, split) for r in roots],
                       "detector": hashlib.sha256(Path(detector.onnx_path).read_bytes()).hexdigest(),
                       **{k: cfg[k] for k in ("crop_size", "context", "min_side", "candidate_threshold",
                                              "size_ref_px")}}, sort_keys=True)

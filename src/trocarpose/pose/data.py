@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from ..camera import Camera
+from ..datasets.bop import dataset_fingerprint
 from ..errors import TrocarposeError
 from .allocentric import ego_to_allo_R, ego_to_allo_axis
 from .crop import CropBox, positional_encoding, ray_direction, warp_crop
@@ -29,7 +30,7 @@ if TYPE_CHECKING:
 
 CACHE_CONTEXT = 3.2
 CACHE_SIZE = 96
-CACHE_VERSION = 2  # 2: the key counts mask files (session 20): caches of version 1 are cut again
+CACHE_VERSION = 3  # 2: the key counts mask files (session 20); 3: and each image's size and mtime (session 21)
 # Default training-crop jitter [fractions of the box's long side; log crop side]: `train pose --shift-jitter/--scale-jitter`.
 SHIFT_JITTER = 0.12
 SCALE_JITTER = 0.25
@@ -52,24 +53,9 @@ def network_input(crop_bgr_u8: np.ndarray, camera: Camera, box: CropBox) -> np.n
     return np.concatenate([normalize_image(crop_bgr_u8), positional_encoding(camera, box)], axis=0)
 
 
-def _labels_fingerprint(root: Path, split: str) -> str:
-    """A digest of the split's label files and image and mask counts: a dataset regenerated or
-    extended in place (same path), or one whose masks were added or removed (which decides which
-    instances get a crop), must not reuse the crops of the old one."""
-    h = hashlib.sha1()
-    split_dir = Path(root) / split
-    for f in sorted(split_dir.glob("*/scene_gt*.json")):
-        h.update(f.relative_to(split_dir).as_posix().encode())
-        h.update(f.read_bytes())
-    h.update(str(sum(1 for _ in split_dir.glob("*/rgb/*"))).encode())
-    for masks in ("mask", "mask_visib"):
-        h.update(f"|{masks}:{sum(1 for _ in split_dir.glob(f'*/{masks}/*'))}".encode())
-    return h.hexdigest()[:12]
-
-
 def _cache_path(root: Path, split: str, cache_dir: Path, min_visib: float) -> Path:
     key = (f"{root.resolve()}|{split}|{min_visib}|{CACHE_CONTEXT}|{CACHE_SIZE}|{CACHE_VERSION}|"
-           f"{_labels_fingerprint(root, split)}")
+           f"{dataset_fingerprint(root, split)}")
     h = hashlib.sha1(key.encode()).hexdigest()[:10]
     return cache_dir / f"posecache_{root.name}_{split}_{h}.npz"
 
