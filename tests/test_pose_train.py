@@ -77,6 +77,29 @@ def test_the_crop_cache_is_cut_again_when_only_the_images_change(two_sets, tmp_p
         assert not np.array_equal(f["img"], g["img"])
 
 
+def test_validation_data_are_checked_and_stored_as_absolute_paths(two_sets, tmp_path, monkeypatch):
+    """--val holding the training images is refused (best.pt and the export's calibration would be
+    chosen on them); the paths are stored absolute (export reads them from any folder); a set
+    without scene_gt_info.json is named as such."""
+    import shutil
+
+    a, b = two_sets
+    monkeypatch.chdir(a.parent)
+    with pytest.raises(TrocarposeError, match=r"--val: \d+ of its \d+ crops are training crops too"):
+        train_pose(_args([Path(a.name)], tmp_path / "same", tmp_path / "c", val=[str(a)], val_split="train"))
+    assert not (tmp_path / "same").exists()
+    run = tmp_path / "rel"
+    assert train_pose(_args([Path(a.name)], run, tmp_path / "c", val=[b.name], val_split="train")) == 0
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["data"] == [str(a.resolve())] and cfg["val"] == [str(b.resolve())]
+    bare = tmp_path / "bare"
+    shutil.copytree(b, bare)
+    for f in bare.glob("train/*/scene_gt_info.json"):
+        f.unlink()
+    with pytest.raises(TrocarposeError, match="scene_gt_info.json: not found"):
+        train_pose(_args([bare], tmp_path / "bare_run", tmp_path / "c"))
+
+
 def test_resumed_run_keeps_its_holdout_and_added_data_all_trains(two_sets, tmp_path):
     a, b = two_sets
     run, cache = tmp_path / "run", tmp_path / "cache"

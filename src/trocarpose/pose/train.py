@@ -304,6 +304,20 @@ def evaluate_batches(net, mlp, loader, cfg: dict, code_inputs, neighbors, entrie
     }
 
 
+def _no_crops(data: list[str], split: str, min_visib: float) -> None:
+    """Raise the reason the datasets give no crop: no scene_gt_info.json (no visible fractions,
+    no boxes), or no instance visible enough with masks."""
+    for d in data:
+        base = Path(d) / split if (Path(d) / split).is_dir() else Path(d)
+        scenes = [q for q in sorted(base.iterdir()) if (q / "scene_gt.json").is_file()] if base.is_dir() else []
+        missing = [q for q in scenes if not (q / "scene_gt_info.json").is_file()]
+        if missing:
+            raise TrocarposeError(f"{missing[0] / 'scene_gt_info.json'}: not found (pose training needs each "
+                                  "instance's boxes and visible fraction; the BOP toolkit's calc_gt_info.py writes it)")
+    raise TrocarposeError(f"{', '.join(data)}: no instance with visib_fract >= {min_visib:g} and masks in "
+                          f"split '{split}'")
+
+
 def train_pose(args) -> int:
     """Train (or resume) a pose run; returns 0.  See :func:`add_train_args` for the options."""
     try:
@@ -331,7 +345,8 @@ def train_pose(args) -> int:
         raise TrocarposeError(f"{ckpt_path}: no checkpoint to resume from")
     if not resume and ckpt_path.exists():
         raise TrocarposeError(f"{out}: already holds a run (use --resume to continue it, or another --out)")
-    data = [str(Path(d)) for d in (_arg(args, "data", []) or [])]
+    # absolute: export reads them from config.json to calibrate, from whatever folder it runs in
+    data = [str(Path(d).resolve()) for d in (_arg(args, "data", []) or [])]
     if not data:
         raise TrocarposeError("train pose: give at least one --data DIR")
     for d in data:
@@ -370,11 +385,17 @@ def train_pose(args) -> int:
             print(f"{out}: already trained for {done} epochs (raise --epochs to continue)", file=sys.stderr)
             return 0
     holdout = None  # without --val: the names of the held-out crops (config.json "holdout")
+    if _arg(args, "val"):  # best.pt and the export's calibration would be chosen on training crops
+        train_ids = {k for d in data for k in crop_ids(d, split, min_visib)}
+        val_ids = [k for v in args.val for k in crop_ids(v, _arg(args, "val_split"), min_visib)]
+        same = [k for k in val_ids if k in train_ids]
+        if same:
+            raise TrocarposeError(f"--val: {len(same)} of its {len(val_ids)} crops are training crops too (e.g. "
+                                  f"{same[0]}); validate on other images, or leave --val out to hold some out")
     if not _arg(args, "val"):  # from the labels alone: a hold-out that is refused refuses before the crops are cut
         ids = [k for d in data for k in crop_ids(d, split, min_visib)]
         if not ids:  # the cache's own reason, not "all held out"
-            raise TrocarposeError(f"{', '.join(data)}: no instance with visib_fract >= {min_visib:g} and masks in "
-                                  f"split '{split}'")
+            _no_crops(data, split, min_visib)
         frac = float(_arg(args, "val_fraction", 0.05))
         kept = _stored_holdout(out / "config.json") if resume else None
         if resume and kept is None:
@@ -411,7 +432,7 @@ def train_pose(args) -> int:
         # the data this session trains and validates on (a stage adds sets; export calibrates on the val)
         cfg.update(data=data, split=split)
         if _arg(args, "val"):
-            cfg.update(val=[str(v) for v in args.val], val_split=_arg(args, "val_split"))
+            cfg.update(val=[str(Path(v).resolve()) for v in args.val], val_split=_arg(args, "val_split"))
     else:
         cfg = dict(DEFAULTS)
         cfg.update(kind="pose", crop_size=int(_arg(args, "crop_size", 64)), context=float(_arg(args, "context", 2.0)),
@@ -419,7 +440,7 @@ def train_pose(args) -> int:
                    codebook_spacing=float(_arg(args, "codebook_spacing", 2.25)),
                    temperature=float(_arg(args, "temperature", 0.07)), pos_radius=float(_arg(args, "pos_radius", 1.5)),
                    dz0=DZ0 * 64.0 / int(_arg(args, "crop_size", 64)), refine_temperature=0.02, seed=seed, data=data, split=split, min_visib=min_visib,
-                   val=[str(v) for v in (_arg(args, "val") or [])], val_split=_arg(args, "val_split"),
+                   val=[str(Path(v).resolve()) for v in (_arg(args, "val") or [])], val_split=_arg(args, "val_split"),
                    mean=0.5, std=0.25, channel_order="BGR")
         cap = str(_arg(args, "codebook_cap", "auto"))
         if cfg["codebook"] == "s2":
