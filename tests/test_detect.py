@@ -324,6 +324,10 @@ def test_export_cli_errors(tmp_path, capsys):
     (tmp_path / "run" / "config.json").write_text('{"kind": "detector"}')
     assert main(["export", str(tmp_path / "run"), "--out", str(tmp_path / "m.onnx")]) == 2
     assert "checkpoint not found" in capsys.readouterr().err
+    # its config.json side file would replace the run's own (its data and hold-out)
+    assert main(["export", str(tmp_path / "run"), "--out", str(tmp_path / "run" / "config.onnx")]) == 2
+    assert "its config.json would replace the run's own" in capsys.readouterr().err
+    assert (tmp_path / "run" / "config.json").read_text() == '{"kind": "detector"}'
 
 
 def test_inference_does_not_import_torch():

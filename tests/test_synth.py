@@ -136,6 +136,23 @@ def test_cli_errors(tmp_path, capsys):
     assert (foreign / "precious.txt").is_file()
     assert main(base + ["--out", str(tmp_path / "c"), "--backgrounds", str(tmp_path / "none")]) == 2
     assert "backgrounds folder not found" in capsys.readouterr().err
+    # its own inputs are never written over: a camera kept as OUT/camera.json, a model or photos in
+    # the split folder it replaces, a contact sheet into the backgrounds
+    cam = tmp_path / "d" / "camera.json"
+    cam.parent.mkdir()
+    save_camera(Camera(K=np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]]), width=320, height=240), cam)
+    before = cam.read_bytes()
+    assert main(base + ["--out", str(tmp_path / "d"), "--camera", str(cam)]) == 2
+    assert "synth writes the dataset's own camera.json there" in capsys.readouterr().err and cam.read_bytes() == before
+    photos = tmp_path / "e" / "train"
+    photos.mkdir(parents=True)
+    assert main(base + ["--out", str(tmp_path / "e"), "--backgrounds", str(photos), "--overwrite"]) == 2
+    assert "is the split folder" in capsys.readouterr().err and photos.is_dir()
+    bgs = tmp_path / "bgs"
+    bgs.mkdir()
+    assert main(base + ["--out", str(tmp_path / "f"), "--backgrounds", str(bgs), "--contact-sheet",
+                        str(bgs / "sheet.png")]) == 2
+    assert "would be written into --backgrounds" in capsys.readouterr().err
 
 
 def test_camera_resolution(tmp_path):

@@ -141,8 +141,12 @@ def test_load_cad_round_trip(tmp_path, trocar, suffix):
     m = load_cad(p)
     np.testing.assert_allclose(m.bounds, trocar.bounds, atol=1e-5)
     assert m.volume == pytest.approx(trocar.volume, rel=1e-4)
-    m2 = load_cad(p, scale=1000.0)
-    np.testing.assert_allclose(m2.bounds, trocar.bounds * 1000.0, rtol=1e-5, atol=1e-3)
+    metres = tmp_path / f"model_m{suffix}"
+    trocar.copy().apply_scale(0.001).export(metres)  # the same model in metres
+    with pytest.raises(TrocarposeError, match=r"mm across after scaling by 1, not a trocar's size .*--cad-scale 1000"):
+        load_cad(metres)
+    m2 = load_cad(metres, scale=1000.0)
+    np.testing.assert_allclose(m2.bounds, trocar.bounds, rtol=1e-5, atol=1e-3)
 
 
 def test_load_cad_errors(tmp_path):

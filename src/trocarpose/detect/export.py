@@ -19,6 +19,8 @@ import numpy as np
 from ..errors import TrocarposeError
 
 PARITY_TOL = 1e-4
+# What a training run keeps beside its checkpoints (an export's side files must not take these names)
+RUN_FILES = ("config.json", "hard_negatives.json")
 
 
 def run_kind(rundir: str | Path) -> str:
@@ -52,6 +54,12 @@ def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, *
     kind = run_kind(rundir)
     if Path(out).suffix.lower() != ".onnx":  # its .json and codebook are named after it
         raise TrocarposeError(f"{out}: the output must be a .onnx file (e.g. MODELDIR/{kind}.onnx)")
+    o = Path(out)
+    for side in (o.with_suffix(".json"), o.with_name(o.stem + "_codebook.npz")):
+        if side.resolve().parent == Path(rundir).resolve() and side.name in RUN_FILES:
+            # e.g. --out RUNDIR/config.onnx: its config.json would replace the run's own (data, hold-out)
+            raise TrocarposeError(f"--out {out}: its {side.name} would replace the run's own {side}; export to "
+                                  "another name or folder")
     written = _export_kind(kind, rundir, out, checkpoint, detector_options)
     if kind in ("detector", "pose") and Path(out).name != f"{kind}.onnx":  # said once it worked
         print(f"export: note that --models DIR loads a {kind} only as {kind}.onnx (this one is {Path(out).name})",

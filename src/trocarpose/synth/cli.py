@@ -83,6 +83,34 @@ def resolve_camera(camera_path: Path | None, width: int | None, height: int | No
     return cam.scaled(w, h)
 
 
+def _check_inputs_survive(args) -> None:
+    """Refuse, before anything is written, a run that would destroy one of its own inputs: synth
+    writes OUT/camera.json (the scaled, maybe undistorted camera), replaces OUT/<split>/ whole,
+    and writes the contact sheet where it is told."""
+    from ..errors import TrocarposeError
+
+    out = Path(args.out).resolve()
+    split_dir = out / args.split
+    inputs = [(flag, Path(v)) for flag, v in (("--camera", args.camera), ("--cad", args.cad),
+                                              ("--backgrounds", args.backgrounds)) if v]
+    for flag, p in inputs:
+        r = p.resolve()
+        if r == out / "camera.json":
+            raise TrocarposeError(f"{flag} {p}: synth writes the dataset's own camera.json there; keep your "
+                                  "file elsewhere")
+        if r == split_dir or split_dir in r.parents:
+            where = "is" if r == split_dir else "lies in"
+            raise TrocarposeError(f"{flag} {p}: {where} the split folder {split_dir}, which synth replaces; keep it "
+                                  "elsewhere")
+    if args.contact_sheet is not None:
+        sheet = Path(args.contact_sheet).resolve()
+        for flag, p in inputs:
+            r = p.resolve()
+            if sheet == r or r in sheet.parents:
+                raise TrocarposeError(f"--contact-sheet {args.contact_sheet}: would be written "
+                                      f"{'over' if sheet == r else 'into'} {flag} {p}; write it elsewhere")
+
+
 def run(args) -> int:
     from .generator import SynthConfig, generate
 
@@ -94,6 +122,7 @@ def run(args) -> int:
         raise TrocarposeError(f"--cad-scale: must be a positive number (1000 for a model in metres), got {args.cad_scale}")
     if args.contact_sheet is not None and Path(args.contact_sheet).suffix.lower() not in (".png", ".jpg", ".jpeg"):
         raise TrocarposeError(f"--contact-sheet {args.contact_sheet}: give a .png or .jpg file name")
+    _check_inputs_survive(args)
     cam = resolve_camera(args.camera, args.width, args.height, args.distort)
     cfg = SynthConfig(out=args.out, count=args.count, seed=args.seed, camera=cam, split=args.split,
                       max_trocars=args.max_trocars, tool_fraction=args.tool_fraction,

@@ -22,6 +22,9 @@ from scipy.spatial.distance import pdist
 from ..errors import TrocarposeError
 
 CAD_SUFFIXES = (".stl", ".obj", ".ply")
+# The extent [mm] a model may have: a 23G hub is 2.4 mm across; an instrument head or a larger
+# port is a few cm.  Outside this the file is in another unit.
+CAD_SIZE_MM = (0.2, 300.0)
 
 
 def load_cad(path: str | os.PathLike, scale: float = 1.0) -> trimesh.Trimesh:
@@ -53,6 +56,14 @@ def load_cad(path: str | os.PathLike, scale: float = 1.0) -> trimesh.Trimesh:
         raise TrocarposeError(f"{p}: mesh has NaN or infinite vertices")
     if scale != 1.0:
         mesh.apply_scale(float(scale))
+    # A model in metres (the commonest CAD mistake) renders to no pixel at all, and a dataset of
+    # empty instances would be written without a word: its size says which unit it is in.
+    size = float(np.ptp(np.asarray(mesh.vertices, dtype=float), axis=0).max())
+    if not CAD_SIZE_MM[0] <= size <= CAD_SIZE_MM[1]:
+        hint = ("in metres? pass --cad-scale 1000 (--model-scale for annotate)" if size < CAD_SIZE_MM[0]
+                else "in micrometres? pass --cad-scale 0.001 (--model-scale for annotate)")
+        raise TrocarposeError(f"{p}: the model is {size:.4g} mm across after scaling by {scale:g}, "
+                              f"not a trocar's size ({CAD_SIZE_MM[0]:g}-{CAD_SIZE_MM[1]:g} mm): {hint}")
     return mesh
 
 
