@@ -68,6 +68,11 @@ def tiny_bop(tmp_path_factory):
     return make_dataset(tmp_path_factory.mktemp("bop"), 16, seed=5)
 
 
+@pytest.fixture(scope="module")
+def tiny_val(tmp_path_factory):  # other images: validating on the training ones is refused
+    return make_dataset(tmp_path_factory.mktemp("bop_val"), 8, seed=6)
+
+
 def test_network_shapes_and_unit_embeddings():
     from trocarpose.pose.network import CodebookMLP, PoseNet
 
@@ -124,12 +129,12 @@ def _train(tiny_bop, out, codebook="s2", epochs=1, val=None, codebook_size=0, **
     return args
 
 
-def test_train_export_and_infer_without_torch(tiny_bop, tmp_path):
+def test_train_export_and_infer_without_torch(tiny_bop, tiny_val, tmp_path):
     from trocarpose.errors import TrocarposeError
     from trocarpose.pose.export import export_pose
 
     run = tmp_path / "run"
-    args = _train(tiny_bop, run, val=[str(tiny_bop)])
+    args = _train(tiny_bop, run, val=[str(tiny_val)])
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["kind"] == "pose"
     assert (run / "metrics.csv").exists() and (run / "metrics.png").exists()
