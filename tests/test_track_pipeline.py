@@ -395,11 +395,12 @@ def test_a_partly_hidden_hub_is_measured_at_its_last_clear_depth():
 
 @pytest.mark.parametrize("back_at, max_age", [((150, 120), 5), ((130, 120), 5), ((150, 120), 10)])
 def test_a_trocar_that_died_behind_another_holds_the_front_ones_depth(back_at, max_age):
-    """Trocar 2 passes behind trocar 1 (drawn no more from frame 8), coasts on, and dies over it.
+    """Trocar 2 passes behind trocar 1 (drawn no more from frame 36), coasts on, and dies over it.
     While it is hidden, the network reads the front hub 30 mm too near (the rim of the one behind
     makes one larger spool of both): its depth is held at its last clear view until trocar 2 is
     back."""
     frame = [0]
+    H, B = 36, 60  # hidden from, back at
 
     class Merged(DepthPose):
         def estimate(self, image, camera, detections, **kw):
@@ -407,27 +408,66 @@ def test_a_trocar_that_died_behind_another_holds_the_front_ones_depth(back_at, m
             for p in out:
                 p.position_uncertainty_mm = np.array([0.1, 0.1, 1.0])
                 p.extras["visible_fraction"] = 0.97  # looks clear: only the layout tells
-                if 8 <= frame[0] < 30 and p.detection.center_px[0] < 110:
+                if H <= frame[0] < B and p.detection.center_px[0] < 110:
                     p.position_mm = p.position_mm * 70.0 / p.position_mm[2]
             return out
 
     tr = Tracker(small_camera(), (BlobDetector(), Merged()), max_age=max_age)
     seq = []
-    for k in range(40):
+    for k in range(B + 10):
         frame[0] = k
-        c = [(100, 120)] + ([(150 - 4 * k, 120)] if k < 8 else [back_at] if k >= 30 else [])
+        c = [(100, 120)] + ([(190 - 2 * k, 120)] if k < H else [back_at] if k >= B else [])
         seq.append({t.track_id: t for t in tr.update(draw_frame(c), k / 30)})
-    assert all(2 in seq[k] and seq[k][2].status == "predicted" for k in range(8, 8 + max_age))
-    # (with max_age 10 its prediction has coasted past trocar 1 by the time it dies)
-    died = next(k for k in range(8, 30) if 2 not in seq[k])
-    for k in range(died, 30):  # hidden: the front one's depth is its last clear one
-        assert seq[k][1].position_mm[2] == pytest.approx(100.0) and seq[k][1].to_json()["depth_held"]
+    assert all(2 in seq[k] and seq[k][2].status == "predicted" for k in range(H, H + max_age))
+    died = next(k for k in range(H, B) if 2 not in seq[k])
+    for k in range(H + 2, B):  # hidden: the front one's depth is its last clear one
+        assert seq[k][1].position_mm[2] == pytest.approx(100.0, abs=1e-6) and seq[k][1].to_json()["depth_held"], k
         assert not seq[k][1].jump
+    assert died < B
     # back (re-identified): the front one's reading is taken as it is again, from the frame the
     # one behind is found, before it is confirmed
-    found = next(k for k in range(30, 40) if "depth_held" not in seq[k][1].to_json())
-    assert found <= next(k for k in range(30, 40) if 2 in seq[k]) and sorted(seq[39]) == [1, 2]
-    assert all("depth_held" not in seq[k][1].to_json() for k in range(found, 40))
+    found = next(k for k in range(B, B + 10) if "depth_held" not in seq[k][1].to_json())
+    assert found <= next(k for k in range(B, B + 10) if 2 in seq[k]) and sorted(seq[B + 9]) == [1, 2]
+    assert all("depth_held" not in seq[k][1].to_json() for k in range(found, B + 10))
+
+
+def test_a_short_lived_track_dying_beside_a_trocar_does_not_hold_its_depth():
+    """A false detection tracked for 10 frames beside a trocar, then gone: nothing was hidden."""
+    tr = Tracker(small_camera(), (BlobDetector(), DepthPose()), max_age=5)
+    seq = []
+    for k in range(40):
+        c = [(100, 120)] + ([(133 - k, 120)] if 5 <= k < 15 else [])  # 128 -> 119: two blobs
+        seq.append({t.track_id: t for t in tr.update(draw_frame(c), k / 30)})
+    assert all("depth_held" not in seq[k][1].to_json() for k in range(22, 40))
+
+
+def test_a_held_depth_follows_the_camera_moving_in_depth_as_the_other_trocars_see_it():
+    """The camera dollies back 0.3 mm a frame from frame 20, when trocar 2 becomes half hidden
+    (read 30 mm too deep).  Its own clear views had no drift, so only the other trocars tell the
+    hold where it went."""
+    frame = [0]
+
+    class Dolly(DepthPose):
+        def estimate(self, image, camera, detections, **kw):
+            out = super().estimate(image, camera, detections, **kw)
+            z = 100.0 + 0.3 * max(frame[0] - 20, 0)
+            for p in out:
+                p.position_uncertainty_mm = np.array([0.1, 0.1, 1.0])
+                hidden = p.detection.center_px[0] > 160 and frame[0] >= 20
+                p.extras["visible_fraction"] = 0.55 if hidden else 0.97
+                p.position_mm = p.position_mm * (z + (30.0 if hidden else 0.0)) / p.position_mm[2]
+            return out
+
+    tr = Tracker(small_camera(), (BlobDetector(), Dolly()))
+    seq = []
+    for k in range(60):  # three trocars: two others that agree tell a move in depth from a turn
+        frame[0] = k
+        seq.append({t.track_id: t for t in tr.update(draw_frame(centers(0) + [(60, 200)]), k / 30)})
+    for k in (30, 45, 59):
+        t = seq[k][2]
+        true_z = 100.0 + 0.3 * (k - 20)
+        assert t.to_json()["depth_held"] and t.position_mm[2] == pytest.approx(true_z, abs=0.5), k
+        assert t.position_uncertainty_mm[2] >= 0.1 * (k - 19)  # the floor, for motion nothing saw
 
 
 @pytest.mark.parametrize("drift", [0.0, 0.5])

@@ -109,6 +109,24 @@ class SortTrack:
     first_output: bool = False  # True on the frame it is reported for the first time
     reidentified: bool = False  # True on the frame it reclaimed a dead track's id
     payload: dict = field(default_factory=dict)  # the pose tracker's per-track state
+    sizes: list = field(default_factory=list)  # (w, h) of its last SIZE_MEMORY measured boxes
+
+    def measured(self, box: np.ndarray) -> None:
+        """Keep ``box`` (x, y, w, h) as the last measured one, and its size among the recent ones."""
+        self.last_box = box.copy()
+        self.sizes.append(box[2:].copy())
+        del self.sizes[:-SIZE_MEMORY]
+
+    def remembered_box(self) -> np.ndarray:
+        """The last measured box at the median size of the recent ones: an instrument passing over
+        a trocar shrinks its last boxes to the visible part (15 x 16 px of a 26 x 25 px hub), and
+        the whole hub coming back was then too large to reclaim its id."""
+        b = self.last_box.copy()
+        if self.sizes:
+            size = np.median(np.array(self.sizes), axis=0)
+            b[:2] += (b[2:] - size) / 2.0  # same centre
+            b[2:] = size
+        return b
 
     @property
     def box(self) -> np.ndarray:
@@ -120,6 +138,9 @@ class SortTrack:
         if self.time_since_update > 0:
             return "predicted"
         return "new" if self.first_output else "tracked"
+
+
+SIZE_MEMORY = 15  # measured box sizes a track keeps, for the size its id is remembered at
 
 
 @dataclass
@@ -220,7 +241,7 @@ class Sort:
                 t.kf = KalmanBox(boxes[d], p.kalman)
             else:
                 t.kf.update(boxes[d])
-            t.last_box = boxes[d].copy()
+            t.measured(boxes[d])
             t.score = float(scores[d])
             t.det_index = d
             t.time_since_update = 0
@@ -229,7 +250,7 @@ class Sort:
         for di in unmatched:
             d = int(det_idx[di])
             t = SortTrack(uid=self._next_uid, kf=KalmanBox(boxes[d], p.kalman), score=float(scores[d]))
-            t.last_box = boxes[d].copy()
+            t.measured(boxes[d])
             t.det_index = d
             self._next_uid += 1
             self.tracks.append(t)
@@ -302,7 +323,7 @@ class Sort:
         self.tracks = []
 
     def _remember(self, t: SortTrack) -> None:
-        self.memory.append(DeadTrack(t.track_id, t.last_box.copy(), self.frame_count, t.payload,
+        self.memory.append(DeadTrack(t.track_id, t.remembered_box(), self.frame_count, t.payload,
                                      t.kf.velocity, self.frame_count - t.time_since_update))
 
     def step(self, boxes: np.ndarray, scores: np.ndarray | None = None, dt: float = 1.0) -> list[SortTrack]:

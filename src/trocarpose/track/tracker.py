@@ -103,9 +103,20 @@ OVERLAP_BOXES = 1.0
 # DRIFT_MIN_VIEWS of them (Tracker._drift_growth).
 DRIFT_VIEWS = 20
 DRIFT_MIN_VIEWS = 6
+# ... and at least by DRIFT_FLOOR_MM a frame (3 mm/s at 30 fps), for motion nothing measured; a
+# clear view's depth is read to about DEPTH_NOISE_MM (the demo scene's frame-to-frame noise).
+DRIFT_FLOOR_MM = 0.1
+DEPTH_NOISE_MM = 1.5
+# Two or more other trocars whose depth changed alike (within this, or 20 %) saw the camera move
+# in depth (Tracker._common_depth_change); unalike, the view turned.
+COMMON_DEPTH_AGREE_MM = 1.0
 # A trocar that died behind another (Tracker._hiding) is back when a track born since is this
-# near the front one (in its box sizes).
+# near the front one (in its box sizes).  It counts as behind one when, in its first
+# HIDDEN_SINCE_FRAMES missed frames, its box overlaps that one's; and only once it was measured
+# HIDDEN_MIN_HITS times.
 HIDDEN_BACK_BOXES = 3.0
+HIDDEN_SINCE_FRAMES = 3
+HIDDEN_MIN_HITS = 30
 
 
 @dataclass
@@ -161,6 +172,17 @@ def _overlapping(tracks: list, within: float) -> set:
     d = _box_distances(b, b)
     np.fill_diagonal(d, np.inf)
     return {t.uid for t, near in zip(tracks, (d < within).any(axis=1)) if near}
+
+
+def _line_at(points: list[tuple[int, float]], frame: int) -> float:
+    """The least-squares line through (frame, value) points, at ``frame``: unlike their mean or
+    median, not a few frames behind while the value moves."""
+    f = np.array([q[0] for q in points], dtype=float)
+    v = np.array([q[1] for q in points], dtype=float)
+    if np.ptp(f) == 0:
+        return float(np.median(v))
+    slope, icpt = np.polyfit(f - frame, v, 1)
+    return float(icpt)
 
 
 def _cut_by_border(box: np.ndarray, width: int, height: int, edge_px: float = 1.0) -> bool:
@@ -408,7 +430,11 @@ class Tracker:
         live_ids = {t.track_id for t in sort.tracks}
         # Which measured trocar each coasting one was last seen overlapping: by the time it dies
         # (max_age frames on), its predicted box may have coasted past the front one.
-        coasting = [t for t in sort.tracks if t.confirmed and t.time_since_update > 0]
+        # Only as it disappears (a prediction coasting on after a pan slides anywhere), and only a
+        # trocar tracked for a while (a false detection dying beside a real one held its depth
+        # for 90 frames).
+        coasting = [t for t in sort.tracks if t.confirmed and 0 < t.time_since_update <= HIDDEN_SINCE_FRAMES
+                    and t.hits >= HIDDEN_MIN_HITS]
         for t in sort.tracks:
             if t.time_since_update == 0:
                 self._behind.pop(t.track_id, None)
@@ -622,11 +648,13 @@ class Tracker:
         overlaps another in the image (within OVERLAP_BOXES box sizes) or hides one
         (:meth:`_hiding`), the measured viewing
         ray is kept and the depth is that of the last clear view (at or above it), if it is at most
-        ``hold_depth_frames`` old; its sigma grows by the trocar's drift since
-        (:meth:`_drift_growth`).  A trocar never seen clearly keeps its measurement."""
+        ``hold_depth_frames`` old, moved by the depth change of the other trocars seen clearly
+        since (:meth:`_common_depth_change`); its sigma grows by the trocar's drift
+        (:meth:`_drift_growth`) and DRIFT_FLOOR_MM a frame.  A trocar never seen clearly keeps
+        its measurement."""
         o = self.options
         old = p.get("memory", {})  # a re-identified id goes on from its last track's views
-        for key in ("clear", "pending", "rate", "clear_hist"):
+        for key in ("clear", "pending", "rate", "clear_hist", "clear_depths"):
             if key not in p and key in old:
                 p[key] = old[key]
         vf = (pose.extras or {}).get("visible_fraction")
@@ -644,6 +672,11 @@ class Tracker:
                 hist = p.setdefault("clear_hist", [])
                 hist.append((self.frame_index, pose.position_mm.copy()))
                 del hist[:-DRIFT_VIEWS]
+                # every clear depth of the hold span: what the others' motion is read from
+                depths = p.setdefault("clear_depths", [])
+                depths.append((self.frame_index, float(pose.position_mm[2])))
+                while depths and depths[0][0] < self.frame_index - o.hold_depth_frames - 2:
+                    depths.pop(0)
             else:
                 p["pending"] = view
             return None
@@ -651,11 +684,50 @@ class Tracker:
         if clear is None or self.frame_index - clear[0] > o.hold_depth_frames or pose.position_mm[2] <= 0:
             return None
         frame, z, sigma = clear
+        frames = self.frame_index - frame
+        common = self._common_depth_change(p, frame)
+        if common is not None:  # the camera's motion in depth since, as the other trocars saw it
+            z += common[0]
         position = pose.position_mm * (z / float(pose.position_mm[2]))
         if sigma is None:
             return position, None
-        grow = self._drift_growth(p, self.frame_index - frame)
+        # its own drift (the slope of its clear views), a floor for motion nothing measured, and
+        # the noise of the others' depth change it was moved by
+        grow = self._drift_growth(p, frames) + frames * DRIFT_FLOOR_MM
+        if common is not None:
+            grow[2] = np.hypot(grow[2], common[1])
         return position, np.sqrt(np.asarray(sigma, dtype=float) ** 2 + grow**2)
+
+    def _common_depth_change(self, p: dict, since: int) -> tuple[float, float] | None:
+        """(depth change [mm], its sigma [mm]) of the other trocars seen clearly both in the last
+        6 frames and within 3 frames of frame ``since`` (each side a line fitted through their
+        readings there), when at least two of them moved alike and clearly more than their noise; else
+        None.
+
+        Why: trocars sit on one eye, so a camera moving in depth moves all of them alike; a held
+        depth extrapolated from the trocar's own clear views missed a dolly that started during
+        the hold (9 mm off at a sigma of 1.4 mm).  Only a clear change is applied: on a still
+        camera the others' noisy readings would only add noise, and a camera turning (not
+        moving in depth) changes their depths unlike this one's."""
+        changes, sds = [], []
+        for u in self.sort.tracks:
+            hist = u.payload.get("clear_depths") if u.payload is not p else None
+            if not hist:
+                continue
+            now = [(f, z) for f, z in hist if f >= self.frame_index - 6]
+            then = [(f, z) for f, z in hist if abs(f - since) <= 3]
+            if len(now) >= 3 and len(then) >= 3:
+                changes.append(_line_at(now, self.frame_index) - _line_at(then, since))
+                sds.append(DEPTH_NOISE_MM * np.sqrt(2.0 / len(now) + 2.0 / len(then)))
+        if len(changes) < 2:  # one other trocar cannot tell a move in depth from a turn
+            return None
+        n = len(changes)
+        change = float(np.median(changes))
+        spread = float(np.std(changes))
+        if spread > max(COMMON_DEPTH_AGREE_MM, 0.2 * abs(change)):  # they moved unalike: the view turned
+            return None
+        sd = max(spread, float(np.mean(sds))) / np.sqrt(n)
+        return (change, sd) if abs(change) > 3.0 * sd else None
 
     def _drift_growth(self, p: dict, frames: int) -> np.ndarray:
         """How far [mm] (3,) a trocar may have moved in ``frames`` frames since its last clear view:
