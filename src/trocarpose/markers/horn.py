@@ -242,8 +242,8 @@ def register_fiducials(
             loo[k] = float(np.linalg.norm(sk * Rk @ A[k] + tk - B[k]))
     few = {name: [i for i in ids if int(np.all(np.isfinite(f[i]), axis=1).sum()) < 3]
            for name, f in (("source", source), ("target", target))}
-    return Registration(T, R, t, s, float(np.sqrt(np.mean(res**2))), res, ids, in_s + in_t, out_s + out_t, flip_source_z,
-                        spread, loo, {k: v for k, v in few.items() if v})
+    return Registration(T, R, t, s, float(np.sqrt(np.mean(res**2))), res, ids, in_s + in_t, out_s + out_t,
+                        flip_source_z, spread, loo, {k: v for k, v in few.items() if v})
 
 
 def load_transform(path: str | Path) -> np.ndarray:

@@ -181,8 +181,7 @@ def _line_at(points: list[tuple[int, float]], frame: int) -> float:
     v = np.array([q[1] for q in points], dtype=float)
     if np.ptp(f) == 0:
         return float(np.median(v))
-    slope, icpt = np.polyfit(f - frame, v, 1)
-    return float(icpt)
+    return float(np.polyfit(f - frame, v, 1)[1])
 
 
 def _cut_by_border(box: np.ndarray, width: int, height: int, edge_px: float = 1.0) -> bool:
@@ -701,8 +700,8 @@ class Tracker:
     def _common_depth_change(self, p: dict, since: int) -> tuple[float, float] | None:
         """(depth change [mm], its sigma [mm]) of the other trocars seen clearly both in the last
         6 frames and within 3 frames of frame ``since`` (each side a line fitted through their
-        readings there), when at least two of them moved alike and clearly more than their noise; else
-        None.
+        readings there), when at least two of them moved alike and clearly more than their
+        noise; else None.
 
         Why: trocars sit on one eye, so a camera moving in depth moves all of them alike; a held
         depth extrapolated from the trocar's own clear views missed a dolly that started during
