@@ -68,6 +68,16 @@ def test_reentry_after_death_reclaims_id_and_far_newcomer_gets_a_new_one():
     assert out2[-1][1][0] == "tracked" and out2[-1][2][0] == "tracked" and out2[2][2][0] == "new"
 
 
+def test_a_trocar_shrunk_by_an_instrument_before_it_vanished_reclaims_its_id_whole():
+    """Its last boxes were the visible part (15 px of a 26 px hub); it comes back whole (31 px,
+    the camera moved closer): 2x its last box, but like the boxes it had before."""
+    sort = Sort(max_age=5, min_hits=3, memory_frames=100)
+    frames = ([[box(300, 300, 26)] for _ in range(20)] + [[box(300, 300, s)] for s in (22, 18, 15)]
+              + [[] for _ in range(20)] + [[box(302, 301, 31)] for _ in range(6)])
+    out = run(sort, frames)
+    assert out[-1] == {1: ("tracked", 0)}
+
+
 def test_memory_expires():
     sort = Sort(max_age=2, min_hits=2, memory_frames=10)
     run(sort, [[box(50, 50)]] * 4 + [[]] * 20)

@@ -122,7 +122,7 @@ class SortTrack:
         a trocar shrinks its last boxes to the visible part (15 x 16 px of a 26 x 25 px hub), and
         the whole hub coming back was then too large to reclaim its id."""
         b = self.last_box.copy()
-        if self.sizes:
+        if self.sizes:  # (used besides the last box: one cut by the image border comes back cut)
             size = np.median(np.array(self.sizes), axis=0)
             b[:2] += (b[2:] - size) / 2.0  # same centre
             b[2:] = size
@@ -154,6 +154,10 @@ class DeadTrack:
     payload: dict
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))
     last_seen: int = 0
+    typical_box: np.ndarray | None = None  # the last box at its recent median size (SortTrack.remembered_box)
+
+    def remembered_box(self) -> np.ndarray:
+        return self.last_box if self.typical_box is None else self.typical_box
 
 
 def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -323,8 +327,8 @@ class Sort:
         self.tracks = []
 
     def _remember(self, t: SortTrack) -> None:
-        self.memory.append(DeadTrack(t.track_id, t.remembered_box(), self.frame_count, t.payload,
-                                     t.kf.velocity, self.frame_count - t.time_since_update))
+        self.memory.append(DeadTrack(t.track_id, t.last_box.copy(), self.frame_count, t.payload,
+                                     t.kf.velocity, self.frame_count - t.time_since_update, t.remembered_box()))
 
     def step(self, boxes: np.ndarray, scores: np.ndarray | None = None, dt: float = 1.0) -> list[SortTrack]:
         """predict + update for one frame."""
@@ -460,7 +464,7 @@ class Sort:
             mb = np.array([m.last_box for m in self.memory])
             d = (np.linalg.norm(mb[:, :2] + mb[:, 2:] / 2.0 + shift - (t.box[:2] + t.box[2:] / 2.0), axis=1)
                  / _long_side(mb, p.min_size_px))
-            i = self._clear_choice(d, t.box, mb)
+            i = self._clear_choice(d, t.box, mb, np.array([m.remembered_box() for m in self.memory]))
             return None if i is None else self.memory[i]
         live = [c for c in self.tracks if c.confirmed and c.time_since_update > 0 and c is not t]
         cand: list = live + self.memory
@@ -473,18 +477,24 @@ class Sort:
                         else c.velocity * (self.frame_count - c.last_seen) for c in cand]).reshape(-1, 2)
         seg[np.linalg.norm(seg, axis=1) > p.reid_gate * size] = 0.0
         centre = t.box[:2] + t.box[2:] / 2.0
-        chosen = {self._clear_choice(d, t.box, mb)
+        typical = np.array([c.remembered_box() for c in cand])
+        chosen = {self._clear_choice(d, t.box, mb, typical)
                   for d in (np.linalg.norm(mb[:, :2] + mb[:, 2:] / 2.0 - centre, axis=1) / size,
                             _segment_distance(centre, mb[:, :2] + mb[:, 2:] / 2.0, seg) / size)}
         return cand[chosen.pop()] if len(chosen) == 1 and None not in chosen else None
 
-    def _clear_choice(self, d: np.ndarray, box: np.ndarray, boxes: np.ndarray) -> int | None:
+    def _clear_choice(self, d: np.ndarray, box: np.ndarray, boxes: np.ndarray,
+                      typical: np.ndarray | None = None) -> int | None:
         """Index of the clearly nearest of ``boxes`` by normalised distances ``d`` (n,): within
-        ``reid_gate``, of about ``box``'s size, and under ``reid_ambiguity`` x the next one."""
+        ``reid_gate``, of about ``box``'s size (or of its ``typical`` box's: the last one may have
+        been shrunk by an instrument over it), and under ``reid_ambiguity`` x the next one."""
         p = self.params
         order = np.argsort(d)
         i = int(order[0])
-        if d[i] > p.reid_gate or not _similar_size(box[None], boxes[i:i + 1], p.reid_size_ratio, p.min_size_px)[0, 0]:
+        same = _similar_size(box[None], boxes[i:i + 1], p.reid_size_ratio, p.min_size_px)[0, 0]
+        if typical is not None and not same:
+            same = _similar_size(box[None], typical[i:i + 1], p.reid_size_ratio, p.min_size_px)[0, 0]
+        if d[i] > p.reid_gate or not same:
             return None
         if len(d) > 1 and d[i] >= p.reid_ambiguity * d[order[1]]:
             return None
