@@ -292,3 +292,25 @@ def test_coco_reader_errors(tmp_path):
     shutil.rmtree(tmp_path)
     with pytest.raises(TrocarposeError, match="COCO file not found"):
         load_coco(tmp_path / "coco.json")
+
+
+def test_dataset_fingerprint_sees_images_through_linked_scene_folders(tmp_path):
+    """A split whose scene folders are symlinks (datasets assembled from others): a replaced
+    image changes the fingerprint, as in a plain folder."""
+    import os
+
+    from trocarpose.datasets.bop import dataset_fingerprint
+
+    src = tmp_path / "src"
+    _write_dataset(src, n_images=2)
+    linked = tmp_path / "linked" / "train"
+    linked.mkdir(parents=True)
+    for scene in sorted((src / "train").iterdir()):
+        if scene.is_dir():
+            os.symlink(scene, linked / scene.name)
+    before = dataset_fingerprint(tmp_path / "linked", "train")
+    rgb = sorted((src / "train").glob("*/rgb/*"))[0]
+    rgb.write_bytes(rgb.read_bytes() + b"\0")
+    assert dataset_fingerprint(tmp_path / "linked", "train") != before
+    scene = sorted(p for p in (src / "train").iterdir() if p.is_dir())[0]
+    assert dataset_fingerprint(scene, "train") != dataset_fingerprint(src, "train")  # a scene folder given

@@ -75,6 +75,9 @@ def test_the_crop_cache_is_cut_again_when_only_the_images_change(two_sets, tmp_p
     assert second != first
     with np.load(first) as f, np.load(second) as g:
         assert not np.array_equal(f["img"], g["img"])
+    # one scene folder given is not its whole split: a cache of its own
+    scene = sorted(p for p in (copy / "train").iterdir() if p.is_dir())[0]
+    assert build_cache(scene, None, tmp_path / "c", progress=False) != second
 
 
 def test_validation_data_are_checked_and_stored_as_absolute_paths(two_sets, tmp_path, monkeypatch):

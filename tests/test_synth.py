@@ -153,6 +153,12 @@ def test_cli_errors(tmp_path, capsys):
     assert main(base + ["--out", str(tmp_path / "f"), "--backgrounds", str(bgs), "--contact-sheet",
                         str(bgs / "sheet.png")]) == 2
     assert "would be written into --backgrounds" in capsys.readouterr().err
+    # another split of a dataset, with the dataset's own camera file: nothing changes there
+    assert main(base + ["--out", str(tmp_path / "g")]) == 0
+    before = (tmp_path / "g" / "camera.json").read_bytes()
+    assert main(["synth", "--count", "2", "--workers", "1", "--no-progress", "--out", str(tmp_path / "g"),
+                 "--split", "val", "--camera", str(tmp_path / "g" / "camera.json")]) == 0
+    assert (tmp_path / "g" / "camera.json").read_bytes() == before
 
 
 def test_camera_resolution(tmp_path):

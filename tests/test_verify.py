@@ -74,6 +74,10 @@ def test_training_writes_a_resumable_run(tiny_verifier, capsys):
     assert main(["train", "verifier", "--data", str(root / "data"), "--out", str(root / "run_big_batch"),
                  "--epochs", "1", "--threads", "1"]) == 2
     assert "fewer than --batch 256" in capsys.readouterr().err.strip().splitlines()[-1]
+    # validating on the training images is refused (the threshold would be chosen on them)
+    assert main(["train", "verifier", "--data", str(root / "data"), "--val", str(root / "data"), "--val-split",
+                 "train", "--out", str(root / "run_same"), "--epochs", "1", "--threads", "1"]) == 2
+    assert "--val: 10 of its images are training images too" in capsys.readouterr().err
 
 
 def test_export_and_two_stage_detection(tiny_verifier):

@@ -438,16 +438,44 @@ def dataset_fingerprint(root: str | os.PathLike, split: str | None = None) -> st
     reuse the crops of the old one."""
     import hashlib
 
-    base = Path(root) / split if split else Path(root)
+    base = Path(root)
+    if split and (base / split).is_dir():  # (a scene or split folder given as root has no split below it)
+        base = base / split
     h = hashlib.sha1()
-    for f in sorted(base.rglob("scene_gt*.json")):
-        h.update(f.relative_to(base).as_posix().encode())
-        h.update(f.read_bytes())
-    for folder in ("rgb", "gray", "mask", "mask_visib"):
-        for f in sorted(base.rglob(f"{folder}/*")):
-            st = f.stat()
-            h.update(f"|{f.relative_to(base).as_posix()}:{st.st_size}:{st.st_mtime_ns}".encode())
+    # os.walk, following links: a scene folder may be a symlink, which Path.rglob does not enter
+    for top, _, files in sorted(os.walk(base, followlinks=True)):
+        rel = Path(top).relative_to(base).as_posix()
+        folder = Path(top).name
+        for name in sorted(files):
+            if name.startswith("scene_gt") and name.endswith(".json"):
+                h.update(f"{rel}/{name}".encode())
+                h.update((Path(top) / name).read_bytes())
+            elif folder in ("rgb", "gray", "mask", "mask_visib"):
+                st = os.stat(Path(top) / name)
+                h.update(f"|{rel}/{name}:{st.st_size}:{st.st_mtime_ns}".encode())
     return h.hexdigest()[:12]
+
+
+def _data_folder(root, split: str | None) -> Path:
+    base = Path(root)
+    return (base / split if split and (base / split).is_dir() else base).resolve()
+
+
+def folders_overlap(a_roots, a_split: str | None, b_roots, b_split: str | None) -> bool:
+    """Whether a folder of the datasets ``a_roots`` (their ``a_split``) is, holds or lies in one of
+    ``b_roots``'s: only then can the two share images (a cheap test before comparing them)."""
+    fa = [_data_folder(r, a_split) for r in a_roots]
+    fb = [_data_folder(r, b_split) for r in b_roots]
+    return any(x == y or x in y.parents or y in x.parents for x in fa for y in fb)
+
+
+def shared_images(a_roots, a_split: str | None, b_roots, b_split: str | None) -> list[Path]:
+    """The images (resolved paths) of the datasets ``b_roots`` that are also in ``a_roots``'s: a
+    validation set must share none with the training set."""
+    if not folders_overlap(a_roots, a_split, b_roots, b_split):
+        return []
+    a = {s.rgb_path.resolve() for r in a_roots for s in load_bop(r, a_split)}
+    return [p for r in b_roots for s in load_bop(r, b_split) if (p := s.rgb_path.resolve()) in a]
 
 
 def _is_scene_dir(p: Path) -> bool:

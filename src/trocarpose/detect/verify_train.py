@@ -247,12 +247,11 @@ def train_verifier(args) -> int:
     cfg = dict(ck["config"]) if ck is not None else {**DEFAULTS, "candidate_threshold": float(args.candidate_threshold),
                                                      "width": 16}
     if args.val:  # the threshold and best.pt would be chosen on training images
-        from ..pose.data import crop_ids
+        from ..datasets.bop import shared_images
 
-        train_ids = {k for d in args.data for k in crop_ids(d, args.split, 0.0)}
-        same = [k for v in args.val for k in crop_ids(v, args.val_split, 0.0) if k in train_ids]
+        same = shared_images(args.data, args.split, args.val, args.val_split)
         if same:
-            raise TrocarposeError(f"--val: {len(same)} of its trocars are in training images too (e.g. {same[0]}); "
+            raise TrocarposeError(f"--val: {len(same)} of its images are training images too (e.g. {same[0]}); "
                                   "validate on other images")
     out.mkdir(parents=True, exist_ok=True)
     train = mined(args.data, args.split, detector, cfg, out / "cache")

@@ -107,7 +107,8 @@ def build_cache(root: str | os.PathLike, split: str | None, cache_dir: str | os.
     ds = load_bop(root, split)
     cache_dir = Path(cache_dir)
     cache_dir.mkdir(parents=True, exist_ok=True)
-    out = _cache_path(ds.root, ds.split, cache_dir, min_visib)
+    # keyed by the folder given: a scene folder holds fewer crops than its whole split
+    out = _cache_path(root, ds.split, cache_dir, min_visib)
     if out.exists():
         return out
     keys = ("img", "mask", "box0", "K", "size", "R", "t", "bbox", "visib")

@@ -385,7 +385,11 @@ def train_pose(args) -> int:
             print(f"{out}: already trained for {done} epochs (raise --epochs to continue)", file=sys.stderr)
             return 0
     holdout = None  # without --val: the names of the held-out crops (config.json "holdout")
-    if _arg(args, "val"):  # best.pt and the export's calibration would be chosen on training crops
+    from ..datasets.bop import folders_overlap
+
+    # best.pt and the export's calibration would be chosen on training crops (the crops are
+    # compared only where the folders can share images: listing a large set takes seconds)
+    if _arg(args, "val") and folders_overlap(data, split, args.val, _arg(args, "val_split")):
         train_ids = {k for d in data for k in crop_ids(d, split, min_visib)}
         val_ids = [k for v in args.val for k in crop_ids(v, _arg(args, "val_split"), min_visib)]
         same = [k for k in val_ids if k in train_ids]

@@ -83,7 +83,21 @@ def resolve_camera(camera_path: Path | None, width: int | None, height: int | No
     return cam.scaled(w, h)
 
 
-def _check_inputs_survive(args) -> None:
+def _same_camera_file(path: Path, camera) -> bool:
+    """Whether ``path`` already holds the camera.json synth would write for ``camera`` (another
+    split of the same dataset, made with its own camera file)."""
+    import json
+
+    from ..datasets.bop import bop_camera_dict
+    from ..datasets.jsonio import dumps
+
+    try:
+        return json.loads(path.read_text()) == json.loads(dumps(bop_camera_dict(camera)))
+    except (OSError, ValueError):
+        return False
+
+
+def _check_inputs_survive(args, camera) -> None:
     """Refuse, before anything is written, a run that would destroy one of its own inputs: synth
     writes OUT/camera.json (the scaled, maybe undistorted camera), replaces OUT/<split>/ whole,
     and writes the contact sheet where it is told."""
@@ -95,13 +109,19 @@ def _check_inputs_survive(args) -> None:
                                               ("--backgrounds", args.backgrounds)) if v]
     for flag, p in inputs:
         r = p.resolve()
-        if r == out / "camera.json":
-            raise TrocarposeError(f"{flag} {p}: synth writes the dataset's own camera.json there; keep your "
-                                  "file elsewhere")
+        if r == out / "camera.json" and not _same_camera_file(r, camera):
+            raise TrocarposeError(f"{flag} {p}: synth writes the dataset's own camera.json there (another camera: "
+                                  "scaled or undistorted); keep your file elsewhere")
+        if out / "models" in r.parents:
+            raise TrocarposeError(f"{flag} {p}: lies in {out / 'models'}, where synth writes the dataset's model; "
+                                  "keep it elsewhere")
         if r == split_dir or split_dir in r.parents:
             where = "is" if r == split_dir else "lies in"
             raise TrocarposeError(f"{flag} {p}: {where} the split folder {split_dir}, which synth replaces; keep it "
                                   "elsewhere")
+        if flag == "--backgrounds" and r in split_dir.parents:
+            raise TrocarposeError(f"--out {args.out}: its split folder {split_dir} lies in --backgrounds {p}: its "
+                                  "images would become backgrounds; write the dataset elsewhere")
     if args.contact_sheet is not None:
         sheet = Path(args.contact_sheet).resolve()
         for flag, p in inputs:
@@ -122,8 +142,8 @@ def run(args) -> int:
         raise TrocarposeError(f"--cad-scale: must be a positive number (1000 for a model in metres), got {args.cad_scale}")
     if args.contact_sheet is not None and Path(args.contact_sheet).suffix.lower() not in (".png", ".jpg", ".jpeg"):
         raise TrocarposeError(f"--contact-sheet {args.contact_sheet}: give a .png or .jpg file name")
-    _check_inputs_survive(args)
     cam = resolve_camera(args.camera, args.width, args.height, args.distort)
+    _check_inputs_survive(args, cam)
     cfg = SynthConfig(out=args.out, count=args.count, seed=args.seed, camera=cam, split=args.split,
                       max_trocars=args.max_trocars, tool_fraction=args.tool_fraction,
                       backgrounds=args.backgrounds, workers=args.workers, cad=args.cad, cad_scale=args.cad_scale)

@@ -60,8 +60,13 @@ def load_cad(path: str | os.PathLike, scale: float = 1.0) -> trimesh.Trimesh:
     # empty instances would be written without a word: its size says which unit it is in.
     size = float(np.ptp(np.asarray(mesh.vertices, dtype=float), axis=0).max())
     if not CAD_SIZE_MM[0] <= size <= CAD_SIZE_MM[1]:
-        hint = ("in metres? pass --cad-scale 1000 (--model-scale for annotate)" if size < CAD_SIZE_MM[0]
-                else "in micrometres? pass --cad-scale 0.001 (--model-scale for annotate)")
+        if scale != 1.0:  # the file itself is size / scale units across: say so, not another guess
+            hint = (f"the file is {size / scale:.4g} units across; give the --cad-scale (annotate: --model-scale) "
+                    "that turns its unit into mm (1000 for metres, 1 for mm)")
+        elif size < CAD_SIZE_MM[0]:
+            hint = "in metres? pass --cad-scale 1000 (--model-scale for annotate)"
+        else:
+            hint = "in micrometres? pass --cad-scale 0.001 (--model-scale for annotate)"
         raise TrocarposeError(f"{p}: the model is {size:.4g} mm across after scaling by {scale:g}, "
                               f"not a trocar's size ({CAD_SIZE_MM[0]:g}-{CAD_SIZE_MM[1]:g} mm): {hint}")
     return mesh
