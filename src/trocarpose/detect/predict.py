@@ -131,7 +131,6 @@ class PredictInterrupted(KeyboardInterrupt):
     ``n_images``), so that an interrupted run over many images still writes those."""
 
     def __init__(self, entries: list[dict], errors: list[str], n_images: int, cause: KeyboardInterrupt):
-        self.terminated = stop_word(cause) == "terminated"  # SIGTERM: said so, and exit 143 as any command
         super().__init__(f"{stop_word(cause)} after {len(entries)} of {n_images} images")
         self.entries, self.errors, self.n_images, self.cause = entries, errors, n_images, cause
 
@@ -264,5 +263,5 @@ def run_predict(args) -> int:
           file=sys.stderr)
     if interrupted is not None:
         print(f"trocarpose predict: {interrupted}; the output holds those", file=sys.stderr)
-        return 143 if interrupted.terminated else 130
+        return 130  # (143 after a SIGTERM: trocarpose.cli.main says so for every command)
     return 1 if errors else 0
