@@ -467,15 +467,20 @@ def test_frames_with_no_8_bit_meaning_are_refused_alike(tmp_path):
     assert frames[0].error is None and "NaN or inf" in frames[1].error
 
 
-def test_a_cut_video_ends_with_a_status_line(tmp_path):
-    path = tmp_path / "v.avi"
+def write_mjpg_avi(path, n: int) -> None:
+    """n random 64x48 frames as an MJPEG AVI at 30 fps (the test is skipped where OpenCV writes none)."""
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (64, 48))
     if not w.isOpened():
         pytest.skip("this OpenCV build writes no MJPG AVI")
     rng = np.random.default_rng(0)
-    for _ in range(12):
+    for _ in range(n):
         w.write(rng.integers(0, 255, (48, 64, 3), np.uint8))
     w.release()
+
+
+def test_a_cut_video_ends_with_a_status_line(tmp_path):
+    path = tmp_path / "v.avi"
+    write_mjpg_avi(path, 12)
     full = list(open_source(str(path)))
     assert len(full) == 12 and all(f.error is None for f in full)
     data = path.read_bytes()

@@ -132,6 +132,55 @@ def test_so3_codebook_matching():
     np.testing.assert_allclose(res.orientation.T @ res.orientation, np.eye(3), atol=1e-9)
 
 
+def test_so3_tta_maps_rotations_and_knn_keeps_every_roll():
+    from trocarpose.geometry import RotationKNN, so3_knn
+    from trocarpose.pose.tta import MODES, act_on_rotations, is_proper, modes_for, rotation_entry_maps
+
+    Rs = build_codebook("so3", 6000)
+    q = Rotation.from_matrix(Rs).as_quat()
+    m = CodebookMatcher("so3", Rs, q * np.where(q[:, 3:] < 0, -1, 1), neighbor_table("so3", Rs, 8))
+    spacing = m.spacing
+    # the proper D4 elements are rotations about the optical axis, and each entry maps to the entry
+    # nearest G R (within a spacing or so), checked against scipy
+    assert modes_for("so3") == ["none", "rot4"] and all(is_proper(v) for v in MODES["rot4"])
+    maps = rotation_entry_maps(Rs, m.rknn, MODES["rot4"])
+    for v, mp in zip(MODES["rot4"], maps):
+        G = act_on_rotations(np.eye(3), v)
+        assert abs(np.linalg.det(G) - 1.0) < 1e-12 and np.allclose(G[:, 2], [0, 0, 1])
+        err = np.degrees((Rotation.from_matrix(G @ Rs).inv() * Rotation.from_matrix(Rs[mp])).magnitude())
+        assert np.median(err) < spacing and err.max() < 1.5 * spacing
+    with pytest.raises(ValueError, match="mirrors the crop"):
+        rotation_entry_maps(Rs, m.rknn, MODES["flip4"])
+    # RotationKNN agrees with a brute-force geodesic search
+    kn = RotationKNN(Rs)
+    for R in Rotation.random(5, random_state=3).as_matrix():
+        a, i = kn.query(R, 6)
+        a2, i2 = so3_knn(Rs, R, 6)
+        assert set(i) == set(i2) and np.allclose(np.sort(a), np.sort(a2), atol=1e-6)
+    np.testing.assert_array_equal(np.sort(neighbor_table("so3", Rs[:500], 5), axis=1),
+                                  np.sort([so3_knn(Rs[:500], R, 5)[1] for R in Rs[:500]], axis=1))
+    # an axis prior keeps every roll about that axis (the k nearest axes carry ~k random rolls)
+    truth = Rotation.from_euler("zyx", [37, 20, 0], degrees=True).as_matrix()
+    cand = m.candidates_near(truth[:, 2], 25)
+    ang = np.degrees((Rotation.from_matrix(Rs[cand]).inv() * Rotation.from_matrix(truth)).magnitude())
+    assert ang.min() < spacing
+    # two equally good modes at one axis, rolled 180° apart, are two modes for the margin
+    best = int(np.argmin(np.degrees((Rotation.from_matrix(Rs).inv() * Rotation.from_matrix(truth)).magnitude())))
+    other = int(np.argmin(np.degrees((Rotation.from_matrix(Rs).inv()
+                                      * Rotation.from_matrix(truth @ Rotation.from_euler("z", 180, degrees=True).as_matrix())).magnitude())))
+    sims = np.zeros(len(Rs))
+    sims[best], sims[other] = 0.9, 0.89
+    assert m.mode_margin(sims, best) == pytest.approx(0.01)
+
+
+def test_so3_codebook_spacing_is_what_was_asked():
+    from trocarpose.pose.codebook import spacing_deg
+    from trocarpose.pose.train import _codebook_entries
+
+    n = _codebook_entries("so3", 8.0, 180.0)
+    assert spacing_deg("so3", build_codebook("so3", n)) == pytest.approx(8.0, rel=0.15)  # was 1.6x coarser
+
+
 @pytest.fixture(scope="module")
 def ring():
     return ring_points(revolution_profile(make_trocar_mesh(sections=32).vertices))

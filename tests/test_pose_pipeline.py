@@ -21,6 +21,7 @@ from trocarpose.pose.refine import revolution_profile, ring_points, silhouette  
 from trocarpose.trocar.model import make_trocar_mesh  # noqa: E402
 from trocarpose.trocar.cad import write_bop_models  # noqa: E402
 from trocarpose.types import Detection  # noqa: E402
+from trocarpose.models import default_model_dir  # noqa: E402
 
 CAM = Camera(K=np.array([[420.0, 0, 159.5], [0, 420.0, 119.5], [0, 0, 1]]), width=320, height=240)
 
@@ -164,7 +165,7 @@ def test_train_export_and_infer_without_torch(tiny_bop, tiny_val, tmp_path):
     pj_d4 = json.loads((tmp_path / "m_d4" / "pose.json").read_text())
     assert pj_d4["tta"] == "d4"
     # position-uncertainty factors are calibrated for each multi-view augmentation, none for "none"
-    assert set(pj_d4["position_uncertainty"]) == {"flip4", "d4"}
+    assert set(pj_d4["position_uncertainty"]) == {"flip4", "d4", "rot4"}
     assert all(v["k_dxy"] > 0 and v["k_dz"] > 0 and v["visibility_power"] >= 0
                for v in pj_d4["position_uncertainty"].values())
     assert pj_d4["recrop"]["enabled"] and abs(pj_d4["recrop"]["box_log_scale"]) < 0.5
@@ -260,6 +261,40 @@ def test_so3_codebook_mode_runs(tiny_bop, tmp_path):
     R = np.asarray(out[0].extras["R"])
     np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-9)
     np.testing.assert_allclose(R[:, 2], out[0].axis, atol=1e-9)
+    # A mirrored crop shows a chiral object as one that does not exist: mirrored views are refused
+    # for so3, at export and at inference; the crop's rotations are fine, and the stream's default
+    # flip4 becomes rot4.
+    from trocarpose.errors import TrocarposeError
+    from trocarpose.pose.estimator import MirroredViewsError
+    from trocarpose.track.tracker import load_models
+
+    assert json.loads((tmp_path / "m" / "pose.json").read_text())["tta"] == "none"  # no --val: not calibrated
+    with pytest.raises(TrocarposeError, match="mirrors the crop"):
+        export_pose(run, tmp_path / "m2" / "pose.onnx", tta="d4")
+    for tta in ("flip4", "d4"):
+        with pytest.raises(MirroredViewsError, match="so3 codebook takes none or rot4"):
+            PoseEstimator.from_dir(tmp_path / "m", tta=tta)
+    est4 = PoseEstimator.from_dir(tmp_path / "m", tta="rot4")
+    out4 = est4.estimate(s.load_rgb(bgr=True), s.camera, [Detection(i.bbox_obj, 1.0) for i in s.instances])
+    assert np.all(np.isfinite(out4[0].position_mm))
+    (tmp_path / "m" / "detector.onnx").write_bytes((default_model_dir() / "detector.onnx").read_bytes())
+    (tmp_path / "m" / "detector.json").write_text((default_model_dir() / "detector.json").read_text())
+    _, est_track = load_models(tmp_path / "m", tta="flip4")
+    assert est_track.tta == "rot4"
+    # a full-rotation prior restricts the search around the rotation, not only its axis
+    prior = est.estimate(s.load_rgb(bgr=True), s.camera, [Detection(s.instances[0].bbox_obj, 1.0)],
+                         prior_axes=[R], knn=25)
+    assert np.degrees(np.arccos(np.clip((np.trace(np.asarray(prior[0].extras["R"]).T @ R) - 1) / 2, -1, 1))) < 40
+    # a "codebook" flag that does not fit the codebook file is a clear error, not an IndexError
+    cfg_m = json.loads((tmp_path / "m" / "pose.json").read_text())
+    cfg_m["codebook"] = "s2"
+    (tmp_path / "m" / "pose.json").write_text(json.dumps(cfg_m))
+    with pytest.raises(TrocarposeError, match="'codebook': 's2'.*entries of shape"):
+        PoseEstimator.from_dir(tmp_path / "m")
+    cfg_m["codebook"] = "SO3"
+    (tmp_path / "m" / "pose.json").write_text(json.dumps(cfg_m))
+    with pytest.raises(TrocarposeError, match="unknown codebook mode 'SO3'"):
+        PoseEstimator.from_dir(tmp_path / "m")
 
 
 def test_bad_input_is_a_clear_error(tiny_bop, tmp_path):

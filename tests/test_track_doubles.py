@@ -20,8 +20,9 @@ def small_camera() -> Camera:
 
 
 def draw_frame(centers, radius=8, rng=None) -> np.ndarray:
-    """A bright textured frame with a dark disc ("trocar") at each centre (u, v)."""
-    img = np.full((H, W, 3), 200, np.uint8)
+    """A bright textured frame with a dark disc ("trocar") at each centre (u, v).  The background
+    is a faint ramp (195-204), so that a frame without discs is a picture, not a blank frame."""
+    img = np.repeat((195 + np.arange(W) * 10 // W).astype(np.uint8)[None, :, None], 3, axis=2).repeat(H, axis=0)
     if rng is not None:
         img = np.clip(img.astype(int) + rng.integers(-10, 11, img.shape), 0, 255).astype(np.uint8)
     for c in centers:

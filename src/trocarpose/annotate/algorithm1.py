@@ -32,6 +32,7 @@ from ..camera.model import undistort_points
 from ..datasets.jsonio import load_json
 from ..errors import TrocarposeError
 from ..geometry import Rt_to_T, axis_from_R, compose, invert
+from ..io.images import opencv_path
 from .board import BoardSpec
 from .board_pose import BoardPose, estimate_board_pose
 from .calibrate import read_image
@@ -580,14 +581,14 @@ def annotate(
                                 lines.append(f"reference: PnP {pose.rms_px:.2f} px")
                                 clicked = uv
                                 reproj = cv2.projectPoints(pts.xyz, cv2.Rodrigues(pose.R)[0], pose.t, wcam.K, None)[0]
-                            cv2.imwrite(str(qa_dir / qa_name), draw_overlay(
+                            cv2.imwrite(opencv_path(qa_dir / qa_name), draw_overlay(
                                 img, wcam.K, mask, T, bp.T, axis_len, max(board.marker_mm, board.square_mm) * 2,
                                 lines, clicked, reproj))
                             fr.qa = f"qa/{qa_name}"
                             continue
                 # Left out: still draw what was found, so the reason can be seen.
                 lines.append(f"LEFT OUT: {fr.reason}")
-                cv2.imwrite(str(qa_dir / qa_name), draw_overlay(img, wcam.K, None, None, bp.T if bp.ok else None,
+                cv2.imwrite(opencv_path(qa_dir / qa_name), draw_overlay(img, wcam.K, None, None, bp.T if bp.ok else None,
                                                                 lines=lines, ok=False))
                 fr.qa = f"qa/{qa_name}"
     except KeyboardInterrupt:  # as in `synth`: what was annotated stays a usable dataset

@@ -9,6 +9,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..track.overlay import hershey_text
+
 GREEN = (60, 220, 60)
 RED = (40, 40, 240)
 YELLOW = (0, 220, 255)
@@ -110,6 +112,7 @@ def draw_overlay(
                         (255, 255, 255), 1, cv2.LINE_AA)
     y = 18
     for text in lines or []:
+        text = hershey_text(text)
         colour = (255, 255, 255) if ok else (80, 80, 255)
         (tw, th), base_line = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
         cv2.rectangle(out, (4, y - th - 4), (12 + tw, y + base_line), (0, 0, 0), -1)

@@ -18,6 +18,7 @@ import numpy as np
 from ..camera import Camera
 from ..camera.model import undistort_points
 from ..geometry import Rt_to_T, invert, normalize
+from ..io.images import opencv_path
 from .board import BoardSpec, board_image
 
 
@@ -267,7 +268,7 @@ def make_capture(
         for i, T in enumerate(views):
             img, T_ct = scene.render(T, i)
             name = f"view_{i:02d}.png"
-            cv2.imwrite(str(out / "images" / name), img)
+            cv2.imwrite(opencv_path(out / "images" / name), img)
             truth["images"][name] = {"T_cam_board": T.tolist(), "T_cam_trocar": T_ct.tolist()}
             names.append(name)
     finally:

@@ -28,6 +28,9 @@ from .model import Camera
 PUBLIC_DATASET_SIZE = (1280, 960)
 # ROS camera_info names of the models cv2 (not cv2.fisheye) implements.
 SUPPORTED_DISTORTION_MODELS = ("plumb_bob", "rational_polynomial", "radtan", "opencv", "none")
+# Words that name a lens model cv2 does not implement, in a file's free-form "model" key (the
+# layout many cv2.fisheye scripts dump: K, D with 4 coefficients, "model": "fisheye").
+OTHER_LENS_MODELS = ("fisheye", "equidistant", "kannala", "omni", "double_sphere", "mei", "atan", "fov")
 
 
 def _matrix(value, name: str, path: Path, shape=None) -> np.ndarray:
@@ -68,6 +71,10 @@ def _from_mapping(d: dict, path: Path, width: int | None, height: int | None) ->
             f"{path}: no camera matrix found (expected 'K', 'camera_matrix' or 'Camera Matrix')"
         )
     model = d.get("distortion_model")
+    for key in ("model", "camera_model"):  # free-form keys (also a camera's make): only a lens named here
+        other = str(d.get(key, "")).strip().lower()
+        if model is None and any(w in other for w in OTHER_LENS_MODELS):
+            model = d[key]
     if model is not None and str(model).strip().lower() not in SUPPORTED_DISTORTION_MODELS:
         # Fisheye (equidistant) coefficients read as plumb_bob ones would give silently wrong rays.
         raise TrocarposeError(f"{path}: distortion_model {str(model)!r} is not supported (only the OpenCV "
@@ -99,18 +106,39 @@ def _from_mapping(d: dict, path: Path, width: int | None, height: int | None) ->
     if problem:
         raise TrocarposeError(f"{path}: the distortion coefficients {np.round(cam.dist, 6).tolist()} are not a "
                               f"lens of this camera ({problem}); check their order (k1, k2, p1, p2, k3) and units")
+    notes = cam.intrinsics_notes()
+    if "K" in d and "D" in d and "dist" not in d and cam.dist.size == 4 and d.get("distortion_model") is None:
+        notes.append("its 'D' holds 4 coefficients and names no model: read as OpenCV's k1, k2, p1, p2, not "
+                     "cv2.fisheye's k1-k4 (a fisheye lens is not supported: say distortion_model: fisheye to be told)")
+    _note_once(path, notes)
     return cam
+
+
+_NOTED: set = set()  # (file, note) already said in this process: a camera file is read many times
+
+
+def _note_once(path: Path, notes: list[str]) -> None:
+    import sys
+
+    for n in notes:
+        key = (str(Path(path).resolve()), n)
+        if key not in _NOTED:
+            _NOTED.add(key)
+            print(f"note: {path}: {n}", file=sys.stderr)
 
 
 def _read_filestorage(path: Path) -> dict:
     import cv2
 
-    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    from ..io.images import opencv_path
+
+    fs = cv2.FileStorage(opencv_path(path), cv2.FILE_STORAGE_READ)
     try:
         if not fs.isOpened():
             raise TrocarposeError(f"{path}: not a readable OpenCV FileStorage file")
         out = {}
-        for key in ("camera_matrix", "distortion_coefficients"):
+        # OpenCV's calibration sample's names, and K / D / dist as many scripts write them
+        for key in ("camera_matrix", "distortion_coefficients", "K", "D", "dist"):
             node = fs.getNode(key)
             if node.empty():
                 continue
@@ -124,14 +152,15 @@ def _read_filestorage(path: Path) -> dict:
                 out[key] = node.mat()
             else:
                 raise TrocarposeError(f"{path}: {key} must be an !!opencv-matrix or a list of numbers")
-        for key in ("image_width", "image_height"):
+        for key in ("image_width", "image_height", "width", "height"):
             node = fs.getNode(key)
             if not node.empty():
                 # a string node reads as real() = DBL_MAX: keep it as text, for the size check's message
                 out[key] = node.real() if (node.isInt() or node.isReal()) else (node.string() or "not a number")
-        node = fs.getNode("distortion_model")
-        if not node.empty() and node.isString():
-            out["distortion_model"] = node.string()
+        for key in ("distortion_model", "model", "camera_model"):
+            node = fs.getNode(key)
+            if not node.empty() and node.isString():
+                out[key] = node.string()
         return out
     finally:
         fs.release()
@@ -195,7 +224,9 @@ def save_camera(camera: Camera, path: str | os.PathLike, fmt: str | None = None)
     elif fmt == "opencv":
         import cv2
 
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+        from ..io.images import opencv_path
+
+        fs = cv2.FileStorage(opencv_path(path), cv2.FILE_STORAGE_WRITE)
         fs.write("image_width", camera.width)
         fs.write("image_height", camera.height)
         fs.write("camera_matrix", camera.K)

@@ -192,6 +192,40 @@ class Camera:
                     "from the principal point")
         return None
 
+    def intrinsics_notes(self) -> list[str]:
+        """Doubts about a calibration that :meth:`intrinsics_problem` and :meth:`distortion_problem`
+        let pass, one line each: a principal point far from the image centre (real calibrations
+        put it within a few per cent; intrinsics of another resolution with the size edited put it
+        at a quarter), and a lens model that squeezes the image border (the radial derivative of
+        the distortion there, dr_d/dr_u, below 0.4: rectification stretches each pixel there more
+        than 2.5x, and poses of trocars near the corners come out tens of mm off; a near-limit fit
+        of k1 alone gives 0.19, a strong real barrel lens 0.6)."""
+        notes = []
+        ox, oy = (self.cx - self.width / 2.0) / self.width, (self.cy - self.height / 2.0) / self.height
+        if max(abs(ox), abs(oy)) > 0.15:
+            notes.append(f"the principal point ({self.cx:g}, {self.cy:g}) is {100 * ox:+.0f} % / {100 * oy:+.0f} % "
+                         f"of the {self.width}x{self.height} image from its centre: intrinsics of another "
+                         "resolution? (fine for a cropped sensor window)")
+        if self.has_distortion and self.distortion_problem() is None:
+            t = np.linspace(0.0, 1.0, 9)
+            w, h = self.width - 1.0, self.height - 1.0
+            uv = np.concatenate([np.c_[t * w, 0 * t], np.c_[t * w, 0 * t + h], np.c_[0 * t, t * h], np.c_[0 * t + w, t * h]])
+            xy = undistort_points(uv, self.K, self.dist)
+            r = np.hypot(*xy.T)
+            ok = r > 0.05
+            if np.any(ok):
+                eps = 1e-4
+                pts = np.c_[xy[ok], np.ones(int(ok.sum()))]
+                a, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), self.K, self.dist)
+                b, _ = cv2.projectPoints(pts * [1 + eps, 1 + eps, 1], np.zeros(3), np.zeros(3), self.K, self.dist)
+                step = np.hypot(*((b - a).reshape(-1, 2) / [self.fx, self.fy]).T)
+                gain = float((step / (eps * r[ok])).min())
+                if gain < 0.4:
+                    notes.append(f"the lens model squeezes the image border {1 / max(gain, 1e-9):.1f}x (radial "
+                                 f"derivative {gain:.2f}): it is near the model's limit there, and poses of "
+                                 "trocars near the corners are unreliable (recalibrate with views that fill the corners?)")
+        return notes
+
     def undistort_image(self, image: np.ndarray) -> np.ndarray:
         """Remove lens distortion; the result uses the same K with zero distortion."""
         if not self.has_distortion:

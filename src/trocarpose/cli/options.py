@@ -69,7 +69,7 @@ def add_pose_options(p: argparse.ArgumentParser) -> None:
                    help="second pose pass on a crop re-centred on the first pose, its position kept where its depth "
                    "sigma is smaller (default: the model's choice; needs a multi-view --tta and the model's calibration)")
     p.add_argument("--no-recrop", action="store_true", help="pose from the detector's crop only")
-    p.add_argument("--tta", choices=["model", "none", "flip4", "d4"], default=None,
+    p.add_argument("--tta", choices=["model", "none", "flip4", "d4", "rot4"], default=None,
                    help="pose test-time augmentation (default 'model': the model's own choice, see pose.json)")
 
 

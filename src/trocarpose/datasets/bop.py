@@ -39,7 +39,7 @@ import numpy as np
 
 from ..camera import Camera, camera_to_dict, load_camera
 from ..errors import TrocarposeError
-from ..io.images import read_image_or_raise
+from ..io.images import opencv_path, read_image_or_raise
 from .jsonio import load_json, save_json
 
 IMAGES_PER_SCENE = 1000
@@ -183,7 +183,7 @@ def _mask_u8(m: np.ndarray) -> np.ndarray:
 
 
 def _imwrite(path: Path, img: np.ndarray, params: list) -> None:
-    if not cv2.imwrite(str(path), img, params):
+    if not cv2.imwrite(opencv_path(path), img, params):
         raise TrocarposeError(f"{path}: could not write image")
 
 

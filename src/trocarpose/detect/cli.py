@@ -167,7 +167,7 @@ def register(subparsers) -> None:
     pe.add_argument("--flip-tta", action="store_true",
                     help="detector: average the centre heat map with the mirrored image's at inference "
                     "(higher precision at the same recall, twice the detector's time)")
-    pe.add_argument("--tta", choices=["none", "flip4", "d4"], default=None,
+    pe.add_argument("--tta", choices=["none", "flip4", "d4", "rot4"], default=None,
                     help="pose: the test-time augmentation to ship (default: chosen on the run's validation data, "
                     "the cheapest within 2%% of the best mean axis error)")
     pe.add_argument("--recrop", action="store_true",

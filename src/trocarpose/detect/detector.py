@@ -7,6 +7,7 @@ export``): input scale, stride, normalisation, score threshold and training prov
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import cv2
@@ -34,14 +35,19 @@ def preprocess(image_bgr: np.ndarray, input_scale: float, multiple: int, mean, s
     """Image (H,W,3) uint8 BGR -> network input (1,3,h,w) float32 and the (sx, sy) scale used.
 
     The image is resized by ``input_scale`` with area averaging (what the training crops see)
-    and zero-padded (in normalised units: mid-grey) at the right/bottom to a multiple of
-    ``multiple``.
+    to a multiple of ``multiple``: straight to it, x and y scaled apart, when that stretches the
+    image by at most 5 % (1280x720, 1920x1080); otherwise (tiny images) it is zero-padded (in
+    normalised units: mid-grey) at the right/bottom.  A grey band is nothing the network saw in
+    training: beside it, trocars cut by the right or bottom border were found 12 times in 54
+    against 28 with the stretch.
     """
     h, w = image_bgr.shape[:2]
     nw, nh = max(int(round(w * input_scale)), 1), max(int(round(h * input_scale)), 1)
+    ph, pw = -(-nh // multiple) * multiple, -(-nw // multiple) * multiple
+    if (ph, pw) != (nh, nw) and ph <= 1.05 * nh and pw <= 1.05 * nw:
+        nw, nh = pw, ph
     img = image_bgr if (nw, nh) == (w, h) else cv2.resize(
         image_bgr, (nw, nh), interpolation=cv2.INTER_AREA if input_scale < 1 else cv2.INTER_LINEAR)
-    ph, pw = -(-nh // multiple) * multiple, -(-nw // multiple) * multiple
     std = np.asarray(std, np.float64).ravel()
     if np.all(std == std[0]):  # one C++ pass (subtract, scale, HWC->CHW): ~3x faster than numpy
         blob = cv2.dnn.blobFromImage(img, 1.0 / (255.0 * std[0]), mean=tuple(255.0 * np.asarray(mean, float)),
@@ -145,6 +151,34 @@ class Detector:
         self.score_threshold = float(verifier.threshold if verifier is not None else self.config["score_threshold"])
         # Constant box offset and size bias measured on held-out images at export (detect/calibrate.py).
         self.calibration = self.config.get("calibration") or None
+        self._noted: set = set()
+        self._note: str | None = None
+
+    def match_camera(self, camera) -> float:
+        """Feed this camera's images at the scale that shows trocars the size the network was
+        trained on, and return the input scale.  The input scale is tied to the training cameras'
+        focal length (``train_focal_px``, 1075 px for the shipped model): a trocar spans about
+        s f d / z input pixels, so a 640x480 camera (f 537 px) at the default 0.5 shows it at half
+        the trained size (recall 0.76 instead of 0.95, boxes 20 % wide).  Only a focal length
+        outside the training jitter (0.75-1.33x) changes the scale; a note says so, once."""
+        s0 = float(self.config.get("_input_scale_trained", self.config["input_scale"]))
+        f_train = float(self.config.get("train_focal_px", 1075.0))
+        f = float(min(camera.fx, camera.fy))
+        ratio = f / f_train
+        s = s0 if 0.75 <= ratio <= 1.33 else float(np.clip(s0 / ratio, 0.125, 1.0))
+        if s != float(self.config["input_scale"]):
+            self.config["_input_scale_trained"] = s0
+            if self.config.get("pyramid"):
+                self.config["pyramid"] = [{**lv, "scale": float(np.clip(lv["scale"] * s / self.config["input_scale"],
+                                                                         0.05, 1.0))} for lv in self.config["pyramid"]]
+            self.config["input_scale"] = s
+            key = (round(f, 3), s)
+            if key not in self._noted:  # said with the first detection, after any error in the options
+                self._noted.add(key)
+                self._note = (f"note: the camera's focal length ({f:g} px) is {ratio:.2f}x the detector's training "
+                              f"cameras' ({f_train:g} px): images are fed to it at scale {s:g} (not {s0:g}), so that "
+                              "trocars have the size it was trained on")
+        return float(self.config["input_scale"])
 
     @classmethod
     def from_dir(cls, model_dir: str | Path | None = None, threads: int | None = None,
@@ -175,8 +209,11 @@ class Detector:
                                c["mean"], c["std"])
         if not self.flip:
             return self.session.run(None, {self.input_name: x})[0][0], sx, sy
-        # Mirror the padded input, so that cell i of one view is cell W-1-i of the other exactly;
-        # boxes and offsets come from the unmirrored view (only the heat map is symmetric).
+        # Mirror the padded input, so that cell i of one view is cell W-1-i of the other; boxes and
+        # offsets come from the unmirrored view (only the heat map is symmetric).  At stride 4 the
+        # mirrored cell is the same cell only up to the sub-cell offset: a centre in the last
+        # quarter of a cell peaks one cell right in the mirrored view (a slightly lower averaged
+        # score there, no loss of detections on validation data).
         both = self.session.run(None, {self.input_name: np.concatenate([x, x[..., ::-1]])})[0]
         out = both[0].copy()
         out[0] = 0.5 * (both[0, 0] + both[1, 0, :, ::-1])
@@ -190,6 +227,9 @@ class Detector:
 
     def detect(self, image_bgr: np.ndarray, threshold: float | None = None) -> list[Detection]:
         """All trocars in a BGR image, best first (full-image pixels)."""
+        if self._note:
+            print(self._note, file=sys.stderr)
+            self._note = None
         image_bgr = check_image(image_bgr)
         h, w = image_bgr.shape[:2]
         if threshold is not None and not (isinstance(threshold, (int, float, np.integer, np.floating))

@@ -206,8 +206,9 @@ def export_detector(rundir: str | Path, out: str | Path, checkpoint: str | None 
         "onnx_sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
         "score_threshold": float(threshold if threshold is not None
                                  else ck.get("score_threshold", det_cfg["score_threshold"])),
-        "input": "BGR uint8 image resized by input_scale (INTER_AREA), (x/255 - mean)/std, "
-                 "padded right/bottom with 0 to a multiple of input_multiple; NCHW float32",
+        "input": "BGR uint8 image resized by input_scale (INTER_AREA) to a multiple of input_multiple "
+                 "(x and y apart, when that stretches it by at most 5 %; else padded right/bottom with 0), "
+                 "(x/255 - mean)/std; NCHW float32",
         "output": "(1,7,H/stride,W/stride): sigmoid centre heatmap, log(l,t,r,b) [input px], "
                   "sigmoid sub-pixel offset (dx, dy) [cells]",
         "network": {**net_cfg, "parameters": count_parameters(net)},

@@ -35,8 +35,8 @@ import numpy as np
 
 from ..datasets.jsonio import json_number
 from ..errors import TrocarposeError, stop_word
-from ..io.frames import expand_image_paths, to_bgr8
-from ..io.images import read_image_file
+from ..io.frames import blank_problem, expand_image_paths, to_bgr8
+from ..io.images import opencv_path, read_image_file
 from .detector import check_image
 
 def _finite(v) -> list | None:
@@ -89,14 +89,23 @@ def _images(k: int) -> str:
 
 
 def overlay_names(paths: list[Path]) -> list[str]:
-    """One distinct ``.png`` file name per input image (stem, then stem_2, ... where stems repeat)."""
-    seen: dict[str, int] = {}
-    names = []
+    """One distinct ``.png`` file name per input image (stem, then stem_2, ... where stems repeat,
+    skipping a name an input's own stem already takes: ``img``, ``img``, ``img_2`` -> ``img``,
+    ``img_3``, ``img_2``).  Bytes of a name that are not UTF-8 become "_", which OpenCV can write."""
+    stems = []
     for p in paths:
         stem = p.stem or "image"
-        k = seen.get(stem, 0) + 1
-        seen[stem] = k
-        names.append(f"{stem}.png" if k == 1 else f"{stem}_{k}.png")
+        stems.append(stem.encode("utf-8", errors="surrogateescape").decode("utf-8", errors="replace").replace("\ufffd", "_"))
+    taken = {s.lower() for s in stems}  # case-insensitive file systems (macOS, Windows)
+    used: set[str] = set()
+    names = []
+    for stem in stems:
+        name, k = stem, 1
+        while name.lower() in used or (k > 1 and name.lower() in taken):
+            k += 1
+            name = f"{stem}_{k}"
+        used.add(name.lower())
+        names.append(f"{name}.png")
     return names
 
 
@@ -151,6 +160,7 @@ def predict_images(paths: list[Path], camera, model_dir=None, detect_only: bool 
     from .detector import Detector
 
     detector = Detector.from_dir(model_dir, verify=verify, flip=detector_flip)
+    detector.match_camera(camera)
     estimator = None if detect_only else load_pose_estimator(model_dir, tta=tta, recrop=recrop)
     overlay, names = None, overlay_names(paths)
     if overlay_dir is not None:
@@ -196,6 +206,9 @@ def _predict_one(p: Path, ov_name: str, camera, detector, estimator, refine, ove
         return 0.0
     try:
         camera.check_image(img, name)
+        blank = blank_problem(img)
+        if blank:
+            raise TrocarposeError(f"{name}: {blank}")
     except TrocarposeError as exc:
         entries.append({"image": name, "error": str(exc), "trocars": []})
         errors.append(str(exc))
@@ -218,7 +231,7 @@ def _predict_one(p: Path, ov_name: str, camera, detector, estimator, refine, ove
                                                                           "pose": 1000 * (dt - t_det)}})
         _draw_boxes(out, items)
         target = Path(overlay_dir) / ov_name
-        if not cv2.imwrite(str(target), out):
+        if not cv2.imwrite(opencv_path(target), out):
             raise TrocarposeError(f"{target}: cannot write the overlay image")
     return dt
 

@@ -113,6 +113,8 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             vis = np.array([1.0 if i.visib_fract is None else i.visib_fract for i in insts], float)
             counted = vis >= min_visib
             gt_c = _gt_centers(boxes, s.width, s.height)
+            if detector is not None:
+                detector.match_camera(cam)
             t0 = time.perf_counter()
             if gt_boxes:
                 dets = [Detection(bbox=boxes[k], score=1.0, center_px=gt_c[k]) for k in np.nonzero(counted)[0]]
@@ -274,12 +276,15 @@ def write_outputs(out: Path, metrics: dict, err: dict, rows: list[dict], ms_det,
 
 
 def _parse_thresholds(text: str | None) -> list[float] | None:
-    if not text:
+    if text is None:
         return None
     try:
-        return [float(v) for v in text.split(",") if v.strip()]
+        values = [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
-        raise TrocarposeError(f"--threshold-scan {text}: expected comma-separated numbers, e.g. 0.3,0.4,0.5") from None
+        values = []
+    if not values:  # "" or " " would otherwise run no scan without a word
+        raise TrocarposeError(f"--threshold-scan {text!r}: expected comma-separated numbers, e.g. 0.3,0.4,0.5")
+    return values
 
 
 def run_eval(args) -> int:

@@ -8,7 +8,7 @@ from .errors import (
     translation_abs_error,
     translation_error_euclid,
 )
-from .sampling import SphereKNN, fibonacci_sphere, so3_knn, spacing_stats_deg, super_fibonacci_so3
+from .sampling import RotationKNN, SphereKNN, fibonacci_sphere, so3_knn, spacing_stats_deg, super_fibonacci_so3
 from .transforms import (
     R_to_quat,
     R_to_rvec,
@@ -27,7 +27,7 @@ __all__ = [
     "Pose5D", "R_from_axis", "axis_from_R", "normalize",
     "angle_between_deg", "axis_error_deg", "rotation_error_deg", "translation_abs_error",
     "translation_error_euclid",
-    "SphereKNN", "fibonacci_sphere", "so3_knn", "spacing_stats_deg", "super_fibonacci_so3",
+    "RotationKNN", "SphereKNN", "fibonacci_sphere", "so3_knn", "spacing_stats_deg", "super_fibonacci_so3",
     "R_to_quat", "R_to_rvec", "Rt_to_T", "T_to_Rt", "compose", "invert", "project_to_SO3",
     "quat_to_R", "rvec_to_R", "skew", "transform_points",
 ]

@@ -92,6 +92,46 @@ class SphereKNN:
         return np.asarray(self._tree.query_ball_point(d, chord), dtype=int)
 
 
+class RotationKNN:
+    """k-nearest-neighbour look-up on a set of rotations (n,3,3) by geodesic angle.
+
+    Unit quaternions q and -q are one rotation, and |q1·q2| = cos(θ/2) (Hartley et al., IJCV 2013,
+    §2.4).  Both copies of every rotation go into a Euclidean k-d tree: the nearer copy's chord
+    |q1 - q2| = sqrt(2 - 2 cos(θ/2)) grows monotonically with θ and is at most sqrt(2), the other
+    copy's at least sqrt(2), so the tree's nearest points are the geodesically nearest rotations.
+    """
+
+    def __init__(self, rotations: np.ndarray):
+        from .transforms import R_to_quat
+
+        self.quats = R_to_quat(np.asarray(rotations, dtype=float)).reshape(-1, 4)
+        self.n = len(self.quats)
+        self._tree = cKDTree(np.concatenate([self.quats, -self.quats]))
+
+    def _q(self, rotations: np.ndarray) -> np.ndarray:
+        from .transforms import R_to_quat
+
+        return R_to_quat(np.asarray(rotations, dtype=float)).reshape(-1, 4)
+
+    def query(self, rotations: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """(angles_deg, indices), each (m,k) for rotations (m,3,3) (or (k,) for one (3,3))."""
+        single = np.ndim(rotations) == 2
+        q = self._q(rotations)
+        k = int(min(max(k, 1), self.n))
+        dist, idx = self._tree.query(q, k=k)
+        dist = np.asarray(dist).reshape(len(q), -1)
+        idx = np.asarray(idx).reshape(len(q), -1) % self.n
+        ang = np.degrees(4.0 * np.arcsin(np.clip(dist / 2.0, 0.0, np.sqrt(0.5))))
+        return (ang[0], idx[0]) if single else (ang, idx)
+
+    def within(self, rotation: np.ndarray, max_angle_deg: float) -> np.ndarray:
+        """Indices of all rotations within ``max_angle_deg`` (geodesic) of one rotation (3,3)."""
+        theta = np.radians(min(float(max_angle_deg), 180.0))
+        chord = np.sqrt(max(0.0, 2.0 - 2.0 * np.cos(theta / 2.0)))
+        idx = np.asarray(self._tree.query_ball_point(self._q(rotation)[0], chord), dtype=int) % self.n
+        return np.unique(idx)
+
+
 def so3_knn(rotations: np.ndarray, query: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """k nearest rotations of a grid (n,3,3) to one rotation (3,3) by geodesic angle.
 

@@ -20,7 +20,7 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import TrocarposeError
-from .images import read_image_file
+from .images import opencv_path, read_image_file
 from .text import read_csv_text
 
 # Every still format this OpenCV build reads (OpenEXR/HDR aside: float radiance, off by default).
@@ -109,6 +109,20 @@ def uint16_to_uint8(img: np.ndarray) -> np.ndarray:
     return (img >> shift).astype(np.uint8)
 
 
+def blank_problem(image: np.ndarray) -> str | None:
+    """Why an image holds no picture at all (every pixel within 2 grey levels of one value: a
+    capture card's "no signal" frame, a closed shutter, a black dropped frame), or None.  Such a
+    frame shows no trocar, and saying so tells "no signal" from "no trocar in view"."""
+    img = np.asarray(image)
+    if img.size == 0:
+        return "empty image"
+    sub = img[::16, ::16]  # a picture differs somewhere on a coarse grid; only a blank one is read whole
+    if int(sub.max()) - int(sub.min()) > 2 or int(img.max()) - int(img.min()) > 2:
+        return None
+    lo, hi = int(img.min()), int(img.max())
+    return f"blank frame (every pixel {lo}{'' if lo == hi else f'-{hi}'}): no picture from the camera?"
+
+
 def to_bgr8(image: np.ndarray) -> np.ndarray:
     """Any OpenCV-decoded image (gray, BGRA, 16-bit) -> (H, W, 3) BGR uint8."""
     import cv2
@@ -123,7 +137,9 @@ def to_bgr8(image: np.ndarray) -> np.ndarray:
         lo, hi = (float(img.min()), float(img.max())) if img.size else (0.0, 0.0)
         if lo < 0.0 or hi > 255.0:
             raise ValueError(f"float pixels in [{lo:g}, {hi:g}], expected 0-1 or 0-255")
-        img = np.clip(img * (255.0 if hi <= 1.0 else 1.0) + 0.5, 0, 255).astype(np.uint8)
+        # 0-1 data overshoots a little (a highlight after a colour or denoise step): up to 2 it is
+        # 0-1 data clipped at 1, not 0-255 data that would read as an all-black frame
+        img = np.clip(img * (255.0 if hi <= 2.0 else 1.0) + 0.5, 0, 255).astype(np.uint8)
     elif img.dtype != np.uint8:
         raise ValueError(f"unsupported pixel type {img.dtype} (expected 8- or 16-bit unsigned, or float)")
     if img.ndim == 2:
@@ -150,10 +166,12 @@ def _natural_key(name: str):
 
 def image_files(folder: str | Path, recursive: bool = False) -> list[Path]:
     """The image files of a folder (``IMAGE_SUFFIXES``; hidden files such as macOS's ``._x.png``
-    are not images) in natural name order (``2.png`` before ``10.png``)."""
+    are not images) in natural name order (``2.png`` before ``10.png``).  A broken symbolic link
+    with an image's name is kept, so that its reader says "image not found" rather than a frame
+    vanishing (and the frames after it shifting in time)."""
     folder = Path(folder)
     found = [p for p in (folder.rglob("*") if recursive else folder.iterdir())
-             if not p.name.startswith(".") and p.is_file()]
+             if not p.name.startswith(".") and (p.is_file() or (p.is_symlink() and not p.exists()))]
     photos = [p for p in found if p.suffix.lower() in UNREADABLE_PHOTO_SUFFIXES]
     key = (str(folder.resolve()), recursive)
     if photos and key not in _NAMED_UNREADABLE:
@@ -312,13 +330,20 @@ class VideoSource(FrameSource):
         self.spec = str(path)
         if not self.path.is_file():
             raise TrocarposeError(f"{self.path}: video file not found")
-        self.cap = cv2.VideoCapture(str(self.path))
+        self.cap = cv2.VideoCapture(opencv_path(self.path))
         if not self.cap.isOpened():
             raise TrocarposeError(f"{self.path}: cannot open as a video")
-        ok, first = self.cap.read()
-        if not ok or first is None:
-            self.cap.release()
-            raise TrocarposeError(f"{self.path}: video has no readable frames")
+        # A first frame FFmpeg cannot decode is a damaged frame like any other, not an unreadable
+        # file: the frames after it come, with a status for each one that failed.
+        self._leading_failed = 0
+        while True:
+            ok, first = self.cap.read()
+            if ok and first is not None:
+                break
+            self._leading_failed += 1
+            if self._leading_failed > self.MAX_DAMAGED_RUN:
+                self.cap.release()
+                raise TrocarposeError(f"{self.path}: video has no readable frames")
         self.user_fps = user_fps
         self._first = (first, self._msec())
         container_fps = self.cap.get(cv2.CAP_PROP_FPS)
@@ -343,6 +368,11 @@ class VideoSource(FrameSource):
         img, msec = self._first
         self._first = None
         i, last_t = 0, -np.inf
+        for _ in range(self._leading_failed):
+            last_t = i / self.fps
+            yield Frame(i, float(last_t), None, f"frame_{i:06d}",
+                        f"{self.path.name}: frame {i} could not be decoded (damaged?); skipped")
+            i += 1
         while img is not None:
             t = msec / 1000.0 if msec and msec > 0 else i / self.fps
             if i > 0 and t <= last_t:  # some backends report 0 or repeat positions

@@ -1,14 +1,20 @@
 """Reading one image file with a reason when it cannot be used.
 
-``cv2.imread`` returns a half-grey picture for a JPEG cut short (it only prints libjpeg's
-"Premature end of JPEG file"), so a truncated upload or a half-copied frame would silently give
-fewer trocars.  The end markers are checked first: JPEG must end with EOI (FF D9, ITU-T T.81
-B.2.1), PNG with its IEND chunk (PNG spec 5.6).  ``cv2.imread`` also returns only the first frame
-of an animated GIF, PNG or WebP or a multi-page TIFF, so such a file is refused, not cut to one frame.
+``cv2.imdecode`` returns a half-grey picture for a JPEG cut short, and a picture whose lower part
+is garbage for a JPEG damaged in the middle: libjpeg only prints "Premature end of JPEG file" or
+"Corrupt JPEG data: ..." on the process's stderr, naming no file.  A truncated upload, a
+half-copied frame or a bit error would so silently give fewer or wrong trocars.  The decoder's
+messages are therefore read back (:func:`decode_image_bytes`) and such a file is refused.  A PNG
+must end with its IEND chunk (PNG spec 5.6).  ``cv2.imread`` also returns only the first frame of
+an animated GIF, PNG or WebP or a multi-page TIFF, so such a file is refused, not cut to one frame.
 """
 
 from __future__ import annotations
 
+import os
+import sys
+import tempfile
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -17,19 +23,111 @@ _JPEG_SOI = b"\xff\xd8"
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 
 
+def opencv_path(path: str | os.PathLike) -> str:
+    """``str(path)`` for a path handed to OpenCV (imwrite, VideoCapture, VideoWriter, FileStorage),
+    or a one-line :class:`TrocarposeError` when the name is not valid UTF-8 (Latin-1 names from an
+    old share or a FAT stick arrive as lone surrogates): OpenCV's binding crashes the process on
+    those (SIGSEGV, no message), which is worse than refusing them."""
+    s = os.fspath(path)
+    s = s if isinstance(s, str) else os.fsdecode(s)
+    try:
+        s.encode("utf-8")
+    except UnicodeEncodeError:
+        from ..errors import TrocarposeError
+
+        shown = s.encode("utf-8", errors="surrogateescape").decode("utf-8", errors="backslashreplace")
+        raise TrocarposeError(f"{shown}: the file name is not valid UTF-8, which OpenCV cannot open; "
+                              "rename it") from None
+    return s
+
+
 def encoding_problem(data: bytes) -> str | None:
     """Why the encoded bytes of an image file are unusable, or None if nothing is wrong with them.
 
-    Checks emptiness and a missing JPEG/PNG end marker (trailing zero padding is allowed);
-    other formats are left to the decoder."""
+    Checks emptiness and a missing PNG end chunk (trailing zero padding is allowed); a JPEG's
+    damage is told by its decoder (:func:`decode_image_bytes`), other formats are left to theirs."""
     if not data:
         return "empty file"
     tail = data[-64:].rstrip(b"\x00")
-    if data[:2] == _JPEG_SOI and not tail.endswith(b"\xff\xd9"):
-        return "truncated JPEG (no end-of-image marker)"
     if data[:8] == _PNG_SIG and b"IEND" not in tail[-12:]:
         return "truncated PNG (no IEND chunk)"
     return None
+
+
+# libjpeg's warnings that mean pixels were made up (jerror.h: JWRN_JPEG_EOF, JWRN_EXTRANEOUS_DATA,
+# JWRN_HIT_MARKER, JWRN_MUST_RESYNC, JWRN_NOT_SEQUENTIAL); other messages (an unknown APP marker,
+# a libpng iCCP note) leave the pixels as they are.
+_JPEG_DAMAGE = {"Premature end of JPEG file": "truncated JPEG", "Corrupt JPEG data": "corrupt JPEG data"}
+_FD2_LOCK = threading.Lock()
+
+
+def _decoder_messages(decode):
+    """Run ``decode()`` with file descriptor 2 sent to a temporary file; (its result, the text the
+    C libraries wrote there).  OpenCV's codecs print their warnings and errors straight to fd 2,
+    where Python's ``sys.stderr`` cannot see them.  A lock keeps two threads from swapping fd 2 at
+    once; what another thread writes meanwhile is passed on by the caller (:func:`decode_image_bytes`)."""
+    with _FD2_LOCK:
+        try:
+            sys.stderr.flush()
+        except (OSError, ValueError, AttributeError):
+            pass
+        try:
+            saved = os.dup(2)
+        except OSError:  # no stderr at all (a daemon): nothing to read back
+            return decode(), ""
+        with tempfile.TemporaryFile() as tmp:
+            os.dup2(tmp.fileno(), 2)
+            try:
+                result = decode()
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
+            tmp.seek(0)
+            text = tmp.read().decode("utf-8", errors="replace")
+    return result, text
+
+
+def decode_image_bytes(data: bytes, flags: int) -> tuple[np.ndarray | None, str | None]:
+    """(image, None) or (None, reason) for the encoded bytes of one image (any format OpenCV reads).
+
+    A JPEG whose decoder reports made-up pixels (a truncated file, damaged entropy-coded data) is
+    refused with libjpeg's own words: "truncated JPEG (Premature end of JPEG file)", "corrupt JPEG
+    data (libjpeg: 30 extraneous bytes before marker 0xd9)".  libjpeg does not notice every damage:
+    of 64-byte runs of one value written over a photo's data, about 2 in 3 were reported (all runs
+    of 0xFF), the rest decode to wrong pixels without a word, and no reader can tell.  Bytes after a JPEG's end marker (a
+    phone's "motion photo" with its video appended) are fine.  Other decoder output is dropped
+    when the image decodes and quoted in the reason when it does not."""
+    import cv2
+
+    problem = encoding_problem(data)
+    if problem:
+        return None, problem
+
+    def decode():
+        try:
+            return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+        except cv2.error:
+            return None
+
+    img, text = _decoder_messages(decode)
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    if data[:2] == _JPEG_SOI:
+        for ln in lines:
+            for start, what in _JPEG_DAMAGE.items():
+                if ln.startswith(start):
+                    detail = ln if start == "Premature end of JPEG file" else f"libjpeg: {ln.split(':', 1)[-1].strip()}"
+                    return None, f"{what} ({detail})"
+    if img is None and data[:2] == _JPEG_SOI and b"\xff\xd9" not in data[2:]:
+        return None, "truncated JPEG (no end-of-image marker)"  # cut inside its headers: no message
+    if img is None:
+        said = next((ln for ln in lines if "error" in ln.lower()), lines[0] if lines else "")
+        return None, "corrupt or not an image" + (f" ({said[:120]})" if said else "")
+    if text:  # a codec's harmless note, or another thread's output (a progress bar): as before
+        try:
+            os.write(2, text.encode("utf-8", errors="replace"))
+        except OSError:
+            pass
+    return img, None
 
 
 def _may_hold_frames(data: bytes) -> bool:
@@ -55,18 +153,12 @@ def read_image_file(path: str | Path, flags: int | None = None) -> tuple[np.ndar
         data = path.read_bytes()
     except OSError as exc:
         return None, f"cannot read ({exc.strerror or exc})"
-    problem = encoding_problem(data)
-    if problem:
-        return None, problem
     # EXIF orientation is ignored: the intrinsics describe the sensor's pixel grid, and video
     # frames and IMREAD_UNCHANGED reads (track's frames) never rotate.
     default = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
-    try:
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), default if flags is None else flags)
-    except cv2.error:
-        img = None
+    img, problem = decode_image_bytes(data, default if flags is None else flags)
     if img is None:
-        return None, "corrupt or not an image"
+        return None, problem
     if _may_hold_frames(data):
         try:
             n = cv2.imcount(str(path))
@@ -92,13 +184,17 @@ def read_image_or_raise(path: str | Path, what: str = "image", flags: int | None
 
 def file_encoding_problem(path: str | Path) -> str | None:
     """:func:`encoding_problem` of a file from its first and last bytes only (the markers it checks
-    sit there), so that a folder of large photos can be checked without reading them whole."""
+    sit there), so that a folder of large photos can be checked without reading them whole; a JPEG
+    must also end with its end-of-image marker (FF D9, ITU-T T.81 B.2.1) here, since it is not
+    decoded: a cut photo is found before a worker stops on it."""
     path = Path(path)
     with open(path, "rb") as f:
         head = f.read(8)
         size = f.seek(0, 2)
         f.seek(max(size - 64, len(head)))
         tail = f.read()
+    if head[:2] == _JPEG_SOI and not tail.rstrip(b"\x00").endswith(b"\xff\xd9"):
+        return "truncated JPEG (no end-of-image marker)"
     return encoding_problem(head + tail) if size > len(head) else encoding_problem(head)
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TrocarposeError
+from .images import opencv_path
 from .frames import IMAGE_SUFFIXES, VIDEO_SUFFIXES
 
 VIDEO_FOURCC = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG"}
@@ -27,7 +28,7 @@ class ImageWriter:
         import cv2
 
         path = self.folder / self.pattern.format(self.count)
-        if not cv2.imwrite(str(path), np.asarray(image)):
+        if not cv2.imwrite(opencv_path(path), np.asarray(image)):
             raise TrocarposeError(f"{path}: cannot write image")
         self.count += 1
         return path
@@ -61,7 +62,7 @@ class VideoWriter:
         import cv2
 
         fourcc = cv2.VideoWriter_fourcc(*VIDEO_FOURCC.get(self.path.suffix.lower(), "mp4v"))
-        self._writer = cv2.VideoWriter(str(self.path), fourcc, self.fps, (int(w), int(h)))
+        self._writer = cv2.VideoWriter(opencv_path(self.path), fourcc, self.fps, (int(w), int(h)))
         if not self._writer.isOpened():
             raise TrocarposeError(f"{self.path}: cannot open a video writer")
         self._size = (int(w), int(h))

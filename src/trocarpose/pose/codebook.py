@@ -15,7 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import R_from_axis, SphereKNN, fibonacci_sphere, project_to_SO3, spacing_stats_deg, super_fibonacci_so3
+from ..geometry import (R_from_axis, RotationKNN, SphereKNN, fibonacci_sphere, project_to_SO3, spacing_stats_deg,
+                        super_fibonacci_so3)
+
+MODES = ("s2", "so3")
 
 
 def cap_directions(n: int, cap_deg: float, pole: np.ndarray) -> np.ndarray:
@@ -64,14 +67,9 @@ def neighbor_table(mode: str, entries: np.ndarray, k: int) -> np.ndarray:
     if mode == "s2":
         _, idx = SphereKNN(entries).query(entries, k=k)
         return idx.astype(np.int32)
-    from ..geometry import R_to_quat
-
-    q = R_to_quat(entries)
-    out = np.empty((len(q), k), dtype=np.int32)
-    for s in range(0, len(q), 1024):
-        dots = np.abs(q[s:s + 1024] @ q.T)
-        out[s:s + 1024] = np.argsort(-dots, axis=1)[:, :k]
-    return out
+    # a k-d tree on ±quaternions: seconds for a 160k-entry book, where sorting every row took 20 min
+    _, idx = RotationKNN(entries).query(entries, k=k)
+    return np.asarray(idx, dtype=np.int32).reshape(len(entries), -1)
 
 
 def spacing_deg(mode: str, entries: np.ndarray) -> float:
@@ -111,27 +109,67 @@ class CodebookMatcher:
 
     def __init__(self, mode: str, entries: np.ndarray, embeddings: np.ndarray, neighbors: np.ndarray,
                  refine_temperature: float = 0.02, spread_temperature: float = 0.05, spread_k: int = 32,
-                 margin_exclusion_deg: float = 10.0):
+                 margin_exclusion_deg: float = 10.0, spacing_deg: float | None = None):
+        if mode not in MODES:
+            raise ValueError(f"unknown codebook mode {mode!r} (expected {' or '.join(MODES)})")
         self.mode = mode
         self.entries = np.asarray(entries, dtype=float)
+        want = (3,) if mode == "s2" else (3, 3)
+        if self.entries.ndim != 1 + len(want) or self.entries.shape[1:] != want or not len(self.entries):
+            raise ValueError(f"codebook mode {mode!r} needs entries of shape (n, {', '.join(map(str, want))}), "
+                             f"got {self.entries.shape}")
         e = np.asarray(embeddings, dtype=np.float32)
-        self.embeddings = e / np.linalg.norm(e, axis=1, keepdims=True)
         self.neighbors = np.asarray(neighbors, dtype=np.int64)
+        if e.ndim != 2 or len(e) != len(self.entries) or self.neighbors.ndim != 2 or len(self.neighbors) != len(e):
+            raise ValueError(f"codebook arrays disagree: {len(self.entries)} entries, embeddings {e.shape}, "
+                             f"neighbours {self.neighbors.shape}")
+        self.embeddings = e / np.linalg.norm(e, axis=1, keepdims=True)
         self.axes = entry_axes(mode, self.entries)
         self.knn = SphereKNN(self.axes)
+        self.rknn = RotationKNN(self.entries) if mode == "so3" else None
+        self._spacing = spacing_deg
         self.refine_temperature = float(refine_temperature)
         self.spread_temperature = float(spread_temperature)
         self.spread_k = int(spread_k)
+        self.excl_deg = float(margin_exclusion_deg)
         self.cos_excl = float(np.cos(np.radians(margin_exclusion_deg)))
 
     def __len__(self) -> int:
         return len(self.entries)
 
+    @property
+    def spacing(self) -> float:
+        """Mean nearest-neighbour angle of the entries [deg] (geodesic for so3)."""
+        if self._spacing is None:
+            self._spacing = spacing_deg(self.mode, self.entries)
+        return float(self._spacing)
+
+    def reach_deg(self, k: int) -> float:
+        """The angle [deg] that a k-nearest-neighbour search reaches on an S² lattice of this
+        codebook's spacing s: a cap of half-angle θ holds 2π(1 - cos θ) / s² points.  In so3 mode
+        the search takes every entry within it, whatever its roll: the k nearest *axes* of an SO(3)
+        book carry about k different rolls, so the true one is often not among them."""
+        s = np.radians(self.spacing)
+        return float(np.degrees(np.arccos(np.clip(1.0 - max(int(k), 1) * s * s / (2.0 * np.pi), -1.0, 1.0))))
+
     def candidates_near(self, axis_allo: np.ndarray, k: int) -> np.ndarray:
-        """Indices of the k entries whose axes are nearest to an allocentric axis (3,)."""
+        """Indices of the k entries whose axes are nearest to an allocentric axis (3,); in so3 mode,
+        every entry whose axis is within :meth:`reach_deg` (k) of it (all rolls)."""
         k = int(min(max(k, 1), len(self)))
+        if self.mode == "so3":
+            idx = self.knn.within(np.asarray(axis_allo, dtype=float), self.reach_deg(k))
+            if len(idx):
+                return idx
         _, idx = self.knn.query(np.asarray(axis_allo, dtype=float), k=k)
         return np.atleast_1d(idx)
+
+    def candidates_near_rotation(self, R_allo: np.ndarray, k: int) -> np.ndarray:
+        """so3 mode: indices of the entries within :meth:`reach_deg` (k), geodesic, of an allocentric
+        rotation (3,3) (at least its nearest one)."""
+        if self.rknn is None:
+            raise ValueError("candidates_near_rotation needs an so3 codebook")
+        idx = self.rknn.within(np.asarray(R_allo, dtype=float), self.reach_deg(k))
+        return idx if len(idx) else np.atleast_1d(self.rknn.query(R_allo, 1)[1])
 
     def similarities(self, embedding: np.ndarray) -> np.ndarray:
         """Cosine similarity (n,) of one embedding (D,) with every entry, or (m,n) for (m,D)."""
@@ -178,11 +216,14 @@ class CodebookMatcher:
 
     def mode_margin(self, sims: np.ndarray, best: int, candidates: np.ndarray | None = None) -> float:
         """Similarity of entry ``best`` minus the best similarity of a *different* mode (entries
-        farther than ``margin_exclusion_deg`` from it), among ``candidates`` or, when they are all
-        one mode (a temporal k-NN search), in the whole codebook: a better mode elsewhere must
-        still lower the confidence.  sims: (n,) over the whole codebook."""
+        farther than ``margin_exclusion_deg`` from it: by axis for s2, geodesic for so3), among
+        ``candidates`` or, when they are all one mode (a temporal k-NN search), in the whole
+        codebook: a better mode elsewhere must still lower the confidence.  sims: (n,) over the whole codebook."""
         sims = np.asarray(sims, dtype=float).reshape(-1)
-        far = self.axes @ self.axes[best] < self.cos_excl
+        if self.rknn is None:
+            far = self.axes @ self.axes[best] < self.cos_excl
+        else:  # a full rotation: the same axis at another roll is another mode (a near-symmetric CAD model)
+            far = np.abs(self.rknn.quats @ self.rknn.quats[best]) < np.cos(np.radians(self.excl_deg) / 2.0)
         if candidates is not None:
             cand = np.asarray(candidates, dtype=np.int64)
             if np.any(far[cand]):

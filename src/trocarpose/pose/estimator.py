@@ -15,11 +15,12 @@ import numpy as np
 from ..camera import Camera
 from ..errors import TrocarposeError, is_finite_number
 from ..types import Detection, TrocarPose
-from .allocentric import allo_to_ego_axis, allo_to_ego_R, ego_to_allo_axis
+from .allocentric import allo_to_ego_axis, allo_to_ego_R, ego_to_allo_axis, ego_to_allo_R
 from .codebook import CodebookMatcher
 from .crop import CropBox, crop_box_from_bbox, ideal_bbox, positional_encoding, ray_direction, rectified_crop
 from .refine import refine_silhouette, ring_points, ring_points_3d, silhouette, silhouette_box, soft_iou
-from .tta import augment_batch, combine_similarities, entry_maps, unmap_axes, unmap_deltas_each, unmap_masks, variants
+from .tta import (augment_batch, check_mode, combine_similarities, matcher_maps, unmap_axes, unmap_deltas_each,
+                  unmap_masks, variants)
 from .translation import decode_translation, translation_sigma, visibility_factor, visible_fraction
 
 
@@ -54,12 +55,16 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-np.clip(x, -30, 30)))
 
 
+class MirroredViewsError(TrocarposeError):
+    """A test-time augmentation with mirrored views asked of a model with an so3 codebook."""
+
+
 class PoseEstimator:
     """Estimate each detected trocar's position [mm] and axis in the camera frame.
 
     ``refine``: default for :meth:`estimate` (silhouette alignment on/off); ``threads``: ORT threads;
-    ``tta``: test-time augmentation ("none", "flip4", "d4"; see :mod:`trocarpose.pose.tta`),
-    default the model's own choice (``pose.json`` "tta", chosen on validation data at export);
+    ``tta``: test-time augmentation ("none", "flip4", "d4", "rot4"; see :mod:`trocarpose.pose.tta`;
+    an so3 model takes "none" or "rot4"), default the model's own choice (``pose.json`` "tta", chosen on validation data at export);
     ``recrop``: default for :meth:`estimate`'s second, re-centred pass (None: ``pose.json`` "recrop").
     """
 
@@ -90,14 +95,21 @@ class PoseEstimator:
         try:
             self.matcher = CodebookMatcher(self.mode, codebook["entries"], codebook["embeddings"], codebook["neighbors"],
                                            refine_temperature=float(config.get("refine_temperature", 0.02)),
-                                           spread_temperature=float(config.get("spread_temperature", 0.05)))
+                                           spread_temperature=float(config.get("spread_temperature", 0.05)),
+                                           spacing_deg=config.get("codebook_spacing_deg"))
         except KeyError as exc:
             raise TrocarposeError(f"pose codebook lacks array {exc}") from None
+        except ValueError as exc:  # a "codebook" flag that does not fit the codebook file
+            raise TrocarposeError(f"pose model config ('codebook': {self.mode!r}) and its codebook file: {exc}") from None
         try:
             self.tta = str(tta or config.get("tta", "none"))
             self._variants = variants(self.tta)
         except ValueError as exc:
             raise TrocarposeError(f"pose model: {exc}") from None
+        try:
+            check_mode(self.tta, self.mode)
+        except ValueError as exc:
+            raise MirroredViewsError(f"pose model: {exc}") from None
         # Position uncertainty: the spread of (δx, δy, δz) over the TTA views, scaled by factors
         # calibrated on validation data at export for this TTA mode (none without a spread).
         pu = config.get("position_uncertainty") or {}
@@ -116,7 +128,7 @@ class PoseEstimator:
                 raise TrocarposeError(f"pose model config: position_uncertainty[{self.tta!r}].visibility_power must "
                                       f"be a number in [0, 10], got {vp!r}")
             self.visibility_power = float(vp)
-        self._maps = entry_maps(self.matcher.axes, self.matcher.knn, self._variants) if len(self._variants) > 1 else None
+        self._maps = matcher_maps(self.matcher, self._variants) if len(self._variants) > 1 else None
         profile = np.asarray(codebook.get("profile", np.zeros((0, 2))), dtype=float).reshape(-1, 2)
         self.ring = ring_points(profile) if len(profile) and self.mode == "s2" else None
         self.refine = bool(refine) and self.ring is not None and bool(rc.get("enabled", True))
@@ -355,13 +367,20 @@ class PoseEstimator:
             prior = None if prior_axes is None else prior_axes[i]
             if prior is not None:
                 prior = np.asarray(prior, dtype=float).reshape(-1)
+                prior_R = None
                 if prior.size == 9:  # a full rotation: its z column is the axis
-                    prior = prior.reshape(3, 3)[:, 2]
+                    prior_R = prior.reshape(3, 3)
+                    if not np.all(np.isfinite(prior_R)) or abs(np.linalg.det(prior_R) - 1.0) > 1e-3:
+                        raise TrocarposeError(f"prior_axes[{i}]: a (3,3) prior must be a rotation matrix")
+                    prior = prior_R[:, 2]
                 if prior.size != 3 or not np.all(np.isfinite(prior)) or np.linalg.norm(prior) < 1e-9:
                     raise TrocarposeError(f"prior_axes[{i}]: expected a finite (3,) axis")
                 prior_allo = ego_to_allo_axis(prior / np.linalg.norm(prior), ray)
-                cand = self.matcher.candidates_near(prior_allo, knn or self.knn_default)
-                if prior_sigma_deg and self.mode == "s2":
+                if prior_R is not None and self.mode == "so3":  # near the whole rotation, not only its axis
+                    cand = self.matcher.candidates_near_rotation(ego_to_allo_R(prior_R, ray), knn or self.knn_default)
+                else:
+                    cand = self.matcher.candidates_near(prior_allo, knn or self.knn_default)
+                if prior_sigma_deg:
                     theta = np.arccos(np.clip(self.matcher.axes @ prior_allo, -1.0, 1.0))
                     sims[i] = sims[i] - self.temperature * theta**2 / (2.0 * np.radians(prior_sigma_deg) ** 2)
             reg_allo = None

@@ -103,7 +103,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     from .allocentric import allo_to_ego_axis
     from .codebook import CodebookMatcher
     from .data import CropCache, PoseCropDataset, build_cache
-    from .tta import MODES, augment_batch, combine_similarities, entry_maps, unmap_axes, unmap_deltas_each, unmap_masks
+    from .tta import MODES, augment_batch, combine_similarities, matcher_maps, modes_for, unmap_axes, unmap_deltas_each, unmap_masks
 
     if not cfg.get("val"):
         return None
@@ -129,7 +129,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
         """Per-sample codebook similarities, regressed axis, full mask, delta and its spread over
         the TTA views under a TTA mode."""
         vs = MODES[mode]
-        maps = entry_maps(base.axes, base.knn, vs) if len(vs) > 1 else None
+        maps = matcher_maps(base, vs) if len(vs) > 1 else None
         sims, regs, masks, deltas, spreads, visible = [], [], [], [], [], []
         for i0 in range(0, len(xs), 128):
             x = xs[i0:i0 + 128]
@@ -153,7 +153,8 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
         return np.degrees(np.arctan2(np.linalg.norm(np.cross(u, v)), u @ v))
 
     results, per_mode = {}, {}
-    for mode in MODES:
+    modes = modes_for(cfg["codebook"])  # so3: no mirrored views (a chiral object has no mirror image)
+    for mode in modes:
         sims, regs, masks, deltas, _, _ = per_mode[mode] = outputs(mode)
         reg_err = np.array([ang(allo_to_ego_axis(r, ry), a) for r, ry, a in zip(regs, rays, axes)])
         for T in (0.005, 0.01, 0.02, 0.04):
@@ -171,10 +172,10 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
             if cfg["codebook"] == "s2":  # a regressed axis alone gives no full rotation for so3
                 results[("regression", 0, T, mode)] = (reg_err, spread)
     # Prefer the cheaper augmentation unless the richer one lowers the mean error by >= 2 %.
-    cost = {m: len(v) for m, v in MODES.items()}
-    best_of = {mode: min((k for k in results if k[3] == mode), key=lambda k: results[k][0].mean()) for mode in MODES}
+    cost = {m: len(MODES[m]) for m in modes}
+    best_of = {mode: min((k for k in results if k[3] == mode), key=lambda k: results[k][0].mean()) for mode in modes}
     overall = min(results[k][0].mean() for k in best_of.values())
-    mode = tta or min((m for m in MODES if results[best_of[m]][0].mean() <= 1.02 * overall), key=cost.get)
+    mode = tta or min((m for m in modes if results[best_of[m]][0].mean() <= 1.02 * overall), key=cost.get)
     best = best_of[mode]
     err, spread = results[best]
     sims, regs, masks, deltas, _, _ = per_mode[best[3]]
@@ -246,8 +247,9 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
                 tta: str | None = None, recrop: bool = False) -> Path:
     """Write OUT.onnx (+ .json, _codebook.npz) from RUNDIR/best.pt (else last.pt); check ORT parity.
 
-    ``tta``: the test-time augmentation to ship ("none", "flip4", "d4"; default: chosen on the
-    run's validation data, the cheapest within 2 % of the best mean axis error).  ``recrop``: ship
+    ``tta``: the test-time augmentation to ship ("none", "flip4", "d4", "rot4"; an so3 run takes
+    "none" or "rot4"; default: chosen on the run's validation data, the cheapest within 2 % of the
+    best mean axis error).  ``recrop``: ship
     the estimator's second, re-centred pass switched on (it needs a position-uncertainty
     calibration, i.e. validation data, a multi-view TTA and the model's profile).
     """
@@ -266,6 +268,13 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
     rundir = Path(rundir)
     checkpoint, ckpt = load_checkpoint(rundir, checkpoint, "pose")
     cfg = ckpt["config"]
+    if tta is not None:
+        from .tta import check_mode
+
+        try:
+            check_mode(tta, cfg["codebook"])
+        except ValueError as exc:
+            raise TrocarposeError(f"--tta {tta}: {exc}") from None
     n = cfg["crop_size"]
     net = PoseNet(tuple(cfg["widths"]), cfg["emb_dim"], crop_size=n)
     net.load_state_dict(ckpt["model"])

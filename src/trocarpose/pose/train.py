@@ -30,6 +30,7 @@ DEFAULTS = dict(crop_size=64, context=2.0, min_side=24.0, emb_dim=64, widths=[16
 MAX_CODEBOOK = 200_000  # entries; the shipped S² codebook has 4359
 VAL_FRACTION = bounded(float, 0.0, 1.0, lo_open=True, hi_open=True)
 CONTEXT = bounded(float, 1.0, 8.0)  # crop side / box side: below 1 the crop cuts the trocar, above 8 it is mostly background
+SO3_SPACING = 3.5  # deg: the default so3 book (~170k entries); 2.25° would need 640k, over MAX_CODEBOOK
 SPACING = bounded(float, 0.5, 30.0)  # codebook spacing [deg]: at 0.5° an S² cap already holds ~90k entries
 
 
@@ -70,8 +71,9 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
                    help="crop side / detection box long side (default 2.0)")
     p.add_argument("--codebook", choices=["s2", "so3"], default="s2",
                    help="s2: axis directions (symmetric trocar, default); so3: full rotations (any CAD model)")
-    p.add_argument("--codebook-spacing", type=SPACING, default=DEFAULTS["codebook_spacing"],
-                   help="target codebook spacing [deg] (default 2.25)")
+    p.add_argument("--codebook-spacing", type=SPACING, default=None,
+                   help=f"target codebook spacing [deg] (default {DEFAULTS['codebook_spacing']:g} for s2, "
+                        f"{SO3_SPACING:g} for so3: about 170k entries)")
     p.add_argument("--codebook-size", type=NONNEGATIVE_INT, default=0, help="codebook entries (default: from the spacing)")
     p.add_argument("--codebook-cap", default="auto", type=_cap,
                    help="s2 cap half-angle around the camera-facing pole [deg], or 'auto' from the data")
@@ -170,6 +172,12 @@ def _codebook(cfg: dict):
     return entries, codebook_inputs(cfg["codebook"], entries), neighbor_table(cfg["codebook"], entries, 16)
 
 
+def _spacing_arg(args, kind: str) -> float:
+    """--codebook-spacing [deg], or the default of the codebook kind."""
+    v = _arg(args, "codebook_spacing", None)
+    return float(v) if v is not None else (SO3_SPACING if kind == "so3" else float(DEFAULTS["codebook_spacing"]))
+
+
 def _codebook_entries(kind: str, spacing_deg_: float, cap_deg: float, size: int = 0) -> int:
     """Codebook entries for --codebook KIND at this spacing [deg] and S² cap [deg] (or --codebook-size
     when > 0); a TrocarposeError naming the option when over MAX_CODEBOOK."""
@@ -179,8 +187,8 @@ def _codebook_entries(kind: str, spacing_deg_: float, cap_deg: float, size: int 
         n = size
     elif kind == "s2":
         n = n_for_spacing(spacing_deg_, cap_deg)
-    else:  # SO(3) has volume 8π²... Super-Fibonacci spacing ~ (8π²/n)^(1/3) rad (rough)
-        n = int(8 * math.pi**2 / np.radians(spacing_deg_ * 2.0) ** 3)
+    else:  # Super-Fibonacci's mean nearest-neighbour geodesic ≈ 0.79 (8π²/n)^(1/3) rad (measured, 0.71-0.89 for n 2k-170k)
+        n = int(0.79**3 * 8 * math.pi**2 / np.radians(spacing_deg_) ** 3)
     if n > MAX_CODEBOOK:  # the neighbour table and the similarity matrix grow with n: fail now, not at 100 GiB
         why = f"--codebook-size {n}" if size > 0 else f"--codebook {kind} with spacing {spacing_deg_:g}° means {n} entries"
         raise TrocarposeError(f"{why} (at most {MAX_CODEBOOK}); use a coarser --codebook-spacing or a smaller "
@@ -373,7 +381,7 @@ def train_pose(args) -> int:
     if not resume:  # a codebook too large fails before the crop cache is built, where the data do not set its size
         kind, cap = _arg(args, "codebook", "s2"), str(_arg(args, "codebook_cap", "auto"))
         if int(_arg(args, "codebook_size", 0)) > 0 or kind == "so3" or cap != "auto":
-            _codebook_entries(kind, float(_arg(args, "codebook_spacing", 2.25)), 180.0 if cap == "auto" else float(cap),
+            _codebook_entries(kind, _spacing_arg(args, kind), 180.0 if cap == "auto" else float(cap),
                               int(_arg(args, "codebook_size", 0)))
 
     if resume:  # a run of another kind is refused before any crop is cut
@@ -441,7 +449,7 @@ def train_pose(args) -> int:
         cfg = dict(DEFAULTS)
         cfg.update(kind="pose", crop_size=int(_arg(args, "crop_size", 64)), context=float(_arg(args, "context", 2.0)),
                    emb_dim=int(_arg(args, "emb_dim", 64)), codebook=_arg(args, "codebook", "s2"),
-                   codebook_spacing=float(_arg(args, "codebook_spacing", 2.25)),
+                   codebook_spacing=_spacing_arg(args, _arg(args, "codebook", "s2")),
                    temperature=float(_arg(args, "temperature", 0.07)), pos_radius=float(_arg(args, "pos_radius", 1.5)),
                    dz0=DZ0 * 64.0 / int(_arg(args, "crop_size", 64)), refine_temperature=0.02, seed=seed, data=data, split=split, min_visib=min_visib,
                    val=[str(Path(v).resolve()) for v in (_arg(args, "val") or [])], val_split=_arg(args, "val_split"),

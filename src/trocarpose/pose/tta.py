@@ -13,6 +13,11 @@ for a pose output by transforming the pose with the image.
 
 A variant is (flip_x, flip_y, transpose), applied in that order to the crop; its action on an
 allocentric axis is a -> T(M a) with M = diag(±1, ±1, 1) and T the x/y swap.
+
+A full rotation (the "so3" codebook of an object without the trocar's symmetry) maps as R -> G R
+only for the four proper elements (det G = +1: the rotations of the crop by 0, 90, 180, 270°, mode
+"rot4"): a mirrored crop shows the mirror image of the object, which is the image of no rotation
+of a chiral object, so "flip4" and "d4" are refused for so3 (:func:`check_mode`).
 """
 
 from __future__ import annotations
@@ -25,7 +30,29 @@ MODES: dict[str, list[Variant]] = {
     "none": [(False, False, False)],
     "flip4": [(False, False, False), (True, False, False), (False, True, False), (True, True, False)],
     "d4": [(fx, fy, tr) for tr in (False, True) for fy in (False, True) for fx in (False, True)],
+    # the rotations of the crop (identity, 180°, and the two 90° turns: mirror x or y, then swap)
+    "rot4": [(False, False, False), (True, True, False), (True, False, True), (False, True, True)],
 }
+
+
+def is_proper(v: Variant) -> bool:
+    """Whether a variant turns the crop (det +1) rather than mirroring it."""
+    return sum(v) % 2 == 0
+
+
+def modes_for(codebook: str) -> list[str]:
+    """The TTA modes valid for a codebook mode: all for "s2" (the trocar is mirror-symmetric about
+    any plane through its axis), the crop's rotations only for "so3"."""
+    return list(MODES) if codebook == "s2" else [m for m, vs in MODES.items() if all(is_proper(v) for v in vs)]
+
+
+def check_mode(mode: str, codebook: str) -> None:
+    """ValueError when a TTA mode is unknown or mirrors the crop for an so3 codebook."""
+    variants(mode)
+    if mode not in modes_for(codebook):
+        raise ValueError(f"test-time augmentation {mode!r} mirrors the crop, which shows an object without the "
+                         f"trocar's symmetry as one that does not exist; a {codebook} codebook takes "
+                         f"{' or '.join(modes_for(codebook))}")
 
 
 def variants(mode: str) -> list[Variant]:
@@ -66,6 +93,11 @@ def act_on_axes(a: np.ndarray, v: Variant) -> np.ndarray:
     return b
 
 
+def act_on_rotations(R: np.ndarray, v: Variant) -> np.ndarray:
+    """G R for allocentric rotations (...,3,3) and a proper variant: each column moves as an axis."""
+    return np.swapaxes(act_on_axes(np.swapaxes(np.asarray(R, dtype=float), -1, -2), v), -1, -2)
+
+
 def unact_on_axes(b: np.ndarray, v: Variant) -> np.ndarray:
     """g^-1(b): the inverse of :func:`act_on_axes` (swap first, then mirror)."""
     fx, fy, tr = v
@@ -90,6 +122,27 @@ def entry_maps(axes: np.ndarray, knn, vs: list[Variant]) -> np.ndarray:
         _, idx = knn.query(act_on_axes(axes, v), k=1)
         maps.append(np.asarray(idx, dtype=np.int64).reshape(-1))
     return np.stack(maps)
+
+
+def rotation_entry_maps(rotations: np.ndarray, rknn, vs: list[Variant]) -> np.ndarray:
+    """(V,n) index of the codebook entry geodesically nearest G_v R_i for each entry rotation R_i
+    (n,3,3); ``rknn``: a :class:`~trocarpose.geometry.RotationKNN` over the same rotations.  Only
+    proper variants (:func:`check_mode`)."""
+    maps = []
+    for v in vs:
+        if not is_proper(v):
+            raise ValueError(f"variant {v} mirrors the crop: no rotation maps it")
+        _, idx = rknn.query(act_on_rotations(rotations, v), k=1)
+        maps.append(np.asarray(idx, dtype=np.int64).reshape(-1))
+    return np.stack(maps)
+
+
+def matcher_maps(matcher, vs: list[Variant]) -> np.ndarray:
+    """The entry maps of a :class:`~trocarpose.pose.codebook.CodebookMatcher` under TTA views:
+    by axis for s2, by full rotation for so3."""
+    if matcher.mode == "so3":
+        return rotation_entry_maps(matcher.entries, matcher.rknn, vs)
+    return entry_maps(matcher.axes, matcher.knn, vs)
 
 
 def combine_similarities(sims: np.ndarray, maps: np.ndarray) -> np.ndarray:

@@ -14,20 +14,22 @@ import cv2
 import numpy as np
 
 from ..errors import TrocarposeError
+from ..io.images import opencv_path
 
 CELL_W = 480
 INSET = 120
 COLORS = [(0, 220, 0), (255, 140, 0), (0, 160, 255), (255, 0, 200), (255, 255, 0)]
 
 
-def _axis_points(K, R, t, length_mm: float):
-    p = np.array([t, t + R[:, 2] * length_mm], float)
-    uv = p @ K.T
-    return uv[:, :2] / uv[:, 2:3]
+def _axis_points(camera, R, t, length_mm: float):
+    """Pixels (2,2) of the trocar origin and of a point ``length_mm`` up its axis, through the
+    camera's lens where it has one (a --distort dataset: 60 px off at the border otherwise)."""
+    return camera.project(np.array([t, t + R[:, 2] * length_mm], float))
 
 
 def _cell(sample, max_insets: int) -> np.ndarray:
     img = sample.load_rgb()
+    camera = sample.camera
     h, w = img.shape[:2]
     s = CELL_W / w
     cell_h = int(round(h * s))
@@ -43,12 +45,12 @@ def _cell(sample, max_insets: int) -> np.ndarray:
         else:
             x, y, bw, bh = 0, 0, 0, 0
         if inst.t[2] > 0:
-            a = _axis_points(sample.K, inst.R, inst.t, 5.0) * s
+            a = _axis_points(camera, inst.R, inst.t, 5.0) * s
             cv2.arrowedLine(thumb, tuple(int(v) for v in a[0]), tuple(int(v) for v in a[1]), col, 1, cv2.LINE_AA, tipLength=0.3)
             vf = "" if inst.visib_fract is None else f" {inst.visib_fract:.2f}"
             cv2.putText(thumb, f"{i}{vf}", (int(a[0][0]) + 4, int(a[0][1]) - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, col, 1, cv2.LINE_AA)
         if len(insets) < max_insets and inst.t[2] > 0:
-            uv = _axis_points(sample.K, inst.R, inst.t, 0.9)[1]
+            uv = _axis_points(camera, inst.R, inst.t, 0.9)[1]
             half = max(bw, bh, 12) * 1.1
             x0, y0 = int(uv[0] - half), int(uv[1] - half)
             side = int(2 * half)
@@ -91,6 +93,6 @@ def make_contact_sheet(dataset_dir: str | os.PathLike, out_png: str | os.PathLik
         sheet[r * (ch + 4):r * (ch + 4) + c.shape[0], q * (cw + 4):q * (cw + 4) + c.shape[1]] = c
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out_png), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)):
+    if not cv2.imwrite(opencv_path(out_png), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)):
         raise TrocarposeError(f"{out_png}: could not write the contact sheet")
     return out_png

@@ -77,8 +77,8 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--prior-sigma", type=float, default=3.5, metavar="DEG",
                    help="temporal prior of the kNN search: expected frame-to-frame axis change [deg] "
                    "(default 3.5; 0: restriction only)")
-    g.add_argument("--tta", choices=["none", "flip4", "d4", "model"], default="flip4",
-                   help="pose test-time augmentation per frame (default flip4; 'model': the pose model's setting)")
+    g.add_argument("--tta", choices=["none", "flip4", "d4", "rot4", "model"], default="flip4",
+                   help="pose test-time augmentation per frame (default flip4, rot4 for an so3 model; 'model': the pose model's setting)")
     add_detector_options(g)
 
 

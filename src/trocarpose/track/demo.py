@@ -20,6 +20,7 @@ import numpy as np
 
 from ..cli.options import SEED
 from ..errors import TrocarposeError
+from ..io.images import opencv_path
 
 
 DEMO_HELP = """\
@@ -83,7 +84,7 @@ def render_sequence(cfg, out_dir: Path, input_format: str = "mp4", quiet: bool =
                 if writer is not None:
                     writer.write(img)
                 else:
-                    cv2.imwrite(str(spec / f"{i:06d}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+                    cv2.imwrite(opencv_path(spec / f"{i:06d}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 95])
                 gt_file.write(json.dumps({"frame": i, "timestamp_s": round(i / cfg.fps, 6),
                                           "trocars": [_gt_json(g) for g in gt]}) + "\n")
         if writer is not None:

@@ -22,12 +22,19 @@ def id_color(track_id: int) -> tuple[int, int, int]:
     return ID_COLORS[(int(track_id) - 1) % len(ID_COLORS)]
 
 
+def hershey_text(text: str) -> str:
+    """``text`` as OpenCV's Hershey fonts can draw it: ASCII, anything else as "?".  A file name
+    that is not valid UTF-8 (a lone surrogate in Python) crashes ``cv2.putText`` outright."""
+    return str(text).encode("ascii", errors="replace").decode("ascii")
+
+
 def outlined_text(img: np.ndarray, text: str, org: tuple[int, int], scale: float, color, outline=(0, 0, 0)) -> None:
     """Text with a 1-px outline, legible on any background.  The outline is the thin text stamped at
     the 8 neighbouring offsets: a thicker stroke would not do, because OpenCV's Hershey glyph advance
     grows with the thickness and the two strings drift apart along the line."""
     import cv2
 
+    text = hershey_text(text)
     x, y = int(org[0]), int(org[1])
     for dx in (-1, 0, 1):
         for dy in (-1, 0, 1):

@@ -71,6 +71,7 @@ Optional smoothing (``smoothing`` > 0, off by default) and jump flags: :mod:`.po
 
 from __future__ import annotations
 
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass, fields
@@ -81,6 +82,7 @@ import numpy as np
 from ..camera import Camera
 from ..datasets.jsonio import json_number
 from ..errors import TrocarposeError, is_finite_number
+from ..io.frames import blank_problem
 from ..types import Detection, TrocarPose
 from .pose_filter import PoseSmoother, is_jump
 from .roi import detect_in_band, detect_in_rois, merge_duplicates, scan_band
@@ -234,7 +236,7 @@ class TrackerOptions:
     threads: int | None = 1
     # Pose test-time augmentation in a stream: "flip4" (4 views) by default, cheaper than the
     # model's offline choice (d4, 8 views) while the temporal kNN prior and the Kalman filter take
-    # out much of the per-frame noise; None: the pose model's own setting.
+    # out much of the per-frame noise (an so3 model gets "rot4"); None: the pose model's own setting.
     tta: str | None = "flip4"
     # Temporal prior of the kNN search: the MAP axis under a Gaussian frame-to-frame rotation of
     # this std [deg] (see PoseEstimator.estimate); None/0: the plain restricted search.
@@ -283,8 +285,8 @@ class TrackerOptions:
             v = getattr(self, name)
             if not is_finite_number(v) or not ok(v):
                 raise TrocarposeError(f"{name}: must be {what}, got {v!r}")
-        if self.tta not in (None, "none", "flip4", "d4"):
-            raise TrocarposeError(f"tta: must be 'none', 'flip4', 'd4' or None (the model's own), got {self.tta!r}")
+        if self.tta not in (None, "none", "flip4", "d4", "rot4"):
+            raise TrocarposeError(f"tta: must be 'none', 'flip4', 'd4', 'rot4' or None (the model's own), got {self.tta!r}")
 
 
 def load_models(models=None, threads: int | None = None, tta: str | None = None, verify: bool = True,
@@ -301,9 +303,19 @@ def load_models(models=None, threads: int | None = None, tta: str | None = None,
     from ..detect import Detector
     from ..pose import PoseEstimator
 
+    from ..pose.estimator import MirroredViewsError
+
     kw = {} if threads is None else {"threads": threads}
-    return (Detector.from_dir(models, verify=verify, flip=detector_flip, **kw),
-            PoseEstimator.from_dir(models, tta=tta, **kw))
+    detector = Detector.from_dir(models, verify=verify, flip=detector_flip, **kw)
+    try:
+        pose = PoseEstimator.from_dir(models, tta=tta, **kw)
+    except MirroredViewsError:
+        # the stream's default (flip4) on a model of an object without the trocar's symmetry: its
+        # crop rotations are the 4-view augmentation that is valid for it
+        print(f"note: the pose model has an so3 codebook, which takes no mirrored views: tta {tta} -> rot4",
+              file=sys.stderr)
+        pose = PoseEstimator.from_dir(models, tta="rot4", **kw)
+    return detector, pose
 
 
 class Tracker:
@@ -326,6 +338,8 @@ class Tracker:
         self.camera = camera
         self.detector, self.pose_estimator = load_models(models, self.options.threads, self.options.tta,
                                                                 self.options.verify, self.options.detector_flip)
+        if hasattr(self.detector, "match_camera"):  # the trocars' size in the network's input
+            self.detector.match_camera(camera)
         cfg = getattr(self.detector, "config", {}) or {}
         # Crop sides step by input_multiple / input_scale full px (32 at 0.5, 21.3 at 0.75), so a
         # resized crop needs no padding (rounded to 21 px, a 0.75-scale crop would be padded).
@@ -360,6 +374,9 @@ class Tracker:
         self.camera.check_image(image, name)
         if image.dtype != np.uint8:
             raise TrocarposeError(f"{name}: expected uint8 pixels, got {image.dtype}")
+        blank = blank_problem(image)
+        if blank:
+            raise TrocarposeError(f"{name}: {blank}")
         if timestamp is not None:
             # A stamp that does not advance would make the filters step backwards (and the next
             # good frame look like a jump of several frames): the frame is refused, the state kept.

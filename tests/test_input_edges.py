@@ -1,0 +1,215 @@
+"""Inputs at the edges of what readers, cameras and the detector take: damaged JPEGs, names that
+are not UTF-8, blank frames, odd image sizes, lens files that say too little."""
+
+import json
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from trocarpose.camera import Camera, load_camera
+from trocarpose.errors import TrocarposeError
+from trocarpose.io import open_source
+from trocarpose.io.frames import blank_problem, to_bgr8
+from trocarpose.io.images import opencv_path, read_image_file
+
+
+def _photo(h=96, w=128, seed=0):
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.integers(0, 255, (h, w, 3), np.uint8), (0, 0), 3)
+    cv2.circle(img, (w // 2, h // 2), 12, (40, 50, 60), -1)
+    return img
+
+
+def test_a_jpeg_damaged_in_the_middle_is_refused_and_one_with_bytes_after_its_end_is_read(tmp_path):
+    data = cv2.imencode(".jpg", _photo(480, 640), [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+    bad = bytearray(data)
+    k = int(len(bad) * 0.3)
+    bad[k:k + 64] = bytes([0xFF]) * 64  # a damaged run: libjpeg decodes the rest as garbage, with a warning only
+    (tmp_path / "rot.jpg").write_bytes(bytes(bad))
+    img, why = read_image_file(tmp_path / "rot.jpg")
+    assert img is None and why == "corrupt JPEG data (libjpeg: premature end of data segment)"
+    # a phone's motion photo (a video after the end marker) and a stray newline are whole images
+    for name, tail in (("motion.jpg", b"\x00\x00\x00\x18ftypmp42" + bytes(500)), ("nl.jpg", b"\n")):
+        (tmp_path / name).write_bytes(data + tail)
+        img, why = read_image_file(tmp_path / name)
+        assert why is None and np.array_equal(img, cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR))
+    # in a stream the damaged frame is a per-frame error, and the frames around it come
+    d = tmp_path / "frames"
+    d.mkdir()
+    for i, blob in enumerate((data, bytes(bad), data)):
+        (d / f"{i}.jpg").write_bytes(blob)
+    frames = list(open_source(str(d)))
+    assert [f.error is None for f in frames] == [True, False, True] and "corrupt JPEG data" in frames[1].error
+
+
+def test_names_that_are_not_utf8_are_refused_before_opencv_crashes_on_them(tmp_path):
+    bad = os.fsdecode(os.path.join(os.fsencode(tmp_path), b"caf\xe9.avi"))
+    with pytest.raises(TrocarposeError, match=r"caf\\xe9.avi: the file name is not valid UTF-8"):
+        opencv_path(bad)
+    assert opencv_path(tmp_path / "ü 名前.png").endswith("ü 名前.png")
+    Path(bad).write_bytes(b"not a video")
+    with pytest.raises(TrocarposeError, match="not valid UTF-8"):
+        list(open_source(bad))
+    cam = os.fsdecode(os.path.join(os.fsencode(tmp_path), b"cam\xe9.yaml"))
+    Path(cam).write_text("%YAML:1.0\n---\nimage_width: 64\n")
+    with pytest.raises(TrocarposeError, match="not valid UTF-8"):
+        load_camera(cam)
+
+
+def test_overlay_names_are_distinct_and_writable():
+    from trocarpose.detect.predict import overlay_names
+
+    paths = [Path("A/img.jpg"), Path("B/img.jpg"), Path("C/img_2.jpg"), Path("D/IMG.png"),
+             Path(os.fsdecode(b"caf\xe9.jpg"))]
+    names = overlay_names(paths)
+    assert names == ["img.png", "img_3.png", "img_2.png", "IMG_4.png", "caf_.png"]
+    assert len({n.lower() for n in names}) == len(names)
+
+
+def test_float_images_that_overshoot_1_are_0_1_data():
+    f = np.full((4, 4), 0.5, np.float32)
+    f[0, 0] = 1.02  # a highlight after a colour step: not 0-255 data (an all-black frame)
+    out = to_bgr8(f)
+    assert out[1, 1, 0] == 128 and out[0, 0, 0] == 255
+    assert to_bgr8(np.full((4, 4), 3.0, np.float32)).max() == 3  # clearly 0-255 data
+
+
+def test_blank_frames_have_a_status_and_the_tracks_keep_their_ids():
+    from test_track_doubles import BlobDetector, DepthPose, draw_frame, small_camera
+    from trocarpose.track import Tracker
+
+    assert blank_problem(np.zeros((48, 64, 3), np.uint8)) == "blank frame (every pixel 0): no picture from the camera?"
+    assert "every pixel 127-129" in blank_problem(np.random.default_rng(0).integers(127, 130, (48, 64, 3)).astype(np.uint8))
+    assert blank_problem(draw_frame([])) is None and blank_problem(_photo()) is None
+    tr = Tracker(small_camera(), (BlobDetector(), DepthPose()), min_hits=1)
+    img = draw_frame([(60, 80), (220, 150)])
+    for i in range(3):
+        ids = sorted(t.track_id for t in tr.update(img, i / 30))
+    with pytest.raises(TrocarposeError, match="blank frame"):
+        tr.update(np.full(img.shape, 255, np.uint8), 3 / 30)
+    assert sorted(t.track_id for t in tr.update(img, 4 / 30)) == ids
+
+
+def test_a_broken_link_in_a_folder_is_an_unreadable_frame_not_a_missing_one(tmp_path):
+    d = tmp_path / "frames"
+    d.mkdir()
+    cv2.imwrite(str(d / "0001.png"), _photo())
+    os.symlink(tmp_path / "nowhere" / "0002.png", d / "0002.png")
+    cv2.imwrite(str(d / "0003.png"), _photo())
+    frames = list(open_source(str(d)))
+    assert [f.name for f in frames] == ["0001.png", "0002.png", "0003.png"]
+    assert frames[1].image is None and "image not found" in frames[1].error
+    assert frames[2].timestamp_s == pytest.approx(2 / 30)
+
+
+def test_a_video_whose_first_frame_is_damaged_goes_on(tmp_path):
+    from test_bad_input import write_mjpg_avi
+
+    path = tmp_path / "v.avi"
+    write_mjpg_avi(path, 6)
+    data = bytearray(path.read_bytes())
+    starts = [k for k in range(len(data) - 1) if data[k:k + 2] == b"\xff\xd8"]
+    half = (starts[1] - starts[0]) // 2
+    data[starts[0]:starts[0] + half] = bytes(half)
+    (tmp_path / "d.avi").write_bytes(bytes(data))
+    frames = list(open_source(str(tmp_path / "d.avi")))
+    assert frames[0].image is None and "frame 0 could not be decoded" in frames[0].error
+    assert [f.index for f in frames] == list(range(6)) and all(f.error is None for f in frames[1:])
+
+
+def _write_json(path, d):
+    path.write_text(json.dumps(d))
+    return path
+
+
+def test_camera_files_that_say_too_little_get_a_note_or_a_refusal(tmp_path, capsys):
+    K = [[1075.0, 0, 639.5], [0, 1075.0, 479.5], [0, 0, 1]]
+    # a 640x480 calibration with the size edited to 1280x960: accepted (cropped sensors exist), with a note
+    load_camera(_write_json(tmp_path / "k640.json", {"K": [[537.5, 0, 319.75], [0, 537.5, 239.75], [0, 0, 1]],
+                                                     "width": 1280, "height": 960}))
+    assert "principal point (319.75, 239.75) is -25 % / -25 %" in capsys.readouterr().err
+    # a lens that is nearly folded at the corners
+    load_camera(_write_json(tmp_path / "near.json", {"K": K, "dist": [-0.26, 0, 0, 0, 0], "width": 1280, "height": 960}))
+    err = capsys.readouterr().err
+    assert "squeezes the image border" in err and "radial derivative 0.19" in err
+    load_camera(tmp_path / "near.json")
+    assert capsys.readouterr().err == ""  # said once
+    load_camera(_write_json(tmp_path / "barrel.json", {"K": K, "dist": [-0.3, 0.1, 0, 0, 0], "width": 1280, "height": 960}))
+    assert capsys.readouterr().err == ""
+    # cv2.fisheye's layout: 4 coefficients under D; named by "model", refused; unnamed, a note
+    with pytest.raises(TrocarposeError, match="'fisheye' is not supported"):
+        load_camera(_write_json(tmp_path / "fe.json", {"K": K, "D": [0.05, -0.01, 0.002, -0.001], "width": 1280,
+                                                       "height": 960, "model": "fisheye"}))
+    load_camera(_write_json(tmp_path / "d4.json", {"K": K, "D": [0.05, -0.01, 0.002, -0.001], "width": 1280, "height": 960}))
+    assert "not cv2.fisheye's k1-k4" in capsys.readouterr().err
+    load_camera(_write_json(tmp_path / "make.json", {"K": K, "width": 1280, "height": 960, "model": "acA1920-40uc"}))
+    # an OpenCV FileStorage file with K and D nodes
+    fs = cv2.FileStorage(str(tmp_path / "kd.yaml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", 1280)
+    fs.write("image_height", 960)
+    fs.write("K", np.array(K))
+    fs.write("D", np.array([[-0.2, 0.05, 0.0, 0.0, 0.0]]))
+    fs.release()
+    cam = load_camera(tmp_path / "kd.yaml")
+    assert cam.fx == 1075.0 and cam.dist[0] == -0.2
+
+
+def test_the_detector_stretches_instead_of_padding_and_follows_the_camera_scale(capsys):
+    from trocarpose.detect import Detector
+    from trocarpose.detect.detector import preprocess
+
+    x, sx, sy = preprocess(np.zeros((960, 1280, 3), np.uint8), 0.5, 16, [0.5] * 3, [0.25] * 3)
+    assert x.shape == (1, 3, 480, 640) and (sx, sy) == (0.5, 0.5)
+    # 1280x720 at 0.5 is 640x360: stretched to 368 rows (2 %), no grey band under the image
+    x, sx, sy = preprocess(np.full((720, 1280, 3), 255, np.uint8), 0.5, 16, [0.5] * 3, [0.25] * 3)
+    assert x.shape == (1, 3, 368, 640) and sx == 0.5 and sy == pytest.approx(368 / 720)
+    assert np.allclose(x, 2.0)
+    # a tiny image would be stretched by far more: padded as before
+    x, sx, sy = preprocess(np.full((40, 40, 3), 255, np.uint8), 0.5, 16, [0.5] * 3, [0.25] * 3)
+    assert x.shape == (1, 3, 32, 32) and sx == 0.5 and np.allclose(x[0, :, 20:], 0.0)
+
+    det = Detector.from_dir()
+    assert det.match_camera(Camera.default()) == 0.5
+    assert det.match_camera(Camera.default(1280, 960, f=1000.0)) == 0.5  # inside the training jitter
+    assert capsys.readouterr().err == ""
+    assert det.match_camera(Camera.default(640, 480)) == 1.0  # f 537.5 px: trocars half the trained size
+    assert capsys.readouterr().err == ""  # said with the first detection (after any option's error)
+    det.detect(np.zeros((480, 640, 3), np.uint8))
+    assert "images are fed to it at scale 1 (not 0.5)" in capsys.readouterr().err
+    assert det.match_camera(Camera.default()) == 0.5
+
+
+def test_an_empty_threshold_scan_is_an_error():
+    from trocarpose.evaluate.run import _parse_thresholds
+
+    assert _parse_thresholds(None) is None and _parse_thresholds("0.3, 0.4") == [0.3, 0.4]
+    for text in ("", " ", ",", "0.3,x"):
+        with pytest.raises(TrocarposeError, match="expected comma-separated numbers"):
+            _parse_thresholds(text)
+
+
+def test_distorted_synth_labels_count_the_whole_silhouette_of_a_trocar_cut_by_the_border(tmp_path):
+    """With --distort the amodal box and the pinhole silhouette lie tens of pixels apart at the
+    border, so px_count_all must come from the silhouette as the lens captures it: visib_fract
+    was 1.0 for trocars 2-44 % in view."""
+    from trocarpose.camera import save_camera
+    from trocarpose.cli import main
+    from trocarpose.datasets.bop import load_bop
+
+    lens = Camera(K=np.array([[270.0, 0, 159.5], [0, 270.0, 119.5], [0, 0, 1]]), width=320, height=240,
+                  dist=np.array([0.2, 0, 0, 0, 0]))
+    save_camera(lens, tmp_path / "lens.json")
+    assert main(["synth", "--out", str(tmp_path / "d"), "--count", "16", "--seed", "2", "--camera",
+                 str(tmp_path / "lens.json"), "--distort", "--workers", "1", "--no-progress", "--split", "test"]) == 0
+    cut = 0
+    for s in load_bop(tmp_path / "d", "test"):
+        for i in s.instances:
+            x, y, w, h = i.bbox_obj
+            inside = max(0, min(x + w, 320) - max(x, 0)) * max(0, min(y + h, 240) - max(y, 0)) / max(w * h, 1)
+            if inside < 0.9:  # the share of its box in the image bounds the share of it in view
+                cut += 1
+                assert i.visib_fract < inside + 0.15, (s.im_id, i.bbox_obj, i.visib_fract)
+    assert cut >= 2
