@@ -31,11 +31,24 @@ def test_a_jpeg_damaged_in_the_middle_is_refused_and_one_with_bytes_after_its_en
     (tmp_path / "rot.jpg").write_bytes(bytes(bad))
     img, why = read_image_file(tmp_path / "rot.jpg")
     assert img is None and why == "corrupt JPEG data (libjpeg: premature end of data segment)"
-    # a phone's motion photo (a video after the end marker) and a stray newline are whole images
-    for name, tail in (("motion.jpg", b"\x00\x00\x00\x18ftypmp42" + bytes(500)), ("nl.jpg", b"\n")):
-        (tmp_path / name).write_bytes(data + tail)
+    # a phone's motion photo (a video after the end marker), a stray newline and an encoder's padding
+    # before the end marker are whole images
+    for name, blob in (("motion.jpg", data + b"\x00\x00\x00\x18ftypmp42" + bytes(500)), ("nl.jpg", data + b"\n"),
+                       ("pad.jpg", data[:-2] + bytes(100) + b"\xff\xd9")):
+        (tmp_path / name).write_bytes(blob)
         img, why = read_image_file(tmp_path / name)
         assert why is None and np.array_equal(img, cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR))
+    # the damage check does not need a stderr (a daemon started with 2>&-) or a temporary folder
+    import subprocess
+    import sys
+
+    code = ("import sys; from trocarpose.io.images import read_image_file; "
+            f"sys.stdout.write(str(read_image_file({str(tmp_path / 'rot.jpg')!r})[1]))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=False, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                       env={**os.environ, "TMPDIR": "/proc"}, text=True, timeout=60)
+    assert r.stdout == "corrupt JPEG data (libjpeg: premature end of data segment)"
+    r = subprocess.run(["sh", "-c", f"{sys.executable} -c \"{code}\" 2>&-"], stdout=subprocess.PIPE, text=True, timeout=60)
+    assert r.stdout == "corrupt JPEG data (libjpeg: premature end of data segment)"
     # in a stream the damaged frame is a per-frame error, and the frames around it come
     d = tmp_path / "frames"
     d.mkdir()
@@ -84,6 +97,9 @@ def test_blank_frames_have_a_status_and_the_tracks_keep_their_ids():
     assert blank_problem(np.zeros((48, 64, 3), np.uint8)) == "blank frame (every pixel 0): no picture from the camera?"
     assert "every pixel 127-129" in blank_problem(np.random.default_rng(0).integers(127, 130, (48, 64, 3)).astype(np.uint8))
     assert blank_problem(draw_frame([])) is None and blank_problem(_photo()) is None
+    blue = np.zeros((48, 64, 3), np.uint8)
+    blue[..., 0] = 255  # a grabber's "no signal" screen
+    assert blank_problem(blue) == "blank frame (every pixel the colour (255, 0, 0)): no picture from the camera?"
     tr = Tracker(small_camera(), (BlobDetector(), DepthPose()), min_hits=1)
     img = draw_frame([(60, 80), (220, 150)])
     for i in range(3):
@@ -145,7 +161,11 @@ def test_camera_files_that_say_too_little_get_a_note_or_a_refusal(tmp_path, caps
                                                        "height": 960, "model": "fisheye"}))
     load_camera(_write_json(tmp_path / "d4.json", {"K": K, "D": [0.05, -0.01, 0.002, -0.001], "width": 1280, "height": 960}))
     assert "not cv2.fisheye's k1-k4" in capsys.readouterr().err
-    load_camera(_write_json(tmp_path / "make.json", {"K": K, "width": 1280, "height": 960, "model": "acA1920-40uc"}))
+    for make in ("acA1920-40uc", "OmniVision OV9281", "wide-FOV", "Kameinfo", "Basler atan-2"):  # not lens models
+        load_camera(_write_json(tmp_path / "make.json", {"K": K, "width": 1280, "height": 960, "model": make}))
+    with pytest.raises(TrocarposeError, match="camera_model 'Kannala-Brandt' is not supported"):
+        load_camera(_write_json(tmp_path / "kb.json", {"K": K, "width": 1280, "height": 960,
+                                                       "camera_model": "Kannala-Brandt"}))
     # an OpenCV FileStorage file with K and D nodes
     fs = cv2.FileStorage(str(tmp_path / "kd.yaml"), cv2.FILE_STORAGE_WRITE)
     fs.write("image_width", 1280)
@@ -213,3 +233,52 @@ def test_distorted_synth_labels_count_the_whole_silhouette_of_a_trocar_cut_by_th
                 cut += 1
                 assert i.visib_fract < inside + 0.15, (s.im_id, i.bbox_obj, i.visib_fract)
     assert cut >= 2
+
+
+def test_bag_frames_backgrounds_and_multi_page_checks_read_like_files(tmp_path):
+    from types import SimpleNamespace
+
+    from trocarpose.io.bags import decode_image_msg
+    from trocarpose.synth.backgrounds import load_user_backgrounds
+
+    data = cv2.imencode(".jpg", _photo(480, 640))[1].tobytes()
+    bad = bytearray(data)
+    bad[len(bad) // 3:len(bad) // 3 + 64] = bytes([0xFF]) * 64
+    assert decode_image_msg(SimpleNamespace(format="jpeg", data=data)).shape == (480, 640, 3)
+    with pytest.raises(ValueError, match="corrupt JPEG data"):  # a ROS CompressedImage damaged on the way
+        decode_image_msg(SimpleNamespace(format="jpeg", data=bytes(bad)))
+    # backgrounds: a motion photo is fine, a broken link is named
+    bg = tmp_path / "bg"
+    bg.mkdir()
+    (bg / "motion.jpg").write_bytes(data + b"\x00\x00\x00\x18ftypmp42" + bytes(300))
+    assert load_user_backgrounds(bg) == [bg / "motion.jpg"]
+    os.symlink(tmp_path / "gone.jpg", bg / "z.jpg")
+    with pytest.raises(TrocarposeError, match="z.jpg: cannot use this background \\(a broken link\\)"):
+        load_user_backgrounds(bg)
+    # a multi-page TIFF whose name is not UTF-8 is still counted (cv2.imcount would crash on the name)
+    name = os.fsdecode(os.path.join(os.fsencode(tmp_path), b"p\xe9ges.tiff"))
+    pages = [np.full((8, 8), 40 * i, np.uint8) for i in range(3)]
+    assert cv2.imwritemulti(str(tmp_path / "pages.tiff"), pages)
+    Path(name).write_bytes((tmp_path / "pages.tiff").read_bytes())
+    img, why = read_image_file(name)
+    assert img is None and why.startswith("3 frames in one file")
+
+
+def test_a_detector_that_does_not_say_its_training_focal_length_keeps_its_scale(tmp_path):
+    import shutil
+
+    from trocarpose.detect import Detector
+    from trocarpose.models import default_model_dir
+
+    for f in ("detector.onnx", "detector.json"):
+        shutil.copy(default_model_dir() / f, tmp_path / f)
+    det = Detector.from_dir(tmp_path)  # a user's model, trained on their own camera
+    assert "train_focal_px" not in det.config and det.match_camera(Camera.default(640, 480)) == 0.5
+    cfg = json.loads((tmp_path / "detector.json").read_text())
+    cfg.update(train_focal_px=1075.0, pyramid=[{"scale": 0.5, "min_size_px": 0.0}, {"scale": 0.75, "min_size_px": 0.0}])
+    (tmp_path / "detector.json").write_text(json.dumps(cfg))
+    det = Detector.from_dir(tmp_path)
+    assert det.match_camera(Camera.default(640, 480)) == 1.0
+    assert [lv["scale"] for lv in det.pyramid] == [1.0, 1.0]
+    assert det.match_camera(Camera.default()) == 0.5
+    assert [lv["scale"] for lv in det.pyramid] == [0.5, 0.75]  # restored, not rescaled twice

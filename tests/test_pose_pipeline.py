@@ -154,7 +154,7 @@ def test_train_export_and_infer_without_torch(tiny_bop, tiny_val, tmp_path):
     assert pj["parity_max_abs_diff"] <= 1e-4 and pj["refine"]["dof"] in (3, 5)
     assert set(pj["calibration"]["refine"]["val_trans_err_mm"]) == {"none", "3", "5"}
     assert pj["axis_mode"] in ("codebook", "restricted", "regression") and pj["calibration"]["n_val"] > 0
-    assert pj["tta"] in ("none", "flip4", "d4") and len(pj["delta_bias"]) == 3
+    assert pj["tta"] in ("none", "flip4", "d4", "rot4") and len(pj["delta_bias"]) == 3
     assert any("tta=d4" in k for k in pj["calibration"]["val_axis_mean_deg"])
     assert (models / "pose_codebook.npz").exists()
     # the shipped augmentation can be forced at export (CLI: export RUNDIR --tta d4); the read-out is
@@ -281,10 +281,19 @@ def test_so3_codebook_mode_runs(tiny_bop, tmp_path):
     (tmp_path / "m" / "detector.json").write_text((default_model_dir() / "detector.json").read_text())
     _, est_track = load_models(tmp_path / "m", tta="flip4")
     assert est_track.tta == "rot4"
-    # a full-rotation prior restricts the search around the rotation, not only its axis
-    prior = est.estimate(s.load_rgb(bgr=True), s.camera, [Detection(s.instances[0].bbox_obj, 1.0)],
-                         prior_axes=[R], knn=25)
-    assert np.degrees(np.arccos(np.clip((np.trace(np.asarray(prior[0].extras["R"]).T @ R) - 1) / 2, -1, 1))) < 40
+    # a full-rotation prior restricts the search around the rotation, not only its axis: with the
+    # same axis at a roll 120° from the unrestricted answer, the answer stays near the prior's roll
+    Rz = np.array([[-0.5, -np.sqrt(0.75), 0.0], [np.sqrt(0.75), -0.5, 0.0], [0.0, 0.0, 1.0]])
+    prior_R = R @ Rz
+    reach = est.matcher.reach_deg(25)
+
+    def geodesic(A, B):
+        return np.degrees(np.arccos(np.clip((np.trace(A.T @ B) - 1) / 2, -1, 1)))
+
+    assert geodesic(R, prior_R) > 100
+    near = est.estimate(s.load_rgb(bgr=True), s.camera, [Detection(s.instances[0].bbox_obj, 1.0)],
+                        prior_axes=[prior_R], knn=25)
+    assert geodesic(np.asarray(near[0].extras["R"]), prior_R) < reach + 2 * est.matcher.spacing
     # a "codebook" flag that does not fit the codebook file is a clear error, not an IndexError
     cfg_m = json.loads((tmp_path / "m" / "pose.json").read_text())
     cfg_m["codebook"] = "s2"

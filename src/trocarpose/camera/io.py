@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +31,7 @@ PUBLIC_DATASET_SIZE = (1280, 960)
 SUPPORTED_DISTORTION_MODELS = ("plumb_bob", "rational_polynomial", "radtan", "opencv", "none")
 # Words that name a lens model cv2 does not implement, in a file's free-form "model" key (the
 # layout many cv2.fisheye scripts dump: K, D with 4 coefficients, "model": "fisheye").
-OTHER_LENS_MODELS = ("fisheye", "equidistant", "kannala", "omni", "double_sphere", "mei", "atan", "fov")
+OTHER_LENS_MODELS = ("fisheye", "equidistant", "equi", "kannala", "kannala_brandt", "omnidir", "double_sphere")
 
 
 def _matrix(value, name: str, path: Path, shape=None) -> np.ndarray:
@@ -70,14 +71,14 @@ def _from_mapping(d: dict, path: Path, width: int | None, height: int | None) ->
         raise TrocarposeError(
             f"{path}: no camera matrix found (expected 'K', 'camera_matrix' or 'Camera Matrix')"
         )
-    model = d.get("distortion_model")
-    for key in ("model", "camera_model"):  # free-form keys (also a camera's make): only a lens named here
-        other = str(d.get(key, "")).strip().lower()
-        if model is None and any(w in other for w in OTHER_LENS_MODELS):
-            model = d[key]
+    model, model_key = d.get("distortion_model"), "distortion_model"
+    for key in ("model", "camera_model"):  # free-form keys (also a camera's make): only a lens model's name
+        words = re.split(r"[^a-z0-9_]+", str(d.get(key, "")).strip().lower())
+        if model is None and any(w in OTHER_LENS_MODELS for w in words):
+            model, model_key = d[key], key
     if model is not None and str(model).strip().lower() not in SUPPORTED_DISTORTION_MODELS:
         # Fisheye (equidistant) coefficients read as plumb_bob ones would give silently wrong rays.
-        raise TrocarposeError(f"{path}: distortion_model {str(model)!r} is not supported (only the OpenCV "
+        raise TrocarposeError(f"{path}: {model_key} {str(model)!r} is not supported (only the OpenCV "
                               f"pinhole model: {', '.join(SUPPORTED_DISTORTION_MODELS)}); undistort the images "
                               "first, or recalibrate with `trocarpose calibrate`")
     K = _matrix(K, "camera matrix", path, (3, 3))

@@ -39,7 +39,7 @@ import numpy as np
 
 from ..camera import Camera, camera_to_dict, load_camera
 from ..errors import TrocarposeError
-from ..io.images import opencv_path, read_image_or_raise
+from ..io.images import opencv_path, read_image_file, read_image_or_raise
 from .jsonio import load_json, save_json
 
 IMAGES_PER_SCENE = 1000
@@ -592,7 +592,7 @@ def _image_size(path: Path) -> tuple[int, int]:
         with Image.open(path) as im:
             return im.size
     except Exception:
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        img, _ = read_image_file(path, cv2.IMREAD_UNCHANGED)
         if img is None:
             raise TrocarposeError(f"{path}: cannot read image (missing or corrupt)") from None
         return img.shape[1], img.shape[0]

@@ -31,6 +31,10 @@ DEFAULT_CONFIG = {
 }
 
 
+# The shipped detector's training cameras: synth's default, 1280x960 at f = 1075 px (detector_card.md).
+SHIPPED_TRAIN_FOCAL_PX = 1075.0
+
+
 def preprocess(image_bgr: np.ndarray, input_scale: float, multiple: int, mean, std) -> tuple[np.ndarray, float, float]:
     """Image (H,W,3) uint8 BGR -> network input (1,3,h,w) float32 and the (sx, sy) scale used.
 
@@ -153,6 +157,7 @@ class Detector:
         self.calibration = self.config.get("calibration") or None
         self._noted: set = set()
         self._note: str | None = None
+        self._trained = {"input_scale": self.config["input_scale"], "pyramid": self.config.get("pyramid")}
 
     def match_camera(self, camera) -> float:
         """Feed this camera's images at the scale that shows trocars the size the network was
@@ -160,17 +165,20 @@ class Detector:
         focal length (``train_focal_px``, 1075 px for the shipped model): a trocar spans about
         s f d / z input pixels, so a 640x480 camera (f 537 px) at the default 0.5 shows it at half
         the trained size (recall 0.76 instead of 0.95, boxes 20 % wide).  Only a focal length
-        outside the training jitter (0.75-1.33x) changes the scale; a note says so, once."""
-        s0 = float(self.config.get("_input_scale_trained", self.config["input_scale"]))
-        f_train = float(self.config.get("train_focal_px", 1075.0))
+        outside the training jitter (0.75-1.33x) changes the scale; a note says so, once.  A model
+        whose config does not say its training cameras' focal length is left as it is."""
+        f_train = self.config.get("train_focal_px")
+        if not is_finite_number(f_train) or f_train <= 0:
+            return float(self.config["input_scale"])
+        trained = self._trained  # the exported scale and pyramid, whatever cameras came before
+        s0 = float(trained["input_scale"])
         f = float(min(camera.fx, camera.fy))
-        ratio = f / f_train
+        ratio = f / float(f_train)
         s = s0 if 0.75 <= ratio <= 1.33 else float(np.clip(s0 / ratio, 0.125, 1.0))
         if s != float(self.config["input_scale"]):
-            self.config["_input_scale_trained"] = s0
-            if self.config.get("pyramid"):
-                self.config["pyramid"] = [{**lv, "scale": float(np.clip(lv["scale"] * s / self.config["input_scale"],
-                                                                         0.05, 1.0))} for lv in self.config["pyramid"]]
+            if trained.get("pyramid"):
+                self.config["pyramid"] = [{**lv, "scale": float(np.clip(lv["scale"] * s / s0, 0.05, 1.0))}
+                                          for lv in trained["pyramid"]]
             self.config["input_scale"] = s
             key = (round(f, 3), s)
             if key not in self._noted:  # said with the first detection, after any error in the options
@@ -198,6 +206,8 @@ class Detector:
             from .verify import Verifier
 
             verifier = Verifier.from_file(onnx_path.parent / "verifier.onnx", threads)
+        if "train_focal_px" not in config and onnx_path.parent.resolve() == model_path("detector.onnx").parent.resolve():
+            config["train_focal_px"] = SHIPPED_TRAIN_FOCAL_PX  # exported before the key existed
         det = cls(onnx_path, config, threads, verifier, flip)
         check_onnx_hash(onnx_path, config, cfg_path)  # after the network check, whose message is more specific
         return det

@@ -154,6 +154,21 @@ def load_checkpoint(rundir: str | Path, checkpoint: str | Path | None, kind: str
     return ck_path, ck
 
 
+def _training_focal_px(folders: list) -> float | None:
+    """Median focal length [px] of the training datasets' cameras (BOP camera.json), or None when
+    none of them can be read here."""
+    from ..camera import load_camera
+
+    fs = []
+    for d in folders:
+        try:
+            cam = load_camera(Path(d) / "camera.json")
+        except (TrocarposeError, OSError):
+            continue
+        fs.append(min(cam.fx, cam.fy))
+    return float(np.median(fs)) if fs else None
+
+
 def export_detector(rundir: str | Path, out: str | Path, checkpoint: str | None = None,
                     threshold: float | None = None, pyramid: list[tuple[float, float]] | None = None,
                     flip: bool = False, calibrate: str | Path | None = None,
@@ -220,6 +235,9 @@ def export_detector(rundir: str | Path, out: str | Path, checkpoint: str | None 
         "training": config.get("train", {}),
     })
     det_cfg["flip_tta"] = bool(flip)
+    f_train = _training_focal_px(config.get("train", {}).get("data") or [])
+    if f_train is not None:  # what Detector.match_camera scales other cameras' images by
+        det_cfg["train_focal_px"] = f_train
     if pyramid:
         det_cfg["pyramid"] = [{"scale": float(det_cfg["input_scale"]), "min_size_px": 0.0}] + [
             {"scale": float(sc), "min_size_px": float(mn)} for sc, mn in pyramid]

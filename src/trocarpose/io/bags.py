@@ -89,9 +89,11 @@ def decode_image_msg(msg) -> np.ndarray:
     import cv2
 
     if hasattr(msg, "format") and not hasattr(msg, "encoding"):
-        img = cv2.imdecode(np.frombuffer(bytes(msg.data), dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        from .images import decode_image_bytes
+
+        img, why = decode_image_bytes(bytes(msg.data), cv2.IMREAD_UNCHANGED)  # damaged JPEGs refused too
         if img is None:
-            raise ValueError(f"cannot decode compressed image (format '{msg.format}')")
+            raise ValueError(f"cannot decode compressed image (format '{msg.format}': {why})")
         return to_bgr8(img)
     enc = str(msg.encoding).lower()
     h, w, step = int(msg.height), int(msg.width), int(msg.step)

@@ -116,11 +116,21 @@ def blank_problem(image: np.ndarray) -> str | None:
     img = np.asarray(image)
     if img.size == 0:
         return "empty image"
-    sub = img[::16, ::16]  # a picture differs somewhere on a coarse grid; only a blank one is read whole
-    if int(sub.max()) - int(sub.min()) > 2 or int(img.max()) - int(img.min()) > 2:
+    flat = img.reshape(img.shape[0], img.shape[1], -1)
+
+    def spread(a):  # per channel: a grabber's blue "no signal" screen is one colour, not one grey
+        a = a.reshape(-1, a.shape[-1])
+        return int((a.max(axis=0).astype(int) - a.min(axis=0)).max())
+
+    # a picture differs somewhere on a coarse grid; only a blank one is read whole
+    if spread(flat[::16, ::16]) > 2 or spread(flat) > 2:
         return None
-    lo, hi = int(img.min()), int(img.max())
-    return f"blank frame (every pixel {lo}{'' if lo == hi else f'-{hi}'}): no picture from the camera?"
+    lo, hi = flat.reshape(-1, flat.shape[-1]).min(axis=0), flat.reshape(-1, flat.shape[-1]).max(axis=0)
+    if flat.shape[-1] == 1 or len(set(lo.tolist())) == 1 and len(set(hi.tolist())) == 1:
+        lo_s, hi_s = int(lo.min()), int(hi.max())
+        return f"blank frame (every pixel {lo_s}{'' if lo_s == hi_s else f'-{hi_s}'}): no picture from the camera?"
+    colour = tuple(int(v) for v in np.round((lo.astype(int) + hi) / 2.0))
+    return f"blank frame (every pixel the colour {colour}): no picture from the camera?"
 
 
 def to_bgr8(image: np.ndarray) -> np.ndarray:

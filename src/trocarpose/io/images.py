@@ -12,12 +12,14 @@ an animated GIF, PNG or WebP or a multi-page TIFF, so such a file is refused, no
 from __future__ import annotations
 
 import os
+import re
 import sys
-import tempfile
 import threading
 from pathlib import Path
 
 import numpy as np
+
+from ..errors import TrocarposeError
 
 _JPEG_SOI = b"\xff\xd8"
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
@@ -62,29 +64,68 @@ _FD2_LOCK = threading.Lock()
 
 
 def _decoder_messages(decode):
-    """Run ``decode()`` with file descriptor 2 sent to a temporary file; (its result, the text the
-    C libraries wrote there).  OpenCV's codecs print their warnings and errors straight to fd 2,
-    where Python's ``sys.stderr`` cannot see them.  A lock keeps two threads from swapping fd 2 at
-    once; what another thread writes meanwhile is passed on by the caller (:func:`decode_image_bytes`)."""
+    """Run ``decode()`` with file descriptor 2 sent into a pipe; (its result, the text the C
+    libraries wrote there).  OpenCV's codecs print their warnings and errors straight to fd 2,
+    where Python's ``sys.stderr`` cannot see them.  A pipe needs no temporary directory, and its
+    write end does not block: a text beyond its 64 KiB is dropped, not waited on.  With fd 2 closed
+    (a daemon started with ``2>&-``) it is opened for the call and closed again, so the check still
+    runs.  A lock keeps two threads from swapping fd 2 at once; what another thread writes
+    meanwhile (a progress bar) is passed on by the caller (:func:`decode_image_bytes`), and a
+    C library's message from another thread's own decode cannot be told from this one's."""
     with _FD2_LOCK:
         try:
             sys.stderr.flush()
         except (OSError, ValueError, AttributeError):
             pass
+        closed = False
         try:
+            os.fstat(2)
+        except OSError:
+            closed = True
+            fd = os.open(os.devnull, os.O_WRONLY)  # takes fd 2, the lowest free one
+            if fd != 2:
+                os.dup2(fd, 2)
+                os.close(fd)
+        try:
+            r, w = os.pipe()
             saved = os.dup(2)
-        except OSError:  # no stderr at all (a daemon): nothing to read back
+        except OSError:  # out of descriptors: decode unchecked rather than not at all
+            if closed:
+                os.close(2)
             return decode(), ""
-        with tempfile.TemporaryFile() as tmp:
-            os.dup2(tmp.fileno(), 2)
+        chunks = []
+        try:
+            os.set_blocking(w, False)
+            os.dup2(w, 2)
             try:
                 result = decode()
             finally:
                 os.dup2(saved, 2)
                 os.close(saved)
-            tmp.seek(0)
-            text = tmp.read().decode("utf-8", errors="replace")
-    return result, text
+                os.close(w)
+                if closed:
+                    os.close(2)
+            while True:
+                b = os.read(r, 65536)
+                if not b:
+                    break
+                chunks.append(b)
+        finally:
+            os.close(r)
+    return result, b"".join(chunks).decode("utf-8", errors="replace")
+
+
+def _is_padding(data: bytes, line: str) -> bool:
+    """Whether libjpeg's "N extraneous bytes before marker 0xd9" are N copies of one byte just
+    before the end marker: an encoder's or a copy tool's padding of a complete image (it decodes to
+    the same pixels), not the unread tail of a scan that lost its way."""
+    m = re.search(r"(\d+) extraneous bytes before marker 0xd9", line)
+    end = data.rfind(b"\xff\xd9")
+    if not m or end < 0:
+        return False
+    n = int(m.group(1))
+    tail = data[max(0, end - n):end]
+    return len(tail) == n and len(set(tail)) == 1
 
 
 def decode_image_bytes(data: bytes, flags: int) -> tuple[np.ndarray | None, str | None]:
@@ -114,7 +155,7 @@ def decode_image_bytes(data: bytes, flags: int) -> tuple[np.ndarray | None, str 
     if data[:2] == _JPEG_SOI:
         for ln in lines:
             for start, what in _JPEG_DAMAGE.items():
-                if ln.startswith(start):
+                if ln.startswith(start) and not _is_padding(data, ln):
                     detail = ln if start == "Premature end of JPEG file" else f"libjpeg: {ln.split(':', 1)[-1].strip()}"
                     return None, f"{what} ({detail})"
     if img is None and data[:2] == _JPEG_SOI and b"\xff\xd9" not in data[2:]:
@@ -161,7 +202,11 @@ def read_image_file(path: str | Path, flags: int | None = None) -> tuple[np.ndar
         return None, problem
     if _may_hold_frames(data):
         try:
-            n = cv2.imcount(str(path))
+            try:
+                n = cv2.imcount(opencv_path(path))
+            except TrocarposeError:  # cv2.imcount crashes on a name that is not UTF-8: count from the bytes
+                ok, pages = cv2.imdecodemulti(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+                n = len(pages) if ok else 1
         except cv2.error:
             n = 1
         if n > 1:

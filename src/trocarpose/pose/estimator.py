@@ -7,6 +7,7 @@ No torch: the model folder holds ``pose.onnx``, ``pose.json`` and ``pose_codeboo
 from __future__ import annotations
 
 import os
+import sys
 from typing import Sequence
 
 import cv2
@@ -112,8 +113,13 @@ class PoseEstimator:
             raise MirroredViewsError(f"pose model: {exc}") from None
         # Position uncertainty: the spread of (δx, δy, δz) over the TTA views, scaled by factors
         # calibrated on validation data at export for this TTA mode (none without a spread).
-        pu = config.get("position_uncertainty") or {}
-        pu = pu.get(self.tta) if isinstance(pu, dict) and len(self._variants) > 1 else None
+        pu_all = config.get("position_uncertainty") or {}
+        pu = pu_all.get(self.tta) if isinstance(pu_all, dict) and len(self._variants) > 1 else None
+        if pu is None and len(self._variants) > 1 and isinstance(pu_all, dict) and pu_all:
+            # a mode the export did not calibrate (rot4 on models exported before it existed)
+            print(f"note: the pose model has no position uncertainty calibrated for tta {self.tta} (it has: "
+                  f"{', '.join(sorted(pu_all))}): positions come without sigmas, and without the re-crop pass",
+                  file=sys.stderr)
         self.position_k = None
         self.visibility_power = 0.0
         if pu is not None:

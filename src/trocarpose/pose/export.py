@@ -123,7 +123,8 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
             lst.append(b[k].numpy())
     xs, rays, axes, boxes, Ks, sizes, ts, dts = (np.concatenate(v) for v in (xs, rays, axes, boxes, Ks, sizes, ts,
                                                                              dts))
-    base = CodebookMatcher(cfg["codebook"], entries, emb, neighbors)
+    spacing = cfg.get("codebook_spacing_measured")  # measured once at training: an so3 book takes seconds
+    base = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, spacing_deg=spacing)
 
     def outputs(mode: str):
         """Per-sample codebook similarities, regressed axis, full mask, delta and its spread over
@@ -158,7 +159,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
         sims, regs, masks, deltas, _, _ = per_mode[mode] = outputs(mode)
         reg_err = np.array([ang(allo_to_ego_axis(r, ry), a) for r, ry, a in zip(regs, rays, axes)])
         for T in (0.005, 0.01, 0.02, 0.04):
-            m = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, refine_temperature=T)
+            m = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, refine_temperature=T, spacing_deg=spacing)
             for k in (0, 32, 128, 512):
                 err, spread = [], []
                 for sv, r, ry, a in zip(sims, regs, rays, axes):
@@ -202,7 +203,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
         from .translation import decode_translation
 
         ring = ring_points(profile)
-        m = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, refine_temperature=best[2])
+        m = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, refine_temperature=best[2], spacing_deg=spacing)
         errs = {"none": [], 3: [], 5: []}
         for i in range(len(sims)):
             cam = Camera(K=Ks[i].reshape(3, 3), width=int(sizes[i][0]), height=int(sizes[i][1]))

@@ -273,7 +273,8 @@ def evaluate_batches(net, mlp, loader, cfg: dict, code_inputs, neighbors, entrie
     with torch.no_grad():
         code = mlp(torch.as_tensor(code_inputs, dtype=torch.float32, device=device)).cpu().numpy()
         matcher = CodebookMatcher(cfg["codebook"], entries, code, neighbors,
-                                  refine_temperature=cfg["refine_temperature"])
+                                  refine_temperature=cfg["refine_temperature"],
+                                  spacing_deg=cfg.get("codebook_spacing_measured"))
         errs, spreads, terr, ious, errs_reg = [], [], [], [], []
         for b in loader:
             mask, emb, delta, axis_reg = net(b["x"].to(device))

@@ -205,10 +205,14 @@ def load_user_backgrounds(folder: str | os.PathLike) -> list[Path]:
     files = image_files(folder, recursive=True)
     if not files:
         raise TrocarposeError(f"{folder}: no images (.png/.jpg/...) in the backgrounds folder")
-    from ..io.images import file_encoding_problem
+    from ..io.images import file_encoding_problem, read_image_file
 
     for p in files:  # up front: a cut photo would otherwise stop a worker halfway through the set
+        if not p.exists():
+            raise TrocarposeError(f"{p}: cannot use this background (a broken link); remove or replace it")
         problem = file_encoding_problem(p)
+        if problem and problem.startswith("truncated JPEG"):  # or bytes after its end (a motion photo): decode it
+            problem = read_image_file(p)[1]
         if problem:
             raise TrocarposeError(f"{p}: cannot use this background ({problem}); remove or replace it")
     return files

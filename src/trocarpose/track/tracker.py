@@ -310,10 +310,12 @@ def load_models(models=None, threads: int | None = None, tta: str | None = None,
     try:
         pose = PoseEstimator.from_dir(models, tta=tta, **kw)
     except MirroredViewsError:
-        # the stream's default (flip4) on a model of an object without the trocar's symmetry: its
-        # crop rotations are the 4-view augmentation that is valid for it
-        print(f"note: the pose model has an so3 codebook, which takes no mirrored views: tta {tta} -> rot4",
-              file=sys.stderr)
+        if tta not in (None, "flip4"):  # asked for by name: the error says why not
+            raise
+        # the stream's default (flip4), or an old so3 export's own choice, on a model of an object
+        # without the trocar's symmetry: its crop rotations are the 4-view augmentation valid for it
+        print(f"note: the pose model has an so3 codebook, which takes no mirrored views: "
+              f"tta {tta or 'of the model'} -> rot4", file=sys.stderr)
         pose = PoseEstimator.from_dir(models, tta="rot4", **kw)
     return detector, pose
 
