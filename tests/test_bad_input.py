@@ -487,7 +487,9 @@ def test_a_cut_video_ends_with_a_status_line(tmp_path):
     (tmp_path / "cut.avi").write_bytes(data[: len(data) // 2])
     cut = list(open_source(str(tmp_path / "cut.avi")))
     assert cut[-1].image is None and "the video ended after" in cut[-1].error and "of the 12 frames" in cut[-1].error
-    assert all(f.error is None for f in cut[:-1]) and cut[-1].timestamp_s > cut[-2].timestamp_s
+    # the frame the cut went through is a damaged frame (FFmpeg used to hand it over half grey)
+    assert cut[-2].image is None and "could not be decoded (truncated JPEG" in cut[-2].error
+    assert all(f.error is None for f in cut[:-2]) and cut[-1].timestamp_s > cut[-2].timestamp_s > cut[-3].timestamp_s
     # A frame whose JPEG header is destroyed: a per-frame status in its place, the rest still come.
     starts = [k for k in range(len(data) - 1) if data[k:k + 2] == b"\xff\xd8"]
     bad = bytearray(data)

@@ -282,3 +282,38 @@ def test_a_detector_that_does_not_say_its_training_focal_length_keeps_its_scale(
     assert [lv["scale"] for lv in det.pyramid] == [1.0, 1.0]
     assert det.match_camera(Camera.default()) == 0.5
     assert [lv["scale"] for lv in det.pyramid] == [0.5, 0.75]  # restored, not rescaled twice
+
+
+def test_motion_jpeg_frames_are_decoded_here_so_damage_and_other_sizes_show(tmp_path):
+    """FFmpeg conceals a damaged MJPEG frame and scales a frame of another size to the first one's;
+    read as raw packets, both show: the damaged frame is a status, the other size arrives as it is."""
+    import struct
+
+    from test_bad_input import write_mjpg_avi
+
+    path = tmp_path / "v.avi"
+    write_mjpg_avi(path, 6)
+    data = bytearray(path.read_bytes())
+    chunks, i = [], data.find(b"movi")
+    while (i := data.find(b"00dc", i)) >= 0:
+        n = struct.unpack("<I", data[i + 4:i + 8])[0]
+        if data[i + 8:i + 10] == b"\xff\xd8":
+            chunks.append((i + 8, n))
+            i += 8 + n
+        else:
+            i += 4
+    assert len(chunks) == 6
+    off, n = chunks[2]
+    small = cv2.imencode(".jpg", _photo(32, 64))[1].tobytes()  # a 16:9-like crop of the sensor
+    assert len(small) <= n
+    data[off:off + n] = small + bytes(n - len(small))
+    off, n = chunks[4]
+    data[off + n // 2:off + n // 2 + 16] = bytes([0xFF]) * 16
+    (tmp_path / "d.avi").write_bytes(bytes(data))
+    src = open_source(str(tmp_path / "d.avi"))
+    assert src.raw_jpeg
+    frames = list(src)
+    assert [f.index for f in frames] == list(range(6))
+    assert frames[2].image.shape == (32, 64, 3) and frames[2].error is None
+    assert frames[4].image is None and "could not be decoded (corrupt JPEG data" in frames[4].error
+    assert all(frames[k].image.shape == (48, 64, 3) for k in (0, 1, 3, 5))

@@ -245,13 +245,13 @@ def test_import_pose_estimator_does_not_import_torch():
     assert r.returncode == 0, r.stderr
 
 
-def test_so3_codebook_mode_runs(tiny_bop, tmp_path):
+def test_so3_codebook_mode_runs(tiny_bop, tiny_val, tmp_path):
     from trocarpose.pose.export import export_pose
     from trocarpose.pose.estimator import PoseEstimator
     from trocarpose.datasets.bop import load_bop
 
     run = tmp_path / "run_so3"
-    _train(tiny_bop, run, codebook="so3", codebook_size=1500)
+    _train(tiny_bop, run, codebook="so3", codebook_size=1500, val=[str(tiny_val)])
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["codebook"] == "so3"
     export_pose(run, tmp_path / "m" / "pose.onnx")
@@ -268,7 +268,11 @@ def test_so3_codebook_mode_runs(tiny_bop, tmp_path):
     from trocarpose.pose.estimator import MirroredViewsError
     from trocarpose.track.tracker import load_models
 
-    assert json.loads((tmp_path / "m" / "pose.json").read_text())["tta"] == "none"  # no --val: not calibrated
+    # calibrated without mirrored views, and chosen on the whole rotation's error
+    pj = json.loads((tmp_path / "m" / "pose.json").read_text())
+    assert pj["tta"] in ("none", "rot4") and set(pj["position_uncertainty"]) == {"rot4"}
+    assert pj["calibration"]["val_rotation_mean_deg"] and pj["calibration"]["val_axis_mean_deg"]
+    assert all("tta=flip4" not in k and "tta=d4" not in k for k in pj["calibration"]["val_rotation_mean_deg"])
     with pytest.raises(TrocarposeError, match="mirrors the crop"):
         export_pose(run, tmp_path / "m2" / "pose.onnx", tta="d4")
     for tta in ("flip4", "d4"):

@@ -20,7 +20,7 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import TrocarposeError
-from .images import opencv_path, read_image_file
+from .images import decode_image_bytes, opencv_path, read_image_file
 from .text import read_csv_text
 
 # Every still format this OpenCV build reads (OpenEXR/HDR aside: float radiance, off by default).
@@ -328,6 +328,13 @@ class VideoSource(FrameSource):
     container states another rate); otherwise backends that report no position fall back to
     ``index / fps`` with the container's rate, or 30.  A frame that cannot be decoded is a per-frame error status
     (the frames after it still come); a file cut short ends with a status line.
+
+    FFmpeg conceals a damaged frame (a garbage lower part, no error) and scales a frame of another
+    size to the first one's, saying nothing.  Motion-JPEG files (a lab camera's AVI, an IP camera's
+    dump) are therefore read as their raw JPEG packets and decoded here like image files: a
+    damaged frame is a per-frame status naming libjpeg's message, and a frame of another size
+    arrives at its own size, which the tracker refuses for that frame.  Other codecs are decoded
+    by FFmpeg, as they are.
     """
 
     MAX_DAMAGED_RUN = 25  # consecutive undecodable frames after which the file is taken as ended
@@ -343,15 +350,16 @@ class VideoSource(FrameSource):
         self.cap = cv2.VideoCapture(opencv_path(self.path))
         if not self.cap.isOpened():
             raise TrocarposeError(f"{self.path}: cannot open as a video")
-        # A first frame FFmpeg cannot decode is a damaged frame like any other, not an unreadable
+        self.raw_jpeg = self._raw_mjpeg()
+        # A first frame that cannot be decoded is a damaged frame like any other, not an unreadable
         # file: the frames after it come, with a status for each one that failed.
-        self._leading_failed = 0
+        self._leading: list[str | None] = []
         while True:
-            ok, first = self.cap.read()
+            ok, first, why = self._read()
             if ok and first is not None:
                 break
-            self._leading_failed += 1
-            if self._leading_failed > self.MAX_DAMAGED_RUN:
+            self._leading.append(why)
+            if len(self._leading) > self.MAX_DAMAGED_RUN or (not ok and self.raw_jpeg):
                 self.cap.release()
                 raise TrocarposeError(f"{self.path}: video has no readable frames")
         self.user_fps = user_fps
@@ -361,27 +369,64 @@ class VideoSource(FrameSource):
         n = int(self.cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
         self._length = n if n > 0 else None
 
+    def _raw_mjpeg(self) -> bool:
+        """Switch a Motion-JPEG file to raw packets when its first packet decodes here (a packet
+        this reader cannot decode, e.g. without Huffman tables where libjpeg lacks the defaults,
+        keeps FFmpeg's decoder)."""
+        import cv2
+
+        if int(self.cap.get(cv2.CAP_PROP_FOURCC) or 0).to_bytes(4, "little").upper() not in (b"MJPG", b"AVRN", b"JPEG"):
+            return False
+        try:
+            if not self.cap.set(cv2.CAP_PROP_FORMAT, -1):
+                return False
+            ok, pkt = self.cap.read()
+            good = bool(ok) and pkt is not None and decode_image_bytes(np.asarray(pkt).tobytes(), cv2.IMREAD_COLOR)[0] is not None
+        except cv2.error:
+            good = False
+        self.cap.release()
+        self.cap = cv2.VideoCapture(opencv_path(self.path))
+        if good and self.cap.set(cv2.CAP_PROP_FORMAT, -1):
+            return True
+        self.cap.release()
+        self.cap = cv2.VideoCapture(opencv_path(self.path))
+        return False
+
+    def _read(self) -> tuple[bool, np.ndarray | None, str | None]:
+        """(read ok, image or None, why it could not be decoded or None)."""
+        import cv2
+
+        ok, data = self.cap.read()
+        if not ok or data is None:
+            return False, None, None
+        if not self.raw_jpeg:
+            return True, data, None
+        img, why = decode_image_bytes(np.asarray(data).tobytes(), cv2.IMREAD_COLOR)
+        return True, img, why
+
     @property
     def length(self) -> int | None:
         return self._length
 
     @property
     def frame_size(self) -> tuple[int, int] | None:
-        """(width, height) of the video's frames (every frame of a file has the first one's size)."""
+        """(width, height) of the video's first frame (later frames of another size are refused one
+        by one where they can be told: Motion-JPEG)."""
         return None if self._first is None else (int(self._first[0].shape[1]), int(self._first[0].shape[0]))
 
-    def __iter__(self) -> Iterator[Frame]:
-        import cv2
+    def _damaged(self, i: int, t: float, why: str | None) -> Frame:
+        return Frame(i, float(t), None, f"frame_{i:06d}",
+                     f"{self.path.name}: frame {i} could not be decoded ({why or 'damaged?'}); skipped")
 
+    def __iter__(self) -> Iterator[Frame]:
         if self._first is None:
             raise TrocarposeError(f"{self.path}: a video source can be iterated only once")
         img, msec = self._first
         self._first = None
         i, last_t = 0, -np.inf
-        for _ in range(self._leading_failed):
+        for why in self._leading:
             last_t = i / self.fps
-            yield Frame(i, float(last_t), None, f"frame_{i:06d}",
-                        f"{self.path.name}: frame {i} could not be decoded (damaged?); skipped")
+            yield self._damaged(i, last_t, why)
             i += 1
         while img is not None:
             t = msec / 1000.0 if msec and msec > 0 else i / self.fps
@@ -392,25 +437,35 @@ class VideoSource(FrameSource):
             i += 1
             # FFmpeg fails one read for a frame it cannot decode (a damaged packet) and goes on with
             # the next, so a failure is the end only if the reads after it fail too; the frames
-            # that failed before a good one get a per-frame status instead of vanishing.
-            failed = 0
+            # that failed before a good one get a per-frame status instead of vanishing.  A raw
+            # JPEG packet that does not decode is such a frame too, with libjpeg's reason.
+            failed: list[str | None] = []
+            ended = False
             while True:
-                ok, img = self.cap.read()
+                ok, img, why = self._read()
                 if ok and img is not None:
                     break
                 img = None
-                failed += 1
-                if failed > self.MAX_DAMAGED_RUN:
+                if not ok and (self.raw_jpeg or len(failed) >= self.MAX_DAMAGED_RUN):
+                    ended = True
                     break
-            if img is None:
+                failed.append(why)
+                if len(failed) > self.MAX_DAMAGED_RUN:
+                    ended = True
+                    break
+            if ended:
+                # packets that were read but did not decode, before the end: said, not dropped
+                for why in (failed if self.raw_jpeg else []):
+                    last_t += 1.0 / self.fps
+                    yield self._damaged(i, last_t, why)
+                    i += 1
                 break
             msec = self._msec()
-            t_next = msec / 1000.0 if msec and msec > 0 else (i + failed) / self.fps
-            step = (t_next - last_t) / (failed + 1) if t_next > last_t else 1.0 / self.fps
-            for _ in range(failed):  # between the good frames on either side
+            t_next = msec / 1000.0 if msec and msec > 0 else (i + len(failed)) / self.fps
+            step = (t_next - last_t) / (len(failed) + 1) if t_next > last_t else 1.0 / self.fps
+            for why in failed:  # between the good frames on either side
                 last_t += step
-                yield Frame(i, float(last_t), None, f"frame_{i:06d}",
-                            f"{self.path.name}: frame {i} could not be decoded (damaged?); skipped")
+                yield self._damaged(i, last_t, why)
                 i += 1
         # A file that ends well before the frame count its container announces was cut short (a
         # copy or a recording stopped early): said once, as the stream's last status line.  A

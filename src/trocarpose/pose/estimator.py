@@ -30,7 +30,10 @@ from .translation import decode_translation, translation_sigma, visibility_facto
 # which the image holds no trocar to measure (a dark or covered camera: the network still returns
 # a pose from nothing, at a normal score), and at which the score is no longer reduced.  4 of the
 # acceptance set's 544 crops fall under 10 (the lowest: 5.9); a black frame with sensor noise
-# of 5 levels per channel gives 1.3-1.6, of 8 levels 2.1-3.1.
+# of 5 levels per channel gives 1.3-1.6, of 8 levels 2.1-3.1.  Noise with a grain of a few
+# pixels (demosaicing, denoising, JPEG) survives the blur: 6-14 levels at sigma 5-8, as much as the
+# darkest 1 % of real hubs (14.2), and the crop's own surround does not tell them apart either
+# (hub/surround contrast: real hubs 0.46-0.98 at the 5th-50th percentile, grainy noise 0.9-1.45).
 CONTRAST_NONE = 2.5
 CONTRAST_FULL = 10.0
 CONTRAST_BLUR = 1.5

@@ -100,6 +100,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     """
     import torch
 
+    from ..geometry import rotation_error_deg
     from .allocentric import allo_to_ego_axis
     from .codebook import CodebookMatcher
     from .data import CropCache, PoseCropDataset, build_cache
@@ -114,15 +115,16 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     cache = CropCache([build_cache(v, cfg.get("val_split"), rundir / "cache", cfg.get("min_visib", 0.3), progress=False)
                        for v in cfg["val"]])
     ds = PoseCropDataset(cache, cfg["crop_size"], cfg["context"], cfg["min_side"], train=False, dz0=cfg["dz0"])
-    xs, rays, axes, boxes, Ks, sizes, ts, dts = [], [], [], [], [], [], [], []
+    xs, rays, axes, boxes, Ks, sizes, ts, dts, Rs = [], [], [], [], [], [], [], [], []
     loader = torch.utils.data.DataLoader(ds, batch_size=128, shuffle=False)
     for b in loader:
         xs.append(b["x"].numpy())
         for k, lst in (("ray", rays), ("axis_ego", axes), ("box", boxes), ("K", Ks), ("size", sizes), ("t", ts),
-                       ("delta", dts)):
+                       ("delta", dts), ("R", Rs)):
             lst.append(b[k].numpy())
-    xs, rays, axes, boxes, Ks, sizes, ts, dts = (np.concatenate(v) for v in (xs, rays, axes, boxes, Ks, sizes, ts,
-                                                                             dts))
+    xs, rays, axes, boxes, Ks, sizes, ts, dts, Rs = (np.concatenate(v) for v in (xs, rays, axes, boxes, Ks, sizes, ts,
+                                                                                 dts, Rs))
+    Rs = Rs.reshape(-1, 3, 3).astype(float)  # allocentric, as the so3 codebook's entries
     spacing = cfg.get("codebook_spacing_measured")  # measured once at training: an so3 book takes seconds
     base = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, spacing_deg=spacing)
 
@@ -161,24 +163,29 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
         for T in (0.005, 0.01, 0.02, 0.04):
             m = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, refine_temperature=T, spacing_deg=spacing)
             for k in (0, 32, 128, 512):
-                err, spread = [], []
-                for sv, r, ry, a in zip(sims, regs, rays, axes):
+                err, spread, rot_err = [], [], []
+                for sv, r, ry, a, Rt in zip(sims, regs, rays, axes, Rs):
                     cand = m.candidates_near(r, k) if k else None
                     mt = m.match_similarities(sv, cand)
                     o = mt.orientation if cfg["codebook"] == "s2" else mt.orientation[:, 2]
                     err.append(ang(allo_to_ego_axis(o, ry), a))
                     spread.append(mt.spread_deg)
+                    if cfg["codebook"] == "so3":
+                        rot_err.append(float(rotation_error_deg(Rt, mt.orientation)))
                 err, spread = np.asarray(err), np.asarray(spread)
-                results[("codebook" if k == 0 else "restricted", k, T, mode)] = (err, spread)
+                # chosen on the error of what the mode reads out: the axis for s2, the whole rotation
+                # for so3 (an axis-only choice favoured read-outs 20° off in roll)
+                chosen = np.asarray(rot_err) if rot_err else err
+                results[("codebook" if k == 0 else "restricted", k, T, mode)] = (chosen, spread, err)
             if cfg["codebook"] == "s2":  # a regressed axis alone gives no full rotation for so3
-                results[("regression", 0, T, mode)] = (reg_err, spread)
+                results[("regression", 0, T, mode)] = (reg_err, spread, reg_err)
     # Prefer the cheaper augmentation unless the richer one lowers the mean error by >= 2 %.
     cost = {m: len(MODES[m]) for m in modes}
     best_of = {mode: min((k for k in results if k[3] == mode), key=lambda k: results[k][0].mean()) for mode in modes}
     overall = min(results[k][0].mean() for k in best_of.values())
     mode = tta or min((m for m in modes if results[best_of[m]][0].mean() <= 1.02 * overall), key=cost.get)
     best = best_of[mode]
-    err, spread = results[best]
+    _, spread, err = results[best]  # the axis uncertainty is calibrated on the axis error
     sims, regs, masks, deltas, _, _ = per_mode[best[3]]
     # Systematic offsets of (δx, δy, δz) on validation (median residual; δz is a log depth, so its
     # bias is a relative depth error): removed at inference like a calibration offset.
@@ -240,8 +247,10 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
             "position_uncertainty": position_unc,
             "refine": refine_choice,
             "uncertainty_scale": float(np.quantile(err / np.maximum(spread, 1e-3), 0.68)), "n_val": int(len(sims)),
-            "val_axis_mean_deg": {f"{k[0]}/k={k[1]}/T={k[2]}/tta={k[3]}": float(v[0].mean())
-                                  for k, v in results.items()}}
+            "val_axis_mean_deg": {f"{k[0]}/k={k[1]}/T={k[2]}/tta={k[3]}": float(v[2].mean())
+                                  for k, v in results.items()},
+            **({"val_rotation_mean_deg": {f"{k[0]}/k={k[1]}/T={k[2]}/tta={k[3]}": float(v[0].mean())
+                                          for k, v in results.items()}} if cfg["codebook"] == "so3" else {})}
 
 
 def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path | None = None,

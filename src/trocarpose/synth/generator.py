@@ -205,8 +205,11 @@ class ImageSynthesizer:
             objs.append(RenderObject(f"occ{mi}", q.R, q.t, mat, inst_id=OCC_ID0 + k))
         return objs
 
-    def _paint_eye(self, bg, scene: Scene, rng) -> tuple[float, float] | None:
+    def _paint_eye(self, bg, scene: Scene, rng, offset: tuple[int, int] = (0, 0)) -> tuple[float, float] | None:
+        """Paint the eyeball (or a sclera-like ball) on ``bg``, whose pixel (offset) is the image's
+        (0, 0) (a lens canvas's pad); returns the eye's centre in image pixels, or None."""
         cam = self.cfg.camera
+        ox, oy = offset
         light = np.asarray(scene.light.direction if scene.light else (0, -0.5, -1), float)
         sprite = self.pool.random_eye(rng)
         if scene.eye is not None:
@@ -214,13 +217,13 @@ class ImageSynthesizer:
             uv = cam.project(e.center[None], distort=False)[0]
             d = float(np.linalg.norm(e.center))
             r_px = cam.fx * e.radius / np.sqrt(max(d * d - e.radius**2, 1e-6))
-            draw_eye(bg, sprite, rng, (uv[0], uv[1]), r_px, e.pupil_axis, light)
+            draw_eye(bg, sprite, rng, (uv[0] + ox, uv[1] + oy), r_px, e.pupil_axis, light)
             return float(uv[0]), float(uv[1])
         if rng.random() < 0.35:  # a sclera-like ball somewhere, trocars on or beside it
             uv = (rng.uniform(0, self.W), rng.uniform(0, self.H))
             r_px = rng.uniform(0.06, 0.35) * self.W
             pupil = np.array([rng.normal(0, 0.4), rng.normal(0, 0.4), -1.0])
-            draw_eye(bg, sprite, rng, uv, r_px, pupil, light)
+            draw_eye(bg, sprite, rng, (uv[0] + ox, uv[1] + oy), r_px, pupil, light)
         return None
 
     def _shadow_and_composite(self, bg, res, scene: Scene, rng) -> np.ndarray:
@@ -296,10 +299,13 @@ class ImageSynthesizer:
         rng = self.rng(index)
         scene = self.sampler.sample(rng)
         bg = self.pool.sample(rng)
-        focus = self._paint_eye(bg, scene, rng)
-        if self.lens_map is not None:  # the background seen past the pinhole frame: its reflection
+        if self.lens_map is None:
+            focus = self._paint_eye(bg, scene, rng)
+        else:  # the background seen past the pinhole frame: its reflection, with the eye painted
+            # over the whole canvas (painted first, a mirrored half-eyeball lined the border)
             left, top, right, bottom = self.pad
             bg = cv2.copyMakeBorder(bg, top, bottom, left, right, cv2.BORDER_REFLECT_101)
+            focus = self._paint_eye(bg, scene, rng, (left, top))
         n = len(scene.trocars)
         if n and focus is None:
             focus = tuple(self.cfg.camera.project(scene.trocars[0].t[None], distort=False)[0])
