@@ -98,7 +98,7 @@ def test_stream_of_an_image_folder_with_bad_frames(tmp_path):
     assert "0003.png" in lines[3]["error"]
     assert "160x120" in lines[5]["error"] and "320x240" in lines[5]["error"]
     ok = [x for x in lines if "error" not in x]
-    assert all(set(x) == {"frame", "timestamp_s", "trocars", "ms", "image"} for x in ok)
+    assert all(set(x) == {"frame", "timestamp_s", "trocars", "ms", "image", "wall_time_s"} for x in ok)
     assert [x["image"] for x in lines] == sorted(p.name for p in d.iterdir() if p.suffix == ".png")  # the file of each line
     assert all([t["track_id"] for t in x["trocars"]] == [1, 2] for x in ok)
     assert lines[1]["timestamp_s"] == pytest.approx(1 / 30, abs=1e-6)

@@ -175,7 +175,7 @@ def test_stream_error_lines_and_contract():
     assert lines[2]["error"] == "cannot read f2.png" and lines[2]["trocars"] == []
     assert "100x100" in lines[4]["error"] and "320x240" in lines[4]["error"]
     for d in (lines[0], lines[5]):
-        assert set(d) == {"frame", "timestamp_s", "trocars", "ms"}
+        assert set(d) == {"frame", "timestamp_s", "trocars", "ms", "wall_time_s"}
         assert set(d["ms"]) == {"detect", "pose", "track", "total"}
         assert [t["track_id"] for t in d["trocars"]] == [1, 2]
         assert all(set(t) == TROCAR_KEYS and t["status"] in ("new", "tracked", "predicted") for t in d["trocars"])

@@ -72,7 +72,7 @@ def tracker():
 def check_end(end: dict, reason: str, n: int, last: int | None):
     # Never mistaken for a frame: no "frame", no "trocars" (a consumer that reads the poses of
     # every message fails on it instead of seeing "no trocars").
-    assert set(end) == {"end", "reason", "frames", "errors", "last_frame", "timestamp_s"}, end
+    assert set(end) == {"end", "reason", "frames", "errors", "last_frame", "timestamp_s", "wall_time_s"}, end
     assert end["end"] is True and end["reason"] == reason and end["frames"] == n
     assert end["last_frame"] == last
     assert end["timestamp_s"] == (None if last is None else pytest.approx(last / 30, abs=1e-6))
@@ -238,7 +238,7 @@ def test_the_end_leaves_before_the_process_exits_behind_a_lagging_subscriber():
         if child.poll() is None:
             child.kill()
     assert [m.get("frame") for m in got] == list(range(91)) + [None]
-    assert got[-1]["end"] is True and got[-1]["reason"] == "end of input"
+    assert got[-1]["end"] is True and got[-1]["reason"] == "error: no frame could be processed (cannot read f90)"
     assert got[-1]["frames"] == 1 and got[-1]["last_frame"] == 90  # the one line run_stream sent
 
 
@@ -276,3 +276,41 @@ def test_sigterm_stops_track_like_ctrl_c_and_ends_the_stream(tmp_path):
     assert 3 <= n < 300
     got = received(sub)
     assert got and got[-1]["end"] is True and got[-1]["reason"] == "terminated" and got[-1]["frames"] == n
+
+
+def test_every_interface_is_refused_by_what_was_bound_not_what_was_typed():
+    from trocarpose.errors import TrocarposeError
+
+    for addr in ("tcp://0:*", "tcp://0.0:*", "tcp://000.000.000.000:*", "tcp://*:*"):
+        with pytest.raises(TrocarposeError, match="binds to every network interface"):
+            ZmqPublisher(addr)
+    pub = ZmqPublisher("tcp://0:*", allow_any=True)  # asked for
+    assert pub.endpoint.startswith("tcp://0.0.0.0:")
+    pub.close(0)
+
+
+def test_a_failing_out_file_leaves_the_robot_stream_going_and_lines_carry_the_host_time(capsys):
+    class Full(io.StringIO):
+        name = "poses.jsonl"
+
+        def write(self, s):
+            raise OSError(28, "No space left on device")
+
+    class Collect:
+        def __init__(self):
+            self.lines = []
+
+        def send(self, line):
+            self.lines.append(json.loads(line))
+
+    pub = Collect()
+    tracker = Tracker(small_camera(), (BlobDetector(), DepthPose()), min_hits=1)
+    frames = [SimpleNamespace(index=i, timestamp_s=i / 30, image=draw_frame([(60, 80)]), name=f"f{i}", error=None)
+              for i in range(4)]
+    t0 = time.time()
+    stats = run_stream(frames, tracker, Full(), publisher=pub)
+    assert stats.frames == 4 and [m.get("frame") for m in pub.lines] == [0, 1, 2, 3, None]
+    assert "--out poses.jsonl: No space left on device; the poses go on over --publish only" in capsys.readouterr().err
+    assert all(t0 - 1 <= m["wall_time_s"] <= time.time() + 1 for m in pub.lines)
+    with pytest.raises(OSError):  # without a publisher the file is the output: its failure ends the run
+        run_stream(frames[:1], Tracker(small_camera(), (BlobDetector(), DepthPose())), Full())

@@ -125,21 +125,40 @@ def _importing(frame) -> bool:
     return False
 
 
+def _defer_if_importing(frame, handler) -> bool:
+    """Libraries guard their optional imports with `except BaseException` (trimesh does): a stop
+    raised inside an import is swallowed and the command runs on (or fails with an ImportError).
+    So inside one, ``handler`` tries again in 50 ms rather than now; True when deferred."""
+    import signal
+
+    if _importing(frame) and hasattr(signal, "setitimer"):
+        signal.signal(signal.SIGALRM, handler)
+        signal.setitimer(signal.ITIMER_REAL, 0.05)
+        return True
+    return False
+
+
 def _on_sigterm(signum, frame):
+    """SIGTERM, and SIGHUP (the terminal or SSH session closed): stop as Ctrl-C does, keeping what
+    was done (the stream's end message, a playable overlay)."""
     import signal
 
     SIGTERM_SEEN["seen"] = True
-    # Libraries guard their optional imports with `except BaseException` (trimesh does): a stop
-    # raised inside an import is swallowed and the command runs on.  So inside one, try again
-    # in 50 ms rather than now.
-    if _importing(frame) and hasattr(signal, "setitimer"):
-        signal.signal(signal.SIGALRM, _on_sigterm)
-        signal.setitimer(signal.ITIMER_REAL, 0.05)
+    if _defer_if_importing(frame, _on_sigterm):
         return
     # One stop is enough: a second SIGTERM while the command saves what it did (eval's outputs,
     # a checkpoint) would break that off and lose it.  SIGKILL still ends a stuck process.
     signal.signal(signal.SIGTERM, _seen_again)
+    if hasattr(signal, "SIGHUP"):
+        signal.signal(signal.SIGHUP, _seen_again)
     raise Terminated()
+
+
+def _on_sigint(signum, frame):
+    """Ctrl-C, as Python's own handler, but never inside an import (see :func:`_defer_if_importing`)."""
+    if _defer_if_importing(frame, _on_sigint):
+        return
+    raise KeyboardInterrupt
 
 
 def _seen_again(signum, frame):
@@ -152,19 +171,23 @@ def main(argv: list[str] | None = None) -> int:
     import signal
     import threading
 
-    previous = None
+    previous = {}
     if threading.current_thread() is threading.main_thread():  # only there can Python take signals
-        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+        previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, _on_sigterm)
+        if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not one a caller set
+            previous[signal.SIGINT] = signal.signal(signal.SIGINT, _on_sigint)
+        if hasattr(signal, "SIGHUP") and signal.getsignal(signal.SIGHUP) is signal.SIG_DFL:  # not nohup's
+            previous[signal.SIGHUP] = signal.signal(signal.SIGHUP, _on_sigterm)
     SIGTERM_SEEN["seen"] = False
     try:
         rc = _main(argv)
         # commands that keep their work on Ctrl-C return 130 themselves; a SIGTERM stopped them
         return 143 if rc == 130 and SIGTERM_SEEN["seen"] else rc
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
-            if hasattr(signal, "setitimer"):
-                signal.setitimer(signal.ITIMER_REAL, 0)  # no deferred stop left to fire later
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        if previous and hasattr(signal, "setitimer"):
+            signal.setitimer(signal.ITIMER_REAL, 0)  # no deferred stop left to fire later
 
 
 def _stopped(command: str | None, exc: KeyboardInterrupt) -> int:

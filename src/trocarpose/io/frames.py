@@ -38,7 +38,7 @@ def checked_fps(fps: float | None) -> float | None:
     if fps is None:
         return None
     if not (np.isfinite(fps) and fps > 0):
-        raise TrocarposeError(f"fps must be a positive number of frames per second, got {fps}")
+        raise TrocarposeError(f"--fps must be a positive number of frames per second, got {fps}")
     return float(fps)
 
 
@@ -639,7 +639,8 @@ class CameraSource(FrameSource):
                 with cond:
                     if not cond.wait_for(lambda: slot["frame"] is not None or slot["ended"], timeout=self.stall_s):
                         i = 0 if last is None else last.index + 1
-                        yield Frame(i, 0.0 if last is None else last.timestamp_s, None, f"frame_{i:06d}",
+                        # stamped the stall later than the last frame: timestamps only increase
+                        yield Frame(i, 0.0 if last is None else last.timestamp_s + self.stall_s, None, f"frame_{i:06d}",
                                     f"camera {self.spec}: no frame for {self.stall_s:g} s; stream ended")
                         return
                     fr, slot["frame"] = slot["frame"], None

@@ -179,6 +179,9 @@ def track_video(source_spec: str, camera, out_path: str, *, tracker=None, models
         from .publish import check_address
 
         check_address(publish, publish_any)  # fail before anything slow starts
+        if str(publish).strip().startswith("inproc://"):
+            raise TrocarposeError(f"--publish {publish}: inproc:// reaches only subscribers inside this process, and "
+                                  "`track` has none; use tcp://HOST:PORT or ipc://PATH")
     if max_frames is not None and max_frames < 1:
         raise TrocarposeError(f"--max-frames: must be >= 1, got {max_frames}")
     source = open_source(source_spec, fps=fps, size=(camera.width, camera.height), latest=not every_frame)
@@ -202,7 +205,7 @@ def track_video(source_spec: str, camera, out_path: str, *, tracker=None, models
             # (ZeroMQ's slow joiner), so they also get the first frames.
             pub = ZmqPublisher(publish, publish_any)
             resources.append(pub)
-            if not quiet:
+            if not quiet or publish.rstrip().endswith(":*"):  # a port chosen by the system is said even with --quiet
                 print(f"trocarpose track: publishing on {pub.endpoint}", file=sys.stderr)
         if tracker is None:
             from .tracker import Tracker
@@ -240,6 +243,7 @@ def track_video(source_spec: str, camera, out_path: str, *, tracker=None, models
         if pub is not None and not streaming:  # stopped before the first frame (e.g. the models): say so too
             from .stream import StreamStats, end_reason, end_record, send_end
 
+            pub.settle()  # a subscriber waiting since before the bind reconnects within ~0.1 s
             send_end(pub, end_record(end_reason(exc), StreamStats()))
         raise
     finally:

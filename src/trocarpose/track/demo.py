@@ -75,6 +75,10 @@ def render_sequence(cfg, out_dir: Path, input_format: str = "mp4", quiet: bool =
         else:
             spec = out_dir / "frames"
             spec.mkdir(exist_ok=True)
+            # an earlier, longer run's frames would be left beside this one's (and unnamed in
+            # its timestamps.csv): only the demo's own NNNNNN.jpg are removed
+            for old in spec.glob("[0-9][0-9][0-9][0-9][0-9][0-9].jpg"):
+                old.unlink()
             writer = None
             (spec / "timestamps.csv").write_text("name,timestamp_s\n" + "".join(
                 f"{i:06d}.jpg,{i / cfg.fps:.6f}\n" for i in range(cfg.frames)))

@@ -3,8 +3,13 @@
 Safe by default: the socket binds to the loopback interface (``tcp://127.0.0.1:5555``) unless the
 user names another address.  Binding to every interface (``0.0.0.0``, ``*``, ``::``) would expose
 the robot's pose stream to the whole network, so it is refused unless ``allow_any=True``
-(``--publish-any``).  A slow subscriber never stalls tracking: PUB drops messages beyond the
-high-water mark (``hwm``, 100 frames).
+(``--publish-any``); what was bound is checked, so ``tcp://0:PORT`` is refused too.  A slow
+subscriber never stalls tracking, but it gets the frames late: beyond the PUB socket's high-water
+mark (``hwm``, 100 frames) the kernel's TCP buffers and the subscriber's own receive queue (RCVHWM,
+1000 by default) hold thousands of frames, which arrive seconds after they were sent (21 s after
+the tracker had exited, in a test).  A controller that acts on the newest pose should subscribe
+with ``zmq.CONFLATE`` (keep only the last message) and compare each message's ``"wall_time_s"``
+(the host's Unix time when it was sent) with its own clock.
 
 The stream's last message is its end (see :mod:`trocarpose.track.stream`): ``{"end": true,
 "reason": ..., "frames": N, ...}``, with no ``"frame"`` or ``"trocars"`` key.  :meth:`ZmqPublisher.close`
@@ -20,10 +25,10 @@ messages behind loses what finds its queue full, the end message included.  So t
 longer than a few frame periods as "the tracker stopped" too, and compare the end message's
 ``"frames"`` with the frame lines received to see how many were missed.
 
-Subscriber example::
+Subscriber example (CONFLATE before connect: the newest message only)::
 
-    import json, zmq; s = zmq.Context().socket(zmq.SUB); s.connect("tcp://127.0.0.1:5555")
-    s.setsockopt_string(zmq.SUBSCRIBE, "")
+    import json, zmq; s = zmq.Context().socket(zmq.SUB); s.setsockopt(zmq.CONFLATE, 1)
+    s.connect("tcp://127.0.0.1:5555"); s.setsockopt_string(zmq.SUBSCRIBE, "")
     while "end" not in (msg := json.loads(s.recv_string())):
         print(msg["frame"], msg["trocars"])
     print("tracker stopped:", msg["reason"])
@@ -32,10 +37,25 @@ Subscriber example::
 from __future__ import annotations
 
 import re
+import time
 
 from ..errors import TrocarposeError
 
 DEFAULT_ADDRESS = "tcp://127.0.0.1:5555"
+
+
+def _endpoint_host(endpoint: str) -> str | None:
+    m = re.fullmatch(r"tcp://(\[[^\]]*\]|[^:]+):\d+", endpoint or "")
+    return None if not m else m.group(1).strip("[]")
+
+
+def _is_unspecified(host: str) -> bool:
+    import ipaddress
+
+    try:
+        return ipaddress.ip_address(host).is_unspecified
+    except ValueError:
+        return host == "*"
 _WILDCARDS = {"*", "0.0.0.0", "::", "[::]", "[*]"}
 
 
@@ -87,6 +107,23 @@ class ZmqPublisher:
             raise TrocarposeError(f"--publish {self.address}: cannot bind ({exc})") from None
         self._zmq = zmq
         self.endpoint = self._sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.bound_at = time.monotonic()
+        # what was bound, not what was typed: tcp://0:5555 or tcp://000.0.0.0:5555 listen on every
+        # interface too
+        host = _endpoint_host(self.endpoint)
+        if host is not None and not allow_any and _is_unspecified(host):
+            self.close(0)
+            raise TrocarposeError(
+                f"--publish {self.address}: binds to every network interface ({self.endpoint}); use "
+                "tcp://127.0.0.1:PORT, a specific interface address, or add --publish-any to really expose the stream")
+
+    def settle(self, seconds: float = 0.5) -> None:
+        """Wait until ``seconds`` after the bind: a subscriber that was waiting reconnects (every
+        ~0.1 s) and subscribes only then, so a message sent at once after the bind (a start-up
+        failure's end) would reach nobody."""
+        left = seconds - (time.monotonic() - self.bound_at)
+        if left > 0:
+            time.sleep(left)
 
     def send(self, line: str) -> None:
         try:

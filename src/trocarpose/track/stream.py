@@ -89,6 +89,7 @@ def end_record(reason: str, stats: "StreamStats", last: dict | None = None) -> d
         "errors": int(stats.errors),
         "last_frame": None if last is None else last.get("frame"),
         "timestamp_s": None if last is None else last.get("timestamp_s"),
+        "wall_time_s": round(time.time(), 6),
     }
 
 
@@ -201,12 +202,24 @@ def _stream(frames, tracker, out, overlay, publisher, preview, max_frames, progr
         if "error" in rec:
             stats.errors += 1
             stats.first_error = stats.first_error or rec["error"]
+        # the host's clock when the line left: a controller can tell a stale pose (a slow
+        # subscriber's queue holds thousands of frames) from a fresh one
+        rec["wall_time_s"] = round(time.time(), 6)
         line = dumps(rec)
-        if out is not None:
-            out.write(line + "\n")
-            out.flush()
-        if publisher is not None:
+        if publisher is not None:  # first: a stalled --out reader or a full disk must not hold the robot's stream
             publisher.send(line)
+        if out is not None:
+            try:
+                out.write(line + "\n")
+                out.flush()
+            except OSError as exc:
+                if publisher is None:
+                    if exc.filename is None and isinstance(getattr(out, "name", None), str):
+                        exc.filename = out.name  # "No space left on device" names the output it is about
+                    raise
+                print(f"trocarpose track: warning: --out {getattr(out, 'name', '')}: {exc.strerror or exc}; "
+                      "the poses go on over --publish only", file=sys.stderr)
+                out = None
         if on_record is not None:
             on_record(rec, tracks)
         if overlay is not None or preview is not None:
@@ -224,6 +237,8 @@ def _stream(frames, tracker, out, overlay, publisher, preview, max_frames, progr
         reason = f"source failed: {stats.last['error']}"  # a live camera's last status (stall, lost)
     if stats.frames == 0:  # what `track` then fails with, not a normal end
         reason = "error: the source gave no frames"
+    elif stats.errors == stats.frames and reason == "end of input":
+        reason = f"error: no frame could be processed ({stats.first_error})"
     return reason
 
 
