@@ -85,10 +85,10 @@ def test_paired_comparison_tells_a_shift_from_no_change():
 
 
 def test_paired_comparison_pose_over_common_trocars_recall_over_all():
-    a = np.full(20, 2.0)
-    det_b = [i % 4 != 0 for i in range(20)]  # B misses 5 of 20, with huge errors where A found them
+    a = np.full(80, 2.0)
+    det_b = [i % 4 != 0 for i in range(80)]  # B misses 20 of 80, with huge errors where A found them
     res = paired_comparison(_rows(np.where(det_b, a, 50.0)), _rows(a, detected=det_b), n_resamples=300)
-    assert res["n_common_matched"] == 15
+    assert res["n_common_matched"] == 60
     assert res["figures"]["axis_mean_deg"]["a"] == pytest.approx(2.0)  # the 50° ones are not in both
     assert res["figures"]["detection_recall"]["diff"] == pytest.approx(-0.25)
     assert res["figures"]["detection_recall"]["verdict"] == "B worse"
@@ -102,7 +102,7 @@ def test_paired_comparison_pose_over_common_trocars_recall_over_all():
     with_nan = _rows(a)
     with_nan[0]["axis_err_deg"] = "nan"  # a non-finite error is no pose, as in metrics.json
     res = paired_comparison(with_nan, _rows(a), n_resamples=300)
-    assert res["n_common_matched"] == 19 and np.isfinite(res["figures"]["axis_mean_deg"]["a"])
+    assert res["n_common_matched"] == 79 and np.isfinite(res["figures"]["axis_mean_deg"]["a"])
     with pytest.raises(TrocarposeError, match="different ground truth"):
         paired_comparison(_rows(a), _rows(a[:18]))
 
@@ -190,3 +190,47 @@ def test_compare_cli(two_evals, tmp_path, capsys):
     (bad / "details.json").write_text("[1, 2]")
     assert main(["compare", str(out["none"]), str(bad)]) == 2
     assert "expected a JSON object" in capsys.readouterr().err
+
+
+def test_compare_knows_the_data_by_its_files_and_every_image(two_evals, tmp_path, capsys):
+    """The same data at another path (a copy) is the same; the same path holding other files is
+    not; the precision and the number of images come from per_image.csv."""
+    import csv
+
+    from trocarpose.cli import main
+    from trocarpose.evaluate.run import evaluate_dataset
+
+    data, out = two_evals
+    with open(out["none"] / "per_image.csv", newline="") as f:
+        ims = list(csv.DictReader(f))
+    assert len(ims) == 6 and set(ims[0]) == {"scene_id", "im_id", "n_counted", "n_pred", "n_tp"}
+    d = json.loads((out["none"] / "details.json").read_text())
+    assert d["ci95_reliable"] is False and len(d["dataset_fingerprint"]) == 12  # 6 images
+    copy = tmp_path / "copy"
+    shutil.copytree(data, copy)
+    models = Path(d["models"])
+    evaluate_dataset(copy, "test", tmp_path / "e_copy", models, gt_boxes=True, tta="flip4", progress=False)
+    assert main(["compare", str(out["none"]), str(tmp_path / "e_copy"), "--resamples", "300"]) == 0
+    text = capsys.readouterr().out
+    assert "6 images" in text and "detection precision" in text and "too few images for a verdict (6 < 30)" in text
+    img = sorted((copy / "test").rglob("rgb/*"))[0]
+    img.write_bytes(img.read_bytes() + b"\0" * 10)  # the copy's images change in place
+    evaluate_dataset(copy, "test", tmp_path / "e_copy2", models, gt_boxes=True, tta="flip4", progress=False)
+    assert main(["compare", str(tmp_path / "e_copy"), str(tmp_path / "e_copy2")]) == 2
+    assert "the dataset's files differ" in capsys.readouterr().err
+
+
+def test_precision_is_compared_and_few_images_get_no_verdict():
+    """A detector change that adds false positives shows in the precision row (it used to read
+    "no clear difference" on recall alone), and a handful of images gives no verdict at all."""
+    a = np.full(80, 2.0)
+    ims = {(0, i): (2, 2, 2) for i in range(40)}
+    more = {(0, i): (2, 2 + (i % 2), 2) for i in range(40)}  # B adds 20 false positives
+    res = paired_comparison(_rows(a), _rows(a), n_resamples=300, images_a=ims, images_b=more)
+    f = res["figures"]["detection_precision"]
+    assert f["a"] == 1.0 and f["b"] == pytest.approx(80 / 100) and f["verdict"] == "B worse" and f["ci"][1] < 0
+    assert res["n_images"] == 40
+    few = paired_comparison(_rows(a[:6]), _rows(a[:6] - 1.0), n_resamples=300)
+    assert few["figures"]["axis_mean_deg"]["verdict"] == "too few images for a verdict (3 < 30)"
+    with pytest.raises(TrocarposeError, match="different images"):
+        paired_comparison(_rows(a), _rows(a), images_a=ims, images_b={**ims, (0, 99): (0, 1, 0)})

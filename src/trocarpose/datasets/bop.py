@@ -429,13 +429,14 @@ class BopDataset(Sequence[BopSample]):
         raise TrocarposeError(f"{self.root / 'models' / f'obj_{obj_id:06d}.ply'}: model file not found")
 
 
-def dataset_fingerprint(root: str | os.PathLike, split: str | None = None) -> str:
+def dataset_fingerprint(root: str | os.PathLike, split: str | None = None, mtimes: bool = True) -> str:
     """A short digest of a BOP dataset (or of one split): its label files' bytes, and the name,
     size and modification time of each image and mask.  What a cache of crops cut from it is
     keyed on: a dataset regenerated or extended in place (same path), one whose masks were
     added or removed (which decides which instances get a crop), or one whose images alone were
     replaced (synth with the same seed and other --backgrounds writes the same labels) must not
-    reuse the crops of the old one."""
+    reuse the crops of the old one.  ``mtimes=False``: names and sizes only, the same for a copy
+    (what ``compare`` asks: the same data, wherever it lies)."""
     import hashlib
 
     base = Path(root)
@@ -452,7 +453,7 @@ def dataset_fingerprint(root: str | os.PathLike, split: str | None = None) -> st
                 h.update((Path(top) / name).read_bytes())
             elif folder in ("rgb", "gray", "mask", "mask_visib"):
                 st = os.stat(Path(top) / name)
-                h.update(f"|{rel}/{name}:{st.st_size}:{st.st_mtime_ns}".encode())
+                h.update(f"|{rel}/{name}:{st.st_size}{f':{st.st_mtime_ns}' if mtimes else ''}".encode())
     return h.hexdigest()[:12]
 
 

@@ -2,10 +2,13 @@
 
 Two ``trocarpose eval`` folders of the same dataset and split are compared trocar by trocar: the
 pose figures over the trocars both found (so a detector that finds more hard trocars is not
-penalised for it), the recall over all counted ground truth.  Each difference B - A gets a 95 %
+penalised for it), the recall over all counted ground truth, the precision over all predictions
+(per_image.csv; evaluations made before it have no precision row).  Each difference B - A gets a 95 %
 interval from the image bootstrap of :mod:`trocarpose.evaluate.bootstrap`, resampling the same
 images for both (the pairing removes most of the between-trocar spread).  A difference whose
-interval excludes 0 is called better or worse; otherwise "no clear difference".
+interval excludes 0 is called better or worse; otherwise "no clear difference".  Below
+MIN_IMAGES_FOR_VERDICT images no verdict is given: a percentile bootstrap over a handful of images
+is far too narrow.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from .bootstrap import LEVEL, N_RESAMPLES, per_image_sums, pose_figure_values, r
 # (key, label, format, True when higher is better)
 FIGURES = [
     ("detection_recall", "detection recall", ".4f", True),
+    ("detection_precision", "detection precision", ".4f", True),
     ("axis_mean_deg", "axis error mean [deg]", ".3f", False),
     ("acc_lt_5deg", "axis < 5 deg", ".4f", True),
     ("acc_lt_10deg", "axis < 10 deg", ".4f", True),
@@ -46,6 +50,21 @@ def parse_row(r: dict) -> tuple[tuple[int, int, int], list[float] | None]:
         return key, None
     pose = [float(c) for c in cells]
     return key, pose if np.all(np.isfinite(pose)) else None
+
+
+def read_per_image(folder: Path) -> dict | None:
+    """{(scene_id, im_id): (n_counted, n_pred, n_tp)} from per_image.csv (None: an eval written
+    before it existed)."""
+    path = Path(folder) / "per_image.csv"
+    if not path.is_file():
+        return None
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+        return {(int(r["scene_id"]), int(r["im_id"])): (int(r["n_counted"]), int(r["n_pred"]), int(r["n_tp"]))
+                for r in rows}
+    except (UnicodeDecodeError, csv.Error, KeyError, TypeError, ValueError) as exc:
+        raise TrocarposeError(f"{path}: not a per_image.csv written by eval ({exc})") from None
 
 
 def read_eval(folder: str | Path) -> tuple[dict, list[dict]]:
@@ -86,13 +105,20 @@ def read_eval(folder: str | Path) -> tuple[dict, list[dict]]:
     return details, rows
 
 
+MIN_IMAGES_FOR_VERDICT = 30  # below, a percentile bootstrap is too narrow: a verdict is mostly noise
+
+
 def paired_comparison(rows_a: list[dict], rows_b: list[dict], n_resamples: int = N_RESAMPLES,
-                      level: float = LEVEL, seed: int = 0, pose: bool = True) -> dict:
+                      level: float = LEVEL, seed: int = 0, pose: bool = True,
+                      images_a: dict | None = None, images_b: dict | None = None) -> dict:
     """Figures of A and B and the interval of B - A per figure (see the module docstring).
 
     rows_*: per_sample.csv rows of two evaluations of the same ground truth; ``pose``: False when
-    either evaluation ran --detect-only (recall only).  Each verdict is for its figure alone (no
-    correction for testing several figures at once).  Returns
+    either evaluation ran --detect-only (recall only); images_*: per_image.csv of each (the
+    precision, and every image, also those without a counted trocar).  Each verdict is for its
+    figure alone (no correction for testing several figures at once), and there is none below
+    MIN_IMAGES_FOR_VERDICT images (with 1-10 images, no real difference was called real in 10-100 %
+    of trials).  Returns
     {"n_images", "n_counted", "n_common_matched", "figures": {key: {"a", "b", "diff", "ci",
     "verdict"}}}; pose figures are over the trocars matched in both.
     """
@@ -106,7 +132,10 @@ def paired_comparison(rows_a: list[dict], rows_b: list[dict], n_resamples: int =
     if not ka:
         raise TrocarposeError("no counted ground truth to compare")
     keys = sorted(ka)
-    images = sorted({k[:2] for k in keys})
+    with_images = images_a is not None and images_b is not None
+    if with_images and set(images_a) != set(images_b):
+        raise TrocarposeError(f"the two evaluations cover different images ({len(images_a)} vs {len(images_b)})")
+    images = sorted(set(images_a) | {k[:2] for k in keys}) if with_images else sorted({k[:2] for k in keys})
     img = {k: i for i, k in enumerate(images)}
     n = len(images)
     w = resample_weights(n, n_resamples, seed)
@@ -116,15 +145,30 @@ def paired_comparison(rows_a: list[dict], rows_b: list[dict], n_resamples: int =
     gt = per_image_sums(idx, np.ones(len(keys)), n)
     figs: dict[str, dict] = {}
 
-    def put(key, a, b, num_diff, den):
-        ci = ratio_ci(num_diff, den, w, level)
+    def put(key, a, b, num_diff, den, ci=None):
+        ci = ratio_ci(num_diff, den, w, level) if ci is None else ci
         verdict = "no clear difference"
-        if ci is not None and (ci[0] > 0 or ci[1] < 0):
+        if n < MIN_IMAGES_FOR_VERDICT:
+            verdict = f"too few images for a verdict ({n} < {MIN_IMAGES_FOR_VERDICT})"
+        elif ci is not None and (ci[0] > 0 or ci[1] < 0):
             verdict = "B better" if (ci[0] > 0) == HIGHER_IS_BETTER[key] else "B worse"
         figs[key] = {"a": a, "b": b, "diff": None if a is None or b is None else b - a, "ci": ci, "verdict": verdict}
 
     put("detection_recall", float(det_a.mean()), float(det_b.mean()),
         per_image_sums(idx, det_b.astype(float) - det_a.astype(float), n), gt)
+    if with_images:  # a ratio of sums each: both drawn with the same images, their difference's interval
+        pred_a, tp_a, pred_b, tp_b = (np.array([src[im][j] for im in images], float)
+                                      for src, j in ((images_a, 1), (images_a, 2), (images_b, 1), (images_b, 2)))
+        if pred_a.sum() > 0 and pred_b.sum() > 0:
+            da, db = w @ pred_a, w @ pred_b
+            ok = (da > 0) & (db > 0)
+            ci = None
+            if ok.sum() >= 0.5 * len(w):
+                diff = (w[ok] @ tp_b) / db[ok] - (w[ok] @ tp_a) / da[ok]
+                q = 0.5 * (1.0 - level)
+                ci = [float(v) for v in np.quantile(diff, [q, 1.0 - q])]
+            put("detection_precision", float(tp_a.sum() / pred_a.sum()), float(tp_b.sum() / pred_b.sum()), None, None,
+                ci=ci)
     # pose figures over the trocars both found with a (finite) pose; none for a --detect-only evaluation
     both = det_a & det_b & np.array([pose and ka[k][1] is not None and kb[k][1] is not None for k in keys])
     common = [k for k, m in zip(keys, both) if m]
@@ -167,7 +211,9 @@ def plot_comparison(result: dict, path: Path, names: tuple[str, str] = ("A", "B"
             continue
         s = 100.0 / abs(f["a"])
         colour = {"B better": "tab:green", "B worse": "tab:red"}.get(f["verdict"], "tab:grey")
-        ax[1].errorbar(f["diff"] * s, len(labels), xerr=[[(f["diff"] - f["ci"][0]) * s], [(f["ci"][1] - f["diff"]) * s]],
+        # an interval of zero width ends a rounding error beyond its point: never a negative bar
+        ax[1].errorbar(f["diff"] * s, len(labels), xerr=[[max(0.0, (f["diff"] - f["ci"][0]) * s)],
+                                                         [max(0.0, (f["ci"][1] - f["diff"]) * s)]],
                        fmt="o", color=colour, capsize=3)
         labels.append(label)
     ax[1].axvline(0, color="k", lw=0.7)
@@ -191,16 +237,20 @@ def compare_evals(a: str | Path, b: str | Path, out: str | Path | None = None, n
         raise TrocarposeError(f"{a}: given as both A and B; compare two evaluations (e.g. before and after a change)")
     da, ra = read_eval(a)
     db, rb = read_eval(b)
+    ia, ib = read_per_image(Path(a)), read_per_image(Path(b))
     for name, d in ((a, da), (b, db)):
         if d.get("interrupted"):  # it counts a part of the ground truth only
             how = d.get("stopped_by") or "interrupted"
             raise TrocarposeError(f"{name}: that evaluation was {how} after {d.get('n_images')} of "
                                   f"{d.get('n_images_in_split')} images; run it to the end to compare")
-    for k in ("dataset", "split"):
+    fa, fb = da.get("dataset_fingerprint"), db.get("dataset_fingerprint")
+    # the same data wherever it lies (a copy), not the same path holding other images
+    for k in (("split", "dataset_fingerprint") if fa and fb else ("dataset", "split")):
         if da.get(k) != db.get(k):
-            raise TrocarposeError(f"{a} and {b} evaluated different data ({k}: {da.get(k)!r} vs {db.get(k)!r})")
+            what = "the dataset's files differ" if k == "dataset_fingerprint" else f"{k}: {da.get(k)!r} vs {db.get(k)!r}"
+            raise TrocarposeError(f"{a} and {b} evaluated different data ({what})")
     pose = not (da.get("detect_only") or db.get("detect_only"))
-    res = paired_comparison(ra, rb, n_resamples, seed=seed, pose=pose)
+    res = paired_comparison(ra, rb, n_resamples, seed=seed, pose=pose, images_a=ia, images_b=ib)
     res = {"a": str(a), "b": str(b), "dataset": da.get("dataset"), "split": da.get("split"),
            "models": {"a": da.get("models"), "b": db.get("models")}, **res}
     if out is not None:

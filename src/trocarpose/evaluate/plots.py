@@ -31,7 +31,12 @@ def plot_axis_error(axis_deg: np.ndarray, path: Path, title: str = "") -> None:
     ax[0].legend(loc="upper right")
     if len(e):
         ax[0].set_title(f"mean {e.mean():.2f}° ± {e.std():.2f}°, median {np.median(e):.2f}°")
-        ax[1].hist(e, bins=np.linspace(0, max(15.0, float(np.percentile(e, 99.5))), 50), color="tab:blue")
+        top = max(15.0, float(np.percentile(e, 99.5)))
+        ax[1].hist(e, bins=np.linspace(0, top, 50), color="tab:blue")
+        beyond = e[e > top]
+        if len(beyond):  # the worst errors are what a reader looks for: named, not dropped
+            ax[1].text(0.98, 0.95, f"{len(beyond)} beyond {top:.0f}° (max {beyond.max():.1f}°)",
+                       transform=ax[1].transAxes, ha="right", va="top", fontsize=8)
     ax[1].set_xlabel("axis error [deg]")
     ax[1].set_ylabel("count")
     fig.suptitle(title or "axis error")
@@ -54,7 +59,12 @@ def plot_translation_error(t_signed: np.ndarray, path: Path, title: str = "") ->
         if len(t):
             ax[0, i].set_title(f"{k}: mean |e| {np.abs(t[:, i]).mean():.2f} mm, bias {t[:, i].mean():+.2f} mm")
             lim = max(float(np.percentile(np.abs(t[:, i]), 99)), 0.5)
-            ax[1, i].hist(np.clip(t[:, i], -lim, lim), bins=50, color=f"C{i}")
+            inside = t[np.abs(t[:, i]) <= lim, i]
+            ax[1, i].hist(inside, bins=np.linspace(-lim, lim, 51), color=f"C{i}")
+            out_n = len(t) - len(inside)
+            if out_n:  # not piled into the edge bins, where they would look like errors of lim
+                ax[1, i].text(0.98, 0.95, f"{out_n} beyond ±{lim:.1f} mm (max |e| {np.abs(t[:, i]).max():.1f})",
+                              transform=ax[1, i].transAxes, ha="right", va="top", fontsize=8)
         ax[1, i].set_xlabel(f"{k} error (estimate - truth) [mm]")
     fig.suptitle(title or "translation error (camera frame)")
     fig.tight_layout()

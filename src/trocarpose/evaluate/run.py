@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..datasets.bop import dataset_fingerprint
 from ..errors import TrocarposeError, stop_word
 from ..geometry import angle_between_deg
 from ..types import Detection
@@ -98,8 +99,23 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     vis_m, depth_m = [], []  # the ground truth's visible fraction and depth per matched trocar
     vis_all, det_all = [], []
     img_counts, img_of_match = [], []  # per image (counted gt, predictions, true positives); image of each pose error
+    img_ids = []  # (scene_id, im_id) of each image, beside img_counts
     per_image = (ms_det, ms_pose, rows, axis_t, axis_e, t_t, t_e, pos_sigma, vis_m, depth_m, vis_all, det_all,
-                 img_counts, img_of_match)
+                 img_counts, img_of_match, img_ids)
+    dup = 0  # the same trocar listed twice in an image: its copy would count as one more miss
+    for s in samples:
+        seen = set()
+        for i in s.instances:
+            key = (i.obj_id, tuple(np.round(np.asarray(i.R, float).ravel(), 6)), tuple(np.round(np.asarray(i.t, float), 4)))
+            dup += key in seen
+            seen.add(key)
+    if dup:
+        print(f"eval: {dup} ground-truth instance(s) repeat another of their image (same object and pose, "
+              "scene_gt.json): each copy counts as a trocar to find", file=sys.stderr)
+    no_vf = sum(1 for s in samples for i in s.instances if i.visib_fract is None)
+    if no_vf:  # counted as fully visible: say so, as it moves the recall
+        print(f"eval: {no_vf} ground-truth instance(s) have no visib_fract (scene_gt_info.json): counted as fully "
+              "visible", file=sys.stderr)
     stopped = None  # "interrupted" (Ctrl-C) or "terminated" (SIGTERM): the figures are of the images done
     bar = tqdm(samples, desc="eval", unit="img", file=sys.stderr, disable=not progress, dynamic_ncols=True)
     for s in bar:
@@ -147,6 +163,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             n_pred += len(pred_c) - len(ignored)
             n_tp += len(pairs)
             img_counts.append((int(counted.sum()), len(pred_c) - len(ignored), len(pairs)))
+            img_ids.append((s.scene_id, s.im_id))
             matched = {g: p for p, g in pairs + ignored}
             for g, inst in enumerate(insts):
                 row = {"scene_id": s.scene_id, "im_id": s.im_id, "gt_id": inst.gt_id, "visib_fract": vis[g],
@@ -240,26 +257,63 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             "pose_tta": getattr(estimator, "tta", None),
             "pose_recrop": estimator.will_recrop() if estimator is not None else False,
             "ci95": ci,
+            # a percentile bootstrap over fewer images is too narrow (20 images: a 95 % recall
+            # interval held the truth 72 % of the time); compare gives no verdict below this
+            "ci95_reliable": len(img_counts) >= MIN_IMAGES_FOR_INTERVALS,
+            "dataset_fingerprint": dataset_fingerprint(root, ds.split, mtimes=False),
             "position_uncertainty": pos_cal,
             **by,
             **metrics_details,
-        }, pos_sigma=pos_sigma, conditions=conditions)
+        }, pos_sigma=pos_sigma, conditions=conditions,
+            image_rows=[{"scene_id": sc, "im_id": im, "n_counted": c[0], "n_pred": c[1], "n_tp": c[2]}
+                        for (sc, im), c in zip(img_ids, img_counts)])
     return metrics
 
 
+PER_SAMPLE_FIELDS = ["scene_id", "im_id", "gt_id", "visib_fract", "counted", "detected", "score", "center_err_px",
+                     "axis_err_deg", "dx_mm", "dy_mm", "dz_mm", "euclid_mm", "gt_z_mm", "gt_tilt_deg", "gt_box_px",
+                     "sigma_x_mm", "sigma_y_mm", "sigma_z_mm", "pred_visible_fraction"]
+PER_IMAGE_FIELDS = ["scene_id", "im_id", "n_counted", "n_pred", "n_tp"]
+MIN_IMAGES_FOR_INTERVALS = 30
+
+
+def _write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:  # the header even without rows: a reader knows the columns
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+
+
 def write_outputs(out: Path, metrics: dict, err: dict, rows: list[dict], ms_det, ms_pose, details: dict,
-                  pos_sigma: np.ndarray | None = None, conditions: dict | None = None) -> None:
+                  pos_sigma: np.ndarray | None = None, conditions: dict | None = None,
+                  image_rows: list[dict] | None = None) -> None:
+    """Every output file, with Ctrl-C and SIGTERM held back until the last one is written: a stop
+    between two files left this run's metrics.json beside an earlier run's per_sample.csv, which
+    compare then took for one evaluation."""
+    import signal
+    import threading
+
+    held = (signal.SIGINT, signal.SIGTERM) + ((signal.SIGHUP,) if hasattr(signal, "SIGHUP") else ())
+    block = hasattr(signal, "pthread_sigmask") and threading.current_thread() is threading.main_thread()
+    if block:
+        signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        _write_outputs(out, metrics, err, rows, ms_det, ms_pose, details, pos_sigma, conditions, image_rows or [])
+    finally:
+        if block:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, held)  # a stop that came meanwhile acts now
+
+
+def _write_outputs(out: Path, metrics: dict, err: dict, rows: list[dict], ms_det, ms_pose, details: dict,
+                   pos_sigma, conditions, image_rows: list[dict]) -> None:
     from .plots import (plot_axis_error, plot_errors_by_condition, plot_position_uncertainty, plot_timing,
                         plot_translation_error)
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     (out / "details.json").write_text(json.dumps(details, indent=2) + "\n")
-    with open(out / "per_sample.csv", "w", newline="") as f:
-        if rows:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
+    _write_csv(out / "per_sample.csv", list(rows[0]) if rows else PER_SAMPLE_FIELDS, rows)
+    _write_csv(out / "per_image.csv", PER_IMAGE_FIELDS, image_rows)
     tag = " (refined)" if details.get("refine") else (" (no refinement)" if not details.get("detect_only") else "")
     plot_axis_error(err["axis_deg"], out / "axis_error.png", "axis error" + tag)
     plot_translation_error(err["t_signed"], out / "translation_error.png", "translation error" + tag)
@@ -327,6 +381,8 @@ def run_eval(args) -> int:
     if not args.detect_only:
         line += (f", axis mean {iv('axis_mean_deg', unit='°')}, <5° {iv('acc_lt_5deg', '.3f')}, "
                  f"<10° {iv('acc_lt_10deg', '.3f')}, |z| {iv('z_abs_mean_mm', unit=' mm')}")
+    if details.get("ci95_reliable") is False:
+        line += f" (only {details.get('n_images')} images: such intervals are too narrow below {MIN_IMAGES_FOR_INTERVALS})"
     print(line, file=sys.stderr)
     pu = details.get("position_uncertainty")
     if pu:
