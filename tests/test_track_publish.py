@@ -256,7 +256,9 @@ def test_sigterm_stops_track_like_ctrl_c_and_ends_the_stream(tmp_path):
     d = tmp_path / "frames"
     d.mkdir()
     for i in range(300):
-        cv2.imwrite(str(d / f"{i:04d}.png"), np.full((240, 320, 3), 90 + i % 7, np.uint8))
+        img = np.full((240, 320, 3), 90 + i % 7, np.uint8)
+        img[:, ::2] += 8  # a picture, not a blank frame
+        cv2.imwrite(str(d / f"{i:04d}.png"), img)
     address, out = f"ipc://{tmp_path}/pub.ipc", tmp_path / "poses.jsonl"
     sub = subscriber(address)  # before the bind: it joins as soon as the socket is up
     proc = subprocess.Popen([sys.executable, "-c", "import sys; from trocarpose.cli import main; sys.exit(main())",

@@ -134,8 +134,8 @@ def decode_image_bytes(data: bytes, flags: int) -> tuple[np.ndarray | None, str 
     A JPEG whose decoder reports made-up pixels (a truncated file, damaged entropy-coded data) is
     refused with libjpeg's own words: "truncated JPEG (Premature end of JPEG file)", "corrupt JPEG
     data (libjpeg: 30 extraneous bytes before marker 0xd9)".  libjpeg does not notice every damage:
-    of 64-byte runs of one value written over a photo's data, about 2 in 3 were reported (all runs
-    of 0xFF), the rest decode to wrong pixels without a word, and no reader can tell.  Bytes after a JPEG's end marker (a
+    of 51 runs of 64 equal bytes written over a photo's data, 29 were reported (all 17 runs of 0xFF,
+    12 of the 34 others); the rest decode to wrong pixels without a word, and no reader can tell.  Bytes after a JPEG's end marker (a
     phone's "motion photo" with its video appended) are fine.  Other decoder output is dropped
     when the image decodes and quoted in the reason when it does not."""
     import cv2

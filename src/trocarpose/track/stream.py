@@ -197,29 +197,31 @@ def _stream(frames, tracker, out, overlay, publisher, preview, max_frames, progr
                 stats.ids.update(t.track_id for t in tracks)
         if getattr(frames, "file_names", False):  # which file each line is about (folders)
             rec["image"] = fr.name
-        stats.frames += 1
-        stats.last = rec
-        if "error" in rec:
-            stats.errors += 1
-            stats.first_error = stats.first_error or rec["error"]
         # the host's clock when the line left: a controller can tell a stale pose (a slow
         # subscriber's queue holds thousands of frames) from a fresh one
         rec["wall_time_s"] = round(time.time(), 6)
         line = dumps(rec)
-        if publisher is not None:  # first: a stalled --out reader or a full disk must not hold the robot's stream
-            publisher.send(line)
-        if out is not None:
-            try:
-                out.write(line + "\n")
-                out.flush()
-            except OSError as exc:
-                if publisher is None:
-                    if exc.filename is None and isinstance(getattr(out, "name", None), str):
-                        exc.filename = out.name  # "No space left on device" names the output it is about
-                    raise
-                print(f"trocarpose track: warning: --out {getattr(out, 'name', '')}: {exc.strerror or exc}; "
-                      "the poses go on over --publish only", file=sys.stderr)
-                out = None
+        try:
+            if publisher is not None:  # first: a stalled --out reader or a full disk must not hold the robot's stream
+                publisher.send(line)
+        finally:  # a stop (Ctrl-C, SIGTERM) right after the send: the count and the file get the line too
+            stats.frames += 1
+            stats.last = rec
+            if "error" in rec:
+                stats.errors += 1
+                stats.first_error = stats.first_error or rec["error"]
+            if out is not None:
+                try:
+                    out.write(line + "\n")
+                    out.flush()
+                except OSError as exc:
+                    if publisher is None:
+                        if exc.filename is None and isinstance(getattr(out, "name", None), str):
+                            exc.filename = out.name  # "No space left on device" names the output it is about
+                        raise
+                    print(f"trocarpose track: warning: --out {getattr(out, 'name', '')}: {exc.strerror or exc}; "
+                          "the poses go on over --publish only", file=sys.stderr)
+                    out = None
         if on_record is not None:
             on_record(rec, tracks)
         if overlay is not None or preview is not None:
