@@ -317,3 +317,52 @@ def test_motion_jpeg_frames_are_decoded_here_so_damage_and_other_sizes_show(tmp_
     assert frames[2].image.shape == (32, 64, 3) and frames[2].error is None
     assert frames[4].image is None and "could not be decoded (corrupt JPEG data" in frames[4].error
     assert all(frames[k].image.shape == (48, 64, 3) for k in (0, 1, 3, 5))
+
+
+def test_a_burst_of_damaged_motion_jpeg_frames_does_not_end_the_video(tmp_path):
+    from test_bad_input import write_mjpg_avi
+
+    path = tmp_path / "v.avi"
+    write_mjpg_avi(path, 40)
+    data = bytearray(path.read_bytes())
+    starts = [k for k in range(len(data) - 1) if data[k:k + 2] == b"\xff\xd8"]
+    for k in range(5, 35):  # 30 damaged frames in a row, more than FFmpeg's failed reads may run
+        half = (starts[k + 1] - starts[k]) // 2
+        data[starts[k]:starts[k] + half] = bytes(half)  # its headers gone: no decoder reads it
+    (tmp_path / "d.avi").write_bytes(bytes(data))
+    frames = list(open_source(str(tmp_path / "d.avi")))
+    assert [f.index for f in frames] == list(range(40))
+    assert [f.error is None for f in frames] == [not 5 <= k < 35 for k in range(40)]
+
+
+def test_eval_outputs_are_written_whole_before_a_stop_acts(tmp_path, monkeypatch):
+    import signal
+
+    import trocarpose.evaluate.run as run
+
+    calls = []
+    real = run._write_outputs
+
+    def slow(out, *args):
+        os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C between two files
+        calls.append("after the stop")
+        real(out, *args)
+
+    monkeypatch.setattr(run, "_write_outputs", slow)
+    m = {"n_gt": 0}
+    err = {"axis_deg": np.zeros(0), "t_signed": np.zeros((0, 3))}
+    with pytest.raises(KeyboardInterrupt):
+        run.write_outputs(tmp_path / "e", m, err, [], [], [], {"detect_only": True}, image_rows=[])
+    assert calls == ["after the stop"] and (tmp_path / "e" / "per_image.csv").is_file()
+    assert (tmp_path / "e" / "per_sample.csv").read_text().startswith("scene_id,im_id,gt_id")
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
+
+
+def test_the_fingerprint_of_a_split_with_a_broken_link_is_made(tmp_path):
+    from trocarpose.datasets.bop import dataset_fingerprint
+
+    rgb = tmp_path / "test" / "000000" / "rgb"
+    rgb.mkdir(parents=True)
+    (rgb / "000000.png").write_bytes(b"x")
+    os.symlink(tmp_path / "gone.png", rgb / "000001.png")
+    assert len(dataset_fingerprint(tmp_path, "test")) == 12 and len(dataset_fingerprint(tmp_path, "test", mtimes=False)) == 12

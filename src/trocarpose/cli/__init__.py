@@ -154,6 +154,23 @@ def _on_sigterm(signum, frame):
     raise Terminated()
 
 
+def _on_sighup(signum, frame):
+    """The terminal or SSH session closed: what was printed to it now fails (EIO), so the
+    terminal's descriptors go to /dev/null first; then stop as for SIGTERM."""
+    import os
+    import stat
+
+    for fd in (1, 2):
+        try:  # a terminal is a character device (isatty itself can fail once it has hung up)
+            if stat.S_ISCHR(os.fstat(fd).st_mode):
+                null = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(null, fd)
+                os.close(null)
+        except OSError:
+            pass
+    _on_sigterm(signum, frame)
+
+
 def _on_sigint(signum, frame):
     """Ctrl-C, as Python's own handler, but never inside an import (see :func:`_defer_if_importing`)."""
     if _defer_if_importing(frame, _on_sigint):
@@ -177,17 +194,19 @@ def main(argv: list[str] | None = None) -> int:
         if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not one a caller set
             previous[signal.SIGINT] = signal.signal(signal.SIGINT, _on_sigint)
         if hasattr(signal, "SIGHUP") and signal.getsignal(signal.SIGHUP) is signal.SIG_DFL:  # not nohup's
-            previous[signal.SIGHUP] = signal.signal(signal.SIGHUP, _on_sigterm)
+            previous[signal.SIGHUP] = signal.signal(signal.SIGHUP, _on_sighup)
+        if hasattr(signal, "SIGALRM"):  # the deferral's timer handler, put back too
+            previous[signal.SIGALRM] = signal.getsignal(signal.SIGALRM)
     SIGTERM_SEEN["seen"] = False
     try:
         rc = _main(argv)
         # commands that keep their work on Ctrl-C return 130 themselves; a SIGTERM stopped them
         return 143 if rc == 130 and SIGTERM_SEEN["seen"] else rc
     finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
         if previous and hasattr(signal, "setitimer"):
             signal.setitimer(signal.ITIMER_REAL, 0)  # no deferred stop left to fire later
+        for signum, handler in previous.items():
+            signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
 
 
 def _stopped(command: str | None, exc: KeyboardInterrupt) -> int:

@@ -435,8 +435,9 @@ def dataset_fingerprint(root: str | os.PathLike, split: str | None = None, mtime
     keyed on: a dataset regenerated or extended in place (same path), one whose masks were
     added or removed (which decides which instances get a crop), or one whose images alone were
     replaced (synth with the same seed and other --backgrounds writes the same labels) must not
-    reuse the crops of the old one.  ``mtimes=False``: names and sizes only, the same for a copy
-    (what ``compare`` asks: the same data, wherever it lies)."""
+    reuse the crops of the old one.  ``mtimes=False``: names and sizes only, the same for a copy,
+    and the cameras (scene_camera.json) as well (what ``compare`` asks: the same data, wherever it
+    lies; an image changed in place at the same size is not seen)."""
     import hashlib
 
     base = Path(root)
@@ -448,11 +449,16 @@ def dataset_fingerprint(root: str | os.PathLike, split: str | None = None, mtime
         rel = Path(top).relative_to(base).as_posix()
         folder = Path(top).name
         for name in sorted(files):
-            if name.startswith("scene_gt") and name.endswith(".json"):
+            labels = name.startswith("scene_gt") or (not mtimes and name.startswith("scene_camera"))
+            if labels and name.endswith(".json"):  # (compare: the cameras too, a 10 % focal change is other data)
                 h.update(f"{rel}/{name}".encode())
                 h.update((Path(top) / name).read_bytes())
             elif folder in ("rgb", "gray", "mask", "mask_visib"):
-                st = os.stat(Path(top) / name)
+                try:
+                    st = os.stat(Path(top) / name)
+                except FileNotFoundError:  # a broken link: what reads it says so, not the fingerprint
+                    h.update(f"|{rel}/{name}:missing".encode())
+                    continue
                 h.update(f"|{rel}/{name}:{st.st_size}{f':{st.st_mtime_ns}' if mtimes else ''}".encode())
     return h.hexdigest()[:12]
 

@@ -118,7 +118,7 @@ def paired_comparison(rows_a: list[dict], rows_b: list[dict], n_resamples: int =
     precision, and every image, also those without a counted trocar).  Each verdict is for its
     figure alone (no correction for testing several figures at once), and there is none below
     MIN_IMAGES_FOR_VERDICT images (with 1-10 images, no real difference was called real in 10-100 %
-    of trials).  Returns
+    of trials, at 20 in 6 %).  Returns
     {"n_images", "n_counted", "n_common_matched", "figures": {key: {"a", "b", "diff", "ci",
     "verdict"}}}; pose figures are over the trocars matched in both.
     """

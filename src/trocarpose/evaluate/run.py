@@ -289,19 +289,30 @@ def write_outputs(out: Path, metrics: dict, err: dict, rows: list[dict], ms_det,
                   image_rows: list[dict] | None = None) -> None:
     """Every output file, with Ctrl-C and SIGTERM held back until the last one is written: a stop
     between two files left this run's metrics.json beside an earlier run's per_sample.csv, which
-    compare then took for one evaluation."""
+    compare then took for one evaluation.  The stop is recorded by a handler and acted on after
+    (Python runs handlers in the main thread, whichever thread the kernel gave the signal to: a
+    thread signal mask did not hold, with OpenBLAS's threads about); an error while writing wins
+    over a stop that came meanwhile."""
     import signal
     import threading
 
-    held = (signal.SIGINT, signal.SIGTERM) + ((signal.SIGHUP,) if hasattr(signal, "SIGHUP") else ())
-    block = hasattr(signal, "pthread_sigmask") and threading.current_thread() is threading.main_thread()
-    if block:
-        signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    held = [signal.SIGINT, signal.SIGTERM] + ([signal.SIGHUP] if hasattr(signal, "SIGHUP") else [])
+    pending: list = []
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in held:
+            if signal.getsignal(sig) not in (signal.SIG_IGN, None):
+                old[sig] = signal.signal(sig, lambda signum, frame: pending.append(signum))
     try:
         _write_outputs(out, metrics, err, rows, ms_det, ms_pose, details, pos_sigma, conditions, image_rows or [])
     finally:
-        if block:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, held)  # a stop that came meanwhile acts now
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    for sig in pending[:1]:  # the first stop, now that every file is written, as it would have acted
+        handler = old.get(sig)
+        if callable(handler):
+            handler(sig, None)
+        raise KeyboardInterrupt
 
 
 def _write_outputs(out: Path, metrics: dict, err: dict, rows: list[dict], ms_det, ms_pose, details: dict,

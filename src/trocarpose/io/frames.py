@@ -321,6 +321,14 @@ class ImageFolderSource(FrameSource):
 
 
 # ---------------------------------------------------------------------------------------------
+def _raw_jpeg_flags() -> int:
+    """A video frame's pixels as stored: an EXIF orientation in an MJPEG packet (some cameras write
+    one) must not turn the frame, as FFmpeg does not."""
+    import cv2
+
+    return cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+
+
 class VideoSource(FrameSource):
     """A video file through cv2.VideoCapture; timestamps from CAP_PROP_POS_MSEC.
 
@@ -377,11 +385,21 @@ class VideoSource(FrameSource):
 
         if int(self.cap.get(cv2.CAP_PROP_FOURCC) or 0).to_bytes(4, "little").upper() not in (b"MJPG", b"AVRN", b"JPEG"):
             return False
+        size = (int(self.cap.get(cv2.CAP_PROP_FRAME_WIDTH) or 0), int(self.cap.get(cv2.CAP_PROP_FRAME_HEIGHT) or 0))
+        good = False
         try:
             if not self.cap.set(cv2.CAP_PROP_FORMAT, -1):
                 return False
-            ok, pkt = self.cap.read()
-            good = bool(ok) and pkt is not None and decode_image_bytes(np.asarray(pkt).tobytes(), cv2.IMREAD_COLOR)[0] is not None
+            for _ in range(5):  # the first packet may be a damaged one
+                ok, pkt = self.cap.read()
+                if not ok or pkt is None:
+                    break
+                img = decode_image_bytes(np.asarray(pkt).tobytes(), _raw_jpeg_flags())[0]
+                if img is not None:
+                    # an interlaced capture card's packet holds two fields, of which libjpeg
+                    # decodes the first (half height): FFmpeg's decoder weaves them
+                    good = (img.shape[1], img.shape[0]) == size or 0 in size
+                    break
         except cv2.error:
             good = False
         self.cap.release()
@@ -401,7 +419,7 @@ class VideoSource(FrameSource):
             return False, None, None
         if not self.raw_jpeg:
             return True, data, None
-        img, why = decode_image_bytes(np.asarray(data).tobytes(), cv2.IMREAD_COLOR)
+        img, why = decode_image_bytes(np.asarray(data).tobytes(), _raw_jpeg_flags())
         return True, img, why
 
     @property
@@ -450,7 +468,9 @@ class VideoSource(FrameSource):
                     ended = True
                     break
                 failed.append(why)
-                if len(failed) > self.MAX_DAMAGED_RUN:
+                # FFmpeg's failed reads end a file after a long run; a raw packet that does not
+                # decode is one damaged frame whatever follows (reads fail only at the end)
+                if len(failed) > self.MAX_DAMAGED_RUN and not self.raw_jpeg:
                     ended = True
                     break
             if ended:

@@ -131,6 +131,7 @@ class StreamStats:
     ids: set = field(default_factory=set)
     total_ms: list = field(default_factory=list)
     wall_s: float = 0.0
+    out_failed: str | None = None  # why --out stopped being written (the stream went on over --publish)
     first_error: str | None = None
     dropped: int = 0  # live frames skipped to stay current
     last: dict | None = field(default=None, repr=False)  # the last frame line's record
@@ -219,8 +220,9 @@ def _stream(frames, tracker, out, overlay, publisher, preview, max_frames, progr
                         if exc.filename is None and isinstance(getattr(out, "name", None), str):
                             exc.filename = out.name  # "No space left on device" names the output it is about
                         raise
-                    print(f"trocarpose track: warning: --out {getattr(out, 'name', '')}: {exc.strerror or exc}; "
-                          "the poses go on over --publish only", file=sys.stderr)
+                    stats.out_failed = f"{getattr(out, 'name', '')}: {exc.strerror or exc}"
+                    print(f"trocarpose track: warning: --out {stats.out_failed}; the poses go on over --publish only",
+                          file=sys.stderr)
                     out = None
         if on_record is not None:
             on_record(rec, tracks)
