@@ -112,6 +112,9 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     if dup:
         print(f"eval: {dup} ground-truth instance(s) repeat another of their image (same object and pose, "
               "scene_gt.json): each copy counts as a trocar to find", file=sys.stderr)
+    # what compare tells the data by; taken before the images (seconds on a big split), so that
+    # nothing slow stands between the last image and the outputs a Ctrl-C would then lose
+    fingerprint = dataset_fingerprint(root, ds.split, mtimes=False) if out is not None else None
     no_vf = sum(1 for s in samples for i in s.instances if i.visib_fract is None)
     if no_vf:  # counted as fully visible: say so, as it moves the recall
         print(f"eval: {no_vf} ground-truth instance(s) have no visib_fract (scene_gt_info.json): counted as fully "
@@ -260,7 +263,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             # a percentile bootstrap over fewer images is too narrow (20 images: a 95 % recall
             # interval held the truth 72 % of the time); compare gives no verdict below this
             "ci95_reliable": len(img_counts) >= MIN_IMAGES_FOR_INTERVALS,
-            "dataset_fingerprint": dataset_fingerprint(root, ds.split, mtimes=False),
+            "dataset_fingerprint": fingerprint,
             "position_uncertainty": pos_cal,
             **by,
             **metrics_details,
