@@ -351,11 +351,15 @@ def test_eval_outputs_are_written_whole_before_a_stop_acts(tmp_path, monkeypatch
     monkeypatch.setattr(run, "_write_outputs", slow)
     m = {"n_gt": 0}
     err = {"axis_deg": np.zeros(0), "t_signed": np.zeros((0, 3))}
-    with pytest.raises(KeyboardInterrupt):
-        run.write_outputs(tmp_path / "e", m, err, [], [], [], {"detect_only": True}, image_rows=[])
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # (a pytest-xdist worker ignores SIGINT)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run.write_outputs(tmp_path / "e", m, err, [], [], [], {"detect_only": True}, image_rows=[])
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
+    finally:
+        signal.signal(signal.SIGINT, before)
     assert calls == ["after the stop"] and (tmp_path / "e" / "per_image.csv").is_file()
     assert (tmp_path / "e" / "per_sample.csv").read_text().startswith("scene_id,im_id,gt_id")
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
 
 
 def test_the_fingerprint_of_a_split_with_a_broken_link_is_made(tmp_path):

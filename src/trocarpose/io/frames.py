@@ -378,9 +378,10 @@ class VideoSource(FrameSource):
         self._length = n if n > 0 else None
 
     def _raw_mjpeg(self) -> bool:
-        """Switch a Motion-JPEG file to raw packets when its first packet decodes here (a packet
-        this reader cannot decode, e.g. without Huffman tables where libjpeg lacks the defaults,
-        keeps FFmpeg's decoder)."""
+        """Switch a Motion-JPEG file to raw packets when one of its first 5 packets decodes here at
+        the container's frame size.  Otherwise (packets this reader cannot decode, e.g. without
+        Huffman tables where libjpeg lacks the defaults; an interlaced file's half-height fields)
+        FFmpeg's decoder keeps it."""
         import cv2
 
         if int(self.cap.get(cv2.CAP_PROP_FOURCC) or 0).to_bytes(4, "little").upper() not in (b"MJPG", b"AVRN", b"JPEG"):
