@@ -370,3 +370,14 @@ def test_the_fingerprint_of_a_split_with_a_broken_link_is_made(tmp_path):
     (rgb / "000000.png").write_bytes(b"x")
     os.symlink(tmp_path / "gone.png", rgb / "000001.png")
     assert len(dataset_fingerprint(tmp_path, "test")) == 12 and len(dataset_fingerprint(tmp_path, "test", mtimes=False)) == 12
+
+
+def test_a_folder_with_timestamps_has_their_frame_rate(tmp_path):
+    d = tmp_path / "f"
+    d.mkdir()
+    for i in range(4):
+        cv2.imwrite(str(d / f"{i}.png"), _photo(24, 32, seed=i))
+    (d / "timestamps.csv").write_text("name,timestamp_s\n" + "".join(f"{i}.png,{i / 100:.4f}\n" for i in range(4)))
+    src = open_source(str(d))
+    assert src.fps == pytest.approx(100.0)  # what an overlay video of it is written at
+    assert [f.timestamp_s for f in src] == pytest.approx([0.0, 0.01, 0.02, 0.03])

@@ -243,6 +243,11 @@ class ImageFolderSource(FrameSource):
         self.user_fps = checked_fps(fps)
         self.fps = self.user_fps or DEFAULT_FPS
         self.timestamps = self._read_timestamps()
+        if (self.folder / "timestamps.csv").exists() and len(self.timestamps) > 1:
+            # the rate the frames were taken at (an overlay video of a 100 Hz folder plays at 100 fps)
+            step = float(np.median(np.diff(self.timestamps)))
+            if step > 0:
+                self.fps = 1.0 / step
 
     @property
     def length(self) -> int:
