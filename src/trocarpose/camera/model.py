@@ -167,6 +167,12 @@ class Camera:
             return f"skew K[0][1] = {self.K[0, 1]:g} px is implausible (fx = {self.fx:g}); expected about 0"
         return None
 
+    def _border_pixels(self) -> np.ndarray:
+        """(36,2) pixels along the image border, 9 per side, where a lens model is checked."""
+        t = np.linspace(0.0, 1.0, 9)
+        w, h = self.width - 1.0, self.height - 1.0
+        return np.concatenate([np.c_[t * w, 0 * t], np.c_[t * w, 0 * t + h], np.c_[0 * t, t * h], np.c_[0 * t + w, t * h]])
+
     def distortion_problem(self) -> str | None:
         """Why the distortion coefficients cannot be a lens of this image, or None.
 
@@ -176,9 +182,7 @@ class Camera:
         coefficient typed in the wrong unit or slot does not."""
         if not self.has_distortion:
             return None
-        t = np.linspace(0.0, 1.0, 9)
-        w, h = self.width - 1.0, self.height - 1.0
-        uv = np.concatenate([np.c_[t * w, 0 * t], np.c_[t * w, 0 * t + h], np.c_[0 * t, t * h], np.c_[0 * t + w, t * h]])
+        uv = self._border_pixels()
         xy = undistort_points(uv, self.K, self.dist)
         back, _ = cv2.projectPoints(np.c_[xy, np.ones(len(xy))], np.zeros(3), np.zeros(3), self.K, self.dist)
         if not np.all(np.isfinite(back)) or np.abs(back.reshape(-1, 2) - uv).max() > 0.5:
@@ -207,10 +211,7 @@ class Camera:
                          f"of the {self.width}x{self.height} image from its centre: intrinsics of another "
                          "resolution? (fine for a cropped sensor window)")
         if self.has_distortion and self.distortion_problem() is None:
-            t = np.linspace(0.0, 1.0, 9)
-            w, h = self.width - 1.0, self.height - 1.0
-            uv = np.concatenate([np.c_[t * w, 0 * t], np.c_[t * w, 0 * t + h], np.c_[0 * t, t * h], np.c_[0 * t + w, t * h]])
-            xy = undistort_points(uv, self.K, self.dist)
+            xy = undistort_points(self._border_pixels(), self.K, self.dist)
             r = np.hypot(*xy.T)
             ok = r > 0.05
             if np.any(ok):

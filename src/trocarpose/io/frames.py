@@ -118,18 +118,18 @@ def blank_problem(image: np.ndarray) -> str | None:
         return "empty image"
     flat = img.reshape(img.shape[0], img.shape[1], -1)
 
-    def spread(a):  # per channel: a grabber's blue "no signal" screen is one colour, not one grey
+    def extremes(a):  # per channel: a grabber's blue "no signal" screen is one colour, not one grey
         a = a.reshape(-1, a.shape[-1])
-        return int((a.max(axis=0).astype(int) - a.min(axis=0)).max())
+        return a.min(axis=0).astype(int), a.max(axis=0).astype(int)
 
     # a picture differs somewhere on a coarse grid; only a blank one is read whole
-    if spread(flat[::16, ::16]) > 2 or spread(flat) > 2:
-        return None
-    lo, hi = flat.reshape(-1, flat.shape[-1]).min(axis=0), flat.reshape(-1, flat.shape[-1]).max(axis=0)
-    if flat.shape[-1] == 1 or len(set(lo.tolist())) == 1 and len(set(hi.tolist())) == 1:
-        lo_s, hi_s = int(lo.min()), int(hi.max())
-        return f"blank frame (every pixel {lo_s}{'' if lo_s == hi_s else f'-{hi_s}'}): no picture from the camera?"
-    colour = tuple(int(v) for v in np.round((lo.astype(int) + hi) / 2.0))
+    for part in (flat[::16, ::16], flat):
+        lo, hi = extremes(part)
+        if int((hi - lo).max()) > 2:
+            return None
+    if len(set(lo.tolist())) == 1 and len(set(hi.tolist())) == 1:  # grey (or one channel)
+        return f"blank frame (every pixel {lo[0]}{'' if lo[0] == hi[0] else f'-{hi[0]}'}): no picture from the camera?"
+    colour = tuple(int(v) for v in np.round((lo + hi) / 2.0))
     return f"blank frame (every pixel the colour {colour}): no picture from the camera?"
 
 

@@ -809,18 +809,21 @@ class Renderer:
 
 
 def silhouette_count_all(renderer: "Renderer", K: np.ndarray, obj: RenderObject, bbox_obj, width: int, height: int,
-                         count_in_image: int) -> int:
+                         count_in_image: int, to_captured=None) -> int:
     """BOP's px_count_all of one object: the pixels of its whole silhouette, the part beyond the
     image border included (BOP toolkit ``calc_gt_info.py`` renders on an enlarged canvas), so that
     visib_fract = px_count_visib / px_count_all is small for a sliver at the edge instead of 1.
 
-    obj: the object alone (occlusion ignored); bbox_obj: its amodal box (x, y, w, h) [px];
-    count_in_image: its silhouette pixels inside the width x height image, as the caller's masks
-    count them.  The silhouette is rendered once more, alone, on a canvas covering the box
-    (pinhole K), and the count scaled by the share of it that lies inside: exact for a pinhole
-    camera, and close for a lens camera whose masks were resampled through the lens."""
+    obj: the object alone (occlusion ignored); bbox_obj: its amodal box (x, y, w, h) [px] in the
+    pinhole (K) image; count_in_image: its silhouette pixels inside the width x height image, as
+    the caller's masks count them.  The silhouette is rendered once more, alone, on a canvas
+    covering the box (pinhole K), and the count scaled by the share of it that lies inside: exact
+    for a pinhole camera.  ``to_captured``: for a lens camera, a map of pinhole pixels (N,2) to
+    the captured image's (``Camera.raw_pixels``), through which each silhouette pixel is taken
+    before the inside test (the lens's magnification is near constant across a small object);
+    the distorted and the pinhole box lie tens of pixels apart at the border."""
     x, y, w, h = (int(v) for v in bbox_obj)
-    if x >= 0 and y >= 0 and x + w <= width and y + h <= height:
+    if to_captured is None and x >= 0 and y >= 0 and x + w <= width and y + h <= height:
         return int(count_in_image)  # nothing beyond the border
     x0, y0 = x - 2, y - 2
     Kc = np.asarray(K, dtype=float).copy()
@@ -829,8 +832,14 @@ def silhouette_count_all(renderer: "Renderer", K: np.ndarray, obj: RenderObject,
     _, full = renderer.render_masks(Kc, [obj], w + 5, h + 5)
     vv, uu = np.nonzero(full[0])
     n_full = len(uu)
-    inside = int(np.count_nonzero((uu + x0 >= 0) & (uu + x0 < width) & (vv + y0 >= 0) & (vv + y0 < height)))
     if n_full == 0:
+        return int(count_in_image)
+    uv = np.stack([uu + x0, vv + y0], axis=1).astype(float)
+    if to_captured is not None:
+        uv = to_captured(uv)
+    inside = int(np.count_nonzero((uv[:, 0] >= -0.5) & (uv[:, 0] < width - 0.5)
+                                  & (uv[:, 1] >= -0.5) & (uv[:, 1] < height - 0.5)))
+    if inside == n_full:
         return int(count_in_image)
     if inside == 0:  # none inside here, a few in the caller's (lens-resampled) masks
         return int(count_in_image) + n_full

@@ -354,37 +354,6 @@ class ImageSynthesizer:
             focus = tuple(cam.raw_pixels(np.asarray(focus, float)))
         return img, [warp(m) for m in masks], [warp(m) for m in masks_visib], boxes, focus
 
-    def _count_all_through_lens(self, q, count_in_image: int) -> int:
-        """BOP's px_count_all of one trocar seen through the lens: its captured pixels, the part
-        beyond the image border included.  The distorted box and the pinhole silhouette lie tens of
-        pixels apart at the border, so the silhouette is rendered alone around its *pinhole* box,
-        each of its pixel centres is taken through the lens (:meth:`Camera.raw_pixels`), and the
-        in-image count is scaled by the share of them that land inside the captured image (the
-        lens's magnification is near constant across a 15-30 px hub)."""
-        from ..render import RenderObject
-
-        cam = self.cfg.camera
-        uv = cam.project(self.vertices @ q.R.T + q.t, distort=False)
-        if not np.all(np.isfinite(uv)):
-            return int(count_in_image)
-        x0, y0 = (int(v) - 2 for v in np.floor(uv.min(axis=0)))
-        x1, y1 = (int(v) + 3 for v in np.ceil(uv.max(axis=0)))
-        Kc = np.asarray(self.K, dtype=float).copy()
-        Kc[0, 2] -= x0
-        Kc[1, 2] -= y0
-        _, full = self.renderer.render_masks(Kc, [RenderObject("trocar", q.R, q.t)], x1 - x0, y1 - y0)
-        vv, uu = np.nonzero(full[0])
-        if len(uu) == 0:
-            return int(count_in_image)
-        raw = cam.raw_pixels(np.stack([uu + x0, vv + y0], axis=1).astype(float))
-        inside = int(np.count_nonzero((raw[:, 0] >= -0.5) & (raw[:, 0] < self.W - 0.5)
-                                      & (raw[:, 1] >= -0.5) & (raw[:, 1] < self.H - 0.5)))
-        if inside == len(uu):
-            return int(count_in_image)
-        if inside == 0:  # none inside by the centres, a few in the resampled masks
-            return int(count_in_image) + len(uu)
-        return max(int(count_in_image), int(round(count_in_image * len(uu) / inside)))
-
     # -- writing -----------------------------------------------------------------------------
     def write(self, index: int) -> ImageRecord:
         c = self.compose(index)
@@ -392,16 +361,17 @@ class ImageSynthesizer:
         rel = write_image_files(self.split_dir, scene_id, im_id, c.rgb, c.masks, c.masks_visib,
                                 ".jpg", c.jpeg_quality)
         rec = ImageRecord(scene_id, im_id, rel, self.W, self.H, self.K.ravel().tolist())
-        from ..render import RenderObject, silhouette_count_all
+        from ..render import RenderObject, project_vertices_bbox, silhouette_count_all
 
         for gt_id, q in enumerate(c.scene.trocars):
             rec.gt.append(bop_gt_entry(q.R, q.t, 1))
             n_in = int(np.count_nonzero(c.masks[gt_id]))
-            if self.lens_map is None:
-                n_all = silhouette_count_all(self.renderer, self.K, RenderObject("trocar", q.R, q.t),
-                                             c.bboxes_obj[gt_id], self.W, self.H, n_in)
-            else:
-                n_all = self._count_all_through_lens(q, n_in)
+            # with a lens, around the pinhole box, each pixel taken through the lens (the
+            # distorted box lies tens of pixels from the pinhole silhouette at the border)
+            lens = self.lens_map is not None
+            box = project_vertices_bbox(self.vertices, self.K, q.R, q.t) if lens else c.bboxes_obj[gt_id]
+            n_all = silhouette_count_all(self.renderer, self.K, RenderObject("trocar", q.R, q.t), box, self.W, self.H,
+                                         n_in, to_captured=self.cfg.camera.raw_pixels if lens else None)
             info = gt_info_from_masks(c.masks[gt_id], c.masks_visib[gt_id], c.bboxes_obj[gt_id], px_count_all=n_all)
             rec.gt_info.append(info)
             if info["px_count_visib"] > 0:
