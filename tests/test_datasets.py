@@ -280,6 +280,34 @@ def test_json_is_deterministic_and_numeric_keys_ordered():
         dumps({"x": float("nan")})
 
 
+def test_an_output_that_is_a_device_a_pipe_or_a_link_stays_one(tmp_path):
+    """Rename-over writes replaced ``--out /dev/null`` with a file (as root): every program's
+    /dev/null was then a file.  A pipe or device is written as a stream; a link keeps its target."""
+    import os
+    import stat
+    import threading
+
+    from trocarpose.datasets.jsonio import save_json, write_text_atomic
+
+    fifo = tmp_path / "pipe.json"
+    os.mkfifo(fifo)
+    got = []
+    reader = threading.Thread(target=lambda: got.append(open(fifo).read()))
+    reader.start()
+    save_json(fifo, {"a": 1})
+    reader.join(10)
+    assert got == ['{\n  "a": 1\n}\n'] and stat.S_ISFIFO(os.lstat(fifo).st_mode)
+    target = tmp_path / "real" / "pred.json"
+    target.parent.mkdir()
+    target.write_text("old")
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    write_text_atomic(link, "new\n")
+    assert link.is_symlink() and target.read_text() == "new\n" and not list(tmp_path.glob("*.tmp"))
+    write_text_atomic(tmp_path / "sub" / "plain.json", "x")  # a regular file: temp + rename, as before
+    assert (tmp_path / "sub" / "plain.json").read_text() == "x" and not list((tmp_path / "sub").glob("*.tmp"))
+
+
 def test_coco_reader_errors(tmp_path):
     p = tmp_path / "coco.json"
     p.write_text(json.dumps({"images": [{"id": 1, "file_name": "a.jpg", "width": 4, "height": 4}],

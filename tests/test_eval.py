@@ -121,6 +121,14 @@ def test_pose_figures_by_bin_against_a_direct_count():
 def test_counts_by_visibility():
     c = counts_by_visibility(np.array([0.05, 0.2, 0.6, 1.0, 0.95]), np.array([False, True, False, True, True]))
     assert [b["n_gt"] for b in c] == [1, 1, 1, 2] and c[3]["recall"] == 1.0 and c[2]["recall"] == 0.0
+    assert [b["counted"] for b in c] == [False, True, True, True]
+    # --min-visib 0.3 splits the 0.1-0.5 bin, so that no bin mixes counted and uncounted trocars
+    c = counts_by_visibility(np.array([0.05, 0.2, 0.4, 0.6, 1.0]), np.ones(5, bool), min_visib=0.3)
+    assert [b["visib_fract"] for b in c] == [[0.0, 0.1], [0.1, 0.3], [0.3, 0.5], [0.5, 0.9], [0.9, 1.0]]
+    assert [b["n_gt"] for b in c] == [1, 1, 1, 1, 1] and [b["counted"] for b in c] == [False, False, True, True, True]
+    c = counts_by_visibility(np.array([0.95, 1.0, 1.0]), np.array([True, True, False]), min_visib=1.0)
+    assert c[-1] == {"visib_fract": [1.0, 1.0], "counted": True, "n_gt": 2, "n_detected": 1, "recall": 0.5}
+    assert c[-2]["n_gt"] == 1 and not c[-2]["counted"]
 
 
 @pytest.fixture(scope="module")

@@ -72,6 +72,37 @@ def test_names_that_are_not_utf8_are_refused_before_opencv_crashes_on_them(tmp_p
         load_camera(cam)
 
 
+def test_names_that_are_not_utf8_are_valid_text_in_json_lines_and_predict_entries(tmp_path):
+    import io
+
+    from test_track_doubles import BlobDetector, DepthPose, draw_frame, small_camera
+    from trocarpose.detect.predict import _predict_one
+    from trocarpose.io.images import shown_name
+    from trocarpose.track import Tracker
+    from trocarpose.track.stream import run_stream
+
+    assert shown_name(os.fsdecode(b"/d/caf\xe9.jpg")) == "/d/caf\\xe9.jpg" and shown_name("ü.png") == "ü.png"
+    d = tmp_path / "frames"
+    d.mkdir()
+    cv2.imwrite(str(d / "0001.png"), draw_frame([(60, 80)]))
+    (d / os.fsdecode(b"0002caf\xe9.png")).write_bytes(cv2.imencode(".png", draw_frame([(62, 80)]))[1].tobytes())
+    (d / os.fsdecode(b"0003caf\xe9.png")).write_bytes(b"not a png")
+    buf = io.StringIO()
+    run_stream(open_source(str(d)), Tracker(small_camera(), (BlobDetector(), DepthPose()), min_hits=1), buf)
+    lines = buf.getvalue().splitlines()
+    lines[-1].encode("utf-8")  # a lone surrogate would not encode (strict JSON readers refuse it)
+    recs = [json.loads(x) for x in lines[:3]]
+    for x in lines[:3]:
+        x.encode("utf-8")
+    assert [r.get("image") for r in recs] == ["0001.png", "0002caf\\xe9.png", "0003caf\\xe9.png"]
+    assert recs[1]["trocars"] and "0003caf\\xe9.png" in recs[2]["error"]
+    entries, errors = [], []
+    missing = Path(os.fsdecode(os.path.join(os.fsencode(tmp_path), b"gone\xe9.jpg")))
+    _predict_one(missing, "x.png", None, None, None, False, None, None, entries, errors)
+    assert entries[0]["image"].endswith("gone\\xe9.jpg") and errors[0].endswith("gone\\xe9.jpg: image not found")
+    json.dumps(entries, ensure_ascii=False).encode("utf-8")
+
+
 def test_overlay_names_are_distinct_and_writable():
     from trocarpose.detect.predict import overlay_names
 

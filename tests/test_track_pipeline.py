@@ -182,6 +182,31 @@ def test_stream_error_lines_and_contract():
     assert lines[5]["trocars"][0]["status"] == "tracked"
 
 
+@pytest.mark.parametrize("stop", [KeyboardInterrupt, "Terminated"])
+def test_a_stop_between_a_line_and_its_overlay_frame_leaves_both_at_the_same_frame(tmp_path, stop):
+    from trocarpose.errors import Terminated
+    from trocarpose.track.overlay import OverlayWriter
+
+    stop = Terminated if stop == "Terminated" else stop
+    tr, _, _ = make()
+    frames = [SimpleNamespace(index=i, timestamp_s=i / 30, image=draw_frame(centers(i)), name=f"f{i}", error=None)
+              for i in range(5)]
+
+    def on_record(rec, tracks):  # the stop lands after frame 2's line was written, before its picture
+        if rec["frame"] == 2:
+            raise stop()
+
+    ov = OverlayWriter(small_camera(), tmp_path / "ov", use_renderer=False)
+    buf = io.StringIO()
+    try:
+        with pytest.raises(stop):
+            run_stream(frames, tr, buf, overlay=ov, on_record=on_record)
+    finally:
+        ov.close()
+    assert [json.loads(s)["frame"] for s in buf.getvalue().splitlines()] == [0, 1, 2]
+    assert ov.frames == 3 and len(list((tmp_path / "ov").iterdir())) == 3
+
+
 def test_json_of_an_estimator_without_a_visible_fraction():
     from trocarpose.track.tracker import TrocarTrack
 

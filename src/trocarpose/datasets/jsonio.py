@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import stat
 from pathlib import Path
 from typing import Any
 
@@ -74,13 +75,34 @@ def _sorted(v):
     return v
 
 
-def save_json(path: str | os.PathLike, content: Any) -> None:
-    """Write ``content`` deterministically, atomically (temp file + rename)."""
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` so that no reader sees half a file: a temporary file beside it,
+    renamed over it.
+
+    Not so for a path that is not a regular file (``/dev/null``, ``/dev/stdout``, a named pipe):
+    renaming over it would replace the device itself with a file (run as root, ``--out /dev/null``
+    broke every other program's /dev/null), so it is written as a stream.  A symbolic link is kept:
+    the file it points to is replaced."""
     path = Path(path)
+    try:
+        st = os.stat(path)  # follows a link
+    except (FileNotFoundError, NotADirectoryError):
+        st = None
+    if st is not None and not stat.S_ISREG(st.st_mode) and not stat.S_ISDIR(st.st_mode):
+        with open(path, "w") as f:
+            f.write(text)
+        return
+    if path.is_symlink():
+        path = Path(os.path.realpath(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(dumps(content))
+    tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def save_json(path: str | os.PathLike, content: Any) -> None:
+    """Write ``content`` deterministically, atomically (:func:`write_text_atomic`)."""
+    write_text_atomic(path, dumps(content))
 
 
 def load_json(path: str | os.PathLike, what: str = "JSON file") -> Any:

@@ -33,10 +33,10 @@ from types import SimpleNamespace
 import cv2
 import numpy as np
 
-from ..datasets.jsonio import json_number
+from ..datasets.jsonio import json_number, write_text_atomic
 from ..errors import TrocarposeError, stop_word
 from ..io.frames import blank_problem, expand_image_paths, to_bgr8
-from ..io.images import opencv_path, read_image_file
+from ..io.images import opencv_path, read_image_file, shown_name
 from .detector import check_image
 
 def _finite(v) -> list | None:
@@ -192,7 +192,7 @@ def predict_images(paths: list[Path], camera, model_dir=None, detect_only: bool 
 def _predict_one(p: Path, ov_name: str, camera, detector, estimator, refine, overlay, overlay_dir,
                  entries: list, errors: list) -> float:
     """One image: appends its JSON entry (and error) and returns the seconds the models took."""
-    name = str(p)
+    name = shown_name(p)  # valid JSON text even for a name that is not UTF-8
     img, why = read_image_file(p, cv2.IMREAD_UNCHANGED)
     if img is not None:
         try:  # the same conversion as `track`'s frames, so both accept and refuse the same files
@@ -200,7 +200,7 @@ def _predict_one(p: Path, ov_name: str, camera, detector, estimator, refine, ove
         except ValueError as exc:
             img, why = None, str(exc)
     if img is None:
-        msg = f"{p}: {why if why == 'image not found' else f'cannot read image: {why}'}"
+        msg = f"{name}: {why if why == 'image not found' else f'cannot read image: {why}'}"
         entries.append({"image": name, "error": msg, "trocars": []})
         errors.append(msg)
         return 0.0
@@ -264,10 +264,7 @@ def run_predict(args) -> int:
         sys.stdout.write(json.dumps(entries, indent=1) + "\n")
         sys.stdout.flush()
     else:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(out.name + ".tmp")
-        tmp.write_text(json.dumps(entries, indent=1) + "\n")
-        tmp.replace(out)
+        write_text_atomic(out, json.dumps(entries, indent=1) + "\n")
     for e in errors:
         print(f"trocarpose predict: error: {e}", file=sys.stderr)
     n = sum(len(e["trocars"]) for e in entries)

@@ -89,18 +89,24 @@ def compute_metrics(n_gt: int, n_pred: int, n_tp: int, axis_deg: np.ndarray, t_s
     return m
 
 
-VISIB_BINS = ((0.0, 0.1), (0.1, 0.5), (0.5, 0.9), (0.9, 1.0001))
+VISIB_EDGES = (0.0, 0.1, 0.5, 0.9, 1.0)
 
 
-def counts_by_visibility(visib: np.ndarray, detected: np.ndarray) -> list[dict]:
-    """Ground-truth and detected counts per visible-fraction bin (for details.json)."""
+def counts_by_visibility(visib: np.ndarray, detected: np.ndarray, min_visib: float = 0.1) -> list[dict]:
+    """Ground-truth and detected counts per visible-fraction bin (for details.json).
+
+    The bins are 0-0.1-0.5-0.9-1 split at min_visib, so that no bin mixes trocars that count
+    (visib_fract >= min_visib) with those that do not; each bin says which it holds."""
     visib, detected = np.asarray(visib, float), np.asarray(detected, bool)
+    edges = sorted(set(VISIB_EDGES) | {float(min_visib)})
+    bins = list(zip(edges[:-1], edges[1:]))
+    if min_visib >= 1.0:  # only the fully visible count: they get a bin of their own
+        bins.append((1.0, 1.0))
     out = []
-    for lo, hi in VISIB_BINS:
-        sel = (visib >= lo) & (visib < hi)
+    for (lo, hi), sel in zip(bins, bin_masks(visib, bins)):
         n = int(sel.sum())
         k = int(detected[sel].sum())
-        out.append({"visib_fract": [lo, min(hi, 1.0)], "n_gt": n, "n_detected": k,
+        out.append({"visib_fract": [lo, hi], "counted": bool(lo >= min_visib), "n_gt": n, "n_detected": k,
                     "recall": (k / n) if n else None})
     return out
 

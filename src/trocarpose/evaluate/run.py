@@ -250,7 +250,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             "gt_boxes": bool(gt_boxes), "detect_only": bool(detect_only),
             "min_visib_fract_counted": min_visib,
             "matching": "Hungarian on centre distance; gate max(0.5 * long side of bbox_obj, 4 px)",
-            "counts_by_visibility": counts_by_visibility(np.array(vis_all), np.array(det_all)),
+            "counts_by_visibility": counts_by_visibility(np.array(vis_all), np.array(det_all), min_visib),
             "n_instances": len(vis_all),  # every ground-truth trocar, counted (visib_fract >= min_visib) or not
             "detector_score_threshold": getattr(detector, "score_threshold", None),
             "detector_flip_tta": getattr(detector, "flip", None),

@@ -25,6 +25,15 @@ _JPEG_SOI = b"\xff\xd8"
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 
 
+def shown_name(name: str | os.PathLike) -> str:
+    """A file name as valid Unicode text for JSON, CSV and messages: bytes of a name that is not
+    valid UTF-8 (lone surrogates in Python, which strict JSON readers refuse) are written as
+    ``\\xNN``, so ``caf\\xe9.jpg`` still tells which file it was."""
+    s = os.fspath(name)
+    s = s if isinstance(s, str) else os.fsdecode(s)
+    return s.encode("utf-8", errors="surrogateescape").decode("utf-8", errors="backslashreplace")
+
+
 def opencv_path(path: str | os.PathLike) -> str:
     """``str(path)`` for a path handed to OpenCV (imwrite, VideoCapture, VideoWriter, FileStorage),
     or a one-line :class:`TrocarposeError` when the name is not valid UTF-8 (Latin-1 names from an
@@ -37,8 +46,7 @@ def opencv_path(path: str | os.PathLike) -> str:
     except UnicodeEncodeError:
         from ..errors import TrocarposeError
 
-        shown = s.encode("utf-8", errors="surrogateescape").decode("utf-8", errors="backslashreplace")
-        raise TrocarposeError(f"{shown}: the file name is not valid UTF-8, which OpenCV cannot open; "
+        raise TrocarposeError(f"{shown_name(s)}: the file name is not valid UTF-8, which OpenCV cannot open; "
                               "rename it") from None
     return s
 

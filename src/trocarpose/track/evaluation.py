@@ -122,15 +122,16 @@ def _error_stats(e: np.ndarray, d: np.ndarray) -> dict:
 
 
 def format_table(report: dict) -> str:
-    """A printed table: one row per ground-truth trocar and one overall."""
-    head = f"{'trocar':>7} {'ids':>8} {'idsw':>5} {'cover':>6} {'axis mean':>10} {'median':>7} {'<5°':>6} {'|x| mm':>7} {'|y| mm':>7} {'|z| mm':>7} {'eucl':>6}"
+    """A printed table: one row per ground-truth trocar and one overall ("track ids": every id the
+    tracker gave that trocar; "idsw": how often its id changed from one frame to the next)."""
+    head = f"{'trocar':>7} {'track ids':>9} {'idsw':>5} {'cover':>6} {'axis mean':>10} {'median':>7} {'<5°':>6} {'|x| mm':>7} {'|y| mm':>7} {'|z| mm':>7} {'eucl':>6}"
     rows = [head, "-" * len(head)]
 
     def fmt(name, r, ids="", sw="", cov=""):
         a, t, eu = r.get("axis_err_deg"), r.get("trans_abs_err_mm"), r.get("trans_err_mm_euclid")
         if not a:
-            return f"{name:>7} {ids:>8} {sw:>5} {cov:>6} {'-':>10}"
-        return (f"{name:>7} {ids:>8} {sw:>5} {cov:>6} {a['mean']:>9.2f}° {a['median']:>6.2f}° {100 * a['lt_5deg']:>5.0f}% "
+            return f"{name:>7} {ids:>9} {sw:>5} {cov:>6} {'-':>10}"
+        return (f"{name:>7} {ids:>9} {sw:>5} {cov:>6} {a['mean']:>9.2f}° {a['median']:>6.2f}° {100 * a['lt_5deg']:>5.0f}% "
                 f"{t['x']['mean']:>7.2f} {t['y']['mean']:>7.2f} {t['z']['mean']:>7.2f} {eu['mean']:>6.2f}")
 
     for n, r in report["trocars"].items():

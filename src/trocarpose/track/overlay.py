@@ -227,10 +227,12 @@ class OverlayWriter:
         self.writer = open_writer(path, fps, size=(camera.width, camera.height))  # the overlay's frames are the camera's size
         self.overlay = Overlay(camera, **overlay_kw)
         self.path = path
+        self.frames = 0  # frames written (a stop between a frame's line and its picture checks it)
 
     def write(self, image, tracks, record=None) -> np.ndarray:
         vis = self.overlay.draw(image, tracks, record)
         self.writer.write(vis)
+        self.frames += 1
         return vis
 
     def close(self) -> None:

@@ -39,6 +39,7 @@ fails on it rather than taking it for a frame in which no trocar was seen.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import time
@@ -49,6 +50,7 @@ import numpy as np
 
 from ..datasets.jsonio import json_number
 from ..errors import Terminated, TrocarposeError
+from ..io.images import shown_name
 
 MS_KEYS = ("detect", "pose", "track", "total")
 
@@ -177,6 +179,30 @@ def run_stream(frames: Iterable, tracker, out: TextIO | None = None, *, overlay=
     return stats
 
 
+def _record_line(rec: dict, line: str, stats: StreamStats, out, publisher):
+    """Counts one frame's line and writes it to ``out``; returns ``out``, or None once writing
+    it failed while --publish carries the stream on."""
+    stats.frames += 1
+    stats.last = rec
+    if "error" in rec:
+        stats.errors += 1
+        stats.first_error = stats.first_error or rec["error"]
+    if out is not None:
+        try:
+            out.write(line + "\n")
+            out.flush()
+        except OSError as exc:
+            if publisher is None:
+                if exc.filename is None and isinstance(getattr(out, "name", None), str):
+                    exc.filename = out.name  # "No space left on device" names the output it is about
+                raise
+            stats.out_failed = f"{getattr(out, 'name', '')}: {exc.strerror or exc}"
+            print(f"trocarpose track: warning: --out {stats.out_failed}; the poses go on over --publish only",
+                  file=sys.stderr)
+            return None
+    return out
+
+
 def _stream(frames, tracker, out, overlay, publisher, preview, max_frames, progress, on_record,
             stats: StreamStats) -> str:
     """run_stream's loop; returns why it ended (the end message's reason)."""
@@ -197,44 +223,37 @@ def _stream(frames, tracker, out, overlay, publisher, preview, max_frames, progr
                 stats.total_ms.append(tracker.last_timing["total"])
                 stats.ids.update(t.track_id for t in tracks)
         if getattr(frames, "file_names", False):  # which file each line is about (folders)
-            rec["image"] = fr.name
+            rec["image"] = shown_name(fr.name)
+        if "error" in rec:
+            rec["error"] = shown_name(rec["error"])
         # the host's clock when the line left: a controller can tell a stale pose (a slow
         # subscriber's queue holds thousands of frames) from a fresh one
         rec["wall_time_s"] = round(time.time(), 6)
         line = dumps(rec)
+        recorded, drawn = False, False
         try:
-            if publisher is not None:  # first: a stalled --out reader or a full disk must not hold the robot's stream
-                publisher.send(line)
-        finally:  # a stop (Ctrl-C, SIGTERM) right after the send: the count and the file get the line too
-            stats.frames += 1
-            stats.last = rec
-            if "error" in rec:
-                stats.errors += 1
-                stats.first_error = stats.first_error or rec["error"]
-            if out is not None:
-                try:
-                    out.write(line + "\n")
-                    out.flush()
-                except OSError as exc:
-                    if publisher is None:
-                        if exc.filename is None and isinstance(getattr(out, "name", None), str):
-                            exc.filename = out.name  # "No space left on device" names the output it is about
-                        raise
-                    stats.out_failed = f"{getattr(out, 'name', '')}: {exc.strerror or exc}"
-                    print(f"trocarpose track: warning: --out {stats.out_failed}; the poses go on over --publish only",
-                          file=sys.stderr)
-                    out = None
-        if on_record is not None:
-            on_record(rec, tracks)
-        if overlay is not None or preview is not None:
+            try:
+                if publisher is not None:  # first: a stalled --out reader or a full disk must not hold the robot's stream
+                    publisher.send(line)
+            finally:  # a stop (Ctrl-C, SIGTERM) right after the send: the count and the file get the line too
+                out = _record_line(rec, line, stats, out, publisher)
+                recorded = True
+            if on_record is not None:
+                on_record(rec, tracks)
             vis = None
             if overlay is not None:
                 vis = overlay.write(fr.image, tracks, rec)
-            if preview is not None:
-                if vis is None:
-                    vis = fr.image if fr.image is not None else np.zeros((tracker.camera.height, tracker.camera.width, 3), np.uint8)
-                if not preview.show(vis):
-                    return "preview closed"
+                drawn = True
+        except KeyboardInterrupt:  # and Terminated: the overlay ends at the same frame as the lines
+            if recorded and overlay is not None and not drawn and getattr(overlay, "frames", stats.frames - 1) < stats.frames:
+                with contextlib.suppress(Exception):
+                    overlay.write(fr.image, tracks, rec)
+            raise
+        if preview is not None:
+            if vis is None:
+                vis = fr.image if fr.image is not None else np.zeros((tracker.camera.height, tracker.camera.width, 3), np.uint8)
+            if not preview.show(vis):
+                return "preview closed"
         if progress is not None:
             progress.update(1)
     if stats.last is not None and fr.image is None and str(stats.last.get("error", "")).endswith("stream ended"):
