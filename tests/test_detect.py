@@ -339,6 +339,28 @@ def test_inference_does_not_import_torch():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
+@pytest.mark.parametrize("kind", ["detector", "pose", "verifier", None])
+def test_training_and_export_without_torch_name_the_extra(tmp_path, kind):
+    """A runtime install (no [train] extra): one line naming the extra, exit 2, no folder made."""
+    run = tmp_path / "run"
+    run.mkdir()
+    if kind:
+        (run / "config.json").write_text(json.dumps({"kind": kind}))
+    (run / "best.pt").write_bytes(b"")
+    argvs = [["export", str(run), "--out", str(tmp_path / "ex" / "m.onnx")]]
+    if kind:
+        argvs.append(["train", kind, "--data", str(tmp_path), "--out", str(tmp_path / "r2")]
+                     + (["--detector", str(tmp_path)] if kind == "verifier" else []))
+    for argv in argvs:
+        code = ("import sys; sys.modules['torch'] = None; from trocarpose.cli import main; "
+                f"sys.exit(main({argv!r}))")
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+        err = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(err) == 1, (argv, r.stderr)
+        assert err[0].endswith("needs PyTorch: pip install 'trocarpose[train]'"), err
+    assert not (tmp_path / "ex").exists()
+
+
 def test_missing_model_dir_is_clear(tmp_path):
     from trocarpose.detect import Detector
     from trocarpose.errors import TrocarposeError

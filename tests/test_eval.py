@@ -163,6 +163,32 @@ def test_eval_with_ground_truth_boxes_is_perfect_detection(toy_eval, tmp_path, c
     assert sum(b["n_gt"] for b in d["counts_by_visibility"]) >= m["n_gt"]
 
 
+def test_ground_truth_doubts_are_counted_and_the_first_named(toy_eval, tmp_path, capsys):
+    import shutil
+
+    from trocarpose.evaluate.run import evaluate_dataset
+
+    data, models = toy_eval
+    ds = tmp_path / "ds"
+    shutil.copytree(data, ds)
+    scene = next((ds / "test").iterdir())
+    gt = json.loads((scene / "scene_gt.json").read_text())
+    info = json.loads((scene / "scene_gt_info.json").read_text())
+    im = next(k for k in gt if gt[k])
+    gt[im].append(gt[im][0])  # the same trocar listed twice
+    info[im].append(dict(info[im][0]))
+    del info[im][0]["visib_fract"]
+    (scene / "scene_gt.json").write_text(json.dumps(gt))
+    (scene / "scene_gt_info.json").write_text(json.dumps(info))
+    evaluate_dataset(ds, "test", tmp_path / "e", models, gt_boxes=True, detect_only=True, progress=False)
+    err = capsys.readouterr().err
+    n = len(gt[im])
+    assert f"1 ground-truth instance(s) repeat another of their image (same object and pose, scene_gt.json): " \
+           f"each copy counts as a trocar to find (scene {int(scene.name)} image {int(im)} gt {n - 1})" in err
+    assert f"1 ground-truth instance(s) have no visib_fract (scene_gt_info.json): counted as fully visible " \
+           f"(scene {int(scene.name)} image {int(im)} gt 0)" in err
+
+
 def test_eval_cli_detector(toy_eval, tmp_path):
     from trocarpose.cli import main
 

@@ -148,7 +148,7 @@ def test_a_broken_link_in_a_folder_is_an_unreadable_frame_not_a_missing_one(tmp_
     cv2.imwrite(str(d / "0003.png"), _photo())
     frames = list(open_source(str(d)))
     assert [f.name for f in frames] == ["0001.png", "0002.png", "0003.png"]
-    assert frames[1].image is None and "image not found" in frames[1].error
+    assert frames[1].image is None and "broken symbolic link (to " in frames[1].error and "nowhere/0002.png)" in frames[1].error
     assert frames[2].timestamp_s == pytest.approx(2 / 30)
 
 

@@ -162,7 +162,11 @@ def _write_bag(path, ros1: bool):
     else:
         from rosbags.rosbag2 import Writer
 
-        writer, ser = Writer(path, version=8), store.serialize_cdr
+        import inspect
+
+        # newer rosbags ask for the bag format version (8: ROS 2 Jazzy's); 0.9-0.10 write their own
+        kw = {"version": 8} if "version" in inspect.signature(Writer).parameters else {}
+        writer, ser = Writer(path, **kw), store.serialize_cdr
     with writer:
         conns = {}
         for typ in ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"):

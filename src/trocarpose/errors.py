@@ -24,6 +24,30 @@ def is_finite_number(v) -> bool:
         return False
 
 
+def require_torch(what: str = "training"):
+    """``import torch`` for training and export, or a one-line TrocarposeError naming the extra
+    that brings it (inference runs on ONNX Runtime alone, so a runtime install has no torch)."""
+    try:
+        import torch
+    except ImportError:
+        raise TrocarposeError(f"{what} needs PyTorch: pip install 'trocarpose[train]'") from None
+    return torch
+
+
+def tell(message: str) -> None:
+    """One line on stderr (a note, a warning) that may come while a progress bar is drawn: through
+    ``tqdm.write``, which clears the bars, writes the line and draws them again, so that the line
+    does not land in the middle of a bar's line."""
+    import sys
+
+    try:
+        from tqdm import tqdm
+    except ImportError:  # tqdm is a runtime dependency; a bare library use may lack it
+        print(message, file=sys.stderr)
+        return
+    tqdm.write(message, file=sys.stderr)
+
+
 class Terminated(KeyboardInterrupt):
     """SIGTERM (systemd, a ROS launch file, ``docker stop``, ``kill``), raised in the main thread by
     the ``trocarpose`` command.  A KeyboardInterrupt, so that everything that keeps its work on

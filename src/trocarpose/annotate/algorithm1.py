@@ -538,7 +538,8 @@ def annotate(
                 fr.board_reproj_px = bp.reproj_rms_px
                 lines = [f"{s.images_dir.name}/{p.name}"]
                 if not bp.ok:
-                    fr.reason = f"board: {bp.reason}"
+                    # "board not found", "only 3 markers found": say "board" once
+                    fr.reason = bp.reason if "board" in bp.reason else f"board: {bp.reason}"
                 elif bp.reproj_rms_px > max_reproj_px:
                     fr.reason = f"board reprojection error {bp.reproj_rms_px:.2f} px > {max_reproj_px} px"
                 elif bp.ambiguous:

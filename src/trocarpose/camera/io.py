@@ -86,7 +86,9 @@ def _from_mapping(d: dict, path: Path, width: int | None, height: int | None) ->
     w = width if width is not None else d.get(kw, d.get("image_width", d.get("width")))
     h = height if height is not None else d.get(kh, d.get("image_height", d.get("height")))
     if w is None or h is None:
-        raise TrocarposeError(f"{path}: the image size is missing ('{kw}' and '{kh}')")
+        other = ("image_width", "image_height") if kw == "width" else ("width", "height")
+        raise TrocarposeError(f"{path}: the image size the intrinsics belong to is missing ('{kw}' and '{kh}', "
+                              f"or '{other[0]}' and '{other[1]}')")
     for key, v in ((kw, w), (kh, h)):
         if not is_finite_number(v) or v != int(v) or not 0 < v <= MAX_IMAGE_SIDE:
             raise TrocarposeError(f"{path}: '{key}' must be a positive whole number of pixels (at most "

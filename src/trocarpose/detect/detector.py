@@ -7,13 +7,12 @@ export``): input scale, stride, normalisation, score threshold and training prov
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from ..errors import TrocarposeError, is_finite_number
+from ..errors import TrocarposeError, is_finite_number, tell
 from ..types import Detection
 from .calibrate import apply_calibration, check_calibration
 from .heatmap import decode
@@ -237,8 +236,8 @@ class Detector:
 
     def detect(self, image_bgr: np.ndarray, threshold: float | None = None) -> list[Detection]:
         """All trocars in a BGR image, best first (full-image pixels)."""
-        if self._note:
-            print(self._note, file=sys.stderr)
+        if self._note:  # at the first image: inside a command's progress bar
+            tell(self._note)
             self._note = None
         image_bgr = check_image(image_bgr)
         h, w = image_bgr.shape[:2]

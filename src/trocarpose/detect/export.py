@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, require_torch
 
 PARITY_TOL = 1e-4
 # What a training run keeps beside its checkpoints (an export's side files must not take these names)
@@ -47,6 +47,7 @@ def run_kind(rundir: str | Path) -> str:
 def export(rundir: str | Path, out: str | Path, checkpoint: str | None = None, **detector_options) -> Path:
     """Export any run; returns the ONNX path.  ``detector_options``: see :func:`export_detector`;
     ``tta``, ``recrop`` (pose runs): see :func:`trocarpose.pose.export.export_pose`."""
+    require_torch("export")  # checkpoints are torch files: say so before any folder is made
     thr = detector_options.get("threshold")
     if thr is not None and not (np.isfinite(thr) and 0.0 <= thr < 1.0):
         # scores are sigmoid probabilities: a threshold of 1 or more ships a model that finds nothing

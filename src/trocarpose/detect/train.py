@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, require_torch
 from .data import DetSample, load_detection_samples, read_image, training_example
 from .detector import DEFAULT_CONFIG
 from .export import read_checkpoint
@@ -27,13 +27,6 @@ from .heatmap import target_centers
 VAL_COUNT_VISIB = 0.1  # ground truth counted by recall (BOP practice); see trocarpose.evaluate
 THRESHOLDS = (0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6)
 
-
-def _torch():
-    try:
-        import torch
-    except ImportError:
-        raise TrocarposeError("training needs PyTorch: pip install 'trocarpose[train]'") from None
-    return torch
 
 
 class _TorchSet:
@@ -51,7 +44,7 @@ class _TorchSet:
         return len(self.samples)
 
     def __getitem__(self, i):
-        torch = _torch()
+        torch = require_torch()
         rng = np.random.default_rng([self.seed, self.epoch, i])
         focus = None
         n = len(self.samples)
@@ -94,7 +87,7 @@ def _onnx_for_validation(net, path: Path) -> Path:
     import copy
     import warnings
 
-    torch = _torch()
+    torch = require_torch()
     from .network import ExportWrapper
 
     model = ExportWrapper(copy.deepcopy(net).cpu().eval()).eval()
@@ -270,7 +263,7 @@ def _changed_settings(old_json: str | None, new: dict) -> list[str]:
 
 def train_detector(args) -> int:
     """The ``trocarpose train detector`` handler."""
-    torch = _torch()
+    torch = require_torch()
     from tqdm import tqdm
 
     from .network import CenterNetTiny, count_parameters, focal_loss, regression_loss

@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, require_torch
 from .export import read_checkpoint
 from .verify import DEFAULTS, aux_features
 
@@ -217,10 +217,7 @@ def _plot(history: list[dict], path: Path) -> None:
 
 def train_verifier(args) -> int:
     """Mine (cached) and train (or resume) a verifier run; returns 0."""
-    try:
-        import torch
-    except ImportError as exc:  # pragma: no cover - torch is the 'train' extra
-        raise TrocarposeError(f"training needs PyTorch ({exc})") from None
+    torch = require_torch()
     from tqdm import tqdm
 
     from .detector import Detector

@@ -102,23 +102,25 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     img_ids = []  # (scene_id, im_id) of each image, beside img_counts
     per_image = (ms_det, ms_pose, rows, axis_t, axis_e, t_t, t_e, pos_sigma, vis_m, depth_m, vis_all, det_all,
                  img_counts, img_of_match, img_ids)
-    dup = 0  # the same trocar listed twice in an image: its copy would count as one more miss
+    dup = []  # the same trocar listed twice in an image: its copy would count as one more miss
     for s in samples:
         seen = set()
         for i in s.instances:
             key = (i.obj_id, tuple(np.round(np.asarray(i.R, float).ravel(), 6)), tuple(np.round(np.asarray(i.t, float), 4)))
-            dup += key in seen
+            if key in seen:
+                dup.append(f"scene {s.scene_id} image {s.im_id} gt {i.gt_id}")
             seen.add(key)
     if dup:
-        print(f"eval: {dup} ground-truth instance(s) repeat another of their image (same object and pose, "
-              "scene_gt.json): each copy counts as a trocar to find", file=sys.stderr)
+        print(f"eval: {len(dup)} ground-truth instance(s) repeat another of their image (same object and pose, "
+              f"scene_gt.json): each copy counts as a trocar to find ({_first_few(dup)})", file=sys.stderr)
     # what compare tells the data by; taken before the images (seconds on a big split), so that
     # nothing slow stands between the last image and the outputs a Ctrl-C would then lose
     fingerprint = dataset_fingerprint(root, ds.split, mtimes=False) if out is not None else None
-    no_vf = sum(1 for s in samples for i in s.instances if i.visib_fract is None)
+    no_vf = [f"scene {s.scene_id} image {s.im_id} gt {i.gt_id}" for s in samples for i in s.instances
+             if i.visib_fract is None]
     if no_vf:  # counted as fully visible: say so, as it moves the recall
-        print(f"eval: {no_vf} ground-truth instance(s) have no visib_fract (scene_gt_info.json): counted as fully "
-              "visible", file=sys.stderr)
+        print(f"eval: {len(no_vf)} ground-truth instance(s) have no visib_fract (scene_gt_info.json): counted as "
+              f"fully visible ({_first_few(no_vf)})", file=sys.stderr)
     stopped = None  # "interrupted" (Ctrl-C) or "terminated" (SIGTERM): the figures are of the images done
     bar = tqdm(samples, desc="eval", unit="img", file=sys.stderr, disable=not progress, dynamic_ncols=True)
     for s in bar:
@@ -271,6 +273,12 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             image_rows=[{"scene_id": sc, "im_id": im, "n_counted": c[0], "n_pred": c[1], "n_tp": c[2]}
                         for (sc, im), c in zip(img_ids, img_counts)])
     return metrics
+
+
+def _first_few(names: list[str], k: int = 3) -> str:
+    """The first ``k`` of ``names`` for a message, and how many more there are."""
+    more = f" and {len(names) - k} more" if len(names) > k else ""
+    return ", ".join(names[:k]) + more
 
 
 PER_SAMPLE_FIELDS = ["scene_id", "im_id", "gt_id", "visib_fract", "counted", "detected", "score", "center_err_px",

@@ -177,7 +177,7 @@ def _natural_key(name: str):
 def image_files(folder: str | Path, recursive: bool = False) -> list[Path]:
     """The image files of a folder (``IMAGE_SUFFIXES``; hidden files such as macOS's ``._x.png``
     are not images) in natural name order (``2.png`` before ``10.png``).  A broken symbolic link
-    with an image's name is kept, so that its reader says "image not found" rather than a frame
+    with an image's name is kept, so that its reader says "broken symbolic link" rather than a frame
     vanishing (and the frames after it shifting in time)."""
     folder = Path(folder)
     found = [p for p in (folder.rglob("*") if recursive else folder.iterdir())

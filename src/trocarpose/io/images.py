@@ -189,12 +189,14 @@ def _may_hold_frames(data: bytes) -> bool:
 def read_image_file(path: str | Path, flags: int | None = None) -> tuple[np.ndarray | None, str | None]:
     """(image, None) or (None, reason) for an image file; flags: cv2.IMREAD_* (default: BGR, EXIF orientation ignored).
 
-    reason is one line: "image not found", "is a folder", "empty file", "truncated JPEG ...",
+    reason is one line: "image not found", "broken symbolic link (to ...)", "is a folder", "empty file", "truncated JPEG ...",
     "N frames in one file ...", "corrupt or not an image"."""
     import cv2
 
     path = Path(path)
     if not path.exists():
+        if path.is_symlink():  # a moved or unmounted target: say so, the name itself is there
+            return None, f"broken symbolic link (to {shown_name(os.readlink(path))})"
         return None, "image not found"
     if path.is_dir():
         return None, "is a folder, expected an image"

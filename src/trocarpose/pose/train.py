@@ -20,7 +20,7 @@ import numpy as np
 
 from ..cli.options import FRACTION, NONNEGATIVE, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, bounded
 from ..detect.export import read_checkpoint
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, require_torch
 from .data import SCALE_JITTER, SHIFT_JITTER
 
 DEFAULTS = dict(crop_size=64, context=2.0, min_side=24.0, emb_dim=64, widths=[16, 32, 64, 96],
@@ -329,10 +329,7 @@ def _no_crops(data: list[str], split: str, min_visib: float) -> None:
 
 def train_pose(args) -> int:
     """Train (or resume) a pose run; returns 0.  See :func:`add_train_args` for the options."""
-    try:
-        import torch
-    except ImportError as exc:  # pragma: no cover - torch is the 'train' extra
-        raise TrocarposeError(f"training needs PyTorch ({exc})") from None
+    torch = require_torch()
     from tqdm import tqdm
 
     from .codebook import spacing_deg

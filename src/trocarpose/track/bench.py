@@ -43,10 +43,10 @@ def register_bench(subparsers) -> None:
 
     p = subparsers.add_parser("bench", help="time the tracking pipeline on a rendered sequence (fps, p99, per stage)",
                               description=BENCH_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--frames", type=int, default=300, help="frames to time (default 300)")
-    p.add_argument("--trocars", type=int, default=2, choices=(0, 1, 2, 3))
-    p.add_argument("--width", type=int, default=1280)
-    p.add_argument("--height", type=int, default=960)
+    p.add_argument("--frames", type=int, default=300, help="frames to run, the first --warmup of them untimed (default 300)")
+    p.add_argument("--trocars", type=int, default=2, choices=(0, 1, 2, 3), help="trocars in the eye (default 2)")
+    p.add_argument("--width", type=int, default=1280, help="frame width [px] (default 1280)")
+    p.add_argument("--height", type=int, default=960, help="frame height [px] (default 960)")
     p.add_argument("--pool", type=int, default=150, help="distinct rendered frames, cycled (default 150)")
     p.add_argument("--quality", type=int, default=90, help="JPEG quality of the pool (default 90)")
     p.add_argument("--warmup", type=NONNEGATIVE_INT, default=None,
@@ -54,7 +54,7 @@ def register_bench(subparsers) -> None:
     p.add_argument("--static", action="store_true", help="static camera (default: orbiting)")
     p.add_argument("--jitter", action="store_true", help="also measure axis jitter with and without kNN on a static camera")
     p.add_argument("--memory", action="store_true", help="report RSS every 1000 frames")
-    p.add_argument("--seed", type=SEED, default=0)
+    p.add_argument("--seed", type=SEED, default=0, help="scene seed (default 0)")
     p.add_argument("--json", action="store_true", help="print only a JSON object on stdout (progress on stderr)")
     from .cli import add_tracker_options
 

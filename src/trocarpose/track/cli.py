@@ -27,7 +27,8 @@ address (every-interface binds such as tcp://0.0.0.0:5555 also need --publish-an
 however the run ends, one end message (not written to --out; no "frame" or "trocars" key):
   {"end": true, "reason": "end of input" | "max frames" | "preview closed" | "source failed: <why>"
    | "interrupted" | "terminated" | "error: <why>", "frames": n, "errors": m, "last_frame": i,
-   "timestamp_s": t}
+   "timestamp_s": t, "wall_time_s": host clock when sent}
+Every frame line carries "wall_time_s" too (the host's clock when it left: a stale pose shows).
 Stop acting on the last pose when it comes.  A subscriber gets only what is sent after it has
 connected (ZeroMQ's slow joiner): start it before the tracker, or compare "frames" to what it got."""
 

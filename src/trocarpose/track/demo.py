@@ -42,13 +42,13 @@ def register_demo(subparsers) -> None:
     p.add_argument("--out", default="trocarpose_demo", metavar="DIR", help="output folder (default ./trocarpose_demo)")
     p.add_argument("--frames", type=int, default=240, help="frames to render (default 240 = 8 s at 30 fps)")
     p.add_argument("--trocars", type=int, default=2, choices=(1, 2, 3), help="trocars in the eye (default 2)")
-    p.add_argument("--width", type=int, default=1280)
-    p.add_argument("--height", type=int, default=960)
-    p.add_argument("--seed", type=SEED, default=0)
+    p.add_argument("--width", type=int, default=1280, help="frame width [px] (default 1280)")
+    p.add_argument("--height", type=int, default=960, help="frame height [px] (default 960)")
+    p.add_argument("--seed", type=SEED, default=0, help="scene seed: eye, trocars, motion (default 0)")
     p.add_argument("--no-instrument", action="store_true", help="no instrument entering a trocar")
     p.add_argument("--input-format", choices=("mp4", "avi", "jpg"), default="mp4",
                    help="how the rendered input is stored: mp4 (default), MJPEG avi, or a folder of JPEGs")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bars or stage messages on stderr (the table is still printed)")
     from .cli import add_tracker_options
 
     add_tracker_options(p)

@@ -49,7 +49,7 @@ from typing import Callable, Iterable, TextIO
 import numpy as np
 
 from ..datasets.jsonio import json_number
-from ..errors import Terminated, TrocarposeError
+from ..errors import Terminated, TrocarposeError, tell
 from ..io.images import shown_name
 
 MS_KEYS = ("detect", "pose", "track", "total")
@@ -197,8 +197,7 @@ def _record_line(rec: dict, line: str, stats: StreamStats, out, publisher):
                     exc.filename = out.name  # "No space left on device" names the output it is about
                 raise
             stats.out_failed = f"{getattr(out, 'name', '')}: {exc.strerror or exc}"
-            print(f"trocarpose track: warning: --out {stats.out_failed}; the poses go on over --publish only",
-                  file=sys.stderr)
+            tell(f"trocarpose track: warning: --out {stats.out_failed}; the poses go on over --publish only")
             return None
     return out
 
