@@ -566,3 +566,50 @@ def test_a_re_identified_id_holds_the_depth_of_its_last_clear_view():
         if 2 in out and k >= 13:  # id 2 died in the dropout and was re-identified; half hidden since
             held.append((out[2].position_mm[2], out[2].to_json().get("depth_held")))
     assert len(held) >= 3 and all(z == pytest.approx(100.0) and h for z, h in held)
+
+
+@pytest.mark.parametrize("lumen", [False, True])
+def test_a_view_just_above_the_hold_threshold_must_agree_with_the_held_depth(lumen):
+    """Frames 10-39: an instrument hovers over one side of trocar 2, whose visible fraction then
+    hovers about hold_depth_below (0.87 / 0.92 / 0.93 in turn) while it reads 4-12 mm too deep,
+    each view within the jump threshold of the one before.  Views just above the threshold used
+    to replace the held depth one by one (creeping 12 mm away).  With ``lumen`` the instrument is
+    inside the lumen instead: the views read 0.92 at the right depth (which drifts 0.1 mm a
+    frame) and are taken as measured."""
+    frame = [0]
+
+    class Hover(DepthPose):
+        def estimate(self, image, camera, detections, **kw):
+            out = super().estimate(image, camera, detections, **kw)
+            k = frame[0]
+            for p in out:
+                p.position_uncertainty_mm = np.array([0.1, 0.1, 1.0])
+                right = p.detection.center_px[0] > 160
+                covered = right and 10 <= k < 40
+                p.extras["visible_fraction"] = (0.92 if lumen else (0.87, 0.92, 0.93)[k % 3]) if covered else 0.97
+                if right:
+                    z = 100.0 + 0.1 * k if lumen else 100.0 + (4.0 + 0.3 * (k - 10) if covered else 0.0)
+                    p.position_mm = p.position_mm * z / p.position_mm[2]
+            return out
+
+    def run(**opts):
+        tr = Tracker(small_camera(), (BlobDetector(), Hover()), **opts)
+        seq = []
+        for k in range(45):
+            frame[0] = k
+            seq.append({t.track_id: t for t in tr.update(draw_frame(centers(0)), k / 30)})
+        return seq
+
+    seq = run()
+    if lumen:
+        for k in range(10, 40):
+            t = seq[k][2]
+            assert "depth_held" not in t.to_json() and t.position_mm[2] == pytest.approx(100.0 + 0.1 * k), k
+        return
+    for k in range(10, 40):
+        t = seq[k][2]
+        assert t.to_json()["depth_held"] and t.position_mm[2] == pytest.approx(100.0, abs=0.01), k
+    assert "depth_held" not in seq[42][2].to_json() and seq[42][2].position_mm[2] == pytest.approx(100.0)
+    # without the check (the old rule), the 0.92-0.93 views walked the depth away
+    old = run(hold_check_below=0.0)
+    assert max(old[k][2].position_mm[2] for k in range(10, 40)) > 110.0

@@ -67,6 +67,12 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
                    help="a hub the pose network sees less than this fraction of (an instrument over it) is "
                         'measured along its viewing ray at its last clear depth, flagged "depth_held" '
                         "(default 0.9; 0: off)")
+    g.add_argument("--hold-check-below", type=float, default=0.95, metavar="F",
+                   help="a view seen between --hold-depth-below and this fraction counts as clear only if its "
+                        "depth is within --hold-check-mm of the held one (an instrument beside the hub; default "
+                        "0.95; 0: no check)")
+    g.add_argument("--hold-check-mm", type=float, default=2.0, metavar="MM",
+                   help="that check's depth tolerance (default 2)")
     r = g.add_mutually_exclusive_group()
     r.add_argument("--refine", dest="refine", action="store_true", default=None,
                    help="force the pose estimator's geometric refinement on (default: the pose model's setting)")
@@ -89,7 +95,8 @@ OPTION_FLAGS = {"knn": "--knn", "full_search_interval": "--full-search-interval"
                 "min_hits": "--min-hits", "smoothing": "--smoothing", "refine_interval": "--refine-interval",
                 "threads": "--threads", "prior_sigma_deg": "--prior-sigma", "jump_mm": "--jump-mm",
                 "jump_deg": "--jump-deg", "jump_depth_mm": "--jump-depth-mm",
-                "hold_depth_below": "--hold-depth-below"}
+                "hold_depth_below": "--hold-depth-below", "hold_check_below": "--hold-check-below",
+                "hold_check_mm": "--hold-check-mm"}
 
 
 def tracker_options(args) -> dict:
@@ -110,6 +117,8 @@ def tracker_options(args) -> dict:
         jump_mm=args.jump_mm,
         jump_depth_mm=args.jump_depth_mm,
         hold_depth_below=args.hold_depth_below,
+        hold_check_below=args.hold_check_below,
+        hold_check_mm=args.hold_check_mm,
         jump_deg=args.jump_deg,
         refine=args.refine,
         refine_interval=args.refine_interval,

@@ -227,6 +227,18 @@ class TrackerOptions:
     # depth of their own: harmless) and 10 % of those under 0.8 visible read above it (0.85: 0.9 %
     # and 20 %); those read under it had 9.4 mm mean depth error, the others 2.2 mm.
     hold_depth_below: float = 0.9
+    # A view read under hold_check_below (but not under hold_depth_below) counts as clear only if
+    # its depth lies within hold_check_mm of the depth a hold would give it; else it is held too
+    # (0: no check).  A 1 mm shaft hovering over one side of a hub read 0.90-0.93 visible at
+    # 67-85 % in view and 5-23 mm too deep, and such views replaced the held depth one by one
+    # (62 and 78 of 84 covered frames over 5 mm in two scenes; 0 with the check).  An instrument
+    # inside the lumen (the demo) reads 0.90-0.95 too, but at the right depth (0.5-0.7 mm mean
+    # error), so the band alone cannot tell them apart (holding the whole band, or hysteresis
+    # 0.9/0.95, held the demo's hub 60-78 frames at a stale depth, up to 10 mm off).  3 mm let a
+    # bias creeping 0.5-2 mm a frame walk the depth away (27 frames over 5 mm): a bias that starts
+    # within the gate and creeps in smaller steps can still do so.
+    hold_check_below: float = 0.95
+    hold_check_mm: float = 2.0
     hold_depth_frames: int = 90
     uncertainty_growth_deg: float = 1.0
     # ONNX Runtime intra-op threads of both models.  1 by default: per frame the networks see two
@@ -279,6 +291,8 @@ class TrackerOptions:
             ("jump_deg", lambda v: 0 < v <= 180, "an angle in (0, 180] deg"),
             ("predicted_score_decay", lambda v: 0 < v <= 1, "a factor in (0, 1]"),
             ("hold_depth_below", lambda v: 0 <= v <= 1, "a visible fraction in [0, 1] (0: off)"),
+            ("hold_check_below", lambda v: 0 <= v <= 1, "a visible fraction in [0, 1] (0: no check)"),
+            ("hold_check_mm", lambda v: 0 < v < np.inf, "a finite distance > 0 mm"),
             ("hold_depth_frames", lambda v: v >= 0, "a frame count >= 0"),
             ("uncertainty_growth_deg", lambda v: 0 <= v < np.inf, "a finite angle >= 0 deg per frame"),
         ):
@@ -668,8 +682,9 @@ class Tracker:
         ray is kept and the depth is that of the last clear view (at or above it), if it is at most
         ``hold_depth_frames`` old, moved by the depth change of the other trocars seen clearly
         since (:meth:`_common_depth_change`); its sigma grows by the trocar's drift
-        (:meth:`_drift_growth`) and DRIFT_FLOOR_MM a frame.  A trocar never seen clearly keeps
-        its measurement."""
+        (:meth:`_drift_growth`) and DRIFT_FLOOR_MM a frame.  A view read just above the
+        threshold (under ``hold_check_below``) is held too unless its depth is within
+        ``hold_check_mm`` of the held one.  A trocar never seen clearly keeps its measurement."""
         o = self.options
         old = p.get("memory", {})  # a re-identified id goes on from its last track's views
         for key in ("clear", "pending", "rate", "clear_hist", "clear_depths"):
@@ -678,6 +693,13 @@ class Tracker:
         vf = (pose.extras or {}).get("visible_fraction")
         # a hub overlapping another in the image: the network sees two spools as one
         partly = crowded or (is_finite_number(vf) and vf < o.hold_depth_below)
+        # a view just above the threshold must agree with the held depth: beside an instrument the
+        # visible fraction hovers about it, and the views read just above it were as deep as those
+        # under it (and agreed with each other, so a second one was no confirmation)
+        if (not partly and o.hold_depth_below > 0 and is_finite_number(vf) and vf < o.hold_check_below
+                and pose.position_mm[2] > 0):
+            z_hold = self._hold_depth(p)
+            partly = z_hold is not None and abs(float(pose.position_mm[2]) - z_hold[0]) > o.hold_check_mm
         if not (o.hold_depth_below > 0 and partly):
             view = (self.frame_index, float(pose.position_mm[2]), pose.position_uncertainty_mm)
             # A clear view's depth replaces the held one unless it jumps from it: then only once a
@@ -698,14 +720,11 @@ class Tracker:
             else:
                 p["pending"] = view
             return None
-        clear = p.get("clear")
-        if clear is None or self.frame_index - clear[0] > o.hold_depth_frames or pose.position_mm[2] <= 0:
+        held = self._hold_depth(p)
+        if held is None or pose.position_mm[2] <= 0:
             return None
-        frame, z, sigma = clear
-        frames = self.frame_index - frame
-        common = self._common_depth_change(p, frame)
-        if common is not None:  # the camera's motion in depth since, as the other trocars saw it
-            z += common[0]
+        z, common = held
+        (frame, _, sigma), frames = p["clear"], self.frame_index - p["clear"][0]
         position = pose.position_mm * (z / float(pose.position_mm[2]))
         if sigma is None:
             return position, None
@@ -715,6 +734,17 @@ class Tracker:
         if common is not None:
             grow[2] = np.hypot(grow[2], common[1])
         return position, np.sqrt(np.asarray(sigma, dtype=float) ** 2 + grow**2)
+
+    def _hold_depth(self, p: dict) -> tuple[float, tuple[float, float] | None] | None:
+        """(depth [mm], the others' common depth change or None) a hold would give this trocar now:
+        its last clear view's depth, moved by the depth change of the other trocars seen clearly
+        since (:meth:`_common_depth_change`); None without a clear view in ``hold_depth_frames``."""
+        clear = p.get("clear")
+        if clear is None or self.frame_index - clear[0] > self.options.hold_depth_frames:
+            return None
+        common = self._common_depth_change(p, clear[0])
+        # the camera's motion in depth since, as the other trocars saw it
+        return clear[1] + (common[0] if common is not None else 0.0), common
 
     def _common_depth_change(self, p: dict, since: int) -> tuple[float, float] | None:
         """(depth change [mm], its sigma [mm]) of the other trocars seen clearly both in the last
