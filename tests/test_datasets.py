@@ -292,7 +292,7 @@ def test_an_output_that_is_a_device_a_pipe_or_a_link_stays_one(tmp_path):
     fifo = tmp_path / "pipe.json"
     os.mkfifo(fifo)
     got = []
-    reader = threading.Thread(target=lambda: got.append(open(fifo).read()))
+    reader = threading.Thread(target=lambda: got.append(open(fifo).read()), daemon=True)  # never holds pytest
     reader.start()
     save_json(fifo, {"a": 1})
     reader.join(10)
@@ -306,6 +306,31 @@ def test_an_output_that_is_a_device_a_pipe_or_a_link_stays_one(tmp_path):
     assert link.is_symlink() and target.read_text() == "new\n" and not list(tmp_path.glob("*.tmp"))
     write_text_atomic(tmp_path / "sub" / "plain.json", "x")  # a regular file: temp + rename, as before
     assert (tmp_path / "sub" / "plain.json").read_text() == "x" and not list((tmp_path / "sub").glob("*.tmp"))
+    # a link into a folder that is not there (an unmounted share) makes no folder on this disk
+    (tmp_path / "dangling.json").symlink_to(tmp_path / "usb" / "pred.json")
+    with pytest.raises(TrocarposeError, match="broken symbolic link .*its folder does not exist"):
+        write_text_atomic(tmp_path / "dangling.json", "x")
+    assert not (tmp_path / "usb").exists()
+    (tmp_path / "new.json").symlink_to("real/new.json")  # relative, to a file yet to be made: made there
+    write_text_atomic(tmp_path / "new.json", "y")
+    assert (tmp_path / "real" / "new.json").read_text() == "y"
+    (tmp_path / "adir").mkdir()
+    with pytest.raises(TrocarposeError, match="adir: is a folder"):
+        write_text_atomic(tmp_path / "adir", "z")
+    assert not list(tmp_path.glob("adir.tmp"))
+
+
+def test_out_dev_stdout_appends_to_what_stdout_is_redirected_to(tmp_path):
+    import subprocess
+    import sys
+
+    log = tmp_path / "log.jsonl"
+    log.write_text("an earlier run\n")
+    code = ("from trocarpose.datasets.jsonio import write_text_atomic; print('before', flush=True); "
+            "write_text_atomic('/dev/stdout', 'JSON\\n'); print('after')")
+    with open(log, "a") as f:
+        subprocess.run([sys.executable, "-c", code], stdout=f, check=True, timeout=60)
+    assert log.read_text() == "an earlier run\nbefore\nJSON\nafter\n"
 
 
 def test_coco_reader_errors(tmp_path):

@@ -613,3 +613,38 @@ def test_a_view_just_above_the_hold_threshold_must_agree_with_the_held_depth(lum
     # without the check (the old rule), the 0.92-0.93 views walked the depth away
     old = run(hold_check_below=0.0)
     assert max(old[k][2].position_mm[2] for k in range(10, 40)) > 110.0
+
+
+@pytest.mark.parametrize("rate", [0.2, 0.5])
+def test_a_hub_that_moves_while_read_just_above_the_hold_threshold_is_followed_or_its_sigma_says_so(rate):
+    """An instrument in trocar 2's lumen from frame 10 (0.92 visible) while the hub moves away in
+    depth at ``rate`` mm a frame from frame 20, read with the depth noise of the real network
+    (1.5 mm).  The check's gate follows the trocar's own drift and widens, so the slow move is
+    followed; where noise makes it lose the fast one, the held depth's sigma covers the
+    disagreement with the views it held instead of claiming a few mm."""
+    frame = [0]
+    rng = np.random.default_rng(1)
+    truth = lambda k: 100.0 + float(np.clip(k - 20, 0, 60)) * rate
+
+    class Moving(DepthPose):
+        def estimate(self, image, camera, detections, **kw):
+            out = super().estimate(image, camera, detections, **kw)
+            for p in out:
+                p.position_uncertainty_mm = np.array([0.1, 0.1, 1.0])
+                if p.detection.center_px[0] > 160:
+                    p.extras["visible_fraction"] = 0.92 if frame[0] >= 10 else 0.97
+                    z = truth(frame[0]) + 1.5 * rng.standard_normal()
+                    p.position_mm = p.position_mm * z / p.position_mm[2]
+            return out
+
+    tr = Tracker(small_camera(), (BlobDetector(), Moving()))
+    err, cover = [], []
+    for k in range(100):
+        frame[0] = k
+        t = {t.track_id: t for t in tr.update(draw_frame(centers(0)), k / 30)}[2]
+        if k >= 20:
+            err.append(abs(t.position_mm[2] - truth(k)))
+            cover.append(err[-1] <= 2 * t.position_uncertainty_mm[2] + 1.0)
+    if rate == 0.2:
+        assert max(err) < 5.0
+    assert np.mean(cover) > 0.9

@@ -32,7 +32,7 @@ from ..camera.model import undistort_points
 from ..datasets.jsonio import load_json
 from ..errors import TrocarposeError
 from ..geometry import Rt_to_T, axis_from_R, compose, invert
-from ..io.images import opencv_path
+from ..io.images import opencv_path, shown_name
 from .board import BoardSpec
 from .board_pose import BoardPose, estimate_board_pose
 from .calibrate import read_image
@@ -117,7 +117,7 @@ class FrameResult:
     qa: str | None = None
 
     def to_json(self) -> dict:
-        d = {"image": self.image, "ok": self.ok}
+        d = {"image": shown_name(self.image), "ok": self.ok}
         if self.reason:
             d["reason"] = self.reason
         d.update(im_id=self.im_id, n_markers=self.n_markers, board_reproj_px=self.board_reproj_px)
@@ -172,7 +172,7 @@ class SessionResult:
             "axis_in_board": axis_from_R(self.T_board_obj[:3, :3]).tolist(),
             "n_images": len(self.frames),
             "n_annotated": len(self.annotated),
-            "left_out": [{"image": f.image, "reason": f.reason} for f in self.left_out],
+            "left_out": [{"image": shown_name(f.image), "reason": shown_name(f.reason)} for f in self.left_out],
             "warnings": self.warnings,
             "images": [f.to_json() for f in self.frames],
         }
@@ -199,7 +199,7 @@ class AnnotationReport:
             "n_images": sum(len(s.frames) for s in self.sessions),
             "n_annotated": sum(len(s.annotated) for s in self.sessions),
             "left_out": [
-                {"scene_id": s.scene_id, "image": str(s.session.images_dir / f.image), "reason": f.reason}
+                {"scene_id": s.scene_id, "image": shown_name(s.session.images_dir / f.image), "reason": shown_name(f.reason)}
                 for s in self.sessions for f in s.left_out
             ],
             "sessions": [s.to_json() for s in self.sessions],

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import stat
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -75,25 +76,51 @@ def _sorted(v):
     return v
 
 
+def _inherited_fd(path: str) -> int | None:
+    """The descriptor a path names, for ``/dev/stdout``, ``/dev/stderr``, ``/dev/fd/N`` and
+    ``/proc/self/fd/N`` (as given, before any link is followed), else None."""
+    import re
+
+    if path in ("/dev/stdout", "/dev/stderr"):
+        return 1 if path.endswith("stdout") else 2
+    m = re.fullmatch(r"/(?:dev/fd|proc/self/fd)/(\d+)", path)
+    return int(m.group(1)) if m else None
+
+
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` so that no reader sees half a file: a temporary file beside it,
     renamed over it.
 
-    Not so for a path that is not a regular file (``/dev/null``, ``/dev/stdout``, a named pipe):
-    renaming over it would replace the device itself with a file (run as root, ``--out /dev/null``
-    broke every other program's /dev/null), so it is written as a stream.  A symbolic link is kept:
-    the file it points to is replaced."""
+    Not so for a path that is not a regular file (``/dev/null``, a named pipe): renaming over it
+    would replace the device itself with a file (run as root, ``--out /dev/null`` broke every other
+    program's /dev/null), so it is written as a stream.  ``/dev/stdout`` and the like are written
+    through the descriptor they name, which keeps a ``>> log`` redirect's earlier content.  A
+    symbolic link is kept (the file it points to is replaced); one whose target's folder is missing
+    (an unmounted share) is an error rather than a folder made on the wrong disk."""
     path = Path(path)
+    fd = _inherited_fd(os.fspath(path))
+    if fd is not None:
+        if fd in (1, 2):
+            (sys.stdout if fd == 1 else sys.stderr).flush()  # what Python printed before comes first
+        data = text.encode()
+        while data:
+            data = data[os.write(fd, data):]
+        return
     try:
         st = os.stat(path)  # follows a link
     except (FileNotFoundError, NotADirectoryError):
         st = None
-    if st is not None and not stat.S_ISREG(st.st_mode) and not stat.S_ISDIR(st.st_mode):
+    if st is not None and stat.S_ISDIR(st.st_mode):
+        raise TrocarposeError(f"{path}: is a folder, expected a file name")
+    if st is not None and not stat.S_ISREG(st.st_mode):
         with open(path, "w") as f:
             f.write(text)
         return
     if path.is_symlink():
-        path = Path(os.path.realpath(path))
+        target = Path(os.path.realpath(path))
+        if st is None and not target.parent.is_dir():
+            raise TrocarposeError(f"{path}: broken symbolic link (to {os.readlink(path)}): its folder does not exist")
+        path = target
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)

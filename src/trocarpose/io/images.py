@@ -31,7 +31,10 @@ def shown_name(name: str | os.PathLike) -> str:
     ``\\xNN``, so ``caf\\xe9.jpg`` still tells which file it was."""
     s = os.fspath(name)
     s = s if isinstance(s, str) else os.fsdecode(s)
-    return s.encode("utf-8", errors="surrogateescape").decode("utf-8", errors="backslashreplace")
+    try:
+        return s.encode("utf-8", errors="surrogateescape").decode("utf-8", errors="backslashreplace")
+    except UnicodeEncodeError:  # a surrogate no file name decoded to (e.g. a JSON "\\ud800"): escaped as such
+        return s.encode("utf-8", errors="backslashreplace").decode("utf-8")
 
 
 def opencv_path(path: str | os.PathLike) -> str:

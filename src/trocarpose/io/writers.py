@@ -78,8 +78,11 @@ class VideoWriter:
             self._open(w, h)
         elif (w, h) != self._size:
             raise TrocarposeError(f"{self.path}: frame {self.count} is {w}x{h}, the video is {self._size[0]}x{self._size[1]}")
-        self._writer.write(np.ascontiguousarray(img.astype(np.uint8)))
-        self.count += 1
+        frame = np.ascontiguousarray(img.astype(np.uint8))
+        try:
+            self._writer.write(frame)
+        finally:  # a stop (Ctrl-C, SIGTERM) is raised only once the C call is back: the frame is in
+            self.count += 1
 
     def close(self) -> None:
         if self._writer is not None:

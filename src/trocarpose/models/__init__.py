@@ -53,8 +53,14 @@ def open_session(onnx_path: str | Path, threads: int | None = None):
     import onnxruntime as ort
 
     so = ort.SessionOptions()
-    so.intra_op_num_threads = int(threads or min(2, os.cpu_count() or 1))
+    so.intra_op_num_threads = n = int(threads or min(2, os.cpu_count() or 1))
     so.inter_op_num_threads = 1
+    if n > 1:
+        # Idle pool threads sleep instead of spin-waiting for the next run(): our runs are a few ms
+        # each with Python work between them, and on shared cores a spinning pool steals the CPU
+        # that work (and the other model's run) needs.  `trocarpose track` on 2 busy cores: 18 ms
+        # per frame with 2 threads, 27 ms with 1, 31-34 ms with 2 spinning threads; outputs identical.
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     so.log_severity_level = 3
     try:
         return ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])

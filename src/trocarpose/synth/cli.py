@@ -9,7 +9,7 @@ from ..cli.options import SEED
 
 
 def register(subparsers) -> None:
-    from .generator import default_workers
+    from .workers import default_workers
 
     p = subparsers.add_parser(
         "synth",

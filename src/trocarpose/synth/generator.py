@@ -559,11 +559,7 @@ def generate(cfg: SynthConfig, progress: bool = True, overwrite: bool = False) -
     return SynthReport(done, seconds, startup, out, _cpu_seconds() - cpu0)
 
 
-def default_workers() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
+from .workers import default_workers  # noqa: E402  (light: synth.cli reads it for --help)
 
 
 __all__ = ["SynthConfig", "ImageSynthesizer", "generate", "SynthReport", "default_workers"]

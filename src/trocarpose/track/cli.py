@@ -70,7 +70,7 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--hold-check-below", type=float, default=0.95, metavar="F",
                    help="a view seen between --hold-depth-below and this fraction counts as clear only if its "
                         "depth is within --hold-check-mm of the held one (an instrument beside the hub; default "
-                        "0.95; 0: no check)")
+                        "0.95; 0, or a value at or below --hold-depth-below: no check)")
     g.add_argument("--hold-check-mm", type=float, default=2.0, metavar="MM",
                    help="that check's depth tolerance (default 2)")
     r = g.add_mutually_exclusive_group()
@@ -79,8 +79,9 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
     r.add_argument("--no-refine", dest="refine", action="store_false", help="force it off")
     g.add_argument("--refine-interval", type=int, default=1, metavar="N",
                    help="geometric refinement on every N-th frame only (default 1 = every frame)")
-    g.add_argument("--threads", type=int, default=1,
-                   help="ONNX Runtime intra-op threads per model (default 1: fastest for this small per-frame work)")
+    g.add_argument("--threads", type=int, default=None,
+                   help="ONNX Runtime intra-op threads per model (default: min(2, cores) for the pose network, "
+                        "min(4, cores) for the detector)")
     g.add_argument("--prior-sigma", type=float, default=3.5, metavar="DEG",
                    help="temporal prior of the kNN search: expected frame-to-frame axis change [deg] "
                    "(default 3.5; 0: restriction only)")

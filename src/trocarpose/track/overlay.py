@@ -57,6 +57,7 @@ class Overlay:
         self.renderer = None
         self.render_error = None
         self._lens = None  # (K, pad, map) of the camera's lens canvas, made on first use
+        self._res = None  # the last render, whose buffers the next one reuses
         if use_renderer:
             try:
                 from ..render import Renderer
@@ -93,7 +94,7 @@ class Overlay:
             else:
                 self._draw_rims(out, drawable)
         if self.insets and drawable and W >= 640:  # zoomed from the blended frame, before any label
-            self._draw_insets(out, out.copy(), drawable)
+            self._draw_insets(out, out, drawable)
         for t in drawable:  # after the insets, so a trocar under the inset column keeps its box and label
             self._annotate(out, t)
         self._header(out, tracks, record)
@@ -115,15 +116,17 @@ class Overlay:
             res = self.renderer.render(K, objs, self.camera.width + left + right, self.camera.height + top + bottom)
             self._blend_through_lens(out, res.rgb, res.alpha, lens_map)
             return
-        res = self.renderer.render(self.camera.K, objs)
-        a = (self.blend * res.alpha)[..., None]
-        ys, xs = np.nonzero(res.alpha > 0)
-        if len(ys) == 0:
+        # the previous frame's buffers (only the boxes it drew are cleared): no full-frame allocations
+        res = self._res = self.renderer.render(self.camera.K, objs, out=self._res)
+        drawn = res.alpha > 0
+        rows, cols = np.flatnonzero(drawn.any(axis=1)), np.flatnonzero(drawn.any(axis=0))
+        if len(rows) == 0:
             return
-        y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1  # blend only where drawn
-        sl = (slice(y0, y1), slice(x0, x1))
+        # blend only where drawn (the box of the drawn pixels; alpha and the products there only)
+        sl = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+        a = (self.blend * res.alpha[sl])[..., None]
         rend = res.rgb[sl][..., ::-1].astype(np.float32)
-        out[sl] = (out[sl].astype(np.float32) * (1.0 - a[sl]) + rend * a[sl]).astype(np.uint8)
+        out[sl] = (out[sl].astype(np.float32) * (1.0 - a) + rend * a).astype(np.uint8)
 
     def _blend_through_lens(self, out: np.ndarray, rgb: np.ndarray, alpha: np.ndarray, lens_map: np.ndarray) -> None:
         """Blend a pinhole canvas render (rgb, alpha) into the captured image ``out``: each
@@ -188,11 +191,13 @@ class Overlay:
         x_at = W - 8 - side
         if covered(8) < covered(x_at):
             x_at = 8
-        for k, t in enumerate(shown):
+        crops = []  # all cut before any inset is drawn: ``src`` may be ``out`` itself (no full-frame copy)
+        for t in shown:
             c = t.bbox[:2] + t.bbox[2:] / 2.0
             x0 = int(np.clip(round(c[0] - s / 2), 0, W - s))
             y0 = int(np.clip(round(c[1] - s / 2), 0, H - s))
-            crop = src[y0:y0 + s, x0:x0 + s]
+            crops.append(src[y0:y0 + s, x0:x0 + s].copy())
+        for k, (t, crop) in enumerate(zip(shown, crops)):
             big = cv2.resize(crop, (side, side), interpolation=cv2.INTER_NEAREST)
             y_at = 8 + (side + 8) * k
             if x_at < 0 or y_at + side > H:
@@ -227,12 +232,15 @@ class OverlayWriter:
         self.writer = open_writer(path, fps, size=(camera.width, camera.height))  # the overlay's frames are the camera's size
         self.overlay = Overlay(camera, **overlay_kw)
         self.path = path
-        self.frames = 0  # frames written (a stop between a frame's line and its picture checks it)
+
+    @property
+    def frames(self) -> int:
+        """Frames written (a stop between a frame's line and its picture checks it)."""
+        return self.writer.count
 
     def write(self, image, tracks, record=None) -> np.ndarray:
         vis = self.overlay.draw(image, tracks, record)
         self.writer.write(vis)
-        self.frames += 1
         return vis
 
     def close(self) -> None:
