@@ -331,6 +331,15 @@ def test_out_dev_stdout_appends_to_what_stdout_is_redirected_to(tmp_path):
     with open(log, "a") as f:
         subprocess.run([sys.executable, "-c", code], stdout=f, check=True, timeout=60)
     assert log.read_text() == "an earlier run\nbefore\nJSON\nafter\n"
+    with open(log, "a") as f:  # another spelling of the same descriptor
+        subprocess.run([sys.executable, "-c", code.replace("'/dev/stdout'", "'//dev/../dev/stdout'")],
+                       stdout=f, check=True, timeout=60)
+    assert log.read_text().endswith("after\nbefore\nJSON\nafter\n")
+    # started with stdout closed: a one-line error naming the path, not a traceback
+    code = ("import sys\nfrom trocarpose.datasets.jsonio import write_text_atomic\nfrom trocarpose.errors import TrocarposeError\n"
+            "try:\n    write_text_atomic('/dev/stdout', 'x')\nexcept TrocarposeError as e:\n    sys.stderr.write(str(e))")
+    r = subprocess.run(["sh", "-c", f'"{sys.executable}" -c "$0" >&-', code], capture_output=True, text=True, timeout=60)
+    assert r.stderr.startswith("/dev/stdout: cannot write (Bad file descriptor)"), r.stderr
 
 
 def test_coco_reader_errors(tmp_path):

@@ -615,13 +615,44 @@ def test_a_view_just_above_the_hold_threshold_must_agree_with_the_held_depth(lum
     assert max(old[k][2].position_mm[2] for k in range(10, 40)) > 110.0
 
 
+@pytest.mark.parametrize("bias", [5.0, 8.0])
+def test_a_noisy_biased_view_let_into_the_gate_by_chance_does_not_reset_the_held_depth(bias):
+    """Trocar 2 read 0.92 visible and ``bias`` mm too deep from frame 20, with the real network's
+    1.5 mm depth noise: now and then a view falls within the 2 mm gate, and one such view used to
+    become the clear depth, after which every biased view was taken as measured."""
+    frame = [0]
+    rng = np.random.default_rng(0)
+
+    class Biased(DepthPose):
+        def estimate(self, image, camera, detections, **kw):
+            out = super().estimate(image, camera, detections, **kw)
+            for p in out:
+                p.position_uncertainty_mm = np.array([0.1, 0.1, 1.0])
+                if p.detection.center_px[0] > 160:
+                    k = frame[0]
+                    p.extras["visible_fraction"] = 0.92 if k >= 20 else 0.97
+                    z = 100.0 + (bias if k >= 20 else 0.0) + 1.5 * rng.standard_normal()
+                    p.position_mm = p.position_mm * z / p.position_mm[2]
+            return out
+
+    tr = Tracker(small_camera(), (BlobDetector(), Biased()))
+    off = []
+    for k in range(110):
+        frame[0] = k
+        t = {t.track_id: t for t in tr.update(draw_frame(centers(0)), k / 30)}[2]
+        if 20 <= k < 110:
+            off.append(abs(t.position_mm[2] - 100.0))
+    assert sum(e > 4.0 for e in off) <= 3
+
+
 @pytest.mark.parametrize("rate", [0.2, 0.5])
-def test_a_hub_that_moves_while_read_just_above_the_hold_threshold_is_followed_or_its_sigma_says_so(rate):
+def test_a_hub_held_behind_its_own_motion_says_so_in_its_sigma(rate):
     """An instrument in trocar 2's lumen from frame 10 (0.92 visible) while the hub moves away in
     depth at ``rate`` mm a frame from frame 20, read with the depth noise of the real network
-    (1.5 mm).  The check's gate follows the trocar's own drift and widens, so the slow move is
-    followed; where noise makes it lose the fast one, the held depth's sigma covers the
-    disagreement with the views it held instead of claiming a few mm."""
+    (1.5 mm) and no two other trocars to show the motion.  The check cannot tell this from an
+    instrument's bias and holds the hub behind its motion (the price of the check, README); the
+    held depth's sigma then covers the disagreement with the views it held, and every such pose
+    is flagged depth_held, instead of claiming a few mm."""
     frame = [0]
     rng = np.random.default_rng(1)
     truth = lambda k: 100.0 + float(np.clip(k - 20, 0, 60)) * rate
@@ -645,6 +676,6 @@ def test_a_hub_that_moves_while_read_just_above_the_hold_threshold_is_followed_o
         if k >= 20:
             err.append(abs(t.position_mm[2] - truth(k)))
             cover.append(err[-1] <= 2 * t.position_uncertainty_mm[2] + 1.0)
-    if rate == 0.2:
-        assert max(err) < 5.0
+            assert err[-1] < 4.0 or t.to_json().get("depth_held"), k
+    assert max(err) > 10.0  # held behind the motion (see above)
     assert np.mean(cover) > 0.9

@@ -81,6 +81,9 @@ def _inherited_fd(path: str) -> int | None:
     ``/proc/self/fd/N`` (as given, before any link is followed), else None."""
     import re
 
+    path = os.path.normpath(path)  # //dev/stdout, /dev/../dev/stdout
+    if path.startswith("//"):
+        path = path[1:]
     if path in ("/dev/stdout", "/dev/stderr"):
         return 1 if path.endswith("stdout") else 2
     m = re.fullmatch(r"/(?:dev/fd|proc/self/fd)/(\d+)", path)
@@ -100,11 +103,15 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     path = Path(path)
     fd = _inherited_fd(os.fspath(path))
     if fd is not None:
-        if fd in (1, 2):
-            (sys.stdout if fd == 1 else sys.stderr).flush()  # what Python printed before comes first
-        data = text.encode()
-        while data:
-            data = data[os.write(fd, data):]
+        stream = sys.stdout if fd == 1 else sys.stderr if fd == 2 else None
+        try:
+            if stream is not None:  # None: started with that descriptor closed
+                stream.flush()  # what Python printed before comes first
+            data = text.encode()
+            while data:
+                data = data[os.write(fd, data):]
+        except OSError as exc:  # closed, read-only, or a pipe whose reader left
+            raise TrocarposeError(f"{path}: cannot write ({exc.strerror or exc})") from None
         return
     try:
         st = os.stat(path)  # follows a link

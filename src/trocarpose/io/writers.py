@@ -81,8 +81,10 @@ class VideoWriter:
         frame = np.ascontiguousarray(img.astype(np.uint8))
         try:
             self._writer.write(frame)
-        finally:  # a stop (Ctrl-C, SIGTERM) is raised only once the C call is back: the frame is in
+        except KeyboardInterrupt:  # (and SIGTERM's) raised only once the C call is back: the frame is in
             self.count += 1
+            raise
+        self.count += 1
 
     def close(self) -> None:
         if self._writer is not None:

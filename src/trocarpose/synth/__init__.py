@@ -15,11 +15,17 @@ _LAZY = {"make_contact_sheet": "contact_sheet", "ImageSynthesizer": "generator",
 __all__ = ["ImageSynthesizer", "SynthConfig", "SynthReport", "generate", "make_contact_sheet"]
 
 
+# submodules, reachable as attributes as before (trocarpose.synth.scene after `import trocarpose.synth`)
+_SUBMODULES = ("augment", "backgrounds", "cli", "contact_sheet", "generator", "scene", "workers")
+
+
 def __getattr__(name):
     if name in _LAZY:
         value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
         globals()[name] = value
         return value
+    if name in _SUBMODULES:
+        return importlib.import_module(f".{name}", __name__)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 

@@ -109,10 +109,6 @@ DRIFT_MIN_VIEWS = 6
 # clear view's depth is read to about DEPTH_NOISE_MM (the demo scene's frame-to-frame noise).
 DRIFT_FLOOR_MM = 0.1
 DEPTH_NOISE_MM = 1.5
-# How fast [mm a frame] the --hold-check-mm gate widens after the last clear view (see
-# Tracker._expected_depth): a hub that really moved is read as clear again, a view off by the
-# bias of an instrument beside it (5-23 mm) is not for tens of frames.
-HOLD_CHECK_GROWTH_MM = 0.1
 # Two or more other trocars whose depth changed alike (within this, or 20 %) saw the camera move
 # in depth (Tracker._common_depth_change); unalike, the view turned.
 COMMON_DEPTH_AGREE_MM = 1.0
@@ -240,8 +236,12 @@ class TrackerOptions:
     # error), so the band alone cannot tell them apart (holding the whole band, or hysteresis
     # 0.9/0.95, held the demo's hub 60-78 frames at a stale depth, up to 10 mm off).  3 mm let a
     # bias creeping 0.5-2 mm a frame walk the depth away (27 frames over 5 mm): a bias that starts
-    # within the gate and creeps in smaller steps can still do so.  The gate follows the hub's own
-    # drift and widens (Tracker._expected_depth), and a held view's disagreement bounds the sigma.
+    # within the gate and creeps in smaller steps can still do so.  With the network's 1.5 mm depth
+    # noise a 5 mm bias fell inside the gate now and then, and the view let in reset the held depth
+    # onto the bias, so a view in the band is let in only after another within the gate just before
+    # it (Tracker._held_depth).  The price: a hub that moves in depth by more than the gate while
+    # read in the band (an instrument in its lumen) is held behind it, with a sigma that covers the
+    # disagreement, until a view reads >= hold_check_below or the hold runs out.
     hold_check_below: float = 0.95
     hold_check_mm: float = 2.0
     hold_depth_frames: int = 90
@@ -249,7 +249,8 @@ class TrackerOptions:
     # ONNX Runtime intra-op threads of both models.  None: the models' own default (min(2, cores)
     # for the pose network, min(4, cores) for the detector), whose pools sleep between runs
     # (models.open_session): spin-waiting pools cost more than they saved (23 ms/frame with 1
-    # thread, 110 with 2 on 2 busy cores), sleeping ones save a third (18 ms against 27).
+    # thread, 110 with 2 on 2 busy cores); sleeping ones save a quarter (`trocarpose bench --frames
+    # 150 --pool 30` on 2 cores: 23 ms/frame against 31 with 1 thread; the poses are identical).
     threads: int | None = None
     # Pose test-time augmentation in a stream: "flip4" (4 views) by default, cheaper than the
     # model's offline choice (d4, 8 views) while the temporal kNN prior and the Kalman filter take
@@ -702,11 +703,20 @@ class Tracker:
         # visible fraction hovers about it, and the views read just above it were as deep as those
         # under it (and agreed with each other, so a second one was no confirmation)
         disagree = 0.0  # how far a view the check held lies from the held depth [mm]
-        if (not partly and o.hold_depth_below > 0 and is_finite_number(vf) and vf < o.hold_check_below
-                and pose.position_mm[2] > 0):
-            gate = self._expected_depth(p)
-            if gate is not None and abs(float(pose.position_mm[2]) - gate[0]) > gate[1]:
-                partly, disagree = True, abs(float(pose.position_mm[2]) - gate[0])
+        checked = (not partly and o.hold_depth_below > 0 and is_finite_number(vf) and vf < o.hold_check_below
+                   and pose.position_mm[2] > 0)
+        if checked:
+            held = self._hold_depth(p)
+            if held is not None:
+                off = abs(float(pose.position_mm[2]) - held[0])
+                near, p["gate_run"] = off <= o.hold_check_mm, (p.get("gate_run", 1) + 1 if off <= o.hold_check_mm else 0)
+                # one view inside the gate is not enough: noise brings a biased one there now and then
+                if not near or p["gate_run"] < 2:
+                    partly, disagree = True, off
+        elif partly:
+            p["gate_run"] = 0
+        else:  # read clearly visible: the next view in the band needs no second one
+            p["gate_run"] = 1
         if not (o.hold_depth_below > 0 and partly):
             view = (self.frame_index, float(pose.position_mm[2]), pose.position_uncertainty_mm)
             # A clear view's depth replaces the held one unless it jumps from it: then only once a
@@ -757,27 +767,6 @@ class Tracker:
         # the camera's motion in depth since, as the other trocars saw it
         return clear[1] + (common[0] if common is not None else 0.0), common
 
-    def _expected_depth(self, p: dict) -> tuple[float, float] | None:
-        """(depth [mm], tolerance [mm]) a view read just above ``hold_depth_below`` must agree with
-        to count as clear (see :meth:`_held_depth`): the held depth, carried on by the trocar's own
-        depth drift (the slope of its clear views) where no other trocars tell the camera's motion,
-        within ``hold_check_mm`` plus HOLD_CHECK_GROWTH_MM a frame since that clear view.  Why it
-        moves and widens: with an instrument in its lumen a hub reads 0.90-0.95 for minutes, and a
-        fixed gate around a stale depth held a hub that moved (a 3 mm step, or 0.5 mm a frame
-        toward the camera) at that stale depth, 3-30 mm off, until the hold ran out."""
-        held = self._hold_depth(p)
-        if held is None:
-            return None
-        z, common = held
-        frames = self.frame_index - p["clear"][0]
-        fit = self._clear_slope(p)
-        noise = 0.0
-        if fit is not None:
-            if common is None:
-                z += float(fit[0][2]) * frames
-            noise = 2.0 * float(fit[2][2])  # a hub read noisily (1.5 mm) is not held for its own noise
-        return z, max(self.options.hold_check_mm, noise) + HOLD_CHECK_GROWTH_MM * frames
-
     def _common_depth_change(self, p: dict, since: int) -> tuple[float, float] | None:
         """(depth change [mm], its sigma [mm]) of the other trocars seen clearly both in the last
         6 frames and within 3 frames of frame ``since`` (each side a line fitted through their
@@ -818,30 +807,19 @@ class Tracker:
         Why a slope: a hold lasts up to ``hold_depth_frames``, and the per-frame |step| between
         raw measurements is mostly their noise (1-2 mm in depth), so over a 90-frame hold it grew
         a still trocar's sigma to 50-65 mm while its held depth was 2 mm off."""
-        fit = self._clear_slope(p)
-        if fit is None:
-            return frames * np.asarray(p.get("rate", np.zeros(3)), dtype=float)
-        slope, se, _ = fit
-        return frames * (np.abs(slope) + 2.0 * se)
-
-    @staticmethod
-    def _clear_slope(p: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """(slope, its standard error [mm/frame], the positions' scatter about the line [mm]),
-        each (3,), of the least-squares line through the trocar's last DRIFT_VIEWS clear positions
-        over frames, or None with fewer than DRIFT_MIN_VIEWS of them."""
         hist = p.get("clear_hist") or []
         if len(hist) < DRIFT_MIN_VIEWS:
-            return None
+            return frames * np.asarray(p.get("rate", np.zeros(3)), dtype=float)
         f = np.array([h[0] for h in hist], dtype=float)
         x = np.array([h[1] for h in hist], dtype=float)
         fc = f - f.mean()
         sxx = float((fc**2).sum())
         if sxx <= 0:
-            return None
+            return frames * np.asarray(p.get("rate", np.zeros(3)), dtype=float)
         slope = (fc[:, None] * (x - x.mean(axis=0))).sum(axis=0) / sxx
         resid = x - x.mean(axis=0) - fc[:, None] * slope
-        scatter = np.sqrt((resid**2).sum(axis=0) / max(len(hist) - 2, 1))
-        return slope, scatter / np.sqrt(sxx), scatter
+        se = np.sqrt((resid**2).sum(axis=0) / max(len(hist) - 2, 1) / sxx)
+        return frames * (np.abs(slope) + 2.0 * se)
 
     def _coasting_sigma(self, p: dict, frames: int, moved: np.ndarray | None = None) -> np.ndarray | None:
         """The position sigma [mm] (3,) of a trocar coasting for ``frames`` frames: its last
