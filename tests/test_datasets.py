@@ -339,7 +339,14 @@ def test_out_dev_stdout_appends_to_what_stdout_is_redirected_to(tmp_path):
     code = ("import sys\nfrom trocarpose.datasets.jsonio import write_text_atomic\nfrom trocarpose.errors import TrocarposeError\n"
             "try:\n    write_text_atomic('/dev/stdout', 'x')\nexcept TrocarposeError as e:\n    sys.stderr.write(str(e))")
     r = subprocess.run(["sh", "-c", f'"{sys.executable}" -c "$0" >&-', code], capture_output=True, text=True, timeout=60)
-    assert r.stderr.startswith("/dev/stdout: cannot write (Bad file descriptor)"), r.stderr
+    assert r.stderr.startswith("/dev/stdout: cannot write (standard output is closed)"), r.stderr
+    # a link to /dev/stdout, as a `>> log` redirect's target: appended to, not renamed over
+    (tmp_path / "out.json").symlink_to("/dev/stdout")
+    code = ("from trocarpose.datasets.jsonio import write_text_atomic; "
+            f"write_text_atomic({str(tmp_path / 'out.json')!r}, 'LINKED\\n')")
+    with open(log, "a") as f:
+        subprocess.run([sys.executable, "-c", code], stdout=f, check=True, timeout=60)
+    assert log.read_text().startswith("an earlier run\n") and log.read_text().endswith("LINKED\n")
 
 
 def test_coco_reader_errors(tmp_path):

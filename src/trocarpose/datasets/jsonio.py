@@ -90,6 +90,23 @@ def _inherited_fd(path: str) -> int | None:
     return int(m.group(1)) if m else None
 
 
+def _same_as_std(path: Path) -> int | None:
+    """1 or 2 when ``path`` is the file this process's stdout or stderr is (the same device and
+    inode), else None."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    for fd in (1, 2):
+        try:
+            sd = os.fstat(fd)
+        except OSError:
+            continue
+        if (st.st_dev, st.st_ino) == (sd.st_dev, sd.st_ino):
+            return fd
+    return None
+
+
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` so that no reader sees half a file: a temporary file beside it,
     renamed over it.
@@ -102,10 +119,15 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     (an unmounted share) is an error rather than a folder made on the wrong disk."""
     path = Path(path)
     fd = _inherited_fd(os.fspath(path))
+    if fd is None:  # a link to /dev/stdout, or a relative spelling: the same file as fd 1 or 2
+        fd = _same_as_std(path)
     if fd is not None:
         stream = sys.stdout if fd == 1 else sys.stderr if fd == 2 else None
+        if fd in (1, 2) and (stream is None or stream.closed):
+            # started with it closed: fd 1 may now be any file this process opened
+            raise TrocarposeError(f"{path}: cannot write (standard {'output' if fd == 1 else 'error'} is closed)")
         try:
-            if stream is not None:  # None: started with that descriptor closed
+            if stream is not None:
                 stream.flush()  # what Python printed before comes first
             data = text.encode()
             while data:

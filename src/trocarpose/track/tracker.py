@@ -228,8 +228,8 @@ class TrackerOptions:
     # and 20 %); those read under it had 9.4 mm mean depth error, the others 2.2 mm.
     hold_depth_below: float = 0.9
     # A view read under hold_check_below (but not under hold_depth_below) counts as clear only if
-    # its depth lies within hold_check_mm of the depth a hold would give it; else it is held too
-    # (0: no check).  A 1 mm shaft hovering over one side of a hub read 0.90-0.93 visible at
+    # its depth, and that of the view before it unless that one was read clear, lies within
+    # hold_check_mm of the depth a hold would give it; else it is held too (0: no check).  A 1 mm shaft hovering over one side of a hub read 0.90-0.93 visible at
     # 67-85 % in view and 5-23 mm too deep, and such views replaced the held depth one by one
     # (62 and 78 of 84 covered frames over 5 mm in two scenes; 0 with the check).  An instrument
     # inside the lumen (the demo) reads 0.90-0.95 too, but at the right depth (0.5-0.7 mm mean
@@ -239,9 +239,11 @@ class TrackerOptions:
     # within the gate and creeps in smaller steps can still do so.  With the network's 1.5 mm depth
     # noise a 5 mm bias fell inside the gate now and then, and the view let in reset the held depth
     # onto the bias, so a view in the band is let in only after another within the gate just before
-    # it (Tracker._held_depth).  The price: a hub that moves in depth by more than the gate while
-    # read in the band (an instrument in its lumen) is held behind it, with a sigma that covers the
-    # disagreement, until a view reads >= hold_check_below or the hold runs out.
+    # it, or a view read clear (Tracker._held_depth): that makes it rarer, not impossible (two
+    # noisy views in a row; 2 of 10 seeds in a 90-frame test).  The price: a hub that moves in
+    # depth by more than the gate while read in the band (an instrument in its lumen) is held
+    # behind it, with a sigma that covers the disagreement, until a view reads >= hold_check_below
+    # or the hold runs out.
     hold_check_below: float = 0.95
     hold_check_mm: float = 2.0
     hold_depth_frames: int = 90
@@ -689,11 +691,12 @@ class Tracker:
         ``hold_depth_frames`` old, moved by the depth change of the other trocars seen clearly
         since (:meth:`_common_depth_change`); its sigma grows by the trocar's drift
         (:meth:`_drift_growth`) and DRIFT_FLOOR_MM a frame.  A view read just above the
-        threshold (under ``hold_check_below``) is held too unless its depth is within
-        ``hold_check_mm`` of the held one.  A trocar never seen clearly keeps its measurement."""
+        threshold (under ``hold_check_below``) is held too unless its depth and that of the view
+        before it (or that view was read clear) are within ``hold_check_mm`` of the held one.  A
+        trocar never seen clearly keeps its measurement."""
         o = self.options
         old = p.get("memory", {})  # a re-identified id goes on from its last track's views
-        for key in ("clear", "pending", "rate", "clear_hist", "clear_depths"):
+        for key in ("clear", "pending", "rate", "clear_hist", "clear_depths", "gate_run"):
             if key not in p and key in old:
                 p[key] = old[key]
         vf = (pose.extras or {}).get("visible_fraction")
@@ -701,7 +704,7 @@ class Tracker:
         partly = crowded or (is_finite_number(vf) and vf < o.hold_depth_below)
         # a view just above the threshold must agree with the held depth: beside an instrument the
         # visible fraction hovers about it, and the views read just above it were as deep as those
-        # under it (and agreed with each other, so a second one was no confirmation)
+        # under it (and agreed with each other, so a second biased view confirmed the first)
         disagree = 0.0  # how far a view the check held lies from the held depth [mm]
         checked = (not partly and o.hold_depth_below > 0 and is_finite_number(vf) and vf < o.hold_check_below
                    and pose.position_mm[2] > 0)
@@ -711,8 +714,11 @@ class Tracker:
                 off = abs(float(pose.position_mm[2]) - held[0])
                 near, p["gate_run"] = off <= o.hold_check_mm, (p.get("gate_run", 1) + 1 if off <= o.hold_check_mm else 0)
                 # one view inside the gate is not enough: noise brings a biased one there now and then
+                # (two in a row are rarer, not impossible: README)
                 if not near or p["gate_run"] < 2:
                     partly, disagree = True, off
+            else:  # nothing held to check against: this view is the new clear one
+                p["gate_run"] = 1
         elif partly:
             p["gate_run"] = 0
         else:  # read clearly visible: the next view in the band needs no second one
