@@ -229,8 +229,9 @@ class TrackerOptions:
     hold_depth_below: float = 0.9
     # A view read under hold_check_below (but not under hold_depth_below) counts as clear only if
     # its depth, and that of the view before it unless that one was read clear, lies within
-    # hold_check_mm of the depth a hold would give it; else it is held too (0: no check).  A 1 mm shaft hovering over one side of a hub read 0.90-0.93 visible at
-    # 67-85 % in view and 5-23 mm too deep, and such views replaced the held depth one by one
+    # hold_check_mm of the depth a hold would give it; else it is held too (0: no check).  A 1 mm
+    # shaft hovering over one side of a hub read 0.90-0.93 visible at 67-85 % in view and 5-23 mm
+    # too deep, and such views replaced the held depth one by one
     # (62 and 78 of 84 covered frames over 5 mm in two scenes; 0 with the check).  An instrument
     # inside the lumen (the demo) reads 0.90-0.95 too, but at the right depth (0.5-0.7 mm mean
     # error), so the band alone cannot tell them apart (holding the whole band, or hysteresis
