@@ -568,6 +568,30 @@ def test_a_re_identified_id_holds_the_depth_of_its_last_clear_view():
     assert len(held) >= 3 and all(z == pytest.approx(100.0) and h for z, h in held)
 
 
+def run_scripted_hub(visible, depth, frames: int, **opts) -> list[dict]:
+    """Track two hubs for ``frames`` frames where the pose network reads trocar 2 (the right one)
+    ``visible(k)`` visible and ``depth(k)`` mm deep at frame k (on its own viewing ray); returns
+    each frame's {track_id: TrocarTrack}."""
+    frame = [0]
+
+    class Scripted(DepthPose):
+        def estimate(self, image, camera, detections, **kw):
+            out = super().estimate(image, camera, detections, **kw)
+            for p in out:
+                p.position_uncertainty_mm = np.array([0.1, 0.1, 1.0])
+                if p.detection.center_px[0] > 160:
+                    p.extras["visible_fraction"] = visible(frame[0])
+                    p.position_mm = p.position_mm * depth(frame[0]) / p.position_mm[2]
+            return out
+
+    tr = Tracker(small_camera(), (BlobDetector(), Scripted()), **opts)
+    seq = []
+    for k in range(frames):
+        frame[0] = k
+        seq.append({t.track_id: t for t in tr.update(draw_frame(centers(0)), k / 30)})
+    return seq
+
+
 @pytest.mark.parametrize("lumen", [False, True])
 def test_a_view_just_above_the_hold_threshold_must_agree_with_the_held_depth(lumen):
     """Frames 10-39: an instrument hovers over one side of trocar 2, whose visible fraction then
@@ -576,31 +600,13 @@ def test_a_view_just_above_the_hold_threshold_must_agree_with_the_held_depth(lum
     to replace the held depth one by one (creeping 12 mm away).  With ``lumen`` the instrument is
     inside the lumen instead: the views read 0.92 at the right depth (which drifts 0.1 mm a
     frame) and are taken as measured."""
-    frame = [0]
-
-    class Hover(DepthPose):
-        def estimate(self, image, camera, detections, **kw):
-            out = super().estimate(image, camera, detections, **kw)
-            k = frame[0]
-            for p in out:
-                p.position_uncertainty_mm = np.array([0.1, 0.1, 1.0])
-                right = p.detection.center_px[0] > 160
-                covered = right and 10 <= k < 40
-                p.extras["visible_fraction"] = (0.92 if lumen else (0.87, 0.92, 0.93)[k % 3]) if covered else 0.97
-                if right:
-                    z = 100.0 + 0.1 * k if lumen else 100.0 + (4.0 + 0.3 * (k - 10) if covered else 0.0)
-                    p.position_mm = p.position_mm * z / p.position_mm[2]
-            return out
-
-    def run(**opts):
-        tr = Tracker(small_camera(), (BlobDetector(), Hover()), **opts)
-        seq = []
-        for k in range(45):
-            frame[0] = k
-            seq.append({t.track_id: t for t in tr.update(draw_frame(centers(0)), k / 30)})
-        return seq
-
-    seq = run()
+    covered = lambda k: 10 <= k < 40  # noqa: E731
+    visible = lambda k: (0.92 if lumen else (0.87, 0.92, 0.93)[k % 3]) if covered(k) else 0.97  # noqa: E731
+    if lumen:
+        depth = lambda k: 100.0 + 0.1 * k  # noqa: E731
+    else:
+        depth = lambda k: 100.0 + (4.0 + 0.3 * (k - 10) if covered(k) else 0.0)  # noqa: E731
+    seq = run_scripted_hub(visible, depth, 45)
     if lumen:
         for k in range(10, 40):
             t = seq[k][2]
@@ -611,7 +617,7 @@ def test_a_view_just_above_the_hold_threshold_must_agree_with_the_held_depth(lum
         assert t.to_json()["depth_held"] and t.position_mm[2] == pytest.approx(100.0, abs=0.01), k
     assert "depth_held" not in seq[42][2].to_json() and seq[42][2].position_mm[2] == pytest.approx(100.0)
     # without the check (the old rule), the 0.92-0.93 views walked the depth away
-    old = run(hold_check_below=0.0)
+    old = run_scripted_hub(visible, depth, 45, hold_check_below=0.0)
     assert max(old[k][2].position_mm[2] for k in range(10, 40)) > 110.0
 
 
@@ -620,28 +626,10 @@ def test_a_noisy_biased_view_let_into_the_gate_by_chance_does_not_reset_the_held
     """Trocar 2 read 0.92 visible and ``bias`` mm too deep from frame 20, with the real network's
     1.5 mm depth noise: now and then a view falls within the 2 mm gate, and one such view used to
     become the clear depth, after which every biased view was taken as measured."""
-    frame = [0]
     rng = np.random.default_rng(0)
-
-    class Biased(DepthPose):
-        def estimate(self, image, camera, detections, **kw):
-            out = super().estimate(image, camera, detections, **kw)
-            for p in out:
-                p.position_uncertainty_mm = np.array([0.1, 0.1, 1.0])
-                if p.detection.center_px[0] > 160:
-                    k = frame[0]
-                    p.extras["visible_fraction"] = 0.92 if k >= 20 else 0.97
-                    z = 100.0 + (bias if k >= 20 else 0.0) + 1.5 * rng.standard_normal()
-                    p.position_mm = p.position_mm * z / p.position_mm[2]
-            return out
-
-    tr = Tracker(small_camera(), (BlobDetector(), Biased()))
-    off = []
-    for k in range(110):
-        frame[0] = k
-        t = {t.track_id: t for t in tr.update(draw_frame(centers(0)), k / 30)}[2]
-        if 20 <= k < 110:
-            off.append(abs(t.position_mm[2] - 100.0))
+    seq = run_scripted_hub(lambda k: 0.92 if k >= 20 else 0.97,
+                           lambda k: 100.0 + (bias if k >= 20 else 0.0) + 1.5 * rng.standard_normal(), 110)
+    off = [abs(seq[k][2].position_mm[2] - 100.0) for k in range(20, 110)]
     assert sum(e > 4.0 for e in off) <= 3
 
 
@@ -653,29 +641,14 @@ def test_a_hub_held_behind_its_own_motion_says_so_in_its_sigma(rate):
     instrument's bias and holds the hub behind its motion (the price of the check, README); the
     held depth's sigma then covers the disagreement with the views it held, and every such pose
     is flagged depth_held, instead of claiming a few mm."""
-    frame = [0]
     rng = np.random.default_rng(1)
-    truth = lambda k: 100.0 + float(np.clip(k - 20, 0, 60)) * rate
-
-    class Moving(DepthPose):
-        def estimate(self, image, camera, detections, **kw):
-            out = super().estimate(image, camera, detections, **kw)
-            for p in out:
-                p.position_uncertainty_mm = np.array([0.1, 0.1, 1.0])
-                if p.detection.center_px[0] > 160:
-                    p.extras["visible_fraction"] = 0.92 if frame[0] >= 10 else 0.97
-                    z = truth(frame[0]) + 1.5 * rng.standard_normal()
-                    p.position_mm = p.position_mm * z / p.position_mm[2]
-            return out
-
-    tr = Tracker(small_camera(), (BlobDetector(), Moving()))
+    truth = lambda k: 100.0 + float(np.clip(k - 20, 0, 60)) * rate  # noqa: E731
+    seq = run_scripted_hub(lambda k: 0.92 if k >= 10 else 0.97, lambda k: truth(k) + 1.5 * rng.standard_normal(), 100)
     err, cover = [], []
-    for k in range(100):
-        frame[0] = k
-        t = {t.track_id: t for t in tr.update(draw_frame(centers(0)), k / 30)}[2]
-        if k >= 20:
-            err.append(abs(t.position_mm[2] - truth(k)))
-            cover.append(err[-1] <= 2 * t.position_uncertainty_mm[2] + 1.0)
-            assert err[-1] < 4.0 or t.to_json().get("depth_held"), k
+    for k in range(20, 100):
+        t = seq[k][2]
+        err.append(abs(t.position_mm[2] - truth(k)))
+        cover.append(err[-1] <= 2 * t.position_uncertainty_mm[2] + 1.0)
+        assert err[-1] < 4.0 or t.to_json().get("depth_held"), k
     assert max(err) > 10.0  # held behind the motion (see above)
     assert np.mean(cover) > 0.9

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import stat
 import sys
 from pathlib import Path
@@ -79,8 +80,6 @@ def _sorted(v):
 def _inherited_fd(path: str) -> int | None:
     """The descriptor a path names, for ``/dev/stdout``, ``/dev/stderr``, ``/dev/fd/N`` and
     ``/proc/self/fd/N`` (as given, before any link is followed), else None."""
-    import re
-
     path = os.path.normpath(path)  # //dev/stdout, /dev/../dev/stdout
     if path.startswith("//"):
         path = path[1:]
@@ -90,13 +89,9 @@ def _inherited_fd(path: str) -> int | None:
     return int(m.group(1)) if m else None
 
 
-def _same_as_std(path: Path) -> int | None:
-    """1 or 2 when ``path`` is the file this process's stdout or stderr is (the same device and
+def _same_as_std(st: os.stat_result) -> int | None:
+    """1 or 2 when ``st`` is the file this process's stdout or stderr is (the same device and
     inode), else None."""
-    try:
-        st = os.stat(path)
-    except OSError:
-        return None
     for fd in (1, 2):
         try:
             sd = os.fstat(fd)
@@ -118,9 +113,13 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     symbolic link is kept (the file it points to is replaced); one whose target's folder is missing
     (an unmounted share) is an error rather than a folder made on the wrong disk."""
     path = Path(path)
+    try:
+        st = os.stat(path)  # follows a link
+    except (FileNotFoundError, NotADirectoryError):
+        st = None
     fd = _inherited_fd(os.fspath(path))
-    if fd is None:  # a link to /dev/stdout, or a relative spelling: the same file as fd 1 or 2
-        fd = _same_as_std(path)
+    if fd is None and st is not None:  # a link to /dev/stdout, or a relative spelling: the same file as fd 1 or 2
+        fd = _same_as_std(st)
     if fd is not None:
         stream = sys.stdout if fd == 1 else sys.stderr if fd == 2 else None
         if fd in (1, 2) and (stream is None or stream.closed):
@@ -135,10 +134,6 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
         except OSError as exc:  # closed, read-only, or a pipe whose reader left
             raise TrocarposeError(f"{path}: cannot write ({exc.strerror or exc})") from None
         return
-    try:
-        st = os.stat(path)  # follows a link
-    except (FileNotFoundError, NotADirectoryError):
-        st = None
     if st is not None and stat.S_ISDIR(st.st_mode):
         raise TrocarposeError(f"{path}: is a folder, expected a file name")
     if st is not None and not stat.S_ISREG(st.st_mode):

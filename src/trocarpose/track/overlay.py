@@ -94,7 +94,7 @@ class Overlay:
             else:
                 self._draw_rims(out, drawable)
         if self.insets and drawable and W >= 640:  # zoomed from the blended frame, before any label
-            self._draw_insets(out, out, drawable)
+            self._draw_insets(out, drawable)
         for t in drawable:  # after the insets, so a trocar under the inset column keeps its box and label
             self._annotate(out, t)
         self._header(out, tracks, record)
@@ -174,7 +174,7 @@ class Overlay:
             label += " pred"
         outlined_text(out, label, (x, max(y - 6, 12)), 0.5, col)
 
-    def _draw_insets(self, out: np.ndarray, src: np.ndarray, tracks: list) -> None:
+    def _draw_insets(self, out: np.ndarray, tracks: list) -> None:
         """Zoomed views of the blended model (without labels) along the right edge, or the left one
         when fewer trocars lie under it."""
         cv2 = self.cv2
@@ -191,12 +191,12 @@ class Overlay:
         x_at = W - 8 - side
         if covered(8) < covered(x_at):
             x_at = 8
-        crops = []  # all cut before any inset is drawn: ``src`` may be ``out`` itself (no full-frame copy)
+        crops = []  # all cut before any inset is drawn over ``out`` (no full-frame copy)
         for t in shown:
             c = t.bbox[:2] + t.bbox[2:] / 2.0
             x0 = int(np.clip(round(c[0] - s / 2), 0, W - s))
             y0 = int(np.clip(round(c[1] - s / 2), 0, H - s))
-            crops.append(src[y0:y0 + s, x0:x0 + s].copy())
+            crops.append(out[y0:y0 + s, x0:x0 + s].copy())
         for k, (t, crop) in enumerate(zip(shown, crops)):
             big = cv2.resize(crop, (side, side), interpolation=cv2.INTER_NEAREST)
             y_at = 8 + (side + 8) * k
