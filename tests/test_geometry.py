@@ -94,6 +94,45 @@ def test_errors_symmetry_aware_and_stable():
     np.testing.assert_allclose(g.translation_error_euclid(t1, t2), np.linalg.norm(t2 - t1, axis=1))
 
 
+def test_roll_error_is_the_swing_twist_twist_about_z():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        R_true = Rotation.random(random_state=rng).as_matrix()
+        theta = rng.uniform(-179.0, 179.0)
+        # a swing about a horizontal axis (up to 170°), then the twist about the model z
+        h = np.r_[rng.normal(size=2), 0.0]
+        swing = Rotation.from_rotvec(h / np.linalg.norm(h) * np.radians(rng.uniform(0.0, 170.0))).as_matrix()
+        R_est = R_true @ swing @ Rotation.from_euler("z", theta, degrees=True).as_matrix()
+        assert g.roll_error_deg(R_true, R_est) == pytest.approx(abs(theta), abs=1e-7)
+        # the same from scipy's quaternion of D (scalar last): twist = 2 atan2(q_z, q_w)
+        q = Rotation.from_matrix(R_true.T @ R_est).as_quat()
+        ref = np.degrees(2.0 * np.arctan2(q[2], q[3]))
+        ref = abs((ref + 180.0) % 360.0 - 180.0)
+        assert g.roll_error_deg(R_true, R_est) == pytest.approx(ref, abs=1e-7)
+    # batched, and a pure swing has no roll
+    R = Rotation.random(5, random_state=1).as_matrix()
+    S = Rotation.from_rotvec([[0.3, -0.2, 0.0]] * 5).as_matrix()
+    np.testing.assert_allclose(g.roll_error_deg(R, R @ S), 0.0, atol=1e-9)
+
+
+def test_rotation_between_is_minimal():
+    rng = np.random.default_rng(4)
+    for _ in range(100):
+        a, b = rng.normal(size=3), rng.normal(size=3)
+        M = g.rotation_between(a, b)
+        np.testing.assert_allclose(M @ (a / np.linalg.norm(a)), b / np.linalg.norm(b), atol=1e-12)
+        np.testing.assert_allclose(M.T @ M, np.eye(3), atol=1e-12)
+        # minimal: its angle is the angle between a and b (scipy's rotation vector of M)
+        assert np.degrees(np.linalg.norm(Rotation.from_matrix(M).as_rotvec())) == pytest.approx(
+            float(g.angle_between_deg(a, b)), abs=1e-7)
+    for a in ([0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.3, -0.4, 0.5]):
+        a = np.asarray(a)
+        M = g.rotation_between(a, -a)
+        np.testing.assert_allclose(M @ a, -a, atol=1e-12)
+        np.testing.assert_allclose(np.linalg.det(M), 1.0, atol=1e-12)
+        np.testing.assert_allclose(g.rotation_between(a, a), np.eye(3), atol=1e-12)
+
+
 def test_fibonacci_sphere_uniform_and_spacing():
     p = g.fibonacci_sphere(4000)
     np.testing.assert_allclose(np.linalg.norm(p, axis=1), 1.0, atol=1e-12)

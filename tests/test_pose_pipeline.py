@@ -298,6 +298,59 @@ def test_so3_codebook_mode_runs(tiny_bop, tiny_val, tmp_path):
     near = est.estimate(s.load_rgb(bgr=True), s.camera, [Detection(s.instances[0].bbox_obj, 1.0)],
                         prior_axes=[prior_R], knn=25)
     assert geodesic(np.asarray(near[0].extras["R"]), prior_R) < reach + 2 * est.matcher.spacing
+
+    # The whole rotation reaches every output: the pose, its 4x4, predict's record, track's lines
+    # and eval's figures (an axis alone would lose the roll of an object without the symmetry).
+    from trocarpose.detect.predict import trocar_record
+    from trocarpose.track.tracker import Tracker
+
+    q = out[0]
+    np.testing.assert_allclose(q.rotation, R, atol=1e-12)
+    np.testing.assert_allclose(q.to_T()[:3, :3], R, atol=1e-12)
+    np.testing.assert_allclose(q.to_T()[:3, 3], q.position_mm, atol=1e-12)
+    assert np.isfinite(q.roll_uncertainty_deg) and q.roll_uncertainty_deg >= 0.25 * est.spacing
+    assert pj["roll_uncertainty_scale"] > 0 and est.roll_uncertainty_scale == pj["roll_uncertainty_scale"]
+    rec = trocar_record(q)
+    np.testing.assert_allclose(rec["R_m2c"], R, atol=1e-9)
+    assert rec["roll_uncertainty_deg"] == pytest.approx(q.roll_uncertainty_deg, abs=1e-3)
+
+    class GtBoxes:  # the detector's part, so that the tiny images' trocars are found every frame
+        def detect(self, image):
+            return [Detection(i.bbox_obj, 0.9) for i in s.instances]
+
+    class Spy:  # the real estimator; records the priors the tracker gives it
+        def __init__(self, inner):
+            self.inner, self.priors, self.mode = inner, [], inner.mode
+
+        def estimate(self, *a, **kw):
+            self.priors.append(kw.get("prior_axes"))
+            return self.inner.estimate(*a, **kw)
+
+    spy = Spy(est4)
+    tr = Tracker(CAM, models=(GtBoxes(), spy))
+    for _ in range(4):
+        tracks = tr.update(s.load_rgb(bgr=True))
+    assert tracks and all(t.rotation is not None for t in tracks)
+    for t in tracks:
+        d = t.to_json()
+        Rj = np.asarray(d["R_m2c"])
+        np.testing.assert_allclose(Rj[:, 2], d["axis"], atol=2e-5)  # moved onto the smoothed axis
+        np.testing.assert_allclose(Rj.T @ Rj, np.eye(3), atol=1e-5)
+        assert d["roll_uncertainty_deg"] > 0
+    # after the first frame, the temporal search is around each track's whole rotation
+    assert any(pr is not None and any(np.shape(x) == (3, 3) for x in pr if x is not None) for pr in spy.priors[1:])
+
+    from trocarpose.evaluate.run import evaluate_dataset
+
+    m = evaluate_dataset(tiny_bop, "train", out=tmp_path / "e", model_dir=tmp_path / "m", gt_boxes=True,
+                         progress=False, tta="rot4")
+    assert m["n_full_rotation"] > 0 and m["full_rotation_err_deg"]["mean"] >= m["rot_err_deg"]["mean"] - 1e-9
+    assert 0 <= m["roll_err_deg"]["median"] <= 180
+    import csv
+
+    rows = [r for r in csv.DictReader(open(tmp_path / "e" / "per_sample.csv")) if r["axis_err_deg"]]
+    assert rows and all(float(r["rotation_err_deg"]) >= float(r["axis_err_deg"]) - 1e-6 for r in rows)
+
     # a "codebook" flag that does not fit the codebook file is a clear error, not an IndexError
     cfg_m = json.loads((tmp_path / "m" / "pose.json").read_text())
     cfg_m["codebook"] = "s2"

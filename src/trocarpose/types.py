@@ -39,6 +39,9 @@ class TrocarPose:
     detection: the detection it came from; track_id / status are set by a tracker
     ("new" | "tracked" | "predicted"); extras: stage-specific diagnostics (JSON-serialisable);
     position_uncertainty_mm: (3,) 1-sigma per camera axis [mm], or None where not estimated.
+    rotation: (3,3) the whole R_m2c, from a pose model with an ``so3`` codebook (an object without
+    the trocar's symmetry; its z column is ``axis``), else None; roll_uncertainty_deg: its 1-sigma
+    about the model z-axis (NaN without a rotation).
     """
 
     position_mm: np.ndarray
@@ -50,6 +53,8 @@ class TrocarPose:
     status: str = "measured"
     extras: dict = field(default_factory=dict)
     position_uncertainty_mm: np.ndarray | None = None
+    rotation: np.ndarray | None = None
+    roll_uncertainty_deg: float = float("nan")
 
     def __post_init__(self):
         self.position_mm = np.asarray(self.position_mm, dtype=float).reshape(3)
@@ -57,9 +62,26 @@ class TrocarPose:
             self.position_uncertainty_mm = np.asarray(self.position_uncertainty_mm, dtype=float).reshape(3)
         a = np.asarray(self.axis, dtype=float).reshape(3)
         self.axis = a / np.linalg.norm(a)
+        if self.rotation is not None:
+            self.rotation = np.asarray(self.rotation, dtype=float).reshape(3, 3)
 
     def to_T(self) -> np.ndarray:
-        """4x4 T_cam_trocar with a canonical rotation about the (unobservable) symmetry axis."""
-        from .geometry import Pose5D
+        """4x4 T_cam_trocar (R_m2c, t_m2c): the whole ``rotation`` where there is one, else a
+        canonical rotation about the (unobservable) symmetry axis."""
+        from .geometry import Pose5D, Rt_to_T
 
+        if self.rotation is not None:
+            return Rt_to_T(self.rotation, self.position_mm)
         return Pose5D(self.position_mm, self.axis).to_T()
+
+    def rotation_record(self, nd: int = 12) -> dict:
+        """``{"R_m2c": 3x3 rows, "roll_uncertainty_deg": u}`` for the JSON outputs where there is a
+        whole rotation, else {}: a symmetric trocar's roll is not observable, so none is claimed
+        for it.  ``nd``: decimals of the matrix entries; non-finite values are null."""
+        if self.rotation is None:
+            return {}
+        from .datasets.jsonio import json_number
+
+        R = self.rotation
+        return {"R_m2c": [[json_number(v, nd) for v in row] for row in R] if np.all(np.isfinite(R)) else None,
+                "roll_uncertainty_deg": json_number(self.roll_uncertainty_deg, 3)}

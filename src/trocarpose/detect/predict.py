@@ -70,8 +70,8 @@ def trocar_record(pose=None, detection=None) -> dict:
         if pose.position_uncertainty_mm is not None:
             rec["position_uncertainty_mm"] = _finite(pose.position_uncertainty_mm)
         rec["visible_fraction"] = json_number(pose.extras.get("visible_fraction") if isinstance(pose.extras, dict) else None, 4)
+        rec.update(pose.rotation_record())
     return rec
-
 
 
 def load_pose_estimator(model_dir, refine: bool = True, tta: str | None = None, recrop: bool | None = None):

@@ -56,6 +56,22 @@ def finite_pose_rows(axis_deg: np.ndarray, t_signed: np.ndarray) -> np.ndarray:
     return np.isfinite(a) & np.all(np.isfinite(t), axis=1)
 
 
+def rotation_metrics(rotation_deg: np.ndarray, roll_deg: np.ndarray) -> dict:
+    """metrics.json's extra keys for a pose model with an so3 codebook (an object without the
+    trocar's symmetry): ``full_rotation_err_deg`` (geodesic) and ``roll_err_deg`` (about the model
+    z), each {"mean", "std", "median"}, over the matched poses that carry a whole rotation, plus
+    ``acc_lt_5deg_full`` / ``acc_lt_10deg_full``; {} when none does (the trocar: no roll to score).
+    rotation_deg, roll_deg: (M,) [deg], NaN where a pose had only an axis."""
+    r, q = np.asarray(rotation_deg, float).reshape(-1), np.asarray(roll_deg, float).reshape(-1)
+    ok = np.isfinite(r) & np.isfinite(q)
+    if not ok.any():
+        return {}
+    return {"full_rotation_err_deg": _stats(r[ok], "mean", "std", "median"),
+            "roll_err_deg": _stats(q[ok], "mean", "std", "median"),
+            "acc_lt_5deg_full": _f(np.mean(r[ok] < 5.0)), "acc_lt_10deg_full": _f(np.mean(r[ok] < 10.0)),
+            "n_full_rotation": int(ok.sum())}
+
+
 def compute_metrics(n_gt: int, n_pred: int, n_tp: int, axis_deg: np.ndarray, t_signed: np.ndarray,
                     ms_detect: np.ndarray, ms_pose: np.ndarray) -> dict:
     """metrics.json content, exactly the keys of issue 3 (null where undefined).

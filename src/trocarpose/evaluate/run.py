@@ -27,12 +27,12 @@ import numpy as np
 
 from ..datasets.bop import dataset_fingerprint
 from ..errors import TrocarposeError, stop_word
-from ..geometry import angle_between_deg
+from ..geometry import angle_between_deg, roll_error_deg, rotation_error_deg
 from ..types import Detection
 from .bootstrap import evaluation_cis
 from .matching import counts_at_thresholds, match_detections
 from .metrics import (DEPTH_BINS_MM, compute_metrics, counts_by_visibility, pose_errors, pose_figures_by_bin,
-                      uncertainty_calibration, visibility_bins)
+                      rotation_metrics, uncertainty_calibration, visibility_bins)
 
 MIN_VISIB = 0.1
 
@@ -96,12 +96,13 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     n_gt = n_pred = n_tp = 0
     ms_det, ms_pose, rows = [], [], []
     axis_t, axis_e, t_t, t_e, pos_sigma = [], [], [], [], []
+    rot_full, roll = [], []  # whole-rotation and roll errors [deg] of an so3 model's poses (NaN for an axis)
     vis_m, depth_m = [], []  # the ground truth's visible fraction and depth per matched trocar
     vis_all, det_all = [], []
     img_counts, img_of_match = [], []  # per image (counted gt, predictions, true positives); image of each pose error
     img_ids = []  # (scene_id, im_id) of each image, beside img_counts
     per_image = (ms_det, ms_pose, rows, axis_t, axis_e, t_t, t_e, pos_sigma, vis_m, depth_m, vis_all, det_all,
-                 img_counts, img_of_match, img_ids)
+                 img_counts, img_of_match, img_ids, rot_full, roll)
     dup = []  # the same trocar listed twice in an image: its copy would count as one more miss
     for s in samples:
         seen = set()
@@ -180,7 +181,9 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                        # the estimator's 1-sigma position uncertainty (empty without one)
                        "sigma_x_mm": "", "sigma_y_mm": "", "sigma_z_mm": "",
                        # the network's estimate of visib_fract (visible / amodal mask)
-                       "pred_visible_fraction": ""}
+                       "pred_visible_fraction": "",
+                       # an so3 model's whole-rotation error and its part about the model z (empty for an axis)
+                       "rotation_err_deg": "", "roll_err_deg": ""}
                 if g in matched:  # pose errors are also reported for uncounted ones in the CSV, not in metrics
                     p = matched[g]
                     row["score"] = float(scores[p])
@@ -188,6 +191,11 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                     if estimator is not None:
                         q = poses[p]
                         e = pose_errors(inst.axis[None], q.axis[None], inst.t[None], q.position_mm[None])
+                        e_rot = e_roll = float("nan")
+                        if getattr(q, "rotation", None) is not None:
+                            e_rot = float(rotation_error_deg(inst.R, q.rotation))
+                            e_roll = float(roll_error_deg(inst.R, q.rotation))
+                            row.update(rotation_err_deg=e_rot, roll_err_deg=e_roll)
                         if counted[g]:
                             img_of_match.append(len(img_counts) - 1)
                             axis_t.append(inst.axis)
@@ -196,6 +204,8 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                             t_e.append(q.position_mm)
                             vis_m.append(vis[g])
                             depth_m.append(float(inst.t[2]))
+                            rot_full.append(e_rot)
+                            roll.append(e_roll)
                             pos_sigma.append(q.position_uncertainty_mm if q.position_uncertainty_mm is not None
                                              else np.full(3, np.nan))
                         if q.extras.get("visible_fraction") is not None:
@@ -223,6 +233,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                       np.array(t_t).reshape(-1, 3), np.array(t_e).reshape(-1, 3))
     metrics = compute_metrics(n_gt, n_pred, n_tp, err["axis_deg"], err["t_signed"], np.array(ms_det),
                               np.array(ms_pose))
+    metrics.update(rotation_metrics(np.array(rot_full, float), np.array(roll, float)))
     by_threshold = []
     for t, (tp, npred) in scan_counts.items():
         r = tp / n_gt if n_gt else None
@@ -283,7 +294,8 @@ def _first_few(names: list[str], k: int = 3) -> str:
 
 PER_SAMPLE_FIELDS = ["scene_id", "im_id", "gt_id", "visib_fract", "counted", "detected", "score", "center_err_px",
                      "axis_err_deg", "dx_mm", "dy_mm", "dz_mm", "euclid_mm", "gt_z_mm", "gt_tilt_deg", "gt_box_px",
-                     "sigma_x_mm", "sigma_y_mm", "sigma_z_mm", "pred_visible_fraction"]
+                     "sigma_x_mm", "sigma_y_mm", "sigma_z_mm", "pred_visible_fraction", "rotation_err_deg",
+                     "roll_err_deg"]
 PER_IMAGE_FIELDS = ["scene_id", "im_id", "n_counted", "n_pred", "n_tp"]
 MIN_IMAGES_FOR_INTERVALS = 30
 
@@ -385,6 +397,12 @@ def run_eval(args) -> int:
               f"<5° {fmt(m['acc_lt_5deg'], '.3f')}, <10° {fmt(m['acc_lt_10deg'], '.3f')}; translation |x| "
               f"{fmt(ta['x']['mean'], '.2f')} |y| {fmt(ta['y']['mean'], '.2f')} |z| {fmt(ta['z']['mean'], '.2f')} mm",
               file=sys.stderr)
+        if "full_rotation_err_deg" in m:  # an so3 model: the whole rotation, roll included
+            fr, rl = m["full_rotation_err_deg"], m["roll_err_deg"]
+            print(f"whole rotation error {fmt(fr['mean'], '.2f')} ± {fmt(fr['std'], '.2f')}° (median "
+                  f"{fmt(fr['median'], '.2f')}°), <5° {fmt(m['acc_lt_5deg_full'], '.3f')}, <10° "
+                  f"{fmt(m['acc_lt_10deg_full'], '.3f')}; about the model z {fmt(rl['mean'], '.2f')}° (median "
+                  f"{fmt(rl['median'], '.2f')}°)", file=sys.stderr)
     details = json.loads((Path(args.out) / "details.json").read_text())
     if details.get("interrupted"):
         print(f"warning: {details.get('stopped_by') or 'interrupted'}: {args.out} holds the figures of the first "

@@ -49,6 +49,22 @@ def R_from_axis(axis: np.ndarray) -> np.ndarray:
     return R
 
 
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Minimal rotation (3,3) taking the direction of ``a`` (3,) onto that of ``b`` (3,): about
+    a x b by the angle between them (Möller and Hughes, "Efficiently building a matrix to rotate
+    one vector to another", J. Graphics Tools 4(4), 1999).  Used to move a full rotation's z column
+    onto a smoothed axis while keeping its roll.  For b = -a: π about an axis perpendicular to a.
+    """
+    a, b = normalize(np.asarray(a, dtype=float).reshape(3)), normalize(np.asarray(b, dtype=float).reshape(3))
+    v, c = np.cross(a, b), float(a @ b)
+    if c < -1.0 + 1e-12:
+        p = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        p = p / np.linalg.norm(p)
+        return 2.0 * np.outer(p, p) - np.eye(3)
+    K = skew(v)
+    return np.eye(3) + K + (K @ K) / (1.0 + c)
+
+
 @dataclass
 class Pose5D:
     """A trocar's observable pose: entry point and axis, both in the camera frame.

@@ -41,6 +41,22 @@ def rotation_error_deg(R_true: np.ndarray, R_est: np.ndarray) -> np.ndarray:
     return np.degrees(np.linalg.norm(R_to_rvec(D), axis=-1))
 
 
+def roll_error_deg(R_true: np.ndarray, R_est: np.ndarray) -> np.ndarray:
+    """Error about the model z-axis alone (...,3,3) -> (...) [deg, 0-180]: the twist of
+    D = R_trueᵀ R_est in its swing-twist decomposition D = swing · Rz(twist), for an object that
+    is *not* symmetric about z (the axis error measures the swing's part).
+
+    The twist quaternion is (0, 0, q_z, q_w) of D normalised, so twist = 2 atan2(q_z, q_w); with
+    4 q_w q_z = D₁₀ - D₀₁ and 4 q_w² = 1 + tr D (Shepperd 1978) this is
+    2 atan2(D₁₀ - D₀₁, 1 + tr D), which needs no quaternion and no division (swing-twist:
+    Dobrowolski, "Swing-twist decomposition in Clifford algebra", arXiv:1506.05481, 2015).  At a
+    swing of exactly 180° the twist is undefined; this gives 0° there.
+    """
+    D = np.swapaxes(np.asarray(R_true, dtype=float), -1, -2) @ np.asarray(R_est, dtype=float)
+    tw = 2.0 * np.arctan2(D[..., 1, 0] - D[..., 0, 1], 1.0 + np.trace(D, axis1=-2, axis2=-1))
+    return np.abs(np.degrees(np.arctan2(np.sin(tw), np.cos(tw))))
+
+
 def translation_abs_error(t_true: np.ndarray, t_est: np.ndarray) -> np.ndarray:
     """Per-axis absolute translation error |t_est - t_true| (...,3) [mm], as in the paper's Table 2."""
     return np.abs(np.asarray(t_est, dtype=float) - np.asarray(t_true, dtype=float))

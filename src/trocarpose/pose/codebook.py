@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import (R_from_axis, RotationKNN, SphereKNN, fibonacci_sphere, project_to_SO3, spacing_stats_deg,
-                        super_fibonacci_so3)
+from ..geometry import (R_from_axis, RotationKNN, SphereKNN, fibonacci_sphere, project_to_SO3, roll_error_deg,
+                        spacing_stats_deg, super_fibonacci_so3)
 
 MODES = ("s2", "so3")
 
@@ -96,6 +96,8 @@ class Match:
     similarity: float
     margin: float
     spread_deg: float
+    # so3 only: the same spread of the roll about the model z (NaN for s2, where it is unobservable)
+    roll_spread_deg: float = float("nan")
 
 
 class CodebookMatcher:
@@ -212,7 +214,10 @@ class CodebookMatcher:
         axis = orient if self.mode == "s2" else orient[:, 2]
         ang = np.arctan2(np.linalg.norm(np.cross(self.axes[top], axis), axis=1), self.axes[top] @ axis)
         spread = float(np.degrees(np.sqrt(np.sum(wt * ang**2) / np.sum(wt))))
-        return Match(best, orient, s_best, margin, spread)
+        roll = float("nan")
+        if self.mode != "s2":
+            roll = float(np.sqrt(np.sum(wt * roll_error_deg(orient, self.entries[top]) ** 2) / np.sum(wt)))
+        return Match(best, orient, s_best, margin, spread, roll)
 
     def mode_margin(self, sims: np.ndarray, best: int, candidates: np.ndarray | None = None) -> float:
         """Similarity of entry ``best`` minus the best similarity of a *different* mode (entries

@@ -86,6 +86,8 @@ class PoseEstimator:
         self.delta_bias = np.asarray(config.get("delta_bias", [0.0, 0.0, 0.0]), dtype=float).reshape(3)
         self.mode = config.get("codebook", "s2")
         self.uncertainty_scale = float(config.get("uncertainty_scale", 1.0))
+        # so3 exports before session 24 calibrated no roll factor: the axis's stands in
+        self.roll_uncertainty_scale = float(config.get("roll_uncertainty_scale", self.uncertainty_scale))
         self.spacing = float(config.get("codebook_spacing_deg", 2.0))
         self.knn_default = int(config.get("knn_default", 256))
         # How the axis is read out when no temporal prior is given (chosen on validation data at
@@ -454,6 +456,8 @@ class PoseEstimator:
             q_light = float(np.clip((contrast[i] - CONTRAST_NONE) / (CONTRAST_FULL - CONTRAST_NONE), 0.0, 1.0))
             quality *= q_light
             unc = max(m.spread_deg * self.uncertainty_scale, 0.25 * self.spacing)
+            roll_unc = (max(m.roll_spread_deg * self.roll_uncertainty_scale, 0.25 * self.spacing)
+                        if extras_R is not None else float("nan"))
             extras = {"codebook_index": m.index, "similarity": m.similarity, "margin": m.margin,
                       "spread_deg": m.spread_deg, "mask_iou": float(iou), "mask_confidence": mask_conf,
                       "center_px": [float(center[0]), float(center[1])], "refined": refined,
@@ -468,5 +472,5 @@ class PoseEstimator:
                 raise TrocarposeError(f"detection {i}: pose network returned a non-finite pose")
             out.append(TrocarPose(position_mm=t, axis=axis, score=float(np.clip(det.score, 0, 1)) * quality,
                                   axis_uncertainty_deg=float(unc), detection=det, extras=extras,
-                                  position_uncertainty_mm=pos_unc))
+                                  position_uncertainty_mm=pos_unc, rotation=extras_R, roll_uncertainty_deg=roll_unc))
         return out

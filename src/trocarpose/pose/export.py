@@ -100,7 +100,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     """
     import torch
 
-    from ..geometry import rotation_error_deg
+    from ..geometry import roll_error_deg, rotation_error_deg
     from .allocentric import allo_to_ego_axis
     from .codebook import CodebookMatcher
     from .data import CropCache, PoseCropDataset, build_cache
@@ -155,7 +155,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     def ang(u, v):
         return np.degrees(np.arctan2(np.linalg.norm(np.cross(u, v)), u @ v))
 
-    results, per_mode = {}, {}
+    results, per_mode, rolls = {}, {}, {}
     modes = modes_for(cfg["codebook"])  # so3: no mirrored views (a chiral object has no mirror image)
     for mode in modes:
         sims, regs, masks, deltas, _, _ = per_mode[mode] = outputs(mode)
@@ -163,7 +163,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
         for T in (0.005, 0.01, 0.02, 0.04):
             m = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, refine_temperature=T, spacing_deg=spacing)
             for k in (0, 32, 128, 512):
-                err, spread, rot_err = [], [], []
+                err, spread, rot_err, roll_err, roll_spread = [], [], [], [], []
                 for sv, r, ry, a, Rt in zip(sims, regs, rays, axes, Rs):
                     cand = m.candidates_near(r, k) if k else None
                     mt = m.match_similarities(sv, cand)
@@ -172,7 +172,12 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
                     spread.append(mt.spread_deg)
                     if cfg["codebook"] == "so3":
                         rot_err.append(float(rotation_error_deg(Rt, mt.orientation)))
+                        roll_err.append(float(roll_error_deg(Rt, mt.orientation)))
+                        roll_spread.append(mt.roll_spread_deg)
                 err, spread = np.asarray(err), np.asarray(spread)
+                if roll_err:
+                    rolls[("codebook" if k == 0 else "restricted", k, T, mode)] = (np.asarray(roll_err),
+                                                                                   np.asarray(roll_spread))
                 # chosen on the error of what the mode reads out: the axis for s2, the whole rotation
                 # for so3 (an axis-only choice favoured read-outs 20° off in roll)
                 chosen = np.asarray(rot_err) if rot_err else err
@@ -247,6 +252,9 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
             "position_uncertainty": position_unc,
             "refine": refine_choice,
             "uncertainty_scale": float(np.quantile(err / np.maximum(spread, 1e-3), 0.68)), "n_val": int(len(sims)),
+            # so3: the roll's own factor, by the same rule, on the chosen read-out's roll errors
+            **({"roll_uncertainty_scale": float(np.quantile(rolls[best][0] / np.maximum(rolls[best][1], 1e-3), 0.68))}
+               if best in rolls else {}),
             "val_axis_mean_deg": {f"{k[0]}/k={k[1]}/T={k[2]}/tta={k[3]}": float(v[2].mean())
                                   for k, v in results.items()},
             **({"val_rotation_mean_deg": {f"{k[0]}/k={k[1]}/T={k[2]}/tta={k[3]}": float(v[0].mean())
@@ -357,6 +365,7 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
         "refine_temperature": calib["refine_temperature"] if calib else cfg.get("refine_temperature", 0.02),
         "spread_temperature": 0.05,
         "uncertainty_scale": calib["uncertainty_scale"] if calib else float(ckpt.get("uncertainty_scale", 1.0)),
+        **({"roll_uncertainty_scale": calib["roll_uncertainty_scale"]} if calib and "roll_uncertainty_scale" in calib else {}),
         "axis_mode": calib["axis_mode"] if calib else "codebook",
         "axis_knn": calib["axis_knn"] if calib else 0,
         "tta": calib["tta"] if calib else (tta or "none"),

@@ -82,6 +82,7 @@ import numpy as np
 from ..camera import Camera
 from ..datasets.jsonio import json_number
 from ..errors import TrocarposeError, is_finite_number
+from ..geometry import rotation_between
 from ..io.frames import blank_problem
 from ..types import Detection, TrocarPose
 from .pose_filter import PoseSmoother, is_jump
@@ -149,6 +150,7 @@ class TrocarTrack(TrocarPose):
             # the pose network's estimate of how much of the hub is in view (null where none)
             "visible_fraction": json_number(self.extras.get("visible_fraction", float("nan")), 4),
         }
+        d.update(self.rotation_record(6))  # an so3 model's whole rotation (none for the trocar)
         if self.jump:
             d["jump"] = True
         if self.extras.get("depth_held"):
@@ -350,7 +352,9 @@ class Tracker:
     models: None (the shipped models), a model folder, or a (detector, pose_estimator) pair with
       ``detector.detect(image) -> list[Detection]`` and ``pose_estimator.estimate(image, camera,
       detections, prior_axes=None, knn=None, refine=True, prior_sigma_deg=None) -> list[TrocarPose]``
-      (``prior_sigma_deg``: width of the temporal prior around ``prior_axes``; None = none).
+      (``prior_sigma_deg``: width of the temporal prior around ``prior_axes``; None = none; an
+      estimator whose ``mode`` is "so3" gets each track's whole previous rotation (3,3) as its
+      prior where it returned one, so that the roll is searched near it too).
     options: :class:`TrackerOptions` fields as keywords.
     """
 
@@ -576,6 +580,12 @@ class Tracker:
         if (o.knn is None or "axis" not in p or p.get("need_full", True)
                 or p.get("since_full", 0) + 1 >= o.full_search_interval):
             return None
+        return self._last_orientation(p)
+
+    def _last_orientation(self, p: dict) -> np.ndarray:
+        """The track's axis (3,), or for an so3 estimator its whole rotation (3,3) where it has one."""
+        if p.get("rotation") is not None and getattr(self.pose_estimator, "mode", None) == "so3":
+            return np.asarray(p["rotation"], dtype=float)
         return np.asarray(p["axis"], dtype=float)
 
     def _estimate(self, image: np.ndarray, dets: list[Detection], tracks: list[SortTrack]) -> dict:
@@ -588,7 +598,7 @@ class Tracker:
         dual = [i for i, (t, pr) in enumerate(zip(tracks, priors))
                 if pr is None and o.knn is not None and "axis" in t.payload]
         det_list += [det_list[i] for i in dual]
-        priors += [np.asarray(tracks[i].payload["axis"], dtype=float) for i in dual]
+        priors += [self._last_orientation(tracks[i].payload) for i in dual]
         # refine=None leaves the choice to the pose model (its config may disable refinement)
         kw = {"refine": o.refine if self.frame_index % o.refine_interval == 0 else False}
         # No second, re-centred pose pass in a stream (ours has one): it doubles the pose time, and
@@ -648,9 +658,13 @@ class Tracker:
             if o.smoothing > 0:
                 sm = p.setdefault("smoother", PoseSmoother(o.smoothing))
                 pos, axis = sm.update(pos, axis, reset=jump)
+            rotation = None
+            if pose.rotation is not None:  # a whole rotation (so3 model): its z moved onto the smoothed axis
+                rotation = rotation_between(pose.rotation[:, 2], axis) @ pose.rotation
             p.update(axis=axis.copy(), position=pos.copy(), score=float(pose.score),
                      unc=float(pose.axis_uncertainty_deg), box=t.box.copy(), since_measured=0,
-                     pos_unc=pos_unc, vis=(pose.extras or {}).get("visible_fraction"))
+                     pos_unc=pos_unc, vis=(pose.extras or {}).get("visible_fraction"),
+                     rotation=rotation, roll_unc=float(pose.roll_uncertainty_deg))
             extras = dict(pose.extras)
             extras["knn"] = bool(p.get("knn_used", False))
             if held is not None:
@@ -662,7 +676,8 @@ class Tracker:
             return TrocarTrack(position_mm=pos, axis=axis, score=float(pose.score),
                                axis_uncertainty_deg=float(pose.axis_uncertainty_deg), detection=pose.detection,
                                track_id=t.track_id, status=status,
-                               extras=extras, bbox=t.box, jump=jump, position_uncertainty_mm=pos_unc)
+                               extras=extras, bbox=t.box, jump=jump, position_uncertainty_mm=pos_unc,
+                               rotation=rotation, roll_uncertainty_deg=float(pose.roll_uncertainty_deg))
         if "axis" not in p:
             return None  # confirmed but never got a pose (the estimator rejected it): nothing to report
         k = int(p.get("since_measured", 0)) + 1
@@ -672,7 +687,8 @@ class Tracker:
         pos = self._shift_to_box(p["position"], p["box"], t.box)
         return TrocarTrack(position_mm=pos, axis=p["axis"], score=p["score"] * o.predicted_score_decay**k,
                            axis_uncertainty_deg=p["unc"] + o.uncertainty_growth_deg * k, track_id=t.track_id,
-                           status="predicted", bbox=t.box,
+                           status="predicted", bbox=t.box, rotation=p.get("rotation"),
+                           roll_uncertainty_deg=p.get("roll_unc", float("nan")) + o.uncertainty_growth_deg * k,
                            extras={"frames_predicted": k, **({} if p.get("vis") is None else {"visible_fraction": p["vis"]})},
                            # the last measurement's, grown by how fast the trocar was moving (the depth
                            # is held, the image position follows the box)
