@@ -231,6 +231,19 @@ def test_the_detector_stretches_instead_of_padding_and_follows_the_camera_scale(
     det.detect(np.zeros((480, 640, 3), np.uint8))
     assert "images are fed to it at scale 1 (not 0.5)" in capsys.readouterr().err
     assert det.match_camera(Camera.default()) == 0.5
+    det.detect(np.zeros((960, 1280, 3), np.uint8))
+    assert "not 0.5" not in capsys.readouterr().err  # back at the trained scale: nothing to say
+
+    # Two trackers on cameras of different focal lengths share one loaded pair: each has its own
+    # input scale, and the shared detector keeps its own (one used to retune the other's).
+    from trocarpose.pose import PoseEstimator
+    from trocarpose.track import Tracker
+
+    pose = PoseEstimator.from_dir()
+    big = Tracker(Camera.default(), (det, pose))
+    small = Tracker(Camera.default(640, 480), (det, pose))
+    assert big.detector.config["input_scale"] == 0.5 and small.detector.config["input_scale"] == 1.0
+    assert det.config["input_scale"] == 0.5 and big.detector.session is small.detector.session is det.session
 
 
 def test_an_empty_threshold_scan_is_an_error():

@@ -156,9 +156,88 @@ def test_wrong_frames_raise_clear_errors():
     with pytest.raises(TrocarposeError, match="640x480 but the camera was calibrated for 320x240"):
         tr.update(np.zeros((480, 640, 3), np.uint8))
     with pytest.raises(TrocarposeError, match="HxWx3"):
-        tr.update(np.zeros((240, 320), np.uint8))
+        tr.update(np.zeros((240, 320, 2), np.uint8))
     with pytest.raises(TrocarposeError, match="unknown option"):
         Tracker(small_camera(), (BlobDetector(), DepthPose()), knnn=3)
+    with pytest.raises(TrocarposeError, match="camera must be a trocarpose Camera.*got str"):
+        Tracker("camera.json", (BlobDetector(), DepthPose()))
+    with pytest.raises(TrocarposeError, match="not after the previous.*reset"):
+        tr.update(draw_frame(centers(0)), 1.0)
+        tr.update(draw_frame(centers(0)), 0.5)
+
+
+def test_frames_are_converted_as_the_readers_convert_them():
+    # grey, BGRA, 16-bit and 0-1 float frames of the same picture give the same tracks as 8-bit BGR
+    bgr = [draw_frame(centers(k)) for k in range(5)]
+    variants = {
+        "bgr": bgr,
+        "grey": [f[..., 0].copy() for f in bgr],
+        "bgra": [np.dstack([f, np.full(f.shape[:2], 255, np.uint8)]) for f in bgr],
+        "16-bit": [f.astype(np.uint16) * 257 for f in bgr],
+        "float": [f.astype(np.float32) / 255.0 for f in bgr],
+    }
+    out = {}
+    for name, frames in variants.items():
+        tr, _, _ = make()
+        out[name] = [[(t.track_id, tuple(np.round(t.position_mm, 6))) for t in tr.update(f, k / 30)]
+                     for k, f in enumerate(frames)]
+    assert out["bgr"][-1] and all(v == out["grey"] if n == "grey" else v == out["bgr"] for n, v in out.items())
+
+
+def test_options_must_have_their_types():
+    # a config file's 25.0 is 25; a fraction of a frame, a string or a bool where a count goes is an error
+    tr, _, pose = make(knn=25.0, max_age=10.0)
+    assert tr.options.knn == 25 and isinstance(tr.options.knn, int) and isinstance(tr.options.max_age, int)
+    for k in range(6):
+        tracks = tr.update(draw_frame(centers(k)), k / 30)
+    assert len(tracks) == 2 and all(t.status == "tracked" for t in tracks) and pose.calls[-1].knn == 25
+    for bad, msg in (({"knn": 25.5}, "knn: must be a whole number"), ({"detect_interval": "5"}, "detect_interval: must be a whole"),
+                     ({"max_age": 2.5}, "max_age: must be a whole"), ({"min_hits": True}, "min_hits: must be a whole"),
+                     ({"verify": 1}, "verify: must be True or False"), ({"gate": "2"}, "gate: must be a number"),
+                     ({"refine": "yes"}, r"refine: must be True or False \(or None\)")):
+        with pytest.raises(TrocarposeError, match=msg):
+            make(**bad)
+
+
+def test_a_pose_stage_failure_is_said_in_the_frame_line():
+    class Failing(DepthPose):
+        def estimate(self, *a, **kw):
+            if len(self.calls) >= 3:
+                self.calls.append(None)
+                raise TrocarposeError("detection 0: pose network returned a non-finite pose")
+            return super().estimate(*a, **kw)
+
+    tr = Tracker(small_camera(), (BlobDetector(), Failing()))
+    frames = [SimpleNamespace(index=i, timestamp_s=i / 30, image=draw_frame(centers(i)), name=f"f{i}", error=None)
+              for i in range(6)]
+    buf = io.StringIO()
+    stats = run_stream(frames, tr, buf)
+    lines = [json.loads(s) for s in buf.getvalue().splitlines()]
+    assert all("pose_error" not in d for d in lines[:3])
+    assert all(d["pose_error"] == "detection 0: pose network returned a non-finite pose" for d in lines[3:])
+    assert {t["status"] for d in lines[3:] for t in d["trocars"]} == {"predicted"}
+    assert stats.pose_errors == 3 and "pose estimator failed on 3 frames" in stats.summary()
+    tr.update(draw_frame(centers(6)), 6 / 30)
+    assert tr.last_pose_error is not None  # still failing; a frame that works clears it (reset per frame)
+
+
+def test_detections_outside_the_image_given_are_dropped():
+    class FullFrameReplay(BlobDetector):
+        """Ignores the crop it is given and returns the full frame's blobs (a misuse of the contract)."""
+
+        def __init__(self, frame):
+            super().__init__()
+            self.frame = frame
+
+        def detect(self, image, threshold=None):
+            return super().detect(self.frame)
+
+    frame = draw_frame([(60, 200), (250, 210)])
+    tr = Tracker(small_camera(), (FullFrameReplay(frame), DepthPose()), detect_interval=3)
+    for k in range(12):
+        tracks = tr.update(frame, k / 30)
+        for t in tracks:  # never placed at a crop-relative box beyond the frame
+            assert 0 <= t.bbox[1] <= 240 and 0 <= t.bbox[0] <= 320, (k, t.bbox)
 
 
 def test_stream_error_lines_and_contract():

@@ -7,6 +7,7 @@ detector, pose estimator or tracker.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -85,3 +86,34 @@ class TrocarPose:
         R = self.rotation
         return {"R_m2c": [[json_number(v, nd) for v in row] for row in R] if np.all(np.isfinite(R)) else None,
                 "roll_uncertainty_deg": json_number(self.roll_uncertainty_deg, 3)}
+
+
+@runtime_checkable
+class DetectorLike(Protocol):
+    """What :class:`trocarpose.track.Tracker` (and ``eval``) need of a detector.
+
+    ``detect`` gets a BGR uint8 image: the full frame, or (in a tracker, between full-frame
+    searches) a square region around a track or a horizontal band of the frame; it returns the
+    trocars in *that* image's pixels, best first.  ``threshold``: a lower score threshold the
+    tracker asks for near a known track (None: the detector's own).  Optional: a
+    ``score_threshold`` attribute (the score a new track needs) and ``for_camera(camera)``
+    (a copy tuned to a camera's focal length)."""
+
+    def detect(self, image_bgr: np.ndarray, threshold: float | None = None) -> list[Detection]: ...
+
+
+@runtime_checkable
+class PoseEstimatorLike(Protocol):
+    """What :class:`trocarpose.track.Tracker` needs of a pose estimator: one :class:`TrocarPose`
+    per detection, in order.  ``prior_axes``: per detection None or the track's previous axis (3,)
+    (for an estimator whose ``mode`` is "so3", its whole previous rotation (3,3)); ``knn``: how
+    many codebook neighbours of it to search; ``prior_sigma_deg``: the width of a Gaussian prior
+    around it; ``refine``: the geometric refinement (None: the model's choice).  A
+    :class:`~trocarpose.errors.TrocarposeError` marks a frame whose poses failed: the tracks
+    coast and the stream line says ``"pose_error"``.  Read by the tracker when present:
+    ``extras["similarity"]`` (the full-search test), ``extras["low_contrast"]`` (a crop with
+    nothing in it), ``extras["visible_fraction"]`` (depth holds)."""
+
+    def estimate(self, image_bgr: np.ndarray, camera, detections: list[Detection], prior_axes=None,
+                 knn: int | None = None, refine: bool | None = True,
+                 prior_sigma_deg: float | None = None) -> list[TrocarPose]: ...

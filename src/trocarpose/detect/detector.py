@@ -180,12 +180,24 @@ class Detector:
                                           for lv in trained["pyramid"]]
             self.config["input_scale"] = s
             key = (round(f, 3), s)
-            if key not in self._noted:  # said with the first detection, after any error in the options
+            if s != s0 and key not in self._noted:  # said with the first detection, after any error in the options
                 self._noted.add(key)
                 self._note = (f"note: the camera's focal length ({f:g} px) is {ratio:.2f}x the detector's training "
                               f"cameras' ({f_train:g} px): images are fed to it at scale {s:g} (not {s0:g}), so that "
                               "trocars have the size it was trained on")
         return float(self.config["input_scale"])
+
+    def for_camera(self, camera) -> "Detector":
+        """A detector for ``camera`` (:meth:`match_camera`) that shares this one's network and
+        verifier but has its own input scale: two trackers on cameras of different focal lengths
+        can share one loaded model without retuning each other's detector."""
+        import copy
+
+        other = copy.copy(self)
+        other.config = copy.deepcopy(self.config)
+        other._noted, other._note = set(), None
+        other.match_camera(camera)
+        return other
 
     @classmethod
     def from_dir(cls, model_dir: str | Path | None = None, threads: int | None = None,

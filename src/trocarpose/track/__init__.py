@@ -8,7 +8,8 @@ for the JSON-lines format of ``trocarpose track``.
 
 from .kalman_box import KalmanBox, KalmanBoxParams
 from .sort import Sort, SortParams, SortTrack
+from .stream import StreamStats, run_stream
 from .tracker import STATUSES, Tracker, TrackerOptions, TrocarTrack
 
-__all__ = ["KalmanBox", "KalmanBoxParams", "Sort", "SortParams", "SortTrack", "STATUSES", "Tracker",
-           "TrackerOptions", "TrocarTrack"]
+__all__ = ["KalmanBox", "KalmanBoxParams", "Sort", "SortParams", "SortTrack", "STATUSES", "StreamStats", "Tracker",
+           "TrackerOptions", "TrocarTrack", "run_stream"]

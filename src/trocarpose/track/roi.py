@@ -12,6 +12,21 @@ import numpy as np
 from ..types import Detection
 
 
+def detect_on(detector, image: np.ndarray, threshold: float | None = None) -> list[Detection]:
+    """``detector.detect`` on ``image`` (a full frame, a region or a band), keeping only detections
+    whose centre is finite and inside that image: boxes are read in its pixels, so one outside it
+    (a detector that ignores its input, e.g. a replay of full-frame boxes) would be placed wrong."""
+    dets = detector.detect(image) if threshold is None else detector.detect(image, threshold=threshold)
+    h, w = image.shape[:2]
+    out = []
+    for d in dets:
+        b = np.asarray(d.bbox, dtype=float)
+        c = b[:2] + b[2:] / 2.0
+        if np.all(np.isfinite(b)) and 0.0 <= c[0] <= w and 0.0 <= c[1] <= h:
+            out.append(d)
+    return out
+
+
 def roi_square(center: np.ndarray, box_size: float, scale: float, min_side: int, multiple: float,
                width: int, height: int) -> tuple[int, int, int, int]:
     """(x0, y0, w, h) [px] of a square of side ~ ``scale`` x ``box_size`` (>= ``min_side``,
@@ -41,7 +56,7 @@ def detect_in_rois(detector, image: np.ndarray, boxes: list[np.ndarray], scale: 
     def run(c, size):  # -> (whole detections, cut ones), in full-image pixels
         x0, y0, w, h = roi_square(c, size, scale, min_side, multiple, W, H)
         crop = image[y0:y0 + h, x0:x0 + w]
-        dets = detector.detect(crop) if threshold is None else detector.detect(crop, threshold=threshold)
+        dets = detect_on(detector, crop, threshold)
         whole, cut = [], []
         for d in dets:
             lx, ly, bw, bh = (float(v) for v in d.bbox)  # crop pixels
@@ -96,7 +111,7 @@ def detect_in_band(detector, image: np.ndarray, band: tuple[int, int, int, int],
     x0, y0, w, h = band
     H = image.shape[0]
     crop = image[y0:y0 + h, x0:x0 + w]
-    dets = detector.detect(crop) if threshold is None else detector.detect(crop, threshold=threshold)
+    dets = detect_on(detector, crop, threshold)
     out = []
     for d in dets:
         bb = np.asarray(d.bbox, dtype=float).copy()

@@ -136,6 +136,7 @@ class StreamStats:
     out_failed: str | None = None  # why --out stopped being written (the stream went on over --publish)
     first_error: str | None = None
     dropped: int = 0  # live frames skipped to stay current
+    pose_errors: int = 0  # frames whose pose stage failed (their trocars coasted)
     last: dict | None = field(default=None, repr=False)  # the last frame line's record
 
     def summary(self) -> str:
@@ -146,6 +147,8 @@ class StreamStats:
              f"pipeline median {np.median(ms):.1f} ms/frame, {fps:.1f} frames/s overall")
         if self.dropped:
             s += f"; {self.dropped} live frames skipped to keep up (--every-frame keeps them)"
+        if self.pose_errors:
+            s += f"; the pose estimator failed on {self.pose_errors} frames (\"pose_error\" in their lines)"
         if self.first_error:
             s += f"; first error: {self.first_error}"
         return s
@@ -218,9 +221,17 @@ def _stream(frames, tracker, out, overlay, publisher, preview, max_frames, progr
             except TrocarposeError as exc:
                 rec = error_record(fr.index, fr.timestamp_s, str(exc))
             else:
-                rec = frame_record(fr.index, fr.timestamp_s, tracks, tracker.last_timing)
-                stats.total_ms.append(tracker.last_timing["total"])
+                timing = getattr(tracker, "last_timing", None) or {}
+                rec = frame_record(fr.index, fr.timestamp_s, tracks, timing)
+                stats.total_ms.append(float(timing.get("total", 0.0)))
                 stats.ids.update(t.track_id for t in tracks)
+                pose_error = getattr(tracker, "last_pose_error", None)
+                if pose_error:  # the pose stage failed on this frame: its trocars coast, and the line says why
+                    rec["pose_error"] = shown_name(str(pose_error))
+                    if not stats.pose_errors:
+                        tell(f"trocarpose track: warning: frame {fr.index}: the pose estimator failed ({pose_error}); "
+                             "its trocars coast (the lines say \"pose_error\")")
+                    stats.pose_errors += 1
         if getattr(frames, "file_names", False):  # which file each line is about (folders)
             rec["image"] = shown_name(fr.name)
         if "error" in rec:

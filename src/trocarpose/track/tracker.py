@@ -83,10 +83,11 @@ from ..camera import Camera
 from ..datasets.jsonio import json_number
 from ..errors import TrocarposeError, is_finite_number
 from ..geometry import rotation_between
+from ..detect.detector import check_image
 from ..io.frames import blank_problem
-from ..types import Detection, TrocarPose
+from ..types import Detection, DetectorLike, PoseEstimatorLike, TrocarPose
 from .pose_filter import PoseSmoother, is_jump
-from .roi import detect_in_band, detect_in_rois, merge_duplicates, scan_band
+from .roi import detect_in_band, detect_in_rois, detect_on, merge_duplicates, scan_band
 from .sort import Sort, SortParams, SortTrack
 
 STATUSES = ("new", "tracked", "predicted")
@@ -268,6 +269,20 @@ class TrackerOptions:
     detector_flip: bool | None = None  # the detector's test-time flip (None: its detector.json)
 
     def __post_init__(self):
+        # Counts must be whole numbers: a config file's 25.0 is 25, but 2.5 frames or "5" is a
+        # mistake (a float knn once made every frame's pose fail inside the stream, silently).
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.type in ("int", "int | None") and not (v is None and f.type != "int"):
+                if isinstance(v, bool) or not is_finite_number(v) or float(v) != int(v):
+                    raise TrocarposeError(f"{f.name}: must be a whole number, got {v!r}")
+                setattr(self, f.name, int(v))
+            elif f.type in ("bool", "bool | None") and not (v is None and f.type != "bool"):
+                if not isinstance(v, (bool, np.bool_)):
+                    raise TrocarposeError(f"{f.name}: must be True or False{' (or None)' if 'None' in f.type else ''}, got {v!r}")
+                setattr(self, f.name, bool(v))
+            elif f.type == "float" and (isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating))):
+                raise TrocarposeError(f"{f.name}: must be a number, got {v!r}")
         if self.full_frame not in ("scan", "interval"):
             raise TrocarposeError(f"full_frame: must be 'scan' or 'interval', got {self.full_frame!r}")
         if self.detect_interval < 1:
@@ -314,8 +329,9 @@ class TrackerOptions:
             raise TrocarposeError(f"tta: must be 'none', 'flip4', 'd4', 'rot4' or None (the model's own), got {self.tta!r}")
 
 
-def load_models(models=None, threads: int | None = None, tta: str | None = None, verify: bool = True,
-                detector_flip: bool | None = None):
+def load_models(models: str | Path | tuple[DetectorLike, PoseEstimatorLike] | None = None, threads: int | None = None,
+                tta: str | None = None, verify: bool = True,
+                detector_flip: bool | None = None) -> tuple[DetectorLike, PoseEstimatorLike]:
     """(detector, pose_estimator) from None (shipped models), a model folder, or a ready pair."""
     if isinstance(models, (tuple, list)):
         if len(models) != 2:
@@ -349,25 +365,31 @@ class Tracker:
     """Tracks 0..N trocars in a video stream (see the module docstring for the per-frame steps).
 
     camera: the calibrated camera; frames of another size are refused.
-    models: None (the shipped models), a model folder, or a (detector, pose_estimator) pair with
-      ``detector.detect(image) -> list[Detection]`` and ``pose_estimator.estimate(image, camera,
-      detections, prior_axes=None, knn=None, refine=True, prior_sigma_deg=None) -> list[TrocarPose]``
-      (``prior_sigma_deg``: width of the temporal prior around ``prior_axes``; None = none; an
-      estimator whose ``mode`` is "so3" gets each track's whole previous rotation (3,3) as its
-      prior where it returned one, so that the roll is searched near it too).
+    models: None (the shipped models), a model folder, or a (detector, pose_estimator) pair: any
+      objects with the methods of :class:`~trocarpose.types.DetectorLike` and
+      :class:`~trocarpose.types.PoseEstimatorLike` (the detector is also run on regions and bands
+      of the frame, and gives boxes in the pixels of the image it is given; those centred outside
+      it are dropped).
     options: :class:`TrackerOptions` fields as keywords.
     """
 
-    def __init__(self, camera: Camera, models=None, **options):
+    def __init__(self, camera: Camera, models: str | Path | tuple[DetectorLike, PoseEstimatorLike] | None = None,
+                 **options):
         known = {f.name for f in fields(TrackerOptions)}
         bad = sorted(set(options) - known)
         if bad:
             raise TrocarposeError(f"Tracker: unknown option(s) {', '.join(bad)}")
         self.options = TrackerOptions(**options)
+        if not isinstance(camera, Camera):
+            raise TrocarposeError(f"Tracker: camera must be a trocarpose Camera (trocarpose.camera.load_camera(path) "
+                                  f"reads a camera file), got {type(camera).__name__}")
         self.camera = camera
         self.detector, self.pose_estimator = load_models(models, self.options.threads, self.options.tta,
                                                                 self.options.verify, self.options.detector_flip)
-        if hasattr(self.detector, "match_camera"):  # the trocars' size in the network's input
+        # the trocars' size in the network's input, in a copy: a shared detector keeps its own scale
+        if hasattr(self.detector, "for_camera"):
+            self.detector = self.detector.for_camera(camera)
+        elif hasattr(self.detector, "match_camera"):
             self.detector.match_camera(camera)
         cfg = getattr(self.detector, "config", {}) or {}
         # Crop sides step by input_multiple / input_scale full px (32 at 0.5, 21.3 at 0.75), so a
@@ -394,15 +416,23 @@ class Tracker:
 
     # -- per frame -------------------------------------------------------------------------
     def update(self, image: np.ndarray, timestamp: float | None = None, name: str = "frame") -> list[TrocarTrack]:
-        """Process one BGR frame; returns the confirmed tracks (sorted by id) with their poses.
+        """Process one frame; returns the confirmed tracks (sorted by id) with their poses.
 
-        Raises TrocarposeError for a frame of the wrong size or type (the stream goes on)."""
+        image: (H,W,3) uint8 in OpenCV's BGR order, at the camera's size (grey, BGRA, 12/16-bit
+        and 0-1 float frames are converted as the file readers do; an RGB frame must be turned to
+        BGR first, ``image[..., ::-1]``: the network was trained on BGR).  timestamp: the frame's
+        time in seconds (any origin, strictly increasing; None: one frame period after the last);
+        the frame gap rules count in seconds, so milliseconds or ROS nanoseconds must be converted.
+        A new video needs :meth:`reset` (or a new Tracker).
+
+        Raises TrocarposeError for a frame of the wrong size or type, or a timestamp that does not
+        advance (the tracker's state is kept, so a stream can go on with the next frame).  When the
+        pose estimator fails on a frame, its trocars coast and ``last_pose_error`` says why."""
         t0 = time.perf_counter()
-        if image is None or not hasattr(image, "shape") or np.ndim(image) != 3 or image.shape[2] != 3:
-            raise TrocarposeError(f"{name}: expected an HxWx3 BGR image, got {getattr(image, 'shape', type(image).__name__)}")
+        self.last_pose_error = None  # this frame's, if its pose stage fails
+        # grey, BGRA, 12/16-bit and 0-1 float frames become 8-bit BGR as in every reader (and the detector)
+        image = check_image(image, name)
         self.camera.check_image(image, name)
-        if image.dtype != np.uint8:
-            raise TrocarposeError(f"{name}: expected uint8 pixels, got {image.dtype}")
         blank = blank_problem(image)
         if blank:
             raise TrocarposeError(f"{name}: {blank}")
@@ -413,7 +443,7 @@ class Tracker:
                 raise TrocarposeError(f"{name}: timestamp must be a finite number of seconds (or None), got {timestamp!r}")
             if self._last_t is not None and float(timestamp) <= self._last_t:
                 raise TrocarposeError(f"{name}: timestamp {float(timestamp):.6f} s is not after the previous frame's "
-                                      f"{self._last_t:.6f} s; frame skipped")
+                                      f"{self._last_t:.6f} s; frame skipped (a new video needs Tracker.reset())")
         self.frame_index += 1
         # plausible frame intervals the period is learnt from (a burst's are not)
         known = sum(1 for d in self._periods if d >= MIN_FRAME_PERIOD_S)
@@ -521,7 +551,7 @@ class Tracker:
                     or any(t.time_since_update >= 2 for t in confirmed) or any(not t.confirmed for t in live))
         self.last_band = None
         if full:
-            dets = list(self.detector.detect(image))
+            dets = detect_on(self.detector, image)
             self._last_full = self.frame_index
             self._scan_step = 0
         else:
