@@ -269,6 +269,13 @@ def test_polygons_round_trip_a_disk():
     assert ann["bbox"] == [25, 15, 31, 31] and ann["area"] == m.sum()
     with pytest.raises(TrocarposeError, match="unknown segmentation"):
         coco_annotation_from_mask(m, "bitmap")
+    # A ring (a hub seen from above: the lumen) cannot be a COCO polygon, which decoders fill:
+    # it gets RLE, which decodes to the ring, as its area says.
+    ring = m & ((xx - 40) ** 2 + (yy - 30) ** 2 > 6**2)
+    ann = coco_annotation_from_mask(ring[10:50, 20:60], "polygon", offset=(20, 10), image_size=(80, 60))
+    assert isinstance(ann["segmentation"], dict) and ann["area"] == ring.sum()
+    assert np.array_equal(rle_to_mask(ann["segmentation"]), ring)
+    assert isinstance(coco_annotation_from_mask(m, "polygon")["segmentation"], list)  # no hole: polygons
 
 
 def test_json_is_deterministic_and_numeric_keys_ordered():

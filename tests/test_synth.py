@@ -194,6 +194,44 @@ def test_user_backgrounds(tmp_path):
     assert any(blueish)
 
 
+def test_cad_models_are_laid_out_by_their_own_size(tmp_path, capsys):
+    """A --cad model's extent spaces the trocars (the 23G hub's let a 3x port's copies
+    interpenetrate) and decides whether an instrument fits through it."""
+    import trimesh
+
+    from trocarpose.synth.generator import ImageSynthesizer
+    from trocarpose.trocar import HubExtent, make_trocar_mesh
+
+    big = make_trocar_mesh()
+    big.apply_scale(3.0)
+    big.export(tmp_path / "port3x.stl")
+    cfg = SynthConfig(out=tmp_path / "unused", count=1, seed=0, max_trocars=6, cad=tmp_path / "port3x.stl",
+                      camera=Camera.default(320, 240))
+    syn = ImageSynthesizer(cfg)
+    try:
+        ext = syn.sampler.p.dims
+        assert isinstance(ext, HubExtent) and ext.max_radius == pytest.approx(3.645, abs=1e-3)
+        assert syn.sampler.p.tool_fraction == cfg.tool_fraction  # its lumen (2 mm) takes the 0.6 mm tool
+        r = float(np.hypot(ext.max_radius, ext.height / 2))
+        pairs = 0
+        for i in range(60):
+            sc = syn.sampler.sample(syn.rng(i))
+            c = [q.t + q.R[:, 2] * ext.height / 2 for q in sc.trocars]
+            for a in range(len(c)):
+                for b in range(a + 1, len(c)):
+                    pairs += 1
+                    assert np.linalg.norm(c[a] - c[b]) >= 2 * r - 1e-6
+        assert pairs > 20
+    finally:
+        syn.close()
+    # a solid model with its origin at mid-height: said, and no instrument through it
+    trimesh.creation.cylinder(radius=1.2, height=1.8, sections=48).export(tmp_path / "solid.stl")
+    assert main(["synth", "--out", str(tmp_path / "s"), "--count", "2", "--seed", "1", "--width", "320",
+                 "--height", "240", "--workers", "1", "--no-progress", "--cad", str(tmp_path / "solid.stl")]) == 0
+    err = capsys.readouterr().err
+    assert "lowest point is at z = -0.9 mm, not 0" in err and "no instruments through it" in err
+
+
 def test_distort_renders_the_same_scenes_through_the_lens(tmp_path, capsys):
     """--distort: the pinhole scene of the same seed, resampled through the lens (masks exactly,
     by nearest-neighbour lookup, where the lens looks inside the pinhole frame; a barrel lens also
@@ -224,8 +262,9 @@ def test_distort_renders_the_same_scenes_through_the_lens(tmp_path, capsys):
         for i, (a, b) in enumerate(zip(sd.instances, sp.instances)):
             np.testing.assert_allclose(a.R, b.R)
             np.testing.assert_allclose(a.t, b.t)
-            warped = cv2.remap(sp.load_mask(i, visible=False).astype(np.uint8), src[..., 0], src[..., 1],
-                               cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) > 0
+            # the pinhole silhouette interpolated between pixel centres and cut at half
+            warped = cv2.remap(sp.load_mask(i, visible=False).astype(np.uint8) * np.uint8(255), src[..., 0],
+                               src[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT) >= 128
             full = sd.load_mask(i, visible=False)
             np.testing.assert_array_equal(full[inside], warped[inside])
             if a.visib_fract > 0:  # the mask reaches as far as the box (nothing cut at the pinhole edge)

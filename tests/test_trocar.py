@@ -149,6 +149,31 @@ def test_load_cad_round_trip(tmp_path, trocar, suffix):
     np.testing.assert_allclose(m2.bounds, trocar.bounds, rtol=1e-5, atol=1e-3)
 
 
+def test_cad_frame_winding_and_extent(tmp_path, trocar):
+    from trocarpose.trocar import HubExtent, frame_note
+
+    # a file wound inside out is turned right (BOP tools shade by the normals)
+    inverted = trocar.copy()
+    inverted.invert()
+    assert inverted.volume < 0
+    inverted.export(tmp_path / "inv.ply")
+    m = load_cad(tmp_path / "inv.ply")
+    assert m.volume == pytest.approx(trocar.volume, rel=1e-4)
+    # the model frame: origin at the base's centre; a model centred at mid-height is said
+    assert frame_note(trocar) is None
+    mid = trocar.copy().apply_translation([0.0, 0.0, -0.88])
+    assert "lowest point is at z = -0.88 mm, not 0" in frame_note(mid, "mid.stl")
+    side = trocar.copy().apply_translation([0.5, 0.0, 0.0])
+    assert "not on the z-axis" in frame_note(side)
+    # what the scene layout reads, like TrocarDims: the 23G hub's own, a 3x port's, no lumen in a solid
+    e = HubExtent.of_mesh(trocar)
+    assert e.height == pytest.approx(TROCAR_23G.height) and e.max_radius == pytest.approx(TROCAR_23G.max_radius)
+    assert e.lumen_radius == pytest.approx(TROCAR_23G.lumen_radius, abs=0.005)
+    big = HubExtent.of_mesh(trocar.copy().apply_scale(3.0))
+    assert big.max_radius == pytest.approx(3 * TROCAR_23G.max_radius) and big.height == pytest.approx(3 * TROCAR_23G.height)
+    assert HubExtent.of_mesh(trimesh.creation.cylinder(radius=1.0, height=2.0)).lumen_radius == 0.0
+
+
 def test_load_cad_errors(tmp_path):
     with pytest.raises(TrocarposeError, match="not found"):
         load_cad(tmp_path / "missing.stl")

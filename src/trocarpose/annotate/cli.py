@@ -268,9 +268,12 @@ def _annotate(args) -> int:
     camera = load_camera(args.camera)
     mesh, keypoints = None, None
     if args.model is not None:
-        from ..trocar import load_cad
+        from ..trocar import frame_note, load_cad
 
         mesh = load_cad(args.model, args.model_scale)
+        note = frame_note(mesh, str(args.model))
+        if note:
+            print(f"annotate: {note}", file=sys.stderr)
         keypoints = _load_keypoints(args.keypoints) if args.keypoints else {}
     elif args.keypoints:
         from ..trocar import TROCAR_23G, make_trocar_mesh

@@ -107,6 +107,16 @@ def mask_to_polygons(mask: np.ndarray) -> list[list[float]]:
     return [[float(v) for v in ((c.reshape(-1, 2).astype(float) + 0.5) / 2.0).ravel()] for c in contours]
 
 
+def has_holes(mask: np.ndarray) -> bool:
+    """Whether a mask (h,w) has a hole (background enclosed by it, 8-connected): a trocar's lumen
+    seen from above is one, which COCO polygons cannot hold."""
+    m = np.ascontiguousarray(mask, dtype=np.uint8)
+    if not m.any():
+        return False
+    _, hierarchy = cv2.findContours(m, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    return hierarchy is not None and bool(np.any(hierarchy[0][:, 3] >= 0))
+
+
 def polygons_to_mask(polygons: Sequence[Sequence[float]], height: int, width: int) -> np.ndarray:
     """(H,W) bool mask filled from COCO polygons: the pixels whose centres lie inside (the
     inverse of :func:`mask_to_polygons`).  cv2.fillPoly puts pixel centres on integers, hence the
@@ -130,7 +140,9 @@ def coco_annotation_from_mask(mask_visib: np.ndarray, segmentation: str | None =
 
     mask_visib: (h,w) bool, the whole image or a crop of it at ``offset`` (x0, y0) in an image
     of ``image_size`` (W, H) (crops make the RLE/polygon cheap for tiny objects).
-    segmentation: "rle", "polygon" or None.
+    segmentation: "rle", "polygon" or None.  A mask with a hole (the lumen) gets RLE even when
+    polygons are asked for: COCO decoders fill every polygon, so the lumen's pixels would be
+    counted as the object's, against ``area``.
     """
     m = np.asarray(mask_visib, dtype=bool)
     x0, y0 = offset
@@ -140,6 +152,8 @@ def coco_annotation_from_mask(mask_visib: np.ndarray, segmentation: str | None =
         box[1] += y0
     ann = {"bbox": box, "area": int(np.count_nonzero(m))}
     if segmentation == "rle":
+        ann["segmentation"] = mask_to_rle(m, offset, image_size)
+    elif segmentation == "polygon" and has_holes(m):
         ann["segmentation"] = mask_to_rle(m, offset, image_size)
     elif segmentation == "polygon":
         ann["segmentation"] = [[v + (x0 if i % 2 == 0 else y0) for i, v in enumerate(p)] for p in mask_to_polygons(m)]

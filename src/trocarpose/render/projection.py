@@ -82,7 +82,9 @@ def project_vertices_bbox(
     bbox = [x1, y1, x2 - x1, y2 - y1] (top-left corner, width, height; x = column, y = row).
     integer=True rounds outwards to whole pixels, x1 = floor(min u), x2 = ceil(max u) (same for
     y), so the box contains every pixel whose centre the silhouette covers; BOP's own bbox_obj
-    (from the rendered mask's pixel indices) then lies inside it, at most 1 px in on each edge.
+    (from the rendered mask's pixel indices) then lies inside it, usually 0-1 px in on each edge
+    and up to 2-3 px where a rounded edge's extreme falls between two pixel rows or columns (no
+    pixel centre there is covered).
     integer=False returns the exact float extent. clip=True clips the corners to the image
     [0, width-1] x [0, height-1] like calc_2d_bbox(..., clip=True) (needs im_size = (width, height));
     BOP's bbox_obj is not clipped (it may extend beyond the image).

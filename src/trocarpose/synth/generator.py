@@ -5,11 +5,14 @@ Per image (index i of the split):
 1. a :class:`~trocarpose.synth.scene.Scene` (trocars, tools, occluders, materials, lights);
 2. a background from the worker's :class:`~trocarpose.synth.backgrounds.BackgroundPool`, with
    an eyeball painted under the trocars of the ``eye`` layout (and sometimes elsewhere);
-3. the objects rendered with 4x MSAA (anti-aliased edges: trocars are only 15-30 px wide), a soft
+3. the objects rendered with 3x3 supersamples per pixel (anti-aliased edges: trocars are only
+   15-30 px wide), a soft
    contact shadow, then composited; sometimes a 2-D blob occludes part of a trocar;
 4. spotlight, vignette, colour, exposure, blur and noise (:mod:`.augment`); JPEG at a random
    quality 70-95 (its artefacts are part of the randomisation);
-5. masks (full and visible, exact: from the single-sampled id pass, minus 2-D occluders), boxes,
+5. masks (full and visible, exact for a pinhole camera: from the single-sampled id pass, minus
+   2-D occluders; through a lens, resampled bilinearly and cut at half, so a few boundary pixels
+   per trocar differ from a lens ray-cast: 403 of 15 276 on 12 images at k1 = -0.18), boxes,
    visibility, COCO annotations.
 
 Determinism: image i draws every random number from ``SeedSequence(seed, spawn_key=(i,))`` and
@@ -112,6 +115,11 @@ class SynthConfig:
         }
 
 
+def tools_fit(dims) -> bool:
+    """Whether an instrument fits through the hub's channel along its axis (with 0.02 mm to spare)."""
+    return dims.lumen_radius > TOOL_DIAMETER / 2.0 + 0.02
+
+
 def trocar_mesh(cfg: SynthConfig):
     from ..trocar import TROCAR_23G, load_cad, make_trocar_mesh
 
@@ -138,7 +146,7 @@ class ImageSynthesizer:
 
     def __init__(self, cfg: SynthConfig, user_files: list[Path] | None = None):
         from ..render import Material, Renderer
-        from ..trocar import make_instrument_mesh
+        from ..trocar import TROCAR_23G, HubExtent, make_instrument_mesh
 
         self.cfg = cfg
         cam = cfg.camera
@@ -164,7 +172,6 @@ class ImageSynthesizer:
         # behind the phantom. A thin disc just above the hub's base; not part of the annotated model.
         self.has_floor = cfg.cad is None
         if self.has_floor:
-            from ..trocar import TROCAR_23G
             import trimesh
 
             floor = trimesh.creation.cylinder(radius=TROCAR_23G.lumen_radius * 0.995, height=0.02, sections=32)
@@ -174,7 +181,11 @@ class ImageSynthesizer:
             user_files = load_user_backgrounds(cfg.backgrounds)
         self.pool = BackgroundPool(cfg.seed, self.W, self.H, size=cfg.pool_size, user_files=user_files)
         self.noise = make_noise_tile(cfg.seed, self.W, self.H)
-        self.sampler = SceneSampler(cam, SceneParams(max_trocars=cfg.max_trocars, tool_fraction=cfg.tool_fraction))
+        # A CAD model's own extent spaces the trocars and threads the instruments (the 23G hub's
+        # let 3x larger models interpenetrate, and would put tools through a narrower one's wall).
+        dims = TROCAR_23G if cfg.cad is None else HubExtent.of_mesh(self.mesh)
+        tools = cfg.tool_fraction if tools_fit(dims) else 0.0
+        self.sampler = SceneSampler(cam, SceneParams(max_trocars=cfg.max_trocars, tool_fraction=tools, dims=dims))
         self._Material = Material
         self.split_dir = Path(cfg.out) / cfg.split
 
@@ -343,7 +354,10 @@ class ImageSynthesizer:
         img = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
         def warp(m):
-            return cv2.remap(m.view(np.uint8), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) > 0
+            # the silhouette's edge interpolated between pixel centres, cut at half: nearest-neighbour
+            # sampling moved it by up to half a pixel (IoU 0.93-0.98 against a lens ray-cast)
+            v = cv2.remap(m.view(np.uint8) * np.uint8(255), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            return v >= 128
 
         boxes = []
         for q in scene.trocars:
@@ -498,7 +512,7 @@ def generate(cfg: SynthConfig, progress: bool = True, overwrite: bool = False) -
     from tqdm import tqdm
 
     from ..trocar import write_bop_models
-    from ..trocar.cad import is_symmetric_about_z
+    from ..trocar.cad import HubExtent, frame_note, is_symmetric_about_z
 
     cfg.validate()
     user_files = load_user_backgrounds(cfg.backgrounds) if cfg.backgrounds is not None else None
@@ -506,6 +520,13 @@ def generate(cfg: SynthConfig, progress: bool = True, overwrite: bool = False) -
     _prepare_output(cfg, overwrite)
     out = Path(cfg.out)
     symmetric = is_symmetric_about_z(mesh)  # a --cad model need not be
+    if cfg.cad is not None:
+        note = frame_note(mesh, str(cfg.cad))
+        if note:
+            print(f"synth: {note}", file=sys.stderr)
+        if cfg.tool_fraction > 0 and not tools_fit(HubExtent.of_mesh(mesh)):
+            print(f"synth: {cfg.cad} has no channel along its z-axis wide enough for the {TOOL_DIAMETER:g} mm "
+                  "instrument: no instruments through it (--tool-fraction is ignored)", file=sys.stderr)
     if not symmetric:
         print("synth: the CAD model is not rotationally symmetric about z: models_info.json lists no continuous "
               "symmetry (train its pose network with --codebook so3)", file=sys.stderr)

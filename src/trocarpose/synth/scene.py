@@ -24,7 +24,7 @@ import numpy as np
 from ..camera import Camera
 from ..geometry import R_from_axis
 from ..render import Light, Material
-from ..trocar import TROCAR_23G, TrocarDims, instrument_pose_through_trocar
+from ..trocar import TROCAR_23G, HubExtent, TrocarDims, instrument_pose_through_trocar
 
 TOOL_LENGTH = 30.0
 TOOL_DIAMETER = 0.6
@@ -47,7 +47,7 @@ class SceneParams:
     max_view_angle_deg: float = 85.0
     edge_fraction: float = 0.1  # trocars whose origin may sit right at the border (truncated)
     occluder_fraction: float = 0.12  # images with a 3-D shaft crossing in front of a trocar
-    dims: TrocarDims = TROCAR_23G
+    dims: TrocarDims | HubExtent = TROCAR_23G  # what the layout reads: height, max_radius, lumen_radius
 
 
 @dataclass

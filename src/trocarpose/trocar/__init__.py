@@ -5,6 +5,8 @@ centre of the hub's base (z = 0); the top of the flange is at z = dims.height. U
 """
 
 from .cad import (
+    HubExtent,
+    frame_note,
     load_cad,
     mesh_diameter,
     models_info_entry,
@@ -18,6 +20,6 @@ from .model import TROCAR_23G, TrocarDims, make_trocar_mesh, trocar_keypoints, t
 __all__ = [
     "TROCAR_23G", "TrocarDims", "make_trocar_mesh", "trocar_keypoints", "trocar_profile",
     "instrument_pose_through_trocar", "make_instrument_mesh", "sclera_clip_plane",
-    "load_cad", "mesh_diameter", "models_info_entry", "read_bop_model", "read_models_info",
+    "HubExtent", "frame_note", "load_cad", "mesh_diameter", "models_info_entry", "read_bop_model", "read_models_info",
     "write_bop_models",
 ]

@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import json
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +57,8 @@ def load_cad(path: str | os.PathLike, scale: float = 1.0) -> trimesh.Trimesh:
         raise TrocarposeError(f"{p}: mesh has NaN or infinite vertices")
     if scale != 1.0:
         mesh.apply_scale(float(scale))
+    if mesh.is_watertight and mesh.volume < 0:  # wound inside out: BOP tools shade by the normals
+        mesh.invert()
     # A model in metres (the commonest CAD mistake) renders to no pixel at all, and a dataset of
     # empty instances would be written without a word: its size says which unit it is in.
     size = float(np.ptp(np.asarray(mesh.vertices, dtype=float), axis=0).max())
@@ -70,6 +73,55 @@ def load_cad(path: str | os.PathLike, scale: float = 1.0) -> trimesh.Trimesh:
         raise TrocarposeError(f"{p}: the model is {size:.4g} mm across after scaling by {scale:g}, "
                               f"not a trocar's size ({CAD_SIZE_MM[0]:g}-{CAD_SIZE_MM[1]:g} mm): {hint}")
     return mesh
+
+
+@dataclass(frozen=True)
+class HubExtent:
+    """What the scene layout needs of a hub [mm], like :class:`~trocarpose.trocar.TrocarDims`:
+    ``height`` along the model z (base at z = 0), ``max_radius`` from the z-axis, and
+    ``lumen_radius``, the radius of the free channel along the z-axis (0 when a ray along the axis
+    hits the model: no through hole an instrument could pass)."""
+
+    height: float
+    max_radius: float
+    lumen_radius: float
+
+    @classmethod
+    def of_mesh(cls, mesh: trimesh.Trimesh) -> "HubExtent":
+        v = np.asarray(mesh.vertices, dtype=float)
+        r = np.hypot(v[:, 0], v[:, 1])
+        # A through hole: no triangle's xy projection holds the axis point (0, 0).
+        tri = v[np.asarray(mesh.faces)][:, :, :2]
+        a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+
+        def cross(p, q):
+            return p[:, 0] * q[:, 1] - p[:, 1] * q[:, 0]
+
+        s1, s2, s3 = cross(b - a, -a), cross(c - b, -b), cross(a - c, -c)
+        covers = ((s1 >= 0) & (s2 >= 0) & (s3 >= 0)) | ((s1 <= 0) & (s2 <= 0) & (s3 <= 0))
+        # the lumen's wall is a polygon through its vertices: its chords come in by cos(pi / n)
+        lumen = 0.0 if np.any(covers) else float(r.min() * np.cos(np.pi / 64))
+        return cls(float(np.ptp(v[:, 2])), float(r.max()), lumen)
+
+
+def frame_note(mesh: trimesh.Trimesh, name: str = "the CAD model") -> str | None:
+    """A note when a mesh does not look like it follows the model frame (origin at the centre of
+    the hub's base, z along its axis out of the eye), else None: every pose is of the mesh's own
+    origin and axis, so a model centred at mid-height gives positions that far from the entry point."""
+    v = np.asarray(mesh.vertices, dtype=float)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    size = float(np.ptp(v, axis=0).max())
+    tol = 0.02 * size
+    problems = []
+    if abs(lo[2]) > tol:
+        problems.append(f"its lowest point is at z = {lo[2]:.3g} mm, not 0")
+    centre = (lo[:2] + hi[:2]) / 2.0
+    if np.hypot(*centre) > tol:
+        problems.append(f"its footprint is centred at x, y = {centre[0]:.3g}, {centre[1]:.3g} mm, not on the z-axis")
+    if not problems:
+        return None
+    return (f"note: {name}: {' and '.join(problems)}; poses are of its own origin and z-axis (the model frame "
+            "wants the origin at the centre of the hub's base and z along its axis, out of the eye)")
 
 
 def mesh_diameter(vertices: np.ndarray) -> float:

@@ -43,7 +43,8 @@ class TrocarDims:
     lumen_radius: radius of the through hole (the cannula's lumen) the instrument passes through.
     body_height: height of the body, from the base (z = 0) to the underside of the flange.
     flange_height: height of the top flange (cap), from body_height to the top.
-    flange_radius: radius of the top flange; defaults to outer_radius (2.43 mm across).
+    flange_radius: radius of the top flange (1.215 mm, 2.43 mm across, as the base collar of the
+      23G hub; it does not follow outer_radius when that is changed).
     waist_radius: radius of the body's concave waist at mid-height (< outer_radius): the spool's
       groove between the base collar and the flange.
     base_collar_height: height of the straight collar at the base before the waist starts.
