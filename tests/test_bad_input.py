@@ -805,3 +805,13 @@ def test_a_second_sigterm_does_not_break_off_saving_the_work():
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.stdout.strip() == "saved", (r.stdout, r.stderr)
+
+
+def test_result_and_camera_constructors_say_what_is_wrong():
+    from trocarpose.camera import Camera
+    from trocarpose.types import Detection
+
+    with pytest.raises(TrocarposeError, match=r"Detection.bbox: expected \(x, y, w, h\), got 3 value"):
+        Detection([1.0, 2.0, 3.0], 0.5)
+    with pytest.raises(TrocarposeError, match=r"camera matrix K must be 3x3, got shape \(2, 3\)"):
+        Camera(K=np.eye(3)[:2], width=64, height=48)

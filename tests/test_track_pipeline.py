@@ -731,3 +731,34 @@ def test_a_hub_held_behind_its_own_motion_says_so_in_its_sigma(rate):
         assert err[-1] < 4.0 or t.to_json().get("depth_held"), k
     assert max(err) > 10.0  # held behind the motion (see above)
     assert np.mean(cover) > 0.9
+
+
+def test_scikit_surgery_style_source(tmp_path):
+    import cv2
+
+    from trocarpose.track import TrocarTrackerSource
+
+    for k in range(8):
+        cv2.imwrite(str(tmp_path / f"{k:03d}.png"), draw_frame(centers(k)))
+    (tmp_path / "005.png").write_bytes(b"not a png")
+    src = TrocarTrackerSource(str(tmp_path), small_camera(), (BlobDetector(), DepthPose()), fps=10)
+    with pytest.raises(TrocarposeError, match="start_tracking"):
+        src.get_frame()
+    with src:
+        frames, errors = [], []
+        for _ in range(8):
+            frames.append(src.get_frame())
+            errors.append(src.last_error)
+        with pytest.raises(TrocarposeError, match="no more frames"):
+            src.get_frame()
+    ports, stamps, numbers, tracking, quality = frames[4]
+    assert ports == [1, 2] and stamps == [0.4, 0.4] and numbers == [4, 4] and quality == [0.9, 0.9]
+    assert errors[4] is None and "005.png" in errors[5]
+    T = tracking[0]
+    assert T.shape == (4, 4) and np.allclose(T[3], [0, 0, 0, 1]) and T[2, 3] == pytest.approx(100.0)
+    np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-12)
+    assert frames[5] == ([], [], [], [], []) and frames[6][0] == [1, 2]  # the unreadable frame, then on
+    # after the source is stopped, start_tracking begins it again as a new video
+    src.start_tracking()
+    assert src.get_frame()[0] == [1, 2] and src.get_tool_descriptions() == ["trocar 1", "trocar 2"]
+    src.close()

@@ -25,7 +25,12 @@ class Detection:
     center_px: np.ndarray | None = None
 
     def __post_init__(self):
-        self.bbox = np.asarray(self.bbox, dtype=float).reshape(4)
+        from .errors import TrocarposeError
+
+        b = np.asarray(self.bbox, dtype=float)
+        if b.size != 4:
+            raise TrocarposeError(f"Detection.bbox: expected (x, y, w, h), got {b.size} value(s)")
+        self.bbox = b.reshape(4)
         if self.center_px is None:
             self.center_px = self.bbox[:2] + self.bbox[2:] / 2.0
         self.center_px = np.asarray(self.center_px, dtype=float).reshape(2)

@@ -46,7 +46,10 @@ class Camera:
     dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
 
     def __post_init__(self):
-        self.K = np.asarray(self.K, dtype=float).reshape(3, 3)
+        K = np.asarray(self.K, dtype=float)
+        if K.size != 9:
+            raise TrocarposeError(f"camera matrix K must be 3x3, got shape {K.shape}")
+        self.K = K.reshape(3, 3)
         self.dist = np.asarray(self.dist if self.dist is not None else np.zeros(5), dtype=float).ravel()
         self.width, self.height = int(self.width), int(self.height)
         if not np.all(np.isfinite(self.K)) or not np.all(np.isfinite(self.dist)):

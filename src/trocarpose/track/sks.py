@@ -1,0 +1,99 @@
+"""A scikit-surgery-style tracker over a camera or a recording: ``start_tracking()``,
+``get_frame()``, ``stop_tracking()``, ``close()``, ``get_tool_descriptions()``.
+
+``get_frame()`` returns what scikit-surgery's trackers (``SKSBaseTracker``, e.g.
+scikit-surgerynditracker) return, one entry per trocar in view: ``(port_handles, time_stamps,
+frame_numbers, tracking, tracking_quality)``, where a port handle is the trocar's track id, the
+time stamp the frame's time [s], the tracking a 4x4 T_cam_trocar (model to camera, mm; BOP's
+R_m2c and t_m2c, with a canonical rotation about the trocar's unobservable symmetry axis) and the
+quality its score in [0, 1].  So a pipeline written for an optical or EM tracker can read
+trocars the same way.  ``last_tracks`` holds the frame's full :class:`TrocarTrack` results
+(status, uncertainties), ``last_error`` why the last frame gave nothing, if it failed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Camera
+from ..errors import TrocarposeError
+from .tracker import Tracker, TrocarTrack
+
+
+class TrocarTrackerSource:
+    """The trocars of a frame source, tracked, read like a scikit-surgery tracker.
+
+    source: what ``trocarpose track`` takes (an image folder, a video file, a camera index or
+    device, a stream URL, ``BAG:TOPIC``) or an already opened :class:`~trocarpose.io.frames.FrameSource`;
+    camera: its calibration; models and options: as for :class:`Tracker`.  ``fps``: frame rate
+    of a folder without timestamps.csv, or the video's (overriding its container's timing).
+    """
+
+    def __init__(self, source, camera: Camera, models=None, fps: float | None = None, **options):
+        self.tracker = Tracker(camera, models, **options)  # checks the camera and the options first
+        self._spec, self._fps = source, fps
+        self._source = None
+        self._frames = None
+        self.last_tracks: list[TrocarTrack] = []
+        self.last_error: str | None = None
+
+    # -- scikit-surgery's tracker interface ----------------------------------------------
+    def start_tracking(self) -> None:
+        """Open the source (a second call while tracking does nothing)."""
+        if self._frames is not None:
+            return
+        if isinstance(self._spec, (str, Path)):
+            from ..io.frames import open_source
+
+            self._source = open_source(str(self._spec), fps=self._fps)
+        else:
+            self._source = self._spec
+        self._frames = iter(self._source)
+        self.tracker.reset()
+
+    def stop_tracking(self) -> None:
+        """Close the source; ``start_tracking`` opens it again from its start (a new video)."""
+        self._frames = None
+        if self._source is not None and self._source is not self._spec:
+            self._source.close()
+        self._source = None
+
+    def close(self) -> None:
+        self.stop_tracking()
+
+    def get_tool_descriptions(self) -> list[str]:
+        """One description per port handle of the last frame."""
+        return [f"trocar {t.track_id}" for t in self.last_tracks]
+
+    def get_frame(self) -> tuple[list[int], list[float], list[int], list[np.ndarray], list[float]]:
+        """The next frame's trocars: (port_handles, time_stamps, frame_numbers, tracking,
+        tracking_quality), lists of equal length, empty when none is in view or the frame could
+        not be used (``last_error`` says why; the tracker goes on with the next frame).  Raises
+        TrocarposeError before ``start_tracking`` and once the source has no more frames."""
+        if self._frames is None:
+            raise TrocarposeError("get_frame: call start_tracking() first")
+        fr = next(self._frames, None)
+        if fr is None:
+            raise TrocarposeError(f"get_frame: {self._spec}: no more frames")
+        self.last_tracks, self.last_error = [], None
+        if fr.image is None:
+            self.last_error = fr.error or f"{fr.name}: cannot read frame"
+        else:
+            try:
+                self.last_tracks = self.tracker.update(fr.image, fr.timestamp_s, name=fr.name)
+            except TrocarposeError as exc:
+                self.last_error = str(exc)
+            else:
+                self.last_error = self.tracker.last_pose_error
+        n = len(self.last_tracks)
+        return ([int(t.track_id) for t in self.last_tracks], [float(fr.timestamp_s)] * n, [int(fr.index)] * n,
+                [t.to_T() for t in self.last_tracks], [float(t.score) for t in self.last_tracks])
+
+    def __enter__(self) -> "TrocarTrackerSource":
+        self.start_tracking()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
