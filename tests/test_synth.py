@@ -233,9 +233,9 @@ def test_cad_models_are_laid_out_by_their_own_size(tmp_path, capsys):
 
 
 def test_distort_renders_the_same_scenes_through_the_lens(tmp_path, capsys):
-    """--distort: the pinhole scene of the same seed, resampled through the lens (masks exactly,
-    by nearest-neighbour lookup, where the lens looks inside the pinhole frame; a barrel lens also
-    sees past it, which is rendered too), boxes from the vertices projected with the distortion."""
+    """--distort: the pinhole scene of the same seed, resampled through the lens (masks bilinearly,
+    cut at half, where the lens looks inside the pinhole frame; a barrel lens also sees past it,
+    which is rendered too), boxes from the vertices projected with the distortion."""
     import cv2
 
     from trocarpose.trocar.model import make_trocar_mesh

@@ -762,3 +762,40 @@ def test_scikit_surgery_style_source(tmp_path):
     src.start_tracking()
     assert src.get_frame()[0] == [1, 2] and src.get_tool_descriptions() == ["trocar 1", "trocar 2"]
     src.close()
+    # an opened source object is read once: a restart says so
+    from trocarpose.io import open_source
+
+    once = TrocarTrackerSource(open_source(str(tmp_path), fps=10), small_camera(), (BlobDetector(), DepthPose()))
+    once.start_tracking()
+    assert once.get_frame()[0] == [1, 2]
+    once.stop_tracking()
+    with pytest.raises(TrocarposeError, match="can be read once"):
+        once.start_tracking()
+
+
+def test_so3_rotations_are_not_shared_with_the_tracker_state():
+    class WithRotation(DepthPose):  # an estimator giving whole rotations, as an so3 model does
+        mode = "so3"
+
+        def estimate(self, *a, **kw):
+            out = super().estimate(*a, **kw)
+            for p in out:
+                from trocarpose.geometry import R_from_axis
+
+                p.rotation = R_from_axis(p.axis)
+                p.roll_uncertainty_deg = 2.0
+            return out
+
+    pose = WithRotation()
+    tr = Tracker(small_camera(), (BlobDetector(), pose), smoothing=0.5)
+    for k in range(5):
+        tracks = tr.update(draw_frame(centers(k)), k / 30)
+    before = [np.array(t.rotation) for t in tracks]
+    for t in tracks:
+        t.rotation[:] = 0.0  # a caller's edit
+    tracks = tr.update(draw_frame(centers(5)), 5 / 30)
+    prior = pose.calls[-1].prior_axes
+    assert all(np.shape(x) == (3, 3) and np.allclose(x.T @ x, np.eye(3)) for x in prior)
+    for t, b in zip(tracks, before):
+        np.testing.assert_allclose(t.rotation[:, 2], t.axis, atol=1e-12)
+        assert np.allclose(t.rotation, b, atol=0.05) and t.to_json()["roll_uncertainty_deg"] == 2.0

@@ -172,6 +172,12 @@ def test_cad_frame_winding_and_extent(tmp_path, trocar):
     big = HubExtent.of_mesh(trocar.copy().apply_scale(3.0))
     assert big.max_radius == pytest.approx(3 * TROCAR_23G.max_radius) and big.height == pytest.approx(3 * TROCAR_23G.height)
     assert HubExtent.of_mesh(trimesh.creation.cylinder(radius=1.0, height=2.0)).lumen_radius == 0.0
+    # the channel is measured to the lumen's edges (a hexagonal hole's clearance is its apothem),
+    # and a tube beside the axis has none (the axis does not run through it)
+    hexa = trimesh.creation.annulus(r_min=0.34, r_max=1.0, height=2.0, sections=6)
+    assert HubExtent.of_mesh(hexa).lumen_radius == pytest.approx(0.34 * np.cos(np.pi / 6), rel=1e-9)
+    beside = trimesh.creation.annulus(r_min=0.5, r_max=1.0, height=2.0).apply_translation([2.0, 0.0, 0.0])
+    assert HubExtent.of_mesh(beside).lumen_radius == 0.0
 
 
 def test_load_cad_errors(tmp_path):

@@ -142,7 +142,8 @@ def coco_annotation_from_mask(mask_visib: np.ndarray, segmentation: str | None =
     of ``image_size`` (W, H) (crops make the RLE/polygon cheap for tiny objects).
     segmentation: "rle", "polygon" or None.  A mask with a hole (the lumen) gets RLE even when
     polygons are asked for: COCO decoders fill every polygon, so the lumen's pixels would be
-    counted as the object's, against ``area``.
+    counted as the object's, against ``area`` (pycocotools reads both; a polygon-only loader,
+    such as detectron2 with ``mask_format="polygon"``, does not).
     """
     m = np.asarray(mask_visib, dtype=bool)
     x0, y0 = offset

@@ -70,7 +70,8 @@ def trocar_record(pose=None, detection=None) -> dict:
         if pose.position_uncertainty_mm is not None:
             rec["position_uncertainty_mm"] = _finite(pose.position_uncertainty_mm)
         rec["visible_fraction"] = json_number(pose.extras.get("visible_fraction") if isinstance(pose.extras, dict) else None, 4)
-        rec.update(pose.rotation_record())
+        if getattr(pose, "rotation", None) is not None:  # an so3 model's whole rotation
+            rec.update(pose.rotation_record())
     return rec
 
 

@@ -57,12 +57,17 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
     a, b = normalize(np.asarray(a, dtype=float).reshape(3)), normalize(np.asarray(b, dtype=float).reshape(3))
     v, c = np.cross(a, b), float(a @ b)
-    if c < -1.0 + 1e-12:
+    s = float(np.linalg.norm(v))
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
         p = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
         p = p / np.linalg.norm(p)
         return 2.0 * np.outer(p, p) - np.eye(3)
-    K = skew(v)
-    return np.eye(3) + K + (K @ K) / (1.0 + c)
+    # Rodrigues about the unit axis, the angle from atan2: no 1/(1 + c), which cancels near -a
+    K = skew(v / s)
+    theta = np.arctan2(s, c)
+    return np.eye(3) + np.sin(theta) * K + (1.0 - np.cos(theta)) * (K @ K)
 
 
 @dataclass

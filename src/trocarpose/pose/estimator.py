@@ -86,7 +86,7 @@ class PoseEstimator:
         self.delta_bias = np.asarray(config.get("delta_bias", [0.0, 0.0, 0.0]), dtype=float).reshape(3)
         self.mode = config.get("codebook", "s2")
         self.uncertainty_scale = float(config.get("uncertainty_scale", 1.0))
-        # so3 exports before session 24 calibrated no roll factor: the axis's stands in
+        # so3 models exported before roll_uncertainty_scale existed: the axis's factor stands in
         self.roll_uncertainty_scale = float(config.get("roll_uncertainty_scale", self.uncertainty_scale))
         self.spacing = float(config.get("codebook_spacing_deg", 2.0))
         self.knn_default = int(config.get("knn_default", 256))

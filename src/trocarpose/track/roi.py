@@ -14,15 +14,16 @@ from ..types import Detection
 
 def detect_on(detector, image: np.ndarray, threshold: float | None = None) -> list[Detection]:
     """``detector.detect`` on ``image`` (a full frame, a region or a band), keeping only detections
-    whose centre is finite and inside that image: boxes are read in its pixels, so one outside it
-    (a detector that ignores its input, e.g. a replay of full-frame boxes) would be placed wrong."""
+    with a finite box whose visible centre (``center_px``) lies inside that image: boxes are read in
+    its pixels, so one outside it (a detector that ignores its input, e.g. a replay of full-frame
+    boxes) would be placed wrong.  The amodal box of a trocar mostly out of view may reach past
+    the border; its visible centre may not."""
     dets = detector.detect(image) if threshold is None else detector.detect(image, threshold=threshold)
     h, w = image.shape[:2]
     out = []
     for d in dets:
-        b = np.asarray(d.bbox, dtype=float)
-        c = b[:2] + b[2:] / 2.0
-        if np.all(np.isfinite(b)) and 0.0 <= c[0] <= w and 0.0 <= c[1] <= h:
+        c = np.asarray(d.center_px, dtype=float)
+        if np.all(np.isfinite(d.bbox)) and np.all(np.isfinite(c)) and 0.0 <= c[0] <= w and 0.0 <= c[1] <= h:
             out.append(d)
     return out
 

@@ -5,8 +5,9 @@
 scikit-surgerynditracker) return, one entry per trocar in view: ``(port_handles, time_stamps,
 frame_numbers, tracking, tracking_quality)``, where a port handle is the trocar's track id, the
 time stamp the frame's time [s], the tracking a 4x4 T_cam_trocar (model to camera, mm; BOP's
-R_m2c and t_m2c, with a canonical rotation about the trocar's unobservable symmetry axis) and the
-quality its score in [0, 1].  So a pipeline written for an optical or EM tracker can read
+R_m2c and t_m2c: :meth:`~trocarpose.types.TrocarPose.to_T`, with a canonical rotation about the
+trocar's unobservable symmetry axis, or an so3 model's whole rotation) and the quality its score
+in [0, 1].  So a pipeline written for an optical or EM tracker can read
 trocars the same way.  ``last_tracks`` holds the frame's full :class:`TrocarTrack` results
 (status, uncertainties), ``last_error`` why the last frame gave nothing, if it failed.
 """
@@ -36,25 +37,32 @@ class TrocarTrackerSource:
         self._spec, self._fps = source, fps
         self._source = None
         self._frames = None
+        self._used = False
         self.last_tracks: list[TrocarTrack] = []
         self.last_error: str | None = None
 
     # -- scikit-surgery's tracker interface ----------------------------------------------
     def start_tracking(self) -> None:
-        """Open the source (a second call while tracking does nothing)."""
+        """Open the source (a second call while tracking does nothing).  A source given by its
+        path or spec starts again from its beginning after :meth:`stop_tracking`; an opened
+        FrameSource object can be tracked once."""
         if self._frames is not None:
             return
         if isinstance(self._spec, (str, Path)):
             from ..io.frames import open_source
 
             self._source = open_source(str(self._spec), fps=self._fps)
+        elif self._used:
+            raise TrocarposeError("start_tracking: this source was given as an opened FrameSource, which can be "
+                                  "read once; give its path (or a camera index) to track it again")
         else:
             self._source = self._spec
+        self._used = True
         self._frames = iter(self._source)
         self.tracker.reset()
 
     def stop_tracking(self) -> None:
-        """Close the source; ``start_tracking`` opens it again from its start (a new video)."""
+        """Close the source; ``start_tracking`` opens a path or spec again from its start (a new video)."""
         self._frames = None
         if self._source is not None and self._source is not self._spec:
             self._source.close()

@@ -274,15 +274,17 @@ class TrackerOptions:
         for f in fields(self):
             v = getattr(self, f.name)
             if f.type in ("int", "int | None") and not (v is None and f.type != "int"):
-                if isinstance(v, bool) or not is_finite_number(v) or float(v) != int(v):
+                whole = isinstance(v, (int, np.integer)) or (is_finite_number(v) and float(v).is_integer())
+                if isinstance(v, (bool, np.bool_)) or not whole:
                     raise TrocarposeError(f"{f.name}: must be a whole number, got {v!r}")
                 setattr(self, f.name, int(v))
             elif f.type in ("bool", "bool | None") and not (v is None and f.type != "bool"):
                 if not isinstance(v, (bool, np.bool_)):
                     raise TrocarposeError(f"{f.name}: must be True or False{' (or None)' if 'None' in f.type else ''}, got {v!r}")
                 setattr(self, f.name, bool(v))
-            elif f.type == "float" and (isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating))):
-                raise TrocarposeError(f"{f.name}: must be a number, got {v!r}")
+            elif f.type in ("float", "float | None") and not (v is None and f.type != "float") and (
+                    isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating))):
+                raise TrocarposeError(f"{f.name}: must be a number{' (or None)' if 'None' in f.type else ''}, got {v!r}")
         if self.full_frame not in ("scan", "interval"):
             raise TrocarposeError(f"full_frame: must be 'scan' or 'interval', got {self.full_frame!r}")
         if self.detect_interval < 1:
@@ -688,13 +690,14 @@ class Tracker:
             if o.smoothing > 0:
                 sm = p.setdefault("smoother", PoseSmoother(o.smoothing))
                 pos, axis = sm.update(pos, axis, reset=jump)
-            rotation = None
-            if pose.rotation is not None:  # a whole rotation (so3 model): its z moved onto the smoothed axis
-                rotation = rotation_between(pose.rotation[:, 2], axis) @ pose.rotation
+            rotation = getattr(pose, "rotation", None)  # an estimator's own pose type may have none
+            if rotation is not None:  # a whole rotation (so3 model): its z moved onto the smoothed axis
+                rotation = rotation_between(rotation[:, 2], axis) @ rotation
+            roll_unc = float(getattr(pose, "roll_uncertainty_deg", float("nan")))
             p.update(axis=axis.copy(), position=pos.copy(), score=float(pose.score),
                      unc=float(pose.axis_uncertainty_deg), box=t.box.copy(), since_measured=0,
                      pos_unc=pos_unc, vis=(pose.extras or {}).get("visible_fraction"),
-                     rotation=rotation, roll_unc=float(pose.roll_uncertainty_deg))
+                     rotation=None if rotation is None else rotation.copy(), roll_unc=roll_unc)
             extras = dict(pose.extras)
             extras["knn"] = bool(p.get("knn_used", False))
             if held is not None:
@@ -707,7 +710,7 @@ class Tracker:
                                axis_uncertainty_deg=float(pose.axis_uncertainty_deg), detection=pose.detection,
                                track_id=t.track_id, status=status,
                                extras=extras, bbox=t.box, jump=jump, position_uncertainty_mm=pos_unc,
-                               rotation=rotation, roll_uncertainty_deg=float(pose.roll_uncertainty_deg))
+                               rotation=rotation, roll_uncertainty_deg=roll_unc)
         if "axis" not in p:
             return None  # confirmed but never got a pose (the estimator rejected it): nothing to report
         k = int(p.get("since_measured", 0)) + 1
@@ -717,7 +720,8 @@ class Tracker:
         pos = self._shift_to_box(p["position"], p["box"], t.box)
         return TrocarTrack(position_mm=pos, axis=p["axis"], score=p["score"] * o.predicted_score_decay**k,
                            axis_uncertainty_deg=p["unc"] + o.uncertainty_growth_deg * k, track_id=t.track_id,
-                           status="predicted", bbox=t.box, rotation=p.get("rotation"),
+                           status="predicted", bbox=t.box,
+                           rotation=None if p.get("rotation") is None else p["rotation"].copy(),
                            roll_uncertainty_deg=p.get("roll_unc", float("nan")) + o.uncertainty_growth_deg * k,
                            extras={"frames_predicted": k, **({} if p.get("vis") is None else {"visible_fraction": p["vis"]})},
                            # the last measurement's, grown by how fast the trocar was moving (the depth

@@ -57,7 +57,9 @@ def load_cad(path: str | os.PathLike, scale: float = 1.0) -> trimesh.Trimesh:
         raise TrocarposeError(f"{p}: mesh has NaN or infinite vertices")
     if scale != 1.0:
         mesh.apply_scale(float(scale))
-    if mesh.is_watertight and mesh.volume < 0:  # wound inside out: BOP tools shade by the normals
+    # A closed mesh wound inside out is turned right (BOP tools shade by the normals); an open
+    # one has no inside to tell by, and is kept as it is.
+    if mesh.is_watertight and mesh.volume < 0:
         mesh.invert()
     # A model in metres (the commonest CAD mistake) renders to no pixel at all, and a dataset of
     # empty instances would be written without a word: its size says which unit it is in.
@@ -88,20 +90,40 @@ class HubExtent:
 
     @classmethod
     def of_mesh(cls, mesh: trimesh.Trimesh) -> "HubExtent":
-        v = np.asarray(mesh.vertices, dtype=float)
+        v = np.asarray(mesh.vertices, dtype=float).reshape(-1, 3)
+        if len(v) == 0:
+            raise TrocarposeError("HubExtent: the mesh has no vertices")
         r = np.hypot(v[:, 0], v[:, 1])
-        # A through hole: no triangle's xy projection holds the axis point (0, 0).
-        tri = v[np.asarray(mesh.faces)][:, :, :2]
-        a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+        return cls(float(np.ptp(v[:, 2])), float(r.max()), channel_radius(v, np.asarray(mesh.faces)))
 
-        def cross(p, q):
-            return p[:, 0] * q[:, 1] - p[:, 1] * q[:, 0]
 
-        s1, s2, s3 = cross(b - a, -a), cross(c - b, -b), cross(a - c, -c)
-        covers = ((s1 >= 0) & (s2 >= 0) & (s3 >= 0)) | ((s1 <= 0) & (s2 <= 0) & (s3 <= 0))
-        # the lumen's wall is a polygon through its vertices: its chords come in by cos(pi / n)
-        lumen = 0.0 if np.any(covers) else float(r.min() * np.cos(np.pi / 64))
-        return cls(float(np.ptp(v[:, 2])), float(r.max()), lumen)
+def channel_radius(vertices: np.ndarray, faces: np.ndarray, n_dirs: int = 32) -> float:
+    """Radius [mm] of the free channel along the model z-axis of a mesh (V,3), (F,3): the distance
+    from the axis to the nearest edge of the triangles seen along z, or 0 when a triangle covers
+    the axis or the material does not surround it (seen from the axis, some of ``n_dirs``
+    directions in the xy plane meet no edge: the axis runs beside the object, not through it)."""
+    if len(faces) == 0:
+        return 0.0
+    tri = vertices[faces][:, :, :2]
+    a, b = tri.reshape(-1, 2), np.roll(tri, -1, axis=1).reshape(-1, 2)  # each triangle's 3 edges
+    cr = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]  # edge x origin: a triangle holds (0, 0) if all share a sign
+    cr = cr.reshape(-1, 3)
+    if np.any(np.all(cr >= 0, axis=1) | np.all(cr <= 0, axis=1)):
+        return 0.0
+    d = b - a
+    t = np.clip(-(a * d).sum(axis=1) / np.maximum((d * d).sum(axis=1), 1e-300), 0.0, 1.0)
+    clearance = float(np.hypot(*(a + t[:, None] * d).T).min())
+    # surrounded: a ray from the axis in each direction crosses some edge (a x d != 0 and
+    # the crossing lies on the ray, within the edge)
+    ang = np.linspace(0.0, 2.0 * np.pi, n_dirs, endpoint=False)
+    for u in np.stack([np.cos(ang), np.sin(ang)], axis=1):
+        den = u[0] * d[:, 1] - u[1] * d[:, 0]
+        ok = np.abs(den) > 1e-15
+        s_edge = np.where(ok, (u[1] * a[:, 0] - u[0] * a[:, 1]) / np.where(ok, den, 1.0), -1.0)
+        s_ray = np.where(ok, (a[:, 0] * d[:, 1] - a[:, 1] * d[:, 0]) / np.where(ok, den, 1.0), -1.0)
+        if not np.any(ok & (s_edge >= 0) & (s_edge <= 1) & (s_ray > 0)):
+            return 0.0
+    return clearance
 
 
 def frame_note(mesh: trimesh.Trimesh, name: str = "the CAD model") -> str | None:
