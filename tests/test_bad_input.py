@@ -688,14 +688,16 @@ def test_timestamps_csv_problems_are_named(tmp_path, content, needle):
         open_source(str(d))
 
 
-def test_timestamps_csv_with_a_byte_order_mark_and_fps_note(tmp_path, capsys):
+def test_timestamps_csv_with_a_byte_order_mark_and_fps_note(tmp_path, caplog):
     d = tmp_path / "f"
     d.mkdir()
     for i in range(2):
         cv2.imwrite(str(d / f"{i}.png"), np.zeros((8, 8, 3), np.uint8))
     (d / "timestamps.csv").write_bytes(b"\xef\xbb\xbftimestamp_s\n0.0\n0.25\n")
     assert [f.timestamp_s for f in open_source(str(d), fps=60)] == [0.0, 0.25]
-    assert "--fps 60 is not used" in capsys.readouterr().err
+    # used as a library, a note is a warning of the "trocarpose" logger (a command prints it)
+    assert [(r.name, r.levelname) for r in caplog.records] == [("trocarpose", "WARNING")]
+    assert "--fps 60 is not used" in caplog.text
 
 
 def test_overlay_paths_that_name_no_writable_video_or_are_empty(tmp_path, capsys):

@@ -172,26 +172,26 @@ def _write_json(path, d):
     return path
 
 
-def test_camera_files_that_say_too_little_get_a_note_or_a_refusal(tmp_path, capsys):
+def test_camera_files_that_say_too_little_get_a_note_or_a_refusal(tmp_path, caplog):
     K = [[1075.0, 0, 639.5], [0, 1075.0, 479.5], [0, 0, 1]]
     # a 640x480 calibration with the size edited to 1280x960: accepted (cropped sensors exist), with a note
     load_camera(_write_json(tmp_path / "k640.json", {"K": [[537.5, 0, 319.75], [0, 537.5, 239.75], [0, 0, 1]],
                                                      "width": 1280, "height": 960}))
-    assert "principal point (319.75, 239.75) is -25 % / -25 %" in capsys.readouterr().err
+    assert "principal point (319.75, 239.75) is -25 % / -25 %" in _said(caplog)
     # a lens that is nearly folded at the corners
     load_camera(_write_json(tmp_path / "near.json", {"K": K, "dist": [-0.26, 0, 0, 0, 0], "width": 1280, "height": 960}))
-    err = capsys.readouterr().err
+    err = _said(caplog)
     assert "squeezes the image border" in err and "radial derivative 0.19" in err
     load_camera(tmp_path / "near.json")
-    assert capsys.readouterr().err == ""  # said once
+    assert _said(caplog) == ""  # said once
     load_camera(_write_json(tmp_path / "barrel.json", {"K": K, "dist": [-0.3, 0.1, 0, 0, 0], "width": 1280, "height": 960}))
-    assert capsys.readouterr().err == ""
+    assert _said(caplog) == ""
     # cv2.fisheye's layout: 4 coefficients under D; named by "model", refused; unnamed, a note
     with pytest.raises(TrocarposeError, match="'fisheye' is not supported"):
         load_camera(_write_json(tmp_path / "fe.json", {"K": K, "D": [0.05, -0.01, 0.002, -0.001], "width": 1280,
                                                        "height": 960, "model": "fisheye"}))
     load_camera(_write_json(tmp_path / "d4.json", {"K": K, "D": [0.05, -0.01, 0.002, -0.001], "width": 1280, "height": 960}))
-    assert "not cv2.fisheye's k1-k4" in capsys.readouterr().err
+    assert "not cv2.fisheye's k1-k4" in _said(caplog)
     for make in ("acA1920-40uc", "OmniVision OV9281", "wide-FOV", "Kameinfo", "Basler atan-2"):  # not lens models
         load_camera(_write_json(tmp_path / "make.json", {"K": K, "width": 1280, "height": 960, "model": make}))
     with pytest.raises(TrocarposeError, match="camera_model 'Kannala-Brandt' is not supported"):
@@ -208,7 +208,7 @@ def test_camera_files_that_say_too_little_get_a_note_or_a_refusal(tmp_path, caps
     assert cam.fx == 1075.0 and cam.dist[0] == -0.2
 
 
-def test_the_detector_stretches_instead_of_padding_and_follows_the_camera_scale(capsys):
+def test_the_detector_stretches_instead_of_padding_and_follows_the_camera_scale(caplog):
     from trocarpose.detect import Detector
     from trocarpose.detect.detector import preprocess
 
@@ -225,14 +225,14 @@ def test_the_detector_stretches_instead_of_padding_and_follows_the_camera_scale(
     det = Detector.from_dir()
     assert det.match_camera(Camera.default()) == 0.5
     assert det.match_camera(Camera.default(1280, 960, f=1000.0)) == 0.5  # inside the training jitter
-    assert capsys.readouterr().err == ""
+    assert _said(caplog) == ""
     assert det.match_camera(Camera.default(640, 480)) == 1.0  # f 537.5 px: trocars half the trained size
-    assert capsys.readouterr().err == ""  # said with the first detection (after any option's error)
+    assert _said(caplog) == ""  # said with the first detection (after any option's error)
     det.detect(np.zeros((480, 640, 3), np.uint8))
-    assert "images are fed to it at scale 1 (not 0.5)" in capsys.readouterr().err
+    assert "images are fed to it at scale 1 (not 0.5)" in _said(caplog)
     assert det.match_camera(Camera.default()) == 0.5
     det.detect(np.zeros((960, 1280, 3), np.uint8))
-    assert "not 0.5" not in capsys.readouterr().err  # back at the trained scale: nothing to say
+    assert "not 0.5" not in _said(caplog)  # back at the trained scale: nothing to say
 
     # Two trackers on cameras of different focal lengths share one loaded pair: each has its own
     # input scale, and the shared detector keeps its own (one used to retune the other's).
@@ -425,3 +425,11 @@ def test_a_folder_with_timestamps_has_their_frame_rate(tmp_path):
     src = open_source(str(d))
     assert src.fps == pytest.approx(100.0)  # what an overlay video of it is written at
     assert [f.timestamp_s for f in src] == pytest.approx([0.0, 0.01, 0.02, 0.03])
+
+
+def _said(caplog) -> str:
+    """The notes given since the last call: used as a library, they are warnings of the
+    "trocarpose" logger (a command prints them on stderr)."""
+    text = caplog.text
+    caplog.clear()
+    return text

@@ -253,7 +253,7 @@ def test_exif_display_to_stored_agrees_with_opencv(tmp_path, orientation):
     assert exif_orientation(tmp_path / "missing.jpg") == 1
 
 
-def test_photos_in_formats_opencv_cannot_read_are_named_once(tmp_path, capsys):
+def test_photos_in_formats_opencv_cannot_read_are_named_once(tmp_path, caplog):
     import cv2
 
     from trocarpose.io.frames import image_files
@@ -263,6 +263,14 @@ def test_photos_in_formats_opencv_cannot_read_are_named_once(tmp_path, capsys):
     (tmp_path / "notes.txt").write_text("not a photo")
     assert image_files(tmp_path) == [tmp_path / "a.png"]
     assert image_files(tmp_path) == [tmp_path / "a.png"]
-    err = capsys.readouterr().err
+    err = _said(caplog)
     assert err.count("1 photo(s) in a format that cannot be read here, left out (HEIC; e.g. IMG_0001.HEIC)") == 1
     assert "notes.txt" not in err
+
+
+def _said(caplog) -> str:
+    """The notes given since the last call: used as a library, they are warnings of the
+    "trocarpose" logger (a command prints them on stderr)."""
+    text = caplog.text
+    caplog.clear()
+    return text

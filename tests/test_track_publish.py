@@ -291,7 +291,7 @@ def test_every_interface_is_refused_by_what_was_bound_not_what_was_typed():
     pub.close(0)
 
 
-def test_a_failing_out_file_leaves_the_robot_stream_going_and_lines_carry_the_host_time(capsys):
+def test_a_failing_out_file_leaves_the_robot_stream_going_and_lines_carry_the_host_time(caplog):
     class Full(io.StringIO):
         name = "poses.jsonl"
 
@@ -312,7 +312,7 @@ def test_a_failing_out_file_leaves_the_robot_stream_going_and_lines_carry_the_ho
     t0 = time.time()
     stats = run_stream(frames, tracker, Full(), publisher=pub)
     assert stats.frames == 4 and [m.get("frame") for m in pub.lines] == [0, 1, 2, 3, None]
-    assert "--out poses.jsonl: No space left on device; the poses go on over --publish only" in capsys.readouterr().err
+    assert "--out poses.jsonl: No space left on device; the poses go on over --publish only" in caplog.text
     assert all(t0 - 1 <= m["wall_time_s"] <= time.time() + 1 for m in pub.lines)
     with pytest.raises(OSError):  # without a publisher the file is the output: its failure ends the run
         run_stream(frames[:1], Tracker(small_camera(), (BlobDetector(), DepthPose())), Full())

@@ -34,12 +34,24 @@ def require_torch(what: str = "training"):
     return torch
 
 
+# Set while a `trocarpose` command runs (cli.main): notes then go to the terminal beside the
+# progress bars; used as a library, they go to the "trocarpose" logger instead.
+CLI_RUNNING = {"depth": 0}
+
+
 def tell(message: str) -> None:
-    """One line on stderr (a note, a warning) that may come while a progress bar is drawn: through
-    ``tqdm.write``, which clears the bars, writes the line and draws them again, so that the line
-    does not land in the middle of a bar's line."""
+    """A note or warning for the user.  Inside a ``trocarpose`` command: one line on stderr that
+    may come while a progress bar is drawn, through ``tqdm.write`` (it clears the bars, writes the
+    line and draws them again, so the line does not land in a bar's).  Used as a library: a
+    WARNING on the ``logging.getLogger("trocarpose")`` logger, which a controller process can
+    route or silence (with no logging set up, Python prints it on stderr)."""
     import sys
 
+    if CLI_RUNNING["depth"] == 0:
+        import logging
+
+        logging.getLogger("trocarpose").warning(message)
+        return
     try:
         from tqdm import tqdm
     except ImportError:  # tqdm is a runtime dependency; a bare library use may lack it

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import TrocarposeError, is_finite_number
+from ..errors import TrocarposeError, is_finite_number, tell
 
 MAX_IMAGE_SIDE = 100_000  # px: far beyond any sensor; larger is a typo, and overflows float maths
 from .model import Camera
@@ -121,13 +121,11 @@ _NOTED: set = set()  # (file, note) already said in this process: a camera file 
 
 
 def _note_once(path: Path, notes: list[str]) -> None:
-    import sys
-
     for n in notes:
         key = (str(Path(path).resolve()), n)
         if key not in _NOTED:
             _NOTED.add(key)
-            print(f"note: {path}: {n}", file=sys.stderr)
+            tell(f"note: {path}: {n}")
 
 
 def _read_filestorage(path: Path) -> dict:

@@ -17,7 +17,7 @@ import os
 import sys
 from pathlib import Path
 
-from ..errors import SIGTERM_SEEN, Terminated, TrocarposeError
+from ..errors import CLI_RUNNING, SIGTERM_SEEN, Terminated, TrocarposeError
 
 # Order is the order of `trocarpose --help`.
 SUBCOMMAND_MODULES = [
@@ -198,11 +198,13 @@ def main(argv: list[str] | None = None) -> int:
         if hasattr(signal, "SIGALRM"):  # the deferral's timer handler, put back too
             previous[signal.SIGALRM] = signal.getsignal(signal.SIGALRM)
     SIGTERM_SEEN["seen"] = False
+    CLI_RUNNING["depth"] += 1  # notes to the terminal, beside the progress bars
     try:
         rc = _main(argv)
         # commands that keep their work on Ctrl-C return 130 themselves; a SIGTERM stopped them
         return 143 if rc == 130 and SIGTERM_SEEN["seen"] else rc
     finally:
+        CLI_RUNNING["depth"] -= 1
         if previous and hasattr(signal, "setitimer"):
             signal.setitimer(signal.ITIMER_REAL, 0)  # no deferred stop left to fire later
         for signum, handler in previous.items():

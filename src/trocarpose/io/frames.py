@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import csv
 import re
-import sys
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -19,7 +18,7 @@ from typing import Iterator
 
 import numpy as np
 
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, tell
 from .images import decode_image_bytes, opencv_path, read_image_file
 from .text import read_csv_text
 
@@ -187,8 +186,8 @@ def image_files(folder: str | Path, recursive: bool = False) -> list[Path]:
     if photos and key not in _NAMED_UNREADABLE:
         _NAMED_UNREADABLE.add(key)
         kinds = sorted({p.suffix.upper().lstrip(".") for p in photos})
-        print(f"note: {folder}: {len(photos)} photo(s) in a format that cannot be read here, left out "
-              f"({', '.join(kinds)}; e.g. {photos[0].name}): convert them to JPEG or PNG", file=sys.stderr)
+        tell(f"note: {folder}: {len(photos)} photo(s) in a format that cannot be read here, left out "
+             f"({', '.join(kinds)}; e.g. {photos[0].name}): convert them to JPEG or PNG")
     return sorted((p for p in found if p.suffix.lower() in IMAGE_SUFFIXES),
                   key=lambda p: _natural_key(p.relative_to(folder).as_posix()))
 
@@ -259,7 +258,7 @@ class ImageFolderSource(FrameSource):
         if not path.exists():
             return np.arange(n) / self.fps
         if self.user_fps is not None:
-            print(f"{path.name}: the frames' times come from it; --fps {self.user_fps:g} is not used", file=sys.stderr)
+            tell(f"{path.name}: the frames' times come from it; --fps {self.user_fps:g} is not used")
         text = read_csv_text(path)
         rows = [r for r in csv.reader(text.splitlines()) if r and any(c.strip() for c in r)]
         if not rows:
@@ -764,7 +763,7 @@ def open_source(spec: str, fps: float | None = None, size: tuple[int, int] | Non
         raise TrocarposeError("empty source: give an image folder, a video file, a camera index or BAG:TOPIC")
     if is_live_spec(spec) and not (spec.isdigit() and Path(spec).exists()):  # a folder named "0" stays one
         if fps is not None:
-            print(f"{spec}: a live camera is timed by its own clock; --fps {fps:g} is not used", file=sys.stderr)
+            tell(f"{spec}: a live camera is timed by its own clock; --fps {fps:g} is not used")
         return CameraSource(int(spec) if spec.isdigit() else spec, size=size, latest=latest)
     path_str, topic = split_bag_spec(spec)
     path = Path(path_str)

@@ -7,14 +7,13 @@ No torch: the model folder holds ``pose.onnx``, ``pose.json`` and ``pose_codeboo
 from __future__ import annotations
 
 import os
-import sys
 from typing import Sequence
 
 import cv2
 import numpy as np
 
 from ..camera import Camera
-from ..errors import TrocarposeError, is_finite_number
+from ..errors import TrocarposeError, is_finite_number, tell
 from ..types import Detection, TrocarPose
 from .allocentric import allo_to_ego_axis, allo_to_ego_R, ego_to_allo_axis, ego_to_allo_R
 from .codebook import CodebookMatcher
@@ -122,9 +121,8 @@ class PoseEstimator:
         pu = pu_all.get(self.tta) if isinstance(pu_all, dict) and len(self._variants) > 1 else None
         if pu is None and len(self._variants) > 1 and isinstance(pu_all, dict) and pu_all:
             # a mode the export did not calibrate (rot4 on models exported before it existed)
-            print(f"note: the pose model has no position uncertainty calibrated for tta {self.tta} (it has: "
-                  f"{', '.join(sorted(pu_all))}): positions come without sigmas, and without the re-crop pass",
-                  file=sys.stderr)
+            tell(f"note: the pose model has no position uncertainty calibrated for tta {self.tta} (it has: "
+                 f"{', '.join(sorted(pu_all))}): positions come without sigmas, and without the re-crop pass")
         self.position_k = None
         self.visibility_power = 0.0
         if pu is not None:

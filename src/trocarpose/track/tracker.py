@@ -71,7 +71,6 @@ Optional smoothing (``smoothing`` > 0, off by default) and jump flags: :mod:`.po
 
 from __future__ import annotations
 
-import sys
 import time
 from collections import deque
 from dataclasses import dataclass, fields
@@ -81,7 +80,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..datasets.jsonio import json_number
-from ..errors import TrocarposeError, is_finite_number
+from ..errors import TrocarposeError, is_finite_number, tell
 from ..geometry import rotation_between
 from ..detect.detector import check_image
 from ..io.frames import blank_problem
@@ -357,8 +356,8 @@ def load_models(models: str | Path | tuple[DetectorLike, PoseEstimatorLike] | No
             raise
         # the stream's default (flip4), or an old so3 export's own choice, on a model of an object
         # without the trocar's symmetry: its crop rotations are the 4-view augmentation valid for it
-        print(f"note: the pose model has an so3 codebook, which takes no mirrored views: "
-              f"tta {tta or 'of the model'} -> rot4", file=sys.stderr)
+        tell(f"note: the pose model has an so3 codebook, which takes no mirrored views: "
+             f"tta {tta or 'of the model'} -> rot4")
         pose = PoseEstimator.from_dir(models, tta="rot4", **kw)
     return detector, pose
 
