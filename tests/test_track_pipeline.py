@@ -774,15 +774,18 @@ def test_scikit_surgery_style_source(tmp_path):
 
 
 def test_so3_rotations_are_not_shared_with_the_tracker_state():
+    from scipy.spatial.transform import Rotation
+
     class WithRotation(DepthPose):  # an estimator giving whole rotations, as an so3 model does
         mode = "so3"
+        roll_deg = 0.0
 
         def estimate(self, *a, **kw):
             out = super().estimate(*a, **kw)
             for p in out:
                 from trocarpose.geometry import R_from_axis
 
-                p.rotation = R_from_axis(p.axis)
+                p.rotation = R_from_axis(p.axis) @ Rotation.from_euler("z", self.roll_deg, degrees=True).as_matrix()
                 p.roll_uncertainty_deg = 2.0
             return out
 
@@ -799,3 +802,35 @@ def test_so3_rotations_are_not_shared_with_the_tracker_state():
     for t, b in zip(tracks, before):
         np.testing.assert_allclose(t.rotation[:, 2], t.axis, atol=1e-12)
         assert np.allclose(t.rotation, b, atol=0.05) and t.to_json()["roll_uncertainty_deg"] == 2.0
+    # a turn of 120° about the axis (a near-symmetric object's other mode) is flagged, not averaged
+    pose.roll_deg = 120.0
+    tracks = tr.update(draw_frame(centers(6)), 6 / 30)
+    assert all(t.to_json().get("jump") for t in tracks)
+    from trocarpose.geometry import roll_error_deg
+
+    assert all(roll_error_deg(b, t.rotation) == pytest.approx(120.0, abs=0.5) for t, b in zip(tracks, before))
+
+
+def test_whole_rotations_are_smoothed_and_a_roll_flip_is_a_jump():
+    from scipy.spatial.transform import Rotation
+
+    from trocarpose.geometry import roll_error_deg
+    from trocarpose.track.pose_filter import PoseSmoother, is_jump
+
+    R0 = Rotation.from_euler("xz", [30, 10], degrees=True).as_matrix()
+    Rz = Rotation.from_euler("z", 40, degrees=True).as_matrix()
+    p, a = np.array([0.0, 0.0, 100.0]), R0[:, 2]
+    # a turn about the axis alone: no jump for an axis, a jump for a whole rotation
+    assert not is_jump(p, a, p, (R0 @ Rz)[:, 2], 3.0, 15.0, 5.0)
+    assert is_jump(p, a, p, (R0 @ Rz)[:, 2], 3.0, 15.0, 5.0, R0, R0 @ Rz)
+    assert not is_jump(p, a, p, a, 3.0, 15.0, 5.0, R0, R0 @ Rotation.from_euler("z", 5, degrees=True).as_matrix())
+    # the chordal average of two rolls lies between them, its z on the smoothed axis
+    sm = PoseSmoother(0.5)
+    sm.update(p, a)
+    sm.update_rotation(R0, a)
+    R1 = R0 @ Rotation.from_euler("z", 20, degrees=True).as_matrix()
+    _, ax = sm.update(p, R1[:, 2])
+    Rs = sm.update_rotation(R1, ax)
+    assert roll_error_deg(R0, Rs) == pytest.approx(10.0, abs=1e-6)
+    np.testing.assert_allclose(Rs[:, 2], ax, atol=1e-12)
+    np.testing.assert_allclose(Rs.T @ Rs, np.eye(3), atol=1e-12)

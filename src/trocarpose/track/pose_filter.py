@@ -1,4 +1,5 @@
-"""Optional smoothing of a trocar's 5-DoF state (position and axis) and jump detection.
+"""Optional smoothing of a trocar's 5-DoF state (position and axis; an so3 model's whole rotation
+too) and jump detection.
 
 The filter is an exponential moving average — the steady state of a Kalman filter on a
 random-walk state (Brown, *Smoothing, Forecasting and Prediction*, 1963) — on the position and
@@ -20,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import angle_between_deg
+from ..geometry import angle_between_deg, project_to_SO3, rotation_between, rotation_error_deg
 
 
 def split_along_ray(step: np.ndarray, position: np.ndarray) -> tuple[float, float]:
@@ -34,15 +35,21 @@ def split_along_ray(step: np.ndarray, position: np.ndarray) -> tuple[float, floa
 
 
 def is_jump(prev_pos: np.ndarray | None, prev_axis: np.ndarray | None, pos: np.ndarray, axis: np.ndarray,
-            jump_mm: float, jump_deg: float, jump_depth_mm: float | None = None) -> bool:
+            jump_mm: float, jump_deg: float, jump_depth_mm: float | None = None,
+            prev_rotation: np.ndarray | None = None, rotation: np.ndarray | None = None) -> bool:
     """True when (pos, axis) differs from the previous raw measurement by > jump_mm [mm] across the
-    viewing ray, > jump_depth_mm [mm] along it (None: jump_mm as well), or
-    > jump_deg [deg] in axis."""
+    viewing ray, > jump_depth_mm [mm] along it (None: jump_mm as well), or > jump_deg [deg] in
+    axis, or, with both whole rotations (3,3) given (an so3 model), in the whole rotation (a
+    turn about the axis alone, e.g. a near-symmetric object's mode switch, counts too)."""
     if prev_pos is None or prev_axis is None:
         return False
     lateral, depth = split_along_ray(np.asarray(pos, dtype=float) - prev_pos, pos)
+    if prev_rotation is not None and rotation is not None:
+        turn = float(rotation_error_deg(prev_rotation, rotation))
+    else:
+        turn = float(angle_between_deg(prev_axis, axis))
     return bool(lateral > jump_mm or abs(depth) > (jump_mm if jump_depth_mm is None else jump_depth_mm)
-                or float(angle_between_deg(prev_axis, axis)) > jump_deg)
+                or turn > jump_deg)
 
 
 @dataclass
@@ -52,6 +59,7 @@ class PoseSmoother:
     alpha: float = 0.5
     position: np.ndarray | None = None
     axis: np.ndarray | None = None
+    rotation: np.ndarray | None = None  # an so3 model's whole rotation, averaged alike
 
     def __post_init__(self):
         if not 0.0 <= self.alpha < 1.0:
@@ -69,3 +77,14 @@ class PoseSmoother:
             n = np.linalg.norm(m)
             self.axis = m / n if n > 1e-9 else axis / np.linalg.norm(axis)
         return self.position.copy(), self.axis.copy()
+
+    def update_rotation(self, rotation: np.ndarray, axis: np.ndarray, reset: bool = False) -> np.ndarray:
+        """The same average of whole rotations (3,3) (the chordal mean, projected back onto SO(3):
+        Hartley et al., "Rotation averaging", IJCV 2013, sec. 5.3), turned so that its z column is
+        ``axis`` (the smoothed axis of :meth:`update`) with the least rotation."""
+        rotation = np.asarray(rotation, dtype=float).reshape(3, 3)
+        if reset or self.rotation is None:
+            self.rotation = rotation.copy()
+        else:
+            self.rotation = project_to_SO3(self.alpha * self.rotation + (1.0 - self.alpha) * rotation)
+        return rotation_between(self.rotation[:, 2], axis) @ self.rotation

@@ -677,20 +677,23 @@ class Tracker:
                 measured, pos_unc = held
             # a re-identified trocar is compared with where its id was last measured
             prev = p if "raw_pos" in p else p.get("memory", {})
+            rotation = getattr(pose, "rotation", None)  # an so3 model's; an estimator's own pose type may have none
             jump = is_jump(prev.get("raw_pos"), prev.get("raw_axis"), measured, pose.axis, o.jump_mm, o.jump_deg,
-                           o.jump_depth_mm)
+                           o.jump_depth_mm, prev.get("raw_rotation"), rotation)
             # how fast it moves per frame [mm], per camera axis: between two measurements as they
             # were (a held depth is not one, and the step after it would count the hold's drift)
             if "raw_pos" in p and not jump and held is None and not p.get("was_held"):
                 step = np.abs(measured - p["raw_pos"]) / (int(p.get("since_measured", 0)) + 1)
                 p["rate"] = step if "rate" not in p else 0.7 * p["rate"] + 0.3 * step
             p["raw_pos"], p["raw_axis"], p["was_held"] = measured.copy(), pose.axis.copy(), held is not None
+            p["raw_rotation"] = None if rotation is None else np.array(rotation, dtype=float)
             pos, axis = measured, pose.axis
             if o.smoothing > 0:
                 sm = p.setdefault("smoother", PoseSmoother(o.smoothing))
                 pos, axis = sm.update(pos, axis, reset=jump)
-            rotation = getattr(pose, "rotation", None)  # an estimator's own pose type may have none
-            if rotation is not None:  # a whole rotation (so3 model): its z moved onto the smoothed axis
+                if rotation is not None:  # averaged alike, its z on the smoothed axis
+                    rotation = sm.update_rotation(rotation, axis, reset=jump)
+            elif rotation is not None:
                 rotation = rotation_between(rotation[:, 2], axis) @ rotation
             roll_unc = float(getattr(pose, "roll_uncertainty_deg", float("nan")))
             p.update(axis=axis.copy(), position=pos.copy(), score=float(pose.score),
