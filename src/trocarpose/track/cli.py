@@ -19,9 +19,11 @@ Track every trocar in a video stream and write one JSON line per frame:
 A "predicted" trocar coasts (missed, cut by the border, or too dark to measure) on its last pose,
 its uncertainties growing each frame.  "jump": true flags a measurement that moved more than
 --jump-mm / --jump-depth-mm / --jump-deg; "depth_held": true one whose depth is its last clear
-view's (a partly hidden hub, see --hold-depth-below).
+view's (a partly hidden hub, see --hold-depth-below).  A pose model with an so3 codebook (an object
+without the trocar's symmetry) adds "R_m2c" (3x3 rows) and "roll_uncertainty_deg" per trocar.
 An image folder's lines also name their file ("image").  A frame that cannot be read (or has the
 wrong size) gets an "error" line and the stream goes on; a video of the wrong size is refused at once.
+A frame whose pose stage failed keeps its line with "pose_error": "<why>" (its trocars coast).
 --publish sends the same lines over ZeroMQ PUB, bound to 127.0.0.1 unless you name another
 address (every-interface binds such as tcp://0.0.0.0:5555 also need --publish-any), and then,
 however the run ends, one end message (not written to --out; no "frame" or "trocars" key):
