@@ -313,6 +313,19 @@ def test_so3_codebook_mode_runs(tiny_bop, tiny_val, tmp_path):
     rec = trocar_record(q)
     np.testing.assert_allclose(rec["R_m2c"], R, atol=1e-9)
     assert rec["roll_uncertainty_deg"] == pytest.approx(q.roll_uncertainty_deg, abs=1e-3)
+    # and through the command (the shipped detector finds both trocars of this image)
+    from trocarpose.camera import save_camera
+    from trocarpose.cli import main as cli_main
+
+    save_camera(s.camera, tmp_path / "cam.json")
+    assert cli_main(["predict", str(s.rgb_path), "--camera", str(tmp_path / "cam.json"), "--models", str(tmp_path / "m"),
+                     "--tta", "rot4", "--out", str(tmp_path / "pred.json")]) == 0
+    found = json.loads((tmp_path / "pred.json").read_text())[0]["trocars"]
+    assert found
+    for t in found:
+        Rp = np.asarray(t["R_m2c"])
+        np.testing.assert_allclose(Rp[:, 2], t["axis"], atol=1e-9)
+        assert t["roll_uncertainty_deg"] > 0
 
     class GtBoxes:  # the detector's part, so that the tiny images' trocars are found every frame
         def detect(self, image):
