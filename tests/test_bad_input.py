@@ -817,3 +817,26 @@ def test_result_and_camera_constructors_say_what_is_wrong():
         Detection([1.0, 2.0, 3.0], 0.5)
     with pytest.raises(TrocarposeError, match=r"camera matrix K must be 3x3, got shape \(2, 3\)"):
         Camera(K=np.eye(3)[:2], width=64, height=48)
+
+
+def test_library_notes_without_logging_set_up_go_to_stderr_unless_silenced():
+    import subprocess
+    import sys
+
+    code = ("from trocarpose.errors import tell\n"
+            "tell('note: one')\n"
+            "import logging\n"
+            "logging.getLogger('trocarpose').setLevel(logging.ERROR)\n"
+            "tell('note: two')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stderr == "note: one\n" and r.stdout == ""
+
+
+def test_a_camera_index_given_as_a_number_is_a_source_spec():
+    from test_track_doubles import BlobDetector, DepthPose, small_camera
+
+    from trocarpose.track import TrocarTrackerSource
+
+    src = TrocarTrackerSource(987, small_camera(), (BlobDetector(), DepthPose()))
+    with pytest.raises(TrocarposeError, match="987"):  # no such camera: said, not a TypeError
+        src.start_tracking()

@@ -125,12 +125,13 @@ def test_rotation_between_is_minimal():
         # minimal: its angle is the angle between a and b (scipy's rotation vector of M)
         assert np.degrees(np.linalg.norm(Rotation.from_matrix(M).as_rotvec())) == pytest.approx(
             float(g.angle_between_deg(a, b)), abs=1e-7)
-    for eps in (1e-9, 2e-6, 1e-4):  # just short of antiparallel: still a rotation, to machine precision
-        a = np.array([0.0, 0.0, 1.0])
-        b = np.array([np.sin(eps), 0.0, -np.cos(eps)])
-        M = g.rotation_between(a, b)
-        np.testing.assert_allclose(M.T @ M, np.eye(3), atol=1e-14)
-        np.testing.assert_allclose(M @ a, b, atol=1e-14)
+    for eps in (1e-11, 1e-9, 2e-6, 1e-4):  # just short of antiparallel: a rotation to machine precision
+        for a in (np.array([0.0, 0.0, 1.0]), g.normalize(rng.normal(size=3)), g.normalize(rng.normal(size=3))):
+            p = g.normalize(np.cross(a, rng.normal(size=3)))
+            b = -np.cos(eps) * a + np.sin(eps) * p
+            M = g.rotation_between(a, b)
+            np.testing.assert_allclose(M.T @ M, np.eye(3), atol=1e-14)
+            np.testing.assert_allclose(M @ a, b, atol=1e-14)
     for a in ([0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.3, -0.4, 0.5]):
         a = np.asarray(a)
         M = g.rotation_between(a, -a)

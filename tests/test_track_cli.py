@@ -139,7 +139,7 @@ def test_zmq_publisher_roundtrip_and_what_it_queued_before_closing():
     assert frames == list(range(50))
 
 
-def test_preview_without_gui_says_so_and_goes_on(tmp_path, capsys):
+def test_preview_without_gui_says_so_and_goes_on(tmp_path, caplog):
     d = frames_dir(tmp_path, n=3, corrupt=(), wrong=())
     tracker = Tracker(small_camera(), (BlobDetector(), DepthPose()))
     stats = track_video(str(d), small_camera(), str(tmp_path / "p.jsonl"), tracker=tracker, preview=True, quiet=True)
@@ -148,7 +148,7 @@ def test_preview_without_gui_says_so_and_goes_on(tmp_path, capsys):
         cv2.namedWindow("probe")
         cv2.destroyWindow("probe")
     except cv2.error:  # opencv-python-headless: the user is told once, the stream is not stopped
-        assert "no GUI support" in capsys.readouterr().err
+        assert caplog.text.count("no GUI support") == 1  # a library call: the logger's (a command prints it)
 
 
 def test_video_of_the_wrong_size_and_unknown_overlay_type_fail_at_once(tmp_path, cam_file, capsys):

@@ -824,6 +824,8 @@ def test_whole_rotations_are_smoothed_and_a_roll_flip_is_a_jump():
     assert not is_jump(p, a, p, (R0 @ Rz)[:, 2], 3.0, 15.0, 5.0)
     assert is_jump(p, a, p, (R0 @ Rz)[:, 2], 3.0, 15.0, 5.0, R0, R0 @ Rz)
     assert not is_jump(p, a, p, a, 3.0, 15.0, 5.0, R0, R0 @ Rotation.from_euler("z", 5, degrees=True).as_matrix())
+    tilted = Rotation.from_euler("x", 20, degrees=True).as_matrix() @ a  # an estimator's refined axis
+    assert is_jump(p, a, p, tilted, 3.0, 15.0, 5.0, R0, R0)  # the larger of the two turns counts
     # the chordal average of two rolls lies between them, its z on the smoothed axis
     sm = PoseSmoother(0.5)
     sm.update(p, a)

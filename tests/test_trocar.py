@@ -178,6 +178,11 @@ def test_cad_frame_winding_and_extent(tmp_path, trocar):
     assert HubExtent.of_mesh(hexa).lumen_radius == pytest.approx(0.34 * np.cos(np.pi / 6), rel=1e-9)
     beside = trimesh.creation.annulus(r_min=0.5, r_max=1.0, height=2.0).apply_translation([2.0, 0.0, 0.0])
     assert HubExtent.of_mesh(beside).lumen_radius == 0.0
+    # a face standing in a plane through the axis (a ring made of two half shells) covers no point
+    ring = trimesh.creation.annulus(r_min=0.4, r_max=1.0, height=2.0, sections=64)
+    wall = trimesh.Trimesh([[0.4, 0, 0], [1.0, 0, 0], [1.0, 0, 2.0], [0.4, 0, 2.0]], [[0, 1, 2], [0, 2, 3]])
+    both = trimesh.util.concatenate([ring, wall])
+    assert HubExtent.of_mesh(both).lumen_radius == pytest.approx(0.4 * np.cos(np.pi / 64), rel=1e-6)
 
 
 def test_load_cad_errors(tmp_path):

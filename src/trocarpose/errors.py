@@ -44,14 +44,20 @@ def tell(message: str) -> None:
     may come while a progress bar is drawn, through ``tqdm.write`` (it clears the bars, writes the
     line and draws them again, so the line does not land in a bar's).  Used as a library: a
     WARNING on the ``logging.getLogger("trocarpose")`` logger, which a controller process can
-    route or silence (with no logging set up, Python prints it on stderr)."""
+    route or silence (with no handler set up, it is written on stderr as in a command).  While a
+    command runs (in any thread of the process), its notes are the command's."""
     import sys
 
     if CLI_RUNNING["depth"] == 0:
         import logging
 
-        logging.getLogger("trocarpose").warning(message)
-        return
+        log = logging.getLogger("trocarpose")
+        if not log.isEnabledFor(logging.WARNING):
+            return
+        if log.hasHandlers():
+            log.warning(message)
+            return
+        # no logging set up: what Python's last-resort handler would print, but clear of any bar
     try:
         from tqdm import tqdm
     except ImportError:  # tqdm is a runtime dependency; a bare library use may lack it

@@ -64,8 +64,11 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         p = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
         p = p / np.linalg.norm(p)
         return 2.0 * np.outer(p, p) - np.eye(3)
-    # Rodrigues about the unit axis, the angle from atan2: no 1/(1 + c), which cancels near -a
-    K = skew(v / s)
+    # Rodrigues about the unit axis, the angle from atan2: no 1/(1 + c), which cancels near -a.
+    # Near -a the cross product's rounding (~1e-16 / s) tilts the axis towards a: removed.
+    u = v / s
+    u = u - (u @ a) * a
+    K = skew(u / np.linalg.norm(u))
     theta = np.arctan2(s, c)
     return np.eye(3) + np.sin(theta) * K + (1.0 - np.cos(theta)) * (K @ K)
 

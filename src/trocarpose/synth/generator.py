@@ -47,7 +47,7 @@ from ..datasets.bop import (
 )
 from ..datasets.coco import coco_annotation_from_mask
 from ..datasets.jsonio import load_json, save_json
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, tell
 from .augment import apply_photometric, make_noise_tile, sample_photometric
 from .backgrounds import BackgroundPool, draw_eye, load_user_backgrounds
 from .scene import (
@@ -523,13 +523,13 @@ def generate(cfg: SynthConfig, progress: bool = True, overwrite: bool = False) -
     if cfg.cad is not None:
         note = frame_note(mesh, str(cfg.cad))
         if note:
-            print(f"synth: {note}", file=sys.stderr)
+            tell(f"synth: {note}")
         if cfg.tool_fraction > 0 and not tools_fit(HubExtent.of_mesh(mesh)):
-            print(f"synth: {cfg.cad} has no channel along its z-axis wide enough for the {TOOL_DIAMETER:g} mm "
-                  "instrument: no instruments through it (--tool-fraction is ignored)", file=sys.stderr)
+            tell(f"synth: {cfg.cad} has no channel along its z-axis wide enough for the {TOOL_DIAMETER:g} mm "
+                 "instrument: no instruments through it (--tool-fraction is ignored)")
     if not symmetric:
-        print("synth: the CAD model is not rotationally symmetric about z: models_info.json lists no continuous "
-              "symmetry (train its pose network with --codebook so3)", file=sys.stderr)
+        tell("synth: the CAD model is not rotationally symmetric about z: models_info.json lists no continuous "
+             "symmetry (train its pose network with --codebook so3)")
     write_bop_models(out / "models", mesh, obj_id=1, symmetric=symmetric)
     write_camera_json(out, cfg.camera)
     writer = BopWriter(out, cfg.split, camera=None, images_per_scene=cfg.images_per_scene)

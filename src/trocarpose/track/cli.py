@@ -57,14 +57,16 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--min-hits", type=int, default=3, metavar="F", help="consecutive detections before a new track is reported (default 3; as in SORT, "
                    "trocars seen in the stream's first F frames are reported at once)")
     g.add_argument("--smoothing", type=float, default=0.0, metavar="A",
-                   help="smooth position and axis (EMA weight of the previous state, 0..1; default 0 = off); jumps are flagged, never smoothed")
+                   help="smooth position and axis, and an so3 model's whole rotation (EMA weight of the previous state, "
+                        "0..1; default 0 = off); jumps are flagged, never smoothed")
     g.add_argument("--jump-mm", type=float, default=3.0, metavar="MM",
                    help='a raw position that moves more than this across the viewing ray between measurements is '
                         'flagged "jump" (and resets the smoothing; default 3)')
     g.add_argument("--jump-depth-mm", type=float, default=5.0, metavar="MM",
                    help="the same along the viewing ray, where a monocular depth is ~10x noisier (default 5)")
     g.add_argument("--jump-deg", type=float, default=15.0, metavar="DEG",
-                   help="the same for the axis (default 15)")
+                   help="the same for the axis, and for an so3 model's whole rotation, a turn about the axis "
+                        "included (default 15)")
     g.add_argument("--hold-depth-below", type=float, default=0.9, metavar="F",
                    help="a hub the pose network sees less than this fraction of (an instrument over it) is "
                         'measured along its viewing ray at its last clear depth, flagged "depth_held" '

@@ -44,10 +44,9 @@ def is_jump(prev_pos: np.ndarray | None, prev_axis: np.ndarray | None, pos: np.n
     if prev_pos is None or prev_axis is None:
         return False
     lateral, depth = split_along_ray(np.asarray(pos, dtype=float) - prev_pos, pos)
+    turn = float(angle_between_deg(prev_axis, axis))
     if prev_rotation is not None and rotation is not None:
-        turn = float(rotation_error_deg(prev_rotation, rotation))
-    else:
-        turn = float(angle_between_deg(prev_axis, axis))
+        turn = max(turn, float(rotation_error_deg(prev_rotation, rotation)))
     return bool(lateral > jump_mm or abs(depth) > (jump_mm if jump_depth_mm is None else jump_depth_mm)
                 or turn > jump_deg)
 

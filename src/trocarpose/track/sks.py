@@ -26,8 +26,8 @@ from .tracker import Tracker, TrocarTrack
 class TrocarTrackerSource:
     """The trocars of a frame source, tracked, read like a scikit-surgery tracker.
 
-    source: what ``trocarpose track`` takes (an image folder, a video file, a camera index or
-    device, a stream URL, ``BAG:TOPIC``) or an already opened :class:`~trocarpose.io.frames.FrameSource`;
+    source: what ``trocarpose track`` takes (an image folder, a video file, a camera index (int or
+    str) or device, a stream URL, ``BAG:TOPIC``) or an already opened :class:`~trocarpose.io.frames.FrameSource`;
     camera: its calibration; models and options: as for :class:`Tracker`.  ``fps``: frame rate
     of a folder without timestamps.csv, or the video's (overriding its container's timing).
     """
@@ -48,7 +48,7 @@ class TrocarTrackerSource:
         FrameSource object can be tracked once."""
         if self._frames is not None:
             return
-        if isinstance(self._spec, (str, Path)):
+        if isinstance(self._spec, (str, Path, int)) and not isinstance(self._spec, bool):
             from ..io.frames import open_source
 
             self._source = open_source(str(self._spec), fps=self._fps)
@@ -62,9 +62,10 @@ class TrocarTrackerSource:
         self.tracker.reset()
 
     def stop_tracking(self) -> None:
-        """Close the source; ``start_tracking`` opens a path or spec again from its start (a new video)."""
+        """Close the source (an opened FrameSource given to the constructor too); ``start_tracking``
+        opens a path or spec again from its start (a new video)."""
         self._frames = None
-        if self._source is not None and self._source is not self._spec:
+        if self._source is not None:
             self._source.close()
         self._source = None
 

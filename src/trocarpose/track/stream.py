@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, TextIO
@@ -116,7 +115,7 @@ def send_end(publisher, record: dict) -> None:
     try:
         publisher.send(dumps(record))
     except Exception as exc:
-        print(f"trocarpose track: --publish: could not send the end of stream ({exc})", file=sys.stderr)
+        tell(f"trocarpose track: --publish: could not send the end of stream ({exc})")
 
 
 def dumps(record: dict) -> str:
@@ -288,8 +287,8 @@ class Preview:
             cv2.namedWindow(title, cv2.WINDOW_NORMAL)
         except cv2.error:
             self.enabled = False
-            print("trocarpose track: --preview: this OpenCV build has no GUI support "
-                  "(opencv-python-headless); write an overlay with --overlay OUT.mp4 instead", file=sys.stderr)
+            tell("trocarpose track: --preview: this OpenCV build has no GUI support "
+                 "(opencv-python-headless); write an overlay with --overlay OUT.mp4 instead")
 
     def show(self, image: np.ndarray) -> bool:
         if not self.enabled:

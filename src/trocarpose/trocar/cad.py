@@ -108,7 +108,11 @@ def channel_radius(vertices: np.ndarray, faces: np.ndarray, n_dirs: int = 32) ->
     a, b = tri.reshape(-1, 2), np.roll(tri, -1, axis=1).reshape(-1, 2)  # each triangle's 3 edges
     cr = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]  # edge x origin: a triangle holds (0, 0) if all share a sign
     cr = cr.reshape(-1, 3)
-    if np.any(np.all(cr >= 0, axis=1) | np.all(cr <= 0, axis=1)):
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    area = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    # a face standing in a plane along z projects to a segment (no area): it covers no point
+    flat = area <= 1e-12 * max(float(np.ptp(vertices[:, :2])), 1e-12) ** 2
+    if np.any(~flat & (np.all(cr >= 0, axis=1) | np.all(cr <= 0, axis=1))):
         return 0.0
     d = b - a
     t = np.clip(-(a * d).sum(axis=1) / np.maximum((d * d).sum(axis=1), 1e-300), 0.0, 1.0)
