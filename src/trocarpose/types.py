@@ -11,6 +11,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from .errors import TrocarposeError
+
 
 @dataclass
 class Detection:
@@ -25,8 +27,6 @@ class Detection:
     center_px: np.ndarray | None = None
 
     def __post_init__(self):
-        from .errors import TrocarposeError
-
         b = np.asarray(self.bbox, dtype=float)
         if b.size != 4:
             raise TrocarposeError(f"Detection.bbox: expected (x, y, w, h), got {b.size} value(s)")

@@ -80,9 +80,9 @@ import numpy as np
 
 from ..camera import Camera
 from ..datasets.jsonio import json_number
+from ..detect.detector import check_image
 from ..errors import TrocarposeError, is_finite_number, tell
 from ..geometry import rotation_between
-from ..detect.detector import check_image
 from ..io.frames import blank_problem
 from ..types import Detection, DetectorLike, PoseEstimatorLike, TrocarPose
 from .pose_filter import PoseSmoother, is_jump
