@@ -298,6 +298,19 @@ def test_so3_codebook_mode_runs(tiny_bop, tiny_val, tmp_path):
     near = est.estimate(s.load_rgb(bgr=True), s.camera, [Detection(s.instances[0].bbox_obj, 1.0)],
                         prior_axes=[prior_R], knn=25)
     assert geodesic(np.asarray(near[0].extras["R"]), prior_R) < reach + 2 * est.matcher.spacing
+    # and the temporal prior's Gaussian is on the whole rotation's geodesic, roll included: a
+    # narrow one puts the answer on the codebook entry nearest the prior rotation
+    tight = est.estimate(s.load_rgb(bgr=True), s.camera, [Detection(s.instances[0].bbox_obj, 1.0)],
+                         prior_axes=[prior_R], knn=25, prior_sigma_deg=0.5)
+    assert geodesic(tight[0].rotation, prior_R) < est.matcher.spacing
+
+    # intrinsics edited to NaN after the camera was made: a clear error, not NaN rays
+    import copy
+
+    bad_cam = copy.deepcopy(s.camera)
+    bad_cam.K[0, 0] = np.nan
+    with pytest.raises(TrocarposeError, match="intrinsics contain NaN"):
+        est.estimate(s.load_rgb(bgr=True), bad_cam, [Detection(s.instances[0].bbox_obj, 1.0)])
 
     # The whole rotation reaches every output: the pose, its 4x4, predict's record, track's lines
     # and eval's figures (an axis alone would lose the roll of an object without the symmetry).

@@ -101,7 +101,11 @@ class Camera:
         return cls(K=K, width=width, height=height)
 
     def check_image(self, image: np.ndarray, name: str = "image") -> None:
-        """Raise a clear error when an image's size differs from the calibrated size."""
+        """Raise a clear error when an image's size differs from the calibrated size, or when the
+        intrinsics were edited to non-finite values after the camera was made (a dataclass can
+        be; the constructor's checks would not see it, and every ray would be NaN)."""
+        if not (np.all(np.isfinite(self.K)) and np.all(np.isfinite(self.dist))):
+            raise TrocarposeError(f"{name}: the camera's intrinsics contain NaN or inf")
         h, w = image.shape[:2]
         if (w, h) != (self.width, self.height):
             raise TrocarposeError(

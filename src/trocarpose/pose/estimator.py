@@ -14,6 +14,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import TrocarposeError, is_finite_number, tell
+from ..geometry import R_to_quat
 from ..types import Detection, TrocarPose
 from .allocentric import allo_to_ego_axis, allo_to_ego_R, ego_to_allo_axis, ego_to_allo_R
 from .codebook import CodebookMatcher
@@ -390,7 +391,11 @@ class PoseEstimator:
                 else:
                     cand = self.matcher.candidates_near(prior_allo, knn or self.knn_default)
                 if prior_sigma_deg:
-                    theta = np.arccos(np.clip(self.matcher.axes @ prior_allo, -1.0, 1.0))
+                    if prior_R is not None and self.mode == "so3":  # the whole rotation's geodesic, roll included
+                        q = R_to_quat(ego_to_allo_R(prior_R, ray))
+                        theta = 2.0 * np.arccos(np.clip(np.abs(self.matcher.rknn.quats @ q), 0.0, 1.0))
+                    else:
+                        theta = np.arccos(np.clip(self.matcher.axes @ prior_allo, -1.0, 1.0))
                     sims[i] = sims[i] - self.temperature * theta**2 / (2.0 * np.radians(prior_sigma_deg) ** 2)
             reg_allo = None
             if axis_reg is not None:
