@@ -258,7 +258,7 @@ def test_so3_codebook_mode_runs(tiny_bop, tiny_val, tmp_path):
     est = PoseEstimator.from_dir(tmp_path / "m")
     s = load_bop(tiny_bop, "train")[1]
     out = est.estimate(s.load_rgb(bgr=True), s.camera, [Detection(i.bbox_obj, 1.0) for i in s.instances])
-    R = np.asarray(out[0].extras["R"])
+    R = out[0].rotation
     np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-9)
     np.testing.assert_allclose(R[:, 2], out[0].axis, atol=1e-9)
     # A mirrored crop shows a chiral object as one that does not exist: mirrored views are refused
@@ -297,7 +297,7 @@ def test_so3_codebook_mode_runs(tiny_bop, tiny_val, tmp_path):
     assert geodesic(R, prior_R) > 100
     near = est.estimate(s.load_rgb(bgr=True), s.camera, [Detection(s.instances[0].bbox_obj, 1.0)],
                         prior_axes=[prior_R], knn=25)
-    assert geodesic(np.asarray(near[0].extras["R"]), prior_R) < reach + 2 * est.matcher.spacing
+    assert geodesic(near[0].rotation, prior_R) < reach + 2 * est.matcher.spacing
     # and the temporal prior's Gaussian is on the whole rotation's geodesic, roll included: a
     # narrow one puts the answer on the codebook entry nearest the prior rotation
     tight = est.estimate(s.load_rgb(bgr=True), s.camera, [Detection(s.instances[0].bbox_obj, 1.0)],

@@ -580,26 +580,8 @@ def test_a_held_depth_grows_less_certain_by_the_drift_not_the_noise(drift):
     hidden for 60 frames.  The per-frame |step| between noisy readings is ~3 mm: grown by that,
     a still trocar's sigma passed 100 mm.  Grown by the drift of its clear views, it stays a few
     mm when still, and covers the motion when it moves."""
-    frame = [0]
-
-    class Noisy(DepthPose):
-        def estimate(self, image, camera, detections, **kw):
-            out = super().estimate(image, camera, detections, **kw)
-            for p in out:
-                p.position_uncertainty_mm = np.array([0.1, 0.1, 1.0])
-                right = p.detection.center_px[0] > 160
-                hidden = right and frame[0] >= 20
-                p.extras["visible_fraction"] = 0.55 if hidden else 0.97
-                if right:
-                    z = 100.0 + (1.5 if frame[0] % 2 else -1.5) + drift * min(frame[0], 20)
-                    p.position_mm = p.position_mm * z / p.position_mm[2]
-            return out
-
-    tr = Tracker(small_camera(), (BlobDetector(), Noisy()))
-    seq = []
-    for k in range(80):
-        frame[0] = k
-        seq.append({t.track_id: t for t in tr.update(draw_frame(centers(0)), k / 30)})
+    seq = run_scripted_hub(lambda k: 0.55 if k >= 20 else 0.97,
+                           lambda k: 100.0 + (1.5 if k % 2 else -1.5) + drift * min(k, 20), 80)
     held = seq[79][2]
     assert held.to_json()["depth_held"]
     sz = held.position_uncertainty_mm[2]

@@ -408,14 +408,14 @@ class PoseEstimator:
                 m.similarity = float(raw_sims[i][m.index])
                 # and its margin: the prior would hide a mode that the image supports better
                 m.margin = self.matcher.mode_margin(raw_sims[i], m.index)
-            extras_R = None
+            rotation = None
             if self.mode == "s2" and prior is None and reg_allo is not None and self.axis_mode == "regression":
                 axis = allo_to_ego_axis(reg_allo, ray)
             elif self.mode == "s2":
                 axis = allo_to_ego_axis(m.orientation, ray)
             else:
-                extras_R = allo_to_ego_R(m.orientation, ray)
-                axis = extras_R[:, 2]
+                rotation = allo_to_ego_R(m.orientation, ray)
+                axis = rotation[:, 2]
             t = decode_translation(delta[i].astype(float) - self.delta_bias, pin, box, self.dz0)
             vis, full = probs[i, 0], probs[i, 1]
             # The network's own estimate of how much of the hub is in view: partly hidden hubs
@@ -460,20 +460,18 @@ class PoseEstimator:
             quality *= q_light
             unc = max(m.spread_deg * self.uncertainty_scale, 0.25 * self.spacing)
             roll_unc = (max(m.roll_spread_deg * self.roll_uncertainty_scale, 0.25 * self.spacing)
-                        if extras_R is not None else float("nan"))
+                        if rotation is not None else float("nan"))
             extras = {"codebook_index": m.index, "similarity": m.similarity, "margin": m.margin,
                       "spread_deg": m.spread_deg, "mask_iou": float(iou), "mask_confidence": mask_conf,
                       "center_px": [float(center[0]), float(center[1])], "refined": refined,
                       "delta": [float(v) for v in delta[i]], "crop": [box.cu, box.cv, box.side],
                       "depth_rel_sigma": depth_rel_sigma, "visible_fraction": vis_fract,
                       "contrast": float(contrast[i]), "low_contrast": bool(q_light == 0.0)}
-            if extras_R is not None:
-                extras["R"] = extras_R.tolist()
             if reg_allo is not None:  # the auxiliary direct regression, for diagnostics
                 extras["axis_regressed"] = allo_to_ego_axis(reg_allo, ray).tolist()
             if not (np.all(np.isfinite(t)) and np.all(np.isfinite(axis)) and t[2] > 0):
                 raise TrocarposeError(f"detection {i}: pose network returned a non-finite pose")
             out.append(TrocarPose(position_mm=t, axis=axis, score=float(np.clip(det.score, 0, 1)) * quality,
                                   axis_uncertainty_deg=float(unc), detection=det, extras=extras,
-                                  position_uncertainty_mm=pos_unc, rotation=extras_R, roll_uncertainty_deg=roll_unc))
+                                  position_uncertainty_mm=pos_unc, rotation=rotation, roll_uncertainty_deg=roll_unc))
         return out
