@@ -208,7 +208,7 @@ def test_hard_negative_mining_and_resume(tiny_run, tmp_path):
     shutil.copytree(run, run2)
     args = ["train", "detector", "--data", str(data), "--out", str(run2), "--batch", "8", "--crop", "64",
             "--seed", "1", "--steps-per-epoch", "2", "--hard-negatives", "12", "--mine-threshold", "0.02",
-            "--hard-fraction", "0.5", "--resume"]
+            "--hard-fraction", "0.5", "--mine-every", "1", "--resume"]
     e0 = int(torch.load(run2 / "last.pt", weights_only=True)["epoch"])  # 3 or 4: other tests resume tiny_run
     assert main(args + ["--epochs", str(e0 + 1), "--keep-every", "1"]) == 0
     kept = torch.load(run2 / f"epoch_{e0 + 1:03d}.pt", weights_only=True)
@@ -233,6 +233,34 @@ def test_hard_negative_mining_and_resume(tiny_run, tmp_path):
     assert saved["epoch"] == e0 + 2 and saved["positive_threshold"] == 0.99 and saved["n_missed"] > 0
     rows = list(csv.DictReader((run2 / "metrics.csv").open()))
     assert float(rows[-1]["hard_positives"]) == saved["n_missed"]
+
+
+def test_an_interrupted_run_with_mining_resumes_bitwise(tiny_run, tmp_path, capsys):
+    """Mining runs on the run's own schedule (every K epochs from its first): a run stopped after
+    epoch 3 of 4 (its epoch_003.pt as last.pt) resumes with the set mined before epoch 3 and ends
+    with the uninterrupted run's weights, bit for bit.  A resume with other --threads says so."""
+    import shutil
+
+    from trocarpose.cli import main
+
+    _, data, _ = tiny_run
+    ref = tmp_path / "ref"
+    args = ["train", "detector", "--data", str(data), "--batch", "8", "--crop", "64", "--seed", "1",
+            "--steps-per-epoch", "2", "--hard-negatives", "8", "--mine-threshold", "0.02", "--hard-fraction",
+            "0.5", "--mine-every", "2", "--epochs", "4", "--threads", "1"]
+    assert main(args + ["--out", str(ref), "--keep-every", "1"]) == 0
+    assert json.loads((ref / "hard_negatives.json").read_text())["epoch"] == 2  # mined before epochs 1 and 3
+    cut = tmp_path / "cut"
+    shutil.copytree(ref, cut)
+    shutil.copyfile(ref / "epoch_003.pt", cut / "last.pt")
+    capsys.readouterr()
+    assert main(args + ["--out", str(cut), "--resume"]) == 0
+    assert "resuming with" not in capsys.readouterr().err
+    a, b = (torch.load(d / "last.pt", weights_only=True)["model"] for d in (ref, cut))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    shutil.copyfile(ref / "epoch_003.pt", cut / "last.pt")
+    assert main(args[:-1] + ["2", "--out", str(cut), "--resume"]) == 0  # --threads 2
+    assert "--threads 2 (the run so far: 1): floating-point sums run in another order" in capsys.readouterr().err
 
 
 def test_export_parity_and_detector_inference(tiny_run):

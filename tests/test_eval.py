@@ -386,3 +386,51 @@ def test_a_terminated_eval_keeps_the_images_done_and_says_so(toy_eval, tmp_path,
     err = capsys.readouterr().err
     assert f"terminated after {d['n_images']} of 6 images" in err and "warning: terminated:" in err
     assert "interrupted" not in err
+
+
+def test_a_symmetric_object_is_scored_against_its_nearest_equivalent_pose(toy_eval, tmp_path, capsys):
+    """models_info.json's symmetries_discrete (BOP): a spool with equal ends, turned over about
+    z = 1.25 mm, looks the same in both poses.  Ground truth that lists every other trocar turned
+    over scores exactly as the original, with the symmetry stated, and 180° off without it."""
+    import shutil
+
+    from trocarpose.evaluate.run import evaluate_dataset
+
+    data, _ = toy_eval
+    F, up = np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 2.5])
+    turned = tmp_path / "turned"
+    shutil.copytree(data, turned)
+    n_turned = 0
+    for scene in (q for q in (turned / "test").iterdir() if (q / "scene_gt.json").is_file()):
+        gt = json.loads((scene / "scene_gt.json").read_text())
+        for insts in gt.values():
+            for k, g in enumerate(insts):
+                if k % 2 == 0:
+                    R, t = np.reshape(g["cam_R_m2c"], (3, 3)), np.asarray(g["cam_t_m2c"], float)
+                    g["cam_R_m2c"], g["cam_t_m2c"] = (R @ F).reshape(9).tolist(), (R @ up + t).tolist()
+                    n_turned += 1
+        (scene / "scene_gt.json").write_text(json.dumps(gt))
+    stated = tmp_path / "stated"
+    shutil.copytree(turned, stated)
+    (stated / "models").mkdir(exist_ok=True)
+    (stated / "models" / "models_info.json").write_text(json.dumps({"1": {
+        "diameter": 2.43, "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}],
+        "symmetries_discrete": [[1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 2.5, 0, 0, 0, 1]]}}))
+    for name, d in (("plain", data), ("turned", turned), ("stated", stated)):  # the shipped pose model
+        evaluate_dataset(d, "test", tmp_path / f"e_{name}", None, gt_boxes=True, progress=False, tta="none")
+    assert "scored against the nearest of its 2 equivalent poses" in capsys.readouterr().err
+    rows = {e: list(csv.DictReader(open(tmp_path / f"e_{e}" / "per_sample.csv"))) for e in ("plain", "turned", "stated")}
+    n = 0
+    for a, b, c in zip(rows["plain"], rows["turned"], rows["stated"]):
+        if not a["axis_err_deg"]:
+            continue
+        n += 1
+        for k in ("axis_err_deg", "dx_mm", "dy_mm", "dz_mm"):
+            assert float(c[k]) == pytest.approx(float(a[k]), abs=1e-6)
+        if int(a["gt_id"]) % 2 == 0:
+            assert float(b["axis_err_deg"]) == pytest.approx(180.0 - float(a["axis_err_deg"]), abs=1e-6)
+    assert n > 0 and n_turned > 0
+    m = {e: json.loads((tmp_path / f"e_{e}" / "metrics.json").read_text())["rot_err_deg"]["mean"] for e in rows}
+    assert m["stated"] == pytest.approx(m["plain"], abs=1e-9) and m["turned"] > m["plain"] + 30
+    d = json.loads((tmp_path / "e_stated" / "details.json").read_text())
+    assert d["symmetries"] == {"1": {"continuous_z": True, "n_discrete": 1}}

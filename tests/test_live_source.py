@@ -135,6 +135,22 @@ def test_frame_clock_falls_back_to_the_host_clock():
     assert clock(1100.0, 5.2) == pytest.approx(0.19) and not clock.device
 
 
+def test_a_camera_clock_that_drifts_keeps_its_own_times_for_hours():
+    """A camera crystal 100 ppm fast is 1 s ahead of the host after 2.8 hours: still a camera's
+    clock (its frames stay evenly spaced), where a stream served twice as fast is not."""
+    clock = FrameClock()
+    period, n = 1 / 30, int(6 * 3600 * 30)  # six hours at 30 frames/s
+    k = np.arange(0, n, 997)  # every 997th frame, as a long run would deliver them
+    host = 50.0 + k * period + 0.004 * np.sin(k)  # the host sees each frame a few ms late, unevenly
+    ts = [clock(1000.0 * k_ * period * (1 + 1e-4), h) for k_, h in zip(k, host)]
+    assert clock.device and ts[-1] == pytest.approx(k[-1] * period * (1 + 1e-4))
+    fast = FrameClock()
+    assert fast(0.0, 10.0) == 0.0
+    for j in range(1, 200):
+        fast(1000.0 * j * period * 2, 10.0 + j * period)
+    assert not fast.device
+
+
 @pytest.mark.parametrize("latest", [True, False])
 def test_a_camera_that_goes_away_ends_the_stream_with_a_status(latest):
     src = CameraSource(3, capture=Device(rate=1000.0, fail_after=5), latest=latest, max_failures=4)

@@ -285,3 +285,61 @@ def test_codebook_margin_of_a_knn_search_sees_the_other_modes():
     assert match.margin == pytest.approx(sims[match.index] - sims[far].max())
     good = m.match_similarities(m.similarities(axes[here[0]][None])[0], here)
     assert good.margin > 0
+
+
+def test_positives_of_a_symmetric_object_are_those_of_every_equivalent_pose():
+    """symmetric_positives: the entries near R S for any symmetry S, compared with the angles to
+    every equivalent target computed with scipy (s2: axes of a spool turned over; so3: 4-fold)."""
+    torch = pytest.importorskip("torch")
+    from scipy.spatial.transform import Rotation
+
+    from trocarpose.pose.losses import symmetric_positives
+
+    rng = np.random.default_rng(3)
+    R = Rotation.random(4, random_state=rng).as_matrix()
+    flip = np.stack([np.eye(3), np.diag([1.0, -1.0, -1.0])])
+    dirs = build_codebook("s2", 2000, 180.0)
+    pos = symmetric_positives(torch.as_tensor(R), torch.as_tensor(flip), torch.as_tensor(dirs), 9.0, "s2").numpy()
+    for b in range(4):
+        ang = np.degrees(np.arccos(np.clip(np.stack([dirs @ R[b][:, 2], dirs @ -R[b][:, 2]]), -1, 1)))
+        want = (ang.min(axis=0) <= 9.0)
+        want[ang[0].argmin()] = want[ang[1].argmin()] = True
+        np.testing.assert_array_equal(pos[b], want)
+    four = Rotation.from_euler("z", [[0], [90], [180], [270]], degrees=True).as_matrix()
+    book = build_codebook("so3", 3000)
+    pos = symmetric_positives(torch.as_tensor(R), torch.as_tensor(four), torch.as_tensor(book), 20.0, "so3").numpy()
+    for b in range(4):
+        geo = np.stack([Rotation.from_matrix(np.swapaxes(R[b] @ S, 0, 1)[None] @ book).magnitude() for S in four])
+        want = np.degrees(geo).min(axis=0) <= 20.0 + 1e-9
+        want[geo.argmin(axis=1)] = True
+        np.testing.assert_array_equal(pos[b], want)
+
+
+@pytest.mark.parametrize("mode", ["s2", "so3"])
+def test_a_look_alike_reading_is_one_mode_for_the_margin_and_the_spread(mode):
+    """An image of a spool with equal ends matches its axis and the axis upside down equally: with
+    the symmetry stated that is one reading (a clear margin, a small spread); without it, two
+    rival modes (no margin, a spread of about 90°)."""
+    from trocarpose.geometry.symmetry import make_symmetry
+
+    flip = np.diag([1.0, -1.0, -1.0])
+    sym = make_symmetry([flip], continuous_z=(mode == "s2"))
+    entries = build_codebook(mode, 2000, 180.0) if mode == "s2" else build_codebook(mode, 20000)
+    feats = entries if mode == "s2" else entries.reshape(-1, 9)
+    a = entries[17]
+
+    def angle(x):  # [deg] of every entry from x (geodesic for so3), computed with scipy
+        if mode == "s2":
+            return np.degrees(np.arccos(np.clip(entries @ x, -1, 1)))
+        return np.degrees((Rotation.from_matrix(entries).inv() * Rotation.from_matrix(x)).magnitude())
+
+    b = entries[np.argmin(angle(a @ flip if mode == "so3" else -a))]  # the entry nearest its look-alike reading
+    # a peaked similarity around both readings, a little higher at a
+    w = 4.0 if mode == "s2" else 6.0
+    sims = np.maximum(np.exp(-(angle(a) / w) ** 2), 0.99 * np.exp(-(angle(b) / w) ** 2))
+    nb = neighbor_table(mode, entries, 8)
+    plain = CodebookMatcher(mode, entries, feats, nb).match_similarities(sims)
+    stated = CodebookMatcher(mode, entries, feats, nb, symmetry=sym).match_similarities(sims)
+    assert plain.margin < 0.05 and stated.margin > 0.2
+    assert plain.spread_deg > 45 and stated.spread_deg < 15
+    np.testing.assert_allclose(stated.orientation, plain.orientation)  # the reading itself is the same

@@ -455,3 +455,67 @@ def test_crop_jitter_options_bound_the_training_crops(tiny_bop):
         args = Namespace(data=[str(tiny_bop)], out=str(tiny_bop.parent / "never"), resume=False, device="cpu", **bad)
         with pytest.raises(TrocarposeError, match="jitter"):
             train_pose(args)
+
+
+def test_a_stated_symmetry_is_learnt_kept_and_shipped(tiny_bop, tiny_val, tmp_path, capsys):
+    """The data's models_info.json symmetries_discrete reach the run's config, its checkpoint,
+    pose.json and the estimator; data or a resumed run stating another symmetry is refused."""
+    import shutil
+    from argparse import Namespace
+
+    from trocarpose.errors import TrocarposeError
+    from trocarpose.pose.estimator import PoseEstimator
+    from trocarpose.pose.export import export_pose
+    from trocarpose.pose.train import train_pose
+
+    flip = [1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0.0, 0, 0, 0, 1]
+    spools = []
+    for src in (tiny_bop, tiny_val):
+        d = tmp_path / f"spool_{src.name}"
+        shutil.copytree(src, d, ignore=shutil.ignore_patterns("cache"))
+        info = json.loads((d / "models" / "models_info.json").read_text())
+        info["1"]["symmetries_discrete"] = [flip]
+        (d / "models" / "models_info.json").write_text(json.dumps(info))
+        spools.append(d)
+    run = tmp_path / "run"
+    args = _train(spools[0], run, val=[str(spools[1])])
+    assert "looks the same in 2 poses" in capsys.readouterr().err
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["symmetry"]["symmetries_discrete"] == [[float(v) for v in flip]]
+    export_pose(run, tmp_path / "m" / "pose.onnx")
+    assert json.loads((tmp_path / "m" / "pose.json").read_text())["symmetry"] == cfg["symmetry"]
+    est = PoseEstimator.from_dir(tmp_path / "m")
+    assert est.symmetry.discrete and est.symmetry.continuous_z
+    mixed = Namespace(**dict(vars(args), data=[str(spools[0]), str(tiny_bop)], out=str(tmp_path / "mixed")))
+    with pytest.raises(TrocarposeError, match="states another symmetry than"):
+        train_pose(mixed)
+    assert not (tmp_path / "mixed").exists()
+    other = Namespace(**dict(vars(args), data=[str(tiny_bop)], resume=True, epochs=2))
+    with pytest.raises(TrocarposeError, match="another symmetry than the run in"):
+        train_pose(other)
+
+
+def test_a_resumed_pose_run_says_what_changed(tiny_bop, tiny_val, tmp_path, capsys):
+    """Every setting a resumed session changes is said; network options it cannot change are said
+    to be ignored; the seed it used is the one config.json records; other validation data restart
+    the choice of best.pt; --max-minutes says it paces the schedule by the clock."""
+    from argparse import Namespace
+
+    from trocarpose.pose.train import train_pose
+
+    run = tmp_path / "run"
+    args = _train(tiny_bop, run, val=[str(tiny_val)])
+    capsys.readouterr()
+    again = Namespace(**dict(vars(args), resume=True, epochs=2, seed=7, crop_size=32, threads=1, val=None,
+                             max_minutes=5.0))
+    assert train_pose(again) == 0
+    err = capsys.readouterr().err
+    assert "--crop-size 32 ignored: the network keeps 64" in err
+    assert "--seed 7 (the run so far: 0): the sampling and augmentation draw other numbers" in err
+    assert "--threads 1 (the run so far: 2): floating-point sums run in another order" in err
+    assert "--epochs 2 (the run so far: 1): the rest of the cosine schedule is stretched" in err
+    assert "the validation data changed: best.pt is chosen afresh" in err
+    assert "--max-minutes also paces the learning rate" in err
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["seed"] == 7 and cfg["crop_size"] == 64 and cfg["threads"] == 1
+    assert torch.load(run / "best.pt", weights_only=True)["epoch"] == 1  # chosen on the new hold-out

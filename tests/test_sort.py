@@ -78,6 +78,23 @@ def test_a_trocar_shrunk_by_an_instrument_before_it_vanished_reclaims_its_id_who
     assert out[-1] == {1: ("tracked", 0)}
 
 
+def test_an_id_reclaimed_again_and_again_keeps_one_level_of_its_past():
+    """Each re-identification hands the new track its dead predecessor's state, flattened: after
+    20 returns the payload holds one "memory" level (what each level carried is kept in it)."""
+    sort = Sort(max_age=3, min_hits=2, memory_frames=100)
+    frames = []
+    for _ in range(20):
+        frames += [[box(300, 300)] for _ in range(6)] + [[] for _ in range(6)]
+    for k, dets in enumerate(frames):
+        sort.update(np.array(dets, float).reshape(-1, 4), np.ones(len(dets)))
+        for t in sort.tracks:
+            t.payload.setdefault("born", k)  # the tracker's own state, as it keeps it
+    t = next(t for t in sort.tracks + [m for m in sort.memory] if t.track_id == 1)
+    assert [u.track_id for u in sort.tracks if u.confirmed] in ([], [1]) and sort._next_id == 2
+    past = t.payload.get("memory")
+    assert past is not None and "memory" not in past and past["born"] < t.payload["born"]
+
+
 def test_memory_expires():
     sort = Sort(max_age=2, min_hits=2, memory_frames=10)
     run(sort, [[box(50, 50)]] * 4 + [[]] * 20)

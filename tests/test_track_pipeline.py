@@ -818,3 +818,53 @@ def test_whole_rotations_are_smoothed_and_a_roll_flip_is_a_jump():
     assert roll_error_deg(R0, Rs) == pytest.approx(10.0, abs=1e-6)
     np.testing.assert_allclose(Rs[:, 2], ax, atol=1e-12)
     np.testing.assert_allclose(Rs.T @ Rs, np.eye(3), atol=1e-12)
+
+
+def test_a_symmetric_object_keeps_one_reading_from_frame_to_frame():
+    """An estimator whose object looks the same turned over (its ``symmetry``) may answer either
+    way: the track keeps the reading nearest its last one (axis and the origin that goes with it),
+    where without the symmetry every other frame would be a jump."""
+    import dataclasses
+
+    from trocarpose.geometry.symmetry import make_symmetry
+
+    class Flipping(DepthPose):
+        def estimate(self, *a, **k):
+            out = super().estimate(*a, **k)
+            if len(self.calls) % 2 == 0:  # the turned-over reading: axis -a, origin 3 mm along a
+                out = [dataclasses.replace(p, axis=-p.axis, position_mm=p.position_mm + 3.0 * p.axis) for p in out]
+            return out
+
+    a = np.array([0.0, -0.5, -1.0]) / np.linalg.norm([0.0, -0.5, -1.0])
+    for stated in (True, False):
+        pose = Flipping()
+        if stated:
+            pose.symmetry = make_symmetry([np.diag([1.0, -1.0, -1.0])], [(0.0, 0.0, 3.0)], continuous_z=True)
+        tr = Tracker(small_camera(), (BlobDetector(), pose), smoothing=0.0)
+        out = [tr.update(draw_frame([(60.0, 80.0)]), k / 30)[0] for k in range(12)]
+        if stated:
+            assert not any(t.jump for t in out) and {t.track_id for t in out} == {1}
+            for t in out:
+                np.testing.assert_allclose(t.axis, a, atol=1e-9)
+                assert t.position_mm[2] == pytest.approx(100.0, abs=1e-6)
+        else:
+            assert sum(t.jump for t in out) >= 5
+
+
+def test_a_long_run_keeps_a_bounded_sample_of_its_times_and_counts_its_ids(monkeypatch):
+    """A day-long stream: the summary's median comes from a uniform sample of every frame's time
+    (bounded), and hundreds of short-lived ids are counted, not listed."""
+    from trocarpose.track import stream
+    from trocarpose.track.stream import StreamStats
+
+    monkeypatch.setattr(stream, "TIMES_KEPT", 1000)
+    st = StreamStats()
+    for k in range(30_000):
+        st.add_time(10.0 if k < 15_000 else 30.0)  # the run slowed down half-way
+    assert len(st.total_ms) == 1000 and st.timed == 30_000
+    assert 0.4 < np.mean(np.array(st.total_ms) == 30.0) < 0.6  # both halves, not the last 1000 frames
+    st.ids.update(range(1, 51))
+    st.frames = 30_000
+    assert "track ids: 50 ids (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, ..., 50)" in st.summary()
+    st.ids = {1, 2}
+    assert "track ids: 1, 2;" in st.summary()

@@ -277,3 +277,35 @@ def test_symmetry_about_z_is_measured_not_assumed():
     off = trimesh.creation.cylinder(1.2, 2.0, sections=32)
     off.apply_translation([0.5, 0.0, 0.0])  # round, but about another axis
     assert not is_symmetric_about_z(off)
+
+
+def test_discrete_symmetries_are_measured_from_the_mesh_and_written_as_bop_does(tmp_path):
+    """symmetries_discrete for a CAD model that has them: the n-fold turns about z and the half
+    turns that put it upside down; the 23G hub (flange on one end) has neither."""
+    import json
+
+    from scipy.spatial.transform import Rotation
+
+    from trocarpose.geometry.symmetry import symmetry_from_info
+    from trocarpose.trocar.cad import models_info_entry, symmetry_of_mesh, write_bop_models
+
+    hub = symmetry_of_mesh(make_trocar_mesh())
+    assert hub.continuous_z and not hub.discrete
+    assert models_info_entry(make_trocar_mesh(), hub) == models_info_entry(make_trocar_mesh(), True)
+    tube = trimesh.creation.cylinder(1.2, 2.0, sections=32)
+    tube.apply_translation([0.0, 0.0, 1.0])  # its base at the origin, as a port's CAD is
+    s = symmetry_of_mesh(tube)
+    assert s.continuous_z and len(s.rotations) == 2
+    np.testing.assert_allclose(s.offsets[1], [0.0, 0.0, 2.0], atol=1e-9)  # turned over about z = 1
+    np.testing.assert_allclose(s.rotations[1][:, 2], [0.0, 0.0, -1.0], atol=1e-12)
+    box = symmetry_of_mesh(trimesh.creation.box((6.0, 3.0, 2.0)))
+    assert not box.continuous_z and len(box.rotations) == 4  # D2: half turns about x, y and z
+    hexagon = symmetry_of_mesh(trimesh.creation.cylinder(1.0, 3.0, sections=6))
+    angles = sorted(round(float(np.degrees(Rotation.from_matrix(R).magnitude()))) for R in hexagon.rotations)
+    assert angles == [0, 60, 60, 120, 120] + [180] * 7  # D6 (12), not 7-fold
+    write_bop_models(tmp_path, trimesh.creation.box((6.0, 3.0, 2.0)), obj_id=2, symmetric=box)
+    info = json.loads((tmp_path / "models_info.json").read_text())["2"]
+    assert "symmetries_continuous" not in info and len(info["symmetries_discrete"]) == 3
+    assert all(len(e) == 16 for e in info["symmetries_discrete"])
+    back = symmetry_from_info(info)
+    np.testing.assert_allclose(back.rotations, box.rotations, atol=1e-8)

@@ -117,7 +117,9 @@ class PoseEstimatorLike(Protocol):
     :class:`~trocarpose.errors.TrocarposeError` marks a frame whose poses failed: the tracks
     coast and the stream line says ``"pose_error"``.  Read by the tracker when present:
     ``extras["similarity"]`` (the full-search test), ``extras["low_contrast"]`` (a crop with
-    nothing in it), ``extras["visible_fraction"]`` (depth holds)."""
+    nothing in it), ``extras["visible_fraction"]`` (depth holds); and the attribute ``symmetry``
+    (a :class:`trocarpose.geometry.symmetry.Symmetry`: a track keeps one of an object's look-alike
+    readings)."""
 
     def estimate(self, image_bgr: np.ndarray, camera, detections: list[Detection], prior_axes=None,
                  knn: int | None = None, refine: bool | None = True,

@@ -444,7 +444,7 @@ def annotate(
     from ..datasets.coco import coco_annotation_from_mask
     from ..render import Renderer, RenderObject, project_vertices_bbox, silhouette_count_all
     from ..trocar import write_bop_models
-    from ..trocar.cad import is_symmetric_about_z
+    from ..trocar.cad import symmetry_of_mesh
 
     if not sessions:
         raise TrocarposeError("annotate: no session given (IMAGES_DIR with --reference/--correspondences, or --session)")
@@ -496,12 +496,15 @@ def annotate(
     inputs = [p for sres, images, _, _ in anchored for p in (sres.session.images_dir, sres.reference_path,
                                                              sres.session.points, sres.session.camera)]
     _prepare_out(out_dir, split, overwrite, inputs + list(input_paths))
-    symmetric = is_symmetric_about_z(mesh)  # a user's CAD model need not be (a box is not)
-    if not symmetric:
+    symmetry = symmetry_of_mesh(mesh)  # a user's CAD model need not be round (a box is not)
+    if not symmetry.continuous_z:
         print("annotate: the model is not rotationally symmetric about z: models_info.json lists no continuous "
               "symmetry (BOP's tools and symmetry-aware training then treat its rotation about z as observable)",
               file=sys.stderr)
-    write_bop_models(out_dir / "models", mesh, obj_id=obj_id, symmetric=symmetric)
+    if symmetry.discrete:
+        print(f"annotate: the model looks the same in {len(symmetry.rotations)} poses: models_info.json lists "
+              f"{len(symmetry.rotations) - 1} symmetries_discrete", file=sys.stderr)
+    write_bop_models(out_dir / "models", mesh, obj_id=obj_id, symmetric=symmetry)
     writer = BopWriter(out_dir, split=split, camera=anchored[0][3], rgb_ext=rgb_ext)
     qa_dir = out_dir / "qa"
     qa_dir.mkdir(parents=True, exist_ok=True)

@@ -400,6 +400,7 @@ class BopDataset(Sequence[BopSample]):
         self.samples = samples
         self.camera = camera
         self.models_info = models_info
+        self.models_info_path: Path | None = _models_info_path(root)
         self.unlisted_images: list[Path] = []
 
     def __len__(self) -> int:
@@ -420,6 +421,21 @@ class BopDataset(Sequence[BopSample]):
     @property
     def scene_ids(self) -> list[int]:
         return sorted({s.scene_id for s in self.samples})
+
+    @property
+    def obj_ids(self) -> list[int]:
+        """The objects the samples' instances are of."""
+        return sorted({i.obj_id for s in self.samples for i in s.instances})
+
+    def symmetry(self, obj_id: int = 1):
+        """obj_id's symmetry as models_info.json states it (a :class:`trocarpose.geometry.symmetry.
+        Symmetry`), or None where the dataset has no models_info entry for it (nothing stated)."""
+        from ..geometry.symmetry import symmetry_from_info
+
+        if obj_id not in self.models_info:
+            return None
+        where = self.models_info_path or (self.root / "models" / "models_info.json")
+        return symmetry_from_info(self.models_info[obj_id], f"{where}: object {obj_id}")
 
     def model_path(self, obj_id: int = 1) -> Path:
         for folder in ("models", "models_eval", "models_cad"):
@@ -569,16 +585,43 @@ def _load_root_camera(root: Path) -> Camera | None:
     return None
 
 
-def _load_models_info(root: Path) -> dict[int, dict]:
+def _models_info_path(root: Path) -> Path | None:
     for folder in ("models", "models_eval"):
         p = root / folder / "models_info.json"
         if p.is_file():
-            d = load_json(p, "models_info.json")
-            try:
-                return {int(k): v for k, v in d.items()}
-            except (AttributeError, ValueError):
-                raise TrocarposeError(f"{p}: expected {{obj_id: {{diameter, ...}}}}") from None
-    return {}
+            return p
+    return None
+
+
+def stated_symmetry(root: str | os.PathLike, split: str | None = None):
+    """The symmetry models_info.json states for the dataset's object (a :class:`trocarpose.geometry.
+    symmetry.Symmetry`), or None where it has no models_info.json (nothing stated).  A pose network
+    learns one object: entries of several objects with different symmetries are an error."""
+    from ..geometry.symmetry import same_symmetry, symmetry_from_info
+
+    base, _, _ = _find_split(Path(root), split)
+    p = _models_info_path(base)
+    info = _load_models_info(base)
+    if p is None or not info:
+        return None
+    syms = {k: symmetry_from_info(v, f"{p}: object {k}") for k, v in sorted(info.items())}
+    first = next(iter(syms.values()))
+    other = [k for k, v in syms.items() if not same_symmetry(v, first)]
+    if other:
+        raise TrocarposeError(f"{p}: objects {min(syms)} and {other[0]} have different symmetries; a pose network "
+                              "learns one object (give a dataset of one)")
+    return first
+
+
+def _load_models_info(root: Path) -> dict[int, dict]:
+    p = _models_info_path(root)
+    if p is None:
+        return {}
+    d = load_json(p, "models_info.json")
+    try:
+        return {int(k): v for k, v in d.items()}
+    except (AttributeError, ValueError):
+        raise TrocarposeError(f"{p}: expected {{obj_id: {{diameter, ...}}}}") from None
 
 
 def _floats(value, n: int, what: str, path: Path, im_id) -> np.ndarray:

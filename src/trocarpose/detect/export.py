@@ -229,7 +229,8 @@ def export_detector(rundir: str | Path, out: str | Path, checkpoint: str | None 
                   "sigmoid sub-pixel offset (dx, dy) [cells]",
         "network": {**net_cfg, "parameters": count_parameters(net)},
         "parity_max_abs_err": err,
-        "checkpoint": {"path": str(ck_path), "epoch": int(ck.get("epoch", 0))},
+        # resolved: the same checkpoint gives the same config however its folder was typed
+        "checkpoint": {"path": str(ck_path.resolve()), "epoch": int(ck.get("epoch", 0))},
         # strict JSON: an epoch without validation figures (NaN) says null
         "validation": {k: (None if not isinstance(last.get(k), (int, float)) or not np.isfinite(last.get(k))
                            else last.get(k)) for k in ("val_recall", "val_precision", "val_f1", "val_threshold")},

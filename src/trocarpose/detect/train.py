@@ -249,16 +249,41 @@ def _changed_settings(old_json: str | None, new: dict) -> list[str]:
         out.append(f"--input-scale {b.get('input_scale')} (the run so far: {a.get('input_scale')}; the network "
                    "will see trocars at another size from now on)")
     a, b = old.get("train", {}), new["train"]
+    why = {"threads": "floating-point sums run in another order: not bitwise the same run",
+           "device": "floating-point sums run in another order: not bitwise the same run",
+           "epochs": "the rest of the cosine schedule is stretched over the new total: a warm restart, not one "
+                     "run of that length"}
     for key, flag in (("lr", "--lr"), ("crop", "--crop"), ("seed", "--seed"), ("split", "--split"),
-                      ("data", "--data"), ("val", "--val"), ("hard_negatives", "the mining options")):
-        # (the hold-out list itself is not a setting: a resumed run keeps it)
-        if a.get(key) != b.get(key):
-            out.append(f"{flag} {b.get(key)} (the run so far: {a.get(key)})")
+                      ("data", "--data"), ("val", "--val"), ("hard_negatives", "the mining options"),
+                      ("batch", "--batch"), ("steps_per_epoch", "--steps-per-epoch"), ("threads", "--threads"),
+                      ("device", "--device"), ("epochs", "--epochs")):
+        # (the hold-out list itself is not a setting: a resumed run keeps it; a key the old run did
+        # not record is not a change)
+        if key in a and a.get(key) != b.get(key):
+            out.append(f"{flag} {b.get(key)} (the run so far: {a.get(key)})" + (f": {why[key]}" if key in why else ""))
     if (not isinstance(b.get("val"), list) and not a.get("holdout")
             and (a.get("seed") != b.get("seed") or a.get("data") != b.get("data"))):
         out.append("a new 5 % hold-out (--data or --seed changed): some validation images were trained on; "
                    "pass --val for a fixed validation set")
     return out
+
+
+def _validation_changed(old_json: str | None, new: dict) -> bool:
+    """Whether a resumed run validates on other images than its checkpoint's (another --val, or
+    another hold-out); False where the old config cannot be read."""
+    try:
+        old = json.loads(old_json) if old_json else None
+    except (TypeError, ValueError):
+        return False
+    if not isinstance(old, dict):
+        return False
+    a, b = old.get("train", {}), new["train"]
+    if a.get("val") != b.get("val"):
+        return True
+    if a.get("holdout") is not None:
+        return a.get("holdout") != b.get("holdout")
+    # a run that stored no hold-out draws it again from --seed over --data
+    return not isinstance(b.get("val"), list) and (a.get("seed") != b.get("seed") or a.get("data") != b.get("data"))
 
 
 def train_detector(args) -> int:
@@ -342,7 +367,8 @@ def train_detector(args) -> int:
             "n_train_images": len(train), "n_val_images": len(val),
             "n_train_instances": int(sum(len(s.boxes) for s in train)),
             "epochs": args.epochs, "batch": args.batch, "lr": args.lr, "crop": args.crop, "seed": args.seed,
-            "device": device, "threads": args.threads, "command": " ".join(["trocarpose"] + sys.argv[1:]),
+            "device": device, "threads": args.threads, "steps_per_epoch": int(args.steps_per_epoch or 0),
+            "command": " ".join(["trocarpose"] + sys.argv[1:]),
             "hard_negatives": hn,
         },
     }
@@ -379,6 +405,10 @@ def train_detector(args) -> int:
         print(f"resuming {rundir} after epoch {start}", file=sys.stderr)
         for line in _changed_settings(ck.get("config"), config):
             print(f"warning: resuming with {line}", file=sys.stderr)
+        if _validation_changed(ck.get("config"), config):
+            best_f1 = -1.0  # an F1 on other validation images is no bar to beat
+            print("train detector: the validation images changed: best.pt is chosen afresh from this epoch on",
+                  file=sys.stderr)
     (rundir / "config.json").write_text(json.dumps(config, indent=2) + "\n")
     print(f"detector: {count_parameters(net)} parameters; {len(train)} training / {len(val)} validation images; "
           f"{steps} steps of {args.batch} per epoch on {device}", file=sys.stderr)
@@ -389,14 +419,15 @@ def train_detector(args) -> int:
     for epoch in range(start, args.epochs):
         t0 = time.time()
         data.epoch = epoch
-        if hn["images"] and (epoch == start or (epoch - start) % hn["every"] == 0):
-            # mined at this epoch before (a resumed run): the same set, else mine with the current weights
-            mined = _load_hard(hard_file, train, epoch, hard_meta)
+        if hn["images"] and (epoch == start or epoch % hn["every"] == 0):
+            # mined on the run's own schedule (every K epochs from its first), so that an interrupted
+            # run resumes with the set in force: the one mined at or before this epoch, else mine anew
+            mined = _load_hard(hard_file, train, epoch - epoch % hn["every"], hard_meta)
             if mined is None:
                 mined = mine_hard_examples(net, train, cfg, rundir, hn["images"], hn["threshold"],
                                            args.seed * 1000 + epoch, threads=max(1, int(args.threads)),
                                            positive_threshold=hn["positive_threshold"])
-                _save_hard(hard_file, mined, train, epoch, hard_meta)
+                _save_hard(hard_file, mined, train, epoch - epoch % hn["every"], hard_meta)
             data.hard, data.hard_pos = mined
             print(f"epoch {epoch + 1}: {sum(len(v) for v in data.hard.values())} hard negatives in "
                   f"{len(data.hard)} of {min(hn['images'], len(train))} mined images; "

@@ -28,6 +28,7 @@ import numpy as np
 from ..datasets.bop import dataset_fingerprint
 from ..errors import TrocarposeError, stop_word
 from ..geometry import angle_between_deg, roll_error_deg, rotation_error_deg
+from ..geometry.symmetry import NONE as NO_SYMMETRY, nearest_truth
 from ..types import Detection
 from .bootstrap import evaluation_cis
 from .matching import counts_at_thresholds, match_detections
@@ -41,6 +42,26 @@ def _gt_centers(boxes: np.ndarray, width: int, height: int) -> np.ndarray:
     from ..detect.heatmap import target_centers
 
     return target_centers(boxes, width, height)
+
+
+def _symmetries(ds, estimator) -> dict:
+    """obj_id -> the symmetry its models_info.json entry states (those without one: none), with a
+    note where the pose model reads out what the stated symmetry makes meaningless or incomplete."""
+    syms = {}
+    for oid in ds.obj_ids:
+        sym = ds.symmetry(oid)
+        if sym is None:
+            continue
+        syms[oid] = sym
+        mode = getattr(estimator, "mode", None)
+        if mode == "so3" and sym.continuous_z:
+            print(f"eval: note: {ds.models_info_path}: object {oid} is symmetric about its z axis, so its roll "
+                  "cannot be seen: the so3 model's rotation and roll errors measure nothing (the axis error does)",
+                  file=sys.stderr)
+        if sym.discrete:
+            print(f"eval: object {oid}: scored against the nearest of its {len(sym.rotations)} equivalent poses "
+                  f"(models_info.json symmetries_discrete)", file=sys.stderr)
+    return syms
 
 
 def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = None, model_dir=None,
@@ -93,6 +114,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
 
         estimator = load_pose_estimator(model_dir, tta=tta, recrop=recrop)
 
+    syms = _symmetries(ds, estimator)
     n_gt = n_pred = n_tp = 0
     ms_det, ms_pose, rows = [], [], []
     axis_t, axis_e, t_t, t_e, pos_sigma = [], [], [], [], []
@@ -190,17 +212,20 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                     row["center_err_px"] = float(np.linalg.norm(pred_c[p] - gt_c[g]))
                     if estimator is not None:
                         q = poses[p]
-                        e = pose_errors(inst.axis[None], q.axis[None], inst.t[None], q.position_mm[None])
+                        rot = getattr(q, "rotation", None)
+                        # a symmetric object is scored against its nearest look-alike pose (BOP)
+                        R_g, t_g = nearest_truth(inst.R, inst.t, syms.get(inst.obj_id, NO_SYMMETRY), rot, q.axis)
+                        e = pose_errors(R_g[:, 2][None], q.axis[None], t_g[None], q.position_mm[None])
                         e_rot = e_roll = float("nan")
-                        if getattr(q, "rotation", None) is not None:
-                            e_rot = float(rotation_error_deg(inst.R, q.rotation))
-                            e_roll = float(roll_error_deg(inst.R, q.rotation))
+                        if rot is not None:
+                            e_rot = float(rotation_error_deg(R_g, rot))
+                            e_roll = float(roll_error_deg(R_g, rot))
                             row.update(rotation_err_deg=e_rot, roll_err_deg=e_roll)
                         if counted[g]:
                             img_of_match.append(len(img_counts) - 1)
-                            axis_t.append(inst.axis)
+                            axis_t.append(R_g[:, 2])
                             axis_e.append(q.axis)
-                            t_t.append(inst.t)
+                            t_t.append(t_g)
                             t_e.append(q.position_mm)
                             vis_m.append(vis[g])
                             depth_m.append(float(inst.t[2]))
@@ -272,6 +297,9 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                           "candidate_threshold": detector.verifier.candidate_threshold}),
             "pose_tta": getattr(estimator, "tta", None),
             "pose_recrop": estimator.will_recrop() if estimator is not None else False,
+            # what "nearest equivalent pose" meant: models_info.json's symmetries per object
+            "symmetries": {str(k): {"continuous_z": v.continuous_z, "n_discrete": len(v.rotations) - 1}
+                           for k, v in syms.items()},
             "ci95": ci,
             # a percentile bootstrap over fewer images is too narrow (20 images: a 95 % recall
             # interval held the truth 72 % of the time); compare gives no verdict below this

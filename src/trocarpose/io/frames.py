@@ -518,12 +518,15 @@ class FrameClock:
     presentation time) while they are plausible, because a frame that waited in a buffer was
     taken before it was read and the tracker's motion model needs when it was taken; else the
     host's monotonic clock, continuing the same timeline.  Plausible: advancing, and never ahead
-    of the host's elapsed time by more than ``slack_s`` (a backend that reports 0 and then an
-    absolute time, or a file served faster than real time, is not a camera's clock).
+    of the host's elapsed time by more than ``slack_s`` plus ``drift`` of it (a backend that
+    reports 0 and then an absolute time, or a file served faster than real time, is not a
+    camera's clock; a camera's crystal running 50 ppm fast is, and would pass the fixed 1 s after
+    5.5 hours).
     """
 
-    def __init__(self, slack_s: float = 1.0):
+    def __init__(self, slack_s: float = 1.0, drift: float = 5e-4):
         self.slack_s = slack_s
+        self.drift = drift
         self.first_dev = self.first_host = self.last = self.last_host = None
         self.device = True
 
@@ -539,7 +542,7 @@ class FrameClock:
             if self.first_dev is None:  # the first grab failed: place the device's origin there
                 self.first_dev = dev - (self.last + now - self.last_host)
             t = dev - self.first_dev
-            if self.last < t <= now - self.first_host + self.slack_s:
+            if self.last < t <= (now - self.first_host) * (1.0 + self.drift) + self.slack_s:
                 self.last, self.last_host = t, now
                 return t
             self.device = False

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import (R_from_axis, RotationKNN, SphereKNN, fibonacci_sphere, project_to_SO3, roll_error_deg,
+from ..geometry import (R_from_axis, R_to_quat, RotationKNN, SphereKNN, fibonacci_sphere, project_to_SO3, roll_error_deg,
                         spacing_stats_deg, super_fibonacci_so3)
 
 MODES = ("s2", "so3")
@@ -106,12 +106,14 @@ class CodebookMatcher:
     entries: (n,3) axes or (n,3,3) rotations; embeddings: (n,D), normalised here; neighbors: (n,k)
     table from :func:`neighbor_table`.  ``refine_temperature`` weights the best entry's neighbours
     by exp((s_i - s_best) / T) for the sub-spacing mean; ``margin_exclusion_deg``: entries closer
-    than this to the best count as the same mode when computing the margin.
+    than this to the best count as the same mode when computing the margin.  ``symmetry``: the
+    object's (:class:`trocarpose.geometry.symmetry.Symmetry`); the look-alike readings of a
+    symmetric object are one mode, not a rival, for the margin and the spread.
     """
 
     def __init__(self, mode: str, entries: np.ndarray, embeddings: np.ndarray, neighbors: np.ndarray,
                  refine_temperature: float = 0.02, spread_temperature: float = 0.05, spread_k: int = 32,
-                 margin_exclusion_deg: float = 10.0, spacing_deg: float | None = None):
+                 margin_exclusion_deg: float = 10.0, spacing_deg: float | None = None, symmetry=None):
         if mode not in MODES:
             raise ValueError(f"unknown codebook mode {mode!r} (expected {' or '.join(MODES)})")
         self.mode = mode
@@ -135,6 +137,15 @@ class CodebookMatcher:
         self.spread_k = int(spread_k)
         self.excl_deg = float(margin_exclusion_deg)
         self.cos_excl = float(np.cos(np.radians(margin_exclusion_deg)))
+        # the symmetries that change what this codebook reads: so3 all of them, s2 the half turns
+        # that put the axis upside down (an axis alone knows no other); None: the identity only
+        self.sym_R = None
+        if symmetry is not None and symmetry.discrete:
+            R = symmetry.rotations if mode == "so3" else symmetry.rotations[symmetry.rotations[:, 2, 2] < -1 + 1e-6][:1]
+            if mode == "so3":
+                self.sym_R = R
+            elif len(R):
+                self.sym_R = np.stack([np.eye(3), R[0]])
 
     def __len__(self) -> int:
         return len(self.entries)
@@ -207,17 +218,28 @@ class CodebookMatcher:
         w = np.exp((sims[nb] - s_best) / self.refine_temperature)
         orient = self._weighted_mean(nb, w)
         margin = self.mode_margin(sims, best, cand)
-        # Spread: softmax-weighted RMS axis angle of the top-k matches around the estimate.
+        # Spread: softmax-weighted RMS axis angle of the top-k matches around the estimate (around
+        # its look-alike reading nearest each match, for a symmetric object).
         k = min(self.spread_k, len(cand))
         top = cand[np.argpartition(-s_c, k - 1)[:k]]
         wt = np.exp((sims[top] - s_best) / self.spread_temperature)
-        axis = orient if self.mode == "s2" else orient[:, 2]
-        ang = np.arctan2(np.linalg.norm(np.cross(self.axes[top], axis), axis=1), self.axes[top] @ axis)
+        ref = orient if self.sym_R is None else self._readings_near(orient, top)  # (k,3) axes or (k,3,3)
+        axis = ref if self.mode == "s2" else ref[..., 2]
+        ang = np.arctan2(np.linalg.norm(np.cross(self.axes[top], axis), axis=1),
+                         self.axes[top] @ axis if axis.ndim == 1 else np.sum(self.axes[top] * axis, axis=1))
         spread = float(np.degrees(np.sqrt(np.sum(wt * ang**2) / np.sum(wt))))
         roll = float("nan")
         if self.mode != "s2":
-            roll = float(np.sqrt(np.sum(wt * roll_error_deg(orient, self.entries[top]) ** 2) / np.sum(wt)))
+            roll = float(np.sqrt(np.sum(wt * roll_error_deg(ref, self.entries[top]) ** 2) / np.sum(wt)))
         return Match(best, orient, s_best, margin, spread, roll)
+
+    def _readings_near(self, orient: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """orient's look-alike reading nearest each entry idx (k,): (k,3) axes or (k,3,3) rotations."""
+        if self.mode == "s2":
+            return np.where((self.entries[idx] @ orient)[:, None] >= 0, orient, -orient)
+        eq = orient @ self.sym_R  # (S,3,3)
+        cos = np.einsum("sij,kij->ks", eq, self.entries[idx])  # 1 + 2 cos(geodesic)
+        return eq[np.argmax(cos, axis=1)]
 
     def mode_margin(self, sims: np.ndarray, best: int, candidates: np.ndarray | None = None) -> float:
         """Similarity of entry ``best`` minus the best similarity of a *different* mode (entries
@@ -227,8 +249,12 @@ class CodebookMatcher:
         sims = np.asarray(sims, dtype=float).reshape(-1)
         if self.rknn is None:
             far = self.axes @ self.axes[best] < self.cos_excl
+            if self.sym_R is not None:  # upside down is the same reading
+                far &= self.axes @ -self.axes[best] < self.cos_excl
         else:  # a full rotation: the same axis at another roll is another mode (a near-symmetric CAD model)
             far = np.abs(self.rknn.quats @ self.rknn.quats[best]) < np.cos(np.radians(self.excl_deg) / 2.0)
+            for S in (() if self.sym_R is None else self.sym_R[1:]):  # a look-alike reading is not a rival
+                far &= np.abs(self.rknn.quats @ R_to_quat(self.entries[best] @ S)) < np.cos(np.radians(self.excl_deg) / 2.0)
         if candidates is not None:
             cand = np.asarray(candidates, dtype=np.int64)
             if np.any(far[cand]):

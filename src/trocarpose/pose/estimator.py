@@ -7,6 +7,7 @@ No torch: the model folder holds ``pose.onnx``, ``pose.json`` and ``pose_codeboo
 from __future__ import annotations
 
 import os
+from pathlib import Path
 from typing import Sequence
 
 import cv2
@@ -15,6 +16,7 @@ import numpy as np
 from ..camera import Camera
 from ..errors import TrocarposeError, is_finite_number, tell
 from ..geometry import R_to_quat
+from ..geometry.symmetry import symmetry_from_info
 from ..types import Detection, TrocarPose
 from .allocentric import allo_to_ego_axis, allo_to_ego_R, ego_to_allo_axis, ego_to_allo_R
 from .codebook import CodebookMatcher
@@ -85,6 +87,8 @@ class PoseEstimator:
         # Median (δx, δy, δz) offset measured on validation data at export (0 for older models).
         self.delta_bias = np.asarray(config.get("delta_bias", [0.0, 0.0, 0.0]), dtype=float).reshape(3)
         self.mode = config.get("codebook", "s2")
+        # the object's symmetry as trained (pose.json "symmetry"; none in models before session 25)
+        self.symmetry = symmetry_from_info(config.get("symmetry"), f"{Path(onnx_path).with_suffix('.json')}: symmetry")
         self.uncertainty_scale = float(config.get("uncertainty_scale", 1.0))
         # so3 models exported before roll_uncertainty_scale existed: the axis's factor stands in
         self.roll_uncertainty_scale = float(config.get("roll_uncertainty_scale", self.uncertainty_scale))
@@ -102,7 +106,7 @@ class PoseEstimator:
             self.matcher = CodebookMatcher(self.mode, codebook["entries"], codebook["embeddings"], codebook["neighbors"],
                                            refine_temperature=float(config.get("refine_temperature", 0.02)),
                                            spread_temperature=float(config.get("spread_temperature", 0.05)),
-                                           spacing_deg=config.get("codebook_spacing_deg"))
+                                           spacing_deg=config.get("codebook_spacing_deg"), symmetry=self.symmetry)
         except KeyError as exc:
             raise TrocarposeError(f"pose codebook lacks array {exc}") from None
         except ValueError as exc:  # a "codebook" flag that does not fit the codebook file

@@ -100,10 +100,12 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     """
     import torch
 
-    from ..geometry import roll_error_deg, rotation_error_deg
+    from ..geometry import angle_between_deg, roll_error_deg, rotation_error_deg
+    from ..geometry.symmetry import nearest_equivalent, symmetry_from_info
     from .allocentric import allo_to_ego_axis
     from .codebook import CodebookMatcher
     from .data import CropCache, PoseCropDataset, build_cache
+    from .train import _readings
     from .tta import MODES, augment_batch, combine_similarities, matcher_maps, modes_for, unmap_axes, unmap_deltas_each, unmap_masks
 
     if not cfg.get("val"):
@@ -126,7 +128,8 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
                                                                                  dts, Rs))
     Rs = Rs.reshape(-1, 3, 3).astype(float)  # allocentric, as the so3 codebook's entries
     spacing = cfg.get("codebook_spacing_measured")  # measured once at training: an so3 book takes seconds
-    base = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, spacing_deg=spacing)
+    sym = symmetry_from_info(cfg.get("symmetry"))
+    base = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, spacing_deg=spacing, symmetry=sym)
 
     def outputs(mode: str):
         """Per-sample codebook similarities, regressed axis, full mask, delta and its spread over
@@ -152,27 +155,42 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
                 spreads.append(each.std(axis=0))
         return sims, np.asarray(regs), masks, np.asarray(deltas), np.asarray(spreads), np.asarray(visible)
 
+    readings = _readings(sym, cfg["codebook"])
+
     def ang(u, v):
         return np.degrees(np.arctan2(np.linalg.norm(np.cross(u, v)), u @ v))
+
+    def axis_err(axis_allo, ray, a, R_allo):
+        """The axis error against the nearest axis the object looks the same with."""
+        if readings is None:
+            return ang(allo_to_ego_axis(axis_allo, ray), a)
+        return float(np.min(angle_between_deg(allo_to_ego_axis((R_allo @ readings)[:, :, 2], ray),
+                                              allo_to_ego_axis(axis_allo, ray)[None])))
+
+    def nearest(R_allo, est):
+        """The listed allocentric rotation, or its equivalent nearest the estimate."""
+        return R_allo if readings is None else nearest_equivalent(est, R_allo, sym)
 
     results, per_mode, rolls = {}, {}, {}
     modes = modes_for(cfg["codebook"])  # so3: no mirrored views (a chiral object has no mirror image)
     for mode in modes:
         sims, regs, masks, deltas, _, _ = per_mode[mode] = outputs(mode)
-        reg_err = np.array([ang(allo_to_ego_axis(r, ry), a) for r, ry, a in zip(regs, rays, axes)])
+        reg_err = np.array([axis_err(r, ry, a, Rt) for r, ry, a, Rt in zip(regs, rays, axes, Rs)])
         for T in (0.005, 0.01, 0.02, 0.04):
-            m = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, refine_temperature=T, spacing_deg=spacing)
+            m = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, refine_temperature=T, spacing_deg=spacing,
+                                symmetry=sym)
             for k in (0, 32, 128, 512):
                 err, spread, rot_err, roll_err, roll_spread = [], [], [], [], []
                 for sv, r, ry, a, Rt in zip(sims, regs, rays, axes, Rs):
                     cand = m.candidates_near(r, k) if k else None
                     mt = m.match_similarities(sv, cand)
                     o = mt.orientation if cfg["codebook"] == "s2" else mt.orientation[:, 2]
-                    err.append(ang(allo_to_ego_axis(o, ry), a))
+                    err.append(axis_err(o, ry, a, Rt))
                     spread.append(mt.spread_deg)
                     if cfg["codebook"] == "so3":
-                        rot_err.append(float(rotation_error_deg(Rt, mt.orientation)))
-                        roll_err.append(float(roll_error_deg(Rt, mt.orientation)))
+                        Rg = nearest(Rt, mt.orientation)
+                        rot_err.append(float(rotation_error_deg(Rg, mt.orientation)))
+                        roll_err.append(float(roll_error_deg(Rg, mt.orientation)))
                         roll_spread.append(mt.roll_spread_deg)
                 err, spread = np.asarray(err), np.asarray(spread)
                 if roll_err:
@@ -215,7 +233,8 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
         from .translation import decode_translation
 
         ring = ring_points(profile)
-        m = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, refine_temperature=best[2], spacing_deg=spacing)
+        m = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, refine_temperature=best[2], spacing_deg=spacing,
+                            symmetry=sym)
         errs = {"none": [], 3: [], 5: []}
         for i in range(len(sims)):
             cam = Camera(K=Ks[i].reshape(3, 3), width=int(sizes[i][0]), height=int(sizes[i][1]))
@@ -358,6 +377,8 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
         "dz0": cfg["dz0"],
         "temperature": cfg.get("temperature", 0.07),
         "codebook": cfg["codebook"],
+        # the object's symmetry the run learnt (models_info.json's keys): a stream keeps one reading of it
+        **({"symmetry": cfg["symmetry"]} if "symmetry" in cfg else {}),
         "codebook_size": int(len(entries)),
         "codebook_cap_deg": cfg["codebook_cap_deg"],
         "codebook_pole": cfg["pole"],

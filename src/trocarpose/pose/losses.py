@@ -23,6 +23,19 @@ def positives_mask(target: torch.Tensor, entries: torch.Tensor, radius_deg: floa
     return pos
 
 
+def symmetric_positives(R: torch.Tensor, symmetries: torch.Tensor, entries: torch.Tensor, radius_deg: float,
+                        mode: str = "s2") -> torch.Tensor:
+    """(B,n) bool: :func:`positives_mask` of every pose the object looks the same in, OR'ed: the
+    entries near R S for each symmetry S (``symmetries`` (S,3,3), the identity among them; BOP's
+    symmetries_discrete).  R (B,3,3) allocentric rotations; s2 compares their z columns."""
+    pos = None
+    for S in symmetries:
+        Rs = R @ S
+        p = positives_mask(Rs[:, :, 2] if mode == "s2" else Rs, entries, radius_deg, mode)
+        pos = p if pos is None else pos | p
+    return pos
+
+
 def multi_positive_infonce(emb: torch.Tensor, code_emb: torch.Tensor, pos: torch.Tensor,
                            temperature: float = 0.07) -> torch.Tensor:
     """Multi-positive InfoNCE: -log Σ_pos exp(s/τ) / Σ_all exp(s/τ), averaged over the batch.

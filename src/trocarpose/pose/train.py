@@ -149,6 +149,50 @@ def _stored_holdout(config_path: Path) -> list[str] | None:
     return kept if isinstance(kept, list) and kept and all(isinstance(k, str) for k in kept) else None
 
 
+def _read_config(path: Path) -> dict | None:
+    """A run's config.json, or None where it is missing or unreadable."""
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return d if isinstance(d, dict) else None
+
+
+# Settings a resumed run keeps from its checkpoint whatever the command says (the network and its
+# codebook), with their command-line defaults: a value typed that differs from both is ignored.
+KEPT_ON_RESUME = (("crop_size", "--crop-size", DEFAULTS["crop_size"]), ("context", "--context", DEFAULTS["context"]),
+                  ("emb_dim", "--emb-dim", DEFAULTS["emb_dim"]), ("temperature", "--temperature", DEFAULTS["temperature"]),
+                  ("pos_radius", "--pos-radius", DEFAULTS["pos_radius"]), ("codebook", "--codebook", "s2"),
+                  ("codebook_spacing", "--codebook-spacing", None), ("codebook_size", "--codebook-size", 0))
+# Settings a resumed session takes from its command (a stage changes them), said when they change
+FOLLOWED_ON_RESUME = (("seed", "--seed"), ("lr", "--lr"), ("batch", "--batch"), ("steps_per_epoch", "--steps-per-epoch"),
+                      ("threads", "--threads"), ("device", "--device"), ("epochs", "--epochs"),
+                      ("shift_jitter", "--shift-jitter"), ("scale_jitter", "--scale-jitter"),
+                      ("wide_jitter", "--wide-jitter"), ("min_visib", "--min-visib"),
+                      ("partial_weight", "--partial-weight"), ("partial_below", "--partial-below"),
+                      ("data", "--data"), ("val", "--val"))
+WHY = {"threads": "floating-point sums run in another order: not bitwise the same run",
+       "device": "floating-point sums run in another order: not bitwise the same run",
+       "epochs": "the rest of the cosine schedule is stretched over the new total: a warm restart, not one "
+                 "run of that length",
+       "seed": "the sampling and augmentation draw other numbers"}
+
+
+def _changed_pose_settings(before: dict, now: dict, args) -> list[str]:
+    """What a resumed pose run changes against its last session (``before``: its config.json, or
+    the checkpoint's config), one line each: nothing may change unsaid."""
+    out = []
+    for key, flag, default in KEPT_ON_RESUME:
+        typed = getattr(args, key, None)
+        if typed is not None and typed != default and typed != now.get(key):
+            out.append(f"{flag} {typed} ignored: the network keeps {now.get(key)} (a new one needs a new run)")
+    for key, flag in FOLLOWED_ON_RESUME:
+        if key in before and before.get(key) != now.get(key):
+            why = WHY.get(key)
+            out.append(f"{flag} {now.get(key)} (the run so far: {before.get(key)})" + (f": {why}" if why else ""))
+    return out
+
+
 def _earlier_minutes(ckpt: dict) -> float:
     """Training minutes of a run's earlier sessions.  A checkpoint from before they were stored
     continues from its last metrics row's "minutes" (its history is the CSV; that row counted
@@ -264,17 +308,21 @@ def evaluate_batches(net, mlp, loader, cfg: dict, code_inputs, neighbors, entrie
     import torch
 
     from ..camera import Camera
+    from ..geometry import angle_between_deg
+    from ..geometry.symmetry import symmetry_from_info
     from .allocentric import allo_to_ego_axis
     from .codebook import CodebookMatcher
     from .crop import CropBox
     from .translation import decode_translation
 
+    sym = symmetry_from_info(cfg.get("symmetry"))
+    readings = _readings(sym, cfg["codebook"])
     net.eval()
     with torch.no_grad():
         code = mlp(torch.as_tensor(code_inputs, dtype=torch.float32, device=device)).cpu().numpy()
         matcher = CodebookMatcher(cfg["codebook"], entries, code, neighbors,
                                   refine_temperature=cfg["refine_temperature"],
-                                  spacing_deg=cfg.get("codebook_spacing_measured"))
+                                  spacing_deg=cfg.get("codebook_spacing_measured"), symmetry=sym)
         errs, spreads, terr, ious, errs_reg = [], [], [], [], []
         for b in loader:
             mask, emb, delta, axis_reg = net(b["x"].to(device))
@@ -287,11 +335,18 @@ def evaluate_batches(net, mlp, loader, cfg: dict, code_inputs, neighbors, entrie
             for j in range(len(emb)):
                 m = matcher.match(emb[j])
                 axis_allo = m.orientation if cfg["codebook"] == "s2" else m.orientation[:, 2]
-                axis = allo_to_ego_axis(axis_allo, b["ray"][j].numpy())
-                ae = b["axis_ego"][j].numpy()
-                errs.append(np.degrees(np.arctan2(np.linalg.norm(np.cross(axis, ae)), axis @ ae)))
-                ar = allo_to_ego_axis(axis_reg[j], b["ray"][j].numpy())
-                errs_reg.append(np.degrees(np.arctan2(np.linalg.norm(np.cross(ar, ae)), ar @ ae)))
+                ray = b["ray"][j].numpy()
+                axis = allo_to_ego_axis(axis_allo, ray)
+                ar = allo_to_ego_axis(axis_reg[j], ray)
+                if readings is None:
+                    ae = b["axis_ego"][j].numpy()
+                    errs.append(np.degrees(np.arctan2(np.linalg.norm(np.cross(axis, ae)), axis @ ae)))
+                    errs_reg.append(np.degrees(np.arctan2(np.linalg.norm(np.cross(ar, ae)), ar @ ae)))
+                else:  # against the nearest of the axes the object looks the same with
+                    Ra = b["R"][j].numpy().reshape(3, 3).astype(float)
+                    ae = allo_to_ego_axis((Ra @ readings)[:, :, 2], ray)
+                    errs.append(float(np.min(angle_between_deg(ae, axis[None]))))
+                    errs_reg.append(float(np.min(angle_between_deg(ae, ar[None]))))
                 spreads.append(m.spread_deg)
                 cu, cv, side = b["box"][j].numpy()
                 w, h = b["size"][j].numpy()
@@ -327,6 +382,59 @@ def _no_crops(data: list[str], split: str, min_visib: float) -> None:
                           f"split '{split}'")
 
 
+def _stated_symmetry(data: list[str], split: str):
+    """(first dataset, the symmetry its models_info.json states) for the training data, the same
+    for every --data; (None, None) where none states one."""
+    from ..datasets.bop import stated_symmetry
+    from ..geometry.symmetry import same_symmetry
+
+    known = [(d, s) for d in data if (s := stated_symmetry(d, split)) is not None]
+    for d, s in known[1:]:
+        if not same_symmetry(s, known[0][1]):
+            raise TrocarposeError(f"{d}: its models_info.json states another symmetry than {known[0][0]}'s: a pose "
+                                  "network learns one object")
+    return known[0] if known else (None, None)
+
+
+def _training_symmetry(stated: tuple, cfg: dict, out: Path):
+    """The object's symmetry for this run, kept as ``cfg["symmetry"]`` (models_info.json's keys):
+    the data's (:func:`_stated_symmetry`), which must be the resumed run's own.  Says where the
+    codebook cannot read out what the symmetry leaves, or reads what it hides."""
+    from ..geometry.symmetry import NONE, same_symmetry, symmetry_from_info
+
+    where, sym = stated
+    if "symmetry" in cfg:  # a resumed run keeps its own (runs before session 25 have none: taken from the data)
+        own = symmetry_from_info(cfg["symmetry"], f"{out / 'config.json'}: symmetry")
+        if sym is not None and not same_symmetry(sym, own):
+            raise TrocarposeError(f"{where}: its models_info.json states another symmetry than the run in {out} "
+                                  "was trained with: a pose network learns one object")
+        sym = own
+    sym = sym if sym is not None else NONE
+    cfg["symmetry"] = sym.to_json()
+    if where is not None and cfg["codebook"] == "s2" and not sym.continuous_z:
+        print(f"train pose: {where}: models_info.json states no symmetry about z: an s2 codebook estimates the axis "
+              "only (--codebook so3 estimates the whole rotation)", file=sys.stderr)
+    if cfg["codebook"] == "so3" and sym.continuous_z:
+        print(f"train pose: {where}: models_info.json states a symmetry about z: the roll cannot be seen, so an so3 "
+              "codebook learns it from nothing (--codebook s2 fits this object)", file=sys.stderr)
+    if sym.discrete:
+        shift = float(np.abs(sym.offsets).max())
+        print(f"train pose: the object looks the same in {len(sym.rotations)} poses (models_info.json "
+              "symmetries_discrete): each of them counts as right"
+              + (f"; its origin moves by up to {shift:.2f} mm between them, and the position targets stay those "
+                 "of the listed pose" if shift > 1e-6 else ""), file=sys.stderr)
+    return sym
+
+
+def _readings(sym, codebook: str):
+    """(S,3,3) the symmetries that change what the codebook reads (all for so3, one per axis for
+    s2), or None where only the identity does: the plain loss."""
+    from ..geometry.symmetry import axis_changing
+
+    R = sym.rotations if codebook == "so3" else axis_changing(sym)
+    return R if len(R) > 1 else None
+
+
 def train_pose(args) -> int:
     """Train (or resume) a pose run; returns 0.  See :func:`add_train_args` for the options."""
     torch = require_torch()
@@ -335,7 +443,7 @@ def train_pose(args) -> int:
     from .codebook import spacing_deg
     from .crop import ray_direction
     from .data import CropCache, PoseCropDataset, build_cache, crop_ids
-    from .losses import mask_loss, multi_positive_infonce, positives_mask, translation_loss
+    from .losses import mask_loss, multi_positive_infonce, positives_mask, symmetric_positives, translation_loss
     from .network import CodebookMLP, PoseNet, count_parameters
     from .translation import DZ0
 
@@ -426,6 +534,7 @@ def train_pose(args) -> int:
                                   "or give --val DIR")
         # names of a dataset left out this session stay stored: back later, they validate again
         holdout = sorted({ids[i] for i in val_idx} | set(kept or ()))
+    stated = _stated_symmetry(data, split)
     out.mkdir(parents=True, exist_ok=True)  # only now: a refused command leaves no empty run folder
     torch.manual_seed(seed)
     np.random.seed(seed)
@@ -439,10 +548,11 @@ def train_pose(args) -> int:
 
     if resume:
         cfg = dict(ckpt["config"])
+        before = _read_config(out / "config.json") or dict(cfg)  # the last session's own settings, where kept
         # the data this session trains and validates on (a stage adds sets; export calibrates on the val)
-        cfg.update(data=data, split=split)
-        if _arg(args, "val"):
-            cfg.update(val=[str(Path(v).resolve()) for v in args.val], val_split=_arg(args, "val_split"))
+        cfg.update(data=data, split=split, seed=seed)
+        # what this session validates on (and export calibrates on): its --val, or none (a hold-out)
+        cfg.update(val=[str(Path(v).resolve()) for v in (_arg(args, "val") or [])], val_split=_arg(args, "val_split"))
     else:
         cfg = dict(DEFAULTS)
         cfg.update(kind="pose", crop_size=int(_arg(args, "crop_size", 64)), context=float(_arg(args, "context", 2.0)),
@@ -463,6 +573,7 @@ def train_pose(args) -> int:
         cfg.update(pole=pole, codebook_cap_deg=cap_deg)
         n = _codebook_entries(cfg["codebook"], cfg["codebook_spacing"], cap_deg, int(_arg(args, "codebook_size", 0)))
         cfg["codebook_size"] = n
+    sym = _training_symmetry(stated, cfg, out)
     entries, code_inputs, neighbors = _codebook(cfg)
     cfg["codebook_spacing_measured"] = spacing_deg(cfg["codebook"], entries)
     radius = cfg["pos_radius"] * cfg["codebook_spacing_measured"]
@@ -487,10 +598,25 @@ def train_pose(args) -> int:
         # A resumed run (possibly with a new --epochs) must not restart the coarse-positive curriculum
         # once it has finished: older checkpoints without the flag had finished it after a few epochs.
         curriculum_done = bool(ckpt.get("curriculum_done", len(history) >= 10))
+        if "torch_rng" in ckpt:  # where the interrupted session left it (checkpoints before session 25: reseeded)
+            torch.set_rng_state(ckpt["torch_rng"])
     run_cfg = dict(cfg, epochs=int(_arg(args, "epochs", 30)), batch=int(_arg(args, "batch", 96)), lr=lr,
                    parameters=count_parameters(net), n_train=len(train_cache), n_val=len(val_cache),
                    shift_jitter=shift_jitter, scale_jitter=scale_jitter, wide_jitter=wide_jitter,
-                   command=" ".join(sys.argv))
+                   threads=int(_arg(args, "threads", 2)), device=str(device),
+                   steps_per_epoch=int(_arg(args, "steps_per_epoch", 0)), min_visib=min_visib,
+                   partial_weight=partial_weight, partial_below=partial_below,
+                   max_minutes=float(_arg(args, "max_minutes", 0.0)), command=" ".join(sys.argv))
+    if resume:
+        for line in _changed_pose_settings(before, run_cfg, args):
+            print(f"warning: resuming with {line}", file=sys.stderr)
+        if before.get("val") != run_cfg.get("val") or before.get("val_split") != run_cfg.get("val_split"):
+            best = float("inf")  # a score on other validation data is no bar to beat
+            print("train pose: the validation data changed: best.pt is chosen afresh from this session on",
+                  file=sys.stderr)
+    if float(_arg(args, "max_minutes", 0.0)) > 0:
+        print("train pose: --max-minutes also paces the learning rate and the positives' curriculum by this "
+              "session's clock: the run is not bitwise reproducible (leave it out for that)", file=sys.stderr)
     if holdout is not None:  # so that a resumed run validates on the same crops (data added later all trains)
         run_cfg["holdout"] = holdout
     (out / "config.json").write_text(json.dumps(run_cfg, indent=2) + "\n")
@@ -506,6 +632,8 @@ def train_pose(args) -> int:
     total_steps = epochs * steps
     val_loader = torch.utils.data.DataLoader(ds_val, batch_size=128, shuffle=False, num_workers=workers)
     code_t = torch.as_tensor(code_inputs, dtype=torch.float32, device=device)
+    readings = _readings(sym, cfg["codebook"])
+    sym_t = None if readings is None else torch.as_tensor(readings, dtype=torch.float32, device=device)
     entries_t = torch.as_tensor(entries if cfg["codebook"] == "s2" else entries, dtype=torch.float32, device=device)
     t0 = time.time()  # this session's start: --max-minutes and the time-based progress count from it
     max_min = float(_arg(args, "max_minutes", 0.0))
@@ -541,15 +669,21 @@ def train_pose(args) -> int:
             prog = max(global_step / max(total_steps, 1), tf)
             rad = radius if curriculum_done else max(radius, 25.0 * (1.0 - 4.0 * prog))
             curriculum_done = curriculum_done or rad <= radius
-            if cfg["codebook"] == "s2":
+            if sym_t is not None:  # any of the poses it looks the same in is right
+                R_b = b["R"].to(device).view(-1, 3, 3)
+                pos = symmetric_positives(R_b, sym_t, entries_t, rad, cfg["codebook"])
+                cand = torch.stack([(R_b @ S)[:, :, 2] for S in sym_t], dim=1)  # (B,S,3) equivalent axes
+                l_ax = (axis_reg[:, None] - cand).norm(dim=2).min(dim=1).values.mean() * 10.0
+            elif cfg["codebook"] == "s2":
                 pos = positives_mask(b["axis"].to(device), entries_t, rad, "s2")
             else:
                 pos = positives_mask(b["R"].to(device).view(-1, 3, 3), entries_t, rad, "so3")
+            if sym_t is None:
+                target_axis = b["axis"].to(device) if cfg["codebook"] == "s2" else b["R"].to(device).view(-1, 3, 3)[:, :, 2]
+                l_ax = (axis_reg - target_axis).norm(dim=1).mean() * 10.0  # chord ≈ angle [rad]
             l_rot = multi_positive_infonce(emb, code, pos, cfg["temperature"])
             l_mask = mask_loss(mask, b["mask"].to(device))
             l_t = translation_loss(delta, b["delta"].to(device), 0.02, 0.02)
-            target_axis = b["axis"].to(device) if cfg["codebook"] == "s2" else b["R"].to(device).view(-1, 3, 3)[:, :, 2]
-            l_ax = (axis_reg - target_axis).norm(dim=1).mean() * 10.0  # chord ≈ angle [rad]
             loss = l_rot + l_mask + 0.5 * l_t + l_ax
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -572,7 +706,7 @@ def train_pose(args) -> int:
         state = {"kind": "pose", "epoch": epoch, "model": net.state_dict(), "codebook_mlp": mlp.state_dict(),
                  "optimizer": opt.state_dict(), "config": cfg, "history": history, "global_step": global_step,
                  "uncertainty_scale": val["uncertainty_scale"], "best": best, "curriculum_done": curriculum_done,
-                 "minutes": row["minutes"]}
+                 "minutes": row["minutes"], "torch_rng": torch.get_rng_state()}
         score = val["val_axis_mean"] + 2.0 * (val["val_tx"] + val["val_ty"] + val["val_tz"])
         if score < best:
             best = score

@@ -512,14 +512,15 @@ def generate(cfg: SynthConfig, progress: bool = True, overwrite: bool = False) -
     from tqdm import tqdm
 
     from ..trocar import write_bop_models
-    from ..trocar.cad import HubExtent, frame_note, is_symmetric_about_z
+    from ..geometry.symmetry import ABOUT_Z
+    from ..trocar.cad import HubExtent, frame_note, symmetry_of_mesh
 
     cfg.validate()
     user_files = load_user_backgrounds(cfg.backgrounds) if cfg.backgrounds is not None else None
     mesh = trocar_mesh(cfg)
     _prepare_output(cfg, overwrite)
     out = Path(cfg.out)
-    symmetric = is_symmetric_about_z(mesh)  # a --cad model need not be
+    symmetry = ABOUT_Z if cfg.cad is None else symmetry_of_mesh(mesh)  # a --cad model need not be the hub's
     if cfg.cad is not None:
         note = frame_note(mesh, str(cfg.cad))
         if note:
@@ -527,10 +528,13 @@ def generate(cfg: SynthConfig, progress: bool = True, overwrite: bool = False) -
         if cfg.tool_fraction > 0 and not tools_fit(HubExtent.of_mesh(mesh)):
             tell(f"synth: {cfg.cad} has no channel along its z-axis wide enough for the {TOOL_DIAMETER:g} mm "
                  "instrument: no instruments through it (--tool-fraction is ignored)")
-    if not symmetric:
+    if not symmetry.continuous_z:
         tell("synth: the CAD model is not rotationally symmetric about z: models_info.json lists no continuous "
              "symmetry (train its pose network with --codebook so3)")
-    write_bop_models(out / "models", mesh, obj_id=1, symmetric=symmetric)
+    if symmetry.discrete:
+        tell(f"synth: the CAD model looks the same in {len(symmetry.rotations)} poses: models_info.json lists "
+             f"{len(symmetry.rotations) - 1} symmetries_discrete (training and eval count each as right)")
+    write_bop_models(out / "models", mesh, obj_id=1, symmetric=symmetry)
     write_camera_json(out, cfg.camera)
     writer = BopWriter(out, cfg.split, camera=None, images_per_scene=cfg.images_per_scene)
     t0 = time.perf_counter()

@@ -123,6 +123,10 @@ def dumps(record: dict) -> str:
     return json.dumps(record, allow_nan=False, separators=(", ", ": "))
 
 
+TIMES_KEPT = 100_000  # frame times a run keeps for its median (about 55 minutes at 30 frames/s)
+IDS_LISTED = 20  # the summary lists this many track ids at most
+
+
 @dataclass
 class StreamStats:
     """What a run did: frame counts, ids seen, per-frame total times [ms], wall time [s]."""
@@ -130,7 +134,11 @@ class StreamStats:
     frames: int = 0
     errors: int = 0
     ids: set = field(default_factory=set)
+    # every frame's time, up to TIMES_KEPT; after that a uniform sample of the whole run (a
+    # reservoir, Vitter's algorithm R), so that a day-long stream holds 0.8 MB, not 80
     total_ms: list = field(default_factory=list)
+    timed: int = 0
+    _draw: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0), repr=False)
     wall_s: float = 0.0
     out_failed: str | None = None  # why --out stopped being written (the stream went on over --publish)
     first_error: str | None = None
@@ -138,10 +146,23 @@ class StreamStats:
     pose_errors: int = 0  # frames whose pose stage failed (their trocars coasted)
     last: dict | None = field(default=None, repr=False)  # the last frame line's record
 
+    def add_time(self, ms: float) -> None:
+        """One frame's pipeline time [ms] into ``total_ms`` (the run's sample of them)."""
+        self.timed += 1
+        if len(self.total_ms) < TIMES_KEPT:
+            self.total_ms.append(float(ms))
+        else:
+            j = int(self._draw.integers(self.timed))
+            if j < TIMES_KEPT:
+                self.total_ms[j] = float(ms)
+
     def summary(self) -> str:
         ms = np.asarray(self.total_ms) if self.total_ms else np.zeros(1)
         fps = self.frames / self.wall_s if self.wall_s > 0 else float("nan")
-        ids = ", ".join(str(i) for i in sorted(self.ids)) or "none"
+        seen = sorted(self.ids)
+        ids = ", ".join(str(i) for i in seen) or "none"
+        if len(seen) > IDS_LISTED:  # a long run's false tracks: their count, not a wall of numbers
+            ids = f"{len(seen)} ids ({', '.join(map(str, seen[:IDS_LISTED // 2]))}, ..., {seen[-1]})"
         s = (f"{self.frames} frames ({self.errors} with errors), track ids: {ids}; "
              f"pipeline median {np.median(ms):.1f} ms/frame, {fps:.1f} frames/s overall")
         if self.dropped:
@@ -222,7 +243,7 @@ def _stream(frames, tracker, out, overlay, publisher, preview, max_frames, progr
             else:
                 timing = getattr(tracker, "last_timing", None) or {}
                 rec = frame_record(fr.index, fr.timestamp_s, tracks, timing)
-                stats.total_ms.append(float(timing.get("total", 0.0)))
+                stats.add_time(float(timing.get("total", 0.0)))
                 stats.ids.update(t.track_id for t in tracks)
                 pose_error = getattr(tracker, "last_pose_error", None)
                 if pose_error:  # the pose stage failed on this frame: its trocars coast, and the line says why

@@ -83,6 +83,7 @@ from ..datasets.jsonio import json_number
 from ..detect.detector import check_image
 from ..errors import TrocarposeError, is_finite_number, tell
 from ..geometry import rotation_between
+from ..geometry.symmetry import nearest_reading
 from ..io.frames import blank_problem
 from ..types import Detection, DetectorLike, PoseEstimatorLike, TrocarPose
 from .pose_filter import PoseSmoother, is_jump
@@ -456,6 +457,7 @@ class Tracker:
         # slack, since float timestamps make a regular period 1.00003 frames.
         if steps - 1.0 > self.options.max_age + 0.5 and (known >= GAP_RULE_MIN_PERIODS or gap_s >= GAP_RULE_MIN_S):
             self.sort.retire_all()
+            self._behind.clear()  # (their ids do not come back: the entries would stay for good)
         dt = float(np.clip(steps, 0.25, max_step))
 
         live = self.sort.predict(dt)
@@ -678,16 +680,21 @@ class Tracker:
             # a re-identified trocar is compared with where its id was last measured
             prev = p if "raw_pos" in p else p.get("memory", {})
             rotation = getattr(pose, "rotation", None)  # an so3 model's; an estimator's own pose type may have none
-            jump = is_jump(prev.get("raw_pos"), prev.get("raw_axis"), measured, pose.axis, o.jump_mm, o.jump_deg,
+            axis = pose.axis
+            sym = getattr(self.pose_estimator, "symmetry", None)
+            if sym is not None and sym.discrete:  # of a symmetric object's look-alike readings, the id's last one
+                axis, measured, rotation = nearest_reading(sym, axis, measured, rotation, prev.get("raw_axis"),
+                                                           prev.get("raw_rotation"))
+            jump = is_jump(prev.get("raw_pos"), prev.get("raw_axis"), measured, axis, o.jump_mm, o.jump_deg,
                            o.jump_depth_mm, prev.get("raw_rotation"), rotation)
             # how fast it moves per frame [mm], per camera axis: between two measurements as they
             # were (a held depth is not one, and the step after it would count the hold's drift)
             if "raw_pos" in p and not jump and held is None and not p.get("was_held"):
                 step = np.abs(measured - p["raw_pos"]) / (int(p.get("since_measured", 0)) + 1)
                 p["rate"] = step if "rate" not in p else 0.7 * p["rate"] + 0.3 * step
-            p["raw_pos"], p["raw_axis"], p["was_held"] = measured.copy(), pose.axis.copy(), held is not None
+            p["raw_pos"], p["raw_axis"], p["was_held"] = measured.copy(), axis.copy(), held is not None
             p["raw_rotation"] = None if rotation is None else np.array(rotation, dtype=float)
-            pos, axis = measured, pose.axis
+            pos = measured
             if o.smoothing > 0:
                 sm = p.setdefault("smoother", PoseSmoother(o.smoothing))
                 pos, axis = sm.update(pos, axis, reset=jump)

@@ -188,8 +188,63 @@ def is_symmetric_about_z(mesh: trimesh.Trimesh, tol: float = 0.02, n: int = 2000
     return True
 
 
-def models_info_entry(mesh: trimesh.Trimesh, symmetric: bool = True) -> dict:
-    """The models_info.json entry of one model: diameter, extents and (optional) z symmetry."""
+MAX_FOLD = 12  # the largest n-fold symmetry about z looked for (a valve's slits, a hexagonal hub)
+
+
+def symmetry_of_mesh(mesh: trimesh.Trimesh, n: int = 20000, seed: int = 0, slack: float = 1.3):
+    """The model's symmetry in BOP's terms (a :class:`trocarpose.geometry.symmetry.Symmetry`):
+    continuous about z (:func:`is_symmetric_about_z`), else the largest n-fold turn about z
+    (n <= 12) that keeps its shape; and half a turn about a horizontal axis through the middle of
+    its height (a spool with equal ends), tried along x for a round model, and at the angles
+    between the n-fold copies (from x) for another.  Axes through the model origin's z line only.
+
+    The test: surface samples moved by the candidate must lie as close to the surface as a second,
+    unmoved set of samples does (95th percentile of the nearest-sample distance, within ``slack``
+    of it): the samples' own spacing is the resolution, so a hexagonal prism is 6-fold and not
+    7-fold (1.9x the spacing), and the 23G hub, whose flange is on one end, does not turn over
+    (2.9x)."""
+    from scipy.spatial import cKDTree
+
+    from ..geometry.symmetry import NONE, make_symmetry
+
+    if len(mesh.faces) == 0:
+        return NONE
+    v = np.asarray(mesh.vertices, dtype=float)
+    tree = cKDTree(trimesh.sample.sample_surface(mesh, n, seed=seed)[0])
+    probe = trimesh.sample.sample_surface(mesh, n, seed=seed + 1)[0]
+    floor = float(np.percentile(tree.query(probe)[0], 95))
+
+    def keeps(R: np.ndarray, t: np.ndarray) -> bool:
+        return float(np.percentile(tree.query(probe @ R.T + t)[0], 95)) <= slack * floor
+
+    def rz(deg: float) -> np.ndarray:
+        c, s_ = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+        return np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+
+    continuous = is_symmetric_about_z(mesh, n=n, seed=seed)
+    fold = 1
+    if not continuous:  # every power of the turn, so that a near miss (7-fold of a hexagon) is not taken
+        fold = next((k for k in range(MAX_FOLD, 1, -1)
+                     if all(keeps(rz(360.0 * j / k), np.zeros(3)) for j in range(1, k))), 1)
+    turns = [rz(360.0 * k / fold) for k in range(1, fold)]
+    offsets = [np.zeros(3)] * len(turns)
+    # half a turn about a horizontal line through the middle of the height: z -> 2c - z
+    flip_t = np.array([0.0, 0.0, v[:, 2].min() + v[:, 2].max()])
+    for a in ([0.0] if continuous else [180.0 * k / (2 * fold) for k in range(2 * fold)]):
+        F = rz(a) @ np.diag([1.0, -1.0, -1.0]) @ rz(-a)
+        if keeps(F, flip_t):
+            flips = [rz(360.0 * k / fold) @ F for k in range(fold)]
+            turns += flips
+            offsets += [flip_t] * len(flips)
+            break
+    return make_symmetry(turns, offsets, continuous)
+
+
+def models_info_entry(mesh: trimesh.Trimesh, symmetric=True) -> dict:
+    """The models_info.json entry of one model: diameter, extents and its symmetries.
+
+    ``symmetric``: True (the continuous symmetry about z alone), False (none), or a
+    :class:`trocarpose.geometry.symmetry.Symmetry` (e.g. :func:`symmetry_of_mesh`'s)."""
     v = np.asarray(mesh.vertices, dtype=float)
     lo, hi = v.min(axis=0), v.max(axis=0)
     info = {
@@ -201,8 +256,11 @@ def models_info_entry(mesh: trimesh.Trimesh, symmetric: bool = True) -> dict:
         "size_y": float(hi[1] - lo[1]),
         "size_z": float(hi[2] - lo[2]),
     }
-    if symmetric:
-        info["symmetries_continuous"] = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]
+    if isinstance(symmetric, bool):
+        if symmetric:
+            info["symmetries_continuous"] = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]
+    else:
+        info.update(symmetric.to_json())
     return info
 
 
@@ -228,9 +286,10 @@ def ply_bytes(mesh: trimesh.Trimesh) -> bytes:
 
 
 def write_bop_models(
-    models_dir: str | os.PathLike, mesh: trimesh.Trimesh, obj_id: int = 1, symmetric: bool = True
+    models_dir: str | os.PathLike, mesh: trimesh.Trimesh, obj_id: int = 1, symmetric=True
 ) -> Path:
-    """Write ``models_dir/obj_{obj_id:06d}.ply`` and add/replace its entry in models_info.json.
+    """Write ``models_dir/obj_{obj_id:06d}.ply`` and add/replace its entry in models_info.json
+    (``symmetric`` as in :func:`models_info_entry`).
 
     Existing entries of other objects in models_info.json are kept. Returns the PLY's path.
     """
