@@ -433,4 +433,4 @@ def test_a_symmetric_object_is_scored_against_its_nearest_equivalent_pose(toy_ev
     m = {e: json.loads((tmp_path / f"e_{e}" / "metrics.json").read_text())["rot_err_deg"]["mean"] for e in rows}
     assert m["stated"] == pytest.approx(m["plain"], abs=1e-9) and m["turned"] > m["plain"] + 30
     d = json.loads((tmp_path / "e_stated" / "details.json").read_text())
-    assert d["symmetries"] == {"1": {"continuous_z": True, "n_discrete": 1}}
+    assert d["symmetries"] == {"1": {"continuous_z": True, "equivalent_poses": 2}} and d["model_symmetry"] is None

@@ -298,20 +298,22 @@ def test_positives_of_a_symmetric_object_are_those_of_every_equivalent_pose():
     rng = np.random.default_rng(3)
     R = Rotation.random(4, random_state=rng).as_matrix()
     flip = np.stack([np.eye(3), np.diag([1.0, -1.0, -1.0])])
-    dirs = build_codebook("s2", 2000, 180.0)
-    pos = symmetric_positives(torch.as_tensor(R), torch.as_tensor(flip), torch.as_tensor(dirs), 9.0, "s2").numpy()
-    for b in range(4):
-        ang = np.degrees(np.arccos(np.clip(np.stack([dirs @ R[b][:, 2], dirs @ -R[b][:, 2]]), -1, 1)))
-        want = (ang.min(axis=0) <= 9.0)
-        want[ang[0].argmin()] = want[ang[1].argmin()] = True
-        np.testing.assert_array_equal(pos[b], want)
+    for cap in (180.0, 100.0):  # a capped book (as trained) holds the axis, maybe not its upside-down twin
+        dirs = build_codebook("s2", 2000, cap)
+        pos = symmetric_positives(torch.as_tensor(R), torch.as_tensor(flip), torch.as_tensor(dirs), 9.0, "s2").numpy()
+        for b in range(4):
+            ang = np.degrees(np.arccos(np.clip(np.stack([dirs @ R[b][:, 2], dirs @ -R[b][:, 2]]), -1, 1)))
+            want = ang.min(axis=0) <= 9.0
+            want[ang[0].argmin()] = True  # the listed reading's nearest entry, only
+            np.testing.assert_array_equal(pos[b], want)
+            assert np.all(ang.min(axis=0)[pos[b]] <= max(9.0, ang[0].min()))  # nothing far from both
     four = Rotation.from_euler("z", [[0], [90], [180], [270]], degrees=True).as_matrix()
     book = build_codebook("so3", 3000)
     pos = symmetric_positives(torch.as_tensor(R), torch.as_tensor(four), torch.as_tensor(book), 20.0, "so3").numpy()
     for b in range(4):
         geo = np.stack([Rotation.from_matrix(np.swapaxes(R[b] @ S, 0, 1)[None] @ book).magnitude() for S in four])
         want = np.degrees(geo).min(axis=0) <= 20.0 + 1e-9
-        want[geo.argmin(axis=1)] = True
+        want[geo[0].argmin()] = True
         np.testing.assert_array_equal(pos[b], want)
 
 

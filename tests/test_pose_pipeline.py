@@ -468,7 +468,7 @@ def test_a_stated_symmetry_is_learnt_kept_and_shipped(tiny_bop, tiny_val, tmp_pa
     from trocarpose.pose.export import export_pose
     from trocarpose.pose.train import train_pose
 
-    flip = [1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0.0, 0, 0, 0, 1]
+    flip = [1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 1.8, 0, 0, 0, 1]  # turned over about z = 0.9 mm
     spools = []
     for src in (tiny_bop, tiny_val):
         d = tmp_path / f"spool_{src.name}"
@@ -482,16 +482,27 @@ def test_a_stated_symmetry_is_learnt_kept_and_shipped(tiny_bop, tiny_val, tmp_pa
     assert "looks the same in 2 poses" in capsys.readouterr().err
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["symmetry"]["symmetries_discrete"] == [[float(v) for v in flip]]
+    assert cfg["position_anchor_mm"] == [0.0, 0.0, 0.9]  # positions are learnt at its middle
     export_pose(run, tmp_path / "m" / "pose.onnx")
-    assert json.loads((tmp_path / "m" / "pose.json").read_text())["symmetry"] == cfg["symmetry"]
+    pj = json.loads((tmp_path / "m" / "pose.json").read_text())
+    assert pj["symmetry"] == cfg["symmetry"] and pj["position_anchor_mm"] == [0.0, 0.0, 0.9]
     est = PoseEstimator.from_dir(tmp_path / "m")
     assert est.symmetry.discrete and est.symmetry.continuous_z
+    # the position given is the origin of the reading read out: 0.9 mm from the middle it found
+    s = __import__("trocarpose.datasets.bop", fromlist=["load_bop"]).load_bop(spools[1], "train")[0]
+    p = est.estimate(s.load_rgb(bgr=True), s.camera, [Detection(i.bbox_obj, 1.0) for i in s.instances])[0]
+    est.anchor = None
+    q = est.estimate(s.load_rgb(bgr=True), s.camera, [Detection(i.bbox_obj, 1.0) for i in s.instances])[0]
+    np.testing.assert_allclose(p.position_mm, q.position_mm - 0.9 * q.axis, atol=1e-9)
+    # validation data stating another symmetry is refused too
+    with pytest.raises(TrocarposeError, match="states another symmetry"):
+        train_pose(Namespace(**dict(vars(args), val=[str(tiny_val)], out=str(tmp_path / "valmix"))))
     mixed = Namespace(**dict(vars(args), data=[str(spools[0]), str(tiny_bop)], out=str(tmp_path / "mixed")))
-    with pytest.raises(TrocarposeError, match="states another symmetry than"):
+    with pytest.raises(TrocarposeError, match=r"states another symmetry \(round about z, 1 equivalent pose"):
         train_pose(mixed)
     assert not (tmp_path / "mixed").exists()
-    other = Namespace(**dict(vars(args), data=[str(tiny_bop)], resume=True, epochs=2))
-    with pytest.raises(TrocarposeError, match="another symmetry than the run in"):
+    other = Namespace(**dict(vars(args), data=[str(tiny_bop)], val=[str(tiny_val)], resume=True, epochs=2))
+    with pytest.raises(TrocarposeError, match=r"\) than the run in .* was trained with \(round about z, 2"):
         train_pose(other)
 
 
@@ -506,6 +517,8 @@ def test_a_resumed_pose_run_says_what_changed(tiny_bop, tiny_val, tmp_path, caps
     run = tmp_path / "run"
     args = _train(tiny_bop, run, val=[str(tiny_val)])
     capsys.readouterr()
+    ck = torch.load(run / "last.pt", weights_only=True)
+    torch.save({**ck, "best": -1e9}, run / "last.pt")  # a bar no epoch beats: only a reset lets best.pt move
     again = Namespace(**dict(vars(args), resume=True, epochs=2, seed=7, crop_size=32, threads=1, val=None,
                              max_minutes=5.0))
     assert train_pose(again) == 0

@@ -79,8 +79,8 @@ def test_a_trocar_shrunk_by_an_instrument_before_it_vanished_reclaims_its_id_who
 
 
 def test_an_id_reclaimed_again_and_again_keeps_one_level_of_its_past():
-    """Each re-identification hands the new track its dead predecessor's state, flattened: after
-    20 returns the payload holds one "memory" level (what each level carried is kept in it)."""
+    """Each re-identification hands the new track its dead predecessor's own state: after 20
+    returns the payload holds one "memory" level, not a chain of 20."""
     sort = Sort(max_age=3, min_hits=2, memory_frames=100)
     frames = []
     for _ in range(20):

@@ -8,9 +8,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from trocarpose.errors import TrocarposeError
-from trocarpose.geometry.symmetry import (NONE, axis_equivalents, equivalent_poses, make_symmetry, nearest_equivalent,
-                                          nearest_truth, symmetric_axis_error_deg, symmetric_rotation_error_deg,
-                                          symmetry_from_info)
+from trocarpose.geometry.symmetry import (NONE, anchor_point, axis_only_ignored, equivalent_poses, make_symmetry,
+                                          nearest_equivalent, nearest_reading, nearest_truth, readings,
+                                          symmetric_axis_error_deg, symmetric_rotation_error_deg, symmetry_from_info)
 
 
 def _flat(R, t=(0, 0, 0)):
@@ -45,7 +45,7 @@ def test_bop_entries_are_read_with_the_identity_first_and_no_repeats():
     ({"symmetries_discrete": [[1, 0, 0]]}, "must be 16 numbers"),
     ({"symmetries_discrete": [_flat(np.diag([1.0, 1.0, -1.0]))]}, "not a rotation"),  # a mirror
     ({"symmetries_discrete": [_flat(2 * np.eye(3))]}, "not a rotation"),
-    ({"symmetries_discrete": [_flat(np.eye(3), (np.nan, 0, 0))]}, "not a rotation"),
+    ({"symmetries_discrete": [_flat(np.eye(3), (np.nan, 0, 0))]}, "not a finite number"),
     ({"symmetries_continuous": [{"axis": [1, 0, 0], "offset": [0, 0, 0]}]}, "only one about the model z axis"),
     ({"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [1, 0, 0]}]}, "only one about the model z axis"),
     ({"symmetries_continuous": [{"offset": [0, 0, 0]}]}, "must be"),
@@ -83,10 +83,53 @@ def test_errors_take_the_nearest_equivalent_pose_like_brute_force():
 
 def test_a_spool_with_equal_ends_has_two_axes_and_no_symmetry_changes_nothing():
     sym = make_symmetry([FLIP_X], continuous_z=True)
-    np.testing.assert_allclose(axis_equivalents(sym), [[0, 0, 1], [0, 0, -1]])
-    assert len(axis_equivalents(make_symmetry([RZ90]))) == 1
+    np.testing.assert_allclose(readings(sym, "s2")[:, :, 2], [[0, 0, 1], [0, 0, -1]])
+    assert len(readings(make_symmetry([RZ90]), "s2")) == 1 and len(readings(make_symmetry([RZ90]), "so3")) == 4
+    # a cube's quarter turn about x takes z to y: an axis alone cannot use it (said), so3 can
+    cube = make_symmetry([Rotation.from_euler("x", 90, degrees=True).as_matrix()])
+    assert axis_only_ignored(cube) == 2 and len(readings(cube, "s2")) == 2 and len(readings(cube, "so3")) == 4
     R = Rotation.from_euler("xyz", [20, 30, 40], degrees=True).as_matrix()
     assert symmetric_axis_error_deg(R, -R[:, 2], sym)[0] == pytest.approx(0.0, abs=1e-6)
     Rg, tg = nearest_truth(R, np.ones(3), NONE, axis=-R[:, 2])
     np.testing.assert_array_equal(Rg, R)
     np.testing.assert_array_equal(tg, np.ones(3))
+
+
+def test_a_listed_generator_closes_into_its_group_and_what_no_object_has_is_refused():
+    four = symmetry_from_info({"symmetries_discrete": [_flat(RZ90)]})  # only the generator listed
+    assert len(four.rotations) == 4
+    full = symmetry_from_info({"symmetries_discrete": [_flat(RZ90), _flat(RZ90 @ RZ90), _flat(RZ90.T)]})
+    from trocarpose.geometry.symmetry import same_symmetry
+
+    assert same_symmetry(four, full)
+    d6 = make_symmetry([Rotation.from_euler("z", 60, degrees=True).as_matrix(), FLIP_X], [(0, 0, 0), (0, 0, 3.0)])
+    assert len(d6.rotations) == 12  # the dihedral group of a hexagonal prism turned over about z = 1.5
+    np.testing.assert_allclose(anchor_point(d6), [0.0, 0.0, 1.5], atol=1e-9)
+    assert np.all(anchor_point(make_symmetry([RZ90])) == 0)
+    for info, words in [({"symmetries_discrete": [_flat(np.eye(3), (3.0, 0, 0))]}, "without turning it"),
+                        ({"symmetries_discrete": [_flat(RZ90)[:12] + [5, 5, 5, 7]]}, "last row must be 0 0 0 1"),
+                        ({"symmetries_discrete": [_flat(FLIP_X, (0, 0, np.inf))]}, "not a finite number"),
+                        ({"symmetries_discrete": [_flat(Rotation.from_rotvec([0, 0, 1.0]).as_matrix())]},
+                         "do not close into a finite set")]:
+        with pytest.raises(TrocarposeError, match=words):
+            symmetry_from_info(info)
+    # half turns about two lines that do not meet compose into a translation: no finite object
+    with pytest.raises(TrocarposeError, match="do not close"):
+        make_symmetry([FLIP_X, np.diag([-1.0, 1.0, -1.0])], [(0, 0, 0), (0, 0, 2.0)])
+
+
+def test_a_round_object_is_read_by_its_axis_not_by_its_roll():
+    """With a continuous symmetry about z the roll means nothing: the nearest equivalent is chosen
+    by the axis, for scoring and for a track (a whole-rotation choice picked the flipped pose for
+    a 17.5° axis error at a roll far off)."""
+    sym = make_symmetry([FLIP_X], [(0.0, 0.0, 2.0)], continuous_z=True)
+    Rt = Rotation.from_euler("xyz", [10, 20, 30], degrees=True).as_matrix()
+    tilt = Rotation.from_rotvec(np.radians(17.5) * np.array([1.0, 0, 0])).as_matrix()
+    Re = Rt @ tilt @ Rotation.from_euler("z", 170, degrees=True).as_matrix()  # roll far off
+    Rg, tg = nearest_truth(Rt, np.zeros(3), sym, rotation=Re)
+    np.testing.assert_allclose(Rg, Rt)  # the listed pose: its axis is 17.5° away, the flipped one's 162.5°
+    a, p, R = nearest_reading(sym, Re[:, 2], np.zeros(3), Re, ref_axis=Rt[:, 2], ref_rotation=Rt)
+    np.testing.assert_array_equal(a, Re[:, 2])
+    a, p, R = nearest_reading(sym, -Re[:, 2], np.zeros(3), Re @ FLIP_X, ref_axis=Rt[:, 2], ref_rotation=Rt)
+    np.testing.assert_allclose(a, Re[:, 2], atol=1e-12)
+    np.testing.assert_allclose(p, Re @ FLIP_X @ [0, 0, 2.0], atol=1e-12)  # the origin of the other reading

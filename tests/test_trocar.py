@@ -287,7 +287,7 @@ def test_discrete_symmetries_are_measured_from_the_mesh_and_written_as_bop_does(
     from scipy.spatial.transform import Rotation
 
     from trocarpose.geometry.symmetry import symmetry_from_info
-    from trocarpose.trocar.cad import models_info_entry, symmetry_of_mesh, write_bop_models
+    from trocarpose.trocar.cad import is_symmetric_about_z, models_info_entry, symmetry_of_mesh, write_bop_models
 
     hub = symmetry_of_mesh(make_trocar_mesh())
     assert hub.continuous_z and not hub.discrete
@@ -303,6 +303,13 @@ def test_discrete_symmetries_are_measured_from_the_mesh_and_written_as_bop_does(
     hexagon = symmetry_of_mesh(trimesh.creation.cylinder(1.0, 3.0, sections=6))
     angles = sorted(round(float(np.degrees(Rotation.from_matrix(R).magnitude()))) for R in hexagon.rotations)
     assert angles == [0, 60, 60, 120, 120] + [180] * 7  # D6 (12), not 7-fold
+    # turned about z in its file, its half turns lie between the axes: found all the same
+    turned = trimesh.creation.box((3.0, 2.0, 1.5))
+    turned.apply_transform(trimesh.transformations.rotation_matrix(np.radians(30), [0, 0, 1]))
+    assert len(symmetry_of_mesh(turned).rotations) == 4
+    # a tall hexagonal prism is not round (its width, not its height, sets the tolerance)
+    tall = trimesh.creation.cylinder(1.2, 8.0, sections=6)
+    assert not is_symmetric_about_z(tall) and len(symmetry_of_mesh(tall).rotations) == 12
     write_bop_models(tmp_path, trimesh.creation.box((6.0, 3.0, 2.0)), obj_id=2, symmetric=box)
     info = json.loads((tmp_path / "models_info.json").read_text())["2"]
     assert "symmetries_continuous" not in info and len(info["symmetries_discrete"]) == 3

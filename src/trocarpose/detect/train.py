@@ -21,7 +21,7 @@ import numpy as np
 from ..errors import TrocarposeError, require_torch
 from .data import DetSample, load_detection_samples, read_image, training_example
 from .detector import DEFAULT_CONFIG
-from .export import read_checkpoint
+from .export import RESUME_EFFECTS, read_checkpoint
 from .heatmap import target_centers
 
 VAL_COUNT_VISIB = 0.1  # ground truth counted by recall (BOP practice); see trocarpose.evaluate
@@ -249,10 +249,7 @@ def _changed_settings(old_json: str | None, new: dict) -> list[str]:
         out.append(f"--input-scale {b.get('input_scale')} (the run so far: {a.get('input_scale')}; the network "
                    "will see trocars at another size from now on)")
     a, b = old.get("train", {}), new["train"]
-    why = {"threads": "floating-point sums run in another order: not bitwise the same run",
-           "device": "floating-point sums run in another order: not bitwise the same run",
-           "epochs": "the rest of the cosine schedule is stretched over the new total: a warm restart, not one "
-                     "run of that length"}
+    why = RESUME_EFFECTS
     for key, flag in (("lr", "--lr"), ("crop", "--crop"), ("seed", "--seed"), ("split", "--split"),
                       ("data", "--data"), ("val", "--val"), ("hard_negatives", "the mining options"),
                       ("batch", "--batch"), ("steps_per_epoch", "--steps-per-epoch"), ("threads", "--threads"),

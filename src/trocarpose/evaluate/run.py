@@ -45,19 +45,30 @@ def _gt_centers(boxes: np.ndarray, width: int, height: int) -> np.ndarray:
 
 
 def _symmetries(ds, estimator) -> dict:
-    """obj_id -> the symmetry its models_info.json entry states (those without one: none), with a
-    note where the pose model reads out what the stated symmetry makes meaningless or incomplete."""
+    """obj_id -> the symmetry its models_info.json entry states (those without one, or with one
+    this project cannot use: none, said), with a note where the pose model reads out what the
+    stated symmetry makes meaningless, or was trained with another symmetry than the data state."""
+    from ..geometry.symmetry import same_symmetry
+
     syms = {}
     for oid in ds.obj_ids:
-        sym = ds.symmetry(oid)
+        try:
+            sym = ds.symmetry(oid)
+        except TrocarposeError as exc:
+            print(f"eval: note: {exc}; object {oid} is scored as listed, without its symmetry", file=sys.stderr)
+            continue
         if sym is None:
             continue
         syms[oid] = sym
-        mode = getattr(estimator, "mode", None)
-        if mode == "so3" and sym.continuous_z:
+        if getattr(estimator, "mode", None) == "so3" and sym.continuous_z:
             print(f"eval: note: {ds.models_info_path}: object {oid} is symmetric about its z axis, so its roll "
                   "cannot be seen: the so3 model's rotation and roll errors measure nothing (the axis error does)",
                   file=sys.stderr)
+        own = getattr(estimator, "symmetry", None)
+        if getattr(estimator, "symmetry_stated", False) and own is not None and not same_symmetry(own, sym):
+            print(f"eval: note: the pose model was trained on an object that looks the same in {len(own.rotations)} "
+                  f"pose(s) (pose.json \"symmetry\"), but {ds.models_info_path} states {len(sym.rotations)} for object "
+                  f"{oid}: another object's model, or another listing of it", file=sys.stderr)
         if sym.discrete:
             print(f"eval: object {oid}: scored against the nearest of its {len(sym.rotations)} equivalent poses "
                   f"(models_info.json symmetries_discrete)", file=sys.stderr)
@@ -114,7 +125,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
 
         estimator = load_pose_estimator(model_dir, tta=tta, recrop=recrop)
 
-    syms = _symmetries(ds, estimator)
+    syms = _symmetries(ds, estimator) if estimator is not None else {}
     n_gt = n_pred = n_tp = 0
     ms_det, ms_pose, rows = [], [], []
     axis_t, axis_e, t_t, t_e, pos_sigma = [], [], [], [], []
@@ -298,8 +309,11 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             "pose_tta": getattr(estimator, "tta", None),
             "pose_recrop": estimator.will_recrop() if estimator is not None else False,
             # what "nearest equivalent pose" meant: models_info.json's symmetries per object
-            "symmetries": {str(k): {"continuous_z": v.continuous_z, "n_discrete": len(v.rotations) - 1}
+            "symmetries": {str(k): {"continuous_z": v.continuous_z, "equivalent_poses": len(v.rotations)}
                            for k, v in syms.items()},
+            "model_symmetry": (None if not getattr(estimator, "symmetry_stated", False) else
+                               {"continuous_z": estimator.symmetry.continuous_z,
+                                "equivalent_poses": len(estimator.symmetry.rotations)}),
             "ci95": ci,
             # a percentile bootstrap over fewer images is too narrow (20 images: a 95 % recall
             # interval held the truth 72 % of the time); compare gives no verdict below this

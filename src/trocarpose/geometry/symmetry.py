@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, is_finite_number
 from .errors import angle_between_deg, rotation_error_deg
 from .transforms import project_to_SO3
 
@@ -60,17 +60,39 @@ def _flat(R: np.ndarray, t: np.ndarray) -> list[float]:
     return [round(float(v), 9) + 0.0 for v in T.reshape(16)]
 
 
+MAX_GROUP = 72  # elements a listed symmetry may close to (a 12-fold part turned over: 24)
+TOL_DEG, TOL_MM = 1e-3, 1e-3  # BOP files round their matrices to a few decimals
+
+
+def _index_of(R: np.ndarray, t: np.ndarray, Rs: list, ts: list) -> int:
+    for k, (A, b) in enumerate(zip(Rs, ts)):
+        if rotation_error_deg(A, R) < TOL_DEG and np.linalg.norm(b - t) < TOL_MM:
+            return k
+    return -1
+
+
 def make_symmetry(rotations=(), offsets=None, continuous_z: bool = False) -> Symmetry:
     """A :class:`Symmetry` from the non-identity elements (K,3,3) and their offsets (K,3) [mm]:
-    the identity is put first and repeats (within 1e-4° and 1e-4 mm) are dropped."""
-    Rs = np.asarray(rotations, float).reshape(-1, 3, 3)
-    ts = np.zeros((len(Rs), 3)) if offsets is None else np.asarray(offsets, float).reshape(-1, 3)
+    the identity first, repeats dropped, and the set closed under composition ((A, a) then
+    (B, b) is (A B, A b + a)), so that a file listing only a 4-fold turn's generator gets its
+    180° and 270° turns too.  A set that does not close within MAX_GROUP elements (a turn by an
+    irrational angle, a translation) is no finite object's symmetry: TrocarposeError."""
+    Rs = list(np.asarray(rotations, float).reshape(-1, 3, 3))
+    ts = list(np.zeros((len(Rs), 3)) if offsets is None else np.asarray(offsets, float).reshape(-1, 3))
     keep_R, keep_t = [np.eye(3)], [np.zeros(3)]
-    for R, t in zip(Rs, ts):
-        if any(rotation_error_deg(A, R) < 1e-4 and np.linalg.norm(b - t) < 1e-4 for A, b in zip(keep_R, keep_t)):
+    todo = list(zip(Rs, ts))
+    while todo:
+        R, t = todo.pop(0)
+        if _index_of(R, t, keep_R, keep_t) >= 0:
             continue
         keep_R.append(R)
         keep_t.append(t)
+        if len(keep_R) > MAX_GROUP:
+            raise TrocarposeError(f"the listed symmetries do not close into a finite set of poses (over {MAX_GROUP} "
+                                  "by composition): a translation, or a turn that never comes back")
+        for A, a in list(zip(keep_R, keep_t)):  # products with everything kept so far, both ways
+            todo.append((project_to_SO3(A @ R), A @ t + a))
+            todo.append((project_to_SO3(R @ A), R @ a + t))
     return Symmetry(np.array(keep_R), np.array(keep_t), bool(continuous_z))
 
 
@@ -79,8 +101,9 @@ def symmetry_from_info(info: dict | None, where: str = "models_info.json") -> Sy
     "symmetries_continuous": [...]}``); None or an entry without either key: no symmetry.
 
     Raises TrocarposeError naming ``where`` for entries that are not 16 finite numbers of a proper
-    rotation (to 1e-3, as BOP's files round them; re-orthonormalised here), and for a continuous
-    symmetry about another line than the model z axis."""
+    rotation and offset over [0, 0, 0, 1] (to 1e-3, as BOP's files round them; re-orthonormalised
+    here), for a set that closes into no finite group, and for a continuous symmetry about
+    another line than the model z axis."""
     if info is None:
         return NONE
     if not isinstance(info, dict):
@@ -89,6 +112,7 @@ def symmetry_from_info(info: dict | None, where: str = "models_info.json") -> Sy
     disc = info.get("symmetries_discrete") or []
     if not isinstance(cont, list) or not isinstance(disc, list):
         raise TrocarposeError(f"{where}: symmetries_continuous and symmetries_discrete must be lists")
+    scale = max(float(info["diameter"]) if is_finite_number(info.get("diameter")) else 1.0, 1.0)
     continuous_z = False
     for c in cont:
         try:
@@ -101,7 +125,7 @@ def symmetry_from_info(info: dict | None, where: str = "models_info.json") -> Sy
         if not (np.all(np.isfinite(axis)) and np.all(np.isfinite(off)) and n > 0):
             raise TrocarposeError(f"{where}: continuous symmetry axis {axis.tolist()} is not a direction")
         # the offset may lie anywhere on the axis line: only its distance from the z axis matters
-        if np.linalg.norm(np.cross(axis / n, [0, 0, 1])) > 1e-6 or np.hypot(off[0], off[1]) > 1e-6:
+        if np.linalg.norm(np.cross(axis / n, [0, 0, 1])) > 1e-3 or np.hypot(off[0], off[1]) > 1e-3 * scale:
             raise TrocarposeError(f"{where}: a continuous symmetry about axis {axis.tolist()} through "
                                   f"{off.tolist()} mm is not supported: only one about the model z axis")
         continuous_z = True
@@ -113,15 +137,66 @@ def symmetry_from_info(info: dict | None, where: str = "models_info.json") -> Sy
             raise TrocarposeError(f"{where}: symmetries_discrete[{k}] must be 16 numbers (a row-major 4x4 "
                                   "transform)") from None
         R = T[:3, :3]
-        if not np.all(np.isfinite(T)) or np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
+        if not np.all(np.isfinite(T)):
+            raise TrocarposeError(f"{where}: symmetries_discrete[{k}] holds a value that is not a finite number")
+        if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
             raise TrocarposeError(f"{where}: symmetries_discrete[{k}] is not a rotation and offset (its 3x3 "
                                   "part must be orthonormal with determinant +1)")
+        if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-6:
+            raise TrocarposeError(f"{where}: symmetries_discrete[{k}]: its last row must be 0 0 0 1 "
+                                  f"(got {T[3].tolist()})")
+        if rotation_error_deg(np.eye(3), R) < TOL_DEG and np.linalg.norm(T[:3, 3]) >= TOL_MM:
+            raise TrocarposeError(f"{where}: symmetries_discrete[{k}] moves the object by {T[:3, 3].tolist()} mm "
+                                  "without turning it: no finite object looks the same there")
         Rs.append(project_to_SO3(R))
         ts.append(T[:3, 3])
-    return make_symmetry(Rs, ts, continuous_z)
+    try:
+        return make_symmetry(Rs, ts, continuous_z)
+    except TrocarposeError as exc:
+        raise TrocarposeError(f"{where}: {exc}") from None
 
 
-def same_symmetry(a: Symmetry, b: Symmetry, tol_deg: float = 1e-3, tol_mm: float = 1e-3) -> bool:
+def reading_indices(sym: Symmetry, mode: str) -> np.ndarray:
+    """(S,) the elements (indices into ``sym.rotations``, 0 the identity first) a codebook of
+    ``mode`` tells apart: every one for "so3" (unless the roll cannot be seen: a continuous
+    symmetry about z); for "s2" (an axis alone), or an so3 model of such an object, the identity
+    and one half turn that puts the axis upside down, if the object has one.  A turn that takes
+    the axis elsewhere (a cube's quarter turn about x) has no meaning for an axis without its
+    roll, so an axis-only reading ignores it (:func:`axis_only_ignored`)."""
+    if mode == "so3" and not sym.continuous_z:
+        return np.arange(len(sym.rotations))
+    flips = np.flatnonzero(sym.rotations[:, 2, 2] < -1 + 1e-6)
+    return np.array([0, int(flips[0])]) if len(flips) else np.array([0])
+
+
+def readings(sym: Symmetry, mode: str) -> np.ndarray:
+    """(S,3,3) the rotations of :func:`reading_indices`."""
+    return sym.rotations[reading_indices(sym, mode)]
+
+
+def axis_only_ignored(sym: Symmetry) -> int:
+    """How many of the listed elements take the model z axis to another direction than +-z
+    (what an axis-only reading cannot use)."""
+    return int(np.sum(np.abs(sym.rotations[:, 2, 2]) < 1 - 1e-6))
+
+
+def anchor_point(sym: Symmetry) -> np.ndarray:
+    """(3,) [mm] the model point every element keeps in place (S_R p + S_t = p), the one nearest
+    the origin: where a symmetric object's position is the same in every look-alike pose, so
+    what a network can learn to find.  The origin for the trocar and for turns about z; the
+    middle of the height for a part that turns over.  A finite group of rigid motions always
+    keeps one (the centre of any orbit), so the error is a guard for hand-made sets."""
+    if not sym.discrete:
+        return np.zeros(3)
+    A = np.concatenate([R - np.eye(3) for R in sym.rotations[1:]])
+    b = np.concatenate([-t for t in sym.offsets[1:]])
+    p, *_ = np.linalg.lstsq(A, b, rcond=None)
+    if np.abs(A @ p - b).max() > 10 * TOL_MM:
+        raise TrocarposeError("the listed symmetries keep no model point in place: no finite object has them")
+    return np.where(np.abs(p) < 1e-9, 0.0, p)
+
+
+def same_symmetry(a: Symmetry, b: Symmetry, tol_deg: float = TOL_DEG, tol_mm: float = TOL_MM) -> bool:
     """Whether two symmetries list the same elements (in any order, to ``tol_deg`` and ``tol_mm``)."""
     if a.continuous_z != b.continuous_z or len(a.rotations) != len(b.rotations):
         return False
@@ -154,41 +229,25 @@ def symmetric_axis_error_deg(R_true: np.ndarray, axis_est: np.ndarray, sym: Symm
 
 
 def nearest_equivalent(R_ref: np.ndarray, R: np.ndarray, sym: Symmetry) -> np.ndarray:
-    """Of R's (3,3) equivalent rotations R S_R, the one nearest R_ref (3,3): how a stream keeps
-    one of a symmetric object's look-alike answers from frame to frame instead of hopping."""
+    """Of R's (3,3) equivalent rotations R S_R, the one nearest R_ref (3,3) (geodesic)."""
     cand = np.asarray(R, float) @ sym.rotations
     e = rotation_error_deg(np.asarray(R_ref, float)[None], cand)
     return cand[int(np.nanargmin(e))] if np.any(np.isfinite(e)) else cand[0]
 
 
-def axis_changing(sym: Symmetry) -> np.ndarray:
-    """(A,3,3) one element of the symmetry per distinct direction it turns the model z axis to
-    (S_R e_z), the identity first: the elements an axis-only reading can tell apart."""
-    keep: list[np.ndarray] = []
-    for R in sym.rotations:
-        if not any(np.dot(R[:, 2], K[:, 2]) > 1 - 1e-9 for K in keep):
-            keep.append(R)
-    return np.array(keep)
-
-
-def axis_equivalents(sym: Symmetry) -> np.ndarray:
-    """(A,3) the distinct model-frame directions the model z axis is mapped to (S_R e_z): one row,
-    (0, 0, 1), unless a symmetry turns the axis over."""
-    return axis_changing(sym)[:, :, 2]
-
-
 def nearest_truth(R_true: np.ndarray, t_true: np.ndarray, sym: Symmetry, rotation: np.ndarray | None = None,
                   axis: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The ground truth's equivalent pose (R (3,3), t (3,) [mm]) an estimate is scored against: the
-    one nearest its whole ``rotation`` (3,3) where it has one, else nearest its ``axis`` (3,).
-    Every error of that estimate (axis, rotation, roll, position) is then taken against this one
-    pose, so that they describe one reading of the object."""
+    """The ground truth's equivalent pose (R (3,3), t (3,) [mm]) an estimate is scored against
+    (BOP: the nearest of all the object looks the same in): nearest its whole ``rotation`` (3,3)
+    where it has one and the object's roll can be seen, else nearest its ``axis`` (3,) (a roll
+    about a continuous symmetry means nothing, so it must not choose).  Every error of that
+    estimate (axis, rotation, roll, position) is then taken against this one pose."""
     if not sym.discrete:
         return np.asarray(R_true, float), np.asarray(t_true, float).reshape(3)
-    if rotation is not None:
+    if rotation is not None and not sym.continuous_z:
         k = symmetric_rotation_error_deg(R_true, rotation, sym)[1]
-    elif axis is not None:
-        k = symmetric_axis_error_deg(R_true, axis, sym)[1]
+    elif axis is not None or rotation is not None:
+        k = symmetric_axis_error_deg(R_true, axis if axis is not None else np.asarray(rotation)[:, 2], sym)[1]
     else:
         raise ValueError("nearest_truth: give the estimate's rotation or its axis")
     Rs, ts = equivalent_poses(R_true, t_true, sym)
@@ -197,19 +256,23 @@ def nearest_truth(R_true: np.ndarray, t_true: np.ndarray, sym: Symmetry, rotatio
 
 def nearest_reading(sym: Symmetry, axis: np.ndarray, position: np.ndarray, rotation: np.ndarray | None = None,
                     ref_axis: np.ndarray | None = None, ref_rotation: np.ndarray | None = None):
-    """Of an estimate's equivalent readings (axis (3,), position (3,) [mm], rotation (3,3) or None),
-    the one nearest a reference (the track's last: its whole rotation where both have one, else
-    its axis); returns (axis, position, rotation).  Without a reference or a discrete symmetry the
-    estimate comes back as it is.  For an axis alone the pose is completed by R_from_axis, which is
-    exact for the position where the symmetries' offsets lie along z (they do where the object is
-    also symmetric about z)."""
+    """Of an estimate's look-alike readings (axis (3,), position (3,) [mm], rotation (3,3) or
+    None; those :func:`readings` tells apart), the one nearest a reference (the track's last: its
+    whole rotation where both have one and the roll can be seen, else its axis); returns (axis,
+    position, rotation).  Without a reference or a discrete symmetry the estimate comes back as
+    it is.  For an axis alone the pose is completed by R_from_axis: the half turn's axis and
+    offset (on z, as :func:`anchor_point` has it for such parts) do not depend on its roll."""
     from .axis import R_from_axis
 
     if not sym.discrete or (ref_axis is None and ref_rotation is None):
         return axis, position, rotation
+    whole = rotation is not None and ref_rotation is not None and not sym.continuous_z
+    use = reading_indices(sym, "so3" if rotation is not None else "s2")
+    if len(use) < 2:
+        return axis, position, rotation
     R = np.asarray(rotation, float) if rotation is not None else R_from_axis(np.asarray(axis, float))
-    Rs, ts = equivalent_poses(R, position, sym)
-    if rotation is not None and ref_rotation is not None:
+    Rs, ts = R @ sym.rotations[use], sym.offsets[use] @ R.T + np.asarray(position, float).reshape(3)
+    if whole:
         e = rotation_error_deg(np.asarray(ref_rotation, float)[None], Rs)
     elif ref_axis is not None:
         e = angle_between_deg(Rs[:, :, 2], np.asarray(ref_axis, float)[None])

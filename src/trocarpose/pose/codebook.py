@@ -17,6 +17,7 @@ import numpy as np
 
 from ..geometry import (R_from_axis, R_to_quat, RotationKNN, SphereKNN, fibonacci_sphere, project_to_SO3, roll_error_deg,
                         spacing_stats_deg, super_fibonacci_so3)
+from ..geometry.symmetry import readings
 
 MODES = ("s2", "so3")
 
@@ -137,15 +138,12 @@ class CodebookMatcher:
         self.spread_k = int(spread_k)
         self.excl_deg = float(margin_exclusion_deg)
         self.cos_excl = float(np.cos(np.radians(margin_exclusion_deg)))
-        # the symmetries that change what this codebook reads: so3 all of them, s2 the half turns
-        # that put the axis upside down (an axis alone knows no other); None: the identity only
+        # the symmetries that change what this codebook reads (geometry.symmetry.readings: so3 all
+        # of them, s2 a half turn that puts the axis upside down); None: the identity only
         self.sym_R = None
         if symmetry is not None and symmetry.discrete:
-            R = symmetry.rotations if mode == "so3" else symmetry.rotations[symmetry.rotations[:, 2, 2] < -1 + 1e-6][:1]
-            if mode == "so3":
-                self.sym_R = R
-            elif len(R):
-                self.sym_R = np.stack([np.eye(3), R[0]])
+            R = readings(symmetry, mode)
+            self.sym_R = R if len(R) > 1 else None
 
     def __len__(self) -> int:
         return len(self.entries)
@@ -175,6 +173,15 @@ class CodebookMatcher:
                 return idx
         _, idx = self.knn.query(np.asarray(axis_allo, dtype=float), k=k)
         return np.atleast_1d(idx)
+
+    def candidates_near_either(self, axis_allo: np.ndarray, k: int) -> np.ndarray:
+        """:meth:`candidates_near` of the axis and, for an object that turns over (its readings
+        include a half turn of the axis), of the axis upside down too: a regressed axis trained
+        on either reading may be the one outside an s2 codebook's cap."""
+        cand = self.candidates_near(axis_allo, k)
+        if self.sym_R is not None and np.any(self.sym_R[:, 2, 2] < 0):
+            cand = np.union1d(cand, self.candidates_near(-np.asarray(axis_allo, dtype=float), k))
+        return cand
 
     def candidates_near_rotation(self, R_allo: np.ndarray, k: int) -> np.ndarray:
         """so3 mode: indices of the entries within :meth:`reach_deg` (k), geodesic, of an allocentric

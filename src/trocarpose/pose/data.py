@@ -227,14 +227,18 @@ class PoseCropDataset:
     """Map-style dataset of training crops (a torch Dataset by duck typing; no torch import here).
 
     Item i -> dict(x (5,N,N) f32, mask (2,N,N) f32 [visible, full], axis (3,) allocentric axis,
-    R (9,) allocentric rotation, delta (3,), box (3,) crop (cu, cv, side), K (9,), t (3,), ray (3,)).
+    R (9,) allocentric rotation, delta (3,) of the anchor point, box (3,) crop (cu, cv, side), K (9,),
+    t (3,) the origin, t_anchor (3,) the anchor point [mm], ray (3,)).
     Randomness is a function of (seed, epoch, i), so results do not depend on the worker count.
     """
 
     def __init__(self, cache: CropCache, crop_size: int = 64, context: float = 2.0, min_side: float = 24.0,
                  train: bool = True, seed: int = 0, shift_jitter: float = SHIFT_JITTER, scale_jitter: float = SCALE_JITTER,
-                 dz0: float = DZ0, wide_jitter: float = 0.0):
+                 dz0: float = DZ0, wide_jitter: float = 0.0, anchor_mm=None):
         self.c = cache
+        # the model point whose position the network learns (geometry.symmetry.anchor_point): the
+        # origin, or for a part that turns over the middle of its height, the same in every reading
+        self.anchor = np.zeros(3) if anchor_mm is None else np.asarray(anchor_mm, float).reshape(3)
         self.n = crop_size
         self.context = context
         self.min_side = min_side
@@ -292,11 +296,12 @@ class PoseCropDataset:
             "mask": np.stack([vis, msk[..., 1]]).astype(np.float32),
             "axis": ego_to_allo_axis(R[:, 2], ray).astype(np.float32),
             "R": ego_to_allo_R(R, ray).reshape(9).astype(np.float32),
-            "delta": encode_translation(a["t"][i], cam, box, self.dz0).astype(np.float32),
+            "delta": encode_translation(a["t"][i] + R @ self.anchor, cam, box, self.dz0).astype(np.float32),
             "box": np.array([box.cu, box.cv, box.side], np.float64),
             "K": a["K"][i].reshape(9).astype(np.float64),
             "size": a["size"][i].astype(np.int64),
             "t": a["t"][i].astype(np.float64),
+            "t_anchor": (a["t"][i] + R @ self.anchor).astype(np.float64),
             "ray": ray.astype(np.float64),
             "axis_ego": R[:, 2].astype(np.float64),
         }

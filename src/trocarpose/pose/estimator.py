@@ -15,7 +15,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import TrocarposeError, is_finite_number, tell
-from ..geometry import R_to_quat
+from ..geometry import R_from_axis, R_to_quat
 from ..geometry.symmetry import symmetry_from_info
 from ..types import Detection, TrocarPose
 from .allocentric import allo_to_ego_axis, allo_to_ego_R, ego_to_allo_axis, ego_to_allo_R
@@ -89,6 +89,10 @@ class PoseEstimator:
         self.mode = config.get("codebook", "s2")
         # the object's symmetry as trained (pose.json "symmetry"; none in models before session 25)
         self.symmetry = symmetry_from_info(config.get("symmetry"), f"{Path(onnx_path).with_suffix('.json')}: symmetry")
+        self.symmetry_stated = "symmetry" in config
+        # the model point the network finds (a part that turns over: its middle); the origin else
+        anchor = config.get("position_anchor_mm")
+        self.anchor = None if not anchor else np.asarray(anchor, dtype=float).reshape(3)
         self.uncertainty_scale = float(config.get("uncertainty_scale", 1.0))
         # so3 models exported before roll_uncertainty_scale existed: the axis's factor stands in
         self.roll_uncertainty_scale = float(config.get("roll_uncertainty_scale", self.uncertainty_scale))
@@ -406,7 +410,7 @@ class PoseEstimator:
                 reg_allo = axis_reg[i].astype(float)
                 reg_allo = reg_allo / max(float(np.linalg.norm(reg_allo)), 1e-12)
             if cand is None and reg_allo is not None and self.axis_mode == "restricted" and self.axis_knn > 0:
-                cand = self.matcher.candidates_near(reg_allo, self.axis_knn)
+                cand = self.matcher.candidates_near_either(reg_allo, self.axis_knn)
             m = self.matcher.match_similarities(sims[i], cand)
             if prior is not None and prior_sigma_deg:  # report the likelihood's similarity, not the posterior's
                 m.similarity = float(raw_sims[i][m.index])
@@ -421,6 +425,8 @@ class PoseEstimator:
                 rotation = allo_to_ego_R(m.orientation, ray)
                 axis = rotation[:, 2]
             t = decode_translation(delta[i].astype(float) - self.delta_bias, pin, box, self.dz0)
+            if self.anchor is not None:  # the network found the anchor: the origin of the reading read out
+                t = t - (rotation if rotation is not None else R_from_axis(axis)) @ self.anchor
             vis, full = probs[i, 0], probs[i, 1]
             # The network's own estimate of how much of the hub is in view: partly hidden hubs
             # (an instrument shaft, a neighbour) are where its depth fails.

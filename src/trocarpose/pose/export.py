@@ -116,7 +116,8 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
               f"from {Path.cwd()}, so run export from where the run was trained", file=sys.stderr)
     cache = CropCache([build_cache(v, cfg.get("val_split"), rundir / "cache", cfg.get("min_visib", 0.3), progress=False)
                        for v in cfg["val"]])
-    ds = PoseCropDataset(cache, cfg["crop_size"], cfg["context"], cfg["min_side"], train=False, dz0=cfg["dz0"])
+    ds = PoseCropDataset(cache, cfg["crop_size"], cfg["context"], cfg["min_side"], train=False, dz0=cfg["dz0"],
+                         anchor_mm=cfg.get("position_anchor_mm"))
     xs, rays, axes, boxes, Ks, sizes, ts, dts, Rs = [], [], [], [], [], [], [], [], []
     loader = torch.utils.data.DataLoader(ds, batch_size=128, shuffle=False)
     for b in loader:
@@ -182,7 +183,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
             for k in (0, 32, 128, 512):
                 err, spread, rot_err, roll_err, roll_spread = [], [], [], [], []
                 for sv, r, ry, a, Rt in zip(sims, regs, rays, axes, Rs):
-                    cand = m.candidates_near(r, k) if k else None
+                    cand = m.candidates_near_either(r, k) if k else None
                     mt = m.match_similarities(sv, cand)
                     o = mt.orientation if cfg["codebook"] == "s2" else mt.orientation[:, 2]
                     err.append(axis_err(o, ry, a, Rt))
@@ -226,7 +227,9 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     # Is the silhouette refinement worth it with this network's masks?  Compare the mean
     # Euclidean translation error without it and with 3 / 5 DoF.
     refine_choice = {"enabled": False, "dof": 5, "val_trans_err_mm": {}}
-    if profile is not None and len(profile) and cfg["codebook"] == "s2":
+    # (not for a part that turns over, whose network finds its middle: the silhouette is fitted at
+    # the origin of one reading, and which one the codebook picks is not the listed pose's)
+    if profile is not None and len(profile) and cfg["codebook"] == "s2" and not cfg.get("position_anchor_mm"):
         from ..camera import Camera
         from .crop import CropBox
         from .refine import refine_silhouette, ring_points
@@ -240,7 +243,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
             cam = Camera(K=Ks[i].reshape(3, 3), width=int(sizes[i][0]), height=int(sizes[i][1]))
             box = CropBox(*(float(v) for v in boxes[i]), cfg["crop_size"])
             t = decode_translation(deltas[i], cam, box, cfg["dz0"])
-            cand = m.candidates_near(regs[i], best[1]) if best[1] else None
+            cand = m.candidates_near_either(regs[i], best[1]) if best[1] else None
             a = allo_to_ego_axis(m.match_similarities(sims[i], cand).orientation, rays[i])
             errs["none"].append(np.linalg.norm(t - ts[i]))
             for dof in (3, 5):
@@ -350,9 +353,10 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
               f"ships uncalibrated: tta {tta or 'none'}, no position uncertainty, no --recrop; train with --val DIR "
               "for those", file=sys.stderr)
     if recrop and not (calib and calib["position_uncertainty"].get(calib["tta"]) and len(profile)
-                       and cfg["codebook"] == "s2"):
+                       and cfg["codebook"] == "s2" and not cfg.get("position_anchor_mm")):
         raise TrocarposeError(f"{rundir}: --recrop needs validation data, a multi-view --tta (flip4 or d4), "
-                              "an S2 codebook and the model's profile (models/obj_000001.ply)")
+                              "an S2 codebook and the model's profile (models/obj_000001.ply), of a part that does "
+                              "not turn over")
     cb_path = codebook_path_for(out)
     np.savez_compressed(cb_path, entries=entries.astype(np.float32), embeddings=emb.astype(np.float32),
                         neighbors=neighbors.astype(np.int32), profile=profile.astype(np.float64))
@@ -379,6 +383,8 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
         "codebook": cfg["codebook"],
         # the object's symmetry the run learnt (models_info.json's keys): a stream keeps one reading of it
         **({"symmetry": cfg["symmetry"]} if "symmetry" in cfg else {}),
+        # where its positions are learnt (geometry.symmetry.anchor_point), for a part that turns over
+        **({"position_anchor_mm": cfg["position_anchor_mm"]} if cfg.get("position_anchor_mm") else {}),
         "codebook_size": int(len(entries)),
         "codebook_cap_deg": cfg["codebook_cap_deg"],
         "codebook_pole": cfg["pole"],

@@ -6,8 +6,10 @@ import torch
 import torch.nn.functional as F
 
 
-def positives_mask(target: torch.Tensor, entries: torch.Tensor, radius_deg: float, mode: str = "s2") -> torch.Tensor:
-    """(B,n) bool: codebook entries within ``radius_deg`` of each target; the nearest always counts.
+def positives_mask(target: torch.Tensor, entries: torch.Tensor, radius_deg: float, mode: str = "s2",
+                   nearest: bool = True) -> torch.Tensor:
+    """(B,n) bool: codebook entries within ``radius_deg`` of each target; the nearest always counts
+    (unless ``nearest`` is False: a target outside the codebook's cap then has none).
 
     s2: target (B,3) axes, entries (n,3); so3: target (B,3,3), entries (n,3,3) by geodesic angle.
     """
@@ -18,20 +20,22 @@ def positives_mask(target: torch.Tensor, entries: torch.Tensor, radius_deg: floa
         cos = (torch.einsum("bij,nij->bn", target, entries) - 1.0) / 2.0
         thr = torch.cos(torch.deg2rad(torch.tensor(radius_deg, dtype=cos.dtype)))
     pos = cos >= thr
-    nearest = cos.argmax(dim=1)
-    pos[torch.arange(len(pos)), nearest] = True
+    if nearest:
+        pos[torch.arange(len(pos)), cos.argmax(dim=1)] = True
     return pos
 
 
 def symmetric_positives(R: torch.Tensor, symmetries: torch.Tensor, entries: torch.Tensor, radius_deg: float,
                         mode: str = "s2") -> torch.Tensor:
     """(B,n) bool: :func:`positives_mask` of every pose the object looks the same in, OR'ed: the
-    entries near R S for each symmetry S (``symmetries`` (S,3,3), the identity among them; BOP's
-    symmetries_discrete).  R (B,3,3) allocentric rotations; s2 compares their z columns."""
+    entries near R S for each symmetry S (``symmetries`` (S,3,3), the identity first; BOP's
+    symmetries_discrete).  R (B,3,3) allocentric rotations; s2 compares their z columns.  Only the
+    listed pose's nearest entry always counts: another reading may lie outside an s2 codebook's
+    cap (the axis upside down), where the nearest entry is on the rim, far from both."""
     pos = None
-    for S in symmetries:
+    for k, S in enumerate(symmetries):
         Rs = R @ S
-        p = positives_mask(Rs[:, :, 2] if mode == "s2" else Rs, entries, radius_deg, mode)
+        p = positives_mask(Rs[:, :, 2] if mode == "s2" else Rs, entries, radius_deg, mode, nearest=k == 0)
         pos = p if pos is None else pos | p
     return pos
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..cli.options import FRACTION, NONNEGATIVE, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, bounded
-from ..detect.export import read_checkpoint
+from ..detect.export import RESUME_EFFECTS, read_checkpoint
 from ..errors import TrocarposeError, require_torch
 from .data import SCALE_JITTER, SHIFT_JITTER
 
@@ -171,11 +171,6 @@ FOLLOWED_ON_RESUME = (("seed", "--seed"), ("lr", "--lr"), ("batch", "--batch"), 
                       ("wide_jitter", "--wide-jitter"), ("min_visib", "--min-visib"),
                       ("partial_weight", "--partial-weight"), ("partial_below", "--partial-below"),
                       ("data", "--data"), ("val", "--val"))
-WHY = {"threads": "floating-point sums run in another order: not bitwise the same run",
-       "device": "floating-point sums run in another order: not bitwise the same run",
-       "epochs": "the rest of the cosine schedule is stretched over the new total: a warm restart, not one "
-                 "run of that length",
-       "seed": "the sampling and augmentation draw other numbers"}
 
 
 def _changed_pose_settings(before: dict, now: dict, args) -> list[str]:
@@ -188,7 +183,7 @@ def _changed_pose_settings(before: dict, now: dict, args) -> list[str]:
             out.append(f"{flag} {typed} ignored: the network keeps {now.get(key)} (a new one needs a new run)")
     for key, flag in FOLLOWED_ON_RESUME:
         if key in before and before.get(key) != now.get(key):
-            why = WHY.get(key)
+            why = RESUME_EFFECTS.get(key)
             out.append(f"{flag} {now.get(key)} (the run so far: {before.get(key)})" + (f": {why}" if why else ""))
     return out
 
@@ -352,7 +347,7 @@ def evaluate_batches(net, mlp, loader, cfg: dict, code_inputs, neighbors, entrie
                 w, h = b["size"][j].numpy()
                 cam = Camera(K=b["K"][j].numpy().reshape(3, 3), width=int(w), height=int(h))
                 t = decode_translation(delta[j], cam, CropBox(cu, cv, side, cfg["crop_size"]), cfg["dz0"])
-                terr.append(np.abs(t - b["t"][j].numpy()))
+                terr.append(np.abs(t - b["t_anchor"][j].numpy()))  # the point learnt (the origin, for the trocar)
     net.train()
     errs, spreads, terr = np.asarray(errs), np.asarray(spreads), np.asarray(terr)
     ious = np.concatenate(ious)
@@ -382,34 +377,46 @@ def _no_crops(data: list[str], split: str, min_visib: float) -> None:
                           f"split '{split}'")
 
 
-def _stated_symmetry(data: list[str], split: str):
-    """(first dataset, the symmetry its models_info.json states) for the training data, the same
-    for every --data; (None, None) where none states one."""
+def _stated_symmetry(sets: list[tuple[str, str | None]]):
+    """(first dataset, the symmetry its models_info.json states) for the (folder, split) pairs a run
+    trains and validates on, the same for every one; (None, None) where none states one."""
     from ..datasets.bop import stated_symmetry
     from ..geometry.symmetry import same_symmetry
 
-    known = [(d, s) for d in data if (s := stated_symmetry(d, split)) is not None]
+    known = [(d, s) for d, split in sets if (s := stated_symmetry(d, split)) is not None]
     for d, s in known[1:]:
-        if not same_symmetry(s, known[0][1]):
-            raise TrocarposeError(f"{d}: its models_info.json states another symmetry than {known[0][0]}'s: a pose "
-                                  "network learns one object")
+        a = known[0][1]
+        if not same_symmetry(s, a):
+            raise TrocarposeError(f"{d}: its models_info.json states another symmetry ({_describe(s)}) than "
+                                  f"{known[0][0]}'s ({_describe(a)}): a pose network learns one object")
     return known[0] if known else (None, None)
+
+
+def _describe(sym) -> str:
+    """A symmetry in a few words, for a message."""
+    words = "round about z" if sym.continuous_z else "not round"
+    return f"{words}, {len(sym.rotations)} equivalent pose(s), offsets up to {float(np.abs(sym.offsets).max()):.3g} mm"
 
 
 def _training_symmetry(stated: tuple, cfg: dict, out: Path):
     """The object's symmetry for this run, kept as ``cfg["symmetry"]`` (models_info.json's keys):
     the data's (:func:`_stated_symmetry`), which must be the resumed run's own.  Says where the
     codebook cannot read out what the symmetry leaves, or reads what it hides."""
-    from ..geometry.symmetry import NONE, same_symmetry, symmetry_from_info
+    from ..geometry.symmetry import NONE, anchor_point, axis_only_ignored, same_symmetry, symmetry_from_info
 
     where, sym = stated
     if "symmetry" in cfg:  # a resumed run keeps its own (runs before session 25 have none: taken from the data)
         own = symmetry_from_info(cfg["symmetry"], f"{out / 'config.json'}: symmetry")
         if sym is not None and not same_symmetry(sym, own):
-            raise TrocarposeError(f"{where}: its models_info.json states another symmetry than the run in {out} "
-                                  "was trained with: a pose network learns one object")
+            raise TrocarposeError(f"{where}: its models_info.json states another symmetry ({_describe(sym)}) than "
+                                  f"the run in {out} was trained with ({_describe(own)}): a pose network learns one "
+                                  "object")
         sym = own
     sym = sym if sym is not None else NONE
+    if "symmetry" not in cfg:  # (a resumed run keeps the point it has learnt positions at)
+        anchor = anchor_point(sym)
+        if np.any(anchor != 0):
+            cfg["position_anchor_mm"] = [float(v) for v in anchor]
     cfg["symmetry"] = sym.to_json()
     if where is not None and cfg["codebook"] == "s2" and not sym.continuous_z:
         print(f"train pose: {where}: models_info.json states no symmetry about z: an s2 codebook estimates the axis "
@@ -418,20 +425,25 @@ def _training_symmetry(stated: tuple, cfg: dict, out: Path):
         print(f"train pose: {where}: models_info.json states a symmetry about z: the roll cannot be seen, so an so3 "
               "codebook learns it from nothing (--codebook s2 fits this object)", file=sys.stderr)
     if sym.discrete:
-        shift = float(np.abs(sym.offsets).max())
+        anchor = cfg.get("position_anchor_mm")
         print(f"train pose: the object looks the same in {len(sym.rotations)} poses (models_info.json "
               "symmetries_discrete): each of them counts as right"
-              + (f"; its origin moves by up to {shift:.2f} mm between them, and the position targets stay those "
-                 "of the listed pose" if shift > 1e-6 else ""), file=sys.stderr)
+              + (f"; positions are learnt at the model point they all keep in place, {anchor} mm, and given for "
+                 "the origin of the reading read out" if anchor else ""), file=sys.stderr)
+        ignored = axis_only_ignored(sym)
+        if cfg["codebook"] == "s2" and ignored:
+            print(f"train pose: {ignored} of them take the model z axis to another direction: an s2 codebook (an "
+                  "axis without its roll) cannot use them and counts only the axis and its upside-down twin",
+                  file=sys.stderr)
     return sym
 
 
 def _readings(sym, codebook: str):
-    """(S,3,3) the symmetries that change what the codebook reads (all for so3, one per axis for
-    s2), or None where only the identity does: the plain loss."""
-    from ..geometry.symmetry import axis_changing
+    """(S,3,3) the symmetries that change what the codebook reads (geometry.symmetry.readings),
+    or None where only the identity does: the plain loss."""
+    from ..geometry.symmetry import readings
 
-    R = sym.rotations if codebook == "so3" else axis_changing(sym)
+    R = readings(sym, codebook)
     return R if len(R) > 1 else None
 
 
@@ -534,7 +546,8 @@ def train_pose(args) -> int:
                                   "or give --val DIR")
         # names of a dataset left out this session stay stored: back later, they validate again
         holdout = sorted({ids[i] for i in val_idx} | set(kept or ()))
-    stated = _stated_symmetry(data, split)
+    stated = _stated_symmetry([(d, split) for d in data]
+                              + [(v, _arg(args, "val_split")) for v in (_arg(args, "val") or [])])
     out.mkdir(parents=True, exist_ok=True)  # only now: a refused command leaves no empty run folder
     torch.manual_seed(seed)
     np.random.seed(seed)
@@ -548,7 +561,9 @@ def train_pose(args) -> int:
 
     if resume:
         cfg = dict(ckpt["config"])
-        before = _read_config(out / "config.json") or dict(cfg)  # the last session's own settings, where kept
+        # the last session's own settings: kept in its checkpoints (config.json is rewritten when a
+        # session starts, so a session stopped before its first epoch would hide its changes)
+        before = ckpt.get("session") or _read_config(out / "config.json") or dict(cfg)
         # the data this session trains and validates on (a stage adds sets; export calibrates on the val)
         cfg.update(data=data, split=split, seed=seed)
         # what this session validates on (and export calibrates on): its --val, or none (a hold-out)
@@ -607,10 +622,12 @@ def train_pose(args) -> int:
                    steps_per_epoch=int(_arg(args, "steps_per_epoch", 0)), min_visib=min_visib,
                    partial_weight=partial_weight, partial_below=partial_below,
                    max_minutes=float(_arg(args, "max_minutes", 0.0)), command=" ".join(sys.argv))
+    session = {k: run_cfg.get(k) for k, _ in FOLLOWED_ON_RESUME}
+    session.update(val_split=run_cfg.get("val_split"), holdout=run_cfg.get("holdout"))
     if resume:
         for line in _changed_pose_settings(before, run_cfg, args):
             print(f"warning: resuming with {line}", file=sys.stderr)
-        if before.get("val") != run_cfg.get("val") or before.get("val_split") != run_cfg.get("val_split"):
+        if any(before.get(k) != session.get(k) for k in ("val", "val_split", "holdout") if k in before):
             best = float("inf")  # a score on other validation data is no bar to beat
             print("train pose: the validation data changed: best.pt is chosen afresh from this session on",
                   file=sys.stderr)
@@ -621,10 +638,12 @@ def train_pose(args) -> int:
         run_cfg["holdout"] = holdout
     (out / "config.json").write_text(json.dumps(run_cfg, indent=2) + "\n")
 
+    anchor = cfg.get("position_anchor_mm")
     ds_train = PoseCropDataset(train_cache, cfg["crop_size"], cfg["context"], cfg["min_side"], True, seed,
                                shift_jitter=shift_jitter, scale_jitter=scale_jitter, dz0=cfg["dz0"],
-                               wide_jitter=wide_jitter)
-    ds_val = PoseCropDataset(val_cache, cfg["crop_size"], cfg["context"], cfg["min_side"], False, seed, dz0=cfg["dz0"])
+                               wide_jitter=wide_jitter, anchor_mm=anchor)
+    ds_val = PoseCropDataset(val_cache, cfg["crop_size"], cfg["context"], cfg["min_side"], False, seed, dz0=cfg["dz0"],
+                             anchor_mm=anchor)
     batch = run_cfg["batch"]
     workers = int(_arg(args, "workers", 0))
     epochs = run_cfg["epochs"]
@@ -706,7 +725,7 @@ def train_pose(args) -> int:
         state = {"kind": "pose", "epoch": epoch, "model": net.state_dict(), "codebook_mlp": mlp.state_dict(),
                  "optimizer": opt.state_dict(), "config": cfg, "history": history, "global_step": global_step,
                  "uncertainty_scale": val["uncertainty_scale"], "best": best, "curriculum_done": curriculum_done,
-                 "minutes": row["minutes"], "torch_rng": torch.get_rng_state()}
+                 "minutes": row["minutes"], "torch_rng": torch.get_rng_state(), "session": session}
         score = val["val_axis_mean"] + 2.0 * (val["val_tx"] + val["val_ty"] + val["val_tz"])
         if score < best:
             best = score

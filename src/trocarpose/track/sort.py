@@ -420,11 +420,10 @@ class Sort:
             t.track_id = m.track_id
             t.reidentified = True
             t.first_output = False  # the id is known to the consumer already
-            # one level: the dead track's state with what it carried over from its own id's past
-            # (a chain of them would grow with every re-identification of a long run)
+            # one level, the dead track's own state: the tracker reads no deeper, and a chain of them
+            # would grow with every re-identification of a long run
             past = dict(m.payload)
-            for k, v in (past.pop("memory", None) or {}).items():
-                past.setdefault(k, v)
+            past.pop("memory", None)
             t.payload.setdefault("memory", past)
             if isinstance(m, SortTrack):  # a coasting track lost its object to this one
                 self.tracks.remove(m)

@@ -168,7 +168,9 @@ def mesh_diameter(vertices: np.ndarray) -> float:
 def is_symmetric_about_z(mesh: trimesh.Trimesh, tol: float = 0.02, n: int = 20000, seed: int = 0) -> bool:
     """Whether the model is (continuously) rotationally symmetric about its z axis: points sampled
     on its surface, turned by 7°, 45°, 90° and 133° about z, stay on it to within ``tol`` x its
-    diameter (95th percentile of the distance to the nearest sample of the unturned surface).
+    width about z (twice its largest distance from the axis; 95th percentile of the distance to
+    the nearest sample of the unturned surface).  An octagonal prism passes (its corners stand
+    3.8 % out: 0.05 mm on a 2.4 mm port, under half a pixel at 150 mm); a hexagonal one does not.
 
     What BOP's models_info "symmetries_continuous" says, and what the S² codebook and the
     symmetric axis error assume: a box or a non-round CAD model is not, and evaluating it as if
@@ -179,7 +181,9 @@ def is_symmetric_about_z(mesh: trimesh.Trimesh, tol: float = 0.02, n: int = 2000
         return False
     pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
     tree = cKDTree(pts)
-    limit = tol * mesh_diameter(np.asarray(mesh.vertices, dtype=float))
+    # of its width about the axis, not its 3-D size: a tall hexagonal prism is no rounder than a flat one
+    v = np.asarray(mesh.vertices, dtype=float)
+    limit = tol * 2.0 * float(np.hypot(v[:, 0], v[:, 1]).max())
     for deg in (7.0, 45.0, 90.0, 133.0):
         c, s_ = np.cos(np.radians(deg)), np.sin(np.radians(deg))
         turned = pts @ np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]).T
@@ -195,8 +199,10 @@ def symmetry_of_mesh(mesh: trimesh.Trimesh, n: int = 20000, seed: int = 0, slack
     """The model's symmetry in BOP's terms (a :class:`trocarpose.geometry.symmetry.Symmetry`):
     continuous about z (:func:`is_symmetric_about_z`), else the largest n-fold turn about z
     (n <= 12) that keeps its shape; and half a turn about a horizontal axis through the middle of
-    its height (a spool with equal ends), tried along x for a round model, and at the angles
-    between the n-fold copies (from x) for another.  Axes through the model origin's z line only.
+    its height (a spool with equal ends), along x for a round model, and for another along the
+    horizontal line (searched to 0.05°) that fits best.  Axes through the model origin's z line
+    only; every face counts, so the internal faces of a CAD file made of touching bodies can hide
+    a symmetry (one closed shell is what to export).
 
     The test: surface samples moved by the candidate must lie as close to the surface as a second,
     unmoved set of samples does (95th percentile of the nearest-sample distance, within ``slack``
@@ -228,15 +234,29 @@ def symmetry_of_mesh(mesh: trimesh.Trimesh, n: int = 20000, seed: int = 0, slack
                      if all(keeps(rz(360.0 * j / k), np.zeros(3)) for j in range(1, k))), 1)
     turns = [rz(360.0 * k / fold) for k in range(1, fold)]
     offsets = [np.zeros(3)] * len(turns)
-    # half a turn about a horizontal line through the middle of the height: z -> 2c - z
+    # half a turn about a horizontal line through the middle of the height: z -> 2c - z, about the
+    # line at angle a in the xy plane: any a for a round part; for another, the a (repeating every
+    # 180/n degrees) found by a 1° scan with a tenth of the samples, then refined to 0.05°
     flip_t = np.array([0.0, 0.0, v[:, 2].min() + v[:, 2].max()])
-    for a in ([0.0] if continuous else [180.0 * k / (2 * fold) for k in range(2 * fold)]):
-        F = rz(a) @ np.diag([1.0, -1.0, -1.0]) @ rz(-a)
-        if keeps(F, flip_t):
-            flips = [rz(360.0 * k / fold) @ F for k in range(fold)]
-            turns += flips
-            offsets += [flip_t] * len(flips)
-            break
+
+    def flip(a: float) -> np.ndarray:
+        return rz(a) @ np.diag([1.0, -1.0, -1.0]) @ rz(-a)
+
+    def misfit(a: float, pts: np.ndarray) -> float:
+        return float(np.percentile(tree.query(pts @ flip(a).T + flip_t)[0], 95))
+
+    a = 0.0
+    if not continuous:
+        few = probe[:: 10]
+        scan = np.arange(0.0, 180.0 / fold, 1.0)
+        a = float(scan[int(np.argmin([misfit(x, few) for x in scan]))])
+        for step in (0.25, 0.05):
+            near = a + step * np.arange(-4, 5)
+            a = float(near[int(np.argmin([misfit(x, probe) for x in near]))])
+    if keeps(flip(a), flip_t):
+        flips = [rz(360.0 * k / fold) @ flip(a) for k in range(fold)]
+        turns += flips
+        offsets += [flip_t] * len(flips)
     return make_symmetry(turns, offsets, continuous)
 
 
