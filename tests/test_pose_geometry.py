@@ -304,16 +304,16 @@ def test_positives_of_a_symmetric_object_are_those_of_every_equivalent_pose():
         for b in range(4):
             ang = np.degrees(np.arccos(np.clip(np.stack([dirs @ R[b][:, 2], dirs @ -R[b][:, 2]]), -1, 1)))
             want = ang.min(axis=0) <= 9.0
-            want[ang[0].argmin()] = True  # the listed reading's nearest entry, only
+            want[ang.min(axis=0).argmin()] = True  # the entry nearest either reading, only
             np.testing.assert_array_equal(pos[b], want)
-            assert np.all(ang.min(axis=0)[pos[b]] <= max(9.0, ang[0].min()))  # nothing far from both
+            assert np.all(ang.min(axis=0)[pos[b]] <= max(9.0, ang.min()))  # nothing far from both
     four = Rotation.from_euler("z", [[0], [90], [180], [270]], degrees=True).as_matrix()
     book = build_codebook("so3", 3000)
     pos = symmetric_positives(torch.as_tensor(R), torch.as_tensor(four), torch.as_tensor(book), 20.0, "so3").numpy()
     for b in range(4):
         geo = np.stack([Rotation.from_matrix(np.swapaxes(R[b] @ S, 0, 1)[None] @ book).magnitude() for S in four])
         want = np.degrees(geo).min(axis=0) <= 20.0 + 1e-9
-        want[geo[0].argmin()] = True
+        want[geo.min(axis=0).argmin()] = True
         np.testing.assert_array_equal(pos[b], want)
 
 
@@ -345,3 +345,20 @@ def test_a_look_alike_reading_is_one_mode_for_the_margin_and_the_spread(mode):
     assert plain.margin < 0.05 and stated.margin > 0.2
     assert plain.spread_deg > 45 and stated.spread_deg < 15
     np.testing.assert_allclose(stated.orientation, plain.orientation)  # the reading itself is the same
+
+
+def test_an_axis_outside_the_cap_is_searched_by_its_upside_down_twin_too():
+    """A track of a part that turns over may hold the reading outside the s2 codebook's cap; its
+    twin (the axis upside down) is inside: the restricted search reaches it."""
+    from trocarpose.geometry.symmetry import make_symmetry
+
+    book = build_codebook("s2", 2000, 80.0)  # about -z
+    m = CodebookMatcher("s2", book, book.copy(), neighbor_table("s2", book, 8),
+                        symmetry=make_symmetry([np.diag([1.0, -1.0, -1.0])], continuous_z=True))
+    out = np.array([np.sin(np.radians(30.0)), 0.0, np.cos(np.radians(30.0))])  # 30° from +z: outside
+    near = m.candidates_near(out, 16)
+    either = m.candidates_near_either(out, 16)
+    assert np.degrees(np.arccos(np.clip(book[near] @ -out, -1, 1))).min() > 30  # rim entries only
+    assert np.degrees(np.arccos(np.clip(book[either] @ -out, -1, 1))).min() < 3  # the twin's
+    plain = CodebookMatcher("s2", book, book.copy(), neighbor_table("s2", book, 8))
+    np.testing.assert_array_equal(plain.candidates_near_either(out, 16), plain.candidates_near(out, 16))

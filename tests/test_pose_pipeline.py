@@ -254,6 +254,7 @@ def test_so3_codebook_mode_runs(tiny_bop, tiny_val, tmp_path):
     _train(tiny_bop, run, codebook="so3", codebook_size=1500, val=[str(tiny_val)])
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["codebook"] == "so3"
+    assert "val_rotation_mean" in (run / "metrics.csv").read_text().splitlines()[0].split(",")  # what it reads out
     export_pose(run, tmp_path / "m" / "pose.onnx")
     est = PoseEstimator.from_dir(tmp_path / "m")
     s = load_bop(tiny_bop, "train")[1]
@@ -486,6 +487,7 @@ def test_a_stated_symmetry_is_learnt_kept_and_shipped(tiny_bop, tiny_val, tmp_pa
     export_pose(run, tmp_path / "m" / "pose.onnx")
     pj = json.loads((tmp_path / "m" / "pose.json").read_text())
     assert pj["symmetry"] == cfg["symmetry"] and pj["position_anchor_mm"] == [0.0, 0.0, 0.9]
+    assert pj["refine"]["enabled"] is False  # a silhouette fit at one reading's origin is not validated
     est = PoseEstimator.from_dir(tmp_path / "m")
     assert est.symmetry.discrete and est.symmetry.continuous_z
     # the position given is the origin of the reading read out: 0.9 mm from the middle it found
@@ -532,3 +534,30 @@ def test_a_resumed_pose_run_says_what_changed(tiny_bop, tiny_val, tmp_path, caps
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["seed"] == 7 and cfg["crop_size"] == 64 and cfg["threads"] == 1
     assert torch.load(run / "best.pt", weights_only=True)["epoch"] == 1  # chosen on the new hold-out
+
+
+def test_a_hold_out_run_resumed_as_it_was_keeps_its_best(tiny_bop, tmp_path, capsys):
+    """Resumed with the same command, a run validated on a hold-out changes nothing unsaid: no
+    warning, best.pt kept; a checkpoint from before the session record (no "session") neither."""
+    from argparse import Namespace
+
+    from trocarpose.pose.train import train_pose
+
+    run = tmp_path / "run"
+    args = _train(tiny_bop, run)
+    ck = torch.load(run / "last.pt", weights_only=True)
+    assert ck["session"]["validated"] and set(ck["session"]["validated"]) <= set(
+        json.loads((run / "config.json").read_text())["holdout"])
+    torch.save({**ck, "best": -1e9}, run / "last.pt")  # nothing beats it: best.pt moves only on a reset
+    capsys.readouterr()
+    assert train_pose(Namespace(**dict(vars(args), resume=True, epochs=2))) == 0
+    err = capsys.readouterr().err
+    assert "chosen afresh" not in err and [ln for ln in err.splitlines() if "warning: resuming" in ln] == [
+        "warning: resuming with --epochs 2 (the run so far: 1): the rest of the cosine schedule is stretched over "
+        "the new total: a warm restart, not one run of that length"]
+    assert torch.load(run / "best.pt", weights_only=True)["epoch"] == 0
+    ck = torch.load(run / "last.pt", weights_only=True)
+    ck.pop("session")  # as a checkpoint written before it was kept
+    torch.save(ck, run / "last.pt")
+    assert train_pose(Namespace(**dict(vars(args), resume=True, epochs=3))) == 0
+    assert "chosen afresh" not in capsys.readouterr().err

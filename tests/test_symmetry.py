@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from trocarpose.errors import TrocarposeError
 from trocarpose.geometry.symmetry import (NONE, anchor_point, axis_only_ignored, equivalent_poses, make_symmetry,
-                                          nearest_equivalent, nearest_reading, nearest_truth, readings,
+                                          nearest_reading, nearest_truth, readings,
                                           symmetric_axis_error_deg, symmetric_rotation_error_deg, symmetry_from_info)
 
 
@@ -68,8 +68,6 @@ def test_errors_take_the_nearest_equivalent_pose_like_brute_force():
         brute = [Rotation.from_matrix((Rt @ S).T @ Re).magnitude() for S in sym.rotations]
         e, j = symmetric_rotation_error_deg(Rt, Re, sym)
         assert e == pytest.approx(np.degrees(min(brute)), abs=1e-7) and j == int(np.argmin(brute)) == k
-        near = int(np.argmin([Rotation.from_matrix(Rt.T @ Re @ S).magnitude() for S in sym.rotations]))
-        np.testing.assert_allclose(nearest_equivalent(Rt, Re, sym), Re @ sym.rotations[near])
         a = Re[:, 2]
         cands = [np.degrees(np.arccos(np.clip((Rt @ S)[:, 2] @ a, -1, 1))) for S in sym.rotations]
         assert symmetric_axis_error_deg(Rt, a, sym)[0] == pytest.approx(min(cands), abs=1e-6)
@@ -108,14 +106,35 @@ def test_a_listed_generator_closes_into_its_group_and_what_no_object_has_is_refu
     assert np.all(anchor_point(make_symmetry([RZ90])) == 0)
     for info, words in [({"symmetries_discrete": [_flat(np.eye(3), (3.0, 0, 0))]}, "without turning it"),
                         ({"symmetries_discrete": [_flat(RZ90)[:12] + [5, 5, 5, 7]]}, "last row must be 0 0 0 1"),
-                        ({"symmetries_discrete": [_flat(FLIP_X, (0, 0, np.inf))]}, "not a finite number"),
-                        ({"symmetries_discrete": [_flat(Rotation.from_rotvec([0, 0, 1.0]).as_matrix())]},
-                         "do not close into a finite set")]:
+                        ({"symmetries_discrete": [_flat(FLIP_X, (0, 0, np.inf))]}, "not a finite number")]:
         with pytest.raises(TrocarposeError, match=words):
             symmetry_from_info(info)
-    # half turns about two lines that do not meet compose into a translation: no finite object
-    with pytest.raises(TrocarposeError, match="do not close"):
-        make_symmetry([FLIP_X, np.diag([-1.0, 1.0, -1.0])], [(0, 0, 0), (0, 0, 2.0)])
+    # a turn that never comes back, or half turns about two lines that do not meet (a translation):
+    # no finite group; kept as listed, as BOP's toolkit does, and said
+    odd = make_symmetry([Rotation.from_rotvec([0, 0, 1.0]).as_matrix()])
+    assert not odd.closed and len(odd.rotations) == 2
+    assert not make_symmetry([FLIP_X, np.diag([-1.0, 1.0, -1.0])], [(0, 0, 0), (0, 0, 2.0)]).closed
+
+
+def test_bop_s_own_measured_symmetries_are_read(caplog):
+    """LM's eggbox and glue (models_info.json of the BOP release): fitted, not exact.  The
+    eggbox's half turn twice moves 0.15 mm (a group within tolerance); the glue's 178.5° turn
+    composes into no finite set and is used as listed, with a note."""
+    egg = [-0.999964, -0.00333777, -0.0077452, 0.232611, 0.00321462, -0.999869, 0.0158593, 0.694388,
+           -0.00779712, 0.0158338, 0.999844, -0.0792063, 0, 0, 0, 1]
+    glue = [-0.999633, 0.026679, 0.00479336, -0.262139, -0.0266744, -0.999644, 0.00100504, -0.197966,
+            0.00481847, 0.000876815, 0.999988, 0.0321652, 0, 0, 0, 1]
+    s = symmetry_from_info({"diameter": 164.63, "symmetries_discrete": [egg]}, "lm/models_info.json: object 8")
+    assert s.closed and len(s.rotations) == 2
+    s = symmetry_from_info({"diameter": 175.89, "symmetries_discrete": [glue]}, "lm/models_info.json: object 11")
+    assert not s.closed and len(s.rotations) == 2
+    assert "lm/models_info.json: object 11: the listed symmetries_discrete do not compose" in caplog.text
+    # a 24-fold part turned over, its matrices rounded to 4 decimals: closed, 48 poses, no drift
+    rz = Rotation.from_euler("z", [[15.0]], degrees=True).as_matrix()[0]
+    s = make_symmetry([np.round(rz, 4), FLIP_X], [(0, 0, 0), (0, 0, 3.0)])
+    assert s.closed and len(s.rotations) == 48
+    turns = sorted(np.degrees(Rotation.from_matrix(s.rotations[s.rotations[:, 2, 2] > 0]).magnitude()))
+    np.testing.assert_allclose(np.unique(np.round(turns, 1)), np.arange(0, 181, 15), atol=0.1)
 
 
 def test_a_round_object_is_read_by_its_axis_not_by_its_roll():

@@ -307,9 +307,12 @@ def test_discrete_symmetries_are_measured_from_the_mesh_and_written_as_bop_does(
     turned = trimesh.creation.box((3.0, 2.0, 1.5))
     turned.apply_transform(trimesh.transformations.rotation_matrix(np.radians(30), [0, 0, 1]))
     assert len(symmetry_of_mesh(turned).rotations) == 4
-    # a tall hexagonal prism is not round (its width, not its height, sets the tolerance)
+    # a tall hexagonal prism is not round (its width, not its height, sets the tolerance), and a
+    # tall round tube (a cannula) is round, however its length thins the samples
     tall = trimesh.creation.cylinder(1.2, 8.0, sections=6)
     assert not is_symmetric_about_z(tall) and len(symmetry_of_mesh(tall).rotations) == 12
+    cannula = trimesh.creation.annulus(0.6, 1.2, 20.0, sections=128)
+    assert is_symmetric_about_z(cannula)
     write_bop_models(tmp_path, trimesh.creation.box((6.0, 3.0, 2.0)), obj_id=2, symmetric=box)
     info = json.loads((tmp_path / "models_info.json").read_text())["2"]
     assert "symmetries_continuous" not in info and len(info["symmetries_discrete"]) == 3

@@ -48,7 +48,7 @@ def _symmetries(ds, estimator) -> dict:
     """obj_id -> the symmetry its models_info.json entry states (those without one, or with one
     this project cannot use: none, said), with a note where the pose model reads out what the
     stated symmetry makes meaningless, or was trained with another symmetry than the data state."""
-    from ..geometry.symmetry import same_symmetry
+    from ..geometry.symmetry import describe, same_symmetry
 
     syms = {}
     for oid in ds.obj_ids:
@@ -66,9 +66,9 @@ def _symmetries(ds, estimator) -> dict:
                   file=sys.stderr)
         own = getattr(estimator, "symmetry", None)
         if getattr(estimator, "symmetry_stated", False) and own is not None and not same_symmetry(own, sym):
-            print(f"eval: note: the pose model was trained on an object that looks the same in {len(own.rotations)} "
-                  f"pose(s) (pose.json \"symmetry\"), but {ds.models_info_path} states {len(sym.rotations)} for object "
-                  f"{oid}: another object's model, or another listing of it", file=sys.stderr)
+            print(f"eval: note: the pose model was trained on an object {describe(own)} (pose.json \"symmetry\"), "
+                  f"but {ds.models_info_path} states object {oid} {describe(sym)}: another object's model, or "
+                  "another listing of it", file=sys.stderr)
         if sym.discrete:
             print(f"eval: object {oid}: scored against the nearest of its {len(sym.rotations)} equivalent poses "
                   f"(models_info.json symmetries_discrete)", file=sys.stderr)

@@ -34,6 +34,7 @@ class Symmetry:
     rotations: np.ndarray
     offsets: np.ndarray
     continuous_z: bool
+    closed: bool = True  # False: a listed set that composes into no finite group, used as listed
 
     @property
     def discrete(self) -> bool:
@@ -60,39 +61,57 @@ def _flat(R: np.ndarray, t: np.ndarray) -> list[float]:
     return [round(float(v), 9) + 0.0 for v in T.reshape(16)]
 
 
-MAX_GROUP = 72  # elements a listed symmetry may close to (a 12-fold part turned over: 24)
-TOL_DEG, TOL_MM = 1e-3, 1e-3  # BOP files round their matrices to a few decimals
+MAX_GROUP = 48  # elements a listed symmetry may close to (a 12-fold part turned over: 24)
+TOL_DEG, TOL_MM = 1e-3, 1e-3  # two listed elements this close are one (BOP rounds its matrices)
+# A product of listed elements this close to a kept one is that one.  BOP's own files were fitted,
+# not built: LM's eggbox's twice-applied half turn moves 0.15 mm (absorbed); its glue's 178.5°
+# "half turn" does not compose into a finite set at all (kept as listed, with a note).
+CLOSE_DEG, CLOSE_REL = 0.5, 2e-3  # [deg], [x the object's size]: above rounding summed over a 24-fold word
 
 
-def _index_of(R: np.ndarray, t: np.ndarray, Rs: list, ts: list) -> int:
-    for k, (A, b) in enumerate(zip(Rs, ts)):
-        if rotation_error_deg(A, R) < TOL_DEG and np.linalg.norm(b - t) < TOL_MM:
-            return k
-    return -1
+def _dedupe(Rs, ts, tol_deg: float, tol_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """(K,3,3), (K,3): the identity first, then each element not within tolerance of an earlier one."""
+    keep_R, keep_t = [np.eye(3)], [np.zeros(3)]
+    for R, t in zip(Rs, ts):
+        if not np.any(_near(R, t, np.array(keep_R), np.array(keep_t), tol_deg, tol_mm)):
+            keep_R.append(R)
+            keep_t.append(t)
+    return np.array(keep_R), np.array(keep_t)
 
 
-def make_symmetry(rotations=(), offsets=None, continuous_z: bool = False) -> Symmetry:
+def _near(R: np.ndarray, t: np.ndarray, Rs: np.ndarray, ts: np.ndarray, tol_deg: float, tol_mm: float) -> np.ndarray:
+    """(K,) whether (R, t) is within tolerance of each of Rs (K,3,3), ts (K,3)."""
+    return (rotation_error_deg(Rs, R[None]) < tol_deg) & (np.linalg.norm(ts - t, axis=1) < tol_mm)
+
+
+def make_symmetry(rotations=(), offsets=None, continuous_z: bool = False, size_mm: float = 1.0) -> Symmetry:
     """A :class:`Symmetry` from the non-identity elements (K,3,3) and their offsets (K,3) [mm]:
     the identity first, repeats dropped, and the set closed under composition ((A, a) then
     (B, b) is (A B, A b + a)), so that a file listing only a 4-fold turn's generator gets its
-    180° and 270° turns too.  A set that does not close within MAX_GROUP elements (a turn by an
-    irrational angle, a translation) is no finite object's symmetry: TrocarposeError."""
-    Rs = list(np.asarray(rotations, float).reshape(-1, 3, 3))
-    ts = list(np.zeros((len(Rs), 3)) if offsets is None else np.asarray(offsets, float).reshape(-1, 3))
-    keep_R, keep_t = [np.eye(3)], [np.zeros(3)]
-    todo = list(zip(Rs, ts))
-    while todo:
-        R, t = todo.pop(0)
-        if _index_of(R, t, keep_R, keep_t) >= 0:
-            continue
-        keep_R.append(R)
-        keep_t.append(t)
-        if len(keep_R) > MAX_GROUP:
-            raise TrocarposeError(f"the listed symmetries do not close into a finite set of poses (over {MAX_GROUP} "
-                                  "by composition): a translation, or a turn that never comes back")
-        for A, a in list(zip(keep_R, keep_t)):  # products with everything kept so far, both ways
-            todo.append((project_to_SO3(A @ R), A @ t + a))
-            todo.append((project_to_SO3(R @ A), R @ a + t))
+    180° and 270° turns too.  Products within CLOSE_DEG and CLOSE_REL x ``size_mm`` (the object's
+    diameter) of a kept element are that element.  A set that does not close within MAX_GROUP
+    elements (a measured, not exact, symmetry; a turn that never comes back) is kept as listed,
+    as BOP's toolkit uses it: ``Symmetry.closed`` is then False."""
+    Rs = project_to_SO3(np.asarray(rotations, float).reshape(-1, 3, 3))  # (rounded ones composed drift)
+    ts = np.zeros((len(Rs), 3)) if offsets is None else np.asarray(offsets, float).reshape(-1, 3)
+    listed_R, listed_t = _dedupe(Rs, ts, TOL_DEG, TOL_MM)
+    tol_mm = max(CLOSE_REL * float(size_mm), TOL_MM)
+    keep_R, keep_t = list(listed_R), list(listed_t)
+    # breadth first over words in the listed elements (each kept element times one listed one):
+    # every element is reached by a shortest word, so rounding errors add up along the word
+    # only (products of products would double them at every level)
+    queue = list(zip(listed_R, listed_t))
+    while queue:
+        X, x = queue.pop(0)
+        for G, g in zip(listed_R[1:], listed_t[1:]):
+            R, t = project_to_SO3(X @ G), X @ g + x
+            if np.any(_near(R, t, np.array(keep_R), np.array(keep_t), CLOSE_DEG, tol_mm)):
+                continue
+            keep_R.append(R)
+            keep_t.append(t)
+            if len(keep_R) > MAX_GROUP:
+                return Symmetry(listed_R, listed_t, bool(continuous_z), closed=False)
+            queue.append((R, t))
     return Symmetry(np.array(keep_R), np.array(keep_t), bool(continuous_z))
 
 
@@ -150,10 +169,13 @@ def symmetry_from_info(info: dict | None, where: str = "models_info.json") -> Sy
                                   "without turning it: no finite object looks the same there")
         Rs.append(project_to_SO3(R))
         ts.append(T[:3, 3])
-    try:
-        return make_symmetry(Rs, ts, continuous_z)
-    except TrocarposeError as exc:
-        raise TrocarposeError(f"{where}: {exc}") from None
+    sym = make_symmetry(Rs, ts, continuous_z, size_mm=scale)
+    if not sym.closed:
+        from ..errors import tell
+
+        tell(f"{where}: the listed symmetries_discrete do not compose into a finite set of poses (within "
+             f"{CLOSE_DEG:g}° and {CLOSE_REL * scale:.3g} mm): used as listed, {len(sym.rotations)} poses")
+    return sym
 
 
 def reading_indices(sym: Symmetry, mode: str) -> np.ndarray:
@@ -185,19 +207,27 @@ def anchor_point(sym: Symmetry) -> np.ndarray:
     the origin: where a symmetric object's position is the same in every look-alike pose, so
     what a network can learn to find.  The origin for the trocar and for turns about z; the
     middle of the height for a part that turns over.  A finite group of rigid motions always
-    keeps one (the centre of any orbit), so the error is a guard for hand-made sets."""
+    keeps one (the centre of any orbit); a measured set (BOP's) keeps one to its own accuracy, so
+    only a point off by more than CLOSE_REL of the offsets' size is an error."""
     if not sym.discrete:
         return np.zeros(3)
     A = np.concatenate([R - np.eye(3) for R in sym.rotations[1:]])
     b = np.concatenate([-t for t in sym.offsets[1:]])
     p, *_ = np.linalg.lstsq(A, b, rcond=None)
-    if np.abs(A @ p - b).max() > 10 * TOL_MM:
+    if np.abs(A @ p - b).max() > max(10 * TOL_MM, 10 * CLOSE_REL * float(np.abs(sym.offsets).max())):
         raise TrocarposeError("the listed symmetries keep no model point in place: no finite object has them")
     return np.where(np.abs(p) < 1e-9, 0.0, p)
 
 
-def same_symmetry(a: Symmetry, b: Symmetry, tol_deg: float = TOL_DEG, tol_mm: float = TOL_MM) -> bool:
-    """Whether two symmetries list the same elements (in any order, to ``tol_deg`` and ``tol_mm``)."""
+def describe(sym: Symmetry) -> str:
+    """A symmetry in a few words, for a message."""
+    words = "round about z" if sym.continuous_z else "not round"
+    return f"{words}, {len(sym.rotations)} equivalent pose(s), offsets up to {float(np.abs(sym.offsets).max()):.3g} mm"
+
+
+def same_symmetry(a: Symmetry, b: Symmetry, tol_deg: float = 2.0, tol_mm: float = 0.01) -> bool:
+    """Whether two symmetries hold the same elements (in any order, to ``tol_deg`` and ``tol_mm``:
+    the same object listed by two tools, one rounding more than the other)."""
     if a.continuous_z != b.continuous_z or len(a.rotations) != len(b.rotations):
         return False
     return all(np.any((rotation_error_deg(R[None], b.rotations) < tol_deg)
@@ -226,13 +256,6 @@ def symmetric_axis_error_deg(R_true: np.ndarray, axis_est: np.ndarray, sym: Symm
     e = np.asarray(angle_between_deg(axes, np.asarray(axis_est, float).reshape(1, 3))).reshape(-1)
     k = int(np.nanargmin(e)) if np.any(np.isfinite(e)) else 0
     return float(e[k]), k
-
-
-def nearest_equivalent(R_ref: np.ndarray, R: np.ndarray, sym: Symmetry) -> np.ndarray:
-    """Of R's (3,3) equivalent rotations R S_R, the one nearest R_ref (3,3) (geodesic)."""
-    cand = np.asarray(R, float) @ sym.rotations
-    e = rotation_error_deg(np.asarray(R_ref, float)[None], cand)
-    return cand[int(np.nanargmin(e))] if np.any(np.isfinite(e)) else cand[0]
 
 
 def nearest_truth(R_true: np.ndarray, t_true: np.ndarray, sym: Symmetry, rotation: np.ndarray | None = None,

@@ -291,17 +291,18 @@ class PoseCropDataset:
         x = network_input(img, cam, box)
         ray = ray_direction(cam, np.array([box.cu, box.cv]))
         R = a["R"][i].astype(float)
+        t_anchor = a["t"][i] + R @ self.anchor if self.anchor.any() else a["t"][i]
         return {
             "x": x,
             "mask": np.stack([vis, msk[..., 1]]).astype(np.float32),
             "axis": ego_to_allo_axis(R[:, 2], ray).astype(np.float32),
             "R": ego_to_allo_R(R, ray).reshape(9).astype(np.float32),
-            "delta": encode_translation(a["t"][i] + R @ self.anchor, cam, box, self.dz0).astype(np.float32),
+            "delta": encode_translation(t_anchor, cam, box, self.dz0).astype(np.float32),
             "box": np.array([box.cu, box.cv, box.side], np.float64),
             "K": a["K"][i].reshape(9).astype(np.float64),
             "size": a["size"][i].astype(np.int64),
             "t": a["t"][i].astype(np.float64),
-            "t_anchor": (a["t"][i] + R @ self.anchor).astype(np.float64),
+            "t_anchor": np.asarray(t_anchor, np.float64),
             "ray": ray.astype(np.float64),
             "axis_ego": R[:, 2].astype(np.float64),
         }

@@ -394,16 +394,25 @@ class PoseEstimator:
                 if prior.size != 3 or not np.all(np.isfinite(prior)) or np.linalg.norm(prior) < 1e-9:
                     raise TrocarposeError(f"prior_axes[{i}]: expected a finite (3,) axis")
                 prior_allo = ego_to_allo_axis(prior / np.linalg.norm(prior), ray)
+                # a symmetric object's track may hold a look-alike reading (one outside an s2 cap):
+                # the search and the prior then take every reading of it
+                twins = self.matcher.sym_R if self.matcher.sym_R is not None else np.eye(3)[None]
                 if prior_R is not None and self.mode == "so3":  # near the whole rotation, not only its axis
-                    cand = self.matcher.candidates_near_rotation(ego_to_allo_R(prior_R, ray), knn or self.knn_default)
+                    R_allo = ego_to_allo_R(prior_R, ray)
+                    cand = self.matcher.candidates_near_rotation(R_allo, knn or self.knn_default)
+                    for S in twins[1:]:
+                        cand = np.union1d(cand, self.matcher.candidates_near_rotation(R_allo @ S, knn or self.knn_default))
                 else:
-                    cand = self.matcher.candidates_near(prior_allo, knn or self.knn_default)
+                    cand = self.matcher.candidates_near_either(prior_allo, knn or self.knn_default)
                 if prior_sigma_deg:
                     if prior_R is not None and self.mode == "so3":  # the whole rotation's geodesic, roll included
-                        q = R_to_quat(ego_to_allo_R(prior_R, ray))
-                        theta = 2.0 * np.arccos(np.clip(np.abs(self.matcher.rknn.quats @ q), 0.0, 1.0))
+                        theta = np.min([2.0 * np.arccos(np.clip(np.abs(self.matcher.rknn.quats @ R_to_quat(R_allo @ S)),
+                                                                0.0, 1.0)) for S in twins], axis=0)
                     else:
-                        theta = np.arccos(np.clip(self.matcher.axes @ prior_allo, -1.0, 1.0))
+                        cos = self.matcher.axes @ prior_allo
+                        if len(twins) > 1:  # (an s2 reading's twin is the axis upside down)
+                            cos = np.abs(cos)
+                        theta = np.arccos(np.clip(cos, -1.0, 1.0))
                     sims[i] = sims[i] - self.temperature * theta**2 / (2.0 * np.radians(prior_sigma_deg) ** 2)
             reg_allo = None
             if axis_reg is not None:

@@ -100,12 +100,12 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     """
     import torch
 
-    from ..geometry import angle_between_deg, roll_error_deg, rotation_error_deg
-    from ..geometry.symmetry import nearest_equivalent, symmetry_from_info
+    from ..geometry import roll_error_deg, rotation_error_deg
+    from ..geometry.symmetry import nearest_truth, symmetry_from_info
     from .allocentric import allo_to_ego_axis
     from .codebook import CodebookMatcher
     from .data import CropCache, PoseCropDataset, build_cache
-    from .train import _readings
+    from .train import _readings, nearest_axis_error_deg
     from .tta import MODES, augment_batch, combine_similarities, matcher_maps, modes_for, unmap_axes, unmap_deltas_each, unmap_masks
 
     if not cfg.get("val"):
@@ -129,7 +129,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
                                                                                  dts, Rs))
     Rs = Rs.reshape(-1, 3, 3).astype(float)  # allocentric, as the so3 codebook's entries
     spacing = cfg.get("codebook_spacing_measured")  # measured once at training: an so3 book takes seconds
-    sym = symmetry_from_info(cfg.get("symmetry"))
+    sym = symmetry_from_info(cfg.get("symmetry"), f"{rundir / 'config.json'}: symmetry")
     base = CodebookMatcher(cfg["codebook"], entries, emb, neighbors, spacing_deg=spacing, symmetry=sym)
 
     def outputs(mode: str):
@@ -158,19 +158,14 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
 
     readings = _readings(sym, cfg["codebook"])
 
-    def ang(u, v):
-        return np.degrees(np.arctan2(np.linalg.norm(np.cross(u, v)), u @ v))
-
     def axis_err(axis_allo, ray, a, R_allo):
         """The axis error against the nearest axis the object looks the same with."""
-        if readings is None:
-            return ang(allo_to_ego_axis(axis_allo, ray), a)
-        return float(np.min(angle_between_deg(allo_to_ego_axis((R_allo @ readings)[:, :, 2], ray),
-                                              allo_to_ego_axis(axis_allo, ray)[None])))
+        return nearest_axis_error_deg(allo_to_ego_axis(axis_allo, ray), a, R_allo, ray, readings)
 
     def nearest(R_allo, est):
-        """The listed allocentric rotation, or its equivalent nearest the estimate."""
-        return R_allo if readings is None else nearest_equivalent(est, R_allo, sym)
+        """The listed allocentric rotation, or its equivalent nearest the estimate (by its axis
+        where the roll cannot be seen, as eval chooses)."""
+        return R_allo if readings is None else nearest_truth(R_allo, np.zeros(3), sym, rotation=est)[0]
 
     results, per_mode, rolls = {}, {}, {}
     modes = modes_for(cfg["codebook"])  # so3: no mirrored views (a chiral object has no mirror image)
@@ -402,8 +397,9 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
         "calibration": calib,
         "knn_default": 256,
         # Refinement on by default unless validation showed it does not lower the translation error.
-        "refine": {"enabled": bool(len(profile)) and (calib is None or calib["refine"]["enabled"] or
-                                                       not calib["refine"]["val_trans_err_mm"]),
+        # (never for a part that turns over: the silhouette would be fitted at one reading's origin)
+        "refine": {"enabled": bool(len(profile)) and not cfg.get("position_anchor_mm")
+                   and (calib is None or calib["refine"]["enabled"] or not calib["refine"]["val_trans_err_mm"]),
                    "dof": calib["refine"]["dof"] if calib else 5, "max_iter": 8, "max_shift_px": 4.0},
         "trained_epochs": int(ckpt["epoch"]) + 1,
         "checkpoint": checkpoint.name,

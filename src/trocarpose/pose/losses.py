@@ -29,14 +29,23 @@ def symmetric_positives(R: torch.Tensor, symmetries: torch.Tensor, entries: torc
                         mode: str = "s2") -> torch.Tensor:
     """(B,n) bool: :func:`positives_mask` of every pose the object looks the same in, OR'ed: the
     entries near R S for each symmetry S (``symmetries`` (S,3,3), the identity first; BOP's
-    symmetries_discrete).  R (B,3,3) allocentric rotations; s2 compares their z columns.  Only the
-    listed pose's nearest entry always counts: another reading may lie outside an s2 codebook's
-    cap (the axis upside down), where the nearest entry is on the rim, far from both."""
-    pos = None
-    for k, S in enumerate(symmetries):
+    symmetries_discrete).  R (B,3,3) allocentric rotations; s2 compares their z columns.  Of the
+    entries nearest each reading only the nearest of all always counts: a reading outside an s2
+    codebook's cap (the axis upside down) has its nearest entry on the rim, far from both."""
+    pos, best, best_cos = None, None, None
+    for S in symmetries:
         Rs = R @ S
-        p = positives_mask(Rs[:, :, 2] if mode == "s2" else Rs, entries, radius_deg, mode, nearest=k == 0)
-        pos = p if pos is None else pos | p
+        target = Rs[:, :, 2] if mode == "s2" else Rs
+        pos_k = positives_mask(target, entries, radius_deg, mode, nearest=False)
+        cos = target @ entries.T if mode == "s2" else torch.einsum("bij,nij->bn", target, entries)
+        top, idx = cos.max(dim=1)
+        if pos is None:
+            pos, best, best_cos = pos_k, idx, top
+        else:
+            pos = pos | pos_k
+            better = top > best_cos
+            best, best_cos = torch.where(better, idx, best), torch.where(better, top, best_cos)
+    pos[torch.arange(len(pos)), best] = True
     return pos
 
 

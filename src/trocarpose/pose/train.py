@@ -290,7 +290,7 @@ def _plot(history: list[dict], path: Path) -> None:
 
 
 def _write_csv(history: list[dict], path: Path) -> None:
-    keys = list(history[0].keys())
+    keys = list(dict.fromkeys(k for h in history for k in h))  # every column any epoch had, in order
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
@@ -303,14 +303,14 @@ def evaluate_batches(net, mlp, loader, cfg: dict, code_inputs, neighbors, entrie
     import torch
 
     from ..camera import Camera
-    from ..geometry import angle_between_deg
-    from ..geometry.symmetry import symmetry_from_info
+    from ..geometry import rotation_error_deg
+    from ..geometry.symmetry import nearest_truth, symmetry_from_info
     from .allocentric import allo_to_ego_axis
     from .codebook import CodebookMatcher
     from .crop import CropBox
     from .translation import decode_translation
 
-    sym = symmetry_from_info(cfg.get("symmetry"))
+    sym = symmetry_from_info(cfg.get("symmetry"), "the run's config: symmetry")
     readings = _readings(sym, cfg["codebook"])
     net.eval()
     with torch.no_grad():
@@ -318,7 +318,7 @@ def evaluate_batches(net, mlp, loader, cfg: dict, code_inputs, neighbors, entrie
         matcher = CodebookMatcher(cfg["codebook"], entries, code, neighbors,
                                   refine_temperature=cfg["refine_temperature"],
                                   spacing_deg=cfg.get("codebook_spacing_measured"), symmetry=sym)
-        errs, spreads, terr, ious, errs_reg = [], [], [], [], []
+        errs, spreads, terr, ious, errs_reg, rot = [], [], [], [], [], []
         for b in loader:
             mask, emb, delta, axis_reg = net(b["x"].to(device))
             emb, delta = emb.cpu().numpy(), delta.cpu().numpy().astype(float)
@@ -333,15 +333,12 @@ def evaluate_batches(net, mlp, loader, cfg: dict, code_inputs, neighbors, entrie
                 ray = b["ray"][j].numpy()
                 axis = allo_to_ego_axis(axis_allo, ray)
                 ar = allo_to_ego_axis(axis_reg[j], ray)
-                if readings is None:
-                    ae = b["axis_ego"][j].numpy()
-                    errs.append(np.degrees(np.arctan2(np.linalg.norm(np.cross(axis, ae)), axis @ ae)))
-                    errs_reg.append(np.degrees(np.arctan2(np.linalg.norm(np.cross(ar, ae)), ar @ ae)))
-                else:  # against the nearest of the axes the object looks the same with
-                    Ra = b["R"][j].numpy().reshape(3, 3).astype(float)
-                    ae = allo_to_ego_axis((Ra @ readings)[:, :, 2], ray)
-                    errs.append(float(np.min(angle_between_deg(ae, axis[None]))))
-                    errs_reg.append(float(np.min(angle_between_deg(ae, ar[None]))))
+                ae, Ra = b["axis_ego"][j].numpy(), b["R"][j].numpy().reshape(3, 3).astype(float)
+                errs.append(nearest_axis_error_deg(axis, ae, Ra, ray, readings))
+                errs_reg.append(nearest_axis_error_deg(ar, ae, Ra, ray, readings))
+                if cfg["codebook"] == "so3":  # what an so3 model reads out: the whole rotation
+                    Rg = Ra if readings is None else nearest_truth(Ra, np.zeros(3), sym, rotation=m.orientation)[0]
+                    rot.append(float(rotation_error_deg(Rg, m.orientation)))
                 spreads.append(m.spread_deg)
                 cu, cv, side = b["box"][j].numpy()
                 w, h = b["size"][j].numpy()
@@ -360,6 +357,7 @@ def evaluate_batches(net, mlp, loader, cfg: dict, code_inputs, neighbors, entrie
         "val_mask_iou_visib": float(ious[:, 0].mean()), "val_mask_iou_full": float(ious[:, 1].mean()),
         # Calibration: the factor that makes spread·c cover 68 % of the true errors (≈ 1 sigma).
         "uncertainty_scale": float(np.quantile(ratio, 0.68)),
+        **({"val_rotation_mean": float(np.mean(rot))} if rot else {}),
     }
 
 
@@ -381,42 +379,42 @@ def _stated_symmetry(sets: list[tuple[str, str | None]]):
     """(first dataset, the symmetry its models_info.json states) for the (folder, split) pairs a run
     trains and validates on, the same for every one; (None, None) where none states one."""
     from ..datasets.bop import stated_symmetry
-    from ..geometry.symmetry import same_symmetry
+    from ..geometry.symmetry import describe, same_symmetry
 
     known = [(d, s) for d, split in sets if (s := stated_symmetry(d, split)) is not None]
     for d, s in known[1:]:
         a = known[0][1]
         if not same_symmetry(s, a):
-            raise TrocarposeError(f"{d}: its models_info.json states another symmetry ({_describe(s)}) than "
-                                  f"{known[0][0]}'s ({_describe(a)}): a pose network learns one object")
+            raise TrocarposeError(f"{d}: its models_info.json states another symmetry ({describe(s)}) than "
+                                  f"{known[0][0]}'s ({describe(a)}): a pose network learns one object")
     return known[0] if known else (None, None)
 
 
-def _describe(sym) -> str:
-    """A symmetry in a few words, for a message."""
-    words = "round about z" if sym.continuous_z else "not round"
-    return f"{words}, {len(sym.rotations)} equivalent pose(s), offsets up to {float(np.abs(sym.offsets).max()):.3g} mm"
-
-
-def _training_symmetry(stated: tuple, cfg: dict, out: Path):
+def _training_symmetry(stated: tuple, cfg: dict, out: Path, resumed: bool = False):
     """The object's symmetry for this run, kept as ``cfg["symmetry"]`` (models_info.json's keys):
     the data's (:func:`_stated_symmetry`), which must be the resumed run's own.  Says where the
     codebook cannot read out what the symmetry leaves, or reads what it hides."""
-    from ..geometry.symmetry import NONE, anchor_point, axis_only_ignored, same_symmetry, symmetry_from_info
+    from ..geometry.symmetry import NONE, anchor_point, axis_only_ignored, describe, same_symmetry, symmetry_from_info
 
     where, sym = stated
     if "symmetry" in cfg:  # a resumed run keeps its own (runs before session 25 have none: taken from the data)
         own = symmetry_from_info(cfg["symmetry"], f"{out / 'config.json'}: symmetry")
         if sym is not None and not same_symmetry(sym, own):
-            raise TrocarposeError(f"{where}: its models_info.json states another symmetry ({_describe(sym)}) than "
-                                  f"the run in {out} was trained with ({_describe(own)}): a pose network learns one "
+            raise TrocarposeError(f"{where}: its models_info.json states another symmetry ({describe(sym)}) than "
+                                  f"the run in {out} was trained with ({describe(own)}): a pose network learns one "
                                   "object")
         sym = own
     sym = sym if sym is not None else NONE
     if "symmetry" not in cfg:  # (a resumed run keeps the point it has learnt positions at)
-        anchor = anchor_point(sym)
-        if np.any(anchor != 0):
+        try:
+            anchor = anchor_point(sym)
+        except TrocarposeError as exc:
+            raise TrocarposeError(f"{where}: models_info.json: {exc}") from None
+        if np.any(anchor != 0) and not resumed:
             cfg["position_anchor_mm"] = [float(v) for v in anchor]
+        elif np.any(anchor != 0):
+            print(f"train pose: {where}: the object turns over about {[float(v) for v in anchor]} mm, but this run "
+                  "began before positions were learnt there: it goes on learning them at the origin", file=sys.stderr)
     cfg["symmetry"] = sym.to_json()
     if where is not None and cfg["codebook"] == "s2" and not sym.continuous_z:
         print(f"train pose: {where}: models_info.json states no symmetry about z: an s2 codebook estimates the axis "
@@ -436,6 +434,21 @@ def _training_symmetry(stated: tuple, cfg: dict, out: Path):
                   "axis without its roll) cannot use them and counts only the axis and its upside-down twin",
                   file=sys.stderr)
     return sym
+
+
+def nearest_axis_error_deg(axis: np.ndarray, true_axis: np.ndarray, R_allo: np.ndarray, ray: np.ndarray,
+                           readings: np.ndarray | None) -> float:
+    """Axis error [deg] of an estimate (3,) (camera frame) against the true axis (3,) or, for a
+    symmetric object (``readings`` (S,3,3), :func:`_readings`), against the nearest of the axes it
+    looks the same with: R_allo (3,3, the allocentric truth) S e_z, taken to the camera frame by
+    the crop's ``ray`` (3,).  atan2(|u x v|, u.v) as in geometry.angle_between_deg."""
+    from .allocentric import allo_to_ego_axis
+
+    if readings is None:
+        return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(axis, true_axis)), axis @ true_axis)))
+    from ..geometry import angle_between_deg
+
+    return float(np.min(angle_between_deg(allo_to_ego_axis((R_allo @ readings)[:, :, 2], ray), axis[None])))
 
 
 def _readings(sym, codebook: str):
@@ -510,7 +523,7 @@ def train_pose(args) -> int:
         if done >= int(_arg(args, "epochs", 30)):  # nothing to do: said, and the run's files left as they are
             print(f"{out}: already trained for {done} epochs (raise --epochs to continue)", file=sys.stderr)
             return 0
-    holdout = None  # without --val: the names of the held-out crops (config.json "holdout")
+    holdout = validated = None  # without --val: the names of the held-out crops (config.json "holdout")
     from ..datasets.bop import folders_overlap
 
     # best.pt and the export's calibration would be chosen on training crops (the crops are
@@ -546,6 +559,7 @@ def train_pose(args) -> int:
                                   "or give --val DIR")
         # names of a dataset left out this session stay stored: back later, they validate again
         holdout = sorted({ids[i] for i in val_idx} | set(kept or ()))
+        validated = sorted({ids[i] for i in val_idx})  # (those still in --data: what this session validates on)
     stated = _stated_symmetry([(d, split) for d in data]
                               + [(v, _arg(args, "val_split")) for v in (_arg(args, "val") or [])])
     out.mkdir(parents=True, exist_ok=True)  # only now: a refused command leaves no empty run folder
@@ -588,7 +602,7 @@ def train_pose(args) -> int:
         cfg.update(pole=pole, codebook_cap_deg=cap_deg)
         n = _codebook_entries(cfg["codebook"], cfg["codebook_spacing"], cap_deg, int(_arg(args, "codebook_size", 0)))
         cfg["codebook_size"] = n
-    sym = _training_symmetry(stated, cfg, out)
+    sym = _training_symmetry(stated, cfg, out, resume)
     entries, code_inputs, neighbors = _codebook(cfg)
     cfg["codebook_spacing_measured"] = spacing_deg(cfg["codebook"], entries)
     radius = cfg["pos_radius"] * cfg["codebook_spacing_measured"]
@@ -623,11 +637,13 @@ def train_pose(args) -> int:
                    partial_weight=partial_weight, partial_below=partial_below,
                    max_minutes=float(_arg(args, "max_minutes", 0.0)), command=" ".join(sys.argv))
     session = {k: run_cfg.get(k) for k, _ in FOLLOWED_ON_RESUME}
-    session.update(val_split=run_cfg.get("val_split"), holdout=run_cfg.get("holdout"))
+    session.update(val_split=run_cfg.get("val_split"), validated=validated)
     if resume:
         for line in _changed_pose_settings(before, run_cfg, args):
             print(f"warning: resuming with {line}", file=sys.stderr)
-        if any(before.get(k) != session.get(k) for k in ("val", "val_split", "holdout") if k in before):
+        # (a checkpoint from before session 25 has no "session": its config.json says no more than
+        # which --val it had, so a hold-out run is not judged changed by it)
+        if any(before.get(k) != session.get(k) for k in ("val", "val_split", "validated") if k in before):
             best = float("inf")  # a score on other validation data is no bar to beat
             print("train pose: the validation data changed: best.pt is chosen afresh from this session on",
                   file=sys.stderr)
@@ -726,7 +742,9 @@ def train_pose(args) -> int:
                  "optimizer": opt.state_dict(), "config": cfg, "history": history, "global_step": global_step,
                  "uncertainty_scale": val["uncertainty_scale"], "best": best, "curriculum_done": curriculum_done,
                  "minutes": row["minutes"], "torch_rng": torch.get_rng_state(), "session": session}
-        score = val["val_axis_mean"] + 2.0 * (val["val_tx"] + val["val_ty"] + val["val_tz"])
+        # best.pt by what the model reads out: the axis (s2), the whole rotation (so3), and the position
+        score = (val.get("val_rotation_mean", val["val_axis_mean"])
+                 + 2.0 * (val["val_tx"] + val["val_ty"] + val["val_tz"]))
         if score < best:
             best = score
             state["best"] = best
@@ -734,8 +752,9 @@ def train_pose(args) -> int:
             (out / "best.tmp").replace(out / "best.pt")  # never a half-written best.pt
         torch.save(state, out / "last.tmp")
         Path(out / "last.tmp").replace(ckpt_path)
+        whole = f", rotation {val['val_rotation_mean']:.2f}°" if "val_rotation_mean" in val else ""
         print(f"epoch {epoch + 1}: loss {row['loss']:.3f} | val axis {val['val_axis_mean']:.2f}° "
-              f"(<5° {val['val_lt5']:.1%}, <10° {val['val_lt10']:.1%}) | t |x| {val['val_tx']:.2f} "
+              f"(<5° {val['val_lt5']:.1%}, <10° {val['val_lt10']:.1%}){whole} | t |x| {val['val_tx']:.2f} "
               f"|y| {val['val_ty']:.2f} |z| {val['val_tz']:.2f} mm | mask IoU {val['val_mask_iou_full']:.3f}",
               file=sys.stderr, flush=True)
         if max_min > 0 and (time.time() - t0) / 60.0 > max_min:

@@ -166,36 +166,64 @@ def mesh_diameter(vertices: np.ndarray) -> float:
 
 
 def is_symmetric_about_z(mesh: trimesh.Trimesh, tol: float = 0.02, n: int = 20000, seed: int = 0) -> bool:
-    """Whether the model is (continuously) rotationally symmetric about its z axis: points sampled
-    on its surface, turned by 7°, 45°, 90° and 133° about z, stay on it to within ``tol`` x its
-    width about z (twice its largest distance from the axis; 95th percentile of the distance to
-    the nearest sample of the unturned surface).  An octagonal prism passes (its corners stand
-    3.8 % out: 0.05 mm on a 2.4 mm port, under half a pixel at 150 mm); a hexagonal one does not.
+    """Whether the model is (continuously) rotationally symmetric about its z axis: surface
+    samples turned by 7°, 45°, 90° and 133° about z lie no farther from a second sample set than
+    unturned ones do, give or take ``tol`` x its width about z (twice its largest distance from
+    the axis); distances as 95th percentiles to the nearest sample.  The sampling's own spacing
+    is taken off, so a tall or long part (a cannula) is judged by its shape, not its sample
+    density.  An octagonal prism passes (its corners stand 3.8 % out: 0.05 mm on a 2.4 mm port,
+    under half a pixel at 150 mm); a hexagonal one does not, however tall.
 
     What BOP's models_info "symmetries_continuous" says, and what the S² codebook and the
     symmetric axis error assume: a box or a non-round CAD model is not, and evaluating it as if
     it were would count every rotation about z as right."""
-    from scipy.spatial import cKDTree
-
     if len(mesh.faces) == 0:
         return False
-    pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
-    tree = cKDTree(pts)
-    # of its width about the axis, not its 3-D size: a tall hexagonal prism is no rounder than a flat one
+    width = _width_about_z(mesh)
+    return _round_about_z(*_surface_samples(mesh, n, seed, 0.5 * tol * width), tol * width)
+
+
+def _width_about_z(mesh: trimesh.Trimesh) -> float:
+    """Twice the largest distance of a vertex from the model z axis [mm]."""
     v = np.asarray(mesh.vertices, dtype=float)
-    limit = tol * 2.0 * float(np.hypot(v[:, 0], v[:, 1]).max())
-    for deg in (7.0, 45.0, 90.0, 133.0):
-        c, s_ = np.cos(np.radians(deg)), np.sin(np.radians(deg))
-        turned = pts @ np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]).T
-        if float(np.percentile(tree.query(turned)[0], 95)) > limit:
-            return False
-    return True
+    return 2.0 * float(np.hypot(v[:, 0], v[:, 1]).max())
+
+
+def _rz(deg: float) -> np.ndarray:
+    c, s_ = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _round_about_z(tree, probe: np.ndarray, floor: float, allowed_mm: float) -> bool:
+    """:func:`is_symmetric_about_z`'s test on samples from :func:`_surface_samples`."""
+    return all(float(np.percentile(tree.query(probe @ _rz(deg).T)[0], 95)) <= floor + allowed_mm
+               for deg in (7.0, 45.0, 90.0, 133.0))
+
+
+MAX_SAMPLES = 400_000  # surface samples at most (a 40 mm cannula at 2.4 mm wide needs about 300k)
+
+
+def _surface_samples(mesh: trimesh.Trimesh, n: int, seed: int, spacing_mm: float):
+    """(KD-tree of n surface samples, a second set of n probes, the probes' 95th-percentile
+    distance to the tree [mm]: the sampling's own resolution).  Where that resolution is coarser
+    than ``spacing_mm`` (a long part), n grows (spacing ~ 1/sqrt(n)) up to MAX_SAMPLES, so that
+    shape, not sample density, decides the symmetry tests."""
+    from scipy.spatial import cKDTree
+
+    for _ in range(2):
+        tree = cKDTree(trimesh.sample.sample_surface(mesh, n, seed=seed)[0])
+        probe = trimesh.sample.sample_surface(mesh, n, seed=seed + 1)[0]
+        floor = float(np.percentile(tree.query(probe)[0], 95))
+        if floor <= spacing_mm or n >= MAX_SAMPLES:
+            break
+        n = int(min(MAX_SAMPLES, np.ceil(n * (floor / spacing_mm) ** 2)))
+    return tree, probe, floor
 
 
 MAX_FOLD = 12  # the largest n-fold symmetry about z looked for (a valve's slits, a hexagonal hub)
 
 
-def symmetry_of_mesh(mesh: trimesh.Trimesh, n: int = 20000, seed: int = 0, slack: float = 1.3):
+def symmetry_of_mesh(mesh: trimesh.Trimesh, n: int = 20000, seed: int = 0, slack: float = 1.3, tol: float = 0.02):
     """The model's symmetry in BOP's terms (a :class:`trocarpose.geometry.symmetry.Symmetry`):
     continuous about z (:func:`is_symmetric_about_z`), else the largest n-fold turn about z
     (n <= 12) that keeps its shape; and half a turn about a horizontal axis through the middle of
@@ -209,55 +237,52 @@ def symmetry_of_mesh(mesh: trimesh.Trimesh, n: int = 20000, seed: int = 0, slack
     of it): the samples' own spacing is the resolution, so a hexagonal prism is 6-fold and not
     7-fold (1.9x the spacing), and the 23G hub, whose flange is on one end, does not turn over
     (2.9x)."""
-    from scipy.spatial import cKDTree
-
     from ..geometry.symmetry import NONE, make_symmetry
 
     if len(mesh.faces) == 0:
         return NONE
     v = np.asarray(mesh.vertices, dtype=float)
-    tree = cKDTree(trimesh.sample.sample_surface(mesh, n, seed=seed)[0])
-    probe = trimesh.sample.sample_surface(mesh, n, seed=seed + 1)[0]
-    floor = float(np.percentile(tree.query(probe)[0], 95))
+    width = _width_about_z(mesh)
+    tree, probe, floor = _surface_samples(mesh, n, seed, 0.5 * tol * width)
+    continuous = _round_about_z(tree, probe, floor, tol * width)
+    # candidates screened on a few thousand probes (their own resolution), the winner confirmed on all
+    few = probe[:: max(1, len(probe) // 4000)]
+    floor_few = float(np.percentile(tree.query(few)[0], 95))
 
-    def keeps(R: np.ndarray, t: np.ndarray) -> bool:
-        return float(np.percentile(tree.query(probe @ R.T + t)[0], 95)) <= slack * floor
+    def keeps(R: np.ndarray, t: np.ndarray, pts: np.ndarray = few, base: float = floor_few) -> bool:
+        return float(np.percentile(tree.query(pts @ R.T + t)[0], 95)) <= slack * base
 
-    def rz(deg: float) -> np.ndarray:
-        c, s_ = np.cos(np.radians(deg)), np.sin(np.radians(deg))
-        return np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+    def n_fold(k: int, pts: np.ndarray = few, base: float = floor_few) -> bool:
+        return all(keeps(_rz(360.0 * j / k), np.zeros(3), pts, base) for j in range(1, k))
 
-    continuous = is_symmetric_about_z(mesh, n=n, seed=seed)
     fold = 1
     if not continuous:  # every power of the turn, so that a near miss (7-fold of a hexagon) is not taken
-        fold = next((k for k in range(MAX_FOLD, 1, -1)
-                     if all(keeps(rz(360.0 * j / k), np.zeros(3)) for j in range(1, k))), 1)
-    turns = [rz(360.0 * k / fold) for k in range(1, fold)]
+        fold = next((k for k in range(MAX_FOLD, 1, -1) if n_fold(k) and n_fold(k, probe, floor)), 1)
+    turns = [_rz(360.0 * k / fold) for k in range(1, fold)]
     offsets = [np.zeros(3)] * len(turns)
     # half a turn about a horizontal line through the middle of the height: z -> 2c - z, about the
     # line at angle a in the xy plane: any a for a round part; for another, the a (repeating every
-    # 180/n degrees) found by a 1° scan with a tenth of the samples, then refined to 0.05°
+    # 180/n degrees) found by a 1° scan, then refined to 0.05°
     flip_t = np.array([0.0, 0.0, v[:, 2].min() + v[:, 2].max()])
 
     def flip(a: float) -> np.ndarray:
-        return rz(a) @ np.diag([1.0, -1.0, -1.0]) @ rz(-a)
+        return _rz(a) @ np.diag([1.0, -1.0, -1.0]) @ _rz(-a)
 
-    def misfit(a: float, pts: np.ndarray) -> float:
-        return float(np.percentile(tree.query(pts @ flip(a).T + flip_t)[0], 95))
+    def misfit(a: float) -> float:
+        return float(np.percentile(tree.query(few @ flip(a).T + flip_t)[0], 95))
 
     a = 0.0
     if not continuous:
-        few = probe[:: 10]
         scan = np.arange(0.0, 180.0 / fold, 1.0)
-        a = float(scan[int(np.argmin([misfit(x, few) for x in scan]))])
+        a = float(scan[int(np.argmin([misfit(x) for x in scan]))])
         for step in (0.25, 0.05):
             near = a + step * np.arange(-4, 5)
-            a = float(near[int(np.argmin([misfit(x, probe) for x in near]))])
-    if keeps(flip(a), flip_t):
-        flips = [rz(360.0 * k / fold) @ flip(a) for k in range(fold)]
+            a = float(near[int(np.argmin([misfit(x) for x in near]))])
+    if keeps(flip(a), flip_t) and keeps(flip(a), flip_t, probe, floor):
+        flips = [_rz(360.0 * k / fold) @ flip(a) for k in range(fold)]
         turns += flips
         offsets += [flip_t] * len(flips)
-    return make_symmetry(turns, offsets, continuous)
+    return make_symmetry(turns, offsets, continuous, size_mm=mesh_diameter(v))
 
 
 def models_info_entry(mesh: trimesh.Trimesh, symmetric=True) -> dict:
