@@ -126,6 +126,11 @@ def test_bop_s_own_measured_symmetries_are_read(caplog):
             0.00481847, 0.000876815, 0.999988, 0.0321652, 0, 0, 0, 1]
     s = symmetry_from_info({"diameter": 164.63, "symmetries_discrete": [egg]}, "lm/models_info.json: object 8")
     assert s.closed and len(s.rotations) == 2
+    p = anchor_point(s)  # a slight screw (0.075 mm along its axis): a point kept to that accuracy
+    assert np.abs((s.rotations[1] - np.eye(3)) @ p + s.offsets[1]).max() < 0.1
+    caplog.clear()
+    again = symmetry_from_info(s.to_json(), "run/config.json: symmetry")  # a run reads back its own
+    assert again.closed and len(again.rotations) == 2 and not caplog.text
     s = symmetry_from_info({"diameter": 175.89, "symmetries_discrete": [glue]}, "lm/models_info.json: object 11")
     assert not s.closed and len(s.rotations) == 2
     assert "lm/models_info.json: object 11: the listed symmetries_discrete do not compose" in caplog.text

@@ -35,6 +35,7 @@ class Symmetry:
     offsets: np.ndarray
     continuous_z: bool
     closed: bool = True  # False: a listed set that composes into no finite group, used as listed
+    size_mm: float | None = None  # the object's diameter, where known: what the tolerances scale with
 
     @property
     def discrete(self) -> bool:
@@ -48,7 +49,13 @@ class Symmetry:
             d["symmetries_continuous"] = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]
         if self.discrete:
             d["symmetries_discrete"] = [_flat(R, t) for R, t in zip(self.rotations[1:], self.offsets[1:])]
+            if self.size_mm is not None:  # (read back, the same tolerances apply)
+                d["diameter"] = float(self.size_mm)
         return d
+
+    def tol_mm(self) -> float:
+        """How far two offsets of this object may differ and be one [mm]: CLOSE_REL of its size."""
+        return max(CLOSE_REL * float(self.size_mm or 1.0), TOL_MM)
 
 
 NONE = Symmetry(np.eye(3)[None], np.zeros((1, 3)), False)
@@ -84,7 +91,7 @@ def _near(R: np.ndarray, t: np.ndarray, Rs: np.ndarray, ts: np.ndarray, tol_deg:
     return (rotation_error_deg(Rs, R[None]) < tol_deg) & (np.linalg.norm(ts - t, axis=1) < tol_mm)
 
 
-def make_symmetry(rotations=(), offsets=None, continuous_z: bool = False, size_mm: float = 1.0) -> Symmetry:
+def make_symmetry(rotations=(), offsets=None, continuous_z: bool = False, size_mm: float | None = None) -> Symmetry:
     """A :class:`Symmetry` from the non-identity elements (K,3,3) and their offsets (K,3) [mm]:
     the identity first, repeats dropped, and the set closed under composition ((A, a) then
     (B, b) is (A B, A b + a)), so that a file listing only a 4-fold turn's generator gets its
@@ -94,8 +101,9 @@ def make_symmetry(rotations=(), offsets=None, continuous_z: bool = False, size_m
     as BOP's toolkit uses it: ``Symmetry.closed`` is then False."""
     Rs = project_to_SO3(np.asarray(rotations, float).reshape(-1, 3, 3))  # (rounded ones composed drift)
     ts = np.zeros((len(Rs), 3)) if offsets is None else np.asarray(offsets, float).reshape(-1, 3)
-    listed_R, listed_t = _dedupe(Rs, ts, TOL_DEG, TOL_MM)
-    tol_mm = max(CLOSE_REL * float(size_mm), TOL_MM)
+    tol_mm = max(CLOSE_REL * float(size_mm or 1.0), TOL_MM)
+    # (a real group's elements are 7.5° apart or more: closer listed ones are one, rounded twice)
+    listed_R, listed_t = _dedupe(Rs, ts, CLOSE_DEG, tol_mm)
     keep_R, keep_t = list(listed_R), list(listed_t)
     # breadth first over words in the listed elements (each kept element times one listed one):
     # every element is reached by a shortest word, so rounding errors add up along the word
@@ -110,9 +118,9 @@ def make_symmetry(rotations=(), offsets=None, continuous_z: bool = False, size_m
             keep_R.append(R)
             keep_t.append(t)
             if len(keep_R) > MAX_GROUP:
-                return Symmetry(listed_R, listed_t, bool(continuous_z), closed=False)
+                return Symmetry(listed_R, listed_t, bool(continuous_z), closed=False, size_mm=size_mm)
             queue.append((R, t))
-    return Symmetry(np.array(keep_R), np.array(keep_t), bool(continuous_z))
+    return Symmetry(np.array(keep_R), np.array(keep_t), bool(continuous_z), size_mm=size_mm)
 
 
 def symmetry_from_info(info: dict | None, where: str = "models_info.json") -> Symmetry:
@@ -169,7 +177,7 @@ def symmetry_from_info(info: dict | None, where: str = "models_info.json") -> Sy
                                   "without turning it: no finite object looks the same there")
         Rs.append(project_to_SO3(R))
         ts.append(T[:3, 3])
-    sym = make_symmetry(Rs, ts, continuous_z, size_mm=scale)
+    sym = make_symmetry(Rs, ts, continuous_z, size_mm=scale if is_finite_number(info.get("diameter")) else None)
     if not sym.closed:
         from ..errors import tell
 
@@ -214,7 +222,8 @@ def anchor_point(sym: Symmetry) -> np.ndarray:
     A = np.concatenate([R - np.eye(3) for R in sym.rotations[1:]])
     b = np.concatenate([-t for t in sym.offsets[1:]])
     p, *_ = np.linalg.lstsq(A, b, rcond=None)
-    if np.abs(A @ p - b).max() > max(10 * TOL_MM, 10 * CLOSE_REL * float(np.abs(sym.offsets).max())):
+    # (BOP's measured half turns are slight screws: 0.075 mm along the axis for LM's eggbox)
+    if np.abs(A @ p - b).max() > max(10 * TOL_MM, sym.tol_mm()):
         raise TrocarposeError("the listed symmetries keep no model point in place: no finite object has them")
     return np.where(np.abs(p) < 1e-9, 0.0, p)
 
@@ -225,9 +234,12 @@ def describe(sym: Symmetry) -> str:
     return f"{words}, {len(sym.rotations)} equivalent pose(s), offsets up to {float(np.abs(sym.offsets).max()):.3g} mm"
 
 
-def same_symmetry(a: Symmetry, b: Symmetry, tol_deg: float = 2.0, tol_mm: float = 0.01) -> bool:
-    """Whether two symmetries hold the same elements (in any order, to ``tol_deg`` and ``tol_mm``:
-    the same object listed by two tools, one rounding more than the other)."""
+def same_symmetry(a: Symmetry, b: Symmetry, tol_deg: float = 2.0, tol_mm: float | None = None) -> bool:
+    """Whether two symmetries hold the same elements (in any order, to ``tol_deg`` and ``tol_mm``,
+    by default 0.01 mm or CLOSE_REL of the object's size: the same object listed by two tools,
+    one rounding or fitting differently from the other)."""
+    if tol_mm is None:
+        tol_mm = max(0.01, a.tol_mm(), b.tol_mm())
     if a.continuous_z != b.continuous_z or len(a.rotations) != len(b.rotations):
         return False
     return all(np.any((rotation_error_deg(R[None], b.rotations) < tol_deg)

@@ -410,7 +410,7 @@ class PoseEstimator:
                                                                 0.0, 1.0)) for S in twins], axis=0)
                     else:
                         cos = self.matcher.axes @ prior_allo
-                        if len(twins) > 1:  # (an s2 reading's twin is the axis upside down)
+                        if np.any(twins[:, 2, 2] < 0):  # a twin that is the axis upside down
                             cos = np.abs(cos)
                         theta = np.arccos(np.clip(cos, -1.0, 1.0))
                     sims[i] = sims[i] - self.temperature * theta**2 / (2.0 * np.radians(prior_sigma_deg) ** 2)

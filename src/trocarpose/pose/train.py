@@ -394,7 +394,8 @@ def _training_symmetry(stated: tuple, cfg: dict, out: Path, resumed: bool = Fals
     """The object's symmetry for this run, kept as ``cfg["symmetry"]`` (models_info.json's keys):
     the data's (:func:`_stated_symmetry`), which must be the resumed run's own.  Says where the
     codebook cannot read out what the symmetry leaves, or reads what it hides."""
-    from ..geometry.symmetry import NONE, anchor_point, axis_only_ignored, describe, same_symmetry, symmetry_from_info
+    from ..geometry.symmetry import (NONE, anchor_point, axis_only_ignored, describe, readings, same_symmetry,
+                                     symmetry_from_info)
 
     where, sym = stated
     if "symmetry" in cfg:  # a resumed run keeps its own (runs before session 25 have none: taken from the data)
@@ -405,16 +406,19 @@ def _training_symmetry(stated: tuple, cfg: dict, out: Path, resumed: bool = Fals
                                   "object")
         sym = own
     sym = sym if sym is not None else NONE
-    if "symmetry" not in cfg:  # (a resumed run keeps the point it has learnt positions at)
+    if "symmetry" not in cfg and sym.discrete:  # (a resumed run keeps the point it learns positions at)
         try:
             anchor = anchor_point(sym)
         except TrocarposeError as exc:
             raise TrocarposeError(f"{where}: models_info.json: {exc}") from None
+        if cfg["codebook"] == "s2":  # an axis without its roll can carry a point on the axis only
+            anchor = np.array([0.0, 0.0, anchor[2]]) if len(readings(sym, "s2")) > 1 else np.zeros(3)
         if np.any(anchor != 0) and not resumed:
             cfg["position_anchor_mm"] = [float(v) for v in anchor]
         elif np.any(anchor != 0):
-            print(f"train pose: {where}: the object turns over about {[float(v) for v in anchor]} mm, but this run "
-                  "began before positions were learnt there: it goes on learning them at the origin", file=sys.stderr)
+            print(f"train pose: {where}: the object's poses all keep {[float(v) for v in anchor]} mm in place, but "
+                  "this run began before positions were learnt there: it goes on learning them at the origin",
+                  file=sys.stderr)
     cfg["symmetry"] = sym.to_json()
     if where is not None and cfg["codebook"] == "s2" and not sym.continuous_z:
         print(f"train pose: {where}: models_info.json states no symmetry about z: an s2 codebook estimates the axis "
@@ -636,6 +640,11 @@ def train_pose(args) -> int:
                    steps_per_epoch=int(_arg(args, "steps_per_epoch", 0)), min_visib=min_visib,
                    partial_weight=partial_weight, partial_below=partial_below,
                    max_minutes=float(_arg(args, "max_minutes", 0.0)), command=" ".join(sys.argv))
+    best_metric = "rotation" if cfg["codebook"] == "so3" and not sym.continuous_z else "axis"
+    if resume and ckpt.get("best_metric", "axis") != best_metric:  # (so3 runs before session 25: the axis)
+        best = float("inf")
+        print(f"train pose: best.pt is now chosen on the {best_metric} error (the run so far chose it on the "
+              f"{ckpt.get('best_metric', 'axis')}'s): chosen afresh from this session on", file=sys.stderr)
     session = {k: run_cfg.get(k) for k, _ in FOLLOWED_ON_RESUME}
     session.update(val_split=run_cfg.get("val_split"), validated=validated)
     if resume:
@@ -741,9 +750,11 @@ def train_pose(args) -> int:
         state = {"kind": "pose", "epoch": epoch, "model": net.state_dict(), "codebook_mlp": mlp.state_dict(),
                  "optimizer": opt.state_dict(), "config": cfg, "history": history, "global_step": global_step,
                  "uncertainty_scale": val["uncertainty_scale"], "best": best, "curriculum_done": curriculum_done,
-                 "minutes": row["minutes"], "torch_rng": torch.get_rng_state(), "session": session}
-        # best.pt by what the model reads out: the axis (s2), the whole rotation (so3), and the position
-        score = (val.get("val_rotation_mean", val["val_axis_mean"])
+                 "minutes": row["minutes"], "torch_rng": torch.get_rng_state(), "session": session,
+                 "best_metric": best_metric}
+        # best.pt by what the model reads out: the axis (s2, or a round object), the whole rotation
+        # (so3), and the position
+        score = ((val["val_rotation_mean"] if best_metric == "rotation" else val["val_axis_mean"])
                  + 2.0 * (val["val_tx"] + val["val_ty"] + val["val_tz"]))
         if score < best:
             best = score

@@ -304,8 +304,8 @@ def models_info_entry(mesh: trimesh.Trimesh, symmetric=True) -> dict:
     if isinstance(symmetric, bool):
         if symmetric:
             info["symmetries_continuous"] = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]
-    else:
-        info.update(symmetric.to_json())
+    else:  # (its own "diameter" is the mesh's, written above)
+        info.update({k: v for k, v in symmetric.to_json().items() if k != "diameter"})
     return info
 
 
