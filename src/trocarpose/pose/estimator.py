@@ -87,7 +87,7 @@ class PoseEstimator:
         # Median (δx, δy, δz) offset measured on validation data at export (0 for older models).
         self.delta_bias = np.asarray(config.get("delta_bias", [0.0, 0.0, 0.0]), dtype=float).reshape(3)
         self.mode = config.get("codebook", "s2")
-        # the object's symmetry as trained (pose.json "symmetry"; none in models before session 25)
+        # the object's symmetry as trained (pose.json "symmetry"; none in older models, the shipped one too)
         self.symmetry = symmetry_from_info(config.get("symmetry"), f"{Path(onnx_path).with_suffix('.json')}: symmetry")
         self.symmetry_stated = "symmetry" in config
         # the model point the network finds (a part that turns over: its middle); the origin else

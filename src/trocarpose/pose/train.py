@@ -398,7 +398,7 @@ def _training_symmetry(stated: tuple, cfg: dict, out: Path, resumed: bool = Fals
                                      symmetry_from_info)
 
     where, sym = stated
-    if "symmetry" in cfg:  # a resumed run keeps its own (runs before session 25 have none: taken from the data)
+    if "symmetry" in cfg:  # a resumed run keeps its own (older runs have none: taken from the data)
         own = symmetry_from_info(cfg["symmetry"], f"{out / 'config.json'}: symmetry")
         if sym is not None and not same_symmetry(sym, own):
             raise TrocarposeError(f"{where}: its models_info.json states another symmetry ({describe(sym)}) than "
@@ -631,7 +631,7 @@ def train_pose(args) -> int:
         # A resumed run (possibly with a new --epochs) must not restart the coarse-positive curriculum
         # once it has finished: older checkpoints without the flag had finished it after a few epochs.
         curriculum_done = bool(ckpt.get("curriculum_done", len(history) >= 10))
-        if "torch_rng" in ckpt:  # where the interrupted session left it (checkpoints before session 25: reseeded)
+        if "torch_rng" in ckpt:  # where the interrupted session left it (older checkpoints: reseeded)
             torch.set_rng_state(ckpt["torch_rng"])
     run_cfg = dict(cfg, epochs=int(_arg(args, "epochs", 30)), batch=int(_arg(args, "batch", 96)), lr=lr,
                    parameters=count_parameters(net), n_train=len(train_cache), n_val=len(val_cache),
@@ -641,7 +641,7 @@ def train_pose(args) -> int:
                    partial_weight=partial_weight, partial_below=partial_below,
                    max_minutes=float(_arg(args, "max_minutes", 0.0)), command=" ".join(sys.argv))
     best_metric = "rotation" if cfg["codebook"] == "so3" and not sym.continuous_z else "axis"
-    if resume and ckpt.get("best_metric", "axis") != best_metric:  # (so3 runs before session 25: the axis)
+    if resume and ckpt.get("best_metric", "axis") != best_metric:  # (older so3 runs: the axis)
         best = float("inf")
         print(f"train pose: best.pt is now chosen on the {best_metric} error (the run so far chose it on the "
               f"{ckpt.get('best_metric', 'axis')}'s): chosen afresh from this session on", file=sys.stderr)
@@ -650,7 +650,7 @@ def train_pose(args) -> int:
     if resume:
         for line in _changed_pose_settings(before, run_cfg, args):
             print(f"warning: resuming with {line}", file=sys.stderr)
-        # (a checkpoint from before session 25 has no "session": its config.json says no more than
+        # (an older checkpoint has no "session": its config.json says no more than
         # which --val it had, so a hold-out run is not judged changed by it)
         if any(before.get(k) != session.get(k) for k in ("val", "val_split", "validated") if k in before):
             best = float("inf")  # a score on other validation data is no bar to beat
