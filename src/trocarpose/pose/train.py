@@ -98,7 +98,9 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=POSITIVE_INT, default=2, help="CPU threads for torch (default 2)")
     p.add_argument("--steps-per-epoch", type=NONNEGATIVE_INT, default=0, help="batches per epoch (default: one pass)")
     p.add_argument("--max-minutes", type=NONNEGATIVE, default=0.0,
-                   help="stop after the epoch that crosses this wall time of this session (0: no limit); resume later")
+                   help="stop after the epoch that crosses this wall time of this session (0: no limit); resume "
+                        "later. It also paces the learning rate and the positives' curriculum by the clock, so "
+                        "such a run is not bitwise reproducible")
 
 
 def partial_sampling_weights(visib: np.ndarray, weight: float, below: float) -> np.ndarray:
