@@ -349,16 +349,17 @@ def test_a_look_alike_reading_is_one_mode_for_the_margin_and_the_spread(mode):
 
 def test_an_axis_outside_the_cap_is_searched_by_its_upside_down_twin_too():
     """A track of a part that turns over may hold the reading outside the s2 codebook's cap; its
-    twin (the axis upside down) is inside: the restricted search reaches it."""
+    twin (the axis upside down) is inside: the restricted search and the prior reach it."""
     from trocarpose.geometry.symmetry import make_symmetry
 
     book = build_codebook("s2", 2000, 80.0)  # about -z
     m = CodebookMatcher("s2", book, book.copy(), neighbor_table("s2", book, 8),
                         symmetry=make_symmetry([np.diag([1.0, -1.0, -1.0])], continuous_z=True))
+    plain = CodebookMatcher("s2", book, book.copy(), neighbor_table("s2", book, 8))
     out = np.array([np.sin(np.radians(30.0)), 0.0, np.cos(np.radians(30.0))])  # 30° from +z: outside
-    near = m.candidates_near(out, 16)
-    either = m.candidates_near_either(out, 16)
+    near, either = plain.candidates_near(out, 16), m.candidates_near(out, 16)
     assert np.degrees(np.arccos(np.clip(book[near] @ -out, -1, 1))).min() > 30  # rim entries only
     assert np.degrees(np.arccos(np.clip(book[either] @ -out, -1, 1))).min() < 3  # the twin's
-    plain = CodebookMatcher("s2", book, book.copy(), neighbor_table("s2", book, 8))
-    np.testing.assert_array_equal(plain.candidates_near_either(out, 16), plain.candidates_near(out, 16))
+    # and the temporal prior: each entry's angle to the nearer of the axis and its twin
+    np.testing.assert_allclose(m.prior_angles(out), np.arccos(np.clip(np.abs(book @ out), -1, 1)))
+    np.testing.assert_allclose(plain.prior_angles(out), np.arccos(np.clip(book @ out, -1, 1)))

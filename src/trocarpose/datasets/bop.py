@@ -430,12 +430,9 @@ class BopDataset(Sequence[BopSample]):
     def symmetry(self, obj_id: int = 1):
         """obj_id's symmetry as models_info.json states it (a :class:`trocarpose.geometry.symmetry.
         Symmetry`), or None where the dataset has no models_info entry for it (nothing stated)."""
-        from ..geometry.symmetry import symmetry_from_info
-
         if obj_id not in self.models_info:
             return None
-        where = self.models_info_path or (self.root / "models" / "models_info.json")
-        return symmetry_from_info(self.models_info[obj_id], f"{where}: object {obj_id}")
+        return _entry_symmetry(self.models_info[obj_id], self.models_info_path, obj_id)
 
     def model_path(self, obj_id: int = 1) -> Path:
         for folder in ("models", "models_eval", "models_cad"):
@@ -597,20 +594,27 @@ def stated_symmetry(root: str | os.PathLike, split: str | None = None):
     """The symmetry models_info.json states for the dataset's object (a :class:`trocarpose.geometry.
     symmetry.Symmetry`), or None where it has no models_info.json (nothing stated).  A pose network
     learns one object: entries of several objects with different symmetries are an error."""
-    from ..geometry.symmetry import same_symmetry, symmetry_from_info
+    from ..geometry.symmetry import same_symmetry
 
     base, _, _ = _find_split(Path(root), split)
     p = _models_info_path(base)
     info = _load_models_info(base)
     if p is None or not info:
         return None
-    syms = {k: symmetry_from_info(v, f"{p}: object {k}") for k, v in sorted(info.items())}
+    syms = {k: _entry_symmetry(v, p, k) for k, v in sorted(info.items())}
     first = next(iter(syms.values()))
     other = [k for k, v in syms.items() if not same_symmetry(v, first)]
     if other:
         raise TrocarposeError(f"{p}: objects {min(syms)} and {other[0]} have different symmetries; a pose network "
                               "learns one object (give a dataset of one)")
     return first
+
+
+def _entry_symmetry(entry: dict, path: Path | None, obj_id: int):
+    """The symmetry of one models_info.json entry, errors naming the file and the object."""
+    from ..geometry.symmetry import symmetry_from_info
+
+    return symmetry_from_info(entry, f"{path or 'models/models_info.json'}: object {obj_id}")
 
 
 def _load_models_info(root: Path) -> dict[int, dict]:

@@ -234,14 +234,20 @@ def _plot(rundir: Path, history: list[dict]) -> None:
     plt.close(fig)
 
 
-def _changed_settings(old_json: str | None, new: dict) -> list[str]:
-    """What a resumed run changes against its checkpoint's config, one line each: a resumed run
-    follows the new command (stages add data, mining, epochs), but nothing may change unsaid."""
+def _old_config(old_json: str | None) -> dict | None:
+    """A checkpoint's stored config (JSON text), or None where it cannot be read."""
     try:
         old = json.loads(old_json) if old_json else None
     except (TypeError, ValueError):
-        old = None
-    if not isinstance(old, dict):
+        return None
+    return old if isinstance(old, dict) else None
+
+
+def _changed_settings(old_json: str | None, new: dict) -> list[str]:
+    """What a resumed run changes against its checkpoint's config, one line each: a resumed run
+    follows the new command (stages add data, mining, epochs), but nothing may change unsaid."""
+    old = _old_config(old_json)
+    if old is None:
         return []
     out = []
     a, b = old.get("detector", {}), new["detector"]
@@ -249,7 +255,6 @@ def _changed_settings(old_json: str | None, new: dict) -> list[str]:
         out.append(f"--input-scale {b.get('input_scale')} (the run so far: {a.get('input_scale')}; the network "
                    "will see trocars at another size from now on)")
     a, b = old.get("train", {}), new["train"]
-    why = RESUME_EFFECTS
     for key, flag in (("lr", "--lr"), ("crop", "--crop"), ("seed", "--seed"), ("split", "--split"),
                       ("data", "--data"), ("val", "--val"), ("hard_negatives", "the mining options"),
                       ("batch", "--batch"), ("steps_per_epoch", "--steps-per-epoch"), ("threads", "--threads"),
@@ -257,7 +262,8 @@ def _changed_settings(old_json: str | None, new: dict) -> list[str]:
         # (the hold-out list itself is not a setting: a resumed run keeps it; a key the old run did
         # not record is not a change)
         if key in a and a.get(key) != b.get(key):
-            out.append(f"{flag} {b.get(key)} (the run so far: {a.get(key)})" + (f": {why[key]}" if key in why else ""))
+            why = RESUME_EFFECTS.get(key)
+            out.append(f"{flag} {b.get(key)} (the run so far: {a.get(key)})" + (f": {why}" if why else ""))
     if (not isinstance(b.get("val"), list) and not a.get("holdout")
             and (a.get("seed") != b.get("seed") or a.get("data") != b.get("data"))):
         out.append("a new 5 % hold-out (--data or --seed changed): some validation images were trained on; "
@@ -268,11 +274,8 @@ def _changed_settings(old_json: str | None, new: dict) -> list[str]:
 def _validation_changed(old_json: str | None, new: dict) -> bool:
     """Whether a resumed run validates on other images than its checkpoint's (another --val, or
     another hold-out); False where the old config cannot be read."""
-    try:
-        old = json.loads(old_json) if old_json else None
-    except (TypeError, ValueError):
-        return False
-    if not isinstance(old, dict):
+    old = _old_config(old_json)
+    if old is None:
         return False
     a, b = old.get("train", {}), new["train"]
     if a.get("val") != b.get("val"):
@@ -419,12 +422,13 @@ def train_detector(args) -> int:
         if hn["images"] and (epoch == start or epoch % hn["every"] == 0):
             # mined on the run's own schedule (every K epochs from its first), so that an interrupted
             # run resumes with the set in force: the one mined at or before this epoch, else mine anew
-            mined = _load_hard(hard_file, train, epoch - epoch % hn["every"], hard_meta)
+            block = epoch - epoch % hn["every"]
+            mined = _load_hard(hard_file, train, block, hard_meta)
             if mined is None:
                 mined = mine_hard_examples(net, train, cfg, rundir, hn["images"], hn["threshold"],
                                            args.seed * 1000 + epoch, threads=max(1, int(args.threads)),
                                            positive_threshold=hn["positive_threshold"])
-                _save_hard(hard_file, mined, train, epoch - epoch % hn["every"], hard_meta)
+                _save_hard(hard_file, mined, train, block, hard_meta)
             data.hard, data.hard_pos = mined
             print(f"epoch {epoch + 1}: {sum(len(v) for v in data.hard.values())} hard negatives in "
                   f"{len(data.hard)} of {min(hn['images'], len(train))} mined images; "

@@ -55,7 +55,7 @@ class Symmetry:
 
     def tol_mm(self) -> float:
         """How far two offsets of this object may differ and be one [mm]: CLOSE_REL of its size."""
-        return max(CLOSE_REL * float(self.size_mm or 1.0), TOL_MM)
+        return _tol_mm(self.size_mm)
 
 
 NONE = Symmetry(np.eye(3)[None], np.zeros((1, 3)), False)
@@ -68,12 +68,16 @@ def _flat(R: np.ndarray, t: np.ndarray) -> list[float]:
     return [round(float(v), 9) + 0.0 for v in T.reshape(16)]
 
 
-MAX_GROUP = 48  # elements a listed symmetry may close to (a 12-fold part turned over: 24)
+MAX_GROUP = 48  # elements a listed symmetry may close to (a 24-fold part turned over)
 TOL_DEG, TOL_MM = 1e-3, 1e-3  # two listed elements this close are one (BOP rounds its matrices)
 # A product of listed elements this close to a kept one is that one.  BOP's own files were fitted,
 # not built: LM's eggbox's twice-applied half turn moves 0.15 mm (absorbed); its glue's 178.5°
 # "half turn" does not compose into a finite set at all (kept as listed, with a note).
 CLOSE_DEG, CLOSE_REL = 0.5, 2e-3  # [deg], [x the object's size]: above rounding summed over a 24-fold word
+
+
+def _tol_mm(size_mm: float | None) -> float:
+    return max(CLOSE_REL * float(size_mm or 1.0), TOL_MM)
 
 
 def _dedupe(Rs, ts, tol_deg: float, tol_mm: float) -> tuple[np.ndarray, np.ndarray]:
@@ -101,7 +105,7 @@ def make_symmetry(rotations=(), offsets=None, continuous_z: bool = False, size_m
     as BOP's toolkit uses it: ``Symmetry.closed`` is then False."""
     Rs = project_to_SO3(np.asarray(rotations, float).reshape(-1, 3, 3))  # (rounded ones composed drift)
     ts = np.zeros((len(Rs), 3)) if offsets is None else np.asarray(offsets, float).reshape(-1, 3)
-    tol_mm = max(CLOSE_REL * float(size_mm or 1.0), TOL_MM)
+    tol_mm = _tol_mm(size_mm)
     # (a real group's elements are 7.5° apart or more: closer listed ones are one, rounded twice)
     listed_R, listed_t = _dedupe(Rs, ts, CLOSE_DEG, tol_mm)
     keep_R, keep_t = list(listed_R), list(listed_t)
@@ -129,8 +133,9 @@ def symmetry_from_info(info: dict | None, where: str = "models_info.json") -> Sy
 
     Raises TrocarposeError naming ``where`` for entries that are not 16 finite numbers of a proper
     rotation and offset over [0, 0, 0, 1] (to 1e-3, as BOP's files round them; re-orthonormalised
-    here), for a set that closes into no finite group, and for a continuous symmetry about
-    another line than the model z axis."""
+    by :func:`make_symmetry`), for a translation without a turn, and for a continuous symmetry
+    about another line than the model z axis; a set that closes into no finite group is used as
+    listed, with a note."""
     if info is None:
         return NONE
     if not isinstance(info, dict):
@@ -175,14 +180,14 @@ def symmetry_from_info(info: dict | None, where: str = "models_info.json") -> Sy
         if rotation_error_deg(np.eye(3), R) < TOL_DEG and np.linalg.norm(T[:3, 3]) >= TOL_MM:
             raise TrocarposeError(f"{where}: symmetries_discrete[{k}] moves the object by {T[:3, 3].tolist()} mm "
                                   "without turning it: no finite object looks the same there")
-        Rs.append(project_to_SO3(R))
+        Rs.append(R)
         ts.append(T[:3, 3])
     sym = make_symmetry(Rs, ts, continuous_z, size_mm=scale if is_finite_number(info.get("diameter")) else None)
     if not sym.closed:
         from ..errors import tell
 
         tell(f"{where}: the listed symmetries_discrete do not compose into a finite set of poses (within "
-             f"{CLOSE_DEG:g}° and {CLOSE_REL * scale:.3g} mm): used as listed, {len(sym.rotations)} poses")
+             f"{CLOSE_DEG:g}° and {sym.tol_mm():.3g} mm): used as listed, {len(sym.rotations)} poses")
     return sym
 
 

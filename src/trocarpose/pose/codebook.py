@@ -77,8 +77,6 @@ def spacing_deg(mode: str, entries: np.ndarray) -> float:
     """Mean nearest-neighbour angle [deg] of the codebook (axis angle for s2, geodesic for so3)."""
     if mode == "s2":
         return spacing_stats_deg(entries)[0]
-    from ..geometry import R_to_quat
-
     q = R_to_quat(entries)
     rng = np.random.default_rng(0)
     sub = q[rng.choice(len(q), size=min(len(q), 512), replace=False)]
@@ -144,6 +142,8 @@ class CodebookMatcher:
         if symmetry is not None and symmetry.discrete:
             R = readings(symmetry, mode)
             self.sym_R = R if len(R) > 1 else None
+        self._twins = self.sym_R if self.sym_R is not None else np.eye(3)[None]
+        self._flips = bool(np.any(self._twins[:, 2, 2] < 0))  # a reading that is the axis upside down
 
     def __len__(self) -> int:
         return len(self.entries)
@@ -165,31 +165,42 @@ class CodebookMatcher:
 
     def candidates_near(self, axis_allo: np.ndarray, k: int) -> np.ndarray:
         """Indices of the k entries whose axes are nearest to an allocentric axis (3,); in so3 mode,
-        every entry whose axis is within :meth:`reach_deg` (k) of it (all rolls)."""
+        every entry whose axis is within :meth:`reach_deg` (k) of it (all rolls).  For an object
+        that turns over, those of the axis upside down too: a track or a regressed axis may hold
+        that reading, outside an s2 codebook's cap."""
+        a = np.asarray(axis_allo, dtype=float)
+        cand = self._near_axis(a, k)
+        return np.union1d(cand, self._near_axis(-a, k)) if self._flips else cand
+
+    def _near_axis(self, axis_allo: np.ndarray, k: int) -> np.ndarray:
         k = int(min(max(k, 1), len(self)))
         if self.mode == "so3":
-            idx = self.knn.within(np.asarray(axis_allo, dtype=float), self.reach_deg(k))
+            idx = self.knn.within(axis_allo, self.reach_deg(k))
             if len(idx):
                 return idx
-        _, idx = self.knn.query(np.asarray(axis_allo, dtype=float), k=k)
+        _, idx = self.knn.query(axis_allo, k=k)
         return np.atleast_1d(idx)
-
-    def candidates_near_either(self, axis_allo: np.ndarray, k: int) -> np.ndarray:
-        """:meth:`candidates_near` of the axis and, for an object that turns over (its readings
-        include a half turn of the axis), of the axis upside down too: a regressed axis trained
-        on either reading may be the one outside an s2 codebook's cap."""
-        cand = self.candidates_near(axis_allo, k)
-        if self.sym_R is not None and np.any(self.sym_R[:, 2, 2] < 0):
-            cand = np.union1d(cand, self.candidates_near(-np.asarray(axis_allo, dtype=float), k))
-        return cand
 
     def candidates_near_rotation(self, R_allo: np.ndarray, k: int) -> np.ndarray:
         """so3 mode: indices of the entries within :meth:`reach_deg` (k), geodesic, of an allocentric
-        rotation (3,3) (at least its nearest one)."""
+        rotation (3,3) or of any of its look-alike readings (at least the nearest one)."""
         if self.rknn is None:
             raise ValueError("candidates_near_rotation needs an so3 codebook")
-        idx = self.rknn.within(np.asarray(R_allo, dtype=float), self.reach_deg(k))
+        R_allo = np.asarray(R_allo, dtype=float)
+        idx = self.rknn.within(R_allo, self.reach_deg(k))
+        for S in self._twins[1:]:
+            idx = np.union1d(idx, self.rknn.within(R_allo @ S, self.reach_deg(k)))
         return idx if len(idx) else np.atleast_1d(self.rknn.query(R_allo, 1)[1])
+
+    def prior_angles(self, axis_allo: np.ndarray | None = None, R_allo: np.ndarray | None = None) -> np.ndarray:
+        """(n,) [rad] each entry's angle from a temporal prior: geodesic from a whole rotation R_allo
+        (3,3) (so3), else the axis angle from axis_allo (3,), to its nearest look-alike reading."""
+        if R_allo is not None:
+            R_allo = np.asarray(R_allo, dtype=float)
+            return np.min([2.0 * np.arccos(np.clip(np.abs(self.rknn.quats @ R_to_quat(R_allo @ S)), 0.0, 1.0))
+                           for S in self._twins], axis=0)
+        cos = self.axes @ np.asarray(axis_allo, dtype=float)
+        return np.arccos(np.clip(np.abs(cos) if self._flips else cos, -1.0, 1.0))
 
     def similarities(self, embedding: np.ndarray) -> np.ndarray:
         """Cosine similarity (n,) of one embedding (D,) with every entry, or (m,n) for (m,D)."""
@@ -256,11 +267,11 @@ class CodebookMatcher:
         sims = np.asarray(sims, dtype=float).reshape(-1)
         if self.rknn is None:
             far = self.axes @ self.axes[best] < self.cos_excl
-            if self.sym_R is not None:  # upside down is the same reading
+            if self._flips:  # upside down is the same reading
                 far &= self.axes @ -self.axes[best] < self.cos_excl
         else:  # a full rotation: the same axis at another roll is another mode (a near-symmetric CAD model)
             far = np.abs(self.rknn.quats @ self.rknn.quats[best]) < np.cos(np.radians(self.excl_deg) / 2.0)
-            for S in (() if self.sym_R is None else self.sym_R[1:]):  # a look-alike reading is not a rival
+            for S in self._twins[1:]:  # a look-alike reading is not a rival
                 far &= np.abs(self.rknn.quats @ R_to_quat(self.entries[best] @ S)) < np.cos(np.radians(self.excl_deg) / 2.0)
         if candidates is not None:
             cand = np.asarray(candidates, dtype=np.int64)

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import TrocarposeError, is_finite_number, tell
-from ..geometry import R_from_axis, R_to_quat
+from ..geometry import R_from_axis
 from ..geometry.symmetry import symmetry_from_info
 from ..types import Detection, TrocarPose
 from .allocentric import allo_to_ego_axis, allo_to_ego_R, ego_to_allo_axis, ego_to_allo_R
@@ -394,32 +394,23 @@ class PoseEstimator:
                 if prior.size != 3 or not np.all(np.isfinite(prior)) or np.linalg.norm(prior) < 1e-9:
                     raise TrocarposeError(f"prior_axes[{i}]: expected a finite (3,) axis")
                 prior_allo = ego_to_allo_axis(prior / np.linalg.norm(prior), ray)
-                # a symmetric object's track may hold a look-alike reading (one outside an s2 cap):
-                # the search and the prior then take every reading of it
-                twins = self.matcher.sym_R if self.matcher.sym_R is not None else np.eye(3)[None]
-                if prior_R is not None and self.mode == "so3":  # near the whole rotation, not only its axis
-                    R_allo = ego_to_allo_R(prior_R, ray)
+                # (a symmetric object's track may hold any of its look-alike readings: the matcher's
+                # search and prior angles take them all)
+                whole = prior_R is not None and self.mode == "so3"  # the whole rotation, roll included
+                R_allo = ego_to_allo_R(prior_R, ray) if whole else None
+                if whole:
                     cand = self.matcher.candidates_near_rotation(R_allo, knn or self.knn_default)
-                    for S in twins[1:]:
-                        cand = np.union1d(cand, self.matcher.candidates_near_rotation(R_allo @ S, knn or self.knn_default))
                 else:
-                    cand = self.matcher.candidates_near_either(prior_allo, knn or self.knn_default)
+                    cand = self.matcher.candidates_near(prior_allo, knn or self.knn_default)
                 if prior_sigma_deg:
-                    if prior_R is not None and self.mode == "so3":  # the whole rotation's geodesic, roll included
-                        theta = np.min([2.0 * np.arccos(np.clip(np.abs(self.matcher.rknn.quats @ R_to_quat(R_allo @ S)),
-                                                                0.0, 1.0)) for S in twins], axis=0)
-                    else:
-                        cos = self.matcher.axes @ prior_allo
-                        if np.any(twins[:, 2, 2] < 0):  # a twin that is the axis upside down
-                            cos = np.abs(cos)
-                        theta = np.arccos(np.clip(cos, -1.0, 1.0))
+                    theta = self.matcher.prior_angles(prior_allo, R_allo)
                     sims[i] = sims[i] - self.temperature * theta**2 / (2.0 * np.radians(prior_sigma_deg) ** 2)
             reg_allo = None
             if axis_reg is not None:
                 reg_allo = axis_reg[i].astype(float)
                 reg_allo = reg_allo / max(float(np.linalg.norm(reg_allo)), 1e-12)
             if cand is None and reg_allo is not None and self.axis_mode == "restricted" and self.axis_knn > 0:
-                cand = self.matcher.candidates_near_either(reg_allo, self.axis_knn)
+                cand = self.matcher.candidates_near(reg_allo, self.axis_knn)
             m = self.matcher.match_similarities(sims[i], cand)
             if prior is not None and prior_sigma_deg:  # report the likelihood's similarity, not the posterior's
                 m.similarity = float(raw_sims[i][m.index])

@@ -162,11 +162,6 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
         """The axis error against the nearest axis the object looks the same with."""
         return nearest_axis_error_deg(allo_to_ego_axis(axis_allo, ray), a, R_allo, ray, readings)
 
-    def nearest(R_allo, est):
-        """The listed allocentric rotation, or its equivalent nearest the estimate (by its axis
-        where the roll cannot be seen, as eval chooses)."""
-        return R_allo if readings is None else nearest_truth(R_allo, np.zeros(3), sym, rotation=est)[0]
-
     results, per_mode, rolls = {}, {}, {}
     modes = modes_for(cfg["codebook"])  # so3: no mirrored views (a chiral object has no mirror image)
     for mode in modes:
@@ -178,13 +173,13 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
             for k in (0, 32, 128, 512):
                 err, spread, rot_err, roll_err, roll_spread = [], [], [], [], []
                 for sv, r, ry, a, Rt in zip(sims, regs, rays, axes, Rs):
-                    cand = m.candidates_near_either(r, k) if k else None
+                    cand = m.candidates_near(r, k) if k else None
                     mt = m.match_similarities(sv, cand)
                     o = mt.orientation if cfg["codebook"] == "s2" else mt.orientation[:, 2]
                     err.append(axis_err(o, ry, a, Rt))
                     spread.append(mt.spread_deg)
                     if cfg["codebook"] == "so3":
-                        Rg = nearest(Rt, mt.orientation)
+                        Rg = nearest_truth(Rt, np.zeros(3), sym, rotation=mt.orientation)[0]  # as eval chooses
                         rot_err.append(float(rotation_error_deg(Rg, mt.orientation)))
                         roll_err.append(float(roll_error_deg(Rg, mt.orientation)))
                         roll_spread.append(mt.roll_spread_deg)
@@ -238,7 +233,7 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
             cam = Camera(K=Ks[i].reshape(3, 3), width=int(sizes[i][0]), height=int(sizes[i][1]))
             box = CropBox(*(float(v) for v in boxes[i]), cfg["crop_size"])
             t = decode_translation(deltas[i], cam, box, cfg["dz0"])
-            cand = m.candidates_near_either(regs[i], best[1]) if best[1] else None
+            cand = m.candidates_near(regs[i], best[1]) if best[1] else None
             a = allo_to_ego_axis(m.match_similarities(sims[i], cand).orientation, rays[i])
             errs["none"].append(np.linalg.norm(t - ts[i]))
             for dof in (3, 5):

@@ -6,47 +6,39 @@ import torch
 import torch.nn.functional as F
 
 
-def positives_mask(target: torch.Tensor, entries: torch.Tensor, radius_deg: float, mode: str = "s2",
-                   nearest: bool = True) -> torch.Tensor:
-    """(B,n) bool: codebook entries within ``radius_deg`` of each target; the nearest always counts
-    (unless ``nearest`` is False: a target outside the codebook's cap then has none).
+def _cosines(target: torch.Tensor, entries: torch.Tensor, mode: str) -> torch.Tensor:
+    """(B,n) cos of the angle of each target to each entry: axis angle (s2), geodesic (so3:
+    (tr(Aᵀ B) - 1) / 2)."""
+    if mode == "s2":
+        return target @ entries.T
+    return (torch.einsum("bij,nij->bn", target, entries) - 1.0) / 2.0
+
+
+def _within(cos: torch.Tensor, radius_deg: float) -> torch.Tensor:
+    """(B,n) bool: cos above that of ``radius_deg``, and each row's nearest entry."""
+    pos = cos >= torch.cos(torch.deg2rad(torch.tensor(radius_deg, dtype=cos.dtype)))
+    pos[torch.arange(len(pos)), cos.argmax(dim=1)] = True
+    return pos
+
+
+def positives_mask(target: torch.Tensor, entries: torch.Tensor, radius_deg: float, mode: str = "s2") -> torch.Tensor:
+    """(B,n) bool: codebook entries within ``radius_deg`` of each target; the nearest always counts.
 
     s2: target (B,3) axes, entries (n,3); so3: target (B,3,3), entries (n,3,3) by geodesic angle.
     """
-    if mode == "s2":
-        cos = target @ entries.T
-        thr = torch.cos(torch.deg2rad(torch.tensor(radius_deg, dtype=cos.dtype)))
-    else:  # cos of the geodesic angle = (tr(Aᵀ B) - 1) / 2
-        cos = (torch.einsum("bij,nij->bn", target, entries) - 1.0) / 2.0
-        thr = torch.cos(torch.deg2rad(torch.tensor(radius_deg, dtype=cos.dtype)))
-    pos = cos >= thr
-    if nearest:
-        pos[torch.arange(len(pos)), cos.argmax(dim=1)] = True
-    return pos
+    return _within(_cosines(target, entries, mode), radius_deg)
 
 
 def symmetric_positives(R: torch.Tensor, symmetries: torch.Tensor, entries: torch.Tensor, radius_deg: float,
                         mode: str = "s2") -> torch.Tensor:
-    """(B,n) bool: :func:`positives_mask` of every pose the object looks the same in, OR'ed: the
-    entries near R S for each symmetry S (``symmetries`` (S,3,3), the identity first; BOP's
-    symmetries_discrete).  R (B,3,3) allocentric rotations; s2 compares their z columns.  Of the
-    entries nearest each reading only the nearest of all always counts: a reading outside an s2
-    codebook's cap (the axis upside down) has its nearest entry on the rim, far from both."""
-    pos, best, best_cos = None, None, None
-    for S in symmetries:
-        Rs = R @ S
-        target = Rs[:, :, 2] if mode == "s2" else Rs
-        pos_k = positives_mask(target, entries, radius_deg, mode, nearest=False)
-        cos = target @ entries.T if mode == "s2" else torch.einsum("bij,nij->bn", target, entries)
-        top, idx = cos.max(dim=1)
-        if pos is None:
-            pos, best, best_cos = pos_k, idx, top
-        else:
-            pos = pos | pos_k
-            better = top > best_cos
-            best, best_cos = torch.where(better, idx, best), torch.where(better, top, best_cos)
-    pos[torch.arange(len(pos)), best] = True
-    return pos
+    """(B,n) bool: :func:`positives_mask` against the nearest of every pose the object looks the
+    same in, R S for each symmetry S (``symmetries`` (S,3,3); BOP's symmetries_discrete).  R (B,3,3)
+    allocentric rotations; s2 compares their z columns.  Only the entry nearest any reading is
+    forced: a reading outside an s2 codebook's cap (the axis upside down) has its own nearest
+    entry on the rim, far from both."""
+    cos = torch.stack([_cosines((R @ S)[:, :, 2] if mode == "s2" else R @ S, entries, mode)
+                       for S in symmetries]).amax(dim=0)
+    return _within(cos, radius_deg)
 
 
 def multi_positive_infonce(emb: torch.Tensor, code_emb: torch.Tensor, pos: torch.Tensor,

@@ -300,7 +300,7 @@ def _write_csv(history: list[dict], path: Path) -> None:
             w.writerow(h)
 
 
-def evaluate_batches(net, mlp, loader, cfg: dict, code_inputs, neighbors, entries, device) -> dict:
+def evaluate_batches(net, mlp, loader, cfg: dict, code_inputs, neighbors, entries, device, sym=None) -> dict:
     """Validation: axis error [deg] through the codebook, translation error [mm] (no refinement)."""
     import torch
 
@@ -312,7 +312,8 @@ def evaluate_batches(net, mlp, loader, cfg: dict, code_inputs, neighbors, entrie
     from .crop import CropBox
     from .translation import decode_translation
 
-    sym = symmetry_from_info(cfg.get("symmetry"), "the run's config: symmetry")
+    if sym is None:  # (the run's, parsed once by train_pose)
+        sym = symmetry_from_info(cfg.get("symmetry"), "the run's config: symmetry")
     readings = _readings(sym, cfg["codebook"])
     net.eval()
     with torch.no_grad():
@@ -339,7 +340,7 @@ def evaluate_batches(net, mlp, loader, cfg: dict, code_inputs, neighbors, entrie
                 errs.append(nearest_axis_error_deg(axis, ae, Ra, ray, readings))
                 errs_reg.append(nearest_axis_error_deg(ar, ae, Ra, ray, readings))
                 if cfg["codebook"] == "so3":  # what an so3 model reads out: the whole rotation
-                    Rg = Ra if readings is None else nearest_truth(Ra, np.zeros(3), sym, rotation=m.orientation)[0]
+                    Rg = nearest_truth(Ra, np.zeros(3), sym, rotation=m.orientation)[0]
                     rot.append(float(rotation_error_deg(Rg, m.orientation)))
                 spreads.append(m.spread_deg)
                 cu, cv, side = b["box"][j].numpy()
@@ -680,7 +681,7 @@ def train_pose(args) -> int:
     code_t = torch.as_tensor(code_inputs, dtype=torch.float32, device=device)
     readings = _readings(sym, cfg["codebook"])
     sym_t = None if readings is None else torch.as_tensor(readings, dtype=torch.float32, device=device)
-    entries_t = torch.as_tensor(entries if cfg["codebook"] == "s2" else entries, dtype=torch.float32, device=device)
+    entries_t = torch.as_tensor(entries, dtype=torch.float32, device=device)
     t0 = time.time()  # this session's start: --max-minutes and the time-based progress count from it
     max_min = float(_arg(args, "max_minutes", 0.0))
     sample_weights = (torch.as_tensor(partial_sampling_weights(train_cache.arrays["visib"], partial_weight,
@@ -715,17 +716,14 @@ def train_pose(args) -> int:
             prog = max(global_step / max(total_steps, 1), tf)
             rad = radius if curriculum_done else max(radius, 25.0 * (1.0 - 4.0 * prog))
             curriculum_done = curriculum_done or rad <= radius
+            R_b = b["R"].to(device).view(-1, 3, 3)
             if sym_t is not None:  # any of the poses it looks the same in is right
-                R_b = b["R"].to(device).view(-1, 3, 3)
                 pos = symmetric_positives(R_b, sym_t, entries_t, rad, cfg["codebook"])
                 cand = torch.stack([(R_b @ S)[:, :, 2] for S in sym_t], dim=1)  # (B,S,3) equivalent axes
                 l_ax = (axis_reg[:, None] - cand).norm(dim=2).min(dim=1).values.mean() * 10.0
-            elif cfg["codebook"] == "s2":
-                pos = positives_mask(b["axis"].to(device), entries_t, rad, "s2")
             else:
-                pos = positives_mask(b["R"].to(device).view(-1, 3, 3), entries_t, rad, "so3")
-            if sym_t is None:
-                target_axis = b["axis"].to(device) if cfg["codebook"] == "s2" else b["R"].to(device).view(-1, 3, 3)[:, :, 2]
+                target_axis = b["axis"].to(device) if cfg["codebook"] == "s2" else R_b[:, :, 2]
+                pos = positives_mask(target_axis if cfg["codebook"] == "s2" else R_b, entries_t, rad, cfg["codebook"])
                 l_ax = (axis_reg - target_axis).norm(dim=1).mean() * 10.0  # chord ≈ angle [rad]
             l_rot = multi_positive_infonce(emb, code, pos, cfg["temperature"])
             l_mask = mask_loss(mask, b["mask"].to(device))
@@ -743,7 +741,7 @@ def train_pose(args) -> int:
             bar.set_postfix(loss=f"{sums['loss'] / n_b:.3f}", rot=f"{sums['loss_rot'] / n_b:.3f}",
                             ax=f"{sums['loss_axis'] / n_b:.3f}")
         bar.close()
-        val = evaluate_batches(net, mlp, val_loader, cfg, code_inputs, neighbors, entries, device)
+        val = evaluate_batches(net, mlp, val_loader, cfg, code_inputs, neighbors, entries, device, sym)
         row = {"epoch": epoch + 1, **{k: v / max(n_b, 1) for k, v in sums.items()}, **val,
                "lr": opt.param_groups[0]["lr"], "minutes": minutes0 + (time.time() - t0) / 60.0}
         history.append(row)

@@ -682,7 +682,7 @@ class Tracker:
             rotation = getattr(pose, "rotation", None)  # an so3 model's; an estimator's own pose type may have none
             axis = pose.axis
             sym = getattr(self.pose_estimator, "symmetry", None)
-            if sym is not None and sym.discrete:  # of a symmetric object's look-alike readings, the id's last one
+            if sym is not None:  # of a symmetric object's look-alike readings, the id's last one
                 axis, measured, rotation = nearest_reading(sym, axis, measured, rotation, prev.get("raw_axis"),
                                                            prev.get("raw_rotation"))
             jump = is_jump(prev.get("raw_pos"), prev.get("raw_axis"), measured, axis, o.jump_mm, o.jump_deg,

@@ -301,11 +301,12 @@ def models_info_entry(mesh: trimesh.Trimesh, symmetric=True) -> dict:
         "size_y": float(hi[1] - lo[1]),
         "size_z": float(hi[2] - lo[2]),
     }
+    from ..geometry.symmetry import ABOUT_Z, NONE
+
     if isinstance(symmetric, bool):
-        if symmetric:
-            info["symmetries_continuous"] = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]
-    else:  # (its own "diameter" is the mesh's, written above)
-        info.update({k: v for k, v in symmetric.to_json().items() if k != "diameter"})
+        symmetric = ABOUT_Z if symmetric else NONE
+    # (its own "diameter" is the mesh's, written above)
+    info.update({k: v for k, v in symmetric.to_json().items() if k != "diameter"})
     return info
 
 
