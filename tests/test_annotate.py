@@ -213,6 +213,23 @@ def test_cli_errors_are_one_line(run, tmp_path, capsys):
     assert main(base + board + ["--reference", "view_07.png", "--correspondences", str(slipped)]) == 2
     err = _err(capsys)
     assert "--max-click-rms-px 6" in err and repr(d["points"][2]["name"]) in err, err
+    # Two points clicked in each other's place: the swap is named, whichever residual is largest.
+    d = json.loads((run["root"] / "points.json").read_text())
+    names = [q["name"] for q in d["points"]]
+    a, b = names.index("top_outer_0deg"), names.index("top_outer_180deg")
+    d["points"][a]["name"], d["points"][b]["name"] = names[b], names[a]
+    swapped = tmp_path / "swapped.json"
+    swapped.write_text(json.dumps(d))
+    assert main(base + board + ["--reference", "view_07.png", "--correspondences", str(swapped)]) == 2
+    err = _err(capsys)
+    assert "likeliest: 'top_outer_180deg' and 'top_outer_0deg' swapped" in err, err
+    # Points on one rim only fit the hub tilted either way (1 in 20 noisy clicks took the mirror):
+    # refused, not annotated 100° off.
+    rim = tmp_path / "rim.json"
+    rim.write_text(json.dumps({**d, "points": [q for q in json.loads((run["root"] / "points.json").read_text())["points"]
+                                               if q["name"].startswith("top_outer")]}))
+    assert main(base + board + ["--reference", "view_07.png", "--correspondences", str(rim)]) == 2
+    assert "all lie in one plane of the model" in _err(capsys)
     assert not (tmp_path / "o" / "train").exists()
 
 
@@ -368,3 +385,30 @@ def test_ctrl_c_leaves_a_usable_dataset_of_the_images_done(run, tmp_path, monkey
     report = json.loads((tmp_path / "bop" / "annotation_report.json").read_text())
     # calls 1-2 are the two sessions' reference boards, 3-4 the first two images; the fifth is stopped
     assert len(ds) == 2 and report["interrupted"] is True and report["n_images"] == 2 and report["n_annotated"] == 2
+
+
+def test_a_validation_set_annotated_from_the_same_photos_is_named(run, tmp_path):
+    """`cp -r real_bop real_val` (or a re-annotation of the same capture) holds the training
+    photos in other files: the trainers' check names it from annotation_report.json."""
+    import shutil
+
+    from trocarpose.datasets.bop import same_origin
+
+    copy = tmp_path / "real_val"
+    shutil.copytree(run["out"], copy)
+    why = same_origin([run["out"]], None, [copy], None)
+    assert why and "was annotated from the photos" in why and "view_" in why
+    report = json.loads((run["out"] / "annotation_report.json").read_text())
+    assert all(Path(s["images_dir_resolved"]).is_absolute() for s in report["sessions"])
+    # a set annotated from other photos (session B's alone) is not the same
+    other = tmp_path / "other"
+    shutil.copytree(run["out"], other)
+    r = json.loads((other / "annotation_report.json").read_text())
+    r["sessions"] = r["sessions"][1:]
+    (other / "annotation_report.json").write_text(json.dumps(r))
+    keep_a = tmp_path / "only_a"
+    shutil.copytree(run["out"], keep_a)
+    r = json.loads((keep_a / "annotation_report.json").read_text())
+    r["sessions"] = r["sessions"][:1]
+    (keep_a / "annotation_report.json").write_text(json.dumps(r))
+    assert same_origin([keep_a], None, [other], None) is None

@@ -94,6 +94,8 @@ def test_odd_demo_sizes_are_refused(tmp_path, capsys):
     one_line_error(capsys, rc, "--width/--height", "even", "321 x 241")
     rc = main(["bench", "--frames", "10", "--width", "0"])
     one_line_error(capsys, rc, "--width/--height", "at least 64")
+    rc = main(["bench", "--frames", "10", "--jitter", "--no-knn"])  # its kNN arm would run anyway
+    one_line_error(capsys, rc, "--no-knn leaves nothing to compare")
     assert not (tmp_path / "d").exists()
 
 
@@ -367,6 +369,19 @@ def test_marker_files_cut_or_garbled_are_named(tmp_path):
     p.write_text(head + "0,0.0,1,2,3,2;3,measured\n1,0.033,1,2,3,2;")  # a recording stopped mid-row
     with pytest.raises(TrocarposeError, match="line 3: the file ends in the middle of a row"):
         read_timeseries(p)
+    # cut inside its last number, which still reads as one (166.123456 -> 16): 3 mm off, silently
+    em = "timestamp_s,x_mm,y_mm,z_mm\n" + "".join(f"{k / 40:.6f},1.000000,2.000000,166.{k:06d}\n" for k in range(5))
+    p.write_text(em + "0.125000,1.000000,2.000000,16")
+    with pytest.raises(TrocarposeError, match="line 7: the file ends in the middle of a row"):
+        read_timeseries(p)
+    p.write_text(em.rstrip("\n"))  # a whole last row without its line end is fine
+    assert len(read_timeseries(p)) == 5
+    f = tmp_path / "fid.csv"
+    f.write_text("id,x_mm,y_mm,z_mm\n" + "".join(f"{k},1.000000,2.000000,30.{k:06d}\n" for k in range(4)) + "4,1.000000,2.0")
+    from trocarpose.markers.horn import read_fiducials_counted
+
+    with pytest.raises(TrocarposeError, match="fid.csv: line 6: the file ends in the middle of a row"):
+        read_fiducials_counted(f)
     p.write_text(head + "0,0.0,1,2,3,2;3,measured\n1,0.033,,,,,lost\n")  # a lost row is short, and fine
     assert len(read_timeseries(p)) == 2
     p.write_text(head + "0,0.0,1,2,3,2;0,0.0,1,2,3,2;3,measured\n")  # two rows run together
@@ -442,6 +457,23 @@ def test_implausible_intrinsics_are_refused(tmp_path, content, needle):
     with pytest.raises(TrocarposeError) as e:
         load_camera(tmp_path / "bad.json")
     assert needle in str(e.value)
+
+
+def test_a_16_bit_stream_keeps_its_brightness_through_a_dark_frame(tmp_path):
+    """A 12-bit camera's frames: one whose pixels all stay under 1024 is still read as 12-bit
+    after a brighter one (per frame it read as 10-bit, four times brighter: the scene flashed)."""
+    import cv2
+
+    from trocarpose.io.frames import BitDepth, ImageFolderSource, to_bgr8
+
+    bright, dark = np.full((8, 8), 4000, np.uint16), np.full((8, 8), 1000, np.uint16)
+    for i, img in enumerate((bright, dark, bright)):
+        cv2.imwrite(str(tmp_path / f"{i}.png"), img)
+    got = [int(f.image.max()) for f in ImageFolderSource(tmp_path)]
+    assert got == [4000 >> 4, 1000 >> 4, 4000 >> 4]
+    assert to_bgr8(dark).max() == 1000 >> 2  # an image alone (predict) by its own depth
+    depth = BitDepth()
+    assert [int(to_bgr8(a, depth).max()) for a in (dark, bright, dark)] == [1000 >> 2, 4000 >> 4, 1000 >> 4]
 
 
 def test_frames_with_no_8_bit_meaning_are_refused_alike(tmp_path):

@@ -145,3 +145,27 @@ def test_filestorage_yaml_with_plain_lists(tmp_path):
     p.write_text("%YAML:1.0\n---\nimage_width: 1280\nimage_height: 960\ncamera_matrix: 7\n")
     with pytest.raises(TrocarposeError, match="camera_matrix must be an !!opencv-matrix or a list of numbers"):
         load_camera(p)
+
+
+def test_bop_toolkit_and_ros2_camera_files_are_read(tmp_path):
+    """The BOP toolkit's camera.json (fx, fy, cx, cy; what public BOP datasets ship) and a ROS 2
+    CameraInfo as `ros2 topic echo` writes it (lower-case k, d) give the same camera as K."""
+    import yaml
+
+    K = [[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]]
+    (tmp_path / "bop.json").write_text(json.dumps({"cx": 325.2611, "cy": 242.04899, "depth_scale": 1.0,
+                                                   "fx": 572.4114, "fy": 573.57043, "height": 480, "width": 640}))
+    cam = load_camera(tmp_path / "bop.json")
+    assert np.allclose(cam.K, K) and (cam.width, cam.height) == (640, 480) and not np.any(cam.dist)
+    ros2 = {"header": {"frame_id": "cam"}, "height": 480, "width": 640, "distortion_model": "plumb_bob",
+            "d": [-0.1, 0.05, 0.0, 0.0, 0.0], "k": [v for row in K for v in row],
+            "r": [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], "p": [572.4114, 0, 325.2611, 0, 0, 573.57043, 242.04899, 0, 0, 0, 1, 0]}
+    (tmp_path / "ros2.yaml").write_text(yaml.safe_dump(ros2))
+    cam = load_camera(tmp_path / "ros2.yaml")
+    assert np.allclose(cam.K, K) and np.allclose(cam.dist, ros2["d"]) and (cam.width, cam.height) == (640, 480)
+    (tmp_path / "bad.json").write_text(json.dumps({"fx": "572", "fy": 1, "cx": 1, "cy": 1, "width": 4, "height": 4}))
+    with pytest.raises(TrocarposeError, match="'fx', 'fy', 'cx' and 'cy' must be numbers"):
+        load_camera(tmp_path / "bad.json")
+    (tmp_path / "list.json").write_text("[1, 2]")
+    with pytest.raises(TrocarposeError, match="holds one JSON object, not a list"):
+        load_camera(tmp_path / "list.json")

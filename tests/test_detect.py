@@ -327,6 +327,9 @@ def test_export_with_calibration(tiny_run, capsys):
     assert main(["export", str(run), "--out", str(root / "m5" / "detector.onnx"), "--calibrate",
                  str(root / "missing")]) == 2
     assert "missing" in capsys.readouterr().err
+    # a calibration split without a calibration set would be ignored: refused
+    assert main(["export", str(run), "--out", str(root / "m5" / "detector.onnx"), "--calibrate-split", "train"]) == 2
+    assert "give --calibrate DATASET too" in capsys.readouterr().err
     # a calibration that fails after the network is written leaves the folder's models as they were
     before = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.parent.iterdir()}
     assert main(["export", str(run), "--out", str(out), "--calibrate", str(data), "--calibrate-split", "nosuch"]) == 2

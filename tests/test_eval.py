@@ -425,7 +425,7 @@ def test_a_symmetric_object_is_scored_against_its_nearest_equivalent_pose(toy_ev
         if not a["axis_err_deg"]:
             continue
         n += 1
-        for k in ("axis_err_deg", "dx_mm", "dy_mm", "dz_mm"):
+        for k in ("axis_err_deg", "dx_mm", "dy_mm", "dz_mm", "gt_tilt_deg"):  # the tilt of the pose scored against
             assert float(c[k]) == pytest.approx(float(a[k]), abs=1e-6)
         if int(a["gt_id"]) % 2 == 0:
             assert float(b["axis_err_deg"]) == pytest.approx(180.0 - float(a["axis_err_deg"]), abs=1e-6)

@@ -433,3 +433,27 @@ def _said(caplog) -> str:
     text = caplog.text
     caplog.clear()
     return text
+
+
+def test_datasets_are_read_as_predict_reads_frames(tmp_path):
+    """A 12-bit camera's PNG and an EXIF-turned JPEG: eval and training (BOP, COCO, the detector's
+    reader, at full and half size) see the pixels `predict` sees, not a near-black 16-bit image
+    divided by 256, nor a turned one."""
+    from PIL import Image
+
+    from trocarpose.detect.data import read_image
+    from trocarpose.io.frames import read_bgr8
+
+    twelve = np.clip(_photo(96, 128).astype(np.uint16) * 16, 0, 4095)
+    cv2.imwrite(str(tmp_path / "twelve.png"), twelve)
+    seen = to_bgr8(read_image_file(tmp_path / "twelve.png", cv2.IMREAD_UNCHANGED)[0])  # predict's reading
+    assert seen.max() > 100 and np.array_equal(read_bgr8(tmp_path / "twelve.png"), seen)  # not max // 256 < 16
+    assert np.array_equal(read_image(tmp_path / "twelve.png"), seen)
+    assert read_image(tmp_path / "twelve.png", reduce2=True).shape == (48, 64, 3)
+    assert read_image(tmp_path / "twelve.png", reduce2=True).max() > 100
+    im = Image.fromarray(cv2.cvtColor(_photo(40, 80), cv2.COLOR_BGR2RGB))
+    exif = im.getexif()
+    exif[0x0112] = 6  # "turn 90° to show": the pixel grid is still 80 x 40
+    im.save(tmp_path / "turned.jpg", quality=95, exif=exif.tobytes())
+    assert read_image(tmp_path / "turned.jpg").shape == (40, 80, 3)
+    assert read_image(tmp_path / "turned.jpg", reduce2=True).shape == (20, 40, 3)

@@ -34,6 +34,9 @@ def test_simulate_writes_the_listed_files(sim):
                  "fiducials_tracker.csv", "T_tracker_from_camera.json"):
         assert (sim / name).is_file(), name
     assert len(list((sim / "frames").glob("*.png"))) == 24 and (sim / "frames" / "000000.png").exists()
+    with open(sim / "frames" / "timestamps.csv") as f:  # what `markers track` reads the frames' times from
+        rows = list(csv.reader(f))
+    assert rows[0] == ["name", "timestamp_s"] and len(rows) == 25 and rows[3] == ["000002.png", f"{2 / 30:.6f}"]
     with open(sim / "ground_truth.csv") as f:
         assert next(csv.reader(f)) == ["frame", "timestamp_s", "x_mm", "y_mm", "z_mm"]
     with open(sim / "em_tracker.csv") as f:
@@ -373,3 +376,45 @@ def test_an_estimate_in_metres_is_warned(sim, tmp_path, capsys):
     est.write_text("\n".join(metres) + "\n")
     assert main(["markers", "evaluate", "--estimate", str(est), "--truth", str(sim / "ground_truth.csv"), "--no-plot"]) == 0
     assert "different units (mm vs m)" in capsys.readouterr().err
+
+
+def test_simulate_refuses_a_recording_it_cannot_hold_and_times_frames_at_any_rate(tmp_path, capsys):
+    """--fps 1e-9 asked for 1e11 EM samples (13 GB before it was killed): refused in one line.  At
+    60 fps the frames' times say so, and `track` reads them (it read 30 fps: the EM stream's
+    clock offset came out 1 s wrong and the RMSE 1.78 mm, without a word)."""
+    rc = main(["markers", "simulate", "--out", str(tmp_path / "x"), "--frames", "3", "--fps", "1e-9", "--no-progress"])
+    _one_line_error(capsys, rc, "--fps must be 1-1000 frames/s")
+    rc = main(["markers", "simulate", "--out", str(tmp_path / "x"), "--frames", "400000", "--fps", "100", "--no-progress"])
+    _one_line_error(capsys, rc, "4000 s of recording; at most 3600 s")
+    rc = main(["markers", "simulate", "--out", str(tmp_path / "x"), "--frames", "3", "--em-noise", "nan", "--no-progress"])
+    _one_line_error(capsys, rc, "the EM tracker needs")
+    d = tmp_path / "s60"
+    assert main(["markers", "simulate", "--out", str(d), "--frames", "6", "--fps", "60", "--width", "320",
+                 "--height", "240", "--no-progress"]) == 0
+    assert main(["markers", "track", str(d / "frames"), "--camera", str(d / "camera.json"), "--layout",
+                 str(d / "layout.json"), "--out", str(tmp_path / "est.csv"), "--no-progress"]) == 0
+    with open(tmp_path / "est.csv") as f:
+        t = [float(r[1]) for r in list(csv.reader(f))[1:]]
+    np.testing.assert_allclose(np.diff(t), 1 / 60, atol=1e-6)
+
+
+def test_register_says_when_a_mirrored_frame_fits_and_evaluate_keeps_its_report(sim, tmp_path, capsys):
+    """A source frame with z flipped (left-handed) fits no rotation: FRE 5 mm and fiducials 70 mm
+    off, without a word; the mirrored fit is named.  `evaluate --out r.png` keeps its report (the
+    plot went over it)."""
+    rows = list(csv.reader(open(sim / "fiducials_camera.csv")))
+    lh = tmp_path / "lh.csv"
+    with open(lh, "w", newline="") as f:
+        csv.writer(f).writerows([rows[0]] + [[r[0], r[1], r[2], str(-float(r[3]))] for r in rows[1:]])
+    assert main(["markers", "register", "--source", str(lh), "--target", str(sim / "fiducials_tracker.csv"),
+                 "--out", str(tmp_path / "T.json")]) == 0
+    assert "is one frame left-handed (a z axis flipped)? Register with --flip-source-z" in capsys.readouterr().err
+    assert main(["markers", "register", "--source", str(sim / "fiducials_camera.csv"), "--target",
+                 str(sim / "fiducials_tracker.csv"), "--out", str(tmp_path / "T2.json")]) == 0
+    assert "left-handed" not in capsys.readouterr().err
+    est = tmp_path / "est.csv"
+    assert main(["markers", "track", str(sim / "frames"), "--camera", str(sim / "camera.json"), "--layout",
+                 str(sim / "layout.json"), "--out", str(est), "--no-progress"]) == 0
+    assert main(["markers", "evaluate", "--estimate", str(est), "--truth", str(sim / "ground_truth.csv"),
+                 "--out", str(tmp_path / "r.png")]) == 0
+    assert json.loads((tmp_path / "r.png").read_text())["euclidean"] and (tmp_path / "r_plot.png").is_file()

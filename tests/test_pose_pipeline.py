@@ -537,8 +537,9 @@ def test_a_resumed_pose_run_says_what_changed(tiny_bop, tiny_val, tmp_path, caps
 
 
 def test_a_hold_out_run_resumed_as_it_was_keeps_its_best(tiny_bop, tmp_path, capsys):
-    """Resumed with the same command, a run validated on a hold-out changes nothing unsaid: no
-    warning, best.pt kept; a checkpoint from before the session record (no "session") neither."""
+    """Resumed with the same command (and a --val-split it does not read), a run validated on a
+    hold-out changes nothing unsaid: no warning, best.pt kept; a checkpoint from before the session
+    record (no "session") neither."""
     from argparse import Namespace
 
     from trocarpose.pose.train import train_pose
@@ -550,7 +551,8 @@ def test_a_hold_out_run_resumed_as_it_was_keeps_its_best(tiny_bop, tmp_path, cap
         json.loads((run / "config.json").read_text())["holdout"])
     torch.save({**ck, "best": -1e9}, run / "last.pt")  # nothing beats it: best.pt moves only on a reset
     capsys.readouterr()
-    assert train_pose(Namespace(**dict(vars(args), resume=True, epochs=2))) == 0
+    assert args.val_split != "val"  # typed now, it changes nothing in a run that reads no --val
+    assert train_pose(Namespace(**dict(vars(args), resume=True, epochs=2, val_split="val"))) == 0
     err = capsys.readouterr().err
     assert "chosen afresh" not in err and [ln for ln in err.splitlines() if "warning: resuming" in ln] == [
         "warning: resuming with --epochs 2 (the run so far: 1): the rest of the cosine schedule is stretched over "

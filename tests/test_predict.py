@@ -140,6 +140,28 @@ def test_missing_camera_or_models_are_one_line_errors(setup, tmp_path, capsys):
     assert main(["predict", str(images[0]), "--camera", str(cam), "--out", str(tmp_path / "p.json"),
                  "--models", str(tmp_path)]) == 2
     assert "model file not found" in capsys.readouterr().err
+    # a folder with the network a user trained alone (a fine-tuned pose model) says what to copy
+    own = tmp_path / "own"
+    own.mkdir()
+    (own / "pose.onnx").write_bytes(b"")
+    assert main(["predict", str(images[0]), "--camera", str(cam), "--out", str(tmp_path / "p.json"),
+                 "--models", str(own)]) == 2
+    assert "to use the shipped detector with yours, copy detector.json, detector.onnx from" in capsys.readouterr().err
+
+
+def test_a_model_that_takes_rgb_pixels_is_refused(setup, tmp_path, capsys):
+    """Every reader hands the networks BGR pixels: a config that says its network wants RGB is an
+    error naming the file, not a detector that sees red for blue."""
+    import shutil
+
+    _, models, cam, images = setup
+    rgb = tmp_path / "rgb_models"
+    shutil.copytree(models, rgb)
+    cfg = json.loads((rgb / "detector.json").read_text())
+    (rgb / "detector.json").write_text(json.dumps({**cfg, "channel_order": "RGB"}))
+    assert main(["predict", str(images[0]), "--camera", str(cam), "--out", str(tmp_path / "p.json"),
+                 "--models", str(rgb), "--detect-only"]) == 2
+    assert "detector.json: channel_order 'RGB' is not supported" in capsys.readouterr().err
 
 
 def test_detector_rejects_non_images(setup):
@@ -266,3 +288,17 @@ def test_insets_move_left_when_a_trocar_lies_under_the_right_column():
     left = out[8 + 30:8 + side, 8:8 + side]  # below the header line
     assert (left != 90).any() and (out[90:110, 1190:1210] != 90).any()  # inset on the left, box still drawn
     assert (right[130 - 8:] == 90).all()  # below the trocar and its label the right column is the frame
+
+
+def test_no_progress_keeps_the_bars_off_for_that_command_only(setup, tmp_path, capsys):
+    """--no-progress (predict, eval, train, export): no bar redraws in a batch job's log; the
+    next command, or a library call after it, draws its bars again."""
+    from trocarpose.errors import no_progress
+
+    _, models, cam, images = setup
+    argv = ["predict", str(images[0]), "--camera", str(cam), "--out", str(tmp_path / "p.json"), "--models", str(models),
+            "--detect-only"]
+    assert main(argv + ["--no-progress"]) == 0
+    assert "100%|" not in capsys.readouterr().err and not no_progress()
+    assert main(argv) == 0
+    assert "100%|" in capsys.readouterr().err

@@ -326,3 +326,23 @@ def test_ctrl_c_keeps_only_labelled_images(tmp_path, monkeypatch):
     scene = out / "train" / "000000"
     assert sorted(p.name[:6] for p in (scene / "rgb").iterdir()) == ["000000", "000001"]
     assert {p.name[:6] for d in ("mask", "mask_visib") for p in (scene / d).iterdir()} <= {"000000", "000001"}
+
+
+def test_a_validation_set_rendered_with_the_training_seed_is_refused(tmp_path, capsys):
+    """Two synth runs with the same seed and settings hold the same scenes, whatever their counts
+    and split names (each image is drawn from the seed and its index): a detector validated on one
+    while trained on the other is refused, naming the seed; another seed is a validation set."""
+    from trocarpose.cli import main
+    from trocarpose.datasets.bop import same_origin
+
+    base = ["--width", "160", "--height", "120", "--workers", "1", "--no-progress"]
+    for name, seed, count, split in (("a", 3, 3, "train"), ("b", 3, 2, "val"), ("c", 4, 2, "val")):
+        assert main(["synth", "--out", str(tmp_path / name), "--count", str(count), "--seed", str(seed),
+                     "--split", split] + base) == 0
+    why = same_origin([tmp_path / "a"], "train", [tmp_path / "b"], "val")
+    assert why and "same seed (3)" in why and "another --seed" in why
+    assert same_origin([tmp_path / "a"], "train", [tmp_path / "c"], "val") is None
+    capsys.readouterr()
+    assert main(["train", "detector", "--data", str(tmp_path / "a"), "--val", str(tmp_path / "b"), "--val-split", "val",
+                 "--out", str(tmp_path / "run"), "--epochs", "1"]) == 2
+    assert "rendered by synth with the same seed (3)" in capsys.readouterr().err

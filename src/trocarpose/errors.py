@@ -37,6 +37,14 @@ def require_torch(what: str = "training"):
 # Set while a `trocarpose` command runs (cli.main): notes then go to the terminal beside the
 # progress bars; used as a library, they go to the "trocarpose" logger instead.
 CLI_RUNNING = {"depth": 0}
+# Set by a command's --no-progress for its run (cli.main): every progress bar of the library
+# stays off (a batch job's log is not filled with bar redraws), whatever the call site asks.
+PROGRESS_OFF = {"off": False}
+
+
+def no_progress() -> bool:
+    """Whether the running command was given --no-progress (a tqdm ``disable=`` term)."""
+    return PROGRESS_OFF["off"]
 
 
 def tell(message: str) -> None:

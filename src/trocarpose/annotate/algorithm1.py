@@ -157,6 +157,9 @@ class SessionResult:
         return {
             "scene_id": self.scene_id,
             "images_dir": str(self.session.images_dir),
+            # where the photos are, whatever folder a later command runs in (a validation set
+            # annotated from the same photos is refused by the trainers)
+            "images_dir_resolved": str(Path(self.session.images_dir).resolve()),
             "reference": self.reference,
             "points": str(self.session.points),
             "pnp": {
@@ -383,6 +386,14 @@ def _anchor_session(scene_id, s: Session, ref_path: Path, pts, cam: Camera, wcam
         pose.rms_px = float(np.sqrt(np.mean(pose.residuals_px**2)))
         pose.method += "+manual"
     else:
+        from .pnp import coplanar
+
+        if len(pts.xyz) >= 3 and coplanar(pts.xyz):
+            # one rim's points fit the hub tilted either way almost equally (a 2.4 mm circle looks
+            # near-affine from 100 mm): 1 in 20 noisy clicks chose the mirror, 100° off, unflagged
+            raise TrocarposeError(f"{s.points}: the {len(pts.xyz)} clicked points all lie in one plane of the model "
+                                  f"({', '.join(pts.names[:4])}{', ...' if len(pts.names) > 4 else ''}): they fit the "
+                                  "trocar tilted either way; add points at another height (the base as well as the top rim)")
         try:
             pose = pnp_from_points(pts.xyz, uv, wcam.K)
         except TrocarposeError as exc:
@@ -395,10 +406,18 @@ def _anchor_session(scene_id, s: Session, ref_path: Path, pts, cam: Camera, wcam
         )
     worst = int(np.argmax(pose.residuals_px)) if len(pose.residuals_px) else None
     worst_txt = (f"; worst: {pts.names[worst]!r} at {pose.residuals_px[worst]:.1f} px" if worst is not None else "")
+    if pose.rms_px > CLICK_RMS_WARN_PX and not gui:
+        from .pnp import relabel_hint
+
+        # the largest residual often sits on a right point that a wrong one pulled the fit from
+        hint = relabel_hint(pts.xyz, uv, wcam.K, list(pts.names))
+        if hint is not None and hint[1] < min(0.5 * pose.rms_px, CLICK_RMS_WARN_PX):
+            worst_txt = (f"; likeliest: {hint[0]} (the fit without that: {hint[1]:.1f} px; largest residual: "
+                         f"{pts.names[worst]!r} at {pose.residuals_px[worst]:.1f} px)")
     if pose.rms_px > max_click_rms_px:
         # The reference pose is propagated to every image: one mislabelled click spoils them all.
         raise TrocarposeError(f"{s.points}: the clicked points fit with {pose.rms_px:.1f} px RMS (more than "
-                              f"--max-click-rms-px {max_click_rms_px:g}){worst_txt}; fix that point or re-click with --gui")
+                              f"--max-click-rms-px {max_click_rms_px:g}){worst_txt}; correct the points file or re-click with --gui")
     if pose.rms_px > CLICK_RMS_WARN_PX:
         warnings.append(f"the clicked points fit with {pose.rms_px:.1f} px RMS{worst_txt}: a point may be mislabelled")
     T_board_obj = compose(invert(ref_board.T), Rt_to_T(pose.R, pose.t))

@@ -219,10 +219,6 @@ class BoardSpec:
         return cv2.aruco.getPredefinedDictionary(_dictionary_id(self.dictionary, self.text))
 
     @property
-    def has_markers(self) -> bool:
-        return self.kind != "checkerboard"
-
-    @property
     def orientation_unique(self) -> bool:
         """False for a checkerboard: its corner order, hence its frame, can flip by 180° between views."""
         return self.kind != "checkerboard"

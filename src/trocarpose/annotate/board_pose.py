@@ -23,6 +23,9 @@ OUTLIER_REL = 4.0
 # IPPE's second solution within this error ratio, at a clearly different rotation: the plane's
 # two-fold ambiguity is not resolved (a small or fronto-parallel board far away).
 AMBIGUITY_RATIO = 1.5
+# A board pose this far off (RMS px, after outliers are dropped) is no blur or misdetection: the
+# marker ids sit elsewhere on the printed board than the SPEC puts them.
+SPEC_SUSPECT_PX = 10.0
 AMBIGUITY_MIN_DEG = 5.0
 
 
@@ -154,14 +157,18 @@ def pose_from_observation(
         return BoardPose(image, False, obs.n_markers, reason=f"PnP failed ({str(exc).strip().splitlines()[-1]})")
     R = cv2.Rodrigues(rvec.reshape(3, 1))[0]
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(tvec))) or tvec[2] <= 0:
-        return BoardPose(image, False, obs.n_markers, reason="PnP gave a pose behind the camera")
+        return BoardPose(image, False, obs.n_markers, reason="PnP gave a pose behind the camera (check the board "
+                         "SPEC: COLSxROWS, marker and gap sizes in mm, as printed)")
     dropped = len(np.unique(groups)) - len(np.unique(groups[keep]))
     pose = BoardPose(image, True, obs.n_markers, R=R, t_mm=tvec, rvec=rvec, reproj_rms_px=rms,
                      n_used=int(keep.sum()), ambiguous=ambiguous)
     if dropped:
         unit = "marker" if board_kind_is_aruco(obs) else "corner"
         pose.reason = f"{dropped} outlying {unit}(s) dropped"
-    if ambiguous:
+    if rms > SPEC_SUSPECT_PX:  # the markers' places do not fit any pose: another board than the SPEC says
+        pose.reason = ((pose.reason + "; ") if pose.reason else "") + (
+            "no pose fits the board points: check the board SPEC (COLSxROWS, marker and gap sizes in mm, as printed)")
+    elif ambiguous:
         pose.reason = ((pose.reason + "; ") if pose.reason else "") + "pose ambiguous (IPPE's two solutions fit alike)"
     if obs.duplicate_ids:
         d = obs.duplicate_ids

@@ -55,6 +55,8 @@ class CalibrationResult:
     rvecs: dict[str, list[float]] = field(default_factory=dict)
     tvecs: dict[str, list[float]] = field(default_factory=dict)
     dropped_points: int = 0
+    coverage: float = 1.0  # the fraction of the image's 8x6 cells with a board point of some view
+    corners_covered: int = 4  # of the image's four corner regions (the outer fifth each way)
 
     def to_dict(self) -> dict:
         c = self.camera
@@ -66,6 +68,8 @@ class CalibrationResult:
             "skipped": self.skipped,
             "normal_spread_deg": self.normal_spread_deg,
             "tilts_deg": self.tilts_deg,
+            "coverage": self.coverage,
+            "corners_covered": self.corners_covered,
             "flags": self.flags,
             "dropped_points": self.dropped_points,
             "warnings": self.warnings,
@@ -73,11 +77,12 @@ class CalibrationResult:
         }
 
 
-def read_image(path: str | os.PathLike, flags: int = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION) -> np.ndarray:
-    """Read an image; a missing or unreadable file raises a one-line TrocarposeError."""
-    from ..io.images import read_image_or_raise
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """An image as BGR uint8 (16-bit by its bit depth, as every reader does); a missing or
+    unreadable file raises a one-line TrocarposeError."""
+    from ..io.frames import read_bgr8
 
-    return read_image_or_raise(path, "image", flags)
+    return read_bgr8(path)
 
 
 def view_normal_spread_deg(rvecs: list[np.ndarray]) -> tuple[float, np.ndarray]:
@@ -205,8 +210,25 @@ def calibrate_camera(
         tvecs={n: np.asarray(t, float).ravel().tolist() for n, t in zip(names, tvecs)},
     )
     result.dropped_points = dropped
+    used = new_imgs if dropped else imgs
+    result.coverage, result.corners_covered = image_coverage(np.concatenate([u.reshape(-1, 2) for u in used]),
+                                                             image_size[0], image_size[1])
     result.warnings = diagnose(result, len(names))
     return result
+
+
+def image_coverage(points: np.ndarray, width: int, height: int) -> tuple[float, int]:
+    """(fraction of the image's 8x6 cells holding a point, how many of its four corner regions -
+    the outer fifth of the width and height - do) for board points (N,2) [px]."""
+    p = np.asarray(points, float).reshape(-1, 2)
+    p = p[np.all(np.isfinite(p), axis=1)]
+    u, v = p[:, 0] / width, p[:, 1] / height
+    inside = (u >= 0) & (u < 1) & (v >= 0) & (v < 1)
+    u, v = u[inside], v[inside]
+    cells = {(int(a * 8), int(b * 6)) for a, b in zip(u, v)}
+    corners = sum(bool(np.any(((u < 0.2) if right == 0 else (u >= 0.8)) & ((v < 0.2) if low == 0 else (v >= 0.8))))
+                  for right in (0, 1) for low in (0, 1))
+    return len(cells) / 48.0, int(corners)
 
 
 def diagnose(result: CalibrationResult, n_views: int) -> list[str]:
@@ -234,6 +256,12 @@ def diagnose(result: CalibrationResult, n_views: int) -> list[str]:
         hint = "" if "fix_k3" in result.flags else "pass --fix-k3, or "
         w.append("distortion poorly determined (" + ", ".join(loose) + f"): {hint}add views with the board in the "
                  "image corners")
+    if "zero_distortion" not in result.flags and (result.coverage < 0.5 or result.corners_covered < 2):
+        # a low RMS says nothing out there: a lens model fitted on the centre can bend the corner
+        # rays tens of pixels (k2, k3 trade off against each other where no point holds them)
+        w.append(f"the board points cover only {100 * result.coverage:.0f}% of the image and "
+                 f"{result.corners_covered} of its 4 corners: the distortion is extrapolated beyond them; add views "
+                 "with the board near the edges and corners" + ("" if "fix_k3" in result.flags else ", or pass --fix-k3"))
     if n_views < RECOMMENDED_VIEWS:
         w.append(f"only {n_views} views used; {RECOMMENDED_VIEWS} or more give a more reliable calibration")
     if result.rms_px > 1.0:

@@ -143,6 +143,46 @@ def _residuals(xyz, uv, rvec, tvec, K, dist):
     return np.linalg.norm(proj.reshape(-1, 2) - uv, axis=1)
 
 
+def coplanar(xyz: np.ndarray) -> bool:
+    """Whether model points (N,3) [mm] lie in one plane (to 1e-6 of their spread): the case where
+    PnP has two nearly equal poses, a circle tilted one way or its mirror (IPPE; Collins &
+    Bartoli 2014), which a 2.4 mm rim seen from 100 mm cannot tell apart."""
+    sv = np.linalg.svd(np.asarray(xyz, float).reshape(-1, 3) - np.mean(np.asarray(xyz, float).reshape(-1, 3), axis=0),
+                       compute_uv=False)
+    return bool(sv[2] < 1e-6 * max(sv[0], 1e-12))
+
+
+def relabel_hint(xyz: np.ndarray, uv: np.ndarray, K: np.ndarray, names: list[str]) -> tuple[str, float] | None:
+    """What most likely went wrong in clicks that fit badly, and the RMS [px] of the fit once it is
+    undone: two points clicked in each other's place (each pair's labels swapped and refitted), else
+    one wrong point (the one whose removal fits best, judged only where 6 or more points stay).
+    A wrong click pulls the fit towards itself, so the largest residual often sits on a right one."""
+    uv = np.asarray(uv, float)
+    rms = lambda x, u: pnp_from_points(x, u, K).rms_px  # noqa: E731
+    swaps = []
+    for i in range(len(xyz)):
+        for j in range(i + 1, len(xyz)):
+            u = uv.copy()
+            u[[i, j]] = u[[j, i]]
+            try:
+                swaps.append((rms(xyz, u), i, j))
+            except TrocarposeError:
+                continue
+    drops = []
+    for k in range(len(xyz)) if len(xyz) >= 7 else ():
+        keep = np.arange(len(xyz)) != k
+        try:
+            drops.append((rms(xyz[keep], uv[keep]), k))
+        except TrocarposeError:
+            continue
+    swap, drop = min(swaps, default=None), min(drops, default=None)
+    if swap is not None and (drop is None or swap[0] <= drop[0]):
+        return f"{names[swap[1]]!r} and {names[swap[2]]!r} swapped", swap[0]
+    if drop is not None:
+        return f"{names[drop[1]]!r}", drop[0]
+    return None
+
+
 def pnp_from_points(xyz: np.ndarray, uv: np.ndarray, K: np.ndarray, dist: np.ndarray | None = None) -> ObjectPose:
     """Pose T_cam<-model from N >= 4 model points xyz (N,3) [mm] and their pixels uv (N,2).
 
@@ -163,7 +203,7 @@ def pnp_from_points(xyz: np.ndarray, uv: np.ndarray, K: np.ndarray, dist: np.nda
     sv = np.linalg.svd(centred, compute_uv=False)
     if sv[1] < 1e-6 * max(sv[0], 1e-12):
         raise TrocarposeError("PnP: the model points are collinear; click points on different sides of the object")
-    planar = sv[2] < 1e-6 * sv[0]
+    planar = coplanar(xyz)
     methods = [("sqpnp", cv2.SOLVEPNP_SQPNP), ("epnp", cv2.SOLVEPNP_EPNP)]
     if planar:
         methods.append(("ippe", cv2.SOLVEPNP_IPPE))

@@ -7,6 +7,9 @@ Formats (detected from the content, not only the extension):
 * ROS ``camera_info`` YAML: ``image_width``, ``image_height``, ``camera_matrix: {rows, cols, data}``,
   ``distortion_coefficients: {data}``.
 * Plain JSON: ``{"K": [[...],[...],[...]], "dist": [...], "width": W, "height": H}``.
+* The BOP toolkit's ``camera.json``: ``fx``, ``fy``, ``cx``, ``cy``, ``width``, ``height`` (no
+  distortion); ROS 2 ``CameraInfo`` as ``ros2 topic echo`` writes it: ``k``, ``d``, ``width``,
+  ``height``, ``distortion_model``.
 * The public Colibri5 dataset's ``camera_calibration.json``: ``"Camera Matrix"``, ``"Disortion"``
   (sic); it names no image size, so 1280x960 (the released resolution) is assumed unless the file
   or the caller gives one.
@@ -67,9 +70,18 @@ def _from_mapping(d: dict, path: Path, width: int | None, height: int | None) ->
         kw, kh = "width", "height"
         if kw not in d and width is None:
             width, height = PUBLIC_DATASET_SIZE
+    elif "k" in d:  # ROS 2 sensor_msgs/CameraInfo as `ros2 topic echo` writes it (lower-case fields)
+        K, dist = d["k"], d.get("d", [])
+        kw, kh = "width", "height"
+    elif all(key in d for key in ("fx", "fy", "cx", "cy")):  # the BOP toolkit's camera.json
+        if not all(is_finite_number(d[key]) for key in ("fx", "fy", "cx", "cy")):
+            raise TrocarposeError(f"{path}: 'fx', 'fy', 'cx' and 'cy' must be numbers")
+        K = [[d["fx"], 0.0, d["cx"]], [0.0, d["fy"], d["cy"]], [0.0, 0.0, 1.0]]
+        dist, kw, kh = [], "width", "height"
     else:
         raise TrocarposeError(
-            f"{path}: no camera matrix found (expected 'K', 'camera_matrix' or 'Camera Matrix')"
+            f"{path}: no camera matrix found (expected 'K', 'camera_matrix', 'Camera Matrix', ROS 2's 'k', "
+            "or BOP's 'fx', 'fy', 'cx', 'cy')"
         )
     model, model_key = d.get("distortion_model"), "distortion_model"
     for key in ("model", "camera_model"):  # free-form keys (also a camera's make): only a lens model's name
@@ -177,11 +189,13 @@ def load_camera(path: str | os.PathLike, width: int | None = None, height: int |
     text = path.read_text(errors="replace")
     if not text.strip():
         raise TrocarposeError(f"{path}: camera file is empty")
-    if text.lstrip().startswith("{"):
+    if text.lstrip().startswith(("{", "[")):
         try:
             d = json.loads(text)
         except json.JSONDecodeError as exc:
             raise TrocarposeError(f"{path}: invalid JSON ({exc.msg} at line {exc.lineno})") from None
+        if not isinstance(d, dict):
+            raise TrocarposeError(f"{path}: a camera file holds one JSON object, not a {type(d).__name__}")
         return _from_mapping(d, path, width, height)
     # OpenCV's own YAML may have lost its "%YAML:1.0" line (hand-edited, concatenated): its
     # !!opencv-matrix tags still say whose it is, and PyYAML cannot read them

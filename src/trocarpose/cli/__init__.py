@@ -17,7 +17,7 @@ import os
 import sys
 from pathlib import Path
 
-from ..errors import CLI_RUNNING, SIGTERM_SEEN, Terminated, TrocarposeError
+from ..errors import CLI_RUNNING, PROGRESS_OFF, SIGTERM_SEEN, Terminated, TrocarposeError
 
 # Order is the order of `trocarpose --help`.
 SUBCOMMAND_MODULES = [
@@ -205,6 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         return 143 if rc == 130 and SIGTERM_SEEN["seen"] else rc
     finally:
         CLI_RUNNING["depth"] -= 1
+        PROGRESS_OFF["off"] = False  # a library call after the command draws its bars again
         if previous and hasattr(signal, "setitimer"):
             signal.setitimer(signal.ITIMER_REAL, 0)  # no deferred stop left to fire later
         for signum, handler in previous.items():
@@ -229,6 +230,7 @@ def _main(argv: list[str] | None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    PROGRESS_OFF["off"] = bool(getattr(args, "no_progress", False))
     try:
         check_output_paths(args)
         check_outputs_are_not_inputs(args)

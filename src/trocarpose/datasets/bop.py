@@ -29,6 +29,7 @@ A scene holds at most 1000 images, as in the BOP releases.
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -353,8 +354,11 @@ class BopSample:
         return Camera(K=self.K, width=self.width, height=self.height, dist=self.dist)
 
     def load_rgb(self, bgr: bool = False) -> np.ndarray:
-        """The image as (H,W,3) uint8, RGB order (BGR with ``bgr=True``); grey images are expanded."""
-        img = read_image_or_raise(self.rgb_path)
+        """The image as (H,W,3) uint8, RGB order (BGR with ``bgr=True``); grey images are expanded,
+        16-bit ones scaled by their bit depth as ``predict`` does (:func:`~trocarpose.io.frames.read_bgr8`)."""
+        from ..io.frames import read_bgr8
+
+        img = read_bgr8(self.rgb_path)
         if (img.shape[1], img.shape[0]) != (self.width, self.height):
             raise TrocarposeError(
                 f"{self.rgb_path}: image is {img.shape[1]}x{img.shape[0]} but the camera is {self.width}x{self.height}"
@@ -498,6 +502,66 @@ def shared_images(a_roots, a_split: str | None, b_roots, b_split: str | None) ->
     return [p for r in b_roots for s in load_bop(r, b_split) if (p := s.rgb_path.resolve()) in a]
 
 
+def _annotated_sources(root, split: str | None) -> dict[Path, Path]:
+    """The photos (resolved paths) that ``trocarpose annotate`` made a dataset's images from, each
+    with the dataset root that holds it (its annotation_report.json); none for other datasets."""
+    try:
+        base = _find_split(Path(root), split)[0]
+        report = json.loads((base / "annotation_report.json").read_text())
+    except (TrocarposeError, OSError, ValueError):
+        return {}
+    out = {}
+    for s in report.get("sessions", []) if isinstance(report, dict) else []:
+        folder = s.get("images_dir_resolved") or s.get("images_dir") if isinstance(s, dict) else None
+        if not isinstance(folder, str):
+            continue
+        folder = Path(folder)
+        if not folder.is_absolute():  # a report from before it kept the resolved folder: the
+            folder = base.parent / folder  # folder as typed, taken from beside the dataset
+        for im in s.get("images", []):
+            if isinstance(im, dict) and im.get("ok", True) and isinstance(im.get("image"), str):
+                out[(folder / im["image"]).resolve()] = base
+    return out
+
+
+def _synth_settings(root, split: str | None) -> tuple[Path, dict] | None:
+    """(split folder, ``synth.json`` without its count and split) of a set ``trocarpose synth``
+    made: two sets with the same settings hold the same scenes (each image is drawn from the seed
+    and its index alone)."""
+    try:
+        folder = _find_split(Path(root), split)[1]
+        d = json.loads((folder / "synth.json").read_text())
+    except (TrocarposeError, OSError, ValueError):
+        return None
+    if not isinstance(d, dict) or "seed" not in d:
+        return None
+    return folder, {k: v for k, v in d.items() if k not in ("count", "split")}
+
+
+def same_origin(a_roots, a_split: str | None, b_roots, b_split: str | None) -> str | None:
+    """Why the datasets ``b_roots`` (a validation set) hold the same pictures as ``a_roots`` (the
+    training data) in other files, or None: annotated from the same photos (a re-annotation with
+    another camera file, a copied folder), or rendered by ``synth`` with the same seed and
+    settings.  :func:`shared_images` catches the same files; this, their copies."""
+    src = {}
+    for r in a_roots:
+        src.update(_annotated_sources(r, a_split))
+    if src:
+        for r in b_roots:
+            for photo in _annotated_sources(r, b_split):
+                if photo in src:
+                    return (f"{r} was annotated from the photos {src[photo]} was (e.g. {photo}; their "
+                            "annotation_report.json): validate on photos of another capture")
+    made = [m for r in a_roots if (m := _synth_settings(r, a_split))]
+    for r in b_roots:
+        m = _synth_settings(r, b_split)
+        for folder, settings in made if m else ():
+            if settings == m[1]:
+                return (f"{m[0]} was rendered by synth with the same seed ({settings['seed']}) and settings "
+                        f"as {folder}, so it holds the same scenes: make it with another --seed")
+    return None
+
+
 def _is_scene_dir(p: Path) -> bool:
     return p.is_dir() and ((p / "scene_gt.json").is_file() or (p / "scene_camera.json").is_file())
 
@@ -563,22 +627,8 @@ def _find_split(root: Path, split: str | None) -> tuple[Path, Path, list[Path]]:
 def _load_root_camera(root: Path) -> Camera | None:
     for name in ("camera.json", "camera_calibration.json"):
         p = root / name
-        if not p.is_file():
-            continue
-        d = load_json(p, "camera file")
-        if isinstance(d, dict) and "fx" in d and "K" not in d:  # BOP toolkit form
-            try:
-                K = [[d["fx"], 0.0, d["cx"]], [0.0, d["fy"], d["cy"]], [0.0, 0.0, 1.0]]
-                cam = Camera(K=K, width=int(d["width"]), height=int(d["height"]))
-            except (KeyError, TypeError, ValueError) as exc:
-                raise TrocarposeError(f"{p}: malformed BOP camera file ({exc})") from None
-            except TrocarposeError as exc:
-                raise TrocarposeError(f"{p}: {exc}") from None
-            problem = cam.intrinsics_problem()
-            if problem:
-                raise TrocarposeError(f"{p}: {problem}")
-            return cam
-        return load_camera(p)
+        if p.is_file():
+            return load_camera(p)  # ours, the BOP toolkit's (fx, fy, cx, cy) or the Colibri5 release's
     return None
 
 

@@ -23,7 +23,6 @@ import cv2
 import numpy as np
 
 from ..errors import TrocarposeError
-from ..io.images import read_image_or_raise
 from .jsonio import load_json, save_json
 
 TROCAR_CATEGORY = {"id": 1, "name": "trocar", "supercategory": "instrument"}
@@ -255,7 +254,9 @@ class CocoImage:
     extra: dict = field(default_factory=dict)
 
     def load_rgb(self, bgr: bool = False) -> np.ndarray:
-        img = read_image_or_raise(self.path)
+        from ..io.frames import read_bgr8
+
+        img = read_bgr8(self.path)
         if (img.shape[1], img.shape[0]) != (self.width, self.height):
             raise TrocarposeError(f"{self.path}: image is {img.shape[1]}x{img.shape[0]}, coco.json says {self.width}x{self.height}")
         return img if bgr else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, no_progress
 
 MIN_PAIRS = 20  # fewer matched trocars than this give no trustworthy median
 
@@ -109,7 +109,7 @@ def calibrate_detector(detector, dataset: str | Path, split: str | None = None, 
         samples = list(load_bop(dataset, split))
         if not samples:
             raise TrocarposeError(f"{dataset}: no images to calibrate the detector on (split {split!r})")
-        for s in tqdm(samples, desc="calibrate detector", unit="img", file=sys.stderr, disable=not progress,
+        for s in tqdm(samples, desc="calibrate detector", unit="img", file=sys.stderr, disable=not progress or no_progress(),
                       dynamic_ncols=True):
             boxes = np.array([i.bbox_obj for i in s.instances if i.bbox_obj is not None], float).reshape(-1, 4)
             vis = np.array([1.0 if i.visib_fract is None else i.visib_fract for i in s.instances

@@ -18,6 +18,8 @@ def _common_train_args(p: argparse.ArgumentParser, epochs: int = 30, batch: int 
     p.add_argument("--resume", action="store_true", help="continue the run in RUNDIR from its last checkpoint")
     p.add_argument("--seed", type=SEED, default=0, help="random seed (default 0)")
     p.add_argument("--workers", type=NONNEGATIVE_INT, default=0, help="data-loading worker processes (default 0)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bars (a batch job's log); the per-epoch lines are still printed")
 
 
 def _detector_train_args(p: argparse.ArgumentParser) -> None:
@@ -95,7 +97,10 @@ def _export(args) -> int:
         opts["recrop"] = True
     if args.calibrate is not None:
         opts["calibrate"] = args.calibrate
-        opts["calibrate_split"] = args.calibrate_split or None
+        split = "val" if args.calibrate_split is None else args.calibrate_split
+        opts["calibrate_split"] = split or None
+    elif args.calibrate_split is not None:
+        raise TrocarposeError("--calibrate-split names a split of the --calibrate dataset: give --calibrate DATASET too")
     export(args.rundir, args.out, args.checkpoint, **opts)
     return 0
 
@@ -176,8 +181,9 @@ def register(subparsers) -> None:
     pe.add_argument("--calibrate", default=None, metavar="DATASET",
                     help="detector: measure the exported detector's constant box offset and size bias on this "
                     "BOP dataset (one it was not trained on) and remove them at inference")
-    pe.add_argument("--calibrate-split", default="val", metavar="SPLIT",
+    pe.add_argument("--calibrate-split", default=None, metavar="SPLIT",
                     help="split of the --calibrate dataset (default: val; '' for every split)")
+    pe.add_argument("--no-progress", action="store_true", help="no progress bars")
     pe.set_defaults(func=_export)
 
     pr = subparsers.add_parser("predict", help="5-DoF trocar poses for images",
@@ -194,4 +200,5 @@ def register(subparsers) -> None:
     pr.add_argument("--detect-only", action="store_true", help="detections only (pose fields null)")
     pr.add_argument("--overlay", default=None, metavar="DIR",
                     help="also write DIR/NAME.png per image: the model drawn at each pose, axis, box, index, score")
+    pr.add_argument("--no-progress", action="store_true", help="no progress bar")
     pr.set_defaults(func=_predict)

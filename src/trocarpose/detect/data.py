@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from ..errors import TrocarposeError
-from ..io.images import read_image_or_raise
+from ..io.frames import read_bgr8
 from .heatmap import encode_targets
 
 POS_VISIB = 0.15
@@ -63,8 +63,7 @@ def load_detection_samples(root: str | Path, split: str | None = "train") -> lis
 
 def read_image(path: Path, reduce2: bool = False) -> np.ndarray:
     """BGR uint8 image; ``reduce2`` decodes at half size (JPEG's DCT scaling: ~3x faster)."""
-    flag = cv2.IMREAD_REDUCED_COLOR_2 if reduce2 else cv2.IMREAD_COLOR
-    return read_image_or_raise(path, "image", flag)
+    return read_bgr8(path, "image", reduce2)
 
 
 # --------------------------------------------------------------------------------------------

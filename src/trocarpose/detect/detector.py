@@ -108,6 +108,9 @@ def check_config(config, where: str) -> dict:
             raise TrocarposeError(f"{where}: {k} must be a list of 3 numbers, got {v!r}")
     if min(config["std"]) <= 0:
         raise TrocarposeError(f"{where}: std must be positive, got {config['std']}")
+    from ..models import check_channel_order
+
+    check_channel_order(config, where)
     if not isinstance(config.get("flip_tta", False), bool):
         raise TrocarposeError(f"{where}: flip_tta must be true or false, got {config['flip_tta']!r}")
     if config.get("calibration") is not None:

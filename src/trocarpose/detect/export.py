@@ -165,18 +165,19 @@ def load_checkpoint(rundir: str | Path, checkpoint: str | Path | None, kind: str
     return ck_path, ck
 
 
-def _training_focal_px(folders: list) -> float | None:
-    """Median focal length [px] of the training datasets' cameras (BOP camera.json), or None when
-    none of them can be read here."""
-    from ..camera import load_camera
+def _training_focal_px(folders: list, split: str | None = None) -> float | None:
+    """Median focal length [px] of the training images' cameras (each image's K as the dataset
+    loader reads it: scene_camera.json's cam_K, else the dataset's camera file, whatever its
+    format), or None when none of the datasets can be read here."""
+    from ..datasets.bop import load_bop
 
     fs = []
     for d in folders:
         try:
-            cam = load_camera(Path(d) / "camera.json")
+            ds = load_bop(d, split)
         except (TrocarposeError, OSError):
             continue
-        fs.append(min(cam.fx, cam.fy))
+        fs.extend(min(float(s.K[0, 0]), float(s.K[1, 1])) for s in ds)
     return float(np.median(fs)) if fs else None
 
 
@@ -247,9 +248,14 @@ def export_detector(rundir: str | Path, out: str | Path, checkpoint: str | None 
         "training": config.get("train", {}),
     })
     det_cfg["flip_tta"] = bool(flip)
-    f_train = _training_focal_px(config.get("train", {}).get("data") or [])
+    train = config.get("train", {})
+    f_train = _training_focal_px(train.get("data") or [], train.get("split"))
     if f_train is not None:  # what Detector.match_camera scales other cameras' images by
         det_cfg["train_focal_px"] = f_train
+    else:
+        print("export: warning: the training data's cameras cannot be read here (moved or deleted?), so "
+              "detector.json names no train_focal_px: a camera of another focal length will be fed at the "
+              f"exported input scale {det_cfg['input_scale']:g} as it is, not rescaled", file=sys.stderr)
     if pyramid:
         det_cfg["pyramid"] = [{"scale": float(det_cfg["input_scale"]), "min_size_px": 0.0}] + [
             {"scale": float(sc), "min_size_px": float(mn)} for sc, mn in pyramid]

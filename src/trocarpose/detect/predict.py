@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from ..datasets.jsonio import json_number, write_text_atomic
-from ..errors import TrocarposeError, stop_word
+from ..errors import TrocarposeError, no_progress, stop_word
 from ..io.frames import blank_problem, expand_image_paths, to_bgr8
 from ..io.images import opencv_path, read_image_file, shown_name
 from .detector import check_image
@@ -176,7 +176,7 @@ def predict_images(paths: list[Path], camera, model_dir=None, detect_only: bool 
     t_total = 0.0
     try:
         for p, ov_name in tqdm(list(zip(paths, names)), desc="predict", unit="img", file=sys.stderr,
-                               disable=not progress, dynamic_ncols=True):
+                               disable=not progress or no_progress(), dynamic_ncols=True):
             t_total += _predict_one(p, ov_name, camera, detector, estimator, refine, overlay, overlay_dir,
                                     entries, errors)
     except KeyboardInterrupt as exc:

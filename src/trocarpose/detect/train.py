@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import TrocarposeError, require_torch
+from ..errors import TrocarposeError, no_progress, require_torch
 from .data import DetSample, load_detection_samples, read_image, training_example
 from .detector import DEFAULT_CONFIG
 from .export import RESUME_EFFECTS, read_checkpoint
@@ -109,7 +109,7 @@ def validate(net, samples: list[DetSample], cfg: dict, rundir: Path, desc: str =
     onnx = _onnx_for_validation(net, rundir / "val_tmp.onnx")
     det = Detector(onnx, {**cfg, "max_detections": cfg["max_detections"]}, threads=2)
     counts = {t: [0, 0, 0] for t in THRESHOLDS}  # tp, n_gt, n_pred
-    for s in tqdm(samples, desc=desc, leave=False, file=sys.stderr, dynamic_ncols=True):
+    for s in tqdm(samples, desc=desc, leave=False, file=sys.stderr, dynamic_ncols=True, disable=no_progress()):
         img = read_image(s.image_path)
         h, w = img.shape[:2]
         dets = det.detect(img, threshold=min(THRESHOLDS))
@@ -157,7 +157,7 @@ def mine_hard_examples(net, samples: list[DetSample], cfg: dict, rundir: Path, n
     idx = np.random.default_rng(seed).choice(len(samples), min(n_images, len(samples)), replace=False)
     neg, pos = {}, {}
     for i in tqdm(sorted(int(v) for v in idx), desc="mining hard examples", leave=False, file=sys.stderr,
-                  dynamic_ncols=True):
+                  dynamic_ncols=True, disable=no_progress()):
         s = samples[i]
         img = read_image(s.image_path)
         gt = target_centers(s.boxes, img.shape[1], img.shape[0])
@@ -355,6 +355,12 @@ def train_detector(args) -> int:
     if same:  # the best epoch, best.pt and the exported threshold would be chosen on training images
         raise TrocarposeError(f"--val: {len(same)} of its {len(val)} images are training images too (e.g. "
                               f"{next(iter(same))}); give a split that is not trained on (--val-split)")
+    if args.val:
+        from ..datasets.bop import same_origin
+
+        why = same_origin(args.data, args.split, args.val, args.val_split)
+        if why:
+            raise TrocarposeError(f"--val: {why}")
 
     cfg = {**DEFAULT_CONFIG, "input_scale": float(args.input_scale)}
     config = {
@@ -455,7 +461,8 @@ def train_detector(args) -> int:
                                              pin_memory=device == "cuda")
         net.train()
         sums = np.zeros(4)
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{args.epochs}", file=sys.stderr, dynamic_ncols=True)
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{args.epochs}", file=sys.stderr, dynamic_ncols=True,
+                   disable=no_progress())
         for i, (x, heat, ign, reg, mask) in enumerate(bar):
             x, heat, ign, reg, mask = (v.to(device, non_blocking=True) for v in (x, heat, ign, reg, mask))
             raw = net(x)

@@ -71,10 +71,11 @@ class Verifier:
         """Load ``verifier.onnx`` and the ``verifier.json`` beside it."""
         onnx_path = Path(onnx_path)
         from ..datasets.jsonio import load_json
-        from ..models import check_onnx_hash
+        from ..models import check_channel_order, check_onnx_hash
 
         config = load_json(onnx_path.with_suffix(".json"), "verifier config (written by `trocarpose export`)")
         check_onnx_hash(onnx_path, config, onnx_path.with_suffix(".json"))
+        check_channel_order(config, str(onnx_path.with_suffix(".json")))
         return cls(onnx_path, config, threads)
 
     def inputs(self, image_bgr: np.ndarray, dets: Sequence[Detection]) -> dict[str, np.ndarray]:

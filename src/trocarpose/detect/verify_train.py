@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import TrocarposeError, require_torch
+from ..errors import TrocarposeError, no_progress, require_torch
 from .export import read_checkpoint
 from .verify import DEFAULTS, aux_features
 
@@ -47,7 +47,7 @@ def mine(roots: list[str], split: str | None, detector, cfg: dict, progress: boo
     crops, aux, labels, image, n_gt = [], [], [], [], []
     samples = [s for r in roots for s in load_bop(r, split)]
     for k, s in enumerate(tqdm(samples, desc="mining candidates", unit="img", file=sys.stderr,
-                               disable=not progress, dynamic_ncols=True)):
+                               disable=not progress or no_progress(), dynamic_ncols=True)):
         img = s.load_rgb(bgr=True)
         h, w = img.shape[:2]
         boxes = np.array([i.bbox_obj for i in s.instances], float).reshape(-1, 4)
@@ -244,12 +244,15 @@ def train_verifier(args) -> int:
     cfg = dict(ck["config"]) if ck is not None else {**DEFAULTS, "candidate_threshold": float(args.candidate_threshold),
                                                      "width": 16}
     if args.val:  # the threshold and best.pt would be chosen on training images
-        from ..datasets.bop import shared_images
+        from ..datasets.bop import same_origin, shared_images
 
         same = shared_images(args.data, args.split, args.val, args.val_split)
         if same:
             raise TrocarposeError(f"--val: {len(same)} of its images are training images too (e.g. {same[0]}); "
                                   "validate on other images")
+        why = same_origin(args.data, args.split, args.val, args.val_split)
+        if why:
+            raise TrocarposeError(f"--val: {why}")
     out.mkdir(parents=True, exist_ok=True)
     train = mined(args.data, args.split, detector, cfg, out / "cache")
     if args.val:
@@ -310,7 +313,7 @@ def train_verifier(args) -> int:
                                              sampler=order)
         tot, n, lr = 0.0, 0, args.lr
         bar = tqdm(loader, desc=f"verifier epoch {epoch + 1}/{args.epochs}", total=steps, file=sys.stderr,
-                   dynamic_ncols=True)
+                   dynamic_ncols=True, disable=no_progress())
         for x, a, y in bar:
             warm = min(200, steps)
             lr = args.lr * ((step + 1) / warm if step < warm else

@@ -36,6 +36,7 @@ def register(subparsers) -> None:
     p.add_argument("--threshold-scan", default=None, metavar="T1,T2,...",
                    help="also report detection recall/precision/F1 at these score thresholds (details.json "
                    "'detection_by_threshold'), e.g. to choose a detector's threshold on a selection set")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_eval)
 
     c = subparsers.add_parser(

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..datasets.bop import dataset_fingerprint
-from ..errors import TrocarposeError, stop_word
+from ..errors import TrocarposeError, no_progress, stop_word
 from ..geometry import angle_between_deg, roll_error_deg, rotation_error_deg
 from ..geometry.symmetry import NONE as NO_SYMMETRY, nearest_truth
 from ..types import Detection
@@ -156,7 +156,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
         print(f"eval: {len(no_vf)} ground-truth instance(s) have no visib_fract (scene_gt_info.json): counted as "
               f"fully visible ({_first_few(no_vf)})", file=sys.stderr)
     stopped = None  # "interrupted" (Ctrl-C) or "terminated" (SIGTERM): the figures are of the images done
-    bar = tqdm(samples, desc="eval", unit="img", file=sys.stderr, disable=not progress, dynamic_ncols=True)
+    bar = tqdm(samples, desc="eval", unit="img", file=sys.stderr, disable=not progress or no_progress(), dynamic_ncols=True)
     for s in bar:
         # Ctrl-C keeps the images already evaluated: the one in progress is undone to this mark
         mark = ([len(v) for v in per_image], (n_gt, n_pred, n_tp), {t: list(c) for t, c in scan_counts.items()})
@@ -226,6 +226,8 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                         rot = getattr(q, "rotation", None)
                         # a symmetric object is scored against its nearest look-alike pose (BOP)
                         R_g, t_g = nearest_truth(inst.R, inst.t, syms.get(inst.obj_id, NO_SYMMETRY), rot, q.axis)
+                        # the tilt of the pose it is scored against (a part turned over: 180° - the listed one's)
+                        row["gt_tilt_deg"] = float(angle_between_deg(R_g[:, 2], -t_g))
                         e = pose_errors(R_g[:, 2][None], q.axis[None], t_g[None], q.position_mm[None])
                         e_rot = e_roll = float("nan")
                         if rot is not None:

@@ -13,7 +13,7 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import TrocarposeError
-from .frames import Frame, FrameSource, to_bgr8
+from .frames import BitDepth, Frame, FrameSource, to_bgr8
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 POSE_TYPES = (
@@ -81,8 +81,9 @@ def _stamp_s(msg, bag_ns: int) -> float:
     return bag_ns * 1e-9
 
 
-def decode_image_msg(msg) -> np.ndarray:
-    """A deserialised sensor_msgs Image or CompressedImage -> (H, W, 3) BGR uint8.
+def decode_image_msg(msg, depth: BitDepth | None = None) -> np.ndarray:
+    """A deserialised sensor_msgs Image or CompressedImage -> (H, W, 3) BGR uint8 (16-bit pixels
+    by the stream's ``depth`` where given, see :class:`~trocarpose.io.frames.BitDepth`).
 
     Raises ValueError with the reason (unsupported encoding, wrong data size, undecodable).
     """
@@ -94,7 +95,7 @@ def decode_image_msg(msg) -> np.ndarray:
         img, why = decode_image_bytes(bytes(msg.data), cv2.IMREAD_UNCHANGED)  # damaged JPEGs refused too
         if img is None:
             raise ValueError(f"cannot decode compressed image (format '{msg.format}': {why})")
-        return to_bgr8(img)
+        return to_bgr8(img, depth)
     enc = str(msg.encoding).lower()
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     channels = {"bgr8": 3, "rgb8": 3, "mono8": 1, "8uc1": 1, "8uc3": 3, "bgra8": 4, "rgba8": 4, "8uc4": 4,
@@ -116,7 +117,7 @@ def decode_image_msg(msg) -> np.ndarray:
         img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2BGR)
     elif enc == "rgba8":
         img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGBA2BGR)
-    return to_bgr8(np.ascontiguousarray(img))
+    return to_bgr8(np.ascontiguousarray(img), depth)
 
 
 class BagImageSource(FrameSource):
@@ -141,6 +142,7 @@ class BagImageSource(FrameSource):
         return self._length
 
     def __iter__(self) -> Iterator[Frame]:
+        depth = BitDepth()
         for i, (conn, bag_ns, raw) in enumerate(self.reader.messages(connections=self.connections)):
             name = f"{self.topic}#{i}"
             try:
@@ -150,7 +152,7 @@ class BagImageSource(FrameSource):
                 continue
             t = _stamp_s(msg, bag_ns)
             try:
-                img = decode_image_msg(msg)
+                img = decode_image_msg(msg, depth)
             except ValueError as exc:
                 yield Frame(i, t, None, name, f"cannot read message {i} on {self.topic}: {exc}")
                 continue

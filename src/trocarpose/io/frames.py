@@ -97,15 +97,33 @@ class FrameSource(ABC):
         return f"{type(self).__name__}({self.spec!r})"
 
 
-def uint16_to_uint8(img: np.ndarray) -> np.ndarray:
-    """16-bit pixels -> 8 bits, from the image's own bit depth.
+class BitDepth:
+    """The bit depth of one stream's 16-bit frames: the deepest any frame has shown so far.
+
+    Judged per frame, a 12-bit camera's frame whose pixels all stay under 1024 (the lamp dimmed, a
+    dark moment) would read as 10-bit and come out four times brighter than the frame before; the
+    detector would see the scene flash.  A stream's depth only grows, so its brightness stays put
+    once one bright frame has been seen."""
+
+    def __init__(self) -> None:
+        self.bits = 0
+
+    def __call__(self, bits: int) -> int:
+        self.bits = max(self.bits, int(bits))
+        return self.bits
+
+
+def uint16_to_uint8(img: np.ndarray, depth: BitDepth | None = None) -> np.ndarray:
+    """16-bit pixels -> 8 bits, from the image's own bit depth (or its stream's, ``depth``).
 
     Machine-vision cameras store 10-, 12- or 14-bit pixels right-aligned in 16-bit files; a fixed
     >> 8 would make a 12-bit frame nearly black.  The depth is the pixel maximum's, rounded up to
     an even number of bits, so a full-range 16-bit image keeps >> 8."""
     bits = int(img.max()).bit_length() if img.size else 16
-    shift = max(0, min(16, bits + (bits % 2)) - 8)
-    return (img >> shift).astype(np.uint8)
+    bits = min(16, bits + (bits % 2))
+    if depth is not None:
+        bits = depth(bits)
+    return (img >> max(0, bits - 8)).astype(np.uint8)
 
 
 def blank_problem(image: np.ndarray) -> str | None:
@@ -132,13 +150,14 @@ def blank_problem(image: np.ndarray) -> str | None:
     return f"blank frame (every pixel the colour {colour}): no picture from the camera?"
 
 
-def to_bgr8(image: np.ndarray) -> np.ndarray:
-    """Any OpenCV-decoded image (gray, BGRA, 16-bit) -> (H, W, 3) BGR uint8."""
+def to_bgr8(image: np.ndarray, depth: BitDepth | None = None) -> np.ndarray:
+    """Any OpenCV-decoded image (gray, BGRA, 16-bit) -> (H, W, 3) BGR uint8; a frame of a stream
+    passes the stream's ``depth`` (see :class:`BitDepth`)."""
     import cv2
 
     img = np.asarray(image)
     if img.dtype == np.uint16:
-        img = uint16_to_uint8(img)
+        img = uint16_to_uint8(img, depth)
     elif np.issubdtype(img.dtype, np.floating):
         # 0-1 or 0-255 floats; anything else (NaN, HDR radiance, negative) has no 8-bit meaning
         if not np.all(np.isfinite(img)):
@@ -160,6 +179,24 @@ def to_bgr8(image: np.ndarray) -> np.ndarray:
     if img.ndim == 3 and img.shape[2] == 3:
         return np.ascontiguousarray(img)
     raise ValueError(f"unsupported image shape {img.shape}")
+
+
+def read_bgr8(path: str | Path, what: str = "image", reduce2: bool = False) -> np.ndarray:
+    """An image file as (H, W, 3) BGR uint8, converted as every frame reader does (16-bit pixels by
+    their bit depth, EXIF orientation ignored), or a one-line TrocarposeError naming the file.
+    ``reduce2`` decodes at half size (JPEG's DCT scaling: ~3x faster).  Datasets (eval, training)
+    read their images through it, so that what a model is scored and trained on is what
+    ``predict`` and ``track`` see."""
+    import cv2
+
+    from .images import read_image_or_raise
+
+    flags = (cv2.IMREAD_REDUCED_COLOR_2 if reduce2 else cv2.IMREAD_COLOR) | cv2.IMREAD_ANYDEPTH | cv2.IMREAD_IGNORE_ORIENTATION
+    img = read_image_or_raise(path, what, flags)
+    try:
+        return to_bgr8(img)
+    except ValueError as exc:
+        raise TrocarposeError(f"{path}: {exc}") from None
 
 
 def _number(cell: str, path: Path, line: int) -> float:
@@ -311,13 +348,14 @@ class ImageFolderSource(FrameSource):
     def __iter__(self) -> Iterator[Frame]:
         import cv2
 
+        depth = BitDepth()
         for i, p in enumerate(self.files):
             img, why = read_image_file(p, cv2.IMREAD_UNCHANGED)
             if img is None:
                 yield Frame(i, float(self.timestamps[i]), None, p.name, f"cannot read {p.name}: {why}")
                 continue
             try:
-                img = to_bgr8(img)
+                img = to_bgr8(img, depth)
             except ValueError as exc:
                 yield Frame(i, float(self.timestamps[i]), None, p.name, f"cannot read {p.name}: {exc}")
                 continue
@@ -599,6 +637,7 @@ class CameraSource(FrameSource):
         self._stop = None
         self._released = False
         self._clock = FrameClock()
+        self._depth = BitDepth()
 
     @property
     def frame_size(self) -> tuple[int, int] | None:
@@ -616,7 +655,7 @@ class CameraSource(FrameSource):
             time.sleep(0.05)  # a camera unplugged fails at once: do not spin through max_failures
             return Frame(seq, t, None, f"frame_{seq:06d}", f"camera {self.spec}: grab failed")
         try:
-            return Frame(seq, t, to_bgr8(img), f"frame_{seq:06d}", None)
+            return Frame(seq, t, to_bgr8(img, self._depth), f"frame_{seq:06d}", None)
         except ValueError as exc:
             return Frame(seq, t, None, f"frame_{seq:06d}", f"camera {self.spec}: {exc}")
 

@@ -34,6 +34,9 @@ def register(subparsers) -> None:
     s.add_argument("--height", type=int, default=480)
     s.add_argument("--focal", type=float, default=400.0, help="focal length [px] at 640 px width (default 400: 77° HFOV)")
     s.add_argument("--layout", help="marker layout JSON (default: ids 2, 3, 3 mm, at x = ∓4 mm)")
+    s.add_argument("--em-rate", type=POSITIVE, default=40.0, help="EM tracker sample rate [Hz] (default 40)")
+    s.add_argument("--em-noise", type=float, default=0.48,
+                   help="EM tracker position noise, RMS over the 3 axes [mm] (default 0.48)")
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=cmd_simulate)
 
@@ -70,7 +73,9 @@ def register(subparsers) -> None:
     e.add_argument("--max-offset", type=POSITIVE, help="largest clock offset searched [s]")
     e.add_argument("--sync-signal", choices=["position", "speed", "magnitude"], default="position")
     e.add_argument("--dt", type=bounded(float, 1e-4, 10.0), default=0.01, help="resampling step [s] for --em (default 0.01)")
-    e.add_argument("--savgol", type=int, help="Savitzky–Golay window [samples], odd, or 0 for off (default 11 with --em, off with --truth)")
+    e.add_argument("--savgol", type=int, help="Savitzky–Golay window (order 2), odd, or 0 for off: with --em in samples of "
+                   "the common --dt grid, applied after resampling (default 11: 0.11 s at 0.01 s); with --truth in "
+                   "the estimate's rows (default off)")
     e.add_argument("--out", help="report JSON (a PNG plot is written next to it)")
     e.add_argument("--plot", help="plot PNG path (default: next to --out)")
     e.add_argument("--no-plot", action="store_true")
@@ -103,10 +108,13 @@ def cmd_simulate(args) -> int:
     if args.width < 64 or args.height < 48:
         raise TrocarposeError(f"image size {args.width}x{args.height} is too small")
     cfg = SimConfig(frames=args.frames, fps=args.fps, motion=args.motion, width=args.width, height=args.height,
-                    focal_px=args.focal, seed=args.seed, layout=layout)
+                    focal_px=args.focal, seed=args.seed, layout=layout, em_rate_hz=args.em_rate,
+                    em_noise_rms_mm=args.em_noise)
     info = simulate(args.out, cfg, progress=not args.no_progress)
-    print(f"wrote {info['frames']} frames to {Path(args.out) / 'frames'}: both markers in view {info['both_visible']}, "
-          f"one {info['one_visible']}, none {info['none_visible']}, instrument passing {info['occluded_frames']}")
+    every = "both markers" if len(layout.ids) == 2 else f"all {len(layout.ids)} markers"
+    print(f"wrote {info['frames']} frames to {Path(args.out) / 'frames'} (times in timestamps.csv): {every} in view "
+          f"{info['all_visible']}, some {info['one_visible']}, none {info['none_visible']}, instrument passing "
+          f"{info['occluded_frames']}")
     if info["interrupted"]:
         _eprint(f"trocarpose markers simulate: {stop_word()} after {info['frames']} of {args.frames} frames; "
                 "the ground truth, EM stream and fiducials cover those")
@@ -227,7 +235,11 @@ def cmd_evaluate(args) -> int:
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
-    plot = args.plot or (str(Path(args.out).with_suffix(".png")) if args.out else None)
+    plot = args.plot
+    if plot is None and args.out:  # beside the report; never over it (`--out r.png` is the report)
+        plot = str(Path(args.out).with_suffix(".png"))
+        if Path(plot).resolve() == Path(args.out).resolve():
+            plot = str(Path(args.out).with_name(Path(args.out).stem + "_plot.png"))
     if plot and not args.no_plot and report["n"] > 0:
         plot_report(series, report, plot, title)
         print(f"plot: {plot}")
@@ -280,6 +292,15 @@ def cmd_register(args) -> int:
     if not 0.5 < reg.spread_ratio < 2.0:  # whether or not the scale is fitted
         _eprint(f"warning: the target fiducials spread {reg.spread_ratio:.4g}x as wide as the source's: are the two "
                 "files in different units (mm vs m)?")
+    if len(reg.ids) >= 4:
+        # a rotation cannot map a left-handed frame onto a right-handed one: its best fit is mm off,
+        # while the same points mirrored fit to the measurement noise
+        other = register_fiducials(src, tgt, with_scale=args.scale, source_threshold=args.source_mad,
+                                   target_threshold=args.target_mad, flip_source_z=not args.flip_source_z)
+        if other.fre_mm < 0.5 * reg.fre_mm and reg.fre_mm - other.fre_mm > 0.2:
+            flag = "without --flip-source-z" if args.flip_source_z else "with --flip-source-z"
+            _eprint(f"warning: the source fiducials mirrored fit {other.fre_mm:.3f} mm against {reg.fre_mm:.3f} mm: "
+                    f"is one frame left-handed (a z axis flipped)? Register {flag}")
     for name, ids in reg.few_rows.items():
         _eprint(f"warning: {name} fiducial(s) {', '.join(map(str, ids))}: fewer than 3 rows each, so not checked "
                 "for outliers (repeat each measurement 3 or more times)")

@@ -20,10 +20,6 @@ class MarkerDetection:
     def center(self) -> np.ndarray:
         return self.corners.mean(axis=0)
 
-    @property
-    def side_px(self) -> float:
-        return float(np.mean(np.linalg.norm(self.corners - np.roll(self.corners, 1, axis=0), axis=1)))
-
 
 def _line_fit(pts: np.ndarray):
     """Total-least-squares line through (N,2) points, with one pass of MAD outlier rejection:

@@ -8,7 +8,8 @@ import numpy as np
 
 from ..errors import TrocarposeError
 from .metrics import error_table
-from .signals import TimeSeries, drop_nan, estimate_clock_offset, median_spacing, resample, savgol, synchronise
+from .signals import (TimeSeries, drop_nan, estimate_clock_offset, median_spacing, resample, savgol, sort_unique,
+                      synchronise)
 
 
 STATUSES = ("measured", "predicted", "lost")  # what `markers track` writes
@@ -191,6 +192,8 @@ def evaluate_em(
     em, n_em_nan = drop_nan(em)
     if len(cam) < 10 or len(em) < 10:
         raise TrocarposeError(f"too few valid samples to compare ({len(cam)} estimate, {len(em)} EM)")
+    # repeated times are refused here, naming the file and the user's own (camera-frame) numbers
+    cam, em = sort_unique(cam), sort_unique(em)
     T = np.asarray(T_tracker_from_camera, float)
     mapped = TimeSeries(cam.t, cam.xyz @ T[:3, :3].T + T[:3, 3], name="estimate (tracker frame)")
     warnings = unit_warnings(mapped.xyz, em.xyz, "EM stream")

@@ -19,6 +19,7 @@ import numpy as np
 from ..errors import TrocarposeError
 from ..geometry import quat_to_R
 from ..io.text import read_csv_text
+from .signals import cut_last_row
 
 MAD_SCALE = 1.4826  # makes the MAD a consistent estimator of σ for Gaussian data
 
@@ -149,9 +150,12 @@ def read_fiducials(path: str | Path) -> dict[int, np.ndarray]:
 def read_fiducials_counted(path: str | Path) -> tuple[dict[int, np.ndarray], int]:
     """As :func:`read_fiducials`, also returning the number of rows skipped for NaNs."""
     path = Path(path)
-    rows = [r for r in csv.reader(read_csv_text(path).splitlines()) if any(c.strip() for c in r)]
+    text = read_csv_text(path)
+    rows = [r for r in csv.reader(text.splitlines()) if any(c.strip() for c in r)]
     if not rows:
         raise TrocarposeError(f"{path}: empty file")
+    if cut_last_row(text, rows):  # a cut number reads as another point; a cut row as a NaN one
+        raise TrocarposeError(f"{path}: line {len(text.splitlines())}: the file ends in the middle of a row (cut short?)")
     head = [c.strip() for c in rows[0]]
     need = ["id", "x_mm", "y_mm", "z_mm"]
     if any(c not in head for c in need):

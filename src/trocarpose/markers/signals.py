@@ -62,6 +62,31 @@ def _num(cell: str) -> float:
     return float(s)
 
 
+def _decimals(cell: str) -> int:
+    c = cell.strip()
+    return len(c.split(".", 1)[1]) if "." in c else 0
+
+
+def cut_last_row(text: str, rows: list[list[str]]) -> bool:
+    """Whether a CSV's last row is a file cut short mid-write (a copy, a recording stopped): no line
+    end after it, and fewer fields than the header, or its last cell shorter than that column's
+    fixed format in every row before (``166.35`` cut to ``16``, which reads as a number), or
+    empty where no row before is (judged from 3 rows or more)."""
+    if not text or text.endswith(("\n", "\r")) or len(rows) < 2:
+        return False
+    last = rows[-1]
+    if len(last) < len(rows[0]):
+        return True
+    k = len(last) - 1
+    before = [r[k] for r in rows[1:-1] if len(r) > k]
+    if len(before) < 3 or not all(c.strip() for c in before):  # too few rows to know a fixed format
+        return False
+    if not last[k].strip():
+        return True
+    formats = {_decimals(c) for c in before}
+    return len(formats) == 1 and _decimals(last[k]) < formats.pop()
+
+
 def read_timeseries(path: str | Path) -> TimeSeries:
     """Read a ``timestamp_s,x_mm,y_mm,z_mm[,...]`` CSV; missing columns or text in number cells
     raise TrocarposeError naming the file, line and column."""
@@ -69,10 +94,9 @@ def read_timeseries(path: str | Path) -> TimeSeries:
     text = read_csv_text(path)
     lines = text.splitlines()
     rows = list(csv.reader(lines))
-    # Our writers end every row with a newline; a last row without one and with fewer fields than
-    # the header is a file cut short (a copy or a recording stopped mid-write), not a short row.
-    cut = bool(text) and not text.endswith(("\n", "\r")) and len(rows) > 1 and len(rows[-1]) < len(rows[0])
-    if cut:
+    # Our writers end every row with a newline; a last row without one that is short of the
+    # header's fields, or of its column's format, is a file cut short, not a short row.
+    if cut_last_row(text, [r for r in rows if any(c.strip() for c in r)]):
         raise TrocarposeError(f"{path}: line {len(lines)}: the file ends in the middle of a row (cut short?)")
     while rows and not any(c.strip() for c in rows[0]):
         rows.pop(0)

@@ -393,6 +393,10 @@ def _render_frames(cfg: SimConfig, cam, motion, renderer, render_rng, writer, gt
         visible.append(vis)
 
 
+MIN_FPS, MAX_FPS = 1.0, 1000.0
+MAX_DURATION_S = 3600.0
+MIN_EM_RATE_HZ, MAX_EM_RATE_HZ = 1.0, 1000.0
+
 SIDE_FILES = ("ground_truth.csv", "em_tracker.csv", "fiducials_camera.csv", "fiducials_tracker.csv",
               "T_tracker_from_camera.json")
 
@@ -407,12 +411,20 @@ def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
     out = Path(out)
     if cfg.frames < 1:
         raise TrocarposeError(f"--frames must be at least 1, got {cfg.frames}")
-    if cfg.fps <= 0:
-        raise TrocarposeError(f"--fps must be positive, got {cfg.fps}")
+    if not MIN_FPS <= cfg.fps <= MAX_FPS:
+        raise TrocarposeError(f"--fps must be {MIN_FPS:g}-{MAX_FPS:g} frames/s, got {cfg.fps:g}")
+    if cfg.frames / cfg.fps > MAX_DURATION_S:  # the EM stream and motion are sampled over the whole duration
+        raise TrocarposeError(f"--frames {cfg.frames} at --fps {cfg.fps:g} is {cfg.frames / cfg.fps:.0f} s of recording; "
+                              f"at most {MAX_DURATION_S:.0f} s")
+    if not (MIN_EM_RATE_HZ <= cfg.em_rate_hz <= MAX_EM_RATE_HZ and np.isfinite(cfg.em_noise_rms_mm)
+            and cfg.em_noise_rms_mm >= 0):
+        raise TrocarposeError(f"the EM tracker needs a rate of {MIN_EM_RATE_HZ:g}-{MAX_EM_RATE_HZ:g} Hz and a noise "
+                              f">= 0 mm, got {cfg.em_rate_hz:g} Hz and {cfg.em_noise_rms_mm:g} mm")
     frames_dir = out / "frames"
     if frames_dir.exists() and any(frames_dir.iterdir()):
         for p in frames_dir.glob("*.png"):
             p.unlink()
+        (frames_dir / "timestamps.csv").unlink(missing_ok=True)
     # An earlier run's side files must not outlive its frames: a run stopped before writing its own
     # would leave new frames beside old ground truth, which `markers evaluate` would score silently.
     for name in SIDE_FILES:
@@ -438,6 +450,10 @@ def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
     n_done = len(gt_rows)
     duration = n_done / cfg.fps
     _write_csv(out / "ground_truth.csv", ["frame", "timestamp_s", "x_mm", "y_mm", "z_mm"], gt_rows)
+    # the frames' times beside them: `markers track` reads a folder at 30 fps without them, and an
+    # EM stream synchronised to frames of another rate would be stretched in time, silently
+    _write_csv(frames_dir / "timestamps.csv", ["name", "timestamp_s"],
+               [[writer.pattern.format(int(r[0])), r[1]] for r in gt_rows])
 
     # EM tracker: the trocar sensor seen from the instrument's EM sensor, i.e. a frame rigidly
     # attached to the camera, so T_tracker_from_camera is constant.
@@ -479,7 +495,7 @@ def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
     return {
         "frames": n_done,
         "interrupted": n_done < cfg.frames,
-        "both_visible": int(sum(all(i in v for i in ids) for v in visible)),
+        "all_visible": int(sum(all(i in v for i in ids) for v in visible)),
         "one_visible": int(sum(0 < len(v) < len(ids) for v in visible)),
         "none_visible": int(sum(len(v) == 0 for v in visible)),
         "occluded_frames": int(sum(motion.occluder(i / cfg.fps) is not None for i in range(n_done))),

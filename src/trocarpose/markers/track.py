@@ -10,7 +10,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import TrocarposeError
-from ..io.frames import Frame, FrameSource, to_bgr8
+from ..io.frames import BitDepth, Frame, FrameSource, to_bgr8
 from .detect import ArucoMarkerDetector, MarkerDetection
 from .kalman import STATUS_LOST, STATUS_MEASURED, STATUS_PREDICTED, ConstantVelocityKalman, is_time
 from .layout import MarkerLayout
@@ -70,6 +70,7 @@ class MarkerTrocarTracker:
         # not printed at 100 % silently turns every two-marker frame into a one-marker fit.
         self.multi_marker_frames = 0
         self.disagreements: list[tuple[tuple[int, int], float, float]] = []
+        self._depth = BitDepth()  # 16-bit frames handed in directly: one depth for the stream
 
     def process(self, frame: Frame) -> TrackRow:
         meas, dets, note = None, [], ""
@@ -79,7 +80,7 @@ class MarkerTrocarTracker:
                             f"timestamp {frame.timestamp_s!r} is not a finite number of seconds")
         if frame.image is not None:
             try:  # the ArUco detector takes 8-bit images: convert as every other frame reader does
-                frame = Frame(frame.index, frame.timestamp_s, to_bgr8(frame.image), frame.name, frame.error)
+                frame = Frame(frame.index, frame.timestamp_s, to_bgr8(frame.image, self._depth), frame.name, frame.error)
             except ValueError as exc:
                 frame = Frame(frame.index, frame.timestamp_s, None, frame.name, f"cannot process {frame.name}: {exc}")
         if frame.image is None:

@@ -23,6 +23,14 @@ def model_path(name: str, model_dir: str | Path | None = None) -> Path:
         raise TrocarposeError(f"{d}: is a file; --models takes the folder that holds {name}")
     p = d / name
     if not p.exists():
+        shipped = default_model_dir() / name
+        if model_dir is not None and d.is_dir() and any(d.glob("*.onnx")) and shipped.exists():
+            # a folder with only the network a user trained (a fine-tuned pose.onnx): the other is the shipped one
+            stem = Path(name).stem
+            files = sorted(f.name for f in default_model_dir().glob(f"{stem}*") if f.suffix in (".onnx", ".json", ".npz"))
+            raise TrocarposeError(f"{p}: model file not found; a model folder holds every network the command "
+                                  f"runs: to use the shipped {stem} with yours, copy {', '.join(files)} from "
+                                  f"{default_model_dir()} into {d}")
         raise TrocarposeError(
             f"{p}: model file not found (train one with `trocarpose train` and `trocarpose export`, "
             "or pass --models DIR)"
@@ -43,6 +51,15 @@ def check_onnx_hash(onnx_path: str | Path, config: dict, config_path: str | Path
     if got != want:
         raise TrocarposeError(f"{onnx_path}: not the network {Path(config_path).name} was exported with (its "
                               "onnx_sha256 differs); copy the .onnx and .json of one `trocarpose export` together")
+
+
+def check_channel_order(config: dict, where: str) -> None:
+    """Refuse a model config whose ``channel_order`` is not BGR: every reader here hands the
+    networks OpenCV's BGR pixels, so a model trained on RGB ones would see red for blue, silently."""
+    order = config.get("channel_order", "BGR") if isinstance(config, dict) else "BGR"
+    if not (isinstance(order, str) and order.strip().upper() == "BGR"):
+        raise TrocarposeError(f"{where}: channel_order {order!r} is not supported: the models take BGR pixels "
+                              "(as OpenCV decodes them)")
 
 
 def open_session(onnx_path: str | Path, threads: int | None = None):

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..datasets.bop import dataset_fingerprint
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, no_progress
 from .allocentric import ego_to_allo_R, ego_to_allo_axis
 from .crop import CropBox, positional_encoding, ray_direction, warp_crop
 from .translation import DZ0, encode_translation
@@ -113,7 +113,7 @@ def build_cache(root: str | os.PathLike, split: str | None, cache_dir: str | os.
         return out
     keys = ("img", "mask", "box0", "K", "size", "R", "t", "bbox", "visib")
     acc: dict[str, list] = {k: [] for k in keys}
-    for s in tqdm(ds, desc=f"pose cache {root.name}/{ds.split}", disable=not progress, file=None):
+    for s in tqdm(ds, desc=f"pose cache {root.name}/{ds.split}", disable=not progress or no_progress(), file=None):
         todo = _cached_instances(s, min_visib)  # (crop_ids names the same instances)
         if not todo:
             continue

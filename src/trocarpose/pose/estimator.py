@@ -80,8 +80,17 @@ class PoseEstimator:
         self.crop_size = int(config["crop_size"])
         self.context = float(config["context"])
         self.min_side = float(config.get("min_side", 24.0))
-        self.mean = float(np.mean(config.get("mean", 0.5)))
-        self.std = float(np.mean(config.get("std", 0.25)))
+        from ..models import check_channel_order
+
+        where = str(Path(onnx_path).with_suffix(".json"))
+        check_channel_order(config, where)
+        for key, default in (("mean", 0.5), ("std", 0.25)):
+            v = np.asarray(config.get(key, default), dtype=float).reshape(-1)
+            if v.size == 0 or not np.all(np.isfinite(v)) or np.ptp(v) > 1e-9 or (key == "std" and v[0] <= 0):
+                # crops, their contrast measure and the positional channels share one normalisation
+                raise TrocarposeError(f"{where}: {key} must be one finite number (or equal ones per channel)"
+                                      f"{', positive' if key == 'std' else ''}, got {config.get(key)!r}")
+            setattr(self, key, float(v[0]))
         self.dz0 = float(config["dz0"])
         self.temperature = float(config.get("temperature", 0.07))  # the InfoNCE temperature of training
         # Median (δx, δy, δz) offset measured on validation data at export (0 for older models).

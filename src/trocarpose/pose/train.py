@@ -20,7 +20,7 @@ import numpy as np
 
 from ..cli.options import FRACTION, NONNEGATIVE, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, bounded
 from ..detect.export import RESUME_EFFECTS, read_checkpoint
-from ..errors import TrocarposeError, require_torch
+from ..errors import TrocarposeError, no_progress, require_torch
 from .data import SCALE_JITTER, SHIFT_JITTER
 
 DEFAULTS = dict(crop_size=64, context=2.0, min_side=24.0, emb_dim=64, widths=[16, 32, 64, 96],
@@ -448,13 +448,12 @@ def nearest_axis_error_deg(axis: np.ndarray, true_axis: np.ndarray, R_allo: np.n
     """Axis error [deg] of an estimate (3,) (camera frame) against the true axis (3,) or, for a
     symmetric object (``readings`` (S,3,3), :func:`_readings`), against the nearest of the axes it
     looks the same with: R_allo (3,3, the allocentric truth) S e_z, taken to the camera frame by
-    the crop's ``ray`` (3,).  atan2(|u x v|, u.v) as in geometry.angle_between_deg."""
+    the crop's ``ray`` (3,)."""
+    from ..geometry import angle_between_deg
     from .allocentric import allo_to_ego_axis
 
     if readings is None:
-        return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(axis, true_axis)), axis @ true_axis)))
-    from ..geometry import angle_between_deg
-
+        return float(angle_between_deg(axis, true_axis))  # NaN for a zero vector, not 0°
     return float(np.min(angle_between_deg(allo_to_ego_axis((R_allo @ readings)[:, :, 2], ray), axis[None])))
 
 
@@ -531,7 +530,7 @@ def train_pose(args) -> int:
             print(f"{out}: already trained for {done} epochs (raise --epochs to continue)", file=sys.stderr)
             return 0
     holdout = validated = None  # without --val: the names of the held-out crops (config.json "holdout")
-    from ..datasets.bop import folders_overlap
+    from ..datasets.bop import folders_overlap, same_origin
 
     # best.pt and the export's calibration would be chosen on training crops (the crops are
     # compared only where the folders can share images: listing a large set takes seconds)
@@ -542,6 +541,10 @@ def train_pose(args) -> int:
         if same:
             raise TrocarposeError(f"--val: {len(same)} of its {len(val_ids)} crops are training crops too (e.g. "
                                   f"{same[0]}); validate on other images, or leave --val out to hold some out")
+    if _arg(args, "val"):
+        why = same_origin(data, split, args.val, _arg(args, "val_split"))
+        if why:
+            raise TrocarposeError(f"--val: {why}")
     if not _arg(args, "val"):  # from the labels alone: a hold-out that is refused refuses before the crops are cut
         ids = [k for d in data for k in crop_ids(d, split, min_visib)]
         if not ids:  # the cache's own reason, not "all held out"
@@ -654,8 +657,10 @@ def train_pose(args) -> int:
         for line in _changed_pose_settings(before, run_cfg, args):
             print(f"warning: resuming with {line}", file=sys.stderr)
         # (an older checkpoint has no "session": its config.json says no more than
-        # which --val it had, so a hold-out run is not judged changed by it)
-        if any(before.get(k) != session.get(k) for k in ("val", "val_split", "validated") if k in before):
+        # which --val it had, so a hold-out run is not judged changed by it; nor by a --val-split,
+        # which a hold-out run does not read)
+        compared = ("val", "validated") + (("val_split",) if session.get("val") else ())
+        if any(before.get(k) != session.get(k) for k in compared if k in before):
             best = float("inf")  # a score on other validation data is no bar to beat
             print("train pose: the validation data changed: best.pt is chosen afresh from this session on",
                   file=sys.stderr)
@@ -702,7 +707,7 @@ def train_pose(args) -> int:
                                              drop_last=True)
         sums = {"loss": 0.0, "loss_rot": 0.0, "loss_mask": 0.0, "loss_trans": 0.0, "loss_axis": 0.0}
         n_b = 0
-        bar = tqdm(loader, desc=f"pose epoch {epoch + 1}/{epochs}", total=steps, file=sys.stderr)
+        bar = tqdm(loader, desc=f"pose epoch {epoch + 1}/{epochs}", total=steps, file=sys.stderr, disable=no_progress())
         for b in bar:
             tf = (time.time() - t0) / 60.0 / max_min if max_min > 0 else 0.0
             for gparam in opt.param_groups:

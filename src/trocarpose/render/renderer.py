@@ -329,10 +329,6 @@ class Renderer:
             for obj in (m.vao_shade, m.vao_id, m.vao_mask, *m.buffers):
                 obj.release()
 
-    @property
-    def mesh_keys(self) -> list[str]:
-        return list(self._meshes)
-
     def release(self) -> None:
         """Free every GL object and the context; the renderer cannot be used afterwards."""
         if getattr(self, "_released", True):

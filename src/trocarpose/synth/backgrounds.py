@@ -19,7 +19,6 @@ import cv2
 import numpy as np
 
 from ..errors import TrocarposeError
-from ..io.images import read_image_or_raise
 
 
 
@@ -219,8 +218,9 @@ def load_user_backgrounds(folder: str | os.PathLike) -> list[Path]:
 
 
 def user_background(path: Path, rng: np.random.Generator, h: int, w: int) -> np.ndarray:
-    img = read_image_or_raise(path, "background image")
-    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    from ..io.frames import read_bgr8
+
+    img = cv2.cvtColor(read_bgr8(path, "background image"), cv2.COLOR_BGR2RGB)
     ih, iw = img.shape[:2]
     s = max(w / iw, h / ih) * rng.uniform(1.0, 1.3)  # cover the frame, random crop
     img = cv2.resize(img, (max(w, int(round(iw * s))), max(h, int(round(ih * s)))), interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)

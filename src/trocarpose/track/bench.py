@@ -227,6 +227,9 @@ def cmd_bench(args) -> int:
         raise TrocarposeError(f"--warmup {args.warmup} leaves none of the {args.frames} --frames to time")
     if not 1 <= args.quality <= 100:
         raise TrocarposeError(f"--quality: JPEG quality must be 1..100, got {args.quality}")
+    if args.jitter and getattr(args, "no_knn", False):
+        raise TrocarposeError("--jitter compares the kNN codebook search with the full one: --no-knn leaves "
+                              "nothing to compare (give --knn K to choose the kNN arm's K)")
     require_models(args.models)
     quiet = False
     log = sys.stderr

@@ -139,7 +139,7 @@ def cmd_demo(args) -> int:
     report["timing"] = {"render_s": round(t1 - t0, 2), "track_s": round(t2 - t1, 2),
                         "track_ms_median": round(float(np.median(stats.total_ms)), 2) if stats.total_ms else None,
                         "track_ms_p99": round(float(np.percentile(stats.total_ms, 99)), 2) if stats.total_ms else None}
-    (out / "report.json").write_text(json.dumps(report, indent=2))
+    (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False))  # strict JSON
     plot_report({**report, "series": series}, out / "report.png")
     print(format_table(report))
     print(f"tracking: {stats.summary()}")

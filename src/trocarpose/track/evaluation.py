@@ -5,6 +5,11 @@ distance between the track's box centre and the projected model box centre (Hung
 ``gate`` x the ground-truth box size).  Errors follow the Colibri5 paper (axis angle error,
 per-axis absolute translation error) and CLEAR-MOT for identities (Bernardin & Stiefelhagen,
 2008: an id switch is a matched id that differs from the id that trocar last had).
+
+The gate is wider than ``trocarpose eval``'s (0.5 x the box): a track a box width off is scored
+as that trocar's, with its large error, not as a false track (CLEAR-MOT's distance threshold),
+so the error figures keep the frames where tracking drifted.  A trocar in a track line whose
+axis or position is null (strict JSON's NaN) is left out of that frame's scores and ids.
 """
 
 from __future__ import annotations
@@ -62,6 +67,8 @@ def evaluate_tracks(poses: list[dict], truth: list[dict], gate: float = 1.5) -> 
         false_tracks += len(trs) - len(m)
         for gi, ti in m:
             g, t = f["trocars"][gi], trs[ti]
+            if not (_finite(t.get("axis"), 3) and _finite(t.get("position_mm"), 3)):
+                continue  # a track line with null numbers (strict JSON's NaN) has no pose to score
             s = series[g["trocar"]]
             s["frame"].append(f["frame"])
             s["axis_err"].append(float(angle_between_deg(np.asarray(g["axis"]), np.asarray(t["axis"]))))
@@ -106,6 +113,14 @@ def evaluate_tracks(poses: list[dict], truth: list[dict], gate: float = 1.5) -> 
         "series": {str(n): series[n] for n in names},
     }
     return report
+
+
+def _finite(v, n: int) -> bool:
+    try:
+        a = np.asarray(v, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        return False
+    return a.size == n and bool(np.all(np.isfinite(a)))
 
 
 def _error_stats(e: np.ndarray, d: np.ndarray) -> dict:

@@ -130,10 +130,6 @@ class KalmanBox:
         self.P = IKH @ self.P @ IKH.T + K @ R @ K.T  # Joseph form: stays symmetric positive definite
         return self.box
 
-    def innovation_cov(self) -> np.ndarray:
-        """S (4,4) for a measurement of the current box size (gating)."""
-        return _H @ self.P @ _H.T + self.measurement_noise(self.x[:4])
-
     @property
     def box(self) -> np.ndarray:
         """Current (x, y, w, h) [px]."""
