@@ -380,7 +380,9 @@ def test_ctrl_c_leaves_a_usable_dataset_of_the_images_done(run, tmp_path, monkey
     argv = list(run["argv"])
     argv[argv.index("--out") + 1] = str(tmp_path / "bop")
     assert main(argv) == 130
-    assert "interrupted" in capsys.readouterr().err
+    captured = capsys.readouterr()
+    assert "interrupted" in captured.err
+    assert "interrupted: 2 of the sessions' 27 images were gone through" in captured.out + captured.err
     ds = load_bop(tmp_path / "bop")
     report = json.loads((tmp_path / "bop" / "annotation_report.json").read_text())
     # calls 1-2 are the two sessions' reference boards, 3-4 the first two images; the fifth is stopped

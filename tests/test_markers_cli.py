@@ -138,7 +138,15 @@ def test_a_layout_whose_spacing_is_wrong_is_warned(sim, tmp_path, capsys):
     assert measured == pytest.approx(2 * xs[0], abs=0.3)
     assert main(["markers", "track", str(sim / "frames"), "--camera", str(sim / "camera.json"), "--layout",
                  str(sim / "layout.json"), "--out", str(tmp_path / "ok.csv"), "--no-progress"]) == 0
-    assert "did not fit the layout" not in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "did not fit the layout" not in err and "each located alone" not in err
+    # 10 % off (8.8 mm for 8): the joint fit still passes, 1.7 mm off; the spacing is said
+    near = dict(lay, markers=[dict(m, center_mm=[1.1 * m["center_mm"][0], *m["center_mm"][1:]]) for m in lay["markers"]])
+    (tmp_path / "n.json").write_text(json.dumps(near))
+    assert main(["markers", "track", str(sim / "frames"), "--camera", str(sim / "camera.json"), "--layout",
+                 str(tmp_path / "n.json"), "--out", str(tmp_path / "n.csv"), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "markers 2 and 3, each located alone, are" in err and f"the layout says {2.2 * xs[0]:.2f} mm" in err
 
 
 def test_corrupt_frame_gets_a_row_and_a_warning(sim, tmp_path, capsys):
@@ -418,3 +426,24 @@ def test_register_says_when_a_mirrored_frame_fits_and_evaluate_keeps_its_report(
     assert main(["markers", "evaluate", "--estimate", str(est), "--truth", str(sim / "ground_truth.csv"),
                  "--out", str(tmp_path / "r.png")]) == 0
     assert json.loads((tmp_path / "r.png").read_text())["euclidean"] and (tmp_path / "r_plot.png").is_file()
+
+
+def test_a_layout_with_a_typo_or_in_metres_and_the_wrong_dictionary_are_named(sim, tmp_path, capsys):
+    """A misspelt key fell back to a default, a layout in metres was taken as 3 µm markers, and a
+    wrong dictionary lost every frame with "never seen (detected ids: none)" alone."""
+    from trocarpose.errors import TrocarposeError
+    from trocarpose.markers.layout import layout_from_dict
+
+    lay = json.loads((sim / "layout.json").read_text())
+    with pytest.raises(TrocarposeError, match="unknown key\\(s\\) 'dictonary'"):
+        layout_from_dict({**lay, "dictonary": "DICT_4X4_50"})
+    with pytest.raises(TrocarposeError, match="markers\\[0\\]: unknown key\\(s\\) 'sise_mm'"):
+        layout_from_dict({**lay, "markers": [{**lay["markers"][0], "sise_mm": 3.0}] + lay["markers"][1:]})
+    metres = {**lay, "markers": [{**m, "size_mm": m["size_mm"] / 1000, "center_mm": [v / 1000 for v in m["center_mm"]]}
+                                 for m in lay["markers"]]}
+    with pytest.raises(TrocarposeError, match="are the layout's lengths in metres"):
+        layout_from_dict(metres)
+    assert main(["markers", "track", str(sim / "frames"), "--camera", str(sim / "camera.json"), "--layout",
+                 str(sim / "layout.json"), "--dictionary", "DICT_5X5_50", "--out", str(tmp_path / "e.csv"),
+                 "--no-progress"]) == 0
+    assert "no DICT_5X5_50 marker was found in any frame; is that the markers' dictionary" in capsys.readouterr().err

@@ -192,3 +192,22 @@ def test_frame_pairing_is_checked_against_the_timestamps():
     assert rep["paired_by"] == "frame" and any("apart in time" in w for w in rep["warnings"])
     rep, _ = evaluate_truth(est, TimeSeries(t, xyz, frames, name="truth"))
     assert rep["warnings"] == []
+
+
+def test_lagged_correlation_matches_a_loop_over_the_lags():
+    """The FFT form of the clock search's correlation equals the direct one, lag by lag, with a
+    constant channel (counted 0) and windows cut at either end."""
+    from trocarpose.markers.signals import lagged_correlation
+
+    rng = np.random.default_rng(0)
+    sa = np.cumsum(rng.normal(size=(300, 3)), axis=0) + 100.0
+    sb = np.cumsum(rng.normal(size=(200, 3)), axis=0) - 50.0
+    sb[:, 1] = 3.0
+    shifts = np.arange(-190, 290)
+    direct = []
+    for s in shifts:
+        i0, i1 = max(0, s), min(len(sa), len(sb) + s)
+        A, B = sa[i0:i1] - sa[i0:i1].mean(0), sb[i0 - s:i1 - s] - sb[i0 - s:i1 - s].mean(0)
+        den = np.sqrt((A ** 2).sum(0) * (B ** 2).sum(0))
+        direct.append(np.mean(np.where(den > 0, (A * B).sum(0) / np.where(den > 0, den, 1), 0.0)))
+    np.testing.assert_allclose(lagged_correlation(sa, sb, shifts), direct, atol=1e-10)

@@ -190,6 +190,7 @@ class AnnotationReport:
     max_reproj_px: float
     sessions: list[SessionResult]
     interrupted: bool = False  # Ctrl-C: the dataset and this report hold the images done before it
+    n_listed: int = 0  # the images of every session's folder, gone through or not
 
     def to_json(self) -> dict:
         return {
@@ -221,6 +222,8 @@ class AnnotationReport:
             lines += [f"  warning: {w}" for w in s.warnings]
         n = sum(len(s.frames) for s in self.sessions)
         k = sum(len(s.annotated) for s in self.sessions)
+        if self.interrupted:
+            lines.append(f"interrupted: {n} of the sessions' {self.n_listed} images were gone through")
         lines.append(f"{k} of {n} images annotated in {len(self.sessions)} scene(s) -> {self.out_dir} "
                      f"(QA overlays in {self.out_dir / 'qa'}, report {self.out_dir / 'annotation_report.json'})")
         return "\n".join(lines)
@@ -552,8 +555,8 @@ def annotate(
                 qa_names.add(qa_name)
                 try:
                     img = _load_undistorted(p, cam)
-                except TrocarposeError as exc:
-                    fr.reason = str(exc)
+                except TrocarposeError as exc:  # the report names the image already
+                    fr.reason = str(exc).removeprefix(f"{p}: ")
                     continue
                 bp = estimate_board_pose(img, wcam, board, p.name, min_markers=min_markers)
                 fr.n_markers = bp.n_markers
@@ -625,7 +628,7 @@ def annotate(
         writer.remove_unrecorded()
     writer.close(coco=True)
     report = AnnotationReport(out_dir, anchored[0][3], any(c.has_distortion for _, _, c, _ in anchored), board.text,
-                              max_reproj_px, results, interrupted)
+                              max_reproj_px, results, interrupted, sum(len(images) for _, images, _, _ in anchored))
     from ..datasets.jsonio import save_json
 
     save_json(out_dir / "annotation_report.json", report.to_json())

@@ -163,7 +163,9 @@ def cmd_track(args) -> int:
     never = [i for i in layout.ids if i not in tracker.seen_ids]
     if never:
         seen = ", ".join(str(i) for i in sorted(tracker.seen_ids)) or "none"
-        _eprint(f"warning: layout marker(s) {', '.join(map(str, never))} never seen (detected ids: {seen})")
+        hint = (f": no {tracker.detector.dictionary_name} marker was found in any frame; is that the markers' "
+                "dictionary (the layout's \"dictionary\", or --dictionary)?" if not tracker.seen_ids else "")
+        _eprint(f"warning: layout marker(s) {', '.join(map(str, never))} never seen (detected ids: {seen}){hint}")
     if interrupted:
         _eprint(f"trocarpose markers track: {stop_word()} after {len(rows)} frames; {args.out} holds those")
         return 130
@@ -220,11 +222,17 @@ def cmd_evaluate(args) -> int:
                                      max_offset_s=args.max_offset, sync_signal=args.sync_signal)
         title = f"{Path(args.estimate).name} vs {Path(args.em).name} (clock offset {report['clock_offset_s']:.4f} s)"
     print(format_table(report, title))
-    extra = [f"lost {report['n_lost']}"]
-    for k in ("n_predicted", "n_nan", "n_unmatched", "n_truth_missing", "n_truth_nan", "n_em_nan", "n_estimate_nan"):
-        if report.get(k):
-            extra.append(f"{k[2:].replace('_', ' ')} {report[k]}")
-    print("rows: " + ", ".join(extra))
+    if args.em:  # scored on the common grid: its samples, not the files' rows, are what n counts
+        print(f"scored: {report['n']} samples of the {report['grid_dt_s']:g}-s grid (predicted and short lost "
+              f"stretches of the estimate interpolated), {report.get('n_nan', 0)} more in gaps of either stream; "
+              f"rows left out: estimate lost {report['n_lost']}, estimate NaN {report['n_estimate_nan']}, "
+              f"EM NaN {report['n_em_nan']} of {report['n_em']}")
+    else:
+        extra = [f"lost {report['n_lost']}"]
+        for k in ("n_predicted", "n_nan", "n_unmatched", "n_truth_missing", "n_truth_nan"):
+            if report.get(k):
+                extra.append(f"{k[2:].replace('_', ' ')} {report[k]}")
+        print("rows: " + ", ".join(extra))
     if "by_markers_used" in report:
         for key, v in report["by_markers_used"].items():
             print(f"  markers {key or '-'}: n = {v['n']}, Euclidean RMSE {v['rmse']:.3f} mm")

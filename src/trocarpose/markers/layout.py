@@ -105,6 +105,11 @@ def _err(path, msg) -> TrocarposeError:
     return TrocarposeError(f"{path}: {msg}")
 
 
+LAYOUT_KEYS = {"dictionary", "markers", "note", "comment", "description"}
+MARKER_KEYS = {"id", "size_mm", "center_mm", "rotation", "note", "comment"}
+MIN_MARKER_MM = 0.2
+
+
 def layout_from_dict(d, path: str = "layout") -> MarkerLayout:
     """Validate a parsed layout; every problem names the marker and the field."""
     if not isinstance(d, dict):
@@ -118,11 +123,18 @@ def layout_from_dict(d, path: str = "layout") -> MarkerLayout:
     items = d.get("markers")
     if not isinstance(items, list) or not items:
         raise _err(path, "'markers' must be a non-empty list")
+    odd = sorted(set(d) - LAYOUT_KEYS)
+    if odd:  # a misspelt key ("dictonary") would fall back to the default without a word
+        raise _err(path, f"unknown key(s) {', '.join(map(repr, odd))} (a layout has {', '.join(sorted(LAYOUT_KEYS))})")
     markers, seen = [], set()
     for k, m in enumerate(items):
         where = f"markers[{k}]"
         if not isinstance(m, dict):
             raise _err(path, f"{where}: expected an object with 'id', 'size_mm', 'center_mm'")
+        odd = sorted(set(m) - MARKER_KEYS)
+        if odd:  # "sise_mm" would leave the size missing, "rotaton" the marker flat, unsaid
+            raise _err(path, f"{where}: unknown key(s) {', '.join(map(repr, odd))} (a marker has "
+                             f"{', '.join(sorted(MARKER_KEYS))})")
         mid = m.get("id")
         if isinstance(mid, bool) or not isinstance(mid, (int, float)) or int(mid) != mid:
             raise _err(path, f"{where}: 'id' must be an integer, got {mid!r}")
@@ -136,6 +148,9 @@ def layout_from_dict(d, path: str = "layout") -> MarkerLayout:
         size = m.get("size_mm")
         if not is_finite_number(size) or size <= 0:
             raise _err(path, f"{where}: 'size_mm' must be a positive number, got {size!r}")
+        if size < MIN_MARKER_MM:  # 0.003: metres, not millimetres
+            raise _err(path, f"{where}: 'size_mm' {size:g} mm is smaller than any printable marker "
+                             f"(< {MIN_MARKER_MM:g} mm): are the layout's lengths in metres? give them in mm")
         try:
             c = np.asarray(m.get("center_mm"), dtype=float).reshape(-1)
         except (TypeError, ValueError):

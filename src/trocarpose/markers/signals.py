@@ -245,6 +245,43 @@ def _signal(xyz: np.ndarray, kind: str, dt: float) -> np.ndarray:
     raise ValueError(f"unknown sync signal '{kind}' (speed, magnitude or position)")
 
 
+def lagged_correlation(sa: np.ndarray, sb: np.ndarray, shifts: np.ndarray) -> np.ndarray:
+    """Mean over channels of the Pearson correlation of ``sa`` (Na,C) and ``sb`` (Nb,C) over their
+    overlap at each shift s (sample i of a with sample i - s of b), (S,) for ``shifts`` (S,) ints;
+    a channel constant over the overlap counts 0.  Every lag at once: the windowed products are
+    one cross-correlation (FFT, scipy.signal.fftconvolve) and the window sums cumulative sums,
+    O(N log N) where a loop over the lags was O(N^2) (16 s for 2 minutes at 0.01 s)."""
+    from scipy.signal import fftconvolve
+
+    sa = np.asarray(sa, float).reshape(len(sa), -1)
+    sb = np.asarray(sb, float).reshape(len(sb), -1)
+    sa, sb = sa - sa.mean(axis=0), sb - sb.mean(axis=0)  # Pearson is shift-invariant; sums stay small
+    na, nb = len(sa), len(sb)
+    s = np.asarray(shifts, int)
+    i0, i1 = np.maximum(0, s), np.minimum(na, nb + s)
+    n = np.maximum(i1 - i0, 0).astype(float)[:, None]
+    zero = np.zeros((1, sa.shape[1]))
+    Pa, Pa2 = np.vstack([zero, np.cumsum(sa, axis=0)]), np.vstack([zero, np.cumsum(sa**2, axis=0)])
+    Pb, Pb2 = np.vstack([zero, np.cumsum(sb, axis=0)]), np.vstack([zero, np.cumsum(sb**2, axis=0)])
+    j0, j1 = np.clip(i0 - s, 0, nb), np.clip(i1 - s, 0, nb)
+    i0c, i1c = np.clip(i0, 0, na), np.clip(i1, 0, na)
+    Sa, Sa2 = Pa[i1c] - Pa[i0c], Pa2[i1c] - Pa2[i0c]
+    Sb, Sb2 = Pb[j1] - Pb[j0], Pb2[j1] - Pb2[j0]
+    # sum_i sa[i] sb[i - s] = full convolution of sa with sb reversed, at index s + nb - 1
+    Sab = np.column_stack([fftconvolve(sa[:, c], sb[::-1, c], mode="full") for c in range(sa.shape[1])])
+    Sab = Sab[np.clip(s + nb - 1, 0, na + nb - 2)]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n_ = np.where(n > 0, n, 1.0)
+        va = np.maximum(Sa2 - Sa**2 / n_, 0.0)
+        vb = np.maximum(Sb2 - Sb**2 / n_, 0.0)
+        cov = Sab - Sa * Sb / n_
+        den = np.sqrt(va * vb)
+        # rounding leaves a constant channel a variance of ~1e-13 of its square sum, not 0
+        flat = (va <= 1e-12 * np.maximum(Sa2, 1e-300)) | (vb <= 1e-12 * np.maximum(Sb2, 1e-300))
+        r = np.where((den > 0) & ~flat, cov / np.where(den > 0, den, 1.0), 0.0)
+    return np.where(n[:, 0] > 0, r.mean(axis=1), np.nan)
+
+
 def estimate_clock_offset(
     a: TimeSeries,
     b: TimeSeries,
@@ -278,28 +315,18 @@ def estimate_clock_offset(
     sa, sb = _signal(xa, signal, dt), _signal(xb, signal, dt)
     na_, nb_ = len(ga), len(gb)
     need = max(int(min_overlap * min(na_, nb_)), 10)
-    best = (-np.inf, 0)
-    scores = {}
     # Shift s pairs sample i of a with sample j = i - s of b; since ga[i] = ga0 + i dt and
     # gb[j] = gb0 + j dt, the offset gb[j] - ga[i] is (gb0 - ga0) - s dt.
-    for s in range(-(nb_ - need), na_ - need + 1):
-        i0, i1 = max(0, s), min(na_, nb_ + s)
-        if i1 - i0 < need:
-            continue
-        off = (gb[0] - ga[0]) - s * dt
-        if max_offset_s is not None and abs(off) > max_offset_s:
-            continue
-        A, B = sa[i0:i1], sb[i0 - s : i1 - s]
-        A = A - A.mean(axis=0)
-        B = B - B.mean(axis=0)
-        den = np.sqrt((A**2).sum(axis=0) * (B**2).sum(axis=0))
-        r = float(np.mean(np.where(den > 0, (A * B).sum(axis=0) / np.where(den > 0, den, 1), 0.0)))
-        scores[s] = r
-        if r > best[0]:
-            best = (r, s)
-    if not np.isfinite(best[0]):
+    shifts = np.arange(-(nb_ - need), na_ - need + 1)
+    r_all = lagged_correlation(sa, sb, shifts)
+    ok = (np.minimum(na_, nb_ + shifts) - np.maximum(0, shifts)) >= need
+    if max_offset_s is not None:
+        ok &= np.abs((gb[0] - ga[0]) - shifts * dt) <= max_offset_s
+    if not ok.any():
         raise TrocarposeError("streams do not overlap enough to synchronise (try a larger --max-offset or longer recordings)")
-    r0, s0 = best
+    scores = dict(zip(shifts[ok].tolist(), r_all[ok].tolist()))
+    k = int(np.argmax(np.where(ok, r_all, -np.inf)))
+    r0, s0 = float(r_all[k]), int(shifts[k])
     frac = 0.0
     if s0 - 1 in scores and s0 + 1 in scores:
         ym, y0, yp = scores[s0 - 1], r0, scores[s0 + 1]

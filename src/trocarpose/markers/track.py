@@ -35,6 +35,12 @@ class TrackRow:
     note: str = ""
 
 
+SPACINGS_KEPT = 5000
+# How far the median single-marker spacing may sit from the layout's before it is said: a 3-mm
+# marker's own depth noise averages out over frames; 0.8 mm in 8 mm cost 1.7 mm of error.
+SPACING_TOLERANCE_MM, SPACING_TOLERANCE_REL = 0.25, 0.04
+
+
 class MarkerTrocarTracker:
     """Per-frame trocar localisation from ArUco markers with temporal filtering.
 
@@ -70,6 +76,9 @@ class MarkerTrocarTracker:
         # not printed at 100 % silently turns every two-marker frame into a one-marker fit.
         self.multi_marker_frames = 0
         self.disagreements: list[tuple[tuple[int, int], float, float]] = []
+        # every such frame's worst pair (the last SPACINGS_KEPT): a spacing a few tenths of a mm
+        # off still fits the markers together within the reprojection limit, and costs mm
+        self.spacings: list[tuple[tuple[int, int], float, float]] = []
         self._depth = BitDepth()  # 16-bit frames handed in directly: one depth for the stream
 
     def process(self, frame: Frame) -> TrackRow:
@@ -131,8 +140,7 @@ class MarkerTrocarTracker:
         if len(seen) < 2:
             return
         self.multi_marker_frames += 1
-        if meas is not None and len(meas.markers_used) >= len(seen):
-            return
+        fitted = meas is not None and len(meas.markers_used) >= len(seen)
         # each marker's centre from itself alone; the pair whose distance is furthest from the
         # layout's names the problem (with 3 markers, the two lowest ids may agree)
         centres = {}
@@ -145,13 +153,18 @@ class MarkerTrocarTracker:
                   float(np.linalg.norm(self.layout.get(a).center_mm - self.layout.get(b).center_mm)))
                  for k, a in enumerate(ids) for b in ids[k + 1:]]
         if pairs:
-            self.disagreements.append(max(pairs, key=lambda q: abs(q[1] - q[2])))
+            worst = max(pairs, key=lambda q: abs(q[1] - q[2]))
+            self.spacings.append(worst)
+            del self.spacings[:-SPACINGS_KEPT]
+            if not fitted:
+                self.disagreements.append(worst)
 
     def layout_warning(self, min_fraction: float = 0.05) -> str | None:
-        """A warning when the layout's markers, seen together, often failed to fit it together."""
+        """A warning when the layout's markers, seen together, often failed to fit it together, or
+        fit it with their centres measured apart by other than the layout's spacing."""
         n = len(self.disagreements)
         if n < 3 or n < min_fraction * self.multi_marker_frames:
-            return None
+            return self._spacing_warning()
         pairs = {p for p, _, _ in self.disagreements}
         pair = max(pairs, key=lambda p: sum(q == p for q, _, _ in self.disagreements))
         measured = float(np.median([m for q, m, _ in self.disagreements if q == pair]))
@@ -160,6 +173,20 @@ class MarkerTrocarTracker:
                 f"the layout together (markers {pair[0]} and {pair[1]}: centres {measured:.2f} mm apart, the layout "
                 f"says {layout:.2f} mm), so fewer markers or none were used: is the layout right, and the markers "
                 "printed at 100 %?")
+
+    def _spacing_warning(self, min_frames: int = 10) -> str | None:
+        if len(self.spacings) < min_frames:
+            return None
+        pairs = {p for p, _, _ in self.spacings}
+        pair = max(pairs, key=lambda p: sum(q == p for q, _, _ in self.spacings))
+        measured = float(np.median([m for q, m, _ in self.spacings if q == pair]))
+        layout = next(l for q, _, l in self.spacings if q == pair)
+        if abs(measured - layout) <= max(SPACING_TOLERANCE_MM, SPACING_TOLERANCE_REL * layout):
+            return None
+        k = sum(q == pair for q, _, _ in self.spacings)
+        return (f"markers {pair[0]} and {pair[1]}, each located alone, are {measured:.2f} mm apart (median of {k} "
+                f"frames) where the layout says {layout:.2f} mm: the joint fit bends to the wrong spacing and can "
+                "be mm off; measure the layout again, and check the markers are printed at 100 %")
 
 
 def track_source(source: FrameSource, tracker: MarkerTrocarTracker, progress: bool = True, overlay=None,
