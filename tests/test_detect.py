@@ -184,7 +184,7 @@ def test_hard_negative_mining_and_resume(tiny_run, tmp_path):
     from trocarpose.cli import main
     from trocarpose.detect.data import POS_VISIB, load_detection_samples, read_image
     from trocarpose.detect.network import CenterNetTiny
-    from trocarpose.detect.heatmap import target_centers
+    from trocarpose.detect.heatmap import box_centers
     from trocarpose.detect.train import mine_hard_examples
 
     _, data, run = tiny_run
@@ -201,7 +201,7 @@ def test_hard_negative_mining_and_resume(tiny_run, tmp_path):
     for i in mined_images:
         s = samples[i]
         h, w = read_image(s.image_path).shape[:2]
-        want = target_centers(s.boxes, w, h)[s.visib >= POS_VISIB]
+        want = box_centers(s.boxes, w, h)[s.visib >= POS_VISIB]
         np.testing.assert_allclose(missed.get(i, np.zeros((0, 2))), want)
 
     run2 = tmp_path / "run2"
@@ -287,7 +287,7 @@ def test_export_parity_and_detector_inference(tiny_run):
     dets = det.detect(img, threshold=0.0)  # threshold 0: every local maximum, to exercise the decoding
     assert len(dets) > 0
     for d in dets:
-        assert d.bbox.shape == (4,) and 0 <= d.center_px[0] <= 159 and 0 <= d.center_px[1] <= 119
+        assert d.bbox.shape == (4,) and 0.5 <= d.center_px[0] <= 159.5 and 0.5 <= d.center_px[1] <= 119.5
         assert 0.0 <= d.score <= 1.0
     assert det.detect(np.zeros((120, 160, 3), np.uint8), threshold=0.99) == []
 

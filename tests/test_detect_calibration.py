@@ -19,7 +19,7 @@ def _biased(rng, n=60, shift=(0.6, -0.4), scale=(0.97, 1.02)):
     pwh = wh * np.asarray(scale) * np.exp(rng.normal(0, 0.02, (n, 2)))
     mid[:4] += 9.0  # mismatches must not move a median
     pred = np.c_[mid - pwh / 2.0, pwh]
-    centers = mid - 0.5  # the box centre in the pixel-centre convention, as the detector reports it
+    centers = mid  # the box centre, as the detector reports it (heatmap.box_centers)
     return gt, pred, centers
 
 
@@ -32,8 +32,9 @@ def test_fit_recovers_a_known_bias_and_apply_removes_it():
     np.testing.assert_allclose(cal["center_offset"], np.array([0.6, -0.4]) * s, atol=0.05)
     np.testing.assert_allclose(cal["box_offset"], np.array([0.6, -0.4]) * s, atol=0.05)
     np.testing.assert_allclose(cal["box_scale"], [0.97, 1.02], atol=0.01)
-    # in input px (box edges scale by s, pixel centres by (u + 0.5) s - 0.5), as the detector decodes
-    b_in, c_in = pred * s, (centers + 0.5) * s - 0.5
+    # in input px, as the detector decodes: box edges scale by s, a peak c is the box centre
+    # (c + 0.5) / s - 0.5 + HEAT_TARGET_SHIFT_PX, so c = centre * s - 0.5
+    b_in, c_in = pred * s, centers * s - 0.5
     b2, c2 = apply_calibration(b_in, c_in, cal)
     good = slice(4, None)
     gt_c = (gt[:, :2] + gt[:, 2:] / 2.0) * s - 0.5

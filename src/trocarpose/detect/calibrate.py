@@ -34,7 +34,7 @@ def fit_calibration(pred_boxes: np.ndarray, pred_centers: np.ndarray, gt_boxes: 
     pred_boxes (N,4) xywh and pred_centers (N,2) [full-image px] of detections matched to the
     amodal boxes gt_boxes (N,4) xywh [full px] (fully visible trocars, so that the box is not cut
     by the image border).  Centres follow the pixel-centre convention of
-    :func:`trocarpose.detect.heatmap.target_centers` (box [x, x+w) -> centre x + w/2 - 0.5).
+    :func:`trocarpose.detect.heatmap.box_centers` (centre x + w/2).
     Returns ``center_offset`` (du, dv) and ``box_offset`` (du, dv) [input px]: what to subtract
     from the predicted centre and box centre; ``box_scale`` (sw, sh): what the predicted width and
     height are to be divided by.  Fewer than ``min_pairs`` pairs: an error, not a guess.
@@ -50,7 +50,7 @@ def fit_calibration(pred_boxes: np.ndarray, pred_centers: np.ndarray, gt_boxes: 
     if np.any(gb[:, 2:] <= 0) or np.any(pb[:, 2:] <= 0):
         raise ValueError("fit_calibration: boxes need positive width and height")
     s = float(input_scale)
-    g_c = gb[:, :2] + gb[:, 2:] / 2.0 - 0.5
+    g_c = gb[:, :2] + gb[:, 2:] / 2.0
     center = np.median(pc - g_c, axis=0) * s
     box = np.median((pb[:, :2] + pb[:, 2:] / 2.0) - (gb[:, :2] + gb[:, 2:] / 2.0), axis=0) * s
     scale = np.exp(np.median(np.log(pb[:, 2:] / gb[:, 2:]), axis=0))
@@ -100,7 +100,7 @@ def calibrate_detector(detector, dataset: str | Path, split: str | None = None, 
 
     from ..datasets.bop import load_bop
     from ..evaluate.matching import match_detections
-    from .heatmap import target_centers
+    from .heatmap import box_centers
 
     saved = detector.calibration
     detector.calibration = None
@@ -119,7 +119,7 @@ def calibrate_detector(detector, dataset: str | Path, split: str | None = None, 
             dets = detector.detect(s.load_rgb(bgr=True))
             if not dets:
                 continue
-            pairs, _ = match_detections(np.array([d.center_px for d in dets]), target_centers(boxes, s.width, s.height),
+            pairs, _ = match_detections(np.array([d.center_px for d in dets]), box_centers(boxes, s.width, s.height),
                                         boxes, vis >= 0.1)
             for p, g in pairs:
                 if vis[g] >= min_visib:
@@ -129,7 +129,7 @@ def calibrate_detector(detector, dataset: str | Path, split: str | None = None, 
     pb, pc, gb = np.array(pb).reshape(-1, 4), np.array(pc).reshape(-1, 2), np.array(gb).reshape(-1, 4)
     s = float(detector.config["input_scale"])
     fit = fit_calibration(pb, pc, gb, s, min_pairs)
-    g_c = gb[:, :2] + gb[:, 2:] / 2.0 - 0.5
+    g_c = gb[:, :2] + gb[:, 2:] / 2.0
     after = pc - np.asarray(fit["center_offset"]) / s  # an input-px offset is offset / s full px
     return {**fit, "dataset": str(dataset), "split": split, "n_pairs": int(len(gb)), "min_visib": float(min_visib),
             "median_center_error_px": {"before": float(np.median(np.linalg.norm(pc - g_c, axis=1))),

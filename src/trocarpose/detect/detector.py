@@ -294,11 +294,17 @@ def merge_detections(dets: list[Detection], frac: float = 0.5) -> list[Detection
 
 def to_detections(boxes: np.ndarray, centers: np.ndarray, scores: np.ndarray, sx: float, sy: float,
                   width: int, height: int) -> list[Detection]:
-    """Input-pixel boxes/centres -> full-image Detections (centres clipped into the image)."""
+    """Input-pixel boxes/centres -> full-image Detections (centres clipped into the image).
+
+    A peak at input pixel c (pixel-centre coordinates) is full-image pixel (c + 0.5) / s - 0.5,
+    plus the half pixel the heat map's targets are trained short of the box centre
+    (heatmap.HEAT_TARGET_SHIFT_PX): center_px is the box centre's estimate."""
+    from .heatmap import HEAT_TARGET_SHIFT_PX as d
+
     dets = []
     for b, c, s in zip(boxes, centers, scores):
         bb = np.array([b[0] / sx, b[1] / sy, b[2] / sx, b[3] / sy])
-        cc = np.array([(c[0] + 0.5) / sx - 0.5, (c[1] + 0.5) / sy - 0.5])
-        cc = np.clip(cc, [0.0, 0.0], [width - 1.0, height - 1.0])
+        cc = np.array([(c[0] + 0.5) / sx - 0.5 + d, (c[1] + 0.5) / sy - 0.5 + d])
+        cc = np.clip(cc, [d, d], [width - 1.0 + d, height - 1.0 + d])
         dets.append(Detection(bbox=bb, score=float(s), center_px=cc))
     return dets

@@ -46,13 +46,28 @@ def gaussian_radius(w: float, h: float, min_overlap: float = 0.7) -> float:
     return float(min(r1, r2, r3))
 
 
+# The heat map's peak is trained half a pixel up and left of the box centre (the box read as the
+# pixel span [x, x+w), whose middle pixel centre is x + w/2 - 0.5).  The boxes are BOP's (their
+# centre is x + w/2, a projected trocar's to 0.01 px), so decoding adds the half pixel back
+# (detector.to_detections): a detection's center_px estimates box_centers, not target_centers.
+HEAT_TARGET_SHIFT_PX = 0.5
+
+
 def target_centers(boxes: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Detector centre targets (N,2) [px]: amodal box centres (N,4 xywh) clipped into the image."""
+    """The heat map's training targets (N,2) [px, in the image the boxes (N,4 xywh) are in]: the
+    amodal box centres less HEAT_TARGET_SHIFT_PX, clipped into the image's pixel centres."""
     boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
-    c = boxes[:, :2] + boxes[:, 2:] / 2.0 - 0.5  # pixel-centre convention: box [x, x+w) -> centre x + w/2 - 0.5
+    c = boxes[:, :2] + boxes[:, 2:] / 2.0 - HEAT_TARGET_SHIFT_PX
     c[:, 0] = np.clip(c[:, 0], 0.0, width - 1.0)
     c[:, 1] = np.clip(c[:, 1], 0.0, height - 1.0)
     return c
+
+
+def box_centers(boxes: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Amodal box centres (N,2) [px] (x + w/2, y + h/2 of (N,4) xywh boxes), clipped as a trocar
+    cut by the border has its peak clipped (into [0.5, W - 0.5]): what a detection's center_px
+    estimates, and what it is matched against."""
+    return target_centers(boxes, width, height) + HEAT_TARGET_SHIFT_PX
 
 
 def encode_targets(

@@ -22,7 +22,7 @@ from ..errors import TrocarposeError, no_progress, require_torch
 from .data import DetSample, load_detection_samples, read_image, training_example
 from .detector import DEFAULT_CONFIG
 from .export import RESUME_EFFECTS, read_checkpoint
-from .heatmap import target_centers
+from .heatmap import box_centers
 
 VAL_COUNT_VISIB = 0.1  # ground truth counted by recall (BOP practice); see trocarpose.evaluate
 THRESHOLDS = (0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6)
@@ -115,7 +115,7 @@ def validate(net, samples: list[DetSample], cfg: dict, rundir: Path, desc: str =
         dets = det.detect(img, threshold=min(THRESHOLDS))
         counted = s.visib >= VAL_COUNT_VISIB
         per_t = counts_at_thresholds([q.center_px for q in dets], [q.score for q in dets],
-                                     target_centers(s.boxes, w, h), s.boxes, counted, THRESHOLDS)
+                                     box_centers(s.boxes, w, h), s.boxes, counted, THRESHOLDS)
         for t, (tp, npred) in per_t.items():
             counts[t][0] += tp
             counts[t][1] += int(counted.sum())
@@ -160,7 +160,7 @@ def mine_hard_examples(net, samples: list[DetSample], cfg: dict, rundir: Path, n
                   dynamic_ncols=True, disable=no_progress()):
         s = samples[i]
         img = read_image(s.image_path)
-        gt = target_centers(s.boxes, img.shape[1], img.shape[0])
+        gt = box_centers(s.boxes, img.shape[1], img.shape[0])
         dets = det.detect(img, threshold=min(threshold, positive_threshold))
         c = np.array([q.center_px for q in dets], float).reshape(-1, 2)
         sc = np.array([q.score for q in dets], float)

@@ -41,7 +41,8 @@ def mine(roots: list[str], split: str | None, detector, cfg: dict, progress: boo
     from ..datasets.bop import load_bop
     from ..evaluate.matching import label_detections
     from ..pose.crop import crop_box_from_bbox, warp_crop
-    from .train import VAL_COUNT_VISIB, target_centers
+    from .heatmap import box_centers
+    from .train import VAL_COUNT_VISIB
 
     n_store = int(round(cfg["crop_size"] * STORE_FACTOR))
     crops, aux, labels, image, n_gt = [], [], [], [], []
@@ -57,7 +58,7 @@ def mine(roots: list[str], split: str | None, detector, cfg: dict, progress: boo
         dets = detector.detect(img, threshold=cfg["candidate_threshold"])
         if not dets:
             continue
-        lab = label_detections(np.array([d.center_px for d in dets]), target_centers(boxes, w, h), boxes, counted)
+        lab = label_detections(np.array([d.center_px for d in dets]), box_centers(boxes, w, h), boxes, counted)
         keep = [i for i in range(len(dets)) if lab[i] >= 0]
         for i in keep:
             box = crop_box_from_bbox(dets[i].bbox, n_store, cfg["context"] * STORE_FACTOR,

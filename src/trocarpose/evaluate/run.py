@@ -39,9 +39,9 @@ MIN_VISIB = 0.1
 
 
 def _gt_centers(boxes: np.ndarray, width: int, height: int) -> np.ndarray:
-    from ..detect.heatmap import target_centers
+    from ..detect.heatmap import box_centers
 
-    return target_centers(boxes, width, height)
+    return box_centers(boxes, width, height)
 
 
 def _symmetries(ds, estimator) -> dict:
