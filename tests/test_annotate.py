@@ -414,3 +414,29 @@ def test_a_validation_set_annotated_from_the_same_photos_is_named(run, tmp_path)
     r["sessions"] = r["sessions"][:1]
     (keep_a / "annotation_report.json").write_text(json.dumps(r))
     assert same_origin([keep_a], None, [other], None) is None
+
+
+def test_same_origin_reads_only_the_split_and_the_folders_a_report_names(run, tmp_path):
+    """A report names its split: a root whose val split another run wrote is not "the same photos"
+    as its train split; a report's folder as typed (relative, from before the resolved one was kept)
+    says nothing about which photos those were."""
+    import shutil
+
+    from trocarpose.datasets.bop import same_origin
+
+    root = tmp_path / "root"
+    shutil.copytree(run["out"], root)
+    report = json.loads((root / "annotation_report.json").read_text())
+    assert report["split"] == "train"
+    shutil.copytree(root / "train", root / "val")  # as if a second capture were annotated into val
+    assert same_origin([root], "train", [root], "val") is None
+    old = tmp_path / "old"
+    shutil.copytree(run["out"], old)
+    r = json.loads((old / "annotation_report.json").read_text())
+    for s in r["sessions"]:
+        s.pop("images_dir_resolved")
+        s["images_dir"] = "photos"
+    (old / "annotation_report.json").write_text(json.dumps(r))
+    old2 = tmp_path / "elsewhere" / "old2"
+    shutil.copytree(old, old2)
+    assert same_origin([old], None, [old2], None) is None

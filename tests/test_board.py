@@ -124,6 +124,13 @@ def test_board_pose_cli_json(capture, tmp_path, capsys):
                "--board", truth["board"], "--out", str(tmp_path / "none.json"), "--no-progress"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "no usable board pose in any of the 2 images" in err[0] and "320x240" in err[0]
+    # A SPEC of another grid (the printed board is 7x7): the ids sit elsewhere, tens of px off or
+    # behind the camera; the reason says to check the SPEC, not just "pose ambiguous"
+    kind, grid, rest = truth["board"].split(":", 2)
+    rc = main(["board-pose", *images, "--camera", str(root / "camera_true.yaml"), "--board", f"{kind}:8x6:{rest}",
+               "--out", str(tmp_path / "spec.json"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "check the board SPEC (COLSxROWS, marker and gap sizes in mm, as printed)" in err
 
 
 def test_board_pose_leaves_out_marker_ids_seen_twice(capture, tmp_path, capsys):

@@ -200,3 +200,26 @@ def test_a_runaway_k3_is_fitted_again_and_the_file_loads(observations, capture, 
     assert "a_small.png: image is 320x240, most images are 640x480" in cap.out
     cam = load_camera(out)
     assert cam.dist[4] == 0 and cam.distortion_problem() is None
+
+
+def test_board_points_only_in_the_middle_are_said_to_leave_the_corners_extrapolated(observations):
+    """The same views with their board points cut to the image's middle: the fit's RMS stays low,
+    but the lens model is guessed beyond them (corner rays 25 px off in a user's test), so a
+    warning names the coverage; the whole views reach the corners and give none."""
+    import dataclasses
+
+    from trocarpose.annotate.calibrate import image_coverage
+
+    assert image_coverage(np.array([[1, 1], [639, 1], [1, 479], [639, 479]]), 640, 480) == (4 / 48, 4)
+    full = calibrate_camera(observations, (640, 480))
+    assert full.corners_covered >= 2 and not any("extrapolated" in w for w in full.warnings)
+    mid = {}
+    for name, obs in observations.items():
+        if obs is None:
+            continue
+        keep = np.all((obs.img_points > [200, 150]) & (obs.img_points < [440, 330]), axis=1)
+        if keep.sum() >= 8:
+            mid[name] = dataclasses.replace(obs, obj_points=obs.obj_points[keep], img_points=obs.img_points[keep],
+                                            groups=np.asarray(obs.groups)[keep])
+    res = calibrate_camera(mid, (640, 480))
+    assert res.corners_covered == 0 and any("reach 0 of its 4 corners: the distortion is extrapolated" in w for w in res.warnings)

@@ -160,7 +160,7 @@ def test_bop_toolkit_and_ros2_camera_files_are_read(tmp_path):
     ros2 = {"header": {"frame_id": "cam"}, "height": 480, "width": 640, "distortion_model": "plumb_bob",
             "d": [-0.1, 0.05, 0.0, 0.0, 0.0], "k": [v for row in K for v in row],
             "r": [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], "p": [572.4114, 0, 325.2611, 0, 0, 573.57043, 242.04899, 0, 0, 0, 1, 0]}
-    (tmp_path / "ros2.yaml").write_text(yaml.safe_dump(ros2))
+    (tmp_path / "ros2.yaml").write_text(yaml.safe_dump(ros2) + "---\n")  # as `ros2 topic echo --once` ends
     cam = load_camera(tmp_path / "ros2.yaml")
     assert np.allclose(cam.K, K) and np.allclose(cam.dist, ros2["d"]) and (cam.width, cam.height) == (640, 480)
     (tmp_path / "bad.json").write_text(json.dumps({"fx": "572", "fy": 1, "cx": 1, "cy": 1, "width": 4, "height": 4}))

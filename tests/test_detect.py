@@ -419,3 +419,25 @@ def test_merge_detections_keeps_best_of_each_trocar():
          Detection([40, 10, 16, 16], 0.4)]
     m = merge_detections(d)
     assert [q.score for q in m] == [0.9, 0.5, 0.4]
+
+
+def test_training_focal_length_from_each_images_camera(tmp_path):
+    """detector.json's train_focal_px (what rescales another camera's images) comes from the images'
+    own K, in whatever form the dataset keeps it: a BOP-toolkit camera file (fx, fy, cx, cy), or
+    none at the root at all (only scene_camera.json's cam_K), once silently no train_focal_px."""
+    from test_detect_data import make_toy_bop
+
+    from trocarpose.camera import Camera
+    from trocarpose.detect.export import _training_focal_px
+
+    root = make_toy_bop(tmp_path / "ds", n_images=3, seed=1)
+    f = Camera.default(160, 120).fx
+    assert _training_focal_px([root], "train") == pytest.approx(f)
+    cam = json.loads((root / "camera.json").read_text())
+    K = np.asarray(cam["K"])
+    (root / "camera.json").write_text(json.dumps({"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
+                                                  "width": cam["width"], "height": cam["height"], "depth_scale": 1.0}))
+    assert _training_focal_px([root], "train") == pytest.approx(f)
+    (root / "camera.json").unlink()
+    assert _training_focal_px([root], "train") == pytest.approx(f)
+    assert _training_focal_px([tmp_path / "gone"], "train") is None

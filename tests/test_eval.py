@@ -425,8 +425,10 @@ def test_a_symmetric_object_is_scored_against_its_nearest_equivalent_pose(toy_ev
         if not a["axis_err_deg"]:
             continue
         n += 1
-        for k in ("axis_err_deg", "dx_mm", "dy_mm", "dz_mm", "gt_tilt_deg"):  # the tilt of the pose scored against
+        for k in ("axis_err_deg", "dx_mm", "dy_mm", "dz_mm"):
             assert float(c[k]) == pytest.approx(float(a[k]), abs=1e-6)
+        # the tilt is that of the nearer end whichever the listing (so it slices every model alike)
+        assert float(c["gt_tilt_deg"]) == pytest.approx(min(float(a["gt_tilt_deg"]), 180 - float(a["gt_tilt_deg"])), abs=1e-6)
         if int(a["gt_id"]) % 2 == 0:
             assert float(b["axis_err_deg"]) == pytest.approx(180.0 - float(a["axis_err_deg"]), abs=1e-6)
     assert n > 0 and n_turned > 0

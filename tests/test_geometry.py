@@ -191,3 +191,26 @@ def test_degenerate_vectors_and_quaternions_are_not_silently_scored():
     with pytest.raises(ValueError, match="4 components"):
         g.quat_to_R([0.0, 0, 1])
     np.testing.assert_allclose(g.quat_to_R([0, 0, 0, 2.0]), np.eye(3))  # normalised, as scipy does
+
+
+def test_the_4x4_roll_turns_smoothly_for_every_axis_facing_the_camera():
+    """A trocar seen end-on points along -z: R_from_axis (minimal from +z) is singular there, and a
+    0.8° axis change turned the 4x4 pose 180°.  R_facing_axis's z column is the axis, it is a
+    rotation, and a small axis change is a small rotation for every axis within 120° of -z."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(2000, 3))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    a = a[a[:, 2] < -0.5]  # within 120° of -z: every axis a hub is seen along
+    for v in a[:200]:
+        R = g.R_facing_axis(v)
+        np.testing.assert_allclose(R[:, 2], v, atol=1e-12)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+        w = v + rng.normal(scale=0.01, size=3)
+        w /= np.linalg.norm(w)
+        step = Rotation.from_matrix(R.T @ g.R_facing_axis(w)).magnitude()
+        assert np.degrees(step) < 3 * g.angle_between_deg(v, w) + 1e-9
+    T = [g.Pose5D(np.zeros(3), np.array(x)).to_T() for x in ([0.01, 0, -1], [0, 0.01, -1])]
+    assert np.degrees(Rotation.from_matrix(T[0][:3, :3].T @ T[1][:3, :3]).magnitude()) < 2.0

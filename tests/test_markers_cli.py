@@ -435,10 +435,13 @@ def test_a_layout_with_a_typo_or_in_metres_and_the_wrong_dictionary_are_named(si
     from trocarpose.markers.layout import layout_from_dict
 
     lay = json.loads((sim / "layout.json").read_text())
-    with pytest.raises(TrocarposeError, match="unknown key\\(s\\) 'dictonary'"):
+    with pytest.raises(TrocarposeError, match="unknown key 'dictonary' \\(did you mean 'dictionary'\\?\\)"):
         layout_from_dict({**lay, "dictonary": "DICT_4X4_50"})
-    with pytest.raises(TrocarposeError, match="markers\\[0\\]: unknown key\\(s\\) 'sise_mm'"):
+    with pytest.raises(TrocarposeError, match="markers\\[0\\]: unknown key 'sise_mm' \\(did you mean 'size_mm'"):
         layout_from_dict({**lay, "markers": [{**lay["markers"][0], "sise_mm": 3.0}] + lay["markers"][1:]})
+    named = layout_from_dict({**lay, "name": "rig A", "markers": [{**lay["markers"][0], "label": "left"}]
+                              + lay["markers"][1:]})  # the user's own keys: read past, with a note
+    assert named.ids == [m["id"] for m in lay["markers"]]
     metres = {**lay, "markers": [{**m, "size_mm": m["size_mm"] / 1000, "center_mm": [v / 1000 for v in m["center_mm"]]}
                                  for m in lay["markers"]]}
     with pytest.raises(TrocarposeError, match="are the layout's lengths in metres"):

@@ -147,6 +147,12 @@ def test_missing_camera_or_models_are_one_line_errors(setup, tmp_path, capsys):
     assert main(["predict", str(images[0]), "--camera", str(cam), "--out", str(tmp_path / "p.json"),
                  "--models", str(own)]) == 2
     assert "to use the shipped detector with yours, copy detector.json, detector.onnx from" in capsys.readouterr().err
+    # but never the shipped files of a network that is there: its .json belongs to its own export
+    (own / "detector.onnx").write_bytes(b"")
+    assert main(["predict", str(images[0]), "--camera", str(cam), "--out", str(tmp_path / "p.json"),
+                 "--models", str(own)]) == 2
+    err = capsys.readouterr().err
+    assert "detector.json: detector config (written by `trocarpose export`) not found" in err and "shipped" not in err
 
 
 def test_a_model_that_takes_rgb_pixels_is_refused(setup, tmp_path, capsys):

@@ -740,10 +740,22 @@ def test_scikit_surgery_style_source(tmp_path):
     assert T.shape == (4, 4) and np.allclose(T[3], [0, 0, 0, 1]) and T[2, 3] == pytest.approx(100.0)
     np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-12)
     assert frames[5] == ([], [], [], [], []) and frames[6][0] == [1, 2]  # the unreadable frame, then on
-    # after the source is stopped, start_tracking begins it again as a new video
+    # after the source is stopped, start_tracking begins it again as a new video, with new ids (a
+    # controller keyed on port handles must not take them for the trocars it knew)
     src.start_tracking()
-    assert src.get_frame()[0] == [1, 2] and src.get_tool_descriptions() == ["trocar 1", "trocar 2"]
+    assert src.get_frame()[0] == [3, 4] and src.get_tool_descriptions() == ["trocar 3", "trocar 4"]
     src.close()
+    # a video of another size than the camera file's: refused at start (as `track` does), not five
+    # empty lists on every frame
+    from trocarpose.camera import Camera
+    from trocarpose.io import VideoWriter
+
+    with VideoWriter(tmp_path / "v.avi", 10) as vw:
+        for k in range(3):
+            vw.write(draw_frame(centers(k)))
+    wrong = TrocarTrackerSource(str(tmp_path / "v.avi"), Camera.default(64, 48), (BlobDetector(), DepthPose()))
+    with pytest.raises(TrocarposeError, match="but the camera file was calibrated for 64x48"):
+        wrong.start_tracking()
     # an opened source object is read once: a restart says so
     from trocarpose.io import open_source
 

@@ -191,10 +191,12 @@ class AnnotationReport:
     sessions: list[SessionResult]
     interrupted: bool = False  # Ctrl-C: the dataset and this report hold the images done before it
     n_listed: int = 0  # the images of every session's folder, gone through or not
+    split: str = "train"  # the split folder written (another run may add another split beside it)
 
     def to_json(self) -> dict:
         return {
             "out_dir": str(self.out_dir),
+            "split": self.split,
             "interrupted": self.interrupted,
             "camera": camera_to_dict(self.camera),
             "undistorted": self.undistorted,
@@ -628,7 +630,8 @@ def annotate(
         writer.remove_unrecorded()
     writer.close(coco=True)
     report = AnnotationReport(out_dir, anchored[0][3], any(c.has_distortion for _, _, c, _ in anchored), board.text,
-                              max_reproj_px, results, interrupted, sum(len(images) for _, images, _, _ in anchored))
+                              max_reproj_px, results, interrupted, sum(len(images) for _, images, _, _ in anchored),
+                              split)
     from ..datasets.jsonio import save_json
 
     save_json(out_dir / "annotation_report.json", report.to_json())

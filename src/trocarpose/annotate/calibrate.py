@@ -259,8 +259,10 @@ def diagnose(result: CalibrationResult, n_views: int) -> list[str]:
     if "zero_distortion" not in result.flags and (result.coverage < 0.5 or result.corners_covered < 2):
         # a low RMS says nothing out there: a lens model fitted on the centre can bend the corner
         # rays tens of pixels (k2, k3 trade off against each other where no point holds them)
-        w.append(f"the board points cover only {100 * result.coverage:.0f}% of the image and "
-                 f"{result.corners_covered} of its 4 corners: the distortion is extrapolated beyond them; add views "
+        what = [f"cover only {100 * result.coverage:.0f}% of the image"] if result.coverage < 0.5 else []
+        if result.corners_covered < 2:
+            what.append(f"reach {result.corners_covered} of its 4 corners")
+        w.append(f"the board points {' and '.join(what)}: the distortion is extrapolated beyond them; add views "
                  "with the board near the edges and corners" + ("" if "fix_k3" in result.flags else ", or pass --fix-k3"))
     if n_views < RECOMMENDED_VIEWS:
         w.append(f"only {n_views} views used; {RECOMMENDED_VIEWS} or more give a more reliable calibration")

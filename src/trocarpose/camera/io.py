@@ -212,7 +212,12 @@ def load_camera(path: str | os.PathLike, width: int | None = None, height: int |
     import yaml
 
     try:
-        d = yaml.safe_load(text)
+        # `ros2 topic echo` (and `rostopic echo`) end each message with a "---" line: a second,
+        # empty document; the first non-empty one is the camera (more than one is ambiguous)
+        docs = [doc for doc in yaml.safe_load_all(text) if doc is not None]
+        if len(docs) > 1:
+            raise TrocarposeError(f"{path}: {len(docs)} YAML documents (messages); keep the one of this camera")
+        d = docs[0] if docs else None
     except yaml.YAMLError as exc:
         raise TrocarposeError(f"{path}: invalid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(d, dict):

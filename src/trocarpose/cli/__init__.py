@@ -199,13 +199,14 @@ def main(argv: list[str] | None = None) -> int:
             previous[signal.SIGALRM] = signal.getsignal(signal.SIGALRM)
     SIGTERM_SEEN["seen"] = False
     CLI_RUNNING["depth"] += 1  # notes to the terminal, beside the progress bars
+    progress_before = PROGRESS_OFF["off"]  # a command run inside another keeps the outer one's choice
     try:
         rc = _main(argv)
         # commands that keep their work on Ctrl-C return 130 themselves; a SIGTERM stopped them
         return 143 if rc == 130 and SIGTERM_SEEN["seen"] else rc
     finally:
         CLI_RUNNING["depth"] -= 1
-        PROGRESS_OFF["off"] = False  # a library call after the command draws its bars again
+        PROGRESS_OFF["off"] = progress_before  # a library call after the command draws its bars again
         if previous and hasattr(signal, "setitimer"):
             signal.setitimer(signal.ITIMER_REAL, 0)  # no deferred stop left to fire later
         for signum, handler in previous.items():
@@ -230,7 +231,7 @@ def _main(argv: list[str] | None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    PROGRESS_OFF["off"] = bool(getattr(args, "no_progress", False))
+    PROGRESS_OFF["off"] = PROGRESS_OFF["off"] or bool(getattr(args, "no_progress", False))
     try:
         check_output_paths(args)
         check_outputs_are_not_inputs(args)

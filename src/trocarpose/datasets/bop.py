@@ -506,18 +506,25 @@ def _annotated_sources(root, split: str | None) -> dict[Path, Path]:
     """The photos (resolved paths) that ``trocarpose annotate`` made a dataset's images from, each
     with the dataset root that holds it (its annotation_report.json); none for other datasets."""
     try:
-        base = _find_split(Path(root), split)[0]
+        base, split_dir, _ = _find_split(Path(root), split)
         report = json.loads((base / "annotation_report.json").read_text())
     except (TrocarposeError, OSError, ValueError):
         return {}
+    if not isinstance(report, dict):
+        return {}
+    if "split" not in report:  # a report from before it named its split: which one it is of is
+        if sum(1 for q in base.iterdir() if q.is_dir() and _scene_dirs(q)) > 1:  # known only if alone
+            return {}
+    elif report["split"] != split_dir.name:
+        return {}  # the report is of another split of the dataset
     out = {}
-    for s in report.get("sessions", []) if isinstance(report, dict) else []:
-        folder = s.get("images_dir_resolved") or s.get("images_dir") if isinstance(s, dict) else None
-        if not isinstance(folder, str):
+    for s in report.get("sessions", []):
+        # only where the report says where the photos were (an older one has the folder as typed,
+        # relative to a working folder no longer known: two captures typed alike are not the same)
+        folder = s.get("images_dir_resolved") if isinstance(s, dict) else None
+        if not isinstance(folder, str) or not Path(folder).is_absolute():
             continue
         folder = Path(folder)
-        if not folder.is_absolute():  # a report from before it kept the resolved folder: the
-            folder = base.parent / folder  # folder as typed, taken from beside the dataset
         for im in s.get("images", []):
             if isinstance(im, dict) and im.get("ok", True) and isinstance(im.get("image"), str):
                 out[(folder / im["image"]).resolve()] = base

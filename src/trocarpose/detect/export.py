@@ -169,15 +169,21 @@ def _training_focal_px(folders: list, split: str | None = None) -> float | None:
     """Median focal length [px] of the training images' cameras (each image's K as the dataset
     loader reads it: scene_camera.json's cam_K, else the dataset's camera file, whatever its
     format), or None when none of the datasets can be read here."""
+    from ..camera import load_camera
     from ..datasets.bop import load_bop
 
     fs = []
     for d in folders:
         try:
-            ds = load_bop(d, split)
+            fs.extend(min(float(s.K[0, 0]), float(s.K[1, 1])) for s in load_bop(d, split))
+            continue
+        except (TrocarposeError, OSError):
+            pass
+        try:  # a run whose config names no split, of a dataset with several: its camera file
+            cam = load_camera(Path(d) / "camera.json")
         except (TrocarposeError, OSError):
             continue
-        fs.extend(min(float(s.K[0, 0]), float(s.K[1, 1])) for s in ds)
+        fs.append(min(cam.fx, cam.fy))
     return float(np.median(fs)) if fs else None
 
 

@@ -44,6 +44,18 @@ def _gt_centers(boxes: np.ndarray, width: int, height: int) -> np.ndarray:
     return box_centers(boxes, width, height)
 
 
+def _gt_tilt_deg(inst, sym) -> float:
+    """The ground truth's tilt from the view ray [deg] (0: seen end-on), the same for all poses it
+    looks alike in (the smallest of theirs: a part turned over is seen from the other end), so
+    that it slices every model's errors, and missed trocars, alike."""
+    from ..geometry.symmetry import equivalent_poses
+
+    if not sym.discrete:
+        return float(angle_between_deg(inst.axis, -inst.t))
+    Rs, ts = equivalent_poses(inst.R, inst.t, sym)
+    return float(np.nanmin(angle_between_deg(Rs[:, :, 2], -ts)))
+
+
 def _symmetries(ds, estimator) -> dict:
     """obj_id -> the symmetry its models_info.json entry states (those without one, or with one
     this project cannot use: none, said), with a note where the pose model reads out what the
@@ -209,7 +221,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                        "counted": bool(counted[g]), "detected": g in matched, "score": "", "center_err_px": "",
                        "axis_err_deg": "", "dx_mm": "", "dy_mm": "", "dz_mm": "", "euclid_mm": "",
                        # the ground truth's conditions, to slice the errors by (e.g. the 110-190 mm of real use)
-                       "gt_z_mm": float(inst.t[2]), "gt_tilt_deg": float(angle_between_deg(inst.axis, -inst.t)),  # 0: seen end-on
+                       "gt_z_mm": float(inst.t[2]), "gt_tilt_deg": _gt_tilt_deg(inst, syms.get(inst.obj_id, NO_SYMMETRY)),  # 0: seen end-on
                        "gt_box_px": float(max(boxes[g][2], boxes[g][3])),
                        # the estimator's 1-sigma position uncertainty (empty without one)
                        "sigma_x_mm": "", "sigma_y_mm": "", "sigma_z_mm": "",
@@ -226,8 +238,6 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                         rot = getattr(q, "rotation", None)
                         # a symmetric object is scored against its nearest look-alike pose (BOP)
                         R_g, t_g = nearest_truth(inst.R, inst.t, syms.get(inst.obj_id, NO_SYMMETRY), rot, q.axis)
-                        # the tilt of the pose it is scored against (a part turned over: 180° - the listed one's)
-                        row["gt_tilt_deg"] = float(angle_between_deg(R_g[:, 2], -t_g))
                         e = pose_errors(R_g[:, 2][None], q.axis[None], t_g[None], q.position_mm[None])
                         e_rot = e_roll = float("nan")
                         if rot is not None:

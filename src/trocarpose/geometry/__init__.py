@@ -1,6 +1,6 @@
 """Geometry core: rigid transforms, 5-DoF axis poses, symmetry-aware errors, S²/SO(3) grids."""
 
-from .axis import Pose5D, R_from_axis, axis_from_R, normalize, rotation_between
+from .axis import Pose5D, R_facing_axis, R_from_axis, axis_from_R, normalize, rotation_between
 from .errors import (
     angle_between_deg,
     axis_error_deg,
@@ -25,7 +25,7 @@ from .transforms import (
 )
 
 __all__ = [
-    "Pose5D", "R_from_axis", "axis_from_R", "normalize", "rotation_between",
+    "Pose5D", "R_facing_axis", "R_from_axis", "axis_from_R", "normalize", "rotation_between",
     "angle_between_deg", "axis_error_deg", "roll_error_deg", "rotation_error_deg", "translation_abs_error",
     "translation_error_euclid",
     "RotationKNN", "SphereKNN", "fibonacci_sphere", "so3_knn", "spacing_stats_deg", "super_fibonacci_so3",

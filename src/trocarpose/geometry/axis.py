@@ -73,6 +73,19 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * K + (1.0 - np.cos(theta)) * (K @ K)
 
 
+def R_facing_axis(axis: np.ndarray) -> np.ndarray:
+    """A rotation (3,3) whose z column is ``axis`` (3,), with a roll that turns smoothly with the
+    axis wherever it faces the camera (a trocar seen from outside the eye): the minimal rotation
+    from -e_z to the axis (:func:`rotation_between`) applied to diag(1, -1, -1), which takes e_z to
+    -e_z.  Singular only at axis = +e_z, pointing away from the camera, where no hub is seen.
+
+    :func:`R_from_axis` (the minimal rotation from +e_z) is singular at -e_z, the trocar seen
+    end-on: there a 0.8° change of axis turned its 4x4 pose 180° about the axis, which a
+    controller aligning a tool frame with it would follow.  Poses handed out as 4x4 matrices
+    therefore use this one; the unobservable roll stays a convention either way."""
+    return rotation_between(np.array([0.0, 0.0, -1.0]), axis) @ np.diag([1.0, -1.0, -1.0])
+
+
 @dataclass
 class Pose5D:
     """A trocar's observable pose: entry point and axis, both in the camera frame.
@@ -89,8 +102,9 @@ class Pose5D:
         return cls(np.asarray(t, dtype=float).reshape(3).copy(), axis_from_R(R))
 
     def to_Rt(self) -> tuple[np.ndarray, np.ndarray]:
-        """A full pose (canonical rotation about the axis) for rendering or BOP output."""
-        return R_from_axis(self.axis), np.asarray(self.position_mm, dtype=float).copy()
+        """A full pose (R (3,3), t (3,) [mm]) whose roll about the axis is a convention that turns
+        smoothly with every axis facing the camera (:func:`R_facing_axis`)."""
+        return R_facing_axis(self.axis), np.asarray(self.position_mm, dtype=float).copy()
 
     def to_T(self) -> np.ndarray:
         return Rt_to_T(*self.to_Rt())

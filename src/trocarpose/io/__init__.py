@@ -7,6 +7,7 @@ from .frames import (
     FrameSource,
     ImageFolderSource,
     VideoSource,
+    open_camera_source,
     open_source,
     split_bag_spec,
 )
@@ -29,6 +30,6 @@ def list_topics(bag):
 
 __all__ = [
     "IMAGE_SUFFIXES", "CameraSource", "Frame", "FrameSource", "ImageFolderSource", "VideoSource",
-    "open_source", "split_bag_spec", "ImageWriter", "VideoWriter", "open_writer", "read_pose_topic",
+    "open_camera_source", "open_source", "split_bag_spec", "ImageWriter", "VideoWriter", "open_writer", "read_pose_topic",
     "list_topics",
 ]

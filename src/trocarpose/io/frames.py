@@ -823,3 +823,18 @@ def open_source(spec: str, fps: float | None = None, size: tuple[int, int] | Non
         bag = spec.split(":/", 1)[0] if ":/" in spec else spec.rsplit(":", 1)[0]
         raise TrocarposeError(f"{bag}: bag not found")
     raise TrocarposeError(f"{spec}: no such file or folder")
+
+
+def open_camera_source(spec, camera, fps: float | None = None, latest: bool = True) -> FrameSource:
+    """:func:`open_source` for a calibrated ``camera``: a live camera is asked for the size its
+    intrinsics belong to, and a video or camera whose frames are another size is refused now, in
+    one line naming both sizes, rather than on every frame."""
+    source = open_source(str(spec), fps=fps, size=(camera.width, camera.height), latest=latest)
+    size = getattr(source, "frame_size", None)
+    if size is not None and tuple(size) != (camera.width, camera.height):
+        source.close()
+        what = "video frames are" if isinstance(source, VideoSource) else "the camera delivers"
+        hint = " (it did not accept that size)" if isinstance(source, CameraSource) else ""
+        raise TrocarposeError(f"{spec}: {what} {size[0]}x{size[1]} but the camera file was calibrated "
+                              f"for {camera.width}x{camera.height}{hint}")
+    return source

@@ -110,6 +110,24 @@ MARKER_KEYS = {"id", "size_mm", "center_mm", "rotation", "note", "comment"}
 MIN_MARKER_MM = 0.2
 
 
+def _check_keys(d: dict, known: set, path: str, where: str) -> None:
+    """A key that is a misspelling of a known one ("dictonary", "sise_mm": the default or nothing
+    would be used without a word) is an error; other keys of the user's own (a name, a label) are
+    noted as not read."""
+    import difflib
+
+    from ..errors import tell
+
+    odd = sorted(k for k in d if k not in known)
+    for k in odd:
+        near = difflib.get_close_matches(str(k), sorted(known), n=1, cutoff=0.75)
+        if near:
+            raise _err(path, f"{where}unknown key {k!r} (did you mean {near[0]!r}?)")
+    if odd:
+        tell(f"note: {path}: {where}key(s) {', '.join(map(repr, odd))} not read (a layout reads "
+             f"{', '.join(sorted(known))})")
+
+
 def layout_from_dict(d, path: str = "layout") -> MarkerLayout:
     """Validate a parsed layout; every problem names the marker and the field."""
     if not isinstance(d, dict):
@@ -123,18 +141,13 @@ def layout_from_dict(d, path: str = "layout") -> MarkerLayout:
     items = d.get("markers")
     if not isinstance(items, list) or not items:
         raise _err(path, "'markers' must be a non-empty list")
-    odd = sorted(set(d) - LAYOUT_KEYS)
-    if odd:  # a misspelt key ("dictonary") would fall back to the default without a word
-        raise _err(path, f"unknown key(s) {', '.join(map(repr, odd))} (a layout has {', '.join(sorted(LAYOUT_KEYS))})")
+    _check_keys(d, LAYOUT_KEYS, path, "")
     markers, seen = [], set()
     for k, m in enumerate(items):
         where = f"markers[{k}]"
         if not isinstance(m, dict):
             raise _err(path, f"{where}: expected an object with 'id', 'size_mm', 'center_mm'")
-        odd = sorted(set(m) - MARKER_KEYS)
-        if odd:  # "sise_mm" would leave the size missing, "rotaton" the marker flat, unsaid
-            raise _err(path, f"{where}: unknown key(s) {', '.join(map(repr, odd))} (a marker has "
-                             f"{', '.join(sorted(MARKER_KEYS))})")
+        _check_keys(m, MARKER_KEYS, path, f"{where}: ")
         mid = m.get("id")
         if isinstance(mid, bool) or not isinstance(mid, (int, float)) or int(mid) != mid:
             raise _err(path, f"{where}: 'id' must be an integer, got {mid!r}")

@@ -69,9 +69,10 @@ def _decimals(cell: str) -> int:
 
 def cut_last_row(text: str, rows: list[list[str]]) -> bool:
     """Whether a CSV's last row is a file cut short mid-write (a copy, a recording stopped): no line
-    end after it, and fewer fields than the header, or its last cell shorter than that column's
-    fixed format in every row before (``166.35`` cut to ``16``, which reads as a number), or
-    empty where no row before is (judged from 3 rows or more)."""
+    end after it, and fewer fields than the header, or a last cell empty where no row before is,
+    or one with fewer decimals than that column's fixed format in every row before that jumps
+    away from its neighbours (``166.35`` cut to ``16``, which reads as a number), judged from 3
+    rows or more."""
     if not text or text.endswith(("\n", "\r")) or len(rows) < 2:
         return False
     last = rows[-1]
@@ -84,7 +85,19 @@ def cut_last_row(text: str, rows: list[list[str]]) -> bool:
     if not last[k].strip():
         return True
     formats = {_decimals(c) for c in before}
-    return len(formats) == 1 and _decimals(last[k]) < formats.pop()
+    if len(formats) != 1 or _decimals(last[k]) >= formats.pop():
+        return False
+    # and it jumps: a number cut short loses digits before the point too (166.35 -> 16), where a
+    # typed or %g-written value that drops a trailing zero stays beside its neighbours
+    try:
+        col = np.array([float(c) for c in before])
+        v = float(last[k])
+    except ValueError:
+        return False
+    if not (np.all(np.isfinite(col)) and np.isfinite(v)):
+        return False  # a "nan" cell is a reading, not a cut
+    step = float(np.median(np.abs(np.diff(col)))) if len(col) > 1 else 0.0
+    return abs(v - col[-1]) > max(10.0 * step, 0.05 * abs(col[-1]), 1e-9)
 
 
 def read_timeseries(path: str | Path) -> TimeSeries:

@@ -496,6 +496,7 @@ def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
         "frames": n_done,
         "interrupted": n_done < cfg.frames,
         "all_visible": int(sum(all(i in v for i in ids) for v in visible)),
+        "both_visible": int(sum(all(i in v for i in ids) for v in visible)),  # the earlier name, kept for callers
         "one_visible": int(sum(0 < len(v) < len(ids) for v in visible)),
         "none_visible": int(sum(len(v) == 0 for v in visible)),
         "occluded_frames": int(sum(motion.occluder(i / cfg.fps) is not None for i in range(n_done))),

@@ -24,13 +24,20 @@ def model_path(name: str, model_dir: str | Path | None = None) -> Path:
     p = d / name
     if not p.exists():
         shipped = default_model_dir() / name
-        if model_dir is not None and d.is_dir() and any(d.glob("*.onnx")) and shipped.exists():
-            # a folder with only the network a user trained (a fine-tuned pose.onnx): the other is the shipped one
-            stem = Path(name).stem
+        stem = Path(name).stem
+        if (model_dir is not None and name.endswith(".onnx") and d.is_dir() and shipped.exists()
+                and any(d.glob("*.onnx")) and not any(d.glob(f"{stem}*"))):
+            # a folder with only the network a user trained (a fine-tuned pose.onnx): the other is
+            # the shipped one.  Never for a file of a network that is there (its .json, its codebook
+            # belong to that export alone)
             files = sorted(f.name for f in default_model_dir().glob(f"{stem}*") if f.suffix in (".onnx", ".json", ".npz"))
             raise TrocarposeError(f"{p}: model file not found; a model folder holds every network the command "
                                   f"runs: to use the shipped {stem} with yours, copy {', '.join(files)} from "
                                   f"{default_model_dir()} into {d}")
+        network = stem.split("_")[0]  # pose_codebook.npz belongs to pose
+        if model_dir is not None and d.is_dir() and any(d.glob(f"{network}.*")):
+            raise TrocarposeError(f"{p}: model file not found beside {network}'s other files: a network's .onnx, "
+                                  ".json (and codebook) come from one `trocarpose export` run; copy them together")
         raise TrocarposeError(
             f"{p}: model file not found (train one with `trocarpose train` and `trocarpose export`, "
             "or pass --models DIR)"

@@ -26,7 +26,9 @@ wrong size) gets an "error" line and the stream goes on; a video of the wrong si
 A frame whose pose stage failed keeps its line with "pose_error": "<why>" (its trocars coast).
 --publish sends the same lines over ZeroMQ PUB, bound to 127.0.0.1 unless you name another
 address (every-interface binds such as tcp://0.0.0.0:5555 also need --publish-any), and then,
-however the run ends, one end message (not written to --out; no "frame" or "trocars" key):
+however the run ends once the socket is bound, one end message (not written to --out; no
+"frame" or "trocars" key; a command refused before it, e.g. for a source of another size, a
+camera file or a port in use, exits with 2 and sends nothing):
   {"end": true, "reason": "end of input" | "max frames" | "preview closed" | "source failed: <why>"
    | "interrupted" | "terminated" | "error: <why>", "frames": n, "errors": m, "last_frame": i,
    "timestamp_s": t, "wall_time_s": host clock when sent}
@@ -187,7 +189,7 @@ def track_video(source_spec: str, camera, out_path: str, *, tracker=None, models
                 preview: bool = False, fps: float | None = None, max_frames: int | None = None,
                 quiet: bool = False, on_record=None, every_frame: bool = False):
     """What ``trocarpose track`` does (the demo runs it too); returns :class:`StreamStats`."""
-    from ..io import CameraSource, VideoSource, open_source
+    from ..io import open_camera_source
     from .stream import Preview, run_stream
 
     if publish is not None:
@@ -199,16 +201,8 @@ def track_video(source_spec: str, camera, out_path: str, *, tracker=None, models
                                   "`track` has none; use tcp://HOST:PORT or ipc://PATH")
     if max_frames is not None and max_frames < 1:
         raise TrocarposeError(f"--max-frames: must be >= 1, got {max_frames}")
-    source = open_source(source_spec, fps=fps, size=(camera.width, camera.height), latest=not every_frame)
+    source = open_camera_source(source_spec, camera, fps=fps, latest=not every_frame)
     resources = [source]
-    size = getattr(source, "frame_size", None)
-    if size is not None and tuple(size) != (camera.width, camera.height):
-        # A video's (or a camera's) frames all share one size: say so now, not on every frame.
-        source.close()
-        what = "video frames are" if isinstance(source, VideoSource) else "the camera delivers"
-        hint = " (it did not accept that size)" if isinstance(source, CameraSource) else ""
-        raise TrocarposeError(f"{source_spec}: {what} {size[0]}x{size[1]} but the camera file was calibrated "
-                              f"for {camera.width}x{camera.height}{hint}")
     pub = None
     streaming = False
     try:

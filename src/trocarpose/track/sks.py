@@ -49,9 +49,10 @@ class TrocarTrackerSource:
         if self._frames is not None:
             return
         if isinstance(self._spec, (str, Path, int)) and not isinstance(self._spec, bool):
-            from ..io.frames import open_source
+            from ..io.frames import open_camera_source
 
-            self._source = open_source(str(self._spec), fps=self._fps)
+            # the camera file's size asked of a live camera, and a video of another size refused now
+            self._source = open_camera_source(self._spec, self.tracker.camera, fps=self._fps)
         elif self._used:
             raise TrocarposeError("start_tracking: this source was given as an opened FrameSource, which can be "
                                   "read once; give its path (or a camera index) to track it again")
@@ -59,7 +60,9 @@ class TrocarTrackerSource:
             self._source = self._spec
         self._used = True
         self._frames = iter(self._source)
-        self.tracker.reset()
+        # a restart must not hand the ids of the trocars before it to others: a controller keyed
+        # on port handles would take a new trocar for one it knew
+        self.tracker.reset(keep_ids=True)
 
     def stop_tracking(self) -> None:
         """Close the source (an opened FrameSource given to the constructor too); ``start_tracking``

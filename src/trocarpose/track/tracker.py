@@ -386,6 +386,13 @@ class Tracker:
             raise TrocarposeError(f"Tracker: camera must be a trocarpose Camera (trocarpose.camera.load_camera(path) "
                                   f"reads a camera file), got {type(camera).__name__}")
         self.camera = camera
+        given = sorted(set(options) & {"tta", "threads", "verify", "detector_flip"})
+        if isinstance(models, (tuple, list)) and given:
+            # the objects are the caller's, set up as they chose: changing them here would change
+            # them for every other user of the same objects
+            tell(f"note: Tracker: a (detector, pose_estimator) pair is used as it was made: "
+                 f"{', '.join(given)} not applied (give them to Detector.from_dir / PoseEstimator.from_dir, "
+                 "or pass a model folder or None to have the tracker load the models with them)")
         self.detector, self.pose_estimator = load_models(models, self.options.threads, self.options.tta,
                                                                 self.options.verify, self.options.detector_flip)
         # the trocars' size in the network's input, in a copy: a shared detector keeps its own scale
@@ -399,11 +406,14 @@ class Tracker:
         self._roi_multiple = float(cfg.get("input_multiple", 16)) / float(cfg.get("input_scale", 0.5))
         self.reset()
 
-    def reset(self) -> None:
-        """Forget all tracks (a new video)."""
+    def reset(self, keep_ids: bool = False) -> None:
+        """Forget all tracks (a new video); ``keep_ids``: the next track ids go on from the last
+        one given (a restarted stream whose reader keys on ids), else they start again at 1."""
         o = self.options
+        next_id = self.sort._next_id if keep_ids and hasattr(self, "sort") else 1
         self.sort = Sort(SortParams(max_age=o.max_age, min_hits=o.min_hits, metric=o.metric, gate=o.gate,
                                     reid_gate=o.reid_gate, memory_frames=o.memory_frames))
+        self.sort._next_id = next_id
         self.frame_index = -1
         self._last_full = -10**9
         self._last_t: float | None = None
