@@ -442,6 +442,11 @@ def test_a_layout_with_a_typo_or_in_metres_and_the_wrong_dictionary_are_named(si
     named = layout_from_dict({**lay, "name": "rig A", "markers": [{**lay["markers"][0], "label": "left"}]
                               + lay["markers"][1:]})  # the user's own keys: read past, with a note
     assert named.ids == [m["id"] for m in lay["markers"]]
+    for meant, key in (("rotation", "rotation_matrix"), ("rotation", "orientation")):  # one's own? no: meant as known
+        with pytest.raises(TrocarposeError, match=f"unknown key '{key}' \\(did you mean '{meant}'"):
+            layout_from_dict({**lay, "markers": [{**lay["markers"][0], key: np.eye(3).tolist()}] + lay["markers"][1:]})
+    with pytest.raises(TrocarposeError, match="unknown key 'dict' \\(did you mean 'dictionary'"):
+        layout_from_dict({**lay, "dict": "DICT_6X6_250"})
     metres = {**lay, "markers": [{**m, "size_mm": m["size_mm"] / 1000, "center_mm": [v / 1000 for v in m["center_mm"]]}
                                  for m in lay["markers"]]}
     with pytest.raises(TrocarposeError, match="are the layout's lengths in metres"):

@@ -73,7 +73,8 @@ class TrocarPose:
 
     def to_T(self) -> np.ndarray:
         """4x4 T_cam_trocar (R_m2c, t_m2c): the whole ``rotation`` where there is one, else a
-        canonical rotation about the (unobservable) symmetry axis."""
+        conventional roll about the (unobservable) symmetry axis that turns smoothly with every
+        axis facing the camera (:func:`trocarpose.geometry.R_facing_axis`)."""
         from .geometry import Pose5D, Rt_to_T
 
         if self.rotation is not None:

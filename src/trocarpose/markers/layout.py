@@ -106,6 +106,9 @@ def _err(path, msg) -> TrocarposeError:
 
 
 LAYOUT_KEYS = {"dictionary", "markers", "note", "comment", "description"}
+# what a key that means a known one tends to contain
+KEY_STEMS = {"dictionary": ("dict", "aruco"), "rotation": ("rot", "orient"), "center_mm": ("cent", "pos"),
+             "size_mm": ("size", "side", "width", "length"), "markers": ("marker",)}
 MARKER_KEYS = {"id", "size_mm", "center_mm", "rotation", "note", "comment"}
 MIN_MARKER_MM = 0.2
 
@@ -121,6 +124,8 @@ def _check_keys(d: dict, known: set, path: str, where: str) -> None:
     odd = sorted(k for k in d if k not in known)
     for k in odd:
         near = difflib.get_close_matches(str(k), sorted(known), n=1, cutoff=0.75)
+        # "rotation_matrix", "orientation", "dict", "centre": meant as a known key, not read as one
+        near = near or [q for q in sorted(known) if KEY_STEMS.get(q) and any(s in str(k).lower() for s in KEY_STEMS[q])][:1]
         if near:
             raise _err(path, f"{where}unknown key {k!r} (did you mean {near[0]!r}?)")
     if odd:

@@ -91,13 +91,16 @@ def cut_last_row(text: str, rows: list[list[str]]) -> bool:
     # typed or %g-written value that drops a trailing zero stays beside its neighbours
     try:
         col = np.array([float(c) for c in before])
-        v = float(last[k])
     except ValueError:
         return False
+    try:
+        v = float(last[k])
+    except ValueError:
+        return True  # "-" or "1.": a number's first characters
     if not (np.all(np.isfinite(col)) and np.isfinite(v)):
         return False  # a "nan" cell is a reading, not a cut
     step = float(np.median(np.abs(np.diff(col)))) if len(col) > 1 else 0.0
-    return abs(v - col[-1]) > max(10.0 * step, 0.05 * abs(col[-1]), 1e-9)
+    return abs(v - col[-1]) > max(10.0 * step, 1e-9)
 
 
 def read_timeseries(path: str | Path) -> TimeSeries:

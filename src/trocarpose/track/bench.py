@@ -189,7 +189,7 @@ def measure_jitter(camera, pool, frames: int, models, options: dict, warmup: int
     out = {}
     models = _load_once(models, options)
     for name, knn in (("knn", options.get("knn") or 25), ("full", None)):
-        tr = Tracker(camera, models, **{**options, "knn": knn})
+        tr = Tracker(camera, models, **{**_pair_options(options), "knn": knn})
         rec: dict = {}
 
         def collect(i, tracks, rec=rec):
@@ -210,7 +210,13 @@ def measure_jitter(camera, pool, frames: int, models, options: dict, warmup: int
 def _load_once(models, options):
     from .tracker import TrackerOptions, load_models
 
-    return load_models(models, options.get("threads"), options.get("tta", TrackerOptions.tta))
+    return load_models(models, options.get("threads"), options.get("tta", TrackerOptions.tta),
+                       options.get("verify", TrackerOptions.verify), options.get("detector_flip", TrackerOptions.detector_flip))
+
+
+def _pair_options(options: dict) -> dict:
+    """The tracker options without those the models were loaded with (the pair carries them)."""
+    return {k: v for k, v in options.items() if k not in ("threads", "tta", "verify", "detector_flip")}
 
 
 def cmd_bench(args) -> int:
@@ -241,7 +247,7 @@ def cmd_bench(args) -> int:
           f"({'static' if args.static else 'orbiting'} camera) ...", file=log)
     pool, camera, gt_boxes = render_pool(cfg, n_pool, args.quality, quiet)
     models = _load_once(args.models, options)
-    tracker = Tracker(camera, models, **options)
+    tracker = Tracker(camera, models, **_pair_options(options))
     import onnxruntime as ort
 
     print(f"bench: timing {args.frames} frames (decode -> detect -> pose -> track; first {args.warmup} untimed) ...", file=log)

@@ -5,8 +5,8 @@
 scikit-surgerynditracker) return, one entry per trocar in view: ``(port_handles, time_stamps,
 frame_numbers, tracking, tracking_quality)``, where a port handle is the trocar's track id, the
 time stamp the frame's time [s], the tracking a 4x4 T_cam_trocar (model to camera, mm; BOP's
-R_m2c and t_m2c: :meth:`~trocarpose.types.TrocarPose.to_T`, with a canonical rotation about the
-trocar's unobservable symmetry axis, or an so3 model's whole rotation) and the quality its score
+R_m2c and t_m2c: :meth:`~trocarpose.types.TrocarPose.to_T`, with a conventional roll about the
+trocar's unobservable symmetry axis that turns smoothly with it, or an so3 model's whole rotation) and the quality its score
 in [0, 1].  So a pipeline written for an optical or EM tracker can read
 trocars the same way.  ``last_tracks`` holds the frame's full :class:`TrocarTrack` results
 (status, uncertainties), ``last_error`` why the last frame gave nothing, if it failed.

@@ -386,7 +386,8 @@ class Tracker:
             raise TrocarposeError(f"Tracker: camera must be a trocarpose Camera (trocarpose.camera.load_camera(path) "
                                   f"reads a camera file), got {type(camera).__name__}")
         self.camera = camera
-        given = sorted(set(options) & {"tta", "threads", "verify", "detector_flip"})
+        given = sorted(k for k in ("tta", "threads", "verify", "detector_flip")
+                       if k in options and options[k] != getattr(TrackerOptions, k))
         if isinstance(models, (tuple, list)) and given:
             # the objects are the caller's, set up as they chose: changing them here would change
             # them for every other user of the same objects
