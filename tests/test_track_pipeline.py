@@ -740,6 +740,7 @@ def test_scikit_surgery_style_source(tmp_path):
     assert T.shape == (4, 4) and np.allclose(T[3], [0, 0, 0, 1]) and T[2, 3] == pytest.approx(100.0)
     np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-12)
     assert frames[5] == ([], [], [], [], []) and frames[6][0] == [1, 2]  # the unreadable frame, then on
+    assert src.last_frame == (7, pytest.approx(0.7))  # which frame the last call read, whatever it gave
     # after the source is stopped, start_tracking begins it again as a new video, with new ids (a
     # controller keyed on port handles must not take them for the trocars it knew)
     src.start_tracking()

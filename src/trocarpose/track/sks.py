@@ -9,7 +9,9 @@ R_m2c and t_m2c: :meth:`~trocarpose.types.TrocarPose.to_T`, with a conventional 
 trocar's unobservable symmetry axis that turns smoothly with it, or an so3 model's whole rotation) and the quality its score
 in [0, 1].  So a pipeline written for an optical or EM tracker can read
 trocars the same way.  ``last_tracks`` holds the frame's full :class:`TrocarTrack` results
-(status, uncertainties), ``last_error`` why the last frame gave nothing, if it failed.
+(status, uncertainties), ``last_error`` why the last frame gave nothing, if it failed, and
+``last_frame`` its (frame number, time [s]) even when it gave nothing.  Time stamps are the
+source's (a live camera's: seconds since its first frame), not a host clock.
 """
 
 from __future__ import annotations
@@ -40,6 +42,9 @@ class TrocarTrackerSource:
         self._used = False
         self.last_tracks: list[TrocarTrack] = []
         self.last_error: str | None = None
+        # (frame number, time [s]) of the last frame get_frame read: a frame with no trocar in view
+        # (or one that failed) returns empty lists, and a controller still learns which frame that was
+        self.last_frame: tuple[int, float] | None = None
 
     # -- scikit-surgery's tracker interface ----------------------------------------------
     def start_tracking(self) -> None:
@@ -90,6 +95,7 @@ class TrocarTrackerSource:
         if fr is None:
             raise TrocarposeError(f"get_frame: {self._spec}: no more frames")
         self.last_tracks, self.last_error = [], None
+        self.last_frame = (int(fr.index), float(fr.timestamp_s))
         if fr.image is None:
             self.last_error = fr.error or f"{fr.name}: cannot read frame"
         else:
