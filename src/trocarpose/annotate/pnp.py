@@ -143,12 +143,17 @@ def _residuals(xyz, uv, rvec, tvec, K, dist):
     return np.linalg.norm(proj.reshape(-1, 2) - uv, axis=1)
 
 
+def _spread(xyz: np.ndarray) -> np.ndarray:
+    """Singular values (3,) of model points (N,3) [mm] about their mean, largest first."""
+    p = np.asarray(xyz, float).reshape(-1, 3)
+    return np.linalg.svd(p - p.mean(axis=0), compute_uv=False)
+
+
 def coplanar(xyz: np.ndarray) -> bool:
     """Whether model points (N,3) [mm] lie in one plane (to 1e-6 of their spread): the case where
     PnP has two nearly equal poses, a circle tilted one way or its mirror (IPPE; Collins &
     Bartoli 2014), which a 2.4 mm rim seen from 100 mm cannot tell apart."""
-    sv = np.linalg.svd(np.asarray(xyz, float).reshape(-1, 3) - np.mean(np.asarray(xyz, float).reshape(-1, 3), axis=0),
-                       compute_uv=False)
+    sv = _spread(xyz)
     return bool(sv[2] < 1e-6 * max(sv[0], 1e-12))
 
 
@@ -199,11 +204,10 @@ def pnp_from_points(xyz: np.ndarray, uv: np.ndarray, K: np.ndarray, dist: np.nda
         raise TrocarposeError("PnP: points contain NaN or inf")
     K = np.asarray(K, float)
     dist = np.zeros(5) if dist is None else np.asarray(dist, float)
-    centred = xyz - xyz.mean(0)
-    sv = np.linalg.svd(centred, compute_uv=False)
+    sv = _spread(xyz)
     if sv[1] < 1e-6 * max(sv[0], 1e-12):
         raise TrocarposeError("PnP: the model points are collinear; click points on different sides of the object")
-    planar = coplanar(xyz)
+    planar = bool(sv[2] < 1e-6 * max(sv[0], 1e-12))
     methods = [("sqpnp", cv2.SOLVEPNP_SQPNP), ("epnp", cv2.SOLVEPNP_EPNP)]
     if planar:
         methods.append(("ippe", cv2.SOLVEPNP_IPPE))

@@ -561,8 +561,10 @@ def same_origin(a_roots, a_split: str | None, b_roots, b_split: str | None) -> s
                             "annotation_report.json): validate on photos of another capture")
     made = [m for r in a_roots if (m := _synth_settings(r, a_split))]
     for r in b_roots:
-        m = _synth_settings(r, b_split)
-        for folder, settings in made if m else ():
+        m = _synth_settings(r, b_split) if made else None
+        if m is None:
+            continue
+        for folder, settings in made:
             if settings == m[1]:
                 return (f"{m[0]} was rendered by synth with the same seed ({settings['seed']}) and settings "
                         f"as {folder}, so it holds the same scenes: make it with another --seed")

@@ -247,9 +247,7 @@ def same_symmetry(a: Symmetry, b: Symmetry, tol_deg: float = 2.0, tol_mm: float 
         tol_mm = max(0.01, a.tol_mm(), b.tol_mm())
     if a.continuous_z != b.continuous_z or len(a.rotations) != len(b.rotations):
         return False
-    return all(np.any((rotation_error_deg(R[None], b.rotations) < tol_deg)
-                      & (np.linalg.norm(b.offsets - t, axis=1) < tol_mm))
-               for R, t in zip(a.rotations, a.offsets))
+    return all(np.any(_near(R, t, b.rotations, b.offsets, tol_deg, tol_mm)) for R, t in zip(a.rotations, a.offsets))
 
 
 def equivalent_poses(R: np.ndarray, t: np.ndarray, sym: Symmetry) -> tuple[np.ndarray, np.ndarray]:

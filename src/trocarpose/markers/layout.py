@@ -125,7 +125,7 @@ def _check_keys(d: dict, known: set, path: str, where: str) -> None:
     for k in odd:
         near = difflib.get_close_matches(str(k), sorted(known), n=1, cutoff=0.75)
         # "rotation_matrix", "orientation", "dict", "centre": meant as a known key, not read as one
-        near = near or [q for q in sorted(known) if KEY_STEMS.get(q) and any(s in str(k).lower() for s in KEY_STEMS[q])][:1]
+        near += [q for q in sorted(known) if any(s in str(k).lower() for s in KEY_STEMS.get(q, ()))]
         if near:
             raise _err(path, f"{where}unknown key {k!r} (did you mean {near[0]!r}?)")
     if odd:

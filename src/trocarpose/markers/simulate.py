@@ -492,11 +492,12 @@ def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
     _write_csv(out / "fiducials_tracker.csv", ["id", "x_mm", "y_mm", "z_mm"], [trk_rows[i] for i in order_t])
     (out / "T_tracker_from_camera.json").write_text(json.dumps({"T": T.tolist(), "clock_offset_s": offset}, indent=2) + "\n")
     ids = cfg.layout.ids
+    all_visible = int(sum(all(i in v for i in ids) for v in visible))
     return {
         "frames": n_done,
         "interrupted": n_done < cfg.frames,
-        "all_visible": int(sum(all(i in v for i in ids) for v in visible)),
-        "both_visible": int(sum(all(i in v for i in ids) for v in visible)),  # the earlier name, kept for callers
+        "all_visible": all_visible,
+        "both_visible": all_visible,  # the earlier name, kept for callers
         "one_visible": int(sum(0 < len(v) < len(ids) for v in visible)),
         "none_visible": int(sum(len(v) == 0 for v in visible)),
         "occluded_frames": int(sum(motion.occluder(i / cfg.fps) is not None for i in range(n_done))),
