@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TrocarposeError, require_torch
+from ..models import export_onnx
 
 PARITY_TOL = 1e-4
 # What a training run keeps beside its checkpoints (an export's side files must not take these names)
@@ -219,14 +220,9 @@ def export_detector(rundir: str | Path, out: str | Path, checkpoint: str | None 
     model = ExportWrapper(net).eval()
     x = torch.from_numpy(np.random.default_rng(0).normal(0, 1, (1, 3, 480, 640)).astype(np.float32))
     out.parent.mkdir(parents=True, exist_ok=True)
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(model, x, str(out), dynamo=False, opset_version=17, input_names=["image"],
-                          output_names=["out"], do_constant_folding=True,
-                          dynamic_axes={"image": {0: "batch", 2: "height", 3: "width"},
-                                        "out": {0: "batch", 2: "height_4", 3: "width_4"}})
+    export_onnx(torch, model, x, out, input_names=["image"], output_names=["out"], do_constant_folding=True,
+                dynamic_axes={"image": {0: "batch", 2: "height", 3: "width"},
+                              "out": {0: "batch", 2: "height_4", 3: "width_4"}})
     err = parity_error(model, out, [x, x[:, :, :240, :320] * 0.5])
     if err > PARITY_TOL:
         raise TrocarposeError(f"{out}: ONNX output differs from PyTorch by {err:.2e} (> {PARITY_TOL})")

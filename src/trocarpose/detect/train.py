@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TrocarposeError, no_progress, require_torch
+from ..models import export_onnx
 from .data import DetSample, load_detection_samples, read_image, training_example
 from .detector import DEFAULT_CONFIG
 from .export import RESUME_EFFECTS, read_checkpoint
@@ -85,17 +86,13 @@ def _onnx_for_validation(net, path: Path) -> Path:
     """The current weights as ONNX: validation runs the inference engine itself (and is ~20x
     faster than a PyTorch CPU forward of a full 640x480 frame)."""
     import copy
-    import warnings
 
     torch = require_torch()
     from .network import ExportWrapper
 
     model = ExportWrapper(copy.deepcopy(net).cpu().eval()).eval()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(model, torch.zeros(1, 3, 64, 64), str(path), dynamo=False, opset_version=17,
-                          input_names=["image"], output_names=["out"],
-                          dynamic_axes={"image": {0: "b", 2: "h", 3: "w"}, "out": {0: "b", 2: "h", 3: "w"}})
+    export_onnx(torch, model, torch.zeros(1, 3, 64, 64), path, input_names=["image"], output_names=["out"],
+                dynamic_axes={"image": {0: "b", 2: "h", 3: "w"}, "out": {0: "b", 2: "h", 3: "w"}})
     return path
 
 

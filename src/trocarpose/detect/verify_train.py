@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from ..errors import TrocarposeError, no_progress, require_torch
+from ..models import export_onnx
 from .export import read_checkpoint
 from .verify import DEFAULTS, aux_features
 
@@ -379,13 +380,8 @@ def export_verifier(rundir: str | Path, out: str | Path, checkpoint: str | Path 
     g = torch.Generator().manual_seed(0)
     x, a = torch.randn(3, 3, n, n, generator=g), torch.randn(3, 2, generator=g)
     out.parent.mkdir(parents=True, exist_ok=True)
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(net, (x, a), str(out), dynamo=False, opset_version=17, input_names=["crops", "aux"],
-                          output_names=["logit"], dynamic_axes={"crops": {0: "batch"}, "aux": {0: "batch"},
-                                                                "logit": {0: "batch"}})
+    export_onnx(torch, net, (x, a), out, input_names=["crops", "aux"], output_names=["logit"],
+                dynamic_axes={"crops": {0: "batch"}, "aux": {0: "batch"}, "logit": {0: "batch"}})
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     with torch.no_grad():
         ref = net(x, a).numpy()

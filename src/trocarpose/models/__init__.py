@@ -90,3 +90,16 @@ def open_session(onnx_path: str | Path, threads: int | None = None):
         return ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
         raise TrocarposeError(f"{onnx_path}: cannot load ONNX model ({str(exc).splitlines()[0]})") from None
+
+
+def export_onnx(torch, model, inputs, path: str | Path, **kwargs) -> None:
+    """``torch.onnx.export`` with the legacy TorchScript exporter (``dynamo=False``, opset 17), as
+    every network here is exported.  ``torch`` is passed in so this module never imports it.  The
+    exporter's notes (its deprecation notice, constant-folding remarks) are held back: they are
+    about PyTorch's export machinery, not the model, and would read as a problem in a user's run;
+    parity with PyTorch is checked by each caller instead."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(model, inputs, str(path), dynamo=False, opset_version=17, **kwargs)

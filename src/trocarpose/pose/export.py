@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TrocarposeError
+from ..models import export_onnx
 from .translation import PARTLY_VISIBLE, VISIBLE_FLOOR, visible_fraction
 
 PARITY_TOL = 1e-4
@@ -317,10 +318,10 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
     out.parent.mkdir(parents=True, exist_ok=True)
     g = torch.Generator().manual_seed(0)
     dummy = torch.randn(2, 5, n, n, generator=g)
-    torch.onnx.export(net, (dummy,), str(out), dynamo=False, opset_version=17, input_names=["input"],
-                      output_names=["mask_logits", "embedding", "delta", "axis"],
-                      dynamic_axes={"input": {0: "batch"}, "mask_logits": {0: "batch"}, "embedding": {0: "batch"},
-                                    "delta": {0: "batch"}, "axis": {0: "batch"}})
+    export_onnx(torch, net, (dummy,), out, input_names=["input"],
+                output_names=["mask_logits", "embedding", "delta", "axis"],
+                dynamic_axes={"input": {0: "batch"}, "mask_logits": {0: "batch"}, "embedding": {0: "batch"},
+                              "delta": {0: "batch"}, "axis": {0: "batch"}})
     # Parity: PyTorch vs ONNX Runtime on random inputs of two batch sizes.
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     worst = 0.0
