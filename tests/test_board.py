@@ -240,3 +240,10 @@ def test_board_pose_names_entries_by_path_when_folders_share_names(capture, tmp_
                  "--board", truth["board"], "--out", str(out), "--no-progress"]) == 0
     got = [p["image"] for p in json.loads(out.read_text())]
     assert got == [str(tmp_path / d / n) for d in ("a", "b") for n in names]
+
+
+def test_board_sizes_in_metres_are_refused():
+    from trocarpose.errors import TrocarposeError
+
+    with pytest.raises(TrocarposeError, match="millimetres, not metres"):
+        parse_board("aruco-grid:8x8:DICT_7X7_1000:0.00962:0.00203")

@@ -99,7 +99,9 @@ def test_flags_fix_aspect_and_zero_distortion(observations):
     assert res.rms_px > 0
 
 
-def test_views_too_alike_warns_and_suggests_fix_aspect(capture):
+def test_views_too_alike_warns_without_suggesting_fix_aspect(capture):
+    """Parallel boards leave the focal length confounded with the distance: square pixels do not
+    undo that (a user's test: 18 % uncertain either way), so only more tilted views are advised."""
     root, truth = capture
     cam = Camera(**{k: truth["camera"][k] for k in ("K", "dist", "width", "height")})
     board = parse_board(truth["board"])
@@ -110,7 +112,7 @@ def test_views_too_alike_warns_and_suggests_fix_aspect(capture):
         obs[f"v{i}"] = board.detect(img)
     res = calibrate_camera(obs, (640, 480))
     text = " ".join(res.warnings)
-    assert "too alike" in text and "--fix-aspect" in text
+    assert "too alike" in text and "tilted 20-45°" in text and "--fix-aspect" not in text
     assert res.normal_spread_deg < 15
 
 
@@ -197,7 +199,7 @@ def test_a_runaway_k3_is_fitted_again_and_the_file_loads(observations, capture, 
     cap = capsys.readouterr()
     assert "the fitted distortion is not a lens of this camera (undistorting the image border does not converge" in cap.err
     assert "fitted again with k3 = 0, as --fix-k3 does" in cap.err
-    assert "a_small.png: image is 320x240, most images are 640x480" in cap.out
+    assert "a_small.png: image is 320x240, the board views are 640x480" in cap.out
     cam = load_camera(out)
     assert cam.dist[4] == 0 and cam.distortion_problem() is None
 
@@ -223,3 +225,80 @@ def test_board_points_only_in_the_middle_are_said_to_leave_the_corners_extrapola
                                             groups=np.asarray(obs.groups)[keep])
     res = calibrate_camera(mid, (640, 480))
     assert res.corners_covered == 0 and any("reach 0 of its 4 corners: the distortion is extrapolated" in w for w in res.warnings)
+
+
+def _views(capture, tmp_path, n=6, name="views"):
+    root, truth = capture
+    views = tmp_path / name
+    views.mkdir()
+    for p in sorted((root / "images").glob("view_*.png"))[:n]:
+        (views / p.name).write_bytes(p.read_bytes())
+    return views, truth
+
+
+@pytest.mark.parametrize("wrong", ["aruco-grid:6x7:DICT_4X4_50:2:0.5", "aruco-grid:6x8:DICT_4X4_50:2:0.5"])
+def test_a_wrong_board_layout_is_an_error_and_writes_no_file(capture, tmp_path, capsys, wrong):
+    """COLSxROWS that put the markers elsewhere than printed: no camera fits the points (RMS of
+    hundreds of px; a user got fx 108, fy 509 written with exit 0).  Now an error naming the SPEC."""
+    views, _ = _views(capture, tmp_path)
+    out = tmp_path / "cam.yaml"
+    rc = main(["calibrate", str(views), "--board", wrong, "--out", str(out), "--no-progress", "--plot", "none"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1, err
+    assert "fit no camera" in err and f"check the board SPEC '{wrong}'" in err and "no camera file written" in err
+    assert not out.exists()
+
+
+def test_a_wrong_dictionary_is_named(capture, tmp_path, capsys):
+    views, _ = _views(capture, tmp_path, n=3)
+    rc = main(["calibrate", str(views), "--board", "aruco-grid:7x7:DICT_6X6_50:2:0.5", "--out",
+               str(tmp_path / "c.yaml"), "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "no DICT_6X6_50 marker found" in err and "dictionary right?" in err
+
+
+def test_camera_out_is_checked_before_the_work(capture, tmp_path, capsys):
+    views, truth = _views(capture, tmp_path, n=3)
+    (tmp_path / "adir").mkdir()
+    for out, says in ((tmp_path / "adir", "is a folder"), (tmp_path / "cam.yml.gz", "drop the .gz")):
+        rc = main(["calibrate", str(views), "--board", truth["board"], "--out", str(out), "--no-progress"])
+        err = capsys.readouterr().err.strip()
+        assert rc == 2 and says in err and len(err.splitlines()) == 1
+
+
+def test_board_views_vote_for_the_image_size_and_a_tie_is_an_error(capture, tmp_path, capsys):
+    views, truth = _views(capture, tmp_path, n=4)
+    # blank frames of another size do not outvote the views that saw the board
+    for i in range(6):
+        cv2.imwrite(str(views / f"z_blank{i}.png"), np.full((240, 320, 3), 128, np.uint8))
+    out = tmp_path / "cam.yaml"
+    assert main(["calibrate", str(views), "--board", truth["board"], "--out", str(out), "--no-progress",
+                 "--plot", "none"]) == 0
+    printed = capsys.readouterr().out
+    assert load_camera(out).width == 640 and "calibrated 4 views" in printed
+    # as many board views at two sizes: which camera is meant cannot be guessed
+    tie = tmp_path / "tie"
+    tie.mkdir()
+    for i, p in enumerate(sorted(views.glob("view_*.png"))):
+        img = cv2.imread(str(p))
+        cv2.imwrite(str(tie / p.name), img if i % 2 else cv2.resize(img, (960, 720)))
+    rc = main(["calibrate", str(tie), "--board", truth["board"], "--out", str(tmp_path / "t.yaml"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "two image sizes, 2 each" in err
+
+
+def test_an_image_given_twice_is_one_view_and_names_are_valid_text(capture, tmp_path, capsys):
+    import os
+
+    views, truth = _views(capture, tmp_path, n=4)
+    latin1 = views / os.fsdecode(b"caf\xe9.png")  # a name from an old share: not valid UTF-8
+    (views / "view_00.png").rename(latin1)
+    report = tmp_path / "r.json"
+    again = views.parent / views.name / ".." / views.name / "view_01.png"
+    assert main(["calibrate", str(views), str(again), "--board", truth["board"], "--out", str(tmp_path / "c.yaml"),
+                 "--report", str(report), "--no-progress"]) == 0
+    cap = capsys.readouterr()
+    assert "calibrated 4 views" in cap.out and "given twice, read once" in cap.err
+    text = report.read_text(encoding="utf-8")
+    json.loads(text)
+    assert "caf\\\\xe9.png" in text and "\\udce9" not in text  # written as caf\xe9.png

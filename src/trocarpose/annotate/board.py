@@ -36,6 +36,9 @@ PRESETS = {
 }
 
 _KINDS = ("checkerboard", "charuco", "aruco-grid")
+# Undecoded marker-like squares in an image where no marker decodes, from which a miss is
+# reported as a likely wrong dictionary rather than "not found"
+MISS_DICTIONARY_SQUARES = 8
 
 
 def _dictionary_id(name: str, spec: str) -> int:
@@ -70,6 +73,9 @@ def _mm(text: str, spec: str, what: str) -> float:
         raise TrocarposeError(f"board '{spec}': {what} must be a positive number of millimetres, got '{text}'")
     if v > 10_000.0:  # a printed board; metres or a typo would overflow OpenCV's pose maths
         raise TrocarposeError(f"board '{spec}': {what} of {text} mm is not a printed board's (at most 10 m)")
+    if v < 0.1:  # no printer makes a marker this small: sizes given in metres (0.00962 for 9.62 mm)
+        raise TrocarposeError(f"board '{spec}': {what} of {text} mm is not a printed board's (at least 0.1 mm): "
+                              "sizes are in millimetres, not metres")
     return v
 
 
@@ -299,6 +305,11 @@ class BoardSpec:
         det = cv2.aruco.ArucoDetector(self.dictionary_obj(), self._detector_params(), cv2.aruco.RefineParameters())
         corners, ids, rejected = det.detectMarkers(gray)
         if ids is None or len(ids) == 0:
+            if len(rejected) >= MISS_DICTIONARY_SQUARES:
+                # a board's worth of marker-like squares that none decode: most often a print of
+                # another dictionary (a 6x6 board read as 7x7 finds no marker at all)
+                self.last_miss = (f"no {self.dictionary} marker found, though {len(rejected)} marker-like squares "
+                                  "are: is the board SPEC's dictionary right?")
             return None
         if K is not None:
             corners, ids, rejected, _ = det.refineDetectedMarkers(

@@ -28,6 +28,10 @@ MIN_POINTS_PER_VIEW = 8
 # when the board planes are nearly parallel).
 MIN_NORMAL_SPREAD_DEG = 15.0
 MAX_REL_FOCAL_STD = 0.01
+# A view whose RMS exceeds both of these stands out (blurred, misdetected): in the warnings and red
+# in the plot alike
+VIEW_OUTLIER_REL = 2.0
+VIEW_OUTLIER_ABS_PX = 1.0
 
 _STD_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 
@@ -128,10 +132,11 @@ def calibrate_camera(
         objs.append(np.ascontiguousarray(obs.obj_points, dtype=np.float32).reshape(-1, 1, 3))
         imgs.append(np.ascontiguousarray(obs.img_points, dtype=np.float32).reshape(-1, 1, 2))
     if len(names) < MIN_VIEWS:
-        listed = "; ".join(f"{k}: {v}" for k, v in list(skipped.items())[:5])
+        # two reasons, not every image's: a wrong SPEC gives each image the same long one
+        listed = "; ".join(f"{k}: {v}" for k, v in list(skipped.items())[:2])
         raise TrocarposeError(
             f"calibration needs at least {MIN_VIEWS} views with the board, got {len(names)}"
-            + (f" ({len(skipped)} skipped: {listed}{' ...' if len(skipped) > 5 else ''})" if skipped else "")
+            + (f" ({len(skipped)} skipped: {listed}{' ...' if len(skipped) > 2 else ''})" if skipped else "")
         )
     flags, flag_names = 0, []
     K0 = np.eye(3)
@@ -243,7 +248,9 @@ def diagnose(result: CalibrationResult, n_views: int) -> list[str]:
             why.append(f"the board normals span only {result.normal_spread_deg:.1f}° (want >= {MIN_NORMAL_SPREAD_DEG:.0f}°)")
         if rel_f > MAX_REL_FOCAL_STD:
             why.append(f"the focal length is uncertain to {100 * rel_f:.1f}% (1 sigma)")
-        hint = "" if "fix_aspect" in result.flags else " or pass --fix-aspect"
+        # square pixels remove one unknown, which helps tilted views with few points, not planes that
+        # are all parallel: their focal length stays confounded with the distance
+        hint = "" if "fix_aspect" in result.flags or alike else " or pass --fix-aspect"
         w.append(
             "views too alike to pin down the focal length: " + " and ".join(why)
             + f"; add views with the board tilted 20-45° in different directions{hint}"
@@ -271,7 +278,7 @@ def diagnose(result: CalibrationResult, n_views: int) -> list[str]:
                  "(sizes in mm, COLSxROWS) and the image sharpness")
     if result.per_view_px:
         med = float(np.median(list(result.per_view_px.values())))
-        bad = [n for n, e in result.per_view_px.items() if e > max(3.0 * med, 1.0)]
+        bad = [n for n, e in result.per_view_px.items() if e > max(VIEW_OUTLIER_REL * med, VIEW_OUTLIER_ABS_PX)]
         if bad:
             w.append(f"views with a much larger error than the others (blurred or misdetected?): {', '.join(bad)}")
     return w
@@ -336,12 +343,14 @@ def plot_calibration(result: CalibrationResult, observations: dict[str, BoardObs
     fig, ax = plt.subplots(1, 3, figsize=(16, 4.6), gridspec_kw={"width_ratios": [1.1, 1, 1]})
     names = list(result.per_view_px)
     errs = np.array([result.per_view_px[n] for n in names])
-    ax[0].bar(np.arange(len(names)), errs, color=np.where(errs > 2 * np.median(errs), "tab:red", "tab:blue"))
+    outlier = errs > max(VIEW_OUTLIER_REL * float(np.median(errs)), VIEW_OUTLIER_ABS_PX) if len(errs) else errs > 0
+    ax[0].bar(np.arange(len(names)), errs, color=np.where(outlier, "tab:red", "tab:blue"))
     ax[0].axhline(result.rms_px, color="k", lw=0.8, ls="--", label=f"overall RMS {result.rms_px:.3f} px")
     ax[0].set_xticks(np.arange(len(names)))
     ax[0].set_xticklabels([Path(n).name for n in names], rotation=90, fontsize=6)
     ax[0].set_ylabel("RMS reprojection error [px]")
-    ax[0].set_title(f"{len(names)} views used, {len(result.skipped)} skipped (red: over 2x the median)", fontsize=10)
+    ax[0].set_title(f"{len(names)} views used, {len(result.skipped)} skipped (red: over "
+                    f"{VIEW_OUTLIER_REL:g}x the median and {VIEW_OUTLIER_ABS_PX:g} px)", fontsize=10)
     ax[0].legend(fontsize=8)
     uv, res = reprojection_residuals(result, observations)
     e = np.linalg.norm(res, axis=1)
@@ -362,7 +371,7 @@ def plot_calibration(result: CalibrationResult, observations: dict[str, BoardObs
         v = (ideal - grid).reshape(gx.shape + (2,))
         ax[2].quiver(gx[step], gy[step], v[step][..., 0], v[step][..., 1], color="w", width=0.003, angles="xy")
     k = ", ".join(f"{n} {v:.3g}" for n, v in zip(("k1", "k2", "p1", "p2", "k3"), cam.dist))
-    ax[2].set_title(f"lens model: {k}", fontsize=8)
+    ax[2].set_title(f"lens model:\n{k}", fontsize=8)  # two lines: five coefficients overrun one panel
     for a in ax[1:]:
         a.set_xlim(0, W)
         a.set_ylim(H, 0)

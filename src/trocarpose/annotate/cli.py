@@ -96,10 +96,14 @@ def _calibrate(args) -> int:
     from tqdm import tqdm
 
     from ..camera import save_camera
+    from ..camera.io import check_camera_out
+    from ..io.images import shown_name
     from .board import parse_board
-    from .calibrate import calibrate_camera, format_report, read_image
+    from .board_pose import SPEC_SUSPECT_PX
+    from .calibrate import LOOSE_DIST_MIN, calibrate_camera, format_report, read_image
 
     board = parse_board(args.board)
+    check_camera_out(args.out)
     from ..io.frames import expand_image_paths
 
     images = expand_image_paths(args.images, must_exist=True)
@@ -107,34 +111,64 @@ def _calibrate(args) -> int:
 
     seen, skipped = {}, {}  # name -> (image size, board observation)
     for p in tqdm(images, desc="detect board", unit="img", file=sys.stderr, disable=args.no_progress):
-        name = str(p)
+        name = shown_name(p)  # the report, plot and JSON name it: valid text even for a Latin-1 name
         try:
             img = read_image(p)
         except TrocarposeError as exc:
             skipped[name] = str(exc).removeprefix(f"{p}: ")  # the report names the image already
             continue
-        seen[name] = ((img.shape[1], img.shape[0]), board.detect(img))
-    if not seen:
+        obs = board.detect(img)
+        if obs is None and board.last_miss:  # more is known than "not found": a likely wrong SPEC
+            skipped[name] = f"board not found: {board.last_miss}"
+            continue
+        seen[name] = ((img.shape[1], img.shape[0]), obs)
+    if not seen and not skipped:
         raise TrocarposeError("calibrate: none of the images could be read")
-    # The size most images have is the camera's; a stray image of another size (one that sorts
-    # first, say) is left out, rather than all the others.
-    size = Counter(hw for hw, _ in seen.values()).most_common(1)[0][0]
+    # The size most board views have is the camera's; a stray image of another size (one that
+    # sorts first, say) is left out, rather than all the others.  Images without the board do
+    # not vote: they would outvote the views of a camera that saw it.
+    with_board = Counter(hw for hw, obs in seen.values() if obs is not None)
+    votes = (with_board or Counter(hw for hw, _ in seen.values())).most_common()
+    if len(votes) > 1 and votes[0][1] == votes[1][1]:
+        raise TrocarposeError(f"calibrate: the board views have two image sizes, {votes[0][1]} each "
+                              f"({votes[0][0][0]}x{votes[0][0][1]} and {votes[1][0][0]}x{votes[1][0][1]}): "
+                              "calibrate one camera (one image size) at a time")
+    size = votes[0][0] if votes else (0, 0)
     observations = {}
     for name, (hw, obs) in seen.items():
         if hw != size:
-            skipped[name] = f"image is {hw[0]}x{hw[1]}, most images are {size[0]}x{size[1]}"
+            skipped[name] = f"image is {hw[0]}x{hw[1]}, the board views are {size[0]}x{size[1]}"
         else:
             observations[name] = obs
     kw = dict(fix_aspect=args.fix_aspect, zero_distortion=args.zero_distortion,
               fix_principal_point=args.fix_principal_point, skipped=skipped)
-    result = calibrate_camera(observations, size, fix_k3=args.fix_k3, **kw)
+
+    def fit(fix_k3: bool):
+        result = calibrate_camera(observations, size, fix_k3=fix_k3, **kw)
+        # Points that no camera fits (tens of pixels) are markers placed where the SPEC says
+        # they are not: a wrong COLSxROWS, gap or first id.  Such a file must not be written:
+        # its intrinsics are nonsense that a script would go on with.
+        problem = result.camera.intrinsics_problem()
+        if result.rms_px > SPEC_SUSPECT_PX or problem:
+            raise TrocarposeError(
+                f"calibrate: the board points fit no camera (RMS reprojection error {result.rms_px:.1f} px"
+                + (f"; {problem}" if problem else "") + f"): check the board SPEC '{board.text}' (COLSxROWS, "
+                "dictionary, first id, sizes in mm) against the printed board; no camera file written")
+        return result
+
+    result = fit(args.fix_k3)
     problem = result.camera.distortion_problem()
-    if problem and not (args.fix_k3 or args.zero_distortion):
-        # k3 is the first coefficient to run away when the views do not reach the image corners
-        k3 = float(result.camera.dist[4]) if len(result.camera.dist) > 4 else float("nan")
-        print(f"warning: the fitted distortion is not a lens of this camera ({problem}; k3 = {k3:.3g}); "
-              "fitted again with k3 = 0, as --fix-k3 does", file=sys.stderr)
-        result = calibrate_camera(observations, size, fix_k3=True, **kw)
+    free_k3 = not (args.fix_k3 or args.zero_distortion)
+    k3 = float(result.camera.dist[4]) if len(result.camera.dist) > 4 else 0.0
+    k3_std = result.std.get("k3", 0.0)
+    if free_k3 and (problem or (abs(k3) > LOOSE_DIST_MIN and k3_std > 0.5 * abs(k3))):
+        # k3 is the first coefficient to run away when the views do not reach the image corners;
+        # one the views do not pin down (1 sigma above half its size) bends the corner rays by
+        # degrees while the RMS stays low, and k3 = 0 is the better guess for it
+        why = problem or f"k3 = {k3:+.3g} ± {k3_std:.2g} is not pinned down by the views"
+        print(f"warning: the fitted distortion is not a lens of this camera ({why}); fitted again with k3 = 0, "
+              "as --fix-k3 does", file=sys.stderr)
+        result = fit(True)
         problem = result.camera.distortion_problem()
     if problem:
         raise TrocarposeError(f"calibrate: the fitted distortion is not a lens of this camera ({problem}); "
@@ -166,6 +200,7 @@ def _board_pose(args) -> int:
     from ..datasets.jsonio import save_json
     from .board import parse_board
     from .board_pose import BoardPose, estimate_board_pose
+    from ..io.images import shown_name
     from .calibrate import read_image
 
     if args.min_markers < 1:
@@ -181,9 +216,9 @@ def _board_pose(args) -> int:
 
     images = expand_image_paths(args.images, must_exist=True)
     # entries are named by file name, or by the path as given when two folders share names
-    names = [p.name for p in images]
+    names = [shown_name(p.name) for p in images]
     if len(set(names)) < len(names):
-        names = [str(p) for p in images]
+        names = [shown_name(p) for p in images]
     for p, name in zip(tqdm(images, desc="board pose", unit="img", file=sys.stderr, disable=args.no_progress), names):
         try:
             img = read_image(p)

@@ -231,12 +231,24 @@ def camera_to_dict(camera: Camera) -> dict:
     return {"K": camera.K.tolist(), "dist": camera.dist.tolist(), "width": camera.width, "height": camera.height}
 
 
+def check_camera_out(path: str | os.PathLike) -> None:
+    """Refuse, before any work, a camera file path that cannot be written as one, or one whose
+    file :func:`load_camera` could not read back: a folder, or a ``.gz`` name (FileStorage would
+    compress the file)."""
+    path = Path(path)
+    if path.is_dir():
+        raise TrocarposeError(f"{path}: is a folder; give the camera file's name (e.g. {path / 'camera.yaml'})")
+    if path.suffix.lower() == ".gz":
+        raise TrocarposeError(f"{path}: a compressed camera file could not be read back; drop the .gz")
+
+
 def save_camera(camera: Camera, path: str | os.PathLike, fmt: str | None = None) -> None:
     """Write a camera as ``json`` (plain form), ``opencv`` (FileStorage YAML) or ``ros`` (camera_info YAML).
 
     The format defaults to json for ``.json`` paths and OpenCV YAML otherwise.
     """
     path = Path(path)
+    check_camera_out(path)
     fmt = fmt or ("json" if path.suffix.lower() == ".json" else "opencv")
     path.parent.mkdir(parents=True, exist_ok=True)
     if fmt == "json":
@@ -247,6 +259,8 @@ def save_camera(camera: Camera, path: str | os.PathLike, fmt: str | None = None)
         from ..io.images import opencv_path
 
         fs = cv2.FileStorage(opencv_path(path), cv2.FILE_STORAGE_WRITE)
+        if not fs.isOpened():
+            raise TrocarposeError(f"{path}: cannot write the camera file there")
         fs.write("image_width", camera.width)
         fs.write("image_height", camera.height)
         fs.write("camera_matrix", camera.K)

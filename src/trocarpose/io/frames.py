@@ -250,7 +250,25 @@ def expand_image_paths(items, must_exist: bool = False) -> list[Path]:
             out.append(p)
     if not out:
         raise TrocarposeError("no images given")
-    return out
+    # One file under two spellings (a folder and a file in it, or ../ in a path) is one image: a
+    # calibration would count it as two views, a prediction list it twice.
+    kept, where, twice = [], {}, []
+    for p in out:
+        try:
+            key = p.resolve()
+        except (OSError, RuntimeError):  # a symlink loop: left for the reader to report
+            key = p
+        if key in where:
+            twice.append(p)
+            continue
+        where[key] = p
+        kept.append(p)
+    if twice:
+        from .images import shown_name
+
+        tell(f"note: {len(twice)} image(s) given twice, read once (first: {shown_name(twice[0])}, "
+             f"also {shown_name(where[twice[0].resolve()])})")
+    return kept
 
 
 # ---------------------------------------------------------------------------------------------
