@@ -195,7 +195,7 @@ def test_eval_notes_images_that_no_scene_file_lists(tmp_path, capsys):
     data, scene, im = _toy_dataset(tmp_path)
     shutil.copy(next((scene / "rgb").iterdir()), scene / "rgb" / "000099.jpg")
     assert main(["eval", str(data), "--split", "test", "--out", str(tmp_path / "e"), "--detect-only"]) == 0
-    assert "1 image(s) are in no scene file and are not evaluated" in capsys.readouterr().err
+    assert "1 image(s) have no scene_gt.json entry and are not evaluated" in capsys.readouterr().err
 
 
 def test_eval_says_why_nothing_was_counted(tmp_path, capsys):
@@ -872,3 +872,20 @@ def test_a_camera_index_given_as_a_number_is_a_source_spec():
     src = TrocarTrackerSource(987, small_camera(), (BlobDetector(), DepthPose()))
     with pytest.raises(TrocarposeError, match="987"):  # no such camera: said, not a TypeError
         src.start_tracking()
+
+
+@pytest.mark.parametrize("argv", [["eval", "DATA"], ["compare", "DATA", "DATA2"], ["synth", "--count", "1"],
+                                  ["train", "detector", "--data", "DATA"], ["train", "pose", "--data", "DATA"],
+                                  ["demo"], ["markers", "simulate"]])
+def test_a_folder_out_that_is_a_file_is_refused_before_any_work(tmp_path, capsys, argv):
+    """eval found out only after every image (and lost the figures); now every command that writes
+    a folder at --out refuses an existing file there first."""
+    from trocarpose.cli import main
+
+    blocker = tmp_path / "afile"
+    blocker.write_text("keep me")
+    argv = [str(tmp_path / a) if a.startswith("DATA") else a for a in argv]
+    rc = main(argv + ["--out", str(blocker)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.endswith(f"--out {blocker}: exists and is not a folder (this command writes a folder there)")
+    assert blocker.read_text() == "keep me"

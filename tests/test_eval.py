@@ -436,3 +436,80 @@ def test_a_symmetric_object_is_scored_against_its_nearest_equivalent_pose(toy_ev
     assert m["stated"] == pytest.approx(m["plain"], abs=1e-9) and m["turned"] > m["plain"] + 30
     d = json.loads((tmp_path / "e_stated" / "details.json").read_text())
     assert d["symmetries"] == {"1": {"continuous_z": True, "equivalent_poses": 2}} and d["model_symmetry"] is None
+
+
+def _variant(data, tmp_path):
+    import shutil
+
+    ds = tmp_path / "ds"
+    shutil.copytree(data, ds)
+    scene = next((ds / "test").iterdir())
+    gt = json.loads((scene / "scene_gt.json").read_text())
+    info = json.loads((scene / "scene_gt_info.json").read_text())
+    return ds, scene, gt, info
+
+
+def _write(scene, gt, info):
+    (scene / "scene_gt.json").write_text(json.dumps(gt))
+    (scene / "scene_gt_info.json").write_text(json.dumps(info))
+
+
+def test_other_objects_in_the_ground_truth_need_obj_id(toy_eval, tmp_path, capsys):
+    """A user's BOP data that also labels an instrument: scored as trocars, each would be a miss
+    (a user's test: recall 0.975 -> 0.886, silently).  Eval asks which object is the trocar."""
+    from trocarpose.cli import main
+
+    data, models = toy_eval
+    ds, scene, gt, info = _variant(data, tmp_path)
+    im = next(k for k in gt if gt[k])
+    gt[im].append({"cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "cam_t_m2c": [0.0, 0.0, 300.0], "obj_id": 2})
+    info[im].append(dict(info[im][0]))
+    _write(scene, gt, info)
+    (ds / "models" / "models_info.json").unlink(missing_ok=True)
+    args = ["eval", str(ds), "--split", "test", "--models", str(models), "--detect-only", "--no-progress"]
+    assert main(args + ["--out", str(tmp_path / "e0")]) == 2
+    assert "lists objects 1, 2: pass --obj-id" in capsys.readouterr().err
+    assert main(args + ["--out", str(tmp_path / "e9"), "--obj-id", "9"]) == 2
+    assert "--obj-id 9: no instance of it" in capsys.readouterr().err
+    assert main(args + ["--out", str(tmp_path / "e1"), "--obj-id", "1"]) == 0
+    assert main(["eval", str(data), "--split", "test", "--models", str(models), "--detect-only", "--no-progress",
+                 "--out", str(tmp_path / "ref")]) == 0
+    m1, ref = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("e1", "ref"))
+    assert m1["n_gt"] == ref["n_gt"] and m1["detection_recall"] == ref["detection_recall"]
+    with open(tmp_path / "e1" / "per_sample.csv") as f:
+        assert {r["obj_id"] for r in csv.DictReader(f)} == {"1"}
+
+
+def test_an_image_scene_gt_leaves_out_is_not_an_image_without_trocars(toy_eval, tmp_path, capsys):
+    from trocarpose.evaluate.run import evaluate_dataset
+
+    data, models = toy_eval
+    ds, scene, gt, info = _variant(data, tmp_path)
+    im = next(k for k in gt if gt[k])
+    del gt[im], info[im]  # still in scene_camera.json and rgb/: a frame nobody annotated
+    _write(scene, gt, info)
+    m = evaluate_dataset(ds, "test", tmp_path / "e", models, gt_boxes=True, detect_only=True, progress=False)
+    assert "1 image(s) have no scene_gt.json entry and are not evaluated" in capsys.readouterr().err
+    d = json.loads((tmp_path / "e" / "details.json").read_text())
+    assert d["n_images"] == len(gt) and m["detection_precision"] == 1.0
+
+
+def test_a_counted_instance_without_a_box_and_a_text_obj_id_are_named(toy_eval, tmp_path):
+    from trocarpose.errors import TrocarposeError
+    from trocarpose.evaluate.run import evaluate_dataset
+
+    data, models = toy_eval
+    ds, scene, gt, info = _variant(data, tmp_path)
+    im = next(k for k in gt if gt[k])
+    info[im][0].update(bbox_obj=[-1, -1, -1, -1], bbox_visib=[-1, -1, -1, -1], visib_fract=0.5)
+    _write(scene, gt, info)
+    with pytest.raises(TrocarposeError, match=r"bbox_obj \[-1, -1, -1, -1\] has no size, but visib_fract 0.5"):
+        evaluate_dataset(ds, "test", tmp_path / "e", models, gt_boxes=True, detect_only=True, progress=False)
+    info[im][0]["visib_fract"] = 0.0  # BOP's own case: nothing seen, not counted
+    gt[im][0]["obj_id"] = "trocar"
+    _write(scene, gt, info)
+    with pytest.raises(TrocarposeError, match="obj_id must be an integer, got 'trocar'"):
+        evaluate_dataset(ds, "test", tmp_path / "e", models, gt_boxes=True, detect_only=True, progress=False)
+    gt[im][0]["obj_id"] = 1
+    _write(scene, gt, info)
+    evaluate_dataset(ds, "test", tmp_path / "e", models, gt_boxes=True, detect_only=True, progress=False)

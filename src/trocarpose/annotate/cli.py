@@ -87,7 +87,7 @@ def register(subparsers) -> None:
     p.add_argument("--image-format", choices=("png", "jpg"), default="png", help="format of the written images")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier annotation in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=_annotate)
+    p.set_defaults(func=_annotate, out_is_folder=True)
 
 
 def _calibrate(args) -> int:

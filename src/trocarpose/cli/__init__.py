@@ -105,6 +105,9 @@ def check_output_paths(args) -> None:
         if not isinstance(v, (str, os.PathLike)) or str(v) == "-":
             continue
         p = Path(v)
+        if name == "out" and getattr(args, "out_is_folder", False) and p.exists() and not p.is_dir():
+            # before the work: eval found this out only after every image, and lost the figures
+            raise TrocarposeError(f"{flag} {p}: exists and is not a folder (this command writes a folder there)")
         if p.exists():
             continue  # the command decides about an existing output (overwrite, refuse, resume)
         blocker = _file_blocking(p)

@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 
 from ..camera import Camera, camera_to_dict, load_camera
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, is_finite_number
 from ..io.images import opencv_path, read_image_file, read_image_or_raise
 from .jsonio import load_json, save_json
 
@@ -781,8 +781,10 @@ def _load_scene(scene_dir: Path, scene_id: int, camera: Camera | None, keep_obj,
     # Keys are image ids as text: "3" in BOP's files, "000003" in some converters' (both mean 3)
     scene_cam, scene_gt, scene_info = (_by_image_id(d, p) for p, d in
                                        ((cam_path, scene_cam), (gt_path, scene_gt), (info_path, scene_info)))
-    im_ids = sorted(set(scene_cam) | set(scene_gt))
-    if not im_ids and images:
+    # An image that scene_gt.json leaves out is one nobody annotated, not one without trocars (that
+    # is an empty list): it is not a sample, and is reported with the images no file lists.
+    im_ids = sorted(set(scene_gt) if gt_path.is_file() else set(scene_cam))
+    if not im_ids and images and not gt_path.is_file():
         im_ids = sorted(int(s) for s in images if s.isdigit())
     size = (camera.width, camera.height) if camera is not None else None  # else: this scene's first image
     out = []
@@ -822,6 +824,9 @@ def _load_scene(scene_dir: Path, scene_id: int, camera: Camera | None, keep_obj,
             raise TrocarposeError(f"{info_path}: image {im_id}: {len(infos)} entries for the {len(gts)} instances "
                                   "of scene_gt.json (one per instance, in the same order)")
         for gt_id, g in enumerate(gts):
+            if isinstance(g, dict) and "obj_id" in g and not (is_finite_number(g["obj_id"]) and float(g["obj_id"]).is_integer()):
+                raise TrocarposeError(f"{gt_path}: image {im_id}: instance {gt_id}: obj_id must be an integer, "
+                                      f"got {g['obj_id']!r}")
             try:
                 obj_id = int(g["obj_id"])
                 R = _floats(g["cam_R_m2c"], 9, "cam_R_m2c", gt_path, im_id).reshape(3, 3)

@@ -122,7 +122,7 @@ def register(subparsers) -> None:
                          description="Train the trocar detector; resumable with --resume.")
     _common_train_args(pd)
     _detector_train_args(pd)
-    pd.set_defaults(func=_train_detector)
+    pd.set_defaults(func=_train_detector, out_is_folder=True)
 
     pv = tsub.add_parser("verifier", help="train the detector's second-stage verifier",
                          description="Mine a detector's candidates on BOP images it was not trained on and "
@@ -140,7 +140,7 @@ def register(subparsers) -> None:
     pv.add_argument("--threads", type=POSITIVE_INT, default=2, help="CPU threads for torch (default 2)")
     pv.add_argument("--neg-per-pos", type=POSITIVE, default=4.0,
                     help="negatives drawn per positive each epoch (default 4; all positives are used)")
-    pv.set_defaults(func=_train_verifier)
+    pv.set_defaults(func=_train_verifier, out_is_folder=True)
 
     pp = tsub.add_parser("pose", help="train the pose network (SC6D-style)", conflict_handler="resolve",
                          description="Train the pose network; resumable with --resume.")
@@ -156,7 +156,7 @@ def register(subparsers) -> None:
                 pose_train.add_train_args(pp)
         except ImportError:  # pose package not built or torch missing: the handler reports it
             pass
-    pp.set_defaults(func=_train_pose)
+    pp.set_defaults(func=_train_pose, out_is_folder=True)
 
     pe = subparsers.add_parser("export", help="export a training run to ONNX (+ JSON config)",
                                description="Export RUNDIR's best checkpoint to ONNX; the parity with PyTorch "

@@ -33,11 +33,13 @@ def register(subparsers) -> None:
     p.add_argument("--min-visib", type=float, default=0.1,
                    help="ground truth with at least this visible fraction is counted (default 0.1, BOP practice)")
     p.add_argument("--max-images", type=int, default=None, help="evaluate only the first N images")
+    p.add_argument("--obj-id", type=int, default=None, metavar="N",
+                   help="the trocar's obj_id, when scene_gt.json lists other objects too (default: its only object)")
     p.add_argument("--threshold-scan", default=None, metavar="T1,T2,...",
                    help="also report detection recall/precision/F1 at these score thresholds (details.json "
                    "'detection_by_threshold'), e.g. to choose a detector's threshold on a selection set")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=_eval)
+    p.set_defaults(func=_eval, out_is_folder=True)
 
     c = subparsers.add_parser(
         "compare", help="compare two eval folders of the same dataset (paired bootstrap intervals)",
@@ -49,4 +51,4 @@ def register(subparsers) -> None:
     c.add_argument("--out", default=None, metavar="DIR", help="also write DIR/compare.json and compare.png")
     c.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples (default 2000)")
     c.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
-    c.set_defaults(func=_compare)
+    c.set_defaults(func=_compare, out_is_folder=True)

@@ -187,6 +187,10 @@ def paired_comparison(rows_a: list[dict], rows_b: list[dict], n_resamples: int =
             "axis_err_deg": {"a": axis_a.tolist(), "b": axis_b.tolist()}}
 
 
+def _short(name: str, width: int = 70) -> str:
+    return name if len(name) <= width else name[: width // 2 - 2] + " ... " + name[-(width // 2 - 3):]
+
+
 def plot_comparison(result: dict, path: Path, names: tuple[str, str] = ("A", "B")) -> None:
     """Per-trocar axis errors of A against B (log-log), and every figure's relative change with its interval."""
     from .plots import _plt
@@ -201,9 +205,13 @@ def plot_comparison(result: dict, path: Path, names: tuple[str, str] = ("A", "B"
         ax[0].plot([0.05, hi], [0.05, hi], "k-", lw=0.7)
         ax[0].set_xlim(0.05, hi)
         ax[0].set_ylim(0.05, hi)
-        ax[0].set_title(f"axis error per trocar ({len(a)} matched in both)\nbelow the line: {names[1]} better")
-    ax[0].set_xlabel(f"{names[0]} axis error [deg]")
-    ax[0].set_ylabel(f"{names[1]} axis error [deg]")
+        ax[0].set_title(f"axis error per trocar ({len(a)} matched in both)\nbelow the line: B better")
+    else:  # e.g. one of the two a detection-only run
+        from .plots import _say_empty
+
+        _say_empty(ax[0], "no axis errors in both\n(a detection-only eval, or no trocar matched by both)")
+    ax[0].set_xlabel("A axis error [deg]")
+    ax[0].set_ylabel("B axis error [deg]")
     labels = []
     for key, label, _, _ in FIGURES:  # each change in % of A's value (a figure at 0 has no such scale)
         f = result["figures"].get(key)
@@ -219,8 +227,10 @@ def plot_comparison(result: dict, path: Path, names: tuple[str, str] = ("A", "B"
     ax[1].axvline(0, color="k", lw=0.7)
     ax[1].set_yticks(np.arange(len(labels)), labels)
     ax[1].invert_yaxis()
-    ax[1].set_xlabel(f"{names[1]} - {names[0]}, % of {names[0]} ({int(100 * result['level'])} % interval)")
-    ax[1].set_title(f"green: {names[1]} better, red: {names[1]} worse\ngrey: no clear difference")
+    ax[1].set_xlabel(f"B - A, % of A ({int(100 * result['level'])} % interval)")
+    ax[1].set_title("green: B better, red: B worse\ngrey: no clear difference")
+    # the folders named once, shortened, as "A" and "B" in the panels: long run names overran them
+    fig.suptitle("\n".join(f"{k}: {_short(n)}" for k, n in zip("AB", names)), fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -257,7 +267,7 @@ def compare_evals(a: str | Path, b: str | Path, out: str | Path | None = None, n
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "compare.json").write_text(json.dumps({k: v for k, v in res.items() if k != "axis_err_deg"}, indent=2) + "\n")
-        plot_comparison(res, out / "compare.png", (Path(a).name or "A", Path(b).name or "B"))
+        plot_comparison(res, out / "compare.png", (str(a), str(b)))
     return res
 
 

@@ -16,8 +16,15 @@ def _plt():
     return plt
 
 
-def plot_axis_error(axis_deg: np.ndarray, path: Path, title: str = "") -> None:
-    """Fig. 7: axis error per sample and its histogram, with the 5° / 10° lines."""
+def _say_empty(axes, text: str) -> None:
+    """An empty panel says why it is empty, rather than showing bare axes a reader must puzzle over."""
+    for a in np.ravel(axes):
+        a.text(0.5, 0.5, text, transform=a.transAxes, ha="center", va="center", color="0.35")
+
+
+def plot_axis_error(axis_deg: np.ndarray, path: Path, title: str = "", empty: str = "no matched trocars") -> None:
+    """Fig. 7: axis error per sample and its histogram, with the 5° / 10° lines.  ``empty``: what
+    the panels say when there is no error to plot (e.g. a detection-only run)."""
     plt = _plt()
     e = np.asarray(axis_deg, float)
     e = e[np.isfinite(e)]
@@ -37,6 +44,8 @@ def plot_axis_error(axis_deg: np.ndarray, path: Path, title: str = "") -> None:
         if len(beyond):  # the worst errors are what a reader looks for: named, not dropped
             ax[1].text(0.98, 0.95, f"{len(beyond)} beyond {top:.0f}° (max {beyond.max():.1f}°)",
                        transform=ax[1].transAxes, ha="right", va="top", fontsize=8)
+    else:
+        _say_empty(ax, empty)
     ax[1].set_xlabel("axis error [deg]")
     ax[1].set_ylabel("count")
     fig.suptitle(title or "axis error")
@@ -45,8 +54,9 @@ def plot_axis_error(axis_deg: np.ndarray, path: Path, title: str = "") -> None:
     plt.close(fig)
 
 
-def plot_translation_error(t_signed: np.ndarray, path: Path, title: str = "") -> None:
-    """Fig. 8: signed translation error per camera axis (per sample, and histograms)."""
+def plot_translation_error(t_signed: np.ndarray, path: Path, title: str = "", empty: str = "no matched trocars") -> None:
+    """Fig. 8: signed translation error per camera axis (per sample, and histograms); ``empty`` as
+    in :func:`plot_axis_error`."""
     plt = _plt()
     t = np.asarray(t_signed, float).reshape(-1, 3)
     t = t[np.all(np.isfinite(t), axis=1)]
@@ -66,6 +76,8 @@ def plot_translation_error(t_signed: np.ndarray, path: Path, title: str = "") ->
                 ax[1, i].text(0.98, 0.95, f"{out_n} beyond ±{lim:.1f} mm (max |e| {np.abs(t[:, i]).max():.1f})",
                               transform=ax[1, i].transAxes, ha="right", va="top", fontsize=8)
         ax[1, i].set_xlabel(f"{k} error (estimate - truth) [mm]")
+    if not len(t):
+        _say_empty(ax, empty)
     fig.suptitle(title or "translation error (camera frame)")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -123,12 +135,15 @@ def plot_position_uncertainty(t_signed: np.ndarray, sigma: np.ndarray, path: Pat
 
 
 def plot_errors_by_condition(groups: dict[str, tuple[np.ndarray, list[tuple[float, float]]]],
-                             axis_deg: np.ndarray, t_signed: np.ndarray, path: Path, title: str = "") -> None:
+                             axis_deg: np.ndarray, t_signed: np.ndarray, path: Path, title: str = "",
+                             empty: str = "no matched trocars") -> None:
     """Axis error and |z| error of matched trocars as box plots per bin of a ground-truth condition.
 
     groups: name -> (values (M,), bins [(lo, hi), ...]), one column each (e.g. the
     visible fraction and the depth); axis_deg (M,) [deg]; t_signed (M,3) [mm].  Boxes: quartiles,
-    whiskers 5-95 %, dots the mean; n under each box.
+    whiskers 5-95 %, circles the errors beyond them (a bin of a few trocars has all of its worst
+    beyond: hidden, they would leave a mean dot floating above the box), dots the mean; n under
+    each box.  The key is always in the title, whatever ``title`` a caller gives.
     """
     from .metrics import bin_masks
 
@@ -142,7 +157,8 @@ def plot_errors_by_condition(groups: dict[str, tuple[np.ndarray, list[tuple[floa
                   for (lo, hi), m in zip(bins, sel)]
         for i, (y, ylab) in enumerate(((e, "axis error [deg]"), (z, "|z| error [mm]"))):
             data = [y[m] if m.any() else np.array([np.nan]) for m in sel]
-            ax[i, j].boxplot(data, whis=(5, 95), showfliers=False, showmeans=True,
+            ax[i, j].boxplot(data, whis=(5, 95), showfliers=True, showmeans=True,
+                             flierprops={"marker": "o", "markersize": 2.5, "markeredgecolor": "0.4", "alpha": 0.6},
                              meanprops={"marker": "o", "markerfacecolor": "tab:red", "markeredgecolor": "tab:red", "markersize": 4})
             ax[i, j].set_xticks(range(1, len(bins) + 1), labels)
             ax[i, j].set_ylabel(ylab)
@@ -152,7 +168,10 @@ def plot_errors_by_condition(groups: dict[str, tuple[np.ndarray, list[tuple[floa
                 ax[i, j].set_title(f"by {name}")
             else:
                 ax[i, j].set_xlabel(name)
-    fig.suptitle(title or "pose errors by condition (box: quartiles, whiskers 5-95 %, dot: mean)")
+    if not len(e):
+        _say_empty(ax, empty)
+    fig.suptitle((title or "pose errors by condition") + "\n(box: quartiles, orange line: median, whiskers: 5-95 %, "
+                 "circles: beyond them, red dot: mean, dashed: 5°)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -92,7 +92,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                      min_visib: float = MIN_VISIB, max_images: int | None = None,
                      progress: bool = True, verify: bool = True, tta: str | None = None,
                      threshold_scan: list[float] | None = None, detector_flip: bool | None = None,
-                     recrop: bool | None = None) -> dict:
+                     recrop: bool | None = None, obj_id: int | None = None) -> dict:
     """Run the pipeline over a BOP split; returns metrics.json's content (and writes DIR if ``out``).
 
     ``refine``: None runs the geometric refinement as the pose model's config says, True forces it
@@ -100,7 +100,8 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     precision are also counted (details.json ``detection_by_threshold``); the pipeline itself runs
     at the detector's own threshold, so the main metrics do not change.  ``detector_flip``: force
     the detector's test-time flip on or off (None: its config's ``flip_tta``).  ``recrop``: the
-    pose's second, re-centred pass on or off (None: the pose model's ``recrop``)."""
+    pose's second, re-centred pass on or off (None: the pose model's ``recrop``).  ``obj_id``: the
+    trocar's object id in scene_gt.json, when it lists other objects too (None: the only one)."""
     from tqdm import tqdm
 
     from ..datasets.bop import load_bop
@@ -110,17 +111,35 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     if not (np.isfinite(min_visib) and 0.0 <= min_visib <= 1.0):
         raise TrocarposeError(f"--min-visib: must be a visible fraction in [0, 1], got {min_visib}")
     ds = load_bop(root, split)
+    # Every instance is scored as a trocar to find: another object a user's data labels (an
+    # instrument, a port) would count as a miss, silently
+    if obj_id is not None:
+        if obj_id not in ds.obj_ids:
+            raise TrocarposeError(f"--obj-id {obj_id}: no instance of it in {root} split '{ds.split}' (its objects: "
+                                  f"{', '.join(map(str, ds.obj_ids)) or 'none'})")
+        ds = load_bop(root, split, obj_ids=[obj_id])
+    elif len(ds.obj_ids) > 1:
+        raise TrocarposeError(f"{root}: scene_gt.json lists objects {', '.join(map(str, ds.obj_ids))}: pass "
+                              "--obj-id with the trocar's (every other object would count as a missed trocar)")
     if ds.unlisted_images:
         u = ds.unlisted_images
-        print(f"eval: note: {len(u)} image(s) are in no scene file and are not evaluated ({u[0]}"
+        print(f"eval: note: {len(u)} image(s) have no scene_gt.json entry and are not evaluated ({u[0]}"
               + (" ..." if len(u) > 1 else "") + ")", file=sys.stderr)
     samples = list(ds)[: max_images] if max_images is not None else list(ds)
     if not samples:
         raise TrocarposeError(f"{root}: split '{split}' holds no images")
     for s in samples:  # before any work: the matching gate is defined on the amodal box
+        info_path = s.rgb_path.parent.parent / "scene_gt_info.json"
         if any(i.bbox_obj is None for i in s.instances):
-            raise TrocarposeError(f"{s.rgb_path.parent.parent / 'scene_gt_info.json'}: image {s.im_id}: needs "
+            raise TrocarposeError(f"{info_path}: image {s.im_id}: needs "
                                   "bbox_obj for every instance (BOP scene_gt_info.json; missing or incomplete)")
+        for i in s.instances:
+            # BOP writes [-1, -1, -1, -1] for an instance no pixel of which is seen: it can be
+            # matched to nothing, so counted it would turn its own detection into a false positive
+            if (i.visib_fract is None or i.visib_fract >= min_visib) and min(i.bbox_obj[2], i.bbox_obj[3]) <= 0:
+                raise TrocarposeError(f"{info_path}: image {s.im_id}: instance {i.gt_id}: bbox_obj "
+                                      f"{[int(v) for v in i.bbox_obj]} has no size, but visib_fract "
+                                      f"{'(none)' if i.visib_fract is None else f'{i.visib_fract:g}'} counts it as seen")
     detector = None
     if not gt_boxes:
         from ..detect import Detector
@@ -217,7 +236,8 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             img_ids.append((s.scene_id, s.im_id))
             matched = {g: p for p, g in pairs + ignored}
             for g, inst in enumerate(insts):
-                row = {"scene_id": s.scene_id, "im_id": s.im_id, "gt_id": inst.gt_id, "visib_fract": vis[g],
+                row = {"scene_id": s.scene_id, "im_id": s.im_id, "gt_id": inst.gt_id, "obj_id": inst.obj_id,
+                       "visib_fract": vis[g],
                        "counted": bool(counted[g]), "detected": g in matched, "score": "", "center_err_px": "",
                        "axis_err_deg": "", "dx_mm": "", "dy_mm": "", "dz_mm": "", "euclid_mm": "",
                        # the ground truth's conditions, to slice the errors by (e.g. the 110-190 mm of real use)
@@ -346,7 +366,7 @@ def _first_few(names: list[str], k: int = 3) -> str:
     return ", ".join(names[:k]) + more
 
 
-PER_SAMPLE_FIELDS = ["scene_id", "im_id", "gt_id", "visib_fract", "counted", "detected", "score", "center_err_px",
+PER_SAMPLE_FIELDS = ["scene_id", "im_id", "gt_id", "obj_id", "visib_fract", "counted", "detected", "score", "center_err_px",
                      "axis_err_deg", "dx_mm", "dy_mm", "dz_mm", "euclid_mm", "gt_z_mm", "gt_tilt_deg", "gt_box_px",
                      "sigma_x_mm", "sigma_y_mm", "sigma_z_mm", "pred_visible_fraction", "rotation_err_deg",
                      "roll_err_deg"]
@@ -403,13 +423,14 @@ def _write_outputs(out: Path, metrics: dict, err: dict, rows: list[dict], ms_det
     _write_csv(out / "per_sample.csv", list(rows[0]) if rows else PER_SAMPLE_FIELDS, rows)
     _write_csv(out / "per_image.csv", PER_IMAGE_FIELDS, image_rows)
     tag = " (refined)" if details.get("refine") else (" (no refinement)" if not details.get("detect_only") else "")
-    plot_axis_error(err["axis_deg"], out / "axis_error.png", "axis error" + tag)
-    plot_translation_error(err["t_signed"], out / "translation_error.png", "translation error" + tag)
+    empty = "no pose errors: a detection-only run (--detect-only)" if details.get("detect_only") else "no matched trocars"
+    plot_axis_error(err["axis_deg"], out / "axis_error.png", "axis error" + tag, empty)
+    plot_translation_error(err["t_signed"], out / "translation_error.png", "translation error" + tag, empty)
     plot_timing({"detect": np.asarray(ms_det), "pose": np.asarray(ms_pose),
                  "total": np.asarray(ms_det) + np.asarray(ms_pose)}, out / "timing.png")
     if conditions:
         plot_errors_by_condition(conditions, err["axis_deg"], err["t_signed"], out / "errors_by_condition.png",
-                                 "pose errors by visible fraction and depth" + tag)
+                                 "pose errors by visible fraction and depth" + tag, empty)
     else:
         (out / "errors_by_condition.png").unlink(missing_ok=True)
     # only where the pose model reports a position uncertainty (and no stale plot of an earlier run)
@@ -435,7 +456,7 @@ def run_eval(args) -> int:
 
     if args.detect_only and args.gt_boxes:  # ground-truth boxes would score as a perfect detector
         raise TrocarposeError("--gt-boxes and --detect-only exclude each other (--gt-boxes evaluates the pose alone)")
-    m = evaluate_dataset(args.dataset, args.split, args.out, args.models, gt_boxes=args.gt_boxes,
+    m = evaluate_dataset(args.dataset, args.split, args.out, args.models, gt_boxes=args.gt_boxes, obj_id=args.obj_id,
                          detect_only=args.detect_only, min_visib=args.min_visib, max_images=args.max_images,
                          threshold_scan=_parse_thresholds(args.threshold_scan),
                          **pose_kwargs(args, args.detect_only), **detector_kwargs(args))

@@ -38,7 +38,7 @@ def register(subparsers) -> None:
     s.add_argument("--em-noise", type=float, default=0.48,
                    help="EM tracker position noise, RMS over the 3 axes [mm] (default 0.48)")
     s.add_argument("--no-progress", action="store_true")
-    s.set_defaults(func=cmd_simulate)
+    s.set_defaults(func=cmd_simulate, out_is_folder=True)
 
     t = sub.add_parser("track", help="localise the trocar in every frame")
     t.add_argument("source", help="image folder, video file, live camera (index, /dev/videoN or rtsp:// URL) or BAG:TOPIC")

@@ -47,7 +47,7 @@ def register(subparsers) -> None:
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing split folder not made by synth (a synth one is always replaced)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, out_is_folder=True)
 
 
 def resolve_camera(camera_path: Path | None, width: int | None, height: int | None, distort: bool = False):

@@ -52,7 +52,7 @@ def register_demo(subparsers) -> None:
     from .cli import add_tracker_options
 
     add_tracker_options(p)
-    p.set_defaults(func=cmd_demo)
+    p.set_defaults(func=cmd_demo, out_is_folder=True)
 
 
 def render_sequence(cfg, out_dir: Path, input_format: str = "mp4", quiet: bool = False):
