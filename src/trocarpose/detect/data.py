@@ -45,7 +45,14 @@ def load_detection_samples(root: str | Path, split: str | None = "train") -> lis
     from ..datasets.bop import load_bop
 
     samples = []
-    for s in load_bop(root, split):
+    ds = load_bop(root, split)
+    if ds.unlisted_images:  # not negatives: a frame nobody annotated may well show trocars
+        from ..errors import tell
+        from ..io.images import shown_name
+
+        tell(f"note: {len(ds.unlisted_images)} image(s) of {root} have no scene_gt.json entry and are not "
+             f"trained on (first: {shown_name(ds.unlisted_images[0])})")
+    for s in ds:
         boxes, bv, vis = [], [], []
         for inst in s.instances:
             if inst.bbox_obj is None or inst.visib_fract is None:
