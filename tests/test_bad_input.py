@@ -889,3 +889,17 @@ def test_a_folder_out_that_is_a_file_is_refused_before_any_work(tmp_path, capsys
     err = capsys.readouterr().err.strip()
     assert rc == 2 and err.endswith(f"--out {blocker}: exists and is not a folder (this command writes a folder there)")
     assert blocker.read_text() == "keep me"
+
+
+def test_an_image_given_twice_through_a_symlink_loop_is_one_line(tmp_path, capsys):
+    from trocarpose.cli import main
+    from trocarpose.io.frames import expand_image_paths
+
+    loop = tmp_path / "loop.png"
+    loop.symlink_to(loop)
+    assert expand_image_paths([loop, loop]) == [loop]  # read once; its reader reports it
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"K": [[1000, 0, 320], [0, 1000, 240], [0, 0, 1]], "width": 640, "height": 480}))
+    rc = main(["predict", str(loop), str(loop), "--camera", str(cam), "--out", str(tmp_path / "p.json"), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc != 0 and "Traceback" not in "\n".join(err) and err[-1].startswith("trocarpose predict: error:")

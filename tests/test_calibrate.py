@@ -49,9 +49,13 @@ def test_cli_calibration_recovers_intrinsics(capture, tmp_path, capsys):
     out, report = tmp_path / "cam.yaml", tmp_path / "calib.json"
     rc = main(["calibrate", str(root / "images"), str(blank), "--board", truth["board"], "--out", str(out),
                "--report", str(report), "--no-progress"])
-    printed = capsys.readouterr().out
+    cap = capsys.readouterr()
+    printed = cap.out
     assert rc == 0
     cam = load_camera(out)  # the OpenCV YAML form trocarpose.camera reads
+    # these views never reach the corners: k3 comes out loose (about -3 ± 2) and is fitted again as 0
+    assert "is not pinned down by the views; fitted again with k3 = 0, as --fix-k3 does" in cap.err
+    assert cam.dist[4] == 0
     assert out.read_text().startswith("%YAML")
     assert (cam.width, cam.height) == (640, 480)
     fx_err, fy_err = abs(cam.fx / K[0, 0] - 1), abs(cam.fy / K[1, 1] - 1)
@@ -254,7 +258,7 @@ def test_a_wrong_dictionary_is_named(capture, tmp_path, capsys):
     rc = main(["calibrate", str(views), "--board", "aruco-grid:7x7:DICT_6X6_50:2:0.5", "--out",
                str(tmp_path / "c.yaml"), "--no-progress"])
     err = capsys.readouterr().err.strip()
-    assert rc == 2 and "no DICT_6X6_50 marker found" in err and "dictionary right?" in err
+    assert rc == 2 and "no DICT_6X6_50 marker decoded" in err and "another dictionary than the SPEC's?" in err
 
 
 def test_camera_out_is_checked_before_the_work(capture, tmp_path, capsys):
@@ -302,3 +306,29 @@ def test_an_image_given_twice_is_one_view_and_names_are_valid_text(capture, tmp_
     text = report.read_text(encoding="utf-8")
     json.loads(text)
     assert "caf\\\\xe9.png" in text and "\\udce9" not in text  # written as caf\xe9.png
+
+
+def test_zero_distortion_on_a_wide_lens_names_the_flag_not_the_spec(tmp_path, capsys):
+    """A wide lens fitted as a pinhole misses by more than 10 px, as a wrong SPEC does: the error
+    must say which (a user's correct SPEC was blamed)."""
+    from trocarpose.annotate.synthetic import make_capture
+
+    cam = Camera(K=np.array([[600.0, 0, 640], [0, 600, 480], [0, 0, 1]]), dist=np.array([-0.30, 0.09, 0, 0, -0.01]),
+                 width=1280, height=960)
+    spec = "aruco-grid:7x7:DICT_4X4_50:4:1"
+    make_capture(tmp_path / "cap", camera=cam, n_views=8, reference_index=2, board_spec=spec, distance_mm=(22.0, 30.0), board_px_per_mm=50.0)
+    rc = main(["calibrate", str(tmp_path / "cap" / "images"), "--board", spec, "--zero-distortion", "--out",
+               str(tmp_path / "z.yaml"), "--no-progress", "--plot", "none"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "with --zero-distortion the board points fit no camera" in err and "drop --zero-distortion" in err
+    assert not (tmp_path / "z.yaml").exists()
+
+
+def test_no_board_view_at_all_is_said_so_whatever_the_sizes(tmp_path, capsys):
+    for name, shape in (("a.png", (480, 640, 3)), ("b.png", (240, 320, 3))):
+        cv2.imwrite(str(tmp_path / name), np.full(shape, 128, np.uint8))
+    rc = main(["calibrate", str(tmp_path / "a.png"), str(tmp_path / "b.png"), "--board", "aruco-grid:7x7:DICT_4X4_50:2:0.5",
+               "--out", str(tmp_path / "c.yaml"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "got 0" in err and "board not found" in err and "two image sizes" not in err
+    assert "board views are" not in err

@@ -513,3 +513,33 @@ def test_a_counted_instance_without_a_box_and_a_text_obj_id_are_named(toy_eval, 
     gt[im][0]["obj_id"] = 1
     _write(scene, gt, info)
     evaluate_dataset(ds, "test", tmp_path / "e", models, gt_boxes=True, detect_only=True, progress=False)
+
+
+def test_text_obj_ids_an_unmodelled_object_left_out_and_unseen_instances_at_min_visib_0(toy_eval, tmp_path, capsys):
+    from trocarpose.cli import main
+    from trocarpose.errors import TrocarposeError
+    from trocarpose.evaluate.run import evaluate_dataset
+
+    data, models = toy_eval
+    ds, scene, gt, info = _variant(data, tmp_path)
+    im = next(k for k in gt if gt[k])
+    gt[im][0]["obj_id"] = "1"  # as some converters write it
+    gt[im].append({"cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "cam_t_m2c": [0.0, 0.0, 300.0], "obj_id": 2})
+    info[im].append(dict(info[im][0]))
+    _write(scene, gt, info)
+    mi = ds / "models" / "models_info.json"
+    if mi.exists():
+        d = json.loads(mi.read_text())
+        mi.write_text(json.dumps({k: v for k, v in d.items() if k == "1"}))
+    # object 2 has no models_info entry: left out by --obj-id 1, it needs none
+    evaluate_dataset(ds, "test", tmp_path / "e", models, gt_boxes=True, detect_only=True, progress=False, obj_id=1)
+    info[im][0].update(bbox_obj=[-1, -1, -1, -1], bbox_visib=[-1, -1, -1, -1], visib_fract=0.0)
+    _write(scene, gt, info)
+    with pytest.raises(TrocarposeError, match="--min-visib 0 counts such instances; give --min-visib above 0"):
+        evaluate_dataset(ds, "test", tmp_path / "e", models, gt_boxes=True, detect_only=True, progress=False,
+                         obj_id=1, min_visib=0.0)
+    (scene / "scene_gt.json").write_text("{}")
+    (scene / "scene_gt_info.json").write_text("{}")
+    rc = main(["eval", str(ds), "--split", "test", "--models", str(models), "--detect-only", "--no-progress",
+               "--out", str(tmp_path / "e2")])
+    assert rc == 2 and "has no annotated image" in capsys.readouterr().err

@@ -308,8 +308,8 @@ class BoardSpec:
             if len(rejected) >= MISS_DICTIONARY_SQUARES:
                 # a board's worth of marker-like squares that none decode: most often a print of
                 # another dictionary (a 6x6 board read as 7x7 finds no marker at all)
-                self.last_miss = (f"no {self.dictionary} marker found, though {len(rejected)} marker-like squares "
-                                  "are: is the board SPEC's dictionary right?")
+                self.last_miss = (f"no {self.dictionary} marker decoded, though {len(rejected)} marker-like squares "
+                                  "were found: blurred, or another dictionary than the SPEC's?")
             return None
         if K is not None:
             corners, ids, rejected, _ = det.refineDetectedMarkers(

@@ -127,16 +127,16 @@ def _calibrate(args) -> int:
     # The size most board views have is the camera's; a stray image of another size (one that
     # sorts first, say) is left out, rather than all the others.  Images without the board do
     # not vote: they would outvote the views of a camera that saw it.
-    with_board = Counter(hw for hw, obs in seen.values() if obs is not None)
-    votes = (with_board or Counter(hw for hw, _ in seen.values())).most_common()
+    votes = Counter(hw for hw, obs in seen.values() if obs is not None).most_common()
     if len(votes) > 1 and votes[0][1] == votes[1][1]:
         raise TrocarposeError(f"calibrate: the board views have two image sizes, {votes[0][1]} each "
                               f"({votes[0][0][0]}x{votes[0][0][1]} and {votes[1][0][0]}x{votes[1][0][1]}): "
                               "calibrate one camera (one image size) at a time")
-    size = votes[0][0] if votes else (0, 0)
+    # no board view at all: calibrate_camera says so, with each image's reason
+    size = votes[0][0] if votes else next(iter(seen.values()))[0] if seen else (0, 0)
     observations = {}
     for name, (hw, obs) in seen.items():
-        if hw != size:
+        if hw != size and votes:
             skipped[name] = f"image is {hw[0]}x{hw[1]}, the board views are {size[0]}x{size[1]}"
         else:
             observations[name] = obs
@@ -149,6 +149,12 @@ def _calibrate(args) -> int:
         # they are not: a wrong COLSxROWS, gap or first id.  Such a file must not be written:
         # its intrinsics are nonsense that a script would go on with.
         problem = result.camera.intrinsics_problem()
+        if (result.rms_px > SPEC_SUSPECT_PX or problem) and args.zero_distortion:
+            # a wide lens fitted as a pinhole misses by tens of pixels too: the flag, not the SPEC
+            raise TrocarposeError(
+                f"calibrate: with --zero-distortion the board points fit no camera (RMS reprojection error "
+                f"{result.rms_px:.1f} px" + (f"; {problem}" if problem else "") + "): the lens distorts; drop "
+                f"--zero-distortion (else check the board SPEC '{board.text}'); no camera file written")
         if result.rms_px > SPEC_SUSPECT_PX or problem:
             raise TrocarposeError(
                 f"calibrate: the board points fit no camera (RMS reprojection error {result.rms_px:.1f} px"
@@ -165,9 +171,9 @@ def _calibrate(args) -> int:
         # k3 is the first coefficient to run away when the views do not reach the image corners;
         # one the views do not pin down (1 sigma above half its size) bends the corner rays by
         # degrees while the RMS stays low, and k3 = 0 is the better guess for it
-        why = problem or f"k3 = {k3:+.3g} ± {k3_std:.2g} is not pinned down by the views"
-        print(f"warning: the fitted distortion is not a lens of this camera ({why}); fitted again with k3 = 0, "
-              "as --fix-k3 does", file=sys.stderr)
+        why = (f"the fitted distortion is not a lens of this camera ({problem}; k3 = {k3:.3g})" if problem
+               else f"k3 = {k3:+.3g} ± {k3_std:.2g} is not pinned down by the views")
+        print(f"warning: {why}; fitted again with k3 = 0, as --fix-k3 does", file=sys.stderr)
         result = fit(True)
         problem = result.camera.distortion_problem()
     if problem:

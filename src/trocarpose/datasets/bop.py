@@ -759,6 +759,14 @@ def _listing(folder: Path) -> dict[str, Path]:
     return out
 
 
+def _integral(v) -> bool:
+    """An object id as BOP files hold it: an integer, or a number or text of one ("1", 1.0), as
+    some converters write; not a name ("trocar") or a fraction."""
+    if isinstance(v, str):
+        return v.strip().lstrip("+-").isdigit()
+    return is_finite_number(v) and float(v).is_integer()
+
+
 def _load_scene(scene_dir: Path, scene_id: int, camera: Camera | None, keep_obj, require_gt: bool,
                 models_info: dict[int, dict] | None = None) -> tuple[list[BopSample], list[Path]]:
     """(the scene's samples, its images that no scene file lists)."""
@@ -824,7 +832,7 @@ def _load_scene(scene_dir: Path, scene_id: int, camera: Camera | None, keep_obj,
             raise TrocarposeError(f"{info_path}: image {im_id}: {len(infos)} entries for the {len(gts)} instances "
                                   "of scene_gt.json (one per instance, in the same order)")
         for gt_id, g in enumerate(gts):
-            if isinstance(g, dict) and "obj_id" in g and not (is_finite_number(g["obj_id"]) and float(g["obj_id"]).is_integer()):
+            if isinstance(g, dict) and "obj_id" in g and not _integral(g["obj_id"]):
                 raise TrocarposeError(f"{gt_path}: image {im_id}: instance {gt_id}: obj_id must be an integer, "
                                       f"got {g['obj_id']!r}")
             try:
@@ -840,11 +848,11 @@ def _load_scene(scene_dir: Path, scene_id: int, camera: Camera | None, keep_obj,
             if t[2] <= 0:
                 raise TrocarposeError(f"{gt_path}: image {im_id}: instance {gt_id}: cam_t_m2c puts the object behind "
                                       f"the camera (z = {t[2]:g} mm)")
+            if keep_obj is not None and obj_id not in keep_obj:  # an object left out needs no model
+                continue
             if models_info and obj_id not in models_info:
                 raise TrocarposeError(f"{gt_path}: image {im_id}: instance {gt_id}: unknown obj_id {obj_id} "
                                       f"(models_info.json lists {', '.join(map(str, sorted(models_info)))})")
-            if keep_obj is not None and obj_id not in keep_obj:
-                continue
             info = infos[gt_id] if gt_id < len(infos) else {}
             if not isinstance(info, dict):
                 raise TrocarposeError(f"{info_path}: image {im_id}: instance {gt_id}: expected an object, got {type(info).__name__}")

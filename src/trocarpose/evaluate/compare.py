@@ -267,7 +267,9 @@ def compare_evals(a: str | Path, b: str | Path, out: str | Path | None = None, n
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "compare.json").write_text(json.dumps({k: v for k, v in res.items() if k != "axis_err_deg"}, indent=2) + "\n")
-        plot_comparison(res, out / "compare.png", (str(a), str(b)))
+        from ..io.images import shown_name
+
+        plot_comparison(res, out / "compare.png", (shown_name(a), shown_name(b)))
     return res
 
 

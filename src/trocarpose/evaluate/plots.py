@@ -76,8 +76,9 @@ def plot_translation_error(t_signed: np.ndarray, path: Path, title: str = "", em
                 ax[1, i].text(0.98, 0.95, f"{out_n} beyond ±{lim:.1f} mm (max |e| {np.abs(t[:, i]).max():.1f})",
                               transform=ax[1, i].transAxes, ha="right", va="top", fontsize=8)
         ax[1, i].set_xlabel(f"{k} error (estimate - truth) [mm]")
-    if not len(t):
-        _say_empty(ax, empty)
+    if not len(t):  # once, over the six narrow panels: in each it overran its neighbours
+        fig.text(0.5, 0.5, empty, ha="center", va="center", color="0.35",
+                 bbox={"facecolor": "white", "edgecolor": "0.7"})
     fig.suptitle(title or "translation error (camera frame)")
     fig.tight_layout()
     fig.savefig(path, dpi=100)

@@ -127,6 +127,9 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
               + (" ..." if len(u) > 1 else "") + ")", file=sys.stderr)
     samples = list(ds)[: max_images] if max_images is not None else list(ds)
     if not samples:
+        if ds.unlisted_images:
+            raise TrocarposeError(f"{root}: split '{split}' has no annotated image (its {len(ds.unlisted_images)} "
+                                  "image(s) have no scene_gt.json entry)")
         raise TrocarposeError(f"{root}: split '{split}' holds no images")
     for s in samples:  # before any work: the matching gate is defined on the amodal box
         info_path = s.rgb_path.parent.parent / "scene_gt_info.json"
@@ -137,8 +140,11 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             # BOP writes [-1, -1, -1, -1] for an instance no pixel of which is seen: it can be
             # matched to nothing, so counted it would turn its own detection into a false positive
             if (i.visib_fract is None or i.visib_fract >= min_visib) and min(i.bbox_obj[2], i.bbox_obj[3]) <= 0:
-                raise TrocarposeError(f"{info_path}: image {s.im_id}: instance {i.gt_id}: bbox_obj "
-                                      f"{[int(v) for v in i.bbox_obj]} has no size, but visib_fract "
+                where = f"{info_path}: image {s.im_id}: instance {i.gt_id}: bbox_obj {[int(v) for v in i.bbox_obj]} has no size"
+                if i.visib_fract is not None and i.visib_fract <= 0:  # BOP's own unseen instance: the option counts it
+                    raise TrocarposeError(f"{where} (nothing of it is seen): --min-visib {min_visib:g} counts such "
+                                          "instances; give --min-visib above 0")
+                raise TrocarposeError(f"{where}, but visib_fract "
                                       f"{'(none)' if i.visib_fract is None else f'{i.visib_fract:g}'} counts it as seen")
     detector = None
     if not gt_boxes:

@@ -259,15 +259,16 @@ def expand_image_paths(items, must_exist: bool = False) -> list[Path]:
         except (OSError, RuntimeError):  # a symlink loop: left for the reader to report
             key = p
         if key in where:
-            twice.append(p)
+            twice.append((p, where[key]))
             continue
         where[key] = p
         kept.append(p)
     if twice:
         from .images import shown_name
 
-        tell(f"note: {len(twice)} image(s) given twice, read once (first: {shown_name(twice[0])}, "
-             f"also {shown_name(where[twice[0].resolve()])})")
+        dropped, first = twice[0]
+        tell(f"note: {len(twice)} image(s) given twice, read once (e.g. {shown_name(dropped)} is "
+             f"{shown_name(first)}, read under that name)")
     return kept
 
 
