@@ -4,6 +4,7 @@ stream, a per-frame status), never a traceback or a silently different result.""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import cv2
@@ -903,3 +904,105 @@ def test_an_image_given_twice_through_a_symlink_loop_is_one_line(tmp_path, capsy
     rc = main(["predict", str(loop), str(loop), "--camera", str(cam), "--out", str(tmp_path / "p.json"), "--no-progress"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc != 0 and "Traceback" not in "\n".join(err) and err[-1].startswith("trocarpose predict: error:")
+
+
+def test_an_output_inside_an_input_folder_is_refused(tmp_path, capsys):
+    """predict, calibrate, board-pose and track read a folder file by file: --out naming one of
+    its images replaced that image (exit 0)."""
+    import cv2
+
+    from trocarpose.cli import main
+
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for i in range(2):
+        cv2.imwrite(str(folder / f"{i}.png"), np.full((48, 64, 3), 100, np.uint8))
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"K": [[60, 0, 32], [0, 60, 24], [0, 0, 1]], "width": 64, "height": 48}))
+    before = (folder / "0.png").read_bytes()
+    for argv in (["predict", str(folder), "--camera", str(cam)], ["track", str(folder), "--camera", str(cam)],
+                 ["calibrate", str(folder), "--board", "aruco-grid:7x7:DICT_4X4_50:2:0.5"]):
+        rc = main(argv + ["--out", str(folder / "0.png")])
+        err = capsys.readouterr().err.strip()
+        assert rc == 2 and "is a file of the input folder" in err and len(err.splitlines()) == 1, err
+    assert (folder / "0.png").read_bytes() == before
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["synth", "--count", "0"], "--count: must be a whole number in [1, 10000000]"),
+    (["synth", "--count", "2", "--max-trocars", "5000"], "--max-trocars: must be a whole number in [0, 99]"),
+    (["synth", "--count", "2", "--width", "99999999"], "--width: must be a whole number <= 8192"),
+    (["markers", "simulate", "--width", "99999999"], "--width: must be a whole number <= 8192"),
+    (["markers", "simulate", "--focal", "0"], "--focal: must be a number in (0, 1e+06]"),
+    (["bench", "--frames", "999999999"], "--frames: must be a whole number <= 10000000"),
+    (["bench", "--pool", "100000"], "--pool: must be a whole number <= 1000"),
+    (["demo", "--height", "100000"], "--height: must be a whole number <= 8192"),
+    (["compare", "A", "B", "--resamples", "99999999"], "--resamples: must be a whole number <= 1000000"),
+    (["train", "detector", "--data", "D", "--workers", "99999"], "--workers: must be a whole number in [0, 64]"),
+    (["train", "detector", "--data", "D", "--threads", "99999"], "--threads: must be a whole number in [1, 256]"),
+    (["train", "verifier", "--data", "D", "--threads", "0"], "--threads: must be a whole number in [1, 256]"),
+])
+def test_sizes_and_counts_that_would_exhaust_memory_are_refused_at_parse_time(tmp_path, capsys, argv, says):
+    from trocarpose.cli import main
+
+    needs_out = argv[0] in ("synth", "demo", "train", "compare") or argv[:2] == ["markers", "simulate"]
+    rc = main(argv + (["--out", str(tmp_path / "o")] if needs_out else []))
+    err = capsys.readouterr().err
+    assert rc == 2 and says in err, err
+
+
+def test_a_sessions_file_with_wrong_types_or_unknown_keys_is_one_line(tmp_path):
+    from trocarpose.annotate.algorithm1 import load_sessions_json
+    from trocarpose.errors import TrocarposeError
+
+    f = tmp_path / "s.json"
+    for sess, says in (({"images": 5, "reference": "r.png", "points": "p.json"}, '"images" must be a path (text), got a number'),
+                       ({"images": "d", "reference": "r.png", "points": None}, '"points" must be a path (text), got null'),
+                       ({"images": "d", "reference": "r.png", "points": "p.json", "camra": "c.yaml"},
+                        'unknown key "camra" (did you mean "camera"?)')):
+        f.write_text(json.dumps([sess]))
+        with pytest.raises(TrocarposeError, match=re.escape(says)):
+            load_sessions_json(f)
+    f.write_text(json.dumps([{"images": "d", "reference": "r.png", "points": "p.json", "camera": None}]))
+    assert load_sessions_json(f)[0].camera is None
+
+
+def test_a_plot_path_matplotlib_cannot_write_is_refused_before_the_work(tmp_path, capsys):
+    from trocarpose.cli import main
+
+    rc = main(["calibrate", str(tmp_path), "--board", "aruco-grid:7x7:DICT_4X4_50:2:0.5", "--out",
+               str(tmp_path / "c.yaml"), "--plot", str(tmp_path / "p.txt")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "--plot" in err and "a plot is written as .png" in err and not (tmp_path / "c.yaml").exists()
+
+
+def test_the_demo_refuses_a_folder_with_other_files(tmp_path, capsys):
+    from trocarpose.cli import main
+
+    (tmp_path / "ds").mkdir()
+    (tmp_path / "ds" / "camera.json").write_text("{}")
+    (tmp_path / "ds" / "test").mkdir()
+    rc = main(["demo", "--out", str(tmp_path / "ds"), "--frames", "10", "--width", "160", "--height", "120", "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "holds files the demo did not write (e.g. test)" in err
+    assert (tmp_path / "ds" / "camera.json").read_text() == "{}"
+
+
+def test_a_detector_config_with_a_zero_training_focal_length_is_refused():
+    from trocarpose.detect.detector import DEFAULT_CONFIG, check_config
+    from trocarpose.errors import TrocarposeError
+
+    with pytest.raises(TrocarposeError, match="train_focal_px must be a number > 0"):
+        check_config({**DEFAULT_CONFIG, "train_focal_px": 0}, "detector.json")
+    check_config({**DEFAULT_CONFIG, "train_focal_px": None}, "detector.json")
+
+
+def test_non_finite_weights_are_named_before_an_export(tmp_path):
+    import torch
+
+    from trocarpose.errors import TrocarposeError
+    from trocarpose.models import check_finite_weights
+
+    with pytest.raises(TrocarposeError, match="1 weight tensor.s. are not finite .e.g. b.: the run diverged"):
+        check_finite_weights(torch, {"a": torch.zeros(2), "b": torch.tensor([1.0, float("nan")]),
+                                     "n": torch.tensor(3)}, tmp_path / "last.pt")

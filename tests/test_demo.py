@@ -159,3 +159,10 @@ def test_demo_pipeline_with_oracle_models(tmp_path):
     assert [rep["trocars"][k]["track_ids"] for k in ("1", "2")] == [[1], [2]]
     assert rep["overall"]["axis_err_deg"]["mean"] == pytest.approx(1.0, abs=0.01)
     assert rep["overall"]["trans_err_mm_euclid"]["mean"] < 1e-3
+
+
+def test_the_largest_seed_renders():
+    """--seed takes any unsigned 32-bit value; OpenCV's noise seed is a C int (21475 crashed)."""
+    with EyeScene(SceneConfig(width=160, height=120, frames=2, trocars=1, seed=2**32 - 1)) as s:
+        img, _ = s.render(1)
+    assert img.shape == (120, 160, 3)

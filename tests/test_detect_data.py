@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 
 from trocarpose.datasets.bop import BopWriter
+from trocarpose.detect.data import load_detection_samples, training_example
+from trocarpose.errors import TrocarposeError
 from trocarpose.geometry import R_from_axis
 
 
@@ -141,3 +143,26 @@ def test_missing_dataset_is_one_line_error(tmp_path):
 
     with pytest.raises(TrocarposeError, match="not found"):
         load_detection_samples(tmp_path / "nope", "train")
+
+
+def test_an_image_of_another_size_than_its_camera_is_refused_in_training(tmp_path):
+    """eval and the pose training refuse it; the detector trained on boxes beside the trocars."""
+    root = make_toy_bop(tmp_path / "ds", n_images=2, seed=3)
+    samples = load_detection_samples(root, "train")
+    assert samples[0].size == (160, 120)
+    p = samples[0].image_path
+    cv2.imwrite(str(p), cv2.resize(cv2.imread(str(p)), (320, 240)))
+    with pytest.raises(TrocarposeError, match=r"image is (about )?320x240 but the camera is 160x120"):
+        training_example(samples[0], np.random.default_rng(0), crop=64)
+
+
+def test_a_scene_without_its_image_folder_is_named(tmp_path):
+    import shutil
+
+    from trocarpose.datasets.bop import load_bop
+
+    root = make_toy_bop(tmp_path / "ds", n_images=2, seed=3)
+    scene = next((root / "train").iterdir())
+    shutil.rmtree(scene / "rgb")
+    with pytest.raises(TrocarposeError, match="no rgb/ .or gray/. folder with the scene's images"):
+        load_bop(root, "train")

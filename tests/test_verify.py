@@ -122,3 +122,13 @@ def test_export_rejects_a_wrong_checkpoint(tmp_path, capsys):
     torch.save({"kind": "pose"}, run / "last.pt")
     assert main(["export", str(run), "--out", str(tmp_path / "v.onnx")]) == 2
     assert "not a verifier checkpoint" in capsys.readouterr().err
+
+
+def test_no_candidate_at_the_threshold_is_one_line(tiny_verifier, capsys):
+    from trocarpose.cli import main
+
+    root, _ = tiny_verifier
+    rc = main(["train", "verifier", "--data", str(root / "data"), "--out", str(root / "run_none"), "--epochs", "1",
+               "--threads", "1", "--candidate-threshold", "0.9999"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and "the detector found no candidate at or above --candidate-threshold 0.9999" in err[-1]

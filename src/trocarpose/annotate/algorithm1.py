@@ -67,6 +67,12 @@ class Session:
         return cls(Path(parts[0]), parts[1], Path(parts[2]))
 
 
+def json_type(v) -> str:
+    """A JSON value's kind, as a message names it."""
+    return "null" if v is None else {bool: "true/false", int: "a number", float: "a number", str: "empty text",
+                                     list: "a list", dict: "an object"}.get(type(v), type(v).__name__)
+
+
 def load_sessions_json(path: str | os.PathLike) -> list[Session]:
     """A sessions file: [{"images": DIR, "reference": IMAGE, "points": POINTS.json, "camera": CAM?}, ...]
     (relative paths are relative to the file's folder)."""
@@ -77,9 +83,22 @@ def load_sessions_json(path: str | os.PathLike) -> list[Session]:
     if not isinstance(data, list) or not data:
         raise TrocarposeError(f'{path}: expected a list of {{"images", "reference", "points"}} sessions')
     out = []
+    known = ("images", "reference", "points", "camera")
     for i, s in enumerate(data):
         if not isinstance(s, dict) or not all(k in s for k in ("images", "reference", "points")):
             raise TrocarposeError(f'{path}: session {i} needs "images", "reference" and "points"')
+        # a misspelt "camra" would silently annotate with --camera's intrinsics
+        unknown = [k for k in s if k not in known]
+        if unknown:
+            import difflib
+
+            close = difflib.get_close_matches(str(unknown[0]), known, 1)
+            raise TrocarposeError(f'{path}: session {i}: unknown key "{unknown[0]}"'
+                                  + (f' (did you mean "{close[0]}"?)' if close else "")
+                                  + f"; a session has {', '.join(known)}")
+        for k in known:
+            if k in s and not (isinstance(s[k], str) and s[k].strip()) and not (k == "camera" and s[k] is None):
+                raise TrocarposeError(f'{path}: session {i}: "{k}" must be a path (text), got {json_type(s[k])}')
         base = path.parent
         cam = s.get("camera")
         out.append(Session(base / s["images"], str(s["reference"]), base / s["points"],

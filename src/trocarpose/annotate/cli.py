@@ -104,6 +104,10 @@ def _calibrate(args) -> int:
 
     board = parse_board(args.board)
     check_camera_out(args.out)
+    if args.plot is not None and str(args.plot) != "none":
+        from ..evaluate.plots import check_plot_path
+
+        check_plot_path(args.plot)
     from ..io.frames import expand_image_paths
 
     images = expand_image_paths(args.images, must_exist=True)

@@ -63,6 +63,12 @@ INPUT_OPTIONS = ("source", "images", "images_dir", "dataset", "rundir", "a", "b"
                  "reference", "calibrate", "estimate", "truth", "em", "transform", "target")
 
 
+def _media_suffixes() -> frozenset[str]:
+    from ..io.frames import IMAGE_SUFFIXES, VIDEO_SUFFIXES
+
+    return frozenset(x.lower() for x in (*IMAGE_SUFFIXES, *VIDEO_SUFFIXES))
+
+
 def _paths(v) -> list[Path]:
     items = v if isinstance(v, (list, tuple)) else [v]
     return [Path(x) for x in items if isinstance(x, (str, os.PathLike)) and str(x) not in ("", "-")]
@@ -82,6 +88,13 @@ def check_outputs_are_not_inputs(args) -> None:
             r, flag = p.resolve(), "--" + name.replace("_", "-")
             if r in inputs:
                 raise TrocarposeError(f"{flag} {p}: is also the input {inputs[r]}; writing there would destroy it")
+            # an input folder is read file by file: an image or video in it named as an output
+            # would be replaced (predict wrote its JSON over a photo and exited 0)
+            if r.is_file() and r.suffix.lower() in _media_suffixes():
+                folder = next((d for d in r.parents if d in inputs), None)
+                if folder is not None:
+                    raise TrocarposeError(f"{flag} {p}: is a file of the input folder {inputs[folder]} ({folder}); "
+                                          "writing there would destroy it")
             if r in seen:
                 raise TrocarposeError(f"{flag} {p}: is also {seen[r]}'s path; give each output its own")
             seen[r] = flag

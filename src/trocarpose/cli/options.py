@@ -50,6 +50,12 @@ NONNEGATIVE = bounded(float, 0.0)
 FRACTION = bounded(float, 0.0, 1.0)
 SCORE = bounded(float, 0.0, 1.0, hi_open=True)  # a probability threshold: 1 or more keeps nothing
 SEED = bounded(int, 0, 2**32 - 1)  # numpy's seeds are unsigned 32-bit
+# Upper ends for sizes and counts that are allocated up front: a typo of a few digits otherwise
+# ends in a MemoryError traceback (or thousands of worker processes) instead of one line
+MAX_RENDER_PX = 8192
+RENDER_PX = bounded(int, hi=MAX_RENDER_PX)  # the lower end is each command's own check
+WORKERS = bounded(int, 0, 64)
+THREADS = bounded(int, 1, 256)
 
 
 def add_detector_options(p) -> None:

@@ -800,6 +800,8 @@ def _load_scene(scene_dir: Path, scene_id: int, camera: Camera | None, keep_obj,
         key, stem = im_id, f"{im_id:06d}"
         rgb_path = images.get(stem)
         if rgb_path is None:
+            if not rgb_dir.is_dir():
+                raise TrocarposeError(f"{scene_dir}: no rgb/ (or gray/) folder with the scene's images")
             raise TrocarposeError(f"{rgb_dir / (stem + '.png')}: image not found (nor .jpg)")
         cam = scene_cam.get(key)
         dist = np.zeros(5)

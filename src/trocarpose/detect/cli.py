@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..cli.options import FRACTION, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, SCORE, SEED, bounded
+from ..cli.options import FRACTION, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, SCORE, SEED, THREADS, WORKERS, bounded
 
 
 def _common_train_args(p: argparse.ArgumentParser, epochs: int = 30, batch: int = 16) -> None:
@@ -17,7 +17,7 @@ def _common_train_args(p: argparse.ArgumentParser, epochs: int = 30, batch: int 
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="training device (default cpu)")
     p.add_argument("--resume", action="store_true", help="continue the run in RUNDIR from its last checkpoint")
     p.add_argument("--seed", type=SEED, default=0, help="random seed (default 0)")
-    p.add_argument("--workers", type=NONNEGATIVE_INT, default=0, help="data-loading worker processes (default 0)")
+    p.add_argument("--workers", type=WORKERS, default=0, help="data-loading worker processes (default 0)")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bars (a batch job's log); the per-epoch lines are still printed")
 
@@ -32,7 +32,7 @@ def _detector_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--crop", type=bounded(int, 32, 2048), default=256, help="square training crop at input scale [px] (default 256)")
     p.add_argument("--input-scale", type=bounded(float, 0.0, 2.0, lo_open=True), default=0.5,
                    help="image downscale factor before the network (default 0.5: 1280x960 -> 640x480)")
-    p.add_argument("--threads", type=POSITIVE_INT, default=2, help="CPU threads for torch (default 2)")
+    p.add_argument("--threads", type=THREADS, default=2, help="CPU threads for torch (default 2)")
     p.add_argument("--steps-per-epoch", type=NONNEGATIVE_INT, default=0,
                    help="batches per epoch (default: one pass over the training images)")
     p.add_argument("--keep-every", type=NONNEGATIVE_INT, default=0, metavar="K",
@@ -87,8 +87,9 @@ def _export(args) -> int:
             opts["pyramid"] = [tuple(float(v) for v in p.split(":")) for p in args.pyramid]
         except ValueError:
             raise TrocarposeError(f"--pyramid {args.pyramid}: expected SCALE:MIN_SIZE_PX, e.g. 0.25:36") from None
-        if any(len(p) != 2 or not 0 < p[0] <= 2 for p in opts["pyramid"]):
-            raise TrocarposeError(f"--pyramid {args.pyramid}: expected SCALE:MIN_SIZE_PX with 0 < SCALE <= 2")
+        if any(len(p) != 2 or not 0 < p[0] <= 2 or not 0 <= p[1] < 1e5 for p in opts["pyramid"]):
+            raise TrocarposeError(f"--pyramid {args.pyramid}: expected SCALE:MIN_SIZE_PX with 0 < SCALE <= 2 and "
+                                  "MIN_SIZE_PX >= 0")
     if args.flip_tta:
         opts["flip"] = True
     if args.tta is not None:
@@ -137,7 +138,7 @@ def register(subparsers) -> None:
     pv.add_argument("--lr", type=POSITIVE, default=3e-3, help="peak AdamW learning rate (default: 3e-3)")
     pv.add_argument("--candidate-threshold", type=SCORE, default=0.08,
                     help="detector score from which candidates are verified (default 0.08)")
-    pv.add_argument("--threads", type=POSITIVE_INT, default=2, help="CPU threads for torch (default 2)")
+    pv.add_argument("--threads", type=THREADS, default=2, help="CPU threads for torch (default 2)")
     pv.add_argument("--neg-per-pos", type=POSITIVE, default=4.0,
                     help="negatives drawn per positive each epoch (default 4; all positives are used)")
     pv.set_defaults(func=_train_verifier, out_is_folder=True)

@@ -28,12 +28,14 @@ POS_VISIB = 0.15
 
 @dataclass
 class DetSample:
-    """One training image: path, amodal boxes (N,4) xywh [px], visible boxes (N,4), visible fractions (N,)."""
+    """One training image: path, amodal boxes (N,4) xywh [px], visible boxes (N,4), visible fractions
+    (N,), and the (width, height) its camera states (None: not checked)."""
 
     image_path: Path
     boxes: np.ndarray
     boxes_visib: np.ndarray
     visib: np.ndarray
+    size: tuple[int, int] | None = None
 
 
 def load_detection_samples(root: str | Path, split: str | None = "train") -> list[DetSample]:
@@ -64,13 +66,25 @@ def load_detection_samples(root: str | Path, split: str | None = "train") -> lis
             bv.append(inst.bbox_visib if inst.bbox_visib is not None else inst.bbox_obj)
             vis.append(inst.visib_fract)
         samples.append(DetSample(Path(s.rgb_path), np.array(boxes, float).reshape(-1, 4),
-                                 np.array(bv, float).reshape(-1, 4), np.array(vis, float).reshape(-1)))
+                                 np.array(bv, float).reshape(-1, 4), np.array(vis, float).reshape(-1),
+                                 (int(s.width), int(s.height))))
     return samples
 
 
-def read_image(path: Path, reduce2: bool = False) -> np.ndarray:
-    """BGR uint8 image; ``reduce2`` decodes at half size (JPEG's DCT scaling: ~3x faster)."""
-    return read_bgr8(path, "image", reduce2)
+def read_image(path: Path, reduce2: bool = False, size: tuple[int, int] | None = None) -> np.ndarray:
+    """BGR uint8 image; ``reduce2`` decodes at half size (JPEG's DCT scaling: ~3x faster).  ``size``
+    (width, height) [px]: the camera's; an image of another size is an error, as in eval and the
+    pose training (its boxes belong to the camera's pixels: a resized photo would train on boxes
+    beside the trocars)."""
+    img = read_bgr8(path, "image", reduce2)
+    if size is not None:
+        w, h = size
+        want = ((w + 1) // 2, (h + 1) // 2) if reduce2 else (w, h)
+        if (img.shape[1], img.shape[0]) != want:
+            got = (img.shape[1] * 2, img.shape[0] * 2) if reduce2 else (img.shape[1], img.shape[0])
+            raise TrocarposeError(f"{path}: image is about {got[0]}x{got[1]} but the camera is {w}x{h}" if reduce2
+                                  else f"{path}: image is {got[0]}x{got[1]} but the camera is {w}x{h}")
+    return img
 
 
 # --------------------------------------------------------------------------------------------
@@ -194,7 +208,7 @@ def training_example(
     ``focus`` (2,) [full-image px]: put the crop around this point instead (a mined hard negative).
     """
     reduce2 = input_scale <= 0.5 and sample.image_path.suffix.lower() in (".jpg", ".jpeg")
-    img = read_image(sample.image_path, reduce2)
+    img = read_image(sample.image_path, reduce2, sample.size)
     full_w = img.shape[1] * (2 if reduce2 else 1)
     full_h = img.shape[0] * (2 if reduce2 else 1)
     s = input_scale * (float(np.exp(rng.uniform(*np.log(scale_jitter)))) if augment else 1.0)

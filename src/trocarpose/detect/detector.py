@@ -99,6 +99,8 @@ def check_config(config, where: str) -> dict:
 
     number("input_scale"); number("stride", integer=True); number("input_multiple", integer=True)
     number("max_detections", integer=True); number("score_threshold", lo=-1e-12)
+    if config.get("train_focal_px") is not None:  # absent: a model that does not say (left as it is)
+        number("train_focal_px")
     if config["score_threshold"] >= 1.0:
         raise TrocarposeError(f"{where}: score_threshold must be below 1 (scores are probabilities), "
                               f"got {config['score_threshold']!r}")

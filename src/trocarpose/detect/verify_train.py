@@ -257,12 +257,16 @@ def train_verifier(args) -> int:
             raise TrocarposeError(f"--val: {why}")
     out.mkdir(parents=True, exist_ok=True)
     train = mined(args.data, args.split, detector, cfg, out / "cache")
+    if len(train["label"]) == 0:  # nothing to split or learn from; said before any indexing
+        raise TrocarposeError(f"{', '.join(map(str, args.data))}: the detector found no candidate at or above "
+                              f"--candidate-threshold {cfg['candidate_threshold']:g}; give a lower one, or a "
+                              "better trained --detector")
     if args.val:
         val = mined(args.val, args.val_split, detector, cfg, out / "cache")
     else:  # hold out 10 % of the images (all their candidates)
         img_ids = np.unique(train["image"])
         held = set(np.random.default_rng(args.seed).permutation(img_ids)[: max(1, len(img_ids) // 10)].tolist())
-        sel = np.array([i in held for i in train["image"]])
+        sel = np.array([i in held for i in train["image"]], dtype=bool)
         n_gt_val = int(sum(train["n_gt"][i] for i in held))
         val = {k: v[sel] for k, v in train.items() if k != "n_gt"} | {"n_gt": np.array([n_gt_val])}
         train = {k: v[~sel] for k, v in train.items() if k != "n_gt"} | {"n_gt": train["n_gt"]}
@@ -324,6 +328,8 @@ def train_verifier(args) -> int:
                 gp["lr"] = lr
             logit = net(x.to(device), a.to(device)).reshape(-1)
             loss = torch.nn.functional.binary_cross_entropy_with_logits(logit, y.to(device), pos_weight=pos_weight)
+            if not torch.isfinite(loss):
+                raise TrocarposeError(f"step {step}: loss became {loss.item()}: training diverged (lower --lr)")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

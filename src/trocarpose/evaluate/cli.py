@@ -16,7 +16,7 @@ def _compare(args) -> int:
 
 
 def register(subparsers) -> None:
-    from ..cli.options import add_detector_options, add_pose_options
+    from ..cli.options import add_detector_options, add_pose_options, bounded
 
     p = subparsers.add_parser(
         "eval", help="evaluate detection + 5-DoF pose on a BOP dataset",
@@ -49,6 +49,6 @@ def register(subparsers) -> None:
     c.add_argument("a", metavar="EVAL_A", help="eval output folder (the baseline)")
     c.add_argument("b", metavar="EVAL_B", help="eval output folder (the candidate)")
     c.add_argument("--out", default=None, metavar="DIR", help="also write DIR/compare.json and compare.png")
-    c.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    c.add_argument("--resamples", type=bounded(int, hi=1_000_000), default=2000, help="bootstrap resamples (default 2000)")
     c.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
     c.set_defaults(func=_compare, out_is_folder=True)

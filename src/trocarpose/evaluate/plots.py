@@ -16,6 +16,20 @@ def _plt():
     return plt
 
 
+PLOT_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
+
+
+def check_plot_path(path, flag: str = "--plot") -> None:
+    """Refuse, before the work, a plot path matplotlib cannot write (it fails only at the end, with
+    a traceback, after the command's main output)."""
+    from ..errors import TrocarposeError
+
+    suffix = Path(path).suffix.lower()
+    if suffix not in PLOT_SUFFIXES:
+        raise TrocarposeError(f"{flag} {path}: a plot is written as {', '.join(PLOT_SUFFIXES)}, not "
+                              f"{suffix or 'a name without a suffix'}")
+
+
 def _say_empty(axes, text: str) -> None:
     """An empty panel says why it is empty, rather than showing bare axes a reader must puzzle over."""
     for a in np.ravel(axes):

@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from ..cli.options import POSITIVE, SEED, bounded
+from ..cli.options import POSITIVE, RENDER_PX, SEED, bounded
 from ..errors import TrocarposeError, stop_word
 
 DPI = bounded(int, 1, 2400)  # a board printed at more dots per inch than this is a typo (and gigabytes)
@@ -27,12 +27,12 @@ def register(subparsers) -> None:
     s = sub.add_parser("simulate", help="render a synthetic marker sequence with ground truth, EM stream and fiducials")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--seed", type=SEED, default=0)
-    s.add_argument("--frames", type=int, default=300)
+    s.add_argument("--frames", type=bounded(int, hi=10_000_000), default=300)
     s.add_argument("--motion", choices=["static", "pivot"], default="pivot")
     s.add_argument("--fps", type=POSITIVE, default=30.0)
-    s.add_argument("--width", type=int, default=640)
-    s.add_argument("--height", type=int, default=480)
-    s.add_argument("--focal", type=float, default=400.0, help="focal length [px] at 640 px width (default 400: 77° HFOV)")
+    s.add_argument("--width", type=RENDER_PX, default=640)
+    s.add_argument("--height", type=RENDER_PX, default=480)
+    s.add_argument("--focal", type=bounded(float, 0.0, 1e6, lo_open=True), default=400.0, help="focal length [px] at 640 px width (default 400: 77° HFOV)")
     s.add_argument("--layout", help="marker layout JSON (default: ids 2, 3, 3 mm, at x = ∓4 mm)")
     s.add_argument("--em-rate", type=POSITIVE, default=40.0, help="EM tracker sample rate [Hz] (default 40)")
     s.add_argument("--em-noise", type=float, default=0.48,
@@ -188,6 +188,10 @@ def cmd_evaluate(args) -> int:
 
     if bool(args.truth) == bool(args.em):
         raise TrocarposeError("give exactly one of --truth (camera-frame ground truth) or --em (EM stream, with --transform)")
+    if args.plot and not args.no_plot:
+        from ..evaluate.plots import check_plot_path
+
+        check_plot_path(args.plot)
     if args.savgol is not None and args.savgol != 0 and (args.savgol < 3 or args.savgol % 2 == 0):
         # A quadratic Savitzky-Golay fit needs an odd window of at least 3 samples; anything else
         # would silently mean "no filtering".

@@ -103,3 +103,12 @@ def export_onnx(torch, model, inputs, path: str | Path, **kwargs) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(model, inputs, str(path), dynamo=False, opset_version=17, **kwargs)
+
+
+def check_finite_weights(torch, state: dict, where) -> None:
+    """Refuse a checkpoint whose weights are not all finite (a diverged run): exported, it would
+    fail the parity check with a difference of 1e18 that names nothing of the cause."""
+    bad = [k for k, v in state.items() if torch.is_tensor(v) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise TrocarposeError(f"{where}: {len(bad)} weight tensor(s) are not finite (e.g. {bad[0]}): the run diverged; "
+                              "train again with a lower --lr (or export an earlier checkpoint)")

@@ -126,7 +126,8 @@ class CodebookMatcher:
         if e.ndim != 2 or len(e) != len(self.entries) or self.neighbors.ndim != 2 or len(self.neighbors) != len(e):
             raise ValueError(f"codebook arrays disagree: {len(self.entries)} entries, embeddings {e.shape}, "
                              f"neighbours {self.neighbors.shape}")
-        self.embeddings = e / np.linalg.norm(e, axis=1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):  # a diverged run's NaN: its trainer says so
+            self.embeddings = e / np.linalg.norm(e, axis=1, keepdims=True)
         self.axes = entry_axes(mode, self.entries)
         self.knn = SphereKNN(self.axes)
         self.rknn = RotationKNN(self.entries) if mode == "so3" else None

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TrocarposeError
-from ..models import export_onnx
+from ..models import check_finite_weights, export_onnx
 from .translation import PARTLY_VISIBLE, VISIBLE_FLOOR, visible_fraction
 
 PARITY_TOL = 1e-4
@@ -307,6 +307,7 @@ def export_pose(rundir: str | Path, out_onnx: str | Path, checkpoint: str | Path
         except ValueError as exc:
             raise TrocarposeError(f"--tta {tta}: {exc}") from None
     n = cfg["crop_size"]
+    check_finite_weights(torch, ckpt["model"], checkpoint)
     net = PoseNet(tuple(cfg["widths"]), cfg["emb_dim"], crop_size=n)
     net.load_state_dict(ckpt["model"])
     net.eval()

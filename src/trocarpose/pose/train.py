@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cli.options import FRACTION, NONNEGATIVE, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, bounded
+from ..cli.options import FRACTION, NONNEGATIVE, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, THREADS, bounded
 from ..detect.export import RESUME_EFFECTS, read_checkpoint
 from ..errors import TrocarposeError, no_progress, require_torch
 from .data import SCALE_JITTER, SHIFT_JITTER
@@ -95,7 +95,7 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
                    help="fraction of crops jittered like the detector's worst boxes (+-0.3 of the box, x0.61-1.65) "
                         "instead of --shift/--scale-jitter (default 0)")
     p.add_argument("--cache-dir", default=None, help="crop-cache folder (default RUNDIR/cache)")
-    p.add_argument("--threads", type=POSITIVE_INT, default=2, help="CPU threads for torch (default 2)")
+    p.add_argument("--threads", type=THREADS, default=2, help="CPU threads for torch (default 2)")
     p.add_argument("--steps-per-epoch", type=NONNEGATIVE_INT, default=0, help="batches per epoch (default: one pass)")
     p.add_argument("--max-minutes", type=NONNEGATIVE, default=0.0,
                    help="stop after the epoch that crosses this wall time of this session (0: no limit); resume "
@@ -734,6 +734,9 @@ def train_pose(args) -> int:
             l_mask = mask_loss(mask, b["mask"].to(device))
             l_t = translation_loss(delta, b["delta"].to(device), 0.02, 0.02)
             loss = l_rot + l_mask + 0.5 * l_t + l_ax
+            if not torch.isfinite(loss):
+                raise TrocarposeError(f"epoch {epoch + 1} step {n_b}: loss became {loss.item()}: training diverged "
+                                      "(lower --lr); last.pt keeps the epoch before, if any")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, 5.0)
@@ -752,6 +755,11 @@ def train_pose(args) -> int:
         history.append(row)
         _write_csv(history, out / "metrics.csv")
         _plot(history, out / "metrics.png")
+        if not all(bool(torch.isfinite(p).all()) for p in net.parameters()) or not np.isfinite(val["val_axis_mean"]):
+            # a finite but exploding loss (1e26) leaves weights that give NaN poses: not saved
+            raise TrocarposeError(f"epoch {epoch + 1}: the network's weights or validation poses are no longer finite "
+                                  f"(loss {row['loss']:.3g}): training diverged (lower --lr); last.pt keeps the epoch "
+                                  "before, if any")
         state = {"kind": "pose", "epoch": epoch, "model": net.state_dict(), "codebook_mlp": mlp.state_dict(),
                  "optimizer": opt.state_dict(), "config": cfg, "history": history, "global_step": global_step,
                  "uncertainty_scale": val["uncertainty_scale"], "best": best, "curriculum_done": curriculum_done,

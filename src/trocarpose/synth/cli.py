@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..cli.options import SEED
+from ..cli.options import RENDER_PX, SEED, bounded
 
 
 def register(subparsers) -> None:
@@ -20,13 +20,13 @@ def register(subparsers) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="dataset folder")
-    p.add_argument("--count", required=True, type=int, metavar="N", help="number of images")
+    p.add_argument("--count", required=True, type=bounded(int, 1, 10_000_000), metavar="N", help="number of images")
     p.add_argument("--seed", type=SEED, default=0, metavar="S", help="random seed")
-    p.add_argument("--max-trocars", type=int, default=3, metavar="K", help="at most K trocars per image (0..K, a few images with none)")
+    p.add_argument("--max-trocars", type=bounded(int, 0, 99), default=3, metavar="K", help="at most K trocars per image (0..K, a few images with none)")
     p.add_argument("--tool-fraction", type=float, default=0.5, metavar="F",
                    help="fraction of images with an instrument through a trocar")
-    p.add_argument("--width", type=int, default=None, help="image width [px] (default 1280, or the --camera's)")
-    p.add_argument("--height", type=int, default=None, help="image height [px] (default 960, or the --camera's)")
+    p.add_argument("--width", type=RENDER_PX, default=None, help="image width [px] (default 1280, or the --camera's)")
+    p.add_argument("--height", type=RENDER_PX, default=None, help="image height [px] (default 960, or the --camera's)")
     p.add_argument("--camera", type=Path, default=None, metavar="CAM",
                    help="camera file (OpenCV/ROS YAML, JSON, camera_calibration.json); with --width/--height "
                    "its intrinsics are scaled to that size (same aspect ratio). Images are rendered "

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from ..cli.options import NONNEGATIVE_INT, SEED
+from ..cli.options import NONNEGATIVE_INT, RENDER_PX, SEED, bounded
 from ..errors import TrocarposeError
 
 
@@ -43,11 +43,11 @@ def register_bench(subparsers) -> None:
 
     p = subparsers.add_parser("bench", help="time the tracking pipeline on a rendered sequence (fps, p99, per stage)",
                               description=BENCH_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--frames", type=int, default=300, help="frames to run, the first --warmup of them untimed (default 300)")
+    p.add_argument("--frames", type=bounded(int, hi=10_000_000), default=300, help="frames to run, the first --warmup of them untimed (default 300)")
     p.add_argument("--trocars", type=int, default=2, choices=(0, 1, 2, 3), help="trocars in the eye (default 2)")
-    p.add_argument("--width", type=int, default=1280, help="frame width [px] (default 1280)")
-    p.add_argument("--height", type=int, default=960, help="frame height [px] (default 960)")
-    p.add_argument("--pool", type=int, default=150, help="distinct rendered frames, cycled (default 150)")
+    p.add_argument("--width", type=RENDER_PX, default=1280, help="frame width [px] (default 1280)")
+    p.add_argument("--height", type=RENDER_PX, default=960, help="frame height [px] (default 960)")
+    p.add_argument("--pool", type=bounded(int, hi=1000), default=150, help="distinct rendered frames, cycled (default 150)")
     p.add_argument("--quality", type=int, default=90, help="JPEG quality of the pool (default 90)")
     p.add_argument("--warmup", type=NONNEGATIVE_INT, default=None,
                    help="untimed first frames (default 10, fewer when --frames is small)")

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cli.options import SEED
+from ..cli.options import RENDER_PX, SEED, bounded
 from ..errors import TrocarposeError
 from ..io.images import opencv_path
 
@@ -40,10 +40,10 @@ def register_demo(subparsers) -> None:
     p = subparsers.add_parser("demo", help="render a synthetic surgery video, track it, report errors (the README's main command)",
                               description=DEMO_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="trocarpose_demo", metavar="DIR", help="output folder (default ./trocarpose_demo)")
-    p.add_argument("--frames", type=int, default=240, help="frames to render (default 240 = 8 s at 30 fps)")
+    p.add_argument("--frames", type=bounded(int, hi=1_000_000), default=240, help="frames to render (default 240 = 8 s at 30 fps)")
     p.add_argument("--trocars", type=int, default=2, choices=(1, 2, 3), help="trocars in the eye (default 2)")
-    p.add_argument("--width", type=int, default=1280, help="frame width [px] (default 1280)")
-    p.add_argument("--height", type=int, default=960, help="frame height [px] (default 960)")
+    p.add_argument("--width", type=RENDER_PX, default=1280, help="frame width [px] (default 1280)")
+    p.add_argument("--height", type=RENDER_PX, default=960, help="frame height [px] (default 960)")
     p.add_argument("--seed", type=SEED, default=0, help="scene seed: eye, trocars, motion (default 0)")
     p.add_argument("--no-instrument", action="store_true", help="no instrument entering a trocar")
     p.add_argument("--input-format", choices=("mp4", "avi", "jpg"), default="mp4",
@@ -96,6 +96,11 @@ def render_sequence(cfg, out_dir: Path, input_format: str = "mp4", quiet: bool =
     return str(spec), camera
 
 
+# What a demo folder holds: an earlier run's are replaced, a folder with anything else refused
+DEMO_FILES = frozenset({"camera.json", "input.mp4", "input.avi", "frames", "ground_truth.jsonl", "poses.jsonl",
+                        "overlay.mp4", "report.json", "report.png"})
+
+
 def _gt_json(g: dict) -> dict:
     def lst(v, nd):
         return [None if not np.isfinite(x) else round(float(x), nd) for x in np.asarray(v, float)]
@@ -118,6 +123,14 @@ def cmd_demo(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise TrocarposeError(f"{out}: exists and is not a folder")
+    # The demo replaces its own files (camera.json among them): in a folder that holds others -
+    # a dataset, say - it would overwrite that folder's camera.json, and the dataset would be read
+    # with the demo's intrinsics
+    foreign = sorted(p.name for p in out.iterdir() if p.name not in DEMO_FILES and not p.name.startswith(".")) \
+        if out.is_dir() else []
+    if foreign:
+        raise TrocarposeError(f"--out {out}: holds files the demo did not write (e.g. {foreign[0]}); give a new folder "
+                              "or an earlier demo's")
     # An earlier run's outputs go first: a run stopped half-way must not leave its video beside the
     # previous run's poses or report, which would then describe another scene.
     for name in ("poses.jsonl", "overlay.mp4", "report.json", "report.png"):

@@ -267,7 +267,7 @@ class EyeScene:
             img = cv2.GaussianBlur(img, (0, 0), cfg.blur)
         if cfg.noise > 0:
             noise = np.empty(img.shape[:2], np.float32)
-            cv2.setRNGSeed(int(cfg.seed * 100003 + i))
+            cv2.setRNGSeed(int((cfg.seed * 100003 + i) % 2**31))  # a C int: seeds up to 2**32 are allowed
             cv2.randn(noise, 0.0, float(cfg.noise))
             img += noise[..., None]
         bgr = np.clip(img[..., ::-1], 0, 255).astype(np.uint8)
