@@ -973,10 +973,11 @@ def test_a_plot_path_matplotlib_cannot_write_is_refused_before_the_work(tmp_path
     rc = main(["calibrate", str(tmp_path), "--board", "aruco-grid:7x7:DICT_4X4_50:2:0.5", "--out",
                str(tmp_path / "c.yaml"), "--plot", str(tmp_path / "p.txt")])
     err = capsys.readouterr().err.strip()
-    assert rc == 2 and "--plot" in err and "a plot is written as .png" in err and not (tmp_path / "c.yaml").exists()
+    assert rc == 2 and "--plot" in err and "a plot is written as" in err and ".png" in err and "not .txt" in err
+    assert not (tmp_path / "c.yaml").exists()
 
 
-def test_the_demo_refuses_a_folder_with_other_files(tmp_path, capsys):
+def test_the_demo_refuses_a_folder_whose_camera_file_it_did_not_write(tmp_path, capsys):
     from trocarpose.cli import main
 
     (tmp_path / "ds").mkdir()
@@ -984,7 +985,7 @@ def test_the_demo_refuses_a_folder_with_other_files(tmp_path, capsys):
     (tmp_path / "ds" / "test").mkdir()
     rc = main(["demo", "--out", str(tmp_path / "ds"), "--frames", "10", "--width", "160", "--height", "120", "--quiet"])
     err = capsys.readouterr().err.strip()
-    assert rc == 2 and "holds files the demo did not write (e.g. test)" in err
+    assert rc == 2 and "holds a camera.json that no earlier demo wrote" in err
     assert (tmp_path / "ds" / "camera.json").read_text() == "{}"
 
 
@@ -1006,3 +1007,61 @@ def test_non_finite_weights_are_named_before_an_export(tmp_path):
     with pytest.raises(TrocarposeError, match="1 weight tensor.s. are not finite .e.g. b.: the run diverged"):
         check_finite_weights(torch, {"a": torch.zeros(2), "b": torch.tensor([1.0, float("nan")]),
                                      "n": torch.tensor(3)}, tmp_path / "last.pt")
+
+
+def test_outputs_beside_a_folder_input_are_judged_by_what_the_folder_reader_reads(tmp_path):
+    """A frame folder's images and timestamps.csv are inputs; a video or a subfolder's file is not
+    (a second `track frames --overlay frames/overlay.mp4` was refused)."""
+    import argparse
+
+    from trocarpose.cli import check_outputs_are_not_inputs
+    from trocarpose.errors import TrocarposeError
+
+    frames = tmp_path / "frames"
+    (frames / "results").mkdir(parents=True)
+    for name in ("000000.png", "timestamps.csv", "overlay.mp4", "results/overlay.mp4", "results/000001.png"):
+        (frames / name).write_bytes(b"x")
+
+    def check(**outs):
+        check_outputs_are_not_inputs(argparse.Namespace(source=str(frames), **outs))
+
+    for bad in ("000000.png", "timestamps.csv"):
+        with pytest.raises(TrocarposeError, match="is a file of the input folder SOURCE"):
+            check(out=str(frames / bad))
+    check(out=str(frames / "results" / "poses.jsonl"), overlay=str(frames / "overlay.mp4"))
+    check(overlay=str(frames / "results" / "overlay.mp4"))
+    # a JSON written over somebody's photo, input or not
+    with pytest.raises(TrocarposeError, match="is an existing image or video"):
+        check(out=str(frames / "results" / "000001.png"))
+
+
+def test_predict_overlays_never_replace_an_input(tmp_path, capsys):
+    from trocarpose.cli import main
+
+    cv2.imwrite(str(tmp_path / "a.png"), np.full((48, 64, 3), 90, np.uint8))
+    before = (tmp_path / "a.png").read_bytes()
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"K": [[60, 0, 32], [0, 60, 24], [0, 0, 1]], "width": 64, "height": 48}))
+    rc = main(["predict", str(tmp_path / "a.png"), "--camera", str(cam), "--out", str(tmp_path / "p.json"),
+               "--overlay", str(tmp_path), "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "would write a.png over the input" in err and (tmp_path / "a.png").read_bytes() == before
+
+
+def test_every_format_matplotlib_writes_is_a_plot_path(tmp_path):
+    from trocarpose.evaluate.plots import check_plot_path
+
+    for name in ("p.png", "p.PNG", "p.tiff", "p.eps", "p.svg", "p.pdf"):
+        check_plot_path(tmp_path / name)
+
+
+def test_a_demo_folder_keeps_the_users_files_and_drops_another_formats_input(tmp_path, capsys):
+    from trocarpose.cli import main
+
+    out = tmp_path / "d"
+    args = ["demo", "--out", str(out), "--frames", "10", "--width", "160", "--height", "120", "--quiet"]
+    assert main(args) == 0
+    (out / "notes.txt").write_text("mine")
+    assert main(args + ["--input-format", "jpg"]) == 0
+    assert (out / "notes.txt").read_text() == "mine" and not (out / "input.mp4").exists()
+    assert main(args) == 0 and not (out / "frames").exists()

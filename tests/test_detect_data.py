@@ -154,6 +154,9 @@ def test_an_image_of_another_size_than_its_camera_is_refused_in_training(tmp_pat
     cv2.imwrite(str(p), cv2.resize(cv2.imread(str(p)), (320, 240)))
     with pytest.raises(TrocarposeError, match=r"image is (about )?320x240 but the camera is 160x120"):
         training_example(samples[0], np.random.default_rng(0), crop=64)
+    # found when the samples are listed, before any epoch (it came at epoch 7, or as a worker's traceback)
+    with pytest.raises(TrocarposeError, match=r"000000.(png|jpg): image is 320x240 but the camera is 160x120"):
+        load_detection_samples(root, "train")
 
 
 def test_a_scene_without_its_image_folder_is_named(tmp_path):

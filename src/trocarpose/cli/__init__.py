@@ -63,10 +63,16 @@ INPUT_OPTIONS = ("source", "images", "images_dir", "dataset", "rundir", "a", "b"
                  "reference", "calibrate", "estimate", "truth", "em", "transform", "target")
 
 
-def _media_suffixes() -> frozenset[str]:
-    from ..io.frames import IMAGE_SUFFIXES, VIDEO_SUFFIXES
+def _image_suffixes() -> frozenset[str]:
+    from ..io.frames import IMAGE_SUFFIXES
 
-    return frozenset(x.lower() for x in (*IMAGE_SUFFIXES, *VIDEO_SUFFIXES))
+    return frozenset(x.lower() for x in IMAGE_SUFFIXES)
+
+
+def _media_suffixes() -> frozenset[str]:
+    from ..io.frames import VIDEO_SUFFIXES
+
+    return _image_suffixes() | frozenset(x.lower() for x in VIDEO_SUFFIXES)
 
 
 def _paths(v) -> list[Path]:
@@ -88,16 +94,31 @@ def check_outputs_are_not_inputs(args) -> None:
             r, flag = p.resolve(), "--" + name.replace("_", "-")
             if r in inputs:
                 raise TrocarposeError(f"{flag} {p}: is also the input {inputs[r]}; writing there would destroy it")
-            # an input folder is read file by file: an image or video in it named as an output
-            # would be replaced (predict wrote its JSON over a photo and exited 0)
-            if r.is_file() and r.suffix.lower() in _media_suffixes():
-                folder = next((d for d in r.parents if d in inputs), None)
-                if folder is not None:
-                    raise TrocarposeError(f"{flag} {p}: is a file of the input folder {inputs[folder]} ({folder}); "
-                                          "writing there would destroy it")
+            # an input folder is read file by file (its images, and a frame folder's
+            # timestamps.csv): one of those named as an output would be replaced (predict wrote its
+            # JSON over a photo and exited 0).  Only the folder's own files: nothing below is read.
+            if r.is_file() and r.parent in inputs and (r.suffix.lower() in _image_suffixes()
+                                                       or r.name.lower() == "timestamps.csv"):
+                raise TrocarposeError(f"{flag} {p}: is a file of the input folder {inputs[r.parent]} ({r.parent}); "
+                                      "writing there would destroy it")
+            # a JSON/CSV output over an existing photo or video (not an input, but somebody's)
+            if (name == "out" and r.is_file() and r.suffix.lower() in _media_suffixes()
+                    and not getattr(args, "out_writes_media", False)):
+                raise TrocarposeError(f"{flag} {p}: is an existing image or video; this command writes its results "
+                                      "as text there, which would destroy it")
             if r in seen:
                 raise TrocarposeError(f"{flag} {p}: is also {seen[r]}'s path; give each output its own")
             seen[r] = flag
+
+
+def one_line(exc: BaseException) -> str:
+    """A TrocarposeError's message, also when a DataLoader worker raised it: PyTorch re-raises it in
+    the main process with the worker's whole traceback in the message; its last line is ours."""
+    text = str(exc)
+    if "Original Traceback" in text:
+        last = text.strip().splitlines()[-1]
+        text = last.split("TrocarposeError: ", 1)[-1]
+    return text
 
 
 def _file_blocking(path) -> Path | None:
@@ -253,7 +274,7 @@ def _main(argv: list[str] | None) -> int:
         check_outputs_are_not_inputs(args)
         return int(args.func(args) or 0)
     except TrocarposeError as exc:
-        print(f"trocarpose {args.command}: error: {exc}", file=sys.stderr)
+        print(f"trocarpose {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return 2
     except OSError as exc:  # a missing or unwritable path (e.g. --out inside a file): name it, no traceback
         where = f": {exc.filename}" if exc.filename else ""

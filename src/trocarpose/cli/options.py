@@ -56,6 +56,7 @@ MAX_RENDER_PX = 8192
 RENDER_PX = bounded(int, hi=MAX_RENDER_PX)  # the lower end is each command's own check
 WORKERS = bounded(int, 0, 64)
 THREADS = bounded(int, 1, 256)
+BATCH = bounded(int, 1, 4096)
 
 
 def add_detector_options(p) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..cli.options import FRACTION, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, SCORE, SEED, THREADS, WORKERS, bounded
+from ..cli.options import BATCH, FRACTION, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, SCORE, SEED, THREADS, WORKERS, bounded
 
 
 def _common_train_args(p: argparse.ArgumentParser, epochs: int = 30, batch: int = 16) -> None:
@@ -13,7 +13,7 @@ def _common_train_args(p: argparse.ArgumentParser, epochs: int = 30, batch: int 
                    help="BOP training dataset; repeat to mix several (e.g. synthetic + real)")
     p.add_argument("--out", required=True, metavar="RUNDIR", help="run folder (checkpoints, config, CSV, plots)")
     p.add_argument("--epochs", type=POSITIVE_INT, default=epochs, help=f"total epochs (default {epochs})")
-    p.add_argument("--batch", type=POSITIVE_INT, default=batch, help=f"batch size (default {batch})")
+    p.add_argument("--batch", type=BATCH, default=batch, help=f"batch size (default {batch})")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="training device (default cpu)")
     p.add_argument("--resume", action="store_true", help="continue the run in RUNDIR from its last checkpoint")
     p.add_argument("--seed", type=SEED, default=0, help="random seed (default 0)")
@@ -88,8 +88,8 @@ def _export(args) -> int:
         except ValueError:
             raise TrocarposeError(f"--pyramid {args.pyramid}: expected SCALE:MIN_SIZE_PX, e.g. 0.25:36") from None
         if any(len(p) != 2 or not 0 < p[0] <= 2 or not 0 <= p[1] < 1e5 for p in opts["pyramid"]):
-            raise TrocarposeError(f"--pyramid {args.pyramid}: expected SCALE:MIN_SIZE_PX with 0 < SCALE <= 2 and "
-                                  "MIN_SIZE_PX >= 0")
+            raise TrocarposeError(f"--pyramid {' '.join(args.pyramid)}: expected SCALE:MIN_SIZE_PX with 0 < SCALE <= 2 "
+                                  "and 0 <= MIN_SIZE_PX < 100000")
     if args.flip_tta:
         opts["flip"] = True
     if args.tta is not None:

@@ -46,6 +46,8 @@ def load_detection_samples(root: str | Path, split: str | None = "train") -> lis
     """
     from ..datasets.bop import load_bop
 
+    from ..datasets.bop import _image_size
+
     samples = []
     ds = load_bop(root, split)
     if ds.unlisted_images:  # not negatives: a frame nobody annotated may well show trocars
@@ -55,6 +57,11 @@ def load_detection_samples(root: str | Path, split: str | None = "train") -> lis
         tell(f"note: {len(ds.unlisted_images)} image(s) of {root} have no scene_gt.json entry and are not "
              f"trained on (first: {shown_name(ds.unlisted_images[0])})")
     for s in ds:
+        # from the file's header, before any epoch: found while training, at epoch 7 in a user's
+        # test, and as a worker's traceback with --workers
+        got = _image_size(Path(s.rgb_path))
+        if tuple(got) != (s.width, s.height):
+            raise TrocarposeError(f"{s.rgb_path}: image is {got[0]}x{got[1]} but the camera is {s.width}x{s.height}")
         boxes, bv, vis = [], [], []
         for inst in s.instances:
             if inst.bbox_obj is None or inst.visib_fract is None:
@@ -79,8 +86,9 @@ def read_image(path: Path, reduce2: bool = False, size: tuple[int, int] | None =
     img = read_bgr8(path, "image", reduce2)
     if size is not None:
         w, h = size
-        want = ((w + 1) // 2, (h + 1) // 2) if reduce2 else (w, h)
-        if (img.shape[1], img.shape[0]) != want:
+        got = (img.shape[1], img.shape[0])
+        # a JPEG's half-size decode rounds up, that of other data in a .jpg name down
+        if (got not in {((w + 1) // 2, (h + 1) // 2), (w // 2, h // 2)}) if reduce2 else got != (w, h):
             got = (img.shape[1] * 2, img.shape[0] * 2) if reduce2 else (img.shape[1], img.shape[0])
             raise TrocarposeError(f"{path}: image is about {got[0]}x{got[1]} but the camera is {w}x{h}" if reduce2
                                   else f"{path}: image is {got[0]}x{got[1]} but the camera is {w}x{h}")

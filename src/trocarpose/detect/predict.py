@@ -165,6 +165,12 @@ def predict_images(paths: list[Path], camera, model_dir=None, detect_only: bool 
     estimator = None if detect_only else load_pose_estimator(model_dir, tta=tta, recrop=recrop)
     overlay, names = None, overlay_names(paths)
     if overlay_dir is not None:
+        # DIR/NAME.png beside the photos themselves: a PNG input would be drawn over
+        inputs = {p.resolve() for p in paths if p.exists()}
+        hit = next((n for n in names if (Path(overlay_dir) / n).resolve() in inputs), None)
+        if hit is not None:
+            raise TrocarposeError(f"--overlay {overlay_dir}: would write {hit} over the input {Path(overlay_dir) / hit}; "
+                                  "give the overlays another folder")
         from ..io.writers import ImageWriter
         from ..track.overlay import Overlay
 

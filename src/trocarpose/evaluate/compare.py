@@ -108,6 +108,10 @@ def read_eval(folder: str | Path) -> tuple[dict, list[dict]]:
 MIN_IMAGES_FOR_VERDICT = 30  # below, a percentile bootstrap is too narrow: a verdict is mostly noise
 
 
+# Cells of the bootstrap weights (resamples x images, drawn as int64, kept as float64: 0.8 GB)
+MAX_WEIGHT_CELLS = 50_000_000
+
+
 def paired_comparison(rows_a: list[dict], rows_b: list[dict], n_resamples: int = N_RESAMPLES,
                       level: float = LEVEL, seed: int = 0, pose: bool = True,
                       images_a: dict | None = None, images_b: dict | None = None) -> dict:
@@ -138,6 +142,9 @@ def paired_comparison(rows_a: list[dict], rows_b: list[dict], n_resamples: int =
     images = sorted(set(images_a) | {k[:2] for k in keys}) if with_images else sorted({k[:2] for k in keys})
     img = {k: i for i, k in enumerate(images)}
     n = len(images)
+    if n_resamples * n > MAX_WEIGHT_CELLS:  # a dense (resamples, images) matrix: a MemoryError beyond
+        raise TrocarposeError(f"--resamples {n_resamples}: too many for {n} images (at most "
+                              f"{MAX_WEIGHT_CELLS // n} here; the default 2000 already settles a 95 % interval)")
     w = resample_weights(n, n_resamples, seed)
     idx = np.array([img[k[:2]] for k in keys])
     det_a = np.array([ka[k][0] for k in keys])

@@ -16,17 +16,18 @@ def _plt():
     return plt
 
 
-PLOT_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
-
-
 def check_plot_path(path, flag: str = "--plot") -> None:
     """Refuse, before the work, a plot path matplotlib cannot write (it fails only at the end, with
     a traceback, after the command's main output)."""
     from ..errors import TrocarposeError
 
+    _plt()
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    formats = sorted(FigureCanvasAgg.get_supported_filetypes())
     suffix = Path(path).suffix.lower()
-    if suffix not in PLOT_SUFFIXES:
-        raise TrocarposeError(f"{flag} {path}: a plot is written as {', '.join(PLOT_SUFFIXES)}, not "
+    if suffix.lstrip(".") not in formats:
+        raise TrocarposeError(f"{flag} {path}: a plot is written as {', '.join('.' + f for f in formats)}, not "
                               f"{suffix or 'a name without a suffix'}")
 
 

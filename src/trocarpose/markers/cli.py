@@ -96,7 +96,7 @@ def register(subparsers) -> None:
     b.add_argument("--layout", required=True)
     b.add_argument("--out", required=True, help="board.pdf | board.png | board.svg")
     b.add_argument("--dpi", type=DPI, default=600)
-    b.set_defaults(func=cmd_board)
+    b.set_defaults(func=cmd_board, out_writes_media=True)
 
 
 # ---------------------------------------------------------------------------------------------

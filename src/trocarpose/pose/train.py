@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cli.options import FRACTION, NONNEGATIVE, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, THREADS, bounded
+from ..cli.options import BATCH, FRACTION, NONNEGATIVE, NONNEGATIVE_INT, POSITIVE, THREADS, bounded
 from ..detect.export import RESUME_EFFECTS, read_checkpoint
 from ..errors import TrocarposeError, no_progress, require_torch
 from .data import SCALE_JITTER, SHIFT_JITTER
@@ -58,7 +58,7 @@ _cap.__name__ = "cap"
 
 def add_train_args(p: argparse.ArgumentParser) -> None:
     """The pose trainer's options (the shared --data/--out/--epochs/... come from the CLI)."""
-    p.add_argument("--batch", type=POSITIVE_INT, default=96, help="batch size (default 96: InfoNCE wants many samples)")
+    p.add_argument("--batch", type=BATCH, default=96, help="batch size (default 96: InfoNCE wants many samples)")
     p.add_argument("--val", action="append", default=None, metavar="DIR",
                    help="validation BOP dataset(s) (default: --val-fraction of the training crops)")
     p.add_argument("--val-split", default=None, help="split of the --val datasets (default: the only/first one)")
@@ -77,7 +77,7 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--codebook-size", type=NONNEGATIVE_INT, default=0, help="codebook entries (default: from the spacing)")
     p.add_argument("--codebook-cap", default="auto", type=_cap,
                    help="s2 cap half-angle around the camera-facing pole [deg], or 'auto' from the data")
-    p.add_argument("--emb-dim", type=POSITIVE_INT, default=DEFAULTS["emb_dim"], help="rotation embedding size (default 64)")
+    p.add_argument("--emb-dim", type=bounded(int, 1, 4096), default=DEFAULTS["emb_dim"], help="rotation embedding size (default 64)")
     p.add_argument("--temperature", type=POSITIVE, default=DEFAULTS["temperature"], help="InfoNCE temperature")
     p.add_argument("--pos-radius", type=POSITIVE, default=DEFAULTS["pos_radius"],
                    help="InfoNCE positives: entries within this many codebook spacings (default 1.5)")
@@ -755,7 +755,8 @@ def train_pose(args) -> int:
         history.append(row)
         _write_csv(history, out / "metrics.csv")
         _plot(history, out / "metrics.png")
-        if not all(bool(torch.isfinite(p).all()) for p in net.parameters()) or not np.isfinite(val["val_axis_mean"]):
+        if (not all(bool(torch.isfinite(p).all()) for p in net.parameters())
+                or not all(np.isfinite(val[k]) for k in ("val_axis_mean", "val_tx", "val_ty", "val_tz"))):
             # a finite but exploding loss (1e26) leaves weights that give NaN poses: not saved
             raise TrocarposeError(f"epoch {epoch + 1}: the network's weights or validation poses are no longer finite "
                                   f"(loss {row['loss']:.3g}): training diverged (lower --lr); last.pt keeps the epoch "

@@ -66,6 +66,15 @@ def render_sequence(cfg, out_dir: Path, input_format: str = "mp4", quiet: bool =
     from .scene import EyeScene
 
     out_dir.mkdir(parents=True, exist_ok=True)
+    # an earlier run in another --input-format: its input is not this run's scene
+    for other in ("mp4", "avi"):
+        if other != input_format:
+            (out_dir / f"input.{other}").unlink(missing_ok=True)
+    if input_format in ("mp4", "avi") and (out_dir / "frames").is_dir():
+        for old in [*(out_dir / "frames").glob("[0-9][0-9][0-9][0-9][0-9][0-9].jpg"), out_dir / "frames" / "timestamps.csv"]:
+            old.unlink(missing_ok=True)
+        if not any((out_dir / "frames").iterdir()):
+            (out_dir / "frames").rmdir()
     with EyeScene(cfg) as scene:
         camera = scene.camera
         save_camera(camera, out_dir / "camera.json")
@@ -96,7 +105,7 @@ def render_sequence(cfg, out_dir: Path, input_format: str = "mp4", quiet: bool =
     return str(spec), camera
 
 
-# What a demo folder holds: an earlier run's are replaced, a folder with anything else refused
+# What a demo writes: an earlier demo's are replaced; another folder holding one of them is refused
 DEMO_FILES = frozenset({"camera.json", "input.mp4", "input.avi", "frames", "ground_truth.jsonl", "poses.jsonl",
                         "overlay.mp4", "report.json", "report.png"})
 
@@ -123,14 +132,13 @@ def cmd_demo(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise TrocarposeError(f"{out}: exists and is not a folder")
-    # The demo replaces its own files (camera.json among them): in a folder that holds others -
-    # a dataset, say - it would overwrite that folder's camera.json, and the dataset would be read
-    # with the demo's intrinsics
-    foreign = sorted(p.name for p in out.iterdir() if p.name not in DEMO_FILES and not p.name.startswith(".")) \
-        if out.is_dir() else []
-    if foreign:
-        raise TrocarposeError(f"--out {out}: holds files the demo did not write (e.g. {foreign[0]}); give a new folder "
-                              "or an earlier demo's")
+    # The demo replaces its own files: in another folder holding one of those names - a dataset's
+    # camera.json, say - the dataset would then be read with the demo's intrinsics.  A folder with
+    # an earlier demo's ground truth is a demo folder (the user's own files beside it are kept).
+    clash = sorted(n for n in DEMO_FILES if (out / n).exists()) if out.is_dir() else []
+    if clash and not (out / "ground_truth.jsonl").is_file():
+        raise TrocarposeError(f"--out {out}: holds a {clash[0]} that no earlier demo wrote (no ground_truth.jsonl "
+                              "beside it); give a new folder or an earlier demo's")
     # An earlier run's outputs go first: a run stopped half-way must not leave its video beside the
     # previous run's poses or report, which would then describe another scene.
     for name in ("poses.jsonl", "overlay.mp4", "report.json", "report.png"):

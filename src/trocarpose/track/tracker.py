@@ -294,8 +294,8 @@ class TrackerOptions:
             raise TrocarposeError(f"knn: must be >= 1 codebook neighbours, got {self.knn} (to search the whole codebook, turn the kNN search off)")
         if self.expected_trocars is not None and self.expected_trocars < 1:
             raise TrocarposeError(f"expected_trocars: must be >= 1, got {self.expected_trocars}")
-        if self.threads is not None and self.threads < 1:
-            raise TrocarposeError(f"threads: must be >= 1, got {self.threads}")
+        if self.threads is not None and not 1 <= self.threads <= 256:  # thousands of threads slowed it 100x
+            raise TrocarposeError(f"threads: must be in [1, 256], got {self.threads}")
         if self.prior_sigma_deg is not None and not (np.isfinite(self.prior_sigma_deg) and self.prior_sigma_deg >= 0):
             raise TrocarposeError(f"prior_sigma_deg: must be a finite angle >= 0 (0: no prior), got {self.prior_sigma_deg}")
         if self.full_search_interval < 1:
