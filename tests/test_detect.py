@@ -441,3 +441,25 @@ def test_training_focal_length_from_each_images_camera(tmp_path):
     (root / "camera.json").unlink()
     assert _training_focal_px([root], "train") == pytest.approx(f)
     assert _training_focal_px([tmp_path / "gone"], "train") is None
+
+
+def test_a_copied_shipped_detector_keeps_its_training_focal_length(tmp_path):
+    """A fine-tuning folder holds a copy of the shipped detector: known by its hash, it keeps the
+    focal-length rescaling the shipped folder gets (a copy lost it: recall 0.975 -> 0.825 at 640x480)."""
+    import shutil
+
+    from trocarpose.detect import Detector
+    from trocarpose.detect.detector import SHIPPED_TRAIN_FOCAL_PX
+    from trocarpose.models import default_model_dir
+
+    for f in ("detector.onnx", "detector.json"):
+        shutil.copy(default_model_dir() / f, tmp_path / f)
+    assert Detector.from_dir(tmp_path, verify=False).config["train_focal_px"] == SHIPPED_TRAIN_FOCAL_PX
+
+
+def test_resuming_without_keep_every_is_a_change_said(tmp_path):
+    from trocarpose.detect.train import _changed_settings
+
+    old = {"detector": {"input_scale": 0.5}, "train": {"lr": 1e-3, "keep_every": 1}}
+    new = {"detector": {"input_scale": 0.5}, "train": {"lr": 1e-3, "keep_every": 0}}
+    assert any(c.startswith("--keep-every 0 (the run so far: 1)") for c in _changed_settings(json.dumps(old), new))

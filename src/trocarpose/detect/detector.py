@@ -82,6 +82,23 @@ def check_image(image: np.ndarray, name: str = "image") -> np.ndarray:
         raise TrocarposeError(f"{name}: {exc}") from None
 
 
+def _is_shipped(onnx_path: Path, config: dict) -> bool:
+    """Whether this is the shipped detector, in its folder or copied (a fine-tuning folder holds a
+    copy): known by the network's hash its config states, else by the folder."""
+    from ..models import default_model_dir
+
+    shipped = default_model_dir() / "detector.onnx"
+    if onnx_path.parent.resolve() == shipped.parent.resolve():
+        return True
+    try:
+        import json
+
+        want = json.loads(shipped.with_suffix(".json").read_text()).get("onnx_sha256")
+    except (OSError, ValueError):
+        return False
+    return isinstance(want, str) and config.get("onnx_sha256") == want
+
+
 def check_config(config, where: str) -> dict:
     """A detector config (detector.json) with every key `trocarpose export` writes, of the right
     type: a missing or garbled file must not silently fall back to other thresholds or scales."""
@@ -222,7 +239,7 @@ class Detector:
             from .verify import Verifier
 
             verifier = Verifier.from_file(onnx_path.parent / "verifier.onnx", threads)
-        if "train_focal_px" not in config and onnx_path.parent.resolve() == model_path("detector.onnx").parent.resolve():
+        if "train_focal_px" not in config and _is_shipped(onnx_path, config):
             config["train_focal_px"] = SHIPPED_TRAIN_FOCAL_PX  # exported before the key existed
         det = cls(onnx_path, config, threads, verifier, flip)
         check_onnx_hash(onnx_path, config, cfg_path)  # after the network check, whose message is more specific

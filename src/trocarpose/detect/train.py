@@ -255,7 +255,7 @@ def _changed_settings(old_json: str | None, new: dict) -> list[str]:
     for key, flag in (("lr", "--lr"), ("crop", "--crop"), ("seed", "--seed"), ("split", "--split"),
                       ("data", "--data"), ("val", "--val"), ("hard_negatives", "the mining options"),
                       ("batch", "--batch"), ("steps_per_epoch", "--steps-per-epoch"), ("threads", "--threads"),
-                      ("device", "--device"), ("epochs", "--epochs")):
+                      ("device", "--device"), ("epochs", "--epochs"), ("keep_every", "--keep-every")):
         # (the hold-out list itself is not a setting: a resumed run keeps it; a key the old run did
         # not record is not a change)
         if key in a and a.get(key) != b.get(key):
@@ -372,7 +372,7 @@ def train_detector(args) -> int:
             "epochs": args.epochs, "batch": args.batch, "lr": args.lr, "crop": args.crop, "seed": args.seed,
             "device": device, "threads": args.threads, "steps_per_epoch": int(args.steps_per_epoch or 0),
             "command": " ".join(["trocarpose"] + sys.argv[1:]),
-            "hard_negatives": hn,
+            "hard_negatives": hn, "keep_every": int(getattr(args, "keep_every", 0) or 0),
         },
     }
     if not args.val:  # which images the hold-out is, so that a resumed run validates on the same ones

@@ -152,9 +152,11 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
 
         detector = Detector.from_dir(model_dir, verify=verify, flip=detector_flip)
     scan = sorted(float(t) for t in threshold_scan) if threshold_scan else []
-    if scan and (gt_boxes or any(not 0.0 < t < 1.0 for t in scan)):
-        raise TrocarposeError("--threshold-scan: needs the detector (not --gt-boxes) and thresholds in (0, 1), "
-                              f"got {scan}")
+    if scan and gt_boxes:
+        raise TrocarposeError("--threshold-scan: counts the detector's boxes at each threshold; --gt-boxes runs "
+                              "without the detector")
+    if scan and any(not 0.0 < t < 1.0 for t in scan):
+        raise TrocarposeError(f"--threshold-scan: thresholds must lie in (0, 1), got {scan}")
     scan_counts = {t: [0, 0] for t in scan}  # threshold -> [true positives, predictions]
     estimator = None
     if not detect_only:

@@ -26,18 +26,19 @@ def register(subparsers) -> None:
 
     s = sub.add_parser("simulate", help="render a synthetic marker sequence with ground truth, EM stream and fiducials")
     s.add_argument("--out", required=True, help="output folder")
-    s.add_argument("--seed", type=SEED, default=0)
-    s.add_argument("--frames", type=bounded(int, hi=10_000_000), default=300)
-    s.add_argument("--motion", choices=["static", "pivot"], default="pivot")
-    s.add_argument("--fps", type=POSITIVE, default=30.0)
-    s.add_argument("--width", type=RENDER_PX, default=640)
-    s.add_argument("--height", type=RENDER_PX, default=480)
+    s.add_argument("--seed", type=SEED, default=0, help="random seed (default 0)")
+    s.add_argument("--frames", type=bounded(int, hi=10_000_000), default=300, help="frames to render (default 300)")
+    s.add_argument("--motion", choices=["static", "pivot"], default="pivot",
+                   help="the instrument held still, or pivoting about the trocar (default pivot)")
+    s.add_argument("--fps", type=POSITIVE, default=30.0, help="camera frame rate [Hz] (default 30)")
+    s.add_argument("--width", type=RENDER_PX, default=640, help="image width [px] (default 640)")
+    s.add_argument("--height", type=RENDER_PX, default=480, help="image height [px] (default 480)")
     s.add_argument("--focal", type=bounded(float, 0.0, 1e6, lo_open=True), default=400.0, help="focal length [px] at 640 px width (default 400: 77° HFOV)")
     s.add_argument("--layout", help="marker layout JSON (default: ids 2, 3, 3 mm, at x = ∓4 mm)")
     s.add_argument("--em-rate", type=POSITIVE, default=40.0, help="EM tracker sample rate [Hz] (default 40)")
     s.add_argument("--em-noise", type=float, default=0.48,
                    help="EM tracker position noise, RMS over the 3 axes [mm] (default 0.48)")
-    s.add_argument("--no-progress", action="store_true")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate, out_is_folder=True)
 
     t = sub.add_parser("track", help="localise the trocar in every frame")
@@ -71,7 +72,8 @@ def register(subparsers) -> None:
     # any finite value: a camera stamped in ROS epoch time against a tracker's own clock is 1.7e9 s
     e.add_argument("--offset", type=bounded(float), help="EM clock − camera clock [s] (default: estimated)")
     e.add_argument("--max-offset", type=POSITIVE, help="largest clock offset searched [s]")
-    e.add_argument("--sync-signal", choices=["position", "speed", "magnitude"], default="position")
+    e.add_argument("--sync-signal", choices=["position", "speed", "magnitude"], default="position",
+                   help="what the clock offset to the EM stream is found from (default position)")
     e.add_argument("--dt", type=bounded(float, 1e-4, 10.0), default=0.01, help="resampling step [s] for --em (default 0.01)")
     e.add_argument("--savgol", type=int, help="Savitzky–Golay window (order 2), odd, or 0 for off: with --em in samples of "
                    "the common --dt grid, applied after resampling (default 11: 0.11 s at 0.01 s); with --truth in "
@@ -93,9 +95,9 @@ def register(subparsers) -> None:
     r.set_defaults(func=cmd_register)
 
     b = sub.add_parser("board", help="printable PDF/PNG of a marker layout at true scale")
-    b.add_argument("--layout", required=True)
+    b.add_argument("--layout", required=True, help="marker layout JSON (ids, sizes, places)")
     b.add_argument("--out", required=True, help="board.pdf | board.png | board.svg")
-    b.add_argument("--dpi", type=DPI, default=600)
+    b.add_argument("--dpi", type=DPI, default=600, help="resolution of a .png board (default 600)")
     b.set_defaults(func=cmd_board, out_writes_media=True)
 
 
