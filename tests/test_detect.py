@@ -254,7 +254,7 @@ def test_an_interrupted_run_with_mining_resumes_bitwise(tiny_run, tmp_path, caps
     shutil.copytree(ref, cut)
     shutil.copyfile(ref / "epoch_003.pt", cut / "last.pt")
     capsys.readouterr()
-    assert main(args + ["--out", str(cut), "--resume"]) == 0
+    assert main(args + ["--out", str(cut), "--keep-every", "1", "--resume"]) == 0
     assert "resuming with" not in capsys.readouterr().err
     a, b = (torch.load(d / "last.pt", weights_only=True)["model"] for d in (ref, cut))
     assert all(torch.equal(a[k], b[k]) for k in a)

@@ -314,8 +314,10 @@ def test_a_detector_that_does_not_say_its_training_focal_length_keeps_its_scale(
     from trocarpose.detect import Detector
     from trocarpose.models import default_model_dir
 
-    for f in ("detector.onnx", "detector.json"):
-        shutil.copy(default_model_dir() / f, tmp_path / f)
+    shutil.copy(default_model_dir() / "detector.onnx", tmp_path / "detector.onnx")
+    cfg = json.loads((default_model_dir() / "detector.json").read_text())
+    cfg.pop("onnx_sha256")  # else it is known as the shipped network (a copy keeps its 1075 px)
+    (tmp_path / "detector.json").write_text(json.dumps(cfg))
     det = Detector.from_dir(tmp_path)  # a user's model, trained on their own camera
     assert "train_focal_px" not in det.config and det.match_camera(Camera.default(640, 480)) == 0.5
     cfg = json.loads((tmp_path / "detector.json").read_text())

@@ -283,7 +283,12 @@ def test_so3_codebook_mode_runs(tiny_bop, tiny_val, tmp_path):
     out4 = est4.estimate(s.load_rgb(bgr=True), s.camera, [Detection(i.bbox_obj, 1.0) for i in s.instances])
     assert np.all(np.isfinite(out4[0].position_mm))
     (tmp_path / "m" / "detector.onnx").write_bytes((default_model_dir() / "detector.onnx").read_bytes())
-    (tmp_path / "m" / "detector.json").write_text((default_model_dir() / "detector.json").read_text())
+    # kept at its trained scale: these flat 40-70 mm trocars are not the 100-200 mm ones the focal
+    # length rescaling of the shipped detector assumes (a config that states no hash is not known
+    # as the shipped one)
+    det_cfg = json.loads((default_model_dir() / "detector.json").read_text())
+    det_cfg.pop("onnx_sha256", None)
+    (tmp_path / "m" / "detector.json").write_text(json.dumps(det_cfg))
     _, est_track = load_models(tmp_path / "m", tta="flip4")
     assert est_track.tta == "rot4"
     # a full-rotation prior restricts the search around the rotation, not only its axis: with the
