@@ -985,7 +985,10 @@ def test_the_demo_refuses_a_folder_whose_camera_file_it_did_not_write(tmp_path, 
     (tmp_path / "ds" / "test").mkdir()
     rc = main(["demo", "--out", str(tmp_path / "ds"), "--frames", "10", "--width", "160", "--height", "120", "--quiet"])
     err = capsys.readouterr().err.strip()
-    assert rc == 2 and "holds a camera.json that no earlier demo wrote" in err
+    assert rc == 2 and "holds camera.json, but no earlier demo's ground truth" in err
+    (tmp_path / "ds" / "ground_truth.jsonl").write_text('{"frame": 0}\n')  # not the demo's lines
+    rc = main(["demo", "--out", str(tmp_path / "ds"), "--frames", "10", "--width", "160", "--height", "120", "--quiet"])
+    assert rc == 2 and "holds camera.json" in capsys.readouterr().err
     assert (tmp_path / "ds" / "camera.json").read_text() == "{}"
 
 
@@ -1051,8 +1054,15 @@ def test_predict_overlays_never_replace_an_input(tmp_path, capsys):
 def test_every_format_matplotlib_writes_is_a_plot_path(tmp_path):
     from trocarpose.evaluate.plots import check_plot_path
 
+    import shutil
+
+    from trocarpose.errors import TrocarposeError
+
     for name in ("p.png", "p.PNG", "p.tiff", "p.eps", "p.svg", "p.pdf"):
         check_plot_path(tmp_path / name)
+    if shutil.which("xelatex") is None:  # listed by matplotlib, but written only with LaTeX
+        with pytest.raises(TrocarposeError, match="a plot is written as"):
+            check_plot_path(tmp_path / "p.pgf")
 
 
 def test_a_demo_folder_keeps_the_users_files_and_drops_another_formats_input(tmp_path, capsys):

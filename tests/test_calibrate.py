@@ -332,3 +332,12 @@ def test_no_board_view_at_all_is_said_so_whatever_the_sizes(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "got 0" in err and "board not found" in err and "two image sizes" not in err
     assert "board views are" not in err
+
+
+def test_the_default_plot_in_the_image_folder_is_not_read_back_as_a_view(capture, tmp_path, capsys):
+    views, truth = _views(capture, tmp_path, n=4)
+    args = ["calibrate", str(views), "--board", truth["board"], "--out", str(views / "camera.yaml"), "--no-progress"]
+    assert main(args) == 0 and (views / "camera_calibration.png").exists()
+    capsys.readouterr()
+    assert main(args) == 0
+    assert "calibrated 4 views (0 skipped)" in capsys.readouterr().out

@@ -111,6 +111,12 @@ def _calibrate(args) -> int:
     from ..io.frames import expand_image_paths
 
     images = expand_image_paths(args.images, must_exist=True)
+    plot = args.plot if args.plot is not None else args.out.with_name(args.out.stem + "_calibration.png")
+    # the default plot beside a camera file written into the image folder: an earlier run's plot
+    # is not a view of the board (and is replaced by this run's)
+    images = [p for p in images if args.plot is not None or p.resolve() != plot.resolve()]
+    if not images:
+        raise TrocarposeError(f"calibrate: no images besides the calibration plot {plot}")
     from collections import Counter
 
     seen, skipped = {}, {}  # name -> (image size, board observation)
@@ -186,7 +192,6 @@ def _calibrate(args) -> int:
     save_camera(result.camera, args.out)
     print(format_report(result))
     print(f"wrote {args.out}")
-    plot = args.plot if args.plot is not None else args.out.with_name(args.out.stem + "_calibration.png")
     if str(plot) != "none":
         from .calibrate import plot_calibration
 

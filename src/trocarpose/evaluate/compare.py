@@ -142,7 +142,7 @@ def paired_comparison(rows_a: list[dict], rows_b: list[dict], n_resamples: int =
     images = sorted(set(images_a) | {k[:2] for k in keys}) if with_images else sorted({k[:2] for k in keys})
     img = {k: i for i, k in enumerate(images)}
     n = len(images)
-    if n_resamples * n > MAX_WEIGHT_CELLS:  # a dense (resamples, images) matrix: a MemoryError beyond
+    if n_resamples > N_RESAMPLES and n_resamples * n > MAX_WEIGHT_CELLS:  # dense (resamples, images): a MemoryError
         raise TrocarposeError(f"--resamples {n_resamples}: too many for {n} images (at most "
                               f"{MAX_WEIGHT_CELLS // n} here; the default 2000 already settles a 95 % interval)")
     w = resample_weights(n, n_resamples, seed)

@@ -24,7 +24,10 @@ def check_plot_path(path, flag: str = "--plot") -> None:
     _plt()
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
-    formats = sorted(FigureCanvasAgg.get_supported_filetypes())
+    import shutil
+
+    # pgf is listed but needs a LaTeX install to write: without one it failed at the very end
+    formats = sorted(f for f in FigureCanvasAgg.get_supported_filetypes() if f != "pgf" or shutil.which("xelatex"))
     suffix = Path(path).suffix.lower()
     if suffix.lstrip(".") not in formats:
         raise TrocarposeError(f"{flag} {path}: a plot is written as {', '.join('.' + f for f in formats)}, not "

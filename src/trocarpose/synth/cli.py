@@ -39,7 +39,7 @@ def register(subparsers) -> None:
     p.add_argument("--backgrounds", type=Path, default=None, metavar="IMGDIR",
                    help="folder of background photos mixed with the procedural ones")
     p.add_argument("--split", default="train", help="split folder name")
-    p.add_argument("--workers", type=bounded(int, 1, 64), default=default_workers(), metavar="W", help="parallel processes")
+    p.add_argument("--workers", type=bounded(int, 1, 64), default=min(default_workers(), 64), metavar="W", help="parallel processes")
     p.add_argument("--cad", type=Path, default=None, help="trocar CAD model (STL/OBJ/PLY, mm) instead of the 23G hub")
     p.add_argument("--cad-scale", type=float, default=1.0, help="scale of --cad (1000 for a model in metres)")
     p.add_argument("--contact-sheet", type=Path, default=None, metavar="PNG",

@@ -110,6 +110,22 @@ DEMO_FILES = frozenset({"camera.json", "input.mp4", "input.avi", "frames", "grou
                         "overlay.mp4", "report.json", "report.png"})
 
 
+def _demo_folder(out: Path) -> bool:
+    """Whether ``out`` holds an earlier demo's run: its ground_truth.jsonl starts with a line the
+    demo writes (frame, timestamp and trocars with their rendered pixel counts)."""
+    gt = out / "ground_truth.jsonl"
+    if gt.is_file() and gt.stat().st_size == 0:  # a run stopped before its first frame: only its own files
+        return all(p.name in DEMO_FILES or p.name.startswith(".") for p in out.iterdir())
+    try:
+        with open(gt) as f:
+            first = json.loads(f.readline())
+    except (OSError, ValueError):
+        return False
+    trocars = first.get("trocars") if isinstance(first, dict) else None
+    return (isinstance(trocars, list) and {"frame", "timestamp_s"} <= set(first)
+            and all(isinstance(t, dict) and {"trocar", "visib_px", "bbox_obj"} <= set(t) for t in trocars))
+
+
 def _gt_json(g: dict) -> dict:
     def lst(v, nd):
         return [None if not np.isfinite(x) else round(float(x), nd) for x in np.asarray(v, float)]
@@ -136,9 +152,10 @@ def cmd_demo(args) -> int:
     # camera.json, say - the dataset would then be read with the demo's intrinsics.  A folder with
     # an earlier demo's ground truth is a demo folder (the user's own files beside it are kept).
     clash = sorted(n for n in DEMO_FILES if (out / n).exists()) if out.is_dir() else []
-    if clash and not (out / "ground_truth.jsonl").is_file():
-        raise TrocarposeError(f"--out {out}: holds a {clash[0]} that no earlier demo wrote (no ground_truth.jsonl "
-                              "beside it); give a new folder or an earlier demo's")
+    if clash and not _demo_folder(out):
+        name = clash[0] + ("/" if (out / clash[0]).is_dir() else "")
+        raise TrocarposeError(f"--out {out}: holds {name}, but no earlier demo's ground truth (ground_truth.jsonl); "
+                              "give a new folder or an earlier demo's")
     # An earlier run's outputs go first: a run stopped half-way must not leave its video beside the
     # previous run's poses or report, which would then describe another scene.
     for name in ("poses.jsonl", "overlay.mp4", "report.json", "report.png"):
