@@ -543,3 +543,16 @@ def test_text_obj_ids_an_unmodelled_object_left_out_and_unseen_instances_at_min_
     rc = main(["eval", str(ds), "--split", "test", "--models", str(models), "--detect-only", "--no-progress",
                "--out", str(tmp_path / "e2")])
     assert rc == 2 and "has no annotated image" in capsys.readouterr().err
+
+
+def test_a_counted_instance_whose_box_lies_off_the_image_is_named(toy_eval, tmp_path):
+    from trocarpose.errors import TrocarposeError
+    from trocarpose.evaluate.run import evaluate_dataset
+
+    data, models = toy_eval
+    ds, scene, gt, info = _variant(data, tmp_path)
+    im = next(k for k in gt if gt[k])
+    info[im][0].update(bbox_obj=[5000, 10, 20, 20], visib_fract=0.8)
+    _write(scene, gt, info)
+    with pytest.raises(TrocarposeError, match=r"instance 0: bbox_obj \[5000, 10, 20, 20\] lies off the \d+x\d+ image"):
+        evaluate_dataset(ds, "test", tmp_path / "e", models, gt_boxes=True, progress=False)

@@ -146,6 +146,15 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                                           "instances; give --min-visib above 0")
                 raise TrocarposeError(f"{where}, but visib_fract "
                                       f"{'(none)' if i.visib_fract is None else f'{i.visib_fract:g}'} counts it as seen")
+            x, y, w, h = (float(v) for v in i.bbox_obj)
+            if ((i.visib_fract is None or (i.visib_fract >= min_visib and i.visib_fract > 0))
+                    and (x >= s.width or y >= s.height or x + w <= 0 or y + h <= 0)):
+                # nothing of it in the image: no detection can be matched to it (--gt-boxes named
+                # it only as "detection k", not the file)
+                raise TrocarposeError(f"{info_path}: image {s.im_id}: instance {i.gt_id}: bbox_obj "
+                                      f"{[int(v) for v in i.bbox_obj]} lies off the {s.width}x{s.height} image, but "
+                                      f"visib_fract {'(none)' if i.visib_fract is None else f'{i.visib_fract:g}'} "
+                                      "counts it as seen")
     detector = None
     if not gt_boxes:
         from ..detect import Detector
