@@ -1075,3 +1075,22 @@ def test_a_demo_folder_keeps_the_users_files_and_drops_another_formats_input(tmp
     assert main(args + ["--input-format", "jpg"]) == 0
     assert (out / "notes.txt").read_text() == "mine" and not (out / "input.mp4").exists()
     assert main(args) == 0 and not (out / "frames").exists()
+
+
+def test_the_command_lines_own_process_ignores_a_late_ctrl_c():
+    """After its command, `trocarpose` (main() with no argv) only exits: a Ctrl-C landing then (just
+    after track's last frame) killed it with status -2 and no message, its output complete."""
+    import subprocess
+    import sys
+
+    code = ("import signal, sys; sys.argv = ['trocarpose', '--version']; from trocarpose.cli import main; "
+            "rc = main(); print(signal.getsignal(signal.SIGINT) is signal.SIG_IGN)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip().splitlines()[-1] == "True"
+    # a call with its own argv (a library, the tests) gets its handler back
+    from trocarpose.cli import main
+    import signal
+
+    before = signal.getsignal(signal.SIGINT)
+    main(["--version"])
+    assert signal.getsignal(signal.SIGINT) is before

@@ -247,6 +247,11 @@ def main(argv: list[str] | None = None) -> int:
         if previous and hasattr(signal, "setitimer"):
             signal.setitimer(signal.ITIMER_REAL, 0)  # no deferred stop left to fire later
         for signum, handler in previous.items():
+            if argv is None and signum == signal.SIGINT:
+                # the command line's own process (console script, python -m): it exits right after
+                # this, its work complete; a Ctrl-C in that exit killed it without a word (status -2)
+                signal.signal(signum, signal.SIG_IGN)
+                continue
             signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
 
 
