@@ -341,3 +341,13 @@ def test_the_default_plot_in_the_image_folder_is_not_read_back_as_a_view(capture
     capsys.readouterr()
     assert main(args) == 0
     assert "calibrated 4 views (0 skipped)" in capsys.readouterr().out
+
+
+def test_an_explicit_plot_in_the_image_folder_reruns(capture, tmp_path, capsys):
+    views, truth = _views(capture, tmp_path, n=4)
+    args = ["calibrate", str(views), "--board", truth["board"], "--out", str(tmp_path / "c.yaml"), "--plot",
+            str(views / "calib.png"), "--no-progress"]
+    assert main(args) == 0
+    capsys.readouterr()
+    assert main(args) == 0
+    assert "calibrated 4 views (0 skipped)" in capsys.readouterr().out

@@ -35,7 +35,7 @@ def register(subparsers) -> None:
                    help="per-view errors, board coverage of the sensor and the lens model "
                         "(default: OUT's name + _calibration.png; 'none' for no plot)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=_calibrate)
+    p.set_defaults(func=_calibrate, outputs_not_read=("plot",))  # its plot is left out of the views
 
     p = subparsers.add_parser(
         "board-pose",
@@ -112,9 +112,9 @@ def _calibrate(args) -> int:
 
     images = expand_image_paths(args.images, must_exist=True)
     plot = args.plot if args.plot is not None else args.out.with_name(args.out.stem + "_calibration.png")
-    # the default plot beside a camera file written into the image folder: an earlier run's plot
-    # is not a view of the board (and is replaced by this run's)
-    images = [p for p in images if args.plot is not None or p.resolve() != plot.resolve()]
+    # the plot beside a camera file written into the image folder: an earlier run's plot is not a
+    # view of the board (and is replaced by this run's)
+    images = [p for p in images if str(plot) == "none" or p.resolve() != plot.resolve()]
     if not images:
         raise TrocarposeError(f"calibrate: no images besides the calibration plot {plot}")
     from collections import Counter

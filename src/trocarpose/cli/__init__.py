@@ -97,8 +97,8 @@ def check_outputs_are_not_inputs(args) -> None:
             # an input folder is read file by file (its images, and a frame folder's
             # timestamps.csv): one of those named as an output would be replaced (predict wrote its
             # JSON over a photo and exited 0).  Only the folder's own files: nothing below is read.
-            if r.is_file() and r.parent in inputs and (r.suffix.lower() in _image_suffixes()
-                                                       or r.name.lower() == "timestamps.csv"):
+            if (r.is_file() and r.parent in inputs and name not in getattr(args, "outputs_not_read", ())
+                    and (r.suffix.lower() in _image_suffixes() or r.name.lower() == "timestamps.csv")):
                 raise TrocarposeError(f"{flag} {p}: is a file of the input folder {inputs[r.parent]} ({r.parent}); "
                                       "writing there would destroy it")
             # a JSON/CSV output over an existing photo or video (not an input, but somebody's)

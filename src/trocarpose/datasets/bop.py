@@ -759,6 +759,17 @@ def _listing(folder: Path) -> dict[str, Path]:
     return out
 
 
+def note_unlisted(ds: "BopDataset", root) -> None:
+    """One note for the images of ``ds`` that scene_gt.json leaves out: a frame nobody annotated may
+    well show trocars, so it is neither a trocar-free image nor silently dropped."""
+    if ds.unlisted_images:
+        from ..errors import tell
+        from ..io.images import shown_name
+
+        tell(f"note: {len(ds.unlisted_images)} image(s) of {root} have no scene_gt.json entry and are left out "
+             f"(first: {shown_name(ds.unlisted_images[0])})")
+
+
 def _integral(v) -> bool:
     """An object id as BOP files hold it: an integer, or a number or text of one ("1", 1.0), as
     some converters write; not a name ("trocar") or a fraction."""

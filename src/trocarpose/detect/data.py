@@ -46,16 +46,11 @@ def load_detection_samples(root: str | Path, split: str | None = "train") -> lis
     """
     from ..datasets.bop import load_bop
 
-    from ..datasets.bop import _image_size
+    from ..datasets.bop import _image_size, note_unlisted
 
     samples = []
     ds = load_bop(root, split)
-    if ds.unlisted_images:  # not negatives: a frame nobody annotated may well show trocars
-        from ..errors import tell
-        from ..io.images import shown_name
-
-        tell(f"note: {len(ds.unlisted_images)} image(s) of {root} have no scene_gt.json entry and are not "
-             f"trained on (first: {shown_name(ds.unlisted_images[0])})")
+    note_unlisted(ds, root)
     for s in ds:
         # from the file's header, before any epoch: found while training, at epoch 7 in a user's
         # test, and as a worker's traceback with --workers

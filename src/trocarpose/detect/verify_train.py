@@ -39,7 +39,7 @@ def mine(roots: list[str], split: str | None, detector, cfg: dict, progress: boo
     in {0,1}, image (M,) index, and n_gt (I,) counted ground truth per image."""
     from tqdm import tqdm
 
-    from ..datasets.bop import load_bop
+    from ..datasets.bop import load_bop, note_unlisted
     from ..evaluate.matching import label_detections
     from ..pose.crop import crop_box_from_bbox, warp_crop
     from .heatmap import box_centers
@@ -47,7 +47,11 @@ def mine(roots: list[str], split: str | None, detector, cfg: dict, progress: boo
 
     n_store = int(round(cfg["crop_size"] * STORE_FACTOR))
     crops, aux, labels, image, n_gt = [], [], [], [], []
-    samples = [s for r in roots for s in load_bop(r, split)]
+    samples = []
+    for r in roots:
+        ds = load_bop(r, split)
+        note_unlisted(ds, r)
+        samples += list(ds)
     for k, s in enumerate(tqdm(samples, desc="mining candidates", unit="img", file=sys.stderr,
                                disable=not progress or no_progress(), dynamic_ncols=True)):
         img = s.load_rgb(bgr=True)
