@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from trocarpose.datasets.bop import BopWriter
-from trocarpose.detect.data import load_detection_samples, training_example
+from trocarpose.detect.data import load_detection_samples
 from trocarpose.errors import TrocarposeError
 from trocarpose.geometry import R_from_axis
 
@@ -148,12 +148,8 @@ def test_missing_dataset_is_one_line_error(tmp_path):
 def test_an_image_of_another_size_than_its_camera_is_refused_in_training(tmp_path):
     """eval and the pose training refuse it; the detector trained on boxes beside the trocars."""
     root = make_toy_bop(tmp_path / "ds", n_images=2, seed=3)
-    samples = load_detection_samples(root, "train")
-    assert samples[0].size == (160, 120)
-    p = samples[0].image_path
+    p = load_detection_samples(root, "train")[0].image_path
     cv2.imwrite(str(p), cv2.resize(cv2.imread(str(p)), (320, 240)))
-    with pytest.raises(TrocarposeError, match=r"image is (about )?320x240 but the camera is 160x120"):
-        training_example(samples[0], np.random.default_rng(0), crop=64)
     # found when the samples are listed, before any epoch (it came at epoch 7, or as a worker's traceback)
     with pytest.raises(TrocarposeError, match=r"000000.(png|jpg): image is 320x240 but the camera is 160x120"):
         load_detection_samples(root, "train")

@@ -698,7 +698,9 @@ def _floats(value, n: int, what: str, path: Path, im_id) -> np.ndarray:
     return arr
 
 
-def _image_size(path: Path) -> tuple[int, int]:
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) [px] of an image file from its header (stored size: EXIF orientation is
+    ignored, as every reader here decodes it)."""
     try:
         from PIL import Image
 
@@ -829,7 +831,7 @@ def _load_scene(scene_dir: Path, scene_id: int, camera: Camera | None, keep_obj,
         else:
             raise TrocarposeError(f"{cam_path}: no cam_K for image {im_id} and no camera.json at the dataset root")
         if size is None:
-            size = _image_size(rgb_path)
+            size = image_size(rgb_path)
         try:
             problem = Camera(K=K, width=size[0], height=size[1], dist=dist).intrinsics_problem()
         except TrocarposeError as exc:

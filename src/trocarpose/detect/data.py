@@ -28,14 +28,12 @@ POS_VISIB = 0.15
 
 @dataclass
 class DetSample:
-    """One training image: path, amodal boxes (N,4) xywh [px], visible boxes (N,4), visible fractions
-    (N,), and the (width, height) its camera states (None: not checked)."""
+    """One training image: path, amodal boxes (N,4) xywh [px], visible boxes (N,4), visible fractions (N,)."""
 
     image_path: Path
     boxes: np.ndarray
     boxes_visib: np.ndarray
     visib: np.ndarray
-    size: tuple[int, int] | None = None
 
 
 def load_detection_samples(root: str | Path, split: str | None = "train") -> list[DetSample]:
@@ -46,15 +44,16 @@ def load_detection_samples(root: str | Path, split: str | None = "train") -> lis
     """
     from ..datasets.bop import load_bop
 
-    from ..datasets.bop import _image_size, note_unlisted
+    from ..datasets.bop import image_size, note_unlisted
 
     samples = []
     ds = load_bop(root, split)
     note_unlisted(ds, root)
     for s in ds:
-        # from the file's header, before any epoch: found while training, at epoch 7 in a user's
-        # test, and as a worker's traceback with --workers
-        got = _image_size(Path(s.rgb_path))
+        # from the file's header (as decoded: EXIF orientation is ignored by both), before any
+        # epoch: eval and pose training refuse such an image, the detector trained on boxes beside
+        # its trocars; found while training, it came at epoch 7, or as a worker's traceback
+        got = image_size(Path(s.rgb_path))
         if tuple(got) != (s.width, s.height):
             raise TrocarposeError(f"{s.rgb_path}: image is {got[0]}x{got[1]} but the camera is {s.width}x{s.height}")
         boxes, bv, vis = [], [], []
@@ -68,26 +67,13 @@ def load_detection_samples(root: str | Path, split: str | None = "train") -> lis
             bv.append(inst.bbox_visib if inst.bbox_visib is not None else inst.bbox_obj)
             vis.append(inst.visib_fract)
         samples.append(DetSample(Path(s.rgb_path), np.array(boxes, float).reshape(-1, 4),
-                                 np.array(bv, float).reshape(-1, 4), np.array(vis, float).reshape(-1),
-                                 (int(s.width), int(s.height))))
+                                 np.array(bv, float).reshape(-1, 4), np.array(vis, float).reshape(-1)))
     return samples
 
 
-def read_image(path: Path, reduce2: bool = False, size: tuple[int, int] | None = None) -> np.ndarray:
-    """BGR uint8 image; ``reduce2`` decodes at half size (JPEG's DCT scaling: ~3x faster).  ``size``
-    (width, height) [px]: the camera's; an image of another size is an error, as in eval and the
-    pose training (its boxes belong to the camera's pixels: a resized photo would train on boxes
-    beside the trocars)."""
-    img = read_bgr8(path, "image", reduce2)
-    if size is not None:
-        w, h = size
-        got = (img.shape[1], img.shape[0])
-        # a JPEG's half-size decode rounds up, that of other data in a .jpg name down
-        if (got not in {((w + 1) // 2, (h + 1) // 2), (w // 2, h // 2)}) if reduce2 else got != (w, h):
-            got = (img.shape[1] * 2, img.shape[0] * 2) if reduce2 else (img.shape[1], img.shape[0])
-            raise TrocarposeError(f"{path}: image is about {got[0]}x{got[1]} but the camera is {w}x{h}" if reduce2
-                                  else f"{path}: image is {got[0]}x{got[1]} but the camera is {w}x{h}")
-    return img
+def read_image(path: Path, reduce2: bool = False) -> np.ndarray:
+    """BGR uint8 image; ``reduce2`` decodes at half size (JPEG's DCT scaling: ~3x faster)."""
+    return read_bgr8(path, "image", reduce2)
 
 
 # --------------------------------------------------------------------------------------------
@@ -211,7 +197,7 @@ def training_example(
     ``focus`` (2,) [full-image px]: put the crop around this point instead (a mined hard negative).
     """
     reduce2 = input_scale <= 0.5 and sample.image_path.suffix.lower() in (".jpg", ".jpeg")
-    img = read_image(sample.image_path, reduce2, sample.size)
+    img = read_image(sample.image_path, reduce2)
     full_w = img.shape[1] * (2 if reduce2 else 1)
     full_h = img.shape[0] * (2 if reduce2 else 1)
     s = input_scale * (float(np.exp(rng.uniform(*np.log(scale_jitter)))) if augment else 1.0)

@@ -107,7 +107,7 @@ def validate(net, samples: list[DetSample], cfg: dict, rundir: Path, desc: str =
     det = Detector(onnx, {**cfg, "max_detections": cfg["max_detections"]}, threads=2)
     counts = {t: [0, 0, 0] for t in THRESHOLDS}  # tp, n_gt, n_pred
     for s in tqdm(samples, desc=desc, leave=False, file=sys.stderr, dynamic_ncols=True, disable=no_progress()):
-        img = read_image(s.image_path, size=s.size)
+        img = read_image(s.image_path)
         h, w = img.shape[:2]
         dets = det.detect(img, threshold=min(THRESHOLDS))
         counted = s.visib >= VAL_COUNT_VISIB
@@ -156,7 +156,7 @@ def mine_hard_examples(net, samples: list[DetSample], cfg: dict, rundir: Path, n
     for i in tqdm(sorted(int(v) for v in idx), desc="mining hard examples", leave=False, file=sys.stderr,
                   dynamic_ncols=True, disable=no_progress()):
         s = samples[i]
-        img = read_image(s.image_path, size=s.size)
+        img = read_image(s.image_path)
         gt = box_centers(s.boxes, img.shape[1], img.shape[0])
         dets = det.detect(img, threshold=min(threshold, positive_threshold))
         c = np.array([q.center_px for q in dets], float).reshape(-1, 2)

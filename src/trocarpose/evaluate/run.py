@@ -137,6 +137,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
             raise TrocarposeError(f"{info_path}: image {s.im_id}: needs "
                                   "bbox_obj for every instance (BOP scene_gt_info.json; missing or incomplete)")
         for i in s.instances:
+            vf = "(none)" if i.visib_fract is None else f"{i.visib_fract:g}"
             # BOP writes [-1, -1, -1, -1] for an instance no pixel of which is seen: it can be
             # matched to nothing, so counted it would turn its own detection into a false positive
             if (i.visib_fract is None or i.visib_fract >= min_visib) and min(i.bbox_obj[2], i.bbox_obj[3]) <= 0:
@@ -144,8 +145,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                 if i.visib_fract is not None and i.visib_fract <= 0:  # BOP's own unseen instance: the option counts it
                     raise TrocarposeError(f"{where} (nothing of it is seen): --min-visib {min_visib:g} counts such "
                                           "instances; give --min-visib above 0")
-                raise TrocarposeError(f"{where}, but visib_fract "
-                                      f"{'(none)' if i.visib_fract is None else f'{i.visib_fract:g}'} counts it as seen")
+                raise TrocarposeError(f"{where}, but visib_fract {vf} counts it as seen")
             x, y, w, h = (float(v) for v in i.bbox_obj)
             if ((i.visib_fract is None or (i.visib_fract >= min_visib and i.visib_fract > 0))
                     and (x >= s.width or y >= s.height or x + w <= 0 or y + h <= 0)):
@@ -153,8 +153,7 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
                 # it only as "detection k", not the file)
                 raise TrocarposeError(f"{info_path}: image {s.im_id}: instance {i.gt_id}: bbox_obj "
                                       f"{[int(v) for v in i.bbox_obj]} lies off the {s.width}x{s.height} image, but "
-                                      f"visib_fract {'(none)' if i.visib_fract is None else f'{i.visib_fract:g}'} "
-                                      "counts it as seen")
+                                      f"visib_fract {vf} counts it as seen")
     detector = None
     if not gt_boxes:
         from ..detect import Detector
