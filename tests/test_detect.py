@@ -158,11 +158,13 @@ def test_rerun_without_resume_refuses_and_resume_continues(tiny_run, capsys):
                "--crop", "64", "--seed", "1", "--steps-per-epoch", "2", "--resume"])
     assert rc == 0
     assert len((run / "metrics.csv").read_text().strip().splitlines()) == 5
-    # the run started at --lr 3e-3; this command left it at the default: said, and used as the new peak
+    # the run started at --lr 3e-3; this command left --lr out: the run keeps its own, and says so
     err = capsys.readouterr().err
-    assert "warning: resuming with --lr 0.002 (the run so far: 0.003)" in err
+    assert "train detector: resuming with the run's own --lr 0.003 (left out of this command)" in err
+    assert "warning: resuming with --lr" not in err
     ck = torch.load(run / "last.pt", weights_only=True)
-    assert ck["scheduler"]["base_lrs"] == [0.002]
+    assert ck["scheduler"]["base_lrs"] == [0.003]
+    assert json.loads(ck["config"])["train"]["lr"] == 0.003
     # a resumed run keeps its hold-out, whatever --seed now draws
     held = json.loads((run / "config.json").read_text())["train"]["holdout"]
     assert len(held) == 1
@@ -170,6 +172,18 @@ def test_rerun_without_resume_refuses_and_resume_continues(tiny_run, capsys):
                  "--crop", "64", "--lr", "2e-3", "--seed", "7", "--steps-per-epoch", "2", "--resume"]) == 0
     err = capsys.readouterr().err
     assert "--seed 7 (the run so far: 1)" in err and "new 5 % hold-out" not in err
+    assert "warning: resuming with --lr 0.002 (the run so far: 0.003)" in err  # typed: followed, and said
+    assert torch.load(run / "last.pt", weights_only=True)["scheduler"]["base_lrs"] == [0.002]
+    # `--resume` alone: finished at its own --epochs; with a new one, every other setting is the run's
+    assert main(["train", "detector", "--data", str(data), "--out", str(run), "--resume"]) == 0
+    assert "already trained for 5 epochs" in capsys.readouterr().err
+    assert main(["train", "detector", "--data", str(data), "--out", str(run), "--epochs", "6", "--resume"]) == 0
+    err = capsys.readouterr().err
+    assert [ln.split(" (")[0] for ln in err.splitlines() if "warning: resuming" in ln] == [
+        "warning: resuming with --epochs 6"]  # the one typed
+    assert "--crop 64" in err and "--batch 8" in err and "--seed 7" in err and "--steps-per-epoch 2" in err
+    t = json.loads((run / "config.json").read_text())["train"]
+    assert (t["lr"], t["crop"], t["batch"], t["seed"], t["steps_per_epoch"], t["epochs"]) == (0.002, 64, 8, 7, 2, 6)
     assert json.loads((run / "config.json").read_text())["train"]["holdout"] == held
     # validating on the training images is refused, not done
     assert main(["train", "detector", "--data", str(data), "--val", str(data), "--out", str(run.parent / "r2"),
@@ -224,7 +238,7 @@ def test_hard_negative_mining_and_resume(tiny_run, tmp_path):
     assert json.loads((run2 / "hard_negatives.json").read_text())["items"] == saved["items"][:1]
     assert main(args + ["--epochs", str(e0 + 3), "--hard-fraction", "1.5"]) == 2
     assert main(args + ["--epochs", str(e0 + 3), "--hard-positive-fraction", "0.5"]) == 2  # 0.5 + 0.5 >= 1
-    no_mining = [a for a in args if a not in ("--hard-negatives", "12")]
+    no_mining = [a if a != "12" else "0" for a in args]  # (left out, the run's own 12 would be kept)
     assert main(no_mining + ["--epochs", str(e0 + 3), "--hard-positive-fraction", "0.1"]) == 2
     # hard positives: mined with a threshold the tiny model cannot reach, saved, and crops centred on them
     assert main(args + ["--epochs", str(e0 + 3), "--hard-fraction", "0.3", "--hard-positive-fraction", "0.3",

@@ -3,6 +3,7 @@ without torch, and the SO(3) codebook mode.  Uses a tiny BOP dataset of projecte
 silhouettes written with the real BOP writer (no renderer needed)."""
 
 import json
+import shutil
 import subprocess
 import sys
 from argparse import Namespace
@@ -526,8 +527,9 @@ def test_a_resumed_pose_run_says_what_changed(tiny_bop, tiny_val, tmp_path, caps
     capsys.readouterr()
     ck = torch.load(run / "last.pt", weights_only=True)
     torch.save({**ck, "best": -1e9}, run / "last.pt")  # a bar no epoch beats: only a reset lets best.pt move
-    again = Namespace(**dict(vars(args), resume=True, epochs=2, seed=7, crop_size=32, threads=1, val=None,
-                             max_minutes=5.0))
+    other_val = shutil.copytree(tiny_val, tmp_path / "val2")  # (left out, --val would keep the run's)
+    again = Namespace(**dict(vars(args), resume=True, epochs=2, seed=7, crop_size=32, threads=1,
+                             val=[str(other_val)], max_minutes=5.0))
     assert train_pose(again) == 0
     err = capsys.readouterr().err
     assert "--crop-size 32 ignored: the network keeps 64" in err
@@ -538,7 +540,7 @@ def test_a_resumed_pose_run_says_what_changed(tiny_bop, tiny_val, tmp_path, caps
     assert "--max-minutes also paces the learning rate" in err
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["seed"] == 7 and cfg["crop_size"] == 64 and cfg["threads"] == 1
-    assert torch.load(run / "best.pt", weights_only=True)["epoch"] == 1  # chosen on the new hold-out
+    assert torch.load(run / "best.pt", weights_only=True)["epoch"] == 1  # chosen on the new --val
 
 
 def test_a_hold_out_run_resumed_as_it_was_keeps_its_best(tiny_bop, tmp_path, capsys):
@@ -568,3 +570,32 @@ def test_a_hold_out_run_resumed_as_it_was_keeps_its_best(tiny_bop, tmp_path, cap
     torch.save(ck, run / "last.pt")
     assert train_pose(Namespace(**dict(vars(args), resume=True, epochs=3))) == 0
     assert "chosen afresh" not in capsys.readouterr().err
+
+
+def test_a_pose_run_resumed_with_resume_alone_keeps_its_settings(tiny_bop, tmp_path, capsys, monkeypatch):
+    """`--resume` with the options left out continues the run as it was (its --lr, --batch, jitter,
+    --epochs), says which it kept, and warns of none; a typed option is still followed and said."""
+    from trocarpose.cli import main
+
+    run = tmp_path / "run"
+    base = ["train", "pose", "--data", str(tiny_bop), "--out", str(run), "--cache-dir", str(tiny_bop / "cache"),
+            "--no-progress"]
+    first = base + ["--epochs", "1", "--batch", "8", "--lr", "1e-3", "--steps-per-epoch", "2", "--emb-dim", "32",
+                    "--codebook-spacing", "6", "--shift-jitter", "0.05", "--val-fraction", "0.2"]
+    monkeypatch.setattr(sys, "argv", ["trocarpose", *first])  # `train pose` adds its options for that command line
+    assert main(first) == 0
+    capsys.readouterr()
+    again = base + ["--resume"]
+    monkeypatch.setattr(sys, "argv", ["trocarpose", *again])
+    assert main(again) == 0
+    assert "already trained for 1 epochs" in capsys.readouterr().err  # the run's own --epochs 1, not 30
+    again = base + ["--resume", "--epochs", "2"]
+    monkeypatch.setattr(sys, "argv", ["trocarpose", *again])
+    assert main(again) == 0
+    err = capsys.readouterr().err
+    kept = next(ln for ln in err.splitlines() if "resuming with the run's own" in ln)
+    assert "--lr 0.001" in kept and "--batch 8" in kept and "--shift-jitter 0.05" in kept
+    assert [ln.split(" (")[0] for ln in err.splitlines() if "warning: resuming" in ln] == [
+        "warning: resuming with --epochs 2"]
+    cfg = json.loads((run / "config.json").read_text())
+    assert (cfg["lr"], cfg["batch"], cfg["shift_jitter"], cfg["steps_per_epoch"], cfg["epochs"]) == (1e-3, 8, 0.05, 2, 2)

@@ -70,6 +70,17 @@ def test_training_writes_a_resumable_run(tiny_verifier, capsys):
     assert main(["train", "verifier", "--data", str(root / "data"), "--out", str(run), "--epochs", "3", "--batch",
                  "16", "--threads", "1", "--resume"]) == 0  # the mined crops come from the cache
     assert len((run / "metrics.csv").read_text().strip().splitlines()) == 4
+    # `--resume` alone keeps the run's own --batch 16 (the default 256 is more than these candidates)
+    capsys.readouterr()
+    assert main(["train", "verifier", "--data", str(root / "data"), "--out", str(run), "--epochs", "4",
+                 "--lr", "1e-3", "--resume"]) == 0
+    err = capsys.readouterr().err
+    assert "resuming with the run's own --batch 16, --threads 1 (left out of this command)" in err
+    assert "warning: resuming with --lr 0.001 (the run so far: 0.003)" in err
+    assert torch.load(run / "last.pt", weights_only=True)["session"]["batch"] == 16
+    assert main(["train", "verifier", "--data", str(root / "data"), "--out", str(run), "--epochs", "4",
+                 "--candidate-threshold", "0.3", "--resume"]) == 0
+    assert "--candidate-threshold 0.3 ignored" in capsys.readouterr().err
     # the default batch (256) is more than these 10 images' candidates: said, not an empty epoch
     assert main(["train", "verifier", "--data", str(root / "data"), "--out", str(root / "run_big_batch"),
                  "--epochs", "1", "--threads", "1"]) == 2

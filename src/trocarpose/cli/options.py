@@ -1,10 +1,12 @@
 """Inference options shared by ``predict``, ``eval`` and ``track``: one definition of each flag and
-of how it maps onto :meth:`Detector.from_dir` / :class:`PoseEstimator` arguments."""
+of how it maps onto :meth:`Detector.from_dir` / :class:`PoseEstimator` arguments; the training
+commands' resume rule (:func:`settle_resumed`)."""
 
 from __future__ import annotations
 
 import argparse
 import math
+import sys
 
 from ..errors import TrocarposeError
 
@@ -103,3 +105,52 @@ def pose_kwargs(args, detect_only: bool = False) -> dict:
         raise TrocarposeError("--detect-only runs no pose: --refine / --no-refine / --recrop / --no-recrop / --tta do not apply")
     return {"refine": True if args.refine else (False if args.no_refine else None), "tta": pose_tta(args),
             "recrop": True if args.recrop else (False if args.no_recrop else None)}
+
+
+
+class _LeftOut:
+    """Marks a parser default: the value of an option the command did not type."""
+
+
+_LEFT_OUT: dict[type, type] = {}
+
+
+def left_out(value):
+    """``value`` (an int, float or str) as a parser default that :func:`settle_resumed` can tell
+    from the same value typed (argparse does not say which options were given)."""
+    base = type(value)
+    cls = _LEFT_OUT.setdefault(base, type(f"LeftOut{base.__name__.title()}", (_LeftOut, base), {}))
+    return cls(value)
+
+
+def was_typed(value) -> bool:
+    """Whether an option's parsed value was typed on the command line (not None nor its
+    :func:`left_out` default)."""
+    return value is not None and not isinstance(value, _LeftOut)
+
+
+def settle_resumed(args, recorded: dict | None, options, what: str) -> list[str]:
+    """Fill each training option the command left out from the run it resumes, so that
+    ``--resume`` alone continues the run as it was (a stage that changes a setting types it).
+
+    ``args``: the parsed command, changed in place; an option is left out where its value is None
+    or its :func:`left_out` default.  ``recorded``: the run's settings by name (its last
+    session's), or None for a new run or a checkpoint too old to say.  ``options``: (name, flag)
+    pairs.  Every marked default is made a plain value (checkpoints load with
+    ``weights_only=True``, which refuses foreign classes).  Returns the "--flag value" of each
+    setting taken from the run that differs from this command's default, and says them on one line.
+    """
+    kept = []
+    for name, flag in options:
+        v = getattr(args, name, None)
+        r = recorded.get(name) if recorded else None
+        if not was_typed(v) and r is not None and r != []:
+            setattr(args, name, list(r) if isinstance(r, list) else r)
+            if r != v:
+                kept.append(f"{flag} {' '.join(map(str, r)) if isinstance(r, list) else r}")
+    for name, v in vars(args).items():
+        if isinstance(v, _LeftOut):
+            setattr(args, name, type(v).__mro__[2](v))
+    if kept:
+        print(f"{what}: resuming with the run's own {', '.join(kept)} (left out of this command)", file=sys.stderr)
+    return kept

@@ -6,17 +6,18 @@ import argparse
 import sys
 
 from ..cli.options import BATCH, FRACTION, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, SCORE, SEED, THREADS, WORKERS, bounded
+from ..cli.options import left_out as _lo
 
 
 def _common_train_args(p: argparse.ArgumentParser, epochs: int = 30, batch: int = 16) -> None:
     p.add_argument("--data", action="append", required=True, metavar="DIR",
                    help="BOP training dataset; repeat to mix several (e.g. synthetic + real)")
     p.add_argument("--out", required=True, metavar="RUNDIR", help="run folder (checkpoints, config, CSV, plots)")
-    p.add_argument("--epochs", type=POSITIVE_INT, default=epochs, help=f"total epochs (default {epochs})")
-    p.add_argument("--batch", type=BATCH, default=batch, help=f"batch size (default {batch})")
-    p.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="training device (default cpu)")
-    p.add_argument("--resume", action="store_true", help="continue the run in RUNDIR from its last checkpoint")
-    p.add_argument("--seed", type=SEED, default=0, help="random seed (default 0)")
+    p.add_argument("--epochs", type=POSITIVE_INT, default=_lo(epochs), help=f"total epochs (default {epochs})")
+    p.add_argument("--batch", type=BATCH, default=_lo(batch), help=f"batch size (default {batch})")
+    p.add_argument("--device", choices=["cpu", "cuda"], default=_lo("cpu"), help="training device (default cpu)")
+    p.add_argument("--resume", action="store_true", help="continue the run in RUNDIR from its last checkpoint; options left out keep the run's own values")
+    p.add_argument("--seed", type=SEED, default=_lo(0), help="random seed (default 0)")
     p.add_argument("--workers", type=WORKERS, default=0, help="data-loading worker processes (default 0)")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bars (a batch job's log); the per-epoch lines are still printed")
@@ -25,31 +26,31 @@ def _common_train_args(p: argparse.ArgumentParser, epochs: int = 30, batch: int 
 def _detector_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val", action="append", default=None, metavar="DIR",
                    help="validation BOP dataset(s) (default: 5%% of the training images are held out)")
-    p.add_argument("--val-split", default="val", help="split of the --val datasets (default: val; falls back "
+    p.add_argument("--val-split", default=_lo("val"), help="split of the --val datasets (default: val; falls back "
                    "to test, then train)")
-    p.add_argument("--split", default="train", help="split of the --data datasets (default: train)")
-    p.add_argument("--lr", type=POSITIVE, default=2e-3, help="peak AdamW learning rate (default: 2e-3)")
-    p.add_argument("--crop", type=bounded(int, 32, 2048), default=256, help="square training crop at input scale [px] (default 256)")
-    p.add_argument("--input-scale", type=bounded(float, 0.0, 2.0, lo_open=True), default=0.5,
+    p.add_argument("--split", default=_lo("train"), help="split of the --data datasets (default: train)")
+    p.add_argument("--lr", type=POSITIVE, default=_lo(2e-3), help="peak AdamW learning rate (default: 2e-3)")
+    p.add_argument("--crop", type=bounded(int, 32, 2048), default=_lo(256), help="square training crop at input scale [px] (default 256)")
+    p.add_argument("--input-scale", type=bounded(float, 0.0, 2.0, lo_open=True), default=_lo(0.5),
                    help="image downscale factor before the network (default 0.5: 1280x960 -> 640x480)")
-    p.add_argument("--threads", type=THREADS, default=2, help="CPU threads for torch (default 2)")
-    p.add_argument("--steps-per-epoch", type=NONNEGATIVE_INT, default=0,
+    p.add_argument("--threads", type=THREADS, default=_lo(2), help="CPU threads for torch (default 2)")
+    p.add_argument("--steps-per-epoch", type=NONNEGATIVE_INT, default=_lo(0),
                    help="batches per epoch (default: one pass over the training images)")
-    p.add_argument("--keep-every", type=NONNEGATIVE_INT, default=0, metavar="K",
+    p.add_argument("--keep-every", type=NONNEGATIVE_INT, default=_lo(0), metavar="K",
                    help="also keep the checkpoint of every K-th epoch as RUNDIR/epoch_NNN.pt (default 0: only "
                    "last.pt and best.pt), for choosing an epoch on a separate selection set")
-    p.add_argument("--hard-negatives", type=NONNEGATIVE_INT, default=0, metavar="N",
+    p.add_argument("--hard-negatives", type=NONNEGATIVE_INT, default=_lo(0), metavar="N",
                    help="mine the current model's false positives on N random training images every "
                    "--mine-every epochs and centre --hard-fraction of the crops on them (default 0: off)")
-    p.add_argument("--mine-every", type=POSITIVE_INT, default=4, metavar="K", help="epochs between minings (default 4)")
-    p.add_argument("--hard-fraction", type=FRACTION, default=0.2,
+    p.add_argument("--mine-every", type=POSITIVE_INT, default=_lo(4), metavar="K", help="epochs between minings (default 4)")
+    p.add_argument("--hard-fraction", type=FRACTION, default=_lo(0.2),
                    help="fraction of each epoch's crops centred on mined false positives (default 0.2)")
-    p.add_argument("--mine-threshold", type=SCORE, default=0.15,
+    p.add_argument("--mine-threshold", type=SCORE, default=_lo(0.15),
                    help="detector score from which an unmatched peak is a hard negative (default 0.15)")
-    p.add_argument("--hard-positive-fraction", type=FRACTION, default=0.0, metavar="F",
+    p.add_argument("--hard-positive-fraction", type=FRACTION, default=_lo(0.0), metavar="F",
                    help="with --hard-negatives: also centre this fraction of the crops on trocars the mined "
                    "images show with no peak >= --positive-threshold (default 0: off)")
-    p.add_argument("--positive-threshold", type=SCORE, default=0.5,
+    p.add_argument("--positive-threshold", type=SCORE, default=_lo(0.5),
                    help="score a trocar's peak must reach not to count as a hard positive (default 0.5)")
 
 
@@ -133,13 +134,13 @@ def register(subparsers) -> None:
                     help="folder with the detector.onnx whose candidates are verified (default: shipped models)")
     pv.add_argument("--val", action="append", default=None, metavar="DIR",
                     help="validation BOP dataset(s) (default: 10%% of the training images are held out)")
-    pv.add_argument("--val-split", default="val", help="split of the --val datasets (default: val)")
-    pv.add_argument("--split", default="train", help="split of the --data datasets (default: train)")
-    pv.add_argument("--lr", type=POSITIVE, default=3e-3, help="peak AdamW learning rate (default: 3e-3)")
-    pv.add_argument("--candidate-threshold", type=SCORE, default=0.08,
+    pv.add_argument("--val-split", default=_lo("val"), help="split of the --val datasets (default: val)")
+    pv.add_argument("--split", default=_lo("train"), help="split of the --data datasets (default: train)")
+    pv.add_argument("--lr", type=POSITIVE, default=_lo(3e-3), help="peak AdamW learning rate (default: 3e-3)")
+    pv.add_argument("--candidate-threshold", type=SCORE, default=_lo(0.08),
                     help="detector score from which candidates are verified (default 0.08)")
-    pv.add_argument("--threads", type=THREADS, default=2, help="CPU threads for torch (default 2)")
-    pv.add_argument("--neg-per-pos", type=POSITIVE, default=4.0,
+    pv.add_argument("--threads", type=THREADS, default=_lo(2), help="CPU threads for torch (default 2)")
+    pv.add_argument("--neg-per-pos", type=POSITIVE, default=_lo(4.0),
                     help="negatives drawn per positive each epoch (default 4; all positives are used)")
     pv.set_defaults(func=_train_verifier, out_is_folder=True)
 

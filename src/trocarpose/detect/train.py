@@ -7,6 +7,7 @@ validation F1), ``metrics.csv`` (one row per epoch) and ``training.png`` (curves
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import math
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..cli.options import settle_resumed
 from ..errors import TrocarposeError, no_progress, require_torch
 from ..models import export_onnx
 from .data import DetSample, load_detection_samples, read_image, training_example
@@ -268,6 +270,35 @@ def _changed_settings(old_json: str | None, new: dict) -> list[str]:
     return out
 
 
+# (option name, flag) of the settings a resumed run keeps from its checkpoint where the command leaves them out
+SETTLED_ON_RESUME = (("lr", "--lr"), ("crop", "--crop"), ("seed", "--seed"), ("split", "--split"), ("val", "--val"),
+                     ("val_split", "--val-split"), ("batch", "--batch"), ("steps_per_epoch", "--steps-per-epoch"),
+                     ("threads", "--threads"), ("device", "--device"), ("epochs", "--epochs"),
+                     ("keep_every", "--keep-every"), ("input_scale", "--input-scale"),
+                     ("hard_negatives", "--hard-negatives"), ("mine_every", "--mine-every"),
+                     ("hard_fraction", "--hard-fraction"), ("mine_threshold", "--mine-threshold"),
+                     ("hard_positive_fraction", "--hard-positive-fraction"),
+                     ("positive_threshold", "--positive-threshold"))
+_MINING = {"images": "hard_negatives", "every": "mine_every", "fraction": "hard_fraction",
+           "threshold": "mine_threshold", "positive_fraction": "hard_positive_fraction",
+           "positive_threshold": "positive_threshold"}  # config["train"]["hard_negatives"] key -> option
+
+
+def _recorded(old_json: str | None) -> dict | None:
+    """A detector checkpoint's settings by option name (``old_json``: its stored config), or None."""
+    old = _old_config(old_json)
+    if old is None:
+        return None
+    train = dict(old.get("train") or {})
+    mining = train.pop("hard_negatives", None)
+    if not isinstance(train.get("val"), list):  # "5% hold-out of --data"
+        train.pop("val", None)
+    train["input_scale"] = (old.get("detector") or {}).get("input_scale")
+    if isinstance(mining, dict):
+        train.update({opt: mining.get(key) for key, opt in _MINING.items()})
+    return train
+
+
 def _validation_changed(old_json: str | None, new: dict) -> bool:
     """Whether a resumed run validates on other images than its checkpoint's (another --val, or
     another hold-out); False where the old config cannot be read."""
@@ -290,7 +321,6 @@ def train_detector(args) -> int:
 
     from .network import CenterNetTiny, count_parameters, focal_loss, regression_loss
 
-    torch.set_num_threads(max(1, int(getattr(args, "threads", 2))))
     rundir = Path(args.out)
     last = rundir / "last.pt"
     if last.exists() and not args.resume:
@@ -303,6 +333,10 @@ def train_detector(args) -> int:
         ck = read_checkpoint(last, map_location="cpu")
         if ck.get("kind") != "detector":
             raise TrocarposeError(f"{last}: not a detector checkpoint (kind={ck.get('kind')})")
+    args = argparse.Namespace(**vars(args))  # (the caller's namespace stays as it was parsed)
+    settle_resumed(args, _recorded(ck.get("config") if ck else None), SETTLED_ON_RESUME, "train detector")
+    torch.set_num_threads(max(1, int(getattr(args, "threads", 2))))
+    if ck is not None:
         if int(ck["epoch"]) >= args.epochs:  # nothing to do: said before any data is read
             print(f"{rundir}: already trained for {int(ck['epoch'])} epochs (raise --epochs to continue)", file=sys.stderr)
             return 0
@@ -369,6 +403,7 @@ def train_detector(args) -> int:
             "val": [str(Path(d).resolve()) for d in args.val] if args.val else "5% hold-out of --data",
             "n_train_images": len(train), "n_val_images": len(val),
             "n_train_instances": int(sum(len(s.boxes) for s in train)),
+            "val_split": args.val_split if args.val else None,
             "epochs": args.epochs, "batch": args.batch, "lr": args.lr, "crop": args.crop, "seed": args.seed,
             "device": device, "threads": args.threads, "steps_per_epoch": int(args.steps_per_epoch or 0),
             "command": " ".join(["trocarpose"] + sys.argv[1:]),

@@ -13,6 +13,7 @@ RUNDIR holds config.json ("kind": "verifier"), cache/ (the mined crops), last.pt
 
 from __future__ import annotations
 
+import argparse
 import csv
 import hashlib
 import json
@@ -24,9 +25,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..cli.options import settle_resumed, was_typed
 from ..errors import TrocarposeError, no_progress, require_torch
 from ..models import export_onnx
-from .export import read_checkpoint
+from .export import RESUME_EFFECTS, read_checkpoint
 from .verify import DEFAULTS, aux_features
 
 STORE_FACTOR = 1.25  # stored crops: 1.25 x the network's crop (side and context)
@@ -221,6 +223,40 @@ def _plot(history: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+# (option name, flag) of the settings a resumed run keeps from its last session where the command leaves them out
+SETTLED_ON_RESUME = (("epochs", "--epochs"), ("batch", "--batch"), ("lr", "--lr"), ("seed", "--seed"),
+                     ("device", "--device"), ("threads", "--threads"), ("split", "--split"), ("val", "--val"),
+                     ("val_split", "--val-split"), ("neg_per_pos", "--neg-per-pos"))
+
+
+def _session(args) -> dict:
+    """A session's settings as its checkpoint and config.json record them (``val``: the resolved
+    folders, or the hold-out's description)."""
+    out = {name: getattr(args, name) for name, _ in SETTLED_ON_RESUME}
+    out["val"] = [str(Path(d).resolve()) for d in args.val] if args.val else "10% of the images held out"
+    out["val_split"] = args.val_split if args.val else None
+    return out
+
+
+def _recorded(ck: dict | None, out: Path) -> dict | None:
+    """The settings of the run a checkpoint continues: its last session's (config.json for a
+    checkpoint from before they were kept in it), or None for a new run."""
+    if ck is None:
+        return None
+    rec = ck.get("session")
+    if not isinstance(rec, dict):
+        try:
+            rec = json.loads((out / "config.json").read_text())
+        except (OSError, ValueError):
+            return None
+        if not isinstance(rec, dict):
+            return None
+    rec = dict(rec)
+    if not isinstance(rec.get("val"), list):
+        rec.pop("val", None)
+    return rec
+
+
 def train_verifier(args) -> int:
     """Mine (cached) and train (or resume) a verifier run; returns 0."""
     torch = require_torch()
@@ -234,6 +270,23 @@ def train_verifier(args) -> int:
         raise TrocarposeError(f"{out}: already holds a run (use --resume to continue it, or another --out)")
     if args.resume and not last.exists():
         raise TrocarposeError(f"{last}: no checkpoint to resume from")
+    ck = read_checkpoint(last) if args.resume else None
+    if ck is not None and ck.get("kind") != "verifier":
+        raise TrocarposeError(f"{last}: not a verifier checkpoint (kind={ck.get('kind')!r})")
+    typed = argparse.Namespace(**vars(args))
+    args = argparse.Namespace(**vars(args))  # (the caller's namespace stays as it was parsed)
+    recorded = _recorded(ck, out)
+    settle_resumed(args, recorded, SETTLED_ON_RESUME, "train verifier")
+    now = _session(args)
+    for name, flag in SETTLED_ON_RESUME:  # typed and not the run's: followed, and said
+        if was_typed(getattr(typed, name)) and recorded and name in recorded and now[name] != recorded[name]:
+            why = RESUME_EFFECTS.get(name)
+            print(f"warning: resuming with {flag} {now[name]} (the run so far: {recorded[name]})"
+                  + (f": {why}" if why else ""), file=sys.stderr)
+    if ck is not None and was_typed(typed.candidate_threshold) \
+            and typed.candidate_threshold != ck["config"].get("candidate_threshold"):
+        print(f"warning: --candidate-threshold {typed.candidate_threshold:g} ignored: the run's candidates were mined "
+              f"at {ck['config'].get('candidate_threshold'):g} (another needs a new run)", file=sys.stderr)
     if args.epochs < 1 or args.batch < 1:
         raise TrocarposeError(f"--epochs and --batch must be >= 1, got {args.epochs} and {args.batch}")
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -244,9 +297,6 @@ def train_verifier(args) -> int:
     torch.set_num_threads(max(1, int(args.threads)))
     device = torch.device(args.device)
     detector = Detector.from_dir(args.detector, threads=int(args.threads), verify=False)
-    ck = read_checkpoint(last) if args.resume else None
-    if ck is not None and ck.get("kind") != "verifier":
-        raise TrocarposeError(f"{last}: not a verifier checkpoint (kind={ck.get('kind')!r})")
     cfg = dict(ck["config"]) if ck is not None else {**DEFAULTS, "candidate_threshold": float(args.candidate_threshold),
                                                      "width": 16}
     if args.val:  # the threshold and best.pt would be chosen on training images
@@ -285,8 +335,7 @@ def train_verifier(args) -> int:
                "n_train": {"positive": n_pos, "negative": n_neg},
                "n_val": {"positive": int((val["label"] == 1).sum()), "negative": int((val["label"] == 0).sum()),
                          "ground_truth": int(val["n_gt"].sum())},
-               "epochs": args.epochs, "batch": args.batch, "lr": args.lr, "seed": args.seed, "device": args.device,
-               "threads": args.threads, "command": " ".join(["trocarpose"] + sys.argv[1:])}
+               **_session(args), "command": " ".join(["trocarpose"] + sys.argv[1:])}
     (out / "config.json").write_text(json.dumps(run_cfg, indent=2) + "\n")
 
     torch.manual_seed(args.seed)
@@ -358,6 +407,7 @@ def train_verifier(args) -> int:
         _plot(history, out / "training.png")
         state = {"kind": "verifier", "epoch": epoch + 1, "model": net.state_dict(), "optimizer": opt.state_dict(),
                  "config": cfg, "history": history, "best_f1": max(best_f1, op["f1"]), "step": step,
+                 "session": _session(args),
                  "threshold": op["threshold"], "detector_sha256": det_sha}
         if op["f1"] > best_f1:
             best_f1 = op["f1"]

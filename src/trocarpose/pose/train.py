@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cli.options import BATCH, FRACTION, NONNEGATIVE, NONNEGATIVE_INT, POSITIVE, THREADS, bounded
+from ..cli.options import BATCH, FRACTION, NONNEGATIVE, NONNEGATIVE_INT, POSITIVE, THREADS, bounded, settle_resumed
+from ..cli.options import left_out as _lo
 from ..detect.export import RESUME_EFFECTS, read_checkpoint
 from ..errors import TrocarposeError, no_progress, require_torch
 from .data import SCALE_JITTER, SHIFT_JITTER
@@ -58,14 +59,14 @@ _cap.__name__ = "cap"
 
 def add_train_args(p: argparse.ArgumentParser) -> None:
     """The pose trainer's options (the shared --data/--out/--epochs/... come from the CLI)."""
-    p.add_argument("--batch", type=BATCH, default=96, help="batch size (default 96: InfoNCE wants many samples)")
+    p.add_argument("--batch", type=BATCH, default=_lo(96), help="batch size (default 96: InfoNCE wants many samples)")
     p.add_argument("--val", action="append", default=None, metavar="DIR",
                    help="validation BOP dataset(s) (default: --val-fraction of the training crops)")
     p.add_argument("--val-split", default=None, help="split of the --val datasets (default: the only/first one)")
     p.add_argument("--val-fraction", type=VAL_FRACTION, default=0.05,
                    help="held-out fraction without --val (default 0.05; a resumed run keeps the crops it held out)")
-    p.add_argument("--split", default="train", help="split of the --data datasets (default: train)")
-    p.add_argument("--lr", type=POSITIVE, default=2e-3, help="peak AdamW learning rate (default 2e-3)")
+    p.add_argument("--split", default=_lo("train"), help="split of the --data datasets (default: train)")
+    p.add_argument("--lr", type=POSITIVE, default=_lo(2e-3), help="peak AdamW learning rate (default 2e-3)")
     p.add_argument("--crop-size", type=_crop_size, default=DEFAULTS["crop_size"], help="network crop size [px] (default 64)")
     p.add_argument("--context", type=CONTEXT, default=DEFAULTS["context"],
                    help="crop side / detection box long side (default 2.0)")
@@ -81,22 +82,22 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--temperature", type=POSITIVE, default=DEFAULTS["temperature"], help="InfoNCE temperature")
     p.add_argument("--pos-radius", type=POSITIVE, default=DEFAULTS["pos_radius"],
                    help="InfoNCE positives: entries within this many codebook spacings (default 1.5)")
-    p.add_argument("--min-visib", type=FRACTION, default=0.3, help="skip instances less visible than this")
-    p.add_argument("--partial-weight", type=POSITIVE, default=1.0,
+    p.add_argument("--min-visib", type=FRACTION, default=_lo(0.3), help="skip instances less visible than this")
+    p.add_argument("--partial-weight", type=POSITIVE, default=_lo(1.0),
                    help="draw partly visible instances (visib_fract < --partial-below) this many times as often "
                         "(default 1: uniform; 3 was tried in pose stage 8 without gain, pose_card.md)")
-    p.add_argument("--partial-below", type=FRACTION, default=0.7,
+    p.add_argument("--partial-below", type=FRACTION, default=_lo(0.7),
                    help="visible fraction under which --partial-weight applies (default 0.7)")
-    p.add_argument("--shift-jitter", type=NONNEGATIVE, default=None,
+    p.add_argument("--shift-jitter", type=NONNEGATIVE, default=_lo(SHIFT_JITTER),
                    help=f"crop-centre jitter: uniform within +-this fraction of the box's long side (default {SHIFT_JITTER})")
-    p.add_argument("--scale-jitter", type=NONNEGATIVE, default=None,
+    p.add_argument("--scale-jitter", type=NONNEGATIVE, default=_lo(SCALE_JITTER),
                    help=f"crop-side jitter: uniform in log within +-this (default {SCALE_JITTER}, i.e. x0.78-1.28)")
-    p.add_argument("--wide-jitter", type=FRACTION, default=0.0,
+    p.add_argument("--wide-jitter", type=FRACTION, default=_lo(0.0),
                    help="fraction of crops jittered like the detector's worst boxes (+-0.3 of the box, x0.61-1.65) "
                         "instead of --shift/--scale-jitter (default 0)")
     p.add_argument("--cache-dir", default=None, help="crop-cache folder (default RUNDIR/cache)")
-    p.add_argument("--threads", type=THREADS, default=2, help="CPU threads for torch (default 2)")
-    p.add_argument("--steps-per-epoch", type=NONNEGATIVE_INT, default=0, help="batches per epoch (default: one pass)")
+    p.add_argument("--threads", type=THREADS, default=_lo(2), help="CPU threads for torch (default 2)")
+    p.add_argument("--steps-per-epoch", type=NONNEGATIVE_INT, default=_lo(0), help="batches per epoch (default: one pass)")
     p.add_argument("--max-minutes", type=NONNEGATIVE, default=0.0,
                    help="stop after the epoch that crosses this wall time of this session (0: no limit); resume "
                         "later. It also paces the learning rate and the positives' curriculum by the clock, so "
@@ -166,13 +167,26 @@ KEPT_ON_RESUME = (("crop_size", "--crop-size", DEFAULTS["crop_size"]), ("context
                   ("emb_dim", "--emb-dim", DEFAULTS["emb_dim"]), ("temperature", "--temperature", DEFAULTS["temperature"]),
                   ("pos_radius", "--pos-radius", DEFAULTS["pos_radius"]), ("codebook", "--codebook", "s2"),
                   ("codebook_spacing", "--codebook-spacing", None), ("codebook_size", "--codebook-size", 0))
-# Settings a resumed session takes from its command (a stage changes them), said when they change
+# Settings a stage may change: typed, a resumed session follows them and says so; left out, it
+# keeps the run's own (SETTLED_ON_RESUME)
 FOLLOWED_ON_RESUME = (("seed", "--seed"), ("lr", "--lr"), ("batch", "--batch"), ("steps_per_epoch", "--steps-per-epoch"),
                       ("threads", "--threads"), ("device", "--device"), ("epochs", "--epochs"),
                       ("shift_jitter", "--shift-jitter"), ("scale_jitter", "--scale-jitter"),
                       ("wide_jitter", "--wide-jitter"), ("min_visib", "--min-visib"),
                       ("partial_weight", "--partial-weight"), ("partial_below", "--partial-below"),
                       ("data", "--data"), ("val", "--val"))
+
+
+SETTLED_ON_RESUME = tuple(o for o in FOLLOWED_ON_RESUME if o[0] != "data") + (
+    ("val_split", "--val-split"), ("split", "--split"))
+
+
+def _recorded(ckpt: dict | None, out: Path) -> dict | None:
+    """The settings of the run a checkpoint continues: its last session's (kept in the checkpoint;
+    config.json for one from before they were), over the network's config; None for a new run."""
+    if ckpt is None:
+        return None
+    return {**dict(ckpt.get("config") or {}), **(ckpt.get("session") or _read_config(out / "config.json") or {})}
 
 
 def _changed_pose_settings(before: dict, now: dict, args) -> list[str]:
@@ -479,17 +493,24 @@ def train_pose(args) -> int:
     from .translation import DZ0
 
     out = Path(args.out)
-    torch.set_num_threads(int(_arg(args, "threads", 2)))
-    device = torch.device(_arg(args, "device", "cpu"))
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise TrocarposeError("--device cuda: no CUDA device available")
-    seed = int(_arg(args, "seed", 0))
     ckpt_path = out / "last.pt"
     resume = bool(_arg(args, "resume", False))
     if resume and not ckpt_path.exists():
         raise TrocarposeError(f"{ckpt_path}: no checkpoint to resume from")
     if not resume and ckpt_path.exists():
         raise TrocarposeError(f"{out}: already holds a run (use --resume to continue it, or another --out)")
+    ckpt = None
+    if resume:  # a run of another kind is refused before any crop is cut
+        ckpt = read_checkpoint(ckpt_path)
+        if ckpt.get("kind") != "pose":
+            raise TrocarposeError(f"{ckpt_path}: not a pose checkpoint (kind={ckpt.get('kind')!r})")
+    args = argparse.Namespace(**vars(args))  # (the caller's namespace stays as it was parsed)
+    settle_resumed(args, _recorded(ckpt, out), SETTLED_ON_RESUME, "train pose")
+    torch.set_num_threads(int(_arg(args, "threads", 2)))
+    device = torch.device(_arg(args, "device", "cpu"))
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise TrocarposeError("--device cuda: no CUDA device available")
+    seed = int(_arg(args, "seed", 0))
     # absolute: export reads them from config.json to calibrate, from whatever folder it runs in
     data = [str(Path(d).resolve()) for d in (_arg(args, "data", []) or [])]
     if not data:
@@ -521,10 +542,7 @@ def train_pose(args) -> int:
             _codebook_entries(kind, _spacing_arg(args, kind), 180.0 if cap == "auto" else float(cap),
                               int(_arg(args, "codebook_size", 0)))
 
-    if resume:  # a run of another kind is refused before any crop is cut
-        ckpt = read_checkpoint(ckpt_path)
-        if ckpt.get("kind") != "pose":
-            raise TrocarposeError(f"{ckpt_path}: not a pose checkpoint (kind={ckpt.get('kind')!r})")
+    if resume:
         done = int(ckpt["epoch"]) + 1
         if done >= int(_arg(args, "epochs", 30)):  # nothing to do: said, and the run's files left as they are
             print(f"{out}: already trained for {done} epochs (raise --epochs to continue)", file=sys.stderr)
