@@ -665,6 +665,30 @@ def test_an_output_cannot_be_an_input_or_another_output(tmp_path, capsys, extra,
     assert (src.read_bytes(), cam.read_bytes()) == before
 
 
+def test_a_truncated_video_is_one_line_without_ffmpegs_own_log(tmp_path):
+    """FFmpeg printed "moov atom not found" (its own log, on the process's stderr) beside the
+    one-line error; the command line quiets it (a subprocess: OpenCV reads the setting once)."""
+    import subprocess
+    import sys
+
+    from trocarpose.camera import Camera, save_camera
+
+    src, cam = tmp_path / "in.mp4", tmp_path / "cam.json"
+    w = cv2.VideoWriter(str(src), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (64, 48))
+    if not w.isOpened():
+        pytest.skip("this OpenCV build writes no MP4")
+    rng = np.random.default_rng(0)
+    for _ in range(30):  # (noise: a flat video is so small that half of it is not even a header)
+        w.write(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    w.release()
+    src.write_bytes(src.read_bytes()[: src.stat().st_size // 2])  # the index (moov) was at the end
+    save_camera(Camera.default(64, 48), cam)
+    r = subprocess.run([sys.executable, "-m", "trocarpose", "track", str(src), "--camera", str(cam), "--out",
+                        str(tmp_path / "p.jsonl")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        f"trocarpose track: error: {src}: cannot open as a video"], r.stderr
+
+
 def test_tracker_refuses_timestamps_that_do_not_advance_and_ends_tracks_after_a_long_gap():
     from test_track_doubles import BlobDetector, DepthPose, draw_frame, small_camera
     from trocarpose.track import Tracker

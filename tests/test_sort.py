@@ -309,3 +309,34 @@ def test_a_ghost_one_spacing_away_is_no_view_jump():
     run(sort, [[box(535, 450, 25), box(670, 450, 25)]] * 10)
     out = run(sort, [[box(535, 450, 25), box(400, 450, 25)]])
     assert sort.last_shift is None and out[-1][1] == ("tracked", 0) and out[-1][2][0] == "predicted"
+
+
+def _seen(cx, cy, s, width):
+    """The box a detector gives of a trocar centred at (cx, cy): cut by the image's left and right
+    borders, and none once less than half of it is in view."""
+    x0, x1 = max(cx - s / 2, 0.0), min(cx + s / 2, width)
+    return [x0, cy - s / 2, x1 - x0, s] if x1 - x0 >= s / 2 else None
+
+
+@pytest.mark.parametrize("far", [690.0, 720.0, 780.0])
+def test_a_fast_pan_out_and_back_gives_no_trocar_its_neighbours_id(far):
+    # The view pans left at 30 px a frame (more than a 25-px box) until both trocars are out, and
+    # straight back.  Each frame of the pan used to look like a view jump, whose restarted velocity
+    # never caught up: the left trocar, lost at the border, coasted back into the image, and the
+    # right one, coming back first, took its id.  The repeated shift is a pan: the velocity takes it.
+    W, step = 1280.0, 30.0
+    n = int(far / step)
+    shifts = [0.0] * 5 + [-step * k for k in range(1, n + 1)] + [-step * k for k in range(n - 1, -1, -1)] + [0.0] * 10
+    xs = {"left": 546.0, "right": 680.0}
+    sort = Sort()
+    owner: dict[int, set] = {}
+    for k, sh in enumerate(shifts):
+        seen = {name: _seen(x + sh, 470.0, 25.0, W) for name, x in xs.items()}
+        names = [name for name, b in seen.items() if b is not None]
+        for t in sort.step(np.array([seen[name] for name in names], float).reshape(-1, 4)):
+            if t.det_index is not None:
+                owner.setdefault(t.track_id, set()).add(names[t.det_index])
+        if k == 5 + n // 2:  # mid-pan, both in view: followed by the velocity, not by a jump every frame
+            assert sort.last_shift is None
+    assert all(len(v) == 1 for v in owner.values()), owner  # no id measured on both trocars
+    assert owner[1] == {"right"} or owner[1] == {"left"}

@@ -54,3 +54,46 @@ def test_bench_json_stdout_is_only_json(capsys):
     d = json.loads(out)
     assert set(d) == {"fps", "ms_median", "ms_p99", "stages"}
     assert set(d["stages"]) == {"decode", "detect", "pose", "track", "total"}
+
+
+def test_a_track_whose_axis_the_image_contradicts_is_read_again_without_it(sequence):
+    """A track holding another trocar's axis (as after an id taken over at the border): the kNN
+    search around it would return an axis near the wrong one at a small uncertainty; the whole
+    codebook matches the crop clearly better, so the crop is read again without the prior."""
+    import cv2
+
+    from trocarpose.camera import load_camera
+    from trocarpose.track import Tracker
+
+    d, _ = sequence
+    frames = sorted((d / "frames").glob("*.jpg"))
+    gt = load_jsonl(d / "ground_truth.jsonl")
+    tracker = Tracker(load_camera(d / "camera.json"))
+    for i in range(10):
+        tracker.update(cv2.imread(str(frames[i])), i / 30.0)
+    tracks = [t for t in tracker.sort.tracks if t.confirmed]
+    assert len(tracks) == 2
+    for t, other in zip(tracks, tracks[::-1]):  # each holds its neighbour's axis (about 70° away)
+        t.payload.update(axis=other.payload["axis"].copy(), need_full=False, since_full=0)
+    out = tracker.update(cv2.imread(str(frames[10])), 10 / 30.0)
+    for t in out:  # (each trocar's truth: the one nearest its position)
+        g = min(gt[10]["trocars"], key=lambda g: np.linalg.norm(np.array(g["position_mm"]) - t.position_mm))
+        err = np.degrees(np.arccos(np.clip(t.axis @ np.array(g["axis"]), -1, 1)))
+        assert err < 10.0, (t.track_id, err, t.extras)
+    # (a prior's flipped reading may lie near the truth: then the restricted search finds it too)
+    assert "prior contradicted" in [t.extras.get("full_search") for t in out]
+
+
+def test_a_reader_that_closes_stdout_stops_the_stream_quietly(sequence):
+    """`track ... --out - | head -1`: the reader has its line; status 0 and no error or traceback."""
+    import subprocess
+    import sys
+
+    d, _ = sequence
+    cmd = (f"'{sys.executable}' -m trocarpose track '{d / 'frames'}' --camera '{d / 'camera.json'}' --out - "
+           "| head -1; exit ${PIPESTATUS[0]}")
+    r = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["frame"] == 0
+    assert "error:" not in r.stderr and "Traceback" not in r.stderr and "Exception ignored" not in r.stderr
+    assert "until the reader closed stdout after" in r.stderr

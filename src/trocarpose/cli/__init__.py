@@ -235,6 +235,9 @@ def main(argv: list[str] | None = None) -> int:
         if hasattr(signal, "SIGALRM"):  # the deferral's timer handler, put back too
             previous[signal.SIGALRM] = signal.getsignal(signal.SIGALRM)
     SIGTERM_SEEN["seen"] = False
+    # FFmpeg's own log lines ("moov atom not found") beside the one-line error that names the video;
+    # read when OpenCV opens its first video, so set before any (a value the user set is kept)
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     CLI_RUNNING["depth"] += 1  # notes to the terminal, beside the progress bars
     progress_before = PROGRESS_OFF["off"]  # a command run inside another keeps the outer one's choice
     try:

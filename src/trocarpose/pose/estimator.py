@@ -488,6 +488,8 @@ class PoseEstimator:
                       "contrast": float(contrast[i]), "low_contrast": bool(q_light == 0.0)}
             if reg_allo is not None:  # the auxiliary direct regression, for diagnostics
                 extras["axis_regressed"] = allo_to_ego_axis(reg_allo, ray).tolist()
+            if prior is not None:  # the whole codebook's best similarity: does the image agree with the prior?
+                extras["full_similarity"] = float(np.max(raw_sims[i]))
             if not (np.all(np.isfinite(t)) and np.all(np.isfinite(axis)) and t[2] > 0):
                 raise TrocarposeError(f"detection {i}: pose network returned a non-finite pose")
             out.append(TrocarPose(position_mm=t, axis=axis, score=float(np.clip(det.score, 0, 1)) * quality,

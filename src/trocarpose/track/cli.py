@@ -277,12 +277,17 @@ def cmd_track(args) -> int:
     if not args.quiet:
         print(f"trocarpose track: {stats.summary()}", file=sys.stderr)
         where = "stdout" if args.out == "-" else args.out
+        if stats.reader_closed:
+            n = stats.frames - 1  # (the frame whose line found the pipe closed is not in it)
+            where = f"stdout, until {stats.reader_closed} after {n} line{'' if n == 1 else 's'}"
         if stats.out_failed:
             where = f"--publish only after --out failed ({stats.out_failed})"
         print(f"trocarpose track: poses -> {where}" + (f", overlay -> {args.overlay}" if args.overlay else ""),
               file=sys.stderr)
     if stats.out_failed:  # the stream went on, the file is incomplete: not a clean success
         return 1
+    if stats.reader_closed:  # `--out - | head -1`: the reader stopped it, as it meant to
+        return 0
     if stats.errors == stats.frames:
         print(f"trocarpose track: error: no frame could be processed ({stats.first_error})", file=sys.stderr)
         return 2

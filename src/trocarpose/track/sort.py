@@ -39,7 +39,7 @@ Deviations from the reference, and why:
   frame's detections than no shift does, by more than ``VIEW_JUMP_MIN`` box sizes (a bumped
   microscope, a view that snaps back), every prediction follows it and its velocity restarts
   (:meth:`Sort._follow_view_jump`): a constant-velocity filter overshoots after a jerk, onto the
-  neighbour's trocar.
+  neighbour's trocar.  The same shift on the next frame is a pan, not a jump: the velocity takes it.
 * As in the reference, tracks born during the first ``min_hits`` frames of a stream are reported
   at once, so a stream's first frame already has output.
 * A tentative track that misses a frame is dropped (its hit streak is broken anyway).
@@ -197,12 +197,14 @@ class Sort:
         self._next_uid = 0
         self._next_id = 1
         self._predicted = False
+        self._dt = 1.0  # the step of the last predict [frames]
         self.last_shift: np.ndarray | None = None  # the view jump followed in the last update
 
     # -- per frame -------------------------------------------------------------------------
     def predict(self, dt: float = 1.0) -> list[SortTrack]:
         """Advance every live track by ``dt`` frames; returns the live tracks (with predicted boxes)."""
         self.frame_count += 1
+        self._dt = float(dt)
         for t in self.tracks:
             t.kf.predict(dt)
             t.age += 1
@@ -307,9 +309,14 @@ class Sort:
         racing = float(np.median([np.linalg.norm(t.kf.velocity) for t in conf])) > VIEW_JUMP_MIN * float(np.median(size))
         if n <= still or (not racing and 2 * still >= n):
             return None
+        # The same shift again, a frame after the last: not a jump but a pan faster than a box a
+        # frame, which a restarted velocity never caught up with (each frame jumped again, and a
+        # trocar lost at the border coasted back into the image, onto its neighbour's way in)
+        pan = self.last_shift is not None and (
+            np.linalg.norm(shift - self.last_shift) <= SHIFT_TOL * float(np.median(size)))
         for t in self.tracks:
             t.kf.x[:2] += shift
-            t.kf.x[4:6] = 0.0
+            t.kf.x[4:6] = t.kf.x[4:6] + shift / max(self._dt, 1e-9) if pan else 0.0
         return shift
 
     @property

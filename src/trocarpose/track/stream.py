@@ -41,6 +41,8 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, TextIO
@@ -141,6 +143,7 @@ class StreamStats:
     _draw: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0), repr=False)
     wall_s: float = 0.0
     out_failed: str | None = None  # why --out stopped being written (the stream went on over --publish)
+    reader_closed: str | None = None  # set when the reader of --out - closed it: the stream stopped there
     first_error: str | None = None
     dropped: int = 0  # live frames skipped to stay current
     pose_errors: int = 0  # frames whose pose stage failed (their trocars coasted)
@@ -191,6 +194,10 @@ def run_stream(frames: Iterable, tracker, out: TextIO | None = None, *, overlay=
     reason = "end of input"
     try:
         reason = _stream(frames, tracker, out, overlay, publisher, preview, max_frames, progress, on_record, stats)
+    except _ReaderClosed:
+        reason = stats.reader_closed = "the reader closed stdout"
+        with contextlib.suppress(OSError, ValueError):  # else Python's exit fails flushing it, with a traceback
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     except BaseException as exc:  # Ctrl-C included: subscribers are told, then it goes on up
         reason = end_reason(exc)
         raise
@@ -200,6 +207,10 @@ def run_stream(frames: Iterable, tracker, out: TextIO | None = None, *, overlay=
         if publisher is not None:
             send_end(publisher, end_record(reason, stats, stats.last))
     return stats
+
+
+class _ReaderClosed(Exception):
+    """The reader of ``--out -`` closed the pipe."""
 
 
 def _record_line(rec: dict, line: str, stats: StreamStats, out, publisher):
@@ -215,6 +226,8 @@ def _record_line(rec: dict, line: str, stats: StreamStats, out, publisher):
             out.write(line + "\n")
             out.flush()
         except OSError as exc:
+            if publisher is None and isinstance(exc, BrokenPipeError) and out is sys.stdout:
+                raise _ReaderClosed from None  # `track ... --out - | head`: the reader has what it wanted
             if publisher is None:
                 if exc.filename is None and isinstance(getattr(out, "name", None), str):
                     exc.filename = out.name  # "No space left on device" names the output it is about

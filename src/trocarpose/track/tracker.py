@@ -38,7 +38,9 @@ Per frame
    crop is matched both around the previous axis and over the full codebook in one batched run,
    and the track moves to the full search's axis only when its codebook similarity is higher by
    ``switch_margin`` (0.05): a single noisy full search (a near-symmetric view's flipped tilt)
-   cannot throw a good track onto a wrong mode, while a clearly better mode still wins.
+   cannot throw a good track onto a wrong mode, while a clearly better mode still wins.  On any
+   frame, a restricted reading whose crop the whole codebook matches better by that margin
+   (the estimator's ``extras["full_similarity"]``) is read again at once without the prior.
    ``knn=None`` (CLI ``--no-knn``) always searches the full codebook (the pose model's default
    read-out).  k = 25 by default.  Within the k entries the previous axis is also a Gaussian
    prior on the frame-to-frame rotation (``prior_sigma_deg``, 3.5° by default): the MAP axis
@@ -187,6 +189,14 @@ def _line_at(points: list[tuple[int, float]], frame: int) -> float:
     if np.ptp(f) == 0:
         return float(np.median(v))
     return float(np.polyfit(f - frame, v, 1)[1])
+
+
+def _prior_contradicted(pose: TrocarPose, margin: float) -> bool:
+    """Whether a prior-restricted reading's codebook similarity is more than ``margin`` below the
+    whole codebook's best (``extras["full_similarity"]``; an estimator that reports none: no)."""
+    ex = pose.extras or {}
+    full, own = ex.get("full_similarity"), ex.get("similarity")
+    return full is not None and own is not None and float(full) > float(own) + margin
 
 
 def _cut_by_border(box: np.ndarray, width: int, height: int, edge_px: float = 1.0) -> bool:
@@ -658,6 +668,24 @@ class Tracker:
             return {}
         if len(poses) != len(det_list):
             raise TrocarposeError(f"pose estimator returned {len(poses)} poses for {len(det_list)} detections")
+        # A reading the prior restricted, where the whole codebook matches the crop clearly better
+        # (by the full search's switch margin): the image shows another axis than the track's (a
+        # track that took another trocar, a turn faster than the k entries reach).  Read again
+        # without the prior, at once: kept, it mixed one trocar's axis with another's position.
+        redo = [i for i in range(len(tracks)) if priors[i] is not None and i not in dual and poses[i] is not None
+                and _prior_contradicted(poses[i], o.switch_margin)]
+        if redo:
+            plain = {k: v for k, v in kw.items() if k not in ("prior_axes", "knn", "prior_sigma_deg")}
+            try:
+                again = self.pose_estimator.estimate(image, self.camera, [det_list[i] for i in redo], **plain)
+            except TrocarposeError as exc:
+                self.last_pose_error = str(exc)
+                again = [None] * len(redo)
+            for i, pose in zip(redo, again if len(again) == len(redo) else [None] * len(redo)):
+                poses[i] = pose
+                priors[i] = None
+                if pose is not None:
+                    pose.extras["full_search"] = "prior contradicted"
         kept = {}
         for j, i in enumerate(dual):
             full, local = poses[i], poses[len(tracks) + j]
