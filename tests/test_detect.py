@@ -477,3 +477,53 @@ def test_resuming_without_keep_every_is_a_change_said(tmp_path):
     old = {"detector": {"input_scale": 0.5}, "train": {"lr": 1e-3, "keep_every": 1}}
     new = {"detector": {"input_scale": 0.5}, "train": {"lr": 1e-3, "keep_every": 0}}
     assert any(c.startswith("--keep-every 0 (the run so far: 1)") for c in _changed_settings(json.dumps(old), new))
+
+
+def test_training_asks_which_object_is_the_trocar(tmp_path, capsys):
+    """Detector, verifier and pose training scored every object in scene_gt.json as a trocar (an
+    instrument a user's data also labels would be learnt as one); like eval, they now ask which
+    object is the trocar when there are several, and take the others as background."""
+    import shutil
+
+    from trocarpose.cli import main
+    from trocarpose.detect.data import load_detection_samples
+    from trocarpose.detect.verify import DEFAULTS as VERIFY_DEFAULTS
+    from trocarpose.detect.verify_train import mine
+    from trocarpose.errors import TrocarposeError
+    from trocarpose.pose.data import build_cache, crop_ids
+
+    data = make_toy_bop(tmp_path / "ds", n_images=6, seed=4)
+    ds = tmp_path / "two"
+    shutil.copytree(data, ds)
+    scene = ds / "train" / "000000"
+    gt = json.loads((scene / "scene_gt.json").read_text())
+    info = json.loads((scene / "scene_gt_info.json").read_text())
+    im = next(k for k in gt if gt[k])
+    gt[im].append(dict(gt[im][0], obj_id=2))  # an instrument, labelled where the first trocar is
+    info[im].append(dict(info[im][0]))
+    (scene / "scene_gt.json").write_text(json.dumps(gt))
+    (scene / "scene_gt_info.json").write_text(json.dumps(info))
+    for m in ("mask", "mask_visib"):  # (its masks: the first trocar's)
+        shutil.copy(scene / m / f"{int(im):06d}_000000.png", scene / m / f"{int(im):06d}_{len(gt[im]) - 1:06d}.png")
+    base = ["train", "detector", "--data", str(ds), "--epochs", "1", "--batch", "4", "--crop", "64",
+            "--steps-per-epoch", "1"]
+    assert main(base + ["--out", str(tmp_path / "r0")]) == 2
+    assert "lists objects 1, 2: pass --obj-id with the trocar's (every other object would count as a trocar " \
+           "to find)" in capsys.readouterr().err
+    assert main(base + ["--out", str(tmp_path / "r9"), "--obj-id", "9"]) == 2
+    assert "--obj-id 9: no instance of it" in capsys.readouterr().err
+    assert main(base + ["--out", str(tmp_path / "r1"), "--obj-id", "1"]) == 0
+    t = json.loads((tmp_path / "r1" / "config.json").read_text())["train"]
+    plain = sum(len(s.boxes) for s in load_detection_samples(data, "train"))
+    assert t["obj_id"] == 1 and t["n_train_instances"] + 0 <= plain  # (one image is held out)
+    assert sum(len(s.boxes) for s in load_detection_samples(ds, "train", 1)) == plain
+    assert sum(len(s.boxes) for s in load_detection_samples(ds, "train", 2)) == 1
+    # the pose crops and the verifier's mining read the same choice
+    with pytest.raises(TrocarposeError, match="pass --obj-id"):
+        crop_ids(ds, "train")
+    assert len(crop_ids(ds, "train", 0.0, 1)) == len(crop_ids(data, "train", 0.0))
+    assert len(crop_ids(ds, "train", 0.0, 2)) == 1
+    c1, c2 = build_cache(ds, "train", tmp_path / "cache", 0.0, False, 1), build_cache(ds, "train", tmp_path / "cache", 0.0, False, 2)
+    assert c1 != c2 and len(np.load(c2)["img"]) == 1
+    with pytest.raises(TrocarposeError, match="pass --obj-id"):
+        mine([str(ds)], "train", None, dict(VERIFY_DEFAULTS, candidate_threshold=0.1), progress=False)

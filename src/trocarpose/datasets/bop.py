@@ -649,10 +649,11 @@ def _models_info_path(root: Path) -> Path | None:
     return None
 
 
-def stated_symmetry(root: str | os.PathLike, split: str | None = None):
+def stated_symmetry(root: str | os.PathLike, split: str | None = None, obj_id: int | None = None):
     """The symmetry models_info.json states for the dataset's object (a :class:`trocarpose.geometry.
-    symmetry.Symmetry`), or None where it has no models_info.json (nothing stated).  A pose network
-    learns one object: entries of several objects with different symmetries are an error."""
+    symmetry.Symmetry`), or None where it has no models_info.json (nothing stated) or, with
+    ``obj_id``, no entry of that object.  A pose network learns one object: without ``obj_id``,
+    entries of several objects with different symmetries are an error."""
     from ..geometry.symmetry import same_symmetry
 
     base, _, _ = _find_split(Path(root), split)
@@ -660,6 +661,8 @@ def stated_symmetry(root: str | os.PathLike, split: str | None = None):
     info = _load_models_info(base)
     if p is None or not info:
         return None
+    if obj_id is not None:
+        return _entry_symmetry(info[obj_id], p, obj_id) if obj_id in info else None
     syms = {k: _entry_symmetry(v, p, k) for k, v in sorted(info.items())}
     first = next(iter(syms.values()))
     other = [k for k, v in syms.items() if not same_symmetry(v, first)]
@@ -770,6 +773,25 @@ def note_unlisted(ds: "BopDataset", root) -> None:
 
         tell(f"note: {len(ds.unlisted_images)} image(s) of {root} have no scene_gt.json entry and are left out "
              f"(first: {shown_name(ds.unlisted_images[0])})")
+
+
+def load_trocars(root, split: str | None, obj_id: int | None, scored_as: str) -> "BopDataset":
+    """:func:`load_bop` keeping only the trocar's instances: those of ``obj_id``, or where it is
+    None the dataset's only object.  Several objects and no ``obj_id`` is an error naming them:
+    each would be ``scored_as`` (e.g. "a missed trocar" in eval, "a trocar to find" in training),
+    silently.  An ``obj_id`` the split does not hold is an error naming those it does."""
+    ds = load_bop(root, split)
+    if obj_id is None:
+        if len(ds.obj_ids) > 1:
+            raise TrocarposeError(f"{root}: scene_gt.json lists objects {', '.join(map(str, ds.obj_ids))}: pass "
+                                  f"--obj-id with the trocar's (every other object would count as {scored_as})")
+        return ds
+    if obj_id not in ds.obj_ids:
+        raise TrocarposeError(f"--obj-id {obj_id}: no instance of it in {root} split '{ds.split}' (its objects: "
+                              f"{', '.join(map(str, ds.obj_ids)) or 'none'})")
+    if len(ds.obj_ids) == 1:
+        return ds
+    return load_bop(root, split, obj_ids=[obj_id])
 
 
 def _integral(v) -> bool:

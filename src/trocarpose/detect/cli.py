@@ -18,6 +18,9 @@ def _common_train_args(p: argparse.ArgumentParser, epochs: int = 30, batch: int 
     p.add_argument("--device", choices=["cpu", "cuda"], default=_lo("cpu"), help="training device (default cpu)")
     p.add_argument("--resume", action="store_true", help="continue the run in RUNDIR from its last checkpoint; options left out keep the run's own values")
     p.add_argument("--seed", type=SEED, default=_lo(0), help="random seed (default 0)")
+    p.add_argument("--obj-id", type=bounded(int, 0), default=None, metavar="N",
+                   help="the trocar's obj_id, when scene_gt.json lists other objects too (they are then "
+                   "background; default: the datasets' only object)")
     p.add_argument("--workers", type=WORKERS, default=0, help="data-loading worker processes (default 0)")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bars (a batch job's log); the per-epoch lines are still printed")

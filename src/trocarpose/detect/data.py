@@ -36,18 +36,17 @@ class DetSample:
     visib: np.ndarray
 
 
-def load_detection_samples(root: str | Path, split: str | None = "train") -> list[DetSample]:
-    """All images of a BOP split with their trocar boxes (every object counts as a trocar).
+def load_detection_samples(root: str | Path, split: str | None = "train", obj_id: int | None = None) -> list[DetSample]:
+    """All images of a BOP split with their trocar boxes: those of ``obj_id``, or of the only
+    object (several without ``obj_id`` are an error; another object is background to the detector).
 
     ``root``: a dataset root, a split folder or a scene folder (see
     :func:`trocarpose.datasets.bop.load_bop`); the dataset needs scene_gt_info.json.
     """
-    from ..datasets.bop import load_bop
-
-    from ..datasets.bop import image_size, note_unlisted
+    from ..datasets.bop import image_size, load_trocars, note_unlisted
 
     samples = []
-    ds = load_bop(root, split)
+    ds = load_trocars(root, split, obj_id, "a trocar to find")
     note_unlisted(ds, root)
     for s in ds:
         # from the file's header (as decoded: EXIF orientation is ignored by both), before any

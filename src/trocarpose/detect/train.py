@@ -63,13 +63,13 @@ class _TorchSet:
                 torch.from_numpy(t["reg"]), torch.from_numpy(t["reg_mask"]))
 
 
-def _load_all(dirs: list[str], split: str, fallback: tuple[str, ...] = ()) -> list[DetSample]:
+def _load_all(dirs: list[str], split: str, fallback: tuple[str, ...] = (), obj_id: int | None = None) -> list[DetSample]:
     out = []
     for d in dirs:
         first = None
         for sp in (split, *fallback):
             try:
-                out += load_detection_samples(d, sp)
+                out += load_detection_samples(d, sp, obj_id)
                 if sp != split:
                     print(f"note: {d} has no '{split}' split; validating on its '{sp}' split", file=sys.stderr)
                 break
@@ -257,7 +257,8 @@ def _changed_settings(old_json: str | None, new: dict) -> list[str]:
     for key, flag in (("lr", "--lr"), ("crop", "--crop"), ("seed", "--seed"), ("split", "--split"),
                       ("data", "--data"), ("val", "--val"), ("hard_negatives", "the mining options"),
                       ("batch", "--batch"), ("steps_per_epoch", "--steps-per-epoch"), ("threads", "--threads"),
-                      ("device", "--device"), ("epochs", "--epochs"), ("keep_every", "--keep-every")):
+                      ("device", "--device"), ("epochs", "--epochs"), ("keep_every", "--keep-every"),
+                      ("obj_id", "--obj-id")):
         # (the hold-out list itself is not a setting: a resumed run keeps it; a key the old run did
         # not record is not a change)
         if key in a and a.get(key) != b.get(key):
@@ -278,7 +279,7 @@ SETTLED_ON_RESUME = (("lr", "--lr"), ("crop", "--crop"), ("seed", "--seed"), ("s
                      ("hard_negatives", "--hard-negatives"), ("mine_every", "--mine-every"),
                      ("hard_fraction", "--hard-fraction"), ("mine_threshold", "--mine-threshold"),
                      ("hard_positive_fraction", "--hard-positive-fraction"),
-                     ("positive_threshold", "--positive-threshold"))
+                     ("positive_threshold", "--positive-threshold"), ("obj_id", "--obj-id"))
 _MINING = {"images": "hard_negatives", "every": "mine_every", "fraction": "hard_fraction",
            "threshold": "mine_threshold", "positive_fraction": "hard_positive_fraction",
            "positive_threshold": "positive_threshold"}  # config["train"]["hard_negatives"] key -> option
@@ -360,9 +361,10 @@ def train_detector(args) -> int:
     if device == "cuda" and not torch.cuda.is_available():
         raise TrocarposeError("--device cuda: no CUDA device available to PyTorch")
 
-    train = _load_all(args.data, args.split)
+    obj_id = getattr(args, "obj_id", None)
+    train = _load_all(args.data, args.split, obj_id=obj_id)
     if args.val:
-        val = _load_all(args.val, args.val_split, ("test", "train"))
+        val = _load_all(args.val, args.val_split, ("test", "train"), obj_id)
     else:  # deterministic 5 % hold-out, kept by a resumed run (images added later all train)
         kept = None
         if args.resume and (rundir / "config.json").is_file():
@@ -403,7 +405,7 @@ def train_detector(args) -> int:
             "val": [str(Path(d).resolve()) for d in args.val] if args.val else "5% hold-out of --data",
             "n_train_images": len(train), "n_val_images": len(val),
             "n_train_instances": int(sum(len(s.boxes) for s in train)),
-            "val_split": args.val_split if args.val else None,
+            "val_split": args.val_split if args.val else None, "obj_id": obj_id,
             "epochs": args.epochs, "batch": args.batch, "lr": args.lr, "crop": args.crop, "seed": args.seed,
             "device": device, "threads": args.threads, "steps_per_epoch": int(args.steps_per_epoch or 0),
             "command": " ".join(["trocarpose"] + sys.argv[1:]),

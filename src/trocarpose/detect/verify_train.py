@@ -36,12 +36,14 @@ THRESHOLDS = np.round(np.arange(0.05, 0.96, 0.05), 2)
 
 
 # -------------------------------------------------------------------------------- mining
-def mine(roots: list[str], split: str | None, detector, cfg: dict, progress: bool = True) -> dict:
+def mine(roots: list[str], split: str | None, detector, cfg: dict, progress: bool = True,
+         obj_id: int | None = None) -> dict:
     """Candidates of ``detector`` on BOP datasets: crops (M,S,S,3) uint8, aux (M,2), label (M,)
-    in {0,1}, image (M,) index, and n_gt (I,) counted ground truth per image."""
+    in {0,1}, image (M,) index, and n_gt (I,) counted ground truth per image.  The trocars are the
+    instances of ``obj_id``, or of the only object; a candidate on another object is a negative."""
     from tqdm import tqdm
 
-    from ..datasets.bop import load_bop, note_unlisted
+    from ..datasets.bop import load_trocars, note_unlisted
     from ..evaluate.matching import label_detections
     from ..pose.crop import crop_box_from_bbox, warp_crop
     from .heatmap import box_centers
@@ -51,7 +53,7 @@ def mine(roots: list[str], split: str | None, detector, cfg: dict, progress: boo
     crops, aux, labels, image, n_gt = [], [], [], [], []
     samples = []
     for r in roots:
-        ds = load_bop(r, split)
+        ds = load_trocars(r, split, obj_id, "a trocar")
         note_unlisted(ds, r)
         samples += list(ds)
     for k, s in enumerate(tqdm(samples, desc="mining candidates", unit="img", file=sys.stderr,
@@ -80,7 +82,7 @@ def mine(roots: list[str], split: str | None, detector, cfg: dict, progress: boo
             "n_gt": np.asarray(n_gt, np.int64)}
 
 
-def mined(roots: list[str], split: str | None, detector, cfg: dict, cache_dir: Path) -> dict:
+def mined(roots: list[str], split: str | None, detector, cfg: dict, cache_dir: Path, obj_id: int | None = None) -> dict:
     """:func:`mine`, cached in ``cache_dir`` under a key of the datasets, detector and crop settings."""
     from ..datasets.bop import dataset_fingerprint
 
@@ -89,12 +91,12 @@ def mined(roots: list[str], split: str | None, detector, cfg: dict, cache_dir: P
                       "data": [dataset_fingerprint(r, split) for r in roots],
                       "detector": hashlib.sha256(Path(detector.onnx_path).read_bytes()).hexdigest(),
                       **{k: cfg[k] for k in ("crop_size", "context", "min_side", "candidate_threshold",
-                                             "size_ref_px")}}, sort_keys=True)
+                                             "size_ref_px")}}, sort_keys=True) + ("" if obj_id is None else f"|obj {obj_id}")
     path = Path(cache_dir) / f"mined_{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
     if path.exists():
         with np.load(path) as z:
             return {k: z[k] for k in z.files}
-    data = mine(roots, split, detector, cfg)
+    data = mine(roots, split, detector, cfg, obj_id=obj_id)
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez(path.with_suffix(".tmp.npz"), **data)
     path.with_suffix(".tmp.npz").replace(path)
@@ -226,7 +228,7 @@ def _plot(history: list[dict], path: Path) -> None:
 # (option name, flag) of the settings a resumed run keeps from its last session where the command leaves them out
 SETTLED_ON_RESUME = (("epochs", "--epochs"), ("batch", "--batch"), ("lr", "--lr"), ("seed", "--seed"),
                      ("device", "--device"), ("threads", "--threads"), ("split", "--split"), ("val", "--val"),
-                     ("val_split", "--val-split"), ("neg_per_pos", "--neg-per-pos"))
+                     ("val_split", "--val-split"), ("neg_per_pos", "--neg-per-pos"), ("obj_id", "--obj-id"))
 
 
 def _session(args) -> dict:
@@ -310,13 +312,14 @@ def train_verifier(args) -> int:
         if why:
             raise TrocarposeError(f"--val: {why}")
     out.mkdir(parents=True, exist_ok=True)
-    train = mined(args.data, args.split, detector, cfg, out / "cache")
+    obj_id = getattr(args, "obj_id", None)
+    train = mined(args.data, args.split, detector, cfg, out / "cache", obj_id)
     if len(train["label"]) == 0:  # nothing to split or learn from; said before any indexing
         raise TrocarposeError(f"{', '.join(map(str, args.data))}: the detector found no candidate at or above "
                               f"--candidate-threshold {cfg['candidate_threshold']:g}; give a lower one, or a "
                               "better trained --detector")
     if args.val:
-        val = mined(args.val, args.val_split, detector, cfg, out / "cache")
+        val = mined(args.val, args.val_split, detector, cfg, out / "cache", obj_id)
     else:  # hold out 10 % of the images (all their candidates)
         img_ids = np.unique(train["image"])
         held = set(np.random.default_rng(args.seed).permutation(img_ids)[: max(1, len(img_ids) // 10)].tolist())

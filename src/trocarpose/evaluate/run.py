@@ -104,23 +104,15 @@ def evaluate_dataset(root, split: str | None = "test", out: str | Path | None = 
     trocar's object id in scene_gt.json, when it lists other objects too (None: the only one)."""
     from tqdm import tqdm
 
-    from ..datasets.bop import load_bop
+    from ..datasets.bop import load_trocars
 
     if max_images is not None and max_images < 1:
         raise TrocarposeError(f"--max-images: must be >= 1 (or left out for all images), got {max_images}")
     if not (np.isfinite(min_visib) and 0.0 <= min_visib <= 1.0):
         raise TrocarposeError(f"--min-visib: must be a visible fraction in [0, 1], got {min_visib}")
-    ds = load_bop(root, split)
     # Every instance is scored as a trocar to find: another object a user's data labels (an
     # instrument, a port) would count as a miss, silently
-    if obj_id is not None:
-        if obj_id not in ds.obj_ids:
-            raise TrocarposeError(f"--obj-id {obj_id}: no instance of it in {root} split '{ds.split}' (its objects: "
-                                  f"{', '.join(map(str, ds.obj_ids)) or 'none'})")
-        ds = load_bop(root, split, obj_ids=[obj_id])
-    elif len(ds.obj_ids) > 1:
-        raise TrocarposeError(f"{root}: scene_gt.json lists objects {', '.join(map(str, ds.obj_ids))}: pass "
-                              "--obj-id with the trocar's (every other object would count as a missed trocar)")
+    ds = load_trocars(root, split, obj_id, "a missed trocar")
     if ds.unlisted_images:
         u = ds.unlisted_images
         print(f"eval: note: {len(u)} image(s) have no scene_gt.json entry and are not evaluated ({u[0]}"

@@ -53,9 +53,9 @@ def network_input(crop_bgr_u8: np.ndarray, camera: Camera, box: CropBox) -> np.n
     return np.concatenate([normalize_image(crop_bgr_u8), positional_encoding(camera, box)], axis=0)
 
 
-def _cache_path(root: Path, split: str, cache_dir: Path, min_visib: float) -> Path:
+def _cache_path(root: Path, split: str, cache_dir: Path, min_visib: float, obj_id: int | None = None) -> Path:
     key = (f"{root.resolve()}|{split}|{min_visib}|{CACHE_CONTEXT}|{CACHE_SIZE}|{CACHE_VERSION}|"
-           f"{dataset_fingerprint(root, split)}")
+           f"{dataset_fingerprint(root, split)}" + ("" if obj_id is None else f"|obj {obj_id}"))
     h = hashlib.sha1(key.encode()).hexdigest()[:10]
     return cache_dir / f"posecache_{root.name}_{split}_{h}.npz"
 
@@ -76,24 +76,26 @@ def _cached_instances(s: BopSample, min_visib: float) -> list[int]:
             and inst.mask_path is not None and inst.mask_visib_path is not None]
 
 
-def crop_ids(root: str | os.PathLike, split: str | None, min_visib: float = 0.3) -> list[str]:
+def crop_ids(root: str | os.PathLike, split: str | None, min_visib: float = 0.3,
+             obj_id: int | None = None) -> list[str]:
     """A stable name for each crop of :func:`build_cache` (same order), from the labels alone:
     ``<resolved split folder>/<scene_id:06d>/<im_id:06d>_<gt_id:06d>`` (the BOP mask naming).
 
     A name survives another --data list, another order of the datasets and images added to a
     dataset later, so a run can keep the crops it held out for validation.
     """
-    from ..datasets.bop import load_bop
+    from ..datasets.bop import load_trocars
 
-    ds = load_bop(Path(root), split)
+    ds = load_trocars(Path(root), split, obj_id, "a trocar")
     split_dir = ds.split_dir.resolve()
     return [f"{split_dir}/{s.scene_id:06d}/{s.im_id:06d}_{s.instances[i].gt_id:06d}"
             for s in ds for i in _cached_instances(s, min_visib)]
 
 
 def build_cache(root: str | os.PathLike, split: str | None, cache_dir: str | os.PathLike,
-                min_visib: float = 0.3, progress: bool = True) -> Path:
-    """Cut every instance with visib_fract >= ``min_visib`` of a BOP split into the crop cache.
+                min_visib: float = 0.3, progress: bool = True, obj_id: int | None = None) -> Path:
+    """Cut every instance with visib_fract >= ``min_visib`` of a BOP split into the crop cache:
+    those of ``obj_id``, or of the only object (several without ``obj_id`` are an error).
 
     Returns the npz path (reused when it already exists).  Arrays: img (n,S,S,3) uint8 BGR,
     mask (n,S,S,2) uint8 (visible, full), box0 (n,3) cache crop (cu, cv, side), K (n,3,3),
@@ -101,14 +103,14 @@ def build_cache(root: str | os.PathLike, split: str | None, cache_dir: str | os.
     """
     from tqdm import tqdm
 
-    from ..datasets.bop import load_bop
+    from ..datasets.bop import load_trocars
 
     root = Path(root)
-    ds = load_bop(root, split)
+    ds = load_trocars(root, split, obj_id, "a trocar")
     cache_dir = Path(cache_dir)
     cache_dir.mkdir(parents=True, exist_ok=True)
     # keyed by the folder given: a scene folder holds fewer crops than its whole split
-    out = _cache_path(root, ds.split, cache_dir, min_visib)
+    out = _cache_path(root, ds.split, cache_dir, min_visib, obj_id)
     if out.exists():
         return out
     keys = ("img", "mask", "box0", "K", "size", "R", "t", "bbox", "visib")

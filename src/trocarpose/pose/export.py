@@ -115,7 +115,8 @@ def _calibrate(net, cfg: dict, entries, emb, neighbors, rundir: Path, profile: n
     if rel:  # runs before session 21 stored the paths as typed
         print(f"export: {rundir / 'config.json'} names its validation data by a relative path ({rel[0]}): read "
               f"from {Path.cwd()}, so run export from where the run was trained", file=sys.stderr)
-    cache = CropCache([build_cache(v, cfg.get("val_split"), rundir / "cache", cfg.get("min_visib", 0.3), progress=False)
+    cache = CropCache([build_cache(v, cfg.get("val_split"), rundir / "cache", cfg.get("min_visib", 0.3), progress=False,
+                                   obj_id=cfg.get("obj_id"))
                        for v in cfg["val"]])
     ds = PoseCropDataset(cache, cfg["crop_size"], cfg["context"], cfg["min_side"], train=False, dz0=cfg["dz0"],
                          anchor_mm=cfg.get("position_anchor_mm"))

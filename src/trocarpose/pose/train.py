@@ -174,7 +174,7 @@ FOLLOWED_ON_RESUME = (("seed", "--seed"), ("lr", "--lr"), ("batch", "--batch"), 
                       ("shift_jitter", "--shift-jitter"), ("scale_jitter", "--scale-jitter"),
                       ("wide_jitter", "--wide-jitter"), ("min_visib", "--min-visib"),
                       ("partial_weight", "--partial-weight"), ("partial_below", "--partial-below"),
-                      ("data", "--data"), ("val", "--val"))
+                      ("data", "--data"), ("val", "--val"), ("obj_id", "--obj-id"))
 
 
 SETTLED_ON_RESUME = tuple(o for o in FOLLOWED_ON_RESUME if o[0] != "data") + (
@@ -392,13 +392,14 @@ def _no_crops(data: list[str], split: str, min_visib: float) -> None:
                           f"split '{split}'")
 
 
-def _stated_symmetry(sets: list[tuple[str, str | None]]):
-    """(first dataset, the symmetry its models_info.json states) for the (folder, split) pairs a run
-    trains and validates on, the same for every one; (None, None) where none states one."""
+def _stated_symmetry(sets: list[tuple[str, str | None]], obj_id: int | None = None):
+    """(first dataset, the symmetry its models_info.json states for the trocar: ``obj_id``, or the
+    only object) for the (folder, split) pairs a run trains and validates on, the same for every
+    one; (None, None) where none states one."""
     from ..datasets.bop import stated_symmetry
     from ..geometry.symmetry import describe, same_symmetry
 
-    known = [(d, s) for d, split in sets if (s := stated_symmetry(d, split)) is not None]
+    known = [(d, s) for d, split in sets if (s := stated_symmetry(d, split, obj_id)) is not None]
     for d, s in known[1:]:
         a = known[0][1]
         if not same_symmetry(s, a):
@@ -521,6 +522,7 @@ def train_pose(args) -> int:
     cache_dir = Path(_arg(args, "cache_dir", out / "cache"))
     split = _arg(args, "split", "train")
     min_visib = float(_arg(args, "min_visib", 0.3))
+    obj_id = _arg(args, "obj_id")  # the trocar's, where scene_gt.json lists other objects too
     partial_weight = float(_arg(args, "partial_weight", 1.0))
     partial_below = float(_arg(args, "partial_below", 0.7))
     partial_sampling_weights(np.zeros(0), partial_weight, partial_below)  # bad options fail before the cache build
@@ -553,8 +555,8 @@ def train_pose(args) -> int:
     # best.pt and the export's calibration would be chosen on training crops (the crops are
     # compared only where the folders can share images: listing a large set takes seconds)
     if _arg(args, "val") and folders_overlap(data, split, args.val, _arg(args, "val_split")):
-        train_ids = {k for d in data for k in crop_ids(d, split, min_visib)}
-        val_ids = [k for v in args.val for k in crop_ids(v, _arg(args, "val_split"), min_visib)]
+        train_ids = {k for d in data for k in crop_ids(d, split, min_visib, obj_id)}
+        val_ids = [k for v in args.val for k in crop_ids(v, _arg(args, "val_split"), min_visib, obj_id)]
         same = [k for k in val_ids if k in train_ids]
         if same:
             raise TrocarposeError(f"--val: {len(same)} of its {len(val_ids)} crops are training crops too (e.g. "
@@ -564,7 +566,7 @@ def train_pose(args) -> int:
         if why:
             raise TrocarposeError(f"--val: {why}")
     if not _arg(args, "val"):  # from the labels alone: a hold-out that is refused refuses before the crops are cut
-        ids = [k for d in data for k in crop_ids(d, split, min_visib)]
+        ids = [k for d in data for k in crop_ids(d, split, min_visib, obj_id)]
         if not ids:  # the cache's own reason, not "all held out"
             _no_crops(data, split, min_visib)
         frac = float(_arg(args, "val_fraction", 0.05))
@@ -589,13 +591,14 @@ def train_pose(args) -> int:
         holdout = sorted({ids[i] for i in val_idx} | set(kept or ()))
         validated = sorted({ids[i] for i in val_idx})  # (those still in --data: what this session validates on)
     stated = _stated_symmetry([(d, split) for d in data]
-                              + [(v, _arg(args, "val_split")) for v in (_arg(args, "val") or [])])
+                              + [(v, _arg(args, "val_split")) for v in (_arg(args, "val") or [])], obj_id)
     out.mkdir(parents=True, exist_ok=True)  # only now: a refused command leaves no empty run folder
     torch.manual_seed(seed)
     np.random.seed(seed)
-    train_cache = CropCache([build_cache(d, split, cache_dir, min_visib) for d in data])
+    train_cache = CropCache([build_cache(d, split, cache_dir, min_visib, obj_id=obj_id) for d in data])
     if _arg(args, "val"):
-        val_cache = CropCache([build_cache(d, _arg(args, "val_split"), cache_dir, min_visib) for d in args.val])
+        val_cache = CropCache([build_cache(d, _arg(args, "val_split"), cache_dir, min_visib, obj_id=obj_id)
+                               for d in args.val])
     else:
         if len(ids) != len(train_cache):  # the cache is keyed by the labels: only a dataset changed just now
             raise TrocarposeError(f"{', '.join(data)}: the labels changed while the crops were cut; run again")
@@ -607,7 +610,7 @@ def train_pose(args) -> int:
         # session starts, so a session stopped before its first epoch would hide its changes)
         before = ckpt.get("session") or _read_config(out / "config.json") or dict(cfg)
         # the data this session trains and validates on (a stage adds sets; export calibrates on the val)
-        cfg.update(data=data, split=split, seed=seed)
+        cfg.update(data=data, split=split, seed=seed, obj_id=obj_id)
         # what this session validates on (and export calibrates on): its --val, or none (a hold-out)
         cfg.update(val=[str(Path(v).resolve()) for v in (_arg(args, "val") or [])], val_split=_arg(args, "val_split"))
     else:
@@ -616,7 +619,7 @@ def train_pose(args) -> int:
                    emb_dim=int(_arg(args, "emb_dim", 64)), codebook=_arg(args, "codebook", "s2"),
                    codebook_spacing=_spacing_arg(args, _arg(args, "codebook", "s2")),
                    temperature=float(_arg(args, "temperature", 0.07)), pos_radius=float(_arg(args, "pos_radius", 1.5)),
-                   dz0=DZ0 * 64.0 / int(_arg(args, "crop_size", 64)), refine_temperature=0.02, seed=seed, data=data, split=split, min_visib=min_visib,
+                   dz0=DZ0 * 64.0 / int(_arg(args, "crop_size", 64)), refine_temperature=0.02, seed=seed, data=data, split=split, min_visib=min_visib, obj_id=obj_id,
                    val=[str(Path(v).resolve()) for v in (_arg(args, "val") or [])], val_split=_arg(args, "val_split"),
                    mean=0.5, std=0.25, channel_order="BGR")
         cap = str(_arg(args, "codebook_cap", "auto"))
