@@ -363,7 +363,7 @@ def test_register_warns_of_what_it_could_not_check(sim, tmp_path, capsys):
                  "--out", str(out)]) == 0
     err = capsys.readouterr().err
     assert "source fiducial(s) " + ", ".join(map(str, ids)) + ": fewer than 3 rows each" in err
-    assert f"fiducial(s) {ids[2]} (" in err and "lie far from where the others put them" in err
+    assert f"fiducial {ids[2]} (" in err and "lies far from where the others put it" in err
     d = json.loads(out.read_text())
     assert d["fewer_than_3_rows"] == {"source": ids} and len(d["leave_one_out_mm"]) == len(ids)
     metres = tmp_path / "m.csv"

@@ -102,3 +102,69 @@ def test_register_needs_three_common_ids():
     b = {0: np.zeros((1, 3)), 1: np.ones((1, 3)), 7: np.eye(3)[:1]}
     with pytest.raises(TrocarposeError, match="at least 3 fiducial ids"):
         register_fiducials(a, b)
+
+
+def _fiducial_rows(seed, k, off_mm=0.0, rows=7):
+    """k fiducials measured ``rows`` times in a camera and a tracker frame, as `markers simulate`
+    makes them (camera noise 0.08/0.08/0.2 mm, pointer 0.15 mm, ~10 % gross outliers of 3-15 mm),
+    fiducial 0's tracker rows all moved ``off_mm`` in a random direction (a mis-touched point)."""
+    rng = np.random.default_rng(seed)
+    F = np.column_stack([rng.uniform(-12, 12, k), rng.uniform(-9, 9, k), rng.uniform(22, 45, k)])
+    R, t = Rotation.random(random_state=seed).as_matrix(), rng.uniform(-150, 150, 3)
+    v = rng.normal(size=3)
+    src, tgt = {}, {}
+    for i, p in enumerate(F):
+        for out, q, noise in ((src, p, np.array([0.08, 0.08, 0.2])), (tgt, R @ p + t, np.full(3, 0.15))):
+            X = q + rng.normal(0, 1, (rows, 3)) * noise
+            n_out = min(rng.binomial(rows, 0.1), (rows - 1) // 2)
+            d = rng.normal(size=(n_out, 3))
+            X[:n_out] += d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(3, 15, (n_out, 1))
+            out[i] = X
+    tgt[0] = tgt[0] + off_mm * v / np.linalg.norm(v)
+    return src, tgt
+
+
+def test_one_bad_fiducial_among_few_is_found_by_the_fit_without_it():
+    """One fiducial 10 mm off among 6 is in every other leave-one-out fit: its own leave-one-out
+    error did not stand out (under 4x the median), so it went unwarned with an FRE of 3 mm.  The
+    fit without it falls to the noise while leaving out any other keeps it at ~3 mm."""
+    reg = register_fiducials(*_fiducial_rows(5, 6, off_mm=10.0))
+    assert reg.fre_mm > 2.0
+    assert reg.loo_mm[0] < 4 * np.median(reg.loo_mm)  # why the old test missed it
+    assert reg.loo_fre_mm[0] < 0.3 and np.all(reg.loo_fre_mm[1:] > 2.0)
+    assert reg.suspect_fiducials() == [0]
+    d = reg.to_dict()
+    assert len(d["leave_one_out_fre_mm"]) == 6 and d["leave_one_out_fre_mm"][0] < 0.3
+
+
+@pytest.mark.parametrize("k", range(4, 13))
+def test_clean_fiducials_raise_no_suspect_and_a_bad_one_is_named(k):
+    """Simulator noise (outliers included, as MAD leaves them) on 10 seeds: never a false
+    suspect; one fiducial 10 mm or 3 mm off is found from 5 fiducials on, and with 4 (whose
+    leave-one-out fits keep 3 degrees of freedom for the noise) a 10-mm one mostly; never a
+    wrong one."""
+    for seed in range(10):
+        assert register_fiducials(*_fiducial_rows(seed, k)).suspect_fiducials() == [], seed
+    found = {off: [register_fiducials(*_fiducial_rows(seed, k, off)).suspect_fiducials() for seed in range(10)]
+             for off in (10.0, 3.0)}
+    for off, lists in found.items():
+        assert all(s in ([], [0]) for s in lists), (off, lists)  # never the wrong fiducial
+    hits = {off: sum(s == [0] for s in lists) for off, lists in found.items()}
+    assert hits[10.0] >= (8 if k == 4 else 10), hits
+    if k >= 5:
+        assert hits[3.0] >= 9, hits
+
+
+def test_three_fiducials_single_out_none_and_say_so():
+    """With 3 fiducials the other 2 fix no rotation: no per-fiducial check, though the FRE of the
+    three side lengths still shows a bad one; `register` says how little it can tell."""
+    from trocarpose.markers.cli import suspect_lines
+
+    reg = register_fiducials(*_fiducial_rows(1, 3, off_mm=10.0))
+    assert reg.loo_mm is None and reg.loo_fre_mm is None and reg.suspect_fiducials() == []
+    assert reg.fre_mm > 1.0  # a rigid 3-point fit is not exact: the side lengths disagree
+    assert suspect_lines(reg) == ["note: with 3 fiducials a wrong one cannot be singled out (only the FRE shows "
+                                  "that one is off); measure 5 or more"]
+    four = register_fiducials(*_fiducial_rows(1, 4))
+    assert suspect_lines(four)[0].startswith("note: with 4 fiducials only a grossly wrong one")
+    assert suspect_lines(register_fiducials(*_fiducial_rows(1, 9))) == []

@@ -318,12 +318,8 @@ def cmd_register(args) -> int:
     for name, ids in reg.few_rows.items():
         _eprint(f"warning: {name} fiducial(s) {', '.join(map(str, ids))}: fewer than 3 rows each, so not checked "
                 "for outliers (repeat each measurement 3 or more times)")
-    bad = reg.suspect_fiducials()
-    if bad:
-        loo = dict(zip(reg.ids, reg.loo_mm))
-        _eprint(f"warning: fiducial(s) {', '.join(f'{i} ({loo[i]:.2f} mm)' for i in bad)} lie far from where the "
-                f"others put them (median {float(np.median(reg.loo_mm)):.2f} mm): a bad measurement? "
-                "Re-measure or leave it out")
+    for line in suspect_lines(reg):
+        _eprint(line)
     if args.truth:
         T_true = load_transform(args.truth)
         cs, _, _ = robust_centroids(src, args.source_mad)
@@ -334,6 +330,31 @@ def cmd_register(args) -> int:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(d, indent=2) + "\n")
     return 0
+
+
+def suspect_lines(reg) -> list[str]:
+    """What `register` says of single bad fiducials: the ones found (how far off, and the FRE
+    with and without each), or, with 3 or 4, how little such a check can find."""
+    import numpy as np
+
+    k = len(reg.ids)
+    if k == 3:
+        return ["note: with 3 fiducials a wrong one cannot be singled out (only the FRE shows that one is "
+                "off); measure 5 or more"]
+    out = ["note: with 4 fiducials only a grossly wrong one can be singled out (10 mm against 0.1 mm of "
+           "noise; 3 mm only sometimes); measure 5 or more"] if k == 4 else []
+    bad = reg.suspect_fiducials()
+    if bad:
+        at = {i: j for j, i in enumerate(reg.ids)}
+        rest = [float(reg.loo_fre_mm[at[i]]) for i in reg.ids if i not in bad]
+        rest = [r for r in rest if np.isfinite(r)]
+        others = f"; leaving out any other: {min(rest):.2f}-{max(rest):.2f} mm" if rest else ""
+        each = ", ".join(f"{i} ({reg.loo_mm[at[i]]:.2f} mm off; FRE without it {reg.loo_fre_mm[at[i]]:.3f} mm)"
+                         for i in bad)
+        out.append(f"warning: fiducial{'s' * (len(bad) > 1)} {each} lie{'s' * (len(bad) == 1)} far from where the "
+                   f"others put {'them' if len(bad) > 1 else 'it'} (FRE with all "
+                   f"{reg.fre_mm:.3f} mm{others}): a bad measurement? Re-measure or leave it out")
+    return out
 
 
 def cmd_board(args) -> int:

@@ -24,6 +24,11 @@ from .signals import cut_last_row
 MAD_SCALE = 1.4826  # makes the MAD a consistent estimator of σ for Gaussian data
 
 
+def _finite_list(x: np.ndarray | None) -> list | None:
+    """JSON has no NaN: a value that could not be computed is null."""
+    return None if x is None else [float(v) if np.isfinite(v) else None for v in x]
+
+
 @dataclass
 class Registration:
     """T: (4,4) maps source points to target (includes scale and any handedness flip);
@@ -43,11 +48,15 @@ class Registration:
     flip_source_z: bool = False
     # Checks a user needs to trust the transform: the two point sets' size ratio (Horn's symmetric
     # scale, whether or not the scale was fitted: ~1000 for files in m and mm), each fiducial's
-    # leave-one-out error [mm] (its distance from where the others' registration puts it; None
-    # with fewer than 4), and the ids with fewer than 3 rows in a file (no MAD check was possible).
+    # leave-one-out error [mm] (its distance from where the others' registration puts it) and the
+    # FRE of that registration of the others [mm] (both None with fewer than 4 fiducials; NaN
+    # where the others alone are collinear), the parameters fitted (6, 7 with the scale), and the
+    # ids with fewer than 3 rows in a file (no MAD check was possible).
     spread_ratio: float = 1.0
     loo_mm: np.ndarray | None = None
     few_rows: dict = field(default_factory=dict)
+    loo_fre_mm: np.ndarray | None = None
+    n_params: int = 6
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         p = np.asarray(points, dtype=float).reshape(-1, 3)
@@ -64,18 +73,67 @@ class Registration:
             "residuals_mm": [float(r) for r in self.residuals_mm],
             "flip_source_z": bool(self.flip_source_z),
             "spread_ratio": float(self.spread_ratio),
-            "leave_one_out_mm": None if self.loo_mm is None else [float(r) for r in self.loo_mm],
+            "leave_one_out_mm": _finite_list(self.loo_mm),
+            "leave_one_out_fre_mm": _finite_list(self.loo_fre_mm),
             "fewer_than_3_rows": {k: [int(i) for i in v] for k, v in self.few_rows.items()},
         }
 
-    def suspect_fiducials(self, factor: float = 4.0, floor_mm: float = 1.0) -> list[int]:
-        """Ids whose leave-one-out error exceeds ``factor`` x the median one and ``floor_mm``: one
-        bad centroid (a mis-touched pointer, a marker read once and wrong) moves the whole
-        transform, so it shows in every residual; left out, it stands apart."""
-        if self.loo_mm is None:
+    def suspect_fiducials(self, alpha: float = 1e-3, floor_mm: float = 1.0) -> list[int]:
+        """Ids whose removal lowers the squared residual sum by far more than the others' own
+        noise explains, and that lie over ``floor_mm`` from where the others put them.
+
+        One bad centroid (a mis-touched pointer, a marker read once and wrong) is in every other
+        leave-one-out fit and inflates them all, so its own leave-one-out error does not stand
+        apart (10 mm off among 6: 4.3 mm against 2-4 mm for the good ones); what does is the fit
+        without it, whose FRE falls to the noise (3.05 -> 0.10 mm).  The drop is scored against
+        that noise as an F statistic, (RSS − RSS_k)/3 over RSS_k/(3(K−1) − p), with p = 6 (7
+        with the scale) parameters, above its 1 − alpha/K quantile (Bonferroni over the K
+        fiducials).  With 4 fiducials the other 3 leave 3 degrees of freedom (their side
+        lengths), so only a grossly wrong one passes (10 mm against 0.1-mm noise: 97 % of the
+        time, 3 mm: 24 %); with 3 none can be singled out (the other 2 fix no rotation) and the
+        list is empty, though the FRE still shows that something is wrong.
+        """
+        from scipy.stats import f as f_dist
+
+        if self.loo_fre_mm is None:
             return []
-        lim = max(factor * float(np.median(self.loo_mm)), floor_mm)
-        return [int(i) for i, e in zip(self.ids, self.loo_mm) if e > lim]
+        K = len(self.ids)
+        dof = 3 * (K - 1) - self.n_params
+        if dof < 1:
+            return []
+        stat = loo_f_statistic(self.fre_mm, self.loo_fre_mm, K, self.n_params)
+        lim = float(f_dist.ppf(1.0 - alpha / K, 3, dof))
+        bad = np.isfinite(stat) & (stat > lim) & (np.nan_to_num(self.loo_mm, nan=0.0) > floor_mm)
+        return [int(i) for i, b in zip(self.ids, bad) if b]
+
+
+def loo_f_statistic(fre_mm: float, loo_fre_mm: np.ndarray, k: int, n_params: int = 6) -> np.ndarray:
+    """(K,) F statistic of leaving each of ``k`` fiducials out: the drop in the residual sum of
+    squares, RSS = K·FRE² [mm²] to RSS_k = (K−1)·FRE_k², per its 3 coordinates, over RSS_k per
+    its 3(K−1) − n_params degrees of freedom.  NaN where the fit without it was impossible."""
+    rss = k * float(fre_mm) ** 2
+    rss_k = (k - 1) * np.asarray(loo_fre_mm, float) ** 2
+    dof = 3 * (k - 1) - n_params
+    with np.errstate(invalid="ignore", divide="ignore"):
+        # noise-free points leave RSS_k at rounding level; the floor in suspect_fiducials then decides
+        return np.maximum(rss - rss_k, 0.0) / 3.0 / np.maximum(rss_k / dof, 1e-300)
+
+
+def leave_one_out(A: np.ndarray, B: np.ndarray, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Each of K paired points (K,3) left out of the registration in turn: (distance of the point
+    from where the others' registration puts it (K,) [mm], RMS residual (FRE) of that
+    registration over the others (K,) [mm]).  NaN for both where the others are collinear."""
+    K = len(A)
+    err, fre = np.full(K, np.nan), np.full(K, np.nan)
+    for k in range(K):
+        keep = np.arange(K) != k
+        try:
+            Rk, tk, sk = horn_absolute_orientation(A[keep], B[keep], with_scale)
+        except TrocarposeError:  # the others alone are collinear (or 2): no test for this one
+            continue
+        err[k] = float(np.linalg.norm(sk * Rk @ A[k] + tk - B[k]))
+        fre[k] = float(np.sqrt(np.mean(np.sum((A[keep] @ (sk * Rk).T + tk - B[keep]) ** 2, axis=1))))
+    return err, fre
 
 
 def horn_absolute_orientation(source: np.ndarray, target: np.ndarray, with_scale: bool = False):
@@ -233,21 +291,12 @@ def register_fiducials(
     res = np.linalg.norm(A @ (s * R).T + t - B, axis=1)
     ra, rb = A - A.mean(axis=0), B - B.mean(axis=0)
     spread = float(np.sqrt((rb**2).sum() / max((ra**2).sum(), 1e-300)))
-    loo = None
-    if len(ids) >= 4:
-        loo = np.empty(len(ids))
-        for k in range(len(ids)):
-            keep = np.arange(len(ids)) != k
-            try:
-                Rk, tk, sk = horn_absolute_orientation(A[keep], B[keep], with_scale)
-            except TrocarposeError:  # the others alone are collinear: no test for this one
-                loo[k] = 0.0
-                continue
-            loo[k] = float(np.linalg.norm(sk * Rk @ A[k] + tk - B[k]))
+    loo, loo_fre = leave_one_out(A, B, with_scale) if len(ids) >= 4 else (None, None)
     few = {name: [i for i in ids if int(np.all(np.isfinite(f[i]), axis=1).sum()) < 3]
            for name, f in (("source", source), ("target", target))}
     return Registration(T, R, t, s, float(np.sqrt(np.mean(res**2))), res, ids, in_s + in_t, out_s + out_t,
-                        flip_source_z, spread, loo, {k: v for k, v in few.items() if v})
+                        flip_source_z, spread, loo, {k: v for k, v in few.items() if v}, loo_fre,
+                        7 if with_scale else 6)
 
 
 def load_transform(path: str | Path) -> np.ndarray:
