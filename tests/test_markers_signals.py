@@ -211,3 +211,28 @@ def test_lagged_correlation_matches_a_loop_over_the_lags():
         den = np.sqrt((A ** 2).sum(0) * (B ** 2).sum(0))
         direct.append(np.mean(np.where(den > 0, (A * B).sum(0) / np.where(den > 0, den, 1), 0.0)))
     np.testing.assert_allclose(lagged_correlation(sa, sb, shifts), direct, atol=1e-10)
+
+
+def test_an_em_evaluation_in_metres_is_warned_whichever_file_is():
+    """Each file is compared in its own frame: in the tracker frame T's 200-mm translation made an
+    estimate in metres as far from the origin as the EM stream, and no warning came."""
+    from scipy.spatial.transform import Rotation
+
+    from trocarpose.markers.evaluate import em_unit_warnings, evaluate_em
+
+    rng = np.random.default_rng(3)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", [10, 70, -40], degrees=True).as_matrix()
+    T[:3, 3] = [-144.0, -21.6, 145.2]
+    ta, tb = np.arange(0, 10, 1 / 30), np.arange(-1, 11, 1 / 40)
+    cam = _motion(ta) + rng.normal(0, 0.05, (len(ta), 3))
+    em = _motion(tb) @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.28, (len(tb), 3))
+    assert em_unit_warnings(cam, em, T) == []
+    w = em_unit_warnings(cam / 1000, em, T)
+    assert len(w) == 1 and "0.00103x the EM stream's in size (in the camera frame)" in w[0] and "mm vs m" in w[0]
+    w = em_unit_warnings(cam, em / 1000, T)
+    assert len(w) == 1 and "in the tracker frame" in w[0] and "mm vs m" in w[0]
+    rep, _ = evaluate_em(TimeSeries(ta, cam / 1000), TimeSeries(tb + 2.0, em), T)
+    assert any("different units (mm vs m)" in x for x in rep["warnings"])
+    rep, _ = evaluate_em(TimeSeries(ta, cam), TimeSeries(tb + 2.0, em), T)
+    assert rep["warnings"] == [] and abs(rep["clock_offset_s"] - 2.0) < 0.005

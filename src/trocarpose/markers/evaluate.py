@@ -44,8 +44,9 @@ def _frames(ts: TimeSeries) -> np.ndarray | None:
     return f
 
 
-def unit_warnings(est_xyz: np.ndarray, ref_xyz: np.ndarray, ref_name: str) -> list[str]:
-    """A warning when the two position sets differ in size by about 1000x (one in metres)."""
+def unit_warnings(est_xyz: np.ndarray, ref_xyz: np.ndarray, ref_name: str, where: str = "") -> list[str]:
+    """A warning when the two position sets (N,3), (M,3) [mm], in one frame, differ in their
+    median distance from its origin by about 1000x (one in metres); ``where`` names the frame."""
     a = np.linalg.norm(np.asarray(est_xyz, float).reshape(-1, 3), axis=1)
     b = np.linalg.norm(np.asarray(ref_xyz, float).reshape(-1, 3), axis=1)
     a, b = a[np.isfinite(a)], b[np.isfinite(b)]
@@ -54,8 +55,23 @@ def unit_warnings(est_xyz: np.ndarray, ref_xyz: np.ndarray, ref_name: str) -> li
     r = float(np.median(a) / np.median(b))
     if 0.01 <= r <= 100.0:
         return []
-    return [f"the estimate's positions are {r:.3g}x the {ref_name}'s in size: are they in different units "
+    return [f"the estimate's positions are {r:.3g}x the {ref_name}'s in size{where}: are they in different units "
             "(mm vs m)? Every file here is in millimetres"]
+
+
+def em_unit_warnings(cam_xyz: np.ndarray, em_xyz: np.ndarray, T: np.ndarray) -> list[str]:
+    """:func:`unit_warnings` for camera-frame estimates (N,3) and an EM stream (M,3) [mm] with T
+    (4,4) mapping camera to tracker: each file is compared in its own frame, against the other
+    mapped there.  A position mapped across picks up T's translation (~200 mm), which swamps
+    its own size: an estimate in metres, mapped into the tracker frame, is as far from the field
+    generator as the EM stream, and is told apart only in the camera frame (0.04 against
+    40 mm from the camera); an EM stream in metres only in the tracker frame."""
+    T = np.asarray(T, float)
+    cam = np.asarray(cam_xyz, float).reshape(-1, 3)
+    em = np.asarray(em_xyz, float).reshape(-1, 3)
+    em_in_cam = (em - T[:3, 3]) @ np.linalg.inv(T[:3, :3]).T
+    return (unit_warnings(cam, em_in_cam, "EM stream", " (in the camera frame)")
+            or unit_warnings(cam @ T[:3, :3].T + T[:3, 3], em, "EM stream", " (in the tracker frame)"))
 
 
 def in_time_order(ts: TimeSeries) -> TimeSeries:
@@ -196,7 +212,7 @@ def evaluate_em(
     cam, em = sort_unique(cam), sort_unique(em)
     T = np.asarray(T_tracker_from_camera, float)
     mapped = TimeSeries(cam.t, cam.xyz @ T[:3, :3].T + T[:3, 3], name="estimate (tracker frame)")
-    warnings = unit_warnings(mapped.xyz, em.xyz, "EM stream")
+    warnings = em_unit_warnings(cam.xyz, em.xyz, T)
     corr = None
     if offset_s is None:
         offset_s, corr = estimate_clock_offset(mapped, em, signal=sync_signal, dt=dt, max_offset_s=max_offset_s)
