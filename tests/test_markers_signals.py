@@ -236,3 +236,48 @@ def test_an_em_evaluation_in_metres_is_warned_whichever_file_is():
     assert any("different units (mm vs m)" in x for x in rep["warnings"])
     rep, _ = evaluate_em(TimeSeries(ta, cam), TimeSeries(tb + 2.0, em), T)
     assert rep["warnings"] == [] and abs(rep["clock_offset_s"] - 2.0) < 0.005
+
+
+def _sines(t):
+    return np.stack([8 * np.sin(2 * np.pi * 0.3 * t), 5 * np.sin(2 * np.pi * 0.47 * t + 1),
+                     40 + 3 * np.sin(2 * np.pi * 0.21 * t)], -1)
+
+
+def test_clock_offset_of_streams_sharing_8_of_18_s_is_found_and_called_short():
+    """A 20-s camera recording and 18 s of tracker sharing 8 s: the search asked for half the
+    shorter stream (9 s), never tried the true lag and took one 6.5 s off (8.85 s for 2.345 s)."""
+    from trocarpose.markers.evaluate import evaluate_em
+    from trocarpose.markers.signals import overlap_s
+
+    rng = np.random.default_rng(5)
+    ta, tb = np.arange(0, 20, 1 / 30), np.arange(12, 30, 1 / 40) + 0.0011
+    a = TimeSeries(ta, _sines(ta) + rng.normal(0, 0.1, (len(ta), 3)))
+    b = TimeSeries(tb + 2.345, _sines(tb) + rng.normal(0, 0.2, (len(tb), 3)))
+    off, r = estimate_clock_offset(a, b, signal="position")
+    assert abs(off - 2.345) < 0.003 and r > 0.99
+    assert abs(overlap_s(a, b, off) - 8.0) < 0.05
+    rep, _ = evaluate_em(a, b, np.eye(4))
+    assert abs(rep["clock_offset_s"] - 2.345) < 0.003 and rep["euclidean"]["rmse"] < 0.4
+    assert any("overlap by only 7.9" in w and "(44 % of the shorter)" in w for w in rep["warnings"]), rep["warnings"]
+    # asking for the 9 s of the old rule (half the shorter) is what missed it
+    assert abs(estimate_clock_offset(a, b, signal="position", min_overlap_s=9.0)[0] - 2.345) > 1.0
+
+
+def test_clock_search_skips_overlaps_where_a_stream_lies_still():
+    """A tracker lying still for 30 s before the procedure: within a --max-offset that only pairs
+    the camera with its still part there is nothing to find, and saying so beats an offset."""
+    from trocarpose.markers.signals import window_rms
+
+    rng = np.random.default_rng(2)
+    ta, tb = np.arange(0, 10, 1 / 30), np.arange(-30, 10, 1 / 40)
+    a = TimeSeries(ta, _sines(ta) + rng.normal(0, 0.1, (len(ta), 3)))
+    still = np.where((tb < 0)[:, None], _sines(np.zeros_like(tb)), _sines(tb))
+    b = TimeSeries(tb + 25.0, still + rng.normal(0, 0.2, (len(tb), 3)))
+    assert abs(estimate_clock_offset(a, b, signal="position")[0] - 25.0) < 0.003
+    with pytest.raises(TrocarposeError, match="one of them hardly moves .*give --offset"):
+        estimate_clock_offset(a, b, signal="position", max_offset_s=5.0)
+    # the windows' RMS is that of the rows about their mean, channels summed
+    x = rng.normal(size=(50, 3)) * [1, 2, 3]
+    got = window_rms(x, [0, 10, 20, 5], [50, 30, 21, 5])
+    want = [np.sqrt(x[i:j].var(axis=0).sum()) if j > i else 0.0 for i, j in ((0, 50), (10, 30), (20, 21), (5, 5))]
+    np.testing.assert_allclose(got, want, atol=1e-12)

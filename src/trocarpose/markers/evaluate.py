@@ -8,12 +8,13 @@ import numpy as np
 
 from ..errors import TrocarposeError
 from .metrics import error_table
-from .signals import (TimeSeries, drop_nan, estimate_clock_offset, median_spacing, resample, savgol, sort_unique,
-                      synchronise)
+from .signals import (TimeSeries, drop_nan, estimate_clock_offset, median_spacing, overlap_s, resample, savgol,
+                      sort_unique, synchronise)
 
 
 STATUSES = ("measured", "predicted", "lost")  # what `markers track` writes
 MIN_SYNC_CORRELATION = 0.8  # below it the found clock offset is more likely noise than the true lag
+SHORT_SYNC_OVERLAP = 0.5  # a found overlap under this fraction of the shorter stream is said to be short
 
 
 def _status(est: TimeSeries) -> np.ndarray:
@@ -220,6 +221,12 @@ def evaluate_em(
             warnings.append(f"the clock offset {offset_s:.3f} s fits poorly (correlation {corr:.2f} < "
                             f"{MIN_SYNC_CORRELATION}): the streams may not overlap within --max-offset, or not "
                             "show the same motion; check it, or give --offset")
+        shared, shorter = overlap_s(mapped, em, offset_s), min(np.ptp(mapped.t), np.ptp(em.t))
+        if shared < SHORT_SYNC_OVERLAP * shorter:
+            # the search takes overlaps down to MIN_SYNC_OVERLAP_S, where a wrong lag can match well by chance
+            warnings.append(f"the clock offset {offset_s:.3f} s makes the streams overlap by only {shared:.3g} s "
+                            f"({100 * shared / shorter:.0f} % of the shorter): a short overlap can match well at a "
+                            "wrong lag; check it, or give --offset")
         if max_offset_s is not None and abs(abs(offset_s) - max_offset_s) < 2 * dt:
             warnings.append(f"the clock offset {offset_s:.3f} s lies at the --max-offset bound; widen it")
     # Interpolation bridges gaps of up to 3 sample spacings of the sparser stream (at least 0.1 s),

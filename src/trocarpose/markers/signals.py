@@ -298,6 +298,33 @@ def lagged_correlation(sa: np.ndarray, sb: np.ndarray, shifts: np.ndarray) -> np
     return np.where(n[:, 0] > 0, r.mean(axis=1), np.nan)
 
 
+MIN_SYNC_OVERLAP_S = 5.0  # the clock search's shortest overlap, unless half the shorter stream is less
+
+
+def window_rms(sig: np.ndarray, i0, i1) -> np.ndarray:
+    """RMS about the mean of (N,C) ``sig`` over rows i0:i1, for each window (S,) given by the
+    (S,) index arrays, the channels' variances summed; 0 for an empty window."""
+    sig = np.asarray(sig, float).reshape(len(sig), -1)
+    sig = sig - sig.mean(axis=0)  # keeps the cumulative sums small, as in lagged_correlation
+    zero = np.zeros((1, sig.shape[1]))
+    P, P2 = np.vstack([zero, np.cumsum(sig, axis=0)]), np.vstack([zero, np.cumsum(sig**2, axis=0)])
+    i0 = np.clip(np.asarray(i0, int), 0, len(sig))
+    i1 = np.clip(np.asarray(i1, int), 0, len(sig))
+    n = np.maximum(i1 - i0, 0).astype(float)[:, None]
+    n_ = np.where(n > 0, n, 1.0)
+    var = np.maximum((P2[i1] - P2[i0]) / n_ - ((P[i1] - P[i0]) / n_) ** 2, 0.0)
+    return np.where(n[:, 0] > 0, np.sqrt(var.sum(axis=1)), 0.0)
+
+
+def overlap_s(a: TimeSeries, b: TimeSeries, offset_s: float) -> float:
+    """How long [s] the two streams' finite samples overlap once b's clock is shifted by
+    -``offset_s`` onto a's (0 when they do not)."""
+    ta, tb = drop_nan(a)[0].t, drop_nan(b)[0].t - offset_s
+    if not (len(ta) and len(tb)):
+        return 0.0
+    return float(max(0.0, min(ta.max(), tb.max()) - max(ta.min(), tb.min())))
+
+
 def estimate_clock_offset(
     a: TimeSeries,
     b: TimeSeries,
@@ -306,6 +333,8 @@ def estimate_clock_offset(
     max_offset_s: float | None = None,
     min_overlap: float = 0.5,
     refine: bool | None = None,
+    min_overlap_s: float = MIN_SYNC_OVERLAP_S,
+    min_motion: float = 0.2,
 ) -> tuple[float, float]:
     """Clock offset between two streams of the same motion: (offset_s, peak correlation).
 
@@ -316,7 +345,12 @@ def estimate_clock_offset(
     for streams in the same frame), refined to sub-sample precision by a parabola through the
     peak.  ``refine`` (default: signal == "position") then minimises the mean squared position
     difference over the offset (scipy bounded scalar minimisation), for same-frame streams.
-    Lags whose overlap is below ``min_overlap`` of the shorter stream are not considered.
+    Lags are considered whose overlap spans ``min_overlap`` of the shorter stream or
+    ``min_overlap_s``, whichever is less (a camera recording of 20 s against 18 s of tracker
+    that share 8 s is synchronised; with the fraction alone its true lag was never tried), and
+    over which each stream's ``signal`` moves at least ``min_motion`` as much (RMS about its
+    mean) as over the whole stream: a short stretch of a still or slowly drifting stream
+    correlates well with almost anything.  :func:`overlap_s` says how long the found overlap is.
     """
     from scipy.optimize import minimize_scalar
 
@@ -327,19 +361,31 @@ def estimate_clock_offset(
         raise TrocarposeError(f"too few valid samples to synchronise ({len(a)} and {len(b)})")
     ga = common_grid(a.t[0], a.t[-1], dt)
     gb = common_grid(b.t[0], b.t[-1], dt)
-    xa, xb = resample(a, ga, max_gap_s=np.inf), resample(b, gb, max_gap_s=np.inf)
+    # common_grid keeps an end that is a multiple of dt up to rounding, which may lie 1e-15 s past
+    # the last sample: one NaN there made every lag's correlation NaN
+    xa = resample(a, np.clip(ga, a.t[0], a.t[-1]), max_gap_s=np.inf)
+    xb = resample(b, np.clip(gb, b.t[0], b.t[-1]), max_gap_s=np.inf)
     sa, sb = _signal(xa, signal, dt), _signal(xb, signal, dt)
     na_, nb_ = len(ga), len(gb)
-    need = max(int(min_overlap * min(na_, nb_)), 10)
+    need_s = min(min_overlap * (min(na_, nb_) - 1) * dt, min_overlap_s)
+    need = max(int(np.floor(need_s / dt + 1e-9)) + 1, 10)  # grid samples
     # Shift s pairs sample i of a with sample j = i - s of b; since ga[i] = ga0 + i dt and
     # gb[j] = gb0 + j dt, the offset gb[j] - ga[i] is (gb0 - ga0) - s dt.
     shifts = np.arange(-(nb_ - need), na_ - need + 1)
     r_all = lagged_correlation(sa, sb, shifts)
-    ok = (np.minimum(na_, nb_ + shifts) - np.maximum(0, shifts)) >= need
+    i0, i1 = np.maximum(0, shifts), np.minimum(na_, nb_ + shifts)
+    ok = (i1 - i0) >= need
     if max_offset_s is not None:
         ok &= np.abs((gb[0] - ga[0]) - shifts * dt) <= max_offset_s
     if not ok.any():
-        raise TrocarposeError("streams do not overlap enough to synchronise (try a larger --max-offset or longer recordings)")
+        raise TrocarposeError(f"streams do not overlap by {need_s:.3g} s anywhere to synchronise (try a larger "
+                              "--max-offset or longer recordings)")
+    ok &= window_rms(sa, i0, i1) >= min_motion * window_rms(sa, [0], [na_])
+    ok &= window_rms(sb, i0 - shifts, i1 - shifts) >= min_motion * window_rms(sb, [0], [nb_])
+    if not ok.any():
+        raise TrocarposeError(f"at every lag within --max-offset where the streams overlap by {need_s:.3g} s or more, one "
+                              f"of them hardly moves (under {min_motion:g}x its motion over the whole recording): nothing "
+                              "to synchronise on; give --offset")
     scores = dict(zip(shifts[ok].tolist(), r_all[ok].tolist()))
     k = int(np.argmax(np.where(ok, r_all, -np.inf)))
     r0, s0 = float(r_all[k]), int(shifts[k])
@@ -353,8 +399,9 @@ def estimate_clock_offset(
     if refine is None:
         refine = signal == "position"
     if refine:
-        need_a = max(int(min_overlap * len(a)), 10)  # in a's own samples, not grid steps: a 30-Hz camera has
-        # a third as many samples as the 0.01-s grid, and the refinement used to find none enough
+        # in a's own samples, not grid steps: a 30-Hz camera has a third as many samples as the
+        # 0.01-s grid, and the refinement used to find none enough; 10 % spare for a's dropouts
+        need_a = max(int(0.9 * need_s / float(np.median(np.diff(a.t)))), 10)
         # b is interpolated at a's times, and the noise left after linear interpolation depends
         # on where each time falls between b's samples (least where it lands on one): at the true
         # offset of a 30-Hz and a 40-Hz stream every third frame lands on a sample, which pulled
