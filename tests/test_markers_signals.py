@@ -281,3 +281,20 @@ def test_clock_search_skips_overlaps_where_a_stream_lies_still():
     got = window_rms(x, [0, 10, 20, 5], [50, 30, 21, 5])
     want = [np.sqrt(x[i:j].var(axis=0).sum()) if j > i else 0.0 for i, j in ((0, 50), (10, 30), (20, 21), (5, 5))]
     np.testing.assert_allclose(got, want, atol=1e-12)
+
+
+def test_an_empty_coordinate_column_is_named_with_its_file(tmp_path):
+    """An EM file whose z_mm is empty in every row was 'too few valid samples (300 estimate, 0
+    EM)', naming neither the file nor the column."""
+    from trocarpose.markers.evaluate import evaluate_em
+
+    t = np.arange(0, 10, 1 / 30)
+    est = TimeSeries(t, _sines(t), name="est.csv")
+    p = tmp_path / "em_noz.csv"
+    p.write_text("timestamp_s,x_mm,y_mm,z_mm\n" + "".join(f"{x + 2:.4f},{a:.4f},{b:.4f},\n" for x, (a, b, _) in
+                                                            zip(t, _sines(t))))
+    with pytest.raises(TrocarposeError, match=r"em_noz.csv: column z_mm has no numbers \(all 300 rows empty or NaN\)"):
+        evaluate_em(est, read_timeseries(p), np.eye(4))
+    est.xyz[:, 0] = np.nan
+    with pytest.raises(TrocarposeError, match="est.csv: column x_mm has no numbers"):
+        evaluate_em(est, TimeSeries(t + 2, _sines(t)), np.eye(4))

@@ -8,8 +8,8 @@ import numpy as np
 
 from ..errors import TrocarposeError
 from .metrics import error_table
-from .signals import (TimeSeries, drop_nan, estimate_clock_offset, median_spacing, overlap_s, resample, savgol,
-                      sort_unique, synchronise)
+from .signals import (TimeSeries, drop_nan, estimate_clock_offset, median_spacing, overlap_s, require_numbers,
+                      resample, savgol, sort_unique, synchronise)
 
 
 STATUSES = ("measured", "predicted", "lost")  # what `markers track` writes
@@ -204,6 +204,8 @@ def evaluate_em(
     status = _status(est)
     lost = status == "lost"
     cam = est.subset(~lost)
+    require_numbers(cam)  # an estimate lost in every row is said below, as a count
+    require_numbers(em)
     cam, n_est_nan = drop_nan(cam)
     n_em = len(em)
     em, n_em_nan = drop_nan(em)

@@ -177,6 +177,14 @@ def drop_nan(ts: TimeSeries) -> tuple[TimeSeries, int]:
     return ts.subset(ok), int((~ok).sum())
 
 
+def require_numbers(ts: TimeSeries) -> None:
+    """TrocarposeError naming the file and column when a column (timestamp or coordinate) holds
+    no number in any row: an empty z_mm column otherwise left no valid row, said as a count."""
+    for col, v in (("timestamp_s", ts.t), *zip(XYZ, ts.xyz.T)):
+        if len(ts) and not np.isfinite(v).any():
+            raise TrocarposeError(f"{ts.name or 'stream'}: column {col} has no numbers (all {len(ts)} rows empty or NaN)")
+
+
 def sort_unique(ts: TimeSeries) -> TimeSeries:
     """Sorted by time with repeated rows removed, as interpolation needs.  Two rows at one time
     with different positions are a TrocarposeError: which one is right cannot be known."""
