@@ -298,3 +298,17 @@ def test_an_empty_coordinate_column_is_named_with_its_file(tmp_path):
     est.xyz[:, 0] = np.nan
     with pytest.raises(TrocarposeError, match="est.csv: column x_mm has no numbers"):
         evaluate_em(est, TimeSeries(t + 2, _sines(t)), np.eye(4))
+
+
+@pytest.mark.parametrize("refine", [True, False])
+def test_clock_offset_stays_within_max_offset(refine):
+    """A true offset past --max-offset: the best lag sits at the bound, and neither the position
+    refinement (one dt either side, unclipped: 5.51 s for 5.5) nor the parabola may leave it."""
+    rng = np.random.default_rng(1)
+    ta, tb = np.arange(0, 12, 1 / 30), np.arange(-1, 13, 1 / 40)
+    a = TimeSeries(ta, _motion(ta) + rng.normal(0, 0.05, (len(ta), 3)))
+    for true in (5.8045, -5.8045):
+        b = TimeSeries(tb + true, _motion(tb) + rng.normal(0, 0.28, (len(tb), 3)))
+        off, _ = estimate_clock_offset(a, b, signal="position", max_offset_s=5.5, refine=refine)
+        assert abs(off) <= 5.5 and abs(off) > 5.4, (true, off)
+        assert abs(estimate_clock_offset(a, b, signal="position", refine=refine)[0] - true) < 0.02

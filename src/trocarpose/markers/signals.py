@@ -434,8 +434,13 @@ def estimate_clock_offset(
         costs = np.array([cost(x) for x in lags])
         if np.isfinite(costs).any():
             best_lag = float(lags[int(np.argmin(costs))])
-            res = minimize_scalar(cost, bounds=(best_lag - dt, best_lag + dt), method="bounded", options={"xatol": 1e-5})
+            lo, hi = best_lag - dt, best_lag + dt
+            if max_offset_s is not None:  # a best lag at the bound must not be refined past it
+                lo, hi = max(lo, -max_offset_s), min(hi, max_offset_s)
+            res = minimize_scalar(cost, bounds=(lo, hi), method="bounded", options={"xatol": 1e-5})
             offset = float(res.x) if np.isfinite(res.fun) and res.fun <= np.nanmin(costs) else best_lag
+    if max_offset_s is not None:  # the parabola's sub-sample step can also cross it
+        offset = float(np.clip(offset, -max_offset_s, max_offset_s))
     return float(offset), float(r0)
 
 
