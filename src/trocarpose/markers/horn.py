@@ -84,8 +84,9 @@ class Registration:
 
         One bad centroid (a mis-touched pointer, a marker read once and wrong) is in every other
         leave-one-out fit and inflates them all, so its own leave-one-out error does not stand
-        apart (10 mm off among 6: 4.3 mm against 2-4 mm for the good ones); what does is the fit
-        without it, whose FRE falls to the noise (3.05 -> 0.10 mm).  The drop is scored against
+        apart (10 mm off among 6: 9.8 mm against the others' 0.5-3.8 mm, 3x their median); what
+        does is the fit without it, whose FRE falls to the noise (3.05 -> 0.14 mm, 3.0-3.3 mm
+        without any other).  The drop is scored against
         that noise as an F statistic, (RSS − RSS_k)/3 over RSS_k/(3(K−1) − p), with p = 6 (7
         with the scale) parameters, above its 1 − alpha/K quantile (Bonferroni over the K
         fiducials).  With 4 fiducials the other 3 leave 3 degrees of freedom (their side
