@@ -527,3 +527,28 @@ def test_training_asks_which_object_is_the_trocar(tmp_path, capsys):
     assert c1 != c2 and len(np.load(c2)["img"]) == 1
     with pytest.raises(TrocarposeError, match="pass --obj-id"):
         mine([str(ds)], "train", None, dict(VERIFY_DEFAULTS, candidate_threshold=0.1), progress=False)
+
+
+def test_resume_rule_units():
+    """settle_resumed keeps a left-out option, follows a typed one, ties --val-split to the --val
+    it belongs to; a mining option an older run did not record is no change."""
+    import argparse
+    import io
+    from contextlib import redirect_stderr
+
+    from trocarpose.cli.options import left_out, settle_resumed
+    from trocarpose.detect.train import _changed_settings
+
+    opts = (("lr", "--lr"), ("val", "--val"), ("val_split", "--val-split"))
+    rec = {"lr": 1e-3, "val": ["/a", "/b"], "val_split": "test"}
+    for typed_val, want in ((None, (["/a", "/b"], "test")), (["/c"], (["/c"], "val"))):
+        a = argparse.Namespace(lr=left_out(2e-3), val=typed_val, val_split=left_out("val"))
+        err = io.StringIO()
+        with redirect_stderr(err):
+            kept = settle_resumed(a, rec, opts, "train x", tied={"val_split": "val"})
+        assert (a.val, a.val_split) == want and a.lr == 1e-3 and type(a.val_split) is str
+        assert ("--val /a --val /b" in err.getvalue()) == (typed_val is None) and "lr" in kept
+    old = {"train": {"hard_negatives": {"images": 5, "every": 4, "fraction": 0.2, "threshold": 0.15}}}
+    new = {"detector": {}, "train": {"hard_negatives": dict(old["train"]["hard_negatives"], positive_fraction=0.0,
+                                                            positive_threshold=0.5)}}
+    assert _changed_settings(json.dumps(old), new) == []

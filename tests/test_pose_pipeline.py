@@ -599,3 +599,35 @@ def test_a_pose_run_resumed_with_resume_alone_keeps_its_settings(tiny_bop, tmp_p
         "warning: resuming with --epochs 2"]
     cfg = json.loads((run / "config.json").read_text())
     assert (cfg["lr"], cfg["batch"], cfg["shift_jitter"], cfg["steps_per_epoch"], cfg["epochs"]) == (1e-3, 8, 0.05, 2, 2)
+
+
+def test_a_resumed_run_keeps_its_val_until_told_and_names_a_moved_one(tiny_bop, tiny_val, tmp_path, capsys):
+    """Left out, --val is the run's own (a typed --val-fraction is then said to be ignored);
+    --no-val switches to a hold-out (best.pt chosen afresh); a kept --val that has since moved is
+    an error that says it was the run's own and how to go on."""
+    from argparse import Namespace
+
+    from trocarpose.errors import TrocarposeError
+    from trocarpose.pose.train import train_pose
+
+    val = shutil.copytree(tiny_val, tmp_path / "val")
+    run = tmp_path / "run"
+    args = _train(tiny_bop, run, val=[str(val)])
+    capsys.readouterr()
+    again = dict(vars(args), resume=True, val=None, val_split=None)
+    assert train_pose(Namespace(**dict(again, epochs=2, val_fraction=0.3))) == 0
+    err = capsys.readouterr().err
+    assert "--val-fraction ignored: the run validates on its own --val" in err
+    assert json.loads((run / "config.json").read_text())["val"] == [str(val.resolve())]
+    assert train_pose(Namespace(**dict(again, epochs=3, val=[]))) == 0  # --no-val
+    err = capsys.readouterr().err
+    assert "the validation data changed: best.pt is chosen afresh" in err
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["val"] == [] and cfg["holdout"]
+    # back on --val, then the folder moves: the next resume names it as the run's own
+    assert train_pose(Namespace(**dict(again, epochs=4, val=[str(val)]))) == 0
+    shutil.rmtree(val)
+    capsys.readouterr()
+    with pytest.raises(TrocarposeError, match=r"--val .*: folder not found \(the run's own, kept by --resume\); "
+                                              r"give --val DIR, or --no-val"):
+        train_pose(Namespace(**dict(again, epochs=5)))

@@ -143,3 +143,30 @@ def test_no_candidate_at_the_threshold_is_one_line(tiny_verifier, capsys):
                "--threads", "1", "--candidate-threshold", "0.9999"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and "the detector found no candidate at or above --candidate-threshold 0.9999" in err[-1]
+
+
+def test_a_resumed_verifier_says_what_changed_and_a_refused_one_changes_nothing(tiny_verifier, tmp_path, capsys):
+    """Other validation data restart the choice of best.pt (as in the other trainers); a session
+    refused before training leaves config.json as it was (it is an older run's only record); a
+    detector other than the run's is said."""
+    from trocarpose.cli import main
+
+    root, run0 = tiny_verifier
+    run = tmp_path / "run"
+    shutil.copytree(run0, run, ignore=shutil.ignore_patterns("cache"))
+    before = (run / "config.json").read_bytes()
+    data = ["train", "verifier", "--data", str(root / "data"), "--out", str(run)]
+    assert main(data + ["--epochs", "9", "--batch", "256", "--lr", "0.01", "--resume"]) == 2
+    assert "fewer than --batch 256" in capsys.readouterr().err
+    assert (run / "config.json").read_bytes() == before
+    ck = torch.load(run / "last.pt", weights_only=True)
+    epoch = int(ck["epoch"])
+    ck["session"]["detector_sha256"] = "0" * 64  # as if mined by another detector
+    torch.save(ck, run / "last.pt")
+    assert main(["synth", "--out", str(tmp_path / "val"), "--count", "4", "--seed", "11", "--split", "val",
+                 "--workers", "1", "--no-progress"]) == 0
+    assert main(data + ["--epochs", str(epoch + 1), "--val", str(tmp_path / "val"), "--resume"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: resuming with another detector" in err
+    assert "warning: resuming with --val" in err and "the validation data changed: best.pt is chosen afresh" in err
+    assert json.loads((run / "config.json").read_text())["lr"] != 0.01  # the refused session's was not kept

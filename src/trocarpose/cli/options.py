@@ -129,28 +129,56 @@ def was_typed(value) -> bool:
     return value is not None and not isinstance(value, _LeftOut)
 
 
-def settle_resumed(args, recorded: dict | None, options, what: str) -> list[str]:
+def settle_resumed(args, recorded: dict | None, options, what: str, tied: dict | None = None) -> set[str]:
     """Fill each training option the command left out from the run it resumes, so that
     ``--resume`` alone continues the run as it was (a stage that changes a setting types it).
 
     ``args``: the parsed command, changed in place; an option is left out where its value is None
     or its :func:`left_out` default.  ``recorded``: the run's settings by name (its last
     session's), or None for a new run or a checkpoint too old to say.  ``options``: (name, flag)
-    pairs.  Every marked default is made a plain value (checkpoints load with
-    ``weights_only=True``, which refuses foreign classes).  Returns the "--flag value" of each
-    setting taken from the run that differs from this command's default, and says them on one line.
+    pairs.  ``tied``: name -> the option it belongs to, kept only where that one is kept too (a
+    --val-split is the old --val's, not a newly typed one's).  Every marked default is made a plain
+    value (checkpoints load with ``weights_only=True``, which refuses foreign classes).  Says on
+    one line the settings taken from the run that differ from this command's defaults; returns
+    the names of all taken from it.
     """
-    kept = []
+    kept, said = set(), []
     for name, flag in options:
         v = getattr(args, name, None)
         r = recorded.get(name) if recorded else None
-        if not was_typed(v) and r is not None and r != []:
+        if not was_typed(v) and r is not None and r != [] and (tied or {}).get(name) in (None, *kept):
             setattr(args, name, list(r) if isinstance(r, list) else r)
+            kept.add(name)
             if r != v:
-                kept.append(f"{flag} {' '.join(map(str, r)) if isinstance(r, list) else r}")
+                said.append(" ".join(f"{flag} {x}" for x in r) if isinstance(r, list) else f"{flag} {r}")
     for name, v in vars(args).items():
         if isinstance(v, _LeftOut):
             setattr(args, name, type(v).__mro__[2](v))
-    if kept:
-        print(f"{what}: resuming with the run's own {', '.join(kept)} (left out of this command)", file=sys.stderr)
+    if said:
+        print(f"{what}: resuming with the run's own {', '.join(said)} (left out of this command)", file=sys.stderr)
     return kept
+
+
+def check_kept(args, kept: set[str]) -> None:
+    """Errors about settings :func:`settle_resumed` took from the run, which the command never
+    named: a validation folder since moved, a CUDA device on a machine without one."""
+    from pathlib import Path
+
+    if "val" in kept:
+        gone = [v for v in args.val if not Path(v).is_dir()]
+        if gone:
+            raise TrocarposeError(f"--val {gone[0]}: folder not found (the run's own, kept by --resume); give "
+                                  "--val DIR, or --no-val to validate on a hold-out of --data")
+    if "device" in kept and args.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise TrocarposeError("--device cuda (the run's own, kept by --resume): no CUDA device available to "
+                                  "PyTorch here; give --device cpu")
+
+
+def no_record_note(what: str, where) -> None:
+    """Say that a resumed run's own settings are unknown (a checkpoint from before they were kept
+    in it, and no readable config.json): the options left out take their defaults."""
+    print(f"{what}: {where} is missing or unreadable and the checkpoint predates its own record of the "
+          "settings: the options left out of this command take their defaults, not the run's", file=sys.stderr)

@@ -9,6 +9,9 @@ from ..cli.options import BATCH, FRACTION, NONNEGATIVE_INT, POSITIVE, POSITIVE_I
 from ..cli.options import left_out as _lo
 
 
+NO_VAL_HELP = "validate on a hold-out of --data (a resumed run that validated on --val keeps it unless told)"
+
+
 def _common_train_args(p: argparse.ArgumentParser, epochs: int = 30, batch: int = 16) -> None:
     p.add_argument("--data", action="append", required=True, metavar="DIR",
                    help="BOP training dataset; repeat to mix several (e.g. synthetic + real)")
@@ -29,6 +32,7 @@ def _common_train_args(p: argparse.ArgumentParser, epochs: int = 30, batch: int 
 def _detector_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val", action="append", default=None, metavar="DIR",
                    help="validation BOP dataset(s) (default: 5%% of the training images are held out)")
+    p.add_argument("--no-val", dest="val", action="store_const", const=[], help=NO_VAL_HELP)
     p.add_argument("--val-split", default=_lo("val"), help="split of the --val datasets (default: val; falls back "
                    "to test, then train)")
     p.add_argument("--split", default=_lo("train"), help="split of the --data datasets (default: train)")
@@ -137,6 +141,7 @@ def register(subparsers) -> None:
                     help="folder with the detector.onnx whose candidates are verified (default: shipped models)")
     pv.add_argument("--val", action="append", default=None, metavar="DIR",
                     help="validation BOP dataset(s) (default: 10%% of the training images are held out)")
+    pv.add_argument("--no-val", dest="val", action="store_const", const=[], help=NO_VAL_HELP)
     pv.add_argument("--val-split", default=_lo("val"), help="split of the --val datasets (default: val)")
     pv.add_argument("--split", default=_lo("train"), help="split of the --data datasets (default: train)")
     pv.add_argument("--lr", type=POSITIVE, default=_lo(3e-3), help="peak AdamW learning rate (default: 3e-3)")

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cli.options import settle_resumed
+from ..cli.options import check_kept, settle_resumed
 from ..errors import TrocarposeError, no_progress, require_torch
 from ..models import export_onnx
 from .data import DetSample, load_detection_samples, read_image, training_example
@@ -260,8 +260,11 @@ def _changed_settings(old_json: str | None, new: dict) -> list[str]:
                       ("device", "--device"), ("epochs", "--epochs"), ("keep_every", "--keep-every"),
                       ("obj_id", "--obj-id")):
         # (the hold-out list itself is not a setting: a resumed run keeps it; a key the old run did
-        # not record is not a change)
-        if key in a and a.get(key) != b.get(key):
+        # not record is not a change, in the mining options too)
+        new = b.get(key)
+        if key == "hard_negatives" and isinstance(a.get(key), dict) and isinstance(new, dict):
+            new = {k: v for k, v in new.items() if k in a[key]}
+        if key in a and a.get(key) != new:
             why = RESUME_EFFECTS.get(key)
             out.append(f"{flag} {b.get(key)} (the run so far: {a.get(key)})" + (f": {why}" if why else ""))
     if (not isinstance(b.get("val"), list) and not a.get("holdout")
@@ -335,7 +338,9 @@ def train_detector(args) -> int:
         if ck.get("kind") != "detector":
             raise TrocarposeError(f"{last}: not a detector checkpoint (kind={ck.get('kind')})")
     args = argparse.Namespace(**vars(args))  # (the caller's namespace stays as it was parsed)
-    settle_resumed(args, _recorded(ck.get("config") if ck else None), SETTLED_ON_RESUME, "train detector")
+    kept = settle_resumed(args, _recorded(ck.get("config") if ck else None), SETTLED_ON_RESUME, "train detector",
+                          tied={"val_split": "val"})
+    check_kept(args, kept)
     torch.set_num_threads(max(1, int(getattr(args, "threads", 2))))
     if ck is not None:
         if int(ck["epoch"]) >= args.epochs:  # nothing to do: said before any data is read
@@ -469,6 +474,8 @@ def train_detector(args) -> int:
                                            args.seed * 1000 + epoch, threads=max(1, int(args.threads)),
                                            positive_threshold=hn["positive_threshold"])
                 _save_hard(hard_file, mined, train, block, hard_meta)
+                # trained on as saved (to 0.01 px), so that a run resumed from the file is the same run
+                mined = tuple({i: np.round(v, 2) for i, v in m.items()} for m in mined)
             data.hard, data.hard_pos = mined
             print(f"epoch {epoch + 1}: {sum(len(v) for v in data.hard.values())} hard negatives in "
                   f"{len(data.hard)} of {min(hn['images'], len(train))} mined images; "

@@ -25,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..cli.options import settle_resumed, was_typed
+from ..cli.options import check_kept, no_record_note, settle_resumed, was_typed
 from ..errors import TrocarposeError, no_progress, require_torch
 from ..models import export_onnx
 from .export import RESUME_EFFECTS, read_checkpoint
@@ -228,15 +228,19 @@ def _plot(history: list[dict], path: Path) -> None:
 # (option name, flag) of the settings a resumed run keeps from its last session where the command leaves them out
 SETTLED_ON_RESUME = (("epochs", "--epochs"), ("batch", "--batch"), ("lr", "--lr"), ("seed", "--seed"),
                      ("device", "--device"), ("threads", "--threads"), ("split", "--split"), ("val", "--val"),
-                     ("val_split", "--val-split"), ("neg_per_pos", "--neg-per-pos"), ("obj_id", "--obj-id"))
+                     ("val_split", "--val-split"), ("neg_per_pos", "--neg-per-pos"), ("obj_id", "--obj-id"),
+                     ("detector", "--detector"))
 
 
-def _session(args) -> dict:
+def _session(args, detector_sha256: str | None = None) -> dict:
     """A session's settings as its checkpoint and config.json record them (``val``: the resolved
-    folders, or the hold-out's description)."""
+    folders, or the hold-out's description; ``detector``: the folder given, None for the shipped one)."""
     out = {name: getattr(args, name) for name, _ in SETTLED_ON_RESUME}
     out["val"] = [str(Path(d).resolve()) for d in args.val] if args.val else "10% of the images held out"
     out["val_split"] = args.val_split if args.val else None
+    out["detector"] = str(Path(args.detector).resolve()) if args.detector else None
+    if detector_sha256 is not None:
+        out["detector_sha256"] = detector_sha256
     return out
 
 
@@ -253,10 +257,7 @@ def _recorded(ck: dict | None, out: Path) -> dict | None:
             return None
         if not isinstance(rec, dict):
             return None
-    rec = dict(rec)
-    if not isinstance(rec.get("val"), list):
-        rec.pop("val", None)
-    return rec
+    return dict(rec)
 
 
 def train_verifier(args) -> int:
@@ -278,7 +279,12 @@ def train_verifier(args) -> int:
     typed = argparse.Namespace(**vars(args))
     args = argparse.Namespace(**vars(args))  # (the caller's namespace stays as it was parsed)
     recorded = _recorded(ck, out)
-    settle_resumed(args, recorded, SETTLED_ON_RESUME, "train verifier")
+    if ck is not None and recorded is None:
+        no_record_note("train verifier", out / "config.json")
+    settleable = None if recorded is None else {k: v for k, v in recorded.items()
+                                                if k != "val" or isinstance(v, list)}  # (not the hold-out's text)
+    kept = settle_resumed(args, settleable, SETTLED_ON_RESUME, "train verifier", tied={"val_split": "val"})
+    check_kept(args, kept)
     now = _session(args)
     for name, flag in SETTLED_ON_RESUME:  # typed and not the run's: followed, and said
         if was_typed(getattr(typed, name)) and recorded and name in recorded and now[name] != recorded[name]:
@@ -299,6 +305,11 @@ def train_verifier(args) -> int:
     torch.set_num_threads(max(1, int(args.threads)))
     device = torch.device(args.device)
     detector = Detector.from_dir(args.detector, threads=int(args.threads), verify=False)
+    det_sha = hashlib.sha256(Path(detector.onnx_path).read_bytes()).hexdigest()
+    if recorded and recorded.get("detector_sha256") not in (None, det_sha):
+        print(f"warning: resuming with another detector ({detector.onnx_path}, sha256 {det_sha[:12]}) than the run's "
+              f"(sha256 {str(recorded['detector_sha256'])[:12]}): its candidates are mined anew, and the verifier "
+              "learns that detector's look-alikes from here on", file=sys.stderr)
     cfg = dict(ck["config"]) if ck is not None else {**DEFAULTS, "candidate_threshold": float(args.candidate_threshold),
                                                      "width": 16}
     if args.val:  # the threshold and best.pt would be chosen on training images
@@ -331,15 +342,13 @@ def train_verifier(args) -> int:
     if n_pos == 0 or n_neg == 0:
         raise TrocarposeError(f"{', '.join(map(str, args.data))}: mining gave {n_pos} positive and {n_neg} negative candidates; "
                               "both are needed (more images, or a lower --candidate-threshold)")
-    det_sha = hashlib.sha256(Path(detector.onnx_path).read_bytes()).hexdigest()
     run_cfg = {"kind": "verifier", **cfg, "detector_onnx": str(detector.onnx_path), "detector_sha256": det_sha,
                "data": [str(Path(d).resolve()) for d in args.data], "split": args.split,
                "val": [str(Path(d).resolve()) for d in args.val] if args.val else "10% of the images held out",
                "n_train": {"positive": n_pos, "negative": n_neg},
                "n_val": {"positive": int((val["label"] == 1).sum()), "negative": int((val["label"] == 0).sum()),
                          "ground_truth": int(val["n_gt"].sum())},
-               **_session(args), "command": " ".join(["trocarpose"] + sys.argv[1:])}
-    (out / "config.json").write_text(json.dumps(run_cfg, indent=2) + "\n")
+               **_session(args, det_sha), "command": " ".join(["trocarpose"] + sys.argv[1:])}
 
     torch.manual_seed(args.seed)
     net = _net(int(cfg.get("width", 16))).to(device)
@@ -350,6 +359,10 @@ def train_verifier(args) -> int:
         opt.load_state_dict(ck["optimizer"])
         history, start, best_f1, step = list(ck["history"]), int(ck["epoch"]), float(ck["best_f1"]), int(ck["step"])
         print(f"resuming {out} after epoch {start}", file=sys.stderr)
+        if recorded and "val" in recorded and recorded["val"] != now["val"]:
+            best_f1 = -1.0  # an F1 on other validation candidates is no bar to beat
+            print("train verifier: the validation data changed: best.pt is chosen afresh from this epoch on",
+                  file=sys.stderr)
     ds_train, ds_val = _Crops(train, cfg, True, args.seed), _Crops(val, cfg, False, args.seed)
     pos_idx, neg_idx = np.flatnonzero(train["label"] == 1), np.flatnonzero(train["label"] == 0)
     # Each epoch: every positive and a fresh random draw of at most --neg-per-pos negatives per
@@ -359,6 +372,7 @@ def train_verifier(args) -> int:
         raise TrocarposeError(f"{', '.join(map(str, args.data))}: mining gave {n_pos} positive and {n_neg} negative candidates, "
                               f"{n_pos + n_neg_epoch} per epoch, fewer than --batch {args.batch}; use more images "
                               "or a smaller --batch")
+    (out / "config.json").write_text(json.dumps(run_cfg, indent=2) + "\n")  # (a refused session leaves it as it was)
     steps = max(1, (n_pos + n_neg_epoch) // args.batch)
     total = steps * args.epochs
     pos_weight = torch.tensor([n_neg_epoch / n_pos], device=device)
@@ -410,7 +424,7 @@ def train_verifier(args) -> int:
         _plot(history, out / "training.png")
         state = {"kind": "verifier", "epoch": epoch + 1, "model": net.state_dict(), "optimizer": opt.state_dict(),
                  "config": cfg, "history": history, "best_f1": max(best_f1, op["f1"]), "step": step,
-                 "session": _session(args),
+                 "session": _session(args, det_sha),
                  "threshold": op["threshold"], "detector_sha256": det_sha}
         if op["f1"] > best_f1:
             best_f1 = op["f1"]

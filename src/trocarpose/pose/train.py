@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cli.options import BATCH, FRACTION, NONNEGATIVE, NONNEGATIVE_INT, POSITIVE, THREADS, bounded, settle_resumed
+from ..cli.options import (BATCH, FRACTION, NONNEGATIVE, NONNEGATIVE_INT, POSITIVE, THREADS, bounded, check_kept,
+                           no_record_note, settle_resumed, was_typed)
 from ..cli.options import left_out as _lo
 from ..detect.export import RESUME_EFFECTS, read_checkpoint
 from ..errors import TrocarposeError, no_progress, require_torch
@@ -62,8 +63,11 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=BATCH, default=_lo(96), help="batch size (default 96: InfoNCE wants many samples)")
     p.add_argument("--val", action="append", default=None, metavar="DIR",
                    help="validation BOP dataset(s) (default: --val-fraction of the training crops)")
+    p.add_argument("--no-val", dest="val", action="store_const", const=[],
+                   help="validate on --val-fraction of the --data crops (a resumed run that validated on --val "
+                   "keeps it unless told)")
     p.add_argument("--val-split", default=None, help="split of the --val datasets (default: the only/first one)")
-    p.add_argument("--val-fraction", type=VAL_FRACTION, default=0.05,
+    p.add_argument("--val-fraction", type=VAL_FRACTION, default=_lo(0.05),
                    help="held-out fraction without --val (default 0.05; a resumed run keeps the crops it held out)")
     p.add_argument("--split", default=_lo("train"), help="split of the --data datasets (default: train)")
     p.add_argument("--lr", type=POSITIVE, default=_lo(2e-3), help="peak AdamW learning rate (default 2e-3)")
@@ -98,7 +102,7 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache-dir", default=None, help="crop-cache folder (default RUNDIR/cache)")
     p.add_argument("--threads", type=THREADS, default=_lo(2), help="CPU threads for torch (default 2)")
     p.add_argument("--steps-per-epoch", type=NONNEGATIVE_INT, default=_lo(0), help="batches per epoch (default: one pass)")
-    p.add_argument("--max-minutes", type=NONNEGATIVE, default=0.0,
+    p.add_argument("--max-minutes", type=NONNEGATIVE, default=_lo(0.0),
                    help="stop after the epoch that crosses this wall time of this session (0: no limit); resume "
                         "later. It also paces the learning rate and the positives' curriculum by the clock, so "
                         "such a run is not bitwise reproducible")
@@ -174,7 +178,7 @@ FOLLOWED_ON_RESUME = (("seed", "--seed"), ("lr", "--lr"), ("batch", "--batch"), 
                       ("shift_jitter", "--shift-jitter"), ("scale_jitter", "--scale-jitter"),
                       ("wide_jitter", "--wide-jitter"), ("min_visib", "--min-visib"),
                       ("partial_weight", "--partial-weight"), ("partial_below", "--partial-below"),
-                      ("data", "--data"), ("val", "--val"), ("obj_id", "--obj-id"))
+                      ("data", "--data"), ("val", "--val"), ("obj_id", "--obj-id"), ("max_minutes", "--max-minutes"))
 
 
 SETTLED_ON_RESUME = tuple(o for o in FOLLOWED_ON_RESUME if o[0] != "data") + (
@@ -506,7 +510,14 @@ def train_pose(args) -> int:
         if ckpt.get("kind") != "pose":
             raise TrocarposeError(f"{ckpt_path}: not a pose checkpoint (kind={ckpt.get('kind')!r})")
     args = argparse.Namespace(**vars(args))  # (the caller's namespace stays as it was parsed)
-    settle_resumed(args, _recorded(ckpt, out), SETTLED_ON_RESUME, "train pose")
+    fraction_typed = was_typed(getattr(args, "val_fraction", None))
+    if ckpt is not None and not ckpt.get("session") and _read_config(out / "config.json") is None:
+        no_record_note("train pose", out / "config.json")
+    kept = settle_resumed(args, _recorded(ckpt, out), SETTLED_ON_RESUME, "train pose", tied={"val_split": "val"})
+    check_kept(args, kept)
+    if "val" in kept and fraction_typed:
+        print(f"warning: --val-fraction ignored: the run validates on its own --val (give --no-val for a hold-out "
+              "of the --data crops)", file=sys.stderr)
     torch.set_num_threads(int(_arg(args, "threads", 2)))
     device = torch.device(_arg(args, "device", "cpu"))
     if device.type == "cuda" and not torch.cuda.is_available():
