@@ -881,3 +881,41 @@ def test_a_long_run_keeps_a_bounded_sample_of_its_times_and_counts_its_ids(monke
     assert "track ids: 50 ids (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, ..., 50)" in st.summary()
     st.ids = {1, 2}
     assert "track ids: 1, 2;" in st.summary()
+
+
+def _ids_follow_their_discs(tr, frames) -> dict:
+    """Track ``frames`` (lists of disc centres, disc i always listed i-th); returns id -> the set of
+    disc indices it was measured on (one each: no id moved onto another disc)."""
+    owner: dict = {}
+    for k, cs in enumerate(frames):
+        for t in tr.update(draw_frame(cs), k / 30):
+            if t.status != "predicted":
+                c = t.bbox[:2] + t.bbox[2:] / 2
+                owner.setdefault(t.track_id, set()).add(int(np.argmin([np.hypot(*(c - np.array(x))) for x in cs])))
+    return owner
+
+
+def test_a_jerk_past_the_search_regions_keeps_each_id_on_its_trocar():
+    # 60 px in one frame (3.5 boxes) puts the left disc into the right one's region and the right
+    # one outside every region: the one found went to the nearest track, the neighbour's.  Fewer
+    # found than were measured a frame ago: the whole frame is searched again, and the jump followed.
+    # (A jump of about one spacing, 50 px here, stays ambiguous: Sort._follow_view_jump.)
+    tr, _, _ = make(detect_interval=10)
+    still = [[(100, 120), (150, 120)]] * 8
+    moved = [[(160, 120), (210, 120)]] * 8
+    owner = _ids_follow_their_discs(tr, still + moved)
+    assert owner == {1: {0}, 2: {1}}, owner
+
+
+def test_a_fast_back_and_forth_shake_keeps_each_id_on_its_trocar():
+    # 30 px a frame (1.8 boxes), four frames each way: a followed pan's predictions run two steps
+    # ahead when it reverses, so the tracks are also searched where they were last seen
+    tr, _, _ = make(detect_interval=10)
+    xs, x = [], 0.0
+    for _ in range(4):
+        for step in [30.0] * 4 + [-30.0] * 4:
+            x += step
+            xs.append(x)
+    frames = [[(100, 120), (150, 120)]] * 5 + [[(100 + x, 120), (150 + x, 120)] for x in xs]
+    owner = _ids_follow_their_discs(tr, frames)
+    assert owner == {1: {0}, 2: {1}}, owner

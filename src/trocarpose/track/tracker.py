@@ -26,6 +26,9 @@ Per frame
      frame while fewer tracks are confirmed than ``expected_trocars`` (when given).
      ``full_frame="interval"`` is the simpler policy: the full frame every ``detect_interval``
      frames and whenever a confirmed track missed the previous frame or a track is tentative.
+     With regions, the full frame runs once more when they find fewer trocars than were measured
+     in the last frame (a jerk past them), and a track carried faster than a box a frame is also
+     searched at its last measured box (a pan that reverses, or brings it back into the view).
      ``detect_interval=1`` runs the full-frame detector on every frame.
 3. **Associate** detections to tracks (Hungarian on size-normalised centre distance; births after
    ``min_hits``, deaths after ``max_age``, ids reclaimed from a short memory: see :mod:`.sort`).
@@ -593,6 +596,11 @@ class Tracker:
                     grow = min(1.0 + 0.5 * lag, 4.0)
                     b = np.concatenate([b[:2] + b[2:] / 2 - b[2:] * grow / 2, b[2:] * grow])
                 (near if t.confirmed and not lag else far).append(b)
+                # A track carried faster than a box a frame (a followed pan) is also searched where
+                # it was last seen: a pan that reverses leaves the predictions two steps ahead, and
+                # one that took it out of the view brings it back near where it left
+                if t.last_box is not None and np.linalg.norm(t.kf.velocity) > max(float(t.box[2:].max()), 1.0):
+                    far.append(np.asarray(t.last_box, float))
             args = (o.roi_scale, o.roi_min_px, self._roi_multiple)
             dets = detect_in_rois(self.detector, image, far, *args)
             if near:
@@ -604,6 +612,13 @@ class Tracker:
                 self._scan_step += 1
                 dets = dets + detect_in_band(self.detector, image, self.last_band)
             dets = merge_duplicates(dets)
+            # Fewer trocars found than were measured in the last frame: one moved out of its region
+            # (a jerk of more than a region's half side) or is now hidden.  The whole frame once, or
+            # the one found is given to whichever track is nearest, perhaps its neighbour's.
+            if len(dets) < sum(1 for t in confirmed if t.time_since_update == 1):
+                dets = detect_on(self.detector, image)
+                full = True
+                self._last_full = self.frame_index
         self.last_full_frame, self.last_detections = full, dets
         return dets
 
