@@ -541,13 +541,22 @@ def test_resume_rule_units():
 
     opts = (("lr", "--lr"), ("val", "--val"), ("val_split", "--val-split"))
     rec = {"lr": 1e-3, "val": ["/a", "/b"], "val_split": "test"}
-    for typed_val, want in ((None, (["/a", "/b"], "test")), (["/c"], (["/c"], "val"))):
+    for typed_val, want in ((None, (["/a", "/b"], "test")), (["/c"], (["/c"], "val")),
+                            (["/a", "/b"], (["/a", "/b"], "test"))):  # (the same --val typed again)
         a = argparse.Namespace(lr=left_out(2e-3), val=typed_val, val_split=left_out("val"))
         err = io.StringIO()
         with redirect_stderr(err):
             kept = settle_resumed(a, rec, opts, "train x", tied={"val_split": "val"})
         assert (a.val, a.val_split) == want and a.lr == 1e-3 and type(a.val_split) is str
         assert ("--val /a --val /b" in err.getvalue()) == (typed_val is None) and "lr" in kept
+    # a kept folder that has moved is named as the run's own; so is a library caller's short Namespace
+    from trocarpose.cli.options import check_kept
+    from trocarpose.detect.verify_train import _session
+    from trocarpose.errors import TrocarposeError
+
+    with pytest.raises(TrocarposeError, match=r"--detector /nowhere: folder not found \(the run's own"):
+        check_kept(argparse.Namespace(detector="/nowhere", val=None, device="cpu"), {"detector"})
+    assert _session(argparse.Namespace(val=None, detector=None))["obj_id"] is None
     old = {"train": {"hard_negatives": {"images": 5, "every": 4, "fraction": 0.2, "threshold": 0.15}}}
     new = {"detector": {}, "train": {"hard_negatives": dict(old["train"]["hard_negatives"], positive_fraction=0.0,
                                                             positive_threshold=0.5)}}

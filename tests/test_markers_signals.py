@@ -312,3 +312,24 @@ def test_clock_offset_stays_within_max_offset(refine):
         off, _ = estimate_clock_offset(a, b, signal="position", max_offset_s=5.5, refine=refine)
         assert abs(off) <= 5.5 and abs(off) > 5.4, (true, off)
         assert abs(estimate_clock_offset(a, b, signal="position", refine=refine)[0] - true) < 0.02
+
+
+def test_clock_search_keeps_the_procedure_of_a_tracker_carried_in_and_out():
+    """An EM recording whose first and last 5 s carry the sensor 300 mm into and out of the field:
+    measured against the whole recording's motion, the procedure itself looked still and the
+    true lag was discarded (16.05 s for 2.345 s, RMSE 101 mm); against the noise it is kept."""
+    rng = np.random.default_rng(1)
+
+    def motion(t):
+        return np.stack([8 * np.sin(0.7 * t) + 4 * np.sin(2.3 * t + 1), 6 * np.cos(0.5 * t) + 3 * np.sin(1.7 * t),
+                         150 + 5 * np.sin(0.9 * t + 2)], 1)
+
+    te = np.arange(0, 40, 1 / 40)
+    away = np.clip(1 - te / 5, 0, 1) + np.clip((te - 35) / 5, 0, 1)
+    em = TimeSeries(te - 10 + 2.345, motion(te) + away[:, None] * [300.0, 0, 0] + rng.normal(0, 0.2, (len(te), 3)))
+    tc = np.arange(0, 20, 1 / 30)
+    cam = TimeSeries(tc, motion(tc + 10) + rng.normal(0, 0.3, (len(tc), 3)))
+    off, r = estimate_clock_offset(cam, em, signal="position", max_offset_s=20.0)
+    assert abs(off - 2.345) < 0.003 and r > 0.99, (off, r)
+    off, r = estimate_clock_offset(cam, em, signal="speed", max_offset_s=20.0)  # (a weaker signal)
+    assert abs(off - 2.345) < 0.1, (off, r)

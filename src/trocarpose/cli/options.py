@@ -146,7 +146,10 @@ def settle_resumed(args, recorded: dict | None, options, what: str, tied: dict |
     for name, flag in options:
         v = getattr(args, name, None)
         r = recorded.get(name) if recorded else None
-        if not was_typed(v) and r is not None and r != [] and (tied or {}).get(name) in (None, *kept):
+        tie = (tied or {}).get(name)
+        # (a --val typed again as the run had it keeps its --val-split too)
+        tie_held = tie is None or tie in kept or _same_paths(getattr(args, tie, None), (recorded or {}).get(tie))
+        if not was_typed(v) and r is not None and r != [] and tie_held:
             setattr(args, name, list(r) if isinstance(r, list) else r)
             kept.add(name)
             if r != v:
@@ -159,6 +162,15 @@ def settle_resumed(args, recorded: dict | None, options, what: str, tied: dict |
     return kept
 
 
+def _same_paths(a, b) -> bool:
+    """Whether two lists of folders name the same ones (as typed vs as a run recorded them, resolved)."""
+    from pathlib import Path
+
+    if not (isinstance(a, list) and isinstance(b, list)) or not a:
+        return False
+    return [str(Path(x).resolve()) for x in a] == [str(Path(x).resolve()) for x in b]
+
+
 def check_kept(args, kept: set[str]) -> None:
     """Errors about settings :func:`settle_resumed` took from the run, which the command never
     named: a validation folder since moved, a CUDA device on a machine without one."""
@@ -169,6 +181,9 @@ def check_kept(args, kept: set[str]) -> None:
         if gone:
             raise TrocarposeError(f"--val {gone[0]}: folder not found (the run's own, kept by --resume); give "
                                   "--val DIR, or --no-val to validate on a hold-out of --data")
+    if "detector" in kept and args.detector and not Path(args.detector).is_dir():
+        raise TrocarposeError(f"--detector {args.detector}: folder not found (the run's own, kept by --resume); "
+                              "give --detector MODELDIR")
     if "device" in kept and args.device == "cuda":
         import torch
 
@@ -177,8 +192,10 @@ def check_kept(args, kept: set[str]) -> None:
                                   "PyTorch here; give --device cpu")
 
 
-def no_record_note(what: str, where) -> None:
+def no_record_note(what: str, where, kept: list[str] | tuple = ()) -> None:
     """Say that a resumed run's own settings are unknown (a checkpoint from before they were kept
-    in it, and no readable config.json): the options left out take their defaults."""
+    in it, and no readable config.json): the options left out take their defaults, but for
+    ``kept``, the flags its network's own config still records."""
+    but = f" (but for {', '.join(kept)}, which its network's config records)" if kept else ""
     print(f"{what}: {where} is missing or unreadable and the checkpoint predates its own record of the "
-          "settings: the options left out of this command take their defaults, not the run's", file=sys.stderr)
+          f"settings: the options left out of this command take their defaults, not the run's{but}", file=sys.stderr)

@@ -244,7 +244,8 @@ def _old_config(old_json: str | None) -> dict | None:
 
 def _changed_settings(old_json: str | None, new: dict) -> list[str]:
     """What a resumed run changes against its checkpoint's config, one line each: a resumed run
-    follows the new command (stages add data, mining, epochs), but nothing may change unsaid."""
+    follows the options typed (stages add data, mining, epochs; the left-out ones are the run's
+    own, :func:`trocarpose.cli.options.settle_resumed`), but nothing may change unsaid."""
     old = _old_config(old_json)
     if old is None:
         return []
@@ -258,7 +259,7 @@ def _changed_settings(old_json: str | None, new: dict) -> list[str]:
                       ("data", "--data"), ("val", "--val"), ("hard_negatives", "the mining options"),
                       ("batch", "--batch"), ("steps_per_epoch", "--steps-per-epoch"), ("threads", "--threads"),
                       ("device", "--device"), ("epochs", "--epochs"), ("keep_every", "--keep-every"),
-                      ("obj_id", "--obj-id")):
+                      ("obj_id", "--obj-id"), ("val_split", "--val-split")):
         # (the hold-out list itself is not a setting: a resumed run keeps it; a key the old run did
         # not record is not a change, in the mining options too)
         new = b.get(key)
@@ -310,7 +311,7 @@ def _validation_changed(old_json: str | None, new: dict) -> bool:
     if old is None:
         return False
     a, b = old.get("train", {}), new["train"]
-    if a.get("val") != b.get("val"):
+    if a.get("val") != b.get("val") or ("val_split" in a and a.get("val_split") != b.get("val_split")):
         return True
     if a.get("holdout") is not None:
         return a.get("holdout") != b.get("holdout")

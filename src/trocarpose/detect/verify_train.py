@@ -235,7 +235,7 @@ SETTLED_ON_RESUME = (("epochs", "--epochs"), ("batch", "--batch"), ("lr", "--lr"
 def _session(args, detector_sha256: str | None = None) -> dict:
     """A session's settings as its checkpoint and config.json record them (``val``: the resolved
     folders, or the hold-out's description; ``detector``: the folder given, None for the shipped one)."""
-    out = {name: getattr(args, name) for name, _ in SETTLED_ON_RESUME}
+    out = {name: getattr(args, name, None) for name, _ in SETTLED_ON_RESUME}
     out["val"] = [str(Path(d).resolve()) for d in args.val] if args.val else "10% of the images held out"
     out["val_split"] = args.val_split if args.val else None
     out["detector"] = str(Path(args.detector).resolve()) if args.detector else None
@@ -287,7 +287,7 @@ def train_verifier(args) -> int:
     check_kept(args, kept)
     now = _session(args)
     for name, flag in SETTLED_ON_RESUME:  # typed and not the run's: followed, and said
-        if was_typed(getattr(typed, name)) and recorded and name in recorded and now[name] != recorded[name]:
+        if was_typed(getattr(typed, name, None)) and recorded and name in recorded and now[name] != recorded[name]:
             why = RESUME_EFFECTS.get(name)
             print(f"warning: resuming with {flag} {now[name]} (the run so far: {recorded[name]})"
                   + (f": {why}" if why else ""), file=sys.stderr)
@@ -359,7 +359,7 @@ def train_verifier(args) -> int:
         opt.load_state_dict(ck["optimizer"])
         history, start, best_f1, step = list(ck["history"]), int(ck["epoch"]), float(ck["best_f1"]), int(ck["step"])
         print(f"resuming {out} after epoch {start}", file=sys.stderr)
-        if recorded and "val" in recorded and recorded["val"] != now["val"]:
+        if recorded and any(k in recorded and recorded[k] != now[k] for k in ("val", "val_split")):
             best_f1 = -1.0  # an F1 on other validation candidates is no bar to beat
             print("train verifier: the validation data changed: best.pt is chosen afresh from this epoch on",
                   file=sys.stderr)

@@ -341,8 +341,10 @@ def suspect_lines(reg) -> list[str]:
     if k == 3:
         return ["note: with 3 fiducials a wrong one cannot be singled out (only the FRE shows that one is "
                 "off); measure 5 or more"]
+    scaled = getattr(reg, "n_params", 6) > 6  # (--scale leaves the 3 others' fit 2 degrees of freedom, not 3)
     out = ["note: with 4 fiducials only a grossly wrong one can be singled out (10 mm against 0.1 mm of "
-           "noise; 3 mm only sometimes); measure 5 or more"] if k == 4 else []
+           + ("noise about a quarter of the time with --scale, which leaves the others' fit less to compare; "
+              if scaled else "noise; 3 mm only sometimes); ") + "measure 5 or more"] if k == 4 else []
     bad = reg.suspect_fiducials()
     if bad:
         at = {i: j for j, i in enumerate(reg.ids)}

@@ -91,7 +91,7 @@ class Registration:
         with the scale) parameters, above its 1 − alpha/K quantile (Bonferroni over the K
         fiducials).  With 4 fiducials the other 3 leave 3 degrees of freedom (their side
         lengths), so only a grossly wrong one passes (10 mm against 0.1-mm noise: 97 % of the
-        time, 3 mm: 24 %); with 3 none can be singled out (the other 2 fix no rotation) and the
+        time, 3 mm: 24 %; with the scale fitted 2, and 10 mm is found 28 % of the time); with 3 none can be singled out (the other 2 fix no rotation) and the
         list is empty, though the FRE still shows that something is wrong.
         """
         from scipy.stats import f as f_dist

@@ -324,6 +324,18 @@ def window_rms(sig: np.ndarray, i0, i1) -> np.ndarray:
     return np.where(n[:, 0] > 0, np.sqrt(var.sum(axis=1)), 0.0)
 
 
+def noise_rms(sig: np.ndarray, window: int = 51) -> float:
+    """Robust RMS of the noise of an (N,C) signal on the 0.01-s grid: its residual about a
+    Savitzky-Golay smoothing over ``window`` samples (0.5 s; motion of the hand is slower), 1.4826
+    x the median absolute deviation per channel, channels summed in quadrature; 0 when too short."""
+    sig = np.asarray(sig, float).reshape(len(sig), -1)
+    if len(sig) < window:
+        return 0.0
+    r = sig - savgol(sig, window, 2)
+    mad = np.median(np.abs(r - np.median(r, axis=0)), axis=0)
+    return float(np.sqrt(np.sum((1.4826 * mad) ** 2)))
+
+
 def overlap_s(a: TimeSeries, b: TimeSeries, offset_s: float) -> float:
     """How long [s] the two streams' finite samples overlap once b's clock is shifted by
     -``offset_s`` onto a's (0 when they do not)."""
@@ -342,7 +354,7 @@ def estimate_clock_offset(
     min_overlap: float = 0.5,
     refine: bool | None = None,
     min_overlap_s: float = MIN_SYNC_OVERLAP_S,
-    min_motion: float = 0.2,
+    min_motion: float = 5.0,
 ) -> tuple[float, float]:
     """Clock offset between two streams of the same motion: (offset_s, peak correlation).
 
@@ -356,9 +368,10 @@ def estimate_clock_offset(
     Lags are considered whose overlap spans ``min_overlap`` of the shorter stream or
     ``min_overlap_s``, whichever is less (a camera recording of 20 s against 18 s of tracker
     that share 8 s is synchronised; with the fraction alone its true lag was never tried), and
-    over which each stream's ``signal`` moves at least ``min_motion`` as much (RMS about its
-    mean) as over the whole stream: a short stretch of a still or slowly drifting stream
-    correlates well with almost anything.  :func:`overlap_s` says how long the found overlap is.
+    over which each stream's positions move (RMS about their mean) at least ``min_motion`` x
+    their noise (:func:`noise_rms`): a short stretch of a still stream correlates well with almost
+    anything.  (Against the whole stream's motion, the test discarded the true lag of a tracker
+    carried 300 mm into and out of the field around the procedure.)  :func:`overlap_s` says how long the found overlap is.
     """
     from scipy.optimize import minimize_scalar
 
@@ -388,11 +401,12 @@ def estimate_clock_offset(
     if not ok.any():
         raise TrocarposeError(f"streams do not overlap by {need_s:.3g} s anywhere to synchronise (try a larger "
                               "--max-offset or longer recordings)")
-    ok &= window_rms(sa, i0, i1) >= min_motion * window_rms(sa, [0], [na_])
-    ok &= window_rms(sb, i0 - shifts, i1 - shifts) >= min_motion * window_rms(sb, [0], [nb_])
+    # (on the positions, whatever the signal: a speed's own fast changes would count as its noise)
+    ok &= window_rms(xa, i0, i1) >= min_motion * noise_rms(xa)
+    ok &= window_rms(xb, i0 - shifts, i1 - shifts) >= min_motion * noise_rms(xb)
     if not ok.any():
         raise TrocarposeError(f"at every lag within --max-offset where the streams overlap by {need_s:.3g} s or more, one "
-                              f"of them hardly moves (under {min_motion:g}x its motion over the whole recording): nothing "
+                              f"of them hardly moves (under {min_motion:g}x its noise): nothing "
                               "to synchronise on; give --offset")
     scores = dict(zip(shifts[ok].tolist(), r_all[ok].tolist()))
     k = int(np.argmax(np.where(ok, r_all, -np.inf)))

@@ -511,9 +511,9 @@ def train_pose(args) -> int:
             raise TrocarposeError(f"{ckpt_path}: not a pose checkpoint (kind={ckpt.get('kind')!r})")
     args = argparse.Namespace(**vars(args))  # (the caller's namespace stays as it was parsed)
     fraction_typed = was_typed(getattr(args, "val_fraction", None))
-    if ckpt is not None and not ckpt.get("session") and _read_config(out / "config.json") is None:
-        no_record_note("train pose", out / "config.json")
     kept = settle_resumed(args, _recorded(ckpt, out), SETTLED_ON_RESUME, "train pose", tied={"val_split": "val"})
+    if ckpt is not None and not ckpt.get("session") and _read_config(out / "config.json") is None:
+        no_record_note("train pose", out / "config.json", [f for n, f in SETTLED_ON_RESUME if n in kept])
     check_kept(args, kept)
     if "val" in kept and fraction_typed:
         print(f"warning: --val-fraction ignored: the run validates on its own --val (give --no-val for a hold-out "

@@ -283,8 +283,9 @@ class Sort:
         ones back onto this frame's detections, when the view jumped: the shift fits more of them
         than none does (and, unless the predictions race on a jerk's velocity, fewer than half
         fit unshifted), and it moves them by more than VIEW_JUMP_MIN box sizes (a bumped
-        microscope or a snapped-back view).  Their velocities restart at 0, since a jump's motion does not go on.  Returns
-        the shift, or None.
+        microscope or a snapped-back view).  Their velocities restart at 0, since a jump's motion
+        does not go on; the same shift as on the last frame is a pan, and the velocities take it.
+        Returns the shift, or None.
 
         Why: after a jerk of 50 px the constant-velocity predictions overshoot by as much again,
         and the nearest prediction to each trocar is its neighbour's: ids moved onto the other
