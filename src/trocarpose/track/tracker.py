@@ -27,7 +27,7 @@ Per frame
      ``full_frame="interval"`` is the simpler policy: the full frame every ``detect_interval``
      frames and whenever a confirmed track missed the previous frame or a track is tentative.
      With regions, the full frame runs once more when they find fewer trocars than were measured
-     in the last frame (a jerk past them), and a track carried faster than a box a frame is also
+     in each of the last 3 frames (a jerk past them; not for one that flickers), and a track carried faster than a box a frame is also
      searched at its last measured box (a pan that reverses, or brings it back into the view).
      ``detect_interval=1`` runs the full-frame detector on every frame.
 3. **Associate** detections to tracks (Hungarian on size-normalised centre distance; births after
@@ -123,6 +123,7 @@ COMMON_DEPTH_AGREE_MM = 1.0
 # near the front one (in its box sizes).  It counts as behind one when, in its first
 # HIDDEN_SINCE_FRAMES missed frames, its box overlaps that one's; and only once it was measured
 # HIDDEN_MIN_HITS times.
+RESCUE_STREAK = 3  # consecutive measured frames that make a track's miss worth a full-frame search
 HIDDEN_BACK_BOXES = 3.0
 HIDDEN_SINCE_FRAMES = 3
 HIDDEN_MIN_HITS = 30
@@ -612,11 +613,13 @@ class Tracker:
                 self._scan_step += 1
                 dets = dets + detect_in_band(self.detector, image, self.last_band)
             dets = merge_duplicates(dets)
-            # Fewer trocars found than were measured in the last frame: one moved out of its region
-            # (a jerk of more than a region's half side) or is now hidden.  The whole frame once, or
-            # the one found is given to whichever track is nearest, perhaps its neighbour's.
-            if len(dets) < sum(1 for t in confirmed if t.time_since_update == 1):
-                dets = detect_on(self.detector, image)
+            # Fewer trocars found than were measured in each of the last RESCUE_STREAK frames: one
+            # moved out of its region (a jerk of more than a region's half side) or is now hidden.
+            # The whole frame once, or the one found is given to whichever track is nearest,
+            # perhaps its neighbour's.  (Steady tracks only: a trocar that flickers under an
+            # instrument would call it every other frame, doubling their time.)
+            if len(dets) < sum(1 for t in confirmed if t.time_since_update == 1 and t.hit_streak >= RESCUE_STREAK):
+                dets = merge_duplicates(dets + detect_on(self.detector, image))
                 full = True
                 self._last_full = self.frame_index
         self.last_full_frame, self.last_detections = full, dets
