@@ -527,6 +527,11 @@ def test_training_asks_which_object_is_the_trocar(tmp_path, capsys):
     assert c1 != c2 and len(np.load(c2)["img"]) == 1
     with pytest.raises(TrocarposeError, match="pass --obj-id"):
         mine([str(ds)], "train", None, dict(VERIFY_DEFAULTS, candidate_threshold=0.1), progress=False)
+    # a models_info.json of the trocar alone: the other object, left out, needs no entry (read
+    # unfiltered first, it was "unknown obj_id 2")
+    (ds / "models").mkdir(exist_ok=True)
+    (ds / "models" / "models_info.json").write_text(json.dumps({"1": {"diameter": 2.43}}))
+    assert sum(len(s.boxes) for s in load_detection_samples(ds, "train", 1)) == plain
 
 
 def test_resume_rule_units():
@@ -536,7 +541,7 @@ def test_resume_rule_units():
     import io
     from contextlib import redirect_stderr
 
-    from trocarpose.cli.options import left_out, settle_resumed
+    from trocarpose.cli.resume import left_out, settle_resumed
     from trocarpose.detect.train import _changed_settings
 
     opts = (("lr", "--lr"), ("val", "--val"), ("val_split", "--val-split"))
@@ -550,7 +555,7 @@ def test_resume_rule_units():
         assert (a.val, a.val_split) == want and a.lr == 1e-3 and type(a.val_split) is str
         assert ("--val /a --val /b" in err.getvalue()) == (typed_val is None) and "lr" in kept
     # a kept folder that has moved is named as the run's own; so is a library caller's short Namespace
-    from trocarpose.cli.options import check_kept
+    from trocarpose.cli.resume import check_kept
     from trocarpose.detect.verify_train import _session
     from trocarpose.errors import TrocarposeError
 

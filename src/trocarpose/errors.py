@@ -85,6 +85,18 @@ class Terminated(KeyboardInterrupt):
 SIGTERM_SEEN = {"seen": False}
 
 
+def to_devnull(fd: int) -> None:
+    """Point file descriptor ``fd`` at /dev/null (a terminal that hung up, a pipe whose reader has
+    gone): later writes, Python's own flush at exit included, go nowhere instead of failing."""
+    import os
+
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, fd)
+    finally:
+        os.close(null)
+
+
 def stop_word(exc: BaseException | None = None) -> str:
     """How the running command was stopped (``exc``: the KeyboardInterrupt caught, if at hand),
     for its messages: "terminated" (SIGTERM) or "interrupted" (Ctrl-C)."""

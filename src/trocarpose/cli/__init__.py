@@ -17,7 +17,7 @@ import os
 import sys
 from pathlib import Path
 
-from ..errors import CLI_RUNNING, PROGRESS_OFF, SIGTERM_SEEN, Terminated, TrocarposeError
+from ..errors import CLI_RUNNING, PROGRESS_OFF, SIGTERM_SEEN, Terminated, TrocarposeError, to_devnull
 
 # Order is the order of `trocarpose --help`.
 SUBCOMMAND_MODULES = [
@@ -200,9 +200,7 @@ def _on_sighup(signum, frame):
     for fd in (1, 2):
         try:  # a terminal is a character device (isatty itself can fail once it has hung up)
             if stat.S_ISCHR(os.fstat(fd).st_mode):
-                null = os.open(os.devnull, os.O_WRONLY)
-                os.dup2(null, fd)
-                os.close(null)
+                to_devnull(fd)
         except OSError:
             pass
     _on_sigterm(signum, frame)

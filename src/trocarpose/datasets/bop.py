@@ -780,18 +780,19 @@ def load_trocars(root, split: str | None, obj_id: int | None, scored_as: str) ->
     None the dataset's only object.  Several objects and no ``obj_id`` is an error naming them:
     each would be ``scored_as`` (e.g. "a missed trocar" in eval, "a trocar to find" in training),
     silently.  An ``obj_id`` the split does not hold is an error naming those it does."""
-    ds = load_bop(root, split)
     if obj_id is None:
+        ds = load_bop(root, split)
         if len(ds.obj_ids) > 1:
             raise TrocarposeError(f"{root}: scene_gt.json lists objects {', '.join(map(str, ds.obj_ids))}: pass "
                                   f"--obj-id with the trocar's (every other object would count as {scored_as})")
         return ds
+    # filtered while read: the others need no models_info.json entry
+    ds = load_bop(root, split, obj_ids=[obj_id])
     if obj_id not in ds.obj_ids:
+        held = load_bop(root, split).obj_ids  # (only to name them)
         raise TrocarposeError(f"--obj-id {obj_id}: no instance of it in {root} split '{ds.split}' (its objects: "
-                              f"{', '.join(map(str, ds.obj_ids)) or 'none'})")
-    if len(ds.obj_ids) == 1:
-        return ds
-    return load_bop(root, split, obj_ids=[obj_id])
+                              f"{', '.join(map(str, held)) or 'none'})")
+    return ds
 
 
 def _integral(v) -> bool:

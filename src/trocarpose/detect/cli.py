@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from ..cli.options import BATCH, FRACTION, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, SCORE, SEED, THREADS, WORKERS, bounded
-from ..cli.options import left_out as _lo
+from ..cli.resume import left_out as _lo
 
 
 NO_VAL_HELP = "validate on a hold-out of --data (a resumed run that validated on --val keeps it unless told)"

@@ -122,16 +122,6 @@ def _staged(out: str | Path, write) -> Path:
     return out
 
 
-# What a setting changed on --resume does to the run, for the trainers' warnings
-RESUME_EFFECTS = {
-    "threads": "floating-point sums run in another order: not bitwise the same run",
-    "device": "floating-point sums run in another order: not bitwise the same run",
-    "epochs": "the rest of the cosine schedule is stretched over the new total: a warm restart, not one run of "
-              "that length",
-    "seed": "the sampling and augmentation draw other numbers",
-}
-
-
 def read_checkpoint(path: str | Path, map_location="cpu"):
     """``torch.load(path, weights_only=True)``; a truncated or foreign file is a one-line error
     naming it, not torch's page-long unpickling traceback."""

@@ -19,12 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cli.options import check_kept, settle_resumed
+from ..cli.resume import changed_lines, check_kept, settle_resumed
 from ..errors import TrocarposeError, no_progress, require_torch
 from ..models import export_onnx
 from .data import DetSample, load_detection_samples, read_image, training_example
 from .detector import DEFAULT_CONFIG
-from .export import RESUME_EFFECTS, read_checkpoint
+from .export import read_checkpoint
 from .heatmap import box_centers
 
 VAL_COUNT_VISIB = 0.1  # ground truth counted by recall (BOP practice); see trocarpose.evaluate
@@ -179,7 +179,7 @@ def mine_hard_examples(net, samples: list[DetSample], cfg: dict, rundir: Path, n
 def _save_hard(path: Path, mined: tuple[dict[int, np.ndarray], dict[int, np.ndarray]], samples: list[DetSample],
                epoch: int, meta: dict) -> None:
     def items(hard):
-        return [[str(samples[i].image_path), np.round(v, 2).tolist()] for i, v in sorted(hard.items())]
+        return [[str(samples[i].image_path), np.asarray(v).tolist()] for i, v in sorted(hard.items())]
 
     neg, pos = mined
     tmp = path.with_suffix(".tmp")
@@ -254,20 +254,16 @@ def _changed_settings(old_json: str | None, new: dict) -> list[str]:
     if a.get("input_scale") != b.get("input_scale"):
         out.append(f"--input-scale {b.get('input_scale')} (the run so far: {a.get('input_scale')}; the network "
                    "will see trocars at another size from now on)")
-    a, b = old.get("train", {}), new["train"]
-    for key, flag in (("lr", "--lr"), ("crop", "--crop"), ("seed", "--seed"), ("split", "--split"),
-                      ("data", "--data"), ("val", "--val"), ("hard_negatives", "the mining options"),
-                      ("batch", "--batch"), ("steps_per_epoch", "--steps-per-epoch"), ("threads", "--threads"),
-                      ("device", "--device"), ("epochs", "--epochs"), ("keep_every", "--keep-every"),
-                      ("obj_id", "--obj-id"), ("val_split", "--val-split")):
-        # (the hold-out list itself is not a setting: a resumed run keeps it; a key the old run did
-        # not record is not a change, in the mining options too)
-        new = b.get(key)
-        if key == "hard_negatives" and isinstance(a.get(key), dict) and isinstance(new, dict):
-            new = {k: v for k, v in new.items() if k in a[key]}
-        if key in a and a.get(key) != new:
-            why = RESUME_EFFECTS.get(key)
-            out.append(f"{flag} {b.get(key)} (the run so far: {a.get(key)})" + (f": {why}" if why else ""))
+    a, b = old.get("train", {}), dict(new["train"])
+    # (the hold-out list itself is not a setting: a resumed run keeps it; a key the old run did not
+    # record is not a change, in the mining options too)
+    if isinstance(a.get("hard_negatives"), dict) and isinstance(b.get("hard_negatives"), dict):
+        b["hard_negatives"] = {k: v for k, v in b["hard_negatives"].items() if k in a["hard_negatives"]}
+    out += changed_lines(a, b, (("lr", "--lr"), ("crop", "--crop"), ("seed", "--seed"), ("split", "--split"),
+                                ("data", "--data"), ("val", "--val"), ("hard_negatives", "the mining options"),
+                                ("batch", "--batch"), ("steps_per_epoch", "--steps-per-epoch"),
+                                ("threads", "--threads"), ("device", "--device"), ("epochs", "--epochs"),
+                                ("keep_every", "--keep-every"), ("obj_id", "--obj-id"), ("val_split", "--val-split")))
     if (not isinstance(b.get("val"), list) and not a.get("holdout")
             and (a.get("seed") != b.get("seed") or a.get("data") != b.get("data"))):
         out.append("a new 5 % hold-out (--data or --seed changed): some validation images were trained on; "
@@ -339,9 +335,8 @@ def train_detector(args) -> int:
         if ck.get("kind") != "detector":
             raise TrocarposeError(f"{last}: not a detector checkpoint (kind={ck.get('kind')})")
     args = argparse.Namespace(**vars(args))  # (the caller's namespace stays as it was parsed)
-    kept = settle_resumed(args, _recorded(ck.get("config") if ck else None), SETTLED_ON_RESUME, "train detector",
-                          tied={"val_split": "val"})
-    check_kept(args, kept)
+    check_kept(args, settle_resumed(args, _recorded(ck.get("config") if ck else None), SETTLED_ON_RESUME,
+                                    "train detector", tied={"val_split": "val"}))
     torch.set_num_threads(max(1, int(getattr(args, "threads", 2))))
     if ck is not None:
         if int(ck["epoch"]) >= args.epochs:  # nothing to do: said before any data is read
@@ -474,9 +469,9 @@ def train_detector(args) -> int:
                 mined = mine_hard_examples(net, train, cfg, rundir, hn["images"], hn["threshold"],
                                            args.seed * 1000 + epoch, threads=max(1, int(args.threads)),
                                            positive_threshold=hn["positive_threshold"])
-                _save_hard(hard_file, mined, train, block, hard_meta)
-                # trained on as saved (to 0.01 px), so that a run resumed from the file is the same run
+                # to 0.01 px, as saved: a run resumed from the file trains on the same points
                 mined = tuple({i: np.round(v, 2) for i, v in m.items()} for m in mined)
+                _save_hard(hard_file, mined, train, block, hard_meta)
             data.hard, data.hard_pos = mined
             print(f"epoch {epoch + 1}: {sum(len(v) for v in data.hard.values())} hard negatives in "
                   f"{len(data.hard)} of {min(hn['images'], len(train))} mined images; "

@@ -25,10 +25,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..cli.options import check_kept, no_record_note, settle_resumed, was_typed
+from ..cli.resume import changed_lines, check_kept, no_record_note, read_run_config, settle_resumed, was_typed
 from ..errors import TrocarposeError, no_progress, require_torch
 from ..models import export_onnx
-from .export import RESUME_EFFECTS, read_checkpoint
+from .export import read_checkpoint
 from .verify import DEFAULTS, aux_features
 
 STORE_FACTOR = 1.25  # stored crops: 1.25 x the network's crop (side and context)
@@ -82,14 +82,16 @@ def mine(roots: list[str], split: str | None, detector, cfg: dict, progress: boo
             "n_gt": np.asarray(n_gt, np.int64)}
 
 
-def mined(roots: list[str], split: str | None, detector, cfg: dict, cache_dir: Path, obj_id: int | None = None) -> dict:
-    """:func:`mine`, cached in ``cache_dir`` under a key of the datasets, detector and crop settings."""
+def mined(roots: list[str], split: str | None, detector, cfg: dict, cache_dir: Path, obj_id: int | None = None,
+          detector_sha256: str | None = None) -> dict:
+    """:func:`mine`, cached in ``cache_dir`` under a key of the datasets, detector (its ONNX file's
+    sha256, hashed here unless given) and crop settings."""
     from ..datasets.bop import dataset_fingerprint
 
     # the datasets' contents too: one regenerated in place must be mined again
     key = json.dumps({"roots": [str(Path(r).resolve()) for r in roots], "split": split,
                       "data": [dataset_fingerprint(r, split) for r in roots],
-                      "detector": hashlib.sha256(Path(detector.onnx_path).read_bytes()).hexdigest(),
+                      "detector": detector_sha256 or hashlib.sha256(Path(detector.onnx_path).read_bytes()).hexdigest(),
                       **{k: cfg[k] for k in ("crop_size", "context", "min_side", "candidate_threshold",
                                              "size_ref_px")}}, sort_keys=True) + ("" if obj_id is None else f"|obj {obj_id}")
     path = Path(cache_dir) / f"mined_{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
@@ -250,14 +252,7 @@ def _recorded(ck: dict | None, out: Path) -> dict | None:
     if ck is None:
         return None
     rec = ck.get("session")
-    if not isinstance(rec, dict):
-        try:
-            rec = json.loads((out / "config.json").read_text())
-        except (OSError, ValueError):
-            return None
-        if not isinstance(rec, dict):
-            return None
-    return dict(rec)
+    return dict(rec) if isinstance(rec, dict) else read_run_config(out / "config.json")
 
 
 def train_verifier(args) -> int:
@@ -286,11 +281,8 @@ def train_verifier(args) -> int:
     kept = settle_resumed(args, settleable, SETTLED_ON_RESUME, "train verifier", tied={"val_split": "val"})
     check_kept(args, kept)
     now = _session(args)
-    for name, flag in SETTLED_ON_RESUME:  # typed and not the run's: followed, and said
-        if was_typed(getattr(typed, name, None)) and recorded and name in recorded and now[name] != recorded[name]:
-            why = RESUME_EFFECTS.get(name)
-            print(f"warning: resuming with {flag} {now[name]} (the run so far: {recorded[name]})"
-                  + (f": {why}" if why else ""), file=sys.stderr)
+    for line in changed_lines(recorded or {}, now, SETTLED_ON_RESUME):  # (typed: the left-out ones are the run's)
+        print(f"warning: resuming with {line}", file=sys.stderr)
     if ck is not None and was_typed(typed.candidate_threshold) \
             and typed.candidate_threshold != ck["config"].get("candidate_threshold"):
         print(f"warning: --candidate-threshold {typed.candidate_threshold:g} ignored: the run's candidates were mined "
@@ -324,13 +316,13 @@ def train_verifier(args) -> int:
             raise TrocarposeError(f"--val: {why}")
     out.mkdir(parents=True, exist_ok=True)
     obj_id = getattr(args, "obj_id", None)
-    train = mined(args.data, args.split, detector, cfg, out / "cache", obj_id)
+    train = mined(args.data, args.split, detector, cfg, out / "cache", obj_id, det_sha)
     if len(train["label"]) == 0:  # nothing to split or learn from; said before any indexing
         raise TrocarposeError(f"{', '.join(map(str, args.data))}: the detector found no candidate at or above "
                               f"--candidate-threshold {cfg['candidate_threshold']:g}; give a lower one, or a "
                               "better trained --detector")
     if args.val:
-        val = mined(args.val, args.val_split, detector, cfg, out / "cache", obj_id)
+        val = mined(args.val, args.val_split, detector, cfg, out / "cache", obj_id, det_sha)
     else:  # hold out 10 % of the images (all their candidates)
         img_ids = np.unique(train["image"])
         held = set(np.random.default_rng(args.seed).permutation(img_ids)[: max(1, len(img_ids) // 10)].tolist())

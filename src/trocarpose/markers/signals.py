@@ -371,7 +371,8 @@ def estimate_clock_offset(
     over which each stream's positions move (RMS about their mean) at least ``min_motion`` x
     their noise (:func:`noise_rms`): a short stretch of a still stream correlates well with almost
     anything.  (Against the whole stream's motion, the test discarded the true lag of a tracker
-    carried 300 mm into and out of the field around the procedure.)  :func:`overlap_s` says how long the found overlap is.
+    carried 300 mm into and out of the field around the procedure.)  :func:`overlap_s` says how
+    long the found overlap is.
     """
     from scipy.optimize import minimize_scalar
 

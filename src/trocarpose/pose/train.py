@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cli.options import (BATCH, FRACTION, NONNEGATIVE, NONNEGATIVE_INT, POSITIVE, THREADS, bounded, check_kept,
-                           no_record_note, settle_resumed, was_typed)
-from ..cli.options import left_out as _lo
-from ..detect.export import RESUME_EFFECTS, read_checkpoint
+from ..cli.options import BATCH, FRACTION, NONNEGATIVE, NONNEGATIVE_INT, POSITIVE, THREADS, bounded
+from ..cli.resume import changed_lines, check_kept, no_record_note, read_run_config, settle_resumed, was_typed
+from ..cli.resume import left_out as _lo
+from ..detect.export import read_checkpoint
 from ..errors import TrocarposeError, no_progress, require_torch
 from .data import SCALE_JITTER, SHIFT_JITTER
 
@@ -156,15 +156,6 @@ def _stored_holdout(config_path: Path) -> list[str] | None:
     return kept if isinstance(kept, list) and kept and all(isinstance(k, str) for k in kept) else None
 
 
-def _read_config(path: Path) -> dict | None:
-    """A run's config.json, or None where it is missing or unreadable."""
-    try:
-        d = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return d if isinstance(d, dict) else None
-
-
 # Settings a resumed run keeps from its checkpoint whatever the command says (the network and its
 # codebook), with their command-line defaults: a value typed that differs from both is ignored.
 KEPT_ON_RESUME = (("crop_size", "--crop-size", DEFAULTS["crop_size"]), ("context", "--context", DEFAULTS["context"]),
@@ -185,14 +176,6 @@ SETTLED_ON_RESUME = tuple(o for o in FOLLOWED_ON_RESUME if o[0] != "data") + (
     ("val_split", "--val-split"), ("split", "--split"))
 
 
-def _recorded(ckpt: dict | None, out: Path) -> dict | None:
-    """The settings of the run a checkpoint continues: its last session's (kept in the checkpoint;
-    config.json for one from before they were), over the network's config; None for a new run."""
-    if ckpt is None:
-        return None
-    return {**dict(ckpt.get("config") or {}), **(ckpt.get("session") or _read_config(out / "config.json") or {})}
-
-
 def _changed_pose_settings(before: dict, now: dict, args) -> list[str]:
     """What a resumed pose run changes against its last session (``before``: its config.json, or
     the checkpoint's config), one line each: nothing may change unsaid."""
@@ -201,11 +184,7 @@ def _changed_pose_settings(before: dict, now: dict, args) -> list[str]:
         typed = getattr(args, key, None)
         if typed is not None and typed != default and typed != now.get(key):
             out.append(f"{flag} {typed} ignored: the network keeps {now.get(key)} (a new one needs a new run)")
-    for key, flag in FOLLOWED_ON_RESUME:
-        if key in before and before.get(key) != now.get(key):
-            why = RESUME_EFFECTS.get(key)
-            out.append(f"{flag} {now.get(key)} (the run so far: {before.get(key)})" + (f": {why}" if why else ""))
-    return out
+    return out + changed_lines(before, now, FOLLOWED_ON_RESUME)
 
 
 def _earlier_minutes(ckpt: dict) -> float:
@@ -511,8 +490,12 @@ def train_pose(args) -> int:
             raise TrocarposeError(f"{ckpt_path}: not a pose checkpoint (kind={ckpt.get('kind')!r})")
     args = argparse.Namespace(**vars(args))  # (the caller's namespace stays as it was parsed)
     fraction_typed = was_typed(getattr(args, "val_fraction", None))
-    kept = settle_resumed(args, _recorded(ckpt, out), SETTLED_ON_RESUME, "train pose", tied={"val_split": "val"})
-    if ckpt is not None and not ckpt.get("session") and _read_config(out / "config.json") is None:
+    # the last session's settings: kept in its checkpoints (config.json is rewritten when a session
+    # starts, so a session stopped before its first epoch would hide its changes); older ones in config.json
+    last_session = None if ckpt is None else (ckpt.get("session") or read_run_config(out / "config.json"))
+    recorded = None if ckpt is None else {**dict(ckpt.get("config") or {}), **(last_session or {})}
+    kept = settle_resumed(args, recorded, SETTLED_ON_RESUME, "train pose", tied={"val_split": "val"})
+    if ckpt is not None and not last_session:  # (what the network's own config records is still kept)
         no_record_note("train pose", out / "config.json", [f for n, f in SETTLED_ON_RESUME if n in kept])
     check_kept(args, kept)
     if "val" in kept and fraction_typed:
@@ -617,9 +600,7 @@ def train_pose(args) -> int:
 
     if resume:
         cfg = dict(ckpt["config"])
-        # the last session's own settings: kept in its checkpoints (config.json is rewritten when a
-        # session starts, so a session stopped before its first epoch would hide its changes)
-        before = ckpt.get("session") or _read_config(out / "config.json") or dict(cfg)
+        before = last_session or dict(cfg)
         # the data this session trains and validates on (a stage adds sets; export calibrates on the val)
         cfg.update(data=data, split=split, seed=seed, obj_id=obj_id)
         # what this session validates on (and export calibrates on): its --val, or none (a hold-out)

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -50,7 +49,7 @@ from typing import Callable, Iterable, TextIO
 import numpy as np
 
 from ..datasets.jsonio import json_number
-from ..errors import Terminated, TrocarposeError, tell
+from ..errors import Terminated, TrocarposeError, tell, to_devnull
 from ..io.images import shown_name
 
 MS_KEYS = ("detect", "pose", "track", "total")
@@ -197,7 +196,7 @@ def run_stream(frames: Iterable, tracker, out: TextIO | None = None, *, overlay=
     except _ReaderClosed:
         reason = stats.reader_closed = "the reader closed stdout"
         with contextlib.suppress(OSError, ValueError):  # else Python's exit fails flushing it, with a traceback
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            to_devnull(sys.stdout.fileno())
     except BaseException as exc:  # Ctrl-C included: subscribers are told, then it goes on up
         reason = end_reason(exc)
         raise

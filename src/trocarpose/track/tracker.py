@@ -27,8 +27,9 @@ Per frame
      ``full_frame="interval"`` is the simpler policy: the full frame every ``detect_interval``
      frames and whenever a confirmed track missed the previous frame or a track is tentative.
      With regions, the full frame runs once more when they find fewer trocars than were measured
-     in each of the last 3 frames (a jerk past them; not for one that flickers), and a track carried faster than a box a frame is also
-     searched at its last measured box (a pan that reverses, or brings it back into the view).
+     in each of the last 3 frames (a jerk past them; not for one that flickers), and a track
+     carried faster than a box a frame is also searched at its last measured box (a pan that
+     reverses, or brings it back into the view).
      ``detect_interval=1`` runs the full-frame detector on every frame.
 3. **Associate** detections to tracks (Hungarian on size-normalised centre distance; births after
    ``min_hits``, deaths after ``max_age``, ids reclaimed from a short memory: see :mod:`.sort`).
