@@ -81,8 +81,8 @@ def test_report_lists_images_left_out(run, capsys):
     a = report["sessions"][0]
     assert a["reference"] == "view_07.png" and len(a["pnp"]["residuals_px"]) == 6 and a["pnp"]["rms_px"] < 1.5
     assert report["undistorted"] is True
-    assert (run["out"] / "qa" / "000000_zz_no_board.jpg").is_file()
-    assert len(list((run["out"] / "qa").glob("*.jpg"))) == 27
+    assert (run["out"] / "qa" / "train" / "000000_zz_no_board.jpg").is_file()
+    assert len(list((run["out"] / "qa" / "train").glob("*.jpg"))) == 27
 
 
 def test_dataset_is_undistorted_and_masks_cover_the_trocar(run):
@@ -440,3 +440,52 @@ def test_same_origin_reads_only_the_split_and_the_folders_a_report_names(run, tm
     old2 = tmp_path / "elsewhere" / "old2"
     shutil.copytree(old, old2)
     assert same_origin([old], None, [old2], None) is None
+
+
+def test_a_second_split_beside_the_first_loses_nothing(run, tmp_path, capsys):
+    """Session B's photos into val beside the train split: nothing of train goes (its scenes,
+    QA overlays and report stay), a same-photos val set is still named, and repeating the val run
+    needs --overwrite, which replaces val alone."""
+    import shutil
+
+    from trocarpose.datasets.bop import same_origin
+
+    root = tmp_path / "root"
+    shutil.copytree(run["out"], root)
+    argv = list(run["argv"])
+    argv[argv.index("--out") + 1] = str(root)
+    i = argv.index("--session")
+    b_dir, b_ref, b_points = argv[i + 1].split(":")
+    val = ["annotate", b_dir, "--camera", argv[argv.index("--camera") + 1], "--board", argv[argv.index("--board") + 1],
+           "--reference", b_ref, "--correspondences", b_points, "--out", str(root), "--split", "val", "--no-progress"]
+    train_before = sorted(p.relative_to(root) for p in (root / "train").rglob("*"))
+    assert main(val) == 0  # a new split needs no --overwrite
+    assert sorted(p.relative_to(root) for p in (root / "train").rglob("*")) == train_before
+    assert len(list((root / "qa" / "train").glob("*.jpg"))) == 27 and len(list((root / "qa" / "val").glob("*.jpg"))) == 6
+    report = json.loads((root / "annotation_report.json").read_text())
+    assert report["split"] == "val" and report["n_annotated"] == 6
+    assert report["other_splits"]["train"]["n_annotated"] == 26  # the train run's report, as it was
+    assert len(load_bop(root, "train")) == 26 and len(load_bop(root, "val")) == 6
+    # session B is in both splits: the trainers' check still finds it, from the kept train report
+    why = same_origin([root], "train", [root], "val")
+    assert why and "was annotated from the photos" in why
+    capsys.readouterr()
+    assert main(val) == 2  # again, without --overwrite: refused, naming what stays
+    err = capsys.readouterr().err
+    assert "already holds the split 'val'; pass --overwrite" in err and "the split train stays" in err
+    assert main(val + ["--overwrite"]) == 0
+    assert sorted(p.relative_to(root) for p in (root / "train").rglob("*")) == train_before
+    report = json.loads((root / "annotation_report.json").read_text())
+    assert set(report["other_splits"]) == {"train"} and len(list((root / "qa" / "val").glob("*.jpg"))) == 6
+    # another CAD model for the same obj_id would change what train's poses are poses of: refused
+    import trimesh
+
+    from trocarpose.trocar import TROCAR_23G
+
+    trimesh.creation.cylinder(radius=1.5, height=2.0).export(tmp_path / "other.ply")
+    kp = {k: np.asarray(v).tolist() for k, v in trocar_keypoints(TROCAR_23G).items()}
+    (tmp_path / "kp.json").write_text(json.dumps(kp))
+    capsys.readouterr()
+    assert main(val + ["--overwrite", "--model", str(tmp_path / "other.ply"), "--keypoints", str(tmp_path / "kp.json")]) == 2
+    assert "annotated with another model for obj_id 1" in capsys.readouterr().err
+    assert len(load_bop(root, "val")) == 6  # refused before anything was removed

@@ -104,6 +104,9 @@ def test_every_frame_mode_loses_nothing():
     src.close()
     assert [f.index for f in got] == list(range(20))
     assert [number(f) for f in got] == list(range(20)) and src.dropped == 0
+    # each frame says when the driver gave it, on the host's Unix clock (its line's "read_wall_time_s")
+    walls = [f.wall_time_s for f in got]
+    assert all(b > a for a, b in zip(walls, walls[1:])) and abs(walls[-1] - time.time()) < 5
 
 
 def test_frame_times_are_the_drivers_when_it_has_them():

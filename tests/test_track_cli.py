@@ -83,6 +83,9 @@ def test_publish_to_every_interface_is_refused(tmp_path, cam_file, capsys):
                "--publish", "tcp://0.0.0.0:5555"])
     one_line_error(capsys, rc, "--publish-any")
     assert check_address("tcp://*:6000", allow_any=True) == "tcp://*:6000"
+    rc = main(["track", str(d), "--camera", str(cam_file), "--out", str(tmp_path / "o.jsonl"), "--run-id", "my run"])
+    one_line_error(capsys, rc, "--run-id 'my run'")
+    assert not (tmp_path / "o.jsonl").exists()  # refused before anything was written
     for bad in ("udp://1.2.3.4:5", "tcp://localhost", "tcp://[::]:5555"):
         with pytest.raises(TrocarposeError):
             check_address(bad)
@@ -98,7 +101,7 @@ def test_stream_of_an_image_folder_with_bad_frames(tmp_path):
     assert "0003.png" in lines[3]["error"]
     assert "160x120" in lines[5]["error"] and "320x240" in lines[5]["error"]
     ok = [x for x in lines if "error" not in x]
-    assert all(set(x) == {"frame", "timestamp_s", "trocars", "ms", "image", "wall_time_s"} for x in ok)
+    assert all(set(x) == {"frame", "timestamp_s", "trocars", "ms", "image", "wall_time_s", "read_wall_time_s", "run_id"} for x in ok)
     assert [x["image"] for x in lines] == sorted(p.name for p in d.iterdir() if p.suffix == ".png")  # the file of each line
     assert all([t["track_id"] for t in x["trocars"]] == [1, 2] for x in ok)
     assert lines[1]["timestamp_s"] == pytest.approx(1 / 30, abs=1e-6)

@@ -254,7 +254,7 @@ def test_stream_error_lines_and_contract():
     assert lines[2]["error"] == "cannot read f2.png" and lines[2]["trocars"] == []
     assert "100x100" in lines[4]["error"] and "320x240" in lines[4]["error"]
     for d in (lines[0], lines[5]):
-        assert set(d) == {"frame", "timestamp_s", "trocars", "ms", "wall_time_s"}
+        assert set(d) == {"frame", "timestamp_s", "trocars", "ms", "wall_time_s", "read_wall_time_s", "run_id"}
         assert set(d["ms"]) == {"detect", "pose", "track", "total"}
         assert [t["track_id"] for t in d["trocars"]] == [1, 2]
         assert all(set(t) == TROCAR_KEYS and t["status"] in ("new", "tracked", "predicted") for t in d["trocars"])
@@ -766,6 +766,18 @@ def test_scikit_surgery_style_source(tmp_path):
     once.stop_tracking()
     with pytest.raises(TrocarposeError, match="can be read once"):
         once.start_tracking()
+    # host time stamps, as scikit-surgery's trackers give (time.time()), for a loop that reads
+    # trocars beside another tracker's tools
+    import time
+
+    host = TrocarTrackerSource(str(tmp_path), small_camera(), (BlobDetector(), DepthPose()), fps=10,
+                               time_stamps="host")
+    t0 = time.time()
+    with host:
+        stamps = host.get_frame()[1]
+    assert len(stamps) == 2 and t0 <= stamps[0] <= time.time() and stamps[0] == host.last_wall_time_s
+    with pytest.raises(TrocarposeError, match="time_stamps"):
+        TrocarTrackerSource(str(tmp_path), small_camera(), (BlobDetector(), DepthPose()), time_stamps="gps")
 
 
 def test_so3_rotations_are_not_shared_with_the_tracker_state():

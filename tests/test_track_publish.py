@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import subprocess
 import sys
 import textwrap
@@ -18,7 +19,7 @@ import pytest
 zmq = pytest.importorskip("zmq")
 
 from test_track_doubles import BlobDetector, DepthPose, draw_frame, small_camera  # noqa: E402
-from trocarpose.errors import Terminated  # noqa: E402
+from trocarpose.errors import Terminated, TrocarposeError  # noqa: E402
 from trocarpose.track import Tracker  # noqa: E402
 from trocarpose.track.publish import ZmqPublisher  # noqa: E402
 from trocarpose.track.stream import end_reason, run_stream  # noqa: E402
@@ -72,7 +73,7 @@ def tracker():
 def check_end(end: dict, reason: str, n: int, last: int | None):
     # Never mistaken for a frame: no "frame", no "trocars" (a consumer that reads the poses of
     # every message fails on it instead of seeing "no trocars").
-    assert set(end) == {"end", "reason", "frames", "errors", "last_frame", "timestamp_s", "wall_time_s"}, end
+    assert set(end) == {"end", "reason", "frames", "errors", "last_frame", "timestamp_s", "wall_time_s", "run_id"}, end
     assert end["end"] is True and end["reason"] == reason and end["frames"] == n
     assert end["last_frame"] == last
     assert end["timestamp_s"] == (None if last is None else pytest.approx(last / 30, abs=1e-6))
@@ -89,6 +90,8 @@ def test_a_normal_end_is_the_last_message_on_the_socket():
     assert all([t["track_id"] for t in m["trocars"]] == [1, 2] for m in got[:-1])
     check_end(got[-1], "end of input", 6, 5)
     assert got[-1]["errors"] == 0 and stats.frames == 6
+    # one run, one id, on the frames and on the end (a restarted tracker's frame 0 differs)
+    assert {m["run_id"] for m in got} == {stats.run_id} and re.fullmatch(r"[0-9a-f]{12}", stats.run_id)
     # the JSON-lines output is frames only
     assert [json.loads(s)["frame"] for s in out.getvalue().splitlines()] == list(range(6))
 
@@ -146,6 +149,7 @@ def test_an_error_before_the_first_frame_is_published_too(tmp_path, monkeypatch)
     got = received(sub)
     assert len(got) == 1
     check_end(got[0], "interrupted", 0, None)
+    assert re.fullmatch(r"[0-9a-f]{12}", got[0]["run_id"])
 
 
 class Recorder:
@@ -314,5 +318,28 @@ def test_a_failing_out_file_leaves_the_robot_stream_going_and_lines_carry_the_ho
     assert stats.frames == 4 and [m.get("frame") for m in pub.lines] == [0, 1, 2, 3, None]
     assert "--out poses.jsonl: No space left on device; the poses go on over --publish only" in caplog.text
     assert all(t0 - 1 <= m["wall_time_s"] <= time.time() + 1 for m in pub.lines)
+    # the frame's read time comes first: the difference is what the pipeline took
+    assert all(t0 - 1 <= m["read_wall_time_s"] <= m["wall_time_s"] for m in pub.lines[:-1])
     with pytest.raises(OSError):  # without a publisher the file is the output: its failure ends the run
         run_stream(frames[:1], Tracker(small_camera(), (BlobDetector(), DepthPose())), Full())
+
+
+def test_run_ids_are_one_per_run_and_can_be_named():
+    a, b = Recorder(), Recorder()
+    sa = run_stream(frames(3), tracker(), None, publisher=a)
+    sb = run_stream(frames(3), tracker(), None, publisher=b, run_id="eye-07_session:2")
+    assert {m["run_id"] for m in a.lines} == {sa.run_id}
+    assert {m["run_id"] for m in b.lines} == {"eye-07_session:2"} == {sb.run_id}
+    assert run_stream(frames(1), tracker(), None).run_id != sa.run_id
+    for bad in ("", "two words", "x" * 65, "a/b"):
+        with pytest.raises(TrocarposeError, match="--run-id"):
+            run_stream(frames(1), tracker(), None, run_id=bad)
+
+
+def test_a_live_grab_time_is_the_lines_read_time():
+    """A frame that waited (a slow pipeline) carries when the camera gave it, not when it was taken."""
+    stamped = [SimpleNamespace(index=0, timestamp_s=0.0, image=draw_frame([(60, 80)]), name="f0", error=None,
+                               wall_time_s=1000.25)]
+    rec = Recorder()
+    run_stream(stamped, tracker(), None, publisher=rec)
+    assert rec.lines[0]["read_wall_time_s"] == 1000.25 and rec.lines[0]["wall_time_s"] > 1e9

@@ -18,6 +18,7 @@ Each session becomes one BOP scene.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import sys
@@ -44,8 +45,10 @@ DEFAULT_MAX_REPROJ_PX = 1.0
 # slipped point shows as several px.  Warn from the first, refuse from the second (--max-click-rms-px).
 CLICK_RMS_WARN_PX = 3.0
 DEFAULT_MAX_CLICK_RMS_PX = 6.0
-# Written by annotate; with --overwrite these (and only these) are replaced.
+# Written by annotate; with --overwrite these (and only these) are replaced.  Beside another
+# split of the same root, only the split's own folder, its qa/<split>/ and its report entry are.
 OUTPUTS = ("models", "qa", "camera.json", "annotation_report.json")
+REPORT = "annotation_report.json"
 
 
 @dataclass
@@ -246,7 +249,7 @@ class AnnotationReport:
         if self.interrupted:
             lines.append(f"interrupted: {n} of the sessions' {self.n_listed} images were gone through")
         lines.append(f"{k} of {n} images annotated in {len(self.sessions)} scene(s) -> {self.out_dir} "
-                     f"(QA overlays in {self.out_dir / 'qa'}, report {self.out_dir / 'annotation_report.json'})")
+                     f"(QA overlays in {self.out_dir / 'qa' / self.split}, report {self.out_dir / REPORT})")
         return "\n".join(lines)
 
 
@@ -280,18 +283,17 @@ def _ours_scene(q: Path) -> bool:
     return True
 
 
-def _not_ours(p: Path, split: str) -> str | None:
+def _not_ours(p: Path, split_dir: Path) -> str | None:
     """Why ``p`` (one of the paths annotate writes) is not what an earlier annotate run left
-    there, or None: a split folder must hold BOP scenes only, and camera.json be a BOP camera."""
-    if p.name == split and p.is_dir():
+    there, or None: the split folder ``split_dir`` must hold BOP scenes only, and camera.json be a
+    BOP camera."""
+    if p == split_dir and p.is_dir():
         other = [q for q in p.iterdir() if not (_ours_scene(q) or q.name == "coco.json" or _os_litter(q))]
         if other:
             n = len(other)
             return (f"it holds {n} {'item that is not a BOP scene' if n == 1 else 'items that are not BOP scenes'}, "
                     f"such as {sorted(other)[0].name}")
     elif p.name == "camera.json" and p.is_file():
-        import json
-
         try:
             d = json.loads(p.read_text())
         except (OSError, ValueError):
@@ -301,11 +303,50 @@ def _not_ours(p: Path, split: str) -> str | None:
     return None
 
 
-def _prepare_out(out_dir: Path, split: str, overwrite: bool, inputs: list[Path] = ()) -> None:
+def _split_reports(out_dir: Path) -> dict[str, dict]:
+    """Every split's report in out_dir/annotation_report.json: the last run's at its top level,
+    the other splits' under ``"other_splits"`` (an unreadable or missing report: none)."""
+    try:
+        d = json.loads((out_dir / REPORT).read_text())
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(d, dict) or not isinstance(d.get("split"), str):
+        return {}
+    others = d.pop("other_splits", None)
+    out = {k: v for k, v in others.items() if isinstance(v, dict)} if isinstance(others, dict) else {}
+    out[d["split"]] = d
+    return out
+
+
+def _other_splits(out_dir: Path, split: str) -> list[str]:
+    """The splits besides ``split`` that an earlier annotate run wrote into out_dir (folders of
+    BOP scenes only), which annotating ``split`` must leave as they are."""
+    if not out_dir.is_dir():
+        return []
+    return sorted(q.name for q in out_dir.iterdir()
+                  if q.is_dir() and q.name not in OUTPUTS and q.name != split and not _os_litter(q)
+                  and any(_ours_scene(e) for e in q.iterdir()) and _not_ours(q, q) is None)
+
+
+def _prepare_out(out_dir: Path, split: str, overwrite: bool, inputs: list[Path] = ()) -> dict[str, dict]:
     """Clear what an earlier run wrote to out_dir (with ``overwrite``), never an input: ``inputs``
     (images, reference, points, cameras, models) inside a path about to be removed, or a path
-    that does not look like annotate's own output, are refused before anything is deleted."""
-    ours = [out_dir / n for n in OUTPUTS] + [out_dir / split]
+    that does not look like annotate's own output, are refused before anything is deleted.
+
+    Beside other splits (a train split annotated before this val one) only this split's folder,
+    its QA overlays and its report entry are replaced, and a new split needs no ``overwrite``.
+    Returns the other splits' reports, to be kept in the new report."""
+    others = _other_splits(out_dir, split)
+    reports = _split_reports(out_dir)
+    if others:
+        old = reports.get(split, {})
+        # its overlays: qa/<split>/, and those an older run wrote straight into qa/ (named by its report)
+        legacy = [out_dir / im["qa"] for s in old.get("sessions", []) if isinstance(s, dict)
+                  for im in s.get("images", []) if isinstance(im, dict) and isinstance(im.get("qa"), str)
+                  and im["qa"].count("/") == 1 and im["qa"].startswith("qa/")]
+        ours = [out_dir / split, out_dir / "qa" / split] + legacy
+    else:
+        ours = [out_dir / n for n in OUTPUTS] + [out_dir / split]
     existing = [p for p in ours if p.exists()]
     resolved = [(Path(i), Path(i).resolve()) for i in inputs if i is not None and Path(i).exists()]
     for p in existing:
@@ -315,10 +356,13 @@ def _prepare_out(out_dir: Path, split: str, overwrite: bool, inputs: list[Path] 
             what = "is an input of this run" if hit[1] else f"holds the input {hit[0]}"
             raise TrocarposeError(f"{p}: {what}, and annotating into {out_dir} would replace it; write the "
                                   "dataset to another --out")
-        why = _not_ours(p, split)
+        why = _not_ours(p, out_dir / split)
         if why is not None:
             raise TrocarposeError(f"{p}: not an earlier annotation ({why}); choose another --out")
     if existing and not overwrite:
+        if others:
+            raise TrocarposeError(f"{out_dir}: already holds the split '{split}'; pass --overwrite to replace it "
+                                  f"(the split{'s' if len(others) > 1 else ''} {', '.join(others)} stay{'' if len(others) > 1 else 's'})")
         raise TrocarposeError(f"{out_dir}: already holds an annotation ({existing[0].name}); pass --overwrite to replace it")
     for p in existing:
         if p.is_dir():
@@ -326,6 +370,19 @@ def _prepare_out(out_dir: Path, split: str, overwrite: bool, inputs: list[Path] 
         else:
             p.unlink()
     out_dir.mkdir(parents=True, exist_ok=True)
+    return {k: v for k, v in reports.items() if k in others}
+
+
+def _check_same_model(out_dir: Path, mesh, obj_id: int, others: list[str]) -> None:
+    """The other splits' ground truth refers to models/: a different model for the same obj_id
+    would silently change what their poses are poses of."""
+    from ..trocar.cad import ply_bytes
+
+    ply = out_dir / "models" / f"obj_{int(obj_id):06d}.ply"
+    if others and ply.is_file() and ply.read_bytes() != ply_bytes(mesh):
+        raise TrocarposeError(f"{ply}: the split{'s' if len(others) > 1 else ''} {', '.join(others)} of {out_dir} "
+                              f"{'were' if len(others) > 1 else 'was'} annotated with another model for obj_id "
+                              f"{obj_id}; annotate this one into another --out, or with --obj-id of its own")
 
 
 def _load_undistorted(p: Path, cam: Camera) -> np.ndarray:
@@ -538,7 +595,8 @@ def annotate(
             raise TrocarposeError(f"sessions use different image sizes ({size0} vs {c.size}); annotate them into separate datasets")
     inputs = [p for sres, images, _, _ in anchored for p in (sres.session.images_dir, sres.reference_path,
                                                              sres.session.points, sres.session.camera)]
-    _prepare_out(out_dir, split, overwrite, inputs + list(input_paths))
+    _check_same_model(out_dir, mesh, obj_id, _other_splits(out_dir, split))
+    kept_reports = _prepare_out(out_dir, split, overwrite, inputs + list(input_paths))
     symmetry = symmetry_of_mesh(mesh)  # a user's CAD model need not be round (a box is not)
     if not symmetry.continuous_z:
         print("annotate: the model is not rotationally symmetric about z: models_info.json lists no continuous "
@@ -549,7 +607,7 @@ def annotate(
               f"{len(symmetry.rotations) - 1} symmetries_discrete", file=sys.stderr)
     write_bop_models(out_dir / "models", mesh, obj_id=obj_id, symmetric=symmetry)
     writer = BopWriter(out_dir, split=split, camera=anchored[0][3], rgb_ext=rgb_ext)
-    qa_dir = out_dir / "qa"
+    qa_dir = out_dir / "qa" / split  # beside another split's scenes, which are numbered from 0 too
     qa_dir.mkdir(parents=True, exist_ok=True)
     W, H = size0
     renderer = Renderer(W, H)
@@ -631,13 +689,13 @@ def annotate(
                             cv2.imwrite(opencv_path(qa_dir / qa_name), draw_overlay(
                                 img, wcam.K, mask, T, bp.T, axis_len, max(board.marker_mm, board.square_mm) * 2,
                                 lines, clicked, reproj))
-                            fr.qa = f"qa/{qa_name}"
+                            fr.qa = f"qa/{split}/{qa_name}"
                             continue
                 # Left out: still draw what was found, so the reason can be seen.
                 lines.append(f"LEFT OUT: {fr.reason}")
                 cv2.imwrite(opencv_path(qa_dir / qa_name), draw_overlay(img, wcam.K, None, None, bp.T if bp.ok else None,
                                                                 lines=lines, ok=False))
-                fr.qa = f"qa/{qa_name}"
+                fr.qa = f"qa/{split}/{qa_name}"
     except KeyboardInterrupt:  # as in `synth`: what was annotated stays a usable dataset
         interrupted = True
         results = [r for r in results if r.frames]
@@ -653,5 +711,8 @@ def annotate(
                               split)
     from ..datasets.jsonio import save_json
 
-    save_json(out_dir / "annotation_report.json", report.to_json())
+    d = report.to_json()
+    if kept_reports:  # nothing of the other splits is lost: their trainers' same-photos check reads it
+        d["other_splits"] = kept_reports
+    save_json(out_dir / REPORT, d)
     return report

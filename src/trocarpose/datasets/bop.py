@@ -515,8 +515,10 @@ def _annotated_sources(root, split: str | None) -> dict[Path, Path]:
     if "split" not in report:  # a report from before it named its split: which one it is of is
         if sum(1 for q in base.iterdir() if q.is_dir() and _scene_dirs(q)) > 1:  # known only if alone
             return {}
-    elif report["split"] != split_dir.name:
-        return {}  # the report is of another split of the dataset
+    elif report["split"] != split_dir.name:  # the last run's is of another split: this one's is kept beside it
+        report = (report.get("other_splits") or {}).get(split_dir.name) if isinstance(report.get("other_splits"), dict) else None
+        if not isinstance(report, dict):
+            return {}
     out = {}
     for s in report.get("sessions", []):
         # only where the report says where the photos were (an older one has the folder as typed,

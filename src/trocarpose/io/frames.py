@@ -47,7 +47,10 @@ class Frame:
 
     index: 0-based position in the stream; timestamp_s: capture time [s] on the source's clock;
     image: (H, W, 3) BGR uint8, or None when it could not be read; name: file name, or
-    ``"frame_000017"``-style for streams; error: why ``image`` is None (one line), else None.
+    ``"frame_000017"``-style for streams; error: why ``image`` is None (one line), else None;
+    wall_time_s: the host's Unix time [s] when the source got the image (a live camera: when the
+    driver handed it over, which a pipeline that falls behind reads later), or None where the
+    source does not say (the reader of the frame then stamps when it took it).
     """
 
     index: int
@@ -55,6 +58,7 @@ class Frame:
     image: np.ndarray | None
     name: str
     error: str | None = None
+    wall_time_s: float | None = None
 
     @property
     def ok(self) -> bool:
@@ -667,16 +671,16 @@ class CameraSource(FrameSource):
         import cv2
 
         ok, img = self.cap.read()
-        now = time.monotonic()
+        now, wall = time.monotonic(), time.time()
         msec = self.cap.get(cv2.CAP_PROP_POS_MSEC) if ok and img is not None else None
         t = self._clock(msec, now)
         if not ok or img is None:
             time.sleep(0.05)  # a camera unplugged fails at once: do not spin through max_failures
-            return Frame(seq, t, None, f"frame_{seq:06d}", f"camera {self.spec}: grab failed")
+            return Frame(seq, t, None, f"frame_{seq:06d}", f"camera {self.spec}: grab failed", wall)
         try:
-            return Frame(seq, t, to_bgr8(img, self._depth), f"frame_{seq:06d}", None)
+            return Frame(seq, t, to_bgr8(img, self._depth), f"frame_{seq:06d}", None, wall)
         except ValueError as exc:
-            return Frame(seq, t, None, f"frame_{seq:06d}", f"camera {self.spec}: {exc}")
+            return Frame(seq, t, None, f"frame_{seq:06d}", f"camera {self.spec}: {exc}", wall)
 
     def __iter__(self) -> Iterator[Frame]:
         return self._newest() if self.latest else self._every()

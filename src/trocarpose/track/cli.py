@@ -31,8 +31,10 @@ however the run ends once the socket is bound, one end message (not written to -
 camera file or a port in use, exits with 2 and sends nothing):
   {"end": true, "reason": "end of input" | "max frames" | "preview closed" | "source failed: <why>"
    | "interrupted" | "terminated" | "error: <why>", "frames": n, "errors": m, "last_frame": i,
-   "timestamp_s": t, "wall_time_s": host clock when sent}
-Every frame line carries "wall_time_s" too (the host's clock when it left: a stale pose shows).
+   "timestamp_s": t, "wall_time_s": host clock when sent, "run_id": id}
+Every frame line carries "wall_time_s" too (the host's Unix time when it left: a stale pose shows),
+"read_wall_time_s" (when the frame was got: a live camera's grab; the difference is the pipeline's
+delay) and "run_id" (--run-id, else 12 random hex digits: a restarted tracker's lines differ).
 Stop acting on the last pose when it comes.  A subscriber gets only what is sent after it has
 connected (ZeroMQ's slow joiner): start it before the tracker, or compare "frames" to what it got."""
 
@@ -161,6 +163,9 @@ def register(subparsers) -> None:
     p.add_argument("--every-frame", action="store_true",
                    help="live cameras: process every frame even when the pipeline falls behind (default: always "
                         "the newest frame, skipping those it had no time for, so poses stay current)")
+    p.add_argument("--run-id", default=None, metavar="ID",
+                   help="the \"run_id\" of every line (1-64 of A-Za-z0-9._:-; default: 12 random hex digits), e.g. "
+                        "your experiment's name, so the lines of two runs cannot be mixed up")
     p.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bar or summary")
     add_tracker_options(p)
     p.set_defaults(func=cmd_track)
@@ -187,10 +192,13 @@ def require_models(model_dir=None) -> None:
 def track_video(source_spec: str, camera, out_path: str, *, tracker=None, models=None, options: dict | None = None,
                 overlay: str | None = None, publish: str | None = None, publish_any: bool = False,
                 preview: bool = False, fps: float | None = None, max_frames: int | None = None,
-                quiet: bool = False, on_record=None, every_frame: bool = False):
-    """What ``trocarpose track`` does (the demo runs it too); returns :class:`StreamStats`."""
+                quiet: bool = False, on_record=None, every_frame: bool = False, run_id: str | None = None):
+    """What ``trocarpose track`` does (the demo runs it too); returns :class:`StreamStats`
+    (``run_id``: every line's, random when None; its ``run_id`` says which)."""
     from ..io import open_camera_source
-    from .stream import Preview, run_stream
+    from .stream import Preview, checked_run_id, new_run_id, run_stream
+
+    run_id = new_run_id() if run_id is None else checked_run_id(run_id)
 
     if publish is not None:
         from .publish import check_address
@@ -247,13 +255,13 @@ def track_video(source_spec: str, camera, out_path: str, *, tracker=None, models
             resources.append(out)
         streaming = True  # from here on run_stream sends the end message, however it ends
         stats = run_stream(source, tracker, out, overlay=ov, publisher=pub, preview=pv, max_frames=max_frames,
-                           progress=progress, on_record=on_record)
+                           progress=progress, on_record=on_record, run_id=run_id)
     except BaseException as exc:
         if pub is not None and not streaming:  # stopped before the first frame (e.g. the models): say so too
             from .stream import StreamStats, end_reason, end_record, send_end
 
             pub.settle()  # a subscriber waiting since before the bind reconnects within ~0.1 s
-            send_end(pub, end_record(end_reason(exc), StreamStats()))
+            send_end(pub, end_record(end_reason(exc), StreamStats(run_id=run_id)))
         raise
     finally:
         for r in reversed(resources):
@@ -273,9 +281,9 @@ def cmd_track(args) -> int:
     stats = track_video(args.source, camera, args.out, models=args.models, options=tracker_options(args),
                         overlay=args.overlay, publish=args.publish, publish_any=args.publish_any,
                         preview=args.preview, fps=args.fps, max_frames=args.max_frames, quiet=args.quiet,
-                        every_frame=args.every_frame)
+                        every_frame=args.every_frame, run_id=args.run_id)
     if not args.quiet:
-        print(f"trocarpose track: {stats.summary()}", file=sys.stderr)
+        print(f"trocarpose track: run {stats.run_id}: {stats.summary()}", file=sys.stderr)
         where = "stdout" if args.out == "-" else args.out
         if stats.reader_closed:
             n = stats.frames - 1  # (the frame whose line found the pipe closed is not in it)

@@ -11,11 +11,16 @@ in [0, 1].  So a pipeline written for an optical or EM tracker can read
 trocars the same way.  ``last_tracks`` holds the frame's full :class:`TrocarTrack` results
 (status, uncertainties), ``last_error`` why the last frame gave nothing, if it failed, and
 ``last_frame`` its (frame number, time [s]) even when it gave nothing.  Time stamps are the
-source's (a live camera's: seconds since its first frame), not a host clock.
+source's by default (a recording's own times; a live camera's: seconds since its first frame);
+``time_stamps="host"`` gives the host's Unix time when the frame was got instead (a live camera:
+its grab), as scikit-surgery's trackers stamp theirs with ``time.time()``, so that trocars and
+another tracker's tools read in one loop share a clock.  ``last_wall_time_s`` holds that host time
+for the last frame either way.
 """
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -32,10 +37,16 @@ class TrocarTrackerSource:
     str) or device, a stream URL, ``BAG:TOPIC``) or an already opened :class:`~trocarpose.io.frames.FrameSource`;
     camera: its calibration; models and options: as for :class:`Tracker`.  ``fps``: frame rate
     of a folder without timestamps.csv, or the video's (overriding its container's timing).
+    ``time_stamps``: ``"source"`` (the frame's time in the source) or ``"host"`` (Unix time).
     """
 
-    def __init__(self, source, camera: Camera, models=None, fps: float | None = None, **options):
+    def __init__(self, source, camera: Camera, models=None, fps: float | None = None, time_stamps: str = "source",
+                 **options):
+        if time_stamps not in ("source", "host"):
+            raise TrocarposeError(f"time_stamps: 'source' or 'host', got {time_stamps!r}")
         self.tracker = Tracker(camera, models, **options)  # checks the camera and the options first
+        self.time_stamps = time_stamps
+        self.last_wall_time_s: float | None = None
         self._spec, self._fps = source, fps
         self._source = None
         self._frames = None
@@ -96,6 +107,8 @@ class TrocarTrackerSource:
             raise TrocarposeError(f"get_frame: {self._spec}: no more frames")
         self.last_tracks, self.last_error = [], None
         self.last_frame = (int(fr.index), float(fr.timestamp_s))
+        wall = getattr(fr, "wall_time_s", None)
+        self.last_wall_time_s = time.time() if wall is None else float(wall)
         if fr.image is None:
             self.last_error = fr.error or f"{fr.name}: cannot read frame"
         else:
@@ -106,7 +119,8 @@ class TrocarTrackerSource:
             else:
                 self.last_error = self.tracker.last_pose_error
         n = len(self.last_tracks)
-        return ([int(t.track_id) for t in self.last_tracks], [float(fr.timestamp_s)] * n, [int(fr.index)] * n,
+        stamp = self.last_wall_time_s if self.time_stamps == "host" else float(fr.timestamp_s)
+        return ([int(t.track_id) for t in self.last_tracks], [stamp] * n, [int(fr.index)] * n,
                 [t.to_T() for t in self.last_tracks], [float(t.score) for t in self.last_tracks])
 
     def __enter__(self) -> "TrocarTrackerSource":

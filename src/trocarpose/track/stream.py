@@ -8,8 +8,14 @@ Line format (one JSON object per frame, in frame order)::
                   "axis_uncertainty_deg": u,
                   "position_uncertainty_mm": [sx, sy, sz],
                   "visible_fraction": f}],  # + "jump": true / "depth_held": true when so
-     "ms": {"detect": …, "pose": …, "track": …, "total": …}}
+     "ms": {"detect": …, "pose": …, "track": …, "total": …},
+     "wall_time_s": w, "read_wall_time_s": r, "run_id": "3f9c0a1b2c4d"}
 
+``wall_time_s``: the host's Unix time when the line left; ``read_wall_time_s``: when the frame was
+got (a live camera's grab, else the moment the loop took it from the source), so
+``wall_time_s - read_wall_time_s`` is how long the pipeline held it; ``run_id``: the same in every
+line of one run (``--run-id``, else random), so that a restarted tracker's frame 0 is not read as
+the last run's.
 ``position_uncertainty_mm``: the pose's 1-sigma position uncertainty (null without one), widened
 for partly hidden hubs; ``visible_fraction``: the pose network's estimate of how much of the hub is
 in view (null where the estimator gives none); ``depth_held``: a partly hidden hub measured along
@@ -23,7 +29,8 @@ A frame that cannot be used (unreadable, wrong size) gets ``"error": "<why>"`` a
 End of stream (``--publish`` only; the JSON-lines file has no such line): however the stream ends,
 its last message on the socket is::
 
-    {"end": true, "reason": r, "frames": n, "errors": m, "last_frame": i, "timestamp_s": t}
+    {"end": true, "reason": r, "frames": n, "errors": m, "last_frame": i, "timestamp_s": t,
+     "wall_time_s": w, "run_id": id}
 
 reason: ``"end of input"`` (the video, folder or bag is done), ``"max frames"`` (``--max-frames``),
 ``"preview closed"`` (q or Esc in ``--preview``), ``"source failed: <why>"`` (a live camera that
@@ -92,6 +99,7 @@ def end_record(reason: str, stats: "StreamStats", last: dict | None = None) -> d
         "last_frame": None if last is None else last.get("frame"),
         "timestamp_s": None if last is None else last.get("timestamp_s"),
         "wall_time_s": round(time.time(), 6),
+        "run_id": stats.run_id,
     }
 
 
@@ -124,6 +132,22 @@ def dumps(record: dict) -> str:
     return json.dumps(record, allow_nan=False, separators=(", ", ": "))
 
 
+def new_run_id() -> str:
+    """A run's id: 12 random hex digits (48 bits: two runs share one about once in 10^14 pairs)."""
+    import uuid
+
+    return uuid.uuid4().hex[:12]
+
+
+def checked_run_id(run_id: str) -> str:
+    """``--run-id`` as given, if it fits a JSON line and a file name: 1-64 of ``A-Za-z0-9._:-``."""
+    import re
+
+    if not isinstance(run_id, str) or not re.fullmatch(r"[A-Za-z0-9._:-]{1,64}", run_id):
+        raise TrocarposeError(f"--run-id {run_id!r}: use 1-64 letters, digits or . _ : -")
+    return run_id
+
+
 TIMES_KEPT = 100_000  # frame times a run keeps for its median (about 55 minutes at 30 frames/s)
 IDS_LISTED = 20  # the summary lists this many track ids at most
 
@@ -147,6 +171,8 @@ class StreamStats:
     dropped: int = 0  # live frames skipped to stay current
     pose_errors: int = 0  # frames whose pose stage failed (their trocars coasted)
     last: dict | None = field(default=None, repr=False)  # the last frame line's record
+    # every line's "run_id": a restarted tracker's frame 0 is not taken for the last run's
+    run_id: str = field(default_factory=new_run_id)
 
     def add_time(self, ms: float) -> None:
         """One frame's pipeline time [ms] into ``total_ms`` (the run's sample of them)."""
@@ -178,7 +204,7 @@ class StreamStats:
 
 def run_stream(frames: Iterable, tracker, out: TextIO | None = None, *, overlay=None, publisher=None,
                preview=None, max_frames: int | None = None, progress=None,
-               on_record: Callable[[dict, list], None] | None = None) -> StreamStats:
+               on_record: Callable[[dict, list], None] | None = None, run_id: str | None = None) -> StreamStats:
     """Track every frame of ``frames`` (objects with index, timestamp_s, image, name, error).
 
     out: text stream for the JSON lines (flushed per line, so a consumer can follow the file);
@@ -186,9 +212,10 @@ def run_stream(frames: Iterable, tracker, out: TextIO | None = None, *, overlay=
     which gets every line and then, however the stream ends (an exception included), the end
     message (:func:`end_record`);
     preview: object with ``show(image) -> bool`` (False = the user closed it: stop);
-    progress: a tqdm-like object with ``update(n)``; on_record: callback(record, tracks).
+    progress: a tqdm-like object with ``update(n)``; on_record: callback(record, tracks);
+    run_id: every line's ``"run_id"`` (:func:`new_run_id` when None).
     """
-    stats = StreamStats()
+    stats = StreamStats() if run_id is None else StreamStats(run_id=checked_run_id(run_id))
     t_start = time.perf_counter()
     reason = "end of input"
     try:
@@ -245,6 +272,10 @@ def _stream(frames, tracker, out, overlay, publisher, preview, max_frames, progr
         if max_frames is not None and stats.frames >= max_frames:
             return "max frames"
         tracks: list = []
+        # when the frame was got (a live camera stamps its grab): with "wall_time_s" a controller
+        # sees how long the pipeline held it, and the frame's age when the line arrives
+        read_wall = getattr(fr, "wall_time_s", None)
+        read_wall = time.time() if read_wall is None else float(read_wall)
         if fr.image is None:
             rec = error_record(fr.index, fr.timestamp_s, fr.error or f"{fr.name}: cannot read frame")
         else:
@@ -271,6 +302,8 @@ def _stream(frames, tracker, out, overlay, publisher, preview, max_frames, progr
         # the host's clock when the line left: a controller can tell a stale pose (a slow
         # subscriber's queue holds thousands of frames) from a fresh one
         rec["wall_time_s"] = round(time.time(), 6)
+        rec["read_wall_time_s"] = round(read_wall, 6)
+        rec["run_id"] = stats.run_id
         line = dumps(rec)
         recorded, drawn = False, False
         try:
