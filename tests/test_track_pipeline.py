@@ -5,6 +5,7 @@ import io
 import json
 from types import SimpleNamespace
 
+import cv2
 import numpy as np
 import pytest
 
@@ -12,6 +13,7 @@ from test_track_doubles import BlobDetector, DepthPose, draw_frame, small_camera
 from trocarpose.errors import TrocarposeError
 from trocarpose.track import Tracker
 from trocarpose.track.stream import dumps, error_record, run_stream
+from trocarpose.types import Detection
 
 TROCAR_KEYS = {"track_id", "status", "score", "bbox", "position_mm", "axis", "axis_uncertainty_deg",
                "position_uncertainty_mm", "visible_fraction"}
@@ -931,3 +933,30 @@ def test_a_fast_back_and_forth_shake_keeps_each_id_on_its_trocar():
     frames = [[(100, 120), (150, 120)]] * 5 + [[(100 + x, 120), (150 + x, 120)] for x in xs]
     owner = _ids_follow_their_discs(tr, frames)
     assert owner == {1: {0}, 2: {1}}, owner
+
+
+class RedBlobDetector(BlobDetector):
+    """Reddish blobs only (R high, B low in OpenCV's order): tells BGR from RGB as the networks do."""
+
+    def detect(self, image, threshold=None):
+        b, r = image[..., 0].astype(int), image[..., 2].astype(int)
+        n, _, stats, cents = cv2.connectedComponentsWithStats(((r - b) > 100).astype(np.uint8))
+        return [Detection(bbox=list(stats[i][:4]), score=0.9, center_px=cents[i]) for i in range(1, n) if stats[i][4] >= 20]
+
+
+def test_rgb_frames_with_channel_order_rgb_track_as_their_bgr_twins():
+    bgr = np.full((240, 320, 3), 128, np.uint8)
+    for c in ((60, 80), (220, 150)):
+        cv2.circle(bgr, c, 8, (30, 30, 200), -1)  # BGR: a red hub
+    rgb = np.ascontiguousarray(bgr[..., ::-1])
+
+    def run(frame, **opt):
+        tr = Tracker(small_camera(), (RedBlobDetector(), DepthPose()), min_hits=1, **opt)
+        return [[(t.track_id, tuple(np.round(t.position_mm, 6))) for t in tr.update(frame, k / 30)] for k in range(3)]
+
+    want = run(bgr)
+    assert len(want[-1]) == 2
+    assert run(rgb, channel_order="rgb") == want
+    assert run(rgb) == [[], [], []]  # the mix-up the option is for: silently nothing (or worse)
+    with pytest.raises(TrocarposeError, match="channel_order"):
+        Tracker(small_camera(), (RedBlobDetector(), DepthPose()), channel_order="RGBA")

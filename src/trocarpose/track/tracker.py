@@ -282,6 +282,11 @@ class TrackerOptions:
     prior_sigma_deg: float | None = 3.5
     verify: bool = True  # the detector's second stage, when the model folder has one
     detector_flip: bool | None = None  # the detector's test-time flip (None: its detector.json)
+    # The frames' colour order: "bgr" (OpenCV's: cv2.imread, VideoCapture) or "rgb" (PIL, imageio,
+    # most camera SDKs).  The networks were trained on BGR, and nothing in a frame tells the two
+    # apart; fed RGB, the acceptance set's recall fell from 0.96 to 0.76 and the axis error rose
+    # from 3.8 to 6.6 degrees, with no error raised.
+    channel_order: str = "bgr"
 
     def __post_init__(self):
         # Counts must be whole numbers: a config file's 25.0 is 25, but 2.5 frames or "5" is a
@@ -302,6 +307,8 @@ class TrackerOptions:
                 raise TrocarposeError(f"{f.name}: must be a number{' (or None)' if 'None' in f.type else ''}, got {v!r}")
         if self.full_frame not in ("scan", "interval"):
             raise TrocarposeError(f"full_frame: must be 'scan' or 'interval', got {self.full_frame!r}")
+        if self.channel_order not in ("bgr", "rgb"):
+            raise TrocarposeError(f"channel_order: must be 'bgr' (OpenCV's) or 'rgb', got {self.channel_order!r}")
         if self.detect_interval < 1:
             raise TrocarposeError(f"detect_interval: must be >= 1, got {self.detect_interval}")
         SortParams(max_age=self.max_age, min_hits=self.min_hits, metric=self.metric)  # SORT checks its own
@@ -446,9 +453,9 @@ class Tracker:
     def update(self, image: np.ndarray, timestamp: float | None = None, name: str = "frame") -> list[TrocarTrack]:
         """Process one frame; returns the confirmed tracks (sorted by id) with their poses.
 
-        image: (H,W,3) uint8 in OpenCV's BGR order, at the camera's size (grey, BGRA, 12/16-bit
-        and 0-1 float frames are converted as the file readers do; an RGB frame must be turned to
-        BGR first, ``image[..., ::-1]``: the network was trained on BGR).  timestamp: the frame's
+        image: (H,W,3) uint8 in OpenCV's BGR order (or RGB with ``channel_order="rgb"``), at the
+        camera's size (grey, BGRA, 12/16-bit and 0-1 float frames are converted as the file
+        readers do).  timestamp: the frame's
         time in seconds (any origin, strictly increasing; None: one frame period after the last);
         the frame gap rules count in seconds, so milliseconds or ROS nanoseconds must be converted.
         A new video needs :meth:`reset` (or a new Tracker).
@@ -460,6 +467,8 @@ class Tracker:
         self.last_pose_error = None  # this frame's, if its pose stage fails
         # grey, BGRA, 12/16-bit and 0-1 float frames become 8-bit BGR as in every reader (and the detector)
         image = check_image(image, name)
+        if self.options.channel_order == "rgb":  # the networks were trained on BGR
+            image = np.ascontiguousarray(image[..., ::-1])
         self.camera.check_image(image, name)
         blank = blank_problem(image)
         if blank:
