@@ -319,3 +319,29 @@ def test_discrete_symmetries_are_measured_from_the_mesh_and_written_as_bop_does(
     assert all(len(e) == 16 for e in info["symmetries_discrete"])
     back = symmetry_from_info(info)
     np.testing.assert_allclose(back.rotations, box.rotations, atol=1e-8)
+
+
+def test_a_round_model_in_the_wrong_frame_is_named_as_round():
+    """A hub exported lying down (y up), off the origin or tilted is round about another line: the
+    note names that line, rather than leaving "not symmetric: train so3" as the only advice."""
+    from trocarpose.trocar.cad import is_symmetric_about_z, not_round_note, round_elsewhere
+
+    hub = make_trocar_mesh(TROCAR_23G)
+    cases = {"lying": trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]),
+             "off the origin": trimesh.transformations.translation_matrix([3.0, 1.0, 0.0]),
+             "tilted": trimesh.transformations.rotation_matrix(0.5, [1, 1, 0])}
+    for what, T in cases.items():
+        m = hub.copy()
+        m.apply_transform(T)
+        assert not is_symmetric_about_z(m), what
+        point, d = round_elsewhere(m)
+        true_d = T[:3, :3] @ [0, 0, 1]
+        assert abs(float(d @ true_d)) > 0.9999, (what, d, true_d)
+        # the point lies on the true axis (the image of the hub's z line)
+        off = (point - T[:3, 3]) - ((point - T[:3, 3]) @ true_d) * true_d
+        assert np.linalg.norm(off) < 1e-3, (what, point)
+    m = hub.copy()
+    m.apply_transform(cases["lying"])
+    note = not_round_note(m)
+    assert "round about the line through (0, -0.897, 0) mm along (0, 1, 0)" in note and "z axis" in note
+    assert round_elsewhere(trimesh.creation.box([1.0, 2.0, 3.0])) is None and not_round_note(trimesh.creation.box([1.0, 2.0, 3.0])) == ""

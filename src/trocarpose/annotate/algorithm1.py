@@ -544,7 +544,7 @@ def annotate(
     from ..datasets.coco import coco_annotation_from_mask
     from ..render import Renderer, RenderObject, project_vertices_bbox, silhouette_count_all
     from ..trocar import write_bop_models
-    from ..trocar.cad import symmetry_of_mesh
+    from ..trocar.cad import not_round_note, symmetry_of_mesh
 
     if not sessions:
         raise TrocarposeError("annotate: no session given (IMAGES_DIR with --reference/--correspondences, or --session)")
@@ -600,8 +600,8 @@ def annotate(
     symmetry = symmetry_of_mesh(mesh)  # a user's CAD model need not be round (a box is not)
     if not symmetry.continuous_z:
         print("annotate: the model is not rotationally symmetric about z: models_info.json lists no continuous "
-              "symmetry (BOP's tools and symmetry-aware training then treat its rotation about z as observable)",
-              file=sys.stderr)
+              "symmetry (BOP's tools and symmetry-aware training then treat its rotation about z as observable)"
+              + not_round_note(mesh), file=sys.stderr)
     if symmetry.discrete:
         print(f"annotate: the model looks the same in {len(symmetry.rotations)} poses: models_info.json lists "
               f"{len(symmetry.rotations) - 1} symmetries_discrete", file=sys.stderr)

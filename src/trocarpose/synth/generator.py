@@ -513,7 +513,7 @@ def generate(cfg: SynthConfig, progress: bool = True, overwrite: bool = False) -
 
     from ..trocar import write_bop_models
     from ..geometry.symmetry import ABOUT_Z
-    from ..trocar.cad import HubExtent, frame_note, symmetry_of_mesh
+    from ..trocar.cad import HubExtent, frame_note, not_round_note, symmetry_of_mesh
 
     cfg.validate()
     user_files = load_user_backgrounds(cfg.backgrounds) if cfg.backgrounds is not None else None
@@ -530,7 +530,7 @@ def generate(cfg: SynthConfig, progress: bool = True, overwrite: bool = False) -
                  "instrument: no instruments through it (--tool-fraction is ignored)")
     if not symmetry.continuous_z:
         tell("synth: the CAD model is not rotationally symmetric about z: models_info.json lists no continuous "
-             "symmetry (train its pose network with --codebook so3)")
+             "symmetry (train its pose network with --codebook so3)" + not_round_note(mesh))
     if symmetry.discrete:
         tell(f"synth: the CAD model looks the same in {len(symmetry.rotations)} poses: models_info.json lists "
              f"{len(symmetry.rotations) - 1} symmetries_discrete (training and eval count each as right)")

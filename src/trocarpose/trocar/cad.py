@@ -200,6 +200,48 @@ def _round_about_z(tree, probe: np.ndarray, floor: float, allowed_mm: float) -> 
                for deg in (7.0, 45.0, 90.0, 133.0))
 
 
+def round_elsewhere(mesh: trimesh.Trimesh, tol: float = 0.02) -> tuple[np.ndarray, np.ndarray] | None:
+    """(point (3,) [mm], unit direction (3,)) of a line other than the model's z axis about which
+    the model is round, or None.  Lines tried: through its centre (of mass, if closed; else of its
+    bounding box) along x, y, z and its principal axes of inertia, the axis of a solid of
+    revolution being one of those.  For the note that a CAD file exported lying down (y up) or
+    off the origin is a round part in the wrong frame, not one to train as non-round (so3)."""
+    from ..geometry import rotation_between
+
+    if len(mesh.faces) == 0:
+        return None
+    v = np.asarray(mesh.vertices, dtype=float)
+    centre = np.asarray(mesh.center_mass, float) if mesh.is_watertight else (v.min(axis=0) + v.max(axis=0)) / 2.0
+    dirs = [np.eye(3)[k] for k in range(3)]
+    try:
+        dirs += [np.asarray(d, float) for d in mesh.principal_inertia_vectors]
+    except Exception:  # degenerate (flat, open) meshes have no usable inertia
+        pass
+    seen: list[np.ndarray] = []
+    for d in dirs:
+        d = d / np.linalg.norm(d)
+        if any(abs(float(d @ e)) > 0.9999 for e in seen):
+            continue
+        seen.append(d)
+        R = rotation_between(d, np.array([0.0, 0.0, 1.0]))  # the line onto the z axis
+        moved = mesh.copy()
+        moved.vertices = (v - centre) @ R.T
+        if is_symmetric_about_z(moved, tol=tol):
+            return centre, (d if d[np.argmax(np.abs(d))] > 0 else -d)
+    return None
+
+
+def not_round_note(mesh: trimesh.Trimesh) -> str:
+    """What to add to "not rotationally symmetric about z": where the model is round, if it is."""
+    found = round_elsewhere(mesh)
+    if found is None:
+        return ""
+    c, d = (np.round(x, 4) + 0.0 for x in found)  # + 0.0: no "-0"; rounded: no "1e-17"
+    return (f"; it is round about the line through ({c[0]:.3g}, {c[1]:.3g}, {c[2]:.3g}) mm along "
+            f"({d[0]:.3g}, {d[1]:.3g}, {d[2]:.3g}): if that is the trocar's axis, turn and move the model so that "
+            "the line is its z axis (the model frame: origin at the centre of the hub's base, z out of the eye)")
+
+
 MAX_SAMPLES = 400_000  # surface samples at most (a 40 mm cannula at 2.4 mm wide needs about 300k)
 
 
