@@ -10,6 +10,8 @@ Formats (detected from the content, not only the extension):
 * The BOP toolkit's ``camera.json``: ``fx``, ``fy``, ``cx``, ``cy``, ``width``, ``height`` (no
   distortion); ROS 2 ``CameraInfo`` as ``ros2 topic echo`` writes it: ``k``, ``d``, ``width``,
   ``height``, ``distortion_model``.
+* A ROS bag's ``sensor_msgs/CameraInfo`` topic, named ``BAG:TOPIC`` (``BAG`` alone when it has one
+  such topic): ROS 1 ``.bag`` files and ROS 2 bag folders, read by :func:`load_bag_camera`.
 * The public Colibri5 dataset's ``camera_calibration.json``: ``"Camera Matrix"``, ``"Disortion"``
   (sic); it names no image size, so 1280x960 (the released resolution) is assumed unless the file
   or the caller gives one.
@@ -58,7 +60,7 @@ def _matrix(value, name: str, path: Path, shape=None) -> np.ndarray:
     return arr
 
 
-def _from_mapping(d: dict, path: Path, width: int | None, height: int | None) -> Camera:
+def _from_mapping(d: dict, path: Path | str, width: int | None, height: int | None) -> Camera:
     if "K" in d:
         K, dist = d["K"], d.get("dist", d.get("D", []))
         kw, kh = "width", "height"
@@ -132,12 +134,12 @@ def _from_mapping(d: dict, path: Path, width: int | None, height: int | None) ->
 _NOTED: set = set()  # (file, note) already said in this process: a camera file is read many times
 
 
-def _note_once(path: Path, notes: list[str]) -> None:
+def _note_once(path: Path | str, notes: list[str], word: str = "note") -> None:
     for n in notes:
         key = (str(Path(path).resolve()), n)
         if key not in _NOTED:
             _NOTED.add(key)
-            tell(f"note: {path}: {n}")
+            tell(f"{word}: {path}: {n}")
 
 
 def _read_filestorage(path: Path) -> dict:
@@ -179,8 +181,86 @@ def _read_filestorage(path: Path) -> dict:
         fs.release()
 
 
+def _bag_spec(spec: str) -> tuple[str, str | None] | None:
+    """(bag, topic or None) when ``spec`` names a ROS bag (``BAG:TOPIC`` or ``BAG``); None for a file.
+
+    A camera file that exists is a file even when its name holds ``":/"``; a missing ``X.bag:TOPIC``
+    is still a bag (so that its error says the bag is missing, not a camera file)."""
+    from ..io.frames import is_ros_bag, split_bag_spec
+
+    p = Path(spec)
+    if p.is_file() and not is_ros_bag(p):
+        return None
+    bag, topic = split_bag_spec(spec)
+    if topic is not None or is_ros_bag(bag):
+        return bag, topic
+    if not p.exists():
+        left = spec.split(":/", 1)[0] if ":/" in spec else spec.rsplit(":", 1)[0]
+        if left != spec and (":/" in spec or Path(left).suffix.lower() in (".bag", ".db3", ".mcap")):
+            raise TrocarposeError(f"{left}: bag not found (for the camera_info topic {spec[len(left) + 1:]})")
+    return None
+
+
+def _image_camera(K: np.ndarray, info) -> tuple[np.ndarray, int, int]:
+    """(K [px], width, height) of the images a CameraInfo describes: its K is the full sensor's,
+    and a camera that bins pixels or sends a region of interest publishes smaller images.  The
+    reduction is image_geometry's (ROS's own rectification): fx / binning_x, (cx - x_offset) / binning_x."""
+    bx, by = (max(1, b) for b in info.binning)  # 0 and 1 both mean no binning
+    x0, y0, rw, rh = info.roi
+    if rw == 0 or rh == 0:  # an all-zero ROI means the full resolution
+        x0, y0, rw, rh = 0, 0, info.width, info.height
+    K = K.copy()
+    K[0, 2] -= x0
+    K[1, 2] -= y0
+    K[0] /= bx
+    K[1] /= by
+    return K, rw // bx, rh // by
+
+
+_BAG_CAMERAS: dict = {}  # (bag, topic, mtime, size) -> BagCameraInfo: a bag is read whole, read it once
+
+
+def load_bag_camera(bag: str | os.PathLike, topic: str | None = None, width: int | None = None,
+                    height: int | None = None) -> Camera:
+    """The camera of a ROS bag's ``sensor_msgs/CameraInfo`` topic (its only one when ``topic`` is None).
+
+    The first message is the camera; a later one that differs is warned about once (the frames
+    are all read with the first).  An uncalibrated camera (K all zeros), a fisheye model and every
+    check of a camera file raise a one-line TrocarposeError naming ``BAG:TOPIC``.
+    """
+    from ..io.bags import read_camera_info
+
+    st = Path(bag).stat() if Path(bag).exists() else None
+    key = (str(Path(bag).resolve()), topic, st and st.st_mtime_ns, st and st.st_size)
+    info = _BAG_CAMERAS.get(key)
+    if info is None:
+        info = _BAG_CAMERAS[key] = read_camera_info(bag, topic)
+    spec = info.spec
+    K = np.asarray(info.K, dtype=float)
+    if K.size == 9 and np.all(np.isfinite(K)) and not np.any(K):
+        raise TrocarposeError(f"{spec}: the camera_info is uncalibrated (K is all zeros, as a driver without a "
+                              "calibration publishes it); calibrate the camera and give that file as --camera")
+    if info.changed is not None:
+        t, fields = info.changed
+        _note_once(spec, [f"the calibration changes at t = {t:.3f} s ({', '.join(fields)} differ from the first "
+                          f"message's, t = {info.stamp_s:.3f} s); every frame is read with the first"], "warning")
+    img_K, w, h = _image_camera(K.reshape(3, 3), info) if K.size == 9 else (K, info.width, info.height)
+    if (w, h) != (info.width, info.height):
+        _note_once(spec, [f"binning {info.binning} / region of interest {info.roi}: the {info.width}x{info.height} "
+                          f"sensor's intrinsics are reduced to its {w}x{h} images"])
+    model = info.distortion_model.strip()
+    # a driver that leaves the model empty names none; with no coefficients there is nothing to name
+    d = {"K": img_K.tolist(), "D": info.D, "width": w, "height": h,
+         "distortion_model": model or ("none" if not info.D else None)}
+    return _from_mapping(d, spec, width, height)
+
+
 def load_camera(path: str | os.PathLike, width: int | None = None, height: int | None = None) -> Camera:
-    """Load a camera from any supported file; a malformed file raises a one-line TrocarposeError."""
+    """Load a camera from any supported file, or from ``BAG:TOPIC`` (a ROS bag's CameraInfo topic,
+    see :func:`load_bag_camera`); a malformed one raises a one-line TrocarposeError."""
+    bag = _bag_spec(str(path))
+    if bag is not None:
+        return load_bag_camera(*bag, width=width, height=height)
     path = Path(path)
     if not path.exists():
         raise TrocarposeError(f"{path}: camera file not found")

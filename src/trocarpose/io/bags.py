@@ -1,5 +1,6 @@
 """ROS 1 / ROS 2 bags through ``rosbags.highlevel.AnyReader``: image topics and pose topics.
 
+Camera calibrations: ``sensor_msgs/CameraInfo`` (:func:`read_camera_info`, for ``--camera BAG:TOPIC``).
 Images: ``sensor_msgs/Image`` (bgr8, rgb8, mono8, bgra8, rgba8, mono16, 8UC1/8UC3/8UC4) and
 ``sensor_msgs/CompressedImage`` (anything cv2.imdecode reads).  Timestamps come from the
 message header stamp, or the bag's receive time when the stamp is zero.
@@ -7,6 +8,7 @@ message header stamp, or the bag's receive time when the stamp is zero.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
@@ -199,3 +201,95 @@ def read_pose_topic(bag: str | Path, topic: str | None = None) -> tuple[np.ndarr
     if not ts:
         raise TrocarposeError(f"{bag}:{topic}: topic has no messages")
     return np.asarray(ts, float), np.asarray(ps, float) * 1000.0, np.asarray(qs, float)
+
+
+CAMERA_INFO_TYPES = ("sensor_msgs/msg/CameraInfo",)
+
+
+@dataclass
+class BagCameraInfo:
+    """The first ``sensor_msgs/CameraInfo`` message of a bag topic, as plain values.
+
+    spec: ``BAG:TOPIC`` (for messages); K: 9 floats [px], row-major; D: the distortion
+    coefficients; width, height: the full sensor resolution [px] K belongs to; distortion_model:
+    as published (``""`` when the driver left it empty); binning: (x, y), 0 or 1 for none; roi:
+    (x_offset, y_offset, width, height) [px], all 0 for the full image; stamp_s: the first
+    message's time [s]; changed: ``(time [s], field names)`` of the first later message whose
+    calibration differs from the first one's, or None.
+    """
+
+    spec: str
+    K: list[float]
+    D: list[float]
+    width: int
+    height: int
+    distortion_model: str
+    binning: tuple[int, int]
+    roi: tuple[int, int, int, int]
+    stamp_s: float
+    count: int
+    changed: tuple[float, list[str]] | None = None
+
+
+def _msg_field(msg, name: str):
+    """A CameraInfo field by its ROS 2 name: ROS 1's message definition spells the matrices
+    upper-case (K, D, R, P), and rosbags keeps the bag's own spelling."""
+    if hasattr(msg, name):
+        return getattr(msg, name)
+    return getattr(msg, name.upper())
+
+
+def _calibration(msg) -> dict:
+    """The fields of a CameraInfo that say how its images map to rays (not its header)."""
+    roi = msg.roi
+    return {
+        "K": [float(v) for v in _msg_field(msg, "k")],
+        "D": [float(v) for v in _msg_field(msg, "d")],
+        "width": int(msg.width),
+        "height": int(msg.height),
+        "distortion_model": str(msg.distortion_model),
+        "binning": (int(msg.binning_x), int(msg.binning_y)),
+        "roi": (int(roi.x_offset), int(roi.y_offset), int(roi.width), int(roi.height)),
+    }
+
+
+def _same(a, b) -> bool:
+    # NaN != NaN would call every message of a NaN-holding topic a change; its first message is
+    # refused anyway (load_camera checks it)
+    return a == b or (isinstance(a, list) and len(a) == len(b)
+                      and np.array_equal(np.asarray(a, float), np.asarray(b, float), equal_nan=True))
+
+
+def read_camera_info(bag: str | Path, topic: str | None = None) -> BagCameraInfo:
+    """The camera calibration a bag's ``sensor_msgs/CameraInfo`` topic publishes (ROS 1 or 2).
+
+    topic None: the bag's only CameraInfo topic (several, or none, is an error listing them).
+    The first message is the camera; every later one is compared with it, so that a calibration
+    changed mid-recording is reported (``changed``) rather than silently applied to every frame.
+    Raises TrocarposeError naming the bag and topic (missing, another type, no messages,
+    unreadable message).
+    """
+    reader = _open_reader(bag)
+    try:
+        topic, conns = _pick_connections(reader, Path(bag), topic, CAMERA_INFO_TYPES, "camera_info")
+        spec = f"{bag}:{topic}"
+        first, changed, count = None, None, 0
+        for conn, bag_ns, raw in reader.messages(connections=conns):
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+                cal = _calibration(msg)
+            except Exception as exc:  # a truncated message, or a definition without these fields
+                raise TrocarposeError(f"{spec}: cannot read message {count} ({str(exc).strip() or type(exc).__name__})") from None
+            count += 1
+            if first is None:
+                first = (cal, _stamp_s(msg, bag_ns))
+            elif changed is None:
+                diff = [k for k in cal if not _same(cal[k], first[0][k])]
+                if diff:
+                    changed = (_stamp_s(msg, bag_ns), diff)
+    finally:
+        reader.close()
+    if first is None:
+        raise TrocarposeError(f"{spec}: topic has no messages")
+    cal, stamp = first
+    return BagCameraInfo(spec=spec, stamp_s=stamp, count=count, changed=changed, **cal)

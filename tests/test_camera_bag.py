@@ -1,0 +1,160 @@
+"""``--camera BAG:TOPIC``: the camera of a ROS 1 / ROS 2 bag's sensor_msgs/CameraInfo topic
+(bags written here with rosbags, as tests/test_io.py does)."""
+
+from __future__ import annotations
+
+import inspect
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rosbags")
+
+from trocarpose.camera import load_camera
+from trocarpose.errors import TrocarposeError
+
+K = [800.0, 0.0, 319.5, 0.0, 810.0, 239.5, 0.0, 0.0, 1.0]
+D = [-0.1, 0.02, 0.001, -0.002, 0.0]
+INFO = "sensor_msgs/msg/CameraInfo"
+IMAGE = "sensor_msgs/msg/Image"
+
+
+def _store(ros1: bool):
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+
+
+def _header(store, ros1: bool, t: float):
+    Header = store.types["std_msgs/msg/Header"]
+    Time = store.types["builtin_interfaces/msg/Time"]
+    st = Time(sec=int(t), nanosec=round((t - int(t)) * 1e9))
+    return Header(seq=0, stamp=st, frame_id="cam") if ros1 else Header(stamp=st, frame_id="cam")
+
+
+def camera_info(store, ros1: bool, t: float = 10.0, k=K, d=D, width=640, height=480, model="plumb_bob",
+                binning=(0, 0), roi=(0, 0, 0, 0)):
+    """A CameraInfo message in the bag's own field names (ROS 1: K, D, R, P; ROS 2: k, d, r, p)."""
+    Info = store.types[INFO]
+    Roi = store.types["sensor_msgs/msg/RegionOfInterest"]
+    mats = {"d": np.asarray(d, float), "k": np.asarray(k, float), "r": np.eye(3).ravel(),
+            "p": np.hstack([np.asarray(k, float).reshape(3, 3), np.zeros((3, 1))]).ravel()}
+    mats = {(key.upper() if ros1 else key): v for key, v in mats.items()}
+    return Info(header=_header(store, ros1, t), height=height, width=width, distortion_model=model,
+                binning_x=binning[0], binning_y=binning[1],
+                roi=Roi(x_offset=roi[0], y_offset=roi[1], height=roi[3], width=roi[2], do_rectify=False), **mats)
+
+
+def image(store, ros1: bool, t: float = 10.0, width=640, height=480):
+    Image = store.types[IMAGE]
+    return Image(header=_header(store, ros1, t), height=height, width=width, encoding="mono8", is_bigendian=0,
+                 step=width, data=np.zeros(width * height, np.uint8))
+
+
+def write_bag(path, ros1: bool, topics: dict):
+    """Write ``{topic: (msgtype, [message, ...])}``; message k of a topic at bag time 100 + k s."""
+    store = _store(ros1)
+    if ros1:
+        from rosbags.rosbag1 import Writer
+
+        writer, ser = Writer(path), store.serialize_ros1
+    else:
+        from rosbags.rosbag2 import Writer
+
+        # newer rosbags ask for the bag format version (8: ROS 2 Jazzy's); 0.9-0.10 write their own
+        kw = {"version": 8} if "version" in inspect.signature(Writer).parameters else {}
+        writer, ser = Writer(path, **kw), store.serialize_cdr
+    with writer:
+        for topic, (typ, msgs) in topics.items():
+            conn = writer.add_connection(topic, typ, typestore=store)
+            for k, m in enumerate(msgs):
+                writer.write(conn, (100 + k) * 10**9, ser(m, typ))
+    return path
+
+
+def _bag(tmp_path, ros1: bool, name="rec", **topics):
+    return write_bag(tmp_path / (f"{name}.bag" if ros1 else name), ros1, topics)
+
+
+ROS = pytest.mark.parametrize("ros1", [True, False], ids=["ros1", "ros2"])
+
+
+@ROS
+def test_camera_from_bag_topic_and_alone(tmp_path, ros1):
+    s = _store(ros1)
+    bag = _bag(tmp_path, ros1, **{"/cam/camera_info": (INFO, [camera_info(s, ros1, 10.0), camera_info(s, ros1, 10.1)]),
+                                  "/cam/image_raw": (IMAGE, [image(s, ros1)])})
+    for spec in (f"{bag}:/cam/camera_info", f"{bag}:cam/camera_info", str(bag)):
+        cam = load_camera(spec)
+        np.testing.assert_allclose(cam.K.ravel(), K)
+        np.testing.assert_allclose(cam.dist, D)
+        assert cam.size == (640, 480)
+    if not ros1:  # a ROS 2 storage file names its folder's bag
+        db = next(p for p in bag.iterdir() if p.suffix in (".db3", ".mcap"))
+        assert load_camera(f"{db}:/cam/camera_info").size == (640, 480)
+
+
+@ROS
+def test_bag_camera_errors_name_bag_and_topic(tmp_path, ros1):
+    s = _store(ros1)
+    bag = _bag(tmp_path, ros1, **{"/a/camera_info": (INFO, [camera_info(s, ros1)]),
+                                  "/b/camera_info": (INFO, [camera_info(s, ros1)]),
+                                  "/cam/image_raw": (IMAGE, [image(s, ros1)]),
+                                  "/empty/camera_info": (INFO, [])})
+    with pytest.raises(TrocarposeError, match=r"give the camera_info topic as BAG:TOPIC \(3 camera_info topics; "
+                                              r"topics: /a/camera_info .*/b/camera_info"):
+        load_camera(str(bag))
+    with pytest.raises(TrocarposeError, match="no topic /nope .*topics: /a/camera_info"):
+        load_camera(f"{bag}:/nope")
+    with pytest.raises(TrocarposeError, match="topic /cam/image_raw is sensor_msgs/msg/Image, not a camera_info topic"):
+        load_camera(f"{bag}:/cam/image_raw")
+    with pytest.raises(TrocarposeError, match=f"^{bag}:/empty/camera_info: topic has no messages$"):
+        load_camera(f"{bag}:/empty/camera_info")
+    missing = tmp_path / "gone.bag"
+    with pytest.raises(TrocarposeError, match=f"^{missing}: bag not found"):
+        load_camera(f"{missing}:/cam/camera_info")
+
+
+@ROS
+def test_uncalibrated_and_fisheye_camera_info(tmp_path, ros1):
+    s = _store(ros1)
+    bag = _bag(tmp_path, ros1, **{"/raw/camera_info": (INFO, [camera_info(s, ros1, k=[0.0] * 9, d=[], model="")]),
+                                  "/fish/camera_info": (INFO, [camera_info(s, ros1, d=[0.1, 0.01, 0, 0],
+                                                                           model="equidistant")])})
+    with pytest.raises(TrocarposeError, match=f"^{bag}:/raw/camera_info: the camera_info is uncalibrated"):
+        load_camera(f"{bag}:/raw/camera_info")
+    # as a camera file naming that model is refused (cv2's pinhole model would read it wrongly)
+    with pytest.raises(TrocarposeError, match=f"^{bag}:/fish/camera_info: distortion_model 'equidistant' is not supported"):
+        load_camera(f"{bag}:/fish/camera_info")
+
+
+@ROS
+def test_calibration_changed_mid_recording_is_warned_once(tmp_path, ros1, capsys):
+    s = _store(ros1)
+    k2 = list(K)
+    k2[0] = 900.0
+    msgs = [camera_info(s, ros1, 10.0), camera_info(s, ros1, 10.5), camera_info(s, ros1, 11.25, k=k2),
+            camera_info(s, ros1, 12.0, k=k2, width=320)]
+    bag = _bag(tmp_path, ros1, **{"/cam/camera_info": (INFO, msgs)})
+    from trocarpose.errors import CLI_RUNNING
+
+    CLI_RUNNING["depth"] += 1  # as inside a command: notes on stderr
+    try:
+        for _ in range(2):
+            cam = load_camera(f"{bag}:/cam/camera_info")
+    finally:
+        CLI_RUNNING["depth"] -= 1
+    assert cam.fx == 800.0  # the first message's
+    err = capsys.readouterr().err
+    assert err.count("warning:") == 1, err
+    assert "the calibration changes at t = 11.250 s (K differ" in err and f"{bag}:/cam/camera_info" in err
+
+
+@ROS
+def test_binned_region_of_interest_camera_info(tmp_path, ros1):
+    s = _store(ros1)
+    bag = _bag(tmp_path, ros1, **{"/cam/camera_info": (INFO, [camera_info(s, ros1, binning=(2, 2),
+                                                                          roi=(100, 40, 400, 300))])})
+    cam = load_camera(f"{bag}:/cam/camera_info")
+    assert cam.size == (200, 150)
+    np.testing.assert_allclose([cam.fx, cam.fy, cam.cx, cam.cy], [400.0, 405.0, (319.5 - 100) / 2, (239.5 - 40) / 2])
