@@ -158,3 +158,68 @@ def test_binned_region_of_interest_camera_info(tmp_path, ros1):
     cam = load_camera(f"{bag}:/cam/camera_info")
     assert cam.size == (200, 150)
     np.testing.assert_allclose([cam.fx, cam.fy, cam.cx, cam.cy], [400.0, 405.0, (319.5 - 100) / 2, (239.5 - 40) / 2])
+
+
+@ROS
+def test_bag_images_of_another_size_are_refused_before_reading(tmp_path, ros1):
+    from trocarpose.io import open_camera_source
+
+    s = _store(ros1)
+    Compressed = s.types["sensor_msgs/msg/CompressedImage"]
+    import cv2
+
+    jpg = cv2.imencode(".jpg", np.zeros((240, 320, 3), np.uint8))[1]
+    comp = Compressed(header=_header(s, ros1, 10.0), format="jpeg", data=jpg.ravel())
+    bag = _bag(tmp_path, ros1, **{"/cam/camera_info": (INFO, [camera_info(s, ros1)]),
+                                  "/cam/image_raw": (IMAGE, [image(s, ros1, width=320, height=240)] * 3),
+                                  "/cam/image_raw/compressed": ("sensor_msgs/msg/CompressedImage", [comp])})
+    cam = load_camera(f"{bag}:/cam/camera_info")
+    for topic in ("/cam/image_raw", "/cam/image_raw/compressed"):
+        with pytest.raises(TrocarposeError, match=f"^{bag}:{topic}: the topic's images are 320x240 but the camera "
+                                                  "file was calibrated for 640x480$"):
+            open_camera_source(f"{bag}:{topic}", cam)
+    with open_camera_source(f"{bag}:/cam/image_raw", cam.scaled(320, 240)) as src:
+        assert len(list(src)) == 3  # the size was peeked at, and every frame is still read
+
+
+def _bag_of_frames(folder, camera_json, path, ros1: bool):
+    """A recording of ``folder``'s PNG frames (bgr8) and the camera file's CameraInfo."""
+    import json
+
+    import cv2
+
+    s = _store(ros1)
+    cam = json.loads(camera_json.read_text())
+    imgs = []
+    for i, f in enumerate(sorted(folder.glob("*.png"))):
+        im = cv2.imread(str(f))
+        imgs.append(s.types[IMAGE](header=_header(s, ros1, 10 + i / 30), height=im.shape[0], width=im.shape[1],
+                                   encoding="bgr8", is_bigendian=0, step=3 * im.shape[1], data=im.ravel()))
+    info = camera_info(s, ros1, k=np.ravel(cam["K"]).tolist(), d=cam["dist"], width=cam["width"], height=cam["height"])
+    return write_bag(path, ros1, {"/camera/image_raw": (IMAGE, imgs), "/camera/camera_info": (INFO, [info])})
+
+
+@ROS
+def test_markers_track_with_the_bags_camera(tmp_path, ros1, capsys):
+    import json
+
+    from trocarpose.cli import main
+
+    sim = tmp_path / "sim"
+    assert main(["markers", "simulate", "--out", str(sim), "--frames", "3", "--width", "320", "--height", "240",
+                 "--no-progress"]) == 0
+    bag = _bag_of_frames(sim / "frames", sim / "camera.json", tmp_path / ("rec.bag" if ros1 else "rec"), ros1)
+    base = ["--layout", str(sim / "layout.json"), "--no-progress"]
+    assert main(["markers", "track", str(sim / "frames"), "--camera", str(sim / "camera.json"),
+                 "--out", str(tmp_path / "a.csv"), *base]) == 0
+    assert main(["markers", "track", str(bag), "--camera", str(bag), "--out", str(tmp_path / "b.csv"), *base]) == 0
+    cols = [[ln.split(",")[2:] for ln in (tmp_path / n).read_text().splitlines()] for n in ("a.csv", "b.csv")]
+    assert cols[0] == cols[1]  # the same positions as with the camera file
+    big = tmp_path / "big.json"
+    big.write_text(json.dumps({"K": [[400, 0, 319.5], [0, 400, 239.5], [0, 0, 1]], "dist": [], "width": 640, "height": 480}))
+    capsys.readouterr()
+    assert main(["markers", "track", str(bag), "--camera", str(big), "--out", str(tmp_path / "c.csv"),
+                 "--overlay", str(tmp_path / "ov"), *base]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("the topic's images are 320x240 but the camera file was calibrated for 640x480"), err
+    assert not (tmp_path / "ov").exists() and not (tmp_path / "c.csv").exists()

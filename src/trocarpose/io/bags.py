@@ -143,6 +143,22 @@ class BagImageSource(FrameSource):
     def length(self) -> int:
         return self._length
 
+    @property
+    def frame_size(self) -> tuple[int, int] | None:
+        """(width, height) [px] of the topic's first image, so that a camera of another size is
+        refused before the bag is read (as a video's is); None when that message cannot be read
+        (its frame says why)."""
+        if not hasattr(self, "_first_size"):
+            self._first_size = None
+            for conn, _, raw in self.reader.messages(connections=self.connections):
+                try:
+                    img = decode_image_msg(self.reader.deserialize(raw, conn.msgtype))
+                    self._first_size = (int(img.shape[1]), int(img.shape[0]))
+                except Exception:  # a damaged first frame is reported as every frame is, by __iter__
+                    pass
+                break
+        return self._first_size
+
     def __iter__(self) -> Iterator[Frame]:
         depth = BitDepth()
         for i, (conn, bag_ns, raw) in enumerate(self.reader.messages(connections=self.connections)):

@@ -856,7 +856,10 @@ def open_camera_source(spec, camera, fps: float | None = None, latest: bool = Tr
     size = getattr(source, "frame_size", None)
     if size is not None and tuple(size) != (camera.width, camera.height):
         source.close()
-        what = "video frames are" if isinstance(source, VideoSource) else "the camera delivers"
+        from .bags import BagImageSource
+
+        what = ("video frames are" if isinstance(source, VideoSource) else
+                "the topic's images are" if isinstance(source, BagImageSource) else "the camera delivers")
         hint = " (it did not accept that size)" if isinstance(source, CameraSource) else ""
         raise TrocarposeError(f"{spec}: {what} {size[0]}x{size[1]} but the camera file was calibrated "
                               f"for {camera.width}x{camera.height}{hint}")

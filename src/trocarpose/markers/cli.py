@@ -126,7 +126,7 @@ def cmd_simulate(args) -> int:
 
 def cmd_track(args) -> int:
     from ..camera import load_camera
-    from ..io import open_source, open_writer
+    from ..io import open_camera_source, open_writer
     from .layout import load_layout
     from .track import MarkerTrocarTracker, summarize, track_source, write_track_csv
 
@@ -137,10 +137,11 @@ def cmd_track(args) -> int:
     tracker = MarkerTrocarTracker(layout, camera, method=args.method, dictionary=args.dictionary,
                                   filter=not args.no_filter, max_predict=args.max_predict, accel_sigma=args.accel_sigma,
                                   max_predict_sigma_mm=args.max_predict_sigma)
-    overlay = open_writer(args.overlay, fps=args.fps or 30.0) if args.overlay else None
     rows, interrupted = [], False
-    with open_source(args.source, fps=args.fps, size=(camera.width, camera.height),
-                     latest=not args.every_frame) as source:
+    # a video or bag topic of another size than the camera's is refused now, not after every frame
+    # (and before the overlay is made: a refused source left an empty overlay folder)
+    with open_camera_source(args.source, camera, fps=args.fps, latest=not args.every_frame) as source:
+        overlay = open_writer(args.overlay, fps=args.fps or 30.0) if args.overlay else None
         try:
             track_source(source, tracker, progress=not args.no_progress, overlay=overlay, rows=rows)
         except KeyboardInterrupt:  # Ctrl-C is how a live camera is stopped: keep the frames done
