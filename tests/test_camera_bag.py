@@ -223,3 +223,24 @@ def test_markers_track_with_the_bags_camera(tmp_path, ros1, capsys):
     err = capsys.readouterr().err.strip()
     assert err.endswith("the topic's images are 320x240 but the camera file was calibrated for 640x480"), err
     assert not (tmp_path / "ov").exists() and not (tmp_path / "c.csv").exists()
+
+
+@ROS
+def test_an_output_over_the_bag_read_is_refused(tmp_path, ros1, capsys):
+    from trocarpose.cli import main
+
+    s = _store(ros1)
+    bag = _bag(tmp_path, ros1, **{"/cam/camera_info": (INFO, [camera_info(s, ros1)]),
+                                  "/cam/image_raw": (IMAGE, [image(s, ros1)])})
+    target = bag if ros1 else next(p for p in bag.iterdir() if p.suffix in (".db3", ".mcap"))
+    before = target.read_bytes()
+    layout = tmp_path / "layout.json"
+    layout.write_text('{"markers": [{"id": 2, "size_mm": 3, "center_mm": [-4, 0, 0]}]}')
+    for source, camera in ((f"{target}:/cam/image_raw", str(tmp_path / "none.json")),
+                           (str(tmp_path / "frames"), f"{target}:/cam/camera_info")):
+        capsys.readouterr()
+        assert main(["markers", "track", source, "--camera", camera, "--layout", str(layout),
+                     "--out", str(target), "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert "is also the input" in err and "would destroy it" in err, err
+    assert target.read_bytes() == before

@@ -82,9 +82,14 @@ def _paths(v) -> list[Path]:
 
 def check_outputs_are_not_inputs(args) -> None:
     """One-line error when an output path is an input's, or two outputs are the same path."""
+    from ..io.frames import split_bag_spec
+
     inputs = {}
     for name in INPUT_OPTIONS:
         for p in _paths(getattr(args, name, None)):
+            # BAG:TOPIC (a source, a --camera's CameraInfo, a --truth pose topic) reads the bag:
+            # `--out rec.bag` replaced the recording with the results and exited 0
+            p = Path(split_bag_spec(str(p))[0])
             if p.exists():
                 inputs.setdefault(p.resolve(), "--" + name.replace("_", "-") if name not in
                                   ("source", "images", "images_dir", "dataset", "rundir", "a", "b") else name.upper())
