@@ -244,3 +244,34 @@ def test_an_output_over_the_bag_read_is_refused(tmp_path, ros1, capsys):
         err = capsys.readouterr().err
         assert "is also the input" in err and "would destroy it" in err, err
     assert target.read_bytes() == before
+
+
+@ROS
+def test_calibrate_from_camera_writes_the_bags_camera(tmp_path, ros1, capsys):
+    from trocarpose.cli import main
+
+    s = _store(ros1)
+    bag = _bag(tmp_path, ros1, **{"/cam/camera_info": (INFO, [camera_info(s, ros1)]),
+                                  "/raw/camera_info": (INFO, [camera_info(s, ros1, k=[0.0] * 9, d=[], model="")])})
+    for name in ("cam.yaml", "cam.json"):
+        out = tmp_path / name
+        assert main(["calibrate", "--from-camera", f"{bag}:/cam/camera_info", "--out", str(out)]) == 0
+        cam = load_camera(out)
+        np.testing.assert_allclose(cam.K.ravel(), K)
+        np.testing.assert_allclose(cam.dist, D)
+        assert cam.size == (640, 480)
+    assert f"wrote {tmp_path / 'cam.json'}" in capsys.readouterr().out
+
+    def refused(argv, needle):
+        capsys.readouterr()
+        assert main(["calibrate", *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err, err
+
+    refused(["--from-camera", f"{bag}:/raw/camera_info", "--out", str(tmp_path / "raw.yaml")], "uncalibrated")
+    refused(["--from-camera", f"{bag}:/cam/camera_info", "--board", "colibri5", "--fix-k3", "--out",
+             str(tmp_path / "x.yaml")], "--board, --fix-k3 are for calibrating from a board")
+    refused(["--out", str(tmp_path / "x.yaml")], "give the board images and --board SPEC (or --from-camera CAM")
+    target = bag if ros1 else next(p for p in bag.iterdir() if p.suffix in (".db3", ".mcap"))
+    refused(["--from-camera", f"{target}:/cam/camera_info", "--out", str(target)], "is also the input --from-camera")
+    assert not (tmp_path / "raw.yaml").exists() and not (tmp_path / "x.yaml").exists()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from ..cli.options import POSITIVE
+from ..cli.options import BAG_CAMERA_HELP, POSITIVE
 from ..errors import TrocarposeError, stop_word
 
 BOARD_HELP = (
@@ -21,10 +21,13 @@ def register(subparsers) -> None:
         help="calibrate a camera from board images (writes OpenCV YAML)",
         description="Calibrate a camera from images of a board (Zhang's method, cv2.calibrateCamera). "
         "Prints the RMS and per-view reprojection errors and the intrinsics' standard deviations, "
-        "and warns when the views are too alike to pin down the focal length.",
+        "and warns when the views are too alike to pin down the focal length. With --from-camera, "
+        "writes an existing calibration instead (a ROS bag's CameraInfo, or another camera file format).",
     )
-    p.add_argument("images", nargs="+", type=Path, help="board images or folders of them")
-    p.add_argument("--board", required=True, help=BOARD_HELP)
+    p.add_argument("images", nargs="*", type=Path, help="board images or folders of them")
+    p.add_argument("--board", help=BOARD_HELP + " (required unless --from-camera)")
+    p.add_argument("--from-camera", metavar="CAM", default=None,
+                   help="no calibration: write this camera to --out (a camera file " + BAG_CAMERA_HELP + ")")
     p.add_argument("--out", required=True, type=Path, help="camera file to write (OpenCV YAML; .json for plain JSON)")
     p.add_argument("--fix-aspect", action="store_true", help="keep fx = fy (square pixels)")
     p.add_argument("--zero-distortion", action="store_true", help="fix k1, k2, k3, p1, p2 = 0")
@@ -46,7 +49,7 @@ def register(subparsers) -> None:
         "the board frame is OpenCV's (origin at the outer corner of marker 0, z into the board).",
     )
     p.add_argument("images", nargs="+", type=Path, help="images or folders of them")
-    p.add_argument("--camera", required=True, type=Path, help="camera file (trocarpose calibrate output, ROS or JSON)")
+    p.add_argument("--camera", required=True, type=Path, help="camera file (trocarpose calibrate output, ROS or JSON) " + BAG_CAMERA_HELP)
     p.add_argument("--board", required=True, help=BOARD_HELP)
     p.add_argument("--out", required=True, type=Path, help="POSES.json to write")
     p.add_argument("--min-markers", type=int, default=1, help="fewest markers for a pose (default 1)")
@@ -65,7 +68,7 @@ def register(subparsers) -> None:
         "BOPDIR/annotation_report.json listing the images left out and why.",
     )
     p.add_argument("images_dir", nargs="?", type=Path, help="folder of one session's images")
-    p.add_argument("--camera", required=True, type=Path, help="calibrated camera file")
+    p.add_argument("--camera", required=True, type=Path, help="calibrated camera file " + BAG_CAMERA_HELP)
     p.add_argument("--board", required=True, help=BOARD_HELP)
     p.add_argument("--reference", help="the reference image (a name in IMAGES_DIR or a path)")
     p.add_argument("--correspondences", type=Path, help='POINTS.json: {"points": [{"name": ..., "uv": [u, v]}, ...]}')
@@ -90,6 +93,32 @@ def register(subparsers) -> None:
     p.set_defaults(func=_annotate, out_is_folder=True)
 
 
+def _copy_camera(args) -> int:
+    """``calibrate --from-camera CAM --out FILE``: CAM (a bag's CameraInfo topic, or a camera file
+    of another format) written as calibrate writes its own, for the tools that read one file."""
+    import numpy as np
+
+    from ..camera import load_camera, save_camera
+    from ..camera.io import check_camera_out
+
+    # the board options would silently do nothing: no board is looked at
+    unused = [name for name, given in (
+        ("board images", args.images), ("--board", args.board is not None), ("--report", args.report),
+        ("--plot", args.plot is not None and str(args.plot) != "none"), ("--fix-aspect", args.fix_aspect),
+        ("--zero-distortion", args.zero_distortion), ("--fix-k3", args.fix_k3),
+        ("--fix-principal-point", args.fix_principal_point)) if given]
+    if unused:
+        raise TrocarposeError(f"calibrate --from-camera: writes that camera as it is; {', '.join(unused)} "
+                              f"{'is' if len(unused) == 1 else 'are'} for calibrating from a board")
+    check_camera_out(args.out)
+    camera = load_camera(args.from_camera)
+    save_camera(camera, args.out)
+    print(f"{args.from_camera}: {camera.width}x{camera.height} px, fx {camera.fx:.2f}, fy {camera.fy:.2f}, "
+          f"cx {camera.cx:.2f}, cy {camera.cy:.2f} px, distortion {np.round(camera.dist, 6).tolist()}")
+    print(f"wrote {args.out}")
+    return 0
+
+
 def _calibrate(args) -> int:
     import json
 
@@ -102,6 +131,11 @@ def _calibrate(args) -> int:
     from .board_pose import SPEC_SUSPECT_PX
     from .calibrate import LOOSE_DIST_MIN, calibrate_camera, format_report, read_image
 
+    if args.from_camera is not None:
+        return _copy_camera(args)
+    if not args.images or args.board is None:
+        raise TrocarposeError("calibrate: give the board images and --board SPEC (or --from-camera CAM to write "
+                              "an existing calibration)")
     board = parse_board(args.board)
     check_camera_out(args.out)
     if args.plot is not None and str(args.plot) != "none":

@@ -239,7 +239,8 @@ def load_bag_camera(bag: str | os.PathLike, topic: str | None = None, width: int
     K = np.asarray(info.K, dtype=float)
     if K.size == 9 and np.all(np.isfinite(K)) and not np.any(K):
         raise TrocarposeError(f"{spec}: the camera_info is uncalibrated (K is all zeros, as a driver without a "
-                              "calibration publishes it); calibrate the camera and give that file as --camera")
+                              "calibration publishes it); calibrate the camera (`trocarpose calibrate`, or ROS's "
+                              "camera_calibration) and use that file")
     if info.changed is not None:
         t, fields = info.changed
         _note_once(spec, [f"the calibration changes at t = {t:.3f} s ({', '.join(fields)} differ from the first "

@@ -60,7 +60,7 @@ OUTPUT_OPTIONS = ("out", "report", "contact_sheet", "plot", "overlay", "cache_di
 # them: `track in.mp4 --out in.mp4` used to replace the video with two lines of JSON and exit 0.
 INPUT_OPTIONS = ("source", "images", "images_dir", "dataset", "rundir", "a", "b", "camera", "layout", "models",
                  "data", "val", "checkpoint", "detector", "backgrounds", "cad", "keypoints", "model", "sessions",
-                 "reference", "calibrate", "estimate", "truth", "em", "transform", "target")
+                 "reference", "calibrate", "estimate", "truth", "em", "transform", "target", "from_camera")
 
 
 def _image_suffixes() -> frozenset[str]:

@@ -103,3 +103,7 @@ def pose_kwargs(args, detect_only: bool = False) -> dict:
         raise TrocarposeError("--detect-only runs no pose: --refine / --no-refine / --recrop / --no-recrop / --tta do not apply")
     return {"refine": True if args.refine else (False if args.no_refine else None), "tta": pose_tta(args),
             "recrop": True if args.recrop else (False if args.no_recrop else None)}
+
+
+# What every --camera's help adds (load_camera reads these as well as camera files).
+BAG_CAMERA_HELP = "or BAG:TOPIC, a ROS bag's sensor_msgs/CameraInfo topic (BAG alone: its only one)"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..cli.options import BATCH, FRACTION, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, SCORE, SEED, THREADS, WORKERS, bounded
+from ..cli.options import BAG_CAMERA_HELP, BATCH, FRACTION, NONNEGATIVE_INT, POSITIVE, POSITIVE_INT, SCORE, SEED, THREADS, WORKERS, bounded
 from ..cli.resume import left_out as _lo
 
 
@@ -201,7 +201,7 @@ def register(subparsers) -> None:
                                "writes a JSON list with one entry per image.")
     pr.add_argument("images", nargs="+", metavar="IMAGES", help="image files or folders of images")
     pr.add_argument("--camera", required=True, metavar="CAM", help="camera calibration file (its image size must "
-                    "match the images)")
+                    "match the images) " + BAG_CAMERA_HELP)
     pr.add_argument("--out", required=True, metavar="PRED.json", help="output JSON file ('-' = stdout)")
     pr.add_argument("--models", default=None, metavar="MODELDIR", help="folder with detector.onnx/pose.onnx "
                     "(default: the shipped models)")

@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from ..cli.options import POSITIVE, RENDER_PX, SEED, bounded
+from ..cli.options import BAG_CAMERA_HELP, POSITIVE, RENDER_PX, SEED, bounded
 from ..errors import TrocarposeError, stop_word
 
 DPI = bounded(int, 1, 2400)  # a board printed at more dots per inch than this is a typo (and gigabytes)
@@ -43,7 +43,7 @@ def register(subparsers) -> None:
 
     t = sub.add_parser("track", help="localise the trocar in every frame")
     t.add_argument("source", help="image folder, video file, live camera (index, /dev/videoN or rtsp:// URL) or BAG:TOPIC")
-    t.add_argument("--camera", required=True, help="camera calibration (JSON/YAML)")
+    t.add_argument("--camera", required=True, help="camera calibration (JSON/YAML) " + BAG_CAMERA_HELP)
     t.add_argument("--layout", required=True, help="marker layout JSON")
     t.add_argument("--out", required=True, help="output CSV: frame,timestamp_s,x_mm,y_mm,z_mm,markers_used,status")
     t.add_argument("--method", choices=["joint", "midpoint"], default="joint",

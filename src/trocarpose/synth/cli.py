@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..cli.options import RENDER_PX, SEED, bounded
+from ..cli.options import BAG_CAMERA_HELP, RENDER_PX, SEED, bounded
 
 
 def register(subparsers) -> None:
@@ -28,7 +28,7 @@ def register(subparsers) -> None:
     p.add_argument("--width", type=RENDER_PX, default=None, help="image width [px] (default 1280, or the --camera's)")
     p.add_argument("--height", type=RENDER_PX, default=None, help="image height [px] (default 960, or the --camera's)")
     p.add_argument("--camera", type=Path, default=None, metavar="CAM",
-                   help="camera file (OpenCV/ROS YAML, JSON, camera_calibration.json); with --width/--height "
+                   help="camera file (OpenCV/ROS YAML, JSON, camera_calibration.json, " + BAG_CAMERA_HELP + "); with --width/--height "
                    "its intrinsics are scaled to that size (same aspect ratio). Images are rendered "
                    "without lens distortion (camera.json then has zero distortion) unless --distort. "
                    "Default: 1280x960, f=1075 px")
