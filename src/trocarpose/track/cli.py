@@ -150,7 +150,8 @@ def register(subparsers) -> None:
                               description=TRACK_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("source", metavar="SOURCE",
                    help="video file, image folder, live camera (index, /dev/videoN or rtsp:// URL), or BAG:TOPIC")
-    p.add_argument("--camera", required=True, metavar="CAM", help="camera file (OpenCV YAML, ROS camera_info, JSON)")
+    p.add_argument("--camera", required=True, metavar="CAM", help="camera file (OpenCV YAML, ROS camera_info, JSON) "
+                   "or BAG:TOPIC, a ROS bag's sensor_msgs/CameraInfo topic (BAG alone: its only one)")
     p.add_argument("--out", required=True, metavar="POSES.jsonl", help="JSON-lines output ('-' = stdout)")
     p.add_argument("--overlay", metavar="OUT.mp4|DIR", help="write the overlay video (.mp4/.avi) or PNG folder")
     p.add_argument("--publish", nargs="?", const="tcp://127.0.0.1:5555", default=None, metavar="ADDR",
