@@ -113,6 +113,12 @@ def test_bag_camera_errors_name_bag_and_topic(tmp_path, ros1):
     missing = tmp_path / "gone.bag"
     with pytest.raises(TrocarposeError, match=f"^{missing}: bag not found"):
         load_camera(f"{missing}:/cam/camera_info")
+    with pytest.raises(TrocarposeError, match=f"^{missing}: bag not found$"):
+        load_camera(missing)
+    broken = tmp_path / "broken.bag"
+    broken.write_bytes(b"#ROSBAG V2.0\n" + bytes(100))
+    with pytest.raises(TrocarposeError, match=f"^{broken}: cannot read bag"):
+        load_camera(broken)
 
 
 @ROS

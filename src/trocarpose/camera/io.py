@@ -195,9 +195,12 @@ def _bag_spec(spec: str) -> tuple[str, str | None] | None:
     if topic is not None or is_ros_bag(bag):
         return bag, topic
     if not p.exists():
+        bags = (".bag", ".db3", ".mcap")
         left = spec.split(":/", 1)[0] if ":/" in spec else spec.rsplit(":", 1)[0]
-        if left != spec and (":/" in spec or Path(left).suffix.lower() in (".bag", ".db3", ".mcap")):
+        if left != spec and (":/" in spec or Path(left).suffix.lower() in bags):
             raise TrocarposeError(f"{left}: bag not found (for the camera_info topic {spec[len(left) + 1:]})")
+        if p.suffix.lower() in bags:
+            raise TrocarposeError(f"{p}: bag not found")
     return None
 
 
