@@ -38,6 +38,9 @@ def register(subparsers) -> None:
     s.add_argument("--em-rate", type=POSITIVE, default=40.0, help="EM tracker sample rate [Hz] (default 40)")
     s.add_argument("--em-noise", type=float, default=0.48,
                    help="EM tracker position noise, RMS over the 3 axes [mm] (default 0.48)")
+    s.add_argument("--clock-drift-ppm", type=bounded(float, -1e5, 1e5), default=0.0,
+                   help="the EM clock runs at (1 + P·1e-6) x the camera's: t_em = (1 + d) t_cam + offset "
+                        "(default 0; written to T_tracker_from_camera.json as clock_drift_ppm)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate, out_is_folder=True)
 
@@ -111,7 +114,7 @@ def cmd_simulate(args) -> int:
         raise TrocarposeError(f"image size {args.width}x{args.height} is too small")
     cfg = SimConfig(frames=args.frames, fps=args.fps, motion=args.motion, width=args.width, height=args.height,
                     focal_px=args.focal, seed=args.seed, layout=layout, em_rate_hz=args.em_rate,
-                    em_noise_rms_mm=args.em_noise)
+                    em_noise_rms_mm=args.em_noise, clock_drift_ppm=args.clock_drift_ppm)
     info = simulate(args.out, cfg, progress=not args.no_progress)
     every = "both markers" if len(layout.ids) == 2 else f"all {len(layout.ids)} markers"
     print(f"wrote {info['frames']} frames to {Path(args.out) / 'frames'} (times in timestamps.csv): {every} in view "

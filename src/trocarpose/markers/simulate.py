@@ -15,7 +15,7 @@ that take one marker, now and then both, out of view.  "static": a fixed viewpoi
 physiological hand tremor (8–12 Hz, ~30 µm) and slow drift.
 
 Also writes what the paper's experiment needs: a simulated EM tracker stream of the trocar in
-the tracker frame (own clock offset, 40 Hz, 0.48 mm RMS noise, a few dropouts) and repeated,
+the tracker frame (own clock offset and, with ``clock_drift_ppm``, rate, 40 Hz, 0.48 mm RMS noise, a few dropouts) and repeated,
 outlier-contaminated measurements of 9 fiducials in both frames for the registration.
 """
 
@@ -53,6 +53,9 @@ class SimConfig:
     noise_dn: float = 2.0
     em_rate_hz: float = 40.0
     em_noise_rms_mm: float = 0.48
+    # The EM clock runs at (1 + ppm·1e-6) x the camera's (crystals differ by tens to a few hundred
+    # ppm): t_em = (1 + d) t_cam + offset.  0 keeps every output as it was.
+    clock_drift_ppm: float = 0.0
     n_fiducials: int = 9
     fiducial_rows: int = 7
     outlier_fraction: float = 0.10
@@ -396,6 +399,7 @@ def _render_frames(cfg: SimConfig, cam, motion, renderer, render_rng, writer, gt
 MIN_FPS, MAX_FPS = 1.0, 1000.0
 MAX_DURATION_S = 3600.0
 MIN_EM_RATE_HZ, MAX_EM_RATE_HZ = 1.0, 1000.0
+MAX_CLOCK_DRIFT_PPM = 1e5  # 10 %: beyond any crystal, and (1 + d) stays well away from 0
 
 SIDE_FILES = ("ground_truth.csv", "em_tracker.csv", "fiducials_camera.csv", "fiducials_tracker.csv",
               "T_tracker_from_camera.json")
@@ -420,6 +424,8 @@ def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
             and cfg.em_noise_rms_mm >= 0):
         raise TrocarposeError(f"the EM tracker needs a rate of {MIN_EM_RATE_HZ:g}-{MAX_EM_RATE_HZ:g} Hz and a noise "
                               f">= 0 mm, got {cfg.em_rate_hz:g} Hz and {cfg.em_noise_rms_mm:g} mm")
+    if not (np.isfinite(cfg.clock_drift_ppm) and abs(cfg.clock_drift_ppm) <= MAX_CLOCK_DRIFT_PPM):
+        raise TrocarposeError(f"--clock-drift-ppm must be within ±{MAX_CLOCK_DRIFT_PPM:g} ppm, got {cfg.clock_drift_ppm:g}")
     frames_dir = out / "frames"
     if frames_dir.exists() and any(frames_dir.iterdir()):
         for p in frames_dir.glob("*.png"):
@@ -460,16 +466,22 @@ def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
     T = np.eye(4)
     T[:3, :3] = random_rotation(rng)
     T[:3, 3] = rng.uniform(-150, 150, 3)
-    offset = float(rng.uniform(2.0, 6.0))  # EM clock = camera clock + offset
+    offset = float(rng.uniform(2.0, 6.0))  # EM clock = (1 + drift) x camera clock + offset
+    drift = cfg.clock_drift_ppm * 1e-6
     sigma = cfg.em_noise_rms_mm / np.sqrt(3.0)
     t_cam = np.arange(-0.25, duration + 0.25, 1.0 / cfg.em_rate_hz)
+    if drift:
+        # The tracker samples at its rate on its own clock: every 1 / (rate (1 + drift)) s of the
+        # camera's.  As many samples as without drift, so that the noise drawn, and every file
+        # after (fiducials), are those of the drift-free run with that seed.
+        t_cam = -0.25 + np.arange(len(t_cam)) / (cfg.em_rate_hz * (1.0 + drift))
     em_rows = []
     for tc in t_cam:
         R, t = motion.pose(float(tc))
         p = T[:3, :3] @ t + T[:3, 3] + rng.normal(0, sigma, 3)
         if rng.random() < 0.01:
             p = np.full(3, np.nan)  # sensor dropout
-        em_rows.append([f"{tc + offset:.6f}", _f(p[0]), _f(p[1]), _f(p[2])])
+        em_rows.append([f"{(1.0 + drift) * tc + offset:.6f}", _f(p[0]), _f(p[1]), _f(p[2])])
     _write_csv(out / "em_tracker.csv", ["timestamp_s", "x_mm", "y_mm", "z_mm"], em_rows)
 
     # Fiducials: 9 points in the camera's working volume, repeated noisy measurements in both
@@ -490,7 +502,10 @@ def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
     order_t = rng.permutation(len(trk_rows))
     _write_csv(out / "fiducials_camera.csv", ["id", "x_mm", "y_mm", "z_mm"], [cam_rows[i] for i in order_c])
     _write_csv(out / "fiducials_tracker.csv", ["id", "x_mm", "y_mm", "z_mm"], [trk_rows[i] for i in order_t])
-    (out / "T_tracker_from_camera.json").write_text(json.dumps({"T": T.tolist(), "clock_offset_s": offset}, indent=2) + "\n")
+    truth = {"T": T.tolist(), "clock_offset_s": offset}
+    if cfg.clock_drift_ppm:  # (absent: 0, as every file written before the option says)
+        truth["clock_drift_ppm"] = float(cfg.clock_drift_ppm)
+    (out / "T_tracker_from_camera.json").write_text(json.dumps(truth, indent=2) + "\n")
     ids = cfg.layout.ids
     all_visible = int(sum(all(i in v for i in ids) for v in visible))
     return {
@@ -502,4 +517,5 @@ def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
         "none_visible": int(sum(len(v) == 0 for v in visible)),
         "occluded_frames": int(sum(motion.occluder(i / cfg.fps) is not None for i in range(n_done))),
         "em_clock_offset_s": offset,
+        "em_clock_drift_ppm": float(cfg.clock_drift_ppm),
     }
