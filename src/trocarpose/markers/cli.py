@@ -77,6 +77,9 @@ def register(subparsers) -> None:
     e.add_argument("--max-offset", type=POSITIVE, help="largest clock offset searched [s]")
     e.add_argument("--sync-signal", choices=["position", "speed", "magnitude"], default="position",
                    help="what the clock offset to the EM stream is found from (default position)")
+    e.add_argument("--no-drift", action="store_true",
+                   help="take the clock offset as constant, as the published method does (default: also estimate "
+                        "the EM clock's rate drift [ppm] where the recording is long enough, 60 s or more)")
     e.add_argument("--dt", type=bounded(float, 1e-4, 10.0), default=0.01, help="resampling step [s] for --em (default 0.01)")
     e.add_argument("--savgol", type=int, help="Savitzky–Golay window (order 2), odd, or 0 for off: with --em in samples of "
                    "the common --dt grid, applied after resampling (default 11: 0.11 s at 0.01 s); with --truth in "
@@ -229,14 +232,18 @@ def cmd_evaluate(args) -> int:
         T = load_transform(args.transform)
         report, series = evaluate_em(est, em, T, offset_s=args.offset, dt=args.dt,
                                      savgol_window=11 if args.savgol is None else args.savgol,
-                                     max_offset_s=args.max_offset, sync_signal=args.sync_signal)
-        title = f"{Path(args.estimate).name} vs {Path(args.em).name} (clock offset {report['clock_offset_s']:.4f} s)"
+                                     max_offset_s=args.max_offset, sync_signal=args.sync_signal,
+                                     drift=not args.no_drift)
+        drift = report["clock_drift_ppm"]
+        title = (f"{Path(args.estimate).name} vs {Path(args.em).name} (clock offset {report['clock_offset_s']:.4f} s"
+                 + ("" if drift is None else f", drift {drift:+.0f} ppm") + ")")
     print(format_table(report, title))
     if args.em:  # scored on the common grid: its samples, not the files' rows, are what n counts
         print(f"scored: {report['n']} samples of the {report['grid_dt_s']:g}-s grid (predicted and short lost "
               f"stretches of the estimate interpolated), {report.get('n_nan', 0)} more in gaps of either stream; "
               f"rows left out: estimate lost {report['n_lost']}, estimate NaN {report['n_estimate_nan']}, "
               f"EM NaN {report['n_em_nan']} of {report['n_em']}")
+        print(_clock_line(report))
     else:
         extra = [f"lost {report['n_lost']}"]
         for k in ("n_predicted", "n_nan", "n_unmatched", "n_truth_missing", "n_truth_nan"):
@@ -262,6 +269,18 @@ def cmd_evaluate(args) -> int:
         plot_report(series, report, plot, title)
         print(f"plot: {plot}")
     return 0 if report["n"] > 0 else 1
+
+
+def _clock_line(report: dict) -> str:
+    """The summary's line on the EM clock: the offset, and the drift with its standard error or
+    why there is none."""
+    if report["clock_drift_ppm"] is None:
+        return f"clock: EM = camera + {report['clock_offset_s']:.4f} s (constant; drift not estimated: " \
+               f"{report['clock_drift_note']})"
+    used, total = report["clock_drift_windows"]
+    return (f"clock: EM = camera + {report['clock_offset_s']:.4f} s at camera time {report['clock_reference_s']:.3f} s, "
+            f"drift {report['clock_drift_ppm']:+.1f} ± {report['clock_drift_sigma_ppm']:.1f} ppm (from {used} of "
+            f"{total} windows; {report['clock_offset_constant_s']:.4f} s as a constant)")
 
 
 def _read_reference(spec: str):

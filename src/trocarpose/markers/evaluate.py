@@ -8,13 +8,14 @@ import numpy as np
 
 from ..errors import TrocarposeError
 from .metrics import error_table
-from .signals import (TimeSeries, drop_nan, estimate_clock_offset, median_spacing, overlap_s, require_numbers,
-                      resample, savgol, sort_unique, synchronise)
+from .signals import (TimeSeries, drop_nan, estimate_clock_drift, estimate_clock_offset, median_spacing, overlap_s,
+                      require_numbers, resample, savgol, sort_unique, synchronise)
 
 
 STATUSES = ("measured", "predicted", "lost")  # what `markers track` writes
 MIN_SYNC_CORRELATION = 0.8  # below it the found clock offset is more likely noise than the true lag
 SHORT_SYNC_OVERLAP = 0.5  # a found overlap under this fraction of the shorter stream is said to be short
+LARGE_DRIFT_PPM = 500.0  # crystals differ by tens to a few hundred ppm: beyond this, a unit or a rate is wrong
 
 
 def _status(est: TimeSeries) -> np.ndarray:
@@ -197,10 +198,15 @@ def evaluate_em(
     savgol_window: int = 11,
     max_offset_s: float | None = None,
     sync_signal: str = "position",
+    drift: bool = True,
 ) -> tuple[dict, dict]:
     """The paper's experiment: camera estimates mapped into the tracker frame, NaNs removed,
     clock offset found (unless given), both resampled on a common ``dt`` grid and optionally
-    Savitzky–Golay smoothed, then the error table.  EM clock = camera clock + offset."""
+    Savitzky–Golay smoothed, then the error table.  EM clock = camera clock + offset, or, with
+    ``drift`` and no ``offset_s`` given, where the recording tells one (:func:`estimate_clock_drift`),
+    EM clock = camera clock + offset + d (camera clock - the camera's first sample): the report's
+    ``clock_drift_ppm`` (d·1e6, None when not estimated) and ``clock_drift_sigma_ppm``,
+    ``clock_offset_s`` then holding at camera time ``clock_reference_s``."""
     status = _status(est)
     lost = status == "lost"
     cam = est.subset(~lost)
@@ -217,6 +223,7 @@ def evaluate_em(
     mapped = TimeSeries(cam.t, cam.xyz @ T[:3, :3].T + T[:3, 3], name="estimate (tracker frame)")
     warnings = em_unit_warnings(cam.xyz, em.xyz, T)
     corr = None
+    clock = None
     if offset_s is None:
         offset_s, corr = estimate_clock_offset(mapped, em, signal=sync_signal, dt=dt, max_offset_s=max_offset_s)
         if corr < MIN_SYNC_CORRELATION:
@@ -231,10 +238,24 @@ def evaluate_em(
                             "wrong lag; check it, or give --offset")
         if max_offset_s is not None and abs(abs(offset_s) - max_offset_s) < 2 * dt:
             warnings.append(f"the clock offset {offset_s:.3f} s lies at the --max-offset bound; widen it")
+        if drift:
+            # the positions are compared in the tracker frame whatever --sync-signal found the offset
+            clock = estimate_clock_drift(mapped, em, offset_s, dt=dt)
+    constant_offset = float(offset_s)
+    has_drift = clock is not None and clock["drift"] is not None
+    d, ref = (clock["drift"], clock["reference_s"]) if has_drift else (0.0, 0.0)
+    if clock is not None and not has_drift:
+        warnings.append(f"clock drift not estimated ({clock['reason']}): the clock offset is taken as constant")
+    elif has_drift:
+        offset_s = clock["offset_s"]
+        if abs(d) * 1e6 > LARGE_DRIFT_PPM:
+            warnings.append(f"the EM clock runs {d * 1e6:+.0f} ± {clock['sigma'] * 1e6:.0f} ppm against the camera's, "
+                            f"more than the {LARGE_DRIFT_PPM:g} ppm that clocks drift: is a timestamp column in other "
+                            "units, or a stream's rate wrong? Check it (--no-drift takes the offset as constant)")
     # Interpolation bridges gaps of up to 3 sample spacings of the sparser stream (at least 0.1 s),
     # so an 8-Hz tracker is resampled, not dropped as all gaps.
     max_gap = max(0.1, 3.0 * max(median_spacing(mapped), median_spacing(em)))
-    grid, a, b = synchronise(mapped, em, offset_s, dt=dt, max_gap_s=max_gap)
+    grid, a, b = synchronise(mapped, em, offset_s, dt=dt, max_gap_s=max_gap, drift=d, reference_s=ref)
     if savgol_window and savgol_window > 2:
         if savgol_window > len(grid):
             raise TrocarposeError(f"--savgol {savgol_window}: longer than the {len(grid)} samples of the common "
@@ -248,6 +269,15 @@ def evaluate_em(
         "n_em_nan": int(n_em_nan),
         "clock_offset_s": float(offset_s),
         "sync_correlation": None if corr is None else float(corr),
+        # the drift: None when not estimated, and then why (given --offset, --no-drift, or the
+        # recording's reason); clock_offset_s holds at camera time clock_reference_s
+        "clock_drift_ppm": float(d * 1e6) if has_drift else None,
+        "clock_drift_sigma_ppm": float(clock["sigma"] * 1e6) if has_drift else None,
+        "clock_drift_windows": None if clock is None else [int(clock["used"]), int(clock["windows"])],
+        "clock_drift_note": ("--offset given" if clock is None and corr is None else "--no-drift" if clock is None
+                             else clock["reason"]),
+        "clock_reference_s": float(ref) if has_drift else None,
+        "clock_offset_constant_s": constant_offset,
         "grid_dt_s": float(dt),
         "savgol_window": int(savgol_window or 0),
         "max_gap_s": float(max_gap),

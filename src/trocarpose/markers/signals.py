@@ -345,6 +345,15 @@ def overlap_s(a: TimeSeries, b: TimeSeries, offset_s: float) -> float:
     return float(max(0.0, min(ta.max(), tb.max()) - max(ta.min(), tb.min())))
 
 
+def smoothed_for_sync(b: TimeSeries, span_s: float = 0.25) -> TimeSeries:
+    """b (sorted, finite) Savitzky-Golay smoothed over ``span_s`` of its samples, for a position
+    cost interpolated at another stream's times (:func:`estimate_clock_offset`); unchanged when
+    that is under 5 samples."""
+    step = float(np.median(np.diff(b.t)))
+    window = int(round(span_s / step)) | 1 if step > 0 else 0
+    return TimeSeries(b.t, savgol(b.xyz, window, 2), b.extra, b.columns, b.name) if window >= 5 else b
+
+
 def estimate_clock_offset(
     a: TimeSeries,
     b: TimeSeries,
@@ -429,9 +438,7 @@ def estimate_clock_offset(
         # on where each time falls between b's samples (least where it lands on one): at the true
         # offset of a 30-Hz and a 40-Hz stream every third frame lands on a sample, which pulled
         # the minimum 3-12 ms off.  Smoothing b over 0.25 s first removes that noise floor.
-        step = float(np.median(np.diff(b.t)))
-        window = int(round(0.25 / step)) | 1 if step > 0 else 0
-        bs = TimeSeries(b.t, savgol(b.xyz, window, 2), b.extra, b.columns, b.name) if window >= 5 else b
+        bs = smoothed_for_sync(b)
 
         def cost(off):
             pb = resample(bs, a.t + off, max_gap_s=np.inf)
@@ -465,18 +472,189 @@ def synchronise(
     offset_s: float,
     dt: float = 0.01,
     max_gap_s: float = 0.1,
+    drift: float = 0.0,
+    reference_s: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Both streams on one grid of a's clock: (grid (M,) [s], a_xyz (M,3), b_xyz (M,3)).
 
-    b is shifted by -offset_s onto a's clock; the grid spans the overlap at step ``dt``.
+    b is put onto a's clock by the linear clock model b.t = a.t + offset_s + drift (a.t -
+    reference_s) (:func:`to_clock_of_a`; drift 0: shifted by -offset_s); the grid spans the
+    overlap at step ``dt``.
     """
     a, _ = drop_nan(a)
     b, _ = drop_nan(b)
     if len(a) < 2 or len(b) < 2:
         raise TrocarposeError("too few valid samples to resample")
-    bt = TimeSeries(b.t - offset_s, b.xyz)
+    bt = TimeSeries(to_clock_of_a(b.t, offset_s, drift, reference_s), b.xyz)
     t0, t1 = max(a.t.min(), bt.t.min()), min(a.t.max(), bt.t.max())
     if t1 <= t0:
         raise TrocarposeError(f"streams do not overlap after a clock offset of {offset_s:.3f} s")
     grid = common_grid(t0, t1, dt)
     return grid, resample(a, grid, max_gap_s), resample(bt, grid, max_gap_s)
+
+
+def to_clock_of_a(t_b: np.ndarray, offset_s: float, drift: float = 0.0, reference_s: float = 0.0) -> np.ndarray:
+    """Times (N,) [s] on b's clock -> a's, for b.t = a.t + offset_s + drift (a.t - reference_s):
+    b's clock runs at (1 + drift) x a's and is offset_s ahead at a's time reference_s.  (Taken
+    about a reference rather than 0: a camera stamped in epoch time, 1.7e9 s, would otherwise
+    report a 200-ppm drift as an offset of 3.4e5 s.)  Drift 0 is exactly t_b - offset_s."""
+    t_b = np.asarray(t_b, float)
+    if not drift:
+        return t_b - offset_s
+    return reference_s + (t_b - offset_s - reference_s) / (1.0 + drift)
+
+
+# Clock drift (t_b = (1 + d) t_a + offset): the offset is measured in consecutive windows along the
+# recording, as windowed cross-correlation follows a changing lag (Boker, Xu, Rotondo & King,
+# Psychological Methods 7(3):338-355, 2002), and a straight line is fitted to those offsets by least
+# squares, the slope's standard error from their scatter (Press et al., Numerical Recipes, 3rd ed.,
+# §15.2); one pass of outlier rejection drops a window matched at a wrong lag.
+MIN_DRIFT_SPAN_S = 60.0  # a shorter overlap is not searched for a drift (100 ppm: 6 ms over it)
+MIN_DRIFT_WINDOW_S = 10.0  # each window's offset needs some seconds of motion to be found to a ms
+MAX_DRIFT_WINDOWS = 20
+MIN_DRIFT_WINDOWS = 5  # windows left after the checks, for the line and its scatter
+MAX_DRIFT_SIGMA_PPM = 100.0  # a drift less well determined than this is not applied
+DRIFT_SEARCH_PPM = 2000.0  # each window searches the offsets such a drift would reach, about the offset found
+
+
+def window_clock_offsets(
+    a: TimeSeries,
+    b: TimeSeries,
+    offset_s: float,
+    window_s: float,
+    search_s: float,
+    dt: float = 0.01,
+    min_motion: float = 5.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """b's clock offset against a's in consecutive windows of ``window_s`` [s] of a's clock over
+    their overlap at ``offset_s``: (t_mid (K,) [s, a's clock], offset (K,) [s], ok (K,) bool).
+
+    Each window's offset minimises the mean squared position difference [mm²] of a's samples
+    and b's (smoothed over 0.25 s, :func:`smoothed_for_sync`) interpolated at a.t + offset: on
+    the ``dt`` grid within ``search_s`` of ``offset_s``, then bounded between the minimum's
+    neighbours.  Same-frame streams only.  A window is not ok when either stream's positions in
+    it move (RMS about their mean) less than ``min_motion`` x its noise (:func:`noise_rms`), when
+    b covers under 90 % of its samples, or when the minimum lies at the search's edge."""
+    from scipy.optimize import minimize_scalar
+
+    a, b = sort_unique(drop_nan(a)[0]), sort_unique(drop_nan(b)[0])
+    t0 = max(a.t[0], b.t[0] - offset_s)
+    t1 = min(a.t[-1], b.t[-1] - offset_s)
+    k = int(np.floor((t1 - t0) / window_s + 1e-9)) if t1 > t0 else 0
+    bs = smoothed_for_sync(b)
+    noise = []
+    for s in (a, b):  # on the dt grid, as the offset search measures it
+        g = common_grid(s.t[0], s.t[-1], dt)
+        noise.append(noise_rms(resample(s, np.clip(g, s.t[0], s.t[-1]), max_gap_s=np.inf)))
+    lags = offset_s + dt * np.arange(-int(np.ceil(search_s / dt)), int(np.ceil(search_s / dt)) + 1)
+    mids, offs, ok = np.full(k, np.nan), np.full(k, np.nan), np.zeros(k, bool)
+    for w in range(k):
+        lo, hi = t0 + w * window_s, t0 + (w + 1) * window_s
+        mids[w] = 0.5 * (lo + hi)
+        aw = a.subset((a.t >= lo) & (a.t < hi))
+        bw = b.xyz[(b.t >= lo + offset_s) & (b.t < hi + offset_s)]
+        if len(aw) < 10 or len(bw) < 10:
+            continue
+        moves = [np.sqrt(x.var(axis=0).sum()) >= min_motion * n for x, n in ((aw.xyz, noise[0]), (bw, noise[1]))]
+        if not all(moves):
+            continue
+        need = int(np.ceil(0.9 * len(aw)))
+        # b's rows this window can reach: interpolating in all of b at every lag took 50 s for 10 minutes
+        reach = bs.subset((bs.t >= lo + lags[0] - 1.0) & (bs.t <= hi + lags[-1] + 1.0))
+
+        def cost(off):
+            pb = resample(reach, aw.t + off, max_gap_s=np.inf)
+            good = np.all(np.isfinite(pb), axis=1)
+            if good.sum() < need:
+                return np.inf
+            return float(np.mean(np.sum((pb[good] - aw.xyz[good]) ** 2, axis=1)))
+
+        costs = np.array([cost(x) for x in lags])
+        if not np.isfinite(costs).any():
+            continue
+        j = int(np.argmin(costs))
+        if j in (0, len(lags) - 1):  # the minimum may lie beyond the search: not found
+            continue
+        res = minimize_scalar(cost, bounds=(lags[j - 1], lags[j + 1]), method="bounded", options={"xatol": 1e-5})
+        offs[w] = float(res.x) if np.isfinite(res.fun) and res.fun <= costs[j] else float(lags[j])
+        ok[w] = True
+    return mids, offs, ok
+
+
+def fit_clock_line(t: np.ndarray, offset: np.ndarray, reference_s: float = 0.0,
+                   reject: float = 3.5, floor_s: float = 5e-4) -> tuple[float, float, float, np.ndarray]:
+    """Least-squares line offset(t) = offset_ref + drift (t - reference_s) through the windows'
+    offsets (K,) [s] at times t (K,) [s]: (drift [s/s], offset_ref [s], drift's standard error
+    [s/s] from the residuals' scatter, used (K,) bool).  One pass drops the windows whose residual
+    exceeds ``reject`` x the residuals' robust spread (1.4826 MAD, at least ``floor_s``) and fits
+    again.  Needs 3 points; the standard error is inf with 3 or fewer used."""
+    t, offset = np.asarray(t, float), np.asarray(offset, float)
+    used = np.isfinite(t) & np.isfinite(offset)
+
+    def line(m):
+        x = t[m] - reference_s
+        A = np.column_stack([x, np.ones_like(x)])
+        (d, c), *_ = np.linalg.lstsq(A, offset[m], rcond=None)
+        return float(d), float(c)
+
+    if used.sum() < 3:
+        raise ValueError("a clock line needs 3 windows")
+    d, c = line(used)
+    r = offset - (c + d * (t - reference_s))
+    spread = max(1.4826 * float(np.median(np.abs(r[used] - np.median(r[used])))), floor_s)
+    keep = used & (np.abs(r) <= reject * spread)
+    if 3 <= keep.sum() < used.sum():
+        used = keep
+        d, c = line(used)
+    n = int(used.sum())
+    x = t[used] - reference_s
+    r = offset[used] - (c + d * x)
+    sxx = float(np.sum((x - x.mean()) ** 2))
+    sigma = float(np.sqrt(np.sum(r**2) / (n - 2) / sxx)) if n > 3 and sxx > 0 else np.inf
+    return d, c, sigma, used
+
+
+def estimate_clock_drift(
+    a: TimeSeries,
+    b: TimeSeries,
+    offset_s: float,
+    dt: float = 0.01,
+    min_span_s: float = MIN_DRIFT_SPAN_S,
+    min_motion: float = 5.0,
+) -> dict:
+    """The linear clock model b.t = a.t + offset + drift (a.t - reference) of two same-frame
+    streams of one motion, from the constant ``offset_s`` found by :func:`estimate_clock_offset`.
+
+    Returns a dict: ``drift`` [s/s] and its standard error ``sigma`` (None when not estimated),
+    ``offset_s`` [s] (b's clock minus a's at a's time ``reference_s``: a's first sample), the
+    windows ``used`` and ``windows`` (total), their ``window_s`` [s], and ``reason``, a phrase
+    saying why no drift was estimated (None when one was).  Windows of ``window_s`` =
+    max(MIN_DRIFT_WINDOW_S, span / MAX_DRIFT_WINDOWS) along the overlap each give an offset
+    (:func:`window_clock_offsets`), and a line through them (:func:`fit_clock_line`) the drift;
+    an overlap under ``min_span_s``, fewer than MIN_DRIFT_WINDOWS windows with motion, or a
+    standard error over MAX_DRIFT_SIGMA_PPM leave the drift unestimated."""
+    a, b = sort_unique(drop_nan(a)[0]), sort_unique(drop_nan(b)[0])
+    ref = float(a.t[0])
+    out = {"drift": None, "sigma": None, "offset_s": float(offset_s), "reference_s": ref, "used": 0, "windows": 0,
+           "window_s": None, "reason": None}
+    span = overlap_s(a, b, offset_s)
+    if span < min_span_s:
+        out["reason"] = f"the streams share {span:.3g} s, under the {min_span_s:g} s it needs"
+        return out
+    window_s = max(MIN_DRIFT_WINDOW_S, span / MAX_DRIFT_WINDOWS)
+    search_s = max(0.2, DRIFT_SEARCH_PPM * 1e-6 * span)
+    mids, offs, ok = window_clock_offsets(a, b, offset_s, window_s, search_s, dt=dt, min_motion=min_motion)
+    out.update(windows=int(len(ok)), window_s=float(window_s))
+    if ok.sum() < MIN_DRIFT_WINDOWS:
+        out["reason"] = (f"only {int(ok.sum())} of its {len(ok)} {window_s:.3g}-s windows move enough to time "
+                         f"(under {min_motion:g}x the noise), {MIN_DRIFT_WINDOWS} needed")
+        out["used"] = int(ok.sum())
+        return out
+    d, c, sigma, used = fit_clock_line(mids[ok], offs[ok], ref)
+    out["used"] = int(used.sum())
+    if not (sigma * 1e6 <= MAX_DRIFT_SIGMA_PPM):
+        out["reason"] = (f"its {out['used']} windows' offsets scatter too much to tell one "
+                         f"(±{sigma * 1e6:.3g} ppm, over {MAX_DRIFT_SIGMA_PPM:g})")
+        return out
+    out.update(drift=float(d), sigma=float(sigma), offset_s=float(c))
+    return out
