@@ -215,3 +215,17 @@ def test_evaluate_cli_prints_and_writes_the_drift(tmp_path, capsys):
     assert "warning" not in cap.err, cap.err
     r0 = json.loads((tmp_path / "r0.json").read_text())
     assert r0["clock_drift_ppm"] is None and r0["euclidean"]["rmse"] > r["euclidean"]["rmse"]
+
+
+def test_a_camera_stamped_in_epoch_time_gives_the_same_drift():
+    """Offsets of -1.7e9 s: scipy's bounded refinement, in absolute offsets, had a tolerance of
+    25 s there and stopped at its first point, leaving each window up to 10 ms off (187 ppm for
+    204); refined about the grid's minimum it gives what the same streams give from 0."""
+    from trocarpose.markers.signals import estimate_clock_drift, estimate_clock_offset
+
+    a, b = _streams(200, 180)
+    off = estimate_clock_offset(a, b, signal="position")[0]
+    c0 = estimate_clock_drift(a, b, off)
+    c1 = estimate_clock_drift(TimeSeries(a.t + 1.7e9, a.xyz), b, off - 1.7e9)
+    assert abs(c1["drift"] - c0["drift"]) < 1e-6 and abs(c1["offset_s"] + 1.7e9 - c0["offset_s"]) < 1e-4
+    assert c1["reference_s"] == 1.7e9

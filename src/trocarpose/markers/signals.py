@@ -575,8 +575,11 @@ def window_clock_offsets(
         j = int(np.argmin(costs))
         if j in (0, len(lags) - 1):  # the minimum may lie beyond the search: not found
             continue
-        res = minimize_scalar(cost, bounds=(lags[j - 1], lags[j + 1]), method="bounded", options={"xatol": 1e-5})
-        offs[w] = float(res.x) if np.isfinite(res.fun) and res.fun <= costs[j] else float(lags[j])
+        # about the grid's minimum, not in absolute offsets: scipy's bounded search adds a tolerance
+        # relative to |x|, 25 s for a camera stamped in epoch time against a tracker's own clock
+        # (offset -1.7e9 s), where it stopped at its first point, up to dt off
+        res = minimize_scalar(lambda u: cost(lags[j] + u), bounds=(-dt, dt), method="bounded", options={"xatol": 1e-5})
+        offs[w] = float(lags[j] + res.x) if np.isfinite(res.fun) and res.fun <= costs[j] else float(lags[j])
         ok[w] = True
     return mids, offs, ok
 
