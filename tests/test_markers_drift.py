@@ -125,17 +125,17 @@ def test_no_drift_is_found_as_none_and_leaves_the_errors_as_they_were():
     assert abs(rep["clock_offset_s"] - 3.21) < 0.003
 
 
-def test_a_recording_too_short_to_tell_falls_back_to_the_offset_with_a_warning():
-    """40 s: the figures are those of the constant offset, to the last digit, and one warning says why."""
+def test_a_recording_too_short_to_tell_falls_back_to_the_offset_quietly():
+    """40 s: the figures are those of the constant offset, to the last digit, and the report says
+    why; no warning (200 ppm over 60 s is 12 ms: the README's 10-s quick start is not warned of)."""
     from trocarpose.markers.evaluate import evaluate_em
 
     a, b = _streams(200, 40)
     rep, _ = evaluate_em(a, b, np.eye(4))
     fixed, _ = evaluate_em(a, b, np.eye(4), drift=False)
     assert rep["clock_drift_ppm"] is None and rep["clock_drift_sigma_ppm"] is None
-    w = [x for x in rep["warnings"] if "clock drift" in x]
-    assert w == ["clock drift not estimated (the streams share 40 s, under the 60 s it needs): the clock offset is "
-                 "taken as constant"], rep["warnings"]
+    assert rep["clock_drift_note"] == "the streams share 40 s, under the 60 s it needs"
+    assert not any("clock drift" in x for x in rep["warnings"]), rep["warnings"]
     for k in ("x", "y", "z", "euclidean", "n", "within_1p4mm", "clock_offset_s"):
         assert rep[k] == fixed[k], k
 
@@ -149,6 +149,12 @@ def test_a_recording_lying_still_falls_back_to_the_offset_with_a_warning():
     rep, _ = evaluate_em(a, b, np.eye(4))
     assert rep["clock_drift_ppm"] is None and "windows move enough to time" in rep["clock_drift_note"]
     assert any(w.startswith("clock drift not estimated (only ") for w in rep["warnings"]), rep["warnings"]
+    # wholly still (the published static trial): no window moves, so no timing error to warn of
+    from trocarpose.markers.signals import estimate_clock_drift
+
+    c, d = _streams(200, 90, still_after_s=0.0)
+    assert estimate_clock_drift(c, d, 3.21)["why"] == "still"
+    assert estimate_clock_drift(a, b, 3.21)["why"] == "few"
 
 
 def test_a_drift_beyond_any_crystal_is_applied_and_warned_of():
@@ -229,3 +235,17 @@ def test_a_camera_stamped_in_epoch_time_gives_the_same_drift():
     c1 = estimate_clock_drift(TimeSeries(a.t + 1.7e9, a.xyz), b, off - 1.7e9)
     assert abs(c1["drift"] - c0["drift"]) < 1e-6 and abs(c1["offset_s"] + 1.7e9 - c0["offset_s"]) < 1e-4
     assert c1["reference_s"] == 1.7e9
+
+
+def test_the_offset_search_is_as_fine_for_an_epoch_stamped_camera():
+    """A camera in Unix time (1.7e9 s) against a tracker counting from its start: an offset of
+    -1.7e9 s, where scipy's bounded search (a tolerance relative to |x|: 25 s) stopped at its first
+    point and the sub-step refinement was lost; now the same offset as from 0, to 10 µs."""
+    from trocarpose.markers.signals import estimate_clock_offset
+
+    E = 1.7e9
+    for seed in range(3):
+        a, b = _streams(0, 30, seed=seed)
+        at0, _ = estimate_clock_offset(a, b, signal="position")
+        at_epoch, _ = estimate_clock_offset(TimeSeries(a.t + E, a.xyz), b, signal="position")
+        assert abs(at0 - 3.21) < 0.003 and abs((at_epoch + E) - at0) < 1e-5, (seed, at0, at_epoch + E)

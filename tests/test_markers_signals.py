@@ -235,9 +235,8 @@ def test_an_em_evaluation_in_metres_is_warned_whichever_file_is():
     rep, _ = evaluate_em(TimeSeries(ta, cam / 1000), TimeSeries(tb + 2.0, em), T)
     assert any("different units (mm vs m)" in x for x in rep["warnings"])
     rep, _ = evaluate_em(TimeSeries(ta, cam), TimeSeries(tb + 2.0, em), T)
-    # (10 s is too short to tell a clock drift, which is said)
-    assert [w for w in rep["warnings"] if not w.startswith("clock drift not estimated (the streams share 9.97 s")] == []
-    assert abs(rep["clock_offset_s"] - 2.0) < 0.005
+    assert rep["warnings"] == [] and abs(rep["clock_offset_s"] - 2.0) < 0.005
+    assert rep["clock_drift_note"].startswith("the streams share 9.97 s")  # too short to tell a drift: said, not warned
 
 
 def _sines(t):

@@ -244,7 +244,10 @@ def evaluate_em(
     constant_offset = float(offset_s)
     has_drift = clock is not None and clock["drift"] is not None
     d, ref = (clock["drift"], clock["reference_s"]) if has_drift else (0.0, 0.0)
-    if clock is not None and not has_drift:
+    # Warned only where an unmeasured drift can cost accuracy: not for a recording too short for
+    # it to add up (200 ppm, a poor crystal, over MIN_DRIFT_SPAN_S: 12 ms) nor a still one
+    # (no motion, no timing error); the summary's clock line says why either way.
+    if clock is not None and not has_drift and clock.get("why") in ("few", "scatter"):
         warnings.append(f"clock drift not estimated ({clock['reason']}): the clock offset is taken as constant")
     elif has_drift:
         offset_s = clock["offset_s"]

@@ -459,8 +459,11 @@ def estimate_clock_offset(
             lo, hi = best_lag - dt, best_lag + dt
             if max_offset_s is not None:  # a best lag at the bound must not be refined past it
                 lo, hi = max(lo, -max_offset_s), min(hi, max_offset_s)
-            res = minimize_scalar(cost, bounds=(lo, hi), method="bounded", options={"xatol": 1e-5})
-            offset = float(res.x) if np.isfinite(res.fun) and res.fun <= np.nanmin(costs) else best_lag
+            # searched in the step from best_lag: scipy's bounded search adds a tolerance relative
+            # to |x|, 25 s at an epoch-stamped camera's -1.7e9 s, and stopped at its first point
+            res = minimize_scalar(lambda u: cost(best_lag + u), bounds=(lo - best_lag, hi - best_lag),
+                                  method="bounded", options={"xatol": 1e-5})
+            offset = best_lag + float(res.x) if np.isfinite(res.fun) and res.fun <= np.nanmin(costs) else best_lag
     if max_offset_s is not None:  # the parabola's sub-sample step can also cross it
         offset = float(np.clip(offset, -max_offset_s, max_offset_s))
     return float(offset), float(r0)
@@ -631,7 +634,8 @@ def estimate_clock_drift(
     Returns a dict: ``drift`` [s/s] and its standard error ``sigma`` (None when not estimated),
     ``offset_s`` [s] (b's clock minus a's at a's time ``reference_s``: a's first sample), the
     windows ``used`` and ``windows`` (total), their ``window_s`` [s], and ``reason``, a phrase
-    saying why no drift was estimated (None when one was).  Windows of ``window_s`` =
+    saying why no drift was estimated (None when one was) with ``why`` ("short", "still": no
+    window moves, "few": too few do, or "scatter"), and ``span_s``, the overlap [s].  Windows of ``window_s`` =
     max(MIN_DRIFT_WINDOW_S, span / MAX_DRIFT_WINDOWS) along the overlap each give an offset
     (:func:`window_clock_offsets`), and a line through them (:func:`fit_clock_line`) the drift;
     an overlap under ``min_span_s``, fewer than MIN_DRIFT_WINDOWS windows with motion, or a
@@ -639,10 +643,12 @@ def estimate_clock_drift(
     a, b = sort_unique(drop_nan(a)[0]), sort_unique(drop_nan(b)[0])
     ref = float(a.t[0])
     out = {"drift": None, "sigma": None, "offset_s": float(offset_s), "reference_s": ref, "used": 0, "windows": 0,
-           "window_s": None, "reason": None}
+           "window_s": None, "reason": None, "why": None}
     span = overlap_s(a, b, offset_s)
+    out["span_s"] = float(span)
     if span < min_span_s:
         out["reason"] = f"the streams share {span:.3g} s, under the {min_span_s:g} s it needs"
+        out["why"] = "short"
         return out
     window_s = max(MIN_DRIFT_WINDOW_S, span / MAX_DRIFT_WINDOWS)
     search_s = max(0.2, DRIFT_SEARCH_PPM * 1e-6 * span)
@@ -652,12 +658,14 @@ def estimate_clock_drift(
         out["reason"] = (f"only {int(ok.sum())} of its {len(ok)} {window_s:.3g}-s windows move enough to time "
                          f"(under {min_motion:g}x the noise), {MIN_DRIFT_WINDOWS} needed")
         out["used"] = int(ok.sum())
+        out["why"] = "still" if not ok.any() else "few"  # a still stream has no timing error to fear
         return out
     d, c, sigma, used = fit_clock_line(mids[ok], offs[ok], ref)
     out["used"] = int(used.sum())
     if not (sigma * 1e6 <= MAX_DRIFT_SIGMA_PPM):
         out["reason"] = (f"its {out['used']} windows' offsets scatter too much to tell one "
                          f"(±{sigma * 1e6:.3g} ppm, over {MAX_DRIFT_SIGMA_PPM:g})")
+        out["why"] = "scatter"
         return out
     out.update(drift=float(d), sigma=float(sigma), offset_s=float(c))
     return out
