@@ -173,9 +173,11 @@ def register(subparsers) -> None:
 
     from .demo import register_demo
     from .bench import register_bench
+    from .listen import register_listen
 
     register_demo(subparsers)
     register_bench(subparsers)
+    register_listen(subparsers)
 
 
 def require_models(model_dir=None) -> None:
