@@ -960,3 +960,41 @@ def test_rgb_frames_with_channel_order_rgb_track_as_their_bgr_twins():
     assert run(rgb) == [[], [], []]  # the mix-up the option is for: silently nothing (or worse)
     with pytest.raises(TrocarposeError, match="channel_order"):
         Tracker(small_camera(), (RedBlobDetector(), DepthPose()), channel_order="RGBA")
+
+
+class FaintBlobDetector(BlobDetector):
+    """Dark discs score 0.9, grey ones 0.35: below ``score_threshold``, found only at the regions'
+    lower threshold next to a tracked trocar (a blob on its rim)."""
+
+    score_threshold = 0.5
+
+    def detect(self, image, threshold=None):
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        out = []
+        for d in super().detect(image):
+            x, y, w, h = (int(v) for v in d.bbox)
+            d.score = 0.9 if gray[y:y + h, x:x + w].min() < 80 else 0.35
+            if d.score >= (self.score_threshold if threshold is None else threshold):
+                out.append(d)
+        return out
+
+
+def test_a_faint_blob_beside_a_trocar_does_not_hide_a_snap_back_from_the_full_frame_rescue():
+    # A 60-px jerk for one frame, then back: the regions around the jumped predictions find the
+    # right disc (in the left one's region) and a faint blob on its rim, not the left disc.  The
+    # blob is not a second trocar found: the whole frame is searched, the snap-back followed.
+    det, pose = FaintBlobDetector(), DepthPose()
+    tr = Tracker(small_camera(), (det, pose), detect_interval=10)
+    ghost = (150, 137)
+
+    def frame(dx):
+        img = draw_frame([(100 + dx, 120), (150 + dx, 120)])
+        cv2.circle(img, (ghost[0] + dx, ghost[1]), 5, (105, 105, 105), -1)
+        return img
+    owner: dict = {}
+    for k, dx in enumerate([0] * 8 + [60] + [0] * 8):
+        for t in tr.update(frame(dx), k / 30):
+            if t.status != "predicted":
+                c = t.bbox[:2] + t.bbox[2:] / 2
+                owner.setdefault(t.track_id, set()).add(int(np.argmin([abs(c[0] - (100 + dx)), abs(c[0] - (150 + dx))])))
+    assert owner == {1: {0}, 2: {1}}, owner

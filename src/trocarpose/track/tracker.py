@@ -124,6 +124,7 @@ COMMON_DEPTH_AGREE_MM = 1.0
 # near the front one (in its box sizes).  It counts as behind one when, in its first
 # HIDDEN_SINCE_FRAMES missed frames, its box overlaps that one's; and only once it was measured
 # HIDDEN_MIN_HITS times.
+BESIDE_BOXES = 1.5  # a weak detection this near a strong one (in its box sizes) is its rim (_trocars_found)
 RESCUE_STREAK = 3  # consecutive measured frames that make a track's miss worth a full-frame search
 HIDDEN_BACK_BOXES = 3.0
 HIDDEN_SINCE_FRAMES = 3
@@ -202,6 +203,15 @@ def _prior_contradicted(pose: TrocarPose, margin: float) -> bool:
     ex = pose.extras or {}
     full, own = ex.get("full_similarity"), ex.get("similarity")
     return full is not None and own is not None and float(full) > float(own) + margin
+
+
+def _trocars_found(dets: list[Detection], base: float | None) -> int:
+    """How many trocars the detections show: a weak one (below the detector's threshold ``base``)
+    within BESIDE_BOXES of a stronger one is taken for that trocar's rim, not another trocar."""
+    def beside(d, e):
+        return np.linalg.norm(np.asarray(d.center_px) - e.center_px) < BESIDE_BOXES * max(e.bbox[2], e.bbox[3])
+    return sum(1 for d in dets if base is None or d.score >= base
+               or not any(e.score >= base and beside(d, e) for e in dets))
 
 
 def _cut_by_border(box: np.ndarray, width: int, height: int, edge_px: float = 1.0) -> bool:
@@ -628,7 +638,10 @@ class Tracker:
             # The whole frame once, or the one found is given to whichever track is nearest,
             # perhaps its neighbour's.  (Steady tracks only: a trocar that flickers under an
             # instrument would call it every other frame, doubling their time.)
-            if len(dets) < sum(1 for t in confirmed if t.time_since_update == 1 and t.hit_streak >= RESCUE_STREAK):
+            # A weak peak beside a trocar found (a blob on its rim, which the regions' lower
+            # threshold admits) is not a second trocar: counted as one, it hid a snap-back that
+            # left the other trocar outside its region, and the one found went to its neighbour.
+            if _trocars_found(dets, base) < sum(1 for t in confirmed if t.time_since_update == 1 and t.hit_streak >= RESCUE_STREAK):
                 dets = merge_duplicates(dets + detect_on(self.detector, image))
                 full = True
                 self._last_full = self.frame_index
