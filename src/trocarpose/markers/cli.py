@@ -41,6 +41,7 @@ def register(subparsers) -> None:
     s.add_argument("--clock-drift-ppm", type=bounded(float, -1e5, 1e5), default=0.0,
                    help="the EM clock runs at (1 + P·1e-6) x the camera's: t_em = (1 + d) t_cam + offset "
                         "(default 0; written to T_tracker_from_camera.json as clock_drift_ppm)")
+    _add_error_options(s)
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate, out_is_folder=True)
 
@@ -107,6 +108,45 @@ def register(subparsers) -> None:
     b.set_defaults(func=cmd_board, out_writes_media=True)
 
 
+def _add_error_options(s) -> None:
+    """A real rig's error sources for `simulate` (default none: the outputs stay as they were)."""
+    g = s.add_argument_group("rig errors", "each 0 by default; drawn from --seed (a stream of its own, the same "
+                             "whichever are on) and written to simulated_errors.json")
+    g.add_argument("--errors", choices=["none", "typical"], default="none",
+                   help="preset: typical = --calib-error-pct 0.75 --distortion -0.02 --print-scale-pct 1 "
+                        "--placement-mm 0.25 --placement-deg 2 (an option given as well overrides its value)")
+    g.add_argument("--calib-error-pct", type=bounded(float, 0.0, 20.0), metavar="P",
+                   help="camera.json's fx, fy off the rendering camera's by P %% (sign drawn), cx, cy by P %% of f")
+    g.add_argument("--distortion", type=bounded(float, -0.1, 0.1), metavar="K1",
+                   help="render through a lens of radial k1 (r = 1 at the image corner) that camera.json ignores")
+    g.add_argument("--distortion-known", action="store_true",
+                   help="write the --distortion k1 into camera.json too (a calibrated lens)")
+    g.add_argument("--print-scale-pct", type=bounded(float, -20.0, 20.0), metavar="S",
+                   help="markers printed S %% larger (negative: smaller) than layout.json says, at its centres")
+    g.add_argument("--placement-mm", type=bounded(float, 0.0, 2.0), metavar="M",
+                   help="each marker stuck M mm off its layout centre (direction drawn)")
+    g.add_argument("--placement-deg", type=bounded(float, 0.0, 30.0), metavar="D",
+                   help="each marker stuck turned ±D degrees about the sclera normal (sign drawn)")
+
+
+def _sim_errors(args):
+    """The rig errors asked for: the preset's, with each option given in its place."""
+    from dataclasses import replace
+
+    from .simulate import ERROR_PRESETS
+
+    err = ERROR_PRESETS[args.errors]
+    given = {"calib_pct": args.calib_error_pct, "distortion_k1": args.distortion,
+             "print_scale_pct": args.print_scale_pct, "placement_mm": args.placement_mm,
+             "placement_deg": args.placement_deg}
+    err = replace(err, **{k: v for k, v in given.items() if v is not None})
+    if args.distortion_known:
+        if not err.distortion_k1:
+            raise TrocarposeError("--distortion-known needs a --distortion K1 (or a preset with one)")
+        err = replace(err, distortion_known=True)
+    return err
+
+
 # ---------------------------------------------------------------------------------------------
 def cmd_simulate(args) -> int:
     from .layout import MarkerLayout, load_layout
@@ -117,12 +157,14 @@ def cmd_simulate(args) -> int:
         raise TrocarposeError(f"image size {args.width}x{args.height} is too small")
     cfg = SimConfig(frames=args.frames, fps=args.fps, motion=args.motion, width=args.width, height=args.height,
                     focal_px=args.focal, seed=args.seed, layout=layout, em_rate_hz=args.em_rate,
-                    em_noise_rms_mm=args.em_noise, clock_drift_ppm=args.clock_drift_ppm)
+                    em_noise_rms_mm=args.em_noise, clock_drift_ppm=args.clock_drift_ppm, errors=_sim_errors(args))
     info = simulate(args.out, cfg, progress=not args.no_progress)
     every = "both markers" if len(layout.ids) == 2 else f"all {len(layout.ids)} markers"
     print(f"wrote {info['frames']} frames to {Path(args.out) / 'frames'} (times in timestamps.csv): {every} in view "
           f"{info['all_visible']}, some {info['one_visible']}, none {info['none_visible']}, instrument passing "
           f"{info['occluded_frames']}")
+    if info["errors"]:
+        print(f"rig errors: {Path(args.out) / 'simulated_errors.json'}")
     if info["interrupted"]:
         _eprint(f"trocarpose markers simulate: {stop_word()} after {info['frames']} of {args.frames} frames; "
                 "the ground truth, EM stream and fiducials cover those")

@@ -17,6 +17,12 @@ physiological hand tremor (8–12 Hz, ~30 µm) and slow drift.
 Also writes what the paper's experiment needs: a simulated EM tracker stream of the trocar in
 the tracker frame (own clock offset and, with ``clock_drift_ppm``, rate, 40 Hz, 0.48 mm RMS noise, a few dropouts) and repeated,
 outlier-contaminated measurements of 9 fiducials in both frames for the registration.
+
+A real rig's errors (:class:`SimErrors`, all 0 by default, which keeps every output as it was):
+a camera calibration off the true lens, radial distortion the calibration did not model, markers
+printed at another scale than the layout says and stuck off their layout places.  Their draws
+come from a generator of their own, the same whichever are on (so that a run with all of them
+has exactly the errors of the runs with each alone), and are written to ``simulated_errors.json``.
 """
 
 from __future__ import annotations
@@ -28,13 +34,109 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import Camera, save_camera
+from ..camera import Camera, camera_to_dict, save_camera
 from ..errors import TrocarposeError
-from .layout import MarkerLayout, aruco_dictionary, save_layout
+from .layout import MarkerLayout, MarkerSpec, aruco_dictionary, save_layout
 
 HUB_RADIUS_MM = 1.215
 LUMEN_RADIUS_MM = 0.68
 HUB_HEIGHT_MM = 1.2725
+
+
+MAX_K1 = 0.1  # beyond it the 77-degree field's corners lie past the fold of r (1 + k1 r^2)
+
+
+@dataclass
+class SimErrors:
+    """Error sources of a real rig, each 0 for none.
+
+    calib_pct: the camera.json written for tracking has fx and fy off the rendering camera's by
+    P % (one sign for both, drawn; their ratio off by up to P/5 %) and the principal point off by
+    P % of the focal length in a drawn direction (4 px at 1 % and f = 400 px).
+    distortion_k1: the rendering lens's radial k1 (normalised image coordinates: r = 1 is the
+    image corner at the default 77-degree field); ``distortion_known`` writes it into camera.json
+    too, else the calibration ignores it (a residual of the lens model).
+    print_scale_pct: every marker printed (1 + S/100) x the layout's size about its centre (one
+    print job, signed: the stickers are then stuck at the layout's centres).
+    placement_mm, placement_deg: each marker stuck M mm off its layout centre in a drawn
+    direction in the sclera plane, and turned by ±D degrees (sign drawn) about its normal.
+    """
+
+    calib_pct: float = 0.0
+    distortion_k1: float = 0.0
+    distortion_known: bool = False
+    print_scale_pct: float = 0.0
+    placement_mm: float = 0.0
+    placement_deg: float = 0.0
+
+    def any(self) -> bool:
+        return bool(self.calib_pct or self.distortion_k1 or self.print_scale_pct or self.placement_mm
+                    or self.placement_deg)
+
+
+# What an experimenter meets with a checkerboard calibration, an office printer and stickers placed
+# by hand under a microscope (assumptions, see the README's error budget).
+ERROR_PRESETS = {
+    "none": SimErrors(),
+    "typical": SimErrors(calib_pct=0.75, distortion_k1=-0.02, print_scale_pct=1.0, placement_mm=0.25,
+                         placement_deg=2.0),
+}
+
+
+@dataclass
+class ErrorDraws:
+    """The seeded draws behind :class:`SimErrors` (unit sizes; each error is its size times these).
+
+    focal_sign: ±1; aspect: [-1, 1]; pp_angle [rad]: direction of the principal point's shift;
+    marker_angle [rad] and marker_sign (±1) per layout marker: direction of its placement shift and
+    sign of its turn."""
+
+    focal_sign: float
+    aspect: float
+    pp_angle: float
+    marker_angle: np.ndarray
+    marker_sign: np.ndarray
+
+    @classmethod
+    def draw(cls, seed: int, n_markers: int) -> "ErrorDraws":
+        # A stream of its own: the scene, motion, noise and EM draws stay those of the error-free run.
+        rng = np.random.default_rng([int(seed), 0x5E55])
+        return cls(float(rng.choice([-1.0, 1.0])), float(rng.uniform(-1, 1)), float(rng.uniform(0, 2 * np.pi)),
+                   rng.uniform(0, 2 * np.pi, n_markers), rng.choice([-1.0, 1.0], n_markers))
+
+
+def calibrated_camera(true: Camera, err: SimErrors, draws: ErrorDraws) -> Camera:
+    """The camera file a calibration off by ``err.calib_pct`` % (and ignoring or knowing the lens's
+    k1) would give for the ``true`` pinhole camera."""
+    p = err.calib_pct / 100.0
+    f = 1.0 + draws.focal_sign * p
+    K = true.K.copy()
+    K[0, 0] *= f
+    K[1, 1] *= f * (1.0 + draws.aspect * p / 5.0)
+    shift = p * true.fx  # px
+    K[0, 2] += shift * np.cos(draws.pp_angle)
+    K[1, 2] += shift * np.sin(draws.pp_angle)
+    dist = lens_dist(err.distortion_k1) if err.distortion_known else np.zeros(5)
+    return Camera(K=K, width=true.width, height=true.height, dist=dist)
+
+
+def lens_dist(k1: float) -> np.ndarray:
+    """OpenCV distortion vector (k1, k2, p1, p2, k3) of a lens with radial k1 only."""
+    return np.array([float(k1), 0.0, 0.0, 0.0, 0.0])
+
+
+def as_built_layout(layout: MarkerLayout, err: SimErrors, draws: ErrorDraws) -> MarkerLayout:
+    """The markers as printed and stuck: sizes scaled by the print error, centres shifted and turned
+    about the sclera normal by the placement error.  The trocar stays at the frame's origin."""
+    scale = 1.0 + err.print_scale_pct / 100.0
+    out = []
+    for k, m in enumerate(layout.markers):
+        a, turn = draws.marker_angle[k], np.radians(err.placement_deg) * draws.marker_sign[k]
+        c, s_ = np.cos(turn), np.sin(turn)
+        Rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+        centre = m.center_mm + err.placement_mm * np.array([np.cos(a), np.sin(a), 0.0])
+        out.append(MarkerSpec(m.id, m.size_mm * scale, centre, Rz @ m.rotation))
+    return MarkerLayout(out, layout.dictionary)
 
 
 @dataclass
@@ -59,6 +161,7 @@ class SimConfig:
     n_fiducials: int = 9
     fiducial_rows: int = 7
     outlier_fraction: float = 0.10
+    errors: SimErrors = field(default_factory=SimErrors)
 
     def camera(self) -> Camera:
         s = self.width / 640.0
@@ -76,8 +179,9 @@ def _smooth_noise(rng, shape, cells):
     return cv2.resize(small, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
 
 
-def make_texture(cfg: SimConfig, rng: np.random.Generator) -> np.ndarray:
-    """(N, N, 3) uint8 BGR sclera texture with the layout's markers, plane row 0 = max y."""
+def make_texture(cfg: SimConfig, rng: np.random.Generator, layout: MarkerLayout | None = None) -> np.ndarray:
+    """(N, N, 3) uint8 BGR sclera texture with the markers of ``layout`` (default the config's; the
+    as-built one where markers are printed or stuck off it), plane row 0 = max y."""
     import cv2
 
     ppm = cfg.texture_ppm
@@ -109,34 +213,54 @@ def make_texture(cfg: SimConfig, rng: np.random.Generator) -> np.ndarray:
     tex += rng.normal(0, 2.0, tex.shape).astype(np.float32)
     tex = cv2.GaussianBlur(tex, (0, 0), 0.6)
     # Printed markers (black 30, white 235 DN) on a white sticker with a 0.3 mm margin.
-    dictionary = aruco_dictionary(cfg.layout.dictionary)
-    bits = dictionary.markerSize + 2
-    for m in cfg.layout.markers:
+    layout = cfg.layout if layout is None else layout
+    dictionary = aruco_dictionary(layout.dictionary)
+    for m in layout.markers:
         if abs(m.rotation[2, 2] - 1) > 1e-9 or abs(m.center_mm[2]) > 1e-9:
             raise TrocarposeError(f"simulate: marker {m.id} is not in the trocar's z = 0 plane")
-        side = int(round(m.size_mm * ppm))
-        side = max(side - side % bits, bits)
-        img = cv2.aruco.generateImageMarker(dictionary, m.id, bits).astype(np.float32)
-        img = cv2.resize(img, (side, side), interpolation=cv2.INTER_NEAREST)
-        img = 30 + (235 - 30) * (img / 255.0)
-        margin = 0.3 * ppm
-        sticker = np.full((side + 2 * int(margin), side + 2 * int(margin)), 238.0, np.float32)
-        o = int(margin)
-        sticker[o:o + side, o:o + side] = img
-        sh = sticker.shape[0]
-        # sticker pixel (u, v) -> plane: corner order TL, TR, BR, BL as the detector sees it
-        h = m.size_mm / 2 + o / ppm
-        local = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]])
-        plane = local @ m.rotation.T + m.center_mm
-        tx = (plane[:, 0] + cfg.plane_half_mm) * ppm - 0.5
-        ty = (cfg.plane_half_mm - plane[:, 1]) * ppm - 0.5
-        src = np.array([[-0.5, -0.5], [sh - 0.5, -0.5], [sh - 0.5, sh - 0.5], [-0.5, sh - 0.5]], np.float32)
-        M = cv2.getPerspectiveTransform(src, np.stack([tx, ty], 1).astype(np.float32))
-        warped = cv2.warpPerspective(sticker, M, (n, n), flags=cv2.INTER_AREA)
-        mask = cv2.warpPerspective(np.ones_like(sticker), M, (n, n), flags=cv2.INTER_LINEAR)
-        tex = tex * (1 - mask[..., None]) + warped[..., None] * mask[..., None]
+        tex = _paste_sticker(tex, cfg, dictionary, m)
     return np.clip(tex, 0, 255).astype(np.uint8)
 
+
+def _sticker(dictionary, m, ppm: float, k: int = 1):
+    """(sticker image at k x ppm texels per mm, half its side in mm): the marker with its margin.
+
+    The black square spans ``side`` texels: its mm per texel, not 1/ppm, where the size's texel
+    count was rounded to whole cells (a 3.03-mm print is 96 texels, as 3 mm is)."""
+    import cv2
+
+    bits = dictionary.markerSize + 2
+    side = int(round(m.size_mm * ppm))
+    side = max(side - side % bits, bits)
+    img = cv2.aruco.generateImageMarker(dictionary, m.id, bits).astype(np.float32)
+    img = cv2.resize(img, (side * k, side * k), interpolation=cv2.INTER_NEAREST)
+    img = 30 + (235 - 30) * (img / 255.0)
+    o = int(0.3 * ppm)
+    sticker = np.full((k * (side + 2 * o),) * 2, 238.0, np.float32)
+    sticker[k * o:k * (o + side), k * o:k * (o + side)] = img
+    return sticker, m.size_mm / 2 + o * (m.size_mm / side)
+
+
+def _sticker_texels(cfg: SimConfig, m, h: float) -> np.ndarray:
+    """(4,2) texture coordinates of the sticker's corners TL, TR, BR, BL (as the detector sees them)."""
+    ppm = cfg.texture_ppm
+    local = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]])
+    plane = local @ m.rotation.T + m.center_mm
+    return np.stack([(plane[:, 0] + cfg.plane_half_mm) * ppm - 0.5, (cfg.plane_half_mm - plane[:, 1]) * ppm - 0.5], 1)
+
+
+def _paste_sticker(tex: np.ndarray, cfg: SimConfig, dictionary, m) -> np.ndarray:
+    """A marker and its sticker warped into the (N, N, 3) texture in place of what was there."""
+    import cv2
+
+    n = tex.shape[0]
+    sticker, h = _sticker(dictionary, m, cfg.texture_ppm)
+    sh = sticker.shape[0]
+    src = np.array([[-0.5, -0.5], [sh - 0.5, -0.5], [sh - 0.5, sh - 0.5], [-0.5, sh - 0.5]], np.float32)
+    M = cv2.getPerspectiveTransform(src, _sticker_texels(cfg, m, h).astype(np.float32))
+    warped = cv2.warpPerspective(sticker, M, (n, n), flags=cv2.INTER_AREA)
+    mask = cv2.warpPerspective(np.ones_like(sticker), M, (n, n), flags=cv2.INTER_LINEAR)
+    return tex * (1 - mask[..., None]) + warped[..., None] * mask[..., None]
 
 # ---------------------------------------------------------------------------------------------
 # Motion
@@ -226,6 +350,10 @@ class Motion:
 # ---------------------------------------------------------------------------------------------
 # Rendering
 class Renderer:
+    """Renders the plane, hub and instrument through the config's pinhole camera, then, with
+    ``cfg.errors.distortion_k1``, through that radial lens (a pinhole canvas wide enough for the
+    lens's field, resampled at the supersampled resolution so that the anti-aliasing holds)."""
+
     def __init__(self, cfg: SimConfig, texture: np.ndarray):
         import cv2
 
@@ -235,6 +363,33 @@ class Renderer:
         while len(self.levels) < 4:
             self.levels.append(cv2.pyrDown(self.levels[-1]))
         self.background = (55, 62, 95)
+        s = cfg.supersample
+        self.offset = (0.0, 0.0)  # supersampled pinhole canvas px of the image's own (0, 0)
+        self.canvas = (cfg.width * s, cfg.height * s)
+        self.lens_maps = None
+        if cfg.errors.distortion_k1:
+            self._set_up_lens(cfg.errors.distortion_k1)
+
+    def _set_up_lens(self, k1: float) -> None:
+        """remap() tables from each supersampled distorted pixel to the pinhole canvas."""
+        cfg, s, cam = self.cfg, self.cfg.supersample, self.cam
+        yy, xx = np.mgrid[0:cfg.height * s, 0:cfg.width * s].astype(np.float64)
+        # supersampled pixel -> image pixel -> normalised distorted coordinates
+        xd = ((xx - (s - 1) / 2.0) / s - cam.cx) / cam.fx
+        yd = ((yy - (s - 1) / 2.0) / s - cam.cy) / cam.fy
+        xu, yu = undistort_radial(xd, yd, k1)
+        X = s * (cam.fx * xu + cam.cx) + (s - 1) / 2.0
+        Y = s * (cam.fy * yu + cam.cy) + (s - 1) / 2.0
+        ox, oy = max(0.0, np.ceil(-X.min()) + 2), max(0.0, np.ceil(-Y.min()) + 2)
+        self.offset = (float(ox), float(oy))
+        self.canvas = (int(np.ceil(X.max() + ox)) + 3, int(np.ceil(Y.max() + oy)) + 3)
+        # r_d = r_u (1 + k1 r_u^2) turns back where 1 + 3 k1 r_u^2 <= 0: pixels beyond that have no ray
+        r2 = xu * xu + yu * yu
+        back = xu * (1 + k1 * r2) - xd, yu * (1 + k1 * r2) - yd
+        if np.any(1 + 3 * k1 * r2 <= 0.05) or max(np.abs(back[0]).max(), np.abs(back[1]).max()) > 1e-6:
+            raise TrocarposeError(f"--distortion {k1:g}: this lens folds the image over inside its corners at "
+                                  f"focal length {cam.fx:g} px (use a smaller |k1| or a longer --focal)")
+        self.lens_maps = ((X + ox).astype(np.float32), (Y + oy).astype(np.float32))
 
     def _homography(self, R, t, level: int) -> np.ndarray:
         cfg = self.cfg
@@ -244,6 +399,8 @@ class Renderer:
         # texel centre (c, r) -> plane (X, Y): X = -half + (c + 0.5) scale, Y = half - (r + 0.5) scale
         A = np.array([[scale, 0, -cfg.plane_half_mm + 0.5 * scale], [0, -scale, cfg.plane_half_mm - 0.5 * scale], [0, 0, 1]])
         S = np.array([[s, 0, (s - 1) / 2.0], [0, s, (s - 1) / 2.0], [0, 0, 1]])
+        if self.lens_maps is not None:
+            S[:2, 2] += self.offset
         P = np.column_stack([R[:, 0], R[:, 1], t])
         return S @ self.cam.K @ P @ A
 
@@ -251,13 +408,16 @@ class Renderer:
         s = self.cfg.supersample
         pc = pts @ R.T + t
         uv = pc[:, :2] / pc[:, 2:3] * [self.cam.fx, self.cam.fy] + [self.cam.cx, self.cam.cy]
-        return uv * s + (s - 1) / 2.0, pc[:, 2]
+        uv = uv * s + (s - 1) / 2.0
+        if self.lens_maps is not None:
+            uv = uv + self.offset
+        return uv, pc[:, 2]
 
     def render(self, R, t, time_s: float, motion: Motion, rng, image_velocity_px=0.0, blur_dir=(1.0, 0.0)) -> np.ndarray:
         import cv2
 
         cfg, s = self.cfg, self.cfg.supersample
-        W, H = cfg.width * s, cfg.height * s
+        W, H = self.canvas
         depth = float(t[2]) / max(abs(R[2, 2]), 0.3)
         px_per_mm = s * self.cam.fx / max(depth, 1e-3)  # rough texel footprint near the trocar
         level = 0  # finest pyramid level that is minified by at most 2x
@@ -279,6 +439,9 @@ class Renderer:
         occ = motion.occluder(time_s)
         if occ is not None:
             self._draw_occluder(img, R, t, *occ)
+        if self.lens_maps is not None:
+            img = cv2.remap(img, *self.lens_maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                            borderValue=self.background)
         img = cv2.resize(img, (cfg.width, cfg.height), interpolation=cv2.INTER_AREA).astype(np.float32)
         # Lighting: slow global changes, a moving gradient and vignetting.
         ph = motion.phase
@@ -353,6 +516,17 @@ class Renderer:
                  max(1, int(0.15 * np.linalg.norm(uv[0] - uv[3]))), cv2.LINE_AA, shift=4)
 
 
+def undistort_radial(xd: np.ndarray, yd: np.ndarray, k1: float, iterations: int = 40):
+    """Normalised undistorted coordinates of distorted ones under x_d = x_u (1 + k1 r_u^2).
+
+    Fixed-point iteration; for |k1| <= MAX_K1 and r_d <= 1.3 its step contracts (factor < 0.4)."""
+    xu, yu = xd.copy(), yd.copy()
+    for _ in range(iterations):
+        f = 1.0 + k1 * (xu * xu + yu * yu)
+        xu, yu = xd / f, yd / f
+    return xu, yu
+
+
 # ---------------------------------------------------------------------------------------------
 def random_rotation(rng) -> np.ndarray:
     from scipy.spatial.transform import Rotation
@@ -372,8 +546,10 @@ def _f(v):
 
 
 def _render_frames(cfg: SimConfig, cam, motion, renderer, render_rng, writer, gt_rows: list, visible: list,
-                   progress: bool) -> None:
-    """Render and write every frame, appending its ground-truth row and visible marker ids."""
+                   progress: bool, lens: Camera | None = None, built: MarkerLayout | None = None) -> None:
+    """Render and write every frame, appending its ground-truth row and visible marker ids
+    (``lens``: the rendering camera with its distortion, and ``built``: the markers as stuck, which
+    decide what is in view; default ``cam`` and the config's layout)."""
     from tqdm import tqdm
 
     for i in tqdm(range(cfg.frames), desc="simulate", unit="frame", disable=not progress):
@@ -388,9 +564,9 @@ def _render_frames(cfg: SimConfig, cam, motion, renderer, render_rng, writer, gt
         writer.write(img)
         gt_rows.append([i, f"{ts:.6f}", _f(t[0]), _f(t[1]), _f(t[2])])
         vis = []
-        for m in cfg.layout.markers:
+        for m in (built or cfg.layout).markers:
             c = m.corners_trocar() @ R.T + t
-            uv = cam.project(c)
+            uv = (lens or cam).project(c)
             if np.all(c[:, 2] > 0) and np.all((uv >= 0) & (uv <= [cfg.width - 1, cfg.height - 1])):
                 vis.append(m.id)
         visible.append(vis)
@@ -401,8 +577,38 @@ MAX_DURATION_S = 3600.0
 MIN_EM_RATE_HZ, MAX_EM_RATE_HZ = 1.0, 1000.0
 MAX_CLOCK_DRIFT_PPM = 1e5  # 10 %: beyond any crystal, and (1 + d) stays well away from 0
 
+ERRORS_FILE = "simulated_errors.json"
 SIDE_FILES = ("ground_truth.csv", "em_tracker.csv", "fiducials_camera.csv", "fiducials_tracker.csv",
-              "T_tracker_from_camera.json")
+              "T_tracker_from_camera.json", ERRORS_FILE)
+MAX_CALIB_PCT, MAX_PRINT_PCT, MAX_PLACEMENT_MM, MAX_PLACEMENT_DEG = 20.0, 20.0, 2.0, 30.0
+
+
+def check_errors(err: SimErrors) -> None:
+    """One-line errors for error sizes the simulator cannot render (or that are typos)."""
+    checks = (("--calib-error-pct", err.calib_pct, 0.0, MAX_CALIB_PCT), ("--distortion", err.distortion_k1, -MAX_K1, MAX_K1),
+              ("--print-scale-pct", err.print_scale_pct, -MAX_PRINT_PCT, MAX_PRINT_PCT),
+              ("--placement-mm", err.placement_mm, 0.0, MAX_PLACEMENT_MM),
+              ("--placement-deg", err.placement_deg, 0.0, MAX_PLACEMENT_DEG))
+    for name, v, lo, hi in checks:
+        if not (np.isfinite(v) and lo <= v <= hi):
+            raise TrocarposeError(f"{name} must be within {lo:g} to {hi:g}, got {v:g}")
+
+
+def errors_record(cfg: SimConfig, draws: ErrorDraws, rendered: Camera, written: Camera, built: MarkerLayout) -> dict:
+    """What ``simulated_errors.json`` holds: the error sizes, the draws and what they made (the
+    rendering and the written camera, the markers as stuck) [px, mm, degrees]."""
+    e = cfg.errors
+    rendered_d = camera_to_dict(rendered)
+    rendered_d["dist"] = lens_dist(e.distortion_k1).tolist()
+    return {
+        "seed": int(cfg.seed),
+        "calib_error_pct": e.calib_pct, "distortion_k1": e.distortion_k1, "distortion_known": e.distortion_known,
+        "print_scale_pct": e.print_scale_pct, "placement_mm": e.placement_mm, "placement_deg": e.placement_deg,
+        "camera_rendered": rendered_d, "camera_written": camera_to_dict(written),
+        "markers_as_built": built.to_dict()["markers"],
+        "draws": {"focal_sign": draws.focal_sign, "aspect": draws.aspect, "principal_point_angle_rad": draws.pp_angle,
+                  "marker_angle_rad": draws.marker_angle.tolist(), "marker_turn_sign": draws.marker_sign.tolist()},
+    }
 
 
 def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
@@ -426,6 +632,7 @@ def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
                               f">= 0 mm, got {cfg.em_rate_hz:g} Hz and {cfg.em_noise_rms_mm:g} mm")
     if not (np.isfinite(cfg.clock_drift_ppm) and abs(cfg.clock_drift_ppm) <= MAX_CLOCK_DRIFT_PPM):
         raise TrocarposeError(f"--clock-drift-ppm must be within ±{MAX_CLOCK_DRIFT_PPM:g} ppm, got {cfg.clock_drift_ppm:g}")
+    check_errors(cfg.errors)
     frames_dir = out / "frames"
     if frames_dir.exists() and any(frames_dir.iterdir()):
         for p in frames_dir.glob("*.png"):
@@ -437,18 +644,25 @@ def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
         (out / name).unlink(missing_ok=True)
     rng = np.random.default_rng(cfg.seed)
     cam = cfg.camera()
-    texture = make_texture(cfg, rng)
+    err = cfg.errors
+    draws = ErrorDraws.draw(cfg.seed, len(cfg.layout.markers))
+    built = as_built_layout(cfg.layout, err, draws) if err.print_scale_pct or err.placement_mm or err.placement_deg \
+        else cfg.layout
+    texture = make_texture(cfg, rng, built)
     duration = cfg.frames / cfg.fps
     motion = Motion(cfg.motion, duration, rng)
     renderer = Renderer(cfg, texture)
-    save_camera(cam, out / "camera.json")
+    lens = Camera(K=cam.K, width=cam.width, height=cam.height, dist=lens_dist(err.distortion_k1))
+    # the files a tracker is given describe the rig as designed and calibrated, not as it is
+    written = calibrated_camera(cam, err, draws) if err.calib_pct or err.distortion_known else cam
+    save_camera(written, out / "camera.json")
     save_layout(cfg.layout, out / "layout.json")
 
     writer = ImageWriter(frames_dir)
     gt_rows, visible = [], []
     render_rng = np.random.default_rng(cfg.seed + 1)
     try:
-        _render_frames(cfg, cam, motion, renderer, render_rng, writer, gt_rows, visible, progress)
+        _render_frames(cfg, cam, motion, renderer, render_rng, writer, gt_rows, visible, progress, lens, built)
     except KeyboardInterrupt:  # keep the frames rendered, with side files that cover just them
         if not gt_rows:
             raise
@@ -506,6 +720,9 @@ def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
     if cfg.clock_drift_ppm:  # (absent: 0, as every file written before the option says)
         truth["clock_drift_ppm"] = float(cfg.clock_drift_ppm)
     (out / "T_tracker_from_camera.json").write_text(json.dumps(truth, indent=2) + "\n")
+    if err.any() or err.distortion_known:  # (absent: none, as every folder written before the options)
+        record = errors_record(cfg, draws, cam, written, built)
+        (out / ERRORS_FILE).write_text(json.dumps(record, indent=2) + "\n")
     ids = cfg.layout.ids
     all_visible = int(sum(all(i in v for i in ids) for v in visible))
     return {
@@ -518,4 +735,5 @@ def simulate(out: str | Path, cfg: SimConfig, progress: bool = True) -> dict:
         "occluded_frames": int(sum(motion.occluder(i / cfg.fps) is not None for i in range(n_done))),
         "em_clock_offset_s": offset,
         "em_clock_drift_ppm": float(cfg.clock_drift_ppm),
+        "errors": err.any(),
     }
