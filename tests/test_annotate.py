@@ -489,3 +489,46 @@ def test_a_second_split_beside_the_first_loses_nothing(run, tmp_path, capsys):
     assert main(val + ["--overwrite", "--model", str(tmp_path / "other.ply"), "--keypoints", str(tmp_path / "kp.json")]) == 2
     assert "annotated with another model for obj_id 1" in capsys.readouterr().err
     assert len(load_bop(root, "val")) == 6  # refused before anything was removed
+    # the dataset's own model file is the same model, though its bytes need not be the CAD's
+    assert main(val + ["--overwrite", "--model", str(root / "models" / "obj_000001.ply"), "--keypoints",
+                       str(tmp_path / "kp.json")]) == 0
+    # copies of the training photos in another folder: the same pictures, named as such
+    copy = tmp_path / "copy_of_b"
+    copy.mkdir()
+    for f in Path(b_dir).iterdir():
+        (copy / f.name).write_bytes(f.read_bytes())
+    capsys.readouterr()
+    assert main([str(copy) if x == b_dir else x for x in val] + ["--overwrite"]) == 0
+    why = same_origin([root], "train", [root], "val")
+    assert why and "split val of" in why and "copies of the photos split train of" in why and "byte for byte" in why
+    # a split named like one of the root's own files would be written over it
+    for name in ("camera.json", "annotation_report.json", "qa", "models"):
+        assert main(val[:-3] + ["--split", name, "--overwrite", "--no-progress"]) == 2
+        assert "not a valid split name" in capsys.readouterr().err
+    assert (root / "annotation_report.json").is_file() and (root / "camera.json").is_file()
+
+
+def test_a_second_split_of_another_image_size_is_refused(run, tmp_path, capsys):
+    """One dataset, one image size (its camera.json): an 800x600 capture beside the 640x480
+    train split would make train unreadable; refused before anything is written."""
+    import shutil
+
+    from trocarpose.annotate.synthetic import make_capture
+    from trocarpose.camera import Camera, save_camera
+
+    root = tmp_path / "root"
+    shutil.copytree(run["out"], root)
+    cam = Camera(K=np.array([[1250.0, 0, 399.5], [0, 1250.0, 299.5], [0, 0, 1]]), width=800, height=600, dist=np.zeros(5))
+    truth = make_capture(tmp_path / "capC", camera=cam, n_views=3, seed=3, reference_index=1)
+    save_camera(cam, tmp_path / "capC.yaml")
+    argv = list(run["argv"])
+    before = (root / "camera.json").read_text()
+    capsys.readouterr()
+    rc = main(["annotate", str(tmp_path / "capC" / "images"), "--camera", str(tmp_path / "capC.yaml"),
+               "--board", argv[argv.index("--board") + 1], "--reference", truth["reference"],
+               "--correspondences", str(tmp_path / "capC" / "points.json"), "--out", str(root), "--split", "val",
+               "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "is 640x480 images, these 800x600" in err, err
+    assert (root / "camera.json").read_text() == before and not (root / "val").exists()
+    assert len(load_bop(root, "train")) == 26

@@ -113,6 +113,12 @@ def test_bag_camera_errors_name_bag_and_topic(tmp_path, ros1):
     missing = tmp_path / "gone.bag"
     with pytest.raises(TrocarposeError, match=f"^{missing}: bag not found"):
         load_camera(f"{missing}:/cam/camera_info")
+    # a trailing ':' names no topic; a bag with no camera_info at all says so, not "give the topic"
+    with pytest.raises(TrocarposeError, match="an empty topic after ':'"):
+        load_camera(f"{bag}:")
+    images_only = _bag(tmp_path, ros1, name="imgs", **{"/cam/image_raw": (IMAGE, [image(s, ros1)])})
+    with pytest.raises(TrocarposeError, match="the bag has no camera_info topic .*topics: /cam/image_raw"):
+        load_camera(str(images_only))
     with pytest.raises(TrocarposeError, match=f"^{missing}: bag not found$"):
         load_camera(missing)
     broken = tmp_path / "broken.bag"

@@ -138,8 +138,10 @@ def test_a_layout_whose_spacing_is_wrong_is_warned(sim, tmp_path, capsys):
     assert measured == pytest.approx(2 * xs[0], abs=0.3)
     assert main(["markers", "track", str(sim / "frames"), "--camera", str(sim / "camera.json"), "--layout",
                  str(sim / "layout.json"), "--out", str(tmp_path / "ok.csv"), "--no-progress"]) == 0
-    err = capsys.readouterr().err
-    assert "did not fit the layout" not in err and "each located alone" not in err
+    cap = capsys.readouterr()
+    assert "did not fit the layout" not in cap.err and "each located alone" not in cap.err
+    # within the warning's tolerance the spacing is still said, on stdout, for the user to judge
+    assert f"each located alone, are" in cap.out and f"the layout says {2 * xs[0]:.2f} mm (" in cap.out
     # 10 % off (8.8 mm for 8): the joint fit still passes, 1.7 mm off; the spacing is said
     near = dict(lay, markers=[dict(m, center_mm=[1.1 * m["center_mm"][0], *m["center_mm"][1:]]) for m in lay["markers"]])
     (tmp_path / "n.json").write_text(json.dumps(near))

@@ -77,9 +77,48 @@ def test_a_restarted_tracker_and_lost_lines_are_said(tmp_path):
     th.join(5)
     pub.close()
     st = box["stats"]
-    assert st.runs == ["a", "b"] and st.missed == 3 and not st.ok()  # b sent 4, 1 came
-    assert "from 2 runs (a, b: the tracker restarted)" in st.summary() and "3 of them not received" in st.summary()
+    assert st.runs == ["a", "b"] and st.missed == 3 and not st.ok()  # b sent 4, 1 came; a never ended
+    assert "from 2 runs (a, b: the tracker restarted 1 time without an end message" in st.summary()
+    assert "3 of them not received" in st.summary()
     assert first.run_id == "first"
+
+
+def test_a_restart_under_the_same_run_id_is_seen_by_its_frame_numbers(tmp_path):
+    """`--run-id exp1` restarted after a crash: the frame numbers start again, and only the lines
+    of the run that ended count against its end's "frames"."""
+    address = f"ipc://{tmp_path}/p.ipc"
+    pub = ZmqPublisher(address)
+    th, got, box = listening(address, pub)
+    for i in list(range(5)) + list(range(3)):
+        pub.send(json.dumps({"frame": i, "run_id": "exp1", "trocars": []}))
+    pub.send(json.dumps({"end": True, "reason": "end of input", "frames": 4, "run_id": "exp1"}))
+    th.join(5)
+    pub.close()
+    st = box["stats"]
+    assert st.frames == 8 and st.restarts == 1 and st.missed == 1 and not st.ok()
+
+
+@pytest.mark.parametrize("payload, what", [(b"\xff\xfe\x00", "not JSON"), (b'[1, 2]', "not a JSON object")])
+def test_odd_publishers_get_one_line(tmp_path, payload, what):
+    address = f"ipc://{tmp_path}/p.ipc"
+    pub = ZmqPublisher(address)
+    th, got, box = listening(address, pub)
+    pub._sock.send(payload)
+    th.join(5)
+    pub.close()
+    assert isinstance(box.get("error"), TrocarposeError) and what in str(box["error"])
+
+
+def test_a_run_id_of_another_type_is_shown_not_a_crash(tmp_path):
+    address = f"ipc://{tmp_path}/p.ipc"
+    pub = ZmqPublisher(address)
+    th, got, box = listening(address, pub)
+    pub.send('{"frame": 0, "run_id": ["a"], "trocars": []}')
+    pub.send('{"frame": 1, "run_id": 7, "trocars": []}')
+    pub.send('{"end": true, "reason": "end of input", "frames": 1, "run_id": 7}')
+    th.join(5)
+    pub.close()
+    assert box["stats"].runs == ["['a']", "7"] and "7" in box["stats"].summary()
 
 
 def test_silence_and_bad_input(tmp_path, capsys):
@@ -87,11 +126,19 @@ def test_silence_and_bad_input(tmp_path, capsys):
     rc = main(["listen", f"ipc://{tmp_path}/none.ipc", "--timeout", "0.5", "--out", str(tmp_path / "o.jsonl")])
     assert rc == 1 and "no end message (nothing for 0.5 s)" in capsys.readouterr().err
     assert (tmp_path / "o.jsonl").read_text() == ""
-    for argv, what in ((["listen", "nonsense://x"], "cannot connect"), (["listen", "--timeout", "-1"], "--timeout"),
-                       (["listen", "--max-frames", "0"], "--max-frames")):
+    for argv, what in ((["listen", "nonsense://x"], "expected tcp://HOST:PORT"), (["listen", "--timeout", "-1"], "--timeout"),
+                       (["listen", "--max-frames", "0"], "--max-frames"),
+                       (["listen", "tcp://127.0.0.1:99999"], "not in 1-65535"),
+                       (["listen", "tcp://nohost.invalid:5555"], "cannot be resolved"),
+                       (["listen", "tcp://0.0.0.0:5555"], "every interface")):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert what in err and len(err.splitlines()) == 1, err
+    # a refused address leaves the --out file as it was
+    keep = tmp_path / "keep.jsonl"
+    keep.write_text('{"frame": 0}\n')
+    assert main(["listen", "bogus", "--out", str(keep)]) == 2 and keep.read_text() == '{"frame": 0}\n'
+    capsys.readouterr()
     # a publisher of something else: named, not a traceback
     address = f"ipc://{tmp_path}/other.ipc"
     pub = ZmqPublisher(address)

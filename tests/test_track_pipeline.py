@@ -780,6 +780,8 @@ def test_scikit_surgery_style_source(tmp_path):
     assert len(stamps) == 2 and t0 <= stamps[0] <= time.time() and stamps[0] == host.last_wall_time_s
     with pytest.raises(TrocarposeError, match="time_stamps"):
         TrocarTrackerSource(str(tmp_path), small_camera(), (BlobDetector(), DepthPose()), time_stamps="gps")
+    with pytest.raises(TrocarposeError, match="reads its frames itself"):
+        TrocarTrackerSource(str(tmp_path), small_camera(), (BlobDetector(), DepthPose()), channel_order="rgb")
 
 
 def test_so3_rotations_are_not_shared_with_the_tracker_state():

@@ -283,6 +283,30 @@ def _ours_scene(q: Path) -> bool:
     return True
 
 
+def _check_same_camera(out_dir: Path, cam: Camera, others: list[str]) -> bool:
+    """Beside other splits, whether out_dir/camera.json is to be kept (True) rather than written:
+    the dataset's camera is theirs; a camera of another size would make their images unreadable
+    (refused), and one of other intrinsics is noted (each image's own K is in scene_camera.json)."""
+    path = out_dir / "camera.json"
+    if not others or not path.is_file():
+        return False
+    try:
+        d = json.loads(path.read_text())
+        size = (int(d["width"]), int(d["height"]))
+        K = np.array([[d["fx"], 0, d["cx"]], [0, d["fy"], d["cy"]], [0, 0, 1]], float)
+    except (OSError, ValueError, KeyError, TypeError):
+        raise TrocarposeError(f"{path}: not the BOP camera annotate writes; annotate this split into another --out") from None
+    names = ", ".join(others)
+    if size != tuple(cam.size):
+        raise TrocarposeError(f"{out_dir}: its split{'s' if len(others) > 1 else ''} {names} {'are' if len(others) > 1 else 'is'} "
+                              f"{size[0]}x{size[1]} images, these {cam.size[0]}x{cam.size[1]}: one dataset has one image "
+                              "size (its camera.json); annotate them into another --out")
+    if not np.allclose(K, cam.K, rtol=1e-6, atol=1e-6):
+        print(f"annotate: {path} keeps the camera of {names}; this split's images carry their own K in "
+              "scene_camera.json (as every BOP reader takes it)", file=sys.stderr)
+    return True
+
+
 def _not_ours(p: Path, split_dir: Path) -> str | None:
     """Why ``p`` (one of the paths annotate writes) is not what an earlier annotate run left
     there, or None: the split folder ``split_dir`` must hold BOP scenes only, and camera.json be a
@@ -373,13 +397,25 @@ def _prepare_out(out_dir: Path, split: str, overwrite: bool, inputs: list[Path] 
     return {k: v for k, v in reports.items() if k in others}
 
 
+def _same_geometry(a, b, rel: float = 1e-6) -> bool:
+    """Whether two meshes are one shape, however stored (an OBJ and the dataset's float PLY of it
+    differ in bytes and vertex order): bounds and surface centroid within ``rel`` of the size, area
+    within 10 x ``rel`` (a mesh scaled by 1.0001 is another model)."""
+    ba, bb = np.asarray(a.bounds, float), np.asarray(b.bounds, float)
+    tol = rel * max(1e-9, float(np.ptp(ba, axis=0).max()))
+    ca, cb = (np.asarray(m.triangles_center, float).T @ np.asarray(m.area_faces, float) / max(1e-12, float(m.area))
+              for m in (a, b))
+    return (bool(np.all(np.abs(ba - bb) <= tol)) and bool(np.all(np.abs(ca - cb) <= tol))
+            and abs(float(a.area) - float(b.area)) <= 10 * rel * max(1e-12, float(a.area)))
+
+
 def _check_same_model(out_dir: Path, mesh, obj_id: int, others: list[str]) -> None:
     """The other splits' ground truth refers to models/: a different model for the same obj_id
     would silently change what their poses are poses of."""
-    from ..trocar.cad import ply_bytes
+    from ..trocar import read_bop_model
 
     ply = out_dir / "models" / f"obj_{int(obj_id):06d}.ply"
-    if others and ply.is_file() and ply.read_bytes() != ply_bytes(mesh):
+    if others and ply.is_file() and not _same_geometry(read_bop_model(ply), mesh):
         raise TrocarposeError(f"{ply}: the split{'s' if len(others) > 1 else ''} {', '.join(others)} of {out_dir} "
                               f"{'were' if len(others) > 1 else 'was'} annotated with another model for obj_id "
                               f"{obj_id}; annotate this one into another --out, or with --obj-id of its own")
@@ -595,7 +631,9 @@ def annotate(
             raise TrocarposeError(f"sessions use different image sizes ({size0} vs {c.size}); annotate them into separate datasets")
     inputs = [p for sres, images, _, _ in anchored for p in (sres.session.images_dir, sres.reference_path,
                                                              sres.session.points, sres.session.camera)]
-    _check_same_model(out_dir, mesh, obj_id, _other_splits(out_dir, split))
+    others = _other_splits(out_dir, split)
+    _check_same_model(out_dir, mesh, obj_id, others)
+    keep_camera = _check_same_camera(out_dir, anchored[0][3], others)
     kept_reports = _prepare_out(out_dir, split, overwrite, inputs + list(input_paths))
     symmetry = symmetry_of_mesh(mesh)  # a user's CAD model need not be round (a box is not)
     if not symmetry.continuous_z:
@@ -606,7 +644,7 @@ def annotate(
         print(f"annotate: the model looks the same in {len(symmetry.rotations)} poses: models_info.json lists "
               f"{len(symmetry.rotations) - 1} symmetries_discrete", file=sys.stderr)
     write_bop_models(out_dir / "models", mesh, obj_id=obj_id, symmetric=symmetry)
-    writer = BopWriter(out_dir, split=split, camera=anchored[0][3], rgb_ext=rgb_ext)
+    writer = BopWriter(out_dir, split=split, camera=None if keep_camera else anchored[0][3], rgb_ext=rgb_ext)
     qa_dir = out_dir / "qa" / split  # beside another split's scenes, which are numbered from 0 too
     qa_dir.mkdir(parents=True, exist_ok=True)
     W, H = size0

@@ -191,6 +191,9 @@ def _bag_spec(spec: str) -> tuple[str, str | None] | None:
     p = Path(spec)
     if p.is_file() and not is_ros_bag(p):
         return None
+    if spec.endswith(":") and not p.exists() and Path(spec[:-1]).exists():
+        raise TrocarposeError(f"{spec}: an empty topic after ':'; give BAG:TOPIC, or the bag alone if it has one "
+                              "camera_info topic")
     bag, topic = split_bag_spec(spec)
     if topic is not None or is_ros_bag(bag):
         return bag, topic

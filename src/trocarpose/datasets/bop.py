@@ -97,11 +97,17 @@ def gt_info_from_masks(mask: np.ndarray, mask_visib: np.ndarray, bbox_obj: Seque
     }
 
 
+# What a dataset root holds beside its splits (synth's and annotate's): a split of that name would
+# be written over one of them
+ROOT_FILES = ("models", "camera.json", "annotation_report.json", "qa")
+
+
 def check_split_name(split: str) -> str:
     """A BOP split name is one folder below the dataset root: refuse anything that would write
     elsewhere (``../x``, ``a/b``) or over the models folder."""
-    if not split or "/" in split or "\\" in split or split in (".", "..", "models"):
-        raise TrocarposeError(f"--split: '{split}' is not a valid split name (one folder name, e.g. train)")
+    if not split or "/" in split or "\\" in split or split in (".", "..") + ROOT_FILES:
+        raise TrocarposeError(f"--split: '{split}' is not a valid split name (one folder name, e.g. train"
+                              + (f"; {split} is one of the dataset's own files" if split in ROOT_FILES else "") + ")")
     return split
 
 
@@ -502,9 +508,9 @@ def shared_images(a_roots, a_split: str | None, b_roots, b_split: str | None) ->
     return [p for r in b_roots for s in load_bop(r, b_split) if (p := s.rgb_path.resolve()) in a]
 
 
-def _annotated_sources(root, split: str | None) -> dict[Path, Path]:
+def _annotated_sources(root, split: str | None) -> dict[Path, str]:
     """The photos (resolved paths) that ``trocarpose annotate`` made a dataset's images from, each
-    with the dataset root that holds it (its annotation_report.json); none for other datasets."""
+    with the dataset (root and split) that holds it, as a message names it; none for other datasets."""
     try:
         base, split_dir, _ = _find_split(Path(root), split)
         report = json.loads((base / "annotation_report.json").read_text())
@@ -529,7 +535,7 @@ def _annotated_sources(root, split: str | None) -> dict[Path, Path]:
         folder = Path(folder)
         for im in s.get("images", []):
             if isinstance(im, dict) and im.get("ok", True) and isinstance(im.get("image"), str):
-                out[(folder / im["image"]).resolve()] = base
+                out[(folder / im["image"]).resolve()] = f"split {split_dir.name} of {base}"
     return out
 
 
@@ -547,6 +553,16 @@ def _synth_settings(root, split: str | None) -> tuple[Path, dict] | None:
     return folder, {k: v for k, v in d.items() if k not in ("count", "split")}
 
 
+def _file_digest(path: Path) -> str | None:
+    """SHA-1 of a file's bytes, or None when it cannot be read (a capture moved since)."""
+    import hashlib
+
+    try:
+        return hashlib.sha1(path.read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
 def same_origin(a_roots, a_split: str | None, b_roots, b_split: str | None) -> str | None:
     """Why the datasets ``b_roots`` (a validation set) hold the same pictures as ``a_roots`` (the
     training data) in other files, or None: annotated from the same photos (a re-annotation with
@@ -556,11 +572,22 @@ def same_origin(a_roots, a_split: str | None, b_roots, b_split: str | None) -> s
     for r in a_roots:
         src.update(_annotated_sources(r, a_split))
     if src:
+        val = {}
         for r in b_roots:
-            for photo in _annotated_sources(r, b_split):
-                if photo in src:
-                    return (f"{r} was annotated from the photos {src[photo]} was (e.g. {photo}; their "
-                            "annotation_report.json): validate on photos of another capture")
+            val.update(_annotated_sources(r, b_split))
+        for photo, where in val.items():
+            if photo in src:
+                return (f"{where} was annotated from the photos {src[photo]} was (e.g. {photo}; their "
+                        "annotation_report.json): validate on photos of another capture")
+        # copies of the photos (cp -r of the capture folder): the same bytes under another name
+        digests = {}
+        for photo, where in src.items():
+            if (h := _file_digest(photo)) is not None:
+                digests[h] = (photo, where)
+        for photo, where in val.items():
+            if (h := _file_digest(photo)) is not None and h in digests:
+                return (f"{where} was annotated from copies of the photos {digests[h][1]} was (e.g. {photo} "
+                        f"is {digests[h][0]} byte for byte): validate on photos of another capture")
     made = [m for r in a_roots if (m := _synth_settings(r, a_split))]
     for r in b_roots:
         m = _synth_settings(r, b_split) if made else None

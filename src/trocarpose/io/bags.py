@@ -61,6 +61,8 @@ def _pick_connections(reader, bag, topic: str | None, types: tuple[str, ...], wh
     listing = ", ".join(f"{t} ({m})" for t, m in sorted(topics.items())) or "none"
     if topic is None:
         cands = sorted(t for t, m in topics.items() if m in types)
+        if not cands:  # naming a topic cannot help: there is none to name
+            raise TrocarposeError(f"{bag}: the bag has no {what} topic ({', '.join(types)}; topics: {listing})")
         if len(cands) != 1:
             raise TrocarposeError(
                 f"{bag}: give the {what} topic as BAG:TOPIC ({len(cands)} {what} topics; topics: {listing})"

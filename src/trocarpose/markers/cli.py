@@ -211,6 +211,8 @@ def cmd_track(args) -> int:
     layout_warning = tracker.layout_warning()
     if layout_warning:
         _eprint(f"warning: {layout_warning}")
+    elif (spacing := tracker.spacing_summary()) is not None:
+        print(f"{args.out}: {spacing}")
     never = [i for i in layout.ids if i not in tracker.seen_ids]
     if never:
         seen = ", ".join(str(i) for i in sorted(tracker.seen_ids)) or "none"

@@ -174,16 +174,36 @@ class MarkerTrocarTracker:
                 f"says {layout:.2f} mm), so fewer markers or none were used: is the layout right, and the markers "
                 "printed at 100 %?")
 
-    def _spacing_warning(self, min_frames: int = 10) -> str | None:
+    def _spacing(self, min_frames: int = 10) -> tuple[tuple[int, int], float, float, int] | None:
+        """(pair, measured [mm], layout [mm], frames) of the pair most often seen, each marker
+        located alone: the median of their centres' distance; None under ``min_frames``."""
         if len(self.spacings) < min_frames:
             return None
         pairs = {p for p, _, _ in self.spacings}
         pair = max(pairs, key=lambda p: sum(q == p for q, _, _ in self.spacings))
         measured = float(np.median([m for q, m, _ in self.spacings if q == pair]))
         layout = next(l for q, _, l in self.spacings if q == pair)
+        return pair, measured, layout, sum(q == pair for q, _, _ in self.spacings)
+
+    def spacing_summary(self) -> str | None:
+        """The markers' spacing as measured against the layout's, always said: under the warning's
+        tolerance a 2 % shorter spacing (markers stuck 0.16 mm closer) still put the trocar 2 %
+        (0.8 mm) too deep in a simulated rig, and it is the user who knows whether to measure the
+        layout again."""
+        got = self._spacing()
+        if got is None:
+            return None
+        pair, measured, layout, k = got
+        return (f"markers {pair[0]} and {pair[1]}, each located alone, are {measured:.2f} mm apart (median of {k} "
+                f"frames); the layout says {layout:.2f} mm ({100 * (measured - layout) / layout:+.1f} %)")
+
+    def _spacing_warning(self) -> str | None:
+        got = self._spacing()
+        if got is None:
+            return None
+        pair, measured, layout, k = got
         if abs(measured - layout) <= max(SPACING_TOLERANCE_MM, SPACING_TOLERANCE_REL * layout):
             return None
-        k = sum(q == pair for q, _, _ in self.spacings)
         return (f"markers {pair[0]} and {pair[1]}, each located alone, are {measured:.2f} mm apart (median of {k} "
                 f"frames) where the layout says {layout:.2f} mm: the joint fit bends to the wrong spacing and can "
                 "be mm off; measure the layout again, and check the markers are printed at 100 %")

@@ -35,23 +35,35 @@ class ListenStats:
     errors: int = 0
     other: int = 0  # JSON messages that are neither a frame line nor the end (not written)
     age_ms: list = field(default_factory=list)  # receive time - read_wall_time_s, per frame line
-    runs: list = field(default_factory=list)  # run ids in the order they appeared
-    run_frames: dict = field(default_factory=dict)  # frame lines received per run id
+    runs: list = field(default_factory=list)  # run ids in the order they appeared (one per restart)
+    restarts: int = 0  # a new run id, or frame numbers going back within one (a reused --run-id)
+    run_frames: int = 0  # frame lines received since the last restart
+    _last_frame: int | None = field(default=None, repr=False)
     end: dict | None = None  # the end message, if one came
     stopped: str | None = None  # why listening stopped without one
 
     def add(self, msg: dict, received_s: float) -> None:
         run = msg.get("run_id")
-        if run is not None and (not self.runs or self.runs[-1] != run):
-            self.runs.append(run)
+        run = None if run is None else str(run)  # shown as text, whatever a publisher put there
+        frame = msg.get("frame")
+        frame = frame if isinstance(frame, int) and not isinstance(frame, bool) else None
+        new_run = run is not None and (not self.runs or self.runs[-1] != run)
+        # the same --run-id after a crash and restart: its frame numbers start again
+        back = (not new_run and frame is not None and self._last_frame is not None and frame <= self._last_frame)
+        if new_run or back:
+            if self.runs:
+                self.restarts += 1
+            self.runs.append(run if run is not None else "?")
+            self.run_frames = 0
         if "end" in msg:
             self.end = msg
             return
         if "frame" not in msg:
             self.other += 1
             return
+        self._last_frame = frame if frame is not None else self._last_frame
         self.frames += 1
-        self.run_frames[run] = self.run_frames.get(run, 0) + 1
+        self.run_frames += 1
         if "error" in msg:
             self.errors += 1
         t = msg.get("read_wall_time_s", msg.get("wall_time_s"))
@@ -63,15 +75,19 @@ class ListenStats:
         """Frame lines the tracker's last run sent that did not arrive (None without its end)."""
         if self.end is None or not isinstance(self.end.get("frames"), int):
             return None
-        return max(0, int(self.end["frames"]) - self.run_frames.get(self.end.get("run_id"), 0))
+        return max(0, int(self.end["frames"]) - self.run_frames)
 
     def ok(self) -> bool:
-        return self.end is not None and self.end.get("reason") in CLEAN_ENDS and not self.missed
+        """A clean end, every line of its run received, and no run before it that vanished
+        without an end (the listener stops at the first end it gets)."""
+        return (self.end is not None and self.end.get("reason") in CLEAN_ENDS and not self.missed
+                and not self.restarts)
 
     def summary(self) -> str:
         s = f"{self.frames} frame lines ({self.errors} with errors)"
-        if len(self.runs) > 1:
-            s += f" from {len(self.runs)} runs ({', '.join(self.runs)}: the tracker restarted)"
+        if self.restarts:
+            s += (f" from {len(self.runs)} runs ({', '.join(self.runs)}: the tracker restarted "
+                  f"{self.restarts} time{'s' if self.restarts > 1 else ''} without an end message, e.g. after a crash)")
         elif self.runs:
             s += f" from run {self.runs[0]}"
         if self.age_ms:
@@ -95,16 +111,19 @@ def check_limits(timeout_s: float | None, max_frames: int | None) -> None:
         raise TrocarposeError(f"--max-frames: must be >= 1, got {max_frames}")
 
 
-def listen(address: str = DEFAULT_ADDRESS, out: TextIO | None = None, *, timeout_s: float | None = None,
+def listen(address: str = DEFAULT_ADDRESS, out: TextIO | Callable[[], TextIO] | None = None, *, timeout_s: float | None = None,
            max_frames: int | None = None, on_message: Callable[[dict], None] | None = None,
            on_connected: Callable[[], None] | None = None, context=None) -> ListenStats:
     """Subscribe to ``address`` and take messages until the end message, ``timeout_s`` seconds
     without one, or ``max_frames`` frame lines; frame lines go to ``out`` as received (one per line,
-    flushed).  Raises TrocarposeError for an address ZeroMQ cannot connect to; Ctrl-C stops it
+    flushed; a callable is called once connected, so that a bad address leaves a file as it was).  Raises TrocarposeError for an address ZeroMQ cannot connect to; Ctrl-C stops it
     (KeyboardInterrupt, with ``stats`` on the exception so a caller can still summarise)."""
     import zmq
 
+    from .publish import check_address
+
     check_limits(timeout_s, max_frames)
+    address = check_address(address, connect=True)
     ctx = context or zmq.Context.instance()
     sock = ctx.socket(zmq.SUB)
     stats = ListenStats()
@@ -114,6 +133,8 @@ def listen(address: str = DEFAULT_ADDRESS, out: TextIO | None = None, *, timeout
         except zmq.ZMQError as exc:
             raise TrocarposeError(f"{address}: cannot connect ({exc})") from None
         sock.setsockopt_string(zmq.SUBSCRIBE, "")
+        if callable(out) and not hasattr(out, "write"):
+            out = out()
         if on_connected is not None:
             on_connected()
         poller = zmq.Poller()
@@ -126,12 +147,14 @@ def listen(address: str = DEFAULT_ADDRESS, out: TextIO | None = None, *, timeout
                     stats.stopped = f"nothing for {timeout_s:g} s"
                     return stats
                 continue
-            text = sock.recv_string()
+            data = sock.recv()
             received = time.time()
             last = time.monotonic()
             try:
+                text = data.decode("utf-8")
                 msg = json.loads(text)
-            except ValueError:
+            except ValueError:  # UnicodeDecodeError included
+                text = data[:60].decode("utf-8", "replace")
                 raise TrocarposeError(f"{address}: a message is not JSON ({text[:60]!r}): is this a trocarpose "
                                       "track --publish stream?") from None
             if not isinstance(msg, dict):
@@ -175,22 +198,28 @@ def register_listen(subparsers) -> None:
 def cmd_listen(args) -> int:
     from pathlib import Path
 
-    check_limits(args.timeout, args.max_frames)  # before --out is created
-    out = sys.stdout
-    if args.out != "-":
+    check_limits(args.timeout, args.max_frames)
+    opened = []
+
+    def open_out():  # once connected: a refused address leaves an existing file as it was
+        if args.out == "-":
+            return sys.stdout
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        out = open(args.out, "w")
+        opened.append(open(args.out, "w"))
+        return opened[0]
+
     try:
         said = None if args.quiet else (lambda: print(f"trocarpose listen: subscribed to {args.address}", file=sys.stderr))
         try:
-            stats = listen(args.address, out, timeout_s=args.timeout, max_frames=args.max_frames, on_connected=said)
+            stats = listen(args.address, open_out, timeout_s=args.timeout, max_frames=args.max_frames,
+                           on_connected=said)
         except KeyboardInterrupt as exc:
             if not args.quiet and getattr(exc, "stats", None) is not None:
                 print(f"trocarpose listen: {exc.stats.summary()}", file=sys.stderr)
             raise
     finally:
-        if out is not sys.stdout:
-            out.close()
+        for f in opened:
+            f.close()
     if not args.quiet:
         print(f"trocarpose listen: {stats.summary()}", file=sys.stderr)
     if stats.end is None and stats.stopped and stats.stopped.startswith("nothing for"):

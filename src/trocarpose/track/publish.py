@@ -59,20 +59,35 @@ def _is_unspecified(host: str) -> bool:
 _WILDCARDS = {"*", "0.0.0.0", "::", "[::]", "[*]"}
 
 
-def check_address(address: str, allow_any: bool = False) -> str:
-    """Validate a ZeroMQ bind address; refuse every-interface binds unless ``allow_any``."""
+def check_address(address: str, allow_any: bool = False, connect: bool = False) -> str:
+    """Validate a ZeroMQ bind address; refuse every-interface binds unless ``allow_any``.  With
+    ``connect`` (a subscriber's, ``trocarpose listen``): a publisher's address, whose host must
+    resolve and cannot be a wildcard."""
     address = str(address).strip()
+    what = address if connect else f"--publish {address}"
     m = re.fullmatch(r"(tcp|ipc|inproc)://(.+)", address)
     if not m:
-        raise TrocarposeError(f"--publish {address}: expected tcp://HOST:PORT (e.g. {DEFAULT_ADDRESS}), ipc://PATH or inproc://NAME")
+        raise TrocarposeError(f"{what}: expected tcp://HOST:PORT (e.g. {DEFAULT_ADDRESS}), ipc://PATH or inproc://NAME")
     if m.group(1) == "tcp":
         hp = re.fullmatch(r"(\[[^\]]*\]|[^:]+):(\d+|\*)", m.group(2))
         if not hp:
-            raise TrocarposeError(f"--publish {address}: expected tcp://HOST:PORT")
+            raise TrocarposeError(f"{what}: expected tcp://HOST:PORT")
         host = hp.group(1)
+        if hp.group(2) == "*" and connect:
+            raise TrocarposeError(f"{what}: a subscriber connects to one port: the one `track --publish` said")
         if hp.group(2) != "*" and not 1 <= int(hp.group(2)) <= 65535:  # ZeroMQ wraps larger numbers silently
-            raise TrocarposeError(f"--publish {address}: port {hp.group(2)} is not in 1-65535")
-        if host in _WILDCARDS and not allow_any:
+            raise TrocarposeError(f"{what}: port {hp.group(2)} is not in 1-65535")
+        if connect:
+            if host in _WILDCARDS:
+                raise TrocarposeError(f"{what}: {host} is every interface, not a host to connect to; "
+                                      "give the publisher's, e.g. tcp://127.0.0.1:PORT")
+            import socket
+
+            try:
+                socket.getaddrinfo(host.strip("[]"), None)
+            except (OSError, UnicodeError):  # ZeroMQ would retry it silently for ever
+                raise TrocarposeError(f"{what}: the host {host} cannot be resolved") from None
+        elif host in _WILDCARDS and not allow_any:
             raise TrocarposeError(
                 f"--publish {address}: binds to every network interface; use tcp://127.0.0.1:PORT, "
                 "a specific interface address, or add --publish-any to really expose the stream"

@@ -44,6 +44,9 @@ class TrocarTrackerSource:
                  **options):
         if time_stamps not in ("source", "host"):
             raise TrocarposeError(f"time_stamps: 'source' or 'host', got {time_stamps!r}")
+        if options.get("channel_order", "bgr") != "bgr":  # it reads its frames itself, as BGR
+            raise TrocarposeError(f"channel_order {options['channel_order']!r}: TrocarTrackerSource reads its frames "
+                                  "itself, in OpenCV's BGR order; channel_order is for Tracker.update's own frames")
         self.tracker = Tracker(camera, models, **options)  # checks the camera and the options first
         self.time_stamps = time_stamps
         self.last_wall_time_s: float | None = None
