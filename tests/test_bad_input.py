@@ -77,6 +77,7 @@ def test_frame_rate_and_timestamps_are_checked(tmp_path):
                                         (["--prior-sigma", "-1"], "--prior-sigma: must"),
                                         (["--jump-depth-mm", "0"], "--jump-depth-mm: must"),
                                         (["--hold-depth-below", "1.5"], "--hold-depth-below: must"),
+                                        (["--hold-axis-below", "-0.1"], "--hold-axis-below: must"),
                                         (["--fps", "nan"], "fps must be a positive number")])
 def test_bad_tracker_options_fail_before_any_work(tmp_path, capsys, opt, needle):
     from trocarpose.camera import Camera, save_camera

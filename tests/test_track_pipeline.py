@@ -1000,3 +1000,70 @@ def test_a_faint_blob_beside_a_trocar_does_not_hide_a_snap_back_from_the_full_fr
                 c = t.bbox[:2] + t.bbox[2:] / 2
                 owner.setdefault(t.track_id, set()).add(int(np.argmin([abs(c[0] - (100 + dx)), abs(c[0] - (150 + dx))])))
     assert owner == {1: {0}, 2: {1}}, owner
+
+
+class CoveredAxis(DepthPose):
+    """Frames 10-14 of trocar 2: 60 % covered by an instrument, read 30 mm too far and with an axis
+    40 deg off at a low codebook similarity (0.5); ``sim_clear``: the similarity of its other views."""
+
+    WRONG = np.array([0.6, -0.3, -0.74])
+
+    def __init__(self, sim_clear=0.95):
+        super().__init__()
+        self.sim_clear = sim_clear
+
+    def estimate(self, image, camera, detections, **kw):
+        out = super().estimate(image, camera, detections, **kw)
+        call = len(self.calls) - 1
+        for p in out:
+            right = p.detection.center_px[0] > 160
+            covered = 10 <= call < 15 and right
+            p.extras["visible_fraction"] = 0.55 if covered else 0.97
+            p.extras["similarity"] = 0.5 if covered else (self.sim_clear if right else 0.95)
+            if covered:
+                p.position_mm = p.position_mm * 130.0 / p.position_mm[2]
+                p.axis = self.WRONG / np.linalg.norm(self.WRONG)
+        return out
+
+
+def test_a_partly_hidden_hub_read_at_a_low_similarity_holds_its_last_clear_axis():
+    from trocarpose.geometry import rotation_between
+    from trocarpose.track.stream import dumps
+
+    tr = Tracker(small_camera(), (BlobDetector(), CoveredAxis()))
+    seq = [{t.track_id: t for t in tr.update(draw_frame(centers(k)), k / 30)} for k in range(18)]
+    clear = seq[9][2]
+    for k in range(10, 15):
+        t = seq[k][2]
+        d = json.loads(dumps({"frame": k, "trocars": [t.to_json()]}))["trocars"][0]
+        assert t.status == "tracked" and d["depth_held"] is True and d["axis_held"] is True, k
+        # the last clear axis, turned with the viewing ray as the trocar moved across the image
+        want = rotation_between(clear.position_mm, t.position_mm) @ clear.axis
+        assert np.degrees(np.arccos(np.clip(t.axis @ want, -1, 1))) < 1e-6, k
+        assert np.degrees(np.arccos(np.clip(t.axis @ clear.axis, -1, 1))) < 3.0, k
+        assert t.axis_uncertainty_deg == pytest.approx(2.0 + 1.0 * (k - 9)), k  # grows as a coasting track's
+        assert not t.jump
+        assert "axis_held" not in seq[k][1].to_json()
+    assert "axis_held" not in seq[15][2].to_json() and seq[15][2].axis_uncertainty_deg == pytest.approx(2.0)
+    # switched off, the covered view's axis is reported as measured
+    tr = Tracker(small_camera(), (BlobDetector(), CoveredAxis()), hold_axis_below=0.0)
+    seq = [{t.track_id: t for t in tr.update(draw_frame(centers(k)), k / 30)} for k in range(12)]
+    assert "axis_held" not in seq[10][2].to_json() and seq[10][2].to_json()["depth_held"]
+    assert seq[10][2].axis == pytest.approx(CoveredAxis.WRONG / np.linalg.norm(CoveredAxis.WRONG))
+
+
+def test_a_low_similarity_hidden_hub_without_a_clear_axis_keeps_its_reading_less_certain():
+    # its clear views matched the codebook poorly too: no axis to hold, so the reading stays, flagged
+    # by an uncertainty of a whole hold's growth
+    tr = Tracker(small_camera(), (BlobDetector(), CoveredAxis(sim_clear=0.7)))
+    seq = [{t.track_id: t for t in tr.update(draw_frame(centers(k)), k / 30)} for k in range(12)]
+    t = seq[10][2]
+    assert t.to_json()["depth_held"] and "axis_held" not in t.to_json()
+    assert t.axis == pytest.approx(CoveredAxis.WRONG / np.linalg.norm(CoveredAxis.WRONG))
+    assert t.axis_uncertainty_deg == pytest.approx(2.0 + 90 * 1.0)
+    assert seq[9][2].axis_uncertainty_deg == pytest.approx(2.0)
+
+
+def test_hold_axis_below_is_checked():
+    with pytest.raises(TrocarposeError, match="hold_axis_below: must be a codebook similarity"):
+        make(hold_axis_below=1.5)

@@ -19,7 +19,8 @@ Track every trocar in a video stream and write one JSON line per frame:
 A "predicted" trocar coasts (missed, cut by the border, or too dark to measure) on its last pose,
 its uncertainties growing each frame.  "jump": true flags a measurement that moved more than
 --jump-mm / --jump-depth-mm / --jump-deg; "depth_held": true one whose depth is its last clear
-view's (a partly hidden hub, see --hold-depth-below).  A pose model with an so3 codebook (an object
+view's (a partly hidden hub, see --hold-depth-below); "axis_held": true one whose axis is its last
+clear view's (a partly hidden hub the codebook matched poorly, see --hold-axis-below).  A pose model with an so3 codebook (an object
 without the trocar's symmetry) adds "R_m2c" (3x3 rows) and "roll_uncertainty_deg" per trocar.
 An image folder's lines also name their file ("image").  A frame that cannot be read (or has the
 wrong size) gets an "error" line and the stream goes on; a video of the wrong size is refused at once.
@@ -81,6 +82,10 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
                         "0.95; 0, or a value at or below --hold-depth-below: no check)")
     g.add_argument("--hold-check-mm", type=float, default=2.0, metavar="MM",
                    help="that check's depth tolerance (default 2)")
+    g.add_argument("--hold-axis-below", type=float, default=0.8, metavar="S",
+                   help="a hub whose depth is held whose codebook similarity reads under this reports its last "
+                        'clear axis, flagged "axis_held", its uncertainty growing 1 deg a frame (a mostly hidden '
+                        "hub's silhouette matched wrong axes; default 0.8; 0: off)")
     r = g.add_mutually_exclusive_group()
     r.add_argument("--refine", dest="refine", action="store_true", default=None,
                    help="force the pose estimator's geometric refinement on (default: the pose model's setting)")
@@ -105,7 +110,7 @@ OPTION_FLAGS = {"knn": "--knn", "full_search_interval": "--full-search-interval"
                 "threads": "--threads", "prior_sigma_deg": "--prior-sigma", "jump_mm": "--jump-mm",
                 "jump_deg": "--jump-deg", "jump_depth_mm": "--jump-depth-mm",
                 "hold_depth_below": "--hold-depth-below", "hold_check_below": "--hold-check-below",
-                "hold_check_mm": "--hold-check-mm"}
+                "hold_check_mm": "--hold-check-mm", "hold_axis_below": "--hold-axis-below"}
 
 
 def tracker_options(args) -> dict:
@@ -128,6 +133,7 @@ def tracker_options(args) -> dict:
         hold_depth_below=args.hold_depth_below,
         hold_check_below=args.hold_check_below,
         hold_check_mm=args.hold_check_mm,
+        hold_axis_below=args.hold_axis_below,
         jump_deg=args.jump_deg,
         refine=args.refine,
         refine_interval=args.refine_interval,

@@ -7,7 +7,7 @@ Line format (one JSON object per frame, in frame order)::
                   "bbox": [x, y, w, h], "position_mm": [x, y, z], "axis": [ax, ay, az],
                   "axis_uncertainty_deg": u,
                   "position_uncertainty_mm": [sx, sy, sz],
-                  "visible_fraction": f}],  # + "jump": true / "depth_held": true when so
+                  "visible_fraction": f}],  # + "jump" / "depth_held" / "axis_held": true when so
      "ms": {"detect": …, "pose": …, "track": …, "total": …},
      "wall_time_s": w, "read_wall_time_s": r, "run_id": "3f9c0a1b2c4d"}
 
@@ -19,7 +19,9 @@ the last run's.
 ``position_uncertainty_mm``: the pose's 1-sigma position uncertainty (null without one), widened
 for partly hidden hubs; ``visible_fraction``: the pose network's estimate of how much of the hub is
 in view (null where the estimator gives none); ``depth_held``: a partly hidden hub measured along
-its viewing ray at its last clear view's depth (``TrackerOptions.hold_depth_below``).  A "predicted" trocar carries its last
+its viewing ray at its last clear view's depth (``TrackerOptions.hold_depth_below``); ``axis_held``:
+such a hub whose codebook similarity read low, reported with its last clear view's axis (moved
+with its viewing ray, its uncertainty grown a step a frame: ``TrackerOptions.hold_axis_below``).  A "predicted" trocar carries its last
 measurement's, its position sigma grown each frame by the trocar's recent per-frame motion and its
 axis uncertainty by a fixed step.
 

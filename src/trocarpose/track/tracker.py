@@ -164,6 +164,8 @@ class TrocarTrack(TrocarPose):
             d["jump"] = True
         if self.extras.get("depth_held"):
             d["depth_held"] = True
+        if self.extras.get("axis_held"):
+            d["axis_held"] = True
         return d
 
 
@@ -276,6 +278,17 @@ class TrackerOptions:
     hold_check_below: float = 0.95
     hold_check_mm: float = 2.0
     hold_depth_frames: int = 90
+    # A partly hidden hub (its depth held, above) whose codebook similarity (the pose's
+    # extras["similarity"]) reads under hold_axis_below reports the axis of its last clear view
+    # (not held, similarity at or above it; at most hold_depth_frames old), moved with its viewing
+    # ray, flagged "axis_held", its uncertainty grown by uncertainty_growth_deg a frame since; with
+    # no such view, the measured axis with its uncertainty raised (Tracker._held_axis); 0: off.
+    # An instrument over 60 % of a hub gave axes 42-72 deg off at similarities of 0.27-0.71 (mask
+    # IoU 0.6-0.77), read "tracked", while the visible fraction (0.8-0.9) did not tell them apart
+    # from good views; 3464 correct measured views of 7 demo scenes never read under 0.885, 9490
+    # of 79 camera-motion videos (blur) under 0.823 (0.1 %: 0.872); dim, partly hidden hubs read
+    # 0.30-0.84 at the right axis (held too: their last clear axis is as good).
+    hold_axis_below: float = 0.8
     uncertainty_growth_deg: float = 1.0
     # ONNX Runtime intra-op threads of both models.  None: the models' own default (min(2, cores)
     # for the pose network, min(4, cores) for the detector), whose pools sleep between runs
@@ -354,6 +367,7 @@ class TrackerOptions:
             ("hold_check_below", lambda v: 0 <= v <= 1, "a visible fraction in [0, 1] (0: no check)"),
             ("hold_check_mm", lambda v: 0 < v < np.inf, "a finite distance > 0 mm"),
             ("hold_depth_frames", lambda v: v >= 0, "a frame count >= 0"),
+            ("hold_axis_below", lambda v: 0 <= v <= 1, "a codebook similarity in [0, 1] (0: off)"),
             ("uncertainty_growth_deg", lambda v: 0 <= v < np.inf, "a finite angle >= 0 deg per frame"),
         ):
             v = getattr(self, name)
@@ -765,6 +779,10 @@ class Tracker:
             if sym is not None:  # of a symmetric object's look-alike readings, the id's last one
                 axis, measured, rotation = nearest_reading(sym, axis, measured, rotation, prev.get("raw_axis"),
                                                            prev.get("raw_rotation"))
+            unc = float(pose.axis_uncertainty_deg)
+            axis_held = self._held_axis(p, pose, axis, rotation, measured, held is not None)
+            if axis_held is not None:
+                axis, rotation, unc, axis_held = axis_held
             jump = is_jump(prev.get("raw_pos"), prev.get("raw_axis"), measured, axis, o.jump_mm, o.jump_deg,
                            o.jump_depth_mm, prev.get("raw_rotation"), rotation)
             # how fast it moves per frame [mm], per camera axis: between two measurements as they
@@ -784,19 +802,21 @@ class Tracker:
                 rotation = rotation_between(rotation[:, 2], axis) @ rotation
             roll_unc = float(getattr(pose, "roll_uncertainty_deg", float("nan")))
             p.update(axis=axis.copy(), position=pos.copy(), score=float(pose.score),
-                     unc=float(pose.axis_uncertainty_deg), box=t.box.copy(), since_measured=0,
+                     unc=unc, box=t.box.copy(), since_measured=0,
                      pos_unc=pos_unc, vis=(pose.extras or {}).get("visible_fraction"),
                      rotation=None if rotation is None else rotation.copy(), roll_unc=roll_unc)
             extras = dict(pose.extras)
             extras["knn"] = bool(p.get("knn_used", False))
             if held is not None:
                 extras["depth_held"] = True
+            if axis_held:
+                extras["axis_held"] = True
             # "new" on an id's first line, also when its first frames gave no pose (entering cut by
             # the border); a re-identified id is known to the consumer already
             status = "new" if not p.get("reported") and "memory" not in p else "tracked"
             p["reported"] = True
             return TrocarTrack(position_mm=pos, axis=axis, score=float(pose.score),
-                               axis_uncertainty_deg=float(pose.axis_uncertainty_deg), detection=pose.detection,
+                               axis_uncertainty_deg=unc, detection=pose.detection,
                                track_id=t.track_id, status=status,
                                extras=extras, bbox=t.box, jump=jump, position_uncertainty_mm=pos_unc,
                                rotation=rotation, roll_uncertainty_deg=roll_unc)
@@ -836,7 +856,7 @@ class Tracker:
         trocar never seen clearly keeps its measurement."""
         o = self.options
         old = p.get("memory", {})  # a re-identified id goes on from its last track's views
-        for key in ("clear", "pending", "rate", "clear_hist", "clear_depths", "gate_run"):
+        for key in ("clear", "pending", "rate", "clear_hist", "clear_depths", "gate_run", "clear_axis"):
             if key not in p and key in old:
                 p[key] = old[key]
         vf = (pose.extras or {}).get("visible_fraction")
@@ -901,6 +921,42 @@ class Tracker:
         # lumen): the depth sigma then covers the disagreement, so that the hold is not trusted more
         sigma[2] = max(sigma[2], disagree)
         return position, sigma
+
+    def _held_axis(self, p: dict, pose: TrocarPose, axis: np.ndarray, rotation, position: np.ndarray,
+                   depth_held: bool) -> tuple[np.ndarray, np.ndarray | None, float, bool] | None:
+        """(axis (3,), rotation (3,3) or None, axis uncertainty [deg], whether the axis is held) of a
+        partly hidden trocar whose pose reads a low codebook similarity, or None to take the
+        measured axis (``axis``, after the symmetry choice) as it is; records a clear view's axis.
+
+        Below ``hold_axis_below`` similarity, on a frame whose depth is held (the hub partly
+        hidden, :meth:`_held_depth`), the axis is that of the last clear view (its depth not held,
+        its similarity at or above the threshold) if it is at most ``hold_depth_frames`` old, moved
+        with the trocar's viewing ray (the codebook reads the axis relative to the ray, so a pan
+        turns the camera-frame axis with it), its uncertainty grown by ``uncertainty_growth_deg``
+        a frame since, as a coasting track's; without one, the measured axis, with the uncertainty
+        it would have after a whole hold.  Why: an instrument over most of a hub left a silhouette
+        the codebook matched to axes 42-72 deg off (similarity 0.27-0.71, good views >= 0.82);
+        reported as measured, that axis also became the next frame's kNN prior."""
+        o = self.options
+        sim = (pose.extras or {}).get("similarity")
+        if o.hold_axis_below <= 0 or not is_finite_number(sim):
+            return None
+        if not depth_held:
+            if float(sim) >= o.hold_axis_below:
+                p["clear_axis"] = (self.frame_index, axis.copy(), float(pose.axis_uncertainty_deg), position.copy(),
+                                   None if rotation is None else np.array(rotation, dtype=float))
+            return None
+        if float(sim) >= o.hold_axis_below:
+            return None
+        clear = p.get("clear_axis")
+        if clear is None or self.frame_index - clear[0] > o.hold_depth_frames:
+            return axis, rotation, float(pose.axis_uncertainty_deg) + o.uncertainty_growth_deg * o.hold_depth_frames, False
+        frame, axis0, unc0, pos0, rot0 = clear
+        turn = np.eye(3)
+        if pos0[2] > 0 and position[2] > 0:
+            turn = rotation_between(pos0, position)
+        return (turn @ axis0, None if rot0 is None else turn @ rot0,
+                unc0 + o.uncertainty_growth_deg * (self.frame_index - frame), True)
 
     def _hold_depth(self, p: dict) -> tuple[float, tuple[float, float] | None] | None:
         """(depth [mm], the others' common depth change or None) a hold would give this trocar now:
