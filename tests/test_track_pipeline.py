@@ -1067,3 +1067,28 @@ def test_a_low_similarity_hidden_hub_without_a_clear_axis_keeps_its_reading_less
 def test_hold_axis_below_is_checked():
     with pytest.raises(TrocarposeError, match="hold_axis_below: must be a codebook similarity"):
         make(hold_axis_below=1.5)
+
+
+def test_a_held_axis_is_not_read_again_without_the_prior_when_no_codebook_view_matches_well():
+    class Contradicted(CoveredAxis):
+        """The covered views' whole-codebook best (0.6) beats the prior's reading by more than the
+        switch margin, yet stays under hold_axis_below: a reading without the prior is held too."""
+
+        def estimate(self, image, camera, detections, prior_axes=None, **kw):
+            out = super().estimate(image, camera, detections, prior_axes=prior_axes, **kw)
+            for p in out:
+                if p.extras["similarity"] == 0.5 and prior_axes is not None:
+                    p.extras["full_similarity"] = 0.6
+            return out
+
+    pose = Contradicted()
+    tr = Tracker(small_camera(), (BlobDetector(), pose))
+    seq, calls = [], []
+    for k in range(15):
+        n = len(pose.calls)
+        seq.append({t.track_id: t for t in tr.update(draw_frame(centers(k)), k / 30)})
+        calls.append(len(pose.calls) - n)
+    # (the double counts its covered views by call: the second pass of frame 10 ends them a frame early)
+    assert all(seq[k][2].to_json()["axis_held"] for k in range(10, 14))
+    # frame 10 (not yet held) is read again; from then on one pose pass a frame
+    assert calls[10] == 2 and calls[11:14] == [1, 1, 1], calls

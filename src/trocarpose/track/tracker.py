@@ -727,8 +727,13 @@ class Tracker:
         # (by the full search's switch margin): the image shows another axis than the track's (a
         # track that took another trocar, a turn faster than the k entries reach).  Read again
         # without the prior, at once: kept, it mixed one trocar's axis with another's position.
+        # Not for a track whose axis is held (its hub covered) while even the whole codebook matches
+        # under hold_axis_below: that reading would be held too (an occluded hub cost a second pose
+        # pass on 23 of its 45 covered frames for nothing).
         redo = [i for i in range(len(tracks)) if priors[i] is not None and i not in dual and poses[i] is not None
-                and _prior_contradicted(poses[i], o.switch_margin)]
+                and _prior_contradicted(poses[i], o.switch_margin)
+                and not (tracks[i].payload.get("axis_held")
+                         and float(poses[i].extras["full_similarity"]) < o.hold_axis_below)]
         if redo:
             plain = {k: v for k, v in kw.items() if k not in ("prior_axes", "knn", "prior_sigma_deg")}
             try:
@@ -783,6 +788,7 @@ class Tracker:
             axis_held = self._held_axis(p, pose, axis, rotation, measured, held is not None)
             if axis_held is not None:
                 axis, rotation, unc, axis_held = axis_held
+            p["axis_held"] = bool(axis_held)
             jump = is_jump(prev.get("raw_pos"), prev.get("raw_axis"), measured, axis, o.jump_mm, o.jump_deg,
                            o.jump_depth_mm, prev.get("raw_rotation"), rotation)
             # how fast it moves per frame [mm], per camera axis: between two measurements as they
