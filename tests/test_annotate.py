@@ -532,3 +532,75 @@ def test_a_second_split_of_another_image_size_is_refused(run, tmp_path, capsys):
     assert rc == 2 and "is 640x480 images, these 800x600" in err, err
     assert (root / "camera.json").read_text() == before and not (root / "val").exists()
     assert len(load_bop(root, "train")) == 26
+
+
+def test_a_damaged_or_older_report_beside_a_second_split(run, tmp_path, capsys):
+    """A report's "qa" entries name files straight in qa/ or nothing ("qa/.." once made
+    --overwrite remove the whole root); a report from before reports named their split is the
+    root's only split's, kept when another split is added (the same-photos check reads it)."""
+    import shutil
+
+    from trocarpose.datasets.bop import same_origin
+
+    argv = list(run["argv"])
+    i = argv.index("--session")
+    b_dir, b_ref, b_points = argv[i + 1].split(":")
+    val = ["annotate", b_dir, "--camera", argv[argv.index("--camera") + 1], "--board", argv[argv.index("--board") + 1],
+           "--reference", b_ref, "--correspondences", b_points, "--split", "val", "--no-progress"]
+    # older report: no "split" key
+    old = tmp_path / "old"
+    shutil.copytree(run["out"], old)
+    r = json.loads((old / "annotation_report.json").read_text())
+    r.pop("split")
+    (old / "annotation_report.json").write_text(json.dumps(r))
+    assert main(val + ["--out", str(old)]) == 0
+    report = json.loads((old / "annotation_report.json").read_text())
+    assert report["other_splits"]["train"]["n_annotated"] == 26
+    assert "was annotated from the photos" in (same_origin([old], "train", [old], "val") or "")
+    # damaged: a val image's qa entry pointing out of qa/
+    r = json.loads((old / "annotation_report.json").read_text())
+    r["sessions"][0]["images"][0]["qa"] = "qa/.."
+    (old / "annotation_report.json").write_text(json.dumps(r))
+    assert main(val + ["--out", str(old), "--overwrite"]) == 0
+    assert len(load_bop(old, "train")) == 26 and len(load_bop(old, "val")) == 6
+
+
+def test_another_object_goes_beside_with_its_own_obj_id(run, tmp_path, capsys):
+    import shutil
+
+    import trimesh
+
+    from trocarpose.trocar import TROCAR_23G
+
+    root = tmp_path / "root"
+    shutil.copytree(run["out"], root)
+    argv = list(run["argv"])
+    i = argv.index("--session")
+    b_dir, b_ref, b_points = argv[i + 1].split(":")
+    trimesh.creation.cylinder(radius=1.5, height=2.0).export(tmp_path / "other.ply")
+    kp = {k: np.asarray(v).tolist() for k, v in trocar_keypoints(TROCAR_23G).items()}
+    (tmp_path / "kp.json").write_text(json.dumps(kp))
+    assert main(["annotate", b_dir, "--camera", argv[argv.index("--camera") + 1], "--board",
+                 argv[argv.index("--board") + 1], "--reference", b_ref, "--correspondences", b_points, "--out", str(root),
+                 "--split", "val", "--model", str(tmp_path / "other.ply"), "--keypoints", str(tmp_path / "kp.json"),
+                 "--obj-id", "2", "--no-progress"]) == 0
+    info = json.loads((root / "models" / "models_info.json").read_text())
+    assert set(info) == {"1", "2"}  # the train split's model stays beside the new one
+    gt = json.loads((root / "val" / "000000" / "scene_gt.json").read_text())
+    assert {g["obj_id"] for v in gt.values() for g in v} == {2}
+
+
+def test_the_same_photos_check_reads_no_photo_without_one_to_compare(run, tmp_path, monkeypatch):
+    """A synthetic (or any unannotated) validation set: nothing to compare the training photos
+    with, so none is read (a real training set's photos are gigabytes, at every trainer start)."""
+    import shutil
+
+    from trocarpose.datasets import bop
+
+    plain = tmp_path / "plain"
+    shutil.copytree(run["out"], plain)
+    (plain / "annotation_report.json").unlink()
+    calls = []
+    real = bop._file_digest
+    monkeypatch.setattr(bop, "_file_digest", lambda p: calls.append(p) or real(p))
+    assert bop.same_origin([run["out"]], None, [plain], None) is None and calls == []

@@ -147,3 +147,41 @@ def test_silence_and_bad_input(tmp_path, capsys):
     th.join(5)
     pub.close()
     assert isinstance(box["error"], TrocarposeError) and "not JSON" in str(box["error"])
+
+
+def test_listen_into_a_closed_pipe_stops_quietly(tmp_path):
+    """`trocarpose listen | head -1`: as `track --out - | head`, status 0 and no "Broken pipe"."""
+    import os
+    import shlex
+    import subprocess
+    import sys
+    import time
+
+    address = f"ipc://{tmp_path}/p.ipc"
+    pub = ZmqPublisher(address)
+    code = "import sys; from trocarpose.cli import main; sys.exit(main(sys.argv[1:]))"
+    cmd = f"set -o pipefail; {shlex.quote(sys.executable)} -c {shlex.quote(code)} listen {address} --timeout 20 | head -1"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    proc = subprocess.Popen(["bash", "-c", cmd], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    k, t0 = 0, time.monotonic()
+    while proc.poll() is None and time.monotonic() - t0 < 30:  # until the listener has joined and stopped
+        pub.send(json.dumps({"frame": k, "run_id": "r", "trocars": []}))
+        k += 1
+        time.sleep(0.01)
+    out, err = proc.communicate(timeout=10)
+    pub.close()
+    assert proc.returncode == 0 and "Broken pipe" not in err.decode() and "Traceback" not in err.decode(), err
+    assert json.loads(out.decode().splitlines()[0])["run_id"] == "r"
+
+
+def test_a_publisher_without_run_ids_restarting_is_seen(tmp_path):
+    address = f"ipc://{tmp_path}/p.ipc"
+    pub = ZmqPublisher(address)
+    th, got, box = listening(address, pub)
+    for i in list(range(3)) + list(range(3)):
+        pub.send(json.dumps({"frame": i, "trocars": []}))
+    pub.send(json.dumps({"end": True, "reason": "end of input", "frames": 3}))
+    th.join(5)
+    pub.close()
+    st = box["stats"]
+    assert st.runs == ["?", "?"] and st.restarts == 1 and st.missed == 0 and not st.ok()

@@ -329,11 +329,16 @@ def _not_ours(p: Path, split_dir: Path) -> str | None:
 
 def _split_reports(out_dir: Path) -> dict[str, dict]:
     """Every split's report in out_dir/annotation_report.json: the last run's at its top level,
-    the other splits' under ``"other_splits"`` (an unreadable or missing report: none)."""
+    the other splits' under ``"other_splits"`` (an unreadable or missing report: none).  A report
+    from before reports named their split is the root's only split's (as the trainers read it)."""
     try:
         d = json.loads((out_dir / REPORT).read_text())
     except (OSError, ValueError):
         return {}
+    if isinstance(d, dict) and "split" not in d:
+        splits = _other_splits(out_dir, "")
+        if len(splits) == 1:
+            d["split"] = splits[0]
     if not isinstance(d, dict) or not isinstance(d.get("split"), str):
         return {}
     others = d.pop("other_splits", None)
@@ -365,9 +370,12 @@ def _prepare_out(out_dir: Path, split: str, overwrite: bool, inputs: list[Path] 
     if others:
         old = reports.get(split, {})
         # its overlays: qa/<split>/, and those an older run wrote straight into qa/ (named by its report)
-        legacy = [out_dir / im["qa"] for s in old.get("sessions", []) if isinstance(s, dict)
-                  for im in s.get("images", []) if isinstance(im, dict) and isinstance(im.get("qa"), str)
-                  and im["qa"].count("/") == 1 and im["qa"].startswith("qa/")]
+        # (a file name straight in qa/, nothing else: a damaged report's "qa/.." is not a path to remove)
+        names = [im["qa"][3:] for s in old.get("sessions", []) if isinstance(s, dict)
+                 for im in s.get("images", []) if isinstance(im, dict) and isinstance(im.get("qa"), str)
+                 and im["qa"].startswith("qa/")]
+        legacy = [out_dir / "qa" / n for n in names if n not in ("", ".", "..") and "/" not in n and "\\" not in n
+                  and (out_dir / "qa" / n).is_file()]
         ours = [out_dir / split, out_dir / "qa" / split] + legacy
     else:
         ours = [out_dir / n for n in OUTPUTS] + [out_dir / split]
@@ -418,7 +426,7 @@ def _check_same_model(out_dir: Path, mesh, obj_id: int, others: list[str]) -> No
     if others and ply.is_file() and not _same_geometry(read_bop_model(ply), mesh):
         raise TrocarposeError(f"{ply}: the split{'s' if len(others) > 1 else ''} {', '.join(others)} of {out_dir} "
                               f"{'were' if len(others) > 1 else 'was'} annotated with another model for obj_id "
-                              f"{obj_id}; annotate this one into another --out, or with --obj-id of its own")
+                              f"{obj_id}; annotate this one into another --out, or with an --obj-id of its own")
 
 
 def _load_undistorted(p: Path, cam: Camera) -> np.ndarray:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from ..cli.options import BAG_CAMERA_HELP, POSITIVE
+from ..cli.options import BAG_CAMERA_HELP, POSITIVE, bounded
 from ..errors import TrocarposeError, stop_word
 
 BOARD_HELP = (
@@ -87,6 +87,9 @@ def register(subparsers) -> None:
                    "(default 6 px; the error names the worst point)")
     p.add_argument("--min-markers", type=int, default=4, help="fewest board markers for a usable pose (default 4)")
     p.add_argument("--split", default="train", help="BOP split name (default train)")
+    p.add_argument("--obj-id", type=bounded(int, 1), default=1, metavar="N",
+                   help="the model's BOP obj_id in scene_gt.json and models/ (default 1; another object beside "
+                        "an earlier split's needs its own)")
     p.add_argument("--image-format", choices=("png", "jpg"), default="png", help="format of the written images")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier annotation in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -370,7 +373,7 @@ def _annotate(args) -> int:
     report = annotate(
         sessions, camera, board, args.out, mesh=mesh, keypoints=keypoints, max_reproj_px=args.max_reproj_px,
         min_markers=args.min_markers, max_click_rms_px=args.max_click_rms_px, split=args.split, rgb_ext="." + args.image_format, gui=args.gui,
-        overwrite=args.overwrite, progress=not args.no_progress, camera_loader=load_camera,
+        overwrite=args.overwrite, progress=not args.no_progress, camera_loader=load_camera, obj_id=args.obj_id,
         input_paths=tuple(p for p in (args.camera, args.model, args.keypoints, args.sessions) if p),
     )
     print(report.summary())

@@ -553,6 +553,13 @@ def _synth_settings(root, split: str | None) -> tuple[Path, dict] | None:
     return folder, {k: v for k, v in d.items() if k not in ("count", "split")}
 
 
+def _file_size(path: Path) -> int | None:
+    try:
+        return path.stat().st_size
+    except OSError:
+        return None
+
+
 def _file_digest(path: Path) -> str | None:
     """SHA-1 of a file's bytes, or None when it cannot be read (a capture moved since)."""
     import hashlib
@@ -579,12 +586,14 @@ def same_origin(a_roots, a_split: str | None, b_roots, b_split: str | None) -> s
             if photo in src:
                 return (f"{where} was annotated from the photos {src[photo]} was (e.g. {photo}; their "
                         "annotation_report.json): validate on photos of another capture")
-        # copies of the photos (cp -r of the capture folder): the same bytes under another name
+        # copies of the photos (cp -r of the capture folder): the same bytes under another name;
+        # only files of a size some validation photo has are read (none at all without one)
+        sizes = {n for p in val if (n := _file_size(p)) is not None}
         digests = {}
         for photo, where in src.items():
-            if (h := _file_digest(photo)) is not None:
+            if _file_size(photo) in sizes and (h := _file_digest(photo)) is not None:
                 digests[h] = (photo, where)
-        for photo, where in val.items():
+        for photo, where in (val.items() if digests else ()):
             if (h := _file_digest(photo)) is not None and h in digests:
                 return (f"{where} was annotated from copies of the photos {digests[h][1]} was (e.g. {photo} "
                         f"is {digests[h][0]} byte for byte): validate on photos of another capture")

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import re
 import sys
 import time
 from dataclasses import dataclass, field
@@ -10,7 +12,7 @@ from typing import Callable, TextIO
 
 import numpy as np
 
-from ..errors import TrocarposeError
+from ..errors import TrocarposeError, to_devnull
 from .publish import DEFAULT_ADDRESS
 
 LISTEN_HELP = """\
@@ -50,7 +52,9 @@ class ListenStats:
         new_run = run is not None and (not self.runs or self.runs[-1] != run)
         # the same --run-id after a crash and restart: its frame numbers start again
         back = (not new_run and frame is not None and self._last_frame is not None and frame <= self._last_frame)
-        if new_run or back:
+        # lines without a run id (a tracker from before they had one) are run "?" from the first
+        first = not self.runs and run is None and "frame" in msg
+        if new_run or back or first:
             if self.runs:
                 self.restarts += 1
             self.runs.append(run if run is not None else "?")
@@ -128,6 +132,8 @@ def listen(address: str = DEFAULT_ADDRESS, out: TextIO | Callable[[], TextIO] | 
     sock = ctx.socket(zmq.SUB)
     stats = ListenStats()
     try:
+        if re.match(r"tcp://\[", address):  # an IPv6 literal: ZeroMQ's sockets are IPv4-only unless told
+            sock.setsockopt(zmq.IPV6, 1)
         try:
             sock.connect(address)
         except zmq.ZMQError as exc:
@@ -165,8 +171,15 @@ def listen(address: str = DEFAULT_ADDRESS, out: TextIO | Callable[[], TextIO] | 
             if stats.end is not None:
                 return stats
             if out is not None and "frame" in msg:
-                out.write(text + "\n")
-                out.flush()
+                try:
+                    out.write(text + "\n")
+                    out.flush()
+                except BrokenPipeError:  # `listen | head -1`: the reader has what it wanted
+                    stats.stopped = "the reader closed stdout"
+                    if out is sys.stdout:
+                        with contextlib.suppress(OSError, ValueError):  # else Python's exit fails flushing it
+                            to_devnull(sys.stdout.fileno())
+                    return stats
             if max_frames is not None and stats.frames >= max_frames:
                 stats.stopped = f"{max_frames} frame lines"
                 return stats
@@ -222,6 +235,8 @@ def cmd_listen(args) -> int:
             f.close()
     if not args.quiet:
         print(f"trocarpose listen: {stats.summary()}", file=sys.stderr)
+    if stats.stopped == "the reader closed stdout":  # as `track --out - | head`
+        return 0
     if stats.end is None and stats.stopped and stats.stopped.startswith("nothing for"):
         return 1  # the tracker went silent: for a controller, the same as a failure
     if stats.end is not None and not stats.ok():

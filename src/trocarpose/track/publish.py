@@ -112,6 +112,8 @@ class ZmqPublisher:
         self._closed = False
         self._sock = self._ctx.socket(zmq.PUB)
         self._sock.setsockopt(zmq.SNDHWM, int(hwm))
+        if self.address.startswith("tcp://["):  # an IPv6 literal: ZeroMQ's sockets are IPv4-only unless told
+            self._sock.setsockopt(zmq.IPV6, 1)
         self._sock.setsockopt(zmq.LINGER, 0)
         try:
             self._sock.bind(self.address)
