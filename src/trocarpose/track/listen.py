@@ -119,9 +119,11 @@ def listen(address: str = DEFAULT_ADDRESS, out: TextIO | Callable[[], TextIO] | 
            max_frames: int | None = None, on_message: Callable[[dict], None] | None = None,
            on_connected: Callable[[], None] | None = None, context=None) -> ListenStats:
     """Subscribe to ``address`` and take messages until the end message, ``timeout_s`` seconds
-    without one, or ``max_frames`` frame lines; frame lines go to ``out`` as received (one per line,
-    flushed; a callable is called once connected, so that a bad address leaves a file as it was).  Raises TrocarposeError for an address ZeroMQ cannot connect to; Ctrl-C stops it
-    (KeyboardInterrupt, with ``stats`` on the exception so a caller can still summarise)."""
+    without one, ``max_frames`` frame lines, or a reader of stdout that closed it; frame lines go
+    to ``out`` as received (one per line, flushed; a callable is called once connected, so that a
+    refused address leaves a file as it was).  Raises TrocarposeError for an address that is not a
+    publisher's or a message that is not a JSON object; Ctrl-C stops it (KeyboardInterrupt, with
+    ``stats`` on the exception so that a caller can still summarise)."""
     import zmq
 
     from .publish import check_address
