@@ -1,15 +1,14 @@
 """``--camera BAG:TOPIC``: the camera of a ROS 1 / ROS 2 bag's sensor_msgs/CameraInfo topic
-(bags written here with rosbags, as tests/test_io.py does)."""
+(bags written with rosbags: tests/rosbag_writer.py)."""
 
 from __future__ import annotations
-
-import inspect
 
 import numpy as np
 import pytest
 
 pytest.importorskip("rosbags")
 
+from rosbag_writer import typestore, write_bag
 from trocarpose.camera import load_camera
 from trocarpose.errors import TrocarposeError
 
@@ -17,12 +16,6 @@ K = [800.0, 0.0, 319.5, 0.0, 810.0, 239.5, 0.0, 0.0, 1.0]
 D = [-0.1, 0.02, 0.001, -0.002, 0.0]
 INFO = "sensor_msgs/msg/CameraInfo"
 IMAGE = "sensor_msgs/msg/Image"
-
-
-def _store(ros1: bool):
-    from rosbags.typesys import Stores, get_typestore
-
-    return get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
 
 
 def _header(store, ros1: bool, t: float):
@@ -51,27 +44,6 @@ def image(store, ros1: bool, t: float = 10.0, width=640, height=480):
                  step=width, data=np.zeros(width * height, np.uint8))
 
 
-def write_bag(path, ros1: bool, topics: dict):
-    """Write ``{topic: (msgtype, [message, ...])}``; message k of a topic at bag time 100 + k s."""
-    store = _store(ros1)
-    if ros1:
-        from rosbags.rosbag1 import Writer
-
-        writer, ser = Writer(path), store.serialize_ros1
-    else:
-        from rosbags.rosbag2 import Writer
-
-        # newer rosbags ask for the bag format version (8: ROS 2 Jazzy's); 0.9-0.10 write their own
-        kw = {"version": 8} if "version" in inspect.signature(Writer).parameters else {}
-        writer, ser = Writer(path, **kw), store.serialize_cdr
-    with writer:
-        for topic, (typ, msgs) in topics.items():
-            conn = writer.add_connection(topic, typ, typestore=store)
-            for k, m in enumerate(msgs):
-                writer.write(conn, (100 + k) * 10**9, ser(m, typ))
-    return path
-
-
 def _bag(tmp_path, ros1: bool, name="rec", **topics):
     return write_bag(tmp_path / (f"{name}.bag" if ros1 else name), ros1, topics)
 
@@ -81,7 +53,7 @@ ROS = pytest.mark.parametrize("ros1", [True, False], ids=["ros1", "ros2"])
 
 @ROS
 def test_camera_from_bag_topic_and_alone(tmp_path, ros1):
-    s = _store(ros1)
+    s = typestore(ros1)
     bag = _bag(tmp_path, ros1, **{"/cam/camera_info": (INFO, [camera_info(s, ros1, 10.0), camera_info(s, ros1, 10.1)]),
                                   "/cam/image_raw": (IMAGE, [image(s, ros1)])})
     for spec in (f"{bag}:/cam/camera_info", f"{bag}:cam/camera_info", str(bag)):
@@ -96,7 +68,7 @@ def test_camera_from_bag_topic_and_alone(tmp_path, ros1):
 
 @ROS
 def test_bag_camera_errors_name_bag_and_topic(tmp_path, ros1):
-    s = _store(ros1)
+    s = typestore(ros1)
     bag = _bag(tmp_path, ros1, **{"/a/camera_info": (INFO, [camera_info(s, ros1)]),
                                   "/b/camera_info": (INFO, [camera_info(s, ros1)]),
                                   "/cam/image_raw": (IMAGE, [image(s, ros1)]),
@@ -129,7 +101,7 @@ def test_bag_camera_errors_name_bag_and_topic(tmp_path, ros1):
 
 @ROS
 def test_uncalibrated_and_fisheye_camera_info(tmp_path, ros1):
-    s = _store(ros1)
+    s = typestore(ros1)
     bag = _bag(tmp_path, ros1, **{"/raw/camera_info": (INFO, [camera_info(s, ros1, k=[0.0] * 9, d=[], model="")]),
                                   "/fish/camera_info": (INFO, [camera_info(s, ros1, d=[0.1, 0.01, 0, 0],
                                                                            model="equidistant")])})
@@ -142,7 +114,7 @@ def test_uncalibrated_and_fisheye_camera_info(tmp_path, ros1):
 
 @ROS
 def test_calibration_changed_mid_recording_is_warned_once(tmp_path, ros1, capsys):
-    s = _store(ros1)
+    s = typestore(ros1)
     k2 = list(K)
     k2[0] = 900.0
     msgs = [camera_info(s, ros1, 10.0), camera_info(s, ros1, 10.5), camera_info(s, ros1, 11.25, k=k2),
@@ -164,7 +136,7 @@ def test_calibration_changed_mid_recording_is_warned_once(tmp_path, ros1, capsys
 
 @ROS
 def test_binned_region_of_interest_camera_info(tmp_path, ros1):
-    s = _store(ros1)
+    s = typestore(ros1)
     bag = _bag(tmp_path, ros1, **{"/cam/camera_info": (INFO, [camera_info(s, ros1, binning=(2, 2),
                                                                           roi=(100, 40, 400, 300))])})
     cam = load_camera(f"{bag}:/cam/camera_info")
@@ -176,7 +148,7 @@ def test_binned_region_of_interest_camera_info(tmp_path, ros1):
 def test_bag_images_of_another_size_are_refused_before_reading(tmp_path, ros1):
     from trocarpose.io import open_camera_source
 
-    s = _store(ros1)
+    s = typestore(ros1)
     Compressed = s.types["sensor_msgs/msg/CompressedImage"]
     import cv2
 
@@ -200,7 +172,7 @@ def _bag_of_frames(folder, camera_json, path, ros1: bool):
 
     import cv2
 
-    s = _store(ros1)
+    s = typestore(ros1)
     cam = json.loads(camera_json.read_text())
     imgs = []
     for i, f in enumerate(sorted(folder.glob("*.png"))):
@@ -241,7 +213,7 @@ def test_markers_track_with_the_bags_camera(tmp_path, ros1, capsys):
 def test_an_output_over_the_bag_read_is_refused(tmp_path, ros1, capsys):
     from trocarpose.cli import main
 
-    s = _store(ros1)
+    s = typestore(ros1)
     bag = _bag(tmp_path, ros1, **{"/cam/camera_info": (INFO, [camera_info(s, ros1)]),
                                   "/cam/image_raw": (IMAGE, [image(s, ros1)])})
     target = bag if ros1 else next(p for p in bag.iterdir() if p.suffix in (".db3", ".mcap"))
@@ -262,7 +234,7 @@ def test_an_output_over_the_bag_read_is_refused(tmp_path, ros1, capsys):
 def test_calibrate_from_camera_writes_the_bags_camera(tmp_path, ros1, capsys):
     from trocarpose.cli import main
 
-    s = _store(ros1)
+    s = typestore(ros1)
     bag = _bag(tmp_path, ros1, **{"/cam/camera_info": (INFO, [camera_info(s, ros1)]),
                                   "/raw/camera_info": (INFO, [camera_info(s, ros1, k=[0.0] * 9, d=[], model="")])})
     for name in ("cam.yaml", "cam.json"):

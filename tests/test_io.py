@@ -150,34 +150,17 @@ def _pose_msgs(store, ros1: bool):
 
 
 def _write_bag(path, ros1: bool):
-    from rosbags.typesys import Stores, get_typestore
+    from rosbag_writer import typestore, write_bag
 
-    store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    store = typestore(ros1)
     msgs, expect = _image_msgs(store, ros1)
-    poses = _pose_msgs(store, ros1)
-    if ros1:
-        from rosbags.rosbag1 import Writer
-
-        writer, ser = Writer(path), store.serialize_ros1
-    else:
-        from rosbags.rosbag2 import Writer
-
-        import inspect
-
-        # newer rosbags ask for the bag format version (8: ROS 2 Jazzy's); 0.9-0.10 write their own
-        kw = {"version": 8} if "version" in inspect.signature(Writer).parameters else {}
-        writer, ser = Writer(path, **kw), store.serialize_cdr
-    with writer:
-        conns = {}
-        for typ in ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"):
-            # One topic may carry one type only: compressed frames get their own topic.
-            topic = "/cam/image_raw" if typ.endswith("/Image") else "/cam/image_raw/compressed"
-            conns[typ] = writer.add_connection(topic, typ, typestore=store)
-        pc = writer.add_connection("/em/pose", "geometry_msgs/msg/PoseStamped", typestore=store)
-        for k, (typ, m) in enumerate(msgs):
-            writer.write(conns[typ], (100 + k) * 10**9, ser(m, typ))
-        for k, m in enumerate(poses):
-            writer.write(pc, (10 + k) * 10**9, ser(m, "geometry_msgs/msg/PoseStamped"))
+    # One topic may carry one type only: compressed frames get their own topic.
+    write_bag(path, ros1, {
+        "/cam/image_raw": ("sensor_msgs/msg/Image", [m for typ, m in msgs if typ.endswith("/Image")]),
+        "/cam/image_raw/compressed": ("sensor_msgs/msg/CompressedImage",
+                                      [m for typ, m in msgs if typ.endswith("/CompressedImage")]),
+        "/em/pose": ("geometry_msgs/msg/PoseStamped", _pose_msgs(store, ros1)),
+    })
     return expect
 
 

@@ -10,7 +10,7 @@ import pytest
 
 zmq = pytest.importorskip("zmq")
 
-from test_track_doubles import BlobDetector, DepthPose, draw_frame, small_camera  # noqa: E402
+from test_track_doubles import BlobDetector, DepthPose, small_camera  # noqa: E402
 from test_track_publish import frames  # noqa: E402
 from trocarpose.cli import main  # noqa: E402
 from trocarpose.errors import TrocarposeError  # noqa: E402

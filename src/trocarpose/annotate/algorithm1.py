@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from ..camera import Camera, camera_to_dict
+from ..datasets.bop import annotation_reports
 from ..camera.model import undistort_points
 from ..datasets.jsonio import load_json
 from ..errors import TrocarposeError
@@ -327,26 +328,6 @@ def _not_ours(p: Path, split_dir: Path) -> str | None:
     return None
 
 
-def _split_reports(out_dir: Path) -> dict[str, dict]:
-    """Every split's report in out_dir/annotation_report.json: the last run's at its top level,
-    the other splits' under ``"other_splits"`` (an unreadable or missing report: none).  A report
-    from before reports named their split is the root's only split's (as the trainers read it)."""
-    try:
-        d = json.loads((out_dir / REPORT).read_text())
-    except (OSError, ValueError):
-        return {}
-    if isinstance(d, dict) and "split" not in d:
-        splits = _other_splits(out_dir, "")
-        if len(splits) == 1:
-            d["split"] = splits[0]
-    if not isinstance(d, dict) or not isinstance(d.get("split"), str):
-        return {}
-    others = d.pop("other_splits", None)
-    out = {k: v for k, v in others.items() if isinstance(v, dict)} if isinstance(others, dict) else {}
-    out[d["split"]] = d
-    return out
-
-
 def _other_splits(out_dir: Path, split: str) -> list[str]:
     """The splits besides ``split`` that an earlier annotate run wrote into out_dir (folders of
     BOP scenes only), which annotating ``split`` must leave as they are."""
@@ -357,16 +338,16 @@ def _other_splits(out_dir: Path, split: str) -> list[str]:
                   and any(_ours_scene(e) for e in q.iterdir()) and _not_ours(q, q) is None)
 
 
-def _prepare_out(out_dir: Path, split: str, overwrite: bool, inputs: list[Path] = ()) -> dict[str, dict]:
+def _prepare_out(out_dir: Path, split: str, overwrite: bool, inputs: list[Path] = (),
+                 others: list[str] = ()) -> dict[str, dict]:
     """Clear what an earlier run wrote to out_dir (with ``overwrite``), never an input: ``inputs``
     (images, reference, points, cameras, models) inside a path about to be removed, or a path
     that does not look like annotate's own output, are refused before anything is deleted.
 
     Beside other splits (a train split annotated before this val one) only this split's folder,
-    its QA overlays and its report entry are replaced, and a new split needs no ``overwrite``.
-    Returns the other splits' reports, to be kept in the new report."""
-    others = _other_splits(out_dir, split)
-    reports = _split_reports(out_dir)
+    its QA overlays and its report entry are replaced, and a new split needs no ``overwrite``
+    (``others``: :func:`_other_splits`).  Returns the other splits' reports, to keep in the new one."""
+    reports = annotation_reports(out_dir) if out_dir.is_dir() else {}
     if others:
         old = reports.get(split, {})
         # its overlays: qa/<split>/, and those an older run wrote straight into qa/ (named by its report)
@@ -642,7 +623,7 @@ def annotate(
     others = _other_splits(out_dir, split)
     _check_same_model(out_dir, mesh, obj_id, others)
     keep_camera = _check_same_camera(out_dir, anchored[0][3], others)
-    kept_reports = _prepare_out(out_dir, split, overwrite, inputs + list(input_paths))
+    kept_reports = _prepare_out(out_dir, split, overwrite, inputs + list(input_paths), others)
     symmetry = symmetry_of_mesh(mesh)  # a user's CAD model need not be round (a box is not)
     if not symmetry.continuous_z:
         print("annotate: the model is not rotationally symmetric about z: models_info.json lists no continuous "

@@ -508,23 +508,41 @@ def shared_images(a_roots, a_split: str | None, b_roots, b_split: str | None) ->
     return [p for r in b_roots for s in load_bop(r, b_split) if (p := s.rgb_path.resolve()) in a]
 
 
+def annotation_reports(base: Path) -> dict[str, dict]:
+    """Every split's ``trocarpose annotate`` report in ``base``/annotation_report.json: the last
+    run's at its top level, the other splits' under ``"other_splits"``; a report from before
+    reports named their split belongs to the root's split only if it has just one (else to none).
+    An unreadable or missing report: none."""
+    try:
+        d = json.loads((Path(base) / "annotation_report.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(d, dict):
+        return {}
+    d = dict(d)
+    if "split" not in d:
+        splits = [q.name for q in Path(base).iterdir() if q.is_dir() and _scene_dirs(q)]
+        if len(splits) != 1:
+            return {}
+        d["split"] = splits[0]
+    if not isinstance(d["split"], str):
+        return {}
+    others = d.pop("other_splits", None)
+    out = {k: v for k, v in others.items() if isinstance(v, dict)} if isinstance(others, dict) else {}
+    out[d["split"]] = d
+    return out
+
+
 def _annotated_sources(root, split: str | None) -> dict[Path, str]:
     """The photos (resolved paths) that ``trocarpose annotate`` made a dataset's images from, each
     with the dataset (root and split) that holds it, as a message names it; none for other datasets."""
     try:
         base, split_dir, _ = _find_split(Path(root), split)
-        report = json.loads((base / "annotation_report.json").read_text())
-    except (TrocarposeError, OSError, ValueError):
+    except TrocarposeError:
         return {}
-    if not isinstance(report, dict):
+    report = annotation_reports(base).get(split_dir.name)
+    if report is None:
         return {}
-    if "split" not in report:  # a report from before it named its split: which one it is of is
-        if sum(1 for q in base.iterdir() if q.is_dir() and _scene_dirs(q)) > 1:  # known only if alone
-            return {}
-    elif report["split"] != split_dir.name:  # the last run's is of another split: this one's is kept beside it
-        report = (report.get("other_splits") or {}).get(split_dir.name) if isinstance(report.get("other_splits"), dict) else None
-        if not isinstance(report, dict):
-            return {}
     out = {}
     for s in report.get("sessions", []):
         # only where the report says where the photos were (an older one has the folder as typed,

@@ -383,8 +383,6 @@ def estimate_clock_offset(
     carried 300 mm into and out of the field around the procedure.)  :func:`overlap_s` says how
     long the found overlap is.
     """
-    from scipy.optimize import minimize_scalar
-
     a, na = drop_nan(a)
     b, nb = drop_nan(b)
     a, b = sort_unique(a), sort_unique(b)
@@ -438,14 +436,7 @@ def estimate_clock_offset(
         # on where each time falls between b's samples (least where it lands on one): at the true
         # offset of a 30-Hz and a 40-Hz stream every third frame lands on a sample, which pulled
         # the minimum 3-12 ms off.  Smoothing b over 0.25 s first removes that noise floor.
-        bs = smoothed_for_sync(b)
-
-        def cost(off):
-            pb = resample(bs, a.t + off, max_gap_s=np.inf)
-            ok = np.all(np.isfinite(pb), axis=1)
-            if ok.sum() < need_a:
-                return np.inf
-            return float(np.mean(np.sum((pb[ok] - a.xyz[ok]) ** 2, axis=1)))
+        cost = position_cost(smoothed_for_sync(b), a.t, a.xyz, need_a)
 
         # The correlation's peak can sit 0.1 s from the true lag on a short recording (its mean
         # is taken over a different overlap at each lag), so the position error is searched on
@@ -459,14 +450,36 @@ def estimate_clock_offset(
             lo, hi = best_lag - dt, best_lag + dt
             if max_offset_s is not None:  # a best lag at the bound must not be refined past it
                 lo, hi = max(lo, -max_offset_s), min(hi, max_offset_s)
-            # searched in the step from best_lag: scipy's bounded search adds a tolerance relative
-            # to |x|, 25 s at an epoch-stamped camera's -1.7e9 s, and stopped at its first point
-            res = minimize_scalar(lambda u: cost(best_lag + u), bounds=(lo - best_lag, hi - best_lag),
-                                  method="bounded", options={"xatol": 1e-5})
-            offset = best_lag + float(res.x) if np.isfinite(res.fun) and res.fun <= np.nanmin(costs) else best_lag
+            offset = refine_lag(cost, best_lag, lo, hi, float(np.nanmin(costs)))
     if max_offset_s is not None:  # the parabola's sub-sample step can also cross it
         offset = float(np.clip(offset, -max_offset_s, max_offset_s))
     return float(offset), float(r0)
+
+
+def position_cost(b: TimeSeries, t: np.ndarray, xyz: np.ndarray, need: int):
+    """cost(offset) [mm²]: the mean squared distance between the positions ``xyz`` (N,3) at times
+    ``t`` (N,) and ``b`` (sorted, finite) interpolated at t + offset; inf where b covers fewer
+    than ``need`` of them (same-frame streams: the synchronising offset minimises it)."""
+    def cost(offset: float) -> float:
+        pb = resample(b, t + offset, max_gap_s=np.inf)
+        good = np.all(np.isfinite(pb), axis=1)
+        if good.sum() < need:
+            return np.inf
+        return float(np.mean(np.sum((pb[good] - xyz[good]) ** 2, axis=1)))
+
+    return cost
+
+
+def refine_lag(cost, lag: float, lo: float, hi: float, cost_at_lag: float) -> float:
+    """The minimum of ``cost`` in [lo, hi] [s] about a grid search's best ``lag`` (scipy's bounded
+    search, to 10 µs), or ``lag`` when it finds nothing lower.  Searched as the step from ``lag``,
+    not in absolute offsets: the search's tolerance is relative to |x|, 25 s for a camera in Unix
+    time against a tracker counting from 0 (offset -1.7e9 s), where it stopped at its first point."""
+    from scipy.optimize import minimize_scalar
+
+    res = minimize_scalar(lambda u: cost(lag + u), bounds=(lo - lag, hi - lag), method="bounded",
+                          options={"xatol": 1e-5})
+    return lag + float(res.x) if np.isfinite(res.fun) and res.fun <= cost_at_lag else lag
 
 
 def synchronise(
@@ -538,8 +551,6 @@ def window_clock_offsets(
     neighbours.  Same-frame streams only.  A window is not ok when either stream's positions in
     it move (RMS about their mean) less than ``min_motion`` x its noise (:func:`noise_rms`), when
     b covers under 90 % of its samples, or when the minimum lies at the search's edge."""
-    from scipy.optimize import minimize_scalar
-
     a, b = sort_unique(drop_nan(a)[0]), sort_unique(drop_nan(b)[0])
     t0 = max(a.t[0], b.t[0] - offset_s)
     t1 = min(a.t[-1], b.t[-1] - offset_s)
@@ -564,13 +575,7 @@ def window_clock_offsets(
         need = int(np.ceil(0.9 * len(aw)))
         # b's rows this window can reach: interpolating in all of b at every lag took 50 s for 10 minutes
         reach = bs.subset((bs.t >= lo + lags[0] - 1.0) & (bs.t <= hi + lags[-1] + 1.0))
-
-        def cost(off):
-            pb = resample(reach, aw.t + off, max_gap_s=np.inf)
-            good = np.all(np.isfinite(pb), axis=1)
-            if good.sum() < need:
-                return np.inf
-            return float(np.mean(np.sum((pb[good] - aw.xyz[good]) ** 2, axis=1)))
+        cost = position_cost(reach, aw.t, aw.xyz, need)
 
         costs = np.array([cost(x) for x in lags])
         if not np.isfinite(costs).any():
@@ -578,11 +583,7 @@ def window_clock_offsets(
         j = int(np.argmin(costs))
         if j in (0, len(lags) - 1):  # the minimum may lie beyond the search: not found
             continue
-        # about the grid's minimum, not in absolute offsets: scipy's bounded search adds a tolerance
-        # relative to |x|, 25 s for a camera stamped in epoch time against a tracker's own clock
-        # (offset -1.7e9 s), where it stopped at its first point, up to dt off
-        res = minimize_scalar(lambda u: cost(lags[j] + u), bounds=(-dt, dt), method="bounded", options={"xatol": 1e-5})
-        offs[w] = float(lags[j] + res.x) if np.isfinite(res.fun) and res.fun <= costs[j] else float(lags[j])
+        offs[w] = refine_lag(cost, float(lags[j]), float(lags[j]) - dt, float(lags[j]) + dt, float(costs[j]))
         ok[w] = True
     return mids, offs, ok
 

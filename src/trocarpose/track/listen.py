@@ -213,7 +213,6 @@ def register_listen(subparsers) -> None:
 def cmd_listen(args) -> int:
     from pathlib import Path
 
-    check_limits(args.timeout, args.max_frames)
     opened = []
 
     def open_out():  # once connected: a refused address leaves an existing file as it was
